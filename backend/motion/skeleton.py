@@ -30,6 +30,9 @@ class Skeleton:
     max_frames: int
     unit: str  # "m" or "mm"
     mirror_pairs: tuple[tuple[int, int], ...]  # (left joint, right joint)
+    # The two bones (named by their child joint) whose summed length gives HumanML3D's
+    # retargeting scale for the root trajectory (its `l_idx1, l_idx2`).
+    scale_bones: tuple[int, int] | None = None
 
     @property
     def num_joints(self) -> int:
@@ -81,10 +84,13 @@ T2M = Skeleton(
         (0, -1, 0), (0, 1, 0), (0, 0, 1), (0, 0, 1), (0, 1, 0), (1, 0, 0), (-1, 0, 0), (0, 0, 1),
         (0, -1, 0), (0, -1, 0), (0, -1, 0), (0, -1, 0), (0, -1, 0), (0, -1, 0),
     ),
-    # HumanML3D's target skeleton (clip 000021), onto which every clip is retargeted.
+    # HumanML3D's target skeleton (clip 000021), onto which every clip is retargeted: the
+    # lengths measured from HumanML3D's own new_joints files (spread < 3e-7 m), one digit
+    # finer than the rounded values, which cuts the feature error against HumanML3D ten-fold.
     bone_lengths=(
-        0.0, 0.1031, 0.1099, 0.1316, 0.3936, 0.3902, 0.1432, 0.4324, 0.4256, 0.0574, 0.1434,
-        0.1494, 0.2194, 0.1375, 0.1434, 0.1030, 0.1316, 0.1230, 0.2568, 0.2631, 0.2660, 0.2699,
+        0.0, 0.103074, 0.1098834, 0.1315682, 0.3936233, 0.3901882, 0.1431902, 0.432433,
+        0.4256434, 0.0573647, 0.1433818, 0.1494191, 0.2193601, 0.1374868, 0.1433828,
+        0.1030392, 0.131614, 0.1229844, 0.25684, 0.2630919, 0.2660117, 0.2698764,
     ),
     kinematic_chains=((0, 2, 5, 8, 11), (0, 1, 4, 7, 10), (0, 3, 6, 9, 12, 15), (9, 14, 17, 19, 21), (9, 13, 16, 18, 20)),
     fps=20.0,
@@ -96,6 +102,7 @@ T2M = Skeleton(
     max_frames=196,
     unit="m",
     mirror_pairs=((1, 2), (4, 5), (7, 8), (10, 11), (13, 14), (16, 17), (18, 19), (20, 21)),
+    scale_bones=(5, 8),
 )
 
 KIT = Skeleton(
@@ -125,6 +132,7 @@ KIT = Skeleton(
     max_frames=196,
     unit="mm",
     mirror_pairs=((8, 5), (9, 6), (10, 7), (16, 11), (17, 12), (18, 13), (19, 14), (20, 15)),
+    scale_bones=(17, 18),
 )
 
 SKELETONS: dict[str, Skeleton] = {"t2m": T2M, "kit": KIT}
