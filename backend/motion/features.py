@@ -29,10 +29,14 @@ Two HumanML3D properties we reproduce rather than fix, because every HumanML3D f
 - its IK sets the first frame's root rotation to the identity (the raw step-4 facing), while later
   frames use the smoothed facing; so feature frame 0's rotation velocity jumps from the raw to the
   smoothed facing, and recovery starts exactly in the processing frame: `canonicalize_joints`.
-- its root quaternions all have w >= 0, so when the smoothed facing passes through -Z (a turn past
-  180 degrees from the start) the frame-to-frame quaternion changes sign and the arcsin in [0] gets
-  the wrong sign for that one frame; recovery then carries a heading error of twice that frame's
-  turn from there on (and no longer equals `canonicalize_joints`).
+
+One HumanML3D property we fix by default: its root quaternions all have w >= 0, so when the smoothed
+facing passes through -Z (a turn past 180 degrees from the start: circles, about-turns) the
+frame-to-frame quaternion changes sign and the arcsin in [0] gets the wrong sign for that one frame;
+recovery then carries a heading error of twice that frame's turn from there on. We take the
+frame-to-frame rotation in the w >= 0 hemisphere (the same rotation, so every clip that never crosses
+-Z is unchanged, bit for bit) and recovery stays exact. `humanml3d_turn_quirk=True` reproduces the
+official behaviour, for comparing with files that contain it.
 """
 
 from __future__ import annotations
@@ -297,7 +301,9 @@ def foot_contacts(joints: np.ndarray, skeleton: str | Skeleton = "t2m") -> np.nd
     return (squared < skel.contact_threshold).astype(np.float64)
 
 
-def process_joints(joints: np.ndarray, skeleton: str | Skeleton = "t2m") -> ProcessedMotion:
+def process_joints(
+    joints: np.ndarray, skeleton: str | Skeleton = "t2m", humanml3d_turn_quirk: bool = False
+) -> ProcessedMotion:
     """All of HumanML3D's processing of global joints (T, J, 3) (Y-up, skeleton units), T >= 2."""
     skel = get_skeleton(skeleton)
     joints = validate_joints(joints, skel, min_frames=2)
@@ -308,6 +314,8 @@ def process_joints(joints: np.ndarray, skeleton: str | Skeleton = "t2m") -> Proc
     r_rot = local_rotations[:, 0]
     root_velocity = quat.qrot(r_rot[1:], positions[1:, 0] - positions[:-1, 0])
     r_velocity = quat.qmul(r_rot[1:], quat.qinv(r_rot[:-1]))
+    if not humanml3d_turn_quirk:
+        r_velocity = r_velocity * np.where(r_velocity[:, :1] < 0, -1.0, 1.0)
     rot_velocity = np.arcsin(np.clip(r_velocity[:, 2:3], -1.0, 1.0))
 
     relative = positions.copy()
@@ -333,12 +341,15 @@ def process_joints(joints: np.ndarray, skeleton: str | Skeleton = "t2m") -> Proc
     return ProcessedMotion(positions=positions, root_rotation=r_rot, local_rotations=local_rotations, features=features)
 
 
-def features_from_joints(joints: np.ndarray, skeleton: str | Skeleton = "t2m") -> np.ndarray:
+def features_from_joints(
+    joints: np.ndarray, skeleton: str | Skeleton = "t2m", humanml3d_turn_quirk: bool = False
+) -> np.ndarray:
     """(T-1, D) HumanML3D features of global joint positions (T, J, 3), Y-up, in the skeleton's unit.
 
-    D is 263 for t2m (22 joints) and 251 for kit (21 joints).
+    D is 263 for t2m (22 joints) and 251 for kit (21 joints). See the module docstring for
+    `humanml3d_turn_quirk`.
     """
-    return process_joints(joints, skeleton).features
+    return process_joints(joints, skeleton, humanml3d_turn_quirk).features
 
 
 def canonicalize_joints(joints: np.ndarray, skeleton: str | Skeleton = "t2m") -> np.ndarray:

@@ -229,15 +229,26 @@ def test_bad_features_are_rejected_clearly():
         features_from_joints(np.zeros((5, 22, 3)), "smpl")
 
 
-def test_turning_past_180_degrees_keeps_humanml3d_heading_quirk():
+def _turning_in_place(frames: int = 100, total_turn: float = 1.5 * np.pi) -> tuple[np.ndarray, float]:
+    turn = total_turn / (frames - 1)
+    heading = np.arange(frames) * turn
+    joints = quat.qrot(quat.y_rotation(heading)[:, None], T2M.rest_joints()[None]) + np.array([0.0, 1.0, 0.0])
+    return joints, turn
+
+
+def test_turning_past_180_degrees_recovers_exactly():
+    joints, _ = _turning_in_place()
+    motion = process_joints(joints)
+    recovered = joints_from_features(motion.features)
+    assert np.abs(recovered - motion.canonical[:-1]).max() < 1e-9
+
+
+def test_turning_past_180_degrees_with_humanml3d_quirk():
     # HumanML3D's root quaternions all have w >= 0: where the facing passes -Z the frame-to-frame
     # quaternion flips sign and its arcsin half-angle has the wrong sign for that frame. Recovery is
     # exact before the crossing and off by twice that frame's turn after it, as with HumanML3D's files.
-    frames = 100
-    turn = 1.5 * np.pi / (frames - 1)
-    heading = np.arange(frames) * turn
-    joints = quat.qrot(quat.y_rotation(heading)[:, None], T2M.rest_joints()[None]) + np.array([0.0, 1.0, 0.0])
-    motion = process_joints(joints)
+    joints, turn = _turning_in_place()
+    motion = process_joints(joints, humanml3d_turn_quirk=True)
     recovered = joints_from_features(motion.features)
     canonical = motion.canonical[:-1]
     error = np.abs(recovered - canonical).max(axis=(1, 2))
