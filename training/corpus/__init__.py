@@ -1,0 +1,1 @@
+"""The embedded motion-language corpus: action specifications, motion synthesis, captions, writing."""
