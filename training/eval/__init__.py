@@ -1,0 +1,1 @@
+"""Evaluation of trained models and of the corpus: metrics and the shared caption checkers."""
