@@ -44,7 +44,10 @@ def mean_std(clips: Iterable[np.ndarray], skeleton: str | Skeleton = "t2m") -> t
     """(D,) Mean and (D,) grouped Std over all frames of clips, each (T_i, D); HumanML3D's recipe."""
     skel = get_skeleton(skeleton)
     layout = FeatureLayout(skel.num_joints)
-    kept, skipped = [], 0
+    # Streamed sums (shifted by the first clip's mean, for precision) so memory stays flat however
+    # many clips there are.
+    count, skipped = 0, 0
+    shift = total = total_sq = None
     for index, clip in enumerate(clips):
         clip = np.asarray(clip, dtype=np.float64)
         if clip.ndim != 2 or clip.shape[1] != layout.dim:
@@ -52,14 +55,21 @@ def mean_std(clips: Iterable[np.ndarray], skeleton: str | Skeleton = "t2m") -> t
         if np.isnan(clip).any():
             skipped += 1
             continue
-        kept.append(clip)
+        if shift is None:
+            shift = clip.mean(axis=0)
+            total = np.zeros(layout.dim)
+            total_sq = np.zeros(layout.dim)
+        centred = clip - shift
+        total += centred.sum(axis=0)
+        total_sq += np.square(centred).sum(axis=0)
+        count += len(clip)
     if skipped:
         warnings.warn(f"mean_std: skipped {skipped} clip(s) containing NaN", stacklevel=2)
-    if not kept:
+    if count == 0:
         raise ValueError("mean_std: no clips without NaN to compute statistics from")
-    data = np.concatenate(kept, axis=0)
-    mean = data.mean(axis=0)
-    std = data.std(axis=0)
+    centred_mean = total / count
+    mean = shift + centred_mean
+    std = np.sqrt(np.maximum(total_sq / count - np.square(centred_mean), 0.0))
     for block in layout.blocks():
         std[block] = std[block].mean()
     return mean, std

@@ -14,6 +14,9 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "corpus": ("training.cli.corpus", "generate the embedded motion-language corpus"),
     "preview": ("training.cli.preview", "render a stick-figure film strip of a clip"),
+    "vq": ("training.cli.vq", "train the motion VQ-VAE (stage 1)"),
+    "lamp": ("training.cli.lamp", "train LaMP language-motion pretraining on a frozen VQ-VAE (stage 2)"),
+    "eval": ("training.cli.eval", "evaluate a trained stage: vq, ..."),
 }
 
 
