@@ -1,0 +1,166 @@
+"""The shared Trainer on a toy problem: schedules, stop conditions, metrics, bit-exact resume
+(also after kill -9 and after a damaged checkpoint)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from training.infra import LRSchedule
+from training.infra.checkpoint import checkpoint_dirs
+
+REPO = Path(__file__).resolve().parents[2]
+
+# A toy stage: its data draw from numpy's global RNG and its model uses dropout (torch's RNG), so
+# only a resume that restores every RNG and the data position is bit-exact.
+TOY_STAGE = '''
+import sys, time
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+from training.infra import RunDirectory, TrainConfig, Trainer, seed_everything, use_deterministic_algorithms
+
+
+class NoisyLine(Dataset):
+    def __len__(self):
+        return 24
+
+    def __getitem__(self, index):
+        x = torch.tensor([index / 24.0, np.random.rand()], dtype=torch.float32)
+        return {"x": x, "y": torch.tensor([3.0 * x[0] - x[1]])}
+
+
+def step_fn(model, batch, device):
+    prediction = model(batch["x"])
+    loss = (prediction - batch["y"]).pow(2).mean()
+    return loss, {"abs_error": (prediction - batch["y"]).abs().mean().detach()}
+
+
+def make_trainer(out, total_steps=40, max_steps=None, max_minutes=None, step_delay=0.0):
+    use_deterministic_algorithms(torch.device("cpu"))
+    seed_everything(3)
+    model = torch.nn.Sequential(torch.nn.Linear(2, 16), torch.nn.Dropout(0.2), torch.nn.Linear(16, 1))
+    train = TrainConfig(batch_size=5, lr=0.05, total_steps=total_steps, warmup_steps=4, schedule="cosine",
+                        checkpoint_every=5, log_every=2, weight_decay=0.01)
+
+    def slow_step(model, batch, device):
+        time.sleep(step_delay)
+        return step_fn(model, batch, device)
+
+    run = RunDirectory(out)
+    run.write_config({"stage": "toy"})
+    return Trainer(run=run, model=model, train=train, dataset=NoisyLine(), collate_fn=None,
+                   step_fn=slow_step if step_delay else step_fn, device=torch.device("cpu"), seed=3,
+                   max_steps=max_steps, max_minutes=max_minutes, progress=False)
+
+
+if __name__ == "__main__":
+    make_trainer(sys.argv[1], step_delay=0.05).fit(resume=False)
+'''
+
+
+@pytest.fixture
+def toy(tmp_path):
+    path = tmp_path / "toy_stage.py"
+    path.write_text(TOY_STAGE)
+    spec = importlib.util.spec_from_file_location("toy_stage", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def weights(run_dir: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(run_dir / "model.safetensors"))
+
+
+def assert_same_weights(a: Path, b: Path) -> None:
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys()
+    for name in wa:
+        assert torch.equal(wa[name], wb[name]), name
+
+
+def test_warmup_is_linear_then_cosine_or_step_decay():
+    cosine = LRSchedule(peak_lr=1.0, warmup_steps=4, total_steps=14, kind="cosine")
+    assert [cosine.lr_at(s) for s in range(4)] == [0.25, 0.5, 0.75, 1.0]
+    assert cosine.lr_at(4) == pytest.approx(1.0)
+    assert cosine.lr_at(9) == pytest.approx(0.5)
+    assert cosine.lr_at(14) == pytest.approx(0.0)
+    step = LRSchedule(peak_lr=1.0, warmup_steps=2, total_steps=100, kind="step", milestones=(10, 20), gamma=0.1)
+    assert [step.lr_at(s) for s in (0, 1, 9, 10, 19, 20)] == pytest.approx([0.5, 1.0, 1.0, 0.1, 0.1, 0.01])
+    with pytest.raises(ValueError, match="unknown schedule"):
+        LRSchedule(peak_lr=1.0, warmup_steps=0, total_steps=1, kind="linear")
+
+
+def test_loss_falls_and_metrics_are_logged(toy, tmp_path):
+    result = toy.make_trainer(tmp_path / "run").fit()
+    assert result.step == 40 and result.stop_reason == "finished"
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == list(range(2, 41, 2))
+    assert {"loss", "lr", "grad_norm", "steps_per_s", "abs_error"} <= records[0].keys()
+    assert records[-1]["loss"] < 0.5 * records[0]["loss"]
+    assert (tmp_path / "run" / "model.safetensors").is_file()
+
+
+def test_interrupted_run_resumes_bit_exactly(toy, tmp_path):
+    toy.make_trainer(tmp_path / "straight").fit()
+    first = toy.make_trainer(tmp_path / "resumed", max_steps=13).fit()
+    assert first.stop_reason == "max_steps" and first.step == 13
+    second = toy.make_trainer(tmp_path / "resumed").fit(resume=True)
+    assert second.resumed_from == 13 and second.step == 40
+    assert_same_weights(tmp_path / "straight", tmp_path / "resumed")
+    steps = [json.loads(line)["step"] for line in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps))  # no step logged twice
+
+
+def test_resume_falls_back_past_a_corrupt_checkpoint_and_stays_exact(toy, tmp_path):
+    toy.make_trainer(tmp_path / "straight").fit()
+    toy.make_trainer(tmp_path / "resumed", max_steps=20).fit()
+    newest = checkpoint_dirs(tmp_path / "resumed" / "checkpoints")[-1]
+    assert newest.name == "step_00000020"
+    target = newest / "model.safetensors"
+    target.write_bytes(target.read_bytes()[:-7])
+    result = toy.make_trainer(tmp_path / "resumed").fit(resume=True)
+    assert result.resumed_from == 15
+    assert_same_weights(tmp_path / "straight", tmp_path / "resumed")
+
+
+def test_kill_minus_9_loses_at_most_one_checkpoint_interval(toy, tmp_path):
+    run = tmp_path / "killed"
+    env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
+    process = subprocess.Popen([sys.executable, str(tmp_path / "toy_stage.py"), str(run)], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while not (run / "checkpoints" / "step_00000010").is_dir():
+            assert process.poll() is None, process.stderr.read().decode()
+            assert time.monotonic() < deadline, "no checkpoint within 60 s"
+            time.sleep(0.01)
+        time.sleep(0.12)  # mid-interval (steps take ~0.05 s)
+        assert process.poll() is None, "the run ended before it could be killed"
+    finally:
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+    left = [p.name for p in checkpoint_dirs(run / "checkpoints")]
+    assert "step_00000010" in left and "step_00000040" not in left
+    toy.make_trainer(tmp_path / "straight").fit()
+    result = toy.make_trainer(run).fit(resume=True)
+    assert result.resumed_from is not None and result.resumed_from >= 10
+    assert_same_weights(tmp_path / "straight", run)
+
+
+def test_max_minutes_stops_cleanly_with_a_checkpoint(toy, tmp_path):
+    result = toy.make_trainer(tmp_path / "timed", total_steps=100000, max_minutes=0.3 / 60, step_delay=0.02).fit()
+    assert result.stop_reason == "max_minutes"
+    assert 0 < result.step < 100000
+    assert checkpoint_dirs(tmp_path / "timed" / "checkpoints")[-1].name == f"step_{result.step:08d}"

@@ -1,0 +1,145 @@
+"""`python -m training eval <target>`: evaluate a trained stage and print a markdown table.
+
+Each target is one small function registered in TARGETS; `--json FILE` writes its figures
+(DESIGN.md §2 names the keys). Targets: vq (retrieval, t2m and m2t join as their stages land).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Callable
+
+from training.cli.main import UserError
+
+
+def _add_common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--run", required=True, help="run directory of the stage to evaluate")
+    parser.add_argument("--data", required=True, help="data folder in the HumanML3D layout")
+    parser.add_argument("--split", default="test", help="split to evaluate on (default: test)")
+    parser.add_argument("--json", dest="json_path", default=None, help="also write the figures to this JSON file")
+    parser.add_argument("--device", choices=("auto", "cpu", "cuda", "mps"), default="auto")
+
+
+def _write_json(path: str | None, figures: dict) -> None:
+    if path is None:
+        return
+    from training.infra.files import atomic_write_json
+
+    atomic_write_json(Path(path), figures)
+    print(f"wrote {path}")
+
+
+def evaluate_vq_command(args: argparse.Namespace) -> int:
+    from training.data import DataError, HumanML3DReader
+    from training.eval.vq_metrics import evaluate_vq
+    from training.infra import CheckpointError, resolve_device
+    from training.stages.vq import MIN_CLIP_FRAMES, load_vq_run
+
+    try:
+        device = resolve_device(args.device)
+        trained = load_vq_run(args.run, device)
+        reader = HumanML3DReader(args.data)
+        trained_skeleton = trained.config["data"]["skeleton"]
+        if reader.skeleton.name != trained_skeleton:
+            raise ValueError(f"{args.data} holds {reader.skeleton.name} data; the run was trained on {trained_skeleton}")
+        clips = [reader.features(clip) for clip in reader.clips(args.split, captions=False, min_frames=MIN_CLIP_FRAMES, max_frames=None)]
+        result = evaluate_vq(trained.model, clips, trained.normalizer, reader.skeleton, device=device, split=args.split)
+    except (DataError, CheckpointError, ValueError) as error:
+        raise UserError(str(error)) from None
+    print(result.markdown())
+    _write_json(args.json_path, {
+        "mpjpe_mm": result.mpjpe_mm,
+        "global_mpjpe_mm": result.global_mpjpe_mm,
+        "recon_l1": result.recon_l1,
+        "codebook_usage": result.codebook_usage,
+        "perplexity": result.perplexity,
+        "codes_used": result.codes_used,
+        "num_codes": result.num_codes,
+        "clips": result.clips,
+        "frames": result.frames,
+        "split": result.split,
+        "weights": str(trained.weights),
+    })
+    return 0
+
+
+def _default_real_data() -> Path:
+    """../shared/data/cmu_kit14 next to the repository (10 real captioned clips), when present."""
+    return Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "cmu_kit14"
+
+
+def _add_retrieval_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--vq", default=None, help="VQ run to use instead of the one the LaMP run records")
+    parser.add_argument("--repeats", type=int, default=20, help="draws of the test pairs for the evaluator figures")
+    parser.add_argument("--real", default=None,
+                        help="real clips in the HumanML3D layout with a test.txt (default: ../shared/data/cmu_kit14 "
+                             "when present; 'none' to skip)")
+
+
+def evaluate_retrieval_command(args: argparse.Namespace) -> int:
+    from backend.models.lamp import BertFolderError
+    from training.data import DataError, EvalTextMotionDataset, HumanML3DReader
+    from training.eval.retrieval import evaluate_retrieval, read_generator_keys
+    from training.infra import CheckpointError, resolve_device
+    from training.stages.lamp import load_lamp_run
+
+    if args.repeats < 1:
+        raise UserError("--repeats must be at least 1")
+    try:
+        device = resolve_device(args.device)
+        trained = load_lamp_run(args.run, device, vq_dir=args.vq)
+        reader = HumanML3DReader(args.data)
+        if reader.skeleton.name != trained.config["data"]["skeleton"]:
+            raise ValueError(f"{args.data} holds {reader.skeleton.name} data; the run was trained on "
+                             f"{trained.config['data']['skeleton']}")
+        if args.split not in reader.available_splits():
+            raise ValueError(f"{args.data} has no {args.split}.txt")
+        max_frames = int(trained.config.get("max_frames", 196))
+        base = EvalTextMotionDataset(reader, args.split, seed=0, normalizer=trained.normalizer, max_length=max_frames)
+
+        def make_dataset(split: str, seed: int):
+            return base.with_seed(seed)
+
+        real_dataset = None
+        real_dir = None if args.real == "none" else Path(args.real) if args.real else _default_real_data()
+        if real_dir is not None and (real_dir / "test.txt").is_file() and reader.skeleton.name == "t2m":
+            real_reader = HumanML3DReader(real_dir)
+            real_dataset = EvalTextMotionDataset(real_reader, "test", seed=0, normalizer=trained.normalizer,
+                                                 max_length=max_frames)
+        elif args.real not in (None, "none"):
+            raise ValueError(f"{real_dir} has no test.txt")
+        report = evaluate_retrieval(trained.model, trained.encoder, make_dataset, args.split, device,
+                                    read_generator_keys(args.data), repeats=args.repeats, real_dataset=real_dataset)
+    except (DataError, CheckpointError, BertFolderError, ValueError) as error:
+        raise UserError(str(error)) from None
+    print(report.markdown())
+    _write_json(args.json_path, {**report.figures, "weights": str(trained.weights)})
+    return 0
+
+
+# target -> (help, evaluate function)
+TARGETS: dict[str, tuple[str, Callable[[argparse.Namespace], int]]] = {
+    "vq": ("reconstruction of a VQ-VAE run: MPJPE, feature L1, codebook usage, perplexity", evaluate_vq_command),
+    "retrieval": ("motion-text retrieval of a LaMP run: R@1/2/3/5/10 and MedR (full set and batches of 32), "
+                  "LaMP-as-evaluator R-Precision and MM-Dist", evaluate_retrieval_command),
+}
+# target -> its own arguments, beyond the common ones
+TARGET_ARGUMENTS: dict[str, Callable[[argparse.ArgumentParser], None]] = {
+    "retrieval": _add_retrieval_arguments,
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    targets = parser.add_subparsers(dest="target", required=True, metavar="TARGET")
+    for name, (help_text, evaluate) in TARGETS.items():
+        target_parser = targets.add_parser(name, help=help_text, description=help_text)
+        _add_common(target_parser)
+        if name in TARGET_ARGUMENTS:
+            TARGET_ARGUMENTS[name](target_parser)
+        target_parser.set_defaults(_evaluate=evaluate)
+
+
+def run(args: argparse.Namespace) -> int:
+    return args._evaluate(args)

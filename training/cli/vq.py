@@ -1,0 +1,34 @@
+"""`python -m training vq`: train the motion VQ-VAE (Stage 1). Works under torchrun for several GPUs."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from training.cli.main import UserError
+
+PRESET_NAMES = ("small", "paper")  # training.stages.vq.PRESETS (kept here so --help needs no torch)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from training.infra.arguments import add_training_arguments
+
+    add_training_arguments(parser, PRESET_NAMES)
+
+
+def run(args: argparse.Namespace) -> int:
+    from training.data import DataError
+    from training.infra import CheckpointError
+    from training.stages.vq import VQRunRequest, train_vq
+
+    request = VQRunRequest(
+        data_dir=Path(args.data), out_dir=Path(args.out), preset=args.preset, resume=args.resume,
+        max_steps=args.max_steps, max_minutes=args.max_minutes, seed=args.seed, device=args.device,
+        progress=not args.no_progress,
+    )
+    try:
+        result = train_vq(request)
+    except (DataError, CheckpointError, FileExistsError, ValueError) as error:
+        raise UserError(str(error)) from None
+    print(f"{result.stop_reason} at step {result.step}: {Path(args.out) / 'model.safetensors'}")
+    return 0

@@ -1,0 +1,78 @@
+"""A run directory: config.json (what was trained on what), metrics.jsonl, checkpoints/, model.safetensors.
+
+config.json names the data directory and its skeleton, the runs this run builds on (e.g. a T2M run
+names its VQ and LaMP runs), the preset and the model config, so every later command can find
+everything from the run alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from training.infra.files import atomic_write_json, atomic_write_text, read_json
+
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.jsonl"
+CHECKPOINTS_DIR = "checkpoints"
+MODEL_FILE = "model.safetensors"
+
+
+class RunDirectory:
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+
+    @property
+    def config_path(self) -> Path:
+        return self.path / CONFIG_FILE
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.path / METRICS_FILE
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.path / CHECKPOINTS_DIR
+
+    @property
+    def model_path(self) -> Path:
+        """The final weights, written when training stops."""
+        return self.path / MODEL_FILE
+
+    def exists(self) -> bool:
+        return self.config_path.is_file()
+
+    def write_config(self, config: dict[str, Any]) -> None:
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.checkpoints.mkdir(exist_ok=True)
+        atomic_write_json(self.config_path, config)
+
+    def read_config(self) -> dict[str, Any]:
+        config = read_json(self.config_path)
+        if not isinstance(config, dict):
+            raise ValueError(f"{self.config_path}: expected a JSON object")
+        return config
+
+    def append_metrics(self, record: dict[str, Any]) -> None:
+        with open(self.metrics_path, "a", encoding="utf-8") as handle:
+            handle.write(json.dumps(record, sort_keys=True) + "\n")
+
+    def read_metrics(self) -> list[dict[str, Any]]:
+        if not self.metrics_path.is_file():
+            return []
+        records = []
+        for line in self.metrics_path.read_text(encoding="utf-8").splitlines():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue  # a line cut short by a kill
+        return records
+
+    def truncate_metrics(self, last_step: int) -> None:
+        """Drop records past `last_step`: a resumed run repeats those steps."""
+        if not self.metrics_path.is_file():
+            return
+        kept = [r for r in self.read_metrics() if r.get("step", 0) <= last_step]
+        atomic_write_text(self.metrics_path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in kept))

@@ -1,0 +1,250 @@
+"""Stage 1: train the motion VQ-VAE on random windows of the training split.
+
+    train_vq(VQRunRequest(data_dir, out_dir, preset="small", ...)) -> TrainResult
+
+The run directory records the data folder, its skeleton and feature size, the preset, the model
+config and the normalisation (mean.npy / std.npy copied from the data folder), so evaluation and
+bundling need only the run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file
+from torch import nn
+
+from backend.models.vqvae import VQVAE, VQVAEConfig
+from backend.motion.normalize import Normalizer
+from training.data import HumanML3DReader, MotionWindowDataset, collate_motion
+from training.infra import (
+    DistContext,
+    RunDirectory,
+    TrainConfig,
+    Trainer,
+    TrainResult,
+    checkpoint_dirs,
+    choose_preset,
+    init_distributed,
+    load_latest_checkpoint,
+    resolve_device,
+    seed_everything,
+    shutdown_distributed,
+    use_deterministic_algorithms,
+)
+
+STAGE = "vq"
+MEAN_FILE = "mean.npy"
+STD_FILE = "std.npy"
+FEATURE_BIAS = 5.0
+# The VQ-VAE learns from every clip of at least 4 tokens, not only those the text stages keep
+# (t2m: >= 40 frames): a short clip is a whole window of its own, padded.
+MIN_CLIP_FRAMES = 16  # the anchors divide Std of the root and foot-contact dims by 5
+
+
+@dataclass(frozen=True)
+class VQPreset:
+    """Model sizes and training settings; the skeleton supplies the input size."""
+
+    name: str
+    num_codes: int
+    code_dim: int
+    width: int
+    depth: int
+    down_layers: int
+    window: int  # frames per training window (a multiple of 4)
+    train: TrainConfig
+    position_weight: float = 0.5
+    commit_weight: float = 0.02
+
+    def model_config(self, input_dim: int, num_joints: int) -> VQVAEConfig:
+        return VQVAEConfig(
+            input_dim=input_dim, num_joints=num_joints, num_codes=self.num_codes, code_dim=self.code_dim,
+            width=self.width, depth=self.depth, down_layers=self.down_layers,
+            position_weight=self.position_weight, commit_weight=self.commit_weight,
+        )
+
+
+PRESETS: dict[str, VQPreset] = {
+    # CPU-sized for the embedded corpus: trains in about 20 minutes on 2 cores.
+    "small": VQPreset(
+        name="small", num_codes=512, code_dim=64, width=128, depth=3, down_layers=2, window=64,
+        train=TrainConfig(
+            batch_size=64, lr=1e-3, total_steps=3000, warmup_steps=100, schedule="cosine", min_lr_ratio=0.05,
+            weight_decay=0.0, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=250, log_every=25,
+        ),
+    ),
+    # The paper's sizes (512 x 512 codebook, width 512, depth 3, x4) and the official code's lr,
+    # batch and windows; warm-up then step decay as T2M-GPT.
+    "paper": VQPreset(
+        name="paper", num_codes=512, code_dim=512, width=512, depth=3, down_layers=2, window=196,
+        train=TrainConfig(
+            batch_size=256, lr=5e-4, total_steps=300_000, warmup_steps=1000, schedule="step",
+            milestones=(200_000,), gamma=0.05, weight_decay=0.0, betas=(0.9, 0.99), grad_clip=1.0,
+            checkpoint_every=5000, log_every=100,
+        ),
+    ),
+}
+
+
+@dataclass(frozen=True)
+class VQRunRequest:
+    data_dir: Path
+    out_dir: Path
+    preset: str = "small"
+    resume: bool = False
+    max_steps: int | None = None
+    max_minutes: float | None = None
+    seed: int = 0
+    device: str = "auto"
+    progress: bool = True
+    overrides: dict[str, Any] = field(default_factory=dict)  # preset fields replaced (tests, tuning)
+
+
+def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> VQPreset:
+    """The named preset with `overrides` applied (keys of VQPreset, or train.<key> for TrainConfig)."""
+    preset = choose_preset(PRESETS, name)
+    overrides = dict(overrides or {})
+    train_changes = {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith("train.")}
+    try:
+        if train_changes:
+            preset = replace(preset, train=replace(preset.train, **train_changes))
+        return replace(preset, **overrides) if overrides else preset
+    except TypeError as error:
+        raise ValueError(f"bad preset override: {error}") from None
+
+
+def vq_step(model: nn.Module, batch: dict, device: torch.device) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    output = model(batch["motion"], batch["mask"])
+    return output.loss, {
+        "recon": output.recon_loss.detach(),
+        "position": output.position_loss.detach(),
+        "commit": output.commit_loss.detach(),
+        "perplexity": output.perplexity.detach(),
+        "codes_reset": output.num_reset,
+    }
+
+
+def _run_config(request: VQRunRequest, preset: VQPreset, reader: HumanML3DReader, model_config: VQVAEConfig) -> dict:
+    skeleton = reader.skeleton
+    return {
+        "stage": STAGE,
+        "preset": preset.name,
+        "seed": request.seed,
+        "data": {
+            "dir": str(Path(request.data_dir).resolve()),
+            "skeleton": skeleton.name,
+            "feature_dim": reader.feature_dim,
+            "num_joints": skeleton.num_joints,
+            "fps": skeleton.fps,
+            "split": "train",
+        },
+        "builds_on": {},
+        # the effective statistics the model sees: Std already divided by feature_bias where it applies
+        "normalization": {"mean": MEAN_FILE, "std": STD_FILE, "feature_bias": FEATURE_BIAS},
+        "window": preset.window,
+        "model": model_config.to_dict(),
+        "train": preset.train.to_dict(),
+    }
+
+
+def training_normalizer(reader: HumanML3DReader) -> Normalizer:
+    """The data folder's Mean/Std with the root and foot-contact dims up-weighted (T2M's feat_bias)."""
+    mean, std = reader.mean_std()
+    return Normalizer.from_statistics(mean, std, reader.skeleton, feature_bias=FEATURE_BIAS)
+
+
+def _prepare_run(
+    run: RunDirectory, request: VQRunRequest, config: dict, normalizer: Normalizer, context: DistContext
+) -> None:
+    """Write the run's config and normalisation, or check them against an existing run on resume."""
+    has_progress = run.model_path.is_file() or bool(checkpoint_dirs(run.checkpoints))
+    if run.exists() and has_progress:
+        if not request.resume:
+            raise FileExistsError(
+                f"{run.path} already holds a run; pass --resume to continue it or choose another --out"
+            )
+        previous = run.read_config()
+        config = json.loads(json.dumps(config))  # tuples become lists, as in the file
+        for key in ("stage", "preset", "seed", "model", "train", "window"):
+            if previous.get(key) != config.get(key):
+                raise ValueError(
+                    f"{run.config_path}: '{key}' differs from this invocation "
+                    f"({previous.get(key)!r} vs {config.get(key)!r}); resume with the same settings"
+                )
+        if previous["data"]["skeleton"] != config["data"]["skeleton"]:
+            raise ValueError(f"{run.config_path}: the run was trained on the {previous['data']['skeleton']} skeleton")
+        return
+    if context.is_main:
+        normalizer.save(run.path, MEAN_FILE, STD_FILE)
+        run.write_config(config)
+    context.barrier()
+
+
+def train_vq(request: VQRunRequest) -> TrainResult:
+    context = init_distributed(request.device)
+    try:
+        device = resolve_device(request.device, context.local_rank)
+        use_deterministic_algorithms(device)
+        preset = resolve_preset(request.preset, request.overrides)
+        reader = HumanML3DReader(request.data_dir, cache=True)
+        model_config = preset.model_config(reader.feature_dim, reader.skeleton.num_joints)
+        normalizer = training_normalizer(reader)
+        dataset = MotionWindowDataset(
+            reader, "train", window=preset.window, seed=request.seed, normalizer=normalizer,
+            min_frames=MIN_CLIP_FRAMES,
+        )
+        seed_everything(request.seed + context.rank)
+        model = VQVAE(model_config)
+        run = RunDirectory(request.out_dir)
+        trainer = Trainer(
+            run=run, model=model, train=preset.train, dataset=dataset, collate_fn=collate_motion, step_fn=vq_step,
+            device=device, seed=request.seed, context=context, max_steps=request.max_steps,
+            max_minutes=request.max_minutes, progress=request.progress,
+        )
+        _prepare_run(run, request, _run_config(request, preset, reader, model_config), normalizer, context)
+        return trainer.fit(resume=request.resume)
+    finally:
+        shutdown_distributed()
+
+
+# -- loading a trained run ------------------------------------------------------------------------
+@dataclass
+class TrainedVQ:
+    model: VQVAE
+    config: dict  # the run's config.json
+    normalizer: Normalizer  # the normalisation the model was trained with
+    weights: Path
+
+
+def load_vq_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedVQ:
+    """The model of a VQ run (final weights, else the newest readable checkpoint), in eval mode."""
+    run = RunDirectory(run_dir)
+    if not run.exists():
+        raise ValueError(f"{run.path} is not a run directory (no {run.config_path.name})")
+    config = run.read_config()
+    if config.get("stage") != STAGE:
+        raise ValueError(f"{run.config_path}: stage is {config.get('stage')!r}, expected {STAGE!r}")
+    model = VQVAE(VQVAEConfig.from_dict(config["model"]))
+    if run.model_path.is_file():
+        try:
+            state = load_file(str(run.model_path))
+        except Exception as error:  # safetensors raises several types for damaged files
+            raise ValueError(f"{run.model_path} cannot be read as safetensors: {error}") from None
+        weights = run.model_path
+    else:
+        checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
+        if checkpoint is None:
+            raise ValueError(f"{run.path} has neither {run.model_path.name} nor a checkpoint")
+        state, weights = checkpoint.model, checkpoint.path
+    model.load_state_dict(state)
+    model.to(device).eval()
+    normalizer = Normalizer.from_files(
+        run.path / config["normalization"]["mean"], run.path / config["normalization"]["std"], config["data"]["skeleton"]
+    )
+    return TrainedVQ(model=model, config=config, normalizer=normalizer, weights=Path(weights))
