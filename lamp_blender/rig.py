@@ -1,0 +1,275 @@
+"""The Blender side of the rig: build lamp_blender's SMPL-style armature, write joint motion onto any
+humanoid armature as an action, and read an action back as joints.
+
+The maths lives in retarget.py / armature_math.py (numpy); this module only moves arrays in and out of
+Blender, with bulk `foreach_get` / `foreach_set` and no per-frame Python loop over Blender calls
+(except reading a rig whose bones have constraints, which needs the depsgraph).
+"""
+
+from __future__ import annotations
+
+import re
+
+import bpy
+import numpy as np
+
+from . import action_compat, retarget, skeleton_data
+from .armature_math import (
+    RigRest,
+    basis_matrices,
+    matrix_from_axis_angle,
+    matrix_from_euler,
+    matrix_from_quaternion,
+    pose_matrices,
+)
+from .bone_maps import BoneMap, NotHumanoidError, resolve_bone_map
+
+ARMATURE_NAME = "LaMP_SMPL"
+# A rig whose legs are within this fraction of the t2m skeleton's is driven as t2m-proportioned
+SAME_PROPORTIONS = 0.03
+_BONE_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
+_CHANNEL_SIZES = {"location": 3, "rotation_quaternion": 4, "rotation_euler": 3, "rotation_axis_angle": 4, "scale": 3}
+_CHANNEL_DEFAULTS = {
+    "location": (0.0, 0.0, 0.0),
+    "rotation_quaternion": (1.0, 0.0, 0.0, 0.0),
+    "rotation_euler": (0.0, 0.0, 0.0),
+    "rotation_axis_angle": (0.0, 0.0, 1.0, 0.0),
+    "scale": (1.0, 1.0, 1.0),
+}
+
+
+class RigError(ValueError):
+    """A rig or action lamp_blender cannot work with (message says why)."""
+
+
+def create_smpl_armature(context, name: str = ARMATURE_NAME, offsets: np.ndarray | None = None):
+    """A new SMPL-style armature object in the scene, active and selected: 22 bones named as SMPL's
+    joints, each head at its rest joint (Z-up, metres, feet on the floor), pointing +Y with roll 0 so
+    every rest orientation is the identity. offsets: Y-up rest offsets (default the rig's own)."""
+    heads = retarget.smpl_rest_heads(offsets)
+    children = retarget.children_of(skeleton_data.PARENTS)
+    armature = bpy.data.armatures.new(name)
+    obj = bpy.data.objects.new(name, armature)
+    context.scene.collection.objects.link(obj)
+    for other in context.view_layer.objects:
+        other.select_set(False)
+    context.view_layer.objects.active = obj  # mode_set in background needs the object active
+    obj.select_set(True)
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        edit_bones = armature.edit_bones
+        for joint, joint_name in enumerate(skeleton_data.JOINT_NAMES):
+            bone = edit_bones.new(joint_name)
+            reach = [np.linalg.norm(heads[c] - heads[joint]) for c in children[joint]]
+            length = max(0.03, 0.5 * (min(reach) if reach else skeleton_data.BONE_LENGTHS[joint]))
+            bone.head = tuple(heads[joint])
+            bone.tail = tuple(heads[joint] + np.array([0.0, length, 0.0]))
+            bone.roll = 0.0
+            parent = skeleton_data.PARENTS[joint]
+            if parent >= 0:
+                bone.parent = edit_bones[skeleton_data.JOINT_NAMES[parent]]
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    for pose_bone in obj.pose.bones:
+        pose_bone.rotation_mode = "QUATERNION"
+    return obj
+
+
+def rig_rest(obj) -> RigRest:
+    """The rest pose of armature object `obj` as arrays."""
+    bones = obj.data.bones
+    names = tuple(b.name for b in bones)
+    index = {n: i for i, n in enumerate(names)}
+    parents = tuple(index[b.parent.name] if b.parent is not None else -1 for b in bones)
+    flat = np.zeros(len(bones) * 16, dtype=np.float32)
+    bones.foreach_get("matrix_local", flat)
+    rest = flat.reshape(-1, 4, 4).transpose(0, 2, 1).astype(np.float64)  # Blender flattens column-major
+    return RigRest(names, parents, rest, np.array(obj.matrix_world, dtype=np.float64))
+
+
+def humanoid_bone_map(obj) -> BoneMap:
+    """The bone map of armature `obj`; RigError if it is no armature or no humanoid rig LaMP knows."""
+    if obj is None or obj.type != "ARMATURE":
+        raise RigError("select an armature (the active object is not one)")
+    try:
+        return resolve_bone_map(b.name for b in obj.data.bones)
+    except NotHumanoidError as error:
+        raise RigError(f"armature '{obj.name}' is {error}") from None
+
+
+def _validated_joints(joints) -> np.ndarray:
+    joints = np.asarray(joints)
+    if joints.ndim != 3 or joints.shape[1:] != (skeleton_data.NUM_JOINTS, 3) or joints.shape[0] < 1:
+        raise RigError(f"joints must have shape (T, {skeleton_data.NUM_JOINTS}, 3), got {joints.shape}")
+    if not np.all(np.isfinite(joints)):
+        raise RigError("joints contain NaN or infinite values")
+    return joints.astype(np.float64)
+
+
+def motion_for_rig(obj, joints) -> tuple[BoneMap, retarget.RigMotion]:
+    """Keyframe values that pose `obj` like `joints` (T, 22, 3), HumanML3D Y-up metres."""
+    bone_map = humanoid_bone_map(obj)
+    joints = _validated_joints(joints)
+    rig = rig_rest(obj)
+    indices = [rig.index(name) for name in bone_map.bones]
+    ratio = retarget.leg_length_ratio(rig, indices)
+    if abs(ratio - 1.0) < SAME_PROPORTIONS:
+        # t2m proportions (lamp_blender's own rig): follow positions, root unscaled
+        motion = retarget.retarget_to_rig(joints, rig, indices)
+    else:
+        motion = retarget.retarget_to_rig(joints, rig, indices, root_scale=ratio, aim_at_positions=False)
+    return bone_map, motion
+
+
+def _key_fcurve(fcurve, frames: np.ndarray, values: np.ndarray) -> None:
+    points = fcurve.keyframe_points
+    points.add(len(frames))
+    points.foreach_set("co", np.stack([frames, values], axis=-1).astype(np.float32).ravel())
+    fcurve.update()  # handles for the default (Bezier, auto-clamped) interpolation: no overshoot
+
+
+def _bone_path(bone_name: str, channel: str) -> str:
+    return f'pose.bones["{bpy.utils.escape_identifier(bone_name)}"].{channel}'
+
+
+def write_action(obj, joints, name: str, frame_start: int = 1, assign: bool = True):
+    """A new action (fake user set) on armature `obj` posing it like `joints` (T, 22, 3), one key per
+    frame from `frame_start`; quaternion keys on the 22 mapped bones, location keys on the root bone.
+    RigError (and nothing changed) for a bad armature or array."""
+    bone_map, motion = motion_for_rig(obj, joints)
+    return write_motion(obj, bone_map, motion, name, frame_start, assign)
+
+
+def write_motion(obj, bone_map: BoneMap, motion: retarget.RigMotion, name: str, frame_start: int = 1, assign: bool = True):
+    """The action of write_action from already retargeted keyframe values."""
+    action = action_compat.new_action(name, obj.name)
+    frames = frame_start + np.arange(motion.quaternions.shape[0], dtype=np.float64)
+    root = bone_map.bones[retarget.ROOT]
+    channels = [(_bone_path(b, "rotation_quaternion"), axis, b) for b in bone_map.bones for axis in range(4)]
+    channels += [(_bone_path(root, "location"), axis, root) for axis in range(3)]
+    values = np.concatenate([motion.quaternions.reshape(len(frames), -1), motion.root_location], axis=1)
+    for fcurve, column in zip(action_compat.new_fcurves(action, channels), values.T):
+        _key_fcurve(fcurve, frames, column)
+    for bone_name in bone_map.bones:
+        obj.pose.bones[bone_name].rotation_mode = "QUATERNION"
+    if assign:
+        action_compat.assign(obj, action)
+    return action
+
+
+def _parse_path(data_path: str):
+    match = _BONE_PATH.match(data_path)
+    if match is None:
+        return None
+    bone = match.group(1).replace('\\"', '"').replace("\\\\", "\\")
+    return bone, match.group(2)
+
+
+def action_frames(action) -> np.ndarray:
+    start, end = action.frame_range
+    return np.arange(int(round(start)), int(round(end)) + 1, dtype=np.float64)
+
+
+def _fcurve_values(fcurve, frames: np.ndarray) -> np.ndarray:
+    points = fcurve.keyframe_points
+    count = len(points)
+    if count == len(frames):
+        co = np.zeros(count * 2, dtype=np.float32)
+        points.foreach_get("co", co)
+        co = co.reshape(-1, 2)
+        if np.allclose(co[:, 0], frames):  # one key per frame: the keys are the values
+            return co[:, 1].astype(np.float64)
+    return np.array([fcurve.evaluate(f) for f in frames])
+
+
+def _basis_from_action(obj, action, rig: RigRest, frames: np.ndarray) -> np.ndarray:
+    """(T, B, 4, 4) pose-bone basis matrices of every bone, from the action's F-curves."""
+    num_frames = len(frames)
+    channels: dict[tuple[str, str], np.ndarray] = {}
+    curves = action_compat.fcurves(action, obj)
+    for fcurve in curves if curves is not None else ():
+        parsed = _parse_path(fcurve.data_path)
+        if parsed is None or parsed[1] not in _CHANNEL_SIZES or parsed[0] not in obj.pose.bones:
+            continue
+        key = parsed
+        if key not in channels:
+            channels[key] = np.tile(np.asarray(_CHANNEL_DEFAULTS[parsed[1]]), (num_frames, 1))
+        if fcurve.array_index < _CHANNEL_SIZES[parsed[1]]:
+            channels[key][:, fcurve.array_index] = _fcurve_values(fcurve, frames)
+    basis = np.zeros((num_frames, len(rig.bone_names), 4, 4))
+    for bone, name in enumerate(rig.bone_names):
+        pose_bone = obj.pose.bones[name]
+
+        def channel(kind: str) -> np.ndarray:
+            found = channels.get((name, kind))
+            return found if found is not None else np.tile(np.asarray(getattr(pose_bone, kind), dtype=np.float64), (num_frames, 1))
+
+        mode = pose_bone.rotation_mode
+        if mode == "QUATERNION":
+            rotation = matrix_from_quaternion(channel("rotation_quaternion"))
+        elif mode == "AXIS_ANGLE":
+            rotation = matrix_from_axis_angle(channel("rotation_axis_angle"))
+        else:
+            rotation = matrix_from_euler(channel("rotation_euler"), mode)
+        basis[:, bone] = basis_matrices(channel("location"), rotation, channel("scale"))
+    return basis
+
+
+def _needs_depsgraph(obj) -> bool:
+    """Constraints or drivers move bones beyond what the F-curves say."""
+    has_drivers = obj.animation_data is not None and len(obj.animation_data.drivers) > 0
+    return has_drivers or any(len(pb.constraints) for pb in obj.pose.bones)
+
+
+def read_joints(obj, action=None, use_depsgraph: bool | None = None) -> np.ndarray:
+    """(T, 22, 3) float64 HumanML3D joints (Y-up, world units, t2m order) of `action` (default the
+    armature's active action) on humanoid armature `obj`, one frame per frame of the action's range.
+
+    Plain rigs: forward kinematics of the F-curve values in numpy. Rigs with constraints or drivers
+    (or use_depsgraph=True): the evaluated pose, frame by frame (the action is assigned meanwhile).
+    """
+    bone_map = humanoid_bone_map(obj)
+    action = action if action is not None else action_compat.active_action(obj)
+    if action is None:
+        raise RigError(f"armature '{obj.name}' has no action to read")
+    rig = rig_rest(obj)
+    indices = [rig.index(name) for name in bone_map.bones]
+    frames = action_frames(action)
+    if use_depsgraph is None:
+        use_depsgraph = _needs_depsgraph(obj)
+    if not use_depsgraph:
+        pose = pose_matrices(rig, _basis_from_action(obj, action, rig, frames))
+        return retarget.joints_from_pose(rig, pose, indices)
+    return _read_joints_evaluated(obj, action, rig, indices, frames)
+
+
+def _read_joints_evaluated(obj, action, rig: RigRest, indices, frames: np.ndarray) -> np.ndarray:
+    scene = bpy.context.scene
+    previous_action = action_compat.active_action(obj)
+    previous_slot = getattr(obj.animation_data, "action_slot", None) if obj.animation_data else None
+    previous_frame = scene.frame_current
+    action_compat.assign(obj, action)
+    flat = np.zeros(len(rig.bone_names) * 16, dtype=np.float32)
+    joints = np.zeros((len(frames), skeleton_data.NUM_JOINTS, 3))
+    try:
+        for t, frame in enumerate(frames):
+            scene.frame_set(int(frame))
+            evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+            evaluated.pose.bones.foreach_get("matrix", flat)
+            pose = flat.reshape(1, -1, 4, 4).transpose(0, 1, 3, 2).astype(np.float64)
+            world = RigRest(rig.bone_names, rig.parents, rig.rest, np.array(evaluated.matrix_world, dtype=np.float64))
+            joints[t] = retarget.joints_from_pose(world, pose, indices)[0]
+    finally:
+        obj.animation_data.action = previous_action
+        if previous_action is not None and previous_slot is not None and action_compat.SLOTTED:
+            obj.animation_data.action_slot = previous_slot
+        scene.frame_set(previous_frame)
+    return joints
+
+
+def set_scene_rate(scene, num_frames: int, frame_start: int = 1) -> None:
+    """Scene at the motion rate (20 fps: keys stay one per frame) and covering `num_frames`."""
+    scene.render.fps = int(skeleton_data.FPS)
+    scene.render.fps_base = 1.0
+    scene.frame_start = frame_start
+    scene.frame_end = frame_start + num_frames - 1
