@@ -1,7 +1,7 @@
 """Command dispatch for `python -m training`.
 
 Each command lives in its own module exposing `add_arguments(parser)` and `run(args) -> int`.
-Commands are imported lazily so that `--help` and light commands do not pay for torch.
+Only the chosen command's module is imported, so light commands do not pay for torch.
 """
 
 from __future__ import annotations
@@ -24,19 +24,26 @@ class UserError(Exception):
     """A problem with the user's input: printed as one line, exit code 2."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m training", description=__doc__)
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only `command`'s module is imported (all commands are listed in --help)."""
+    parser = argparse.ArgumentParser(
+        prog="python -m training",
+        description="Make the embedded corpus, train and evaluate the LaMP stages.",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         command_parser = sub.add_parser(name, help=help_text, description=help_text)
-        module = importlib.import_module(module_name)
-        module.add_arguments(command_parser)
-        command_parser.set_defaults(_module=module)
+        if name == command:
+            module = importlib.import_module(module_name)
+            module.add_arguments(command_parser)
+            command_parser.set_defaults(_module=module)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((arg for arg in argv if not arg.startswith("-")), None)
+    parser = build_parser(command if command in COMMANDS else None)
     args = parser.parse_args(argv)
     try:
         return int(args._module.run(args) or 0)
