@@ -1,0 +1,160 @@
+"""Stage 2 end to end on a tiny embedded corpus: training lifts retrieval well above chance, the
+frozen VQ-VAE is the Stage 1 run's, the best checkpoint is kept, and `eval retrieval` reports."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from tests.lamp_helpers import make_tiny_bert
+
+STEPS = 60
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models on a shared 2-core machine run far faster on one thread."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def stage(tmp_path_factory, one_thread):
+    from training.corpus.writer import CorpusConfig, write_corpus
+    from training.stages.lamp import LampRunRequest, train_lamp
+    from training.stages.vq import VQRunRequest, train_vq
+
+    root = tmp_path_factory.mktemp("lamp_stage")
+    data = root / "corpus"
+    write_corpus(data, CorpusConfig(motions=24, seed=0, workers=1))
+    train_vq(VQRunRequest(data_dir=data, out_dir=root / "vq", max_steps=3, progress=False, overrides={
+        "width": 32, "code_dim": 16, "num_codes": 32, "depth": 1, "train.batch_size": 8}))
+    bert = make_tiny_bert(root / "bert")
+    overrides = {
+        "model.bert_path": str(bert), "model.num_layers": 0, "model.embed_dim": 32, "validate_every": 20,
+        "train.batch_size": 16, "train.warmup_steps": 4, "train.lr": 1e-3, "train.checkpoint_every": 20,
+        "train.log_every": 5,
+    }
+    result = train_lamp(LampRunRequest(data_dir=data, vq_dir=root / "vq", out_dir=root / "lamp", max_steps=STEPS,
+                                       progress=False, overrides=overrides))
+    return {"root": root, "data": data, "vq": root / "vq", "run": root / "lamp", "result": result,
+            "overrides": overrides}
+
+
+def _train_pair_figures(model, encoder, normalizer, data):
+    from training.data import EvalTextMotionDataset, HumanML3DReader
+    from training.eval.retrieval import embed_pairs, read_generator_keys, retrieval_figures
+
+    reader = HumanML3DReader(data)
+    dataset = EvalTextMotionDataset(reader, "train", seed=0, normalizer=normalizer)
+    pairs = embed_pairs(model, encoder, dataset, torch.device("cpu"), keys=read_generator_keys(data))
+    return retrieval_figures(pairs, "max", by_key=True), len(pairs.ids)
+
+
+def test_training_lifts_retrieval_well_above_chance(stage):
+    from backend.models.lamp import LampConfig, LampModel
+    from training.stages.lamp import load_lamp_run
+
+    trained = load_lamp_run(stage["run"], which="last")
+    torch.manual_seed(0)
+    untrained = LampModel.from_bert(LampConfig.from_dict(trained.config["model"])).eval()
+    before, n = _train_pair_figures(untrained, trained.encoder, trained.normalizer, stage["data"])
+    after, _ = _train_pair_figures(trained.model, trained.encoder, trained.normalizer, stage["data"])
+    chance = 1.0 / n
+    for direction in ("t2m", "m2t"):
+        assert after["full"][direction]["R@1"] >= 6 * chance, (direction, after, n)
+        assert after["full"][direction]["R@1"] > before["full"][direction]["R@1"] + 0.1, (before, after)
+    assert stage["result"].step == STEPS and stage["result"].steps_per_s > 0
+
+
+def test_run_records_and_uses_the_stage1_vq_weights_unchanged(stage):
+    from training.stages.lamp import load_lamp_run
+
+    config = json.loads((stage["run"] / "config.json").read_text())
+    assert config["stage"] == "lamp" and Path(config["builds_on"]["vq"]) == stage["vq"].resolve()
+    source = load_file(str(stage["vq"] / "model.safetensors"))
+    trained = load_lamp_run(stage["run"])
+    for name, value in trained.encoder.vqvae.state_dict().items():
+        assert torch.equal(value, source[name]), name
+    assert config["model"]["code_dim"] == 16 and config["model"]["num_codes"] == 32  # from the VQ run
+    best = json.loads((stage["run"] / "best.json").read_text())
+    assert best["step"] in (20, 40, 60) and (stage["run"] / "best.safetensors").is_file()
+    metrics = [json.loads(line) for line in (stage["run"] / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in metrics if "val_score" in m] == [20, 40, 60]
+    assert best["score"] == max(m["val_score"] for m in metrics if "val_score" in m)
+    assert any("loss_matching" in m and "loss_motion_generation" in m for m in metrics)
+
+
+def test_eval_retrieval_command_writes_the_contract_json(stage, tmp_path, capsys):
+    from training.cli.main import main
+
+    out = tmp_path / "retrieval.json"
+    code = main(["eval", "retrieval", "--run", str(stage["run"]), "--data", str(stage["data"]), "--json", str(out),
+                 "--repeats", "2", "--real", "none", "--device", "cpu"])
+    assert code == 0
+    figures = json.loads(out.read_text())
+    for protocol in ("full", "b32"):
+        for direction in ("t2m", "m2t"):
+            block = figures[protocol][direction]
+            assert set(block) == {"R@1", "R@2", "R@3", "R@5", "R@10", "MedR"}
+            assert 0.0 <= block["R@1"] <= block["R@2"] <= block["R@3"] <= block["R@5"] <= block["R@10"] <= 1.0
+    assert figures["by_key"]["full"]["t2m"]["R@1"] >= figures["full"]["t2m"]["R@1"]  # a looser hit rule
+    assert figures["shipped_similarity"] in ("max", "pooled")
+    assert set(figures["evaluator"]) >= {"top1", "top2", "top3", "mm_dist"}
+    assert len(figures["evaluator"]["top1"]) == 2
+    printed = capsys.readouterr().out
+    assert "| full |" in printed and "| b32 |" in printed
+
+
+def test_eval_retrieval_on_real_clips_when_present(stage, tmp_path):
+    real = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "cmu_kit14"
+    if not (real / "test.txt").is_file():
+        pytest.skip("../shared/data/cmu_kit14 is not present")
+    from training.cli.main import main
+
+    out = tmp_path / "retrieval.json"
+    assert main(["eval", "retrieval", "--run", str(stage["run"]), "--data", str(stage["data"]), "--json", str(out),
+                 "--repeats", "1", "--real", str(real), "--device", "cpu"]) == 0
+    figures = json.loads(out.read_text())["cmu_kit14"]
+    assert figures["pairs"] == 10 and figures["chance"] == pytest.approx(0.1)
+    assert figures["full"]["t2m"]["R@10"] == 1.0  # 10 candidates: the pair is always within 10
+
+
+def test_resume_continues_from_the_last_checkpoint(stage):
+    from training.stages.lamp import LampRunRequest, train_lamp
+
+    result = train_lamp(LampRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], out_dir=stage["run"],
+                                       max_steps=STEPS + 2, resume=True, progress=False,
+                                       overrides=stage["overrides"]))
+    assert result.step == STEPS + 2
+
+
+def test_cli_errors_are_one_line_with_exit_code_2(stage, tmp_path, capsys):
+    from training.cli.main import main
+
+    code = main(["lamp", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--out", str(tmp_path / "p"),
+                 "--preset", "paper"])
+    assert code == 2 and "--bert" in capsys.readouterr().err
+    code = main(["lamp", "--data", str(stage["data"]), "--vq", str(tmp_path / "missing"), "--out", str(tmp_path / "q")])
+    assert code == 2 and "missing" in capsys.readouterr().err
+    code = main(["lamp", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--out", str(stage["run"])])
+    assert code == 2 and "--resume" in capsys.readouterr().err
+    code = main(["lamp", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--out", str(tmp_path / "r"),
+                 "--losses", "contrastive,nonsense"])
+    assert code == 2 and "nonsense" in capsys.readouterr().err
+
+
+def test_losses_option_switches_objectives_off():
+    from backend.models.lamp import LOSS_NAMES
+    from training.cli import lamp as cli
+
+    assert cli.LOSS_NAMES == LOSS_NAMES
+    assert cli.losses_overrides("contrastive") == {
+        "model.matching_weight": 0.0, "model.text_generation_weight": 0.0, "model.motion_generation_weight": 0.0}
+    assert cli.losses_overrides(",".join(LOSS_NAMES)) == {}

@@ -1,0 +1,380 @@
+"""Stage 2: LaMP language-motion pretraining on (caption, motion) pairs of the training split.
+
+    train_lamp(LampRunRequest(data_dir, vq_dir, out_dir, preset="small", ...)) -> LampTrainResult
+
+The motion side is the Stage 1 VQ-VAE of `vq_dir`, loaded from that run's weights and frozen (its
+normalisation is the one this stage feeds it). Every `validate_every` steps the model is scored by
+R@1 on the validation split (fixed crops, seed 0; hits by generator key when the corpus has keys)
+and the best weights are kept as best.safetensors (with best.json). The run's config.json records
+the VQ run it builds on and the SHA-256 of the VQ weights it used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from backend.models.lamp import FrozenMotionEncoder, LampConfig, LampModel, resolve_bert_path
+from backend.motion.normalize import Normalizer
+from training.data import EvalTextMotionDataset, HumanML3DReader, TextMotionDataset, collate_text_motion
+from training.eval.retrieval import embed_pairs, key_to_int, read_generator_keys, retrieval_figures
+from training.infra import (
+    DistContext,
+    RunDirectory,
+    TrainConfig,
+    Trainer,
+    checkpoint_dirs,
+    choose_preset,
+    init_distributed,
+    load_latest_checkpoint,
+    resolve_device,
+    seed_everything,
+    shutdown_distributed,
+    use_deterministic_algorithms,
+)
+from training.infra.files import atomic_write_json
+from training.stages.vq import load_vq_run
+
+STAGE = "lamp"
+MEAN_FILE = "mean.npy"
+STD_FILE = "std.npy"
+BEST_WEIGHTS = "best.safetensors"
+BEST_RECORD = "best.json"
+
+
+@dataclass(frozen=True)
+class LampPreset:
+    """Model and training settings; the VQ run supplies code_dim and num_codes."""
+
+    name: str
+    model: LampConfig
+    train: TrainConfig
+    validate_every: int  # steps between validations (best checkpoint by validation R@1)
+    max_frames: int = 196  # crop length (196 frames = 49 VQ tokens = the 49 queries)
+    needs_bert_path: bool = False  # the preset's BERT is not packaged: --bert must name it
+
+
+PRESETS: dict[str, LampPreset] = {
+    # CPU-sized: the packaged all-MiniLM-L6-v2 cut to its first 3 layers (cross-attention in 0 and 2),
+    # mean-pooled text feature (MiniLM's [CLS] is nearly constant below its last layer), 49 queries,
+    # batch 32, a schedule sized to about an hour on 2 busy CPU cores (measured 0.155 steps/s with
+    # one thread while other jobs ran). lr 1e-3 collapses the embeddings; 1e-4 and 2e-4 learn.
+    "small": LampPreset(
+        name="small",
+        model=LampConfig(num_layers=3, num_queries=49, embed_dim=256, max_text_tokens=32, text_pooling="mean"),
+        train=TrainConfig(
+            batch_size=32, lr=2e-4, total_steps=550, warmup_steps=50, schedule="cosine", min_lr_ratio=0.05,
+            weight_decay=0.05, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=110, log_every=10,
+        ),
+        validate_every=110,
+    ),
+    # The paper's: BERT-base (not packaged: pass --bert), 49 queries of width 768, AdamW lr 1e-4,
+    # betas (0.9, 0.99), weight decay 0.05, warm-up 2000 steps then cosine, batch 64.
+    "paper": LampPreset(
+        name="paper",
+        model=LampConfig(num_layers=0, num_queries=49, embed_dim=256, max_text_tokens=32),
+        train=TrainConfig(
+            batch_size=64, lr=1e-4, total_steps=100_000, warmup_steps=2000, schedule="cosine", min_lr_ratio=0.0,
+            weight_decay=0.05, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=2000, log_every=50,
+        ),
+        validate_every=2000,
+        needs_bert_path=True,
+    ),
+}
+
+
+@dataclass(frozen=True)
+class LampRunRequest:
+    data_dir: Path
+    vq_dir: Path
+    out_dir: Path
+    preset: str = "small"
+    resume: bool = False
+    max_steps: int | None = None
+    max_minutes: float | None = None
+    seed: int = 0
+    device: str = "auto"
+    progress: bool = True
+    bert_path: str | None = None  # None: the preset's (small: the packaged MiniLM)
+    overrides: dict[str, Any] = field(default_factory=dict)  # preset fields: "validate_every", "train.x", "model.x"
+
+
+@dataclass
+class LampTrainResult:
+    step: int
+    stop_reason: str
+    checkpoint: str
+    best: dict | None  # best.json: step and validation figures
+    steps_per_s: float
+
+
+def resolve_preset(name: str, overrides: dict[str, Any] | None = None, bert_path: str | None = None) -> LampPreset:
+    """The named preset with `overrides` (keys of LampPreset, train.<key>, model.<key>) and the BERT."""
+    preset = choose_preset(PRESETS, name)
+    overrides = dict(overrides or {})
+    train = {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith("train.")}
+    model = {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith("model.")}
+    if bert_path:
+        model["bert_path"] = str(Path(bert_path).resolve())
+    elif preset.needs_bert_path and not model.get("bert_path"):
+        raise ValueError(
+            f"preset {name!r} needs a BERT-base folder, which is not packaged: pass --bert PATH "
+            "(a local Hugging Face folder with config.json, model.safetensors and the tokenizer)"
+        )
+    try:
+        return replace(preset, train=replace(preset.train, **train), model=replace(preset.model, **model), **overrides)
+    except TypeError as error:
+        raise ValueError(f"bad preset override: {error}") from None
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+class PairCollator:
+    """collate_text_motion + token ids of the captions + int64 generator keys (when the data has them)."""
+
+    def __init__(self, tokenizer, max_text_tokens: int, keys: dict[str, str] | None):
+        self.tokenizer = tokenizer
+        self.max_text_tokens = max_text_tokens
+        self.keys = keys
+
+    def __call__(self, items: list[dict]) -> dict:
+        batch = collate_text_motion(items)
+        encoded = self.tokenizer(batch["texts"], padding="longest", truncation=True,
+                                 max_length=self.max_text_tokens, return_tensors="pt")
+        batch["input_ids"] = encoded["input_ids"]
+        batch["text_mask"] = encoded["attention_mask"].bool()
+        if self.keys is not None:
+            batch["keys"] = torch.tensor([key_to_int(self.keys.get(s, s)) for s in batch["source_ids"]])
+        del batch["tokens"]
+        return batch
+
+
+def make_step_fn(encoder: FrozenMotionEncoder):
+    """The trainer's step: frozen VQ features and codes of the crops, then the four LaMP losses."""
+
+    def step(model, batch: dict, device: torch.device):
+        tokens = encoder(batch["motion"], batch["lengths"])
+        out = model(batch["input_ids"], batch["text_mask"], tokens.features, tokens.lengths, tokens.codes,
+                    keys=batch.get("keys"))
+        metrics = {f"loss_{name}": value.detach() for name, value in out.parts.items()}
+        metrics.update(out.metrics)
+        return out.total, metrics
+
+    return step
+
+
+def validation_score(figures: dict, by_key: bool) -> float:
+    """Mean of full-set t2m and m2t R@1 (by generator key when the data has keys)."""
+    block = figures["by_key"] if by_key else figures
+    return (block["full"]["t2m"]["R@1"] + block["full"]["m2t"]["R@1"]) / 2
+
+
+def validate(model: LampModel, encoder, dataset, device, keys) -> dict:
+    pairs = embed_pairs(model, encoder, dataset, device, keys=keys)
+    figures = retrieval_figures(pairs, "max")
+    if keys is not None:
+        figures["by_key"] = retrieval_figures(pairs, "max", by_key=True)
+    figures["score"] = validation_score(figures, keys is not None)
+    return figures
+
+
+def _run_config(request, preset: LampPreset, reader, vq_run, vq_weights: Path, model_config: LampConfig) -> dict:
+    return {
+        "stage": STAGE,
+        "preset": preset.name,
+        "seed": request.seed,
+        "data": {"dir": str(Path(request.data_dir).resolve()), "skeleton": reader.skeleton.name,
+                 "feature_dim": reader.feature_dim, "split": "train"},
+        "builds_on": {"vq": str(Path(request.vq_dir).resolve()), "vq_weights": str(vq_weights),
+                      "vq_weights_sha256": _sha256(vq_weights)},
+        "bert": {"path": str(resolve_bert_path(model_config.bert_path)),
+                 "packaged": not model_config.bert_path},
+        "normalization": {"mean": MEAN_FILE, "std": STD_FILE, "from": "vq run"},
+        "max_frames": preset.max_frames,
+        "validate_every": preset.validate_every,
+        "model": model_config.to_dict(),
+        "train": preset.train.to_dict(),
+    }
+
+
+def _prepare_run(run: RunDirectory, request: LampRunRequest, config: dict, normalizer: Normalizer,
+                 context: DistContext) -> None:
+    has_progress = run.model_path.is_file() or bool(checkpoint_dirs(run.checkpoints))
+    if run.exists() and has_progress:
+        if not request.resume:
+            raise FileExistsError(f"{run.path} already holds a run; pass --resume to continue it or choose another --out")
+        previous = run.read_config()
+        config = json.loads(json.dumps(config))
+        for key in ("stage", "preset", "seed", "model", "train", "max_frames"):
+            if previous.get(key) != config.get(key):
+                raise ValueError(f"{run.config_path}: '{key}' differs from this invocation "
+                                 f"({previous.get(key)!r} vs {config.get(key)!r}); resume with the same settings")
+        if previous["builds_on"]["vq_weights_sha256"] != config["builds_on"]["vq_weights_sha256"]:
+            raise ValueError(f"{run.config_path}: the VQ weights differ from those the run started with")
+        return
+    if context.is_main:
+        normalizer.save(run.path, MEAN_FILE, STD_FILE)
+        run.write_config(config)
+    context.barrier()
+
+
+def train_lamp(request: LampRunRequest) -> LampTrainResult:
+    context = init_distributed(request.device)
+    try:
+        device = resolve_device(request.device, context.local_rank)
+        use_deterministic_algorithms(device)
+        preset = resolve_preset(request.preset, request.overrides, request.bert_path)
+        vq = load_vq_run(request.vq_dir, device)
+        reader = HumanML3DReader(request.data_dir, cache=True)
+        if reader.skeleton.name != vq.config["data"]["skeleton"]:
+            raise ValueError(f"{request.data_dir} holds {reader.skeleton.name} data; the VQ run "
+                             f"{request.vq_dir} was trained on {vq.config['data']['skeleton']}")
+        vq_config = vq.model.config
+        model_config = replace(preset.model, code_dim=vq_config.code_dim, num_codes=vq_config.num_codes)
+        max_tokens = preset.max_frames // vq_config.downsample
+        if max_tokens > model_config.num_queries:
+            raise ValueError(f"crops of {preset.max_frames} frames give {max_tokens} VQ tokens but there are only "
+                             f"{model_config.num_queries} queries to predict them")
+        keys = read_generator_keys(request.data_dir)
+        train_set = TextMotionDataset(reader, "train", seed=request.seed, normalizer=vq.normalizer,
+                                      max_length=preset.max_frames)
+        val_set = None
+        if "val" in reader.available_splits():
+            val_set = EvalTextMotionDataset(reader, "val", seed=0, normalizer=vq.normalizer,
+                                            max_length=preset.max_frames)
+
+        seed_everything(request.seed + context.rank)
+        model = LampModel.from_bert(model_config)
+        encoder = FrozenMotionEncoder(vq.model).to(device)
+        source_state = {k: v.detach().clone() for k, v in vq.model.state_dict().items()}
+        run = RunDirectory(request.out_dir)
+        trainer = Trainer(
+            run=run, model=model, train=preset.train, dataset=train_set,
+            collate_fn=PairCollator(model.tokenizer, model_config.max_text_tokens, keys),
+            step_fn=make_step_fn(encoder), device=device, seed=request.seed, context=context,
+            progress=request.progress,
+        )
+        _prepare_run(run, request, _run_config(request, preset, reader, vq, vq.weights, model_config),
+                     vq.normalizer, context)
+
+        best = _read_best(run) if request.resume else None
+        # The shared trainer has no validation hook: train in chunks of `validate_every` steps,
+        # each continuing bit-exactly from the previous chunk's checkpoint.
+        start = time.monotonic()
+        deadline = None if request.max_minutes is None else start + 60 * request.max_minutes
+        user_limit = request.max_steps or preset.train.total_steps
+        resume = request.resume
+        step = first_step = _current_step(run) if resume else 0
+        while True:
+            target = min(user_limit, (step // preset.validate_every + 1) * preset.validate_every)
+            trainer.max_steps = target
+            trainer.max_minutes = None if deadline is None else max((deadline - time.monotonic()) / 60, 1e-3)
+            result = trainer.fit(resume=resume)
+            resume, step = True, result.step
+            if val_set is not None and (result.step % preset.validate_every == 0 or result.step >= user_limit
+                                        or result.stop_reason != "max_steps"):
+                best = _validate_and_keep_best(run, trainer, encoder, val_set, device, keys, best, context)
+            if result.stop_reason != "max_steps" or result.step >= user_limit:
+                break
+        for name, value in vq.model.state_dict().items():
+            if not torch.equal(value, source_state[name]):
+                raise RuntimeError(f"the frozen VQ-VAE changed during training ({name}); this is a bug")
+        elapsed = time.monotonic() - start
+        steps_per_s = (result.step - first_step) / elapsed if elapsed > 0 else 0.0
+        if context.is_main:
+            print(f"lamp: {result.step - first_step} steps in {elapsed / 60:.1f} min ({steps_per_s:.3f} steps/s)",
+                  flush=True)
+        return LampTrainResult(step=result.step, stop_reason=result.stop_reason, checkpoint=result.checkpoint,
+                               best=best, steps_per_s=steps_per_s)
+    finally:
+        shutdown_distributed()
+
+
+def _current_step(run: RunDirectory) -> int:
+    checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
+    return 0 if checkpoint is None else checkpoint.step
+
+
+def _read_best(run: RunDirectory) -> dict | None:
+    path = run.path / BEST_RECORD
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _validate_and_keep_best(run, trainer, encoder, val_set, device, keys, best, context) -> dict | None:
+    from training.infra import unwrap_model
+
+    model = unwrap_model(trainer.model)
+    figures = validate(model, encoder, val_set, device, keys)
+    record = {"step": trainer.step, "score": figures["score"], "validation": figures}
+    if context.is_main:
+        run.append_metrics({"step": trainer.step, "val_score": figures["score"],
+                            "val_t2m_R@1": figures["full"]["t2m"]["R@1"], "val_m2t_R@1": figures["full"]["m2t"]["R@1"]})
+        if best is None or figures["score"] > best["score"]:
+            tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+            tmp = run.path / f".{BEST_WEIGHTS}.tmp"
+            save_file(tensors, str(tmp))
+            os.replace(tmp, run.path / BEST_WEIGHTS)
+            atomic_write_json(run.path / BEST_RECORD, record)
+            best = record
+        print(f"validation at step {trainer.step}: score {figures['score']:.3f} (best {best['score']:.3f} "
+              f"at step {best['step']})", flush=True)
+    context.barrier()
+    return best
+
+
+# -- loading a trained run ------------------------------------------------------------------------
+@dataclass
+class TrainedLamp:
+    model: LampModel
+    encoder: FrozenMotionEncoder
+    normalizer: Normalizer
+    config: dict
+    weights: Path
+
+
+def load_lamp_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None,
+                  which: str = "best") -> TrainedLamp:
+    """A LaMP run's model (best.safetensors, else model.safetensors, else the newest checkpoint) and
+    the frozen encoder of the VQ run it was trained on (`vq_dir` overrides the recorded path)."""
+    run = RunDirectory(run_dir)
+    if not run.exists():
+        raise ValueError(f"{run.path} is not a run directory (no {run.config_path.name})")
+    config = run.read_config()
+    if config.get("stage") != STAGE:
+        raise ValueError(f"{run.config_path}: stage is {config.get('stage')!r}, expected {STAGE!r}")
+    vq = load_vq_run(vq_dir or config["builds_on"]["vq"], device)
+    if _sha256(vq.weights) != config["builds_on"]["vq_weights_sha256"]:
+        raise ValueError(f"{vq.weights} is not the VQ-VAE this LaMP run was trained with (SHA-256 differs)")
+    model = LampModel.from_bert(LampConfig.from_dict(config["model"]))
+    candidates = ([run.path / BEST_WEIGHTS] if which == "best" else []) + [run.model_path]
+    weights = next((path for path in candidates if path.is_file()), None)
+    if weights is not None:
+        try:
+            state = load_file(str(weights))
+        except Exception as error:
+            raise ValueError(f"{weights} cannot be read as safetensors: {error}") from None
+    else:
+        checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
+        if checkpoint is None:
+            raise ValueError(f"{run.path} has no weights ({BEST_WEIGHTS}, {run.model_path.name}) nor a checkpoint")
+        state, weights = checkpoint.model, checkpoint.path
+    model.load_state_dict(state)
+    model.to(device).eval()
+    normalizer = Normalizer.from_files(run.path / config["normalization"]["mean"],
+                                       run.path / config["normalization"]["std"], config["data"]["skeleton"])
+    return TrainedLamp(model=model, encoder=FrozenMotionEncoder(vq.model).to(device), normalizer=normalizer,
+                       config=config, weights=Path(weights))
