@@ -27,7 +27,7 @@ _EXPORTS = {
     "distributed": ["DistContext", "init_distributed", "shutdown_distributed", "unwrap_model", "wrap_model"],
     "files": ["atomic_write_bytes", "atomic_write_json", "atomic_write_text", "read_json"],
     "loader": ["ResumableLoader"],
-    "run_dir": ["RunDirectory"],
+    "run_dir": ["RunDirectory", "start_or_resume"],
     "schedule": ["LRSchedule", "build_adamw", "set_lr"],
     "seeding": ["capture_rng_state", "restore_rng_state", "seed_everything", "use_deterministic_algorithms"],
     "trainer": ["StepFn", "Trainer", "TrainResult"],

@@ -76,3 +76,43 @@ class RunDirectory:
             return
         kept = [r for r in self.read_metrics() if r.get("step", 0) <= last_step]
         atomic_write_text(self.metrics_path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in kept))
+
+
+def start_or_resume(
+    run: RunDirectory,
+    config: dict[str, Any],
+    *,
+    resume: bool,
+    must_match: tuple[str, ...],
+    is_main: bool,
+    on_create=None,
+) -> dict[str, Any] | None:
+    """Write a new run's config (and whatever `on_create(run)` adds), or check an existing one.
+
+    Returns the existing run's config when resuming (for the stage's own further checks), None for
+    a new run. A run with progress is never overwritten: it needs `resume`, and resuming with
+    different settings (`must_match` keys of config.json) is refused, since the schedule and the
+    checkpoints would no longer agree. Under torch.distributed only the main rank writes; callers
+    put a barrier after this.
+    """
+    from training.infra.checkpoint import checkpoint_dirs
+
+    has_progress = run.model_path.is_file() or bool(checkpoint_dirs(run.checkpoints))
+    if run.exists() and has_progress:
+        if not resume:
+            raise FileExistsError(f"{run.path} already holds a run; pass --resume to continue it or choose another --out")
+        previous = run.read_config()
+        config = json.loads(json.dumps(config))  # tuples become lists, as in the file
+        for key in must_match:
+            if previous.get(key) != config.get(key):
+                raise ValueError(
+                    f"{run.config_path}: '{key}' differs from this invocation "
+                    f"({previous.get(key)!r} vs {config.get(key)!r}); resume with the same settings"
+                )
+        return previous
+    if is_main:
+        if on_create is not None:
+            run.path.mkdir(parents=True, exist_ok=True)
+            on_create(run)
+        run.write_config(config)
+    return None

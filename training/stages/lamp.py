@@ -29,9 +29,9 @@ from training.eval.retrieval import embed_pairs, key_to_int, read_generator_keys
 from training.infra import (
     DistContext,
     RunDirectory,
+    start_or_resume,
     TrainConfig,
     Trainer,
-    checkpoint_dirs,
     choose_preset,
     init_distributed,
     load_latest_checkpoint,
@@ -213,22 +213,12 @@ def _run_config(request, preset: LampPreset, reader, vq_run, vq_weights: Path, m
 
 def _prepare_run(run: RunDirectory, request: LampRunRequest, config: dict, normalizer: Normalizer,
                  context: DistContext) -> None:
-    has_progress = run.model_path.is_file() or bool(checkpoint_dirs(run.checkpoints))
-    if run.exists() and has_progress:
-        if not request.resume:
-            raise FileExistsError(f"{run.path} already holds a run; pass --resume to continue it or choose another --out")
-        previous = run.read_config()
-        config = json.loads(json.dumps(config))
-        for key in ("stage", "preset", "seed", "model", "train", "max_frames"):
-            if previous.get(key) != config.get(key):
-                raise ValueError(f"{run.config_path}: '{key}' differs from this invocation "
-                                 f"({previous.get(key)!r} vs {config.get(key)!r}); resume with the same settings")
-        if previous["builds_on"]["vq_weights_sha256"] != config["builds_on"]["vq_weights_sha256"]:
-            raise ValueError(f"{run.config_path}: the VQ weights differ from those the run started with")
-        return
-    if context.is_main:
-        normalizer.save(run.path, MEAN_FILE, STD_FILE)
-        run.write_config(config)
+    previous = start_or_resume(
+        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames"),
+        is_main=context.is_main, on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
+    )
+    if previous is not None and previous["builds_on"]["vq_weights_sha256"] != config["builds_on"]["vq_weights_sha256"]:
+        raise ValueError(f"{run.config_path}: the VQ weights differ from those the run started with")
     context.barrier()
 
 

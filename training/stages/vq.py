@@ -28,13 +28,13 @@ from training.infra import (
     TrainConfig,
     Trainer,
     TrainResult,
-    checkpoint_dirs,
     choose_preset,
     init_distributed,
     load_latest_checkpoint,
     resolve_device,
     seed_everything,
     shutdown_distributed,
+    start_or_resume,
     use_deterministic_algorithms,
 )
 
@@ -163,26 +163,12 @@ def _prepare_run(
     run: RunDirectory, request: VQRunRequest, config: dict, normalizer: Normalizer, context: DistContext
 ) -> None:
     """Write the run's config and normalisation, or check them against an existing run on resume."""
-    has_progress = run.model_path.is_file() or bool(checkpoint_dirs(run.checkpoints))
-    if run.exists() and has_progress:
-        if not request.resume:
-            raise FileExistsError(
-                f"{run.path} already holds a run; pass --resume to continue it or choose another --out"
-            )
-        previous = run.read_config()
-        config = json.loads(json.dumps(config))  # tuples become lists, as in the file
-        for key in ("stage", "preset", "seed", "model", "train", "window"):
-            if previous.get(key) != config.get(key):
-                raise ValueError(
-                    f"{run.config_path}: '{key}' differs from this invocation "
-                    f"({previous.get(key)!r} vs {config.get(key)!r}); resume with the same settings"
-                )
-        if previous["data"]["skeleton"] != config["data"]["skeleton"]:
-            raise ValueError(f"{run.config_path}: the run was trained on the {previous['data']['skeleton']} skeleton")
-        return
-    if context.is_main:
-        normalizer.save(run.path, MEAN_FILE, STD_FILE)
-        run.write_config(config)
+    previous = start_or_resume(
+        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "window"),
+        is_main=context.is_main, on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
+    )
+    if previous is not None and previous["data"]["skeleton"] != config["data"]["skeleton"]:
+        raise ValueError(f"{run.config_path}: the run was trained on the {previous['data']['skeleton']} skeleton")
     context.barrier()
 
 
