@@ -119,15 +119,83 @@ def evaluate_retrieval_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_t2m_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--repeats", type=int, default=20, help="draws of the test pairs (MoMask: 20)")
+    parser.add_argument("--max-prompts", type=int, default=None, help="at most this many test prompts per repeat")
+    parser.add_argument("--attention", choices=("bidirectional", "causal"), default=None,
+                        help="attention at inference (default: the run's)")
+    parser.add_argument("--guidance", type=float, default=None, help="eq. 4's a (default: the run's)")
+    parser.add_argument("--iterations", type=int, default=None, help="generation iterations (default: the run's)")
+    parser.add_argument("--mm-texts", type=int, default=32, help="prompts per repeat for multimodality")
+    parser.add_argument("--mm-generations", type=int, default=10, help="generations per prompt for multimodality")
+    parser.add_argument("--checks", action="store_true",
+                        help="also judge generations of the held-out prompts (heldout.json) with the caption checkers")
+
+
+def evaluate_t2m_command(args: argparse.Namespace) -> int:
+    from backend.models.lamp import BertFolderError
+    from training.data import DataError, EvalTextMotionDataset, HumanML3DReader
+    from training.eval.t2m_metrics import evaluate_t2m
+    from training.infra import CheckpointError, resolve_device
+    from training.stages.t2m import load_t2m_run
+
+    if args.repeats < 1:
+        raise UserError("--repeats must be at least 1")
+    try:
+        device = resolve_device(args.device)
+        trained = load_t2m_run(args.run, device)
+        reader = HumanML3DReader(args.data)
+        if reader.skeleton.name != trained.config["data"]["skeleton"]:
+            raise ValueError(f"{args.data} holds {reader.skeleton.name} data; the run was trained on "
+                             f"{trained.config['data']['skeleton']}")
+        if args.split not in reader.available_splits():
+            raise ValueError(f"{args.data} has no {args.split}.txt")
+        max_frames = int(trained.config.get("max_frames", 196))
+        dataset = EvalTextMotionDataset(reader, args.split, seed=0, normalizer=trained.lamp.normalizer,
+                                        max_length=max_frames)
+        train_set = None
+        if "train" in reader.available_splits() and args.split != "train":
+            train_set = EvalTextMotionDataset(reader, "train", seed=0, normalizer=trained.lamp.normalizer,
+                                              max_length=max_frames)
+        report = evaluate_t2m(trained, dataset, train_set, repeats=args.repeats, max_prompts=args.max_prompts,
+                              guidance=args.guidance, iterations=args.iterations, attention=args.attention,
+                              mm_texts=args.mm_texts, mm_generations=args.mm_generations,
+                              progress=lambda message: print(message, flush=True))
+        if args.checks:
+            from training.eval.t2m_metrics import caption_check_rates
+
+            heldout = Path(args.data) / "heldout.json"
+            if not heldout.is_file():
+                raise ValueError(f"--checks needs {heldout}")
+            ids = json.loads(heldout.read_text()).get("ids", [])
+            report.figures["caption_checks"] = caption_check_rates(
+                trained, reader, ids, guidance=args.guidance, iterations=args.iterations, attention=args.attention)
+    except (DataError, CheckpointError, BertFolderError, ValueError) as error:
+        raise UserError(str(error)) from None
+    print(report.markdown())
+    checks = report.figures.get("caption_checks")
+    if checks:
+        for kind in ("single", "composition"):
+            c = checks[kind]
+            if c["n"]:
+                print(f"caption checks on held-out {kind} prompts (n = {c['n']}): generated {c['generated']:.2f}, "
+                      f"real {c['ground_truth']:.2f}")
+    _write_json(args.json_path, {**report.figures, "weights": str(trained.weights)})
+    return 0
+
+
 # target -> (help, evaluate function)
 TARGETS: dict[str, tuple[str, Callable[[argparse.Namespace], int]]] = {
     "vq": ("reconstruction of a VQ-VAE run: MPJPE, feature L1, codebook usage, perplexity", evaluate_vq_command),
     "retrieval": ("motion-text retrieval of a LaMP run: R@1/2/3/5/10 and MedR (full set and batches of 32), "
                   "LaMP-as-evaluator R-Precision and MM-Dist", evaluate_retrieval_command),
+    "t2m": ("text-to-motion generation of a T2M run with LaMP as evaluator (MoMask's protocol): R-Precision "
+            "top-1/2/3, FID, MM-Dist, Diversity, Multimodality", evaluate_t2m_command),
 }
 # target -> its own arguments, beyond the common ones
 TARGET_ARGUMENTS: dict[str, Callable[[argparse.ArgumentParser], None]] = {
     "retrieval": _add_retrieval_arguments,
+    "t2m": _add_t2m_arguments,
 }
 
 

@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "preview": ("training.cli.preview", "render a stick-figure film strip of a clip"),
     "vq": ("training.cli.vq", "train the motion VQ-VAE (stage 1)"),
     "lamp": ("training.cli.lamp", "train LaMP language-motion pretraining on a frozen VQ-VAE (stage 2)"),
+    "t2m": ("training.cli.t2m", "train the LaMP-T2M masked token transformer on frozen VQ and LaMP runs (stage 3)"),
     "eval": ("training.cli.eval", "evaluate a trained stage: vq, ..."),
 }
 

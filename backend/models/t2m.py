@@ -1,0 +1,475 @@
+"""LaMP-T2M: a masked token transformer over VQ code indices (LaMP Stage 3, paper §3.2, eqs. 3-4).
+
+The sequence is [condition prefix; code tokens]. The condition is the frozen LaMP model's query outputs
+after they cross-attend to the caption (`LampModel.text_condition`, (B, Q, H)), either mean-pooled
+into one prefix token (the official code's choice) or kept as Q prefix tokens, projected to the
+transformer's width. The code vocabulary is the codebook plus [MASK] and [PAD]; the head predicts
+codebook entries only, so nothing but real codes can ever be sampled.
+
+Attention is a real boolean mask (True = may attend), built by `attention_mask`:
+- the prefix sees only the prefix (its states do not depend on the codes);
+- a code position sees the prefix and the real (non-[PAD]) code positions: all of them
+  ("bidirectional") or only itself and earlier ones ("causal", the paper's decoder-only eq. 3);
+- [PAD] positions are never attended to. (The official code's "causal mask" is a float tril of ones
+  added to the logits, which masks nothing: FACTS.md §2.)
+Training is causal by default; inference takes either mode (`T2MConfig.inference_attention`).
+
+Training (`masked_token_loss`): t ~ U(0, 1), n_mask = max(1, round(n cos(pi t / 2))) of a clip's n
+real tokens are chosen at random; BERT-style, 80% of them become [MASK], 10% a random code and 10%
+stay; cross-entropy on the masked real tokens only. With probability `condition_dropout` a sample's
+condition is replaced by a learned null condition (classifier-free guidance).
+
+Generation (`generate`): all real positions start as [MASK]; each of K iterations predicts every
+position, applies guidance at the logits as eq. 4, l = (1 + a) l_c - a l_uc (a = `guidance`; 0 is
+purely conditional), keeps the top-k logits (about 10%), samples with Gumbel noise from each sample's
+own torch.Generator (noise of a fixed shape per sample, so a sample is the same alone or in any
+batch), fills the masked positions, and re-masks the least confident filled positions down to the
+cosine schedule. Positions given in `keep` (temporal in-painting) are never masked or changed.
+
+Shapes: B batch, N code tokens (<= max_tokens), C prefix tokens, L = C + N, H condition width,
+W width, K codebook size.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import NamedTuple, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+CONDITION_MODES = ("pooled", "queries")
+ATTENTION_MODES = ("causal", "bidirectional")
+
+
+@dataclass(frozen=True)
+class T2MConfig:
+    num_codes: int = 512  # VQ codebook size K
+    max_tokens: int = 49  # 196 frames at x4 downsampling
+    condition_dim: int = 768  # LaMP hidden width H
+    num_queries: int = 49  # LaMP query tokens Q (the prefix length in "queries" mode)
+    condition_mode: str = "pooled"  # "pooled": mean of the Q outputs, one prefix token; "queries": all Q
+    width: int = 384
+    layers: int = 6
+    heads: int = 6
+    ff_multiplier: int = 4
+    dropout: float = 0.1
+    condition_dropout: float = 0.1  # probability of the null condition in training (CFG)
+    mask_fraction_random: float = 0.1  # of the masked tokens: replaced by a random code
+    mask_fraction_kept: float = 0.1  # of the masked tokens: left as they are
+    training_attention: str = "causal"
+    inference_attention: str = "causal"  # measured better than bidirectional on the corpus (issue 5 note)
+    guidance: float = 4.0  # eq. 4's a (paper: 4 for t2m, 2 for kit)
+    iterations: int = 10
+    temperature: float = 1.0
+    top_k_ratio: float = 0.1  # keep this fraction of the logits when sampling
+
+    def __post_init__(self) -> None:
+        if self.condition_mode not in CONDITION_MODES:
+            raise ValueError(f"T2MConfig.condition_mode must be one of {CONDITION_MODES}; got {self.condition_mode!r}")
+        for name in ("training_attention", "inference_attention"):
+            if getattr(self, name) not in ATTENTION_MODES:
+                raise ValueError(f"T2MConfig.{name} must be one of {ATTENTION_MODES}; got {getattr(self, name)!r}")
+        if self.width % self.heads:
+            raise ValueError(f"T2MConfig.width ({self.width}) must be a multiple of heads ({self.heads})")
+        if self.num_codes < 2 or self.max_tokens < 1 or self.iterations < 1:
+            raise ValueError("T2MConfig: num_codes >= 2, max_tokens >= 1 and iterations >= 1 are required")
+        if not 0.0 <= self.mask_fraction_random + self.mask_fraction_kept <= 1.0:
+            raise ValueError("T2MConfig: mask_fraction_random + mask_fraction_kept must lie in [0, 1]")
+        if not 0.0 < self.top_k_ratio <= 1.0:
+            raise ValueError(f"T2MConfig.top_k_ratio must lie in (0, 1]; got {self.top_k_ratio}")
+
+    @property
+    def mask_id(self) -> int:
+        return self.num_codes
+
+    @property
+    def pad_id(self) -> int:
+        return self.num_codes + 1
+
+    @property
+    def vocab_size(self) -> int:
+        return self.num_codes + 2
+
+    @property
+    def prefix_length(self) -> int:
+        return 1 if self.condition_mode == "pooled" else self.num_queries
+
+    @property
+    def top_k(self) -> int:
+        return max(1, round(self.top_k_ratio * self.num_codes))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "T2MConfig":
+        unknown = sorted(set(values) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unknown T2MConfig fields: {unknown}")
+        return cls(**values)
+
+
+# ----------------------------------------------------------------------------------------------
+# Masks and schedules (pure functions)
+# ----------------------------------------------------------------------------------------------
+
+
+def lengths_to_mask(lengths: torch.Tensor, max_length: int) -> torch.Tensor:
+    """(B,) lengths -> (B, max_length) bool, True on the first `length` positions."""
+    return torch.arange(max_length, device=lengths.device)[None, :] < lengths[:, None]
+
+
+def attention_mask(lengths: torch.Tensor, num_tokens: int, prefix_length: int, mode: str) -> torch.Tensor:
+    """Boolean self-attention mask (B, L, L), True = the row may attend to the column, L = prefix + tokens.
+
+    The prefix sees the prefix; a code position sees the prefix and the real code positions (only
+    itself and earlier ones when `mode` is "causal"); [PAD] columns are never visible. Every row
+    sees at least the prefix, so no row is empty."""
+    if mode not in ATTENTION_MODES:
+        raise ValueError(f"attention mode must be one of {ATTENTION_MODES}; got {mode!r}")
+    batch = lengths.shape[0]
+    total = prefix_length + num_tokens
+    device = lengths.device
+    real = lengths_to_mask(lengths, num_tokens)  # (B, N)
+    mask = torch.zeros(batch, total, total, dtype=torch.bool, device=device)
+    mask[:, :, :prefix_length] = True
+    codes_to_codes = real[:, None, :].expand(batch, num_tokens, num_tokens)
+    if mode == "causal":
+        codes_to_codes = codes_to_codes & torch.ones(num_tokens, num_tokens, dtype=torch.bool, device=device).tril()
+    mask[:, prefix_length:, prefix_length:] = codes_to_codes
+    return mask
+
+
+def cosine_schedule(t: torch.Tensor) -> torch.Tensor:
+    """Fraction of tokens masked at time t in [0, 1]: cos(pi t / 2)."""
+    return torch.cos(0.5 * math.pi * t)
+
+
+def mask_counts(lengths: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Tokens to mask per clip: max(1, round(n cos(pi t / 2))) of its n real tokens, at most n."""
+    counts = torch.round(lengths.float() * cosine_schedule(t)).long()
+    return torch.minimum(counts.clamp(min=1), lengths)
+
+
+def choose_masked_positions(lengths: torch.Tensor, counts: torch.Tensor, num_tokens: int,
+                            generator: torch.Generator | None = None) -> torch.Tensor:
+    """(B, N) bool: `counts` positions per row, uniformly among its first `lengths` positions."""
+    scores = torch.rand(lengths.shape[0], num_tokens, generator=generator, device=lengths.device)
+    scores = scores.masked_fill(~lengths_to_mask(lengths, num_tokens), 2.0)  # padding ranks last
+    ranks = scores.argsort(dim=1).argsort(dim=1)
+    return ranks < counts[:, None]
+
+
+class Corruption(NamedTuple):
+    inputs: torch.Tensor  # (B, N) long: the model's input ids
+    masked: torch.Tensor  # (B, N) bool: positions that carry the loss
+    replaced_by_mask: torch.Tensor  # (B, N) bool
+    replaced_by_random: torch.Tensor  # (B, N) bool
+
+
+def corrupt_codes(codes: torch.Tensor, lengths: torch.Tensor, config: T2MConfig,
+                  generator: torch.Generator | None = None) -> Corruption:
+    """BERT-style corruption of a cosine-scheduled random subset of the real tokens.
+
+    codes (B, N) long with any value at padding (it becomes [PAD]); lengths (B,)."""
+    batch, num_tokens = codes.shape
+    device = codes.device
+    real = lengths_to_mask(lengths, num_tokens)
+    t = torch.rand(batch, generator=generator, device=device)
+    masked = choose_masked_positions(lengths, mask_counts(lengths, t), num_tokens, generator)
+    kind = torch.rand(batch, num_tokens, generator=generator, device=device)
+    random_limit = config.mask_fraction_random
+    kept_limit = random_limit + config.mask_fraction_kept
+    by_random = masked & (kind < random_limit)
+    by_mask = masked & (kind >= kept_limit)
+    random_codes = torch.randint(0, config.num_codes, (batch, num_tokens), generator=generator, device=device)
+    inputs = torch.where(real, codes, torch.full_like(codes, config.pad_id))
+    inputs = torch.where(by_random, random_codes, inputs)
+    inputs = torch.where(by_mask, torch.full_like(codes, config.mask_id), inputs)
+    return Corruption(inputs, masked, by_mask, by_random)
+
+
+def guided_logits(conditional: torch.Tensor, unconditional: torch.Tensor, guidance: float) -> torch.Tensor:
+    """Classifier-free guidance, the paper's eq. 4: (1 + a) l_c - a l_uc; a = 0 gives l_c."""
+    if guidance == 0:
+        return conditional
+    return (1.0 + guidance) * conditional - guidance * unconditional
+
+
+def top_k_filter(logits: torch.Tensor, k: int) -> torch.Tensor:
+    """Logits outside each row's top k become -inf."""
+    if k >= logits.shape[-1]:
+        return logits
+    threshold = logits.topk(k, dim=-1).values[..., -1:]
+    return logits.masked_fill(logits < threshold, float("-inf"))
+
+
+# ----------------------------------------------------------------------------------------------
+# The transformer
+# ----------------------------------------------------------------------------------------------
+
+
+class SelfAttention(nn.Module):
+    def __init__(self, width: int, heads: int, dropout: float):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(width, 3 * width)
+        self.out = nn.Linear(width, width)
+        self.dropout = dropout
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, keep_probs: bool = False):
+        batch, length, width = x.shape
+        q, k, v = self.qkv(x).view(batch, length, 3, self.heads, width // self.heads).permute(2, 0, 3, 1, 4)
+        dropout = self.dropout if self.training else 0.0
+        if keep_probs:  # the explicit path, for inspecting the attention weights
+            scores = (q @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+            probs = scores.masked_fill(~mask[:, None], float("-inf")).softmax(dim=-1)
+            y = F.dropout(probs, dropout, self.training) @ v
+        else:
+            probs = None
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None], dropout_p=dropout)
+        return self.out(y.transpose(1, 2).reshape(batch, length, width)), probs
+
+
+class Block(nn.Module):
+    """Pre-LayerNorm transformer block."""
+
+    def __init__(self, config: T2MConfig):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(config.width)
+        self.attention = SelfAttention(config.width, config.heads, config.dropout)
+        self.norm2 = nn.LayerNorm(config.width)
+        hidden = config.ff_multiplier * config.width
+        self.mlp = nn.Sequential(nn.Linear(config.width, hidden), nn.GELU(), nn.Linear(hidden, config.width),
+                                 nn.Dropout(config.dropout))
+        self.dropout = nn.Dropout(config.dropout)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, keep_probs: bool = False):
+        attended, probs = self.attention(self.norm1(x), mask, keep_probs)
+        x = x + self.dropout(attended)
+        return x + self.mlp(self.norm2(x)), probs
+
+
+class T2MOutput(NamedTuple):
+    logits: torch.Tensor  # (B, N, K) over codebook entries
+    attention: list[torch.Tensor] | None  # per layer (B, heads, L, L) when asked for
+
+
+class T2MLoss(NamedTuple):
+    loss: torch.Tensor
+    accuracy: torch.Tensor  # of the masked real tokens
+    masked_tokens: torch.Tensor  # how many carried the loss
+
+
+class MaskedTokenTransformer(nn.Module):
+    def __init__(self, config: T2MConfig):
+        super().__init__()
+        self.config = config
+        w = config.width
+        self.token_embedding = nn.Embedding(config.vocab_size, w)
+        self.position_embedding = nn.Parameter(torch.zeros(1, config.max_tokens, w))
+        self.prefix_position = nn.Parameter(torch.zeros(1, config.prefix_length, w))
+        self.condition_projection = nn.Sequential(nn.LayerNorm(config.condition_dim), nn.Linear(config.condition_dim, w))
+        self.null_condition = nn.Parameter(torch.zeros(1, config.prefix_length, w))
+        self.input_dropout = nn.Dropout(config.dropout)
+        self.blocks = nn.ModuleList(Block(config) for _ in range(config.layers))
+        self.final_norm = nn.LayerNorm(w)
+        self.head = nn.Linear(w, config.num_codes)
+        self.apply(self._init_weights)
+        for parameter in (self.position_embedding, self.prefix_position, self.null_condition):
+            nn.init.normal_(parameter, std=0.02)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(module.weight, std=0.02)
+            if isinstance(module, nn.Linear) and module.bias is not None:
+                nn.init.zeros_(module.bias)
+
+    # -- the condition ---------------------------------------------------------------------
+    def prepare_condition(self, queries: torch.Tensor) -> torch.Tensor:
+        """LaMP query outputs (B, Q, H) -> the cached form (see `prepare_condition`)."""
+        return prepare_condition(queries, self.config)
+
+    def _prefix(self, condition: torch.Tensor, drop: torch.Tensor | None) -> torch.Tensor:
+        """Prepared condition (B, C, H), drop (B,) bool (True = the null condition) -> (B, C, W)."""
+        if condition.ndim != 3 or condition.shape[1:] != (self.config.prefix_length, self.config.condition_dim):
+            raise ValueError(f"prepared condition must be (batch, {self.config.prefix_length}, "
+                             f"{self.config.condition_dim}); got {tuple(condition.shape)}")
+        prefix = self.condition_projection(condition)
+        if drop is not None:
+            prefix = torch.where(drop[:, None, None], self.null_condition.to(prefix.dtype), prefix)
+        return prefix + self.prefix_position
+
+    # -- forward ---------------------------------------------------------------------------
+    def forward(self, tokens: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor,
+                drop_condition: torch.Tensor | None = None, attention: str | None = None,
+                keep_probs: bool = False) -> T2MOutput:
+        """tokens (B, N) ids (codes, [MASK]; anything at padding), lengths (B,), prepared condition
+        (B, C, H), drop_condition (B,) bool -> logits (B, N, K). `attention` defaults to the
+        training mode while training and the inference mode otherwise."""
+        batch, num_tokens = tokens.shape
+        if num_tokens > self.config.max_tokens:
+            raise ValueError(f"{num_tokens} tokens exceed max_tokens={self.config.max_tokens}")
+        if lengths.shape != (batch,) or bool((lengths < 1).any()) or bool((lengths > num_tokens).any()):
+            raise ValueError(f"lengths must be (batch,) with values in 1..{num_tokens}; got {lengths.tolist()}")
+        if attention is None:
+            attention = self.config.training_attention if self.training else self.config.inference_attention
+        real = lengths_to_mask(lengths, num_tokens)
+        tokens = torch.where(real, tokens, torch.full_like(tokens, self.config.pad_id))
+        x = self.token_embedding(tokens) + self.position_embedding[:, :num_tokens]
+        x = torch.cat([self._prefix(condition, drop_condition).to(x.dtype), x], dim=1)
+        x = self.input_dropout(x)
+        mask = attention_mask(lengths, num_tokens, self.config.prefix_length, attention)
+        probs = []
+        for block in self.blocks:
+            x, p = block(x, mask, keep_probs)
+            probs.append(p)
+        logits = self.head(self.final_norm(x[:, self.config.prefix_length:]))
+        return T2MOutput(logits, probs if keep_probs else None)
+
+    def masked_token_loss(self, codes: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor,
+                          generator: torch.Generator | None = None) -> T2MLoss:
+        """The training objective on this model (see the module-level `masked_token_loss`)."""
+        return masked_token_loss(self, self.config, codes, lengths, condition, generator)
+
+    # -- generation ------------------------------------------------------------------------
+    def guided(self, tokens: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor, guidance: float,
+               attention: str) -> torch.Tensor:
+        """Logits under eq. 4's guidance; one batched pass of conditional and unconditional rows."""
+        if guidance == 0:
+            return self(tokens, lengths, condition, attention=attention).logits
+        batch = tokens.shape[0]
+        drop = torch.cat([torch.zeros(batch, dtype=torch.bool), torch.ones(batch, dtype=torch.bool)]).to(tokens.device)
+        logits = self(tokens.repeat(2, 1), lengths.repeat(2), condition.repeat(2, 1, 1), drop, attention=attention).logits
+        return guided_logits(logits[:batch], logits[batch:], guidance)
+
+    @torch.no_grad()
+    def generate(self, condition: torch.Tensor, lengths: torch.Tensor, generators: Sequence[torch.Generator],
+                 *, guidance: float | None = None, iterations: int | None = None, temperature: float | None = None,
+                 top_k: int | None = None, attention: str | None = None, keep_codes: torch.Tensor | None = None,
+                 keep: torch.Tensor | None = None) -> torch.Tensor:
+        """Prepared conditions (B, C, H), token lengths (B,), one generator per sample -> codes
+        (B, max(lengths)) long, -1 past each length.
+
+        keep (B, N) bool with keep_codes (B, N): positions whose codes are given (in-painting); they
+        are copied to the output unchanged and never masked. Defaults come from the config."""
+        c = self.config
+        guidance = c.guidance if guidance is None else float(guidance)
+        iterations = c.iterations if iterations is None else int(iterations)
+        temperature = c.temperature if temperature is None else float(temperature)
+        top_k = c.top_k if top_k is None else int(top_k)
+        attention = c.inference_attention if attention is None else attention
+        if attention not in ATTENTION_MODES:
+            raise ValueError(f"attention must be one of {ATTENTION_MODES}; got {attention!r}")
+        if iterations < 1 or temperature <= 0 or top_k < 1:
+            raise ValueError("iterations >= 1, temperature > 0 and top_k >= 1 are required")
+        batch = condition.shape[0]
+        device = condition.device
+        lengths = lengths.to(device).long()
+        if lengths.shape != (batch,) or bool((lengths < 1).any()) or bool((lengths > c.max_tokens).any()):
+            raise ValueError(f"lengths must be (batch,) token counts in 1..{c.max_tokens}; got {lengths.tolist()}")
+        if len(generators) != batch:
+            raise ValueError(f"need one generator per sample: {batch} samples, {len(generators)} generators")
+        num_tokens = int(lengths.max())
+        real = lengths_to_mask(lengths, num_tokens)
+        fixed = torch.zeros_like(real)
+        tokens = torch.full((batch, num_tokens), c.mask_id, dtype=torch.long, device=device)
+        if keep is not None:
+            if keep_codes is None or keep.shape != (batch, num_tokens) or keep_codes.shape != (batch, num_tokens):
+                raise ValueError(f"keep and keep_codes must both be (batch, tokens) = {(batch, num_tokens)}")
+            fixed = keep.to(device).bool() & real
+            given = keep_codes.to(device).long()
+            if bool(fixed.any()) and (int(given[fixed].min()) < 0 or int(given[fixed].max()) >= c.num_codes):
+                raise ValueError(f"kept codes must lie in [0, {c.num_codes})")
+            tokens = torch.where(fixed, given, tokens)
+        free = real & ~fixed
+        num_free = free.sum(dim=1)
+        masked = free.clone()
+
+        was_training = self.training
+        self.eval()
+        try:
+            for step in range(iterations):
+                logits = self.guided(tokens, lengths, condition, guidance, attention).float()  # (B, N, K)
+                probs = logits.softmax(dim=-1)
+                filtered = top_k_filter(logits / temperature, top_k)
+                noise = torch.stack([
+                    _gumbel((c.max_tokens, c.num_codes), generator, device)[:num_tokens] for generator in generators
+                ])
+                sampled = (filtered + noise).argmax(dim=-1)
+                tokens = torch.where(masked, sampled, tokens)
+                confidence = probs.gather(-1, sampled[..., None])[..., 0]
+                confidence = confidence.masked_fill(~masked, float("inf"))
+                # How many stay masked after this step: the cosine schedule of the free tokens.
+                ratio = math.cos(0.5 * math.pi * (step + 1) / iterations)
+                remaining = torch.round(num_free.float() * ratio).long() if step + 1 < iterations else torch.zeros_like(num_free)
+                ranks = confidence.argsort(dim=1, stable=True).argsort(dim=1)
+                masked = (ranks < remaining[:, None]) & masked
+                tokens = torch.where(masked, torch.full_like(tokens, c.mask_id), tokens)
+        finally:
+            self.train(was_training)
+        return tokens.masked_fill(~real, -1)
+
+
+def prepare_condition(queries: torch.Tensor, config: T2MConfig) -> torch.Tensor:
+    """LaMP query outputs (B, Q, H) -> what the model takes and a cache stores: their mean (B, 1, H)
+    in "pooled" mode, the queries themselves (B, Q, H) in "queries" mode."""
+    if queries.ndim != 3 or queries.shape[2] != config.condition_dim:
+        raise ValueError(f"condition must be (batch, queries, {config.condition_dim}); got {tuple(queries.shape)}")
+    if config.condition_mode == "pooled":
+        return queries.mean(dim=1, keepdim=True)
+    if queries.shape[1] != config.num_queries:
+        raise ValueError(f"condition has {queries.shape[1]} query tokens; the model takes {config.num_queries}")
+    return queries
+
+
+def masked_token_loss(model, config: T2MConfig, codes: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor,
+                      generator: torch.Generator | None = None) -> T2MLoss:
+    """Corrupt clean codes (B, N) (any value at padding), predict them under the training attention
+    with 10% null conditions, cross-entropy on the masked real tokens. `model` is the transformer or
+    its DDP wrapper (called through forward, so gradients synchronise); randomness from `generator`
+    (default: torch's global generator, which the trainer checkpoints)."""
+    corruption = corrupt_codes(codes, lengths, config, generator)
+    drop = torch.rand(codes.shape[0], generator=generator, device=codes.device) < config.condition_dropout
+    logits = model(corruption.inputs, lengths, condition, drop, attention=config.training_attention).logits
+    targets = codes[corruption.masked]
+    chosen = logits[corruption.masked].float()
+    loss = F.cross_entropy(chosen, targets)
+    accuracy = (chosen.argmax(dim=-1) == targets).float().mean()
+    return T2MLoss(loss, accuracy.detach(), corruption.masked.sum())
+
+
+def _gumbel(shape: tuple[int, int], generator: torch.Generator, device: torch.device) -> torch.Tensor:
+    """Standard Gumbel noise of a fixed shape from one sample's generator (drawn on its device)."""
+    uniform = torch.rand(shape, generator=generator, device=generator.device).to(device)
+    return -torch.log(-torch.log(uniform.clamp(1e-20, 1.0 - 1e-7)))
+
+
+def make_generators(seeds: Sequence[int], device: torch.device | str = "cpu") -> list[torch.Generator]:
+    """One seeded generator per sample."""
+    return [torch.Generator(device=device).manual_seed(int(seed)) for seed in seeds]
+
+
+def inpainting_mask(frame_ranges: Sequence[tuple[int, int]], num_tokens: int, downsample: int = 4) -> torch.Tensor:
+    """(N,) bool: the tokens covering the given [start, end) frame ranges (kept when in-painting).
+
+    A token is kept when all its frames lie inside one range, so kept tokens never carry generated
+    frames. Prefix: [(0, f)]; suffix: [(f, T)]; middle given, ends generated: [(a, b)]; ends given,
+    middle generated ("in-between"): [(0, a), (b, T)]."""
+    keep = torch.zeros(num_tokens, dtype=torch.bool)
+    for start, end in frame_ranges:
+        if start < 0 or end < start:
+            raise ValueError(f"bad frame range ({start}, {end})")
+        first = -(-start // downsample)
+        last = min(end // downsample, num_tokens)
+        if last > first:
+            keep[first:last] = True
+    return keep
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,215 @@
+"""Stage 3 end to end on a tiny embedded corpus with a tiny VQ-VAE and LaMP built in-test: the loss
+falls, a trained model predicts masked held-out tokens better than the best constant guess, the run
+records what it builds on, the length estimator is trained and used, and motion comes out with the
+skeleton's feature size (t2m 263, kit 251)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from tests.lamp_helpers import make_tiny_bert
+
+T2M_STEPS = 150
+TINY_T2M = {
+    "model.width": 32, "model.layers": 2, "model.heads": 4, "model.dropout": 0.0, "model.iterations": 4,
+    "train.batch_size": 16, "train.lr": 2e-3, "train.warmup_steps": 10, "train.checkpoint_every": 50,
+    "train.log_every": 10, "length.steps": 200, "length.hidden": 32,
+}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def _build(root: Path, skeleton: str, t2m_steps: int, motions: int) -> dict:
+    from training.corpus.writer import CorpusConfig, write_corpus
+    from training.stages.lamp import LampRunRequest, train_lamp
+    from training.stages.t2m import T2MRunRequest, train_t2m
+    from training.stages.vq import VQRunRequest, train_vq
+
+    data = root / "corpus"
+    write_corpus(data, CorpusConfig(motions=motions, seed=0, workers=1, skeleton=skeleton))
+    train_vq(VQRunRequest(data_dir=data, out_dir=root / "vq", max_steps=20, progress=False, overrides={
+        "width": 32, "code_dim": 16, "num_codes": 32, "depth": 1, "train.batch_size": 8, "train.lr": 3e-3}))
+    bert = make_tiny_bert(root / "bert")
+    train_lamp(LampRunRequest(data_dir=data, vq_dir=root / "vq", out_dir=root / "lamp", max_steps=10, progress=False,
+                              overrides={"model.bert_path": str(bert), "model.num_layers": 0, "model.embed_dim": 32,
+                                         "validate_every": 10, "train.batch_size": 16, "train.warmup_steps": 2,
+                                         "train.lr": 1e-3, "train.checkpoint_every": 10}))
+    result = train_t2m(T2MRunRequest(data_dir=data, vq_dir=root / "vq", lamp_dir=root / "lamp", out_dir=root / "t2m",
+                                     max_steps=t2m_steps, progress=False, overrides=TINY_T2M))
+    return {"root": root, "data": data, "vq": root / "vq", "lamp": root / "lamp", "run": root / "t2m", "result": result}
+
+
+@pytest.fixture(scope="module")
+def stage(tmp_path_factory, one_thread):
+    return _build(tmp_path_factory.mktemp("t2m_stage"), "t2m", T2M_STEPS, motions=24)
+
+
+def test_loss_falls_and_run_records_its_sources(stage):
+    records = [json.loads(line) for line in (stage["run"] / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in records if "loss" in r]
+    assert stage["result"].step == T2M_STEPS
+    assert losses[-1] < 0.8 * losses[0], losses
+    config = json.loads((stage["run"] / "config.json").read_text())
+    assert config["stage"] == "t2m"
+    assert Path(config["builds_on"]["vq"]) == stage["vq"].resolve()
+    assert Path(config["builds_on"]["lamp"]) == stage["lamp"].resolve()
+    assert len(config["builds_on"]["lamp_weights_sha256"]) == 64
+    assert config["model"]["guidance"] == 4.0 and config["model"]["num_codes"] == 32
+
+
+def _masked_accuracy(trained, reader, split: str) -> tuple[float, float]:
+    """(model accuracy on masked tokens, accuracy of always guessing the most frequent train code)."""
+    from backend.models.t2m import corrupt_codes
+    from training.data import EvalTextMotionDataset, collate_text_motion
+
+    def codes_of(split_name):
+        dataset = EvalTextMotionDataset(reader, split_name, seed=0, normalizer=trained.lamp.normalizer)
+        batch = collate_text_motion([dataset[i] for i in range(len(dataset))])
+        return trained.lamp.encoder(batch["motion"], batch["lengths"]), batch["texts"]
+
+    train_tokens, _ = codes_of("train")
+    counts = torch.bincount(train_tokens.codes[train_tokens.codes >= 0], minlength=32)
+    majority = int(counts.argmax())
+    tokens, texts = codes_of(split)
+    generator = torch.Generator().manual_seed(0)
+    hits = total = base = 0
+    model = trained.model
+    with torch.no_grad():
+        for _ in range(5):
+            corruption = corrupt_codes(tokens.codes, tokens.lengths, model.config, generator)
+            logits = model(corruption.inputs, tokens.lengths, trained.conditions(texts), attention="causal").logits
+            targets = tokens.codes[corruption.masked]
+            hits += int((logits[corruption.masked].argmax(-1) == targets).sum())
+            base += int((targets == majority).sum())
+            total += int(targets.numel())
+    return hits / total, base / total
+
+
+def test_trained_model_beats_the_best_constant_guess_on_held_out_clips(stage):
+    from training.data import HumanML3DReader
+    from training.stages.t2m import load_t2m_run
+
+    trained = load_t2m_run(stage["run"])
+    accuracy, baseline = _masked_accuracy(trained, HumanML3DReader(stage["data"]), "test")
+    assert accuracy > baseline + 0.02, (accuracy, baseline)
+
+
+def test_generation_from_the_run_and_the_length_estimator(stage):
+    from training.stages.t2m import generate_motion, load_t2m_run
+
+    trained = load_t2m_run(stage["run"])
+    record = json.loads((stage["run"] / "length_estimator.json").read_text())
+    assert trained.length_estimator is not None and record["train_captions"] > 0 and "mae_tokens" in record
+    texts = ["a person walks forward", "a man jumps"]
+    out = generate_motion(trained, texts, frames=[64, 40], seeds=[3, 4])
+    assert out.motion.shape == (2, 64, 263) and out.frames.tolist() == [64, 40]
+    assert bool(torch.isfinite(out.motion).all()) and float(out.motion[1, 40:].abs().max()) == 0.0
+    again = generate_motion(trained, texts[1:], frames=[40], seeds=[4])
+    assert torch.equal(again.codes[0], out.codes[1, :10])
+    estimated = generate_motion(trained, texts, seeds=[0, 1])
+    minimum = trained.length_estimator.config.min_tokens * 4
+    assert all(minimum <= f <= 196 and f % 4 == 0 for f in estimated.frames.tolist())
+    with pytest.raises(ValueError, match="multiples of 4"):
+        generate_motion(trained, texts, frames=[62, 40])
+
+
+def test_cli_refuses_to_overwrite_and_registers_the_command(stage, capsys):
+    from training.cli.main import main
+
+    code = main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
+                 "--out", str(stage["run"]), "--max-steps", "1", "--no-progress"])
+    assert code == 2 and "--resume" in capsys.readouterr().err
+    code = main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["root"] / "nope"),
+                 "--out", str(stage["root"] / "other"), "--max-steps", "1", "--no-progress"])
+    assert code == 2
+
+
+def test_a_tiny_kit_run_generates_251_dim_motion(tmp_path):
+    from training.stages.t2m import generate_motion, load_t2m_run
+
+    built = _build(tmp_path, "kit", t2m_steps=3, motions=12)
+    trained = load_t2m_run(built["run"])
+    assert trained.model.config.guidance == 2.0
+    out = generate_motion(trained, ["a person walks"], frames=[48], seeds=[0])
+    assert out.motion.shape == (1, 48, 251)
+
+
+def test_eval_t2m_writes_the_design_keys_as_mean_and_interval(stage, tmp_path, capsys):
+    from training.cli.main import main
+
+    out = tmp_path / "t2m.json"
+    code = main(["eval", "t2m", "--run", str(stage["run"]), "--data", str(stage["data"]), "--split", "train",
+                 "--repeats", "2", "--max-prompts", "32", "--mm-texts", "4", "--mm-generations", "3",
+                 "--json", str(out)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "| Real motion |" in printed and "| LaMP-T2M (ours) |" in printed
+    figures = json.loads(out.read_text())
+    for key in ("generated", "ground_truth"):
+        assert set(figures[key]) == {"top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality"}
+        for name in ("top1", "top2", "top3"):
+            mean, half = figures[key][name]
+            assert 0.0 <= mean <= 1.0 and half >= 0.0
+    assert figures["generated"]["top1"][0] <= figures["generated"]["top3"][0]
+    assert figures["ground_truth"]["multimodality"] is None and figures["generated"]["multimodality"][0] >= 0
+    assert figures["settings"]["repeats"] == 2 and figures["settings"]["prompts"] == 32
+
+
+def test_inpainting_keeps_the_input_codes_of_the_given_frames(stage):
+    from training.data import EvalTextMotionDataset, HumanML3DReader
+    from training.stages.t2m import inpaint_motion, load_t2m_run
+
+    trained = load_t2m_run(stage["run"])
+    dataset = EvalTextMotionDataset(HumanML3DReader(stage["data"]), "train", seed=0, normalizer=trained.lamp.normalizer)
+    clip = dataset[0]["motion"][:48][None].repeat(3, 1, 1)
+    source_codes, _ = trained.vqvae.encode(clip)
+    ranges = [[(0, 16)], [(32, 48)], [(0, 8), (40, 48)]]
+    out = inpaint_motion(trained, ["a person walks"] * 3, clip, ranges, seeds=[0, 1, 2])
+    assert out.motion.shape == (3, 48, 263)
+    assert torch.equal(out.codes[0, :4], source_codes[0, :4])
+    assert torch.equal(out.codes[1, 8:], source_codes[1, 8:])
+    assert torch.equal(out.codes[2, [0, 1, 10, 11]], source_codes[2, [0, 1, 10, 11]])
+
+
+def test_caption_check_rates_judge_generated_and_real_motion(stage):
+    from training.data import HumanML3DReader
+    from training.eval.t2m_metrics import caption_check_rates
+    from training.stages.t2m import load_t2m_run
+
+    reader = HumanML3DReader(stage["data"])
+    ids = reader.split_ids("train")[:6]
+    rates = caption_check_rates(load_t2m_run(stage["run"]), reader, ids, iterations=2)
+    judged = rates["single"]["n"] + rates["composition"]["n"] + rates["not_applicable"]
+    assert judged == len(ids) and rates["missing"] == []
+    for kind in ("single", "composition"):
+        if rates[kind]["n"]:
+            assert rates[kind]["ground_truth"] == 1.0  # the corpus's captions are true of its clips
+            assert 0.0 <= rates[kind]["generated"] <= 1.0
+
+
+def test_resume_continues_bit_exactly(stage, tmp_path):
+    from safetensors.torch import load_file
+
+    from training.stages.t2m import T2MRunRequest, train_t2m
+
+    def request(out, steps, resume=False):
+        return T2MRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"], out_dir=out,
+                             max_steps=steps, resume=resume, progress=False,
+                             overrides={**TINY_T2M, "train.checkpoint_every": 3, "length.steps": 5})
+
+    train_t2m(request(tmp_path / "straight", 6))
+    train_t2m(request(tmp_path / "resumed", 3))
+    train_t2m(request(tmp_path / "resumed", 6, resume=True))
+    straight = load_file(str(tmp_path / "straight" / "model.safetensors"))
+    resumed = load_file(str(tmp_path / "resumed" / "model.safetensors"))
+    assert all(torch.equal(straight[name], resumed[name]) for name in straight)

@@ -1,0 +1,47 @@
+"""`python -m training t2m`: LaMP-T2M masked token transformer (Stage 3) on a frozen VQ-VAE and LaMP,
+then its length estimator."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from training.cli.main import UserError
+
+PRESET_NAMES = ("small", "paper")  # training.stages.t2m.PRESETS (kept here so --help needs no torch)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from training.infra.arguments import add_training_arguments
+
+    add_training_arguments(parser, PRESET_NAMES)
+    parser.add_argument("--vq", required=True, help="run directory of the trained Stage 1 VQ-VAE")
+    parser.add_argument("--lamp", required=True, help="run directory of the trained Stage 2 LaMP model")
+    parser.add_argument("--condition", choices=("pooled", "queries"), default=None,
+                        help="text condition: the mean of LaMP's query outputs as one prefix token (default), "
+                             "or all query outputs as prefix tokens")
+
+
+def run(args: argparse.Namespace) -> int:
+    from backend.models.lamp import BertFolderError
+    from training.data import DataError
+    from training.infra import CheckpointError
+    from training.stages.t2m import T2MRunRequest, train_t2m
+
+    overrides = {} if args.condition is None else {"model.condition_mode": args.condition}
+    request = T2MRunRequest(
+        data_dir=Path(args.data), vq_dir=Path(args.vq), lamp_dir=Path(args.lamp), out_dir=Path(args.out),
+        preset=args.preset, resume=args.resume, max_steps=args.max_steps, max_minutes=args.max_minutes,
+        seed=args.seed, device=args.device, progress=not args.no_progress, overrides=overrides,
+    )
+    try:
+        result = train_t2m(request)
+    except (DataError, CheckpointError, BertFolderError, FileExistsError, ValueError) as error:
+        raise UserError(str(error)) from None
+    length = result.length_estimator
+    note = ""
+    if length and "mae_tokens" in length:
+        note = (f"; length estimator {length['split']} error {length['mae_tokens']:.2f} tokens "
+                f"(train mean: {length['mean_baseline_mae_tokens']:.2f})")
+    print(f"{result.stop_reason} at step {result.step}{note}: {Path(args.out)}")
+    return 0

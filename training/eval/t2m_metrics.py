@@ -1,0 +1,315 @@
+"""Text-to-motion evaluation (MoMask's protocol, FACTS.md §4) with LaMP as the evaluator.
+
+Metric functions (numpy, on evaluator embeddings; a row is one item):
+    r_precision(text (n, D), motion (n, D), batch=32) -> {top1, top2, top3, mm_dist}
+        inside each consecutive batch of 32 (last partial batch dropped): Euclidean distances from
+        each text to the batch's motions; topk = fraction whose own motion ranks within the k
+        nearest; mm_dist = mean distance of matched pairs.
+    frechet_distance(mu1, sigma1, mu2, sigma2), fid(a (n, D), b (m, D)): scipy's sqrtm with the usual
+        safeguards (an eps ridge when the product is singular, the real part when the imaginary
+        part is numerical noise).
+    diversity(x (n, D), pairs=300, rng): mean distance of `pairs` random pairs.
+    multimodality(x (texts, generations, D), pairs=10, rng): per text, mean distance of `pairs` random
+        pairs of its generations; averaged over texts.
+    interval(values) -> [mean, 1.96 std / sqrt(n)].
+
+`evaluate_t2m(trained, dataset, ...)` runs the protocol: per repeat r a fresh draw of the test pairs
+(captions, crops, lengths: EvalTextMotionDataset seed r), shuffled, at most `max_prompts` of them;
+motions are generated at the ground-truth lengths; text and motion embeddings come from the LaMP
+evaluator (`encode_text`, pooled `encode_motion`). The ground-truth row's FID compares the draw with
+another draw of the same split. Extra controls: R-Precision of generated motions against a shuffled
+pairing of the prompts (should be chance), and the FID of a same-size random subset of the training
+split against the test draw (a yardstick for the generated FID).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from scipy import linalg
+
+BATCH = 32
+FIGURES = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality")
+
+
+# -- metrics (pure) --------------------------------------------------------------------------------
+def euclidean_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, D), (m, D) -> (n, m) Euclidean distances."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    squared = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
+    return np.sqrt(np.clip(squared, 0.0, None))
+
+
+def r_precision(text: np.ndarray, motion: np.ndarray, batch: int = BATCH, top: int = 3) -> dict[str, float]:
+    """R-Precision top-1..top and MM-Dist inside consecutive batches of `batch` pairs (row i of text
+    and motion is a pair); a final partial batch is dropped."""
+    text, motion = np.asarray(text), np.asarray(motion)
+    if text.shape != motion.shape or text.ndim != 2:
+        raise ValueError(f"text and motion embeddings must both be (n, D); got {text.shape} and {motion.shape}")
+    batches = text.shape[0] // batch
+    if batches == 0:
+        raise ValueError(f"R-Precision needs at least {batch} pairs; got {text.shape[0]}")
+    hits = np.zeros(top)
+    matched = 0.0
+    for b in range(batches):
+        rows = slice(b * batch, (b + 1) * batch)
+        distances = euclidean_distances(text[rows], motion[rows])
+        own = np.diag(distances)
+        rank = (distances < own[:, None]).sum(1)  # motions strictly nearer than the text's own
+        for k in range(top):
+            hits[k] += (rank <= k).sum()
+        matched += own.sum()
+    count = batches * batch
+    figures = {f"top{k + 1}": float(hits[k] / count) for k in range(top)}
+    figures["mm_dist"] = float(matched / count)
+    return figures
+
+
+def frechet_distance(mu1: np.ndarray, sigma1: np.ndarray, mu2: np.ndarray, sigma2: np.ndarray,
+                     eps: float = 1e-6) -> float:
+    """||mu1 - mu2||^2 + tr(sigma1 + sigma2 - 2 sqrt(sigma1 sigma2))."""
+    mu1, mu2 = np.atleast_1d(mu1).astype(np.float64), np.atleast_1d(mu2).astype(np.float64)
+    sigma1, sigma2 = np.atleast_2d(sigma1).astype(np.float64), np.atleast_2d(sigma2).astype(np.float64)
+    if mu1.shape != mu2.shape or sigma1.shape != sigma2.shape:
+        raise ValueError("means and covariances must have matching shapes")
+    diff = mu1 - mu2
+    covmean = linalg.sqrtm(sigma1.dot(sigma2))
+    if not np.isfinite(covmean).all():  # singular product: add a small ridge
+        offset = np.eye(sigma1.shape[0]) * eps
+        covmean = linalg.sqrtm((sigma1 + offset).dot(sigma2 + offset))
+    if np.iscomplexobj(covmean):
+        if not np.allclose(np.diagonal(covmean).imag, 0, atol=1e-3):
+            raise ValueError(f"imaginary component {np.max(np.abs(covmean.imag))} in the Frechet distance")
+        covmean = covmean.real
+    return float(max(diff.dot(diff) + np.trace(sigma1) + np.trace(sigma2) - 2.0 * np.trace(covmean), 0.0))
+
+
+def statistics(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    x = np.asarray(x, dtype=np.float64)
+    return x.mean(0), np.cov(x, rowvar=False)
+
+
+def fid(a: np.ndarray, b: np.ndarray) -> float:
+    """Frechet distance between the Gaussians fitted to two sets of embeddings (n, D), (m, D)."""
+    return frechet_distance(*statistics(a), *statistics(b))
+
+
+def diversity(x: np.ndarray, pairs: int, rng: np.random.Generator) -> float:
+    """Mean distance of `pairs` random pairs (two draws without replacement, MoMask's)."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[0] < 2:
+        raise ValueError("diversity needs at least 2 items")
+    pairs = min(pairs, x.shape[0])
+    first = rng.choice(x.shape[0], pairs, replace=False)
+    second = rng.choice(x.shape[0], pairs, replace=False)
+    return float(np.linalg.norm(x[first] - x[second], axis=1).mean())
+
+
+def multimodality(x: np.ndarray, pairs: int, rng: np.random.Generator) -> float:
+    """x (texts, generations, D): mean over texts of the mean distance of `pairs` random pairs of
+    that text's generations."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 3 or x.shape[1] < 2:
+        raise ValueError(f"multimodality needs (texts, generations >= 2, D); got {x.shape}")
+    pairs = min(pairs, x.shape[1])
+    first = rng.choice(x.shape[1], pairs, replace=False)
+    second = rng.choice(x.shape[1], pairs, replace=False)
+    return float(np.linalg.norm(x[:, first] - x[:, second], axis=2).mean())
+
+
+def interval(values: Sequence[float]) -> list[float]:
+    """[mean, 95% half-width 1.96 std / sqrt(n)] (0 for one value)."""
+    values = np.asarray(list(values), dtype=np.float64)
+    half = 1.96 * values.std() / math.sqrt(len(values)) if len(values) > 1 else 0.0
+    return [float(values.mean()), float(half)]
+
+
+# -- the protocol ----------------------------------------------------------------------------------
+@dataclass
+class T2MReport:
+    figures: dict  # {generated: {figure: [mean, ci95]}, ground_truth: {...}, controls..., settings}
+    repeats: int
+    prompts: int
+    extra: dict = field(default_factory=dict)
+
+    def markdown(self) -> str:
+        header = ("| Methods | R-Precision Top-1 | Top-2 | Top-3 | FID | MM-Dist | Diversity | MModality |\n"
+                  "|---|---|---|---|---|---|---|---|")
+        rows = [header]
+        for name, key in (("Real motion", "ground_truth"), ("LaMP-T2M (ours)", "generated")):
+            cells = []
+            for figure in FIGURES:
+                value = self.figures[key].get(figure)
+                cells.append("-" if value is None else f"{value[0]:.3f}±{value[1]:.3f}")
+            rows.append(f"| {name} | " + " | ".join(cells) + " |")
+        settings = self.figures["settings"]
+        notes = [f"{self.repeats} repeats x {self.prompts} prompts (n = {self.repeats}; ± is the 95% interval), "
+                 f"evaluator: LaMP, attention {settings['attention']}, guidance {settings['guidance']}, "
+                 f"{settings['iterations']} iterations"]
+        if "shuffled_prompts" in self.figures:
+            s = self.figures["shuffled_prompts"]
+            notes.append(f"generated motion vs shuffled prompts: top-3 {s['top3'][0]:.3f} (chance {3 / BATCH:.3f})")
+        if "train_subset" in self.figures:
+            notes.append(f"FID of a same-size random train subset vs test: {self.figures['train_subset']['fid'][0]:.3f}")
+        return "\n".join(rows) + "\n\n" + "\n".join(notes)
+
+
+def _batches(items: list, size: int):
+    for start in range(0, len(items), size):
+        yield items[start:start + size]
+
+
+@torch.no_grad()
+def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max_prompts: int | None = None,
+                 guidance: float | None = None, iterations: int | None = None, attention: str | None = None,
+                 mm_texts: int = 32, mm_generations: int = 10, seed: int = 0,
+                 progress: Callable[[str], None] | None = None) -> T2MReport:
+    """MoMask's protocol with `trained` (training.stages.t2m.TrainedT2M); `dataset` an
+    EvalTextMotionDataset of the test split (`with_seed` gives each repeat's draw)."""
+    from backend.models.t2m import make_generators
+    from training.data import collate_text_motion
+
+    model, lamp, vqvae = trained.model, trained.lamp, trained.vqvae
+    device = next(model.parameters()).device
+    downsample = vqvae.config.downsample
+    say = progress or (lambda message: None)
+
+    def embed_motion(motion: torch.Tensor, frames: torch.Tensor) -> np.ndarray:
+        tokens = lamp.encoder(motion.to(device), frames.to(device))
+        return lamp.model.encode_motion(tokens.features, tokens.lengths).pooled.float().cpu().numpy()
+
+    def embed_text(texts: list[str]) -> np.ndarray:
+        return lamp.model.encode_text(texts).float().cpu().numpy()
+
+    def generate(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> np.ndarray:
+        codes = model.generate(trained.conditions(texts, device), tokens.to(device), make_generators(seeds, device),
+                               guidance=guidance, iterations=iterations, attention=attention)
+        motion = vqvae.decode(codes.clamp(min=0), tokens.to(device))
+        return embed_motion(motion, tokens * downsample)
+
+    def draw(source, draw_seed: int, count: int) -> list[dict]:
+        items = source.with_seed(draw_seed)
+        order = np.random.default_rng(draw_seed).permutation(len(items))[:count]
+        return [items[int(i)] for i in order]
+
+    available = len(dataset)
+    prompts = available if max_prompts is None else min(available, max_prompts)
+    prompts -= prompts % BATCH
+    if prompts < BATCH:
+        raise ValueError(f"the evaluation split has {available} pairs; at least {BATCH} are needed")
+    per_repeat: dict[str, dict[str, list[float]]] = {
+        key: {name: [] for name in FIGURES} for key in ("generated", "ground_truth", "shuffled_prompts", "train_subset")
+    }
+    for r in range(repeats):
+        draw_seed = seed + r
+        items = draw(dataset, draw_seed, prompts)
+        texts_all, gt_all, gen_all, text_emb_all = [], [], [], []
+        for index, chunk in enumerate(_batches(items, BATCH)):
+            batch = collate_text_motion(chunk)
+            texts = batch["texts"]
+            tokens = batch["lengths"] // downsample
+            seeds = [1_000_003 * draw_seed + index * BATCH + i for i in range(len(texts))]
+            texts_all += texts
+            text_emb_all.append(embed_text(texts))
+            gt_all.append(embed_motion(batch["motion"], batch["lengths"]))
+            gen_all.append(generate(texts, tokens, seeds))
+        text_emb, gt, gen = (np.concatenate(x) for x in (text_emb_all, gt_all, gen_all))
+        rng = np.random.default_rng(draw_seed)
+        other = collate_text_motion(draw(dataset, draw_seed + 7919, prompts))
+        other_gt = np.concatenate([embed_motion(other["motion"][i:i + BATCH], other["lengths"][i:i + BATCH])
+                                   for i in range(0, prompts, BATCH)])
+        for key, motion, reference in (("generated", gen, gt), ("ground_truth", gt, other_gt)):
+            figures = r_precision(text_emb, motion)
+            figures["fid"] = fid(motion, reference)
+            figures["diversity"] = diversity(motion, 300, rng)
+            for name, value in figures.items():
+                per_repeat[key][name].append(value)
+        # the pairing shifted by one inside every batch: each motion faces another prompt
+        shifted = np.roll(text_emb.reshape(-1, BATCH, text_emb.shape[1]), 1, axis=1).reshape(text_emb.shape)
+        for name, value in r_precision(shifted, gen).items():
+            per_repeat["shuffled_prompts"][name].append(value)
+        if train_dataset is not None and len(train_dataset) >= prompts:
+            train = collate_text_motion(draw(train_dataset, draw_seed, prompts))
+            train_emb = np.concatenate([embed_motion(train["motion"][i:i + BATCH], train["lengths"][i:i + BATCH])
+                                        for i in range(0, prompts, BATCH)])
+            per_repeat["train_subset"]["fid"].append(fid(train_emb, gt))
+        if mm_texts > 0 and mm_generations >= 2:
+            chosen = items[:min(mm_texts, prompts)]
+            batch = collate_text_motion(chosen)
+            tokens = batch["lengths"] // downsample
+            generations = []
+            for g in range(mm_generations):
+                seeds = [7_000_003 * (draw_seed + 1) + 1009 * g + i for i in range(len(chosen))]
+                generations.append(generate(batch["texts"], tokens, seeds))
+            per_repeat["generated"]["multimodality"].append(multimodality(np.stack(generations, axis=1), 10, rng))
+        say(f"repeat {r + 1}/{repeats}: generated top-3 {per_repeat['generated']['top3'][-1]:.3f}, "
+            f"FID {per_repeat['generated']['fid'][-1]:.3f}")
+
+    figures: dict = {}
+    for key, values in per_repeat.items():
+        block = {name: interval(v) for name, v in values.items() if v}
+        if key in ("generated", "ground_truth"):
+            block = {name: block.get(name) for name in FIGURES}
+        if block:
+            figures[key] = block
+    config = model.config
+    figures["settings"] = {
+        "repeats": repeats, "prompts": prompts, "batch": BATCH, "evaluator": "lamp",
+        "guidance": config.guidance if guidance is None else guidance,
+        "iterations": config.iterations if iterations is None else iterations,
+        "attention": config.inference_attention if attention is None else attention,
+        "mm_texts": mm_texts, "mm_generations": mm_generations,
+    }
+    return T2MReport(figures=figures, repeats=repeats, prompts=prompts)
+
+
+@torch.no_grad()
+def caption_check_rates(trained, reader, source_ids: Sequence[str], *, seed: int = 0, batch_size: int = 32,
+                        **options) -> dict:
+    """Generate each listed clip's first caption at the clip's length, recover joints and judge the
+    motion with the caption checkers; the same for the real clip as reference. Captions the grammar
+    does not read are counted apart. Single actions and compositions (several clauses) are reported
+    separately: {single: {generated, ground_truth, n}, composition: {...}, not_applicable}."""
+    from backend.motion.features import joints_from_features
+    from training.eval.caption_checks import check_caption, parse_caption
+    from training.stages.t2m import generate_motion
+
+    wanted = set(source_ids)
+    max_frames = trained.model.config.max_tokens * trained.vqvae.config.downsample
+    jobs = []
+    for split in [name for name in ("test", "val", "train") if name in reader.available_splits()]:
+        for clip in reader.clips(split, captions=True):
+            if clip.source_id in wanted and not clip.is_subclip and clip.captions:
+                jobs.append((clip, clip.captions[0].text, min(clip.length - clip.length % 4, max_frames)))
+                wanted.discard(clip.source_id)
+    skeleton = reader.skeleton
+    normalizer = trained.lamp.normalizer
+    counts = {kind: {"generated": 0, "ground_truth": 0, "n": 0} for kind in ("single", "composition")}
+    not_applicable = 0
+    for start in range(0, len(jobs), batch_size):
+        chunk = jobs[start:start + batch_size]
+        out = generate_motion(trained, [text for _, text, _ in chunk], [frames for _, _, frames in chunk],
+                              [seed + start + i for i in range(len(chunk))], **options)
+        motion = out.motion.float().cpu().numpy()
+        for row, (clip, text, frames) in enumerate(chunk):
+            claims = parse_caption(text)
+            if not claims:
+                not_applicable += 1
+                continue
+            kind = "single" if len(claims) == 1 else "composition"
+            generated = joints_from_features(normalizer.denormalize(motion[row, :frames]), skeleton)
+            real = reader.joints(clip)[:frames]
+            counts[kind]["n"] += 1
+            counts[kind]["generated"] += int(check_caption(generated, text, skeleton).passed)
+            counts[kind]["ground_truth"] += int(check_caption(real, text, skeleton).passed)
+    rates = {kind: {"generated": c["generated"] / c["n"] if c["n"] else None,
+                    "ground_truth": c["ground_truth"] / c["n"] if c["n"] else None, "n": c["n"]}
+             for kind, c in counts.items()}
+    rates["not_applicable"] = not_applicable
+    rates["missing"] = sorted(wanted)
+    return rates

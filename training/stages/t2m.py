@@ -1,0 +1,431 @@
+"""Stage 3: LaMP-T2M, a masked token transformer over the frozen VQ-VAE's codes, conditioned on the
+frozen LaMP model's text condition; then a length estimator on LaMP text features.
+
+    train_t2m(T2MRunRequest(data_dir, vq_dir, lamp_dir, out_dir, preset="small", ...)) -> T2MTrainResult
+    load_t2m_run(run_dir, device) -> TrainedT2M
+    generate_motion(trained, texts, frames=None, seeds=None, ...) -> GeneratedMotion
+    inpaint_motion(trained, texts, motion, keep_frames, seeds=None, ...) -> GeneratedMotion
+
+Both frozen models are loaded from their runs (the LaMP run's loader checks that its VQ weights are
+the ones it was trained with). Codes come from the VQ encoder on each random crop; LaMP's text
+conditions depend only on the caption, so they are computed once per caption and cached
+(`ConditionCache`). The run's config.json records the VQ and LaMP runs and the SHA-256 of the weights
+used. After the transformer, a small classifier over token counts is trained on the LaMP text
+embeddings of the training captions (length_estimator.safetensors + length_estimator.json, with its
+test error next to that of predicting the training mean).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, NamedTuple, Sequence
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from backend.models.length_estimator import LengthEstimator, LengthEstimatorConfig
+from backend.models.t2m import MaskedTokenTransformer, T2MConfig, make_generators, masked_token_loss, prepare_condition
+from training.data import HumanML3DReader, TextMotionDataset, collate_text_motion
+from training.infra import (
+    DistContext,
+    RunDirectory,
+    TrainConfig,
+    Trainer,
+    start_or_resume,
+    choose_preset,
+    init_distributed,
+    load_latest_checkpoint,
+    resolve_device,
+    seed_everything,
+    shutdown_distributed,
+    unwrap_model,
+    use_deterministic_algorithms,
+)
+from training.infra.files import atomic_write_json
+from training.stages.lamp import TrainedLamp, load_lamp_run
+
+STAGE = "t2m"
+LENGTH_WEIGHTS = "length_estimator.safetensors"
+LENGTH_RECORD = "length_estimator.json"
+GUIDANCE_BY_SKELETON = {"t2m": 4.0, "kit": 2.0}  # the paper's CFG scales (eq. 4's a)
+
+
+@dataclass(frozen=True)
+class LengthTraining:
+    steps: int = 1500
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    hidden: int = 256
+
+
+@dataclass(frozen=True)
+class T2MPreset:
+    """Transformer sizes and training settings; the VQ and LaMP runs supply codes and condition sizes."""
+
+    name: str
+    model: T2MConfig
+    train: TrainConfig
+    length: LengthTraining = LengthTraining()
+    max_frames: int = 196
+
+
+PRESETS: dict[str, T2MPreset] = {
+    # CPU-sized for the embedded corpus.
+    "small": T2MPreset(
+        name="small",
+        model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1),
+        train=TrainConfig(
+            batch_size=64, lr=5e-4, total_steps=3000, warmup_steps=200, schedule="cosine", min_lr_ratio=0.05,
+            weight_decay=0.01, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=500, log_every=25,
+        ),
+    ),
+    # The paper's: 6 layers, 6 heads, width 384; warm-up to 2e-4 over 2000 iterations; batch 64 (MoMask).
+    "paper": T2MPreset(
+        name="paper",
+        model=T2MConfig(width=384, layers=6, heads=6, ff_multiplier=4, dropout=0.1),
+        train=TrainConfig(
+            batch_size=64, lr=2e-4, total_steps=150_000, warmup_steps=2000, schedule="cosine", min_lr_ratio=0.0,
+            weight_decay=1e-5, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=5000, log_every=100,
+        ),
+    ),
+}
+
+
+@dataclass(frozen=True)
+class T2MRunRequest:
+    data_dir: Path
+    vq_dir: Path
+    lamp_dir: Path
+    out_dir: Path
+    preset: str = "small"
+    resume: bool = False
+    max_steps: int | None = None
+    max_minutes: float | None = None
+    seed: int = 0
+    device: str = "auto"
+    progress: bool = True
+    overrides: dict[str, Any] = field(default_factory=dict)  # "train.x", "model.x", "length.x", "max_frames"
+
+
+@dataclass
+class T2MTrainResult:
+    step: int
+    stop_reason: str
+    checkpoint: str
+    length_estimator: dict | None  # length_estimator.json
+
+
+def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> T2MPreset:
+    """The named preset with `overrides` (train.<key>, model.<key>, length.<key>, or a T2MPreset field)."""
+    preset = choose_preset(PRESETS, name)
+    overrides = dict(overrides or {})
+    parts = {prefix: {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith(prefix + ".")}
+             for prefix in ("train", "model", "length")}
+    try:
+        return replace(preset, train=replace(preset.train, **parts["train"]), model=replace(preset.model, **parts["model"]),
+                       length=replace(preset.length, **parts["length"]), **overrides)
+    except TypeError as error:
+        raise ValueError(f"bad preset override: {error}") from None
+
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+# -- the frozen condition -------------------------------------------------------------------------
+class ConditionCache:
+    """Captions -> prepared T2M conditions (B, C, H) from the frozen LaMP model, each caption computed
+    once (LaMP is frozen and in eval mode, so a caption's condition never changes)."""
+
+    def __init__(self, lamp, config: T2MConfig, batch_size: int = 64):
+        self.lamp = lamp
+        self.config = config
+        self.batch_size = batch_size
+        self._cache: dict[str, torch.Tensor] = {}
+
+    def __len__(self) -> int:
+        return len(self._cache)
+
+    @torch.no_grad()
+    def __call__(self, texts: Sequence[str], device: torch.device | str = "cpu") -> torch.Tensor:
+        missing = list(dict.fromkeys(text for text in texts if text not in self._cache))
+        for start in range(0, len(missing), self.batch_size):
+            chunk = missing[start:start + self.batch_size]
+            prepared = prepare_condition(self.lamp.text_condition(chunk).float(), self.config).cpu()
+            self._cache.update(zip(chunk, prepared))
+        return torch.stack([self._cache[text] for text in texts]).to(device)
+
+
+def make_step_fn(encoder, conditions: ConditionCache):
+    """The trainer's step: VQ codes of the crops, cached conditions, the masked-token loss."""
+
+    def step(model, batch: dict, device: torch.device):
+        tokens = encoder(batch["motion"], batch["lengths"])
+        condition = conditions(batch["texts"], device)
+        config = unwrap_model(model).config
+        result = masked_token_loss(model, config, tokens.codes, tokens.lengths, condition)
+        return result.loss, {"accuracy": result.accuracy, "masked_tokens": result.masked_tokens.float()}
+
+    return step
+
+
+# -- the run ---------------------------------------------------------------------------------------
+def _model_config(preset: T2MPreset, lamp: TrainedLamp, skeleton: str) -> T2MConfig:
+    vq_config = lamp.encoder.vqvae.config
+    changes = dict(num_codes=vq_config.num_codes, max_tokens=preset.max_frames // vq_config.downsample,
+                   condition_dim=lamp.model.bert_config.hidden_size, num_queries=lamp.model.config.num_queries)
+    changes["guidance"] = GUIDANCE_BY_SKELETON.get(skeleton, preset.model.guidance)  # "model.guidance" overrides
+    return replace(preset.model, **changes)
+
+
+def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: TrainedLamp, model_config: T2MConfig) -> dict:
+    vq_weights = Path(lamp.config["builds_on"]["vq_weights"])
+    return {
+        "stage": STAGE,
+        "preset": preset.name,
+        "seed": request.seed,
+        "data": {"dir": str(Path(request.data_dir).resolve()), "skeleton": reader.skeleton.name,
+                 "feature_dim": reader.feature_dim, "fps": reader.skeleton.fps, "split": "train"},
+        "builds_on": {
+            "vq": str(Path(request.vq_dir).resolve()), "vq_weights_sha256": sha256_of(vq_weights) if vq_weights.is_file() else None,
+            "lamp": str(Path(request.lamp_dir).resolve()), "lamp_weights": str(lamp.weights),
+            "lamp_weights_sha256": sha256_of(lamp.weights),
+        },
+        "max_frames": preset.max_frames,
+        "model": model_config.to_dict(),
+        "train": preset.train.to_dict(),
+        "length": vars(preset.length).copy(),
+    }
+
+
+def _prepare_run(run: RunDirectory, request: T2MRunRequest, config: dict, context: DistContext) -> None:
+    previous = start_or_resume(
+        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames"),
+        is_main=context.is_main,
+    )
+    if previous is not None and previous["builds_on"]["lamp_weights_sha256"] != config["builds_on"]["lamp_weights_sha256"]:
+        raise ValueError(f"{run.config_path}: the LaMP weights differ from those the run started with")
+    context.barrier()
+
+
+def train_t2m(request: T2MRunRequest) -> T2MTrainResult:
+    context = init_distributed(request.device)
+    try:
+        device = resolve_device(request.device, context.local_rank)
+        use_deterministic_algorithms(device)
+        preset = resolve_preset(request.preset, request.overrides)
+        lamp = load_lamp_run(request.lamp_dir, device, vq_dir=str(request.vq_dir))
+        reader = HumanML3DReader(request.data_dir, cache=True)
+        if reader.skeleton.name != lamp.config["data"]["skeleton"]:
+            raise ValueError(f"{request.data_dir} holds {reader.skeleton.name} data; the LaMP run "
+                             f"{request.lamp_dir} was trained on {lamp.config['data']['skeleton']}")
+        for param in lamp.model.parameters():
+            param.requires_grad_(False)
+        model_config = _model_config(preset, lamp, reader.skeleton.name)
+        if "model.guidance" in request.overrides:
+            model_config = replace(model_config, guidance=float(request.overrides["model.guidance"]))
+        train_set = TextMotionDataset(reader, "train", seed=request.seed, normalizer=lamp.normalizer,
+                                      max_length=preset.max_frames)
+        seed_everything(request.seed + context.rank)
+        model = MaskedTokenTransformer(model_config)
+        conditions = ConditionCache(lamp.model, model_config)
+        run = RunDirectory(request.out_dir)
+        _prepare_run(run, request, _run_config(request, preset, reader, lamp, model_config), context)
+        trainer = Trainer(
+            run=run, model=model, train=preset.train, dataset=train_set, collate_fn=collate_text_motion,
+            step_fn=make_step_fn(lamp.encoder, conditions), device=device, seed=request.seed, context=context,
+            max_steps=request.max_steps, max_minutes=request.max_minutes, progress=request.progress,
+        )
+        result = trainer.fit(resume=request.resume)
+        record = None
+        # The estimator is independent of the transformer and cheap: (re)fit it at every clean stop.
+        if context.is_main and result.stop_reason != "interrupted":
+            record = train_length_estimator(run, lamp, reader, preset, request.seed)
+        context.barrier()
+        return T2MTrainResult(step=result.step, stop_reason=result.stop_reason, checkpoint=result.checkpoint,
+                              length_estimator=record)
+    finally:
+        shutdown_distributed()
+
+
+# -- the length estimator -------------------------------------------------------------------------
+@torch.no_grad()
+def caption_lengths(lamp, reader: HumanML3DReader, split: str, max_frames: int,
+                    batch_size: int = 128) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every caption of a split's clips -> (LaMP text embeddings (M, D), token counts (M,))."""
+    texts, tokens = [], []
+    for clip in reader.clips(split, captions=True):
+        count = min(clip.length - clip.length % 4, max_frames) // 4
+        for caption in clip.captions:
+            texts.append(caption.text)
+            tokens.append(count)
+    if not texts:
+        raise ValueError(f"{reader.root}: split {split!r} has no captions")
+    features = torch.cat([lamp.encode_text(texts[i:i + batch_size]).float().cpu() for i in range(0, len(texts), batch_size)])
+    return features, torch.tensor(tokens, dtype=torch.long)
+
+
+def train_length_estimator(run: RunDirectory, lamp: TrainedLamp, reader: HumanML3DReader, preset: T2MPreset,
+                           seed: int) -> dict:
+    """Fit the token-count classifier (on the CPU: it is tiny) on the training captions' LaMP text
+    embeddings; score it on the test (else val) split against predicting the training mean."""
+    settings = preset.length
+    features, tokens = caption_lengths(lamp.model, reader, "train", preset.max_frames)
+    max_tokens = preset.max_frames // lamp.encoder.downsample
+    config = LengthEstimatorConfig(input_dim=features.shape[1], hidden=settings.hidden, max_tokens=max_tokens,
+                                   min_tokens=min(int(tokens.min()), max(1, reader.skeleton.min_frames // 4)))
+    generator = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    estimator = LengthEstimator(config)
+    optimizer = torch.optim.AdamW(estimator.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    estimator.train()
+    for step in range(settings.steps):
+        batch = torch.randint(0, features.shape[0], (min(settings.batch_size, features.shape[0]),), generator=generator)
+        loss = estimator.loss(features[batch], tokens[batch])
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    estimator.eval()
+    record: dict[str, Any] = {"config": config.to_dict(), "train_captions": int(features.shape[0]),
+                              "final_train_loss": float(loss.detach())}
+    splits = reader.available_splits()
+    split = "test" if "test" in splits else "val" if "val" in splits else None
+    if split is not None:
+        test_features, test_tokens = caption_lengths(lamp.model, reader, split, preset.max_frames)
+        predicted = estimator.predict_tokens(test_features)
+        train_mean = float(tokens.float().mean())
+        record.update(split=split, test_captions=int(test_tokens.shape[0]),
+                      mae_tokens=float((predicted - test_tokens).abs().float().mean()),
+                      mean_baseline_mae_tokens=float((test_tokens.float() - train_mean).abs().mean()))
+    tensors = {k: v.detach().contiguous().cpu() for k, v in estimator.state_dict().items()}
+    tmp = run.path / f".{LENGTH_WEIGHTS}.tmp"
+    save_file(tensors, str(tmp))
+    os.replace(tmp, run.path / LENGTH_WEIGHTS)
+    atomic_write_json(run.path / LENGTH_RECORD, record)
+    return record
+
+
+# -- loading a trained run and generating ---------------------------------------------------------
+@dataclass
+class TrainedT2M:
+    model: MaskedTokenTransformer
+    lamp: TrainedLamp  # model, frozen VQ encoder (lamp.encoder.vqvae decodes), normaliser
+    length_estimator: LengthEstimator | None
+    config: dict
+    weights: Path
+    conditions: ConditionCache = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.conditions = ConditionCache(self.lamp.model, self.model.config)
+
+    @property
+    def vqvae(self):
+        return self.lamp.encoder.vqvae
+
+
+def load_t2m_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", lamp_dir: str | None = None,
+                 vq_dir: str | None = None) -> TrainedT2M:
+    """A T2M run's transformer (final weights, else the newest checkpoint), its LaMP and VQ runs (as
+    recorded, or overridden) and its length estimator when trained."""
+    run = RunDirectory(run_dir)
+    if not run.exists():
+        raise ValueError(f"{run.path} is not a run directory (no {run.config_path.name})")
+    config = run.read_config()
+    if config.get("stage") != STAGE:
+        raise ValueError(f"{run.config_path}: stage is {config.get('stage')!r}, expected {STAGE!r}")
+    builds_on = config["builds_on"]
+    lamp = load_lamp_run(lamp_dir or builds_on["lamp"], device, vq_dir=vq_dir or builds_on["vq"])
+    if sha256_of(lamp.weights) != builds_on["lamp_weights_sha256"]:
+        raise ValueError(f"{lamp.weights} is not the LaMP model this T2M run was trained with (SHA-256 differs)")
+    model = MaskedTokenTransformer(T2MConfig.from_dict(config["model"]))
+    if run.model_path.is_file():
+        try:
+            state = load_file(str(run.model_path))
+        except Exception as error:
+            raise ValueError(f"{run.model_path} cannot be read as safetensors: {error}") from None
+        weights = run.model_path
+    else:
+        checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
+        if checkpoint is None:
+            raise ValueError(f"{run.path} has neither {run.model_path.name} nor a checkpoint")
+        state, weights = checkpoint.model, checkpoint.path
+    model.load_state_dict(state)
+    model.to(device).eval()
+    estimator = None
+    if (run.path / LENGTH_RECORD).is_file() and (run.path / LENGTH_WEIGHTS).is_file():
+        record = json.loads((run.path / LENGTH_RECORD).read_text())
+        estimator = LengthEstimator(LengthEstimatorConfig.from_dict(record["config"]))
+        estimator.load_state_dict(load_file(str(run.path / LENGTH_WEIGHTS)))
+        estimator.to(device).eval()
+    return TrainedT2M(model=model, lamp=lamp, length_estimator=estimator, config=config, weights=Path(weights))
+
+
+class GeneratedMotion(NamedTuple):
+    motion: torch.Tensor  # (B, T, D) normalised features (the VQ's normalisation), zero after each length
+    frames: torch.Tensor  # (B,) frames per sample
+    codes: torch.Tensor  # (B, N) code indices, -1 after each length
+
+
+@torch.no_grad()
+def generate_motion(trained: TrainedT2M, texts: Sequence[str], frames: Sequence[int] | None = None,
+                    seeds: Sequence[int] | None = None, *, guidance: float | None = None,
+                    iterations: int | None = None, attention: str | None = None,
+                    keep: torch.Tensor | None = None, keep_codes: torch.Tensor | None = None) -> GeneratedMotion:
+    """Captions -> normalised motion features. `frames` per sample (multiples of 4 up to max_frames);
+    None asks the length estimator. `seeds` per sample (default 0, 1, ...)."""
+    model = trained.model
+    device = next(model.parameters()).device
+    texts = list(texts)
+    seeds = list(range(len(texts))) if seeds is None else list(seeds)
+    if len(seeds) != len(texts):
+        raise ValueError(f"{len(texts)} texts but {len(seeds)} seeds")
+    downsample = trained.vqvae.config.downsample
+    max_frames = model.config.max_tokens * downsample
+    if frames is None:
+        if trained.length_estimator is None:
+            raise ValueError("no length given and the run has no length estimator")
+        tokens = trained.length_estimator.predict_tokens(trained.lamp.model.encode_text(texts).float())
+    else:
+        frames = [int(f) for f in frames]
+        bad = [f for f in frames if f % downsample or not downsample <= f <= max_frames]
+        if bad or len(frames) != len(texts):
+            raise ValueError(f"frames must be one per text, multiples of {downsample} in {downsample}..{max_frames}; "
+                             f"got {frames}")
+        tokens = torch.tensor(frames) // downsample
+    tokens = tokens.to(device)
+    condition = trained.conditions(texts, device)
+    codes = model.generate(condition, tokens, make_generators(seeds), guidance=guidance, iterations=iterations,
+                           attention=attention, keep=keep, keep_codes=keep_codes)
+    motion = trained.vqvae.decode(codes.clamp(min=0), tokens)
+    return GeneratedMotion(motion=motion, frames=tokens * downsample, codes=codes)
+
+
+
+@torch.no_grad()
+def inpaint_motion(trained: TrainedT2M, texts: Sequence[str], motion: torch.Tensor,
+                   keep_frames: Sequence[Sequence[tuple[int, int]]], seeds: Sequence[int] | None = None,
+                   **options) -> GeneratedMotion:
+    """Temporal in-painting: motion (B, T, D) normalised features (T a multiple of 4, the output
+    length), keep_frames per sample a list of [start, end) frame ranges whose tokens are kept from the
+    motion's VQ codes; the rest is generated for the captions. Prefix given ("continue"): [(0, f)];
+    suffix given: [(f, T)]; both ends given ("in-between"): [(0, a), (b, T)]."""
+    from backend.models.t2m import inpainting_mask
+
+    downsample = trained.vqvae.config.downsample
+    batch, frames = motion.shape[:2]
+    if len(keep_frames) != batch or len(texts) != batch:
+        raise ValueError(f"need one caption and one list of kept frame ranges per motion ({batch})")
+    device = next(trained.model.parameters()).device
+    codes, _ = trained.vqvae.encode(motion.to(device))
+    keep = torch.stack([inpainting_mask(ranges, frames // downsample, downsample) for ranges in keep_frames]).to(device)
+    return generate_motion(trained, texts, [frames] * batch, seeds, keep=keep, keep_codes=codes, **options)
