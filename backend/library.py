@@ -1,0 +1,384 @@
+"""Motion libraries: embedded motions with captions on disk, searched by text or by example motion.
+
+A library is a directory:
+
+    manifest.json        format version, the bundle hash the embeddings were made with, dims,
+                         the similarity, item count, and the generation folder that holds the data
+    motions/             motions added without a source file of their own (<id>.npy)
+    gen-000007/
+        embeddings.npy   (N, Q, D) float32, LaMP's normalised per-query motion embeddings
+        items.jsonl      one JSON object a line: id, source, frames, fps, captions, tags
+
+Scores are Stage 2's evaluation similarity: the cosine of the text embedding with the best of a
+motion's Q query embeddings (max over queries). For a motion query the score is the best cosine
+over query pairs. Search scores every item exactly. (A ball bound around each item's mean query
+embedding was tried to skip items: LaMP's query embeddings of one motion lie about 1.2 apart from
+their mean, so it pruned under 3% of a real library and was dropped.)
+
+Writes are atomic: a new generation folder is written in full, then manifest.json is replaced
+(os.replace) to point at it, then older generations are deleted. A crash at any moment leaves
+manifest.json pointing at a complete generation. Writers take an flock on `.lock`.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import re
+import shutil
+import tempfile
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from backend.bundle import atomic_write_json
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+EMBEDDINGS = "embeddings.npy"
+ITEMS = "items.jsonl"
+LOCK = ".lock"
+MOTIONS = "motions"  # motions added without a file of their own
+SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+SIMILARITY = "max_over_queries"
+GENERATION = re.compile(r"^gen-(\d{6})$")
+EMBED_BATCH = 32
+
+
+class LibraryError(ValueError):
+    """A library is missing, damaged, or cannot be used with this bundle."""
+
+
+@dataclass(frozen=True)
+class Item:
+    id: str
+    source: str  # absolute path of a .npy holding features (T, F) or joints (T, J, 3)
+    frames: int
+    fps: float
+    captions: list[str] = field(default_factory=list)
+    tags: list[str] = field(default_factory=list)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+
+@dataclass(frozen=True)
+class Hit:
+    id: str
+    score: float
+    caption: str
+    captions: list[str]
+    source: str
+
+
+def read_humanml3d_captions(path: Path) -> list[str]:
+    """The caption field of each `caption#tokens#start#end` line of a texts/<id>.txt file."""
+    captions = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.strip():
+            captions.append(line.split("#", 1)[0].strip())
+    return [c for c in captions if c]
+
+
+def humanml3d_items(data_dir: str | os.PathLike, split: str | None = None, fps: float = 20.0) -> list[Item]:
+    """Items for every clip of a HumanML3D-layout folder (new_joint_vecs/, texts/), or of one split."""
+    data_dir = Path(data_dir).resolve()
+    vectors = data_dir / "new_joint_vecs"
+    if not vectors.is_dir():
+        raise LibraryError(f"{data_dir} is not a HumanML3D-layout folder (no new_joint_vecs/)")
+    if split is not None:
+        split_file = data_dir / f"{split}.txt"
+        if not split_file.is_file():
+            raise LibraryError(f"{split_file}: split file not found")
+        ids = [line.strip() for line in split_file.read_text(encoding="utf-8").splitlines() if line.strip()]
+    else:
+        ids = sorted(p.stem for p in vectors.glob("*.npy"))
+    items = []
+    for clip_id in ids:
+        source = vectors / f"{clip_id}.npy"
+        if not source.is_file():
+            raise LibraryError(f"{source}: listed in the split but missing")
+        frames = int(np.load(source, mmap_mode="r", allow_pickle=False).shape[0])
+        text_file = data_dir / "texts" / f"{clip_id}.txt"
+        captions = read_humanml3d_captions(text_file) if text_file.is_file() else []
+        items.append(Item(id=clip_id, source=str(source), frames=frames, fps=fps, captions=captions))
+    if not items:
+        raise LibraryError(f"{data_dir}: no clips found")
+    return items
+
+
+def _embed_items(engine, items: Sequence[Item]) -> np.ndarray:
+    """(N, Q, D) float32 embeddings of the items' source motions, in batches."""
+    parts = []
+    for start in range(0, len(items), EMBED_BATCH):
+        motions = []
+        for item in items[start:start + EMBED_BATCH]:
+            try:
+                motions.append(np.load(item.source, allow_pickle=False))
+            except (OSError, ValueError) as error:
+                raise LibraryError(f"item {item.id!r}: cannot read its motion {item.source} ({error})") from None
+        parts.append(engine.embed_motion(motions))
+    dims = engine.bundle.manifest["dims"]
+    if not parts:
+        return np.zeros((0, dims["queries"], dims["embedding"]), dtype=np.float32)
+    return np.concatenate(parts).astype(np.float32)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def _writer_lock(path: Path):
+    path.mkdir(parents=True, exist_ok=True)
+    with open(path / LOCK, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _generations(path: Path) -> list[str]:
+    return sorted(p.name for p in path.iterdir() if p.is_dir() and GENERATION.match(p.name))
+
+
+def _commit(path: Path, bundle_hash: str, skeleton: str, embeddings: np.ndarray, items: Sequence[Item]) -> None:
+    """Write a complete new generation, point manifest.json at it, then drop the older ones."""
+    if embeddings.ndim != 3 or embeddings.shape[0] != len(items):
+        raise LibraryError(f"embeddings {embeddings.shape} do not match {len(items)} items")
+    ids = [item.id for item in items]
+    if len(set(ids)) != len(ids):
+        duplicates = sorted({i for i in ids if ids.count(i) > 1})
+        raise LibraryError(f"duplicate item ids: {duplicates[:5]}")
+    existing = _generations(path)
+    number = int(GENERATION.match(existing[-1]).group(1)) + 1 if existing else 1
+    name = f"gen-{number:06d}"
+    staging = Path(tempfile.mkdtemp(dir=path, prefix=f".{name}.", suffix=".partial"))
+    try:
+        with open(staging / EMBEDDINGS, "wb") as handle:
+            np.save(handle, np.ascontiguousarray(embeddings, dtype=np.float32))
+            handle.flush()
+            os.fsync(handle.fileno())
+        with open(staging / ITEMS, "w", encoding="utf-8") as handle:
+            handle.write("".join(item.to_json() + "\n" for item in items))
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(staging, path / name)
+        _fsync_dir(path)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    atomic_write_json(path / MANIFEST, {
+        "format_version": FORMAT_VERSION, "bundle_hash": bundle_hash, "skeleton": skeleton,
+        "similarity": SIMILARITY, "count": len(items), "generation": name,
+        "dims": {"queries": int(embeddings.shape[1]), "embedding": int(embeddings.shape[2])},
+    })
+    # Older generations and leftovers of crashed writers are no longer referenced.
+    for entry in path.iterdir():
+        if entry.name != name and entry.is_dir() and (GENERATION.match(entry.name) or entry.name.endswith(".partial")):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+class Library:
+    """One generation of a library, loaded (embeddings memory-mapped)."""
+
+    def __init__(self, path: Path, manifest: dict, embeddings: np.ndarray, items: list[Item]):
+        self.path = path
+        self.manifest = manifest
+        self.embeddings = embeddings  # (N, Q, D)
+        self.items = items
+
+
+    # -- opening ------------------------------------------------------------------------------
+    @classmethod
+    def open(cls, path: str | os.PathLike) -> "Library":
+        path = Path(path)
+        manifest_path = path / MANIFEST
+        if not manifest_path.is_file():
+            raise LibraryError(f"{path} is not a motion library (no {MANIFEST})")
+        try:
+            manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise LibraryError(f"{manifest_path}: not valid JSON ({error})") from None
+        if manifest.get("format_version") != FORMAT_VERSION:
+            raise LibraryError(f"{manifest_path}: unknown format_version {manifest.get('format_version')!r}")
+        data = path / str(manifest.get("generation"))
+        try:
+            embeddings = np.load(data / EMBEDDINGS, mmap_mode="r", allow_pickle=False)
+            lines = (data / ITEMS).read_text(encoding="utf-8").splitlines()
+            items = [Item(**json.loads(line)) for line in lines if line.strip()]
+        except FileNotFoundError as error:
+            raise LibraryError(f"{path}: generation {manifest.get('generation')} is incomplete ({error.filename})") from None
+        except (ValueError, TypeError) as error:
+            raise LibraryError(f"{data}: damaged library data ({error})") from None
+        if embeddings.ndim != 3 or embeddings.shape[0] != len(items) or len(items) != manifest.get("count"):
+            raise LibraryError(f"{data}: {embeddings.shape} embeddings for {len(items)} items "
+                               f"(manifest count {manifest.get('count')})")
+        return cls(path, manifest, embeddings, items)
+
+    @property
+    def bundle_hash(self) -> str:
+        return self.manifest["bundle_hash"]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    @property
+    def ids(self) -> list[str]:
+        return [item.id for item in self.items]
+
+    # -- searching ----------------------------------------------------------------------------
+    def exact_scores(self, queries: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """queries (Q', D) normalised -> (n,) best cosine over query pairs for `rows` (default all)."""
+        queries = np.atleast_2d(np.asarray(queries, dtype=np.float32))
+        block = self.embeddings if rows is None else self.embeddings[rows]
+        if len(block) == 0:
+            return np.zeros(0, dtype=np.float32)
+        flat = np.asarray(block).reshape(-1, block.shape[2])
+        pairs = flat @ queries.T  # (n * Q, Q')
+        return pairs.max(axis=1).reshape(len(block), -1).max(axis=1)
+
+    def scores_for_text(self, text_embedding: np.ndarray) -> np.ndarray:
+        """(D,) normalised text embedding -> (N,) max-over-queries cosine of every item."""
+        return self.exact_scores(text_embedding[None])
+
+    def scores_for_motion(self, motion_queries: np.ndarray) -> np.ndarray:
+        """(Q, D) query embeddings of an example motion -> (N,) best cosine over query pairs."""
+        return self.exact_scores(motion_queries)
+
+    def best(self, queries: np.ndarray, k: int) -> list[Hit]:
+        """The k items with the highest exact score for `queries` (Q', D), best first (ties: file order)."""
+        if k < 1:
+            raise ValueError(f"k must be >= 1; got {k}")
+        scores = self.exact_scores(queries)
+        if len(scores) == 0:
+            return []
+        count = min(k, len(scores))
+        rows = np.argpartition(-scores, count - 1)[:count] if count < len(scores) else np.arange(len(scores))
+        # ties at the k-th score: take every tied item, then order by (score desc, file order)
+        tied = np.flatnonzero(scores == scores[rows].min())
+        rows = np.union1d(rows, tied)
+        rows = rows[np.lexsort((rows, -scores[rows]))][:k]
+        return [Hit(id=self.items[int(r)].id, score=float(scores[r]),
+                    caption=self.items[int(r)].captions[0] if self.items[int(r)].captions else "",
+                    captions=list(self.items[int(r)].captions), source=self.items[int(r)].source) for r in rows]
+
+    def search_text(self, engine, text: str, k: int = 5) -> list[Hit]:
+        self._check_bundle(engine)
+        return self.best(engine.embed_text([text]), k)
+
+    def search_motion(self, engine, motion: np.ndarray, k: int = 5) -> list[Hit]:
+        """Joints (T, J, 3) or features (T, F) -> the k most similar items."""
+        self._check_bundle(engine)
+        return self.best(engine.embed_motion([motion])[0], k)
+
+    def _check_bundle(self, engine) -> None:
+        if engine.bundle.hash != self.bundle_hash:
+            raise LibraryError(f"{self.path} was embedded with another bundle; open it with open_library() to re-embed")
+
+    # -- changing (each returns the new, committed library) -------------------------------------
+    def add(self, engine, items: Sequence[Item]) -> "Library":
+        self._check_bundle(engine)
+        clash = sorted({item.id for item in items} & set(self.ids))
+        if clash:
+            raise LibraryError(f"ids already in the library: {clash[:5]}")
+        embeddings = _embed_items(engine, items)
+        with _writer_lock(self.path):
+            current = Library.open(self.path)  # another writer may have committed meanwhile
+            current._check_bundle(engine)
+            _commit(self.path, current.bundle_hash, current.manifest["skeleton"],
+                    np.concatenate([np.asarray(current.embeddings), embeddings]), current.items + list(items))
+        return Library.open(self.path)
+
+    def add_motions(self, engine, motions: Sequence[tuple[str, np.ndarray, list[str], list[str]]]) -> "Library":
+        """Add (id, joints or features, captions, tags) motions that have no file of their own (e.g.
+        posted by Blender): each is kept as motions/<id>.npy inside the library, for re-embedding."""
+        folder = self.path / MOTIONS
+        folder.mkdir(exist_ok=True)
+        items = []
+        for item_id, motion, captions, tags in motions:
+            if not SAFE_ID.match(item_id):
+                raise LibraryError(f"id {item_id!r}: use letters, digits, '_', '-' and '.' (at most 128)")
+            motion = np.asarray(motion, dtype=np.float32)
+            source = folder / f"{item_id}.npy"
+            handle, temp = tempfile.mkstemp(dir=folder, prefix=f".{item_id}.", suffix=".tmp")
+            with os.fdopen(handle, "wb") as f:
+                np.save(f, motion)
+            os.replace(temp, source)
+            items.append(Item(id=item_id, source=str(source.resolve()), frames=int(motion.shape[0]),
+                              fps=engine.bundle.fps, captions=list(captions), tags=list(tags)))
+        return self.add(engine, items)
+
+    def remove(self, ids: Iterable[str]) -> "Library":
+        wanted = set(ids)
+        with _writer_lock(self.path):
+            current = Library.open(self.path)
+            unknown = sorted(wanted - set(current.ids))
+            if unknown:
+                raise LibraryError(f"ids not in the library: {unknown[:5]}")
+            keep = [i for i, item in enumerate(current.items) if item.id not in wanted]
+            _commit(self.path, current.bundle_hash, current.manifest["skeleton"],
+                    np.asarray(current.embeddings)[keep], [current.items[i] for i in keep])
+            # motions the library holds itself go once the commit no longer references them
+            for item in current.items:
+                source = Path(item.source)
+                if item.id in wanted and source.parent == (self.path / MOTIONS).resolve():
+                    source.unlink(missing_ok=True)
+        return Library.open(self.path)
+
+    def reembed(self, engine) -> "Library":
+        """Embed every item again with `engine`'s bundle (its sources must still exist)."""
+        missing = [item for item in self.items if not Path(item.source).is_file()]
+        if missing:
+            raise LibraryError(
+                f"{self.path} was made with bundle {self.bundle_hash[:12]} and cannot be re-embedded with "
+                f"{engine.bundle.hash[:12]}: {len(missing)} source motion(s) are gone, e.g. {missing[0].source}; "
+                "rebuild it with `python -m backend index`"
+            )
+        embeddings = _embed_items(engine, self.items)
+        with _writer_lock(self.path):
+            _commit(self.path, engine.bundle.hash, engine.bundle.skeleton, embeddings, self.items)
+        return Library.open(self.path)
+
+
+def create_library(path: str | os.PathLike, engine, items: Sequence[Item]) -> Library:
+    """A new library at `path` (refused if one is there) holding `items`."""
+    path = Path(path)
+    if (path / MANIFEST).exists():
+        raise LibraryError(f"{path} already holds a library; add to it or remove it first")
+    embeddings = _embed_items(engine, items)
+    with _writer_lock(path):
+        _commit(path, engine.bundle.hash, engine.bundle.skeleton, embeddings, items)
+    return Library.open(path)
+
+
+def build_from_humanml3d(data_dir: str | os.PathLike, path: str | os.PathLike, engine,
+                         split: str | None = None, replace: bool = False) -> Library:
+    """Index a HumanML3D-layout folder; `replace` swaps an existing library's content atomically."""
+    items = humanml3d_items(data_dir, split, fps=engine.bundle.fps)
+    path = Path(path)
+    if (path / MANIFEST).exists():
+        if not replace:
+            raise LibraryError(f"{path} already holds a library; pass --replace to rebuild it")
+        embeddings = _embed_items(engine, items)
+        with _writer_lock(path):
+            _commit(path, engine.bundle.hash, engine.bundle.skeleton, embeddings, items)
+        return Library.open(path)
+    return create_library(path, engine, items)
+
+
+def open_library(path: str | os.PathLike, engine) -> Library:
+    """Open a library for `engine`'s bundle, re-embedding it first when it was made with another."""
+    library = Library.open(path)
+    if library.bundle_hash != engine.bundle.hash:
+        library = library.reembed(engine)
+    return library

@@ -1,0 +1,403 @@
+"""The local HTTP service: `python -m backend serve [--host 127.0.0.1] [--port 0] [--bundle DIR]`.
+
+FastAPI on uvicorn, bound to loopback only, one random bearer token per launch. When it is ready to
+accept connections it prints exactly one JSON line `{"port": ..., "token": ...}` on stdout (the
+models keep loading in the background; /v1/health says when they are ready, other endpoints answer
+503 until then). It stops cleanly on SIGTERM and by itself when its parent process (Blender) dies.
+
+Errors: 401 without or with a wrong token; 422 for any invalid request (a missing field, a wrong
+type, empty or over-long text, joints of the wrong shape, too many frames, NaN, non-JSON), with
+`detail` listing each problem and `error` one line naming the field; 404 for an unknown library;
+413 for bodies over 32 MB; 503 while loading.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import secrets
+import socket
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Optional
+
+from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel, Field, field_validator, model_validator
+
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+MAX_TEXT_CHARS = 300
+MAX_FRAMES = 196  # 9.8 s at 20 fps
+MAX_BODY_BYTES = 32 * 1024 * 1024
+MAX_K = 100
+LIBRARY_NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$"
+PARENT_POLL_SECONDS = 1.0
+
+
+class HostNotAllowed(ValueError):
+    """The service binds loopback only: it holds no user accounts and its token travels in clear."""
+
+
+# -- request bodies -------------------------------------------------------------------------------
+def _check_joints(joints: list, num_joints: int = 22) -> list:
+    frames = len(joints)
+    if frames < 2:
+        raise ValueError(f"needs at least 2 frames; got {frames}")
+    if frames > MAX_FRAMES:
+        raise ValueError(f"at most {MAX_FRAMES} frames ({MAX_FRAMES / 20:.1f} s); got {frames}")
+    for t, frame in enumerate(joints):
+        if len(frame) != num_joints or any(len(joint) != 3 for joint in frame):
+            raise ValueError(f"must have shape (T, {num_joints}, 3); frame {t} is not {num_joints} x 3")
+        if not all(math.isfinite(v) for joint in frame for v in joint):
+            raise ValueError(f"must be finite; frame {t} holds NaN or inf")
+    return joints
+
+
+class MotionQuery(BaseModel):
+    text: Optional[str] = Field(None, description=f"1 to {MAX_TEXT_CHARS} characters")
+    joints: Optional[list[list[list[float]]]] = Field(
+        None, description=f"global joint positions (T, 22, 3), Y-up, metres, 2 <= T <= {MAX_FRAMES}, finite")
+
+    @field_validator("text")
+    @classmethod
+    def _text(cls, value):
+        if value is not None:
+            if not value.strip():
+                raise ValueError("must not be empty")
+            if len(value) > MAX_TEXT_CHARS:
+                raise ValueError(f"at most {MAX_TEXT_CHARS} characters; got {len(value)}")
+        return value
+
+    @field_validator("joints")
+    @classmethod
+    def _joints(cls, value):
+        return None if value is None else _check_joints(value)
+
+    @model_validator(mode="after")
+    def _one_of(self):
+        if (self.text is None) == (self.joints is None):
+            raise ValueError("give exactly one of 'text' or 'joints'")
+        return self
+
+
+class SearchRequest(MotionQuery):
+    library: str = Field(..., pattern=LIBRARY_NAME, description="a library name (a folder under --library-root)")
+    k: int = Field(5, ge=1, le=MAX_K)
+
+
+class NewMotion(BaseModel):
+    id: str = Field(..., pattern=LIBRARY_NAME)
+    joints: list[list[list[float]]] = Field(..., description=f"(T, 22, 3), 2 <= T <= {MAX_FRAMES}, finite")
+    captions: list[str] = Field(default_factory=list, max_length=16)
+    tags: list[str] = Field(default_factory=list, max_length=32)
+
+    @field_validator("joints")
+    @classmethod
+    def _joints(cls, value):
+        return _check_joints(value)
+
+
+class AddRequest(BaseModel):
+    motions: list[NewMotion] = Field(..., min_length=1, max_length=64)
+
+
+class CreateRequest(BaseModel):
+    name: str = Field(..., pattern=LIBRARY_NAME)
+
+
+class Hit(BaseModel):
+    id: str
+    score: float
+    caption: str
+
+
+class SearchResponse(BaseModel):
+    hits: list[Hit]
+
+
+class EmbedResponse(BaseModel):
+    kind: str  # "text": (D,) ; "motion": (Q, D) per-query
+    embedding: list
+
+
+# -- the application ------------------------------------------------------------------------------
+class ServiceState:
+    """The engine (loaded in the background) and the opened libraries."""
+
+    def __init__(self, bundle: str | None, library_root: str | None):
+        self.bundle_arg = bundle
+        self.library_root = Path(library_root) if library_root else None
+        self.engine = None
+        self.status = "loading"
+        self.error: str | None = None
+        self._libraries: dict[str, tuple[float, object]] = {}
+        self._lock = threading.Lock()
+
+    def load(self) -> None:
+        from backend.engine import Engine, default_bundle_path
+
+        try:
+            engine = Engine(self.bundle_arg or default_bundle_path())
+            engine.warm_up()
+            self.engine, self.status = engine, "ready"
+        except Exception as error:  # reported through /v1/health; the service stays up to say so
+            self.status, self.error = "error", f"{type(error).__name__}: {error}"
+
+    def ready_engine(self):
+        if self.engine is None:
+            raise HTTPException(503, detail=f"the models are {self.status}" + (f": {self.error}" if self.error else ""))
+        return self.engine
+
+    def library(self, name: str):
+        from backend.library import MANIFEST, LibraryError, open_library
+
+        engine = self.ready_engine()
+        if (self.library_root is None or not re.match(LIBRARY_NAME, name)
+                or not (self.library_root / name / MANIFEST).is_file()):
+            raise HTTPException(404, detail=f"library: no library named {name!r}")
+        path = self.library_root / name
+        stamp = (path / MANIFEST).stat().st_mtime_ns
+        with self._lock:
+            cached = self._libraries.get(name)
+            if cached is None or cached[0] != stamp:
+                try:
+                    library = open_library(path, engine)
+                except LibraryError as error:
+                    raise HTTPException(409, detail=f"library: {error}") from None
+                cached = ((path / MANIFEST).stat().st_mtime_ns, library)
+                self._libraries[name] = cached
+            return cached[1]
+
+    def library_names(self) -> list[str]:
+        from backend.library import MANIFEST
+
+        if self.library_root is None or not self.library_root.is_dir():
+            return []
+        return sorted(p.name for p in self.library_root.iterdir() if (p / MANIFEST).is_file())
+
+
+def _one_line(errors: list[dict]) -> str:
+    parts = []
+    for error in errors:
+        # loc is ("body", field, ...); JSON errors give a character offset instead of a field
+        location = ".".join(str(x) for x in error.get("loc", ())[1:] if isinstance(x, str)) or "body"
+        message = str(error.get("msg", "invalid")).removeprefix("Value error, ")
+        parts.append(f"{location}: {message}")
+    return "; ".join(parts)
+
+
+class BodyLimit:
+    """ASGI middleware: 413 for bodies over the limit, by Content-Length or while streaming."""
+
+    def __init__(self, app, limit: int):
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = dict(scope.get("headers") or [])
+        length = headers.get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.limit:
+            await self._drain(receive)
+            return await self._reject(send)
+        received = 0
+
+        async def limited_receive():
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.limit:
+                    raise _TooLarge()
+            return message
+
+        try:
+            await self.app(scope, limited_receive, send)
+        except _TooLarge:
+            await self._drain(receive)
+            await self._reject(send)
+
+    @staticmethod
+    async def _drain(receive) -> None:
+        """Read the rest of the body: a client that is still sending would otherwise see a broken
+        pipe instead of the 413."""
+        while True:
+            message = await receive()
+            if message["type"] != "http.request" or not message.get("more_body", False):
+                return
+
+    async def _reject(self, send):
+        body = json.dumps({"detail": f"body: larger than the limit of {self.limit // (1024 * 1024)} MB",
+                           "error": "body: too large"}).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+
+class _TooLarge(Exception):
+    pass
+
+
+@contextmanager
+def _motion_errors_as_422():
+    """Motions that pass the schema but not the motion math (e.g. too short to encode) are the
+    client's error: 422 on the joints field, like every other validation failure."""
+    try:
+        yield
+    except ValueError as error:
+        raise RequestValidationError([{"loc": ("body", "joints"), "msg": str(error), "type": "value_error"}]) from None
+
+
+def create_app(state: ServiceState, token: str) -> FastAPI:
+    app = FastAPI(title="LaMP backend", version="1",
+                  description="Local service for the LaMP Blender extension. Every endpoint needs "
+                              "`Authorization: Bearer <token>` (printed at launch). Invalid requests get 422.")
+    bearer = HTTPBearer(auto_error=False)
+
+    def authorised(credentials: Optional[HTTPAuthorizationCredentials] = Depends(bearer)) -> None:
+        if credentials is None or not secrets.compare_digest(credentials.credentials.encode(), token.encode()):
+            raise HTTPException(401, detail="authorization: missing or wrong bearer token",
+                                headers={"WWW-Authenticate": "Bearer"})
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, error: RequestValidationError):
+        errors = [{k: v for k, v in e.items() if k in ("loc", "msg", "type")} for e in error.errors()]
+        for e in errors:
+            e["msg"] = str(e.get("msg", "")).removeprefix("Value error, ")
+        return JSONResponse(status_code=422, content={"detail": errors, "error": _one_line(errors)})
+
+    @app.get("/v1/health", dependencies=[Depends(authorised)])
+    def health() -> dict:
+        body = {"status": state.status, "libraries": state.library_names()}
+        if state.engine is not None:
+            body["bundle"] = state.engine.info()
+        if state.error:
+            body["error"] = state.error
+        return body
+
+    @app.post("/v1/search", response_model=SearchResponse, dependencies=[Depends(authorised)],
+              responses={404: {"description": "unknown library"}, 503: {"description": "models loading"}})
+    def search(request: SearchRequest) -> SearchResponse:
+        library = state.library(request.library)
+        engine = state.ready_engine()
+        import numpy as np
+
+        with _motion_errors_as_422():
+            if request.text is not None:
+                hits = library.search_text(engine, request.text, k=request.k)
+            else:
+                hits = library.search_motion(engine, np.asarray(request.joints, dtype=np.float64), k=request.k)
+        return SearchResponse(hits=[Hit(id=h.id, score=h.score, caption=h.caption) for h in hits])
+
+    @app.post("/v1/embed", response_model=EmbedResponse, dependencies=[Depends(authorised)])
+    def embed(request: MotionQuery) -> EmbedResponse:
+        import numpy as np
+
+        engine = state.ready_engine()
+        if request.text is not None:
+            return EmbedResponse(kind="text", embedding=engine.embed_text([request.text])[0].tolist())
+        with _motion_errors_as_422():
+            motion = engine.embed_motion([np.asarray(request.joints, dtype=np.float64)])[0]
+        return EmbedResponse(kind="motion", embedding=motion.tolist())
+
+    @app.get("/v1/libraries", dependencies=[Depends(authorised)])
+    def libraries() -> dict:
+        return {"libraries": state.library_names()}
+
+    @app.post("/v1/libraries", status_code=201, dependencies=[Depends(authorised)],
+              responses={409: {"description": "the library exists"}})
+    def create(request: CreateRequest) -> dict:
+        from backend.library import create_library
+
+        engine = state.ready_engine()
+        if state.library_root is None:
+            raise HTTPException(404, detail="library: this service was started without --library-root")
+        path = state.library_root / request.name
+        if (path / "manifest.json").exists():
+            raise HTTPException(409, detail=f"name: library {request.name!r} exists")
+        create_library(path, engine, [])
+        return {"name": request.name, "count": 0}
+
+    @app.post("/v1/libraries/{name}/motions", dependencies=[Depends(authorised)],
+              responses={404: {"description": "unknown library"}, 409: {"description": "id exists"}})
+    def add(name: str, request: AddRequest) -> dict:
+        from backend.library import LibraryError
+
+        library = state.library(name)
+        engine = state.ready_engine()
+        import numpy as np
+
+        entries = [(m.id, np.asarray(m.joints, dtype=np.float64), m.captions, m.tags) for m in request.motions]
+        with state._lock:
+            with _motion_errors_as_422():
+                try:
+                    library = library.add_motions(engine, entries)
+                except LibraryError as error:
+                    raise HTTPException(409, detail=f"motions: {error}") from None
+        return {"name": name, "count": len(library)}
+
+    @app.delete("/v1/libraries/{name}/motions/{item_id}", dependencies=[Depends(authorised)],
+                responses={404: {"description": "unknown library or id"}})
+    def remove(name: str, item_id: str) -> dict:
+        library = state.library(name)
+        if item_id not in set(library.ids):
+            raise HTTPException(404, detail=f"id: {item_id!r} is not in library {name!r}")
+        with state._lock:
+            library = library.remove([item_id])
+        return {"name": name, "count": len(library)}
+
+    return app
+
+
+# -- running ---------------------------------------------------------------------------------------
+def bind_loopback(host: str, port: int) -> socket.socket:
+    if host not in LOOPBACK_HOSTS:
+        raise HostNotAllowed(f"--host {host!r} refused: the service binds only to loopback ({', '.join(LOOPBACK_HOSTS)})")
+    family = socket.AF_INET6 if host == "::1" else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("::1" if family == socket.AF_INET6 else "127.0.0.1", port))
+    sock.listen(128)
+    sock.set_inheritable(True)
+    return sock
+
+
+def _watch_parent(server, parent: int) -> None:
+    """Ask the server to stop when the process that launched us is gone (we were re-parented)."""
+    while not server.should_exit:
+        if os.getppid() != parent:
+            server.should_exit = True
+            return
+        time.sleep(PARENT_POLL_SECONDS)
+
+
+def _announce_when_started(server, port: int, token: str) -> None:
+    while not server.started and not server.should_exit:
+        time.sleep(0.02)
+    if server.started:
+        sys.stdout.write(json.dumps({"port": port, "token": token}) + "\n")
+        sys.stdout.flush()
+
+
+def serve(host: str = "127.0.0.1", port: int = 0, bundle: str | None = None, libraries: str | None = None) -> int:
+    import uvicorn
+
+    sock = bind_loopback(host, port)
+    token = secrets.token_urlsafe(32)
+    state = ServiceState(bundle, libraries)
+    app = BodyLimit(create_app(state, token), MAX_BODY_BYTES)
+    config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off")
+    server = uvicorn.Server(config)
+    threading.Thread(target=state.load, name="load-models", daemon=True).start()
+    threading.Thread(target=_watch_parent, args=(server, os.getppid()), name="watch-parent", daemon=True).start()
+    threading.Thread(target=_announce_when_started, args=(server, sock.getsockname()[1], token),
+                     name="announce", daemon=True).start()
+    server.run(sockets=[sock])
+    return 0

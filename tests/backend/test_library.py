@@ -1,0 +1,238 @@
+"""Motion libraries: build, search (exact Stage 2 similarity), add/remove, re-embedding on a new
+bundle, and crash safety of updates."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from backend.engine import Engine
+from backend.library import (Item, Library, LibraryError, build_from_humanml3d, create_library, humanml3d_items,
+                             open_library)
+from tests.backend.bundle_helpers import make_tiny_bundle, write_tiny_humanml3d
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lib")
+    bundle = make_tiny_bundle(root, seed=0)
+    data = write_tiny_humanml3d(root / "data", count=8)
+    return root, bundle, data, Engine(bundle)
+
+
+def _fresh(world, tmp_path, name="library"):
+    _, _, data, engine = world
+    return build_from_humanml3d(data, tmp_path / name, engine)
+
+
+def test_build_layout(world, tmp_path):
+    library = _fresh(world, tmp_path)
+    manifest = json.loads((tmp_path / "library" / "manifest.json").read_text())
+    assert manifest["bundle_hash"] == world[3].bundle.hash and manifest["count"] == 8
+    data = tmp_path / "library" / manifest["generation"]
+    embeddings = np.load(data / "embeddings.npy")
+    assert embeddings.shape == (8, 4, 16) and embeddings.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(embeddings, axis=-1), 1, atol=1e-5)
+    items = [json.loads(line) for line in (data / "items.jsonl").read_text().splitlines()]
+    assert items[0]["id"] == "000000" and items[0]["captions"] == ["a person walks number 0", "someone moves 0"]
+    assert items[0]["frames"] == np.load(world[2] / "new_joint_vecs" / "000000.npy").shape[0]
+    assert items[0]["fps"] == 20.0
+    assert len(library) == 8
+
+
+def test_split_only(world, tmp_path):
+    items = humanml3d_items(world[2], split="test")
+    assert [i.id for i in items] == ["000000", "000001", "000002", "000003"]
+
+
+def test_text_scores_equal_stage2_similarity(world, tmp_path):
+    from backend.models.lamp import max_over_queries_similarity
+
+    _, _, data, engine = world
+    library = _fresh(world, tmp_path)
+    hits = library.search_text(engine, "a person walks forward", k=8)
+    assert len(hits) == 8
+    # the reference: the model's own max-over-queries similarity on freshly embedded motions
+    text = torch.from_numpy(engine.embed_text(["a person walks forward"]))
+    motions = [np.load(data / "new_joint_vecs" / f"{h.id}.npy") for h in hits]
+    queries = torch.from_numpy(np.concatenate([engine.embed_motion([m]) for m in motions]))
+    expected = max_over_queries_similarity(text, queries)[0].numpy()
+    np.testing.assert_allclose([h.score for h in hits], expected, atol=1e-5)
+    assert [h.score for h in hits] == sorted((h.score for h in hits), reverse=True)
+    assert hits[0].caption == hits[0].captions[0]
+
+
+def test_top_k_and_motion_search(world, tmp_path):
+    _, _, data, engine = world
+    library = _fresh(world, tmp_path)
+    assert len(library.search_text(engine, "a person walks", k=3)) == 3
+    example = np.load(data / "new_joint_vecs" / "000005.npy")
+    hits = library.search_motion(engine, example, k=2)
+    assert hits[0].id == "000005" and hits[0].score == pytest.approx(1.0, abs=1e-5)
+    with pytest.raises(ValueError, match="k must be"):
+        library.search_text(engine, "a person walks", k=0)
+
+
+def test_add_and_remove(world, tmp_path):
+    _, _, data, engine = world
+    library = _fresh(world, tmp_path)
+    source = tmp_path / "extra.npy"
+    np.save(source, np.load(data / "new_joint_vecs" / "000003.npy"))
+    library = library.add(engine, [Item(id="extra", source=str(source), frames=10, fps=20.0, captions=["extra clip"],
+                                        tags=["mine"])])
+    assert len(library) == 9 and library.items[-1].tags == ["mine"]
+    hits = library.search_motion(engine, np.load(source), k=2)
+    assert {h.id for h in hits} == {"extra", "000003"}
+    with pytest.raises(LibraryError, match="already in the library"):
+        library.add(engine, [Item(id="extra", source=str(source), frames=10, fps=20.0)])
+    library = library.remove(["extra", "000000"])
+    assert len(library) == 7 and "extra" not in library.ids and "000000" not in library.ids
+    reopened = Library.open(tmp_path / "library")
+    assert reopened.ids == library.ids
+    assert len([p for p in (tmp_path / "library").iterdir() if p.name.startswith("gen-")]) == 1
+    with pytest.raises(LibraryError, match="not in the library"):
+        library.remove(["nope"])
+
+
+def test_other_bundle_is_reembedded(world, tmp_path):
+    root, _, data, engine = world
+    library = _fresh(world, tmp_path)
+    other = Engine(make_tiny_bundle(tmp_path / "other", seed=3))
+    assert other.bundle.hash != engine.bundle.hash
+    with pytest.raises(LibraryError, match="another bundle"):
+        library.search_text(other, "a person walks")
+    again = open_library(tmp_path / "library", other)
+    assert again.bundle_hash == other.bundle.hash and again.ids == library.ids
+    expected = other.embed_motion([np.load(data / "new_joint_vecs" / "000002.npy")])[0]
+    np.testing.assert_allclose(again.embeddings[2], expected, atol=1e-5)
+
+
+def test_other_bundle_with_sources_gone_is_refused(world, tmp_path):
+    _, _, data, engine = world
+    copy = tmp_path / "data"
+    shutil.copytree(data, copy)
+    build_from_humanml3d(copy, tmp_path / "library", engine)
+    shutil.rmtree(copy / "new_joint_vecs")
+    other = Engine(make_tiny_bundle(tmp_path / "other", seed=4))
+    with pytest.raises(LibraryError, match="source motion.s. are gone"):
+        open_library(tmp_path / "library", other)
+    assert Library.open(tmp_path / "library").bundle_hash == engine.bundle.hash  # untouched
+
+
+def test_existing_library_needs_replace(world, tmp_path):
+    _fresh(world, tmp_path)
+    with pytest.raises(LibraryError, match="--replace"):
+        _fresh(world, tmp_path)
+    assert len(build_from_humanml3d(world[2], tmp_path / "library", world[3], split="test", replace=True)) == 4
+
+
+def test_not_a_library(tmp_path):
+    with pytest.raises(LibraryError, match="not a motion library"):
+        Library.open(tmp_path)
+
+
+CRASH_SCRIPT = """
+import sys, time, numpy as np
+import backend.library as library_module
+from backend.engine import Engine
+from backend.library import Library, Item
+engine = Engine(sys.argv[1])
+library = Library.open(sys.argv[2])
+real_save = np.save
+def slow_save(handle, array):          # write half of the file, then wait to be killed
+    real_save(handle, array)
+    handle.truncate(handle.tell() // 2)
+    handle.flush()
+    print("writing", flush=True)
+    time.sleep(60)
+library_module.np.save = slow_save
+library.remove([library.ids[0]])
+"""
+
+
+def test_killed_update_leaves_the_old_library(world, tmp_path):
+    _, bundle, _, engine = world
+    before = _fresh(world, tmp_path)
+    ids_before = before.ids
+    embeddings_before = np.array(before.embeddings)
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_WAIT_POLICY": "PASSIVE"}
+    process = subprocess.Popen([sys.executable, "-c", CRASH_SCRIPT, str(bundle), str(tmp_path / "library")],
+                               cwd=REPO, env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        assert process.stdout.readline().strip() == "writing"
+        os.kill(process.pid, signal.SIGKILL)
+    finally:
+        process.wait(30)
+    after = Library.open(tmp_path / "library")
+    assert after.ids == ids_before
+    np.testing.assert_array_equal(np.asarray(after.embeddings), embeddings_before)
+    assert after.search_text(engine, "a person walks", k=1)
+    # the next writer clears the crashed writer's leftovers
+    after.remove([ids_before[0]])
+    assert not [p for p in (tmp_path / "library").iterdir() if p.name.endswith(".partial")]
+
+
+def test_cli_index_and_search(world, tmp_path):
+    _, bundle, data, _ = world
+    run = lambda *args: subprocess.run([sys.executable, "-m", "backend", *args], cwd=REPO, capture_output=True,
+                                       text=True, timeout=120)
+    made = run("index", str(data), "--library", str(tmp_path / "cli-lib"), "--bundle", str(bundle))
+    assert made.returncode == 0, made.stderr
+    assert "indexed 8 motions" in made.stdout
+    found = run("search", "a person walks", "--library", str(tmp_path / "cli-lib"), "-k", "3", "--bundle", str(bundle))
+    assert found.returncode == 0, found.stderr
+    lines = found.stdout.strip().splitlines()
+    assert len(lines) == 3 and "a person walks number" in lines[0]
+    missing = run("search", "x", "--library", str(tmp_path / "nowhere"), "--bundle", str(bundle))
+    assert missing.returncode == 2 and "not a motion library" in missing.stderr
+
+
+def test_top_k_equals_a_full_sort_with_ties_in_file_order(tmp_path):
+    rng = np.random.default_rng(0)
+    spread = 0.5
+    count, queries, dims = 5000, 6, 16
+    centers = rng.normal(size=(count, 1, dims))
+    embeddings = centers + spread * rng.normal(size=(count, queries, dims))
+    embeddings = (embeddings / np.linalg.norm(embeddings, axis=-1, keepdims=True)).astype(np.float32)
+    embeddings[100:120] = embeddings[7]  # exact ties
+    items = [Item(id=str(i), source="", frames=40, fps=20.0, captions=[f"c{i}"]) for i in range(count)]
+    library = Library(tmp_path, {"bundle_hash": "x"}, embeddings, items)
+    for trial in range(5):
+        probe = rng.normal(size=(1 if trial < 3 else queries, dims))
+        probe = (probe / np.linalg.norm(probe, axis=-1, keepdims=True)).astype(np.float32)
+        full = library.exact_scores(probe)
+        expected = np.lexsort((np.arange(count), -full))[:10]
+        hits = library.best(probe, k=10)
+        assert [int(h.id) for h in hits] == expected.tolist()
+        np.testing.assert_allclose([h.score for h in hits], full[expected], atol=1e-6)
+    assert len(library.best(probe, k=count + 5)) == count
+    tied = library.best(embeddings[7, :1], k=30)
+    assert [int(h.id) for h in tied[:21]] == [7] + list(range(100, 120))
+
+
+def test_added_motions_are_kept_for_reembedding_and_removed_with_their_item(world, tmp_path):
+    _, _, data, engine = world
+    library = create_library(tmp_path / "posted", engine, [])
+    assert len(library) == 0 and library.search_text(engine, "a person walks") == []
+    motion = np.load(data / "new_joint_vecs" / "000001.npy")
+    library = library.add_motions(engine, [("take", motion, ["a take"], ["blender"])])
+    stored = Path(library.items[0].source)
+    assert stored.parent == (tmp_path / "posted" / "motions").resolve() and stored.is_file()
+    other = Engine(make_tiny_bundle(tmp_path / "other", seed=5))
+    again = open_library(tmp_path / "posted", other)  # re-embeds from the kept motion
+    np.testing.assert_allclose(again.embeddings[0], other.embed_motion([motion])[0], atol=1e-5)
+    with pytest.raises(LibraryError, match="id"):
+        again.add_motions(other, [("../evil", motion, [], [])])
+    again.remove(["take"])
+    assert not stored.exists()

@@ -1,0 +1,263 @@
+"""The HTTP service, tested against a real `python -m backend serve` subprocess with urllib."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backend.engine import Engine
+from backend.library import build_from_humanml3d
+from tests.backend.bundle_helpers import make_tiny_bundle, write_tiny_humanml3d
+
+REPO = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "PYTHONPATH": str(REPO), "OMP_WAIT_POLICY": "PASSIVE"}
+
+
+def _launch(args: list[str]) -> tuple[subprocess.Popen, dict]:
+    process = subprocess.Popen([sys.executable, "-m", "backend", "serve", *args], cwd=REPO, env=ENV,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = process.stdout.readline()
+    if not line:
+        process.kill()
+        raise AssertionError(f"no ready line; stderr: {process.stderr.read()}")
+    return process, json.loads(line)
+
+
+class Client:
+    def __init__(self, port: int, token: str):
+        self.base, self.token = f"http://127.0.0.1:{port}", token
+
+    def call(self, path: str, body=None, raw: bytes | None = None, token: str | None = "default"):
+        token = self.token if token == "default" else token
+        data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
+        headers = {"Content-Type": "application/json"}
+        if token is not None:
+            headers["Authorization"] = f"Bearer {token}"
+        request = urllib.request.Request(self.base + path, data=data, headers=headers)
+        try:
+            with urllib.request.urlopen(request, timeout=60) as response:
+                return response.status, json.loads(response.read())
+        except urllib.error.HTTPError as error:
+            return error.code, json.loads(error.read())
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    root = tmp_path_factory.mktemp("srv")
+    bundle = make_tiny_bundle(root)
+    engine = Engine(bundle)
+    data = write_tiny_humanml3d(root / "data", count=6)
+    build_from_humanml3d(data, root / "libraries" / "clips", engine)
+    process, ready = _launch(["--bundle", str(bundle), "--library-root", str(root / "libraries")])
+    client = Client(ready["port"], ready["token"])
+    for _ in range(300):
+        status, body = client.call("/v1/health")
+        if body.get("status") != "loading":
+            break
+        time.sleep(0.1)
+    assert body["status"] == "ready", body
+    yield client, engine, data
+    process.terminate()
+    process.wait(30)
+
+
+def _joints(frames: int = 30, seed: int = 0) -> list:
+    rng = np.random.default_rng(seed)
+    joints = np.cumsum(rng.normal(0, 0.01, size=(frames, 22, 3)), axis=0) + np.linspace(0, 1.5, 22)[None, :, None]
+    return joints.tolist()
+
+
+def test_ready_line_and_health(service):
+    client, engine, _ = service
+    status, body = client.call("/v1/health")
+    assert status == 200
+    assert body["bundle"]["bundle_hash"] == engine.bundle.hash and body["libraries"] == ["clips"]
+    assert body["bundle"]["missing_stages"] == ["t2m", "m2t"]
+
+
+def test_openapi_document_lists_the_endpoints_and_422(service):
+    client, _, _ = service
+    status, document = client.call("/openapi.json")
+    assert status == 200
+    assert {"/v1/health", "/v1/search", "/v1/embed", "/v1/libraries"} <= set(document["paths"])
+    assert "422" in document["paths"]["/v1/search"]["post"]["responses"]
+
+
+def test_search_by_text_matches_the_library(service):
+    client, engine, data = service
+    from backend.library import Library
+
+    status, body = client.call("/v1/search", {"text": "a person walks", "library": "clips", "k": 3})
+    assert status == 200 and len(body["hits"]) == 3
+    library = Library.open(Path(data).parent / "libraries" / "clips")
+    expected = library.search_text(engine, "a person walks", k=3)
+    assert [h["id"] for h in body["hits"]] == [h.id for h in expected]
+    np.testing.assert_allclose([h["score"] for h in body["hits"]], [h.score for h in expected], atol=1e-6)
+    assert body["hits"][0]["caption"] == expected[0].caption
+
+
+def test_search_by_joints(service):
+    client, engine, _ = service
+    status, body = client.call("/v1/search", {"joints": _joints(), "library": "clips", "k": 2})
+    assert status == 200 and len(body["hits"]) == 2
+
+
+def test_embed(service):
+    client, engine, _ = service
+    status, body = client.call("/v1/embed", {"text": "a person walks"})
+    assert status == 200 and body["kind"] == "text"
+    np.testing.assert_allclose(body["embedding"], engine.embed_text(["a person walks"])[0], atol=1e-6)
+    status, body = client.call("/v1/embed", {"joints": _joints()})
+    assert status == 200 and np.asarray(body["embedding"]).shape == (4, 16)
+
+
+BAD_REQUESTS = [
+    ({"library": "clips"}, "body", "exactly one of"),
+    ({"text": "a", "joints": _joints(), "library": "clips"}, "body", "exactly one of"),
+    ({"text": ""}, "text", "empty"),
+    ({"text": "   ", "library": "clips"}, "text", "empty"),
+    ({"text": "x" * 301, "library": "clips"}, "text", "300"),
+    ({"text": 5, "library": "clips"}, "text", "string"),
+    ({"text": "a"}, "library", "required"),
+    ({"text": "a", "library": "clips", "k": 0}, "k", "greater"),
+    ({"text": "a", "library": "clips", "k": "many"}, "k", "integer"),
+    ({"text": "a", "library": "../etc"}, "library", "pattern"),
+    ({"joints": _joints(197), "library": "clips"}, "joints", "196"),
+    ({"joints": [[[0, 0, 0]] * 21] * 30, "library": "clips"}, "joints", "22"),
+    ({"joints": [[[0, 0]] * 22] * 30, "library": "clips"}, "joints", "22 x 3"),
+    ({"joints": "nope", "library": "clips"}, "joints", "list"),
+    ({"joints": _joints(3), "library": "clips"}, "joints", "at least"),  # too short for the VQ encoder
+]
+
+
+@pytest.mark.parametrize("body,field,words", BAD_REQUESTS)
+def test_bad_input_is_422_naming_the_field(service, body, field, words):
+    client, _, _ = service
+    status, answer = client.call("/v1/search", body)
+    assert status == 422, answer
+    assert answer["error"].startswith(f"{field}:") or f"; {field}:" in answer["error"], answer
+    assert words.lower() in answer["error"].lower(), answer
+
+
+def test_nan_joints_and_non_json(service):
+    client, _, _ = service
+    joints = _joints()
+    joints[3][5][1] = math.nan
+    status, answer = client.call("/v1/search", raw=json.dumps({"joints": joints, "library": "clips"}).encode())
+    assert status == 422 and answer["error"].startswith("joints:") and "finite" in answer["error"]
+    status, answer = client.call("/v1/search", raw=b"{not json")
+    assert status == 422 and answer["error"].startswith("body:")
+
+
+def test_unknown_library_is_404(service):
+    client, _, _ = service
+    status, answer = client.call("/v1/search", {"text": "a", "library": "missing"})
+    assert status == 404 and "library" in answer["detail"]
+
+
+def test_oversize_body_is_413(service):
+    client, _, _ = service
+    status, answer = client.call("/v1/search", raw=b" " * (32 * 1024 * 1024 + 1))
+    assert status == 413 and "32 MB" in answer["detail"]
+
+
+def test_token_required(service):
+    client, _, _ = service
+    for token in (None, "wrong", client.token + "x"):
+        for path, body in (("/v1/health", None), ("/v1/search", {"text": "a", "library": "clips"})):
+            status, answer = client.call(path, body, token=token)
+            assert status == 401, (path, token)
+            assert "token" in answer["detail"]
+
+
+def test_concurrent_clients(service):
+    client, _, _ = service
+    texts = ["a person walks", "someone jumps", "a man runs", "a woman waves"]
+    single = {t: client.call("/v1/search", {"text": t, "library": "clips", "k": 3}) for t in texts}
+
+    def one_client(index: int) -> list:
+        return [client.call("/v1/search", {"text": texts[(index + i) % 4], "library": "clips", "k": 3})
+                for i in range(5)]
+
+    with ThreadPoolExecutor(8) as pool:
+        results = list(pool.map(one_client, range(8)))
+    for index, answers in enumerate(results):
+        for i, answer in enumerate(answers):
+            assert answer == single[texts[(index + i) % 4]]
+
+
+def test_non_loopback_host_refused():
+    result = subprocess.run([sys.executable, "-m", "backend", "serve", "--host", "0.0.0.0"], cwd=REPO, env=ENV,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "loopback" in result.stderr and result.stdout == ""
+
+
+def test_sigterm_and_orphan_exit(tmp_path):
+    process, ready = _launch(["--bundle", str(tmp_path / "no-bundle")])  # serves health even without models
+    client = Client(ready["port"], ready["token"])
+    status, body = client.call("/v1/health")
+    assert status == 200 and body["status"] in ("loading", "error")
+    assert client.call("/v1/search", {"text": "a", "library": "x"})[0] == 503
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(30) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal after shutting down
+    # A service whose parent dies exits by itself: launch it from a shell that is then killed.
+    launcher = subprocess.Popen(
+        ["sh", "-c", f'"{sys.executable}" -m backend serve --bundle "{tmp_path}/none" & echo $!; wait'],
+        cwd=REPO, env=ENV, stdout=subprocess.PIPE, text=True)
+    child = int(launcher.stdout.readline())
+    json.loads(launcher.stdout.readline())  # ready
+    launcher.kill()
+    launcher.wait(10)
+    deadline = time.time() + 30
+    while time.time() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        os.kill(child, signal.SIGKILL)
+        raise AssertionError("the orphaned service did not exit")
+
+
+def _delete(client: Client, path: str, token: str | None = "default"):
+    request = urllib.request.Request(client.base + path, method="DELETE",
+                                     headers={"Authorization": f"Bearer {client.token if token == 'default' else token}"})
+    try:
+        with urllib.request.urlopen(request, timeout=60) as response:
+            return response.status, json.loads(response.read())
+    except urllib.error.HTTPError as error:
+        return error.code, json.loads(error.read())
+
+
+def test_library_management(service):
+    client, _, _ = service
+    assert client.call("/v1/libraries", {"name": "posted"})[0] == 201
+    assert client.call("/v1/libraries", {"name": "posted"})[0] == 409
+    assert client.call("/v1/libraries", {"name": "../x"})[0] == 422
+    status, body = client.call("/v1/libraries/posted/motions", {"motions": [
+        {"id": "take1", "joints": _joints(40, seed=1), "captions": ["a posted take"], "tags": ["blender"]},
+        {"id": "take2", "joints": _joints(30, seed=2), "captions": ["another take"]}]})
+    assert status == 200 and body["count"] == 2, body
+    assert client.call("/v1/libraries/posted/motions", {"motions": [{"id": "take1", "joints": _joints()}]})[0] == 409
+    status, body = client.call("/v1/search", {"joints": _joints(40, seed=1), "library": "posted", "k": 1})
+    assert status == 200 and body["hits"][0]["id"] == "take1" and body["hits"][0]["caption"] == "a posted take"
+    assert client.call("/v1/libraries", None)[1]["libraries"] == ["clips", "posted"]
+    assert _delete(client, "/v1/libraries/posted/motions/take1") == (200, {"name": "posted", "count": 1})
+    assert _delete(client, "/v1/libraries/posted/motions/take1")[0] == 404
+    assert _delete(client, "/v1/libraries/nowhere/motions/take1")[0] == 404
+    assert _delete(client, "/v1/libraries/posted/motions/take2", token="wrong")[0] == 401
+    status, body = client.call("/v1/search", {"text": "a take", "library": "posted", "k": 5})
+    assert status == 200 and [h["id"] for h in body["hits"]] == ["take2"]
