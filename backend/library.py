@@ -35,7 +35,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from backend.bundle import atomic_write_json
+from backend.files import atomic_save_npy, atomic_write_json
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -310,10 +310,7 @@ class Library:
                 raise LibraryError(f"id {item_id!r}: use letters, digits, '_', '-' and '.' (at most 128)")
             motion = np.asarray(motion, dtype=np.float32)
             source = folder / f"{item_id}.npy"
-            handle, temp = tempfile.mkstemp(dir=folder, prefix=f".{item_id}.", suffix=".tmp")
-            with os.fdopen(handle, "wb") as f:
-                np.save(f, motion)
-            os.replace(temp, source)
+            atomic_save_npy(source, motion)
             items.append(Item(id=item_id, source=str(source.resolve()), frames=int(motion.shape[0]),
                               fps=engine.bundle.fps, captions=list(captions), tags=list(tags)))
         return self.add(engine, items)

@@ -25,11 +25,11 @@ deform is reproduced to within those deformations.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from backend.files import atomic_write_text
 from backend.motion import quaternion as quat
 from backend.motion.features import validate_joints, bone_lengths as measure_bone_lengths
 from backend.motion.skeleton import Skeleton, get_skeleton
@@ -230,14 +230,5 @@ def write_bvh(
     text = "\n".join(lines) + "\n"
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w", encoding="ascii") as f:
-            f.write(text)
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
+    atomic_write_text(path, text, encoding="ascii")
     return path

@@ -23,7 +23,6 @@ so normalising only centres it instead of dividing by zero.
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -31,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from backend.files import atomic_save_npy
 from backend.motion.features import FeatureLayout
 from backend.motion.skeleton import Skeleton, get_skeleton
 
@@ -170,18 +170,4 @@ class Normalizer:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         for name, array in ((mean_name, self.mean), (std_name, self.std)):
-            save_npy_atomic(directory / name, array.astype(np.float32))
-
-
-def save_npy_atomic(path: str | os.PathLike, array: np.ndarray) -> None:
-    """np.save to a temporary file in the same folder, then rename over `path`."""
-    path = Path(path)
-    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as f:
-            np.save(f, array)
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
+            atomic_save_npy(directory / name, array.astype(np.float32))

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import textwrap
 from pathlib import Path
 
 import numpy as np
 
+from backend.files import atomic_write
 from backend.motion.skeleton import SKELETONS, Skeleton, get_skeleton
 
 LEFT_COLOUR = "#1f5fbf"
@@ -138,13 +138,8 @@ def render_film_strip(
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".png")
-    os.close(handle)
     try:
-        fig.savefig(temp, format="png")
-        os.replace(temp, out)
+        atomic_write(out, lambda f: fig.savefig(f, format="png"))
     finally:
         plt.close(fig)
-        if os.path.exists(temp):
-            os.unlink(temp)
     return out

@@ -38,13 +38,13 @@ import json
 import multiprocessing
 import os
 import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
+from backend.files import atomic_write_bytes
 from backend.motion.features import features_from_joints, joints_from_features
 from backend.motion.mirror import mirrored_features_from_joints
 from backend.motion.normalize import mean_std
@@ -149,18 +149,6 @@ def text_line(caption: str) -> str:
     return f"{caption}#{' '.join(pos_tokens(caption))}#0.0#0.0"
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as f:
-            f.write(data)
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
-
-
 def _npy_bytes(array: np.ndarray) -> bytes:
     import io
 
@@ -221,11 +209,12 @@ def make_motion(job: _Job) -> dict:
     )
     for clip_id, feats, texts, record in records:
         recovered = joints_from_features(feats.astype(np.float64), job.skeleton).astype(np.float32)
-        _write_atomic(out / "new_joint_vecs" / f"{clip_id}.npy", _npy_bytes(feats))
-        _write_atomic(out / "new_joints" / f"{clip_id}.npy", _npy_bytes(recovered))
-        _write_atomic(out / "texts" / f"{clip_id}.txt", ("\n".join(text_line(t) for t in texts) + "\n").encode())
+        # No fsync per file: everything goes into the staging folder, renamed into place at the end.
+        atomic_write_bytes(out / "new_joint_vecs" / f"{clip_id}.npy", _npy_bytes(feats), fsync=False)
+        atomic_write_bytes(out / "new_joints" / f"{clip_id}.npy", _npy_bytes(recovered), fsync=False)
+        atomic_write_bytes(out / "texts" / f"{clip_id}.txt", ("\n".join(text_line(t) for t in texts) + "\n").encode(), fsync=False)
         record["captions"] = texts
-        _write_atomic(out / "keys" / f"{clip_id}.json", _json_bytes(record))
+        atomic_write_bytes(out / "keys" / f"{clip_id}.json", _json_bytes(record), fsync=False)
     reasons = held_out_reasons(sequence, set(job.orders), job.values)
     return {
         "index": job.index, "id": base_id, "families": list(sequence.families), "held_out": reasons,
@@ -284,14 +273,14 @@ def write_corpus(out: str | os.PathLike, config: CorpusConfig, overwrite: bool =
         s["split"] = assign_split(s, config)
         splits[s["split"]].extend([s["id"], "M" + s["id"]])
     for name, ids in splits.items():
-        _write_atomic(partial / f"{name}.txt", ("\n".join(ids) + "\n" if ids else "").encode())
+        atomic_write_bytes(partial / f"{name}.txt", ("\n".join(ids) + "\n" if ids else "").encode())
     all_ids = [i for s in summaries for i in (s["id"], "M" + s["id"])]
-    _write_atomic(partial / "all.txt", ("\n".join(all_ids) + "\n").encode())
+    atomic_write_bytes(partial / "all.txt", ("\n".join(all_ids) + "\n").encode())
 
     stats_ids = splits["train"] or all_ids  # a corpus too small for a train split still gets stats
     mean, std = mean_std((np.load(partial / "new_joint_vecs" / f"{i}.npy") for i in stats_ids), config.skeleton)
-    _write_atomic(partial / "Mean.npy", _npy_bytes(mean.astype(np.float32)))
-    _write_atomic(partial / "Std.npy", _npy_bytes(std.astype(np.float32)))
+    atomic_write_bytes(partial / "Mean.npy", _npy_bytes(mean.astype(np.float32)))
+    atomic_write_bytes(partial / "Std.npy", _npy_bytes(std.astype(np.float32)))
 
     held_ids = [i for s in summaries if s["held_out"] for i in (s["id"], "M" + s["id"])]
     held = {
@@ -302,12 +291,12 @@ def write_corpus(out: str | os.PathLike, config: CorpusConfig, overwrite: bool =
         "ids": held_ids,
         "reasons": {s["id"]: s["held_out"] for s in summaries if s["held_out"]},
     }
-    _write_atomic(partial / "heldout.json", _json_bytes(held))
-    _write_atomic(partial / "heldout.txt", ("\n".join(held_ids) + "\n" if held_ids else "").encode())
+    atomic_write_bytes(partial / "heldout.json", _json_bytes(held))
+    atomic_write_bytes(partial / "heldout.txt", ("\n".join(held_ids) + "\n" if held_ids else "").encode())
 
     manifest = _manifest(config, summaries, splits, held_ids, stats_ids is splits["train"])
     (partial / _PARTIAL_MARKER).unlink()
-    _write_atomic(partial / "corpus.json", _json_bytes(manifest))
+    atomic_write_bytes(partial / "corpus.json", _json_bytes(manifest))
     if out.exists():
         shutil.rmtree(out)
     os.replace(partial, out)

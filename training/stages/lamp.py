@@ -11,7 +11,6 @@ the VQ run it builds on and the SHA-256 of the VQ weights it used.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -40,7 +39,7 @@ from training.infra import (
     shutdown_distributed,
     use_deterministic_algorithms,
 )
-from training.infra.files import atomic_write_json
+from training.infra.files import atomic_write_json, sha256_file
 from training.stages.vq import load_vq_run
 
 STAGE = "lamp"
@@ -135,14 +134,6 @@ def resolve_preset(name: str, overrides: dict[str, Any] | None = None, bert_path
         raise ValueError(f"bad preset override: {error}") from None
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 class PairCollator:
     """collate_text_motion + token ids of the captions + int64 generator keys (when the data has them)."""
 
@@ -200,7 +191,7 @@ def _run_config(request, preset: LampPreset, reader, vq_run, vq_weights: Path, m
         "data": {"dir": str(Path(request.data_dir).resolve()), "skeleton": reader.skeleton.name,
                  "feature_dim": reader.feature_dim, "split": "train"},
         "builds_on": {"vq": str(Path(request.vq_dir).resolve()), "vq_weights": str(vq_weights),
-                      "vq_weights_sha256": _sha256(vq_weights)},
+                      "vq_weights_sha256": sha256_file(vq_weights)},
         "bert": {"path": str(resolve_bert_path(model_config.bert_path)),
                  "packaged": not model_config.bert_path},
         "normalization": {"mean": MEAN_FILE, "std": STD_FILE, "from": "vq run"},
@@ -347,7 +338,7 @@ def load_lamp_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu"
     if config.get("stage") != STAGE:
         raise ValueError(f"{run.config_path}: stage is {config.get('stage')!r}, expected {STAGE!r}")
     vq = load_vq_run(vq_dir or config["builds_on"]["vq"], device)
-    if _sha256(vq.weights) != config["builds_on"]["vq_weights_sha256"]:
+    if sha256_file(vq.weights) != config["builds_on"]["vq_weights_sha256"]:
         raise ValueError(f"{vq.weights} is not the VQ-VAE this LaMP run was trained with (SHA-256 differs)")
     model = LampModel.from_bert(LampConfig.from_dict(config["model"]))
     candidates = ([run.path / BEST_WEIGHTS] if which == "best" else []) + [run.model_path]

@@ -17,10 +17,8 @@ test error next to that of predicting the training mean).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple, Sequence
@@ -46,7 +44,7 @@ from training.infra import (
     unwrap_model,
     use_deterministic_algorithms,
 )
-from training.infra.files import atomic_write_json
+from training.infra.files import atomic_write_json, sha256_file
 from training.stages.lamp import TrainedLamp, load_lamp_run
 
 STAGE = "t2m"
@@ -134,14 +132,6 @@ def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> T2MPre
         raise ValueError(f"bad preset override: {error}") from None
 
 
-def sha256_of(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 # -- the frozen condition -------------------------------------------------------------------------
 class ConditionCache:
     """Captions -> prepared T2M conditions (B, C, H) from the frozen LaMP model, each caption computed
@@ -197,9 +187,9 @@ def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: Trained
         "data": {"dir": str(Path(request.data_dir).resolve()), "skeleton": reader.skeleton.name,
                  "feature_dim": reader.feature_dim, "fps": reader.skeleton.fps, "split": "train"},
         "builds_on": {
-            "vq": str(Path(request.vq_dir).resolve()), "vq_weights_sha256": sha256_of(vq_weights) if vq_weights.is_file() else None,
+            "vq": str(Path(request.vq_dir).resolve()), "vq_weights_sha256": sha256_file(vq_weights) if vq_weights.is_file() else None,
             "lamp": str(Path(request.lamp_dir).resolve()), "lamp_weights": str(lamp.weights),
-            "lamp_weights_sha256": sha256_of(lamp.weights),
+            "lamp_weights_sha256": sha256_file(lamp.weights),
         },
         "max_frames": preset.max_frames,
         "model": model_config.to_dict(),
@@ -345,7 +335,7 @@ def load_t2m_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu",
         raise ValueError(f"{run.config_path}: stage is {config.get('stage')!r}, expected {STAGE!r}")
     builds_on = config["builds_on"]
     lamp = load_lamp_run(lamp_dir or builds_on["lamp"], device, vq_dir=vq_dir or builds_on["vq"])
-    if sha256_of(lamp.weights) != builds_on["lamp_weights_sha256"]:
+    if sha256_file(lamp.weights) != builds_on["lamp_weights_sha256"]:
         raise ValueError(f"{lamp.weights} is not the LaMP model this T2M run was trained with (SHA-256 differs)")
     model = MaskedTokenTransformer(T2MConfig.from_dict(config["model"]))
     if run.model_path.is_file():

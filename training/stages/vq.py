@@ -9,7 +9,6 @@ bundling need only the run.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
