@@ -764,8 +764,11 @@ class LampModel(nn.Module):
             local = slice(offset, offset + batch)
             excluded = (group[:, None] == group[None, :]) | (same[:, None] == same[None, :])
             excluded |= torch.eye(batch, dtype=torch.bool, device=excluded.device)
-            neg_motion, valid_t = sample_hard_negatives(sim_t2m[:, local], excluded)  # for each text
-            neg_text, valid_m = sample_hard_negatives(sim_m2t[:, local], excluded)  # for each motion
+            # Sharpened by the contrastive temperature as BLIP-2 does: softmax of raw cosines in
+            # [-1, 1] is nearly uniform, which would make the "hard" negatives random ones.
+            sharpness = self.temperature.detach()
+            neg_motion, valid_t = sample_hard_negatives(sim_t2m[:, local] / sharpness, excluded)  # for each text
+            neg_text, valid_m = sample_hard_negatives(sim_m2t[:, local] / sharpness, excluded)  # for each motion
             ids = torch.cat([input_ids, input_ids[valid_t], input_ids[neg_text[valid_m]]])
             tmask = torch.cat([text_mask, text_mask[valid_t], text_mask[neg_text[valid_m]]])
             ctx = torch.cat([context, context[neg_motion[valid_t]], context[valid_m]])
