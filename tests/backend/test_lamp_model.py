@@ -21,13 +21,7 @@ from backend.models.lamp import (
 )
 from tests.lamp_helpers import make_tiny_bert, make_tiny_vqvae
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models on a shared 2-core machine run far faster on one thread."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 TEXTS = ["a man walks forward", "a person jumps and then turns around slowly", "kicks", "a woman sits down"]
