@@ -221,3 +221,39 @@ def test_torchrun_with_two_cpu_processes_runs_two_steps_and_writes_one_checkpoin
     assert rank0[0] == rank1[0] and rank0[1] == rank1[1]  # parameters and codebook agree across ranks
     state = json.loads((run / "checkpoints" / "step_00000002" / "state.json").read_text())
     assert state["world_size"] == 2 and len(state["rng"]) == 2
+
+
+def test_decoder_refinement_keeps_the_codes_and_improves_the_decoder(t2m_data, tmp_path):
+    from training.stages.vq import frozen_part_sha256
+
+    train_vq(request(t2m_data, tmp_path / "base"))
+    base = load_vq_run(tmp_path / "base")
+    refined_request = request(t2m_data, tmp_path / "refined", refine=tmp_path / "base",
+                              overrides={**TINY, "refine_steps": 40})
+    train_vq(refined_request)
+    refined = load_vq_run(tmp_path / "refined")
+
+    base_state, refined_state = base.model.state_dict(), refined.model.state_dict()
+    for name, tensor in base_state.items():
+        if name.startswith(("encoder.", "quantizer.")):
+            assert torch.equal(tensor, refined_state[name]), name  # bit-identical: later stages stay valid
+    assert any(not torch.equal(base_state[n], refined_state[n]) for n in base_state if n.startswith("decoder."))
+    config = json.loads((tmp_path / "refined" / "config.json").read_text())
+    assert config["refines"]["frozen_sha256"] == frozen_part_sha256(base_state)
+    assert config["train"]["total_steps"] == 40
+
+    # the same codes decode closer to the motion than before
+    windows = [torch.from_numpy(base.normalizer.normalize(np.load(p)[:32]).astype(np.float32))
+               for p in sorted((t2m_data / "new_joint_vecs").glob("*.npy"))]
+    motion = torch.stack(windows)
+    with torch.no_grad():
+        codes_before, _ = base.model.encode(motion)
+        codes_after, _ = refined.model.encode(motion)
+        error_before = (base.model.decode(codes_before) - motion).abs().mean()
+        error_after = (refined.model.decode(codes_after) - motion).abs().mean()
+    assert torch.equal(codes_before, codes_after)
+    assert error_after < error_before
+
+    with pytest.raises(ValueError, match="differs"):  # resuming with another source is refused
+        train_vq(request(t2m_data, tmp_path / "refined", refine=tmp_path / "refined", resume=True,
+                         overrides={**TINY, "refine_steps": 40}))

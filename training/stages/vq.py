@@ -1,10 +1,16 @@
 """Stage 1: train the motion VQ-VAE on random windows of the training split.
 
     train_vq(VQRunRequest(data_dir, out_dir, preset="small", ...)) -> TrainResult
+    train_vq(VQRunRequest(..., refine=TRAINED_RUN))  -> decoder refinement (below)
 
 The run directory records the data folder, its skeleton and feature size, the preset, the model
 config and the normalisation (mean.npy / std.npy copied from the data folder), so evaluation and
 bundling need only the run.
+
+Decoder refinement (`--refine RUN`): the encoder and the codebook of a finished run stay exactly as
+they are (so every model trained on its codes, LaMP's frozen motion encoder and T2M's tokens, stays
+valid) and only the decoder trains further on the same windows. A short Stage 1 schedule followed by
+a refinement gives the later stages their codes early and the bundle a sharper decoder.
 """
 
 from __future__ import annotations
@@ -18,7 +24,8 @@ import torch
 from safetensors.torch import load_file
 from torch import nn
 
-from backend.models.vqvae import VQVAE, VQVAEConfig
+from backend.files import sha256_file
+from backend.models.vqvae import VQVAE, VQVAEConfig, VQVAEOutput, masked_smooth_l1, perplexity_from_counts
 from backend.motion.normalize import Normalizer
 from training.data import HumanML3DReader, MotionWindowDataset, collate_motion
 from training.infra import (
@@ -60,6 +67,7 @@ class VQPreset:
     train: TrainConfig
     position_weight: float = 0.5
     commit_weight: float = 0.02
+    refine_steps: int = 1500  # decoder refinement: steps of the same schedule shape
 
     def model_config(self, input_dim: int, num_joints: int) -> VQVAEConfig:
         return VQVAEConfig(
@@ -70,11 +78,12 @@ class VQPreset:
 
 
 PRESETS: dict[str, VQPreset] = {
-    # CPU-sized for the embedded corpus: trains in about 20 minutes on 2 cores.
+    # CPU-sized for the embedded corpus: 1,500 steps in about 7 minutes on 2 cores, then as many
+    # decoder-only steps (`--refine`) while the later stages already use the codes.
     "small": VQPreset(
         name="small", num_codes=512, code_dim=64, width=128, depth=3, down_layers=2, window=64,
         train=TrainConfig(
-            batch_size=64, lr=1e-3, total_steps=3000, warmup_steps=100, schedule="cosine", min_lr_ratio=0.05,
+            batch_size=64, lr=1e-3, total_steps=1500, warmup_steps=100, schedule="cosine", min_lr_ratio=0.05,
             weight_decay=0.0, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=250, log_every=25,
         ),
     ),
@@ -103,6 +112,7 @@ class VQRunRequest:
     device: str = "auto"
     progress: bool = True
     overrides: dict[str, Any] = field(default_factory=dict)  # preset fields replaced (tests, tuning)
+    refine: Path | None = None  # a finished VQ run whose decoder alone trains further
 
 
 def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> VQPreset:
@@ -127,6 +137,45 @@ def vq_step(model: nn.Module, batch: dict, device: torch.device) -> tuple[torch.
         "perplexity": output.perplexity.detach(),
         "codes_reset": output.num_reset,
     }
+
+
+class DecoderRefinement(VQVAE):
+    """A VQ-VAE whose encoder and codebook are fixed: only the decoder learns.
+
+    Its state dict is a plain VQVAE's, so the refined run loads like any other."""
+
+    def __init__(self, config: VQVAEConfig):
+        super().__init__(config)
+        for parameter in self.encoder.parameters():
+            parameter.requires_grad_(False)
+
+    def forward(self, motion: torch.Tensor, mask: torch.Tensor | None = None) -> VQVAEOutput:
+        frame_mask = self._check_motion(motion, mask)
+        token_mask = self._token_mask(frame_mask)
+        with torch.no_grad():
+            latents = self.encoder((motion * frame_mask[..., None]).permute(0, 2, 1), frame_mask)
+            indices, quantized = self._quantize(latents, token_mask)
+        reconstruction = self.decoder(quantized, frame_mask).permute(0, 2, 1)
+        recon_loss = masked_smooth_l1(reconstruction, motion, frame_mask)
+        pos = self.config.position_slice
+        position_loss = masked_smooth_l1(reconstruction[..., pos], motion[..., pos], frame_mask)
+        loss = recon_loss + self.config.position_weight * position_loss
+        counts = torch.bincount(indices[token_mask], minlength=self.config.num_codes).float()
+        zero = torch.zeros((), device=motion.device)
+        return VQVAEOutput(reconstruction, loss, recon_loss, position_loss, zero,
+                           perplexity_from_counts(counts), indices, torch.zeros((), dtype=torch.long))
+
+
+def frozen_part_sha256(state: dict[str, torch.Tensor]) -> str:
+    """One hash of the encoder and codebook tensors: what the later stages depend on."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name in sorted(state):
+        if name.startswith(("encoder.", "quantizer.codebook")):
+            digest.update(name.encode())
+            digest.update(state[name].detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
 
 
 def _run_config(request: VQRunRequest, preset: VQPreset, reader: HumanML3DReader, model_config: VQVAEConfig) -> dict:
@@ -163,7 +212,7 @@ def _prepare_run(
 ) -> None:
     """Write the run's config and normalisation, or check them against an existing run on resume."""
     previous = start_or_resume(
-        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "window"),
+        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "window", "refines"),
         is_main=context.is_main, on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
     )
     if previous is not None and previous["data"]["skeleton"] != config["data"]["skeleton"]:
@@ -185,8 +234,10 @@ def train_vq(request: VQRunRequest) -> TrainResult:
             min_frames=MIN_CLIP_FRAMES,
         )
         seed_everything(request.seed + context.rank)
-        model = VQVAE(model_config)
         run = RunDirectory(request.out_dir)
+        if request.refine is not None:
+            return _refine_decoder(request, preset, reader, context, device, run)
+        model = VQVAE(model_config)
         trainer = Trainer(
             run=run, model=model, train=preset.train, dataset=dataset, collate_fn=collate_motion, step_fn=vq_step,
             device=device, seed=request.seed, context=context, max_steps=request.max_steps,
@@ -196,6 +247,40 @@ def train_vq(request: VQRunRequest) -> TrainResult:
         return trainer.fit(resume=request.resume)
     finally:
         shutdown_distributed()
+
+
+def _refine_decoder(request: VQRunRequest, preset: VQPreset, reader: HumanML3DReader, context: DistContext,
+                    device: torch.device, run: RunDirectory) -> TrainResult:
+    source = load_vq_run(request.refine)
+    if source.config["data"]["skeleton"] != reader.skeleton.name:
+        raise ValueError(f"{request.refine} was trained on the {source.config['data']['skeleton']} skeleton, "
+                         f"{request.data_dir} holds {reader.skeleton.name} data")
+    model_config = source.model.config
+    source_state = source.model.state_dict()
+    frozen_sha = frozen_part_sha256(source_state)
+    dataset = MotionWindowDataset(
+        reader, "train", window=int(source.config.get("window", preset.window)), seed=request.seed,
+        normalizer=source.normalizer, min_frames=MIN_CLIP_FRAMES,
+    )
+    preset = replace(preset, train=replace(preset.train, total_steps=preset.refine_steps,
+                                           warmup_steps=min(preset.train.warmup_steps, preset.refine_steps // 10)))
+    seed_everything(request.seed + context.rank)
+    model = DecoderRefinement(model_config)
+    model.load_state_dict(source_state)
+    trainer = Trainer(
+        run=run, model=model, train=preset.train, dataset=dataset, collate_fn=collate_motion, step_fn=vq_step,
+        device=device, seed=request.seed, context=context, max_steps=request.max_steps,
+        max_minutes=request.max_minutes, progress=request.progress,
+    )
+    config = _run_config(request, preset, reader, model_config)
+    config["window"] = dataset.window
+    config["refines"] = {"run": str(Path(request.refine).resolve()), "weights_sha256": sha256_file(source.weights),
+                         "frozen_sha256": frozen_sha}
+    _prepare_run(run, request, config, source.normalizer, context)
+    result = trainer.fit(resume=request.resume)
+    if frozen_part_sha256(model.state_dict()) != frozen_sha:
+        raise RuntimeError("decoder refinement changed the encoder or the codebook")
+    return result
 
 
 # -- loading a trained run ------------------------------------------------------------------------
