@@ -176,3 +176,33 @@ def test_cli_writes_refuses_to_overwrite_and_previews(tmp_path, capsys):
     assert capsys.readouterr().out.strip() == str(png)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert training_main(["preview", str(out / "999999")]) == 2
+
+
+def test_preview_of_a_joints_file_writes_the_given_lines(tmp_path, capsys):
+    from training.corpus import preview as preview_module
+
+    out = tmp_path / "cli"
+    assert training_main(["corpus", "--out", str(out), "--motions", "1", "--seed", "3", "--workers", "1"]) == 0
+    joints = np.load(out / "new_joints" / "000000.npy")
+    samples = np.stack([joints, joints])  # (M, T, J, 3): the first sample is drawn
+    np.save(tmp_path / "generated.npy", samples.astype(np.float32))
+    seen = {}
+    real_render = preview_module.render_film_strip
+
+    def spy(joints, captions, out, **kwargs):
+        seen.update(joints=joints, captions=captions, title=kwargs.get("title"))
+        return real_render(joints, captions, out, **kwargs)
+
+    preview_module.render_film_strip = spy
+    try:
+        assert training_main(["preview", str(tmp_path / "generated.npy"), "--text", "prompt: a person jumps",
+                              "--text", "caption: someone jumps"]) == 0
+    finally:
+        preview_module.render_film_strip = real_render
+    assert (tmp_path / "generated.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert seen["captions"] == ["prompt: a person jumps", "caption: someone jumps"]
+    assert seen["joints"].shape == joints.shape
+    np.save(tmp_path / "bad.npy", np.zeros((10, 7, 3)))
+    capsys.readouterr()
+    assert training_main(["preview", str(tmp_path / "bad.npy")]) == 2
+    assert "expected joints" in capsys.readouterr().err
