@@ -1,0 +1,60 @@
+"""The results report renders a bundle's stored evaluations (tables with intervals, curves) and
+refuses a bundle without them."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.backend.bundle_helpers import make_tiny_bundle
+from training.cli.main import main as training_main
+from training.report import write_report
+
+
+def _store_evaluation(bundle, figures: dict, metrics: dict[str, list[dict]]) -> None:
+    folder = bundle / "evaluation"
+    (folder / "metrics").mkdir(parents=True)
+    for name, value in figures.items():
+        (folder / f"{name}.json").write_text(json.dumps(value))
+    for stage, records in metrics.items():
+        (folder / "metrics" / f"{stage}.jsonl").write_text("\n".join(json.dumps(r) for r in records) + "\n")
+
+
+def test_the_report_renders_stored_figures_and_curves(tmp_path):
+    bundle = make_tiny_bundle(tmp_path)
+    t2m = {
+        "settings": {"repeats": 5, "prompts": 256, "batch": 32, "guidance": 4.0, "iterations": 10, "attention": "causal"},
+        "generated": {"top1": [0.4321, 0.0123], "top3": [0.8766, 0.01], "fid": [0.0456, 0.002]},
+        "ground_truth": {"top1": [0.5, 0.01], "top3": [0.9, 0.01]},
+        "shuffled_prompts": {"top3": [0.0612, 0.004]},
+        "caption_checks": {"single": {"n": 52, "generated": 0.5, "ground_truth": 1.0},
+                           "composition": {"n": 0, "generated": None, "ground_truth": None}},
+    }
+    retrieval = {"pairs": 290, "full": {"t2m": {"R@1": 0.476, "R@2": 0.6, "R@3": 0.7, "R@5": 0.8, "R@10": 0.938, "MedR": 2.0},
+                                        "m2t": {"R@1": 0.462, "R@2": 0.6, "R@3": 0.7, "R@5": 0.8, "R@10": 0.921, "MedR": 2.0}}}
+    vq = {"mpjpe_mm": 26.95, "recon_l1": 0.1534, "codebook_usage": 0.924, "perplexity": 343.1}
+    pipeline = {"steps": {"vq": {"seconds": 420.0}, "lamp": {"seconds": 3300.0}}}
+    _store_evaluation(bundle, {"t2m": t2m, "retrieval": retrieval, "vq": vq, "pipeline": pipeline},
+                      {"vq": [{"step": 25, "loss": 0.5}, {"step": 50, "loss": 0.3}], "lamp": [{"step": 1, "lr": 1.0}]})
+
+    out = tmp_path / "docs"
+    text = write_report(bundle, out).read_text()
+    assert "| LaMP-T2M (ours) | 0.432 ± 0.012 |" in text
+    assert "0.877 ± 0.010" in text and "0.046 ± 0.002" in text
+    assert "| full set | text to motion | 47.6 |" in text and "93.8" in text
+    assert "26.9" in text or "27.0" in text
+    assert "held-out single prompts (n = 52): generated 50%" in text
+    assert "composition prompts" not in text  # n = 0 is not reported as a rate
+    assert "| all | 62.0 |" in text
+    assert (out / "plots" / "vq_loss.png").read_bytes()[:4] == b"\x89PNG"
+    assert not (out / "plots" / "lamp_loss.png").exists()  # no loss logged, no plot
+    assert "## Table 4" not in text and "Not in this bundle's evaluations: Table 4" in text
+
+
+def test_a_bundle_without_evaluations_is_refused_clearly(tmp_path, capsys):
+    bundle = make_tiny_bundle(tmp_path)
+    assert training_main(["report", "--bundle", str(bundle), "--out", str(tmp_path / "docs")]) == 2
+    assert "no evaluation/ folder" in capsys.readouterr().err
+    with pytest.raises(ValueError):
+        write_report(tmp_path / "nowhere", tmp_path / "docs")

@@ -1,0 +1,201 @@
+"""The results report: the paper's tables on our data, rendered from a bundle's stored evaluations.
+
+    write_report(bundle_dir, out_dir=Path("docs")) -> Path of results.md
+
+The pipeline stores every evaluation it ran (the `--json` files of `python -m training eval`), its
+own record (time per step) and each stage's training metrics in the bundle's `evaluation/` folder,
+so the report regenerates from a committed bundle alone: tables in markdown with 95% intervals and
+their n, and the training curves as PNG plots.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from backend.files import atomic_write_text
+
+EVALUATION_DIR = "evaluation"
+# The paper's figures (HumanML3D test set) printed beside ours for scale: FACTS.md §1.
+PAPER_T2M = {"top1": 0.557, "top2": 0.751, "top3": 0.843, "fid": 0.032, "mm_dist": 2.759, "diversity": 9.571}
+PAPER_GT = {"top1": 0.511, "top2": 0.703, "top3": 0.797, "mm_dist": 2.974, "diversity": 9.503}
+PAPER_RETRIEVAL = {"t2m": [67.18, 81.9, 87.04, 92.0, 95.73], "m2t": [68.02, 82.1, 87.5, 92.2, 96.9]}
+PAPER_M2T = {"bleu1": 47.8, "bleu4": 13.04, "rougeL": 37.1, "cider": 28.9, "bertscore": 32.7, "top1": 0.547,
+             "top3": 0.831, "mm_dist": 2.808}
+
+
+def _read(folder: Path, name: str) -> dict | None:
+    path = folder / name
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _figure(value, digits: int = 3) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, (list, tuple)):
+        mean, ci = value[0], value[1] if len(value) > 1 else None
+        return f"{mean:.{digits}f} ± {ci:.{digits}f}" if ci is not None else f"{mean:.{digits}f}"
+    return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
+
+
+def _t2m_table(t2m: dict) -> list[str]:
+    keys = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality")
+    settings = t2m.get("settings", {})
+    lines = [
+        f"Test split, LaMP as evaluator, {settings.get('repeats', '?')} repeats x {settings.get('prompts', '?')} "
+        f"prompts in batches of {settings.get('batch', 32)} (mean ± 95% interval over the repeats), guidance "
+        f"{settings.get('guidance', '?')}, {settings.get('iterations', '?')} iterations, attention "
+        f"{settings.get('attention', '?')}.",
+        "",
+        "| | top-1 | top-2 | top-3 | FID | MM-Dist | Diversity | MModality |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for label, row in (("ground truth", t2m.get("ground_truth")), ("LaMP-T2M (ours)", t2m.get("generated"))):
+        if row:
+            lines.append(f"| {label} | " + " | ".join(_figure(row.get(k)) for k in keys) + " |")
+    for label, row in t2m.get("ablations", {}).items():
+        lines.append(f"| {label} | " + " | ".join(_figure(row.get(k)) for k in keys) + " |")
+    lines.append("| paper: ground truth (HumanML3D, its evaluator) | " + " | ".join(
+        _figure(PAPER_GT.get(k)) for k in keys) + " |")
+    lines.append("| paper: LaMP (HumanML3D, its evaluator) | " + " | ".join(
+        _figure(PAPER_T2M.get(k)) for k in keys) + " |")
+    shuffled, subset = t2m.get("shuffled_prompts"), t2m.get("train_subset")
+    lines.append("")
+    if shuffled:
+        lines.append(f"- Generated motion scored against shuffled prompts: top-3 {_figure(shuffled.get('top3'))} "
+                     f"(chance {3 / max(int(settings.get('batch', 32)), 1):.3f}).")
+    if subset:
+        lines.append(f"- FID of a same-size random train subset against test: {_figure(subset.get('fid'))}.")
+    checks = t2m.get("caption_checks")
+    if checks:
+        for kind in ("single", "composition"):
+            c = checks.get(kind) or {}
+            if c.get("n"):
+                lines.append(f"- Caption checkers on held-out {kind} prompts (n = {c['n']}): generated "
+                             f"{c['generated']:.0%}, real clips {c['ground_truth']:.0%}.")
+    return lines
+
+
+def _retrieval_table(retrieval: dict) -> list[str]:
+    ranks = ("R@1", "R@2", "R@3", "R@5", "R@10", "MedR")
+    lines = [f"Test split ({retrieval.get('pairs', '?')} pairs), similarity: {retrieval.get('shipped_similarity', '?')}.",
+             "", "| protocol | direction | " + " | ".join(ranks) + " |", "|---|---|" + "---|" * len(ranks)]
+    sources = [("full set", retrieval.get("full")), ("batches of 32", retrieval.get("b32"))]
+    by_key = retrieval.get("by_key") or {}
+    sources += [("by key, full set", by_key.get("full")), ("by key, batches of 32", by_key.get("b32"))]
+    for label, block in sources:
+        for direction, name in (("t2m", "text to motion"), ("m2t", "motion to text")):
+            if block and block.get(direction):
+                row = block[direction]
+                lines.append(f"| {label} | {name} | " + " | ".join(
+                    _figure(row.get(r) * 100 if r != "MedR" and row.get(r) is not None else row.get(r), 1)
+                    for r in ranks) + " |")
+    for direction, name in (("t2m", "text to motion"), ("m2t", "motion to text")):
+        lines.append(f"| paper (HumanML3D, full set) | {name} | " + " | ".join(
+            f"{v:.1f}" for v in PAPER_RETRIEVAL[direction]) + " | – |")
+    real = retrieval.get("cmu_kit14")
+    if real and real.get("full"):
+        t, m = real["full"]["t2m"], real["full"]["m2t"]
+        lines += ["", f"- Real CMU clips of ../shared/data/cmu_kit14 (chance {real.get('chance', 0):.2f}): "
+                      f"text to motion R@1 {t['R@1']:.2f}, R@5 {t['R@5']:.2f}; motion to text R@1 {m['R@1']:.2f}, "
+                      f"R@5 {m['R@5']:.2f}."]
+    return lines
+
+
+def _m2t_table(m2t: dict) -> list[str]:
+    keys = ("bleu1", "bleu4", "rougeL", "cider", "bertscore", "top1", "top3", "mm_dist")
+    lines = ["| | BLEU@1 | BLEU@4 | ROUGE-L | CIDEr | BertScore | top-1 | top-3 | MM-Dist |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    rows = m2t.get("rows") or {"LaMP-M2T (ours)": m2t}
+    for label, row in rows.items():
+        lines.append(f"| {label} | " + " | ".join(_figure(row.get(k)) for k in keys) + " |")
+    lines.append("| paper (HumanML3D, OPT-2.7b) | " + " | ".join(_figure(PAPER_M2T.get(k)) for k in keys) + " |")
+    for key in ("family_side_rate", "notes"):
+        if key in m2t:
+            lines += ["", f"- {key.replace('_', ' ')}: {m2t[key]}"]
+    return lines
+
+
+def _plot_curves(evaluation: Path, plots: Path) -> list[str]:
+    """One PNG of the logged loss per stage from the stored metrics.jsonl files; returns file names."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    for metrics in sorted((evaluation / "metrics").glob("*.jsonl")):
+        steps, losses = [], []
+        for line in metrics.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if "loss" in record and "step" in record:
+                steps.append(record["step"])
+                losses.append(record["loss"])
+        if not steps:
+            continue
+        figure, axis = plt.subplots(figsize=(5, 3))
+        axis.plot(steps, losses, linewidth=1)
+        axis.set_xlabel("step")
+        axis.set_ylabel("training loss")
+        axis.set_title(metrics.stem)
+        axis.grid(alpha=0.3)
+        figure.tight_layout()
+        plots.mkdir(parents=True, exist_ok=True)
+        target = plots / f"{metrics.stem}_loss.png"
+        temporary = target.with_suffix(".tmp.png")
+        figure.savefig(temporary, dpi=110)
+        plt.close(figure)
+        os.replace(temporary, target)
+        written.append(target.name)
+    return written
+
+
+def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "docs") -> Path:
+    from backend.bundle import load_bundle
+
+    bundle = load_bundle(bundle_dir)
+    evaluation = Path(bundle_dir) / EVALUATION_DIR
+    if not evaluation.is_dir():
+        raise ValueError(f"{bundle_dir} has no {EVALUATION_DIR}/ folder: it was not written by "
+                         "`python -m training pipeline`, so there is nothing to report")
+    out = Path(out_dir)
+    lines = [
+        "# Results", "",
+        f"Regenerated by `python -m training report --bundle {bundle_dir}` from the evaluations that "
+        "`python -m training pipeline` stored in the bundle. Bundle hash "
+        f"`{bundle.manifest.get('bundle_hash', '?')[:16]}`, skeleton {bundle.skeleton}. All figures are on the "
+        "embedded procedural corpus unless a row says otherwise; the paper's HumanML3D figures are printed for "
+        "scale only (another dataset and another evaluator).", "",
+    ]
+    pipeline = _read(evaluation, "pipeline.json")
+    if pipeline:
+        steps = pipeline.get("steps", {})
+        total = sum(s["seconds"] for s in steps.values())
+        lines += ["## Compute", "", "| step | minutes |", "|---|---|"]
+        lines += [f"| {name} | {record['seconds'] / 60:.1f} |" for name, record in steps.items()]
+        lines += [f"| all | {total / 60:.1f} |", ""]
+    vq = _read(evaluation, "vq.json")
+    if vq:
+        lines += ["## Stage 1: motion VQ-VAE (test split)", "", "| MPJPE (mm) | feature L1 | codebook usage | perplexity |",
+                  "|---|---|---|---|", f"| {_figure(vq.get('mpjpe_mm'), 1)} | {_figure(vq.get('recon_l1'))} | "
+                  f"{_figure(vq.get('codebook_usage'))} | {_figure(vq.get('perplexity'), 1)} |", ""]
+    retrieval = _read(evaluation, "retrieval.json")
+    if retrieval:
+        lines += ["## Table 3: motion-text retrieval (Stage 2, LaMP)", "", *_retrieval_table(retrieval), ""]
+    t2m = _read(evaluation, "t2m.json")
+    if t2m:
+        lines += ["## Table 1: text-to-motion (Stage 3, LaMP-T2M)", "", *_t2m_table(t2m), ""]
+    m2t = _read(evaluation, "m2t.json")
+    if m2t:
+        lines += ["## Table 4: motion captioning (Stage 4, LaMP-M2T)", "", *_m2t_table(m2t), ""]
+    missing = [name for name, value in (("Table 3", retrieval), ("Table 1", t2m), ("Table 4", m2t)) if not value]
+    if missing:
+        lines += [f"Not in this bundle's evaluations: {', '.join(missing)}.", ""]
+    plots = _plot_curves(evaluation, out / "plots")
+    if plots:
+        lines += ["## Training curves", ""] + [f"![{name}](plots/{name})" for name in plots] + [""]
+    return atomic_write_text(out / "results.md", "\n".join(lines))
