@@ -17,6 +17,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "vq": ("training.cli.vq", "train the motion VQ-VAE (stage 1)"),
     "lamp": ("training.cli.lamp", "train LaMP language-motion pretraining on a frozen VQ-VAE (stage 2)"),
     "t2m": ("training.cli.t2m", "train the LaMP-T2M masked token transformer on frozen VQ and LaMP runs (stage 3)"),
+    "m2t": ("training.cli.m2t", "train the LaMP-M2T captioner (LLM + LoRA) on a frozen LaMP run (stage 4)"),
+    "pipeline": ("training.cli.pipeline", "corpus, the four stages, their evaluations and the bundle, resumable"),
+    "report": ("training.cli.report", "docs/results.md and plots from a pipeline bundle's evaluations"),
     "eval": ("training.cli.eval", "evaluate a trained stage: vq, ..."),
 }
 

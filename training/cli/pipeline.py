@@ -1,0 +1,47 @@
+"""`python -m training pipeline`: corpus, the four stages, their evaluations and the bundle, in one command."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from training.cli.main import UserError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="data folder in the HumanML3D layout; the embedded corpus is "
+                                                      "generated there when it holds no data")
+    parser.add_argument("--out", required=True, help="bundle folder to write (e.g. models/default)")
+    parser.add_argument("--work", default=None, help="folder for the stage runs, evaluations and the pipeline's "
+                                                     "record (default: runs/pipeline-<bundle name>)")
+    parser.add_argument("--resume", action="store_true", help="skip finished steps and continue an interrupted one")
+    parser.add_argument("--only", nargs="+", default=None, metavar="STEP",
+                        help="run only these steps (corpus vq vq_refined lamp t2m m2t eval_vq eval_retrieval "
+                             "eval_t2m eval_m2t bundle)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the corpus and every stage (default 0)")
+    parser.add_argument("--motions", type=int, default=1000, help="corpus size when it is generated (default 1000)")
+    parser.add_argument("--skeleton", choices=("t2m", "kit"), default="t2m", help="skeleton of a generated corpus")
+    parser.add_argument("--preset", choices=("small", "paper"), default="small", help="every stage's preset")
+    parser.add_argument("--llm", default=None, help="the captioner's base LLM (folder or .gguf; default SmolLM2)")
+    parser.add_argument("--device", choices=("auto", "cpu", "cuda", "mps"), default="auto")
+    parser.add_argument("--progress", action="store_true", help="progress bars in the stage trainers")
+
+
+def run(args: argparse.Namespace) -> int:
+    from training.pipeline import STEPS, PipelineConfig, PipelineError, run_pipeline
+
+    names = {step.name for step in STEPS}
+    if args.only and not set(args.only) <= names:
+        raise UserError(f"unknown step(s) {sorted(set(args.only) - names)}; steps are {[s.name for s in STEPS]}")
+    bundle = Path(args.out)
+    work = Path(args.work) if args.work else Path("runs") / f"pipeline-{bundle.name}"
+    config = PipelineConfig(data_dir=Path(args.data), bundle_dir=bundle, work_dir=work, resume=args.resume,
+                            seed=args.seed, motions=args.motions, skeleton=args.skeleton, preset=args.preset,
+                            device=args.device, llm=args.llm, progress=args.progress)
+    try:
+        state = run_pipeline(config, only=tuple(args.only) if args.only else None)
+    except (PipelineError, ValueError, FileExistsError) as error:
+        raise UserError(str(error)) from None
+    total = sum(step["seconds"] for step in state["steps"].values())
+    print(f"pipeline: {len(state['steps'])} steps done ({total / 60:.0f} min of compute in all); bundle {bundle}")
+    return 0

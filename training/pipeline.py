@@ -1,0 +1,228 @@
+"""The end-to-end pipeline: corpus -> four stages -> evaluations -> bundle, resumable stage by stage.
+
+    run_pipeline(PipelineConfig(data_dir, bundle_dir, work_dir, resume=True))
+
+Every step is one of the documented commands (`python -m training corpus|vq|lamp|t2m|m2t|eval`,
+then the bundle writer), run in this process with the same arguments a user would type, so a
+bundle made by the pipeline is exactly what the stage commands make. The work folder holds one
+run directory per stage, the evaluation JSON files and `pipeline.json`, the record of the finished
+steps (with their time): `--resume` skips those and continues an interrupted step from its last
+checkpoint, so the pipeline can run in parts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+from backend.files import atomic_write_json
+
+STATE_FILE = "pipeline.json"
+
+
+class PipelineError(RuntimeError):
+    """A step failed or the work folder does not belong to this invocation."""
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    data_dir: Path
+    bundle_dir: Path
+    work_dir: Path
+    resume: bool = False
+    seed: int = 0
+    motions: int = 1000  # corpus size when the data folder has to be created
+    skeleton: str = "t2m"
+    preset: str = "small"
+    device: str = "auto"
+    llm: str | None = None  # the captioner's base LLM (default: the packaged SmolLM2)
+    eval_repeats: int = 5  # MoMask uses 20; 5 keeps the CPU pipeline within its budget
+    eval_prompts: int = 256
+    progress: bool = False
+
+    def to_dict(self) -> dict:
+        return {k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}
+
+
+# Settings that change the models: a work folder made with other values is refused on --resume.
+MODEL_SETTINGS = ("seed", "motions", "skeleton", "preset", "llm")
+
+
+@dataclass(frozen=True)
+class Step:
+    name: str
+    argv: Callable[[PipelineConfig], list[str]] | None  # a `python -m training` command line
+    action: Callable[[PipelineConfig], None] | None = None  # or work done here
+
+
+def _runs(config: PipelineConfig) -> dict[str, Path]:
+    work = Path(config.work_dir)
+    return {name: work / name for name in ("vq", "vq_refined", "lamp", "t2m", "m2t")}
+
+
+def _eval_json(config: PipelineConfig, target: str) -> Path:
+    return Path(config.work_dir) / "eval" / f"{target}.json"
+
+
+def _training_argv(stage: str, builds_on: dict[str, str]) -> Callable[[PipelineConfig], list[str]]:
+    def argv(config: PipelineConfig) -> list[str]:
+        runs = _runs(config)
+        out = runs[stage]
+        args = [stage if stage != "vq_refined" else "vq", "--data", str(config.data_dir), "--out", str(out),
+                "--preset", config.preset, "--seed", str(config.seed), "--device", config.device]
+        for flag, run in builds_on.items():
+            args += [flag, str(runs[run])]
+        if stage == "m2t" and config.llm:
+            args += ["--llm", config.llm]
+        if not config.progress:
+            args.append("--no-progress")
+        if (out / "config.json").is_file():
+            args.append("--resume")  # an interrupted step continues from its last checkpoint
+        return args
+    return argv
+
+
+def _eval_argv(target: str, run: str, extra: Callable[[PipelineConfig], list[str]] = lambda c: []):
+    def argv(config: PipelineConfig) -> list[str]:
+        path = _eval_json(config, target)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return ["eval", target, "--run", str(_runs(config)[run]), "--data", str(config.data_dir),
+                "--device", config.device, "--json", str(path), *extra(config)]
+    return argv
+
+
+def _make_corpus(config: PipelineConfig) -> None:
+    data = Path(config.data_dir)
+    if (data / "corpus.json").is_file() or (data / "train.txt").is_file():
+        return  # an existing corpus, or a real dataset (HumanML3D, KIT-ML) in the same layout
+    from training.corpus.writer import CorpusConfig, write_corpus
+
+    corpus = CorpusConfig(motions=config.motions, seed=config.seed, skeleton=config.skeleton)
+    corpus.validate()
+    write_corpus(data, corpus, progress=config.progress)
+
+
+def _write_bundle(config: PipelineConfig) -> None:
+    """Write the bundle beside the target and swap it in only when the models differ, so an
+    unchanged re-run leaves the committed bundle's files untouched."""
+    from backend.bundle import load_bundle, write_bundle
+
+    runs = _runs(config)
+    target = Path(config.bundle_dir)
+    fresh = target.parent / f".{target.name}.new"
+    shutil.rmtree(fresh, ignore_errors=True)
+    bundle = write_bundle(fresh, vq_run=runs["vq_refined"], lamp_run=runs["lamp"], t2m_run=runs["t2m"],
+                          m2t_run=runs["m2t"] if (runs["m2t"] / "config.json").is_file() else None)
+    _store_evaluation(config, fresh)
+    if target.is_dir() and any(target.iterdir()):
+        try:
+            unchanged = load_bundle(target).manifest.get("bundle_hash") == bundle.manifest.get("bundle_hash")
+        except ValueError:
+            unchanged = False
+        if unchanged:
+            _store_evaluation(config, target)
+            shutil.rmtree(fresh)
+            return
+        old = target.parent / f".{target.name}.old"
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(target, old)
+        os.replace(fresh, target)
+        shutil.rmtree(old)
+    else:
+        if target.is_dir():
+            target.rmdir()
+        os.replace(fresh, target)
+
+
+def _store_evaluation(config: PipelineConfig, bundle_dir: Path) -> None:
+    """Copy the evaluation JSON files, the pipeline's record and each stage's training metrics into
+    the bundle's evaluation/ folder (small files), from which `python -m training report` renders."""
+    work = Path(config.work_dir)
+    staging = bundle_dir / ".evaluation.partial"
+    shutil.rmtree(staging, ignore_errors=True)
+    (staging / "metrics").mkdir(parents=True)
+    for path in sorted((work / "eval").glob("*.json")):
+        shutil.copyfile(path, staging / path.name)
+    if (work / STATE_FILE).is_file():
+        shutil.copyfile(work / STATE_FILE, staging / STATE_FILE)
+    for name, run in _runs(config).items():
+        if (run / "metrics.jsonl").is_file():
+            shutil.copyfile(run / "metrics.jsonl", staging / "metrics" / f"{name}.jsonl")
+    final = bundle_dir / "evaluation"
+    old = bundle_dir / ".evaluation.old"
+    if final.exists():
+        os.replace(final, old)
+    os.replace(staging, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _t2m_eval_extra(config: PipelineConfig) -> list[str]:
+    return ["--repeats", str(config.eval_repeats), "--max-prompts", str(config.eval_prompts), "--checks"]
+
+
+STEPS: tuple[Step, ...] = (
+    Step("corpus", None, _make_corpus),
+    Step("vq", _training_argv("vq", {})),
+    # Stage 1's decoder trains on while its encoder and codes stay fixed (`vq --refine`).
+    Step("vq_refined", _training_argv("vq_refined", {"--refine": "vq"})),
+    Step("lamp", _training_argv("lamp", {"--vq": "vq"})),
+    Step("t2m", _training_argv("t2m", {"--vq": "vq", "--lamp": "lamp"})),
+    Step("m2t", _training_argv("m2t", {"--lamp": "lamp"})),
+    Step("eval_vq", _eval_argv("vq", "vq_refined")),
+    Step("eval_retrieval", _eval_argv("retrieval", "lamp")),
+    Step("eval_t2m", _eval_argv("t2m", "t2m", _t2m_eval_extra)),
+    Step("eval_m2t", _eval_argv("m2t", "m2t")),
+    Step("bundle", None, _write_bundle),
+)
+
+
+def _load_state(config: PipelineConfig) -> dict:
+    path = Path(config.work_dir) / STATE_FILE
+    if not path.is_file():
+        return {"config": config.to_dict(), "steps": {}}
+    if not config.resume:
+        raise PipelineError(f"{config.work_dir} holds an earlier pipeline; pass --resume to continue it "
+                            "or choose another work folder")
+    state = json.loads(path.read_text())
+    for key in MODEL_SETTINGS:
+        if state["config"].get(key) != config.to_dict().get(key):
+            raise PipelineError(f"{path}: {key} was {state['config'].get(key)!r}, now {config.to_dict().get(key)!r}; "
+                                "resume with the same settings or use another work folder")
+    return state
+
+
+def run_pipeline(config: PipelineConfig, only: tuple[str, ...] | None = None,
+                 log: Callable[[str], None] = print) -> dict:
+    """Run the steps not yet finished (all, or those in `only`); returns the state record."""
+    from training.cli.main import main as training_main
+
+    Path(config.work_dir).mkdir(parents=True, exist_ok=True)
+    state = _load_state(config)
+    state_path = Path(config.work_dir) / STATE_FILE
+    for step in STEPS:
+        if only is not None and step.name not in only:
+            continue
+        if step.name in state["steps"]:
+            log(f"[pipeline] {step.name}: done earlier ({state['steps'][step.name]['seconds']:.0f} s), skipped")
+            continue
+        start = time.monotonic()
+        if step.argv is not None:
+            argv = step.argv(config)
+            log(f"[pipeline] {step.name}: python -m training {' '.join(argv)}")
+            code = training_main(argv)
+            if code != 0:
+                raise PipelineError(f"step {step.name} failed (exit code {code}); fix the cause and run again "
+                                    "with --resume to continue from there")
+        else:
+            log(f"[pipeline] {step.name}")
+            step.action(config)
+        seconds = time.monotonic() - start
+        state["steps"][step.name] = {"seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        atomic_write_json(state_path, state)
+        log(f"[pipeline] {step.name}: finished in {seconds / 60:.1f} min")
+    return state
