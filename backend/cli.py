@@ -1,5 +1,5 @@
-"""The backend's command line: bundle, info, index, search, serve (generate and caption need the
-t2m / m2t stages and say so when the bundle lacks them).
+"""The backend's command line: bundle, info, index, search, serve, generate (needs a t2m stage) and
+caption (needs an m2t stage; says so when the bundle lacks it).
 
 Errors in the user's input (a missing bundle, a damaged library, bad arguments) print one line
 and exit with code 2.
@@ -66,9 +66,50 @@ def cmd_serve(args) -> int:
     from backend.server import HostNotAllowed, serve
 
     try:
-        return serve(host=args.host, port=args.port, bundle=args.bundle, libraries=args.library_root)
-    except HostNotAllowed as error:
+        return serve(host=args.host, port=args.port, bundle=args.bundle, libraries=args.library_root,
+                     batching=not args.no_batching, parent_pid=args.parent_pid)
+    except (HostNotAllowed, ValueError) as error:
         raise UserError(str(error)) from None
+
+
+def cmd_generate(args) -> int:
+    """Joints float32 (T, J, 3) for one sample, (M, T, J, 3) for several; optional BVH (one file, or
+    FILE_<i>.bvh per sample)."""
+    import numpy as np
+
+    from backend.files import atomic_save_npy
+
+    if not args.text.strip():
+        raise UserError("TEXT is empty")
+    if args.samples < 1:
+        raise UserError("--samples must be >= 1")
+    out = Path(args.out)
+    if out.suffix != ".npy":
+        raise UserError(f"--out must name a .npy file; got {out}")
+    engine = _engine(args.bundle)
+    engine.require_stage("t2m")
+    try:
+        generation = engine.generate([args.text], seconds=args.seconds, frames=args.frames, seed=args.seed,
+                                     guidance=args.guidance, iterations=args.iterations, samples=args.samples)[0]
+    except ValueError as error:
+        raise UserError(str(error)) from None
+    finally:
+        engine.close()
+    joints = generation.joints()
+    atomic_save_npy(out, joints[0] if args.samples == 1 else joints)
+    written = [str(out)]
+    if args.bvh:
+        from backend.motion.bvh import write_bvh
+
+        bvh = Path(args.bvh)
+        for i, sample in enumerate(generation.samples):
+            target = bvh if args.samples == 1 else bvh.with_name(f"{bvh.stem}_{i}{bvh.suffix or '.bvh'}")
+            write_bvh(target, sample.joints, skeleton=engine.bundle.skeleton, fps=engine.bundle.fps)
+            written.append(str(target))
+    print(json.dumps({"files": written, "shape": list(np.shape(joints[0] if args.samples == 1 else joints)),
+                      "frames": generation.frames, "fps": engine.bundle.fps, "seeds": [s.seed for s in generation.samples],
+                      "guidance": generation.guidance, "iterations": generation.iterations}))
+    return 0
 
 
 def _stage_command(stage: str):
@@ -114,13 +155,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=0, help="0 picks a free port")
     p.add_argument("--bundle")
     p.add_argument("--library-root", help="folder whose sub-folders are the libraries served by name")
+    p.add_argument("--no-batching", action="store_true",
+                   help="run each generate request alone (default: merge simultaneous ones into one pass)")
+    p.add_argument("--parent-pid", type=int,
+                   help="also exit when this process ends (the launching process is always watched)")
     p.set_defaults(func=cmd_serve)
 
-    p = sub.add_parser("generate", help="text to motion (needs a t2m stage)")
+    p = sub.add_parser("generate", help="text to motion (needs a t2m stage)",
+                       description="Write joints float32 (T, 22, 3) for one sample, (M, T, 22, 3) for --samples M.")
     p.add_argument("text", metavar="TEXT")
-    p.add_argument("--out", required=True)
+    length = p.add_mutually_exclusive_group()
+    length.add_argument("--seconds", type=float, help="length in seconds (rounded to 4 frames; at most 9.8)")
+    length.add_argument("--frames", type=int, help="length in frames (a multiple of 4, at most 196)")
+    p.add_argument("--seed", type=int, default=0, help="sample i uses seed + i (default 0)")
+    p.add_argument("--guidance", type=float, help="eq. 4's alpha, 0 = purely conditional (default: the bundle's)")
+    p.add_argument("--iterations", type=int, help="decoding iterations (default: the bundle's)")
+    p.add_argument("--samples", type=int, default=1, help="number of motions (default 1)")
     p.add_argument("--bundle")
-    p.set_defaults(func=_stage_command("t2m"))
+    p.add_argument("--out", required=True, metavar="FILE.npy")
+    p.add_argument("--bvh", metavar="FILE.bvh", help="also write BVH (FILE_<i>.bvh per sample when several)")
+    p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser("caption", help="caption a motion (needs an m2t stage)")
     p.add_argument("file", metavar="FILE.npy")

@@ -3,7 +3,14 @@
     engine = Engine("models/default")           # reads and verifies the manifest only
     engine.embed_text(["a person walks"])        # (B, D) normalised float32
     engine.embed_motion([joints_or_features])    # (B, Q, D) normalised per-query float32
+    engine.generate(["a person walks"], seconds=3, seed=0, samples=2)   # [Generation] per text
+    engine.inpaint("a person sits down", joints, keep=[(0, 40)], frames=120)  # Generation
     engine.info()
+
+Generation: each text gets `samples` samples with seeds seed, seed + 1, ...; a sample's result is
+the same alone or batched with others (its own generator; see backend.generation). With batching on
+(the default), generate calls arriving within a few milliseconds of each other with the same
+guidance and iterations are merged into one forward pass by a small queue (`GenerateBatcher`).
 
 Motions are accepted as global joint positions (T, J, 3) (what Blender sends) or as HumanML3D
 features (T, F); joints become features at this boundary. Clips longer than the LaMP stage's crop
@@ -13,14 +20,21 @@ features (T, F); joints become features at this boundary. Clips longer than the 
 from __future__ import annotations
 
 import os
+import queue
 import threading
+from concurrent.futures import Future
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from backend.bundle import Bundle, BundleError, load_bundle, load_lamp_model, load_vq_model
+from backend.bundle import (Bundle, BundleError, load_bundle, load_lamp_model, load_length_estimator,
+                            load_t2m_model, load_vq_model)
 from backend.motion.features import features_from_joints
+
+CONDITION_CACHE_ENTRIES = 1024  # prepared text conditions kept (they are small: C x H floats)
+MAX_BATCH_SAMPLES = 64  # samples merged into one forward pass at most
 
 
 class StageMissingError(BundleError):
@@ -39,14 +53,141 @@ def pick_device(requested: str = "auto") -> str:
     return "cpu"
 
 
+@dataclass(frozen=True)
+class MotionSample:
+    seed: int
+    joints: np.ndarray  # (T, J, 3) float32 global positions, Y-up, metres
+    features: np.ndarray  # (T, F) float32 HumanML3D features (denormalised)
+    codes: np.ndarray  # (T / 4,) int64 the VQ code tokens it was decoded from
+
+
+@dataclass(frozen=True)
+class Generation:
+    """The samples of one text."""
+
+    text: str
+    frames: int
+    guidance: float
+    iterations: int
+    samples: list[MotionSample]
+
+    def joints(self) -> np.ndarray:
+        """(M, T, J, 3) float32."""
+        return np.stack([s.joints for s in self.samples])
+
+
+@dataclass
+class _Job:
+    """One generate call's samples, waiting in the batching queue."""
+
+    texts: list[str]
+    frames: list[int]
+    seeds: list[int]
+    guidance: float
+    iterations: int
+    future: Future
+
+
+class GenerateBatcher:
+    """Merges generate jobs that arrive within `window_s` of the first and share guidance and
+    iterations into one forward pass (at most `max_samples` samples); each sample keeps its seed."""
+
+    def __init__(self, run, window_s: float = 0.005, max_samples: int = MAX_BATCH_SAMPLES):
+        self._run = run  # run(texts, frames, seeds, guidance, iterations) -> GeneratedMotion
+        self.window_s, self.max_samples = window_s, max_samples
+        self._queue: queue.Queue[_Job | None] = queue.Queue()
+        self._thread = threading.Thread(target=self._loop, name="generate-batcher", daemon=True)
+        self._thread.start()
+        self.batches = 0  # forward passes run (for tests and benchmarks)
+
+    def submit(self, texts, frames, seeds, guidance, iterations) -> Future:
+        job = _Job(list(texts), list(frames), list(seeds), guidance, iterations, Future())
+        self._queue.put(job)
+        return job.future
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout=10)
+
+    def _collect(self, first: _Job) -> tuple[list[_Job], list[_Job], bool]:
+        """(the jobs merged with `first`, jobs left for later, whether close was asked)."""
+        import time
+
+        merged, later, size = [first], [], len(first.texts)
+        deadline = time.monotonic() + self.window_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return merged, later, False
+            try:
+                job = self._queue.get(timeout=remaining)
+            except queue.Empty:
+                return merged, later, False
+            if job is None:
+                return merged, later, True
+            if (job.guidance, job.iterations) == (first.guidance, first.iterations) and \
+                    size + len(job.texts) <= self.max_samples:
+                merged.append(job)
+                size += len(job.texts)
+            else:
+                later.append(job)
+
+    def _loop(self) -> None:
+        pending: list[_Job] = []
+        closing = False
+        while True:
+            if pending:
+                first = pending.pop(0)
+            elif closing:
+                return
+            else:
+                first = self._queue.get()
+                if first is None:
+                    return
+            merged, later, closed = self._collect(first)
+            closing = closing or closed
+            # Jobs that did not fit wait for the next pass, the compatible ones merged first.
+            pending.extend(later)
+            compatible = [j for j in pending if (j.guidance, j.iterations) == (first.guidance, first.iterations)]
+            for job in compatible:
+                if sum(len(j.texts) for j in merged) + len(job.texts) > self.max_samples:
+                    break
+                merged.append(job)
+                pending.remove(job)
+            self._execute(merged)
+
+    def _execute(self, jobs: list[_Job]) -> None:
+        texts = [t for j in jobs for t in j.texts]
+        frames = [f for j in jobs for f in j.frames]
+        seeds = [s for j in jobs for s in j.seeds]
+        try:
+            generated = self._run(texts, frames, seeds, jobs[0].guidance, jobs[0].iterations)
+            self.batches += 1
+        except BaseException as error:  # every waiting caller gets the error
+            for job in jobs:
+                job.future.set_exception(error)
+            return
+        start = 0
+        for job in jobs:
+            part = slice(start, start + len(job.texts))
+            start = part.stop
+            job.future.set_result(type(generated)(generated.motion[part], generated.frames[part],
+                                                  generated.codes[part]))
+
+
 class Engine:
-    def __init__(self, bundle: str | os.PathLike | Bundle, device: str = "auto"):
+    def __init__(self, bundle: str | os.PathLike | Bundle, device: str = "auto", batching: bool = True,
+                 batch_window_ms: float = 5.0):
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.device = pick_device(device)
         self._lock = threading.RLock()  # guards lazy loading and the forward passes
         self._lamp = None
         self._encoder = None
+        self._generation = None
         self._normalizer = self.bundle.normalizer()
+        self.batching = batching
+        self._batch_window_s = batch_window_ms / 1000.0
+        self._batcher: GenerateBatcher | None = None
 
     # -- stages ---------------------------------------------------------------------------------
     def require_stage(self, name: str) -> None:
@@ -58,7 +199,7 @@ class Engine:
 
     @property
     def loaded_stages(self) -> list[str]:
-        return ["vq", "lamp"] if self._lamp is not None else []
+        return (["vq", "lamp"] if self._lamp is not None else []) + (["t2m"] if self._generation is not None else [])
 
     def _retrieval(self):
         """(LaMP model, frozen motion encoder), built on first use."""
@@ -72,8 +213,32 @@ class Engine:
                 self._lamp = lamp
             return self._lamp, self._encoder
 
+    def _generation_models(self):
+        """GenerationModels (t2m, lamp, vq, length estimator), built on first use."""
+        self.require_stage("t2m")
+        with self._lock:
+            if self._generation is None:
+                from backend.generation import ConditionCache, GenerationModels
+
+                lamp, encoder = self._retrieval()
+                t2m = load_t2m_model(self.bundle, self.device)
+                conditions = ConditionCache(lamp, t2m.config, max_entries=CONDITION_CACHE_ENTRIES)
+                self._generation = GenerationModels(t2m=t2m, lamp=lamp, vqvae=encoder.vqvae, conditions=conditions,
+                                                    length_estimator=load_length_estimator(self.bundle, self.device))
+            return self._generation
+
     def warm_up(self) -> None:
         self._retrieval()
+        if self.bundle.has_stage("t2m"):
+            self._generation_models()
+
+    def close(self) -> None:
+        """Stop the batching thread (the engine still answers, unbatched)."""
+        with self._lock:
+            batcher, self._batcher = self._batcher, None
+            self.batching = False
+        if batcher is not None:
+            batcher.close()
 
     @property
     def max_frames(self) -> int:
@@ -130,8 +295,139 @@ class Engine:
             embedding = model.encode_motion(tokens.features, tokens.lengths)
             return embedding.queries.float().cpu().numpy()
 
+    # -- generation -----------------------------------------------------------------------------
+    def generation_defaults(self) -> dict:
+        """{guidance, iterations, max_frames} of the bundle's t2m stage."""
+        self.require_stage("t2m")
+        return self.bundle.generation_defaults()
+
+    def _settings(self, guidance, iterations) -> tuple[float, int]:
+        import math
+
+        defaults = self.generation_defaults()
+        guidance = defaults["guidance"] if guidance is None else float(guidance)
+        iterations = defaults["iterations"] if iterations is None else int(iterations)
+        if not math.isfinite(guidance) or guidance < 0:
+            raise ValueError(f"guidance must be a finite number >= 0; got {guidance}")
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1; got {iterations}")
+        return guidance, iterations
+
+    @staticmethod
+    def _check_texts(texts) -> list[str]:
+        if isinstance(texts, str):
+            texts = [texts]
+        texts = list(texts)
+        if not texts or not all(isinstance(t, str) and t.strip() for t in texts):
+            raise ValueError("text must be a non-empty string (or a non-empty list of them)")
+        return texts
+
+    def _run_generation(self, texts, frames, seeds, guidance, iterations, **options):
+        from backend.generation import generate_features
+
+        models = self._generation_models()
+        with self._lock:
+            return generate_features(models, texts, frames, seeds, guidance=guidance, iterations=iterations, **options)
+
+    def _submit(self, texts, frames, seeds, guidance, iterations):
+        """Generated motion of these samples, through the batching queue when it is on."""
+        with self._lock:
+            if self.batching and self._batcher is None:
+                self._batcher = GenerateBatcher(self._run_generation, self._batch_window_s)
+            batcher = self._batcher if self.batching else None
+        if batcher is None:
+            return self._run_generation(texts, frames, seeds, guidance, iterations)
+        return batcher.submit(texts, frames, seeds, guidance, iterations).result()
+
+    def generate(self, texts: str | Sequence[str], seconds: float | None = None, frames: int | None = None,
+                 seed: int = 0, guidance: float | None = None, iterations: int | None = None,
+                 samples: int = 1) -> list[Generation]:
+        """Per text `samples` motions (seeds seed, seed + 1, ...), each joints (T, J, 3) and features
+        (T, F) float32. Length from `seconds` or `frames` (multiples of 4, at most 196), else
+        predicted per text. guidance (eq. 4's a) and iterations default to the bundle's."""
+        from backend.generation import frames_from_request, to_clips
+
+        texts = self._check_texts(texts)
+        if int(samples) < 1:
+            raise ValueError(f"samples must be >= 1; got {samples}")
+        samples, seed = int(samples), int(seed)
+        guidance, iterations = self._settings(guidance, iterations)
+        models = self._generation_models()
+        length = frames_from_request(seconds, frames, self.bundle.fps, models.downsample, models.max_frames)
+        if length is None:
+            from backend.generation import token_lengths
+
+            with self._lock:
+                per_text = (token_lengths(models, texts, None) * models.downsample).tolist()
+        else:
+            per_text = [length] * len(texts)
+        all_texts = [t for t in texts for _ in range(samples)]
+        all_frames = [f for f in per_text for _ in range(samples)]
+        seeds = [seed + i for _ in texts for i in range(samples)]
+        generated = self._submit(all_texts, all_frames, seeds, guidance, iterations)
+        clips = to_clips(generated, self._normalizer, self.bundle.skeleton)
+        codes = _code_rows(generated)
+        out = []
+        for j, text in enumerate(texts):
+            rows = range(j * samples, (j + 1) * samples)
+            out.append(Generation(text=text, frames=int(per_text[j]), guidance=guidance, iterations=iterations,
+                                  samples=[MotionSample(seeds[r], clips[r][1], clips[r][0], codes[r]) for r in rows]))
+        return out
+
+    def inpaint(self, text: str, joints: np.ndarray, keep: Sequence[Sequence[int]], seconds: float | None = None,
+                frames: int | None = None, seed: int = 0, guidance: float | None = None,
+                iterations: int | None = None, samples: int = 1, align: bool = True) -> Generation:
+        """Temporal in-painting from joints (T_in, J, 3): the tokens of the `keep` frame ranges
+        [start, end) come from the input, the rest is generated for `text`. The output has `frames`
+        (or `seconds`) frames, default the input's length rounded down to a multiple of 4; "continue"
+        is keep=[(0, T_in)] with a longer output, "in-between" keep=[(0, a), (b, T)]. With `align`
+        the output is rotated about +Y and moved so that its kept frames sit on the input's."""
+        import torch
+
+        from backend.generation import align_to_reference, frames_from_request, inpaint_features, \
+            prepare_inpainting_input, to_clips
+
+        text = self._check_texts(text)[0]
+        joints = np.asarray(joints, dtype=np.float64)
+        if joints.ndim != 3 or joints.shape[1:] != (self.bundle.num_joints, 3) or len(joints) < 2:
+            raise ValueError(f"joints must have shape (T >= 2, {self.bundle.num_joints}, 3); got {joints.shape}")
+        if not np.all(np.isfinite(joints)):
+            raise ValueError("joints contain NaN or inf")
+        if int(samples) < 1:
+            raise ValueError(f"samples must be >= 1; got {samples}")
+        samples, seed = int(samples), int(seed)
+        guidance, iterations = self._settings(guidance, iterations)
+        models = self._generation_models()
+        length = frames_from_request(seconds, frames, self.bundle.fps, models.downsample, models.max_frames)
+        if length is None:
+            length = min(models.max_frames, (len(joints) - 1) // models.downsample * models.downsample)
+            if length < models.downsample:
+                raise ValueError(f"joints: too short to in-paint ({len(joints)} frames); give frames or seconds")
+        prepared = prepare_inpainting_input(joints, length, keep, self._normalizer, self.bundle.skeleton,
+                                            models.downsample)
+        motion = torch.from_numpy(prepared.motion)[None].repeat(samples, 1, 1)
+        seeds = [seed + i for i in range(samples)]
+        with self._lock:
+            generated = inpaint_features(models, [text] * samples, motion, [prepared.ranges] * samples, seeds,
+                                         guidance=guidance, iterations=iterations)
+        clips = to_clips(generated, self._normalizer, self.bundle.skeleton)
+        results = []
+        for s, (features, moved), codes in zip(seeds, clips, _code_rows(generated)):
+            if align:
+                moved = align_to_reference(moved, prepared.reference, prepared.ranges)
+            results.append(MotionSample(s, moved, features, codes))
+        return Generation(text=text, frames=length, guidance=guidance, iterations=iterations, samples=results)
+
     def info(self) -> dict:
-        return {**self.bundle.info(), "device": self.device, "loaded": self.loaded_stages}
+        info = {**self.bundle.info(), "device": self.device, "loaded": self.loaded_stages, "batching": self.batching}
+        if self.bundle.has_stage("t2m"):
+            info["generation"] = self.bundle.generation_defaults()
+        return info
+
+
+def _code_rows(generated) -> list[np.ndarray]:
+    codes = generated.codes.cpu().numpy()
+    return [row[row >= 0].astype(np.int64) for row in codes]
 
 
 def similarity(text: np.ndarray, motion_queries: np.ndarray) -> np.ndarray:

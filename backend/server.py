@@ -6,9 +6,15 @@ models keep loading in the background; /v1/health says when they are ready, othe
 503 until then). It stops cleanly on SIGTERM and by itself when its parent process (Blender) dies.
 
 Errors: 401 without or with a wrong token; 422 for any invalid request (a missing field, a wrong
-type, empty or over-long text, joints of the wrong shape, too many frames, NaN, non-JSON), with
-`detail` listing each problem and `error` one line naming the field; 404 for an unknown library;
-413 for bodies over 32 MB; 503 while loading.
+type, empty or over-long text, joints of the wrong shape, too many frames or seconds, too many
+samples, NaN, non-JSON), with `detail` listing each problem and `error` one line naming the field;
+404 for an unknown library; 409 for generate / inpaint when the bundle has no t2m stage; 413 for
+bodies over 32 MB; 503 while loading.
+
+Generation: POST /v1/generate {text, seconds | frames, seed, guidance, iterations, samples} ->
+{fps, frames, text, guidance, iterations, samples: [{seed, joints: [T][22][3]}]}; POST /v1/inpaint
+adds {joints, keep: [[start, end], ...]} ("continue": keep the input's frames and make a longer
+clip; "in-between": keep both ends). Joints are rounded to 0.01 mm (written as e.g. -123e-5).
 """
 
 from __future__ import annotations
@@ -27,16 +33,25 @@ from pathlib import Path
 from typing import Optional
 
 from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, Field, field_validator, model_validator
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 MAX_TEXT_CHARS = 300
 MAX_FRAMES = 196  # 9.8 s at 20 fps
 MAX_BODY_BYTES = 32 * 1024 * 1024
 MAX_K = 100
+MAX_SAMPLES = 16
+MAX_SECONDS = MAX_FRAMES / 20.0
+MAX_SEED = 2**32 - 1
+MAX_ITERATIONS = 100
+MAX_GUIDANCE = 50.0
+MAX_KEEP_RANGES = 8
+JOINT_DECIMALS = 5  # 0.01 mm: far below what a rig can show, and half the JSON of full floats
 LIBRARY_NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$"
 PARENT_POLL_SECONDS = 1.0
 
@@ -87,6 +102,82 @@ class MotionQuery(BaseModel):
         return self
 
 
+def _check_text(value: str) -> str:
+    if not value.strip():
+        raise ValueError("must not be empty")
+    if len(value) > MAX_TEXT_CHARS:
+        raise ValueError(f"at most {MAX_TEXT_CHARS} characters; got {len(value)}")
+    return value
+
+
+class GenerateRequest(BaseModel):
+    model_config = {"extra": "forbid"}
+
+    text: str = Field(..., description=f"the prompt, 1 to {MAX_TEXT_CHARS} characters")
+    seconds: Optional[float] = Field(None, gt=0, le=MAX_SECONDS, allow_inf_nan=False,
+                                     description=f"length in seconds (rounded to 4 frames), at most {MAX_SECONDS:g}")
+    frames: Optional[int] = Field(None, ge=4, le=MAX_FRAMES, description=f"length in frames: a multiple of 4, at most {MAX_FRAMES}")
+    seed: int = Field(0, ge=0, le=MAX_SEED, description="sample i uses seed + i")
+    guidance: Optional[float] = Field(None, ge=0, le=MAX_GUIDANCE, allow_inf_nan=False,
+                                      description="eq. 4's alpha (0 = purely conditional); default from the bundle")
+    iterations: Optional[int] = Field(None, ge=1, le=MAX_ITERATIONS, description="decoding iterations; default from the bundle")
+    samples: int = Field(1, ge=1, le=MAX_SAMPLES, description=f"motions to generate, at most {MAX_SAMPLES}")
+
+    @field_validator("text")
+    @classmethod
+    def _text(cls, value):
+        return _check_text(value)
+
+    @field_validator("frames")
+    @classmethod
+    def _frames(cls, value):
+        if value is not None and value % 4:
+            raise ValueError(f"must be a multiple of 4; got {value}")
+        return value
+
+    @model_validator(mode="after")
+    def _one_length(self):
+        if self.seconds is not None and self.frames is not None:
+            raise ValueError("give at most one of 'seconds' or 'frames'")
+        return self
+
+
+class InpaintRequest(GenerateRequest):
+    joints: list[list[list[float]]] = Field(
+        ..., description=f"the input motion: global joint positions (T, 22, 3), 2 <= T <= {MAX_FRAMES}, finite")
+    keep: list[list[int]] = Field(..., min_length=1, max_length=MAX_KEEP_RANGES,
+                                  description="frame ranges [start, end) of the input to keep: [[0, T]] continues "
+                                              "the input, [[0, a], [b, T]] fills in between")
+    align: bool = Field(True, description="place the output so that its kept frames sit on the input's")
+
+    @field_validator("joints")
+    @classmethod
+    def _joints(cls, value):
+        return _check_joints(value)
+
+    @field_validator("keep")
+    @classmethod
+    def _keep(cls, value):
+        for i, pair in enumerate(value):
+            if len(pair) != 2 or not 0 <= pair[0] < pair[1] <= MAX_FRAMES:
+                raise ValueError(f"range {i} must be [start, end] with 0 <= start < end <= {MAX_FRAMES}; got {pair}")
+        return value
+
+
+class GeneratedSample(BaseModel):
+    seed: int
+    joints: list[list[list[float]]] = Field(..., description="(T, 22, 3) global joint positions, Y-up, metres")
+
+
+class GenerateResponse(BaseModel):
+    fps: float
+    frames: int
+    text: str
+    guidance: float
+    iterations: int
+    samples: list[GeneratedSample]
+
+
 class SearchRequest(MotionQuery):
     library: str = Field(..., pattern=LIBRARY_NAME, description="a library name (a folder under --library-root)")
     k: int = Field(5, ge=1, le=MAX_K)
@@ -131,8 +222,9 @@ class EmbedResponse(BaseModel):
 class ServiceState:
     """The engine (loaded in the background) and the opened libraries."""
 
-    def __init__(self, bundle: str | None, library_root: str | None):
+    def __init__(self, bundle: str | None, library_root: str | None, batching: bool = True):
         self.bundle_arg = bundle
+        self.batching = batching
         self.library_root = Path(library_root) if library_root else None
         self.engine = None
         self.status = "loading"
@@ -144,7 +236,7 @@ class ServiceState:
         from backend.engine import Engine, default_bundle_path
 
         try:
-            engine = Engine(self.bundle_arg or default_bundle_path())
+            engine = Engine(self.bundle_arg or default_bundle_path(), batching=self.batching)
             engine.warm_up()
             self.engine, self.status = engine, "ready"
         except Exception as error:  # reported through /v1/health; the service stays up to say so
@@ -255,6 +347,48 @@ def _motion_errors_as_422():
         raise RequestValidationError([{"loc": ("body", "joints"), "msg": str(error), "type": "value_error"}]) from None
 
 
+@contextmanager
+def _generation_errors(field: str = "body"):
+    """The bundle without a t2m stage is a 409; a request the models cannot serve (a length the
+    length estimator must guess but cannot, kept ranges past the input) a 422 on its field."""
+    from backend.engine import StageMissingError
+
+    try:
+        yield
+    except StageMissingError as error:
+        raise HTTPException(409, detail=f"t2m: {error}") from None
+    except ValueError as error:
+        message = str(error)
+        named = message.split(maxsplit=1)[0].rstrip(":").split("[", 1)[0] if message else ""
+        location = named if named in ("text", "seconds", "frames", "keep", "joints", "guidance", "iterations") else field
+        raise RequestValidationError([{"loc": ("body", location), "msg": message, "type": "value_error"}]) from None
+
+
+def joints_json(joints) -> str:
+    """(T, J, 3) joints -> the JSON text of [T][J][3] numbers in metres, rounded to 0.01 mm.
+
+    Written as integers in units of 1e-5 with an exponent ("-123e-5", valid JSON numbers): Python's
+    json module spends most of a response's time in float repr, which this avoids (about 2x faster
+    for a 196-frame clip)."""
+    import numpy as np
+
+    units = np.round(np.asarray(joints, dtype=np.float64) * 10**JOINT_DECIMALS).astype(np.int64)
+    per_point = f"[%de-{JOINT_DECIMALS},%de-{JOINT_DECIMALS},%de-{JOINT_DECIMALS}]"
+    frames = units.reshape(len(units), -1, 3).tolist()
+    return "[" + ",".join("[" + ",".join(per_point % tuple(p) for p in frame) + "]" for frame in frames) + "]"
+
+
+def _generation_response(engine, generation) -> Response:
+    head = json.dumps({"fps": engine.bundle.fps, "frames": generation.frames, "text": generation.text,
+                       "guidance": generation.guidance, "iterations": generation.iterations})
+    samples = ",".join(f'{{"seed":{int(s.seed)},"joints":{joints_json(s.joints)}}}' for s in generation.samples)
+    return Response(content=head[:-1] + f',"samples":[{samples}]}}', media_type="application/json")
+
+
+GENERATION_RESPONSES = {409: {"description": "the bundle has no t2m stage"}, 503: {"description": "models loading"},
+                        413: {"description": "body over 32 MB"}, 401: {"description": "missing or wrong token"}}
+
+
 def create_app(state: ServiceState, token: str) -> FastAPI:
     app = FastAPI(title="LaMP backend", version="1",
                   description="Local service for the LaMP Blender extension. Every endpoint needs "
@@ -272,6 +406,15 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
         for e in errors:
             e["msg"] = str(e.get("msg", "")).removeprefix("Value error, ")
         return JSONResponse(status_code=422, content={"detail": errors, "error": _one_line(errors)})
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, error: StarletteHTTPException):
+        if error.status_code == 400:
+            # FastAPI's own 400 for a body it cannot even decode (e.g. not UTF-8): answer it like every
+            # other invalid body, a 422 naming the body.
+            errors = [{"loc": ("body",), "msg": f"not valid JSON ({error.detail})", "type": "json_invalid"}]
+            return JSONResponse(status_code=422, content={"detail": errors, "error": _one_line(errors)})
+        return await http_exception_handler(request, error)
 
     @app.get("/v1/health", dependencies=[Depends(authorised)])
     def health() -> dict:
@@ -306,6 +449,31 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
         with _motion_errors_as_422():
             motion = engine.embed_motion([np.asarray(request.joints, dtype=np.float64)])[0]
         return EmbedResponse(kind="motion", embedding=motion.tolist())
+
+    @app.post("/v1/generate", response_model=GenerateResponse, dependencies=[Depends(authorised)],
+              responses=GENERATION_RESPONSES)
+    def generate(request: GenerateRequest):
+        engine = state.ready_engine()
+        with _generation_errors("seconds"):
+            generation = engine.generate([request.text], seconds=request.seconds, frames=request.frames,
+                                         seed=request.seed, guidance=request.guidance, iterations=request.iterations,
+                                         samples=request.samples)[0]
+        # Written directly (`joints_json`): validating and encoding up to 16 x 196 x 22 x 3 floats the
+        # generic way would cost more than a small model's generation; the schema still documents it.
+        return _generation_response(engine, generation)
+
+    @app.post("/v1/inpaint", response_model=GenerateResponse, dependencies=[Depends(authorised)],
+              responses=GENERATION_RESPONSES)
+    def inpaint(request: InpaintRequest):
+        import numpy as np
+
+        engine = state.ready_engine()
+        with _generation_errors("keep"):
+            generation = engine.inpaint(request.text, np.asarray(request.joints, dtype=np.float64), request.keep,
+                                        seconds=request.seconds, frames=request.frames, seed=request.seed,
+                                        guidance=request.guidance, iterations=request.iterations,
+                                        samples=request.samples, align=request.align)
+        return _generation_response(engine, generation)
 
     @app.get("/v1/libraries", dependencies=[Depends(authorised)])
     def libraries() -> dict:
@@ -343,6 +511,37 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
                     raise HTTPException(409, detail=f"motions: {error}") from None
         return {"name": name, "count": len(library)}
 
+    @app.get("/v1/libraries/{name}/motions/{item_id}", dependencies=[Depends(authorised)],
+             responses={200: {"description": "{id, frames, fps, captions, tags, joints: [T][22][3]}"},
+                        404: {"description": "unknown library or id, or the motion's file is gone"}})
+    def motion(name: str, item_id: str):
+        """One motion of a library as joints (features files are recovered to joints)."""
+        import numpy as np
+
+        from backend.motion.features import joints_from_features
+
+        library = state.library(name)
+        engine = state.ready_engine()
+        item = next((i for i in library.items if i.id == item_id), None)
+        if item is None:
+            raise HTTPException(404, detail=f"id: {item_id!r} is not in library {name!r}")
+        bundle = engine.bundle
+        try:
+            motion = np.load(item.source, allow_pickle=False).astype(np.float64)
+            if motion.ndim == 3 and motion.shape[1:] == (bundle.num_joints, 3):
+                joints = motion
+            elif motion.ndim == 2 and motion.shape[1] == bundle.feature_dim:
+                joints = joints_from_features(motion, bundle.skeleton)
+            else:
+                raise ValueError(f"shape {motion.shape} is neither joints nor features")
+            if not np.all(np.isfinite(joints)):
+                raise ValueError("it holds NaN or inf")
+        except (OSError, ValueError) as error:
+            raise HTTPException(404, detail=f"id: the motion file of {item_id!r} cannot be read ({error})") from None
+        head = json.dumps({"id": item.id, "frames": int(len(joints)), "fps": item.fps, "captions": item.captions,
+                           "tags": item.tags})
+        return Response(content=head[:-1] + f',"joints":{joints_json(joints)}}}', media_type="application/json")
+
     @app.delete("/v1/libraries/{name}/motions/{item_id}", dependencies=[Depends(authorised)],
                 responses={404: {"description": "unknown library or id"}})
     def remove(name: str, item_id: str) -> dict:
@@ -369,10 +568,21 @@ def bind_loopback(host: str, port: int) -> socket.socket:
     return sock
 
 
-def _watch_parent(server, parent: int) -> None:
-    """Ask the server to stop when the process that launched us is gone (we were re-parented)."""
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def _watch_parent(server, parent: int, watched: int | None = None) -> None:
+    """Ask the server to stop when the process that launched us is gone (we were re-parented), or
+    when the `watched` process (--parent-pid, e.g. Blender behind a launcher) has exited."""
     while not server.should_exit:
-        if os.getppid() != parent:
+        if os.getppid() != parent or (watched is not None and not _process_alive(watched)):
             server.should_exit = True
             return
         time.sleep(PARENT_POLL_SECONDS)
@@ -386,17 +596,22 @@ def _announce_when_started(server, port: int, token: str) -> None:
         sys.stdout.flush()
 
 
-def serve(host: str = "127.0.0.1", port: int = 0, bundle: str | None = None, libraries: str | None = None) -> int:
+def serve(host: str = "127.0.0.1", port: int = 0, bundle: str | None = None, libraries: str | None = None,
+          batching: bool = True, parent_pid: int | None = None) -> int:
+    """Run until SIGTERM / SIGINT, or until the launching process (or `parent_pid`) is gone."""
     import uvicorn
 
+    if parent_pid is not None and not _process_alive(parent_pid):
+        raise ValueError(f"--parent-pid {parent_pid}: no such process")
     sock = bind_loopback(host, port)
     token = secrets.token_urlsafe(32)
-    state = ServiceState(bundle, libraries)
+    state = ServiceState(bundle, libraries, batching=batching)
     app = BodyLimit(create_app(state, token), MAX_BODY_BYTES)
     config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off")
     server = uvicorn.Server(config)
     threading.Thread(target=state.load, name="load-models", daemon=True).start()
-    threading.Thread(target=_watch_parent, args=(server, os.getppid()), name="watch-parent", daemon=True).start()
+    threading.Thread(target=_watch_parent, args=(server, os.getppid(), parent_pid), name="watch-parent",
+                     daemon=True).start()
     threading.Thread(target=_announce_when_started, args=(server, sock.getsockname()[1], token),
                      name="announce", daemon=True).start()
     server.run(sockets=[sock])

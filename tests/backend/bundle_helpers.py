@@ -1,5 +1,9 @@
 """Tiny training-run folders (as training writes them: config.json, weights, mean.npy / std.npy)
-and a tiny bundle made from them, for the backend tests. Random weights, tiny BERT: no MiniLM."""
+and tiny bundles made from them, for the backend tests. Random weights, tiny BERT: no MiniLM.
+
+    make_tiny_bundle(root, seed)       vq + lamp
+    make_tiny_full_bundle(root, seed)  vq + lamp + t2m (with a length estimator): generation works
+"""
 
 from __future__ import annotations
 
@@ -60,6 +64,57 @@ def make_tiny_bundle(root: Path, seed: int = 0) -> Path:
     vq_run, lamp_run = write_tiny_runs(root, seed)
     out = Path(root) / f"bundle-{seed}"
     write_bundle(out, vq_run=vq_run, lamp_run=lamp_run)
+    return out
+
+
+TINY_T2M = {"width": 32, "layers": 2, "heads": 4, "dropout": 0.0, "iterations": 4}
+
+
+def write_tiny_t2m_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0,
+                       length_estimator: bool = True, sizes: dict | None = None) -> Path:
+    """A T2M run folder (as training writes it) on the given tiny VQ and LaMP runs: random
+    transformer weights (TINY_T2M, or `sizes`) and, optionally, a random length estimator."""
+    from backend.models.length_estimator import LengthEstimator, LengthEstimatorConfig
+    from backend.models.t2m import MaskedTokenTransformer, T2MConfig
+
+    lamp_config = json.loads((Path(lamp_run) / "config.json").read_text())["model"]
+    bert_config = json.loads((Path(lamp_config["bert_path"]) / "config.json").read_text())
+    config = T2MConfig(num_codes=lamp_config["num_codes"], max_tokens=49, condition_dim=bert_config["hidden_size"],
+                       num_queries=lamp_config["num_queries"], **(TINY_T2M if sizes is None else sizes))
+    torch.manual_seed(seed)
+    model = MaskedTokenTransformer(config)
+    run = Path(root) / f"t2m-{seed}"
+    run.mkdir(parents=True)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(run / "model.safetensors"))
+    if length_estimator:
+        estimator_config = LengthEstimatorConfig(input_dim=lamp_config["embed_dim"], hidden=32, max_tokens=49,
+                                                 min_tokens=10)
+        estimator = LengthEstimator(estimator_config)
+        save_file({k: v.contiguous() for k, v in estimator.state_dict().items()},
+                  str(run / "length_estimator.safetensors"))
+        (run / "length_estimator.json").write_text(json.dumps({"config": estimator_config.to_dict(),
+                                                               "train_captions": 0}))
+    (run / "config.json").write_text(json.dumps({
+        "stage": "t2m", "preset": "tiny", "seed": seed,
+        "data": {"skeleton": "t2m", "feature_dim": 263, "fps": 20.0, "split": "train"},
+        "builds_on": {"vq": str(vq_run), "vq_weights_sha256": _sha256(Path(vq_run) / "model.safetensors"),
+                      "lamp": str(lamp_run), "lamp_weights": str(Path(lamp_run) / "best.safetensors"),
+                      "lamp_weights_sha256": _sha256(Path(lamp_run) / "best.safetensors")},
+        "max_frames": 196, "model": config.to_dict(),
+    }))
+    return run
+
+
+def make_tiny_full_bundle(root: Path, seed: int = 0, t2m_sizes: dict | None = None) -> Path:
+    """A tiny random vq + lamp + t2m bundle (with a length estimator) under `root`, in seconds.
+    `t2m_sizes` replaces TINY_T2M (e.g. the small preset's width and depth, for benchmarks)."""
+    from backend.bundle import write_bundle
+
+    root = Path(root)
+    vq_run, lamp_run = write_tiny_runs(root, seed)
+    t2m_run = write_tiny_t2m_run(root, vq_run, lamp_run, seed, sizes=t2m_sizes)
+    out = root / f"full-bundle-{seed}"
+    write_bundle(out, vq_run=vq_run, lamp_run=lamp_run, t2m_run=t2m_run)
     return out
 
 

@@ -192,3 +192,87 @@ def test_cli_bundle_and_info(runs, tmp_path):
     caption = subprocess.run(env_python + ["caption", "x.npy", "--bundle", str(out)], cwd=REPO,
                              capture_output=True, text=True, timeout=120)
     assert caption.returncode == 2 and "no m2t stage" in caption.stderr
+
+
+# -- the t2m stage -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def t2m_run(runs, tmp_path_factory):
+    from tests.backend.bundle_helpers import write_tiny_t2m_run
+
+    return write_tiny_t2m_run(tmp_path_factory.mktemp("t2m"), runs[0], runs[1])
+
+
+@pytest.fixture(scope="module")
+def full_bundle_dir(runs, t2m_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("full") / "bundle"
+    write_bundle(out, vq_run=runs[0], lamp_run=runs[1], t2m_run=t2m_run)
+    return out
+
+
+def test_t2m_stage_layout_and_round_trip(full_bundle_dir, t2m_run):
+    from safetensors.torch import load_file
+
+    from backend.bundle import load_length_estimator, load_t2m_model
+
+    manifest = json.loads((full_bundle_dir / "manifest.json").read_text())
+    entry = manifest["stages"]["t2m"]
+    assert entry["sha256"] == sha256_file(full_bundle_dir / "t2m" / "model.safetensors")
+    assert set(entry["files"]) == {"length_estimator", "length_estimator_config"}
+    for listed in entry["files"].values():
+        assert listed["sha256"] == sha256_file(full_bundle_dir / listed["file"])
+    run_config = json.loads((t2m_run / "config.json").read_text())
+    assert entry["defaults"] == {"guidance": run_config["model"]["guidance"],
+                                 "iterations": run_config["model"]["iterations"]}
+    bundle = load_bundle(full_bundle_dir)
+    assert bundle.generation_defaults() == {"guidance": 4.0, "iterations": 4, "max_frames": 196}
+    assert bundle.info()["missing_stages"] == ["m2t"]
+    model = load_t2m_model(bundle)
+    for name, value in load_file(str(t2m_run / "model.safetensors")).items():
+        assert torch.equal(model.state_dict()[name], value), name
+    estimator = load_length_estimator(bundle)
+    for name, value in load_file(str(t2m_run / "length_estimator.safetensors")).items():
+        assert torch.equal(estimator.state_dict()[name], value), name
+
+
+@pytest.mark.parametrize("damage,words", [
+    (lambda b: (b / "t2m" / "length_estimator.safetensors").write_bytes(b"x"), "hash mismatch for stage 't2m'"),
+    (lambda b: (b / "t2m" / "length_estimator.json").unlink(), "length_estimator_config) missing"),
+    (lambda b: (b / "t2m" / "model.safetensors").write_bytes(b"x"), "hash mismatch for stage 't2m'"),
+])
+def test_damaged_t2m_stage_is_named(full_bundle_dir, tmp_path, damage, words):
+    copy = _copy(full_bundle_dir, tmp_path)
+    damage(copy)
+    with pytest.raises(BundleError, match=words.replace("(", r"\(").replace(")", r"\)")):
+        load_bundle(copy)
+
+
+def test_t2m_writer_refuses_other_lamp_weights_and_m2t(runs, t2m_run, tmp_path):
+    _, other_lamp = write_tiny_runs(tmp_path / "other", seed=1)
+    with pytest.raises(BundleError, match="other LaMP weights"):
+        write_bundle(tmp_path / "b1", vq_run=runs[0], lamp_run=runs[1], t2m_run=_retarget(t2m_run, other_lamp, tmp_path))
+    with pytest.raises(BundleError, match="m2t .*not supported"):
+        write_bundle(tmp_path / "b2", vq_run=runs[0], lamp_run=runs[1], t2m_run=t2m_run, m2t_run=t2m_run)
+    assert not (tmp_path / "b1").exists() and not (tmp_path / "b2").exists()
+
+
+def _retarget(t2m_run: Path, lamp_run: Path, tmp_path: Path) -> Path:
+    """A copy of the T2M run that records another LaMP run's weights."""
+    copy = tmp_path / "t2m-other"
+    shutil.copytree(t2m_run, copy)
+    config = json.loads((copy / "config.json").read_text())
+    config["builds_on"]["lamp_weights_sha256"] = sha256_file(lamp_run / "best.safetensors")
+    (copy / "config.json").write_text(json.dumps(config))
+    return copy
+
+
+def test_cli_bundle_with_t2m(runs, t2m_run, tmp_path):
+    out = tmp_path / "cli-full"
+    made = subprocess.run([sys.executable, "-m", "backend", "bundle", "--vq", str(runs[0]), "--lamp", str(runs[1]),
+                           "--t2m", str(t2m_run), "--out", str(out)], cwd=REPO, capture_output=True, text=True,
+                          timeout=120)
+    assert made.returncode == 0, made.stderr
+    assert json.loads(made.stdout)["stages"] == ["lamp", "t2m", "vq"]
+    refused = subprocess.run([sys.executable, "-m", "backend", "bundle", "--vq", str(runs[0]), "--lamp", str(runs[1]),
+                              "--m2t", str(t2m_run), "--out", str(tmp_path / "m2t")], cwd=REPO, capture_output=True,
+                             text=True, timeout=120)
+    assert refused.returncode == 2 and "without --m2t" in refused.stderr

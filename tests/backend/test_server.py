@@ -255,9 +255,194 @@ def test_library_management(service):
     status, body = client.call("/v1/search", {"joints": _joints(40, seed=1), "library": "posted", "k": 1})
     assert status == 200 and body["hits"][0]["id"] == "take1" and body["hits"][0]["caption"] == "a posted take"
     assert client.call("/v1/libraries", None)[1]["libraries"] == ["clips", "posted"]
+    status, motion = client.call("/v1/libraries/posted/motions/take2")
+    assert status == 200 and motion["id"] == "take2" and motion["captions"] == ["another take"]
+    np.testing.assert_allclose(motion["joints"], _joints(30, seed=2), atol=1e-5)
+    assert client.call("/v1/libraries/posted/motions/nope")[0] == 404
+    status, clip = client.call("/v1/libraries/clips/motions/000000")  # a features file: recovered to joints
+    assert status == 200 and np.asarray(clip["joints"]).shape == (clip["frames"], 22, 3) and clip["captions"]
     assert _delete(client, "/v1/libraries/posted/motions/take1") == (200, {"name": "posted", "count": 1})
     assert _delete(client, "/v1/libraries/posted/motions/take1")[0] == 404
     assert _delete(client, "/v1/libraries/nowhere/motions/take1")[0] == 404
     assert _delete(client, "/v1/libraries/posted/motions/take2", token="wrong")[0] == 401
     status, body = client.call("/v1/search", {"text": "a take", "library": "posted", "k": 5})
     assert status == 200 and [h["id"] for h in body["hits"]] == ["take2"]
+
+
+# -- generation --------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def generation_service(tmp_path_factory):
+    from tests.backend.bundle_helpers import make_tiny_full_bundle
+
+    bundle = make_tiny_full_bundle(tmp_path_factory.mktemp("gen-srv"))
+    process, ready = _launch(["--bundle", str(bundle)])
+    client = Client(ready["port"], ready["token"])
+    for _ in range(300):
+        status, body = client.call("/v1/health")
+        if body.get("status") != "loading":
+            break
+        time.sleep(0.1)
+    assert body["status"] == "ready", body
+    yield client, Engine(bundle, device="cpu", batching=False)
+    process.terminate()
+    process.wait(30)
+
+
+def test_generate_happy_path_matches_the_engine(generation_service):
+    client, engine = generation_service
+    status, health = client.call("/v1/health")
+    assert "t2m" in health["bundle"]["stages"] and health["bundle"]["generation"]["guidance"] == 4.0
+    status, body = client.call("/v1/generate", {"text": "a person walks", "seconds": 2.0, "seed": 5, "samples": 2})
+    assert status == 200, body
+    assert body["fps"] == 20.0 and body["frames"] == 40 and body["text"] == "a person walks"
+    assert body["guidance"] == 4.0 and body["iterations"] == 4
+    assert [s["seed"] for s in body["samples"]] == [5, 6]
+    joints = np.asarray([s["joints"] for s in body["samples"]])
+    assert joints.shape == (2, 40, 22, 3)
+    expected = engine.generate("a person walks", seconds=2.0, seed=5, samples=2)[0].joints()
+    np.testing.assert_allclose(joints, expected, atol=1e-4)
+    status, body = client.call("/v1/generate", {"text": "a man jumps", "frames": 24, "guidance": 0, "iterations": 2})
+    assert status == 200 and body["frames"] == 24 and body["guidance"] == 0 and body["iterations"] == 2
+    status, body = client.call("/v1/generate", {"text": "a man jumps"})  # the length estimator decides
+    assert status == 200 and body["frames"] % 4 == 0 and len(body["samples"][0]["joints"]) == body["frames"]
+
+
+def test_inpaint_continue_and_in_between(generation_service):
+    client, _ = generation_service
+    status, body = client.call("/v1/generate", {"text": "a person walks", "frames": 48})
+    source = body["samples"][0]["joints"]
+    status, body = client.call("/v1/inpaint", {"text": "a person sits", "joints": source, "keep": [[0, 40]],
+                                               "frames": 96, "samples": 2})
+    assert status == 200, body
+    assert body["frames"] == 96 and np.asarray([s["joints"] for s in body["samples"]]).shape == (2, 96, 22, 3)
+    status, body = client.call("/v1/inpaint", {"text": "a person turns", "joints": source,
+                                               "keep": [[0, 16], [32, 44]]})
+    assert status == 200 and body["frames"] == 44
+
+
+GENERATE_BAD = [
+    ({}, "text", "required"),
+    ({"text": 5}, "text", "string"),
+    ({"text": ""}, "text", "empty"),
+    ({"text": "  "}, "text", "empty"),
+    ({"text": "x" * 301}, "text", "300"),
+    ({"text": "a", "frames": 200}, "frames", "196"),
+    ({"text": "a", "frames": 62}, "frames", "multiple of 4"),
+    ({"text": "a", "frames": "many"}, "frames", "integer"),
+    ({"text": "a", "seconds": 10.0}, "seconds", "9.8"),
+    ({"text": "a", "seconds": 0}, "seconds", "greater"),
+    ({"text": "a", "seconds": 1.0, "frames": 20}, "body", "at most one"),
+    ({"text": "a", "samples": 17}, "samples", "16"),
+    ({"text": "a", "samples": 0}, "samples", "greater"),
+    ({"text": "a", "seed": -1}, "seed", "greater"),
+    ({"text": "a", "guidance": -1}, "guidance", "greater"),
+    ({"text": "a", "iterations": 0}, "iterations", "greater"),
+    ({"text": "a", "colour": "red"}, "colour", "extra"),
+]
+
+
+@pytest.mark.parametrize("body,field,words", GENERATE_BAD)
+def test_generate_bad_input_is_422_naming_the_field(generation_service, body, field, words):
+    client, _ = generation_service
+    status, answer = client.call("/v1/generate", body)
+    assert status == 422, answer
+    assert answer["error"].startswith(f"{field}:") or f"; {field}:" in answer["error"], answer
+    assert words.lower() in answer["error"].lower(), answer
+
+
+INPAINT_BAD = [
+    ({"keep": [[0, 8]]}, "joints", "required"),
+    ({"joints": _joints(30)}, "keep", "required"),
+    ({"joints": _joints(30), "keep": []}, "keep", "at least 1"),
+    ({"joints": _joints(30), "keep": [[8, 4]]}, "keep", "start < end"),
+    ({"joints": _joints(30), "keep": [[0, 28]], "frames": 16}, "keep", "past"),
+    ({"joints": _joints(30), "keep": [[1, 3]]}, "keep", "no whole"),
+    ({"joints": [[[0, 0, 0]] * 21] * 30, "keep": [[0, 8]]}, "joints", "22"),
+    ({"joints": _joints(197), "keep": [[0, 8]]}, "joints", "196"),
+]
+
+
+@pytest.mark.parametrize("body,field,words", INPAINT_BAD)
+def test_inpaint_bad_input_is_422_naming_the_field(generation_service, body, field, words):
+    client, _ = generation_service
+    status, answer = client.call("/v1/inpaint", {"text": "a person sits", **body})
+    assert status == 422, answer
+    assert answer["error"].startswith(f"{field}:") or f"; {field}:" in answer["error"], answer
+    assert words.lower() in answer["error"].lower(), answer
+
+
+def test_generate_nan_non_json_oversize_and_token(generation_service):
+    client, _ = generation_service
+    joints = _joints()
+    joints[3][5][1] = math.nan
+    status, answer = client.call("/v1/inpaint", raw=json.dumps({"text": "a", "joints": joints, "keep": [[0, 8]]}).encode())
+    assert status == 422 and answer["error"].startswith("joints:") and "finite" in answer["error"]
+    status, answer = client.call("/v1/generate", raw=json.dumps({"text": "a", "guidance": math.nan}).encode())
+    assert status == 422 and answer["error"].startswith("guidance:")
+    status, answer = client.call("/v1/generate", raw=b"{not json")
+    assert status == 422 and answer["error"].startswith("body:")
+    status, answer = client.call("/v1/generate", raw=b"\xb3\xb3")  # not even UTF-8: still a 422, not a 400
+    assert status == 422 and answer["error"].startswith("body:")
+    status, answer = client.call("/v1/inpaint", raw=b" " * (32 * 1024 * 1024 + 1))
+    assert status == 413 and "32 MB" in answer["detail"]
+    for token in (None, "wrong"):
+        assert client.call("/v1/generate", {"text": "a", "frames": 8}, token=token)[0] == 401
+
+
+def test_generate_without_t2m_stage_is_409(service):
+    client, _, _ = service
+    status, answer = client.call("/v1/generate", {"text": "a person walks", "frames": 40})
+    assert status == 409 and answer["detail"].startswith("t2m:") and "no t2m stage" in answer["detail"]
+    status, answer = client.call("/v1/inpaint", {"text": "a", "joints": _joints(), "keep": [[0, 8]]})
+    assert status == 409
+
+
+def test_openapi_documents_generation(generation_service):
+    client, _ = generation_service
+    status, document = client.call("/openapi.json")
+    for path in ("/v1/generate", "/v1/inpaint"):
+        responses = document["paths"][path]["post"]["responses"]
+        assert {"200", "401", "409", "413", "422", "503"} <= set(responses), responses
+    properties = document["components"]["schemas"]["GenerateRequest"]["properties"]
+
+    def maximum(field: str):  # optional fields are anyOf [the number, null]
+        schema = properties[field]
+        return schema.get("maximum", next((s.get("maximum") for s in schema.get("anyOf", []) if "maximum" in s), None))
+
+    assert (maximum("samples"), maximum("frames"), maximum("seconds")) == (16, 196, 9.8)
+
+
+def test_eight_concurrent_generate_clients(generation_service):
+    client, _ = generation_service
+
+    def body(index: int, i: int) -> dict:
+        return {"text": ["a person walks", "a man jumps", "someone waves"][(index + i) % 3],
+                "frames": 16 + 8 * ((index + i) % 4), "seed": index * 10 + i, "iterations": 2}
+
+    def one_client(index: int) -> list:
+        return [(body(index, i), client.call("/v1/generate", body(index, i))) for i in range(10)]
+
+    with ThreadPoolExecutor(8) as pool:
+        results = [r for part in pool.map(one_client, range(8)) for r in part]
+    assert len(results) == 80
+    for request, (status, answer) in results:
+        assert status == 200, answer
+        assert answer["samples"][0]["seed"] == request["seed"]
+        assert np.asarray(answer["samples"][0]["joints"]).shape == (request["frames"], 22, 3)
+
+
+def test_parent_pid_watch(tmp_path):
+    """--parent-pid: the service also exits when that process ends; a pid that does not exist is refused."""
+    watched = subprocess.Popen(["sleep", "60"])
+    process, ready = _launch(["--bundle", str(tmp_path / "none"), "--parent-pid", str(watched.pid)])
+    assert Client(ready["port"], ready["token"]).call("/v1/health")[0] == 200
+    watched.kill()
+    watched.wait(10)
+    try:
+        assert process.wait(30) in (0, -signal.SIGTERM)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    refused = subprocess.run([sys.executable, "-m", "backend", "serve", "--parent-pid", str(watched.pid)], cwd=REPO,
+                             env=ENV, capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 2 and "no such process" in refused.stderr

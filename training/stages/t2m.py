@@ -21,13 +21,14 @@ import json
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Sequence
 
 import torch
 from safetensors.torch import load_file, save_file
 
+from backend.generation import ConditionCache, GeneratedMotion, GenerationModels, generate_features, inpaint_features
 from backend.models.length_estimator import LengthEstimator, LengthEstimatorConfig
-from backend.models.t2m import MaskedTokenTransformer, T2MConfig, make_generators, masked_token_loss, prepare_condition
+from backend.models.t2m import MaskedTokenTransformer, T2MConfig, masked_token_loss
 from training.data import HumanML3DReader, TextMotionDataset, collate_text_motion
 from training.infra import (
     DistContext,
@@ -133,27 +134,7 @@ def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> T2MPre
 
 
 # -- the frozen condition -------------------------------------------------------------------------
-class ConditionCache:
-    """Captions -> prepared T2M conditions (B, C, H) from the frozen LaMP model, each caption computed
-    once (LaMP is frozen and in eval mode, so a caption's condition never changes)."""
-
-    def __init__(self, lamp, config: T2MConfig, batch_size: int = 64):
-        self.lamp = lamp
-        self.config = config
-        self.batch_size = batch_size
-        self._cache: dict[str, torch.Tensor] = {}
-
-    def __len__(self) -> int:
-        return len(self._cache)
-
-    @torch.no_grad()
-    def __call__(self, texts: Sequence[str], device: torch.device | str = "cpu") -> torch.Tensor:
-        missing = list(dict.fromkeys(text for text in texts if text not in self._cache))
-        for start in range(0, len(missing), self.batch_size):
-            chunk = missing[start:start + self.batch_size]
-            prepared = prepare_condition(self.lamp.text_condition(chunk).float(), self.config).cpu()
-            self._cache.update(zip(chunk, prepared))
-        return torch.stack([self._cache[text] for text in texts]).to(device)
+# ConditionCache (captions -> cached prepared conditions) lives in backend.generation, shared with serving.
 
 
 def make_step_fn(encoder, conditions: ConditionCache):
@@ -322,6 +303,11 @@ class TrainedT2M:
     def vqvae(self):
         return self.lamp.encoder.vqvae
 
+    @property
+    def generation_models(self) -> GenerationModels:
+        return GenerationModels(t2m=self.model, lamp=self.lamp.model, vqvae=self.vqvae,
+                                length_estimator=self.length_estimator, conditions=self.conditions)
+
 
 def load_t2m_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", lamp_dir: str | None = None,
                  vq_dir: str | None = None) -> TrainedT2M:
@@ -360,62 +346,19 @@ def load_t2m_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu",
     return TrainedT2M(model=model, lamp=lamp, length_estimator=estimator, config=config, weights=Path(weights))
 
 
-class GeneratedMotion(NamedTuple):
-    motion: torch.Tensor  # (B, T, D) normalised features (the VQ's normalisation), zero after each length
-    frames: torch.Tensor  # (B,) frames per sample
-    codes: torch.Tensor  # (B, N) code indices, -1 after each length
-
-
 @torch.no_grad()
 def generate_motion(trained: TrainedT2M, texts: Sequence[str], frames: Sequence[int] | None = None,
-                    seeds: Sequence[int] | None = None, *, guidance: float | None = None,
-                    iterations: int | None = None, attention: str | None = None,
-                    keep: torch.Tensor | None = None, keep_codes: torch.Tensor | None = None) -> GeneratedMotion:
-    """Captions -> normalised motion features. `frames` per sample (multiples of 4 up to max_frames);
-    None asks the length estimator. `seeds` per sample (default 0, 1, ...)."""
-    model = trained.model
-    device = next(model.parameters()).device
-    texts = list(texts)
-    seeds = list(range(len(texts))) if seeds is None else list(seeds)
-    if len(seeds) != len(texts):
-        raise ValueError(f"{len(texts)} texts but {len(seeds)} seeds")
-    downsample = trained.vqvae.config.downsample
-    max_frames = model.config.max_tokens * downsample
-    if frames is None:
-        if trained.length_estimator is None:
-            raise ValueError("no length given and the run has no length estimator")
-        tokens = trained.length_estimator.predict_tokens(trained.lamp.model.encode_text(texts).float())
-    else:
-        frames = [int(f) for f in frames]
-        bad = [f for f in frames if f % downsample or not downsample <= f <= max_frames]
-        if bad or len(frames) != len(texts):
-            raise ValueError(f"frames must be one per text, multiples of {downsample} in {downsample}..{max_frames}; "
-                             f"got {frames}")
-        tokens = torch.tensor(frames) // downsample
-    tokens = tokens.to(device)
-    condition = trained.conditions(texts, device)
-    codes = model.generate(condition, tokens, make_generators(seeds), guidance=guidance, iterations=iterations,
-                           attention=attention, keep=keep, keep_codes=keep_codes)
-    motion = trained.vqvae.decode(codes.clamp(min=0), tokens)
-    return GeneratedMotion(motion=motion, frames=tokens * downsample, codes=codes)
-
+                    seeds: Sequence[int] | None = None, **options) -> GeneratedMotion:
+    """Captions -> normalised motion features (`backend.generation.generate_features` on the run's
+    models). `frames` per sample (multiples of 4 up to max_frames); None asks the length estimator.
+    `seeds` per sample (default 0, 1, ...); options: guidance, iterations, attention, keep, keep_codes."""
+    return generate_features(trained.generation_models, texts, frames, seeds, **options)
 
 
 @torch.no_grad()
 def inpaint_motion(trained: TrainedT2M, texts: Sequence[str], motion: torch.Tensor,
                    keep_frames: Sequence[Sequence[tuple[int, int]]], seeds: Sequence[int] | None = None,
                    **options) -> GeneratedMotion:
-    """Temporal in-painting: motion (B, T, D) normalised features (T a multiple of 4, the output
-    length), keep_frames per sample a list of [start, end) frame ranges whose tokens are kept from the
-    motion's VQ codes; the rest is generated for the captions. Prefix given ("continue"): [(0, f)];
-    suffix given: [(f, T)]; both ends given ("in-between"): [(0, a), (b, T)]."""
-    from backend.models.t2m import inpainting_mask
-
-    downsample = trained.vqvae.config.downsample
-    batch, frames = motion.shape[:2]
-    if len(keep_frames) != batch or len(texts) != batch:
-        raise ValueError(f"need one caption and one list of kept frame ranges per motion ({batch})")
-    device = next(trained.model.parameters()).device
-    codes, _ = trained.vqvae.encode(motion.to(device))
-    keep = torch.stack([inpainting_mask(ranges, frames // downsample, downsample) for ranges in keep_frames]).to(device)
-    return generate_motion(trained, texts, [frames] * batch, seeds, keep=keep, keep_codes=codes, **options)
+    """Temporal in-painting (`backend.generation.inpaint_features` on the run's models): motion
+    (B, T, D) normalised features, keep_frames per sample a list of [start, end) frame ranges kept."""
+    return inpaint_features(trained.generation_models, texts, motion, keep_frames, seeds, **options)

@@ -1,0 +1,251 @@
+"""Text -> motion on plain models: LaMP text condition -> T2M code tokens -> VQ decoder -> features
+-> joints. Training (evaluation) and the engine (serving) both generate through this module.
+
+    models = GenerationModels(t2m, lamp, vqvae, length_estimator)
+    generate_features(models, texts, frames=None, seeds=None, guidance=..., iterations=...) -> GeneratedMotion
+    inpaint_features(models, texts, motion, keep_frames, seeds=None, ...) -> GeneratedMotion
+    to_clips(generated, normalizer, skeleton) -> [(features (T, F), joints (T, J, 3))] float32 per sample
+    frames_from_request(seconds, frames, fps, downsample, max_frames) -> int | None
+    prepare_inpainting_input(joints, frames, keep_ranges, normalizer, skeleton, downsample) -> InpaintingInput
+    align_to_reference(joints, reference, frames) -> joints moved onto the reference
+
+Every sample has its own seeded torch.Generator, and the transformer draws a fixed shape of noise
+per sample, so a sample's result does not depend on what else is in its batch (up to float
+rounding of batched matrix products). Lengths are token counts x the VQ's downsampling (4): given
+in frames (multiples of 4 up to 196) or seconds (rounded to the nearest multiple of 4), or
+predicted from the text by the length estimator.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import torch
+
+from backend.models.t2m import inpainting_mask, make_generators, prepare_condition
+from backend.motion.features import features_from_joints, joints_from_features
+
+
+class ConditionCache:
+    """Captions -> prepared T2M conditions (B, C, H) from the frozen LaMP model, each caption computed
+    once (LaMP is frozen and in eval mode, so a caption's condition never changes). `max_entries`
+    bounds the cache (least recently used first out) for a long-running service; None: unbounded."""
+
+    def __init__(self, lamp, config, batch_size: int = 64, max_entries: int | None = None):
+        self.lamp = lamp
+        self.config = config
+        self.batch_size = batch_size
+        self.max_entries = max_entries
+        self._cache: OrderedDict[str, torch.Tensor] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._cache)
+
+    @torch.no_grad()
+    def __call__(self, texts: Sequence[str], device: torch.device | str = "cpu") -> torch.Tensor:
+        found = {text: self._cache[text] for text in dict.fromkeys(texts) if text in self._cache}
+        missing = [text for text in dict.fromkeys(texts) if text not in found]
+        for start in range(0, len(missing), self.batch_size):
+            chunk = missing[start:start + self.batch_size]
+            prepared = prepare_condition(self.lamp.text_condition(chunk).float(), self.config).cpu()
+            found.update(zip(chunk, prepared))
+        for text, value in found.items():
+            self._cache[text] = value
+            self._cache.move_to_end(text)
+        while self.max_entries is not None and len(self._cache) > self.max_entries:
+            self._cache.popitem(last=False)
+        return torch.stack([found[text] for text in texts]).to(device)
+
+
+@dataclass
+class GenerationModels:
+    """The models text -> motion needs, all frozen and in eval mode."""
+
+    t2m: torch.nn.Module  # MaskedTokenTransformer
+    lamp: torch.nn.Module  # LampModel (text condition, text embeddings for the length estimator)
+    vqvae: torch.nn.Module  # VQVAE (decode; encode for in-painting)
+    length_estimator: torch.nn.Module | None = None
+    conditions: ConditionCache | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.conditions is None:
+            self.conditions = ConditionCache(self.lamp, self.t2m.config)
+
+    @property
+    def downsample(self) -> int:
+        return int(self.vqvae.config.downsample)
+
+    @property
+    def max_frames(self) -> int:
+        return int(self.t2m.config.max_tokens) * self.downsample
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.t2m.parameters()).device
+
+
+class GeneratedMotion(NamedTuple):
+    motion: torch.Tensor  # (B, T, D) normalised features (the VQ's normalisation), zero after each length
+    frames: torch.Tensor  # (B,) frames per sample
+    codes: torch.Tensor  # (B, N) code indices, -1 after each length
+
+
+# -- lengths -----------------------------------------------------------------------------------------
+def frames_from_request(seconds: float | None = None, frames: int | None = None, fps: float = 20.0,
+                        downsample: int = 4, max_frames: int = 196) -> int | None:
+    """The clip length in frames from `seconds` (rounded to the nearest multiple of `downsample`) or
+    `frames` (which must be a multiple of it); None when neither is given (the length estimator
+    decides). Raises ValueError naming the field."""
+    if seconds is not None and frames is not None:
+        raise ValueError("give seconds or frames, not both")
+    if seconds is not None:
+        seconds = float(seconds)
+        if not math.isfinite(seconds) or seconds <= 0:
+            raise ValueError(f"seconds must be a positive number; got {seconds}")
+        if seconds * fps > max_frames + downsample / 2:
+            raise ValueError(f"seconds: at most {max_frames / fps:g} s ({max_frames} frames); got {seconds:g}")
+        # Half up (not Python's half-to-even), so 2.1 s at 20 fps is 44 frames, not 40.
+        return int(min(max_frames, max(downsample, downsample * math.floor(seconds * fps / downsample + 0.5))))
+    if frames is not None:
+        frames = int(frames)
+        if not downsample <= frames <= max_frames or frames % downsample:
+            raise ValueError(f"frames must be a multiple of {downsample} in {downsample}..{max_frames}; got {frames}")
+        return frames
+    return None
+
+
+def token_lengths(models: GenerationModels, texts: Sequence[str], frames: Sequence[int] | None) -> torch.Tensor:
+    """(B,) token counts: frames // downsample, or the length estimator's most probable count."""
+    downsample, max_frames = models.downsample, models.max_frames
+    if frames is None:
+        if models.length_estimator is None:
+            raise ValueError("no length given and the model has no length estimator; give seconds or frames")
+        return models.length_estimator.predict_tokens(models.lamp.encode_text(list(texts)).float())
+    frames = [int(f) for f in frames]
+    bad = [f for f in frames if f % downsample or not downsample <= f <= max_frames]
+    if bad or len(frames) != len(texts):
+        raise ValueError(f"frames must be one per text, multiples of {downsample} in {downsample}..{max_frames}; "
+                         f"got {frames}")
+    return torch.tensor(frames) // downsample
+
+
+# -- generation --------------------------------------------------------------------------------------
+@torch.no_grad()
+def generate_features(models: GenerationModels, texts: Sequence[str], frames: Sequence[int] | None = None,
+                      seeds: Sequence[int] | None = None, *, guidance: float | None = None,
+                      iterations: int | None = None, attention: str | None = None,
+                      keep: torch.Tensor | None = None, keep_codes: torch.Tensor | None = None) -> GeneratedMotion:
+    """Captions -> normalised motion features. `frames` per sample (multiples of 4 up to max_frames);
+    None asks the length estimator. `seeds` per sample (default 0, 1, ...). Defaults of guidance,
+    iterations and attention come from the T2M config."""
+    texts = list(texts)
+    if not texts:
+        raise ValueError("no texts given")
+    seeds = list(range(len(texts))) if seeds is None else list(seeds)
+    if len(seeds) != len(texts):
+        raise ValueError(f"{len(texts)} texts but {len(seeds)} seeds")
+    device = models.device
+    tokens = token_lengths(models, texts, frames).to(device)
+    condition = models.conditions(texts, device)
+    codes = models.t2m.generate(condition, tokens, make_generators(seeds), guidance=guidance, iterations=iterations,
+                                attention=attention, keep=keep, keep_codes=keep_codes)
+    motion = models.vqvae.decode(codes.clamp(min=0), tokens)
+    return GeneratedMotion(motion=motion, frames=tokens * models.downsample, codes=codes)
+
+
+@torch.no_grad()
+def inpaint_features(models: GenerationModels, texts: Sequence[str], motion: torch.Tensor,
+                     keep_frames: Sequence[Sequence[tuple[int, int]]], seeds: Sequence[int] | None = None,
+                     **options) -> GeneratedMotion:
+    """Temporal in-painting: motion (B, T, D) normalised features (T a multiple of 4, the output
+    length), keep_frames per sample a list of [start, end) frame ranges whose tokens are kept from the
+    motion's VQ codes; the rest is generated for the captions. Prefix given ("continue"): [(0, f)];
+    suffix given: [(f, T)]; both ends given ("in-between"): [(0, a), (b, T)]."""
+    downsample = models.downsample
+    batch, frames = motion.shape[:2]
+    if len(keep_frames) != batch or len(texts) != batch:
+        raise ValueError(f"need one caption and one list of kept frame ranges per motion ({batch})")
+    device = models.device
+    codes, _ = models.vqvae.encode(motion.to(device))
+    keep = torch.stack([inpainting_mask(ranges, frames // downsample, downsample) for ranges in keep_frames]).to(device)
+    return generate_features(models, texts, [frames] * batch, seeds, keep=keep, keep_codes=codes, **options)
+
+
+def to_clips(generated: GeneratedMotion, normalizer, skeleton: str = "t2m") -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per sample (features (T, F), joints (T, J, 3)), both float32: each cut to its length,
+    denormalised, and recovered to global joint positions (Y-up, root starting at the origin)."""
+    motion = generated.motion.float().cpu().numpy()
+    clips = []
+    for row, frames in zip(motion, generated.frames.tolist()):
+        features = normalizer.denormalize(row[:frames].astype(np.float64))
+        joints = joints_from_features(features, skeleton)
+        clips.append((features.astype(np.float32), joints.astype(np.float32)))
+    return clips
+
+
+# -- in-painting from joints ---------------------------------------------------------------------------
+class InpaintingInput(NamedTuple):
+    motion: np.ndarray  # (T, F) normalised features, T the output length
+    ranges: list[tuple[int, int]]  # kept [start, end) frame ranges
+    reference: np.ndarray  # (T_in, J, 3) the input joints (for placing the output back where they were)
+
+
+def prepare_inpainting_input(joints: np.ndarray, frames: int, keep_ranges: Sequence[Sequence[int]], normalizer,
+                             skeleton: str = "t2m", downsample: int = 4) -> InpaintingInput:
+    """Input joints (T_in, J, 3) -> the normalised feature clip of the output length `frames` with
+    the kept ranges (in frames of the input, which must lie within its T_in - 1 feature frames and
+    cover at least one whole token). Frames past the input are filled with its mean (zero after
+    normalisation); they are generated, never kept."""
+    joints = np.asarray(joints, dtype=np.float64)
+    if not np.all(np.isfinite(joints)):
+        raise ValueError("joints contain NaN or inf")
+    with np.errstate(all="ignore"):
+        features = features_from_joints(joints, skeleton)
+    if not np.all(np.isfinite(features)):  # e.g. positions so large that their products overflow
+        raise ValueError("joints: their features are not finite (positions too large?)")
+    available = min(len(features), frames)
+    ranges = []
+    for i, pair in enumerate(keep_ranges):
+        if len(pair) != 2:
+            raise ValueError(f"keep[{i}] must be [start, end]; got {list(pair)}")
+        start, end = int(pair[0]), int(pair[1])
+        if not 0 <= start < end:
+            raise ValueError(f"keep[{i}] must satisfy 0 <= start < end; got [{start}, {end}]")
+        if end > available:
+            raise ValueError(f"keep[{i}] ends at frame {end}, past the {available} frames of the input that the "
+                             f"output of {frames} frames can keep")
+        ranges.append((start, end))
+    if not ranges:
+        raise ValueError("keep must give at least one frame range")
+    tokens = frames // downsample
+    if not bool(inpainting_mask(ranges, tokens, downsample).any()):
+        raise ValueError(f"keep: the ranges cover no whole {downsample}-frame token; keep at least {downsample} "
+                         f"aligned frames (e.g. [0, {downsample}])")
+    motion = np.zeros((frames, features.shape[1]), dtype=np.float32)
+    motion[:available] = normalizer.normalize(features[:available])
+    return InpaintingInput(motion=motion, ranges=ranges, reference=joints.astype(np.float32))
+
+
+def align_to_reference(joints: np.ndarray, reference: np.ndarray, ranges: Sequence[tuple[int, int]]) -> np.ndarray:
+    """Move generated joints (T, J, 3) by the rotation about +Y and the translation that best fit
+    (least squares) their kept frames onto the same frames of the reference (T_ref, J, 3); features
+    start every clip at the origin facing +Z, so without this a continuation would jump."""
+    frames = sorted({t for start, end in ranges for t in range(start, min(end, len(joints), len(reference)))})
+    if not frames:
+        return joints
+    moved, target = joints[frames].reshape(-1, 3).astype(np.float64), reference[frames].reshape(-1, 3).astype(np.float64)
+    # XZ as complex numbers: the best rotation is the phase of sum(target * conj(moved)) after centring.
+    source_xz, target_xz = moved[:, 0] + 1j * moved[:, 2], target[:, 0] + 1j * target[:, 2]
+    source_mean, target_mean = source_xz.mean(), target_xz.mean()
+    cross = np.sum((target_xz - target_mean) * np.conj(source_xz - source_mean))
+    rotation = cross / abs(cross) if abs(cross) > 1e-12 else 1.0
+    all_xz = (joints[..., 0] + 1j * joints[..., 2]).astype(np.complex128)
+    placed_xz = rotation * (all_xz - source_mean) + target_mean
+    out = np.empty_like(joints, dtype=np.float64)
+    out[..., 0], out[..., 2] = placed_xz.real, placed_xz.imag
+    out[..., 1] = joints[..., 1] + (target[:, 1].mean() - moved[:, 1].mean())
+    return out.astype(joints.dtype)

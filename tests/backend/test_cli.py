@@ -1,0 +1,77 @@
+"""`python -m backend generate` on a tiny random bundle: the DESIGN.md shapes, BVH files, seeds
+that reproduce the engine's samples, and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backend.engine import Engine
+from tests.backend.bundle_helpers import make_tiny_bundle, make_tiny_full_bundle
+
+REPO = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+
+
+@pytest.fixture(scope="module")
+def bundles(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    return make_tiny_full_bundle(root), make_tiny_bundle(root / "plain")
+
+
+def _backend(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "backend", *args], cwd=REPO, env=ENV, capture_output=True, text=True,
+                          timeout=180)
+
+
+def test_generate_one_and_several_samples_with_bvh(bundles, tmp_path):
+    full, _ = bundles
+    one = _backend("generate", "a person walks", "--seconds", "2", "--seed", "4", "--bundle", str(full),
+                   "--out", str(tmp_path / "one.npy"), "--bvh", str(tmp_path / "one.bvh"))
+    assert one.returncode == 0, one.stderr
+    joints = np.load(tmp_path / "one.npy")
+    assert joints.shape == (40, 22, 3) and joints.dtype == np.float32
+    assert (tmp_path / "one.bvh").read_text().startswith("HIERARCHY")
+    expected = Engine(full, device="cpu", batching=False).generate("a person walks", seconds=2, seed=4)[0]
+    np.testing.assert_allclose(joints, expected.samples[0].joints, atol=1e-4)
+
+    several = _backend("generate", "a man jumps", "--frames", "24", "--samples", "3", "--guidance", "0",
+                       "--iterations", "2", "--bundle", str(full), "--out", str(tmp_path / "m.npy"),
+                       "--bvh", str(tmp_path / "m.bvh"))
+    assert several.returncode == 0, several.stderr
+    report = json.loads(several.stdout)
+    assert report["seeds"] == [0, 1, 2] and report["guidance"] == 0 and report["iterations"] == 2
+    assert np.load(tmp_path / "m.npy").shape == (3, 24, 22, 3)
+    assert all((tmp_path / f"m_{i}.bvh").is_file() for i in range(3))
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--frames", "62"], "multiple of 4"),
+    (["--seconds", "12"], "seconds"),
+    (["--seconds", "1", "--frames", "20"], "not allowed with"),
+    (["--samples", "0"], "--samples"),
+    (["--frames", "many"], "invalid int"),
+])
+def test_generate_bad_arguments_exit_2(bundles, tmp_path, args, words):
+    full, _ = bundles
+    result = _backend("generate", "a person walks", *args, "--bundle", str(full), "--out", str(tmp_path / "x.npy"))
+    assert result.returncode == 2 and words in result.stderr, result.stderr
+    assert not (tmp_path / "x.npy").exists()
+
+
+def test_generate_errors_name_the_problem(bundles, tmp_path):
+    full, plain = bundles
+    result = _backend("generate", "a person walks", "--bundle", str(plain), "--out", str(tmp_path / "x.npy"))
+    assert result.returncode == 2 and "no t2m stage" in result.stderr
+    result = _backend("generate", "  ", "--bundle", str(full), "--out", str(tmp_path / "x.npy"))
+    assert result.returncode == 2 and "TEXT is empty" in result.stderr
+    result = _backend("generate", "a person walks", "--bundle", str(full), "--out", str(tmp_path / "x.txt"))
+    assert result.returncode == 2 and ".npy" in result.stderr
+    result = _backend("generate", "--help")
+    assert result.returncode == 0 and "--seconds" in result.stdout and "--bvh" in result.stdout

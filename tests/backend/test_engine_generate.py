@@ -1,0 +1,161 @@
+"""Engine.generate / Engine.inpaint on a tiny random bundle: shapes and seeds, concurrency with
+batching off (identical to one client) and on (merged passes, >= 95% of code positions equal)."""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+from backend.engine import Engine, StageMissingError
+from tests.backend.bundle_helpers import make_tiny_bundle, make_tiny_full_bundle
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+PROMPTS = ["a person walks forward", "a man jumps", "someone waves both hands", "a woman sits down"]
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(tmp_path_factory, one_thread):
+    return make_tiny_full_bundle(tmp_path_factory.mktemp("eng"))
+
+
+def _request(client: int, i: int) -> dict:
+    return {"texts": [PROMPTS[(client + i) % 4]], "frames": 24 + 8 * ((client * 3 + i) % 5), "seed": client * 100 + i,
+            "iterations": 3}
+
+
+def test_generate_shapes_seeds_and_defaults(bundle_dir):
+    engine = Engine(bundle_dir, device="cpu", batching=False)
+    out = engine.generate(["a person walks", "a man jumps"], seconds=2.0, seed=7, samples=3)
+    assert [g.text for g in out] == ["a person walks", "a man jumps"]
+    for generation in out:
+        assert generation.frames == 40 and [s.seed for s in generation.samples] == [7, 8, 9]
+        assert generation.guidance == 4.0 and generation.iterations == 4  # the bundle's defaults
+        assert generation.joints().shape == (3, 40, 22, 3) and generation.joints().dtype == np.float32
+        for sample in generation.samples:
+            assert sample.features.shape == (40, 263) and sample.codes.shape == (10,)
+            assert np.all(np.isfinite(sample.joints))
+    # sample i of one call is the seed + i call of its own
+    alone = engine.generate("a man jumps", seconds=2.0, seed=8)[0].samples[0]
+    np.testing.assert_array_equal(alone.codes, out[1].samples[1].codes)
+    np.testing.assert_allclose(alone.joints, out[1].samples[1].joints, atol=1e-4)
+    estimated = engine.generate("a person walks")[0]
+    assert 40 <= estimated.frames <= 196 and estimated.frames % 4 == 0
+    for bad in (dict(samples=0), dict(guidance=-1.0), dict(iterations=0), dict(frames=30), dict(seconds=12.0),
+                dict(seconds=1.0, frames=20)):
+        with pytest.raises(ValueError):
+            engine.generate("a person walks", **bad)
+    with pytest.raises(ValueError, match="non-empty"):
+        engine.generate("   ")
+
+
+def test_inpaint_continue_and_in_between(bundle_dir):
+    engine = Engine(bundle_dir, device="cpu", batching=False)
+    source = engine.generate("a person walks", frames=48, seed=1)[0].samples[0].joints
+    continued = engine.inpaint("a person sits down", source, keep=[(0, 40)], frames=96, seed=2, samples=2)
+    assert continued.frames == 96 and continued.joints().shape == (2, 96, 22, 3)
+    in_between = engine.inpaint("a person turns", source, keep=[(0, 16), (32, 44)], seed=3)
+    assert in_between.frames == 44  # the input's 47 feature frames, rounded down to 4
+    # placed where the input is: the kept frames sit near the input's (up to VQ reconstruction)
+    error = np.abs(continued.samples[0].joints[:40] - source[:40]).mean()
+    unaligned = engine.inpaint("a person sits down", source, keep=[(0, 40)], frames=96, seed=2, align=False)
+    assert error <= np.abs(unaligned.samples[0].joints[:40] - source[:40]).mean() + 1e-6
+    with pytest.raises(ValueError, match="past"):
+        engine.inpaint("a person sits", source, keep=[(0, 60)], frames=96)
+    with pytest.raises(ValueError, match="joints"):
+        engine.inpaint("a person sits", source[:, :21], keep=[(0, 8)])
+    bad = source.copy()
+    bad[3, 2, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        engine.inpaint("a person sits", bad, keep=[(0, 8)])
+
+
+def test_bundle_without_t2m_says_so(tmp_path):
+    engine = Engine(make_tiny_bundle(tmp_path), device="cpu")
+    with pytest.raises(StageMissingError, match="no t2m stage"):
+        engine.generate("a person walks", frames=40)
+
+
+def _run_clients(engine: Engine, clients: int = 8, requests: int = 10) -> dict:
+    def client(index: int) -> dict:
+        results = {}
+        for i in range(requests):
+            r = _request(index, i)
+            results[(index, i)] = engine.generate(r["texts"], frames=r["frames"], seed=r["seed"],
+                                                  iterations=r["iterations"])[0].samples[0]
+        return results
+
+    with ThreadPoolExecutor(clients) as pool:
+        merged = {}
+        for part in pool.map(client, range(clients)):
+            merged.update(part)
+    return merged
+
+
+def _single_client(engine: Engine, clients: int = 8, requests: int = 10) -> dict:
+    out = {}
+    for index in range(clients):
+        for i in range(requests):
+            r = _request(index, i)
+            out[(index, i)] = engine.generate(r["texts"], frames=r["frames"], seed=r["seed"],
+                                              iterations=r["iterations"])[0].samples[0]
+    return out
+
+
+@pytest.fixture(scope="module")
+def single_client_results(bundle_dir):
+    return _single_client(Engine(bundle_dir, device="cpu", batching=False))
+
+
+def test_concurrent_clients_without_batching_match_a_single_client(bundle_dir, single_client_results):
+    engine = Engine(bundle_dir, device="cpu", batching=False)
+    results = _run_clients(engine)
+    assert len(results) == 80
+    for key, sample in results.items():
+        np.testing.assert_array_equal(sample.codes, single_client_results[key].codes)
+        np.testing.assert_array_equal(sample.joints, single_client_results[key].joints)
+
+
+def test_concurrent_clients_with_batching_are_merged_and_match(bundle_dir, single_client_results):
+    engine = Engine(bundle_dir, device="cpu", batching=True, batch_window_ms=20)
+    try:
+        results = _run_clients(engine)
+        batches = engine._batcher.batches
+    finally:
+        engine.close()
+    assert len(results) == 80
+    assert batches < 80  # some requests shared a forward pass
+    equal = total = 0
+    for key, sample in results.items():
+        reference = single_client_results[key].codes
+        assert sample.codes.shape == reference.shape and sample.joints.shape[0] == 4 * len(reference)
+        equal += int((sample.codes == reference).sum())
+        total += len(reference)
+    assert equal / total >= 0.95, equal / total
+
+
+def test_batcher_keeps_incompatible_settings_apart_and_passes_errors(bundle_dir):
+    engine = Engine(bundle_dir, device="cpu", batching=True, batch_window_ms=30)
+    try:
+        barrier = threading.Barrier(4)
+        out = {}
+
+        def call(i):
+            barrier.wait()
+            out[i] = engine.generate(PROMPTS[i], frames=24, seed=i, iterations=2 + i % 2)[0]
+
+        threads = [threading.Thread(target=call, args=(i,)) for i in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert [out[i].iterations for i in range(4)] == [2, 3, 2, 3]
+        reference = Engine(bundle_dir, device="cpu", batching=False)
+        for i in range(4):
+            expected = reference.generate(PROMPTS[i], frames=24, seed=i, iterations=2 + i % 2)[0].samples[0]
+            assert (out[i].samples[0].codes == expected.codes).mean() >= 0.95
+    finally:
+        engine.close()

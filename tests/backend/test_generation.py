@@ -1,0 +1,147 @@
+"""backend.generation on a tiny random bundle: lengths, determinism per seed, batch independence,
+in-painting keeps its tokens, the placement fit undoes a known rigid motion, and the joints ->
+features boundary never fails with anything but a ValueError (hypothesis)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from backend.bundle import load_bundle, load_lamp_model, load_length_estimator, load_t2m_model, load_vq_model
+from backend.generation import (ConditionCache, GenerationModels, align_to_reference, frames_from_request,
+                                generate_features, inpaint_features, prepare_inpainting_input, to_clips)
+from tests.backend.bundle_helpers import make_tiny_full_bundle
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory, one_thread):
+    return load_bundle(make_tiny_full_bundle(tmp_path_factory.mktemp("gen")))
+
+
+@pytest.fixture(scope="module")
+def models(bundle):
+    return GenerationModels(t2m=load_t2m_model(bundle), lamp=load_lamp_model(bundle), vqvae=load_vq_model(bundle),
+                            length_estimator=load_length_estimator(bundle))
+
+
+@pytest.mark.parametrize("seconds,frames,expected", [(2.0, None, 40), (2.05, None, 40), (2.1, None, 44),
+                                                     (0.01, None, 4), (9.8, None, 196), (None, 64, 64),
+                                                     (None, None, None)])
+def test_frames_from_request(seconds, frames, expected):
+    assert frames_from_request(seconds, frames, fps=20.0) == expected
+
+
+@pytest.mark.parametrize("seconds,frames,words", [(10.0, None, "seconds"), (-1.0, None, "positive"),
+                                                  (float("nan"), None, "positive"), (None, 62, "multiple of 4"),
+                                                  (None, 200, "multiple of 4"), (None, 0, "multiple of 4"),
+                                                  (1.0, 20, "not both")])
+def test_frames_from_request_rejects(seconds, frames, words):
+    with pytest.raises(ValueError, match=words):
+        frames_from_request(seconds, frames, fps=20.0)
+
+
+def test_generation_is_deterministic_per_seed_and_batch_independent(models):
+    texts = ["a person walks forward", "a man jumps", "someone waves"]
+    batch = generate_features(models, texts, [64, 40, 48], seeds=[3, 4, 5], iterations=3)
+    assert batch.motion.shape == (3, 64, 263) and batch.frames.tolist() == [64, 40, 48]
+    assert float(batch.motion[1, 40:].abs().max()) == 0.0 and bool((batch.codes[1, 10:] == -1).all())
+    again = generate_features(models, texts, [64, 40, 48], seeds=[3, 4, 5], iterations=3)
+    assert torch.equal(again.codes, batch.codes)
+    alone = generate_features(models, texts[1:2], [40], seeds=[4], iterations=3)
+    assert torch.equal(alone.codes[0], batch.codes[1, :10])
+    other_seed = generate_features(models, texts[1:2], [40], seeds=[99], iterations=3)
+    assert not torch.equal(other_seed.codes, alone.codes)
+
+
+def test_length_estimator_decides_when_no_length_is_given(models):
+    out = generate_features(models, ["a person walks", "a man jumps"], None, seeds=[0, 1], iterations=2)
+    minimum = models.length_estimator.config.min_tokens * 4
+    assert all(minimum <= f <= 196 and f % 4 == 0 for f in out.frames.tolist())
+    without = GenerationModels(models.t2m, models.lamp, models.vqvae, None)
+    with pytest.raises(ValueError, match="give seconds or frames"):
+        generate_features(without, ["a person walks"], None)
+
+
+def test_to_clips_denormalises_and_recovers_joints(models, bundle):
+    out = generate_features(models, ["a person walks", "a man jumps"], [48, 24], seeds=[0, 1], iterations=2)
+    clips = to_clips(out, bundle.normalizer(), "t2m")
+    assert [c[0].shape for c in clips] == [(48, 263), (24, 263)]
+    assert [c[1].shape for c in clips] == [(48, 22, 3), (24, 22, 3)]
+    assert all(c[0].dtype == np.float32 and c[1].dtype == np.float32 for c in clips)
+    expected = bundle.normalizer().denormalize(out.motion[1, :24].numpy().astype(np.float64))
+    np.testing.assert_allclose(clips[1][0], expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(clips[1][1][0, 0, [0, 2]], 0.0, atol=1e-6)  # recovery starts at the origin
+
+
+def _walk(frames: int = 60, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    base = np.linspace(0, 1.5, 22)[None, :, None] * np.array([0.1, 1.0, 0.05])
+    drift = np.linspace(0, 1.0, frames)[:, None, None] * np.array([0.0, 0.0, 1.0])
+    return base + drift + rng.normal(0, 0.005, (frames, 22, 3)).cumsum(axis=0)
+
+
+def test_inpainting_keeps_the_tokens_of_the_kept_frames(models, bundle):
+    prepared = prepare_inpainting_input(_walk(61), 48, [(0, 16)], bundle.normalizer())
+    motion = torch.from_numpy(prepared.motion)[None].repeat(3, 1, 1)
+    source, _ = models.vqvae.encode(motion)
+    ranges = [[(0, 16)], [(32, 48)], [(0, 8), (40, 48)]]
+    out = inpaint_features(models, ["a person sits"] * 3, motion, ranges, seeds=[0, 1, 2], iterations=3)
+    assert torch.equal(out.codes[0, :4], source[0, :4])
+    assert torch.equal(out.codes[1, 8:], source[1, 8:])
+    assert torch.equal(out.codes[2, [0, 1, 10, 11]], source[2, [0, 1, 10, 11]])
+    assert not torch.equal(out.codes[0, 4:], source[0, 4:])  # the rest is generated
+
+
+@pytest.mark.parametrize("keep,words", [([], "at least one"), ([(0, 80)], "past"), ([(5, 3)], "start < end"),
+                                        ([(1, 3)], "no whole"), ([(0, 1, 2)], r"\[start, end\]")])
+def test_inpainting_input_rejects_bad_ranges(bundle, keep, words):
+    with pytest.raises(ValueError, match=words):
+        prepare_inpainting_input(_walk(61), 48, keep, bundle.normalizer())
+
+
+def test_align_to_reference_undoes_a_rigid_motion():
+    reference = _walk(30, seed=1)
+    angle = 0.7
+    rotation = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    moved = reference @ rotation.T + np.array([2.0, -0.3, -1.0])
+    placed = align_to_reference(moved, reference, [(0, 10)])
+    np.testing.assert_allclose(placed, reference, atol=1e-9)
+
+
+def test_condition_cache_is_bounded_and_returns_the_same_conditions(models):
+    cache = ConditionCache(models.lamp, models.t2m.config, max_entries=2)
+    first = cache(["a", "b"])
+    assert len(cache) == 2
+    cache(["c"])
+    assert len(cache) == 2
+    assert torch.equal(cache(["b", "a"]), first[[1, 0]])
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                                                  HealthCheck.too_slow])
+@given(joints=arrays(np.float64, st.tuples(st.integers(0, 12), st.sampled_from([21, 22]), st.sampled_from([2, 3])),
+                     elements=st.one_of(st.floats(-5, 5), st.sampled_from([np.nan, np.inf, 1e30]))),
+       keep_end=st.integers(1, 16))
+def test_joints_boundary_fails_only_with_value_errors(bundle, joints, keep_end):
+    """Whatever a client sends as joints, conversion either works (finite output) or says why."""
+    from backend.engine import Engine
+
+    engine = Engine(bundle, device="cpu", batching=False)
+    try:
+        features = engine.to_features(joints)
+    except ValueError:
+        pass
+    else:
+        assert features.shape == (len(joints) - 1, 263) and np.all(np.isfinite(features))
+    try:
+        prepared = prepare_inpainting_input(joints, 8, [(0, keep_end)], bundle.normalizer())
+    except ValueError:
+        pass
+    else:
+        assert prepared.motion.shape == (8, 263) and np.all(np.isfinite(prepared.motion))
