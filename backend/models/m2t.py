@@ -1,0 +1,270 @@
+"""LaMP-M2T: motion captioning with a causal language model behind a soft prefix (paper §3.4).
+
+    query outputs of the frozen LaMP Q-Former (B, Q, H)
+      -> Linear(H -> E)                      the only new layer: Q soft tokens in the LLM's input space
+      -> [prefix; caption tokens; EOS] -> causal LLM with LoRA (peft) on q_proj / v_proj
+
+Training target: the caption followed by the end-of-sequence token; the prefix positions and the
+padding are masked out of the loss. Decoding: greedy or beam search over a batch of motions, up to
+`max_new_tokens`, stopping at end-of-sequence.
+
+Trained parameters: the projection and the LoRA adapter only. `Captioner.state_dict()` holds just
+those, so checkpoints, model.safetensors and bundles never copy the base LLM (which is referenced by
+its source, see backend/models/llm.py). The base LLM's weights stay bit-identical.
+
+LaMP stays frozen: its query outputs for a clip never change, so a trainer can compute them once per
+clip and train on the cache. The paper's option of fine-tuning the Q-Former together with the
+captioner is not offered (it would forbid the cache and triple the cost of a step on a CPU).
+
+Shapes: B batch, Q queries, H LaMP hidden width, E the LLM's embedding width, T caption tokens.
+
+Entry points for the backend:
+    load_captioner(config, weights, lamp_model=None, device="cpu", cache_dir=None) -> Captioner
+    Captioner.caption(query_outputs=None, *, features=None, lengths=None, beams=None,
+                      max_new_tokens=None) -> list[str]
+    lamp_query_outputs(lamp_model, features, lengths) -> (B, Q, H)
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from backend.models.llm import load_llm
+
+
+@dataclass(frozen=True)
+class M2TConfig:
+    llm: str = ""  # a Hugging Face folder or a .gguf file; "" = the packaged SmolLM2-135M-Instruct
+    query_dim: int = 384  # width H of LaMP's query outputs (the BERT's hidden size)
+    num_queries: int = 49
+    lora_rank: int = 16
+    lora_alpha: int = 32
+    lora_dropout: float = 0.05
+    lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
+    max_caption_tokens: int = 32  # caption tokens in training, the end-of-sequence token included
+    beams: int = 5  # default decoding: beam search with this many beams (1 = greedy)
+    max_new_tokens: int = 32
+
+    def __post_init__(self) -> None:
+        for name in ("query_dim", "num_queries", "lora_rank", "max_caption_tokens", "beams", "max_new_tokens"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"M2TConfig.{name} must be >= 1; got {getattr(self, name)}")
+        if not 0.0 <= self.lora_dropout < 1.0:
+            raise ValueError(f"M2TConfig.lora_dropout must be in [0, 1); got {self.lora_dropout}")
+        if not self.lora_targets:
+            raise ValueError("M2TConfig.lora_targets must name at least one module")
+
+    def to_dict(self) -> dict:
+        values = asdict(self)
+        values["lora_targets"] = list(self.lora_targets)
+        return values
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "M2TConfig":
+        unknown = sorted(set(values) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unknown M2TConfig fields: {unknown}")
+        values = dict(values)
+        if "lora_targets" in values:
+            values["lora_targets"] = tuple(values["lora_targets"])
+        return cls(**values)
+
+
+@torch.no_grad()
+def lamp_query_outputs(lamp_model, features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """The final hidden states of LaMP's query tokens (B, Q, H) cross-attending to frozen-VQ features
+    (B, N, C) with `lengths` (B,) real tokens: the query-only pass of `LampModel.motion_features`,
+    before the contrastive projection (BLIP-2 feeds these to the language model)."""
+    motion_mask = lamp_model._check_motion_mask(features, lengths)
+    batch, q = features.shape[0], lamp_model.config.num_queries
+    mask = torch.ones(batch, q, q, dtype=torch.bool, device=features.device)
+    out = lamp_model.forward_stream(mask, context=lamp_model._motion_context(features), context_mask=motion_mask)
+    return out.queries
+
+
+def _is_adapter_or_projection(name: str) -> bool:
+    return name.startswith("projection.") or ".lora_" in name
+
+
+class Captioner(nn.Module):
+    """Projection + LoRA-adapted causal LM. Build with `Captioner(config, llm, tokenizer)` from a
+    loaded LLM (see `build_captioner`); `lamp` (optional, frozen) lets `caption` take VQ features."""
+
+    def __init__(self, config: M2TConfig, llm: nn.Module, tokenizer, lamp: nn.Module | None = None):
+        super().__init__()
+        from peft import LoraConfig, get_peft_model
+
+        self.config = config
+        self.tokenizer = tokenizer
+        embedding_width = llm.get_input_embeddings().embedding_dim
+        self.projection = nn.Linear(config.query_dim, embedding_width)
+        lora = LoraConfig(r=config.lora_rank, lora_alpha=config.lora_alpha, lora_dropout=config.lora_dropout,
+                          target_modules=list(config.lora_targets), bias="none", task_type="CAUSAL_LM")
+        try:
+            self.llm = get_peft_model(llm, lora)
+        except ValueError as error:  # e.g. no module called q_proj in this architecture
+            raise ValueError(f"cannot put LoRA on {list(config.lora_targets)} of this LLM: {error}") from None
+        for name, param in self.named_parameters():
+            param.requires_grad_(_is_adapter_or_projection(name))
+        self._trained = tuple(name for name, param in self.named_parameters() if param.requires_grad)
+        self.lamp = lamp
+        if lamp is not None:
+            lamp.eval()
+            for param in lamp.parameters():
+                param.requires_grad_(False)
+
+    # -- what is trained and saved ---------------------------------------------------------
+    @property
+    def trained_parameter_names(self) -> tuple[str, ...]:
+        return self._trained
+
+    def train(self, mode: bool = True) -> "Captioner":
+        super().train(mode)
+        if self.lamp is not None:
+            self.lamp.eval()  # frozen: no dropout there, ever
+        return self
+
+    def state_dict(self, *args, destination=None, prefix: str = "", keep_vars: bool = False):
+        """Only the trained tensors (projection + LoRA): the base LLM and LaMP are referenced, not saved."""
+        full = super().state_dict(*args, destination=None, prefix=prefix, keep_vars=keep_vars)
+        kept = OrderedDict((k, v) for k, v in full.items() if k[len(prefix):] in self._trained)
+        if destination is not None:
+            destination.update(kept)
+            return destination
+        return kept
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        expected, given = set(self._trained), set(state_dict)
+        missing, unexpected = sorted(expected - given), sorted(given - expected)
+        if strict and (missing or unexpected):
+            raise ValueError(f"captioner weights do not match this model: missing {missing[:3]}"
+                             f"{' ...' if len(missing) > 3 else ''}, unexpected {unexpected[:3]}"
+                             f"{' ...' if len(unexpected) > 3 else ''} (another LLM or LoRA setting?)")
+        for name in expected & given:
+            current = self.get_parameter(name)
+            if tuple(state_dict[name].shape) != tuple(current.shape):
+                raise ValueError(f"captioner weight {name} has shape {tuple(state_dict[name].shape)}, "
+                                 f"this model expects {tuple(current.shape)} (another LLM?)")
+        result = super().load_state_dict({k: state_dict[k] for k in expected & given}, strict=False, assign=assign)
+        return result
+
+    # -- the model ---------------------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        return self.projection.weight.device
+
+    def prefix(self, query_outputs: torch.Tensor) -> torch.Tensor:
+        """(B, Q, H) LaMP query outputs -> (B, Q, E) soft prefix tokens."""
+        if query_outputs.ndim != 3 or query_outputs.shape[2] != self.config.query_dim:
+            raise ValueError(f"query outputs must be (batch, queries, {self.config.query_dim}); "
+                             f"got {tuple(query_outputs.shape)}")
+        return self.projection(query_outputs.to(self.device, self.projection.weight.dtype))
+
+    def tokenize_targets(self, captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Captions -> (B, T) token ids of caption + EOS (truncated to max_caption_tokens, the EOS
+        kept) and (B, T) real-token mask; right-padded with the pad token."""
+        eos, pad = self.tokenizer.eos_token_id, self.tokenizer.pad_token_id
+        limit = self.config.max_caption_tokens
+        rows = [self.tokenizer(text.strip(), add_special_tokens=False)["input_ids"][: limit - 1] + [eos]
+                for text in captions]
+        length = max(len(row) for row in rows)
+        ids = torch.full((len(rows), length), pad, dtype=torch.long)
+        mask = torch.zeros(len(rows), length, dtype=torch.bool)
+        for i, row in enumerate(rows):
+            ids[i, : len(row)] = torch.tensor(row)
+            mask[i, : len(row)] = True
+        return ids, mask
+
+    def forward(self, query_outputs: torch.Tensor, captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The training loss (through forward, so that DDP synchronises the gradients): see `loss`."""
+        return self.loss(query_outputs, captions)
+
+    def loss(self, query_outputs: torch.Tensor, captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean next-token cross-entropy over the caption + EOS tokens; returns (loss, token accuracy)."""
+        if len(captions) != query_outputs.shape[0]:
+            raise ValueError(f"{query_outputs.shape[0]} motions but {len(captions)} captions")
+        prefix = self.prefix(query_outputs)  # (B, Q, E)
+        ids, mask = self.tokenize_targets(captions)
+        ids, mask = ids.to(self.device), mask.to(self.device)
+        tokens = self.llm.get_input_embeddings()(ids)  # (B, T, E)
+        embeds = torch.cat([prefix, tokens.to(prefix.dtype)], dim=1)
+        attention = torch.cat([torch.ones(prefix.shape[:2], dtype=torch.long, device=self.device), mask.long()], 1)
+        labels = torch.cat([torch.full(prefix.shape[:2], -100, dtype=torch.long, device=self.device),
+                            ids.masked_fill(~mask, -100)], dim=1)
+        logits = self.llm(inputs_embeds=embeds, attention_mask=attention).logits  # (B, Q + T, V)
+        # position t predicts token t + 1; only caption and EOS targets count
+        shifted_logits, targets = logits[:, :-1].float(), labels[:, 1:]
+        loss = nn.functional.cross_entropy(shifted_logits.flatten(0, 1), targets.flatten(), ignore_index=-100)
+        real = targets != -100
+        accuracy = (shifted_logits.argmax(-1)[real] == targets[real]).float().mean().detach()
+        return loss, accuracy
+
+    @torch.no_grad()
+    def caption(self, query_outputs: torch.Tensor | None = None, *, features: torch.Tensor | None = None,
+                lengths: torch.Tensor | None = None, beams: int | None = None,
+                max_new_tokens: int | None = None) -> list[str]:
+        """Captions of a batch of motions: LaMP query outputs (B, Q, H), or frozen-VQ features (B, N, C)
+        with token `lengths` (B,) when built with a LaMP model. beams 1 = greedy; default the config's."""
+        if query_outputs is None:
+            if features is None or lengths is None:
+                raise ValueError("caption needs query_outputs, or features and lengths")
+            if self.lamp is None:
+                raise ValueError("this captioner has no LaMP model: pass query_outputs")
+            query_outputs = lamp_query_outputs(self.lamp, features.to(self.device), lengths.to(self.device))
+        beams = self.config.beams if beams is None else int(beams)
+        max_new_tokens = self.config.max_new_tokens if max_new_tokens is None else int(max_new_tokens)
+        if beams < 1 or max_new_tokens < 1:
+            raise ValueError(f"beams and max_new_tokens must be >= 1; got {beams} and {max_new_tokens}")
+        was_training = self.training
+        self.eval()
+        try:
+            prefix = self.prefix(query_outputs)
+            attention = torch.ones(prefix.shape[:2], dtype=torch.long, device=self.device)
+            out = self.llm.generate(
+                inputs_embeds=prefix, attention_mask=attention, max_new_tokens=max_new_tokens, num_beams=beams,
+                do_sample=False, eos_token_id=self.tokenizer.eos_token_id, pad_token_id=self.tokenizer.pad_token_id,
+                early_stopping=True if beams > 1 else False,
+            )
+        finally:
+            self.train(was_training)
+        # generate(inputs_embeds=...) returns only the new tokens
+        texts = self.tokenizer.batch_decode(out, skip_special_tokens=True)
+        return [" ".join(text.split()) for text in texts]
+
+
+def build_captioner(config: M2TConfig, lamp_model: nn.Module | None = None,
+                    cache_dir: str | os.PathLike | None = None) -> Captioner:
+    """A fresh captioner (random projection, zero-effect LoRA) on the LLM `config.llm`."""
+    llm, tokenizer = load_llm(config.llm, cache_dir)
+    for param in llm.parameters():
+        param.requires_grad_(False)
+    return Captioner(config, llm, tokenizer, lamp=lamp_model)
+
+
+def load_captioner(config: dict | M2TConfig, weights: str | os.PathLike, lamp_model: nn.Module | None = None,
+                   device: torch.device | str = "cpu", cache_dir: str | os.PathLike | None = None) -> Captioner:
+    """A trained captioner: `config` (M2TConfig or its dict), `weights` a safetensors file with the
+    projection and LoRA tensors, the base LLM from `config.llm`; in eval mode on `device`."""
+    from safetensors.torch import load_file
+
+    config = config if isinstance(config, M2TConfig) else M2TConfig.from_dict(config)
+    weights = Path(weights)
+    if not weights.is_file():
+        raise ValueError(f"captioner weights not found: {weights}")
+    if lamp_model is not None and lamp_model.bert_config.hidden_size != config.query_dim:
+        raise ValueError(f"the LaMP model's query width {lamp_model.bert_config.hidden_size} differs from the "
+                         f"captioner's query_dim {config.query_dim}")
+    try:
+        state = load_file(str(weights))
+    except Exception as error:
+        raise ValueError(f"{weights} cannot be read as safetensors: {error}") from None
+    captioner = build_captioner(config, lamp_model, cache_dir)
+    captioner.load_state_dict(state)
+    return captioner.to(device).eval()

@@ -1,0 +1,146 @@
+"""Stage 4 end to end on a tiny embedded corpus, a tiny random LaMP run and a tiny random Llama: the
+loss falls, only the projection and the LoRA adapter are saved, the run records what it builds on,
+a run loads back and captions deterministically, resume continues, and `eval m2t` writes the
+DESIGN.md keys for the beam, greedy and ground-truth rows with the family/side check."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from tests.backend.bundle_helpers import write_tiny_runs
+from tests.m2t_helpers import make_tiny_llm
+
+STEPS = 30
+TINY = {"train.batch_size": 8, "train.lr": 2e-2, "train.warmup_steps": 3, "train.checkpoint_every": 10,
+        "train.log_every": 5, "model.max_new_tokens": 8}
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
+
+
+@pytest.fixture(scope="module")
+def stage(tmp_path_factory, one_thread):
+    from training.corpus.writer import CorpusConfig, write_corpus
+    from training.stages.m2t import M2TRunRequest, train_m2t
+
+    root = tmp_path_factory.mktemp("m2t_stage")
+    data = root / "corpus"
+    write_corpus(data, CorpusConfig(motions=20, seed=0, workers=1, test_share=0.2))
+    vq_run, lamp_run = write_tiny_runs(root, num_queries=4)
+    for name in ("mean.npy", "std.npy"):  # a LaMP run keeps the normalisation of its VQ run
+        shutil.copy(vq_run / name, lamp_run / name)
+    llm = make_tiny_llm(root / "llm")
+    request = M2TRunRequest(data_dir=data, lamp_dir=lamp_run, out_dir=root / "m2t", llm=str(llm), max_steps=STEPS,
+                            progress=False, overrides=TINY)
+    result = train_m2t(request)
+    return {"root": root, "data": data, "lamp": lamp_run, "llm": llm, "run": root / "m2t", "result": result,
+            "request": request}
+
+
+def test_loss_falls_and_only_trained_tensors_are_saved(stage):
+    from safetensors.torch import load_file
+
+    records = [json.loads(line) for line in (stage["run"] / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in records if "loss" in r]
+    assert stage["result"].step == STEPS
+    assert losses[-1] < 0.8 * losses[0], losses
+    saved = load_file(str(stage["run"] / "model.safetensors"))
+    assert saved and all(name.startswith("projection.") or ".lora_" in name for name in saved)
+    assert any(".lora_A." in name for name in saved) and any(".lora_B." in name for name in saved)
+    checkpoint = next((stage["run"] / "checkpoints").iterdir())
+    assert set(load_file(str(checkpoint / "model.safetensors"))) == set(saved)
+
+
+def test_run_records_its_sources(stage):
+    config = json.loads((stage["run"] / "config.json").read_text())
+    assert config["stage"] == "m2t"
+    assert Path(config["builds_on"]["lamp"]) == stage["lamp"].resolve()
+    assert len(config["builds_on"]["lamp_weights_sha256"]) == 64
+    assert config["llm"]["packaged"] is False and Path(config["llm"]["source"]) == stage["llm"].resolve()
+    assert config["model"]["query_dim"] == 32 and config["model"]["num_queries"] == 4
+    assert config["model"]["lora_rank"] == 16 and config["model"]["lora_targets"] == ["q_proj", "v_proj"]
+
+
+def test_trained_run_loads_and_captions_deterministically(stage):
+    from training.data import HumanML3DReader
+    from training.eval.caption_metrics import embed_clips
+    from training.stages.m2t import load_m2t_run
+
+    trained = load_m2t_run(stage["run"])
+    base_ids = {name for name, p in trained.captioner.named_parameters() if not p.requires_grad}
+    assert not any(name.startswith("projection.") or ".lora_" in name for name in base_ids)
+    reader = HumanML3DReader(stage["data"])
+    clips = list(reader.clips("test", captions=True))[:3]
+    queries, pooled = embed_clips(trained, reader, clips)
+    assert queries.shape == (3, 4, 32) and pooled.shape[0] == 3
+    first = trained.captioner.caption(queries, beams=1)
+    assert first == trained.captioner.caption(queries, beams=1) and len(first) == 3
+    assert trained.captioner.caption(queries, beams=2) == load_m2t_run(stage["run"]).captioner.caption(queries, beams=2)
+
+
+def test_resume_continues_and_existing_run_is_protected(stage, tmp_path):
+    from dataclasses import replace
+
+    from training.stages.m2t import train_m2t
+
+    with pytest.raises(FileExistsError):
+        train_m2t(stage["request"])
+    out = tmp_path / "resumed"
+    train_m2t(replace(stage["request"], out_dir=out, max_steps=10))
+    result = train_m2t(replace(stage["request"], out_dir=out, max_steps=20, resume=True))
+    assert result.step == 20
+    steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(steps) and steps[-1] == 20
+
+
+def test_paper_preset_needs_an_llm_path():
+    from training.stages.m2t import resolve_preset
+
+    with pytest.raises(ValueError, match="OPT-2.7b"):
+        resolve_preset("paper")
+    assert resolve_preset("paper", llm="/models/opt-2.7b").model.llm == str(Path("/models/opt-2.7b").resolve())
+
+
+def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
+    from training.cli.main import main
+
+    out = tmp_path / "m2t.json"
+    code = main(["eval", "m2t", "--run", str(stage["run"]), "--data", str(stage["data"]), "--json", str(out),
+                 "--beam-clips", "4", "--beams", "2", "--bert", str(stage["root"] / "bert"), "--real", "none",
+                 "--device", "cpu"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "| Method |" in printed and "Ground truth (leave-one-out" in printed
+    figures = json.loads(out.read_text())
+    for key in ("bleu1", "bleu4", "rougeL", "cider", "bertscore", "top1", "top3", "mm_dist"):
+        assert key in figures and key in figures["greedy"] and key in figures["ground_truth"]
+    assert figures["settings"]["beam_clips"] == 4
+    for row in ("greedy", "beam", "ground_truth"):
+        assert 0.0 <= figures[row]["bleu1"] <= 100.0
+    checks = figures["family_side"]
+    assert checks["beam"]["n"] == 4
+    # the corpus's own captions name their generator key's families and sides
+    assert checks["ground_truth"]["n"] > 0 and checks["ground_truth"]["rate"] >= 0.8
+    assert main(["eval", "m2t", "--run", str(tmp_path / "none"), "--data", str(stage["data"])]) == 2
+
+
+def test_lamp_bertscore_of_motions_against_their_own_captions(stage):
+    import torch
+
+    from training.eval.caption_metrics import BertScorer, lamp_bertscore
+    from training.stages.m2t import load_m2t_run
+
+    trained = load_m2t_run(stage["run"])
+    bert = BertScorer(stage["root"] / "bert")
+    motion = torch.randn(3, 48, 263, generator=torch.Generator().manual_seed(0))
+    frames = torch.tensor([48, 40, 24])
+    _, captions = lamp_bertscore(trained, motion, frames, [["x"]] * 3, bert)
+    assert len(captions) == 3
+    own, again = lamp_bertscore(trained, motion, frames, [[c] if c.strip() else ["x"] for c in captions], bert)
+    assert again == captions
+    assert own == pytest.approx(100.0 * sum(bool(c.strip()) for c in captions) / 3, abs=1e-3)
+    with pytest.raises(ValueError, match="reference"):
+        lamp_bertscore(trained, motion, frames, [["x"]] * 2, bert)

@@ -1,0 +1,359 @@
+"""Captioning metrics (paper Table 4; FACTS.md §4) and the LaMP-M2T evaluation.
+
+Scorers (well-kept libraries, not our own):
+    corpus_scores(candidates, references) -> {bleu1, bleu4, rougeL, cider}
+        pycocoevalcap's Bleu(4), Rouge and Cider scorers (corpus-level BLEU, mean ROUGE-L and CIDEr-D
+        over the items), each candidate against all its references, after our own tokenisation
+        (`tokenize`: lowercase, words of letters/digits/apostrophes; not the PTB tokenizer, which
+        needs Java). Bleu's prints are silenced.
+    BertScorer(model_path=None, layer=None).f1(candidates, references) -> (n,) F1 per candidate
+        bert-score with a local BERT-family folder (default: the packaged all-MiniLM-L6-v2), the
+        given layer (default: the last), the best reference per candidate. Empty or whitespace-only
+        candidates score 0 and empty references are dropped before bert-score sees them (it crashes
+        on empty strings with transformers 5); no baseline rescaling (it needs a download), so the
+        values are raw F1, not comparable to the paper's rescaled 32.7.
+    family_side_agreement(caption, actions) -> bool
+        the caption (read by caption_checks.parse_caption) names every action family of the
+        corpus's generator key, the key's side where it has one, and no other family.
+
+`evaluate_m2t(trained, reader, split, ...)` captions every clip of a split greedily and at most
+`beam_clips` of them with beam search, scores both against all reference captions, and scores the
+ground truth's own leave-one-out captions (caption 0 against the others) as a reference row;
+R-Precision top-1/top-3 and MM-Dist of the captions come from the LaMP evaluator (text embeddings
+of the captions against the clips' pooled motion embeddings, batches of 32 in a fixed shuffled order).
+Figures are in Table 4's units: BLEU, ROUGE-L, CIDEr and BertScore x 100, R-Precision as fractions.
+
+`lamp_bertscore(trained, motion, frames, references, bert)` is the paper's LaMP-BertScore for
+generated motion (Table 1), for `eval t2m` to report.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+FIGURES = ("top1", "top3", "mm_dist", "bertscore", "bleu1", "bleu4", "rougeL", "cider")
+SCALED = ("bertscore", "bleu1", "bleu4", "rougeL", "cider")  # reported x 100, as in Table 4
+BATCH = 32
+
+# Generator-key families that caption_checks names differently, and the key parameter holding the side.
+CLAIM_ACTION = {"raise_arms": "raise", "stand": "idle"}
+SIDE_PARAMETER = {"kick": "side", "punch": "side", "wave": "side", "raise_arms": "side", "turn": "direction",
+                  "look_around": "first"}
+# Families whose captions may leave the side unsaid ("a person glances around"; "turns around" for a
+# half turn, which people rarely give a side); the others must state it.
+SIDE_OPTIONAL = {"look_around"}
+
+
+def _side_optional(action: dict) -> bool:
+    if action["family"] == "turn":
+        return float(action.get("params", {}).get("angle", 0)) >= 180
+    return action["family"] in SIDE_OPTIONAL
+
+
+def tokenize(text: str) -> list[str]:
+    """Lowercase words of letters, digits and inner apostrophes; punctuation dropped."""
+    return re.findall(r"[a-z0-9]+(?:'[a-z]+)*", text.lower().replace("’", "'"))
+
+
+def _joined(text: str) -> str:
+    return " ".join(tokenize(text))
+
+
+def corpus_scores(candidates: Sequence[str], references: Sequence[Sequence[str]]) -> dict[str, float]:
+    """BLEU@1, BLEU@4, ROUGE-L, CIDEr-D (fractions, CIDEr on its own 0..10 scale) of candidates
+    against their references. Items whose references are all empty are skipped; an empty candidate
+    scores as a caption with no matching words."""
+    from pycocoevalcap.bleu.bleu import Bleu
+    from pycocoevalcap.cider.cider import Cider
+    from pycocoevalcap.rouge.rouge import Rouge
+
+    if len(candidates) != len(references):
+        raise ValueError(f"{len(candidates)} candidates but {len(references)} reference lists")
+    gts, res = {}, {}
+    for index, (candidate, refs) in enumerate(zip(candidates, references)):
+        refs = [_joined(r) for r in refs if _joined(r)]
+        if refs:
+            gts[index] = refs
+            res[index] = [_joined(candidate)]
+    if not gts:
+        raise ValueError("no item has a non-empty reference caption")
+    with contextlib.redirect_stdout(io.StringIO()):  # Bleu prints its statistics
+        bleu, _ = Bleu(4).compute_score(gts, res)
+    rouge, _ = Rouge().compute_score(gts, res)
+    cider, _ = Cider().compute_score(gts, res)
+    return {"bleu1": float(bleu[0]), "bleu4": float(bleu[3]), "rougeL": float(rouge), "cider": float(cider)}
+
+
+class BertScorer:
+    """bert-score F1 with a local model, loaded once."""
+
+    def __init__(self, model_path: str | Path | None = None, layer: int | None = None,
+                 device: str | torch.device = "cpu", batch_size: int = 64):
+        import os
+
+        from bert_score import BERTScorer
+
+        from backend.models.lamp import resolve_bert_path
+
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        path = resolve_bert_path(model_path)
+        config_path = path / "config.json"
+        if not config_path.is_file():
+            raise ValueError(f"BertScore model folder {path} has no config.json")
+        model_config = json.loads(config_path.read_text())
+        layers = int(model_config["num_hidden_layers"])
+        layer = layers if layer is None else int(layer)
+        if not 1 <= layer <= layers:
+            raise ValueError(f"BertScore layer must be in 1..{layers} for {path}; got {layer}")
+        self.model_path, self.layer = path, layer
+        from transformers.utils import logging as hf_logging
+
+        verbosity, bars = hf_logging.get_verbosity(), hf_logging.is_progress_bar_enabled()
+        hf_logging.set_verbosity_error()
+        hf_logging.disable_progress_bar()
+        try:
+            self._scorer = BERTScorer(model_type=str(path), num_layers=layer, batch_size=batch_size,
+                                      device=str(device), idf=False, lang=None)
+        finally:
+            hf_logging.set_verbosity(verbosity)
+            if bars:
+                hf_logging.enable_progress_bar()
+        # A folder saved without a tokenizer length limit makes bert-score's truncation overflow.
+        positions = int(model_config.get("max_position_embeddings", 512))
+        tokenizer = self._scorer._tokenizer
+        if not tokenizer.model_max_length or tokenizer.model_max_length > positions:
+            tokenizer.model_max_length = positions
+
+    def f1(self, candidates: Sequence[str], references: Sequence[Sequence[str]]) -> np.ndarray:
+        """(n,) F1 of each candidate against its best reference; 0 for an empty candidate; NaN where
+        every reference is empty."""
+        if len(candidates) != len(references):
+            raise ValueError(f"{len(candidates)} candidates but {len(references)} reference lists")
+        scores = np.full(len(candidates), np.nan)
+        rows, cands, refs = [], [], []
+        for index, (candidate, item_refs) in enumerate(zip(candidates, references)):
+            kept = [r.strip() for r in item_refs if r and r.strip()]
+            if not kept:
+                continue
+            if not candidate or not candidate.strip():
+                scores[index] = 0.0
+                continue
+            rows.append(index)
+            cands.append(candidate.strip())
+            refs.append(kept)
+        if rows:
+            _, _, f1 = self._scorer.score(cands, refs)
+            scores[rows] = f1.cpu().numpy()
+        return scores
+
+
+def family_side_agreement(caption: str, actions: Sequence[dict]) -> bool:
+    """Does `caption` name the families of the generator key `actions` ([{family, params}]), each
+    lateral family's side, and no family outside the key?"""
+    from training.eval.caption_checks import parse_caption
+
+    claims = parse_caption(caption)
+    if not claims:
+        return False
+    wanted = {CLAIM_ACTION.get(a["family"], a["family"]) for a in actions}
+    named = {claim.action for claim in claims}
+    if named != wanted:
+        return False
+    for action in actions:
+        family = action["family"]
+        parameter = SIDE_PARAMETER.get(family)
+        side = action.get("params", {}).get(parameter) if parameter else None
+        if side not in ("left", "right", "both"):
+            continue
+        sides = {claim.side for claim in claims if claim.action == CLAIM_ACTION.get(family, family)}
+        if side in sides:
+            continue
+        if _side_optional(action) and sides == {None}:
+            continue
+        return False
+    return True
+
+
+# -- the evaluation --------------------------------------------------------------------------------
+def caption_row(candidates: Sequence[str], references: Sequence[Sequence[str]], text_embeddings: np.ndarray,
+                motion_embeddings: np.ndarray, bert: BertScorer, seed: int = 0) -> dict[str, float | None]:
+    """One Table 4 row: R-Precision (batches of 32 in a seeded shuffled order), MM-Dist, BertScore,
+    BLEU@1/@4, ROUGE-L, CIDEr; scaled as in the table."""
+    from training.eval.t2m_metrics import r_precision
+
+    row: dict[str, float] = {}
+    order = np.random.default_rng(seed).permutation(len(candidates))
+    if len(candidates) >= BATCH:
+        figures = r_precision(text_embeddings[order], motion_embeddings[order], batch=BATCH, top=3)
+        row.update(top1=figures["top1"], top3=figures["top3"], mm_dist=figures["mm_dist"])
+    else:
+        row.update(top1=None, top3=None, mm_dist=None)  # R-Precision needs one full batch of 32
+    row["bertscore"] = float(np.nanmean(bert.f1(candidates, references)))
+    row.update(corpus_scores(candidates, references))
+    for name in SCALED:
+        row[name] *= 100.0
+    return {name: row[name] for name in FIGURES}
+
+
+@dataclass
+class M2TReport:
+    figures: dict
+    samples: list[dict] = field(default_factory=list)
+
+    def markdown(self) -> str:
+        head = ("| Method | R-Prec. top-1 | top-3 | MM-Dist | BertScore | BLEU@1 | BLEU@4 | ROUGE-L | CIDEr |\n"
+                "|---|---|---|---|---|---|---|---|---|")
+        lines = [head]
+        settings = self.figures["settings"]
+        names = {"ground_truth": f"Ground truth (leave-one-out, n = {settings['ground_truth_clips']})",
+                 "beam": f"LaMP-M2T, beam {settings['beams']} (n = {settings['beam_clips']})",
+                 "greedy": f"LaMP-M2T, greedy (n = {settings['clips']})"}
+        for key in ("ground_truth", "beam", "greedy"):
+            row = self.figures.get(key)
+            if row:
+                lines.append(f"| {names[key]} | " + " | ".join(_format(row[name]) for name in FIGURES) + " |")
+        checks = self.figures.get("family_side")
+        if checks:
+            lines.append("")
+            lines.append("Caption names the generator key's action families and sides, and no other family: "
+                         + ", ".join(f"{key} {_format(value['rate'])} ({value['passed']}/{value['n']})"
+                                     for key, value in checks.items()))
+        lines.append("")
+        lines.append(f"BertScore: raw F1 x 100 with {settings['bertscore_model']} layer {settings['bertscore_layer']} "
+                     "(no baseline rescaling; not comparable to the paper's value).")
+        return "\n".join(lines)
+
+
+def _format(value: float) -> str:
+    return "n/a" if value is None or (isinstance(value, float) and np.isnan(value)) else f"{value:.3f}"
+
+
+@torch.no_grad()
+def embed_clips(trained, reader, clips: Sequence, batch_size: int = 32) -> tuple[torch.Tensor, np.ndarray]:
+    """(query outputs (N, Q, H) on the CPU, pooled LaMP motion embeddings (N, D)) of the clips'
+    first frames (as the captioner was trained: training.stages.m2t.clip_frames)."""
+    from backend.models.m2t import lamp_query_outputs
+    from training.stages.m2t import clip_frames
+
+    lamp = trained.lamp
+    device = trained.captioner.device
+    queries, pooled = [], []
+    for start in range(0, len(clips), batch_size):
+        chunk = clips[start:start + batch_size]
+        frames = [clip_frames(clip.length, trained.max_frames) for clip in chunk]
+        motion = torch.zeros(len(chunk), max(frames), reader.feature_dim)
+        for row, (clip, count) in enumerate(zip(chunk, frames)):
+            motion[row, :count] = torch.from_numpy(lamp.normalizer.normalize(reader.features(clip)[:count]).astype("float32"))
+        tokens = lamp.encoder(motion.to(device), torch.tensor(frames, device=device))
+        queries.append(lamp_query_outputs(lamp.model, tokens.features, tokens.lengths).float().cpu())
+        pooled.append(lamp.model.encode_motion(tokens.features, tokens.lengths).pooled.float().cpu().numpy())
+    return torch.cat(queries), np.concatenate(pooled)
+
+
+@torch.no_grad()
+def embed_texts(lamp_model, texts: Sequence[str], batch_size: int = 64) -> np.ndarray:
+    return np.concatenate([lamp_model.encode_text(list(texts[i:i + batch_size])).float().cpu().numpy()
+                           for i in range(0, len(texts), batch_size)])
+
+
+def generate_captions(captioner, queries: torch.Tensor, beams: int, batch_size: int, max_new_tokens: int | None = None,
+                      progress: Callable[[str], None] | None = None) -> list[str]:
+    out: list[str] = []
+    for start in range(0, queries.shape[0], batch_size):
+        out += captioner.caption(queries[start:start + batch_size], beams=beams, max_new_tokens=max_new_tokens)
+        if progress:
+            progress(f"{'greedy' if beams == 1 else f'beam {beams}'}: {len(out)}/{queries.shape[0]} clips captioned")
+    return out
+
+
+def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[dict]] | None = None,
+                 beams: int = 5, beam_clips: int = 200, batch_size: int = 16, bert: BertScorer | None = None,
+                 max_clips: int | None = None, seed: int = 0, samples: int = 10,
+                 progress: Callable[[str], None] | None = None) -> M2TReport:
+    """Table 4 rows for `trained` (training.stages.m2t.TrainedM2T) on `split` of `reader`; `keys`
+    maps source ids to generator-key actions for the family/side check (None: no check)."""
+    say = progress or (lambda message: None)
+    clips = [clip for clip in reader.clips(split, captions=True)
+             if any(caption.text.strip() for caption in clip.captions)]
+    if max_clips is not None:
+        clips = clips[:max_clips]
+    if not clips:
+        raise ValueError(f"{reader.root}: split {split!r} has no captioned clips")
+    bert = bert or BertScorer()
+    references = [[caption.text for caption in clip.captions] for clip in clips]
+    queries, motion = embed_clips(trained, reader, clips)
+    say(f"embedded {len(clips)} clips")
+    lamp_model = trained.lamp.model
+
+    figures: dict = {}
+    greedy = generate_captions(trained.captioner, queries, 1, batch_size, progress=say)
+    figures["greedy"] = caption_row(greedy, references, embed_texts(lamp_model, greedy), motion, bert, seed)
+    beam_rows = np.sort(np.random.default_rng(seed).permutation(len(clips))[:min(beam_clips, len(clips))])
+    beam = generate_captions(trained.captioner, queries[beam_rows], beams, max(1, batch_size // beams) * 2,
+                             progress=say) if beams > 1 else [greedy[i] for i in beam_rows]
+    figures["beam"] = caption_row(beam, [references[i] for i in beam_rows], embed_texts(lamp_model, beam),
+                                  motion[beam_rows], bert, seed)
+
+    loo = [i for i, refs in enumerate(references) if sum(bool(r.strip()) for r in refs) >= 2]
+    gt_candidates = [next(r for r in references[i] if r.strip()) for i in loo]
+    gt_references = [[r for r in references[i] if r.strip()][1:] for i in loo]
+    if loo:
+        figures["ground_truth"] = caption_row(gt_candidates, gt_references, embed_texts(lamp_model, gt_candidates),
+                                              motion[loo], bert, seed)
+
+    if keys is not None:
+        checks = {}
+        for name, texts, rows in (("greedy", greedy, range(len(clips))), ("beam", beam, beam_rows),
+                                  ("ground_truth", gt_candidates, loo)):
+            judged = [(text, keys[clips[i].source_id]) for text, i in zip(texts, rows) if clips[i].source_id in keys]
+            passed = sum(family_side_agreement(text, actions) for text, actions in judged)
+            checks[name] = {"passed": passed, "n": len(judged), "rate": passed / len(judged) if judged else None}
+        figures["family_side"] = checks
+    figures["settings"] = {
+        "split": split, "clips": len(clips), "beams": beams, "beam_clips": int(len(beam_rows)),
+        "ground_truth_clips": len(loo), "batch": BATCH, "seed": seed, "evaluator": "lamp",
+        "bertscore_model": str(bert.model_path), "bertscore_layer": bert.layer,
+        "units": "BLEU, ROUGE-L, CIDEr, BertScore x 100; R-Precision fractions",
+    }
+    beam_of = {int(row): text for row, text in zip(beam_rows, beam)}
+    shown = [{"id": clips[i].id, "greedy": greedy[i], "beam": beam_of[int(i)], "references": references[i]}
+             for i in beam_rows[:samples]]  # clips with both decodings
+    return M2TReport(figures=figures, samples=shown)
+
+
+def read_key_actions(data_dir: str | Path) -> dict[str, list[dict]] | None:
+    """source id -> generator-key actions ([{family, params}]) from <data>/keys, None without keys/."""
+    from training.eval.retrieval import read_generator_keys
+
+    keys = read_generator_keys(data_dir)
+    return None if keys is None else {source: json.loads(value) for source, value in keys.items()}
+
+
+@torch.no_grad()
+def lamp_bertscore(trained, motion: torch.Tensor, frames: torch.Tensor, references: Sequence[Sequence[str]],
+                   bert: BertScorer, batch_size: int = 32) -> tuple[float, list[str]]:
+    """LaMP-BertScore (paper Table 1): greedy captions of motions (e.g. Stage 3's generations for the
+    test prompts; motion (B, T, D) normalised with the LaMP run's normaliser, `frames` (B,) real
+    frames) BertScored against the prompts' ground-truth captions. Returns (mean F1 x 100, captions).
+    `trained` is a training.stages.m2t.TrainedM2T on the same LaMP run as the motions' evaluator."""
+    from backend.models.m2t import lamp_query_outputs
+
+    if motion.shape[0] != len(references) or frames.shape[0] != len(references):
+        raise ValueError(f"{motion.shape[0]} motions, {frames.shape[0]} lengths, {len(references)} reference lists")
+    device = trained.captioner.device
+    captions: list[str] = []
+    for start in range(0, motion.shape[0], batch_size):
+        rows = slice(start, start + batch_size)
+        tokens = trained.lamp.encoder(motion[rows].to(device), frames[rows].to(device))
+        queries = lamp_query_outputs(trained.lamp.model, tokens.features, tokens.lengths)
+        captions += trained.captioner.caption(queries, beams=1)
+    return float(np.nanmean(bert.f1(captions, references))) * 100.0, captions
