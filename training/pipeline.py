@@ -162,7 +162,9 @@ def _store_evaluation(config: PipelineConfig, bundle_dir: Path) -> None:
 
 
 def _t2m_eval_extra(config: PipelineConfig) -> list[str]:
-    return ["--repeats", str(config.eval_repeats), "--max-prompts", str(config.eval_prompts), "--checks"]
+    # decoded as the bundle decodes: with the refined decoder
+    return ["--repeats", str(config.eval_repeats), "--max-prompts", str(config.eval_prompts), "--checks",
+            "--vq", str(_runs(config)["vq_refined"])]
 
 
 STEPS: tuple[Step, ...] = (

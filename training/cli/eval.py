@@ -128,6 +128,8 @@ def _add_t2m_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, default=None, help="generation iterations (default: the run's)")
     parser.add_argument("--mm-texts", type=int, default=32, help="prompts per repeat for multimodality")
     parser.add_argument("--mm-generations", type=int, default=10, help="generations per prompt for multimodality")
+    parser.add_argument("--vq", default=None, metavar="RUN",
+                        help="decode with this VQ run instead of the recorded one (a decoder refinement of it)")
     parser.add_argument("--checks", action="store_true",
                         help="also judge generations of the held-out prompts (heldout.json) with the caption checkers")
 
@@ -143,7 +145,7 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
         raise UserError("--repeats must be at least 1")
     try:
         device = resolve_device(args.device)
-        trained = load_t2m_run(args.run, device)
+        trained = load_t2m_run(args.run, device, vq_dir=args.vq)
         reader = HumanML3DReader(args.data)
         if reader.skeleton.name != trained.config["data"]["skeleton"]:
             raise ValueError(f"{args.data} holds {reader.skeleton.name} data; the run was trained on "
@@ -184,6 +186,79 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_m2t_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--beams", type=int, default=5, help="beam width of the beam-search row (default 5)")
+    parser.add_argument("--beam-clips", type=int, default=200, help="clips captioned with beam search (default 200)")
+    parser.add_argument("--max-clips", type=int, default=None, help="evaluate at most this many clips (default: all)")
+    parser.add_argument("--batch-size", type=int, default=16, help="motions captioned at once (greedy)")
+    parser.add_argument("--bert", default=None, help="BertScore model folder (default: the packaged all-MiniLM-L6-v2)")
+    parser.add_argument("--bert-layer", type=int, default=None, help="BertScore layer (default: the model's last)")
+    parser.add_argument("--lamp", default=None, help="LaMP run to use instead of the one the M2T run records")
+    parser.add_argument("--real", default=None,
+                        help="real clips with human captions in the HumanML3D layout with a test.txt (default: "
+                             "../shared/data/cmu_kit14 when present; 'none' to skip): captions beside references")
+
+
+def _real_captions(trained, real_dir: Path, beams: int) -> list[dict]:
+    """Captions of the real clips' test split beside their human references (no threshold)."""
+    from training.data import HumanML3DReader
+    from training.eval.caption_metrics import embed_clips
+
+    reader = HumanML3DReader(real_dir)
+    clips = [clip for clip in reader.clips("test", captions=True) if clip.captions]
+    if not clips:
+        return []
+    queries, _ = embed_clips(trained, reader, clips)
+    greedy = trained.captioner.caption(queries, beams=1)
+    beam = trained.captioner.caption(queries, beams=beams) if beams > 1 else greedy
+    return [{"id": clip.id, "greedy": g, "beam": b, "references": [c.text for c in clip.captions]}
+            for clip, g, b in zip(clips, greedy, beam)]
+
+
+def evaluate_m2t_command(args: argparse.Namespace) -> int:
+    from backend.models.lamp import BertFolderError
+    from backend.models.llm import LLMSourceError
+    from training.data import DataError, HumanML3DReader
+    from training.eval.caption_metrics import BertScorer, evaluate_m2t, read_key_actions
+    from training.infra import CheckpointError, resolve_device
+    from training.stages.m2t import load_m2t_run
+
+    if args.beams < 1 or args.beam_clips < 1 or args.batch_size < 1:
+        raise UserError("--beams, --beam-clips and --batch-size must be at least 1")
+    try:
+        device = resolve_device(args.device)
+        trained = load_m2t_run(args.run, device, lamp_dir=args.lamp)
+        reader = HumanML3DReader(args.data)
+        if reader.skeleton.name != trained.config["data"]["skeleton"]:
+            raise ValueError(f"{args.data} holds {reader.skeleton.name} data; the run was trained on "
+                             f"{trained.config['data']['skeleton']}")
+        if args.split not in reader.available_splits():
+            raise ValueError(f"{args.data} has no {args.split}.txt")
+        bert = BertScorer(args.bert, args.bert_layer, device=device)
+        report = evaluate_m2t(trained, reader, args.split, keys=read_key_actions(args.data), beams=args.beams,
+                              beam_clips=args.beam_clips, batch_size=args.batch_size, bert=bert,
+                              max_clips=args.max_clips, progress=lambda message: print(message, flush=True))
+        real_dir = None if args.real == "none" else Path(args.real) if args.real else _default_real_data()
+        real = []
+        if real_dir is not None and (real_dir / "test.txt").is_file() and reader.skeleton.name == "t2m":
+            real = _real_captions(trained, real_dir, args.beams)
+        elif args.real not in (None, "none"):
+            raise ValueError(f"{real_dir} has no test.txt")
+    except (DataError, CheckpointError, BertFolderError, LLMSourceError, ValueError) as error:
+        raise UserError(str(error)) from None
+    print(report.markdown())
+    for title, rows in (("Sample captions", report.samples), ("Real clips (human captions)", real)):
+        if rows:
+            print(f"\n{title}:")
+            for row in rows:
+                print(f"- {row['id']}: greedy \"{row['greedy']}\" | beam \"{row['beam']}\" | "
+                      f"reference \"{row['references'][0]}\"")
+    headline = report.figures["beam"]
+    _write_json(args.json_path, {**headline, **report.figures, "samples": report.samples, "real": real,
+                                 "weights": str(trained.weights)})
+    return 0
+
+
 # target -> (help, evaluate function)
 TARGETS: dict[str, tuple[str, Callable[[argparse.Namespace], int]]] = {
     "vq": ("reconstruction of a VQ-VAE run: MPJPE, feature L1, codebook usage, perplexity", evaluate_vq_command),
@@ -191,11 +266,15 @@ TARGETS: dict[str, tuple[str, Callable[[argparse.Namespace], int]]] = {
                   "LaMP-as-evaluator R-Precision and MM-Dist", evaluate_retrieval_command),
     "t2m": ("text-to-motion generation of a T2M run with LaMP as evaluator (MoMask's protocol): R-Precision "
             "top-1/2/3, FID, MM-Dist, Diversity, Multimodality", evaluate_t2m_command),
+    "m2t": ("motion captioning of an M2T run (Table 4): BLEU@1/@4, ROUGE-L, CIDEr, BertScore, and R-Precision "
+            "and MM-Dist of the captions with LaMP as evaluator; beam and greedy rows, ground truth leave-one-out",
+            evaluate_m2t_command),
 }
 # target -> its own arguments, beyond the common ones
 TARGET_ARGUMENTS: dict[str, Callable[[argparse.ArgumentParser], None]] = {
     "retrieval": _add_retrieval_arguments,
     "t2m": _add_t2m_arguments,
+    "m2t": _add_m2t_arguments,
 }
 
 

@@ -327,6 +327,22 @@ class TrainedLamp:
     weights: Path
 
 
+def check_vq_matches(vq, recorded_sha256: str) -> None:
+    """The VQ run a later stage was trained on, or a decoder refinement of it (`vq --refine`): same
+    encoder and codebook, so the same codes. Raises ValueError otherwise."""
+    from training.stages.vq import frozen_part_sha256
+
+    if sha256_file(vq.weights) == recorded_sha256:
+        return
+    refines = vq.config.get("refines") or {}
+    if refines.get("weights_sha256") == recorded_sha256:
+        if frozen_part_sha256(vq.model.state_dict()) != refines.get("frozen_sha256"):
+            raise ValueError(f"{vq.weights}: a refinement whose encoder or codebook differs from its source")
+        return
+    raise ValueError(f"{vq.weights} is not the VQ-VAE this run was trained with (SHA-256 differs), nor a "
+                     "decoder refinement of it")
+
+
 def load_lamp_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None,
                   which: str = "best") -> TrainedLamp:
     """A LaMP run's model (best.safetensors, else model.safetensors, else the newest checkpoint) and
@@ -338,8 +354,7 @@ def load_lamp_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu"
     if config.get("stage") != STAGE:
         raise ValueError(f"{run.config_path}: stage is {config.get('stage')!r}, expected {STAGE!r}")
     vq = load_vq_run(vq_dir or config["builds_on"]["vq"], device)
-    if sha256_file(vq.weights) != config["builds_on"]["vq_weights_sha256"]:
-        raise ValueError(f"{vq.weights} is not the VQ-VAE this LaMP run was trained with (SHA-256 differs)")
+    check_vq_matches(vq, config["builds_on"]["vq_weights_sha256"])
     model = LampModel.from_bert(LampConfig.from_dict(config["model"]))
     candidates = ([run.path / BEST_WEIGHTS] if which == "best" else []) + [run.model_path]
     weights = next((path for path in candidates if path.is_file()), None)
