@@ -17,20 +17,59 @@ bl_info = {
 
 
 def _classes():
-    from . import operators, preferences
+    from . import backend_operators, operators, panel, preferences, properties
 
-    return preferences.CLASSES + operators.CLASSES
+    return preferences.CLASSES + properties.CLASSES + operators.CLASSES + backend_operators.CLASSES + panel.CLASSES
 
 
 def register():
     import bpy
 
+    from . import properties
+
     for cls in _classes():
         bpy.utils.register_class(cls)
+    properties.register()
+    bpy.app.handlers.load_pre.append(bpy.app.handlers.persistent(_cancel_job_on_load))  # every file load
+    _autostart()
 
 
 def unregister():
     import bpy
 
+    from . import properties
+    from .session import SESSION
+
+    SESSION.shutdown()  # stops the backend process
+    if _cancel_job_on_load in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.remove(_cancel_job_on_load)
+    properties.unregister()
     for cls in reversed(_classes()):
         bpy.utils.unregister_class(cls)
+
+
+def _cancel_job_on_load(*_args):
+    """Opening another file drops the request in flight: its answer belongs to the old file."""
+    from .session import SESSION
+
+    if SESSION.job is not None:
+        SESSION.job.cancel()
+
+
+def _autostart():
+    """Start the backend soon after loading when the preferences say so (UI only: a timer, which
+    never fires under -b or in the bpy module, runs the start operator once Blender is up)."""
+    import bpy
+
+    from . import preferences
+
+    prefs = preferences.get_preferences(bpy.context)
+    if prefs is None or not prefs.autostart or bpy.app.background:
+        return
+
+    def start():
+        if bpy.ops.lamp.backend_start.poll():
+            bpy.ops.lamp.backend_start()
+        return None
+
+    bpy.app.timers.register(start, first_interval=1.0)

@@ -57,6 +57,41 @@ def normalize(vectors: np.ndarray) -> np.ndarray:
     return vectors / np.maximum(norm, EPS)
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(..., 3) x (..., 3) -> (..., 3); written out because np.cross costs more than the arithmetic."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def inverse_3x3(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) invertible matrices -> (..., 3, 3) inverses, by cofactors. Written out because a
+    LAPACK call per tiny matrix (np.linalg.inv / solve) costs milliseconds on a busy machine."""
+    m = np.asarray(m, dtype=np.float64)
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    inv = np.empty(m.shape)
+    inv[..., 0, 0], inv[..., 0, 1], inv[..., 0, 2] = e * i - f * h, c * h - b * i, b * f - c * e
+    inv[..., 1, 0], inv[..., 1, 1], inv[..., 1, 2] = f * g - d * i, a * i - c * g, c * d - a * f
+    inv[..., 2, 0], inv[..., 2, 1], inv[..., 2, 2] = d * h - e * g, b * g - a * h, a * e - b * d
+    det = a * inv[..., 0, 0] + b * inv[..., 1, 0] + c * inv[..., 2, 0]
+    return inv / det[..., None, None]
+
+
+def affine_inverse(m: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) affine matrices (last row 0 0 0 1) -> (..., 4, 4) inverses."""
+    m = np.asarray(m, dtype=np.float64)
+    linear = inverse_3x3(m[..., :3, :3])
+    out = np.zeros(m.shape)
+    out[..., :3, :3] = linear
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", linear, m[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def matrix_from_quaternion(q: np.ndarray) -> np.ndarray:
     """(..., 4) quaternions (w, x, y, z), normalised first as Blender does -> (..., 3, 3)."""
     q = normalize(np.asarray(q, dtype=np.float64))
@@ -78,23 +113,23 @@ def quaternion_from_matrix(m: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (w, x, y, z), w >= 0 where possible."""
     m = np.asarray(m, dtype=np.float64)
     trace = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    # Each row of candidates is 4 * (one component) squared; take the largest for stability.
-    squares = np.stack(
-        [1 + trace, 1 + 2 * m[..., 0, 0] - trace, 1 + 2 * m[..., 1, 1] - trace, 1 + 2 * m[..., 2, 2] - trace], axis=-1
-    )
-    best = np.argmax(squares, axis=-1)
-    root = np.sqrt(np.maximum(np.take_along_axis(squares, best[..., None], -1)[..., 0], EPS))
-    s = 0.5 / root
-    candidates = np.stack(
-        [
-            np.stack([0.5 * root, (m[..., 2, 1] - m[..., 1, 2]) * s, (m[..., 0, 2] - m[..., 2, 0]) * s, (m[..., 1, 0] - m[..., 0, 1]) * s], -1),
-            np.stack([(m[..., 2, 1] - m[..., 1, 2]) * s, 0.5 * root, (m[..., 0, 1] + m[..., 1, 0]) * s, (m[..., 0, 2] + m[..., 2, 0]) * s], -1),
-            np.stack([(m[..., 0, 2] - m[..., 2, 0]) * s, (m[..., 0, 1] + m[..., 1, 0]) * s, 0.5 * root, (m[..., 1, 2] + m[..., 2, 1]) * s], -1),
-            np.stack([(m[..., 1, 0] - m[..., 0, 1]) * s, (m[..., 0, 2] + m[..., 2, 0]) * s, (m[..., 1, 2] + m[..., 2, 1]) * s, 0.5 * root], -1),
-        ],
-        axis=-2,
-    )
-    q = np.take_along_axis(candidates, best[..., None, None], -2)[..., 0, :]
+    # Row k of this symmetric matrix is 4 q_k q, so the row of the largest diagonal entry (4 q_k^2)
+    # divided by 2 sqrt of that entry gives q without dividing by a small component.
+    k = np.empty(m.shape[:-2] + (4, 4))
+    k[..., 0, 0] = 1 + trace
+    k[..., 1, 1] = 1 + 2 * m[..., 0, 0] - trace
+    k[..., 2, 2] = 1 + 2 * m[..., 1, 1] - trace
+    k[..., 3, 3] = 1 + 2 * m[..., 2, 2] - trace
+    k[..., 0, 1] = k[..., 1, 0] = m[..., 2, 1] - m[..., 1, 2]
+    k[..., 0, 2] = k[..., 2, 0] = m[..., 0, 2] - m[..., 2, 0]
+    k[..., 0, 3] = k[..., 3, 0] = m[..., 1, 0] - m[..., 0, 1]
+    k[..., 1, 2] = k[..., 2, 1] = m[..., 0, 1] + m[..., 1, 0]
+    k[..., 1, 3] = k[..., 3, 1] = m[..., 0, 2] + m[..., 2, 0]
+    k[..., 2, 3] = k[..., 3, 2] = m[..., 1, 2] + m[..., 2, 1]
+    diagonal = np.diagonal(k, axis1=-2, axis2=-1)
+    best = np.argmax(diagonal, axis=-1)[..., None]
+    row = np.take_along_axis(k, best[..., None], -2)[..., 0, :]
+    q = row * (0.5 / np.sqrt(np.maximum(np.take_along_axis(diagonal, best, -1), EPS)))
     q = np.where(q[..., :1] < 0, -q, q)
     return normalize(q)
 
@@ -156,7 +191,7 @@ def pose_matrices(rig: RigRest, basis: np.ndarray) -> np.ndarray:
         if parent < 0:
             pose[:, bone] = rest[bone] @ basis[:, bone]
         else:
-            relative = np.linalg.inv(rest[parent]) @ rest[bone]
+            relative = affine_inverse(rest[parent]) @ rest[bone]
             pose[:, bone] = pose[:, parent] @ relative @ basis[:, bone]
     return pose
 

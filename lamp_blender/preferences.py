@@ -1,5 +1,5 @@
-"""Add-on preferences: where the backend lives and how it is started (the process manager that uses
-them comes later). bl_idname is the package, which differs between a legacy add-on ("lamp_blender")
+"""Add-on preferences: where the backend lives and how it is started (backend_process.py starts it;
+session.py turns these into its configuration). bl_idname is the package, which differs between a legacy add-on ("lamp_blender")
 and an installed extension ("bl_ext.<repo>.lamp_blender")."""
 
 from __future__ import annotations
@@ -30,12 +30,23 @@ class LampPreferences(bpy.types.AddonPreferences):
         subtype="DIR_PATH",
         default=DEFAULT_BUNDLE,
     )
+    checkout: bpy.props.StringProperty(
+        name="Checkout",
+        description="Folder of the LaMP checkout that holds the backend package (empty: found from the interpreter, "
+                    "<checkout>/.venv/bin/python)",
+        subtype="DIR_PATH",
+    )
+    library_root: bpy.props.StringProperty(
+        name="Libraries",
+        description="Folder whose sub-folders are the motion libraries the backend serves "
+                    "(empty: <checkout>/libraries)",
+        subtype="DIR_PATH",
+    )
     device: bpy.props.EnumProperty(
         name="Device",
         items=[
-            ("auto", "Automatic", "GPU when the backend finds one, else CPU"),
-            ("cpu", "CPU", "Run the models on the CPU"),
-            ("cuda", "CUDA", "Run the models on an NVIDIA GPU"),
+            ("auto", "Automatic", "The backend uses a GPU when it finds one (CUDA, Apple MPS), else the CPU"),
+            ("cpu", "CPU", "Run the models on the CPU (CUDA GPUs are hidden from the backend process)"),
         ],
         default="auto",
     )
@@ -51,11 +62,26 @@ class LampPreferences(bpy.types.AddonPreferences):
     def draw(self, context):
         layout = self.layout
         layout.prop(self, "backend_python")
+        layout.prop(self, "checkout")
         layout.prop(self, "bundle")
+        layout.prop(self, "library_root")
         row = layout.row()
         row.prop(self, "device")
         row.prop(self, "port")
         layout.prop(self, "autostart")
+        from .session import SESSION
+
+        process = SESSION.process
+        row = layout.row()
+        if process is not None and process.running:
+            row.label(text=f"Backend running (pid {process.pid}, port {process.client.port})", icon="CHECKMARK")
+            row.operator("lamp.backend_stop", text="Stop")
+            row.operator("lamp.backend_start", text="Restart")
+        else:
+            row.label(text="Backend not running", icon="X")
+            row.operator("lamp.backend_start", text="Start")
+        if process is not None and process.last_report:
+            layout.label(text=process.last_report, icon="INFO")
 
 
 def get_preferences(context):

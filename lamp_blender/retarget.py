@@ -23,6 +23,9 @@ import numpy as np
 from . import skeleton_data
 from .armature_math import (
     RigRest,
+    affine_inverse,
+    cross,
+    inverse_3x3,
     basis_matrices,
     continuous_hemispheres,
     matrix_from_quaternion,
@@ -55,7 +58,7 @@ def swing_matrices(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = normalize(a)
     b_norm = np.linalg.norm(b, axis=-1, keepdims=True)
     b = np.where(b_norm > 1e-9, b / np.maximum(b_norm, 1e-12), a)
-    v = np.cross(a, b)
+    v = cross(a, b)
     c = np.sum(a * b, axis=-1)
     skew = np.zeros(a.shape[:-1] + (3, 3))
     skew[..., 0, 1], skew[..., 0, 2] = -v[..., 2], v[..., 1]
@@ -68,7 +71,7 @@ def swing_matrices(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         # pi about an axis normal to a: pick the world axis least aligned with a
         a_flip = a[near_opposite]
         helper = np.eye(3)[np.argmin(np.abs(a_flip), axis=-1)]
-        axis = normalize(np.cross(a_flip, helper))
+        axis = normalize(cross(a_flip, helper))
         rotation[near_opposite] = 2 * axis[..., :, None] * axis[..., None, :] - np.eye(3)
     return rotation
 
@@ -203,7 +206,7 @@ def retarget_to_rig(
         raise ValueError(f"joints must have shape (T, {skeleton_data.NUM_JOINTS}, 3), got {joints.shape}")
     bone_indices = tuple(int(b) for b in bone_indices)
     object_matrix = np.asarray(rig.object_matrix, dtype=np.float64)
-    to_armature = np.linalg.inv(object_matrix)
+    to_armature = affine_inverse(object_matrix)
     rest = np.asarray(rig.rest, dtype=np.float64)
     num_frames = joints.shape[0]
 
@@ -227,7 +230,7 @@ def retarget_to_rig(
     ancestors = [nearest_mapped_ancestor(bone) for bone in bone_indices]
     padded = np.concatenate([joint_delta, np.broadcast_to(np.eye(3), (num_frames, 1, 3, 3))], axis=1)
     parent_delta = padded[:, [a if a >= 0 else len(bone_indices) for a in ancestors]]
-    rest_rotation = np.stack([_orthonormal(rest[bone, :3, :3]) for bone in bone_indices])  # (22, 3, 3)
+    rest_rotation = _orthonormal(rest[list(bone_indices), :3, :3])  # (22, 3, 3)
     basis_rotation = (
         np.swapaxes(rest_rotation, -1, -2) @ np.swapaxes(parent_delta, -1, -2) @ joint_delta @ rest_rotation
     )
@@ -246,21 +249,27 @@ def retarget_to_rig(
         basis = np.broadcast_to(np.eye(4), (num_frames, 4, 4)).copy()
         if bone in joint_of_bone:
             basis[:, :3, :3] = basis_rotation[:, joint_of_bone[bone]]
-        local = rest[bone] if parent_pose is None else parent_pose @ np.linalg.inv(rest[rig.parents[bone]]) @ rest[bone]
+        local = rest[bone] if parent_pose is None else parent_pose @ affine_inverse(rest[rig.parents[bone]]) @ rest[bone]
         parent_pose = local @ basis
     if parent_pose is None:  # a root bone without parents: one constant chain
         chain = rest[root_bone]
-        root_location = np.linalg.solve(chain[:3, :3], (root_head - chain[:3, 3]).T).T
+        root_location = (root_head - chain[:3, 3]) @ inverse_3x3(chain[:3, :3]).T
     else:
-        chain = parent_pose @ np.linalg.inv(rest[lineage[-1]]) @ rest[root_bone]
-        root_location = np.linalg.solve(chain[:, :3, :3], (root_head - chain[:, :3, 3])[..., None])[..., 0]
+        chain = parent_pose @ affine_inverse(rest[lineage[-1]]) @ rest[root_bone]
+        root_location = np.einsum("tij,tj->ti", inverse_3x3(chain[:, :3, :3]), root_head - chain[:, :3, 3])
     return RigMotion(bone_indices, continuous_hemispheres(quaternions), root_location)
 
 
-def _orthonormal(matrix: np.ndarray) -> np.ndarray:
-    """The rotation part of a (3, 3) matrix that may carry scale."""
-    u, _, vt = np.linalg.svd(matrix)
-    return u @ vt
+def _orthonormal(matrices: np.ndarray) -> np.ndarray:
+    """The rotation part of (N, 3, 3) matrices that may carry scale (those without keep their values)."""
+    matrices = np.asarray(matrices, dtype=np.float64)
+    gram = np.swapaxes(matrices, -1, -2) @ matrices
+    scaled = np.abs(gram - np.eye(3)).max(axis=(-1, -2)) > 1e-9
+    out = matrices.copy()
+    if np.any(scaled):
+        u, _, vt = np.linalg.svd(matrices[scaled])
+        out[scaled] = u @ vt
+    return out
 
 
 def joints_from_pose(rig: RigRest, pose: np.ndarray, bone_indices) -> np.ndarray:

@@ -121,11 +121,16 @@ def motion_for_rig(obj, joints) -> tuple[BoneMap, retarget.RigMotion]:
     return bone_map, motion
 
 
-def _key_fcurve(fcurve, frames: np.ndarray, values: np.ndarray) -> None:
-    points = fcurve.keyframe_points
-    points.add(len(frames))
-    points.foreach_set("co", np.stack([frames, values], axis=-1).astype(np.float32).ravel())
-    fcurve.update()  # handles for the default (Bezier, auto-clamped) interpolation: no overshoot
+def _key_fcurves(fcurves, frames: np.ndarray, values: np.ndarray) -> None:
+    """One key per frame on each F-curve: values (T, C) for the C curves, frames (T,)."""
+    co = np.empty((values.shape[1], len(frames), 2), dtype=np.float32)  # (curve, key, (frame, value))
+    co[:, :, 0] = frames
+    co[:, :, 1] = values.T
+    for fcurve, keys in zip(fcurves, co):
+        points = fcurve.keyframe_points
+        points.add(len(frames))
+        points.foreach_set("co", keys.ravel())
+        fcurve.update()  # handles for the default (Bezier, auto-clamped) interpolation: no overshoot
 
 
 def _bone_path(bone_name: str, channel: str) -> str:
@@ -148,8 +153,7 @@ def write_motion(obj, bone_map: BoneMap, motion: retarget.RigMotion, name: str, 
     channels = [(_bone_path(b, "rotation_quaternion"), axis, b) for b in bone_map.bones for axis in range(4)]
     channels += [(_bone_path(root, "location"), axis, root) for axis in range(3)]
     values = np.concatenate([motion.quaternions.reshape(len(frames), -1), motion.root_location], axis=1)
-    for fcurve, column in zip(action_compat.new_fcurves(action, channels), values.T):
-        _key_fcurve(fcurve, frames, column)
+    _key_fcurves(action_compat.new_fcurves(action, channels), frames, values)
     for bone_name in bone_map.bones:
         obj.pose.bones[bone_name].rotation_mode = "QUATERNION"
     if assign:

@@ -43,6 +43,22 @@ except RuntimeError as error:
 print("RESULT " + json.dumps(result))
 """
 
+GENERATE_SCRIPT = r"""
+import json, sys
+import bpy
+zip_path, bundle = sys.argv[1], sys.argv[2]
+bpy.ops.wm.read_homefile(use_empty=True)
+bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+prefs = bpy.context.preferences.addons["bl_ext.user_default.lamp_blender"].preferences
+prefs.bundle = bundle  # the interpreter (and from it the checkout) come from the zip's defaults
+scene = bpy.context.scene
+scene.lamp.prompt, scene.lamp.seconds = "a person walks", 1.2
+result = {"generate": sorted(bpy.ops.lamp.generate())}
+result["actions"] = sorted(a.name for a in bpy.data.actions)
+result["stop"] = sorted(bpy.ops.lamp.backend_stop())
+print("RESULT " + json.dumps(result))
+"""
+
 LEGACY_SCRIPT = r"""
 import json, sys
 import bpy
@@ -142,3 +158,9 @@ def test_loads_as_a_legacy_addon(tmp_path):
     result = _run_blender_script(LEGACY_SCRIPT, [], user_dir, tmp_path)
     assert result["loaded"] and result["enabled"] and result["create"] == ["FINISHED"]
     assert result["backend_python"] == ""  # no build step, no baked-in default
+
+
+def test_installed_extension_generates_with_the_backend_its_preferences_name(built_zip, tiny_backend_files, tmp_path):
+    bundle, _ = tiny_backend_files
+    result = _run_blender_script(GENERATE_SCRIPT, [built_zip, bundle], tmp_path / "blender_user", tmp_path)
+    assert result == {"generate": ["FINISHED"], "actions": ["a person walks"], "stop": ["FINISHED"]}

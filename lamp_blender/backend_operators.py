@@ -1,0 +1,503 @@
+"""Operators that talk to the backend: generate, caption, search, apply a hit, add to a library,
+continue and in-between, and starting / stopping the backend.
+
+Each one is prepared on the main thread (read and check everything in the file; any problem is
+reported and nothing changes), then its request runs as a Job off the main thread, then the answer
+is applied on the main thread. In the UI (invoke) a modal timer polls the job, so Blender stays
+responsive, shows progress in the sidebar and cancels on Esc or the panel's Cancel button; under
+`blender -b`, in the bpy module and from scripts (execute) the same job is waited for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import bpy
+
+from . import motion_edit, motions, preferences, rig, skeleton_data
+from .client import BackendError
+from .jobs import Job, JobState
+from .session import SESSION
+
+POLL_SECONDS = 0.1
+NO_CAPTIONING = "this bundle has no captioning stage (m2t): caption needs a bundle made with --m2t"
+
+
+@dataclass
+class Prepared:
+    """A checked request: `work(client)` runs on the worker thread, `apply(context, result)` on the
+    main thread and returns the report line."""
+
+    label: str
+    work: Callable[[Any], Any]
+    apply: Callable[[Any, Any], str]
+
+
+class _BackendOperator:
+    """Mix-in: subclasses define prepare(context) -> Prepared (raising RigError / ValueError /
+    BackendError for a bad state)."""
+
+    _job: Job | None = None
+    _timer = None
+
+    @classmethod
+    def poll(cls, context):
+        if SESSION.busy:
+            if hasattr(cls, "poll_message_set"):  # Blender 3.0+
+                cls.poll_message_set("LaMP is busy with another request")
+            return False
+        return context.mode == "OBJECT"
+
+    def _prepared_or_report(self, context) -> Prepared | None:
+        try:
+            return self.prepare(context)
+        except (rig.RigError, ValueError, BackendError) as error:
+            self.report({"ERROR"}, str(error))
+            return None
+
+    def _start(self, context, prepared: Prepared) -> Job:
+        process = SESSION.backend(preferences.get_preferences(context))
+
+        def work(job: Job):
+            job.set_progress(0.1, "waiting for the backend" if process.running else "starting the backend")
+
+            def request(client):
+                job.set_progress(0.3, "waiting for the answer")
+                return prepared.work(client)
+
+            result = process.call(request)
+            job.set_progress(0.9, "applying")
+            return result
+
+        job = Job(work, prepared.label).start()
+        SESSION.job = job
+        return job
+
+    def execute(self, context):
+        prepared = self._prepared_or_report(context)
+        if prepared is None:
+            return {"CANCELLED"}
+        job = self._start(context, prepared)
+        job.wait()
+        return self._finish(context, job, prepared)
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        prepared = self._prepared_or_report(context)
+        if prepared is None:
+            return {"CANCELLED"}
+        self._prepared = prepared
+        self._job = self._start(context, prepared)
+        window_manager = context.window_manager
+        self._timer = window_manager.event_timer_add(POLL_SECONDS, window=context.window)
+        window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        job = self._job
+        if event.type == "ESC" and event.value == "PRESS":
+            job.cancel()
+        elif event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        _redraw_sidebars(context)
+        if job.poll() is JobState.RUNNING:
+            return {"PASS_THROUGH"}
+        context.window_manager.event_timer_remove(self._timer)
+        return self._finish(context, job, self._prepared)
+
+    def _finish(self, context, job: Job, prepared: Prepared):
+        if SESSION.job is job:
+            SESSION.job = None
+        state = job.poll()
+        _redraw_sidebars(context)
+        if state is JobState.CANCELLED:
+            self.report({"WARNING"}, f"{prepared.label} cancelled; nothing changed")
+            return {"CANCELLED"}
+        if state is JobState.FAILED:
+            error = job.error
+            known = isinstance(error, (BackendError, rig.RigError, ValueError))
+            self.report({"ERROR"}, str(error) if known else f"{prepared.label} failed: {type(error).__name__}: {error}")
+            return {"CANCELLED"}
+        try:
+            message = prepared.apply(context, job.result)
+        except (rig.RigError, ValueError, BackendError) as error:
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        self.report({"INFO"}, message)
+        return {"FINISHED"}
+
+
+def _redraw_sidebars(context) -> None:
+    """Redraw only the 3D views' sidebars (the progress line), not the whole viewports."""
+    screen = getattr(context, "screen", None)
+    for area in screen.areas if screen is not None else ():
+        if area.type == "VIEW_3D":
+            for region in area.regions:
+                if region.type == "UI":
+                    region.tag_redraw()
+
+
+def _settings(context):
+    return context.scene.lamp
+
+
+def _generation_options(settings) -> dict:
+    custom = not settings.use_bundle_defaults
+    return {
+        "guidance": float(settings.guidance) if custom else None,
+        "iterations": int(settings.iterations) if custom else None,
+    }
+
+
+def _seconds_to_frames(seconds: float) -> int:
+    return int(round(seconds * skeleton_data.FPS))
+
+
+class LAMP_OT_generate(_BackendOperator, bpy.types.Operator):
+    """Generate motion from the prompt: one action per sample on the target armature (a new
+    SMPL-style armature when there is none); the scene is set to 20 fps, the motion's own rate"""
+
+    bl_idname = "lamp.generate"
+    bl_label = "Generate from Text"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def prepare(self, context) -> Prepared:
+        settings = _settings(context)
+        prompt = settings.prompt.strip()
+        if not prompt:
+            raise ValueError("the prompt is empty: describe the motion first")
+        obj = motions.target_armature(context, settings.target)
+        seconds = round(min(float(settings.seconds), motions.MAX_FRAMES / skeleton_data.FPS), 2)
+        seed, samples = int(settings.seed), int(settings.samples)
+        options = _generation_options(settings)
+        target_name = obj.name if obj is not None else None
+
+        def work(client):
+            return client.generate(prompt, seconds=seconds, seed=seed, samples=samples, **options)
+
+        def apply(context, response):
+            samples_out = motions.sample_joints(response)
+            target = bpy.data.objects.get(target_name) if target_name else None
+            if target_name and target is None:
+                raise rig.RigError(f"the armature '{target_name}' was deleted while generating")
+            recorded = {"seconds": seconds, "guidance": response.get("guidance", options["guidance"]),
+                        "iterations": response.get("iterations", options["iterations"]), "samples": samples}
+            armature, actions = motions.apply_samples(context, target, samples_out, prompt, recorded)
+            return (f"generated {len(actions)} action(s) on '{armature.name}': {', '.join(a.name for a in actions)} "
+                    f"(scene set to {int(skeleton_data.FPS)} fps)")
+
+        return Prepared("Generating", work, apply)
+
+
+class LAMP_OT_caption(_BackendOperator, bpy.types.Operator):
+    """Describe the active armature's action in words (stored as the action's 'lamp_caption')"""
+
+    bl_idname = "lamp.caption"
+    bl_label = "Caption Selected Action"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def prepare(self, context) -> Prepared:
+        obj, action = motions.active_armature_action(context)
+        joints = motions.action_joints(obj, action)
+        action_name = action.name
+
+        def work(client):
+            try:
+                return client.caption(joints)
+            except BackendError as error:
+                if error.status in (404, 405, 409, 501):
+                    raise BackendError(NO_CAPTIONING, error.status) from None
+                raise
+
+        def apply(context, response):
+            captions = response.get("captions") if isinstance(response, dict) else None
+            if not captions or not isinstance(captions[0], str):
+                raise BackendError("the backend answered without a caption")
+            target = bpy.data.actions.get(action_name)
+            if target is None:
+                raise rig.RigError(f"the action '{action_name}' was deleted while captioning")
+            target["lamp_caption"] = captions[0]
+            return f"'{action_name}': {captions[0]}"
+
+        return Prepared("Captioning", work, apply)
+
+
+def _fill_hits(context, library: str, response) -> str:
+    hits = response.get("hits") if isinstance(response, dict) else None
+    if hits is None:
+        raise BackendError("the backend answered the search without hits")
+    settings = _settings(context)
+    settings.hits.clear()
+    for hit in hits:
+        item = settings.hits.add()
+        item.motion_id, item.score = str(hit.get("id", "")), float(hit.get("score", 0.0))
+        item.caption, item.library = str(hit.get("caption", "")), library
+    settings.hit_index = 0
+    best = f": best '{hits[0].get('id')}' ({hits[0].get('caption', '')})" if hits else ""
+    return f"{len(hits)} motion(s) found in library '{library}'{best}"
+
+
+def _library_name(settings) -> str:
+    name = settings.library.strip()
+    if not name:
+        raise ValueError("no library named: set the library in the LaMP panel")
+    return name
+
+
+class LAMP_OT_search(_BackendOperator, bpy.types.Operator):
+    """Search the motion library for motions matching the search text"""
+
+    bl_idname = "lamp.search"
+    bl_label = "Search Library"
+    bl_options = {"REGISTER", "UNDO"}  # it fills the scene's result list
+
+    def prepare(self, context) -> Prepared:
+        settings = _settings(context)
+        text = settings.search_text.strip()
+        if not text:
+            raise ValueError("the search text is empty: describe the motion to look for")
+        library, k = _library_name(settings), int(settings.k)
+        return Prepared("Searching", lambda client: client.search(library, text=text, k=k),
+                        lambda context, response: _fill_hits(context, library, response))
+
+
+class LAMP_OT_find_similar(_BackendOperator, bpy.types.Operator):
+    """Search the motion library for motions like the active armature's action"""
+
+    bl_idname = "lamp.find_similar"
+    bl_label = "Find Similar Motions"
+    bl_options = {"REGISTER", "UNDO"}  # it fills the scene's result list
+
+    def prepare(self, context) -> Prepared:
+        settings = _settings(context)
+        obj, action = motions.active_armature_action(context)
+        joints = motions.action_joints(obj, action)
+        library, k = _library_name(settings), int(settings.k)
+        return Prepared("Searching", lambda client: client.search(library, joints=joints, k=k),
+                        lambda context, response: _fill_hits(context, library, response))
+
+
+class LAMP_OT_apply_hit(_BackendOperator, bpy.types.Operator):
+    """Put the selected search result on the armature as a new action"""
+
+    bl_idname = "lamp.apply_hit"
+    bl_label = "Apply"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def prepare(self, context) -> Prepared:
+        settings = _settings(context)
+        if not 0 <= settings.hit_index < len(settings.hits):
+            raise ValueError("no search result selected: search first")
+        hit = settings.hits[settings.hit_index]
+        motion_id, library, caption = hit.motion_id, hit.library, hit.caption
+        obj = motions.target_armature(context, settings.target)
+        target_name = obj.name if obj is not None else None
+
+        def work(client):
+            try:
+                return client.library_motion(library, motion_id)
+            except BackendError as error:
+                if error.status in (404, 405):
+                    raise BackendError(f"the backend cannot send motion '{motion_id}' of library '{library}' "
+                                       f"({error})", error.status) from None
+                raise
+
+        def apply(context, response):
+            joints = motions.sample_joints({"samples": [{"seed": 0, "joints": response.get("joints")}]})
+            target = bpy.data.objects.get(target_name) if target_name else None
+            armature, actions = motions.apply_samples(context, target, [(None, joints[0][1])], motion_id,
+                                                      {"library": library, "library_id": motion_id, "caption": caption})
+            return f"applied '{motion_id}' to '{armature.name}' as '{actions[0].name}' (scene set to 20 fps)"
+
+        return Prepared("Fetching", work, apply)
+
+
+class LAMP_OT_add_to_library(_BackendOperator, bpy.types.Operator):
+    """Index every action of this file that drives the active humanoid armature into the library
+    (captions: the action's caption or prompt)"""
+
+    bl_idname = "lamp.add_to_library"
+    bl_label = "Add Actions to Library"
+
+    def prepare(self, context) -> Prepared:
+        settings = _settings(context)
+        library = _library_name(settings)
+        obj = context.active_object
+        if obj is None or obj.type != "ARMATURE":
+            raise rig.RigError("select the armature whose actions to add (the active object is not one)")
+        rig.humanoid_bone_map(obj)
+        entries, skipped = [], []
+        for action in bpy.data.actions:
+            try:
+                joints = motions.action_joints(obj, action)
+            except rig.RigError:
+                skipped.append(action.name)
+                continue
+            captions = [str(action[key]) for key in ("lamp_caption", "lamp_prompt") if key in action.keys()]
+            entries.append({"id": motions.library_id(action.name), "joints": joints, "captions": captions[:1],
+                            "tags": ["blender"]})
+        if not entries:
+            raise rig.RigError(f"no action of this file can be read on '{obj.name}'")
+        ids = [e["id"] for e in entries]
+        if len(set(ids)) != len(ids):
+            raise ValueError("two actions give the same library id: rename one of them")
+
+        def work(client):
+            if library not in client.libraries():
+                client.create_library(library)
+            return client.add_motions(library, entries)
+
+        def apply(context, response):
+            note = f" (skipped {len(skipped)} that do not fit this armature)" if skipped else ""
+            return f"added {len(entries)} action(s) to library '{library}', now {response.get('count', '?')} motions{note}"
+
+        return Prepared("Adding to library", work, apply)
+
+
+def _inpaint_apply(obj_name: str, action_name: str, prompt: str, plan, joints, kind: str, seed: int):
+    def apply(context, response):
+        (_, answer), *_ = motions.sample_joints(response)
+        edited = motion_edit.splice(joints, plan, answer)
+        obj = bpy.data.objects.get(obj_name)
+        if obj is None:
+            raise rig.RigError(f"the armature '{obj_name}' was deleted meanwhile")
+        _, actions = motions.apply_samples(context, obj, [(seed, edited)], f"{action_name} {kind}",
+                                           {"source_action": action_name, "edit": kind})
+        actions[0]["lamp_prompt"] = prompt
+        return f"'{actions[0].name}': {len(joints)} -> {len(edited)} frames (scene set to 20 fps)"
+
+    return apply
+
+
+def _inpaint_prompt(settings, action) -> str:
+    prompt = settings.prompt.strip() or str(action.get("lamp_prompt", "")).strip()
+    if not prompt:
+        raise ValueError("the prompt is empty: describe how the motion should go on")
+    return prompt
+
+
+class LAMP_OT_continue_action(_BackendOperator, bpy.types.Operator):
+    """Extend the active action by the prompt's motion (a new action; the original stays)"""
+
+    bl_idname = "lamp.continue_action"
+    bl_label = "Continue Action"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def prepare(self, context) -> Prepared:
+        settings = _settings(context)
+        obj, action = motions.active_armature_action(context)
+        prompt = _inpaint_prompt(settings, action)
+        joints = rig.read_joints(obj, action)
+        plan = motion_edit.plan_continuation(joints, _seconds_to_frames(settings.continue_seconds))
+        seed, options = int(settings.seed), _generation_options(settings)
+
+        def work(client):
+            return client.inpaint(prompt, plan.context, plan.keep, frames=plan.frames, seed=seed, **options)
+
+        return Prepared("Continuing", work, _inpaint_apply(obj.name, action.name, prompt, plan, joints, "continued", seed))
+
+
+class LAMP_OT_inbetween(_BackendOperator, bpy.types.Operator):
+    """Regenerate the chosen frames of the active action from the prompt, keeping the frames around
+    them (a new action; the original stays)"""
+
+    bl_idname = "lamp.inbetween"
+    bl_label = "In-between"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def prepare(self, context) -> Prepared:
+        settings = _settings(context)
+        obj, action = motions.active_armature_action(context)
+        prompt = _inpaint_prompt(settings, action)
+        joints = rig.read_joints(obj, action)
+        start = int(round(action.frame_range[0]))
+        plan = motion_edit.plan_inbetween(joints, settings.inbetween_first - start, settings.inbetween_last - start)
+        seed, options = int(settings.seed), _generation_options(settings)
+
+        def work(client):
+            return client.inpaint(prompt, plan.context, plan.keep, frames=plan.frames, seed=seed, **options)
+
+        return Prepared("In-betweening", work, _inpaint_apply(obj.name, action.name, prompt, plan, joints, "in-between", seed))
+
+
+class LAMP_OT_cancel(bpy.types.Operator):
+    """Cancel the running LaMP request (its answer is dropped; nothing changes)"""
+
+    bl_idname = "lamp.cancel"
+    bl_label = "Cancel"
+
+    @classmethod
+    def poll(cls, context):
+        return SESSION.busy
+
+    def execute(self, context):
+        SESSION.job.cancel()
+        return {"FINISHED"}
+
+
+class LAMP_OT_backend_start(bpy.types.Operator):
+    """Start (or restart) the LaMP backend with the current preferences"""
+
+    bl_idname = "lamp.backend_start"
+    bl_label = "Start Backend"
+
+    @classmethod
+    def poll(cls, context):
+        return not SESSION.busy
+
+    def execute(self, context):
+        process = SESSION.backend(preferences.get_preferences(context))
+        job = Job(lambda job: process.start(), "Starting the backend").start()
+        SESSION.job = job
+        if not bpy.app.background:  # the UI: do not freeze while the models load; a timer clears the job
+            bpy.app.timers.register(_backend_start_watcher(job), first_interval=POLL_SECONDS)
+            self.report({"INFO"}, "starting the backend")
+            return {"FINISHED"}
+        state = job.wait()
+        SESSION.job = None
+        if state is not JobState.DONE:
+            self.report({"ERROR"}, str(job.error))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"backend running (pid {process.pid}, port {process.client.port})")
+        return {"FINISHED"}
+
+
+def _backend_start_watcher(job: Job):
+    def watch():
+        for window in bpy.context.window_manager.windows:
+            for area in window.screen.areas:
+                area.tag_redraw()
+        if job.poll() is JobState.RUNNING:
+            return POLL_SECONDS
+        if SESSION.job is job:
+            SESSION.job = None
+        if job.poll() is JobState.FAILED and SESSION.process is not None:
+            SESSION.process.last_report = str(job.error)
+        return None
+
+    return watch
+
+
+class LAMP_OT_backend_stop(bpy.types.Operator):
+    """Stop the LaMP backend (it starts again on the next request)"""
+
+    bl_idname = "lamp.backend_stop"
+    bl_label = "Stop Backend"
+
+    @classmethod
+    def poll(cls, context):
+        return not SESSION.busy and SESSION.process is not None and SESSION.process.running
+
+    def execute(self, context):
+        SESSION.process.stop()
+        self.report({"INFO"}, "backend stopped")
+        return {"FINISHED"}
+
+
+CLASSES = (
+    LAMP_OT_generate, LAMP_OT_caption, LAMP_OT_search, LAMP_OT_find_similar, LAMP_OT_apply_hit,
+    LAMP_OT_add_to_library, LAMP_OT_continue_action, LAMP_OT_inbetween, LAMP_OT_cancel,
+    LAMP_OT_backend_start, LAMP_OT_backend_stop,
+)

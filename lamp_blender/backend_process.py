@@ -1,0 +1,257 @@
+"""The backend process: start `<python> -m backend serve --port 0`, read its one JSON ready line,
+wait until /v1/health says the models are loaded, restart it once if it crashes, stop it on
+unregister and when Blender exits. No bpy here: the batch script and the tests use it as it is.
+
+    process = BackendProcess(BackendConfig(python="/path/to/checkout/.venv/bin/python", bundle=...))
+    result = process.call(lambda client: client.generate("a person walks"))
+    process.stop()
+
+The backend also stops by itself when Blender dies (`--parent-pid`: it watches this process), so a
+crash of Blender leaves no server behind.
+"""
+
+from __future__ import annotations
+
+import atexit
+import collections
+import json
+import os
+import queue
+import subprocess
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, TypeVar
+
+from .client import NOT_RUNNING, BackendClient, BackendError, BackendUnreachable
+
+Result = TypeVar("Result")
+
+LOG_LINES = 40  # of the backend's output kept for error reports
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """How to start the backend. python: the interpreter of the environment with the backend (the
+    checkout's .venv/bin/python); checkout: the folder holding the `backend` package (empty: derived
+    from python, <checkout>/.venv/bin/python); bundle, library_root: empty for the backend's defaults."""
+
+    python: str
+    bundle: str = ""
+    library_root: str = ""
+    checkout: str = ""
+    port: int = 0
+    device: str = "auto"  # "cpu" hides CUDA from the backend; serve picks the device itself otherwise
+    ready_timeout_s: float = 300.0
+
+
+def checkout_from_python(python: str | os.PathLike) -> Path | None:
+    """The checkout whose .venv holds `python` (<root>/.venv/bin/python), when it has the backend."""
+    path = Path(python).absolute()
+    for candidate in path.parents[:4]:
+        if (candidate / "backend" / "__init__.py").is_file():
+            return candidate
+    return None
+
+
+class BackendProcess:
+    """One backend server process, started on demand and restarted at most once after a crash."""
+
+    def __init__(self, config: BackendConfig, restarts: int = 1):
+        self.config = config
+        self._restarts_left = restarts
+        self._lock = threading.RLock()
+        self._process: subprocess.Popen | None = None
+        self._client: BackendClient | None = None
+        self._log: collections.deque[str] = collections.deque(maxlen=LOG_LINES)
+        self.last_report = ""  # a line for the UI about the last crash or restart
+
+    # -- state ----------------------------------------------------------------------------------
+    @property
+    def running(self) -> bool:
+        return self._process is not None and self._process.poll() is None and self._client is not None
+
+    @property
+    def pid(self) -> int | None:
+        return self._process.pid if self._process is not None else None
+
+    @property
+    def client(self) -> BackendClient:
+        if not self.running:
+            raise BackendUnreachable(NOT_RUNNING)
+        return self._client
+
+    def log_tail(self, lines: int = 5) -> str:
+        return "\n".join(list(self._log)[-lines:])
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def command(self) -> tuple[list[str], dict, Path]:
+        """(argv, environment, working folder) of the server process; BackendError if misconfigured."""
+        config = self.config
+        if not config.python:
+            raise BackendError(f"{NOT_RUNNING} (set the backend Python interpreter there first)")
+        python = Path(config.python).expanduser()
+        if not python.is_file():
+            raise BackendError(f"backend Python {python} does not exist: set it in the LaMP preferences")
+        checkout = Path(config.checkout).expanduser() if config.checkout else checkout_from_python(python)
+        if checkout is None or not (checkout / "backend" / "__init__.py").is_file():
+            raise BackendError(f"no LaMP checkout (a folder with backend/) found for {python}: set the checkout "
+                               "folder in the LaMP preferences")
+        # the server also stops when this process (Blender) exits, even behind a launcher
+        argv = [str(python), "-m", "backend", "serve", "--port", str(config.port), "--parent-pid", str(os.getpid())]
+        if config.bundle:
+            argv += ["--bundle", str(Path(config.bundle).expanduser())]
+        if config.library_root:
+            argv += ["--library-root", str(Path(config.library_root).expanduser())]
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONHOME"}  # Blender's own Python home
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(checkout), os.environ.get("PYTHONPATH", "")) if p)
+        if config.device == "cpu":
+            env["CUDA_VISIBLE_DEVICES"] = ""
+        return argv, env, checkout
+
+    def start(self) -> BackendClient:
+        """Start the server (stopping a previous one) and wait until its models are loaded."""
+        with self._lock:
+            self.stop()
+            argv, env, checkout = self.command()
+            self._log.clear()
+            try:
+                process = subprocess.Popen(argv, cwd=checkout, env=env, stdin=subprocess.DEVNULL,
+                                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+            except OSError as error:
+                raise BackendError(f"cannot start the backend with {argv[0]}: {error}") from None
+            self._process = process
+            atexit.register(self.stop)
+            ready: queue.Queue = queue.Queue()
+            threading.Thread(target=self._read_stdout, args=(process, ready), daemon=True,
+                             name="lamp-backend-stdout").start()
+            threading.Thread(target=self._read_stderr, args=(process,), daemon=True,
+                             name="lamp-backend-stderr").start()
+            try:
+                announced = self._wait_for_ready_line(process, ready)
+                client = BackendClient(int(announced["port"]), str(announced["token"]))
+                self._wait_until_loaded(process, client)
+            except BaseException:
+                self.stop()
+                raise
+            self._client = client
+            return client
+
+    def ensure_running(self) -> BackendClient:
+        """The client of a running backend, starting it on first use (and once after a crash)."""
+        with self._lock:
+            if self.running:
+                return self._client
+            if self._process is not None:  # it was started and has exited since
+                self._after_crash()
+            return self.start()
+
+    def stop(self) -> None:
+        """Stop the server (SIGTERM, then SIGKILL after 10 s); a no-op when none runs."""
+        with self._lock:
+            process, self._process, self._client = self._process, None, None
+            atexit.unregister(self.stop)
+            if process is None:
+                return
+            if process.poll() is None:
+                process.terminate()
+                try:
+                    process.wait(10)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait(10)
+            for stream in (process.stdout, process.stderr):
+                if stream is not None:
+                    stream.close()
+
+    def call(self, request: Callable[[BackendClient], Result]) -> Result:
+        """request(client) against a running backend. A backend that dies during the request is
+        restarted (once) and reported as BackendError saying so."""
+        client = self.ensure_running()
+        try:
+            return request(client)
+        except BackendUnreachable:
+            with self._lock:
+                if self._process is not None and not self._exited_soon(self._process):
+                    raise
+                message = self._after_crash()
+                self.start()
+            raise BackendError(f"{message}; it has been restarted: run the operation again") from None
+
+    # -- internals ------------------------------------------------------------------------------
+    @staticmethod
+    def _exited_soon(process: subprocess.Popen, wait_s: float = 3.0) -> bool:
+        """A broken connection arrives before the dead process is reaped: give it a moment."""
+        try:
+            process.wait(wait_s)
+        except subprocess.TimeoutExpired:
+            return False
+        return True
+
+    def _after_crash(self) -> str:
+        """Note a crash of the started process; BackendError when no restart is left."""
+        code = self._process.poll() if self._process is not None else None
+        detail = self._log[-1] if self._log else ""
+        message = f"the backend stopped (exit code {code}{': ' + detail if detail else ''})"
+        self.stop()
+        if self._restarts_left <= 0:
+            self.last_report = f"{message} again; {NOT_RUNNING}"
+            raise BackendError(self.last_report)
+        self._restarts_left -= 1
+        self.last_report = message + "; restarted it"
+        return message
+
+    def _read_stdout(self, process: subprocess.Popen, ready: queue.Queue) -> None:
+        announced = False
+        for line in process.stdout:
+            line = line.strip()
+            if not announced and line.startswith("{"):
+                try:
+                    ready.put(json.loads(line))
+                    announced = True
+                    continue
+                except ValueError:
+                    pass
+            if line:
+                self._log.append(line)
+
+    def _read_stderr(self, process: subprocess.Popen) -> None:
+        for line in process.stderr:
+            if line.strip():
+                self._log.append(line.rstrip())
+
+    def _wait_for_ready_line(self, process: subprocess.Popen, ready: queue.Queue) -> dict:
+        deadline = time.monotonic() + self.config.ready_timeout_s
+        while time.monotonic() < deadline:
+            try:
+                announced = ready.get(timeout=0.1)
+            except queue.Empty:
+                if process.poll() is not None:
+                    time.sleep(0.1)  # let the readers collect the last lines
+                    raise BackendError(f"the backend exited while starting (exit code {process.returncode}): "
+                                       f"{self.log_tail(1) or 'no output'}") from None
+                continue
+            if isinstance(announced, dict) and "port" in announced and "token" in announced:
+                return announced
+            raise BackendError(f"the backend's ready line is not {{port, token}}: {announced}")
+        raise BackendError(f"the backend did not report ready within {self.config.ready_timeout_s:.0f} s")
+
+    def _wait_until_loaded(self, process: subprocess.Popen, client: BackendClient) -> None:
+        deadline = time.monotonic() + self.config.ready_timeout_s
+        while True:
+            if process.poll() is not None:
+                raise BackendError(f"the backend exited while loading its models (exit code {process.returncode}): "
+                                   f"{self.log_tail(1) or 'no output'}")
+            try:
+                health = client.health()
+            except BackendUnreachable:
+                health = {"status": "loading"}
+            status = health.get("status")
+            if status == "ready":
+                return
+            if status != "loading":
+                raise BackendError(f"the backend could not load its models: {health.get('error', status)}")
+            if time.monotonic() > deadline:
+                raise BackendError(f"the backend did not load its models within {self.config.ready_timeout_s:.0f} s")
+            time.sleep(0.1)

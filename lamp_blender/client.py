@@ -1,0 +1,143 @@
+"""The HTTP client of the LaMP backend: standard library only (Blender's Python has no requests).
+
+    client = BackendClient(port, token)
+    client.generate("a person walks", seconds=4.0, samples=2)   # {fps, frames, samples: [{seed, joints}]}
+
+Every failure becomes a BackendError whose message a user can act on (it is shown as an operator
+report), never a urllib traceback. `status` is the HTTP status when the backend answered, else None.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+
+NOT_RUNNING = "backend not running: start it in the LaMP preferences"
+
+# Long enough for 16 samples of 196 frames on a CPU; health checks are quick.
+REQUEST_TIMEOUT_S = 600.0
+HEALTH_TIMEOUT_S = 5.0
+
+
+class BackendError(Exception):
+    """The backend could not answer the request (message says why and what to do)."""
+
+    def __init__(self, message: str, status: int | None = None):
+        super().__init__(message)
+        self.status = status
+
+
+class BackendUnreachable(BackendError):
+    """No answer at all: nothing listens, or the connection broke mid-request (the backend died)."""
+
+
+@dataclass(frozen=True)
+class BackendClient:
+    port: int
+    token: str
+    host: str = "127.0.0.1"
+    timeout: float = REQUEST_TIMEOUT_S
+
+    @property
+    def base_url(self) -> str:
+        return f"http://{self.host}:{self.port}/v1"
+
+    def request(self, method: str, path: str, body: dict | None = None, timeout: float | None = None) -> dict:
+        """JSON `body` to `path` (under /v1) -> the decoded JSON answer; BackendError otherwise."""
+        data = None if body is None else json.dumps(body).encode("utf-8")
+        headers = {"Authorization": f"Bearer {self.token}", "Accept": "application/json"}
+        if data is not None:
+            headers["Content-Type"] = "application/json"
+        request = urllib.request.Request(self.base_url + path, data=data, headers=headers, method=method)
+        try:
+            with urllib.request.urlopen(request, timeout=self.timeout if timeout is None else timeout) as response:
+                payload = response.read()
+        except urllib.error.HTTPError as error:
+            raise BackendError(_http_error_message(path, error.code, error.read()), error.code) from None
+        except (socket.timeout, TimeoutError):
+            raise BackendError(f"the backend did not answer {path} within {timeout or self.timeout:.0f} s") from None
+        except urllib.error.URLError as error:
+            reason = error.reason
+            if isinstance(reason, ConnectionRefusedError):
+                raise BackendUnreachable(NOT_RUNNING) from None
+            if isinstance(reason, (socket.timeout, TimeoutError)):
+                raise BackendError(f"the backend did not answer {path} within {timeout or self.timeout:.0f} s") from None
+            raise BackendUnreachable(f"cannot reach the backend ({reason}): {NOT_RUNNING}") from None
+        except (ConnectionError, OSError, urllib.error.ContentTooShortError) as error:
+            # http.client.RemoteDisconnected is a ConnectionResetError: the process went away mid-request
+            raise BackendUnreachable(f"the backend stopped answering during {path} ({type(error).__name__})") from None
+        try:
+            return json.loads(payload)
+        except ValueError:
+            raise BackendError(f"the backend sent something that is not JSON for {path}") from None
+
+    # -- endpoints (DESIGN.md section 2) ---------------------------------------------------------
+    def health(self) -> dict:
+        return self.request("GET", "/health", timeout=HEALTH_TIMEOUT_S)
+
+    def generate(self, text: str, seconds: float | None = None, frames: int | None = None, seed: int = 0,
+                 guidance: float | None = None, iterations: int | None = None, samples: int = 1) -> dict:
+        body = _without_none(text=text, seconds=seconds, frames=frames, seed=seed, guidance=guidance,
+                             iterations=iterations, samples=samples)
+        return self.request("POST", "/generate", body)
+
+    def inpaint(self, text: str, joints, keep: list[tuple[int, int]], frames: int | None = None, seed: int = 0,
+                guidance: float | None = None, iterations: int | None = None, samples: int = 1) -> dict:
+        """Regenerate the frames of `joints` (T, 22, 3) outside the [start, end) ranges `keep`;
+        `frames` (when longer than the input) extends the motion for a continuation."""
+        body = _without_none(text=text, joints=_as_list(joints), keep=[list(r) for r in keep], frames=frames,
+                             seed=seed, guidance=guidance, iterations=iterations, samples=samples)
+        return self.request("POST", "/inpaint", body)
+
+    def caption(self, joints) -> dict:
+        return self.request("POST", "/caption", {"joints": _as_list(joints)})
+
+    def search(self, library: str, text: str | None = None, joints=None, k: int = 5) -> dict:
+        body = _without_none(library=library, text=text, joints=None if joints is None else _as_list(joints), k=k)
+        return self.request("POST", "/search", body)
+
+    def libraries(self) -> list[str]:
+        return list(self.request("GET", "/libraries").get("libraries", []))
+
+    def create_library(self, name: str) -> dict:
+        return self.request("POST", "/libraries", {"name": name})
+
+    def library_motion(self, library: str, motion_id: str) -> dict:
+        """{id, joints (T, 22, 3), captions} of one motion of a library."""
+        return self.request("GET", f"/libraries/{library}/motions/{motion_id}")
+
+    def add_motions(self, library: str, motions: list[dict]) -> dict:
+        """motions: [{id, joints (T, 22, 3), captions: [...], tags: [...]}]"""
+        body = {"motions": [{**m, "joints": _as_list(m["joints"])} for m in motions]}
+        return self.request("POST", f"/libraries/{library}/motions", body)
+
+
+def _without_none(**fields) -> dict:
+    return {k: v for k, v in fields.items() if v is not None}
+
+
+def _as_list(array) -> list:
+    return array.tolist() if hasattr(array, "tolist") else list(array)
+
+
+def _http_error_message(path: str, status: int, payload: bytes) -> str:
+    """One line from the backend's error body ({"error": ...} or FastAPI's {"detail": ...})."""
+    try:
+        body = json.loads(payload)
+    except ValueError:
+        body = {}
+    message = body.get("error") if isinstance(body, dict) else None
+    if not message and isinstance(body, dict):
+        detail = body.get("detail")
+        if isinstance(detail, list):
+            message = "; ".join(str(d.get("msg", d)) if isinstance(d, dict) else str(d) for d in detail)
+        elif detail:
+            message = str(detail)
+    if status == 401:
+        return "the backend refused the token (another backend on that port?): restart it in the LaMP preferences"
+    if status == 503:
+        return f"the backend is not ready: {message or 'models are loading'}"
+    return f"backend {path} failed ({status}): {message or 'no details'}"

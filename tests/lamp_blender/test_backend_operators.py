@@ -1,0 +1,289 @@
+"""The backend operators end to end: bpy.ops.lamp.* in the bpy module against a real backend process
+(tiny random bundle: the motions are noise, so the tests check where they land, not what they show).
+In the bpy module an operator that reports an error raises RuntimeError carrying the report; the
+tests check that message and that the file did not change."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+import numpy as np
+import pytest
+
+from lamp_blender.backend_process import BackendConfig, BackendProcess
+from lamp_blender.client import NOT_RUNNING
+from tests.lamp_blender.backend_helpers import backend_config
+
+pytest.importorskip("torch", reason="the backend needs torch")
+
+
+def _snapshot(bpy):
+    scene = bpy.context.scene
+    return (
+        sorted(bpy.data.objects.keys()),
+        sorted(bpy.data.actions.keys()),
+        sorted(bpy.data.armatures.keys()),
+        scene.render.fps,
+        scene.frame_end,
+        [o.animation_data.action.name if o.animation_data and o.animation_data.action else None for o in bpy.data.objects],
+        {a.name: sorted(a.keys()) for a in bpy.data.actions},
+    )
+
+
+def _generate(bpy, prompt="a person walks forward", seconds=2.0, samples=1, seed=0):
+    settings = bpy.context.scene.lamp
+    settings.prompt, settings.seconds, settings.samples, settings.seed = prompt, seconds, samples, seed
+    return bpy.ops.lamp.generate()
+
+
+def _read_joints(obj, action=None):
+    from lamp_blender import rig
+
+    return rig.read_joints(obj, action)
+
+
+def test_generate_makes_an_armature_and_one_action_per_sample(bpy, backend_session):
+    bpy.context.scene.render.fps = 24
+    assert _generate(bpy, samples=2, seed=5) == {"FINISHED"}
+    obj = bpy.context.active_object
+    assert obj.type == "ARMATURE" and obj.name.startswith("LaMP_SMPL")
+    names = ["a person walks forward #5", "a person walks forward #6"]
+    assert all(n in bpy.data.actions for n in names)
+    first = bpy.data.actions[names[0]]
+    assert first.use_fake_user and obj.animation_data.action == first
+    assert first["lamp_prompt"] == "a person walks forward" and first["lamp_seed"] == 5
+    assert first["lamp_seconds"] == pytest.approx(2.0) and first["lamp_frames"] == 40
+    assert "lamp_guidance" in first.keys() and "lamp_iterations" in first.keys()
+    scene = bpy.context.scene
+    assert (scene.render.fps, scene.frame_start, scene.frame_end) == (20, 1, 40)
+    # the motion on the rig is the backend's: its root path is carried exactly
+    answer = backend_session.client.generate("a person walks forward", seconds=2.0, seed=5, samples=2)
+    for sample, name in zip(answer["samples"], names):
+        expected = np.asarray(sample["joints"])
+        back = _read_joints(obj, bpy.data.actions[name])
+        assert back.shape == expected.shape == (40, 22, 3)
+        assert np.abs(back[:, 0] - expected[:, 0]).max() < 1e-4
+
+
+def test_generate_onto_the_chosen_armature(bpy, backend_session):
+    bpy.ops.lamp.create_armature()
+    chosen = bpy.context.active_object
+    bpy.ops.lamp.create_armature()  # now active, but not the target
+    bpy.context.scene.lamp.target = chosen
+    bpy.context.scene.lamp.use_bundle_defaults = False
+    bpy.context.scene.lamp.guidance, bpy.context.scene.lamp.iterations = 1.5, 3
+    assert _generate(bpy, prompt="someone jumps", seconds=1.2) == {"FINISHED"}
+    assert chosen.animation_data.action.name == "someone jumps"
+    assert len(bpy.data.objects) == 2
+    action = chosen.animation_data.action
+    assert action["lamp_guidance"] == pytest.approx(1.5) and action["lamp_iterations"] == 3
+    assert action["lamp_frames"] == 24
+
+
+def test_empty_prompt_is_reported(bpy, backend_session):
+    before = _snapshot(bpy)
+    with pytest.raises(RuntimeError, match="prompt is empty"):
+        _generate(bpy, prompt="   ")
+    assert _snapshot(bpy) == before
+
+
+def test_non_humanoid_armature_is_reported(bpy, backend_session):
+    arm = bpy.data.armatures.new("crane")
+    obj = bpy.data.objects.new("crane", arm)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    arm.edit_bones.new("boom").tail = (0, 0, 1)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    before = _snapshot(bpy)
+    with pytest.raises(RuntimeError, match="not a humanoid"):
+        _generate(bpy)
+    with pytest.raises(RuntimeError, match="not a humanoid"):
+        bpy.ops.lamp.caption()
+    assert _snapshot(bpy) == before
+
+
+def test_no_backend_is_reported(bpy):
+    from lamp_blender.session import SESSION
+
+    SESSION.configure(BackendConfig(python=""))
+    try:
+        before = _snapshot(bpy)
+        with pytest.raises(RuntimeError, match=NOT_RUNNING):
+            _generate(bpy)
+        assert _snapshot(bpy) == before
+    finally:
+        SESSION.shutdown()
+        SESSION.configure(None)
+
+
+@pytest.mark.parametrize("operator", ["caption", "find_similar", "continue_action", "inbetween"])
+def test_no_armature_selected_is_reported(bpy, backend_session, operator):
+    mesh = bpy.data.meshes.new("cube")
+    cube = bpy.data.objects.new("cube", mesh)
+    bpy.context.scene.collection.objects.link(cube)
+    bpy.context.view_layer.objects.active = cube
+    bpy.context.scene.lamp.prompt = "a person sits down"
+    before = _snapshot(bpy)
+    with pytest.raises(RuntimeError, match="select an armature"):
+        getattr(bpy.ops.lamp, operator)()
+    assert _snapshot(bpy) == before
+
+
+def test_backend_crash_mid_request_is_reported_and_changes_nothing(bpy, tiny_backend_files):
+    from lamp_blender.session import SESSION
+
+    process = BackendProcess(backend_config(*tiny_backend_files))
+    process.start()
+    SESSION.adopt(process)
+    try:
+        bpy.ops.lamp.create_armature()
+        before = _snapshot(bpy)
+        pid = process.pid
+        os.kill(pid, signal.SIGSTOP)  # the request waits in the frozen server ...
+        killer = threading.Timer(1.0, os.kill, (pid, signal.SIGKILL))  # ... which then dies
+        killer.start()
+        with pytest.raises(RuntimeError, match=r"backend stopped \(exit code -9.*restarted"):
+            _generate(bpy)
+        killer.join()
+        assert _snapshot(bpy) == before
+        assert _generate(bpy) == {"FINISHED"}  # the restarted backend serves the next request
+    finally:
+        SESSION.shutdown()
+        SESSION.configure(None)
+    assert not process.running
+
+
+def test_caption_without_a_captioning_stage_is_reported(bpy, backend_session):
+    _generate(bpy)
+    before = _snapshot(bpy)
+    with pytest.raises(RuntimeError, match="no captioning stage"):
+        bpy.ops.lamp.caption()
+    assert _snapshot(bpy) == before
+    assert "lamp_caption" not in bpy.context.active_object.animation_data.action.keys()
+
+
+def test_search_by_text_and_by_action_fill_the_results(bpy, backend_session):
+    settings = bpy.context.scene.lamp
+    settings.library, settings.k, settings.search_text = "clips", 4, "a person walks"
+    assert bpy.ops.lamp.search() == {"FINISHED"}
+    hits = [(h.motion_id, h.score, h.caption, h.library) for h in settings.hits]
+    assert len(hits) == 4 and all(library == "clips" for *_, library in hits)
+    assert [h[1] for h in hits] == sorted((h[1] for h in hits), reverse=True)
+    assert {h[0] for h in hits} <= {f"{i:06d}" for i in range(6)}
+    direct = backend_session.client.search("clips", text="a person walks", k=4)["hits"]
+    assert [h[0] for h in hits] == [h["id"] for h in direct]
+
+    _generate(bpy, seconds=3.0)
+    settings.k = 6
+    assert bpy.ops.lamp.find_similar() == {"FINISHED"}
+    assert len(settings.hits) == 6
+
+    settings.library = "missing"
+    with pytest.raises(RuntimeError, match="no library named"):
+        bpy.ops.lamp.search()
+    settings.search_text = ""
+    with pytest.raises(RuntimeError, match="search text is empty"):
+        bpy.ops.lamp.search()
+
+
+def test_apply_a_search_result(bpy, backend_session):
+    settings = bpy.context.scene.lamp
+    settings.library, settings.k, settings.search_text = "clips", 3, "someone moves"
+    bpy.ops.lamp.search()
+    settings.hit_index = 1
+    chosen = settings.hits[1].motion_id
+    assert bpy.ops.lamp.apply_hit() == {"FINISHED"}
+    obj = bpy.context.active_object
+    action = obj.animation_data.action
+    assert action.name == chosen and action["lamp_library"] == "clips" and action.use_fake_user
+    assert "lamp_seed" not in action.keys()
+    sent = np.asarray(backend_session.client.library_motion("clips", chosen)["joints"])
+    back = _read_joints(obj, action)
+    assert back.shape == sent.shape and np.abs(back[:, 0] - sent[:, 0]).max() < 1e-4  # root path exact
+
+    settings.hits[1].motion_id = "not_there"
+    before = _snapshot(bpy)
+    with pytest.raises(RuntimeError, match="cannot send motion 'not_there'"):
+        bpy.ops.lamp.apply_hit()
+    assert _snapshot(bpy) == before
+
+
+def test_add_actions_to_a_new_library_then_find_them(bpy, backend_session):
+    _generate(bpy, prompt="a person waves", samples=2, seed=1)
+    settings = bpy.context.scene.lamp
+    settings.library = "from_blender"
+    assert bpy.ops.lamp.add_to_library() == {"FINISHED"}
+    assert "from_blender" in backend_session.client.libraries()
+    settings.search_text, settings.k = "a person waves", 5
+    assert bpy.ops.lamp.search() == {"FINISHED"}
+    assert {h.motion_id for h in settings.hits} == {"a_person_waves_1", "a_person_waves_2"}
+    assert {h.caption for h in settings.hits} == {"a person waves"}
+
+
+def test_continue_and_inbetween_keep_the_frames_they_do_not_regenerate(bpy, backend_session):
+    _generate(bpy, prompt="a person walks", seconds=4.0)
+    obj = bpy.context.active_object
+    source = obj.animation_data.action
+    original = _read_joints(obj, source)
+    settings = bpy.context.scene.lamp
+    settings.prompt, settings.continue_seconds = "a person sits down", 2.0
+    assert bpy.ops.lamp.continue_action() == {"FINISHED"}
+    continued = obj.animation_data.action
+    assert continued != source and continued["lamp_source_action"] == source.name
+    longer = _read_joints(obj, continued)
+    assert len(longer) == 120 and bpy.context.scene.frame_end == 120
+    assert np.abs(longer[:79] - original[:79]).max() < 1e-4  # the kept frames (T - 1 of them)
+
+    action_compat = __import__("lamp_blender.action_compat", fromlist=["assign"])
+    action_compat.assign(obj, source)
+    settings.inbetween_first, settings.inbetween_last = 21, 40  # scene frames; the action starts at 1
+    assert bpy.ops.lamp.inbetween() == {"FINISHED"}
+    edited = _read_joints(obj, obj.animation_data.action)
+    assert len(edited) == len(original)
+    assert np.abs(edited[:20] - original[:20]).max() < 1e-4
+    assert np.abs(edited[40:] - original[40:]).max() < 1e-4
+    assert np.abs(edited[20:40] - original[20:40]).max() > 1e-3  # regenerated (random model: differs)
+
+    settings.inbetween_first, settings.inbetween_last = 1, 10
+    before = _snapshot(bpy)
+    with pytest.raises(RuntimeError, match="at least 4 frames on either side"):
+        bpy.ops.lamp.inbetween()
+    assert _snapshot(bpy) == before
+
+
+def test_unregister_stops_the_backend(bpy, tiny_backend_files):
+    import lamp_blender
+    from lamp_blender.session import SESSION
+
+    process = BackendProcess(backend_config(*tiny_backend_files))
+    process.start()
+    SESSION.adopt(process)
+    lamp_blender.unregister()
+    try:
+        assert not process.running and SESSION.process is None
+    finally:
+        lamp_blender.register()
+    assert hasattr(bpy.types.Scene, "lamp")  # registered again for the other tests
+
+
+def test_opening_a_file_cancels_the_request_in_flight(bpy, backend_session):
+    from lamp_blender.jobs import Job, JobState
+    from lamp_blender.session import SESSION
+
+    pid = backend_session.pid
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        job = Job(lambda job: backend_session.call(lambda c: c.generate("a person waves", frames=24)), "gen").start()
+        SESSION.job = job
+        bpy.ops.wm.read_homefile(use_empty=True)
+        assert job.poll() is JobState.CANCELLED and not SESSION.busy
+        import lamp_blender
+
+        assert lamp_blender._cancel_job_on_load in bpy.app.handlers.load_pre  # kept for the next load
+    finally:
+        os.kill(pid, signal.SIGCONT)
+        SESSION.job = None
+    job.wait(60)

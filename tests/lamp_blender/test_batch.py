@@ -1,0 +1,109 @@
+"""The headless batch script, run as users run it: `python -m lamp_blender.batch` (bpy module) and
+`blender -b --python lamp_blender/batch.py --` through Debian's real Blender binary (3.4: the legacy
+path, no extension system), each starting and stopping its own backend with a tiny bundle."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch", reason="the backend needs torch")
+
+REPO = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "LAMP_BACKEND_PYTHON": sys.executable}
+
+
+def _run(command: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(command, cwd=cwd, env=ENV, capture_output=True, text=True, timeout=300)
+
+
+def _bvh_frames(path: Path) -> int:
+    for line in path.read_text().splitlines():
+        if line.startswith("Frames:"):
+            return int(line.split()[1])
+    raise AssertionError(f"{path} has no Frames: line")
+
+
+def _read_blend(bpy, path: Path) -> dict:
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    try:
+        scene = bpy.context.scene
+        return {
+            "actions": {a.name: (a.use_fake_user, a.get("lamp_prompt"), a.get("lamp_seed"), a.get("lamp_frames"))
+                        for a in bpy.data.actions},
+            "armatures": [o.name for o in bpy.data.objects if o.type == "ARMATURE"],
+            "fps": scene.render.fps,
+            "active": [o.animation_data.action.name for o in bpy.data.objects if o.animation_data and o.animation_data.action],
+        }
+    finally:
+        bpy.ops.wm.read_homefile(use_empty=True)
+
+
+def test_batch_in_the_bpy_module_writes_blend_and_bvh(bpy, tiny_backend_files, tmp_path):
+    bundle, _ = tiny_backend_files
+    prompts = tmp_path / "prompts.txt"
+    prompts.write_text("# one per line\na person jumps\n\n")
+    out = tmp_path / "out" / "walk.blend"
+    out.parent.mkdir()
+    completed = _run([sys.executable, "-m", "lamp_blender.batch", "--prompt", "a person walks", "--prompts", str(prompts),
+                      "--seconds", "1.6", "--samples", "2", "--seed", "7", "--bundle", str(bundle), "--out", str(out),
+                      "--bvh", str(tmp_path / "bvh")], REPO)
+    assert completed.returncode == 0, completed.stdout[-2000:] + completed.stderr[-2000:]
+    assert "[2/2]" in completed.stdout and "wrote" in completed.stdout.splitlines()[-1]
+    content = _read_blend(bpy, out)
+    assert content["actions"] == {
+        "a person walks #7": (True, "a person walks", 7, 32), "a person walks #8": (True, "a person walks", 8, 32),
+        "a person jumps #7": (True, "a person jumps", 7, 32), "a person jumps #8": (True, "a person jumps", 8, 32),
+    }
+    assert content["armatures"] == ["LaMP_SMPL"] and content["fps"] == 20
+    assert content["active"] == ["a person walks #7"]
+    bvh_files = sorted((tmp_path / "bvh").iterdir())
+    assert [p.name for p in bvh_files] == ["a_person_jumps__7.bvh", "a_person_jumps__8.bvh",
+                                           "a_person_walks__7.bvh", "a_person_walks__8.bvh"]
+    assert all(_bvh_frames(p) == 32 for p in bvh_files)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["walk.blend"]  # no temporary files left
+
+
+@pytest.mark.skipif(shutil.which("blender") is None, reason="no blender binary (apt-get install blender python3-numpy)")
+def test_batch_through_the_blender_binary(bpy, tiny_backend_files, tmp_path):
+    bundle, _ = tiny_backend_files
+    out = tmp_path / "jump.blend"
+    completed = _run(["blender", "-b", "--factory-startup", "--python-exit-code", "1", "--python",
+                      str(REPO / "lamp_blender" / "batch.py"), "--", "--prompt", "a person jumps high",
+                      "--seconds", "2", "--bundle", str(bundle), "--out", str(out), "--fbx", str(tmp_path / "jump.fbx")],
+                     tmp_path)
+    assert completed.returncode == 0, completed.stdout[-3000:] + completed.stderr[-2000:]
+    assert (tmp_path / "jump.fbx").stat().st_size > 0
+    content = _read_blend(bpy, out)  # a Blender 3.4 file, read by bpy 5
+    assert content["actions"] == {"a person jumps high": (True, "a person jumps high", 0, 40)}
+    assert content["fps"] == 20 and content["armatures"] == ["LaMP_SMPL"]
+
+
+def test_bad_arguments_exit_2_with_one_line(tmp_path):
+    cases = [
+        (["--out", str(tmp_path / "x.blend")], "give --prompt"),
+        (["--prompt", "walk", "--seconds", "12", "--out", str(tmp_path / "x.blend")], "--seconds must be"),
+        (["--prompt", "walk", "--out", str(tmp_path / "x.txt")], "must name a .blend"),
+        (["--prompt", "walk", "--samples", "0", "--out", str(tmp_path / "x.blend")], "--samples must be"),
+        (["--prompts", str(tmp_path / "none.txt"), "--out", str(tmp_path / "x.blend")], "none.txt"),
+    ]
+    for arguments, message in cases:
+        completed = _run([sys.executable, "-m", "lamp_blender.batch", *arguments], REPO)
+        assert completed.returncode == 2, (arguments, completed.stderr)
+        assert message in completed.stderr and len(completed.stderr.strip().splitlines()) == 1, completed.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_backend_failure_exits_1_and_writes_nothing(tmp_path):
+    not_a_bundle = tmp_path / "empty"
+    not_a_bundle.mkdir()
+    completed = _run([sys.executable, "-m", "lamp_blender.batch", "--prompt", "walk", "--bundle", str(not_a_bundle),
+                      "--out", str(tmp_path / "x.blend")], REPO)
+    assert completed.returncode == 1
+    assert "could not load its models" in completed.stderr and "manifest.json" in completed.stderr
+    assert not (tmp_path / "x.blend").exists()

@@ -1,0 +1,132 @@
+"""The UI path of the backend operators in a real Blender UI (Debian's Blender 3.4 under Xvfb):
+invoking "Generate from Text" in the LaMP tab returns at once (RUNNING_MODAL), a timer-driven modal operator polls
+the job while Blender keeps drawing, and the actions appear when the answer is there; Cancel (with
+the backend frozen, so the request is surely in flight) drops the answer and changes nothing."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch", reason="the backend needs torch")
+pytestmark = pytest.mark.skipif(shutil.which("blender") is None or shutil.which("xvfb-run") is None,
+                                reason="needs Debian's blender and xvfb-run (apt-get install blender xvfb)")
+
+REPO = Path(__file__).resolve().parents[2]
+
+UI_SCRIPT = r"""
+import json, os, signal, sys
+import bpy
+settings = json.loads(sys.argv[sys.argv.index("--") + 1])
+sys.path.insert(0, settings["repo"])
+import lamp_blender
+from lamp_blender.backend_process import BackendConfig
+from lamp_blender.session import SESSION
+lamp_blender.register()
+SESSION.configure(BackendConfig(python=settings["python"], bundle=settings["bundle"], checkout=settings["repo"]))
+result = {"polls": 0, "polls_cancel": 0, "drawn_busy": 0, "drawn": 0}
+from lamp_blender import panel
+draw_status = panel._draw_status
+
+def counting_draw_status(layout):  # the sidebar's progress line, drawn while the job runs
+    result["drawn"] += 1
+    if SESSION.busy:
+        result["drawn_busy"] += 1
+    draw_status(layout)
+
+panel._draw_status = counting_draw_status
+
+def override():
+    window = bpy.context.window_manager.windows[0]
+    area = next(a for a in window.screen.areas if a.type == "VIEW_3D")
+    area.spaces.active.show_region_ui = True
+    return dict(window=window, area=area, region=next(r for r in area.regions if r.type == "WINDOW"))
+
+def finish():
+    with open(settings["out"], "w") as stream:
+        json.dump(result, stream)
+    SESSION.shutdown()
+    bpy.ops.wm.quit_blender()
+
+def show_tab():
+    # Blender 3.4 cannot pick a sidebar tab from Python: Ctrl+Wheel over the tab strip, as a user
+    window = bpy.context.window_manager.windows[0]
+    window.event_simulate(type="ESC", value="PRESS", x=10, y=10)  # close the splash screen
+    window.event_simulate(type="ESC", value="RELEASE", x=10, y=10)
+    area = next(a for a in window.screen.areas if a.type == "VIEW_3D")
+    area.spaces.active.show_region_ui = True
+    region = next(r for r in area.regions if r.type == "UI")
+    x, y = region.x + region.width - 8, region.y + region.height - 60
+    window.event_simulate(type="MOUSEMOVE", value="NOTHING", x=x, y=y)
+    for _ in range(3):
+        window.event_simulate(type="WHEELDOWNMOUSE", value="PRESS", x=x, y=y, ctrl=True)
+    bpy.app.timers.register(start, first_interval=0.5)
+
+def start():
+    for obj in list(bpy.data.objects):
+        bpy.data.objects.remove(obj)
+    scene = bpy.context.scene
+    scene.lamp.prompt, scene.lamp.seconds, scene.lamp.samples = "a person walks", 2.0, 2
+    with bpy.context.temp_override(**override()):
+        result["invoke"] = sorted(bpy.ops.lamp.generate("INVOKE_DEFAULT"))
+    result["busy_after_invoke"] = SESSION.busy
+    result["actions_after_invoke"] = len(bpy.data.actions)
+    bpy.app.timers.register(wait_generated, first_interval=0.1)
+
+def wait_generated():
+    if SESSION.busy:
+        result["polls"] += 1
+        return 0.1
+    result["actions"] = sorted(a.name for a in bpy.data.actions)
+    result["fps"] = bpy.context.scene.render.fps
+    result["objects"] = sorted(o.name for o in bpy.data.objects)
+    pid = SESSION.process.pid
+    os.kill(pid, signal.SIGSTOP)  # the next request stays in flight
+    result["stopped_pid"] = pid
+    bpy.context.scene.lamp.prompt = "a person jumps"
+    with bpy.context.temp_override(**override()):
+        result["invoke_cancel"] = sorted(bpy.ops.lamp.generate("INVOKE_DEFAULT"))
+        result["cancel"] = sorted(bpy.ops.lamp.cancel())
+    bpy.app.timers.register(wait_cancelled, first_interval=0.1)
+    return None
+
+def wait_cancelled():
+    if SESSION.busy or result["polls_cancel"] < 3:  # a few modal timer ticks after the cancel
+        result["polls_cancel"] += 1
+        return 0.1
+    os.kill(result["stopped_pid"], signal.SIGCONT)
+    result["actions_after_cancel"] = sorted(a.name for a in bpy.data.actions)
+    finish()
+    return None
+
+bpy.app.timers.register(show_tab, first_interval=1.0)
+"""
+
+
+def test_generate_in_the_ui_polls_a_job_and_cancel_drops_it(tiny_backend_files, tmp_path):
+    bundle, _ = tiny_backend_files
+    script = tmp_path / "ui.py"
+    script.write_text(UI_SCRIPT)
+    out = tmp_path / "result.json"
+    settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle), "out": str(out)}
+    completed = subprocess.run(
+        ["xvfb-run", "-a", "-s", "-screen 0 1280x800x24", "blender", "--factory-startup", "--enable-event-simulate",
+         "--python-exit-code", "1",
+         "--python", str(script), "--", json.dumps(settings)],
+        capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert out.is_file(), completed.stdout[-3000:] + completed.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert result["invoke"] == ["RUNNING_MODAL"] and result["busy_after_invoke"]
+    assert result["actions_after_invoke"] == 0  # nothing is written until the answer is there
+    assert result["polls"] >= 1  # Blender ran its timers (drew the UI) while the job ran
+    assert result["drawn_busy"] >= 1, result  # and the LaMP tab showed the job's progress
+    assert result["actions"] == ["a person walks #0", "a person walks #1"] and result["fps"] == 20
+    assert result["objects"] == ["LaMP_SMPL"]
+    assert result["invoke_cancel"] == ["RUNNING_MODAL"] and result["cancel"] == ["FINISHED"]
+    assert result["actions_after_cancel"] == result["actions"]
+    assert "Traceback" not in completed.stderr and "Traceback" not in completed.stdout, completed.stderr[-3000:]
