@@ -388,7 +388,43 @@ class _StageSource:
     length_record: dict | None
 
 
-def _t2m_stage(run: Path, vq_weights: Path, lamp_weights: Path, vq_config: dict, skeleton: str) -> _StageSource:
+@dataclass(frozen=True)
+class _VQSource:
+    """The VQ run of a bundle and the VQ weights later stages may have been trained on: its own, or,
+    for a decoder-refined run (config "refines"), those of the run it refines, whose encoder and
+    codebook it keeps bit-identical (checked by frozen_part_sha256)."""
+
+    run: Path
+    config: dict
+    weights: Path
+    sha256: str
+
+    @property
+    def refines(self) -> dict | None:
+        return self.config.get("refines") or None
+
+    def check_trained_on(self, dependent: Path, recorded: str | None) -> None:
+        """Raise BundleError unless a run that records VQ weights `recorded` can use this VQ."""
+        if recorded is None or recorded == self.sha256:
+            return
+        refines = self.refines or {}
+        if recorded != refines.get("weights_sha256"):
+            raise BundleError(f"{dependent}: was trained on other VQ weights than {self.weights} (SHA-256 differs)")
+        self.check_frozen_part()
+
+    def check_frozen_part(self) -> None:
+        from backend.models.vqvae import frozen_part_sha256
+
+        expected = (self.refines or {}).get("frozen_sha256")
+        if not isinstance(expected, str):
+            raise BundleError(f"{self.run / CONFIG}: refines.frozen_sha256 missing (needed to use a refined VQ)")
+        if frozen_part_sha256(_load_safetensors(self.weights)) != expected:
+            raise BundleError(f"{self.weights}: encoder or codebook differ from the VQ run it refines "
+                              f"({self.refines.get('run')}): frozen_part_sha256 != refines.frozen_sha256 "
+                              f"of {self.run / CONFIG}")
+
+
+def _t2m_stage(run: Path, vq: _VQSource, lamp_weights: Path, skeleton: str) -> _StageSource:
     """A T2M run (config.json, model.safetensors, optional length_estimator.*) checked against the
     VQ and LaMP runs of the bundle: it must have been trained on exactly their weights."""
     from backend.models.t2m import T2MConfig
@@ -396,11 +432,11 @@ def _t2m_stage(run: Path, vq_weights: Path, lamp_weights: Path, vq_config: dict,
     config = _read_run(run, "t2m")
     weights = _run_weights(run, (WEIGHTS,))
     builds_on = config.get("builds_on", {})
-    for role, file in (("lamp", lamp_weights), ("vq", vq_weights)):
-        recorded = builds_on.get(f"{role}_weights_sha256")
-        if recorded is not None and recorded != sha256_file(file):
-            raise BundleError(f"{run}: was trained on other {role.upper() if role == 'vq' else 'LaMP'} weights "
-                              f"than {file} (SHA-256 differs)")
+    recorded = builds_on.get("lamp_weights_sha256")
+    if recorded is not None and recorded != sha256_file(lamp_weights):
+        raise BundleError(f"{run}: was trained on other LaMP weights than {lamp_weights} (SHA-256 differs)")
+    vq.check_trained_on(run, builds_on.get("vq_weights_sha256"))
+    vq_config = vq.config
     if config.get("data", {}).get("skeleton", skeleton) != skeleton:
         raise BundleError(f"{run}: skeleton {config['data']['skeleton']!r} != VQ's {skeleton!r}")
     try:
@@ -444,9 +480,8 @@ def write_bundle(out: str | os.PathLike, vq_run: str | os.PathLike, lamp_run: st
     lamp_config = _read_run(lamp_run, "lamp")
     vq_weights = _run_weights(vq_run, (WEIGHTS,))
     lamp_weights = _run_weights(lamp_run, ("best.safetensors", WEIGHTS))
-    recorded = lamp_config.get("builds_on", {}).get("vq_weights_sha256")
-    if recorded is not None and recorded != sha256_file(vq_weights):
-        raise BundleError(f"{lamp_run}: was trained on other VQ weights than {vq_weights} (SHA-256 differs)")
+    vq = _VQSource(run=vq_run, config=vq_config, weights=vq_weights, sha256=sha256_file(vq_weights))
+    vq.check_trained_on(lamp_run, lamp_config.get("builds_on", {}).get("vq_weights_sha256"))
     skeleton = get_skeleton(vq_config["data"]["skeleton"])
     if lamp_config["data"]["skeleton"] != skeleton.name:
         raise BundleError(f"{lamp_run}: skeleton {lamp_config['data']['skeleton']!r} != VQ's {skeleton.name!r}")
@@ -463,7 +498,7 @@ def write_bundle(out: str | os.PathLike, vq_run: str | os.PathLike, lamp_run: st
     full_state = model.state_dict()
     referenced = {name: tensor_sha256(full_state[name]) for name in model.referenced_parameter_names()}
     bert = _bert_source(lamp_model_config.pop("bert_path", ""))
-    t2m = None if t2m_run is None else _t2m_stage(Path(t2m_run), vq_weights, lamp_weights, vq_config, skeleton.name)
+    t2m = None if t2m_run is None else _t2m_stage(Path(t2m_run), vq, lamp_weights, skeleton.name)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial"))
@@ -488,7 +523,9 @@ def write_bundle(out: str | os.PathLike, vq_run: str | os.PathLike, lamp_run: st
                                    "config_sha256": _config_hash(config), "source_run": str(source.parent.resolve()),
                                    **({"files": listed} if listed else {}), **extra}
 
-        add_stage("vq", vq_config["model"], None, vq_weights)
+        refined = ({"refines": {k: vq.refines.get(k) for k in ("run", "weights_sha256", "frozen_sha256")}}
+                   if vq.refines else {})
+        add_stage("vq", vq_config["model"], None, vq_weights, **refined)
         add_stage("lamp", lamp_model_config, model.bundle_state_dict(), lamp_weights,
                   referenced=referenced, max_frames=int(lamp_config.get("max_frames", 196)))
         if t2m is not None:

@@ -3,6 +3,7 @@
     engine = Engine("models/default")           # reads and verifies the manifest only
     engine.embed_text(["a person walks"])        # (B, D) normalised float32
     engine.embed_motion([joints_or_features])    # (B, Q, D) normalised per-query float32
+    engine.embed_motion([...], pooled=True)      # (B, D) normalised mean of those (what libraries store)
     engine.generate(["a person walks"], seconds=3, seed=0, samples=2)   # [Generation] per text
     engine.inpaint("a person sits down", joints, keep=[(0, 40)], frames=120)  # Generation
     engine.info()
@@ -271,8 +272,9 @@ class Engine:
             return motion
         raise ValueError(f"motion must be joints (T, {joints}, 3) or features (T, {dims}); got {motion.shape}")
 
-    def embed_motion(self, motions: Sequence[np.ndarray]) -> np.ndarray:
-        """Joints (T, J, 3) or features (T, F) per clip -> (B, Q, D) float32 per-query embeddings."""
+    def embed_motion(self, motions: Sequence[np.ndarray], pooled: bool = False) -> np.ndarray:
+        """Joints (T, J, 3) or features (T, F) per clip -> (B, Q, D) float32 per-query embeddings, or
+        with `pooled` the model's (B, D) pooled embedding (normalised mean of the queries)."""
         import torch
 
         if isinstance(motions, np.ndarray) and motions.ndim in (2, 3) and motions.dtype != object:
@@ -293,7 +295,7 @@ class Engine:
         with self._lock, torch.no_grad():
             tokens = encoder(torch.from_numpy(batch).to(self.device), lengths)
             embedding = model.encode_motion(tokens.features, tokens.lengths)
-            return embedding.queries.float().cpu().numpy()
+            return (embedding.pooled if pooled else embedding.queries).float().cpu().numpy()
 
     # -- generation -----------------------------------------------------------------------------
     def generation_defaults(self) -> dict:

@@ -6,14 +6,22 @@ A library is a directory:
                          the similarity, item count, and the generation folder that holds the data
     motions/             motions added without a source file of their own (<id>.npy)
     gen-000007/
-        embeddings.npy   (N, Q, D) float32, LaMP's normalised per-query motion embeddings
+        embeddings.npy   (N, D) float32, LaMP's pooled motion embeddings (normalised mean of the
+                         normalised per-query embeddings)
         items.jsonl      one JSON object a line: id, source, frames, fps, captions, tags
 
-Scores are Stage 2's evaluation similarity: the cosine of the text embedding with the best of a
-motion's Q query embeddings (max over queries). For a motion query the score is the best cosine
-over query pairs. Search scores every item exactly. (A ball bound around each item's mean query
-embedding was tried to skip items: LaMP's query embeddings of one motion lie about 1.2 apart from
-their mean, so it pruned under 3% of a real library and was dropped.)
+Scores are the cosine of the query's embedding (a text embedding, or an example motion's pooled
+embedding) with each item's pooled embedding, every item scored exactly: one (N, D) x (D,)
+product. Pooled similarity is one of Stage 2's evaluation similarities, within 2 points of
+max-over-queries R@1 on our test set for the LaMP run the README reports, at a 49th of the memory
+traffic (issue #7: under 50 ms at 100k items, where an exact max-over-queries scan of N x 49 x 256
+took 444 ms). It is a property of the trained run, not of the model: an earlier, shorter LaMP run
+scored 0.11 pooled against 0.41 max-over-queries (strict text-to-motion R@1, 290 test clips).
+
+Format 1 libraries stored the (N, Q, D) per-query embeddings for max-over-queries. `Library.open`
+refuses them (LegacyLibraryError); `open_library` upgrades them: with the bundle they were made
+with, by pooling the stored queries exactly as the model pools them (no source motion needed),
+with any other bundle by re-embedding every source motion.
 
 Writes are atomic: a new generation folder is written in full, then manifest.json is replaced
 (os.replace) to point at it, then older generations are deleted. A crash at any moment leaves
@@ -37,20 +45,25 @@ import numpy as np
 
 from backend.files import atomic_save_npy, atomic_write_json
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+LEGACY_FORMAT_VERSION = 1  # (N, Q, D) per-query embeddings, max-over-queries search
 MANIFEST = "manifest.json"
 EMBEDDINGS = "embeddings.npy"
 ITEMS = "items.jsonl"
 LOCK = ".lock"
 MOTIONS = "motions"  # motions added without a file of their own
 SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
-SIMILARITY = "max_over_queries"
+SIMILARITY = "pooled_cosine"
 GENERATION = re.compile(r"^gen-(\d{6})$")
 EMBED_BATCH = 32
 
 
 class LibraryError(ValueError):
     """A library is missing, damaged, or cannot be used with this bundle."""
+
+
+class LegacyLibraryError(LibraryError):
+    """A library in the older (format 1) layout: `open_library` upgrades it."""
 
 
 @dataclass(frozen=True)
@@ -111,8 +124,30 @@ def humanml3d_items(data_dir: str | os.PathLike, split: str | None = None, fps: 
     return items
 
 
+def _refuse_known_ids(library: "Library", ids: Sequence[str]) -> None:
+    clash = sorted(set(ids) & set(library.ids))
+    if clash:
+        raise LibraryError(f"ids already in the library: {clash[:5]}")
+
+
+def pool_queries(queries: np.ndarray) -> np.ndarray:
+    """(N, Q, D) normalised per-query embeddings -> (N, D) float32 pooled embeddings: the normalised
+    mean over queries, as LampModel.motion_features pools them."""
+    mean = np.asarray(queries, dtype=np.float32).mean(axis=1)
+    return (mean / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def _embed_arrays(engine, motions: Sequence[np.ndarray]) -> np.ndarray:
+    """(N, D) float32 pooled embeddings of motions (joints or features), in batches."""
+    parts = [engine.embed_motion(list(motions[start:start + EMBED_BATCH]), pooled=True)
+             for start in range(0, len(motions), EMBED_BATCH)]
+    if not parts:
+        return np.zeros((0, engine.bundle.manifest["dims"]["embedding"]), dtype=np.float32)
+    return np.concatenate(parts).astype(np.float32)
+
+
 def _embed_items(engine, items: Sequence[Item]) -> np.ndarray:
-    """(N, Q, D) float32 embeddings of the items' source motions, in batches."""
+    """(N, D) float32 pooled embeddings of the items' source motions, read a batch at a time."""
     parts = []
     for start in range(0, len(items), EMBED_BATCH):
         motions = []
@@ -121,11 +156,8 @@ def _embed_items(engine, items: Sequence[Item]) -> np.ndarray:
                 motions.append(np.load(item.source, allow_pickle=False))
             except (OSError, ValueError) as error:
                 raise LibraryError(f"item {item.id!r}: cannot read its motion {item.source} ({error})") from None
-        parts.append(engine.embed_motion(motions))
-    dims = engine.bundle.manifest["dims"]
-    if not parts:
-        return np.zeros((0, dims["queries"], dims["embedding"]), dtype=np.float32)
-    return np.concatenate(parts).astype(np.float32)
+        parts.append(_embed_arrays(engine, motions))
+    return np.concatenate(parts) if parts else _embed_arrays(engine, [])
 
 
 def _fsync_dir(path: Path) -> None:
@@ -153,7 +185,7 @@ def _generations(path: Path) -> list[str]:
 
 def _commit(path: Path, bundle_hash: str, skeleton: str, embeddings: np.ndarray, items: Sequence[Item]) -> None:
     """Write a complete new generation, point manifest.json at it, then drop the older ones."""
-    if embeddings.ndim != 3 or embeddings.shape[0] != len(items):
+    if embeddings.ndim != 2 or embeddings.shape[0] != len(items):
         raise LibraryError(f"embeddings {embeddings.shape} do not match {len(items)} items")
     ids = [item.id for item in items]
     if len(set(ids)) != len(ids):
@@ -180,12 +212,42 @@ def _commit(path: Path, bundle_hash: str, skeleton: str, embeddings: np.ndarray,
     atomic_write_json(path / MANIFEST, {
         "format_version": FORMAT_VERSION, "bundle_hash": bundle_hash, "skeleton": skeleton,
         "similarity": SIMILARITY, "count": len(items), "generation": name,
-        "dims": {"queries": int(embeddings.shape[1]), "embedding": int(embeddings.shape[2])},
+        "dims": {"embedding": int(embeddings.shape[1])},
     })
     # Older generations and leftovers of crashed writers are no longer referenced.
     for entry in path.iterdir():
         if entry.name != name and entry.is_dir() and (GENERATION.match(entry.name) or entry.name.endswith(".partial")):
             shutil.rmtree(entry, ignore_errors=True)
+
+
+def _read_generation(path: Path, expected_version: int) -> tuple[dict, np.ndarray, list[Item]]:
+    """(manifest, embeddings memory-mapped, items) of the generation manifest.json points at."""
+    manifest_path = path / MANIFEST
+    if not manifest_path.is_file():
+        raise LibraryError(f"{path} is not a motion library (no {MANIFEST})")
+    try:
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise LibraryError(f"{manifest_path}: not valid JSON ({error})") from None
+    version = manifest.get("format_version")
+    if version != expected_version:
+        if version == LEGACY_FORMAT_VERSION:
+            raise LegacyLibraryError(f"{manifest_path}: format_version 1 (per-query embeddings); open it with "
+                                     "open_library() (the service and the command line do) to upgrade it")
+        raise LibraryError(f"{manifest_path}: unknown format_version {version!r}")
+    data = path / str(manifest.get("generation"))
+    try:
+        embeddings = np.load(data / EMBEDDINGS, mmap_mode="r", allow_pickle=False)
+        lines = (data / ITEMS).read_text(encoding="utf-8").splitlines()
+        items = [Item(**json.loads(line)) for line in lines if line.strip()]
+    except FileNotFoundError as error:
+        raise LibraryError(f"{path}: generation {manifest.get('generation')} is incomplete ({error.filename})") from None
+    except (ValueError, TypeError) as error:
+        raise LibraryError(f"{data}: damaged library data ({error})") from None
+    if embeddings.shape[:1] != (len(items),) or len(items) != manifest.get("count"):
+        raise LibraryError(f"{data}: {embeddings.shape} embeddings for {len(items)} items "
+                           f"(manifest count {manifest.get('count')})")
+    return manifest, embeddings, items
 
 
 class Library:
@@ -194,7 +256,7 @@ class Library:
     def __init__(self, path: Path, manifest: dict, embeddings: np.ndarray, items: list[Item]):
         self.path = path
         self.manifest = manifest
-        self.embeddings = embeddings  # (N, Q, D)
+        self.embeddings = embeddings  # (N, D) pooled, normalised
         self.items = items
 
 
@@ -202,27 +264,10 @@ class Library:
     @classmethod
     def open(cls, path: str | os.PathLike) -> "Library":
         path = Path(path)
-        manifest_path = path / MANIFEST
-        if not manifest_path.is_file():
-            raise LibraryError(f"{path} is not a motion library (no {MANIFEST})")
-        try:
-            manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise LibraryError(f"{manifest_path}: not valid JSON ({error})") from None
-        if manifest.get("format_version") != FORMAT_VERSION:
-            raise LibraryError(f"{manifest_path}: unknown format_version {manifest.get('format_version')!r}")
-        data = path / str(manifest.get("generation"))
-        try:
-            embeddings = np.load(data / EMBEDDINGS, mmap_mode="r", allow_pickle=False)
-            lines = (data / ITEMS).read_text(encoding="utf-8").splitlines()
-            items = [Item(**json.loads(line)) for line in lines if line.strip()]
-        except FileNotFoundError as error:
-            raise LibraryError(f"{path}: generation {manifest.get('generation')} is incomplete ({error.filename})") from None
-        except (ValueError, TypeError) as error:
-            raise LibraryError(f"{data}: damaged library data ({error})") from None
-        if embeddings.ndim != 3 or embeddings.shape[0] != len(items) or len(items) != manifest.get("count"):
-            raise LibraryError(f"{data}: {embeddings.shape} embeddings for {len(items)} items "
-                               f"(manifest count {manifest.get('count')})")
+        manifest, embeddings, items = _read_generation(path, FORMAT_VERSION)
+        if embeddings.ndim != 2 or embeddings.shape[1] != manifest.get("dims", {}).get("embedding"):
+            raise LibraryError(f"{path / str(manifest.get('generation'))}: embeddings {embeddings.shape}, expected "
+                               f"(N, {manifest.get('dims', {}).get('embedding')})")
         return cls(path, manifest, embeddings, items)
 
     @property
@@ -237,29 +282,20 @@ class Library:
         return [item.id for item in self.items]
 
     # -- searching ----------------------------------------------------------------------------
-    def exact_scores(self, queries: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
-        """queries (Q', D) normalised -> (n,) best cosine over query pairs for `rows` (default all)."""
-        queries = np.atleast_2d(np.asarray(queries, dtype=np.float32))
-        block = self.embeddings if rows is None else self.embeddings[rows]
-        if len(block) == 0:
+    def scores(self, query: np.ndarray) -> np.ndarray:
+        """(D,) normalised query embedding -> (N,) float32 cosine with every item's pooled embedding."""
+        query = np.asarray(query, dtype=np.float32)
+        if query.shape != (self.embeddings.shape[1],):
+            raise ValueError(f"query embedding must have shape ({self.embeddings.shape[1]},); got {query.shape}")
+        if len(self.embeddings) == 0:
             return np.zeros(0, dtype=np.float32)
-        flat = np.asarray(block).reshape(-1, block.shape[2])
-        pairs = flat @ queries.T  # (n * Q, Q')
-        return pairs.max(axis=1).reshape(len(block), -1).max(axis=1)
+        return self.embeddings @ query
 
-    def scores_for_text(self, text_embedding: np.ndarray) -> np.ndarray:
-        """(D,) normalised text embedding -> (N,) max-over-queries cosine of every item."""
-        return self.exact_scores(text_embedding[None])
-
-    def scores_for_motion(self, motion_queries: np.ndarray) -> np.ndarray:
-        """(Q, D) query embeddings of an example motion -> (N,) best cosine over query pairs."""
-        return self.exact_scores(motion_queries)
-
-    def best(self, queries: np.ndarray, k: int) -> list[Hit]:
-        """The k items with the highest exact score for `queries` (Q', D), best first (ties: file order)."""
+    def best(self, query: np.ndarray, k: int) -> list[Hit]:
+        """The k items with the highest score for `query` (D,), best first (ties: file order)."""
         if k < 1:
             raise ValueError(f"k must be >= 1; got {k}")
-        scores = self.exact_scores(queries)
+        scores = self.scores(query)
         if len(scores) == 0:
             return []
         count = min(k, len(scores))
@@ -274,12 +310,12 @@ class Library:
 
     def search_text(self, engine, text: str, k: int = 5) -> list[Hit]:
         self._check_bundle(engine)
-        return self.best(engine.embed_text([text]), k)
+        return self.best(engine.embed_text([text])[0], k)
 
     def search_motion(self, engine, motion: np.ndarray, k: int = 5) -> list[Hit]:
         """Joints (T, J, 3) or features (T, F) -> the k most similar items."""
         self._check_bundle(engine)
-        return self.best(engine.embed_motion([motion])[0], k)
+        return self.best(engine.embed_motion([motion], pooled=True)[0], k)
 
     def _check_bundle(self, engine) -> None:
         if engine.bundle.hash != self.bundle_hash:
@@ -288,32 +324,54 @@ class Library:
     # -- changing (each returns the new, committed library) -------------------------------------
     def add(self, engine, items: Sequence[Item]) -> "Library":
         self._check_bundle(engine)
-        clash = sorted({item.id for item in items} & set(self.ids))
-        if clash:
-            raise LibraryError(f"ids already in the library: {clash[:5]}")
+        _refuse_known_ids(self, [item.id for item in items])
         embeddings = _embed_items(engine, items)
         with _writer_lock(self.path):
             current = Library.open(self.path)  # another writer may have committed meanwhile
             current._check_bundle(engine)
+            _refuse_known_ids(current, [item.id for item in items])
             _commit(self.path, current.bundle_hash, current.manifest["skeleton"],
                     np.concatenate([np.asarray(current.embeddings), embeddings]), current.items + list(items))
         return Library.open(self.path)
 
     def add_motions(self, engine, motions: Sequence[tuple[str, np.ndarray, list[str], list[str]]]) -> "Library":
         """Add (id, joints or features, captions, tags) motions that have no file of their own (e.g.
-        posted by Blender): each is kept as motions/<id>.npy inside the library, for re-embedding."""
+        posted by Blender): each is kept as motions/<id>.npy inside the library, for re-embedding.
+
+        Ids are checked (safe names, unique, not yet in the library) before any file is written, and
+        again under the writer lock, so a refused id never touches the motion file of the item that
+        already holds it."""
+        self._check_bundle(engine)
+        ids = [item_id for item_id, _, _, _ in motions]
+        for item_id in ids:
+            if not isinstance(item_id, str) or not SAFE_ID.match(item_id):
+                raise LibraryError(f"id {item_id!r}: use letters, digits, '_', '-' and '.' (at most 128)")
+        repeated = sorted({i for i in ids if ids.count(i) > 1})
+        if repeated:
+            raise LibraryError(f"ids given more than once: {repeated[:5]}")
+        _refuse_known_ids(Library.open(self.path), ids)
+        arrays = [np.asarray(motion, dtype=np.float32) for _, motion, _, _ in motions]
+        embeddings = _embed_arrays(engine, arrays)  # slow: outside the lock
         folder = self.path / MOTIONS
         folder.mkdir(exist_ok=True)
-        items = []
-        for item_id, motion, captions, tags in motions:
-            if not SAFE_ID.match(item_id):
-                raise LibraryError(f"id {item_id!r}: use letters, digits, '_', '-' and '.' (at most 128)")
-            motion = np.asarray(motion, dtype=np.float32)
-            source = folder / f"{item_id}.npy"
-            atomic_save_npy(source, motion)
-            items.append(Item(id=item_id, source=str(source.resolve()), frames=int(motion.shape[0]),
-                              fps=engine.bundle.fps, captions=list(captions), tags=list(tags)))
-        return self.add(engine, items)
+        items = [Item(id=item_id, source=str((folder / f"{item_id}.npy").resolve()), frames=int(array.shape[0]),
+                      fps=engine.bundle.fps, captions=list(captions), tags=list(tags))
+                 for (item_id, _, captions, tags), array in zip(motions, arrays)]
+        with _writer_lock(self.path):
+            current = Library.open(self.path)  # another writer may have committed meanwhile
+            current._check_bundle(engine)
+            _refuse_known_ids(current, ids)
+            written = []
+            try:
+                for item, array in zip(items, arrays):
+                    written.append(atomic_save_npy(item.source, array))
+                _commit(self.path, current.bundle_hash, current.manifest["skeleton"],
+                        np.concatenate([np.asarray(current.embeddings), embeddings]), current.items + items)
+            except BaseException:
+                for file in written:  # new ids only (checked above): nothing else refers to them
+                    file.unlink(missing_ok=True)
+                raise
+        return Library.open(self.path)
 
     def remove(self, ids: Iterable[str]) -> "Library":
         wanted = set(ids)
@@ -373,9 +431,35 @@ def build_from_humanml3d(data_dir: str | os.PathLike, path: str | os.PathLike, e
     return create_library(path, engine, items)
 
 
+def upgrade_legacy_library(path: str | os.PathLike, engine) -> Library:
+    """Rewrite a format 1 library (per-query embeddings) as the current format, for `engine`."""
+    path = Path(path)
+    with _writer_lock(path):
+        try:
+            return Library.open(path)  # another process upgraded it meanwhile
+        except LegacyLibraryError:
+            pass
+        manifest, queries, items = _read_generation(path, LEGACY_FORMAT_VERSION)
+        if queries.ndim != 3:
+            raise LibraryError(f"{path / str(manifest.get('generation'))}: format 1 embeddings must be (N, Q, D); "
+                               f"got {queries.shape}")
+        if manifest.get("bundle_hash") == engine.bundle.hash:
+            # the pooled embedding is a function of the stored queries: exact, and needs no source
+            _commit(path, engine.bundle.hash, engine.bundle.skeleton, pool_queries(queries), items)
+            return Library.open(path)
+    # made with another bundle: embed again (outside the lock, as any re-embedding)
+    legacy = Library(path, {**manifest, "bundle_hash": manifest.get("bundle_hash", "")},
+                     np.zeros((len(items), 0), dtype=np.float32), items)
+    return legacy.reembed(engine)
+
+
 def open_library(path: str | os.PathLike, engine) -> Library:
-    """Open a library for `engine`'s bundle, re-embedding it first when it was made with another."""
-    library = Library.open(path)
+    """Open a library for `engine`'s bundle: a format 1 library is upgraded, and one made with
+    another bundle is re-embedded first."""
+    try:
+        library = Library.open(path)
+    except LegacyLibraryError:
+        library = upgrade_legacy_library(path, engine)
     if library.bundle_hash != engine.bundle.hash:
         library = library.reembed(engine)
     return library

@@ -14,7 +14,10 @@ bodies over 32 MB; 503 while loading.
 Generation: POST /v1/generate {text, seconds | frames, seed, guidance, iterations, samples} ->
 {fps, frames, text, guidance, iterations, samples: [{seed, joints: [T][22][3]}]}; POST /v1/inpaint
 adds {joints, keep: [[start, end], ...]} ("continue": keep the input's frames and make a longer
-clip; "in-between": keep both ends). Joints are rounded to 0.01 mm (written as e.g. -123e-5).
+clip; "in-between": keep both ends). With "joints_format": "list" (the default) joints are nested
+lists rounded to 0.01 mm (written as e.g. -123e-5); with "base64" each sample's joints are the
+base64 of its little-endian float32 (T, J, 3) bytes, unrounded, with "shape": [T, J, 3] beside
+them: about a third of the bytes and no number parsing on the client.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional, Union
 
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.exception_handlers import http_exception_handler
@@ -52,6 +55,7 @@ MAX_ITERATIONS = 100
 MAX_GUIDANCE = 50.0
 MAX_KEEP_RANGES = 8
 JOINT_DECIMALS = 5  # 0.01 mm: far below what a rig can show, and half the JSON of full floats
+JOINTS_FORMATS = ("list", "base64")
 LIBRARY_NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$"
 PARENT_POLL_SECONDS = 1.0
 
@@ -122,6 +126,10 @@ class GenerateRequest(BaseModel):
                                       description="eq. 4's alpha (0 = purely conditional); default from the bundle")
     iterations: Optional[int] = Field(None, ge=1, le=MAX_ITERATIONS, description="decoding iterations; default from the bundle")
     samples: int = Field(1, ge=1, le=MAX_SAMPLES, description=f"motions to generate, at most {MAX_SAMPLES}")
+    joints_format: Literal["list", "base64"] = Field(
+        "list", description='how the response carries each sample\'s joints: "list" = nested [T][J][3] numbers '
+                            'rounded to 0.01 mm; "base64" = base64 of little-endian float32 (T, J, 3) bytes '
+                            '(unrounded) with the sample\'s "shape"')
 
     @field_validator("text")
     @classmethod
@@ -166,7 +174,10 @@ class InpaintRequest(GenerateRequest):
 
 class GeneratedSample(BaseModel):
     seed: int
-    joints: list[list[list[float]]] = Field(..., description="(T, 22, 3) global joint positions, Y-up, metres")
+    joints: Union[list[list[list[float]]], str] = Field(
+        ..., description='(T, 22, 3) global joint positions, Y-up, metres: nested lists, or with joints_format '
+                         '"base64" the base64 of their little-endian float32 bytes (C order)')
+    shape: Optional[list[int]] = Field(None, description='with joints_format "base64": [T, J, 3] of the decoded array')
 
 
 class GenerateResponse(BaseModel):
@@ -175,6 +186,7 @@ class GenerateResponse(BaseModel):
     text: str
     guidance: float
     iterations: int
+    joints_format: Literal["list", "base64"] = "list"
     samples: list[GeneratedSample]
 
 
@@ -205,7 +217,7 @@ class CreateRequest(BaseModel):
 
 class Hit(BaseModel):
     id: str
-    score: float
+    score: float = Field(..., description="cosine of the query's LaMP embedding with the motion's pooled embedding")
     caption: str
 
 
@@ -378,10 +390,30 @@ def joints_json(joints) -> str:
     return "[" + ",".join("[" + ",".join(per_point % tuple(p) for p in frame) + "]" for frame in frames) + "]"
 
 
-def _generation_response(engine, generation) -> Response:
+def joints_base64(joints) -> tuple[str, list[int]]:
+    """(T, J, 3) joints -> (base64 of their little-endian float32 bytes in C order, [T, J, 3])."""
+    import base64
+
+    import numpy as np
+
+    array = np.ascontiguousarray(joints, dtype="<f4")
+    return base64.b64encode(array.tobytes()).decode("ascii"), list(array.shape)
+
+
+def _sample_json(sample, joints_format: str) -> str:
+    if joints_format == "base64":
+        data, shape = joints_base64(sample.joints)
+        return f'{{"seed":{int(sample.seed)},"joints":"{data}","shape":{json.dumps(shape)}}}'
+    return f'{{"seed":{int(sample.seed)},"joints":{joints_json(sample.joints)}}}'
+
+
+def _generation_response(engine, generation, joints_format: str = "list") -> Response:
+    if joints_format not in JOINTS_FORMATS:
+        raise ValueError(f"joints_format must be one of {JOINTS_FORMATS}; got {joints_format!r}")
     head = json.dumps({"fps": engine.bundle.fps, "frames": generation.frames, "text": generation.text,
-                       "guidance": generation.guidance, "iterations": generation.iterations})
-    samples = ",".join(f'{{"seed":{int(s.seed)},"joints":{joints_json(s.joints)}}}' for s in generation.samples)
+                       "guidance": generation.guidance, "iterations": generation.iterations,
+                       "joints_format": joints_format})
+    samples = ",".join(_sample_json(s, joints_format) for s in generation.samples)
     return Response(content=head[:-1] + f',"samples":[{samples}]}}', media_type="application/json")
 
 
@@ -460,7 +492,7 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
                                          samples=request.samples)[0]
         # Written directly (`joints_json`): validating and encoding up to 16 x 196 x 22 x 3 floats the
         # generic way would cost more than a small model's generation; the schema still documents it.
-        return _generation_response(engine, generation)
+        return _generation_response(engine, generation, request.joints_format)
 
     @app.post("/v1/inpaint", response_model=GenerateResponse, dependencies=[Depends(authorised)],
               responses=GENERATION_RESPONSES)
@@ -473,7 +505,7 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
                                         seconds=request.seconds, frames=request.frames, seed=request.seed,
                                         guidance=request.guidance, iterations=request.iterations,
                                         samples=request.samples, align=request.align)
-        return _generation_response(engine, generation)
+        return _generation_response(engine, generation, request.joints_format)
 
     @app.get("/v1/libraries", dependencies=[Depends(authorised)])
     def libraries() -> dict:

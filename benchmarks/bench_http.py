@@ -1,15 +1,16 @@
 """Generation through the HTTP service vs the engine called directly, and throughput with
 concurrent clients with and without request batching.
 
-- latency: median of `--repeats` generate calls of one prompt (`--frames`, one sample), in-process
+- latency: median of `--repeats` generate calls of one prompt (`--frames`, `--samples`), in-process
   Engine.generate vs POST /v1/generate on a `python -m backend serve --no-batching` subprocess
-  (both unbatched, one request at a time, interleaved); the overhead is (HTTP - direct) / direct,
-  and includes the client's JSON decoding;
+  with "joints_format" "list" and "base64" (all unbatched, one request at a time, interleaved); the
+  overhead is (HTTP - direct) / direct and includes the client's decoding to a float32 array
+  (json.loads + np.asarray, or json.loads + base64 + np.frombuffer), and the response bytes;
 - throughput: `--clients` threads each sending `--requests` generate calls (different prompts,
   lengths and seeds) to a service with batching on and one with it off; requests per second.
 
     .venv/bin/python benchmarks/bench_http.py [--bundle DIR | --size tiny|small] [--frames 196]
-        [--repeats 20] [--clients 8] [--requests 10] [--threads N] [--json FILE]
+        [--samples 1] [--repeats 20] [--clients 8] [--requests 10] [--threads N] [--json FILE]
 
 Without --bundle it builds a random bundle: "tiny" (the tests' models), "small" or "paper" (that
 T2M preset's width and depth on the tiny VQ and LaMP): weights are random, the arithmetic of the
@@ -19,6 +20,7 @@ transformer is the real one. Timings depend on the machine and on whatever else 
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import os
 import statistics
@@ -56,12 +58,27 @@ def launch(bundle: Path, batching: bool, threads: int) -> tuple[subprocess.Popen
     return process, base, token
 
 
-def call(base: str, token: str, path: str, body: dict | None = None) -> dict:
+def call_raw(base: str, token: str, path: str, body: dict | None = None) -> bytes:
     data = None if body is None else json.dumps(body).encode()
     request = urllib.request.Request(base + path, data=data, headers={"Authorization": f"Bearer {token}",
                                                                       "Content-Type": "application/json"})
     with urllib.request.urlopen(request, timeout=300) as response:
-        return json.loads(response.read())
+        return response.read()
+
+
+def call(base: str, token: str, path: str, body: dict | None = None) -> dict:
+    return json.loads(call_raw(base, token, path, body))
+
+
+def generated_joints(base: str, token: str, body: dict):
+    """POST /v1/generate and decode the samples' joints to one float32 array (M, T, J, 3), as a client would."""
+    import numpy as np
+
+    answer = call(base, token, "/v1/generate", body)
+    if answer["joints_format"] == "base64":
+        return np.stack([np.frombuffer(base64.b64decode(s["joints"]), dtype="<f4").reshape(s["shape"])
+                         for s in answer["samples"]])
+    return np.asarray([s["joints"] for s in answer["samples"]], dtype=np.float32)
 
 
 def interleaved_medians(functions, repeats: int) -> list[float]:
@@ -95,6 +112,7 @@ def main() -> int:
     parser.add_argument("--bundle", help="a bundle with a t2m stage (default: a random one of --size)")
     parser.add_argument("--size", choices=tuple(SIZES), default="small")
     parser.add_argument("--frames", type=int, default=196)
+    parser.add_argument("--samples", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--clients", type=int, default=8)
     parser.add_argument("--requests", type=int, default=10)
@@ -115,11 +133,15 @@ def main() -> int:
 
             bundle = make_tiny_full_bundle(Path(temp), t2m_sizes=SIZES[args.size])
         engine = Engine(bundle, device="cpu", batching=False)
-        body = {"text": PROMPTS[0], "frames": args.frames, "seed": 0}
+        body = {"text": PROMPTS[0], "frames": args.frames, "seed": 0, "samples": args.samples}
+        packed = {**body, "joints_format": "base64"}
         process, base, token = launch(bundle, batching=False, threads=args.threads)
         try:
-            direct, http = interleaved_medians([lambda: engine.generate(body["text"], frames=args.frames, seed=0),
-                                                lambda: call(base, token, "/v1/generate", body)], args.repeats)
+            sizes = {name: len(call_raw(base, token, "/v1/generate", b)) for name, b in (("list", body), ("base64", packed))}
+            direct, http_list, http_base64 = interleaved_medians([
+                lambda: engine.generate(body["text"], frames=args.frames, seed=0, samples=args.samples)[0].joints(),
+                lambda: generated_joints(base, token, body),
+                lambda: generated_joints(base, token, packed)], args.repeats)
             unbatched = throughput(base, token, args.clients, args.requests, args.frames)
         finally:
             process.terminate()
@@ -132,14 +154,23 @@ def main() -> int:
             process.terminate()
             process.wait(30)
 
-    figures = {"bundle": str(args.bundle or f"random {args.size}"), "frames": args.frames, "threads": args.threads,
-               "direct_ms": 1000 * direct, "http_ms": 1000 * http, "overhead_pct": 100 * (http - direct) / direct,
+    def overhead(http: float) -> float:
+        return 100 * (http - direct) / direct
+
+    figures = {"bundle": str(args.bundle or f"random {args.size}"), "frames": args.frames, "samples": args.samples,
+               "threads": args.threads, "direct_ms": 1000 * direct,
+               "http_ms": {"list": 1000 * http_list, "base64": 1000 * http_base64},
+               "overhead_pct": {"list": overhead(http_list), "base64": overhead(http_base64)},
+               "response_bytes": sizes,
                "clients": args.clients, "requests_per_client": args.requests,
                "throughput_rps": {"batching_off": unbatched, "batching_on": batched}}
-    print(f"| bundle | frames | threads | engine direct ms | HTTP ms | overhead | req/s batching off | req/s batching on |")
+    print("| bundle | frames x samples | threads | engine direct ms | HTTP list ms (overhead, bytes) "
+          "| HTTP base64 ms (overhead, bytes) | req/s batching off | req/s batching on |")
     print("|---|---|---|---|---|---|---|---|")
-    print(f"| {figures['bundle']} | {args.frames} | {args.threads} | {figures['direct_ms']:.1f} | {figures['http_ms']:.1f} "
-          f"| {figures['overhead_pct']:+.1f}% | {unbatched:.1f} | {batched:.1f} |")
+    print(f"| {figures['bundle']} | {args.frames} x {args.samples} | {args.threads} | {1000 * direct:.1f} "
+          f"| {1000 * http_list:.1f} ({overhead(http_list):+.1f}%, {sizes['list']:,}) "
+          f"| {1000 * http_base64:.1f} ({overhead(http_base64):+.1f}%, {sizes['base64']:,}) "
+          f"| {unbatched:.1f} | {batched:.1f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
     return 0

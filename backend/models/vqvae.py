@@ -19,6 +19,7 @@ C code dims, K codes, W width.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import asdict, dataclass
 from typing import NamedTuple
@@ -352,6 +353,17 @@ def masked_smooth_l1(prediction: torch.Tensor, target: torch.Tensor, frame_mask:
     per_element = F.smooth_l1_loss(prediction.float(), target.float(), reduction="none")
     valid = frame_mask[..., None].to(per_element.dtype)
     return (per_element * valid).sum() / (valid.sum() * prediction.shape[-1]).clamp(min=1)
+
+
+def frozen_part_sha256(state: dict[str, torch.Tensor]) -> str:
+    """One hash of the encoder and codebook tensors of a VQVAE state dict: what the later stages
+    depend on. Decoder refinement must leave it unchanged; bundles check it."""
+    digest = hashlib.sha256()
+    for name in sorted(state):
+        if name.startswith(("encoder.", "quantizer.codebook")):
+            digest.update(name.encode())
+            digest.update(state[name].detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -58,6 +58,35 @@ def write_tiny_runs(root: Path, seed: int = 0, num_queries: int = 4) -> tuple[Pa
     return vq_run, lamp_run
 
 
+def write_tiny_refined_vq_run(root: Path, vq_run: Path, name: str = "vq-refined",
+                              perturb: tuple[str, ...] = ("decoder.",)) -> Path:
+    """A decoder-refined VQ run made by hand from `vq_run`, recorded as `python -m training vq
+    --refine` records it: the tensors whose names start with `perturb` are changed (a real
+    refinement changes only "decoder."; anything else makes a broken one)."""
+    import shutil
+
+    from safetensors.torch import load_file
+
+    from backend.models.vqvae import frozen_part_sha256
+
+    vq_run = Path(vq_run)
+    source_state = load_file(str(vq_run / "model.safetensors"))
+    run = Path(root) / name
+    run.mkdir(parents=True)
+    for file in ("mean.npy", "std.npy"):
+        shutil.copyfile(vq_run / file, run / file)
+    generator = torch.Generator().manual_seed(7)
+    state = {key: (value + 0.01 * torch.randn(value.shape, generator=generator)
+                   if key.startswith(perturb) and value.is_floating_point() else value.clone())
+             for key, value in source_state.items()}
+    save_file({k: v.contiguous() for k, v in state.items()}, str(run / "model.safetensors"))
+    config = json.loads((vq_run / "config.json").read_text())
+    config["refines"] = {"run": str(vq_run.resolve()), "weights_sha256": _sha256(vq_run / "model.safetensors"),
+                         "frozen_sha256": frozen_part_sha256(source_state)}
+    (run / "config.json").write_text(json.dumps(config))
+    return run
+
+
 def make_tiny_bundle(root: Path, seed: int = 0) -> Path:
     from backend.bundle import write_bundle
 

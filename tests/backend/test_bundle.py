@@ -276,3 +276,59 @@ def test_cli_bundle_with_t2m(runs, t2m_run, tmp_path):
                               "--m2t", str(t2m_run), "--out", str(tmp_path / "m2t")], cwd=REPO, capture_output=True,
                              text=True, timeout=120)
     assert refused.returncode == 2 and "without --m2t" in refused.stderr
+
+
+# -- a decoder-refined VQ ----------------------------------------------------------------------------
+def test_refined_vq_is_accepted_for_runs_trained_on_its_source(runs, t2m_run, tmp_path):
+    from safetensors.torch import load_file
+
+    from tests.backend.bundle_helpers import write_tiny_refined_vq_run
+
+    refined = write_tiny_refined_vq_run(tmp_path, runs[0])
+    assert sha256_file(refined / "model.safetensors") != sha256_file(runs[0] / "model.safetensors")
+    bundle = write_bundle(tmp_path / "bundle", vq_run=refined, lamp_run=runs[1], t2m_run=t2m_run)
+    entry = bundle.manifest["stages"]["vq"]
+    assert entry["sha256"] == sha256_file(refined / "model.safetensors")  # the refined decoder ships
+    assert entry["refines"]["weights_sha256"] == sha256_file(runs[0] / "model.safetensors")
+    model = load_vq_model(bundle)
+    for name, value in load_file(str(refined / "model.safetensors")).items():
+        assert torch.equal(model.state_dict()[name], value), name
+    # the refined bundle decodes the same codes differently from the plain one, encodes identically
+    plain = load_vq_model(load_bundle(_plain_bundle(runs, tmp_path)))
+    motion = torch.randn(1, 16, 263)
+    with torch.no_grad():
+        codes, _ = model.encode(motion)
+        assert torch.equal(codes, plain.encode(motion)[0])
+        assert not torch.allclose(model.decode(codes), plain.decode(codes))
+
+
+def _plain_bundle(runs, tmp_path: Path) -> Path:
+    write_bundle(tmp_path / "plain", vq_run=runs[0], lamp_run=runs[1])
+    return tmp_path / "plain"
+
+
+@pytest.mark.parametrize("perturb", [("encoder.",), ("quantizer.codebook",)])
+def test_refined_vq_with_changed_encoder_or_codebook_is_refused(runs, tmp_path, perturb):
+    from tests.backend.bundle_helpers import write_tiny_refined_vq_run
+
+    broken = write_tiny_refined_vq_run(tmp_path, runs[0], perturb=("decoder.",) + perturb)
+    weights = str(broken / "model.safetensors").replace(".", r"\.")
+    with pytest.raises(BundleError, match=f"{weights}: encoder or codebook differ"):
+        write_bundle(tmp_path / "bundle", vq_run=broken, lamp_run=runs[1])
+    assert not (tmp_path / "bundle").exists()
+
+
+def test_refined_vq_of_another_run_or_without_its_record_is_refused(runs, t2m_run, tmp_path):
+    from tests.backend.bundle_helpers import write_tiny_refined_vq_run
+
+    other_vq, _ = write_tiny_runs(tmp_path / "other", seed=1)
+    foreign = write_tiny_refined_vq_run(tmp_path, other_vq, name="foreign")
+    with pytest.raises(BundleError, match="other VQ weights"):
+        write_bundle(tmp_path / "b1", vq_run=foreign, lamp_run=runs[1])
+    unrecorded = write_tiny_refined_vq_run(tmp_path, runs[0], name="unrecorded")
+    config = json.loads((unrecorded / "config.json").read_text())
+    del config["refines"]["frozen_sha256"]
+    (unrecorded / "config.json").write_text(json.dumps(config))
+    with pytest.raises(BundleError, match="refines.frozen_sha256 missing"):
+        write_bundle(tmp_path / "b2", vq_run=unrecorded, lamp_run=runs[1], t2m_run=t2m_run)
+    assert not (tmp_path / "b1").exists() and not (tmp_path / "b2").exists()

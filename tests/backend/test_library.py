@@ -1,5 +1,5 @@
-"""Motion libraries: build, search (exact Stage 2 similarity), add/remove, re-embedding on a new
-bundle, and crash safety of updates."""
+"""Motion libraries: build, search (exact pooled Stage 2 similarity), add/remove, re-embedding on a
+new bundle, upgrading format 1 libraries, and crash safety of updates."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from backend.engine import Engine
-from backend.library import (Item, Library, LibraryError, build_from_humanml3d, create_library, humanml3d_items,
-                             open_library)
+from backend.library import (Item, LegacyLibraryError, Library, LibraryError, build_from_humanml3d, create_library,
+                             humanml3d_items, open_library)
 from tests.backend.bundle_helpers import make_tiny_bundle, write_tiny_humanml3d
 
 REPO = Path(__file__).resolve().parents[2]
@@ -42,7 +42,8 @@ def test_build_layout(world, tmp_path):
     assert manifest["bundle_hash"] == world[3].bundle.hash and manifest["count"] == 8
     data = tmp_path / "library" / manifest["generation"]
     embeddings = np.load(data / "embeddings.npy")
-    assert embeddings.shape == (8, 4, 16) and embeddings.dtype == np.float32
+    assert embeddings.shape == (8, 16) and embeddings.dtype == np.float32
+    assert manifest["format_version"] == 2 and manifest["similarity"] == "pooled_cosine"
     np.testing.assert_allclose(np.linalg.norm(embeddings, axis=-1), 1, atol=1e-5)
     items = [json.loads(line) for line in (data / "items.jsonl").read_text().splitlines()]
     assert items[0]["id"] == "000000" and items[0]["captions"] == ["a person walks number 0", "someone moves 0"]
@@ -56,18 +57,17 @@ def test_split_only(world, tmp_path):
     assert [i.id for i in items] == ["000000", "000001", "000002", "000003"]
 
 
-def test_text_scores_equal_stage2_similarity(world, tmp_path):
-    from backend.models.lamp import max_over_queries_similarity
-
+def test_text_scores_equal_stage2_pooled_similarity(world, tmp_path):
     _, _, data, engine = world
     library = _fresh(world, tmp_path)
     hits = library.search_text(engine, "a person walks forward", k=8)
     assert len(hits) == 8
-    # the reference: the model's own max-over-queries similarity on freshly embedded motions
+    # the reference: Stage 2's pooled similarity (cosine with the normalised mean of the normalised
+    # query embeddings), computed in torch from freshly embedded motions, one at a time
     text = torch.from_numpy(engine.embed_text(["a person walks forward"]))
     motions = [np.load(data / "new_joint_vecs" / f"{h.id}.npy") for h in hits]
     queries = torch.from_numpy(np.concatenate([engine.embed_motion([m]) for m in motions]))
-    expected = max_over_queries_similarity(text, queries)[0].numpy()
+    expected = (text @ torch.nn.functional.normalize(queries.mean(dim=1), dim=-1).T)[0].numpy()
     np.testing.assert_allclose([h.score for h in hits], expected, atol=1e-5)
     assert [h.score for h in hits] == sorted((h.score for h in hits), reverse=True)
     assert hits[0].caption == hits[0].captions[0]
@@ -114,7 +114,7 @@ def test_other_bundle_is_reembedded(world, tmp_path):
         library.search_text(other, "a person walks")
     again = open_library(tmp_path / "library", other)
     assert again.bundle_hash == other.bundle.hash and again.ids == library.ids
-    expected = other.embed_motion([np.load(data / "new_joint_vecs" / "000002.npy")])[0]
+    expected = other.embed_motion([np.load(data / "new_joint_vecs" / "000002.npy")], pooled=True)[0]
     np.testing.assert_allclose(again.embeddings[2], expected, atol=1e-5)
 
 
@@ -200,25 +200,25 @@ def test_cli_index_and_search(world, tmp_path):
 
 def test_top_k_equals_a_full_sort_with_ties_in_file_order(tmp_path):
     rng = np.random.default_rng(0)
-    spread = 0.5
-    count, queries, dims = 5000, 6, 16
-    centers = rng.normal(size=(count, 1, dims))
-    embeddings = centers + spread * rng.normal(size=(count, queries, dims))
+    count, dims = 5000, 16
+    embeddings = rng.normal(size=(count, dims))
     embeddings = (embeddings / np.linalg.norm(embeddings, axis=-1, keepdims=True)).astype(np.float32)
     embeddings[100:120] = embeddings[7]  # exact ties
     items = [Item(id=str(i), source="", frames=40, fps=20.0, captions=[f"c{i}"]) for i in range(count)]
     library = Library(tmp_path, {"bundle_hash": "x"}, embeddings, items)
-    for trial in range(5):
-        probe = rng.normal(size=(1 if trial < 3 else queries, dims))
-        probe = (probe / np.linalg.norm(probe, axis=-1, keepdims=True)).astype(np.float32)
-        full = library.exact_scores(probe)
+    for _ in range(5):
+        probe = rng.normal(size=dims)
+        probe = (probe / np.linalg.norm(probe)).astype(np.float32)
+        full = embeddings.astype(np.float64) @ probe  # independent of the library's product
         expected = np.lexsort((np.arange(count), -full))[:10]
         hits = library.best(probe, k=10)
         assert [int(h.id) for h in hits] == expected.tolist()
         np.testing.assert_allclose([h.score for h in hits], full[expected], atol=1e-6)
     assert len(library.best(probe, k=count + 5)) == count
-    tied = library.best(embeddings[7, :1], k=30)
+    tied = library.best(embeddings[7], k=30)
     assert [int(h.id) for h in tied[:21]] == [7] + list(range(100, 120))
+    with pytest.raises(ValueError, match="shape"):
+        library.best(np.ones((2, dims), dtype=np.float32), k=3)
 
 
 def test_added_motions_are_kept_for_reembedding_and_removed_with_their_item(world, tmp_path):
@@ -231,8 +231,80 @@ def test_added_motions_are_kept_for_reembedding_and_removed_with_their_item(worl
     assert stored.parent == (tmp_path / "posted" / "motions").resolve() and stored.is_file()
     other = Engine(make_tiny_bundle(tmp_path / "other", seed=5))
     again = open_library(tmp_path / "posted", other)  # re-embeds from the kept motion
-    np.testing.assert_allclose(again.embeddings[0], other.embed_motion([motion])[0], atol=1e-5)
+    np.testing.assert_allclose(again.embeddings[0], other.embed_motion([motion], pooled=True)[0], atol=1e-5)
     with pytest.raises(LibraryError, match="id"):
         again.add_motions(other, [("../evil", motion, [], [])])
     again.remove(["take"])
     assert not stored.exists()
+
+
+def test_refused_duplicate_motion_leaves_the_existing_file_and_library_untouched(world, tmp_path):
+    _, _, data, engine = world
+    first = np.load(data / "new_joint_vecs" / "000001.npy")
+    other = np.load(data / "new_joint_vecs" / "000004.npy")
+    library = create_library(tmp_path / "posted", engine, []).add_motions(engine, [("take", first, ["a take"], [])])
+    stored = Path(library.items[0].source)
+    before = stored.read_bytes()
+    with pytest.raises(LibraryError, match="already in the library.*take"):
+        library.add_motions(engine, [("fresh", other, [], []), ("take", other, ["overwrite"], [])])
+    assert stored.read_bytes() == before
+    assert not (tmp_path / "posted" / "motions" / "fresh.npy").exists()  # nothing of the refused batch is kept
+    with pytest.raises(LibraryError, match="more than once"):
+        library.add_motions(engine, [("twin", first, [], []), ("twin", other, [], [])])
+    assert not (tmp_path / "posted" / "motions" / "twin.npy").exists()
+    # a stale copy of the library object (another writer added the id since) is refused the same way
+    stale = Library.open(tmp_path / "posted")
+    library.add_motions(engine, [("late", first, [], [])])
+    late_bytes = (tmp_path / "posted" / "motions" / "late.npy").read_bytes()
+    with pytest.raises(LibraryError, match="already in the library"):
+        stale.add_motions(engine, [("late", other, [], [])])
+    assert (tmp_path / "posted" / "motions" / "late.npy").read_bytes() == late_bytes
+    reopened = Library.open(tmp_path / "posted")
+    assert reopened.ids == ["take", "late"] and reopened.items[0].captions == ["a take"]
+    np.testing.assert_array_equal(np.load(stored), first.astype(np.float32))
+
+
+def _write_format_1_library(path: Path, engine, data: Path) -> list[str]:
+    """A library as format 1 wrote it: (N, Q, D) per-query embeddings, max-over-queries."""
+    ids = sorted(p.stem for p in (data / "new_joint_vecs").glob("*.npy"))
+    sources = [data / "new_joint_vecs" / f"{i}.npy" for i in ids]
+    queries = engine.embed_motion([np.load(s) for s in sources])
+    generation = path / "gen-000003"
+    generation.mkdir(parents=True)
+    np.save(generation / "embeddings.npy", queries)
+    (generation / "items.jsonl").write_text("".join(
+        json.dumps({"id": i, "source": str(s), "frames": 10, "fps": 20.0, "captions": [f"clip {i}"], "tags": []}) + "\n"
+        for i, s in zip(ids, sources)))
+    (path / "manifest.json").write_text(json.dumps({
+        "format_version": 1, "bundle_hash": engine.bundle.hash, "skeleton": "t2m", "similarity": "max_over_queries",
+        "count": len(ids), "generation": generation.name,
+        "dims": {"queries": int(queries.shape[1]), "embedding": int(queries.shape[2])}}))
+    return ids
+
+
+def test_format_1_library_is_upgraded_to_pooled_embeddings(world, tmp_path):
+    _, _, data, engine = world
+    copy = tmp_path / "data"
+    shutil.copytree(data, copy)
+    ids = _write_format_1_library(tmp_path / "old", engine, copy)
+    with pytest.raises(LegacyLibraryError, match="format_version 1.*open_library"):
+        Library.open(tmp_path / "old")
+    shutil.rmtree(copy / "new_joint_vecs")  # same bundle: the stored queries suffice, no source is read
+    upgraded = open_library(tmp_path / "old", engine)
+    assert upgraded.ids == ids and upgraded.manifest["format_version"] == 2
+    fresh = _fresh(world, tmp_path, "fresh")  # embedded from scratch by the current format
+    np.testing.assert_allclose(np.asarray(upgraded.embeddings), np.asarray(fresh.embeddings), atol=1e-6)
+    assert [p.name for p in (tmp_path / "old").iterdir() if p.name.startswith("gen-")] == ["gen-000004"]
+    assert Library.open(tmp_path / "old").ids == ids  # upgraded on disk, once
+    hits = upgraded.search_text(engine, "a person walks", k=3)
+    assert [h.id for h in hits] == [h.id for h in fresh.search_text(engine, "a person walks", k=3)]
+
+
+def test_format_1_library_of_another_bundle_is_reembedded(world, tmp_path):
+    _, _, data, engine = world
+    _write_format_1_library(tmp_path / "old", engine, data)
+    other = Engine(make_tiny_bundle(tmp_path / "other", seed=6))
+    upgraded = open_library(tmp_path / "old", other)
+    assert upgraded.bundle_hash == other.bundle.hash and upgraded.manifest["format_version"] == 2
+    expected = other.embed_motion([np.load(data / "new_joint_vecs" / f"{i}.npy") for i in upgraded.ids], pooled=True)
+    np.testing.assert_allclose(np.asarray(upgraded.embeddings), expected, atol=1e-5)

@@ -307,6 +307,33 @@ def test_generate_happy_path_matches_the_engine(generation_service):
     assert status == 200 and body["frames"] % 4 == 0 and len(body["samples"][0]["joints"]) == body["frames"]
 
 
+def _decoded(sample: dict) -> np.ndarray:
+    import base64
+
+    assert isinstance(sample["joints"], str) and len(sample["shape"]) == 3
+    return np.frombuffer(base64.b64decode(sample["joints"]), dtype="<f4").reshape(sample["shape"])
+
+
+def test_base64_joints_are_the_engines_float32_bytes(generation_service):
+    client, engine = generation_service
+    request = {"text": "a person walks", "frames": 40, "seed": 3, "samples": 2}
+    status, listed = client.call("/v1/generate", request)
+    status, packed = client.call("/v1/generate", {**request, "joints_format": "base64"})
+    assert status == 200, packed
+    assert listed["joints_format"] == "list" and packed["joints_format"] == "base64"
+    assert [s["seed"] for s in packed["samples"]] == [3, 4] and packed["frames"] == 40
+    decoded = np.stack([_decoded(s) for s in packed["samples"]])
+    assert decoded.shape == (2, 40, 22, 3) and all(s["shape"] == [40, 22, 3] for s in packed["samples"])
+    expected = engine.generate("a person walks", frames=40, seed=3, samples=2)[0].joints()
+    np.testing.assert_allclose(decoded, expected.astype(np.float32), atol=1e-6)  # unrounded
+    np.testing.assert_allclose(decoded, np.asarray([s["joints"] for s in listed["samples"]]), atol=0.6e-5)
+    status, body = client.call("/v1/inpaint", {"text": "a person sits", "joints": decoded[0].tolist(),
+                                               "keep": [[0, 20]], "frames": 60, "joints_format": "base64"})
+    assert status == 200, body
+    inpainted = _decoded(body["samples"][0])
+    assert inpainted.shape == (60, 22, 3) and body["joints_format"] == "base64" and np.isfinite(inpainted).all()
+
+
 def test_inpaint_continue_and_in_between(generation_service):
     client, _ = generation_service
     status, body = client.call("/v1/generate", {"text": "a person walks", "frames": 48})
@@ -338,6 +365,7 @@ GENERATE_BAD = [
     ({"text": "a", "guidance": -1}, "guidance", "greater"),
     ({"text": "a", "iterations": 0}, "iterations", "greater"),
     ({"text": "a", "colour": "red"}, "colour", "extra"),
+    ({"text": "a", "joints_format": "npy"}, "joints_format", "'list' or 'base64'"),
 ]
 
 
@@ -410,6 +438,12 @@ def test_openapi_documents_generation(generation_service):
         return schema.get("maximum", next((s.get("maximum") for s in schema.get("anyOf", []) if "maximum" in s), None))
 
     assert (maximum("samples"), maximum("frames"), maximum("seconds")) == (16, 196, 9.8)
+    assert properties["joints_format"]["enum"] == ["list", "base64"] and properties["joints_format"]["default"] == "list"
+    assert "float32" in properties["joints_format"]["description"]
+    inpaint = document["components"]["schemas"]["InpaintRequest"]["properties"]
+    assert inpaint["joints_format"]["enum"] == ["list", "base64"]
+    sample = document["components"]["schemas"]["GeneratedSample"]["properties"]
+    assert {"type": "string"} in sample["joints"]["anyOf"] and "shape" in sample
 
 
 def test_eight_concurrent_generate_clients(generation_service):

@@ -25,7 +25,8 @@ from safetensors.torch import load_file
 from torch import nn
 
 from backend.files import sha256_file
-from backend.models.vqvae import VQVAE, VQVAEConfig, VQVAEOutput, masked_smooth_l1, perplexity_from_counts
+from backend.models.vqvae import (VQVAE, VQVAEConfig, VQVAEOutput, frozen_part_sha256, masked_smooth_l1,
+                                  perplexity_from_counts)
 from backend.motion.normalize import Normalizer
 from training.data import HumanML3DReader, MotionWindowDataset, collate_motion
 from training.infra import (
@@ -164,18 +165,6 @@ class DecoderRefinement(VQVAE):
         zero = torch.zeros((), device=motion.device)
         return VQVAEOutput(reconstruction, loss, recon_loss, position_loss, zero,
                            perplexity_from_counts(counts), indices, torch.zeros((), dtype=torch.long))
-
-
-def frozen_part_sha256(state: dict[str, torch.Tensor]) -> str:
-    """One hash of the encoder and codebook tensors: what the later stages depend on."""
-    import hashlib
-
-    digest = hashlib.sha256()
-    for name in sorted(state):
-        if name.startswith(("encoder.", "quantizer.codebook")):
-            digest.update(name.encode())
-            digest.update(state[name].detach().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()
 
 
 def _run_config(request: VQRunRequest, preset: VQPreset, reader: HumanML3DReader, model_config: VQVAEConfig) -> dict:
