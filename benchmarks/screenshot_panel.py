@@ -115,7 +115,7 @@ def _steps(bpy, settings):
     view.view_perspective = "PERSP"
     view.view_rotation = mathutils.Euler((math.radians(75), 0.0, math.radians(-35))).to_quaternion()
     view.view_location = (0.0, 0.0, 0.9)
-    view.view_distance = 2.8
+    view.view_distance = 3.4
     if hasattr(region, "active_panel_category"):  # Blender 4.1+
         region.active_panel_category = "LaMP"
     else:  # step through the tabs (Item, Tool, View, LaMP) as a user would, with Ctrl+Wheel
@@ -129,7 +129,10 @@ def _steps(bpy, settings):
         window, area, region = _view3d(bpy)
         with bpy.context.temp_override(window=window, area=area, region=region):
             bpy.ops.lamp.generate()  # blocking here; the UI path is the same job behind a modal timer
-        scene.frame_set(30)
+        scene.frame_set((scene.frame_start + scene.frame_end) // 2)  # mid-motion: the figure in a pose
+        armature = bpy.context.active_object
+        pelvis = armature.matrix_world @ armature.pose.bones["Pelvis"].head
+        view.view_location = (pelvis.x, pelvis.y, 0.85)  # the figure has walked: keep it in view
     for area_ in window.screen.areas:
         area_.tag_redraw()
     yield 1.0

@@ -21,7 +21,6 @@ from .jobs import Job, JobState
 from .session import SESSION
 
 POLL_SECONDS = 0.1
-NO_CAPTIONING = "this bundle has no captioning stage (m2t): caption needs a bundle made with --m2t"
 
 
 @dataclass
@@ -204,12 +203,7 @@ class LAMP_OT_caption(_BackendOperator, bpy.types.Operator):
         action_name = action.name
 
         def work(client):
-            try:
-                return client.caption(joints)
-            except BackendError as error:
-                if error.status in (404, 405, 409, 501):
-                    raise BackendError(NO_CAPTIONING, error.status) from None
-                raise
+            return client.caption(joints)  # CaptioningUnavailable says why for a bundle without m2t
 
         def apply(context, response):
             captions = response.get("captions") if isinstance(response, dict) else None

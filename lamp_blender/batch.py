@@ -2,22 +2,29 @@
 
     blender -b --python-exit-code 1 --python lamp_blender/batch.py -- --prompt "a person walks" --out walk.blend
     python -m lamp_blender.batch --prompt "a person walks" --seconds 4 --samples 2 --out walk.blend --bvh out/
+    python -m lamp_blender.batch --prompt "a person waves" --out wave.blend --joints wave.npy --caption \
+        --summary wave.json
 
 Starts its own backend (`<checkout>/.venv/bin/python -m backend serve`, or $LAMP_BACKEND_PYTHON), makes
 one SMPL-style armature and one action per prompt and sample (the first assigned, scene at 20 fps),
-saves the file, stops the backend. Progress goes to stdout; exit code 0 on success, 2 for bad
-arguments, 1 for any other failure (one line on stderr). Runs in the bpy module and in Blender
-3.4+ (Debian's; there with the add-on code loaded from this checkout, numpy from python3-numpy).
+with --caption asks the backend to describe each generated motion (custom property "lamp_caption"),
+saves the file, stops the backend. Besides the .blend: BVH / FBX of each action, the generated joints
+(.npy, float32 (T, 22, 3), Y-up metres, before retargeting) and a JSON summary. Progress goes to
+stdout; exit code 0 on success, 2 for bad arguments, 1 for any other failure (one line on stderr).
+Runs in the bpy module and in Blender 3.4+ (Debian's; there with the add-on code loaded from this
+checkout, numpy from python3-numpy).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
 import secrets
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 MAX_SECONDS = 9.8
@@ -30,6 +37,28 @@ class BatchError(Exception):
 
 class UsageError(Exception):
     """Bad arguments (one line, exit code 2)."""
+
+
+@dataclass
+class GeneratedMotion:
+    """One generated sample and what became of it: its action, caption and the files written for it."""
+
+    action: object  # bpy.types.Action
+    prompt: str
+    seed: int
+    fps: float
+    joints: object  # ndarray (T, 22, 3) float64, as the backend sent it (before retargeting)
+    caption: str | None = None
+    files: dict[str, Path] = field(default_factory=dict)
+
+    @property
+    def frames(self) -> int:
+        return int(len(self.joints))
+
+    def summary(self) -> dict:
+        return {"name": self.action.name, "prompt": self.prompt, "seed": self.seed, "frames": self.frames,
+                "fps": self.fps, "caption": self.caption,
+                "files": {k: str(Path(v).absolute()) for k, v in self.files.items()}}
 
 
 def _argv(argv: list[str] | None) -> list[str]:
@@ -53,6 +82,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, required=True, help="the .blend file to write")
     parser.add_argument("--bvh", type=Path, help="also write BVH: a file (one action) or a folder (one file per action)")
     parser.add_argument("--fbx", type=Path, help="also write FBX: a file (one action) or a folder (one file per action)")
+    parser.add_argument("--joints", type=Path, help="also write the generated joints as .npy (float32 (T, 22, 3), "
+                                                    "Y-up metres, before retargeting): a file (one action) or a folder")
+    parser.add_argument("--caption", action="store_true",
+                        help="ask the backend to caption each generated motion (stored as the action's 'lamp_caption'; "
+                             "none where the bundle has no captioning stage)")
+    parser.add_argument("--summary", type=Path,
+                        help="also write a JSON summary: {prompt, seed, frames, fps, caption, files} of the first "
+                             "action, and the same for each under 'actions'")
     return parser
 
 
@@ -82,7 +119,12 @@ def check_arguments(args) -> None:
         raise UsageError(f"--out must name a .blend file; got {args.out}")
     if args.bundle is not None and not args.bundle.is_dir():
         raise UsageError(f"--bundle {args.bundle}: no such folder")
-    for flag, path in (("--out", args.out), ("--bvh", args.bvh), ("--fbx", args.fbx)):
+    if args.summary is not None and args.summary.suffix.lower() != ".json":
+        raise UsageError(f"--summary must name a .json file; got {args.summary}")
+    if args.joints is not None and not args.joints.is_dir() and args.joints.suffix not in ("", ".npy"):
+        raise UsageError(f"--joints must name a .npy file or a folder; got {args.joints}")
+    for flag, path in (("--out", args.out), ("--bvh", args.bvh), ("--fbx", args.fbx), ("--joints", args.joints),
+                       ("--summary", args.summary)):
         if path is not None:
             folder = path if path.is_dir() or not path.suffix else path.parent
             if not folder.absolute().parent.is_dir() and not folder.is_dir():
@@ -145,15 +187,16 @@ def _ensure_addon(bpy, module: str) -> None:
         addon_utils.enable(module, default_set=True)
 
 
-def export_actions(bpy, obj, actions, bvh: Path | None, fbx: Path | None) -> list[Path]:
+def export_actions(bpy, obj, generated: list[GeneratedMotion], bvh: Path | None, fbx: Path | None) -> None:
+    """BVH / FBX files of each generated motion's action (recorded in its `files`)."""
     action_compat = _module("action_compat")
-    written = []
     scene = bpy.context.scene
     for flag, target, suffix in (("bvh", bvh, ".bvh"), ("fbx", fbx, ".fbx")):
         if target is None:
             continue
         _ensure_addon(bpy, "io_anim_bvh" if flag == "bvh" else "io_scene_fbx")
-        for action, path in zip(actions, export_paths(target, [a.name for a in actions], suffix)):
+        for motion, path in zip(generated, export_paths(target, [m.action.name for m in generated], suffix)):
+            action = motion.action
             action_compat.assign(obj, action)
             first, last = (int(round(f)) for f in action.frame_range)
             scene.frame_start, scene.frame_end = first, last
@@ -167,10 +210,55 @@ def export_actions(bpy, obj, actions, bvh: Path | None, fbx: Path | None) -> lis
                 _atomic_export(path, lambda p: bpy.ops.export_scene.fbx(
                     filepath=p, use_selection=True, object_types={"ARMATURE"}, add_leaf_bones=False,
                     bake_anim=True, bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False))
-            written.append(path)
+            motion.files[flag] = path
             _say(f"wrote {path}")
-    action_compat.assign(obj, actions[0])
-    return written
+    action_compat.assign(obj, generated[0].action)
+
+
+def write_joints(generated: list[GeneratedMotion], target: Path) -> None:
+    """Each motion's joints as generated, float32 (T, 22, 3), into .npy files (recorded in `files`)."""
+    import numpy as np
+
+    for motion, path in zip(generated, export_paths(target, [m.action.name for m in generated], ".npy")):
+        joints = np.ascontiguousarray(motion.joints, dtype=np.float32)
+        _atomic_export(path, lambda p: np.save(p, joints, allow_pickle=False))
+        motion.files["joints"] = path
+        _say(f"wrote {path}")
+
+
+def caption_motions(process, generated: list[GeneratedMotion]) -> None:
+    """The backend's caption of each motion, on the motion and as its action's "lamp_caption". A
+    bundle without a captioning stage leaves every caption None; any other failure is a BatchError."""
+    client = _module("client")
+    for number, motion in enumerate(generated, 1):
+        try:
+            answer = process.call(lambda c: c.caption(motion.joints))
+        except client.CaptioningUnavailable as error:
+            _say(f"no captions: {error}")
+            return
+        except client.BackendError as error:
+            raise BatchError(f"captioning '{motion.action.name}': {error}") from None
+        captions = answer.get("captions") if isinstance(answer, dict) else None
+        if not captions or not isinstance(captions[0], str):
+            raise BatchError(f"captioning '{motion.action.name}': the backend answered without a caption")
+        motion.caption = captions[0]
+        motion.action["lamp_caption"] = motion.caption
+        _say(f"[{number}/{len(generated)}] caption of {motion.action.name!r}: {motion.caption}")
+
+
+def summary(generated: list[GeneratedMotion], blend: Path) -> dict:
+    """{prompt, seed, frames, fps, caption, files} of the first (assigned) motion, files with the .blend,
+    and the same for every motion under "actions"."""
+    first = generated[0].summary()
+    first.pop("name")
+    first["files"] = {"blend": str(blend.absolute()), **first["files"]}
+    return {**first, "actions": [m.summary() for m in generated]}
+
+
+def write_summary(path: Path, content: dict) -> None:
+    text = json.dumps(content, indent=2, ensure_ascii=False) + "\n"
+    _atomic_export(path, lambda p: Path(p).write_text(text, encoding="utf-8"))
+    _say(f"wrote {path}")
 
 
 def save_blend(bpy, path: Path) -> None:
@@ -206,7 +294,7 @@ def run(args) -> int:
         _say(f"backend ready in {time.monotonic() - started:.1f} s (pid {process.pid})")
         bpy.ops.wm.read_homefile(use_empty=True)
         obj = rig.create_smpl_armature(bpy.context)
-        actions = []
+        generated: list[GeneratedMotion] = []
         for number, prompt in enumerate(prompts, 1):
             _say(f"[{number}/{len(prompts)}] generating {args.samples} x '{prompt}'")
             answer = process.call(lambda client: client.generate(
@@ -215,14 +303,22 @@ def run(args) -> int:
             settings = {"seconds": args.seconds, "guidance": answer.get("guidance"),
                         "iterations": answer.get("iterations"), "samples": args.samples}
             _, made = motions.apply_samples(bpy.context, obj, samples, prompt, settings)
-            actions += made
+            fps = float(answer.get("fps") or _module("skeleton_data").FPS)
+            generated += [GeneratedMotion(action, prompt, seed, fps, joints)
+                          for action, (seed, joints) in zip(made, samples)]
             _say(f"[{number}/{len(prompts)}] {', '.join(f'{a.name!r}' for a in made)}: {len(samples[0][1])} frames")
-        _module("action_compat").assign(obj, actions[0])
-        rig.set_scene_rate(bpy.context.scene, max(int(a["lamp_frames"]) for a in actions))
-        export_actions(bpy, obj, actions, args.bvh, args.fbx)
-        rig.set_scene_rate(bpy.context.scene, int(actions[0]["lamp_frames"]))
+        if args.caption:
+            caption_motions(process, generated)
+        _module("action_compat").assign(obj, generated[0].action)
+        rig.set_scene_rate(bpy.context.scene, max(m.frames for m in generated))
+        export_actions(bpy, obj, generated, args.bvh, args.fbx)
+        if args.joints is not None:
+            write_joints(generated, args.joints)
+        rig.set_scene_rate(bpy.context.scene, generated[0].frames)
         save_blend(bpy, args.out)
-        _say(f"wrote {args.out} ({len(actions)} action(s), scene at 20 fps) in {time.monotonic() - started:.1f} s")
+        _say(f"wrote {args.out} ({len(generated)} action(s), scene at 20 fps) in {time.monotonic() - started:.1f} s")
+        if args.summary is not None:
+            write_summary(args.summary, summary(generated, args.out))
     finally:
         start.wait()
         process.stop()

@@ -19,7 +19,7 @@ from pathlib import Path
 PACKAGE_DIR = Path(__file__).resolve().parent
 REPO_ROOT = PACKAGE_DIR.parent
 MANIFEST = REPO_ROOT / "blender_manifest.toml"
-EXCLUDED_FILES = {"build.py", "_defaults.py"}
+EXCLUDED_FILES = {"build.py", "_defaults.py", "main_job.py"}
 EXCLUDED_DIRS = {"__pycache__", "tests"}
 
 

@@ -16,6 +16,9 @@ import urllib.request
 from dataclasses import dataclass
 
 NOT_RUNNING = "backend not running: start it in the LaMP preferences"
+NO_CAPTIONING = "this bundle has no captioning stage (m2t): caption needs a bundle made with --m2t"
+# What /v1/caption answers when the bundle (or the backend's version) cannot caption
+NO_CAPTIONING_STATUSES = (404, 405, 409, 501)
 
 # Long enough for 16 samples of 196 frames on a CPU; health checks are quick.
 REQUEST_TIMEOUT_S = 600.0
@@ -32,6 +35,10 @@ class BackendError(Exception):
 
 class BackendUnreachable(BackendError):
     """No answer at all: nothing listens, or the connection broke mid-request (the backend died)."""
+
+
+class CaptioningUnavailable(BackendError):
+    """The backend runs but cannot caption: its bundle has no m2t stage (or it has no /v1/caption)."""
 
 
 @dataclass(frozen=True)
@@ -93,7 +100,13 @@ class BackendClient:
         return self.request("POST", "/inpaint", body)
 
     def caption(self, joints) -> dict:
-        return self.request("POST", "/caption", {"joints": _as_list(joints)})
+        """{captions: [...]} for joints (T, 22, 3); CaptioningUnavailable when the bundle cannot caption."""
+        try:
+            return self.request("POST", "/caption", {"joints": _as_list(joints)})
+        except BackendError as error:
+            if error.status in NO_CAPTIONING_STATUSES:
+                raise CaptioningUnavailable(NO_CAPTIONING, error.status) from None
+            raise
 
     def search(self, library: str, text: str | None = None, joints=None, k: int = 5) -> dict:
         body = _without_none(library=library, text=text, joints=None if joints is None else _as_list(joints), k=k)

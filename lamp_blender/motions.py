@@ -61,7 +61,7 @@ def apply_samples(context, obj, samples: list[tuple[int | None, np.ndarray]], pr
         retargeted = [rig.motion_for_rig(obj, joints) for _, joints in samples]  # may raise: nothing written yet
     except rig.RigError:
         if created is not None:
-            _delete_armature(created)
+            rig.delete_armature(created)
         raise
     actions = []
     several = len(samples) > 1
@@ -109,12 +109,3 @@ def library_id(name: str) -> str:
     if not cleaned[0].isalnum():
         cleaned = "a" + cleaned
     return cleaned[:128]
-
-
-def _delete_armature(obj) -> None:
-    import bpy
-
-    armature = obj.data
-    bpy.data.objects.remove(obj)
-    if armature.users == 0:
-        bpy.data.armatures.remove(armature)

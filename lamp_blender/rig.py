@@ -13,7 +13,7 @@ import re
 import bpy
 import numpy as np
 
-from . import action_compat, retarget, skeleton_data
+from . import action_compat, bone_shapes, retarget, skeleton_data
 from .armature_math import (
     RigRest,
     basis_matrices,
@@ -25,6 +25,8 @@ from .armature_math import (
 from .bone_maps import BoneMap, NotHumanoidError, resolve_bone_map
 
 ARMATURE_NAME = "LaMP_SMPL"
+SHAPE_PREFIX = "WGT-"  # the custom shape objects' names (Rigify's convention): WGT-<armature>.<bone>
+SHAPE_WIRE_WIDTH = 2.0  # Blender 4.2+ draws custom shape wires this thick
 # A rig whose legs are within this fraction of the t2m skeleton's is driven as t2m-proportioned
 SAME_PROPORTIONS = 0.03
 _BONE_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
@@ -45,7 +47,8 @@ class RigError(ValueError):
 def create_smpl_armature(context, name: str = ARMATURE_NAME, offsets: np.ndarray | None = None):
     """A new SMPL-style armature object in the scene, active and selected: 22 bones named as SMPL's
     joints, each head at its rest joint (Z-up, metres, feet on the floor), pointing +Y with roll 0 so
-    every rest orientation is the identity. offsets: Y-up rest offsets (default the rig's own)."""
+    every rest orientation is the identity, drawn as a stick figure (bone_shapes). offsets: Y-up rest
+    offsets (default the rig's own)."""
     heads = retarget.smpl_rest_heads(offsets)
     children = retarget.children_of(skeleton_data.PARENTS)
     armature = bpy.data.armatures.new(name)
@@ -72,7 +75,46 @@ def create_smpl_armature(context, name: str = ARMATURE_NAME, offsets: np.ndarray
         bpy.ops.object.mode_set(mode="OBJECT")
     for pose_bone in obj.pose.bones:
         pose_bone.rotation_mode = "QUATERNION"
+    add_stick_shapes(obj)
     return obj
+
+
+def add_stick_shapes(obj) -> None:
+    """Custom shapes that draw the SMPL-style armature `obj` as a skeleton: lines from each joint to its
+    children and a marker per joint (bone_shapes). The shape objects are in no collection (only the
+    bones use them), so they neither clutter the scene nor get exported; the bone matrices, and with
+    them the retargeting, stay as they are."""
+    rest = rig_rest(obj)
+    names = skeleton_data.JOINT_NAMES
+    heads = rest.rest[[rest.index(name) for name in names], :3, 3]
+    obj.data.display_type = "STICK"  # what edit mode shows (custom shapes are for object and pose mode)
+    for joint, name in enumerate(names):
+        rotation = rest.rest[rest.index(name), :3, :3]
+        vertices, edges = bone_shapes.stick_shape(heads, skeleton_data.PARENTS, joint, rotation)
+        mesh = bpy.data.meshes.new(f"{SHAPE_PREFIX}{obj.name}.{name}")
+        mesh.from_pydata(vertices.tolist(), edges, [])
+        mesh.update()
+        pose_bone = obj.pose.bones[name]
+        pose_bone.custom_shape = bpy.data.objects.new(mesh.name, mesh)
+        pose_bone.use_custom_shape_bone_size = False  # the shape is in metres, not bone lengths
+        if hasattr(pose_bone, "custom_shape_wire_width"):  # Blender 4.2+
+            pose_bone.custom_shape_wire_width = SHAPE_WIRE_WIDTH
+    obj.show_in_front = True
+
+
+def delete_armature(obj) -> None:
+    """Remove armature object `obj`, and its armature data and stick-figure shapes once unused."""
+    shapes = [pb.custom_shape for pb in obj.pose.bones if pb.custom_shape is not None]
+    armature = obj.data
+    bpy.data.objects.remove(obj)
+    if armature.users == 0:
+        bpy.data.armatures.remove(armature)
+    for shape in shapes:
+        if shape.users == 0:
+            mesh = shape.data
+            bpy.data.objects.remove(shape)
+            if mesh is not None and mesh.users == 0:
+                bpy.data.meshes.remove(mesh)
 
 
 def rig_rest(obj) -> RigRest:

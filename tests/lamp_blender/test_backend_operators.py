@@ -76,7 +76,7 @@ def test_generate_onto_the_chosen_armature(bpy, backend_session):
     bpy.context.scene.lamp.guidance, bpy.context.scene.lamp.iterations = 1.5, 3
     assert _generate(bpy, prompt="someone jumps", seconds=1.2) == {"FINISHED"}
     assert chosen.animation_data.action.name == "someone jumps"
-    assert len(bpy.data.objects) == 2
+    assert len([o for o in bpy.data.objects if o.type == "ARMATURE"]) == 2
     action = chosen.animation_data.action
     assert action["lamp_guidance"] == pytest.approx(1.5) and action["lamp_iterations"] == 3
     assert action["lamp_frames"] == 24

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from lamp_blender.backend_process import BackendConfig, BackendProcess, checkout_from_python
-from lamp_blender.client import NOT_RUNNING, BackendClient, BackendError, BackendUnreachable
+from lamp_blender.client import NOT_RUNNING, BackendClient, BackendError, BackendUnreachable, CaptioningUnavailable
 from lamp_blender.jobs import Job, JobState
 from tests.lamp_blender.backend_helpers import backend_config
 
@@ -78,6 +78,9 @@ def test_client_errors_are_readable(lamp_backend, tmp_path):
         BackendClient(client.port, "wrong").health()
     with pytest.raises(BackendError, match="no library named"):
         client.search("nowhere", text="walk")
+    with pytest.raises(CaptioningUnavailable, match="no captioning stage") as no_m2t:  # the tiny bundle has no m2t
+        client.caption(np.zeros((8, 22, 3)))
+    assert no_m2t.value.status in (404, 409)
     # a port nobody listens on: the one a just-closed socket had
     import socket
 

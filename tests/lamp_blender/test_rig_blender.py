@@ -151,3 +151,62 @@ def test_non_humanoid_and_wrong_input_raise_rig_errors(bpy, rig):
     with pytest.raises(rig.RigError, match="no action"):
         rig.read_joints(smpl)
     assert len(bpy.data.actions) == 0
+
+
+def _posed_heads_and_shape_ends(bpy, obj):
+    """Armature-space (heads (22, 3), [per bone: the shape's stick ends (K, 3)]) of the evaluated pose."""
+    from lamp_blender.bone_shapes import stick_ends
+
+    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    heads, ends = [], []
+    for joint, name in enumerate(skeleton_data.JOINT_NAMES):
+        pose_bone = evaluated.pose.bones[name]
+        matrix = np.array(pose_bone.matrix)
+        vertices = np.array([v.co for v in pose_bone.custom_shape.data.vertices])
+        count = len(stick_ends(np.zeros((22, 3)) + np.arange(22)[:, None], skeleton_data.PARENTS, joint))
+        ends.append(vertices[1:1 + count] @ matrix[:3, :3].T + matrix[:3, 3])
+        heads.append(np.array(pose_bone.head))
+    return np.array(heads), ends
+
+
+def test_the_armature_is_drawn_as_a_skeleton_whose_lines_meet_the_joints_in_every_pose(bpy, rig, tmp_path):
+    obj = rig.create_smpl_armature(bpy.context)
+    children = retarget.children_of(skeleton_data.PARENTS)
+    shapes = [obj.pose.bones[n].custom_shape for n in skeleton_data.JOINT_NAMES]
+    assert all(s is not None and s.type == "MESH" and not s.users_collection for s in shapes)  # in no collection
+    assert not any(pb.use_custom_shape_bone_size for pb in obj.pose.bones)
+    assert all(len(s.data.polygons) == 0 and len(s.data.edges) >= 13 for s in shapes)  # wire: sticks + marker
+
+    rest_heads, rest_ends = _posed_heads_and_shape_ends(bpy, obj)
+    for joint, ends in enumerate(rest_ends):
+        if children[joint]:
+            np.testing.assert_allclose(ends, rest_heads[children[joint]], atol=1e-5)
+    joints = random_motion("t2m", 12, seed=5, joint_amplitude=0.8)
+    rig.write_action(obj, joints, "moving")
+    for frame in (1, 6, 12):
+        bpy.context.scene.frame_set(frame)
+        heads, ends = _posed_heads_and_shape_ends(bpy, obj)
+        assert np.abs(heads - rest_heads).max() > 0.05  # it moved
+        for joint, joint_ends in enumerate(ends):
+            if children[joint]:  # every line ends on its child's posed head
+                np.testing.assert_allclose(joint_ends, heads[children[joint]], atol=1e-4)
+            else:  # end sticks keep their length and carry on along the limb
+                parent = skeleton_data.PARENTS[joint]
+                limb = heads[joint] - heads[parent]
+                stick = joint_ends[0] - heads[joint]
+                assert np.dot(limb, stick) / (np.linalg.norm(limb) * np.linalg.norm(stick)) > 0.999
+
+    before = rig.read_joints(obj)
+    path = tmp_path / "shapes.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    reopened = bpy.data.objects[rig.ARMATURE_NAME]
+    assert all(reopened.pose.bones[n].custom_shape is not None for n in skeleton_data.JOINT_NAMES)  # saved with it
+    assert np.abs(rig.read_joints(reopened) - before).max() < 1e-6
+
+
+def test_deleting_the_armature_removes_its_shapes(bpy, rig):
+    obj = rig.create_smpl_armature(bpy.context)
+    assert len(bpy.data.objects) == 23 and len(bpy.data.meshes) == 22
+    rig.delete_armature(obj)
+    assert len(bpy.data.objects) == 0 and len(bpy.data.meshes) == 0 and len(bpy.data.armatures) == 0

@@ -84,7 +84,7 @@ def wait_generated():
         return 0.1
     result["actions"] = sorted(a.name for a in bpy.data.actions)
     result["fps"] = bpy.context.scene.render.fps
-    result["objects"] = sorted(o.name for o in bpy.data.objects)
+    result["objects"] = sorted(o.name for o in bpy.data.objects if o.type == "ARMATURE")
     pid = SESSION.process.pid
     os.kill(pid, signal.SIGSTOP)  # the next request stays in flight
     result["stopped_pid"] = pid
