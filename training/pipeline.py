@@ -162,9 +162,13 @@ def _store_evaluation(config: PipelineConfig, bundle_dir: Path) -> None:
 
 
 def _t2m_eval_extra(config: PipelineConfig) -> list[str]:
-    # decoded as the bundle decodes: with the refined decoder
-    return ["--repeats", str(config.eval_repeats), "--max-prompts", str(config.eval_prompts), "--checks",
-            "--vq", str(_runs(config)["vq_refined"])]
+    # decoded as the bundle decodes: with the refined decoder; LaMP-BertScore once the captioner is trained
+    runs = _runs(config)
+    extra = ["--repeats", str(config.eval_repeats), "--max-prompts", str(config.eval_prompts), "--checks",
+             "--vq", str(runs["vq_refined"])]
+    if (runs["m2t"] / "model.safetensors").is_file():
+        extra += ["--m2t", str(runs["m2t"])]
+    return extra
 
 
 STEPS: tuple[Step, ...] = (

@@ -666,13 +666,19 @@ class LampModel(nn.Module):
             pooled = (text_hidden * weights).sum(1) / weights.sum(1).clamp(min=1)
         return F.normalize(self.text_projection(pooled), dim=-1)
 
-    def motion_features(self, features: torch.Tensor, lengths: torch.Tensor) -> MotionEmbedding:
-        """Query-only pass cross-attending to VQ features (B, N, C) with `lengths` (B,) real tokens."""
+    def query_outputs(self, features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """Query-only pass cross-attending to VQ features (B, N, C) with `lengths` (B,) real tokens ->
+        the queries' final hidden states (B, Q, H), before the contrastive projection: what
+        `motion_features` projects, and what a language model takes as its prefix (BLIP-2, LaMP-M2T).
+        Tokens past a clip's length are never seen."""
         motion_mask = self._check_motion_mask(features, lengths)
         batch, q = features.shape[0], self.config.num_queries
         mask = torch.ones(batch, q, q, dtype=torch.bool, device=features.device)
-        out = self.forward_stream(mask, context=self._motion_context(features), context_mask=motion_mask)
-        per_query = F.normalize(self.query_projection(out.queries), dim=-1)
+        return self.forward_stream(mask, context=self._motion_context(features), context_mask=motion_mask).queries
+
+    def motion_features(self, features: torch.Tensor, lengths: torch.Tensor) -> MotionEmbedding:
+        """Query-only pass cross-attending to VQ features (B, N, C) with `lengths` (B,) real tokens."""
+        per_query = F.normalize(self.query_projection(self.query_outputs(features, lengths)), dim=-1)
         return MotionEmbedding(pooled=F.normalize(per_query.mean(dim=1), dim=-1), queries=per_query)
 
     def encode_text(self, texts: Sequence[str]) -> torch.Tensor:

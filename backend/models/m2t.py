@@ -79,14 +79,9 @@ class M2TConfig:
 
 @torch.no_grad()
 def lamp_query_outputs(lamp_model, features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
-    """The final hidden states of LaMP's query tokens (B, Q, H) cross-attending to frozen-VQ features
-    (B, N, C) with `lengths` (B,) real tokens: the query-only pass of `LampModel.motion_features`,
-    before the contrastive projection (BLIP-2 feeds these to the language model)."""
-    motion_mask = lamp_model._check_motion_mask(features, lengths)
-    batch, q = features.shape[0], lamp_model.config.num_queries
-    mask = torch.ones(batch, q, q, dtype=torch.bool, device=features.device)
-    out = lamp_model.forward_stream(mask, context=lamp_model._motion_context(features), context_mask=motion_mask)
-    return out.queries
+    """`LampModel.query_outputs` of the frozen LaMP (no gradients): the query tokens' final hidden
+    states (B, Q, H) for frozen-VQ features (B, N, C) with `lengths` (B,) real tokens."""
+    return lamp_model.query_outputs(features, lengths)
 
 
 def _is_adapter_or_projection(name: str) -> bool:

@@ -298,3 +298,25 @@ def test_num_layers_and_mean_pooling(bert_folder):
         LampModel.from_bert(make_config(bert_folder, num_layers=9))
     with pytest.raises(ValueError, match="text_pooling"):
         make_config(bert_folder, text_pooling="max")
+
+
+def test_query_outputs_are_what_motion_features_project_and_ignore_padding(bert_folder, motion):
+    model = LampModel.from_bert(make_config(bert_folder)).eval()
+    with torch.no_grad():
+        hidden = model.query_outputs(motion.features, motion.lengths)
+        emb = model.encode_motion(motion.features, motion.lengths)
+        assert hidden.shape == (4, Q, model.bert_config.hidden_size)
+        # unnormalised hidden states, before the contrastive projection
+        assert not torch.allclose(hidden.norm(dim=-1), torch.ones(()), atol=1e-2)
+        projected = F.normalize(model.query_projection(hidden), dim=-1)
+        assert torch.allclose(projected, emb.queries, atol=1e-6)
+        # clip 1 has 13 frames -> a few tokens: what lies past its length must not matter
+        changed = motion.features.clone()
+        cut = int(motion.lengths[1])
+        changed[1, cut:] = torch.randn_like(changed[1, cut:]) * 10
+        again = model.query_outputs(changed, motion.lengths)
+        assert torch.allclose(again[1], hidden[1], atol=1e-5)
+        changed[1, :cut] += torch.randn_like(changed[1, :cut])  # ...while the real tokens do
+        assert not torch.allclose(model.query_outputs(changed, motion.lengths)[1], hidden[1], atol=1e-3)
+    with pytest.raises(ValueError, match="lengths"):
+        model.query_outputs(motion.features, motion.lengths[:2])

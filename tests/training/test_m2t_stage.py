@@ -128,19 +128,38 @@ def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
 
 
 def test_lamp_bertscore_of_motions_against_their_own_captions(stage):
+    import numpy as np
     import torch
 
-    from training.eval.caption_metrics import BertScorer, lamp_bertscore
+    from backend.motion.normalize import Normalizer
+    from training.eval.caption_metrics import BertScorer, caption_motions, lamp_bertscore, motion_query_outputs
     from training.stages.m2t import load_m2t_run
 
     trained = load_m2t_run(stage["run"])
     bert = BertScorer(stage["root"] / "bert")
     motion = torch.randn(3, 48, 263, generator=torch.Generator().manual_seed(0))
     frames = torch.tensor([48, 40, 24])
-    _, captions = lamp_bertscore(trained, motion, frames, [["x"]] * 3, bert)
-    assert len(captions) == 3
-    own, again = lamp_bertscore(trained, motion, frames, [[c] if c.strip() else ["x"] for c in captions], bert)
-    assert again == captions
-    assert own == pytest.approx(100.0 * sum(bool(c.strip()) for c in captions) / 3, abs=1e-3)
+    first = lamp_bertscore(trained, motion, frames, [["x"]] * 3, bert)
+    captions = first.captions
+    assert len(captions) == 3 and first.scores.shape == (3,)
+    own = lamp_bertscore(trained, motion, frames, [[c] if c.strip() else ["x"] for c in captions], bert)
+    assert own.captions == captions
+    expected = [100.0 if c.strip() else 0.0 for c in captions]
+    assert own.scores == pytest.approx(expected, abs=1e-3)
+    assert own.mean == pytest.approx(sum(expected) / 3, abs=1e-3)
+    # batching and padding past a motion's length do not change what the captioner sees
+    queries = motion_query_outputs(trained, motion, frames)
+    assert queries.shape == (3, 4, 32)
+    padded = torch.cat([motion, torch.randn(3, 16, 263)], dim=1)
+    assert torch.allclose(motion_query_outputs(trained, padded, frames, batch_size=2), queries, atol=1e-5)
+    assert caption_motions(trained, padded, frames, batch_size=2) == captions
+    # motion normalised with other statistics is brought back into the captioner's LaMP statistics
+    lamp_norm = trained.lamp.normalizer
+    other = Normalizer(lamp_norm.mean + 0.5, lamp_norm.std * 2.0)
+    renormalised = torch.from_numpy(other.normalize(lamp_norm.denormalize(motion.double().numpy()))).float()
+    assert torch.allclose(motion_query_outputs(trained, renormalised, frames, source_normalizer=other), queries,
+                          atol=1e-4)
+    assert not torch.allclose(motion_query_outputs(trained, renormalised, frames), queries, atol=1e-2)
+    assert np.isnan(lamp_bertscore(trained, motion[:1], frames[:1], [[""]], bert).scores[0])
     with pytest.raises(ValueError, match="reference"):
         lamp_bertscore(trained, motion, frames, [["x"]] * 2, bert)

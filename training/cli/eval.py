@@ -132,10 +132,44 @@ def _add_t2m_arguments(parser: argparse.ArgumentParser) -> None:
                         help="decode with this VQ run instead of the recorded one (a decoder refinement of it)")
     parser.add_argument("--checks", action="store_true",
                         help="also judge generations of the held-out prompts (heldout.json) with the caption checkers")
+    parser.add_argument("--m2t", default=None, metavar="RUN",
+                        help="LaMP-BertScore: caption the first repeat's generated and real motions with this M2T "
+                             "run (greedy) and BertScore them against the prompts' captions (default: off)")
+    parser.add_argument("--bert", default=None,
+                        help="with --m2t: BertScore model folder (default: the packaged all-MiniLM-L6-v2)")
+    parser.add_argument("--bert-layer", type=int, default=None, help="with --m2t: BertScore layer (default: the last)")
+
+
+def _lamp_bertscorer(args: argparse.Namespace, trained, device):
+    """(caption_scorer, settings) for evaluate_t2m from --m2t, --bert and --bert-layer."""
+    from training.eval.caption_metrics import BertScorer, lamp_bertscore
+    from training.infra.files import sha256_file
+    from training.stages.m2t import load_m2t_run
+
+    captioner = load_m2t_run(args.m2t, device)
+    skeleton = trained.config["data"]["skeleton"]
+    if captioner.config["data"]["skeleton"] != skeleton:
+        raise ValueError(f"the M2T run {args.m2t} was trained on {captioner.config['data']['skeleton']} data, "
+                         f"the T2M run on {skeleton}")
+    bert = BertScorer(args.bert, args.bert_layer, device=device)
+    source = trained.lamp.normalizer
+
+    def score(motion, frames, references):
+        return lamp_bertscore(captioner, motion, frames, references, bert, source_normalizer=source)
+
+    settings = {
+        "m2t_run": str(Path(args.m2t).resolve()), "m2t_weights": str(captioner.weights),
+        # the captioner's LaMP need not be the evaluator's; the figure is comparable across T2M runs
+        # only for one captioner
+        "same_lamp_as_evaluator": sha256_file(captioner.lamp.weights) == sha256_file(trained.lamp.weights),
+        "model": str(bert.model_path), "layer": bert.layer,
+    }
+    return score, settings
 
 
 def evaluate_t2m_command(args: argparse.Namespace) -> int:
     from backend.models.lamp import BertFolderError
+    from backend.models.llm import LLMSourceError
     from training.data import DataError, EvalTextMotionDataset, HumanML3DReader
     from training.eval.t2m_metrics import evaluate_t2m
     from training.infra import CheckpointError, resolve_device
@@ -143,6 +177,8 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
 
     if args.repeats < 1:
         raise UserError("--repeats must be at least 1")
+    if not args.m2t and (args.bert is not None or args.bert_layer is not None):
+        raise UserError("--bert and --bert-layer set up LaMP-BertScore: they need --m2t RUN")
     try:
         device = resolve_device(args.device)
         trained = load_t2m_run(args.run, device, vq_dir=args.vq)
@@ -159,9 +195,11 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
         if "train" in reader.available_splits() and args.split != "train":
             train_set = EvalTextMotionDataset(reader, "train", seed=0, normalizer=trained.lamp.normalizer,
                                               max_length=max_frames)
+        caption_scorer, caption_settings = _lamp_bertscorer(args, trained, device) if args.m2t else (None, None)
         report = evaluate_t2m(trained, dataset, train_set, repeats=args.repeats, max_prompts=args.max_prompts,
                               guidance=args.guidance, iterations=args.iterations, attention=args.attention,
                               mm_texts=args.mm_texts, mm_generations=args.mm_generations,
+                              caption_scorer=caption_scorer, caption_settings=caption_settings,
                               progress=lambda message: print(message, flush=True))
         if args.checks:
             from training.eval.t2m_metrics import caption_check_rates
@@ -172,9 +210,14 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
             ids = json.loads(heldout.read_text()).get("ids", [])
             report.figures["caption_checks"] = caption_check_rates(
                 trained, reader, ids, guidance=args.guidance, iterations=args.iterations, attention=args.attention)
-    except (DataError, CheckpointError, BertFolderError, ValueError) as error:
+    except (DataError, CheckpointError, BertFolderError, LLMSourceError, ValueError) as error:
         raise UserError(str(error)) from None
     print(report.markdown())
+    samples = report.figures["settings"].get("bertscore", {}).get("samples", [])
+    if samples:
+        print("\nLaMP-BertScore captions (generated | real motion | prompt):")
+        for row in samples[:5]:
+            print(f"- {row['id']}: \"{row['generated']}\" | \"{row['ground_truth']}\" | \"{row['prompt']}\"")
     checks = report.figures.get("caption_checks")
     if checks:
         for kind in ("single", "composition"):
@@ -265,7 +308,7 @@ TARGETS: dict[str, tuple[str, Callable[[argparse.Namespace], int]]] = {
     "retrieval": ("motion-text retrieval of a LaMP run: R@1/2/3/5/10 and MedR (full set and batches of 32), "
                   "LaMP-as-evaluator R-Precision and MM-Dist", evaluate_retrieval_command),
     "t2m": ("text-to-motion generation of a T2M run with LaMP as evaluator (MoMask's protocol): R-Precision "
-            "top-1/2/3, FID, MM-Dist, Diversity, Multimodality", evaluate_t2m_command),
+            "top-1/2/3, FID, MM-Dist, Diversity, Multimodality, and with --m2t LaMP-BertScore", evaluate_t2m_command),
     "m2t": ("motion captioning of an M2T run (Table 4): BLEU@1/@4, ROUGE-L, CIDEr, BertScore, and R-Precision "
             "and MM-Dist of the captions with LaMP as evaluator; beam and greedy rows, ground truth leave-one-out",
             evaluate_m2t_command),

@@ -23,8 +23,9 @@ R-Precision top-1/top-3 and MM-Dist of the captions come from the LaMP evaluator
 of the captions against the clips' pooled motion embeddings, batches of 32 in a fixed shuffled order).
 Figures are in Table 4's units: BLEU, ROUGE-L, CIDEr and BertScore x 100, R-Precision as fractions.
 
-`lamp_bertscore(trained, motion, frames, references, bert)` is the paper's LaMP-BertScore for
-generated motion (Table 1), for `eval t2m` to report.
+`lamp_bertscore(trained, motion, frames, references, bert) -> LampBertScore` is the paper's
+LaMP-BertScore for generated motion (Table 1): greedy captions (`caption_motions`) scored per motion;
+`eval t2m --m2t RUN` reports it.
 """
 
 from __future__ import annotations
@@ -338,22 +339,65 @@ def read_key_actions(data_dir: str | Path) -> dict[str, list[dict]] | None:
     return None if keys is None else {source: json.loads(value) for source, value in keys.items()}
 
 
+@dataclass
+class LampBertScore:
+    """LaMP-BertScore (paper Table 1, FACTS.md §4) of a batch of motions: per motion the F1 x 100 of
+    its greedy caption against its best reference (NaN where every reference is empty), and the
+    captions."""
+
+    scores: np.ndarray  # (n,)
+    captions: list[str]
+
+    @property
+    def mean(self) -> float:
+        return float(np.nanmean(self.scores))
+
+
+def _same_normalizer(a, b) -> bool:
+    return a is b or (np.array_equal(a.mean, b.mean) and np.array_equal(a.std, b.std))
+
+
 @torch.no_grad()
-def lamp_bertscore(trained, motion: torch.Tensor, frames: torch.Tensor, references: Sequence[Sequence[str]],
-                   bert: BertScorer, batch_size: int = 32) -> tuple[float, list[str]]:
-    """LaMP-BertScore (paper Table 1): greedy captions of motions (e.g. Stage 3's generations for the
-    test prompts; motion (B, T, D) normalised with the LaMP run's normaliser, `frames` (B,) real
-    frames) BertScored against the prompts' ground-truth captions. Returns (mean F1 x 100, captions).
-    `trained` is a training.stages.m2t.TrainedM2T on the same LaMP run as the motions' evaluator."""
+def motion_query_outputs(trained, motion: torch.Tensor, frames: torch.Tensor, *, source_normalizer=None,
+                         batch_size: int = 32) -> torch.Tensor:
+    """The captioner's LaMP query outputs (B, Q, H), on the CPU, of motions (B, T, D) normalised with
+    `source_normalizer` (None: the captioner's LaMP run's) with `frames` (B,) real frames, each cut
+    to its first `trained.max_frames` frames as in training. `trained`: training.stages.m2t.TrainedM2T."""
     from backend.models.m2t import lamp_query_outputs
 
-    if motion.shape[0] != len(references) or frames.shape[0] != len(references):
-        raise ValueError(f"{motion.shape[0]} motions, {frames.shape[0]} lengths, {len(references)} reference lists")
+    if motion.ndim != 3 or frames.ndim != 1 or frames.shape[0] != motion.shape[0]:
+        raise ValueError(f"motion must be (batch, frames, dims) with one length each; got {tuple(motion.shape)} "
+                         f"and {tuple(frames.shape)} lengths")
+    own = trained.lamp.normalizer
+    if source_normalizer is not None and not _same_normalizer(source_normalizer, own):
+        # normalised for another LaMP run: bring the motion into the captioner's LaMP statistics
+        motion = torch.from_numpy(own.normalize(source_normalizer.denormalize(motion.cpu().double().numpy()))).float()
+    frames = frames.cpu().clamp(max=trained.max_frames)
     device = trained.captioner.device
-    captions: list[str] = []
+    out = []
     for start in range(0, motion.shape[0], batch_size):
         rows = slice(start, start + batch_size)
-        tokens = trained.lamp.encoder(motion[rows].to(device), frames[rows].to(device))
-        queries = lamp_query_outputs(trained.lamp.model, tokens.features, tokens.lengths)
-        captions += trained.captioner.caption(queries, beams=1)
-    return float(np.nanmean(bert.f1(captions, references))) * 100.0, captions
+        chunk_frames = frames[rows]
+        chunk = motion[rows, :int(chunk_frames.max())]
+        tokens = trained.lamp.encoder(chunk.to(device), chunk_frames.to(device))
+        out.append(lamp_query_outputs(trained.lamp.model, tokens.features, tokens.lengths).float().cpu())
+    return torch.cat(out)
+
+
+def caption_motions(trained, motion: torch.Tensor, frames: torch.Tensor, *, source_normalizer=None,
+                    batch_size: int = 32) -> list[str]:
+    """Greedy captions of motions (see `motion_query_outputs` for the arguments), batched."""
+    queries = motion_query_outputs(trained, motion, frames, source_normalizer=source_normalizer,
+                                   batch_size=batch_size)
+    return generate_captions(trained.captioner, queries, 1, batch_size)
+
+
+def lamp_bertscore(trained, motion: torch.Tensor, frames: torch.Tensor, references: Sequence[Sequence[str]],
+                   bert: BertScorer, *, source_normalizer=None, batch_size: int = 32) -> LampBertScore:
+    """LaMP-BertScore: greedy captions of motions (e.g. Stage 3's generations for the test prompts;
+    see `caption_motions` for motion, frames and source_normalizer) BertScored against each motion's
+    ground-truth captions `references`."""
+    if motion.shape[0] != len(references) or frames.shape[0] != len(references):
+        raise ValueError(f"{motion.shape[0]} motions, {frames.shape[0]} lengths, {len(references)} reference lists")
+    captions = caption_motions(trained, motion, frames, source_normalizer=source_normalizer, batch_size=batch_size)
+    return LampBertScore(scores=bert.f1(captions, references) * 100.0, captions=captions)

@@ -19,7 +19,14 @@ motions are generated at the ground-truth lengths; text and motion embeddings co
 evaluator (`encode_text`, pooled `encode_motion`). The ground-truth row's FID compares the draw with
 another draw of the same split. Extra controls: R-Precision of generated motions against a shuffled
 pairing of the prompts (should be chance), and the FID of a same-size random subset of the training
-split against the test draw (a yardstick for the generated FID).
+split against the test draw (a yardstick for the generated FID). A split of fewer than 32 pairs (a
+tiny corpus) is evaluated whole without R-Precision and MM-Dist (None) rather than refused.
+
+LaMP-BertScore (Table 1's last column) when given a `caption_scorer` (e.g. a LaMP-M2T captioner
+through training.eval.caption_metrics.lamp_bertscore): in the first repeat only (captioning costs far
+more than generating), the motions generated for the prompts and the ground-truth motions are
+captioned and BertScored against all captions of the prompt's clip; the figure is [mean, 95%
+half-width over the prompts], under `bertscore` in the generated and ground-truth blocks.
 """
 
 from __future__ import annotations
@@ -34,6 +41,8 @@ from scipy import linalg
 
 BATCH = 32
 FIGURES = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality")
+BERTSCORE = "bertscore"  # optional: present only when a captioner scored the motions
+SAMPLES = 10  # captions kept in the report for people to read
 
 
 # -- metrics (pure) --------------------------------------------------------------------------------
@@ -138,12 +147,14 @@ class T2MReport:
     extra: dict = field(default_factory=dict)
 
     def markdown(self) -> str:
-        header = ("| Methods | R-Precision Top-1 | Top-2 | Top-3 | FID | MM-Dist | Diversity | MModality |\n"
-                  "|---|---|---|---|---|---|---|---|")
+        with_bertscore = BERTSCORE in self.figures["generated"]
+        columns = FIGURES + ((BERTSCORE,) if with_bertscore else ())
+        header = ("| Methods | R-Precision Top-1 | Top-2 | Top-3 | FID | MM-Dist | Diversity | MModality |"
+                  + (" LaMP-BertScore |" if with_bertscore else "") + "\n" + "|---" * (len(columns) + 1) + "|")
         rows = [header]
         for name, key in (("Real motion", "ground_truth"), ("LaMP-T2M (ours)", "generated")):
             cells = []
-            for figure in FIGURES:
+            for figure in columns:
                 value = self.figures[key].get(figure)
                 cells.append("-" if value is None else f"{value[0]:.3f}±{value[1]:.3f}")
             rows.append(f"| {name} | " + " | ".join(cells) + " |")
@@ -151,11 +162,18 @@ class T2MReport:
         notes = [f"{self.repeats} repeats x {self.prompts} prompts (n = {self.repeats}; ± is the 95% interval), "
                  f"evaluator: LaMP, attention {settings['attention']}, guidance {settings['guidance']}, "
                  f"{settings['iterations']} iterations"]
+        if self.prompts < BATCH:
+            notes.append(f"R-Precision and MM-Dist need batches of {BATCH} prompts: the split has {self.prompts}")
         if "shuffled_prompts" in self.figures:
             s = self.figures["shuffled_prompts"]
             notes.append(f"generated motion vs shuffled prompts: top-3 {s['top3'][0]:.3f} (chance {3 / BATCH:.3f})")
         if "train_subset" in self.figures:
             notes.append(f"FID of a same-size random train subset vs test: {self.figures['train_subset']['fid'][0]:.3f}")
+        if with_bertscore:
+            b = settings["bertscore"]
+            notes.append(f"LaMP-BertScore: greedy captions of repeat 1's motions (n = {b['prompts']} prompts; ± over "
+                         f"the prompts), F1 x 100 against each clip's captions, {b.get('model', '?')} layer "
+                         f"{b.get('layer', '?')}, no baseline rescaling (not comparable to the paper's value)")
         return "\n".join(rows) + "\n\n" + "\n".join(notes)
 
 
@@ -164,13 +182,33 @@ def _batches(items: list, size: int):
         yield items[start:start + size]
 
 
+def draw(source, draw_seed: int, count: int) -> list[dict]:
+    """One repeat's prompts: `count` items of the dataset's draw `source.with_seed(draw_seed)`, in a
+    seeded shuffled order."""
+    items = source.with_seed(draw_seed)
+    order = np.random.default_rng(draw_seed).permutation(len(items))[:count]
+    return [items[int(i)] for i in order]
+
+
+def generation_seeds(draw_seed: int, batch_index: int, count: int) -> list[int]:
+    """The sampling seed of each prompt of batch `batch_index` (of BATCH prompts) in the repeat drawn
+    with `draw_seed`: distinct across prompts and repeats, fixed across reruns."""
+    return [1_000_003 * draw_seed + batch_index * BATCH + i for i in range(count)]
+
+
 @torch.no_grad()
 def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max_prompts: int | None = None,
                  guidance: float | None = None, iterations: int | None = None, attention: str | None = None,
                  mm_texts: int = 32, mm_generations: int = 10, seed: int = 0,
+                 caption_scorer: Callable | None = None, caption_settings: dict | None = None,
                  progress: Callable[[str], None] | None = None) -> T2MReport:
     """MoMask's protocol with `trained` (training.stages.t2m.TrainedT2M); `dataset` an
-    EvalTextMotionDataset of the test split (`with_seed` gives each repeat's draw)."""
+    EvalTextMotionDataset of the test split (`with_seed` gives each repeat's draw).
+
+    `caption_scorer(motion (B, T, D) normalised with trained.lamp.normalizer, frames (B,),
+    references list[list[str]])` returns an object with `scores` (B,) (LaMP-BertScore per motion,
+    NaN where it has no reference) and `captions`; given, the report gains `bertscore` (see the
+    module's docstring); `caption_settings` are recorded beside it."""
     from backend.models.t2m import make_generators
     from training.data import collate_text_motion
 
@@ -186,25 +224,30 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
     def embed_text(texts: list[str]) -> np.ndarray:
         return lamp.model.encode_text(texts).float().cpu().numpy()
 
-    def generate(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> np.ndarray:
+    def generate_features(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> torch.Tensor:
         codes = model.generate(trained.conditions(texts, device), tokens.to(device), make_generators(seeds, device),
                                guidance=guidance, iterations=iterations, attention=attention)
-        motion = vqvae.decode(codes.clamp(min=0), tokens.to(device))
-        return embed_motion(motion, tokens * downsample)
+        return vqvae.decode(codes.clamp(min=0), tokens.to(device))
 
-    def draw(source, draw_seed: int, count: int) -> list[dict]:
-        items = source.with_seed(draw_seed)
-        order = np.random.default_rng(draw_seed).permutation(len(items))[:count]
-        return [items[int(i)] for i in order]
+    def generate(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> np.ndarray:
+        return embed_motion(generate_features(texts, tokens, seeds), tokens * downsample)
 
     available = len(dataset)
     prompts = available if max_prompts is None else min(available, max_prompts)
-    prompts -= prompts % BATCH
-    if prompts < BATCH:
-        raise ValueError(f"the evaluation split has {available} pairs; at least {BATCH} are needed")
+    # R-Precision and MM-Dist need whole batches of 32; a smaller split (a tiny corpus) still gets
+    # FID, Diversity, Multimodality and LaMP-BertScore, with those figures left out (None)
+    with_batches = prompts >= BATCH
+    if with_batches:
+        prompts -= prompts % BATCH
+    elif prompts < 2:
+        raise ValueError(f"the evaluation split has {available} pairs; at least 2 are needed "
+                         f"(and {BATCH} for R-Precision and MM-Dist)")
     per_repeat: dict[str, dict[str, list[float]]] = {
         key: {name: [] for name in FIGURES} for key in ("generated", "ground_truth", "shuffled_prompts", "train_subset")
     }
+    references_of = {clip.id: [caption.text for caption in clip.captions] for clip in dataset.clips}
+    bertscores: dict[str, list[float]] = {"generated": [], "ground_truth": []}
+    caption_samples: list[dict] = []
     for r in range(repeats):
         draw_seed = seed + r
         items = draw(dataset, draw_seed, prompts)
@@ -213,26 +256,40 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
             batch = collate_text_motion(chunk)
             texts = batch["texts"]
             tokens = batch["lengths"] // downsample
-            seeds = [1_000_003 * draw_seed + index * BATCH + i for i in range(len(texts))]
+            seeds = generation_seeds(draw_seed, index, len(texts))
             texts_all += texts
             text_emb_all.append(embed_text(texts))
             gt_all.append(embed_motion(batch["motion"], batch["lengths"]))
-            gen_all.append(generate(texts, tokens, seeds))
+            if caption_scorer is not None and r == 0:
+                motion = generate_features(texts, tokens, seeds)
+                gen_all.append(embed_motion(motion, tokens * downsample))
+                references = [references_of[clip_id] for clip_id in batch["ids"]]
+                generated = caption_scorer(motion, tokens * downsample, references)
+                real = caption_scorer(batch["motion"], batch["lengths"], references)
+                bertscores["generated"] += [float(x) for x in generated.scores]
+                bertscores["ground_truth"] += [float(x) for x in real.scores]
+                room = max(0, SAMPLES - len(caption_samples))
+                caption_samples += [{"id": clip_id, "prompt": text, "generated": g, "ground_truth": t}
+                                    for clip_id, text, g, t in zip(batch["ids"], texts, generated.captions,
+                                                                   real.captions)][:room]
+                say(f"LaMP-BertScore: {len(bertscores['generated'])}/{prompts} prompts captioned")
+            else:
+                gen_all.append(generate(texts, tokens, seeds))
         text_emb, gt, gen = (np.concatenate(x) for x in (text_emb_all, gt_all, gen_all))
         rng = np.random.default_rng(draw_seed)
         other = collate_text_motion(draw(dataset, draw_seed + 7919, prompts))
         other_gt = np.concatenate([embed_motion(other["motion"][i:i + BATCH], other["lengths"][i:i + BATCH])
                                    for i in range(0, prompts, BATCH)])
         for key, motion, reference in (("generated", gen, gt), ("ground_truth", gt, other_gt)):
-            figures = r_precision(text_emb, motion)
+            figures = r_precision(text_emb, motion) if with_batches else {}
             figures["fid"] = fid(motion, reference)
             figures["diversity"] = diversity(motion, 300, rng)
             for name, value in figures.items():
                 per_repeat[key][name].append(value)
-        # the pairing shifted by one inside every batch: each motion faces another prompt
-        shifted = np.roll(text_emb.reshape(-1, BATCH, text_emb.shape[1]), 1, axis=1).reshape(text_emb.shape)
-        for name, value in r_precision(shifted, gen).items():
-            per_repeat["shuffled_prompts"][name].append(value)
+        if with_batches:  # the pairing shifted by one inside every batch: each motion faces another prompt
+            shifted = np.roll(text_emb.reshape(-1, BATCH, text_emb.shape[1]), 1, axis=1).reshape(text_emb.shape)
+            for name, value in r_precision(shifted, gen).items():
+                per_repeat["shuffled_prompts"][name].append(value)
         if train_dataset is not None and len(train_dataset) >= prompts:
             train = collate_text_motion(draw(train_dataset, draw_seed, prompts))
             train_emb = np.concatenate([embed_motion(train["motion"][i:i + BATCH], train["lengths"][i:i + BATCH])
@@ -247,14 +304,17 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
                 seeds = [7_000_003 * (draw_seed + 1) + 1009 * g + i for i in range(len(chosen))]
                 generations.append(generate(batch["texts"], tokens, seeds))
             per_repeat["generated"]["multimodality"].append(multimodality(np.stack(generations, axis=1), 10, rng))
-        say(f"repeat {r + 1}/{repeats}: generated top-3 {per_repeat['generated']['top3'][-1]:.3f}, "
-            f"FID {per_repeat['generated']['fid'][-1]:.3f}")
+        top3 = f"top-3 {per_repeat['generated']['top3'][-1]:.3f}, " if with_batches else ""
+        say(f"repeat {r + 1}/{repeats}: generated {top3}FID {per_repeat['generated']['fid'][-1]:.3f}")
 
     figures: dict = {}
     for key, values in per_repeat.items():
         block = {name: interval(v) for name, v in values.items() if v}
         if key in ("generated", "ground_truth"):
             block = {name: block.get(name) for name in FIGURES}
+            if caption_scorer is not None:
+                scored = [x for x in bertscores[key] if not math.isnan(x)]
+                block[BERTSCORE] = interval(scored) if scored else None
         if block:
             figures[key] = block
     config = model.config
@@ -265,6 +325,12 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
         "attention": config.inference_attention if attention is None else attention,
         "mm_texts": mm_texts, "mm_generations": mm_generations,
     }
+    if caption_scorer is not None:
+        figures["settings"]["bertscore"] = {
+            **(caption_settings or {}), "repeat": 1, "prompts": len(bertscores["generated"]),
+            "scored": sum(not math.isnan(x) for x in bertscores["generated"]), "decoding": "greedy",
+            "interval": "over the prompts of one repeat", "units": "F1 x 100", "samples": caption_samples,
+        }
     return T2MReport(figures=figures, repeats=repeats, prompts=prompts)
 
 
