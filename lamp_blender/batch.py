@@ -101,8 +101,11 @@ def read_prompts(args) -> list[str]:
         except OSError as error:
             raise UsageError(f"--prompts {args.prompts}: {error.strerror or error}") from None
         prompts += [line.strip() for line in lines if line.strip() and not line.lstrip().startswith("#")]
+    if not prompts and args.prompts is not None:
+        raise UsageError(f"--prompts {args.prompts}: no prompt in it (one a line; # starts a comment)")
     if not prompts:
-        raise UsageError("give --prompt TEXT or --prompts FILE")
+        # Deliberately no default prompt (./lamp has one): a batch without prompts is a mistake.
+        raise UsageError('no prompt: give --prompt "a person walks" (may be repeated) or --prompts FILE (one a line)')
     if any(not p for p in prompts):
         raise UsageError("--prompt: a prompt is empty")
     return prompts

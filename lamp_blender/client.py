@@ -3,17 +3,30 @@
     client = BackendClient(port, token)
     client.generate("a person walks", seconds=4.0, samples=2)   # {fps, frames, samples: [{seed, joints}]}
 
+Generated joints travel as base64 float32 ("joints_format": "base64": a third of the bytes of the
+rounded number lists, and no parsing of 200k numbers); the client decodes them with numpy when Blender's
+Python has it (a float32 (T, 22, 3) array), else with the standard library (nested lists of floats):
+Debian's Blender has numpy only with python3-numpy.
+
 Every failure becomes a BackendError whose message a user can act on (it is shown as an operator
 report), never a urllib traceback. `status` is the HTTP status when the backend answered, else None.
 """
 
 from __future__ import annotations
 
+import base64
+import binascii
 import json
 import socket
+import struct
 import urllib.error
 import urllib.request
 from dataclasses import dataclass
+
+try:
+    import numpy
+except ImportError:  # a Blender whose Python lacks numpy still gets joints, as lists
+    numpy = None
 
 NOT_RUNNING = "backend not running: start it in the LaMP preferences"
 NO_CAPTIONING = "this bundle has no captioning stage (m2t): caption needs a bundle made with --m2t"
@@ -88,16 +101,17 @@ class BackendClient:
     def generate(self, text: str, seconds: float | None = None, frames: int | None = None, seed: int = 0,
                  guidance: float | None = None, iterations: int | None = None, samples: int = 1) -> dict:
         body = _without_none(text=text, seconds=seconds, frames=frames, seed=seed, guidance=guidance,
-                             iterations=iterations, samples=samples)
-        return self.request("POST", "/generate", body)
+                             iterations=iterations, samples=samples, joints_format="base64")
+        return decode_generation("/generate", self.request("POST", "/generate", body))
 
     def inpaint(self, text: str, joints, keep: list[tuple[int, int]], frames: int | None = None, seed: int = 0,
                 guidance: float | None = None, iterations: int | None = None, samples: int = 1) -> dict:
         """Regenerate the frames of `joints` (T, 22, 3) outside the [start, end) ranges `keep`;
         `frames` (when longer than the input) extends the motion for a continuation."""
         body = _without_none(text=text, joints=_as_list(joints), keep=[list(r) for r in keep], frames=frames,
-                             seed=seed, guidance=guidance, iterations=iterations, samples=samples)
-        return self.request("POST", "/inpaint", body)
+                             seed=seed, guidance=guidance, iterations=iterations, samples=samples,
+                             joints_format="base64")
+        return decode_generation("/inpaint", self.request("POST", "/inpaint", body))
 
     def caption(self, joints) -> dict:
         """{captions: [...]} for joints (T, 22, 3); CaptioningUnavailable when the bundle cannot caption."""
@@ -126,6 +140,59 @@ class BackendClient:
         """motions: [{id, joints (T, 22, 3), captions: [...], tags: [...]}]"""
         body = {"motions": [{**m, "joints": _as_list(m["joints"])} for m in motions]}
         return self.request("POST", f"/libraries/{library}/motions", body)
+
+
+def decode_generation(path: str, answer: dict) -> dict:
+    """A /v1/generate or /v1/inpaint answer with every base64 sample decoded in place, so that callers
+    see the list format's {seed, joints} whichever format came; BackendError naming the sample if malformed."""
+    samples = answer.get("samples") if isinstance(answer, dict) else None
+    if not isinstance(samples, list):
+        raise BackendError(f"the backend answered {path} without samples")
+    for index, sample in enumerate(samples):
+        if not isinstance(sample, dict) or not isinstance(sample.get("joints"), str):
+            continue  # already lists (the default format): nothing to decode
+        try:
+            sample["joints"] = decode_joints(sample["joints"], sample.pop("shape", None))
+        except ValueError as error:
+            raise BackendError(f"the backend sent malformed joints for {path} (sample {index}): {error}") from None
+    answer.pop("joints_format", None)
+    return answer
+
+
+def decode_joints(data: str, shape):
+    """base64 of little-endian float32 bytes (C order) + their shape [T, J, 3] -> the joints: a float32
+    array of that shape with numpy, else nested lists of floats. ValueError if they do not fit."""
+    raw, dims = _check_base64_joints(data, shape)
+    return _joints_with_numpy(raw, dims) if numpy is not None else _joints_with_stdlib(raw, dims)
+
+
+def _check_base64_joints(data: str, shape) -> tuple[bytes, tuple[int, int, int]]:
+    if not (isinstance(shape, (list, tuple)) and len(shape) == 3
+            and all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in shape)):
+        raise ValueError(f"shape must be three positive integers [T, J, 3]; got {shape!r}")
+    if shape[2] != 3:
+        raise ValueError(f"joints must be 3-D points; got shape {list(shape)}")
+    try:
+        raw = base64.b64decode(data, validate=True)
+    except (binascii.Error, ValueError) as error:
+        raise ValueError(f"the joints are not base64 ({error})") from None
+    expected = shape[0] * shape[1] * shape[2] * 4
+    if len(raw) != expected:
+        raise ValueError(f"{len(raw)} bytes of joints for shape {list(shape)} (float32 needs {expected})")
+    return raw, (shape[0], shape[1], shape[2])
+
+
+def _joints_with_numpy(raw: bytes, shape: tuple[int, int, int]):
+    # bytearray: a writable array without a second copy (frombuffer of bytes is read-only)
+    return numpy.frombuffer(bytearray(raw), dtype="<f4").reshape(shape).astype(numpy.float32, copy=False)
+
+
+def _joints_with_stdlib(raw: bytes, shape: tuple[int, int, int]) -> list:
+    frames, joints, _ = shape
+    values = struct.unpack(f"<{len(raw) // 4}f", raw)  # "<": little-endian whatever the machine is
+    per_frame = joints * 3
+    return [[list(values[f * per_frame + j * 3: f * per_frame + j * 3 + 3]) for j in range(joints)]
+            for f in range(frames)]
 
 
 def _without_none(**fields) -> dict:

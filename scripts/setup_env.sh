@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Creates .venv at the repository root and installs the project into it.
-# Idempotent: a stamp holding the hash of pyproject.toml makes a second run a no-op.
+# Creates .venv at the repository root and installs the project into it, then the second test
+# environment .venv-bpy42 (scripts/setup_bpy42_env.sh: the rig tests under Blender 4.2 LTS).
+# Idempotent: a stamp holding the hash of pyproject.toml makes a second run a no-op (each venv has its own).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$root/.venv"
@@ -8,6 +9,7 @@ stamp="$venv/.lamp-installed"
 want="$(sha256sum "$root/pyproject.toml" | cut -d' ' -f1)"
 
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && "$venv/bin/python" -c "import backend, training, torch" 2>/dev/null; then
+    bash "$root/scripts/setup_bpy42_env.sh"
     exit 0
 fi
 
@@ -43,3 +45,4 @@ PY
 
 echo "$want" > "$stamp"
 echo "[setup] done" >&2
+bash "$root/scripts/setup_bpy42_env.sh"

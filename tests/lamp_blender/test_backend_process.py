@@ -59,6 +59,12 @@ def test_started_backend_is_healthy_and_generates(lamp_backend):
     assert joints.shape == (40, 22, 3) and np.all(np.isfinite(joints))
     again = client.generate("a person walks forward", seconds=2.0, seed=3, samples=2)
     assert np.array_equal(np.asarray(again["samples"][0]["joints"]), joints)  # the same request, the same motion
+    # The client asks for base64 float32; the default list format (rounded to 0.01 mm) says the same motion.
+    listed = client.request("POST", "/generate", {"text": "a person walks forward", "seconds": 2.0, "seed": 3,
+                                                  "samples": 2, "joints_format": "list"})
+    for decoded, as_list in zip(answer["samples"], listed["samples"]):
+        assert isinstance(decoded["joints"], np.ndarray) and decoded["joints"].dtype == np.float32
+        assert np.allclose(decoded["joints"], np.asarray(as_list["joints"]), rtol=0, atol=5.01e-6)
 
 
 def test_checkout_is_found_from_the_interpreter():

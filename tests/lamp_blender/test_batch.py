@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lamp_blender import batch
+
 pytest.importorskip("torch", reason="the backend needs torch")
 
 REPO = Path(__file__).resolve().parents[2]
@@ -110,7 +112,7 @@ def test_batch_through_the_blender_binary(bpy, tiny_backend_files, tmp_path):
 
 def test_bad_arguments_exit_2_with_one_line(tmp_path):
     cases = [
-        (["--out", str(tmp_path / "x.blend")], "give --prompt"),
+        (["--out", str(tmp_path / "x.blend")], 'give --prompt "a person walks"'),
         (["--prompt", "walk", "--seconds", "12", "--out", str(tmp_path / "x.blend")], "--seconds must be"),
         (["--prompt", "walk", "--out", str(tmp_path / "x.txt")], "must name a .blend"),
         (["--prompt", "walk", "--samples", "0", "--out", str(tmp_path / "x.blend")], "--samples must be"),
@@ -127,6 +129,14 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path):
         assert completed.returncode == 2, (arguments, completed.stderr)
         assert message in completed.stderr and len(completed.stderr.strip().splitlines()) == 1, completed.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_prompts_file_without_prompts_says_so(tmp_path):
+    prompts = tmp_path / "prompts.txt"
+    prompts.write_text("# only a comment\n\n   \n", encoding="utf-8")
+    args = batch.build_parser().parse_args(["--prompts", str(prompts), "--out", str(tmp_path / "x.blend")])
+    with pytest.raises(batch.UsageError, match="prompts.txt: no prompt in it"):
+        batch.read_prompts(args)
 
 
 def test_a_backend_failure_exits_1_and_writes_nothing(tmp_path):
