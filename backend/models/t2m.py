@@ -390,6 +390,12 @@ class MaskedTokenTransformer(nn.Module):
         num_free = free.sum(dim=1)
         masked = free.clone()
 
+        # Every sample's noise for all iterations in one draw from its own generator (a fixed shape,
+        # so a sample's draws do not depend on the rest of the batch), transformed in one batched op.
+        noise = _gumbel(torch.stack([
+            torch.rand((iterations, c.max_tokens, c.num_codes), generator=generator, device=generator.device)
+            for generator in generators
+        ]).to(device))[:, :, :num_tokens]  # (B, iterations, N, K)
         was_training = self.training
         self.eval()
         try:
@@ -397,10 +403,7 @@ class MaskedTokenTransformer(nn.Module):
                 logits = self.guided(tokens, lengths, condition, guidance, attention).float()  # (B, N, K)
                 probs = logits.softmax(dim=-1)
                 filtered = top_k_filter(logits / temperature, top_k)
-                noise = torch.stack([
-                    _gumbel((c.max_tokens, c.num_codes), generator, device)[:num_tokens] for generator in generators
-                ])
-                sampled = (filtered + noise).argmax(dim=-1)
+                sampled = (filtered + noise[:, step]).argmax(dim=-1)
                 tokens = torch.where(masked, sampled, tokens)
                 confidence = probs.gather(-1, sampled[..., None])[..., 0]
                 confidence = confidence.masked_fill(~masked, float("inf"))
@@ -443,9 +446,8 @@ def masked_token_loss(model, config: T2MConfig, codes: torch.Tensor, lengths: to
     return T2MLoss(loss, accuracy.detach(), corruption.masked.sum())
 
 
-def _gumbel(shape: tuple[int, int], generator: torch.Generator, device: torch.device) -> torch.Tensor:
-    """Standard Gumbel noise of a fixed shape from one sample's generator (drawn on its device)."""
-    uniform = torch.rand(shape, generator=generator, device=generator.device).to(device)
+def _gumbel(uniform: torch.Tensor) -> torch.Tensor:
+    """Standard Gumbel noise from uniform samples in [0, 1)."""
     return -torch.log(-torch.log(uniform.clamp(1e-20, 1.0 - 1e-7)))
 
 
