@@ -40,7 +40,7 @@ def _figure(value, digits: int = 3) -> str:
 
 
 def _t2m_table(t2m: dict) -> list[str]:
-    keys = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality")
+    keys = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality", "bertscore")
     settings = t2m.get("settings", {})
     lines = [
         f"Test split, LaMP as evaluator, {settings.get('repeats', '?')} repeats x {settings.get('prompts', '?')} "
@@ -48,8 +48,8 @@ def _t2m_table(t2m: dict) -> list[str]:
         f"{settings.get('guidance', '?')}, {settings.get('iterations', '?')} iterations, attention "
         f"{settings.get('attention', '?')}.",
         "",
-        "| | top-1 | top-2 | top-3 | FID | MM-Dist | Diversity | MModality |",
-        "|---|---|---|---|---|---|---|---|",
+        "| | top-1 | top-2 | top-3 | FID | MM-Dist | Diversity | MModality | LaMP-BertScore |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for label, row in (("ground truth", t2m.get("ground_truth")), ("LaMP-T2M (ours)", t2m.get("generated"))):
         if row:
