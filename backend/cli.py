@@ -112,11 +112,46 @@ def cmd_generate(args) -> int:
     return 0
 
 
-def _stage_command(stage: str):
-    def run(args) -> int:
-        _engine(args.bundle).require_stage(stage)
-        raise UserError(f"the {stage} stage is present but this backend version cannot run it yet")
-    return run
+def _read_motions(path: Path, num_joints: int, feature_dim: int) -> list:
+    """FILE.npy -> motions: joints (T, J, 3), several joints (M, T, J, 3) or features (T, F)."""
+    import numpy as np
+
+    try:
+        array = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise UserError(f"{path}: file not found") from None
+    except (OSError, ValueError) as error:
+        raise UserError(f"{path}: not a .npy array ({error})") from None
+    if array.dtype.kind not in "fiu":
+        raise UserError(f"{path}: holds {array.dtype} values, expected numbers")
+    if array.ndim == 4 and array.shape[2:] == (num_joints, 3):
+        return list(array)
+    if (array.ndim == 3 and array.shape[1:] == (num_joints, 3)) or (array.ndim == 2 and array.shape[1] == feature_dim):
+        return [array]
+    raise UserError(f"{path}: shape {array.shape}; expected joints (T, {num_joints}, 3), (M, T, {num_joints}, 3) "
+                    f"or features (T, {feature_dim})")
+
+
+def cmd_caption(args) -> int:
+    """Prints one caption per motion in FILE, one per line."""
+    from backend.bundle import BundleError
+
+    if args.beams is not None and args.beams < 1:
+        raise UserError("--beams must be >= 1")
+    engine = _engine(args.bundle)
+    engine.require_stage("m2t")
+    motions = _read_motions(Path(args.file), engine.bundle.num_joints, engine.bundle.feature_dim)
+    try:
+        captions = engine.caption(motions, beams=args.beams)
+    except BundleError:
+        raise
+    except ValueError as error:
+        raise UserError(f"{args.file}: {error}") from None
+    finally:
+        engine.close()
+    for caption in captions:
+        print(caption)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -176,10 +211,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bvh", metavar="FILE.bvh", help="also write BVH (FILE_<i>.bvh per sample when several)")
     p.set_defaults(func=cmd_generate)
 
-    p = sub.add_parser("caption", help="caption a motion (needs an m2t stage)")
+    p = sub.add_parser("caption", help="caption a motion (needs an m2t stage)",
+                       description="Print a caption of FILE.npy: joints (T, 22, 3), one line per motion of joints "
+                                   "(M, T, 22, 3), or features (T, 263). Clips past 196 frames are cut to their "
+                                   "first 196.")
     p.add_argument("file", metavar="FILE.npy")
     p.add_argument("--bundle")
-    p.set_defaults(func=_stage_command("m2t"))
+    p.add_argument("--beams", type=int, help="beam search width, 1 = greedy (default: the bundle's)")
+    p.set_defaults(func=cmd_caption)
     return parser
 
 

@@ -6,6 +6,7 @@
     engine.embed_motion([...], pooled=True)      # (B, D) normalised mean of those (what libraries store)
     engine.generate(["a person walks"], seconds=3, seed=0, samples=2)   # [Generation] per text
     engine.inpaint("a person sits down", joints, keep=[(0, 40)], frames=120)  # Generation
+    engine.caption([joints_or_features], beams=1)   # [str] per motion (needs an m2t stage)
     engine.info()
 
 Generation: each text gets `samples` samples with seeds seed, seed + 1, ...; a sample's result is
@@ -15,7 +16,11 @@ guidance and iterations are merged into one forward pass by a small queue (`Gene
 
 Motions are accepted as global joint positions (T, J, 3) (what Blender sends) or as HumanML3D
 features (T, F); joints become features at this boundary. Clips longer than the LaMP stage's crop
-(196 frames) are cut to their first crop, as the library and Stage 2's evaluation see them.
+(196 frames) are cut to their first crop, as the library and Stage 2's evaluation see them (and
+the captioner's training, whose crop is the same).
+
+Captioning loads the m2t stage (the base LLM and its adapter) on first use, not in `warm_up`: it
+is the largest model (SmolLM2-135M: about 0.5 GB as float32) and the one a session may never need.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from backend.motion.features import features_from_joints
 
 CONDITION_CACHE_ENTRIES = 1024  # prepared text conditions kept (they are small: C x H floats)
 MAX_BATCH_SAMPLES = 64  # samples merged into one forward pass at most
+MAX_CAPTION_BATCH = 16  # motions decoded together at most (beam search holds batch x beams sequences)
 
 
 class StageMissingError(BundleError):
@@ -178,13 +184,15 @@ class GenerateBatcher:
 
 class Engine:
     def __init__(self, bundle: str | os.PathLike | Bundle, device: str = "auto", batching: bool = True,
-                 batch_window_ms: float = 5.0):
+                 batch_window_ms: float = 5.0, llm_cache_dir: str | os.PathLike | None = None):
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.device = pick_device(device)
         self._lock = threading.RLock()  # guards lazy loading and the forward passes
         self._lamp = None
         self._encoder = None
         self._generation = None
+        self._captioner = None
+        self._llm_cache_dir = llm_cache_dir  # where a GGUF base LLM is converted (backend.models.llm)
         self._normalizer = self.bundle.normalizer()
         self.batching = batching
         self._batch_window_s = batch_window_ms / 1000.0
@@ -200,7 +208,8 @@ class Engine:
 
     @property
     def loaded_stages(self) -> list[str]:
-        return (["vq", "lamp"] if self._lamp is not None else []) + (["t2m"] if self._generation is not None else [])
+        return ((["vq", "lamp"] if self._lamp is not None else []) + (["t2m"] if self._generation is not None else [])
+                + (["m2t"] if self._captioner is not None else []))
 
     def _retrieval(self):
         """(LaMP model, frozen motion encoder), built on first use."""
@@ -227,6 +236,17 @@ class Engine:
                 self._generation = GenerationModels(t2m=t2m, lamp=lamp, vqvae=encoder.vqvae, conditions=conditions,
                                                     length_estimator=load_length_estimator(self.bundle, self.device))
             return self._generation
+
+    def _captioning(self):
+        """The m2t stage's Captioner on the engine's LaMP model, built on first use."""
+        self.require_stage("m2t")
+        with self._lock:
+            if self._captioner is None:
+                from backend.bundle import load_m2t_model
+
+                lamp, _ = self._retrieval()
+                self._captioner = load_m2t_model(self.bundle, lamp, self.device, self._llm_cache_dir)
+            return self._captioner
 
     def warm_up(self) -> None:
         self._retrieval()
@@ -272,30 +292,71 @@ class Engine:
             return motion
         raise ValueError(f"motion must be joints (T, {joints}, 3) or features (T, {dims}); got {motion.shape}")
 
+    def _motion_batch(self, motions, max_frames: int):
+        """Joints or features per clip -> (B, T, F) normalised float32 features (zero-padded) and
+        (B,) frame lengths, each clip cut to its first `max_frames` frames."""
+        if isinstance(motions, np.ndarray) and motions.ndim in (2, 3) and motions.dtype != object:
+            motions = [motions]
+        clips = [self.to_features(m)[:max_frames] for m in motions]
+        if not clips:
+            raise ValueError("no motions given")
+        _, encoder = self._retrieval()
+        for clip in clips:
+            if len(clip) < encoder.downsample:
+                raise ValueError(f"a motion needs at least {encoder.downsample} feature frames; got {len(clip)}")
+        longest = max(len(c) for c in clips)
+        batch = np.zeros((len(clips), longest, self.bundle.feature_dim), dtype=np.float32)
+        for i, clip in enumerate(clips):
+            batch[i, : len(clip)] = self._normalizer.normalize(clip)
+        return batch, np.array([len(c) for c in clips], dtype=np.int64)
+
     def embed_motion(self, motions: Sequence[np.ndarray], pooled: bool = False) -> np.ndarray:
         """Joints (T, J, 3) or features (T, F) per clip -> (B, Q, D) float32 per-query embeddings, or
         with `pooled` the model's (B, D) pooled embedding (normalised mean of the queries)."""
         import torch
 
-        if isinstance(motions, np.ndarray) and motions.ndim in (2, 3) and motions.dtype != object:
-            motions = [motions]
-        clips = [self.to_features(m)[: self.max_frames] for m in motions]
-        if not clips:
-            raise ValueError("no motions given")
+        batch, lengths = self._motion_batch(motions, self.max_frames)
         model, encoder = self._retrieval()
-        downsample = encoder.downsample
-        for clip in clips:
-            if len(clip) < downsample:
-                raise ValueError(f"a motion needs at least {downsample} feature frames; got {len(clip)}")
-        longest = max(len(c) for c in clips)
-        batch = np.zeros((len(clips), longest, self.bundle.feature_dim), dtype=np.float32)
-        for i, clip in enumerate(clips):
-            batch[i, : len(clip)] = self._normalizer.normalize(clip)
-        lengths = torch.tensor([len(c) for c in clips])
         with self._lock, torch.no_grad():
-            tokens = encoder(torch.from_numpy(batch).to(self.device), lengths)
+            tokens = encoder(torch.from_numpy(batch).to(self.device), torch.from_numpy(lengths))
             embedding = model.encode_motion(tokens.features, tokens.lengths)
             return (embedding.pooled if pooled else embedding.queries).float().cpu().numpy()
+
+    # -- captions -------------------------------------------------------------------------------
+    def caption_defaults(self) -> dict:
+        """{beams, max_new_tokens} of the bundle's m2t stage (beams 1 = greedy)."""
+        self.require_stage("m2t")
+        config = self.bundle.stages["m2t"].config  # an M2TConfig dict, as the writer stores it
+        return {"beams": int(config["beams"]), "max_new_tokens": int(config["max_new_tokens"])}
+
+    def caption(self, motions: Sequence[np.ndarray] | np.ndarray, beams: int | None = None,
+                max_new_tokens: int | None = None) -> list[str]:
+        """One caption per motion (joints (T, J, 3) or features (T, F), as `embed_motion` takes
+        them): LaMP query outputs -> the m2t captioner, beam search with `beams` (1 = greedy) up to
+        `max_new_tokens`; both default to the bundle's. StageMissingError without an m2t stage.
+        A caption is the same alone or batched with others (up to float rounding)."""
+        import torch
+
+        defaults = self.caption_defaults()
+        beams = defaults["beams"] if beams is None else int(beams)
+        max_new_tokens = defaults["max_new_tokens"] if max_new_tokens is None else int(max_new_tokens)
+        if beams < 1:
+            raise ValueError(f"beams must be >= 1; got {beams}")
+        if max_new_tokens < 1:
+            raise ValueError(f"max_new_tokens must be >= 1; got {max_new_tokens}")
+        crop = min(self.max_frames, int(self.bundle.stages["m2t"].extra.get("max_frames", self.max_frames)))
+        batch, lengths = self._motion_batch(motions, crop)
+        captioner = self._captioning()
+        _, encoder = self._retrieval()
+        captions: list[str] = []
+        for start in range(0, len(batch), MAX_CAPTION_BATCH):
+            part = slice(start, start + MAX_CAPTION_BATCH)
+            # the lock is taken per chunk: other callers' embeddings and generations interleave
+            with self._lock, torch.no_grad():
+                tokens = encoder(torch.from_numpy(batch[part]).to(self.device), torch.from_numpy(lengths[part]))
+                captions += captioner.caption(features=tokens.features, lengths=tokens.lengths, beams=beams,
+                                              max_new_tokens=max_new_tokens)
+        return captions
 
     # -- generation -----------------------------------------------------------------------------
     def generation_defaults(self) -> dict:
@@ -424,6 +485,8 @@ class Engine:
         info = {**self.bundle.info(), "device": self.device, "loaded": self.loaded_stages, "batching": self.batching}
         if self.bundle.has_stage("t2m"):
             info["generation"] = self.bundle.generation_defaults()
+        if self.bundle.has_stage("m2t"):
+            info["captioning"] = self.caption_defaults()
         return info
 
 

@@ -8,8 +8,13 @@ models keep loading in the background; /v1/health says when they are ready, othe
 Errors: 401 without or with a wrong token; 422 for any invalid request (a missing field, a wrong
 type, empty or over-long text, joints of the wrong shape, too many frames or seconds, too many
 samples, NaN, non-JSON), with `detail` listing each problem and `error` one line naming the field;
-404 for an unknown library; 409 for generate / inpaint when the bundle has no t2m stage; 413 for
-bodies over 32 MB; 503 while loading.
+404 for an unknown library; 409 for generate / inpaint when the bundle has no t2m stage and for
+caption when it has no m2t stage (or its captioner cannot load); 413 for bodies over 32 MB; 503
+while loading.
+
+Captions: POST /v1/caption {joints: (T, 22, 3) | [(T, 22, 3), ...]} or {features: (T, 263) | [...]},
+optional beams (1 = greedy; default the bundle's) and max_new_tokens -> {captions: [one per motion],
+beams, max_new_tokens}; at most 16 motions of at most 196 frames each.
 
 Generation: POST /v1/generate {text, seconds | frames, seed, guidance, iterations, samples} ->
 {fps, frames, text, guidance, iterations, samples: [{seed, joints: [T][22][3]}]}; POST /v1/inpaint
@@ -54,6 +59,9 @@ MAX_SEED = 2**32 - 1
 MAX_ITERATIONS = 100
 MAX_GUIDANCE = 50.0
 MAX_KEEP_RANGES = 8
+MAX_CAPTION_MOTIONS = 16
+MAX_BEAMS = 8
+MAX_CAPTION_TOKENS = 64
 JOINT_DECIMALS = 5  # 0.01 mm: far below what a rig can show, and half the JSON of full floats
 JOINTS_FORMATS = ("list", "base64")
 LIBRARY_NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$"
@@ -170,6 +178,81 @@ class InpaintRequest(GenerateRequest):
             if len(pair) != 2 or not 0 <= pair[0] < pair[1] <= MAX_FRAMES:
                 raise ValueError(f"range {i} must be [start, end] with 0 <= start < end <= {MAX_FRAMES}; got {pair}")
         return value
+
+
+JointsClip = list[list[list[float]]]
+FeaturesClip = list[list[float]]
+
+
+def _as_clips(value: list, clip_depth: int) -> list:
+    """A motion or a list of motions -> a list of motions, told apart by how deep the first
+    number sits (a clip of joints nests 3 lists deep, features 2)."""
+    depth, first = 0, value
+    while isinstance(first, list) and first:
+        first, depth = first[0], depth + 1
+    return value if depth == clip_depth + 1 else [value]
+
+
+def _check_features(features: list) -> list:
+    frames = len(features)
+    if not 1 <= frames <= MAX_FRAMES:
+        raise ValueError(f"needs 1 to {MAX_FRAMES} frames; got {frames}")
+    width = len(features[0])
+    for t, row in enumerate(features):
+        if len(row) != width or not width:
+            raise ValueError(f"must have shape (T, F); frame {t} has {len(row)} values, frame 0 {width}")
+        if not all(math.isfinite(v) for v in row):
+            raise ValueError(f"must be finite; frame {t} holds NaN or inf")
+    return features
+
+
+class CaptionRequest(BaseModel):
+    model_config = {"extra": "forbid"}
+
+    joints: Optional[Union[JointsClip, list[JointsClip]]] = Field(
+        None, description=f"one motion (T, 22, 3) of global joint positions (Y-up, metres, 2 <= T <= {MAX_FRAMES}, "
+                          f"finite) or a list of up to {MAX_CAPTION_MOTIONS}")
+    features: Optional[Union[FeaturesClip, list[FeaturesClip]]] = Field(
+        None, description=f"one motion (T, 263) of HumanML3D features (denormalised, T <= {MAX_FRAMES}) or a list of "
+                          f"up to {MAX_CAPTION_MOTIONS}")
+    beams: Optional[int] = Field(None, ge=1, le=MAX_BEAMS,
+                                 description="beam search width, 1 = greedy; default the bundle's")
+    max_new_tokens: Optional[int] = Field(None, ge=1, le=MAX_CAPTION_TOKENS,
+                                          description="caption length limit in tokens; default the bundle's")
+
+    @field_validator("joints")
+    @classmethod
+    def _joints(cls, value):
+        return None if value is None else cls._each(value, 3, _check_joints)
+
+    @field_validator("features")
+    @classmethod
+    def _features(cls, value):
+        return None if value is None else cls._each(value, 2, _check_features)
+
+    @staticmethod
+    def _each(value: list, clip_depth: int, check) -> list:
+        clips = _as_clips(value, clip_depth)
+        if not 1 <= len(clips) <= MAX_CAPTION_MOTIONS:
+            raise ValueError(f"give 1 to {MAX_CAPTION_MOTIONS} motions; got {len(clips)}")
+        for i, clip in enumerate(clips):
+            try:
+                check(clip)
+            except ValueError as error:
+                raise ValueError(f"motion {i}: {error}" if len(clips) > 1 else str(error)) from None
+        return clips
+
+    @model_validator(mode="after")
+    def _one_of(self):
+        if (self.joints is None) == (self.features is None):
+            raise ValueError("give exactly one of 'joints' or 'features'")
+        return self
+
+
+class CaptionResponse(BaseModel):
+    captions: list[str] = Field(..., description="one caption per motion, in order")
+    beams: int
+    max_new_tokens: int
 
 
 class GeneratedSample(BaseModel):
@@ -376,6 +459,23 @@ def _generation_errors(field: str = "body"):
         raise RequestValidationError([{"loc": ("body", location), "msg": message, "type": "value_error"}]) from None
 
 
+@contextmanager
+def _caption_errors(field: str):
+    """No m2t stage (or a captioner that cannot load) is a 409; a motion the models cannot take
+    (too short, features of the wrong width) a 422 on its field."""
+    from backend.bundle import BundleError
+    from backend.engine import StageMissingError
+
+    try:
+        yield
+    except StageMissingError as error:
+        raise HTTPException(409, detail=f"m2t: {error}") from None
+    except BundleError as error:
+        raise HTTPException(409, detail=f"m2t: the bundle cannot caption: {error}") from None
+    except ValueError as error:
+        raise RequestValidationError([{"loc": ("body", field), "msg": str(error), "type": "value_error"}]) from None
+
+
 def joints_json(joints) -> str:
     """(T, J, 3) joints -> the JSON text of [T][J][3] numbers in metres, rounded to 0.01 mm.
 
@@ -506,6 +606,24 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
                                         guidance=request.guidance, iterations=request.iterations,
                                         samples=request.samples, align=request.align)
         return _generation_response(engine, generation, request.joints_format)
+
+    @app.post("/v1/caption", response_model=CaptionResponse, dependencies=[Depends(authorised)],
+              responses={409: {"description": "the bundle has no m2t (captioning) stage"},
+                         503: {"description": "models loading"}, 413: {"description": "body over 32 MB"},
+                         401: {"description": "missing or wrong token"}})
+    def caption(request: CaptionRequest) -> CaptionResponse:
+        """Captions of one motion or a list of them (the m2t stage: LaMP query outputs -> the LLM)."""
+        import numpy as np
+
+        engine = state.ready_engine()
+        field = "joints" if request.joints is not None else "features"
+        motions = [np.asarray(m, dtype=np.float64) for m in (request.joints or request.features)]
+        with _caption_errors(field):
+            defaults = engine.caption_defaults()
+            beams = defaults["beams"] if request.beams is None else request.beams
+            tokens = defaults["max_new_tokens"] if request.max_new_tokens is None else request.max_new_tokens
+            captions = engine.caption(motions, beams=beams, max_new_tokens=tokens)
+        return CaptionResponse(captions=captions, beams=beams, max_new_tokens=tokens)
 
     @app.get("/v1/libraries", dependencies=[Depends(authorised)])
     def libraries() -> dict:

@@ -3,6 +3,7 @@ and tiny bundles made from them, for the backend tests. Random weights, tiny BER
 
     make_tiny_bundle(root, seed)       vq + lamp
     make_tiny_full_bundle(root, seed)  vq + lamp + t2m (with a length estimator): generation works
+    make_tiny_full_bundle(root, seed, with_m2t=True)  + m2t on a tiny random Llama: captioning works
 """
 
 from __future__ import annotations
@@ -134,16 +135,78 @@ def write_tiny_t2m_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0,
     return run
 
 
-def make_tiny_full_bundle(root: Path, seed: int = 0, t2m_sizes: dict | None = None) -> Path:
+def write_tiny_captioner_llm(folder: Path) -> Path:
+    """The tiny random Llama of tests/m2t_helpers with its end-of-sequence embedding row zeroed: with
+    tied embeddings the EOS logit is then 0 while some random word's is positive, so a random
+    captioner never stops at once and its captions are never empty (they run to max_new_tokens)."""
+    from safetensors.torch import load_file
+
+    from tests.m2t_helpers import make_tiny_llm
+
+    folder = make_tiny_llm(Path(folder))
+    weights = folder / "model.safetensors"
+    state = load_file(str(weights))
+    eos = json.loads((folder / "config.json").read_text())["eos_token_id"]
+    for name, value in state.items():
+        if name.endswith("embed_tokens.weight") or name == "lm_head.weight":
+            value[eos] = 0.0
+    save_file({k: v.contiguous() for k, v in state.items()}, str(weights), metadata={"format": "pt"})
+    return folder
+
+
+TINY_M2T = {"lora_rank": 4, "lora_alpha": 8, "lora_dropout": 0.0, "max_caption_tokens": 12, "beams": 2,
+            "max_new_tokens": 6}
+
+
+def write_tiny_m2t_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0) -> Path:
+    """An M2T run folder (as `python -m training m2t` writes it) on the given tiny LaMP run: a tiny
+    random Llama (root/tiny-llm) and a random projection + LoRA adapter (moved off LoRA's zero start)."""
+    from backend.models.m2t import M2TConfig, build_captioner
+
+    root = Path(root)
+    llm = root / "tiny-llm"
+    if not (llm / "config.json").is_file():
+        write_tiny_captioner_llm(llm)
+    lamp_config = json.loads((Path(lamp_run) / "config.json").read_text())["model"]
+    bert_config = json.loads((Path(lamp_config["bert_path"]) / "config.json").read_text())
+    config = M2TConfig(llm=str(llm.resolve()), query_dim=bert_config["hidden_size"],
+                       num_queries=lamp_config["num_queries"], **TINY_M2T)
+    torch.manual_seed(seed)
+    captioner = build_captioner(config)
+    generator = torch.Generator().manual_seed(seed + 1)
+    with torch.no_grad():
+        for name, param in captioner.named_parameters():
+            if param.requires_grad:
+                param.add_(0.3 * torch.randn(param.shape, generator=generator))
+    run = root / f"m2t-{seed}"
+    run.mkdir(parents=True)
+    save_file({k: v.contiguous() for k, v in captioner.state_dict().items()}, str(run / "model.safetensors"))
+    lamp_weights = Path(lamp_run) / "best.safetensors"
+    (run / "config.json").write_text(json.dumps({
+        "stage": "m2t", "preset": "tiny", "seed": seed,
+        "data": {"skeleton": "t2m", "feature_dim": 263, "fps": 20.0, "split": "train"},
+        "builds_on": {"lamp": str(lamp_run), "lamp_weights": str(lamp_weights),
+                      "lamp_weights_sha256": _sha256(lamp_weights),
+                      "vq": str(vq_run), "vq_weights_sha256": _sha256(Path(vq_run) / "model.safetensors")},
+        "llm": {"source": str(llm.resolve()), "packaged": False, "sha256": None},
+        "max_frames": 196, "model": config.to_dict(),
+    }))
+    return run
+
+
+def make_tiny_full_bundle(root: Path, seed: int = 0, t2m_sizes: dict | None = None, with_m2t: bool = False) -> Path:
     """A tiny random vq + lamp + t2m bundle (with a length estimator) under `root`, in seconds.
-    `t2m_sizes` replaces TINY_T2M (e.g. the small preset's width and depth, for benchmarks)."""
+    `t2m_sizes` replaces TINY_T2M (e.g. the small preset's width and depth, for benchmarks). With
+    `with_m2t` it also holds a captioner on a tiny random Llama (captions are random words); without,
+    captioning answers "no m2t stage" (409 over HTTP)."""
     from backend.bundle import write_bundle
 
     root = Path(root)
     vq_run, lamp_run = write_tiny_runs(root, seed)
     t2m_run = write_tiny_t2m_run(root, vq_run, lamp_run, seed, sizes=t2m_sizes)
+    m2t_run = write_tiny_m2t_run(root, vq_run, lamp_run, seed) if with_m2t else None
     out = root / f"full-bundle-{seed}"
-    write_bundle(out, vq_run=vq_run, lamp_run=lamp_run, t2m_run=t2m_run)
+    write_bundle(out, vq_run=vq_run, lamp_run=lamp_run, t2m_run=t2m_run, m2t_run=m2t_run)
     return out
 
 

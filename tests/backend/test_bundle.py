@@ -61,8 +61,11 @@ def test_round_trip_weights_equal_the_runs(bundle_dir, runs):
     lamp = load_lamp_model(bundle)
     stored = load_file(str(bundle_dir / "lamp" / "model.safetensors"))
     assert "word_embeddings.weight" not in stored  # referenced from the BERT, not copied
+    # stored as float16 (the writer's probe allows it for these weights), loaded back as float32
+    assert bundle.stages["lamp"].extra["dtype"] == "float16"
     for name, value in load_file(str(runs[1] / "best.safetensors")).items():
-        assert torch.equal(lamp.state_dict()[name], value), name
+        expected = value if name == "word_embeddings.weight" else value.half().float()
+        assert torch.equal(lamp.state_dict()[name], expected), name
 
 
 def test_normalisation_is_the_vq_runs(bundle_dir, runs):
@@ -246,11 +249,11 @@ def test_damaged_t2m_stage_is_named(full_bundle_dir, tmp_path, damage, words):
         load_bundle(copy)
 
 
-def test_t2m_writer_refuses_other_lamp_weights_and_m2t(runs, t2m_run, tmp_path):
+def test_t2m_writer_refuses_other_lamp_weights_and_a_t2m_run_as_m2t(runs, t2m_run, tmp_path):
     _, other_lamp = write_tiny_runs(tmp_path / "other", seed=1)
     with pytest.raises(BundleError, match="other LaMP weights"):
         write_bundle(tmp_path / "b1", vq_run=runs[0], lamp_run=runs[1], t2m_run=_retarget(t2m_run, other_lamp, tmp_path))
-    with pytest.raises(BundleError, match="m2t .*not supported"):
+    with pytest.raises(BundleError, match="stage is 't2m', expected 'm2t'"):
         write_bundle(tmp_path / "b2", vq_run=runs[0], lamp_run=runs[1], t2m_run=t2m_run, m2t_run=t2m_run)
     assert not (tmp_path / "b1").exists() and not (tmp_path / "b2").exists()
 
@@ -275,7 +278,7 @@ def test_cli_bundle_with_t2m(runs, t2m_run, tmp_path):
     refused = subprocess.run([sys.executable, "-m", "backend", "bundle", "--vq", str(runs[0]), "--lamp", str(runs[1]),
                               "--m2t", str(t2m_run), "--out", str(tmp_path / "m2t")], cwd=REPO, capture_output=True,
                              text=True, timeout=120)
-    assert refused.returncode == 2 and "without --m2t" in refused.stderr
+    assert refused.returncode == 2 and "stage is 't2m', expected 'm2t'" in refused.stderr
 
 
 # -- a decoder-refined VQ ----------------------------------------------------------------------------

@@ -1,5 +1,6 @@
-"""`python -m backend generate` on a tiny random bundle: the DESIGN.md shapes, BVH files, seeds
-that reproduce the engine's samples, and one-line errors with exit code 2."""
+"""`python -m backend generate` and `caption` on a tiny random bundle: the DESIGN.md shapes, BVH
+files, seeds that reproduce the engine's samples, captions that are the engine's, `bundle --m2t`,
+and one-line errors with exit code 2."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ ENV = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
 @pytest.fixture(scope="module")
 def bundles(tmp_path_factory):
     root = tmp_path_factory.mktemp("cli")
-    return make_tiny_full_bundle(root), make_tiny_bundle(root / "plain")
+    return make_tiny_full_bundle(root, with_m2t=True), make_tiny_bundle(root / "plain")
 
 
 def _backend(*args: str) -> subprocess.CompletedProcess:
@@ -75,3 +76,50 @@ def test_generate_errors_name_the_problem(bundles, tmp_path):
     assert result.returncode == 2 and ".npy" in result.stderr
     result = _backend("generate", "--help")
     assert result.returncode == 0 and "--seconds" in result.stdout and "--bvh" in result.stdout
+
+
+# -- caption -----------------------------------------------------------------------------------------
+def _walk(frames: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return (np.cumsum(rng.normal(0, 0.01, size=(frames, 22, 3)), axis=0)
+            + np.linspace(0, 1.5, 22)[None, :, None]).astype(np.float32)
+
+
+def test_caption_prints_the_engines_captions(bundles, tmp_path):
+    full, _ = bundles
+    engine = Engine(full, device="cpu", batching=False)
+    several = np.stack([_walk(30, 0), _walk(30, 1)])
+    np.save(tmp_path / "several.npy", several)
+    result = _backend("caption", str(tmp_path / "several.npy"), "--bundle", str(full))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines() == engine.caption(list(several))  # the bundle's default beams
+    features = np.random.default_rng(2).normal(size=(40, 263)).astype(np.float32)
+    np.save(tmp_path / "features.npy", features)
+    result = _backend("caption", str(tmp_path / "features.npy"), "--beams", "1", "--bundle", str(full))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines() == engine.caption([features], beams=1)
+
+
+def test_caption_errors_name_the_problem(bundles, tmp_path):
+    full, plain = bundles
+    np.save(tmp_path / "walk.npy", _walk(30, 0))
+    result = _backend("caption", str(tmp_path / "walk.npy"), "--bundle", str(plain))
+    assert result.returncode == 2 and "no m2t stage" in result.stderr, result.stderr
+    np.save(tmp_path / "flat.npy", np.zeros((30, 66), dtype=np.float32))
+    result = _backend("caption", str(tmp_path / "flat.npy"), "--bundle", str(full))
+    assert result.returncode == 2 and "shape (30, 66)" in result.stderr and "(T, 22, 3)" in result.stderr
+    result = _backend("caption", str(tmp_path / "absent.npy"), "--bundle", str(full))
+    assert result.returncode == 2 and "absent.npy: file not found" in result.stderr
+    result = _backend("caption", str(tmp_path / "walk.npy"), "--beams", "0", "--bundle", str(full))
+    assert result.returncode == 2 and "--beams" in result.stderr
+
+
+def test_bundle_command_takes_an_m2t_run(bundles, tmp_path):
+    full, _ = bundles
+    root = full.parent
+    result = _backend("bundle", "--vq", str(root / "vq-0"), "--lamp", str(root / "lamp-0"), "--m2t",
+                      str(root / "m2t-0"), "--out", str(tmp_path / "with-m2t"))
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)
+    assert info["stages"] == ["lamp", "m2t", "vq"] and info["missing_stages"] == ["t2m"]
+    assert info["llm"]["path"] == str((root / "tiny-llm").resolve())

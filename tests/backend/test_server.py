@@ -274,7 +274,7 @@ def test_library_management(service):
 def generation_service(tmp_path_factory):
     from tests.backend.bundle_helpers import make_tiny_full_bundle
 
-    bundle = make_tiny_full_bundle(tmp_path_factory.mktemp("gen-srv"))
+    bundle = make_tiny_full_bundle(tmp_path_factory.mktemp("gen-srv"), with_m2t=True)
     process, ready = _launch(["--bundle", str(bundle)])
     client = Client(ready["port"], ready["token"])
     for _ in range(300):
@@ -463,6 +463,94 @@ def test_eight_concurrent_generate_clients(generation_service):
         assert status == 200, answer
         assert answer["samples"][0]["seed"] == request["seed"]
         assert np.asarray(answer["samples"][0]["joints"]).shape == (request["frames"], 22, 3)
+
+
+# -- captions ----------------------------------------------------------------------------------------
+def test_caption_one_motion_or_a_list_matches_the_engine(generation_service):
+    client, engine = generation_service
+    status, health = client.call("/v1/health")
+    assert "m2t" in health["bundle"]["stages"] and health["bundle"]["captioning"] == {"beams": 2, "max_new_tokens": 6}
+    joints = _joints(30, seed=3)
+    status, body = client.call("/v1/caption", {"joints": joints})
+    assert status == 200, body
+    assert body == {"captions": engine.caption([np.asarray(joints)]), "beams": 2, "max_new_tokens": 6}
+    motions = [_joints(30, seed=4), _joints(60, seed=5), _joints(12, seed=6)]
+    status, body = client.call("/v1/caption", {"joints": motions, "beams": 1, "max_new_tokens": 4})
+    assert status == 200, body
+    assert body["captions"] == engine.caption([np.asarray(m) for m in motions], beams=1, max_new_tokens=4)
+    features = np.random.default_rng(7).normal(size=(40, 263))
+    status, body = client.call("/v1/caption", {"features": [features.tolist(), features[:20].tolist()], "beams": 1})
+    assert status == 200, body
+    assert body["captions"] == engine.caption([features, features[:20]], beams=1)
+    assert all(isinstance(c, str) and c for c in body["captions"])
+
+
+CAPTION_BAD = [
+    ({}, "body", "exactly one of 'joints' or 'features'"),
+    ({"joints": _joints(30), "features": [[0.0] * 263] * 8}, "body", "exactly one"),
+    ({"joints": [[[0, 0, 0]] * 21] * 30}, "joints", "22"),
+    ({"joints": _joints(197)}, "joints", "196"),
+    ({"joints": _joints(3)}, "joints", "at least 4 feature frames"),
+    ({"joints": [_joints(30)] * 17}, "joints", "1 to 16 motions"),
+    ({"joints": [_joints(30), [[[0, 0, 0]] * 22]]}, "joints", "motion 1: needs at least 2 frames"),
+    ({"features": [[0.0] * 10] * 20}, "features", "(T, 263)"),
+    ({"features": [[0.0] * 263, [0.0] * 262]}, "features", "frame 1 has 262"),
+    ({"features": [[0.0] * 263] * 197}, "features", "196"),
+    ({"joints": _joints(30), "beams": 0}, "beams", "greater"),
+    ({"joints": _joints(30), "beams": 9}, "beams", "8"),
+    ({"joints": _joints(30), "max_new_tokens": 65}, "max_new_tokens", "64"),
+    ({"joints": _joints(30), "text": "a person"}, "text", "extra"),
+]
+
+
+@pytest.mark.parametrize("body,field,words", CAPTION_BAD)
+def test_caption_bad_input_is_422_naming_the_field(generation_service, body, field, words):
+    client, _ = generation_service
+    status, answer = client.call("/v1/caption", body)
+    assert status == 422, answer
+    assert answer["error"].startswith(f"{field}:") or f"; {field}:" in answer["error"], answer
+    assert words.lower() in answer["error"].lower(), answer
+
+
+def test_caption_nan_oversize_and_token(generation_service):
+    client, _ = generation_service
+    features = [[0.0] * 263 for _ in range(20)]
+    features[4][7] = math.nan
+    status, answer = client.call("/v1/caption", raw=json.dumps({"features": features}).encode())
+    assert status == 422 and answer["error"].startswith("features:") and "finite" in answer["error"]
+    status, answer = client.call("/v1/caption", raw=b" " * (32 * 1024 * 1024 + 1))
+    assert status == 413
+    for token in (None, "wrong"):
+        assert client.call("/v1/caption", {"joints": _joints(30)}, token=token)[0] == 401
+
+
+def test_caption_without_m2t_stage_is_409(service):
+    client, _, _ = service
+    status, answer = client.call("/v1/caption", {"joints": _joints(30)})
+    assert status == 409 and answer["detail"].startswith("m2t:") and "no m2t stage" in answer["detail"]
+    status, answer = client.call("/v1/caption", {"joints": [[[0, 0, 0]] * 21] * 30})
+    assert status == 422  # a bad body is still named first
+
+
+def test_openapi_documents_caption(generation_service):
+    client, _ = generation_service
+    status, document = client.call("/openapi.json")
+    responses = document["paths"]["/v1/caption"]["post"]["responses"]
+    assert {"200", "401", "409", "413", "422", "503"} <= set(responses), responses
+    properties = document["components"]["schemas"]["CaptionRequest"]["properties"]
+    assert {"joints", "features", "beams", "max_new_tokens"} <= set(properties)
+    beams = next(s for s in properties["beams"]["anyOf"] if "maximum" in s)
+    assert beams["maximum"] == 8 and beams["minimum"] == 1
+    assert set(document["components"]["schemas"]["CaptionResponse"]["properties"]) >= {"captions"}
+
+
+def test_concurrent_caption_clients(generation_service):
+    client, engine = generation_service
+    motions = [_joints(20 + 4 * i, seed=20 + i) for i in range(6)]
+    with ThreadPoolExecutor(6) as pool:
+        answers = list(pool.map(lambda m: client.call("/v1/caption", {"joints": m, "beams": 1}), motions))
+    assert all(status == 200 for status, _ in answers), answers
+    assert [body["captions"][0] for _, body in answers] == engine.caption([np.asarray(m) for m in motions], beams=1)
 
 
 def test_parent_pid_watch(tmp_path):

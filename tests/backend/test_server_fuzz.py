@@ -1,5 +1,5 @@
 """Bounded fuzzing of the HTTP API from its own OpenAPI document (schemathesis), in-process on a
-tiny random full bundle: whatever the schema allows (and what it does not), no 5xx answer."""
+tiny random full bundle (t2m and m2t): whatever the schema allows (and what it does not), no 5xx answer."""
 
 from __future__ import annotations
 
@@ -21,15 +21,15 @@ def api_schema(tmp_path_factory):
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("fuzz")
-    state = ServiceState(str(make_tiny_full_bundle(root)), str(root / "libraries"), batching=False)
+    state = ServiceState(str(make_tiny_full_bundle(root, with_m2t=True)), str(root / "libraries"), batching=False)
     state.load()
     assert state.status == "ready", state.error
     create_library(root / "libraries" / "clips", state.engine, [])
     return schemathesis.openapi.from_asgi("/openapi.json", BodyLimit(create_app(state, TOKEN), MAX_BODY_BYTES))
 
 
-OPERATIONS = [("/v1/generate", "POST"), ("/v1/inpaint", "POST"), ("/v1/search", "POST"), ("/v1/embed", "POST"),
-              ("/v1/health", "GET"), ("/v1/libraries", "GET"), ("/v1/libraries", "POST"),
+OPERATIONS = [("/v1/generate", "POST"), ("/v1/inpaint", "POST"), ("/v1/caption", "POST"), ("/v1/search", "POST"),
+              ("/v1/embed", "POST"), ("/v1/health", "GET"), ("/v1/libraries", "GET"), ("/v1/libraries", "POST"),
               ("/v1/libraries/{name}/motions", "POST"), ("/v1/libraries/{name}/motions/{item_id}", "GET"),
               ("/v1/libraries/{name}/motions/{item_id}", "DELETE")]
 
