@@ -263,8 +263,9 @@ def _refine_decoder(request: VQRunRequest, preset: VQPreset, reader: HumanML3DRe
     )
     config = _run_config(request, preset, reader, model_config)
     config["window"] = dataset.window
-    config["refines"] = {"run": str(Path(request.refine).resolve()), "weights_sha256": sha256_file(source.weights),
-                         "frozen_sha256": frozen_sha}
+    # Only hashes are matched on resume; where the source lives may change (a copied work folder).
+    config["builds_on"] = {"vq": str(Path(request.refine).resolve())}
+    config["refines"] = {"weights_sha256": sha256_file(source.weights), "frozen_sha256": frozen_sha}
     _prepare_run(run, request, config, source.normalizer, context)
     result = trainer.fit(resume=request.resume)
     if frozen_part_sha256(model.state_dict()) != frozen_sha:
