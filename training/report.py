@@ -117,6 +117,23 @@ def _m2t_table(m2t: dict) -> list[str]:
     return lines
 
 
+def _training_minutes(metrics: Path) -> float | None:
+    """Minutes of training a run's metrics.jsonl records: each logged interval's steps over its speed."""
+    if not metrics.is_file():
+        return None
+    minutes, previous = 0.0, 0
+    for line in metrics.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        step, speed = record.get("step"), record.get("steps_per_s")
+        if isinstance(step, int) and speed and step > previous and "loss" in record:
+            minutes += (step - previous) / speed / 60
+            previous = step
+    return minutes or None
+
+
 def _plot_curves(evaluation: Path, plots: Path) -> list[str]:
     """One PNG of the logged loss per stage from the stored metrics.jsonl files; returns file names."""
     import matplotlib
@@ -174,10 +191,15 @@ def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "do
     pipeline = _read(evaluation, "pipeline.json")
     if pipeline:
         steps = pipeline.get("steps", {})
+        trained = {name: _training_minutes(evaluation / "metrics" / f"{name}.jsonl") for name in steps}
         total = sum(s["seconds"] for s in steps.values())
-        lines += ["## Compute", "", "| step | minutes |", "|---|---|"]
-        lines += [f"| {name} | {record['seconds'] / 60:.1f} |" for name, record in steps.items()]
-        lines += [f"| all | {total / 60:.1f} |", ""]
+        lines += ["## Compute", "",
+                  "Wall time of each pipeline step in its last invocation (a step resumed from a finished run "
+                  "costs seconds), and the training time its run's metrics record (steps over logged speed).", "",
+                  "| step | step minutes | training minutes |", "|---|---|---|"]
+        lines += [f"| {name} | {record['seconds'] / 60:.1f} | "
+                  f"{'–' if trained[name] is None else f'{trained[name]:.1f}'} |" for name, record in steps.items()]
+        lines += [f"| all | {total / 60:.1f} | {sum(v for v in trained.values() if v):.1f} |", ""]
     vq = _read(evaluation, "vq.json")
     if vq:
         lines += ["## Stage 1: motion VQ-VAE (test split)", "", "| MPJPE (mm) | feature L1 | codebook usage | perplexity |",

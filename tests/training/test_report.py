@@ -36,7 +36,7 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     vq = {"mpjpe_mm": 26.95, "recon_l1": 0.1534, "codebook_usage": 0.924, "perplexity": 343.1}
     pipeline = {"steps": {"vq": {"seconds": 420.0}, "lamp": {"seconds": 3300.0}}}
     _store_evaluation(bundle, {"t2m": t2m, "retrieval": retrieval, "vq": vq, "pipeline": pipeline},
-                      {"vq": [{"step": 25, "loss": 0.5}, {"step": 50, "loss": 0.3}], "lamp": [{"step": 1, "lr": 1.0}]})
+                      {"vq": [{"step": 25, "loss": 0.5, "steps_per_s": 2.0}, {"step": 50, "loss": 0.3, "steps_per_s": 1.0}], "lamp": [{"step": 1, "lr": 1.0}]})
 
     out = tmp_path / "docs"
     text = write_report(bundle, out).read_text()
@@ -46,7 +46,8 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     assert "26.9" in text or "27.0" in text
     assert "held-out single prompts (n = 52): generated 50%" in text
     assert "composition prompts" not in text  # n = 0 is not reported as a rate
-    assert "| all | 62.0 |" in text
+    assert "| vq | 7.0 | 0.6 |" in text  # 25 steps at 2/s + 25 at 1/s = 37.5 s
+    assert "| all | 62.0 | 0.6 |" in text
     assert (out / "plots" / "vq_loss.png").read_bytes()[:4] == b"\x89PNG"
     assert not (out / "plots" / "lamp_loss.png").exists()  # no loss logged, no plot
     assert "## Table 4" not in text and "Not in this bundle's evaluations: Table 4" in text
