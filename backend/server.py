@@ -238,6 +238,10 @@ class CaptionRequest(BaseModel):
         for i, clip in enumerate(clips):
             try:
                 check(clip)
+            except (TypeError, IndexError):
+                # nesting that only an empty list makes ambiguous, e.g. [[[]]]: not a motion of numbers
+                error = ValueError(f"must be a motion of numbers, {clip_depth} lists deep, or a list of them")
+                raise ValueError(f"motion {i}: {error}" if len(clips) > 1 else str(error)) from None
             except ValueError as error:
                 raise ValueError(f"motion {i}: {error}" if len(clips) > 1 else str(error)) from None
         return clips

@@ -496,6 +496,8 @@ CAPTION_BAD = [
     ({"features": [[0.0] * 10] * 20}, "features", "(T, 263)"),
     ({"features": [[0.0] * 263, [0.0] * 262]}, "features", "frame 1 has 262"),
     ({"features": [[0.0] * 263] * 197}, "features", "196"),
+    ({"features": [[[]]]}, "features", "motion of numbers"),  # found by the fuzzer: a 500 before
+    ({"joints": [[[[]]]]}, "joints", "at least 2 frames"),
     ({"joints": _joints(30), "beams": 0}, "beams", "greater"),
     ({"joints": _joints(30), "beams": 9}, "beams", "8"),
     ({"joints": _joints(30), "max_new_tokens": 65}, "max_new_tokens", "64"),
