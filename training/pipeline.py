@@ -202,6 +202,19 @@ def _load_state(config: PipelineConfig) -> dict:
     return state
 
 
+def _record_step(state_path: Path, state: dict, name: str, record: dict) -> dict:
+    """Add a finished step to the record on disk, merging what other invocations (`--only` runs of
+    other steps at the same time) recorded meanwhile; returns the merged record."""
+    import fcntl
+
+    with open(state_path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        current = json.loads(state_path.read_text()) if state_path.is_file() else state
+        current["steps"][name] = record
+        atomic_write_json(state_path, current)
+    return current
+
+
 def run_pipeline(config: PipelineConfig, only: tuple[str, ...] | None = None,
                  log: Callable[[str], None] = print) -> dict:
     """Run the steps not yet finished (all, or those in `only`); returns the state record."""
@@ -228,7 +241,7 @@ def run_pipeline(config: PipelineConfig, only: tuple[str, ...] | None = None,
             log(f"[pipeline] {step.name}")
             step.action(config)
         seconds = time.monotonic() - start
-        state["steps"][step.name] = {"seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
-        atomic_write_json(state_path, state)
+        record = {"seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        state = _record_step(state_path, state, step.name, record)
         log(f"[pipeline] {step.name}: finished in {seconds / 60:.1f} min")
     return state
