@@ -49,6 +49,7 @@ def _worker(rank: int, bert_folder: str, port: int, out_dir: str) -> None:
         dist.all_reduce(mean_loss)
         if rank == 0:
             torch.save({"loss": mean_loss / WORLD, "grads": grads}, os.path.join(out_dir, "ddp.pt"))
+        dist.barrier()  # no rank tears gloo down while another still talks to it (a SIGABRT under load)
     finally:
         dist.destroy_process_group()
 

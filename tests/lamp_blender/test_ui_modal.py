@@ -82,6 +82,10 @@ def wait_generated():
     if SESSION.busy:
         result["polls"] += 1
         return 0.1
+    # the job is done; the modal operator applies its answer at its next timer tick
+    if not bpy.data.actions and result.setdefault("ticks_after_job", 0) < 50:
+        result["ticks_after_job"] += 1
+        return 0.1
     result["actions"] = sorted(a.name for a in bpy.data.actions)
     result["fps"] = bpy.context.scene.render.fps
     result["objects"] = sorted(o.name for o in bpy.data.objects if o.type == "ARMATURE")
@@ -125,7 +129,7 @@ def test_generate_in_the_ui_polls_a_job_and_cancel_drops_it(tiny_backend_files, 
     assert result["actions_after_invoke"] == 0  # nothing is written until the answer is there
     assert result["polls"] >= 1  # Blender ran its timers (drew the UI) while the job ran
     assert result["drawn_busy"] >= 1, result  # and the LaMP tab showed the job's progress
-    assert result["actions"] == ["a person walks #0", "a person walks #1"] and result["fps"] == 20
+    assert result["actions"] == ["a person walks #0", "a person walks #1"] and result["fps"] == 20, result
     assert result["objects"] == ["LaMP_SMPL"]
     assert result["invoke_cancel"] == ["RUNNING_MODAL"] and result["cancel"] == ["FINISHED"]
     assert result["actions_after_cancel"] == result["actions"]
