@@ -516,6 +516,11 @@ class _VQSource:
     def refines(self) -> dict | None:
         return self.config.get("refines") or None
 
+    @property
+    def refined_from(self) -> str | None:
+        """Where the refined run's source lived (`vq --refine` records it in builds_on)."""
+        return (self.config.get("builds_on") or {}).get("vq") or (self.refines or {}).get("run")
+
     def check_trained_on(self, dependent: Path, recorded: str | None) -> None:
         """Raise BundleError unless a run that records VQ weights `recorded` can use this VQ."""
         if recorded is None or recorded == self.sha256:
@@ -533,7 +538,7 @@ class _VQSource:
             raise BundleError(f"{self.run / CONFIG}: refines.frozen_sha256 missing (needed to use a refined VQ)")
         if frozen_part_sha256(_load_safetensors(self.weights)) != expected:
             raise BundleError(f"{self.weights}: encoder or codebook differ from the VQ run it refines "
-                              f"({self.refines.get('run')}): frozen_part_sha256 != refines.frozen_sha256 "
+                              f"({self.refined_from}): frozen_part_sha256 != refines.frozen_sha256 "
                               f"of {self.run / CONFIG}")
 
 
@@ -744,7 +749,7 @@ def write_bundle(out: str | os.PathLike, vq_run: str | os.PathLike, lamp_run: st
                                    "config_sha256": _config_hash(config), "source_run": str(source.parent.resolve()),
                                    **({"files": listed} if listed else {}), **extra}
 
-        refined = ({"refines": {k: vq.refines.get(k) for k in ("run", "weights_sha256", "frozen_sha256")}}
+        refined = ({"refines": {"run": vq.refined_from, **{k: vq.refines.get(k) for k in ("weights_sha256", "frozen_sha256")}}}
                    if vq.refines else {})
         add_stage("vq", vq_config["model"], None, vq_weights, **refined)
         add_stage("lamp", lamp_model_config, lamp_state, lamp_weights,

@@ -131,16 +131,23 @@ def _m2t_table(m2t: dict) -> list[str]:
     return lines
 
 
+def _metric_records(metrics: Path) -> list[dict]:
+    """The readable JSON lines of a run's metrics.jsonl (a torn last line is skipped)."""
+    records = []
+    for line in metrics.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
+
+
 def _training_minutes(metrics: Path) -> float | None:
     """Minutes of training a run's metrics.jsonl records: each logged interval's steps over its speed."""
     if not metrics.is_file():
         return None
     minutes, previous = 0.0, 0
-    for line in metrics.read_text().splitlines():
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            continue
+    for record in _metric_records(metrics):
         step, speed = record.get("step"), record.get("steps_per_s")
         if isinstance(step, int) and speed and step > previous and "loss" in record:
             minutes += (step - previous) / speed / 60
@@ -158,11 +165,7 @@ def _plot_curves(evaluation: Path, plots: Path) -> list[str]:
     written = []
     for metrics in sorted((evaluation / "metrics").glob("*.jsonl")):
         steps, losses = [], []
-        for line in metrics.read_text().splitlines():
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                continue
+        for record in _metric_records(metrics):
             if "loss" in record and "step" in record:
                 steps.append(record["step"])
                 losses.append(record["loss"])

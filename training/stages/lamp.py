@@ -330,7 +330,7 @@ class TrainedLamp:
 def check_vq_matches(vq, recorded_sha256: str) -> None:
     """The VQ run a later stage was trained on, or a decoder refinement of it (`vq --refine`): same
     encoder and codebook, so the same codes. Raises ValueError otherwise."""
-    from training.stages.vq import frozen_part_sha256
+    from backend.models.vqvae import frozen_part_sha256
 
     if sha256_file(vq.weights) == recorded_sha256:
         return
