@@ -26,18 +26,61 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import torch
 
+from backend.models.lamp import masked_mean
 from backend.models.t2m import inpainting_mask, make_generators, prepare_condition
 from backend.motion.features import features_from_joints, joints_from_features
 
 
+class TextConditionEncoder:
+    """Captions -> raw T2M conditions (B, Q or 1, H) from the source `config.condition_source` names:
+    the frozen LaMP model's query outputs after they cross-attend to the caption ("lamp_queries"),
+    its text transformer's pooled output ("lamp_text", pooled as LaMP pools its text feature), or
+    the pretrained BERT that LaMP started from, mean-pooled ("bert"; loaded from LaMP's BERT folder
+    on first use). The last two are the Table 6 ablation's conditions."""
+
+    def __init__(self, lamp, config):
+        self.lamp = lamp
+        self.source = getattr(config, "condition_source", "lamp_queries")
+        self._bert = None
+
+    @torch.no_grad()
+    def __call__(self, texts: Sequence[str]) -> torch.Tensor:
+        if self.source == "lamp_queries":
+            return self.lamp.text_condition(texts)
+        if self.source == "lamp_text":
+            input_ids, text_mask = self.lamp.tokenize(texts)
+            _, hidden = self.lamp.text_features(input_ids, text_mask)
+            if self.lamp.config.text_pooling == "cls":
+                return hidden[:, :1]
+            return masked_mean(hidden, text_mask)[:, None]
+        return self._bert_condition(texts)
+
+    def _bert_condition(self, texts: Sequence[str]) -> torch.Tensor:
+        if self._bert is None:
+            from backend.models.lamp import load_bert
+
+            bert, tokenizer = load_bert(self.lamp.config.bert_path)
+            device = next(self.lamp.parameters()).device
+            self._bert = (bert.to(device).eval(), tokenizer)
+        bert, tokenizer = self._bert
+        device = next(bert.parameters()).device
+        batch = tokenizer(list(texts), padding=True, truncation=True, max_length=self.lamp.config.max_text_tokens,
+                          return_tensors="pt")
+        text_mask = batch["attention_mask"].to(device).bool()
+        hidden = bert(input_ids=batch["input_ids"].to(device), attention_mask=text_mask.long()).last_hidden_state
+        return masked_mean(hidden, text_mask)[:, None]
+
+
 class ConditionCache:
-    """Captions -> prepared T2M conditions (B, C, H) from the frozen LaMP model, each caption computed
-    once (LaMP is frozen and in eval mode, so a caption's condition never changes). `max_entries`
-    bounds the cache (least recently used first out) for a long-running service; None: unbounded."""
+    """Captions -> prepared T2M conditions (B, C, H) (see `TextConditionEncoder`), each caption
+    computed once (the text encoders are frozen and in eval mode, so a caption's condition never
+    changes). `max_entries` bounds the cache (least recently used first out) for a long-running
+    service; None: unbounded."""
 
     def __init__(self, lamp, config, batch_size: int = 64, max_entries: int | None = None):
         self.lamp = lamp
         self.config = config
+        self.encoder = TextConditionEncoder(lamp, config)
         self.batch_size = batch_size
         self.max_entries = max_entries
         self._cache: OrderedDict[str, torch.Tensor] = OrderedDict()
@@ -51,7 +94,7 @@ class ConditionCache:
         missing = [text for text in dict.fromkeys(texts) if text not in found]
         for start in range(0, len(missing), self.batch_size):
             chunk = missing[start:start + self.batch_size]
-            prepared = prepare_condition(self.lamp.text_condition(chunk).float(), self.config).cpu()
+            prepared = prepare_condition(self.encoder(chunk).float(), self.config).cpu()
             found.update(zip(chunk, prepared))
         for text, value in found.items():
             self._cache[text] = value

@@ -17,6 +17,9 @@ from pathlib import Path
 from backend.files import atomic_write_text
 
 EVALUATION_DIR = "evaluation"
+# `python -m training ablation t2m --json WORK/eval/ablation_t2m.json`: the pipeline copies every
+# JSON file of its work folder's eval/ into the bundle, so the ablation travels with the bundle.
+ABLATION_FILE = "ablation_t2m.json"
 # The paper's figures (HumanML3D test set) printed beside ours for scale: FACTS.md §1.
 PAPER_T2M = {"top1": 0.557, "top2": 0.751, "top3": 0.843, "fid": 0.032, "mm_dist": 2.759, "diversity": 9.571}
 PAPER_GT = {"top1": 0.511, "top2": 0.703, "top3": 0.797, "mm_dist": 2.974, "diversity": 9.503}
@@ -74,6 +77,30 @@ def _t2m_table(t2m: dict) -> list[str]:
             if c.get("n"):
                 lines.append(f"- Caption checkers on held-out {kind} prompts (n = {c['n']}): generated "
                              f"{c['generated']:.0%}, real clips {c['ground_truth']:.0%}.")
+    return lines
+
+
+def _ablation_table(ablation: dict) -> list[str]:
+    """Table 6: one row per T2M condition (training.ablation), all at the same training steps."""
+    settings = ablation.get("settings", {})
+    keys = ("top1", "top3", "fid", "mm_dist", "diversity")
+    lines = [
+        f"Each row trains LaMP-T2M for {settings.get('steps', '?')} steps (the `{settings.get('preset', '?')}` "
+        "preset's sizes and schedule, shortened) on the bundle's frozen VQ and LaMP runs, then is evaluated as "
+        f"Table 1 ({settings.get('repeats', '?')} repeats x {settings.get('max_prompts', '?')} test prompts, "
+        "LaMP as evaluator, mean ± 95% interval). Regenerate with `python -m training ablation t2m`.",
+        "",
+        "| condition | top-1 | top-3 | FID | MM-Dist | Diversity | held-out singles | held-out compositions |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for row in ablation.get("rows", []):
+        figures = row.get("figures", {})
+        generated = figures.get("generated", {})
+        checks = figures.get("caption_checks") or {}
+        rates = [f"{checks[kind]['generated']:.0%} (n {checks[kind]['n']})" if (checks.get(kind) or {}).get("n")
+                 else "–" for kind in ("single", "composition")]
+        lines.append(f"| {row.get('name', row.get('key'))} | " + " | ".join(_figure(generated.get(k)) for k in keys)
+                     + f" | {rates[0]} | {rates[1]} |")
     return lines
 
 
@@ -228,10 +255,14 @@ def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "do
     t2m = _read(evaluation, "t2m.json")
     if t2m:
         lines += ["## Table 1: text-to-motion (Stage 3, LaMP-T2M)", "", *_t2m_table(t2m), ""]
+    ablation = _read(evaluation, ABLATION_FILE)
+    if ablation:
+        lines += ["## Table 6: the T2M condition, ablated", "", *_ablation_table(ablation), ""]
     m2t = _read(evaluation, "m2t.json")
     if m2t:
         lines += ["## Table 4: motion captioning (Stage 4, LaMP-M2T)", "", *_m2t_table(m2t), ""]
-    missing = [name for name, value in (("Table 3", retrieval), ("Table 1", t2m), ("Table 4", m2t)) if not value]
+    missing = [name for name, value in (("Table 3", retrieval), ("Table 1", t2m), ("Table 6", ablation),
+                                        ("Table 4", m2t)) if not value]
     if missing:
         lines += [f"Not in this bundle's evaluations: {', '.join(missing)}.", ""]
     plots = _plot_curves(evaluation, out / "plots")

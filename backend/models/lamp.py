@@ -208,6 +208,12 @@ def lengths_to_mask(lengths: torch.Tensor, max_length: int) -> torch.Tensor:
     return torch.arange(max_length, device=lengths.device)[None, :] < lengths[:, None]
 
 
+def masked_mean(hidden: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, T, H) states, (B, T) bool mask of real tokens -> (B, H) mean over the real tokens."""
+    weights = mask[..., None].to(hidden.dtype)
+    return (hidden * weights).sum(1) / weights.sum(1).clamp(min=1)
+
+
 def sinusoidal_positions(length: int, width: int, device: torch.device | None = None) -> torch.Tensor:
     """(length, width) fixed sine/cosine position codes (any length, no parameters)."""
     position = torch.arange(length, dtype=torch.float32, device=device)[:, None]
@@ -662,8 +668,7 @@ class LampModel(nn.Module):
         if self.config.text_pooling == "cls":
             pooled = text_hidden[:, 0]
         else:
-            weights = text_mask[..., None].to(text_hidden.dtype)
-            pooled = (text_hidden * weights).sum(1) / weights.sum(1).clamp(min=1)
+            pooled = masked_mean(text_hidden, text_mask)
         return F.normalize(self.text_projection(pooled), dim=-1)
 
     def query_outputs(self, features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:

@@ -41,6 +41,10 @@ import torch.nn.functional as F
 from torch import nn
 
 CONDITION_MODES = ("pooled", "queries")
+# Where the text condition comes from (the Table 6 ablation): the LaMP query outputs after they
+# cross-attend to the caption (ours, the paper's), the LaMP text transformer's pooled output without
+# the queries, or the frozen pretrained BERT mean-pooled (the baseline).
+CONDITION_SOURCES = ("lamp_queries", "lamp_text", "bert")
 ATTENTION_MODES = ("causal", "bidirectional")
 
 
@@ -51,6 +55,7 @@ class T2MConfig:
     condition_dim: int = 768  # LaMP hidden width H
     num_queries: int = 49  # LaMP query tokens Q (the prefix length in "queries" mode)
     condition_mode: str = "pooled"  # "pooled": mean of the Q outputs, one prefix token; "queries": all Q
+    condition_source: str = "lamp_queries"  # one of CONDITION_SOURCES
     width: int = 384
     layers: int = 6
     heads: int = 6
@@ -69,6 +74,11 @@ class T2MConfig:
     def __post_init__(self) -> None:
         if self.condition_mode not in CONDITION_MODES:
             raise ValueError(f"T2MConfig.condition_mode must be one of {CONDITION_MODES}; got {self.condition_mode!r}")
+        if self.condition_source not in CONDITION_SOURCES:
+            raise ValueError(f"T2MConfig.condition_source must be one of {CONDITION_SOURCES}; got {self.condition_source!r}")
+        if self.condition_mode == "queries" and self.condition_source != "lamp_queries":
+            raise ValueError("T2MConfig: condition_mode 'queries' needs condition_source 'lamp_queries' "
+                             f"(a {self.condition_source!r} condition is one pooled vector)")
         for name in ("training_attention", "inference_attention"):
             if getattr(self, name) not in ATTENTION_MODES:
                 raise ValueError(f"T2MConfig.{name} must be one of {ATTENTION_MODES}; got {getattr(self, name)!r}")

@@ -35,7 +35,13 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
                                         "m2t": {"R@1": 0.462, "R@2": 0.6, "R@3": 0.7, "R@5": 0.8, "R@10": 0.921, "MedR": 2.0}}}
     vq = {"mpjpe_mm": 26.95, "recon_l1": 0.1534, "codebook_usage": 0.924, "perplexity": 343.1}
     pipeline = {"steps": {"vq": {"seconds": 420.0}, "lamp": {"seconds": 3300.0}}}
-    _store_evaluation(bundle, {"t2m": t2m, "retrieval": retrieval, "vq": vq, "pipeline": pipeline},
+    ablation = {"settings": {"steps": 1000, "preset": "small", "repeats": 3, "max_prompts": 256},
+                "rows": [{"key": "bert", "name": "baseline (frozen BERT, mean-pooled)",
+                          "figures": {"generated": {"top1": [0.3141, 0.02], "fid": [0.5, 0.01]},
+                                      "caption_checks": {"single": {"n": 52, "generated": 0.25, "ground_truth": 1.0},
+                                                         "composition": {"n": 0}}}}]}
+    _store_evaluation(bundle, {"t2m": t2m, "retrieval": retrieval, "vq": vq, "pipeline": pipeline,
+                               "ablation_t2m": ablation},
                       {"vq": [{"step": 25, "loss": 0.5, "steps_per_s": 2.0}, {"step": 50, "loss": 0.3, "steps_per_s": 1.0}], "lamp": [{"step": 1, "lr": 1.0}]})
 
     out = tmp_path / "docs"
@@ -50,6 +56,9 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     assert "| all | 62.0 | 0.6 |" in text
     assert (out / "plots" / "vq_loss.png").read_bytes()[:4] == b"\x89PNG"
     assert not (out / "plots" / "lamp_loss.png").exists()  # no loss logged, no plot
+    assert "## Table 6" in text and "trains LaMP-T2M for 1000 steps" in text
+    assert "| baseline (frozen BERT, mean-pooled) | 0.314 ± 0.020 | – | 0.500 ± 0.010 |" in text
+    assert "| 25% (n 52) | – |" in text
     assert "## Table 4" not in text and "Not in this bundle's evaluations: Table 4" in text
 
 

@@ -208,3 +208,58 @@ def test_resume_continues_bit_exactly(stage, tmp_path):
     straight = load_file(str(tmp_path / "straight" / "model.safetensors"))
     resumed = load_file(str(tmp_path / "resumed" / "model.safetensors"))
     assert all(torch.equal(straight[name], resumed[name]) for name in straight)
+
+
+def test_condition_sources_give_one_pooled_vector_or_the_queries(stage):
+    from backend.generation import TextConditionEncoder
+    from backend.models.lamp import load_bert, masked_mean
+    from backend.models.t2m import T2MConfig
+    from training.stages.t2m import load_t2m_run
+
+    trained = load_t2m_run(stage["run"])
+    lamp = trained.lamp.model
+    texts = ["a person walks forward.", "someone jumps twice in place."]
+    queries = TextConditionEncoder(lamp, T2MConfig(condition_source="lamp_queries"))(texts)
+    text = TextConditionEncoder(lamp, T2MConfig(condition_source="lamp_text"))(texts)
+    bert = TextConditionEncoder(lamp, T2MConfig(condition_source="bert"))(texts)
+    hidden = lamp.bert_config.hidden_size
+    assert queries.shape == (2, lamp.config.num_queries, hidden)
+    assert text.shape == bert.shape == (2, 1, hidden)
+    # the baseline is the pretrained BERT itself, mean-pooled over the real tokens
+    model, tokenizer = load_bert(lamp.config.bert_path)
+    batch = tokenizer(texts, padding=True, return_tensors="pt")
+    with torch.no_grad():
+        expected = masked_mean(model(**batch).last_hidden_state, batch["attention_mask"].bool())
+    assert torch.allclose(bert[:, 0], expected, atol=1e-5)
+    assert not torch.allclose(text, bert, atol=1e-3)  # LaMP's text transformer has trained away from BERT
+    with pytest.raises(ValueError, match="condition_source"):
+        T2MConfig(condition_source="clip")
+    with pytest.raises(ValueError, match="queries"):
+        T2MConfig(condition_mode="queries", condition_source="bert")
+
+
+def test_ablation_trains_each_row_once_and_reports_it(stage, tmp_path, capsys):
+    from training.cli.main import main
+
+    shared = {k: v for k, v in TINY_T2M.items() if not k.startswith("length.")}
+    from training.ablation import T2MAblationRequest, run_t2m_ablation
+
+    request = T2MAblationRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"],
+                                 work_dir=tmp_path / "work", steps=20, repeats=1, max_prompts=None,
+                                 rows=("bert", "causal"), overrides={**shared, "length.steps": 5})
+    result = run_t2m_ablation(request)
+    assert [row["key"] for row in result["rows"]] == ["bert", "causal"]
+    for row in result["rows"]:
+        assert row["steps"] == 20
+        assert row["figures"]["generated"]["fid"][0] >= 0
+        config = json.loads((tmp_path / "work" / row["key"] / "config.json").read_text())
+        assert config["model"]["condition_source"] == row["overrides"]["model.condition_source"]
+        assert config["model"]["training_attention"] == row["overrides"]["model.training_attention"]
+    weights = tmp_path / "work" / "bert" / "model.safetensors"
+    before = weights.stat().st_mtime_ns
+    run_t2m_ablation(request)  # finished rows are evaluated again, not retrained
+    assert weights.stat().st_mtime_ns == before
+    assert main(["ablation", "t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp",
+                 str(stage["lamp"]), "--work", str(tmp_path / "w2"), "--json", str(tmp_path / "a.json"),
+                 "--rows", "nope"]) == 2
+    assert "unknown ablation rows" in capsys.readouterr().err

@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "t2m": ("training.cli.t2m", "train the LaMP-T2M masked token transformer on frozen VQ and LaMP runs (stage 3)"),
     "m2t": ("training.cli.m2t", "train the LaMP-M2T captioner (LLM + LoRA) on a frozen LaMP run (stage 4)"),
     "pipeline": ("training.cli.pipeline", "corpus, the four stages, their evaluations and the bundle, resumable"),
+    "ablation": ("training.cli.ablation", "the Table 6 ablation of the T2M condition on frozen VQ and LaMP runs"),
     "report": ("training.cli.report", "docs/results.md and plots from a pipeline bundle's evaluations"),
     "eval": ("training.cli.eval", "evaluate a trained stage: vq, ..."),
 }

@@ -1,0 +1,129 @@
+"""The paper's Table 6 ablation of the T2M condition on our data: each row trains LaMP-T2M on the same
+frozen VQ and LaMP runs for the same number of steps, differing only in where the text condition
+comes from and in the training attention, then evaluates it the same way.
+
+    baseline            the frozen pretrained BERT, mean-pooled; bidirectional training
+    LaMP text features  the LaMP text transformer's pooled output; bidirectional training
+    + query tokens      the LaMP query outputs after they cross-attend to the text; bidirectional
+    + causal training   the same, with the decoder-only (causal) training mask: our default
+
+Rows train in `work/<key>` and resume there, so an interrupted ablation continues where it stopped;
+finished rows are not retrained. Each bidirectional row also generates bidirectionally (the mode it
+was trained in); the causal row generates causally.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from backend.files import atomic_write_json
+
+
+@dataclass(frozen=True)
+class AblationRow:
+    key: str
+    name: str
+    overrides: dict
+
+
+T2M_ROWS: tuple[AblationRow, ...] = (
+    AblationRow("bert", "baseline (frozen BERT, mean-pooled)",
+                {"model.condition_source": "bert", "model.training_attention": "bidirectional",
+                 "model.inference_attention": "bidirectional"}),
+    AblationRow("lamp_text", "LaMP text features",
+                {"model.condition_source": "lamp_text", "model.training_attention": "bidirectional",
+                 "model.inference_attention": "bidirectional"}),
+    AblationRow("queries", "+ query tokens",
+                {"model.condition_source": "lamp_queries", "model.training_attention": "bidirectional",
+                 "model.inference_attention": "bidirectional"}),
+    AblationRow("causal", "+ causal training (ours)",
+                {"model.condition_source": "lamp_queries", "model.training_attention": "causal",
+                 "model.inference_attention": "causal"}),
+)
+
+
+@dataclass(frozen=True)
+class T2MAblationRequest:
+    data_dir: Path
+    vq_dir: Path
+    lamp_dir: Path
+    work_dir: Path
+    steps: int = 1000
+    preset: str = "small"
+    repeats: int = 3
+    max_prompts: int | None = 256
+    seed: int = 0
+    device: str = "auto"
+    rows: tuple[str, ...] = tuple(row.key for row in T2M_ROWS)
+    overrides: dict = field(default_factory=dict)  # preset overrides shared by every row (sizes, batch)
+
+
+def _finished(run_dir: Path, steps: int) -> bool:
+    return (run_dir / "model.safetensors").is_file() and _last_step(run_dir) >= steps
+
+
+def _last_step(run_dir: Path) -> int:
+    metrics = run_dir / "metrics.jsonl"
+    if not metrics.is_file():
+        return 0
+    steps = [json.loads(line).get("step", 0) for line in metrics.read_text().splitlines() if line.strip()]
+    return max(steps, default=0)
+
+
+def run_t2m_ablation(request: T2MAblationRequest, progress: Callable[[str], None] | None = None) -> dict:
+    """Train (or resume) and evaluate each requested row; returns {settings, rows: [...]}."""
+    from training.data import EvalTextMotionDataset, HumanML3DReader
+    from training.eval.t2m_metrics import caption_check_rates, evaluate_t2m
+    from training.infra import resolve_device
+    from training.stages.t2m import T2MRunRequest, load_t2m_run, train_t2m
+
+    say = progress or (lambda message: None)
+    if request.steps < 1:
+        raise ValueError(f"steps must be at least 1, got {request.steps}")
+    by_key = {row.key: row for row in T2M_ROWS}
+    unknown = [key for key in request.rows if key not in by_key]
+    if unknown:
+        raise ValueError(f"unknown ablation rows {unknown}; choose from {sorted(by_key)}")
+    reader = HumanML3DReader(request.data_dir)
+    heldout = Path(request.data_dir) / "heldout.json"
+    held_ids = json.loads(heldout.read_text()).get("ids", []) if heldout.is_file() else []
+    device = resolve_device(request.device)
+    rows = []
+    for key in request.rows:
+        row = by_key[key]
+        run_dir = Path(request.work_dir) / key
+        if not _finished(run_dir, request.steps):
+            say(f"{key}: training {request.steps} steps in {run_dir}")
+            train_t2m(T2MRunRequest(
+                data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), lamp_dir=Path(request.lamp_dir),
+                out_dir=run_dir, preset=request.preset, resume=(run_dir / "config.json").is_file(),
+                seed=request.seed, device=request.device, progress=False,
+                overrides={**request.overrides, **row.overrides, "train.total_steps": request.steps}))
+        trained = load_t2m_run(run_dir, device)
+        max_frames = int(trained.config.get("max_frames", 196))
+        dataset = EvalTextMotionDataset(reader, "test", seed=0, normalizer=trained.lamp.normalizer, max_length=max_frames)
+        train_set = EvalTextMotionDataset(reader, "train", seed=0, normalizer=trained.lamp.normalizer,
+                                          max_length=max_frames)
+        say(f"{key}: evaluating")
+        report = evaluate_t2m(trained, dataset, train_set, repeats=request.repeats, max_prompts=request.max_prompts,
+                              seed=request.seed)
+        figures = dict(report.figures)
+        if held_ids:
+            figures["caption_checks"] = caption_check_rates(trained, reader, held_ids, seed=request.seed)
+        rows.append({"key": key, "name": row.name, "overrides": row.overrides, "steps": _last_step(run_dir),
+                     "run": str(run_dir), "figures": figures})
+        generated = figures.get("generated", {})
+        say(f"{key}: top-3 {generated.get('top3')} FID {generated.get('fid')}")
+    return {"settings": {"steps": request.steps, "preset": request.preset, "repeats": request.repeats,
+                         "max_prompts": request.max_prompts, "seed": request.seed, "data": str(request.data_dir),
+                         "vq": str(request.vq_dir), "lamp": str(request.lamp_dir), "overrides": request.overrides},
+            "rows": rows}
+
+
+def write_ablation(path: str | Path, result: dict) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write_json(path, result)
