@@ -681,9 +681,13 @@ class LampModel(nn.Module):
         mask = torch.ones(batch, q, q, dtype=torch.bool, device=features.device)
         return self.forward_stream(mask, context=self._motion_context(features), context_mask=motion_mask).queries
 
+    def motion_embedding_from_queries(self, query_outputs: torch.Tensor) -> torch.Tensor:
+        """Query outputs (B, Q, H) -> normalised per-query motion embeddings (B, Q, D)."""
+        return F.normalize(self.query_projection(query_outputs), dim=-1)
+
     def motion_features(self, features: torch.Tensor, lengths: torch.Tensor) -> MotionEmbedding:
         """Query-only pass cross-attending to VQ features (B, N, C) with `lengths` (B,) real tokens."""
-        per_query = F.normalize(self.query_projection(self.query_outputs(features, lengths)), dim=-1)
+        per_query = self.motion_embedding_from_queries(self.query_outputs(features, lengths))
         return MotionEmbedding(pooled=F.normalize(per_query.mean(dim=1), dim=-1), queries=per_query)
 
     def encode_text(self, texts: Sequence[str]) -> torch.Tensor:

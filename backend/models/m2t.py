@@ -6,7 +6,9 @@
 
 Training target: the caption followed by the end-of-sequence token; the prefix positions and the
 padding are masked out of the loss. Decoding: greedy or beam search over a batch of motions, up to
-`max_new_tokens`, stopping at end-of-sequence.
+`max_new_tokens`, stopping at end-of-sequence. With beams and a LaMP model, the caption kept is the
+finished beam LaMP's motion-text similarity ranks first (`rerank_by_lamp`; `M2TConfig.rerank`):
+on the corpus this names the right action families more often than the likeliest beam.
 
 Trained parameters: the projection and the LoRA adapter only. `Captioner.state_dict()` holds just
 those, so checkpoints, model.safetensors and bundles never copy the base LLM (which is referenced by
@@ -21,7 +23,8 @@ Shapes: B batch, Q queries, H LaMP hidden width, E the LLM's embedding width, T 
 Entry points for the backend:
     load_captioner(config, weights, lamp_model=None, device="cpu", cache_dir=None) -> Captioner
     Captioner.caption(query_outputs=None, *, features=None, lengths=None, beams=None,
-                      max_new_tokens=None) -> list[str]
+                      max_new_tokens=None, rerank=None) -> list[str]
+    Captioner.caption_candidates(...) -> list[list[str]]   every finished beam, likeliest first
     lamp_query_outputs(lamp_model, features, lengths) -> (B, Q, H)
 """
 
@@ -51,6 +54,10 @@ class M2TConfig:
     max_caption_tokens: int = 32  # caption tokens in training, the end-of-sequence token included
     beams: int = 5  # default decoding: beam search with this many beams (1 = greedy)
     max_new_tokens: int = 32
+    # With beams > 1 and a LaMP model: keep, of the finished beams, the caption that LaMP's
+    # motion-text similarity matches best to the motion, rather than the most likely one. The
+    # beams come for free; scoring them is one small text-encoder pass (see `rerank_by_lamp`).
+    rerank: bool = True
 
     def __post_init__(self) -> None:
         for name in ("query_dim", "num_queries", "lora_rank", "max_caption_tokens", "beams", "max_new_tokens"):
@@ -204,15 +211,24 @@ class Captioner(nn.Module):
     @torch.no_grad()
     def caption(self, query_outputs: torch.Tensor | None = None, *, features: torch.Tensor | None = None,
                 lengths: torch.Tensor | None = None, beams: int | None = None,
-                max_new_tokens: int | None = None) -> list[str]:
+                max_new_tokens: int | None = None, rerank: bool | None = None) -> list[str]:
         """Captions of a batch of motions: LaMP query outputs (B, Q, H), or frozen-VQ features (B, N, C)
-        with token `lengths` (B,) when built with a LaMP model. beams 1 = greedy; default the config's."""
-        if query_outputs is None:
-            if features is None or lengths is None:
-                raise ValueError("caption needs query_outputs, or features and lengths")
-            if self.lamp is None:
-                raise ValueError("this captioner has no LaMP model: pass query_outputs")
-            query_outputs = lamp_query_outputs(self.lamp, features.to(self.device), lengths.to(self.device))
+        with token `lengths` (B,) when built with a LaMP model. beams 1 = greedy; default the config's.
+        `rerank` (default the config's) picks among the beams with LaMP when there is a LaMP model."""
+        query_outputs = self._query_outputs(query_outputs, features, lengths)
+        beams = self.config.beams if beams is None else int(beams)
+        candidates = self.caption_candidates(query_outputs, beams=beams, max_new_tokens=max_new_tokens)
+        rerank = self.config.rerank if rerank is None else bool(rerank)
+        if rerank and beams > 1 and self.lamp is not None:
+            return rerank_by_lamp(self.lamp, query_outputs, candidates)
+        return [options[0] for options in candidates]
+
+    @torch.no_grad()
+    def caption_candidates(self, query_outputs: torch.Tensor | None = None, *, features: torch.Tensor | None = None,
+                           lengths: torch.Tensor | None = None, beams: int | None = None,
+                           max_new_tokens: int | None = None) -> list[list[str]]:
+        """Every finished beam per motion, most likely first: B lists of `beams` captions (greedy: one)."""
+        query_outputs = self._query_outputs(query_outputs, features, lengths)
         beams = self.config.beams if beams is None else int(beams)
         max_new_tokens = self.config.max_new_tokens if max_new_tokens is None else int(max_new_tokens)
         if beams < 1 or max_new_tokens < 1:
@@ -224,14 +240,41 @@ class Captioner(nn.Module):
             attention = torch.ones(prefix.shape[:2], dtype=torch.long, device=self.device)
             out = self.llm.generate(
                 inputs_embeds=prefix, attention_mask=attention, max_new_tokens=max_new_tokens, num_beams=beams,
-                do_sample=False, eos_token_id=self.tokenizer.eos_token_id, pad_token_id=self.tokenizer.pad_token_id,
-                early_stopping=True if beams > 1 else False,
+                num_return_sequences=beams, do_sample=False, eos_token_id=self.tokenizer.eos_token_id,
+                pad_token_id=self.tokenizer.pad_token_id, early_stopping=True if beams > 1 else False,
             )
         finally:
             self.train(was_training)
-        # generate(inputs_embeds=...) returns only the new tokens
-        texts = self.tokenizer.batch_decode(out, skip_special_tokens=True)
-        return [" ".join(text.split()) for text in texts]
+        # generate(inputs_embeds=...) returns only the new tokens, `beams` rows per motion
+        texts = [" ".join(text.split()) for text in self.tokenizer.batch_decode(out, skip_special_tokens=True)]
+        return [texts[row:row + beams] for row in range(0, len(texts), beams)]
+
+    def _query_outputs(self, query_outputs, features, lengths) -> torch.Tensor:
+        if query_outputs is not None:
+            return query_outputs
+        if features is None or lengths is None:
+            raise ValueError("caption needs query_outputs, or features and lengths")
+        if self.lamp is None:
+            raise ValueError("this captioner has no LaMP model: pass query_outputs")
+        return lamp_query_outputs(self.lamp, features.to(self.device), lengths.to(self.device))
+
+
+@torch.no_grad()
+def rerank_by_lamp(lamp, query_outputs: torch.Tensor, candidates: Sequence[Sequence[str]]) -> list[str]:
+    """Per motion, the candidate caption whose LaMP text embedding is most similar to the motion's
+    (max over its query embeddings, LaMP's retrieval score); ties keep the earlier (likelier) one.
+    query_outputs (B, Q, H), candidates B lists of captions."""
+    if len(candidates) != query_outputs.shape[0]:
+        raise ValueError(f"{len(candidates)} candidate lists for {query_outputs.shape[0]} motions")
+    motion = lamp.motion_embedding_from_queries(query_outputs.to(next(lamp.parameters()).dtype))
+    flat = [text for options in candidates for text in options]
+    text = lamp.encode_text(flat).to(motion.dtype)
+    chosen, row = [], 0
+    for index, options in enumerate(candidates):
+        scores = torch.einsum("cd,qd->cq", text[row:row + len(options)], motion[index]).amax(dim=1)
+        chosen.append(options[int(scores.argmax())])
+        row += len(options)
+    return chosen
 
 
 def build_captioner(config: M2TConfig, lamp_model: nn.Module | None = None,

@@ -163,3 +163,28 @@ def test_lamp_bertscore_of_motions_against_their_own_captions(stage):
     assert np.isnan(lamp_bertscore(trained, motion[:1], frames[:1], [[""]], bert).scores[0])
     with pytest.raises(ValueError, match="reference"):
         lamp_bertscore(trained, motion, frames, [["x"]] * 2, bert)
+
+
+def test_beams_are_reranked_by_lamp_similarity_to_the_motion(stage):
+    import torch
+
+    from backend.models.m2t import rerank_by_lamp
+    from training.data import HumanML3DReader
+    from training.eval.caption_metrics import embed_clips
+    from training.stages.m2t import load_m2t_run
+
+    trained = load_m2t_run(stage["run"])
+    captioner, lamp = trained.captioner, trained.lamp.model
+    reader = HumanML3DReader(stage["data"])
+    clips = list(reader.clips("test", captions=True))[:3]
+    queries, _ = embed_clips(trained, reader, clips)
+    candidates = captioner.caption_candidates(queries, beams=3)
+    assert [len(options) for options in candidates] == [3, 3, 3]
+    assert captioner.caption(queries, beams=3, rerank=False) == [options[0] for options in candidates]
+    reranked = captioner.caption(queries, beams=3)  # the config's default: rerank
+    motion = torch.nn.functional.normalize(lamp.query_projection(queries), dim=-1)
+    for index, options in enumerate(candidates):
+        scores = [float((lamp.encode_text([text]) @ motion[index].T).max()) for text in options]
+        assert reranked[index] == options[max(range(len(options)), key=lambda i: (scores[i], -i))]
+    with pytest.raises(ValueError, match="candidate lists"):
+        rerank_by_lamp(lamp, queries, candidates[:2])

@@ -263,3 +263,21 @@ def test_ablation_trains_each_row_once_and_reports_it(stage, tmp_path, capsys):
                  str(stage["lamp"]), "--work", str(tmp_path / "w2"), "--json", str(tmp_path / "a.json"),
                  "--rows", "nope"]) == 2
     assert "unknown ablation rows" in capsys.readouterr().err
+
+
+def test_a_run_started_before_a_model_setting_existed_still_resumes(stage, tmp_path):
+    from training.stages.t2m import T2MRunRequest, train_t2m
+
+    def request(steps, resume=False, **extra):
+        return T2MRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"], out_dir=tmp_path / "run",
+                             max_steps=steps, resume=resume, progress=False,
+                             overrides={**TINY_T2M, "train.checkpoint_every": 3, "length.steps": 5, **extra})
+
+    train_t2m(request(3))
+    config_path = tmp_path / "run" / "config.json"
+    config = json.loads(config_path.read_text())
+    del config["model"]["condition_source"]  # as written before the setting was added
+    config_path.write_text(json.dumps(config))
+    assert train_t2m(request(6, resume=True)).step == 6
+    with pytest.raises(ValueError, match="'model' differs"):  # a real change of setting is still refused
+        train_t2m(request(9, resume=True, **{"model.condition_source": "bert"}))

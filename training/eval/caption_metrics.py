@@ -217,8 +217,9 @@ class M2TReport:
         settings = self.figures["settings"]
         names = {"ground_truth": f"Ground truth (leave-one-out, n = {settings['ground_truth_clips']})",
                  "beam": f"LaMP-M2T, beam {settings['beams']} (n = {settings['beam_clips']})",
+                 "beam_rerank": f"LaMP-M2T, beam {settings['beams']}, LaMP-reranked (n = {settings['beam_clips']})",
                  "greedy": f"LaMP-M2T, greedy (n = {settings['clips']})"}
-        for key in ("ground_truth", "beam", "greedy"):
+        for key in ("ground_truth", "beam", "beam_rerank", "greedy"):
             row = self.figures.get(key)
             if row:
                 lines.append(f"| {names[key]} | " + " | ".join(_format(row[name]) for name in FIGURES) + " |")
@@ -267,10 +268,11 @@ def embed_texts(lamp_model, texts: Sequence[str], batch_size: int = 64) -> np.nd
 
 
 def generate_captions(captioner, queries: torch.Tensor, beams: int, batch_size: int, max_new_tokens: int | None = None,
-                      progress: Callable[[str], None] | None = None) -> list[str]:
-    out: list[str] = []
+                      progress: Callable[[str], None] | None = None) -> list[list[str]]:
+    """Every finished beam per clip (most likely first): one list per clip."""
+    out: list[list[str]] = []
     for start in range(0, queries.shape[0], batch_size):
-        out += captioner.caption(queries[start:start + batch_size], beams=beams, max_new_tokens=max_new_tokens)
+        out += captioner.caption_candidates(queries[start:start + batch_size], beams=beams, max_new_tokens=max_new_tokens)
         if progress:
             progress(f"{'greedy' if beams == 1 else f'beam {beams}'}: {len(out)}/{queries.shape[0]} clips captioned")
     return out
@@ -282,6 +284,8 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
                  progress: Callable[[str], None] | None = None) -> M2TReport:
     """Table 4 rows for `trained` (training.stages.m2t.TrainedM2T) on `split` of `reader`; `keys`
     maps source ids to generator-key actions for the family/side check (None: no check)."""
+    from backend.models.m2t import rerank_by_lamp
+
     say = progress or (lambda message: None)
     clips = [clip for clip in reader.clips(split, captions=True)
              if any(caption.text.strip() for caption in clip.captions)]
@@ -296,13 +300,21 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
     lamp_model = trained.lamp.model
 
     figures: dict = {}
-    greedy = generate_captions(trained.captioner, queries, 1, batch_size, progress=say)
+    greedy = [options[0] for options in generate_captions(trained.captioner, queries, 1, batch_size, progress=say)]
     figures["greedy"] = caption_row(greedy, references, embed_texts(lamp_model, greedy), motion, bert, seed)
     beam_rows = np.sort(np.random.default_rng(seed).permutation(len(clips))[:min(beam_clips, len(clips))])
-    beam = generate_captions(trained.captioner, queries[beam_rows], beams, max(1, batch_size // beams) * 2,
-                             progress=say) if beams > 1 else [greedy[i] for i in beam_rows]
-    figures["beam"] = caption_row(beam, [references[i] for i in beam_rows], embed_texts(lamp_model, beam),
-                                  motion[beam_rows], bert, seed)
+    beam_candidates = generate_captions(trained.captioner, queries[beam_rows], beams, max(1, batch_size // beams) * 2,
+                                        progress=say) if beams > 1 else [[greedy[i]] for i in beam_rows]
+    beam = [options[0] for options in beam_candidates]
+    beam_references = [references[i] for i in beam_rows]
+    figures["beam"] = caption_row(beam, beam_references, embed_texts(lamp_model, beam), motion[beam_rows], bert, seed)
+    # The same beams, the one LaMP matches best kept (M2TConfig.rerank). R-Precision and MM-Dist of
+    # this row use LaMP both to choose and to judge, so they flatter it; the other figures do not.
+    reranked = None
+    if beams > 1:
+        reranked = rerank_by_lamp(lamp_model, queries[beam_rows].to(trained.captioner.device), beam_candidates)
+        figures["beam_rerank"] = caption_row(reranked, beam_references, embed_texts(lamp_model, reranked),
+                                             motion[beam_rows], bert, seed)
 
     loo = [i for i, refs in enumerate(references) if sum(bool(r.strip()) for r in refs) >= 2]
     gt_candidates = [next(r for r in references[i] if r.strip()) for i in loo]
@@ -313,8 +325,10 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
 
     if keys is not None:
         checks = {}
-        for name, texts, rows in (("greedy", greedy, range(len(clips))), ("beam", beam, beam_rows),
-                                  ("ground_truth", gt_candidates, loo)):
+        decodings = [("greedy", greedy, range(len(clips))), ("beam", beam, beam_rows)]
+        if reranked is not None:
+            decodings.append(("beam_rerank", reranked, beam_rows))
+        for name, texts, rows in decodings + [("ground_truth", gt_candidates, loo)]:
             judged = [(text, keys[clips[i].source_id]) for text, i in zip(texts, rows) if clips[i].source_id in keys]
             passed = sum(family_side_agreement(text, actions) for text, actions in judged)
             checks[name] = {"passed": passed, "n": len(judged), "rate": passed / len(judged) if judged else None}
@@ -326,8 +340,9 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
         "units": "BLEU, ROUGE-L, CIDEr, BertScore x 100; R-Precision fractions",
     }
     beam_of = {int(row): text for row, text in zip(beam_rows, beam)}
-    shown = [{"id": clips[i].id, "greedy": greedy[i], "beam": beam_of[int(i)], "references": references[i]}
-             for i in beam_rows[:samples]]  # clips with both decodings
+    reranked_of = dict(zip((int(row) for row in beam_rows), reranked or beam))
+    shown = [{"id": clips[i].id, "greedy": greedy[i], "beam": beam_of[int(i)], "beam_rerank": reranked_of[int(i)],
+              "references": references[i]} for i in beam_rows[:samples]]  # clips with every decoding
     return M2TReport(figures=figures, samples=shown)
 
 
@@ -389,7 +404,7 @@ def caption_motions(trained, motion: torch.Tensor, frames: torch.Tensor, *, sour
     """Greedy captions of motions (see `motion_query_outputs` for the arguments), batched."""
     queries = motion_query_outputs(trained, motion, frames, source_normalizer=source_normalizer,
                                    batch_size=batch_size)
-    return generate_captions(trained.captioner, queries, 1, batch_size)
+    return [options[0] for options in generate_captions(trained.captioner, queries, 1, batch_size)]
 
 
 def lamp_bertscore(trained, motion: torch.Tensor, frames: torch.Tensor, references: Sequence[Sequence[str]],

@@ -86,14 +86,16 @@ def start_or_resume(
     must_match: tuple[str, ...],
     is_main: bool,
     on_create=None,
+    upgrade=None,
 ) -> dict[str, Any] | None:
     """Write a new run's config (and whatever `on_create(run)` adds), or check an existing one.
 
     Returns the existing run's config when resuming (for the stage's own further checks), None for
     a new run. A run with progress is never overwritten: it needs `resume`, and resuming with
     different settings (`must_match` keys of config.json) is refused, since the schedule and the
-    checkpoints would no longer agree. Under torch.distributed only the main rank writes; callers
-    put a barrier after this.
+    checkpoints would no longer agree. `upgrade(previous) -> previous` fills in settings added to the
+    code since the run started (with the defaults that reproduce what it did) before the comparison.
+    Under torch.distributed only the main rank writes; callers put a barrier after this.
     """
     from training.infra.checkpoint import checkpoint_dirs
 
@@ -102,6 +104,8 @@ def start_or_resume(
         if not resume:
             raise FileExistsError(f"{run.path} already holds a run; pass --resume to continue it or choose another --out")
         previous = run.read_config()
+        if upgrade is not None:
+            previous = json.loads(json.dumps(upgrade(previous)))
         config = json.loads(json.dumps(config))  # tuples become lists, as in the file
         for key in must_match:
             if previous.get(key) != config.get(key):
