@@ -58,6 +58,7 @@ class Step:
     name: str
     argv: Callable[[PipelineConfig], list[str]] | None  # a `python -m training` command line
     action: Callable[[PipelineConfig], None] | None = None  # or work done here
+    needs: tuple[str, ...] = ()  # steps whose output this one reads (what `redo` follows)
 
 
 def _runs(config: PipelineConfig) -> dict[str, Path]:
@@ -173,18 +174,53 @@ def _t2m_eval_extra(config: PipelineConfig) -> list[str]:
 
 STEPS: tuple[Step, ...] = (
     Step("corpus", None, _make_corpus),
-    Step("vq", _training_argv("vq", {})),
+    Step("vq", _training_argv("vq", {}), needs=("corpus",)),
     # Stage 1's decoder trains on while its encoder and codes stay fixed (`vq --refine`).
-    Step("vq_refined", _training_argv("vq_refined", {"--refine": "vq"})),
-    Step("lamp", _training_argv("lamp", {"--vq": "vq"})),
-    Step("t2m", _training_argv("t2m", {"--vq": "vq", "--lamp": "lamp"})),
-    Step("m2t", _training_argv("m2t", {"--lamp": "lamp"})),
-    Step("eval_vq", _eval_argv("vq", "vq_refined")),
-    Step("eval_retrieval", _eval_argv("retrieval", "lamp")),
-    Step("eval_t2m", _eval_argv("t2m", "t2m", _t2m_eval_extra)),
-    Step("eval_m2t", _eval_argv("m2t", "m2t")),
-    Step("bundle", None, _write_bundle),
+    Step("vq_refined", _training_argv("vq_refined", {"--refine": "vq"}), needs=("vq",)),
+    Step("lamp", _training_argv("lamp", {"--vq": "vq"}), needs=("vq",)),
+    Step("t2m", _training_argv("t2m", {"--vq": "vq", "--lamp": "lamp"}), needs=("vq", "lamp")),
+    Step("m2t", _training_argv("m2t", {"--lamp": "lamp"}), needs=("lamp",)),
+    Step("eval_vq", _eval_argv("vq", "vq_refined"), needs=("vq_refined",)),
+    Step("eval_retrieval", _eval_argv("retrieval", "lamp"), needs=("lamp",)),
+    Step("eval_t2m", _eval_argv("t2m", "t2m", _t2m_eval_extra), needs=("t2m", "vq_refined", "m2t")),
+    Step("eval_m2t", _eval_argv("m2t", "m2t"), needs=("m2t",)),
+    Step("bundle", None, _write_bundle, needs=("vq_refined", "lamp", "t2m", "m2t", "eval_vq", "eval_retrieval",
+                                                "eval_t2m", "eval_m2t")),
 )
+
+
+def steps_to_redo(names: tuple[str, ...]) -> list[str]:
+    """The named steps and every step that reads their output, directly or not, in pipeline order."""
+    chosen = set(names)
+    for step in STEPS:  # STEPS is in dependency order, so one pass closes the set
+        if chosen & set(step.needs):
+            chosen.add(step.name)
+    return [step.name for step in STEPS if step.name in chosen]
+
+
+def forget_steps(config: PipelineConfig, names: tuple[str, ...], log: Callable[[str], None] = print) -> list[str]:
+    """Mark the named steps and their dependents unfinished, so the next run trains and evaluates
+    them again (after a preset change, say). A training step's run folder is kept, renamed to
+    <name>.replaced-<time>, never deleted. Returns the forgotten steps."""
+    import fcntl
+
+    _load_state(config)  # the same checks as a run: --resume given, the same model settings
+    redo = steps_to_redo(names)
+    state_path = Path(config.work_dir) / STATE_FILE
+    runs = _runs(config)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    with open(state_path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        current = json.loads(state_path.read_text()) if state_path.is_file() else {"config": config.to_dict(), "steps": {}}
+        for name in redo:
+            if name in runs and runs[name].exists():
+                kept = runs[name].with_name(f"{name}.replaced-{stamp}")
+                os.replace(runs[name], kept)
+                log(f"[pipeline] {name}: earlier run kept as {kept}")
+            current["steps"].pop(name, None)
+        atomic_write_json(state_path, current)
+    log(f"[pipeline] to run again: {', '.join(redo)}")
+    return redo
 
 
 def _load_state(config: PipelineConfig) -> dict:

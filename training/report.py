@@ -42,7 +42,7 @@ def _figure(value, digits: int = 3) -> str:
     return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
 
 
-def _t2m_table(t2m: dict) -> list[str]:
+def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
     keys = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality", "bertscore")
     settings = t2m.get("settings", {})
     lines = [
@@ -59,6 +59,12 @@ def _t2m_table(t2m: dict) -> list[str]:
             lines.append(f"| {label} | " + " | ".join(_figure(row.get(k)) for k in keys) + " |")
     for label, row in t2m.get("ablations", {}).items():
         lines.append(f"| {label} | " + " | ".join(_figure(row.get(k)) for k in keys) + " |")
+    baseline = next((row for row in (ablation or {}).get("rows", []) if row.get("key") == "bert"), None)
+    if baseline:
+        steps = (ablation.get("settings") or {}).get("steps", "?")
+        row = baseline.get("figures", {}).get("generated", {})
+        lines.append(f"| baseline: frozen BERT condition ({steps} steps, Table 6) | "
+                     + " | ".join(_figure(row.get(k)) for k in keys) + " |")
     lines.append("| paper: ground truth (HumanML3D, its evaluator) | " + " | ".join(
         _figure(PAPER_GT.get(k)) for k in keys) + " |")
     lines.append("| paper: LaMP (HumanML3D, its evaluator) | " + " | ".join(
@@ -256,9 +262,9 @@ def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "do
     if retrieval:
         lines += ["## Table 3: motion-text retrieval (Stage 2, LaMP)", "", *_retrieval_table(retrieval), ""]
     t2m = _read(evaluation, "t2m.json")
-    if t2m:
-        lines += ["## Table 1: text-to-motion (Stage 3, LaMP-T2M)", "", *_t2m_table(t2m), ""]
     ablation = _read(evaluation, ABLATION_FILE)
+    if t2m:
+        lines += ["## Table 1: text-to-motion (Stage 3, LaMP-T2M)", "", *_t2m_table(t2m, ablation), ""]
     if ablation:
         lines += ["## Table 6: the T2M condition, ablated", "", *_ablation_table(ablation), ""]
     m2t = _read(evaluation, "m2t.json")

@@ -16,7 +16,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from training.infra import LRSchedule
+from training.infra import LRSchedule, RunDirectory, TrainConfig
 from training.infra.checkpoint import checkpoint_dirs
 
 REPO = Path(__file__).resolve().parents[2]
@@ -164,3 +164,34 @@ def test_max_minutes_stops_cleanly_with_a_checkpoint(toy, tmp_path):
     assert result.stop_reason == "max_minutes"
     assert 0 < result.step < 100000
     assert checkpoint_dirs(tmp_path / "timed" / "checkpoints")[-1].name == f"step_{result.step:08d}"
+
+
+def test_precision_settings_choose_bf16_autocast_only_where_asked_and_native():
+    from training.infra.device import autocast, cpu_has_native_bf16, uses_bf16
+
+    cpu = torch.device("cpu")
+    assert not uses_bf16(cpu, "auto") and not uses_bf16(cpu, "fp32")
+    assert uses_bf16(cpu, "bf16") == cpu_has_native_bf16()
+    assert uses_bf16(torch.device("cuda"), "auto") and not uses_bf16(torch.device("cuda"), "fp32")
+    with pytest.raises(ValueError, match="precision"):
+        TrainConfig(batch_size=1, lr=1.0, total_steps=1, warmup_steps=0, precision="fp16")
+    layer = torch.nn.Linear(4, 4)
+    with autocast(cpu, "bf16"):
+        out = layer(torch.randn(2, 4))
+    assert out.dtype == (torch.bfloat16 if cpu_has_native_bf16() else torch.float32)
+
+
+def test_a_run_started_before_a_training_setting_existed_still_resumes(tmp_path):
+    from training.infra.run_dir import start_or_resume
+
+    run = RunDirectory(tmp_path / "run")
+    train = TrainConfig(batch_size=5, lr=0.05, total_steps=4, warmup_steps=1).to_dict()
+    old = {"stage": "toy", "train": {k: v for k, v in train.items() if k != "precision"}}
+    start_or_resume(run, old, resume=False, must_match=("train",), is_main=True)
+    (run.checkpoints / "step_00000001").mkdir(parents=True)  # progress: from here on it only resumes
+    (run.checkpoints / "step_00000001" / "model.safetensors").write_bytes(b"")
+    assert start_or_resume(run, {"stage": "toy", "train": train}, resume=True, must_match=("train",),
+                           is_main=True)["train"]["precision"] == "auto"
+    with pytest.raises(ValueError, match="'train' differs"):
+        start_or_resume(run, {"stage": "toy", "train": {**train, "precision": "bf16"}}, resume=True,
+                        must_match=("train",), is_main=True)

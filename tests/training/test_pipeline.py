@@ -175,3 +175,32 @@ def test_other_model_settings_or_a_missing_resume_are_refused(pipeline, capsys):
     assert "seed" in capsys.readouterr().err
     assert main(_pipeline_argv(root, "--resume", "--only", "nothing")) == 2
     assert _snapshot(root / "bundle") == before
+
+
+def test_steps_to_redo_follow_what_reads_their_output():
+    from training.pipeline import steps_to_redo
+
+    assert steps_to_redo(("m2t",)) == ["m2t", "eval_t2m", "eval_m2t", "bundle"]
+    assert steps_to_redo(("t2m",)) == ["t2m", "eval_t2m", "bundle"]
+    assert steps_to_redo(("vq",)) == [name for name in ALL_STEPS if name != "corpus"]
+
+
+def test_redo_trains_a_step_again_and_keeps_the_earlier_run(pipeline, capsys):
+    from training.cli.main import main
+
+    root = pipeline["root"]
+    if "m2t" not in pipeline["steps"]:
+        pytest.skip(pipeline["refusal"])
+    t2m_before = _snapshot(root / "work" / "t2m")
+    capsys.readouterr()
+    assert main(_pipeline_argv(root, "--redo", "m2t")) == 2  # only with --resume
+    assert "--resume" in capsys.readouterr().err
+    assert main(_pipeline_argv(root, "--resume", "--redo", "m2t")) == 0
+    printed = capsys.readouterr().out
+    assert "to run again: m2t, eval_t2m, eval_m2t, bundle" in printed
+    assert "t2m: done earlier" in printed and "m2t: finished" in printed and "bundle: finished" in printed
+    kept = list((root / "work").glob("m2t.replaced-*"))
+    assert len(kept) == 1 and (kept[0] / "model.safetensors").is_file()
+    assert (root / "work" / "m2t" / "model.safetensors").is_file()
+    assert _snapshot(root / "work" / "t2m") == t2m_before
+    assert set(json.loads((root / "work" / "pipeline.json").read_text())["steps"]) == set(pipeline["steps"])

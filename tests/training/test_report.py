@@ -59,6 +59,7 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     assert "## Table 6" in text and "trains LaMP-T2M for 1000 steps" in text
     assert "| baseline (frozen BERT, mean-pooled) | 0.314 ± 0.020 | – | 0.500 ± 0.010 |" in text
     assert "| 25% (n 52) | – |" in text
+    assert "| baseline: frozen BERT condition (1000 steps, Table 6) | 0.314 ± 0.020 |" in text
     assert "## Table 4" not in text and "Not in this bundle's evaluations: Table 4" in text
 
 

@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", nargs="+", default=None, metavar="STEP",
                         help="run only these steps (corpus vq vq_refined lamp t2m m2t eval_vq eval_retrieval "
                              "eval_t2m eval_m2t bundle)")
+    parser.add_argument("--redo", nargs="+", default=None, metavar="STEP",
+                        help="with --resume: run these steps again, and every step that reads their output "
+                             "(earlier runs are kept beside, renamed *.replaced-<time>)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the corpus and every stage (default 0)")
     parser.add_argument("--motions", type=int, default=1000, help="corpus size when it is generated (default 1000)")
     parser.add_argument("--skeleton", choices=("t2m", "kit"), default="t2m", help="skeleton of a generated corpus")
@@ -28,17 +31,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from training.pipeline import STEPS, PipelineConfig, PipelineError, run_pipeline
+    from training.pipeline import STEPS, PipelineConfig, PipelineError, forget_steps, run_pipeline
 
     names = {step.name for step in STEPS}
-    if args.only and not set(args.only) <= names:
-        raise UserError(f"unknown step(s) {sorted(set(args.only) - names)}; steps are {[s.name for s in STEPS]}")
+    for option in (args.only, args.redo):
+        if option and not set(option) <= names:
+            raise UserError(f"unknown step(s) {sorted(set(option) - names)}; steps are {[s.name for s in STEPS]}")
+    if args.redo and not args.resume:
+        raise UserError("--redo changes an earlier pipeline: pass --resume with it")
     bundle = Path(args.out)
     work = Path(args.work) if args.work else Path("runs") / f"pipeline-{bundle.name}"
     config = PipelineConfig(data_dir=Path(args.data), bundle_dir=bundle, work_dir=work, resume=args.resume,
                             seed=args.seed, motions=args.motions, skeleton=args.skeleton, preset=args.preset,
                             device=args.device, llm=args.llm, progress=args.progress)
     try:
+        if args.redo:
+            forget_steps(config, tuple(args.redo))
         state = run_pipeline(config, only=tuple(args.only) if args.only else None)
     except (PipelineError, ValueError, FileExistsError) as error:
         raise UserError(str(error)) from None

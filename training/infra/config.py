@@ -25,6 +25,13 @@ class TrainConfig:
     log_every: int = 20
     keep_checkpoints: int = 2
     num_workers: int = 0  # 0 keeps resume bit-exact
+    precision: str = "auto"  # "auto" | "bf16" | "fp32": training.infra.device.uses_bf16
+
+    def __post_init__(self) -> None:
+        from training.infra.device import PRECISIONS
+
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"train.precision must be one of {PRECISIONS}; got {self.precision!r}")
 
     def lr_schedule(self) -> LRSchedule:
         return LRSchedule(

@@ -78,6 +78,20 @@ class RunDirectory:
         atomic_write_text(self.metrics_path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in kept))
 
 
+def _with_new_train_defaults(previous: dict[str, Any]) -> dict[str, Any]:
+    """Training settings added to TrainConfig after a run started take their defaults, which
+    reproduce what the run did, so that it still resumes."""
+    from dataclasses import MISSING, fields
+
+    from training.infra.config import TrainConfig
+
+    train = previous.get("train")
+    if not isinstance(train, dict):
+        return previous
+    added = {f.name: f.default for f in fields(TrainConfig) if f.name not in train and f.default is not MISSING}
+    return {**previous, "train": {**train, **added}} if added else previous
+
+
 def start_or_resume(
     run: RunDirectory,
     config: dict[str, Any],
@@ -103,7 +117,7 @@ def start_or_resume(
     if run.exists() and has_progress:
         if not resume:
             raise FileExistsError(f"{run.path} already holds a run; pass --resume to continue it or choose another --out")
-        previous = run.read_config()
+        previous = _with_new_train_defaults(run.read_config())
         if upgrade is not None:
             previous = json.loads(json.dumps(upgrade(previous)))
         config = json.loads(json.dumps(config))  # tuples become lists, as in the file

@@ -233,7 +233,7 @@ class Trainer:
                 lr = self.schedule.lr_at(self.step)
                 set_lr(self.optimizer, lr)
                 self.optimizer.zero_grad(set_to_none=True)
-                with autocast(self.device):
+                with autocast(self.device, self.train.precision):
                     loss, metrics = self.step_fn(model, batch, self.device)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(

@@ -55,16 +55,18 @@ class M2TPreset:
 
 
 PRESETS: dict[str, M2TPreset] = {
-    # CPU-sized: SmolLM2-135M-Instruct (packaged), batch 8, about one pass over the corpus's 6.4k
-    # (clip, caption) pairs. A step costs ~10 CPU-seconds at batch 8 (benchmarks/bench_caption.py),
-    # i.e. 2.5-5 s on 2 free cores: 800 steps fit in an hour. The lr is higher than the paper's since
-    # only the adapter and the projection learn, from scratch, in few steps.
+    # CPU-sized: SmolLM2-135M-Instruct (packaged), batch 8, about 1.75 passes over the corpus's 6.4k
+    # (clip, caption) pairs. Under bf16 autocast (on a CPU with native bf16; fp32 elsewhere) a step
+    # takes ~2.3 s on 2 free cores against ~3.7 s in fp32, so 1,400 steps fit in the hour that 800
+    # fp32 steps took. The lr is higher than the paper's since only the adapter and the projection
+    # learn, from scratch, in few steps.
     "small": M2TPreset(
         name="small",
         model=M2TConfig(llm=""),
         train=TrainConfig(
-            batch_size=8, lr=1e-3, total_steps=800, warmup_steps=40, schedule="cosine", min_lr_ratio=0.05,
+            batch_size=8, lr=1e-3, total_steps=1400, warmup_steps=60, schedule="cosine", min_lr_ratio=0.05,
             weight_decay=0.01, betas=(0.9, 0.999), grad_clip=1.0, checkpoint_every=100, log_every=10,
+            precision="bf16",
         ),
     ),
     # The paper's: OPT-2.7b with LoRA (r 16, alpha 32, dropout 0.05 on q_proj / v_proj); the weights
