@@ -523,20 +523,16 @@ class _VQSource:
 
     def check_trained_on(self, dependent: Path, recorded: str | None) -> None:
         """Raise BundleError unless a run that records VQ weights `recorded` can use this VQ."""
-        if recorded is None or recorded == self.sha256:
+        from backend.models.vqvae import stand_in_problem
+
+        if recorded is None:
             return
-        refines = self.refines or {}
-        if recorded != refines.get("weights_sha256"):
+        problem = stand_in_problem(recorded, self.sha256, self.refines, lambda: _load_safetensors(self.weights))
+        if problem == "other weights":
             raise BundleError(f"{dependent}: was trained on other VQ weights than {self.weights} (SHA-256 differs)")
-        self.check_frozen_part()
-
-    def check_frozen_part(self) -> None:
-        from backend.models.vqvae import frozen_part_sha256
-
-        expected = (self.refines or {}).get("frozen_sha256")
-        if not isinstance(expected, str):
+        if problem == "no frozen hash":
             raise BundleError(f"{self.run / CONFIG}: refines.frozen_sha256 missing (needed to use a refined VQ)")
-        if frozen_part_sha256(_load_safetensors(self.weights)) != expected:
+        if problem is not None:
             raise BundleError(f"{self.weights}: encoder or codebook differ from the VQ run it refines "
                               f"({self.refined_from}): frozen_part_sha256 != refines.frozen_sha256 "
                               f"of {self.run / CONFIG}")

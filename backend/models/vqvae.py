@@ -366,5 +366,21 @@ def frozen_part_sha256(state: dict[str, torch.Tensor]) -> str:
     return digest.hexdigest()
 
 
+def stand_in_problem(recorded_sha256: str, weights_sha256: str, refines: dict | None, load_state) -> str | None:
+    """Why a VQ run (its weights' SHA-256, its config's `refines` record, `load_state()` giving its
+    state dict) cannot stand in for the VQ weights `recorded_sha256` a later stage was trained on:
+    "other weights", "no frozen hash" or "frozen part differs"; None when it can (the very weights,
+    or a decoder refinement of them whose encoder and codebook are unchanged, so the same codes)."""
+    if recorded_sha256 == weights_sha256:
+        return None
+    refines = refines or {}
+    if recorded_sha256 != refines.get("weights_sha256"):
+        return "other weights"
+    expected = refines.get("frozen_sha256")
+    if not isinstance(expected, str):
+        return "no frozen hash"
+    return None if frozen_part_sha256(load_state()) == expected else "frozen part differs"
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())

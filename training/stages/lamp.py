@@ -330,17 +330,15 @@ class TrainedLamp:
 def check_vq_matches(vq, recorded_sha256: str) -> None:
     """The VQ run a later stage was trained on, or a decoder refinement of it (`vq --refine`): same
     encoder and codebook, so the same codes. Raises ValueError otherwise."""
-    from backend.models.vqvae import frozen_part_sha256
+    from backend.models.vqvae import stand_in_problem
 
-    if sha256_file(vq.weights) == recorded_sha256:
-        return
-    refines = vq.config.get("refines") or {}
-    if refines.get("weights_sha256") == recorded_sha256:
-        if frozen_part_sha256(vq.model.state_dict()) != refines.get("frozen_sha256"):
-            raise ValueError(f"{vq.weights}: a refinement whose encoder or codebook differs from its source")
-        return
-    raise ValueError(f"{vq.weights} is not the VQ-VAE this run was trained with (SHA-256 differs), nor a "
-                     "decoder refinement of it")
+    problem = stand_in_problem(recorded_sha256, sha256_file(vq.weights), vq.config.get("refines"),
+                               vq.model.state_dict)
+    if problem == "other weights":
+        raise ValueError(f"{vq.weights} is not the VQ-VAE this run was trained with (SHA-256 differs), nor a "
+                         "decoder refinement of it")
+    if problem is not None:
+        raise ValueError(f"{vq.weights}: a refinement whose encoder or codebook differs from its source")
 
 
 def load_lamp_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None,
