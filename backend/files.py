@@ -6,6 +6,7 @@ renamed over the destination: a crash leaves either the old file or the new one,
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -16,8 +17,27 @@ from typing import Any, BinaryIO, Callable
 import numpy as np
 
 
+def _new_file_mode(path: Path) -> int:
+    """The mode `path` would get from a plain open(): an existing file's own, else 0o666 less the
+    umask (mkstemp makes its files 0o600, which would hide written motion files from other users)."""
+    try:
+        return path.stat().st_mode & 0o777
+    except FileNotFoundError:
+        return 0o666 & ~_umask()
+
+
+@functools.lru_cache(maxsize=1)
+def _umask() -> int:
+    # Reading the umask means setting it; done once (the first write, normally before any worker
+    # thread exists), so no other thread can create a file under the temporary value later.
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return umask
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None], fsync: bool = True) -> Path:
     """Call `write(handle)` on a temporary binary file beside `path`, then rename it over `path`.
+    The file ends up with the mode a plain write would give it.
 
     `fsync=False` skips forcing the data to disk: for bulk writes into a staging folder that is
     itself renamed into place at the end, where thousands of fsyncs would dominate the time."""
@@ -30,6 +50,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None], fsy
             if fsync:
                 f.flush()
                 os.fsync(f.fileno())
+        os.chmod(temp, _new_file_mode(path))
         os.replace(temp, path)
     except BaseException:
         Path(temp).unlink(missing_ok=True)
