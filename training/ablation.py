@@ -1,15 +1,24 @@
-"""The paper's Table 6 ablation of the T2M condition on our data: each row trains LaMP-T2M on the same
-frozen VQ and LaMP runs for the same number of steps, differing only in where the text condition
-comes from and in the training attention, then evaluates it the same way.
+"""The paper's ablations on our data, each row trained for the same number of steps and evaluated
+the same way.
+
+Table 6, the T2M condition (`run_t2m_ablation`): LaMP-T2M on the same frozen VQ and LaMP runs,
+differing only in where the text condition comes from and in the training attention:
 
     baseline            the frozen pretrained BERT, mean-pooled; bidirectional training
     LaMP text features  the LaMP text transformer's pooled output; bidirectional training
     + query tokens      the LaMP query outputs after they cross-attend to the text; bidirectional
     + causal training   the same, with the decoder-only (causal) training mask: our default
 
+Each bidirectional row also generates bidirectionally (the mode it was trained in); the causal row
+generates causally.
+
+Table 5, LaMP's objectives (`run_lamp_ablation`): LaMP trained on the same frozen VQ with the
+objectives added one at a time (contrastive; + matching; + motion-grounded text generation; +
+text-grounded motion generation = all four), then LaMP-T2M (the shipped design) on each, all
+judged by one fixed evaluator (the bundle's LaMP), since each row's own LaMP would grade itself.
+
 Rows train in `work/<key>` and resume there, so an interrupted ablation continues where it stopped;
-finished rows are not retrained. Each bidirectional row also generates bidirectionally (the mode it
-was trained in); the causal row generates causally.
+finished rows are not retrained.
 """
 
 from __future__ import annotations
@@ -42,6 +51,17 @@ T2M_ROWS: tuple[AblationRow, ...] = (
     AblationRow("causal", "+ causal training (ours)",
                 {"model.condition_source": "lamp_queries", "model.training_attention": "causal",
                  "model.inference_attention": "causal"}),
+)
+
+
+LAMP_ROWS: tuple[AblationRow, ...] = (
+    AblationRow("contrastive", "contrastive only",
+                {"model.matching_weight": 0.0, "model.text_generation_weight": 0.0,
+                 "model.motion_generation_weight": 0.0}),
+    AblationRow("matching", "+ matching",
+                {"model.text_generation_weight": 0.0, "model.motion_generation_weight": 0.0}),
+    AblationRow("text_generation", "+ motion-grounded text generation", {"model.motion_generation_weight": 0.0}),
+    AblationRow("all", "+ text-grounded motion generation (all four, ours)", {}),
 )
 
 
@@ -120,6 +140,78 @@ def run_t2m_ablation(request: T2MAblationRequest, progress: Callable[[str], None
     return {"settings": {"steps": request.steps, "preset": request.preset, "repeats": request.repeats,
                          "max_prompts": request.max_prompts, "seed": request.seed, "data": str(request.data_dir),
                          "vq": str(request.vq_dir), "lamp": str(request.lamp_dir), "overrides": request.overrides},
+            "rows": rows}
+
+
+@dataclass(frozen=True)
+class LampAblationRequest:
+    data_dir: Path
+    vq_dir: Path
+    evaluator_dir: Path  # the LaMP run that judges every row (the bundle's)
+    work_dir: Path
+    lamp_steps: int = 200
+    t2m_steps: int = 1000
+    preset: str = "small"
+    repeats: int = 3
+    max_prompts: int | None = 256
+    seed: int = 0
+    device: str = "auto"
+    rows: tuple[str, ...] = tuple(row.key for row in LAMP_ROWS)
+    lamp_overrides: dict = field(default_factory=dict)  # shared by every row (sizes, batch)
+    t2m_overrides: dict = field(default_factory=dict)
+
+
+def run_lamp_ablation(request: LampAblationRequest, progress: Callable[[str], None] | None = None) -> dict:
+    """Train (or resume) each row's LaMP and T2M, evaluate the T2M with the fixed evaluator."""
+    from training.data import EvalTextMotionDataset, HumanML3DReader
+    from training.eval.t2m_metrics import evaluate_t2m
+    from training.infra import resolve_device
+    from training.stages.lamp import LampRunRequest, load_lamp_run, train_lamp
+    from training.stages.t2m import T2MRunRequest, load_t2m_run, train_t2m
+
+    say = progress or (lambda message: None)
+    if request.lamp_steps < 1 or request.t2m_steps < 1:
+        raise ValueError(f"lamp_steps and t2m_steps must be at least 1, got {request.lamp_steps}, {request.t2m_steps}")
+    by_key = {row.key: row for row in LAMP_ROWS}
+    unknown = [key for key in request.rows if key not in by_key]
+    if unknown:
+        raise ValueError(f"unknown ablation rows {unknown}; choose from {sorted(by_key)}")
+    device = resolve_device(request.device)
+    evaluator = load_lamp_run(request.evaluator_dir, device, vq_dir=str(request.vq_dir))
+    reader = HumanML3DReader(request.data_dir)
+    rows = []
+    for key in request.rows:
+        row = by_key[key]
+        lamp_dir, t2m_dir = Path(request.work_dir) / key / "lamp", Path(request.work_dir) / key / "t2m"
+        if not _finished(lamp_dir, request.lamp_steps):
+            say(f"{key}: training LaMP for {request.lamp_steps} steps in {lamp_dir}")
+            train_lamp(LampRunRequest(
+                data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), out_dir=lamp_dir, preset=request.preset,
+                resume=(lamp_dir / "config.json").is_file(), seed=request.seed, device=request.device, progress=False,
+                overrides={**request.lamp_overrides, **row.overrides, "train.total_steps": request.lamp_steps}))
+        if not _finished(t2m_dir, request.t2m_steps):
+            say(f"{key}: training T2M for {request.t2m_steps} steps in {t2m_dir}")
+            train_t2m(T2MRunRequest(
+                data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), lamp_dir=lamp_dir, out_dir=t2m_dir,
+                preset=request.preset, resume=(t2m_dir / "config.json").is_file(), seed=request.seed,
+                device=request.device, progress=False,
+                overrides={**request.t2m_overrides, "train.total_steps": request.t2m_steps}))
+        trained = load_t2m_run(t2m_dir, device)
+        max_frames = int(trained.config.get("max_frames", 196))
+        dataset = EvalTextMotionDataset(reader, "test", seed=0, normalizer=evaluator.normalizer, max_length=max_frames)
+        train_set = EvalTextMotionDataset(reader, "train", seed=0, normalizer=evaluator.normalizer,
+                                          max_length=max_frames)
+        say(f"{key}: evaluating")
+        report = evaluate_t2m(trained, dataset, train_set, repeats=request.repeats, max_prompts=request.max_prompts,
+                              seed=request.seed, evaluator=evaluator)
+        rows.append({"key": key, "name": row.name, "overrides": row.overrides, "lamp_steps": _last_step(lamp_dir),
+                     "t2m_steps": _last_step(t2m_dir), "run": str(t2m_dir), "figures": dict(report.figures)})
+        generated = report.figures.get("generated", {})
+        say(f"{key}: top-1 {generated.get('top1')} FID {generated.get('fid')}")
+    return {"settings": {"lamp_steps": request.lamp_steps, "t2m_steps": request.t2m_steps, "preset": request.preset,
+                         "repeats": request.repeats, "max_prompts": request.max_prompts, "seed": request.seed,
+                         "data": str(request.data_dir), "vq": str(request.vq_dir),
+                         "evaluator": str(request.evaluator_dir)},
             "rows": rows}
 
 

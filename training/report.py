@@ -20,6 +20,7 @@ EVALUATION_DIR = "evaluation"
 # `python -m training ablation t2m --json WORK/eval/ablation_t2m.json`: the pipeline copies every
 # JSON file of its work folder's eval/ into the bundle, so the ablation travels with the bundle.
 ABLATION_FILE = "ablation_t2m.json"
+LAMP_ABLATION_FILE = "ablation_lamp.json"  # `python -m training ablation lamp`, the same way
 # The paper's figures (HumanML3D test set) printed beside ours for scale: FACTS.md §1.
 PAPER_T2M = {"top1": 0.557, "top2": 0.751, "top3": 0.843, "fid": 0.032, "mm_dist": 2.759, "diversity": 9.571}
 PAPER_GT = {"top1": 0.511, "top2": 0.703, "top3": 0.797, "mm_dist": 2.974, "diversity": 9.503}
@@ -107,6 +108,27 @@ def _ablation_table(ablation: dict) -> list[str]:
                  else "–" for kind in ("single", "composition")]
         lines.append(f"| {row.get('name', row.get('key'))} | " + " | ".join(_figure(generated.get(k)) for k in keys)
                      + f" | {rates[0]} | {rates[1]} |")
+    return lines
+
+
+def _lamp_ablation_table(ablation: dict) -> list[str]:
+    """Table 5: one row per set of LaMP objectives, each with its own LaMP and T2M, one evaluator."""
+    settings = ablation.get("settings", {})
+    keys = ("top1", "top3", "fid", "mm_dist", "diversity")
+    lines = [
+        f"Each row trains LaMP for {settings.get('lamp_steps', '?')} steps with the objectives named, then "
+        f"LaMP-T2M for {settings.get('t2m_steps', '?')} steps on it (the `{settings.get('preset', '?')}` sizes, "
+        "schedules shortened), on the bundle's frozen VQ; every row is judged by the bundle's LaMP "
+        f"({settings.get('repeats', '?')} repeats x {settings.get('max_prompts', '?')} test prompts, mean ± 95% "
+        "interval). Regenerate with `python -m training ablation lamp`.",
+        "",
+        "| LaMP objectives | top-1 | top-3 | FID | MM-Dist | Diversity |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in ablation.get("rows", []):
+        generated = row.get("figures", {}).get("generated", {})
+        lines.append(f"| {row.get('name', row.get('key'))} | " + " | ".join(_figure(generated.get(k)) for k in keys)
+                     + " |")
     return lines
 
 
@@ -263,15 +285,18 @@ def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "do
         lines += ["## Table 3: motion-text retrieval (Stage 2, LaMP)", "", *_retrieval_table(retrieval), ""]
     t2m = _read(evaluation, "t2m.json")
     ablation = _read(evaluation, ABLATION_FILE)
+    lamp_ablation = _read(evaluation, LAMP_ABLATION_FILE)
     if t2m:
         lines += ["## Table 1: text-to-motion (Stage 3, LaMP-T2M)", "", *_t2m_table(t2m, ablation), ""]
+    if lamp_ablation:
+        lines += ["## Table 5: LaMP's objectives, ablated", "", *_lamp_ablation_table(lamp_ablation), ""]
     if ablation:
         lines += ["## Table 6: the T2M condition, ablated", "", *_ablation_table(ablation), ""]
     m2t = _read(evaluation, "m2t.json")
     if m2t:
         lines += ["## Table 4: motion captioning (Stage 4, LaMP-M2T)", "", *_m2t_table(m2t), ""]
-    missing = [name for name, value in (("Table 3", retrieval), ("Table 1", t2m), ("Table 6", ablation),
-                                        ("Table 4", m2t)) if not value]
+    missing = [name for name, value in (("Table 3", retrieval), ("Table 1", t2m), ("Table 5", lamp_ablation),
+                                        ("Table 6", ablation), ("Table 4", m2t)) if not value]
     if missing:
         lines += [f"Not in this bundle's evaluations: {', '.join(missing)}.", ""]
     plots = _plot_curves(evaluation, out / "plots")

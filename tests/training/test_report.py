@@ -40,8 +40,12 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
                           "figures": {"generated": {"top1": [0.3141, 0.02], "fid": [0.5, 0.01]},
                                       "caption_checks": {"single": {"n": 52, "generated": 0.25, "ground_truth": 1.0},
                                                          "composition": {"n": 0}}}}]}
+    lamp_ablation = {"settings": {"lamp_steps": 200, "t2m_steps": 1000, "preset": "small", "repeats": 3,
+                                  "max_prompts": 256},
+                     "rows": [{"key": "contrastive", "name": "contrastive only",
+                               "figures": {"generated": {"top1": [0.2718, 0.03], "fid": [0.9, 0.1]}}}]}
     _store_evaluation(bundle, {"t2m": t2m, "retrieval": retrieval, "vq": vq, "pipeline": pipeline,
-                               "ablation_t2m": ablation},
+                               "ablation_t2m": ablation, "ablation_lamp": lamp_ablation},
                       {"vq": [{"step": 25, "loss": 0.5, "steps_per_s": 2.0}, {"step": 50, "loss": 0.3, "steps_per_s": 1.0}], "lamp": [{"step": 1, "lr": 1.0}]})
 
     out = tmp_path / "docs"
@@ -56,6 +60,8 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     assert "| all | 62.0 | 0.6 |" in text
     assert (out / "plots" / "vq_loss.png").read_bytes()[:4] == b"\x89PNG"
     assert not (out / "plots" / "lamp_loss.png").exists()  # no loss logged, no plot
+    assert "## Table 5" in text and "trains LaMP for 200 steps" in text
+    assert "| contrastive only | 0.272 ± 0.030 | – | 0.900 ± 0.100 |" in text
     assert "## Table 6" in text and "trains LaMP-T2M for 1000 steps" in text
     assert "| baseline (frozen BERT, mean-pooled) | 0.314 ± 0.020 | – | 0.500 ± 0.010 |" in text
     assert "| 25% (n 52) | – |" in text

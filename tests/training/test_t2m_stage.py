@@ -281,3 +281,29 @@ def test_a_run_started_before_a_model_setting_existed_still_resumes(stage, tmp_p
     assert train_t2m(request(6, resume=True)).step == 6
     with pytest.raises(ValueError, match="'model' differs"):  # a real change of setting is still refused
         train_t2m(request(9, resume=True, **{"model.condition_source": "bert"}))
+
+
+def test_lamp_ablation_trains_lamp_and_t2m_per_row_and_judges_with_one_evaluator(stage, tmp_path):
+    from training.ablation import LampAblationRequest, run_lamp_ablation
+
+    bert = stage["root"] / "bert"
+    lamp_sizes = {"model.bert_path": str(bert), "model.num_layers": 0, "model.embed_dim": 32, "validate_every": 3,
+                  "train.batch_size": 16, "train.warmup_steps": 1, "train.lr": 1e-3, "train.checkpoint_every": 3}
+    t2m_sizes = {**{k: v for k, v in TINY_T2M.items() if not k.startswith("length.")}, "length.steps": 5}
+    request = LampAblationRequest(data_dir=stage["data"], vq_dir=stage["vq"], evaluator_dir=stage["lamp"],
+                                  work_dir=tmp_path / "work", lamp_steps=3, t2m_steps=5, repeats=1, max_prompts=None,
+                                  rows=("contrastive", "all"), lamp_overrides=lamp_sizes, t2m_overrides=t2m_sizes)
+    result = run_lamp_ablation(request)
+    assert [row["key"] for row in result["rows"]] == ["contrastive", "all"]
+    contrastive = json.loads((tmp_path / "work" / "contrastive" / "lamp" / "config.json").read_text())["model"]
+    assert contrastive["contrastive_weight"] == 1.0
+    assert contrastive["matching_weight"] == contrastive["motion_generation_weight"] == 0.0
+    full = json.loads((tmp_path / "work" / "all" / "lamp" / "config.json").read_text())["model"]
+    assert full["matching_weight"] == full["motion_generation_weight"] == 1.0
+    for row in result["rows"]:
+        assert row["lamp_steps"] == 3 and row["t2m_steps"] == 5
+        t2m = json.loads((tmp_path / "work" / row["key"] / "t2m" / "config.json").read_text())
+        assert Path(t2m["builds_on"]["lamp"]) == (tmp_path / "work" / row["key"] / "lamp").resolve()
+        settings = row["figures"]["settings"]
+        assert str(stage["lamp"]) in settings["evaluator"]  # judged by the fixed evaluator, not the row's LaMP
+        assert row["figures"]["generated"]["fid"][0] >= 0

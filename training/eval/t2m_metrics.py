@@ -201,18 +201,25 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
                  guidance: float | None = None, iterations: int | None = None, attention: str | None = None,
                  mm_texts: int = 32, mm_generations: int = 10, seed: int = 0,
                  caption_scorer: Callable | None = None, caption_settings: dict | None = None,
-                 progress: Callable[[str], None] | None = None) -> T2MReport:
+                 evaluator=None, progress: Callable[[str], None] | None = None) -> T2MReport:
     """MoMask's protocol with `trained` (training.stages.t2m.TrainedT2M); `dataset` an
     EvalTextMotionDataset of the test split (`with_seed` gives each repeat's draw).
 
     `caption_scorer(motion (B, T, D) normalised with trained.lamp.normalizer, frames (B,),
     references list[list[str]])` returns an object with `scores` (B,) (LaMP-BertScore per motion,
     NaN where it has no reference) and `captions`; given, the report gains `bertscore` (see the
-    module's docstring); `caption_settings` are recorded beside it."""
+    module's docstring); `caption_settings` are recorded beside it.
+
+    `evaluator` (a TrainedLamp on the same VQ run; default the T2M run's own LaMP) embeds texts and
+    motions: one fixed evaluator compares T2M models conditioned on different LaMP models (Table 5)."""
     from backend.models.t2m import make_generators
     from training.data import collate_text_motion
 
-    model, lamp, vqvae = trained.model, trained.lamp, trained.vqvae
+    model, vqvae = trained.model, trained.vqvae
+    lamp = trained.lamp if evaluator is None else evaluator
+    if evaluator is not None and not (np.array_equal(evaluator.normalizer.mean, trained.lamp.normalizer.mean)
+                                      and np.array_equal(evaluator.normalizer.std, trained.lamp.normalizer.std)):
+        raise ValueError("the evaluator normalises motion differently from the T2M run: it must sit on the same VQ run")
     device = next(model.parameters()).device
     downsample = vqvae.config.downsample
     say = progress or (lambda message: None)
@@ -319,7 +326,8 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
             figures[key] = block
     config = model.config
     figures["settings"] = {
-        "repeats": repeats, "prompts": prompts, "batch": BATCH, "evaluator": "lamp",
+        "repeats": repeats, "prompts": prompts, "batch": BATCH,
+        "evaluator": "lamp" if evaluator is None else str(getattr(evaluator, "weights", "lamp")),
         "guidance": config.guidance if guidance is None else guidance,
         "iterations": config.iterations if iterations is None else iterations,
         "attention": config.inference_attention if attention is None else attention,
