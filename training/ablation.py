@@ -24,6 +24,7 @@ finished rows are not retrained.
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -79,6 +80,20 @@ class T2MAblationRequest:
     device: str = "auto"
     rows: tuple[str, ...] = tuple(row.key for row in T2M_ROWS)
     overrides: dict = field(default_factory=dict)  # preset overrides shared by every row (sizes, batch)
+    max_minutes: float | None = None  # stop training by then; the same call later continues
+
+
+class _Deadline:
+    """Minutes left of an optional budget, for each training call in turn."""
+
+    def __init__(self, minutes: float | None):
+        self.end = None if minutes is None else time.monotonic() + 60.0 * minutes
+
+    def left(self) -> float | None:
+        return None if self.end is None else max(0.0, (self.end - time.monotonic()) / 60.0)
+
+    def passed(self) -> bool:
+        return self.end is not None and time.monotonic() >= self.end
 
 
 def _finished(run_dir: Path, steps: int) -> bool:
@@ -111,17 +126,22 @@ def run_t2m_ablation(request: T2MAblationRequest, progress: Callable[[str], None
     heldout = Path(request.data_dir) / "heldout.json"
     held_ids = json.loads(heldout.read_text()).get("ids", []) if heldout.is_file() else []
     device = resolve_device(request.device)
+    deadline = _Deadline(request.max_minutes)
     rows = []
     for key in request.rows:
         row = by_key[key]
         run_dir = Path(request.work_dir) / key
         if not _finished(run_dir, request.steps):
+            if deadline.passed():
+                return _unfinished(rows, key)
             say(f"{key}: training {request.steps} steps in {run_dir}")
             train_t2m(T2MRunRequest(
                 data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), lamp_dir=Path(request.lamp_dir),
                 out_dir=run_dir, preset=request.preset, resume=(run_dir / "config.json").is_file(),
-                seed=request.seed, device=request.device, progress=False,
+                seed=request.seed, device=request.device, progress=False, max_minutes=deadline.left(),
                 overrides={**request.overrides, **row.overrides, "train.total_steps": request.steps}))
+            if not _finished(run_dir, request.steps):
+                return _unfinished(rows, key)
         trained = load_t2m_run(run_dir, device)
         max_frames = int(trained.config.get("max_frames", 196))
         dataset = EvalTextMotionDataset(reader, "test", seed=0, normalizer=trained.lamp.normalizer, max_length=max_frames)
@@ -137,7 +157,7 @@ def run_t2m_ablation(request: T2MAblationRequest, progress: Callable[[str], None
                      "run": str(run_dir), "figures": figures})
         generated = figures.get("generated", {})
         say(f"{key}: top-3 {generated.get('top3')} FID {generated.get('fid')}")
-    return {"settings": {"steps": request.steps, "preset": request.preset, "repeats": request.repeats,
+    return {"complete": True, "settings": {"steps": request.steps, "preset": request.preset, "repeats": request.repeats,
                          "max_prompts": request.max_prompts, "seed": request.seed, "data": str(request.data_dir),
                          "vq": str(request.vq_dir), "lamp": str(request.lamp_dir), "overrides": request.overrides},
             "rows": rows}
@@ -159,6 +179,7 @@ class LampAblationRequest:
     rows: tuple[str, ...] = tuple(row.key for row in LAMP_ROWS)
     lamp_overrides: dict = field(default_factory=dict)  # shared by every row (sizes, batch)
     t2m_overrides: dict = field(default_factory=dict)
+    max_minutes: float | None = None  # stop training by then; the same call later continues
 
 
 def run_lamp_ablation(request: LampAblationRequest, progress: Callable[[str], None] | None = None) -> dict:
@@ -179,23 +200,33 @@ def run_lamp_ablation(request: LampAblationRequest, progress: Callable[[str], No
     device = resolve_device(request.device)
     evaluator = load_lamp_run(request.evaluator_dir, device, vq_dir=str(request.vq_dir))
     reader = HumanML3DReader(request.data_dir)
+    deadline = _Deadline(request.max_minutes)
     rows = []
     for key in request.rows:
         row = by_key[key]
         lamp_dir, t2m_dir = Path(request.work_dir) / key / "lamp", Path(request.work_dir) / key / "t2m"
         if not _finished(lamp_dir, request.lamp_steps):
+            if deadline.passed():
+                return _unfinished(rows, key)
             say(f"{key}: training LaMP for {request.lamp_steps} steps in {lamp_dir}")
             train_lamp(LampRunRequest(
                 data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), out_dir=lamp_dir, preset=request.preset,
                 resume=(lamp_dir / "config.json").is_file(), seed=request.seed, device=request.device, progress=False,
+                max_minutes=deadline.left(),
                 overrides={**request.lamp_overrides, **row.overrides, "train.total_steps": request.lamp_steps}))
+            if not _finished(lamp_dir, request.lamp_steps):
+                return _unfinished(rows, key)
         if not _finished(t2m_dir, request.t2m_steps):
+            if deadline.passed():
+                return _unfinished(rows, key)
             say(f"{key}: training T2M for {request.t2m_steps} steps in {t2m_dir}")
             train_t2m(T2MRunRequest(
                 data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), lamp_dir=lamp_dir, out_dir=t2m_dir,
                 preset=request.preset, resume=(t2m_dir / "config.json").is_file(), seed=request.seed,
-                device=request.device, progress=False,
+                device=request.device, progress=False, max_minutes=deadline.left(),
                 overrides={**request.t2m_overrides, "train.total_steps": request.t2m_steps}))
+            if not _finished(t2m_dir, request.t2m_steps):
+                return _unfinished(rows, key)
         trained = load_t2m_run(t2m_dir, device)
         max_frames = int(trained.config.get("max_frames", 196))
         dataset = EvalTextMotionDataset(reader, "test", seed=0, normalizer=evaluator.normalizer, max_length=max_frames)
@@ -208,11 +239,15 @@ def run_lamp_ablation(request: LampAblationRequest, progress: Callable[[str], No
                      "t2m_steps": _last_step(t2m_dir), "run": str(t2m_dir), "figures": dict(report.figures)})
         generated = report.figures.get("generated", {})
         say(f"{key}: top-1 {generated.get('top1')} FID {generated.get('fid')}")
-    return {"settings": {"lamp_steps": request.lamp_steps, "t2m_steps": request.t2m_steps, "preset": request.preset,
+    return {"complete": True, "settings": {"lamp_steps": request.lamp_steps, "t2m_steps": request.t2m_steps, "preset": request.preset,
                          "repeats": request.repeats, "max_prompts": request.max_prompts, "seed": request.seed,
                          "data": str(request.data_dir), "vq": str(request.vq_dir),
                          "evaluator": str(request.evaluator_dir)},
             "rows": rows}
+
+
+def _unfinished(rows: list[dict], stopped_at: str) -> dict:
+    return {"complete": False, "stopped_at": stopped_at, "rows": rows}
 
 
 def write_ablation(path: str | Path, result: dict) -> Path:

@@ -259,10 +259,14 @@ def test_ablation_trains_each_row_once_and_reports_it(stage, tmp_path, capsys):
     before = weights.stat().st_mtime_ns
     run_t2m_ablation(request)  # finished rows are evaluated again, not retrained
     assert weights.stat().st_mtime_ns == before
-    assert main(["ablation", "t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp",
-                 str(stage["lamp"]), "--work", str(tmp_path / "w2"), "--json", str(tmp_path / "a.json"),
-                 "--rows", "nope"]) == 2
+    argv = ["ablation", "t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
+            "--work", str(tmp_path / "w2"), "--json", str(tmp_path / "a.json")]
+    assert main(argv + ["--rows", "nope"]) == 2
     assert "unknown ablation rows" in capsys.readouterr().err
+    # out of time before a row is trained: nothing trained, no table written, the same command continues
+    assert main(argv + ["--max-minutes", "0"]) == 0
+    assert "stopped at row 'bert'" in capsys.readouterr().out
+    assert not (tmp_path / "a.json").exists() and not (tmp_path / "w2" / "bert" / "model.safetensors").exists()
 
 
 def test_a_run_started_before_a_model_setting_existed_still_resumes(stage, tmp_path):

@@ -29,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rows", nargs="+", default=None,
                         help=f"rows to run (default all; t2m: {' '.join(r.key for r in T2M_ROWS)}; "
                              f"lamp: {' '.join(r.key for r in LAMP_ROWS)})")
+    parser.add_argument("--max-minutes", type=float, default=None,
+                        help="stop training after this many minutes; the same command later continues")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto")
 
@@ -43,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         raise UserError("--repeats must be at least 1")
     common = dict(data_dir=Path(args.data), vq_dir=Path(args.vq), work_dir=Path(args.work), preset=args.preset,
-                  repeats=args.repeats, max_prompts=args.max_prompts, seed=args.seed, device=args.device)
+                  repeats=args.repeats, max_prompts=args.max_prompts, seed=args.seed, device=args.device,
+                  max_minutes=args.max_minutes)
     say = lambda message: print(message, flush=True)  # noqa: E731
     try:
         if args.target == "t2m":
@@ -60,5 +63,9 @@ def run(args: argparse.Namespace) -> int:
                                                            t2m_steps=args.steps, rows=rows, **common), progress=say)
     except (DataError, CheckpointError, BertFolderError, ValueError) as error:
         raise UserError(str(error)) from None
+    if not result["complete"]:
+        print(f"stopped at row {result['stopped_at']!r} after --max-minutes {args.max_minutes:g}; run the same "
+              f"command again to continue ({args.json_path} is written once every row is done)")
+        return 0
     print(write_ablation(args.json_path, result))
     return 0
