@@ -75,11 +75,20 @@ def main() -> None:
 
     print(f"captioner: {config.llm or 'packaged SmolLM2-135M-Instruct'}, {args.threads} threads, "
           f"max {args.max_new_tokens} new tokens")
-    for label, beams, batch in (("greedy, 1 motion", 1, 1), (f"beam {args.beams}, 1 motion", args.beams, 1),
-                                (f"greedy, batch of {args.batch}", 1, args.batch)):
+    rows = [("greedy, 1 motion", 1, 1, False), (f"beam {args.beams}, 1 motion", args.beams, 1, False)]
+    if captioner.lamp is not None:  # reranking needs the LaMP model (a trained run has it)
+        rows.append((f"beam {args.beams} + rerank", args.beams, 1, True))
+    rows.append((f"greedy, batch of {args.batch}", 1, args.batch, False))
+    times = {}
+    for label, beams, batch, rerank in rows:
         wall, _, texts = _median_time(
-            lambda: captioner.caption(queries[:batch], beams=beams, max_new_tokens=args.max_new_tokens), args.repeats)
+            lambda: captioner.caption(queries[:batch], beams=beams, max_new_tokens=args.max_new_tokens, rerank=rerank),
+            args.repeats)
+        times[label] = wall / batch
         print(f"{label:>22}: {wall / batch:.3f} s per motion ({count_tokens(texts):.1f} tokens per caption)")
+    if captioner.lamp is not None:
+        plain, reranked = times[f"beam {args.beams}, 1 motion"], times[f"beam {args.beams} + rerank"]
+        print(f"{'rerank / plain beam':>22}: {reranked / plain:.3f}x")
 
     if args.train_batch > 0:
         batch = args.train_batch

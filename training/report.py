@@ -21,6 +21,7 @@ EVALUATION_DIR = "evaluation"
 # JSON file of its work folder's eval/ into the bundle, so the ablation travels with the bundle.
 ABLATION_FILE = "ablation_t2m.json"
 LAMP_ABLATION_FILE = "ablation_lamp.json"  # `python -m training ablation lamp`, the same way
+BENCHMARKS_FILE = "benchmarks.json"  # `benchmarks/run_all.py --json`, the same way
 # The paper's figures (HumanML3D test set) printed beside ours for scale: FACTS.md §1.
 PAPER_T2M = {"top1": 0.557, "top2": 0.751, "top3": 0.843, "fid": 0.032, "mm_dist": 2.759, "diversity": 9.571}
 PAPER_GT = {"top1": 0.511, "top2": 0.703, "top3": 0.797, "mm_dist": 2.974, "diversity": 9.503}
@@ -132,6 +133,17 @@ def _lamp_ablation_table(ablation: dict) -> list[str]:
     return lines
 
 
+def _benchmark_lines(benchmarks: dict) -> list[str]:
+    """What each benchmark printed (`benchmarks/run_all.py`), with the machine it ran on."""
+    machine = benchmarks.get("machine", {})
+    lines = [f"Measured {benchmarks.get('measured', '?')} on {machine.get('cpu', '?')} ({machine.get('cores', '?')} "
+             "cores), one benchmark at a time; ratios are measured side by side within each run."]
+    for name, result in (benchmarks.get("benchmarks") or {}).items():
+        status = "" if result.get("returncode") == 0 else f" (failed, exit {result.get('returncode')})"
+        lines += ["", f"`{result.get('command', name)}`{status}:", "", "```", result.get("output", ""), "```"]
+    return lines
+
+
 def _retrieval_table(retrieval: dict) -> list[str]:
     ranks = ("R@1", "R@2", "R@3", "R@5", "R@10", "MedR")
     lines = [f"Test split ({retrieval.get('pairs', '?')} pairs), similarity: {retrieval.get('shipped_similarity', '?')}.",
@@ -181,6 +193,12 @@ def _m2t_table(m2t: dict) -> list[str]:
     lines += ["", f"BLEU, ROUGE-L, CIDEr and BertScore x 100; BertScore is raw F1 of {scorer} (no baseline "
                   "rescaling offline), so not comparable to the paper's. The reranked row's top-1/top-3/MM-Dist "
                   "use LaMP both to pick among the beams and to judge, so they flatter it."]
+    real = m2t.get("real") or []
+    if real:
+        lines += ["", "Real CMU clips of ../shared/data/cmu_kit14 (no threshold; our model never saw real motion):", "",
+                  "| clip | our caption (beam) | a human caption |", "|---|---|---|"]
+        lines += [f"| {r.get('id')} | {r.get('beam') or r.get('greedy')} | {(r.get('references') or ['–'])[0]} |"
+                  for r in real]
     family = m2t.get("family_side") or {}
     if family:
         parts = [f"{name} {v['rate']:.0%} ({v['passed']}/{v['n']})" for name, v in family.items() if v]
@@ -299,6 +317,9 @@ def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "do
                                         ("Table 6", ablation), ("Table 4", m2t)) if not value]
     if missing:
         lines += [f"Not in this bundle's evaluations: {', '.join(missing)}.", ""]
+    benchmarks = _read(evaluation, BENCHMARKS_FILE)
+    if benchmarks:
+        lines += ["## Benchmarks", "", *_benchmark_lines(benchmarks), ""]
     plots = _plot_curves(evaluation, out / "plots")
     if plots:
         lines += ["## Training curves", ""] + [f"![{name}](plots/{name})" for name in plots] + [""]

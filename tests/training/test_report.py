@@ -44,8 +44,11 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
                                   "max_prompts": 256},
                      "rows": [{"key": "contrastive", "name": "contrastive only",
                                "figures": {"generated": {"top1": [0.2718, 0.03], "fid": [0.9, 0.1]}}}]}
+    benchmarks = {"machine": {"cpu": "Test CPU", "cores": 2}, "measured": "2026-12-13",
+                  "benchmarks": {"t2m": {"command": "python benchmarks/bench_t2m.py", "returncode": 0,
+                                         "output": "small: batch 1 120.0 ms | batch 32 / batch 1 = 7.0x"}}}
     _store_evaluation(bundle, {"t2m": t2m, "retrieval": retrieval, "vq": vq, "pipeline": pipeline,
-                               "ablation_t2m": ablation, "ablation_lamp": lamp_ablation},
+                               "ablation_t2m": ablation, "ablation_lamp": lamp_ablation, "benchmarks": benchmarks},
                       {"vq": [{"step": 25, "loss": 0.5, "steps_per_s": 2.0}, {"step": 50, "loss": 0.3, "steps_per_s": 1.0}], "lamp": [{"step": 1, "lr": 1.0}]})
 
     out = tmp_path / "docs"
@@ -60,6 +63,7 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     assert "| all | 62.0 | 0.6 |" in text
     assert (out / "plots" / "vq_loss.png").read_bytes()[:4] == b"\x89PNG"
     assert not (out / "plots" / "lamp_loss.png").exists()  # no loss logged, no plot
+    assert "## Benchmarks" in text and "on Test CPU (2 cores)" in text and "batch 32 / batch 1 = 7.0x" in text
     assert "## Table 5" in text and "trains LaMP for 200 steps" in text
     assert "| contrastive only | 0.272 ± 0.030 | – | 0.900 ± 0.100 |" in text
     assert "## Table 6" in text and "trains LaMP-T2M for 1000 steps" in text
@@ -75,3 +79,19 @@ def test_a_bundle_without_evaluations_is_refused_clearly(tmp_path, capsys):
     assert "no evaluation/ folder" in capsys.readouterr().err
     with pytest.raises(ValueError):
         write_report(tmp_path / "nowhere", tmp_path / "docs")
+
+
+def test_table_4_shows_plain_and_reranked_beams_and_the_real_clips_captions(tmp_path):
+    bundle = make_tiny_bundle(tmp_path)
+    row = {"bleu1": 68.0, "bleu4": 31.4, "rougeL": 53.5, "cider": 102.0, "bertscore": 77.2, "top1": 0.7, "top3": 0.97}
+    m2t = {"settings": {"beams": 5, "beam_clips": 200, "clips": 290, "ground_truth_clips": 290},
+           "greedy": row, "beam": row, "beam_rerank": {**row, "bleu4": 33.3}, "ground_truth": row,
+           "family_side": {"beam": {"rate": 0.5, "passed": 100, "n": 200},
+                           "beam_rerank": {"rate": 0.6, "passed": 120, "n": 200}},
+           "real": [{"id": "CMU_07_01", "beam": "a person walks forward.", "greedy": "a person walks.",
+                     "references": ["a man walks forward slowly."]}]}
+    _store_evaluation(bundle, {"m2t": m2t}, {})
+    text = write_report(bundle, tmp_path / "docs").read_text()
+    assert "| LaMP-M2T, beam 5, LaMP-reranked (shipped; n = 200) | 68.0 | 33.3 |" in text
+    assert "| CMU_07_01 | a person walks forward. | a man walks forward slowly. |" in text
+    assert "beam_rerank 60% (120/200)" in text

@@ -1,0 +1,81 @@
+"""Run the benchmarks one after another and keep what each printed, for the results report.
+
+    .venv/bin/python benchmarks/run_all.py --json runs/pipeline-default/eval/benchmarks.json
+        [--bundle models/default] [--m2t-run RUN] [--only t2m caption ...]
+
+Each benchmark runs in its own process (as a user would run it), one at a time so that none
+measures another's load; its output, command, exit status and wall time are stored. Put the file
+in the pipeline's `eval/` folder and the bundle step carries it into the bundle, where `python -m
+training report` prints it. Run on a quiet machine: the ratios are measured side by side inside
+each benchmark, the absolute times are this machine's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from backend.files import atomic_write_json  # noqa: E402
+
+
+def commands(bundle: str, m2t_run: str | None) -> dict[str, list[str]]:
+    caption = ["benchmarks/bench_caption.py", "--train-batch", "0", "--repeats", "3"]
+    if m2t_run:
+        caption += ["--run", m2t_run]
+    return {
+        "t2m": ["benchmarks/bench_t2m.py", "--bundle", bundle],
+        "caption": caption,
+        "library": ["benchmarks/bench_library.py", "--bundle", bundle],
+        "http": ["benchmarks/bench_http.py", "--bundle", bundle],
+        "rig": ["benchmarks/bench_rig.py"],
+    }
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", required=True, help="where to write the outputs")
+    parser.add_argument("--bundle", default="models/default")
+    parser.add_argument("--m2t-run", default=None, help="a trained M2T run for the captioning benchmark "
+                                                        "(default: a fresh captioner, an upper bound)")
+    parser.add_argument("--only", nargs="+", default=None, help="benchmarks to run (default all)")
+    args = parser.parse_args()
+    chosen = commands(args.bundle, args.m2t_run)
+    unknown = sorted(set(args.only or ()) - set(chosen))
+    if unknown:
+        parser.error(f"unknown benchmarks {unknown}; choose from {sorted(chosen)}")
+    results = {}
+    for name, command in chosen.items():
+        if args.only and name not in args.only:
+            continue
+        start = time.monotonic()
+        done = subprocess.run([sys.executable, *command], cwd=ROOT, capture_output=True, text=True)
+        results[name] = {"command": " ".join(["python", *command]), "returncode": done.returncode,
+                         "seconds": round(time.monotonic() - start, 1),
+                         "output": done.stdout.strip() if done.returncode == 0 else (done.stdout + done.stderr).strip()}
+        print(f"{name}: exit {done.returncode} in {results[name]['seconds']:.0f} s", flush=True)
+    atomic_write_json(args.json, {"machine": {"cpu": cpu_name(), "cores": os.cpu_count(),
+                                              "python": platform.python_version()},
+                                  "measured": time.strftime("%Y-%m-%d"), "benchmarks": results})
+    return 0 if all(r["returncode"] == 0 for r in results.values()) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
