@@ -94,4 +94,4 @@ def test_table_4_shows_plain_and_reranked_beams_and_the_real_clips_captions(tmp_
     text = write_report(bundle, tmp_path / "docs").read_text()
     assert "| LaMP-M2T, beam 5, LaMP-reranked (shipped; n = 200) | 68.0 | 33.3 |" in text
     assert "| CMU_07_01 | a person walks forward. | a man walks forward slowly. |" in text
-    assert "beam_rerank 60% (120/200)" in text
+    assert "beam 50% (100/200), beam + LaMP rerank (shipped) 60% (120/200)" in text
