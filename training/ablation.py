@@ -67,20 +67,36 @@ LAMP_ROWS: tuple[AblationRow, ...] = (
 
 
 @dataclass(frozen=True)
-class T2MAblationRequest:
+class AblationSettings:
+    """What every ablation shares: data, the frozen VQ, where rows train, and how they are evaluated."""
+
     data_dir: Path
     vq_dir: Path
-    lamp_dir: Path
     work_dir: Path
-    steps: int = 1000
     preset: str = "small"
     repeats: int = 3
     max_prompts: int | None = 256
     seed: int = 0
     device: str = "auto"
+    max_minutes: float | None = None  # stop training by then; the same call later continues
+
+
+@dataclass(frozen=True, kw_only=True)
+class T2MAblationRequest(AblationSettings):
+    lamp_dir: Path  # the frozen LaMP run every row conditions on
+    steps: int = 1000
     rows: tuple[str, ...] = tuple(row.key for row in T2M_ROWS)
     overrides: dict = field(default_factory=dict)  # preset overrides shared by every row (sizes, batch)
-    max_minutes: float | None = None  # stop training by then; the same call later continues
+
+
+@dataclass(frozen=True, kw_only=True)
+class LampAblationRequest(AblationSettings):
+    evaluator_dir: Path  # the LaMP run that judges every row (the bundle's)
+    lamp_steps: int = 200
+    t2m_steps: int = 1000
+    rows: tuple[str, ...] = tuple(row.key for row in LAMP_ROWS)
+    lamp_overrides: dict = field(default_factory=dict)  # shared by every row (sizes, batch)
+    t2m_overrides: dict = field(default_factory=dict)
 
 
 class _Deadline:
@@ -108,84 +124,87 @@ def _last_step(run_dir: Path) -> int:
     return max(steps, default=0)
 
 
+def _chosen_rows(table: tuple[AblationRow, ...], keys: tuple[str, ...]) -> list[AblationRow]:
+    by_key = {row.key: row for row in table}
+    unknown = [key for key in keys if key not in by_key]
+    if unknown:
+        raise ValueError(f"unknown ablation rows {unknown}; choose from {sorted(by_key)}")
+    return [by_key[key] for key in keys]
+
+
+def _train(run_dir: Path, steps: int, deadline: _Deadline, train: Callable[..., object], say, what: str) -> bool:
+    """Train (or resume) `run_dir` to `steps` within the deadline: whether it got there."""
+    if _finished(run_dir, steps):
+        return True
+    if deadline.passed():
+        return False
+    say(f"training {what} for {steps} steps in {run_dir}")
+    train((run_dir / "config.json").is_file(), deadline.left())
+    return _finished(run_dir, steps)
+
+
+def _evaluate(trained, reader, request: AblationSettings, evaluator=None) -> dict:
+    """Table 1's figures of a trained T2M run on the test split (the train split for the subset FID)."""
+    from training.data import EvalTextMotionDataset
+    from training.eval.t2m_metrics import evaluate_t2m
+
+    normalizer = (evaluator or trained.lamp).normalizer
+    max_frames = int(trained.config.get("max_frames", 196))
+    dataset = EvalTextMotionDataset(reader, "test", seed=0, normalizer=normalizer, max_length=max_frames)
+    train_set = EvalTextMotionDataset(reader, "train", seed=0, normalizer=normalizer, max_length=max_frames)
+    return dict(evaluate_t2m(trained, dataset, train_set, repeats=request.repeats, max_prompts=request.max_prompts,
+                             seed=request.seed, evaluator=evaluator).figures)
+
+
+def _settings(request: AblationSettings, **extra) -> dict:
+    return {"preset": request.preset, "repeats": request.repeats, "max_prompts": request.max_prompts,
+            "seed": request.seed, "data": str(request.data_dir), "vq": str(request.vq_dir), **extra}
+
+
 def run_t2m_ablation(request: T2MAblationRequest, progress: Callable[[str], None] | None = None) -> dict:
-    """Train (or resume) and evaluate each requested row; returns {settings, rows: [...]}."""
-    from training.data import EvalTextMotionDataset, HumanML3DReader
-    from training.eval.t2m_metrics import caption_check_rates, evaluate_t2m
+    """Train (or resume) and evaluate each requested row; returns {complete, settings, rows: [...]}."""
+    from training.data import HumanML3DReader
+    from training.eval.t2m_metrics import caption_check_rates
     from training.infra import resolve_device
     from training.stages.t2m import T2MRunRequest, load_t2m_run, train_t2m
 
     say = progress or (lambda message: None)
     if request.steps < 1:
         raise ValueError(f"steps must be at least 1, got {request.steps}")
-    by_key = {row.key: row for row in T2M_ROWS}
-    unknown = [key for key in request.rows if key not in by_key]
-    if unknown:
-        raise ValueError(f"unknown ablation rows {unknown}; choose from {sorted(by_key)}")
+    chosen = _chosen_rows(T2M_ROWS, request.rows)
     reader = HumanML3DReader(request.data_dir)
     heldout = Path(request.data_dir) / "heldout.json"
     held_ids = json.loads(heldout.read_text()).get("ids", []) if heldout.is_file() else []
     device = resolve_device(request.device)
     deadline = _Deadline(request.max_minutes)
     rows = []
-    for key in request.rows:
-        row = by_key[key]
-        run_dir = Path(request.work_dir) / key
-        if not _finished(run_dir, request.steps):
-            if deadline.passed():
-                return _unfinished(rows, key)
-            say(f"{key}: training {request.steps} steps in {run_dir}")
+    for row in chosen:
+        run_dir = Path(request.work_dir) / row.key
+
+        def train(resume, max_minutes, row=row, run_dir=run_dir):
             train_t2m(T2MRunRequest(
                 data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), lamp_dir=Path(request.lamp_dir),
-                out_dir=run_dir, preset=request.preset, resume=(run_dir / "config.json").is_file(),
-                seed=request.seed, device=request.device, progress=False, max_minutes=deadline.left(),
-                overrides={**request.overrides, **row.overrides, "train.total_steps": request.steps}))
-            if not _finished(run_dir, request.steps):
-                return _unfinished(rows, key)
+                out_dir=run_dir, preset=request.preset, seed=request.seed, device=request.device, progress=False,
+                overrides={**request.overrides, **row.overrides, "train.total_steps": request.steps},
+                resume=resume, max_minutes=max_minutes))
+
+        if not _train(run_dir, request.steps, deadline, train, say, f"{row.key}: T2M"):
+            return _unfinished(rows, row.key)
         trained = load_t2m_run(run_dir, device)
-        max_frames = int(trained.config.get("max_frames", 196))
-        dataset = EvalTextMotionDataset(reader, "test", seed=0, normalizer=trained.lamp.normalizer, max_length=max_frames)
-        train_set = EvalTextMotionDataset(reader, "train", seed=0, normalizer=trained.lamp.normalizer,
-                                          max_length=max_frames)
-        say(f"{key}: evaluating")
-        report = evaluate_t2m(trained, dataset, train_set, repeats=request.repeats, max_prompts=request.max_prompts,
-                              seed=request.seed)
-        figures = dict(report.figures)
+        say(f"{row.key}: evaluating")
+        figures = _evaluate(trained, reader, request)
         if held_ids:
             figures["caption_checks"] = caption_check_rates(trained, reader, held_ids, seed=request.seed)
-        rows.append({"key": key, "name": row.name, "overrides": row.overrides, "steps": _last_step(run_dir),
+        rows.append({"key": row.key, "name": row.name, "overrides": row.overrides, "steps": _last_step(run_dir),
                      "run": str(run_dir), "figures": figures})
-        generated = figures.get("generated", {})
-        say(f"{key}: top-3 {generated.get('top3')} FID {generated.get('fid')}")
-    return {"complete": True, "settings": {"steps": request.steps, "preset": request.preset, "repeats": request.repeats,
-                         "max_prompts": request.max_prompts, "seed": request.seed, "data": str(request.data_dir),
-                         "vq": str(request.vq_dir), "lamp": str(request.lamp_dir), "overrides": request.overrides},
-            "rows": rows}
-
-
-@dataclass(frozen=True)
-class LampAblationRequest:
-    data_dir: Path
-    vq_dir: Path
-    evaluator_dir: Path  # the LaMP run that judges every row (the bundle's)
-    work_dir: Path
-    lamp_steps: int = 200
-    t2m_steps: int = 1000
-    preset: str = "small"
-    repeats: int = 3
-    max_prompts: int | None = 256
-    seed: int = 0
-    device: str = "auto"
-    rows: tuple[str, ...] = tuple(row.key for row in LAMP_ROWS)
-    lamp_overrides: dict = field(default_factory=dict)  # shared by every row (sizes, batch)
-    t2m_overrides: dict = field(default_factory=dict)
-    max_minutes: float | None = None  # stop training by then; the same call later continues
+        say(f"{row.key}: top-3 {figures.get('generated', {}).get('top3')} FID {figures.get('generated', {}).get('fid')}")
+    return {"complete": True, "rows": rows,
+            "settings": _settings(request, steps=request.steps, lamp=str(request.lamp_dir), overrides=request.overrides)}
 
 
 def run_lamp_ablation(request: LampAblationRequest, progress: Callable[[str], None] | None = None) -> dict:
     """Train (or resume) each row's LaMP and T2M, evaluate the T2M with the fixed evaluator."""
-    from training.data import EvalTextMotionDataset, HumanML3DReader
-    from training.eval.t2m_metrics import evaluate_t2m
+    from training.data import HumanML3DReader
     from training.infra import resolve_device
     from training.stages.lamp import LampRunRequest, load_lamp_run, train_lamp
     from training.stages.t2m import T2MRunRequest, load_t2m_run, train_t2m
@@ -193,57 +212,40 @@ def run_lamp_ablation(request: LampAblationRequest, progress: Callable[[str], No
     say = progress or (lambda message: None)
     if request.lamp_steps < 1 or request.t2m_steps < 1:
         raise ValueError(f"lamp_steps and t2m_steps must be at least 1, got {request.lamp_steps}, {request.t2m_steps}")
-    by_key = {row.key: row for row in LAMP_ROWS}
-    unknown = [key for key in request.rows if key not in by_key]
-    if unknown:
-        raise ValueError(f"unknown ablation rows {unknown}; choose from {sorted(by_key)}")
+    chosen = _chosen_rows(LAMP_ROWS, request.rows)
     device = resolve_device(request.device)
     evaluator = load_lamp_run(request.evaluator_dir, device, vq_dir=str(request.vq_dir))
     reader = HumanML3DReader(request.data_dir)
     deadline = _Deadline(request.max_minutes)
     rows = []
-    for key in request.rows:
-        row = by_key[key]
-        lamp_dir, t2m_dir = Path(request.work_dir) / key / "lamp", Path(request.work_dir) / key / "t2m"
-        if not _finished(lamp_dir, request.lamp_steps):
-            if deadline.passed():
-                return _unfinished(rows, key)
-            say(f"{key}: training LaMP for {request.lamp_steps} steps in {lamp_dir}")
+    for row in chosen:
+        lamp_dir, t2m_dir = Path(request.work_dir) / row.key / "lamp", Path(request.work_dir) / row.key / "t2m"
+
+        def train_the_lamp(resume, max_minutes, row=row, lamp_dir=lamp_dir):
             train_lamp(LampRunRequest(
                 data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), out_dir=lamp_dir, preset=request.preset,
-                resume=(lamp_dir / "config.json").is_file(), seed=request.seed, device=request.device, progress=False,
-                max_minutes=deadline.left(),
-                overrides={**request.lamp_overrides, **row.overrides, "train.total_steps": request.lamp_steps}))
-            if not _finished(lamp_dir, request.lamp_steps):
-                return _unfinished(rows, key)
-        if not _finished(t2m_dir, request.t2m_steps):
-            if deadline.passed():
-                return _unfinished(rows, key)
-            say(f"{key}: training T2M for {request.t2m_steps} steps in {t2m_dir}")
+                seed=request.seed, device=request.device, progress=False,
+                overrides={**request.lamp_overrides, **row.overrides, "train.total_steps": request.lamp_steps},
+                resume=resume, max_minutes=max_minutes))
+
+        def train_the_t2m(resume, max_minutes, lamp_dir=lamp_dir, t2m_dir=t2m_dir):
             train_t2m(T2MRunRequest(
                 data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), lamp_dir=lamp_dir, out_dir=t2m_dir,
-                preset=request.preset, resume=(t2m_dir / "config.json").is_file(), seed=request.seed,
-                device=request.device, progress=False, max_minutes=deadline.left(),
-                overrides={**request.t2m_overrides, "train.total_steps": request.t2m_steps}))
-            if not _finished(t2m_dir, request.t2m_steps):
-                return _unfinished(rows, key)
-        trained = load_t2m_run(t2m_dir, device)
-        max_frames = int(trained.config.get("max_frames", 196))
-        dataset = EvalTextMotionDataset(reader, "test", seed=0, normalizer=evaluator.normalizer, max_length=max_frames)
-        train_set = EvalTextMotionDataset(reader, "train", seed=0, normalizer=evaluator.normalizer,
-                                          max_length=max_frames)
-        say(f"{key}: evaluating")
-        report = evaluate_t2m(trained, dataset, train_set, repeats=request.repeats, max_prompts=request.max_prompts,
-                              seed=request.seed, evaluator=evaluator)
-        rows.append({"key": key, "name": row.name, "overrides": row.overrides, "lamp_steps": _last_step(lamp_dir),
-                     "t2m_steps": _last_step(t2m_dir), "run": str(t2m_dir), "figures": dict(report.figures)})
-        generated = report.figures.get("generated", {})
-        say(f"{key}: top-1 {generated.get('top1')} FID {generated.get('fid')}")
-    return {"complete": True, "settings": {"lamp_steps": request.lamp_steps, "t2m_steps": request.t2m_steps, "preset": request.preset,
-                         "repeats": request.repeats, "max_prompts": request.max_prompts, "seed": request.seed,
-                         "data": str(request.data_dir), "vq": str(request.vq_dir),
-                         "evaluator": str(request.evaluator_dir)},
-            "rows": rows}
+                preset=request.preset, seed=request.seed, device=request.device, progress=False,
+                overrides={**request.t2m_overrides, "train.total_steps": request.t2m_steps},
+                resume=resume, max_minutes=max_minutes))
+
+        if not (_train(lamp_dir, request.lamp_steps, deadline, train_the_lamp, say, f"{row.key}: LaMP")
+                and _train(t2m_dir, request.t2m_steps, deadline, train_the_t2m, say, f"{row.key}: T2M")):
+            return _unfinished(rows, row.key)
+        say(f"{row.key}: evaluating")
+        figures = _evaluate(load_t2m_run(t2m_dir, device), reader, request, evaluator)
+        rows.append({"key": row.key, "name": row.name, "overrides": row.overrides, "lamp_steps": _last_step(lamp_dir),
+                     "t2m_steps": _last_step(t2m_dir), "run": str(t2m_dir), "figures": figures})
+        say(f"{row.key}: top-1 {figures.get('generated', {}).get('top1')} FID {figures.get('generated', {}).get('fid')}")
+    return {"complete": True, "rows": rows,
+            "settings": _settings(request, lamp_steps=request.lamp_steps, t2m_steps=request.t2m_steps,
+                                  evaluator=str(request.evaluator_dir))}
 
 
 def _unfinished(rows: list[dict], stopped_at: str) -> dict:
