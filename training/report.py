@@ -96,7 +96,9 @@ def _ablation_table(ablation: dict) -> list[str]:
         f"Each row trains LaMP-T2M for {settings.get('steps', '?')} steps (the `{settings.get('preset', '?')}` "
         "preset's sizes and schedule, shortened) on the bundle's frozen VQ and LaMP runs, then is evaluated as "
         f"Table 1 ({settings.get('repeats', '?')} repeats x {settings.get('max_prompts', '?')} test prompts, "
-        "LaMP as evaluator, mean ± 95% interval). Regenerate with `python -m training ablation t2m`.",
+        "LaMP as evaluator, mean ± 95% interval). LaMP judging rows conditioned on LaMP favours them over the "
+        "BERT baseline; the caption checkers of the last two columns do not depend on LaMP. Regenerate with "
+        "`python -m training ablation t2m`.",
         "",
         "| condition | top-1 | top-3 | FID | MM-Dist | Diversity | held-out singles | held-out compositions |",
         "|---|---|---|---|---|---|---|---|",
