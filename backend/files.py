@@ -6,7 +6,6 @@ renamed over the destination: a crash leaves either the old file or the new one,
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import os
@@ -23,16 +22,16 @@ def _new_file_mode(path: Path) -> int:
     try:
         return path.stat().st_mode & 0o777
     except FileNotFoundError:
-        return 0o666 & ~_umask()
+        return 0o666 & ~_UMASK
 
 
-@functools.lru_cache(maxsize=1)
-def _umask() -> int:
-    # Reading the umask means setting it; done once (the first write, normally before any worker
-    # thread exists), so no other thread can create a file under the temporary value later.
-    umask = os.umask(0o022)
+def _read_umask() -> int:
+    umask = os.umask(0o022)  # reading the umask means setting it, so it is read once, at import
     os.umask(umask)
     return umask
+
+
+_UMASK = _read_umask()  # at import: before the service starts any thread that could create files
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None], fsync: bool = True) -> Path:

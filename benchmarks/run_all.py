@@ -56,8 +56,10 @@ def main() -> int:
     parser.add_argument("--m2t-run", default=None, help="a trained M2T run for the captioning benchmark "
                                                         "(default: a fresh captioner, an upper bound)")
     parser.add_argument("--only", nargs="+", default=None, help="benchmarks to run (default all)")
+    parser.add_argument("--timeout", type=float, default=1800.0, help="seconds one benchmark may take")
     args = parser.parse_args()
-    chosen = commands(args.bundle, args.m2t_run)
+    # the benchmarks run from the repository root: paths given here are the caller's
+    chosen = commands(str(Path(args.bundle).resolve()), str(Path(args.m2t_run).resolve()) if args.m2t_run else None)
     unknown = sorted(set(args.only or ()) - set(chosen))
     if unknown:
         parser.error(f"unknown benchmarks {unknown}; choose from {sorted(chosen)}")
@@ -66,7 +68,12 @@ def main() -> int:
         if args.only and name not in args.only:
             continue
         start = time.monotonic()
-        done = subprocess.run([sys.executable, *command], cwd=ROOT, capture_output=True, text=True)
+        try:
+            done = subprocess.run([sys.executable, *command], cwd=ROOT, capture_output=True, text=True,
+                                  timeout=args.timeout)
+        except subprocess.TimeoutExpired as expired:
+            partial = expired.stdout.decode(errors="replace") if isinstance(expired.stdout, bytes) else expired.stdout
+            done = subprocess.CompletedProcess(command, 124, partial or "", f"timed out after {args.timeout:g} s")
         results[name] = {"command": " ".join(["python", *command]), "returncode": done.returncode,
                          "seconds": round(time.monotonic() - start, 1),
                          "output": done.stdout.strip() if done.returncode == 0 else (done.stdout + done.stderr).strip()}

@@ -156,6 +156,26 @@ def _evaluate(trained, reader, request: AblationSettings, evaluator=None) -> dic
                              seed=request.seed, evaluator=evaluator).figures)
 
 
+FIGURES_FILE = "ablation_figures.json"
+
+
+def _figures(run_dir: Path, basis: dict, compute: Callable[[], dict]) -> dict:
+    """A row's figures, kept in its run folder: computed again only when the run or what judged it
+    (`basis`: steps, evaluator, evaluation settings) changed, so a continued ablation does not
+    spend its budget evaluating finished rows again."""
+    from backend.files import atomic_write_json
+
+    path = run_dir / FIGURES_FILE
+    basis = json.loads(json.dumps(basis))
+    if path.is_file():
+        stored = json.loads(path.read_text())
+        if stored.get("basis") == basis:
+            return stored["figures"]
+    figures = compute()
+    atomic_write_json(path, {"basis": basis, "figures": figures})
+    return figures
+
+
 def _settings(request: AblationSettings, **extra) -> dict:
     return {"preset": request.preset, "repeats": request.repeats, "max_prompts": request.max_prompts,
             "seed": request.seed, "data": str(request.data_dir), "vq": str(request.vq_dir), **extra}
@@ -190,11 +210,15 @@ def run_t2m_ablation(request: T2MAblationRequest, progress: Callable[[str], None
 
         if not _train(run_dir, request.steps, deadline, train, say, f"{row.key}: T2M"):
             return _unfinished(rows, row.key)
-        trained = load_t2m_run(run_dir, device)
-        say(f"{row.key}: evaluating")
-        figures = _evaluate(trained, reader, request)
-        if held_ids:
-            figures["caption_checks"] = caption_check_rates(trained, reader, held_ids, seed=request.seed)
+        def evaluate(run_dir=run_dir):
+            trained = load_t2m_run(run_dir, device)
+            say(f"{run_dir.name}: evaluating")
+            figures = _evaluate(trained, reader, request)
+            if held_ids:
+                figures["caption_checks"] = caption_check_rates(trained, reader, held_ids, seed=request.seed)
+            return figures
+
+        figures = _figures(run_dir, {"steps": _last_step(run_dir), **_settings(request)}, evaluate)
         rows.append({"key": row.key, "name": row.name, "overrides": row.overrides, "steps": _last_step(run_dir),
                      "run": str(run_dir), "figures": figures})
         say(f"{row.key}: top-3 {figures.get('generated', {}).get('top3')} FID {figures.get('generated', {}).get('fid')}")
@@ -238,8 +262,13 @@ def run_lamp_ablation(request: LampAblationRequest, progress: Callable[[str], No
         if not (_train(lamp_dir, request.lamp_steps, deadline, train_the_lamp, say, f"{row.key}: LaMP")
                 and _train(t2m_dir, request.t2m_steps, deadline, train_the_t2m, say, f"{row.key}: T2M")):
             return _unfinished(rows, row.key)
-        say(f"{row.key}: evaluating")
-        figures = _evaluate(load_t2m_run(t2m_dir, device), reader, request, evaluator)
+        def evaluate(t2m_dir=t2m_dir):
+            say(f"{t2m_dir.parent.name}: evaluating")
+            return _evaluate(load_t2m_run(t2m_dir, device), reader, request, evaluator)
+
+        basis = {"steps": _last_step(t2m_dir), "lamp_steps": _last_step(lamp_dir), **_settings(request),
+                 "evaluator": str(evaluator.weights)}
+        figures = _figures(t2m_dir, basis, evaluate)
         rows.append({"key": row.key, "name": row.name, "overrides": row.overrides, "lamp_steps": _last_step(lamp_dir),
                      "t2m_steps": _last_step(t2m_dir), "run": str(t2m_dir), "figures": figures})
         say(f"{row.key}: top-1 {figures.get('generated', {}).get('top1')} FID {figures.get('generated', {}).get('fid')}")

@@ -204,9 +204,11 @@ def forget_steps(config: PipelineConfig, names: tuple[str, ...], log: Callable[[
     <name>.replaced-<time>, never deleted. Returns the forgotten steps."""
     import fcntl
 
+    state_path = Path(config.work_dir) / STATE_FILE
+    if not state_path.is_file():
+        raise PipelineError(f"{config.work_dir}: no earlier pipeline there to redo steps of")
     _load_state(config)  # the same checks as a run: --resume given, the same model settings
     redo = steps_to_redo(names)
-    state_path = Path(config.work_dir) / STATE_FILE
     runs = _runs(config)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     with open(state_path.with_suffix(".lock"), "w") as lock:

@@ -204,7 +204,8 @@ def _m2t_table(m2t: dict) -> list[str]:
     family = m2t.get("family_side") or {}
     if family:
         labels = {"beam_rerank": "beam + LaMP rerank (shipped)", "ground_truth": "the corpus captions"}
-        parts = [f"{labels.get(name, name)} {v['rate']:.0%} ({v['passed']}/{v['n']})" for name, v in family.items() if v]
+        parts = [f"{labels.get(name, name)} {v['rate']:.0%} ({v['passed']}/{v['n']})" for name, v in family.items()
+                 if v and v.get("rate") is not None]
         lines += ["", "- Captions naming the generator key's action families and sides and no other family: "
                       + ", ".join(parts) + "."]
     return lines

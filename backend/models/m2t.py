@@ -266,7 +266,8 @@ def rerank_by_lamp(lamp, query_outputs: torch.Tensor, candidates: Sequence[Seque
     query_outputs (B, Q, H), candidates B lists of captions."""
     if len(candidates) != query_outputs.shape[0]:
         raise ValueError(f"{len(candidates)} candidate lists for {query_outputs.shape[0]} motions")
-    motion = lamp.motion_embedding_from_queries(query_outputs.to(next(lamp.parameters()).dtype))
+    reference = next(lamp.parameters())
+    motion = lamp.motion_embedding_from_queries(query_outputs.to(device=reference.device, dtype=reference.dtype))
     flat = [text for options in candidates for text in options]
     text = lamp.encode_text(flat).to(motion.dtype)
     chosen, row = [], 0

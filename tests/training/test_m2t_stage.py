@@ -90,6 +90,9 @@ def test_resume_continues_and_existing_run_is_protected(stage, tmp_path):
         train_m2t(stage["request"])
     out = tmp_path / "resumed"
     train_m2t(replace(stage["request"], out_dir=out, max_steps=10))
+    config = json.loads((out / "config.json").read_text())
+    del config["model"]["rerank"]  # as written before the setting existed
+    (out / "config.json").write_text(json.dumps(config))
     result = train_m2t(replace(stage["request"], out_dir=out, max_steps=20, resume=True))
     assert result.step == 20
     steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]

@@ -195,6 +195,9 @@ def test_redo_trains_a_step_again_and_keeps_the_earlier_run(pipeline, capsys):
     capsys.readouterr()
     assert main(_pipeline_argv(root, "--redo", "m2t")) == 2  # only with --resume
     assert "--resume" in capsys.readouterr().err
+    argv = _pipeline_argv(root, "--resume", "--redo", "m2t")
+    argv[argv.index("--work") + 1] = str(root / "no-such-work")
+    assert main(argv) == 2 and "no earlier pipeline" in capsys.readouterr().err
     assert main(_pipeline_argv(root, "--resume", "--redo", "m2t")) == 0
     printed = capsys.readouterr().out
     assert "to run again: m2t, eval_t2m, eval_m2t, bundle" in printed

@@ -242,6 +242,8 @@ def test_ablation_trains_each_row_once_and_reports_it(stage, tmp_path, capsys):
     from training.cli.main import main
 
     shared = {k: v for k, v in TINY_T2M.items() if not k.startswith("length.")}
+    from dataclasses import replace
+
     from training.ablation import T2MAblationRequest, run_t2m_ablation
 
     request = T2MAblationRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"],
@@ -256,9 +258,13 @@ def test_ablation_trains_each_row_once_and_reports_it(stage, tmp_path, capsys):
         assert config["model"]["condition_source"] == row["overrides"]["model.condition_source"]
         assert config["model"]["training_attention"] == row["overrides"]["model.training_attention"]
     weights = tmp_path / "work" / "bert" / "model.safetensors"
-    before = weights.stat().st_mtime_ns
-    run_t2m_ablation(request)  # finished rows are evaluated again, not retrained
-    assert weights.stat().st_mtime_ns == before
+    figures = tmp_path / "work" / "bert" / "ablation_figures.json"
+    before = weights.stat().st_mtime_ns, figures.stat().st_mtime_ns
+    again = run_t2m_ablation(request)  # continuing: finished rows are neither retrained nor re-evaluated
+    assert (weights.stat().st_mtime_ns, figures.stat().st_mtime_ns) == before
+    assert again["rows"] == result["rows"]
+    run_t2m_ablation(replace(request, repeats=2, rows=("bert",)))  # other evaluation settings: evaluated anew
+    assert figures.stat().st_mtime_ns != before[1] and weights.stat().st_mtime_ns == before[0]
     argv = ["ablation", "t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
             "--work", str(tmp_path / "w2"), "--json", str(tmp_path / "a.json")]
     assert main(argv + ["--rows", "nope"]) == 2

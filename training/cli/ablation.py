@@ -64,8 +64,9 @@ def run(args: argparse.Namespace) -> int:
     except (DataError, CheckpointError, BertFolderError, ValueError) as error:
         raise UserError(str(error)) from None
     if not result["complete"]:
-        print(f"stopped at row {result['stopped_at']!r} after --max-minutes {args.max_minutes:g}; run the same "
-              f"command again to continue ({args.json_path} is written once every row is done)")
+        why = "interrupted" if args.max_minutes is None else f"after --max-minutes {args.max_minutes:g}"
+        print(f"stopped at row {result['stopped_at']!r} ({why}); run the same command again to continue "
+              f"({args.json_path} is written once every row is done)")
         return 0
     print(write_ablation(args.json_path, result))
     return 0
