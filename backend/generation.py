@@ -40,7 +40,7 @@ class TextConditionEncoder:
 
     def __init__(self, lamp, config):
         self.lamp = lamp
-        self.source = getattr(config, "condition_source", "lamp_queries")
+        self.source = config.condition_source
         self._bert = None
 
     @torch.no_grad()

@@ -39,16 +39,11 @@ class AblationRow:
     overrides: dict
 
 
+_BIDIRECTIONAL = {"model.training_attention": "bidirectional", "model.inference_attention": "bidirectional"}
 T2M_ROWS: tuple[AblationRow, ...] = (
-    AblationRow("bert", "baseline (frozen BERT, mean-pooled)",
-                {"model.condition_source": "bert", "model.training_attention": "bidirectional",
-                 "model.inference_attention": "bidirectional"}),
-    AblationRow("lamp_text", "LaMP text features",
-                {"model.condition_source": "lamp_text", "model.training_attention": "bidirectional",
-                 "model.inference_attention": "bidirectional"}),
-    AblationRow("queries", "+ query tokens",
-                {"model.condition_source": "lamp_queries", "model.training_attention": "bidirectional",
-                 "model.inference_attention": "bidirectional"}),
+    AblationRow("bert", "baseline (frozen BERT, mean-pooled)", {"model.condition_source": "bert", **_BIDIRECTIONAL}),
+    AblationRow("lamp_text", "LaMP text features", {"model.condition_source": "lamp_text", **_BIDIRECTIONAL}),
+    AblationRow("queries", "+ query tokens", {"model.condition_source": "lamp_queries", **_BIDIRECTIONAL}),
     AblationRow("causal", "+ causal training (ours)",
                 {"model.condition_source": "lamp_queries", "model.training_attention": "causal",
                  "model.inference_attention": "causal"}),

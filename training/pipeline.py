@@ -202,8 +202,6 @@ def forget_steps(config: PipelineConfig, names: tuple[str, ...], log: Callable[[
     """Mark the named steps and their dependents unfinished, so the next run trains and evaluates
     them again (after a preset change, say). A training step's run folder is kept, renamed to
     <name>.replaced-<time>, never deleted. Returns the forgotten steps."""
-    import fcntl
-
     state_path = Path(config.work_dir) / STATE_FILE
     if not state_path.is_file():
         raise PipelineError(f"{config.work_dir}: no earlier pipeline there to redo steps of")
@@ -211,16 +209,16 @@ def forget_steps(config: PipelineConfig, names: tuple[str, ...], log: Callable[[
     redo = steps_to_redo(names)
     runs = _runs(config)
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    with open(state_path.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        current = json.loads(state_path.read_text()) if state_path.is_file() else {"config": config.to_dict(), "steps": {}}
+
+    def forget(current: dict) -> None:
         for name in redo:
             if name in runs and runs[name].exists():
                 kept = runs[name].with_name(f"{name}.replaced-{stamp}")
                 os.replace(runs[name], kept)
                 log(f"[pipeline] {name}: earlier run kept as {kept}")
             current["steps"].pop(name, None)
-        atomic_write_json(state_path, current)
+
+    _update_state(state_path, None, forget)
     log(f"[pipeline] to run again: {', '.join(redo)}")
     return redo
 
@@ -240,17 +238,25 @@ def _load_state(config: PipelineConfig) -> dict:
     return state
 
 
-def _record_step(state_path: Path, state: dict, name: str, record: dict) -> dict:
-    """Add a finished step to the record on disk, merging what other invocations (`--only` runs of
-    other steps at the same time) recorded meanwhile; returns the merged record."""
+def _update_state(state_path: Path, state: dict | None, change: Callable[[dict], None]) -> dict:
+    """Apply `change` to the record on disk (else to `state`) under a file lock and write it back,
+    so that `--only` runs of other steps at the same time keep what they recorded meanwhile."""
     import fcntl
 
     with open(state_path.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         current = json.loads(state_path.read_text()) if state_path.is_file() else state
-        current["steps"][name] = record
+        change(current)
         atomic_write_json(state_path, current)
     return current
+
+
+def _record_step(state_path: Path, state: dict, name: str, record: dict) -> dict:
+    """Add a finished step to the record on disk, merged with what others recorded meanwhile."""
+    def add(current: dict) -> None:
+        current["steps"][name] = record
+
+    return _update_state(state_path, state, add)
 
 
 def run_pipeline(config: PipelineConfig, only: tuple[str, ...] | None = None,

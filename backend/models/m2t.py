@@ -39,6 +39,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from backend.models.lamp import max_over_queries_similarity
 from backend.models.llm import load_llm
 
 
@@ -272,7 +273,7 @@ def rerank_by_lamp(lamp, query_outputs: torch.Tensor, candidates: Sequence[Seque
     text = lamp.encode_text(flat).to(motion.dtype)
     chosen, row = [], 0
     for index, options in enumerate(candidates):
-        scores = torch.einsum("cd,qd->cq", text[row:row + len(options)], motion[index]).amax(dim=1)
+        scores = max_over_queries_similarity(text[row:row + len(options)], motion[index:index + 1])[:, 0]
         chosen.append(options[int(scores.argmax())])
         row += len(options)
     return chosen

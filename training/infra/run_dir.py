@@ -78,18 +78,22 @@ class RunDirectory:
         atomic_write_text(self.metrics_path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in kept))
 
 
-def _with_new_train_defaults(previous: dict[str, Any]) -> dict[str, Any]:
-    """Training settings added to TrainConfig after a run started take their defaults, which
-    reproduce what the run did, so that it still resumes."""
+def _with_new_defaults(previous: dict[str, Any], sections: dict[str, type]) -> dict[str, Any]:
+    """Settings added to a section's dataclass (config key -> class) after a run started take
+    their defaults, which reproduce what the run did, so that it still resumes."""
     from dataclasses import MISSING, fields
 
-    from training.infra.config import TrainConfig
-
-    train = previous.get("train")
-    if not isinstance(train, dict):
-        return previous
-    added = {f.name: f.default for f in fields(TrainConfig) if f.name not in train and f.default is not MISSING}
-    return {**previous, "train": {**train, **added}} if added else previous
+    upgraded = dict(previous)
+    for key, config_type in sections.items():
+        section = previous.get(key)
+        if not isinstance(section, dict):
+            continue
+        added = {}
+        for f in fields(config_type):
+            if f.name not in section and (f.default is not MISSING or f.default_factory is not MISSING):
+                added[f.name] = f.default if f.default is not MISSING else f.default_factory()
+        upgraded[key] = {**section, **added}
+    return json.loads(json.dumps(upgraded))  # tuples become lists, as in the file
 
 
 def start_or_resume(
@@ -100,15 +104,15 @@ def start_or_resume(
     must_match: tuple[str, ...],
     is_main: bool,
     on_create=None,
-    upgrade=None,
+    model_config: type | None = None,
 ) -> dict[str, Any] | None:
     """Write a new run's config (and whatever `on_create(run)` adds), or check an existing one.
 
     Returns the existing run's config when resuming (for the stage's own further checks), None for
     a new run. A run with progress is never overwritten: it needs `resume`, and resuming with
     different settings (`must_match` keys of config.json) is refused, since the schedule and the
-    checkpoints would no longer agree. `upgrade(previous) -> previous` fills in settings added to the
-    code since the run started (with the defaults that reproduce what it did) before the comparison.
+    checkpoints would no longer agree. Settings added to TrainConfig (config key "train") or to
+    `model_config` (key "model") since the run started take their defaults before the comparison.
     Under torch.distributed only the main rank writes; callers put a barrier after this.
     """
     from training.infra.checkpoint import checkpoint_dirs
@@ -117,9 +121,10 @@ def start_or_resume(
     if run.exists() and has_progress:
         if not resume:
             raise FileExistsError(f"{run.path} already holds a run; pass --resume to continue it or choose another --out")
-        previous = _with_new_train_defaults(run.read_config())
-        if upgrade is not None:
-            previous = json.loads(json.dumps(upgrade(previous)))
+        from training.infra.config import TrainConfig
+
+        sections = {"train": TrainConfig, **({"model": model_config} if model_config is not None else {})}
+        previous = _with_new_defaults(run.read_config(), sections)
         config = json.loads(json.dumps(config))  # tuples become lists, as in the file
         for key in must_match:
             if previous.get(key) != config.get(key):

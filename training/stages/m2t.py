@@ -212,18 +212,10 @@ def _run_config(request: M2TRunRequest, preset: M2TPreset, reader, lamp: Trained
     }
 
 
-def _upgrade_config(previous: dict) -> dict:
-    """A run's config with model settings added since it started set to their defaults (which
-    reproduce what it did, e.g. `rerank` only affects decoding), so such a run still resumes."""
-    if "model" not in previous:
-        return previous
-    return {**previous, "model": M2TConfig.from_dict(previous["model"]).to_dict()}
-
-
 def _prepare_run(run: RunDirectory, request: M2TRunRequest, config: dict, context: DistContext) -> None:
     previous = start_or_resume(
         run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames"),
-        is_main=context.is_main, upgrade=_upgrade_config,
+        is_main=context.is_main, model_config=M2TConfig,
     )
     if previous is not None:
         if previous["builds_on"]["lamp_weights_sha256"] != config["builds_on"]["lamp_weights_sha256"]:

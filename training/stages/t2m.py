@@ -179,18 +179,10 @@ def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: Trained
     }
 
 
-def _upgrade_config(previous: dict) -> dict:
-    """A run's config with model settings added since it started set to their defaults (which
-    reproduce what it did), so such a run still resumes."""
-    if "model" not in previous:
-        return previous
-    return {**previous, "model": T2MConfig.from_dict(previous["model"]).to_dict()}
-
-
 def _prepare_run(run: RunDirectory, request: T2MRunRequest, config: dict, context: DistContext) -> None:
     previous = start_or_resume(
         run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames"),
-        is_main=context.is_main, upgrade=_upgrade_config,
+        is_main=context.is_main, model_config=T2MConfig,
     )
     if previous is not None and previous["builds_on"]["lamp_weights_sha256"] != config["builds_on"]["lamp_weights_sha256"]:
         raise ValueError(f"{run.config_path}: the LaMP weights differ from those the run started with")
