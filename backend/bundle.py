@@ -517,6 +517,13 @@ class _VQSource:
         return self.config.get("refines") or None
 
     @property
+    def model_config(self):
+        """The run's VQVAEConfig."""
+        from backend.models.vqvae import VQVAEConfig
+
+        return VQVAEConfig.from_dict(self.config["model"])
+
+    @property
     def refined_from(self) -> str | None:
         """Where the refined run's source lived (`vq --refine` records it in builds_on)."""
         return (self.config.get("builds_on") or {}).get("vq") or (self.refines or {}).get("run")
@@ -601,7 +608,7 @@ def _m2t_llm_entry(run: Path, model_llm: str, recorded: dict) -> dict:
 def _m2t_stage(run: Path, vq: _VQSource, lamp_weights: Path, lamp_model, skeleton: str) -> _M2TSource:
     """An M2T run (config.json, model.safetensors = projection + LoRA) checked against the bundle:
     trained on exactly its LaMP weights (and VQ encoder), query width and count of its LaMP."""
-    from backend.models.m2t import M2TConfig
+    from backend.models.m2t import M2TConfig, is_trained_tensor
 
     config = _read_run(run, "m2t")
     weights = _run_weights(run, (WEIGHTS,))
@@ -623,8 +630,14 @@ def _m2t_stage(run: Path, vq: _VQSource, lamp_weights: Path, lamp_model, skeleto
     if (model.query_dim, model.num_queries) != (hidden, queries):
         raise BundleError(f"{run / CONFIG}: query_dim {model.query_dim} x num_queries {model.num_queries} != the "
                           f"LaMP stage's {hidden} x {queries}")
+    if model.reads_motion_tokens:
+        code_dim, downsample = vq.model_config.code_dim, vq.model_config.downsample
+        max_frames = int(config.get("max_frames", 196))
+        if model.motion_dim != code_dim or model.max_motion_tokens < -(-max_frames // downsample):
+            raise BundleError(f"{run / CONFIG}: the captioner reads {model.max_motion_tokens} VQ tokens of width "
+                              f"{model.motion_dim}; the VQ stage gives {-(-max_frames // downsample)} of width {code_dim}")
     state = _load_safetensors(weights)
-    foreign = sorted(k for k in state if not (k.startswith("projection.") or ".lora_" in k))
+    foreign = sorted(k for k in state if not is_trained_tensor(k))
     if foreign or "projection.weight" not in state:
         raise BundleError(f"{weights}: expected the captioner's projection and LoRA tensors only"
                           + (f"; found {foreign[:3]}" if foreign else "; no projection.weight"))

@@ -61,14 +61,16 @@ def main() -> None:
     captioner, trained = _captioner(args.run)
     config = captioner.config
     generator = torch.Generator().manual_seed(0)
-    if trained is not None:  # real query outputs of random (normalised) motions through the run's LaMP
-        from backend.models.m2t import lamp_query_outputs
+    if trained is not None:  # what the captioner reads of random (normalised) motions through the run's LaMP
+        from backend.models.m2t import captioner_inputs
 
         motion = torch.randn(args.batch, 196, trained.lamp.normalizer.mean.shape[0], generator=generator)
         tokens = trained.lamp.encoder(motion, torch.full((args.batch,), 196))
-        queries = lamp_query_outputs(trained.lamp.model, tokens.features, tokens.lengths)
+        inputs = captioner_inputs(trained.lamp.model, tokens.features, tokens.lengths, config.reads_motion_tokens)
     else:
-        queries = torch.randn(args.batch, config.num_queries, config.query_dim, generator=generator)
+        from backend.models.m2t import CaptionerInputs
+
+        inputs = CaptionerInputs(torch.randn(args.batch, config.num_queries, config.query_dim, generator=generator))
 
     def count_tokens(texts: list[str]) -> float:
         return statistics.mean(len(captioner.tokenizer(t, add_special_tokens=False)["input_ids"]) for t in texts)
@@ -82,7 +84,7 @@ def main() -> None:
     times = {}
     for label, beams, batch, rerank in rows:
         wall, _, texts = _median_time(
-            lambda: captioner.caption(queries[:batch], beams=beams, max_new_tokens=args.max_new_tokens, rerank=rerank),
+            lambda: captioner.caption(inputs[:batch], beams=beams, max_new_tokens=args.max_new_tokens, rerank=rerank),
             args.repeats)
         times[label] = wall / batch
         print(f"{label:>22}: {wall / batch:.3f} s per motion ({count_tokens(texts):.1f} tokens per caption)")
@@ -93,12 +95,12 @@ def main() -> None:
     if args.train_batch > 0:
         batch = args.train_batch
         texts = [CAPTIONS[i % len(CAPTIONS)] for i in range(batch)]
-        step_queries = queries[:1].expand(batch, -1, -1).contiguous()
+        step_inputs = inputs[[0] * batch]
         optimizer = torch.optim.AdamW([p for p in captioner.parameters() if p.requires_grad], lr=1e-4)
         captioner.train()
 
         def step():
-            loss, _ = captioner(step_queries, texts)
+            loss, _ = captioner(step_inputs, texts)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

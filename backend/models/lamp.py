@@ -685,10 +685,14 @@ class LampModel(nn.Module):
         """Query outputs (B, Q, H) -> normalised per-query motion embeddings (B, Q, D)."""
         return F.normalize(self.query_projection(query_outputs), dim=-1)
 
+    def motion_embedding_of(self, query_outputs: torch.Tensor) -> MotionEmbedding:
+        """Query outputs (B, Q, H) -> MotionEmbedding(pooled (B, D), queries (B, Q, D))."""
+        per_query = self.motion_embedding_from_queries(query_outputs)
+        return MotionEmbedding(pooled=F.normalize(per_query.mean(dim=1), dim=-1), queries=per_query)
+
     def motion_features(self, features: torch.Tensor, lengths: torch.Tensor) -> MotionEmbedding:
         """Query-only pass cross-attending to VQ features (B, N, C) with `lengths` (B,) real tokens."""
-        per_query = self.motion_embedding_from_queries(self.query_outputs(features, lengths))
-        return MotionEmbedding(pooled=F.normalize(per_query.mean(dim=1), dim=-1), queries=per_query)
+        return self.motion_embedding_of(self.query_outputs(features, lengths))
 
     def encode_text(self, texts: Sequence[str]) -> torch.Tensor:
         """Captions -> (B, D) normalised text embeddings."""

@@ -1,7 +1,9 @@
 """LaMP-M2T: motion captioning with a causal language model behind a soft prefix (paper §3.4).
 
     query outputs of the frozen LaMP Q-Former (B, Q, H)
-      -> Linear(H -> E)                      the only new layer: Q soft tokens in the LLM's input space
+      -> Linear(H -> E)                      Q soft tokens in the LLM's input space
+    [+ frozen VQ encoder tokens (B, N, C), averaged over windows of k
+      -> LayerNorm + Linear(C -> E)          ceil(N_max / k) soft tokens, a learned pad past the clip]
       -> [prefix; caption tokens; EOS] -> causal LLM with LoRA (peft) on q_proj / v_proj
 
 Training target: the caption followed by the end-of-sequence token; the prefix positions and the
@@ -10,21 +12,28 @@ padding are masked out of the loss. Decoding: greedy or beam search over a batch
 finished beam LaMP's motion-text similarity ranks first (`rerank_by_lamp`; `M2TConfig.rerank`):
 on the corpus this names the right action families more often than the likeliest beam.
 
-Trained parameters: the projection and the LoRA adapter only. `Captioner.state_dict()` holds just
+The bracketed part is ours, off by default (`M2TConfig.motion_token_stride` 0, the paper's prefix).
+The query tokens summarise a clip as a whole: on the corpus a probe on them names the families of
+held-out two- and three-action clips 64% and 28% of the time, against 88% and 86% for a probe on the
+VQ encoder's tokens, which keep when each action happens. With the tokens behind the queries the LLM
+can read the order of a composition as well as LaMP's summary of it.
+
+Trained parameters: the projections (and the motion-token pad) and the LoRA adapter only. `Captioner.state_dict()` holds just
 those, so checkpoints, model.safetensors and bundles never copy the base LLM (which is referenced by
 its source, see backend/models/llm.py). The base LLM's weights stay bit-identical.
 
-LaMP stays frozen: its query outputs for a clip never change, so a trainer can compute them once per
-clip and train on the cache. The paper's option of fine-tuning the Q-Former together with the
+LaMP stays frozen: its query outputs (and the VQ tokens) for a clip never change, so a trainer can
+compute them once per clip and train on the cache (`CaptionerInputs`). The paper's option of fine-tuning the Q-Former together with the
 captioner is not offered (it would forbid the cache and triple the cost of a step on a CPU).
 
 Shapes: B batch, Q queries, H LaMP hidden width, E the LLM's embedding width, T caption tokens.
 
 Entry points for the backend:
     load_captioner(config, weights, lamp_model=None, device="cpu", cache_dir=None) -> Captioner
-    Captioner.caption(query_outputs=None, *, features=None, lengths=None, beams=None,
+    Captioner.caption(inputs=None, *, features=None, lengths=None, beams=None,
                       max_new_tokens=None, rerank=None) -> list[str]
     Captioner.caption_candidates(...) -> list[list[str]]   every finished beam, likeliest first
+    captioner_inputs(lamp_model, features, lengths) -> CaptionerInputs   what the captioner reads
     lamp_query_outputs(lamp_model, features, lengths) -> (B, Q, H)
 """
 
@@ -59,11 +68,19 @@ class M2TConfig:
     # motion-text similarity matches best to the motion, rather than the most likely one. The
     # beams come for free; scoring them is one small text-encoder pass (see `rerank_by_lamp`).
     rerank: bool = True
+    # Beyond the paper (see the module docstring): k >= 1 puts the frozen VQ encoder's tokens,
+    # averaged over windows of k, behind the queries in the prefix; 0 = the queries alone.
+    motion_token_stride: int = 0
+    motion_dim: int = 512  # width C of the VQ encoder's tokens
+    max_motion_tokens: int = 49  # VQ tokens of the longest clip (max frames / the VQ's downsampling)
 
     def __post_init__(self) -> None:
-        for name in ("query_dim", "num_queries", "lora_rank", "max_caption_tokens", "beams", "max_new_tokens"):
+        for name in ("query_dim", "num_queries", "lora_rank", "max_caption_tokens", "beams", "max_new_tokens",
+                     "motion_dim", "max_motion_tokens"):
             if getattr(self, name) < 1:
                 raise ValueError(f"M2TConfig.{name} must be >= 1; got {getattr(self, name)}")
+        if self.motion_token_stride < 0:
+            raise ValueError(f"M2TConfig.motion_token_stride must be >= 0; got {self.motion_token_stride}")
         if not 0.0 <= self.lora_dropout < 1.0:
             raise ValueError(f"M2TConfig.lora_dropout must be in [0, 1); got {self.lora_dropout}")
         if not self.lora_targets:
@@ -84,6 +101,79 @@ class M2TConfig:
             values["lora_targets"] = tuple(values["lora_targets"])
         return cls(**values)
 
+    @property
+    def reads_motion_tokens(self) -> bool:
+        return self.motion_token_stride > 0
+
+    @property
+    def motion_prefix_tokens(self) -> int:
+        """Soft tokens that the VQ tokens take in the prefix (0 when they are not read)."""
+        return -(-self.max_motion_tokens // self.motion_token_stride) if self.reads_motion_tokens else 0
+
+
+@dataclass(frozen=True)
+class CaptionerInputs:
+    """What the captioner reads of a batch of motions, all computed by frozen models: LaMP's query
+    outputs (B, Q, H) and, for a captioner that reads them, the VQ encoder's tokens (B, N, C), zero
+    past each clip's `lengths` (B,). Index it like a tensor to take rows."""
+
+    queries: torch.Tensor
+    tokens: torch.Tensor | None = None
+    lengths: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.queries.ndim != 3:
+            raise ValueError(f"query outputs must be (batch, queries, width); got {tuple(self.queries.shape)}")
+        if (self.tokens is None) != (self.lengths is None):
+            raise ValueError("VQ tokens and their lengths come together")
+        if self.tokens is not None and (self.tokens.ndim != 3 or self.lengths.shape != (self.queries.shape[0],)
+                                        or self.tokens.shape[0] != self.queries.shape[0]):
+            raise ValueError(f"VQ tokens must be (batch, tokens, width) with one length per clip; got "
+                             f"{tuple(self.tokens.shape)} and {tuple(self.lengths.shape)} for "
+                             f"{self.queries.shape[0]} clips")
+
+    def __len__(self) -> int:
+        return self.queries.shape[0]
+
+    def __getitem__(self, rows) -> "CaptionerInputs":
+        if not isinstance(rows, slice):
+            rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        if self.tokens is None:
+            return CaptionerInputs(self.queries[rows])
+        return CaptionerInputs(self.queries[rows], self.tokens[rows], self.lengths[rows])
+
+    def to(self, device: torch.device | str) -> "CaptionerInputs":
+        if self.tokens is None:
+            return CaptionerInputs(self.queries.to(device))
+        return CaptionerInputs(self.queries.to(device), self.tokens.to(device), self.lengths.to(device))
+
+    @staticmethod
+    def cat(parts: Sequence["CaptionerInputs"]) -> "CaptionerInputs":
+        """Rows of several batches in one (VQ tokens zero-padded to the longest)."""
+        queries = torch.cat([part.queries for part in parts])
+        if any(part.tokens is None for part in parts):
+            return CaptionerInputs(queries)
+        longest = max(part.tokens.shape[1] for part in parts)
+        tokens = torch.cat([nn.functional.pad(part.tokens, (0, 0, 0, longest - part.tokens.shape[1])) for part in parts])
+        return CaptionerInputs(queries, tokens, torch.cat([part.lengths for part in parts]))
+
+
+def as_captioner_inputs(inputs: "CaptionerInputs | torch.Tensor") -> CaptionerInputs:
+    """A tensor of query outputs (B, Q, H) is the input of a captioner that reads only those."""
+    return inputs if isinstance(inputs, CaptionerInputs) else CaptionerInputs(inputs)
+
+
+@torch.no_grad()
+def captioner_inputs(lamp_model, features: torch.Tensor, lengths: torch.Tensor,
+                     with_tokens: bool = True) -> CaptionerInputs:
+    """The frozen LaMP's query outputs for frozen-VQ features (B, N, C) with `lengths` (B,) real
+    tokens, and (`with_tokens`) the features themselves, zeroed past each length."""
+    queries = lamp_query_outputs(lamp_model, features, lengths)
+    if not with_tokens:
+        return CaptionerInputs(queries)
+    real = torch.arange(features.shape[1], device=features.device)[None] < lengths[:, None]
+    return CaptionerInputs(queries, features * real[..., None], lengths)
+
 
 @torch.no_grad()
 def lamp_query_outputs(lamp_model, features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
@@ -92,8 +182,9 @@ def lamp_query_outputs(lamp_model, features: torch.Tensor, lengths: torch.Tensor
     return lamp_model.query_outputs(features, lengths)
 
 
-def _is_adapter_or_projection(name: str) -> bool:
-    return name.startswith("projection.") or ".lora_" in name
+def is_trained_tensor(name: str) -> bool:
+    """Is `name` one of the tensors a captioner trains and saves (projections, pad, LoRA)?"""
+    return name.startswith(("projection.", "motion_projection.")) or name == "motion_padding" or ".lora_" in name
 
 
 class Captioner(nn.Module):
@@ -108,6 +199,11 @@ class Captioner(nn.Module):
         self.tokenizer = tokenizer
         embedding_width = llm.get_input_embeddings().embedding_dim
         self.projection = nn.Linear(config.query_dim, embedding_width)
+        if config.reads_motion_tokens:
+            self.motion_projection = nn.Sequential(nn.LayerNorm(config.motion_dim),
+                                                   nn.Linear(config.motion_dim, embedding_width))
+            # stands in for the windows past a clip's end, so that every prefix has one length
+            self.motion_padding = nn.Parameter(torch.zeros(embedding_width))
         lora = LoraConfig(r=config.lora_rank, lora_alpha=config.lora_alpha, lora_dropout=config.lora_dropout,
                           target_modules=list(config.lora_targets), bias="none", task_type="CAUSAL_LM")
         try:
@@ -115,7 +211,7 @@ class Captioner(nn.Module):
         except ValueError as error:  # e.g. no module called q_proj in this architecture
             raise ValueError(f"cannot put LoRA on {list(config.lora_targets)} of this LLM: {error}") from None
         for name, param in self.named_parameters():
-            param.requires_grad_(_is_adapter_or_projection(name))
+            param.requires_grad_(is_trained_tensor(name))
         self._trained = tuple(name for name, param in self.named_parameters() if param.requires_grad)
         self.lamp = lamp
         if lamp is not None:
@@ -163,12 +259,41 @@ class Captioner(nn.Module):
     def device(self) -> torch.device:
         return self.projection.weight.device
 
-    def prefix(self, query_outputs: torch.Tensor) -> torch.Tensor:
-        """(B, Q, H) LaMP query outputs -> (B, Q, E) soft prefix tokens."""
-        if query_outputs.ndim != 3 or query_outputs.shape[2] != self.config.query_dim:
+    def prefix(self, inputs: CaptionerInputs | torch.Tensor) -> torch.Tensor:
+        """CaptionerInputs (or (B, Q, H) query outputs alone) -> (B, P, E) soft prefix tokens:
+        P = Q, plus `motion_prefix_tokens` for a captioner that reads the VQ tokens."""
+        inputs = as_captioner_inputs(inputs)
+        queries = inputs.queries
+        if queries.shape[2] != self.config.query_dim:
             raise ValueError(f"query outputs must be (batch, queries, {self.config.query_dim}); "
-                             f"got {tuple(query_outputs.shape)}")
-        return self.projection(query_outputs.to(self.device, self.projection.weight.dtype))
+                             f"got {tuple(queries.shape)}")
+        dtype = self.projection.weight.dtype
+        prefix = self.projection(queries.to(self.device, dtype))
+        if not self.config.reads_motion_tokens:
+            return prefix
+        return torch.cat([prefix, self._motion_prefix(inputs, dtype)], dim=1)
+
+    def _motion_prefix(self, inputs: CaptionerInputs, dtype: torch.dtype) -> torch.Tensor:
+        """(B, ceil(N_max / k), E): each window of k real VQ tokens averaged and projected; the pad past
+        a clip's end. Each row depends on its own clip only."""
+        config = self.config
+        if inputs.tokens is None:
+            raise ValueError("this captioner reads the VQ encoder's tokens as well as the query outputs: pass "
+                             "CaptionerInputs with tokens (backend.models.m2t.captioner_inputs)")
+        tokens, lengths = inputs.tokens.to(self.device, dtype), inputs.lengths.to(self.device)
+        batch, count, width = tokens.shape
+        if width != config.motion_dim or count > config.max_motion_tokens or int(lengths.max()) > count:
+            raise ValueError(f"VQ tokens must be (batch, at most {config.max_motion_tokens}, {config.motion_dim}) "
+                             f"with lengths within them; got {tuple(tokens.shape)}, longest {int(lengths.max())}")
+        stride, windows = config.motion_token_stride, config.motion_prefix_tokens
+        real = torch.arange(count, device=self.device)[None] < lengths[:, None]
+        tokens = nn.functional.pad(tokens * real[..., None], (0, 0, 0, windows * stride - count))
+        sums = tokens.view(batch, windows, stride, width).sum(dim=2)
+        starts = torch.arange(windows, device=self.device)[None] * stride
+        in_window = (lengths[:, None] - starts).clamp(min=0, max=stride)  # (B, windows) real tokens
+        means = sums / in_window.clamp(min=1)[..., None].to(dtype)
+        projected = self.motion_projection(means)
+        return torch.where((in_window > 0)[..., None], projected, self.motion_padding.to(projected.dtype))
 
     def tokenize_targets(self, captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """Captions -> (B, T) token ids of caption + EOS (truncated to max_caption_tokens, the EOS
@@ -185,15 +310,16 @@ class Captioner(nn.Module):
             mask[i, : len(row)] = True
         return ids, mask
 
-    def forward(self, query_outputs: torch.Tensor, captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, inputs: CaptionerInputs | torch.Tensor, captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """The training loss (through forward, so that DDP synchronises the gradients): see `loss`."""
-        return self.loss(query_outputs, captions)
+        return self.loss(inputs, captions)
 
-    def loss(self, query_outputs: torch.Tensor, captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    def loss(self, inputs: CaptionerInputs | torch.Tensor, captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean next-token cross-entropy over the caption + EOS tokens; returns (loss, token accuracy)."""
-        if len(captions) != query_outputs.shape[0]:
-            raise ValueError(f"{query_outputs.shape[0]} motions but {len(captions)} captions")
-        prefix = self.prefix(query_outputs)  # (B, Q, E)
+        inputs = as_captioner_inputs(inputs)
+        if len(captions) != len(inputs):
+            raise ValueError(f"{len(inputs)} motions but {len(captions)} captions")
+        prefix = self.prefix(inputs)  # (B, P, E)
         ids, mask = self.tokenize_targets(captions)
         ids, mask = ids.to(self.device), mask.to(self.device)
         tokens = self.llm.get_input_embeddings()(ids)  # (B, T, E)
@@ -201,7 +327,7 @@ class Captioner(nn.Module):
         attention = torch.cat([torch.ones(prefix.shape[:2], dtype=torch.long, device=self.device), mask.long()], 1)
         labels = torch.cat([torch.full(prefix.shape[:2], -100, dtype=torch.long, device=self.device),
                             ids.masked_fill(~mask, -100)], dim=1)
-        logits = self.llm(inputs_embeds=embeds, attention_mask=attention).logits  # (B, Q + T, V)
+        logits = self.llm(inputs_embeds=embeds, attention_mask=attention).logits  # (B, P + T, V)
         # position t predicts token t + 1; only caption and EOS targets count
         shifted_logits, targets = logits[:, :-1].float(), labels[:, 1:]
         loss = nn.functional.cross_entropy(shifted_logits.flatten(0, 1), targets.flatten(), ignore_index=-100)
@@ -210,26 +336,27 @@ class Captioner(nn.Module):
         return loss, accuracy
 
     @torch.no_grad()
-    def caption(self, query_outputs: torch.Tensor | None = None, *, features: torch.Tensor | None = None,
+    def caption(self, inputs: CaptionerInputs | torch.Tensor | None = None, *, features: torch.Tensor | None = None,
                 lengths: torch.Tensor | None = None, beams: int | None = None,
                 max_new_tokens: int | None = None, rerank: bool | None = None) -> list[str]:
-        """Captions of a batch of motions: LaMP query outputs (B, Q, H), or frozen-VQ features (B, N, C)
-        with token `lengths` (B,) when built with a LaMP model. beams 1 = greedy; default the config's.
-        `rerank` (default the config's) picks among the beams with LaMP when there is a LaMP model."""
-        query_outputs = self._query_outputs(query_outputs, features, lengths)
+        """Captions of a batch of motions: CaptionerInputs (or LaMP query outputs (B, Q, H) for a
+        captioner that reads only those), or frozen-VQ features (B, N, C) with token `lengths` (B,)
+        when built with a LaMP model. beams 1 = greedy; default the config's. `rerank` (default the
+        config's) picks among the beams with LaMP when there is a LaMP model."""
+        inputs = self._inputs(inputs, features, lengths)
         beams = self.config.beams if beams is None else int(beams)
-        candidates = self.caption_candidates(query_outputs, beams=beams, max_new_tokens=max_new_tokens)
+        candidates = self.caption_candidates(inputs, beams=beams, max_new_tokens=max_new_tokens)
         rerank = self.config.rerank if rerank is None else bool(rerank)
         if rerank and beams > 1 and self.lamp is not None:
-            return rerank_by_lamp(self.lamp, query_outputs, candidates)
+            return rerank_by_lamp(self.lamp, inputs, candidates)
         return [options[0] for options in candidates]
 
     @torch.no_grad()
-    def caption_candidates(self, query_outputs: torch.Tensor | None = None, *, features: torch.Tensor | None = None,
-                           lengths: torch.Tensor | None = None, beams: int | None = None,
-                           max_new_tokens: int | None = None) -> list[list[str]]:
+    def caption_candidates(self, inputs: CaptionerInputs | torch.Tensor | None = None, *,
+                           features: torch.Tensor | None = None, lengths: torch.Tensor | None = None,
+                           beams: int | None = None, max_new_tokens: int | None = None) -> list[list[str]]:
         """Every finished beam per motion, most likely first: B lists of `beams` captions (greedy: one)."""
-        query_outputs = self._query_outputs(query_outputs, features, lengths)
+        inputs = self._inputs(inputs, features, lengths)
         beams = self.config.beams if beams is None else int(beams)
         max_new_tokens = self.config.max_new_tokens if max_new_tokens is None else int(max_new_tokens)
         if beams < 1 or max_new_tokens < 1:
@@ -237,7 +364,7 @@ class Captioner(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            prefix = self.prefix(query_outputs)
+            prefix = self.prefix(inputs)
             attention = torch.ones(prefix.shape[:2], dtype=torch.long, device=self.device)
             out = self.llm.generate(
                 inputs_embeds=prefix, attention_mask=attention, max_new_tokens=max_new_tokens, num_beams=beams,
@@ -250,21 +377,23 @@ class Captioner(nn.Module):
         texts = [" ".join(text.split()) for text in self.tokenizer.batch_decode(out, skip_special_tokens=True)]
         return [texts[row:row + beams] for row in range(0, len(texts), beams)]
 
-    def _query_outputs(self, query_outputs, features, lengths) -> torch.Tensor:
-        if query_outputs is not None:
-            return query_outputs
+    def _inputs(self, inputs, features, lengths) -> CaptionerInputs:
+        if inputs is not None:
+            return as_captioner_inputs(inputs)
         if features is None or lengths is None:
-            raise ValueError("caption needs query_outputs, or features and lengths")
+            raise ValueError("caption needs CaptionerInputs (or query outputs), or features and lengths")
         if self.lamp is None:
-            raise ValueError("this captioner has no LaMP model: pass query_outputs")
-        return lamp_query_outputs(self.lamp, features.to(self.device), lengths.to(self.device))
+            raise ValueError("this captioner has no LaMP model: pass CaptionerInputs")
+        return captioner_inputs(self.lamp, features.to(self.device), lengths.to(self.device),
+                                with_tokens=self.config.reads_motion_tokens)
 
 
 @torch.no_grad()
-def rerank_by_lamp(lamp, query_outputs: torch.Tensor, candidates: Sequence[Sequence[str]]) -> list[str]:
+def rerank_by_lamp(lamp, inputs: CaptionerInputs | torch.Tensor, candidates: Sequence[Sequence[str]]) -> list[str]:
     """Per motion, the candidate caption whose LaMP text embedding is most similar to the motion's
     (max over its query embeddings, LaMP's retrieval score); ties keep the earlier (likelier) one.
-    query_outputs (B, Q, H), candidates B lists of captions."""
+    inputs: CaptionerInputs or query outputs (B, Q, H); candidates B lists of captions."""
+    query_outputs = as_captioner_inputs(inputs).queries
     if len(candidates) != query_outputs.shape[0]:
         raise ValueError(f"{len(candidates)} candidate lists for {query_outputs.shape[0]} motions")
     reference = next(lamp.parameters())

@@ -158,9 +158,10 @@ TINY_M2T = {"lora_rank": 4, "lora_alpha": 8, "lora_dropout": 0.0, "max_caption_t
             "max_new_tokens": 6}
 
 
-def write_tiny_m2t_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0) -> Path:
+def write_tiny_m2t_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0, m2t_settings: dict | None = None) -> Path:
     """An M2T run folder (as `python -m training m2t` writes it) on the given tiny LaMP run: a tiny
-    random Llama (root/tiny-llm) and a random projection + LoRA adapter (moved off LoRA's zero start)."""
+    random Llama (root/tiny-llm) and a random projection + LoRA adapter (moved off LoRA's zero start).
+    `m2t_settings`: more M2TConfig fields (e.g. motion_token_stride; the widths then follow the tiny VQ)."""
     from backend.models.m2t import M2TConfig, build_captioner
 
     root = Path(root)
@@ -169,8 +170,15 @@ def write_tiny_m2t_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0) 
         write_tiny_captioner_llm(llm)
     lamp_config = json.loads((Path(lamp_run) / "config.json").read_text())["model"]
     bert_config = json.loads((Path(lamp_config["bert_path"]) / "config.json").read_text())
+    settings = dict(m2t_settings or {})
+    if settings.get("motion_token_stride"):
+        from backend.models.vqvae import VQVAEConfig
+
+        vq_config = VQVAEConfig.from_dict(json.loads((Path(vq_run) / "config.json").read_text())["model"])
+        settings.setdefault("motion_dim", vq_config.code_dim)
+        settings.setdefault("max_motion_tokens", -(-196 // vq_config.downsample))
     config = M2TConfig(llm=str(llm.resolve()), query_dim=bert_config["hidden_size"],
-                       num_queries=lamp_config["num_queries"], **TINY_M2T)
+                       num_queries=lamp_config["num_queries"], **{**TINY_M2T, **settings})
     torch.manual_seed(seed)
     captioner = build_captioner(config)
     generator = torch.Generator().manual_seed(seed + 1)
@@ -194,17 +202,18 @@ def write_tiny_m2t_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0) 
     return run
 
 
-def make_tiny_full_bundle(root: Path, seed: int = 0, t2m_sizes: dict | None = None, with_m2t: bool = False) -> Path:
+def make_tiny_full_bundle(root: Path, seed: int = 0, t2m_sizes: dict | None = None, with_m2t: bool = False,
+                          m2t_settings: dict | None = None) -> Path:
     """A tiny random vq + lamp + t2m bundle (with a length estimator) under `root`, in seconds.
     `t2m_sizes` replaces TINY_T2M (e.g. the small preset's width and depth, for benchmarks). With
     `with_m2t` it also holds a captioner on a tiny random Llama (captions are random words); without,
-    captioning answers "no m2t stage" (409 over HTTP)."""
+    captioning answers "no m2t stage" (409 over HTTP). `m2t_settings`: see write_tiny_m2t_run."""
     from backend.bundle import write_bundle
 
     root = Path(root)
     vq_run, lamp_run = write_tiny_runs(root, seed)
     t2m_run = write_tiny_t2m_run(root, vq_run, lamp_run, seed, sizes=t2m_sizes)
-    m2t_run = write_tiny_m2t_run(root, vq_run, lamp_run, seed) if with_m2t else None
+    m2t_run = write_tiny_m2t_run(root, vq_run, lamp_run, seed, m2t_settings) if with_m2t else None
     out = root / f"full-bundle-{seed}"
     write_bundle(out, vq_run=vq_run, lamp_run=lamp_run, t2m_run=t2m_run, m2t_run=m2t_run)
     return out

@@ -208,6 +208,24 @@ def test_caption_joints_and_features_alone_and_batched(engine):
     assert engine.caption([long], beams=1) == engine.caption([long[:197]], beams=1)
 
 
+def test_a_captioner_reading_vq_tokens_is_bundled_and_captions_alone_as_batched(tmp_path):
+    from safetensors.torch import load_file
+
+    bundle_dir = make_tiny_full_bundle(tmp_path, with_m2t=True, m2t_settings={"motion_token_stride": 2})
+    stored = load_file(str(bundle_dir / "m2t" / "model.safetensors"))
+    assert "motion_padding" in stored and any(k.startswith("motion_projection.") for k in stored)
+    tokens_engine = Engine(bundle_dir, device="cpu", batching=False)
+    motions = [_joints(30, 0), _features(196, 3), _joints(300, 4)]
+    batched = tokens_engine.caption(motions, beams=1)
+    assert batched == [tokens_engine.caption(m, beams=1)[0] for m in motions]
+    assert tokens_engine.caption([motions[2][:197]], beams=1) == batched[2:]
+    # a captioner that reads more tokens than the VQ stage gives, or of another width, is refused
+    run = tmp_path / "m2t-0"
+    narrow = _patched_run(run, tmp_path / "narrow", lambda c: c["model"].update(motion_dim=8))
+    with pytest.raises(BundleError, match="width 8"):
+        write_bundle(tmp_path / "b-narrow", vq_run=tmp_path / "vq-0", lamp_run=tmp_path / "lamp-0", m2t_run=narrow)
+
+
 def test_max_new_tokens_bounds_the_caption(engine):
     short = engine.caption([_features(40, 5)], beams=1, max_new_tokens=2)[0]
     full = engine.caption([_features(40, 5)], beams=1, max_new_tokens=6)[0]

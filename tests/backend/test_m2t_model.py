@@ -26,6 +26,20 @@ def _captioner(folder, query_dim: int = 16, num_queries: int = 4, seed: int = 0)
     return build_captioner(M2TConfig(llm=str(folder), query_dim=query_dim, num_queries=num_queries, max_new_tokens=6))
 
 
+def _train(captioner, inputs, steps: int = 40) -> list[float]:
+    """AdamW on the trainable tensors for `steps` steps on CAPTIONS; the losses."""
+    optimizer = torch.optim.AdamW([p for p in captioner.parameters() if p.requires_grad], lr=3e-2)
+    captioner.train()
+    losses = []
+    for _ in range(steps):
+        loss, _ = captioner(inputs, CAPTIONS)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    return losses
+
+
 def test_only_projection_and_lora_train_and_base_stays_identical(llm_folder):
     captioner = _captioner(llm_folder)
     trainable = [name for name, p in captioner.named_parameters() if p.requires_grad]
@@ -33,15 +47,7 @@ def test_only_projection_and_lora_train_and_base_stays_identical(llm_folder):
     assert any("q_proj.lora_A" in name for name in trainable) and any("v_proj.lora_B" in name for name in trainable)
     base = {name: p.detach().clone() for name, p in captioner.named_parameters() if not p.requires_grad}
     queries = torch.randn(len(CAPTIONS), 4, 16, generator=torch.Generator().manual_seed(1))
-    optimizer = torch.optim.AdamW([p for p in captioner.parameters() if p.requires_grad], lr=3e-2)
-    captioner.train()
-    losses = []
-    for _ in range(40):
-        loss, _ = captioner(queries, CAPTIONS)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        losses.append(float(loss.detach()))
+    losses = _train(captioner, queries)
     assert losses[-1] < 0.7 * losses[0], losses[::10]
     for name, p in captioner.named_parameters():
         if name in base:
@@ -176,3 +182,74 @@ def test_packaged_smollm2_converts_once_and_captions(tmp_path, monkeypatch):
     assert 0 < trained < 0.02 * total
     out = captioner.caption(torch.randn(2, 3, 8), beams=2)
     assert len(out) == 2 and all(isinstance(text, str) for text in out)
+
+
+def _reading_tokens(folder, stride: int = 2, seed: int = 0):
+    from backend.models.m2t import M2TConfig, build_captioner
+
+    torch.manual_seed(seed)
+    return build_captioner(M2TConfig(llm=str(folder), query_dim=16, num_queries=4, max_new_tokens=6,
+                                     motion_token_stride=stride, motion_dim=8, max_motion_tokens=5))
+
+
+def _inputs(seed: int = 6):
+    from backend.models.m2t import CaptionerInputs
+
+    generator = torch.Generator().manual_seed(seed)
+    lengths = torch.tensor([5, 3, 1, 4])
+    tokens = torch.randn(4, 5, 8, generator=generator)
+    tokens[torch.arange(5)[None] >= lengths[:, None]] = 0.0
+    return CaptionerInputs(torch.randn(4, 4, 16, generator=generator), tokens, lengths)
+
+
+def test_vq_tokens_follow_the_queries_in_the_prefix_window_by_window(llm_folder):
+    from backend.models.m2t import CaptionerInputs
+
+    captioner = _reading_tokens(llm_folder).eval()
+    with torch.no_grad():
+        captioner.motion_padding.normal_()
+    inputs = _inputs()
+    with torch.no_grad():
+        prefix = captioner.prefix(inputs)
+        assert prefix.shape == (4, 4 + 3, captioner.projection.out_features)  # 5 tokens in windows of 2
+        assert torch.allclose(prefix[:, :4], captioner.projection(inputs.queries))
+        # window averages of real tokens only; the learned pad past the clip's end
+        first = captioner.motion_projection(inputs.tokens[1, 0:2].mean(0))
+        second = captioner.motion_projection(inputs.tokens[1, 2:3].mean(0))
+        assert torch.allclose(prefix[1, 4], first, atol=1e-6) and torch.allclose(prefix[1, 5], second, atol=1e-6)
+        assert torch.equal(prefix[1, 6], captioner.motion_padding) and torch.equal(prefix[2, 5], captioner.motion_padding)
+        # a clip's prefix depends on its own real tokens only: not on its batch, padding or junk past its end
+        assert torch.allclose(captioner.prefix(inputs[1:2])[0], prefix[1], atol=1e-6)
+        shorter = CaptionerInputs(inputs.queries[1:3], inputs.tokens[1:3, :3], inputs.lengths[1:3])
+        assert torch.allclose(captioner.prefix(shorter), prefix[1:3], atol=1e-6)
+        junk = inputs.tokens.clone()
+        junk[2, 1:] = 9.0
+        assert torch.allclose(captioner.prefix(CaptionerInputs(inputs.queries, junk, inputs.lengths))[2], prefix[2])
+    with pytest.raises(ValueError, match="VQ encoder's tokens"):
+        captioner.prefix(inputs.queries)
+    with pytest.raises(ValueError, match="at most 5"):
+        captioner.prefix(CaptionerInputs(inputs.queries, torch.zeros(4, 6, 8), inputs.lengths))
+    with pytest.raises(ValueError, match="lengths"):
+        CaptionerInputs(inputs.queries, inputs.tokens, None)
+
+
+def test_a_captioner_reading_vq_tokens_trains_only_its_new_tensors_and_round_trips(llm_folder, tmp_path):
+    from backend.models.m2t import load_captioner
+
+    captioner = _reading_tokens(llm_folder, seed=7)
+    trainable = {name for name, p in captioner.named_parameters() if p.requires_grad}
+    assert "motion_padding" in trainable and any(name.startswith("motion_projection.") for name in trainable)
+    assert set(captioner.state_dict()) == trainable
+    inputs = _inputs()
+    losses = _train(captioner, inputs)
+    assert losses[-1] < 0.7 * losses[0], losses[::10]
+    captioner.eval()
+    # the tokens are read: other tokens give another loss
+    with torch.no_grad():
+        other = type(inputs)(inputs.queries, inputs.tokens.flip(0), inputs.lengths.flip(0))
+        assert float(captioner.loss(other, CAPTIONS)[0]) != pytest.approx(float(captioner.loss(inputs, CAPTIONS)[0]))
+    weights = tmp_path / "model.safetensors"
+    save_file({k: v.contiguous() for k, v in captioner.state_dict().items()}, str(weights))
+    loaded = load_captioner(captioner.config.to_dict(), weights)
+    assert loaded.caption(inputs, beams=2) == captioner.caption(inputs, beams=2)
+    assert loaded.caption(inputs[2:3], beams=1) == captioner.caption(inputs, beams=1)[2:3]

@@ -67,15 +67,24 @@ def test_run_records_its_sources(stage):
 def test_trained_run_loads_and_captions_deterministically(stage):
     from training.data import HumanML3DReader
     from training.eval.caption_metrics import embed_clips
-    from training.stages.m2t import load_m2t_run
+    import torch
+
+    from training.stages.m2t import clip_frames, load_m2t_run
 
     trained = load_m2t_run(stage["run"])
     base_ids = {name for name, p in trained.captioner.named_parameters() if not p.requires_grad}
     assert not any(name.startswith("projection.") or ".lora_" in name for name in base_ids)
     reader = HumanML3DReader(stage["data"])
     clips = list(reader.clips("test", captions=True))[:3]
-    queries, pooled = embed_clips(trained, reader, clips)
-    assert queries.shape == (3, 4, 32) and pooled.shape[0] == 3
+    inputs, pooled = embed_clips(trained, reader, clips)
+    assert inputs.queries.shape == (3, 4, 32) and inputs.tokens is None and pooled.shape[0] == 3
+    frames = clip_frames(clips[0].length, trained.max_frames)
+    motion = torch.from_numpy(trained.lamp.normalizer.normalize(reader.features(clips[0])[:frames]).astype("float32"))
+    tokens = trained.lamp.encoder(motion[None], torch.tensor([frames]))
+    with torch.no_grad():
+        expected = trained.lamp.model.encode_motion(tokens.features, tokens.lengths).pooled[0]
+    assert torch.allclose(torch.from_numpy(pooled[0]), expected, atol=1e-5)
+    queries = inputs
     first = trained.captioner.caption(queries, beams=1)
     assert first == trained.captioner.caption(queries, beams=1) and len(first) == 3
     assert trained.captioner.caption(queries, beams=2) == load_m2t_run(stage["run"]).captioner.caption(queries, beams=2)
@@ -135,7 +144,7 @@ def test_lamp_bertscore_of_motions_against_their_own_captions(stage):
     import torch
 
     from backend.motion.normalize import Normalizer
-    from training.eval.caption_metrics import BertScorer, caption_motions, lamp_bertscore, motion_query_outputs
+    from training.eval.caption_metrics import BertScorer, caption_motions, lamp_bertscore, motion_captioner_inputs
     from training.stages.m2t import load_m2t_run
 
     trained = load_m2t_run(stage["run"])
@@ -151,18 +160,18 @@ def test_lamp_bertscore_of_motions_against_their_own_captions(stage):
     assert own.scores == pytest.approx(expected, abs=1e-3)
     assert own.mean == pytest.approx(sum(expected) / 3, abs=1e-3)
     # batching and padding past a motion's length do not change what the captioner sees
-    queries = motion_query_outputs(trained, motion, frames)
+    queries = motion_captioner_inputs(trained, motion, frames).queries
     assert queries.shape == (3, 4, 32)
     padded = torch.cat([motion, torch.randn(3, 16, 263)], dim=1)
-    assert torch.allclose(motion_query_outputs(trained, padded, frames, batch_size=2), queries, atol=1e-5)
+    assert torch.allclose(motion_captioner_inputs(trained, padded, frames, batch_size=2).queries, queries, atol=1e-5)
     assert caption_motions(trained, padded, frames, batch_size=2) == captions
     # motion normalised with other statistics is brought back into the captioner's LaMP statistics
     lamp_norm = trained.lamp.normalizer
     other = Normalizer(lamp_norm.mean + 0.5, lamp_norm.std * 2.0)
     renormalised = torch.from_numpy(other.normalize(lamp_norm.denormalize(motion.double().numpy()))).float()
-    assert torch.allclose(motion_query_outputs(trained, renormalised, frames, source_normalizer=other), queries,
+    assert torch.allclose(motion_captioner_inputs(trained, renormalised, frames, source_normalizer=other).queries, queries,
                           atol=1e-4)
-    assert not torch.allclose(motion_query_outputs(trained, renormalised, frames), queries, atol=1e-2)
+    assert not torch.allclose(motion_captioner_inputs(trained, renormalised, frames).queries, queries, atol=1e-2)
     assert np.isnan(lamp_bertscore(trained, motion[:1], frames[:1], [[""]], bert).scores[0])
     with pytest.raises(ValueError, match="reference"):
         lamp_bertscore(trained, motion, frames, [["x"]] * 2, bert)
@@ -180,7 +189,7 @@ def test_beams_are_reranked_by_lamp_similarity_to_the_motion(stage):
     captioner, lamp = trained.captioner, trained.lamp.model
     reader = HumanML3DReader(stage["data"])
     clips = list(reader.clips("test", captions=True))[:3]
-    queries, _ = embed_clips(trained, reader, clips)
+    queries = embed_clips(trained, reader, clips)[0].queries
     candidates = captioner.caption_candidates(queries, beams=3)
     assert [len(options) for options in candidates] == [3, 3, 3]
     assert captioner.caption(queries, beams=3, rerank=False) == [options[0] for options in candidates]
@@ -191,3 +200,35 @@ def test_beams_are_reranked_by_lamp_similarity_to_the_motion(stage):
         assert reranked[index] == options[max(range(len(options)), key=lambda i: (scores[i], -i))]
     with pytest.raises(ValueError, match="candidate lists"):
         rerank_by_lamp(lamp, queries, candidates[:2])
+
+
+def test_a_captioner_that_reads_the_vq_tokens_trains_saves_and_captions(stage, tmp_path):
+    import torch
+    from safetensors.torch import load_file
+
+    from training.data import HumanML3DReader
+    from training.eval.caption_metrics import embed_clips
+    from training.stages.m2t import M2TRunRequest, clip_frames, load_m2t_run, train_m2t
+
+    request = M2TRunRequest(data_dir=stage["data"], lamp_dir=stage["lamp"], out_dir=tmp_path / "m2t_tokens",
+                            llm=str(stage["llm"]), max_steps=4, progress=False,
+                            overrides={**TINY, "model.motion_token_stride": 2})
+    assert train_m2t(request).step == 4
+    config = json.loads((tmp_path / "m2t_tokens" / "config.json").read_text())["model"]
+    # the widths come from the run's VQ: 196 frames / 4 = 49 tokens of the tiny VQ's code width
+    assert (config["motion_token_stride"], config["max_motion_tokens"], config["motion_dim"]) == (2, 49, 16)
+    saved = load_file(str(tmp_path / "m2t_tokens" / "model.safetensors"))
+    assert "motion_padding" in saved and any(name.startswith("motion_projection.") for name in saved)
+    trained = load_m2t_run(tmp_path / "m2t_tokens")
+    reader = HumanML3DReader(stage["data"])
+    clips = list(reader.clips("test", captions=True))[:3]
+    inputs, _ = embed_clips(trained, reader, clips)
+    assert inputs.tokens is not None and inputs.tokens.shape[2] == 16
+    assert trained.captioner.prefix(inputs).shape[1] == 4 + 25
+    captions = trained.captioner.caption(inputs, beams=1)
+    assert captions == trained.captioner.caption(inputs, beams=1)
+    # from VQ features, as the backend calls it: the same caption as from the cached inputs
+    frames = clip_frames(clips[0].length, trained.max_frames)
+    motion = torch.from_numpy(trained.lamp.normalizer.normalize(reader.features(clips[0])[:frames]).astype("float32"))
+    tokens = trained.lamp.encoder(motion[None], torch.tensor([frames]))
+    assert trained.captioner.caption(features=tokens.features, lengths=tokens.lengths, beams=1) == captions[:1]

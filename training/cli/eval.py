@@ -251,9 +251,9 @@ def _real_captions(trained, real_dir: Path, beams: int) -> list[dict]:
     clips = [clip for clip in reader.clips("test", captions=True) if clip.captions]
     if not clips:
         return []
-    queries, _ = embed_clips(trained, reader, clips)
-    greedy = trained.captioner.caption(queries, beams=1)
-    beam = trained.captioner.caption(queries, beams=beams) if beams > 1 else greedy
+    inputs, _ = embed_clips(trained, reader, clips)
+    greedy = trained.captioner.caption(inputs, beams=1)
+    beam = trained.captioner.caption(inputs, beams=beams) if beams > 1 else greedy
     return [{"id": clip.id, "greedy": g, "beam": b, "references": [c.text for c in clip.captions]}
             for clip, g, b in zip(clips, greedy, beam)]
 

@@ -36,10 +36,13 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from backend.models.m2t import CaptionerInputs
 
 FIGURES = ("top1", "top3", "mm_dist", "bertscore", "bleu1", "bleu4", "rougeL", "cider")
 SCALED = ("bertscore", "bleu1", "bleu4", "rougeL", "cider")  # reported x 100, as in Table 4
@@ -240,25 +243,17 @@ def _format(value: float) -> str:
 
 
 @torch.no_grad()
-def embed_clips(trained, reader, clips: Sequence, batch_size: int = 32) -> tuple[torch.Tensor, np.ndarray]:
-    """(query outputs (N, Q, H) on the CPU, pooled LaMP motion embeddings (N, D)) of the clips'
-    first frames (as the captioner was trained: training.stages.m2t.clip_frames)."""
-    from backend.models.m2t import lamp_query_outputs
-    from training.stages.m2t import clip_frames
+def embed_clips(trained, reader, clips: Sequence, batch_size: int = 32) -> tuple[CaptionerInputs, np.ndarray]:
+    """(what the captioner reads of each clip, on the CPU; pooled LaMP motion embeddings (N, D)) of the
+    clips' first frames (as the captioner was trained: training.stages.m2t.clip_frames)."""
+    from training.stages.m2t import clip_captioner_inputs
 
-    lamp = trained.lamp
-    device = trained.captioner.device
-    queries, pooled = [], []
-    for start in range(0, len(clips), batch_size):
-        chunk = clips[start:start + batch_size]
-        frames = [clip_frames(clip.length, trained.max_frames) for clip in chunk]
-        motion = torch.zeros(len(chunk), max(frames), reader.feature_dim)
-        for row, (clip, count) in enumerate(zip(chunk, frames)):
-            motion[row, :count] = torch.from_numpy(lamp.normalizer.normalize(reader.features(clip)[:count]).astype("float32"))
-        tokens = lamp.encoder(motion.to(device), torch.tensor(frames, device=device))
-        queries.append(lamp_query_outputs(lamp.model, tokens.features, tokens.lengths).float().cpu())
-        pooled.append(lamp.model.encode_motion(tokens.features, tokens.lengths).pooled.float().cpu().numpy())
-    return torch.cat(queries), np.concatenate(pooled)
+    inputs = clip_captioner_inputs(trained.lamp, reader, clips, trained.max_frames, trained.captioner.device,
+                                   with_tokens=trained.captioner.config.reads_motion_tokens, batch_size=batch_size)
+    reference = next(trained.lamp.model.parameters())
+    with torch.no_grad():
+        pooled = trained.lamp.model.motion_embedding_of(inputs.queries.to(reference.device, reference.dtype)).pooled
+    return inputs, pooled.float().cpu().numpy()
 
 
 @torch.no_grad()
@@ -267,14 +262,15 @@ def embed_texts(lamp_model, texts: Sequence[str], batch_size: int = 64) -> np.nd
                            for i in range(0, len(texts), batch_size)])
 
 
-def generate_captions(captioner, queries: torch.Tensor, beams: int, batch_size: int, max_new_tokens: int | None = None,
+def generate_captions(captioner, inputs: CaptionerInputs, beams: int, batch_size: int,
+                      max_new_tokens: int | None = None,
                       progress: Callable[[str], None] | None = None) -> list[list[str]]:
     """Every finished beam per clip (most likely first): one list per clip."""
     out: list[list[str]] = []
-    for start in range(0, queries.shape[0], batch_size):
-        out += captioner.caption_candidates(queries[start:start + batch_size], beams=beams, max_new_tokens=max_new_tokens)
+    for start in range(0, len(inputs), batch_size):
+        out += captioner.caption_candidates(inputs[start:start + batch_size], beams=beams, max_new_tokens=max_new_tokens)
         if progress:
-            progress(f"{'greedy' if beams == 1 else f'beam {beams}'}: {len(out)}/{queries.shape[0]} clips captioned")
+            progress(f"{'greedy' if beams == 1 else f'beam {beams}'}: {len(out)}/{len(inputs)} clips captioned")
     return out
 
 
@@ -295,15 +291,15 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
         raise ValueError(f"{reader.root}: split {split!r} has no captioned clips")
     bert = bert or BertScorer()
     references = [[caption.text for caption in clip.captions] for clip in clips]
-    queries, motion = embed_clips(trained, reader, clips)
+    inputs, motion = embed_clips(trained, reader, clips)
     say(f"embedded {len(clips)} clips")
     lamp_model = trained.lamp.model
 
     figures: dict = {}
-    greedy = [options[0] for options in generate_captions(trained.captioner, queries, 1, batch_size, progress=say)]
+    greedy = [options[0] for options in generate_captions(trained.captioner, inputs, 1, batch_size, progress=say)]
     figures["greedy"] = caption_row(greedy, references, embed_texts(lamp_model, greedy), motion, bert, seed)
     beam_rows = np.sort(np.random.default_rng(seed).permutation(len(clips))[:min(beam_clips, len(clips))])
-    beam_candidates = generate_captions(trained.captioner, queries[beam_rows], beams, max(1, batch_size // beams) * 2,
+    beam_candidates = generate_captions(trained.captioner, inputs[beam_rows], beams, max(1, batch_size // beams) * 2,
                                         progress=say) if beams > 1 else [[greedy[i]] for i in beam_rows]
     beam = [options[0] for options in beam_candidates]
     beam_references = [references[i] for i in beam_rows]
@@ -312,7 +308,7 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
     # this row use LaMP both to choose and to judge, so they flatter it; the other figures do not.
     reranked = None
     if beams > 1:
-        reranked = rerank_by_lamp(lamp_model, queries[beam_rows].to(trained.captioner.device), beam_candidates)
+        reranked = rerank_by_lamp(lamp_model, inputs[beam_rows].to(trained.captioner.device), beam_candidates)
         figures["beam_rerank"] = caption_row(reranked, beam_references, embed_texts(lamp_model, reranked),
                                              motion[beam_rows], bert, seed)
 
@@ -373,12 +369,13 @@ def _same_normalizer(a, b) -> bool:
 
 
 @torch.no_grad()
-def motion_query_outputs(trained, motion: torch.Tensor, frames: torch.Tensor, *, source_normalizer=None,
-                         batch_size: int = 32) -> torch.Tensor:
-    """The captioner's LaMP query outputs (B, Q, H), on the CPU, of motions (B, T, D) normalised with
-    `source_normalizer` (None: the captioner's LaMP run's) with `frames` (B,) real frames, each cut
-    to its first `trained.max_frames` frames as in training. `trained`: training.stages.m2t.TrainedM2T."""
-    from backend.models.m2t import lamp_query_outputs
+def motion_captioner_inputs(trained, motion: torch.Tensor, frames: torch.Tensor, *, source_normalizer=None,
+                            batch_size: int = 32) -> CaptionerInputs:
+    """What the captioner reads (backend.models.m2t.CaptionerInputs, on the CPU) of motions (B, T, D)
+    normalised with `source_normalizer` (None: the captioner's LaMP run's) with `frames` (B,) real
+    frames, each cut to its first `trained.max_frames` frames as in training.
+    `trained`: training.stages.m2t.TrainedM2T."""
+    from backend.models.m2t import CaptionerInputs, captioner_inputs
 
     if motion.ndim != 3 or frames.ndim != 1 or frames.shape[0] != motion.shape[0]:
         raise ValueError(f"motion must be (batch, frames, dims) with one length each; got {tuple(motion.shape)} "
@@ -389,22 +386,23 @@ def motion_query_outputs(trained, motion: torch.Tensor, frames: torch.Tensor, *,
         motion = torch.from_numpy(own.normalize(source_normalizer.denormalize(motion.cpu().double().numpy()))).float()
     frames = frames.cpu().clamp(max=trained.max_frames)
     device = trained.captioner.device
+    with_tokens = trained.captioner.config.reads_motion_tokens
     out = []
     for start in range(0, motion.shape[0], batch_size):
         rows = slice(start, start + batch_size)
         chunk_frames = frames[rows]
         chunk = motion[rows, :int(chunk_frames.max())]
         tokens = trained.lamp.encoder(chunk.to(device), chunk_frames.to(device))
-        out.append(lamp_query_outputs(trained.lamp.model, tokens.features, tokens.lengths).float().cpu())
-    return torch.cat(out)
+        out.append(captioner_inputs(trained.lamp.model, tokens.features, tokens.lengths, with_tokens).to("cpu"))
+    return CaptionerInputs.cat(out)
 
 
 def caption_motions(trained, motion: torch.Tensor, frames: torch.Tensor, *, source_normalizer=None,
                     batch_size: int = 32) -> list[str]:
-    """Greedy captions of motions (see `motion_query_outputs` for the arguments), batched."""
-    queries = motion_query_outputs(trained, motion, frames, source_normalizer=source_normalizer,
-                                   batch_size=batch_size)
-    return [options[0] for options in generate_captions(trained.captioner, queries, 1, batch_size)]
+    """Greedy captions of motions (see `motion_captioner_inputs` for the arguments), batched."""
+    inputs = motion_captioner_inputs(trained, motion, frames, source_normalizer=source_normalizer,
+                                     batch_size=batch_size)
+    return [options[0] for options in generate_captions(trained.captioner, inputs, 1, batch_size)]
 
 
 def lamp_bertscore(trained, motion: torch.Tensor, frames: torch.Tensor, references: Sequence[Sequence[str]],

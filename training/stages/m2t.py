@@ -2,12 +2,13 @@
 
     train_m2t(M2TRunRequest(data_dir, lamp_dir, out_dir, llm=None, preset="small", ...)) -> M2TTrainResult
     load_m2t_run(run_dir, device, lamp_dir=None, vq_dir=None, cache_dir=None) -> TrainedM2T
-    clip_query_outputs(lamp, reader, clips, max_frames, device) -> (N, Q, H)
+    clip_captioner_inputs(lamp, reader, clips, max_frames, device, with_tokens) -> CaptionerInputs
 
-The LaMP run (and through it the VQ run) is loaded frozen; its query outputs depend only on the clip,
-so they are computed once at the start for every training clip (the clip's first `max_frames`
-frames, cut to a multiple of 4) and the captioner trains on that cache, one item per (clip, caption)
-pair. Only the projection and the LoRA adapter are trained and saved (model.safetensors and the
+The LaMP run (and through it the VQ run) is loaded frozen; its query outputs (and the VQ tokens, for a
+captioner that reads them) depend only on the clip, so they are computed once at the start for every
+training clip (the clip's first `max_frames` frames, cut to a multiple of 4) and the captioner trains
+on that cache, one item per (clip, caption) pair. Only the projections and the LoRA adapter are
+trained and saved (model.safetensors and the
 checkpoints hold nothing else); the run's config.json records the LaMP run, the SHA-256 of its
 weights and the LLM's source, never a copy of the LLM.
 """
@@ -23,7 +24,14 @@ import torch
 from torch.utils.data import Dataset
 
 from backend.models.llm import default_gguf_path
-from backend.models.m2t import Captioner, M2TConfig, build_captioner, lamp_query_outputs, load_captioner
+from backend.models.m2t import (
+    Captioner,
+    CaptionerInputs,
+    M2TConfig,
+    build_captioner,
+    captioner_inputs,
+    load_captioner,
+)
 from training.data import HumanML3DReader
 from training.infra import (
     DistContext,
@@ -134,9 +142,11 @@ def clip_frames(length: int, max_frames: int) -> int:
 
 
 @torch.no_grad()
-def clip_query_outputs(lamp: TrainedLamp, reader: HumanML3DReader, clips: Sequence, max_frames: int,
-                       device: torch.device | str = "cpu", batch_size: int = 64) -> torch.Tensor:
-    """LaMP query outputs (N, Q, H) of each clip's first `clip_frames` frames, on the CPU."""
+def clip_captioner_inputs(lamp: TrainedLamp, reader: HumanML3DReader, clips: Sequence, max_frames: int,
+                          device: torch.device | str = "cpu", with_tokens: bool = False,
+                          batch_size: int = 64) -> CaptionerInputs:
+    """What the captioner reads of each clip's first `clip_frames` frames (LaMP query outputs (N, Q, H),
+    and `with_tokens` the VQ tokens), on the CPU."""
     out = []
     for start in range(0, len(clips), batch_size):
         chunk = clips[start:start + batch_size]
@@ -148,17 +158,17 @@ def clip_query_outputs(lamp: TrainedLamp, reader: HumanML3DReader, clips: Sequen
             features = lamp.normalizer.normalize(reader.features(clip)[:count])
             motion[row, :count] = torch.from_numpy(features.astype("float32"))
         tokens = lamp.encoder(motion.to(device), torch.tensor(frames, device=device))
-        out.append(lamp_query_outputs(lamp.model, tokens.features, tokens.lengths).float().cpu())
-    return torch.cat(out)
+        out.append(captioner_inputs(lamp.model, tokens.features, tokens.lengths, with_tokens).to("cpu"))
+    return CaptionerInputs.cat(out)
 
 
 class CaptionPairs(Dataset):
-    """One item per (clip, caption): the clip's cached query outputs (Q, H) and the caption text."""
+    """One item per (clip, caption): the clip's cached captioner inputs (one row) and the caption text."""
 
-    def __init__(self, queries: torch.Tensor, captions: Sequence[Sequence[str]]):
-        if len(captions) != queries.shape[0]:
-            raise ValueError(f"{queries.shape[0]} clips of query outputs but {len(captions)} caption lists")
-        self.queries = queries
+    def __init__(self, inputs: CaptionerInputs, captions: Sequence[Sequence[str]]):
+        if len(captions) != len(inputs):
+            raise ValueError(f"{len(inputs)} clips of captioner inputs but {len(captions)} caption lists")
+        self.inputs = inputs
         self.pairs = [(row, text) for row, texts in enumerate(captions) for text in texts if text.strip()]
         if not self.pairs:
             raise ValueError("no (clip, caption) pairs to train on")
@@ -168,16 +178,16 @@ class CaptionPairs(Dataset):
 
     def __getitem__(self, index: int) -> dict:
         row, text = self.pairs[index]
-        return {"queries": self.queries[row], "text": text}
+        return {"inputs": self.inputs[row:row + 1], "text": text}
 
 
 def collate_pairs(items: list[dict]) -> dict:
-    return {"queries": torch.stack([item["queries"] for item in items]), "texts": [item["text"] for item in items]}
+    return {"inputs": CaptionerInputs.cat([item["inputs"] for item in items]), "texts": [item["text"] for item in items]}
 
 
 def step_fn(model, batch: dict, device: torch.device):
-    """The trainer's step: caption loss on cached query outputs (through forward, for DDP)."""
-    loss, accuracy = model(batch["queries"], batch["texts"])
+    """The trainer's step: caption loss on the cached captioner inputs (through forward, for DDP)."""
+    loss, accuracy = model(batch["inputs"], batch["texts"])
     return loss, {"token_accuracy": accuracy}
 
 
@@ -240,15 +250,19 @@ def train_m2t(request: M2TRunRequest) -> M2TTrainResult:
                              f"{request.lamp_dir} was trained on {lamp.config['data']['skeleton']}")
         model_config = replace(preset.model, query_dim=lamp.model.bert_config.hidden_size,
                                num_queries=lamp.model.config.num_queries)
+        if model_config.reads_motion_tokens:  # the widths matter only to a captioner that reads the tokens
+            model_config = replace(model_config, motion_dim=lamp.encoder.code_dim,
+                                   max_motion_tokens=-(-preset.max_frames // lamp.encoder.downsample))
         clips = [clip for clip in reader.clips("train", captions=True) if clip.captions]
         if not clips:
             raise ValueError(f"{request.data_dir}: the train split has no captioned clips")
         start = time.monotonic()
-        queries = clip_query_outputs(lamp, reader, clips, preset.max_frames, device)
+        inputs = clip_captioner_inputs(lamp, reader, clips, preset.max_frames, device,
+                                       with_tokens=model_config.reads_motion_tokens)
         if context.is_main:
-            print(f"m2t: cached LaMP query outputs of {len(clips)} clips in {time.monotonic() - start:.0f} s",
-                  flush=True)
-        train_set = CaptionPairs(queries, [[caption.text for caption in clip.captions] for clip in clips])
+            print(f"m2t: cached LaMP query outputs{' and VQ tokens' if model_config.reads_motion_tokens else ''} "
+                  f"of {len(clips)} clips in {time.monotonic() - start:.0f} s", flush=True)
+        train_set = CaptionPairs(inputs, [[caption.text for caption in clip.captions] for clip in clips])
         run_config = _run_config(request, preset, reader, lamp, model_config)
         del lamp  # only the cache is needed from here on
         seed_everything(request.seed + context.rank)
