@@ -3,6 +3,8 @@
     .venv/bin/python benchmarks/run_all.py --json runs/pipeline-default/eval/benchmarks.json
         [--bundle models/default] [--m2t-run RUN] [--only t2m caption ...]
 
+With --only, the other benchmarks' earlier outputs in --json are kept (each records its own date).
+
 Each benchmark runs in its own process (as a user would run it), one at a time so that none
 measures another's load; its output, command, exit status and wall time are stored. Put the file
 in the pipeline's `eval/` folder and the bundle step carries it into the bundle, where `python -m
@@ -13,6 +15,7 @@ each benchmark, the absolute times are this machine's.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import subprocess
@@ -64,6 +67,10 @@ def main() -> int:
     if unknown:
         parser.error(f"unknown benchmarks {unknown}; choose from {sorted(chosen)}")
     results = {}
+    if args.only and Path(args.json).is_file():  # keep what the other benchmarks measured earlier
+        earlier = json.loads(Path(args.json).read_text())
+        results = {name: {"measured": earlier.get("measured"), **entry}
+                   for name, entry in earlier.get("benchmarks", {}).items() if name in chosen}
     for name, command in chosen.items():
         if args.only and name not in args.only:
             continue
@@ -75,6 +82,7 @@ def main() -> int:
             partial = expired.stdout.decode(errors="replace") if isinstance(expired.stdout, bytes) else expired.stdout
             done = subprocess.CompletedProcess(command, 124, partial or "", f"timed out after {args.timeout:g} s")
         results[name] = {"command": " ".join(["python", *command]), "returncode": done.returncode,
+                         "measured": time.strftime("%Y-%m-%d"),
                          "seconds": round(time.monotonic() - start, 1),
                          "output": done.stdout.strip() if done.returncode == 0 else (done.stdout + done.stderr).strip()}
         print(f"{name}: exit {done.returncode} in {results[name]['seconds']:.0f} s", flush=True)

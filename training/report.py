@@ -142,7 +142,9 @@ def _benchmark_lines(benchmarks: dict) -> list[str]:
              "cores), one benchmark at a time; ratios are measured side by side within each run."]
     for name, result in (benchmarks.get("benchmarks") or {}).items():
         status = "" if result.get("returncode") == 0 else f" (failed, exit {result.get('returncode')})"
-        lines += ["", f"`{result.get('command', name)}`{status}:", "", "```", result.get("output", ""), "```"]
+        measured = result.get("measured")
+        when = f", measured {measured}" if measured and measured != benchmarks.get("measured") else ""
+        lines += ["", f"`{result.get('command', name)}`{status}{when}:", "", "```", result.get("output", ""), "```"]
     return lines
 
 

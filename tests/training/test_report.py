@@ -46,7 +46,9 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
                                "figures": {"generated": {"top1": [0.2718, 0.03], "fid": [0.9, 0.1]}}}]}
     benchmarks = {"machine": {"cpu": "Test CPU", "cores": 2}, "measured": "2026-12-13",
                   "benchmarks": {"t2m": {"command": "python benchmarks/bench_t2m.py", "returncode": 0,
-                                         "output": "small: batch 1 120.0 ms | batch 32 / batch 1 = 7.0x"}}}
+                                         "output": "small: batch 1 120.0 ms | batch 32 / batch 1 = 7.0x"},
+                                 "rig": {"command": "python benchmarks/bench_rig.py", "returncode": 0,
+                                         "measured": "2026-12-01", "output": "apply: 53x"}}}
     _store_evaluation(bundle, {"t2m": t2m, "retrieval": retrieval, "vq": vq, "pipeline": pipeline,
                                "ablation_t2m": ablation, "ablation_lamp": lamp_ablation, "benchmarks": benchmarks},
                       {"vq": [{"step": 25, "loss": 0.5, "steps_per_s": 2.0}, {"step": 50, "loss": 0.3, "steps_per_s": 1.0}], "lamp": [{"step": 1, "lr": 1.0}]})
@@ -64,6 +66,9 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     assert (out / "plots" / "vq_loss.png").read_bytes()[:4] == b"\x89PNG"
     assert not (out / "plots" / "lamp_loss.png").exists()  # no loss logged, no plot
     assert "## Benchmarks" in text and "on Test CPU (2 cores)" in text and "batch 32 / batch 1 = 7.0x" in text
+    # a benchmark rerun alone (run_all --only) carries its own date; the others the file's
+    assert "`python benchmarks/bench_rig.py`, measured 2026-12-01:" in text
+    assert "`python benchmarks/bench_t2m.py`:" in text
     assert "## Table 5" in text and "trains LaMP for 200 steps" in text
     assert "| contrastive only | 0.272 ± 0.030 | – | 0.900 ± 0.100 |" in text
     assert "## Table 6" in text and "trains LaMP-T2M for 1000 steps" in text
