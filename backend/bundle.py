@@ -637,10 +637,16 @@ def _m2t_stage(run: Path, vq: _VQSource, lamp_weights: Path, lamp_model, skeleto
             raise BundleError(f"{run / CONFIG}: the captioner reads {model.max_motion_tokens} VQ tokens of width "
                               f"{model.motion_dim}; the VQ stage gives {-(-max_frames // downsample)} of width {code_dim}")
     state = _load_safetensors(weights)
-    foreign = sorted(k for k in state if not is_trained_tensor(k))
+    foreign = sorted(k for k in state if not is_trained_tensor(k)
+                     or (k.startswith("motion_") and not model.reads_motion_tokens))
     if foreign or "projection.weight" not in state:
         raise BundleError(f"{weights}: expected the captioner's projection and LoRA tensors only"
                           + (f"; found {foreign[:3]}" if foreign else "; no projection.weight"))
+    if model.reads_motion_tokens:
+        widths = state.get("motion_projection.1.weight")
+        if "motion_padding" not in state or widths is None or widths.shape[1] != model.motion_dim:
+            raise BundleError(f"{weights}: the config reads VQ tokens of width {model.motion_dim}, but the weights "
+                              "lack a matching motion_projection and motion_padding")
     if state["projection.weight"].shape[1] != hidden:
         raise BundleError(f"{weights}: projection takes {state['projection.weight'].shape[1]} features, the LaMP "
                           f"stage gives {hidden}")

@@ -89,7 +89,8 @@ def main() -> int:
     atomic_write_json(args.json, {"machine": {"cpu": cpu_name(), "cores": os.cpu_count(),
                                               "python": platform.python_version()},
                                   "measured": time.strftime("%Y-%m-%d"), "benchmarks": results})
-    return 0 if all(r["returncode"] == 0 for r in results.values()) else 1
+    ran = [result for name, result in results.items() if not args.only or name in args.only]
+    return 0 if all(result["returncode"] == 0 for result in ran) else 1
 
 
 if __name__ == "__main__":

@@ -12,19 +12,21 @@ padding are masked out of the loss. Decoding: greedy or beam search over a batch
 finished beam LaMP's motion-text similarity ranks first (`rerank_by_lamp`; `M2TConfig.rerank`):
 on the corpus this names the right action families more often than the likeliest beam.
 
-The bracketed part is ours, off by default (`M2TConfig.motion_token_stride` 0, the paper's prefix).
-The query tokens summarise a clip as a whole: on the corpus a probe on them names the families of
-held-out two- and three-action clips 64% and 28% of the time, against 88% and 86% for a probe on the
-VQ encoder's tokens, which keep when each action happens. With the tokens behind the queries the LLM
-can read the order of a composition as well as LaMP's summary of it.
+The bracketed part is ours (`M2TConfig.motion_token_stride`; 0 = the paper's prefix, the queries
+alone). The query tokens summarise a clip as a whole: on the corpus a small probe on them names the
+action families of test clips of two and three actions 64% and 28% of the time, against 88% and 86%
+for a probe on the VQ encoder's tokens, which keep when each action happens. With those tokens
+behind the queries the LLM reads the order of a composition as well as LaMP's summary of it.
 
-Trained parameters: the projections (and the motion-token pad) and the LoRA adapter only. `Captioner.state_dict()` holds just
-those, so checkpoints, model.safetensors and bundles never copy the base LLM (which is referenced by
-its source, see backend/models/llm.py). The base LLM's weights stay bit-identical.
+Trained parameters: the projections (and the motion-token pad) and the LoRA adapter only.
+`Captioner.state_dict()` holds just those, so checkpoints, model.safetensors and bundles never copy
+the base LLM (which is referenced by its source, see backend/models/llm.py). The base LLM's weights
+stay bit-identical.
 
 LaMP stays frozen: its query outputs (and the VQ tokens) for a clip never change, so a trainer can
-compute them once per clip and train on the cache (`CaptionerInputs`). The paper's option of fine-tuning the Q-Former together with the
-captioner is not offered (it would forbid the cache and triple the cost of a step on a CPU).
+compute them once per clip and train on the cache (`CaptionerInputs`). The paper's option of
+fine-tuning the Q-Former together with the captioner is not offered (it would forbid the cache and
+triple the cost of a step on a CPU).
 
 Shapes: B batch, Q queries, H LaMP hidden width, E the LLM's embedding width, T caption tokens.
 
@@ -137,7 +139,8 @@ class CaptionerInputs:
 
     def __getitem__(self, rows) -> "CaptionerInputs":
         if not isinstance(rows, slice):
-            rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+            rows = torch.as_tensor(rows)
+            rows = rows.nonzero().reshape(-1) if rows.dtype == torch.bool else rows.long().reshape(-1)
         if self.tokens is None:
             return CaptionerInputs(self.queries[rows])
         return CaptionerInputs(self.queries[rows], self.tokens[rows], self.lengths[rows])
@@ -154,7 +157,8 @@ class CaptionerInputs:
         if any(part.tokens is None for part in parts):
             return CaptionerInputs(queries)
         longest = max(part.tokens.shape[1] for part in parts)
-        tokens = torch.cat([nn.functional.pad(part.tokens, (0, 0, 0, longest - part.tokens.shape[1])) for part in parts])
+        tokens = torch.cat([nn.functional.pad(part.tokens, (0, 0, 0, longest - part.tokens.shape[1]))
+                            for part in parts])
         return CaptionerInputs(queries, tokens, torch.cat([part.lengths for part in parts]))
 
 
@@ -310,11 +314,13 @@ class Captioner(nn.Module):
             mask[i, : len(row)] = True
         return ids, mask
 
-    def forward(self, inputs: CaptionerInputs | torch.Tensor, captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, inputs: CaptionerInputs | torch.Tensor,
+                captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """The training loss (through forward, so that DDP synchronises the gradients): see `loss`."""
         return self.loss(inputs, captions)
 
-    def loss(self, inputs: CaptionerInputs | torch.Tensor, captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    def loss(self, inputs: CaptionerInputs | torch.Tensor,
+             captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean next-token cross-entropy over the caption + EOS tokens; returns (loss, token accuracy)."""
         inputs = as_captioner_inputs(inputs)
         if len(captions) != len(inputs):

@@ -209,7 +209,7 @@ def test_caption_joints_and_features_alone_and_batched(engine):
 
 
 def test_a_captioner_reading_vq_tokens_is_bundled_and_captions_alone_as_batched(tmp_path):
-    from safetensors.torch import load_file
+    from safetensors.torch import load_file, save_file
 
     bundle_dir = make_tiny_full_bundle(tmp_path, with_m2t=True, m2t_settings={"motion_token_stride": 2})
     stored = load_file(str(bundle_dir / "m2t" / "model.safetensors"))
@@ -219,11 +219,19 @@ def test_a_captioner_reading_vq_tokens_is_bundled_and_captions_alone_as_batched(
     batched = tokens_engine.caption(motions, beams=1)
     assert batched == [tokens_engine.caption(m, beams=1)[0] for m in motions]
     assert tokens_engine.caption([motions[2][:197]], beams=1) == batched[2:]
-    # a captioner that reads more tokens than the VQ stage gives, or of another width, is refused
+    # a captioner that takes fewer tokens than the VQ stage gives a clip, or of another width, is refused
     run = tmp_path / "m2t-0"
     narrow = _patched_run(run, tmp_path / "narrow", lambda c: c["model"].update(motion_dim=8))
-    with pytest.raises(BundleError, match="width 8"):
-        write_bundle(tmp_path / "b-narrow", vq_run=tmp_path / "vq-0", lamp_run=tmp_path / "lamp-0", m2t_run=narrow)
+    short = _patched_run(run, tmp_path / "short", lambda c: c["model"].update(max_motion_tokens=48))
+    queries_only = _patched_run(run, tmp_path / "queries-only", lambda c: c["model"].update(motion_token_stride=0))
+    weightless = _patched_run(queries_only, tmp_path / "weightless", lambda c: c["model"].update(motion_token_stride=2))
+    state = load_file(str(weightless / "model.safetensors"))
+    save_file({k: v for k, v in state.items() if not k.startswith("motion_")}, str(weightless / "model.safetensors"))
+    for i, (m2t_run, words) in enumerate([(narrow, "reads 49 VQ tokens of width 8"), (short, "reads 48 VQ tokens"),
+                                          (queries_only, "projection and LoRA tensors only"),
+                                          (weightless, "lack a matching motion_projection")]):
+        with pytest.raises(BundleError, match=words):
+            write_bundle(tmp_path / f"b-{i}", vq_run=tmp_path / "vq-0", lamp_run=tmp_path / "lamp-0", m2t_run=m2t_run)
 
 
 def test_max_new_tokens_bounds_the_caption(engine):

@@ -217,9 +217,11 @@ def test_vq_tokens_follow_the_queries_in_the_prefix_window_by_window(llm_folder)
         first = captioner.motion_projection(inputs.tokens[1, 0:2].mean(0))
         second = captioner.motion_projection(inputs.tokens[1, 2:3].mean(0))
         assert torch.allclose(prefix[1, 4], first, atol=1e-6) and torch.allclose(prefix[1, 5], second, atol=1e-6)
-        assert torch.equal(prefix[1, 6], captioner.motion_padding) and torch.equal(prefix[2, 5], captioner.motion_padding)
+        pad = captioner.motion_padding
+        assert torch.equal(prefix[1, 6], pad) and torch.equal(prefix[2, 5], pad)
         # a clip's prefix depends on its own real tokens only: not on its batch, padding or junk past its end
         assert torch.allclose(captioner.prefix(inputs[1:2])[0], prefix[1], atol=1e-6)
+        assert torch.equal(inputs[torch.tensor([False, True, False, True])].lengths, inputs.lengths[[1, 3]])
         shorter = CaptionerInputs(inputs.queries[1:3], inputs.tokens[1:3, :3], inputs.lengths[1:3])
         assert torch.allclose(captioner.prefix(shorter), prefix[1:3], atol=1e-6)
         junk = inputs.tokens.clone()

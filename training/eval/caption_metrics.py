@@ -268,7 +268,8 @@ def generate_captions(captioner, inputs: CaptionerInputs, beams: int, batch_size
     """Every finished beam per clip (most likely first): one list per clip."""
     out: list[list[str]] = []
     for start in range(0, len(inputs), batch_size):
-        out += captioner.caption_candidates(inputs[start:start + batch_size], beams=beams, max_new_tokens=max_new_tokens)
+        out += captioner.caption_candidates(inputs[start:start + batch_size], beams=beams,
+                                            max_new_tokens=max_new_tokens)
         if progress:
             progress(f"{'greedy' if beams == 1 else f'beam {beams}'}: {len(out)}/{len(inputs)} clips captioned")
     return out
