@@ -1,5 +1,5 @@
 """Stage 4 end to end on a tiny embedded corpus, a tiny random LaMP run and a tiny random Llama: the
-loss falls, only the projection and the LoRA adapter are saved, the run records what it builds on,
+loss falls, only the projections and the LoRA adapter are saved, the run records what it builds on,
 a run loads back and captions deterministically, resume continues, and `eval m2t` writes the
 DESIGN.md keys for the beam, greedy and ground-truth rows with the family/side check."""
 
@@ -43,12 +43,16 @@ def stage(tmp_path_factory, one_thread):
 def test_loss_falls_and_only_trained_tensors_are_saved(stage):
     from safetensors.torch import load_file
 
+    from backend.models.m2t import is_trained_tensor
+
     records = [json.loads(line) for line in (stage["run"] / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in records if "loss" in r]
     assert stage["result"].step == STEPS
     assert losses[-1] < 0.8 * losses[0], losses
     saved = load_file(str(stage["run"] / "model.safetensors"))
-    assert saved and all(name.startswith("projection.") or ".lora_" in name for name in saved)
+    assert saved and all(is_trained_tensor(name) for name in saved)
+    # the preset reads the VQ tokens too: their projection and pad are saved with the rest
+    assert "motion_padding" in saved and any(name.startswith("motion_projection.") for name in saved)
     assert any(".lora_A." in name for name in saved) and any(".lora_B." in name for name in saved)
     checkpoint = next((stage["run"] / "checkpoints").iterdir())
     assert set(load_file(str(checkpoint / "model.safetensors"))) == set(saved)
@@ -65,29 +69,35 @@ def test_run_records_its_sources(stage):
 
 
 def test_trained_run_loads_and_captions_deterministically(stage):
-    from training.data import HumanML3DReader
-    from training.eval.caption_metrics import embed_clips
     import torch
 
+    from backend.models.m2t import is_trained_tensor
+    from training.data import HumanML3DReader
+    from training.eval.caption_metrics import embed_clips
     from training.stages.m2t import clip_frames, load_m2t_run
 
     trained = load_m2t_run(stage["run"])
     base_ids = {name for name, p in trained.captioner.named_parameters() if not p.requires_grad}
-    assert not any(name.startswith("projection.") or ".lora_" in name for name in base_ids)
+    assert not any(is_trained_tensor(name) for name in base_ids)
     reader = HumanML3DReader(stage["data"])
     clips = list(reader.clips("test", captions=True))[:3]
     inputs, pooled = embed_clips(trained, reader, clips)
-    assert inputs.queries.shape == (3, 4, 32) and inputs.tokens is None and pooled.shape[0] == 3
+    assert inputs.queries.shape == (3, 4, 32) and pooled.shape[0] == 3
+    # the widths come from the run's VQ: 196 frames / 4 = 49 tokens of the tiny VQ's code width, in windows of 2
+    config = trained.captioner.config
+    assert (config.motion_token_stride, config.max_motion_tokens, config.motion_dim) == (2, 49, 16)
+    assert inputs.tokens.shape[2] == 16 and trained.captioner.prefix(inputs).shape[1] == 4 + 25
     frames = clip_frames(clips[0].length, trained.max_frames)
     motion = torch.from_numpy(trained.lamp.normalizer.normalize(reader.features(clips[0])[:frames]).astype("float32"))
     tokens = trained.lamp.encoder(motion[None], torch.tensor([frames]))
     with torch.no_grad():
         expected = trained.lamp.model.encode_motion(tokens.features, tokens.lengths).pooled[0]
     assert torch.allclose(torch.from_numpy(pooled[0]), expected, atol=1e-5)
-    queries = inputs
-    first = trained.captioner.caption(queries, beams=1)
-    assert first == trained.captioner.caption(queries, beams=1) and len(first) == 3
-    assert trained.captioner.caption(queries, beams=2) == load_m2t_run(stage["run"]).captioner.caption(queries, beams=2)
+    first = trained.captioner.caption(inputs, beams=1)
+    assert first == trained.captioner.caption(inputs, beams=1) and len(first) == 3
+    assert trained.captioner.caption(inputs, beams=2) == load_m2t_run(stage["run"]).captioner.caption(inputs, beams=2)
+    # from VQ features, as the backend calls it: the same caption as from the cached inputs
+    assert trained.captioner.caption(features=tokens.features, lengths=tokens.lengths, beams=1) == first[:1]
 
 
 def test_resume_continues_and_existing_run_is_protected(stage, tmp_path):
@@ -189,20 +199,20 @@ def test_beams_are_reranked_by_lamp_similarity_to_the_motion(stage):
     captioner, lamp = trained.captioner, trained.lamp.model
     reader = HumanML3DReader(stage["data"])
     clips = list(reader.clips("test", captions=True))[:3]
-    queries = embed_clips(trained, reader, clips)[0].queries
-    candidates = captioner.caption_candidates(queries, beams=3)
+    inputs = embed_clips(trained, reader, clips)[0]
+    candidates = captioner.caption_candidates(inputs, beams=3)
     assert [len(options) for options in candidates] == [3, 3, 3]
-    assert captioner.caption(queries, beams=3, rerank=False) == [options[0] for options in candidates]
-    reranked = captioner.caption(queries, beams=3)  # the config's default: rerank
-    motion = torch.nn.functional.normalize(lamp.query_projection(queries), dim=-1)
+    assert captioner.caption(inputs, beams=3, rerank=False) == [options[0] for options in candidates]
+    reranked = captioner.caption(inputs, beams=3)  # the config's default: rerank
+    motion = torch.nn.functional.normalize(lamp.query_projection(inputs.queries), dim=-1)
     for index, options in enumerate(candidates):
         scores = [float((lamp.encode_text([text]) @ motion[index].T).max()) for text in options]
         assert reranked[index] == options[max(range(len(options)), key=lambda i: (scores[i], -i))]
     with pytest.raises(ValueError, match="candidate lists"):
-        rerank_by_lamp(lamp, queries, candidates[:2])
+        rerank_by_lamp(lamp, inputs, candidates[:2])
 
 
-def test_a_captioner_that_reads_the_vq_tokens_trains_saves_and_captions(stage, tmp_path):
+def test_the_papers_prefix_of_query_outputs_alone_trains_and_captions(stage, tmp_path):
     import torch
     from safetensors.torch import load_file
 
@@ -210,23 +220,18 @@ def test_a_captioner_that_reads_the_vq_tokens_trains_saves_and_captions(stage, t
     from training.eval.caption_metrics import embed_clips
     from training.stages.m2t import M2TRunRequest, clip_frames, load_m2t_run, train_m2t
 
-    request = M2TRunRequest(data_dir=stage["data"], lamp_dir=stage["lamp"], out_dir=tmp_path / "m2t_tokens",
+    request = M2TRunRequest(data_dir=stage["data"], lamp_dir=stage["lamp"], out_dir=tmp_path / "m2t_queries",
                             llm=str(stage["llm"]), max_steps=4, progress=False,
-                            overrides={**TINY, "model.motion_token_stride": 2})
+                            overrides={**TINY, "model.motion_token_stride": 0})
     assert train_m2t(request).step == 4
-    config = json.loads((tmp_path / "m2t_tokens" / "config.json").read_text())["model"]
-    # the widths come from the run's VQ: 196 frames / 4 = 49 tokens of the tiny VQ's code width
-    assert (config["motion_token_stride"], config["max_motion_tokens"], config["motion_dim"]) == (2, 49, 16)
-    saved = load_file(str(tmp_path / "m2t_tokens" / "model.safetensors"))
-    assert "motion_padding" in saved and any(name.startswith("motion_projection.") for name in saved)
-    trained = load_m2t_run(tmp_path / "m2t_tokens")
+    saved = load_file(str(tmp_path / "m2t_queries" / "model.safetensors"))
+    assert saved and all(name.startswith("projection.") or ".lora_" in name for name in saved)
+    trained = load_m2t_run(tmp_path / "m2t_queries")
     reader = HumanML3DReader(stage["data"])
     clips = list(reader.clips("test", captions=True))[:3]
     inputs, _ = embed_clips(trained, reader, clips)
-    assert inputs.tokens is not None and inputs.tokens.shape[2] == 16
-    assert trained.captioner.prefix(inputs).shape[1] == 4 + 25
+    assert inputs.tokens is None and trained.captioner.prefix(inputs).shape[1] == 4
     captions = trained.captioner.caption(inputs, beams=1)
-    assert captions == trained.captioner.caption(inputs, beams=1)
     # from VQ features, as the backend calls it: the same caption as from the cached inputs
     frames = clip_frames(clips[0].length, trained.max_frames)
     motion = torch.from_numpy(trained.lamp.normalizer.normalize(reader.features(clips[0])[:frames]).astype("float32"))
