@@ -210,6 +210,11 @@ def _m2t_table(m2t: dict) -> list[str]:
                  if v and v.get("rate") is not None]
         lines += ["", "- Captions naming the generator key's action families and sides and no other family: "
                       + ", ".join(parts) + "."]
+        shipped = family.get("beam_rerank") or family.get("beam") or {}
+        by_actions = [f"{count} action{'s' if count != '1' else ''} {v['rate']:.0%} ({v['passed']}/{v['n']})"
+                      for count, v in (shipped.get("by_actions") or {}).items() if v.get("rate") is not None]
+        if by_actions:
+            lines.append("- The shipped captions by the number of actions in the clip: " + ", ".join(by_actions) + ".")
     return lines
 
 

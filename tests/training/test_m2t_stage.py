@@ -146,6 +146,10 @@ def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
     assert checks["beam"]["n"] == 4
     # the corpus's own captions name their generator key's families and sides
     assert checks["ground_truth"]["n"] > 0 and checks["ground_truth"]["rate"] >= 0.8
+    # the same verdicts split by the number of actions in each clip
+    for row in checks.values():
+        parts = row["by_actions"].values()
+        assert sum(p["n"] for p in parts) == row["n"] and sum(p["passed"] for p in parts) == row["passed"]
     assert main(["eval", "m2t", "--run", str(tmp_path / "none"), "--data", str(stage["data"])]) == 2
 
 

@@ -92,7 +92,9 @@ def test_table_4_shows_plain_and_reranked_beams_and_the_real_clips_captions(tmp_
     m2t = {"settings": {"beams": 5, "beam_clips": 200, "clips": 290, "ground_truth_clips": 290},
            "greedy": row, "beam": row, "beam_rerank": {**row, "bleu4": 33.3}, "ground_truth": row,
            "family_side": {"beam": {"rate": 0.5, "passed": 100, "n": 200},
-                           "beam_rerank": {"rate": 0.6, "passed": 120, "n": 200}},
+                           "beam_rerank": {"rate": 0.6, "passed": 120, "n": 200,
+                                           "by_actions": {"1": {"rate": 1.0, "passed": 70, "n": 70},
+                                                          "2": {"rate": 0.5, "passed": 50, "n": 100}}}},
            "real": [{"id": "CMU_07_01", "beam": "a person walks forward.", "greedy": "a person walks.",
                      "references": ["a man walks forward slowly."]}]}
     _store_evaluation(bundle, {"m2t": m2t}, {})
@@ -100,3 +102,4 @@ def test_table_4_shows_plain_and_reranked_beams_and_the_real_clips_captions(tmp_
     assert "| LaMP-M2T, beam 5, LaMP-reranked (shipped; n = 200) | 68.0 | 33.3 |" in text
     assert "| CMU_07_01 | a person walks forward. | a man walks forward slowly. |" in text
     assert "beam 50% (100/200), beam + LaMP rerank (shipped) 60% (120/200)" in text
+    assert "by the number of actions in the clip: 1 action 100% (70/70), 2 actions 50% (50/100)." in text

@@ -327,8 +327,11 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
             decodings.append(("beam_rerank", reranked, beam_rows))
         for name, texts, rows in decodings + [("ground_truth", gt_candidates, loo)]:
             judged = [(text, keys[clips[i].source_id]) for text, i in zip(texts, rows) if clips[i].source_id in keys]
-            passed = sum(family_side_agreement(text, actions) for text, actions in judged)
-            checks[name] = {"passed": passed, "n": len(judged), "rate": passed / len(judged) if judged else None}
+            verdicts = [(len(actions), family_side_agreement(text, actions)) for text, actions in judged]
+            checks[name] = _rate(verdicts)
+            # by the number of actions in the clip: compositions are where captions go wrong
+            checks[name]["by_actions"] = {str(count): _rate([v for v in verdicts if v[0] == count])
+                                          for count in sorted({count for count, _ in verdicts})}
         figures["family_side"] = checks
     figures["settings"] = {
         "split": split, "clips": len(clips), "beams": beams, "beam_clips": int(len(beam_rows)),
@@ -341,6 +344,11 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
     shown = [{"id": clips[i].id, "greedy": greedy[i], "beam": beam_of[int(i)], "beam_rerank": reranked_of[int(i)],
               "references": references[i]} for i in beam_rows[:samples]]  # clips with every decoding
     return M2TReport(figures=figures, samples=shown)
+
+
+def _rate(verdicts: Sequence[tuple[int, bool]]) -> dict:
+    passed = sum(ok for _, ok in verdicts)
+    return {"passed": passed, "n": len(verdicts), "rate": passed / len(verdicts) if verdicts else None}
 
 
 def read_key_actions(data_dir: str | Path) -> dict[str, list[dict]] | None:
