@@ -92,8 +92,9 @@ def qbetween(v0: np.ndarray, v1: np.ndarray) -> np.ndarray:
 
 
 def _perpendicular(v: np.ndarray) -> np.ndarray:
-    """(..., 3) unit vectors perpendicular to v."""
-    helper = np.where(np.abs(v[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    """(..., 3) unit vectors perpendicular to (nonzero) v."""
+    # the axis of v's smallest component is never parallel to v, whatever v's length
+    helper = np.eye(3)[np.argmin(np.abs(v), axis=-1)]
     p = np.cross(v, helper)
     return p / np.linalg.norm(p, axis=-1, keepdims=True)
 

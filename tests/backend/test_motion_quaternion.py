@@ -53,6 +53,11 @@ def test_between_takes_one_direction_to_the_other(u, v):
 def test_between_handles_opposite_and_zero_vectors():
     q = quat.qbetween(np.array([[0.0, 1.0, 0.0]]), np.array([[0.0, -2.0, 0.0]]))
     assert np.allclose(quat.qrot(q, np.array([0.0, 1.0, 0.0])), [[0.0, -1.0, 0.0]])
+    # opposite vectors of any length along any axis (hypothesis found (0.5, 0, 0) -> (-1, 0, 0))
+    starts = np.array([[0.5, 0, 0], [3.0, 0, 0], [0, 0.2, 0], [0, 0, -4.0], [0.3, -0.3, 0.1]])
+    q = quat.qbetween(starts, -2.0 * starts)
+    assert np.all(np.isfinite(q)) and np.all(q[:, 0] >= 0)
+    assert np.allclose(quat.qrot(q, starts), -starts)
     assert np.allclose(quat.qbetween(np.zeros(3), np.ones(3)), [1, 0, 0, 0])
 
 
