@@ -331,14 +331,14 @@ class Captioner(nn.Module):
         tokens = self.llm.get_input_embeddings()(ids)  # (B, T, E)
         embeds = torch.cat([prefix, tokens.to(prefix.dtype)], dim=1)
         attention = torch.cat([torch.ones(prefix.shape[:2], dtype=torch.long, device=self.device), mask.long()], 1)
-        labels = torch.cat([torch.full(prefix.shape[:2], -100, dtype=torch.long, device=self.device),
-                            ids.masked_fill(~mask, -100)], dim=1)
-        logits = self.llm(inputs_embeds=embeds, attention_mask=attention).logits  # (B, P + T, V)
-        # position t predicts token t + 1; only caption and EOS targets count
-        shifted_logits, targets = logits[:, :-1].float(), labels[:, 1:]
-        loss = nn.functional.cross_entropy(shifted_logits.flatten(0, 1), targets.flatten(), ignore_index=-100)
-        real = targets != -100
-        accuracy = (shifted_logits.argmax(-1)[real] == targets[real]).float().mean().detach()
+        # Only the last T + 1 positions (the prefix's last, then the caption's) predict a caption
+        # token, so only they go through the vocabulary projection: the rest of the prefix would
+        # cost a (B, P, V) logit tensor for no target (a quarter of a SmolLM2 step on the CPU).
+        logits = self.llm(inputs_embeds=embeds, attention_mask=attention, logits_to_keep=ids.shape[1] + 1).logits
+        predicted = logits[:, :-1].float()  # (B, T, V): row t predicts caption token t
+        targets = ids.masked_fill(~mask, -100)
+        loss = nn.functional.cross_entropy(predicted.flatten(0, 1), targets.flatten(), ignore_index=-100)
+        accuracy = (predicted.argmax(-1)[mask] == ids[mask]).float().mean().detach()
         return loss, accuracy
 
     @torch.no_grad()

@@ -70,6 +70,24 @@ def test_loss_counts_caption_and_eos_tokens_only(llm_folder):
     assert int(ids[0, int(mask[0].sum()) - 1]) == captioner.tokenizer.eos_token_id
 
 
+def test_loss_is_the_cross_entropy_of_the_full_sequence_logits_on_the_caption(llm_folder):
+    # the loss projects only the positions that predict caption tokens; by hand, from every position
+    captioner = _captioner(llm_folder).eval()
+    queries = torch.randn(2, 4, 16, generator=torch.Generator().manual_seed(3))
+    captions = ["a man kicks", "someone waves with their left hand and then bows"]
+    with torch.no_grad():
+        loss, accuracy = captioner.loss(queries, captions)
+        prefix = captioner.prefix(queries)
+        ids, mask = captioner.tokenize_targets(captions)
+        embeds = torch.cat([prefix, captioner.llm.get_input_embeddings()(ids)], dim=1)
+        attention = torch.cat([torch.ones(2, prefix.shape[1], dtype=torch.long), mask.long()], dim=1)
+        logits = captioner.llm(inputs_embeds=embeds, attention_mask=attention).logits
+    predicting = logits[:, prefix.shape[1] - 1:-1]  # position t predicts token t + 1
+    expected = torch.nn.functional.cross_entropy(predicting[mask], ids[mask])
+    assert float(loss) == pytest.approx(float(expected), rel=1e-5)
+    assert float(accuracy) == pytest.approx(float((predicting[mask].argmax(-1) == ids[mask]).float().mean()))
+
+
 def test_state_dict_round_trip_and_deterministic_decoding(llm_folder, tmp_path):
     from backend.models.m2t import load_captioner
 
