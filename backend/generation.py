@@ -41,10 +41,16 @@ class TextConditionEncoder:
     def __init__(self, lamp, config):
         self.lamp = lamp
         self.source = config.condition_source
+        self.text_tokens = config.text_tokens
+        if self.text_tokens > lamp.config.max_text_tokens:
+            raise ValueError(f"T2MConfig.text_tokens {self.text_tokens} exceeds the LaMP model's "
+                             f"max_text_tokens {lamp.config.max_text_tokens}")
         self._bert = None
 
     @torch.no_grad()
     def __call__(self, texts: Sequence[str]) -> torch.Tensor:
+        if self.source == "lamp_queries" and self.text_tokens:
+            return self._queries_and_words(texts)
         if self.source == "lamp_queries":
             return self.lamp.text_condition(texts)
         if self.source == "lamp_text":
@@ -54,6 +60,15 @@ class TextConditionEncoder:
                 return hidden[:, :1]
             return masked_mean(hidden, text_mask)[:, None]
         return self._bert_condition(texts)
+
+    def _queries_and_words(self, texts: Sequence[str]) -> torch.Tensor:
+        """(B, Q + text_tokens, H): the query outputs, then the caption's token states, zero rows
+        past the caption (see `T2MConfig.text_tokens`)."""
+        queries, hidden, text_mask = self.lamp.text_condition_with_states(texts)
+        words = hidden.new_zeros(hidden.shape[0], self.text_tokens, hidden.shape[2])
+        count = min(self.text_tokens, hidden.shape[1])
+        words[:, :count] = hidden[:, :count] * text_mask[:, :count, None].to(hidden.dtype)
+        return torch.cat([queries, words], dim=1)
 
     def _bert_condition(self, texts: Sequence[str]) -> torch.Tensor:
         if self._bert is None:

@@ -712,6 +712,13 @@ class LampModel(nn.Module):
         """Captions -> (B, Q, H) query tokens conditioned on the text: what Stage 3 consumes."""
         return self.text_condition_from_ids(*self.tokenize(texts))
 
+    def text_condition_with_states(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Captions -> (the (B, Q, H) text condition, the caption's (B, T, H) token states, their
+        (B, T) bool mask): one text pass for both."""
+        input_ids, text_mask = self.tokenize(texts)
+        _, text_hidden = self.text_features(input_ids, text_mask)
+        return self._motion_generation_queries(text_hidden, text_mask).queries, text_hidden, text_mask
+
     def _motion_generation_queries(self, text_hidden: torch.Tensor, text_mask: torch.Tensor, keep_probs=False):
         mask = motion_generation_mask(text_hidden.shape[0], self.config.num_queries, text_hidden.device)
         return self.forward_stream(mask, context=text_hidden, context_mask=text_mask, keep_probs=keep_probs)

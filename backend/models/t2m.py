@@ -3,7 +3,10 @@
 The sequence is [condition prefix; code tokens]. The condition is the frozen LaMP model's query outputs
 after they cross-attend to the caption (`LampModel.text_condition`, (B, Q, H)), either mean-pooled
 into one prefix token (the official code's choice) or kept as Q prefix tokens, projected to the
-transformer's width. The code vocabulary is the codebook plus [MASK] and [PAD]; the head predicts
+transformer's width. Beyond the paper, `text_tokens` > 0 appends the LaMP text transformer's
+per-token hidden states of the caption (zero-padded to that many rows) behind them, with their own
+projection and a learned vector for the padding rows: a pooled condition keeps which actions a
+caption names but not in which order ("X, then Y"); the token states keep the word order. The code vocabulary is the codebook plus [MASK] and [PAD]; the head predicts
 codebook entries only, so nothing but real codes can ever be sampled.
 
 Attention is a real boolean mask (True = may attend), built by `attention_mask`:
@@ -56,6 +59,7 @@ class T2MConfig:
     num_queries: int = 49  # LaMP query tokens Q (the prefix length in "queries" mode)
     condition_mode: str = "pooled"  # "pooled": mean of the Q outputs, one prefix token; "queries": all Q
     condition_source: str = "lamp_queries"  # one of CONDITION_SOURCES
+    text_tokens: int = 0  # caption token states behind the query condition (0: none, the paper's)
     width: int = 384
     layers: int = 6
     heads: int = 6
@@ -79,6 +83,9 @@ class T2MConfig:
         if self.condition_mode == "queries" and self.condition_source != "lamp_queries":
             raise ValueError("T2MConfig: condition_mode 'queries' needs condition_source 'lamp_queries' "
                              f"(a {self.condition_source!r} condition is one pooled vector)")
+        if self.text_tokens < 0 or (self.text_tokens and self.condition_source != "lamp_queries"):
+            raise ValueError("T2MConfig.text_tokens must be >= 0, and > 0 only with condition_source "
+                             f"'lamp_queries'; got {self.text_tokens} with {self.condition_source!r}")
         for name in ("training_attention", "inference_attention"):
             if getattr(self, name) not in ATTENTION_MODES:
                 raise ValueError(f"T2MConfig.{name} must be one of {ATTENTION_MODES}; got {getattr(self, name)!r}")
@@ -104,8 +111,12 @@ class T2MConfig:
         return self.num_codes + 2
 
     @property
-    def prefix_length(self) -> int:
+    def query_prefix_length(self) -> int:
         return 1 if self.condition_mode == "pooled" else self.num_queries
+
+    @property
+    def prefix_length(self) -> int:
+        return self.query_prefix_length + self.text_tokens
 
     @property
     def top_k(self) -> int:
@@ -284,6 +295,9 @@ class MaskedTokenTransformer(nn.Module):
         self.prefix_position = nn.Parameter(torch.zeros(1, config.prefix_length, w))
         self.condition_projection = nn.Sequential(nn.LayerNorm(config.condition_dim), nn.Linear(config.condition_dim, w))
         self.null_condition = nn.Parameter(torch.zeros(1, config.prefix_length, w))
+        if config.text_tokens:
+            self.text_projection = nn.Sequential(nn.LayerNorm(config.condition_dim), nn.Linear(config.condition_dim, w))
+            self.text_padding = nn.Parameter(torch.zeros(1, 1, w))
         self.input_dropout = nn.Dropout(config.dropout)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.layers))
         self.final_norm = nn.LayerNorm(w)
@@ -291,6 +305,8 @@ class MaskedTokenTransformer(nn.Module):
         self.apply(self._init_weights)
         for parameter in (self.position_embedding, self.prefix_position, self.null_condition):
             nn.init.normal_(parameter, std=0.02)
+        if config.text_tokens:
+            nn.init.normal_(self.text_padding, std=0.02)
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -301,7 +317,7 @@ class MaskedTokenTransformer(nn.Module):
 
     # -- the condition ---------------------------------------------------------------------
     def prepare_condition(self, queries: torch.Tensor) -> torch.Tensor:
-        """LaMP query outputs (B, Q, H) -> the cached form (see `prepare_condition`)."""
+        """LaMP query outputs (B, Q (+ text_tokens), H) -> the cached form (see `prepare_condition`)."""
         return prepare_condition(queries, self.config)
 
     def _prefix(self, condition: torch.Tensor, drop: torch.Tensor | None) -> torch.Tensor:
@@ -309,7 +325,14 @@ class MaskedTokenTransformer(nn.Module):
         if condition.ndim != 3 or condition.shape[1:] != (self.config.prefix_length, self.config.condition_dim):
             raise ValueError(f"prepared condition must be (batch, {self.config.prefix_length}, "
                              f"{self.config.condition_dim}); got {tuple(condition.shape)}")
-        prefix = self.condition_projection(condition)
+        split = self.config.query_prefix_length
+        prefix = self.condition_projection(condition[:, :split])
+        if self.config.text_tokens:
+            words = condition[:, split:]
+            # zero rows are padding (a real token state comes out of a LayerNorm, never all zeros)
+            padding = (words == 0).all(dim=-1, keepdim=True)
+            words = torch.where(padding, self.text_padding.to(prefix.dtype), self.text_projection(words).to(prefix.dtype))
+            prefix = torch.cat([prefix, words], dim=1)
         if drop is not None:
             prefix = torch.where(drop[:, None, None], self.null_condition.to(prefix.dtype), prefix)
         return prefix + self.prefix_position
@@ -430,14 +453,19 @@ class MaskedTokenTransformer(nn.Module):
 
 def prepare_condition(queries: torch.Tensor, config: T2MConfig) -> torch.Tensor:
     """LaMP query outputs (B, Q, H) -> what the model takes and a cache stores: their mean (B, 1, H)
-    in "pooled" mode, the queries themselves (B, Q, H) in "queries" mode."""
+    in "pooled" mode, the queries themselves (B, Q, H) in "queries" mode. With `text_tokens` > 0 the
+    input has that many caption token states (zero rows past the caption) behind the Q outputs, and
+    they pass through unchanged."""
     if queries.ndim != 3 or queries.shape[2] != config.condition_dim:
         raise ValueError(f"condition must be (batch, queries, {config.condition_dim}); got {tuple(queries.shape)}")
+    words = queries[:, queries.shape[1] - config.text_tokens:]
+    queries = queries[:, :queries.shape[1] - config.text_tokens]
     if config.condition_mode == "pooled":
-        return queries.mean(dim=1, keepdim=True)
+        pooled = queries.mean(dim=1, keepdim=True)
+        return torch.cat([pooled, words], dim=1) if config.text_tokens else pooled
     if queries.shape[1] != config.num_queries:
         raise ValueError(f"condition has {queries.shape[1]} query tokens; the model takes {config.num_queries}")
-    return queries
+    return torch.cat([queries, words], dim=1) if config.text_tokens else queries
 
 
 def masked_token_loss(model, config: T2MConfig, codes: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor,

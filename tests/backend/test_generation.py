@@ -123,6 +123,29 @@ def test_condition_cache_is_bounded_and_returns_the_same_conditions(models):
     assert torch.equal(cache(["b", "a"]), first[[1, 0]])
 
 
+def test_text_token_condition_is_the_query_condition_then_the_caption_states_zero_padded(models):
+    from dataclasses import replace
+
+    from backend.generation import TextConditionEncoder
+
+    lamp = models.lamp
+    config = replace(models.t2m.config, text_tokens=lamp.config.max_text_tokens)
+    texts = ["a person walks forward and then jumps twice.", "a person waves."]
+    raw = TextConditionEncoder(lamp, config)(texts)
+    queries = lamp.config.num_queries
+    assert raw.shape == (2, queries + config.text_tokens, lamp.bert_config.hidden_size)
+    assert torch.allclose(raw[:, :queries], lamp.text_condition(texts), atol=1e-6)
+    input_ids, text_mask = lamp.tokenize(texts)
+    _, hidden = lamp.text_features(input_ids, text_mask)
+    for row in range(2):
+        count = int(text_mask[row].sum())
+        assert torch.allclose(raw[row, queries:queries + count], hidden[row, :count], atol=1e-6)
+        assert not bool(raw[row, queries + count:].any())  # past the caption: zero rows
+        assert bool(raw[row, queries:queries + count].any(dim=-1).all())
+    with pytest.raises(ValueError, match="max_text_tokens"):
+        TextConditionEncoder(lamp, replace(config, text_tokens=lamp.config.max_text_tokens + 1))
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                   HealthCheck.too_slow])
 @given(joints=arrays(np.float64, st.tuples(st.integers(0, 12), st.sampled_from([21, 22]), st.sampled_from([2, 3])),

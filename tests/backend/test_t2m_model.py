@@ -166,6 +166,31 @@ def test_condition_dropout_uses_the_null_condition():
     assert not torch.allclose(model(tokens, lengths, cond).logits, dropped)
 
 
+def test_text_token_states_follow_the_query_condition_in_order_and_zero_rows_are_padding():
+    model = tiny_model(text_tokens=3)
+    config = model.config
+    assert config.prefix_length == 1 + 3
+    torch.manual_seed(2)
+    queries, words = torch.randn(2, config.num_queries, 8), torch.randn(2, 3, 8)
+    words[1, 2] = 0.0  # the second caption is one token shorter
+    prepared = model.prepare_condition(torch.cat([queries, words], dim=1))
+    assert torch.allclose(prepared[:, 0], queries.mean(dim=1))
+    assert torch.equal(prepared[:, 1:], words)  # passed through as they are
+    tokens, lengths = torch.randint(0, 16, (2, 8)), torch.tensor([8, 8])
+    with torch.no_grad():
+        logits = model(tokens, lengths, prepared).logits
+        swapped = prepared.clone()
+        swapped[:, [1, 2]] = prepared[:, [2, 1]]
+        # the words' order reaches the logits
+        assert not torch.allclose(model(tokens, lengths, swapped).logits, logits)
+        # a zero row is the learned padding vector, whatever the text projection would make of it
+        model.text_padding.data.normal_()
+        repadded = model(tokens, lengths, prepared).logits
+    assert torch.equal(repadded[0], logits[0]) and not torch.allclose(repadded[1], logits[1])
+    with pytest.raises(ValueError, match="text_tokens"):
+        tiny_config(text_tokens=2, condition_source="bert")
+
+
 def test_guidance_formula():
     c, u = torch.randn(2, 3, 5), torch.randn(2, 3, 5)
     assert torch.equal(guided_logits(c, u, 0.0), c)

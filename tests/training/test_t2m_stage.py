@@ -317,3 +317,24 @@ def test_lamp_ablation_trains_lamp_and_t2m_per_row_and_judges_with_one_evaluator
         settings = row["figures"]["settings"]
         assert str(stage["lamp"]) in settings["evaluator"]  # judged by the fixed evaluator, not the row's LaMP
         assert row["figures"]["generated"]["fid"][0] >= 0
+
+
+def test_a_run_conditioned_on_the_caption_token_states_trains_and_generates(stage, tmp_path):
+    from training.stages.t2m import T2MRunRequest, generate_motion, load_t2m_run, train_t2m
+
+    run = tmp_path / "t2m_words"
+    train_t2m(T2MRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"], out_dir=run,
+                            max_steps=30, progress=False, overrides={**TINY_T2M, "model.text_tokens": 8,
+                                                                     "length.steps": 20}))
+    losses = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()
+              if '"loss"' in line]
+    assert losses[-1] < losses[0]
+    trained = load_t2m_run(run)
+    assert trained.model.config.text_tokens == 8 and trained.model.config.prefix_length == 1 + 8
+    out = generate_motion(trained, ["a person walks forward, then jumps", "a man jumps, then walks forward"],
+                          frames=[48, 48], seeds=[3, 3])
+    assert out.motion.shape == (2, 48, 263) and bool(torch.isfinite(out.motion).all())
+    with pytest.raises(ValueError, match="max_text_tokens"):
+        train_t2m(T2MRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"],
+                                out_dir=tmp_path / "too_long", max_steps=1, progress=False,
+                                overrides={**TINY_T2M, "model.text_tokens": 10_000}))

@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--condition", choices=("pooled", "queries"), default=None,
                         help="text condition: the mean of LaMP's query outputs as one prefix token (default), "
                              "or all query outputs as prefix tokens")
+    parser.add_argument("--text-tokens", type=int, default=None, metavar="N",
+                        help="also put the caption's first N LaMP token states in the prefix, in order "
+                             "(beyond the paper; default the preset's)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -29,6 +32,8 @@ def run(args: argparse.Namespace) -> int:
     from training.stages.t2m import T2MRunRequest, train_t2m
 
     overrides = {} if args.condition is None else {"model.condition_mode": args.condition}
+    if args.text_tokens is not None:
+        overrides["model.text_tokens"] = args.text_tokens
     request = T2MRunRequest(
         data_dir=Path(args.data), vq_dir=Path(args.vq), lamp_dir=Path(args.lamp), out_dir=Path(args.out),
         preset=args.preset, resume=args.resume, max_steps=args.max_steps, max_minutes=args.max_minutes,
