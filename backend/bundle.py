@@ -631,11 +631,11 @@ def _m2t_stage(run: Path, vq: _VQSource, lamp_weights: Path, lamp_model, skeleto
         raise BundleError(f"{run / CONFIG}: query_dim {model.query_dim} x num_queries {model.num_queries} != the "
                           f"LaMP stage's {hidden} x {queries}")
     if model.reads_motion_tokens:
-        code_dim, downsample = vq.model_config.code_dim, vq.model_config.downsample
-        max_frames = int(config.get("max_frames", 196))
-        if model.motion_dim != code_dim or model.max_motion_tokens < -(-max_frames // downsample):
+        code_dim = vq.model_config.code_dim
+        max_tokens = vq.model_config.tokens_for_frames(int(config.get("max_frames", 196)))
+        if model.motion_dim != code_dim or model.max_motion_tokens < max_tokens:
             raise BundleError(f"{run / CONFIG}: the captioner reads {model.max_motion_tokens} VQ tokens of width "
-                              f"{model.motion_dim}; the VQ stage gives {-(-max_frames // downsample)} of width {code_dim}")
+                              f"{model.motion_dim}; the VQ stage gives {max_tokens} of width {code_dim}")
     state = _load_safetensors(weights)
     foreign = sorted(k for k in state if not is_trained_tensor(k)
                      or (k.startswith("motion_") and not model.reads_motion_tokens))

@@ -49,6 +49,10 @@ class VQVAEConfig:
     def downsample(self) -> int:
         return 2**self.down_layers
 
+    def tokens_for_frames(self, frames: int) -> int:
+        """Code tokens of a clip of `frames` frames (a partial last window still makes a token)."""
+        return -(-int(frames) // self.downsample)
+
     @property
     def dilations(self) -> tuple[int, ...]:
         return tuple(self.dilation_growth**i for i in reversed(range(self.depth)))

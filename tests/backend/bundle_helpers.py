@@ -176,7 +176,7 @@ def write_tiny_m2t_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0, 
 
         vq_config = VQVAEConfig.from_dict(json.loads((Path(vq_run) / "config.json").read_text())["model"])
         settings.setdefault("motion_dim", vq_config.code_dim)
-        settings.setdefault("max_motion_tokens", -(-196 // vq_config.downsample))
+        settings.setdefault("max_motion_tokens", vq_config.tokens_for_frames(196))
     config = M2TConfig(llm=str(llm.resolve()), query_dim=bert_config["hidden_size"],
                        num_queries=lamp_config["num_queries"], **{**TINY_M2T, **settings})
     torch.manual_seed(seed)

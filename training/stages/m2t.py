@@ -255,7 +255,7 @@ def train_m2t(request: M2TRunRequest) -> M2TTrainResult:
                                num_queries=lamp.model.config.num_queries)
         if model_config.reads_motion_tokens:  # the widths matter only to a captioner that reads the tokens
             model_config = replace(model_config, motion_dim=lamp.encoder.code_dim,
-                                   max_motion_tokens=-(-preset.max_frames // lamp.encoder.downsample))
+                                   max_motion_tokens=lamp.encoder.vqvae.config.tokens_for_frames(preset.max_frames))
         clips = [clip for clip in reader.clips("train", captions=True) if clip.captions]
         if not clips:
             raise ValueError(f"{request.data_dir}: the train split has no captioned clips")
