@@ -40,13 +40,21 @@ class AblationRow:
 
 
 _BIDIRECTIONAL = {"model.training_attention": "bidirectional", "model.inference_attention": "bidirectional"}
+_CAUSAL = {"model.training_attention": "causal", "model.inference_attention": "causal"}
+# The paper's conditions: no caption token states in the prefix, and one precision for every row
+# (fp32 on a CPU), whatever the preset ships.
+PAPER_CONDITION = {"model.text_tokens": 0, "train.precision": "auto"}
 T2M_ROWS: tuple[AblationRow, ...] = (
-    AblationRow("bert", "baseline (frozen BERT, mean-pooled)", {"model.condition_source": "bert", **_BIDIRECTIONAL}),
-    AblationRow("lamp_text", "LaMP text features", {"model.condition_source": "lamp_text", **_BIDIRECTIONAL}),
-    AblationRow("queries", "+ query tokens", {"model.condition_source": "lamp_queries", **_BIDIRECTIONAL}),
-    AblationRow("causal", "+ causal training (ours)",
-                {"model.condition_source": "lamp_queries", "model.training_attention": "causal",
-                 "model.inference_attention": "causal"}),
+    AblationRow("bert", "baseline (frozen BERT, mean-pooled)",
+                {"model.condition_source": "bert", **_BIDIRECTIONAL, **PAPER_CONDITION}),
+    AblationRow("lamp_text", "LaMP text features",
+                {"model.condition_source": "lamp_text", **_BIDIRECTIONAL, **PAPER_CONDITION}),
+    AblationRow("queries", "+ query tokens",
+                {"model.condition_source": "lamp_queries", **_BIDIRECTIONAL, **PAPER_CONDITION}),
+    AblationRow("causal", "+ causal training (the paper's model)",
+                {"model.condition_source": "lamp_queries", **_CAUSAL, **PAPER_CONDITION}),
+    AblationRow("text_tokens", "+ caption token states (ours, beyond the paper)",
+                {"model.condition_source": "lamp_queries", **_CAUSAL, **PAPER_CONDITION, "model.text_tokens": 32}),
 )
 
 
@@ -251,7 +259,7 @@ def run_lamp_ablation(request: LampAblationRequest, progress: Callable[[str], No
             train_t2m(T2MRunRequest(
                 data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), lamp_dir=lamp_dir, out_dir=t2m_dir,
                 preset=request.preset, seed=request.seed, device=request.device, progress=False,
-                overrides={**request.t2m_overrides, "train.total_steps": request.t2m_steps},
+                overrides={**PAPER_CONDITION, **request.t2m_overrides, "train.total_steps": request.t2m_steps},
                 resume=resume, max_minutes=max_minutes))
 
         if not (_train(lamp_dir, request.lamp_steps, deadline, train_the_lamp, say, f"{row.key}: LaMP")

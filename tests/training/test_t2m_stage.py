@@ -290,7 +290,7 @@ def test_a_run_started_before_a_model_setting_existed_still_resumes(stage, tmp_p
     config_path.write_text(json.dumps(config))
     assert train_t2m(request(6, resume=True)).step == 6
     with pytest.raises(ValueError, match="'model' differs"):  # a real change of setting is still refused
-        train_t2m(request(9, resume=True, **{"model.condition_source": "bert"}))
+        train_t2m(request(9, resume=True, **{"model.text_tokens": 0}))
 
 
 def test_lamp_ablation_trains_lamp_and_t2m_per_row_and_judges_with_one_evaluator(stage, tmp_path):

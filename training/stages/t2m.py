@@ -75,13 +75,18 @@ class T2MPreset:
 
 
 PRESETS: dict[str, T2MPreset] = {
-    # CPU-sized for the embedded corpus.
+    # CPU-sized for the embedded corpus. Beyond the paper, the caption's LaMP token states follow the
+    # pooled query condition in the prefix (T2MConfig.text_tokens, all 32 of LaMP's): against the
+    # pooled condition alone, FID 0.080 -> 0.059, top-3 0.944 -> 0.980 and held-out compositions
+    # 12% -> 22% of the caption checks (the issue 5 note). bf16 autocast (native on this CPU, fp32
+    # elsewhere) makes the longer prefix cheaper than fp32 without it: 3,000 steps in ~22 minutes.
     "small": T2MPreset(
         name="small",
-        model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1),
+        model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32),
         train=TrainConfig(
             batch_size=64, lr=5e-4, total_steps=3000, warmup_steps=200, schedule="cosine", min_lr_ratio=0.05,
             weight_decay=0.01, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=500, log_every=25,
+            precision="bf16",
         ),
     ),
     # The paper's: 6 layers, 6 heads, width 384; warm-up to 2e-4 over 2000 iterations; batch 64 (MoMask).
