@@ -254,6 +254,21 @@ class SelfAttention(nn.Module):
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None], dropout_p=dropout)
         return self.out(y.transpose(1, 2).reshape(batch, length, width)), probs
 
+    def keys_values(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, L, W) -> this layer's keys and values (B, heads, L, W / heads), for a cached prefix."""
+        batch, length, width = x.shape
+        _, k, v = self.qkv(x).view(batch, length, 3, self.heads, width // self.heads).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def attend_after(self, x: torch.Tensor, prefix: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor):
+        """The rows x (B, N, W) attending to [cached prefix keys/values; their own], under `mask`
+        (B, N, C + N): the rows of the full sequence after the prefix, in eval mode."""
+        batch, length, width = x.shape
+        q, k, v = self.qkv(x).view(batch, length, 3, self.heads, width // self.heads).permute(2, 0, 3, 1, 4)
+        k, v = torch.cat([prefix[0], k], dim=2), torch.cat([prefix[1], v], dim=2)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None])
+        return self.out(y.transpose(1, 2).reshape(batch, length, width))
+
 
 class Block(nn.Module):
     """Pre-LayerNorm transformer block."""
@@ -272,6 +287,11 @@ class Block(nn.Module):
         attended, probs = self.attention(self.norm1(x), mask, keep_probs)
         x = x + self.dropout(attended)
         return x + self.mlp(self.norm2(x)), probs
+
+    def forward_after(self, x: torch.Tensor, prefix: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor):
+        """`forward` for the rows after a cached prefix (see `SelfAttention.attend_after`), eval mode."""
+        x = x + self.attention.attend_after(self.norm1(x), prefix, mask)
+        return x + self.mlp(self.norm2(x))
 
 
 class T2MOutput(NamedTuple):
@@ -380,6 +400,44 @@ class MaskedTokenTransformer(nn.Module):
         logits = self(tokens.repeat(2, 1), lengths.repeat(2), condition.repeat(2, 1, 1), drop, attention=attention).logits
         return guided_logits(logits[:batch], logits[batch:], guidance)
 
+    # -- the prefix, cached across the iterations of one generation ------------------------------
+    # The prefix attends only to itself, so its states in every layer are the same at every
+    # iteration: `prefix_cache` computes each layer's prefix keys and values once, and
+    # `guided_after_prefix` runs only the code positions against them (eval mode; the same logits
+    # as `guided` up to float rounding, at a fraction of the cost when the prefix is long).
+    @torch.no_grad()
+    def prefix_cache(self, condition: torch.Tensor, guidance: float) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per layer, the prefix's keys and values: B rows, then B null-condition rows when guided."""
+        batch = condition.shape[0]
+        drop = None
+        if guidance != 0:
+            condition = condition.repeat(2, 1, 1)
+            drop = torch.arange(2 * batch, device=condition.device) >= batch
+        x = self._prefix(condition, drop)
+        sees_itself = torch.ones(x.shape[0], x.shape[1], x.shape[1], dtype=torch.bool, device=x.device)
+        cache = []
+        for block in self.blocks:
+            cache.append(block.attention.keys_values(block.norm1(x)))
+            x, _ = block(x, sees_itself)
+        return cache
+
+    @torch.no_grad()
+    def guided_after_prefix(self, tokens: torch.Tensor, lengths: torch.Tensor,
+                            cache: list[tuple[torch.Tensor, torch.Tensor]], guidance: float, attention: str) -> torch.Tensor:
+        """`guided` on a `prefix_cache`: logits (B, N, K) under eq. 4's guidance."""
+        batch, num_tokens = tokens.shape
+        if guidance != 0:
+            tokens, lengths = tokens.repeat(2, 1), lengths.repeat(2)
+        real = lengths_to_mask(lengths, num_tokens)
+        tokens = torch.where(real, tokens, torch.full_like(tokens, self.config.pad_id))
+        x = self.token_embedding(tokens) + self.position_embedding[:, :num_tokens]
+        prefix = self.config.prefix_length
+        mask = attention_mask(lengths, num_tokens, prefix, attention)[:, prefix:]
+        for block, layer_cache in zip(self.blocks, cache):
+            x = block.forward_after(x, layer_cache, mask)
+        logits = self.head(self.final_norm(x))
+        return guided_logits(logits[:batch], logits[batch:], guidance) if guidance != 0 else logits
+
     @torch.no_grad()
     def generate(self, condition: torch.Tensor, lengths: torch.Tensor, generators: Sequence[torch.Generator],
                  *, guidance: float | None = None, iterations: int | None = None, temperature: float | None = None,
@@ -432,8 +490,9 @@ class MaskedTokenTransformer(nn.Module):
         was_training = self.training
         self.eval()
         try:
+            cache = self.prefix_cache(condition, guidance)
             for step in range(iterations):
-                logits = self.guided(tokens, lengths, condition, guidance, attention).float()  # (B, N, K)
+                logits = self.guided_after_prefix(tokens, lengths, cache, guidance, attention).float()  # (B, N, K)
                 probs = logits.softmax(dim=-1)
                 filtered = top_k_filter(logits / temperature, top_k)
                 sampled = (filtered + noise[:, step]).argmax(dim=-1)

@@ -191,6 +191,21 @@ def test_text_token_states_follow_the_query_condition_in_order_and_zero_rows_are
         tiny_config(text_tokens=2, condition_source="bert")
 
 
+@pytest.mark.parametrize("attention", ["causal", "bidirectional"])
+@pytest.mark.parametrize("guidance", [0.0, 2.5])
+def test_the_cached_prefix_gives_the_full_sequence_logits(attention, guidance):
+    model = tiny_model(text_tokens=3)
+    torch.manual_seed(4)
+    condition = model.prepare_condition(torch.randn(3, model.config.num_queries + 3, 8))
+    condition[2, -1] = 0.0  # a shorter caption
+    tokens, lengths = torch.randint(0, 17, (3, 10)), torch.tensor([10, 6, 1])
+    with torch.no_grad():
+        full = model.guided(tokens, lengths, condition, guidance, attention)
+        cached = model.guided_after_prefix(tokens, lengths, model.prefix_cache(condition, guidance), guidance, attention)
+    real = torch.arange(10)[None] < lengths[:, None]
+    assert torch.allclose(cached[real], full[real], atol=1e-5)
+
+
 def test_guidance_formula():
     c, u = torch.randn(2, 3, 5), torch.randn(2, 3, 5)
     assert torch.equal(guided_logits(c, u, 0.0), c)
