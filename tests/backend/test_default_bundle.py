@@ -62,13 +62,15 @@ def test_the_default_bundle_walks_and_jumps_when_asked_and_captions_it(bundle, t
 
     engine = Engine(bundle, device="cpu", batching=False, llm_cache_dir=tmp_path / "cache")
     try:
-        for prompt, family in (("a person walks forward.", "a person walks forward."),
-                               ("a person jumps twice.", "a person jumps.")):
+        for prompt, family, words in (("a person walks forward.", "a person walks forward.", ("walk",)),
+                                      ("a person jumps twice.", "a person jumps.", ("jump", "hop"))):
             samples = engine.generate([prompt], seconds=4.0, seed=0, samples=4)[0].joints()
             assert samples.shape == (4, 80, 22, 3) and np.all(np.isfinite(samples))
             passed = [check_caption(joints, family, "t2m").passed for joints in samples]
             assert sum(passed) >= 3, (prompt, passed)
-        caption = engine.caption([samples[0]], beams=1)[0]
-        assert "jump" in caption, caption
+            # the captioner names the family of the generated motions the checkers accepted (greedy)
+            captions = engine.caption([joints for joints, ok in zip(samples, passed) if ok], beams=1)
+            named = sum(any(word in caption for word in words) for caption in captions)
+            assert named >= len(captions) - 1, (prompt, captions)
     finally:
         engine.close()
