@@ -6,8 +6,10 @@ into one prefix token (the official code's choice) or kept as Q prefix tokens, p
 transformer's width. Beyond the paper, `text_tokens` > 0 appends the LaMP text transformer's
 per-token hidden states of the caption (zero-padded to that many rows) behind them, with their own
 projection and a learned vector for the padding rows: a pooled condition keeps which actions a
-caption names but not in which order ("X, then Y"); the token states keep the word order. The code vocabulary is the codebook plus [MASK] and [PAD]; the head predicts
-codebook entries only, so nothing but real codes can ever be sampled.
+caption names but not in which order ("X, then Y"); the token states keep the word order.
+
+The code vocabulary is the codebook plus [MASK] and [PAD]; the head predicts codebook entries only,
+so nothing but real codes can ever be sampled.
 
 Attention is a real boolean mask (True = may attend), built by `attention_mask`:
 - the prefix sees only the prefix (its states do not depend on the codes);
@@ -241,9 +243,18 @@ class SelfAttention(nn.Module):
         self.out = nn.Linear(width, width)
         self.dropout = dropout
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor, keep_probs: bool = False):
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, L, W) -> stacked queries, keys, values (3, B, heads, L, W / heads)."""
         batch, length, width = x.shape
-        q, k, v = self.qkv(x).view(batch, length, 3, self.heads, width // self.heads).permute(2, 0, 3, 1, 4)
+        return self.qkv(x).view(batch, length, 3, self.heads, width // self.heads).permute(2, 0, 3, 1, 4)
+
+    def _merge(self, y: torch.Tensor) -> torch.Tensor:
+        """(B, heads, L, W / heads) -> the output projection of (B, L, W)."""
+        batch, _, length, _ = y.shape
+        return self.out(y.transpose(1, 2).reshape(batch, length, -1))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, keep_probs: bool = False):
+        q, k, v = self._heads(x)
         dropout = self.dropout if self.training else 0.0
         if keep_probs:  # the explicit path, for inspecting the attention weights
             scores = (q @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
@@ -252,22 +263,19 @@ class SelfAttention(nn.Module):
         else:
             probs = None
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None], dropout_p=dropout)
-        return self.out(y.transpose(1, 2).reshape(batch, length, width)), probs
+        return self._merge(y), probs
 
     def keys_values(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, L, W) -> this layer's keys and values (B, heads, L, W / heads), for a cached prefix."""
-        batch, length, width = x.shape
-        _, k, v = self.qkv(x).view(batch, length, 3, self.heads, width // self.heads).permute(2, 0, 3, 1, 4)
+        _, k, v = self._heads(x)
         return k, v
 
     def attend_after(self, x: torch.Tensor, prefix: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor):
         """The rows x (B, N, W) attending to [cached prefix keys/values; their own], under `mask`
         (B, N, C + N): the rows of the full sequence after the prefix, in eval mode."""
-        batch, length, width = x.shape
-        q, k, v = self.qkv(x).view(batch, length, 3, self.heads, width // self.heads).permute(2, 0, 3, 1, 4)
+        q, k, v = self._heads(x)
         k, v = torch.cat([prefix[0], k], dim=2), torch.cat([prefix[1], v], dim=2)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None])
-        return self.out(y.transpose(1, 2).reshape(batch, length, width))
+        return self._merge(F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None]))
 
 
 class Block(nn.Module):
@@ -358,6 +366,12 @@ class MaskedTokenTransformer(nn.Module):
         return prefix + self.prefix_position
 
     # -- forward ---------------------------------------------------------------------------
+    def _embed_codes(self, tokens: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """(B, N) ids -> (B, N, W) token + position embeddings, [PAD] past each length."""
+        real = lengths_to_mask(lengths, tokens.shape[1])
+        tokens = torch.where(real, tokens, torch.full_like(tokens, self.config.pad_id))
+        return self.token_embedding(tokens) + self.position_embedding[:, :tokens.shape[1]]
+
     def forward(self, tokens: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor,
                 drop_condition: torch.Tensor | None = None, attention: str | None = None,
                 keep_probs: bool = False) -> T2MOutput:
@@ -371,9 +385,7 @@ class MaskedTokenTransformer(nn.Module):
             raise ValueError(f"lengths must be (batch,) with values in 1..{num_tokens}; got {lengths.tolist()}")
         if attention is None:
             attention = self.config.training_attention if self.training else self.config.inference_attention
-        real = lengths_to_mask(lengths, num_tokens)
-        tokens = torch.where(real, tokens, torch.full_like(tokens, self.config.pad_id))
-        x = self.token_embedding(tokens) + self.position_embedding[:, :num_tokens]
+        x = self._embed_codes(tokens, lengths)
         x = torch.cat([self._prefix(condition, drop_condition).to(x.dtype), x], dim=1)
         x = self.input_dropout(x)
         mask = attention_mask(lengths, num_tokens, self.config.prefix_length, attention)
@@ -428,9 +440,7 @@ class MaskedTokenTransformer(nn.Module):
         batch, num_tokens = tokens.shape
         if guidance != 0:
             tokens, lengths = tokens.repeat(2, 1), lengths.repeat(2)
-        real = lengths_to_mask(lengths, num_tokens)
-        tokens = torch.where(real, tokens, torch.full_like(tokens, self.config.pad_id))
-        x = self.token_embedding(tokens) + self.position_embedding[:, :num_tokens]
+        x = self._embed_codes(tokens, lengths)
         prefix = self.config.prefix_length
         mask = attention_mask(lengths, num_tokens, prefix, attention)[:, prefix:]
         for block, layer_cache in zip(self.blocks, cache):
