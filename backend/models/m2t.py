@@ -3,7 +3,8 @@
     query outputs of the frozen LaMP Q-Former (B, Q, H)
       -> Linear(H -> E)                      Q soft tokens in the LLM's input space
     [+ frozen VQ encoder tokens (B, N, C), averaged over windows of k
-      -> LayerNorm + Linear(C -> E)          ceil(N_max / k) soft tokens, a learned pad past the clip]
+      -> LayerNorm + Linear(C -> E)          ceil(N_max / k) soft tokens, a learned pad past the clip
+         [+ GELU + Linear(E -> E)]           with motion_projector_layers = 2]
       -> [prefix; caption tokens; EOS] -> causal LLM with LoRA (peft) on q_proj / v_proj
 
 Training target: the caption followed by the end-of-sequence token; the prefix positions and the
@@ -74,11 +75,15 @@ class M2TConfig:
     # averaged over windows of k, behind the queries in the prefix; 0 = the queries alone.
     motion_token_stride: int = 0
     motion_dim: int = 512  # width C of the VQ encoder's tokens
+    # Linear layers that map the VQ tokens into the LLM's input space: 1 = LayerNorm + Linear;
+    # 2 = LayerNorm + Linear + GELU + Linear (LLaVA-1.5's two-layer projector, which read images better
+    # than one linear layer). The query outputs always take the paper's single linear projection.
+    motion_projector_layers: int = 1
     max_motion_tokens: int = 49  # VQ tokens of the longest clip (max frames / the VQ's downsampling)
 
     def __post_init__(self) -> None:
         for name in ("query_dim", "num_queries", "lora_rank", "max_caption_tokens", "beams", "max_new_tokens",
-                     "motion_dim", "max_motion_tokens"):
+                     "motion_dim", "max_motion_tokens", "motion_projector_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"M2TConfig.{name} must be >= 1; got {getattr(self, name)}")
         if self.motion_token_stride < 0:
@@ -191,6 +196,14 @@ def is_trained_tensor(name: str) -> bool:
     return name.startswith(("projection.", "motion_projection.")) or name == "motion_padding" or ".lora_" in name
 
 
+def motion_projector(width: int, embedding_width: int, layers: int) -> nn.Sequential:
+    """LayerNorm, then `layers` Linear layers with GELU between them; the hidden width is the LLM's."""
+    modules: list[nn.Module] = [nn.LayerNorm(width), nn.Linear(width, embedding_width)]
+    for _ in range(layers - 1):
+        modules += [nn.GELU(), nn.Linear(embedding_width, embedding_width)]
+    return nn.Sequential(*modules)
+
+
 class Captioner(nn.Module):
     """Projection + LoRA-adapted causal LM. Build with `Captioner(config, llm, tokenizer)` from a
     loaded LLM (see `build_captioner`); `lamp` (optional, frozen) lets `caption` take VQ features."""
@@ -204,8 +217,8 @@ class Captioner(nn.Module):
         embedding_width = llm.get_input_embeddings().embedding_dim
         self.projection = nn.Linear(config.query_dim, embedding_width)
         if config.reads_motion_tokens:
-            self.motion_projection = nn.Sequential(nn.LayerNorm(config.motion_dim),
-                                                   nn.Linear(config.motion_dim, embedding_width))
+            self.motion_projection = motion_projector(config.motion_dim, embedding_width,
+                                                      config.motion_projector_layers)
             # stands in for the windows past a clip's end, so that every prefix has one length
             self.motion_padding = nn.Parameter(torch.zeros(embedding_width))
         lora = LoraConfig(r=config.lora_rank, lora_alpha=config.lora_alpha, lora_dropout=config.lora_dropout,

@@ -202,12 +202,13 @@ def test_packaged_smollm2_converts_once_and_captions(tmp_path, monkeypatch):
     assert len(out) == 2 and all(isinstance(text, str) for text in out)
 
 
-def _reading_tokens(folder, stride: int = 2, seed: int = 0):
+def _reading_tokens(folder, stride: int = 2, seed: int = 0, projector_layers: int = 1):
     from backend.models.m2t import M2TConfig, build_captioner
 
     torch.manual_seed(seed)
     return build_captioner(M2TConfig(llm=str(folder), query_dim=16, num_queries=4, max_new_tokens=6,
-                                     motion_token_stride=stride, motion_dim=8, max_motion_tokens=5))
+                                     motion_token_stride=stride, motion_dim=8, max_motion_tokens=5,
+                                     motion_projector_layers=projector_layers))
 
 
 def _inputs(seed: int = 6):
@@ -273,3 +274,27 @@ def test_a_captioner_reading_vq_tokens_trains_only_its_new_tensors_and_round_tri
     loaded = load_captioner(captioner.config.to_dict(), weights)
     assert loaded.caption(inputs, beams=2) == captioner.caption(inputs, beams=2)
     assert loaded.caption(inputs[2:3], beams=1) == captioner.caption(inputs, beams=1)[2:3]
+
+
+def test_a_two_layer_motion_projector_is_nonlinear_trains_and_round_trips(llm_folder, tmp_path):
+    from backend.models.m2t import M2TConfig, load_captioner
+
+    captioner = _reading_tokens(llm_folder, stride=1, seed=8, projector_layers=2)
+    layers = [type(module).__name__ for module in captioner.motion_projection]
+    assert layers == ["LayerNorm", "Linear", "GELU", "Linear"]
+    inputs = _inputs()
+    with torch.no_grad():  # not one affine map: the projection of a mean is not the mean of projections
+        a, b = inputs.tokens[0, 0], inputs.tokens[0, 1]
+        project = captioner.motion_projection
+        assert not torch.allclose(project((a + b) / 2), (project(a) + project(b)) / 2, atol=1e-4)
+    losses = _train(captioner, inputs)
+    assert losses[-1] < 0.7 * losses[0], losses[::10]
+    captioner.eval()
+    weights = tmp_path / "model.safetensors"
+    save_file({k: v.contiguous() for k, v in captioner.state_dict().items()}, str(weights))
+    assert load_captioner(captioner.config.to_dict(), weights).caption(inputs, beams=2) == captioner.caption(inputs, beams=2)
+    one_layer = M2TConfig.from_dict({**captioner.config.to_dict(), "motion_projector_layers": 1})
+    with pytest.raises(ValueError, match="unexpected.*motion_projection"):
+        load_captioner(one_layer, weights)
+    with pytest.raises(ValueError, match="motion_projector_layers"):
+        M2TConfig(motion_projector_layers=0)

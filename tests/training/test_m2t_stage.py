@@ -126,6 +126,22 @@ def test_paper_preset_needs_an_llm_path():
     assert resolve_preset("paper", llm="/models/opt-2.7b").model.llm == str(Path("/models/opt-2.7b").resolve())
 
 
+def test_the_cli_passes_the_prefix_and_schedule_options_to_the_run(stage, tmp_path, monkeypatch):
+    import training.stages.m2t as m2t_stage
+    from training.cli.main import main
+
+    monkeypatch.setitem(m2t_stage.PRESETS, "small", m2t_stage.resolve_preset("small", TINY, str(stage["llm"])))
+    out = tmp_path / "cli"
+    assert main(["m2t", "--data", str(stage["data"]), "--lamp", str(stage["lamp"]), "--out", str(out),
+                 "--motion-token-stride", "1", "--motion-projector-layers", "2", "--total-steps", "40",
+                 "--max-steps", "2", "--no-progress"]) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert (config["model"]["motion_token_stride"], config["model"]["motion_projector_layers"]) == (1, 2)
+    assert config["train"]["total_steps"] == 40
+    assert main(["m2t", "--data", str(stage["data"]), "--lamp", str(stage["lamp"]), "--out", str(tmp_path / "bad"),
+                 "--motion-projector-layers", "0", "--max-steps", "1", "--no-progress"]) == 2
+
+
 def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
     from training.cli.main import main
 

@@ -23,6 +23,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache-dir", default=None,
                         help="where converted GGUF models are kept (default: $LAMP_CACHE_DIR, else "
                              "$XDG_CACHE_HOME/lamp-blender, else ~/.cache/lamp-blender)")
+    parser.add_argument("--motion-token-stride", type=int, default=None, metavar="K",
+                        help="put the VQ encoder's tokens, averaged over windows of K, behind the queries in "
+                             "the prefix; 0 = the queries alone, as the paper (default the preset's)")
+    parser.add_argument("--motion-projector-layers", type=int, default=None, metavar="N",
+                        help="linear layers mapping the VQ tokens into the LLM (1 or 2; default the preset's)")
+    parser.add_argument("--total-steps", type=int, default=None, metavar="N",
+                        help="length of the lr schedule (default the preset's)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,11 +39,15 @@ def run(args: argparse.Namespace) -> int:
     from training.infra import CheckpointError
     from training.stages.m2t import M2TRunRequest, train_m2t
 
+    overrides = {key: value for key, value in (
+        ("model.motion_token_stride", args.motion_token_stride),
+        ("model.motion_projector_layers", args.motion_projector_layers),
+        ("train.total_steps", args.total_steps)) if value is not None}
     request = M2TRunRequest(
         data_dir=Path(args.data), lamp_dir=Path(args.lamp), out_dir=Path(args.out), llm=args.llm,
         vq_dir=Path(args.vq) if args.vq else None, preset=args.preset, resume=args.resume,
         max_steps=args.max_steps, max_minutes=args.max_minutes, seed=args.seed, device=args.device,
-        progress=not args.no_progress, cache_dir=args.cache_dir,
+        progress=not args.no_progress, cache_dir=args.cache_dir, overrides=overrides,
     )
     try:
         result = train_m2t(request)
