@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from backend.files import atomic_write_json, sha256_file
+from backend.guidance_choice import read_guidance_choice
 from backend.motion.normalize import Normalizer
 from backend.motion.skeleton import get_skeleton
 
@@ -573,8 +574,14 @@ def _t2m_stage(run: Path, vq: _VQSource, lamp_weights: Path, skeleton: str) -> _
             raise BundleError(f"{run / LENGTH_CONFIG}: no 'config' of the length estimator")
         files = {"length_estimator": run / LENGTH_WEIGHTS, "length_estimator_config": run / LENGTH_CONFIG}
         record = {k: v for k, v in record.items() if k != "config"}
-    return _StageSource(model_config=model.to_dict(), weights=weights, files=files,
-                        defaults={"guidance": model.guidance, "iterations": model.iterations},
+    defaults = {"guidance": model.guidance, "iterations": model.iterations}
+    try:  # the guidance chosen on a validation split (`python -m training guidance`), if any
+        choice = read_guidance_choice(run, sha256_file(weights))
+    except ValueError as error:
+        raise BundleError(str(error)) from None
+    if choice is not None:
+        defaults = {**defaults, "guidance": choice.guidance, "guidance_choice": choice.summary()}
+    return _StageSource(model_config=model.to_dict(), weights=weights, files=files, defaults=defaults,
                         max_frames=int(config.get("max_frames", model.max_tokens * 4)), length_record=record)
 
 

@@ -2,7 +2,7 @@
 
     run_pipeline(PipelineConfig(data_dir, bundle_dir, work_dir, resume=True))
 
-Every step is one of the documented commands (`python -m training corpus|vq|lamp|t2m|m2t|eval`,
+Every step is one of the documented commands (`python -m training corpus|vq|lamp|t2m|m2t|guidance|eval`,
 then the bundle writer), run in this process with the same arguments a user would type, so a
 bundle made by the pipeline is exactly what the stage commands make. The work folder holds one
 run directory per stage, the evaluation JSON files and `pipeline.json`, the record of the finished
@@ -122,7 +122,10 @@ def _write_bundle(config: PipelineConfig) -> None:
     _store_evaluation(config, fresh)
     if target.is_dir() and any(target.iterdir()):
         try:
-            unchanged = load_bundle(target).manifest.get("bundle_hash") == bundle.manifest.get("bundle_hash")
+            current = load_bundle(target).manifest
+            # the hash covers the files; the generation defaults (a guidance chosen anew) are the manifest's
+            unchanged = (current.get("bundle_hash") == bundle.manifest.get("bundle_hash")
+                         and _t2m_defaults(current) == _t2m_defaults(bundle.manifest))
         except ValueError:
             unchanged = False
         if unchanged:
@@ -138,6 +141,10 @@ def _write_bundle(config: PipelineConfig) -> None:
         if target.is_dir():
             target.rmdir()
         os.replace(fresh, target)
+
+
+def _t2m_defaults(manifest: dict) -> dict | None:
+    return manifest.get("stages", {}).get("t2m", {}).get("defaults")
 
 
 def _store_evaluation(config: PipelineConfig, bundle_dir: Path) -> None:
@@ -172,6 +179,15 @@ def _t2m_eval_extra(config: PipelineConfig) -> list[str]:
     return extra
 
 
+def _guidance_argv(config: PipelineConfig) -> list[str]:
+    runs = _runs(config)
+    path = _eval_json(config, "t2m_guidance")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return ["guidance", "--run", str(runs["t2m"]), "--data", str(config.data_dir), "--vq", str(runs["vq_refined"]),
+            "--repeats", str(config.eval_repeats), "--max-prompts", str(config.eval_prompts),
+            "--device", config.device, "--json", str(path)]
+
+
 STEPS: tuple[Step, ...] = (
     Step("corpus", None, _make_corpus),
     Step("vq", _training_argv("vq", {}), needs=("corpus",)),
@@ -182,10 +198,12 @@ STEPS: tuple[Step, ...] = (
     Step("m2t", _training_argv("m2t", {"--lamp": "lamp"}), needs=("lamp",)),
     Step("eval_vq", _eval_argv("vq", "vq_refined"), needs=("vq_refined",)),
     Step("eval_retrieval", _eval_argv("retrieval", "lamp"), needs=("lamp",)),
-    Step("eval_t2m", _eval_argv("t2m", "t2m", _t2m_eval_extra), needs=("t2m", "vq_refined", "m2t")),
+    # the default guidance is chosen on the val split, decoded as the bundle decodes
+    Step("guidance_t2m", _guidance_argv, needs=("t2m", "vq_refined")),
+    Step("eval_t2m", _eval_argv("t2m", "t2m", _t2m_eval_extra), needs=("t2m", "vq_refined", "m2t", "guidance_t2m")),
     Step("eval_m2t", _eval_argv("m2t", "m2t"), needs=("m2t",)),
     Step("bundle", None, _write_bundle, needs=("vq_refined", "lamp", "t2m", "m2t", "eval_vq", "eval_retrieval",
-                                                "eval_t2m", "eval_m2t")),
+                                                "guidance_t2m", "eval_t2m", "eval_m2t")),
 )
 
 

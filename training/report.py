@@ -20,6 +20,7 @@ EVALUATION_DIR = "evaluation"
 # `python -m training ablation t2m --json WORK/eval/ablation_t2m.json`: the pipeline copies every
 # JSON file of its work folder's eval/ into the bundle, so the ablation travels with the bundle.
 ABLATION_FILE = "ablation_t2m.json"
+GUIDANCE_FILE = "t2m_guidance.json"  # `python -m training guidance --json WORK/eval/t2m_guidance.json`
 LAMP_ABLATION_FILE = "ablation_lamp.json"  # `python -m training ablation lamp`, the same way
 BENCHMARKS_FILE = "benchmarks.json"  # `benchmarks/run_all.py --json`, the same way
 # The paper's figures (HumanML3D test set) printed beside ours for scale: FACTS.md §1.
@@ -85,6 +86,20 @@ def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
             if c.get("n"):
                 lines.append(f"- Caption checkers on held-out {kind} prompts (n = {c['n']}): generated "
                              f"{c['generated']:.0%}, real clips {c['ground_truth']:.0%}.")
+    return lines
+
+
+def _guidance_table(choice: dict) -> list[str]:
+    """`python -m training guidance`: each candidate a of eq. 4 on the val split, the chosen one marked."""
+    lines = [f"Eq. 4's a measured on {choice.get('repeats', '?')} draws of {choice.get('prompts', '?')} "
+             f"{choice.get('split', 'val')} prompts, the same prompts and seeds for every value; criterion: "
+             f"{choice.get('criterion', '?')}. The bundle generates with the chosen value by default (the paper "
+             "uses 4 on HumanML3D).", "",
+             "| guidance a | FID | top-3 | MM-Dist |", "|---|---|---|---|"]
+    for row in choice.get("rows", []):
+        mark = " (chosen)" if row.get("guidance") == choice.get("guidance") else ""
+        lines.append(f"| {row.get('guidance', '?'):g}{mark} | {_figure(row.get('fid'))} | {_figure(row.get('top3'))} | "
+                     f"{_figure(row.get('mm_dist'))} |")
     return lines
 
 
@@ -317,6 +332,9 @@ def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "do
     lamp_ablation = _read(evaluation, LAMP_ABLATION_FILE)
     if t2m:
         lines += ["## Table 1: text-to-motion (Stage 3, LaMP-T2M)", "", *_t2m_table(t2m, ablation), ""]
+    guidance = _read(evaluation, GUIDANCE_FILE)
+    if guidance:
+        lines += ["### The default guidance, chosen on the val split", "", *_guidance_table(guidance), ""]
     if lamp_ablation:
         lines += ["## Table 5: LaMP's objectives, ablated", "", *_lamp_ablation_table(lamp_ablation), ""]
     if ablation:

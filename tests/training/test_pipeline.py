@@ -16,8 +16,8 @@ from tests.m2t_helpers import make_tiny_llm
 
 # 12 motions: the corpus writer's smallest size whose test split is not empty (6 gives none)
 MOTIONS = 12
-ALL_STEPS = ("corpus", "vq", "vq_refined", "lamp", "t2m", "m2t", "eval_vq", "eval_retrieval", "eval_t2m",
-             "eval_m2t", "bundle")
+ALL_STEPS = ("corpus", "vq", "vq_refined", "lamp", "t2m", "m2t", "eval_vq", "eval_retrieval", "guidance_t2m",
+             "eval_t2m", "eval_m2t", "bundle")
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
@@ -109,6 +109,10 @@ def test_pipeline_writes_a_loadable_bundle_with_its_evaluations(pipeline):
     assert stored == {name: step for name, step in state["steps"].items() if name != "bundle"}
     t2m = json.loads((evaluation / "t2m.json").read_text())
     assert t2m["generated"]["fid"][0] >= 0.0 and "caption_checks" in t2m
+    # the default guidance was chosen on the val split; the test figures and the bundle use it
+    choice = json.loads((evaluation / "t2m_guidance.json").read_text())
+    assert choice["split"] == "val" and [row["guidance"] for row in choice["rows"]] == [0.0, 1.0, 2.0, 4.0]
+    assert bundle.generation_defaults()["guidance"] == choice["guidance"] == t2m["settings"]["guidance"]
     assert not list(root.glob(".bundle.*"))  # no staging folder left beside the bundle
 
 
@@ -181,7 +185,7 @@ def test_steps_to_redo_follow_what_reads_their_output():
     from training.pipeline import steps_to_redo
 
     assert steps_to_redo(("m2t",)) == ["m2t", "eval_t2m", "eval_m2t", "bundle"]
-    assert steps_to_redo(("t2m",)) == ["t2m", "eval_t2m", "bundle"]
+    assert steps_to_redo(("t2m",)) == ["t2m", "guidance_t2m", "eval_t2m", "bundle"]
     assert steps_to_redo(("vq",)) == [name for name in ALL_STEPS if name != "corpus"]
 
 

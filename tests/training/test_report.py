@@ -49,7 +49,10 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
                                          "output": "small: batch 1 120.0 ms | batch 32 / batch 1 = 7.0x"},
                                  "rig": {"command": "python benchmarks/bench_rig.py", "returncode": 0,
                                          "measured": "2026-12-01", "output": "apply: 53x"}}}
-    _store_evaluation(bundle, {"t2m": t2m, "retrieval": retrieval, "vq": vq, "pipeline": pipeline,
+    guidance = {"guidance": 1.0, "criterion": "lowest FID (LaMP evaluator)", "split": "val", "repeats": 3,
+                "prompts": 96, "rows": [{"guidance": 1.0, "fid": [0.0612, 0.003], "top3": [0.99, 0.0], "mm_dist": None},
+                                        {"guidance": 4.0, "fid": [0.0701, 0.003], "top3": [0.98, 0.01], "mm_dist": None}]}
+    _store_evaluation(bundle, {"t2m": t2m, "t2m_guidance": guidance, "retrieval": retrieval, "vq": vq, "pipeline": pipeline,
                                "ablation_t2m": ablation, "ablation_lamp": lamp_ablation, "benchmarks": benchmarks},
                       {"vq": [{"step": 25, "loss": 0.5, "steps_per_s": 2.0}, {"step": 50, "loss": 0.3, "steps_per_s": 1.0}], "lamp": [{"step": 1, "lr": 1.0}]})
 
@@ -76,6 +79,8 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     assert "| 25% (n 52) | – |" in text
     assert "| baseline: frozen BERT condition (1000 steps, Table 6) | 0.314 ± 0.020 |" in text
     assert "## Table 4" not in text and "Not in this bundle's evaluations: Table 4" in text
+    assert "chosen on the val split" in text and "3 draws of 96 val prompts" in text
+    assert "| 1 (chosen) | 0.061 ± 0.003 | 0.990 ± 0.000 | – |" in text and "| 4 | 0.070 ± 0.003 |" in text
 
 
 def test_a_bundle_without_evaluations_is_refused_clearly(tmp_path, capsys):

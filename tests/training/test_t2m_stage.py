@@ -338,3 +338,51 @@ def test_a_run_conditioned_on_the_caption_token_states_trains_and_generates(stag
         train_t2m(T2MRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"],
                                 out_dir=tmp_path / "too_long", max_steps=1, progress=False,
                                 overrides={**TINY_T2M, "model.text_tokens": 10_000}))
+
+
+def test_the_guidance_chosen_on_val_becomes_the_default_of_the_run_and_its_bundle(stage, tmp_path, capsys):
+    import shutil
+
+    from backend.bundle import BundleError, write_bundle
+    from training.cli.main import main
+    from training.stages.t2m import generate_motion, load_t2m_run
+
+    run = tmp_path / "t2m"
+    shutil.copytree(stage["run"], run)
+    common = ["--run", str(run), "--data", str(stage["data"]), "--repeats", "1"]
+    assert main(["guidance", *common, "--values", "0,3", "--json", str(tmp_path / "figures.json")]) == 0
+    assert "(chosen)" in capsys.readouterr().out
+    record = json.loads((run / "guidance.json").read_text())
+    fids = {row["guidance"]: row["fid"][0] for row in record["rows"]}
+    assert set(fids) == {0.0, 3.0} and record["split"] == "val"
+    assert record["guidance"] == min(fids, key=lambda value: (fids[value], value))
+    assert json.loads((tmp_path / "figures.json").read_text())["guidance"] == record["guidance"]
+
+    # what it changes: the default of generation, which now equals asking for the chosen value
+    other = 3.0 if record["guidance"] == 0.0 else 0.0
+    record = {**record, "guidance": other}  # the choice made explicit, away from the config's 4
+    (run / "guidance.json").write_text(json.dumps(record))
+    trained = load_t2m_run(run)
+    assert trained.model.config.guidance == other
+    texts, frames = ["a person walks forward.", "a person jumps."], [32, 24]
+    default = generate_motion(trained, texts, frames, [1, 2]).codes
+    assert torch.equal(default, generate_motion(trained, texts, frames, [1, 2], guidance=other).codes)
+    bundle = write_bundle(tmp_path / "bundle", vq_run=stage["vq"], lamp_run=stage["lamp"], t2m_run=run)
+    assert bundle.generation_defaults()["guidance"] == other
+    assert bundle.stages["t2m"].extra["defaults"]["guidance_choice"]["split"] == "val"
+
+    # measured on other weights: loading falls back to the config's guidance; a bundle is refused
+    (run / "guidance.json").write_text(json.dumps({**record, "weights_sha256": "0" * 64}))
+    with pytest.warns(UserWarning, match="other weights"):
+        assert load_t2m_run(run).model.config.guidance == 4.0
+    with pytest.raises(BundleError, match="other weights"):
+        write_bundle(tmp_path / "stale", vq_run=stage["vq"], lamp_run=stage["lamp"], t2m_run=run)
+    (run / "guidance.json").write_text(json.dumps({**record, "guidance": -1}))
+    with pytest.raises(BundleError, match="finite number >= 0"):
+        write_bundle(tmp_path / "bad", vq_run=stage["vq"], lamp_run=stage["lamp"], t2m_run=run)
+
+    # never chosen on the test split; bad values are named
+    assert main(["guidance", *common, "--split", "test"]) == 2
+    assert "tune the model on its own report" in capsys.readouterr().err
+    assert main(["guidance", *common, "--values", "1,x"]) == 2
+    assert "numbers separated by commas" in capsys.readouterr().err

@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "vq": ("training.cli.vq", "train the motion VQ-VAE (stage 1)"),
     "lamp": ("training.cli.lamp", "train LaMP language-motion pretraining on a frozen VQ-VAE (stage 2)"),
     "t2m": ("training.cli.t2m", "train the LaMP-T2M masked token transformer on frozen VQ and LaMP runs (stage 3)"),
+    "guidance": ("training.cli.guidance", "choose a trained T2M run's default guidance on the validation split"),
     "m2t": ("training.cli.m2t", "train the LaMP-M2T captioner (LLM + LoRA) on a frozen LaMP run (stage 4)"),
     "pipeline": ("training.cli.pipeline", "corpus, the four stages, their evaluations and the bundle, resumable"),
     "ablation": ("training.cli.ablation", "the Table 6 ablation of the T2M condition on frozen VQ and LaMP runs"),

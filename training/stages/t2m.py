@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
@@ -27,6 +28,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from backend.generation import ConditionCache, GeneratedMotion, GenerationModels, generate_features, inpaint_features
+from backend.guidance_choice import read_guidance_choice
 from backend.models.length_estimator import LengthEstimator, LengthEstimatorConfig
 from backend.models.t2m import MaskedTokenTransformer, T2MConfig, masked_token_loss
 from training.data import HumanML3DReader, TextMotionDataset, collate_text_motion
@@ -317,7 +319,9 @@ class TrainedT2M:
 def load_t2m_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", lamp_dir: str | None = None,
                  vq_dir: str | None = None) -> TrainedT2M:
     """A T2M run's transformer (final weights, else the newest checkpoint), its LaMP and VQ runs (as
-    recorded, or overridden) and its length estimator when trained."""
+    recorded, or overridden) and its length estimator when trained. The transformer's default
+    guidance is the one chosen on a validation split when the run has a current guidance.json
+    (backend.guidance_choice); otherwise the config's."""
     run = RunDirectory(run_dir)
     if not run.exists():
         raise ValueError(f"{run.path} is not a run directory (no {run.config_path.name})")
@@ -342,6 +346,13 @@ def load_t2m_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu",
         state, weights = checkpoint.model, checkpoint.path
     model.load_state_dict(state)
     model.to(device).eval()
+    try:
+        choice = read_guidance_choice(run.path, sha256_file(weights))
+    except ValueError as error:  # stale or malformed: the config's guidance stays the default
+        warnings.warn(f"{error}; generating with the config's guidance {model.config.guidance}", stacklevel=2)
+        choice = None
+    if choice is not None:
+        model.config = replace(model.config, guidance=choice.guidance)
     estimator = None
     if (run.path / LENGTH_RECORD).is_file() and (run.path / LENGTH_WEIGHTS).is_file():
         record = json.loads((run.path / LENGTH_RECORD).read_text())

@@ -1,0 +1,80 @@
+"""Choosing a T2M run's default classifier-free guidance on a validation split (see
+backend/guidance_choice.py for why and for the file it writes).
+
+Every candidate a is measured by `evaluate_t2m` on the same prompt draws with the same generation
+seeds, so the figures differ only by the guidance. The criterion is the lowest FID under the run's
+LaMP evaluator: the figure of the paper's Table 1 that compares whole distributions, and one that
+exists for any dataset (the caption checkers only read the embedded corpus's captions). Ties go to
+the smaller a, the cheaper and less distorting choice.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Callable, Sequence
+
+from backend.guidance_choice import GUIDANCE_FILE
+from training.eval.t2m_metrics import evaluate_t2m
+from training.infra.files import atomic_write_json, sha256_file
+
+CRITERION = "lowest FID (LaMP evaluator)"
+
+
+def parse_guidance_values(text: str) -> list[float]:
+    """'0,1,2,4' -> [0.0, 1.0, 2.0, 4.0]: finite, >= 0, distinct."""
+    try:
+        values = [float(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise ValueError(f"guidance values must be numbers separated by commas; got {text!r}") from None
+    if not values:
+        raise ValueError("give at least one guidance value")
+    if any(not math.isfinite(v) or v < 0 for v in values):
+        raise ValueError(f"guidance values must be finite and >= 0; got {text!r}")
+    if len(set(values)) != len(values):
+        raise ValueError(f"guidance values repeat: {text!r}")
+    return values
+
+
+def choose_guidance(trained, dataset, values: Sequence[float], *, repeats: int = 3, max_prompts: int | None = 256,
+                    seed: int = 0, progress: Callable[[str], None] | None = None) -> dict:
+    """Measure each guidance value on `dataset` (an EvalTextMotionDataset of a split the model did
+    not train on) and pick one: {guidance, criterion, rows: [{guidance, fid, top3, mm_dist}], ...}.
+    Figures are [mean, 95% interval] over the repeats, as in `eval t2m`."""
+    say = progress or (lambda message: None)
+    rows, prompts = [], None
+    for value in values:
+        report = evaluate_t2m(trained, dataset, repeats=repeats, max_prompts=max_prompts, guidance=float(value),
+                              mm_texts=0, seed=seed)
+        generated = report.figures["generated"]
+        rows.append({"guidance": float(value), **{name: generated.get(name) for name in ("fid", "top3", "mm_dist")}})
+        prompts = report.prompts
+        say(f"guidance {value:g}: FID {generated['fid'][0]:.4f}")
+    best = min(rows, key=lambda row: (row["fid"][0], row["guidance"]))
+    return {"guidance": best["guidance"], "criterion": CRITERION, "rows": rows, "repeats": repeats,
+            "prompts": prompts, "seed": seed}
+
+
+def write_guidance_choice(run_dir: str | os.PathLike, weights: str | os.PathLike, split: str, choice: dict) -> Path:
+    """The choice into the run's guidance.json (atomically), tied to the weights it was measured on."""
+    path = Path(run_dir) / GUIDANCE_FILE
+    atomic_write_json(path, {**choice, "split": split, "weights": str(weights),
+                             "weights_sha256": sha256_file(Path(weights))})
+    return path
+
+
+def guidance_markdown(choice: dict, split: str) -> str:
+    """The candidates as a table, the chosen one marked."""
+    lines = ["| guidance a | FID | R-Precision Top-3 | MM-Dist |", "|---|---|---|---|"]
+
+    def cell(figure) -> str:
+        return "-" if figure is None else f"{figure[0]:.3f}±{figure[1]:.3f}"
+
+    for row in choice["rows"]:
+        mark = " (chosen)" if row["guidance"] == choice["guidance"] else ""
+        lines.append(f"| {row['guidance']:g}{mark} | {cell(row['fid'])} | {cell(row['top3'])} | {cell(row['mm_dist'])} |")
+    lines.append("")
+    lines.append(f"{choice['repeats']} repeats x {choice['prompts']} {split} prompts, the same draws and seeds for "
+                 f"every value; criterion: {choice['criterion']}")
+    return "\n".join(lines)
