@@ -9,6 +9,8 @@ from training.cli.main import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from training.pipeline import STEPS  # light: no torch
+
     parser.add_argument("--data", required=True, help="data folder in the HumanML3D layout; the embedded corpus is "
                                                       "generated there when it holds no data")
     parser.add_argument("--out", required=True, help="bundle folder to write (e.g. models/default)")
@@ -16,8 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                      "record (default: runs/pipeline-<bundle name>)")
     parser.add_argument("--resume", action="store_true", help="skip finished steps and continue an interrupted one")
     parser.add_argument("--only", nargs="+", default=None, metavar="STEP",
-                        help="run only these steps (corpus vq vq_refined lamp t2m m2t eval_vq eval_retrieval "
-                             "eval_t2m eval_m2t bundle)")
+                        help=f"run only these steps ({' '.join(step.name for step in STEPS)})")
     parser.add_argument("--redo", nargs="+", default=None, metavar="STEP",
                         help="with --resume: run these steps again, and every step that reads their output "
                              "(earlier runs are kept beside, renamed *.replaced-<time>)")
