@@ -6,7 +6,9 @@ Two sizes, measured side by side in one run: the `small` preset (the trained mod
 and the `paper` preset (the paper's sizes: VQ-VAE width 512 x 512-dim codes, LaMP on a BERT-base
 shaped encoder, T2M 6 layers x 384; random weights, since latency does not depend on their
 values). Each: median over repeats at batch 1 and batch 32 (10 iterations, classifier-free
-guidance, so two transformer passes per iteration), and the batch-32 / batch-1 ratio.
+guidance a = 4, so two transformer passes per iteration), and the batch-32 / batch-1 ratio. When
+the bundle's default guidance differs (chosen on the val split by `python -m training guidance`;
+a = 0 needs one pass), the small models are also measured at that default.
 """
 
 from __future__ import annotations
@@ -27,14 +29,15 @@ import torch  # noqa: E402
 from backend.generation import GenerationModels, generate_features, to_clips  # noqa: E402
 
 FRAMES = 196
+CFG_GUIDANCE = 4.0  # the paper's a for HumanML3D
 
 
-def bundle_models(bundle_dir: Path) -> tuple[GenerationModels, object]:
+def bundle_models(bundle_dir: Path) -> tuple[GenerationModels, object, float]:
     from backend.bundle import load_bundle, load_lamp_model, load_t2m_model, load_vq_model
 
     bundle = load_bundle(bundle_dir)
     models = GenerationModels(t2m=load_t2m_model(bundle), lamp=load_lamp_model(bundle), vqvae=load_vq_model(bundle))
-    return models, bundle.normalizer()
+    return models, bundle.normalizer(), bundle.generation_defaults()["guidance"]
 
 
 def paper_models(workdir: Path, normalizer) -> tuple[GenerationModels, object]:
@@ -67,21 +70,21 @@ def paper_models(workdir: Path, normalizer) -> tuple[GenerationModels, object]:
     return GenerationModels(t2m=t2m, lamp=lamp, vqvae=vq), normalizer
 
 
-def text_to_joints(models: GenerationModels, normalizer, texts: list[str]) -> list:
+def text_to_joints(models: GenerationModels, normalizer, texts: list[str], guidance: float) -> list:
     models.conditions._cache.clear()  # every call encodes its text, as a new prompt would
-    generated = generate_features(models, texts, [FRAMES] * len(texts), list(range(len(texts))))
+    generated = generate_features(models, texts, [FRAMES] * len(texts), list(range(len(texts))), guidance=guidance)
     return to_clips(generated, normalizer, "t2m")
 
 
-def median_seconds(models, normalizer, batch: int, repeats: int) -> float:
+def median_seconds(models, normalizer, batch: int, repeats: int, guidance: float) -> float:
     texts = [f"a person walks forward and waves {i} times" for i in range(batch)]
     with torch.no_grad():
-        clips = text_to_joints(models, normalizer, texts)  # warm-up
+        clips = text_to_joints(models, normalizer, texts, guidance)  # warm-up
         assert clips[0][1].shape == (FRAMES, 22, 3), clips[0][1].shape
         times = []
         for _ in range(repeats):
             start = time.perf_counter()
-            text_to_joints(models, normalizer, texts)
+            text_to_joints(models, normalizer, texts, guidance)
             times.append(time.perf_counter() - start)
     return statistics.median(times)
 
@@ -93,15 +96,20 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    small, normalizer = bundle_models(args.bundle)
+    small, normalizer, default_guidance = bundle_models(args.bundle)
     with tempfile.TemporaryDirectory() as workdir:
         paper, _ = paper_models(Path(workdir), normalizer)
         print(f"text -> joints, {FRAMES} frames, {args.threads} threads, median of {args.repeats} "
               f"(batch 32: of {max(3, args.repeats // 2)})")
-        for name, models in (("small", small), ("paper", paper)):
-            one = median_seconds(models, normalizer, 1, args.repeats)
-            many = median_seconds(models, normalizer, 32, max(3, args.repeats // 2))
-            print(f"{name:5s}: batch 1 {one * 1000:7.1f} ms | batch 32 {many * 1000:8.1f} ms | "
+        rows = [("small", small, CFG_GUIDANCE)]
+        if default_guidance != CFG_GUIDANCE:
+            rows.append(("small", small, default_guidance))  # the bundle's default
+        rows.append(("paper", paper, CFG_GUIDANCE))
+        for name, models, guidance in rows:
+            one = median_seconds(models, normalizer, 1, args.repeats, guidance)
+            many = median_seconds(models, normalizer, 32, max(3, args.repeats // 2), guidance)
+            label = f"{name} a={guidance:g}{' (default)' if name == 'small' and guidance == default_guidance else ''}"
+            print(f"{label:22s}: batch 1 {one * 1000:7.1f} ms | batch 32 {many * 1000:8.1f} ms | "
                   f"batch 32 / batch 1 = {many / one:.1f}x")
     return 0
 
