@@ -68,7 +68,9 @@ PRESETS: dict[str, M2TPreset] = {
     # (M2TConfig.motion_token_stride; 49 + 25 soft tokens): on held-out two-action clips the
     # captions then name the right families far more often. Under bf16 autocast (on a CPU with
     # native bf16; fp32 elsewhere) a step takes ~2.5 s on 2 cores: 1,250 steps in about 52 minutes.
-    # (1,400 steps scored no better on the test split: 73% family/side, reranked, against 74%.)
+    # (1,400 steps scored no better on the test split: 73% family/side, reranked, against 74%.
+    # Every VQ token through a two-layer projector, 1,150 steps, scored 75% reranked / 72% greedy,
+    # but captioned generated 4 s walks as jogging, 3 times in 4: not adopted.)
     # The lr is higher than the paper's since only the adapter and the projections learn, from
     # scratch, in few steps.
     "small": M2TPreset(
