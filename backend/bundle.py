@@ -576,7 +576,7 @@ def _t2m_stage(run: Path, vq: _VQSource, lamp_weights: Path, skeleton: str) -> _
         record = {k: v for k, v in record.items() if k != "config"}
     defaults = {"guidance": model.guidance, "iterations": model.iterations}
     try:  # the guidance chosen on a validation split (`python -m training guidance`), if any
-        choice = read_guidance_choice(run, sha256_file(weights))
+        choice = read_guidance_choice(run, weights)
     except ValueError as error:
         raise BundleError(str(error)) from None
     if choice is not None:

@@ -18,6 +18,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from backend.files import sha256_file
+
 GUIDANCE_FILE = "guidance.json"
 
 
@@ -28,7 +30,6 @@ class StaleGuidanceChoice(ValueError):
 @dataclass(frozen=True)
 class GuidanceChoice:
     guidance: float
-    weights_sha256: str
     split: str
     criterion: str
 
@@ -37,9 +38,9 @@ class GuidanceChoice:
         return {"guidance": self.guidance, "split": self.split, "criterion": self.criterion}
 
 
-def read_guidance_choice(run_dir: str | os.PathLike, weights_sha256: str) -> GuidanceChoice | None:
-    """The run's guidance.json, or None when it has none. Raises ValueError when the file is
-    malformed, StaleGuidanceChoice when it was measured on other weights."""
+def read_guidance_choice(run_dir: str | os.PathLike, weights: str | os.PathLike) -> GuidanceChoice | None:
+    """The run's guidance.json, or None when it has none (then `weights` is not even read). Raises
+    ValueError when the file is malformed, StaleGuidanceChoice when it was measured on other weights."""
     path = Path(run_dir) / GUIDANCE_FILE
     if not path.is_file():
         return None
@@ -56,8 +57,8 @@ def read_guidance_choice(run_dir: str | os.PathLike, weights_sha256: str) -> Gui
     recorded = record.get("weights_sha256")
     if not isinstance(recorded, str):
         raise ValueError(f"{path}: 'weights_sha256' (the weights the choice was measured on) is missing")
-    if recorded != weights_sha256:
+    if recorded != sha256_file(Path(weights)):
         raise StaleGuidanceChoice(f"{path} was measured on other weights than the run's current ones: run "
                                   f"`python -m training guidance --run {Path(run_dir)} ...` again")
-    return GuidanceChoice(guidance=float(guidance), weights_sha256=recorded, split=str(record.get("split", "?")),
+    return GuidanceChoice(guidance=float(guidance), split=str(record.get("split", "?")),
                           criterion=str(record.get("criterion", "?")))

@@ -89,20 +89,6 @@ def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
     return lines
 
 
-def _guidance_table(choice: dict) -> list[str]:
-    """`python -m training guidance`: each candidate a of eq. 4 on the val split, the chosen one marked."""
-    lines = [f"Eq. 4's a measured on {choice.get('repeats', '?')} draws of {choice.get('prompts', '?')} "
-             f"{choice.get('split', 'val')} prompts, the same prompts and seeds for every value; criterion: "
-             f"{choice.get('criterion', '?')}. The bundle generates with the chosen value by default (the paper "
-             "uses 4 on HumanML3D).", "",
-             "| guidance a | FID | top-3 | MM-Dist |", "|---|---|---|---|"]
-    for row in choice.get("rows", []):
-        mark = " (chosen)" if row.get("guidance") == choice.get("guidance") else ""
-        lines.append(f"| {row.get('guidance', '?'):g}{mark} | {_figure(row.get('fid'))} | {_figure(row.get('top3'))} | "
-                     f"{_figure(row.get('mm_dist'))} |")
-    return lines
-
-
 def _ablation_table(ablation: dict) -> list[str]:
     """Table 6: one row per T2M condition (training.ablation), all at the same training steps."""
     settings = ablation.get("settings", {})
@@ -334,7 +320,10 @@ def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "do
         lines += ["## Table 1: text-to-motion (Stage 3, LaMP-T2M)", "", *_t2m_table(t2m, ablation), ""]
     guidance = _read(evaluation, GUIDANCE_FILE)
     if guidance:
-        lines += ["### The default guidance, chosen on the val split", "", *_guidance_table(guidance), ""]
+        from training.eval.guidance import guidance_table
+
+        lines += ["### The default guidance, chosen on the val split", "", *guidance_table(guidance), "",
+                  "The bundle generates with the chosen value by default (the paper uses 4 on HumanML3D).", ""]
     if lamp_ablation:
         lines += ["## Table 5: LaMP's objectives, ablated", "", *_lamp_ablation_table(lamp_ablation), ""]
     if ablation:

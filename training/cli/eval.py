@@ -31,6 +31,18 @@ def _write_json(path: str | None, figures: dict) -> None:
     print(f"wrote {path}")
 
 
+def open_eval_data(data: str, split: str, trained_skeleton: str):
+    """The data folder's reader, checked to hold the run's skeleton and the split asked for."""
+    from training.data import HumanML3DReader
+
+    reader = HumanML3DReader(data)
+    if reader.skeleton.name != trained_skeleton:
+        raise ValueError(f"{data} holds {reader.skeleton.name} data; the run was trained on {trained_skeleton}")
+    if split not in reader.available_splits():
+        raise ValueError(f"{data} has no {split}.txt")
+    return reader
+
+
 def evaluate_vq_command(args: argparse.Namespace) -> int:
     from training.data import DataError, HumanML3DReader
     from training.eval.vq_metrics import evaluate_vq
@@ -90,12 +102,7 @@ def evaluate_retrieval_command(args: argparse.Namespace) -> int:
     try:
         device = resolve_device(args.device)
         trained = load_lamp_run(args.run, device, vq_dir=args.vq)
-        reader = HumanML3DReader(args.data)
-        if reader.skeleton.name != trained.config["data"]["skeleton"]:
-            raise ValueError(f"{args.data} holds {reader.skeleton.name} data; the run was trained on "
-                             f"{trained.config['data']['skeleton']}")
-        if args.split not in reader.available_splits():
-            raise ValueError(f"{args.data} has no {args.split}.txt")
+        reader = open_eval_data(args.data, args.split, trained.config["data"]["skeleton"])
         max_frames = int(trained.config.get("max_frames", 196))
         base = EvalTextMotionDataset(reader, args.split, seed=0, normalizer=trained.normalizer, max_length=max_frames)
 
@@ -170,7 +177,7 @@ def _lamp_bertscorer(args: argparse.Namespace, trained, device):
 def evaluate_t2m_command(args: argparse.Namespace) -> int:
     from backend.models.lamp import BertFolderError
     from backend.models.llm import LLMSourceError
-    from training.data import DataError, EvalTextMotionDataset, HumanML3DReader
+    from training.data import DataError, EvalTextMotionDataset
     from training.eval.t2m_metrics import evaluate_t2m
     from training.infra import CheckpointError, resolve_device
     from training.stages.t2m import load_t2m_run
@@ -182,12 +189,7 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
     try:
         device = resolve_device(args.device)
         trained = load_t2m_run(args.run, device, vq_dir=args.vq)
-        reader = HumanML3DReader(args.data)
-        if reader.skeleton.name != trained.config["data"]["skeleton"]:
-            raise ValueError(f"{args.data} holds {reader.skeleton.name} data; the run was trained on "
-                             f"{trained.config['data']['skeleton']}")
-        if args.split not in reader.available_splits():
-            raise ValueError(f"{args.data} has no {args.split}.txt")
+        reader = open_eval_data(args.data, args.split, trained.config["data"]["skeleton"])
         max_frames = int(trained.config.get("max_frames", 196))
         dataset = EvalTextMotionDataset(reader, args.split, seed=0, normalizer=trained.lamp.normalizer,
                                         max_length=max_frames)
@@ -261,7 +263,7 @@ def _real_captions(trained, real_dir: Path, beams: int) -> list[dict]:
 def evaluate_m2t_command(args: argparse.Namespace) -> int:
     from backend.models.lamp import BertFolderError
     from backend.models.llm import LLMSourceError
-    from training.data import DataError, HumanML3DReader
+    from training.data import DataError
     from training.eval.caption_metrics import BertScorer, evaluate_m2t, read_key_actions
     from training.infra import CheckpointError, resolve_device
     from training.stages.m2t import load_m2t_run
@@ -271,12 +273,7 @@ def evaluate_m2t_command(args: argparse.Namespace) -> int:
     try:
         device = resolve_device(args.device)
         trained = load_m2t_run(args.run, device, lamp_dir=args.lamp)
-        reader = HumanML3DReader(args.data)
-        if reader.skeleton.name != trained.config["data"]["skeleton"]:
-            raise ValueError(f"{args.data} holds {reader.skeleton.name} data; the run was trained on "
-                             f"{trained.config['data']['skeleton']}")
-        if args.split not in reader.available_splits():
-            raise ValueError(f"{args.data} has no {args.split}.txt")
+        reader = open_eval_data(args.data, args.split, trained.config["data"]["skeleton"])
         bert = BertScorer(args.bert, args.bert_layer, device=device)
         report = evaluate_m2t(trained, reader, args.split, keys=read_key_actions(args.data), beams=args.beams,
                               beam_clips=args.beam_clips, batch_size=args.batch_size, bert=bert,

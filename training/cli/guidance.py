@@ -25,8 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from training.data import DataError, EvalTextMotionDataset, HumanML3DReader
-    from training.eval.guidance import choose_guidance, guidance_markdown, parse_guidance_values, write_guidance_choice
+    from backend.guidance_choice import GUIDANCE_FILE
+    from training.cli.eval import open_eval_data
+    from training.data import DataError, EvalTextMotionDataset
+    from training.eval.guidance import choose_guidance, guidance_table, parse_guidance_values, write_guidance_choice
     from training.infra import CheckpointError, resolve_device
     from training.infra.files import atomic_write_json
     from training.stages.t2m import load_t2m_run
@@ -40,22 +42,17 @@ def run(args: argparse.Namespace) -> int:
                              "use --split val")
         device = resolve_device(args.device)
         trained = load_t2m_run(args.run, device, vq_dir=args.vq)
-        reader = HumanML3DReader(args.data)
-        if reader.skeleton.name != trained.config["data"]["skeleton"]:
-            raise ValueError(f"{args.data} holds {reader.skeleton.name} data; the run was trained on "
-                             f"{trained.config['data']['skeleton']}")
-        if args.split not in reader.available_splits():
-            raise ValueError(f"{args.data} has no {args.split}.txt")
+        reader = open_eval_data(args.data, args.split, trained.config["data"]["skeleton"])
         dataset = EvalTextMotionDataset(reader, args.split, seed=0, normalizer=trained.lamp.normalizer,
                                         max_length=int(trained.config.get("max_frames", 196)))
         choice = choose_guidance(trained, dataset, values, repeats=args.repeats, max_prompts=args.max_prompts,
                                  progress=lambda message: print(message, flush=True))
     except (DataError, CheckpointError, ValueError) as error:
         raise UserError(str(error)) from None
-    path = write_guidance_choice(args.run, trained.weights, args.split, choice)
-    print(guidance_markdown(choice, args.split))
-    print(f"default guidance {choice['guidance']:g}: {path}")
+    record = write_guidance_choice(args.run, trained.weights, args.split, choice)
+    print("\n".join(guidance_table(record)))
+    print(f"default guidance {choice['guidance']:g}: {Path(args.run) / GUIDANCE_FILE}")
     if args.json_path:
-        atomic_write_json(Path(args.json_path), {**choice, "split": args.split, "weights": str(trained.weights)})
+        atomic_write_json(Path(args.json_path), record)
         print(f"wrote {args.json_path}")
     return 0

@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from backend.guidance_choice import GUIDANCE_FILE
-from training.eval.t2m_metrics import evaluate_t2m
 from training.infra.files import atomic_write_json, sha256_file
 
 CRITERION = "lowest FID (LaMP evaluator)"
@@ -42,6 +41,8 @@ def choose_guidance(trained, dataset, values: Sequence[float], *, repeats: int =
     """Measure each guidance value on `dataset` (an EvalTextMotionDataset of a split the model did
     not train on) and pick one: {guidance, criterion, rows: [{guidance, fid, top3, mm_dist}], ...}.
     Figures are [mean, 95% interval] over the repeats, as in `eval t2m`."""
+    from training.eval.t2m_metrics import evaluate_t2m  # torch: not needed to render a stored choice
+
     say = progress or (lambda message: None)
     rows, prompts = [], None
     for value in values:
@@ -56,25 +57,27 @@ def choose_guidance(trained, dataset, values: Sequence[float], *, repeats: int =
             "prompts": prompts, "seed": seed}
 
 
-def write_guidance_choice(run_dir: str | os.PathLike, weights: str | os.PathLike, split: str, choice: dict) -> Path:
-    """The choice into the run's guidance.json (atomically), tied to the weights it was measured on."""
-    path = Path(run_dir) / GUIDANCE_FILE
-    atomic_write_json(path, {**choice, "split": split, "weights": str(weights),
-                             "weights_sha256": sha256_file(Path(weights))})
-    return path
+def write_guidance_choice(run_dir: str | os.PathLike, weights: str | os.PathLike, split: str, choice: dict) -> dict:
+    """The choice into the run's guidance.json (atomically), tied to the weights it was measured on;
+    returns the record written."""
+    record = {**choice, "split": split, "weights": str(weights), "weights_sha256": sha256_file(Path(weights))}
+    atomic_write_json(Path(run_dir) / GUIDANCE_FILE, record)
+    return record
 
 
-def guidance_markdown(choice: dict, split: str) -> str:
-    """The candidates as a table, the chosen one marked."""
-    lines = ["| guidance a | FID | R-Precision Top-3 | MM-Dist |", "|---|---|---|---|"]
+def guidance_table(choice: dict) -> list[str]:
+    """Markdown lines: what was measured, then each candidate with the chosen one marked (the
+    results report prints the same lines)."""
 
     def cell(figure) -> str:
-        return "-" if figure is None else f"{figure[0]:.3f}±{figure[1]:.3f}"
+        return "–" if figure is None else f"{figure[0]:.3f} ± {figure[1]:.3f}"
 
-    for row in choice["rows"]:
-        mark = " (chosen)" if row["guidance"] == choice["guidance"] else ""
-        lines.append(f"| {row['guidance']:g}{mark} | {cell(row['fid'])} | {cell(row['top3'])} | {cell(row['mm_dist'])} |")
-    lines.append("")
-    lines.append(f"{choice['repeats']} repeats x {choice['prompts']} {split} prompts, the same draws and seeds for "
-                 f"every value; criterion: {choice['criterion']}")
-    return "\n".join(lines)
+    lines = [f"Eq. 4's a measured on {choice.get('repeats', '?')} draws of {choice.get('prompts', '?')} "
+             f"{choice.get('split', 'val')} prompts, the same prompts and seeds for every value; criterion: "
+             f"{choice.get('criterion', '?')}.", "",
+             "| guidance a | FID | top-3 | MM-Dist |", "|---|---|---|---|"]
+    for row in choice.get("rows", []):
+        mark = " (chosen)" if row.get("guidance") == choice.get("guidance") else ""
+        lines.append(f"| {row.get('guidance', '?'):g}{mark} | {cell(row.get('fid'))} | {cell(row.get('top3'))} | "
+                     f"{cell(row.get('mm_dist'))} |")
+    return lines

@@ -347,7 +347,7 @@ def load_t2m_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu",
     model.load_state_dict(state)
     model.to(device).eval()
     try:
-        choice = read_guidance_choice(run.path, sha256_file(weights))
+        choice = read_guidance_choice(run.path, weights)
     except ValueError as error:  # stale or malformed: the config's guidance stays the default
         warnings.warn(f"{error}; generating with the config's guidance {model.config.guidance}", stacklevel=2)
         choice = None
