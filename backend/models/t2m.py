@@ -8,6 +8,12 @@ per-token hidden states of the caption (zero-padded to that many rows) behind th
 projection and a learned vector for the padding rows: a pooled condition keeps which actions a
 caption names but not in which order ("X, then Y"); the token states keep the word order.
 
+Also beyond the paper, `positions_from_end` adds to each code position a learned embedding of its
+distance to the clip's last real token. Under the decoder-only (causal) mask a position sees only
+earlier codes, so with start positions alone it never learns how long the clip is and cannot pace
+"jumps three times" to the duration asked for; the distance to the end tells every position the
+length (a bidirectional model sees it through the [PAD] mask already).
+
 The code vocabulary is the codebook plus [MASK] and [PAD]; the head predicts codebook entries only,
 so nothing but real codes can ever be sampled.
 
@@ -62,6 +68,9 @@ class T2MConfig:
     condition_mode: str = "pooled"  # "pooled": mean of the Q outputs, one prefix token; "queries": all Q
     condition_source: str = "lamp_queries"  # one of CONDITION_SOURCES
     text_tokens: int = 0  # caption token states behind the query condition (0: none, the paper's)
+    # Beyond the paper: each code position also embeds its distance to the clip's end (see the module
+    # docstring); False is the paper's model, which knows only positions from the start.
+    positions_from_end: bool = False
     width: int = 384
     layers: int = 6
     heads: int = 6
@@ -321,6 +330,8 @@ class MaskedTokenTransformer(nn.Module):
         self.token_embedding = nn.Embedding(config.vocab_size, w)
         self.position_embedding = nn.Parameter(torch.zeros(1, config.max_tokens, w))
         self.prefix_position = nn.Parameter(torch.zeros(1, config.prefix_length, w))
+        if config.positions_from_end:
+            self.end_position_embedding = nn.Parameter(torch.zeros(1, config.max_tokens, w))
         self.condition_projection = nn.Sequential(nn.LayerNorm(config.condition_dim), nn.Linear(config.condition_dim, w))
         self.null_condition = nn.Parameter(torch.zeros(1, config.prefix_length, w))
         if config.text_tokens:
@@ -333,6 +344,8 @@ class MaskedTokenTransformer(nn.Module):
         self.apply(self._init_weights)
         for parameter in (self.position_embedding, self.prefix_position, self.null_condition):
             nn.init.normal_(parameter, std=0.02)
+        if config.positions_from_end:
+            nn.init.normal_(self.end_position_embedding, std=0.02)
         if config.text_tokens:
             nn.init.normal_(self.text_padding, std=0.02)
 
@@ -367,10 +380,16 @@ class MaskedTokenTransformer(nn.Module):
 
     # -- forward ---------------------------------------------------------------------------
     def _embed_codes(self, tokens: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
-        """(B, N) ids -> (B, N, W) token + position embeddings, [PAD] past each length."""
-        real = lengths_to_mask(lengths, tokens.shape[1])
+        """(B, N) ids -> (B, N, W) token + position embeddings (and, with `positions_from_end`, the
+        embedding of each position's distance to its clip's last real token), [PAD] past each length."""
+        num_tokens = tokens.shape[1]
+        real = lengths_to_mask(lengths, num_tokens)
         tokens = torch.where(real, tokens, torch.full_like(tokens, self.config.pad_id))
-        return self.token_embedding(tokens) + self.position_embedding[:, :tokens.shape[1]]
+        x = self.token_embedding(tokens) + self.position_embedding[:, :num_tokens]
+        if self.config.positions_from_end:
+            to_end = (lengths[:, None] - 1 - torch.arange(num_tokens, device=tokens.device)).clamp(min=0)
+            x = x + self.end_position_embedding[0, to_end]
+        return x
 
     def forward(self, tokens: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor,
                 drop_condition: torch.Tensor | None = None, attention: str | None = None,

@@ -191,10 +191,26 @@ def test_text_token_states_follow_the_query_condition_in_order_and_zero_rows_are
         tiny_config(text_tokens=2, condition_source="bert")
 
 
+def test_positions_from_end_tell_a_causal_model_the_clip_length():
+    tokens = torch.randint(0, 16, (1, 12)).repeat(2, 1)
+    lengths = torch.tensor([12, 8])  # the same first 8 codes in a longer and a shorter clip
+    for positions_from_end in (False, True):
+        model = tiny_model(positions_from_end=positions_from_end)
+        cond = condition_for(model, 1).repeat(2, 1, 1)
+        logits = model(tokens, lengths, cond, attention="causal").logits
+        same = torch.allclose(logits[0, :8], logits[1, :8], atol=1e-6)
+        # only the model with the distance to the end can tell the two clips apart
+        assert same != positions_from_end
+    state = tiny_model(positions_from_end=False).state_dict()
+    assert "end_position_embedding" not in state  # the paper's model keeps its parameters
+    assert tiny_model(positions_from_end=True).end_position_embedding.shape == (1, 12, 32)
+
+
 @pytest.mark.parametrize("attention", ["causal", "bidirectional"])
 @pytest.mark.parametrize("guidance", [0.0, 2.5])
-def test_the_cached_prefix_gives_the_full_sequence_logits(attention, guidance):
-    model = tiny_model(text_tokens=3)
+@pytest.mark.parametrize("positions_from_end", [False, True])
+def test_the_cached_prefix_gives_the_full_sequence_logits(attention, guidance, positions_from_end):
+    model = tiny_model(text_tokens=3, positions_from_end=positions_from_end)
     torch.manual_seed(4)
     condition = model.prepare_condition(torch.randn(3, model.config.num_queries + 3, 8))
     condition[2, -1] = 0.0  # a shorter caption

@@ -275,6 +275,21 @@ def test_ablation_trains_each_row_once_and_reports_it(stage, tmp_path, capsys):
     assert not (tmp_path / "a.json").exists() and not (tmp_path / "w2" / "bert" / "model.safetensors").exists()
 
 
+def test_the_cli_sets_the_distance_to_the_end_and_the_small_preset_uses_it(stage, tmp_path, monkeypatch):
+    import training.stages.t2m as t2m_stage
+    from training.cli.main import main
+
+    assert t2m_stage.PRESETS["small"].model.positions_from_end
+    assert not t2m_stage.PRESETS["paper"].model.positions_from_end  # the paper's model as published
+    assert json.loads((stage["run"] / "config.json").read_text())["model"]["positions_from_end"]
+    monkeypatch.setitem(t2m_stage.PRESETS, "small", t2m_stage.resolve_preset("small", TINY_T2M))
+    out = tmp_path / "cli"
+    assert main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
+                 "--out", str(out), "--positions-from-end", "off", "--preset", "small", "--max-steps", "1",
+                 "--no-progress"]) == 0
+    assert json.loads((out / "config.json").read_text())["model"]["positions_from_end"] is False
+
+
 def test_a_run_started_before_a_model_setting_existed_still_resumes(stage, tmp_path):
     from training.stages.t2m import T2MRunRequest, train_t2m
 

@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--text-tokens", type=int, default=None, metavar="N",
                         help="also put the caption's first N LaMP token states in the prefix, in order "
                              "(beyond the paper; default the preset's)")
+    parser.add_argument("--positions-from-end", choices=("on", "off"), default=None,
+                        help="embed each code position's distance to the clip's end too, so a causal model "
+                             "knows the length it paces to (beyond the paper; default the preset's)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -34,6 +37,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = {} if args.condition is None else {"model.condition_mode": args.condition}
     if args.text_tokens is not None:
         overrides["model.text_tokens"] = args.text_tokens
+    if args.positions_from_end is not None:
+        overrides["model.positions_from_end"] = args.positions_from_end == "on"
     request = T2MRunRequest(
         data_dir=Path(args.data), vq_dir=Path(args.vq), lamp_dir=Path(args.lamp), out_dir=Path(args.out),
         preset=args.preset, resume=args.resume, max_steps=args.max_steps, max_minutes=args.max_minutes,

@@ -82,9 +82,13 @@ PRESETS: dict[str, T2MPreset] = {
     # pooled condition alone, FID 0.080 -> 0.059, top-3 0.944 -> 0.980 and held-out compositions
     # 12% -> 22% of the caption checks (the issue 5 note). bf16 autocast (native on this CPU, fp32
     # elsewhere) makes the longer prefix cheaper than fp32 without it: 3,000 steps in ~22 minutes.
+    # Each code position also embeds its distance to the clip's end (T2MConfig.positions_from_end),
+    # so the causal model knows the duration it paces a count to: at a = 0, held-out singles 42% ->
+    # 52% and compositions 22% -> 29% of the caption checks (2 seeds), val FID 0.062 -> 0.050.
     "small": T2MPreset(
         name="small",
-        model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32),
+        model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32,
+                        positions_from_end=True),
         train=TrainConfig(
             batch_size=64, lr=5e-4, total_steps=3000, warmup_steps=200, schedule="cosine", min_lr_ratio=0.05,
             weight_decay=0.01, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=500, log_every=25,
