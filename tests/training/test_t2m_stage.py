@@ -275,7 +275,7 @@ def test_ablation_trains_each_row_once_and_reports_it(stage, tmp_path, capsys):
     assert not (tmp_path / "a.json").exists() and not (tmp_path / "w2" / "bert" / "model.safetensors").exists()
 
 
-def test_the_cli_sets_the_distance_to_the_end_and_the_small_preset_uses_it(stage, tmp_path, monkeypatch):
+def test_the_cli_sets_the_distance_to_the_end_and_the_schedule_and_the_small_preset_uses_it(stage, tmp_path, monkeypatch):
     import training.stages.t2m as t2m_stage
     from training.cli.main import main
 
@@ -285,9 +285,10 @@ def test_the_cli_sets_the_distance_to_the_end_and_the_small_preset_uses_it(stage
     monkeypatch.setitem(t2m_stage.PRESETS, "small", t2m_stage.resolve_preset("small", TINY_T2M))
     out = tmp_path / "cli"
     assert main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
-                 "--out", str(out), "--positions-from-end", "off", "--preset", "small", "--max-steps", "1",
+                 "--out", str(out), "--positions-from-end", "off", "--total-steps", "40", "--max-steps", "1",
                  "--no-progress"]) == 0
-    assert json.loads((out / "config.json").read_text())["model"]["positions_from_end"] is False
+    config = json.loads((out / "config.json").read_text())
+    assert config["model"]["positions_from_end"] is False and config["train"]["total_steps"] == 40
 
 
 def test_a_run_started_before_a_model_setting_existed_still_resumes(stage, tmp_path):

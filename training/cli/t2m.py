@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--positions-from-end", choices=("on", "off"), default=None,
                         help="embed each code position's distance to the clip's end too, so a causal model "
                              "knows the length it paces to (beyond the paper; default the preset's)")
+    parser.add_argument("--total-steps", type=int, default=None, metavar="N",
+                        help="length of the lr schedule (default the preset's)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -34,11 +36,12 @@ def run(args: argparse.Namespace) -> int:
     from training.infra import CheckpointError
     from training.stages.t2m import T2MRunRequest, train_t2m
 
-    overrides = {} if args.condition is None else {"model.condition_mode": args.condition}
-    if args.text_tokens is not None:
-        overrides["model.text_tokens"] = args.text_tokens
-    if args.positions_from_end is not None:
-        overrides["model.positions_from_end"] = args.positions_from_end == "on"
+    positions_from_end = None if args.positions_from_end is None else args.positions_from_end == "on"
+    overrides = {key: value for key, value in (
+        ("model.condition_mode", args.condition),
+        ("model.text_tokens", args.text_tokens),
+        ("model.positions_from_end", positions_from_end),
+        ("train.total_steps", args.total_steps)) if value is not None}
     request = T2MRunRequest(
         data_dir=Path(args.data), vq_dir=Path(args.vq), lamp_dir=Path(args.lamp), out_dir=Path(args.out),
         preset=args.preset, resume=args.resume, max_steps=args.max_steps, max_minutes=args.max_minutes,
