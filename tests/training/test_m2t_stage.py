@@ -118,6 +118,20 @@ def test_resume_continues_and_existing_run_is_protected(stage, tmp_path):
     assert steps == sorted(steps) and steps[-1] == 20
 
 
+def test_long_captions_are_oversampled_by_their_length_over_the_median():
+    import torch
+
+    from backend.models.m2t import CaptionerInputs
+    from training.stages.m2t import CaptionPairs, long_caption_repeats
+
+    assert long_caption_repeats(["a b", "a b c d", "a b c d e f", "a " * 40, "a"]) == [1, 1, 2, 3, 1]
+    inputs = CaptionerInputs(queries=torch.zeros(2, 3, 4))
+    short, long = "a person jumps.", "a person walks forward, then claps twice, and then bows deeply once."
+    assert len(CaptionPairs(inputs, [[short, short], [long]])) == 3  # uniform, as the paper
+    pairs = CaptionPairs(inputs, [[short, short], [long]], oversample_long=True).pairs
+    assert pairs.count((1, long)) == 3 and pairs.count((0, short)) == 2
+
+
 def test_paper_preset_needs_an_llm_path():
     from training.stages.m2t import resolve_preset
 
@@ -134,10 +148,10 @@ def test_the_cli_passes_the_prefix_and_schedule_options_to_the_run(stage, tmp_pa
     out = tmp_path / "cli"
     assert main(["m2t", "--data", str(stage["data"]), "--lamp", str(stage["lamp"]), "--out", str(out),
                  "--motion-token-stride", "1", "--motion-projector-layers", "2", "--total-steps", "40",
-                 "--max-steps", "2", "--no-progress"]) == 0
+                 "--oversample-long-captions", "--max-steps", "2", "--no-progress"]) == 0
     config = json.loads((out / "config.json").read_text())
     assert (config["model"]["motion_token_stride"], config["model"]["motion_projector_layers"]) == (1, 2)
-    assert config["train"]["total_steps"] == 40
+    assert config["train"]["total_steps"] == 40 and config["oversample_long_captions"] is True
     assert main(["m2t", "--data", str(stage["data"]), "--lamp", str(stage["lamp"]), "--out", str(tmp_path / "bad"),
                  "--motion-projector-layers", "0", "--max-steps", "1", "--no-progress"]) == 2
 

@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="linear layers mapping the VQ tokens into the LLM (1 or 2; default the preset's)")
     parser.add_argument("--total-steps", type=int, default=None, metavar="N",
                         help="length of the lr schedule (default the preset's)")
+    parser.add_argument("--oversample-long-captions", action="store_true",
+                        help="train on each caption round(words / median words) times, 1 to 3, so clips of "
+                             "several actions weigh more (beyond the paper)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
         ("model.motion_token_stride", args.motion_token_stride),
         ("model.motion_projector_layers", args.motion_projector_layers),
         ("train.total_steps", args.total_steps)) if value is not None}
+    if args.oversample_long_captions:
+        overrides["oversample_long_captions"] = True
     request = M2TRunRequest(
         data_dir=Path(args.data), lamp_dir=Path(args.lamp), out_dir=Path(args.out), llm=args.llm,
         vq_dir=Path(args.vq) if args.vq else None, preset=args.preset, resume=args.resume,

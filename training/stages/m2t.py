@@ -16,6 +16,7 @@ weights and the LLM's source, never a copy of the LLM.
 from __future__ import annotations
 
 import os
+import statistics
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
@@ -60,6 +61,11 @@ class M2TPreset:
     train: TrainConfig
     max_frames: int = 196
     needs_llm_path: bool = False
+    # Repeat each (clip, caption) pair by its caption's length in words over the median, 1 to 3
+    # times: the corpus's train split is 61% single actions, its test split 65% clips of two or
+    # three (held-out orders go to test), and a captioner that mostly saw short captions stops
+    # early. Off by default (the paper samples uniformly).
+    oversample_long_captions: bool = False
 
 
 PRESETS: dict[str, M2TPreset] = {
@@ -167,16 +173,28 @@ def clip_captioner_inputs(lamp: TrainedLamp, reader: HumanML3DReader, clips: Seq
     return CaptionerInputs.cat(out)
 
 
-class CaptionPairs(Dataset):
-    """One item per (clip, caption): the clip's cached captioner inputs (one row) and the caption text."""
+def long_caption_repeats(texts: Sequence[str], most: int = 3) -> list[int]:
+    """How often each caption is trained on: round(words / median words), 1 to `most`."""
+    words = [len(text.split()) for text in texts]
+    median = float(statistics.median(words)) if words else 1.0
+    return [int(min(most, max(1, round(count / max(median, 1.0))))) for count in words]
 
-    def __init__(self, inputs: CaptionerInputs, captions: Sequence[Sequence[str]]):
+
+class CaptionPairs(Dataset):
+    """One item per (clip, caption): the clip's cached captioner inputs (one row) and the caption text.
+    With `oversample_long` a pair appears `long_caption_repeats` times."""
+
+    def __init__(self, inputs: CaptionerInputs, captions: Sequence[Sequence[str]], oversample_long: bool = False):
         if len(captions) != len(inputs):
             raise ValueError(f"{len(inputs)} clips of captioner inputs but {len(captions)} caption lists")
         self.inputs = inputs
-        self.pairs = [(row, text) for row, texts in enumerate(captions) for text in texts if text.strip()]
-        if not self.pairs:
+        pairs = [(row, text) for row, texts in enumerate(captions) for text in texts if text.strip()]
+        if not pairs:
             raise ValueError("no (clip, caption) pairs to train on")
+        if oversample_long:
+            repeats = long_caption_repeats([text for _, text in pairs])
+            pairs = [pair for pair, times in zip(pairs, repeats) for _ in range(times)]
+        self.pairs = pairs
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -225,12 +243,15 @@ def _run_config(request: M2TRunRequest, preset: M2TPreset, reader, lamp: Trained
         "max_frames": preset.max_frames,
         "model": model_config.to_dict(),
         "train": preset.train.to_dict(),
+        # recorded only when on, so runs from before the option resume unchanged
+        **({"oversample_long_captions": True} if preset.oversample_long_captions else {}),
     }
 
 
 def _prepare_run(run: RunDirectory, request: M2TRunRequest, config: dict, context: DistContext) -> None:
     previous = start_or_resume(
-        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames"),
+        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames",
+                                                 "oversample_long_captions"),
         is_main=context.is_main, model_config=M2TConfig,
     )
     if previous is not None:
@@ -268,7 +289,8 @@ def train_m2t(request: M2TRunRequest) -> M2TTrainResult:
         if context.is_main:
             print(f"m2t: cached LaMP query outputs{' and VQ tokens' if model_config.reads_motion_tokens else ''} "
                   f"of {len(clips)} clips in {time.monotonic() - start:.0f} s", flush=True)
-        train_set = CaptionPairs(inputs, [[caption.text for caption in clip.captions] for clip in clips])
+        train_set = CaptionPairs(inputs, [[caption.text for caption in clip.captions] for clip in clips],
+                                 oversample_long=preset.oversample_long_captions)
         run_config = _run_config(request, preset, reader, lamp, model_config)
         del lamp  # only the cache is needed from here on
         seed_everything(request.seed + context.rank)
