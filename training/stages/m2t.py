@@ -64,7 +64,9 @@ class M2TPreset:
     # Repeat each (clip, caption) pair by its caption's length in words over the median, 1 to 3
     # times: the corpus's train split is 61% single actions, its test split 65% clips of two or
     # three (held-out orders go to test), and a captioner that mostly saw short captions stops
-    # early. Off by default (the paper samples uniformly).
+    # early. Off by default (the paper samples uniformly): on the corpus it did not help (1,250
+    # steps: family/side 65% greedy / 70% reranked against 68% / 73.5%, and generated walks
+    # captioned as jogging).
     oversample_long_captions: bool = False
 
 
