@@ -45,9 +45,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = {key: value for key, value in (
         ("model.motion_token_stride", args.motion_token_stride),
         ("model.motion_projector_layers", args.motion_projector_layers),
-        ("train.total_steps", args.total_steps)) if value is not None}
-    if args.oversample_long_captions:
-        overrides["oversample_long_captions"] = True
+        ("train.total_steps", args.total_steps),
+        ("oversample_long_captions", True if args.oversample_long_captions else None)) if value is not None}
     request = M2TRunRequest(
         data_dir=Path(args.data), lamp_dir=Path(args.lamp), out_dir=Path(args.out), llm=args.llm,
         vq_dir=Path(args.vq) if args.vq else None, preset=args.preset, resume=args.resume,

@@ -178,8 +178,8 @@ def clip_captioner_inputs(lamp: TrainedLamp, reader: HumanML3DReader, clips: Seq
 def long_caption_repeats(texts: Sequence[str], most: int = 3) -> list[int]:
     """How often each caption is trained on: round(words / median words), 1 to `most`."""
     words = [len(text.split()) for text in texts]
-    median = float(statistics.median(words)) if words else 1.0
-    return [int(min(most, max(1, round(count / max(median, 1.0))))) for count in words]
+    median = max(1.0, statistics.median(words)) if words else 1.0
+    return [min(most, max(1, round(count / median))) for count in words]
 
 
 class CaptionPairs(Dataset):

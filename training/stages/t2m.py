@@ -84,7 +84,7 @@ PRESETS: dict[str, T2MPreset] = {
     # elsewhere) makes the longer prefix cheaper than fp32 without it: 3,000 steps in ~22 minutes.
     # Each code position also embeds its distance to the clip's end (T2MConfig.positions_from_end),
     # so the causal model knows the duration it paces a count to: at a = 0, held-out singles 42% ->
-    # 52% and compositions 22% -> 29% of the caption checks (2 seeds), val FID 0.062 -> 0.050.
+    # 52% and compositions 22% -> 29% of the caption checks (2 seeds), val FID 0.062 -> 0.051.
     "small": T2MPreset(
         name="small",
         model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32,
