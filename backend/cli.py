@@ -17,13 +17,13 @@ class UserError(Exception):
     """Printed as one line, exit code 2."""
 
 
-def _engine(bundle: str | None):
+def _engine(bundle: str | None, precision: str = "fp32"):
     from backend.bundle import BundleError
     from backend.engine import Engine, default_bundle_path
 
     path = Path(bundle) if bundle else default_bundle_path()
     try:
-        return Engine(path)
+        return Engine(path, precision=precision)
     except BundleError as error:
         raise UserError(f"{error}{'' if bundle else ' (pass --bundle DIR)'}") from None
 
@@ -67,7 +67,7 @@ def cmd_serve(args) -> int:
 
     try:
         return serve(host=args.host, port=args.port, bundle=args.bundle, libraries=args.library_root,
-                     batching=not args.no_batching, parent_pid=args.parent_pid)
+                     batching=not args.no_batching, parent_pid=args.parent_pid, precision=args.precision)
     except (HostNotAllowed, ValueError) as error:
         raise UserError(str(error)) from None
 
@@ -86,7 +86,7 @@ def cmd_generate(args) -> int:
     out = Path(args.out)
     if out.suffix != ".npy":
         raise UserError(f"--out must name a .npy file; got {out}")
-    engine = _engine(args.bundle)
+    engine = _engine(args.bundle, args.precision)
     engine.require_stage("t2m")
     try:
         generation = engine.generate([args.text], seconds=args.seconds, frames=args.frames, seed=args.seed,
@@ -154,6 +154,13 @@ def cmd_caption(args) -> int:
     return 0
 
 
+def _add_precision(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="text-to-motion decoding precision: bf16 is 2-3x faster on a GPU or a CPU with AMX / "
+                        "AVX512-BF16 and gives other (equally valid) samples; the bundle's results are fp32's "
+                        "(default fp32)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m backend", description="LaMP backend: bundles, motion search, the local service.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -192,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--library-root", help="folder whose sub-folders are the libraries served by name")
     p.add_argument("--no-batching", action="store_true",
                    help="run each generate request alone (default: merge simultaneous ones into one pass)")
+    _add_precision(p)
     p.add_argument("--parent-pid", type=int,
                    help="also exit when this process ends (the launching process is always watched)")
     p.set_defaults(func=cmd_serve)
@@ -209,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bundle")
     p.add_argument("--out", required=True, metavar="FILE.npy")
     p.add_argument("--bvh", metavar="FILE.bvh", help="also write BVH (FILE_<i>.bvh per sample when several)")
+    _add_precision(p)
     p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser("caption", help="caption a motion (needs an m2t stage)",

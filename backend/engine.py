@@ -184,9 +184,15 @@ class GenerateBatcher:
 
 class Engine:
     def __init__(self, bundle: str | os.PathLike | Bundle, device: str = "auto", batching: bool = True,
-                 batch_window_ms: float = 5.0, llm_cache_dir: str | os.PathLike | None = None):
+                 batch_window_ms: float = 5.0, llm_cache_dir: str | os.PathLike | None = None,
+                 precision: str = "fp32"):
+        from backend.generation import PRECISIONS
+
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}; got {precision!r}")
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.device = pick_device(device)
+        self.precision = precision  # of text-to-motion decoding (backend.generation.transformer_precision)
         self._lock = threading.RLock()  # guards lazy loading and the forward passes
         self._lamp = None
         self._encoder = None
@@ -234,7 +240,8 @@ class Engine:
                 t2m = load_t2m_model(self.bundle, self.device)
                 conditions = ConditionCache(lamp, t2m.config, max_entries=CONDITION_CACHE_ENTRIES)
                 self._generation = GenerationModels(t2m=t2m, lamp=lamp, vqvae=encoder.vqvae, conditions=conditions,
-                                                    length_estimator=load_length_estimator(self.bundle, self.device))
+                                                    length_estimator=load_length_estimator(self.bundle, self.device),
+                                                    precision=self.precision)
             return self._generation
 
     def _captioning(self):

@@ -321,9 +321,10 @@ class EmbedResponse(BaseModel):
 class ServiceState:
     """The engine (loaded in the background) and the opened libraries."""
 
-    def __init__(self, bundle: str | None, library_root: str | None, batching: bool = True):
+    def __init__(self, bundle: str | None, library_root: str | None, batching: bool = True, precision: str = "fp32"):
         self.bundle_arg = bundle
         self.batching = batching
+        self.precision = precision
         self.library_root = Path(library_root) if library_root else None
         self.engine = None
         self.status = "loading"
@@ -335,7 +336,7 @@ class ServiceState:
         from backend.engine import Engine, default_bundle_path
 
         try:
-            engine = Engine(self.bundle_arg or default_bundle_path(), batching=self.batching)
+            engine = Engine(self.bundle_arg or default_bundle_path(), batching=self.batching, precision=self.precision)
             engine.warm_up()
             self.engine, self.status = engine, "ready"
         except Exception as error:  # reported through /v1/health; the service stays up to say so
@@ -751,7 +752,7 @@ def _announce_when_started(server, port: int, token: str) -> None:
 
 
 def serve(host: str = "127.0.0.1", port: int = 0, bundle: str | None = None, libraries: str | None = None,
-          batching: bool = True, parent_pid: int | None = None) -> int:
+          batching: bool = True, parent_pid: int | None = None, precision: str = "fp32") -> int:
     """Run until SIGTERM / SIGINT, or until the launching process (or `parent_pid`) is gone."""
     import uvicorn
 
@@ -759,7 +760,7 @@ def serve(host: str = "127.0.0.1", port: int = 0, bundle: str | None = None, lib
         raise ValueError(f"--parent-pid {parent_pid}: no such process")
     sock = bind_loopback(host, port)
     token = secrets.token_urlsafe(32)
-    state = ServiceState(bundle, libraries, batching=batching)
+    state = ServiceState(bundle, libraries, batching=batching, precision=precision)
     app = BodyLimit(create_app(state, token), MAX_BODY_BYTES)
     config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off")
     server = uvicorn.Server(config)

@@ -8,7 +8,9 @@ shaped encoder, T2M 6 layers x 384; random weights, since latency does not depen
 values). Each: median over repeats at batch 1 and batch 32 (10 iterations, classifier-free
 guidance a = 4, so two transformer passes per iteration), and the batch-32 / batch-1 ratio. When
 the bundle's default guidance differs (chosen on the val split by `python -m training guidance`;
-a = 0 needs one pass), the small models are also measured at that default.
+a = 0 needs one pass), the small models are also measured at that default. Where the hardware
+multiplies bf16 natively (CUDA; a CPU with AMX or AVX512-BF16), the paper's sizes and the
+default are measured again with the transformer decoding in bf16 (`--precision bf16`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import statistics
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -89,6 +92,12 @@ def median_seconds(models, normalizer, batch: int, repeats: int, guidance: float
     return statistics.median(times)
 
 
+def native_bf16(device: torch.device) -> bool:
+    from training.infra.device import cpu_has_native_bf16
+
+    return device.type == "cuda" or (device.type == "cpu" and cpu_has_native_bf16())
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--bundle", type=Path, default=Path(__file__).resolve().parents[1] / "models" / "default")
@@ -105,11 +114,15 @@ def main() -> int:
         if default_guidance != CFG_GUIDANCE:
             rows.append(("small", small, default_guidance))  # the bundle's default
         rows.append(("paper", paper, CFG_GUIDANCE))
+        if native_bf16(small.device):
+            rows += [("small", replace(small, precision="bf16"), default_guidance),
+                     ("paper", replace(paper, precision="bf16"), CFG_GUIDANCE)]
         for name, models, guidance in rows:
             one = median_seconds(models, normalizer, 1, args.repeats, guidance)
             many = median_seconds(models, normalizer, 32, max(3, args.repeats // 2), guidance)
-            label = f"{name} a={guidance:g}{' (default)' if name == 'small' and guidance == default_guidance else ''}"
-            print(f"{label:22s}: batch 1 {one * 1000:7.1f} ms | batch 32 {many * 1000:8.1f} ms | "
+            default = " (default)" if name == "small" and guidance == default_guidance else ""
+            label = f"{name} a={guidance:g} {models.precision}{default}"
+            print(f"{label:27s}: batch 1 {one * 1000:7.1f} ms | batch 32 {many * 1000:8.1f} ms | "
                   f"batch 32 / batch 1 = {many / one:.1f}x")
     return 0
 

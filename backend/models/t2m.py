@@ -464,7 +464,7 @@ class MaskedTokenTransformer(nn.Module):
         mask = attention_mask(lengths, num_tokens, prefix, attention)[:, prefix:]
         for block, layer_cache in zip(self.blocks, cache):
             x = block.forward_after(x, layer_cache, mask)
-        logits = self.head(self.final_norm(x))
+        logits = self.head(self.final_norm(x)).float()  # eq. 4's difference in fp32 under bf16 autocast too
         return guided_logits(logits[:batch], logits[batch:], guidance) if guidance != 0 else logits
 
     @torch.no_grad()

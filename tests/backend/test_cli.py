@@ -52,12 +52,25 @@ def test_generate_one_and_several_samples_with_bvh(bundles, tmp_path):
     assert all((tmp_path / f"m_{i}.bvh").is_file() for i in range(3))
 
 
+def test_generate_in_bf16_is_the_engines_bf16_sample(bundles, tmp_path):
+    full, _ = bundles
+    result = _backend("generate", "a man jumps", "--frames", "40", "--seed", "2", "--precision", "bf16",
+                      "--bundle", str(full), "--out", str(tmp_path / "half.npy"))
+    assert result.returncode == 0, result.stderr
+    engine = Engine(full, device="cpu", batching=False, precision="bf16")
+    expected = engine.generate("a man jumps", frames=40, seed=2)[0]
+    np.testing.assert_allclose(np.load(tmp_path / "half.npy"), expected.samples[0].joints, atol=1e-4)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        Engine(full, device="cpu", precision="fp16")
+
+
 @pytest.mark.parametrize("args,words", [
     (["--frames", "62"], "multiple of 4"),
     (["--seconds", "12"], "seconds"),
     (["--seconds", "1", "--frames", "20"], "not allowed with"),
     (["--samples", "0"], "--samples"),
     (["--frames", "many"], "invalid int"),
+    (["--precision", "fp16"], "invalid choice"),
 ])
 def test_generate_bad_arguments_exit_2(bundles, tmp_path, args, words):
     full, _ = bundles

@@ -168,3 +168,33 @@ def test_joints_boundary_fails_only_with_value_errors(bundle, joints, keep_end):
         pass
     else:
         assert prepared.motion.shape == (8, 263) and np.all(np.isfinite(prepared.motion))
+
+
+def test_bf16_decoding_is_deterministic_per_seed_and_batch_independent(models):
+    half = GenerationModels(models.t2m, models.lamp, models.vqvae, models.length_estimator, models.conditions,
+                            precision="bf16")
+    texts = ["a person walks forward", "a man jumps", "someone waves"]
+    batch = generate_features(half, texts, [64, 40, 48], seeds=[3, 4, 5], iterations=3)
+    assert batch.motion.dtype == torch.float32 and bool((batch.codes[1, 10:] == -1).all())
+    assert torch.equal(generate_features(half, texts, [64, 40, 48], seeds=[3, 4, 5], iterations=3).codes, batch.codes)
+    alone = generate_features(half, texts[1:2], [40], seeds=[4], iterations=3)
+    assert torch.equal(alone.codes[0], batch.codes[1, :10])
+
+
+def test_bf16_decoding_runs_the_transformer_in_bf16(models):
+    seen = []
+    hook = models.t2m.head.register_forward_hook(lambda module, inputs, output: seen.append(output.dtype))
+    try:
+        for precision in ("fp32", "bf16"):
+            chosen = GenerationModels(models.t2m, models.lamp, models.vqvae, conditions=models.conditions,
+                                      precision=precision)
+            out = generate_features(chosen, ["a man jumps"], [40], seeds=[4], iterations=2, guidance=2.0)
+            assert out.motion.dtype == torch.float32
+    finally:
+        hook.remove()
+    assert seen == [torch.float32] * 2 + [torch.bfloat16] * 2
+
+
+def test_unknown_precision_is_refused(models):
+    with pytest.raises(ValueError, match="precision must be one of"):
+        GenerationModels(models.t2m, models.lamp, models.vqvae, precision="fp16")
