@@ -43,6 +43,7 @@ class BackendConfig:
     checkout: str = ""
     port: int = 0
     device: str = "auto"  # "cpu" hides CUDA from the backend; serve picks the device itself otherwise
+    precision: str = "fp32"  # text-to-motion decoding: "fp32" or "bf16" (`serve --precision`)
     ready_timeout_s: float = 300.0
 
 
@@ -104,6 +105,8 @@ class BackendProcess:
             argv += ["--bundle", str(Path(config.bundle).expanduser())]
         if config.library_root:
             argv += ["--library-root", str(Path(config.library_root).expanduser())]
+        if config.precision != "fp32":
+            argv += ["--precision", config.precision]
         env = {k: v for k, v in os.environ.items() if k != "PYTHONHOME"}  # Blender's own Python home
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(checkout), os.environ.get("PYTHONPATH", "")) if p)
         if config.device == "cpu":

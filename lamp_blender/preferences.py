@@ -50,6 +50,16 @@ class LampPreferences(bpy.types.AddonPreferences):
         ],
         default="auto",
     )
+    precision: bpy.props.EnumProperty(
+        name="Precision",
+        description="Arithmetic of text-to-motion decoding (takes effect when the backend restarts)",
+        items=[
+            ("fp32", "Full (fp32)", "The precision the bundle's results were measured in"),
+            ("bf16", "Fast (bf16)", "bf16 matrix products: faster on a GPU or a CPU with AMX / AVX512-BF16, "
+                                    "slower on other CPUs; other samples for the same seed"),
+        ],
+        default="fp32",
+    )
     port: bpy.props.IntProperty(
         name="Port", description="Loopback port of the backend (0: any free port)", default=0, min=0, max=65535
     )
@@ -67,6 +77,7 @@ class LampPreferences(bpy.types.AddonPreferences):
         layout.prop(self, "library_root")
         row = layout.row()
         row.prop(self, "device")
+        row.prop(self, "precision")
         row.prop(self, "port")
         layout.prop(self, "autostart")
         from .session import SESSION

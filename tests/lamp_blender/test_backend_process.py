@@ -75,6 +75,23 @@ def test_checkout_is_found_from_the_interpreter():
     assert checkout_from_python("/usr/bin/python3") is None
 
 
+def test_the_precision_preference_reaches_the_server_command():
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from lamp_blender.session import config_from_preferences
+
+    repo = Path(__file__).resolve().parents[2]
+    preferences = SimpleNamespace(backend_python=sys.executable, checkout=str(repo), bundle="", library_root="",
+                                  port=0, device="auto", precision="bf16")
+    config = config_from_preferences(preferences)
+    assert config.precision == "bf16"
+    argv, _, _ = BackendProcess(config).command()
+    assert argv[argv.index("--precision") + 1] == "bf16"
+    default_argv, _, _ = BackendProcess(BackendConfig(python=sys.executable, checkout=str(repo))).command()
+    assert "--precision" not in default_argv
+
+
 def test_client_errors_are_readable(lamp_backend, tmp_path):
     client = lamp_backend.client
     with pytest.raises(BackendError, match=r"text.*empty|must not be empty") as bad:
