@@ -108,7 +108,8 @@ def cmd_generate(args) -> int:
             written.append(str(target))
     print(json.dumps({"files": written, "shape": list(np.shape(joints[0] if args.samples == 1 else joints)),
                       "frames": generation.frames, "fps": engine.bundle.fps, "seeds": [s.seed for s in generation.samples],
-                      "guidance": generation.guidance, "iterations": generation.iterations}))
+                      "guidance": generation.guidance, "iterations": generation.iterations,
+                      "precision": engine.precision}))
     return 0
 
 
@@ -156,9 +157,9 @@ def cmd_caption(args) -> int:
 
 def _add_precision(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                   help="text-to-motion decoding precision: bf16 is 2-3x faster on a GPU or a CPU with AMX / "
-                        "AVX512-BF16 and gives other (equally valid) samples; the bundle's results are fp32's "
-                        "(default fp32)")
+                   help="text-to-motion decoding precision: bf16 can be faster for large batches on a GPU or a "
+                        "CPU with AMX / AVX512-BF16 (slower where bf16 is emulated) and gives other samples for a "
+                        "seed; the bundle's results are fp32's (default fp32)")
 
 
 def build_parser() -> argparse.ArgumentParser:

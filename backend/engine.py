@@ -489,7 +489,8 @@ class Engine:
         return Generation(text=text, frames=length, guidance=guidance, iterations=iterations, samples=results)
 
     def info(self) -> dict:
-        info = {**self.bundle.info(), "device": self.device, "loaded": self.loaded_stages, "batching": self.batching}
+        info = {**self.bundle.info(), "device": self.device, "loaded": self.loaded_stages, "batching": self.batching,
+                "precision": self.precision}
         if self.bundle.has_stage("t2m"):
             info["generation"] = self.bundle.generation_defaults()
         if self.bundle.has_stage("m2t"):

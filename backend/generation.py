@@ -125,10 +125,11 @@ PRECISIONS = ("fp32", "bf16")
 
 def transformer_precision(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
     """The context the T2M transformer decodes in: nothing for "fp32"; bf16 autocast for "bf16"
-    (its matrix products in bf16, the logits and the sampling still in fp32). bf16 is for speed
-    where the hardware multiplies it natively (CUDA, CPUs with AMX or AVX512-BF16): on the paper's
-    sizes it is 2-3x faster than fp32 there. Codes then differ from fp32's, so a bundle's measured
-    results are fp32's; a sample still depends only on its own seed."""
+    (its matrix products and so its logits in bf16; the logits are cast to fp32 before eq. 4's mix
+    and the sampling). bf16 pays where the hardware multiplies it natively and batches are large:
+    on this project's AMX CPU the paper's sizes ran 1.75x faster at batch 32 and no faster at
+    batch 1 (GPUs not measured); on CPUs that emulate bf16 it is slower. Codes differ from fp32's,
+    so a bundle's measured results are fp32's; a sample still depends only on its own seed."""
     if precision == "bf16":
         return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()

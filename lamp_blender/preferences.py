@@ -54,9 +54,9 @@ class LampPreferences(bpy.types.AddonPreferences):
         name="Precision",
         description="Arithmetic of text-to-motion decoding (takes effect when the backend restarts)",
         items=[
-            ("fp32", "Full (fp32)", "The precision the bundle's results were measured in"),
-            ("bf16", "Fast (bf16)", "bf16 matrix products: faster on a GPU or a CPU with AMX / AVX512-BF16, "
-                                    "slower on other CPUs; other samples for the same seed"),
+            ("fp32", "fp32", "The precision the bundle's results were measured in"),
+            ("bf16", "bf16", "bf16 matrix products: can be faster for large batches on a GPU or a CPU with AMX / "
+                             "AVX512-BF16, slower where bf16 is emulated; other samples for the same seed"),
         ],
         default="fp32",
     )

@@ -57,7 +57,9 @@ def test_generate_in_bf16_is_the_engines_bf16_sample(bundles, tmp_path):
     result = _backend("generate", "a man jumps", "--frames", "40", "--seed", "2", "--precision", "bf16",
                       "--bundle", str(full), "--out", str(tmp_path / "half.npy"))
     assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["precision"] == "bf16"
     engine = Engine(full, device="cpu", batching=False, precision="bf16")
+    assert engine.info()["precision"] == "bf16"
     expected = engine.generate("a man jumps", frames=40, seed=2)[0]
     np.testing.assert_allclose(np.load(tmp_path / "half.npy"), expected.samples[0].joints, atol=1e-4)
     with pytest.raises(ValueError, match="precision must be one of"):

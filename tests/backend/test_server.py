@@ -85,6 +85,17 @@ def test_ready_line_and_health(service):
     assert status == 200
     assert body["bundle"]["bundle_hash"] == engine.bundle.hash and body["libraries"] == ["clips"]
     assert body["bundle"]["missing_stages"] == ["t2m", "m2t"]
+    assert body["bundle"]["precision"] == "fp32"
+
+
+def test_the_service_decodes_in_the_precision_it_was_given(tmp_path):
+    from backend.server import ServiceState, serve
+
+    state = ServiceState(str(make_tiny_bundle(tmp_path)), None, precision="bf16")
+    state.load()
+    assert state.status == "ready" and state.engine.precision == "bf16"
+    with pytest.raises(ValueError, match="--precision must be one of"):
+        serve(precision="fp16")
 
 
 def test_openapi_document_lists_the_endpoints_and_422(service):
