@@ -100,6 +100,7 @@ def _ablation_table(ablation: dict) -> list[str]:
         "LaMP as evaluator, mean ± 95% interval). LaMP judging rows conditioned on LaMP favours them over the "
         "BERT baseline; the caption checkers of the last two columns do not depend on LaMP. Regenerate with "
         "`python -m training ablation t2m`.",
+        *_provenance_note(settings),
         "",
         "| condition | top-1 | top-3 | FID | MM-Dist | Diversity | held-out singles | held-out compositions |",
         "|---|---|---|---|---|---|---|---|",
@@ -115,6 +116,12 @@ def _ablation_table(ablation: dict) -> list[str]:
     return lines
 
 
+def _provenance_note(settings: dict) -> list[str]:
+    """An ablation kept from earlier models (settings["note"], written when the bundle's stages were
+    retrained without rerunning it) says so under its description."""
+    return ["", f"*{settings['note']}*"] if settings.get("note") else []
+
+
 def _lamp_ablation_table(ablation: dict) -> list[str]:
     """Table 5: one row per set of LaMP objectives, each with its own LaMP and T2M, one evaluator."""
     settings = ablation.get("settings", {})
@@ -125,6 +132,7 @@ def _lamp_ablation_table(ablation: dict) -> list[str]:
         "schedules shortened), on the bundle's frozen VQ; every row is judged by the bundle's LaMP "
         f"({settings.get('repeats', '?')} repeats x {settings.get('max_prompts', '?')} test prompts, mean ± 95% "
         "interval). Regenerate with `python -m training ablation lamp`.",
+        *_provenance_note(settings),
         "",
         "| LaMP objectives | top-1 | top-3 | FID | MM-Dist | Diversity |",
         "|---|---|---|---|---|---|",

@@ -41,7 +41,7 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
                                       "caption_checks": {"single": {"n": 52, "generated": 0.25, "ground_truth": 1.0},
                                                          "composition": {"n": 0}}}}]}
     lamp_ablation = {"settings": {"lamp_steps": 200, "t2m_steps": 1000, "preset": "small", "repeats": 3,
-                                  "max_prompts": 256},
+                                  "max_prompts": 256, "note": "Measured on the previous Stage 1."},
                      "rows": [{"key": "contrastive", "name": "contrastive only",
                                "figures": {"generated": {"top1": [0.2718, 0.03], "fid": [0.9, 0.1]}}}]}
     benchmarks = {"machine": {"cpu": "Test CPU", "cores": 2}, "measured": "2026-12-13",
@@ -74,6 +74,7 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     assert "`python benchmarks/bench_t2m.py`:" in text
     assert "## Table 5" in text and "trains LaMP for 200 steps" in text
     assert "| contrastive only | 0.272 ± 0.030 | – | 0.900 ± 0.100 |" in text
+    assert text.count("*Measured on the previous Stage 1.*") == 1  # Table 5's note; Table 6 has none
     assert "## Table 6" in text and "trains LaMP-T2M for 1000 steps" in text
     assert "| baseline (frozen BERT, mean-pooled) | 0.314 ± 0.020 | – | 0.500 ± 0.010 |" in text
     assert "| 25% (n 52) | – |" in text
