@@ -37,6 +37,7 @@ D embedding dims (contrastive space), V vocabulary, K codebook size.
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from dataclasses import asdict, dataclass
@@ -73,8 +74,13 @@ class LampConfig:
     matching_weight: float = 1.0
     text_generation_weight: float = 1.0
     motion_generation_weight: float = 1.0
+    # Dropout of every layer (hidden and attention); None keeps the BERT's (0.1 for BERT-base and
+    # MiniLM). See the `small` preset for why it can be 0.
+    dropout: float | None = None
 
     def __post_init__(self) -> None:
+        if self.dropout is not None and not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"LampConfig.dropout must be None or in [0, 1); got {self.dropout}")
         if self.num_queries < 1:
             raise ValueError(f"LampConfig.num_queries must be >= 1; got {self.num_queries}")
         if self.text_pooling not in ("cls", "mean"):
@@ -425,6 +431,9 @@ class LampModel(nn.Module):
 
     def __init__(self, config: LampConfig, bert_config, tokenizer):
         super().__init__()
+        if config.dropout is not None:
+            bert_config = copy.deepcopy(bert_config)
+            bert_config.hidden_dropout_prob = bert_config.attention_probs_dropout_prob = config.dropout
         self.config = config
         self.bert_config = bert_config
         self.tokenizer = tokenizer

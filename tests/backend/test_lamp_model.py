@@ -320,3 +320,19 @@ def test_query_outputs_are_what_motion_features_project_and_ignore_padding(bert_
         assert not torch.allclose(model.query_outputs(changed, motion.lengths)[1], hidden[1], atol=1e-3)
     with pytest.raises(ValueError, match="lengths"):
         model.query_outputs(motion.features, motion.lengths[:2])
+
+
+def test_dropout_is_the_berts_unless_the_config_sets_it(bert_folder, motion):
+    bert, _ = load_bert(bert_folder)
+    ps = lambda model: {m.p for m in model.modules() if isinstance(m, torch.nn.Dropout)}
+    assert bert.config.hidden_dropout_prob > 0
+    assert ps(LampModel.from_bert(make_config(bert_folder))) == {bert.config.hidden_dropout_prob,
+                                                                 bert.config.attention_probs_dropout_prob}
+    model = LampModel.from_bert(make_config(bert_folder, dropout=0.0)).train()
+    assert ps(model) == {0.0} and model.bert_config.attention_probs_dropout_prob == 0.0
+    ids, text_mask = model.tokenize(TEXTS)
+    first = model(ids, text_mask, motion.features, motion.lengths, motion.codes).parts["contrastive"]
+    again = model(ids, text_mask, motion.features, motion.lengths, motion.codes).parts["contrastive"]
+    assert torch.equal(first, again)  # without dropout a training-mode pass is deterministic
+    with pytest.raises(ValueError, match="dropout"):
+        make_config(bert_folder, dropout=1.0)
