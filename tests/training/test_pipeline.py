@@ -211,3 +211,27 @@ def test_redo_trains_a_step_again_and_keeps_the_earlier_run(pipeline, capsys):
     assert (root / "work" / "m2t" / "model.safetensors").is_file()
     assert _snapshot(root / "work" / "t2m") == t2m_before
     assert set(json.loads((root / "work" / "pipeline.json").read_text())["steps"]) == set(pipeline["steps"])
+
+
+def test_an_interrupted_training_exits_130_and_is_not_recorded_as_done(tmp_path, monkeypatch, capsys):
+    """Ctrl-C or SIGTERM during a stage: the trainer stops cleanly and saves, but the command exits
+    130, so the pipeline fails that step instead of recording a partial run as finished."""
+    import dataclasses
+
+    from training.cli.main import main
+    from training.stages import vq
+
+    _patch_tiny_presets(monkeypatch, tmp_path)
+    trained = vq.train_vq
+
+    def stopped_by_a_signal(request):  # as the trainer reports a SIGTERM after its first step
+        return dataclasses.replace(trained(dataclasses.replace(request, max_steps=1)), stop_reason="interrupted")
+
+    monkeypatch.setattr(vq, "train_vq", stopped_by_a_signal)
+    assert main(_pipeline_argv(tmp_path, "--only", "corpus", "vq")) != 0
+    assert "step vq failed (exit code 130)" in capsys.readouterr().err
+    recorded = json.loads((tmp_path / "work" / "pipeline.json").read_text())["steps"]
+    assert "corpus" in recorded and "vq" not in recorded
+    monkeypatch.setattr(vq, "train_vq", trained)
+    assert main(_pipeline_argv(tmp_path, "--resume", "--only", "corpus", "vq")) == 0  # continues from its checkpoint
+    assert "vq" in json.loads((tmp_path / "work" / "pipeline.json").read_text())["steps"]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from training.cli.main import UserError
+from training.cli.main import UserError, training_exit_code
 
 PRESET_NAMES = ("small", "paper")  # training.stages.lamp.PRESETS (kept here so --help needs no torch)
 LOSS_NAMES = ("contrastive", "matching", "text_generation", "motion_generation")  # backend.models.lamp's
@@ -52,4 +52,4 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(error)) from None
     best = "" if result.best is None else f"; best validation score {result.best['score']:.3f} at step {result.best['step']}"
     print(f"{result.stop_reason} at step {result.step} ({result.steps_per_s:.3f} steps/s){best}: {Path(args.out)}")
-    return 0
+    return training_exit_code(result.stop_reason)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from training.cli.main import UserError
+from training.cli.main import UserError, training_exit_code
 
 PRESET_NAMES = ("small", "paper")  # training.stages.m2t.PRESETS (kept here so --help needs no torch)
 
@@ -59,4 +59,4 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(error)) from None
     print(f"{result.stop_reason} at step {result.step} ({result.steps_per_s:.3f} steps/s, "
           f"{result.train_pairs} caption pairs): {Path(args.out)}")
-    return 0
+    return training_exit_code(result.stop_reason)

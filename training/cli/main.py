@@ -30,6 +30,17 @@ class UserError(Exception):
     """A problem with the user's input: printed as one line, exit code 2."""
 
 
+# A training stopped by Ctrl-C or SIGTERM saved its checkpoint and weights but did not finish: it
+# exits as an interrupted program does (128 + SIGINT), so scripts and the pipeline, which records a
+# step as done on exit code 0, do not take the partial run for a finished one.
+INTERRUPTED_EXIT_CODE = 130
+
+
+def training_exit_code(stop_reason: str) -> int:
+    """0 for a finished run or a limit the user set (--max-steps, --max-minutes); 130 if interrupted."""
+    return INTERRUPTED_EXIT_CODE if stop_reason == "interrupted" else 0
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; only `command`'s module is imported (all commands are listed in --help)."""
     parser = argparse.ArgumentParser(

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from training.cli.main import UserError
+from training.cli.main import UserError, training_exit_code
 
 PRESET_NAMES = ("small", "paper")  # training.stages.t2m.PRESETS (kept here so --help needs no torch)
 
@@ -57,4 +57,4 @@ def run(args: argparse.Namespace) -> int:
         note = (f"; length estimator {length['split']} error {length['mae_tokens']:.2f} tokens "
                 f"(train mean: {length['mean_baseline_mae_tokens']:.2f})")
     print(f"{result.stop_reason} at step {result.step}{note}: {Path(args.out)}")
-    return 0
+    return training_exit_code(result.stop_reason)

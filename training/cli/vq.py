@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from training.cli.main import UserError
+from training.cli.main import UserError, training_exit_code
 
 PRESET_NAMES = ("small", "paper")  # training.stages.vq.PRESETS (kept here so --help needs no torch)
 
@@ -34,4 +34,4 @@ def run(args: argparse.Namespace) -> int:
     except (DataError, CheckpointError, FileExistsError, ValueError) as error:
         raise UserError(str(error)) from None
     print(f"{result.stop_reason} at step {result.step}: {Path(args.out) / 'model.safetensors'}")
-    return 0
+    return training_exit_code(result.stop_reason)
