@@ -186,13 +186,11 @@ class Engine:
     def __init__(self, bundle: str | os.PathLike | Bundle, device: str = "auto", batching: bool = True,
                  batch_window_ms: float = 5.0, llm_cache_dir: str | os.PathLike | None = None,
                  precision: str = "fp32"):
-        from backend.generation import PRECISIONS
+        from backend.generation import check_precision
 
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}; got {precision!r}")
+        self.precision = check_precision(precision)  # of text-to-motion decoding (generation.transformer_precision)
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.device = pick_device(device)
-        self.precision = precision  # of text-to-motion decoding (backend.generation.transformer_precision)
         self._lock = threading.RLock()  # guards lazy loading and the forward passes
         self._lamp = None
         self._encoder = None

@@ -123,6 +123,13 @@ class ConditionCache:
 PRECISIONS = ("fp32", "bf16")
 
 
+def check_precision(precision: str, name: str = "precision") -> str:
+    """`precision` if it is one of PRECISIONS, else a ValueError naming `name`."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"{name} must be one of {PRECISIONS}; got {precision!r}")
+    return precision
+
+
 def transformer_precision(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
     """The context the T2M transformer decodes in: nothing for "fp32"; bf16 autocast for "bf16"
     (its matrix products and so its logits in bf16; the logits are cast to fp32 before eq. 4's mix
@@ -147,8 +154,7 @@ class GenerationModels:
     precision: str = "fp32"  # of the T2M transformer's decoding: "fp32" or "bf16" (see `transformer_precision`)
 
     def __post_init__(self) -> None:
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}; got {self.precision!r}")
+        check_precision(self.precision)
         if self.conditions is None:
             self.conditions = ConditionCache(self.lamp, self.t2m.config)
 

@@ -756,12 +756,11 @@ def serve(host: str = "127.0.0.1", port: int = 0, bundle: str | None = None, lib
     """Run until SIGTERM / SIGINT, or until the launching process (or `parent_pid`) is gone."""
     import uvicorn
 
-    from backend.generation import PRECISIONS
+    from backend.generation import check_precision
 
     if parent_pid is not None and not _process_alive(parent_pid):
         raise ValueError(f"--parent-pid {parent_pid}: no such process")
-    if precision not in PRECISIONS:
-        raise ValueError(f"--precision must be one of {PRECISIONS}; got {precision!r}")
+    check_precision(precision, "--precision")
     sock = bind_loopback(host, port)
     token = secrets.token_urlsafe(32)
     state = ServiceState(bundle, libraries, batching=batching, precision=precision)

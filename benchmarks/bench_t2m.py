@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 
 from backend.generation import GenerationModels, generate_features, to_clips  # noqa: E402
+from training.infra.device import uses_bf16  # noqa: E402
 
 FRAMES = 196
 CFG_GUIDANCE = 4.0  # the paper's a for HumanML3D
@@ -92,12 +93,6 @@ def median_seconds(models, normalizer, batch: int, repeats: int, guidance: float
     return statistics.median(times)
 
 
-def native_bf16(device: torch.device) -> bool:
-    from training.infra.device import cpu_has_native_bf16
-
-    return device.type == "cuda" or (device.type == "cpu" and cpu_has_native_bf16())
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--bundle", type=Path, default=Path(__file__).resolve().parents[1] / "models" / "default")
@@ -114,7 +109,7 @@ def main() -> int:
         if default_guidance != CFG_GUIDANCE:
             rows.append(("small", small, default_guidance))  # the bundle's default
         rows.append(("paper", paper, CFG_GUIDANCE))
-        if native_bf16(small.device):
+        if uses_bf16(small.device, "bf16"):  # where bf16 is native (training's rule)
             rows += [("small", replace(small, precision="bf16"), default_guidance),
                      ("paper", replace(paper, precision="bf16"), CFG_GUIDANCE)]
         for name, models, guidance in rows:
