@@ -79,12 +79,15 @@ class VQPreset:
 
 
 PRESETS: dict[str, VQPreset] = {
-    # CPU-sized for the embedded corpus: 1,500 steps in about 7 minutes on 2 cores, then as many
-    # decoder-only steps (`--refine`) while the later stages already use the codes.
+    # CPU-sized for the embedded corpus: 4,500 steps in about 17 minutes on 2 cores, then 1,500
+    # decoder-only steps (`--refine`) while the later stages already use the codes. At 1,500 steps
+    # the autoencoder kept only ~15% of a wave's sideways swing (waves reconstructed 0 of 12 val/test
+    # singles, even without the codebook); 4,500 keep ~58% (10 of 12) and reconstructed
+    # compositions pass the caption checks 85% of the time instead of 68%.
     "small": VQPreset(
         name="small", num_codes=512, code_dim=64, width=128, depth=3, down_layers=2, window=64,
         train=TrainConfig(
-            batch_size=64, lr=1e-3, total_steps=1500, warmup_steps=100, schedule="cosine", min_lr_ratio=0.05,
+            batch_size=64, lr=1e-3, total_steps=4500, warmup_steps=100, schedule="cosine", min_lr_ratio=0.05,
             weight_decay=0.0, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=250, log_every=25,
         ),
     ),
