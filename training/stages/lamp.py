@@ -66,9 +66,16 @@ PRESETS: dict[str, LampPreset] = {
     # mean-pooled text feature (MiniLM's [CLS] is nearly constant below its last layer), 49 queries,
     # batch 32, a schedule sized to about an hour on 2 busy CPU cores (measured 0.155 steps/s with
     # one thread while other jobs ran). lr 1e-3 collapses the embeddings; 1e-4 and 2e-4 learn.
+    # Dropout 0.05, not BERT's 0.1: on the 4,500-step VQ, the same recipe with 0.1 learned a model
+    # that works only with dropout on (in-batch accuracy 0.79 in training mode, 0.64 in eval mode;
+    # val R@1 by key 0.38-0.56 against 0.70-0.84 on the earlier VQ). Without any dropout it
+    # retrieves well (val 0.74 at step 110, 0.85 at 330) but its query outputs carry less for the
+    # captioner (M2T on it: 53% of greedy captions name the right families, against 68%); 0.05
+    # validates as well as no dropout (0.76 at 110, 0.86 at 440).
     "small": LampPreset(
         name="small",
-        model=LampConfig(num_layers=3, num_queries=49, embed_dim=256, max_text_tokens=32, text_pooling="mean"),
+        model=LampConfig(num_layers=3, num_queries=49, embed_dim=256, max_text_tokens=32, text_pooling="mean",
+                         dropout=0.05),
         train=TrainConfig(
             batch_size=32, lr=2e-4, total_steps=550, warmup_steps=50, schedule="cosine", min_lr_ratio=0.05,
             weight_decay=0.05, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=110, log_every=10,
