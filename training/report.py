@@ -66,7 +66,9 @@ def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
     if baseline:
         steps = (ablation.get("settings") or {}).get("steps", "?")
         row = baseline.get("figures", {}).get("generated", {})
-        lines.append(f"| baseline: frozen BERT condition ({steps} steps, Table 6) | "
+        # a Table 6 kept from earlier models was judged by their evaluator, not this table's
+        earlier = "; earlier models, see its note" if (ablation.get("settings") or {}).get("note") else ""
+        lines.append(f"| baseline: frozen BERT condition ({steps} steps, Table 6{earlier}) | "
                      + " | ".join(_figure(row.get(k)) for k in keys) + " |")
     lines.append("| paper: ground truth (HumanML3D, its evaluator) | " + " | ".join(
         _figure(PAPER_GT.get(k)) for k in keys) + " |")

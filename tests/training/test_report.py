@@ -84,6 +84,18 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     assert "| 1 (chosen) | 0.061 ± 0.003 | 0.990 ± 0.000 | – |" in text and "| 4 | 0.070 ± 0.003 |" in text
 
 
+def test_table_1_flags_a_baseline_kept_from_earlier_models(tmp_path):
+    bundle = make_tiny_bundle(tmp_path)
+    t2m = {"settings": {"repeats": 5, "prompts": 256, "batch": 32, "attention": "causal"},
+           "generated": {"top1": [0.432, 0.012]}, "ground_truth": {"top1": [0.5, 0.01]}}
+    ablation = {"settings": {"steps": 1000, "note": "Measured on the previous Stage 1."},
+                "rows": [{"key": "bert", "name": "baseline (frozen BERT, mean-pooled)",
+                          "figures": {"generated": {"top1": [0.3141, 0.02]}}}]}
+    _store_evaluation(bundle, {"t2m": t2m, "ablation_t2m": ablation}, {})
+    text = write_report(bundle, tmp_path / "docs").read_text()
+    assert "| baseline: frozen BERT condition (1000 steps, Table 6; earlier models, see its note) | 0.314" in text
+
+
 def test_a_bundle_without_evaluations_is_refused_clearly(tmp_path, capsys):
     bundle = make_tiny_bundle(tmp_path)
     assert training_main(["report", "--bundle", str(bundle), "--out", str(tmp_path / "docs")]) == 2
