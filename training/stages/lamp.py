@@ -71,7 +71,7 @@ PRESETS: dict[str, LampPreset] = {
     # val R@1 by key 0.38-0.56 against 0.70-0.84 on the earlier VQ). Without any dropout it
     # retrieves well (val 0.74 at step 110, 0.85 at 330) but its query outputs carry less for the
     # captioner (M2T on it: 53% of greedy captions name the right families, against 68%); 0.05
-    # validates as well as no dropout (0.76 at 110, 0.86 at 440).
+    # validates as well as no dropout (0.76 at 110, 0.86 at 440) and its captioner gets 72% right.
     "small": LampPreset(
         name="small",
         model=LampConfig(num_layers=3, num_queries=49, embed_dim=256, max_text_tokens=32, text_pooling="mean",
