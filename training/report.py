@@ -64,11 +64,11 @@ def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
         lines.append(f"| {label} | " + " | ".join(_figure(row.get(k)) for k in keys) + " |")
     baseline = next((row for row in (ablation or {}).get("rows", []) if row.get("key") == "bert"), None)
     if baseline:
-        steps = (ablation.get("settings") or {}).get("steps", "?")
+        ablation_settings = ablation.get("settings") or {}
         row = baseline.get("figures", {}).get("generated", {})
         # a Table 6 kept from earlier models was judged by their evaluator, not this table's
-        earlier = "; earlier models, see its note" if (ablation.get("settings") or {}).get("note") else ""
-        lines.append(f"| baseline: frozen BERT condition ({steps} steps, Table 6{earlier}) | "
+        earlier = "; earlier models, see its note" if ablation_settings.get("note") else ""
+        lines.append(f"| baseline: frozen BERT condition ({ablation_settings.get('steps', '?')} steps, Table 6{earlier}) | "
                      + " | ".join(_figure(row.get(k)) for k in keys) + " |")
     lines.append("| paper: ground truth (HumanML3D, its evaluator) | " + " | ".join(
         _figure(PAPER_GT.get(k)) for k in keys) + " |")
