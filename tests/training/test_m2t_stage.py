@@ -156,6 +156,23 @@ def test_the_cli_passes_the_prefix_and_schedule_options_to_the_run(stage, tmp_pa
                  "--motion-projector-layers", "0", "--max-steps", "1", "--no-progress"]) == 2
 
 
+def test_compositions_add_two_joined_captions_each_and_are_recorded(stage, tmp_path):
+    import training.stages.m2t as m2t_stage
+    from training.cli.main import main
+
+    out = tmp_path / "composed"
+    request = m2t_stage.M2TRunRequest(data_dir=stage["data"], lamp_dir=stage["lamp"], out_dir=out,
+                                      llm=str(stage["llm"]), max_steps=1, progress=False,
+                                      overrides={**TINY, "compositions": 6})
+    result = m2t_stage.train_m2t(request)
+    assert result.train_pairs == stage["result"].train_pairs + 6 * m2t_stage.COMPOSITION_CAPTIONS
+    assert json.loads((out / "config.json").read_text())["compositions"] == 6
+    # a run without them records nothing, so older runs resume
+    assert "compositions" not in json.loads((stage["run"] / "config.json").read_text())
+    assert main(["m2t", "--data", str(stage["data"]), "--lamp", str(stage["lamp"]), "--out", str(tmp_path / "bad"),
+                 "--llm", str(stage["llm"]), "--compositions", "-1", "--max-steps", "1", "--no-progress"]) == 2
+
+
 def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
     from training.cli.main import main
 

@@ -291,6 +291,27 @@ def test_the_cli_sets_the_distance_to_the_end_and_the_schedule_and_the_small_pre
     assert config["model"]["positions_from_end"] is False and config["train"]["total_steps"] == 40
 
 
+def test_the_cli_adds_compositions_to_the_training_set(stage, tmp_path, monkeypatch):
+    import training.stages.t2m as t2m_stage
+    from training.cli.main import main
+    from training.data.compose import ComposedTextMotionDataset
+
+    seen = {}
+    original = ComposedTextMotionDataset.__init__
+
+    def spy(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        seen["items"], seen["compositions"] = len(self), len(self.compositions)
+
+    monkeypatch.setattr(ComposedTextMotionDataset, "__init__", spy)
+    monkeypatch.setitem(t2m_stage.PRESETS, "small", t2m_stage.resolve_preset("small", TINY_T2M))
+    out = tmp_path / "cli"
+    assert main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
+                 "--out", str(out), "--compositions", "7", "--max-steps", "1", "--no-progress"]) == 0
+    assert json.loads((out / "config.json").read_text())["compositions"] == 7 and seen["compositions"] == 7
+    assert "compositions" not in json.loads((stage["run"] / "config.json").read_text())
+
+
 def test_a_run_started_before_a_model_setting_existed_still_resumes(stage, tmp_path):
     from training.stages.t2m import T2MRunRequest, train_t2m
 

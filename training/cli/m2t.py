@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--oversample-long-captions", action="store_true",
                         help="train on each caption round(words / median words) times, 1 to 3, so clips of "
                              "several actions weigh more (beyond the paper)")
+    parser.add_argument("--compositions", type=int, default=None, metavar="N",
+                        help="add N synthetic compositions of two training clips, each with two captions joined "
+                             "as 'A, then B', never in a held-out order (beyond the paper; default the preset's)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         ("model.motion_token_stride", args.motion_token_stride),
         ("model.motion_projector_layers", args.motion_projector_layers),
         ("train.total_steps", args.total_steps),
-        ("oversample_long_captions", True if args.oversample_long_captions else None)) if value is not None}
+        ("oversample_long_captions", True if args.oversample_long_captions else None),
+        ("compositions", args.compositions)) if value is not None}
     request = M2TRunRequest(
         data_dir=Path(args.data), lamp_dir=Path(args.lamp), out_dir=Path(args.out), llm=args.llm,
         vq_dir=Path(args.vq) if args.vq else None, preset=args.preset, resume=args.resume,

@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "knows the length it paces to (beyond the paper; default the preset's)")
     parser.add_argument("--total-steps", type=int, default=None, metavar="N",
                         help="length of the lr schedule (default the preset's)")
+    parser.add_argument("--compositions", type=int, default=None, metavar="N",
+                        help="add N synthetic compositions of two training clips, captioned 'A, then B', "
+                             "never in a held-out order (beyond the paper; default the preset's)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
         ("model.condition_mode", args.condition),
         ("model.text_tokens", args.text_tokens),
         ("model.positions_from_end", positions_from_end),
-        ("train.total_steps", args.total_steps)) if value is not None}
+        ("train.total_steps", args.total_steps),
+        ("compositions", args.compositions)) if value is not None}
     request = T2MRunRequest(
         data_dir=Path(args.data), vq_dir=Path(args.vq), lamp_dir=Path(args.lamp), out_dir=Path(args.out),
         preset=args.preset, resume=args.resume, max_steps=args.max_steps, max_minutes=args.max_minutes,

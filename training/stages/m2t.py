@@ -49,9 +49,17 @@ from training.infra import (
     use_deterministic_algorithms,
 )
 from training.infra.files import sha256_file
+from training.data.compose import (
+    Composition,
+    composition_captions,
+    composition_features,
+    composition_rules,
+    draw_compositions,
+)
 from training.stages.lamp import TrainedLamp, load_lamp_run
 
 STAGE = "m2t"
+COMPOSITION_CAPTIONS = 2  # joined captions per synthetic composition (M2TPreset.compositions)
 
 
 @dataclass(frozen=True)
@@ -68,6 +76,9 @@ class M2TPreset:
     # steps: family/side 65% greedy / 70% reranked against 68% / 73.5%, and generated walks
     # captioned as jogging).
     oversample_long_captions: bool = False
+    # Synthetic two-clip compositions added to train, each with up to two joined captions
+    # (training.data.compose); never in a held-out order. Off by default (beyond the paper).
+    compositions: int = 0
 
 
 PRESETS: dict[str, M2TPreset] = {
@@ -158,8 +169,8 @@ def clip_frames(length: int, max_frames: int) -> int:
 def clip_captioner_inputs(lamp: TrainedLamp, reader: HumanML3DReader, clips: Sequence, max_frames: int,
                           device: torch.device | str = "cpu", with_tokens: bool = False,
                           batch_size: int = 64) -> CaptionerInputs:
-    """What the captioner reads of each clip's first `clip_frames` frames (LaMP query outputs (N, Q, H),
-    and `with_tokens` the VQ tokens), on the CPU."""
+    """What the captioner reads of each clip's (or training.data.compose.Composition's) first
+    `clip_frames` frames (LaMP query outputs (N, Q, H), and `with_tokens` the VQ tokens), on the CPU."""
     out = []
     for start in range(0, len(clips), batch_size):
         chunk = clips[start:start + batch_size]
@@ -168,7 +179,8 @@ def clip_captioner_inputs(lamp: TrainedLamp, reader: HumanML3DReader, clips: Seq
         dim = reader.feature_dim
         motion = torch.zeros(len(chunk), longest, dim)
         for row, (clip, count) in enumerate(zip(chunk, frames)):
-            features = lamp.normalizer.normalize(reader.features(clip)[:count])
+            raw = composition_features(reader, clip) if isinstance(clip, Composition) else reader.features(clip)
+            features = lamp.normalizer.normalize(raw[:count])
             motion[row, :count] = torch.from_numpy(features.astype("float32"))
         tokens = lamp.encoder(motion.to(device), torch.tensor(frames, device=device))
         out.append(captioner_inputs(lamp.model, tokens.features, tokens.lengths, with_tokens).to("cpu"))
@@ -247,13 +259,14 @@ def _run_config(request: M2TRunRequest, preset: M2TPreset, reader, lamp: Trained
         "train": preset.train.to_dict(),
         # recorded only when on, so runs from before the option resume unchanged
         **({"oversample_long_captions": True} if preset.oversample_long_captions else {}),
+        **({"compositions": preset.compositions} if preset.compositions else {}),
     }
 
 
 def _prepare_run(run: RunDirectory, request: M2TRunRequest, config: dict, context: DistContext) -> None:
     previous = start_or_resume(
         run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames",
-                                                 "oversample_long_captions"),
+                                                 "oversample_long_captions", "compositions"),
         is_main=context.is_main, model_config=M2TConfig,
     )
     if previous is not None:
@@ -285,14 +298,20 @@ def train_m2t(request: M2TRunRequest) -> M2TTrainResult:
         clips = [clip for clip in reader.clips("train", captions=True) if clip.captions]
         if not clips:
             raise ValueError(f"{request.data_dir}: the train split has no captioned clips")
+        captions = [[caption.text for caption in clip.captions] for clip in clips]
+        if preset.compositions:
+            families, forbidden = composition_rules(request.data_dir)
+            composed = draw_compositions(clips, preset.compositions, request.seed, preset.max_frames, families,
+                                         forbidden)
+            clips = clips + composed
+            captions += [composition_captions(composition, COMPOSITION_CAPTIONS) for composition in composed]
         start = time.monotonic()
         inputs = clip_captioner_inputs(lamp, reader, clips, preset.max_frames, device,
                                        with_tokens=model_config.reads_motion_tokens)
         if context.is_main:
             print(f"m2t: cached LaMP query outputs{' and VQ tokens' if model_config.reads_motion_tokens else ''} "
                   f"of {len(clips)} clips in {time.monotonic() - start:.0f} s", flush=True)
-        train_set = CaptionPairs(inputs, [[caption.text for caption in clip.captions] for clip in clips],
-                                 oversample_long=preset.oversample_long_captions)
+        train_set = CaptionPairs(inputs, captions, oversample_long=preset.oversample_long_captions)
         run_config = _run_config(request, preset, reader, lamp, model_config)
         del lamp  # only the cache is needed from here on
         seed_everything(request.seed + context.rank)

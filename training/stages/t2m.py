@@ -32,6 +32,7 @@ from backend.guidance_choice import read_guidance_choice
 from backend.models.length_estimator import LengthEstimator, LengthEstimatorConfig
 from backend.models.t2m import MaskedTokenTransformer, T2MConfig, masked_token_loss
 from training.data import HumanML3DReader, TextMotionDataset, collate_text_motion
+from training.data.compose import ComposedTextMotionDataset, composition_rules
 from training.infra import (
     DistContext,
     RunDirectory,
@@ -74,6 +75,7 @@ class T2MPreset:
     train: TrainConfig
     length: LengthTraining = LengthTraining()
     max_frames: int = 196
+    compositions: int = 0  # synthetic two-clip compositions added to train (training.data.compose)
 
 
 PRESETS: dict[str, T2MPreset] = {
@@ -187,12 +189,14 @@ def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: Trained
         "model": model_config.to_dict(),
         "train": preset.train.to_dict(),
         "length": vars(preset.length).copy(),
+        # recorded only when on, so runs from before the option resume unchanged
+        **({"compositions": preset.compositions} if preset.compositions else {}),
     }
 
 
 def _prepare_run(run: RunDirectory, request: T2MRunRequest, config: dict, context: DistContext) -> None:
     previous = start_or_resume(
-        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames"),
+        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames", "compositions"),
         is_main=context.is_main, model_config=T2MConfig,
     )
     if previous is not None and previous["builds_on"]["lamp_weights_sha256"] != config["builds_on"]["lamp_weights_sha256"]:
@@ -216,8 +220,14 @@ def train_t2m(request: T2MRunRequest) -> T2MTrainResult:
         model_config = _model_config(preset, lamp, reader.skeleton.name)
         if "model.guidance" in request.overrides:
             model_config = replace(model_config, guidance=float(request.overrides["model.guidance"]))
-        train_set = TextMotionDataset(reader, "train", seed=request.seed, normalizer=lamp.normalizer,
-                                      max_length=preset.max_frames)
+        if preset.compositions:
+            families, forbidden = composition_rules(request.data_dir)
+            train_set = ComposedTextMotionDataset(reader, "train", compositions=preset.compositions,
+                                                  seed=request.seed, families=families, forbidden=forbidden,
+                                                  normalizer=lamp.normalizer, max_length=preset.max_frames)
+        else:
+            train_set = TextMotionDataset(reader, "train", seed=request.seed, normalizer=lamp.normalizer,
+                                          max_length=preset.max_frames)
         seed_everything(request.seed + context.rank)
         model = MaskedTokenTransformer(model_config)
         conditions = ConditionCache(lamp.model, model_config)
