@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from training.data.datasets import UNIT_LENGTH, TextMotionDataset
 from training.data.humanml3d import Clip, HumanML3DReader
@@ -173,14 +172,7 @@ class ComposedTextMotionDataset(TextMotionDataset):
         rng = self._rng(index)
         first = composition.first.captions[int(rng.integers(len(composition.first.captions)))]
         second = composition.second.captions[int(rng.integers(len(composition.second.captions)))]
-        features = composition_features(self.reader, composition)
-        length = composition.length
-        normalised = np.asarray(self.normalizer.normalize(features), dtype=np.float32)
-        motion = torch.zeros(self.pad_to, normalised.shape[1], dtype=torch.float32)
-        motion[:length] = torch.from_numpy(normalised)
-        mask = torch.zeros(self.pad_to, dtype=torch.bool)
-        mask[:length] = True
-        return {"motion": motion, "mask": mask, "length": length,
-                "id": f"{composition.first.id}+{composition.second.id}", "source_id": composition.first.source_id,
-                "text": join_captions(first.text, second.text, composition.connective),
+        item = self._padded_item(composition_features(self.reader, composition),
+                                 f"{composition.first.id}+{composition.second.id}", composition.first.source_id)
+        return {**item, "text": join_captions(first.text, second.text, composition.connective),
                 "tokens": list(first.tokens) + list(second.tokens)}

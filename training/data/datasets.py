@@ -60,13 +60,17 @@ class _ClipDataset(Dataset):
         return np.random.default_rng([self.seed, self.epoch, index])
 
     def _motion_item(self, clip: Clip, offset: int, length: int) -> dict:
-        features = self.reader.features(clip)[offset:offset + length]
+        return self._padded_item(self.reader.features(clip)[offset:offset + length], clip.id, clip.source_id)
+
+    def _padded_item(self, features: np.ndarray, item_id: str, source_id: str) -> dict:
+        """Raw feature frames (L, D) -> the item: normalised, padded to `pad_to`, with its mask."""
+        length = features.shape[0]
         normalised = np.asarray(self.normalizer.normalize(features), dtype=np.float32)
         motion = torch.zeros(self.pad_to, normalised.shape[1], dtype=torch.float32)
         motion[:length] = torch.from_numpy(normalised)
         mask = torch.zeros(self.pad_to, dtype=torch.bool)
         mask[:length] = True
-        return {"motion": motion, "mask": mask, "length": length, "id": clip.id, "source_id": clip.source_id}
+        return {"motion": motion, "mask": mask, "length": length, "id": item_id, "source_id": source_id}
 
 
 class MotionWindowDataset(_ClipDataset):
