@@ -120,7 +120,12 @@ def test_condition_cache_is_bounded_and_returns_the_same_conditions(models):
     assert len(cache) == 2
     cache(["c"])
     assert len(cache) == 2
-    assert torch.equal(cache(["b", "a"]), first[[1, 0]])
+    again = cache(["b", "a"])
+    assert torch.equal(again[0], first[1])  # "b" is still cached: the very same values
+    # "a" was evicted and is computed again, alone this time: the same condition, up to the float
+    # rounding of a batch of one against a batch of two (which differs between BLAS kernels)
+    torch.testing.assert_close(again[1], first[0], rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(again[1], first[1])  # and not another caption's
 
 
 def test_text_token_condition_is_the_query_condition_then_the_caption_states_zero_padded(models):
