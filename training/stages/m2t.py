@@ -77,7 +77,9 @@ class M2TPreset:
     # captioned as jogging).
     oversample_long_captions: bool = False
     # Synthetic two-clip compositions added to train, each with up to two joined captions
-    # (training.data.compose); never in a held-out order. Off by default (beyond the paper).
+    # (training.data.compose); never in a held-out order. Beyond the paper. Measured, not yet on:
+    # 1,000 of them on the shipped bundle's LaMP, 1,250 steps: family/side 71.5% -> 77.0% reranked
+    # (n = 200), 71.7% -> 74.1% greedy (n = 290). Off until the default bundle is retrained with it.
     compositions: int = 0
 
 
