@@ -30,6 +30,7 @@ def corpus(tmp_path_factory) -> Path:
      "a person walks forward, then waves with the right hand."),
     ("the man jumps twice", "someone bows", " and then ", "the man jumps twice and then bows."),
     ("a person claps.", "the woman sits down.", ". after that, ", "a person claps. after that, the woman sits down."),
+    ("a person claps.", "they wave.", ", then ", "a person claps. after that, they wave."),
     # no plain subject to drop: the second caption keeps its own
     ("a person claps.", "After turning left, a man squats.", ", then ",
      "a person claps. after that, after turning left, a man squats."),

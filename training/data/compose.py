@@ -33,8 +33,9 @@ from training.data.datasets import UNIT_LENGTH, TextMotionDataset
 from training.data.humanml3d import Clip, HumanML3DReader
 
 CONNECTIVES = (", then ", " and then ", ". after that, ")
-# A caption's subject, dropped from the second clause after ", then" / " and then".
-_SUBJECT = re.compile(r"^(?:(?:a|the)\s+(?:person|man|woman|human|figure|guy|lady)|someone|somebody|he|she|they)\s+")
+# A caption's singular subject, dropped from the second clause after ", then" / " and then" (a
+# plural "they" keeps its own verb form, so such a caption is joined with ". after that, ").
+_SUBJECT = re.compile(r"^(?:(?:a|the)\s+(?:person|man|woman|human|figure|guy|lady)|someone|somebody|he|she)\s+")
 NEVER_AT_ENDS = ("stand",)  # as the corpus: a composition does not start or end standing still
 
 
