@@ -34,6 +34,13 @@ from backend.models.m2t import (
     load_captioner,
 )
 from training.data import HumanML3DReader
+from training.data.compose import (
+    Composition,
+    composition_captions,
+    composition_features,
+    composition_rules,
+    draw_compositions,
+)
 from training.infra import (
     DistContext,
     RunDirectory,
@@ -49,13 +56,6 @@ from training.infra import (
     use_deterministic_algorithms,
 )
 from training.infra.files import sha256_file
-from training.data.compose import (
-    Composition,
-    composition_captions,
-    composition_features,
-    composition_rules,
-    draw_compositions,
-)
 from training.stages.lamp import TrainedLamp, load_lamp_run
 
 STAGE = "m2t"

@@ -31,7 +31,7 @@ from backend.generation import ConditionCache, GeneratedMotion, GenerationModels
 from backend.guidance_choice import read_guidance_choice
 from backend.models.length_estimator import LengthEstimator, LengthEstimatorConfig
 from backend.models.t2m import MaskedTokenTransformer, T2MConfig, masked_token_loss
-from training.data import HumanML3DReader, TextMotionDataset, collate_text_motion
+from training.data import HumanML3DReader, collate_text_motion
 from training.data.compose import ComposedTextMotionDataset, composition_rules
 from training.infra import (
     DistContext,
@@ -200,7 +200,8 @@ def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: Trained
 
 def _prepare_run(run: RunDirectory, request: T2MRunRequest, config: dict, context: DistContext) -> None:
     previous = start_or_resume(
-        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames", "compositions"),
+        run, config, resume=request.resume,
+        must_match=("stage", "preset", "seed", "model", "train", "max_frames", "compositions"),
         is_main=context.is_main, model_config=T2MConfig,
     )
     if previous is not None and previous["builds_on"]["lamp_weights_sha256"] != config["builds_on"]["lamp_weights_sha256"]:
@@ -224,14 +225,10 @@ def train_t2m(request: T2MRunRequest) -> T2MTrainResult:
         model_config = _model_config(preset, lamp, reader.skeleton.name)
         if "model.guidance" in request.overrides:
             model_config = replace(model_config, guidance=float(request.overrides["model.guidance"]))
-        if preset.compositions:
-            families, forbidden = composition_rules(request.data_dir)
-            train_set = ComposedTextMotionDataset(reader, "train", compositions=preset.compositions,
-                                                  seed=request.seed, families=families, forbidden=forbidden,
-                                                  normalizer=lamp.normalizer, max_length=preset.max_frames)
-        else:
-            train_set = TextMotionDataset(reader, "train", seed=request.seed, normalizer=lamp.normalizer,
-                                          max_length=preset.max_frames)
+        families, forbidden = composition_rules(request.data_dir) if preset.compositions else (None, ())
+        train_set = ComposedTextMotionDataset(reader, "train", compositions=preset.compositions, seed=request.seed,
+                                              families=families, forbidden=forbidden, normalizer=lamp.normalizer,
+                                              max_length=preset.max_frames)
         seed_everything(request.seed + context.rank)
         model = MaskedTokenTransformer(model_config)
         conditions = ConditionCache(lamp.model, model_config)
