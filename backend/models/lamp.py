@@ -74,6 +74,14 @@ class LampConfig:
     matching_weight: float = 1.0
     text_generation_weight: float = 1.0
     motion_generation_weight: float = 1.0
+    # Beyond the paper: the same contrastive loss on the pooled motion embedding (the normalised mean
+    # of the query features), added with this weight. The paper's max over queries never trains that
+    # mean, yet it is the one vector per motion that the evaluator (FID, Diversity, MM-Dist) and
+    # motion-to-motion search use. Without it, one `small` run let a single query carry every
+    # motion while the other 48 stayed constant, and the mean collapsed into a narrow cone (mean
+    # pairwise distance 0.13 against 1.31 in a run where the queries spread; text 1.26 in both).
+    # 0 = the paper's objective.
+    pooled_contrastive_weight: float = 0.0
     # Dropout of every layer (hidden and attention); None keeps the BERT's (0.1 for BERT-base and
     # MiniLM). See the `small` preset for why it can be 0.
     dropout: float | None = None
@@ -89,7 +97,7 @@ class LampConfig:
             raise ValueError(f"LampConfig.num_layers must be >= 0 (0 = all); got {self.num_layers}")
         if self.cross_attention_every < 1:
             raise ValueError(f"LampConfig.cross_attention_every must be >= 1; got {self.cross_attention_every}")
-        for name in LOSS_NAMES:
+        for name in (*LOSS_NAMES, "pooled_contrastive"):
             if getattr(self, f"{name}_weight") < 0:
                 raise ValueError(f"LampConfig.{name}_weight must be >= 0")
         if not self.enabled_losses:
@@ -790,6 +798,15 @@ class LampModel(nn.Module):
                 loss_t2m = _soft_cross_entropy(sim_t2m / temperature, positives, cfg.label_smoothing)
                 loss_m2t = _soft_cross_entropy(sim_m2t / temperature, positives, cfg.label_smoothing)
                 parts["contrastive"] = (loss_t2m + loss_m2t) / 2
+                if cfg.pooled_contrastive_weight > 0:
+                    all_pooled = F.normalize(all_motion.mean(dim=1), dim=-1)  # as motion_embedding_of
+                    pooled = all_pooled[offset: offset + batch]
+                    pooled_t2m = text_emb @ all_pooled.t()
+                    pooled_m2t = (all_text @ pooled.t()).t()
+                    parts["pooled_contrastive"] = (
+                        _soft_cross_entropy(pooled_t2m / temperature, positives, cfg.label_smoothing)
+                        + _soft_cross_entropy(pooled_m2t / temperature, positives, cfg.label_smoothing)
+                    ) / 2
                 targets = torch.arange(batch, device=sim_t2m.device) + offset
                 metrics["contrastive_accuracy"] = (sim_t2m.argmax(1) == targets).float().mean().detach()
                 metrics["temperature"] = temperature.detach()

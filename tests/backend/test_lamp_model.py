@@ -128,6 +128,35 @@ def test_temperature_is_exponentiated_and_contrastive_loss_matches_definition(be
     assert abs(loss.item() - wrong.item()) > 1e-3
 
 
+def test_pooled_contrastive_term_scores_the_pooled_embedding_and_is_off_by_default(bert_folder, motion):
+    only_contrastive = dict(matching_weight=0, text_generation_weight=0, motion_generation_weight=0)
+    assert LampConfig().pooled_contrastive_weight == 0.0  # the paper's objective unless a preset asks
+    torch.manual_seed(0)
+    model = LampModel.from_bert(make_config(bert_folder, pooled_contrastive_weight=0.5, **only_contrastive)).eval()
+    with torch.no_grad():
+        model.log_temperature.fill_(math.log(0.2))
+        for module in model.modules():  # spread the random BERT's features, as above
+            if isinstance(module, torch.nn.Linear):
+                module.weight.mul_(8.0)
+    ids, text_mask = model.tokenize(TEXTS)
+    out = model(ids, text_mask, motion.features, motion.lengths)
+    text = model.encode_text(TEXTS)
+    pooled = model.encode_motion(motion.features, motion.lengths).pooled
+    sim = text @ pooled.t()
+    target = torch.arange(len(TEXTS))
+    expected = (F.cross_entropy(sim / 0.2, target, label_smoothing=0.1)
+                + F.cross_entropy(sim.t() / 0.2, target, label_smoothing=0.1)) / 2
+    assert out.parts["pooled_contrastive"].item() == pytest.approx(expected.item(), rel=1e-5)
+    assert out.total.item() == pytest.approx(out.parts["contrastive"].item() + 0.5 * expected.item(), rel=1e-5)
+    # It differs from the max-over-queries loss, so it trains something that loss does not.
+    assert abs(out.parts["pooled_contrastive"].item() - out.parts["contrastive"].item()) > 1e-3
+
+    plain = LampModel.from_bert(make_config(bert_folder, **only_contrastive)).eval()
+    assert "pooled_contrastive" not in plain(ids, text_mask, motion.features, motion.lengths).parts
+    with pytest.raises(ValueError, match="pooled_contrastive_weight"):
+        make_config(bert_folder, pooled_contrastive_weight=-1.0)
+
+
 def test_identical_captions_and_shared_keys_count_as_positives(bert_folder, motion):
     model = LampModel.from_bert(make_config(bert_folder, matching_weight=0, text_generation_weight=0,
                                             motion_generation_weight=0)).eval()

@@ -102,6 +102,11 @@ def test_eval_retrieval_command_writes_the_contract_json(stage, tmp_path, capsys
     assert figures["shipped_similarity"] in ("max", "pooled")
     assert set(figures["evaluator"]) >= {"top1", "top2", "top3", "mm_dist"}
     assert len(figures["evaluator"]["top1"]) == 2
+    # Unit vectors: a pairwise distance lies in [0, 2]. The small preset's pooled term keeps the
+    # pooled motion embeddings about as spread as the text ones (a collapse gives a few percent).
+    spread = figures["spread"]
+    assert 0.0 < spread["text"] <= 2.0 and 0.0 <= spread["motion_pooled"] <= 2.0
+    assert spread["motion_pooled"] >= 0.5 * spread["text"], spread
     printed = capsys.readouterr().out
     assert "| full |" in printed and "| b32 |" in printed
 

@@ -151,6 +151,17 @@ def retrieval_figures(pairs: PairEmbeddings, kind: str = "max", by_key: bool = F
     return {"full": full, "b32": b32, "pairs": n, "batches_of_32": len(batches) if n >= BATCH else 0}
 
 
+def embedding_spread(pairs: PairEmbeddings) -> dict[str, float]:
+    """Mean pairwise Euclidean distance of the unit-norm pooled motion and text embeddings (about
+    1.41 for directions spread at random; near 0 when they crowd into a cone). The Euclidean
+    metrics (FID, Diversity, MM-Dist) shrink with the motion side's spread even when cosine
+    rankings survive, so a collapse shows here first."""
+    def mean_pairwise(x: torch.Tensor) -> float:
+        n = x.shape[0]
+        return float(torch.cdist(x.float(), x.float()).sum() / max(n * (n - 1), 1))
+    return {"motion_pooled": mean_pairwise(pairs.motion_pooled), "text": mean_pairwise(pairs.text)}
+
+
 def evaluator_figures(draws: Sequence[PairEmbeddings], kind: str = "pooled", seed: int = 0) -> dict:
     """LaMP as evaluator on ground-truth pairs: R-Precision top-1/2/3 (strict, text -> motion,
     shuffled batches of 32) and MM-Dist, each as [mean, ci95] over the draws."""
@@ -208,6 +219,9 @@ class RetrievalReport:
             f"Pooled vs max t2m R@1 (full, {f['shipped_basis']}): {100 * f['pooled_r1']:.2f} vs {100 * f['max_r1']:.2f}; "
             f"shipped similarity: **{f['shipped_similarity']}**"
         )
+        if "spread" in f:
+            blocks.append("Spread, mean pairwise distance of unit embeddings: pooled motion {:.3f}, text {:.3f}".format(
+                f["spread"]["motion_pooled"], f["spread"]["text"]))
         e = f["evaluator"]
         blocks.append(
             "LaMP as evaluator on ground-truth pairs ({} similarity, {} repeats): R-Precision top-1/2/3 "
@@ -241,6 +255,7 @@ def evaluate_retrieval(
         figures["by_key"] = retrieval_figures(pairs, "max", by_key=True)
         pooled["by_key"] = retrieval_figures(pairs, "pooled", by_key=True)
     figures["pooled"] = pooled
+    figures["spread"] = embedding_spread(pairs)
     # One similarity everywhere: the pooled embedding if its R@1 is within 2 points of max's.
     basis = "by_key" if keys is not None else "strict"
     max_r1 = (figures["by_key"] if keys is not None else figures)["full"]["t2m"]["R@1"]

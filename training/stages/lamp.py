@@ -72,10 +72,11 @@ PRESETS: dict[str, LampPreset] = {
     # retrieves well (val 0.74 at step 110, 0.85 at 330) but its query outputs carry less for the
     # captioner (M2T on it: 53% of greedy captions name the right families, against 68%); 0.05
     # validates as well as no dropout (0.76 at 110, 0.86 at 440) and its captioner gets 72% right.
+    # The pooled contrastive term keeps the one-vector motion embedding spread (LampConfig says why).
     "small": LampPreset(
         name="small",
         model=LampConfig(num_layers=3, num_queries=49, embed_dim=256, max_text_tokens=32, text_pooling="mean",
-                         dropout=0.05),
+                         dropout=0.05, pooled_contrastive_weight=1.0),
         train=TrainConfig(
             batch_size=32, lr=2e-4, total_steps=550, warmup_steps=50, schedule="cosine", min_lr_ratio=0.05,
             weight_decay=0.05, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=110, log_every=10,
