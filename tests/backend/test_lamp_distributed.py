@@ -1,5 +1,6 @@
-"""Under torch.distributed the contrastive loss uses every rank's batch as negatives, and its
-gradient (averaged over ranks, as DDP does) equals the single-process gradient on the whole batch."""
+"""Under torch.distributed the contrastive losses (max over queries, and pooled) use every rank's
+batch as negatives, and their gradient (averaged over ranks, as DDP does) equals the
+single-process gradient on the whole batch."""
 
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ WORLD = 2
 
 def _setup(bert_folder: str):
     config = LampConfig(bert_path=bert_folder, num_queries=4, code_dim=16, num_codes=32, embed_dim=16,
-                        matching_weight=0, text_generation_weight=0, motion_generation_weight=0)
+                        matching_weight=0, text_generation_weight=0, motion_generation_weight=0,
+                        pooled_contrastive_weight=1.0)  # the small preset's term is global too
     torch.manual_seed(0)
     model = LampModel.from_bert(config).eval()  # eval: no dropout, so both runs see the same network
     torch.manual_seed(1)
