@@ -3,6 +3,10 @@ length estimator), used when the user gives no length.
 
     estimator(text_features (B, D)) -> logits (B, max_tokens + 1) over token counts 0..max_tokens
     estimator.predict_tokens(text_features, generators=None) -> (B,) token counts in [min_tokens, max_tokens]
+
+Without generators the prediction is the expected count of the predicted distribution, rounded:
+on the embedded corpus its test error is 16.4 frames against 18.9 for the most probable count
+(val 11.8 against 12.9), since a caption's length is uncertain and the mode lands on one side.
 """
 
 from __future__ import annotations
@@ -59,7 +63,7 @@ class LengthEstimator(nn.Module):
     @torch.no_grad()
     def predict_tokens(self, text_features: torch.Tensor,
                        generators: Sequence[torch.Generator] | None = None) -> torch.Tensor:
-        """Token counts (B,): the most probable, or sampled from each sample's generator."""
+        """Token counts (B,): the expected count, rounded, or sampled from each sample's generator."""
         was_training = self.training
         self.eval()
         try:
@@ -67,7 +71,9 @@ class LengthEstimator(nn.Module):
         finally:
             self.train(was_training)
         if generators is None:
-            return probs.argmax(dim=-1)
+            counts = torch.arange(probs.shape[1], device=probs.device, dtype=probs.dtype)
+            expected = (probs * counts).sum(dim=-1).round().long()
+            return expected.clamp(self.config.min_tokens, self.config.max_tokens)
         if len(generators) != probs.shape[0]:
             raise ValueError(f"need one generator per sample: {probs.shape[0]} samples, {len(generators)} generators")
         return torch.stack([torch.multinomial(p.cpu(), 1, generator=g)[0] for p, g in zip(probs, generators)]).to(probs.device)

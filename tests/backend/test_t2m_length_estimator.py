@@ -21,6 +21,13 @@ def test_learns_a_text_to_length_mapping_and_respects_the_bounds():
         loss.backward()
         optimizer.step()
     assert estimator.predict_tokens(torch.eye(6)[:3]).tolist() == [12, 30, 45]
+    # the point estimate is the distribution's mean: half the mass on 20 and half on 30 gives 25
+    with torch.no_grad():
+        last = estimator.net[-1]
+        last.weight.zero_()
+        last.bias.fill_(-30.0)
+        last.bias[[20, 30]] = 0.0
+    assert estimator.predict_tokens(torch.randn(2, 6)).tolist() == [25, 25]
     logits = estimator(torch.randn(4, 6))
     assert logits.shape == (4, 50) and bool(torch.isinf(logits[:, :10]).all())
     sampled = estimator.predict_tokens(torch.randn(8, 6), make_generators(range(8)))

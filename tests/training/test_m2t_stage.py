@@ -16,7 +16,8 @@ from tests.m2t_helpers import make_tiny_llm
 
 STEPS = 30
 TINY = {"train.batch_size": 8, "train.lr": 2e-2, "train.warmup_steps": 3, "train.checkpoint_every": 10,
-        "train.log_every": 5, "model.max_new_tokens": 8}
+        "train.log_every": 5, "model.max_new_tokens": 8,
+        "compositions": 0}  # off here: compositions have tests of their own
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 

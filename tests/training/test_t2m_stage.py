@@ -18,6 +18,7 @@ TINY_T2M = {
     "model.width": 32, "model.layers": 2, "model.heads": 4, "model.dropout": 0.0, "model.iterations": 4,
     "train.batch_size": 16, "train.lr": 2e-3, "train.warmup_steps": 10, "train.checkpoint_every": 50,
     "train.log_every": 10, "length.steps": 200, "length.hidden": 32,
+    "compositions": 0,  # off here: compositions have tests of their own
 }
 
 

@@ -77,9 +77,9 @@ class M2TPreset:
     # captioned as jogging).
     oversample_long_captions: bool = False
     # Synthetic two-clip compositions added to train, each with up to two joined captions
-    # (training.data.compose); never in a held-out order. Beyond the paper. Measured, not yet on:
-    # 1,000 of them on the shipped bundle's LaMP, 1,250 steps: family/side 71.5% -> 77.0% reranked
-    # (n = 200), 71.7% -> 74.1% greedy (n = 290). Off until the default bundle is retrained with it.
+    # (training.data.compose); never in a held-out order. Beyond the paper. The small preset takes
+    # 1,000: on the earlier bundle's LaMP, 1,250 steps, family/side 71.5% -> 77.0% reranked
+    # (n = 200), 71.7% -> 74.1% greedy (n = 290).
     compositions: int = 0
 
 
@@ -102,6 +102,7 @@ PRESETS: dict[str, M2TPreset] = {
             weight_decay=0.01, betas=(0.9, 0.999), grad_clip=1.0, checkpoint_every=100, log_every=10,
             precision="bf16",
         ),
+        compositions=1000,
     ),
     # The paper's: OPT-2.7b with LoRA (r 16, alpha 32, dropout 0.05 on q_proj / v_proj); the weights
     # are not packaged: pass --llm with a local Hugging Face folder (nothing is downloaded).

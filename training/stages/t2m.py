@@ -87,10 +87,9 @@ PRESETS: dict[str, T2MPreset] = {
     # Each code position also embeds its distance to the clip's end (T2MConfig.positions_from_end),
     # so the causal model knows the duration it paces a count to: at a = 0, held-out singles 42% ->
     # 52% and compositions 22% -> 29% of the caption checks (2 seeds), val FID 0.062 -> 0.051.
-    # Measured, not yet on: with compositions=1600 (training.data.compose), on the shipped bundle's
-    # VQ and LaMP, held-out compositions pass 39% -> 52% (2 seeds, n = 304), test top-3 0.984 and
-    # FID 0.039 unchanged. It stays off until the default bundle is retrained with it, so that the
-    # pipeline keeps producing the committed bundle.
+    # 1,600 synthetic two-clip compositions join train (training.data.compose, never in a held-out
+    # order): on the earlier bundle's VQ and LaMP, held-out compositions pass 39% -> 52% of the
+    # caption checks (2 seeds, n = 304), test top-3 0.984 and FID 0.039 unchanged.
     "small": T2MPreset(
         name="small",
         model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32,
@@ -100,6 +99,7 @@ PRESETS: dict[str, T2MPreset] = {
             weight_decay=0.01, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=500, log_every=25,
             precision="bf16",
         ),
+        compositions=1600,
     ),
     # The paper's: 6 layers, 6 heads, width 384; warm-up to 2e-4 over 2000 iterations; batch 64 (MoMask).
     "paper": T2MPreset(
