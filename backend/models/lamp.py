@@ -409,6 +409,12 @@ def caption_keys(input_ids: torch.Tensor, text_mask: torch.Tensor) -> torch.Tens
     return (ids * powers).sum(dim=1) + text_mask.sum(dim=1)
 
 
+def pooled_motion_embedding(per_query: torch.Tensor) -> torch.Tensor:
+    """Normalised per-query embeddings (B, Q, D) -> the one vector per motion (B, D): their
+    normalised mean."""
+    return F.normalize(per_query.mean(dim=1), dim=-1)
+
+
 def max_over_queries_similarity(text: torch.Tensor, motion_queries: torch.Tensor) -> torch.Tensor:
     """text (Bt, D), motion (Bm, Q, D), both normalised -> (Bt, Bm) cosine of the best query."""
     return torch.einsum("td,mqd->tmq", text, motion_queries).amax(dim=-1)
@@ -705,7 +711,7 @@ class LampModel(nn.Module):
     def motion_embedding_of(self, query_outputs: torch.Tensor) -> MotionEmbedding:
         """Query outputs (B, Q, H) -> MotionEmbedding(pooled (B, D), queries (B, Q, D))."""
         per_query = self.motion_embedding_from_queries(query_outputs)
-        return MotionEmbedding(pooled=F.normalize(per_query.mean(dim=1), dim=-1), queries=per_query)
+        return MotionEmbedding(pooled=pooled_motion_embedding(per_query), queries=per_query)
 
     def motion_features(self, features: torch.Tensor, lengths: torch.Tensor) -> MotionEmbedding:
         """Query-only pass cross-attending to VQ features (B, N, C) with `lengths` (B,) real tokens."""
@@ -799,7 +805,7 @@ class LampModel(nn.Module):
                 loss_m2t = _soft_cross_entropy(sim_m2t / temperature, positives, cfg.label_smoothing)
                 parts["contrastive"] = (loss_t2m + loss_m2t) / 2
                 if cfg.pooled_contrastive_weight > 0:
-                    all_pooled = F.normalize(all_motion.mean(dim=1), dim=-1)  # as motion_embedding_of
+                    all_pooled = pooled_motion_embedding(all_motion)
                     pooled = all_pooled[offset: offset + batch]
                     pooled_t2m = text_emb @ all_pooled.t()
                     pooled_m2t = (all_text @ pooled.t()).t()

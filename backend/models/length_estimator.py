@@ -5,8 +5,9 @@ length estimator), used when the user gives no length.
     estimator.predict_tokens(text_features, generators=None) -> (B,) token counts in [min_tokens, max_tokens]
 
 Without generators the prediction is the expected count of the predicted distribution, rounded:
-on the embedded corpus its test error is 16.4 frames against 18.9 for the most probable count
-(val 11.8 against 12.9), since a caption's length is uncertain and the mode lands on one side.
+on the embedded corpus (measured on the bundle before it was adopted) its test error is 16.4
+frames against 18.9 for the most probable count (val 11.8 against 12.9), since a caption's
+length is uncertain and the mode lands on one side.
 """
 
 from __future__ import annotations
