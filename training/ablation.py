@@ -58,14 +58,20 @@ T2M_ROWS: tuple[AblationRow, ...] = (
 )
 
 
+# Every row trains its objectives together from the first step (the paper's schedule), so that the
+# rows differ in their objectives only; a matching warm-up would also give the rows with matching
+# fewer steps of the others at this short budget.
+_TOGETHER = {"model.matching_warmup_steps": 0}
+
 LAMP_ROWS: tuple[AblationRow, ...] = (
     AblationRow("contrastive", "contrastive only",
                 {"model.matching_weight": 0.0, "model.text_generation_weight": 0.0,
-                 "model.motion_generation_weight": 0.0}),
+                 "model.motion_generation_weight": 0.0, **_TOGETHER}),
     AblationRow("matching", "+ matching",
-                {"model.text_generation_weight": 0.0, "model.motion_generation_weight": 0.0}),
-    AblationRow("text_generation", "+ motion-grounded text generation", {"model.motion_generation_weight": 0.0}),
-    AblationRow("all", "+ text-grounded motion generation (all four, ours)", {}),
+                {"model.text_generation_weight": 0.0, "model.motion_generation_weight": 0.0, **_TOGETHER}),
+    AblationRow("text_generation", "+ motion-grounded text generation",
+                {"model.motion_generation_weight": 0.0, **_TOGETHER}),
+    AblationRow("all", "+ text-grounded motion generation (all four, ours)", dict(_TOGETHER)),
 )
 
 

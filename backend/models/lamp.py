@@ -82,6 +82,13 @@ class LampConfig:
     # pairwise distance 0.13 against 1.31 in a run where the queries spread; text 1.26 in both).
     # 0 = the paper's objective.
     pooled_contrastive_weight: float = 0.0
+    # Beyond the paper: train the matching objective alone for this many optimiser steps, then all
+    # the enabled ones. Trained together from the start, the contrastive pass teaches the queries to
+    # carry the motion alone, and the matching head can stay at its prior (the entropy of its 1:2
+    # positive:negative pairs) for the whole run: the queries of its pass then hardly see the text.
+    # Alone for a few dozen steps it learns to mix the text in, and keeps falling afterwards.
+    # 0 = the paper's objective.
+    matching_warmup_steps: int = 0
     # Dropout of every layer (hidden and attention); None keeps the BERT's (0.1 for BERT-base and
     # MiniLM). See the `small` preset for why it can be 0.
     dropout: float | None = None
@@ -102,10 +109,19 @@ class LampConfig:
                 raise ValueError(f"LampConfig.{name}_weight must be >= 0")
         if not self.enabled_losses:
             raise ValueError("LampConfig: every loss weight is 0; enable at least one objective")
+        if self.matching_warmup_steps < 0:
+            raise ValueError(f"LampConfig.matching_warmup_steps must be >= 0; got {self.matching_warmup_steps}")
+        if self.matching_warmup_steps > 0 and self.matching_weight <= 0:
+            raise ValueError("LampConfig.matching_warmup_steps needs the matching objective (matching_weight > 0)")
 
     @property
     def enabled_losses(self) -> tuple[str, ...]:
         return tuple(name for name in LOSS_NAMES if getattr(self, f"{name}_weight") > 0)
+
+    def objectives_at(self, step: int) -> tuple[str, ...]:
+        """The objectives trained at optimiser step `step` (0-based): matching alone during its
+        warm-up, then every enabled one."""
+        return ("matching",) if step < self.matching_warmup_steps else self.enabled_losses
 
     def loss_weight(self, name: str) -> float:
         return float(getattr(self, f"{name}_weight"))
@@ -521,23 +537,25 @@ class LampModel(nn.Module):
     def _set_trainable(self) -> None:
         """Freeze the word embeddings (if configured) and the heads of switched-off objectives, so
         that every trainable parameter receives a gradient (DDP requires it)."""
-        enabled = set(self.config.enabled_losses)
         self.word_embeddings.weight.requires_grad_(not self.config.freeze_word_embeddings)
+        for param in self._parameters_unused_by(set(self.config.enabled_losses)):
+            param.requires_grad_(False)
+
+    def _parameters_unused_by(self, objectives: set[str]) -> list[nn.Parameter]:
+        """The parameters that no objective of `objectives` reaches."""
         unused: list[nn.Module | nn.Parameter] = []
-        if "contrastive" not in enabled:
+        if "contrastive" not in objectives:
             unused += [self.text_projection, self.query_projection, self.log_temperature]
-        if "matching" not in enabled:
+        if "matching" not in objectives:
             unused += [self.matching_head]
-        if "text_generation" not in enabled:
+        if "text_generation" not in objectives:
             unused += [self.lm_transform, self.lm_bias, self.dec_embedding]
-        if "motion_generation" not in enabled:
+        if "motion_generation" not in objectives:
             unused += [self.code_head]
-        if not enabled & {"contrastive", "matching", "text_generation"}:
+        if not objectives & {"contrastive", "matching", "text_generation"}:
             unused += [self.motion_norm, self.motion_input, self.motion_output_norm]  # nothing cross-attends to motion
-        for item in unused:
-            params = [item] if isinstance(item, nn.Parameter) else list(item.parameters())
-            for param in params:
-                param.requires_grad_(False)
+        return [param for item in unused
+                for param in ([item] if isinstance(item, nn.Parameter) else item.parameters())]
 
     # -- construction ----------------------------------------------------------------------
     @classmethod
@@ -759,6 +777,7 @@ class LampModel(nn.Module):
         motion_lengths: torch.Tensor,
         motion_codes: torch.Tensor | None = None,
         keys: torch.Tensor | None = None,
+        objectives: Sequence[str] | None = None,
     ) -> LampLosses:
         """The weighted sum of the enabled objectives on one batch.
 
@@ -766,9 +785,11 @@ class LampModel(nn.Module):
         motion_lengths (B,) real tokens; motion_codes (B, N) their VQ indices (needed by motion
         generation; entries past the length are ignored); keys (B,) int64: pairs with equal keys
         (e.g. the corpus's generator key) are treated as matching texts. Identical captions always are.
+        objectives: the enabled objectives to compute this time (None: all of them), as
+        `LampConfig.objectives_at` schedules them.
         """
         cfg = self.config
-        enabled = cfg.enabled_losses
+        enabled = self._check_objectives(objectives)
         text_mask = text_mask.bool()
         motion_mask = self._check_motion_mask(motion_features, motion_lengths)
         context = self._motion_context(motion_features)
@@ -781,7 +802,11 @@ class LampModel(nn.Module):
 
         # (a) contrastive: queries and text in one pass, unable to see each other.
         if "contrastive" in enabled or "matching" in enabled:
-            out = self.forward_stream(contrastive_mask(text_mask, q), input_ids, context, motion_mask)
+            # Without the contrastive loss (and motion generation, which reads its text states) this
+            # pass only mines the matching negatives: no graph for it.
+            needs_graph = "contrastive" in enabled or "motion_generation" in enabled
+            with torch.set_grad_enabled(torch.is_grad_enabled() and needs_graph):
+                out = self.forward_stream(contrastive_mask(text_mask, q), input_ids, context, motion_mask)
             text_hidden = out.text
         elif "motion_generation" in enabled:  # only the text's hidden states are needed
             text_hidden = self.text_features(input_ids, text_mask)[1]
@@ -863,7 +888,22 @@ class LampModel(nn.Module):
             metrics["motion_generation_accuracy"] = (logits.argmax(-1)[real] == targets[real]).float().mean().detach()
 
         total = sum(cfg.loss_weight(name) * value for name, value in parts.items())
+        idle = [p for p in self._parameters_unused_by(set(enabled)) if p.requires_grad]
+        if idle and torch.is_grad_enabled():
+            # The heads of objectives left out this time get an exact zero gradient rather than
+            # none, as DDP requires of every trainable parameter.
+            total = total + 0.0 * sum(p.sum() for p in idle)
         return LampLosses(total=total, parts=parts, metrics=metrics)
+
+    def _check_objectives(self, objectives: Sequence[str] | None) -> tuple[str, ...]:
+        enabled = self.config.enabled_losses
+        if objectives is None:
+            return enabled
+        chosen = tuple(objectives)
+        if not chosen or not set(chosen) <= set(enabled):
+            raise ValueError(f"objectives must be a non-empty subset of the enabled ones {list(enabled)}; "
+                             f"got {list(chosen)}")
+        return chosen
 
     def lm_logits(self, hidden: torch.Tensor) -> torch.Tensor:
         """(B, T, H) -> (B, T, V); the decoder is tied to the word embeddings."""

@@ -10,6 +10,7 @@ import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
+from torch import nn
 
 from backend.models.lamp import FrozenMotionEncoder, LampConfig, LampModel
 from tests.lamp_helpers import make_tiny_bert, make_tiny_vqvae
@@ -84,3 +85,33 @@ def test_gathered_contrastive_loss_and_gradient_equal_the_single_process_ones(tm
         if name.endswith("key.bias"):  # zero gradient in theory (softmax ignores it): only noise
             continue
         assert error < 1e-2, (name, float(error))
+
+
+def _ddp_worker(rank: int, bert_folder: str, port: int) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", rank=rank, world_size=WORLD)
+    try:
+        config = LampConfig(bert_path=bert_folder, num_queries=4, code_dim=16, num_codes=32, embed_dim=16,
+                            pooled_contrastive_weight=1.0, matching_warmup_steps=1)
+        torch.manual_seed(0)
+        model = nn.parallel.DistributedDataParallel(LampModel.from_bert(config))
+        torch.manual_seed(1)
+        tokens = FrozenMotionEncoder(make_tiny_vqvae())(torch.randn(4, 24, 263), torch.tensor([24, 12, 20, 8]))
+        ids, text_mask = model.module.tokenize(TEXTS)
+        rows = slice(rank * 2, rank * 2 + 2)
+        for step in range(3):  # matching alone, then all four: DDP refuses a step that leaves parameters unused
+            out = model(ids[rows], text_mask[rows], tokens.features[rows], tokens.lengths[rows], tokens.codes[rows],
+                        objectives=config.objectives_at(step))
+            out.total.backward()
+        dist.barrier()
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_ddp_trains_through_the_matching_warmup_and_the_switch(tmp_path):
+    if not dist.is_available():
+        pytest.skip("torch.distributed is not available")
+    bert_folder = str(make_tiny_bert(tmp_path / "bert"))
+    mp.spawn(_ddp_worker, args=(bert_folder, _free_port()), nprocs=WORLD, join=True)

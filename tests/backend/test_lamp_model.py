@@ -103,6 +103,47 @@ def test_loss_weights_and_switches(bert_folder, motion):
                     motion_generation_weight=0)
 
 
+def test_matching_warmup_schedules_matching_alone_then_every_objective(bert_folder):
+    config = make_config(bert_folder, matching_warmup_steps=3)
+    assert [config.objectives_at(step) for step in range(5)] == [("matching",)] * 3 + [config.enabled_losses] * 2
+    assert make_config(bert_folder).objectives_at(0) == config.enabled_losses  # 0: the paper's schedule
+    with pytest.raises(ValueError, match="matching_warmup_steps must be >= 0"):
+        make_config(bert_folder, matching_warmup_steps=-1)
+    with pytest.raises(ValueError, match="needs the matching objective"):
+        make_config(bert_folder, matching_warmup_steps=3, matching_weight=0)
+
+
+def test_a_scheduled_subset_trains_only_its_objectives_and_keeps_ddps_gradients(bert_folder, motion):
+    torch.manual_seed(0)
+    model = LampModel.from_bert(make_config(bert_folder, matching_weight=3.0)).eval()  # eval: no dropout
+    ids, text_mask = model.tokenize(TEXTS)
+    args = (ids, text_mask, motion.features, motion.lengths, motion.codes)
+    torch.manual_seed(5)
+    full = model(*args)
+    torch.manual_seed(5)  # the same hard negatives
+    alone = model(*args, objectives=("matching",))
+    assert set(alone.parts) == {"matching"}
+    assert torch.equal(alone.parts["matching"], full.parts["matching"])
+    assert torch.allclose(alone.total, 3.0 * alone.parts["matching"])
+    alone.total.backward()
+    heads = {"text_projection", "query_projection", "log_temperature", "lm_transform", "lm_bias",
+             "dec_embedding", "code_head"}
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        assert param.grad is not None, name  # DDP needs a gradient for every trainable parameter
+        if name.split(".")[0] in heads:
+            assert not param.grad.any(), name  # ... and the idle heads' is exactly zero
+    assert model.matching_head.weight.grad.abs().sum() > 0
+    assert model.query_tokens.grad.abs().sum() > 0
+    for bad in ((), ("nonsense",)):
+        with pytest.raises(ValueError, match="subset of the enabled"):
+            model(*args, objectives=bad)
+    switched_off = LampModel.from_bert(make_config(bert_folder, text_generation_weight=0))
+    with pytest.raises(ValueError, match="subset of the enabled"):
+        switched_off(*args, objectives=("text_generation",))
+
+
 def test_temperature_is_exponentiated_and_contrastive_loss_matches_definition(bert_folder, motion):
     model = LampModel.from_bert(make_config(bert_folder, matching_weight=0, text_generation_weight=0,
                                             motion_generation_weight=0)).eval()

@@ -40,10 +40,13 @@ class NoisyLine(Dataset):
         return {"x": x, "y": torch.tensor([3.0 * x[0] - x[1]])}
 
 
-def step_fn(model, batch, device):
+def step_fn(model, batch, device, step):
     prediction = model(batch["x"])
     loss = (prediction - batch["y"]).pow(2).mean()
-    return loss, {"abs_error": (prediction - batch["y"]).abs().mean().detach()}
+    metrics = {"abs_error": (prediction - batch["y"]).abs().mean().detach(), "step_seen": float(step)}
+    if step % 2:
+        metrics["odd_steps_only"] = 1.0  # a metric some steps do not report
+    return loss, metrics
 
 
 def make_trainer(out, total_steps=40, max_steps=None, max_minutes=None, step_delay=0.0):
@@ -53,9 +56,9 @@ def make_trainer(out, total_steps=40, max_steps=None, max_minutes=None, step_del
     train = TrainConfig(batch_size=5, lr=0.05, total_steps=total_steps, warmup_steps=4, schedule="cosine",
                         checkpoint_every=5, log_every=2, weight_decay=0.01)
 
-    def slow_step(model, batch, device):
+    def slow_step(model, batch, device, step):
         time.sleep(step_delay)
-        return step_fn(model, batch, device)
+        return step_fn(model, batch, device, step)
 
     run = RunDirectory(out)
     run.write_config({"stage": "toy"})
@@ -108,6 +111,9 @@ def test_loss_falls_and_metrics_are_logged(toy, tmp_path):
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == list(range(2, 41, 2))
     assert {"loss", "lr", "grad_norm", "steps_per_s", "abs_error"} <= records[0].keys()
+    # the step function is told the steps taken before it; each metric is averaged over the steps that report it
+    assert [r["step_seen"] for r in records[:3]] == [0.5, 2.5, 4.5]
+    assert all(r["odd_steps_only"] == 1.0 for r in records)
     assert records[-1]["loss"] < 0.5 * records[0]["loss"]
     assert (tmp_path / "run" / "model.safetensors").is_file()
 

@@ -33,7 +33,7 @@ def stage(tmp_path_factory, one_thread):
     overrides = {
         "model.bert_path": str(bert), "model.num_layers": 0, "model.embed_dim": 32, "validate_every": 20,
         "train.batch_size": 16, "train.warmup_steps": 4, "train.lr": 1e-3, "train.checkpoint_every": 20,
-        "train.log_every": 5,
+        "train.log_every": 5, "model.matching_warmup_steps": 5,
     }
     result = train_lamp(LampRunRequest(data_dir=data, vq_dir=root / "vq", out_dir=root / "lamp", max_steps=STEPS,
                                        progress=False, overrides=overrides))
@@ -83,6 +83,14 @@ def test_run_records_and_uses_the_stage1_vq_weights_unchanged(stage):
     assert [m["step"] for m in metrics if "val_score" in m] == [20, 40, 60]
     assert best["score"] == max(m["val_score"] for m in metrics if "val_score" in m)
     assert any("loss_matching" in m and "loss_motion_generation" in m for m in metrics)
+
+
+def test_the_matching_warmup_trains_matching_alone_then_all_four(stage):
+    metrics = [json.loads(line) for line in (stage["run"] / "metrics.jsonl").read_text().splitlines()]
+    losses = {m["step"]: {k for k in m if k.startswith("loss_")} for m in metrics if "loss" in m}
+    assert losses[5] == {"loss_matching"}  # steps 1-5: the warm-up
+    assert losses[10] == {"loss_contrastive", "loss_pooled_contrastive", "loss_matching", "loss_text_generation",
+                          "loss_motion_generation"}
 
 
 def test_eval_retrieval_command_writes_the_contract_json(stage, tmp_path, capsys):
@@ -155,5 +163,25 @@ def test_losses_option_switches_objectives_off():
 
     assert cli.LOSS_NAMES == LOSS_NAMES
     assert cli.losses_overrides("contrastive") == {
-        "model.matching_weight": 0.0, "model.text_generation_weight": 0.0, "model.motion_generation_weight": 0.0}
+        "model.matching_weight": 0.0, "model.text_generation_weight": 0.0, "model.motion_generation_weight": 0.0,
+        "model.matching_warmup_steps": 0}
     assert cli.losses_overrides(",".join(LOSS_NAMES)) == {}
+    assert cli.losses_overrides("contrastive,text_generation")["model.matching_warmup_steps"] == 0  # none to warm
+
+
+def test_matching_warmup_option():
+    import argparse
+
+    from training.cli import lamp as cli
+    from training.cli.main import UserError
+
+    def overrides(losses, warmup):
+        return cli.training_overrides(argparse.Namespace(losses=losses, matching_warmup=warmup))
+
+    everything = ",".join(cli.LOSS_NAMES)
+    assert overrides(everything, None) == {}  # the preset's
+    assert overrides(everything, 60) == {"model.matching_warmup_steps": 60}
+    with pytest.raises(UserError, match="needs the matching objective"):
+        overrides("contrastive", 60)
+    with pytest.raises(UserError, match=">= 0"):
+        overrides(everything, -1)

@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--losses", default=",".join(LOSS_NAMES),
                         help="comma-separated objectives to train, for ablations (default: all four: "
                              + ", ".join(LOSS_NAMES) + ")")
+    parser.add_argument("--matching-warmup", type=int, default=None, metavar="STEPS",
+                        help="train the matching objective alone for the first STEPS steps, then all of them "
+                             "(default: the preset's; 0 = the paper's schedule)")
 
 
 def losses_overrides(text: str) -> dict[str, float]:
@@ -31,7 +34,22 @@ def losses_overrides(text: str) -> dict[str, float]:
     unknown = sorted(set(chosen) - set(LOSS_NAMES))
     if unknown or not chosen:
         raise UserError(f"--losses: unknown or empty {unknown or text!r}; choose from {', '.join(LOSS_NAMES)}")
-    return {f"model.{name}_weight": 0.0 for name in LOSS_NAMES if name not in chosen}
+    overrides = {f"model.{name}_weight": 0.0 for name in LOSS_NAMES if name not in chosen}
+    if "matching" not in chosen:
+        overrides["model.matching_warmup_steps"] = 0  # nothing to warm up
+    return overrides
+
+
+def training_overrides(args: argparse.Namespace) -> dict[str, float]:
+    """`--losses` and `--matching-warmup` -> preset overrides."""
+    overrides = losses_overrides(args.losses)
+    if args.matching_warmup is not None:
+        if args.matching_warmup < 0:
+            raise UserError(f"--matching-warmup must be >= 0; got {args.matching_warmup}")
+        if args.matching_warmup > 0 and "model.matching_weight" in overrides:
+            raise UserError("--matching-warmup needs the matching objective in --losses")
+        overrides["model.matching_warmup_steps"] = args.matching_warmup
+    return overrides
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         data_dir=Path(args.data), vq_dir=Path(args.vq), out_dir=Path(args.out), preset=args.preset,
         resume=args.resume, max_steps=args.max_steps, max_minutes=args.max_minutes, seed=args.seed,
         device=args.device, progress=not args.no_progress, bert_path=args.bert,
-        overrides=losses_overrides(args.losses),
+        overrides=training_overrides(args),
     )
     try:
         result = train_lamp(request)

@@ -1,6 +1,6 @@
 """The shared training loop: every stage supplies a model, a dataset and a `step_fn`.
 
-    loss, metrics = step_fn(model, batch, device)   # forward only; the trainer does the rest
+    loss, metrics = step_fn(model, batch, device, step)   # forward only; the trainer does the rest
 
 The trainer owns the optimiser (AdamW), the learning-rate schedule, gradient clipping, bf16
 autocast on CUDA, DDP under torchrun, the progress bar, metrics.jsonl, checkpoints every
@@ -40,7 +40,8 @@ from training.infra.run_dir import RunDirectory
 from training.infra.schedule import build_adamw, set_lr
 from training.infra.seeding import capture_rng_state, restore_rng_state
 
-StepFn = Callable[[nn.Module, Any, torch.device], tuple[torch.Tensor, dict[str, float]]]
+# (model, batch, device, step: the optimiser steps taken before this one) -> (loss, metrics)
+StepFn = Callable[[nn.Module, Any, torch.device, int], tuple[torch.Tensor, dict[str, float]]]
 
 
 @dataclass
@@ -186,9 +187,10 @@ class Trainer:
             tmp.replace(self.run.model_path)
         self.context.barrier()
 
-    def _log_window(self, window: dict[str, float], steps: int, start: float, lr: float, bar: tqdm) -> None:
-        """One metrics.jsonl record: the means over the steps since the last record (rank 0's batch)."""
-        record = {key: value / steps for key, value in window.items()}
+    def _log_window(self, window: dict[str, list[float]], steps: int, start: float, lr: float, bar: tqdm) -> None:
+        """One metrics.jsonl record: the means over the steps since the last record (rank 0's batch);
+        a metric that only some of those steps reported is averaged over those."""
+        record = {key: sum(values) / len(values) for key, values in window.items()}
         record.update(step=self.step, lr=lr, steps_per_s=steps / max(time.monotonic() - start, 1e-9))
         if self.context.is_main:
             self.run.append_metrics(record)
@@ -210,7 +212,7 @@ class Trainer:
 
         bar = tqdm(total=limit, initial=min(self.step, limit), disable=not (self.progress and self.context.is_main),
                    dynamic_ncols=True, desc=f"{self.run.path.name}", file=sys.stderr)
-        window: dict[str, float] = {}
+        window: dict[str, list[float]] = {}
         window_steps = 0
         window_start = time.monotonic()
         last_saved = self.step if resumed_from is not None else None
@@ -234,7 +236,7 @@ class Trainer:
                 set_lr(self.optimizer, lr)
                 self.optimizer.zero_grad(set_to_none=True)
                 with autocast(self.device, self.train.precision):
-                    loss, metrics = self.step_fn(model, batch, self.device)
+                    loss, metrics = self.step_fn(model, batch, self.device, self.step)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(
                         f"loss became {loss.item()} at step {self.step}; lower the learning rate or check the data"
@@ -249,7 +251,7 @@ class Trainer:
 
                 values = {"loss": float(loss.detach()), "grad_norm": grad_norm, **{k: float(v) for k, v in metrics.items()}}
                 for key, value in values.items():
-                    window[key] = window.get(key, 0.0) + value
+                    window.setdefault(key, []).append(value)
                 window_steps += 1
                 bar.update(1)
                 if self.step % self.train.log_every == 0 or self.step == limit:

@@ -37,6 +37,7 @@ from training.infra import (
     resolve_device,
     seed_everything,
     shutdown_distributed,
+    unwrap_model,
     use_deterministic_algorithms,
 )
 from training.infra.files import atomic_write_json, sha256_file
@@ -163,12 +164,14 @@ class PairCollator:
 
 
 def make_step_fn(encoder: FrozenMotionEncoder):
-    """The trainer's step: frozen VQ features and codes of the crops, then the four LaMP losses."""
+    """The trainer's step: frozen VQ features and codes of the crops, then the LaMP losses that the
+    config schedules for this step."""
 
-    def step(model, batch: dict, device: torch.device):
+    def step(model, batch: dict, device: torch.device, step: int):
         tokens = encoder(batch["motion"], batch["lengths"])
+        objectives = unwrap_model(model).config.objectives_at(step)
         out = model(batch["input_ids"], batch["text_mask"], tokens.features, tokens.lengths, tokens.codes,
-                    keys=batch.get("keys"))
+                    keys=batch.get("keys"), objectives=objectives)
         metrics = {f"loss_{name}": value.detach() for name, value in out.parts.items()}
         metrics.update(out.metrics)
         return out.total, metrics
@@ -304,8 +307,6 @@ def _read_best(run: RunDirectory) -> dict | None:
 
 
 def _validate_and_keep_best(run, trainer, encoder, val_set, device, keys, best, context) -> dict | None:
-    from training.infra import unwrap_model
-
     model = unwrap_model(trainer.model)
     figures = validate(model, encoder, val_set, device, keys)
     record = {"step": trainer.step, "score": figures["score"], "validation": figures}

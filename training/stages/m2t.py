@@ -226,7 +226,7 @@ def collate_pairs(items: list[dict]) -> dict:
             "texts": [item["text"] for item in items]}
 
 
-def step_fn(model, batch: dict, device: torch.device):
+def step_fn(model, batch: dict, device: torch.device, step: int):
     """The trainer's step: caption loss on the cached captioner inputs (through forward, for DDP)."""
     loss, accuracy = model(batch["inputs"], batch["texts"])
     return loss, {"token_accuracy": accuracy}

@@ -157,7 +157,7 @@ def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> T2MPre
 def make_step_fn(encoder, conditions: ConditionCache):
     """The trainer's step: VQ codes of the crops, cached conditions, the masked-token loss."""
 
-    def step(model, batch: dict, device: torch.device):
+    def step(model, batch: dict, device: torch.device, step: int):
         tokens = encoder(batch["motion"], batch["lengths"])
         condition = conditions(batch["texts"], device)
         config = unwrap_model(model).config

@@ -132,7 +132,8 @@ def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> VQPres
         raise ValueError(f"bad preset override: {error}") from None
 
 
-def vq_step(model: nn.Module, batch: dict, device: torch.device) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def vq_step(model: nn.Module, batch: dict, device: torch.device,
+            step: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     output = model(batch["motion"], batch["mask"])
     return output.loss, {
         "recon": output.recon_loss.detach(),
