@@ -104,6 +104,10 @@ def _ddp_worker(rank: int, bert_folder: str, port: int) -> None:
             out = model(ids[rows], text_mask[rows], tokens.features[rows], tokens.lengths[rows], tokens.codes[rows],
                         objectives=config.objectives_at(step))
             out.total.backward()
+            if step == 0:  # the idle heads' gradient is an exact zero
+                assert not model.module.code_head[1].weight.grad.any() and not model.module.log_temperature.grad.any()
+                assert model.module.matching_head.weight.grad.any()
+                model.zero_grad(set_to_none=True)
         dist.barrier()
     finally:
         dist.destroy_process_group()

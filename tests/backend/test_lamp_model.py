@@ -113,7 +113,7 @@ def test_matching_warmup_schedules_matching_alone_then_every_objective(bert_fold
         make_config(bert_folder, matching_warmup_steps=3, matching_weight=0)
 
 
-def test_a_scheduled_subset_trains_only_its_objectives_and_keeps_ddps_gradients(bert_folder, motion):
+def test_a_scheduled_subset_trains_only_its_objectives(bert_folder, motion):
     torch.manual_seed(0)
     model = LampModel.from_bert(make_config(bert_folder, matching_weight=3.0)).eval()  # eval: no dropout
     ids, text_mask = model.tokenize(TEXTS)
@@ -129,11 +129,8 @@ def test_a_scheduled_subset_trains_only_its_objectives_and_keeps_ddps_gradients(
     heads = {"text_projection", "query_projection", "log_temperature", "lm_transform", "lm_bias",
              "dec_embedding", "code_head"}
     for name, param in model.named_parameters():
-        if not param.requires_grad:
-            continue
-        assert param.grad is not None, name  # DDP needs a gradient for every trainable parameter
-        if name.split(".")[0] in heads:
-            assert not param.grad.any(), name  # ... and the idle heads' is exactly zero
+        if param.requires_grad:  # the idle heads stay as they are (under DDP: a zero gradient, see its test)
+            assert (param.grad is None) == (name.split(".")[0] in heads), name
     assert model.matching_head.weight.grad.abs().sum() > 0
     assert model.query_tokens.grad.abs().sum() > 0
     for bad in ((), ("nonsense",)):
