@@ -888,11 +888,12 @@ class LampModel(nn.Module):
             metrics["motion_generation_accuracy"] = (logits.argmax(-1)[real] == targets[real]).float().mean().detach()
 
         total = sum(cfg.loss_weight(name) * value for name, value in parts.items())
-        idle = [p for p in self._parameters_unused_by(set(enabled)) if p.requires_grad]
-        if idle and torch.is_grad_enabled() and dist.is_available() and dist.is_initialized():
+        left_out = set(cfg.enabled_losses) - set(enabled)
+        if left_out and torch.is_grad_enabled() and dist.is_available() and dist.is_initialized():
             # DDP requires a gradient for every trainable parameter, so under it the heads of the
             # objectives left out this time get an exact zero one (AdamW still decays them); in one
             # process they get none and the optimiser leaves them as they are.
+            idle = [p for p in self._parameters_unused_by(set(enabled)) if p.requires_grad]
             total = total + 0.0 * sum(p.sum() for p in idle)
         return LampLosses(total=total, parts=parts, metrics=metrics)
 
