@@ -1,9 +1,9 @@
 """Captioning latency per motion (greedy and beam search) and the cost of one M2T training step.
 
-    .venv/bin/python benchmarks/bench_caption.py [--run M2T_RUN] [--threads 2] [--beams 5]
+    .venv/bin/python benchmarks/bench_caption.py [--run M2T_RUN_OR_BUNDLE] [--threads 2] [--beams 5]
         [--max-new-tokens 32] [--batch 16] [--train-batch 8] [--repeats 3]
 
-With --run, the trained captioner of that run captions real query outputs of its LaMP model on
+With --run (an M2T run or a bundle), the trained captioner captions real query outputs of its LaMP model on
 random motions; without, a fresh captioner on the packaged SmolLM2 (random projection) captions
 random query outputs, which usually runs to --max-new-tokens (an upper bound; a trained model stops at
 its end-of-sequence token). Prints the median wall seconds per motion and the tokens generated; for
@@ -40,15 +40,17 @@ def _captioner(run: str | None):
     if run is None:
         torch.manual_seed(0)
         return build_captioner(M2TConfig()).eval(), None
-    from training.stages.m2t import load_m2t_run
+    from pathlib import Path
 
-    trained = load_m2t_run(run)
+    from training.stages.m2t import load_m2t_bundle, load_m2t_run
+
+    trained = load_m2t_bundle(run) if (Path(run) / "manifest.json").is_file() else load_m2t_run(run)
     return trained.captioner, trained
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", default=None, help="a trained M2T run (default: a fresh SmolLM2 captioner)")
+    parser.add_argument("--run", default=None, help="a trained M2T run or a bundle (default: a fresh SmolLM2 captioner)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--beams", type=int, default=5)
     parser.add_argument("--max-new-tokens", type=int, default=32)
@@ -78,8 +80,11 @@ def main() -> None:
     print(f"captioner: {config.llm or 'packaged SmolLM2-135M-Instruct'}, {args.threads} threads, "
           f"max {args.max_new_tokens} new tokens")
     rows = [("greedy, 1 motion", 1, 1, False), (f"beam {args.beams}, 1 motion", args.beams, 1, False)]
-    if captioner.lamp is not None:  # reranking needs the LaMP model (a trained run has it)
-        rows.append((f"beam {args.beams} + rerank", args.beams, 1, True))
+    # reranking needs the LaMP model (a trained run has it); it also reranks the config's samples
+    reranked_label = f"beam {args.beams}" + (f" + {config.rerank_samples} samples" if config.rerank_samples else "") \
+        + " + rerank"
+    if captioner.lamp is not None:
+        rows.append((reranked_label, args.beams, 1, True))
     rows.append((f"greedy, batch of {args.batch}", 1, args.batch, False))
     times = {}
     for label, beams, batch, rerank in rows:
@@ -89,8 +94,8 @@ def main() -> None:
         times[label] = wall / batch
         print(f"{label:>22}: {wall / batch:.3f} s per motion ({count_tokens(texts):.1f} tokens per caption)")
     if captioner.lamp is not None:
-        plain, reranked = times[f"beam {args.beams}, 1 motion"], times[f"beam {args.beams} + rerank"]
-        print(f"{'rerank / plain beam':>22}: {reranked / plain:.3f}x")
+        plain, reranked = times[f"beam {args.beams}, 1 motion"], times[reranked_label]
+        print(f"{'shipped / plain beam':>22}: {reranked / plain:.3f}x")
 
     if args.train_batch > 0:
         batch = args.train_batch

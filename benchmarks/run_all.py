@@ -31,8 +31,8 @@ from backend.files import atomic_write_json  # noqa: E402
 
 def commands(bundle: str, m2t_run: str | None) -> dict[str, list[str]]:
     caption = ["benchmarks/bench_caption.py", "--train-batch", "0", "--repeats", "3"]
-    if m2t_run:
-        caption += ["--run", m2t_run]
+    if m2t_run or (Path(bundle) / "m2t").is_dir():  # the trained captioner: a run, else the bundle's
+        caption += ["--run", m2t_run or bundle]
     return {
         "t2m": ["benchmarks/bench_t2m.py", "--bundle", bundle],
         "caption": caption,
@@ -57,7 +57,8 @@ def main() -> int:
     parser.add_argument("--json", required=True, help="where to write the outputs")
     parser.add_argument("--bundle", default="models/default")
     parser.add_argument("--m2t-run", default=None, help="a trained M2T run for the captioning benchmark "
-                                                        "(default: a fresh captioner, an upper bound)")
+                                                        "(default: the bundle's captioner; a fresh one, an upper "
+                                                        "bound, when the bundle has none)")
     parser.add_argument("--only", nargs="+", default=None, help="benchmarks to run (default all)")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds one benchmark may take")
     args = parser.parse_args()
@@ -66,10 +67,11 @@ def main() -> int:
     unknown = sorted(set(args.only or ()) - set(chosen))
     if unknown:
         parser.error(f"unknown benchmarks {unknown}; choose from {sorted(chosen)}")
+    machine = {"cpu": cpu_name(), "cores": os.cpu_count(), "python": platform.python_version()}
     results = {}
-    if args.only and Path(args.json).is_file():  # keep what the other benchmarks measured earlier
+    if args.only and Path(args.json).is_file():  # keep what the other benchmarks measured earlier, and where
         earlier = json.loads(Path(args.json).read_text())
-        results = {name: {"measured": earlier.get("measured"), **entry}
+        results = {name: {"measured": earlier.get("measured"), "machine": earlier.get("machine"), **entry}
                    for name, entry in earlier.get("benchmarks", {}).items() if name in chosen}
     for name, command in chosen.items():
         if args.only and name not in args.only:
@@ -82,13 +84,11 @@ def main() -> int:
             partial = expired.stdout.decode(errors="replace") if isinstance(expired.stdout, bytes) else expired.stdout
             done = subprocess.CompletedProcess(command, 124, partial or "", f"timed out after {args.timeout:g} s")
         results[name] = {"command": " ".join(["python", *command]), "returncode": done.returncode,
-                         "measured": time.strftime("%Y-%m-%d"),
+                         "measured": time.strftime("%Y-%m-%d"), "machine": machine,
                          "seconds": round(time.monotonic() - start, 1),
                          "output": done.stdout.strip() if done.returncode == 0 else (done.stdout + done.stderr).strip()}
         print(f"{name}: exit {done.returncode} in {results[name]['seconds']:.0f} s", flush=True)
-    atomic_write_json(args.json, {"machine": {"cpu": cpu_name(), "cores": os.cpu_count(),
-                                              "python": platform.python_version()},
-                                  "measured": time.strftime("%Y-%m-%d"), "benchmarks": results})
+    atomic_write_json(args.json, {"machine": machine, "measured": time.strftime("%Y-%m-%d"), "benchmarks": results})
     ran = [result for name, result in results.items() if not args.only or name in args.only]
     return 0 if all(result["returncode"] == 0 for result in ran) else 1
 

@@ -11,7 +11,8 @@ Training target: the caption followed by the end-of-sequence token; the prefix p
 padding are masked out of the loss. Decoding: greedy or beam search over a batch of motions, up to
 `max_new_tokens`, stopping at end-of-sequence. With beams and a LaMP model, the caption kept is the
 finished beam LaMP's motion-text similarity ranks first (`rerank_by_lamp`; `M2TConfig.rerank`):
-on the corpus this names the right action families more often than the likeliest beam.
+on the corpus this names the right action families more often than the likeliest beam. Captions
+sampled from the captioner can join the beams as candidates (`M2TConfig.rerank_samples`).
 
 The bracketed part is ours (`M2TConfig.motion_token_stride`; 0 = the paper's prefix, the queries
 alone). The query tokens summarise a clip as a whole: on the corpus a small probe on them names the
@@ -36,6 +37,7 @@ Entry points for the backend:
     Captioner.caption(inputs=None, *, features=None, lengths=None, beams=None,
                       max_new_tokens=None, rerank=None) -> list[str]
     Captioner.caption_candidates(...) -> list[list[str]]   every finished beam, likeliest first
+    Captioner.sample_captions(inputs, count) -> list[list[str]]   seeded samples per motion
     captioner_inputs(lamp_model, features, lengths) -> CaptionerInputs   what the captioner reads
     lamp_query_outputs(lamp_model, features, lengths) -> (B, Q, H)
 """
@@ -71,6 +73,14 @@ class M2TConfig:
     # motion-text similarity matches best to the motion, rather than the most likely one. The
     # beams come for free; scoring them is one small text-encoder pass (see `rerank_by_lamp`).
     rerank: bool = True
+    # Beyond the paper: with beams > 1 and reranking, this many captions sampled at
+    # `sample_temperature` join the finished beams as LaMP's candidates. Beams are near-paraphrases
+    # of one reading; samples add other readings (another family, a third action) for LaMP to weigh.
+    # Sample k of every motion draws from its own generator seeded `sample_seed + k`, so a motion's
+    # candidates do not depend on the rest of its batch.
+    rerank_samples: int = 0
+    sample_temperature: float = 1.0
+    sample_seed: int = 0
     # Beyond the paper (see the module docstring): k >= 1 puts the frozen VQ encoder's tokens,
     # averaged over windows of k, behind the queries in the prefix; 0 = the queries alone.
     motion_token_stride: int = 0
@@ -86,6 +96,10 @@ class M2TConfig:
                      "motion_dim", "max_motion_tokens", "motion_projector_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"M2TConfig.{name} must be >= 1; got {getattr(self, name)}")
+        if self.rerank_samples < 0:
+            raise ValueError(f"M2TConfig.rerank_samples must be >= 0; got {self.rerank_samples}")
+        if not self.sample_temperature > 0:
+            raise ValueError(f"M2TConfig.sample_temperature must be > 0; got {self.sample_temperature}")
         if self.motion_token_stride < 0:
             raise ValueError(f"M2TConfig.motion_token_stride must be >= 0; got {self.motion_token_stride}")
         if not 0.0 <= self.lora_dropout < 1.0:
@@ -367,6 +381,9 @@ class Captioner(nn.Module):
         candidates = self.caption_candidates(inputs, beams=beams, max_new_tokens=max_new_tokens)
         rerank = self.config.rerank if rerank is None else bool(rerank)
         if rerank and beams > 1 and self.lamp is not None:
+            if self.config.rerank_samples:
+                sampled = self.sample_captions(inputs, self.config.rerank_samples, max_new_tokens=max_new_tokens)
+                candidates = [list(beamed) + drawn for beamed, drawn in zip(candidates, sampled)]
             return rerank_by_lamp(self.lamp, inputs, candidates)
         return [options[0] for options in candidates]
 
@@ -396,6 +413,38 @@ class Captioner(nn.Module):
         texts = [" ".join(text.split()) for text in self.tokenizer.batch_decode(out, skip_special_tokens=True)]
         return [texts[row:row + beams] for row in range(0, len(texts), beams)]
 
+    @torch.no_grad()
+    def sample_captions(self, inputs: CaptionerInputs | torch.Tensor, count: int, *, temperature: float | None = None,
+                        seed: int | None = None, max_new_tokens: int | None = None) -> list[list[str]]:
+        """`count` captions sampled per motion at `temperature` (default the config's): B lists.
+        Sample k of each motion is drawn with the generator seeded `seed + k` (default the config's
+        `sample_seed`), whatever else is in the batch."""
+        inputs = as_captioner_inputs(inputs)
+        temperature = self.config.sample_temperature if temperature is None else float(temperature)
+        seed = self.config.sample_seed if seed is None else int(seed)
+        max_new_tokens = self.config.max_new_tokens if max_new_tokens is None else int(max_new_tokens)
+        if count < 1 or max_new_tokens < 1 or not temperature > 0:
+            raise ValueError(f"count and max_new_tokens must be >= 1 and temperature > 0; got {count}, "
+                             f"{max_new_tokens} and {temperature}")
+        from transformers import LogitsProcessorList
+
+        was_training = self.training
+        self.eval()
+        try:
+            prefix = self.prefix(inputs).repeat_interleave(count, dim=0)
+            attention = torch.ones(prefix.shape[:2], dtype=torch.long, device=self.device)
+            seeds = [seed + k for _ in range(len(inputs)) for k in range(count)]
+            # greedy decoding of Gumbel-perturbed log-probabilities is sampling (GumbelMaxSampling)
+            out = self.llm.generate(
+                inputs_embeds=prefix, attention_mask=attention, max_new_tokens=max_new_tokens, num_beams=1,
+                do_sample=False, logits_processor=LogitsProcessorList([GumbelMaxSampling(temperature, seeds)]),
+                eos_token_id=self.tokenizer.eos_token_id, pad_token_id=self.tokenizer.pad_token_id,
+            )
+        finally:
+            self.train(was_training)
+        texts = [" ".join(text.split()) for text in self.tokenizer.batch_decode(out, skip_special_tokens=True)]
+        return [texts[row:row + count] for row in range(0, len(texts), count)]
+
     def _inputs(self, inputs, features, lengths) -> CaptionerInputs:
         if inputs is not None:
             return as_captioner_inputs(inputs)
@@ -405,6 +454,27 @@ class Captioner(nn.Module):
             raise ValueError("this captioner has no LaMP model: pass CaptionerInputs")
         return captioner_inputs(self.lamp, features.to(self.device), lengths.to(self.device),
                                 with_tokens=self.config.reads_motion_tokens)
+
+
+class GumbelMaxSampling:
+    """A logits processor that makes greedy decoding draw from softmax(logits / temperature): the
+    argmax of log-probabilities plus independent Gumbel(0, 1) noise is such a draw (the Gumbel-max
+    trick). Row r takes its noise from a generator of its own, seeded `seeds[r]`, so a row's tokens
+    depend on its own prefix only; transformers' own sampling draws every row from one global stream."""
+
+    def __init__(self, temperature: float, seeds: Sequence[int]):
+        self.temperature = float(temperature)
+        self.generators = [torch.Generator().manual_seed(int(seed)) for seed in seeds]
+
+    def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+        if scores.shape[0] != len(self.generators):
+            raise ValueError(f"{scores.shape[0]} rows of logits for {len(self.generators)} seeds")
+        uniform = torch.stack([torch.rand(scores.shape[1], generator=g, dtype=torch.float64)
+                               for g in self.generators])
+        tiny = torch.finfo(torch.float64).tiny
+        gumbel = -torch.log(-torch.log(uniform.clamp(min=tiny, max=1.0 - 1e-16)))
+        log_probs = torch.log_softmax(scores.double() / self.temperature, dim=-1)
+        return (log_probs + gumbel.to(scores.device)).to(scores.dtype)
 
 
 @torch.no_grad()

@@ -112,6 +112,42 @@ def test_state_dict_round_trip_and_deterministic_decoding(llm_folder, tmp_path):
     assert all(len(text.split()) <= trained.config.max_new_tokens for text in greedy + beam)
 
 
+def test_gumbel_max_sampling_draws_from_the_tempered_softmax():
+    from backend.models.m2t import GumbelMaxSampling
+
+    logits = torch.tensor([2.0, 1.0, 0.0, -1.0])
+    rows = 4000
+    for temperature in (0.7, 2.0):
+        processor = GumbelMaxSampling(temperature, seeds=range(rows))
+        picks = processor(None, logits.expand(rows, -1).clone()).argmax(dim=1)
+        frequencies = torch.bincount(picks, minlength=4).double() / rows
+        expected = torch.softmax(logits.double() / temperature, dim=0)
+        assert torch.allclose(frequencies, expected, atol=0.03), (temperature, frequencies, expected)
+    # a row's draw depends on its seed only
+    again = GumbelMaxSampling(0.7, seeds=[5, 6])(None, logits.expand(2, -1).clone())
+    alone = GumbelMaxSampling(0.7, seeds=[6])(None, logits.expand(1, -1).clone())
+    assert torch.equal(again[1:], alone)
+    with pytest.raises(ValueError, match="seeds"):
+        GumbelMaxSampling(1.0, seeds=[0])(None, logits.expand(2, -1).clone())
+
+
+def test_sampled_captions_are_seeded_per_motion(llm_folder):
+    trained = _captioner(llm_folder, seed=3)
+    with torch.no_grad():
+        for p in trained.parameters():
+            if p.requires_grad:
+                p.add_(torch.randn_like(p) * 0.3)
+    queries = torch.randn(3, 4, 16, generator=torch.Generator().manual_seed(4))
+    drawn = trained.sample_captions(queries, 4)
+    assert [len(options) for options in drawn] == [4, 4, 4]
+    assert drawn == trained.sample_captions(queries, 4)
+    assert trained.sample_captions(queries[1:2], 4) == drawn[1:2]  # the rest of the batch does not matter
+    assert trained.sample_captions(queries, 4, seed=100) != drawn
+    assert len({text for options in drawn for text in options}) > 3  # samples, not one caption repeated
+    with pytest.raises(ValueError, match="temperature"):
+        trained.sample_captions(queries, 2, temperature=0.0)
+
+
 def test_mismatched_weights_are_refused(llm_folder, tmp_path):
     from backend.models.m2t import load_captioner
 
@@ -157,6 +193,17 @@ def test_caption_from_vq_features_through_a_tiny_lamp(llm_folder, tmp_path):
     changed[1, 3:] = 7.0
     assert torch.allclose(lamp_query_outputs(lamp, changed, lengths)[1], queries[1], atol=1e-5)
     assert captioner.caption(features=features, lengths=lengths, beams=2) == captioner.caption(queries, beams=2)
+    # with rerank_samples, sampled captions join the beams and LaMP picks among them all
+    from backend.models.m2t import rerank_by_lamp
+
+    sampling = Captioner(M2TConfig(llm=str(llm_folder), query_dim=32, num_queries=4, max_new_tokens=5,
+                                   rerank_samples=3), *load_llm(str(llm_folder)), lamp=lamp)
+    sampling.load_state_dict(captioner.state_dict())
+    pool = [beamed + drawn for beamed, drawn in zip(sampling.caption_candidates(queries, beams=2),
+                                                    sampling.sample_captions(queries, 3))]
+    assert all(len(options) == 5 for options in pool)
+    assert sampling.caption(queries, beams=2) == rerank_by_lamp(lamp, queries, pool)
+    assert sampling.caption(queries, beams=1) == captioner.caption(queries, beams=1)  # greedy stays greedy
     captioner.train()
     assert not lamp.training
     assert not any(name.startswith("lamp.") for name in captioner.state_dict())

@@ -15,7 +15,7 @@ from tests.backend.bundle_helpers import write_tiny_runs
 from tests.m2t_helpers import make_tiny_llm
 
 STEPS = 30
-TINY = {"train.batch_size": 8, "train.lr": 2e-2, "train.warmup_steps": 3, "train.checkpoint_every": 10,
+TINY = {"model.rerank_samples": 2, "train.batch_size": 8, "train.lr": 2e-2, "train.warmup_steps": 3, "train.checkpoint_every": 10,
         "train.log_every": 5, "model.max_new_tokens": 8,
         "compositions": 0}  # off here: compositions have tests of their own
 
@@ -37,8 +37,8 @@ def stage(tmp_path_factory, one_thread):
     request = M2TRunRequest(data_dir=data, lamp_dir=lamp_run, out_dir=root / "m2t", llm=str(llm), max_steps=STEPS,
                             progress=False, overrides=TINY)
     result = train_m2t(request)
-    return {"root": root, "data": data, "lamp": lamp_run, "llm": llm, "run": root / "m2t", "result": result,
-            "request": request}
+    return {"root": root, "data": data, "vq": vq_run, "lamp": lamp_run, "llm": llm, "run": root / "m2t",
+            "result": result, "request": request}
 
 
 def test_loss_falls_and_only_trained_tensors_are_saved(stage):
@@ -176,6 +176,7 @@ def test_compositions_add_two_joined_captions_each_and_are_recorded(stage, tmp_p
 
 def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
     from training.cli.main import main
+    from training.stages.m2t import load_m2t_run
 
     out = tmp_path / "m2t.json"
     code = main(["eval", "m2t", "--run", str(stage["run"]), "--data", str(stage["data"]), "--json", str(out),
@@ -188,6 +189,10 @@ def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
     for key in ("bleu1", "bleu4", "rougeL", "cider", "bertscore", "top1", "top3", "mm_dist"):
         assert key in figures and key in figures["greedy"] and key in figures["ground_truth"]
     assert figures["settings"]["beam_clips"] == 4
+    # the shipped decoding reranks the beams and the preset's sampled captions together
+    samples = figures["settings"]["rerank_samples"]
+    assert samples == load_m2t_run(stage["run"]).captioner.config.rerank_samples > 0
+    assert f"beam 2 + {samples} samples, LaMP-reranked (n = 4)" in printed
     for row in ("greedy", "beam", "ground_truth"):
         assert 0.0 <= figures[row]["bleu1"] <= 100.0
     checks = figures["family_side"]
@@ -199,6 +204,23 @@ def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
         parts = row["by_actions"].values()
         assert sum(p["n"] for p in parts) == row["n"] and sum(p["passed"] for p in parts) == row["passed"]
     assert main(["eval", "m2t", "--run", str(tmp_path / "none"), "--data", str(stage["data"])]) == 2
+
+
+def test_eval_m2t_reads_a_bundle_as_well_as_a_run(stage, tmp_path, capsys):
+    from backend.bundle import write_bundle
+    from training.cli.main import main
+
+    bundle = write_bundle(tmp_path / "bundle", vq_run=stage["vq"], lamp_run=stage["lamp"], m2t_run=stage["run"])
+    out = tmp_path / "m2t.json"
+    common = ["--data", str(stage["data"]), "--beam-clips", "3", "--beams", "2", "--bert", str(stage["root"] / "bert"),
+              "--real", "none", "--device", "cpu"]
+    assert main(["eval", "m2t", "--run", str(bundle.path), "--json", str(out), *common]) == 0
+    figures = json.loads(out.read_text())
+    assert figures["weights"] == str(bundle.stages["m2t"].weights)
+    assert figures["family_side"]["beam_rerank"]["n"] == 3 and figures["family_side"]["greedy"]["n"] > 3
+    capsys.readouterr()
+    assert main(["eval", "m2t", "--run", str(bundle.path), "--lamp", str(stage["lamp"]), *common]) == 2
+    assert "--lamp applies to an M2T run" in capsys.readouterr().err
 
 
 def test_lamp_bertscore_of_motions_against_their_own_captions(stage):

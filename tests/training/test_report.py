@@ -14,7 +14,7 @@ from training.report import write_report
 
 def _store_evaluation(bundle, figures: dict, metrics: dict[str, list[dict]]) -> None:
     folder = bundle / "evaluation"
-    (folder / "metrics").mkdir(parents=True)
+    (folder / "metrics").mkdir(parents=True, exist_ok=True)
     for name, value in figures.items():
         (folder / f"{name}.json").write_text(json.dumps(value))
     for stage, records in metrics.items():
@@ -48,7 +48,10 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
                   "benchmarks": {"t2m": {"command": "python benchmarks/bench_t2m.py", "returncode": 0,
                                          "output": "small: batch 1 120.0 ms | batch 32 / batch 1 = 7.0x"},
                                  "rig": {"command": "python benchmarks/bench_rig.py", "returncode": 0,
-                                         "measured": "2026-12-01", "output": "apply: 53x"}}}
+                                         "measured": "2026-12-01", "output": "apply: 53x"},
+                                 "caption": {"command": "python benchmarks/bench_caption.py", "returncode": 0,
+                                             "measured": "2026-12-02", "machine": {"cpu": "Other CPU", "cores": 2},
+                                             "output": "greedy: 0.3 s"}}}
     guidance = {"guidance": 1.0, "criterion": "lowest FID (LaMP evaluator)", "split": "val", "repeats": 3,
                 "prompts": 96, "rows": [{"guidance": 1.0, "fid": [0.0612, 0.003], "top3": [0.99, 0.0], "mm_dist": None},
                                         {"guidance": 4.0, "fid": [0.0701, 0.003], "top3": [0.98, 0.01], "mm_dist": None}]}
@@ -72,6 +75,8 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     # a benchmark rerun alone (run_all --only) carries its own date; the others the file's
     assert "`python benchmarks/bench_rig.py`, measured 2026-12-01:" in text
     assert "`python benchmarks/bench_t2m.py`:" in text
+    # and one measured on another machine says which
+    assert "`python benchmarks/bench_caption.py`, measured 2026-12-02 on Other CPU (2 cores):" in text
     assert "## Table 5" in text and "trains LaMP for 200 steps" in text
     assert "| contrastive only | 0.272 ± 0.030 | – | 0.900 ± 0.100 |" in text
     assert text.count("*Measured on the previous Stage 1.*") == 1  # Table 5's note; Table 6 has none
@@ -121,3 +126,9 @@ def test_table_4_shows_plain_and_reranked_beams_and_the_real_clips_captions(tmp_
     assert "| CMU_07_01 | a person walks forward. | a man walks forward slowly. |" in text
     assert "beam 50% (100/200), beam + LaMP rerank (shipped) 60% (120/200)" in text
     assert "by the number of actions in the clip: 1 action 100% (70/70), 2 actions 50% (50/100)." in text
+    # with sampled captions among the candidates, the shipped row and its check say so
+    m2t["settings"]["rerank_samples"] = 5
+    _store_evaluation(bundle, {"m2t": m2t}, {})
+    text = write_report(bundle, tmp_path / "docs").read_text()
+    assert "| LaMP-M2T, beam 5 + 5 samples, LaMP-reranked (shipped; n = 200) | 68.0 | 33.3 |" in text
+    assert "beam + 5 samples + LaMP rerank (shipped) 60% (120/200)" in text

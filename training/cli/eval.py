@@ -15,7 +15,7 @@ from training.cli.main import UserError
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", required=True, help="run directory of the stage to evaluate")
+    parser.add_argument("--run", required=True, help="run directory of the stage to evaluate (m2t: or a bundle folder)")
     parser.add_argument("--data", required=True, help="data folder in the HumanML3D layout")
     parser.add_argument("--split", default="test", help="split to evaluate on (default: test)")
     parser.add_argument("--json", dest="json_path", default=None, help="also write the figures to this JSON file")
@@ -266,13 +266,18 @@ def evaluate_m2t_command(args: argparse.Namespace) -> int:
     from training.data import DataError
     from training.eval.caption_metrics import BertScorer, evaluate_m2t, read_key_actions
     from training.infra import CheckpointError, resolve_device
-    from training.stages.m2t import load_m2t_run
+    from training.stages.m2t import load_m2t_bundle, load_m2t_run
 
     if args.beams < 1 or args.beam_clips < 1 or args.batch_size < 1:
         raise UserError("--beams, --beam-clips and --batch-size must be at least 1")
     try:
         device = resolve_device(args.device)
-        trained = load_m2t_run(args.run, device, lamp_dir=args.lamp)
+        if (Path(args.run) / "manifest.json").is_file():  # a bundle (models/default), not a run
+            if args.lamp:
+                raise ValueError("--lamp applies to an M2T run; a bundle captions on its own LaMP")
+            trained = load_m2t_bundle(args.run, device)
+        else:
+            trained = load_m2t_run(args.run, device, lamp_dir=args.lamp)
         reader = open_eval_data(args.data, args.split, trained.config["data"]["skeleton"])
         bert = BertScorer(args.bert, args.bert_layer, device=device)
         report = evaluate_m2t(trained, reader, args.split, keys=read_key_actions(args.data), beams=args.beams,

@@ -220,7 +220,7 @@ class M2TReport:
         settings = self.figures["settings"]
         names = {"ground_truth": f"Ground truth (leave-one-out, n = {settings['ground_truth_clips']})",
                  "beam": f"LaMP-M2T, beam {settings['beams']} (n = {settings['beam_clips']})",
-                 "beam_rerank": f"LaMP-M2T, beam {settings['beams']}, LaMP-reranked (n = {settings['beam_clips']})",
+                 "beam_rerank": f"LaMP-M2T, {rerank_pool(settings)}, LaMP-reranked (n = {settings['beam_clips']})",
                  "greedy": f"LaMP-M2T, greedy (n = {settings['clips']})"}
         for key in ("ground_truth", "beam", "beam_rerank", "greedy"):
             row = self.figures.get(key)
@@ -236,6 +236,12 @@ class M2TReport:
         lines.append(f"BertScore: raw F1 x 100 with {settings['bertscore_model']} layer {settings['bertscore_layer']} "
                      "(no baseline rescaling; not comparable to the paper's value).")
         return "\n".join(lines)
+
+
+def rerank_pool(settings: dict) -> str:
+    """What LaMP reranks, in words: "beam 5" or "beam 5 + 5 samples"."""
+    extra = settings.get("rerank_samples", 0)
+    return f"beam {settings.get('beams', 5)}" + (f" + {extra} samples" if extra else "")
 
 
 def _format(value: float) -> str:
@@ -275,6 +281,17 @@ def generate_captions(captioner, inputs: CaptionerInputs, beams: int, batch_size
     return out
 
 
+def sample_captions(captioner, inputs: CaptionerInputs, count: int, batch_size: int,
+                    max_new_tokens: int | None = None, progress: Callable[[str], None] | None = None) -> list[list[str]]:
+    """`count` seeded samples per clip (Captioner.sample_captions): one list per clip."""
+    out: list[list[str]] = []
+    for start in range(0, len(inputs), batch_size):
+        out += captioner.sample_captions(inputs[start:start + batch_size], count, max_new_tokens=max_new_tokens)
+        if progress:
+            progress(f"{count} samples: {len(out)}/{len(inputs)} clips captioned")
+    return out
+
+
 def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[dict]] | None = None,
                  beams: int = 5, beam_clips: int = 200, batch_size: int = 16, bert: BertScorer | None = None,
                  max_clips: int | None = None, seed: int = 0, samples: int = 10,
@@ -308,8 +325,14 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
     # The same beams, the one LaMP matches best kept (M2TConfig.rerank). R-Precision and MM-Dist of
     # this row use LaMP both to choose and to judge, so they flatter it; the other figures do not.
     reranked = None
+    extra = trained.captioner.config.rerank_samples  # the shipped decoding: sampled captions join the beams
     if beams > 1:
-        reranked = rerank_by_lamp(lamp_model, inputs[beam_rows].to(trained.captioner.device), beam_candidates)
+        pool = beam_candidates
+        if extra:
+            sampled = sample_captions(trained.captioner, inputs[beam_rows], extra, max(1, batch_size // extra) * 2,
+                                      progress=say)
+            pool = [list(beamed) + drawn for beamed, drawn in zip(beam_candidates, sampled)]
+        reranked = rerank_by_lamp(lamp_model, inputs[beam_rows].to(trained.captioner.device), pool)
         figures["beam_rerank"] = caption_row(reranked, beam_references, embed_texts(lamp_model, reranked),
                                              motion[beam_rows], bert, seed)
 
@@ -335,6 +358,7 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
         figures["family_side"] = checks
     figures["settings"] = {
         "split": split, "clips": len(clips), "beams": beams, "beam_clips": int(len(beam_rows)),
+        "rerank_samples": extra if beams > 1 else 0,
         "ground_truth_clips": len(loo), "batch": BATCH, "seed": seed, "evaluator": "lamp",
         "bertscore_model": str(bert.model_path), "bertscore_layer": bert.layer,
         "units": "BLEU, ROUGE-L, CIDEr, BertScore x 100; R-Precision fractions",
