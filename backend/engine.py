@@ -338,7 +338,8 @@ class Engine:
                 max_new_tokens: int | None = None) -> list[str]:
         """One caption per motion (joints (T, J, 3) or features (T, F), as `embed_motion` takes
         them): LaMP query outputs -> the m2t captioner, beam search with `beams` (1 = greedy) up to
-        `max_new_tokens`; both default to the bundle's. StageMissingError without an m2t stage.
+        `max_new_tokens`, both defaulting to the bundle's; with beams, LaMP picks among the beams and
+        the bundle's `rerank_samples` sampled captions. StageMissingError without an m2t stage.
         A caption is the same alone or batched with others (up to float rounding)."""
         import torch
 

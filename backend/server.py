@@ -216,7 +216,8 @@ class CaptionRequest(BaseModel):
         None, description=f"one motion (T, 263) of HumanML3D features (denormalised, T <= {MAX_FRAMES}) or a list of "
                           f"up to {MAX_CAPTION_MOTIONS}")
     beams: Optional[int] = Field(None, ge=1, le=MAX_BEAMS,
-                                 description="beam search width, 1 = greedy; default the bundle's")
+                                 description="beam search width, 1 = greedy; default the bundle's. With beams, "
+                                             "LaMP picks among the beams and the bundle's sampled captions")
     max_new_tokens: Optional[int] = Field(None, ge=1, le=MAX_CAPTION_TOKENS,
                                           description="caption length limit in tokens; default the bundle's")
 

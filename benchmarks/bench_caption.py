@@ -92,10 +92,10 @@ def main() -> None:
             lambda: captioner.caption(inputs[:batch], beams=beams, max_new_tokens=args.max_new_tokens, rerank=rerank),
             args.repeats)
         times[label] = wall / batch
-        print(f"{label:>22}: {wall / batch:.3f} s per motion ({count_tokens(texts):.1f} tokens per caption)")
+        print(f"{label:>28}: {wall / batch:.3f} s per motion ({count_tokens(texts):.1f} tokens per caption)")
     if captioner.lamp is not None:
         plain, reranked = times[f"beam {args.beams}, 1 motion"], times[reranked_label]
-        print(f"{'shipped / plain beam':>22}: {reranked / plain:.3f}x")
+        print(f"{'shipped / plain beam':>28}: {reranked / plain:.3f}x")
 
     if args.train_batch > 0:
         batch = args.train_batch

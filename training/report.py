@@ -216,14 +216,13 @@ def _m2t_table(m2t: dict) -> list[str]:
     real = m2t.get("real") or []
     if real:
         lines += ["", "Real CMU clips of ../shared/data/cmu_kit14 (no threshold; our model never saw real motion):", "",
-                  "| clip | our caption (beam) | a human caption |", "|---|---|---|"]
+                  "| clip | our caption (shipped decoding) | a human caption |", "|---|---|---|"]
         lines += [f"| {r.get('id')} | {r.get('beam') or r.get('greedy')} | {(r.get('references') or ['–'])[0]} |"
                   for r in real]
     family = m2t.get("family_side") or {}
     if family:
-        extra = settings.get("rerank_samples", 0)
-        shipped_label = "beam" + (f" + {extra} samples" if extra else "") + " + LaMP rerank (shipped)"
-        labels = {"beam_rerank": shipped_label, "ground_truth": "the corpus captions"}
+        labels = {"beam_rerank": f"{rerank_pool(settings, with_width=False)} + LaMP rerank (shipped)",
+                  "ground_truth": "the corpus captions"}
         parts = [f"{labels.get(name, name)} {v['rate']:.0%} ({v['passed']}/{v['n']})" for name, v in family.items()
                  if v and v.get("rate") is not None]
         lines += ["", "- Captions naming the generator key's action families and sides and no other family: "

@@ -69,15 +69,17 @@ class M2TConfig:
     max_caption_tokens: int = 32  # caption tokens in training, the end-of-sequence token included
     beams: int = 5  # default decoding: beam search with this many beams (1 = greedy)
     max_new_tokens: int = 32
-    # With beams > 1 and a LaMP model: keep, of the finished beams, the caption that LaMP's
-    # motion-text similarity matches best to the motion, rather than the most likely one. The
-    # beams come for free; scoring them is one small text-encoder pass (see `rerank_by_lamp`).
+    # With beams > 1 and a LaMP model: keep, of the candidates (the finished beams, and the samples
+    # below), the caption that LaMP's motion-text similarity matches best to the motion, rather
+    # than the most likely one. The beams come for free; scoring them is one small text-encoder
+    # pass (see `rerank_by_lamp`); the samples cost a second decoding pass.
     rerank: bool = True
     # Beyond the paper: with beams > 1 and reranking, this many captions sampled at
     # `sample_temperature` join the finished beams as LaMP's candidates. Beams are near-paraphrases
     # of one reading; samples add other readings (another family, a third action) for LaMP to weigh.
     # Sample k of every motion draws from its own generator seeded `sample_seed + k`, so a motion's
-    # candidates do not depend on the rest of its batch.
+    # candidates do not depend on the rest of its batch (and every motion's k-th sample shares
+    # that noise stream).
     rerank_samples: int = 0
     sample_temperature: float = 1.0
     sample_seed: int = 0
@@ -375,7 +377,8 @@ class Captioner(nn.Module):
         """Captions of a batch of motions: CaptionerInputs (or LaMP query outputs (B, Q, H) for a
         captioner that reads only those), or frozen-VQ features (B, N, C) with token `lengths` (B,)
         when built with a LaMP model. beams 1 = greedy; default the config's. `rerank` (default the
-        config's) picks among the beams with LaMP when there is a LaMP model."""
+        config's) picks with LaMP, when there is a LaMP model, among the beams and the config's
+        `rerank_samples` sampled captions."""
         inputs = self._inputs(inputs, features, lengths)
         beams = self.config.beams if beams is None else int(beams)
         candidates = self.caption_candidates(inputs, beams=beams, max_new_tokens=max_new_tokens)
@@ -473,8 +476,9 @@ class GumbelMaxSampling:
                                for g in self.generators])
         tiny = torch.finfo(torch.float64).tiny
         gumbel = -torch.log(-torch.log(uniform.clamp(min=tiny, max=1.0 - 1e-16)))
-        log_probs = torch.log_softmax(scores.double() / self.temperature, dim=-1)
-        return (log_probs + gumbel.to(scores.device)).to(scores.dtype)
+        # float64 on the CPU: some accelerators (MPS) have no float64, and every device then draws alike
+        log_probs = torch.log_softmax(scores.detach().to("cpu", torch.float64) / self.temperature, dim=-1)
+        return (log_probs + gumbel).to(scores.device, scores.dtype)
 
 
 @torch.no_grad()

@@ -208,6 +208,18 @@ def test_caption_joints_and_features_alone_and_batched(engine):
     assert engine.caption([long], beams=1) == engine.caption([long[:197]], beams=1)
 
 
+def test_captions_with_sampled_candidates_are_the_same_alone_and_batched(tmp_path):
+    sampling = Engine(make_tiny_full_bundle(tmp_path, with_m2t=True, m2t_settings={"rerank_samples": 3}),
+                      device="cpu", batching=False)
+    try:
+        motions = [_joints(30, 0), _features(50, 1), _joints(12, 2)]
+        batched = sampling.caption(motions, beams=2)
+        assert batched == [sampling.caption(m, beams=2)[0] for m in motions]
+        assert sampling.caption(motions, beams=2) == batched
+    finally:
+        sampling.close()
+
+
 def test_a_captioner_reading_vq_tokens_is_bundled_and_captions_alone_as_batched(tmp_path):
     from safetensors.torch import load_file, save_file
 

@@ -203,6 +203,14 @@ def test_caption_from_vq_features_through_a_tiny_lamp(llm_folder, tmp_path):
                                                     sampling.sample_captions(queries, 3))]
     assert all(len(options) == 5 for options in pool)
     assert sampling.caption(queries, beams=2) == rerank_by_lamp(lamp, queries, pool)
+    # the samples are among the candidates: stand-ins that LaMP may pick are passed on to it
+    calls = []
+    sampling.sample_captions = lambda inputs, count, **kw: calls.append(count) or [["a man kicks"] * count] * len(inputs)
+    chosen = sampling.caption(queries, beams=2)
+    assert calls == [3]
+    expected = rerank_by_lamp(lamp, queries, [beamed + ["a man kicks"] * 3
+                                               for beamed in sampling.caption_candidates(queries, beams=2)])
+    assert chosen == expected
     assert sampling.caption(queries, beams=1) == captioner.caption(queries, beams=1)  # greedy stays greedy
     captioner.train()
     assert not lamp.training

@@ -15,7 +15,8 @@ from tests.backend.bundle_helpers import write_tiny_runs
 from tests.m2t_helpers import make_tiny_llm
 
 STEPS = 30
-TINY = {"model.rerank_samples": 2, "train.batch_size": 8, "train.lr": 2e-2, "train.warmup_steps": 3, "train.checkpoint_every": 10,
+TINY = {"model.rerank_samples": 2,
+        "train.batch_size": 8, "train.lr": 2e-2, "train.warmup_steps": 3, "train.checkpoint_every": 10,
         "train.log_every": 5, "model.max_new_tokens": 8,
         "compositions": 0}  # off here: compositions have tests of their own
 
@@ -176,7 +177,6 @@ def test_compositions_add_two_joined_captions_each_and_are_recorded(stage, tmp_p
 
 def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
     from training.cli.main import main
-    from training.stages.m2t import load_m2t_run
 
     out = tmp_path / "m2t.json"
     code = main(["eval", "m2t", "--run", str(stage["run"]), "--data", str(stage["data"]), "--json", str(out),
@@ -191,7 +191,8 @@ def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
     assert figures["settings"]["beam_clips"] == 4
     # the shipped decoding reranks the beams and the preset's sampled captions together
     samples = figures["settings"]["rerank_samples"]
-    assert samples == load_m2t_run(stage["run"]).captioner.config.rerank_samples > 0
+    assert samples == json.loads((stage["run"] / "config.json").read_text())["model"]["rerank_samples"] > 0
+    assert figures["settings"]["sample_temperature"] == 1.0
     assert f"beam 2 + {samples} samples, LaMP-reranked (n = 4)" in printed
     for row in ("greedy", "beam", "ground_truth"):
         assert 0.0 <= figures[row]["bleu1"] <= 100.0
@@ -218,6 +219,7 @@ def test_eval_m2t_reads_a_bundle_as_well_as_a_run(stage, tmp_path, capsys):
     figures = json.loads(out.read_text())
     assert figures["weights"] == str(bundle.stages["m2t"].weights)
     assert figures["family_side"]["beam_rerank"]["n"] == 3 and figures["family_side"]["greedy"]["n"] > 3
+    assert figures["settings"]["rerank_samples"] == TINY["model.rerank_samples"]  # the bundle keeps the setting
     capsys.readouterr()
     assert main(["eval", "m2t", "--run", str(bundle.path), "--lamp", str(stage["lamp"]), *common]) == 2
     assert "--lamp applies to an M2T run" in capsys.readouterr().err

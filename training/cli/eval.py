@@ -15,7 +15,7 @@ from training.cli.main import UserError
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", required=True, help="run directory of the stage to evaluate (m2t: or a bundle folder)")
+    parser.add_argument("--run", required=True, help="run directory of the stage to evaluate (m2t: or a bundle)")
     parser.add_argument("--data", required=True, help="data folder in the HumanML3D layout")
     parser.add_argument("--split", default="test", help="split to evaluate on (default: test)")
     parser.add_argument("--json", dest="json_path", default=None, help="also write the figures to this JSON file")

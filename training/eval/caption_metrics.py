@@ -17,7 +17,8 @@ Scorers (well-kept libraries, not our own):
         corpus's generator key, the key's side where it has one, and no other family.
 
 `evaluate_m2t(trained, reader, split, ...)` captions every clip of a split greedily and at most
-`beam_clips` of them with beam search, scores both against all reference captions, and scores the
+`beam_clips` of them with beam search (and the shipped decoding: LaMP's pick among the beams and the
+captioner's `rerank_samples` samples), scores each against all reference captions, and scores the
 ground truth's own leave-one-out captions (caption 0 against the others) as a reference row;
 R-Precision top-1/top-3 and MM-Dist of the captions come from the LaMP evaluator (text embeddings
 of the captions against the clips' pooled motion embeddings, batches of 32 in a fixed shuffled order).
@@ -238,10 +239,11 @@ class M2TReport:
         return "\n".join(lines)
 
 
-def rerank_pool(settings: dict) -> str:
-    """What LaMP reranks, in words: "beam 5" or "beam 5 + 5 samples"."""
+def rerank_pool(settings: dict, with_width: bool = True) -> str:
+    """What LaMP reranks, in words: "beam 5" or "beam 5 + 5 samples" ("beam + 5 samples" without the width)."""
     extra = settings.get("rerank_samples", 0)
-    return f"beam {settings.get('beams', 5)}" + (f" + {extra} samples" if extra else "")
+    beam = f"beam {settings.get('beams', 5)}" if with_width else "beam"
+    return beam + (f" + {extra} samples" if extra else "")
 
 
 def _format(value: float) -> str:
@@ -322,7 +324,8 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
     beam = [options[0] for options in beam_candidates]
     beam_references = [references[i] for i in beam_rows]
     figures["beam"] = caption_row(beam, beam_references, embed_texts(lamp_model, beam), motion[beam_rows], bert, seed)
-    # The same beams, the one LaMP matches best kept (M2TConfig.rerank). R-Precision and MM-Dist of
+    # The same beams and the config's sampled captions, the one LaMP matches best kept (M2TConfig.rerank
+    # and rerank_samples: the shipped decoding). R-Precision and MM-Dist of
     # this row use LaMP both to choose and to judge, so they flatter it; the other figures do not.
     reranked = None
     extra = trained.captioner.config.rerank_samples  # the shipped decoding: sampled captions join the beams
@@ -359,6 +362,8 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
     figures["settings"] = {
         "split": split, "clips": len(clips), "beams": beams, "beam_clips": int(len(beam_rows)),
         "rerank_samples": extra if beams > 1 else 0,
+        "sample_temperature": trained.captioner.config.sample_temperature,
+        "sample_seed": trained.captioner.config.sample_seed,
         "ground_truth_clips": len(loo), "batch": BATCH, "seed": seed, "evaluator": "lamp",
         "bertscore_model": str(bert.model_path), "bertscore_layer": bert.layer,
         "units": "BLEU, ROUGE-L, CIDEr, BertScore x 100; R-Precision fractions",
