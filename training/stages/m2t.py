@@ -93,14 +93,14 @@ PRESETS: dict[str, M2TPreset] = {
     # Every VQ token through a two-layer projector, 1,150 steps, scored 75% reranked / 72% greedy,
     # but captioned generated 4 s walks as jogging, 3 times in 4: not adopted.)
     # The lr is higher than the paper's since only the adapter and the projections learn, from
-    # scratch, in few steps. Five sampled captions (temperature 1) join the 5 beams that LaMP
-    # reranks (M2TConfig.rerank_samples): on the bundle's captioner, family/side on val 88.5% ->
-    # 92.3% (n = 104), on test 79.0% -> 82.0% (eval m2t, n = 200; three-action clips 28% -> 50%),
-    # for twice the decoding time and less usual phrasings (test BLEU@4 38.8 -> 32.1, CIDEr 137 ->
-    # 123); at temperature 0.7, val 86.5% with BLEU@4 no better.
+    # scratch, in few steps. Sampled captions among LaMP's candidates (M2TConfig.rerank_samples)
+    # stay off: 5 samples at temperature 1 lifted family/side on val 88.5% -> 92.3% (n = 104), but
+    # on test (n = 200) 157-164 of 200 over sample seeds and batch numerics against 158-161 for the
+    # beams alone (three-action clips 10 -> 15-18 of 36, two-action 82 -> 76-80 of 98), at twice
+    # the decoding time and BLEU@4 38.8 -> 32.1.
     "small": M2TPreset(
         name="small",
-        model=M2TConfig(llm="", motion_token_stride=2, rerank_samples=5),
+        model=M2TConfig(llm="", motion_token_stride=2),
         train=TrainConfig(
             batch_size=8, lr=1e-3, total_steps=1250, warmup_steps=60, schedule="cosine", min_lr_ratio=0.05,
             weight_decay=0.01, betas=(0.9, 0.999), grad_clip=1.0, checkpoint_every=100, log_every=10,
