@@ -40,11 +40,9 @@ def _captioner(run: str | None):
     if run is None:
         torch.manual_seed(0)
         return build_captioner(M2TConfig()).eval(), None
-    from pathlib import Path
+    from training.stages.m2t import load_m2t
 
-    from training.stages.m2t import load_m2t_bundle, load_m2t_run
-
-    trained = load_m2t_bundle(run) if (Path(run) / "manifest.json").is_file() else load_m2t_run(run)
+    trained = load_m2t(run)
     return trained.captioner, trained
 
 

@@ -384,10 +384,7 @@ class Captioner(nn.Module):
         candidates = self.caption_candidates(inputs, beams=beams, max_new_tokens=max_new_tokens)
         rerank = self.config.rerank if rerank is None else bool(rerank)
         if rerank and beams > 1 and self.lamp is not None:
-            if self.config.rerank_samples:
-                sampled = self.sample_captions(inputs, self.config.rerank_samples, max_new_tokens=max_new_tokens)
-                candidates = [list(beamed) + drawn for beamed, drawn in zip(candidates, sampled)]
-            return rerank_by_lamp(self.lamp, inputs, candidates)
+            return rerank_by_lamp(self.lamp, inputs, self.with_samples(inputs, candidates, max_new_tokens))
         return [options[0] for options in candidates]
 
     @torch.no_grad()
@@ -415,6 +412,15 @@ class Captioner(nn.Module):
         # generate(inputs_embeds=...) returns only the new tokens, `beams` rows per motion
         texts = [" ".join(text.split()) for text in self.tokenizer.batch_decode(out, skip_special_tokens=True)]
         return [texts[row:row + beams] for row in range(0, len(texts), beams)]
+
+    def with_samples(self, inputs: CaptionerInputs | torch.Tensor, candidates: Sequence[Sequence[str]],
+                     max_new_tokens: int | None = None) -> list[list[str]]:
+        """LaMP's candidates: each motion's `candidates` (its beams) followed by the config's
+        `rerank_samples` sampled captions (none when it is 0)."""
+        if not self.config.rerank_samples:
+            return [list(options) for options in candidates]
+        sampled = self.sample_captions(inputs, self.config.rerank_samples, max_new_tokens=max_new_tokens)
+        return [list(options) + drawn for options, drawn in zip(candidates, sampled)]
 
     @torch.no_grad()
     def sample_captions(self, inputs: CaptionerInputs | torch.Tensor, count: int, *, temperature: float | None = None,

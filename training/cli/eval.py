@@ -266,18 +266,13 @@ def evaluate_m2t_command(args: argparse.Namespace) -> int:
     from training.data import DataError
     from training.eval.caption_metrics import BertScorer, evaluate_m2t, read_key_actions
     from training.infra import CheckpointError, resolve_device
-    from training.stages.m2t import load_m2t_bundle, load_m2t_run
+    from training.stages.m2t import load_m2t
 
     if args.beams < 1 or args.beam_clips < 1 or args.batch_size < 1:
         raise UserError("--beams, --beam-clips and --batch-size must be at least 1")
     try:
         device = resolve_device(args.device)
-        if (Path(args.run) / "manifest.json").is_file():  # a bundle (models/default), not a run
-            if args.lamp:
-                raise ValueError("--lamp applies to an M2T run; a bundle captions on its own LaMP")
-            trained = load_m2t_bundle(args.run, device)
-        else:
-            trained = load_m2t_run(args.run, device, lamp_dir=args.lamp)
+        trained = load_m2t(args.run, device, lamp_dir=args.lamp)
         reader = open_eval_data(args.data, args.split, trained.config["data"]["skeleton"])
         bert = BertScorer(args.bert, args.bert_layer, device=device)
         report = evaluate_m2t(trained, reader, args.split, keys=read_key_actions(args.data), beams=args.beams,

@@ -283,14 +283,14 @@ def generate_captions(captioner, inputs: CaptionerInputs, beams: int, batch_size
     return out
 
 
-def sample_captions(captioner, inputs: CaptionerInputs, count: int, batch_size: int,
-                    max_new_tokens: int | None = None, progress: Callable[[str], None] | None = None) -> list[list[str]]:
-    """`count` seeded samples per clip (Captioner.sample_captions): one list per clip."""
+def with_samples(captioner, inputs: CaptionerInputs, candidates: Sequence[Sequence[str]], batch_size: int,
+                 progress: Callable[[str], None] | None = None) -> list[list[str]]:
+    """Captioner.with_samples in batches: each clip's candidates and the config's sampled captions."""
     out: list[list[str]] = []
     for start in range(0, len(inputs), batch_size):
-        out += captioner.sample_captions(inputs[start:start + batch_size], count, max_new_tokens=max_new_tokens)
-        if progress:
-            progress(f"{count} samples: {len(out)}/{len(inputs)} clips captioned")
+        out += captioner.with_samples(inputs[start:start + batch_size], candidates[start:start + batch_size])
+        if progress and captioner.config.rerank_samples:
+            progress(f"{captioner.config.rerank_samples} samples: {len(out)}/{len(inputs)} clips captioned")
     return out
 
 
@@ -330,11 +330,8 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
     reranked = None
     extra = trained.captioner.config.rerank_samples  # the shipped decoding: sampled captions join the beams
     if beams > 1:
-        pool = beam_candidates
-        if extra:
-            sampled = sample_captions(trained.captioner, inputs[beam_rows], extra, max(1, batch_size // extra) * 2,
-                                      progress=say)
-            pool = [list(beamed) + drawn for beamed, drawn in zip(beam_candidates, sampled)]
+        pool = with_samples(trained.captioner, inputs[beam_rows], beam_candidates,
+                            max(1, batch_size // max(1, extra)) * 2, progress=say)
         reranked = rerank_by_lamp(lamp_model, inputs[beam_rows].to(trained.captioner.device), pool)
         figures["beam_rerank"] = caption_row(reranked, beam_references, embed_texts(lamp_model, reranked),
                                              motion[beam_rows], bert, seed)

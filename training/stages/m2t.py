@@ -384,6 +384,15 @@ def load_m2t_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = 
     return TrainedM2T(captioner=captioner, lamp=lamp, config=config, weights=stage.weights)
 
 
+def load_m2t(path: str | os.PathLike, device: torch.device | str = "cpu", lamp_dir: str | None = None) -> TrainedM2T:
+    """An M2T run (`load_m2t_run`, optionally on another LaMP run) or a bundle (`load_m2t_bundle`)."""
+    if (Path(path) / "manifest.json").is_file():
+        if lamp_dir:
+            raise ValueError("--lamp applies to an M2T run; a bundle captions on its own LaMP")
+        return load_m2t_bundle(path, device)
+    return load_m2t_run(path, device, lamp_dir=lamp_dir)
+
+
 def load_m2t_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", lamp_dir: str | None = None,
                  vq_dir: str | None = None, cache_dir: str | None = None) -> TrainedM2T:
     """An M2T run's captioner (model.safetensors, else the newest checkpoint) on its LaMP run (as
