@@ -18,7 +18,7 @@ TINY_T2M = {
     "model.width": 32, "model.layers": 2, "model.heads": 4, "model.dropout": 0.0, "model.iterations": 4,
     "train.batch_size": 16, "train.lr": 2e-3, "train.warmup_steps": 10, "train.checkpoint_every": 50,
     "train.log_every": 10, "length.steps": 200, "length.hidden": 32,
-    "compositions": 0,  # off here: compositions have tests of their own
+    "compositions": 0, "retimed": 0,  # off here: compositions and retimed copies have tests of their own
 }
 
 
@@ -292,7 +292,7 @@ def test_the_cli_sets_the_distance_to_the_end_and_the_schedule_and_the_small_pre
     assert config["model"]["positions_from_end"] is False and config["train"]["total_steps"] == 40
 
 
-def test_the_cli_adds_compositions_to_the_training_set(stage, tmp_path, monkeypatch):
+def test_the_cli_adds_compositions_and_retimed_copies_to_the_training_set(stage, tmp_path, monkeypatch):
     import training.stages.t2m as t2m_stage
     from training.cli.main import main
     from training.data.compose import ComposedTextMotionDataset
@@ -302,15 +302,18 @@ def test_the_cli_adds_compositions_to_the_training_set(stage, tmp_path, monkeypa
 
     def spy(self, *args, **kwargs):
         original(self, *args, **kwargs)
-        seen["items"], seen["compositions"] = len(self), len(self.compositions)
+        seen["items"], seen["compositions"], seen["retimed"] = len(self), len(self.compositions), len(self.retimings)
 
     monkeypatch.setattr(ComposedTextMotionDataset, "__init__", spy)
     monkeypatch.setitem(t2m_stage.PRESETS, "small", t2m_stage.resolve_preset("small", TINY_T2M))
     out = tmp_path / "cli"
     assert main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
-                 "--out", str(out), "--compositions", "7", "--max-steps", "1", "--no-progress"]) == 0
-    assert json.loads((out / "config.json").read_text())["compositions"] == 7 and seen["compositions"] == 7
+                 "--out", str(out), "--compositions", "7", "--retimed", "5", "--max-steps", "1", "--no-progress"]) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["compositions"] == 7 and seen["compositions"] == 7
+    assert config["retimed"] == 5 and config["max_tempo_change"] == 0.25 and seen["retimed"] == 5
     assert "compositions" not in json.loads((stage["run"] / "config.json").read_text())
+    assert "retimed" not in json.loads((stage["run"] / "config.json").read_text())
 
 
 def test_a_run_started_before_a_model_setting_existed_still_resumes(stage, tmp_path):

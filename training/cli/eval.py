@@ -141,7 +141,7 @@ def _add_t2m_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also judge generations of the held-out prompts (heldout.json) with the caption checkers")
     parser.add_argument("--m2t", default=None, metavar="RUN",
                         help="LaMP-BertScore: caption the first repeat's generated and real motions with this M2T "
-                             "run (greedy) and BertScore them against the prompts' captions (default: off)")
+                             "run or bundle (greedy) and BertScore them against the prompts' captions (default: off)")
     parser.add_argument("--bert", default=None,
                         help="with --m2t: BertScore model folder (default: the packaged all-MiniLM-L6-v2)")
     parser.add_argument("--bert-layer", type=int, default=None, help="with --m2t: BertScore layer (default: the last)")
@@ -151,9 +151,9 @@ def _lamp_bertscorer(args: argparse.Namespace, trained, device):
     """(caption_scorer, settings) for evaluate_t2m from --m2t, --bert and --bert-layer."""
     from training.eval.caption_metrics import BertScorer, lamp_bertscore
     from training.infra.files import sha256_file
-    from training.stages.m2t import load_m2t_run
+    from training.stages.m2t import load_m2t
 
-    captioner = load_m2t_run(args.m2t, device)
+    captioner = load_m2t(args.m2t, device)
     skeleton = trained.config["data"]["skeleton"]
     if captioner.config["data"]["skeleton"] != skeleton:
         raise ValueError(f"the M2T run {args.m2t} was trained on {captioner.config['data']['skeleton']} data, "

@@ -31,6 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--compositions", type=int, default=None, metavar="N",
                         help="add N synthetic compositions of two training clips, captioned 'A, then B', "
                              "never in a held-out order (beyond the paper; default the preset's)")
+    parser.add_argument("--retimed", type=int, default=None, metavar="N",
+                        help="add N copies of training clips played up to 25%% faster or slower, so that an "
+                             "action's count is read from the caption, not the length; clips with a gait are "
+                             "never retimed when the data has generator keys (beyond the paper; default the "
+                             "preset's)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
         ("model.text_tokens", args.text_tokens),
         ("model.positions_from_end", positions_from_end),
         ("train.total_steps", args.total_steps),
-        ("compositions", args.compositions)) if value is not None}
+        ("compositions", args.compositions),
+        ("retimed", args.retimed)) if value is not None}
     request = T2MRunRequest(
         data_dir=Path(args.data), vq_dir=Path(args.vq), lamp_dir=Path(args.lamp), out_dir=Path(args.out),
         preset=args.preset, resume=args.resume, max_steps=args.max_steps, max_minutes=args.max_minutes,

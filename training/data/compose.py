@@ -31,6 +31,7 @@ import numpy as np
 
 from training.data.datasets import UNIT_LENGTH, TextMotionDataset
 from training.data.humanml3d import Clip, HumanML3DReader
+from training.data.tempo import draw_retimings, retimed_features
 
 CONNECTIVES = (", then ", " and then ", ". after that, ")
 # A caption's singular subject, dropped from the second clause after ", then" / " and then" (a
@@ -152,23 +153,29 @@ def composition_rules(data_dir: str | Path) -> tuple[dict[str, tuple[str, ...]] 
 
 
 class ComposedTextMotionDataset(TextMotionDataset):
-    """TextMotionDataset followed by `compositions` synthetic items: items past the real clips are
-    compositions drawn once from `seed` (`draw_compositions`), each with a caption of either clip
-    drawn per epoch and joined with the composition's connective, the two clips' frames one after
-    the other. Crops and shortening apply to real clips only; a composition is used whole."""
+    """TextMotionDataset followed by `compositions` synthetic items and then `retimed` copies: items
+    past the real clips are compositions drawn once from `seed` (`draw_compositions`), each with a
+    caption of either clip drawn per epoch and joined with the composition's connective, the two
+    clips' frames one after the other; then clips played faster or slower (training.data.tempo, by
+    at most `max_tempo_change`), with a caption of the clip drawn per epoch. Crops and shortening
+    apply to real clips only; a synthetic item is used whole."""
 
     def __init__(self, reader: HumanML3DReader, split: str = "train", *, compositions: int = 0, seed: int = 0,
                  families: dict[str, tuple[str, ...]] | None = None, forbidden: Sequence[Sequence[str]] = (),
-                 **options):
+                 retimed: int = 0, max_tempo_change: float = 0.25, **options):
         super().__init__(reader, split, seed=seed, **options)
         self.compositions = draw_compositions(self.clips, compositions, seed, self.max_length, families, forbidden)
+        self.retimings = draw_retimings(self.clips, retimed, seed, self.max_length, max_tempo_change, families)
+        self._retimed_cache: dict[int, np.ndarray] = {}  # a copy's features are fixed, so made once
 
     def __len__(self) -> int:
-        return len(self.clips) + len(self.compositions)
+        return len(self.clips) + len(self.compositions) + len(self.retimings)
 
     def __getitem__(self, index: int) -> dict:
         if index < len(self.clips):
             return super().__getitem__(index)
+        if index >= len(self.clips) + len(self.compositions):
+            return self._retimed_item(index)
         composition = self.compositions[index - len(self.clips)]
         rng = self._rng(index)
         first = composition.first.captions[int(rng.integers(len(composition.first.captions)))]
@@ -177,3 +184,13 @@ class ComposedTextMotionDataset(TextMotionDataset):
                                  f"{composition.first.id}+{composition.second.id}", composition.first.source_id)
         return {**item, "text": join_captions(first.text, second.text, composition.connective),
                 "tokens": list(first.tokens) + list(second.tokens)}
+
+    def _retimed_item(self, index: int) -> dict:
+        slot = index - len(self.clips) - len(self.compositions)
+        retiming = self.retimings[slot]
+        if slot not in self._retimed_cache:
+            self._retimed_cache[slot] = retimed_features(self.reader, retiming)
+        caption = retiming.clip.captions[int(self._rng(index).integers(len(retiming.clip.captions)))]
+        item = self._padded_item(self._retimed_cache[slot], f"{retiming.clip.id}@{retiming.speed:.3f}",
+                                 retiming.clip.source_id)
+        return {**item, "text": caption.text, "tokens": list(caption.tokens)}

@@ -76,6 +76,11 @@ class T2MPreset:
     length: LengthTraining = LengthTraining()
     max_frames: int = 196
     compositions: int = 0  # synthetic two-clip compositions added to train (training.data.compose)
+    # Copies of train clips played faster or slower (training.data.tempo), so a count cannot be read
+    # off the length. Off: with 1,600 of them held-out singles fell 52% -> 38% and compositions
+    # 49% -> 45% of the caption checks (3 seeds; README, "Retimed copies").
+    retimed: int = 0
+    max_tempo_change: float = 0.25  # a copy plays at 1 / 1.25 to 1.25 times the clip's speed
 
 
 PRESETS: dict[str, T2MPreset] = {
@@ -195,13 +200,15 @@ def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: Trained
         "length": vars(preset.length).copy(),
         # recorded only when on, so runs from before the option resume unchanged
         **({"compositions": preset.compositions} if preset.compositions else {}),
+        **({"retimed": preset.retimed, "max_tempo_change": preset.max_tempo_change} if preset.retimed else {}),
     }
 
 
 def _prepare_run(run: RunDirectory, request: T2MRunRequest, config: dict, context: DistContext) -> None:
     previous = start_or_resume(
         run, config, resume=request.resume,
-        must_match=("stage", "preset", "seed", "model", "train", "max_frames", "compositions"),
+        must_match=("stage", "preset", "seed", "model", "train", "max_frames", "compositions", "retimed",
+                    "max_tempo_change"),
         is_main=context.is_main, model_config=T2MConfig,
     )
     if previous is not None and previous["builds_on"]["lamp_weights_sha256"] != config["builds_on"]["lamp_weights_sha256"]:
@@ -225,9 +232,11 @@ def train_t2m(request: T2MRunRequest) -> T2MTrainResult:
         model_config = _model_config(preset, lamp, reader.skeleton.name)
         if "model.guidance" in request.overrides:
             model_config = replace(model_config, guidance=float(request.overrides["model.guidance"]))
-        families, forbidden = composition_rules(request.data_dir) if preset.compositions else (None, ())
+        families, forbidden = (composition_rules(request.data_dir) if preset.compositions or preset.retimed
+                               else (None, ()))
         train_set = ComposedTextMotionDataset(reader, "train", compositions=preset.compositions, seed=request.seed,
-                                              families=families, forbidden=forbidden, normalizer=lamp.normalizer,
+                                              families=families, forbidden=forbidden, retimed=preset.retimed,
+                                              max_tempo_change=preset.max_tempo_change, normalizer=lamp.normalizer,
                                               max_length=preset.max_frames)
         seed_everything(request.seed + context.rank)
         model = MaskedTokenTransformer(model_config)
