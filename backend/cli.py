@@ -90,7 +90,8 @@ def cmd_generate(args) -> int:
     engine.require_stage("t2m")
     try:
         generation = engine.generate([args.text], seconds=args.seconds, frames=args.frames, seed=args.seed,
-                                     guidance=args.guidance, iterations=args.iterations, samples=args.samples)[0]
+                                     guidance=args.guidance, iterations=args.iterations, samples=args.samples,
+                                     rank=args.rank)[0]
     except ValueError as error:
         raise UserError(str(error)) from None
     finally:
@@ -108,6 +109,7 @@ def cmd_generate(args) -> int:
             written.append(str(target))
     print(json.dumps({"files": written, "shape": list(np.shape(joints[0] if args.samples == 1 else joints)),
                       "frames": generation.frames, "fps": engine.bundle.fps, "seeds": [s.seed for s in generation.samples],
+                      **({"matches": [round(s.match, 6) for s in generation.samples]} if args.rank else {}),
                       "guidance": generation.guidance, "iterations": generation.iterations,
                       "precision": engine.precision}))
     return 0
@@ -215,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--guidance", type=float, help="eq. 4's alpha, 0 = purely conditional (default: the bundle's)")
     p.add_argument("--iterations", type=int, help="decoding iterations (default: the bundle's)")
     p.add_argument("--samples", type=int, default=1, help="number of motions (default 1)")
+    p.add_argument("--rank", action="store_true",
+                   help="order the samples best first by LaMP's match to the text (printed as matches)")
     p.add_argument("--bundle")
     p.add_argument("--out", required=True, metavar="FILE.npy")
     p.add_argument("--bvh", metavar="FILE.bvh", help="also write BVH (FILE_<i>.bvh per sample when several)")

@@ -29,7 +29,7 @@ import os
 import queue
 import threading
 from concurrent.futures import Future
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -66,6 +66,7 @@ class MotionSample:
     joints: np.ndarray  # (T, J, 3) float32 global positions, Y-up, metres
     features: np.ndarray  # (T, F) float32 HumanML3D features (denormalised)
     codes: np.ndarray  # (T / 4,) int64 the VQ code tokens it was decoded from
+    match: float | None = None  # LaMP's text-motion cosine to the prompt, when the samples were ranked
 
 
 @dataclass(frozen=True)
@@ -410,10 +411,11 @@ class Engine:
 
     def generate(self, texts: str | Sequence[str], seconds: float | None = None, frames: int | None = None,
                  seed: int = 0, guidance: float | None = None, iterations: int | None = None,
-                 samples: int = 1) -> list[Generation]:
+                 samples: int = 1, rank: bool = False) -> list[Generation]:
         """Per text `samples` motions (seeds seed, seed + 1, ...), each joints (T, J, 3) and features
         (T, F) float32. Length from `seconds` or `frames` (multiples of 4, at most 196), else
-        predicted per text. guidance (eq. 4's a) and iterations default to the bundle's."""
+        predicted per text. guidance (eq. 4's a) and iterations default to the bundle's. With `rank`
+        each text's samples come best first by LaMP's match to the text (`MotionSample.match`)."""
         from backend.generation import frames_from_request, to_clips
 
         texts = self._check_texts(texts)
@@ -441,16 +443,27 @@ class Engine:
             rows = range(j * samples, (j + 1) * samples)
             out.append(Generation(text=text, frames=int(per_text[j]), guidance=guidance, iterations=iterations,
                                   samples=[MotionSample(seeds[r], clips[r][1], clips[r][0], codes[r]) for r in rows]))
-        return out
+        return [self._ranked(generation) for generation in out] if rank else out
+
+    def _ranked(self, generation: Generation) -> Generation:
+        """The samples ordered by the cosine of LaMP's pooled motion embedding to the text's, best
+        first (ties keep seed order). On held-out prompts of the embedded corpus, LaMP's pick of 8
+        samples passes the caption checkers more often than the first sample (README, Stage 3)."""
+        text = self.embed_text([generation.text])[0]
+        motion = self.embed_motion([sample.features for sample in generation.samples], pooled=True)
+        scores = motion @ text / (np.linalg.norm(motion, axis=1) * np.linalg.norm(text) + 1e-12)
+        order = np.argsort(-scores, kind="stable")
+        return replace(generation, samples=[replace(generation.samples[i], match=float(scores[i])) for i in order])
 
     def inpaint(self, text: str, joints: np.ndarray, keep: Sequence[Sequence[int]], seconds: float | None = None,
                 frames: int | None = None, seed: int = 0, guidance: float | None = None,
-                iterations: int | None = None, samples: int = 1, align: bool = True) -> Generation:
+                iterations: int | None = None, samples: int = 1, align: bool = True, rank: bool = False) -> Generation:
         """Temporal in-painting from joints (T_in, J, 3): the tokens of the `keep` frame ranges
         [start, end) come from the input, the rest is generated for `text`. The output has `frames`
         (or `seconds`) frames, default the input's length rounded down to a multiple of 4; "continue"
         is keep=[(0, T_in)] with a longer output, "in-between" keep=[(0, a), (b, T)]. With `align`
-        the output is rotated about +Y and moved so that its kept frames sit on the input's."""
+        the output is rotated about +Y and moved so that its kept frames sit on the input's. `rank`
+        orders the samples as in `generate`."""
         import torch
 
         from backend.generation import align_to_reference, frames_from_request, inpaint_features, \
@@ -485,7 +498,8 @@ class Engine:
             if align:
                 moved = align_to_reference(moved, prepared.reference, prepared.ranges)
             results.append(MotionSample(s, moved, features, codes))
-        return Generation(text=text, frames=length, guidance=guidance, iterations=iterations, samples=results)
+        generation = Generation(text=text, frames=length, guidance=guidance, iterations=iterations, samples=results)
+        return self._ranked(generation) if rank else generation
 
     def info(self) -> dict:
         info = {**self.bundle.info(), "device": self.device, "loaded": self.loaded_stages, "batching": self.batching,

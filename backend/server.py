@@ -16,8 +16,9 @@ Captions: POST /v1/caption {joints: (T, 22, 3) | [(T, 22, 3), ...]} or {features
 optional beams (1 = greedy; default the bundle's) and max_new_tokens -> {captions: [one per motion],
 beams, max_new_tokens}; at most 16 motions of at most 196 frames each.
 
-Generation: POST /v1/generate {text, seconds | frames, seed, guidance, iterations, samples} ->
-{fps, frames, text, guidance, iterations, samples: [{seed, joints: [T][22][3]}]}; POST /v1/inpaint
+Generation: POST /v1/generate {text, seconds | frames, seed, guidance, iterations, samples, rank} ->
+{fps, frames, text, guidance, iterations, samples: [{seed, joints: [T][22][3]}]} ("rank": true puts
+the samples best first by LaMP's text-motion match, each with its "match" cosine); POST /v1/inpaint
 adds {joints, keep: [[start, end], ...]} ("continue": keep the input's frames and make a longer
 clip; "in-between": keep both ends). With "joints_format": "list" (the default) joints are nested
 lists rounded to 0.01 mm (written as e.g. -123e-5); with "base64" each sample's joints are the
@@ -134,6 +135,8 @@ class GenerateRequest(BaseModel):
                                       description="eq. 4's alpha (0 = purely conditional); default from the bundle")
     iterations: Optional[int] = Field(None, ge=1, le=MAX_ITERATIONS, description="decoding iterations; default from the bundle")
     samples: int = Field(1, ge=1, le=MAX_SAMPLES, description=f"motions to generate, at most {MAX_SAMPLES}")
+    rank: bool = Field(False, description="order the samples best first by LaMP's match to the text, "
+                                          "each with its 'match' cosine")
     joints_format: Literal["list", "base64"] = Field(
         "list", description='how the response carries each sample\'s joints: "list" = nested [T][J][3] numbers '
                             'rounded to 0.01 mm; "base64" = base64 of little-endian float32 (T, J, 3) bytes '
@@ -266,6 +269,7 @@ class GeneratedSample(BaseModel):
         ..., description='(T, 22, 3) global joint positions, Y-up, metres: nested lists, or with joints_format '
                          '"base64" the base64 of their little-endian float32 bytes (C order)')
     shape: Optional[list[int]] = Field(None, description='with joints_format "base64": [T, J, 3] of the decoded array')
+    match: Optional[float] = Field(None, description="with rank: LaMP's text-motion cosine to the prompt")
 
 
 class GenerateResponse(BaseModel):
@@ -507,10 +511,11 @@ def joints_base64(joints) -> tuple[str, list[int]]:
 
 
 def _sample_json(sample, joints_format: str) -> str:
+    match = "" if getattr(sample, "match", None) is None else f',"match":{float(sample.match):.6f}'
     if joints_format == "base64":
         data, shape = joints_base64(sample.joints)
-        return f'{{"seed":{int(sample.seed)},"joints":"{data}","shape":{json.dumps(shape)}}}'
-    return f'{{"seed":{int(sample.seed)},"joints":{joints_json(sample.joints)}}}'
+        return f'{{"seed":{int(sample.seed)},"joints":"{data}","shape":{json.dumps(shape)}{match}}}'
+    return f'{{"seed":{int(sample.seed)},"joints":{joints_json(sample.joints)}{match}}}'
 
 
 def _generation_response(engine, generation, joints_format: str = "list") -> Response:
@@ -595,7 +600,7 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
         with _generation_errors("seconds"):
             generation = engine.generate([request.text], seconds=request.seconds, frames=request.frames,
                                          seed=request.seed, guidance=request.guidance, iterations=request.iterations,
-                                         samples=request.samples)[0]
+                                         samples=request.samples, rank=request.rank)[0]
         # Written directly (`joints_json`): validating and encoding up to 16 x 196 x 22 x 3 floats the
         # generic way would cost more than a small model's generation; the schema still documents it.
         return _generation_response(engine, generation, request.joints_format)
@@ -610,7 +615,7 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
             generation = engine.inpaint(request.text, np.asarray(request.joints, dtype=np.float64), request.keep,
                                         seconds=request.seconds, frames=request.frames, seed=request.seed,
                                         guidance=request.guidance, iterations=request.iterations,
-                                        samples=request.samples, align=request.align)
+                                        samples=request.samples, align=request.align, rank=request.rank)
         return _generation_response(engine, generation, request.joints_format)
 
     @app.post("/v1/caption", response_model=CaptionResponse, dependencies=[Depends(authorised)],

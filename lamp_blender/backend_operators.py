@@ -170,11 +170,12 @@ class LAMP_OT_generate(_BackendOperator, bpy.types.Operator):
         obj = motions.target_armature(context, settings.target)
         seconds = round(min(float(settings.seconds), motions.MAX_FRAMES / skeleton_data.FPS), 2)
         seed, samples = int(settings.seed), int(settings.samples)
+        rank = samples > 1 and bool(settings.rank_samples)
         options = _generation_options(settings)
         target_name = obj.name if obj is not None else None
 
         def work(client):
-            return client.generate(prompt, seconds=seconds, seed=seed, samples=samples, **options)
+            return client.generate(prompt, seconds=seconds, seed=seed, samples=samples, rank=rank, **options)
 
         def apply(context, response):
             samples_out = motions.sample_joints(response)

@@ -77,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seconds", type=float, help=f"length of each motion, at most {MAX_SECONDS} "
                                                       "(default: the bundle's length estimate per prompt)")
     parser.add_argument("--samples", type=int, default=1, help=f"motions per prompt (1 to {MAX_SAMPLES}; default 1)")
+    parser.add_argument("--rank", action="store_true",
+                        help="with several samples, the one LaMP matches best to the prompt comes first (and is "
+                             "the armature's action)")
     parser.add_argument("--seed", type=int, default=0, help="seed of each prompt's first sample (default 0)")
     parser.add_argument("--bundle", type=Path, help="model bundle folder (default: the backend's models/default)")
     parser.add_argument("--out", type=Path, required=True, help="the .blend file to write")
@@ -301,7 +304,7 @@ def run(args) -> int:
         for number, prompt in enumerate(prompts, 1):
             _say(f"[{number}/{len(prompts)}] generating {args.samples} x '{prompt}'")
             answer = process.call(lambda client: client.generate(
-                prompt, seconds=args.seconds, seed=args.seed, samples=args.samples))
+                prompt, seconds=args.seconds, seed=args.seed, samples=args.samples, rank=args.rank))
             samples = motions.sample_joints(answer)
             settings = {"seconds": args.seconds, "guidance": answer.get("guidance"),
                         "iterations": answer.get("iterations"), "samples": args.samples}

@@ -99,9 +99,12 @@ class BackendClient:
         return self.request("GET", "/health", timeout=HEALTH_TIMEOUT_S)
 
     def generate(self, text: str, seconds: float | None = None, frames: int | None = None, seed: int = 0,
-                 guidance: float | None = None, iterations: int | None = None, samples: int = 1) -> dict:
+                 guidance: float | None = None, iterations: int | None = None, samples: int = 1,
+                 rank: bool = False) -> dict:
+        """`rank`: the samples come best first by LaMP's match to the text, each with its "match"."""
         body = _without_none(text=text, seconds=seconds, frames=frames, seed=seed, guidance=guidance,
-                             iterations=iterations, samples=samples, joints_format="base64")
+                             iterations=iterations, samples=samples, rank=True if rank else None,
+                             joints_format="base64")
         return decode_generation("/generate", self.request("POST", "/generate", body))
 
     def inpaint(self, text: str, joints, keep: list[tuple[int, int]], frames: int | None = None, seed: int = 0,

@@ -36,6 +36,9 @@ class LAMP_PT_main(_LampPanel, bpy.types.Panel):
         column = layout.column(align=True)
         column.prop(settings, "seconds")
         column.prop(settings, "samples")
+        row = column.row()
+        row.enabled = settings.samples > 1
+        row.prop(settings, "rank_samples")
         column.prop(settings, "seed")
         layout.prop(settings, "use_bundle_defaults")
         sub = layout.column(align=True)

@@ -35,6 +35,11 @@ class LampSettings(bpy.types.PropertyGroup):
                                       default=10, min=1, max=100)
     samples: bpy.props.IntProperty(name="Samples", description="How many motions to make (one action each)",
                                    default=1, min=1, max=16)
+    rank_samples: bpy.props.BoolProperty(
+        name="Best Match First",
+        description="With several samples, order them by how well LaMP matches each to the prompt: the best "
+                    "one becomes the armature's action",
+        default=True)
     target: bpy.props.PointerProperty(
         name="Armature", type=bpy.types.Object, poll=_is_armature,
         description="Armature to animate (empty: the active armature, or a new SMPL-style one)")

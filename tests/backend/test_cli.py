@@ -50,6 +50,16 @@ def test_generate_one_and_several_samples_with_bvh(bundles, tmp_path):
     assert report["seeds"] == [0, 1, 2] and report["guidance"] == 0 and report["iterations"] == 2
     assert np.load(tmp_path / "m.npy").shape == (3, 24, 22, 3)
     assert all((tmp_path / f"m_{i}.bvh").is_file() for i in range(3))
+    assert "matches" not in report
+
+    ranked = _backend("generate", "a man jumps", "--frames", "24", "--samples", "3", "--guidance", "0",
+                      "--iterations", "2", "--rank", "--bundle", str(full), "--out", str(tmp_path / "r.npy"))
+    assert ranked.returncode == 0, ranked.stderr
+    report = json.loads(ranked.stdout)
+    assert sorted(report["seeds"]) == [0, 1, 2] and report["matches"] == sorted(report["matches"], reverse=True)
+    unranked = np.load(tmp_path / "m.npy")
+    for row, seed in enumerate(report["seeds"]):  # the same samples, best first
+        np.testing.assert_allclose(np.load(tmp_path / "r.npy")[row], unranked[seed], atol=1e-5)
 
 
 def test_generate_in_bf16_is_the_engines_bf16_sample(bundles, tmp_path):

@@ -52,6 +52,26 @@ def test_generate_shapes_seeds_and_defaults(bundle_dir):
         engine.generate("   ")
 
 
+def test_ranked_samples_come_best_first_by_lamps_match(bundle_dir):
+    engine = Engine(bundle_dir, device="cpu", batching=False)
+    plain = engine.generate("a man jumps", frames=32, seed=3, samples=4, iterations=3)[0]
+    ranked = engine.generate("a man jumps", frames=32, seed=3, samples=4, iterations=3, rank=True)[0]
+    assert all(sample.match is None for sample in plain.samples)
+    assert sorted(s.seed for s in ranked.samples) == [3, 4, 5, 6]
+    matches = [sample.match for sample in ranked.samples]
+    assert matches == sorted(matches, reverse=True) and len(set(matches)) > 1
+    by_seed = {sample.seed: sample for sample in plain.samples}
+    text = engine.embed_text(["a man jumps"])[0]
+    for sample in ranked.samples:  # the same motions, each scored by its own cosine
+        np.testing.assert_array_equal(sample.codes, by_seed[sample.seed].codes)
+        pooled = engine.embed_motion([sample.features], pooled=True)[0]
+        cosine = pooled @ text / (np.linalg.norm(pooled) * np.linalg.norm(text))
+        assert sample.match == pytest.approx(float(cosine), abs=1e-5)
+    source = plain.samples[0].joints
+    inpainted = engine.inpaint("a man jumps", source, [(0, 16)], seed=1, samples=3, iterations=3, rank=True)
+    assert [s.match for s in inpainted.samples] == sorted((s.match for s in inpainted.samples), reverse=True)
+
+
 def test_inpaint_continue_and_in_between(bundle_dir):
     engine = Engine(bundle_dir, device="cpu", batching=False)
     source = engine.generate("a person walks", frames=48, seed=1)[0].samples[0].joints

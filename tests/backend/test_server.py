@@ -318,6 +318,21 @@ def test_generate_happy_path_matches_the_engine(generation_service):
     assert status == 200 and body["frames"] % 4 == 0 and len(body["samples"][0]["joints"]) == body["frames"]
 
 
+def test_ranked_generation_returns_the_matches_best_first(generation_service):
+    client, engine = generation_service
+    status, body = client.call("/v1/generate", {"text": "a person walks", "frames": 40, "seed": 5, "samples": 3,
+                                                "rank": True})
+    assert status == 200, body
+    expected = engine.generate("a person walks", frames=40, seed=5, samples=3, rank=True)[0]
+    assert [s["seed"] for s in body["samples"]] == [s.seed for s in expected.samples]
+    assert [s["match"] for s in body["samples"]] == pytest.approx([s.match for s in expected.samples], abs=1e-5)
+    assert sorted(s["seed"] for s in body["samples"]) == [5, 6, 7]
+    status, body = client.call("/v1/generate", {"text": "a person walks", "frames": 40, "samples": 2})
+    assert status == 200 and all("match" not in s for s in body["samples"])
+    status, body = client.call("/v1/generate", {"text": "a person walks", "rank": "maybe"})
+    assert status == 422 and "rank" in body["error"]
+
+
 def _decoded(sample: dict) -> np.ndarray:
     import base64
 

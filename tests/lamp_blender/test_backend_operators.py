@@ -32,9 +32,10 @@ def _snapshot(bpy):
     )
 
 
-def _generate(bpy, prompt="a person walks forward", seconds=2.0, samples=1, seed=0):
+def _generate(bpy, prompt="a person walks forward", seconds=2.0, samples=1, seed=0, rank=False):
     settings = bpy.context.scene.lamp
     settings.prompt, settings.seconds, settings.samples, settings.seed = prompt, seconds, samples, seed
+    settings.rank_samples = rank
     return bpy.ops.lamp.generate()
 
 
@@ -65,6 +66,19 @@ def test_generate_makes_an_armature_and_one_action_per_sample(bpy, backend_sessi
         back = _read_joints(obj, bpy.data.actions[name])
         assert back.shape == expected.shape == (40, 22, 3)
         assert np.abs(back[:, 0] - expected[:, 0]).max() < 1e-4
+
+
+def test_generate_puts_the_best_matching_sample_first(bpy, backend_session):
+    assert bpy.context.scene.lamp.bl_rna.properties["rank_samples"].default is True  # on for users
+    assert _generate(bpy, prompt="a man jumps", samples=3, seed=2, rank=True) == {"FINISHED"}
+    answer = backend_session.client.generate("a man jumps", seconds=2.0, seed=2, samples=3, rank=True)
+    matches = [sample["match"] for sample in answer["samples"]]
+    assert matches == sorted(matches, reverse=True)
+    ranked = [sample["seed"] for sample in answer["samples"]]
+    assert sorted(ranked) == [2, 3, 4]
+    obj = bpy.context.active_object
+    assert obj.animation_data.action.name == f"a man jumps #{ranked[0]}"
+    assert all(f"a man jumps #{seed}" in bpy.data.actions for seed in ranked)
 
 
 def test_generate_onto_the_chosen_armature(bpy, backend_session):

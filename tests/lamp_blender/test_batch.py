@@ -90,6 +90,21 @@ def test_batch_in_the_bpy_module_writes_blend_and_bvh(bpy, tiny_backend_files, t
     assert all(Path(path).is_file() for a in summary["actions"] for path in a["files"].values())
 
 
+def test_a_ranked_batch_makes_the_best_match_the_armatures_action(bpy, tiny_backend_files, tmp_path):
+    from backend.engine import Engine
+
+    bundle, _ = tiny_backend_files
+    out = tmp_path / "ranked.blend"
+    completed = _run([sys.executable, "-m", "lamp_blender.batch", "--prompt", "a person walks", "--seconds", "1.6",
+                      "--samples", "3", "--seed", "7", "--rank", "--bundle", str(bundle), "--out", str(out)], REPO)
+    assert completed.returncode == 0, completed.stdout[-2000:] + completed.stderr[-2000:]
+    ranked = Engine(bundle, device="cpu", batching=False).generate("a person walks", seconds=1.6, seed=7, samples=3,
+                                                                    rank=True)[0]
+    content = _read_blend(bpy, out)
+    assert sorted(content["actions"]) == ["a person walks #7", "a person walks #8", "a person walks #9"]
+    assert content["active"] == [f"a person walks #{ranked.samples[0].seed}"]
+
+
 @pytest.mark.skipif(shutil.which("blender") is None, reason="no blender binary (apt-get install blender python3-numpy)")
 def test_batch_through_the_blender_binary(bpy, tiny_backend_files, tmp_path):
     bundle, _ = tiny_backend_files
