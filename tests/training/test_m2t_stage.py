@@ -280,10 +280,14 @@ def test_beams_are_reranked_by_lamp_similarity_to_the_motion(stage):
     assert [len(options) for options in candidates] == [3, 3, 3]
     assert captioner.caption(inputs, beams=3, rerank=False) == [options[0] for options in candidates]
     reranked = captioner.caption(inputs, beams=3)  # the config's default: rerank
+    # LaMP chooses among the beams and the config's sampled captions (TINY: 2)
+    pool = captioner.with_samples(inputs, candidates)
+    assert [options[:3] for options in pool] == candidates and all(len(options) == 5 for options in pool)
     motion = torch.nn.functional.normalize(lamp.query_projection(inputs.queries), dim=-1)
-    for index, options in enumerate(candidates):
+    for index, options in enumerate(pool):
         scores = [float((lamp.encode_text([text]) @ motion[index].T).max()) for text in options]
-        assert reranked[index] == options[max(range(len(options)), key=lambda i: (scores[i], -i))]
+        best = max(range(len(options)), key=lambda i: (round(scores[i], 5), -i))
+        assert reranked[index] == options[best]
     with pytest.raises(ValueError, match="candidate lists"):
         rerank_by_lamp(lamp, inputs, candidates[:2])
 
