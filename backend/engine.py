@@ -451,7 +451,7 @@ class Engine:
         samples passes the caption checkers more often than the first sample (README, Stage 3)."""
         text = self.embed_text([generation.text])[0]
         motion = self.embed_motion([sample.features for sample in generation.samples], pooled=True)
-        scores = motion @ text / (np.linalg.norm(motion, axis=1) * np.linalg.norm(text) + 1e-12)
+        scores = motion @ text  # both normalised, as a library's scores
         order = np.argsort(-scores, kind="stable")
         return replace(generation, samples=[replace(generation.samples[i], match=float(scores[i])) for i in order])
 

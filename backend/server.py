@@ -511,7 +511,7 @@ def joints_base64(joints) -> tuple[str, list[int]]:
 
 
 def _sample_json(sample, joints_format: str) -> str:
-    match = "" if getattr(sample, "match", None) is None else f',"match":{float(sample.match):.6f}'
+    match = "" if sample.match is None else f',"match":{float(sample.match):.6f}'
     if joints_format == "base64":
         data, shape = joints_base64(sample.joints)
         return f'{{"seed":{int(sample.seed)},"joints":"{data}","shape":{json.dumps(shape)}{match}}}'
