@@ -28,7 +28,8 @@ import numpy as np
 import torch
 
 from backend.models.lamp import masked_mean
-from backend.models.t2m import inpainting_mask, make_generators, prepare_condition
+from backend.models.numerals import extract_counts
+from backend.models.t2m import count_rows, inpainting_mask, make_generators, prepare_condition
 from backend.motion.features import features_from_joints, joints_from_features
 
 
@@ -37,12 +38,15 @@ class TextConditionEncoder:
     the frozen LaMP model's query outputs after they cross-attend to the caption ("lamp_queries"),
     its text transformer's pooled output ("lamp_text", pooled as LaMP pools its text feature), or
     the pretrained BERT that LaMP started from, mean-pooled ("bert"; loaded from LaMP's BERT folder
-    on first use). The last two are the Table 6 ablation's conditions."""
+    on first use). The last two are the Table 6 ablation's conditions. With `config.count_tokens`
+    the captions' counts are taken out of the words first (backend.models.numerals) and follow as
+    `count_rows`."""
 
     def __init__(self, lamp, config):
         self.lamp = lamp
         self.source = config.condition_source
         self.text_tokens = config.text_tokens
+        self.count_tokens = config.count_tokens
         if self.text_tokens > lamp.config.max_text_tokens:
             raise ValueError(f"T2MConfig.text_tokens {self.text_tokens} exceeds the LaMP model's "
                              f"max_text_tokens {lamp.config.max_text_tokens}")
@@ -50,6 +54,14 @@ class TextConditionEncoder:
 
     @torch.no_grad()
     def __call__(self, texts: Sequence[str]) -> torch.Tensor:
+        if not self.count_tokens:
+            return self._encode(texts)
+        counted = [extract_counts(text) for text in texts]
+        encoded = self._encode([item.text for item in counted])
+        counts = count_rows([item.counts for item in counted], self.count_tokens, encoded.shape[2])
+        return torch.cat([encoded, counts.to(encoded.device, encoded.dtype)], dim=1)
+
+    def _encode(self, texts: Sequence[str]) -> torch.Tensor:
         if self.source == "lamp_queries" and self.text_tokens:
             return self._queries_and_words(texts)
         if self.source == "lamp_queries":

@@ -7,6 +7,10 @@ transformer's width. Beyond the paper, `text_tokens` > 0 appends the LaMP text t
 per-token hidden states of the caption (zero-padded to that many rows) behind them, with their own
 projection and a learned vector for the padding rows: a pooled condition keeps which actions a
 caption names but not in which order ("X, then Y"); the token states keep the word order.
+And `count_tokens` > 0 takes the caption's counts ("five times", "7 steps") out of its words before
+it is encoded and gives them as values (`count_rows`: a flag and smooth features of the number per
+row) through a small MLP: a sentence encoder does not order numbers, so a count never seen with an
+action ("claps five times" beside train's 1-4 and 6) cannot be read from the words.
 
 Also beyond the paper, `positions_from_end` adds to each code position a learned embedding of its
 distance to the clip's last real token. Under the decoder-only (causal) mask a position sees only
@@ -51,6 +55,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from backend.models.numerals import COUNT_FEATURES, count_features
+
 CONDITION_MODES = ("pooled", "queries")
 # Where the text condition comes from (the Table 6 ablation): the LaMP query outputs after they
 # cross-attend to the caption (ours, the paper's), the LaMP text transformer's pooled output without
@@ -68,6 +74,9 @@ class T2MConfig:
     condition_mode: str = "pooled"  # "pooled": mean of the Q outputs, one prefix token; "queries": all Q
     condition_source: str = "lamp_queries"  # one of CONDITION_SOURCES
     text_tokens: int = 0  # caption token states behind the query condition (0: none, the paper's)
+    # Beyond the paper: the caption's first `count_tokens` counts as values behind the text rows,
+    # their words replaced before the text is encoded (backend.models.numerals); 0: the paper's.
+    count_tokens: int = 0
     # Beyond the paper: each code position also embeds its distance to the clip's end (see the module
     # docstring); False is the paper's model, which knows only positions from the start.
     positions_from_end: bool = False
@@ -97,6 +106,9 @@ class T2MConfig:
         if self.text_tokens < 0 or (self.text_tokens and self.condition_source != "lamp_queries"):
             raise ValueError("T2MConfig.text_tokens must be >= 0, and > 0 only with condition_source "
                              f"'lamp_queries'; got {self.text_tokens} with {self.condition_source!r}")
+        if self.count_tokens < 0 or (self.count_tokens and self.condition_dim < 1 + COUNT_FEATURES):
+            raise ValueError(f"T2MConfig.count_tokens must be >= 0 (> 0 needs condition_dim >= {1 + COUNT_FEATURES}); "
+                             f"got {self.count_tokens} with condition_dim {self.condition_dim}")
         for name in ("training_attention", "inference_attention"):
             if getattr(self, name) not in ATTENTION_MODES:
                 raise ValueError(f"T2MConfig.{name} must be one of {ATTENTION_MODES}; got {getattr(self, name)!r}")
@@ -127,7 +139,7 @@ class T2MConfig:
 
     @property
     def prefix_length(self) -> int:
-        return self.query_prefix_length + self.text_tokens
+        return self.query_prefix_length + self.text_tokens + self.count_tokens
 
     @property
     def top_k(self) -> int:
@@ -337,6 +349,9 @@ class MaskedTokenTransformer(nn.Module):
         if config.text_tokens:
             self.text_projection = nn.Sequential(nn.LayerNorm(config.condition_dim), nn.Linear(config.condition_dim, w))
             self.text_padding = nn.Parameter(torch.zeros(1, 1, w))
+        if config.count_tokens:
+            self.count_projection = nn.Sequential(nn.Linear(COUNT_FEATURES, w), nn.GELU(), nn.Linear(w, w))
+            self.count_padding = nn.Parameter(torch.zeros(1, 1, w))
         self.input_dropout = nn.Dropout(config.dropout)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.layers))
         self.final_norm = nn.LayerNorm(w)
@@ -348,6 +363,8 @@ class MaskedTokenTransformer(nn.Module):
             nn.init.normal_(self.end_position_embedding, std=0.02)
         if config.text_tokens:
             nn.init.normal_(self.text_padding, std=0.02)
+        if config.count_tokens:
+            nn.init.normal_(self.count_padding, std=0.02)
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -367,13 +384,19 @@ class MaskedTokenTransformer(nn.Module):
             raise ValueError(f"prepared condition must be (batch, {self.config.prefix_length}, "
                              f"{self.config.condition_dim}); got {tuple(condition.shape)}")
         split = self.config.query_prefix_length
+        words_end = split + self.config.text_tokens
         prefix = self.condition_projection(condition[:, :split])
         if self.config.text_tokens:
-            words = condition[:, split:]
+            words = condition[:, split:words_end]
             # zero rows are padding (a real token state comes out of a LayerNorm, never all zeros)
             padding = (words == 0).all(dim=-1, keepdim=True)
             words = torch.where(padding, self.text_padding.to(prefix.dtype), self.text_projection(words).to(prefix.dtype))
             prefix = torch.cat([prefix, words], dim=1)
+        if self.config.count_tokens:
+            rows = condition[:, words_end:]
+            present = rows[..., :1] > 0.5  # column 0 flags a count; its features follow (count_rows)
+            values = self.count_projection(rows[..., 1:1 + COUNT_FEATURES].float()).to(prefix.dtype)
+            prefix = torch.cat([prefix, torch.where(present, values, self.count_padding.to(prefix.dtype))], dim=1)
         if drop is not None:
             prefix = torch.where(drop[:, None, None], self.null_condition.to(prefix.dtype), prefix)
         return prefix + self.prefix_position
@@ -543,17 +566,28 @@ def prepare_condition(queries: torch.Tensor, config: T2MConfig) -> torch.Tensor:
     """LaMP query outputs (B, Q, H) -> what the model takes and a cache stores: their mean (B, 1, H)
     in "pooled" mode, the queries themselves (B, Q, H) in "queries" mode. With `text_tokens` > 0 the
     input has that many caption token states (zero rows past the caption) behind the Q outputs, and
-    they pass through unchanged."""
+    they pass through unchanged, and so do the `count_tokens` rows of `count_rows` behind them."""
     if queries.ndim != 3 or queries.shape[2] != config.condition_dim:
         raise ValueError(f"condition must be (batch, queries, {config.condition_dim}); got {tuple(queries.shape)}")
-    words = queries[:, queries.shape[1] - config.text_tokens:]
-    queries = queries[:, :queries.shape[1] - config.text_tokens]
+    behind = config.text_tokens + config.count_tokens
+    rows = queries[:, queries.shape[1] - behind:]
+    queries = queries[:, :queries.shape[1] - behind]
     if config.condition_mode == "pooled":
-        pooled = queries.mean(dim=1, keepdim=True)
-        return torch.cat([pooled, words], dim=1) if config.text_tokens else pooled
-    if queries.shape[1] != config.num_queries:
+        queries = queries.mean(dim=1, keepdim=True)
+    elif queries.shape[1] != config.num_queries:
         raise ValueError(f"condition has {queries.shape[1]} query tokens; the model takes {config.num_queries}")
-    return torch.cat([queries, words], dim=1) if config.text_tokens else queries
+    return torch.cat([queries, rows], dim=1) if behind else queries
+
+
+def count_rows(counts: Sequence[Sequence[float]], rows: int, width: int) -> torch.Tensor:
+    """Counts per caption -> (B, rows, width) condition rows: column 0 is 1 for a count and the
+    next columns its `count_features`; the rest, and the rows past a caption's counts, are zero."""
+    out = torch.zeros(len(counts), rows, width)
+    for row, values in enumerate(counts):
+        for slot, value in enumerate(list(values)[:rows]):
+            out[row, slot, 0] = 1.0
+            out[row, slot, 1:1 + COUNT_FEATURES] = torch.tensor(count_features(value))
+    return out
 
 
 def masked_token_loss(model, config: T2MConfig, codes: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor,

@@ -151,6 +151,28 @@ def test_text_token_condition_is_the_query_condition_then_the_caption_states_zer
         TextConditionEncoder(lamp, replace(config, text_tokens=lamp.config.max_text_tokens + 1))
 
 
+def test_counts_leave_the_words_and_follow_as_count_rows(models):
+    from dataclasses import replace
+
+    from backend.generation import TextConditionEncoder
+    from backend.models.t2m import count_rows
+
+    lamp = models.lamp
+    config = replace(models.t2m.config, text_tokens=4, count_tokens=2)
+    texts = ["a person claps five times.", "a person claps three times.", "a person claps several times.",
+             "someone jumps twice, then waves 3 times"]
+    raw = TextConditionEncoder(lamp, config)(texts)
+    words = lamp.config.num_queries + config.text_tokens
+    assert raw.shape == (4, words + 2, lamp.bert_config.hidden_size)
+    # the words are the same caption whatever the count, so only the count rows tell them apart
+    assert torch.allclose(raw[0, :words], raw[2, :words], atol=1e-6)
+    assert torch.allclose(raw[1, :words], raw[2, :words], atol=1e-6)
+    expected = count_rows([[5.0], [3.0], [], [2.0, 3.0]], 2, raw.shape[2])
+    assert torch.equal(raw[:, words:], expected)
+    plain = TextConditionEncoder(lamp, replace(config, count_tokens=0))(texts)
+    assert not torch.allclose(plain[0], plain[1])  # without them the counts stay in the words
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                   HealthCheck.too_slow])
 @given(joints=arrays(np.float64, st.tuples(st.integers(0, 12), st.sampled_from([21, 22]), st.sampled_from([2, 3])),

@@ -13,6 +13,7 @@ from backend.models.t2m import (
     T2MConfig,
     attention_mask,
     choose_masked_positions,
+    count_rows,
     corrupt_codes,
     guided_logits,
     inpainting_mask,
@@ -21,6 +22,7 @@ from backend.models.t2m import (
     masked_token_loss,
     top_k_filter,
 )
+from backend.models.numerals import count_features
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
@@ -191,6 +193,32 @@ def test_text_token_states_follow_the_query_condition_in_order_and_zero_rows_are
         tiny_config(text_tokens=2, condition_source="bert")
 
 
+def test_count_rows_follow_the_text_rows_and_absent_counts_are_the_padding_vector():
+    model = tiny_model(text_tokens=2, count_tokens=2)
+    config = model.config
+    assert config.prefix_length == 1 + 2 + 2
+    torch.manual_seed(3)
+    queries, words = torch.randn(3, config.num_queries, 8), torch.randn(3, 2, 8)
+    counts = count_rows([[5.0], [3.0], []], rows=2, width=8)
+    assert counts[0, 0, 0] == 1 and torch.allclose(counts[0, 0, 1:3], torch.tensor(count_features(5.0)))
+    assert not bool(counts[0, 1].any()) and not bool(counts[2].any())
+    prepared = model.prepare_condition(torch.cat([queries, words, counts], dim=1))
+    assert torch.equal(prepared[:, 3:], counts)  # passed through as they are
+    tokens, lengths = torch.randint(0, 16, (1, 8)).repeat(3, 1), torch.tensor([8, 8, 8])
+    prepared[1:, :3] = prepared[0, :3]  # the same words, three counts: 5, 3, none
+    with torch.no_grad():
+        logits = model(tokens, lengths, prepared).logits
+        assert not torch.allclose(logits[0], logits[1]) and not torch.allclose(logits[1], logits[2])
+        model.count_padding.data.normal_()  # an absent count is the learned padding vector
+        repadded = model(tokens, lengths, prepared).logits
+    assert not torch.allclose(repadded[2], logits[2])
+    assert "count_projection.0.weight" not in tiny_model().state_dict()  # the paper's model keeps its parameters
+    with pytest.raises(ValueError, match="count_tokens"):
+        tiny_config(count_tokens=-1)
+    with pytest.raises(ValueError, match="count_tokens"):
+        tiny_config(count_tokens=1, condition_dim=2)
+
+
 def test_positions_from_end_tell_a_causal_model_the_clip_length():
     tokens = torch.randint(0, 16, (1, 12)).repeat(2, 1)
     lengths = torch.tensor([12, 8])  # the same first 8 codes in a longer and a shorter clip
@@ -210,10 +238,11 @@ def test_positions_from_end_tell_a_causal_model_the_clip_length():
 @pytest.mark.parametrize("guidance", [0.0, 2.5])
 @pytest.mark.parametrize("positions_from_end", [False, True])
 def test_the_cached_prefix_gives_the_full_sequence_logits(attention, guidance, positions_from_end):
-    model = tiny_model(text_tokens=3, positions_from_end=positions_from_end)
+    model = tiny_model(text_tokens=3, positions_from_end=positions_from_end, count_tokens=2)
     torch.manual_seed(4)
-    condition = model.prepare_condition(torch.randn(3, model.config.num_queries + 3, 8))
-    condition[2, -1] = 0.0  # a shorter caption
+    raw = torch.cat([torch.randn(3, model.config.num_queries + 3, 8), count_rows([[2.0], [], [4.0, 7.0]], 2, 8)], 1)
+    condition = model.prepare_condition(raw)
+    condition[2, -3] = 0.0  # a shorter caption
     tokens, lengths = torch.randint(0, 17, (3, 10)), torch.tensor([10, 6, 1])
     with torch.no_grad():
         full = model.guided(tokens, lengths, condition, guidance, attention)

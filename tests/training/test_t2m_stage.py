@@ -292,6 +292,27 @@ def test_the_cli_sets_the_distance_to_the_end_and_the_schedule_and_the_small_pre
     assert config["model"]["positions_from_end"] is False and config["train"]["total_steps"] == 40
 
 
+def test_the_cli_gives_counts_as_values_and_the_run_generates_with_them(stage, tmp_path, monkeypatch):
+    import training.stages.t2m as t2m_stage
+    from training.cli.main import main
+    from training.stages.t2m import generate_motion, load_t2m_run
+
+    monkeypatch.setitem(t2m_stage.PRESETS, "small", t2m_stage.resolve_preset("small", TINY_T2M))
+    out = tmp_path / "counts"
+    assert main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
+                 "--out", str(out), "--count-tokens", "2", "--max-steps", "2", "--no-progress"]) == 0
+    assert json.loads((out / "config.json").read_text())["model"]["count_tokens"] == 2
+    trained = load_t2m_run(out)
+    assert trained.model.config.count_tokens == 2
+    texts = ["a person claps five times", "a person claps three times"]
+    conditions = trained.conditions(texts)
+    assert conditions.shape[1] == trained.model.config.prefix_length
+    assert torch.equal(conditions[0, :-2], conditions[1, :-2]) and not torch.equal(conditions[0, -2:], conditions[1, -2:])
+    motion = generate_motion(trained, texts, frames=[48, 48], seeds=[3, 3]).motion
+    assert motion.shape == (2, 48, 263) and bool(torch.isfinite(motion).all())
+    assert json.loads((stage["run"] / "config.json").read_text())["model"]["count_tokens"] == 0
+
+
 def test_the_cli_adds_compositions_and_retimed_copies_to_the_training_set(stage, tmp_path, monkeypatch):
     import training.stages.t2m as t2m_stage
     from training.cli.main import main

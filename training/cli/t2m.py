@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--text-tokens", type=int, default=None, metavar="N",
                         help="also put the caption's first N LaMP token states in the prefix, in order "
                              "(beyond the paper; default the preset's)")
+    parser.add_argument("--count-tokens", type=int, default=None, metavar="N",
+                        help="take the caption's first N counts ('five times', '7 steps') out of its words and "
+                             "give them to the model as numbers (beyond the paper; default the preset's)")
     parser.add_argument("--positions-from-end", choices=("on", "off"), default=None,
                         help="embed each code position's distance to the clip's end too, so a causal model "
                              "knows the length it paces to (beyond the paper; default the preset's)")
@@ -48,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = {key: value for key, value in (
         ("model.condition_mode", args.condition),
         ("model.text_tokens", args.text_tokens),
+        ("model.count_tokens", args.count_tokens),
         ("model.positions_from_end", positions_from_end),
         ("train.total_steps", args.total_steps),
         ("compositions", args.compositions),
