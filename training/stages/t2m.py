@@ -88,7 +88,7 @@ PRESETS: dict[str, T2MPreset] = {
     # pooled query condition in the prefix (T2MConfig.text_tokens, all 32 of LaMP's): against the
     # pooled condition alone, FID 0.080 -> 0.059, top-3 0.944 -> 0.980 and held-out compositions
     # 12% -> 22% of the caption checks (the issue 5 note). bf16 autocast (native on this CPU, fp32
-    # elsewhere) makes the longer prefix cheaper than fp32 without it: 3,000 steps in ~22 minutes.
+    # elsewhere) makes the longer prefix cheaper than fp32 without it (3,000 steps took ~22 minutes).
     # Each code position also embeds its distance to the clip's end (T2MConfig.positions_from_end),
     # so the causal model knows the duration it paces a count to: at a = 0, held-out singles 42% ->
     # 52% and compositions 22% -> 29% of the caption checks (2 seeds), val FID 0.062 -> 0.051.
