@@ -219,7 +219,8 @@ def token_lengths(models: GenerationModels, texts: Sequence[str], frames: Sequen
     if frames is None:
         if models.length_estimator is None:
             raise ValueError("no length given and the model has no length estimator; give seconds or frames")
-        return models.length_estimator.predict_tokens(models.lamp.encode_text(list(texts)).float())
+        estimator = models.length_estimator
+        return estimator.predict_tokens(estimator.inputs(models.lamp.encode_text, texts))
     frames = [int(f) for f in frames]
     bad = [f for f in frames if f % downsample or not downsample <= f <= max_frames]
     if bad or len(frames) != len(texts):

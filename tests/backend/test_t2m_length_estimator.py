@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from backend.models.length_estimator import LengthEstimator, LengthEstimatorConfig
@@ -35,3 +36,53 @@ def test_learns_a_text_to_length_mapping_and_respects_the_bounds():
     x = torch.randn(5, 6)
     assert torch.equal(estimator.predict_tokens(x, make_generators([1] * 5)),
                        estimator.predict_tokens(x, make_generators([1] * 5)))
+
+
+def _embed_words(texts):
+    """A stand-in text encoder: one bag-of-letters row per text, so equal texts embed equally."""
+    rows = torch.zeros(len(texts), 26)
+    for row, text in enumerate(texts):
+        for letter in text.lower():
+            if letter.isascii() and letter.isalpha():
+                rows[row, ord(letter) - ord("a")] += 1.0
+    return rows / rows.sum(dim=1, keepdim=True).clamp(min=1.0)
+
+
+def test_count_inputs_are_the_replaced_caption_and_the_numbers():
+    estimator = LengthEstimator(LengthEstimatorConfig(input_dim=26, hidden=16, count_slots=2))
+    five, three, none = estimator.inputs(_embed_words, ["a person claps five times", "a person claps three times",
+                                                        "a person claps"])
+    assert five.shape == (26 + 2 * 3,) and estimator.config.feature_dim == 32
+    assert torch.equal(five[:26], three[:26])  # both read "a person claps several times"
+    assert torch.equal(five[:26], _embed_words(["a person claps several times"])[0])
+    assert five[26] == 1.0 and three[26] == 1.0 and five[27] > three[27] and five[28] > three[28]
+    assert torch.equal(five[29:], torch.zeros(3))  # one count: the second slot is absent
+    assert torch.equal(none[26:], torch.zeros(6))
+    plain = LengthEstimator(LengthEstimatorConfig(input_dim=26, hidden=16))
+    assert torch.equal(plain.inputs(_embed_words, ["a person claps five times"]),
+                       _embed_words(["a person claps five times"]))
+    with pytest.raises(ValueError, match=r"\(batch, 32\)"):
+        estimator(torch.zeros(2, 26))
+    with pytest.raises(ValueError, match="count_slots"):
+        LengthEstimatorConfig(count_slots=-1)
+    assert LengthEstimatorConfig.from_dict({"input_dim": 26}).count_slots == 0  # records from before counts
+
+
+def test_counts_tell_apart_captions_whose_words_are_the_same():
+    torch.manual_seed(0)
+    estimator = LengthEstimator(LengthEstimatorConfig(input_dim=26, hidden=64, max_tokens=49, min_tokens=4,
+                                                      dropout=0.0, count_slots=1))
+    words = {2: "two", 4: "four", 6: "six", 8: "eight"}
+    texts = [f"a person claps {words[n]} times" for n in words] * 8
+    tokens = torch.tensor([10 + 3 * n for n in words] * 8)  # one clap every three tokens
+    features = estimator.inputs(_embed_words, texts)
+    optimizer = torch.optim.Adam(estimator.parameters(), lr=1e-2)
+    for _ in range(300):
+        loss = estimator.loss(features, tokens)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    four, five, six = estimator.predict_tokens(estimator.inputs(_embed_words, [
+        "a person claps four times", "a person claps five times", "a person claps six times"])).tolist()
+    assert (four, six) == (22, 28)  # the inputs' words are all "claps several times": the counts tell them apart
+    assert four <= five <= six  # an unseen count stays within its neighbours' lengths

@@ -64,6 +64,7 @@ class LengthTraining:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     hidden: int = 256
+    count_slots: int = 2  # counts read as numbers (backend.models.length_estimator)
 
 
 @dataclass(frozen=True)
@@ -265,10 +266,8 @@ def train_t2m(request: T2MRunRequest) -> T2MTrainResult:
 
 
 # -- the length estimator -------------------------------------------------------------------------
-@torch.no_grad()
-def caption_lengths(lamp, reader: HumanML3DReader, split: str, max_frames: int,
-                    batch_size: int = 128) -> tuple[torch.Tensor, torch.Tensor]:
-    """Every caption of a split's clips -> (LaMP text embeddings (M, D), token counts (M,))."""
+def caption_lengths(reader: HumanML3DReader, split: str, max_frames: int) -> tuple[list[str], torch.Tensor]:
+    """Every caption of a split's clips -> (captions, token counts (M,))."""
     texts, tokens = [], []
     for clip in reader.clips(split, captions=True):
         count = min(clip.length - clip.length % 4, max_frames) // 4
@@ -277,22 +276,29 @@ def caption_lengths(lamp, reader: HumanML3DReader, split: str, max_frames: int,
             tokens.append(count)
     if not texts:
         raise ValueError(f"{reader.root}: split {split!r} has no captions")
-    features = torch.cat([lamp.encode_text(texts[i:i + batch_size]).float().cpu() for i in range(0, len(texts), batch_size)])
-    return features, torch.tensor(tokens, dtype=torch.long)
+    return texts, torch.tensor(tokens, dtype=torch.long)
+
+
+@torch.no_grad()
+def length_inputs(estimator: LengthEstimator, lamp, texts: list[str], batch_size: int = 128) -> torch.Tensor:
+    return torch.cat([estimator.inputs(lamp.encode_text, texts[i:i + batch_size]).cpu()
+                      for i in range(0, len(texts), batch_size)])
 
 
 def train_length_estimator(run: RunDirectory, lamp: TrainedLamp, reader: HumanML3DReader, preset: T2MPreset,
                            seed: int) -> dict:
     """Fit the token-count classifier (on the CPU: it is tiny) on the training captions' LaMP text
-    embeddings; score it on the test (else val) split against predicting the training mean."""
+    embeddings (and counts); score it on the test (else val) split against predicting the training mean."""
     settings = preset.length
-    features, tokens = caption_lengths(lamp.model, reader, "train", preset.max_frames)
+    texts, tokens = caption_lengths(reader, "train", preset.max_frames)
     max_tokens = preset.max_frames // lamp.encoder.downsample
-    config = LengthEstimatorConfig(input_dim=features.shape[1], hidden=settings.hidden, max_tokens=max_tokens,
+    config = LengthEstimatorConfig(input_dim=lamp.model.config.embed_dim, hidden=settings.hidden,
+                                   max_tokens=max_tokens, count_slots=settings.count_slots,
                                    min_tokens=min(int(tokens.min()), max(1, reader.skeleton.min_frames // 4)))
     generator = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     estimator = LengthEstimator(config)
+    features = length_inputs(estimator, lamp.model, texts)
     optimizer = torch.optim.AdamW(estimator.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     estimator.train()
     for step in range(settings.steps):
@@ -307,8 +313,8 @@ def train_length_estimator(run: RunDirectory, lamp: TrainedLamp, reader: HumanML
     splits = reader.available_splits()
     split = "test" if "test" in splits else "val" if "val" in splits else None
     if split is not None:
-        test_features, test_tokens = caption_lengths(lamp.model, reader, split, preset.max_frames)
-        predicted = estimator.predict_tokens(test_features)
+        test_texts, test_tokens = caption_lengths(reader, split, preset.max_frames)
+        predicted = estimator.predict_tokens(length_inputs(estimator, lamp.model, test_texts))
         train_mean = float(tokens.float().mean())
         record.update(split=split, test_captions=int(test_tokens.shape[0]),
                       mae_tokens=float((predicted - test_tokens).abs().float().mean()),
