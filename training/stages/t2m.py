@@ -11,8 +11,9 @@ the ones it was trained with). Codes come from the VQ encoder on each random cro
 conditions depend only on the caption, so they are computed once per caption and cached
 (`ConditionCache`). The run's config.json records the VQ and LaMP runs and the SHA-256 of the weights
 used. After the transformer, a small classifier over token counts is trained on the LaMP text
-embeddings of the training captions (length_estimator.safetensors + length_estimator.json, with its
-test error next to that of predicting the training mean).
+embeddings of the training captions and their counts (backend.models.length_estimator;
+length_estimator.safetensors + length_estimator.json, with its test error next to that of
+predicting the training mean).
 """
 
 from __future__ import annotations
