@@ -9,18 +9,22 @@ from backend.models.length_estimator import LengthEstimator, LengthEstimatorConf
 from backend.models.t2m import make_generators
 
 
+def _fit(estimator: LengthEstimator, features: torch.Tensor, tokens: torch.Tensor, steps: int) -> None:
+    optimizer = torch.optim.Adam(estimator.parameters(), lr=1e-2)
+    for _ in range(steps):
+        loss = estimator.loss(features, tokens)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+
 def test_learns_a_text_to_length_mapping_and_respects_the_bounds():
     torch.manual_seed(0)
     config = LengthEstimatorConfig(input_dim=6, hidden=32, max_tokens=49, min_tokens=10, dropout=0.0)
     estimator = LengthEstimator(config)
     features = torch.eye(6)[torch.arange(60) % 3]  # three kinds of caption
     tokens = torch.tensor([12, 30, 45])[torch.arange(60) % 3]
-    optimizer = torch.optim.Adam(estimator.parameters(), lr=1e-2)
-    for _ in range(150):
-        loss = estimator.loss(features, tokens)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+    _fit(estimator, features, tokens, steps=150)
     assert estimator.predict_tokens(torch.eye(6)[:3]).tolist() == [12, 30, 45]
     # the point estimate is the distribution's mean: half the mass on 20 and half on 30 gives 25
     with torch.no_grad():
@@ -76,12 +80,7 @@ def test_counts_tell_apart_captions_whose_words_are_the_same():
     texts = [f"a person claps {words[n]} times" for n in words] * 8
     tokens = torch.tensor([10 + 3 * n for n in words] * 8)  # one clap every three tokens
     features = estimator.inputs(_embed_words, texts)
-    optimizer = torch.optim.Adam(estimator.parameters(), lr=1e-2)
-    for _ in range(300):
-        loss = estimator.loss(features, tokens)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+    _fit(estimator, features, tokens, steps=300)
     four, five, six = estimator.predict_tokens(estimator.inputs(_embed_words, [
         "a person claps four times", "a person claps five times", "a person claps six times"])).tolist()
     assert (four, six) == (22, 28)  # the inputs' words are all "claps several times": the counts tell them apart
