@@ -86,8 +86,10 @@ def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
         for kind in ("single", "composition"):
             c = checks.get(kind) or {}
             if c.get("n"):
+                ranked = (f", LaMP's pick of {checks['samples']} samples {c['ranked']:.0%} (one of the "
+                          f"{checks['samples']} passes on {c['any_sample']:.0%})" if c.get("ranked") is not None else "")
                 lines.append(f"- Caption checkers on held-out {kind} prompts (n = {c['n']}): generated "
-                             f"{c['generated']:.0%}, real clips {c['ground_truth']:.0%}.")
+                             f"{c['generated']:.0%}{ranked}, real clips {c['ground_truth']:.0%}.")
     return lines
 
 

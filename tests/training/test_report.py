@@ -28,7 +28,8 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
         "generated": {"top1": [0.4321, 0.0123], "top3": [0.8766, 0.01], "fid": [0.0456, 0.002]},
         "ground_truth": {"top1": [0.5, 0.01], "top3": [0.9, 0.01]},
         "shuffled_prompts": {"top3": [0.0612, 0.004]},
-        "caption_checks": {"single": {"n": 52, "generated": 0.5, "ground_truth": 1.0},
+        "caption_checks": {"samples": 4, "single": {"n": 52, "generated": 0.5, "ground_truth": 1.0, "ranked": 0.75,
+                                                    "any_sample": 0.9},
                            "composition": {"n": 0, "generated": None, "ground_truth": None}},
     }
     retrieval = {"pairs": 290, "full": {"t2m": {"R@1": 0.476, "R@2": 0.6, "R@3": 0.7, "R@5": 0.8, "R@10": 0.938, "MedR": 2.0},
@@ -65,7 +66,8 @@ def test_the_report_renders_stored_figures_and_curves(tmp_path):
     assert "0.877 ± 0.010" in text and "0.046 ± 0.002" in text
     assert "| full set | text to motion | 47.6 |" in text and "93.8" in text
     assert "26.9" in text or "27.0" in text
-    assert "held-out single prompts (n = 52): generated 50%" in text
+    assert ("held-out single prompts (n = 52): generated 50%, LaMP's pick of 4 samples 75% (one of the 4 passes "
+            "on 90%), real clips 100%") in text
     assert "composition prompts" not in text  # n = 0 is not reported as a rate
     assert "| vq | 7.0 | 0.6 |" in text  # 25 steps at 2/s + 25 at 1/s = 37.5 s
     assert "| all | 62.0 | 0.6 |" in text

@@ -191,6 +191,26 @@ def test_caption_check_rates_judge_generated_and_real_motion(stage):
         if rates[kind]["n"]:
             assert rates[kind]["ground_truth"] == 1.0  # the corpus's captions are true of its clips
             assert 0.0 <= rates[kind]["generated"] <= 1.0
+    assert "ranked" not in rates["single"] and rates["samples"] == 1
+
+
+def test_caption_check_rates_judge_lamps_pick_of_several_samples(stage):
+    from training.data import HumanML3DReader
+    from training.eval.t2m_metrics import caption_check_rates
+    from training.stages.t2m import load_t2m_run
+
+    reader = HumanML3DReader(stage["data"])
+    ids = reader.split_ids("train")[:6]
+    rates = caption_check_rates(load_t2m_run(stage["run"]), reader, ids, samples=3, iterations=2)
+    assert rates["samples"] == 3
+    for kind in ("single", "composition"):
+        c = rates[kind]
+        if c["n"]:
+            # the pick is one of the samples, so one of them passes whenever the pick or the first does
+            assert max(c["ranked"], c["generated"]) <= c["any_sample"] <= 1.0
+            assert c["ground_truth"] == 1.0
+    with pytest.raises(ValueError, match="samples"):
+        caption_check_rates(load_t2m_run(stage["run"]), reader, ids, samples=0)
 
 
 def test_resume_continues_bit_exactly(stage, tmp_path):

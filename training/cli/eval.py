@@ -139,6 +139,9 @@ def _add_t2m_arguments(parser: argparse.ArgumentParser) -> None:
                         help="decode with this VQ run instead of the recorded one (a decoder refinement of it)")
     parser.add_argument("--checks", action="store_true",
                         help="also judge generations of the held-out prompts (heldout.json) with the caption checkers")
+    parser.add_argument("--checks-samples", type=int, default=4, metavar="K",
+                        help="with --checks, also judge LaMP's pick of K samples per prompt, as generation with "
+                             "rank orders them (default 4; 1: the first sample only)")
     parser.add_argument("--m2t", default=None, metavar="RUN",
                         help="LaMP-BertScore: caption the first repeat's generated and real motions with this M2T "
                              "run or bundle (greedy) and BertScore them against the prompts' captions (default: off)")
@@ -184,6 +187,8 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
 
     if args.repeats < 1:
         raise UserError("--repeats must be at least 1")
+    if args.checks_samples < 1:
+        raise UserError("--checks-samples must be at least 1")
     if not args.m2t and (args.bert is not None or args.bert_layer is not None):
         raise UserError("--bert and --bert-layer set up LaMP-BertScore: they need --m2t RUN")
     try:
@@ -211,7 +216,8 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
                 raise ValueError(f"--checks needs {heldout}")
             ids = json.loads(heldout.read_text()).get("ids", [])
             report.figures["caption_checks"] = caption_check_rates(
-                trained, reader, ids, guidance=args.guidance, iterations=args.iterations, attention=args.attention)
+                trained, reader, ids, samples=args.checks_samples, guidance=args.guidance,
+                iterations=args.iterations, attention=args.attention)
     except (DataError, CheckpointError, BertFolderError, LLMSourceError, ValueError) as error:
         raise UserError(str(error)) from None
     print(report.markdown())
@@ -225,8 +231,10 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
         for kind in ("single", "composition"):
             c = checks[kind]
             if c["n"]:
-                print(f"caption checks on held-out {kind} prompts (n = {c['n']}): generated {c['generated']:.2f}, "
-                      f"real {c['ground_truth']:.2f}")
+                ranked = (f", LaMP's pick of {checks['samples']} {c['ranked']:.2f} (one of them passes: "
+                          f"{c['any_sample']:.2f})" if c.get("ranked") is not None else "")
+                print(f"caption checks on held-out {kind} prompts (n = {c['n']}): generated {c['generated']:.2f}"
+                      f"{ranked}, real {c['ground_truth']:.2f}")
     _write_json(args.json_path, {**report.figures, "weights": str(trained.weights)})
     return 0
 

@@ -342,17 +342,38 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
     return T2MReport(figures=figures, repeats=repeats, prompts=prompts)
 
 
+SAMPLE_SEED_STRIDE = 100_000  # seed offset of a prompt's k-th sample in `caption_check_rates`
+
+
+def lamp_match(lamp, motion: torch.Tensor, frames: torch.Tensor, texts: Sequence[str]) -> np.ndarray:
+    """Per row, the cosine of LaMP's pooled motion embedding of motion (B, T, D) (normalised
+    features, `frames` (B,) real) to its text's: the score generation ranks samples by
+    (backend.engine, `rank`)."""
+    device = next(lamp.model.parameters()).device
+    tokens = lamp.encoder(motion.to(device=device, dtype=torch.float32), frames.to(device))
+    pooled = lamp.model.encode_motion(tokens.features, tokens.lengths).pooled
+    return (pooled * lamp.model.encode_text(list(texts)).to(pooled.dtype)).sum(dim=-1).float().cpu().numpy()
+
+
 @torch.no_grad()
 def caption_check_rates(trained, reader, source_ids: Sequence[str], *, seed: int = 0, batch_size: int = 32,
-                        **options) -> dict:
+                        samples: int = 1, **options) -> dict:
     """Generate each listed clip's first caption at the clip's length, recover joints and judge the
     motion with the caption checkers; the same for the real clip as reference. Captions the grammar
     does not read are counted apart. Single actions and compositions (several clauses) are reported
-    separately: {single: {generated, ground_truth, n}, composition: {...}, not_applicable}."""
+    separately: {single: {generated, ground_truth, n}, composition: {...}, not_applicable}.
+
+    With `samples` K > 1 each prompt also gets K - 1 more samples (seeds `SAMPLE_SEED_STRIDE` apart;
+    the first is the one `generated` judges), and each kind adds `ranked`, the rate of the sample
+    LaMP matches best to the prompt (`lamp_match`, as generation with `rank` orders them), and
+    `any_sample`, the rate at which one of the K passes."""
     from backend.motion.features import joints_from_features
     from training.eval.caption_checks import check_caption, parse_caption
     from training.stages.t2m import generate_motion
 
+    if int(samples) < 1:
+        raise ValueError(f"samples must be >= 1; got {samples}")
+    samples = int(samples)
     wanted = set(source_ids)
     max_frames = trained.model.config.max_tokens * trained.vqvae.config.downsample
     jobs = []
@@ -363,27 +384,36 @@ def caption_check_rates(trained, reader, source_ids: Sequence[str], *, seed: int
                 wanted.discard(clip.source_id)
     skeleton = reader.skeleton
     normalizer = trained.lamp.normalizer
-    counts = {kind: {"generated": 0, "ground_truth": 0, "n": 0} for kind in ("single", "composition")}
+    figures = ("generated", "ground_truth") + (("ranked", "any_sample") if samples > 1 else ())
+    counts = {kind: {**dict.fromkeys(figures, 0), "n": 0} for kind in ("single", "composition")}
     not_applicable = 0
     for start in range(0, len(jobs), batch_size):
         chunk = jobs[start:start + batch_size]
-        out = generate_motion(trained, [text for _, text, _ in chunk], [frames for _, _, frames in chunk],
-                              [seed + start + i for i in range(len(chunk))], **options)
+        texts = [text for _, text, _ in chunk] * samples  # row k * len(chunk) + i: sample k of prompt i
+        frames = [length for _, _, length in chunk] * samples
+        seeds = [seed + start + i + k * SAMPLE_SEED_STRIDE for k in range(samples) for i in range(len(chunk))]
+        out = generate_motion(trained, texts, frames, seeds, **options)
         motion = out.motion.float().cpu().numpy()
-        for row, (clip, text, frames) in enumerate(chunk):
+        match = (lamp_match(trained.lamp, out.motion, out.frames, texts).reshape(samples, len(chunk))
+                 if samples > 1 else None)
+        for row, (clip, text, length) in enumerate(chunk):
             claims = parse_caption(text)
             if not claims:
                 not_applicable += 1
                 continue
             kind = "single" if len(claims) == 1 else "composition"
-            generated = joints_from_features(normalizer.denormalize(motion[row, :frames]), skeleton)
-            real = reader.joints(clip)[:frames]
+            passed = [check_caption(joints_from_features(normalizer.denormalize(motion[k * len(chunk) + row, :length]),
+                                                         skeleton), text, skeleton).passed for k in range(samples)]
+            real = reader.joints(clip)[:length]
             counts[kind]["n"] += 1
-            counts[kind]["generated"] += int(check_caption(generated, text, skeleton).passed)
+            counts[kind]["generated"] += int(passed[0])
             counts[kind]["ground_truth"] += int(check_caption(real, text, skeleton).passed)
-    rates = {kind: {"generated": c["generated"] / c["n"] if c["n"] else None,
-                    "ground_truth": c["ground_truth"] / c["n"] if c["n"] else None, "n": c["n"]}
+            if match is not None:
+                counts[kind]["ranked"] += int(passed[int(np.argmax(match[:, row]))])  # ties: the earlier sample
+                counts[kind]["any_sample"] += int(any(passed))
+    rates = {kind: {**{name: c[name] / c["n"] if c["n"] else None for name in figures}, "n": c["n"]}
              for kind, c in counts.items()}
+    rates["samples"] = samples
     rates["not_applicable"] = not_applicable
     rates["missing"] = sorted(wanted)
     return rates
