@@ -196,6 +196,13 @@ def generation_seeds(draw_seed: int, batch_index: int, count: int) -> list[int]:
     return [1_000_003 * draw_seed + batch_index * BATCH + i for i in range(count)]
 
 
+def pooled_motion_embedding(lamp, motion: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+    """Normalised features (B, T, D) with `frames` (B,) real -> LaMP's pooled motion embeddings (B, E)."""
+    device = next(lamp.model.parameters()).device
+    tokens = lamp.encoder(motion.to(device=device, dtype=torch.float32), frames.to(device))
+    return lamp.model.encode_motion(tokens.features, tokens.lengths).pooled
+
+
 @torch.no_grad()
 def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max_prompts: int | None = None,
                  guidance: float | None = None, iterations: int | None = None, attention: str | None = None,
@@ -225,8 +232,7 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
     say = progress or (lambda message: None)
 
     def embed_motion(motion: torch.Tensor, frames: torch.Tensor) -> np.ndarray:
-        tokens = lamp.encoder(motion.to(device), frames.to(device))
-        return lamp.model.encode_motion(tokens.features, tokens.lengths).pooled.float().cpu().numpy()
+        return pooled_motion_embedding(lamp, motion, frames).float().cpu().numpy()
 
     def embed_text(texts: list[str]) -> np.ndarray:
         return lamp.model.encode_text(texts).float().cpu().numpy()
@@ -349,9 +355,7 @@ def lamp_match(lamp, motion: torch.Tensor, frames: torch.Tensor, texts: Sequence
     """Per row, the cosine of LaMP's pooled motion embedding of motion (B, T, D) (normalised
     features, `frames` (B,) real) to its text's: the score generation ranks samples by
     (backend.engine, `rank`)."""
-    device = next(lamp.model.parameters()).device
-    tokens = lamp.encoder(motion.to(device=device, dtype=torch.float32), frames.to(device))
-    pooled = lamp.model.encode_motion(tokens.features, tokens.lengths).pooled
+    pooled = pooled_motion_embedding(lamp, motion, frames)
     return (pooled * lamp.model.encode_text(list(texts)).to(pooled.dtype)).sum(dim=-1).float().cpu().numpy()
 
 
