@@ -55,6 +55,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from backend.models.dropout import Dropout, dropout as fast_dropout
 from backend.models.numerals import COUNT_FEATURES, count_features
 
 CONDITION_MODES = ("pooled", "queries")
@@ -277,14 +278,16 @@ class SelfAttention(nn.Module):
     def forward(self, x: torch.Tensor, mask: torch.Tensor, keep_probs: bool = False):
         q, k, v = self._heads(x)
         dropout = self.dropout if self.training else 0.0
-        if keep_probs:  # the explicit path, for inspecting the attention weights
+        # The explicit path also in training with dropout: there SDPA takes its math path on the CPU
+        # anyway, with torch's per-element mask, which `backend.models.dropout` draws more cheaply.
+        if keep_probs or (dropout > 0 and x.device.type == "cpu"):
             scores = (q @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
             probs = scores.masked_fill(~mask[:, None], float("-inf")).softmax(dim=-1)
-            y = F.dropout(probs, dropout, self.training) @ v
+            y = fast_dropout(probs, dropout, self.training) @ v
         else:
             probs = None
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None], dropout_p=dropout)
-        return self._merge(y), probs
+        return self._merge(y), (probs if keep_probs else None)
 
     def keys_values(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, L, W) -> this layer's keys and values (B, heads, L, W / heads), for a cached prefix."""
@@ -309,8 +312,8 @@ class Block(nn.Module):
         self.norm2 = nn.LayerNorm(config.width)
         hidden = config.ff_multiplier * config.width
         self.mlp = nn.Sequential(nn.Linear(config.width, hidden), nn.GELU(), nn.Linear(hidden, config.width),
-                                 nn.Dropout(config.dropout))
-        self.dropout = nn.Dropout(config.dropout)
+                                 Dropout(config.dropout))
+        self.dropout = Dropout(config.dropout)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor, keep_probs: bool = False):
         attended, probs = self.attention(self.norm1(x), mask, keep_probs)
@@ -352,7 +355,7 @@ class MaskedTokenTransformer(nn.Module):
         if config.count_tokens:
             self.count_projection = nn.Sequential(nn.Linear(COUNT_FEATURES, w), nn.GELU(), nn.Linear(w, w))
             self.count_padding = nn.Parameter(torch.zeros(1, 1, w))
-        self.input_dropout = nn.Dropout(config.dropout)
+        self.input_dropout = Dropout(config.dropout)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.layers))
         self.final_norm = nn.LayerNorm(w)
         self.head = nn.Linear(w, config.num_codes)

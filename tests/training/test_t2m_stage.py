@@ -221,7 +221,9 @@ def test_resume_continues_bit_exactly(stage, tmp_path):
     def request(out, steps, resume=False):
         return T2MRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"], out_dir=out,
                              max_steps=steps, resume=resume, progress=False,
-                             overrides={**TINY_T2M, "train.checkpoint_every": 3, "length.steps": 5})
+                             # with dropout: its masks come from the generator the checkpoints keep
+                             overrides={**TINY_T2M, "model.dropout": 0.1, "train.checkpoint_every": 3,
+                                        "length.steps": 5})
 
     train_t2m(request(tmp_path / "straight", 6))
     train_t2m(request(tmp_path / "resumed", 3))
@@ -468,3 +470,52 @@ def test_the_guidance_chosen_on_val_becomes_the_default_of_the_run_and_its_bundl
     assert "tune the model on its own report" in capsys.readouterr().err
     assert main(["guidance", *common, "--values", "1,x"]) == 2
     assert "numbers separated by commas" in capsys.readouterr().err
+
+
+def test_crop_codes_encode_each_crop_once_and_give_the_encoders_codes(stage):
+    from training.data import HumanML3DReader, collate_text_motion
+    from training.data.datasets import TextMotionDataset
+    from training.stages.lamp import load_lamp_run
+    from training.stages.t2m import CropCodes
+
+    lamp = load_lamp_run(stage["lamp"], "cpu", vq_dir=str(stage["vq"]))
+    encoded: list[int] = []
+
+    class CountingEncoder:
+        downsample = lamp.encoder.downsample
+
+        def __call__(self, motion, lengths):
+            encoded.append(motion.shape[0])
+            return lamp.encoder(motion, lengths)
+
+    reader = HumanML3DReader(stage["data"])
+    dataset = TextMotionDataset(reader, "train", normalizer=lamp.normalizer, seed=0)
+    items = [dataset[i] for i in range(6)]
+    clip = dataset.clips[0]
+    first = items[0]
+    expected = lamp.normalizer.normalize(reader.features(clip)[first["offset"]:first["offset"] + first["length"]])
+    assert torch.allclose(first["motion"][:first["length"]], torch.as_tensor(expected, dtype=torch.float32))
+
+    crop_codes = CropCodes(CountingEncoder())
+    batch = collate_text_motion(items)
+    codes, lengths = crop_codes(batch)
+    direct = lamp.encoder(batch["motion"], batch["lengths"])
+    assert torch.equal(codes, direct.codes) and torch.equal(lengths, direct.lengths)
+    assert encoded == [6] and len(crop_codes) == 6
+
+    # The same crops in another order and padding, plus one crop of another epoch: only that one is encoded.
+    dataset.set_epoch(1)
+    moved = next(item for item in (dataset[i] for i in range(len(dataset)))
+                 if (item["id"], item["offset"], item["length"]) not in
+                 {(old["id"], old["offset"], old["length"]) for old in items})
+    mixed = collate_text_motion([items[4], moved, items[1]])
+    codes, lengths = crop_codes(mixed)
+    assert encoded == [6, 1]
+    direct = lamp.encoder(mixed["motion"], mixed["lengths"])
+    assert torch.equal(codes, direct.codes) and torch.equal(lengths, direct.lengths)
+
+    # A batch that does not name its crops is encoded whole, every time.
+    del mixed["offsets"]
+    crop_codes(mixed)
+    crop_codes(mixed)
+    assert encoded == [6, 1, 3, 3]

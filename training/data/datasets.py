@@ -60,17 +60,20 @@ class _ClipDataset(Dataset):
         return np.random.default_rng([self.seed, self.epoch, index])
 
     def _motion_item(self, clip: Clip, offset: int, length: int) -> dict:
-        return self._padded_item(self.reader.features(clip)[offset:offset + length], clip.id, clip.source_id)
+        return self._padded_item(self.reader.features(clip)[offset:offset + length], clip.id, clip.source_id, offset)
 
-    def _padded_item(self, features: np.ndarray, item_id: str, source_id: str) -> dict:
-        """Raw feature frames (L, D) -> the item: normalised, padded to `pad_to`, with its mask."""
+    def _padded_item(self, features: np.ndarray, item_id: str, source_id: str, offset: int = 0) -> dict:
+        """Raw feature frames (L, D) -> the item: normalised, padded to `pad_to`, with its mask; `offset`
+        is the first frame of the features within the item's source (so id, offset and length name a
+        crop)."""
         length = features.shape[0]
         normalised = np.asarray(self.normalizer.normalize(features), dtype=np.float32)
         motion = torch.zeros(self.pad_to, normalised.shape[1], dtype=torch.float32)
         motion[:length] = torch.from_numpy(normalised)
         mask = torch.zeros(self.pad_to, dtype=torch.bool)
         mask[:length] = True
-        return {"motion": motion, "mask": mask, "length": length, "id": item_id, "source_id": source_id}
+        return {"motion": motion, "mask": mask, "length": length, "id": item_id, "source_id": source_id,
+                "offset": int(offset)}
 
 
 class MotionWindowDataset(_ClipDataset):
@@ -213,7 +216,8 @@ def _round_up(value: int, unit: int) -> int:
 def collate_motion(items: Sequence[dict], pad_to: int | None = None) -> dict:
     """Stack items, trimming padding to the longest item (rounded up to 4) or padding to `pad_to`.
 
-    Returns motion (B, L, D) float, mask (B, L) bool, lengths (B,) long, ids / source_ids: list[str].
+    Returns motion (B, L, D) float, mask (B, L) bool, lengths (B,) long, ids / source_ids: list[str],
+    and offsets: list[int] (each item's first frame within its source) when every item has one.
     """
     if not items:
         raise ValueError("cannot collate an empty batch")
@@ -237,6 +241,8 @@ def collate_motion(items: Sequence[dict], pad_to: int | None = None) -> dict:
     }
     if all("source_id" in item for item in items):
         batch["source_ids"] = [item["source_id"] for item in items]
+    if all("offset" in item for item in items):
+        batch["offsets"] = [int(item["offset"]) for item in items]
     return batch
 
 

@@ -7,11 +7,11 @@ frozen LaMP model's text condition; then a length estimator on LaMP text feature
     inpaint_motion(trained, texts, motion, keep_frames, seeds=None, ...) -> GeneratedMotion
 
 Both frozen models are loaded from their runs (the LaMP run's loader checks that its VQ weights are
-the ones it was trained with). Codes come from the VQ encoder on each random crop; LaMP's text
-conditions depend only on the caption, so they are computed once per caption and cached
-(`ConditionCache`). The run's config.json records the VQ and LaMP runs and the SHA-256 of the weights
-used. After the transformer, a small classifier over token counts is trained on the LaMP text
-embeddings of the training captions and their counts (backend.models.length_estimator;
+the ones it was trained with). Codes come from the VQ encoder on each random crop, each crop encoded
+once (`CropCodes`); LaMP's text conditions depend only on the caption, so they are computed once per
+caption and cached (`ConditionCache`). The run's config.json records the VQ and LaMP runs and the
+SHA-256 of the weights used. After the transformer, a small classifier over token counts is trained
+on the LaMP text embeddings of the training captions and their counts (backend.models.length_estimator;
 length_estimator.safetensors + length_estimator.json, with its test error next to that of
 predicting the training mean).
 """
@@ -166,14 +166,53 @@ def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> T2MPre
 # ConditionCache (captions -> cached prepared conditions) lives in backend.generation, shared with serving.
 
 
+class CropCodes:
+    """The frozen VQ encoder's codes of training crops, each crop encoded once.
+
+    A crop is named by its item id, first frame and length (the batch's `ids`, `offsets`, `lengths`),
+    and its codes never change: the encoder is frozen and masks the padding at every level, so they
+    do not depend on the rest of the batch. The crops of the embedded corpus are a few tens of
+    thousands, so after the first epochs a step no longer runs the encoder (about 60 of 640 ms of a
+    small-preset step on 2 cores). A batch without `offsets` is encoded whole, every time."""
+
+    def __init__(self, encoder):
+        self.encoder = encoder
+        self._codes: dict[tuple[str, int, int], torch.Tensor] = {}
+
+    def __len__(self) -> int:
+        return len(self._codes)
+
+    def __call__(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """(codes (B, N) long, -1 past each length; token lengths (B,)) of the batch's crops."""
+        motion, lengths = batch["motion"], batch["lengths"]
+        if "offsets" not in batch:
+            tokens = self.encoder(motion, lengths)
+            return tokens.codes, tokens.lengths
+        keys = list(zip(batch["ids"], batch["offsets"], lengths.tolist()))
+        missing = list({key: row for row, key in enumerate(keys) if key not in self._codes}.values())
+        if missing:
+            rows = torch.tensor(missing)
+            tokens = self.encoder(motion[rows], lengths[rows])
+            for row, codes, count in zip(missing, tokens.codes.cpu(), tokens.lengths.tolist()):
+                self._codes[keys[row]] = codes[:count].to(torch.int32).clone()
+        num_tokens = motion.shape[1] // self.encoder.downsample
+        out = torch.full((len(keys), num_tokens), -1, dtype=torch.long)
+        for row, key in enumerate(keys):
+            codes = self._codes[key]
+            out[row, :codes.shape[0]] = codes
+        token_lengths = (out >= 0).sum(dim=1)
+        return out.to(motion.device), token_lengths.to(motion.device)
+
+
 def make_step_fn(encoder, conditions: ConditionCache):
-    """The trainer's step: VQ codes of the crops, cached conditions, the masked-token loss."""
+    """The trainer's step: VQ codes of the crops (`CropCodes`), cached conditions, the masked-token loss."""
+    crop_codes = CropCodes(encoder)
 
     def step(model, batch: dict, device: torch.device, step: int):
-        tokens = encoder(batch["motion"], batch["lengths"])
+        codes, lengths = crop_codes(batch)
         condition = conditions(batch["texts"], device)
         config = unwrap_model(model).config
-        result = masked_token_loss(model, config, tokens.codes, tokens.lengths, condition)
+        result = masked_token_loss(model, config, codes, lengths, condition)
         return result.loss, {"accuracy": result.accuracy, "masked_tokens": result.masked_tokens.float()}
 
     return step
