@@ -36,14 +36,18 @@ from backend.models.t2m import MaskedTokenTransformer, masked_token_loss  # noqa
 FRAMES = 196
 
 
-def median_seconds(run, repeats: int) -> float:
-    run()  # warm-up
-    times = []
+def median_seconds(*runs, repeats: int) -> list[float]:
+    """Median seconds of each run, the runs taken in turn so that a slower spell of the machine
+    falls on all of them alike."""
+    for run in runs:
+        run()  # warm-up
+    times: list[list[float]] = [[] for _ in runs]
     for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for run, measured in zip(runs, times):
+            start = time.perf_counter()
+            run()
+            measured.append(time.perf_counter() - start)
+    return [statistics.median(measured) for measured in times]
 
 
 def dropout_shapes(config, batch: int) -> list[tuple[int, ...]]:
@@ -54,14 +58,14 @@ def dropout_shapes(config, batch: int) -> list[tuple[int, ...]]:
     return [rows] + [(batch, config.heads, length, length), rows, rows] * config.layers
 
 
-def time_dropouts(shapes, p: float, function, repeats: int) -> float:
+def dropout_pass(shapes, p: float, function):
     inputs = [torch.randn(shape, requires_grad=True) for shape in shapes]
 
     def run():
         total = sum(function(x, p).sum() for x in inputs)
         total.backward()
 
-    return median_seconds(run, repeats)
+    return run
 
 
 def main() -> None:
@@ -87,8 +91,8 @@ def main() -> None:
           f"sequence {config.prefix_length} + {config.max_tokens}; {args.threads} threads")
 
     shapes = dropout_shapes(config, batch)
-    torch_s = time_dropouts(shapes, config.dropout, lambda x, p: F.dropout(x, p, True), args.repeats)
-    ours_s = time_dropouts(shapes, config.dropout, cheap_dropout, args.repeats)
+    torch_s, ours_s = median_seconds(dropout_pass(shapes, config.dropout, lambda x, p: F.dropout(x, p, True)),
+                                     dropout_pass(shapes, config.dropout, cheap_dropout), repeats=args.repeats)
     print(f"dropout of one step ({len(shapes)} calls, fwd + bwd): torch {torch_s * 1e3:.1f} ms, "
           f"backend.models.dropout {ours_s * 1e3:.1f} ms, ratio {torch_s / ours_s:.2f}x")
 
@@ -99,8 +103,8 @@ def main() -> None:
     crops = {"motion": motion, "lengths": lengths, "ids": [f"clip{i}" for i in range(batch)], "offsets": [0] * batch}
     crop_codes = CropCodes(encoder)
     crop_codes(crops)
-    encode_s = median_seconds(lambda: encoder(motion, lengths), args.repeats)
-    cached_s = median_seconds(lambda: crop_codes(crops), args.repeats)
+    encode_s, cached_s = median_seconds(lambda: encoder(motion, lengths), lambda: crop_codes(crops),
+                                        repeats=args.repeats)
     print(f"VQ codes of {batch} crops: encoder {encode_s * 1e3:.1f} ms, CropCodes (held) {cached_s * 1e3:.2f} ms, "
           f"ratio {encode_s / cached_s:.0f}x")
 
@@ -116,8 +120,7 @@ def main() -> None:
         masked_token_loss(model, config, codes, token_lengths, condition).loss.backward()
         optimizer.step()
 
-    warm_s = median_seconds(lambda: step(False), args.repeats)
-    cold_s = median_seconds(lambda: step(True), args.repeats)
+    warm_s, cold_s = median_seconds(lambda: step(False), lambda: step(True), repeats=args.repeats)
     print(f"training step: {warm_s * 1e3:.0f} ms with the crops held, {cold_s * 1e3:.0f} ms encoding them, "
           f"ratio {cold_s / warm_s:.2f}x; {preset.train.total_steps} steps at the held rate: "
           f"{preset.train.total_steps * warm_s / 60:.0f} min")

@@ -35,11 +35,17 @@ def commands(bundle: str, m2t_run: str | None) -> dict[str, list[str]]:
         caption += ["--run", m2t_run or bundle]
     return {
         "t2m": ["benchmarks/bench_t2m.py", "--bundle", bundle],
+        "t2m_train_step": ["benchmarks/bench_t2m_train_step.py", "--bundle", bundle],
         "caption": caption,
         "library": ["benchmarks/bench_library.py", "--bundle", bundle],
         "http": ["benchmarks/bench_http.py", "--bundle", bundle],
         "rig": ["benchmarks/bench_rig.py"],
     }
+
+
+def shown_path(part: str) -> str:
+    """A path inside the repository as the report shows it: relative to the repository root."""
+    return os.path.relpath(part, ROOT) if part.startswith(str(ROOT) + os.sep) else part
 
 
 def cpu_name() -> str:
@@ -83,7 +89,7 @@ def main() -> int:
         except subprocess.TimeoutExpired as expired:
             partial = expired.stdout.decode(errors="replace") if isinstance(expired.stdout, bytes) else expired.stdout
             done = subprocess.CompletedProcess(command, 124, partial or "", f"timed out after {args.timeout:g} s")
-        results[name] = {"command": " ".join(["python", *command]), "returncode": done.returncode,
+        results[name] = {"command": " ".join(["python", *map(shown_path, command)]), "returncode": done.returncode,
                          "measured": time.strftime("%Y-%m-%d"), "machine": machine,
                          "seconds": round(time.monotonic() - start, 1),
                          "output": done.stdout.strip() if done.returncode == 0 else (done.stdout + done.stderr).strip()}

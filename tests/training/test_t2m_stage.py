@@ -424,6 +424,20 @@ def test_a_run_conditioned_on_the_caption_token_states_trains_and_generates(stag
                                 overrides={**TINY_T2M, "model.text_tokens": 10_000}))
 
 
+def test_guidance_within_the_best_ones_interval_ties_and_ties_go_to_the_smaller_value():
+    from training.eval.guidance import pick_guidance
+
+    # the small preset's T2M on val (5 repeats): a = 1 lowest, a = 0 inside its interval
+    rows = [{"guidance": 0.0, "fid": [0.0459, 0.0010]}, {"guidance": 1.0, "fid": [0.0446, 0.0023]},
+            {"guidance": 2.0, "fid": [0.0446, 0.0020]}, {"guidance": 4.0, "fid": [0.0463, 0.0029]}]
+    assert pick_guidance(rows) == 0.0
+    rows[0]["fid"] = [0.0470, 0.0010]  # now outside: the lowest wins, and of equal ones the smaller
+    assert pick_guidance(rows) == 1.0
+    assert pick_guidance([{"guidance": 4.0, "fid": [0.05, 0.0]}, {"guidance": 2.0, "fid": [0.06, 0.0]}]) == 4.0
+    with pytest.raises(ValueError, match="no guidance"):
+        pick_guidance([])
+
+
 def test_the_guidance_chosen_on_val_becomes_the_default_of_the_run_and_its_bundle(stage, tmp_path, capsys):
     import shutil
 
@@ -439,7 +453,10 @@ def test_the_guidance_chosen_on_val_becomes_the_default_of_the_run_and_its_bundl
     record = json.loads((run / "guidance.json").read_text())
     fids = {row["guidance"]: row["fid"][0] for row in record["rows"]}
     assert set(fids) == {0.0, 3.0} and record["split"] == "val"
-    assert record["guidance"] == min(fids, key=lambda value: (fids[value], value))
+    best = min(fids, key=lambda value: (fids[value], value))
+    tied = [row["guidance"] for row in record["rows"]
+            if row["fid"][0] <= fids[best] + next(r["fid"][1] for r in record["rows"] if r["guidance"] == best)]
+    assert record["guidance"] == min(tied)
     assert json.loads((tmp_path / "figures.json").read_text())["guidance"] == record["guidance"]
 
     # what it changes: the default of generation, which now equals asking for the chosen value

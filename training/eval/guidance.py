@@ -4,8 +4,11 @@ backend/guidance_choice.py for why and for the file it writes).
 Every candidate a is measured by `evaluate_t2m` on the same prompt draws with the same generation
 seeds, so the figures differ only by the guidance. The criterion is the lowest FID under the run's
 LaMP evaluator: the figure of the paper's Table 1 that compares whole distributions, and one that
-exists for any dataset (the caption checkers only read the embedded corpus's captions). Ties go to
-the smaller a, the cheaper and less distorting choice.
+exists for any dataset (the caption checkers only read the embedded corpus's captions). A smaller
+a whose mean FID lies within the best one's 95% interval ties with it, and ties go to the smaller
+a: the less distorting choice, and at a = 0 the cheaper one (one transformer pass per iteration
+instead of two, about half the decoding time), which a difference the repeats cannot resolve
+should not buy.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from typing import Callable, Sequence
 from backend.guidance_choice import GUIDANCE_FILE
 from training.infra.files import atomic_write_json, sha256_file
 
-CRITERION = "lowest FID (LaMP evaluator)"
+CRITERION = "lowest FID (LaMP evaluator); the smallest a within its 95% interval"
 
 
 def parse_guidance_values(text: str) -> list[float]:
@@ -52,9 +55,18 @@ def choose_guidance(trained, dataset, values: Sequence[float], *, repeats: int =
         rows.append({"guidance": float(value), **{name: generated.get(name) for name in ("fid", "top3", "mm_dist")}})
         prompts = report.prompts
         say(f"guidance {value:g}: FID {generated['fid'][0]:.4f}")
-    best = min(rows, key=lambda row: (row["fid"][0], row["guidance"]))
-    return {"guidance": best["guidance"], "criterion": CRITERION, "rows": rows, "repeats": repeats,
+    return {"guidance": pick_guidance(rows), "criterion": CRITERION, "rows": rows, "repeats": repeats,
             "prompts": prompts, "seed": seed}
+
+
+def pick_guidance(rows: Sequence[dict]) -> float:
+    """CRITERION over rows [{guidance, fid: [mean, 95% half-width]}]: the smallest guidance whose mean
+    FID is at most the lowest mean plus that row's half-width."""
+    if not rows:
+        raise ValueError("no guidance values were measured")
+    best = min(rows, key=lambda row: (row["fid"][0], row["guidance"]))
+    bound = best["fid"][0] + best["fid"][1]
+    return min(row["guidance"] for row in rows if row["fid"][0] <= bound)
 
 
 def write_guidance_choice(run_dir: str | os.PathLike, weights: str | os.PathLike, split: str, choice: dict) -> dict:

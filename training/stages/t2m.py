@@ -97,17 +97,17 @@ PRESETS: dict[str, T2MPreset] = {
     # 1,600 synthetic two-clip compositions join train (training.data.compose, never in a held-out
     # order): on the earlier bundle's VQ and LaMP, held-out compositions pass 39% -> 52% of the
     # caption checks (2 seeds, n = 304), test top-3 0.984 and FID 0.039 unchanged.
-    # 7,000 steps, not 3,000: on the same VQ and LaMP, held-out singles 51.9% -> 60.3% (5,000) ->
-    # 62.8% and compositions 48.9% -> 59.4% -> 66.7% of the caption checks (3 seeds x 204 prompts);
-    # the 3,000-step run's claps were damped (wrists closing to 0.3-0.6 shoulder widths, real 0.2),
-    # so neighbouring claps merged even on training prompts. 78 minutes on this 2-core machine in
-    # fp32; about 52 with native bf16 (5,000 steps: 63 and 37).
+    # 5,000 steps at lr 1e-3: against 3,000 at 5e-4 held-out singles 51.9% -> 72.4% and compositions
+    # 48.9% -> 62.7% of the caption checks (3 seeds x 204 prompts); the 3,000-step run's claps were
+    # damped (wrists closing to 0.3-0.6 shoulder widths, real 0.2), so neighbouring claps merged even
+    # on training prompts. 7,000 steps at 5e-4 (the previous bundle's) gave 65.4% / 67.8% in 78
+    # minutes; this schedule trades 5 points of compositions for 7 of singles and 29% of the steps.
     "small": T2MPreset(
         name="small",
         model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32,
                         positions_from_end=True),
         train=TrainConfig(
-            batch_size=64, lr=5e-4, total_steps=7000, warmup_steps=200, schedule="cosine", min_lr_ratio=0.05,
+            batch_size=64, lr=1e-3, total_steps=5000, warmup_steps=200, schedule="cosine", min_lr_ratio=0.05,
             weight_decay=0.01, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=500, log_every=25,
             precision="bf16",
         ),
