@@ -32,6 +32,7 @@ import torch.nn.functional as F  # noqa: E402
 
 from backend.models.dropout import dropout as cheap_dropout  # noqa: E402
 from backend.models.t2m import MaskedTokenTransformer, masked_token_loss  # noqa: E402
+from training.infra.device import autocast, uses_bf16  # noqa: E402
 
 FRAMES = 196
 
@@ -112,16 +113,21 @@ def main() -> None:
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     condition = torch.randn(batch, config.prefix_length, config.condition_dim)  # as ConditionCache gives it
 
+    device = torch.device("cpu")
+
     def step(cold: bool):
         if cold:
             encoder(motion, lengths)
         codes, token_lengths = crop_codes(crops)
         optimizer.zero_grad(set_to_none=True)
-        masked_token_loss(model, config, codes, token_lengths, condition).loss.backward()
+        with autocast(device, preset.train.precision):  # as the trainer runs the forward pass
+            loss = masked_token_loss(model, config, codes, token_lengths, condition).loss
+        loss.backward()
         optimizer.step()
 
     warm_s, cold_s = median_seconds(lambda: step(False), lambda: step(True), repeats=args.repeats)
-    print(f"training step: {warm_s * 1e3:.0f} ms with the crops held, {cold_s * 1e3:.0f} ms encoding them, "
+    precision = "bf16" if uses_bf16(device, preset.train.precision) else "fp32"
+    print(f"training step ({precision}): {warm_s * 1e3:.0f} ms with the crops held, {cold_s * 1e3:.0f} ms encoding them, "
           f"ratio {cold_s / warm_s:.2f}x; {preset.train.total_steps} steps at the held rate: "
           f"{preset.train.total_steps * warm_s / 60:.0f} min")
 

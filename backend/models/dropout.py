@@ -4,8 +4,8 @@ On the CPU torch draws one random number per element for a dropout mask (`bernou
 an element on 2 cores): a quarter of a small T2M training step went there. Here one 64-bit draw
 from torch's generator gives four 16-bit lanes, and a lane keeps its element when it lies at or
 above p x 2^16: the same Bernoulli(1 - p) keep mask, with p rounded to a multiple of 2^-16, drawn
-from the same (seeded, checkpointed) generator. Other devices use torch's own dropout, which is
-fast there.
+from the same (seeded, checkpointed) generator: the same distribution as torch's mask, not the
+same draws. Other devices use torch's own dropout, which is fast there.
 """
 
 from __future__ import annotations
@@ -32,15 +32,20 @@ def keep_mask(shape: torch.Size | tuple[int, ...], p: float, *, dtype: torch.dty
               device: torch.device | str = "cpu", generator: torch.Generator | None = None) -> torch.Tensor:
     """A dropout mask of `shape`: 1 / (1 - p) where an element is kept (probability 1 - p), else 0."""
     p = _check_probability(p)
+    dropped_lanes = round(p * (1 << _LANE_BITS))  # of the 2^16 lane values, those that drop
+    if dropped_lanes == 1 << _LANE_BITS:
+        if p == 1.0:
+            return torch.zeros(shape, dtype=dtype, device=device)
+        # p within 2^-17 of 1, which 16-bit lanes cannot tell from 1
+        return torch.empty(shape, dtype=dtype, device=device).bernoulli_(1.0 - p, generator=generator) / (1.0 - p)
     count = math.prod(shape)
     draws = -(-count // _LANES_PER_DRAW)
     bits = torch.randint(-(1 << 63), (1 << 63) - 1, (draws,), dtype=torch.int64, device=device,
                          generator=generator)
     lanes = bits.view(torch.int16)[:count].view(shape)
-    threshold = _LANE_LOW + round(p * (1 << _LANE_BITS))
-    kept = lanes >= threshold if threshold <= -_LANE_LOW - 1 else torch.zeros(shape, dtype=torch.bool, device=device)
-    scale = 1.0 / (1.0 - p) if p < 1.0 else 0.0
-    return kept.to(dtype) * scale
+    # the scale of the probability the lanes realise, so that the mask's mean is exactly 1
+    scale = (1 << _LANE_BITS) / ((1 << _LANE_BITS) - dropped_lanes)
+    return (lanes >= _LANE_LOW + dropped_lanes).to(dtype) * scale
 
 
 def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:

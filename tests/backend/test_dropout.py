@@ -18,12 +18,28 @@ def test_the_mask_drops_a_fraction_p_and_scales_the_rest_to_keep_the_mean(p):
     assert abs(mask.mean().item() - 1.0) < 0.005
 
 
-def test_lanes_of_one_draw_are_independent_of_each_other():
-    # Four 16-bit lanes per 64-bit draw: neighbouring elements must not drop together.
+def test_the_four_lanes_of_a_draw_drop_independently_and_alike():
+    # Four 16-bit lanes per 64-bit draw: each lane must drop at p, and no two lanes of a draw together
+    # more often than chance.
     torch.manual_seed(1)
-    dropped = (keep_mask((4_000_000,), 0.5) == 0).float().view(-1, 4)
-    both = (dropped[:, 0] * dropped[:, 1]).mean().item()
-    assert abs(both - 0.25) < 0.002
+    p = 0.3
+    dropped = (keep_mask((4_000_000,), p) == 0).float().view(-1, 4)
+    for lane in range(4):
+        assert abs(dropped[:, lane].mean().item() - p) < 0.003
+    for first in range(4):
+        for second in range(first + 1, 4):
+            assert abs((dropped[:, first] * dropped[:, second]).mean().item() - p * p) < 0.002
+
+
+def test_the_mean_is_exactly_kept_for_a_p_the_lanes_round_and_near_one():
+    torch.manual_seed(2)
+    mask = keep_mask((2_000_000,), 0.123456789)
+    assert abs(mask.mean().item() - 1.0) < 0.004
+    # near 1: the lanes round p (0.99999 -> 65535 of 65536) and the scale follows; within 2^-17 of 1
+    # torch's own mask takes over (about 31 of 8M kept), so the mean is still 1, never 0
+    for near_one, bound in ((0.99999, 0.4), (1 - 2**-18, 0.7)):
+        assert abs(keep_mask((8_000_000,), near_one).mean().item() - 1.0) < bound
+    assert torch.all(keep_mask((10,), 1.0) == 0)
 
 
 def test_the_mask_is_seeded_by_torchs_generator():
@@ -63,9 +79,10 @@ def test_a_probability_outside_zero_one_is_refused(p):
         keep_mask((2, 2), p)
 
 
-def test_t2m_attention_dropout_averages_to_the_attention_without_it():
+def test_t2m_attention_dropout_averages_to_the_attention_without_it(monkeypatch):
     # In training with dropout the T2M's attention takes the explicit path with this mask; over many
     # masks its output must average to the eval output (which takes torch's SDPA).
+    import backend.models.t2m as t2m
     from backend.models.t2m import SelfAttention
 
     torch.manual_seed(0)
@@ -74,7 +91,14 @@ def test_t2m_attention_dropout_averages_to_the_attention_without_it():
     mask = torch.ones(2, 6, 6, dtype=torch.bool).tril()
     with torch.no_grad():
         expected, _ = attention.eval()(x, mask)
+
+        def no_sdpa(*args, **kwargs):
+            raise AssertionError("training with dropout on the CPU must not take SDPA")
+
+        monkeypatch.setattr(t2m.F, "scaled_dot_product_attention", no_sdpa)
         attention.train()
         samples = torch.stack([attention(x, mask)[0] for _ in range(4000)])
     assert not torch.allclose(samples[0], expected, atol=1e-3)  # dropout is on in training
-    assert torch.allclose(samples.mean(0), expected, atol=0.02)
+    error = (samples.mean(0) - expected).abs()
+    standard_error = samples.std(0) / 4000 ** 0.5
+    assert torch.all(error < 5 * standard_error + 1e-6), (error / standard_error).max()

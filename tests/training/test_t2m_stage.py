@@ -453,10 +453,9 @@ def test_the_guidance_chosen_on_val_becomes_the_default_of_the_run_and_its_bundl
     record = json.loads((run / "guidance.json").read_text())
     fids = {row["guidance"]: row["fid"][0] for row in record["rows"]}
     assert set(fids) == {0.0, 3.0} and record["split"] == "val"
-    best = min(fids, key=lambda value: (fids[value], value))
-    tied = [row["guidance"] for row in record["rows"]
-            if row["fid"][0] <= fids[best] + next(r["fid"][1] for r in record["rows"] if r["guidance"] == best)]
-    assert record["guidance"] == min(tied)
+    from training.eval.guidance import pick_guidance
+
+    assert record["guidance"] == pick_guidance(record["rows"])
     assert json.loads((tmp_path / "figures.json").read_text())["guidance"] == record["guidance"]
 
     # what it changes: the default of generation, which now equals asking for the chosen value

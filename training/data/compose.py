@@ -191,6 +191,6 @@ class ComposedTextMotionDataset(TextMotionDataset):
         if slot not in self._retimed_cache:
             self._retimed_cache[slot] = retimed_features(self.reader, retiming)
         caption = retiming.clip.captions[int(self._rng(index).integers(len(retiming.clip.captions)))]
-        item = self._padded_item(self._retimed_cache[slot], f"{retiming.clip.id}@{retiming.speed:.3f}",
+        item = self._padded_item(self._retimed_cache[slot], f"{retiming.clip.id}@{retiming.speed:.3f}#{slot}",
                                  retiming.clip.source_id)
         return {**item, "text": caption.text, "tokens": list(caption.tokens)}

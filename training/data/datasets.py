@@ -64,7 +64,7 @@ class _ClipDataset(Dataset):
 
     def _padded_item(self, features: np.ndarray, item_id: str, source_id: str, offset: int = 0) -> dict:
         """Raw feature frames (L, D) -> the item: normalised, padded to `pad_to`, with its mask; `offset`
-        is the first frame of the features within the item's source (so id, offset and length name a
+        is the first frame of the features within the item's clip (so id, offset and length name a
         crop)."""
         length = features.shape[0]
         normalised = np.asarray(self.normalizer.normalize(features), dtype=np.float32)
@@ -217,7 +217,7 @@ def collate_motion(items: Sequence[dict], pad_to: int | None = None) -> dict:
     """Stack items, trimming padding to the longest item (rounded up to 4) or padding to `pad_to`.
 
     Returns motion (B, L, D) float, mask (B, L) bool, lengths (B,) long, ids / source_ids: list[str],
-    and offsets: list[int] (each item's first frame within its source) when every item has one.
+    and offsets: list[int] (each item's first frame within its clip) when every item has one.
     """
     if not items:
         raise ValueError("cannot collate an empty batch")

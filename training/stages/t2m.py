@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
+import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
@@ -97,11 +98,11 @@ PRESETS: dict[str, T2MPreset] = {
     # 1,600 synthetic two-clip compositions join train (training.data.compose, never in a held-out
     # order): on the earlier bundle's VQ and LaMP, held-out compositions pass 39% -> 52% of the
     # caption checks (2 seeds, n = 304), test top-3 0.984 and FID 0.039 unchanged.
-    # 5,000 steps at lr 1e-3: against 3,000 at 5e-4 held-out singles 51.9% -> 72.4% and compositions
-    # 48.9% -> 62.7% of the caption checks (3 seeds x 204 prompts); the 3,000-step run's claps were
-    # damped (wrists closing to 0.3-0.6 shoulder widths, real 0.2), so neighbouring claps merged even
-    # on training prompts. 7,000 steps at 5e-4 (the previous bundle's) gave 65.4% / 67.8% in 78
-    # minutes; this schedule trades 5 points of compositions for 7 of singles and 29% of the steps.
+    # 5,000 steps at lr 1e-3: against 3,000 at 5e-4 held-out singles 51.9% -> 69.2% and compositions
+    # 48.9% -> 63.8% of the caption checks (3 seeds x 204 prompts, the bundle's run); the 3,000-step
+    # run's claps were damped (wrists closing to 0.3-0.6 shoulder widths, real 0.2), so neighbouring
+    # claps merged even on training prompts. 7,000 steps at 5e-4 (the previous bundle's) gave 65.4% /
+    # 67.8% in 78 minutes; this schedule trades 4 points of compositions for 4 of singles, in 44.
     "small": T2MPreset(
         name="small",
         model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32,
@@ -169,15 +170,17 @@ def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> T2MPre
 class CropCodes:
     """The frozen VQ encoder's codes of training crops, each crop encoded once.
 
-    A crop is named by its item id, first frame and length (the batch's `ids`, `offsets`, `lengths`),
-    and its codes never change: the encoder is frozen and masks the padding at every level, so they
-    do not depend on the rest of the batch. The crops of the embedded corpus are a few tens of
-    thousands, so after the first epochs a step no longer runs the encoder (about 60 of 640 ms of a
-    small-preset step on 2 cores). A batch without `offsets` is encoded whole, every time."""
+    A crop is named by its item id, first frame within the clip and length (the batch's `ids`,
+    `offsets`, `lengths`), and its codes never change: the encoder is frozen and masks the padding
+    at every level, so they do not depend on the rest of the batch. The embedded corpus has about
+    23,000 crops, so after the first epochs a step no longer runs the encoder (70-110 ms of a
+    450-660 ms small-preset step on 2 cores); HumanML3D's clips (up to 199 frames, about 12 crops
+    each) make about 300,000, some 40 MB as int16 arrays. A batch without `offsets` is encoded whole,
+    every time."""
 
     def __init__(self, encoder):
         self.encoder = encoder
-        self._codes: dict[tuple[str, int, int], torch.Tensor] = {}
+        self._codes: dict[tuple[str, int, int], np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self._codes)
@@ -193,15 +196,15 @@ class CropCodes:
         if missing:
             rows = torch.tensor(missing)
             tokens = self.encoder(motion[rows], lengths[rows])
-            for row, codes, count in zip(missing, tokens.codes.cpu(), tokens.lengths.tolist()):
-                self._codes[keys[row]] = codes[:count].to(torch.int32).clone()
-        num_tokens = motion.shape[1] // self.encoder.downsample
-        out = torch.full((len(keys), num_tokens), -1, dtype=torch.long)
+            for row, codes, count in zip(missing, tokens.codes.cpu().numpy(), tokens.lengths.tolist()):
+                self._codes[keys[row]] = codes[:count].astype(np.int16 if codes.max(initial=0) < 2**15 else np.int32)
+        num_tokens = -(-motion.shape[1] // self.encoder.downsample)  # as the encoder pads
+        out = np.full((len(keys), num_tokens), -1, dtype=np.int64)
         for row, key in enumerate(keys):
             codes = self._codes[key]
             out[row, :codes.shape[0]] = codes
-        token_lengths = (out >= 0).sum(dim=1)
-        return out.to(motion.device), token_lengths.to(motion.device)
+        codes = torch.from_numpy(out)
+        return codes.to(motion.device), (codes >= 0).sum(dim=1).to(motion.device)
 
 
 def make_step_fn(encoder, conditions: ConditionCache):
