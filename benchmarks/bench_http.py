@@ -23,7 +23,6 @@ import argparse
 import base64
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -35,6 +34,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 sys.path.insert(0, str(REPO))
+
+from timing import interleaved_medians  # noqa: E402  (benchmarks/, the script's folder)
 
 SIZES = {  # T2M widths and depths of the training presets (training/stages/t2m.py), on the tiny VQ and LaMP
     "tiny": None,
@@ -79,20 +80,6 @@ def generated_joints(base: str, token: str, body: dict):
         return np.stack([np.frombuffer(base64.b64decode(s["joints"]), dtype="<f4").reshape(s["shape"])
                          for s in answer["samples"]])
     return np.asarray([s["joints"] for s in answer["samples"]], dtype=np.float32)
-
-
-def interleaved_medians(functions, repeats: int) -> list[float]:
-    """Median seconds of each function, called in turn `repeats` times (after one warm-up each), so
-    that a shared machine's load changes hit all of them alike."""
-    for function in functions:
-        function()
-    times = [[] for _ in functions]
-    for _ in range(repeats):
-        for function, record in zip(functions, times):
-            start = time.perf_counter()
-            function()
-            record.append(time.perf_counter() - start)
-    return [statistics.median(t) for t in times]
 
 
 def throughput(base: str, token: str, clients: int, requests: int, frames: int) -> float:

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_t2m_train_step.py [--bundle models/default] [--threads 2] [--repeats 9]
 
-Three comparisons, each the median over repeats, in one run:
+Three comparisons, each the median over repeats taken in turn, in one run:
   * the step's dropout calls (input, attention probabilities, residuals and feed-forward of every
     layer, at the step's shapes), forward and backward: torch's `F.dropout` against
     `backend.models.dropout.dropout`;
@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -34,21 +32,9 @@ from backend.models.dropout import dropout as cheap_dropout  # noqa: E402
 from backend.models.t2m import MaskedTokenTransformer, masked_token_loss  # noqa: E402
 from training.infra.device import autocast, uses_bf16  # noqa: E402
 
+from timing import interleaved_medians  # noqa: E402  (benchmarks/, the script's folder)
+
 FRAMES = 196
-
-
-def median_seconds(*runs, repeats: int) -> list[float]:
-    """Median seconds of each run, the runs taken in turn so that a slower spell of the machine
-    falls on all of them alike."""
-    for run in runs:
-        run()  # warm-up
-    times: list[list[float]] = [[] for _ in runs]
-    for _ in range(repeats):
-        for run, measured in zip(runs, times):
-            start = time.perf_counter()
-            run()
-            measured.append(time.perf_counter() - start)
-    return [statistics.median(measured) for measured in times]
 
 
 def dropout_shapes(config, batch: int) -> list[tuple[int, ...]]:
@@ -92,8 +78,8 @@ def main() -> None:
           f"sequence {config.prefix_length} + {config.max_tokens}; {args.threads} threads")
 
     shapes = dropout_shapes(config, batch)
-    torch_s, ours_s = median_seconds(dropout_pass(shapes, config.dropout, lambda x, p: F.dropout(x, p, True)),
-                                     dropout_pass(shapes, config.dropout, cheap_dropout), repeats=args.repeats)
+    torch_s, ours_s = interleaved_medians([dropout_pass(shapes, config.dropout, lambda x, p: F.dropout(x, p, True)),
+                                           dropout_pass(shapes, config.dropout, cheap_dropout)], args.repeats)
     print(f"dropout of one step ({len(shapes)} calls, fwd + bwd): torch {torch_s * 1e3:.1f} ms, "
           f"backend.models.dropout {ours_s * 1e3:.1f} ms, ratio {torch_s / ours_s:.2f}x")
 
@@ -104,8 +90,7 @@ def main() -> None:
     crops = {"motion": motion, "lengths": lengths, "ids": [f"clip{i}" for i in range(batch)], "offsets": [0] * batch}
     crop_codes = CropCodes(encoder)
     crop_codes(crops)
-    encode_s, cached_s = median_seconds(lambda: encoder(motion, lengths), lambda: crop_codes(crops),
-                                        repeats=args.repeats)
+    encode_s, cached_s = interleaved_medians([lambda: encoder(motion, lengths), lambda: crop_codes(crops)], args.repeats)
     print(f"VQ codes of {batch} crops: encoder {encode_s * 1e3:.1f} ms, CropCodes (held) {cached_s * 1e3:.2f} ms, "
           f"ratio {encode_s / cached_s:.0f}x")
 
@@ -125,7 +110,7 @@ def main() -> None:
         loss.backward()
         optimizer.step()
 
-    warm_s, cold_s = median_seconds(lambda: step(False), lambda: step(True), repeats=args.repeats)
+    warm_s, cold_s = interleaved_medians([lambda: step(False), lambda: step(True)], args.repeats)
     precision = "bf16" if uses_bf16(device, preset.train.precision) else "fp32"
     print(f"training step ({precision}): {warm_s * 1e3:.0f} ms with the crops held, {cold_s * 1e3:.0f} ms encoding them, "
           f"ratio {cold_s / warm_s:.2f}x; {preset.train.total_steps} steps at the held rate: "
