@@ -53,6 +53,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from backend.models.dropout import Dropout
 from backend.models.lamp import max_over_queries_similarity
 from backend.models.llm import load_llm
 
@@ -243,6 +244,14 @@ class Captioner(nn.Module):
             self.llm = get_peft_model(llm, lora)
         except ValueError as error:  # e.g. no module called q_proj in this architecture
             raise ValueError(f"cannot put LoRA on {list(config.lora_targets)} of this LLM: {error}") from None
+        # peft's LoRA dropout is torch's, whose CPU mask cost 5.5% of a small preset's step; ours
+        # draws the same Bernoulli mask for a fraction of that (backend/models/dropout.py)
+        for module in self.llm.modules():
+            masks = getattr(module, "lora_dropout", None)
+            if isinstance(masks, nn.ModuleDict):
+                for adapter, mask in list(masks.items()):
+                    if isinstance(mask, nn.Dropout):
+                        masks[adapter] = Dropout(mask.p)
         for name, param in self.named_parameters():
             param.requires_grad_(is_trained_tensor(name))
         self._trained = tuple(name for name, param in self.named_parameters() if param.requires_grad)

@@ -56,6 +56,22 @@ def test_only_projection_and_lora_train_and_base_stays_identical(llm_folder):
     assert set(captioner.state_dict()) == set(trainable)
 
 
+def test_lora_dropout_draws_the_cheap_cpu_mask_at_the_configured_rate(llm_folder):
+    from backend.models.dropout import Dropout
+
+    captioner = _captioner(llm_folder)
+    masks = [mask for module in captioner.llm.modules()
+             if isinstance(getattr(module, "lora_dropout", None), torch.nn.ModuleDict)
+             for mask in module.lora_dropout.values()]
+    assert masks and all(isinstance(mask, Dropout) and mask.p == captioner.config.lora_dropout for mask in masks)
+    captioner.train()
+    ones = torch.ones(64, 1000)
+    dropped = float((masks[0](ones) == 0).float().mean())
+    assert abs(dropped - captioner.config.lora_dropout) < 0.005
+    captioner.eval()
+    assert torch.equal(masks[0](ones), ones)
+
+
 def test_loss_counts_caption_and_eos_tokens_only(llm_folder):
     captioner = _captioner(llm_folder).eval()
     queries = torch.randn(2, 4, 16, generator=torch.Generator().manual_seed(2))
