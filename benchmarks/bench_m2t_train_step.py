@@ -45,11 +45,6 @@ CAPTIONS = [
 ]
 
 
-def lora_dropouts(captioner) -> list[tuple[nn.ModuleDict, str]]:
-    return [(module.lora_dropout, adapter) for module in captioner.llm.modules()
-            if isinstance(getattr(module, "lora_dropout", None), nn.ModuleDict) for adapter in module.lora_dropout]
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bundle", default="models/default")
@@ -59,7 +54,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     from backend.bundle import load_bundle
-    from backend.models.m2t import CaptionerInputs, M2TConfig, build_captioner
+    from backend.models.m2t import CaptionerInputs, M2TConfig, build_captioner, lora_dropout_slots
     from training.stages.m2t import PRESETS
 
     bundle = load_bundle(args.bundle)
@@ -74,7 +69,7 @@ def main() -> None:
     tokens = torch.randn(batch, config.max_motion_tokens, config.motion_dim)
     tokens = tokens * (torch.arange(config.max_motion_tokens)[None, :, None] < lengths[:, None, None])
     inputs = CaptionerInputs(torch.randn(batch, config.num_queries, config.query_dim), tokens, lengths)
-    slots = lora_dropouts(captioner)
+    slots = lora_dropout_slots(captioner.llm)
     sequence = config.num_queries + config.motion_prefix_tokens + captioner.tokenize_targets(captions)[0].shape[1]
     width = captioner.llm.get_input_embeddings().embedding_dim
     print(f"small preset: batch {batch}, sequence {sequence} ({config.num_queries} queries + "

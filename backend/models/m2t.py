@@ -213,6 +213,13 @@ def is_trained_tensor(name: str) -> bool:
     return name.startswith(("projection.", "motion_projection.")) or name == "motion_padding" or ".lora_" in name
 
 
+def lora_dropout_slots(model: nn.Module) -> list[tuple[nn.ModuleDict, str]]:
+    """(peft's `lora_dropout` ModuleDict, adapter name) of every LoRA layer in `model`: where each
+    layer keeps the dropout applied to its input."""
+    return [(module.lora_dropout, adapter) for module in model.modules()
+            if isinstance(getattr(module, "lora_dropout", None), nn.ModuleDict) for adapter in module.lora_dropout]
+
+
 def motion_projector(width: int, embedding_width: int, layers: int) -> nn.Sequential:
     """LayerNorm, then `layers` Linear layers with GELU between them; the hidden width is the LLM's."""
     modules: list[nn.Module] = [nn.LayerNorm(width), nn.Linear(width, embedding_width)]
@@ -244,14 +251,11 @@ class Captioner(nn.Module):
             self.llm = get_peft_model(llm, lora)
         except ValueError as error:  # e.g. no module called q_proj in this architecture
             raise ValueError(f"cannot put LoRA on {list(config.lora_targets)} of this LLM: {error}") from None
-        # peft's LoRA dropout is torch's, whose CPU mask cost 5.5% of a small preset's step; ours
-        # draws the same Bernoulli mask for a fraction of that (backend/models/dropout.py)
-        for module in self.llm.modules():
-            masks = getattr(module, "lora_dropout", None)
-            if isinstance(masks, nn.ModuleDict):
-                for adapter, mask in list(masks.items()):
-                    if isinstance(mask, nn.Dropout):
-                        masks[adapter] = Dropout(mask.p)
+        # peft's LoRA dropout is torch's; ours draws the same Bernoulli mask for less on the CPU
+        # (backend/models/dropout.py; benchmarks/bench_m2t_train_step.py measures the step)
+        for masks, adapter in lora_dropout_slots(self.llm):
+            if isinstance(masks[adapter], nn.Dropout):
+                masks[adapter] = Dropout(masks[adapter].p)
         for name, param in self.named_parameters():
             param.requires_grad_(is_trained_tensor(name))
         self._trained = tuple(name for name, param in self.named_parameters() if param.requires_grad)

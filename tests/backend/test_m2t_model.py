@@ -58,11 +58,10 @@ def test_only_projection_and_lora_train_and_base_stays_identical(llm_folder):
 
 def test_lora_dropout_draws_the_cheap_cpu_mask_at_the_configured_rate(llm_folder):
     from backend.models.dropout import Dropout
+    from backend.models.m2t import lora_dropout_slots
 
     captioner = _captioner(llm_folder)
-    masks = [mask for module in captioner.llm.modules()
-             if isinstance(getattr(module, "lora_dropout", None), torch.nn.ModuleDict)
-             for mask in module.lora_dropout.values()]
+    masks = [slots[adapter] for slots, adapter in lora_dropout_slots(captioner.llm)]
     assert masks and all(isinstance(mask, Dropout) and mask.p == captioner.config.lora_dropout for mask in masks)
     captioner.train()
     ones = torch.ones(64, 1000)
