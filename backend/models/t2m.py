@@ -248,7 +248,7 @@ def top_k_filter(logits: torch.Tensor, k: int) -> torch.Tensor:
     """Logits outside each row's top k become -inf."""
     if k >= logits.shape[-1]:
         return logits
-    threshold = logits.topk(k, dim=-1).values[..., -1:]
+    threshold = logits.topk(k, dim=-1, sorted=False).values.amin(dim=-1, keepdim=True)  # unsorted: faster on the CPU
     return logits.masked_fill(logits < threshold, float("-inf"))
 
 
@@ -536,24 +536,28 @@ class MaskedTokenTransformer(nn.Module):
         num_free = free.sum(dim=1)
         masked = free.clone()
 
-        # Every sample's noise for all iterations in one draw from its own generator (a fixed shape,
-        # so a sample's draws do not depend on the rest of the batch), transformed in one batched op.
-        noise = _gumbel(torch.stack([
+        # Every sample's uniforms for all iterations in one draw from its own generator (a fixed
+        # shape, so a sample's draws do not depend on the rest of the batch). Each code has its own
+        # noise, so logits that differ in the last bits (a sample alone or in a batch, in bf16)
+        # still draw the same code.
+        uniform = torch.stack([
             torch.rand((iterations, c.max_tokens, c.num_codes), generator=generator, device=generator.device)
             for generator in generators
-        ]).to(device))[:, :, :num_tokens]  # (B, iterations, N, K)
+        ]).to(device)[:, :, :num_tokens]  # (B, iterations, N, K)
         was_training = self.training
         self.eval()
         try:
             cache = self.prefix_cache(condition, guidance)
             for step in range(iterations):
                 logits = self.guided_after_prefix(tokens, lengths, cache, guidance, attention).float()  # (B, N, K)
-                probs = logits.softmax(dim=-1)
-                filtered = top_k_filter(logits / temperature, top_k)
-                sampled = (filtered + noise[:, step]).argmax(dim=-1)
-                tokens = torch.where(masked, sampled, tokens)
-                confidence = probs.gather(-1, sampled[..., None])[..., 0]
-                confidence = confidence.masked_fill(~masked, float("inf"))
+                # Only the masked positions are drawn (fewer at every step); the others keep their
+                # tokens and never compete for re-masking.
+                rows = logits[masked]  # (M, K)
+                scores = top_k_filter(rows / temperature, top_k) + _gumbel(uniform[:, step][masked])
+                sampled = scores.argmax(dim=-1)
+                tokens = tokens.masked_scatter(masked, sampled)
+                chosen_probability = rows.softmax(dim=-1).gather(-1, sampled[:, None])[:, 0]
+                confidence = torch.full(tokens.shape, float("inf"), device=device).masked_scatter(masked, chosen_probability)
                 # How many stay masked after this step: the cosine schedule of the free tokens.
                 ratio = math.cos(0.5 * math.pi * (step + 1) / iterations)
                 remaining = torch.round(num_free.float() * ratio).long() if step + 1 < iterations else torch.zeros_like(num_free)
