@@ -78,17 +78,20 @@ class M2TPreset:
     oversample_long_captions: bool = False
     # Synthetic two-clip compositions added to train, each with up to two joined captions
     # (training.data.compose); never in a held-out order. Beyond the paper. The small preset takes
-    # 1,000: on the earlier bundle's LaMP, 1,250 steps, family/side 71.5% -> 77.0% reranked
-    # (n = 200), 71.7% -> 74.1% greedy (n = 290).
+    # 2,000: on the earlier bundle's LaMP, 1,250 steps, none -> 1,000 lifted family/side 71.5% ->
+    # 77.0% reranked (n = 200), 71.7% -> 74.1% greedy (n = 290); on the bundle's LaMP, 1,000 ->
+    # 2,000 lifted it 79.0% -> 81.5% reranked (three-action clips 10 -> 13 of 36, two-action 82 ->
+    # 84 of 98; val 92 -> 93 of 104) and lowered greedy 75.5% -> 73.1%.
     compositions: int = 0
 
 
 PRESETS: dict[str, M2TPreset] = {
-    # CPU-sized: SmolLM2-135M-Instruct (packaged), batch 8, about 1.6 passes over the corpus's 6.4k
-    # (clip, caption) pairs. The prefix holds the VQ tokens in windows of 2 behind the queries
-    # (M2TConfig.motion_token_stride; 49 + 25 soft tokens): on held-out two-action clips the
-    # captions then name the right families far more often. Under bf16 autocast (on a CPU with
-    # native bf16; fp32 elsewhere) a step takes ~2.5 s on 2 cores: 1,250 steps in about 52 minutes.
+    # CPU-sized: SmolLM2-135M-Instruct (packaged), batch 8, about one pass over the 10.4k (clip,
+    # caption) pairs (6.4k of the corpus, 4k of compositions). The prefix holds the VQ tokens in
+    # windows of 2 behind the queries (M2TConfig.motion_token_stride; 49 + 25 soft tokens): on
+    # held-out two-action clips the captions then name the right families far more often. Under
+    # bf16 autocast (on a CPU with native bf16; fp32 elsewhere) a step took ~2.5 s on 2 cores of an
+    # AMX CPU: 1,250 steps in about 52 minutes; 59.3 minutes in fp32 on an Intel Xeon without bf16.
     # (1,400 steps scored no better on the test split: 73% family/side, reranked, against 74%.
     # Every VQ token through a two-layer projector, 1,150 steps, scored 75% reranked / 72% greedy,
     # but captioned generated 4 s walks as jogging, 3 times in 4: not adopted.)
@@ -106,7 +109,7 @@ PRESETS: dict[str, M2TPreset] = {
             weight_decay=0.01, betas=(0.9, 0.999), grad_clip=1.0, checkpoint_every=100, log_every=10,
             precision="bf16",
         ),
-        compositions=1000,
+        compositions=2000,
     ),
     # The paper's: OPT-2.7b with LoRA (r 16, alpha 32, dropout 0.05 on q_proj / v_proj); the weights
     # are not packaged: pass --llm with a local Hugging Face folder (nothing is downloaded).
