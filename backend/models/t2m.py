@@ -252,6 +252,21 @@ def top_k_filter(logits: torch.Tensor, k: int) -> torch.Tensor:
     return logits.masked_fill(logits < threshold, float("-inf"))
 
 
+def top_k_noisy_argmax(logits: torch.Tensor, noise: torch.Tensor, k: int) -> torch.Tensor:
+    """Per row, argmax(top_k_filter(logits, k) + noise), the same index, without a top-k of every row.
+
+    The unfiltered argmax is the answer whenever it lies in the row's top k (fewer than k logits
+    strictly above it: exactly the entries that `top_k_filter` keeps); only the other rows, a few
+    percent of a trained model's at the Gumbel noise of sampling, go through the top-k."""
+    sampled = (logits + noise).argmax(dim=-1)
+    if k >= logits.shape[-1]:
+        return sampled
+    outside = (logits > logits.gather(-1, sampled[:, None])).sum(dim=-1) >= k
+    if bool(outside.any()):
+        sampled[outside] = (top_k_filter(logits[outside], k) + noise[outside]).argmax(dim=-1)
+    return sampled
+
+
 # ----------------------------------------------------------------------------------------------
 # The transformer
 # ----------------------------------------------------------------------------------------------
@@ -294,12 +309,19 @@ class SelfAttention(nn.Module):
         _, k, v = self._heads(x)
         return k, v
 
-    def attend_after(self, x: torch.Tensor, prefix: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor):
+    def attend_after(self, x: torch.Tensor, prefix: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor,
+                     wanted: torch.Tensor | None = None) -> torch.Tensor:
         """The rows x (B, N, W) attending to [cached prefix keys/values; their own], under `mask`
-        (B, N, C + N): the rows of the full sequence after the prefix, in eval mode."""
+        (B, N, C + N) bool, or additive (B, 1, N, C + N) as `mask_after_prefix` gives it: the rows of the full
+        sequence after the prefix, in eval mode. With `wanted` (B, N) bool only those rows come
+        out, (M, W) in the order of `x[wanted]`: the output projection runs on them alone."""
         q, k, v = self._heads(x)
         k, v = torch.cat([prefix[0], k], dim=2), torch.cat([prefix[1], v], dim=2)
-        return self._merge(F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None]))
+        mask = mask[:, None] if mask.dtype == torch.bool else mask.to(q.dtype)  # an additive mask in q's dtype
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        if wanted is None:
+            return self._merge(y)
+        return self.out(y.transpose(1, 2)[wanted].flatten(1))  # (M, heads, W / heads) -> (M, W)
 
 
 class Block(nn.Module):
@@ -320,9 +342,12 @@ class Block(nn.Module):
         x = x + self.dropout(attended)
         return x + self.mlp(self.norm2(x)), probs
 
-    def forward_after(self, x: torch.Tensor, prefix: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor):
-        """`forward` for the rows after a cached prefix (see `SelfAttention.attend_after`), eval mode."""
-        x = x + self.attention.attend_after(self.norm1(x), prefix, mask)
+    def forward_after(self, x: torch.Tensor, prefix: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor,
+                      wanted: torch.Tensor | None = None) -> torch.Tensor:
+        """`forward` for the rows after a cached prefix (see `SelfAttention.attend_after`), eval
+        mode; with `wanted` only those rows, (M, W), leave the block."""
+        attended = self.attention.attend_after(self.norm1(x), prefix, mask, wanted)
+        x = (x if wanted is None else x[wanted]) + attended
         return x + self.mlp(self.norm2(x))
 
 
@@ -478,20 +503,39 @@ class MaskedTokenTransformer(nn.Module):
             x, _ = block(x, sees_itself)
         return cache
 
+    def mask_after_prefix(self, lengths: torch.Tensor, num_tokens: int, guidance: float, attention: str,
+                          dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """The code rows' attention mask for `guided_after_prefix`, built once per generation: additive
+        (0 or -inf) of shape (B or 2B, 1, N, C + N), which SDPA on the CPU takes faster than a bool one."""
+        if guidance != 0:
+            lengths = lengths.repeat(2)
+        prefix = self.config.prefix_length
+        visible = attention_mask(lengths, num_tokens, prefix, attention)[:, None, prefix:]
+        return torch.zeros(visible.shape, dtype=dtype, device=lengths.device).masked_fill_(~visible, float("-inf"))
+
     @torch.no_grad()
     def guided_after_prefix(self, tokens: torch.Tensor, lengths: torch.Tensor,
-                            cache: list[tuple[torch.Tensor, torch.Tensor]], guidance: float, attention: str) -> torch.Tensor:
-        """`guided` on a `prefix_cache`: logits (B, N, K) under eq. 4's guidance."""
+                            cache: list[tuple[torch.Tensor, torch.Tensor]], guidance: float, attention: str,
+                            wanted: torch.Tensor | None = None, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """`guided` on a `prefix_cache`: logits (B, N, K) under eq. 4's guidance. With `wanted` (B, N)
+        bool, only the logits of those positions, (M, K) in the order of `logits[wanted]`: the last
+        block past its attention and the head run on those rows alone. `mask`: `mask_after_prefix`'s
+        (built here when not given)."""
         batch, num_tokens = tokens.shape
         if guidance != 0:
-            tokens, lengths = tokens.repeat(2, 1), lengths.repeat(2)
-        x = self._embed_codes(tokens, lengths)
-        prefix = self.config.prefix_length
-        mask = attention_mask(lengths, num_tokens, prefix, attention)[:, prefix:]
-        for block, layer_cache in zip(self.blocks, cache):
-            x = block.forward_after(x, layer_cache, mask)
+            tokens = tokens.repeat(2, 1)
+            wanted = None if wanted is None else wanted.repeat(2, 1)
+        if mask is None:
+            mask = self.mask_after_prefix(lengths, num_tokens, guidance, attention)
+        x = self._embed_codes(tokens, lengths.repeat(2) if guidance != 0 else lengths)
+        last = len(self.blocks) - 1
+        for index, (block, layer_cache) in enumerate(zip(self.blocks, cache)):
+            x = block.forward_after(x, layer_cache, mask, wanted if index == last else None)
         logits = self.head(self.final_norm(x)).float()  # eq. 4's difference in fp32 under bf16 autocast too
-        return guided_logits(logits[:batch], logits[batch:], guidance) if guidance != 0 else logits
+        if guidance == 0:
+            return logits
+        half = logits.shape[0] // 2  # conditional rows (or samples) first, then the unconditional ones
+        return guided_logits(logits[:half], logits[half:], guidance)
 
     @torch.no_grad()
     def generate(self, condition: torch.Tensor, lengths: torch.Tensor, generators: Sequence[torch.Generator],
@@ -548,13 +592,12 @@ class MaskedTokenTransformer(nn.Module):
         self.eval()
         try:
             cache = self.prefix_cache(condition, guidance)
+            mask = self.mask_after_prefix(lengths, num_tokens, guidance, attention)
             for step in range(iterations):
-                logits = self.guided_after_prefix(tokens, lengths, cache, guidance, attention).float()  # (B, N, K)
-                # Only the masked positions are drawn (fewer at every step); the others keep their
-                # tokens and never compete for re-masking.
-                rows = logits[masked]  # (M, K)
-                scores = top_k_filter(rows / temperature, top_k) + _gumbel(uniform[:, step][masked])
-                sampled = scores.argmax(dim=-1)
+                # Only the masked positions are predicted and drawn (fewer at every step); the others
+                # keep their tokens and never compete for re-masking.
+                rows = self.guided_after_prefix(tokens, lengths, cache, guidance, attention, masked, mask).float()  # (M, K)
+                sampled = top_k_noisy_argmax(rows / temperature, _gumbel(uniform[:, step][masked]), top_k)
                 tokens = tokens.masked_scatter(masked, sampled)
                 chosen_probability = rows.softmax(dim=-1).gather(-1, sampled[:, None])[:, 0]
                 confidence = torch.full(tokens.shape, float("inf"), device=device).masked_scatter(masked, chosen_probability)

@@ -21,6 +21,7 @@ from backend.models.t2m import (
     mask_counts,
     masked_token_loss,
     top_k_filter,
+    top_k_noisy_argmax,
 )
 from backend.models.numerals import count_features
 
@@ -249,6 +250,15 @@ def test_the_cached_prefix_gives_the_full_sequence_logits(attention, guidance, p
         cached = model.guided_after_prefix(tokens, lengths, model.prefix_cache(condition, guidance), guidance, attention)
     real = torch.arange(10)[None] < lengths[:, None]
     assert torch.allclose(cached[real], full[real], atol=1e-5)
+    # only the wanted rows, in the order of logits[wanted], with the mask built once beforehand
+    wanted = real & (torch.rand(3, 10, generator=torch.Generator().manual_seed(1)) < 0.5)
+    wanted[0, 0] = True
+    mask = model.mask_after_prefix(lengths, 10, guidance, attention)
+    with torch.no_grad():
+        rows = model.guided_after_prefix(tokens, lengths, model.prefix_cache(condition, guidance), guidance, attention,
+                                         wanted, mask)
+    assert rows.shape == (int(wanted.sum()), model.config.num_codes)
+    assert torch.allclose(rows, full[wanted], atol=1e-5)
 
 
 def test_guidance_formula():
@@ -269,6 +279,20 @@ def test_top_k_filter_keeps_k():
     kept = torch.isfinite(top_k_filter(logits, 10))
     assert kept.sum(-1).tolist() == [10] * 4
     assert torch.equal(kept, logits >= logits.topk(10, -1).values[:, -1:])
+
+
+@pytest.mark.parametrize("k", [1, 5, 40])
+def test_top_k_noisy_argmax_is_the_argmax_of_the_filtered_logits(k):
+    generator = torch.Generator().manual_seed(k)
+    logits = torch.randn(500, 40, generator=generator) * 2
+    logits[:50, :20] = logits[:50, :1]  # ties at the threshold
+    noise = -torch.log(-torch.log(torch.rand(500, 40, generator=generator)))
+    expected = (top_k_filter(logits, k) + noise).argmax(-1)
+    assert torch.equal(top_k_noisy_argmax(logits, noise, k), expected)
+    if k < 40:  # the fallback rows were exercised: the unfiltered argmax lies outside the top k for some
+        unfiltered = (logits + noise).argmax(-1)
+        assert bool((unfiltered != expected).any())
+    assert top_k_noisy_argmax(logits[:0], noise[:0], k).shape == (0,)
 
 
 @pytest.mark.parametrize("attention", ["bidirectional", "causal"])
