@@ -2,13 +2,16 @@
 
     .venv/bin/python benchmarks/bench_m2t_train_step.py [--bundle models/default] [--threads 2] [--repeats 5]
 
-Two comparisons, each the median over repeats taken in turn, in one run:
+Three comparisons, each the median over repeats taken in turn, in one run:
   * the step's LoRA dropout calls (the input of every adapted projection, at the step's shape),
     forward and backward: torch's `F.dropout` (what peft's LoRA layers call) against
     `backend.models.dropout.dropout`;
   * the whole training step (forward, backward, AdamW) of the small preset's captioner on the
     packaged SmolLM2, with peft's `nn.Dropout` in the LoRA layers against `backend.models.dropout.Dropout`
-    (what `Captioner` puts there).
+    (what `Captioner` puts there);
+  * the same step with the loss's vocabulary projection through the LLM's own forward (the logits
+    of the last T + 1 positions, sliced: what LLMs that rescale their logits take) against the
+    caption rows gathered first (what `Captioner.loss` does for a plain linear head).
 The inputs are random query outputs and VQ tokens of the bundle's shapes and captions of the
 corpus's typical length; the LoRA and projection weights are fresh (the time does not depend on them).
 """
@@ -106,6 +109,19 @@ def main() -> None:
     precision = "bf16" if uses_bf16(device, preset.train.precision) else "fp32"
     print(f"training step ({precision}): {peft_s * 1e3:.0f} ms with torch's dropout, {cheap_s * 1e3:.0f} ms with "
           f"backend.models.dropout, ratio {peft_s / cheap_s:.3f}x")
+
+    def step_with_head(gathered: bool):
+        run = step_with(Dropout)
+
+        def timed():
+            captioner._head_is_linear = gathered
+            run()
+        return timed
+
+    sliced_s, gathered_s = interleaved_medians([step_with_head(False), step_with_head(True)], args.repeats)
+    captioner._head_is_linear = True
+    print(f"training step ({precision}): {sliced_s * 1e3:.0f} ms with the logits of the last T + 1 positions, "
+          f"{gathered_s * 1e3:.0f} ms with the caption rows gathered, ratio {sliced_s / gathered_s:.3f}x")
 
 
 if __name__ == "__main__":

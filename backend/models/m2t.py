@@ -220,6 +220,22 @@ def lora_dropout_slots(model: nn.Module) -> list[tuple[nn.ModuleDict, str]]:
             if isinstance(getattr(module, "lora_dropout", None), nn.ModuleDict) for adapter in module.lora_dropout]
 
 
+# Config fields of HF causal LMs that change the logits after the output projection (Gemma-2's
+# soft-capping, Cohere's and Granite's scales): those LMs' losses go through their own forward.
+LOGIT_TRANSFORMS = ("final_logit_softcapping", "logit_scale", "logits_scaling")
+
+
+def head_is_linear(llm: nn.Module) -> bool:
+    """Whether `llm`'s logits are its output embeddings applied to its decoder's last hidden states."""
+    try:
+        decoder, head = llm.get_decoder(), llm.get_output_embeddings()
+    except (AttributeError, NotImplementedError):
+        return False
+    config = getattr(llm, "config", None)
+    transformed = any(getattr(config, name, None) not in (None, 1, 1.0) for name in LOGIT_TRANSFORMS)
+    return isinstance(decoder, nn.Module) and decoder is not llm and isinstance(head, nn.Linear) and not transformed
+
+
 def motion_projector(width: int, embedding_width: int, layers: int) -> nn.Sequential:
     """LayerNorm, then `layers` Linear layers with GELU between them; the hidden width is the LLM's."""
     modules: list[nn.Module] = [nn.LayerNorm(width), nn.Linear(width, embedding_width)]
@@ -259,6 +275,7 @@ class Captioner(nn.Module):
         for name, param in self.named_parameters():
             param.requires_grad_(is_trained_tensor(name))
         self._trained = tuple(name for name, param in self.named_parameters() if param.requires_grad)
+        self._head_is_linear = head_is_linear(llm)
         self.lamp = lamp
         if lamp is not None:
             lamp.eval()
@@ -373,14 +390,22 @@ class Captioner(nn.Module):
         tokens = self.llm.get_input_embeddings()(ids)  # (B, T, E)
         embeds = torch.cat([prefix, tokens.to(prefix.dtype)], dim=1)
         attention = torch.cat([torch.ones(prefix.shape[:2], dtype=torch.long, device=self.device), mask.long()], 1)
-        # Only the last T + 1 positions (the prefix's last, then the caption's) predict a caption
-        # token, so only they go through the vocabulary projection: the rest of the prefix would
-        # cost a (B, P, V) logit tensor for no target (a quarter of a SmolLM2 step on the CPU).
-        logits = self.llm(inputs_embeds=embeds, attention_mask=attention, logits_to_keep=ids.shape[1] + 1).logits
-        predicted = logits[:, :-1].float()  # (B, T, V): row t predicts caption token t
-        targets = ids.masked_fill(~mask, -100)
-        loss = nn.functional.cross_entropy(predicted.flatten(0, 1), targets.flatten(), ignore_index=-100)
-        accuracy = (predicted.argmax(-1)[mask] == ids[mask]).float().mean().detach()
+        # Position P - 1 + t predicts caption token t. Only the positions whose next token is a real
+        # caption token go through the vocabulary projection, gathered into one (R, E) matrix: the
+        # prefix and the padding would cost (B, P + T, V) logits for no target, and a slice of
+        # the sequence makes the projection a batched product (on the CPU about a tenth of a
+        # SmolLM2 step for the head alone). LLMs that transform their logits after the head take HF's path.
+        targets = ids[mask]  # (R,)
+        first = prefix.shape[1] - 1
+        if self._head_is_linear:
+            hidden = self.llm.get_base_model().get_decoder()(inputs_embeds=embeds, attention_mask=attention)
+            states = hidden.last_hidden_state[:, first:-1][mask]  # (R, E)
+            predicted = self.llm.get_output_embeddings()(states).float()  # (R, V)
+        else:
+            logits = self.llm(inputs_embeds=embeds, attention_mask=attention, logits_to_keep=ids.shape[1] + 1).logits
+            predicted = logits[:, :-1][mask].float()
+        loss = nn.functional.cross_entropy(predicted, targets)
+        accuracy = (predicted.argmax(-1) == targets).float().mean().detach()
         return loss, accuracy
 
     @torch.no_grad()

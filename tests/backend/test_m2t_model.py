@@ -101,6 +101,28 @@ def test_loss_is_the_cross_entropy_of_the_full_sequence_logits_on_the_caption(ll
     expected = torch.nn.functional.cross_entropy(predicting[mask], ids[mask])
     assert float(loss) == pytest.approx(float(expected), rel=1e-5)
     assert float(accuracy) == pytest.approx(float((predicting[mask].argmax(-1) == ids[mask]).float().mean()))
+    # a Llama's head is its output embeddings on the decoder's states: the loss gathers the rows
+    # itself; the path through the LLM's own forward (for LLMs that rescale logits) agrees
+    assert captioner._head_is_linear
+    captioner._head_is_linear = False
+    with torch.no_grad():
+        through_forward = captioner.loss(queries, captions)
+    assert float(through_forward[0]) == pytest.approx(float(expected), rel=1e-5)
+    assert float(through_forward[1]) == pytest.approx(float(accuracy))
+
+
+def test_llms_that_transform_their_logits_take_their_own_forward(llm_folder):
+    from transformers import AutoModelForCausalLM
+
+    from backend.models.m2t import head_is_linear
+
+    llm = AutoModelForCausalLM.from_pretrained(str(llm_folder))
+    assert head_is_linear(llm)
+    llm.config.final_logit_softcapping = 30.0  # Gemma-2's
+    assert not head_is_linear(llm)
+    llm.config.final_logit_softcapping = None
+    llm.config.logit_scale = 0.0625  # Cohere's
+    assert not head_is_linear(llm)
 
 
 def test_state_dict_round_trip_and_deterministic_decoding(llm_folder, tmp_path):
