@@ -4,12 +4,15 @@
 
 Random motion features and codes stand in for the frozen VQ-VAE's (their cost is not included);
 the captions are corpus-like sentences. Prints the median seconds per step (forward + backward +
-AdamW) for all four objectives and for each one alone.
+AdamW) for all four objectives and for each one alone; then, side by side (steps taken in turn),
+all four with the text generation on the contrastive pass's query keys and values (what the model
+does) against its own full UniLM pass (`LampModel.reuse_contrastive_queries = False`).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import statistics
 import time
@@ -19,6 +22,8 @@ import torch
 from backend.models.lamp import LOSS_NAMES, LampModel
 from training.stages.lamp import resolve_preset
 
+from timing import interleaved_medians  # noqa: E402  (benchmarks/, the script's folder)
+
 CAPTIONS = [
     "a person walks forward four steps and then turns around to the left",
     "someone jumps twice in place",
@@ -27,21 +32,31 @@ CAPTIONS = [
 ]
 
 
-def time_steps(model: LampModel, batch: int, code_dim: int, num_codes: int, repeats: int) -> float:
+def step_function(model: LampModel, batch: int, code_dim: int, num_codes: int):
+    """One training step of `model` (forward, backward, AdamW) on a fixed random batch."""
     texts = [CAPTIONS[i % len(CAPTIONS)] + f" {i}" for i in range(batch)]
     ids, mask = model.tokenize(texts)
     tokens = model.config.num_queries
-    features = torch.randn(batch, tokens, code_dim)
-    lengths = torch.randint(10, tokens + 1, (batch,))
-    codes = torch.randint(0, num_codes, (batch, tokens))
+    generator = torch.Generator().manual_seed(0)
+    features = torch.randn(batch, tokens, code_dim, generator=generator)
+    lengths = torch.randint(10, tokens + 1, (batch,), generator=generator)
+    codes = torch.randint(0, num_codes, (batch, tokens), generator=generator)
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
-    model.train()
-    times = []
-    for _ in range(repeats + 1):  # the first step warms up
-        start = time.perf_counter()
+
+    def step():
+        model.train()
         optimizer.zero_grad(set_to_none=True)
         model(ids, mask, features, lengths, codes).total.backward()
         optimizer.step()
+    return step
+
+
+def time_steps(model: LampModel, batch: int, code_dim: int, num_codes: int, repeats: int) -> float:
+    step = step_function(model, batch, code_dim, num_codes)
+    times = []
+    for _ in range(repeats + 1):  # the first step warms up
+        start = time.perf_counter()
+        step()
         times.append(time.perf_counter() - start)
     return statistics.median(times[1:])
 
@@ -66,6 +81,15 @@ def main() -> None:
         model = LampModel.from_bert(dataclasses.replace(base, **weights))
         seconds = time_steps(model, batch, args.code_dim, args.num_codes, args.repeats)
         print(f"{'+'.join(enabled):>60}: {seconds:.3f} s/step ({1 / seconds:.3f} steps/s)")
+
+    torch.manual_seed(0)
+    reusing = LampModel.from_bert(base)
+    own_pass = copy.deepcopy(reusing)
+    own_pass.reuse_contrastive_queries = False
+    steps = [step_function(model, batch, args.code_dim, args.num_codes) for model in (own_pass, reusing)]
+    own_s, reuse_s = interleaved_medians(steps, args.repeats)
+    print(f"all four, side by side: text generation in its own UniLM pass {own_s:.3f} s/step, on the contrastive "
+          f"pass's queries {reuse_s:.3f} s/step, ratio {own_s / reuse_s:.3f}x")
 
 
 if __name__ == "__main__":

@@ -283,10 +283,17 @@ class Attention(nn.Module):
         return x.view(batch, length, self.heads, hidden // self.heads).transpose(1, 2)
 
     def forward(
-        self, hidden: torch.Tensor, mask: torch.Tensor, context: torch.Tensor | None = None, keep_probs: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        self, hidden: torch.Tensor, mask: torch.Tensor, context: torch.Tensor | None = None, keep_probs: bool = False,
+        before: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, tuple[torch.Tensor, torch.Tensor]]:
+        """-> (output, probabilities when kept, this call's own keys and values (B, heads, Lk, H / heads)).
+        `before`: keys and values computed elsewhere that go in front of this call's own (the mask's
+        first columns), as a text-only pass attends to the queries of an earlier pass."""
         source = hidden if context is None else context
         q, k, v = self._split(self.query(hidden)), self._split(self.key(source)), self._split(self.value(source))
+        own = (k, v)
+        if before is not None:
+            k, v = torch.cat([before[0], k], dim=2), torch.cat([before[1], v], dim=2)
         probs = None
         if keep_probs:  # the explicit computation, to inspect the probabilities
             scores = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])  # (B, heads, Lq, Lk)
@@ -297,7 +304,7 @@ class Attention(nn.Module):
             mixed = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None], dropout_p=dropout)
         mixed = mixed.transpose(1, 2).flatten(2)  # (B, Lq, H)
         out = self.norm(hidden + self.output_dropout(self.dense(mixed)))
-        return out, probs
+        return out, probs, own
 
 
 class FeedForward(nn.Module):
@@ -342,19 +349,24 @@ class QFormerLayer(nn.Module):
         context: torch.Tensor | None,
         context_mask: torch.Tensor | None,
         keep_probs: bool,
-    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        x, self_probs = self.self_attention(x, mask, keep_probs=keep_probs)
+        query_keys_values: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None, tuple[torch.Tensor, torch.Tensor] | None]:
+        """-> (hidden states, self-attention probabilities, cross-attention probabilities, the query
+        positions' self-attention keys and values). `query_keys_values`: for a pass without queries,
+        the keys and values of the queries of an earlier pass, which its text then sees in front."""
+        x, self_probs, (k, v) = self.self_attention(x, mask, keep_probs=keep_probs, before=query_keys_values)
         cross_probs = None
         parts = []
         if num_queries:
             queries = x[:, :num_queries]
             if self.cross_attention is not None and context is not None:
                 cross_mask = context_mask[:, None, :].expand(-1, num_queries, -1)
-                queries, cross_probs = self.cross_attention(queries, cross_mask, context, keep_probs=keep_probs)
+                queries, cross_probs, _ = self.cross_attention(queries, cross_mask, context, keep_probs=keep_probs)
             parts.append(self.query_ffn(queries))
         if x.shape[1] > num_queries:
             parts.append(self.text_ffn(x[:, num_queries:]))
-        return torch.cat(parts, dim=1), self_probs, cross_probs
+        own_queries = (k[:, :, :num_queries], v[:, :, :num_queries]) if num_queries else None
+        return torch.cat(parts, dim=1), self_probs, cross_probs, own_queries
 
 
 class StreamOutput(NamedTuple):
@@ -362,6 +374,9 @@ class StreamOutput(NamedTuple):
     text: torch.Tensor | None  # (B, T, H) final hidden states of the text positions
     self_attention: list[torch.Tensor] | None  # per layer (B, heads, L, L) probabilities
     cross_attention: list[torch.Tensor | None] | None  # per layer (B, heads, Q, S) or None
+    # per layer the query positions' self-attention keys and values (B, heads, Q, H / heads), for a
+    # text-only pass that attends to these queries (`forward_stream(query_keys_values=...)`)
+    query_keys_values: list[tuple[torch.Tensor, torch.Tensor]] | None = None
 
 
 class LampLosses(NamedTuple):
@@ -467,6 +482,9 @@ class LampModel(nn.Module):
         self.config = config
         self.bert_config = bert_config
         self.tokenizer = tokenizer
+        # text generation on the contrastive pass's query keys and values (see `forward`); False
+        # runs its own full UniLM pass, the same loss without dropout (benchmarks/lamp_step.py compares)
+        self.reuse_contrastive_queries = True
         h = bert_config.hidden_size
         eps = bert_config.layer_norm_eps
         init = bert_config.initializer_range
@@ -668,27 +686,41 @@ class LampModel(nn.Module):
         with_queries: bool = True,
         use_dec: bool = False,
         keep_probs: bool = False,
+        query_keys_values: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> StreamOutput:
         """Run the shared transformer over [queries; text] under the boolean self-attention `mask`
-        (B, L, L). `context` (B, S, H) with `context_mask` (B, S) is what the queries cross-attend to."""
+        (B, L, L). `context` (B, S, H) with `context_mask` (B, S) is what the queries cross-attend to.
+
+        `query_keys_values` (a pass's `StreamOutput.query_keys_values`; needs `with_queries=False`):
+        the text attends to those queries' keys and values instead of running queries of its own,
+        under a (B, T, Q + T) mask; BLIP-2 computes its captioning loss so, on the query states of
+        the contrastive pass, since under the UniLM mask the queries never see the text."""
         batch = mask.shape[0] if input_ids is None else input_ids.shape[0]
         queries = self.query_tokens.expand(batch, -1, -1) if with_queries else None
         num_queries = self.config.num_queries if with_queries else 0
         x = self._embed(queries, input_ids, use_dec=use_dec)
-        if mask.shape != (batch, x.shape[1], x.shape[1]):
-            raise ValueError(f"attention mask must be {(batch, x.shape[1], x.shape[1])}; got {tuple(mask.shape)}")
+        seen = x.shape[1]
+        if query_keys_values is not None:
+            if with_queries or len(query_keys_values) != len(self.layers):
+                raise ValueError("query_keys_values are one (keys, values) per layer for a pass without queries")
+            seen += query_keys_values[0][0].shape[2]
+        if mask.shape != (batch, x.shape[1], seen):
+            raise ValueError(f"attention mask must be {(batch, x.shape[1], seen)}; got {tuple(mask.shape)}")
         if context is not None and context_mask is None:
             context_mask = torch.ones(context.shape[:2], dtype=torch.bool, device=context.device)
-        self_probs, cross_probs = [], []
-        for layer in self.layers:
-            x, sp, cp = layer(x, mask, num_queries, context, context_mask, keep_probs)
+        self_probs, cross_probs, own = [], [], []
+        for index, layer in enumerate(self.layers):
+            before = None if query_keys_values is None else query_keys_values[index]
+            x, sp, cp, kv = layer(x, mask, num_queries, context, context_mask, keep_probs, before)
             self_probs.append(sp)
             cross_probs.append(cp)
+            own.append(kv)
         return StreamOutput(
             queries=x[:, :num_queries] if with_queries else None,
             text=x[:, num_queries:] if input_ids is not None else None,
             self_attention=self_probs if keep_probs else None,
             cross_attention=cross_probs if keep_probs else None,
+            query_keys_values=own if with_queries else None,
         )
 
     def _check_motion_mask(self, features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
@@ -864,16 +896,23 @@ class LampModel(nn.Module):
             parts["matching"] = F.cross_entropy(logits, labels)
             metrics["matching_accuracy"] = (logits.argmax(1) == labels).float().mean().detach()
 
-        # (c) motion-grounded text generation, UniLM mask, [DEC] first.
+        # (c) motion-grounded text generation, UniLM mask, [DEC] first. Under that mask the queries
+        # see only the queries and the motion, as in the contrastive pass, so when that pass ran with
+        # a graph its queries' keys and values serve here and only the text runs (BLIP-2 does the
+        # same with the contrastive pass's cache); otherwise the full pass.
         if "text_generation" in enabled:
-            gen = self.forward_stream(text_generation_mask(text_mask, q), input_ids, context, motion_mask, use_dec=True)
-            logits = self.lm_logits(gen.text[:, :-1])  # position t predicts token t + 1
-            targets = input_ids[:, 1:].masked_fill(~text_mask[:, 1:], -100)
-            parts["text_generation"] = F.cross_entropy(
-                logits.flatten(0, 1), targets.flatten(), ignore_index=-100, label_smoothing=cfg.label_smoothing
-            )
-            real = targets != -100
-            metrics["text_generation_accuracy"] = (logits.argmax(-1)[real] == targets[real]).float().mean().detach()
+            generation_mask = text_generation_mask(text_mask, q)
+            if "contrastive" in enabled and self.reuse_contrastive_queries:
+                gen = self.forward_stream(generation_mask[:, q:], input_ids, use_dec=True, with_queries=False,
+                                          query_keys_values=out.query_keys_values)
+            else:
+                gen = self.forward_stream(generation_mask, input_ids, context, motion_mask, use_dec=True)
+            # position t predicts token t + 1; only the real targets go through the vocabulary
+            real = text_mask[:, 1:]
+            targets = input_ids[:, 1:][real]
+            logits = self.lm_logits(gen.text[:, :-1][real])  # (R, V)
+            parts["text_generation"] = F.cross_entropy(logits, targets, label_smoothing=cfg.label_smoothing)
+            metrics["text_generation_accuracy"] = (logits.argmax(-1) == targets).float().mean().detach()
 
         # (d) text-grounded motion generation: text hidden states -> cross-attention -> query i -> code i.
         if "motion_generation" in enabled:

@@ -18,6 +18,7 @@ from backend.models.lamp import (
     load_bert,
     max_over_queries_similarity,
     sample_hard_negatives,
+    text_generation_mask,
 )
 from tests.lamp_helpers import make_tiny_bert, make_tiny_vqvae
 
@@ -83,6 +84,30 @@ def test_all_four_losses_give_gradients_to_every_trainable_part(bert_folder, mot
         if param.requires_grad:
             assert param.grad is not None and param.grad.abs().sum() > 0, name
     assert model.word_embeddings.weight.grad is None
+
+
+def test_text_generation_on_the_contrastive_queries_equals_the_full_unilm_pass(bert_folder, motion):
+    # eval mode: no dropout, so the contrastive pass's queries are the ones a UniLM pass computes
+    model = LampModel.from_bert(make_config(bert_folder)).eval()
+    ids, text_mask = model.tokenize(TEXTS)
+    args = (ids, text_mask, motion.features, motion.lengths, motion.codes)
+    reused = model(*args, objectives=("contrastive", "text_generation")).parts["text_generation"]
+    full = model.forward_stream(text_generation_mask(text_mask, Q), ids, model._motion_context(motion.features),
+                                model._check_motion_mask(motion.features, motion.lengths), use_dec=True)
+    targets = ids[:, 1:].masked_fill(~text_mask[:, 1:], -100)
+    expected = F.cross_entropy(model.lm_logits(full.text[:, :-1]).flatten(0, 1), targets.flatten(), ignore_index=-100,
+                               label_smoothing=model.config.label_smoothing)
+    assert float(reused) == pytest.approx(float(expected), rel=1e-5)
+    # the gradient reaches the queries through their reused keys and values, as through the full pass
+    by_reuse = torch.autograd.grad(reused, model.query_tokens)[0]
+    by_full = torch.autograd.grad(expected, model.query_tokens)[0]
+    assert by_full.abs().sum() > 0 and torch.allclose(by_reuse, by_full, atol=1e-6)
+    # without the contrastive pass (or with the reuse off) the loss takes the full pass itself
+    alone = model(*args, objectives=("text_generation",)).parts["text_generation"]
+    assert float(alone) == pytest.approx(float(expected), rel=1e-5)
+    model.reuse_contrastive_queries = False
+    own_pass = model(*args, objectives=("contrastive", "text_generation")).parts["text_generation"]
+    assert float(own_pass) == pytest.approx(float(expected), rel=1e-5)
 
 
 def test_loss_weights_and_switches(bert_folder, motion):
