@@ -521,7 +521,7 @@ class MaskedTokenTransformer(nn.Module):
         bool, only the logits of those positions, (M, K) in the order of `logits[wanted]`: the last
         block past its attention and the head run on those rows alone. `mask`: `mask_after_prefix`'s
         (built here when not given)."""
-        batch, num_tokens = tokens.shape
+        num_tokens = tokens.shape[1]
         if guidance != 0:
             tokens = tokens.repeat(2, 1)
             wanted = None if wanted is None else wanted.repeat(2, 1)

@@ -97,17 +97,17 @@ def test_text_generation_on_the_contrastive_queries_equals_the_full_unilm_pass(b
     targets = ids[:, 1:].masked_fill(~text_mask[:, 1:], -100)
     expected = F.cross_entropy(model.lm_logits(full.text[:, :-1]).flatten(0, 1), targets.flatten(), ignore_index=-100,
                                label_smoothing=model.config.label_smoothing)
-    assert float(reused) == pytest.approx(float(expected), rel=1e-5)
+    assert reused.item() == pytest.approx(expected.item(), rel=1e-5)
     # the gradient reaches the queries through their reused keys and values, as through the full pass
     by_reuse = torch.autograd.grad(reused, model.query_tokens)[0]
     by_full = torch.autograd.grad(expected, model.query_tokens)[0]
     assert by_full.abs().sum() > 0 and torch.allclose(by_reuse, by_full, atol=1e-6)
     # without the contrastive pass (or with the reuse off) the loss takes the full pass itself
     alone = model(*args, objectives=("text_generation",)).parts["text_generation"]
-    assert float(alone) == pytest.approx(float(expected), rel=1e-5)
+    assert alone.item() == pytest.approx(expected.item(), rel=1e-5)
     model.reuse_contrastive_queries = False
     own_pass = model(*args, objectives=("contrastive", "text_generation")).parts["text_generation"]
-    assert float(own_pass) == pytest.approx(float(expected), rel=1e-5)
+    assert own_pass.item() == pytest.approx(expected.item(), rel=1e-5)
 
 
 def test_loss_weights_and_switches(bert_folder, motion):
