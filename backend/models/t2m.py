@@ -311,14 +311,13 @@ class SelfAttention(nn.Module):
 
     def attend_after(self, x: torch.Tensor, prefix: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor,
                      wanted: torch.Tensor | None = None) -> torch.Tensor:
-        """The rows x (B, N, W) attending to [cached prefix keys/values; their own], under `mask`
-        (B, N, C + N) bool, or additive (B, 1, N, C + N) as `mask_after_prefix` gives it: the rows of the full
-        sequence after the prefix, in eval mode. With `wanted` (B, N) bool only those rows come
-        out, (M, W) in the order of `x[wanted]`: the output projection runs on them alone."""
+        """The rows x (B, N, W) attending to [cached prefix keys/values; their own], under the
+        additive `mask` (B, 1, N, C + N) of `MaskedTokenTransformer.mask_after_prefix`: the rows of
+        the full sequence after the prefix, in eval mode. With `wanted` (B, N) bool only those rows
+        come out, (M, W) in the order of `x[wanted]`: the output projection runs on them alone."""
         q, k, v = self._heads(x)
         k, v = torch.cat([prefix[0], k], dim=2), torch.cat([prefix[1], v], dim=2)
-        mask = mask[:, None] if mask.dtype == torch.bool else mask.to(q.dtype)  # an additive mask in q's dtype
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask.to(q.dtype))  # q's dtype under autocast too
         if wanted is None:
             return self._merge(y)
         return self.out(y.transpose(1, 2)[wanted].flatten(1))  # (M, heads, W / heads) -> (M, W)
@@ -503,15 +502,14 @@ class MaskedTokenTransformer(nn.Module):
             x, _ = block(x, sees_itself)
         return cache
 
-    def mask_after_prefix(self, lengths: torch.Tensor, num_tokens: int, guidance: float, attention: str,
-                          dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    def mask_after_prefix(self, lengths: torch.Tensor, num_tokens: int, guidance: float, attention: str) -> torch.Tensor:
         """The code rows' attention mask for `guided_after_prefix`, built once per generation: additive
         (0 or -inf) of shape (B or 2B, 1, N, C + N), which SDPA on the CPU takes faster than a bool one."""
         if guidance != 0:
             lengths = lengths.repeat(2)
         prefix = self.config.prefix_length
         visible = attention_mask(lengths, num_tokens, prefix, attention)[:, None, prefix:]
-        return torch.zeros(visible.shape, dtype=dtype, device=lengths.device).masked_fill_(~visible, float("-inf"))
+        return torch.zeros(visible.shape, device=lengths.device).masked_fill_(~visible, float("-inf"))
 
     @torch.no_grad()
     def guided_after_prefix(self, tokens: torch.Tensor, lengths: torch.Tensor,
