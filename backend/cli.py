@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
+
+from backend.text_checks import text_problem
 
 
 class UserError(Exception):
@@ -55,6 +58,9 @@ def cmd_search(args) -> int:
 
     if not args.text.strip():
         raise UserError("TEXT is empty")
+    problem = text_problem(args.text)
+    if problem is not None:
+        raise UserError(f"TEXT {problem}")
     engine = _engine(args.bundle)
     hits = open_library(args.library, engine).search_text(engine, args.text, k=args.k)
     for rank, hit in enumerate(hits, 1):
@@ -65,11 +71,15 @@ def cmd_search(args) -> int:
 def cmd_serve(args) -> int:
     from backend.server import HostNotAllowed, serve
 
+    if not 0 <= args.port <= 65535:
+        raise UserError(f"--port must be 0 (any free port) to 65535; got {args.port}")
     try:
         return serve(host=args.host, port=args.port, bundle=args.bundle, libraries=args.library_root,
                      batching=not args.no_batching, parent_pid=args.parent_pid, precision=args.precision)
     except (HostNotAllowed, ValueError) as error:
         raise UserError(str(error)) from None
+    except OSError as error:  # e.g. the port is taken
+        raise UserError(f"cannot listen on {args.host} port {args.port}: {error.strerror or error}") from None
 
 
 def cmd_generate(args) -> int:
@@ -81,11 +91,17 @@ def cmd_generate(args) -> int:
 
     if not args.text.strip():
         raise UserError("TEXT is empty")
+    problem = text_problem(args.text)
+    if problem is not None:
+        raise UserError(f"TEXT {problem}")
     if args.samples < 1:
         raise UserError("--samples must be >= 1")
     out = Path(args.out)
     if out.suffix != ".npy":
         raise UserError(f"--out must name a .npy file; got {out}")
+    for option, target in (("--out", out), ("--bvh", Path(args.bvh) if args.bvh else None)):
+        if target is not None:  # before generating: a long run must not end in a write that cannot happen
+            _check_writable(option, target)
     engine = _engine(args.bundle, args.precision)
     engine.require_stage("t2m")
     try:
@@ -113,6 +129,16 @@ def cmd_generate(args) -> int:
                       "guidance": generation.guidance, "iterations": generation.iterations,
                       "precision": engine.precision}))
     return 0
+
+
+def _check_writable(option: str, path: Path) -> None:
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise UserError(f"{option} {path}: the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UserError(f"{option} {path}: the folder {folder} is not writable")
+    if path.is_dir():
+        raise UserError(f"{option} {path}: is a folder")
 
 
 def _read_motions(path: Path, num_joints: int, feature_dim: int) -> list:

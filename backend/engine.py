@@ -38,10 +38,13 @@ import numpy as np
 from backend.bundle import (Bundle, BundleError, load_bundle, load_lamp_model, load_length_estimator,
                             load_t2m_model, load_vq_model)
 from backend.motion.features import features_from_joints
+from backend.text_checks import check_text
 
 CONDITION_CACHE_ENTRIES = 1024  # prepared text conditions kept (they are small: C x H floats)
 MAX_BATCH_SAMPLES = 64  # samples merged into one forward pass at most
-MAX_CAPTION_BATCH = 16  # motions decoded together at most (beam search holds batch x beams sequences)
+# Motions decoded together under the model lock: a generation waits for one such chunk, not for a
+# whole request (16 motions at 8 beams take ~40 s on 2 cores). 4 costs ~14% of 16's throughput.
+MAX_CAPTION_BATCH = 4
 
 
 class StageMissingError(BundleError):
@@ -104,17 +107,26 @@ class GenerateBatcher:
         self._run = run  # run(texts, frames, seeds, guidance, iterations) -> GeneratedMotion
         self.window_s, self.max_samples = window_s, max_samples
         self._queue: queue.Queue[_Job | None] = queue.Queue()
+        self._closing = threading.Lock()  # orders submit against close, so no job lands behind the close
+        self._closed = False
+        self._pending: list[_Job] = []  # collected, not yet run (only the loop's thread touches it while it runs)
         self._thread = threading.Thread(target=self._loop, name="generate-batcher", daemon=True)
         self._thread.start()
         self.batches = 0  # forward passes run (for tests and benchmarks)
 
     def submit(self, texts, frames, seeds, guidance, iterations) -> Future:
         job = _Job(list(texts), list(frames), list(seeds), guidance, iterations, Future())
-        self._queue.put(job)
+        with self._closing:
+            if self._closed:  # the loop is gone or going: nobody would ever answer
+                job.future.set_exception(RuntimeError("the generation queue is closed"))
+                return job.future
+            self._queue.put(job)
         return job.future
 
     def close(self) -> None:
-        self._queue.put(None)
+        with self._closing:
+            self._closed = True
+            self._queue.put(None)
         self._thread.join(timeout=10)
 
     def _collect(self, first: _Job) -> tuple[list[_Job], list[_Job], bool]:
@@ -141,11 +153,26 @@ class GenerateBatcher:
                 later.append(job)
 
     def _loop(self) -> None:
-        pending: list[_Job] = []
+        try:
+            self._serve()
+        finally:  # closed, or the thread died: later submits fail at once, queued ones are answered
+            with self._closing:
+                self._closed = True
+            left, self._pending = list(self._pending), []
+            while True:
+                try:
+                    left.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            for job in left:
+                if job is not None and not job.future.done():
+                    job.future.set_exception(RuntimeError("the generation queue is closed"))
+
+    def _serve(self) -> None:
         closing = False
         while True:
-            if pending:
-                first = pending.pop(0)
+            if self._pending:
+                first = self._pending.pop(0)
             elif closing:
                 return
             else:
@@ -155,13 +182,13 @@ class GenerateBatcher:
             merged, later, closed = self._collect(first)
             closing = closing or closed
             # Jobs that did not fit wait for the next pass, the compatible ones merged first.
-            pending.extend(later)
-            compatible = [j for j in pending if (j.guidance, j.iterations) == (first.guidance, first.iterations)]
+            self._pending.extend(later)
+            compatible = [j for j in self._pending if (j.guidance, j.iterations) == (first.guidance, first.iterations)]
             for job in compatible:
                 if sum(len(j.texts) for j in merged) + len(job.texts) > self.max_samples:
                     break
                 merged.append(job)
-                pending.remove(job)
+                self._pending.remove(job)
             self._execute(merged)
 
     def _execute(self, jobs: list[_Job]) -> None:
@@ -171,10 +198,17 @@ class GenerateBatcher:
         try:
             generated = self._run(texts, frames, seeds, jobs[0].guidance, jobs[0].iterations)
             self.batches += 1
-        except BaseException as error:  # every waiting caller gets the error
+        except Exception as error:
+            if len(jobs) == 1:
+                jobs[0].future.set_exception(error)
+            else:  # one caller's bad input must not fail the others merged with it: each alone
+                for job in jobs:
+                    self._execute([job])
+            return
+        except BaseException as error:  # the thread is going down: nobody is left waiting in vain
             for job in jobs:
                 job.future.set_exception(error)
-            return
+            raise
         start = 0
         for job in jobs:
             part = slice(start, start + len(job.texts))
@@ -276,10 +310,7 @@ class Engine:
         """Captions -> (B, D) float32 normalised text embeddings."""
         import torch
 
-        if isinstance(texts, str):
-            texts = [texts]
-        if not texts or not all(isinstance(t, str) and t.strip() for t in texts):
-            raise ValueError("texts must be a non-empty list of non-empty strings")
+        texts = self._check_texts(texts)
         model, _ = self._retrieval()
         with self._lock, torch.no_grad():
             return model.encode_text(list(texts)).float().cpu().numpy()
@@ -390,6 +421,8 @@ class Engine:
         texts = list(texts)
         if not texts or not all(isinstance(t, str) and t.strip() for t in texts):
             raise ValueError("text must be a non-empty string (or a non-empty list of them)")
+        for i, text in enumerate(texts):
+            check_text(text, "text" if len(texts) == 1 else f"text {i}")
         return texts
 
     def _run_generation(self, texts, frames, seeds, guidance, iterations, **options):

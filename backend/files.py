@@ -34,6 +34,11 @@ def _read_umask() -> int:
 _UMASK = _read_umask()  # at import: before the service starts any thread that could create files
 
 
+def new_directory_mode() -> int:
+    """The mode a plain mkdir() gives a folder: 0o777 less the umask (mkdtemp makes 0o700)."""
+    return 0o777 & ~_UMASK
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None], fsync: bool = True) -> Path:
     """Call `write(handle)` on a temporary binary file beside `path`, then rename it over `path`.
     The file ends up with the mode a plain write would give it.

@@ -43,7 +43,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from backend.files import atomic_save_npy, atomic_write_json
+from backend.files import atomic_save_npy, atomic_write_json, new_directory_mode
+from backend.text_checks import text_problem
 
 FORMAT_VERSION = 2
 LEGACY_FORMAT_VERSION = 1  # (N, Q, D) per-query embeddings, max-over-queries search
@@ -60,6 +61,14 @@ EMBED_BATCH = 32
 
 class LibraryError(ValueError):
     """A library is missing, damaged, or cannot be used with this bundle."""
+
+
+class LibraryExistsError(LibraryError):
+    """A library was to be created where one already is."""
+
+
+class UnknownIdsError(LibraryError):
+    """Ids to remove that the library does not hold."""
 
 
 class LegacyLibraryError(LibraryError):
@@ -196,6 +205,7 @@ def _commit(path: Path, bundle_hash: str, skeleton: str, embeddings: np.ndarray,
     name = f"gen-{number:06d}"
     staging = Path(tempfile.mkdtemp(dir=path, prefix=f".{name}.", suffix=".partial"))
     try:
+        os.chmod(staging, new_directory_mode())
         with open(staging / EMBEDDINGS, "wb") as handle:
             np.save(handle, np.ascontiguousarray(embeddings, dtype=np.float32))
             handle.flush()
@@ -214,14 +224,33 @@ def _commit(path: Path, bundle_hash: str, skeleton: str, embeddings: np.ndarray,
         "similarity": SIMILARITY, "count": len(items), "generation": name,
         "dims": {"embedding": int(embeddings.shape[1])},
     })
-    # Older generations and leftovers of crashed writers are no longer referenced.
+    # Older generations and leftovers of crashed writers are no longer referenced. The previous
+    # generation stays one commit longer: a reader that read the manifest just before this commit
+    # is still opening it (writers hold the lock; readers do not).
+    keep = {name, *existing[-1:]}
     for entry in path.iterdir():
-        if entry.name != name and entry.is_dir() and (GENERATION.match(entry.name) or entry.name.endswith(".partial")):
+        if entry.name not in keep and entry.is_dir() and (GENERATION.match(entry.name) or entry.name.endswith(".partial")):
             shutil.rmtree(entry, ignore_errors=True)
 
 
-def _read_generation(path: Path, expected_version: int) -> tuple[dict, np.ndarray, list[Item]]:
-    """(manifest, embeddings memory-mapped, items) of the generation manifest.json points at."""
+def _read_generation(path: Path, expected_version: int, attempts: int = 5) -> tuple[dict, np.ndarray, list[Item]]:
+    """(manifest, embeddings memory-mapped, items) of the generation manifest.json points at. A
+    generation that vanished while it was read (writers committed meanwhile) is read again from
+    the new manifest."""
+    for attempt in range(attempts):
+        try:
+            return _read_generation_once(path, expected_version)
+        except _GenerationGone as gone:
+            if attempt == attempts - 1:
+                raise LibraryError(str(gone)) from None
+    raise AssertionError("unreachable")
+
+
+class _GenerationGone(Exception):
+    pass
+
+
+def _read_generation_once(path: Path, expected_version: int) -> tuple[dict, np.ndarray, list[Item]]:
     manifest_path = path / MANIFEST
     if not manifest_path.is_file():
         raise LibraryError(f"{path} is not a motion library (no {MANIFEST})")
@@ -241,7 +270,14 @@ def _read_generation(path: Path, expected_version: int) -> tuple[dict, np.ndarra
         lines = (data / ITEMS).read_text(encoding="utf-8").splitlines()
         items = [Item(**json.loads(line)) for line in lines if line.strip()]
     except FileNotFoundError as error:
-        raise LibraryError(f"{path}: generation {manifest.get('generation')} is incomplete ({error.filename})") from None
+        message = f"{path}: generation {manifest.get('generation')} is incomplete ({error.filename})"
+        try:
+            moved_on = json.loads(manifest_path.read_text(encoding="utf-8")).get("generation") != manifest.get("generation")
+        except (OSError, ValueError):
+            moved_on = False
+        if moved_on:
+            raise _GenerationGone(message) from None
+        raise LibraryError(message) from None
     except (ValueError, TypeError) as error:
         raise LibraryError(f"{data}: damaged library data ({error})") from None
     if embeddings.shape[:1] != (len(items),) or len(items) != manifest.get("count"):
@@ -349,6 +385,12 @@ class Library:
         repeated = sorted({i for i in ids if ids.count(i) > 1})
         if repeated:
             raise LibraryError(f"ids given more than once: {repeated[:5]}")
+        for item_id, _, captions, tags in motions:  # stored texts must be writable back out as UTF-8
+            for kind, texts in (("caption", captions), ("tag", tags)):
+                for text in texts:
+                    problem = text_problem(text)
+                    if problem is not None:
+                        raise LibraryError(f"id {item_id!r}: a {kind} {problem}")
         _refuse_known_ids(Library.open(self.path), ids)
         arrays = [np.asarray(motion, dtype=np.float32) for _, motion, _, _ in motions]
         embeddings = _embed_arrays(engine, arrays)  # slow: outside the lock
@@ -379,7 +421,7 @@ class Library:
             current = Library.open(self.path)
             unknown = sorted(wanted - set(current.ids))
             if unknown:
-                raise LibraryError(f"ids not in the library: {unknown[:5]}")
+                raise UnknownIdsError(f"ids not in the library: {unknown[:5]}")
             keep = [i for i, item in enumerate(current.items) if item.id not in wanted]
             _commit(self.path, current.bundle_hash, current.manifest["skeleton"],
                     np.asarray(current.embeddings)[keep], [current.items[i] for i in keep])
@@ -408,10 +450,13 @@ class Library:
 def create_library(path: str | os.PathLike, engine, items: Sequence[Item]) -> Library:
     """A new library at `path` (refused if one is there) holding `items`."""
     path = Path(path)
+    refusal = f"{path} already holds a library; add to it or remove it first"
     if (path / MANIFEST).exists():
-        raise LibraryError(f"{path} already holds a library; add to it or remove it first")
+        raise LibraryExistsError(refusal)
     embeddings = _embed_items(engine, items)
     with _writer_lock(path):
+        if (path / MANIFEST).exists():  # another writer created it while we embedded
+            raise LibraryExistsError(refusal)
         _commit(path, engine.bundle.hash, engine.bundle.skeleton, embeddings, items)
     return Library.open(path)
 

@@ -49,6 +49,8 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, Field, field_validator, model_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from backend.text_checks import text_problem
+
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 MAX_TEXT_CHARS = 300
 MAX_FRAMES = 196  # 9.8 s at 20 fps
@@ -67,6 +69,8 @@ JOINT_DECIMALS = 5  # 0.01 mm: far below what a rig can show, and half the JSON 
 JOINTS_FORMATS = ("list", "base64")
 LIBRARY_NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$"
 PARENT_POLL_SECONDS = 1.0
+MAX_COORDINATE = 1e4  # metres (joints) or feature units: far past any motion; keeps float32 and the JSON exact
+MAX_REPORTED_ERRORS = 20  # a body of a million wrong numbers gets a short answer, not one line per number
 
 
 class HostNotAllowed(ValueError):
@@ -85,10 +89,14 @@ def _check_joints(joints: list, num_joints: int = 22) -> list:
             raise ValueError(f"must have shape (T, {num_joints}, 3); frame {t} is not {num_joints} x 3")
         if not all(math.isfinite(v) for joint in frame for v in joint):
             raise ValueError(f"must be finite; frame {t} holds NaN or inf")
+        if not all(-MAX_COORDINATE <= v <= MAX_COORDINATE for joint in frame for v in joint):
+            raise ValueError(f"coordinates must be within ±{MAX_COORDINATE:g} m; frame {t} holds one beyond")
     return joints
 
 
 class MotionQuery(BaseModel):
+    model_config = {"extra": "forbid"}
+
     text: Optional[str] = Field(None, description=f"1 to {MAX_TEXT_CHARS} characters")
     joints: Optional[list[list[list[float]]]] = Field(
         None, description=f"global joint positions (T, 22, 3), Y-up, metres, 2 <= T <= {MAX_FRAMES}, finite")
@@ -96,12 +104,7 @@ class MotionQuery(BaseModel):
     @field_validator("text")
     @classmethod
     def _text(cls, value):
-        if value is not None:
-            if not value.strip():
-                raise ValueError("must not be empty")
-            if len(value) > MAX_TEXT_CHARS:
-                raise ValueError(f"at most {MAX_TEXT_CHARS} characters; got {len(value)}")
-        return value
+        return None if value is None else _check_text(value)
 
     @field_validator("joints")
     @classmethod
@@ -116,8 +119,9 @@ class MotionQuery(BaseModel):
 
 
 def _check_text(value: str) -> str:
-    if not value.strip():
-        raise ValueError("must not be empty")
+    problem = text_problem(value)
+    if problem is not None:
+        raise ValueError(problem)
     if len(value) > MAX_TEXT_CHARS:
         raise ValueError(f"at most {MAX_TEXT_CHARS} characters; got {len(value)}")
     return value
@@ -129,12 +133,12 @@ class GenerateRequest(BaseModel):
     text: str = Field(..., description=f"the prompt, 1 to {MAX_TEXT_CHARS} characters")
     seconds: Optional[float] = Field(None, gt=0, le=MAX_SECONDS, allow_inf_nan=False,
                                      description=f"length in seconds (rounded to 4 frames), at most {MAX_SECONDS:g}")
-    frames: Optional[int] = Field(None, ge=4, le=MAX_FRAMES, description=f"length in frames: a multiple of 4, at most {MAX_FRAMES}")
-    seed: int = Field(0, ge=0, le=MAX_SEED, description="sample i uses seed + i")
+    frames: Optional[int] = Field(None, ge=4, le=MAX_FRAMES, strict=True, description=f"length in frames: a multiple of 4, at most {MAX_FRAMES}")
+    seed: int = Field(0, ge=0, le=MAX_SEED, strict=True, description="sample i uses seed + i")
     guidance: Optional[float] = Field(None, ge=0, le=MAX_GUIDANCE, allow_inf_nan=False,
                                       description="eq. 4's alpha (0 = purely conditional); default from the bundle")
-    iterations: Optional[int] = Field(None, ge=1, le=MAX_ITERATIONS, description="decoding iterations; default from the bundle")
-    samples: int = Field(1, ge=1, le=MAX_SAMPLES, description=f"motions to generate, at most {MAX_SAMPLES}")
+    iterations: Optional[int] = Field(None, ge=1, le=MAX_ITERATIONS, strict=True, description="decoding iterations; default from the bundle")
+    samples: int = Field(1, ge=1, le=MAX_SAMPLES, strict=True, description=f"motions to generate, at most {MAX_SAMPLES}")
     rank: bool = Field(False, description="order the samples best first by LaMP's match to the text, "
                                           "each with its 'match' cosine")
     joints_format: Literal["list", "base64"] = Field(
@@ -206,6 +210,8 @@ def _check_features(features: list) -> list:
             raise ValueError(f"must have shape (T, F); frame {t} has {len(row)} values, frame 0 {width}")
         if not all(math.isfinite(v) for v in row):
             raise ValueError(f"must be finite; frame {t} holds NaN or inf")
+        if not all(-MAX_COORDINATE <= v <= MAX_COORDINATE for v in row):
+            raise ValueError(f"values must be within ±{MAX_COORDINATE:g}; frame {t} holds one beyond")
     return features
 
 
@@ -218,10 +224,10 @@ class CaptionRequest(BaseModel):
     features: Optional[Union[FeaturesClip, list[FeaturesClip]]] = Field(
         None, description=f"one motion (T, 263) of HumanML3D features (denormalised, T <= {MAX_FRAMES}) or a list of "
                           f"up to {MAX_CAPTION_MOTIONS}")
-    beams: Optional[int] = Field(None, ge=1, le=MAX_BEAMS,
+    beams: Optional[int] = Field(None, ge=1, le=MAX_BEAMS, strict=True,
                                  description="beam search width, 1 = greedy; default the bundle's. With beams, "
                                              "LaMP picks among the beams and the bundle's sampled captions")
-    max_new_tokens: Optional[int] = Field(None, ge=1, le=MAX_CAPTION_TOKENS,
+    max_new_tokens: Optional[int] = Field(None, ge=1, le=MAX_CAPTION_TOKENS, strict=True,
                                           description="caption length limit in tokens; default the bundle's")
 
     @field_validator("joints")
@@ -284,10 +290,12 @@ class GenerateResponse(BaseModel):
 
 class SearchRequest(MotionQuery):
     library: str = Field(..., pattern=LIBRARY_NAME, description="a library name (a folder under --library-root)")
-    k: int = Field(5, ge=1, le=MAX_K)
+    k: int = Field(5, ge=1, le=MAX_K, strict=True)
 
 
 class NewMotion(BaseModel):
+    model_config = {"extra": "forbid"}
+
     id: str = Field(..., pattern=LIBRARY_NAME)
     joints: list[list[list[float]]] = Field(..., description=f"(T, 22, 3), 2 <= T <= {MAX_FRAMES}, finite")
     captions: list[str] = Field(default_factory=list, max_length=16)
@@ -298,12 +306,26 @@ class NewMotion(BaseModel):
     def _joints(cls, value):
         return _check_joints(value)
 
+    @field_validator("captions", "tags")
+    @classmethod
+    def _texts(cls, values):
+        for i, value in enumerate(values):
+            try:
+                _check_text(value)
+            except ValueError as error:
+                raise ValueError(f"item {i} {error}") from None
+        return values
+
 
 class AddRequest(BaseModel):
+    model_config = {"extra": "forbid"}
+
     motions: list[NewMotion] = Field(..., min_length=1, max_length=64)
 
 
 class CreateRequest(BaseModel):
+    model_config = {"extra": "forbid"}
+
     name: str = Field(..., pattern=LIBRARY_NAME)
 
 
@@ -390,8 +412,57 @@ def _one_line(errors: list[dict]) -> str:
     return "; ".join(parts)
 
 
+UNAUTHORISED = "authorization: missing or wrong bearer token"
+
+
+def token_matches(given: str, token: str) -> bool:
+    """Constant-time comparison of a presented bearer token with the launch token."""
+    return secrets.compare_digest(given.encode("utf-8", "surrogatepass"), token.encode())
+
+
+def _bearer_token(scope) -> str | None:
+    for name, value in scope.get("headers") or []:
+        if name == b"authorization":
+            scheme, _, credentials = value.decode("latin-1").partition(" ")
+            return credentials.strip() if scheme.lower() == "bearer" else None
+    return None
+
+
+class TokenRequired:
+    """ASGI middleware, outermost: a request without the launch token is answered 401 before its
+    body is read or parsed, so neither a 413 nor a 422 tells an unauthorised caller anything."""
+
+    def __init__(self, app, token: str, drain_limit: int):
+        self.app, self.token, self.drain_limit = app, token, drain_limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        given = _bearer_token(scope)
+        if given is not None and token_matches(given, self.token):
+            return await self.app(scope, receive, send)
+        await _drain(receive, self.drain_limit)
+        body = json.dumps({"detail": UNAUTHORISED, "error": UNAUTHORISED}).encode()
+        await send({"type": "http.response.start", "status": 401,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"www-authenticate", b"Bearer")]})
+        await send({"type": "http.response.body", "body": body})
+
+
+async def _drain(receive, limit: int | None = None) -> None:
+    """Read the rest of the body (at most `limit` bytes): a client that is still sending would
+    otherwise see a broken pipe instead of the answer."""
+    received = 0
+    while limit is None or received <= limit:
+        message = await receive()
+        if message["type"] != "http.request" or not message.get("more_body", False):
+            return
+        received += len(message.get("body", b""))
+
+
 class BodyLimit:
-    """ASGI middleware: 413 for bodies over the limit, by Content-Length or while streaming."""
+    """ASGI middleware: 413 for bodies over the limit, by Content-Length or, for a streamed body,
+    once more than the limit has arrived (the body is read here first, then handed on whole)."""
 
     def __init__(self, app, limit: int):
         self.app, self.limit = app, limit
@@ -401,34 +472,36 @@ class BodyLimit:
             return await self.app(scope, receive, send)
         headers = dict(scope.get("headers") or [])
         length = headers.get(b"content-length")
-        if length is not None and length.isdigit() and int(length) > self.limit:
-            await self._drain(receive)
-            return await self._reject(send)
-        received = 0
-
-        async def limited_receive():
-            nonlocal received
-            message = await receive()
-            if message["type"] == "http.request":
-                received += len(message.get("body", b""))
-                if received > self.limit:
-                    raise _TooLarge()
-            return message
-
-        try:
-            await self.app(scope, limited_receive, send)
-        except _TooLarge:
-            await self._drain(receive)
-            await self._reject(send)
-
-    @staticmethod
-    async def _drain(receive) -> None:
-        """Read the rest of the body: a client that is still sending would otherwise see a broken
-        pipe instead of the 413."""
+        if length is not None and length.isdigit():
+            if int(length) > self.limit:
+                await _drain(receive)
+                return await self._reject(send)
+            return await self.app(scope, receive, send)  # the server stops at Content-Length
+        # No length given (chunked): read it here, so that going over the limit is a 413 and not an
+        # error inside the framework's own body reading.
+        parts, received = [], 0
         while True:
             message = await receive()
-            if message["type"] != "http.request" or not message.get("more_body", False):
-                return
+            if message["type"] != "http.request":
+                return  # the client went away
+            parts.append(message.get("body", b""))
+            received += len(parts[-1])
+            if received > self.limit:
+                await _drain(receive)
+                return await self._reject(send)
+            if not message.get("more_body", False):
+                break
+        whole = {"type": "http.request", "body": b"".join(parts), "more_body": False}
+        handed = False
+
+        async def replay():
+            nonlocal handed
+            if not handed:
+                handed = True
+                return whole
+            return await receive()
+
+        await self.app(scope, replay, send)
 
     async def _reject(self, send):
         body = json.dumps({"detail": f"body: larger than the limit of {self.limit // (1024 * 1024)} MB",
@@ -436,10 +509,6 @@ class BodyLimit:
         await send({"type": "http.response.start", "status": 413,
                     "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
-
-
-class _TooLarge(Exception):
-    pass
 
 
 @contextmanager
@@ -533,22 +602,29 @@ GENERATION_RESPONSES = {409: {"description": "the bundle has no t2m stage"}, 503
 
 
 def create_app(state: ServiceState, token: str) -> FastAPI:
-    app = FastAPI(title="LaMP backend", version="1",
+    # FastAPI's schema and docs pages would answer without the token: off, and the schema is served
+    # at /v1/openapi.json behind it like every other route.
+    app = FastAPI(title="LaMP backend", version="1", docs_url=None, redoc_url=None, openapi_url=None,
                   description="Local service for the LaMP Blender extension. Every endpoint needs "
                               "`Authorization: Bearer <token>` (printed at launch). Invalid requests get 422.")
     bearer = HTTPBearer(auto_error=False)
 
-    def authorised(credentials: Optional[HTTPAuthorizationCredentials] = Depends(bearer)) -> None:
-        if credentials is None or not secrets.compare_digest(credentials.credentials.encode(), token.encode()):
-            raise HTTPException(401, detail="authorization: missing or wrong bearer token",
-                                headers={"WWW-Authenticate": "Bearer"})
+    async def authorised(credentials: Optional[HTTPAuthorizationCredentials] = Depends(bearer)) -> None:
+        # (TokenRequired has already refused requests without the token; this documents the scheme
+        # in the OpenAPI schema and guards an app mounted without the middleware)
+        if credentials is None or not token_matches(credentials.credentials, token):
+            raise HTTPException(401, detail=UNAUTHORISED, headers={"WWW-Authenticate": "Bearer"})
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, error: RequestValidationError):
-        errors = [{k: v for k, v in e.items() if k in ("loc", "msg", "type")} for e in error.errors()]
+        found = error.errors()
+        errors = [{k: v for k, v in e.items() if k in ("loc", "msg", "type")} for e in found[:MAX_REPORTED_ERRORS]]
         for e in errors:
             e["msg"] = str(e.get("msg", "")).removeprefix("Value error, ")
-        return JSONResponse(status_code=422, content={"detail": errors, "error": _one_line(errors)})
+        line = _one_line(errors)
+        if len(found) > MAX_REPORTED_ERRORS:
+            line += f"; and {len(found) - MAX_REPORTED_ERRORS} more errors"
+        return JSONResponse(status_code=422, content={"detail": errors, "error": line, "errors": len(found)})
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, error: StarletteHTTPException):
@@ -559,8 +635,14 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
             return JSONResponse(status_code=422, content={"detail": errors, "error": _one_line(errors)})
         return await http_exception_handler(request, error)
 
+    @app.get("/v1/openapi.json", dependencies=[Depends(authorised)])
+    async def openapi() -> dict:
+        return app.openapi()
+
+    # async: answered on the event loop, so a long caption or generation holding every worker thread
+    # cannot make the service look dead to a client's short health timeout
     @app.get("/v1/health", dependencies=[Depends(authorised)])
-    def health() -> dict:
+    async def health() -> dict:
         body = {"status": state.status, "libraries": state.library_names()}
         if state.engine is not None:
             body["bundle"] = state.engine.info()
@@ -643,15 +725,16 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
     @app.post("/v1/libraries", status_code=201, dependencies=[Depends(authorised)],
               responses={409: {"description": "the library exists"}})
     def create(request: CreateRequest) -> dict:
-        from backend.library import create_library
+        from backend.library import LibraryExistsError, create_library
 
         engine = state.ready_engine()
         if state.library_root is None:
             raise HTTPException(404, detail="library: this service was started without --library-root")
         path = state.library_root / request.name
-        if (path / "manifest.json").exists():
-            raise HTTPException(409, detail=f"name: library {request.name!r} exists")
-        create_library(path, engine, [])
+        try:
+            create_library(path, engine, [])  # refuses, under the library's writer lock, one that exists
+        except LibraryExistsError:
+            raise HTTPException(409, detail=f"name: library {request.name!r} exists") from None
         return {"name": request.name, "count": 0}
 
     @app.post("/v1/libraries/{name}/motions", dependencies=[Depends(authorised)],
@@ -706,14 +789,22 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
     @app.delete("/v1/libraries/{name}/motions/{item_id}", dependencies=[Depends(authorised)],
                 responses={404: {"description": "unknown library or id"}})
     def remove(name: str, item_id: str) -> dict:
+        from backend.library import UnknownIdsError
+
         library = state.library(name)
-        if item_id not in set(library.ids):
-            raise HTTPException(404, detail=f"id: {item_id!r} is not in library {name!r}")
-        with state._lock:
-            library = library.remove([item_id])
+        try:
+            with state._lock:
+                library = library.remove([item_id])  # checks the id again under the writer lock
+        except UnknownIdsError:  # e.g. removed meanwhile by a concurrent request
+            raise HTTPException(404, detail=f"id: {item_id!r} is not in library {name!r}") from None
         return {"name": name, "count": len(library)}
 
     return app
+
+
+def service_app(state: ServiceState, token: str):
+    """The ASGI application `serve` runs: the token checked first, then the body's size, then the API."""
+    return TokenRequired(BodyLimit(create_app(state, token), MAX_BODY_BYTES), token, MAX_BODY_BYTES)
 
 
 # -- running ---------------------------------------------------------------------------------------
@@ -770,7 +861,7 @@ def serve(host: str = "127.0.0.1", port: int = 0, bundle: str | None = None, lib
     sock = bind_loopback(host, port)
     token = secrets.token_urlsafe(32)
     state = ServiceState(bundle, libraries, batching=batching, precision=precision)
-    app = BodyLimit(create_app(state, token), MAX_BODY_BYTES)
+    app = service_app(state, token)
     config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off")
     server = uvicorn.Server(config)
     threading.Thread(target=state.load, name="load-models", daemon=True).start()

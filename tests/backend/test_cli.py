@@ -148,3 +148,29 @@ def test_bundle_command_takes_an_m2t_run(bundles, tmp_path):
     info = json.loads(result.stdout)
     assert info["stages"] == ["lamp", "m2t", "vq"] and info["missing_stages"] == ["t2m"]
     assert info["llm"]["path"] == str((root / "tiny-llm").resolve())
+
+
+def test_serve_refuses_a_port_it_cannot_have_with_exit_2(bundles):
+    import socket
+
+    full, _ = bundles
+    result = _backend("serve", "--port", "99999", "--bundle", str(full))
+    assert result.returncode == 2 and "--port must be 0" in result.stderr and "Traceback" not in result.stderr
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        result = _backend("serve", "--port", str(port), "--bundle", str(full))
+    assert result.returncode == 2 and f"port {port}" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_generate_refuses_an_output_it_cannot_write_before_generating(bundles, tmp_path):
+    full, _ = bundles
+    result = _backend("generate", "a person walks", "--bundle", str(full), "--out", str(tmp_path / "nowhere" / "x.npy"))
+    assert result.returncode == 2 and "does not exist" in result.stderr and "Traceback" not in result.stderr
+    result = _backend("generate", "a person walks", "--bundle", str(full), "--out", str(tmp_path / "x.npy"),
+                      "--bvh", str(tmp_path))
+    assert result.returncode == 2 and "is a folder" in result.stderr
+    result = _backend("generate", "walk \udcff", "--bundle", str(full), "--out", str(tmp_path / "x.npy"))
+    assert result.returncode == 2 and "surrogate" in result.stderr
+    assert not (tmp_path / "x.npy").exists()

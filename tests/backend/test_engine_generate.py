@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -179,3 +180,45 @@ def test_batcher_keeps_incompatible_settings_apart_and_passes_errors(bundle_dir)
             assert (out[i].samples[0].codes == expected.codes).mean() >= 0.95
     finally:
         engine.close()
+
+
+class _FakeGenerated(NamedTuple):
+    motion: list
+    frames: list
+    codes: list
+
+
+def _fake_run(calls: list):
+    """A run for GenerateBatcher that fails any pass holding the text "bad", else echoes the texts."""
+    def run(texts, frames, seeds, guidance, iterations):
+        calls.append(list(texts))
+        if "bad" in texts:
+            raise ValueError("text: a bad text")
+        return _FakeGenerated(list(texts), list(frames), list(seeds))
+    return run
+
+
+def test_one_bad_job_fails_alone_and_the_jobs_merged_with_it_are_answered():
+    from backend.engine import GenerateBatcher
+
+    calls: list = []
+    batcher = GenerateBatcher(_fake_run(calls), window_s=0.2)
+    try:
+        futures = [batcher.submit([text], [24], [i], 0.0, 10) for i, text in enumerate(["walk", "bad", "jump"])]
+        assert futures[0].result(timeout=10).motion == ["walk"]
+        assert futures[2].result(timeout=10).motion == ["jump"]
+        with pytest.raises(ValueError, match="a bad text"):
+            futures[1].result(timeout=10)
+        assert calls[0] == ["walk", "bad", "jump"]  # they were merged, then run one by one
+    finally:
+        batcher.close()
+
+
+def test_a_job_submitted_after_close_fails_at_once():
+    from backend.engine import GenerateBatcher
+
+    batcher = GenerateBatcher(_fake_run([]), window_s=0.01)
+    batcher.close()
+    future = batcher.submit(["walk"], [24], [0], 0.0, 10)
+    with pytest.raises(RuntimeError, match="closed"):
+        future.result(timeout=1)

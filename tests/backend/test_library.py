@@ -100,7 +100,9 @@ def test_add_and_remove(world, tmp_path):
     assert len(library) == 7 and "extra" not in library.ids and "000000" not in library.ids
     reopened = Library.open(tmp_path / "library")
     assert reopened.ids == library.ids
-    assert len([p for p in (tmp_path / "library").iterdir() if p.name.startswith("gen-")]) == 1
+    generations = sorted(p.name for p in (tmp_path / "library").iterdir() if p.name.startswith("gen-"))
+    assert generations == ["gen-000002", "gen-000003"]  # the current one, and the previous for readers mid-open
+    assert reopened.manifest["generation"] == "gen-000003"
     with pytest.raises(LibraryError, match="not in the library"):
         library.remove(["nope"])
 
@@ -294,7 +296,10 @@ def test_format_1_library_is_upgraded_to_pooled_embeddings(world, tmp_path):
     assert upgraded.ids == ids and upgraded.manifest["format_version"] == 2
     fresh = _fresh(world, tmp_path, "fresh")  # embedded from scratch by the current format
     np.testing.assert_allclose(np.asarray(upgraded.embeddings), np.asarray(fresh.embeddings), atol=1e-6)
-    assert [p.name for p in (tmp_path / "old").iterdir() if p.name.startswith("gen-")] == ["gen-000004"]
+    # the format 1 generation stays for one more commit, for readers that were opening it
+    assert sorted(p.name for p in (tmp_path / "old").iterdir() if p.name.startswith("gen-")) == ["gen-000003",
+                                                                                                   "gen-000004"]
+    assert upgraded.manifest["generation"] == "gen-000004"
     assert Library.open(tmp_path / "old").ids == ids  # upgraded on disk, once
     hits = upgraded.search_text(engine, "a person walks", k=3)
     assert [h.id for h in hits] == [h.id for h in fresh.search_text(engine, "a person walks", k=3)]
@@ -308,3 +313,49 @@ def test_format_1_library_of_another_bundle_is_reembedded(world, tmp_path):
     assert upgraded.bundle_hash == other.bundle.hash and upgraded.manifest["format_version"] == 2
     expected = other.embed_motion([np.load(data / "new_joint_vecs" / f"{i}.npy") for i in upgraded.ids], pooled=True)
     np.testing.assert_allclose(np.asarray(upgraded.embeddings), expected, atol=1e-5)
+
+
+def test_a_reader_whose_generation_vanishes_mid_open_reads_the_new_one(world, tmp_path, monkeypatch):
+    """Readers take no lock: two commits landing between a reader's manifest read and its data read
+    remove the generation it was opening; it opens the current one instead of failing."""
+    import backend.library as library_module
+
+    _, _, data, engine = world
+    library = _fresh(world, tmp_path)
+    motion = np.load(data / "new_joint_vecs" / "000001.npy")
+    real_load, raced = np.load, []
+
+    def load_after_two_commits(*args, **kwargs):
+        if not raced:
+            raced.append(True)
+            Library.open(tmp_path / "library").add_motions(engine, [("one", motion, [], [])])
+            Library.open(tmp_path / "library").add_motions(engine, [("two", motion, [], [])])
+        return real_load(*args, **kwargs)
+
+    monkeypatch.setattr(library_module.np, "load", load_after_two_commits)
+    reopened = Library.open(tmp_path / "library")
+    monkeypatch.setattr(library_module.np, "load", real_load)
+    assert raced and reopened.ids[-2:] == ["one", "two"] and len(reopened) == len(library) + 2
+
+
+def test_texts_that_could_not_be_written_back_are_refused(world, tmp_path):
+    _, _, data, engine = world
+    library = create_library(tmp_path / "texts", engine, [])
+    motion = np.load(data / "new_joint_vecs" / "000001.npy")
+    for captions, tags in ((["walk \ud800"], []), ([], ["bell\u0007"])):
+        with pytest.raises(LibraryError, match="surrogate|control character"):
+            library.add_motions(engine, [("take", motion, captions, tags)])
+    assert len(Library.open(tmp_path / "texts")) == 0
+
+
+def test_creating_a_library_twice_is_refused_and_generation_folders_follow_the_umask(world, tmp_path):
+    from backend.library import LibraryExistsError
+
+    _, _, _, engine = world
+    library = create_library(tmp_path / "made", engine, [])
+    with pytest.raises(LibraryExistsError, match="already holds a library"):
+        create_library(tmp_path / "made", engine, [])
+    umask = os.umask(0)
+    os.umask(umask)
+    mode = (tmp_path / "made" / library.manifest["generation"]).stat().st_mode & 0o777
+    assert mode == 0o777 & ~umask

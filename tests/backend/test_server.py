@@ -100,7 +100,7 @@ def test_the_service_decodes_in_the_precision_it_was_given(tmp_path):
 
 def test_openapi_document_lists_the_endpoints_and_422(service):
     client, _, _ = service
-    status, document = client.call("/openapi.json")
+    status, document = client.call("/v1/openapi.json")
     assert status == 200
     assert {"/v1/health", "/v1/search", "/v1/embed", "/v1/libraries"} <= set(document["paths"])
     assert "422" in document["paths"]["/v1/search"]["post"]["responses"]
@@ -182,6 +182,90 @@ def test_oversize_body_is_413(service):
     client, _, _ = service
     status, answer = client.call("/v1/search", raw=b" " * (32 * 1024 * 1024 + 1))
     assert status == 413 and "32 MB" in answer["detail"]
+
+
+def _raw_call(port: int, method: str, path: str, headers: dict, body=None, chunks=None) -> tuple[int, dict]:
+    import http.client
+
+    connection = http.client.HTTPConnection("127.0.0.1", port, timeout=120)
+    try:
+        if chunks is not None:
+            connection.request(method, path, body=iter(chunks), headers={**headers, "Transfer-Encoding": "chunked"},
+                               encode_chunked=True)
+        else:
+            connection.request(method, path, body=body, headers=headers)
+        response = connection.getresponse()
+        return response.status, json.loads(response.read() or b"null")
+    finally:
+        connection.close()
+
+
+def test_the_token_comes_before_everything_else(service):
+    """Without the token: 401 for the schema and docs pages, for bodies that are not JSON and for
+    bodies over the limit, before any of them is looked at."""
+    client, _, _ = service
+    port = int(client.base.rsplit(":", 1)[1])
+    for path in ("/openapi.json", "/docs", "/redoc", "/v1/openapi.json", "/v1/nowhere"):
+        status, answer = client.call(path, token=None)
+        assert status == 401 and "token" in answer["detail"], path
+    assert client.call("/docs")[0] == 404 and client.call("/openapi.json")[0] == 404  # FastAPI's pages are off
+    status, answer = client.call("/v1/search", raw=b"{not json", token=None)
+    assert status == 401, answer
+    status, _ = _raw_call(port, "POST", "/v1/search", {"Content-Type": "application/json"},
+                          body=b" " * (32 * 1024 * 1024 + 1))
+    assert status == 401
+
+
+def test_a_streamed_body_over_the_limit_is_413(service):
+    client, _, _ = service
+    port = int(client.base.rsplit(":", 1)[1])
+    headers = {"Content-Type": "application/json", "Authorization": f"Bearer {client.token}"}
+    status, answer = _raw_call(port, "POST", "/v1/search", headers, chunks=[b" " * (1024 * 1024)] * 33)
+    assert status == 413 and "32 MB" in answer["detail"], answer
+    body = json.dumps({"text": "a person walks", "library": "clips", "k": 2}).encode()
+    status, answer = _raw_call(port, "POST", "/v1/search", headers, chunks=[body[:10], body[10:]])
+    assert status == 200 and len(answer["hits"]) == 2, answer  # a small streamed body is read whole
+
+
+@pytest.mark.parametrize("text,words", [("walk \ud800", "surrogate"), ("walk\u0000", "control character"),
+                                        ("walk\u001b[2J", "control character")])
+def test_texts_no_encoder_can_take_are_422(service, text, words):
+    client, _, _ = service
+    for path, extra in (("/v1/search", {"library": "clips"}), ("/v1/embed", {})):
+        status, answer = client.call(path, {"text": text, **extra})  # json.dumps writes \ud800 as an escape
+        assert status == 422 and answer["error"].startswith("text:") and words in answer["error"], (path, answer)
+    status, answer = client.call("/v1/search", {"text": "walk\tslowly\n", "library": "clips"})
+    assert status == 200  # tabs and line breaks are text
+
+
+def test_coordinates_past_any_motion_are_422(service):
+    client, _, _ = service
+    joints = (np.asarray(_joints()) * 1e20).tolist()
+    status, answer = client.call("/v1/search", {"joints": joints, "library": "clips"})
+    assert status == 422 and answer["error"].startswith("joints:") and "within" in answer["error"], answer
+
+
+def test_a_body_of_many_wrong_values_gets_a_short_answer(service):
+    client, _, _ = service
+    joints = [[["x", "y", "z"]] * 22] * 150  # 9,900 wrong numbers
+    raw = json.dumps({"joints": joints, "library": "clips"}).encode()
+    request = urllib.request.Request(client.base + "/v1/search", data=raw, headers={
+        "Content-Type": "application/json", "Authorization": f"Bearer {client.token}"})
+    with pytest.raises(urllib.error.HTTPError) as caught:
+        urllib.request.urlopen(request, timeout=60)
+    text = caught.value.read()
+    assert caught.value.code == 422 and len(text) < 20_000, len(text)
+    answer = json.loads(text)
+    assert answer["errors"] == 9900 and len(answer["detail"]) == 20 and "9880 more errors" in answer["error"]
+
+
+@pytest.mark.parametrize("path,body", [("/v1/search", {"text": "a", "library": "clips", "kk": 5}),
+                                       ("/v1/embed", {"text": "a", "kk": 5}),
+                                       ("/v1/search", {"text": "a", "library": "clips", "k": True})])
+def test_unknown_fields_and_booleans_for_numbers_are_422(service, path, body):
+    client, _, _ = service
+    status, answer = client.call(path, body)
+    assert status == 422, answer
 
 
 def test_token_required(service):
@@ -280,6 +364,26 @@ def test_library_management(service):
     assert status == 200 and [h["id"] for h in body["hits"]] == ["take2"]
 
 
+def test_library_texts_that_could_not_be_written_back_are_422(service):
+    client, _, _ = service
+    assert client.call("/v1/libraries", {"name": "texts"})[0] == 201
+    for field in ("captions", "tags"):
+        status, answer = client.call("/v1/libraries/texts/motions", {"motions": [
+            {"id": "bad", "joints": _joints(), field: ["fine", "walk \ud800"]}]})
+        assert status == 422 and f"motions.{field}:" in answer["error"] and "item 1" in answer["error"], answer
+    status, answer = client.call("/v1/libraries/texts/motions", {"motions": [{"id": "ok", "joints": _joints(),
+                                                                               "extra": 1}]})
+    assert status == 422 and "extra" in answer["error"], answer
+    assert client.call("/v1/search", {"text": "a take", "library": "texts"})[1] == {"hits": []}
+
+
+def test_concurrent_creates_of_one_library_make_it_once(service):
+    client, _, _ = service
+    with ThreadPoolExecutor(6) as pool:
+        statuses = sorted(pool.map(lambda _: client.call("/v1/libraries", {"name": "raced"})[0], range(6)))
+    assert statuses == [201] + [409] * 5, statuses
+
+
 # -- generation --------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def generation_service(tmp_path_factory):
@@ -331,6 +435,8 @@ def test_ranked_generation_returns_the_matches_best_first(generation_service):
     assert status == 200 and all("match" not in s for s in body["samples"])
     status, body = client.call("/v1/generate", {"text": "a person walks", "rank": "maybe"})
     assert status == 422 and "rank" in body["error"]
+    status, body = client.call("/v1/generate", {"text": "a person walks", "samples": True})
+    assert status == 422 and "samples" in body["error"]
 
 
 def _decoded(sample: dict) -> np.ndarray:
@@ -453,7 +559,7 @@ def test_generate_without_t2m_stage_is_409(service):
 
 def test_openapi_documents_generation(generation_service):
     client, _ = generation_service
-    status, document = client.call("/openapi.json")
+    status, document = client.call("/v1/openapi.json")
     for path in ("/v1/generate", "/v1/inpaint"):
         responses = document["paths"][path]["post"]["responses"]
         assert {"200", "401", "409", "413", "422", "503"} <= set(responses), responses
@@ -562,7 +668,7 @@ def test_caption_without_m2t_stage_is_409(service):
 
 def test_openapi_documents_caption(generation_service):
     client, _ = generation_service
-    status, document = client.call("/openapi.json")
+    status, document = client.call("/v1/openapi.json")
     responses = document["paths"]["/v1/caption"]["post"]["responses"]
     assert {"200", "401", "409", "413", "422", "503"} <= set(responses), responses
     properties = document["components"]["schemas"]["CaptionRequest"]["properties"]

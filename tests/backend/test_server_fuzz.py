@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from schemathesis import GenerationMode
 
 from backend.library import create_library
-from backend.server import MAX_BODY_BYTES, BodyLimit, ServiceState, create_app
+from backend.server import ServiceState, service_app
 from tests.backend.bundle_helpers import make_tiny_full_bundle
 
 TOKEN = "fuzz-token"
@@ -25,7 +25,8 @@ def api_schema(tmp_path_factory):
     state.load()
     assert state.status == "ready", state.error
     create_library(root / "libraries" / "clips", state.engine, [])
-    return schemathesis.openapi.from_asgi("/openapi.json", BodyLimit(create_app(state, TOKEN), MAX_BODY_BYTES))
+    return schemathesis.openapi.from_asgi("/v1/openapi.json", service_app(state, TOKEN),
+                                          headers={"Authorization": f"Bearer {TOKEN}"})
 
 
 OPERATIONS = [("/v1/generate", "POST"), ("/v1/inpaint", "POST"), ("/v1/caption", "POST"), ("/v1/search", "POST"),
