@@ -821,6 +821,8 @@ def bind_loopback(host: str, port: int) -> socket.socket:
 
 
 def _process_alive(pid: int) -> bool:
+    if os.name == "nt":  # os.kill(pid, 0) would send CTRL_C_EVENT there
+        return _windows_process_alive(pid)
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -828,6 +830,20 @@ def _process_alive(pid: int) -> bool:
     except PermissionError:  # exists, owned by someone else
         return True
     return True
+
+
+def _windows_process_alive(pid: int) -> bool:
+    import ctypes
+
+    synchronize, wait_timeout, access_denied = 0x00100000, 0x102, 5
+    kernel32 = ctypes.windll.kernel32
+    handle = kernel32.OpenProcess(synchronize, False, pid)
+    if not handle:
+        return kernel32.GetLastError() == access_denied  # exists, owned by someone else
+    try:
+        return kernel32.WaitForSingleObject(handle, 0) == wait_timeout  # not yet signalled: running
+    finally:
+        kernel32.CloseHandle(handle)
 
 
 def _watch_parent(server, parent: int, watched: int | None = None) -> None:

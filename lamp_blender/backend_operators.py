@@ -10,6 +10,7 @@ responsive, shows progress in the sidebar and cancels on Esc or the panel's Canc
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -104,7 +105,19 @@ class _BackendOperator:
         if job.poll() is JobState.RUNNING:
             return {"PASS_THROUGH"}
         context.window_manager.event_timer_remove(self._timer)
+        self._timer = None
         return self._finish(context, job, self._prepared)
+
+    def cancel(self, context):
+        """Blender drops the modal handler (the add-on is disabled, the window closes): the timer
+        goes with it, and the request's result will be thrown away."""
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+        if self._job is not None:
+            self._job.cancel()
+            if SESSION.job is self._job:
+                SESSION.job = None
 
     def _finish(self, context, job: Job, prepared: Prepared):
         if SESSION.job is job:
@@ -406,9 +419,12 @@ class LAMP_OT_inbetween(_BackendOperator, bpy.types.Operator):
         settings = _settings(context)
         obj, action = motions.active_armature_action(context)
         prompt = _inpaint_prompt(settings, action)
-        joints = rig.read_joints(obj, action)
+        joints = rig.read_joints(obj, action)  # at 20 fps: the chosen scene frames are converted to its frames
         start = int(round(action.frame_range[0]))
-        plan = motion_edit.plan_inbetween(joints, settings.inbetween_first - start, settings.inbetween_last - start)
+        per_frame = skeleton_data.FPS / rig.source_fps(action, context.scene)
+        first, last = (int(round((frame - start) * per_frame)) for frame in (settings.inbetween_first,
+                                                                             settings.inbetween_last))
+        plan = motion_edit.plan_inbetween(joints, first, last)
         seed, options = int(settings.seed), _generation_options(settings)
 
         def work(client):
@@ -444,7 +460,9 @@ class LAMP_OT_backend_start(bpy.types.Operator):
 
     def execute(self, context):
         process = SESSION.backend(preferences.get_preferences(context))
-        job = Job(lambda job: process.start(), "Starting the backend").start()
+        # Cancel stops the starting server (on a thread: stopping waits for the process to exit)
+        job = Job(lambda job: process.start(), "Starting the backend",
+                  on_cancel=lambda: threading.Thread(target=process.stop, daemon=True).start()).start()
         SESSION.job = job
         if not bpy.app.background:  # the UI: do not freeze while the models load; a timer clears the job
             bpy.app.timers.register(_backend_start_watcher(job), first_interval=POLL_SECONDS)

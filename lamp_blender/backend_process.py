@@ -47,6 +47,12 @@ class BackendConfig:
     ready_timeout_s: float = 300.0
 
 
+def venv_python(checkout: str | os.PathLike) -> Path:
+    """The interpreter of `checkout`'s .venv: Scripts/python.exe on Windows, bin/python elsewhere."""
+    venv = Path(checkout) / ".venv"
+    return venv / "Scripts" / "python.exe" if os.name == "nt" else venv / "bin" / "python"
+
+
 def checkout_from_python(python: str | os.PathLike) -> Path | None:
     """The checkout whose .venv holds `python` (<root>/.venv/bin/python), when it has the backend."""
     path = Path(python).absolute()
@@ -66,6 +72,10 @@ class BackendProcess:
         self._process: subprocess.Popen | None = None
         self._client: BackendClient | None = None
         self._log: collections.deque[str] = collections.deque(maxlen=LOG_LINES)
+        # set by stop(): a start waiting for the server gives up at once instead of holding the lock
+        # (and Blender's main thread, at unregister or exit) until the models have loaded
+        self._stop_asked = threading.Event()
+        self._starting: subprocess.Popen | None = None
         self.last_report = ""  # a line for the UI about the last crash or restart
 
     # -- state ----------------------------------------------------------------------------------
@@ -117,14 +127,18 @@ class BackendProcess:
         """Start the server (stopping a previous one) and wait until its models are loaded."""
         with self._lock:
             self.stop()
+            self._stop_asked.clear()
             argv, env, checkout = self.command()
             self._log.clear()
             try:
+                # utf-8 whatever the locale: a progress bar's block character must not kill the reader
+                # threads (the pipes would fill and the server block)
                 process = subprocess.Popen(argv, cwd=checkout, env=env, stdin=subprocess.DEVNULL,
-                                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+                                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
+                                           encoding="utf-8", errors="replace")
             except OSError as error:
                 raise BackendError(f"cannot start the backend with {argv[0]}: {error}") from None
-            self._process = process
+            self._process = self._starting = process
             atexit.register(self.stop)
             ready: queue.Queue = queue.Queue()
             threading.Thread(target=self._read_stdout, args=(process, ready), daemon=True,
@@ -138,6 +152,8 @@ class BackendProcess:
             except BaseException:
                 self.stop()
                 raise
+            finally:
+                self._starting = None
             self._client = client
             return client
 
@@ -151,7 +167,12 @@ class BackendProcess:
             return self.start()
 
     def stop(self) -> None:
-        """Stop the server (SIGTERM, then SIGKILL after 10 s); a no-op when none runs."""
+        """Stop the server (SIGTERM, then SIGKILL after 10 s); a no-op when none runs. A start in
+        progress on another thread is cut short first."""
+        self._stop_asked.set()
+        starting = self._starting
+        if starting is not None and starting.poll() is None:
+            starting.terminate()  # its start() sees the exit (or the flag) and lets the lock go
         with self._lock:
             process, self._process, self._client = self._process, None, None
             atexit.unregister(self.stop)
@@ -171,11 +192,15 @@ class BackendProcess:
     def call(self, request: Callable[[BackendClient], Result]) -> Result:
         """request(client) against a running backend. A backend that dies during the request is
         restarted (once) and reported as BackendError saying so."""
-        client = self.ensure_running()
+        with self._lock:
+            client = self.ensure_running()
+            process = self._process
         try:
             return request(client)
         except BackendUnreachable:
             with self._lock:
+                if self._process is not process:  # stopped (or replaced) on purpose while the request ran
+                    raise BackendError("the backend was stopped while the request ran") from None
                 if self._process is not None and not self._exited_soon(self._process):
                     raise
                 message = self._after_crash()
@@ -227,10 +252,12 @@ class BackendProcess:
     def _wait_for_ready_line(self, process: subprocess.Popen, ready: queue.Queue) -> dict:
         deadline = time.monotonic() + self.config.ready_timeout_s
         while time.monotonic() < deadline:
+            self._raise_if_stop_asked()
             try:
                 announced = ready.get(timeout=0.1)
             except queue.Empty:
                 if process.poll() is not None:
+                    self._raise_if_stop_asked()  # it exited because stop() ended it
                     time.sleep(0.1)  # let the readers collect the last lines
                     raise BackendError(f"the backend exited while starting (exit code {process.returncode}): "
                                        f"{self.log_tail(1) or 'no output'}") from None
@@ -240,10 +267,16 @@ class BackendProcess:
             raise BackendError(f"the backend's ready line is not {{port, token}}: {announced}")
         raise BackendError(f"the backend did not report ready within {self.config.ready_timeout_s:.0f} s")
 
+    def _raise_if_stop_asked(self) -> None:
+        if self._stop_asked.is_set():
+            raise BackendError("the backend start was cancelled (the backend was stopped)")
+
     def _wait_until_loaded(self, process: subprocess.Popen, client: BackendClient) -> None:
         deadline = time.monotonic() + self.config.ready_timeout_s
         while True:
+            self._raise_if_stop_asked()
             if process.poll() is not None:
+                self._raise_if_stop_asked()
                 raise BackendError(f"the backend exited while loading its models (exit code {process.returncode}): "
                                    f"{self.log_tail(1) or 'no output'}")
             try:

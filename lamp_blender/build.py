@@ -42,7 +42,9 @@ def find_extension_tool() -> Path:
 
 
 def default_backend_python() -> Path:
-    return REPO_ROOT / ".venv" / "bin" / "python"
+    from .backend_process import venv_python
+
+    return venv_python(REPO_ROOT)
 
 
 def stage(staging: Path, backend_python: Path) -> None:

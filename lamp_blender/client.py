@@ -38,6 +38,11 @@ REQUEST_TIMEOUT_S = 600.0
 HEALTH_TIMEOUT_S = 5.0
 
 
+# The backend is on this machine: an http_proxy from the environment must never see its requests
+# (nor the bearer token they carry).
+_DIRECT = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+
+
 class BackendError(Exception):
     """The backend could not answer the request (message says why and what to do)."""
 
@@ -73,7 +78,7 @@ class BackendClient:
             headers["Content-Type"] = "application/json"
         request = urllib.request.Request(self.base_url + path, data=data, headers=headers, method=method)
         try:
-            with urllib.request.urlopen(request, timeout=self.timeout if timeout is None else timeout) as response:
+            with _DIRECT.open(request, timeout=self.timeout if timeout is None else timeout) as response:
                 payload = response.read()
         except urllib.error.HTTPError as error:
             raise BackendError(_http_error_message(path, error.code, error.read()), error.code) from None

@@ -29,9 +29,11 @@ class Job:
     """work(job) -> result, on a daemon thread. work may call job.set_progress and check
     job.cancelled between its steps."""
 
-    def __init__(self, work: Callable[["Job"], Any], label: str = "LaMP"):
+    def __init__(self, work: Callable[["Job"], Any], label: str = "LaMP",
+                 on_cancel: Callable[[], None] | None = None):
         self.label = label
         self._work = work
+        self._on_cancel = on_cancel  # for work that can be cut short (a starting server), not a request
         self._thread = threading.Thread(target=self._run, name=f"lamp-job-{label}", daemon=True)
         self._lock = threading.Lock()
         self._finished = threading.Event()
@@ -84,7 +86,9 @@ class Job:
                 return False
             self._state = JobState.CANCELLED
             self._cancelled.set()
-            return True
+        if self._on_cancel is not None:
+            self._on_cancel()
+        return True
 
     def wait(self, timeout: float | None = None) -> JobState:
         """Block until the work returns (or `timeout` passes); the state then."""

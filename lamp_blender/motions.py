@@ -82,13 +82,14 @@ def apply_samples(context, obj, samples: list[tuple[int | None, np.ndarray]], pr
 
 
 def action_joints(obj, action=None) -> np.ndarray:
-    """(T, 22, 3) joints of `action` (default the active one) on `obj`, cut to the first 196 frames
-    (the most the backend takes); RigError for rigs or actions it cannot read."""
-    joints = rig.read_joints(obj, action)
+    """(T, 22, 3) joints of `action` (default the active one) on `obj` at 20 fps, its first 196
+    frames (the most the backend takes; the rest is not even read); RigError for rigs or actions it
+    cannot read."""
+    joints = rig.read_joints(obj, action, max_frames=MAX_FRAMES)
     if len(joints) < MIN_FRAMES:
         raise rig.RigError(f"the action '{(action or action_compat.active_action(obj)).name}' has "
                            f"{len(joints)} frame; at least {MIN_FRAMES} are needed")
-    return joints[:MAX_FRAMES]
+    return joints
 
 
 def active_armature_action(context):

@@ -45,7 +45,7 @@ class LampSettings(bpy.types.PropertyGroup):
         description="Armature to animate (empty: the active armature, or a new SMPL-style one)")
     continue_seconds: bpy.props.FloatProperty(
         name="Add seconds", description="How much motion to add at the end of the active action", default=2.0,
-        min=0.2, max=9.6)
+        min=0.2, max=9.4)  # with 8 frames of context, the 196 the model takes
     inbetween_first: bpy.props.IntProperty(name="From frame", description="First frame of the action to regenerate",
                                            default=20, min=1)
     inbetween_last: bpy.props.IntProperty(name="To frame", description="Last frame of the action to regenerate",

@@ -148,9 +148,33 @@ def _validated_joints(joints) -> np.ndarray:
     return joints.astype(np.float64)
 
 
+# Constraints that set a bone's rotation from elsewhere: keys on such a bone have no effect
+OVERRIDING_CONSTRAINTS = frozenset({"COPY_TRANSFORMS", "COPY_ROTATION", "CHILD_OF", "ARMATURE", "DAMPED_TRACK",
+                                    "LOCKED_TRACK", "TRACK_TO", "IK", "SPLINE_IK", "STRETCH_TO", "ACTION"})
+
+
+def overridden_bones(obj, bone_names) -> list[str]:
+    """The bones among `bone_names` whose rotation an enabled constraint sets (a generated Rigify
+    rig's DEF- and ORG- bones follow its controls this way)."""
+    found = []
+    for name in bone_names:
+        for constraint in obj.pose.bones[name].constraints:
+            if constraint.type in OVERRIDING_CONSTRAINTS and constraint.enabled and constraint.influence > 0:
+                found.append(name)
+                break
+    return found
+
+
 def motion_for_rig(obj, joints) -> tuple[BoneMap, retarget.RigMotion]:
-    """Keyframe values that pose `obj` like `joints` (T, 22, 3), HumanML3D Y-up metres."""
+    """Keyframe values that pose `obj` like `joints` (T, 22, 3), HumanML3D Y-up metres. RigError
+    when constraints drive the mapped bones: the keys would silently do nothing."""
     bone_map = humanoid_bone_map(obj)
+    overridden = overridden_bones(obj, bone_map.bones)
+    if overridden:
+        shown = ", ".join(overridden[:3]) + (" ..." if len(overridden) > 3 else "")
+        raise RigError(f"constraints drive {len(overridden)} of the bones LaMP would key on '{obj.name}' ({shown}), "
+                       "so its keys would have no effect: for a generated Rigify rig use its metarig (or a copy of "
+                       "the rig without constraints), then retarget or bake onto the controls")
     joints = _validated_joints(joints)
     rig = rig_rest(obj)
     indices = [rig.index(name) for name in bone_map.bones]
@@ -175,13 +199,34 @@ def _key_fcurves(fcurves, frames: np.ndarray, values: np.ndarray) -> None:
         fcurve.update()  # handles for the default (Bezier, auto-clamped) interpolation: no overshoot
 
 
+def _rotation_channel(quaternions: np.ndarray, mode: str) -> tuple[str, np.ndarray]:
+    """(T, 4) w-first unit quaternions -> (data path, (T, C) values) for a pose bone in `mode`:
+    quaternion, axis-angle, or Euler angles of that order kept continuous from frame to frame."""
+    if mode == "QUATERNION":
+        return "rotation_quaternion", quaternions
+    if mode == "AXIS_ANGLE":
+        w = np.clip(quaternions[:, :1] * np.sign(quaternions[:, :1] + 1e-12), -1.0, 1.0)
+        xyz = quaternions[:, 1:] * np.sign(quaternions[:, :1] + 1e-12)
+        norm = np.linalg.norm(xyz, axis=1, keepdims=True)
+        axis = np.where(norm > 1e-9, xyz / np.maximum(norm, 1e-12), np.array([[0.0, 1.0, 0.0]]))
+        return "rotation_axis_angle", np.concatenate([2.0 * np.arccos(w), axis], axis=1)
+    from mathutils import Quaternion
+
+    eulers, previous = np.empty((len(quaternions), 3)), None
+    for t, q in enumerate(quaternions):
+        euler = Quaternion(q).to_euler(mode) if previous is None else Quaternion(q).to_euler(mode, previous)
+        eulers[t], previous = euler, euler
+    return "rotation_euler", eulers
+
+
 def _bone_path(bone_name: str, channel: str) -> str:
     return f'pose.bones["{bpy.utils.escape_identifier(bone_name)}"].{channel}'
 
 
 def write_action(obj, joints, name: str, frame_start: int = 1, assign: bool = True):
     """A new action (fake user set) on armature `obj` posing it like `joints` (T, 22, 3), one key per
-    frame from `frame_start`; quaternion keys on the 22 mapped bones, location keys on the root bone.
+    frame from `frame_start`; rotation keys on the 22 mapped bones (in each bone's rotation mode),
+    location keys on the root bone.
     RigError (and nothing changed) for a bad armature or array."""
     bone_map, motion = motion_for_rig(obj, joints)
     return write_motion(obj, bone_map, motion, name, frame_start, assign)
@@ -192,12 +237,17 @@ def write_motion(obj, bone_map: BoneMap, motion: retarget.RigMotion, name: str, 
     action = action_compat.new_action(name, obj.name)
     frames = frame_start + np.arange(motion.quaternions.shape[0], dtype=np.float64)
     root = bone_map.bones[retarget.ROOT]
-    channels = [(_bone_path(b, "rotation_quaternion"), axis, b) for b in bone_map.bones for axis in range(4)]
+    channels, columns = [], []
+    for bone, bone_name in enumerate(bone_map.bones):
+        # keys in the bone's own rotation mode: the rig's other actions keep playing as they were
+        mode = obj.pose.bones[bone_name].rotation_mode
+        path, rotation = _rotation_channel(motion.quaternions[:, bone], mode)
+        channels += [(_bone_path(bone_name, path), axis, bone_name) for axis in range(rotation.shape[1])]
+        columns.append(rotation)
     channels += [(_bone_path(root, "location"), axis, root) for axis in range(3)]
-    values = np.concatenate([motion.quaternions.reshape(len(frames), -1), motion.root_location], axis=1)
+    values = np.concatenate(columns + [motion.root_location], axis=1)
     _key_fcurves(action_compat.new_fcurves(action, channels), frames, values)
-    for bone_name in bone_map.bones:
-        obj.pose.bones[bone_name].rotation_mode = "QUATERNION"
+    action["lamp_fps"] = float(skeleton_data.FPS)  # one key per motion frame, whatever the scene plays at
     if assign:
         action_compat.assign(obj, action)
     return action
@@ -211,9 +261,26 @@ def _parse_path(data_path: str):
     return bone, match.group(2)
 
 
-def action_frames(action) -> np.ndarray:
-    start, end = action.frame_range
-    return np.arange(int(round(start)), int(round(end)) + 1, dtype=np.float64)
+def action_frames(action, source_fps: float = skeleton_data.FPS, max_frames: int | None = None) -> np.ndarray:
+    """The (possibly fractional) frames of `action`, keyed at `source_fps`, at which to sample it at
+    the motion rate (20 fps): every frame of its range for a 20 fps action, every 1.5th at 30 fps.
+    At most `max_frames` of them, from the start."""
+    if not source_fps > 0:
+        raise RigError(f"the frame rate {source_fps} of action '{action.name}' is not a positive number")
+    start, end = (int(round(x)) for x in action.frame_range)
+    step = float(source_fps) / skeleton_data.FPS
+    count = int(np.floor((end - start) / step + 1e-9)) + 1
+    if max_frames is not None:
+        count = min(count, int(max_frames))
+    return start + step * np.arange(count, dtype=np.float64)
+
+
+def source_fps(action, scene) -> float:
+    """The rate `action` was keyed at: LaMP's own actions say so (lamp_fps), others play at the
+    scene's rate."""
+    if "lamp_fps" in action.keys():
+        return float(action["lamp_fps"])
+    return float(scene.render.fps) / float(scene.render.fps_base or 1.0)
 
 
 def _fcurve_values(fcurve, frames: np.ndarray) -> np.ndarray:
@@ -261,15 +328,27 @@ def _basis_from_action(obj, action, rig: RigRest, frames: np.ndarray) -> np.ndar
     return basis
 
 
+def _animates_a_bone(obj, action) -> bool:
+    curves = action_compat.fcurves(action, obj)
+    for fcurve in curves if curves is not None else ():
+        parsed = _parse_path(fcurve.data_path)
+        if parsed is not None and parsed[0] in obj.pose.bones:
+            return True
+    return False
+
+
 def _needs_depsgraph(obj) -> bool:
     """Constraints or drivers move bones beyond what the F-curves say."""
     has_drivers = obj.animation_data is not None and len(obj.animation_data.drivers) > 0
     return has_drivers or any(len(pb.constraints) for pb in obj.pose.bones)
 
 
-def read_joints(obj, action=None, use_depsgraph: bool | None = None) -> np.ndarray:
+def read_joints(obj, action=None, use_depsgraph: bool | None = None, fps: float | None = None,
+                max_frames: int | None = None) -> np.ndarray:
     """(T, 22, 3) float64 HumanML3D joints (Y-up, world units, t2m order) of `action` (default the
-    armature's active action) on humanoid armature `obj`, one frame per frame of the action's range.
+    armature's active action) on humanoid armature `obj`, at the motion rate (20 fps) whatever the
+    rate `fps` it was keyed at (default `source_fps`), at most `max_frames` of them from its start.
+    RigError for an action that animates none of the armature's bones.
 
     Plain rigs: forward kinematics of the F-curve values in numpy. Rigs with constraints or drivers
     (or use_depsgraph=True): the evaluated pose, frame by frame (the action is assigned meanwhile).
@@ -278,9 +357,12 @@ def read_joints(obj, action=None, use_depsgraph: bool | None = None) -> np.ndarr
     action = action if action is not None else action_compat.active_action(obj)
     if action is None:
         raise RigError(f"armature '{obj.name}' has no action to read")
+    if not _animates_a_bone(obj, action):
+        raise RigError(f"the action '{action.name}' animates no bone of armature '{obj.name}'")
     rig = rig_rest(obj)
     indices = [rig.index(name) for name in bone_map.bones]
-    frames = action_frames(action)
+    fps = source_fps(action, bpy.context.scene) if fps is None else fps
+    frames = action_frames(action, fps, max_frames)
     if use_depsgraph is None:
         use_depsgraph = _needs_depsgraph(obj)
     if not use_depsgraph:
@@ -299,7 +381,8 @@ def _read_joints_evaluated(obj, action, rig: RigRest, indices, frames: np.ndarra
     joints = np.zeros((len(frames), skeleton_data.NUM_JOINTS, 3))
     try:
         for t, frame in enumerate(frames):
-            scene.frame_set(int(frame))
+            whole = int(np.floor(frame))
+            scene.frame_set(whole, subframe=float(frame - whole))
             evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
             evaluated.pose.bones.foreach_get("matrix", flat)
             pose = flat.reshape(1, -1, 4, 4).transpose(0, 1, 3, 2).astype(np.float64)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .backend_process import BackendConfig, BackendProcess, checkout_from_python
+from .backend_process import BackendConfig, BackendProcess, checkout_from_python, venv_python
 from .jobs import Job, JobState
 
 PACKAGE_ROOT = Path(__file__).resolve().parent
@@ -19,7 +19,7 @@ PACKAGE_ROOT = Path(__file__).resolve().parent
 def default_config() -> BackendConfig:
     """The checkout this package sits in (legacy add-on or bpy module): its .venv and libraries/."""
     checkout = PACKAGE_ROOT.parent
-    python = checkout / ".venv" / "bin" / "python"
+    python = venv_python(checkout)
     if not python.is_file() or checkout_from_python(python) is None:
         return BackendConfig(python="")
     return BackendConfig(python=str(python), library_root=str(checkout / "libraries"))

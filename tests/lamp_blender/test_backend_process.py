@@ -211,3 +211,87 @@ def test_stop_ends_the_process(tiny_backend_files):
     process.stop()
     assert not process.running and _wait_gone(pid)
     process.stop()  # twice is fine
+
+
+def test_stopping_the_backend_during_a_request_does_not_start_another(tiny_backend_files):
+    """Stop Backend (or disabling the add-on) while a request runs: the request fails, saying so,
+    and no new server is started behind the session's back."""
+    import threading
+
+    process = BackendProcess(backend_config(*tiny_backend_files))
+    process.start()
+    pid = process.pid
+    os.kill(pid, signal.SIGSTOP)  # the request stays in flight
+    job = Job(lambda job: process.call(lambda c: c.generate("a person runs", frames=24)), "gen").start()
+    time.sleep(0.5)
+    stopper = threading.Thread(target=process.stop)  # frozen, it ignores the SIGTERM: killed after 10 s
+    stopper.start()
+    stopper.join(30)
+    assert _poll_until_settled(job) is JobState.FAILED
+    assert "stopped while the request ran" in str(job.error), job.error
+    assert process.pid is None and not process.running and _wait_gone(pid)
+
+
+def _fake_checkout(root, main: str):
+    """A checkout whose `python -m backend` runs `main` instead of the service."""
+    (root / "backend").mkdir(parents=True)
+    (root / "backend" / "__init__.py").write_text("")
+    (root / "backend" / "__main__.py").write_text(textwrap.dedent(main))
+    return BackendConfig(python=sys.executable, checkout=str(root), ready_timeout_s=120.0)
+
+
+def test_stop_cuts_a_start_short_instead_of_waiting_for_it(tmp_path):
+    import threading
+
+    process = BackendProcess(_fake_checkout(tmp_path, "import time\ntime.sleep(600)\n"))  # never ready
+    failure = []
+    starter = threading.Thread(target=lambda: failure.append(pytest.raises(BackendError, process.start)))
+    starter.start()
+    while process.pid is None:
+        time.sleep(0.02)
+    pid = process.pid
+    began = time.monotonic()
+    process.stop()
+    assert time.monotonic() - began < 15  # not the 120 s of the ready timeout
+    starter.join(15)
+    assert not starter.is_alive() and "cancelled" in str(failure[0].value)
+    assert _wait_gone(pid) and not process.running
+
+
+def test_output_that_is_not_utf8_does_not_hang_the_start(tmp_path):
+    """Undecodable bytes (a progress bar under another locale) must not kill the pipe readers: the
+    start then sees the exit and its last line instead of filling the pipe and timing out."""
+    process = BackendProcess(_fake_checkout(tmp_path, """
+        import sys
+        for _ in range(2000):  # ~1 MB: far more than a pipe holds
+            sys.stderr.buffer.write(b"loading \\xff\\xfe \\xe2\\x96\\x88" + b"." * 500 + b"\\n")
+        sys.stderr.buffer.write(b"gave up\\n")
+        sys.exit(3)
+    """))
+    with pytest.raises(BackendError, match="exit code 3.*gave up"):
+        process.start()
+
+
+def test_requests_never_go_through_a_proxy(lamp_backend, monkeypatch):
+    """An http_proxy in the environment (a corporate network) must not see the local requests and
+    their token: here it points at a port where nothing listens, and the backend still answers."""
+    for name in ("http_proxy", "HTTP_PROXY", "all_proxy", "ALL_PROXY"):
+        monkeypatch.setenv(name, "http://127.0.0.1:9")
+    for name in ("no_proxy", "NO_PROXY"):
+        monkeypatch.delenv(name, raising=False)
+    client = lamp_backend.client
+    fresh = BackendClient(client.port, client.token)
+    assert fresh.health()["status"] == "ready"
+
+
+def test_a_jobs_cancel_hook_runs_once_and_only_for_a_running_job():
+    import threading
+
+    release, hooked = threading.Event(), []
+    job = Job(lambda job: release.wait(10), "start", on_cancel=lambda: hooked.append(True)).start()
+    assert job.cancel() is True and hooked == [True]
+    assert job.cancel() is False and hooked == [True]
+    release.set()
+    finished = Job(lambda job: 1, "done", on_cancel=lambda: hooked.append(True)).start()
+    finished.wait(10)
+    assert finished.cancel() is False and hooked == [True]

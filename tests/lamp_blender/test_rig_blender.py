@@ -210,3 +210,76 @@ def test_deleting_the_armature_removes_its_shapes(bpy, rig):
     assert len(bpy.data.objects) == 23 and len(bpy.data.meshes) == 22
     rig.delete_armature(obj)
     assert len(bpy.data.objects) == 0 and len(bpy.data.meshes) == 0 and len(bpy.data.armatures) == 0
+
+
+@pytest.mark.parametrize("mode", ["XYZ", "ZXY", "AXIS_ANGLE"])
+def test_a_rig_keyed_in_another_rotation_mode_keeps_it_and_its_other_actions(bpy, rig, mode):
+    from lamp_blender import action_compat
+
+    heads = humanoid_heads(seed=1)
+    obj = build_armature(bpy.context, "mixamo", heads, seed=2)
+    own = random_motion("t2m", 20, seed=5, joint_amplitude=0.6)
+    in_quaternions = rig.read_joints(obj, rig.write_action(obj, own, "quaternion keys"))  # the rig's proportions
+    for pose_bone in obj.pose.bones:
+        pose_bone.rotation_mode = mode
+    theirs = random_motion("t2m", 20, seed=6, joint_amplitude=0.6)
+    existing = rig.write_action(obj, theirs, "the rig's own action")
+    before = rig.read_joints(obj, existing)
+    mine = rig.write_action(obj, own, "written in the rig's mode")
+    assert {pb.rotation_mode for pb in obj.pose.bones} == {mode}  # not switched to quaternions
+    kinds = {c.data_path.rsplit(".", 1)[1] for c in action_compat.fcurves(mine, obj)}
+    assert kinds == {"rotation_axis_angle" if mode == "AXIS_ANGLE" else "rotation_euler", "location"}
+    for use_depsgraph in (False, True):
+        assert np.abs(rig.read_joints(obj, mine, use_depsgraph=use_depsgraph) - in_quaternions).max() < 1e-4
+    assert np.abs(rig.read_joints(obj, existing) - before).max() < 1e-9  # still plays as it did
+
+
+def test_actions_keyed_at_other_rates_are_read_at_20_fps(bpy, rig):
+    obj = rig.create_smpl_armature(bpy.context, offsets=skeleton_data.rest_offsets())
+    joints = random_motion("t2m", 41, seed=3, joint_amplitude=0.7)
+    at_20 = rig.write_action(obj, joints, "twenty")
+    slow = rig.write_action(obj, joints, "keyed as if 40 fps")
+    del slow["lamp_fps"]  # written by hand: the scene says how fast it plays
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 40, 1.0
+    read = rig.read_joints(obj, slow)  # 41 frames at 40 fps = 1 s = 21 frames at 20 fps
+    assert read.shape == (21, 22, 3)
+    np.testing.assert_allclose(read, joints[::2], atol=1e-5)
+    scene.render.fps = 10  # 41 frames at 10 fps = 4 s: every half frame, read by evaluating the curves
+    halves = rig.read_joints(obj, slow, max_frames=30)
+    assert halves.shape == (30, 22, 3)
+    np.testing.assert_allclose(halves[::2], joints[:15], atol=1e-5)
+    np.testing.assert_allclose(rig.read_joints(obj, slow, use_depsgraph=True, max_frames=30), halves, atol=1e-4)
+    assert rig.read_joints(obj, at_20).shape == (41, 22, 3)  # LaMP's own actions say they are 20 fps
+    scene.render.fps = 20
+
+
+def test_an_action_that_animates_no_bone_is_refused(bpy, rig):
+    from lamp_blender import action_compat
+
+    obj = rig.create_smpl_armature(bpy.context)
+    camera_action = action_compat.new_action("camera move", obj.name)
+    curves = action_compat.new_fcurves(camera_action, [("location", axis, "Object Transforms") for axis in range(3)])
+    for curve in curves:
+        curve.keyframe_points.insert(1, 0.0)
+        curve.keyframe_points.insert(30, 2.0)
+    with pytest.raises(rig.RigError, match="animates no bone"):
+        rig.read_joints(obj, camera_action)
+
+
+def test_a_rig_whose_mapped_bones_follow_constraints_is_refused_before_any_key(bpy, rig):
+    """A generated Rigify rig: its DEF- bones copy the transforms of other bones, so keys on them
+    would do nothing. Refused with the reason, nothing written."""
+    heads = humanoid_heads(seed=1)
+    obj = build_armature(bpy.context, "mixamo", heads, seed=2)
+    driver_bone = obj.pose.bones["mixamorig:Spine"]
+    for name in ("mixamorig:LeftArm", "mixamorig:LeftForeArm"):
+        constraint = obj.pose.bones[name].constraints.new("COPY_TRANSFORMS")
+        constraint.target, constraint.subtarget = obj, driver_bone.name
+    actions = len(bpy.data.actions)
+    with pytest.raises(rig.RigError, match="constraints drive 2 of the bones.*LeftArm"):
+        rig.write_action(obj, random_motion("t2m", 20, seed=4), "refused")
+    assert len(bpy.data.actions) == actions
+    obj.pose.bones["mixamorig:LeftArm"].constraints[0].enabled = False
+    obj.pose.bones["mixamorig:LeftForeArm"].constraints[0].influence = 0.0
+    rig.write_action(obj, random_motion("t2m", 20, seed=4), "allowed")  # switched off: keys count again
