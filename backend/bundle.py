@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.files import atomic_write_json, sha256_file
+from backend.files import atomic_write_json, new_directory_mode, sha256_file
 from backend.guidance_choice import read_guidance_choice
 from backend.motion.normalize import Normalizer
 from backend.motion.skeleton import get_skeleton
@@ -751,6 +751,7 @@ def write_bundle(out: str | os.PathLike, vq_run: str | os.PathLike, lamp_run: st
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial"))
     try:
+        os.chmod(staging, new_directory_mode())  # mkdtemp's 0o700 would hide the bundle from other users
         normalizer.save(staging, MEAN, STD)
         stage_entries: dict[str, dict] = {}
 

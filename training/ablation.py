@@ -126,11 +126,10 @@ def _finished(run_dir: Path, steps: int) -> bool:
 
 
 def _last_step(run_dir: Path) -> int:
-    metrics = run_dir / "metrics.jsonl"
-    if not metrics.is_file():
-        return 0
-    steps = [json.loads(line).get("step", 0) for line in metrics.read_text().splitlines() if line.strip()]
-    return max(steps, default=0)
+    from training.infra.run_dir import RunDirectory
+
+    # read_metrics skips a last line cut short by a kill, so the row can be resumed
+    return max((record.get("step", 0) for record in RunDirectory(run_dir).read_metrics()), default=0)
 
 
 def _chosen_rows(table: tuple[AblationRow, ...], keys: tuple[str, ...]) -> list[AblationRow]:

@@ -115,6 +115,7 @@ def _write_bundle(config: PipelineConfig) -> None:
 
     runs = _runs(config)
     target = Path(config.bundle_dir)
+    check_bundle_target(target)
     fresh = target.parent / f".{target.name}.new"
     shutil.rmtree(fresh, ignore_errors=True)
     bundle = write_bundle(fresh, vq_run=runs["vq_refined"], lamp_run=runs["lamp"], t2m_run=runs["t2m"],
@@ -141,6 +142,28 @@ def _write_bundle(config: PipelineConfig) -> None:
         if target.is_dir():
             target.rmdir()
         os.replace(fresh, target)
+
+
+def _holds_other_files(target: Path) -> bool:
+    """Whether `target` holds files that are not a LaMP bundle (so the pipeline must not replace
+    it). A bundle is recognised by its manifest even when this code could not load it any more."""
+    if not target.is_dir() or not any(target.iterdir()):
+        return False
+    try:
+        manifest = json.loads((target / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return True
+    return not (isinstance(manifest, dict) and "format_version" in manifest and "stages" in manifest)
+
+
+def check_bundle_target(target: Path) -> None:
+    """PipelineError when the bundle would replace a folder of other files (checked before any
+    training, and again just before the swap)."""
+    if target.exists() and not target.is_dir():
+        raise PipelineError(f"--out {target} is a file, not a folder for the bundle")
+    if _holds_other_files(target):
+        raise PipelineError(f"--out {target} holds files that are not a LaMP bundle; the pipeline replaces the "
+                            "bundle folder as a whole, so choose a new or empty folder (or an existing bundle)")
 
 
 def _t2m_defaults(manifest: dict) -> dict | None:
@@ -280,8 +303,11 @@ def _record_step(state_path: Path, state: dict, name: str, record: dict) -> dict
 def run_pipeline(config: PipelineConfig, only: tuple[str, ...] | None = None,
                  log: Callable[[str], None] = print) -> dict:
     """Run the steps not yet finished (all, or those in `only`); returns the state record."""
+    from training.cli.main import INTERRUPTED_EXIT_CODE
     from training.cli.main import main as training_main
 
+    if only is None or "bundle" in only:
+        check_bundle_target(Path(config.bundle_dir))  # hours before the bundle step would find out
     Path(config.work_dir).mkdir(parents=True, exist_ok=True)
     state = _load_state(config)
     state_path = Path(config.work_dir) / STATE_FILE
@@ -296,6 +322,8 @@ def run_pipeline(config: PipelineConfig, only: tuple[str, ...] | None = None,
             argv = step.argv(config)
             log(f"[pipeline] {step.name}: python -m training {' '.join(argv)}")
             code = training_main(argv)
+            if code == INTERRUPTED_EXIT_CODE:  # Ctrl-C in the step: the pipeline stops as interrupted too
+                raise KeyboardInterrupt
             if code != 0:
                 raise PipelineError(f"step {step.name} failed (exit code {code}); fix the cause and run again "
                                     "with --resume to continue from there")

@@ -185,3 +185,34 @@ def test_matching_warmup_option():
         overrides("contrastive", 60)
     with pytest.raises(UserError, match=">= 0"):
         overrides(everything, -1)
+
+
+def test_a_resume_validates_what_the_uninterrupted_run_did_and_the_best_record_is_in_its_weights(stage, tmp_path):
+    """Killed while validating the step-20 checkpoint (here: its validation taken out of the
+    record), the resumed run validates step 20 before going on; a --max-minutes stop off the
+    schedule validates nothing; best.safetensors carries its own record."""
+    import shutil
+
+    from safetensors import safe_open
+
+    from training.stages.lamp import LampRunRequest, train_lamp
+
+    run = tmp_path / "lamp"
+    request = dict(data_dir=stage["data"], vq_dir=stage["vq"], out_dir=run, progress=False,
+                   overrides=stage["overrides"])
+    train_lamp(LampRunRequest(max_steps=20, **request))
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    (run / "metrics.jsonl").write_text("".join(line + "\n" for line in lines if "val_score" not in line))
+    for name in ("best.safetensors", "best.json"):
+        (run / name).unlink()
+    train_lamp(LampRunRequest(max_steps=40, resume=True, **request))
+    metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in metrics if "val_score" in m] == [20, 40]
+    with safe_open(str(run / "best.safetensors"), framework="pt") as handle:
+        assert json.loads(handle.metadata()["lamp_best"]) == json.loads((run / "best.json").read_text())
+
+    early = tmp_path / "early"
+    shutil.copytree(run, early)
+    train_lamp(LampRunRequest(**{**request, "out_dir": early}, max_steps=60, resume=True, max_minutes=1e-4))
+    metrics = [json.loads(line) for line in (early / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in metrics if "val_score" in m] == [20, 40]  # stopped off the schedule: no validation

@@ -228,10 +228,26 @@ def test_an_interrupted_training_exits_130_and_is_not_recorded_as_done(tmp_path,
         return dataclasses.replace(trained(dataclasses.replace(request, max_steps=1)), stop_reason="interrupted")
 
     monkeypatch.setattr(vq, "train_vq", stopped_by_a_signal)
-    assert main(_pipeline_argv(tmp_path, "--only", "corpus", "vq")) != 0
-    assert "step vq failed (exit code 130)" in capsys.readouterr().err
+    assert main(_pipeline_argv(tmp_path, "--only", "corpus", "vq")) == 130  # the pipeline is interrupted too
+    assert "interrupted" in capsys.readouterr().err
     recorded = json.loads((tmp_path / "work" / "pipeline.json").read_text())["steps"]
     assert "corpus" in recorded and "vq" not in recorded
     monkeypatch.setattr(vq, "train_vq", trained)
     assert main(_pipeline_argv(tmp_path, "--resume", "--only", "corpus", "vq")) == 0  # continues from its checkpoint
     assert "vq" in json.loads((tmp_path / "work" / "pipeline.json").read_text())["steps"]
+
+
+def test_an_out_folder_of_other_files_is_refused_before_any_work(tmp_path, capsys):
+    """The bundle step swaps the bundle folder as a whole: a --out holding anything but a bundle
+    (here a thesis) is refused at once, and nothing in it is touched."""
+    from training.cli.main import main
+
+    victim = tmp_path / "Documents"
+    (victim / "sub").mkdir(parents=True)
+    (victim / "thesis.txt").write_text("years of work")
+    (victim / "sub" / "notes.txt").write_text("more")
+    argv = ["pipeline", "--data", str(tmp_path / "data"), "--out", str(victim), "--work", str(tmp_path / "work")]
+    assert main(argv) == 2
+    assert "not a LaMP bundle" in capsys.readouterr().err
+    assert (victim / "thesis.txt").read_text() == "years of work" and (victim / "sub" / "notes.txt").is_file()
+    assert not (tmp_path / "data").exists() and not (tmp_path / "work").exists()  # refused before the corpus

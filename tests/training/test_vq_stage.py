@@ -124,6 +124,36 @@ def test_an_existing_run_needs_resume_and_matching_settings(t2m_data, tmp_path):
     changed = dict(TINY, **{"train.lr": 1e-2})
     with pytest.raises(ValueError, match="'train' differs"):
         train_vq(request(t2m_data, tmp_path / "run", resume=True, overrides=changed))
+    other = tmp_path / "other_corpus"
+    shutil.copytree(t2m_data, other)  # the same clips elsewhere: still not the data the run recorded
+    with pytest.raises(ValueError, match="'data' differs"):
+        train_vq(request(other, tmp_path / "run", resume=True))
+
+
+def test_a_run_with_only_checkpoints_names_a_weights_file(t2m_data, tmp_path):
+    """A run killed before its final weights: loading it takes the newest checkpoint, and the
+    weights it names are a file (the later stages hash them)."""
+    from training.infra.files import sha256_file
+
+    train_vq(request(t2m_data, tmp_path / "run", max_steps=5))
+    (tmp_path / "run" / "model.safetensors").unlink()
+    trained = load_vq_run(tmp_path / "run")
+    assert trained.weights.is_file() and len(sha256_file(trained.weights)) == 64
+
+
+def test_file_system_errors_and_bad_numbers_are_one_line_exit_2(t2m_data, tmp_path, capsys):
+    blocked = tmp_path / "blocked"
+    blocked.write_text("a file where a folder is needed")
+    assert training_main(["vq", "--data", str(t2m_data), "--out", str(blocked / "run"), "--device", "cpu",
+                          "--no-progress", "--max-steps", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    with pytest.raises(SystemExit) as stopped:
+        training_main(["vq", "--data", str(t2m_data), "--out", str(tmp_path / "r"), "--max-minutes", "nan"])
+    assert stopped.value.code == 2 and "positive number" in capsys.readouterr().err
+    assert training_main(["eval", "vq", "--run", str(tmp_path / "r"), "--data", str(t2m_data), "--json",
+                          str(tmp_path / "nowhere" / "vq.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err  # said before evaluating anything
 
 
 def test_command_line_trains_evaluates_and_reports_errors(t2m_data, tmp_path, capsys, monkeypatch):

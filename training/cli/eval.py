@@ -336,5 +336,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         target_parser.set_defaults(_evaluate=evaluate)
 
 
+def _check_json_target(path: str | None) -> None:
+    """Before the evaluation (minutes of compute): a --json FILE that could not be written."""
+    if path is None:
+        return
+    target = Path(path)
+    folder = target.parent
+    if target.is_dir():
+        raise UserError(f"--json {target}: is a folder")
+    if not folder.is_dir():
+        raise UserError(f"--json {target}: the folder {folder} does not exist")
+    import os
+
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UserError(f"--json {target}: the folder {folder} is not writable")
+
+
 def run(args: argparse.Namespace) -> int:
+    _check_json_target(getattr(args, "json_path", None))
     return args._evaluate(args)

@@ -67,6 +67,20 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except OSError as error:  # the file system said no (full disk, no permission, a folder for a file)
+        print(f"error: {_file_system_message(error)}", file=sys.stderr)
+        return 2
+    except Exception as error:
+        if type(error).__name__ != "SafetensorError":  # safetensors' own I/O errors (e.g. "File too large")
+            raise
+        print(f"error: a weights file could not be written or read: {error}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+
+
+def _file_system_message(error: OSError) -> str:
+    reason = error.strerror or str(error)
+    name = error.filename if error.filename is not None else None
+    return f"{name}: {reason}" if name is not None else reason

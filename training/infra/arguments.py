@@ -17,7 +17,7 @@ def _positive_int(text: str) -> int:
 
 def _positive_float(text: str) -> float:
     value = float(text)
-    if value <= 0:
+    if not 0 < value < float("inf"):  # written so that nan, which fails every comparison, is refused too
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
     return value
 

@@ -40,6 +40,7 @@ from training.infra import (
     unwrap_model,
     use_deterministic_algorithms,
 )
+from training.infra.checkpoint import MODEL_FILE
 from training.infra.files import atomic_write_json, sha256_file
 from training.stages.vq import load_vq_run
 
@@ -48,6 +49,7 @@ MEAN_FILE = "mean.npy"
 STD_FILE = "std.npy"
 BEST_WEIGHTS = "best.safetensors"
 BEST_RECORD = "best.json"
+BEST_METADATA_KEY = "lamp_best"  # best.safetensors' metadata: the record of its step and validation
 
 
 @dataclass(frozen=True)
@@ -216,7 +218,7 @@ def _run_config(request, preset: LampPreset, reader, vq_run, vq_weights: Path, m
 def _prepare_run(run: RunDirectory, request: LampRunRequest, config: dict, normalizer: Normalizer,
                  context: DistContext) -> None:
     previous = start_or_resume(
-        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames"),
+        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "data", "model", "train", "max_frames"),
         is_main=context.is_main, on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
     )
     if previous is not None and previous["builds_on"]["vq_weights_sha256"] != config["builds_on"]["vq_weights_sha256"]:
@@ -271,14 +273,22 @@ def train_lamp(request: LampRunRequest) -> LampTrainResult:
         user_limit = request.max_steps or preset.train.total_steps
         resume = request.resume
         step = first_step = _current_step(run) if resume else 0
+
+        def due(at: int) -> bool:  # the validation schedule; an early stop (time, Ctrl-C) is not on it
+            return at > 0 and (at % preset.validate_every == 0 or at >= user_limit)
+
+        if resume and val_set is not None and due(step) and step not in _validated_steps(run):
+            # killed while validating this checkpoint: validate it now, as the uninterrupted run did
+            trainer.max_steps, trainer.max_minutes = step, None
+            trainer.fit(resume=True)  # loads the checkpoint; no step is taken
+            best = _validate_and_keep_best(run, trainer, encoder, val_set, device, keys, best, context)
         while True:
             target = min(user_limit, (step // preset.validate_every + 1) * preset.validate_every)
             trainer.max_steps = target
             trainer.max_minutes = None if deadline is None else max((deadline - time.monotonic()) / 60, 1e-3)
             result = trainer.fit(resume=resume)
             resume, step = True, result.step
-            if val_set is not None and (result.step % preset.validate_every == 0 or result.step >= user_limit
-                                        or result.stop_reason != "max_steps"):
+            if val_set is not None and due(result.step):
                 best = _validate_and_keep_best(run, trainer, encoder, val_set, device, keys, best, context)
             if result.stop_reason != "max_steps" or result.step >= user_limit:
                 break
@@ -301,7 +311,21 @@ def _current_step(run: RunDirectory) -> int:
     return 0 if checkpoint is None else checkpoint.step
 
 
+def _validated_steps(run: RunDirectory) -> set[int]:
+    return {int(record["step"]) for record in run.read_metrics() if "val_score" in record}
+
+
 def _read_best(run: RunDirectory) -> dict | None:
+    """The record of the best weights, from the weights file itself (written with them in one
+    replace; best.json is its copy for people), else best.json of runs from before that."""
+    weights = run.path / BEST_WEIGHTS
+    if weights.is_file():
+        from safetensors import safe_open
+
+        with safe_open(str(weights), framework="pt") as handle:
+            stored = (handle.metadata() or {}).get(BEST_METADATA_KEY)
+        if stored is not None:
+            return json.loads(stored)
     path = run.path / BEST_RECORD
     return json.loads(path.read_text()) if path.is_file() else None
 
@@ -316,7 +340,8 @@ def _validate_and_keep_best(run, trainer, encoder, val_set, device, keys, best, 
         if best is None or figures["score"] > best["score"]:
             tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
             tmp = run.path / f".{BEST_WEIGHTS}.tmp"
-            save_file(tensors, str(tmp))
+            # the record travels inside the weights file: a kill can never pair new weights with an old record
+            save_file(tensors, str(tmp), metadata={BEST_METADATA_KEY: json.dumps(record)})
             os.replace(tmp, run.path / BEST_WEIGHTS)
             atomic_write_json(run.path / BEST_RECORD, record)
             best = record
@@ -374,7 +399,7 @@ def load_lamp_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu"
         checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
         if checkpoint is None:
             raise ValueError(f"{run.path} has no weights ({BEST_WEIGHTS}, {run.model_path.name}) nor a checkpoint")
-        state, weights = checkpoint.model, checkpoint.path
+        state, weights = checkpoint.model, checkpoint.path / MODEL_FILE
     model.load_state_dict(state)
     model.to(device).eval()
     normalizer = Normalizer.from_files(run.path / config["normalization"]["mean"],

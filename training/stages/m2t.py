@@ -55,6 +55,7 @@ from training.infra import (
     start_or_resume,
     use_deterministic_algorithms,
 )
+from training.infra.checkpoint import MODEL_FILE
 from training.infra.files import sha256_file
 from training.stages.lamp import TrainedLamp, load_lamp_run
 
@@ -275,7 +276,7 @@ def _run_config(request: M2TRunRequest, preset: M2TPreset, reader, lamp: Trained
 
 def _prepare_run(run: RunDirectory, request: M2TRunRequest, config: dict, context: DistContext) -> None:
     previous = start_or_resume(
-        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "max_frames",
+        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "data", "model", "train", "max_frames",
                                                  "oversample_long_captions", "compositions"),
         is_main=context.is_main, model_config=M2TConfig,
     )
@@ -420,5 +421,5 @@ def load_m2t_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu",
         captioner = build_captioner(M2TConfig.from_dict(config["model"]), lamp.model, cache_dir)
         captioner.load_state_dict(checkpoint.model)
         captioner.to(device).eval()
-        weights = checkpoint.path
+        weights = checkpoint.path / MODEL_FILE
     return TrainedM2T(captioner=captioner, lamp=lamp, config=config, weights=Path(weights))

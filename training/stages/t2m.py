@@ -50,6 +50,7 @@ from training.infra import (
     unwrap_model,
     use_deterministic_algorithms,
 )
+from training.infra.checkpoint import MODEL_FILE
 from training.infra.files import atomic_write_json, sha256_file
 from training.stages.lamp import TrainedLamp, load_lamp_run
 
@@ -256,7 +257,7 @@ def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: Trained
 def _prepare_run(run: RunDirectory, request: T2MRunRequest, config: dict, context: DistContext) -> None:
     previous = start_or_resume(
         run, config, resume=request.resume,
-        must_match=("stage", "preset", "seed", "model", "train", "max_frames", "compositions", "retimed",
+        must_match=("stage", "preset", "seed", "data", "model", "train", "max_frames", "compositions", "retimed",
                     "max_tempo_change"),
         is_main=context.is_main, model_config=T2MConfig,
     )
@@ -421,7 +422,7 @@ def load_t2m_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu",
         checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
         if checkpoint is None:
             raise ValueError(f"{run.path} has neither {run.model_path.name} nor a checkpoint")
-        state, weights = checkpoint.model, checkpoint.path
+        state, weights = checkpoint.model, checkpoint.path / MODEL_FILE
     model.load_state_dict(state)
     model.to(device).eval()
     try:

@@ -44,6 +44,7 @@ from training.infra import (
     start_or_resume,
     use_deterministic_algorithms,
 )
+from training.infra.checkpoint import MODEL_FILE
 
 STAGE = "vq"
 MEAN_FILE = "mean.npy"
@@ -205,7 +206,7 @@ def _prepare_run(
 ) -> None:
     """Write the run's config and normalisation, or check them against an existing run on resume."""
     previous = start_or_resume(
-        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "model", "train", "window", "refines"),
+        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "data", "model", "train", "window", "refines"),
         is_main=context.is_main, on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
     )
     if previous is not None and previous["data"]["skeleton"] != config["data"]["skeleton"]:
@@ -305,7 +306,7 @@ def load_vq_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu") 
         checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
         if checkpoint is None:
             raise ValueError(f"{run.path} has neither {run.model_path.name} nor a checkpoint")
-        state, weights = checkpoint.model, checkpoint.path
+        state, weights = checkpoint.model, checkpoint.path / MODEL_FILE
     model.load_state_dict(state)
     model.to(device).eval()
     normalizer = Normalizer.from_files(
