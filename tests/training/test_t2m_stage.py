@@ -535,3 +535,29 @@ def test_crop_codes_encode_each_crop_once_and_give_the_encoders_codes(stage):
     crop_codes(mixed)
     crop_codes(mixed)
     assert encoded == [6, 1, 3, 3]
+
+
+def test_eval_takes_a_bundle_for_every_stage(stage, tmp_path, capsys):
+    """`eval {vq,retrieval,t2m} --bundle DIR`: the bundle's stages as users run them, without the
+    runs it was written from (DESIGN.md section 2)."""
+    from backend.bundle import write_bundle
+    from training.cli.main import main
+
+    bundle = write_bundle(tmp_path / "bundle", vq_run=stage["vq"], lamp_run=stage["lamp"], t2m_run=stage["run"])
+    data = ["--data", str(stage["data"]), "--split", "train", "--device", "cpu"]
+    for source in (["--run", str(stage["vq"])], ["--bundle", str(bundle.path)]):
+        assert main(["eval", "vq", *source, *data, "--json", str(tmp_path / f"vq{source[0]}.json")]) == 0
+    run_vq, bundle_vq = (json.loads((tmp_path / f"vq{flag}.json").read_text()) for flag in ("--run", "--bundle"))
+    assert bundle_vq["mpjpe_mm"] == pytest.approx(run_vq["mpjpe_mm"], rel=1e-6)  # the VQ is stored in full
+    assert main(["eval", "retrieval", "--bundle", str(bundle.path), *data]) == 0
+    t2m_args = ["--repeats", "1", "--max-prompts", "32", "--mm-texts", "4", "--mm-generations", "3"]
+    assert main(["eval", "t2m", "--bundle", str(bundle.path), *data, *t2m_args, "--json", str(tmp_path / "t.json")]) == 0
+    figures = json.loads((tmp_path / "t.json").read_text())
+    assert figures["weights"] == str(bundle.stages["t2m"].weights) and 0 <= figures["generated"]["top3"][0] <= 1
+    capsys.readouterr()
+    assert main(["eval", "t2m", "--bundle", str(bundle.path), "--vq", str(stage["vq"]), *data]) == 2
+    assert "a bundle decodes with its own VQ" in capsys.readouterr().err
+    assert main(["eval", "vq", "--bundle", str(stage["vq"]), *data]) == 2
+    assert "not a bundle" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "vq", "--bundle", str(bundle.path), "--run", str(stage["vq"]), *data])  # one or the other

@@ -15,7 +15,9 @@ from training.cli.main import UserError
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", required=True, help="run directory of the stage to evaluate (m2t: or a bundle)")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--run", help="run directory of the stage to evaluate (or a bundle)")
+    source.add_argument("--bundle", help="a bundle folder (e.g. models/default): its stage, as users run it")
     parser.add_argument("--data", required=True, help="data folder in the HumanML3D layout")
     parser.add_argument("--split", default="test", help="split to evaluate on (default: test)")
     parser.add_argument("--json", dest="json_path", default=None, help="also write the figures to this JSON file")
@@ -47,11 +49,11 @@ def evaluate_vq_command(args: argparse.Namespace) -> int:
     from training.data import DataError, HumanML3DReader
     from training.eval.vq_metrics import evaluate_vq
     from training.infra import CheckpointError, resolve_device
-    from training.stages.vq import MIN_CLIP_FRAMES, load_vq_run
+    from training.stages.vq import MIN_CLIP_FRAMES, load_vq
 
     try:
         device = resolve_device(args.device)
-        trained = load_vq_run(args.run, device)
+        trained = load_vq(args.run, device)
         reader = HumanML3DReader(args.data)
         trained_skeleton = trained.config["data"]["skeleton"]
         if reader.skeleton.name != trained_skeleton:
@@ -95,13 +97,13 @@ def evaluate_retrieval_command(args: argparse.Namespace) -> int:
     from training.data import DataError, EvalTextMotionDataset, HumanML3DReader
     from training.eval.retrieval import evaluate_retrieval, read_generator_keys
     from training.infra import CheckpointError, resolve_device
-    from training.stages.lamp import load_lamp_run
+    from training.stages.lamp import load_lamp
 
     if args.repeats < 1:
         raise UserError("--repeats must be at least 1")
     try:
         device = resolve_device(args.device)
-        trained = load_lamp_run(args.run, device, vq_dir=args.vq)
+        trained = load_lamp(args.run, device, vq_dir=args.vq)
         reader = open_eval_data(args.data, args.split, trained.config["data"]["skeleton"])
         max_frames = int(trained.config.get("max_frames", 196))
         base = EvalTextMotionDataset(reader, args.split, seed=0, normalizer=trained.normalizer, max_length=max_frames)
@@ -183,7 +185,7 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
     from training.data import DataError, EvalTextMotionDataset
     from training.eval.t2m_metrics import evaluate_t2m
     from training.infra import CheckpointError, resolve_device
-    from training.stages.t2m import load_t2m_run
+    from training.stages.t2m import load_t2m
 
     if args.repeats < 1:
         raise UserError("--repeats must be at least 1")
@@ -193,7 +195,7 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
         raise UserError("--bert and --bert-layer set up LaMP-BertScore: they need --m2t RUN")
     try:
         device = resolve_device(args.device)
-        trained = load_t2m_run(args.run, device, vq_dir=args.vq)
+        trained = load_t2m(args.run, device, vq_dir=args.vq)
         reader = open_eval_data(args.data, args.split, trained.config["data"]["skeleton"])
         max_frames = int(trained.config.get("max_frames", 196))
         dataset = EvalTextMotionDataset(reader, args.split, seed=0, normalizer=trained.lamp.normalizer,
@@ -354,4 +356,8 @@ def _check_json_target(path: str | None) -> None:
 
 def run(args: argparse.Namespace) -> int:
     _check_json_target(getattr(args, "json_path", None))
+    if getattr(args, "bundle", None):
+        if not (Path(args.bundle) / "manifest.json").is_file():
+            raise UserError(f"--bundle {args.bundle}: not a bundle (no manifest.json)")
+        args.run = args.bundle  # every loader takes a bundle where it takes a run
     return args._evaluate(args)

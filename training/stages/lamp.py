@@ -361,6 +361,29 @@ class TrainedLamp:
     weights: Path
 
 
+def load_lamp(path: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None) -> TrainedLamp:
+    """A LaMP run (`load_lamp_run`, optionally on another VQ run) or a bundle (`load_lamp_bundle`)."""
+    if (Path(path) / "manifest.json").is_file():
+        if vq_dir:
+            raise ValueError("--vq applies to a LaMP run; a bundle encodes with its own VQ")
+        return load_lamp_bundle(path, device)
+    return load_lamp_run(path, device, vq_dir=vq_dir)
+
+
+def load_lamp_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedLamp:
+    """A bundle's LaMP on the bundle's frozen VQ encoder (what users run), for evaluating a bundle
+    without the runs it was written from."""
+    from backend.bundle import load_bundle, load_lamp_model, load_vq_model
+
+    bundle = load_bundle(bundle_dir)
+    stage = bundle.stages["lamp"]
+    encoder = FrozenMotionEncoder(load_vq_model(bundle, device)).to(device)
+    config = {"stage": STAGE, "model": stage.config, "max_frames": int(stage.extra.get("max_frames", 196)),
+              "data": {"skeleton": bundle.skeleton}, "bundle": str(bundle.path), "bundle_hash": bundle.hash}
+    return TrainedLamp(model=load_lamp_model(bundle, device), encoder=encoder, normalizer=bundle.normalizer(),
+                       config=config, weights=Path(stage.weights))
+
+
 def check_vq_matches(vq, recorded_sha256: str) -> None:
     """The VQ run a later stage was trained on, or a decoder refinement of it (`vq --refine`): same
     encoder and codebook, so the same codes. Raises ValueError otherwise."""

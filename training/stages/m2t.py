@@ -57,7 +57,7 @@ from training.infra import (
 )
 from training.infra.checkpoint import MODEL_FILE
 from training.infra.files import sha256_file
-from training.stages.lamp import TrainedLamp, load_lamp_run
+from training.stages.lamp import TrainedLamp, load_lamp_bundle, load_lamp_run
 
 STAGE = "m2t"
 COMPOSITION_CAPTIONS = 2  # joined captions per synthetic composition (M2TPreset.compositions)
@@ -370,19 +370,14 @@ def load_m2t_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = 
                     cache_dir: str | None = None) -> TrainedM2T:
     """A bundle's captioner on the bundle's own LaMP and VQ (what users run), for evaluating a bundle
     without the runs it was written from. Raises ValueError (BundleError) for a bundle without m2t."""
-    from backend.bundle import load_bundle, load_lamp_model, load_m2t_model, load_vq_model
-    from backend.models.lamp import FrozenMotionEncoder
+    from backend.bundle import load_bundle, load_m2t_model
 
     bundle = load_bundle(bundle_dir)
     if "m2t" not in bundle.stages:
         raise ValueError(f"{bundle.path} has no m2t stage to evaluate")
-    lamp_model = load_lamp_model(bundle, device)
-    encoder = FrozenMotionEncoder(load_vq_model(bundle, device)).to(device)
-    lamp = TrainedLamp(model=lamp_model, encoder=encoder, normalizer=bundle.normalizer(),
-                       config={"model": bundle.stages["lamp"].config, "data": {"skeleton": bundle.skeleton}},
-                       weights=bundle.stages["lamp"].weights)
+    lamp = load_lamp_bundle(bundle_dir, device)
     stage = bundle.stages["m2t"]
-    captioner = load_m2t_model(bundle, lamp_model, device, cache_dir)
+    captioner = load_m2t_model(bundle, lamp.model, device, cache_dir)
     config = {"stage": STAGE, "model": stage.config, "max_frames": int(stage.extra.get("max_frames", 196)),
               "data": {"skeleton": bundle.skeleton}, "bundle": str(bundle.path), "bundle_hash": bundle.hash}
     return TrainedM2T(captioner=captioner, lamp=lamp, config=config, weights=stage.weights)

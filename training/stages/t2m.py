@@ -395,6 +395,35 @@ class TrainedT2M:
                                 length_estimator=self.length_estimator, conditions=self.conditions)
 
 
+def load_t2m(path: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None) -> TrainedT2M:
+    """A T2M run (`load_t2m_run`, optionally decoding with another VQ run) or a bundle (`load_t2m_bundle`)."""
+    if (Path(path) / "manifest.json").is_file():
+        if vq_dir:
+            raise ValueError("--vq applies to a T2M run; a bundle decodes with its own VQ")
+        return load_t2m_bundle(path, device)
+    return load_t2m_run(path, device, vq_dir=vq_dir)
+
+
+def load_t2m_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedT2M:
+    """A bundle's T2M transformer, length estimator and LaMP, generating with the bundle's default
+    guidance and iterations (as the engine does)."""
+    from backend.bundle import load_bundle, load_length_estimator, load_t2m_model
+    from training.stages.lamp import load_lamp_bundle
+
+    bundle = load_bundle(bundle_dir)
+    if "t2m" not in bundle.stages:
+        raise ValueError(f"{bundle.path} has no t2m stage to evaluate")
+    model = load_t2m_model(bundle, device)
+    defaults = bundle.generation_defaults()
+    model.config = replace(model.config, guidance=float(defaults["guidance"]), iterations=int(defaults["iterations"]))
+    stage = bundle.stages["t2m"]
+    config = {"stage": STAGE, "model": stage.config, "max_frames": int(stage.extra.get("max_frames", 196)),
+              "data": {"skeleton": bundle.skeleton}, "bundle": str(bundle.path), "bundle_hash": bundle.hash}
+    return TrainedT2M(model=model, lamp=load_lamp_bundle(bundle_dir, device),
+                      length_estimator=load_length_estimator(bundle, device), config=config,
+                      weights=Path(stage.weights))
+
+
 def load_t2m_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", lamp_dir: str | None = None,
                  vq_dir: str | None = None) -> TrainedT2M:
     """A T2M run's transformer (final weights, else the newest checkpoint), its LaMP and VQ runs (as

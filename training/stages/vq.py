@@ -287,6 +287,22 @@ class TrainedVQ:
     weights: Path
 
 
+def load_vq(path: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedVQ:
+    """A VQ run (`load_vq_run`) or a bundle's VQ stage (`load_vq_bundle`)."""
+    return load_vq_bundle(path, device) if (Path(path) / "manifest.json").is_file() else load_vq_run(path, device)
+
+
+def load_vq_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedVQ:
+    """A bundle's VQ-VAE with the bundle's normalisation, for evaluating a bundle without its runs."""
+    from backend.bundle import load_bundle, load_vq_model
+
+    bundle = load_bundle(bundle_dir)
+    config = {"stage": STAGE, "model": bundle.stages["vq"].config, "data": {"skeleton": bundle.skeleton},
+              "bundle": str(bundle.path), "bundle_hash": bundle.hash}
+    return TrainedVQ(model=load_vq_model(bundle, device), config=config, normalizer=bundle.normalizer(),
+                     weights=Path(bundle.stages["vq"].weights))
+
+
 def load_vq_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedVQ:
     """The model of a VQ run (final weights, else the newest readable checkpoint), in eval mode."""
     run = RunDirectory(run_dir)
