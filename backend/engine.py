@@ -202,8 +202,13 @@ class GenerateBatcher:
             if len(jobs) == 1:
                 jobs[0].future.set_exception(error)
             else:  # one caller's bad input must not fail the others merged with it: each alone
-                for job in jobs:
-                    self._execute([job])
+                for i, job in enumerate(jobs):
+                    try:
+                        self._execute([job])
+                    except BaseException as fatal:  # the thread is going down: answer the rest first
+                        for rest in jobs[i + 1:]:
+                            rest.future.set_exception(fatal)
+                        raise
             return
         except BaseException as error:  # the thread is going down: nobody is left waiting in vain
             for job in jobs:

@@ -44,7 +44,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from backend.files import atomic_save_npy, atomic_write_json, new_directory_mode
-from backend.text_checks import text_problem
+from backend.text_checks import encoding_problem
 
 FORMAT_VERSION = 2
 LEGACY_FORMAT_VERSION = 1  # (N, Q, D) per-query embeddings, max-over-queries search
@@ -388,7 +388,8 @@ class Library:
         for item_id, _, captions, tags in motions:  # stored texts must be writable back out as UTF-8
             for kind, texts in (("caption", captions), ("tag", tags)):
                 for text in texts:
-                    problem = text_problem(text)
+                    problem = (encoding_problem(text) if isinstance(text, str)
+                               else f"must be a string; got {type(text).__name__}")
                     if problem is not None:
                         raise LibraryError(f"id {item_id!r}: a {kind} {problem}")
         _refuse_known_ids(Library.open(self.path), ids)

@@ -46,10 +46,10 @@ from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic import BaseModel, Field, StrictFloat, StrictInt, field_validator, model_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from backend.text_checks import text_problem
+from backend.text_checks import encoding_problem, text_problem
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 MAX_TEXT_CHARS = 300
@@ -98,7 +98,7 @@ class MotionQuery(BaseModel):
     model_config = {"extra": "forbid"}
 
     text: Optional[str] = Field(None, description=f"1 to {MAX_TEXT_CHARS} characters")
-    joints: Optional[list[list[list[float]]]] = Field(
+    joints: Optional[list[list[list[StrictFloat]]]] = Field(
         None, description=f"global joint positions (T, 22, 3), Y-up, metres, 2 <= T <= {MAX_FRAMES}, finite")
 
     @field_validator("text")
@@ -131,11 +131,11 @@ class GenerateRequest(BaseModel):
     model_config = {"extra": "forbid"}
 
     text: str = Field(..., description=f"the prompt, 1 to {MAX_TEXT_CHARS} characters")
-    seconds: Optional[float] = Field(None, gt=0, le=MAX_SECONDS, allow_inf_nan=False,
+    seconds: Optional[float] = Field(None, gt=0, le=MAX_SECONDS, allow_inf_nan=False, strict=True,
                                      description=f"length in seconds (rounded to 4 frames), at most {MAX_SECONDS:g}")
     frames: Optional[int] = Field(None, ge=4, le=MAX_FRAMES, strict=True, description=f"length in frames: a multiple of 4, at most {MAX_FRAMES}")
     seed: int = Field(0, ge=0, le=MAX_SEED, strict=True, description="sample i uses seed + i")
-    guidance: Optional[float] = Field(None, ge=0, le=MAX_GUIDANCE, allow_inf_nan=False,
+    guidance: Optional[float] = Field(None, ge=0, le=MAX_GUIDANCE, allow_inf_nan=False, strict=True,
                                       description="eq. 4's alpha (0 = purely conditional); default from the bundle")
     iterations: Optional[int] = Field(None, ge=1, le=MAX_ITERATIONS, strict=True, description="decoding iterations; default from the bundle")
     samples: int = Field(1, ge=1, le=MAX_SAMPLES, strict=True, description=f"motions to generate, at most {MAX_SAMPLES}")
@@ -166,9 +166,9 @@ class GenerateRequest(BaseModel):
 
 
 class InpaintRequest(GenerateRequest):
-    joints: list[list[list[float]]] = Field(
+    joints: list[list[list[StrictFloat]]] = Field(
         ..., description=f"the input motion: global joint positions (T, 22, 3), 2 <= T <= {MAX_FRAMES}, finite")
-    keep: list[list[int]] = Field(..., min_length=1, max_length=MAX_KEEP_RANGES,
+    keep: list[list[StrictInt]] = Field(..., min_length=1, max_length=MAX_KEEP_RANGES,
                                   description="frame ranges [start, end) of the input to keep: [[0, T]] continues "
                                               "the input, [[0, a], [b, T]] fills in between")
     align: bool = Field(True, description="place the output so that its kept frames sit on the input's")
@@ -187,8 +187,8 @@ class InpaintRequest(GenerateRequest):
         return value
 
 
-JointsClip = list[list[list[float]]]
-FeaturesClip = list[list[float]]
+JointsClip = list[list[list[StrictFloat]]]
+FeaturesClip = list[list[StrictFloat]]
 
 
 def _as_clips(value: list, clip_depth: int) -> list:
@@ -271,7 +271,7 @@ class CaptionResponse(BaseModel):
 
 class GeneratedSample(BaseModel):
     seed: int
-    joints: Union[list[list[list[float]]], str] = Field(
+    joints: Union[list[list[list[StrictFloat]]], str] = Field(
         ..., description='(T, 22, 3) global joint positions, Y-up, metres: nested lists, or with joints_format '
                          '"base64" the base64 of their little-endian float32 bytes (C order)')
     shape: Optional[list[int]] = Field(None, description='with joints_format "base64": [T, J, 3] of the decoded array')
@@ -297,7 +297,7 @@ class NewMotion(BaseModel):
     model_config = {"extra": "forbid"}
 
     id: str = Field(..., pattern=LIBRARY_NAME)
-    joints: list[list[list[float]]] = Field(..., description=f"(T, 22, 3), 2 <= T <= {MAX_FRAMES}, finite")
+    joints: list[list[list[StrictFloat]]] = Field(..., description=f"(T, 22, 3), 2 <= T <= {MAX_FRAMES}, finite")
     captions: list[str] = Field(default_factory=list, max_length=16)
     tags: list[str] = Field(default_factory=list, max_length=32)
 
@@ -309,11 +309,10 @@ class NewMotion(BaseModel):
     @field_validator("captions", "tags")
     @classmethod
     def _texts(cls, values):
-        for i, value in enumerate(values):
-            try:
-                _check_text(value)
-            except ValueError as error:
-                raise ValueError(f"item {i} {error}") from None
+        for i, value in enumerate(values):  # stored as given (an empty caption included), so it must encode
+            problem = encoding_problem(value)
+            if problem is not None:
+                raise ValueError(f"item {i} {problem}")
         return values
 
 

@@ -12,11 +12,17 @@ ALLOWED_CONTROLS = frozenset("\t\n\r")
 
 
 def text_problem(text: object) -> str | None:
-    """Why `text` is not a usable text, or None when it is."""
+    """Why `text` is not a usable text (one with something to read), or None when it is."""
     if not isinstance(text, str):
         return f"must be a string; got {type(text).__name__}"
     if not text.strip():
         return "must not be empty"
+    return encoding_problem(text)
+
+
+def encoding_problem(text: str) -> str | None:
+    """Why `text` could not be stored and written back out as UTF-8 text, or None (an empty
+    string is fine: a caption the captioner left empty)."""
     for index, char in enumerate(text):
         if "\ud800" <= char <= "\udfff":
             return f"is not valid Unicode: a lone surrogate U+{ord(char):04X} at character {index}"

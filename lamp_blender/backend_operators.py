@@ -343,7 +343,8 @@ class LAMP_OT_add_to_library(_BackendOperator, bpy.types.Operator):
             except rig.RigError:
                 skipped.append(action.name)
                 continue
-            captions = [str(action[key]) for key in ("lamp_caption", "lamp_prompt") if key in action.keys()]
+            captions = [str(action[key]) for key in ("lamp_caption", "lamp_prompt")
+                        if key in action.keys() and str(action[key]).strip()]
             entries.append({"id": motions.library_id(action.name), "joints": joints, "captions": captions[:1],
                             "tags": ["blender"]})
         if not entries:

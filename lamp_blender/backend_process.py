@@ -72,9 +72,13 @@ class BackendProcess:
         self._process: subprocess.Popen | None = None
         self._client: BackendClient | None = None
         self._log: collections.deque[str] = collections.deque(maxlen=LOG_LINES)
-        # set by stop(): a start waiting for the server gives up at once instead of holding the lock
-        # (and Blender's main thread, at unregister or exit) until the models have loaded
-        self._stop_asked = threading.Event()
+        # stop() calls, numbered: a start asked for before a stop gives up at once instead of holding
+        # the lock (and Blender's main thread, at unregister or exit) until the models have loaded,
+        # and a stop asked for before a start leaves the server of that later start running
+        self._stop_requests = 0
+        self._counter_lock = threading.Lock()
+        self._start_ticket = 0  # _stop_requests when the start in progress was asked for
+        self._process_ticket = 0  # the same for the running process
         self._starting: subprocess.Popen | None = None
         self.last_report = ""  # a line for the UI about the last crash or restart
 
@@ -123,11 +127,13 @@ class BackendProcess:
             env["CUDA_VISIBLE_DEVICES"] = ""
         return argv, env, checkout
 
-    def start(self) -> BackendClient:
+    def start(self, _ticket: int | None = None) -> BackendClient:
         """Start the server (stopping a previous one) and wait until its models are loaded."""
+        ticket = self._stop_requests if _ticket is None else _ticket
         with self._lock:
-            self.stop()
-            self._stop_asked.clear()
+            self._stop_locked()
+            self._start_ticket = ticket
+            self._raise_if_stop_asked()  # a stop came while this start waited for the lock
             argv, env, checkout = self.command()
             self._log.clear()
             try:
@@ -139,6 +145,7 @@ class BackendProcess:
             except OSError as error:
                 raise BackendError(f"cannot start the backend with {argv[0]}: {error}") from None
             self._process = self._starting = process
+            self._process_ticket = ticket
             atexit.register(self.stop)
             ready: queue.Queue = queue.Queue()
             threading.Thread(target=self._read_stdout, args=(process, ready), daemon=True,
@@ -150,29 +157,39 @@ class BackendProcess:
                 client = BackendClient(int(announced["port"]), str(announced["token"]))
                 self._wait_until_loaded(process, client)
             except BaseException:
-                self.stop()
+                self._stop_locked()
                 raise
             finally:
                 self._starting = None
             self._client = client
             return client
 
-    def ensure_running(self) -> BackendClient:
+    def ensure_running(self, _ticket: int | None = None) -> BackendClient:
         """The client of a running backend, starting it on first use (and once after a crash)."""
+        ticket = self._stop_requests if _ticket is None else _ticket
         with self._lock:
             if self.running:
                 return self._client
             if self._process is not None:  # it was started and has exited since
                 self._after_crash()
-            return self.start()
+            return self.start(ticket)
 
     def stop(self) -> None:
         """Stop the server (SIGTERM, then SIGKILL after 10 s); a no-op when none runs. A start in
-        progress on another thread is cut short first."""
-        self._stop_asked.set()
+        progress on another thread is cut short first; a server started after this call was made
+        (a later request won the lock) is left running."""
+        with self._counter_lock:
+            self._stop_requests += 1
+            request = self._stop_requests
         starting = self._starting
-        if starting is not None and starting.poll() is None:
-            starting.terminate()  # its start() sees the exit (or the flag) and lets the lock go
+        if starting is not None and self._start_ticket < request and starting.poll() is None:
+            starting.terminate()  # its start() sees the exit (or the count) and lets the lock go
+        with self._lock:
+            if self._process is not None and self._process_ticket >= request:
+                return
+            self._stop_locked()
+
+    def _stop_locked(self) -> None:
         with self._lock:
             process, self._process, self._client = self._process, None, None
             atexit.unregister(self.stop)
@@ -192,8 +209,9 @@ class BackendProcess:
     def call(self, request: Callable[[BackendClient], Result]) -> Result:
         """request(client) against a running backend. A backend that dies during the request is
         restarted (once) and reported as BackendError saying so."""
+        ticket = self._stop_requests
         with self._lock:
-            client = self.ensure_running()
+            client = self.ensure_running(ticket)
             process = self._process
         try:
             return request(client)
@@ -204,7 +222,7 @@ class BackendProcess:
                 if self._process is not None and not self._exited_soon(self._process):
                     raise
                 message = self._after_crash()
-                self.start()
+                self.start(ticket)
             raise BackendError(f"{message}; it has been restarted: run the operation again") from None
 
     # -- internals ------------------------------------------------------------------------------
@@ -222,7 +240,7 @@ class BackendProcess:
         code = self._process.poll() if self._process is not None else None
         detail = self._log[-1] if self._log else ""
         message = f"the backend stopped (exit code {code}{': ' + detail if detail else ''})"
-        self.stop()
+        self._stop_locked()
         if self._restarts_left <= 0:
             self.last_report = f"{message} again; {NOT_RUNNING}"
             raise BackendError(self.last_report)
@@ -268,7 +286,7 @@ class BackendProcess:
         raise BackendError(f"the backend did not report ready within {self.config.ready_timeout_s:.0f} s")
 
     def _raise_if_stop_asked(self) -> None:
-        if self._stop_asked.is_set():
+        if self._stop_requests != self._start_ticket:
             raise BackendError("the backend start was cancelled (the backend was stopped)")
 
     def _wait_until_loaded(self, process: subprocess.Popen, client: BackendClient) -> None:

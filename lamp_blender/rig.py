@@ -205,11 +205,7 @@ def _rotation_channel(quaternions: np.ndarray, mode: str) -> tuple[str, np.ndarr
     if mode == "QUATERNION":
         return "rotation_quaternion", quaternions
     if mode == "AXIS_ANGLE":
-        w = np.clip(quaternions[:, :1] * np.sign(quaternions[:, :1] + 1e-12), -1.0, 1.0)
-        xyz = quaternions[:, 1:] * np.sign(quaternions[:, :1] + 1e-12)
-        norm = np.linalg.norm(xyz, axis=1, keepdims=True)
-        axis = np.where(norm > 1e-9, xyz / np.maximum(norm, 1e-12), np.array([[0.0, 1.0, 0.0]]))
-        return "rotation_axis_angle", np.concatenate([2.0 * np.arccos(w), axis], axis=1)
+        return "rotation_axis_angle", _continuous_axis_angles(quaternions)
     from mathutils import Quaternion
 
     eulers, previous = np.empty((len(quaternions), 3)), None
@@ -217,6 +213,29 @@ def _rotation_channel(quaternions: np.ndarray, mode: str) -> tuple[str, np.ndarr
         euler = Quaternion(q).to_euler(mode) if previous is None else Quaternion(q).to_euler(mode, previous)
         eulers[t], previous = euler, euler
     return "rotation_euler", eulers
+
+
+def _continuous_axis_angles(quaternions: np.ndarray) -> np.ndarray:
+    """(T, 4) w-first unit quaternions -> (T, 4) Blender axis-angle keys [angle, x, y, z] that
+    interpolate: (angle, axis) or its equal (-angle, -axis), whichever keeps the axis closest to the
+    previous frame's, the angle unwrapped, and the previous axis kept through a zero rotation."""
+    w = np.clip(quaternions[:, 0], -1.0, 1.0)
+    xyz = quaternions[:, 1:]
+    keys = np.empty((len(quaternions), 4))
+    norms = np.linalg.norm(xyz, axis=1)
+    first = int(np.argmax(norms > 1e-9))  # a leading zero rotation takes the axis of the first real one
+    previous_axis = xyz[first] / norms[first] if norms[first] > 1e-9 else np.array([0.0, 1.0, 0.0])
+    previous_angle = 0.0
+    for t in range(len(quaternions)):
+        norm = float(np.linalg.norm(xyz[t]))
+        angle = 2.0 * float(np.arctan2(norm, w[t]))  # in [0, 2 pi)
+        axis = xyz[t] / norm if norm > 1e-9 else previous_axis
+        if float(axis @ previous_axis) < 0.0:
+            axis, angle = -axis, -angle
+        angle += 2.0 * np.pi * np.round((previous_angle - angle) / (2.0 * np.pi))  # the nearest equal angle
+        keys[t, 0], keys[t, 1:] = angle, axis
+        previous_axis, previous_angle = axis, angle
+    return keys
 
 
 def _bone_path(bone_name: str, channel: str) -> str:

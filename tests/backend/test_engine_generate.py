@@ -222,3 +222,23 @@ def test_a_job_submitted_after_close_fails_at_once():
     future = batcher.submit(["walk"], [24], [0], 0.0, 10)
     with pytest.raises(RuntimeError, match="closed"):
         future.result(timeout=1)
+
+
+def test_a_fatal_error_while_rerunning_jobs_one_by_one_still_answers_every_caller():
+    from backend.engine import GenerateBatcher
+
+    def run(texts, frames, seeds, guidance, iterations):
+        if len(texts) > 1:
+            raise ValueError("text: a bad text")  # the merged pass fails: each job runs alone
+        if texts == ["fatal"]:
+            raise SystemExit("the thread is going down")
+        return _FakeGenerated(list(texts), list(frames), list(seeds))
+
+    batcher = GenerateBatcher(run, window_s=0.2)
+    futures = [batcher.submit([text], [24], [i], 0.0, 10) for i, text in enumerate(["walk", "fatal", "jump"])]
+    assert futures[0].result(timeout=10).motion == ["walk"]
+    for future in futures[1:]:
+        with pytest.raises(SystemExit):
+            future.result(timeout=10)
+    with pytest.raises(RuntimeError, match="closed"):  # the thread is gone: later jobs fail at once
+        batcher.submit(["walk"], [24], [0], 0.0, 10).result(timeout=10)

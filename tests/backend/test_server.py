@@ -371,10 +371,17 @@ def test_library_texts_that_could_not_be_written_back_are_422(service):
         status, answer = client.call("/v1/libraries/texts/motions", {"motions": [
             {"id": "bad", "joints": _joints(), field: ["fine", "walk \ud800"]}]})
         assert status == 422 and f"motions.{field}:" in answer["error"] and "item 1" in answer["error"], answer
+    status, answer = client.call("/v1/libraries/texts/motions", {"motions": [
+        {"id": "blank", "joints": _joints(), "captions": [""]}]})  # what a captioner may leave: stored as is
+    assert status == 200, answer
+    joints = _joints()
+    joints[0][0][0] = True
+    status, answer = client.call("/v1/libraries/texts/motions", {"motions": [{"id": "b", "joints": joints}]})
+    assert status == 422 and "joints" in answer["error"], answer
     status, answer = client.call("/v1/libraries/texts/motions", {"motions": [{"id": "ok", "joints": _joints(),
                                                                                "extra": 1}]})
     assert status == 422 and "extra" in answer["error"], answer
-    assert client.call("/v1/search", {"text": "a take", "library": "texts"})[1] == {"hits": []}
+    assert [h["id"] for h in client.call("/v1/search", {"text": "a take", "library": "texts"})[1]["hits"]] == ["blank"]
 
 
 def test_concurrent_creates_of_one_library_make_it_once(service):
@@ -435,8 +442,9 @@ def test_ranked_generation_returns_the_matches_best_first(generation_service):
     assert status == 200 and all("match" not in s for s in body["samples"])
     status, body = client.call("/v1/generate", {"text": "a person walks", "rank": "maybe"})
     assert status == 422 and "rank" in body["error"]
-    status, body = client.call("/v1/generate", {"text": "a person walks", "samples": True})
-    assert status == 422 and "samples" in body["error"]
+    for field, value in (("samples", True), ("seconds", True), ("guidance", True), ("frames", 40.0)):
+        status, body = client.call("/v1/generate", {"text": "a person walks", field: value})
+        assert status == 422 and field in body["error"], (field, body)
 
 
 def _decoded(sample: dict) -> np.ndarray:

@@ -295,3 +295,25 @@ def test_a_jobs_cancel_hook_runs_once_and_only_for_a_running_job():
     finished = Job(lambda job: 1, "done", on_cancel=lambda: hooked.append(True)).start()
     finished.wait(10)
     assert finished.cancel() is False and hooked == [True]
+
+
+def test_a_stop_asked_while_a_start_waits_for_the_lock_cancels_that_start(tmp_path):
+    """The stop comes before the start has even taken the lock (another request held it): the
+    start gives up at once instead of launching a server and holding the lock until its ready
+    timeout."""
+    import threading
+
+    process = BackendProcess(_fake_checkout(tmp_path, "import time\ntime.sleep(600)\n"))  # never ready
+    failure = []
+    with process._lock:  # a request holds it
+        starter = threading.Thread(target=lambda: failure.append(pytest.raises(BackendError, process.start)))
+        starter.start()
+        time.sleep(0.2)  # the start has read its ticket and waits for the lock
+        stopper = threading.Thread(target=process.stop)
+        stopper.start()
+        time.sleep(0.2)
+    began = time.monotonic()
+    starter.join(15)
+    stopper.join(15)
+    assert not starter.is_alive() and not stopper.is_alive() and time.monotonic() - began < 15
+    assert "cancelled" in str(failure[0].value) and process.pid is None

@@ -283,3 +283,15 @@ def test_a_rig_whose_mapped_bones_follow_constraints_is_refused_before_any_key(b
     obj.pose.bones["mixamorig:LeftArm"].constraints[0].enabled = False
     obj.pose.bones["mixamorig:LeftForeArm"].constraints[0].influence = 0.0
     rig.write_action(obj, random_motion("t2m", 20, seed=4), "allowed")  # switched off: keys count again
+
+
+def test_axis_angle_keys_interpolate_through_a_full_turn_and_a_zero_rotation(bpy, rig):
+    angles = np.concatenate([np.linspace(0.0, 1.94 * np.pi, 40), np.linspace(1.94 * np.pi, 0.0, 40)])
+    axis = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
+    quaternions = np.concatenate([np.cos(angles / 2)[:, None], np.sin(angles / 2)[:, None] * axis], axis=1)
+    keys = rig._continuous_axis_angles(quaternions)
+    assert np.abs(np.diff(keys[:, 0])).max() < 0.2  # no jump of the angle (the naive one flips at 180 degrees)
+    assert np.abs(np.diff(keys[:, 1:], axis=0)).max() < 1e-6  # one axis throughout, kept through the zero rotation
+    back = np.concatenate([np.cos(keys[:, :1] / 2), np.sin(keys[:, :1] / 2) * keys[:, 1:]], axis=1)
+    same = np.minimum(np.abs(back - quaternions).max(axis=1), np.abs(back + quaternions).max(axis=1))
+    assert same.max() < 1e-9  # each key is the frame's rotation

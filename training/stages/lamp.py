@@ -270,26 +270,29 @@ def train_lamp(request: LampRunRequest) -> LampTrainResult:
         # each continuing bit-exactly from the previous chunk's checkpoint.
         start = time.monotonic()
         deadline = None if request.max_minutes is None else start + 60 * request.max_minutes
-        user_limit = request.max_steps or preset.train.total_steps
+        user_limit = min(request.max_steps or preset.train.total_steps, preset.train.total_steps)
         resume = request.resume
         step = first_step = _current_step(run) if resume else 0
 
         def due(at: int) -> bool:  # the validation schedule; an early stop (time, Ctrl-C) is not on it
             return at > 0 and (at % preset.validate_every == 0 or at >= user_limit)
 
-        if resume and val_set is not None and due(step) and step not in _validated_steps(run):
+        validated = _validated_steps(run) if resume else set()
+        if resume and val_set is not None and due(step) and step not in validated:
             # killed while validating this checkpoint: validate it now, as the uninterrupted run did
             trainer.max_steps, trainer.max_minutes = step, None
             trainer.fit(resume=True)  # loads the checkpoint; no step is taken
             best = _validate_and_keep_best(run, trainer, encoder, val_set, device, keys, best, context)
+            validated.add(step)
         while True:
             target = min(user_limit, (step // preset.validate_every + 1) * preset.validate_every)
             trainer.max_steps = target
             trainer.max_minutes = None if deadline is None else max((deadline - time.monotonic()) / 60, 1e-3)
             result = trainer.fit(resume=resume)
             resume, step = True, result.step
-            if val_set is not None and due(result.step):
+            if val_set is not None and due(result.step) and result.step not in validated:
                 best = _validate_and_keep_best(run, trainer, encoder, val_set, device, keys, best, context)
+                validated.add(result.step)
             if result.stop_reason != "max_steps" or result.step >= user_limit:
                 break
         for name, value in vq.model.state_dict().items():
@@ -335,8 +338,6 @@ def _validate_and_keep_best(run, trainer, encoder, val_set, device, keys, best, 
     figures = validate(model, encoder, val_set, device, keys)
     record = {"step": trainer.step, "score": figures["score"], "validation": figures}
     if context.is_main:
-        run.append_metrics({"step": trainer.step, "val_score": figures["score"],
-                            "val_t2m_R@1": figures["full"]["t2m"]["R@1"], "val_m2t_R@1": figures["full"]["m2t"]["R@1"]})
         if best is None or figures["score"] > best["score"]:
             tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
             tmp = run.path / f".{BEST_WEIGHTS}.tmp"
@@ -345,6 +346,9 @@ def _validate_and_keep_best(run, trainer, encoder, val_set, device, keys, best, 
             os.replace(tmp, run.path / BEST_WEIGHTS)
             atomic_write_json(run.path / BEST_RECORD, record)
             best = record
+        # last: a run killed before this line validates the step again when resumed
+        run.append_metrics({"step": trainer.step, "val_score": figures["score"],
+                            "val_t2m_R@1": figures["full"]["t2m"]["R@1"], "val_m2t_R@1": figures["full"]["m2t"]["R@1"]})
         print(f"validation at step {trainer.step}: score {figures['score']:.3f} (best {best['score']:.3f} "
               f"at step {best['step']})", flush=True)
     context.barrier()
