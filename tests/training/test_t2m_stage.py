@@ -553,7 +553,10 @@ def test_eval_takes_a_bundle_for_every_stage(stage, tmp_path, capsys):
     t2m_args = ["--repeats", "1", "--max-prompts", "32", "--mm-texts", "4", "--mm-generations", "3"]
     assert main(["eval", "t2m", "--bundle", str(bundle.path), *data, *t2m_args, "--json", str(tmp_path / "t.json")]) == 0
     figures = json.loads((tmp_path / "t.json").read_text())
+    from training.infra.files import sha256_file
+
     assert figures["weights"] == str(bundle.stages["t2m"].weights) and 0 <= figures["generated"]["top3"][0] <= 1
+    assert figures["weights_sha256"] == sha256_file(bundle.stages["t2m"].weights)  # which weights, by content
     capsys.readouterr()
     assert main(["eval", "t2m", "--bundle", str(bundle.path), "--vq", str(stage["vq"]), *data]) == 2
     assert "a bundle decodes with its own VQ" in capsys.readouterr().err

@@ -24,6 +24,14 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", choices=("auto", "cpu", "cuda", "mps"), default="auto")
 
 
+def _provenance(weights) -> dict:
+    """The evaluated weights, by path and by content: a path alone cannot tell a stale evaluation
+    from a current one once the run is gone or retrained."""
+    from training.infra.files import sha256_file
+
+    return {"weights": str(weights), "weights_sha256": sha256_file(weights)}
+
+
 def _write_json(path: str | None, figures: dict) -> None:
     if path is None:
         return
@@ -74,7 +82,7 @@ def evaluate_vq_command(args: argparse.Namespace) -> int:
         "clips": result.clips,
         "frames": result.frames,
         "split": result.split,
-        "weights": str(trained.weights),
+        **_provenance(trained.weights),
     })
     return 0
 
@@ -124,7 +132,7 @@ def evaluate_retrieval_command(args: argparse.Namespace) -> int:
     except (DataError, CheckpointError, BertFolderError, ValueError) as error:
         raise UserError(str(error)) from None
     print(report.markdown())
-    _write_json(args.json_path, {**report.figures, "weights": str(trained.weights)})
+    _write_json(args.json_path, {**report.figures, **_provenance(trained.weights)})
     return 0
 
 
@@ -237,7 +245,7 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
                           f"{c['any_sample']:.2f})" if c.get("ranked") is not None else "")
                 print(f"caption checks on held-out {kind} prompts (n = {c['n']}): generated {c['generated']:.2f}"
                       f"{ranked}, real {c['ground_truth']:.2f}")
-    _write_json(args.json_path, {**report.figures, "weights": str(trained.weights)})
+    _write_json(args.json_path, {**report.figures, **_provenance(trained.weights)})
     return 0
 
 
@@ -305,7 +313,7 @@ def evaluate_m2t_command(args: argparse.Namespace) -> int:
                       f"reference \"{row['references'][0]}\"")
     headline = report.figures["beam"]
     _write_json(args.json_path, {**headline, **report.figures, "samples": report.samples, "real": real,
-                                 "weights": str(trained.weights)})
+                                 **_provenance(trained.weights)})
     return 0
 
 
