@@ -72,6 +72,11 @@ class BundleError(ValueError):
 
 
 # -- small file helpers -------------------------------------------------------------------------
+def is_bundle_dir(path: str | os.PathLike) -> bool:
+    """Whether `path` is a bundle folder (it has a manifest), as opposed to a stage run."""
+    return (Path(path) / MANIFEST).is_file()
+
+
 def read_json_object(path: Path) -> dict:
     try:
         value = json.loads(path.read_text(encoding="utf-8"))

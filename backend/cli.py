@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -132,13 +131,11 @@ def cmd_generate(args) -> int:
 
 
 def _check_writable(option: str, path: Path) -> None:
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise UserError(f"{option} {path}: the folder {folder} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise UserError(f"{option} {path}: the folder {folder} is not writable")
-    if path.is_dir():
-        raise UserError(f"{option} {path}: is a folder")
+    from backend.files import unwritable_file_reason
+
+    reason = unwritable_file_reason(path)
+    if reason is not None:
+        raise UserError(f"{option} {path}: {reason}")
 
 
 def _read_motions(path: Path, num_joints: int, feature_dim: int) -> list:

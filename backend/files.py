@@ -34,6 +34,20 @@ def _read_umask() -> int:
 _UMASK = _read_umask()  # at import: before the service starts any thread that could create files
 
 
+def unwritable_file_reason(path: str | os.PathLike) -> str | None:
+    """Why a file could not be written at `path` (checked before long work that ends by writing
+    it), or None."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        return "is a folder"
+    if not folder.is_dir():
+        return f"the folder {folder} does not exist"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return f"the folder {folder} is not writable"
+    return None
+
+
 def new_directory_mode() -> int:
     """The mode a plain mkdir() gives a folder: 0o777 less the umask (mkdtemp makes 0o700)."""
     return 0o777 & ~_UMASK

@@ -87,9 +87,10 @@ def _check_joints(joints: list, num_joints: int = 22) -> list:
     for t, frame in enumerate(joints):
         if len(frame) != num_joints or any(len(joint) != 3 for joint in frame):
             raise ValueError(f"must have shape (T, {num_joints}, 3); frame {t} is not {num_joints} x 3")
-        if not all(math.isfinite(v) for joint in frame for v in joint):
-            raise ValueError(f"must be finite; frame {t} holds NaN or inf")
+        # one pass in the common case: the bound also fails for NaN and inf, then says which it was
         if not all(-MAX_COORDINATE <= v <= MAX_COORDINATE for joint in frame for v in joint):
+            if not all(math.isfinite(v) for joint in frame for v in joint):
+                raise ValueError(f"must be finite; frame {t} holds NaN or inf")
             raise ValueError(f"coordinates must be within ±{MAX_COORDINATE:g} m; frame {t} holds one beyond")
     return joints
 
@@ -208,9 +209,9 @@ def _check_features(features: list) -> list:
     for t, row in enumerate(features):
         if len(row) != width or not width:
             raise ValueError(f"must have shape (T, F); frame {t} has {len(row)} values, frame 0 {width}")
-        if not all(math.isfinite(v) for v in row):
-            raise ValueError(f"must be finite; frame {t} holds NaN or inf")
-        if not all(-MAX_COORDINATE <= v <= MAX_COORDINATE for v in row):
+        if not all(-MAX_COORDINATE <= v <= MAX_COORDINATE for v in row):  # one pass, as in _check_joints
+            if not all(math.isfinite(v) for v in row):
+                raise ValueError(f"must be finite; frame {t} holds NaN or inf")
             raise ValueError(f"values must be within ±{MAX_COORDINATE:g}; frame {t} holds one beyond")
     return features
 

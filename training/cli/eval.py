@@ -348,24 +348,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _check_json_target(path: str | None) -> None:
     """Before the evaluation (minutes of compute): a --json FILE that could not be written."""
-    if path is None:
-        return
-    target = Path(path)
-    folder = target.parent
-    if target.is_dir():
-        raise UserError(f"--json {target}: is a folder")
-    if not folder.is_dir():
-        raise UserError(f"--json {target}: the folder {folder} does not exist")
-    import os
+    from backend.files import unwritable_file_reason
 
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise UserError(f"--json {target}: the folder {folder} is not writable")
+    reason = None if path is None else unwritable_file_reason(path)
+    if reason is not None:
+        raise UserError(f"--json {path}: {reason}")
 
 
 def run(args: argparse.Namespace) -> int:
     _check_json_target(getattr(args, "json_path", None))
     if getattr(args, "bundle", None):
-        if not (Path(args.bundle) / "manifest.json").is_file():
+        from backend.bundle import is_bundle_dir
+
+        if not is_bundle_dir(args.bundle):
             raise UserError(f"--bundle {args.bundle}: not a bundle (no manifest.json)")
         args.run = args.bundle  # every loader takes a bundle where it takes a run
     return args._evaluate(args)

@@ -367,7 +367,9 @@ class TrainedLamp:
 
 def load_lamp(path: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None) -> TrainedLamp:
     """A LaMP run (`load_lamp_run`, optionally on another VQ run) or a bundle (`load_lamp_bundle`)."""
-    if (Path(path) / "manifest.json").is_file():
+    from backend.bundle import is_bundle_dir
+
+    if is_bundle_dir(path):
         if vq_dir:
             raise ValueError("--vq applies to a LaMP run; a bundle encodes with its own VQ")
         return load_lamp_bundle(path, device)

@@ -385,7 +385,9 @@ def load_m2t_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = 
 
 def load_m2t(path: str | os.PathLike, device: torch.device | str = "cpu", lamp_dir: str | None = None) -> TrainedM2T:
     """An M2T run (`load_m2t_run`, optionally on another LaMP run) or a bundle (`load_m2t_bundle`)."""
-    if (Path(path) / "manifest.json").is_file():
+    from backend.bundle import is_bundle_dir
+
+    if is_bundle_dir(path):
         if lamp_dir:
             raise ValueError("--lamp applies to an M2T run; a bundle captions on its own LaMP")
         return load_m2t_bundle(path, device)

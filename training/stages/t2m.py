@@ -397,7 +397,9 @@ class TrainedT2M:
 
 def load_t2m(path: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None) -> TrainedT2M:
     """A T2M run (`load_t2m_run`, optionally decoding with another VQ run) or a bundle (`load_t2m_bundle`)."""
-    if (Path(path) / "manifest.json").is_file():
+    from backend.bundle import is_bundle_dir
+
+    if is_bundle_dir(path):
         if vq_dir:
             raise ValueError("--vq applies to a T2M run; a bundle decodes with its own VQ")
         return load_t2m_bundle(path, device)

@@ -289,7 +289,9 @@ class TrainedVQ:
 
 def load_vq(path: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedVQ:
     """A VQ run (`load_vq_run`) or a bundle's VQ stage (`load_vq_bundle`)."""
-    return load_vq_bundle(path, device) if (Path(path) / "manifest.json").is_file() else load_vq_run(path, device)
+    from backend.bundle import is_bundle_dir
+
+    return load_vq_bundle(path, device) if is_bundle_dir(path) else load_vq_run(path, device)
 
 
 def load_vq_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedVQ:
