@@ -104,6 +104,7 @@ PRESETS: dict[str, T2MPreset] = {
     # run's claps were damped (wrists closing to 0.3-0.6 shoulder widths, real 0.2), so neighbouring
     # claps merged even on training prompts. 7,000 steps at 5e-4 (the previous bundle's) gave 65.4% /
     # 67.8% in 78 minutes; this schedule trades 4 points of compositions for 4 of singles, in 44.
+    # lr 2e-3 fits train better (final loss 1.54 against 1.64) but passes 60.3% / 62.1% held out.
     "small": T2MPreset(
         name="small",
         model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32,
