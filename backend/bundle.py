@@ -152,6 +152,13 @@ class Bundle:
                 "iterations": int(defaults.get("iterations", stage.config.get("iterations", 10))),
                 "max_frames": int(stage.extra.get("max_frames", 196))}
 
+    def stage_run_config(self, name: str) -> dict:
+        """Stage `name` described as its run's config.json would be (stage, model config, skeleton,
+        max_frames) plus the bundle it came from, for the code that evaluates stage runs."""
+        stage = self.stages[name]
+        return {"stage": name, "model": stage.config, "max_frames": int(stage.extra.get("max_frames", 196)),
+                "data": {"skeleton": self.skeleton}, "bundle": str(self.path), "bundle_hash": self.hash}
+
     @property
     def bert_source(self) -> dict:
         return self.manifest["bert"]

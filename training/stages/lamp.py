@@ -384,10 +384,8 @@ def load_lamp_bundle(bundle_dir: str | os.PathLike, device: torch.device | str =
     bundle = load_bundle(bundle_dir)
     stage = bundle.stages["lamp"]
     encoder = FrozenMotionEncoder(load_vq_model(bundle, device)).to(device)
-    config = {"stage": STAGE, "model": stage.config, "max_frames": int(stage.extra.get("max_frames", 196)),
-              "data": {"skeleton": bundle.skeleton}, "bundle": str(bundle.path), "bundle_hash": bundle.hash}
     return TrainedLamp(model=load_lamp_model(bundle, device), encoder=encoder, normalizer=bundle.normalizer(),
-                       config=config, weights=Path(stage.weights))
+                       config=bundle.stage_run_config(STAGE), weights=Path(stage.weights))
 
 
 def check_vq_matches(vq, recorded_sha256: str) -> None:

@@ -378,9 +378,7 @@ def load_m2t_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = 
     lamp = load_lamp_bundle(bundle_dir, device)
     stage = bundle.stages["m2t"]
     captioner = load_m2t_model(bundle, lamp.model, device, cache_dir)
-    config = {"stage": STAGE, "model": stage.config, "max_frames": int(stage.extra.get("max_frames", 196)),
-              "data": {"skeleton": bundle.skeleton}, "bundle": str(bundle.path), "bundle_hash": bundle.hash}
-    return TrainedM2T(captioner=captioner, lamp=lamp, config=config, weights=stage.weights)
+    return TrainedM2T(captioner=captioner, lamp=lamp, config=bundle.stage_run_config(STAGE), weights=stage.weights)
 
 
 def load_m2t(path: str | os.PathLike, device: torch.device | str = "cpu", lamp_dir: str | None = None) -> TrainedM2T:

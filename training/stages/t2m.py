@@ -420,10 +420,8 @@ def load_t2m_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = 
     defaults = bundle.generation_defaults()
     model.config = replace(model.config, guidance=float(defaults["guidance"]), iterations=int(defaults["iterations"]))
     stage = bundle.stages["t2m"]
-    config = {"stage": STAGE, "model": stage.config, "max_frames": int(stage.extra.get("max_frames", 196)),
-              "data": {"skeleton": bundle.skeleton}, "bundle": str(bundle.path), "bundle_hash": bundle.hash}
     return TrainedT2M(model=model, lamp=load_lamp_bundle(bundle_dir, device),
-                      length_estimator=load_length_estimator(bundle, device), config=config,
+                      length_estimator=load_length_estimator(bundle, device), config=bundle.stage_run_config(STAGE),
                       weights=Path(stage.weights))
 
 

@@ -299,9 +299,7 @@ def load_vq_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = "
     from backend.bundle import load_bundle, load_vq_model
 
     bundle = load_bundle(bundle_dir)
-    config = {"stage": STAGE, "model": bundle.stages["vq"].config, "data": {"skeleton": bundle.skeleton},
-              "bundle": str(bundle.path), "bundle_hash": bundle.hash}
-    return TrainedVQ(model=load_vq_model(bundle, device), config=config, normalizer=bundle.normalizer(),
+    return TrainedVQ(model=load_vq_model(bundle, device), config=bundle.stage_run_config(STAGE), normalizer=bundle.normalizer(),
                      weights=Path(bundle.stages["vq"].weights))
 
 
