@@ -44,13 +44,17 @@ class PipelineConfig:
     eval_repeats: int = 5  # MoMask uses 20; 5 keeps the CPU pipeline within its budget
     eval_prompts: int = 256
     progress: bool = False
+    # Several data folders, each "DIR" or "DIR:WEIGHT": converted where they are a published real
+    # data set (Bandai Namco), generated where empty (the corpus), then merged into data_dir.
+    sources: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
-        return {k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}
+        return {k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
+                for k, v in asdict(self).items()}
 
 
 # Settings that change the models: a work folder made with other values is refused on --resume.
-MODEL_SETTINGS = ("seed", "motions", "skeleton", "preset", "llm")
+MODEL_SETTINGS = ("seed", "motions", "skeleton", "preset", "llm", "sources")
 
 
 @dataclass(frozen=True)
@@ -97,8 +101,7 @@ def _eval_argv(target: str, run: str, extra: Callable[[PipelineConfig], list[str
     return argv
 
 
-def _make_corpus(config: PipelineConfig) -> None:
-    data = Path(config.data_dir)
+def _make_corpus_in(data: Path, config: PipelineConfig) -> None:
     if (data / "corpus.json").is_file() or (data / "train.txt").is_file():
         return  # an existing corpus, or a real dataset (HumanML3D, KIT-ML) in the same layout
     from training.corpus.writer import CorpusConfig, write_corpus
@@ -106,6 +109,29 @@ def _make_corpus(config: PipelineConfig) -> None:
     corpus = CorpusConfig(motions=config.motions, seed=config.seed, skeleton=config.skeleton)
     corpus.validate()
     write_corpus(data, corpus, progress=config.progress)
+
+
+def _prepared_source(path: Path, config: PipelineConfig) -> Path:
+    """The HumanML3D-layout folder of one --data source: converted, generated, or as it is."""
+    from training.data.bandai_namco import MANIFEST, SETS, convert
+
+    if (path / "dataset" / SETS[0]).is_dir():
+        converted = Path(config.work_dir) / "sources" / "bandai-namco"
+        if not (converted / MANIFEST).is_file():
+            convert(path, converted, seed=config.seed, progress=config.progress)
+        return converted
+    _make_corpus_in(path, config)
+    return path
+
+
+def _make_corpus(config: PipelineConfig) -> None:
+    if not config.sources:
+        _make_corpus_in(Path(config.data_dir), config)
+        return
+    from training.data.mix import Source, parse_source, write_mix
+
+    sources = [parse_source(spec) for spec in config.sources]
+    write_mix([Source(_prepared_source(s.path, config), s.weight) for s in sources], config.data_dir)
 
 
 def _write_bundle(config: PipelineConfig) -> None:
@@ -273,7 +299,10 @@ def _load_state(config: PipelineConfig) -> dict:
                             "or choose another work folder")
     state = json.loads(path.read_text())
     for key in MODEL_SETTINGS:
-        if state["config"].get(key) != config.to_dict().get(key):
+        was, now = state["config"].get(key), config.to_dict().get(key)
+        if key == "sources":  # records older than several sources had none
+            was, now = list(was or []), list(now or [])
+        if was != now:
             raise PipelineError(f"{path}: {key} was {state['config'].get(key)!r}, now {config.to_dict().get(key)!r}; "
                                 "resume with the same settings or use another work folder")
     return state

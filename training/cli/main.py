@@ -13,6 +13,7 @@ import sys
 # command name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "corpus": ("training.cli.corpus", "generate the embedded motion-language corpus"),
+    "data": ("training.cli.data", "convert a real data set (bandai-namco) or merge data folders (mix)"),
     "preview": ("training.cli.preview", "render a stick-figure film strip of a clip"),
     "vq": ("training.cli.vq", "train the motion VQ-VAE (stage 1)"),
     "lamp": ("training.cli.lamp", "train LaMP language-motion pretraining on a frozen VQ-VAE (stage 2)"),

@@ -11,8 +11,11 @@ from training.cli.main import UserError
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from training.pipeline import STEPS  # light: no torch
 
-    parser.add_argument("--data", required=True, help="data folder in the HumanML3D layout; the embedded corpus is "
-                                                      "generated there when it holds no data")
+    parser.add_argument("--data", required=True, action="append", metavar="DIR[:WEIGHT]",
+                        help="data folder in the HumanML3D layout; the embedded corpus is generated there when it "
+                             "holds no data. Give it several times to train on several folders merged (into "
+                             "<work>/data), each with a sampling weight for its train clips (default 1); a "
+                             "folder holding the Bandai Namco Research Motion Dataset as published is converted")
     parser.add_argument("--out", required=True, help="bundle folder to write (e.g. models/default)")
     parser.add_argument("--work", default=None, help="folder for the stage runs, evaluations and the pipeline's "
                                                      "record (default: runs/pipeline-<bundle name>)")
@@ -42,7 +45,17 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--redo changes an earlier pipeline: pass --resume with it")
     bundle = Path(args.out)
     work = Path(args.work) if args.work else Path("runs") / f"pipeline-{bundle.name}"
-    config = PipelineConfig(data_dir=Path(args.data), bundle_dir=bundle, work_dir=work, resume=args.resume,
+    if len(args.data) == 1 and ":" not in args.data[0]:
+        data_dir, sources = Path(args.data[0]), ()
+    else:
+        from training.data.mix import parse_source
+
+        try:
+            sources = tuple(f"{s.path}:{s.weight:g}" for s in map(parse_source, args.data))
+        except ValueError as error:
+            raise UserError(str(error)) from None
+        data_dir = work / "data"
+    config = PipelineConfig(data_dir=data_dir, bundle_dir=bundle, work_dir=work, resume=args.resume, sources=sources,
                             seed=args.seed, motions=args.motions, skeleton=args.skeleton, preset=args.preset,
                             device=args.device, llm=args.llm, progress=args.progress)
     try:

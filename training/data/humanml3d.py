@@ -13,6 +13,9 @@ of its own, cropped to [start * fps, end * fps) and skipped when too short or to
 counted, and each `clips()` call logs one summary warning. Features are read lazily, one file at a time,
 and kept in memory only when `cache=True`.
 
+A merged folder (training.data.mix) may list how often each train clip is taken (weights.json);
+`clips()` repeats those clips that many times.
+
 Crops use the skeleton's frame rate (KIT 12.5 fps); MoMask multiplies by 20 for KIT too, which only
 matters for timed KIT captions.
 """
@@ -29,6 +32,7 @@ import numpy as np
 
 from backend.motion.skeleton import SKELETONS, Skeleton, get_skeleton
 from training.data.errors import DataError
+from training.data.mix import read_weights
 from training.data.texts import Caption, read_captions
 
 logger = logging.getLogger(__name__)
@@ -329,6 +333,9 @@ class HumanML3DReader:
             if whole_captions:
                 clips.append(Clip(clip_id, clip_id, 0, frames, tuple(whole_captions)))
 
+        weights = read_weights(self.root, split)
+        if weights:  # a merged folder's sampling weights (training.data.mix)
+            clips = [clip for clip in clips for _ in range(weights.get(clip.source_id, 1))]
         result = ClipSet(split, clips, skipped, clamped)
         self._skipped.update(skipped)
         self._clamped += clamped

@@ -161,6 +161,13 @@ class BertScorer:
         return scores
 
 
+def is_procedural_key(actions: Sequence[dict]) -> bool:
+    """Whether a generator key's actions are all families of the procedural corpus."""
+    from training.corpus.actions import FAMILIES
+
+    return all(action.get("family") in FAMILIES for action in actions)
+
+
 def family_side_agreement(caption: str, actions: Sequence[dict]) -> bool:
     """Does `caption` name the families of the generator key `actions` ([{family, params}]), each
     lateral family's side, and no family outside the key?"""
@@ -349,7 +356,9 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
         if reranked is not None:
             decodings.append(("beam_rerank", reranked, beam_rows))
         for name, texts, rows in decodings + [("ground_truth", gt_candidates, loo)]:
-            judged = [(text, keys[clips[i].source_id]) for text, i in zip(texts, rows) if clips[i].source_id in keys]
+            # the checkers know the corpus's families only; a merged folder's real clips are judged elsewhere
+            judged = [(text, keys[clips[i].source_id]) for text, i in zip(texts, rows)
+                      if clips[i].source_id in keys and is_procedural_key(keys[clips[i].source_id])]
             verdicts = [(len(actions), family_side_agreement(text, actions)) for text, actions in judged]
             checks[name] = _rate(verdicts)
             # by the number of actions in the clip: compositions are where captions go wrong
