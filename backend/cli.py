@@ -44,10 +44,19 @@ def cmd_info(args) -> int:
 
 
 def cmd_index(args) -> int:
-    from backend.library import build_from_humanml3d
+    from backend.library import LibraryError, build_from_bvh_folder, build_from_humanml3d
 
-    library = build_from_humanml3d(args.data_dir, args.library, _engine(args.bundle), split=args.split,
-                                   replace=args.replace)
+    engine = _engine(args.bundle)
+    if (Path(args.data_dir) / "new_joint_vecs").is_dir():
+        library = build_from_humanml3d(args.data_dir, args.library, engine, split=args.split, replace=args.replace)
+    else:
+        if args.split:
+            raise LibraryError("--split is for HumanML3D-layout folders; a folder of BVH files has no splits")
+
+        def progress(done: int, total: int) -> None:
+            print(f"captioned {done} of {total}", file=sys.stderr, flush=True)
+
+        library = build_from_bvh_folder(args.data_dir, args.library, engine, replace=args.replace, progress=progress)
     print(f"indexed {len(library)} motions into {library.path}")
     return 0
 
@@ -203,7 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bundle", help="bundle folder (default models/default)")
     p.set_defaults(func=cmd_info)
 
-    p = sub.add_parser("index", help="build a motion library from a HumanML3D-layout folder")
+    p = sub.add_parser("index", help="build a motion library from a HumanML3D-layout folder or a folder of BVH "
+                                     "files (captioned by the bundle)")
     p.add_argument("data_dir", metavar="DATA_DIR")
     p.add_argument("--library", required=True, help="library folder")
     p.add_argument("--split", help="index only this split (train, val, test)")

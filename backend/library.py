@@ -78,11 +78,13 @@ class LegacyLibraryError(LibraryError):
 @dataclass(frozen=True)
 class Item:
     id: str
-    source: str  # absolute path of a .npy holding features (T, F) or joints (T, J, 3)
+    source: str  # absolute path of a .npy holding features (T, F) or joints (T, J, 3), or of a .bvh
     frames: int
     fps: float
     captions: list[str] = field(default_factory=list)
     tags: list[str] = field(default_factory=list)
+    start: int = 0  # the item's frames [start, end) of its source, at `fps` (a piece of a long take)
+    end: int | None = None
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
@@ -133,6 +135,79 @@ def humanml3d_items(data_dir: str | os.PathLike, split: str | None = None, fps: 
     return items
 
 
+def load_item_motion(item: Item) -> np.ndarray:
+    """The motion of an item: its .npy as stored, or its BVH file's joints at the item's rate, cut
+    to the item's frames. OSError or ValueError (BVHError) when the source cannot be read."""
+    if item.source.lower().endswith(".bvh"):
+        from backend.motion.bvh_read import read_bvh_joints
+
+        motion = read_bvh_joints(item.source, item.fps)
+    else:
+        motion = np.load(item.source, allow_pickle=False)
+    return motion[item.start:item.end] if (item.start or item.end is not None) else motion
+
+
+def _safe_id(text: str) -> str:
+    cleaned = re.sub(r"[^A-Za-z0-9_.-]+", "-", text).strip("-.") or "take"
+    return cleaned if cleaned[0].isalnum() else "m" + cleaned
+
+
+def bvh_items(folder: str | os.PathLike, fps: float = 20.0, max_frames: int = 196) -> list[Item]:
+    """Items for every BVH file under `folder` (searched recursively, in sorted order), referenced in
+    place; a take longer than `max_frames` becomes equal pieces with their frame ranges. A file no
+    joint map fits is refused, naming it and the joints it lacks."""
+    from backend.motion.bvh_read import BVHError, piece_ranges, read_bvh_joints
+
+    folder = Path(folder).resolve()
+    paths = sorted(p for p in folder.rglob("*") if p.suffix.lower() == ".bvh" and p.is_file())
+    if not paths:
+        raise LibraryError(f"{folder}: no .bvh files found")
+    items: list[Item] = []
+    taken: set[str] = set()
+    for path in paths:
+        try:
+            joints = read_bvh_joints(path, fps)
+        except BVHError as error:
+            raise LibraryError(str(error)) from None
+        if len(joints) < 2:
+            raise LibraryError(f"{path}: has {len(joints)} frame at {fps:g} fps; a motion needs at least 2")
+        ranges = piece_ranges(len(joints), max_frames)
+        stem = _safe_id(str(path.relative_to(folder).with_suffix("")))[:110]
+        for index, (start, end) in enumerate(ranges):
+            item_id = stem if len(ranges) == 1 else f"{stem}-p{index + 1}"
+            base, number = item_id, 2
+            while item_id in taken:
+                item_id, number = f"{base}-{number}", number + 1
+            taken.add(item_id)
+            seconds = f"{start / fps:.2f}-{(end - 1) / fps:.2f}s"
+            items.append(Item(id=item_id, source=str(path), frames=end - start, fps=fps,
+                              tags=[f"file:{path.relative_to(folder)}", f"time:{seconds}"], start=start, end=end))
+    return items
+
+
+def build_from_bvh_folder(folder: str | os.PathLike, path: str | os.PathLike, engine, replace: bool = False,
+                          beams: int | None = None, progress=None) -> Library:
+    """Index a folder of BVH files: each take (or piece) captioned by the bundle's captioner (when it
+    has one) and embedded by LaMP, so it is searchable by text and by example motion."""
+    items = bvh_items(folder, fps=engine.bundle.fps, max_frames=engine.max_frames)
+    captioned: list[Item] = [] if "m2t" in engine.bundle.stages else list(items)  # no captioner: none
+    for start in range(len(captioned), len(items), EMBED_BATCH):
+        batch = items[start:start + EMBED_BATCH]
+        captions = engine.caption([load_item_motion(item) for item in batch], beams=beams)
+        captioned += [Item(**{**asdict(item), "captions": [caption]}) for item, caption in zip(batch, captions)]
+        if progress is not None:
+            progress(len(captioned), len(items))
+    path = Path(path)
+    if (path / MANIFEST).exists():
+        if not replace:
+            raise LibraryError(f"{path} already holds a library; pass --replace to rebuild it")
+        embeddings = _embed_items(engine, captioned)
+        with _writer_lock(path):
+            _commit(path, engine.bundle.hash, engine.bundle.skeleton, embeddings, captioned)
+        return Library.open(path)
+    return create_library(path, engine, captioned)
+
+
 def _refuse_known_ids(library: "Library", ids: Sequence[str]) -> None:
     clash = sorted(set(ids) & set(library.ids))
     if clash:
@@ -162,7 +237,7 @@ def _embed_items(engine, items: Sequence[Item]) -> np.ndarray:
         motions = []
         for item in items[start:start + EMBED_BATCH]:
             try:
-                motions.append(np.load(item.source, allow_pickle=False))
+                motions.append(load_item_motion(item))
             except (OSError, ValueError) as error:
                 raise LibraryError(f"item {item.id!r}: cannot read its motion {item.source} ({error})") from None
         parts.append(_embed_arrays(engine, motions))

@@ -762,6 +762,7 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
         """One motion of a library as joints (features files are recovered to joints)."""
         import numpy as np
 
+        from backend.library import load_item_motion
         from backend.motion.features import joints_from_features
 
         library = state.library(name)
@@ -771,7 +772,7 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
             raise HTTPException(404, detail=f"id: {item_id!r} is not in library {name!r}")
         bundle = engine.bundle
         try:
-            motion = np.load(item.source, allow_pickle=False).astype(np.float64)
+            motion = load_item_motion(item).astype(np.float64)
             if motion.ndim == 3 and motion.shape[1:] == (bundle.num_joints, 3):
                 joints = motion
             elif motion.ndim == 2 and motion.shape[1] == bundle.feature_dim:

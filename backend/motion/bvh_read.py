@@ -268,3 +268,20 @@ def resample(joints: np.ndarray, fps: float, target_fps: float) -> np.ndarray:
     high = np.clip(low + 1, 0, frames - 1)
     weight = (source - low)[:, None, None]
     return joints[low] * (1.0 - weight) + joints[high] * weight
+
+
+def piece_ranges(frames: int, max_frames: int) -> list[tuple[int, int]]:
+    """[start, end) frame ranges cutting `frames` joint frames into equal pieces whose features
+    (one frame fewer than their joints) number at most `max_frames`."""
+    if frames < 1 or max_frames < 1:
+        raise ValueError(f"frames and max_frames must be >= 1, got {frames} and {max_frames}")
+    count = max(1, int(np.ceil((frames - 1) / max_frames)))
+    edges = np.linspace(0, frames - 1, count + 1).round().astype(int)
+    return [(int(a), int(b) + 1) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def read_bvh_joints(path: str | os.PathLike, fps: float = 20.0) -> np.ndarray:
+    """(T, 22, 3) t2m-order joints of a BVH file at `fps` (metres, Y up); a BVHError names the
+    file and, for a skeleton no map knows, the joints it lacks."""
+    clip = read_bvh(path)
+    return resample(smpl_joints(clip), clip.fps, fps)

@@ -359,3 +359,45 @@ def test_creating_a_library_twice_is_refused_and_generation_folders_follow_the_u
     os.umask(umask)
     mode = (tmp_path / "made" / library.manifest["generation"]).stat().st_mode & 0o777
     assert mode == 0o777 & ~umask
+
+
+def _write_bvh_folder(folder: Path) -> None:
+    from backend.motion.bvh import write_bvh
+    from backend.motion.synthetic import random_motion
+
+    (folder / "takes").mkdir(parents=True)
+    write_bvh(folder / "short.bvh", random_motion("t2m", 60, seed=1), position_channels="root")
+    write_bvh(folder / "takes" / "long take.bvh", random_motion("t2m", 300, seed=2), fps=20.0, position_channels="root")
+    (folder / "notes.txt").write_text("not a motion")
+
+
+def test_a_folder_of_bvh_files_becomes_a_library(world, tmp_path):
+    from backend.library import bvh_items, build_from_bvh_folder, load_item_motion
+
+    _, _, _, engine = world
+    _write_bvh_folder(tmp_path / "mocap")
+    items = bvh_items(tmp_path / "mocap")
+    assert [i.id for i in items] == ["short", "takes-long-take-p1", "takes-long-take-p2"]
+    assert [(i.start, i.end) for i in items] == [(0, 60), (0, 151), (150, 300)]
+    assert items[2].tags == ["file:takes/long take.bvh", "time:7.50-14.95s"]
+    piece = load_item_motion(items[2])
+    assert piece.shape == (150, 22, 3)
+    library = build_from_bvh_folder(tmp_path / "mocap", tmp_path / "lib", engine)
+    assert library.ids == [i.id for i in items]
+    # the library holds no copy: it reads the files in place, and a piece searches as itself
+    assert not (tmp_path / "lib" / "motions").exists() or not any((tmp_path / "lib" / "motions").iterdir())
+    hit = library.search_motion(engine, piece, k=1)[0]
+    assert hit.id == "takes-long-take-p2" and hit.score > 0.999
+
+
+def test_a_bvh_folder_with_an_unknown_skeleton_names_the_file(world, tmp_path):
+    from backend.library import bvh_items
+
+    _write_bvh_folder(tmp_path / "mocap")
+    path = tmp_path / "mocap" / "short.bvh"
+    path.write_text(path.read_text().replace("L_Elbow", "LeftElbowThing"))
+    with pytest.raises(LibraryError, match=r"short\.bvh: matches no known skeleton: .*t2m lacks L_Elbow"):
+        bvh_items(tmp_path / "mocap")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(LibraryError, match="no .bvh files"):
+        bvh_items(tmp_path / "empty")

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from backend.files import atomic_write_bytes, atomic_write_text
-from backend.motion.bvh_read import BVHError, read_bvh, resample, smpl_joints
+from backend.motion.bvh_read import piece_ranges, read_bvh, resample, smpl_joints
 from backend.motion.features import joints_from_features, process_joints
 from backend.motion.joint_maps import BANDAI_NAMCO
 from backend.motion.mirror import mirrored_features_from_joints
@@ -173,9 +173,7 @@ def mirror_content(content: str) -> str:
 
 def pieces(frames: int) -> list[tuple[int, int]]:
     """[start, end) joint-frame ranges cutting a take into equal pieces of at most MAX_FRAMES features."""
-    count = max(1, int(np.ceil((frames - 1) / MAX_FRAMES)))
-    edges = np.linspace(0, frames - 1, count + 1).round().astype(int)
-    return [(int(a), int(b) + 1) for a, b in zip(edges[:-1], edges[1:])]
+    return piece_ranges(frames, MAX_FRAMES)
 
 
 def _npy(array: np.ndarray) -> bytes:
