@@ -45,6 +45,38 @@ def _figure(value, digits: int = 3) -> str:
     return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
 
 
+# Diversity needs more than this many motions to follow the reference protocol (300 pairs above 300
+# motions, else 100; training.eval.t2m_metrics.diversity_protocol); fewer: marked not comparable
+DIVERSITY_MIN_MOTIONS = 100
+NOT_COMPARABLE = "†"
+
+
+def _diversity_comparable(settings: dict) -> bool:
+    """Whether an evaluation's Diversity follows the reference protocol: its record
+    (`diversity_comparable`), or for an evaluation stored before it had one, its prompt count."""
+    if "diversity_comparable" in settings:
+        return bool(settings["diversity_comparable"])
+    prompts = settings.get("prompts")
+    return not isinstance(prompts, int) or prompts > DIVERSITY_MIN_MOTIONS
+
+
+def _cells(row: dict, keys: tuple[str, ...], settings: dict | None, digits: int = 3) -> list[str]:
+    """The row's figures, Diversity marked when it does not follow the reference protocol."""
+    comparable = _diversity_comparable(settings or {})
+    return [_figure(row.get(k), digits) + (f" {NOT_COMPARABLE}" if k == "diversity" and row.get(k) is not None
+                                           and not comparable else "") for k in keys]
+
+
+def _diversity_note(settings_of_rows: list[dict]) -> list[str]:
+    marked = [s for s in settings_of_rows if not _diversity_comparable(s or {})]
+    if not marked:
+        return []
+    counts = ", ".join(sorted({(f"{s['diversity_pairs']} pairs of " if "diversity_pairs" in s else "")
+                               + f"{s.get('prompts', '?')} motions" for s in marked}))
+    return [f"- {NOT_COMPARABLE} Diversity from {counts}: not comparable with the paper's (the reference protocol "
+            f"needs more than {DIVERSITY_MIN_MOTIONS} motions: 300 pairs above 300, else 100)."]
+
+
 def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
     keys = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality", "bertscore")
     settings = t2m.get("settings", {})
@@ -57,19 +89,22 @@ def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
         "| | top-1 | top-2 | top-3 | FID | MM-Dist | Diversity | MModality | LaMP-BertScore |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    marked = [settings]
     for label, row in (("ground truth", t2m.get("ground_truth")), ("LaMP-T2M (ours)", t2m.get("generated"))):
         if row:
-            lines.append(f"| {label} | " + " | ".join(_figure(row.get(k)) for k in keys) + " |")
+            lines.append(f"| {label} | " + " | ".join(_cells(row, keys, settings)) + " |")
     for label, row in t2m.get("ablations", {}).items():
-        lines.append(f"| {label} | " + " | ".join(_figure(row.get(k)) for k in keys) + " |")
+        lines.append(f"| {label} | " + " | ".join(_cells(row, keys, settings)) + " |")
     baseline = next((row for row in (ablation or {}).get("rows", []) if row.get("key") == "bert"), None)
     if baseline:
         ablation_settings = ablation.get("settings") or {}
         row = baseline.get("figures", {}).get("generated", {})
+        row_settings = baseline.get("figures", {}).get("settings") or {}
+        marked.append(row_settings)
         # a Table 6 kept from earlier models was judged by their evaluator, not this table's
         earlier = "; earlier models, see its note" if ablation_settings.get("note") else ""
         lines.append(f"| baseline: frozen BERT condition ({ablation_settings.get('steps', '?')} steps, Table 6{earlier}) | "
-                     + " | ".join(_figure(row.get(k)) for k in keys) + " |")
+                     + " | ".join(_cells(row, keys, row_settings)) + " |")
     lines.append("| paper: ground truth (HumanML3D, its evaluator) | " + " | ".join(
         _figure(PAPER_GT.get(k)) for k in keys) + " |")
     lines.append("| paper: LaMP (HumanML3D, its evaluator) | " + " | ".join(
@@ -81,6 +116,12 @@ def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
                      f"(chance {3 / max(int(settings.get('batch', 32)), 1):.3f}).")
     if subset:
         lines.append(f"- FID of a same-size random train subset against test: {_figure(subset.get('fid'))}.")
+    mm = settings.get("multimodality")
+    if mm:
+        lines.append(f"- MModality is computed once per evaluation, not per repeat: {mm.get('texts', '?')} prompts x "
+                     f"{mm.get('generations', '?')} generations, {mm.get('pairs', '?')} pairs each; its ± is over the "
+                     "prompts.")
+    lines += _diversity_note(marked)
     checks = t2m.get("caption_checks")
     if checks:
         for kind in ("single", "composition"):
@@ -115,9 +156,14 @@ def _ablation_table(ablation: dict) -> list[str]:
         checks = figures.get("caption_checks") or {}
         rates = [f"{checks[kind]['generated']:.0%} (n {checks[kind]['n']})" if (checks.get(kind) or {}).get("n")
                  else "–" for kind in ("single", "composition")]
-        lines.append(f"| {row.get('name', row.get('key'))} | " + " | ".join(_figure(generated.get(k)) for k in keys)
-                     + f" | {rates[0]} | {rates[1]} |")
-    return lines
+        lines.append(f"| {row.get('name', row.get('key'))} | "
+                     + " | ".join(_cells(generated, keys, figures.get("settings"))) + f" | {rates[0]} | {rates[1]} |")
+    return lines + _ablation_diversity_note(ablation)
+
+
+def _ablation_diversity_note(ablation: dict) -> list[str]:
+    note = _diversity_note([row.get("figures", {}).get("settings") or {} for row in ablation.get("rows", [])])
+    return ["", *note] if note else []
 
 
 def _provenance_note(settings: dict) -> list[str]:
@@ -142,10 +188,10 @@ def _lamp_ablation_table(ablation: dict) -> list[str]:
         "|---|---|---|---|---|---|",
     ]
     for row in ablation.get("rows", []):
-        generated = row.get("figures", {}).get("generated", {})
-        lines.append(f"| {row.get('name', row.get('key'))} | " + " | ".join(_figure(generated.get(k)) for k in keys)
-                     + " |")
-    return lines
+        figures = row.get("figures", {})
+        lines.append(f"| {row.get('name', row.get('key'))} | "
+                     + " | ".join(_cells(figures.get("generated", {}), keys, figures.get("settings"))) + " |")
+    return lines + _ablation_diversity_note(ablation)
 
 
 def _benchmark_lines(benchmarks: dict) -> list[str]:

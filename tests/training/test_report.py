@@ -134,3 +134,24 @@ def test_table_4_shows_plain_and_reranked_beams_and_the_real_clips_captions(tmp_
     text = write_report(bundle, tmp_path / "docs").read_text()
     assert "| LaMP-M2T, beam 5 + 5 samples, LaMP-reranked (shipped; n = 200) | 68.0 | 33.3 |" in text
     assert "beam + 5 samples + LaMP rerank (shipped) 60% (120/200)" in text
+
+
+def test_a_diversity_not_following_the_reference_protocol_is_marked(tmp_path):
+    bundle = make_tiny_bundle(tmp_path)
+    settings = {"repeats": 2, "prompts": 64, "batch": 32, "diversity_pairs": 64, "diversity_comparable": False,
+                "multimodality": {"computed": "once per evaluation", "texts": 64, "generations": 30, "pairs": 10}}
+    t2m = {"settings": settings, "generated": {"diversity": [9.1234, 0.05], "multimodality": [1.5, 0.1]},
+           "ground_truth": {"diversity": [9.5, 0.05]}}
+    # an ablation stored before the record existed: judged by its prompt count (256: comparable)
+    ablation = {"settings": {"steps": 1000}, "rows": [{"key": "lamp", "name": "LaMP condition", "figures": {
+        "generated": {"diversity": [8.0, 0.1]}, "settings": {"prompts": 256}}}]}
+    lamp_ablation = {"settings": {}, "rows": [{"key": "all", "name": "all objectives", "figures": {
+        "generated": {"diversity": [7.0, 0.1]}, "settings": {"prompts": 96}}}]}
+    _store_evaluation(bundle, {"t2m": t2m, "ablation_t2m": ablation, "ablation_lamp": lamp_ablation}, {})
+    text = write_report(bundle, tmp_path / "docs").read_text()
+    assert "| 9.123 ± 0.050 † |" in text and "| 9.500 ± 0.050 † |" in text
+    assert "- † Diversity from 64 pairs of 64 motions: not comparable with the paper's" in text
+    assert "MModality is computed once per evaluation, not per repeat: 64 prompts x 30 generations" in text
+    assert "| LaMP condition | – | – | – | – | 8.000 ± 0.100 |" in text  # comparable: no mark
+    assert "| all objectives | – | – | – | – | 7.000 ± 0.100 † |" in text
+    assert "- † Diversity from 96 motions: not comparable" in text

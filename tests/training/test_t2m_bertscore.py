@@ -120,7 +120,7 @@ def test_a_split_smaller_than_one_batch_is_evaluated_without_r_precision(runs, t
     from training.cli.main import main
 
     assert main(["eval", "t2m", "--run", str(runs["t2m"]), "--data", str(runs["data"]), "--repeats", "2",
-                 "--mm-texts", "2", "--mm-generations", "2", "--device", "cpu", "--json", str(out),
+                 "--mm-texts", "2", "--mm-generations", "2", "--mm-pairs", "1", "--device", "cpu", "--json", str(out),
                  "--m2t", str(runs["m2t"]), "--bert", str(runs["bert"])]) == 0
     assert "need batches of 32 prompts" in capsys.readouterr().out
     figures = json.loads(out.read_text())

@@ -3,19 +3,38 @@
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from scipy import linalg
 
 from training.eval.t2m_metrics import (
+    T2MReport,
     diversity,
+    diversity_protocol,
     euclidean_distances,
+    evaluate_t2m,
     fid,
     frechet_distance,
     interval,
     multimodality,
+    multimodality_per_text,
+    pair_indices,
     r_precision,
 )
+
+
+# the reference functions (HumanML3D / MoMask utils/metrics.py), from their formulas, with the pair
+# indices they draw (np.random.choice(n, pairs, replace=False), twice) passed in
+def reference_diversity(activation, first_indices, second_indices):
+    assert activation.ndim == 2 and activation.shape[0] > len(first_indices)
+    return linalg.norm(activation[first_indices] - activation[second_indices], axis=1).mean()
+
+
+def reference_multimodality(activation, first_dices, second_dices):
+    assert activation.ndim == 3 and activation.shape[1] > len(first_dices)
+    return linalg.norm(activation[:, first_dices] - activation[:, second_dices], axis=2).mean()
 
 
 def test_fid_of_a_set_with_itself_is_zero_and_shifts_add_their_square():
@@ -43,20 +62,44 @@ def test_r_precision_of_perfectly_matched_embeddings_is_one():
     assert figures == {"top1": 1.0, "top2": 1.0, "top3": 1.0, "mm_dist": 0.0}
 
 
+def _circle(angles):
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1)
+
+
 def test_r_precision_of_a_pairing_shifted_by_one():
-    text = np.eye(32)
-    motion = np.roll(text, 1, axis=0)  # text i's own motion is e_(i-1); e_i itself is motion i+1
+    # 32 texts on a circle, a step apart; motion j sits a little past text j - 1, so text i's nearest
+    # motion is motion i + 1 (0.1 steps away), then its own (0.9), then motion i + 2 (1.1): no ties
+    step = 2 * math.pi / 32
+    text = _circle(step * np.arange(32))
+    motion = _circle(step * (np.arange(32) - 1 + 0.1))
     figures = r_precision(text, motion)
     assert figures["top1"] == 0.0 and figures["top2"] == 1.0 and figures["top3"] == 1.0
+    assert figures["mm_dist"] == pytest.approx(2 * math.sin(0.9 * step / 2))
+
+
+def test_r_precision_ranks_ties_by_index():
+    text = np.eye(32)
+    motion = np.roll(text, 1, axis=0)  # text i: motion i + 1 at 0, all others (its own too) tie at sqrt 2
+    figures = r_precision(text, motion)
+    # text i's own motion comes after motion i + 1 and the tied motions of lower index: only text 0
+    # (after motion 1) is within the top 2, texts 0 and 1 within the top 3
+    assert figures["top1"] == 0.0 and figures["top2"] == 1 / 32 and figures["top3"] == 2 / 32
     assert figures["mm_dist"] == pytest.approx(math.sqrt(2))
 
 
+def test_r_precision_of_identical_motion_embeddings_is_k_over_32():
+    rng = np.random.default_rng(0)
+    text = rng.normal(size=(320, 16))
+    motion = np.repeat(rng.normal(size=(1, 16)), 320, axis=0)  # every motion the same: all tie
+    figures = r_precision(text, motion)
+    assert (figures["top1"], figures["top2"], figures["top3"]) == (1 / 32, 2 / 32, 3 / 32)
+    assert (figures["top1"], figures["top2"], figures["top3"]) == (0.03125, 0.0625, 0.09375)
+
+
 def test_r_precision_drops_the_partial_batch_and_needs_a_full_one():
-    text = np.eye(40)
-    # only the first 32 rows count; inside that batch, row 31's nearer motion (row 32) is absent, so
-    # its own motion ties with all others and ranks first: 1 hit in 32
-    figures = r_precision(text, np.roll(text, 1, axis=0))
-    assert figures["top1"] == 1 / 32
+    rng = np.random.default_rng(3)
+    text, motion = rng.normal(size=(40, 8)), rng.normal(size=(40, 8))
+    assert r_precision(text, motion) == r_precision(text[:32], motion[:32])  # only the first 32 rows count
     with pytest.raises(ValueError, match="at least 32"):
         r_precision(np.eye(10), np.eye(10))
 
@@ -79,3 +122,72 @@ def test_diversity_and_multimodality_of_gaussians():
     assert multimodality(same, 4, np.random.default_rng(2)) == 0.0
     spread = rng.normal(size=(200, 30, 64))
     assert multimodality(spread, 10, np.random.default_rng(2)) == pytest.approx(math.sqrt(128), rel=0.03)
+
+
+def test_diversity_equals_the_reference_on_the_same_pairs():
+    x = np.random.default_rng(4).normal(size=(500, 32))
+    np.random.seed(11)  # the reference draws with the global generator
+    first, second = np.random.choice(500, 300, replace=False), np.random.choice(500, 300, replace=False)
+    expected = reference_diversity(x, first, second)
+    assert diversity(x, indices=(first, second)) == pytest.approx(expected, abs=1e-6)
+    # drawn with an rng: the reference's draw, two independent draws without replacement
+    first, second = pair_indices(500, 300, np.random.default_rng(5))
+    assert len(set(first)) == len(set(second)) == 300 and not np.array_equal(first, second)
+    assert diversity(x, 300, np.random.default_rng(5)) == pytest.approx(reference_diversity(x, first, second),
+                                                                         abs=1e-6)
+
+
+def test_multimodality_equals_the_reference_on_the_same_pairs():
+    x = np.random.default_rng(6).normal(size=(100, 30, 32))
+    np.random.seed(12)
+    first, second = np.random.choice(30, 10, replace=False), np.random.choice(30, 10, replace=False)
+    expected = reference_multimodality(x, first, second)
+    assert multimodality(x, indices=(first, second)) == pytest.approx(expected, abs=1e-6)
+    first, second = pair_indices(30, 10, np.random.default_rng(7))
+    assert multimodality(x, 10, np.random.default_rng(7)) == pytest.approx(
+        reference_multimodality(x, first, second), abs=1e-6)
+    per_text = multimodality_per_text(x, 10, np.random.default_rng(7))
+    assert per_text.shape == (100,)
+    assert per_text.mean() == pytest.approx(multimodality(x, 10, np.random.default_rng(7)))
+
+
+def test_multimodality_refuses_as_many_pairs_as_generations():
+    x = np.random.default_rng(8).normal(size=(4, 10, 8))
+    for pairs in (10, 11):
+        with pytest.raises(ValueError, match="more generations per text than pairs"):
+            multimodality(x, pairs, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="more generations per text than pairs"):
+        multimodality(x, indices=(np.arange(10), np.arange(10)))
+    assert multimodality(x, 9, np.random.default_rng(0)) > 0.0
+    # the evaluation refuses before it generates anything (the model is never touched)
+    stub = SimpleNamespace(model=None, vqvae=None, lamp=None)
+    with pytest.raises(ValueError, match="more generations than pairs"):
+        evaluate_t2m(stub, dataset=None, mm_texts=4, mm_generations=10, mm_pairs=10)
+    with pytest.raises(ValueError, match="more generations than pairs"):
+        evaluate_t2m(stub, dataset=None, mm_texts=4, mm_generations=3)  # the default 10 pairs
+
+
+def test_diversity_uses_the_references_pair_count_and_marks_small_sets():
+    assert diversity_protocol(1000) == (300, True) and diversity_protocol(301) == (300, True)
+    assert diversity_protocol(300) == (100, True) and diversity_protocol(101) == (100, True)
+    assert diversity_protocol(100) == (100, False) and diversity_protocol(40) == (40, False)
+    x = np.random.default_rng(9).normal(size=(40, 8))
+    value = diversity(x, rng=np.random.default_rng(1))  # the protocol's count, here all 40 items
+    first, second = pair_indices(40, 40, np.random.default_rng(1))
+    assert value == pytest.approx(float(np.linalg.norm(x[first] - x[second], axis=1).mean()))
+
+
+def _report(prompts: int, comparable: bool) -> T2MReport:
+    row = {name: [0.5, 0.01] for name in ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality")}
+    settings = {"attention": "causal", "guidance": 4.0, "iterations": 10, "diversity_pairs": min(prompts, 100),
+                "diversity_comparable": comparable,
+                "multimodality": {"computed": "once per evaluation", "texts": 100, "generations": 30, "pairs": 10}}
+    return T2MReport(figures={"generated": row, "ground_truth": row, "settings": settings}, repeats=2, prompts=prompts)
+
+
+def test_the_markdown_marks_a_diversity_that_is_not_comparable():
+    text = _report(64, comparable=False).markdown()
+    assert "0.500±0.010†" in text and "† Diversity from 64 pairs of 64 motions: not comparable" in text
+    assert "MModality: computed once (not per repeat), 100 prompts x 30 generations, 10 pairs each" in text
+    text = _report(256, comparable=True).markdown()
+    assert "†" not in text

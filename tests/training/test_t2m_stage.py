@@ -146,7 +146,7 @@ def test_eval_t2m_writes_the_design_keys_as_mean_and_interval(stage, tmp_path, c
     out = tmp_path / "t2m.json"
     code = main(["eval", "t2m", "--run", str(stage["run"]), "--data", str(stage["data"]), "--split", "train",
                  "--repeats", "2", "--max-prompts", "32", "--mm-texts", "4", "--mm-generations", "3",
-                 "--json", str(out)])
+                 "--mm-pairs", "2", "--json", str(out)])
     assert code == 0
     printed = capsys.readouterr().out
     assert "| Real motion |" in printed and "| LaMP-T2M (ours) |" in printed
@@ -159,6 +159,11 @@ def test_eval_t2m_writes_the_design_keys_as_mean_and_interval(stage, tmp_path, c
     assert figures["generated"]["top1"][0] <= figures["generated"]["top3"][0]
     assert figures["ground_truth"]["multimodality"] is None and figures["generated"]["multimodality"][0] >= 0
     assert figures["settings"]["repeats"] == 2 and figures["settings"]["prompts"] == 32
+    # MultiModality once for the evaluation, not per repeat; Diversity of 32 motions is not the reference's
+    assert figures["settings"]["multimodality"] == {"computed": "once per evaluation", "texts": 4, "generations": 3,
+                                                    "pairs": 2, "interval": "over the texts"}
+    assert figures["settings"]["diversity_pairs"] == 32 and figures["settings"]["diversity_comparable"] is False
+    assert "† Diversity from 32 pairs of 32 motions" in printed
 
 
 def test_inpainting_keeps_the_input_codes_of_the_given_frames(stage):
@@ -550,7 +555,8 @@ def test_eval_takes_a_bundle_for_every_stage(stage, tmp_path, capsys):
     run_vq, bundle_vq = (json.loads((tmp_path / f"vq{flag}.json").read_text()) for flag in ("--run", "--bundle"))
     assert bundle_vq["mpjpe_mm"] == pytest.approx(run_vq["mpjpe_mm"], rel=1e-6)  # the VQ is stored in full
     assert main(["eval", "retrieval", "--bundle", str(bundle.path), *data]) == 0
-    t2m_args = ["--repeats", "1", "--max-prompts", "32", "--mm-texts", "4", "--mm-generations", "3"]
+    t2m_args = ["--repeats", "1", "--max-prompts", "32", "--mm-texts", "4", "--mm-generations", "3",
+                "--mm-pairs", "2"]
     assert main(["eval", "t2m", "--bundle", str(bundle.path), *data, *t2m_args, "--json", str(tmp_path / "t.json")]) == 0
     figures = json.loads((tmp_path / "t.json").read_text())
     from training.infra.files import sha256_file

@@ -143,8 +143,14 @@ def _add_t2m_arguments(parser: argparse.ArgumentParser) -> None:
                         help="attention at inference (default: the run's)")
     parser.add_argument("--guidance", type=float, default=None, help="eq. 4's a (default: the run's)")
     parser.add_argument("--iterations", type=int, default=None, help="generation iterations (default: the run's)")
-    parser.add_argument("--mm-texts", type=int, default=32, help="prompts per repeat for multimodality")
-    parser.add_argument("--mm-generations", type=int, default=10, help="generations per prompt for multimodality")
+    # MultiModality, computed once per evaluation; the defaults (None) are evaluate_t2m's, the reference's
+    parser.add_argument("--mm-texts", type=int, default=None,
+                        help="prompts for MultiModality, once per evaluation (default 100; 0: leave it out)")
+    parser.add_argument("--mm-generations", type=int, default=None,
+                        help="generations per prompt for MultiModality (default 30)")
+    parser.add_argument("--mm-pairs", type=int, default=None,
+                        help="pairs of generations per prompt for MultiModality, fewer than --mm-generations "
+                             "(default 10)")
     parser.add_argument("--vq", default=None, metavar="RUN",
                         help="decode with this VQ run instead of the recorded one (a decoder refinement of it)")
     parser.add_argument("--checks", action="store_true",
@@ -215,7 +221,8 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
         caption_scorer, caption_settings = _lamp_bertscorer(args, trained, device) if args.m2t else (None, None)
         report = evaluate_t2m(trained, dataset, train_set, repeats=args.repeats, max_prompts=args.max_prompts,
                               guidance=args.guidance, iterations=args.iterations, attention=args.attention,
-                              mm_texts=args.mm_texts, mm_generations=args.mm_generations,
+                              **{name: getattr(args, name) for name in ("mm_texts", "mm_generations", "mm_pairs")
+                                 if getattr(args, name) is not None},
                               caption_scorer=caption_scorer, caption_settings=caption_settings,
                               progress=lambda message: print(message, flush=True))
         if args.checks:

@@ -4,13 +4,18 @@ Metric functions (numpy, on evaluator embeddings; a row is one item):
     r_precision(text (n, D), motion (n, D), batch=32) -> {top1, top2, top3, mm_dist}
         inside each consecutive batch of 32 (last partial batch dropped): Euclidean distances from
         each text to the batch's motions; topk = fraction whose own motion ranks within the k
-        nearest; mm_dist = mean distance of matched pairs.
+        nearest (a stable argsort: on ties the lower index ranks first, where the reference's unstable
+        argsort leaves the order unspecified); mm_dist = mean distance of matched pairs.
     frechet_distance(mu1, sigma1, mu2, sigma2), fid(a (n, D), b (m, D)): scipy's sqrtm with the usual
         safeguards (an eps ridge when the product is singular, the real part when the imaginary
         part is numerical noise).
-    diversity(x (n, D), pairs=300, rng): mean distance of `pairs` random pairs.
-    multimodality(x (texts, generations, D), pairs=10, rng): per text, mean distance of `pairs` random
-        pairs of its generations; averaged over texts.
+    diversity(x (n, D), pairs, rng | indices=(first, second)): mean distance of the pairs
+        (x[first[k]], x[second[k]]), two independent draws without replacement (`pair_indices`);
+        `diversity_protocol(n)` gives the reference's count (300 pairs above 300 items, else 100) and
+        whether the figure is comparable (more than 100 items).
+    multimodality(x (texts, generations, D), pairs=10, rng | indices): per text, mean distance of the
+        pairs of its generations (one draw of pair indices for all texts); averaged over texts.
+        Refused unless generations > pairs.
     interval(values) -> [mean, 1.96 std / sqrt(n)].
 
 `evaluate_t2m(trained, dataset, ...)` runs the protocol: per repeat r a fresh draw of the test pairs
@@ -21,6 +26,10 @@ another draw of the same split. Extra controls: R-Precision of generated motions
 pairing of the prompts (should be chance), and the FID of a same-size random subset of the training
 split against the test draw (a yardstick for the generated FID). A split of fewer than 32 pairs (a
 tiny corpus) is evaluated whole without R-Precision and MM-Dist (None) rather than refused.
+Diversity, per repeat, uses `diversity_protocol`'s pair count (recorded in the settings as
+`diversity_pairs`, with `diversity_comparable`). MultiModality is computed once per evaluation, not
+per repeat (settings `multimodality.computed`): by default the reference's 100 prompts x 30
+generations, 10 pairs each (about 3,000 generations), its interval over the prompts.
 
 LaMP-BertScore (Table 1's last column) when given a `caption_scorer` (e.g. a LaMP-M2T captioner
 through training.eval.caption_metrics.lamp_bertscore): in the first repeat only (captioning costs far
@@ -43,6 +52,12 @@ BATCH = 32
 FIGURES = ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality")
 BERTSCORE = "bertscore"  # optional: present only when a captioner scored the motions
 SAMPLES = 10  # captions kept in the report for people to read
+# the reference protocol's sample counts (HumanML3D / MoMask): Diversity from 300 pairs of motions
+# (100 when there are 300 or fewer); MultiModality from MM_TEXTS prompts x MM_GENERATIONS generations,
+# MM_PAIRS pairs of generations per prompt
+DIVERSITY_PAIRS, DIVERSITY_PAIRS_SMALL = 300, 100
+MM_TEXTS, MM_GENERATIONS, MM_PAIRS = 100, 30, 10
+MM_SEED = 7_000_003  # seed offset of the MultiModality generations
 
 
 # -- metrics (pure) --------------------------------------------------------------------------------
@@ -56,7 +71,14 @@ def euclidean_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def r_precision(text: np.ndarray, motion: np.ndarray, batch: int = BATCH, top: int = 3) -> dict[str, float]:
     """R-Precision top-1..top and MM-Dist inside consecutive batches of `batch` pairs (row i of text
-    and motion is a pair); a final partial batch is dropped."""
+    and motion is a pair); a final partial batch is dropped.
+
+    Each text ranks the batch's motions by distance with a stable argsort: on a tie the motion of the
+    lower index ranks ahead, so identical motion embeddings score exactly k / batch at top-k (row i's
+    own motion ranks i-th). The reference implementation (HumanML3D / MoMask utils/metrics.py,
+    calculate_R_precision and calculate_top_k) ranks with np.argsort's default, unstable quicksort,
+    whose order among ties is unspecified: on tied distances its figures can differ from these; on
+    distinct distances the two agree."""
     text, motion = np.asarray(text), np.asarray(motion)
     if text.shape != motion.shape or text.ndim != 2:
         raise ValueError(f"text and motion embeddings must both be (n, D); got {text.shape} and {motion.shape}")
@@ -69,7 +91,8 @@ def r_precision(text: np.ndarray, motion: np.ndarray, batch: int = BATCH, top: i
         rows = slice(b * batch, (b + 1) * batch)
         distances = euclidean_distances(text[rows], motion[rows])
         own = np.diag(distances)
-        rank = (distances < own[:, None]).sum(1)  # motions strictly nearer than the text's own
+        order = np.argsort(distances, axis=1, kind="stable")  # ties: the lower index first
+        rank = np.argmax(order == np.arange(len(own))[:, None], axis=1)  # the own motion's place
         for k in range(top):
             hits[k] += (rank <= k).sum()
         matched += own.sum()
@@ -108,27 +131,75 @@ def fid(a: np.ndarray, b: np.ndarray) -> float:
     return frechet_distance(*statistics(a), *statistics(b))
 
 
-def diversity(x: np.ndarray, pairs: int, rng: np.random.Generator) -> float:
-    """Mean distance of `pairs` random pairs (two draws without replacement, MoMask's)."""
+def pair_indices(count: int, pairs: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The reference's pair draw: two independent draws of `pairs` of range(count), each without
+    replacement (np.random.choice(count, pairs, replace=False) twice); pair k is (first[k], second[k])."""
+    return rng.choice(count, pairs, replace=False), rng.choice(count, pairs, replace=False)
+
+
+def _checked_indices(indices, count: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+    first, second = (np.asarray(i, dtype=np.int64).reshape(-1) for i in indices)
+    if first.shape != second.shape or first.size == 0:
+        raise ValueError(f"{what} pair indices must be two equally long, non-empty arrays; "
+                         f"got {first.shape} and {second.shape}")
+    if min(first.min(), second.min()) < 0 or max(first.max(), second.max()) >= count:
+        raise ValueError(f"{what} pair indices must lie in [0, {count})")
+    return first, second
+
+
+def diversity_protocol(count: int) -> tuple[int, bool]:
+    """(pairs, comparable) for Diversity over `count` motions, as the reference
+    (calculate_diversity(x, 300 if count > 300 else 100), which asserts count > pairs): 300 pairs
+    above 300 motions, else 100; with 100 motions or fewer the reference refuses, so the figure is
+    computed from `count` pairs and marked not comparable."""
+    pairs = DIVERSITY_PAIRS if count > DIVERSITY_PAIRS else DIVERSITY_PAIRS_SMALL
+    return min(pairs, count), count > pairs
+
+
+def diversity(x: np.ndarray, pairs: int | None = None, rng: np.random.Generator | None = None, *,
+              indices: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+    """Mean distance ||x[first[k]] - x[second[k]]|| over the pairs (MoMask's calculate_diversity).
+
+    The pairs are `indices` (first, second) when given, else drawn with `rng` by `pair_indices`:
+    `pairs` of them (default: `diversity_protocol`'s count; at most the number of items)."""
     x = np.asarray(x, dtype=np.float64)
-    if x.shape[0] < 2:
-        raise ValueError("diversity needs at least 2 items")
-    pairs = min(pairs, x.shape[0])
-    first = rng.choice(x.shape[0], pairs, replace=False)
-    second = rng.choice(x.shape[0], pairs, replace=False)
+    if x.ndim != 2 or x.shape[0] < 2:
+        raise ValueError(f"diversity needs (n >= 2, D) embeddings; got {x.shape}")
+    if indices is None:
+        if rng is None:
+            raise ValueError("diversity draws its pairs with `rng`; give rng or indices")
+        pairs = diversity_protocol(x.shape[0])[0] if pairs is None else min(int(pairs), x.shape[0])
+        indices = pair_indices(x.shape[0], pairs, rng)
+    first, second = _checked_indices(indices, x.shape[0], "diversity")
     return float(np.linalg.norm(x[first] - x[second], axis=1).mean())
 
 
-def multimodality(x: np.ndarray, pairs: int, rng: np.random.Generator) -> float:
-    """x (texts, generations, D): mean over texts of the mean distance of `pairs` random pairs of
-    that text's generations."""
+def multimodality_per_text(x: np.ndarray, pairs: int = MM_PAIRS, rng: np.random.Generator | None = None, *,
+                           indices: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """x (texts, generations, D) -> (texts,): per text, the mean distance
+    ||x[t, first[k]] - x[t, second[k]]|| over the pairs; one draw of pair indices serves every text
+    (MoMask's calculate_multimodality). The pairs are `indices` when given, else `pairs` drawn with
+    `rng` by `pair_indices`. Refused, as the reference asserts, unless generations > pairs."""
     x = np.asarray(x, dtype=np.float64)
-    if x.ndim != 3 or x.shape[1] < 2:
-        raise ValueError(f"multimodality needs (texts, generations >= 2, D); got {x.shape}")
-    pairs = min(pairs, x.shape[1])
-    first = rng.choice(x.shape[1], pairs, replace=False)
-    second = rng.choice(x.shape[1], pairs, replace=False)
-    return float(np.linalg.norm(x[:, first] - x[:, second], axis=2).mean())
+    if x.ndim != 3:
+        raise ValueError(f"multimodality needs (texts, generations, D) embeddings; got {x.shape}")
+    generations = x.shape[1]
+    count = int(pairs) if indices is None else len(indices[0])
+    if count < 1 or generations <= count:
+        raise ValueError(f"multimodality needs more generations per text than pairs (the reference asserts "
+                         f"generations > pairs); got {generations} generations and {count} pairs")
+    if indices is None:
+        if rng is None:
+            raise ValueError("multimodality draws its pairs with `rng`; give rng or indices")
+        indices = pair_indices(generations, count, rng)
+    first, second = _checked_indices(indices, generations, "multimodality")
+    return np.linalg.norm(x[:, first] - x[:, second], axis=2).mean(axis=1)
+
+
+def multimodality(x: np.ndarray, pairs: int = MM_PAIRS, rng: np.random.Generator | None = None, *,
+                  indices: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+    """The mean over texts of `multimodality_per_text` (the reference's figure)."""
+    return float(multimodality_per_text(x, pairs, rng, indices=indices).mean())
 
 
 def interval(values: Sequence[float]) -> list[float]:
@@ -152,18 +223,27 @@ class T2MReport:
         header = ("| Methods | R-Precision Top-1 | Top-2 | Top-3 | FID | MM-Dist | Diversity | MModality |"
                   + (" LaMP-BertScore |" if with_bertscore else "") + "\n" + "|---" * (len(columns) + 1) + "|")
         rows = [header]
+        settings = self.figures["settings"]
+        comparable = settings.get("diversity_comparable", True)
         for name, key in (("Real motion", "ground_truth"), ("LaMP-T2M (ours)", "generated")):
             cells = []
             for figure in columns:
                 value = self.figures[key].get(figure)
-                cells.append("-" if value is None else f"{value[0]:.3f}±{value[1]:.3f}")
+                mark = "†" if figure == "diversity" and not comparable and value is not None else ""
+                cells.append("-" if value is None else f"{value[0]:.3f}±{value[1]:.3f}{mark}")
             rows.append(f"| {name} | " + " | ".join(cells) + " |")
-        settings = self.figures["settings"]
         notes = [f"{self.repeats} repeats x {self.prompts} prompts (n = {self.repeats}; ± is the 95% interval), "
                  f"evaluator: LaMP, attention {settings['attention']}, guidance {settings['guidance']}, "
                  f"{settings['iterations']} iterations"]
         if self.prompts < BATCH:
             notes.append(f"R-Precision and MM-Dist need batches of {BATCH} prompts: the split has {self.prompts}")
+        if not comparable:
+            notes.append(f"† Diversity from {settings.get('diversity_pairs', '?')} pairs of {self.prompts} motions: "
+                         f"not comparable (the reference protocol needs more than {DIVERSITY_PAIRS_SMALL} motions)")
+        mm = settings.get("multimodality")
+        if mm:
+            notes.append(f"MModality: computed once (not per repeat), {mm['texts']} prompts x {mm['generations']} "
+                         f"generations, {mm['pairs']} pairs each; ± over the prompts")
         if "shuffled_prompts" in self.figures:
             s = self.figures["shuffled_prompts"]
             notes.append(f"generated motion vs shuffled prompts: top-3 {s['top3'][0]:.3f} (chance {3 / BATCH:.3f})")
@@ -206,7 +286,8 @@ def pooled_motion_embedding(lamp, motion: torch.Tensor, frames: torch.Tensor) ->
 @torch.no_grad()
 def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max_prompts: int | None = None,
                  guidance: float | None = None, iterations: int | None = None, attention: str | None = None,
-                 mm_texts: int = 32, mm_generations: int = 10, seed: int = 0,
+                 mm_texts: int = MM_TEXTS, mm_generations: int = MM_GENERATIONS, mm_pairs: int = MM_PAIRS,
+                 seed: int = 0,
                  caption_scorer: Callable | None = None, caption_settings: dict | None = None,
                  evaluator=None, progress: Callable[[str], None] | None = None) -> T2MReport:
     """MoMask's protocol with `trained` (training.stages.t2m.TrainedT2M); `dataset` an
@@ -218,7 +299,13 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
     module's docstring); `caption_settings` are recorded beside it.
 
     `evaluator` (a TrainedLamp on the same VQ run; default the T2M run's own LaMP) embeds texts and
-    motions: one fixed evaluator compares T2M models conditioned on different LaMP models (Table 5)."""
+    motions: one fixed evaluator compares T2M models conditioned on different LaMP models (Table 5).
+
+    MultiModality (the reference's counts by default): once per evaluation, not per repeat, over the
+    first `mm_texts` prompts (all, when the split has fewer) of the split's draw with `seed`, each
+    generated `mm_generations` times; `mm_pairs` pairs of generations per prompt (`multimodality`);
+    the figure's interval is over the prompts. `mm_texts=0` (or `mm_generations=0`) leaves it out;
+    otherwise mm_generations > mm_pairs >= 1 is required (ValueError before anything is generated)."""
     from backend.models.t2m import make_generators
     from training.data import collate_text_motion
 
@@ -227,6 +314,11 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
     if evaluator is not None and not (np.array_equal(evaluator.normalizer.mean, trained.lamp.normalizer.mean)
                                       and np.array_equal(evaluator.normalizer.std, trained.lamp.normalizer.std)):
         raise ValueError("the evaluator normalises motion differently from the T2M run: it must sit on the same VQ run")
+    with_mm = mm_texts > 0 and mm_generations > 0
+    if with_mm and not 1 <= mm_pairs < mm_generations:
+        raise ValueError(f"MultiModality draws {mm_pairs} pairs from each prompt's {mm_generations} generations "
+                         f"without replacement: it needs more generations than pairs (and at least 1 pair); "
+                         f"raise mm_generations or lower mm_pairs, or set mm_texts to 0 to leave it out")
     device = next(model.parameters()).device
     downsample = vqvae.config.downsample
     say = progress or (lambda message: None)
@@ -255,6 +347,7 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
     elif prompts < 2:
         raise ValueError(f"the evaluation split has {available} pairs; at least 2 are needed "
                          f"(and {BATCH} for R-Precision and MM-Dist)")
+    diversity_pairs, diversity_comparable = diversity_protocol(prompts)
     per_repeat: dict[str, dict[str, list[float]]] = {
         key: {name: [] for name in FIGURES} for key in ("generated", "ground_truth", "shuffled_prompts", "train_subset")
     }
@@ -296,7 +389,7 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
         for key, motion, reference in (("generated", gen, gt), ("ground_truth", gt, other_gt)):
             figures = r_precision(text_emb, motion) if with_batches else {}
             figures["fid"] = fid(motion, reference)
-            figures["diversity"] = diversity(motion, 300, rng)
+            figures["diversity"] = diversity(motion, diversity_pairs, rng)
             for name, value in figures.items():
                 per_repeat[key][name].append(value)
         if with_batches:  # the pairing shifted by one inside every batch: each motion faces another prompt
@@ -308,17 +401,26 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
             train_emb = np.concatenate([embed_motion(train["motion"][i:i + BATCH], train["lengths"][i:i + BATCH])
                                         for i in range(0, prompts, BATCH)])
             per_repeat["train_subset"]["fid"].append(fid(train_emb, gt))
-        if mm_texts > 0 and mm_generations >= 2:
-            chosen = items[:min(mm_texts, prompts)]
-            batch = collate_text_motion(chosen)
-            tokens = batch["lengths"] // downsample
-            generations = []
-            for g in range(mm_generations):
-                seeds = [7_000_003 * (draw_seed + 1) + 1009 * g + i for i in range(len(chosen))]
-                generations.append(generate(batch["texts"], tokens, seeds))
-            per_repeat["generated"]["multimodality"].append(multimodality(np.stack(generations, axis=1), 10, rng))
         top3 = f"top-3 {per_repeat['generated']['top3'][-1]:.3f}, " if with_batches else ""
         say(f"repeat {r + 1}/{repeats}: generated {top3}FID {per_repeat['generated']['fid'][-1]:.3f}")
+
+    mm_per_text = None
+    if with_mm:  # once per evaluation (MoMask's loop recomputes it in every repeat)
+        chosen = draw(dataset, seed, min(mm_texts, available))
+        stride = max(1009, len(chosen))
+        embeddings = []
+        for index, chunk in enumerate(_batches(chosen, BATCH)):
+            batch = collate_text_motion(chunk)
+            tokens = batch["lengths"] // downsample
+            rows = []
+            for g in range(mm_generations):
+                seeds = [MM_SEED * (seed + 1) + stride * g + index * BATCH + i for i in range(len(chunk))]
+                rows.append(generate(batch["texts"], tokens, seeds))
+            embeddings.append(np.stack(rows, axis=1))
+            say(f"MultiModality: {min((index + 1) * BATCH, len(chosen))}/{len(chosen)} prompts x "
+                f"{mm_generations} generations")
+        mm_per_text = multimodality_per_text(np.concatenate(embeddings), mm_pairs,
+                                             np.random.default_rng([seed, 2]))
 
     figures: dict = {}
     for key, values in per_repeat.items():
@@ -330,6 +432,8 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
                 block[BERTSCORE] = interval(scored) if scored else None
         if block:
             figures[key] = block
+    if mm_per_text is not None:
+        figures["generated"]["multimodality"] = interval(mm_per_text)
     config = model.config
     figures["settings"] = {
         "repeats": repeats, "prompts": prompts, "batch": BATCH,
@@ -337,8 +441,14 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
         "guidance": config.guidance if guidance is None else guidance,
         "iterations": config.iterations if iterations is None else iterations,
         "attention": config.inference_attention if attention is None else attention,
-        "mm_texts": mm_texts, "mm_generations": mm_generations,
+        "mm_texts": mm_texts, "mm_generations": mm_generations, "mm_pairs": mm_pairs,
+        "diversity_pairs": diversity_pairs, "diversity_comparable": diversity_comparable,
     }
+    if mm_per_text is not None:
+        figures["settings"]["multimodality"] = {
+            "computed": "once per evaluation", "texts": len(mm_per_text), "generations": mm_generations,
+            "pairs": mm_pairs, "interval": "over the texts",
+        }
     if caption_scorer is not None:
         figures["settings"]["bertscore"] = {
             **(caption_settings or {}), "repeat": 1, "prompts": len(bertscores["generated"]),
