@@ -41,7 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.files import atomic_write_json, new_directory_mode, sha256_file
+from backend.bundle_terms import LICENCE_FILE, licence_text, pretrained_name, terms_summary, training_data
+from backend.files import atomic_write_json, atomic_write_text, new_directory_mode, sha256_file
 from backend.guidance_choice import read_guidance_choice
 from backend.motion.normalize import Normalizer
 from backend.motion.skeleton import get_skeleton
@@ -184,6 +185,8 @@ class Bundle:
             "bert": self.bert_source,
             **({"llm": self.stages["m2t"].extra.get("llm")} if "m2t" in self.stages else {}),
             "code_version": self.manifest.get("code_version"),
+            "terms": self.manifest.get("training_data", {}).get(
+                "summary", "not recorded (a bundle written before its terms were): see its LICENSE, if any"),
         }
 
 
@@ -755,6 +758,8 @@ def write_bundle(out: str | os.PathLike, vq_run: str | os.PathLike, lamp_run: st
     full_state = model.state_dict()
     referenced = {name: tensor_sha256(full_state[name]) for name in model.referenced_parameter_names()}
     bert = _bert_source(lamp_model_config.pop("bert_path", ""))
+    run_configs = [vq_config, lamp_config] + [_read_run(Path(run), stage) for run, stage in
+                                              ((t2m_run, "t2m"), (m2t_run, "m2t")) if run is not None]
     t2m = None if t2m_run is None else _t2m_stage(Path(t2m_run), vq, lamp_weights, skeleton.name)
     m2t = None if m2t_run is None else _m2t_stage(Path(m2t_run), vq, lamp_weights, model, skeleton.name)
     lamp_max_frames = int(lamp_config.get("max_frames", 196))
@@ -812,6 +817,10 @@ def write_bundle(out: str | os.PathLike, vq_run: str | os.PathLike, lamp_run: st
                 {n: _stage_digest(e) for n, e in stage_entries.items()},
                 {role: entry["sha256"] for role, entry in normalization.items()}),
         }
+        data = training_data(sorted({config.get("data", {}).get("dir") for config in run_configs} - {None}))
+        manifest["training_data"] = {"summary": terms_summary(data), "sources": data}
+        atomic_write_text(staging / LICENCE_FILE, licence_text(
+            data, pretrained_name(bert, "BERT"), pretrained_name(m2t.llm, "LLM") if m2t is not None else None))
         atomic_write_json(staging / MANIFEST, manifest)
         if out.exists():
             out.rmdir()  # empty, checked above
