@@ -106,7 +106,7 @@ def content_phrases(content: str, side: str | None) -> list[str]:
         "kick": ["kicks", "kicks out with a leg", "throws a few kicks"],
         "slash": ["swings a sword with both hands", "slashes with a sword held in both hands",
                   "cuts the air with a two-handed sword"],
-        "dance": ["dances", "dances energetically in place", "does a dance"],
+        "dance": ["dances", "dances in place", "does a dance"],
     }
     if content not in phrases:
         raise KeyError(f"no caption phrases for content {content!r}")
@@ -135,3 +135,43 @@ def captions_for_take(content: str, style: str, side: str | None, rng: np.random
                 caption = f"{subject} {verb} {manners[int(rng.integers(len(manners)))]}"
         captions.append(caption + ".")
     return captions
+
+
+# content -> patterns that name it in a caption (checked in order: the first match names the content)
+_CONTENT_PATTERNS: tuple[tuple[str, str], ...] = (
+    ("walk-turn-left", r"\bwalk\w*\b.*\b(turn\w*|left turn)\b.*\bleft\b|\bleft turn\b|\bturn\w* (to the )?left\b"),
+    ("walk-turn-right", r"\bwalk\w*\b.*\b(turn\w*|right turn)\b.*\bright\b|\bright turn\b|\bturn\w* (to the )?right\b"),
+    ("walk-back", r"\b(walk\w*|step\w*) backwards?\b"),
+    ("walk-left", r"\bwalk\w*\b.*\b(diagonal\w*|forward and to the|off to the) .*left\b"),
+    ("walk-right", r"\bwalk\w*\b.*\b(diagonal\w*|forward and to the|off to the) .*right\b"),
+    ("dash", r"\b(sprint\w*|dash\w*)\b"),
+    ("run", r"\b(run\w*|ran|jog\w*)\b"),
+    ("walk", r"\b(walk\w*|stroll\w*|steps? forward)\b"),
+    ("bye", r"\bgoodbye\b|\bbye\b"),
+    ("respond", r"\b(answer\w*|respon\w*)\b"),
+    ("call", r"\b(call\w* out|shout\w*|calls?)\b"),
+    ("guide", r"\b(point\w* the way|show\w* the way|guid\w*|gestur\w*)\b"),
+    ("wave", r"\bwav\w*\b"),
+    ("raise", r"\b(rais\w*|lift\w*|puts? .* up|hands? up|arms? up)\b"),
+    ("bow", r"\bbow\w*\b"),
+    ("punch", r"\bpunch\w*\b"),
+    ("kick", r"\bkick\w*\b"),
+    ("slash", r"\b(sword|slash\w*)\b"),
+    ("dance", r"\bdanc\w*\b"),
+)
+_SIDE = re.compile(r"\b(left|right|both)\b")
+
+
+def content_of_caption(caption: str) -> str | None:
+    """The real-data content a caption names (the first pattern it matches), or None."""
+    text = caption.lower()
+    for content, pattern in _CONTENT_PATTERNS:
+        if re.search(pattern, text):
+            return content
+    return None
+
+
+def side_of_caption(caption: str) -> str | None:
+    """left, right or both as a caption says of the hands (the first side word), or None."""
+    match = _SIDE.search(caption.lower())
+    return match.group(1) if match else None
