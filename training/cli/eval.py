@@ -324,6 +324,39 @@ def evaluate_m2t_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_real_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cmu", default=None, help="the real CMU clips with human captions (default: "
+                                                    "../shared/data/cmu_kit14 when present; 'none' to skip)")
+    parser.add_argument("--repeats", type=int, default=3, help="generations of the test prompts (default 3)")
+    parser.add_argument("--speed-samples", type=int, default=8, help="samples per style prompt (default 8)")
+    parser.add_argument("--beams", type=int, default=None, help="caption beams (default: the bundle's)")
+    parser.add_argument("--max-clips", type=int, default=None, help="evaluate a random subset of the test takes")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def evaluate_real_command(args: argparse.Namespace) -> int:
+    from backend.engine import Engine
+    from training.eval.real_motion import evaluate_real, markdown
+
+    if args.run != getattr(args, "bundle", None):
+        raise UserError("eval real takes --bundle (it runs the bundle as users do)")
+    data = Path(args.data)
+    if not (data / "keys").is_dir() or not (data / "test.txt").is_file():
+        raise UserError(f"--data {data}: not a converted real data folder (keys/ and test.txt; "
+                        "see python -m training data bandai-namco)")
+    cmu = None if args.cmu == "none" else Path(args.cmu) if args.cmu else _default_real_data()
+    try:
+        engine = Engine(args.bundle, device=args.device, batching=False)
+        report = evaluate_real(engine, data, cmu_dir=cmu, repeats=args.repeats, seed=args.seed,
+                               speed_samples=args.speed_samples, beams=args.beams, max_clips=args.max_clips,
+                               progress=lambda message: print(message, flush=True))
+    except (ValueError, OSError) as error:
+        raise UserError(str(error)) from None
+    print(markdown(report))
+    _write_json(args.json_path, {**report, "bundle": str(args.bundle)})
+    return 0
+
+
 # target -> (help, evaluate function)
 TARGETS: dict[str, tuple[str, Callable[[argparse.Namespace], int]]] = {
     "vq": ("reconstruction of a VQ-VAE run: MPJPE, feature L1, codebook usage, perplexity", evaluate_vq_command),
@@ -334,12 +367,16 @@ TARGETS: dict[str, tuple[str, Callable[[argparse.Namespace], int]]] = {
     "m2t": ("motion captioning of an M2T run (Table 4): BLEU@1/@4, ROUGE-L, CIDEr, BertScore, and R-Precision "
             "and MM-Dist of the captions with LaMP as evaluator; beam and greedy rows, ground truth leave-one-out",
             evaluate_m2t_command),
+    "real": ("a bundle on held-out real motion capture (a converted Bandai Namco folder) and the real CMU clips: "
+             "generation FID and R-Precision in batches of distinct pairs, plausibility, speeds by style, "
+             "captions' content, side and style, retrieval", evaluate_real_command),
 }
 # target -> its own arguments, beyond the common ones
 TARGET_ARGUMENTS: dict[str, Callable[[argparse.ArgumentParser], None]] = {
     "retrieval": _add_retrieval_arguments,
     "t2m": _add_t2m_arguments,
     "m2t": _add_m2t_arguments,
+    "real": _add_real_arguments,
 }
 
 
