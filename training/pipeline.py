@@ -237,6 +237,28 @@ def _guidance_argv(config: PipelineConfig) -> list[str]:
             "--device", config.device, "--json", str(path)]
 
 
+def _real_data_dir(config: PipelineConfig) -> Path | None:
+    """The converted real data set among the sources (its held-out takes judge the bundle), if any."""
+    from training.data.bandai_namco import MANIFEST
+
+    converted = Path(config.work_dir) / "sources" / "bandai-namco"
+    return converted if config.sources and (converted / MANIFEST).is_file() else None
+
+
+def _evaluate_on_real_data(config: PipelineConfig) -> None:
+    """`eval real` on the written bundle (as users run it), stored with the bundle's evaluations."""
+    from training.cli.main import main as training_main
+
+    real = _real_data_dir(config)
+    if real is None:
+        return  # trained on no converted real data set: nothing held out to judge it by
+    path = _eval_json(config, "real")
+    code = training_main(["eval", "real", "--bundle", str(config.bundle_dir), "--data", str(real),
+                          "--device", config.device, "--json", str(path)])
+    if code != 0:
+        raise PipelineError(f"step eval_real failed (exit code {code}); fix the cause and run again with --resume")
+
+
 STEPS: tuple[Step, ...] = (
     Step("corpus", None, _make_corpus),
     Step("vq", _training_argv("vq", {}), needs=("corpus",)),
@@ -253,6 +275,7 @@ STEPS: tuple[Step, ...] = (
     Step("eval_m2t", _eval_argv("m2t", "m2t"), needs=("m2t",)),
     Step("bundle", None, _write_bundle, needs=("vq_refined", "lamp", "t2m", "m2t", "eval_vq", "eval_retrieval",
                                                 "guidance_t2m", "eval_t2m", "eval_m2t")),
+    Step("eval_real", None, _evaluate_on_real_data, needs=("bundle",)),
 )
 
 
@@ -362,5 +385,7 @@ def run_pipeline(config: PipelineConfig, only: tuple[str, ...] | None = None,
         seconds = time.monotonic() - start
         record = {"seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
         state = _record_step(state_path, state, step.name, record)
+        if "bundle" in step.needs:  # a step after the bundle: its evaluation and record join the bundle's
+            _store_evaluation(config, Path(config.bundle_dir))
         log(f"[pipeline] {step.name}: finished in {seconds / 60:.1f} min")
     return state

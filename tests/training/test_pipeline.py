@@ -17,7 +17,7 @@ from tests.m2t_helpers import make_tiny_llm
 # 12 motions: the corpus writer's smallest size whose test split is not empty (6 gives none)
 MOTIONS = 12
 ALL_STEPS = ("corpus", "vq", "vq_refined", "lamp", "t2m", "m2t", "eval_vq", "eval_retrieval", "guidance_t2m",
-             "eval_t2m", "eval_m2t", "bundle")
+             "eval_t2m", "eval_m2t", "bundle", "eval_real")
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
@@ -104,9 +104,9 @@ def test_pipeline_writes_a_loadable_bundle_with_its_evaluations(pipeline):
         assert json.loads((evaluation / f"{name}.json").read_text())
     for name in ("vq", "vq_refined", "lamp", "t2m"):
         assert (evaluation / "metrics" / f"{name}.jsonl").is_file()
-    # the record as it stood when the bundle was written: every step before the bundle
+    # the record as it stood after the last step: a step after the bundle (eval_real) stores it again
     stored = json.loads((evaluation / "pipeline.json").read_text())["steps"]
-    assert stored == {name: step for name, step in state["steps"].items() if name != "bundle"}
+    assert stored == state["steps"]
     t2m = json.loads((evaluation / "t2m.json").read_text())
     assert t2m["generated"]["fid"][0] >= 0.0 and "caption_checks" in t2m
     # the default guidance was chosen on the val split; the test figures and the bundle use it
@@ -184,8 +184,8 @@ def test_other_model_settings_or_a_missing_resume_are_refused(pipeline, capsys):
 def test_steps_to_redo_follow_what_reads_their_output():
     from training.pipeline import steps_to_redo
 
-    assert steps_to_redo(("m2t",)) == ["m2t", "eval_t2m", "eval_m2t", "bundle"]
-    assert steps_to_redo(("t2m",)) == ["t2m", "guidance_t2m", "eval_t2m", "bundle"]
+    assert steps_to_redo(("m2t",)) == ["m2t", "eval_t2m", "eval_m2t", "bundle", "eval_real"]
+    assert steps_to_redo(("t2m",)) == ["t2m", "guidance_t2m", "eval_t2m", "bundle", "eval_real"]
     assert steps_to_redo(("vq",)) == [name for name in ALL_STEPS if name != "corpus"]
 
 
