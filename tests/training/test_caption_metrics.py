@@ -14,7 +14,9 @@ from training.eval.caption_metrics import corpus_scores, family_side_agreement, 
 
 
 def test_tokenize_lowercases_and_drops_punctuation():
-    assert tokenize("A person, walks FORWARD. They're happy!") == ["a", "person", "walks", "forward", "they're", "happy"]
+    # PTBTokenizer's tokens (COCO pipeline): contractions split, punctuation dropped
+    assert tokenize("A person, walks FORWARD. They're happy!") == ["a", "person", "walks", "forward", "they", "'re",
+                                                                   "happy"]
     assert tokenize("   ") == []
 
 
@@ -39,7 +41,8 @@ def test_bleu1_of_an_exact_short_prefix_is_its_brevity_penalty():
 
 def test_empty_captions_do_not_crash_the_scorers():
     scores = corpus_scores(["", "   ", "a person walks"], [["a person walks"], ["someone waves"], ["a person walks"]])
-    assert all(np.isfinite(v) for v in scores.values())
+    assert all(np.isfinite(v) for name, v in scores.items() if name != "tokenizer")
+    assert scores["tokenizer"] in ("ptb", "python-ptb-compatible")
     assert corpus_scores(["", " "], [["a person walks"], ["someone waves"]])["bleu1"] == pytest.approx(0.0, abs=1e-6)
     with pytest.raises(ValueError, match="reference"):
         corpus_scores(["a person walks"], [["", "  "]])

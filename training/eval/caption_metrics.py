@@ -1,11 +1,13 @@
 """Captioning metrics (paper Table 4; FACTS.md §4) and the LaMP-M2T evaluation.
 
 Scorers (well-kept libraries, not our own):
-    corpus_scores(candidates, references) -> {bleu1, bleu4, rougeL, cider}
+    corpus_scores(candidates, references) -> {bleu1, bleu4, rougeL, cider, tokenizer}
         pycocoevalcap's Bleu(4), Rouge and Cider scorers (corpus-level BLEU, mean ROUGE-L and CIDEr-D
-        over the items), each candidate against all its references, after our own tokenisation
-        (`tokenize`: lowercase, words of letters/digits/apostrophes; not the PTB tokenizer, which
-        needs Java). Bleu's prints are silenced.
+        over the items), each candidate against all its references, after the COCO pipeline's
+        tokenisation (training.eval.caption_tokenizer): pycocoevalcap's PTBTokenizer (Stanford CoreNLP
+        through `java`, one run for all the captions) where Java is installed, else its pure-Python
+        copy, which gives the same tokens ("does n't", "man 's", "counter-clockwise", "2.5");
+        `tokenizer` says which ("ptb" or "python-ptb-compatible"). Bleu's prints are silenced.
     BertScorer(model_path=None, layer=None).f1(candidates, references) -> (n,) F1 per candidate
         bert-score with a local BERT-family folder (default: the packaged all-MiniLM-L6-v2), the
         given layer (default: the last), the best reference per candidate. Empty or whitespace-only
@@ -34,13 +36,14 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 import torch
+
+from training.eval.caption_tokenizer import python_tokenize, tokenize_captions
 
 if TYPE_CHECKING:
     from backend.models.m2t import CaptionerInputs
@@ -65,37 +68,42 @@ def _side_optional(action: dict) -> bool:
 
 
 def tokenize(text: str) -> list[str]:
-    """Lowercase words of letters, digits and inner apostrophes; punctuation dropped."""
-    return re.findall(r"[a-z0-9]+(?:'[a-z]+)*", text.lower().replace("’", "'"))
+    """One caption's tokens as the COCO pipeline makes them (PTBTokenizer's, lowercased, punctuation
+    dropped), by the pure-Python copy: no Java run per caption."""
+    return python_tokenize(text)
 
 
-def _joined(text: str) -> str:
-    return " ".join(tokenize(text))
-
-
-def corpus_scores(candidates: Sequence[str], references: Sequence[Sequence[str]]) -> dict[str, float]:
+def corpus_scores(candidates: Sequence[str], references: Sequence[Sequence[str]],
+                  tokenizer: str | None = None) -> dict[str, float | str]:
     """BLEU@1, BLEU@4, ROUGE-L, CIDEr-D (fractions, CIDEr on its own 0..10 scale) of candidates
-    against their references. Items whose references are all empty are skipped; an empty candidate
-    scores as a caption with no matching words."""
+    against their references, and which tokeniser split the captions (`tokenizer`: "ptb" or
+    "python-ptb-compatible"; None picks, see caption_tokenizer.tokenize_captions). Items whose
+    references are all empty (no tokens) are skipped; an empty candidate scores as a caption with no
+    matching words."""
     from pycocoevalcap.bleu.bleu import Bleu
     from pycocoevalcap.cider.cider import Cider
     from pycocoevalcap.rouge.rouge import Rouge
 
     if len(candidates) != len(references):
         raise ValueError(f"{len(candidates)} candidates but {len(references)} reference lists")
+    texts = list(candidates) + [r for refs in references for r in refs]
+    tokens, used = tokenize_captions(texts, tokenizer)  # one batch: one Java run
+    joined = iter([" ".join(words) for words in tokens])
+    candidate_texts = [next(joined) for _ in candidates]
     gts, res = {}, {}
-    for index, (candidate, refs) in enumerate(zip(candidates, references)):
-        refs = [_joined(r) for r in refs if _joined(r)]
-        if refs:
-            gts[index] = refs
-            res[index] = [_joined(candidate)]
+    for index, refs in enumerate(references):
+        kept = [text for text in (next(joined) for _ in refs) if text]
+        if kept:
+            gts[index] = kept
+            res[index] = [candidate_texts[index]]
     if not gts:
         raise ValueError("no item has a non-empty reference caption")
     with contextlib.redirect_stdout(io.StringIO()):  # Bleu prints its statistics
         bleu, _ = Bleu(4).compute_score(gts, res)
     rouge, _ = Rouge().compute_score(gts, res)
     cider, _ = Cider().compute_score(gts, res)
-    return {"bleu1": float(bleu[0]), "bleu4": float(bleu[3]), "rougeL": float(rouge), "cider": float(cider)}
+    return {"bleu1": float(bleu[0]), "bleu4": float(bleu[3]), "rougeL": float(rouge), "cider": float(cider),
+            "tokenizer": used}
 
 
 class BertScorer:
@@ -199,7 +207,7 @@ def family_side_agreement(caption: str, actions: Sequence[dict]) -> bool:
 def caption_row(candidates: Sequence[str], references: Sequence[Sequence[str]], text_embeddings: np.ndarray,
                 motion_embeddings: np.ndarray, bert: BertScorer, seed: int = 0) -> dict[str, float | None]:
     """One Table 4 row: R-Precision (batches of 32 in a seeded shuffled order), MM-Dist, BertScore,
-    BLEU@1/@4, ROUGE-L, CIDEr; scaled as in the table."""
+    BLEU@1/@4, ROUGE-L, CIDEr; scaled as in the table; and `tokenizer`, the captions' tokeniser."""
     from training.eval.t2m_metrics import r_precision
 
     row: dict[str, float] = {}
@@ -213,7 +221,7 @@ def caption_row(candidates: Sequence[str], references: Sequence[Sequence[str]], 
     row.update(corpus_scores(candidates, references))
     for name in SCALED:
         row[name] *= 100.0
-    return {name: row[name] for name in FIGURES}
+    return {**{name: row[name] for name in FIGURES}, "tokenizer": row["tokenizer"]}
 
 
 @dataclass
@@ -372,6 +380,8 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
         "sample_seed": trained.captioner.config.sample_seed,
         "ground_truth_clips": len(loo), "batch": BATCH, "seed": seed, "evaluator": "lamp",
         "bertscore_model": str(bert.model_path), "bertscore_layer": bert.layer,
+        "tokenizer": _tokenizers(figures[key] for key in ("greedy", "beam", "beam_rerank", "ground_truth")
+                                 if key in figures),
         "units": "BLEU, ROUGE-L, CIDEr, BertScore x 100; R-Precision fractions",
     }
     beam_of = {int(row): text for row, text in zip(beam_rows, beam)}
@@ -379,6 +389,12 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
     shown = [{"id": clips[i].id, "greedy": greedy[i], "beam": beam_of[int(i)], "beam_rerank": reranked_of[int(i)],
               "references": references[i]} for i in beam_rows[:samples]]  # clips with every decoding
     return M2TReport(figures=figures, samples=shown)
+
+
+def _tokenizers(rows) -> str:
+    """The tokeniser the rows' BLEU/ROUGE-L/CIDEr used: "ptb" or "python-ptb-compatible" (both, joined
+    by " + ", if Java failed part-way)."""
+    return " + ".join(sorted({row["tokenizer"] for row in rows}))
 
 
 def _rate(verdicts: Sequence[tuple[int, bool]]) -> dict:
