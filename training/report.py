@@ -399,6 +399,14 @@ def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "do
                                         ("Table 6", ablation), ("Table 4", m2t)) if not value]
     if missing:
         lines += [f"Not in this bundle's evaluations: {', '.join(missing)}.", ""]
+    real = _read(evaluation, "real.json")
+    if real:
+        from training.eval.real_motion import markdown as real_markdown
+
+        lines += ["## Real motion: the held-out real takes (`eval real`)", "",
+                  "The bundle as users run it, on the test takes of the converted real data set (originals only; "
+                  "95% intervals over repeats, or Wilson intervals for shares, with their n):", "",
+                  real_markdown(real), ""]
     benchmarks = _read(evaluation, BENCHMARKS_FILE)
     if benchmarks:
         lines += ["## Benchmarks", "", *_benchmark_lines(benchmarks), ""]

@@ -47,7 +47,8 @@ def test_every_figure_on_a_tiny_bundle(tmp_path):
                 seed += 1
     data = tmp_path / "real"
     convert(source, data, workers=1)
-    engine = Engine(make_tiny_full_bundle(tmp_path / "bundle", with_m2t=True), device="cpu", batching=False)
+    bundle = make_tiny_full_bundle(tmp_path / "bundle", with_m2t=True)
+    engine = Engine(bundle, device="cpu", batching=False)
     report = evaluate_real(engine, data, cmu_dir=None, repeats=2, speed_samples=2, beams=1)
     test_takes = sum(1 for line in (data / "test.txt").read_text().split() if not line.startswith("M"))
     assert report["test_takes"] == report["generation"]["n"] == test_takes
@@ -57,3 +58,12 @@ def test_every_figure_on_a_tiny_bundle(tmp_path):
     assert set(report["style_speeds"]["walk"]["real_speed"]) <= {"normal", "elderly", "active"}
     assert report["captions"]["content"]["n"] == test_takes
     assert "Real test takes" in markdown(report)
+    # the report renders it from the bundle's evaluations
+    import json
+
+    from training.report import write_report
+
+    (bundle / "evaluation").mkdir(exist_ok=True)
+    (bundle / "evaluation" / "real.json").write_text(json.dumps(report))
+    results = write_report(bundle, tmp_path / "docs").read_text()
+    assert "## Real motion: the held-out real takes" in results and f"Real test takes: {test_takes}" in results
