@@ -115,7 +115,7 @@ def cmd_generate(args) -> int:
     try:
         generation = engine.generate([args.text], seconds=args.seconds, frames=args.frames, seed=args.seed,
                                      guidance=args.guidance, iterations=args.iterations, samples=args.samples,
-                                     rank=args.rank)[0]
+                                     rank=args.rank, foot_lock=not args.no_foot_lock)[0]
     except ValueError as error:
         raise UserError(str(error)) from None
     finally:
@@ -135,7 +135,7 @@ def cmd_generate(args) -> int:
                       "frames": generation.frames, "fps": engine.bundle.fps, "seeds": [s.seed for s in generation.samples],
                       **({"matches": [round(s.match, 6) for s in generation.samples]} if args.rank else {}),
                       "guidance": generation.guidance, "iterations": generation.iterations,
-                      "precision": engine.precision}))
+                      "foot_lock": generation.foot_lock, "precision": engine.precision}))
     return 0
 
 
@@ -252,6 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=1, help="number of motions (default 1)")
     p.add_argument("--rank", action="store_true",
                    help="order the samples best first by LaMP's match to the text (printed as matches)")
+    p.add_argument("--no-foot-lock", action="store_true",
+                   help="leave the feet as generated (default: planted feet are pinned where they landed); the "
+                        "motion is fitted onto the bundle's skeleton either way")
     p.add_argument("--bundle")
     p.add_argument("--out", required=True, metavar="FILE.npy")
     p.add_argument("--bvh", metavar="FILE.bvh", help="also write BVH (FILE_<i>.bvh per sample when several)")

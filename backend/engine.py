@@ -5,6 +5,7 @@
     engine.embed_motion([joints_or_features])    # (B, Q, D) normalised per-query float32
     engine.embed_motion([...], pooled=True)      # (B, D) normalised mean of those (what libraries store)
     engine.generate(["a person walks"], seconds=3, seed=0, samples=2)   # [Generation] per text
+    engine.generate(["a person walks"], seconds=3, foot_lock=False)     # fitted, feet not locked
     engine.inpaint("a person sits down", joints, keep=[(0, 40)], frames=120)  # Generation
     engine.caption([joints_or_features], beams=1)   # [str] per motion (needs an m2t stage)
     engine.info()
@@ -13,6 +14,12 @@ Generation: each text gets `samples` samples with seeds seed, seed + 1, ...; a s
 the same alone or batched with others (its own generator; see backend.generation). With batching on
 (the default), generate calls arriving within a few milliseconds of each other with the same
 guidance and iterations are merged into one forward pass by a small queue (`GenerateBatcher`).
+
+Every generated or in-painted clip is finished by `backend.generation.finish_motion` before anyone
+sees it: fitted onto the bundle skeleton's bone lengths, its planted feet locked (`foot_lock=False`
+turns that off); a sample's features are those of its final joints (computed on first use: ranking
+embeds them). In-painting returns the kept frames exactly as given (with `align`, the input's own
+frames) and neither fits nor locks them.
 
 Motions are accepted as global joint positions (T, J, 3) (what Blender sends) or as HumanML3D
 features (T, F); joints become features at this boundary. Clips longer than the LaMP stage's crop
@@ -30,6 +37,7 @@ import queue
 import threading
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Sequence
 
@@ -66,10 +74,21 @@ def pick_device(requested: str = "auto") -> str:
 @dataclass(frozen=True)
 class MotionSample:
     seed: int
-    joints: np.ndarray  # (T, J, 3) float32 global positions, Y-up, metres
-    features: np.ndarray  # (T, F) float32 HumanML3D features (denormalised)
+    joints: np.ndarray  # (T, J, 3) float32 global positions, Y-up, metres (fitted, feet locked unless off)
     codes: np.ndarray  # (T / 4,) int64 the VQ code tokens it was decoded from
     match: float | None = None  # LaMP's text-motion cosine to the prompt, when the samples were ranked
+    fit: dict | None = None  # how far the skeleton fit moved hands and feet (FitResult.summary(), metres)
+    lock: dict | None = None  # the foot lock's summary (finish_motion); None when the lock was off
+    skeleton: str = "t2m"
+
+    @cached_property
+    def features(self) -> np.ndarray:
+        """(T, F) float32 HumanML3D features (denormalised) of `joints`, computed on first use (ranking
+        embeds them; the service and the CLI never read them). Not the decoded features: those
+        describe the joints before the fit and the lock."""
+        from backend.generation import features_of
+
+        return features_of(self.joints, self.skeleton).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -81,6 +100,7 @@ class Generation:
     guidance: float
     iterations: int
     samples: list[MotionSample]
+    foot_lock: bool = True  # whether planted feet were locked
 
     def joints(self) -> np.ndarray:
         """(M, T, J, 3) float32."""
@@ -447,13 +467,22 @@ class Engine:
             return self._run_generation(texts, frames, seeds, guidance, iterations)
         return batcher.submit(texts, frames, seeds, guidance, iterations).result()
 
+    def _finish(self, features: np.ndarray, joints: np.ndarray, foot_lock: bool, keep_frames=None):
+        """A decoded clip -> what users get (`backend.generation.finish_motion`)."""
+        from backend.generation import decoded_contacts, finish_motion
+
+        return finish_motion(joints, decoded_contacts(features, self.bundle.skeleton), keep_frames=keep_frames,
+                             foot_lock=foot_lock, skeleton=self.bundle.skeleton, fps=self.bundle.fps)
+
     def generate(self, texts: str | Sequence[str], seconds: float | None = None, frames: int | None = None,
                  seed: int = 0, guidance: float | None = None, iterations: int | None = None,
-                 samples: int = 1, rank: bool = False) -> list[Generation]:
+                 samples: int = 1, rank: bool = False, foot_lock: bool = True) -> list[Generation]:
         """Per text `samples` motions (seeds seed, seed + 1, ...), each joints (T, J, 3) and features
         (T, F) float32. Length from `seconds` or `frames` (multiples of 4, at most 196), else
         predicted per text. guidance (eq. 4's a) and iterations default to the bundle's. With `rank`
-        each text's samples come best first by LaMP's match to the text (`MotionSample.match`)."""
+        each text's samples come best first by LaMP's match to the text (`MotionSample.match`).
+        Each clip is fitted onto the bundle's skeleton and, with `foot_lock`, its planted feet
+        locked (see the module docstring)."""
         from backend.generation import frames_from_request, to_clips
 
         texts = self._check_texts(texts)
@@ -474,13 +503,18 @@ class Engine:
         all_frames = [f for f in per_text for _ in range(samples)]
         seeds = [seed + i for _ in texts for i in range(samples)]
         generated = self._submit(all_texts, all_frames, seeds, guidance, iterations)
-        clips = to_clips(generated, self._normalizer, self.bundle.skeleton)
+        foot_lock = bool(foot_lock)
+        clips = [self._finish(features, joints, foot_lock)
+                 for features, joints in to_clips(generated, self._normalizer, self.bundle.skeleton)]
         codes = _code_rows(generated)
         out = []
         for j, text in enumerate(texts):
             rows = range(j * samples, (j + 1) * samples)
             out.append(Generation(text=text, frames=int(per_text[j]), guidance=guidance, iterations=iterations,
-                                  samples=[MotionSample(seeds[r], clips[r][1], clips[r][0], codes[r]) for r in rows]))
+                                  samples=[MotionSample(seeds[r], clips[r].joints, codes[r], fit=clips[r].fit,
+                                                        lock=clips[r].lock, skeleton=self.bundle.skeleton)
+                                           for r in rows],
+                                  foot_lock=foot_lock))
         return [self._ranked(generation) for generation in out] if rank else out
 
     def _ranked(self, generation: Generation) -> Generation:
@@ -495,13 +529,17 @@ class Engine:
 
     def inpaint(self, text: str, joints: np.ndarray, keep: Sequence[Sequence[int]], seconds: float | None = None,
                 frames: int | None = None, seed: int = 0, guidance: float | None = None,
-                iterations: int | None = None, samples: int = 1, align: bool = True, rank: bool = False) -> Generation:
+                iterations: int | None = None, samples: int = 1, align: bool = True, rank: bool = False,
+                foot_lock: bool = True) -> Generation:
         """Temporal in-painting from joints (T_in, J, 3): the tokens of the `keep` frame ranges
         [start, end) come from the input, the rest is generated for `text`. The output has `frames`
         (or `seconds`) frames, default the input's length rounded down to a multiple of 4; "continue"
         is keep=[(0, T_in)] with a longer output, "in-between" keep=[(0, a), (b, T)]. With `align`
-        the output is rotated about +Y and moved so that its kept frames sit on the input's. `rank`
-        orders the samples as in `generate`."""
+        the output is rotated about +Y and moved so that its kept frames sit on the input's, and the
+        kept frames are the input's own, exactly (float32); without it they are the model's
+        reconstruction where it put them. Kept frames are never fitted nor locked; the generated
+        ones are fitted and, with `foot_lock`, locked, as in `generate`. `rank` orders the samples
+        as in `generate`."""
         import torch
 
         from backend.generation import align_to_reference, frames_from_request, inpaint_features, \
@@ -531,12 +569,21 @@ class Engine:
             generated = inpaint_features(models, [text] * samples, motion, [prepared.ranges] * samples, seeds,
                                          guidance=guidance, iterations=iterations)
         clips = to_clips(generated, self._normalizer, self.bundle.skeleton)
+        kept = np.zeros(length, bool)  # (the ranges lie within the input and the output)
+        for start, end in prepared.ranges:
+            kept[start:end] = True
+        kept_index = np.flatnonzero(kept)
+        foot_lock = bool(foot_lock)
         results = []
         for s, (features, moved), codes in zip(seeds, clips, _code_rows(generated)):
             if align:
                 moved = align_to_reference(moved, prepared.reference, prepared.ranges)
-            results.append(MotionSample(s, moved, features, codes))
-        generation = Generation(text=text, frames=length, guidance=guidance, iterations=iterations, samples=results)
+                moved[kept_index] = prepared.reference[kept_index]  # the user's own frames, exactly
+            finished = self._finish(features, moved, foot_lock, keep_frames=kept)
+            results.append(MotionSample(s, finished.joints, codes, fit=finished.fit, lock=finished.lock,
+                                        skeleton=self.bundle.skeleton))
+        generation = Generation(text=text, frames=length, guidance=guidance, iterations=iterations, samples=results,
+                                foot_lock=foot_lock)
         return self._ranked(generation) if rank else generation
 
     def info(self) -> dict:

@@ -5,9 +5,17 @@
     generate_features(models, texts, frames=None, seeds=None, guidance=..., iterations=...) -> GeneratedMotion
     inpaint_features(models, texts, motion, keep_frames, seeds=None, ...) -> GeneratedMotion
     to_clips(generated, normalizer, skeleton) -> [(features (T, F), joints (T, J, 3))] float32 per sample
+    finish_motion(joints, contacts, keep_frames=None, foot_lock=True) -> FinishedMotion (what users get)
     frames_from_request(seconds, frames, fps, downsample, max_frames) -> int | None
     prepare_inpainting_input(joints, frames, keep_ranges, normalizer, skeleton, downsample) -> InpaintingInput
     align_to_reference(joints, reference, frames) -> joints moved onto the reference
+
+What users get (the engine, so the service, the CLI, Blender and the batch) is `finish_motion` of
+each decoded clip: fitted onto the skeleton's bone lengths (`backend.motion.skeleton_fit`: the
+decoded joints' bones vary from frame to frame, a rig's cannot), then, unless turned off, its planted
+feet locked (`backend.motion.foot_lock`, on `planted_contacts` of the decoded contact channels); its
+features are those of the final joints (`features_of`). In-painting's kept frames are neither
+fitted nor locked.
 
 Every sample has its own seeded torch.Generator, and the transformer draws a fixed shape of noise
 per sample, so a sample's result does not depend on what else is in its batch (up to float
@@ -30,7 +38,7 @@ import torch
 from backend.models.lamp import masked_mean
 from backend.models.numerals import extract_counts
 from backend.models.t2m import count_rows, inpainting_mask, make_generators, prepare_condition
-from backend.motion.features import features_from_joints, joints_from_features
+from backend.motion.features import feature_layout, features_from_joints, joints_from_features
 
 
 class TextConditionEncoder:
@@ -282,6 +290,61 @@ def to_clips(generated: GeneratedMotion, normalizer, skeleton: str = "t2m") -> l
         joints = joints_from_features(features, skeleton)
         clips.append((features.astype(np.float32), joints.astype(np.float32)))
     return clips
+
+
+# -- what users get ------------------------------------------------------------------------------------
+class FinishedMotion(NamedTuple):
+    joints: np.ndarray  # (T, J, 3) float32: fitted onto the skeleton, planted feet locked (unless off)
+    fit: dict | None  # FitResult.summary(): how far the fit moved hands and feet (None: not fitted)
+    lock: dict | None  # the lock's summary (None when off): planted frames, max_drift, max_pelvis_drop, ...
+
+
+def features_of(joints: np.ndarray, skeleton: str = "t2m") -> np.ndarray:
+    """(T, F) float64 HumanML3D features of joints (T, J, 3), one row per frame like a decoded clip's:
+    HumanML3D's features of T frames describe T + 1 joint frames, so the joints are continued by one
+    frame at their last velocity (the last row repeats the last step's velocities and contacts)."""
+    joints = np.asarray(joints, dtype=np.float64)
+    after = joints[-1:] + (joints[-1:] - joints[-2:-1]) if len(joints) > 1 else joints[-1:]
+    return features_from_joints(np.concatenate([joints, after], axis=0), skeleton)
+
+
+def decoded_contacts(features: np.ndarray, skeleton: str = "t2m") -> np.ndarray:
+    """(T, 4) the foot-contact channels of decoded features (T, F)."""
+    return np.asarray(features)[:, feature_layout(skeleton).foot_contacts]
+
+
+def finish_motion(joints: np.ndarray, contacts: np.ndarray, *, keep_frames: np.ndarray | None = None,
+                  foot_lock: bool = True, skeleton: str = "t2m", fps: float = 20.0) -> FinishedMotion:
+    """A decoded clip -> what users get: joints (T, J, 3) fitted onto the skeleton's target bone
+    lengths (`fit_to_skeleton`), then with `foot_lock` its planted feet pinned (`foot_lock` on
+    `planted_contacts` of `contacts`, the clip's decoded channels (T, 4) or (T-1, 4)). keep_frames
+    (T,) bool: frames returned exactly as given (in-painting's kept frames), neither fitted nor
+    locked. The lock keeps its guarantees (bone lengths, no knee flip, nothing sunk below the floor,
+    the pelvis lowered by at most its max_drop: beyond, a foot falls short and the summary's
+    max_drift says by how much). The decoded features no longer describe these joints: whoever
+    needs features computes them from the joints (`features_of`; the engine's samples do on first use).
+
+    The fit and the lock know the t2m skeleton only: other skeletons' clips come back as decoded
+    (fit and lock None)."""
+    from backend.motion import foot_lock as locking
+    from backend.motion.skeleton import T2M
+    from backend.motion.skeleton_fit import fit_to_skeleton
+
+    joints = np.asarray(joints, dtype=np.float64)
+    keep = None if keep_frames is None else np.asarray(keep_frames, dtype=bool)
+    fit_summary = lock_summary = None
+    if skeleton == "t2m":
+        lengths = np.asarray(T2M.bone_lengths, dtype=np.float64)
+        fit = fit_to_skeleton(joints, lengths, keep_frames=keep)
+        joints, fit_summary = fit.joints, fit.summary()
+        if foot_lock:
+            planted = locking.planted_contacts(joints, contacts, fps)
+            # the skeleton's lengths, not the clip's median: kept frames (a user's) may have other bones
+            lock = locking.foot_lock(joints, planted, bone_lengths=lengths, keep_frames=keep)
+            joints = lock.joints
+            lock_summary = {"planted_frames": list(lock.locked_frames), "max_drift": lock.max_drift,
+                            "max_pelvis_drop": lock.max_pelvis_drop, "reverted_frames": lock.reverted_frames}
+    return FinishedMotion(joints=joints.astype(np.float32), fit=fit_summary, lock=lock_summary)
 
 
 # -- in-painting from joints ---------------------------------------------------------------------------

@@ -16,11 +16,14 @@ Captions: POST /v1/caption {joints: (T, 22, 3) | [(T, 22, 3), ...]} or {features
 optional beams (1 = greedy; default the bundle's) and max_new_tokens -> {captions: [one per motion],
 beams, max_new_tokens}; at most 16 motions of at most 196 frames each.
 
-Generation: POST /v1/generate {text, seconds | frames, seed, guidance, iterations, samples, rank} ->
-{fps, frames, text, guidance, iterations, samples: [{seed, joints: [T][22][3]}]} ("rank": true puts
-the samples best first by LaMP's text-motion match, each with its "match" cosine); POST /v1/inpaint
-adds {joints, keep: [[start, end], ...]} ("continue": keep the input's frames and make a longer
-clip; "in-between": keep both ends). With "joints_format": "list" (the default) joints are nested
+Generation: POST /v1/generate {text, seconds | frames, seed, guidance, iterations, samples, rank,
+foot_lock} -> {fps, frames, text, guidance, iterations, foot_lock, samples: [{seed, joints: [T][22][3],
+fit}]} ("rank": true puts the samples best first by LaMP's text-motion match, each with its "match"
+cosine); POST /v1/inpaint adds {joints, keep: [[start, end], ...]} ("continue": keep the input's
+frames and make a longer clip; "in-between": keep both ends; the kept frames come back exactly as
+sent). Every motion is fitted onto the bundle's skeleton (rigid bones; each sample's "fit" says how
+far that moved its hands and feet, metres) and its planted feet are locked unless "foot_lock": false.
+With "joints_format": "list" (the default) joints are nested
 lists rounded to 0.01 mm (written as e.g. -123e-5); with "base64" each sample's joints are the
 base64 of its little-endian float32 (T, J, 3) bytes, unrounded, with "shape": [T, J, 3] beside
 them: about a third of the bytes and no number parsing on the client.
@@ -142,6 +145,9 @@ class GenerateRequest(BaseModel):
     samples: int = Field(1, ge=1, le=MAX_SAMPLES, strict=True, description=f"motions to generate, at most {MAX_SAMPLES}")
     rank: bool = Field(False, description="order the samples best first by LaMP's match to the text, "
                                           "each with its 'match' cosine")
+    foot_lock: bool = Field(True, strict=True,
+                            description="pin planted feet where they landed (the generated feet slide); the motion "
+                                        "is fitted onto the bundle's skeleton either way")
     joints_format: Literal["list", "base64"] = Field(
         "list", description='how the response carries each sample\'s joints: "list" = nested [T][J][3] numbers '
                             'rounded to 0.01 mm; "base64" = base64 of little-endian float32 (T, J, 3) bytes '
@@ -277,6 +283,10 @@ class GeneratedSample(BaseModel):
                          '"base64" the base64 of their little-endian float32 bytes (C order)')
     shape: Optional[list[int]] = Field(None, description='with joints_format "base64": [T, J, 3] of the decoded array')
     match: Optional[float] = Field(None, description="with rank: LaMP's text-motion cosine to the prompt")
+    fit: Optional[dict[str, float]] = Field(
+        None, description="how far fitting onto the bundle's skeleton moved the generated frames' wrists (hand_median, "
+                          "hand_p95) and ankles and toes (foot_median, foot_p95), metres, and the fraction of limb "
+                          "frames whose wrist or ankle was out of reach (unreachable_fraction)")
 
 
 class GenerateResponse(BaseModel):
@@ -285,6 +295,7 @@ class GenerateResponse(BaseModel):
     text: str
     guidance: float
     iterations: int
+    foot_lock: bool = Field(True, description="whether planted feet were locked")
     joints_format: Literal["list", "base64"] = "list"
     samples: list[GeneratedSample]
 
@@ -580,11 +591,13 @@ def joints_base64(joints) -> tuple[str, list[int]]:
 
 
 def _sample_json(sample, joints_format: str) -> str:
-    match = "" if sample.match is None else f',"match":{float(sample.match):.6f}'
+    extra = "" if sample.match is None else f',"match":{float(sample.match):.6f}'
+    if sample.fit is not None:
+        extra += ',"fit":' + json.dumps({k: round(float(v), 6) for k, v in sample.fit.items()})
     if joints_format == "base64":
         data, shape = joints_base64(sample.joints)
-        return f'{{"seed":{int(sample.seed)},"joints":"{data}","shape":{json.dumps(shape)}{match}}}'
-    return f'{{"seed":{int(sample.seed)},"joints":{joints_json(sample.joints)}{match}}}'
+        return f'{{"seed":{int(sample.seed)},"joints":"{data}","shape":{json.dumps(shape)}{extra}}}'
+    return f'{{"seed":{int(sample.seed)},"joints":{joints_json(sample.joints)}{extra}}}'
 
 
 def _generation_response(engine, generation, joints_format: str = "list") -> Response:
@@ -592,7 +605,7 @@ def _generation_response(engine, generation, joints_format: str = "list") -> Res
         raise ValueError(f"joints_format must be one of {JOINTS_FORMATS}; got {joints_format!r}")
     head = json.dumps({"fps": engine.bundle.fps, "frames": generation.frames, "text": generation.text,
                        "guidance": generation.guidance, "iterations": generation.iterations,
-                       "joints_format": joints_format})
+                       "foot_lock": generation.foot_lock, "joints_format": joints_format})
     samples = ",".join(_sample_json(s, joints_format) for s in generation.samples)
     return Response(content=head[:-1] + f',"samples":[{samples}]}}', media_type="application/json")
 
@@ -682,7 +695,7 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
         with _generation_errors("seconds"):
             generation = engine.generate([request.text], seconds=request.seconds, frames=request.frames,
                                          seed=request.seed, guidance=request.guidance, iterations=request.iterations,
-                                         samples=request.samples, rank=request.rank)[0]
+                                         samples=request.samples, rank=request.rank, foot_lock=request.foot_lock)[0]
         # Written directly (`joints_json`): validating and encoding up to 16 x 196 x 22 x 3 floats the
         # generic way would cost more than a small model's generation; the schema still documents it.
         return _generation_response(engine, generation, request.joints_format)
@@ -697,7 +710,8 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
             generation = engine.inpaint(request.text, np.asarray(request.joints, dtype=np.float64), request.keep,
                                         seconds=request.seconds, frames=request.frames, seed=request.seed,
                                         guidance=request.guidance, iterations=request.iterations,
-                                        samples=request.samples, align=request.align, rank=request.rank)
+                                        samples=request.samples, align=request.align, rank=request.rank,
+                                        foot_lock=request.foot_lock)
         return _generation_response(engine, generation, request.joints_format)
 
     @app.post("/v1/caption", response_model=CaptionResponse, dependencies=[Depends(authorised)],

@@ -35,6 +35,7 @@ def commands(bundle: str, m2t_run: str | None) -> dict[str, list[str]]:
         caption += ["--run", m2t_run or bundle]
     return {
         "t2m": ["benchmarks/bench_t2m.py", "--bundle", bundle],
+        "fit_lock": ["benchmarks/bench_fit_lock.py", "--bundle", bundle],
         "t2m_train_step": ["benchmarks/bench_t2m_train_step.py", "--bundle", bundle],
         "lamp_train_step": ["benchmarks/lamp_step.py", "--repeats", "5"],
         "m2t_train_step": ["benchmarks/bench_m2t_train_step.py", "--bundle", bundle],

@@ -160,6 +160,7 @@ def _generation_options(settings) -> dict:
     return {
         "guidance": float(settings.guidance) if custom else None,
         "iterations": int(settings.iterations) if custom else None,
+        "foot_lock": bool(settings.foot_lock),
     }
 
 
@@ -196,7 +197,8 @@ class LAMP_OT_generate(_BackendOperator, bpy.types.Operator):
             if target_name and target is None:
                 raise rig.RigError(f"the armature '{target_name}' was deleted while generating")
             recorded = {"seconds": seconds, "guidance": response.get("guidance", options["guidance"]),
-                        "iterations": response.get("iterations", options["iterations"]), "samples": samples}
+                        "iterations": response.get("iterations", options["iterations"]), "samples": samples,
+                        "foot_lock": bool(response.get("foot_lock", options["foot_lock"]))}
             armature, actions = motions.apply_samples(context, target, samples_out, prompt, recorded)
             return (f"generated {len(actions)} action(s) on '{armature.name}': {', '.join(a.name for a in actions)} "
                     f"(scene set to {int(skeleton_data.FPS)} fps)")
@@ -365,7 +367,8 @@ class LAMP_OT_add_to_library(_BackendOperator, bpy.types.Operator):
         return Prepared("Adding to library", work, apply)
 
 
-def _inpaint_apply(obj_name: str, action_name: str, prompt: str, plan, joints, kind: str, seed: int):
+def _inpaint_apply(obj_name: str, action_name: str, prompt: str, plan, joints, kind: str, seed: int,
+                   foot_lock: bool):
     def apply(context, response):
         (_, answer), *_ = motions.sample_joints(response)
         edited = motion_edit.splice(joints, plan, answer)
@@ -373,7 +376,8 @@ def _inpaint_apply(obj_name: str, action_name: str, prompt: str, plan, joints, k
         if obj is None:
             raise rig.RigError(f"the armature '{obj_name}' was deleted meanwhile")
         _, actions = motions.apply_samples(context, obj, [(seed, edited)], f"{action_name} {kind}",
-                                           {"source_action": action_name, "edit": kind})
+                                           {"source_action": action_name, "edit": kind,
+                                            "foot_lock": bool(response.get("foot_lock", foot_lock))})
         actions[0]["lamp_prompt"] = prompt
         return f"'{actions[0].name}': {len(joints)} -> {len(edited)} frames (scene set to 20 fps)"
 
@@ -405,7 +409,8 @@ class LAMP_OT_continue_action(_BackendOperator, bpy.types.Operator):
         def work(client):
             return client.inpaint(prompt, plan.context, plan.keep, frames=plan.frames, seed=seed, **options)
 
-        return Prepared("Continuing", work, _inpaint_apply(obj.name, action.name, prompt, plan, joints, "continued", seed))
+        return Prepared("Continuing", work, _inpaint_apply(obj.name, action.name, prompt, plan, joints, "continued", seed,
+                                                           options["foot_lock"]))
 
 
 class LAMP_OT_inbetween(_BackendOperator, bpy.types.Operator):
@@ -431,7 +436,8 @@ class LAMP_OT_inbetween(_BackendOperator, bpy.types.Operator):
         def work(client):
             return client.inpaint(prompt, plan.context, plan.keep, frames=plan.frames, seed=seed, **options)
 
-        return Prepared("In-betweening", work, _inpaint_apply(obj.name, action.name, prompt, plan, joints, "in-between", seed))
+        return Prepared("In-betweening", work, _inpaint_apply(obj.name, action.name, prompt, plan, joints, "in-between",
+                                                              seed, options["foot_lock"]))
 
 
 class LAMP_OT_cancel(bpy.types.Operator):

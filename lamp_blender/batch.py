@@ -6,7 +6,9 @@
         --summary wave.json
 
 Starts its own backend (`<checkout>/.venv/bin/python -m backend serve`, or $LAMP_BACKEND_PYTHON), makes
-one SMPL-style armature and one action per prompt and sample (the first assigned, scene at 20 fps),
+one SMPL-style armature and one action per prompt and sample (the first assigned, scene at 20 fps;
+the backend fits each motion onto its skeleton and locks its planted feet unless --no-foot-lock, and
+the action's "lamp_foot_lock" says which),
 with --caption asks the backend to describe each generated motion (custom property "lamp_caption"),
 saves the file, stops the backend. Besides the .blend: BVH / FBX of each action, the generated joints
 (.npy, float32 (T, 22, 3), Y-up metres, before retargeting) and a JSON summary. Progress goes to
@@ -81,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="with several samples, the one LaMP matches best to the prompt comes first (and is "
                              "the armature's action)")
     parser.add_argument("--seed", type=int, default=0, help="seed of each prompt's first sample (default 0)")
+    parser.add_argument("--no-foot-lock", action="store_true",
+                        help="leave the feet as generated (default: planted feet are pinned where they landed; the "
+                             "action's 'lamp_foot_lock' records which)")
     parser.add_argument("--bundle", type=Path, help="model bundle folder (default: the backend's models/default)")
     parser.add_argument("--out", type=Path, required=True, help="the .blend file to write")
     parser.add_argument("--bvh", type=Path, help="also write BVH: a file (one action) or a folder (one file per action)")
@@ -304,10 +309,12 @@ def run(args) -> int:
         for number, prompt in enumerate(prompts, 1):
             _say(f"[{number}/{len(prompts)}] generating {args.samples} x '{prompt}'")
             answer = process.call(lambda client: client.generate(
-                prompt, seconds=args.seconds, seed=args.seed, samples=args.samples, rank=args.rank))
+                prompt, seconds=args.seconds, seed=args.seed, samples=args.samples, rank=args.rank,
+                foot_lock=not args.no_foot_lock))
             samples = motions.sample_joints(answer)
             settings = {"seconds": args.seconds, "guidance": answer.get("guidance"),
-                        "iterations": answer.get("iterations"), "samples": args.samples}
+                        "iterations": answer.get("iterations"), "samples": args.samples,
+                        "foot_lock": bool(answer.get("foot_lock", not args.no_foot_lock))}
             _, made = motions.apply_samples(bpy.context, obj, samples, prompt, settings)
             fps = float(answer.get("fps") or _module("skeleton_data").FPS)
             generated += [GeneratedMotion(action, prompt, seed, fps, joints)

@@ -105,20 +105,23 @@ class BackendClient:
 
     def generate(self, text: str, seconds: float | None = None, frames: int | None = None, seed: int = 0,
                  guidance: float | None = None, iterations: int | None = None, samples: int = 1,
-                 rank: bool = False) -> dict:
-        """`rank`: the samples come best first by LaMP's match to the text, each with its "match"."""
+                 rank: bool = False, foot_lock: bool = True) -> dict:
+        """`rank`: the samples come best first by LaMP's match to the text, each with its "match".
+        `foot_lock`: the backend pins planted feet (its default); False leaves them as generated."""
         body = _without_none(text=text, seconds=seconds, frames=frames, seed=seed, guidance=guidance,
                              iterations=iterations, samples=samples, rank=True if rank else None,
-                             joints_format="base64")
+                             foot_lock=bool(foot_lock), joints_format="base64")
         return decode_generation("/generate", self.request("POST", "/generate", body))
 
     def inpaint(self, text: str, joints, keep: list[tuple[int, int]], frames: int | None = None, seed: int = 0,
-                guidance: float | None = None, iterations: int | None = None, samples: int = 1) -> dict:
+                guidance: float | None = None, iterations: int | None = None, samples: int = 1,
+                foot_lock: bool = True) -> dict:
         """Regenerate the frames of `joints` (T, 22, 3) outside the [start, end) ranges `keep`;
-        `frames` (when longer than the input) extends the motion for a continuation."""
+        `frames` (when longer than the input) extends the motion for a continuation; `foot_lock` as in
+        `generate` (the kept frames are never locked)."""
         body = _without_none(text=text, joints=_as_list(joints), keep=[list(r) for r in keep], frames=frames,
                              seed=seed, guidance=guidance, iterations=iterations, samples=samples,
-                             joints_format="base64")
+                             foot_lock=bool(foot_lock), joints_format="base64")
         return decode_generation("/inpaint", self.request("POST", "/inpaint", body))
 
     def caption(self, joints) -> dict:

@@ -40,6 +40,7 @@ class LAMP_PT_main(_LampPanel, bpy.types.Panel):
         row.enabled = settings.samples > 1
         row.prop(settings, "rank_samples")
         column.prop(settings, "seed")
+        layout.prop(settings, "foot_lock")
         layout.prop(settings, "use_bundle_defaults")
         sub = layout.column(align=True)
         sub.enabled = not settings.use_bundle_defaults

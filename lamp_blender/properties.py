@@ -40,6 +40,11 @@ class LampSettings(bpy.types.PropertyGroup):
         description="With several samples, order them by how well LaMP matches each to the prompt: the best "
                     "one becomes the armature's action",
         default=True)
+    foot_lock: bpy.props.BoolProperty(
+        name="Foot Lock",
+        description="Pin planted feet where they landed (generated feet slide); off leaves them as generated. "
+                    "Used by Generate, Continue and In-between; each action records it as 'lamp_foot_lock'",
+        default=True)
     target: bpy.props.PointerProperty(
         name="Armature", type=bpy.types.Object, poll=_is_armature,
         description="Armature to animate (empty: the active armature, or a new SMPL-style one)")

@@ -62,6 +62,26 @@ def test_generate_one_and_several_samples_with_bvh(bundles, tmp_path):
         np.testing.assert_allclose(np.load(tmp_path / "r.npy")[row], unranked[seed], atol=1e-5)
 
 
+def test_no_foot_lock_writes_the_fitted_joints(bundles, tmp_path):
+    from backend.motion.features import bone_lengths
+    from backend.motion.skeleton import T2M
+
+    full, _ = bundles
+    engine = Engine(full, device="cpu", batching=False)
+    for flags, foot_lock in (([], True), (["--no-foot-lock"], False)):
+        out = tmp_path / f"walk_{foot_lock}.npy"
+        result = _backend("generate", "a person walks", "--frames", "40", "--seed", "3", *flags, "--bundle", str(full),
+                          "--out", str(out), "--bvh", str(out.with_suffix(".bvh")))
+        assert result.returncode == 0, result.stderr
+        assert json.loads(result.stdout)["foot_lock"] is foot_lock
+        joints = np.load(out)
+        expected = engine.generate("a person walks", frames=40, seed=3, foot_lock=foot_lock)[0].samples[0].joints
+        np.testing.assert_allclose(joints, expected, atol=1e-5)
+        lengths = bone_lengths(joints.astype(np.float64))[:, 1:]
+        assert np.abs(lengths - np.asarray(T2M.bone_lengths)[1:]).max() < 1e-3  # fitted either way
+    assert "--no-foot-lock" in _backend("generate", "--help").stdout
+
+
 def test_generate_in_bf16_is_the_engines_bf16_sample(bundles, tmp_path):
     full, _ = bundles
     result = _backend("generate", "a man jumps", "--frames", "40", "--seed", "2", "--precision", "bf16",

@@ -11,7 +11,14 @@ import numpy as np
 import pytest
 
 from backend.engine import Engine, StageMissingError
+from backend.generation import features_of, to_clips
+from backend.motion.features import bone_lengths
+from backend.motion.foot_lock import foot_lock, planted_contacts
+from backend.motion.plausibility import planted_foot_sliding
+from backend.motion.skeleton import T2M
+from backend.motion.skeleton_fit import fit_to_skeleton
 from tests.backend.bundle_helpers import make_tiny_bundle, make_tiny_full_bundle
+from tests.backend.gait_helpers import slide, stretch, walk
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -80,10 +87,13 @@ def test_inpaint_continue_and_in_between(bundle_dir):
     assert continued.frames == 96 and continued.joints().shape == (2, 96, 22, 3)
     in_between = engine.inpaint("a person turns", source, keep=[(0, 16), (32, 44)], seed=3)
     assert in_between.frames == 44  # the input's 47 feature frames, rounded down to 4
-    # placed where the input is: the kept frames sit near the input's (up to VQ reconstruction)
-    error = np.abs(continued.samples[0].joints[:40] - source[:40]).mean()
+    # placed where the input is: the kept frames are the input's own, exactly (neither fitted nor locked)
+    for sample in continued.samples:
+        assert np.array_equal(sample.joints[:40], source[:40])
+    assert np.array_equal(in_between.samples[0].joints[:16], source[:16])
+    assert np.array_equal(in_between.samples[0].joints[32:44], source[32:44])
     unaligned = engine.inpaint("a person sits down", source, keep=[(0, 40)], frames=96, seed=2, align=False)
-    assert error <= np.abs(unaligned.samples[0].joints[:40] - source[:40]).mean() + 1e-6
+    assert not np.allclose(unaligned.samples[0].joints[:40], source[:40], atol=1e-3)  # the model's, where it put them
     with pytest.raises(ValueError, match="past"):
         engine.inpaint("a person sits", source, keep=[(0, 60)], frames=96)
     with pytest.raises(ValueError, match="joints"):
@@ -92,6 +102,59 @@ def test_inpaint_continue_and_in_between(bundle_dir):
     bad[3, 2, 1] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         engine.inpaint("a person sits", bad, keep=[(0, 8)])
+
+
+TARGET = np.asarray(T2M.bone_lengths)
+
+
+def _rigid(joints: np.ndarray) -> float:
+    """metres: the most any bone of joints (T, 22, 3) differs from the t2m skeleton's, over all frames."""
+    return float(np.abs(bone_lengths(np.asarray(joints, dtype=np.float64))[:, 1:] - TARGET[1:]).max())
+
+
+def test_generated_clips_are_fitted_onto_the_skeleton_then_locked(bundle_dir):
+    engine = Engine(bundle_dir, device="cpu", batching=False)
+    generation = engine.generate("a person walks forward", frames=48, seed=2, samples=2)[0]
+    unlocked = engine.generate("a person walks forward", frames=48, seed=2, samples=2, foot_lock=False)[0]
+    assert generation.foot_lock is True and unlocked.foot_lock is False
+    # the decoded clips of the same seeds, finished by hand: fitted, then locked on the planted contacts
+    guidance, iterations = engine._settings(None, None)
+    decoded = to_clips(engine._run_generation(["a person walks forward"] * 2, [48, 48], [2, 3], guidance, iterations),
+                       engine._normalizer)
+    for (features, joints), sample, plain in zip(decoded, generation.samples, unlocked.samples):
+        assert _rigid(sample.joints) < 1e-3 and _rigid(plain.joints) < 1e-3  # every bone within 1 mm, every frame
+        assert _rigid(joints) > 0.01  # (the decoded ones are not)
+        fit = fit_to_skeleton(joints.astype(np.float64))
+        np.testing.assert_allclose(plain.joints, fit.joints, atol=1e-6)  # foot lock off: the fitted joints
+        locked = foot_lock(fit.joints, planted_contacts(fit.joints, features[:, 259:263])).joints
+        np.testing.assert_allclose(sample.joints, locked, atol=1e-6)
+        assert sample.fit == pytest.approx(fit.summary()) and plain.lock is None
+        assert set(sample.lock) == {"planted_frames", "max_drift", "max_pelvis_drop", "reverted_frames"}
+        # the features are the final joints' (what ranking embeds), one row per frame
+        assert sample.features.shape == (48, 263)
+        np.testing.assert_allclose(sample.features, features_of(sample.joints), atol=1e-5)
+
+
+def test_the_engine_locks_planted_feet_with_the_decoded_contacts(bundle_dir, monkeypatch):
+    """The tiny bundle's noise plants nothing: a decoded sliding walk stands in for its clips."""
+    w = walk(num_frames=48)
+    joints = stretch(slide(w.joints, w.stance, speed=0.2), spread=0.05, seed=1).astype(np.float32)
+    features = np.zeros((48, 263), np.float32)
+    features[:, 259:263] = np.repeat(w.stance, 2, axis=1)
+    monkeypatch.setattr("backend.generation.to_clips", lambda generated, *_: [(features, joints)] * len(generated.frames))
+    engine = Engine(bundle_dir, device="cpu", batching=False)
+    locked = engine.generate("a person walks forward", frames=48)[0].samples[0]
+    fitted = engine.generate("a person walks forward", frames=48, foot_lock=False)[0].samples[0]
+    assert _rigid(locked.joints) < 1e-3 and _rigid(fitted.joints) < 1e-3
+    assert sum(locked.lock["planted_frames"]) > 20 and locked.lock["max_drift"] < 0.01
+    assert planted_foot_sliding(fitted.joints) > 0.1
+    assert planted_foot_sliding(locked.joints) * 3 < planted_foot_sliding(fitted.joints)
+    # in-painting locks the generated frames only: the kept ones are the input's
+    source = walk(num_frames=48).joints.astype(np.float32) * 1.1  # a taller person's: not the t2m skeleton
+    inpainted = engine.inpaint("a person walks forward", source, keep=[(0, 16)], frames=48).samples[0]
+    assert np.array_equal(inpainted.joints[:16], source[:16])
+    assert _rigid(inpainted.joints[16:]) < 1e-3 and _rigid(inpainted.joints[:16]) > 0.01
+    assert sum(inpainted.lock["planted_frames"]) > 0
 
 
 def test_bundle_without_t2m_says_so(tmp_path):

@@ -1,4 +1,5 @@
-"""Pinning planted feet (backend.motion.foot_lock) on synthetic walks with sliding feet."""
+"""Pinning planted feet (backend.motion.foot_lock) on synthetic walks with sliding feet, which frames
+count as planted (planted_contacts), and in-painting's kept frames."""
 
 from __future__ import annotations
 
@@ -6,11 +7,12 @@ import numpy as np
 import pytest
 
 from backend.motion.features import bone_lengths
-from backend.motion.foot_lock import LEG_JOINTS, LEGS, foot_lock, knee_bend, planted_mask, planted_speed, runs
+from backend.motion.foot_lock import (LEG_JOINTS, LEGS, PLANTED_HEIGHT, PLANTED_SPEED, foot_lock, knee_bend,
+                                      planted_contacts, planted_mask, planted_speed, runs)
 from backend.motion.skeleton import T2M
 from backend.motion.skeleton_fit import bend_direction, fit_to_skeleton
 from backend.motion.synthetic import random_motion
-from tests.backend.gait_helpers import slide, stand, stretch, walk
+from tests.backend.gait_helpers import FOOT_HEIGHT, slide, stand, stretch, walk
 
 TARGET = np.asarray(T2M.bone_lengths)
 CARRIED = [j for j in range(T2M.num_joints) if j not in LEG_JOINTS]
@@ -212,3 +214,104 @@ def test_random_motions_and_contacts_keep_the_guarantees(seed):
         locked = bend_direction(lock.joints[:, hip], lock.joints[:, knee], lock.joints[:, ankle], zero)
         assert np.all(np.sum(given * locked, axis=-1) > -1e-9)
     assert 0 <= lock.max_pelvis_drop <= 0.1 + 1e-12
+
+
+# -- planted_contacts: which frames the lock gets ------------------------------------------------------
+def _feet(contacts: np.ndarray) -> np.ndarray:
+    """(T, 2) bool: the feet planted_contacts plants (both channels of a foot always agree)."""
+    assert np.array_equal(contacts[:, 0], contacts[:, 1]) and np.array_equal(contacts[:, 2], contacts[:, 3])
+    assert set(np.unique(contacts)) <= {0.0, 1.0}
+    return contacts[:, [0, 2]] > 0.5
+
+
+def test_planted_contacts_keep_the_stance_and_drop_the_lifting_heel():
+    w = walk()
+    feet = _feet(planted_contacts(w.joints, w.contacts))
+    assert not np.any(feet & ~w.stance)  # only where the channels said so
+    assert feet.sum() >= 0.7 * w.stance.sum()
+    # the walk's stance foot rises a few cm before it leaves (a heel lifting): those frames are not planted
+    height = w.joints[:, [7, 8], 1] - FOOT_HEIGHT
+    assert np.any(w.stance & (height > 0.02))
+    assert not np.any(feet & (height > PLANTED_HEIGHT + 1e-9))
+    # pinning a lifting heel costs reach: the stance as given lowers the pelvis more than the planted feet do
+    lock = foot_lock(w.joints, planted_contacts(w.joints, w.contacts))
+    assert lock.max_drift < 1e-9 and lock.max_pelvis_drop < foot_lock(w.joints, w.contacts).max_pelvis_drop
+
+
+def test_a_foot_planted_on_a_tilted_floor_is_still_planted():
+    w = walk()
+    flat = _feet(planted_contacts(w.joints, w.contacts))
+    tilted = w.joints.copy()
+    tilted[..., 1] += 0.02 * tilted[..., 2]  # a 2% slope (as in CMU's walks): the floor rises 8 cm over the walk
+    feet = _feet(planted_contacts(tilted, w.contacts))
+    assert (feet & flat).sum() >= 0.97 * flat.sum() and not np.any(feet & ~flat)
+    # one floor for the whole clip (its lowest) would lose most of them
+    height = tilted[:, [7, 8], 1] - tilted[:, [7, 8], 1].min(axis=0)
+    assert (flat & (height <= PLANTED_HEIGHT)).sum() < 0.3 * flat.sum()
+
+
+def test_a_foot_sliding_faster_than_the_threshold_is_not_planted():
+    w = walk()
+    slow = _feet(planted_contacts(slide(w.joints, w.stance, speed=0.2), w.contacts))
+    assert slow.sum() >= 0.7 * w.stance.sum()
+    fast = _feet(planted_contacts(slide(w.joints, w.stance, speed=PLANTED_SPEED + 0.05), w.contacts))
+    assert not fast.any()
+    assert _feet(planted_contacts(slide(w.joints, w.stance, speed=0.35), w.contacts, speed=0.4)).sum() > 0
+
+
+def test_a_foot_needs_its_channels_its_ankle_and_its_toe_and_three_frames():
+    joints = stand(num_frames=30)
+    on = np.ones((29, 4))
+    assert _feet(planted_contacts(joints, on)).all()
+    assert not _feet(planted_contacts(joints, np.zeros((29, 4)))).any()
+    toe_only = on.copy()
+    toe_only[:, 0] = 0.0  # the left ankle's channel off: the left foot is not planted, the right is
+    assert _feet(planted_contacts(joints, toe_only)).tolist() == [[False, True]] * 30
+    short = np.zeros((29, 4))
+    short[10:12] = 1.0  # two frames
+    short[20:23] = 1.0  # three frames
+    assert np.flatnonzero(_feet(planted_contacts(joints, short))[:, 0]).tolist() == [20, 21, 22]
+    assert np.flatnonzero(_feet(planted_contacts(joints, short, min_frames=1))[:, 0]).tolist() == [10, 11, 20, 21, 22]
+    raised = joints.copy()
+    raised[12:18, 10, 1] += 0.05  # the left toe lifts 5 cm (the ankle stays down): that foot is not planted there
+    feet = _feet(planted_contacts(raised, on))
+    assert not feet[12:18, 0].any() and feet[:12, 0].all() and feet[:, 1].all()
+
+
+def test_planted_contacts_take_either_contact_layout_and_refuse_bad_arguments():
+    w = walk(num_frames=40)
+    padded = np.concatenate([w.contacts, w.contacts[-1:]], axis=0)
+    assert np.array_equal(planted_contacts(w.joints, w.contacts), planted_contacts(w.joints, padded))
+    assert planted_contacts(w.joints, w.contacts).shape == (40, 4)
+    assert np.array_equal(planted_contacts(w.joints[:1], np.ones((1, 4))), np.zeros((1, 4)))  # no step: no speed
+    for kwargs, words in ((dict(fps=0), "fps"), (dict(height=-0.01), "height"), (dict(speed=float("nan")), "speed"),
+                          (dict(window_s=-1), "window_s"), (dict(min_frames=0), "min_frames"),
+                          (dict(min_frames=1.5), "min_frames")):
+        with pytest.raises(ValueError, match=words):
+            planted_contacts(w.joints, w.contacts, **kwargs)
+    with pytest.raises(ValueError, match="contacts"):
+        planted_contacts(w.joints, w.contacts[:, :2])
+
+
+# -- kept frames (in-painting) ----------------------------------------------------------------------------
+def test_kept_frames_come_back_exactly_and_the_lock_meets_them_without_a_jump():
+    w, fitted, _ = _sliding_walk(0)
+    keep = np.zeros(len(fitted), bool)
+    keep[:30] = keep[90:] = True
+    lock = foot_lock(fitted, w.contacts, keep_frames=keep)
+    assert np.array_equal(lock.joints[keep], fitted[keep])
+    band = np.zeros(len(fitted), bool)
+    band[:36] = band[84:] = True  # kept frames and 2 x blend_frames (3) beside them
+    assert not lock.planted[band].any() and lock.planted[~band].any()
+    on = lock.planted
+    assert lock.max_drift < 0.01 and planted_speed(lock.joints, on) * 3 <= planted_speed(fitted, on)
+    step_given = np.linalg.norm(np.diff(fitted, axis=0), axis=-1).max(axis=0)
+    step_locked = np.linalg.norm(np.diff(lock.joints, axis=0), axis=-1).max(axis=0)
+    assert np.all(step_locked <= step_given + 0.05)
+    assert np.abs(bone_lengths(lock.joints)[:, 1:] - TARGET[1:]).max() < 1e-6
+    with pytest.raises(ValueError, match="keep_frames"):
+        foot_lock(fitted, w.contacts, keep_frames=np.zeros(len(fitted), int))
+    with pytest.raises(ValueError, match="keep_frames"):
+        foot_lock(fitted, w.contacts, keep_frames=np.zeros(3, bool))
+    everything = foot_lock(fitted, w.contacts, keep_frames=np.ones(len(fitted), bool))
+    assert np.array_equal(everything.joints, fitted) and everything.locked_frames == (0, 0)

@@ -1,6 +1,7 @@
 """backend.generation on a tiny random bundle: lengths, determinism per seed, batch independence,
-in-painting keeps its tokens, the placement fit undoes a known rigid motion, and the joints ->
-features boundary never fails with anything but a ValueError (hypothesis)."""
+in-painting keeps its tokens, the placement fit undoes a known rigid motion, what users get
+(finish_motion: fitted, feet locked, kept frames as given; features of the final joints), and the
+joints -> features boundary never fails with anything but a ValueError (hypothesis)."""
 
 from __future__ import annotations
 
@@ -12,9 +13,17 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from backend.bundle import load_bundle, load_lamp_model, load_length_estimator, load_t2m_model, load_vq_model
-from backend.generation import (ConditionCache, GenerationModels, align_to_reference, frames_from_request,
-                                generate_features, inpaint_features, prepare_inpainting_input, to_clips)
+from backend.generation import (ConditionCache, GenerationModels, align_to_reference, decoded_contacts, features_of,
+                                finish_motion, frames_from_request, generate_features, inpaint_features,
+                                prepare_inpainting_input, to_clips)
+from backend.motion.features import bone_lengths, joints_from_features
+from backend.motion.foot_lock import foot_lock, planted_contacts, planted_speed
+from backend.motion.plausibility import planted_foot_sliding
+from backend.motion.skeleton import T2M
+from backend.motion.skeleton_fit import fit_to_skeleton
+from backend.motion.synthetic import random_motion
 from tests.backend.bundle_helpers import make_tiny_full_bundle
+from tests.backend.gait_helpers import slide, stretch, walk
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -225,3 +234,63 @@ def test_bf16_decoding_runs_the_transformer_in_bf16(models):
 def test_unknown_precision_is_refused(models):
     with pytest.raises(ValueError, match="precision must be one of"):
         GenerationModels(models.t2m, models.lamp, models.vqvae, precision="fp16")
+
+
+# -- what users get: finish_motion -----------------------------------------------------------------------
+def _decoded_walk(seed: int = 0):
+    """(joints, contacts (T, 4)): a walk as a model decodes it: its bones stretch, its planted feet slide."""
+    w = walk(num_frames=80)
+    joints = stretch(slide(w.joints, w.stance, speed=0.2), spread=0.05, seed=seed)
+    return joints.astype(np.float32), np.repeat(w.stance, 2, axis=1).astype(np.float32)
+
+
+def _bone_error(joints: np.ndarray) -> np.ndarray:
+    """(T,) metres: per frame, the most any bone differs from the t2m skeleton's."""
+    target = np.asarray(T2M.bone_lengths)[1:]
+    return np.abs(bone_lengths(np.asarray(joints, dtype=np.float64))[:, 1:] - target).max(axis=1)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_finish_motion_fits_the_skeleton_then_locks_the_planted_feet(seed):
+    joints, contacts = _decoded_walk(seed)
+    assert _bone_error(joints).max() > 0.02
+    finished = finish_motion(joints, contacts)
+    assert finished.joints.dtype == np.float32 and finished.joints.shape == joints.shape
+    assert _bone_error(finished.joints).max() < 1e-3  # every bone the skeleton's, within 1 mm, every frame
+    fit = fit_to_skeleton(joints.astype(np.float64))
+    assert finished.fit == pytest.approx(fit.summary())
+    expected = foot_lock(fit.joints, planted_contacts(fit.joints, contacts)).joints
+    np.testing.assert_allclose(finished.joints, expected, atol=1e-6)
+    assert sum(finished.lock["planted_frames"]) > 30 and finished.lock["max_drift"] < 0.01
+    planted = planted_contacts(fit.joints, contacts)[:, [0, 2]] > 0.5
+    assert planted_speed(fit.joints, planted) > 0.15 and planted_speed(finished.joints, planted) < 0.01
+    assert planted_foot_sliding(finished.joints) < planted_foot_sliding(fit.joints)
+    off = finish_motion(joints, contacts, foot_lock=False)
+    np.testing.assert_allclose(off.joints, fit.joints, atol=1e-6)  # the fitted joints, feet as they were
+    assert off.lock is None and off.fit == finished.fit
+
+
+def test_finish_motion_returns_kept_frames_exactly():
+    joints, contacts = _decoded_walk()
+    keep = np.zeros(len(joints), bool)
+    keep[:30] = keep[54:] = True  # most of the clip, and a taller person's: not the skeleton's bones
+    joints[keep] = walk(num_frames=80).joints[keep] * 1.1
+    finished = finish_motion(joints, contacts, keep_frames=keep)
+    assert np.array_equal(finished.joints[keep], joints[keep])
+    assert _bone_error(finished.joints[~keep]).max() < 1e-3 and _bone_error(joints[keep]).min() > 0.01
+    assert sum(finished.lock["planted_frames"]) > 0
+
+
+def test_finish_motion_leaves_other_skeletons_as_decoded():
+    joints = random_motion("kit", 30, seed=0).astype(np.float32)
+    finished = finish_motion(joints, np.zeros((30, 4)), skeleton="kit")
+    assert np.array_equal(finished.joints, joints) and finished.fit is None and finished.lock is None
+
+
+def test_features_of_are_one_row_per_frame_and_recover_the_joints():
+    joints = walk(num_frames=40).joints
+    features = features_of(joints)
+    assert features.shape == (40, 263)
+    recovered = joints_from_features(features)  # in HumanML3D's frame: moved back onto the joints to compare
+    np.testing.assert_allclose(align_to_reference(recovered, joints, [(0, 40)]), joints, atol=1e-4)
+    assert decoded_contacts(features).shape == (40, 4)

@@ -485,6 +485,40 @@ def test_inpaint_continue_and_in_between(generation_service):
     status, body = client.call("/v1/inpaint", {"text": "a person turns", "joints": source,
                                                "keep": [[0, 16], [32, 44]]})
     assert status == 200 and body["frames"] == 44
+    # the kept frames come back exactly as sent (float32), the lock on or off
+    sent = np.asarray(source, dtype=np.float32)
+    for foot_lock in (True, False):
+        status, body = client.call("/v1/inpaint", {"text": "a person turns", "joints": source, "keep": [[0, 16], [32, 44]],
+                                                   "foot_lock": foot_lock, "joints_format": "base64"})
+        assert status == 200 and body["foot_lock"] is foot_lock, body
+        answer = _decoded(body["samples"][0])
+        assert np.array_equal(answer[:16], sent[:16]) and np.array_equal(answer[32:44], sent[32:44])
+
+
+def test_generated_motion_is_fitted_and_locked_unless_asked_not_to(generation_service):
+    from backend.motion.features import bone_lengths
+    from backend.motion.skeleton import T2M
+
+    client, engine = generation_service
+    request = {"text": "a person walks", "frames": 40, "seed": 4, "samples": 2, "joints_format": "base64"}
+    for foot_lock in (True, False, None):
+        status, body = client.call("/v1/generate", request if foot_lock is None else {**request, "foot_lock": foot_lock})
+        assert status == 200, body
+        assert body["foot_lock"] is (foot_lock is not False)  # on unless asked not to
+        expected = engine.generate("a person walks", frames=40, seed=4, samples=2, foot_lock=foot_lock is not False)[0]
+        for sample, mine in zip(body["samples"], expected.samples):
+            joints = _decoded(sample)
+            np.testing.assert_allclose(joints, mine.joints, atol=1e-6)
+            error = np.abs(bone_lengths(joints.astype(np.float64))[:, 1:] - np.asarray(T2M.bone_lengths)[1:]).max()
+            assert error < 1e-3  # rigid bones, the skeleton's, within 1 mm
+            assert set(sample["fit"]) == {"hand_median", "hand_p95", "foot_median", "foot_p95", "unreachable_fraction"}
+            assert sample["fit"] == pytest.approx(mine.fit, abs=1e-6)
+    for value in (1, 0, "true", "false", None, [True]):  # a boolean, nothing else
+        status, answer = client.call("/v1/generate", {"text": "a person walks", "foot_lock": value})
+        assert status == 422 and answer["error"].startswith("foot_lock:") and "boolean" in answer["error"], (value, answer)
+        status, answer = client.call("/v1/inpaint", {"text": "a", "joints": _joints(), "keep": [[0, 8]],
+                                                     "foot_lock": value})
+        assert status == 422 and answer["error"].startswith("foot_lock:"), (value, answer)
 
 
 GENERATE_BAD = [
@@ -506,6 +540,8 @@ GENERATE_BAD = [
     ({"text": "a", "iterations": 0}, "iterations", "greater"),
     ({"text": "a", "colour": "red"}, "colour", "extra"),
     ({"text": "a", "joints_format": "npy"}, "joints_format", "'list' or 'base64'"),
+    ({"text": "a", "foot_lock": "yes"}, "foot_lock", "boolean"),
+    ({"text": "a", "foot_lock": 1}, "foot_lock", "boolean"),
 ]
 
 
@@ -582,8 +618,14 @@ def test_openapi_documents_generation(generation_service):
     assert "float32" in properties["joints_format"]["description"]
     inpaint = document["components"]["schemas"]["InpaintRequest"]["properties"]
     assert inpaint["joints_format"]["enum"] == ["list", "base64"]
+    for schema in (properties, inpaint):
+        assert schema["foot_lock"]["type"] == "boolean" and schema["foot_lock"]["default"] is True
+        assert "planted feet" in schema["foot_lock"]["description"]
+    response = document["components"]["schemas"]["GenerateResponse"]["properties"]
+    assert response["foot_lock"]["type"] == "boolean"
     sample = document["components"]["schemas"]["GeneratedSample"]["properties"]
     assert {"type": "string"} in sample["joints"]["anyOf"] and "shape" in sample
+    assert "hand_median" in sample["fit"]["description"]
 
 
 def test_eight_concurrent_generate_clients(generation_service):

@@ -81,6 +81,70 @@ def test_generate_puts_the_best_matching_sample_first(bpy, backend_session):
     assert all(f"a man jumps #{seed}" in bpy.data.actions for seed in ranked)
 
 
+def _record_calls(monkeypatch, name: str) -> list[dict]:
+    """The keyword arguments of every BackendClient.<name> call (the call itself still goes through)."""
+    from lamp_blender.client import BackendClient
+
+    calls, original = [], getattr(BackendClient, name)
+
+    def recording(self, *args, **kwargs):
+        calls.append(kwargs)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(BackendClient, name, recording)
+    return calls
+
+
+def test_foot_lock_is_a_setting_sent_with_every_request_and_recorded_on_the_action(bpy, backend_session, monkeypatch):
+    settings = bpy.context.scene.lamp
+    prop = settings.bl_rna.properties["foot_lock"]
+    assert prop.name == "Foot Lock" and prop.default is True and settings.foot_lock is True  # on for users
+    generated, inpainted = _record_calls(monkeypatch, "generate"), _record_calls(monkeypatch, "inpaint")
+    assert _generate(bpy, prompt="a person walks", seconds=2.0) == {"FINISHED"}
+    obj = bpy.context.active_object
+    locked = obj.animation_data.action
+    assert generated[-1]["foot_lock"] is True and bool(locked["lamp_foot_lock"]) is True
+    settings.foot_lock = False
+    assert _generate(bpy, prompt="a person walks", seconds=2.0, seed=1) == {"FINISHED"}
+    unlocked = obj.animation_data.action
+    assert unlocked != locked and generated[-1]["foot_lock"] is False and bool(unlocked["lamp_foot_lock"]) is False
+    # the backend's answer is the unlocked motion of that seed
+    answer = backend_session.client.generate("a person walks", seconds=2.0, seed=1, foot_lock=False)
+    assert answer["foot_lock"] is False
+    expected = np.asarray(answer["samples"][0]["joints"])
+    assert np.abs(_read_joints(obj, unlocked)[:, 0] - expected[:, 0]).max() < 1e-4
+    settings.prompt, settings.continue_seconds = "a person sits down", 1.0
+    assert bpy.ops.lamp.continue_action() == {"FINISHED"}
+    continued = obj.animation_data.action
+    assert inpainted[-1]["foot_lock"] is False and bool(continued["lamp_foot_lock"]) is False
+    settings.foot_lock = True
+    bpy.context.scene.lamp.inbetween_first, bpy.context.scene.lamp.inbetween_last = 10, 20
+    assert bpy.ops.lamp.inbetween() == {"FINISHED"}
+    assert inpainted[-1]["foot_lock"] is True and bool(obj.animation_data.action["lamp_foot_lock"]) is True
+
+
+def test_the_text_to_motion_panel_shows_foot_lock_beside_the_generation_settings(bpy):
+    from types import SimpleNamespace
+
+    from lamp_blender import panel
+
+    class Layout:  # records the properties a panel draws; every other call is accepted
+        def __init__(self):
+            self.props = []
+
+        def prop(self, data, name, **kwargs):
+            self.props.append(name)
+            return self
+
+        def __getattr__(self, name):
+            return lambda *args, **kwargs: self
+
+    layout = Layout()
+    panel.LAMP_PT_main.draw(SimpleNamespace(layout=layout), bpy.context)
+    assert "foot_lock" in layout.props
+    assert layout.props.index("seed") < layout.props.index("foot_lock") < layout.props.index("use_bundle_defaults")
+
+
 def test_generate_onto_the_chosen_armature(bpy, backend_session):
     bpy.ops.lamp.create_armature()
     chosen = bpy.context.active_object

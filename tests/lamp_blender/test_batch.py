@@ -40,6 +40,7 @@ def _read_blend(bpy, path: Path) -> dict:
         return {
             "actions": {a.name: (a.use_fake_user, a.get("lamp_prompt"), a.get("lamp_seed"), a.get("lamp_frames"))
                         for a in bpy.data.actions},
+            "foot_lock": {a.name: a.get("lamp_foot_lock") for a in bpy.data.actions},
             "armatures": [o.name for o in bpy.data.objects if o.type == "ARMATURE"],
             "fps": scene.render.fps,
             "active": [o.animation_data.action.name for o in bpy.data.objects if o.animation_data and o.animation_data.action],
@@ -69,6 +70,7 @@ def test_batch_in_the_bpy_module_writes_blend_and_bvh(bpy, tiny_backend_files, t
     }
     assert content["armatures"] == ["LaMP_SMPL"] and content["fps"] == 20
     assert content["active"] == ["a person walks #7"]
+    assert set(content["foot_lock"].values()) == {True}  # (a bool in Blender 5, an int 1 in older ones)
     bvh_files = sorted((tmp_path / "bvh").iterdir())
     assert [p.name for p in bvh_files] == ["a_person_jumps__7.bvh", "a_person_jumps__8.bvh",
                                            "a_person_walks__7.bvh", "a_person_walks__8.bvh"]
@@ -103,6 +105,25 @@ def test_a_ranked_batch_makes_the_best_match_the_armatures_action(bpy, tiny_back
     content = _read_blend(bpy, out)
     assert sorted(content["actions"]) == ["a person walks #7", "a person walks #8", "a person walks #9"]
     assert content["active"] == [f"a person walks #{ranked.samples[0].seed}"]
+
+
+def test_no_foot_lock_keeps_the_fitted_feet_and_says_so_on_the_actions(bpy, tiny_backend_files, tmp_path):
+    from backend.engine import Engine
+
+    bundle, _ = tiny_backend_files
+    out = tmp_path / "sliding.blend"
+    completed = _run([sys.executable, "-m", "lamp_blender.batch", "--prompt", "a person walks", "--seconds", "1.6",
+                      "--samples", "2", "--seed", "3", "--no-foot-lock", "--bundle", str(bundle), "--out", str(out),
+                      "--joints", str(tmp_path / "joints")], REPO)
+    assert completed.returncode == 0, completed.stdout[-2000:] + completed.stderr[-2000:]
+    content = _read_blend(bpy, out)
+    assert content["foot_lock"] == {"a person walks #3": False, "a person walks #4": False}
+    expected = Engine(bundle, device="cpu", batching=False).generate("a person walks", seconds=1.6, seed=3, samples=2,
+                                                                      foot_lock=False)[0]
+    for sample in expected.samples:
+        np.testing.assert_allclose(np.load(tmp_path / "joints" / f"a_person_walks__{sample.seed}.npy"), sample.joints,
+                                   atol=1e-5)
+    assert "--no-foot-lock" in batch.build_parser().format_help()
 
 
 @pytest.mark.skipif(shutil.which("blender") is None, reason="no blender binary (apt-get install blender python3-numpy)")

@@ -1,6 +1,6 @@
 """The client's base64 joints decoding (no backend process): the numpy and the standard-library
 decoders give the same numbers, bit for bit, as the server's encoder was given; malformed samples are
-BackendErrors naming the sample; list-format answers pass through."""
+BackendErrors naming the sample; list-format answers pass through. And what its requests carry."""
 
 import base64
 import math
@@ -100,3 +100,20 @@ def test_answers_are_decoded_in_place_and_bad_samples_named():
         client.decode_generation("/inpaint", bad)
     with pytest.raises(client.BackendError, match="without samples"):
         client.decode_generation("/generate", {"fps": 20})
+
+
+def test_generate_and_inpaint_always_say_whether_to_lock_the_feet(monkeypatch):
+    sent = []
+
+    def request(self, method, path, body=None, timeout=None):
+        sent.append((path, body))
+        return {"samples": [{"seed": 0, "joints": [[[0.0, 0.0, 0.0]] * 22] * 2}]}
+
+    monkeypatch.setattr(client.BackendClient, "request", request)
+    backend = client.BackendClient(port=1, token="t")
+    backend.generate("a person walks")
+    backend.generate("a person walks", foot_lock=False)
+    backend.inpaint("a person walks", [[[0.0, 0.0, 0.0]] * 22] * 8, [(0, 4)])
+    backend.inpaint("a person walks", [[[0.0, 0.0, 0.0]] * 22] * 8, [(0, 4)], foot_lock=False)
+    assert [(path, body["foot_lock"]) for path, body in sent] == [
+        ("/generate", True), ("/generate", False), ("/inpaint", True), ("/inpaint", False)]
