@@ -90,7 +90,10 @@ def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     marked = [settings]
-    for label, row in (("ground truth", t2m.get("ground_truth")), ("LaMP-T2M (ours)", t2m.get("generated"))):
+    locked = (settings.get("motion") or {}).get("foot_lock", True)
+    for label, row in (("ground truth", t2m.get("ground_truth")),
+                       ("LaMP-T2M (ours)" if locked else "LaMP-T2M (ours), no foot lock", t2m.get("generated")),
+                       (NO_LOCK_LABEL, t2m.get("generated_no_lock"))):
         if row:
             lines.append(f"| {label} | " + " | ".join(_cells(row, keys, settings)) + " |")
     for label, row in t2m.get("ablations", {}).items():
@@ -111,6 +114,14 @@ def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
         _figure(PAPER_T2M.get(k)) for k in keys) + " |")
     shuffled, subset = t2m.get("shuffled_prompts"), t2m.get("train_subset")
     lines.append("")
+    motion = settings.get("motion")
+    if motion:
+        lines.append("- Generated motion is judged as users get it: recovered to joints, fitted onto the skeleton's "
+                     "bone lengths" + (", planted feet locked" if motion.get("foot_lock") else " (no foot lock)")
+                     + ", and its features computed again from those joints before LaMP embeds them.")
+    effect = t2m.get("foot_lock_effect")
+    if effect:
+        lines.append(_foot_lock_line(effect))
     if shuffled:
         lines.append(f"- Generated motion scored against shuffled prompts: top-3 {_figure(shuffled.get('top3'))} "
                      f"(chance {3 / max(int(settings.get('batch', 32)), 1):.3f}).")
@@ -131,7 +142,52 @@ def _t2m_table(t2m: dict, ablation: dict | None = None) -> list[str]:
                           f"{checks['samples']} passes on {c['any_sample']:.0%})" if c.get("ranked") is not None else "")
                 lines.append(f"- Caption checkers on held-out {kind} prompts (n = {c['n']}): generated "
                              f"{c['generated']:.0%}{ranked}, real clips {c['ground_truth']:.0%}.")
+    return lines + _plausibility_table(t2m)
+
+
+NO_LOCK_LABEL = "LaMP-T2M, fitted, no foot lock"
+# backend.motion.plausibility's keys (not imported: the report renders without the motion code)
+PLAUSIBILITY_COLUMNS = (("foot_sliding", "foot sliding (m/s)", 3), ("foot_skating", "foot skating", 3),
+                        ("penetration_cm", "penetration (cm)", 2), ("floating_cm", "floating (cm)", 2),
+                        ("jitter", "jitter (m/s³)", 1), ("bone_cv", "bone CV", 4))
+
+
+def _plausibility_table(t2m: dict) -> list[str]:
+    """Table 1's plausibility columns, for the rows that have them (evaluations stored before them
+    have none: nothing is added)."""
+    locked = ((t2m.get("settings") or {}).get("motion") or {}).get("foot_lock", True)
+    rows = [("ground truth (test crops)", t2m.get("ground_truth")), ("real CMU clips", t2m.get("real_cmu")),
+            ("LaMP-T2M (ours)" if locked else "LaMP-T2M (ours), no foot lock", t2m.get("generated")),
+            (NO_LOCK_LABEL, t2m.get("generated_no_lock"))]
+    rows = [(label, row) for label, row in rows if row and any(row.get(key) for key, _, _ in PLAUSIBILITY_COLUMNS)]
+    if not rows:
+        return []
+    settings = (t2m.get("settings") or {}).get("plausibility") or {}
+    real = f", the real CMU clips whole (n = {settings['real_cmu']})" if settings.get("real_cmu") else ""
+    lines = ["", f"Physical plausibility (backend.motion.plausibility) of the first repeat's clips, each at its own "
+                 f"length (n = {settings.get('clips', '?')}{real}; mean ± 95% interval over the clips):", "",
+             "| | " + " | ".join(header for _, header, _ in PLAUSIBILITY_COLUMNS) + " |",
+             "|---|" + "---|" * len(PLAUSIBILITY_COLUMNS)]
+    for label, row in rows:
+        lines.append(f"| {label} | " + " | ".join(
+            _figure(row.get(key) if (row.get(key) or [None])[0] is not None else None, digits)
+            for key, _, digits in PLAUSIBILITY_COLUMNS) + " |")
     return lines
+
+
+def _foot_lock_line(effect: dict) -> str:
+    """The paired difference (lock - no lock) of FID and R-Precision and the issue's verdict."""
+    parts = [f"{label} {_signed(effect[key])}" for key, label in (("fid", "FID"), ("top1", "top-1"), ("top3", "top-3"))
+             if effect.get(key)]
+    rise = effect.get("fid_relative")
+    rise = f" (FID {rise:+.1%})" if isinstance(rise, (int, float)) else ""
+    verdict = {True: "within", False: "NOT within"}.get(effect.get("passes"), "one repeat: no verdict on")
+    return (f"- Foot lock on - off on the same generations, paired over the repeats: {', '.join(parts)}{rise}; "
+            f"{verdict} the criterion ({effect.get('criterion', '?')}).")
+
+
+def _signed(value, digits: int = 4) -> str:
+    return f"{value[0]:+.{digits}f} ± {value[1]:.{digits}f}"
 
 
 def _ablation_table(ablation: dict) -> list[str]:

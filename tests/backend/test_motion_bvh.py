@@ -96,3 +96,48 @@ def test_bvh_rejects_bad_input(tmp_path):
     with pytest.raises(ValueError, match="channel_order"):
         write_bvh(tmp_path / "x.bvh", random_motion("t2m", 5), "t2m", channel_order="XXY")
     assert not (tmp_path / "x.bvh").exists()
+
+
+def _stretched_clip(frames: int = 40, seed: int = 5) -> np.ndarray:
+    """A synthetic clip whose bones stretch and shrink from frame to frame by up to 10% (as the
+    model's decoded joints do), each bone with its own rhythm."""
+    from backend.motion.skeleton import T2M
+
+    joints = random_motion("t2m", frames, seed=seed)
+    rng = np.random.default_rng(seed)
+    phase = rng.uniform(0, 2 * np.pi, size=T2M.num_joints)
+    rate = rng.uniform(0.2, 0.6, size=T2M.num_joints)
+    factor = 1 + 0.1 * np.sin(np.arange(frames)[:, None] * rate + phase)  # (T, J)
+    stretched = joints.copy()
+    for child, parent in enumerate(T2M.parents):
+        if parent >= 0:  # parents come before their children
+            stretched[:, child] = stretched[:, parent] + (joints[:, child] - joints[:, parent]) * factor[:, child, None]
+    return stretched
+
+
+def _service_bvh_error(tmp_path: Path, joints: np.ndarray, name: str) -> float:
+    """Metres: the largest distance of any joint in any frame between the joints and Blender's
+    import of the BVH written with the options of `backend generate --bvh` (write_bvh with the
+    skeleton and its fps, every other option at its default)."""
+    from backend.motion.skeleton import T2M
+
+    path = write_bvh(tmp_path / f"{name}.bvh", joints, skeleton="t2m", fps=T2M.fps)
+    frames = list(range(len(joints)))
+    return float(np.linalg.norm(_blender_heads(path, "t2m", frames) - _to_blender(joints), axis=-1).max())
+
+
+def test_blender_reproduces_a_finished_clip_to_a_centimetre_and_the_fit_is_what_makes_it_hold(tmp_path):
+    from backend.motion.features import bone_lengths
+    from backend.motion.skeleton_fit import fit_to_skeleton
+
+    stretched = _stretched_clip()
+    assert np.ptp(bone_lengths(stretched)[:, 1:], axis=0).max() > 0.02  # the stretch is there
+    fitted = fit_to_skeleton(stretched).joints  # what users get, before any foot lock
+    fitted_error = _service_bvh_error(tmp_path, fitted, "fitted")
+    unfitted_error = _service_bvh_error(tmp_path, stretched, "unfitted")
+    print(f"Blender import vs joints, largest error: fitted {fitted_error * 1000:.4f} mm, "
+          f"unfitted {unfitted_error * 1000:.1f} mm")
+    assert fitted_error < 0.01  # the issue's 1 cm; in fact far below
+    assert fitted_error < 1e-4
+    # rigid rest offsets cannot follow stretching bones: the same options fall far short without the fit
+    assert unfitted_error > 10 * fitted_error and unfitted_error > 0.005

@@ -155,3 +155,72 @@ def test_a_diversity_not_following_the_reference_protocol_is_marked(tmp_path):
     assert "| LaMP condition | – | – | – | – | 8.000 ± 0.100 |" in text  # comparable: no mark
     assert "| all objectives | – | – | – | – | 7.000 ± 0.100 † |" in text
     assert "- † Diversity from 96 motions: not comparable" in text
+
+
+def _plausibility(sliding: float) -> dict:
+    return {"foot_sliding": [sliding, 0.004], "foot_skating": [0.012, 0.003], "penetration_cm": [0.5, 0.1],
+            "floating_cm": [1.25, 0.2], "jitter": [31.4, 2.0], "bone_cv": [0.00012, 0.00001]}
+
+
+def test_table_1_shows_plausibility_for_real_and_generated_motion_and_the_foot_lock_effect(tmp_path):
+    bundle = make_tiny_bundle(tmp_path)
+    settings = {"repeats": 3, "prompts": 256, "batch": 32, "guidance": 4.0, "iterations": 10, "attention": "causal",
+                "motion": {"foot_lock": True, "compare_foot_lock": True, "skeleton": "t2m"},
+                "plausibility": {"repeat": 1, "clips": 256, "real_cmu": 10}}
+    t2m = {"settings": settings,
+           "ground_truth": {"top1": [0.5, 0.01], "top3": [0.9, 0.01], **_plausibility(0.045)},
+           "real_cmu": _plausibility(0.041),
+           "generated": {"top1": [0.4321, 0.0123], "top3": [0.8766, 0.01], "fid": [0.0456, 0.002],
+                         **_plausibility(0.05)},
+           "generated_no_lock": {"top1": [0.44, 0.01], "top3": [0.88, 0.01], "fid": [0.0444, 0.002],
+                                 **_plausibility(0.202)},
+           "foot_lock_effect": {"fid": [0.0012, 0.0008], "top1": [-0.0079, 0.004], "top3": [-0.0034, 0.005],
+                                "fid_relative": 0.027, "passes": True, "criterion": "the issue's"}}
+    _store_evaluation(bundle, {"t2m": t2m}, {})
+    text = write_report(bundle, tmp_path / "docs").read_text()
+    assert "| LaMP-T2M (ours) | 0.432 ± 0.012 |" in text
+    assert "| LaMP-T2M, fitted, no foot lock | 0.440 ± 0.010 |" in text
+    assert "| | foot sliding (m/s) | foot skating | penetration (cm) | floating (cm) | jitter (m/s³) | bone CV |" in text
+    assert "| ground truth (test crops) | 0.045 ± 0.004 | 0.012 ± 0.003 | 0.50 ± 0.10 | 1.25 ± 0.20 | 31.4 ± 2.0 | " \
+           "0.0001 ± 0.0000 |" in text
+    assert "| real CMU clips | 0.041 ± 0.004 |" in text
+    assert "| LaMP-T2M (ours) | 0.050 ± 0.004 |" in text and "| LaMP-T2M, fitted, no foot lock | 0.202 ± 0.004 |" in text
+    assert "(n = 256, the real CMU clips whole (n = 10);" in text
+    assert ("Foot lock on - off on the same generations, paired over the repeats: FID +0.0012 ± 0.0008, "
+            "top-1 -0.0079 ± 0.0040, top-3 -0.0034 ± 0.0050 (FID +2.7%); within the criterion") in text
+    assert "planted feet locked, and its features computed again" in text
+
+    # evaluated with --no-foot-lock: the generated row says so; no comparison, no CMU row
+    t2m = {"settings": {**settings, "motion": {"foot_lock": False}, "plausibility": {"clips": 256}},
+           "ground_truth": t2m["ground_truth"], "generated": t2m["generated_no_lock"]}
+    _store_evaluation(bundle, {"t2m": t2m}, {})
+    text = write_report(bundle, tmp_path / "docs").read_text()
+    assert "| LaMP-T2M (ours), no foot lock | 0.440 ± 0.010 |" in text
+    assert "| LaMP-T2M (ours), no foot lock | 0.202 ± 0.004 |" in text
+    assert "real CMU" not in text and "Foot lock on - off" not in text and "(no foot lock)" in text
+
+
+def test_an_evaluation_stored_before_plausibility_renders_as_before():
+    from training.report import _t2m_table
+
+    t2m = {"settings": {"repeats": 5, "prompts": 256, "batch": 32, "guidance": 4.0, "iterations": 10,
+                        "attention": "causal"},
+           "generated": {"top1": [0.4321, 0.0123], "fid": [0.0456, 0.002]}, "ground_truth": {"top1": [0.5, 0.01]},
+           "shuffled_prompts": {"top3": [0.06, 0.01]}, "train_subset": {"fid": [0.01, 0.001]},
+           "caption_checks": {"samples": 1, "single": {"n": 5, "generated": 0.4, "ground_truth": 1.0}}}
+    # the rendering of the report before Table 1 had plausibility columns and the foot lock, line for line
+    assert _t2m_table(t2m) == [
+        "Test split, LaMP as evaluator, 5 repeats x 256 prompts in batches of 32 (mean ± 95% interval over the "
+        "repeats), guidance 4.0, 10 iterations, attention causal.",
+        "",
+        "| | top-1 | top-2 | top-3 | FID | MM-Dist | Diversity | MModality | LaMP-BertScore |",
+        "|---|---|---|---|---|---|---|---|---|",
+        "| ground truth | 0.500 ± 0.010 | – | – | – | – | – | – | – |",
+        "| LaMP-T2M (ours) | 0.432 ± 0.012 | – | – | 0.046 ± 0.002 | – | – | – | – |",
+        "| paper: ground truth (HumanML3D, its evaluator) | 0.511 | 0.703 | 0.797 | – | 2.974 | 9.503 | – | – |",
+        "| paper: LaMP (HumanML3D, its evaluator) | 0.557 | 0.751 | 0.843 | 0.032 | 2.759 | 9.571 | – | – |",
+        "",
+        "- Generated motion scored against shuffled prompts: top-3 0.060 ± 0.010 (chance 0.094).",
+        "- FID of a same-size random train subset against test: 0.010 ± 0.001.",
+        "- Caption checkers on held-out single prompts (n = 5): generated 40%, real clips 100%.",
+    ]

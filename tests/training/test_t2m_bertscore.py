@@ -78,7 +78,7 @@ def test_eval_t2m_refuses_bad_captioner_arguments(runs, tmp_path):
 
 def test_the_captioned_motions_are_the_generations_for_the_prompts(runs):
     from training.data import EvalTextMotionDataset, HumanML3DReader, collate_text_motion
-    from training.eval.t2m_metrics import draw, evaluate_t2m, generation_seeds
+    from training.eval.t2m_metrics import draw, evaluate_t2m, finish_generated, generation_seeds
     from training.stages.t2m import generate_motion, load_t2m_run
 
     trained = load_t2m_run(runs["t2m"])
@@ -106,7 +106,9 @@ def test_the_captioned_motions_are_the_generations_for_the_prompts(runs):
     assert torch.equal(real, batch["motion"]) and torch.equal(real_frames, batch["lengths"])
     assert torch.equal(gen_frames, batch["lengths"])
     expected = generate_motion(trained, batch["texts"], batch["lengths"].tolist(), generation_seeds(0, 0, 32))
-    assert torch.allclose(generated, expected.motion, atol=1e-5)
+    # captioned as users get them: fitted, feet locked, features computed again from the final joints
+    finished = finish_generated(expected, trained.lamp.normalizer, "t2m")
+    assert torch.allclose(generated, finished.motion, atol=1e-4)
     assert not torch.allclose(generated[:, : real.shape[1]], real, atol=1e-2)
     # [mean, 1.96 std / sqrt(n)] over the prompts' scores
     scores = np.arange(32, dtype=float)

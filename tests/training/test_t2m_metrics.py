@@ -191,3 +191,77 @@ def test_the_markdown_marks_a_diversity_that_is_not_comparable():
     assert "MModality: computed once (not per repeat), 100 prompts x 30 generations, 10 pairs each" in text
     text = _report(256, comparable=True).markdown()
     assert "†" not in text
+
+
+def test_finishing_a_decoded_clip_keeps_its_length_and_makes_its_bones_rigid():
+    import torch
+
+    from backend.generation import GeneratedMotion, features_of
+    from backend.motion.features import bone_lengths, feature_layout, joints_from_features
+    from backend.motion.normalize import Normalizer
+    from backend.motion.synthetic import random_motion
+    from training.eval.t2m_metrics import finish_generated
+
+    # decoded-like features: a clip's, with the root-relative positions stretched frame by frame,
+    # so the recovered bones vary by a few centimetres as the model's do
+    features = features_of(random_motion("t2m", 48, seed=3))
+    positions = feature_layout("t2m").positions
+    features[:, positions] *= 1 + 0.06 * np.sin(np.arange(48) / 2.0)[:, None]
+    assert np.ptp(bone_lengths(joints_from_features(features))[:, 1:], axis=0).max() > 0.01
+    normalizer = Normalizer(np.full(263, 0.1), np.full(263, 2.0))
+    motion = torch.zeros(2, 56, 263)
+    motion[0, :48] = torch.from_numpy(normalizer.normalize(features)).float()
+    motion[1, :40] = motion[0, :40]
+    decoded = GeneratedMotion(motion=motion, frames=torch.tensor([48, 40]), codes=None)
+    for foot_lock in (True, False):
+        finished = finish_generated(decoded, normalizer, "t2m", foot_lock=foot_lock)
+        assert finished.motion.shape == (2, 56, 263) and finished.frames.tolist() == [48, 40]
+        assert float(finished.motion[0, 48:].abs().max()) == 0.0 and float(finished.motion[1, 40:].abs().max()) == 0.0
+        for row, frames in enumerate((48, 40)):
+            assert finished.joints[row].shape == (frames, 22, 3) and finished.contacts[row].shape == (frames, 4)
+            assert np.ptp(bone_lengths(finished.joints[row])[:, 1:], axis=0).max() < 1e-3  # within 1 mm
+            again = joints_from_features(normalizer.denormalize(finished.motion[row, :frames].numpy().astype(float)))
+            assert np.ptp(bone_lengths(again)[:, 1:], axis=0).max() < 1e-3
+            # the features describe the finished joints (up to where recovery puts the clip)
+            assert np.allclose(again[:, 1:] - again[:, :1], _turned(finished.joints[row], again), atol=1e-3)
+
+
+def _turned(joints: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Root-relative joints (T, 21, 3) of `joints` turned about +Y onto `reference`'s first frame
+    (features start a clip facing +Z at the origin)."""
+    relative, target = joints[:, 1:] - joints[:, :1], reference[:, 1:] - reference[:, :1]
+    a = np.arctan2(relative[0, :, 0], relative[0, :, 2]) - np.arctan2(target[0, :, 0], target[0, :, 2])
+    angle = -np.angle(np.mean(np.exp(1j * a)))
+    c, s = np.cos(angle), np.sin(angle)
+    turned = relative.copy()
+    turned[..., 0], turned[..., 2] = c * relative[..., 0] + s * relative[..., 2], -s * relative[..., 0] + c * relative[..., 2]
+    return turned
+
+
+def test_the_foot_lock_effect_is_the_paired_difference_and_the_issues_criterion():
+    from training.eval.t2m_metrics import foot_lock_effect, paired_difference
+
+    lock = {"fid": [0.050, 0.052, 0.048], "top1": [0.60, 0.62, 0.61], "top3": [0.90, 0.91, 0.92]}
+    free = {"fid": [0.049, 0.050, 0.049], "top1": [0.61, 0.61, 0.62], "top3": [0.90, 0.92, 0.91]}
+    diff = np.array(lock["fid"]) - np.array(free["fid"])
+    assert paired_difference(lock["fid"], free["fid"]) == pytest.approx(
+        [diff.mean(), 1.96 * diff.std() / math.sqrt(3)])
+    effect = foot_lock_effect(lock, free)
+    assert effect["fid"] == pytest.approx(paired_difference(lock["fid"], free["fid"]))
+    assert effect["fid_relative"] == pytest.approx(diff.mean() / np.mean(free["fid"]))
+    assert effect["passes"] is True and effect["repeats"] == 3
+    # FID clearly higher by more than 10%: fails; by less than 10%, beyond noise: passes
+    worse = {**lock, "fid": [0.060, 0.061, 0.060]}
+    assert foot_lock_effect(worse, free)["fid_not_worse"] is False and foot_lock_effect(worse, free)["passes"] is False
+    slightly = {**lock, "fid": [0.0530, 0.0541, 0.0530]}
+    assert foot_lock_effect(slightly, free)["fid_not_worse"] is True
+    # top-3 lower beyond noise fails; top-1 is reported, not judged
+    lower = {**lock, "top3": [0.80, 0.81, 0.80]}
+    assert foot_lock_effect(lower, free)["top3_not_worse"] is False and foot_lock_effect(lower, free)["passes"] is False
+    top1 = foot_lock_effect({**lock, "top1": [0.50, 0.51, 0.50]}, free)
+    assert top1["top1_not_worse"] is False and top1["passes"] is True and top1["judged"] == ["fid", "top3"]
+    assert effect["per_repeat"]["fid"] == {"lock": lock["fid"], "no_lock": free["fid"]}
+    # one repeat: no interval, no verdict
+    assert foot_lock_effect({k: v[:1] for k, v in lock.items()}, {k: v[:1] for k, v in free.items()})["passes"] is None
+    with pytest.raises(ValueError, match="as many"):
+        paired_difference([1.0], [1.0, 2.0])

@@ -151,11 +151,24 @@ def test_eval_t2m_writes_the_design_keys_as_mean_and_interval(stage, tmp_path, c
     printed = capsys.readouterr().out
     assert "| Real motion |" in printed and "| LaMP-T2M (ours) |" in printed
     figures = json.loads(out.read_text())
+    plausibility = {"foot_sliding", "foot_skating", "penetration_cm", "floating_cm", "jitter", "bone_cv"}
     for key in ("generated", "ground_truth"):
-        assert set(figures[key]) == {"top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality"}
+        assert set(figures[key]) == {"top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality",
+                                     *plausibility}
         for name in ("top1", "top2", "top3"):
             mean, half = figures[key][name]
             assert 0.0 <= mean <= 1.0 and half >= 0.0
+        for name in plausibility:  # [mean, 95% half-width] over the first repeat's clips
+            mean, half = figures[key][name]
+            assert mean >= 0.0 and half >= 0.0
+    # what users get: fitted onto the skeleton, so the bones hardly vary (the tiny model's raw output does)
+    assert figures["generated"]["bone_cv"][0] < 1e-3
+    assert figures["settings"]["motion"]["foot_lock"] is True and figures["settings"]["plausibility"]["repeat"] == 1
+    assert figures["settings"]["plausibility"]["clips"] == 32
+    assert "generated_no_lock" not in figures and "foot_lock_effect" not in figures
+    if (Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "cmu_kit14" / "test.txt").is_file():
+        assert set(figures["real_cmu"]) == plausibility and figures["settings"]["plausibility"]["real_cmu"] == 10
+    assert "| Plausibility |" in printed and "| Real motion |" in printed
     assert figures["generated"]["top1"][0] <= figures["generated"]["top3"][0]
     assert figures["ground_truth"]["multimodality"] is None and figures["generated"]["multimodality"][0] >= 0
     assert figures["settings"]["repeats"] == 2 and figures["settings"]["prompts"] == 32
@@ -164,6 +177,66 @@ def test_eval_t2m_writes_the_design_keys_as_mean_and_interval(stage, tmp_path, c
                                                     "pairs": 2, "interval": "over the texts"}
     assert figures["settings"]["diversity_pairs"] == 32 and figures["settings"]["diversity_comparable"] is False
     assert "† Diversity from 32 pairs of 32 motions" in printed
+
+
+def test_eval_t2m_without_the_foot_lock_and_with_and_without_it(stage, tmp_path, capsys):
+    from training.cli.main import main
+
+    common = ["eval", "t2m", "--run", str(stage["run"]), "--data", str(stage["data"]), "--split", "train",
+              "--repeats", "2", "--max-prompts", "32", "--mm-texts", "0", "--real", "none"]
+    assert main([*common, "--no-foot-lock", "--json", str(tmp_path / "fitted.json")]) == 0
+    fitted = json.loads((tmp_path / "fitted.json").read_text())
+    assert fitted["settings"]["motion"]["foot_lock"] is False and "real_cmu" not in fitted
+    assert "no foot lock (--no-foot-lock)" in capsys.readouterr().out
+
+    assert main([*common, "--compare-foot-lock", "--json", str(tmp_path / "both.json")]) == 0
+    printed = capsys.readouterr().out
+    both = json.loads((tmp_path / "both.json").read_text())
+    assert both["settings"]["motion"] == {**both["settings"]["motion"], "foot_lock": True, "compare_foot_lock": True}
+    for key in ("generated", "generated_no_lock"):
+        assert {"fid", "top1", "top3", "foot_sliding", "bone_cv"} <= set(both[key])
+    # the same generations (prompts, seeds) fitted only: the row of the --no-foot-lock evaluation
+    for name in ("fid", "top1", "top3", "foot_sliding", "jitter"):
+        assert both["generated_no_lock"][name] == pytest.approx(fitted["generated"][name], rel=1e-4, abs=1e-6)
+    assert both["ground_truth"] == fitted["ground_truth"]
+    effect = both["foot_lock_effect"]
+    fids = [both["generated"]["fid"][0], both["generated_no_lock"]["fid"][0]]
+    assert effect["fid"][0] == pytest.approx(fids[0] - fids[1], abs=1e-9) and effect["fid"][1] >= 0
+    assert effect["fid_relative"] == pytest.approx(effect["fid"][0] / fids[1])
+    assert {"top1", "top3", "passes", "criterion", "fid_not_worse", "top3_not_worse"} <= set(effect)
+    assert "| LaMP-T2M, fitted, no foot lock |" in printed and "foot lock - no lock, paired over the repeats" in printed
+    # a contradiction is refused before anything runs
+    with pytest.raises(SystemExit):
+        main([*common, "--no-foot-lock", "--compare-foot-lock"])
+
+
+def test_finishing_keeps_the_lengths_and_gives_rigid_bones(stage):
+    import numpy as np
+
+    from backend.motion.features import bone_lengths, joints_from_features
+    from backend.motion.skeleton import T2M
+    from training.eval.t2m_metrics import finish_generated
+    from training.stages.t2m import generate_motion, load_t2m_run
+
+    trained = load_t2m_run(stage["run"])
+    out = generate_motion(trained, ["a person walks forward", "a man jumps"], frames=[64, 40], seeds=[3, 4])
+    normalizer = trained.lamp.normalizer
+    for foot_lock in (True, False):
+        finished = finish_generated(out, normalizer, "t2m", foot_lock=foot_lock)
+        assert finished.motion.shape == out.motion.shape and finished.frames.tolist() == [64, 40]
+        assert float(finished.motion[1, 40:].abs().max()) == 0.0  # nothing after the length, as decoded
+        for row, frames in enumerate((64, 40)):
+            joints = finished.joints[row]
+            assert joints.shape == (frames, 22, 3) and finished.contacts[row].shape == (frames, 4)
+            lengths = bone_lengths(joints)[:, 1:]
+            assert np.ptp(lengths, axis=0).max() < 1e-3  # constant within 1 mm
+            assert np.abs(lengths - np.asarray(T2M.bone_lengths)[1:]).max() < 1e-3
+            # the features the evaluator embeds describe those joints: their bones too
+            features = normalizer.denormalize(finished.motion[row, :frames].numpy().astype(np.float64))
+            assert np.ptp(bone_lengths(joints_from_features(features))[:, 1:], axis=0).max() < 1e-3
+        assert not torch.allclose(finished.motion, out.motion, atol=1e-3)  # the raw decoded bones vary
+    raw = joints_from_features(normalizer.denormalize(out.motion[0, :64].numpy().astype(np.float64)))
+    assert np.ptp(bone_lengths(raw)[:, 1:], axis=0).max() > 1e-3
 
 
 def test_inpainting_keeps_the_input_codes_of_the_given_frames(stage):

@@ -153,6 +153,16 @@ def _add_t2m_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default 10)")
     parser.add_argument("--vq", default=None, metavar="RUN",
                         help="decode with this VQ run instead of the recorded one (a decoder refinement of it)")
+    lock = parser.add_mutually_exclusive_group()
+    lock.add_argument("--no-foot-lock", dest="foot_lock", action="store_false",
+                      help="judge the generated motion fitted onto the skeleton only, its planted feet not locked "
+                           "(users get the lock by default)")
+    lock.add_argument("--compare-foot-lock", action="store_true",
+                      help="judge the same generations both with the foot lock (generated) and without "
+                           "(generated_no_lock), with the paired differences of FID and R-Precision over the repeats")
+    parser.add_argument("--real", default=None,
+                        help="real clips in the HumanML3D layout with a test.txt whose plausibility is the real_cmu "
+                             "row (default: ../shared/data/cmu_kit14 when present and the data is t2m; 'none' to skip)")
     parser.add_argument("--checks", action="store_true",
                         help="also judge generations of the held-out prompts (heldout.json) with the caption checkers")
     parser.add_argument("--checks-samples", type=int, default=4, metavar="K",
@@ -193,6 +203,31 @@ def _lamp_bertscorer(args: argparse.Namespace, trained, device):
     return score, settings
 
 
+def _real_plausibility_clips(real: str | None, skeleton: str) -> list | None:
+    """The real clips whose plausibility `eval t2m` reports as real_cmu: each test clip of `real`
+    (default ../shared/data/cmu_kit14 when present) whole, its joints (new_joints) and the contact
+    channels of its features; None for 'none', for data of another skeleton than t2m (the clips are
+    t2m) or when the default folder is absent."""
+    from backend.motion.features import feature_layout
+    from training.data import HumanML3DReader
+
+    if real == "none":
+        return None
+    folder = Path(real) if real else _default_real_data()
+    if not (folder / "test.txt").is_file():
+        if real:
+            raise ValueError(f"--real {folder}: no test.txt")
+        return None
+    if skeleton != "t2m":
+        return None
+    reader = HumanML3DReader(folder)
+    if reader.skeleton.name != "t2m":
+        raise ValueError(f"--real {folder} holds {reader.skeleton.name} data; real_cmu needs t2m clips")
+    contacts = feature_layout("t2m").foot_contacts
+    return [(reader.joints(clip), reader.features(clip)[:, contacts])
+            for clip in reader.clips("test", captions=False, min_frames=2, max_frames=None)]
+
+
 def evaluate_t2m_command(args: argparse.Namespace) -> int:
     from backend.models.lamp import BertFolderError
     from backend.models.llm import LLMSourceError
@@ -219,8 +254,11 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
             train_set = EvalTextMotionDataset(reader, "train", seed=0, normalizer=trained.lamp.normalizer,
                                               max_length=max_frames)
         caption_scorer, caption_settings = _lamp_bertscorer(args, trained, device) if args.m2t else (None, None)
+        real_clips = _real_plausibility_clips(args.real, reader.skeleton.name)
         report = evaluate_t2m(trained, dataset, train_set, repeats=args.repeats, max_prompts=args.max_prompts,
                               guidance=args.guidance, iterations=args.iterations, attention=args.attention,
+                              foot_lock=args.foot_lock, compare_foot_lock=args.compare_foot_lock,
+                              real_clips=real_clips,
                               **{name: getattr(args, name) for name in ("mm_texts", "mm_generations", "mm_pairs")
                                  if getattr(args, name) is not None},
                               caption_scorer=caption_scorer, caption_settings=caption_settings,

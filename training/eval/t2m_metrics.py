@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -225,7 +225,10 @@ class T2MReport:
         rows = [header]
         settings = self.figures["settings"]
         comparable = settings.get("diversity_comparable", True)
-        for name, key in (("Real motion", "ground_truth"), ("LaMP-T2M (ours)", "generated")):
+        named = [("Real motion", "ground_truth"), ("LaMP-T2M (ours)", "generated")]
+        if "generated_no_lock" in self.figures:
+            named.append(("LaMP-T2M, fitted, no foot lock", "generated_no_lock"))
+        for name, key in named:
             cells = []
             for figure in columns:
                 value = self.figures[key].get(figure)
@@ -235,6 +238,11 @@ class T2MReport:
         notes = [f"{self.repeats} repeats x {self.prompts} prompts (n = {self.repeats}; ± is the 95% interval), "
                  f"evaluator: LaMP, attention {settings['attention']}, guidance {settings['guidance']}, "
                  f"{settings['iterations']} iterations"]
+        motion = settings.get("motion")
+        if motion:
+            notes.append("generated motion judged as users get it: fitted onto the skeleton, "
+                         + ("planted feet locked" if motion.get("foot_lock") else "no foot lock (--no-foot-lock)")
+                         + ", features computed again from the final joints")
         if self.prompts < BATCH:
             notes.append(f"R-Precision and MM-Dist need batches of {BATCH} prompts: the split has {self.prompts}")
         if not comparable:
@@ -254,7 +262,42 @@ class T2MReport:
             notes.append(f"LaMP-BertScore: greedy captions of repeat 1's motions (n = {b['prompts']} prompts; ± over "
                          f"the prompts), F1 x 100 against each clip's captions, {b.get('model', '?')} layer "
                          f"{b.get('layer', '?')}, no baseline rescaling (not comparable to the paper's value)")
-        return "\n".join(rows) + "\n\n" + "\n".join(notes)
+        effect = self.figures.get("foot_lock_effect")
+        if effect:
+            parts = [f"{label} {effect[name][0]:+.4f}±{effect[name][1]:.4f}" for name, label in
+                     (("fid", "FID"), ("top1", "top-1"), ("top3", "top-3")) if effect.get(name)]
+            rise = f" (FID {effect['fid_relative']:+.1%})" if effect.get("fid_relative") is not None else ""
+            verdict = {True: "meets", False: "FAILS", None: "one repeat, no interval: no verdict on"}[effect["passes"]]
+            notes.append(f"foot lock - no lock, paired over the repeats: {', '.join(parts)}{rise}; "
+                         f"{verdict} the criterion ({effect['criterion']})")
+        return "\n".join(rows) + "\n\n" + "\n".join(notes) + self._plausibility_markdown()
+
+    def _plausibility_markdown(self) -> str:
+        from backend.motion.plausibility import KEYS
+
+        named = [(label, key) for label, key in PLAUSIBILITY_ROWS
+                 if key in self.figures and self.figures[key].get("foot_sliding") is not None]
+        if not named:
+            return ""
+        lines = ["", "", "| Plausibility | " + " | ".join(PLAUSIBILITY_HEADERS[k] for k in KEYS) + " |",
+                 "|---" * (len(KEYS) + 1) + "|"]
+        for label, key in named:
+            row = self.figures[key]
+            lines.append(f"| {label} | " + " | ".join(
+                "-" if row.get(k) is None or row[k][0] is None else f"{row[k][0]:.4g}±{row[k][1]:.2g}" for k in KEYS)
+                         + " |")
+        settings = self.figures["settings"].get("plausibility", {})
+        lines += ["", f"plausibility of repeat 1's clips at their own lengths (n = {settings.get('clips', '?')}; "
+                      f"real CMU n = {settings.get('real_cmu', 0)}), ± over the clips"]
+        return "\n".join(lines)
+
+
+# the rows with plausibility figures, in the order tables show them, and the columns' headers
+PLAUSIBILITY_ROWS = (("Real motion", "ground_truth"), ("Real CMU clips", "real_cmu"), ("LaMP-T2M (ours)", "generated"),
+                     ("LaMP-T2M, fitted, no foot lock", "generated_no_lock"))
+PLAUSIBILITY_HEADERS = {"foot_sliding": "foot sliding (m/s)", "foot_skating": "foot skating", "penetration_cm":
+                        "penetration (cm)", "floating_cm": "floating (cm)", "jitter": "jitter (m/s³)",
+                        "bone_cv": "bone CV"}
 
 
 def _batches(items: list, size: int):
@@ -283,15 +326,128 @@ def pooled_motion_embedding(lamp, motion: torch.Tensor, frames: torch.Tensor) ->
     return lamp.model.encode_motion(tokens.features, tokens.lengths).pooled
 
 
+class FinishedBatch(NamedTuple):
+    motion: torch.Tensor  # (B, T, D) float32 normalised features of the finished joints, zero after each length
+    frames: torch.Tensor  # (B,) frames per sample (as decoded)
+    joints: list[np.ndarray]  # per sample (frames, J, 3) float32: what users get
+    contacts: list[np.ndarray]  # per sample (frames, 4) the foot-contact channels of the finished features
+
+
+def finish_generated(generated, normalizer, skeleton: str = "t2m", *, foot_lock: bool = True,
+                     fps: float | None = None) -> FinishedBatch:
+    """Decoded motion -> what users get, as features the evaluator embeds: the engine's path, sample
+    by sample. `generated` is a backend.generation.GeneratedMotion (normalised features (B, T, D),
+    zero after each sample's `frames`); each sample is cut to its frames, un-normalised and
+    recovered to joints (`to_clips`: T feature rows give T joint frames), finished
+    (`finish_motion`: fitted onto the skeleton's bone lengths, then with `foot_lock` its planted
+    feet locked on the decoded contact channels), and its features computed again from the final
+    joints (`features_of`: the joints continued by one frame at their last velocity, so T joint
+    frames give T feature rows again, the token count x 4 that the decoder gave), normalised."""
+    from backend.generation import decoded_contacts, features_of, finish_motion, to_clips
+    from backend.motion.features import feature_layout
+    from backend.motion.skeleton import get_skeleton
+
+    skel = get_skeleton(skeleton)
+    fps = skel.fps if fps is None else float(fps)
+    contacts_slice = feature_layout(skel).foot_contacts
+    motion = torch.zeros(generated.motion.shape, dtype=torch.float32)
+    joints_out, contacts_out = [], []
+    for row, (features, joints) in enumerate(to_clips(generated, normalizer, skel.name)):
+        finished = finish_motion(joints, decoded_contacts(features, skel.name), foot_lock=foot_lock,
+                                 skeleton=skel.name, fps=fps)
+        recomputed = features_of(finished.joints, skel.name)
+        if len(recomputed) != len(features):  # the bookkeeping every figure relies on
+            raise AssertionError(f"finished features have {len(recomputed)} rows for {len(features)} decoded ones")
+        motion[row, :len(recomputed)] = torch.from_numpy(normalizer.normalize(recomputed).astype(np.float32))
+        joints_out.append(finished.joints)
+        contacts_out.append(recomputed[:, contacts_slice].astype(np.float32))
+    return FinishedBatch(motion=motion.to(generated.motion.device), frames=generated.frames, joints=joints_out,
+                         contacts=contacts_out)
+
+
+def recovered_clips(motion: torch.Tensor, frames: torch.Tensor, normalizer,
+                    skeleton: str = "t2m") -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per row of normalised features (B, T, D) with `frames` (B,) real: (joints (frames, J, 3) recovered
+    from its features, its foot-contact channels (frames, 4)); for the plausibility of real motion
+    (a data set's new_joints are recovered from its new_joint_vecs the same way)."""
+    from backend.motion.features import feature_layout, joints_from_features
+
+    contacts_slice = feature_layout(skeleton).foot_contacts
+    rows = motion.float().cpu().numpy()
+    out = []
+    for row, count in zip(rows, frames.tolist()):
+        features = normalizer.denormalize(row[:count].astype(np.float64))
+        out.append((joints_from_features(features, skeleton), features[:, contacts_slice]))
+    return out
+
+
+def paired_difference(first: Sequence[float], second: Sequence[float]) -> list[float]:
+    """[mean, 95% half-width] over repeats of first[r] - second[r] (`interval` of the differences)."""
+    if len(first) != len(second) or not len(first):
+        raise ValueError(f"paired figures need as many values each; got {len(first)} and {len(second)}")
+    return interval([a - b for a, b in zip(first, second)])
+
+
+FOOT_LOCK_FID_RISE = 0.10  # the issue's criterion: with the lock FID may rise by at most 10% ...
+FOOT_LOCK_CRITERION = ("with the foot lock, FID and R-Precision top-3 are not worse beyond noise: the 95% interval of "
+                       "the paired difference (lock - no lock, over repeats) includes 0 (or lies on the better side), "
+                       f"or FID rises by at most {FOOT_LOCK_FID_RISE:.0%}")
+FOOT_LOCK_JUDGED = ("fid", "top3")  # the figures the criterion judges; top-1 is reported beside them
+
+
+def foot_lock_effect(with_lock: dict[str, list[float]], without: dict[str, list[float]]) -> dict:
+    """The paired differences (lock - no lock) of FID, top-1 and top-3 over the same repeats (same
+    prompts, same seeds), each with `<name>_not_worse`, and `passes`: whether FID and top-3 meet
+    FOOT_LOCK_CRITERION (None with one repeat: no interval). `per_repeat` keeps both rows' values."""
+    effect: dict = {"difference": "with lock - without, per repeat", "criterion": FOOT_LOCK_CRITERION,
+                    "judged": list(FOOT_LOCK_JUDGED), "per_repeat": {}}
+    verdicts = []
+    for name in ("fid", "top1", "top3"):
+        if not with_lock.get(name):
+            effect[name] = None
+            continue
+        effect["per_repeat"][name] = {"lock": list(with_lock[name]), "no_lock": list(without[name])}
+        mean, half = effect[name] = paired_difference(with_lock[name], without[name])
+        if name == "fid":
+            base = float(np.mean(without[name]))
+            rise = mean / base if base > 0 else (0.0 if mean <= 0 else math.inf)
+            effect["fid_relative"] = float(rise)
+            ok = mean - half <= 0.0 or rise <= FOOT_LOCK_FID_RISE
+        else:
+            ok = mean + half >= 0.0  # a higher top-k is better
+        effect[f"{name}_not_worse"] = bool(ok)
+        if name in FOOT_LOCK_JUDGED:
+            verdicts.append(ok)
+    repeats = len(with_lock.get("fid") or [])
+    # one repeat has no interval: no verdict on noise
+    effect["passes"] = bool(all(verdicts)) if repeats > 1 else None
+    effect["repeats"] = repeats
+    return effect
+
+
 @torch.no_grad()
 def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max_prompts: int | None = None,
                  guidance: float | None = None, iterations: int | None = None, attention: str | None = None,
                  mm_texts: int = MM_TEXTS, mm_generations: int = MM_GENERATIONS, mm_pairs: int = MM_PAIRS,
-                 seed: int = 0,
+                 seed: int = 0, foot_lock: bool = True, compare_foot_lock: bool = False,
+                 real_clips: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
                  caption_scorer: Callable | None = None, caption_settings: dict | None = None,
                  evaluator=None, progress: Callable[[str], None] | None = None) -> T2MReport:
     """MoMask's protocol with `trained` (training.stages.t2m.TrainedT2M); `dataset` an
     EvalTextMotionDataset of the test split (`with_seed` gives each repeat's draw).
+
+    Generated motion is judged as users get it (`finish_generated`): decoded, recovered to joints,
+    fitted onto the skeleton, with `foot_lock` its planted feet locked, and its features computed
+    again from those joints before the evaluator embeds them (every figure: FID, R-Precision,
+    MM-Dist, Diversity, MultiModality, LaMP-BertScore). `compare_foot_lock` (needs foot_lock) also
+    judges the same generations (same prompts, same seeds) fitted only, as `generated_no_lock`, and
+    adds `foot_lock_effect`: the paired differences over repeats (`foot_lock_effect`).
+
+    Plausibility (backend.motion.plausibility, t2m skeleton only) of the first repeat's clips, each
+    at its own length: the generated joints as finished (and fitted only, when compared), the
+    ground-truth crops' joints recovered from their features, and `real_clips` [(joints (T, 22, 3),
+    contacts (T, 4) or (T-1, 4))] as the `real_cmu` row; [mean, 95% half-width over the clips] under
+    the plausibility keys of each row.
 
     `caption_scorer(motion (B, T, D) normalised with trained.lamp.normalizer, frames (B,),
     references list[list[str]])` returns an object with `scores` (B,) (LaMP-BertScore per motion,
@@ -306,9 +462,15 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
     generated `mm_generations` times; `mm_pairs` pairs of generations per prompt (`multimodality`);
     the figure's interval is over the prompts. `mm_texts=0` (or `mm_generations=0`) leaves it out;
     otherwise mm_generations > mm_pairs >= 1 is required (ValueError before anything is generated)."""
+    from backend.generation import GeneratedMotion
     from backend.models.t2m import make_generators
+    from backend.motion.plausibility import KEYS as PLAUSIBILITY_KEYS
+    from backend.motion.plausibility import plausibility, summarise
+    from backend.motion.skeleton import get_skeleton
     from training.data import collate_text_motion
 
+    if compare_foot_lock and not foot_lock:
+        raise ValueError("compare_foot_lock judges the motion with and without the foot lock: it needs foot_lock")
     model, vqvae = trained.model, trained.vqvae
     lamp = trained.lamp if evaluator is None else evaluator
     if evaluator is not None and not (np.array_equal(evaluator.normalizer.mean, trained.lamp.normalizer.mean)
@@ -322,6 +484,11 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
     device = next(model.parameters()).device
     downsample = vqvae.config.downsample
     say = progress or (lambda message: None)
+    skeleton = get_skeleton((getattr(trained, "config", None) or {}).get("data", {}).get("skeleton", "t2m"))
+    normalizer = trained.lamp.normalizer
+    with_plausibility = skeleton.name == "t2m"  # the measures know the t2m skeleton only
+    # (row, foot lock) of each way the generations are finished; the first is `generated`
+    variants = [("generated", foot_lock)] + ([("generated_no_lock", False)] if compare_foot_lock else [])
 
     def embed_motion(motion: torch.Tensor, frames: torch.Tensor) -> np.ndarray:
         return pooled_motion_embedding(lamp, motion, frames).float().cpu().numpy()
@@ -329,13 +496,20 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
     def embed_text(texts: list[str]) -> np.ndarray:
         return lamp.model.encode_text(texts).float().cpu().numpy()
 
-    def generate_features(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> torch.Tensor:
+    def decode(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> GeneratedMotion:
         codes = model.generate(trained.conditions(texts, device), tokens.to(device), make_generators(seeds, device),
                                guidance=guidance, iterations=iterations, attention=attention)
-        return vqvae.decode(codes.clamp(min=0), tokens.to(device))
+        motion = vqvae.decode(codes.clamp(min=0), tokens.to(device))
+        return GeneratedMotion(motion=motion, frames=tokens.cpu() * downsample, codes=codes)
 
-    def generate(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> np.ndarray:
-        return embed_motion(generate_features(texts, tokens, seeds), tokens * downsample)
+    def generate(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> dict[str, FinishedBatch]:
+        """Each variant's finished motion of one generation per prompt (decoded once)."""
+        decoded = decode(texts, tokens, seeds)
+        return {key: finish_generated(decoded, normalizer, skeleton.name, foot_lock=lock, fps=skeleton.fps)
+                for key, lock in variants}
+
+    def plausibility_of(clips) -> list[dict]:
+        return [plausibility(joints, contacts, skeleton.fps) for joints, contacts in clips]
 
     available = len(dataset)
     prompts = available if max_prompts is None else min(available, max_prompts)
@@ -348,16 +522,17 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
         raise ValueError(f"the evaluation split has {available} pairs; at least 2 are needed "
                          f"(and {BATCH} for R-Precision and MM-Dist)")
     diversity_pairs, diversity_comparable = diversity_protocol(prompts)
-    per_repeat: dict[str, dict[str, list[float]]] = {
-        key: {name: [] for name in FIGURES} for key in ("generated", "ground_truth", "shuffled_prompts", "train_subset")
-    }
+    rows = [key for key, _ in variants] + ["ground_truth", "shuffled_prompts", "train_subset"]
+    per_repeat: dict[str, dict[str, list[float]]] = {key: {name: [] for name in FIGURES} for key in rows}
     references_of = {clip.id: [caption.text for caption in clip.captions] for clip in dataset.clips}
     bertscores: dict[str, list[float]] = {"generated": [], "ground_truth": []}
     caption_samples: list[dict] = []
+    plausibilities: dict[str, list[dict]] = {key: [] for key in [key for key, _ in variants] + ["ground_truth"]}
     for r in range(repeats):
         draw_seed = seed + r
         items = draw(dataset, draw_seed, prompts)
-        texts_all, gt_all, gen_all, text_emb_all = [], [], [], []
+        texts_all, gt_all, text_emb_all = [], [], []
+        gen_all: dict[str, list[np.ndarray]] = {key: [] for key, _ in variants}
         for index, chunk in enumerate(_batches(items, BATCH)):
             batch = collate_text_motion(chunk)
             texts = batch["texts"]
@@ -366,11 +541,18 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
             texts_all += texts
             text_emb_all.append(embed_text(texts))
             gt_all.append(embed_motion(batch["motion"], batch["lengths"]))
+            finished = generate(texts, tokens, seeds)
+            for key, _ in variants:
+                gen_all[key].append(embed_motion(finished[key].motion, finished[key].frames))
+            if r == 0 and with_plausibility:  # each clip at its own length
+                for key, _ in variants:
+                    plausibilities[key] += plausibility_of(zip(finished[key].joints, finished[key].contacts))
+                plausibilities["ground_truth"] += plausibility_of(
+                    recovered_clips(batch["motion"], batch["lengths"], normalizer, skeleton.name))
             if caption_scorer is not None and r == 0:
-                motion = generate_features(texts, tokens, seeds)
-                gen_all.append(embed_motion(motion, tokens * downsample))
+                motion = finished["generated"]
                 references = [references_of[clip_id] for clip_id in batch["ids"]]
-                generated = caption_scorer(motion, tokens * downsample, references)
+                generated = caption_scorer(motion.motion, motion.frames, references)
                 real = caption_scorer(batch["motion"], batch["lengths"], references)
                 bertscores["generated"] += [float(x) for x in generated.scores]
                 bertscores["ground_truth"] += [float(x) for x in real.scores]
@@ -379,61 +561,79 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
                                     for clip_id, text, g, t in zip(batch["ids"], texts, generated.captions,
                                                                    real.captions)][:room]
                 say(f"LaMP-BertScore: {len(bertscores['generated'])}/{prompts} prompts captioned")
-            else:
-                gen_all.append(generate(texts, tokens, seeds))
-        text_emb, gt, gen = (np.concatenate(x) for x in (text_emb_all, gt_all, gen_all))
+        text_emb, gt = np.concatenate(text_emb_all), np.concatenate(gt_all)
+        gens = {key: np.concatenate(value) for key, value in gen_all.items()}
         rng = np.random.default_rng(draw_seed)
         other = collate_text_motion(draw(dataset, draw_seed + 7919, prompts))
         other_gt = np.concatenate([embed_motion(other["motion"][i:i + BATCH], other["lengths"][i:i + BATCH])
                                    for i in range(0, prompts, BATCH)])
-        for key, motion, reference in (("generated", gen, gt), ("ground_truth", gt, other_gt)):
+        # Diversity's pairs: one draw for the generations, shared by their variants (paired), then the
+        # ground truth's (the draws of an evaluation without variants, in the same order)
+        generated_pairs = pair_indices(prompts, diversity_pairs, rng)
+        judged = [(key, gens[key], gt, generated_pairs) for key, _ in variants]
+        judged.append(("ground_truth", gt, other_gt, pair_indices(prompts, diversity_pairs, rng)))
+        for key, motion, reference, pairs in judged:
             figures = r_precision(text_emb, motion) if with_batches else {}
             figures["fid"] = fid(motion, reference)
-            figures["diversity"] = diversity(motion, diversity_pairs, rng)
+            figures["diversity"] = diversity(motion, indices=pairs)
             for name, value in figures.items():
                 per_repeat[key][name].append(value)
         if with_batches:  # the pairing shifted by one inside every batch: each motion faces another prompt
             shifted = np.roll(text_emb.reshape(-1, BATCH, text_emb.shape[1]), 1, axis=1).reshape(text_emb.shape)
-            for name, value in r_precision(shifted, gen).items():
+            for name, value in r_precision(shifted, gens["generated"]).items():
                 per_repeat["shuffled_prompts"][name].append(value)
         if train_dataset is not None and len(train_dataset) >= prompts:
             train = collate_text_motion(draw(train_dataset, draw_seed, prompts))
             train_emb = np.concatenate([embed_motion(train["motion"][i:i + BATCH], train["lengths"][i:i + BATCH])
                                         for i in range(0, prompts, BATCH)])
             per_repeat["train_subset"]["fid"].append(fid(train_emb, gt))
-        top3 = f"top-3 {per_repeat['generated']['top3'][-1]:.3f}, " if with_batches else ""
-        say(f"repeat {r + 1}/{repeats}: generated {top3}FID {per_repeat['generated']['fid'][-1]:.3f}")
+        message = []
+        for key, _ in variants:
+            top3 = f"top-3 {per_repeat[key]['top3'][-1]:.3f}, " if with_batches else ""
+            message.append(f"{key.replace('_', ' ')} {top3}FID {per_repeat[key]['fid'][-1]:.3f}")
+        say(f"repeat {r + 1}/{repeats}: " + "; ".join(message))
 
-    mm_per_text = None
+    mm_per_text: dict[str, np.ndarray] = {}
     if with_mm:  # once per evaluation (MoMask's loop recomputes it in every repeat)
         chosen = draw(dataset, seed, min(mm_texts, available))
         stride = max(1009, len(chosen))
-        embeddings = []
+        embeddings: dict[str, list[np.ndarray]] = {key: [] for key, _ in variants}
         for index, chunk in enumerate(_batches(chosen, BATCH)):
             batch = collate_text_motion(chunk)
             tokens = batch["lengths"] // downsample
-            rows = []
+            rows_of: dict[str, list[np.ndarray]] = {key: [] for key, _ in variants}
             for g in range(mm_generations):
                 seeds = [MM_SEED * (seed + 1) + stride * g + index * BATCH + i for i in range(len(chunk))]
-                rows.append(generate(batch["texts"], tokens, seeds))
-            embeddings.append(np.stack(rows, axis=1))
+                for key, motion in generate(batch["texts"], tokens, seeds).items():
+                    rows_of[key].append(embed_motion(motion.motion, motion.frames))
+            for key, value in rows_of.items():
+                embeddings[key].append(np.stack(value, axis=1))
             say(f"MultiModality: {min((index + 1) * BATCH, len(chosen))}/{len(chosen)} prompts x "
                 f"{mm_generations} generations")
-        mm_per_text = multimodality_per_text(np.concatenate(embeddings), mm_pairs,
-                                             np.random.default_rng([seed, 2]))
+        for key, value in embeddings.items():  # the same pair draw for every variant
+            mm_per_text[key] = multimodality_per_text(np.concatenate(value), mm_pairs,
+                                                      np.random.default_rng([seed, 2]))
 
     figures: dict = {}
     for key, values in per_repeat.items():
         block = {name: interval(v) for name, v in values.items() if v}
-        if key in ("generated", "ground_truth"):
+        if key in ("generated", "generated_no_lock", "ground_truth"):
             block = {name: block.get(name) for name in FIGURES}
-            if caption_scorer is not None:
+            if caption_scorer is not None and key in bertscores:
                 scored = [x for x in bertscores[key] if not math.isnan(x)]
                 block[BERTSCORE] = interval(scored) if scored else None
         if block:
             figures[key] = block
-    if mm_per_text is not None:
-        figures["generated"]["multimodality"] = interval(mm_per_text)
+    for key, value in mm_per_text.items():
+        figures[key]["multimodality"] = interval(value)
+    real = list(real_clips or []) if with_plausibility else []
+    if with_plausibility:
+        for key, values in plausibilities.items():
+            figures[key].update(summarise(values))
+        if real:
+            figures["real_cmu"] = summarise(plausibility_of(real))
+    if compare_foot_lock:
+        figures["foot_lock_effect"] = foot_lock_effect(per_repeat["generated"], per_repeat["generated_no_lock"])
     config = model.config
     figures["settings"] = {
         "repeats": repeats, "prompts": prompts, "batch": BATCH,
@@ -443,10 +643,24 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
         "attention": config.inference_attention if attention is None else attention,
         "mm_texts": mm_texts, "mm_generations": mm_generations, "mm_pairs": mm_pairs,
         "diversity_pairs": diversity_pairs, "diversity_comparable": diversity_comparable,
+        "motion": {
+            "finished": "as users get it: decoded, recovered to joints, fitted onto the skeleton"
+                        + (", planted feet locked" if foot_lock else " (no foot lock)")
+                        + ", features computed again from the final joints (backend.generation.finish_motion, "
+                          "features_of)",
+            "foot_lock": bool(foot_lock), "compare_foot_lock": bool(compare_foot_lock), "skeleton": skeleton.name,
+        },
     }
-    if mm_per_text is not None:
+    if with_plausibility:
+        figures["settings"]["plausibility"] = {
+            "keys": list(PLAUSIBILITY_KEYS), "repeat": 1, "clips": len(plausibilities["ground_truth"]),
+            "lengths": "each clip at its own length (generated: the prompt's ground-truth length)",
+            "ground_truth": "joints recovered from the test crops' features", "interval": "over the clips",
+            **({"real_cmu": len(real)} if real else {}),
+        }
+    if mm_per_text:
         figures["settings"]["multimodality"] = {
-            "computed": "once per evaluation", "texts": len(mm_per_text), "generations": mm_generations,
+            "computed": "once per evaluation", "texts": len(mm_per_text["generated"]), "generations": mm_generations,
             "pairs": mm_pairs, "interval": "over the texts",
         }
     if caption_scorer is not None:
