@@ -2,7 +2,8 @@
 
 Loads as an extension (Blender 4.2+, blender_manifest.toml) and as a legacy add-on (bl_info, Blender
 3.4 to 4.1). Every import is relative: an installed extension lives under bl_ext.<repo>.lamp_blender.
-Only the pure-numpy modules (skeleton_data, armature_math, retarget, bone_maps) import without bpy.
+Only the pure-numpy modules (skeleton_data, armature_math, retarget, bone_maps, bone_shapes,
+mannequin) import without bpy.
 """
 
 bl_info = {

@@ -1,9 +1,10 @@
 """The stick-figure look of lamp_blender's SMPL-style armature, as geometry (numpy, no bpy).
 
-Every bone of that rig points +Y with roll 0 (identity rest orientation: retargeting stays exact), so
-drawn as bones it reads as a cloud of cones. Each bone instead gets a custom shape: a wire mesh in the
-bone's own space with a line from its head to each child joint (a short stick on along the limb for
-the end joints) and a small octahedron marking the joint. A pose bone draws its shape with its pose
+Each bone gets a custom shape: a wire mesh in the bone's own space with a line from its head to each
+child joint (a short stick on along the limb for the end joints) and a small octahedron marking the
+joint, so the pelvis and spine3 show all three of their children (a bone reaches one). Armatures of
+earlier versions, whose bones all point +Y with roll 0 and would read as a cloud of cones, draw the
+same way. A pose bone draws its shape with its pose
 matrix, and a child's head is its parent's pose matrix applied to the rest offset, so the lines meet
 the children's heads in every pose: the figure is the skeleton the motion moves.
 """
@@ -41,7 +42,7 @@ def stick_shape(heads: np.ndarray, parents: tuple[int, ...] | list[int], joint: 
                 rest_rotation: np.ndarray | None = None) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """(vertices (V, 3), edges) of `joint`'s custom shape in its bone's space: vertex 0 the head, then
     the stick ends, then the joint marker. rest_rotation: (3, 3) the bone's armature-space rest
-    rotation (Bone.matrix_local's upper 3x3; identity for lamp_blender's rig)."""
+    rotation (Bone.matrix_local's upper 3x3; default the identity)."""
     ends = stick_ends(heads, parents, joint)
     marker = _OCTAHEDRON * JOINT_MARKER_M
     armature_space = np.concatenate([np.zeros((1, 3)), ends, marker])

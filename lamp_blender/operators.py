@@ -1,5 +1,6 @@
-"""Operators that need no backend: build the SMPL-style armature, import joints files as actions,
-export an action as joints. Bad input is reported (self.report) and leaves the file unchanged."""
+"""Operators that need no backend: build the SMPL-style armature (and its mannequin), import joints
+files as actions, export an action as joints. Bad input is reported (self.report) and leaves the
+file unchanged."""
 
 from __future__ import annotations
 
@@ -51,18 +52,23 @@ def save_npy_atomic(path: str, array: np.ndarray) -> None:
 
 
 class LAMP_OT_create_armature(bpy.types.Operator):
-    """Add an SMPL-style 22-bone armature that LaMP motion drives directly"""
+    """Add an SMPL-style 22-bone armature that LaMP motion drives directly, at the 3D cursor, with a
+    mannequin body skinned to it"""
 
     bl_idname = "lamp.create_armature"
     bl_label = "Create SMPL Armature"
     bl_options = {"REGISTER", "UNDO"}
+
+    mannequin: bpy.props.BoolProperty(
+        name="Mannequin", default=True,
+        description="Add a low-poly body that follows the bones (vertex groups and an Armature modifier)")
 
     @classmethod
     def poll(cls, context):
         return context.mode == "OBJECT"
 
     def execute(self, context):
-        obj = rig.create_smpl_armature(context)
+        obj = rig.create_smpl_armature(context, mannequin=self.mannequin)
         self.report({"INFO"}, f"created armature '{obj.name}'")
         return {"FINISHED"}
 

@@ -10,8 +10,9 @@ Directions, not lengths, drive every rotation, so the bone-length drift of gener
 bend the rig; only the root translation carries positions.
 
 Those "global deltas" are then expressed as pose-bone basis rotations in each target bone's own rest
-frame, so rigs with arbitrary bone rolls and rest orientations (Mixamo, Rigify) are posed correctly; the
-SMPL-style rig that lamp_blender builds (every bone +Y, roll 0) is the special case of identity rests.
+frame, so rigs with arbitrary bone rolls and rest orientations (Mixamo, Rigify) are posed correctly,
+lamp_blender's own SMPL-style rig (smpl_rig_rest: each bone from its joint to its child, Z towards the
+front) among them, and the armatures earlier versions built (every bone +Y, roll 0: identity rests).
 """
 
 from __future__ import annotations
@@ -291,13 +292,93 @@ def joints_from_rig_motion(rig: RigRest, motion: RigMotion) -> np.ndarray:
     return joints_from_pose(rig, pose_matrices(rig, basis), motion.bone_indices)
 
 
-def smpl_rig_rest(offsets: np.ndarray | None = None) -> tuple[RigRest, tuple[int, ...]]:
-    """The rest pose of the SMPL-style rig lamp_blender builds (identity rest rotations, Z-up, lowest
-    rest joint on the floor) from Y-up `offsets` (default skeleton_data.rig_rest_offsets()), and its
-    bone indices."""
-    heads = smpl_rest_heads(offsets)
-    rest = np.broadcast_to(np.eye(4), (skeleton_data.NUM_JOINTS, 4, 4)).copy()
+# The bone layout of lamp_blender's SMPL-style rig. Each bone runs from its joint to a child joint: the
+# only child, or for the two joints with several children the next joint of the spine (pelvis ->
+# spine1, spine3 -> neck). A joint without children gets a bone LEAF_LENGTHS long (metres at the t2m
+# skeleton's size; scaled with it) that continues its parent bone's direction: to the top of the head,
+# to the fingertips; the toes continue the foot level (FLAT_LEAVES): on a standing foot the toes lie
+# flat while the foot slopes down from the ankle to the ball.
+SPINE_CHILD = {0: 3, 9: 12}
+LEAF_LENGTHS = {15: 0.14, 10: 0.06, 11: 0.06, 20: 0.16, 21: 0.16}
+FLAT_LEAVES = frozenset({10, 11})
+FORWARD = np.array([0.0, -1.0, 0.0])  # Blender's front view looks along +Y: the rig faces -Y
+UP = np.array([0.0, 0.0, 1.0])
+# A bone whose direction is within about 45 degrees of the front (the feet) turns its Z axis up
+# instead of forwards
+FORWARD_POINTING = 0.7
+
+
+def smpl_bone_targets(parents=skeleton_data.PARENTS) -> tuple[int, ...]:
+    """(J,) the child joint each joint's bone points at, -1 for the joints without children."""
+    children = children_of(parents)
+    targets = []
+    for joint, kids in enumerate(children):
+        if len(kids) == 1:
+            targets.append(kids[0])
+        elif kids:
+            targets.append(SPINE_CHILD.get(joint, kids[0]))
+        else:
+            targets.append(-1)
+    return tuple(targets)
+
+
+def smpl_bone_layout(heads: np.ndarray, parents=skeleton_data.PARENTS) -> tuple[np.ndarray, np.ndarray]:
+    """(tails (J, 3), z_axes (J, 3)) of the SMPL-style rig's bones from their Z-up rest heads (J, 3).
+
+    Each Z axis is the unit vector perpendicular to its bone nearest the character's front (FORWARD),
+    or nearest UP for a bone pointing (nearly) forwards or backwards. Both references lie in the
+    mirror plane x = 0, so a left bone's axes are the mirror image of its right twin's (X negated):
+    Blender's X-axis mirror in pose mode copies a pose onto the other side as its mirror image. X is
+    then the bend axis of knees, elbows and the spine."""
+    heads = np.asarray(heads, dtype=np.float64)
+    targets = smpl_bone_targets(parents)
+    size = skeleton_size(heads, parents)
+    tails = np.empty_like(heads)
+    for joint, target in enumerate(targets):  # parents come first: a leaf's parent bone is known
+        if target >= 0:
+            tails[joint] = heads[target]
+        else:
+            parent = parents[joint]
+            direction = heads[joint] - heads[parent] if parent >= 0 else UP
+            if np.linalg.norm(direction) < 1e-9:
+                direction = tails[parent] - heads[parent]
+            if joint in FLAT_LEAVES and np.linalg.norm(direction[:2]) > 1e-9:
+                direction = np.array([direction[0], direction[1], 0.0])
+            tails[joint] = heads[joint] + normalize(direction) * LEAF_LENGTHS.get(joint, 0.1) * size
+    y_axes = normalize(tails - heads)
+    forwardness = np.abs(y_axes @ FORWARD)
+    reference = np.where(forwardness[:, None] > FORWARD_POINTING, UP, FORWARD)
+    z_axes = normalize(reference - np.sum(reference * y_axes, axis=-1, keepdims=True) * y_axes)
+    return tails, z_axes
+
+
+def skeleton_size(heads: np.ndarray, parents=skeleton_data.PARENTS) -> float:
+    """The size of the skeleton with rest heads (J, 3) relative to the t2m skeleton's (its summed
+    bone lengths over t2m's; 1 for t2m's own)."""
+    lengths = [np.linalg.norm(heads[j] - heads[p]) for j, p in enumerate(parents) if p >= 0]
+    return float(sum(lengths) / sum(skeleton_data.BONE_LENGTHS))
+
+
+def smpl_rest_matrices(heads: np.ndarray, parents=skeleton_data.PARENTS) -> np.ndarray:
+    """(J, 4, 4) armature-space rest matrices (Bone.matrix_local) of the SMPL-style rig's bones:
+    columns X = Y x Z, Y along the bone, Z of smpl_bone_layout, the head as translation."""
+    heads = np.asarray(heads, dtype=np.float64)
+    tails, z_axes = smpl_bone_layout(heads, parents)
+    y_axes = normalize(tails - heads)
+    rest = np.zeros((len(heads), 4, 4))
+    rest[:, :3, 0] = cross(y_axes, z_axes)
+    rest[:, :3, 1] = y_axes
+    rest[:, :3, 2] = z_axes
     rest[:, :3, 3] = heads
+    rest[:, 3, 3] = 1.0
+    return rest
+
+
+def smpl_rig_rest(offsets: np.ndarray | None = None) -> tuple[RigRest, tuple[int, ...]]:
+    """The rest pose of the SMPL-style rig lamp_blender builds (smpl_rest_matrices: bones along the
+    limbs, Z-up, lowest rest joint on the floor, object at the origin) from Y-up `offsets` (default
+    skeleton_data.rig_rest_offsets()), and its bone indices."""
+    rest = smpl_rest_matrices(smpl_rest_heads(offsets))
     rig = RigRest(skeleton_data.JOINT_NAMES, skeleton_data.PARENTS, rest, np.eye(4))
     return rig, tuple(range(skeleton_data.NUM_JOINTS))
 

@@ -44,18 +44,24 @@ class RigError(ValueError):
     """A rig or action lamp_blender cannot work with (message says why)."""
 
 
-def create_smpl_armature(context, name: str = ARMATURE_NAME, offsets: np.ndarray | None = None):
-    """A new SMPL-style armature object in the scene, active and selected: 22 bones named as SMPL's
-    joints, each head at its rest joint (Z-up, metres, feet on the floor), pointing +Y with roll 0 so
-    every rest orientation is the identity, drawn as a stick figure (bone_shapes). offsets: Y-up rest
-    offsets (default the rig's own)."""
+def create_smpl_armature(context, name: str = ARMATURE_NAME, offsets: np.ndarray | None = None,
+                         mannequin: bool = True):
+    """A new SMPL-style armature object at the 3D cursor, active and selected: 22 bones named as SMPL's
+    joints, each from its rest joint to its child (retarget.smpl_bone_layout: the spine chain, neck to
+    head, collars to shoulders, feet to the balls, leaves on along their limb; Z axes to the front,
+    mirrored left and right), in a T-pose of the t2m skeleton's proportions (Z-up, metres, feet on
+    the floor), drawn as a stick figure (bone_shapes), with a mannequin body skinned to it unless
+    mannequin=False (mannequin.add_mannequin). offsets: Y-up rest offsets (default the rig's own)."""
     heads = retarget.smpl_rest_heads(offsets)
-    children = retarget.children_of(skeleton_data.PARENTS)
+    tails, z_axes = retarget.smpl_bone_layout(heads)
+    targets = retarget.smpl_bone_targets()
     armature = bpy.data.armatures.new(name)
     obj = bpy.data.objects.new(name, armature)
+    obj.location = tuple(context.scene.cursor.location)
     context.scene.collection.objects.link(obj)
     for other in context.view_layer.objects:
-        other.select_set(False)
+        if other is not None:  # None: an object just removed, until the view layer updates
+            other.select_set(False)
     context.view_layer.objects.active = obj  # mode_set in background needs the object active
     obj.select_set(True)
     bpy.ops.object.mode_set(mode="EDIT")
@@ -63,19 +69,22 @@ def create_smpl_armature(context, name: str = ARMATURE_NAME, offsets: np.ndarray
         edit_bones = armature.edit_bones
         for joint, joint_name in enumerate(skeleton_data.JOINT_NAMES):
             bone = edit_bones.new(joint_name)
-            reach = [np.linalg.norm(heads[c] - heads[joint]) for c in children[joint]]
-            length = max(0.03, 0.5 * (min(reach) if reach else skeleton_data.BONE_LENGTHS[joint]))
             bone.head = tuple(heads[joint])
-            bone.tail = tuple(heads[joint] + np.array([0.0, length, 0.0]))
-            bone.roll = 0.0
+            bone.tail = tuple(tails[joint])
+            bone.align_roll(tuple(z_axes[joint]))
             parent = skeleton_data.PARENTS[joint]
             if parent >= 0:
                 bone.parent = edit_bones[skeleton_data.JOINT_NAMES[parent]]
+                bone.use_connect = targets[parent] == joint  # the parent's tail is this head
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
     for pose_bone in obj.pose.bones:
         pose_bone.rotation_mode = "QUATERNION"
     add_stick_shapes(obj)
+    if mannequin:
+        from . import mannequin as mannequin_body
+
+        mannequin_body.add_mannequin(context, obj)
     return obj
 
 
@@ -103,8 +112,13 @@ def add_stick_shapes(obj) -> None:
 
 
 def delete_armature(obj) -> None:
-    """Remove armature object `obj`, and its armature data and stick-figure shapes once unused."""
+    """Remove armature object `obj`, its mannequin, and its armature data and stick-figure shapes
+    once unused."""
+    from . import mannequin as mannequin_body
+
     shapes = [pb.custom_shape for pb in obj.pose.bones if pb.custom_shape is not None]
+    for body in mannequin_body.mannequins_of(obj):
+        mannequin_body.delete_mannequin(body)
     armature = obj.data
     bpy.data.objects.remove(obj)
     if armature.users == 0:
@@ -118,7 +132,7 @@ def delete_armature(obj) -> None:
 
 
 def rig_rest(obj) -> RigRest:
-    """The rest pose of armature object `obj` as arrays."""
+    """The rest pose of armature object `obj` as arrays (its object matrix the world matrix)."""
     bones = obj.data.bones
     names = tuple(b.name for b in bones)
     index = {n: i for i, n in enumerate(names)}
@@ -127,6 +141,17 @@ def rig_rest(obj) -> RigRest:
     bones.foreach_get("matrix_local", flat)
     rest = flat.reshape(-1, 4, 4).transpose(0, 2, 1).astype(np.float64)  # Blender flattens column-major
     return RigRest(names, parents, rest, np.array(obj.matrix_world, dtype=np.float64))
+
+
+def motion_rest(obj) -> RigRest:
+    """rig_rest of `obj` in the space LaMP motion lives in: the world's axes and scale, with the origin
+    where the armature object stands. So a motion plays where the armature is (a new one: at the 3D
+    cursor), and reading an action back gives the same joints wherever the armature is moved to (the
+    motion features that captions and search use do not depend on where a motion is)."""
+    rest = rig_rest(obj)
+    matrix = rest.object_matrix.copy()
+    matrix[:3, 3] = 0.0
+    return RigRest(rest.bone_names, rest.parents, rest.rest, matrix)
 
 
 def humanoid_bone_map(obj) -> BoneMap:
@@ -166,8 +191,9 @@ def overridden_bones(obj, bone_names) -> list[str]:
 
 
 def motion_for_rig(obj, joints) -> tuple[BoneMap, retarget.RigMotion]:
-    """Keyframe values that pose `obj` like `joints` (T, 22, 3), HumanML3D Y-up metres. RigError
-    when constraints drive the mapped bones: the keys would silently do nothing."""
+    """Keyframe values that pose `obj` like `joints` (T, 22, 3), HumanML3D Y-up metres relative to
+    the armature object's location (motion_rest). RigError when constraints drive the mapped bones:
+    the keys would silently do nothing."""
     bone_map = humanoid_bone_map(obj)
     overridden = overridden_bones(obj, bone_map.bones)
     if overridden:
@@ -176,7 +202,7 @@ def motion_for_rig(obj, joints) -> tuple[BoneMap, retarget.RigMotion]:
                        "so its keys would have no effect: for a generated Rigify rig use its metarig (or a copy of "
                        "the rig without constraints), then retarget or bake onto the controls")
     joints = _validated_joints(joints)
-    rig = rig_rest(obj)
+    rig = motion_rest(obj)
     indices = [rig.index(name) for name in bone_map.bones]
     ratio = retarget.leg_length_ratio(rig, indices)
     if abs(ratio - 1.0) < SAME_PROPORTIONS:
@@ -243,9 +269,10 @@ def _bone_path(bone_name: str, channel: str) -> str:
 
 
 def write_action(obj, joints, name: str, frame_start: int = 1, assign: bool = True):
-    """A new action (fake user set) on armature `obj` posing it like `joints` (T, 22, 3), one key per
-    frame from `frame_start`; rotation keys on the 22 mapped bones (in each bone's rotation mode),
-    location keys on the root bone.
+    """A new action (fake user set) on armature `obj` posing it like `joints` (T, 22, 3; HumanML3D
+    axes, relative to the armature object's location), one key per frame from `frame_start`;
+    rotation keys on the 22 mapped bones (in each bone's rotation mode), location keys on the root
+    bone.
     RigError (and nothing changed) for a bad armature or array."""
     bone_map, motion = motion_for_rig(obj, joints)
     return write_motion(obj, bone_map, motion, name, frame_start, assign)
@@ -364,9 +391,10 @@ def _needs_depsgraph(obj) -> bool:
 
 def read_joints(obj, action=None, use_depsgraph: bool | None = None, fps: float | None = None,
                 max_frames: int | None = None) -> np.ndarray:
-    """(T, 22, 3) float64 HumanML3D joints (Y-up, world units, t2m order) of `action` (default the
-    armature's active action) on humanoid armature `obj`, at the motion rate (20 fps) whatever the
-    rate `fps` it was keyed at (default `source_fps`), at most `max_frames` of them from its start.
+    """(T, 22, 3) float64 HumanML3D joints (Y-up, world units, relative to the armature object's
+    location as motion_rest says, t2m order) of `action` (default the armature's active action) on
+    humanoid armature `obj`, at the motion rate (20 fps) whatever the rate `fps` it was keyed at
+    (default `source_fps`), at most `max_frames` of them from its start.
     RigError for an action that animates none of the armature's bones.
 
     Plain rigs: forward kinematics of the F-curve values in numpy. Rigs with constraints or drivers
@@ -378,7 +406,7 @@ def read_joints(obj, action=None, use_depsgraph: bool | None = None, fps: float 
         raise RigError(f"armature '{obj.name}' has no action to read")
     if not _animates_a_bone(obj, action):
         raise RigError(f"the action '{action.name}' animates no bone of armature '{obj.name}'")
-    rig = rig_rest(obj)
+    rig = motion_rest(obj)
     indices = [rig.index(name) for name in bone_map.bones]
     fps = source_fps(action, bpy.context.scene) if fps is None else fps
     frames = action_frames(action, fps, max_frames)
@@ -395,6 +423,7 @@ def _read_joints_evaluated(obj, action, rig: RigRest, indices, frames: np.ndarra
     previous_action = action_compat.active_action(obj)
     previous_slot = getattr(obj.animation_data, "action_slot", None) if obj.animation_data else None
     previous_frame = scene.frame_current
+    origin = np.array(obj.matrix_world, dtype=np.float64)[:3, 3]  # motion_rest's origin
     action_compat.assign(obj, action)
     flat = np.zeros(len(rig.bone_names) * 16, dtype=np.float32)
     joints = np.zeros((len(frames), skeleton_data.NUM_JOINTS, 3))
@@ -405,7 +434,9 @@ def _read_joints_evaluated(obj, action, rig: RigRest, indices, frames: np.ndarra
             evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
             evaluated.pose.bones.foreach_get("matrix", flat)
             pose = flat.reshape(1, -1, 4, 4).transpose(0, 1, 3, 2).astype(np.float64)
-            world = RigRest(rig.bone_names, rig.parents, rig.rest, np.array(evaluated.matrix_world, dtype=np.float64))
+            matrix = np.array(evaluated.matrix_world, dtype=np.float64)
+            matrix[:3, 3] -= origin
+            world = RigRest(rig.bone_names, rig.parents, rig.rest, matrix)
             joints[t] = retarget.joints_from_pose(world, pose, indices)[0]
     finally:
         obj.animation_data.action = previous_action

@@ -55,11 +55,31 @@ def rest_offsets() -> np.ndarray:
     return np.asarray(OFFSET_DIRECTIONS, dtype=np.float64) * np.asarray(BONE_LENGTHS)[:, None]
 
 
+# The schematic directions hang the shoulders straight down from the collars (arms inside the chest)
+# and put the head level with the neck, in front of it: no body could be skinned on that. The rig
+# stands in a T-pose instead: collars, upper arms and forearms out to the side, the head above the
+# neck, each foot sloping down to the ball as standing feet do (the ankle 3.6 cm above it; real
+# HumanML3D and CMU takes: 3 to 5 cm). Only bones that are a joint's only child change direction, so
+# the fans above keep their measured shapes (Kabsch fits stay exact) and the bone lengths stay
+# BONE_LENGTHS; the retargeting aims these bones at the motion's joints whatever their rest direction.
+_FOOT_SLOPE = (0.0, -0.25, 0.968246)  # unit, Y-up: forward and 14.5 degrees down
+REST_POSE_DIRECTIONS: dict[int, tuple[float, float, float]] = {
+    10: _FOOT_SLOPE, 11: _FOOT_SLOPE,  # ankle -> ball of the foot
+    15: (0.0, 1.0, 0.0),  # neck -> head
+    16: (1.0, 0.0, 0.0), 17: (-1.0, 0.0, 0.0),  # collars -> shoulders
+    18: (1.0, 0.0, 0.0), 19: (-1.0, 0.0, 0.0),  # upper arms
+    20: (1.0, 0.0, 0.0), 21: (-1.0, 0.0, 0.0),  # forearms
+}
+
+
 def rig_rest_offsets() -> np.ndarray:
-    """(22, 3) the rest offsets of lamp_blender's rig: schematic, with the measured pelvis and spine3 fans."""
+    """(22, 3) the rest offsets of lamp_blender's rig (Y-up, metres): the measured pelvis and spine3
+    fans and the T-pose's directions (REST_POSE_DIRECTIONS), every bone BONE_LENGTHS long."""
     offsets = rest_offsets()
     for joint, offset in MEASURED_FAN_OFFSETS.items():
         offsets[joint] = offset
+    for joint, direction in REST_POSE_DIRECTIONS.items():
+        offsets[joint] = np.asarray(direction) / np.linalg.norm(direction) * BONE_LENGTHS[joint]
     return offsets
 
 

@@ -1,5 +1,6 @@
 """Humanoid test armatures in other naming schemes, with non-zero bone rolls, other proportions and
-rest poses, and unmapped in-between bones, as Mixamo and Rigify rigs have them."""
+rest poses, and unmapped in-between bones, as Mixamo and Rigify rigs have them; the SMPL-style
+armature as earlier lamp_blender versions built it; generated-like motion without a backend."""
 
 from __future__ import annotations
 
@@ -103,3 +104,92 @@ def build_armature(context, scheme: str, heads: np.ndarray, seed: int = 0, unit_
             bone.parent = armature.edit_bones[parents[name]]
     bpy.ops.object.mode_set(mode="OBJECT")
     return obj
+
+
+def legacy_rest_offsets() -> np.ndarray:
+    """(22, 3) the rest offsets of lamp_blender's earlier rig (before its bones ran along the limbs):
+    t2m's schematic directions (the shoulders hanging from the collars, the head in front of the
+    neck) with the measured pelvis and spine3 fans."""
+    offsets = skeleton_data.rest_offsets()
+    for joint, offset in skeleton_data.MEASURED_FAN_OFFSETS.items():
+        offsets[joint] = offset
+    return offsets
+
+
+def legacy_smpl_rig_rest():
+    """(RigRest, bone indices) of lamp_blender's earlier rig: identity rest rotations."""
+    from lamp_blender.armature_math import RigRest
+
+    rest = np.broadcast_to(np.eye(4), (skeleton_data.NUM_JOINTS, 4, 4)).copy()
+    rest[:, :3, 3] = retarget.smpl_rest_heads(legacy_rest_offsets())
+    return RigRest(skeleton_data.JOINT_NAMES, skeleton_data.PARENTS, rest, np.eye(4)), tuple(range(22))
+
+
+def build_legacy_smpl_armature(context, name: str = "LaMP_SMPL"):
+    """The SMPL-style armature exactly as earlier versions of lamp_blender built it
+    (create_smpl_armature): every bone from its joint along +Y with roll 0 (identity rest
+    orientations), half as long as the shortest bone to a child, unconnected, quaternion rotations,
+    drawn by stick custom shapes."""
+    import bpy
+
+    from lamp_blender import rig
+
+    heads = retarget.smpl_rest_heads(legacy_rest_offsets())
+    children = retarget.children_of(skeleton_data.PARENTS)
+    armature = bpy.data.armatures.new(name)
+    obj = bpy.data.objects.new(name, armature)
+    context.scene.collection.objects.link(obj)
+    for other in context.view_layer.objects:
+        other.select_set(False)
+    context.view_layer.objects.active = obj
+    obj.select_set(True)
+    bpy.ops.object.mode_set(mode="EDIT")
+    for joint, joint_name in enumerate(skeleton_data.JOINT_NAMES):
+        bone = armature.edit_bones.new(joint_name)
+        reach = [np.linalg.norm(heads[c] - heads[joint]) for c in children[joint]]
+        length = max(0.03, 0.5 * (min(reach) if reach else skeleton_data.BONE_LENGTHS[joint]))
+        bone.head = tuple(heads[joint])
+        bone.tail = tuple(heads[joint] + np.array([0.0, length, 0.0]))
+        bone.roll = 0.0
+        parent = skeleton_data.PARENTS[joint]
+        if parent >= 0:
+            bone.parent = armature.edit_bones[skeleton_data.JOINT_NAMES[parent]]
+    bpy.ops.object.mode_set(mode="OBJECT")
+    for pose_bone in obj.pose.bones:
+        pose_bone.rotation_mode = "QUATERNION"
+    rig.add_stick_shapes(obj)
+    return obj
+
+
+def rig_skeleton(offsets=None):
+    """backend's t2m Skeleton with the rest directions of lamp_blender's rig (`offsets`, default
+    rig_rest_offsets()): motion made on it is rigid on the rig."""
+    import dataclasses
+
+    from backend.motion.skeleton import T2M
+
+    directions = []
+    for offset in skeleton_data.rig_rest_offsets() if offsets is None else offsets:
+        norm = np.linalg.norm(offset)
+        directions.append(tuple(float(c) for c in (offset / norm if norm > 0 else offset)))
+    return dataclasses.replace(T2M, offset_directions=tuple(directions))
+
+
+def generated_like_motion(num_frames: int, seed: int, stretch: float = 0.03, jitter: float = 0.002) -> np.ndarray:
+    """(T, 22, 3) motion as the backend hands it out, without a model: a random smooth motion on the
+    rig's skeleton, damaged as decoded motion is (each bone's length drifting by +-stretch, every
+    joint jittering by `jitter` m), then fitted back onto the skeleton by the backend's own
+    fit_to_skeleton (as generation does): t2m bone lengths, directions off by the damage."""
+    from backend.motion.skeleton_fit import fit_to_skeleton
+    from backend.motion.synthetic import random_motion
+
+    clean = random_motion(rig_skeleton(), num_frames, seed=seed, joint_amplitude=0.6)
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 2 * np.pi, num_frames)[:, None]
+    factors = 1 + stretch * np.sin(t * rng.uniform(0.5, 2, 22) + rng.uniform(0, 2 * np.pi, 22))
+    damaged = clean.copy()
+    for joint, parent in enumerate(skeleton_data.PARENTS):
+        if parent >= 0:
+            damaged[:, joint] = damaged[:, parent] + (clean[:, joint] - clean[:, parent]) * factors[:, joint, None]
+    damaged += rng.normal(scale=jitter, size=damaged.shape)
+    return fit_to_skeleton(damaged).joints

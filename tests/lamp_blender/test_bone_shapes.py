@@ -41,3 +41,15 @@ def test_shape_vertices_are_in_bone_space_and_edges_are_valid():
     np.testing.assert_allclose(marker, JOINT_MARKER_M)
     identity, _ = stick_shape(heads, skeleton_data.PARENTS, 0)
     np.testing.assert_allclose(identity[1:4], heads[[1, 2, 3]] - heads[0], atol=1e-12)
+
+
+def test_the_rigs_own_rest_rotations_put_the_lines_on_the_children():
+    rig, _ = retarget.smpl_rig_rest()
+    heads = rig.rest[:, :3, 3]
+    children = retarget.children_of(skeleton_data.PARENTS)
+    for joint in range(skeleton_data.NUM_JOINTS):
+        rotation = rig.rest[joint, :3, :3]
+        vertices, _ = stick_shape(heads, skeleton_data.PARENTS, joint, rotation)
+        drawn = vertices @ rotation.T + heads[joint]  # Bone.matrix_local applied to the shape
+        if children[joint]:
+            np.testing.assert_allclose(drawn[1:1 + len(children[joint])], heads[children[joint]], atol=1e-12)

@@ -132,3 +132,11 @@ def test_create_armature_is_undoable_and_polls_object_mode(bpy):
     assert not bpy.ops.lamp.create_armature.poll()
     bpy.ops.object.mode_set(mode="OBJECT")
     assert skeleton_data.NUM_JOINTS == len(bpy.context.active_object.data.bones)
+
+
+def test_create_armature_puts_it_at_the_3d_cursor_with_a_mannequin(bpy):
+    bpy.context.scene.cursor.location = (1.5, 2.0, 0.0)
+    assert bpy.ops.lamp.create_armature() == {"FINISHED"}
+    obj = bpy.context.active_object
+    np.testing.assert_allclose(np.array(obj.location), [1.5, 2.0, 0.0], atol=1e-6)
+    assert [c.type for c in obj.children] == ["MESH"] and obj.children[0].modifiers[0].object == obj

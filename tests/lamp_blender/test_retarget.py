@@ -93,6 +93,91 @@ def _own_rig(offsets=None):
     return rt.smpl_rig_rest(offsets)
 
 
+MIRROR = np.diag([-1.0, 1.0, 1.0])  # Blender's X-axis mirror
+SIDES = [(j, skeleton_data.JOINT_NAMES.index("R" + n[1:])) for j, n in enumerate(skeleton_data.JOINT_NAMES) if n.startswith("L_")]
+
+
+@pytest.mark.parametrize("offsets", [None, "schematic"])
+def test_own_rig_bones_run_from_each_joint_to_its_child(offsets):
+    """Rewritten for the rest pose of issue 38 (it asserted identity rest rotations before): Y along
+    the bone, from the joint to its child (the spine's at the pelvis and spine3), leaves on along
+    their parent (the toes level), proper rotations."""
+    offsets = skeleton_data.rest_offsets() if offsets == "schematic" else None
+    rig, bones = _own_rig(offsets)
+    heads = rt.smpl_rest_heads(offsets)
+    rotations = rig.rest[:, :3, :3]
+    np.testing.assert_allclose(rotations @ np.swapaxes(rotations, -1, -2), np.broadcast_to(np.eye(3), rotations.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(rotations), 1.0, atol=1e-12)
+    np.testing.assert_allclose(rig.rest[:, :3, 3], heads)
+    targets = rt.smpl_bone_targets()
+    assert targets[0] == 3 and targets[9] == 12 and targets[12] == 15 and targets[13] == 16 and targets[7] == 10
+    for joint, target in enumerate(targets):
+        y_axis = rotations[joint, :, 1]
+        if target >= 0:
+            np.testing.assert_allclose(y_axis, am.normalize(heads[target] - heads[joint]), atol=1e-12)
+        else:
+            parent = skeleton_data.PARENTS[joint]
+            along = am.normalize(heads[joint] - heads[parent])
+            if joint in rt.FLAT_LEAVES:
+                along = am.normalize(along * np.array([1.0, 1.0, 0.0]))
+            np.testing.assert_allclose(y_axis, along, atol=1e-12)
+
+
+def test_own_rig_rest_is_a_t_pose_of_the_t2m_bone_lengths():
+    rig, _ = _own_rig()
+    heads = rig.rest[:, :3, 3]
+    lengths = np.linalg.norm(heads[1:] - heads[list(skeleton_data.PARENTS[1:])], axis=-1)
+    np.testing.assert_allclose(lengths, skeleton_data.BONE_LENGTHS[1:], atol=1e-6)
+    names = skeleton_data.JOINT_NAMES
+    for side, sign in (("L", 1.0), ("R", -1.0)):  # arms straight out to the side at one height
+        arm = heads[[names.index(f"{side}_{n}") for n in ("Shoulder", "Elbow", "Wrist")]]
+        np.testing.assert_allclose(am.normalize(np.diff(arm, axis=0)), [[sign, 0, 0]] * 2, atol=1e-12)
+    assert heads[names.index("Head"), 2] > heads[names.index("Neck"), 2] + 0.1  # the head above the neck
+    ankle, ball = heads[names.index("L_Ankle")], heads[names.index("L_Foot")]
+    assert ball[2] == pytest.approx(0.0, abs=1e-6) and 0.03 < ankle[2] < 0.05 and ball[1] < ankle[1] - 0.1
+
+
+def test_own_rig_rest_frames_mirror_left_and_right():
+    """Blender's X-axis mirror (pose mode, Paste Flipped) copies a left bone's rotation onto its right
+    twin as (w, x, -y, -z); that is the mirror image only where the twin's rest frame is the left's
+    mirrored with its X negated. Bones on the middle keep X to the side, Y and Z in the mirror plane."""
+    rig, _ = _own_rig()
+    rotations = rig.rest[:, :3, :3]
+    for left, right in SIDES:
+        np.testing.assert_allclose(rotations[right], MIRROR @ rotations[left] @ MIRROR, atol=1e-12)
+    middle = [j for j, n in enumerate(skeleton_data.JOINT_NAMES) if n[:2] not in ("L_", "R_")]
+    np.testing.assert_allclose(np.abs(rotations[middle][:, 0, 0]), 1.0, atol=1e-4)
+    # local X is the bend axis: knees and elbows bend about it, the feet's X is the legs'
+    names = skeleton_data.JOINT_NAMES
+    for a, b in (("L_Hip", "L_Knee"), ("L_Knee", "L_Ankle"), ("L_Ankle", "L_Foot"), ("L_Shoulder", "L_Elbow")):
+        np.testing.assert_allclose(rotations[names.index(a)][:, 0], rotations[names.index(b)][:, 0], atol=1e-12)
+    quaternion = am.normalize(np.array([0.9, 0.2, -0.3, 0.25]))  # any pose of a left bone ...
+    flipped = quaternion * np.array([1, 1, -1, -1])  # ... as Paste Flipped puts it on the right one
+    for left, right in SIDES:
+        world_left = rotations[left] @ am.matrix_from_quaternion(quaternion) @ rotations[left].T
+        world_right = rotations[right] @ am.matrix_from_quaternion(flipped) @ rotations[right].T
+        np.testing.assert_allclose(world_right, MIRROR @ world_left @ MIRROR, atol=1e-12)
+
+
+def test_the_earlier_identity_rest_rig_retargets_as_before_and_as_the_new_one():
+    """Armatures of earlier versions (every bone +Y, roll 0) keep their rest pose: the retargeting
+    reads it, round-trips on it to the same tolerance, and puts their joints where the new rig puts
+    its own (the rest orientations only change how the keys are expressed)."""
+    from .blender_rigs import legacy_rest_offsets, legacy_smpl_rig_rest
+
+    old, bones = legacy_smpl_rig_rest()
+    assert np.all(old.rest[:, :3, :3] == np.eye(3))
+    new, _ = _own_rig(legacy_rest_offsets())  # the new layout on the old rest joints
+    joints = random_motion("t2m", 60, seed=7, joint_amplitude=0.8)
+    old_motion, new_motion = rt.retarget_to_rig(joints, old, bones), rt.retarget_to_rig(joints, new, bones)
+    old_back, new_back = rt.joints_from_rig_motion(old, old_motion), rt.joints_from_rig_motion(new, new_motion)
+    np.testing.assert_allclose(old_back, new_back, atol=1e-9)
+    assert np.abs(old_motion.quaternions - new_motion.quaternions).max() > 0.1  # other keys, same motion
+    if HUMANML3D_CLIP.is_file():
+        clip = np.load(HUMANML3D_CLIP).astype(np.float64)
+        assert np.abs(rt.joints_from_rig_motion(old, rt.retarget_to_rig(clip, old, bones)) - clip).max() < 1e-5
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_rigid_synthetic_motion_round_trips(seed):
     joints = random_motion("t2m", 80, seed=seed, joint_amplitude=0.8, max_turn=np.pi)

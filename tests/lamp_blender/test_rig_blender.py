@@ -8,7 +8,14 @@ import pytest
 from backend.motion.synthetic import random_motion
 from lamp_blender import retarget, skeleton_data
 
-from .blender_rigs import build_armature, humanoid_heads
+from .blender_rigs import (
+    build_armature,
+    build_legacy_smpl_armature,
+    generated_like_motion,
+    humanoid_heads,
+    legacy_rest_offsets,
+    rig_skeleton,
+)
 
 DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 
@@ -31,18 +38,229 @@ def _angles(a, b):
 
 
 def test_created_armature_is_smpl_style(bpy, rig):
+    """Rewritten for issue 38 (it asserted identity rests, every bone +Y with roll 0, before): the
+    bones run along the limbs, their rest frames are retarget.smpl_rig_rest's."""
     obj = rig.create_smpl_armature(bpy.context)
     assert sorted(b.name for b in obj.data.bones) == sorted(skeleton_data.JOINT_NAMES)
     bones = [obj.data.bones[name] for name in skeleton_data.JOINT_NAMES]
+    expected, _ = retarget.smpl_rig_rest()
     for joint, bone in enumerate(bones):
         parent = skeleton_data.PARENTS[joint]
         assert (bone.parent.name if bone.parent else None) == (skeleton_data.JOINT_NAMES[parent] if parent >= 0 else None)
-        np.testing.assert_allclose(np.array(bone.matrix_local)[:3, :3], np.eye(3), atol=1e-6)  # +Y, roll 0
+        np.testing.assert_allclose(np.array(bone.matrix_local), expected.rest[joint], atol=1e-6)
     heads = np.array([b.head_local for b in bones])
     np.testing.assert_allclose(heads, retarget.smpl_rest_heads(), atol=1e-6)
     assert heads[:, 2].min() == pytest.approx(0.0, abs=1e-6)  # Z-up, feet on the floor
     assert heads[1, 0] > 0  # left hip on +X, the character facing -Y like Blender's front view
     assert bpy.context.view_layer.objects.active == obj and obj.mode == "OBJECT"
+    assert all(pb.rotation_mode == "QUATERNION" for pb in obj.pose.bones)
+
+
+def test_bones_point_along_the_limbs(bpy, rig):
+    """Each bone's head-to-tail direction is the direction from its joint to its child joint in the
+    rest skeleton (to 1e-4); a bone whose child is its only one is connected to it; a leaf carries on
+    along its parent bone."""
+    obj = rig.create_smpl_armature(bpy.context, mannequin=False)
+    rest_joints = retarget.smpl_rest_heads()
+    children = retarget.children_of(skeleton_data.PARENTS)
+    spine = {"Pelvis": "Spine1", "Spine3": "Neck"}
+    for joint, name in enumerate(skeleton_data.JOINT_NAMES):
+        bone = obj.data.bones[name]
+        direction = np.array(bone.tail_local) - np.array(bone.head_local)
+        direction /= np.linalg.norm(direction)
+        kids = [skeleton_data.JOINT_NAMES[c] for c in children[joint]]
+        if kids:
+            child = spine.get(name, kids[0])
+            assert len(kids) == 1 or name in spine
+            expected = rest_joints[skeleton_data.JOINT_NAMES.index(child)] - rest_joints[joint]
+            np.testing.assert_allclose(direction, expected / np.linalg.norm(expected), atol=1e-4)
+            assert np.linalg.norm(np.array(bone.tail_local) - rest_joints[skeleton_data.JOINT_NAMES.index(child)]) < 1e-5
+            assert obj.data.bones[child].use_connect
+        else:
+            parent = obj.data.bones[name].parent
+            parent_direction = np.array(parent.tail_local) - np.array(parent.head_local)
+            parent_direction /= np.linalg.norm(parent_direction)
+            if name.endswith("Foot"):  # the toes lie level
+                assert abs(direction[2]) < 1e-6 and direction[1] < -0.99
+            else:  # head top, fingertips
+                np.testing.assert_allclose(direction, parent_direction, atol=1e-4)
+            assert 0.05 < bone.length < 0.2
+    assert {b.name for b in obj.data.bones if not b.use_connect} == {"Pelvis", "L_Hip", "R_Hip", "L_Collar", "R_Collar"}
+
+
+def test_pose_mode_x_mirror_poses_the_other_side_as_its_mirror_image(bpy, rig):
+    """Copy Pose and Paste Flipped (what X-axis mirror does) put the mirror image of a pose of the
+    left side on the right: every right bone's direction is the mirrored left one's (rest and posed)."""
+    obj = rig.create_smpl_armature(bpy.context, mannequin=False)
+    assert bpy.utils.flip_name("L_Wrist") == "R_Wrist"  # Blender pairs the bones by these names
+    rng = np.random.default_rng(0)
+    bpy.ops.object.mode_set(mode="POSE")
+    for pose_bone in obj.pose.bones:
+        pose_bone.rotation_quaternion = (1.0, 0.0, 0.0, 0.0)
+        selectable = pose_bone if "select" in pose_bone.bl_rna.properties else pose_bone.bone  # 5.0 / 4.2
+        selectable.select = pose_bone.name.startswith("L_")
+    for name in ("L_Hip", "L_Knee", "L_Ankle", "L_Collar", "L_Shoulder", "L_Elbow", "L_Wrist"):
+        q = rng.normal(size=4) * np.array([1.0, 0.4, 0.4, 0.4]) + np.array([2.0, 0, 0, 0])
+        obj.pose.bones[name].rotation_quaternion = tuple(q / np.linalg.norm(q))
+    bpy.ops.pose.copy()
+    bpy.ops.pose.paste(flipped=True)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.context.view_layer.update()
+    mirror = np.array([-1.0, 1.0, 1.0])
+    moved = 0.0
+    for name in skeleton_data.JOINT_NAMES:
+        if not name.startswith("L_"):
+            continue
+        left, right = obj.pose.bones[name], obj.pose.bones["R" + name[1:]]
+        left_direction = np.array(left.tail) - np.array(left.head)
+        right_direction = np.array(right.tail) - np.array(right.head)
+        np.testing.assert_allclose(right_direction / np.linalg.norm(right_direction),
+                                   mirror * left_direction / np.linalg.norm(left_direction), atol=1e-5)
+        np.testing.assert_allclose(np.array(right.matrix)[:3, :3], np.diag(mirror) @ np.array(left.matrix)[:3, :3] @ np.diag(mirror), atol=1e-5)
+        moved = max(moved, float(np.abs(np.array(left.matrix)[:3, :3] - np.array(left.bone.matrix_local)[:3, :3]).max()))
+    assert moved > 0.3  # the pose was far from the rest
+
+
+def _world_heads(bpy, obj):
+    """(22, 3) world-space heads of the SMPL bones in the evaluated pose."""
+    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    matrix = np.array(evaluated.matrix_world)
+    heads = np.array([evaluated.pose.bones[n].head for n in skeleton_data.JOINT_NAMES])
+    return heads @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def _parent_to_bone(bpy, mesh_obj, armature_obj, bone_name):
+    """Ctrl+P > Bone as a user does it: the mesh selected, the armature active with the bone active."""
+    for other in bpy.context.view_layer.objects:
+        other.select_set(False)
+    mesh_obj.select_set(True)
+    armature_obj.select_set(True)
+    bpy.context.view_layer.objects.active = armature_obj
+    armature_obj.data.bones.active = armature_obj.data.bones[bone_name]
+    assert bpy.ops.object.parent_set(type="BONE") == {"FINISHED"}
+    assert mesh_obj.parent == armature_obj and mesh_obj.parent_bone == bone_name
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_mesh_parented_to_the_left_wrist_bone_follows_the_left_wrist_joint(bpy, rig, seed):
+    """A prop placed on the left wrist joint and parented to the L_Wrist bone stays on the wrist joint
+    of a generated-like motion to 1 cm in every frame; one parented with no offset sits at the bone's
+    tail, the fingertips: on along the forearm, 16 cm past the wrist."""
+    obj = rig.create_smpl_armature(bpy.context, mannequin=False)
+    joints = generated_like_motion(80, seed=seed)
+    wrist, elbow = skeleton_data.JOINT_NAMES.index("L_Wrist"), skeleton_data.JOINT_NAMES.index("L_Elbow")
+    cube = bpy.data.meshes.new("watch")
+    corners = [(x, y, z) for x in (-0.02, 0.02) for y in (-0.02, 0.02) for z in (-0.02, 0.02)]
+    cube.from_pydata(corners, [], [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)])
+    watch = bpy.data.objects.new("watch", cube)
+    bpy.context.scene.collection.objects.link(watch)
+    watch.location = tuple(_world_heads(bpy, obj)[wrist])  # a 4 cm cube centred on the wrist joint
+    bpy.context.view_layer.update()
+    _parent_to_bone(bpy, watch, obj, "L_Wrist")
+    ring = bpy.data.objects.new("ring", bpy.data.meshes.new("ring"))
+    bpy.context.scene.collection.objects.link(ring)
+    ring.parent, ring.parent_type, ring.parent_bone = obj, "BONE", "L_Wrist"  # no inverse: at the tail
+    rig.write_action(obj, joints, "generated")
+    motion = retarget.z_up_from_y_up(joints)
+    errors, tail_errors = [], []
+    for frame in range(len(joints)):
+        bpy.context.scene.frame_set(1 + frame)
+        centre = np.mean([watch.matrix_world @ v.co for v in cube.vertices], axis=0)
+        errors.append(np.linalg.norm(centre - motion[frame, wrist]))
+        forearm = motion[frame, wrist] - motion[frame, elbow]
+        fingertips = motion[frame, wrist] + forearm / np.linalg.norm(forearm) * obj.data.bones["L_Wrist"].length
+        tail_errors.append(np.linalg.norm(np.array(ring.matrix_world.translation) - fingertips))
+    assert max(errors) < 0.01
+    assert max(tail_errors) < 0.01
+    assert np.linalg.norm(motion[:, wrist] - motion[0, wrist], axis=-1).max() > 0.2  # the wrist travelled
+
+
+def test_an_action_of_the_earlier_rig_still_plays_and_reads_back_the_same(bpy, rig, tmp_path):
+    """An armature made by an earlier version (bones +Y, roll 0, the schematic rest) with an action
+    keyed then: saved and reopened it plays as it did (Blender's evaluation is the motion) and reads
+    back the same joints, so captions and search see the same motion; the same motion keyed on the
+    new rig reads back the same too. A new armature beside it changes nothing of it."""
+    from lamp_blender import motions
+
+    old = build_legacy_smpl_armature(bpy.context)
+    assert all(np.allclose(np.array(b.matrix_local)[:3, :3], np.eye(3)) for b in old.data.bones)
+    joints = random_motion(rig_skeleton(legacy_rest_offsets()), 60, seed=11, joint_amplitude=0.7)  # rigid on it
+    rig.write_action(old, joints, "made before")
+    path = tmp_path / "earlier.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    old = bpy.data.objects["LaMP_SMPL"]
+    action = bpy.data.actions["made before"]
+    new = rig.create_smpl_armature(bpy.context)
+    assert new.name != old.name
+    read = rig.read_joints(old, action)
+    np.testing.assert_allclose(read, rig.read_joints(old, action, use_depsgraph=True), atol=1e-5)
+    for frame in (1, 20, 60):  # what the viewport plays
+        bpy.context.scene.frame_set(frame)
+        np.testing.assert_allclose(_world_heads(bpy, old), retarget.z_up_from_y_up(read[frame - 1]), atol=1e-5)
+    keyed_on_new = rig.create_smpl_armature(bpy.context, offsets=legacy_rest_offsets(), mannequin=False)
+    rig.write_action(keyed_on_new, joints, "made now")
+    np.testing.assert_allclose(motions.action_joints(old, action),
+                               motions.action_joints(keyed_on_new, bpy.data.actions["made now"]), atol=1e-5)
+    assert np.abs(read - joints).max() < 1e-5
+
+
+def test_a_new_armature_stands_at_the_3d_cursor_and_its_motion_plays_there(bpy, rig):
+    """The armature goes at the 3D cursor; a motion plays from where the armature stands, and reads
+    back as it was given wherever the armature is (captions and search ignore where a motion is)."""
+    cursor = np.array([2.5, -1.0, 0.5])
+    bpy.context.scene.cursor.location = tuple(cursor)
+    obj = rig.create_smpl_armature(bpy.context)
+    np.testing.assert_allclose(np.array(obj.location), cursor, atol=1e-6)
+    body = obj.children[0]
+    bpy.context.view_layer.update()
+    low = np.min([body.matrix_world @ v.co for v in body.data.vertices], axis=0)
+    assert low[2] == pytest.approx(cursor[2], abs=0.05)  # the mannequin stands on the cursor
+    joints = random_motion(rig_skeleton(), 40, seed=3)
+    rig.write_action(obj, joints, "here")
+    for frame in (1, 40):
+        bpy.context.scene.frame_set(frame)
+        np.testing.assert_allclose(_world_heads(bpy, obj), retarget.z_up_from_y_up(joints[frame - 1]) + cursor, atol=1e-5)
+    np.testing.assert_allclose(rig.read_joints(obj), joints, atol=1e-5)
+    obj.location = (-4.0, 3.0, 0.0)  # moved afterwards: the action moves with it, reads the same
+    bpy.context.view_layer.update()
+    np.testing.assert_allclose(rig.read_joints(obj), joints, atol=1e-5)
+    np.testing.assert_allclose(rig.read_joints(obj, use_depsgraph=True), joints, atol=1e-5)
+
+
+def test_bvh_and_fbx_exports_follow_the_new_rest(bpy, rig, tmp_path):
+    """Blender's BVH and FBX exporters, called as the batch calls them, write the motion: the BVH read
+    back by the backend's BVH reader, the FBX imported into Blender and read back, are the keyed
+    joints."""
+    import addon_utils
+
+    from backend.motion.bvh_read import read_bvh, smpl_joints
+
+    for module in ("io_anim_bvh", "io_scene_fbx"):
+        if module not in bpy.context.preferences.addons:
+            addon_utils.enable(module, default_set=True)
+    obj = rig.create_smpl_armature(bpy.context)
+    joints = random_motion(rig_skeleton(), 30, seed=4, joint_amplitude=0.7)
+    action = rig.write_action(obj, joints, "exported")
+    rig.set_scene_rate(bpy.context.scene, len(joints))
+    first, last = (int(round(f)) for f in action.frame_range)
+    bpy.ops.export_anim.bvh(filepath=str(tmp_path / "exported.bvh"), frame_start=first, frame_end=last,
+                            rotate_mode="NATIVE", root_transform_only=True)
+    clip = read_bvh(tmp_path / "exported.bvh", unit="m", up="z")
+    assert clip.fps == pytest.approx(20.0)
+    np.testing.assert_allclose(smpl_joints(clip), joints, atol=1e-4)
+
+    for other in bpy.context.view_layer.objects:
+        other.select_set(other == obj)
+    bpy.ops.export_scene.fbx(filepath=str(tmp_path / "exported.fbx"), use_selection=True, object_types={"ARMATURE"},
+                             add_leaf_bones=False, bake_anim=True, bake_anim_use_all_actions=False,
+                             bake_anim_use_nla_strips=False)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    rig.set_scene_rate(bpy.context.scene, len(joints))
+    bpy.ops.import_scene.fbx(filepath=str(tmp_path / "exported.fbx"))
+    imported = [o for o in bpy.data.objects if o.type == "ARMATURE"]
+    assert len(imported) == 1
+    np.testing.assert_allclose(rig.read_joints(imported[0], use_depsgraph=True), joints, atol=1e-4)
 
 
 def test_written_action_reads_back_the_same_joints(bpy, rig):
@@ -205,11 +423,16 @@ def test_the_armature_is_drawn_as_a_skeleton_whose_lines_meet_the_joints_in_ever
     assert np.abs(rig.read_joints(reopened) - before).max() < 1e-6
 
 
-def test_deleting_the_armature_removes_its_shapes(bpy, rig):
+def test_deleting_the_armature_removes_its_shapes_and_mannequin(bpy, rig):
     obj = rig.create_smpl_armature(bpy.context)
-    assert len(bpy.data.objects) == 23 and len(bpy.data.meshes) == 22
+    assert len(bpy.data.objects) == 24 and len(bpy.data.meshes) == 23 and len(bpy.data.materials) == 1
     rig.delete_armature(obj)
     assert len(bpy.data.objects) == 0 and len(bpy.data.meshes) == 0 and len(bpy.data.armatures) == 0
+    assert len(bpy.data.materials) == 0
+    bare = rig.create_smpl_armature(bpy.context, mannequin=False)
+    assert len(bpy.data.objects) == 23 and len(bpy.data.meshes) == 22
+    rig.delete_armature(bare)
+    assert len(bpy.data.objects) == 0 and len(bpy.data.meshes) == 0
 
 
 @pytest.mark.parametrize("mode", ["XYZ", "ZXY", "AXIS_ANGLE"])

@@ -21,6 +21,19 @@ def test_copy_equals_backend_t2m():
     np.testing.assert_array_equal(skeleton_data.rest_joints(), T2M.rest_joints())
 
 
+def test_the_rigs_t_pose_turns_only_single_child_bones():
+    """REST_POSE_DIRECTIONS (the rig's T-pose) are unit and only set joints that are their parent's
+    only child, so the measured fans keep their shapes; the rig's bone lengths stay t2m's."""
+    offsets = skeleton_data.rig_rest_offsets()
+    for joint, direction in skeleton_data.REST_POSE_DIRECTIONS.items():
+        assert np.linalg.norm(direction) == pytest.approx(1.0, abs=1e-6)
+        parent = skeleton_data.PARENTS[joint]
+        assert skeleton_data.PARENTS.count(parent) == 1 and joint not in skeleton_data.MEASURED_FAN_OFFSETS
+        np.testing.assert_allclose(offsets[joint], np.asarray(direction) * T2M.bone_lengths[joint], atol=1e-6)
+    for joint, offset in skeleton_data.MEASURED_FAN_OFFSETS.items():
+        np.testing.assert_array_equal(offsets[joint], offset)
+
+
 def test_measured_fans_keep_bone_lengths():
     offsets = skeleton_data.rig_rest_offsets()
     lengths = np.linalg.norm(offsets, axis=-1)
