@@ -40,6 +40,7 @@ from backend.motion.joint_maps import BANDAI_NAMCO
 from backend.motion.mirror import mirrored_features_from_joints
 from backend.motion.normalize import mean_std
 from backend.motion.skeleton import get_skeleton
+from training.data import staging
 from training.data.real_captions import canonical_style, captions_for_take
 
 SETS = ("Bandai-Namco-Research-Motiondataset-1", "Bandai-Namco-Research-Motiondataset-2")
@@ -53,7 +54,6 @@ TEST_SHARE, VAL_SHARE = 0.10, 0.05
 RISE_THRESHOLD_M = 0.25  # a wrist this far above its hanging height counts as raised
 _NAME = re.compile(r"^dataset-(\d)_([a-z-]+)_([a-z-]+)_(\d+)$")
 MANIFEST = "bandai_namco.json"
-_PARTIAL_MARKER = ".lamp-convert-partial"
 
 
 class SourceError(ValueError):
@@ -176,14 +176,6 @@ def pieces(frames: int) -> list[tuple[int, int]]:
     return piece_ranges(frames, MAX_FRAMES)
 
 
-def _npy(array: np.ndarray) -> bytes:
-    import io
-
-    buffer = io.BytesIO()
-    np.save(buffer, array)
-    return buffer.getvalue()
-
-
 def _text_lines(captions: list[str]) -> bytes:
     from training.corpus.writer import text_line
 
@@ -231,8 +223,8 @@ def convert_take(job: tuple[Take, str, int]) -> dict:
         ):
             features = features.astype(np.float32)
             recovered = joints_from_features(features.astype(np.float64)).astype(np.float32)
-            atomic_write_bytes(out_dir / "new_joint_vecs" / f"{clip_id}.npy", _npy(features), fsync=False)
-            atomic_write_bytes(out_dir / "new_joints" / f"{clip_id}.npy", _npy(recovered), fsync=False)
+            atomic_write_bytes(out_dir / "new_joint_vecs" / f"{clip_id}.npy", staging.npy_bytes(features), fsync=False)
+            atomic_write_bytes(out_dir / "new_joints" / f"{clip_id}.npy", staging.npy_bytes(recovered), fsync=False)
             atomic_write_bytes(out_dir / "texts" / f"{clip_id}.txt", _text_lines(texts), fsync=False)
             shown = mirror_content(label) if mirrored else label
             family = mirror_content(content) if mirrored else content
@@ -273,16 +265,7 @@ def convert(source: str | os.PathLike, out: str | os.PathLike, *, seed: int = 0,
     """Convert the data set at `source` into `out` (written whole, atomically); returns the manifest."""
     takes = find_takes(source)
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not (out / MANIFEST).is_file():
-        raise FileExistsError(f"{out} exists and is not a converted Bandai Namco folder; refusing to replace it")
-    partial = out.with_name(out.name + ".partial")
-    if partial.exists():
-        if not (partial / _PARTIAL_MARKER).is_file():
-            raise FileExistsError(f"{partial} exists and was not made by this converter; remove it")
-        shutil.rmtree(partial)
-    for sub in ("new_joint_vecs", "new_joints", "texts", "keys"):
-        (partial / sub).mkdir(parents=True)
-    (partial / _PARTIAL_MARKER).write_text("incomplete conversion; safe to delete\n")
+    partial = staging.begin(out, MANIFEST, "a converted Bandai Namco folder")
 
     jobs = [(take, str(partial), seed) for take in takes]
     workers = workers or min(4, os.cpu_count() or 1)
@@ -295,7 +278,7 @@ def convert(source: str | os.PathLike, out: str | os.PathLike, *, seed: int = 0,
             records.append(record)
     disagreements = [f"{r['take']}: {r['disagreement']}" for r in records if r.get("disagreement")]
     if disagreements:
-        shutil.rmtree(partial)
+        staging.abandon(partial)
         raise SourceError(f"{len(disagreements)} takes disagree with their labels: " + "; ".join(disagreements[:5]))
 
     split_of = assign_splits(takes, seed)
@@ -310,8 +293,8 @@ def convert(source: str | os.PathLike, out: str | os.PathLike, *, seed: int = 0,
     for name, members in [*ids.items(), ("all", [i for r in records for i in r["pieces"]]), ("test_heldout", held_ids)]:
         atomic_write_text(partial / f"{name}.txt", "".join(f"{i}\n" for i in members))
     mean, std = mean_std(np.load(partial / "new_joint_vecs" / f"{i}.npy") for i in ids["train"])
-    atomic_write_bytes(partial / "Mean.npy", _npy(mean.astype(np.float32)))
-    atomic_write_bytes(partial / "Std.npy", _npy(std.astype(np.float32)))
+    atomic_write_bytes(partial / "Mean.npy", staging.npy_bytes(mean.astype(np.float32)))
+    atomic_write_bytes(partial / "Std.npy", staging.npy_bytes(std.astype(np.float32)))
     licences = []
     for name in SETS:
         licence = Path(source) / "dataset" / name / "LICENSE"
@@ -329,10 +312,7 @@ def convert(source: str | os.PathLike, out: str | os.PathLike, *, seed: int = 0,
         "records": records,
     }
     atomic_write_bytes(partial / MANIFEST, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
-    (partial / _PARTIAL_MARKER).unlink()
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(partial, out)
+    staging.finish(partial, out)
     return manifest
 
 

@@ -25,13 +25,13 @@ import numpy as np
 
 from backend.files import atomic_write_bytes, atomic_write_json, atomic_write_text
 from backend.motion.normalize import mean_std
+from training.data import staging
 from training.data.errors import DataError
 
 SPLITS = ("train", "val", "test", "all")
 WEIGHTS_FILE = "weights.json"
 SOURCES_FILE = "sources.json"
-_PARTIAL_MARKER = ".lamp-mix-partial"
-_CARRIED = ("new_joint_vecs", "new_joints", "texts", "keys")
+_CARRIED = staging.LAYOUT
 
 
 @dataclass(frozen=True)
@@ -86,16 +86,7 @@ def write_mix(sources: list[Source], out: str | os.PathLike) -> dict:
     if len({s.name for s in sources}) != len(sources):
         raise ValueError("two data folders have the same name; their licences would share a folder")
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not (out / SOURCES_FILE).is_file():
-        raise FileExistsError(f"{out} exists and is not a merged data folder; refusing to replace it")
-    partial = out.with_name(out.name + ".partial")
-    if partial.exists():
-        if not (partial / _PARTIAL_MARKER).is_file():
-            raise FileExistsError(f"{partial} exists and was not made by the data mixer; remove it")
-        shutil.rmtree(partial)
-    for sub in _CARRIED:
-        (partial / sub).mkdir(parents=True)
-    (partial / _PARTIAL_MARKER).write_text("incomplete merge; safe to delete\n")
+    partial = staging.begin(out, SOURCES_FILE, "a merged data folder")
 
     owner: dict[str, str] = {}
     splits: dict[str, list[str]] = {}
@@ -156,10 +147,7 @@ def write_mix(sources: list[Source], out: str | os.PathLike) -> dict:
         path = partial / name
         np.save(path, array.astype(np.float32))
     atomic_write_json(partial / SOURCES_FILE, record)
-    (partial / _PARTIAL_MARKER).unlink()
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(partial, out)
+    staging.finish(partial, out)
     return record
 
 
