@@ -2,6 +2,8 @@
 
     write_bundle(out, vq_run=..., lamp_run=..., t2m_run=None, m2t_run=None) -> Bundle
     load_bundle(path) -> Bundle   (checks everything; raises BundleError naming what is wrong)
+    load_bundle(path, allow_broken_stages=True)   (what the engine does: a damaged t2m or m2t stage is
+                                  left out and listed in Bundle.broken; only what needs it fails)
     load_vq_model / load_lamp_model / load_t2m_model / load_length_estimator(bundle, device)
     load_m2t_model(bundle, lamp_model=None, device="cpu", cache_dir=None) -> Captioner
 
@@ -36,7 +38,7 @@ import json
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -124,6 +126,7 @@ class Bundle:
     path: Path
     manifest: dict
     stages: dict[str, Stage]
+    broken: dict[str, str] = field(default_factory=dict)  # optional stages listed but unusable: why
 
     @property
     def hash(self) -> str:
@@ -181,7 +184,8 @@ class Bundle:
             "fps": self.fps,
             "dims": self.manifest["dims"],
             "stages": sorted(self.stages),
-            "missing_stages": [s for s in OPTIONAL_STAGES if s not in self.stages],
+            "missing_stages": [s for s in OPTIONAL_STAGES if s not in self.stages and s not in self.broken],
+            "broken_stages": dict(self.broken),
             "bert": self.bert_source,
             **({"llm": self.stages["m2t"].extra.get("llm")} if "m2t" in self.stages else {}),
             "code_version": self.manifest.get("code_version"),
@@ -213,8 +217,11 @@ def _config_hash(config: dict) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
 
 
-def load_bundle(path: str | os.PathLike) -> Bundle:
-    """Read and verify a bundle: format version, every file present, hashes and dims consistent."""
+def load_bundle(path: str | os.PathLike, allow_broken_stages: bool = False) -> Bundle:
+    """Read and verify a bundle: format version, every file present, hashes and dims consistent.
+    With `allow_broken_stages` (the engine's way: the service and the command line) an optional
+    stage (t2m, m2t) that fails its checks is left out and listed in `Bundle.broken` with the reason,
+    so that only what needs it fails; otherwise any failing stage is a BundleError."""
     path = Path(path)
     if not path.is_dir():
         raise BundleError(f"bundle folder not found: {path}")
@@ -252,34 +259,19 @@ def load_bundle(path: str | os.PathLike) -> Bundle:
         normalization_hashes[role] = entry["sha256"]
 
     stages: dict[str, Stage] = {}
+    broken: dict[str, str] = {}
     for name in REQUIRED_STAGES:
         if name not in manifest["stages"]:
             raise BundleError(f"{path / MANIFEST}: required stage '{name}' missing")
     for name, entry in manifest["stages"].items():
         if name not in REQUIRED_STAGES + OPTIONAL_STAGES:
             raise BundleError(f"{path / MANIFEST}: unknown stage '{name}'")
-        config_file, weights_file = path / name / CONFIG, path / entry.get("file", f"{name}/{WEIGHTS}")
-        for file in (config_file, weights_file):
-            if not file.is_file():
-                raise BundleError(f"{file}: stage '{name}' file missing")
-        if sha256_file(weights_file) != entry.get("sha256"):
-            raise BundleError(f"{weights_file}: hash mismatch for stage '{name}'")
-        config = read_json_object(config_file)
-        if _config_hash(config) != entry.get("config_sha256"):
-            raise BundleError(f"{config_file}: hash mismatch for stage '{name}' config")
-        files = {}
-        for role, listed in entry.get("files", {}).items():
-            if not isinstance(listed, dict) or "file" not in listed or "sha256" not in listed:
-                raise BundleError(f"{path / MANIFEST}: stages.{name}.files.{role} must name a file and its sha256")
-            file = path / listed["file"]
-            if not file.is_file():
-                raise BundleError(f"{file}: stage '{name}' file ({role}) missing")
-            if sha256_file(file) != listed["sha256"]:
-                raise BundleError(f"{file}: hash mismatch for stage '{name}' ({role})")
-            files[role] = file
-        extra = {k: v for k, v in entry.items() if k not in ("file", "sha256", "config_sha256", "files")}
-        stages[name] = Stage(name=name, config=config, weights=weights_file, sha256=entry["sha256"], extra=extra,
-                             files=files)
+        try:
+            stages[name] = _verified_stage(path, name, entry)
+        except BundleError as error:
+            if name in REQUIRED_STAGES or not allow_broken_stages:  # everything needs vq and lamp
+                raise
+            broken[name] = str(error)  # only what needs this stage is refused (Engine.require_stage)
 
     vq, lamp = stages["vq"].config, stages["lamp"].config
     if vq.get("input_dim") != skeleton.feature_dim:
@@ -288,24 +280,71 @@ def load_bundle(path: str | os.PathLike) -> Bundle:
         if lamp.get(key) != vq.get(key):
             raise BundleError(f"{path / 'lamp' / CONFIG}: {key} {lamp.get(key)} != VQ {key} {vq.get(key)} (dims mismatch)")
 
-    if "t2m" in stages:
-        t2m = stages["t2m"].config
-        if t2m.get("num_codes") != vq.get("num_codes"):
-            raise BundleError(f"{path / 't2m' / CONFIG}: num_codes {t2m.get('num_codes')} != VQ num_codes "
-                              f"{vq.get('num_codes')} (dims mismatch)")
-    if "m2t" in stages:
-        m2t = stages["m2t"]
-        if m2t.config.get("num_queries") != lamp.get("num_queries"):
-            raise BundleError(f"{path / 'm2t' / CONFIG}: num_queries {m2t.config.get('num_queries')} != LaMP "
-                              f"num_queries {lamp.get('num_queries')} (dims mismatch)")
-        llm = m2t.extra.get("llm")
-        if not isinstance(llm, dict) or "sha256" not in llm or not ("package" in llm or "path" in llm):
-            raise BundleError(f"{path / MANIFEST}: stages.m2t.llm must name the base LLM (package or path) "
-                              "and its sha256")
-    expected = _bundle_hash({n: _stage_digest(manifest["stages"][n]) for n in stages}, normalization_hashes)
+    for name, check in (("t2m", _check_t2m), ("m2t", _check_m2t)):
+        if name in stages:
+            try:
+                check(path, stages[name], vq, lamp)
+            except BundleError as error:
+                if not allow_broken_stages:
+                    raise
+                broken[name] = str(error)
+                del stages[name]
+    try:
+        digests = {n: _stage_digest(manifest["stages"][n]) for n in manifest["stages"]}
+    except (KeyError, TypeError) as error:
+        raise BundleError(f"{path / MANIFEST}: a stage entry lacks its hashes ({error})") from None
+    # over every stage the manifest lists, usable or not: the hash names the bundle as it was written
+    expected = _bundle_hash(digests, normalization_hashes)
     if expected != manifest["bundle_hash"]:
         raise BundleError(f"{path / MANIFEST}: bundle_hash does not match the bundle's files")
-    return Bundle(path=path.resolve(), manifest=manifest, stages=stages)
+    return Bundle(path=path.resolve(), manifest=manifest, stages=stages, broken=broken)
+
+
+def _verified_stage(path: Path, name: str, entry) -> Stage:
+    """One stage's entry, its files present and their hashes right; BundleError otherwise."""
+    if not isinstance(entry, dict):
+        raise BundleError(f"{path / MANIFEST}: stages.{name} must be an object")
+    config_file, weights_file = path / name / CONFIG, path / entry.get("file", f"{name}/{WEIGHTS}")
+    for file in (config_file, weights_file):
+        if not file.is_file():
+            raise BundleError(f"{file}: stage '{name}' file missing")
+    try:
+        if sha256_file(weights_file) != entry.get("sha256"):
+            raise BundleError(f"{weights_file}: hash mismatch for stage '{name}'")
+        config = read_json_object(config_file)
+    except OSError as error:
+        raise BundleError(f"{weights_file}: stage '{name}' cannot be read ({error})") from None
+    if _config_hash(config) != entry.get("config_sha256"):
+        raise BundleError(f"{config_file}: hash mismatch for stage '{name}' config")
+    files = {}
+    for role, listed in entry.get("files", {}).items():
+        if not isinstance(listed, dict) or "file" not in listed or "sha256" not in listed:
+            raise BundleError(f"{path / MANIFEST}: stages.{name}.files.{role} must name a file and its sha256")
+        file = path / listed["file"]
+        if not file.is_file():
+            raise BundleError(f"{file}: stage '{name}' file ({role}) missing")
+        if sha256_file(file) != listed["sha256"]:
+            raise BundleError(f"{file}: hash mismatch for stage '{name}' ({role})")
+        files[role] = file
+    extra = {k: v for k, v in entry.items() if k not in ("file", "sha256", "config_sha256", "files")}
+    return Stage(name=name, config=config, weights=weights_file, sha256=entry["sha256"], extra=extra, files=files)
+
+
+def _check_t2m(path: Path, stage: Stage, vq: dict, lamp: dict) -> None:
+    t2m = stage.config
+    if t2m.get("num_codes") != vq.get("num_codes"):
+        raise BundleError(f"{path / 't2m' / CONFIG}: num_codes {t2m.get('num_codes')} != VQ num_codes "
+                          f"{vq.get('num_codes')} (dims mismatch)")
+
+
+def _check_m2t(path: Path, stage: Stage, vq: dict, lamp: dict) -> None:
+    if stage.config.get("num_queries") != lamp.get("num_queries"):
+        raise BundleError(f"{path / 'm2t' / CONFIG}: num_queries {stage.config.get('num_queries')} != LaMP "
+                          f"num_queries {lamp.get('num_queries')} (dims mismatch)")
+    llm = stage.extra.get("llm")
+    if not isinstance(llm, dict) or "sha256" not in llm or not ("package" in llm or "path" in llm):
+        raise BundleError(f"{path / MANIFEST}: stages.m2t.llm must name the base LLM (package or path) "
+                          "and its sha256")
 
 
 # -- loading the models -------------------------------------------------------------------------

@@ -53,8 +53,9 @@ def cmd_index(args) -> int:
         if args.split:
             raise LibraryError("--split is for HumanML3D-layout folders; a folder of BVH files has no splits")
 
-        def progress(done: int, total: int) -> None:
-            print(f"captioned {done} of {total}", file=sys.stderr, flush=True)
+        def progress(done: int, total: int, stage: str) -> None:
+            if stage == "captioning":
+                print(f"captioned {done} of {total}", file=sys.stderr, flush=True)
 
         library = build_from_bvh_folder(args.data_dir, args.library, engine, replace=args.replace, progress=progress)
     print(f"indexed {len(library)} motions into {library.path}")

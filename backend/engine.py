@@ -59,6 +59,10 @@ class StageMissingError(BundleError):
     """The bundle has no such stage (e.g. captions from a bundle without m2t)."""
 
 
+class StageBrokenError(StageMissingError):
+    """The bundle lists the stage, but its files are damaged or missing: only what needs it fails."""
+
+
 def pick_device(requested: str = "auto") -> str:
     import torch
 
@@ -249,7 +253,8 @@ class Engine:
         from backend.generation import check_precision
 
         self.precision = check_precision(precision)  # of text-to-motion decoding (generation.transformer_precision)
-        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
+        # a damaged optional stage disables only what needs it (require_stage says which and why)
+        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle, allow_broken_stages=True)
         self.device = pick_device(device)
         self._lock = threading.RLock()  # guards lazy loading and the forward passes
         self._lamp = None
@@ -264,6 +269,10 @@ class Engine:
 
     # -- stages ---------------------------------------------------------------------------------
     def require_stage(self, name: str) -> None:
+        reason = getattr(self.bundle, "broken", {}).get(name)
+        if reason is not None:
+            raise StageBrokenError(f"the bundle {self.bundle.path} lists a {name} stage that cannot be used ({reason}); "
+                                   "the other stages still serve")
         if not self.bundle.has_stage(name):
             raise StageMissingError(
                 f"the bundle {self.bundle.path} has no {name} stage "

@@ -377,7 +377,8 @@ def prepare_inpainting_input(joints: np.ndarray, frames: int, keep_ranges: Seque
             raise ValueError(f"keep[{i}] must satisfy 0 <= start < end; got [{start}, {end}]")
         if end > available:
             raise ValueError(f"keep[{i}] ends at frame {end}, past the {available} frames of the input that the "
-                             f"output of {frames} frames can keep")
+                             f"output of {frames} frames can keep (an input of T frames has T - 1 to keep: "
+                             f"[0, T - 1] keeps all of it)")
         ranges.append((start, end))
     if not ranges:
         raise ValueError("keep must give at least one frame range")

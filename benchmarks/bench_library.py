@@ -53,9 +53,10 @@ def median_ms(function, repeats: int) -> float:
 
 def written_library(folder: Path, embeddings: np.ndarray) -> Library:
     """A library of `embeddings` on disk in the current format, opened from there."""
-    items = [Item(id=str(i), source="", frames=196, fps=20.0, captions=[f"clip {i}"]) for i in range(len(embeddings))]
+    items = [Item(id=str(i), source=f"motions/{i}.npy", frames=196, fps=20.0, captions=[f"clip {i}"], base="library")
+             for i in range(len(embeddings))]  # (the motion files are never read: a search needs none)
     folder.mkdir(parents=True)
-    library_module._commit(folder, "synthetic", "t2m", embeddings, items)  # the writer every library update uses
+    library_module._commit(folder, "synthetic", "t2m", embeddings, items, None)  # the writer every update uses
     return Library.open(folder)
 
 

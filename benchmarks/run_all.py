@@ -42,6 +42,7 @@ def commands(bundle: str, m2t_run: str | None) -> dict[str, list[str]]:
         "caption": caption,
         "library": ["benchmarks/bench_library.py", "--bundle", bundle],
         "http": ["benchmarks/bench_http.py", "--bundle", bundle],
+        "body": ["benchmarks/bench_body.py"],
         "rig": ["benchmarks/bench_rig.py"],
     }
 

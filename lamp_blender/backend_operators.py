@@ -1,5 +1,6 @@
-"""Operators that talk to the backend: generate, caption, search, apply a hit, add to a library,
-continue and in-between, and starting / stopping the backend.
+"""Operators that talk to the backend: generate, caption, search, apply a hit, add to a library
+(the file's actions, or a folder of BVH files), continue and in-between, and starting / stopping
+the backend.
 
 Each one is prepared on the main thread (read and check everything in the file; any problem is
 reported and nothing changes), then its request runs as a Job off the main thread, then the answer
@@ -26,12 +27,14 @@ POLL_SECONDS = 0.1
 
 @dataclass
 class Prepared:
-    """A checked request: `work(client)` runs on the worker thread, `apply(context, result)` on the
-    main thread and returns the report line."""
+    """A checked request: `work(client)` runs on the worker thread (`work(client, job)` with
+    `with_job`, for work that reports its progress and checks `job.cancelled`), `apply(context,
+    result)` on the main thread and returns the report line."""
 
     label: str
-    work: Callable[[Any], Any]
+    work: Callable[..., Any]
     apply: Callable[[Any, Any], str]
+    with_job: bool = False
 
 
 class _BackendOperator:
@@ -64,7 +67,7 @@ class _BackendOperator:
 
             def request(client):
                 job.set_progress(0.3, "waiting for the answer")
-                return prepared.work(client)
+                return prepared.work(client, job) if prepared.with_job else prepared.work(client)
 
             result = process.call(request)
             job.set_progress(0.9, "applying")
@@ -88,6 +91,10 @@ class _BackendOperator:
         prepared = self._prepared_or_report(context)
         if prepared is None:
             return {"CANCELLED"}
+        return self._run_modal(context, prepared)
+
+    def _run_modal(self, context, prepared: Prepared):
+        """Start the job and poll it from a modal timer: Blender stays responsive."""
         self._prepared = prepared
         self._job = self._start(context, prepared)
         window_manager = context.window_manager
@@ -309,7 +316,7 @@ class LAMP_OT_apply_hit(_BackendOperator, bpy.types.Operator):
             try:
                 return client.library_motion(library, motion_id)
             except BackendError as error:
-                if error.status in (404, 405):
+                if error.status in (404, 405, 409):
                     raise BackendError(f"the backend cannot send motion '{motion_id}' of library '{library}' "
                                        f"({error})", error.status) from None
                 raise
@@ -365,6 +372,71 @@ class LAMP_OT_add_to_library(_BackendOperator, bpy.types.Operator):
             return f"added {len(entries)} action(s) to library '{library}', now {response.get('count', '?')} motions{note}"
 
         return Prepared("Adding to library", work, apply)
+
+
+def _index_report(library: str, folder: str, state) -> str:
+    if not isinstance(state, dict) or state.get("status") != "done":
+        raise BackendError(f"indexing {folder} ended without a result ({state})")
+    added, count = state.get("added", 0), state.get("count", "?")
+    return (f"indexed {added} take(s) of {folder} into library '{library}', now {count} motions"
+            if added else f"library '{library}' already holds every take of {folder} ({count} motions)")
+
+
+class LAMP_OT_add_bvh_folder(_BackendOperator, bpy.types.Operator):
+    """Index a folder of BVH files (searched recursively) into the library: every take captioned by the
+    backend's captioner and made searchable; the files stay where they are"""
+
+    bl_idname = "lamp.add_bvh_folder"
+    bl_label = "Add BVH Folder to Library"
+
+    directory: bpy.props.StringProperty(name="Folder", subtype="DIR_PATH",
+                                        description="The folder of .bvh files to index")
+    filter_folder: bpy.props.BoolProperty(default=True, options={"HIDDEN"})
+
+    def prepare(self, context) -> Prepared:
+        import os
+
+        settings = _settings(context)
+        library = _library_name(settings)
+        folder = bpy.path.abspath(self.directory) if self.directory else ""
+        if not folder:
+            raise ValueError("no folder chosen: pick the folder of .bvh files to index")
+        folder = os.path.abspath(folder)
+        if not os.path.isdir(folder):
+            raise ValueError(f"the folder {folder} does not exist")
+
+        def work(client, job):
+            def progress(state):
+                total, done = int(state.get("total") or 0), int(state.get("done") or 0)
+                stage = state.get("stage", "reading")
+                fraction = done / total if total else 0.0
+                share = {"reading": (0.30, 0.15), "captioning": (0.45, 0.35), "embedding": (0.80, 0.10)}
+                start, width = share.get(stage, (0.9, 0.0))
+                job.set_progress(start + width * fraction, f"{stage} {done} of {total}" if total else stage)
+
+            return client.index_bvh_folder(library, folder, progress=progress, cancelled=lambda: job.cancelled)
+
+        return Prepared("Indexing BVH folder", work, lambda context, state: _index_report(library, folder, state),
+                        with_job=True)
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        try:
+            _library_name(_settings(context))
+        except ValueError as error:
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        context.window_manager.fileselect_add(self)  # execute() follows once a folder is picked
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        if bpy.app.background or context.window is None:
+            return super().execute(context)
+        prepared = self._prepared_or_report(context)  # after the file browser: the UI stays responsive
+        if prepared is None:
+            return {"CANCELLED"}
+        return self._run_modal(context, prepared)
 
 
 def _inpaint_apply(obj_name: str, action_name: str, prompt: str, plan, joints, kind: str, seed: int,
@@ -518,6 +590,6 @@ class LAMP_OT_backend_stop(bpy.types.Operator):
 
 CLASSES = (
     LAMP_OT_generate, LAMP_OT_caption, LAMP_OT_search, LAMP_OT_find_similar, LAMP_OT_apply_hit,
-    LAMP_OT_add_to_library, LAMP_OT_continue_action, LAMP_OT_inbetween, LAMP_OT_cancel,
+    LAMP_OT_add_to_library, LAMP_OT_add_bvh_folder, LAMP_OT_continue_action, LAMP_OT_inbetween, LAMP_OT_cancel,
     LAMP_OT_backend_start, LAMP_OT_backend_stop,
 )

@@ -19,6 +19,7 @@ import binascii
 import json
 import socket
 import struct
+import time
 import urllib.error
 import urllib.request
 from dataclasses import dataclass
@@ -36,6 +37,8 @@ NO_CAPTIONING_STATUSES = (404, 405, 409, 501)
 # Long enough for 16 samples of 196 frames on a CPU; health checks are quick.
 REQUEST_TIMEOUT_S = 600.0
 HEALTH_TIMEOUT_S = 5.0
+ADD_BATCH = 16  # motions per request to /libraries/{name}/motions: the most the backend takes in one
+POLL_S = 0.5  # between progress polls of a long backend job
 
 
 # The backend is on this machine: an http_proxy from the environment must never see its requests
@@ -129,6 +132,8 @@ class BackendClient:
         try:
             return self.request("POST", "/caption", {"joints": _as_list(joints)})
         except BackendError as error:
+            if error.status == 409 and "cannot be used" in str(error):  # listed but damaged: say which file
+                raise CaptioningUnavailable(f"the bundle's captioning stage is damaged: {error}", 409) from None
             if error.status in NO_CAPTIONING_STATUSES:
                 raise CaptioningUnavailable(NO_CAPTIONING, error.status) from None
             raise
@@ -144,13 +149,66 @@ class BackendClient:
         return self.request("POST", "/libraries", {"name": name})
 
     def library_motion(self, library: str, motion_id: str) -> dict:
-        """{id, joints (T, 22, 3), captions} of one motion of a library."""
+        """{id, joints (T, 22, 3), captions} of one motion of a library (BackendError 404 for an unknown
+        id, 409 when the motion's file cannot be read: the message names it)."""
         return self.request("GET", f"/libraries/{library}/motions/{motion_id}")
 
     def add_motions(self, library: str, motions: list[dict]) -> dict:
-        """motions: [{id, joints (T, 22, 3), captions: [...], tags: [...]}]"""
-        body = {"motions": [{**m, "joints": _as_list(m["joints"])} for m in motions]}
-        return self.request("POST", f"/libraries/{library}/motions", body)
+        """motions: [{id, joints (T, 22, 3), captions: [...], tags: [...]}], sent ADD_BATCH at a time
+        (the most one request takes); the last answer {name, count}. A batch that was committed but
+        whose answer was lost is simply sent again: the backend accepts motions it holds identically."""
+        answer: dict = {}
+        for start in range(0, len(motions), ADD_BATCH):
+            body = {"motions": [{**m, "joints": _as_list(m["joints"])} for m in motions[start:start + ADD_BATCH]]}
+            answer = self._retried("POST", f"/libraries/{library}/motions", body)
+        return answer
+
+    def delete_library(self, library: str) -> dict:
+        """Remove a library (its copies of motions with it; files it indexed in place stay)."""
+        return self.request("DELETE", f"/libraries/{library}")
+
+    def start_bvh_folder(self, library: str, folder: str, replace: bool = False) -> dict:
+        """Start indexing a folder of BVH files into `library` (made when missing): the job's state."""
+        return self.request("POST", f"/libraries/{library}/bvh", {"folder": str(folder), "replace": bool(replace)})
+
+    def bvh_folder_state(self, library: str) -> dict:
+        """{status: running | done | failed | cancelled, stage, done, total, count, added, error}"""
+        return self.request("GET", f"/libraries/{library}/bvh", timeout=HEALTH_TIMEOUT_S)
+
+    def cancel_bvh_folder(self, library: str) -> dict:
+        return self.request("DELETE", f"/libraries/{library}/bvh")
+
+    def index_bvh_folder(self, library: str, folder: str, progress=None, cancelled=None, replace: bool = False,
+                         poll_s: float = POLL_S) -> dict:
+        """Index a folder of BVH files into `library` and wait for it: `progress(state)` after each
+        poll; when `cancelled()` turns true the backend's indexing is cancelled (nothing is written)
+        and its last state returned. BackendError with the backend's reason when it fails (a file
+        of an unknown skeleton: the file and the joints it lacks)."""
+        state = self.start_bvh_folder(library, folder, replace)
+        while state.get("status") == "running":
+            if cancelled is not None and cancelled():
+                return self.cancel_bvh_folder(library)
+            if progress is not None:
+                progress(state)
+            time.sleep(poll_s)
+            state = self.bvh_folder_state(library)
+        if progress is not None:
+            progress(state)
+        if state.get("status") == "failed":
+            raise BackendError(f"indexing {folder} failed: {state.get('error') or 'no details'}")
+        return state
+
+    def _retried(self, method: str, path: str, body: dict, attempts: int = 2) -> dict:
+        """A request sent again once when the connection broke before its answer came (an idempotent
+        one only)."""
+        for attempt in range(attempts):
+            try:
+                return self.request(method, path, body)
+            except BackendUnreachable:
+                if attempt == attempts - 1:
+                    raise
+                time.sleep(0.5)
+        raise AssertionError("unreachable")
 
 
 def decode_generation(path: str, answer: dict) -> dict:

@@ -95,6 +95,7 @@ class LAMP_PT_library(_LampPanel, bpy.types.Panel):
         layout.template_list("LAMP_UL_hits", "", settings, "hits", settings, "hit_index", rows=4)
         layout.operator("lamp.apply_hit", text="Apply as New Action", icon="IMPORT")
         layout.operator("lamp.add_to_library", icon="ADD")
+        layout.operator("lamp.add_bvh_folder", icon="FILE_FOLDER")
 
 
 def _draw_status(layout) -> None:

@@ -243,10 +243,21 @@ def test_t2m_stage_layout_and_round_trip(full_bundle_dir, t2m_run):
     (lambda b: (b / "t2m" / "model.safetensors").write_bytes(b"x"), "hash mismatch for stage 't2m'"),
 ])
 def test_damaged_t2m_stage_is_named(full_bundle_dir, tmp_path, damage, words):
+    """A damaged optional stage does not make the bundle unusable: it is listed as broken (with the
+    reason) and only what needs it is refused, naming the file."""
+    from backend.engine import Engine, StageBrokenError
+
     copy = _copy(full_bundle_dir, tmp_path)
     damage(copy)
     with pytest.raises(BundleError, match=words.replace("(", r"\(").replace(")", r"\)")):
-        load_bundle(copy)
+        load_bundle(copy)  # a bundle verified whole (the pipeline's check of its target) is refused
+    bundle = load_bundle(copy, allow_broken_stages=True)
+    assert "t2m" not in bundle.stages and words in bundle.broken["t2m"]
+    assert bundle.info()["broken_stages"] == {"t2m": bundle.broken["t2m"]} and "t2m" not in bundle.info()["missing_stages"]
+    engine = Engine(copy, device="cpu")  # the engine's way
+    with pytest.raises(StageBrokenError, match=words.replace("(", r"\(").replace(")", r"\)")):
+        engine.generate("a person walks", frames=8)
+    assert engine.embed_text(["a person walks"]).shape[0] == 1  # retrieval still works
 
 
 def test_t2m_writer_refuses_other_lamp_weights_and_a_t2m_run_as_m2t(runs, t2m_run, tmp_path):

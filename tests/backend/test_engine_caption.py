@@ -135,6 +135,9 @@ def test_damaged_m2t_stage_is_named(bundle_dir, tmp_path):
     (copy / "m2t" / "model.safetensors").write_bytes(b"x")
     with pytest.raises(BundleError, match="hash mismatch for stage 'm2t'"):
         load_bundle(copy)
+    assert "hash mismatch for stage 'm2t'" in load_bundle(copy, allow_broken_stages=True).broken["m2t"]
+    with pytest.raises(BundleError, match="hash mismatch for stage 'm2t'"):
+        Engine(copy, device="cpu").caption([_features(20, 0)])
     manifest = json.loads((bundle_dir / "manifest.json").read_text())
     manifest["stages"]["m2t"]["llm"]["sha256"] = "0" * 64
     copy2 = shutil.copytree(bundle_dir, tmp_path / "copy2")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -43,12 +44,15 @@ def test_build_layout(world, tmp_path):
     data = tmp_path / "library" / manifest["generation"]
     embeddings = np.load(data / "embeddings.npy")
     assert embeddings.shape == (8, 16) and embeddings.dtype == np.float32
-    assert manifest["format_version"] == 2 and manifest["similarity"] == "pooled_cosine"
+    assert manifest["format_version"] == 3 and manifest["similarity"] == "pooled_cosine"
+    assert manifest["root"] == {"path": str(world[2].resolve()),
+                                "relative": os.path.relpath(world[2].resolve(), (tmp_path / "library").resolve())}
     np.testing.assert_allclose(np.linalg.norm(embeddings, axis=-1), 1, atol=1e-5)
     items = [json.loads(line) for line in (data / "items.jsonl").read_text().splitlines()]
     assert items[0]["id"] == "000000" and items[0]["captions"] == ["a person walks number 0", "someone moves 0"]
     assert items[0]["frames"] == np.load(world[2] / "new_joint_vecs" / "000000.npy").shape[0]
     assert items[0]["fps"] == 20.0
+    assert items[0]["source"] == "new_joint_vecs/000000.npy" and items[0]["base"] == "root"  # relative to the root
     assert len(library) == 8
 
 
@@ -229,7 +233,8 @@ def test_added_motions_are_kept_for_reembedding_and_removed_with_their_item(worl
     assert len(library) == 0 and library.search_text(engine, "a person walks") == []
     motion = np.load(data / "new_joint_vecs" / "000001.npy")
     library = library.add_motions(engine, [("take", motion, ["a take"], ["blender"])])
-    stored = Path(library.items[0].source)
+    assert (library.items[0].source, library.items[0].base) == ("motions/take.npy", "library")
+    stored = library.source_path(library.items[0])
     assert stored.parent == (tmp_path / "posted" / "motions").resolve() and stored.is_file()
     other = Engine(make_tiny_bundle(tmp_path / "other", seed=5))
     again = open_library(tmp_path / "posted", other)  # re-embeds from the kept motion
@@ -245,7 +250,7 @@ def test_refused_duplicate_motion_leaves_the_existing_file_and_library_untouched
     first = np.load(data / "new_joint_vecs" / "000001.npy")
     other = np.load(data / "new_joint_vecs" / "000004.npy")
     library = create_library(tmp_path / "posted", engine, []).add_motions(engine, [("take", first, ["a take"], [])])
-    stored = Path(library.items[0].source)
+    stored = library.source_path(library.items[0])
     before = stored.read_bytes()
     with pytest.raises(LibraryError, match="already in the library.*take"):
         library.add_motions(engine, [("fresh", other, [], []), ("take", other, ["overwrite"], [])])
@@ -293,7 +298,7 @@ def test_format_1_library_is_upgraded_to_pooled_embeddings(world, tmp_path):
         Library.open(tmp_path / "old")
     shutil.rmtree(copy / "new_joint_vecs")  # same bundle: the stored queries suffice, no source is read
     upgraded = open_library(tmp_path / "old", engine)
-    assert upgraded.ids == ids and upgraded.manifest["format_version"] == 2
+    assert upgraded.ids == ids and upgraded.manifest["format_version"] == 3
     fresh = _fresh(world, tmp_path, "fresh")  # embedded from scratch by the current format
     np.testing.assert_allclose(np.asarray(upgraded.embeddings), np.asarray(fresh.embeddings), atol=1e-6)
     # the format 1 generation stays for one more commit, for readers that were opening it
@@ -310,7 +315,7 @@ def test_format_1_library_of_another_bundle_is_reembedded(world, tmp_path):
     _write_format_1_library(tmp_path / "old", engine, data)
     other = Engine(make_tiny_bundle(tmp_path / "other", seed=6))
     upgraded = open_library(tmp_path / "old", other)
-    assert upgraded.bundle_hash == other.bundle.hash and upgraded.manifest["format_version"] == 2
+    assert upgraded.bundle_hash == other.bundle.hash and upgraded.manifest["format_version"] == 3
     expected = other.embed_motion([np.load(data / "new_joint_vecs" / f"{i}.npy") for i in upgraded.ids], pooled=True)
     np.testing.assert_allclose(np.asarray(upgraded.embeddings), expected, atol=1e-5)
 
@@ -401,3 +406,225 @@ def test_a_bvh_folder_with_an_unknown_skeleton_names_the_file(world, tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(LibraryError, match="no .bvh files"):
         bvh_items(tmp_path / "empty")
+
+
+# -- issue #37: damaged libraries, files outside the library, retried adds, BVH folders -------------------
+def _generation(library_path: Path) -> Path:
+    return library_path / json.loads((library_path / "manifest.json").read_text())["generation"]
+
+
+@pytest.mark.parametrize("file", ["embeddings.npy", "items.jsonl"])
+def test_a_damaged_library_file_is_a_library_error_naming_it(world, tmp_path, file):
+    """Item 4: a folder where a generation's file should be (or a file that cannot be read) is a
+    LibraryError naming the file (the service answers 409), not an IsADirectoryError (a 500)."""
+    _fresh(world, tmp_path)
+    target = _generation(tmp_path / "library") / file
+    target.unlink()
+    target.mkdir()
+    with pytest.raises(LibraryError, match=re.escape(str(target))):
+        Library.open(tmp_path / "library")
+
+
+@pytest.mark.parametrize("manifest_change", [{"count": "eight"}, {"dims": []}, {"bundle_hash": None}, {"root": 5}])
+def test_a_manifest_of_the_wrong_shape_is_a_library_error(world, tmp_path, manifest_change):
+    _fresh(world, tmp_path)
+    path = tmp_path / "library" / "manifest.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), **manifest_change}))
+    with pytest.raises(LibraryError, match="manifest.json"):
+        Library.open(tmp_path / "library")
+    path.write_text("[1, 2]")
+    with pytest.raises(LibraryError, match="expected a JSON object"):
+        Library.open(tmp_path / "library")
+
+
+def test_a_generation_must_be_a_folder_of_the_library_itself(world, tmp_path):
+    """Item 5: a manifest pointing at ../other/gen-NNNNNN (or at a link out of the library) would serve
+    another library."""
+    _fresh(world, tmp_path, "library")
+    other = _fresh(world, tmp_path, "other")
+    manifest_path = tmp_path / "library" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    for generation in (f"../other/{other.manifest['generation']}", "/tmp", "gen-1"):
+        manifest_path.write_text(json.dumps({**manifest, "generation": generation}))
+        with pytest.raises(LibraryError, match="not a folder of the library"):
+            Library.open(tmp_path / "library")
+    shutil.rmtree(tmp_path / "library" / manifest["generation"])
+    os.symlink(tmp_path / "other" / other.manifest["generation"], tmp_path / "library" / manifest["generation"])
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(LibraryError, match="leads outside the library"):
+        Library.open(tmp_path / "library")
+
+
+def _rewrite_items(library_path: Path, change) -> None:
+    items_file = _generation(library_path) / "items.jsonl"
+    items = [json.loads(line) for line in items_file.read_text().splitlines()]
+    change(items)
+    items_file.write_text("".join(json.dumps(i) + "\n" for i in items))
+
+
+@pytest.mark.parametrize("source", ["../secret.npy", "/etc/passwd", "new_joint_vecs/../../secret.npy", ""])
+def test_a_source_outside_the_root_is_refused(world, tmp_path, source):
+    _fresh(world, tmp_path)
+    _rewrite_items(tmp_path / "library", lambda items: items[0].update(source=source))
+    with pytest.raises(LibraryError, match="points outside the library's root"):
+        Library.open(tmp_path / "library")
+
+
+def test_a_source_that_links_out_of_the_root_is_not_read(world, tmp_path):
+    _, _, data, engine = world
+    root = tmp_path / "data"
+    shutil.copytree(data, root)
+    library = build_from_humanml3d(root, tmp_path / "library", engine)
+    secret = tmp_path / "secret.npy"
+    np.save(secret, np.zeros((10, 263), dtype=np.float32))
+    (root / "new_joint_vecs" / "000000.npy").unlink()
+    os.symlink(secret, root / "new_joint_vecs" / "000000.npy")
+    with pytest.raises(LibraryError, match="resolves to .*secret.npy, outside the library's root"):
+        library.load_motion(library.items[0])
+    assert library.load_motion(library.items[1]).shape[1] == 263  # the others still read
+
+
+def test_a_library_moved_with_its_root_keeps_working_and_one_moved_alone_finds_it(world, tmp_path):
+    """Item 5: sources are relative to the indexed root, recorded both ways: a copy of the library and
+    its root together works; the library alone still finds the root at its absolute path; neither
+    there says which root is missing."""
+    _, _, data, engine = world
+    project = tmp_path / "project"
+    shutil.copytree(data, project / "data")
+    build_from_humanml3d(project / "data", project / "library", engine)
+    expected = np.load(project / "data" / "new_joint_vecs" / "000003.npy")
+    shutil.copytree(project, tmp_path / "copied")  # library and root together
+    shutil.rmtree(project / "data")  # the original root is gone: only the relative one can serve
+    copied = open_library(tmp_path / "copied" / "library", engine)
+    assert copied.root() == (tmp_path / "copied" / "data").resolve()
+    np.testing.assert_array_equal(copied.load_motion(copied.item("000003")), expected)
+    shutil.move(tmp_path / "copied" / "library", tmp_path / "alone")  # the library alone, the root stays
+    shutil.copytree(tmp_path / "copied" / "data", project / "data")  # ... where it was indexed
+    alone = Library.open(tmp_path / "alone")
+    np.testing.assert_array_equal(alone.load_motion(alone.item("000003")), expected)
+    shutil.rmtree(project / "data")
+    with pytest.raises(LibraryError, match=f"indexed root {re.escape(str(project / 'data'))} is missing"):
+        alone.load_motion(alone.item("000003"))
+    assert alone.search_text(engine, "a person walks", k=2)  # searching needs no source
+
+
+def test_motions_added_through_the_api_are_copied_into_the_library(world, tmp_path):
+    _, _, data, engine = world
+    source = tmp_path / "extra.npy"
+    np.save(source, np.load(data / "new_joint_vecs" / "000002.npy"))
+    library = create_library(tmp_path / "library", engine, [])
+    library = library.add(engine, [Item(id="extra", source=str(source), frames=10, fps=20.0, captions=["x"])])
+    item = library.item("extra")
+    assert (item.source, item.base) == ("motions/extra.npy", "library") and library.root_record is None
+    source.unlink()  # the library holds its own copy
+    np.testing.assert_array_equal(library.load_motion(item), np.load(data / "new_joint_vecs" / "000002.npy"))
+    shutil.move(tmp_path / "library", tmp_path / "moved")
+    moved = Library.open(tmp_path / "moved")
+    assert moved.load_motion(moved.item("extra")).shape[1] == 263
+
+
+def test_a_retried_add_of_the_same_motions_succeeds_and_a_different_one_is_refused(world, tmp_path):
+    """Item 7: an add whose first attempt committed (its answer lost) sent again is accepted as is."""
+    _, _, data, engine = world
+    first, other = (np.load(data / "new_joint_vecs" / f"00000{i}.npy") for i in (1, 4))
+    library = create_library(tmp_path / "posted", engine, [])
+    library = library.add_motions(engine, [("take", first, ["a take"], ["t"])])
+    generation = library.manifest["generation"]
+    again = library.add_motions(engine, [("take", first, ["a take"], ["t"])])
+    assert again.ids == ["take"] and again.manifest["generation"] == generation  # nothing written
+    more = again.add_motions(engine, [("take", first, ["a take"], ["t"]), ("second", other, [], [])])
+    assert more.ids == ["take", "second"]
+    for changed in ([("take", other, ["a take"], ["t"])], [("take", first, ["another"], ["t"])],
+                    [("take", first, ["a take"], [])]):
+        with pytest.raises(LibraryError, match="already in the library"):
+            more.add_motions(engine, changed)
+
+
+def test_a_format_2_library_is_upgraded_to_relative_sources(world, tmp_path):
+    _, _, data, engine = world
+    root = tmp_path / "data"
+    shutil.copytree(data, root)
+    library = build_from_humanml3d(root, tmp_path / "library", engine)
+    library.add_motions(engine, [("posted", np.load(root / "new_joint_vecs" / "000001.npy"), [], [])])
+    # as format 2 wrote it: absolute sources, no root, no base
+    opened = Library.open(tmp_path / "library")
+    manifest_path = tmp_path / "library" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest_path.write_text(json.dumps({**{k: v for k, v in manifest.items() if k != "root"}, "format_version": 2}))
+
+    def absolute(items):
+        for item in items:
+            base = (tmp_path / "library") if item.pop("base") == "library" else root
+            item["source"] = str((base / item["source"]).resolve())
+
+    _rewrite_items(tmp_path / "library", absolute)
+    with pytest.raises(LegacyLibraryError, match="format_version 2"):
+        Library.open(tmp_path / "library")
+    upgraded = open_library(tmp_path / "library", engine)
+    assert upgraded.manifest["format_version"] == 3 and upgraded.ids == opened.ids
+    assert upgraded.root() == (root / "new_joint_vecs").resolve()
+    assert [(i.source, i.base) for i in upgraded.items[-2:]] == [("000007.npy", "root"),
+                                                                 ("motions/posted.npy", "library")]
+    np.testing.assert_allclose(np.asarray(upgraded.embeddings), np.asarray(opened.embeddings))
+
+
+def test_a_library_is_deleted_whole_and_its_indexed_files_stay(world, tmp_path):
+    from backend.library import delete_library
+
+    _, _, data, engine = world
+    library = _fresh(world, tmp_path)
+    library.add_motions(engine, [("posted", np.load(data / "new_joint_vecs" / "000001.npy"), [], [])])
+    delete_library(tmp_path / "library")
+    assert not (tmp_path / "library").exists() and not list(tmp_path.glob(".library.*"))
+    assert (data / "new_joint_vecs" / "000001.npy").is_file()
+    with pytest.raises(LibraryError, match="not a motion library"):
+        delete_library(tmp_path / "library")
+    with pytest.raises(LibraryError, match="removed"):  # a writer that held the old object fails cleanly
+        library.remove([library.ids[0]])
+    assert not (tmp_path / "library").exists()
+
+
+def test_a_bvh_folder_is_the_root_and_adding_it_again_adds_only_new_takes(world, tmp_path):
+    from backend.library import IndexingCancelled, index_bvh_folder
+    from backend.motion.bvh import write_bvh
+    from backend.motion.synthetic import random_motion
+
+    _, _, _, engine = world
+    _write_bvh_folder(tmp_path / "mocap")
+    library = index_bvh_folder(tmp_path / "mocap", tmp_path / "lib", engine)
+    assert library.root() == (tmp_path / "mocap").resolve()
+    assert [i.source for i in library.items] == ["short.bvh", "takes/long take.bvh", "takes/long take.bvh"]
+    same = index_bvh_folder(tmp_path / "mocap", tmp_path / "lib", engine, mode="add")
+    assert same.ids == library.ids and same.manifest["generation"] == library.manifest["generation"]
+    write_bvh(tmp_path / "mocap" / "takes" / "new.bvh", random_motion("t2m", 40, seed=3), position_channels="root")
+    stages = []
+    grown = index_bvh_folder(tmp_path / "mocap" / "takes", tmp_path / "lib", engine, mode="add",
+                             progress=lambda done, total, stage: stages.append(stage))
+    assert grown.ids == library.ids + ["new"] and grown.item("new").source == "takes/new.bvh"
+    assert "reading" in stages and "embedding" in stages
+    (tmp_path / "elsewhere").mkdir()
+    write_bvh(tmp_path / "elsewhere" / "x.bvh", random_motion("t2m", 40, seed=4), position_channels="root")
+    with pytest.raises(LibraryError, match="outside library 'lib''s indexed root"):
+        index_bvh_folder(tmp_path / "elsewhere", tmp_path / "lib", engine, mode="add")
+
+    def cancel(done, total, stage):
+        if stage == "embedding":
+            raise IndexingCancelled()
+
+    with pytest.raises(IndexingCancelled):
+        index_bvh_folder(tmp_path / "elsewhere", tmp_path / "lib", engine, mode="replace", progress=cancel)
+    assert Library.open(tmp_path / "lib").ids == grown.ids  # nothing of the cancelled run was written
+    replaced = index_bvh_folder(tmp_path / "elsewhere", tmp_path / "lib", engine, mode="replace")
+    assert replaced.ids == ["x"] and replaced.root() == (tmp_path / "elsewhere").resolve()
+    posted = create_library(tmp_path / "posted", engine, [])  # no root yet: the folder becomes it
+    assert index_bvh_folder(tmp_path / "elsewhere", tmp_path / "posted", engine, mode="add").ids == ["x"]
+
+
+def test_indexing_a_folder_too_large_to_be_a_folder_of_takes_stops_at_once(tmp_path, monkeypatch):
+    import backend.library as library_module
+    from backend.library import bvh_items
+
+    _write_bvh_folder(tmp_path / "mocap")
+    monkeypatch.setattr(library_module, "MAX_SCANNED_FILES", 3)
+    with pytest.raises(LibraryError, match="holds more than 3 files and folders; choose the folder"):
+        bvh_items(tmp_path / "mocap")

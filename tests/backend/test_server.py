@@ -246,17 +246,22 @@ def test_coordinates_past_any_motion_are_422(service):
 
 
 def test_a_body_of_many_wrong_values_gets_a_short_answer(service):
+    """A field's check stops at its first bad value: one problem per field, however many there are."""
     client, _, _ = service
-    joints = [[["x", "y", "z"]] * 22] * 150  # 9,900 wrong numbers
-    raw = json.dumps({"joints": joints, "library": "clips"}).encode()
+    joints = [[[None, True, False]] * 22] * 150  # 9,900 wrong numbers
+    raw = json.dumps({"joints": joints, "library": "clips", "k": "many", "extra": 1}).encode()
     request = urllib.request.Request(client.base + "/v1/search", data=raw, headers={
         "Content-Type": "application/json", "Authorization": f"Bearer {client.token}"})
     with pytest.raises(urllib.error.HTTPError) as caught:
         urllib.request.urlopen(request, timeout=60)
     text = caught.value.read()
-    assert caught.value.code == 422 and len(text) < 20_000, len(text)
+    assert caught.value.code == 422 and len(text) < 2_000, len(text)
     answer = json.loads(text)
-    assert answer["errors"] == 9900 and len(answer["detail"]) == 20 and "9880 more errors" in answer["error"]
+    assert answer["errors"] == 1 and [e["loc"] for e in answer["detail"]] == [["body", "extra"]], answer
+    raw = json.dumps({"joints": joints, "library": "clips", "k": "many"}).encode()
+    status, answer = client.call("/v1/search", raw=raw)
+    assert status == 422 and answer["errors"] == 2 and len(answer["detail"]) == 2, answer
+    assert "joints: must be numbers; frame 0 holds null" in answer["error"] and "k:" in answer["error"], answer
 
 
 @pytest.mark.parametrize("path,body", [("/v1/search", {"text": "a", "library": "clips", "kk": 5}),
@@ -442,9 +447,13 @@ def test_ranked_generation_returns_the_matches_best_first(generation_service):
     assert status == 200 and all("match" not in s for s in body["samples"])
     status, body = client.call("/v1/generate", {"text": "a person walks", "rank": "maybe"})
     assert status == 422 and "rank" in body["error"]
-    for field, value in (("samples", True), ("seconds", True), ("guidance", True), ("frames", 40.0)):
+    for field, value in (("samples", True), ("seconds", True), ("guidance", True), ("frames", 40.5), ("frames", "40"),
+                         ("seed", False)):
         status, body = client.call("/v1/generate", {"text": "a person walks", field: value})
         assert status == 422 and field in body["error"], (field, body)
+    # an integer written 40.0 is an integer, as JSON Schema (and so the OpenAPI document) has it
+    status, body = client.call("/v1/generate", {"text": "a person walks", "frames": 40.0, "samples": 1.0})
+    assert status == 200 and body["frames"] == 40 and len(body["samples"]) == 1, body
 
 
 def _decoded(sample: dict) -> np.ndarray:
@@ -672,14 +681,16 @@ CAPTION_BAD = [
     ({"joints": _joints(30), "features": [[0.0] * 263] * 8}, "body", "exactly one"),
     ({"joints": [[[0, 0, 0]] * 21] * 30}, "joints", "22"),
     ({"joints": _joints(197)}, "joints", "196"),
-    ({"joints": _joints(3)}, "joints", "at least 4 feature frames"),
+    ({"joints": _joints(3)}, "joints", "at least 5 frames (4 motion frames"),
     ({"joints": [_joints(30)] * 17}, "joints", "1 to 16 motions"),
-    ({"joints": [_joints(30), [[[0, 0, 0]] * 22]]}, "joints", "motion 1: needs at least 2 frames"),
+    ({"joints": [_joints(30), [[[0, 0, 0]] * 22]]}, "joints", "motion 1: needs at least 5 frames"),
     ({"features": [[0.0] * 10] * 20}, "features", "(T, 263)"),
     ({"features": [[0.0] * 263, [0.0] * 262]}, "features", "frame 1 has 262"),
     ({"features": [[0.0] * 263] * 197}, "features", "196"),
-    ({"features": [[[]]]}, "features", "motion of numbers"),  # found by the fuzzer: a 500 before
-    ({"joints": [[[[]]]]}, "joints", "at least 2 frames"),
+    ({"features": [[[]]]}, "features", "must be numbers; frame 0 holds a list"),  # found by the fuzzer: a 500 once
+    ({"joints": [[[[]]]]}, "joints", "frame 0 is not 22 x 3"),
+    ({"joints": [[[True, 0, 0]] * 22] * 30}, "joints", "frame 0 holds true"),
+    ({"joints": "nope"}, "joints", "a motion (a list of frames) or a list of motions; got a string"),
     ({"joints": _joints(30), "beams": 0}, "beams", "greater"),
     ({"joints": _joints(30), "beams": 9}, "beams", "8"),
     ({"joints": _joints(30), "max_new_tokens": 65}, "max_new_tokens", "64"),

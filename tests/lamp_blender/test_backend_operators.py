@@ -365,3 +365,128 @@ def test_opening_a_file_cancels_the_request_in_flight(bpy, backend_session):
         os.kill(pid, signal.SIGCONT)
         SESSION.job = None
     job.wait(60)
+
+
+# -- a folder of BVH files into a library (issue #36 item 7) -------------------------------------------------
+def _bvh_folder(folder, frames=(60, 40)):
+    from backend.motion.bvh import write_bvh
+    from backend.motion.synthetic import random_motion
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for index, count in enumerate(frames):
+        write_bvh(folder / f"take{index}.bvh", random_motion("t2m", count, seed=index), position_channels="root")
+    return folder
+
+
+def test_add_a_bvh_folder_to_a_library_then_find_its_takes(bpy, backend_session, tmp_path, monkeypatch):
+    folder = _bvh_folder(tmp_path / "mocap")
+    settings = bpy.context.scene.lamp
+    settings.library = "bvh_takes"
+    states = []
+    from lamp_blender.client import BackendClient
+
+    original = BackendClient.index_bvh_folder
+
+    def recording(self, library, folder, progress=None, **kwargs):
+        return original(self, library, folder, progress=lambda s: (states.append(s), progress(s)), **kwargs)
+
+    monkeypatch.setattr(BackendClient, "index_bvh_folder", recording)
+    before = _snapshot(bpy)
+    assert bpy.ops.lamp.add_bvh_folder(directory=str(folder)) == {"FINISHED"}
+    assert _snapshot(bpy) == before  # the file is not touched: the takes go to the backend's library
+    assert states[-1]["status"] == "done" and states[-1]["added"] == 2
+    assert "bvh_takes" in backend_session.client.libraries()
+    settings.search_text, settings.k = "a person walks", 5
+    assert bpy.ops.lamp.search() == {"FINISHED"}
+    assert {h.motion_id for h in settings.hits} == {"take0", "take1"}
+    settings.hit_index = [h.motion_id for h in settings.hits].index("take1")
+    assert bpy.ops.lamp.apply_hit() == {"FINISHED"}  # a take of the folder onto an armature, read in place
+    assert bpy.context.active_object.animation_data.action.name == "take1"
+    # again: nothing new in the folder, nothing added
+    assert bpy.ops.lamp.add_bvh_folder(directory=str(folder)) == {"FINISHED"}
+    assert states[-1]["added"] == 0 and states[-1]["count"] == 2
+
+
+def test_a_bvh_of_an_unknown_skeleton_is_reported_naming_the_file_and_the_joints_it_lacks(bpy, backend_session,
+                                                                                         tmp_path):
+    folder = _bvh_folder(tmp_path / "odd")
+    (folder / "take1.bvh").write_text((folder / "take1.bvh").read_text().replace("L_Elbow", "ElbowOfSorts"))
+    bpy.context.scene.lamp.library = "odd_takes"
+    with pytest.raises(RuntimeError, match=r"take1\.bvh: matches no known skeleton: .*t2m lacks L_Elbow"):
+        bpy.ops.lamp.add_bvh_folder(directory=str(folder))
+    assert "odd_takes" not in backend_session.client.libraries()
+
+
+def test_the_bvh_folder_operator_needs_a_library_and_an_existing_folder(bpy, backend_session, tmp_path):
+    settings = bpy.context.scene.lamp
+    settings.library = "  "
+    with pytest.raises(RuntimeError, match="no library named"):
+        bpy.ops.lamp.add_bvh_folder(directory=str(tmp_path))
+    settings.library = "x"
+    with pytest.raises(RuntimeError, match="does not exist"):
+        bpy.ops.lamp.add_bvh_folder(directory=str(tmp_path / "nowhere"))
+    with pytest.raises(RuntimeError, match="no folder chosen"):
+        bpy.ops.lamp.add_bvh_folder(directory="")
+    with pytest.raises(RuntimeError, match=r"no \.bvh files found"):
+        bpy.ops.lamp.add_bvh_folder(directory=str(tmp_path))
+
+
+def test_cancelling_the_bvh_folder_job_cancels_the_backends_indexing(bpy, backend_session, tmp_path):
+    from lamp_blender.jobs import Job, JobState
+
+    folder = _bvh_folder(tmp_path / "many", frames=tuple([196] * 24))
+    job = Job(lambda job: backend_session.call(
+        lambda client: client.index_bvh_folder("cancelled_takes", str(folder), cancelled=lambda: job.cancelled)),
+        "Indexing").start()
+    job.cancel()
+    job.wait(120)
+    assert job.poll() is JobState.CANCELLED and not job.worker_alive
+    state = backend_session.client.bvh_folder_state("cancelled_takes")
+    assert state["status"] == "cancelled", state  # cancelled before its first poll: the backend had not finished
+    assert "cancelled_takes" not in backend_session.client.libraries()
+
+
+def test_the_motion_library_panel_has_the_bvh_folder_button(bpy):
+    from types import SimpleNamespace
+
+    from lamp_blender import panel
+
+    class Layout:
+        def __init__(self):
+            self.operators = []
+
+        def operator(self, name, **kwargs):
+            self.operators.append(name)
+            return self
+
+        def __getattr__(self, name):
+            return lambda *args, **kwargs: self
+
+    layout = Layout()
+    panel.LAMP_PT_library.draw(SimpleNamespace(layout=layout), bpy.context)
+    assert layout.operators.index("lamp.add_to_library") < layout.operators.index("lamp.add_bvh_folder")
+
+
+# -- the add-on's keep ranges against the service's contract (issue #37 item 7) -------------------------------
+@pytest.mark.parametrize("frames", [10, 41, 120, 196, 300])
+def test_continue_and_inbetween_send_keep_ranges_the_service_documents_and_accepts(backend_session, frames):
+    """The contract: ranges [start, end) within the input's first T - 1 frames ([[0, T - 1]] continues
+    a T-frame input; an end of T is refused)."""
+    from lamp_blender import motion_edit
+
+    rng = np.random.default_rng(frames)
+    joints = np.cumsum(rng.normal(0, 0.01, size=(frames, 22, 3)), axis=0) + np.linspace(0, 1.5, 22)[None, :, None]
+    document = backend_session.client.request("GET", "/openapi.json")
+    keep_schema = document["components"]["schemas"]["InpaintRequest"]["properties"]["keep"]
+    assert "[[0, T - 1]] continues" in keep_schema["description"]
+    plans = [motion_edit.plan_continuation(joints, 40)]
+    if frames <= 196 and frames > 12:
+        plans.append(motion_edit.plan_inbetween(joints, 4, min(frames - 7, 30)))
+    for plan in plans:
+        length = len(plan.context)
+        for start, end in plan.keep:
+            assert 0 <= start < end <= length - 1 and end <= keep_schema["items"]["items"]["maximum"], (plan.keep, length)
+        answer = backend_session.client.inpaint("a person walks", plan.context, plan.keep, frames=plan.frames)
+        assert np.asarray(answer["samples"][0]["joints"]).shape == (plan.frames, 22, 3)
+    with pytest.raises(Exception, match="T - 1"):  # the end the old description promised is refused, saying why
+        backend_session.client.inpaint("a person walks", joints[:30], [(0, 30)], frames=60)

@@ -117,3 +117,48 @@ def test_generate_and_inpaint_always_say_whether_to_lock_the_feet(monkeypatch):
     backend.inpaint("a person walks", [[[0.0, 0.0, 0.0]] * 22] * 8, [(0, 4)], foot_lock=False)
     assert [(path, body["foot_lock"]) for path, body in sent] == [
         ("/generate", True), ("/generate", False), ("/inpaint", True), ("/inpaint", False)]
+
+
+def test_library_adds_go_in_batches_the_backend_takes_and_a_lost_answer_is_sent_again(monkeypatch):
+    sent, lost = [], [True]
+
+    def request(self, method, path, body=None, timeout=None):
+        sent.append((method, path, [m["id"] for m in body["motions"]]))
+        if len(sent) == 2 and lost[0]:  # the second batch is committed, but its answer never comes
+            lost[0] = False
+            raise client.BackendUnreachable("the backend stopped answering during /libraries/x/motions")
+        return {"name": "x", "count": sum(len(ids) for _, _, ids in sent)}
+
+    monkeypatch.setattr(client.BackendClient, "request", request)
+    monkeypatch.setattr(client.time, "sleep", lambda seconds: None)
+    motions = [{"id": f"m{i}", "joints": [[[0.0, 0.0, 0.0]] * 22] * 5, "captions": [], "tags": []} for i in range(40)]
+    client.BackendClient(port=1, token="t").add_motions("x", motions)
+    assert [len(ids) for _, _, ids in sent] == [16, 16, 16, 8]  # the second batch twice: the backend accepts it
+    assert sent[1][2] == sent[2][2] and all(path == "/libraries/x/motions" for _, path, _ in sent)
+
+
+def test_indexing_a_bvh_folder_polls_reports_and_cancels(monkeypatch):
+    states = iter([{"status": "running", "stage": "reading", "done": 0, "total": 3},
+                   {"status": "running", "stage": "captioning", "done": 1, "total": 3},
+                   {"status": "done", "stage": "done", "done": 3, "total": 3, "count": 3, "added": 3}])
+    calls = []
+
+    def request(self, method, path, body=None, timeout=None):
+        calls.append((method, path, body))
+        if method == "DELETE":
+            return {"status": "cancelled"}
+        return next(states)
+
+    monkeypatch.setattr(client.BackendClient, "request", request)
+    monkeypatch.setattr(client.time, "sleep", lambda seconds: None)
+    backend, seen = client.BackendClient(port=1, token="t"), []
+    assert backend.index_bvh_folder("lib", "/takes", progress=seen.append)["added"] == 3
+    assert calls[0] == ("POST", "/libraries/lib/bvh", {"folder": "/takes", "replace": False})
+    assert [s["stage"] for s in seen] == ["reading", "captioning", "done"]
+    states = iter([{"status": "running", "stage": "reading", "done": 0, "total": 3}])
+    calls.clear()
+    assert backend.index_bvh_folder("lib", "/takes", cancelled=lambda: True)["status"] == "cancelled"
+    assert [c[0] for c in calls] == ["POST", "DELETE"]
+    states = iter([{"status": "failed", "error": "/takes/a.bvh: matches no known skeleton: t2m lacks L_Elbow"}])
+    with pytest.raises(client.BackendError, match=r"a\.bvh: matches no known skeleton: t2m lacks L_Elbow"):
+        backend.index_bvh_folder("lib", "/takes")

@@ -134,3 +134,105 @@ def test_generate_in_the_ui_polls_a_job_and_cancel_drops_it(tiny_backend_files, 
     assert result["invoke_cancel"] == ["RUNNING_MODAL"] and result["cancel"] == ["FINISHED"]
     assert result["actions_after_cancel"] == result["actions"]
     assert "Traceback" not in completed.stderr and "Traceback" not in completed.stdout, completed.stderr[-3000:]
+
+
+BVH_UI_SCRIPT = r"""
+import json, sys
+import bpy
+settings = json.loads(sys.argv[sys.argv.index("--") + 1])
+sys.path.insert(0, settings["repo"])
+import lamp_blender
+from lamp_blender.backend_process import BackendConfig
+from lamp_blender.session import SESSION
+lamp_blender.register()
+SESSION.configure(BackendConfig(python=settings["python"], bundle=settings["bundle"], checkout=settings["repo"],
+                                library_root=settings["libraries"]))
+result = {"polls": 0, "progress": []}
+
+def guarded(function):  # a timer that fails ends Blender with the error, instead of leaving it running
+    def call(*args):
+        try:
+            return function(*args)
+        except Exception as error:
+            import traceback
+            result["error"] = traceback.format_exc()
+            finish()
+            return None
+    return call
+
+def override():
+    window = bpy.context.window_manager.windows[0]
+    area = next(a for a in window.screen.areas if a.type == "VIEW_3D")
+    return dict(window=window, area=area, region=next(r for r in area.regions if r.type == "WINDOW"))
+
+def finish():
+    with open(settings["out"], "w") as stream:
+        json.dump(result, stream)
+    SESSION.shutdown()
+    bpy.ops.wm.quit_blender()
+
+@guarded
+def start():
+    bpy.context.scene.lamp.library = "ui_takes"
+    areas_before = sum(len(w.screen.areas) for w in bpy.context.window_manager.windows)
+    with bpy.context.temp_override(**override()):
+        result["invoke"] = sorted(bpy.ops.lamp.add_bvh_folder("INVOKE_DEFAULT"))
+    bpy.app.timers.register(lambda: browser(areas_before), first_interval=0.5)
+
+@guarded
+def browser(areas_before):
+    windows = bpy.context.window_manager.windows
+    result["file_browser"] = any(a.type == "FILE_BROWSER" for w in windows for a in w.screen.areas)
+    for window in list(windows)[1:]:  # close the browser: the chosen folder comes in the next call
+        with bpy.context.temp_override(window=window):
+            bpy.ops.wm.window_close()
+    with bpy.context.temp_override(**override()):
+        result["execute"] = sorted(bpy.ops.lamp.add_bvh_folder("EXEC_DEFAULT", directory=settings["folder"]))
+    result["busy_after_execute"] = SESSION.busy
+    bpy.app.timers.register(wait, first_interval=0.1)
+    return None
+
+@guarded
+def wait():
+    if SESSION.busy:
+        result["polls"] += 1
+        result["progress"].append(SESSION.job.status_line())
+        return 0.1
+    if result.setdefault("ticks_after_job", 0) < 5:  # the modal operator reports at its next timer tick
+        result["ticks_after_job"] += 1
+        return 0.1
+    result["libraries"] = SESSION.process.client.libraries()
+    result["hits"] = sorted(h["id"] for h in SESSION.process.client.search("ui_takes", text="a person walks")["hits"])
+    finish()
+    return None
+
+bpy.app.timers.register(start, first_interval=1.0)
+"""
+
+
+def test_the_bvh_folder_operator_opens_a_folder_browser_and_indexes_without_blocking(tiny_backend_files, tmp_path):
+    from backend.motion.bvh import write_bvh
+    from backend.motion.synthetic import random_motion
+
+    bundle, _ = tiny_backend_files
+    folder = tmp_path / "mocap"
+    folder.mkdir()
+    for index in range(3):
+        write_bvh(folder / f"take{index}.bvh", random_motion("t2m", 196, seed=index), position_channels="root")
+    script = tmp_path / "bvh_ui.py"
+    script.write_text(BVH_UI_SCRIPT)
+    out = tmp_path / "result.json"
+    settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle), "out": str(out),
+                "folder": str(folder), "libraries": str(tmp_path / "libraries")}
+    completed = subprocess.run(
+        ["xvfb-run", "-a", "-s", "-screen 0 1280x800x24", "blender", "--factory-startup", "--python-exit-code", "1",
+         "--python", str(script), "--", json.dumps(settings)],
+        capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert out.is_file(), completed.stdout[-3000:] + completed.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert "error" not in result, result.get("error")
+    assert result["invoke"] == ["RUNNING_MODAL"] and result["file_browser"], result
+    assert result["execute"] == ["RUNNING_MODAL"] and result["busy_after_execute"], result  # returns at once
+    assert result["polls"] >= 1 and any("Indexing BVH folder" in line for line in result["progress"]), result
+    assert "ui_takes" in result["libraries"] and result["hits"] == ["take0", "take1", "take2"], result
+    assert "Traceback" not in completed.stderr and "Traceback" not in completed.stdout, completed.stderr[-3000:]
