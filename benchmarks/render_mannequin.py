@@ -1,4 +1,4 @@
-"""Renders of lamp_blender's mannequin mid-walk and mid-wave, for the README and docs/.
+"""Renders of lamp_blender's mannequin mid-walk and mid-wave, for docs/blender.md.
 
     .venv/bin/python benchmarks/render_mannequin.py [--walk walk.npy] [--wave wave.npy] [--out docs]
         [--size 640x800] [--engine workbench|eevee]

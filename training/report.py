@@ -23,7 +23,7 @@ ABLATION_FILE = "ablation_t2m.json"
 GUIDANCE_FILE = "t2m_guidance.json"  # `python -m training guidance --json WORK/eval/t2m_guidance.json`
 LAMP_ABLATION_FILE = "ablation_lamp.json"  # `python -m training ablation lamp`, the same way
 BENCHMARKS_FILE = "benchmarks.json"  # `benchmarks/run_all.py --json`, the same way
-# The paper's figures (HumanML3D test set) printed beside ours for scale: FACTS.md §1.
+# The paper's figures (HumanML3D test set) printed beside ours for scale (docs/facts.md).
 PAPER_T2M = {"top1": 0.557, "top2": 0.751, "top3": 0.843, "fid": 0.032, "mm_dist": 2.759, "diversity": 9.571}
 PAPER_GT = {"top1": 0.511, "top2": 0.703, "top3": 0.797, "mm_dist": 2.974, "diversity": 9.503}
 PAPER_RETRIEVAL = {"t2m": [67.18, 81.9, 87.04, 92.0, 95.73], "m2t": [68.02, 82.1, 87.5, 92.2, 96.9]}

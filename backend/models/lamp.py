@@ -19,7 +19,7 @@ sequence [queries; text] (True = may attend), so the four objectives of the pape
 
 The layers are our own modules with the BERT checkpoint's weights copied in, so that every mask is a
 real boolean mask under our control (transformers' cross-attention BERT puts cross-attention in every
-layer and forces causal self-attention, see FACTS.md §6). Word embeddings are frozen by default, and
+layer and forces causal self-attention, see docs/facts.md). Word embeddings are frozen by default, and
 the LM head is tied to them, so a bundle can reference them from the BERT folder instead of storing
 them.
 

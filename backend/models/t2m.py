@@ -26,7 +26,7 @@ Attention is a real boolean mask (True = may attend), built by `attention_mask`:
 - a code position sees the prefix and the real (non-[PAD]) code positions: all of them
   ("bidirectional") or only itself and earlier ones ("causal", the paper's decoder-only eq. 3);
 - [PAD] positions are never attended to. (The official code's "causal mask" is a float tril of ones
-  added to the logits, which masks nothing: FACTS.md §2.)
+  added to the logits, which masks nothing; docs/facts.md lists its other mistakes.)
 Training is causal by default; inference takes either mode (`T2MConfig.inference_attention`).
 
 Training (`masked_token_loss`): t ~ U(0, 1), n_mask = max(1, round(n cos(pi t / 2))) of a clip's n

@@ -1,4 +1,4 @@
-"""`python -m backend generate` and `caption` on a tiny random bundle: the DESIGN.md shapes, BVH
+"""`python -m backend generate` and `caption` on a tiny random bundle: the docs/design.md shapes, BVH
 files, seeds that reproduce the engine's samples, captions that are the engine's, `bundle --m2t`,
 and one-line errors with exit code 2."""
 

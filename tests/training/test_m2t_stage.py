@@ -1,7 +1,7 @@
 """Stage 4 end to end on a tiny embedded corpus, a tiny random LaMP run and a tiny random Llama: the
 loss falls, only the projections and the LoRA adapter are saved, the run records what it builds on,
 a run loads back and captions deterministically, resume continues, and `eval m2t` writes the
-DESIGN.md keys for the beam, greedy and ground-truth rows with the family/side check."""
+docs/design.md §8 keys for the beam, greedy and ground-truth rows with the family/side check."""
 
 from __future__ import annotations
 

@@ -617,7 +617,7 @@ def test_crop_codes_encode_each_crop_once_and_give_the_encoders_codes(stage):
 
 def test_eval_takes_a_bundle_for_every_stage(stage, tmp_path, capsys):
     """`eval {vq,retrieval,t2m} --bundle DIR`: the bundle's stages as users run them, without the
-    runs it was written from (DESIGN.md section 2)."""
+    runs it was written from (docs/design.md §8)."""
     from backend.bundle import write_bundle
     from training.cli.main import main
 

@@ -1,7 +1,7 @@
 """`python -m training eval <target>`: evaluate a trained stage and print a markdown table.
 
 Each target is one small function registered in TARGETS; `--json FILE` writes its figures
-(DESIGN.md §2 names the keys). Targets: vq (retrieval, t2m and m2t join as their stages land).
+(docs/design.md §8 names the keys). Targets: vq (retrieval, t2m and m2t join as their stages land).
 """
 
 from __future__ import annotations

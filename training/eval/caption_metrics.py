@@ -1,4 +1,4 @@
-"""Captioning metrics (paper Table 4; FACTS.md §4) and the LaMP-M2T evaluation.
+"""Captioning metrics (paper Table 4; protocol in docs/facts.md) and the LaMP-M2T evaluation.
 
 Scorers (well-kept libraries, not our own):
     corpus_scores(candidates, references) -> {bleu1, bleu4, rougeL, cider, tokenizer}
@@ -412,7 +412,7 @@ def read_key_actions(data_dir: str | Path) -> dict[str, list[dict]] | None:
 
 @dataclass
 class LampBertScore:
-    """LaMP-BertScore (paper Table 1, FACTS.md §4) of a batch of motions: per motion the F1 x 100 of
+    """LaMP-BertScore (paper Table 1, docs/facts.md) of a batch of motions: per motion the F1 x 100 of
     its greedy caption against its best reference (NaN where every reference is empty), and the
     captions."""
 

@@ -1,4 +1,4 @@
-"""Text-to-motion evaluation (MoMask's protocol, FACTS.md §4) with LaMP as the evaluator.
+"""Text-to-motion evaluation (MoMask's protocol, docs/facts.md) with LaMP as the evaluator.
 
 Metric functions (numpy, on evaluator embeddings; a row is one item):
     r_precision(text (n, D), motion (n, D), batch=32) -> {top1, top2, top3, mm_dist}

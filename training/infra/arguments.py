@@ -1,4 +1,4 @@
-"""The command-line arguments every trainer shares (DESIGN.md §2)."""
+"""The command-line arguments every trainer shares (docs/design.md §8)."""
 
 from __future__ import annotations
 

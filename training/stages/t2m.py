@@ -82,7 +82,7 @@ class T2MPreset:
     compositions: int = 0  # synthetic two-clip compositions added to train (training.data.compose)
     # Copies of train clips played faster or slower (training.data.tempo), so a count cannot be read
     # off the length. Off: with 1,600 of them held-out singles fell 52% -> 38% and compositions
-    # 49% -> 45% of the caption checks (3 seeds; README, "Retimed copies").
+    # 49% -> 45% of the caption checks (3 seeds; docs/experiments.md, "Retimed copies").
     retimed: int = 0
     max_tempo_change: float = 0.25  # a copy plays at 1 / 1.25 to 1.25 times the clip's speed
 
