@@ -24,6 +24,8 @@ Layout (format version 1):
           the base LLM is referenced by the manifest's stages.m2t.llm (package name + version for the
           packaged SmolLM2, else a path) with its SHA-256 (of the file, or of a folder's files), never
           copied. The m2t run must have been trained on this bundle's LaMP weights.
+    evaluation/  (optional) the pipeline's evaluations and calibration.json, the warning thresholds
+          (backend.calibration): not covered by the bundle hash, rewritten after the models are
 
 The writer reads training run directories as plain files (config.json, model.safetensors or
 best.safetensors, mean.npy / std.npy), so the backend never imports training. Only safetensors

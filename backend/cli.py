@@ -74,6 +74,9 @@ def cmd_search(args) -> int:
     hits = open_library(args.library, engine).search_text(engine, args.text, k=args.k)
     for rank, hit in enumerate(hits, 1):
         print(f"{rank:3d}  {hit.score:+.4f}  {hit.id}  {hit.caption}")
+    threshold = engine.calibration.search_threshold
+    if threshold is not None and (not hits or hits[0].score < threshold):
+        print(f"no close match: the best score is below the bundle's calibrated {threshold:+.4f}", file=sys.stderr)
     return 0
 
 
@@ -98,6 +101,10 @@ def cmd_generate(args) -> int:
 
     from backend.files import atomic_save_npy
 
+    if args.path is not None:
+        return _generate_path(args)
+    if args.sequence is not None or args.text is None:
+        return _generate_sequence(args)
     if not args.text.strip():
         raise UserError("TEXT is empty")
     problem = text_problem(args.text)
@@ -113,14 +120,19 @@ def cmd_generate(args) -> int:
             _check_writable(option, target)
     engine = _engine(args.bundle, args.precision)
     engine.require_stage("t2m")
+    from backend.held_generation import generate_held
+
     try:
-        generation = engine.generate([args.text], seconds=args.seconds, frames=args.frames, seed=args.seed,
-                                     guidance=args.guidance, iterations=args.iterations, samples=args.samples,
-                                     rank=args.rank, foot_lock=not args.no_foot_lock)[0]
+        held = generate_held(engine, args.text, seconds=args.seconds, frames=args.frames, seed=args.seed,
+                             guidance=args.guidance, iterations=args.iterations, samples=args.samples,
+                             rank=args.rank, foot_lock=not args.no_foot_lock)
     except ValueError as error:
         raise UserError(str(error)) from None
     finally:
         engine.close()
+    generation, count_hold = held.generation, held.summary()
+    if count_hold is not None and count_hold["held"]:
+        print(f"count held: {count_hold['reason']}", file=sys.stderr)
     joints = generation.joints()
     atomic_save_npy(out, joints[0] if args.samples == 1 else joints)
     written = [str(out)]
@@ -134,9 +146,145 @@ def cmd_generate(args) -> int:
             written.append(str(target))
     print(json.dumps({"files": written, "shape": list(np.shape(joints[0] if args.samples == 1 else joints)),
                       "frames": generation.frames, "fps": engine.bundle.fps, "seeds": [s.seed for s in generation.samples],
-                      **({"matches": [round(s.match, 6) for s in generation.samples]} if args.rank else {}),
+                      "matches": [round(s.match, 6) for s in generation.samples],
+                      "match_threshold": engine.calibration.match_threshold,
                       "guidance": generation.guidance, "iterations": generation.iterations,
-                      "foot_lock": generation.foot_lock, "precision": engine.precision}))
+                      "foot_lock": generation.foot_lock, "precision": engine.precision, "count_hold": count_hold}))
+    _warn_low_matches(generation.samples, engine.calibration.match_threshold)
+    return 0
+
+
+def _warn_low_matches(samples, threshold: float | None) -> None:
+    """One line on stderr per sample whose LaMP match is below the bundle's calibrated threshold."""
+    from backend.calibration import UNKNOWN_WARNING, is_low
+
+    for i, sample in enumerate(samples):
+        if is_low(sample.match, threshold):
+            print(f"warning: sample {i} (seed {sample.seed}): LaMP's match {sample.match:.3f} is below the bundle's "
+                  f"calibrated {threshold:.3f}: {UNKNOWN_WARNING}", file=sys.stderr)
+
+
+def _generate_sequence(args) -> int:
+    """--sequence FILE: one continuous motion of the file's segments (`backend.sequence`), written as
+    a single sample is: joints float32 (T, J, 3) and optional BVH; progress per segment on stderr."""
+    from backend.files import atomic_save_npy
+    from backend.sequence import SequenceError, generate_sequence, read_sequence_file
+
+    if args.sequence is None:
+        raise UserError("give TEXT, or --sequence FILE (one `seconds<TAB>prompt` a line)")
+    if args.text is not None:
+        raise UserError("give TEXT or --sequence FILE, not both")
+    for option, given in (("--seconds", args.seconds is not None), ("--frames", args.frames is not None),
+                          ("--samples", args.samples != 1), ("--rank", args.rank)):
+        if given:
+            raise UserError(f"{option} does not apply to --sequence: each line gives its segment's seconds, and a "
+                            "sequence is one motion")
+    path = Path(args.sequence)
+    try:
+        segments = read_sequence_file(path.read_text(encoding="utf-8"))
+    except OSError as error:
+        raise UserError(f"--sequence {path}: {error.strerror or error}") from None
+    except (UnicodeDecodeError, SequenceError) as error:
+        raise UserError(f"--sequence {path}: {error}") from None
+    out = Path(args.out)
+    if out.suffix != ".npy":
+        raise UserError(f"--out must name a .npy file; got {out}")
+    for option, target in (("--out", out), ("--bvh", Path(args.bvh) if args.bvh else None)):
+        if target is not None:  # before generating: a long run must not end in a write that cannot happen
+            _check_writable(option, target)
+    engine = _engine(args.bundle, args.precision)
+    engine.require_stage("t2m")
+
+    def progress(done: int, total: int) -> None:
+        print(f"segment {done} of {total} made", file=sys.stderr, flush=True)
+
+    try:
+        defaults = engine.generation_defaults()
+        result = generate_sequence(engine, segments, seed=args.seed, guidance=args.guidance,
+                                   iterations=args.iterations, foot_lock=not args.no_foot_lock, progress=progress)
+    except ValueError as error:  # SequenceError names the segment
+        raise UserError(f"--sequence {path}: {error}") from None
+    finally:
+        engine.close()
+    atomic_save_npy(out, result.joints)
+    written = [str(out)]
+    if args.bvh:
+        from backend.motion.bvh import write_bvh
+
+        write_bvh(Path(args.bvh), result.joints, skeleton=engine.bundle.skeleton, fps=engine.bundle.fps)
+        written.append(str(args.bvh))
+    print(json.dumps({"files": written, "shape": list(result.joints.shape), "frames": int(len(result.joints)),
+                      "fps": engine.bundle.fps, "seeds": [args.seed],
+                      "segments": [{k: s[k] for k in ("text", "seconds", "start", "end")} for s in result.segments],
+                      "guidance": defaults["guidance"] if args.guidance is None else args.guidance,
+                      "iterations": defaults["iterations"] if args.iterations is None else args.iterations,
+                      "foot_lock": not args.no_foot_lock, "precision": engine.precision}))
+    return 0
+
+
+def _generate_path(args) -> int:
+    """TEXT --path FILE: locomotion for TEXT along the file's polyline (`backend.follow_path`; one
+    `x z` or `x y z` a line, metres, Y up), written as a single sample is: joints float32 (T, J, 3)
+    and optional BVH; progress per step on stderr."""
+    from backend.files import atomic_save_npy
+    from backend.follow_path import generate_path_follow, read_path_file
+
+    if args.text is None:
+        raise UserError("--path FILE needs TEXT: the locomotion to make (\"a person walks\")")
+    for option, given in (("--sequence", args.sequence is not None), ("--seconds", args.seconds is not None),
+                          ("--frames", args.frames is not None), ("--samples", args.samples != 1),
+                          ("--rank", args.rank)):
+        if given:
+            raise UserError(f"{option} does not apply to --path: the path's length and the prompt's speed give the "
+                            "motion's length, and a path is one motion")
+    problem = text_problem(args.text)
+    if problem is not None:
+        raise UserError(f"TEXT {problem}")
+    path = Path(args.path)
+    try:
+        points = read_path_file(path.read_text(encoding="utf-8"))
+    except OSError as error:
+        raise UserError(f"--path {path}: {error.strerror or error}") from None
+    except (UnicodeDecodeError, ValueError) as error:
+        raise UserError(f"--path {path}: {error}") from None
+    out = Path(args.out)
+    if out.suffix != ".npy":
+        raise UserError(f"--out must name a .npy file; got {out}")
+    for option, target in (("--out", out), ("--bvh", Path(args.bvh) if args.bvh else None)):
+        if target is not None:  # before generating: a long run must not end in a write that cannot happen
+            _check_writable(option, target)
+    engine = _engine(args.bundle, args.precision)
+    engine.require_stage("t2m")
+
+    def progress(done: int, total: int) -> None:
+        print(f"step {done} of {total} made" + (" (the speed probe)" if done == 1 else ""), file=sys.stderr,
+              flush=True)
+
+    try:
+        defaults = engine.generation_defaults()
+        result = generate_path_follow(engine, args.text, points, seed=args.seed, guidance=args.guidance,
+                                      iterations=args.iterations, foot_lock=not args.no_foot_lock, progress=progress)
+    except ValueError as error:
+        raise UserError(f"--path {path}: {error}") from None
+    finally:
+        engine.close()
+    atomic_save_npy(out, result.joints)
+    written = [str(out)]
+    if args.bvh:
+        from backend.motion.bvh import write_bvh
+
+        write_bvh(Path(args.bvh), result.joints, skeleton=engine.bundle.skeleton, fps=engine.bundle.fps)
+        written.append(str(args.bvh))
+    if not result.reached_end:
+        print(f"warning: the motion ends {result.path_length - result.warp.travelled:.2f} m before the path does",
+              file=sys.stderr)
+    print(json.dumps({"files": written, "shape": list(result.joints.shape), "frames": int(len(result.joints)),
+                      "fps": engine.bundle.fps, "seeds": [args.seed], "path_length": round(result.path_length, 4),
+                      "speed": round(result.speed, 4), "seconds": round(result.seconds, 4),
+                      "reached_end": bool(result.reached_end),
+                      "guidance": defaults["guidance"] if args.guidance is None else args.guidance,
+                      "iterations": defaults["iterations"] if args.iterations is None else args.iterations,
+                      "foot_lock": not args.no_foot_lock, "precision": engine.precision}))
     return 0
 
 
@@ -242,17 +390,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("generate", help="text to motion (needs a t2m stage)",
-                       description="Write joints float32 (T, 22, 3) for one sample, (M, T, 22, 3) for --samples M.")
-    p.add_argument("text", metavar="TEXT")
+                       description="Write joints float32 (T, 22, 3) for one sample, (M, T, 22, 3) for --samples M; "
+                                   "with --sequence FILE instead of TEXT, one motion (T, 22, 3) of the file's "
+                                   "prompts in order.")
+    p.add_argument("text", metavar="TEXT", nargs="?", help="the prompt (or --sequence FILE)")
+    p.add_argument("--sequence", metavar="FILE",
+                   help="make one continuous motion of several prompts: a text file with one `seconds<TAB>prompt` "
+                        "a line (# starts a comment), up to 64 segments and 300 s in all")
+    p.add_argument("--path", metavar="FILE",
+                   help="make locomotion for TEXT (\"a person walks\") along a path: a text file with one `x z` or "
+                        "`x y z` a line (metres, the backend's frame: Y up; # starts a comment); the motion starts "
+                        "at the first point facing along the path and lasts as long as the path needs")
     length = p.add_mutually_exclusive_group()
-    length.add_argument("--seconds", type=float, help="length in seconds (rounded to 4 frames; at most 9.8)")
+    length.add_argument("--seconds", type=float, help="length in seconds (rounded to 4 frames; at most 9.8); "
+                                                      "longer than the prompt's estimated length, a count or an end "
+                                                      "in it is held (made at the estimate, then its end state)")
     length.add_argument("--frames", type=int, help="length in frames (a multiple of 4, at most 196)")
     p.add_argument("--seed", type=int, default=0, help="sample i uses seed + i (default 0)")
     p.add_argument("--guidance", type=float, help="eq. 4's alpha, 0 = purely conditional (default: the bundle's)")
     p.add_argument("--iterations", type=int, help="decoding iterations (default: the bundle's)")
     p.add_argument("--samples", type=int, default=1, help="number of motions (default 1)")
     p.add_argument("--rank", action="store_true",
-                   help="order the samples best first by LaMP's match to the text (printed as matches)")
+                   help="order the samples best first by LaMP's match to the text (printed as matches either "
+                        "way; a warning on stderr for each below the bundle's calibrated threshold)")
     p.add_argument("--no-foot-lock", action="store_true",
                    help="leave the feet as generated (default: planted feet are pinned where they landed); the "
                         "motion is fitted onto the bundle's skeleton either way")

@@ -178,14 +178,13 @@ def plan_count_hold(prompt: str, estimated_seconds: float, requested_seconds: fl
 
 def estimated_seconds(engine, prompt: str) -> float:
     """The length estimator's most probable length for the prompt, in seconds (what `generate`
-    makes when given no length)."""
-    from backend.generation import token_lengths
-
+    makes when given no length). ValueError when the bundle has no length estimator: there is no
+    estimate to hold a count at."""
     check_text(prompt, "prompt")
-    models = engine._generation_models()
-    with engine._lock:
-        tokens = token_lengths(models, [prompt], None)
-    return float(tokens[0]) * models.downsample / engine.bundle.fps
+    frames = engine.estimate_frames([prompt])
+    if frames is None:
+        raise ValueError("no length estimator in the bundle: a count cannot be held at the prompt's own length")
+    return frames[0] / float(engine.bundle.fps)
 
 
 def generate_count_hold(engine, prompt: str, seconds: float, *, seed: int = 0, guidance: float | None = None,

@@ -5,7 +5,9 @@
     engine.embed_motion([joints_or_features])    # (B, Q, D) normalised per-query float32
     engine.embed_motion([...], pooled=True)      # (B, D) normalised mean of those (what libraries store)
     engine.generate(["a person walks"], seconds=3, seed=0, samples=2)   # [Generation] per text
+    engine.calibration                           # the bundle's calibrated thresholds (backend.calibration)
     engine.generate(["a person walks"], seconds=3, foot_lock=False)     # fitted, feet not locked
+    engine.estimate_frames(["a person jumps twice"])  # [52]: the length estimator's frames per text
     engine.inpaint("a person sits down", joints, keep=[(0, 40)], frames=120)  # Generation
     engine.caption([joints_or_features], beams=1)   # [str] per motion (needs an m2t stage)
     engine.info()
@@ -14,6 +16,10 @@ Generation: each text gets `samples` samples with seeds seed, seed + 1, ...; a s
 the same alone or batched with others (its own generator; see backend.generation). With batching on
 (the default), generate calls arriving within a few milliseconds of each other with the same
 guidance and iterations are merged into one forward pass by a small queue (`GenerateBatcher`).
+
+Every sample carries `match`, LaMP's cosine of its pooled motion embedding with its prompt's
+embedding (one small LaMP pass per call); with `rank` the samples come best first by it. Below the
+bundle's calibrated `calibration.match_threshold` the model may not know the motion.
 
 Every generated or in-painted clip is finished by `backend.generation.finish_motion` before anyone
 sees it: fitted onto the bundle skeleton's bone lengths, its planted feet locked (`foot_lock=False`
@@ -80,7 +86,7 @@ class MotionSample:
     seed: int
     joints: np.ndarray  # (T, J, 3) float32 global positions, Y-up, metres (fitted, feet locked unless off)
     codes: np.ndarray  # (T / 4,) int64 the VQ code tokens it was decoded from
-    match: float | None = None  # LaMP's text-motion cosine to the prompt, when the samples were ranked
+    match: float | None = None  # LaMP's pooled text-motion cosine to the prompt (the engine always sets it)
     fit: dict | None = None  # how far the skeleton fit moved hands and feet (FitResult.summary(), metres)
     lock: dict | None = None  # the foot lock's summary (finish_motion); None when the lock was off
     skeleton: str = "t2m"
@@ -266,6 +272,10 @@ class Engine:
         self.batching = batching
         self._batch_window_s = batch_window_ms / 1000.0
         self._batcher: GenerateBatcher | None = None
+        from backend.calibration import read_calibration
+
+        # read once: a service keeps the thresholds it started with (a recalibration needs a restart)
+        self.calibration = read_calibration(self.bundle)
 
     # -- stages ---------------------------------------------------------------------------------
     def require_stage(self, name: str) -> None:
@@ -436,6 +446,19 @@ class Engine:
         self.require_stage("t2m")
         return self.bundle.generation_defaults()
 
+    def estimate_frames(self, texts: str | Sequence[str]) -> list[int] | None:
+        """The length estimator's most probable length per text, in frames (multiples of 4, at most
+        the model's 196): what `generate` makes when given no length. None when the bundle's t2m
+        stage has no length estimator."""
+        from backend.generation import token_lengths
+
+        texts = self._check_texts(texts)
+        models = self._generation_models()
+        if models.length_estimator is None:
+            return None
+        with self._lock:
+            return [int(n) for n in (token_lengths(models, texts, None) * models.downsample).tolist()]
+
     def _settings(self, guidance, iterations) -> tuple[float, int]:
         import math
 
@@ -488,8 +511,9 @@ class Engine:
                  samples: int = 1, rank: bool = False, foot_lock: bool = True) -> list[Generation]:
         """Per text `samples` motions (seeds seed, seed + 1, ...), each joints (T, J, 3) and features
         (T, F) float32. Length from `seconds` or `frames` (multiples of 4, at most 196), else
-        predicted per text. guidance (eq. 4's a) and iterations default to the bundle's. With `rank`
-        each text's samples come best first by LaMP's match to the text (`MotionSample.match`).
+        predicted per text. guidance (eq. 4's a) and iterations default to the bundle's. Every sample
+        gets LaMP's match to the text (`MotionSample.match`); with `rank` each text's samples come best
+        first by it.
         Each clip is fitted onto the bundle's skeleton and, with `foot_lock`, its planted feet
         locked (see the module docstring)."""
         from backend.generation import frames_from_request, to_clips
@@ -502,10 +526,9 @@ class Engine:
         models = self._generation_models()
         length = frames_from_request(seconds, frames, self.bundle.fps, models.downsample, models.max_frames)
         if length is None:
-            from backend.generation import token_lengths
-
-            with self._lock:
-                per_text = (token_lengths(models, texts, None) * models.downsample).tolist()
+            per_text = self.estimate_frames(texts)
+            if per_text is None:
+                raise ValueError("no length given and the model has no length estimator; give seconds or frames")
         else:
             per_text = [length] * len(texts)
         all_texts = [t for t in texts for _ in range(samples)]
@@ -524,16 +547,17 @@ class Engine:
                                                         lock=clips[r].lock, skeleton=self.bundle.skeleton)
                                            for r in rows],
                                   foot_lock=foot_lock))
-        return [self._ranked(generation) for generation in out] if rank else out
+        return [self._scored(generation, rank) for generation in out]
 
-    def _ranked(self, generation: Generation) -> Generation:
-        """The samples ordered by the cosine of LaMP's pooled motion embedding to the text's, best
-        first (ties keep seed order). On held-out prompts of the embedded corpus, LaMP's pick of 8
-        samples passes the caption checkers more often than the first sample (README, Stage 3)."""
+    def _scored(self, generation: Generation, rank: bool) -> Generation:
+        """Each sample with its match (the cosine of LaMP's pooled motion embedding to the text's),
+        with `rank` ordered best first (ties keep seed order). On held-out prompts of the embedded
+        corpus, LaMP's pick of 8 samples passes the caption checkers more often than the first sample
+        (docs/experiments.md, Stage 3)."""
         text = self.embed_text([generation.text])[0]
         motion = self.embed_motion([sample.features for sample in generation.samples], pooled=True)
         scores = motion @ text  # both normalised, as a library's scores
-        order = np.argsort(-scores, kind="stable")
+        order = np.argsort(-scores, kind="stable") if rank else np.arange(len(scores))
         return replace(generation, samples=[replace(generation.samples[i], match=float(scores[i])) for i in order])
 
     def inpaint(self, text: str, joints: np.ndarray, keep: Sequence[Sequence[int]], seconds: float | None = None,
@@ -547,8 +571,8 @@ class Engine:
         the output is rotated about +Y and moved so that its kept frames sit on the input's, and the
         kept frames are the input's own, exactly (float32); without it they are the model's
         reconstruction where it put them. Kept frames are never fitted nor locked; the generated
-        ones are fitted and, with `foot_lock`, locked, as in `generate`. `rank` orders the samples
-        as in `generate`."""
+        ones are fitted and, with `foot_lock`, locked, as in `generate`. Every sample gets its match
+        and `rank` orders the samples, as in `generate`."""
         import torch
 
         from backend.generation import align_to_reference, frames_from_request, inpaint_features, \
@@ -593,11 +617,11 @@ class Engine:
                                         skeleton=self.bundle.skeleton))
         generation = Generation(text=text, frames=length, guidance=guidance, iterations=iterations, samples=results,
                                 foot_lock=foot_lock)
-        return self._ranked(generation) if rank else generation
+        return self._scored(generation, rank)
 
     def info(self) -> dict:
         info = {**self.bundle.info(), "device": self.device, "loaded": self.loaded_stages, "batching": self.batching,
-                "precision": self.precision}
+                "precision": self.precision, "calibration": self.calibration.summary()}
         if self.bundle.has_stage("t2m"):
             info["generation"] = self.bundle.generation_defaults()
         if self.bundle.has_stage("m2t"):

@@ -3,6 +3,7 @@
     result = generate_path_follow(engine, "a person walks", path, seed=0)   # path: (N, 2) ground (x, z)
     result.joints        # (F, 22, 3) float32 on the path, fitted and foot-locked once after the warp
     seconds, speed = locomotion_seconds(engine, "a person walks", length_m)
+    points = read_path_file(open("path.txt").read())   # `x z` or `x y z` a line (the CLI's --path FILE)
 
 How much locomotion a path needs depends on the prompt ("an old man walks slowly" covers a metre in
 the time "someone jogs" covers three): a probe clip of the prompt (`PROBE_SECONDS`, the request's
@@ -24,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from backend.motion.path_follow import (DEFAULT_WARP, PathWarp, WarpConfig, follow_path, locomotion_speed,
-                                        path_length, seconds_for_path, travelled_distance)
+from backend.motion.path_follow import (DEFAULT_WARP, PathWarp, WarpConfig, follow_path, ground_path,
+                                        locomotion_speed, path_length, seconds_for_path, travelled_distance)
 from backend.sequence import MAX_TOTAL_SECONDS, Segment, SequenceCancelled, generate_sequence
 from backend.text_checks import check_text
 
@@ -77,6 +78,42 @@ def locomotion_seconds(engine, prompt: str, length: float, *, seed: int = 0, gui
         raise ValueError(f"path: {length:.1f} m at {speed:.2f} m/s needs {seconds:.0f} s of motion, more than the "
                          f"{MAX_TOTAL_SECONDS:g} s a motion may last")
     return seconds, speed
+
+
+MAX_PATH_FILE_POINTS = 100_000  # a path file's lines at most (the service takes 4,096 points)
+
+
+def read_path_file(text: str) -> np.ndarray:
+    """A path file's points: one `x z` or `x y z` a line (metres, the joints' frame: Y up; numbers
+    separated by spaces, tabs or commas), blank lines and lines starting with # skipped; every line
+    as wide as the first. (N, 2) or (N, 3) float64; ValueError naming the line at fault."""
+    rows, width, first = [], None, None
+    for number, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        fields = stripped.replace(",", " ").split()
+        if len(fields) not in (2, 3):
+            raise ValueError(f"line {number}: expected `x z` or `x y z` (metres, Y up); got {line.strip()!r}")
+        if width is None:
+            width, first = len(fields), number
+        elif len(fields) != width:
+            raise ValueError(f"line {number}: {len(fields)} numbers, but line {first} has {width}: every point is "
+                             "written alike")
+        try:
+            values = [float(field) for field in fields]
+        except ValueError:
+            raise ValueError(f"line {number}: {line.strip()!r} holds something that is not a number") from None
+        if not all(math.isfinite(value) for value in values):
+            raise ValueError(f"line {number}: {line.strip()!r} holds NaN or inf")
+        rows.append(values)
+        if len(rows) > MAX_PATH_FILE_POINTS:
+            raise ValueError(f"more than {MAX_PATH_FILE_POINTS:,} points")
+    if len(rows) < 2:
+        raise ValueError(f"{len(rows)} point(s); a path needs at least 2 (one `x z` or `x y z` a line)")
+    points = np.asarray(rows, dtype=np.float64)
+    ground_path(points)  # at least 2 distinct points
+    return points
 
 
 def _segments(prompt: str, seconds: float) -> list[Segment]:

@@ -24,9 +24,9 @@ Searching needs no source: only fetching a motion or re-embedding does.
 Scores are the cosine of the query's embedding (a text embedding, or an example motion's pooled
 embedding) with each item's pooled embedding, every item scored exactly: one (N, D) x (D,)
 product. Pooled similarity is one of Stage 2's evaluation similarities, within 2 points of
-max-over-queries R@1 on our test set for the LaMP run the README reports, at a 49th of the memory
-traffic (issue #7: under 50 ms at 100k items, where an exact max-over-queries scan of N x 49 x 256
-took 444 ms). It is a property of the trained run, not of the model: an earlier, shorter LaMP run
+max-over-queries R@1 on our test set for the default bundle's LaMP run (its evaluation/retrieval.json),
+at a 49th of the memory traffic (issue #7: under 50 ms at 100k items, where an exact max-over-queries
+scan of N x 49 x 256 took 444 ms). It is a property of the trained run, not of the model: an earlier, shorter LaMP run
 scored 0.11 pooled against 0.41 max-over-queries (strict text-to-motion R@1, 290 test clips).
 
 Older formats: format 1 stored the (N, Q, D) per-query embeddings for max-over-queries; format 2

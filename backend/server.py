@@ -31,17 +31,40 @@ optional beams (1 = greedy; default the bundle's) and max_new_tokens -> {caption
 beams, max_new_tokens}; at most 16 motions of 5 to 196 frames each (4 to 196 feature frames).
 
 Generation: POST /v1/generate {text, seconds | frames, seed, guidance, iterations, samples, rank,
-foot_lock} -> {fps, frames, text, guidance, iterations, foot_lock, samples: [{seed, joints: [T][22][3],
-fit}]} ("rank": true puts the samples best first by LaMP's text-motion match, each with its "match"
-cosine); POST /v1/inpaint adds {joints, keep: [[start, end], ...]}: frame ranges [start, end) of the
-input to keep, within its first T - 1 frames (T joint frames are T - 1 motion frames): [[0, T - 1]]
-continues the input, [[0, a], [b, T - 1]] fills in between; the kept frames come back exactly as
-sent. Every motion is fitted onto the bundle's skeleton (rigid bones; each sample's "fit" says how
-far that moved its hands and feet, metres) and its planted feet are locked unless "foot_lock": false.
+foot_lock} -> {fps, frames, text, guidance, iterations, foot_lock, match_threshold, samples: [{seed,
+joints: [T][22][3], match, fit}]}: "match" is LaMP's text-motion cosine of the sample to the prompt,
+below the bundle's calibrated "match_threshold" (null when uncalibrated) the model may not know the
+motion ("rank": true puts the samples best first by it); POST /v1/inpaint adds {joints, keep: [[start,
+end], ...]}: frame ranges [start, end) of the input to keep, within its first T - 1 frames (T joint
+frames are T - 1 motion frames): [[0, T - 1]] continues the input, [[0, a], [b, T - 1]] fills in
+between; the kept frames come back exactly as sent. Every motion is fitted onto the bundle's skeleton
+(rigid bones; each sample's "fit" says how far that moved its hands and feet, metres) and its planted
+feet are locked unless "foot_lock": false.
 With "joints_format": "list" (the default) joints are nested lists rounded to 0.01 mm (written as
 e.g. -123e-5); with "base64" each sample's joints are the base64 of its little-endian float32
 (T, J, 3) bytes, unrounded, with "shape": [T, J, 3] beside them: about a third of the bytes and no
 number parsing on the client.
+
+Search: POST /v1/search {library, text | joints, k} -> {hits: [{id, score, caption}], score_threshold,
+close_match}: for a text query of a calibrated bundle, close_match is false when the best hit is below
+the bundle's calibrated search score ("no close match"); both are null for a search by motion.
+
+Sequences: POST /v1/sequence {segments: [{text, seconds}, ...], seed, guidance, iterations, foot_lock,
+joints_format} -> one continuous motion of the segments in order (up to 64 segments, 300 s in all), in
+the generate answer's format with "segments": [{text, seconds, start, end}]; POST /v1/sequence/jobs
+makes it in the background (202), GET /v1/sequence/jobs/{id} says how many segments are done (and
+gives the result when done), DELETE cancels (backend.sequence_service).
+
+Counts: asked for seconds or frames longer than the length estimator's estimate, a /v1/generate prompt
+with a count or an end ("jumps twice", "sits down") is made at its estimate and continued in its end
+state to the length asked for (backend.held_generation); the answer's "count_hold" {held, reason,
+estimated_seconds, requested_seconds, segments} says whether and why (null without a length).
+
+Paths: POST /v1/path {text, points: [[x, z] | [x, y, z], ...], seed, guidance, iterations, foot_lock,
+joints_format} -> locomotion along the polyline (Y up, metres; up to 4,096 points and 1,000 m, and
+what the prompt covers in 300 s of motion), in the generate answer's format with path_length, speed,
+seconds and reached_end; POST /v1/path/jobs, GET and DELETE /v1/path/jobs/{id} as for sequences
+(backend.path_service).
 
 Libraries: GET|POST /v1/libraries, DELETE /v1/libraries/{name} (its own copies of motions go with it;
 indexed files stay), POST /v1/libraries/{name}/motions (copied into the library; a retried add of
@@ -350,7 +373,9 @@ class GenerateRequest(BaseModel):
                                        "characters but tabs and line breaks)", json_schema_extra=TEXT_SCHEMA)
     seconds: Optional[float] = Field(None, gt=0, le=MAX_SECONDS, allow_inf_nan=False, strict=True,
                                      description=f"length in seconds (rounded to 4 frames), at most {MAX_SECONDS:g}; "
-                                                 "at most one of seconds and frames")
+                                                 "at most one of seconds and frames (default: the length "
+                                                 "estimator's). /v1/generate holds a prompt's count or end when "
+                                                 "this is longer than its estimate (the answer's count_hold)")
     frames: Optional[_bounded(ge=4, le=MAX_FRAMES, multiple_of=4)] = Field(None,
                                   description=f"length in frames: a multiple of 4, at most {MAX_FRAMES}")
     seed: _bounded(ge=0, le=MAX_SEED) = Field(0, description="sample i uses seed + i")
@@ -358,8 +383,8 @@ class GenerateRequest(BaseModel):
                                       description="eq. 4's alpha (0 = purely conditional); default from the bundle")
     iterations: Optional[_bounded(ge=1, le=MAX_ITERATIONS)] = Field(None, description="decoding iterations; default from the bundle")
     samples: _bounded(ge=1, le=MAX_SAMPLES) = Field(1, description=f"motions to generate, at most {MAX_SAMPLES}")
-    rank: StrictBool = Field(False, description="order the samples best first by LaMP's match to the text, "
-                                                "each with its 'match' cosine")
+    rank: StrictBool = Field(False, description="order the samples best first by LaMP's match to the text "
+                                                "(each sample's 'match' cosine)")
     foot_lock: StrictBool = Field(True, description="pin planted feet where they landed (the generated feet slide); the "
                                                     "motion is fitted onto the bundle's skeleton either way")
     joints_format: Literal["list", "base64"] = Field(
@@ -441,11 +466,33 @@ class GeneratedSample(BaseModel):
         ..., description='(T, 22, 3) global joint positions, Y-up, metres: nested lists, or with joints_format '
                          '"base64" the base64 of their little-endian float32 bytes (C order)')
     shape: Optional[list[int]] = Field(None, description='with joints_format "base64": [T, J, 3] of the decoded array')
-    match: Optional[float] = Field(None, description="with rank: LaMP's text-motion cosine to the prompt")
+    match: Optional[float] = Field(None, description="LaMP's text-motion cosine of the sample to the prompt (pooled "
+                                                     "embeddings; every generate and inpaint sample has it): below the "
+                                                     "response's match_threshold the model may not know the motion")
     fit: Optional[dict[str, float]] = Field(
         None, description="how far fitting onto the bundle's skeleton moved the generated frames' wrists (hand_median, "
                           "hand_p95) and ankles and toes (foot_median, foot_p95), metres, and the fraction of limb "
                           "frames whose wrist or ankle was out of reach (unreachable_fraction)")
+
+
+class HeldSpan(BaseModel):
+    text: str = Field(..., description="the prompt, or the end state it continues in")
+    seconds: float
+    start: int = Field(..., description="its first frame in each sample")
+    end: int = Field(..., description="one past its last frame")
+
+
+class CountHold(BaseModel):
+    held: bool = Field(..., description="true: the prompt (it has a count or an end, and the length asked for is "
+                                        "longer than the length estimator's estimate for it) was made at its "
+                                        "estimate, then continued in its end state to the length asked for; false: "
+                                        "made as asked")
+    reason: str = Field(..., description="why, in words (e.g. \"count: 2.6 s as estimated, then 'a person stands "
+                                         "still'\" or 'no count or end: the prompt fills the time')")
+    estimated_seconds: Optional[float] = Field(..., description="the length estimator's length for the prompt "
+                                                                "(null: the bundle has none)")
+    requested_seconds: float = Field(..., description="the length asked for, in whole 4-frame tokens")
+    segments: list[HeldSpan] = Field(..., description="the parts of each sample: one, or the prompt and its end state")
 
 
 class GenerateResponse(BaseModel):
@@ -456,7 +503,14 @@ class GenerateResponse(BaseModel):
     iterations: int
     foot_lock: bool = Field(True, description="whether planted feet were locked")
     joints_format: Literal["list", "base64"] = "list"
+    match_threshold: Optional[float] = Field(..., description="the bundle's calibrated match threshold (python -m "
+                                                              "training calibrate): a sample whose match is below "
+                                                              "it shows a motion the model may not know; null when "
+                                                              "the bundle is not calibrated")
     samples: list[GeneratedSample]
+    count_hold: Optional[CountHold] = Field(None, description="/v1/generate asked for a length: whether the prompt's "
+                                                              "count was held (null without a length, and for "
+                                                              "in-painting)")
 
 
 class SearchRequest(MotionQuery):
@@ -537,6 +591,12 @@ class Hit(BaseModel):
 
 class SearchResponse(BaseModel):
     hits: list[Hit]
+    score_threshold: Optional[float] = Field(None, description="for a text query: the bundle's calibrated search "
+                                                               "score; when the best hit is below it the library "
+                                                               "holds no close match. null for a search by motion "
+                                                               "or an uncalibrated bundle")
+    close_match: Optional[bool] = Field(None, description="whether the best hit reaches score_threshold (null "
+                                                          "where there is no threshold)")
 
 
 class EmbedResponse(BaseModel):
@@ -1065,12 +1125,14 @@ def _sample_json(sample, joints_format: str) -> str:
     return f'{{"seed":{int(sample.seed)},"joints":{joints_json(sample.joints)}{extra}}}'
 
 
-def _generation_response(engine, generation, joints_format: str = "list") -> Response:
+def _generation_response(engine, generation, joints_format: str = "list", count_hold: dict | None = None) -> Response:
     if joints_format not in JOINTS_FORMATS:
         raise ValueError(f"joints_format must be one of {JOINTS_FORMATS}; got {joints_format!r}")
     head = json.dumps({"fps": engine.bundle.fps, "frames": generation.frames, "text": generation.text,
                        "guidance": generation.guidance, "iterations": generation.iterations,
-                       "foot_lock": generation.foot_lock, "joints_format": joints_format})
+                       "foot_lock": generation.foot_lock, "joints_format": joints_format,
+                       "match_threshold": engine.calibration.match_threshold,
+                       **({"count_hold": count_hold} if count_hold is not None else {})})
     samples = ",".join(_sample_json(s, joints_format) for s in generation.samples)
     return Response(content=head[:-1] + f',"samples":[{samples}]}}', media_type="application/json")
 
@@ -1093,6 +1155,9 @@ ITEM_ID_PARAM = Annotated[str, PathParam(pattern=LIBRARY_NAME, description="a mo
 
 
 def create_app(state: ServiceState, token: str) -> FastAPI:
+    from backend.path_service import BODY_MODELS as PATH_BODY_MODELS, add_path_routes
+    from backend.sequence_service import BODY_MODELS as SEQUENCE_BODY_MODELS, add_sequence_routes
+
     # FastAPI's schema and docs pages would answer without the token: off, and the schema is served
     # at /v1/openapi.json behind it like every other route.
     app = FastAPI(title="LaMP backend", version="1", docs_url=None, redoc_url=None, openapi_url=None,
@@ -1142,7 +1207,8 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
 
             schema = get_openapi(title=app.title, version=app.version, description=app.description,
                                  routes=app.routes)
-            _, definitions = models_json_schema([(m, "validation") for m in BODY_MODELS],
+            _, definitions = models_json_schema([(m, "validation") for m in (*BODY_MODELS, *SEQUENCE_BODY_MODELS,
+                                                                                   *PATH_BODY_MODELS)],
                                                 ref_template="#/components/schemas/{model}")
             schema.setdefault("components", {}).setdefault("schemas", {}).update(definitions.get("$defs", {}))
             app.openapi_schema = schema
@@ -1176,7 +1242,11 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
                 hits = library.search_text(engine, request.text, k=request.k)
             else:
                 hits = library.search_motion(engine, request.joints, k=request.k)
-        return SearchResponse(hits=[Hit(id=h.id, score=h.score, caption=h.caption) for h in hits])
+        # the threshold is calibrated on text-to-motion scores; motion-to-motion ones are another scale
+        threshold = engine.calibration.search_threshold if request.text is not None else None
+        close = None if threshold is None else bool(hits) and hits[0].score >= threshold
+        return SearchResponse(hits=[Hit(id=h.id, score=h.score, caption=h.caption) for h in hits],
+                              score_threshold=threshold, close_match=close)
 
     @app.post("/v1/embed", response_model=EmbedResponse, dependencies=guarded,
               openapi_extra=_documented_body(MotionQuery), responses={**BODY_RESPONSES, **LOADING})
@@ -1191,14 +1261,19 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
     @app.post("/v1/generate", response_model=GenerateResponse, dependencies=guarded,
               openapi_extra=_documented_body(GenerateRequest), responses=GENERATION_RESPONSES)
     def generate(request: GenerateRequest = _body(GenerateRequest)):
+        """Motion from text. Asked for a length longer than the length estimator's for a prompt with a count
+        or an end ("jumps twice", "sits down"), the prompt is made at its estimate and continued in its end
+        state (the model alone would repeat it to fill the time): "count_hold" says whether and why."""
+        from backend.held_generation import generate_held
+
         engine = state.ready_engine()
         with _generation_errors("seconds"):
-            generation = engine.generate([request.text], seconds=request.seconds, frames=request.frames,
-                                         seed=request.seed, guidance=request.guidance, iterations=request.iterations,
-                                         samples=request.samples, rank=request.rank, foot_lock=request.foot_lock)[0]
+            held = generate_held(engine, request.text, seconds=request.seconds, frames=request.frames,
+                                 seed=request.seed, guidance=request.guidance, iterations=request.iterations,
+                                 samples=request.samples, rank=request.rank, foot_lock=request.foot_lock)
         # Written directly (`joints_json`): validating and encoding up to 16 x 196 x 22 x 3 floats the
         # generic way would cost more than a small model's generation; the schema still documents it.
-        return _generation_response(engine, generation, request.joints_format)
+        return _generation_response(engine, held.generation, request.joints_format, count_hold=held.summary())
 
     @app.post("/v1/inpaint", response_model=GenerateResponse, dependencies=guarded,
               openapi_extra=_documented_body(InpaintRequest), responses=GENERATION_RESPONSES)
@@ -1364,6 +1439,8 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
             await run_in_threadpool(job.thread.join, 30)
         return job.state()
 
+    add_sequence_routes(app, state, guarded)  # /v1/sequence and its jobs (backend.sequence_service)
+    add_path_routes(app, state, guarded)  # /v1/path and its jobs (backend.path_service)
     return app
 
 

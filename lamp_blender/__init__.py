@@ -3,7 +3,7 @@
 Loads as an extension (Blender 4.2+, blender_manifest.toml) and as a legacy add-on (bl_info, Blender
 3.4 to 4.1). Every import is relative: an installed extension lives under bl_ext.<repo>.lamp_blender.
 Only the pure-numpy modules (skeleton_data, armature_math, retarget, bone_maps, bone_shapes,
-mannequin) import without bpy.
+mannequin) and ui_text (the sidebar's text wrapping) import without bpy.
 """
 
 bl_info = {
@@ -18,19 +18,22 @@ bl_info = {
 
 
 def _classes():
-    from . import backend_operators, operators, panel, preferences, properties
+    from . import backend_operators, operators, panel, path_ui, preferences, properties, sequence_ui
 
-    return preferences.CLASSES + properties.CLASSES + operators.CLASSES + backend_operators.CLASSES + panel.CLASSES
+    return (preferences.CLASSES + properties.CLASSES + operators.CLASSES + backend_operators.CLASSES + panel.CLASSES
+            + sequence_ui.CLASSES + path_ui.CLASSES)  # after panel: their sub-panels' parent
 
 
 def register():
     import bpy
 
-    from . import properties
+    from . import path_ui, properties, sequence_ui
 
     for cls in _classes():
         bpy.utils.register_class(cls)
     properties.register()
+    sequence_ui.register()
+    path_ui.register()
     bpy.app.handlers.load_pre.append(bpy.app.handlers.persistent(_cancel_job_on_load))  # every file load
     _autostart()
 
@@ -38,12 +41,14 @@ def register():
 def unregister():
     import bpy
 
-    from . import properties
+    from . import path_ui, properties, sequence_ui
     from .session import SESSION
 
     SESSION.shutdown()  # stops the backend process
     if _cancel_job_on_load in bpy.app.handlers.load_pre:
         bpy.app.handlers.load_pre.remove(_cancel_job_on_load)
+    path_ui.unregister()
+    sequence_ui.unregister()
     properties.unregister()
     for cls in reversed(_classes()):
         bpy.utils.unregister_class(cls)
@@ -69,6 +74,8 @@ def _autostart():
         return
 
     def start():
+        # not invoked with a modal Esc watcher: the splash screen is up at this point, and the Esc
+        # that closes it would reach the watcher first and cancel the start (the panel's Cancel can)
         if bpy.ops.lamp.backend_start.poll():
             bpy.ops.lamp.backend_start()
         return None

@@ -43,6 +43,8 @@ class _BackendOperator:
 
     _job: Job | None = None
     _timer = None
+    _escaped = False  # Esc came while this operator owned the job: its answer is dropped
+    _drawn = None  # the progress the sidebar last showed
 
     @classmethod
     def poll(cls, context):
@@ -105,15 +107,23 @@ class _BackendOperator:
     def modal(self, context, event):
         job = self._job
         if event.type == "ESC" and event.value == "PRESS":
+            # From the click until the answer is applied: also once the worker has the answer and
+            # the next timer tick would apply it (Esc and that tick queue in the order they came)
             job.cancel()
+            self._escaped = True
         elif event.type != "TIMER":
             return {"PASS_THROUGH"}
-        _redraw_sidebars(context)
-        if job.poll() is JobState.RUNNING:
+        # Only when the line changes (a new stage, the next second): under software OpenGL every
+        # sidebar redraw is a full window swap that competes with the backend for the CPU
+        shown = (job.message, int(job.elapsed), round(job.progress, 2))
+        if shown != self._drawn:
+            self._drawn = shown
+            _redraw_sidebars(context)
+        if job.poll() is JobState.RUNNING and not self._escaped:
             return {"PASS_THROUGH"}
         context.window_manager.event_timer_remove(self._timer)
         self._timer = None
-        return self._finish(context, job, self._prepared)
+        return self._finish(context, job, self._prepared, dropped=self._escaped)
 
     def cancel(self, context):
         """Blender drops the modal handler (the add-on is disabled, the window closes): the timer
@@ -126,12 +136,12 @@ class _BackendOperator:
             if SESSION.job is self._job:
                 SESSION.job = None
 
-    def _finish(self, context, job: Job, prepared: Prepared):
+    def _finish(self, context, job: Job, prepared: Prepared, dropped: bool = False):
         if SESSION.job is job:
             SESSION.job = None
         state = job.poll()
         _redraw_sidebars(context)
-        if state is JobState.CANCELLED:
+        if state is JobState.CANCELLED or dropped:
             self.report({"WARNING"}, f"{prepared.label} cancelled; nothing changed")
             return {"CANCELLED"}
         if state is JobState.FAILED:
@@ -203,12 +213,18 @@ class LAMP_OT_generate(_BackendOperator, bpy.types.Operator):
             target = bpy.data.objects.get(target_name) if target_name else None
             if target_name and target is None:
                 raise rig.RigError(f"the armature '{target_name}' was deleted while generating")
+            hold = motions.count_hold(response)
             recorded = {"seconds": seconds, "guidance": response.get("guidance", options["guidance"]),
                         "iterations": response.get("iterations", options["iterations"]), "samples": samples,
-                        "foot_lock": bool(response.get("foot_lock", options["foot_lock"]))}
-            armature, actions = motions.apply_samples(context, target, samples_out, prompt, recorded)
-            return (f"generated {len(actions)} action(s) on '{armature.name}': {', '.join(a.name for a in actions)} "
-                    f"(scene set to {int(skeleton_data.FPS)} fps)")
+                        "foot_lock": bool(response.get("foot_lock", options["foot_lock"])),
+                        **motions.count_hold_settings(hold)}
+            armature, actions = motions.apply_samples(context, target, samples_out, prompt, recorded,
+                                                      matches=motions.sample_matches(response),
+                                                      threshold=motions.match_threshold(response))
+            warning = motions.match_warning(actions)
+            held = f"; count held ({hold['reason']})" if hold is not None and hold["held"] else ""
+            return (f"generated {len(actions)} action(s) on '{armature.name}': {motions.describe_actions(actions)} "
+                    f"(scene set to {int(skeleton_data.FPS)} fps){held}" + (f"; {warning}" if warning else ""))
 
         return Prepared("Generating", work, apply)
 
@@ -252,8 +268,14 @@ def _fill_hits(context, library: str, response) -> str:
         item.motion_id, item.score = str(hit.get("id", "")), float(hit.get("score", 0.0))
         item.caption, item.library = str(hit.get("caption", "")), library
     settings.hit_index = 0
+    # only a text search is judged (backend.calibration): by motion, close_match is null
+    settings.no_close_match = response.get("close_match") is False
     best = f": best '{hits[0].get('id')}' ({hits[0].get('caption', '')})" if hits else ""
-    return f"{len(hits)} motion(s) found in library '{library}'{best}"
+    note = ""
+    if settings.no_close_match:
+        note = (f"; no close match: the best score is below the bundle's calibrated "
+                f"{float(response.get('score_threshold') or 0.0):.2f}")
+    return f"{len(hits)} motion(s) found in library '{library}'{best}{note}"
 
 
 def _library_name(settings) -> str:
@@ -324,8 +346,10 @@ class LAMP_OT_apply_hit(_BackendOperator, bpy.types.Operator):
         def apply(context, response):
             joints = motions.sample_joints({"samples": [{"seed": 0, "joints": response.get("joints")}]})
             target = bpy.data.objects.get(target_name) if target_name else None
+            # named as a user reads the hit (its caption); the id stays on the action as lamp_library_id
             armature, actions = motions.apply_samples(context, target, [(None, joints[0][1])], motion_id,
-                                                      {"library": library, "library_id": motion_id, "caption": caption})
+                                                      {"library": library, "library_id": motion_id, "caption": caption},
+                                                      name=caption.strip() or motion_id)
             return f"applied '{motion_id}' to '{armature.name}' as '{actions[0].name}' (scene set to 20 fps)"
 
         return Prepared("Fetching", work, apply)
@@ -449,7 +473,12 @@ def _inpaint_apply(obj_name: str, action_name: str, prompt: str, plan, joints, k
             raise rig.RigError(f"the armature '{obj_name}' was deleted meanwhile")
         _, actions = motions.apply_samples(context, obj, [(seed, edited)], f"{action_name} {kind}",
                                            {"source_action": action_name, "edit": kind,
-                                            "foot_lock": bool(response.get("foot_lock", foot_lock))})
+                                            "foot_lock": bool(response.get("foot_lock", foot_lock))},
+                                           # kept without a threshold, so never warned about: the
+                                           # threshold is calibrated on whole generations, and an
+                                           # edit's match also scores the kept frames its prompt
+                                           # does not describe
+                                           matches=motions.sample_matches(response)[:1])
         actions[0]["lamp_prompt"] = prompt
         return f"'{actions[0].name}': {len(joints)} -> {len(edited)} frames (scene set to 20 fps)"
 
@@ -537,13 +566,68 @@ class LAMP_OT_backend_start(bpy.types.Operator):
     def poll(cls, context):
         return not SESSION.busy
 
-    def execute(self, context):
+    _job: Job | None = None
+    _timer = None
+
+    @staticmethod
+    def _start_job(context) -> Job:
         process = SESSION.backend(preferences.get_preferences(context))
         # Cancel stops the starting server (on a thread: stopping waits for the process to exit)
         job = Job(lambda job: process.start(), "Starting the backend",
                   on_cancel=lambda: threading.Thread(target=process.stop, daemon=True).start()).start()
         SESSION.job = job
-        if not bpy.app.background:  # the UI: do not freeze while the models load; a timer clears the job
+        return job
+
+    def invoke(self, context, event):
+        """From a button (the preferences' Start): a modal timer watches the start, so Esc in that
+        window cancels it like any other LaMP job."""
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        self._job = self._start_job(context)
+        self._timer = context.window_manager.event_timer_add(POLL_SECONDS, window=context.window)
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        job = self._job
+        if event.type == "ESC" and event.value == "PRESS":
+            job.cancel()
+        elif event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        _redraw_sidebars(context)
+        if job.poll() is JobState.RUNNING:
+            return {"PASS_THROUGH"}
+        context.window_manager.event_timer_remove(self._timer)
+        self._timer = None
+        if SESSION.job is job:
+            SESSION.job = None
+        state = job.poll()
+        if state is JobState.CANCELLED:
+            self.report({"WARNING"}, "backend start cancelled")
+            return {"CANCELLED"}
+        if state is JobState.FAILED:
+            if SESSION.process is not None:
+                SESSION.process.last_report = str(job.error)
+            self.report({"ERROR"}, str(job.error))
+            return {"CANCELLED"}
+        process = SESSION.process
+        self.report({"INFO"}, f"backend running (pid {process.pid})" if process is not None else "backend running")
+        return {"FINISHED"}
+
+    def cancel(self, context):
+        """Blender drops the handler (a file is opened, the window closes): the start is cancelled."""
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+        if self._job is not None:
+            self._job.cancel()
+            if SESSION.job is self._job:
+                SESSION.job = None
+
+    def execute(self, context):
+        job = self._start_job(context)
+        process = SESSION.process
+        if not bpy.app.background:  # a script in the UI: do not freeze while the models load; a timer clears the job
             bpy.app.timers.register(_backend_start_watcher(job), first_interval=POLL_SECONDS)
             self.report({"INFO"}, "starting the backend")
             return {"FINISHED"}

@@ -29,6 +29,9 @@ from .client import NOT_RUNNING, BackendClient, BackendError, BackendUnreachable
 Result = TypeVar("Result")
 
 LOG_LINES = 40  # of the backend's output kept for error reports
+# The server computes below Blender's priority: a generation on the CPU would otherwise take the cores
+# Blender needs to draw and to handle events (Esc reached a warm generation only after it was done)
+BACKEND_NICE = 10
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,7 @@ class BackendProcess:
         self._process_ticket = 0  # the same for the running process
         self._starting: subprocess.Popen | None = None
         self.last_report = ""  # a line for the UI about the last crash or restart
+        self.bundle_info: dict = {}  # /v1/health's "bundle" (its generation defaults, ...) once loaded
 
     # -- state ----------------------------------------------------------------------------------
     @property
@@ -96,6 +100,14 @@ class BackendProcess:
         if not self.running:
             raise BackendUnreachable(NOT_RUNNING)
         return self._client
+
+    def generation_defaults(self) -> dict | None:
+        """{guidance, iterations, max_frames} the running server's bundle generates with when a request
+        leaves them out; None before its models are loaded (or for a bundle without text-to-motion)."""
+        if not self.running:
+            return None
+        defaults = self.bundle_info.get("generation")
+        return defaults if isinstance(defaults, dict) else None
 
     def log_tail(self, lines: int = 5) -> str:
         return "\n".join(list(self._log)[-lines:])
@@ -141,9 +153,10 @@ class BackendProcess:
                 # threads (the pipes would fill and the server block)
                 process = subprocess.Popen(argv, cwd=checkout, env=env, stdin=subprocess.DEVNULL,
                                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
-                                           encoding="utf-8", errors="replace")
+                                           encoding="utf-8", errors="replace", **_below_normal_priority())
             except OSError as error:
                 raise BackendError(f"cannot start the backend with {argv[0]}: {error}") from None
+            _lower_priority(process.pid)
             self._process = self._starting = process
             self._process_ticket = ticket
             atexit.register(self.stop)
@@ -303,9 +316,29 @@ class BackendProcess:
                 health = {"status": "loading"}
             status = health.get("status")
             if status == "ready":
+                bundle = health.get("bundle")
+                self.bundle_info = bundle if isinstance(bundle, dict) else {}
                 return
             if status != "loading":
                 raise BackendError(f"the backend could not load its models: {health.get('error', status)}")
             if time.monotonic() > deadline:
                 raise BackendError(f"the backend did not load its models within {self.config.ready_timeout_s:.0f} s")
             time.sleep(0.1)
+
+
+def _below_normal_priority() -> dict:
+    """Popen arguments for a server below Blender's priority on Windows (POSIX: _lower_priority)."""
+    flag = getattr(subprocess, "BELOW_NORMAL_PRIORITY_CLASS", None)
+    return {"creationflags": flag} if os.name == "nt" and flag is not None else {}
+
+
+def _lower_priority(pid: int) -> None:
+    """BACKEND_NICE above this process's niceness for the new server, before it starts its threads
+    (they inherit it); at most 19. Best effort: a refusal leaves it at Blender's priority."""
+    if not hasattr(os, "setpriority"):
+        return
+    try:
+        current = os.getpriority(os.PRIO_PROCESS, 0)
+        os.setpriority(os.PRIO_PROCESS, pid, min(current + BACKEND_NICE, 19))
+    except OSError:
+        pass

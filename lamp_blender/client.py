@@ -102,14 +102,15 @@ class BackendClient:
         except ValueError:
             raise BackendError(f"the backend sent something that is not JSON for {path}") from None
 
-    # -- endpoints (DESIGN.md section 2) ---------------------------------------------------------
+    # -- endpoints (docs/design.md §4) ------------------------------------------------------------
     def health(self) -> dict:
         return self.request("GET", "/health", timeout=HEALTH_TIMEOUT_S)
 
     def generate(self, text: str, seconds: float | None = None, frames: int | None = None, seed: int = 0,
                  guidance: float | None = None, iterations: int | None = None, samples: int = 1,
                  rank: bool = False, foot_lock: bool = True) -> dict:
-        """`rank`: the samples come best first by LaMP's match to the text, each with its "match".
+        """Every sample has its "match" (LaMP's match to the text) and the answer the bundle's calibrated
+        "match_threshold" (None: uncalibrated); `rank`: the samples come best first by the match.
         `foot_lock`: the backend pins planted feet (its default); False leaves them as generated."""
         body = _without_none(text=text, seconds=seconds, frames=frames, seed=seed, guidance=guidance,
                              iterations=iterations, samples=samples, rank=True if rank else None,
@@ -198,6 +199,91 @@ class BackendClient:
             raise BackendError(f"indexing {folder} failed: {state.get('error') or 'no details'}")
         return state
 
+    def start_sequence(self, segments, seed: int = 0, guidance: float | None = None, iterations: int | None = None,
+                       foot_lock: bool = True) -> dict:
+        """Start making one motion of `segments` [(prompt, seconds), ...] in the backend: the job's state
+        {id, status, done, total}."""
+        body = _without_none(segments=[{"text": str(text), "seconds": float(seconds)} for text, seconds in segments],
+                             seed=seed, guidance=guidance, iterations=iterations, foot_lock=bool(foot_lock),
+                             joints_format="base64")
+        return self.request("POST", "/sequence/jobs", body)
+
+    def sequence_state(self, job_id: str) -> dict:
+        """{id, status: running | done | failed | cancelled, done, total, error, result (when done)}"""
+        return self.request("GET", f"/sequence/jobs/{job_id}")
+
+    def cancel_sequence(self, job_id: str) -> dict:
+        return self.request("DELETE", f"/sequence/jobs/{job_id}")
+
+    def sequence(self, segments, seed: int = 0, guidance: float | None = None, iterations: int | None = None,
+                 foot_lock: bool = True, progress=None, cancelled=None, poll_s: float = POLL_S) -> dict | None:
+        """One continuous motion of `segments` [(prompt, seconds), ...] (the backend's POST /v1/sequence
+        answer, decoded as `generate`'s: {fps, frames, segments: [{text, seconds, start, end}],
+        samples: [{seed, joints}]}), waited for: `progress(state)` after each poll ({done, total}
+        segments); when `cancelled()` turns true the backend's job is cancelled (it keeps nothing)
+        and None returned, as it is when the backend's job was cancelled otherwise. BackendError with
+        the backend's reason when it fails."""
+        state = self.start_sequence(segments, seed=seed, guidance=guidance, iterations=iterations,
+                                    foot_lock=foot_lock)
+        while state.get("status") == "running":
+            if cancelled is not None and cancelled():
+                self.cancel_sequence(state["id"])
+                return None
+            if progress is not None:
+                progress(state)
+            time.sleep(poll_s)
+            state = self.sequence_state(state["id"])
+        if progress is not None:
+            progress(state)
+        if state.get("status") == "failed":
+            raise BackendError(f"the sequence failed: {state.get('error') or 'no details'}")
+        if state.get("status") != "done":
+            return None
+        return decode_generation("/sequence/jobs", state.get("result"))
+
+    def start_path(self, text: str, points, seed: int = 0, guidance: float | None = None,
+                   iterations: int | None = None, foot_lock: bool = True) -> dict:
+        """Start making locomotion for `text` along `points` [(x, z) | (x, y, z), ...] (Y up, metres: the
+        backend's frame) in the backend: the job's state {id, status, done, total}."""
+        body = _without_none(text=text, points=[[float(v) for v in point] for point in _as_list(points)], seed=seed,
+                             guidance=guidance, iterations=iterations, foot_lock=bool(foot_lock),
+                             joints_format="base64")
+        return self.request("POST", "/path/jobs", body)
+
+    def path_state(self, job_id: str) -> dict:
+        """{id, status: running | done | failed | cancelled, done, total, error, result (when done)}"""
+        return self.request("GET", f"/path/jobs/{job_id}")
+
+    def cancel_path(self, job_id: str) -> dict:
+        return self.request("DELETE", f"/path/jobs/{job_id}")
+
+    def follow_path(self, text: str, points, seed: int = 0, guidance: float | None = None,
+                    iterations: int | None = None, foot_lock: bool = True, progress=None, cancelled=None,
+                    poll_s: float = POLL_S) -> dict | None:
+        """Locomotion for `text` along `points` (the backend's POST /v1/path answer, decoded as
+        `generate`'s: {fps, frames, path_length, speed, seconds, reached_end, samples: [{seed, joints}]}),
+        waited for: `progress(state)` after each poll ({done, total} steps: the speed probe, then each
+        segment); when `cancelled()` turns true the backend's job is cancelled (it keeps nothing) and
+        None returned, as it is when the job was cancelled otherwise. BackendError with the backend's
+        reason when it fails (a prompt that does not travel, a path too long for 300 s of motion)."""
+        state = self.start_path(text, points, seed=seed, guidance=guidance, iterations=iterations,
+                                foot_lock=foot_lock)
+        while state.get("status") == "running":
+            if cancelled is not None and cancelled():
+                self.cancel_path(state["id"])
+                return None
+            if progress is not None:
+                progress(state)
+            time.sleep(poll_s)
+            state = self.path_state(state["id"])
+        if progress is not None:
+            progress(state)
+        if state.get("status") == "failed":
+            raise BackendError(f"following the path failed: {state.get('error') or 'no details'}")
+        if state.get("status") != "done":
+            return None
+        return decode_generation("/path/jobs", state.get("result"))
+
     def _retried(self, method: str, path: str, body: dict, attempts: int = 2) -> dict:
         """A request sent again once when the connection broke before its answer came (an idempotent
         one only)."""
@@ -212,8 +298,9 @@ class BackendClient:
 
 
 def decode_generation(path: str, answer: dict) -> dict:
-    """A /v1/generate or /v1/inpaint answer with every base64 sample decoded in place, so that callers
-    see the list format's {seed, joints} whichever format came; BackendError naming the sample if malformed."""
+    """A /v1/generate, /v1/inpaint or /v1/sequence answer with every base64 sample decoded in place, so
+    that callers see the list format's {seed, joints} whichever format came; BackendError naming the
+    sample if malformed."""
     samples = answer.get("samples") if isinstance(answer, dict) else None
     if not isinstance(samples, list):
         raise BackendError(f"the backend answered {path} without samples")

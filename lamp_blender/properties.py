@@ -61,6 +61,10 @@ class LampSettings(bpy.types.PropertyGroup):
     k: bpy.props.IntProperty(name="Results", description="How many motions a search returns", default=10, min=1, max=100)
     hits: bpy.props.CollectionProperty(type=LampSearchHit)
     hit_index: bpy.props.IntProperty(default=0)
+    no_close_match: bpy.props.BoolProperty(
+        name="No Close Match", default=False,
+        description="The last text search's best result is below the bundle's calibrated search score: the "
+                    "library holds nothing close to the search text")
 
 
 CLASSES = (LampSearchHit, LampSettings)

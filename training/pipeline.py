@@ -1,4 +1,5 @@
-"""The end-to-end pipeline: corpus -> four stages -> evaluations -> bundle, resumable stage by stage.
+"""The end-to-end pipeline: corpus -> four stages -> evaluations -> bundle -> its calibration,
+resumable stage by stage.
 
     run_pipeline(PipelineConfig(data_dir, bundle_dir, work_dir, resume=True))
 
@@ -237,6 +238,16 @@ def _guidance_argv(config: PipelineConfig) -> list[str]:
             "--device", config.device, "--json", str(path)]
 
 
+def _calibrate_argv(config: PipelineConfig) -> list[str]:
+    # the record also goes to the work folder's eval/, from which every later step restores the
+    # bundle's evaluation/; a record of an earlier bundle there names another bundle hash, so the
+    # backend ignores it until this step has run on the new bundle
+    path = _eval_json(config, "calibration")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return ["calibrate", "--bundle", str(config.bundle_dir), "--data", str(config.data_dir), "--device", config.device,
+            "--seed", str(config.seed), "--json", str(path)]
+
+
 def _real_data_dir(config: PipelineConfig) -> Path | None:
     """The converted real data set among the sources (its held-out takes judge the bundle), if any."""
     from training.data.bandai_namco import MANIFEST
@@ -275,6 +286,8 @@ STEPS: tuple[Step, ...] = (
     Step("eval_m2t", _eval_argv("m2t", "m2t"), needs=("m2t",)),
     Step("bundle", None, _write_bundle, needs=("vq_refined", "lamp", "t2m", "m2t", "eval_vq", "eval_retrieval",
                                                 "guidance_t2m", "eval_t2m", "eval_m2t")),
+    # the bundle's warning thresholds, chosen anew for every bundle written (backend.calibration)
+    Step("calibrate", _calibrate_argv, needs=("bundle",)),
     Step("eval_real", None, _evaluate_on_real_data, needs=("bundle",)),
 )
 

@@ -396,6 +396,22 @@ def _plot_curves(evaluation: Path, plots: Path) -> list[str]:
     return written
 
 
+def _calibration_lines(record: dict, bundle) -> list[str]:
+    """The thresholds `python -m training calibrate` chose and the share of each set they warn about."""
+    from training.eval.calibration import markdown
+
+    if record.get("bundle_hash") != bundle.hash:
+        return ["The stored calibration was made for another bundle (retrained since): the backend ignores it "
+                "until `python -m training calibrate` runs on this one."]
+    settings = record.get("settings", {})
+    return [f"`python -m training calibrate` on the {settings.get('split', 'test')} split "
+            f"({record.get('in_domain_prompts', '?')} prompts the caption checkers read, "
+            f"{settings.get('samples', '?')} seeds each; in domain = the samples that pass their checks) and the 30 "
+            "fixed out-of-domain prompts. A generated motion whose LaMP match is below the threshold is flagged "
+            "\"the model may not know this motion\"; a text search whose best hit is below its threshold says "
+            "\"no close match\".", "", markdown(record)]
+
+
 def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "docs") -> Path:
     from backend.bundle import load_bundle
 
@@ -455,6 +471,10 @@ def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "do
                                         ("Table 6", ablation), ("Table 4", m2t)) if not value]
     if missing:
         lines += [f"Not in this bundle's evaluations: {', '.join(missing)}.", ""]
+    calibration = _read(evaluation, "calibration.json")
+    if calibration:
+        lines += ["## When the model may not know: the calibrated warnings", "", *_calibration_lines(calibration, bundle),
+                  ""]
     real = _read(evaluation, "real.json")
     if real:
         from training.eval.real_motion import markdown as real_markdown
@@ -463,6 +483,12 @@ def write_report(bundle_dir: str | os.PathLike, out_dir: str | os.PathLike = "do
                   "The bundle as users run it, on the test takes of the converted real data set (originals only; "
                   "95% intervals over repeats, or Wilson intervals for shares, with their n):", "",
                   real_markdown(real), ""]
+        baseline = _read(evaluation, "real_baseline.json")
+        if baseline:
+            lines += ["### Beside it: the procedural-only bundle on the same takes", "",
+                      f"{baseline.get('bundle_note', 'The bundle before training on real data')}, evaluated by the same "
+                      "command on the same test takes (its own LaMP as the evaluator, so its FID and R-Precision are "
+                      "in its own embedding):", "", real_markdown(baseline), ""]
     benchmarks = _read(evaluation, BENCHMARKS_FILE)
     if benchmarks:
         lines += ["## Benchmarks", "", *_benchmark_lines(benchmarks), ""]

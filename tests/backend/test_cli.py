@@ -50,7 +50,7 @@ def test_generate_one_and_several_samples_with_bvh(bundles, tmp_path):
     assert report["seeds"] == [0, 1, 2] and report["guidance"] == 0 and report["iterations"] == 2
     assert np.load(tmp_path / "m.npy").shape == (3, 24, 22, 3)
     assert all((tmp_path / f"m_{i}.bvh").is_file() for i in range(3))
-    assert "matches" not in report
+    assert len(report["matches"]) == 3 and report["match_threshold"] is None  # printed unranked too
 
     ranked = _backend("generate", "a man jumps", "--frames", "24", "--samples", "3", "--guidance", "0",
                       "--iterations", "2", "--rank", "--bundle", str(full), "--out", str(tmp_path / "r.npy"))

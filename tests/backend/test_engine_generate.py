@@ -64,7 +64,7 @@ def test_ranked_samples_come_best_first_by_lamps_match(bundle_dir):
     engine = Engine(bundle_dir, device="cpu", batching=False)
     plain = engine.generate("a man jumps", frames=32, seed=3, samples=4, iterations=3)[0]
     ranked = engine.generate("a man jumps", frames=32, seed=3, samples=4, iterations=3, rank=True)[0]
-    assert all(sample.match is None for sample in plain.samples)
+    assert [s.seed for s in plain.samples] == [3, 4, 5, 6]  # every sample has its match; only rank reorders
     assert sorted(s.seed for s in ranked.samples) == [3, 4, 5, 6]
     matches = [sample.match for sample in ranked.samples]
     assert matches == sorted(matches, reverse=True) and len(set(matches)) > 1
@@ -72,6 +72,7 @@ def test_ranked_samples_come_best_first_by_lamps_match(bundle_dir):
     text = engine.embed_text(["a man jumps"])[0]
     for sample in ranked.samples:  # the same motions, each scored by its own cosine
         np.testing.assert_array_equal(sample.codes, by_seed[sample.seed].codes)
+        assert sample.match == pytest.approx(by_seed[sample.seed].match, abs=1e-6)
         pooled = engine.embed_motion([sample.features], pooled=True)[0]
         cosine = pooled @ text / (np.linalg.norm(pooled) * np.linalg.norm(text))
         assert sample.match == pytest.approx(float(cosine), abs=1e-5)

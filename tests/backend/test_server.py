@@ -444,7 +444,9 @@ def test_ranked_generation_returns_the_matches_best_first(generation_service):
     assert [s["match"] for s in body["samples"]] == pytest.approx([s.match for s in expected.samples], abs=1e-5)
     assert sorted(s["seed"] for s in body["samples"]) == [5, 6, 7]
     status, body = client.call("/v1/generate", {"text": "a person walks", "frames": 40, "samples": 2})
-    assert status == 200 and all("match" not in s for s in body["samples"])
+    # unranked: seed order, each sample still with its match; an uncalibrated bundle has no threshold
+    assert status == 200 and [s["seed"] for s in body["samples"]] == [0, 1]
+    assert all(isinstance(s["match"], float) for s in body["samples"]) and body["match_threshold"] is None
     status, body = client.call("/v1/generate", {"text": "a person walks", "rank": "maybe"})
     assert status == 422 and "rank" in body["error"]
     for field, value in (("samples", True), ("seconds", True), ("guidance", True), ("frames", 40.5), ("frames", "40"),

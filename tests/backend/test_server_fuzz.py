@@ -8,11 +8,15 @@ schemathesis check except those the schema cannot express:
   must have a length (all-zero joints, the fuzzer's first example, cannot be turned into features),
   in-painting's kept ranges must lie within the input's frames (a relation between two fields),
   captioned features must be as wide as the bundle's (263 for t2m, known once it is loaded), a
-  folder of BVH files must exist on this machine;
+  folder of BVH files must exist on this machine, a sequence's segments may last 300 s in all (a
+  sum over the items), and at most two sequence jobs run at once (a 409 beyond: state); a path must
+  not need more than 300 s of the prompt's motion (its speed is measured on a probe clip), and at most
+  two path jobs run at once;
 - use_after_free, ensure_resource_availability, object_level_authorization: stateful checks that
   follow links between operations; the document declares none (and the service has one user).
 
-At least 2,000 requests; none may be a server error or break the schema."""
+At least 2,000 requests; none may be a server error or break the schema. LAMP_FUZZ_ONLY=/v1/sequence
+fuzzes only the operations whose path starts so (and drops the counts' floor)."""
 
 from __future__ import annotations
 
@@ -38,7 +42,9 @@ EXAMPLES = int(os.environ.get("LAMP_FUZZ_EXAMPLES", "80"))  # per operation and 
 STATEFUL = {"use_after_free", "ensure_resource_availability", "object_level_authorization"}
 # operations whose validators the schema cannot fully express (see the module docstring)
 BEYOND_THE_SCHEMA = {("/v1/search", "POST"), ("/v1/embed", "POST"), ("/v1/caption", "POST"), ("/v1/inpaint", "POST"),
-                     ("/v1/libraries/{name}/motions", "POST"), ("/v1/libraries/{name}/bvh", "POST")}
+                     ("/v1/libraries/{name}/motions", "POST"), ("/v1/libraries/{name}/bvh", "POST"),
+                     ("/v1/sequence", "POST"), ("/v1/sequence/jobs", "POST"), ("/v1/path", "POST"),
+                     ("/v1/path/jobs", "POST")}
 if os.environ.get("LAMP_FUZZ_ALL"):  # to see what the exclusion hides
     BEYOND_THE_SCHEMA = set()
 
@@ -76,8 +82,10 @@ def _checks(operation: tuple[str, str]) -> list:
 
 def test_the_live_service_answers_2000_fuzzed_requests_without_a_server_error_or_a_schema_violation(live):
     schema, headers = live
-    operations = [(path, method.upper()) for path in schema for method in schema[path]]
-    assert len(operations) >= 16, operations
+    only = os.environ.get("LAMP_FUZZ_ONLY")
+    operations = [(path, method.upper()) for path in schema for method in schema[path]
+                  if only is None or path.startswith(only)]
+    assert len(operations) >= (1 if only else 16), operations
     sent, failures = [0], []
 
     for path, method in operations:
@@ -97,5 +105,5 @@ def test_the_live_service_answers_2000_fuzzed_requests_without_a_server_error_or
 
             fuzz()
     assert not failures, f"{len(failures)} failures of {sent[0]} requests:\n\n" + "\n\n".join(failures[:10])
-    assert sent[0] >= 2000, sent[0]
+    assert only or sent[0] >= 2000, sent[0]
     print(f"{sent[0]} fuzzed requests (and the checks' own), no failure")

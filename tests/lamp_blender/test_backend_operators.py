@@ -272,11 +272,18 @@ def test_apply_a_search_result(bpy, backend_session):
     settings.library, settings.k, settings.search_text = "clips", 3, "someone moves"
     bpy.ops.lamp.search()
     settings.hit_index = 1
-    chosen = settings.hits[1].motion_id
+    chosen, caption = settings.hits[1].motion_id, settings.hits[1].caption
+    assert caption.strip()  # the library's clips are captioned
     assert bpy.ops.lamp.apply_hit() == {"FINISHED"}
     obj = bpy.context.active_object
     action = obj.animation_data.action
-    assert action.name == chosen and action["lamp_library"] == "clips" and action.use_fake_user
+    from lamp_blender import motions
+
+    # named from the caption a user read in the list (the id is kept on the action)
+    assert action.name == motions.action_name(caption) and action["lamp_library_id"] == chosen
+    assert action["lamp_library"] == "clips" and action.use_fake_user
+    assert bpy.ops.lamp.apply_hit() == {"FINISHED"}  # the same hit again: a name of its own, no ".001"
+    assert obj.animation_data.action.name == f"{motions.action_name(caption)} (2)"
     assert "lamp_seed" not in action.keys()
     sent = np.asarray(backend_session.client.library_motion("clips", chosen)["joints"])
     back = _read_joints(obj, action)

@@ -157,8 +157,9 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path):
          "--summary must"),
         (["--prompt", "walk", "--joints", str(tmp_path / "j.txt"), "--out", str(tmp_path / "x.blend")],
          "--joints must"),
-        (["--prompt", "walk", "--joints", str(tmp_path / "no" / "such" / "j.npy"), "--out", str(tmp_path / "x.blend")],
-         "--joints"),
+        # missing folders are made (test_batch_output), but not inside a file
+        (["--prompt", "walk", "--joints", str(REPO / "README.md" / "such" / "j.npy"), "--out", str(tmp_path / "x.blend")],
+         "README.md is a file, not a folder"),
     ]
     for arguments, message in cases:
         completed = _run([sys.executable, "-m", "lamp_blender.batch", *arguments], REPO)

@@ -33,11 +33,11 @@ result = {"polls": 0, "polls_cancel": 0, "drawn_busy": 0, "drawn": 0}
 from lamp_blender import panel
 draw_status = panel._draw_status
 
-def counting_draw_status(layout):  # the sidebar's progress line, drawn while the job runs
+def counting_draw_status(layout, *args):  # the sidebar's progress line, drawn while the job runs
     result["drawn"] += 1
     if SESSION.busy:
         result["drawn_busy"] += 1
-    draw_status(layout)
+    draw_status(layout, *args)
 
 panel._draw_status = counting_draw_status
 

@@ -17,7 +17,7 @@ from tests.m2t_helpers import make_tiny_llm
 # 12 motions: the corpus writer's smallest size whose test split is not empty (6 gives none)
 MOTIONS = 12
 ALL_STEPS = ("corpus", "vq", "vq_refined", "lamp", "t2m", "m2t", "eval_vq", "eval_retrieval", "guidance_t2m",
-             "eval_t2m", "eval_m2t", "bundle", "eval_real")
+             "eval_t2m", "eval_m2t", "bundle", "calibrate", "eval_real")
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
@@ -114,6 +114,14 @@ def test_pipeline_writes_a_loadable_bundle_with_its_evaluations(pipeline):
     assert choice["split"] == "val" and [row["guidance"] for row in choice["rows"]] == [0.0, 1.0, 2.0, 4.0]
     assert bundle.generation_defaults()["guidance"] == choice["guidance"] == t2m["settings"]["guidance"]
     assert not list(root.glob(".bundle.*"))  # no staging folder left beside the bundle
+    # calibrated after it was written: the record names this bundle, so the backend reads it
+    from backend.calibration import read_calibration
+
+    calibration = json.loads((evaluation / "calibration.json").read_text())
+    assert calibration["bundle_hash"] == bundle.hash and calibration["search"]["out_of_domain"]["n"] == 30
+    state = read_calibration(bundle)
+    assert state.search_threshold == pytest.approx(calibration["search"]["threshold"])
+    assert (state.match_threshold is None) == (calibration["match"]["threshold"] is None)
 
 
 def test_the_captioner_is_trained_evaluated_and_bundled(pipeline):
@@ -184,8 +192,9 @@ def test_other_model_settings_or_a_missing_resume_are_refused(pipeline, capsys):
 def test_steps_to_redo_follow_what_reads_their_output():
     from training.pipeline import steps_to_redo
 
-    assert steps_to_redo(("m2t",)) == ["m2t", "eval_t2m", "eval_m2t", "bundle", "eval_real"]
-    assert steps_to_redo(("t2m",)) == ["t2m", "guidance_t2m", "eval_t2m", "bundle", "eval_real"]
+    assert steps_to_redo(("m2t",)) == ["m2t", "eval_t2m", "eval_m2t", "bundle", "calibrate", "eval_real"]
+    assert steps_to_redo(("t2m",)) == ["t2m", "guidance_t2m", "eval_t2m", "bundle", "calibrate", "eval_real"]
+    assert steps_to_redo(("bundle",)) == ["bundle", "calibrate", "eval_real"]  # a new bundle is recalibrated
     assert steps_to_redo(("vq",)) == [name for name in ALL_STEPS if name != "corpus"]
 
 

@@ -67,3 +67,10 @@ def test_every_figure_on_a_tiny_bundle(tmp_path):
     (bundle / "evaluation" / "real.json").write_text(json.dumps(report))
     results = write_report(bundle, tmp_path / "docs").read_text()
     assert "## Real motion: the held-out real takes" in results and f"Real test takes: {test_takes}" in results
+    assert "procedural-only bundle on the same takes" not in results
+    # a baseline bundle's figures on the same takes are shown beside them, under their own note
+    baseline = dict(report, bundle_note="The bundle of commit abc1234", test_takes=test_takes + 1)
+    (bundle / "evaluation" / "real_baseline.json").write_text(json.dumps(baseline))
+    results = write_report(bundle, tmp_path / "docs").read_text()
+    after = results.split("procedural-only bundle on the same takes", 1)[1]
+    assert "The bundle of commit abc1234" in after and f"Real test takes: {test_takes + 1}" in after
