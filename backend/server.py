@@ -1102,7 +1102,13 @@ def joints_json(joints) -> str:
 
     units = np.round(np.asarray(joints, dtype=np.float64) * 10**JOINT_DECIMALS).astype(np.int64)
     units = units.reshape(len(units), -1, 3)
-    return _joints_template(units.shape[0], units.shape[1]) % tuple(units.ravel().tolist())
+    frames, count = units.shape[0], units.shape[1]
+    if frames <= MAX_FRAMES:
+        return _joints_template(frames, count) % tuple(units.ravel().tolist())
+    # Sequences and paths run to thousands of frames: a cached template of that size would be
+    # megabytes per length, so long motions are written a frame at a time from the one-frame template.
+    frame = _joints_template(1, count)[1:-1]
+    return "[" + ",".join(frame % tuple(row) for row in units.reshape(frames, -1).tolist()) + "]"
 
 
 def joints_base64(joints) -> tuple[str, list[int]]:

@@ -591,7 +591,7 @@ def test_the_list_format_is_the_same_text_written_without_a_loop_over_the_number
     from backend.server import joints_json
 
     rng = np.random.default_rng(0)
-    for shape in ((196, 22, 3), (1, 1, 3), (2, 22, 3), (40, 5, 3)):
+    for shape in ((196, 22, 3), (1, 1, 3), (2, 22, 3), (40, 5, 3), (197, 22, 3), (1200, 22, 3)):
         joints = (rng.normal(scale=2.0, size=shape)).astype(np.float32)
         joints.flat[0] = 0.0
         assert joints_json(joints) == _point_by_point(joints)
@@ -608,3 +608,14 @@ def test_the_list_format_is_the_same_text_written_without_a_loop_over_the_number
 
     joints_json(clip)
     assert best(_point_by_point) > 1.4 * best(joints_json)  # about 2x here (bench_http measures the whole exchange)
+
+
+def test_long_motions_are_written_without_caching_a_template_of_their_length():
+    from backend.server import _joints_template, joints_json
+
+    _joints_template.cache_clear()
+    rng = np.random.default_rng(1)
+    for frames in (1200, 1201, 6000):  # sequences and paths: each length would cache megabytes
+        joints = rng.normal(size=(frames, 22, 3)).astype(np.float32)
+        assert joints_json(joints) == _point_by_point(joints)
+    assert _joints_template.cache_info().currsize == 1  # the one-frame template only
