@@ -8,7 +8,7 @@ from pathlib import Path
 
 from training.cli.main import UserError, training_exit_code
 
-PRESET_NAMES = ("small", "paper")  # training.stages.lamp.PRESETS (kept here so --help needs no torch)
+PRESET_NAMES = ("small", "session", "paper")  # training.stages.lamp.PRESETS (kept here so --help needs no torch)
 LOSS_NAMES = ("contrastive", "matching", "text_generation", "motion_generation")  # backend.models.lamp's
 
 

@@ -28,7 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the corpus and every stage (default 0)")
     parser.add_argument("--motions", type=int, default=1000, help="corpus size when it is generated (default 1000)")
     parser.add_argument("--skeleton", choices=("t2m", "kit"), default="t2m", help="skeleton of a generated corpus")
-    parser.add_argument("--preset", choices=("small", "paper"), default="small", help="every stage's preset")
+    parser.add_argument("--preset", choices=("small", "session", "paper"), default="small",
+                        help="every stage's preset (session: the small models on a shorter schedule, so the whole "
+                             "pipeline fits one working session on 2 CPU cores)")
     parser.add_argument("--llm", default=None, help="the captioner's base LLM (folder or .gguf; default SmolLM2)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda", "mps"), default="auto")
     parser.add_argument("--progress", action="store_true", help="progress bars in the stage trainers")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from training.cli.main import UserError, training_exit_code
 
-PRESET_NAMES = ("small", "paper")  # training.stages.vq.PRESETS (kept here so --help needs no torch)
+PRESET_NAMES = ("small", "session", "paper")  # training.stages.vq.PRESETS (kept here so --help needs no torch)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

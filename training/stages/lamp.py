@@ -86,6 +86,17 @@ PRESETS: dict[str, LampPreset] = {
         ),
         validate_every=110,
     ),
+    # The small model on a shorter schedule (the vq preset "session" says why).
+    "session": LampPreset(
+        name="session",
+        model=LampConfig(num_layers=3, num_queries=49, embed_dim=256, max_text_tokens=32, text_pooling="mean",
+                         dropout=0.05, pooled_contrastive_weight=1.0),
+        train=TrainConfig(
+            batch_size=32, lr=2e-4, total_steps=250, warmup_steps=25, schedule="cosine", min_lr_ratio=0.05,
+            weight_decay=0.05, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=50, log_every=10,
+        ),
+        validate_every=50,
+    ),
     # The paper's: BERT-base (not packaged: pass --bert), 49 queries of width 768, AdamW lr 1e-4,
     # betas (0.9, 0.99), weight decay 0.05, warm-up 2000 steps then cosine, batch 64.
     "paper": LampPreset(

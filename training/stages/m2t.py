@@ -112,6 +112,17 @@ PRESETS: dict[str, M2TPreset] = {
         ),
         compositions=2000,
     ),
+    # The small model on a shorter schedule (the vq preset "session" says why).
+    "session": M2TPreset(
+        name="session",
+        model=M2TConfig(llm="", motion_token_stride=2),
+        train=TrainConfig(
+            batch_size=8, lr=1e-3, total_steps=500, warmup_steps=30, schedule="cosine", min_lr_ratio=0.05,
+            weight_decay=0.01, betas=(0.9, 0.999), grad_clip=1.0, checkpoint_every=100, log_every=10,
+            precision="bf16",
+        ),
+        compositions=2000,
+    ),
     # The paper's: OPT-2.7b with LoRA (r 16, alpha 32, dropout 0.05 on q_proj / v_proj); the weights
     # are not packaged: pass --llm with a local Hugging Face folder (nothing is downloaded).
     "paper": M2TPreset(

@@ -116,6 +116,19 @@ PRESETS: dict[str, T2MPreset] = {
         ),
         compositions=1600,
     ),
+    # The small model on a shorter schedule (the vq preset "session" says why).
+    "session": T2MPreset(
+        name="session",
+        model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32,
+                        positions_from_end=True),
+        train=TrainConfig(
+            batch_size=64, lr=1e-3, total_steps=2000, warmup_steps=100, schedule="cosine", min_lr_ratio=0.05,
+            weight_decay=0.01, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=250, log_every=25,
+            precision="bf16",
+        ),
+        length=LengthTraining(steps=1000),
+        compositions=1600,
+    ),
     # The paper's: 6 layers, 6 heads, width 384; warm-up to 2e-4 over 2000 iterations; batch 64 (MoMask).
     "paper": T2MPreset(
         name="paper",

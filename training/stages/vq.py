@@ -92,6 +92,16 @@ PRESETS: dict[str, VQPreset] = {
             weight_decay=0.0, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=250, log_every=25,
         ),
     ),
+    # The small model on a shorter schedule: with "session" presets in every stage the whole pipeline
+    # (real data converted, every evaluation) fits one working session on 2 CPU cores.
+    "session": VQPreset(
+        name="session", num_codes=512, code_dim=64, width=128, depth=3, down_layers=2, window=64,
+        train=TrainConfig(
+            batch_size=64, lr=1e-3, total_steps=3500, warmup_steps=100, schedule="cosine", min_lr_ratio=0.05,
+            weight_decay=0.0, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=250, log_every=25,
+        ),
+        refine_steps=1000,
+    ),
     # The paper's sizes (512 x 512 codebook, width 512, depth 3, x4) and the official code's lr,
     # batch and windows; warm-up then step decay as T2M-GPT.
     "paper": VQPreset(
