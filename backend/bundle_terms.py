@@ -17,12 +17,14 @@ BANDAI_NAMCO = {
     "name": "Bandai Namco Research Motion Dataset",
     "terms": "CC BY-NC 4.0",
     "non_commercial": True,
-    "attribution": ("Bandai Namco Research Motion Dataset, Bandai Namco Research Inc., CC BY-NC 4.0 "
-                    "(https://github.com/BandaiNamcoResearchInc/Bandai-Namco-Research-Motiondataset); Kobayashi, "
-                    "Liao, Inoue, Yojima, Takahashi, Motion Capture Dataset for Practical Use of AI-based Motion "
-                    "Editing and Stylization, arXiv 2306.08861, 2023. Changed: resampled to 20 fps, retargeted "
-                    "onto HumanML3D's skeleton and its features, cut into pieces, mirrored, captioned from the "
-                    "labels."),
+    "attribution": (
+        "Bandai Namco Research Motion Dataset, Bandai Namco Research Inc., CC BY-NC 4.0 "
+        "(https://github.com/BandaiNamcoResearchInc/Bandai-Namco-Research-Motiondataset); Kobayashi, "
+        "Liao, Inoue, Yojima, Takahashi, Motion Capture Dataset for Practical Use of AI-based Motion "
+        "Editing and Stylization, arXiv 2306.08861, 2023. Changed: resampled to 20 fps, retargeted "
+        "onto HumanML3D's skeleton and its features, cut into pieces, mirrored, captioned from the "
+        "labels."
+    ),
 }
 CORPUS = {
     "name": "LaMP for Blender's procedural corpus",
@@ -51,8 +53,14 @@ def _describe(folder: Path) -> list[dict]:
         return [dict(BANDAI_NAMCO)]
     if (folder / "corpus.json").is_file():
         return [dict(CORPUS)]
-    return [{"name": f"the data folder {folder.name}", "terms": "unknown: see the data set's own licence",
-             "non_commercial": None, "attribution": ""}]
+    return [
+        {
+            "name": f"the data folder {folder.name}",
+            "terms": "unknown: see the data set's own licence",
+            "non_commercial": None,
+            "attribution": "",
+        }
+    ]
 
 
 def training_data(data_dirs: list[str | Path]) -> list[dict]:
@@ -79,8 +87,7 @@ def terms_summary(data: list[dict]) -> str:
 
 
 def licence_text(data: list[dict], bert: str, llm: str | None) -> str:
-    lines = ["LaMP for Blender model bundle: terms", "", terms_summary(data).capitalize() + ".", "",
-             "Training data:"]
+    lines = ["LaMP for Blender model bundle: terms", "", terms_summary(data).capitalize() + ".", "", "Training data:"]
     for item in data:
         weight = f" (sampling weight {item['weight']:g})" if "weight" in item else ""
         lines.append(f"- {item['name']}{weight}: {item['terms']}.")
@@ -89,9 +96,13 @@ def licence_text(data: list[dict], bert: str, llm: str | None) -> str:
     lines += ["", "Pretrained weights inside:", f"- text encoder start: {bert}"]
     if llm:
         lines.append(f"- captioner base LLM: {llm}")
-    lines += ["", "The code that trained and runs this bundle: GPL-3.0-or-later (the repository's LICENSE).",
-              "Models trained on non-commercial data carry its terms: use them for non-commercial purposes only,",
-              "credit the data set as above, and say that it was changed.", ""]
+    lines += [
+        "",
+        "The code that trained and runs this bundle: GPL-3.0-or-later (the repository's LICENSE).",
+        "Models trained on non-commercial data carry its terms: use them for non-commercial purposes only,",
+        "credit the data set as above, and say that it was changed.",
+        "",
+    ]
     return "\n".join(lines)
 
 

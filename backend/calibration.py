@@ -57,10 +57,12 @@ class ThresholdChoice:
     max_false_alarm: float
 
     def summary(self) -> dict:
-        return {"threshold": round(self.threshold, 6), "out_of_domain": {"n": self.unknown_n,
-                                                                          "warned": round(self.unknown_warned, 6)},
-                "in_domain": {"n": self.known_n, "warned": round(self.known_warned, 6)},
-                "max_false_alarm": self.max_false_alarm}
+        return {
+            "threshold": round(self.threshold, 6),
+            "out_of_domain": {"n": self.unknown_n, "warned": round(self.unknown_warned, 6)},
+            "in_domain": {"n": self.known_n, "warned": round(self.known_warned, 6)},
+            "max_false_alarm": self.max_false_alarm,
+        }
 
 
 def _scores(values: Sequence[float], what: str) -> np.ndarray:
@@ -72,9 +74,12 @@ def _scores(values: Sequence[float], what: str) -> np.ndarray:
     return array
 
 
-def choose_threshold(known: Sequence[float], unknown: Sequence[float],
-                     max_false_alarm: float = DEFAULT_MAX_FALSE_ALARM,
-                     known_groups: Sequence[int] | None = None) -> ThresholdChoice:
+def choose_threshold(
+    known: Sequence[float],
+    unknown: Sequence[float],
+    max_false_alarm: float = DEFAULT_MAX_FALSE_ALARM,
+    known_groups: Sequence[int] | None = None,
+) -> ThresholdChoice:
     """The threshold below which a score is warned about that best separates `unknown` scores
     (should be warned: out-of-domain prompts) from `known` ones (should not): the largest share of
     unknown warned minus known warned (Youden's J), among thresholds that warn at most
@@ -105,9 +110,14 @@ def choose_threshold(known: Sequence[float], unknown: Sequence[float],
     # lexicographic: separation (higher), false alarms (lower), margin (wider); the first on equality
     order = np.lexsort((-margins, known_rate, -separation))
     best = int(order[0])
-    return ThresholdChoice(threshold=float(candidates[best]), unknown_warned=float(unknown_rate[best]),
-                           known_warned=float(known_rate[best]), unknown_n=int(unknown.size),
-                           known_n=int(known.size), max_false_alarm=float(max_false_alarm))
+    return ThresholdChoice(
+        threshold=float(candidates[best]),
+        unknown_warned=float(unknown_rate[best]),
+        known_warned=float(known_rate[best]),
+        unknown_n=int(unknown.size),
+        known_n=int(known.size),
+        max_false_alarm=float(max_false_alarm),
+    )
 
 
 def is_low(score: float | None, threshold: float | None) -> bool:
@@ -172,18 +182,24 @@ def read_calibration(bundle) -> Calibration:
     if not isinstance(record, dict) or record.get("format") != CALIBRATION_FORMAT:
         return Calibration(reason=f"{path}: not a calibration record of format {CALIBRATION_FORMAT}; run {again}")
     if record.get("bundle_hash") != bundle.hash:
-        return Calibration(reason=f"{path} was calibrated on another bundle (hash {str(record.get('bundle_hash'))[:12]}, "
-                                  f"this one is {bundle.hash[:12]}): retrained since; run {again}")
+        return Calibration(
+            reason=f"{path} was calibrated on another bundle (hash {str(record.get('bundle_hash'))[:12]}, "
+            f"this one is {bundle.hash[:12]}): retrained since; run {again}"
+        )
     try:
         match = _threshold(record.get("match"), "match")
         search = _threshold(record.get("search"), "search")
     except ValueError as error:
         return Calibration(reason=f"{path}: {error}; run {again}")
-    reasons = [f"{name}: {record[name]['reason']}" for name, value in (("match", match), ("search", search))
-               if value is None and isinstance(record.get(name), dict) and record[name].get("reason")]
+    reasons = [
+        f"{name}: {record[name]['reason']}"
+        for name, value in (("match", match), ("search", search))
+        if value is None and isinstance(record.get(name), dict) and record[name].get("reason")
+    ]
     rates = {name: _rates(record.get(name)) for name in ("match", "search") if _rates(record.get(name))}
-    return Calibration(match_threshold=match, search_threshold=search, reason="; ".join(reasons) or None,
-                       rates=rates or None)
+    return Calibration(
+        match_threshold=match, search_threshold=search, reason="; ".join(reasons) or None, rates=rates or None
+    )
 
 
 def write_calibration(bundle_dir: str | os.PathLike, record: dict) -> Path:

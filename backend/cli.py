@@ -86,8 +86,15 @@ def cmd_serve(args) -> int:
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port must be 0 (any free port) to 65535; got {args.port}")
     try:
-        return serve(host=args.host, port=args.port, bundle=args.bundle, libraries=args.library_root,
-                     batching=not args.no_batching, parent_pid=args.parent_pid, precision=args.precision)
+        return serve(
+            host=args.host,
+            port=args.port,
+            bundle=args.bundle,
+            libraries=args.library_root,
+            batching=not args.no_batching,
+            parent_pid=args.parent_pid,
+            precision=args.precision,
+        )
     except (HostNotAllowed, ValueError) as error:
         raise UserError(str(error)) from None
     except OSError as error:  # e.g. the port is taken
@@ -123,9 +130,18 @@ def cmd_generate(args) -> int:
     from backend.held_generation import generate_held
 
     try:
-        held = generate_held(engine, args.text, seconds=args.seconds, frames=args.frames, seed=args.seed,
-                             guidance=args.guidance, iterations=args.iterations, samples=args.samples,
-                             rank=args.rank, foot_lock=not args.no_foot_lock)
+        held = generate_held(
+            engine,
+            args.text,
+            seconds=args.seconds,
+            frames=args.frames,
+            seed=args.seed,
+            guidance=args.guidance,
+            iterations=args.iterations,
+            samples=args.samples,
+            rank=args.rank,
+            foot_lock=not args.no_foot_lock,
+        )
     except ValueError as error:
         raise UserError(str(error)) from None
     finally:
@@ -144,12 +160,24 @@ def cmd_generate(args) -> int:
             target = bvh if args.samples == 1 else bvh.with_name(f"{bvh.stem}_{i}{bvh.suffix or '.bvh'}")
             write_bvh(target, sample.joints, skeleton=engine.bundle.skeleton, fps=engine.bundle.fps)
             written.append(str(target))
-    print(json.dumps({"files": written, "shape": list(np.shape(joints[0] if args.samples == 1 else joints)),
-                      "frames": generation.frames, "fps": engine.bundle.fps, "seeds": [s.seed for s in generation.samples],
-                      "matches": [round(s.match, 6) for s in generation.samples],
-                      "match_threshold": engine.calibration.match_threshold,
-                      "guidance": generation.guidance, "iterations": generation.iterations,
-                      "foot_lock": generation.foot_lock, "precision": engine.precision, "count_hold": count_hold}))
+    print(
+        json.dumps(
+            {
+                "files": written,
+                "shape": list(np.shape(joints[0] if args.samples == 1 else joints)),
+                "frames": generation.frames,
+                "fps": engine.bundle.fps,
+                "seeds": [s.seed for s in generation.samples],
+                "matches": [round(s.match, 6) for s in generation.samples],
+                "match_threshold": engine.calibration.match_threshold,
+                "guidance": generation.guidance,
+                "iterations": generation.iterations,
+                "foot_lock": generation.foot_lock,
+                "precision": engine.precision,
+                "count_hold": count_hold,
+            }
+        )
+    )
     _warn_low_matches(generation.samples, engine.calibration.match_threshold)
     return 0
 
@@ -160,8 +188,11 @@ def _warn_low_matches(samples, threshold: float | None) -> None:
 
     for i, sample in enumerate(samples):
         if is_low(sample.match, threshold):
-            print(f"warning: sample {i} (seed {sample.seed}): LaMP's match {sample.match:.3f} is below the bundle's "
-                  f"calibrated {threshold:.3f}: {UNKNOWN_WARNING}", file=sys.stderr)
+            print(
+                f"warning: sample {i} (seed {sample.seed}): LaMP's match {sample.match:.3f} is below the bundle's "
+                f"calibrated {threshold:.3f}: {UNKNOWN_WARNING}",
+                file=sys.stderr,
+            )
 
 
 def _generate_sequence(args) -> int:
@@ -174,11 +205,17 @@ def _generate_sequence(args) -> int:
         raise UserError("give TEXT, or --sequence FILE (one `seconds<TAB>prompt` a line)")
     if args.text is not None:
         raise UserError("give TEXT or --sequence FILE, not both")
-    for option, given in (("--seconds", args.seconds is not None), ("--frames", args.frames is not None),
-                          ("--samples", args.samples != 1), ("--rank", args.rank)):
+    for option, given in (
+        ("--seconds", args.seconds is not None),
+        ("--frames", args.frames is not None),
+        ("--samples", args.samples != 1),
+        ("--rank", args.rank),
+    ):
         if given:
-            raise UserError(f"{option} does not apply to --sequence: each line gives its segment's seconds, and a "
-                            "sequence is one motion")
+            raise UserError(
+                f"{option} does not apply to --sequence: each line gives its segment's seconds, and a "
+                "sequence is one motion"
+            )
     path = Path(args.sequence)
     try:
         segments = read_sequence_file(path.read_text(encoding="utf-8"))
@@ -200,8 +237,15 @@ def _generate_sequence(args) -> int:
 
     try:
         defaults = engine.generation_defaults()
-        result = generate_sequence(engine, segments, seed=args.seed, guidance=args.guidance,
-                                   iterations=args.iterations, foot_lock=not args.no_foot_lock, progress=progress)
+        result = generate_sequence(
+            engine,
+            segments,
+            seed=args.seed,
+            guidance=args.guidance,
+            iterations=args.iterations,
+            foot_lock=not args.no_foot_lock,
+            progress=progress,
+        )
     except ValueError as error:  # SequenceError names the segment
         raise UserError(f"--sequence {path}: {error}") from None
     finally:
@@ -213,12 +257,22 @@ def _generate_sequence(args) -> int:
 
         write_bvh(Path(args.bvh), result.joints, skeleton=engine.bundle.skeleton, fps=engine.bundle.fps)
         written.append(str(args.bvh))
-    print(json.dumps({"files": written, "shape": list(result.joints.shape), "frames": int(len(result.joints)),
-                      "fps": engine.bundle.fps, "seeds": [args.seed],
-                      "segments": [{k: s[k] for k in ("text", "seconds", "start", "end")} for s in result.segments],
-                      "guidance": defaults["guidance"] if args.guidance is None else args.guidance,
-                      "iterations": defaults["iterations"] if args.iterations is None else args.iterations,
-                      "foot_lock": not args.no_foot_lock, "precision": engine.precision}))
+    print(
+        json.dumps(
+            {
+                "files": written,
+                "shape": list(result.joints.shape),
+                "frames": int(len(result.joints)),
+                "fps": engine.bundle.fps,
+                "seeds": [args.seed],
+                "segments": [{k: s[k] for k in ("text", "seconds", "start", "end")} for s in result.segments],
+                "guidance": defaults["guidance"] if args.guidance is None else args.guidance,
+                "iterations": defaults["iterations"] if args.iterations is None else args.iterations,
+                "foot_lock": not args.no_foot_lock,
+                "precision": engine.precision,
+            }
+        )
+    )
     return 0
 
 
@@ -230,13 +284,19 @@ def _generate_path(args) -> int:
     from backend.follow_path import generate_path_follow, read_path_file
 
     if args.text is None:
-        raise UserError("--path FILE needs TEXT: the locomotion to make (\"a person walks\")")
-    for option, given in (("--sequence", args.sequence is not None), ("--seconds", args.seconds is not None),
-                          ("--frames", args.frames is not None), ("--samples", args.samples != 1),
-                          ("--rank", args.rank)):
+        raise UserError('--path FILE needs TEXT: the locomotion to make ("a person walks")')
+    for option, given in (
+        ("--sequence", args.sequence is not None),
+        ("--seconds", args.seconds is not None),
+        ("--frames", args.frames is not None),
+        ("--samples", args.samples != 1),
+        ("--rank", args.rank),
+    ):
         if given:
-            raise UserError(f"{option} does not apply to --path: the path's length and the prompt's speed give the "
-                            "motion's length, and a path is one motion")
+            raise UserError(
+                f"{option} does not apply to --path: the path's length and the prompt's speed give the "
+                "motion's length, and a path is one motion"
+            )
     problem = text_problem(args.text)
     if problem is not None:
         raise UserError(f"TEXT {problem}")
@@ -257,13 +317,20 @@ def _generate_path(args) -> int:
     engine.require_stage("t2m")
 
     def progress(done: int, total: int) -> None:
-        print(f"step {done} of {total} made" + (" (the speed probe)" if done == 1 else ""), file=sys.stderr,
-              flush=True)
+        print(f"step {done} of {total} made" + (" (the speed probe)" if done == 1 else ""), file=sys.stderr, flush=True)
 
     try:
         defaults = engine.generation_defaults()
-        result = generate_path_follow(engine, args.text, points, seed=args.seed, guidance=args.guidance,
-                                      iterations=args.iterations, foot_lock=not args.no_foot_lock, progress=progress)
+        result = generate_path_follow(
+            engine,
+            args.text,
+            points,
+            seed=args.seed,
+            guidance=args.guidance,
+            iterations=args.iterations,
+            foot_lock=not args.no_foot_lock,
+            progress=progress,
+        )
     except ValueError as error:
         raise UserError(f"--path {path}: {error}") from None
     finally:
@@ -276,15 +343,29 @@ def _generate_path(args) -> int:
         write_bvh(Path(args.bvh), result.joints, skeleton=engine.bundle.skeleton, fps=engine.bundle.fps)
         written.append(str(args.bvh))
     if not result.reached_end:
-        print(f"warning: the motion ends {result.path_length - result.warp.travelled:.2f} m before the path does",
-              file=sys.stderr)
-    print(json.dumps({"files": written, "shape": list(result.joints.shape), "frames": int(len(result.joints)),
-                      "fps": engine.bundle.fps, "seeds": [args.seed], "path_length": round(result.path_length, 4),
-                      "speed": round(result.speed, 4), "seconds": round(result.seconds, 4),
-                      "reached_end": bool(result.reached_end),
-                      "guidance": defaults["guidance"] if args.guidance is None else args.guidance,
-                      "iterations": defaults["iterations"] if args.iterations is None else args.iterations,
-                      "foot_lock": not args.no_foot_lock, "precision": engine.precision}))
+        print(
+            f"warning: the motion ends {result.path_length - result.warp.travelled:.2f} m before the path does",
+            file=sys.stderr,
+        )
+    print(
+        json.dumps(
+            {
+                "files": written,
+                "shape": list(result.joints.shape),
+                "frames": int(len(result.joints)),
+                "fps": engine.bundle.fps,
+                "seeds": [args.seed],
+                "path_length": round(result.path_length, 4),
+                "speed": round(result.speed, 4),
+                "seconds": round(result.seconds, 4),
+                "reached_end": bool(result.reached_end),
+                "guidance": defaults["guidance"] if args.guidance is None else args.guidance,
+                "iterations": defaults["iterations"] if args.iterations is None else args.iterations,
+                "foot_lock": not args.no_foot_lock,
+                "precision": engine.precision,
+            }
+        )
+    )
     return 0
 
 
@@ -312,8 +393,10 @@ def _read_motions(path: Path, num_joints: int, feature_dim: int) -> list:
         return list(array)
     if (array.ndim == 3 and array.shape[1:] == (num_joints, 3)) or (array.ndim == 2 and array.shape[1] == feature_dim):
         return [array]
-    raise UserError(f"{path}: shape {array.shape}; expected joints (T, {num_joints}, 3), (M, T, {num_joints}, 3) "
-                    f"or features (T, {feature_dim})")
+    raise UserError(
+        f"{path}: shape {array.shape}; expected joints (T, {num_joints}, 3), (M, T, {num_joints}, 3) "
+        f"or features (T, {feature_dim})"
+    )
 
 
 def cmd_caption(args) -> int:
@@ -339,14 +422,20 @@ def cmd_caption(args) -> int:
 
 
 def _add_precision(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                   help="text-to-motion decoding precision: bf16 can be faster for large batches on a GPU or a "
-                        "CPU with AMX / AVX512-BF16 (slower where bf16 is emulated) and gives other samples for a "
-                        "seed; the bundle's results are fp32's (default fp32)")
+    p.add_argument(
+        "--precision",
+        choices=("fp32", "bf16"),
+        default="fp32",
+        help="text-to-motion decoding precision: bf16 can be faster for large batches on a GPU or a "
+        "CPU with AMX / AVX512-BF16 (slower where bf16 is emulated) and gives other samples for a "
+        "seed; the bundle's results are fp32's (default fp32)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m backend", description="LaMP backend: bundles, motion search, the local service.")
+    parser = argparse.ArgumentParser(
+        prog="python -m backend", description="LaMP backend: bundles, motion search, the local service."
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("bundle", help="write a model bundle from stage runs")
@@ -361,8 +450,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bundle", help="bundle folder (default models/default)")
     p.set_defaults(func=cmd_info)
 
-    p = sub.add_parser("index", help="build a motion library from a HumanML3D-layout folder or a folder of BVH "
-                                     "files (captioned by the bundle)")
+    p = sub.add_parser(
+        "index",
+        help="build a motion library from a HumanML3D-layout folder or a folder of BVH files (captioned by the bundle)",
+    )
     p.add_argument("data_dir", metavar="DATA_DIR")
     p.add_argument("--library", required=True, help="library folder")
     p.add_argument("--split", help="index only this split (train, val, test)")
@@ -382,50 +473,76 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=0, help="0 picks a free port")
     p.add_argument("--bundle")
     p.add_argument("--library-root", help="folder whose sub-folders are the libraries served by name")
-    p.add_argument("--no-batching", action="store_true",
-                   help="run each generate request alone (default: merge simultaneous ones into one pass)")
+    p.add_argument(
+        "--no-batching",
+        action="store_true",
+        help="run each generate request alone (default: merge simultaneous ones into one pass)",
+    )
     _add_precision(p)
-    p.add_argument("--parent-pid", type=int,
-                   help="also exit when this process ends (the launching process is always watched)")
+    p.add_argument(
+        "--parent-pid", type=int, help="also exit when this process ends (the launching process is always watched)"
+    )
     p.set_defaults(func=cmd_serve)
 
-    p = sub.add_parser("generate", help="text to motion (needs a t2m stage)",
-                       description="Write joints float32 (T, 22, 3) for one sample, (M, T, 22, 3) for --samples M; "
-                                   "with --sequence FILE instead of TEXT, one motion (T, 22, 3) of the file's "
-                                   "prompts in order.")
+    p = sub.add_parser(
+        "generate",
+        help="text to motion (needs a t2m stage)",
+        description="Write joints float32 (T, 22, 3) for one sample, (M, T, 22, 3) for --samples M; "
+        "with --sequence FILE instead of TEXT, one motion (T, 22, 3) of the file's "
+        "prompts in order.",
+    )
     p.add_argument("text", metavar="TEXT", nargs="?", help="the prompt (or --sequence FILE)")
-    p.add_argument("--sequence", metavar="FILE",
-                   help="make one continuous motion of several prompts: a text file with one `seconds<TAB>prompt` "
-                        "a line (# starts a comment), up to 64 segments and 300 s in all")
-    p.add_argument("--path", metavar="FILE",
-                   help="make locomotion for TEXT (\"a person walks\") along a path: a text file with one `x z` or "
-                        "`x y z` a line (metres, the backend's frame: Y up; # starts a comment); the motion starts "
-                        "at the first point facing along the path and lasts as long as the path needs")
+    p.add_argument(
+        "--sequence",
+        metavar="FILE",
+        help="make one continuous motion of several prompts: a text file with one `seconds<TAB>prompt` "
+        "a line (# starts a comment), up to 64 segments and 300 s in all",
+    )
+    p.add_argument(
+        "--path",
+        metavar="FILE",
+        help='make locomotion for TEXT ("a person walks") along a path: a text file with one `x z` or '
+        "`x y z` a line (metres, the backend's frame: Y up; # starts a comment); the motion starts "
+        "at the first point facing along the path and lasts as long as the path needs",
+    )
     length = p.add_mutually_exclusive_group()
-    length.add_argument("--seconds", type=float, help="length in seconds (rounded to 4 frames; at most 9.8); "
-                                                      "longer than the prompt's estimated length, a count or an end "
-                                                      "in it is held (made at the estimate, then its end state)")
+    length.add_argument(
+        "--seconds",
+        type=float,
+        help="length in seconds (rounded to 4 frames; at most 9.8); "
+        "longer than the prompt's estimated length, a count or an end "
+        "in it is held (made at the estimate, then its end state)",
+    )
     length.add_argument("--frames", type=int, help="length in frames (a multiple of 4, at most 196)")
     p.add_argument("--seed", type=int, default=0, help="sample i uses seed + i (default 0)")
     p.add_argument("--guidance", type=float, help="eq. 4's alpha, 0 = purely conditional (default: the bundle's)")
     p.add_argument("--iterations", type=int, help="decoding iterations (default: the bundle's)")
     p.add_argument("--samples", type=int, default=1, help="number of motions (default 1)")
-    p.add_argument("--rank", action="store_true",
-                   help="order the samples best first by LaMP's match to the text (printed as matches either "
-                        "way; a warning on stderr for each below the bundle's calibrated threshold)")
-    p.add_argument("--no-foot-lock", action="store_true",
-                   help="leave the feet as generated (default: planted feet are pinned where they landed); the "
-                        "motion is fitted onto the bundle's skeleton either way")
+    p.add_argument(
+        "--rank",
+        action="store_true",
+        help="order the samples best first by LaMP's match to the text (printed as matches either "
+        "way; a warning on stderr for each below the bundle's calibrated threshold)",
+    )
+    p.add_argument(
+        "--no-foot-lock",
+        action="store_true",
+        help="leave the feet as generated (default: planted feet are pinned where they landed); the "
+        "motion is fitted onto the bundle's skeleton either way",
+    )
     p.add_argument("--bundle")
     p.add_argument("--out", required=True, metavar="FILE.npy")
     p.add_argument("--bvh", metavar="FILE.bvh", help="also write BVH (FILE_<i>.bvh per sample when several)")
     _add_precision(p)
     p.set_defaults(func=cmd_generate)
 
-    p = sub.add_parser("caption", help="caption a motion (needs an m2t stage)",
-                       description="Print a caption of FILE.npy: joints (T, 22, 3), one line per motion of joints "
-                                   "(M, T, 22, 3), or features (T, 263). Clips past 196 frames are cut to their "
-                                   "first 196.")
+    p = sub.add_parser(
+        "caption",
+        help="caption a motion (needs an m2t stage)",
+        description="Print a caption of FILE.npy: joints (T, 22, 3), one line per motion of joints "
+        "(M, T, 22, 3), or features (T, 263). Clips past 196 frames are cut to their "
+        "first 196.",
+    )
     p.add_argument("file", metavar="FILE.npy")
     p.add_argument("--bundle")
     p.add_argument("--beams", type=int, help="beam search width, 1 = greedy (default: the bundle's)")

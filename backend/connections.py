@@ -23,8 +23,10 @@ MAX_CONNECTIONS = 1000
 RESERVED_FILES = 96  # models, libraries (16 open at most), pipes, the listening socket, ...
 REPEAT_WINDOW_S = 60.0
 _BUSY_BODY = b'{"detail":"too many open connections","error":"connection: too many open"}'
-BUSY = (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\nconnection: close\r\n"
-        b"content-length: " + str(len(_BUSY_BODY)).encode() + b"\r\n\r\n" + _BUSY_BODY)
+BUSY = (
+    b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\nconnection: close\r\n"
+    b"content-length: " + str(len(_BUSY_BODY)).encode() + b"\r\n\r\n" + _BUSY_BODY
+)
 
 
 def raise_open_file_limit() -> tuple[int, int]:
@@ -106,8 +108,13 @@ class RepeatCollapser(logging.Filter):
                 seen[1] = 0
         if repeats:
             logging.getLogger(record.name).log(
-                record.levelno, "%s: repeated %d more times in %g s (not shown)", key[1], repeats, self.window,
-                extra={self.SUMMARY: True})
+                record.levelno,
+                "%s: repeated %d more times in %g s (not shown)",
+                key[1],
+                repeats,
+                self.window,
+                extra={self.SUMMARY: True},
+            )
 
     def repeats(self) -> int:
         with self._lock:
@@ -144,7 +151,8 @@ def guarded_protocol(max_connections: int = MAX_CONNECTIONS, header_timeout: flo
                 type(self).refused += 1
                 self.transport = transport
                 logging.getLogger("uvicorn.error").warning(
-                    "too many open connections (%d): refusing new ones until some close", max_connections)
+                    "too many open connections (%d): refusing new ones until some close", max_connections
+                )
                 transport.write(BUSY)
                 transport.close()
                 return

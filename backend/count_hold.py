@@ -36,30 +36,46 @@ STANDING = "a person stands still"
 SITTING = "a person sits still"
 LYING = "a person lies still on the ground"
 # A clause that is an end: the body stops, or holds still.
-_END = re.compile(r"\b(?:stops?|stopping|stopped|halts?|halting|freezes|comes? to (?:a )?(?:stop|halt|rest)|"
-                  r"(?:stands?|stays?|remains?|holds?|waits?|is standing|standing) still|stands? there|rests?)\b",
-                  re.IGNORECASE)
+_END = re.compile(
+    r"\b(?:stops?|stopping|stopped|halts?|halting|freezes|comes? to (?:a )?(?:stop|halt|rest)|"
+    r"(?:stands?|stays?|remains?|holds?|waits?|is standing|standing) still|stands? there|rests?)\b",
+    re.IGNORECASE,
+)
 # Activities that go on for as long as they are given (no end of their own).
-_CONTINUOUS = re.compile(r"\b(?:walk|jog|run|sprint|march|stroll|pace|wander|shuffle|stagger|limp|skip|dance|"
-                         r"sway|swim|wave|clap|idle|stand|breathe|shake|spin|circle|hop around|jump around|"
-                         r"jump up and down|bounce|exercise|stretch)(?:s|es|ing|ed)?\b", re.IGNORECASE)
+_CONTINUOUS = re.compile(
+    r"\b(?:walk|jog|run|sprint|march|stroll|pace|wander|shuffle|stagger|limp|skip|dance|"
+    r"sway|swim|wave|clap|idle|stand|breathe|shake|spin|circle|hop around|jump around|"
+    r"jump up and down|bounce|exercise|stretch)(?:s|es|ing|ed)?\b",
+    re.IGNORECASE,
+)
 # One bounded action: it is done once, and then the body is in its end state.
-_SINGLE = re.compile(r"\b(?:sit|sits|sat|sitting) down|\b(?:stand|stands|stood|get|gets|got) up|"
-                     r"\b(?:lie|lies|lay|lays|lying) down|\b(?:jump|jumps|jumped|kick|kicks|kicked|punch|punches|"
-                     r"punched|bow|bows|bowed|squat|squats|squatted|kneel|kneels|knelt|crouch|crouches|crouched|"
-                     r"throw|throws|threw|fall|falls|fell|turn|turns|turned|pick|picks|picked|reach|reaches|"
-                     r"reached|lift|lifts|lifted|climb|climbs|climbed|trip|trips|tripped|leap|leaps|leaped)\b",
-                     re.IGNORECASE)
+_SINGLE = re.compile(
+    r"\b(?:sit|sits|sat|sitting) down|\b(?:stand|stands|stood|get|gets|got) up|"
+    r"\b(?:lie|lies|lay|lays|lying) down|\b(?:jump|jumps|jumped|kick|kicks|kicked|punch|punches|"
+    r"punched|bow|bows|bowed|squat|squats|squatted|kneel|kneels|knelt|crouch|crouches|crouched|"
+    r"throw|throws|threw|fall|falls|fell|turn|turns|turned|pick|picks|picked|reach|reaches|"
+    r"reached|lift|lifts|lifted|climb|climbs|climbed|trip|trips|tripped|leap|leaps|leaped)\b",
+    re.IGNORECASE,
+)
 # Words that make an action go on ("jumps repeatedly", "keeps kicking", "jumps around").
-_REPEATED = re.compile(r"\b(?:repeatedly|keeps?|keeping|continu\w*|over and over|again and again|back and forth|"
-                       r"in circles|several|many|multiple|a few|some|(?:jump|jumps|jumping|hop|hops|hopping) "
-                       r"(?:around|about|up and down))\b", re.IGNORECASE)
-_SITS = re.compile(r"\b(?:sit|sits|sat|sitting) down\b|\bon (?:a|the) (?:chair|floor|ground|bench|stool)\b|"
-                   r"\bkneel|\bknelt\b", re.IGNORECASE)
+_REPEATED = re.compile(
+    r"\b(?:repeatedly|keeps?|keeping|continu\w*|over and over|again and again|back and forth|"
+    r"in circles|several|many|multiple|a few|some|(?:jump|jumps|jumping|hop|hops|hopping) "
+    r"(?:around|about|up and down))\b",
+    re.IGNORECASE,
+)
+_SITS = re.compile(
+    r"\b(?:sit|sits|sat|sitting) down\b|\bon (?:a|the) (?:chair|floor|ground|bench|stool)\b|"
+    r"\bkneel|\bknelt\b",
+    re.IGNORECASE,
+)
 _LIES = re.compile(r"\b(?:lie|lies|lay|lays|lying) down\b|\bfalls? (?:down|over)\b|\bfell\b", re.IGNORECASE)
 _RISES = re.compile(r"\b(?:stand|stands|stood|get|gets|got) up\b", re.IGNORECASE)
-_SUBJECT = re.compile(r"^(?:a|an|the|this|that|someone|somebody|person|man|woman|human|figure|character|he|she|"
-                      r"they|it)\b", re.IGNORECASE)
+_SUBJECT = re.compile(
+    r"^(?:a|an|the|this|that|someone|somebody|person|man|woman|human|figure|character|he|she|"
+    r"they|it)\b",
+    re.IGNORECASE,
+)
 
 
 @dataclass(frozen=True)
@@ -92,7 +108,7 @@ def _with_subject(clause: str) -> str:
     """A clause as a prompt of its own: "walks forward" -> "a person walks forward"."""
     clause = clause.strip().rstrip(".")
     if re.match(r"^(?:he|she|they|it)\b", clause, re.IGNORECASE):
-        return "a person" + clause[clause.index(" "):] if " " in clause else "a person"
+        return "a person" + clause[clause.index(" ") :] if " " in clause else "a person"
     if _SUBJECT.match(clause):
         return clause
     if re.match(r"^\w+ing\b", clause):
@@ -105,8 +121,12 @@ def _is_single(clause: str) -> bool:
 
 
 def _is_continuous(clause: str) -> bool:
-    return (bool(_CONTINUOUS.search(clause)) and not _is_single(clause) and not has_count(clause)
-            and not _END.search(clause))
+    return (
+        bool(_CONTINUOUS.search(clause))
+        and not _is_single(clause)
+        and not has_count(clause)
+        and not _END.search(clause)
+    )
 
 
 def _resting_end(prompt: str) -> str:
@@ -149,8 +169,9 @@ def _frames(seconds: float, fps: float, unit: int = 4) -> int:
     return max(unit, unit * int(math.floor(seconds * fps / unit + 0.5)))
 
 
-def plan_count_hold(prompt: str, estimated_seconds: float, requested_seconds: float, fps: float = 20.0,
-                    min_rest_seconds: float = 0.4) -> HoldPlan:
+def plan_count_hold(
+    prompt: str, estimated_seconds: float, requested_seconds: float, fps: float = 20.0, min_rest_seconds: float = 0.4
+) -> HoldPlan:
     """What to generate for `prompt` asked for `requested_seconds`, the length estimator having
     estimated `estimated_seconds` for it: the prompt as asked (one segment) when it is continuous
     or the request is not longer than the estimate by at least `min_rest_seconds` (the shortest
@@ -160,20 +181,32 @@ def plan_count_hold(prompt: str, estimated_seconds: float, requested_seconds: fl
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
             raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
     if requested_seconds > MAX_TOTAL_SECONDS:
-        raise ValueError(f"requested_seconds: {requested_seconds:g} s is more than the {MAX_TOTAL_SECONDS:g} s "
-                         f"a motion may last")
+        raise ValueError(
+            f"requested_seconds: {requested_seconds:g} s is more than the {MAX_TOTAL_SECONDS:g} s a motion may last"
+        )
     total, first = _frames(requested_seconds, fps), _frames(estimated_seconds, fps)
     end = prompt_end(prompt)
     as_asked = (Segment(prompt.strip(), total / fps),)
     if not end.bounded:
-        return HoldPlan(as_asked, False, "no count or end: the prompt fills the time", estimated_seconds,
-                        requested_seconds)
+        return HoldPlan(
+            as_asked, False, "no count or end: the prompt fills the time", estimated_seconds, requested_seconds
+        )
     if (total - first) / fps < max(min_rest_seconds, 8 / fps):
-        return HoldPlan(as_asked, False, f"{end.reason}: the request fits the estimate "
-                                         f"({first / fps:g} s)", estimated_seconds, requested_seconds)
+        return HoldPlan(
+            as_asked,
+            False,
+            f"{end.reason}: the request fits the estimate ({first / fps:g} s)",
+            estimated_seconds,
+            requested_seconds,
+        )
     segments = (Segment(prompt.strip(), first / fps), Segment(end.end_text, (total - first) / fps))
-    return HoldPlan(segments, True, f"{end.reason}: {first / fps:g} s as estimated, then {end.end_text!r}",
-                    estimated_seconds, requested_seconds)
+    return HoldPlan(
+        segments,
+        True,
+        f"{end.reason}: {first / fps:g} s as estimated, then {end.end_text!r}",
+        estimated_seconds,
+        requested_seconds,
+    )
 
 
 def estimated_seconds(engine, prompt: str) -> float:
@@ -187,10 +220,18 @@ def estimated_seconds(engine, prompt: str) -> float:
     return frames[0] / float(engine.bundle.fps)
 
 
-def generate_count_hold(engine, prompt: str, seconds: float, *, seed: int = 0, guidance: float | None = None,
-                        iterations: int | None = None, foot_lock: bool = True,
-                        progress: Callable[[int, int], None] | None = None,
-                        cancelled: Callable[[], bool] | None = None) -> CountHoldResult:
+def generate_count_hold(
+    engine,
+    prompt: str,
+    seconds: float,
+    *,
+    seed: int = 0,
+    guidance: float | None = None,
+    iterations: int | None = None,
+    foot_lock: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+    cancelled: Callable[[], bool] | None = None,
+) -> CountHoldResult:
     """`prompt` made `seconds` long with its count held (see the module docstring): the plan of
     `plan_count_hold` on the engine's estimate. A one-segment plan of at most one clip is exactly
     `engine.generate(prompt, seconds=...)`; longer ones go through `backend.sequence.generate_sequence`
@@ -205,12 +246,21 @@ def generate_count_hold(engine, prompt: str, seconds: float, *, seed: int = 0, g
 
         if cancelled is not None and cancelled():
             raise SequenceCancelled("stopped before segment 0")
-        sample = engine.generate([prompt], frames=frames, seed=seed, guidance=guidance, iterations=iterations,
-                                 foot_lock=foot_lock)[0].samples[0]
+        sample = engine.generate(
+            [prompt], frames=frames, seed=seed, guidance=guidance, iterations=iterations, foot_lock=foot_lock
+        )[0].samples[0]
         if progress is not None:
             progress(1, 1)
         spans = [{"text": prompt.strip(), "start": 0, "end": len(sample.joints), "seconds": frames / fps}]
         return CountHoldResult(sample.joints, fps, plan, spans, sample.fit, sample.lock)
-    result = generate_sequence(engine, plan.segments, seed=seed, guidance=guidance, iterations=iterations,
-                               foot_lock=foot_lock, progress=progress, cancelled=cancelled)
+    result = generate_sequence(
+        engine,
+        plan.segments,
+        seed=seed,
+        guidance=guidance,
+        iterations=iterations,
+        foot_lock=foot_lock,
+        progress=progress,
+        cancelled=cancelled,
+    )
     return CountHoldResult(result.joints, result.fps, plan, result.segments, result.fit, result.lock)

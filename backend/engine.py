@@ -49,8 +49,15 @@ from typing import Sequence
 
 import numpy as np
 
-from backend.bundle import (Bundle, BundleError, load_bundle, load_lamp_model, load_length_estimator,
-                            load_t2m_model, load_vq_model)
+from backend.bundle import (
+    Bundle,
+    BundleError,
+    load_bundle,
+    load_lamp_model,
+    load_length_estimator,
+    load_t2m_model,
+    load_vq_model,
+)
 from backend.motion.features import features_from_joints
 from backend.text_checks import check_text
 
@@ -175,8 +182,9 @@ class GenerateBatcher:
                 return merged, later, False
             if job is None:
                 return merged, later, True
-            if (job.guidance, job.iterations) == (first.guidance, first.iterations) and \
-                    size + len(job.texts) <= self.max_samples:
+            if (job.guidance, job.iterations) == (first.guidance, first.iterations) and size + len(
+                job.texts
+            ) <= self.max_samples:
                 merged.append(job)
                 size += len(job.texts)
             else:
@@ -236,7 +244,7 @@ class GenerateBatcher:
                     try:
                         self._execute([job])
                     except BaseException as fatal:  # the thread is going down: answer the rest first
-                        for rest in jobs[i + 1:]:
+                        for rest in jobs[i + 1 :]:
                             rest.future.set_exception(fatal)
                         raise
             return
@@ -248,14 +256,21 @@ class GenerateBatcher:
         for job in jobs:
             part = slice(start, start + len(job.texts))
             start = part.stop
-            job.future.set_result(type(generated)(generated.motion[part], generated.frames[part],
-                                                  generated.codes[part]))
+            job.future.set_result(
+                type(generated)(generated.motion[part], generated.frames[part], generated.codes[part])
+            )
 
 
 class Engine:
-    def __init__(self, bundle: str | os.PathLike | Bundle, device: str = "auto", batching: bool = True,
-                 batch_window_ms: float = 5.0, llm_cache_dir: str | os.PathLike | None = None,
-                 precision: str = "fp32"):
+    def __init__(
+        self,
+        bundle: str | os.PathLike | Bundle,
+        device: str = "auto",
+        batching: bool = True,
+        batch_window_ms: float = 5.0,
+        llm_cache_dir: str | os.PathLike | None = None,
+        precision: str = "fp32",
+    ):
         from backend.generation import check_precision
 
         self.precision = check_precision(precision)  # of text-to-motion decoding (generation.transformer_precision)
@@ -281,8 +296,10 @@ class Engine:
     def require_stage(self, name: str) -> None:
         reason = getattr(self.bundle, "broken", {}).get(name)
         if reason is not None:
-            raise StageBrokenError(f"the bundle {self.bundle.path} lists a {name} stage that cannot be used ({reason}); "
-                                   "the other stages still serve")
+            raise StageBrokenError(
+                f"the bundle {self.bundle.path} lists a {name} stage that cannot be used ({reason}); "
+                "the other stages still serve"
+            )
         if not self.bundle.has_stage(name):
             raise StageMissingError(
                 f"the bundle {self.bundle.path} has no {name} stage "
@@ -291,8 +308,11 @@ class Engine:
 
     @property
     def loaded_stages(self) -> list[str]:
-        return ((["vq", "lamp"] if self._lamp is not None else []) + (["t2m"] if self._generation is not None else [])
-                + (["m2t"] if self._captioner is not None else []))
+        return (
+            (["vq", "lamp"] if self._lamp is not None else [])
+            + (["t2m"] if self._generation is not None else [])
+            + (["m2t"] if self._captioner is not None else [])
+        )
 
     def _retrieval(self):
         """(LaMP model, frozen motion encoder), built on first use."""
@@ -316,9 +336,14 @@ class Engine:
                 lamp, encoder = self._retrieval()
                 t2m = load_t2m_model(self.bundle, self.device)
                 conditions = ConditionCache(lamp, t2m.config, max_entries=CONDITION_CACHE_ENTRIES)
-                self._generation = GenerationModels(t2m=t2m, lamp=lamp, vqvae=encoder.vqvae, conditions=conditions,
-                                                    length_estimator=load_length_estimator(self.bundle, self.device),
-                                                    precision=self.precision)
+                self._generation = GenerationModels(
+                    t2m=t2m,
+                    lamp=lamp,
+                    vqvae=encoder.vqvae,
+                    conditions=conditions,
+                    length_estimator=load_length_estimator(self.bundle, self.device),
+                    precision=self.precision,
+                )
             return self._generation
 
     def _captioning(self):
@@ -410,8 +435,9 @@ class Engine:
         config = self.bundle.stages["m2t"].config  # an M2TConfig dict, as the writer stores it
         return {"beams": int(config["beams"]), "max_new_tokens": int(config["max_new_tokens"])}
 
-    def caption(self, motions: Sequence[np.ndarray] | np.ndarray, beams: int | None = None,
-                max_new_tokens: int | None = None) -> list[str]:
+    def caption(
+        self, motions: Sequence[np.ndarray] | np.ndarray, beams: int | None = None, max_new_tokens: int | None = None
+    ) -> list[str]:
         """One caption per motion (joints (T, J, 3) or features (T, F), as `embed_motion` takes
         them): LaMP query outputs -> the m2t captioner, beam search with `beams` (1 = greedy) up to
         `max_new_tokens`, both defaulting to the bundle's; with beams, LaMP picks among the beams and
@@ -436,8 +462,9 @@ class Engine:
             # the lock is taken per chunk: other callers' embeddings and generations interleave
             with self._lock, torch.no_grad():
                 tokens = encoder(torch.from_numpy(batch[part]).to(self.device), torch.from_numpy(lengths[part]))
-                captions += captioner.caption(features=tokens.features, lengths=tokens.lengths, beams=beams,
-                                              max_new_tokens=max_new_tokens)
+                captions += captioner.caption(
+                    features=tokens.features, lengths=tokens.lengths, beams=beams, max_new_tokens=max_new_tokens
+                )
         return captions
 
     # -- generation -----------------------------------------------------------------------------
@@ -503,12 +530,27 @@ class Engine:
         """A decoded clip -> what users get (`backend.generation.finish_motion`)."""
         from backend.generation import decoded_contacts, finish_motion
 
-        return finish_motion(joints, decoded_contacts(features, self.bundle.skeleton), keep_frames=keep_frames,
-                             foot_lock=foot_lock, skeleton=self.bundle.skeleton, fps=self.bundle.fps)
+        return finish_motion(
+            joints,
+            decoded_contacts(features, self.bundle.skeleton),
+            keep_frames=keep_frames,
+            foot_lock=foot_lock,
+            skeleton=self.bundle.skeleton,
+            fps=self.bundle.fps,
+        )
 
-    def generate(self, texts: str | Sequence[str], seconds: float | None = None, frames: int | None = None,
-                 seed: int = 0, guidance: float | None = None, iterations: int | None = None,
-                 samples: int = 1, rank: bool = False, foot_lock: bool = True) -> list[Generation]:
+    def generate(
+        self,
+        texts: str | Sequence[str],
+        seconds: float | None = None,
+        frames: int | None = None,
+        seed: int = 0,
+        guidance: float | None = None,
+        iterations: int | None = None,
+        samples: int = 1,
+        rank: bool = False,
+        foot_lock: bool = True,
+    ) -> list[Generation]:
         """Per text `samples` motions (seeds seed, seed + 1, ...), each joints (T, J, 3) and features
         (T, F) float32. Length from `seconds` or `frames` (multiples of 4, at most 196), else
         predicted per text. guidance (eq. 4's a) and iterations default to the bundle's. Every sample
@@ -536,17 +578,34 @@ class Engine:
         seeds = [seed + i for _ in texts for i in range(samples)]
         generated = self._submit(all_texts, all_frames, seeds, guidance, iterations)
         foot_lock = bool(foot_lock)
-        clips = [self._finish(features, joints, foot_lock)
-                 for features, joints in to_clips(generated, self._normalizer, self.bundle.skeleton)]
+        clips = [
+            self._finish(features, joints, foot_lock)
+            for features, joints in to_clips(generated, self._normalizer, self.bundle.skeleton)
+        ]
         codes = _code_rows(generated)
         out = []
         for j, text in enumerate(texts):
             rows = range(j * samples, (j + 1) * samples)
-            out.append(Generation(text=text, frames=int(per_text[j]), guidance=guidance, iterations=iterations,
-                                  samples=[MotionSample(seeds[r], clips[r].joints, codes[r], fit=clips[r].fit,
-                                                        lock=clips[r].lock, skeleton=self.bundle.skeleton)
-                                           for r in rows],
-                                  foot_lock=foot_lock))
+            out.append(
+                Generation(
+                    text=text,
+                    frames=int(per_text[j]),
+                    guidance=guidance,
+                    iterations=iterations,
+                    samples=[
+                        MotionSample(
+                            seeds[r],
+                            clips[r].joints,
+                            codes[r],
+                            fit=clips[r].fit,
+                            lock=clips[r].lock,
+                            skeleton=self.bundle.skeleton,
+                        )
+                        for r in rows
+                    ],
+                    foot_lock=foot_lock,
+                )
+            )
         return [self._scored(generation, rank) for generation in out]
 
     def _scored(self, generation: Generation, rank: bool) -> Generation:
@@ -560,10 +619,21 @@ class Engine:
         order = np.argsort(-scores, kind="stable") if rank else np.arange(len(scores))
         return replace(generation, samples=[replace(generation.samples[i], match=float(scores[i])) for i in order])
 
-    def inpaint(self, text: str, joints: np.ndarray, keep: Sequence[Sequence[int]], seconds: float | None = None,
-                frames: int | None = None, seed: int = 0, guidance: float | None = None,
-                iterations: int | None = None, samples: int = 1, align: bool = True, rank: bool = False,
-                foot_lock: bool = True) -> Generation:
+    def inpaint(
+        self,
+        text: str,
+        joints: np.ndarray,
+        keep: Sequence[Sequence[int]],
+        seconds: float | None = None,
+        frames: int | None = None,
+        seed: int = 0,
+        guidance: float | None = None,
+        iterations: int | None = None,
+        samples: int = 1,
+        align: bool = True,
+        rank: bool = False,
+        foot_lock: bool = True,
+    ) -> Generation:
         """Temporal in-painting from joints (T_in, J, 3): the tokens of the `keep` frame ranges
         [start, end) come from the input, the rest is generated for `text`. The output has `frames`
         (or `seconds`) frames, default the input's length rounded down to a multiple of 4; "continue"
@@ -575,8 +645,13 @@ class Engine:
         and `rank` orders the samples, as in `generate`."""
         import torch
 
-        from backend.generation import align_to_reference, frames_from_request, inpaint_features, \
-            prepare_inpainting_input, to_clips
+        from backend.generation import (
+            align_to_reference,
+            frames_from_request,
+            inpaint_features,
+            prepare_inpainting_input,
+            to_clips,
+        )
 
         text = self._check_texts(text)[0]
         joints = np.asarray(joints, dtype=np.float64)
@@ -594,13 +669,21 @@ class Engine:
             length = min(models.max_frames, (len(joints) - 1) // models.downsample * models.downsample)
             if length < models.downsample:
                 raise ValueError(f"joints: too short to in-paint ({len(joints)} frames); give frames or seconds")
-        prepared = prepare_inpainting_input(joints, length, keep, self._normalizer, self.bundle.skeleton,
-                                            models.downsample)
+        prepared = prepare_inpainting_input(
+            joints, length, keep, self._normalizer, self.bundle.skeleton, models.downsample
+        )
         motion = torch.from_numpy(prepared.motion)[None].repeat(samples, 1, 1)
         seeds = [seed + i for i in range(samples)]
         with self._lock:
-            generated = inpaint_features(models, [text] * samples, motion, [prepared.ranges] * samples, seeds,
-                                         guidance=guidance, iterations=iterations)
+            generated = inpaint_features(
+                models,
+                [text] * samples,
+                motion,
+                [prepared.ranges] * samples,
+                seeds,
+                guidance=guidance,
+                iterations=iterations,
+            )
         clips = to_clips(generated, self._normalizer, self.bundle.skeleton)
         kept = np.zeros(length, bool)  # (the ranges lie within the input and the output)
         for start, end in prepared.ranges:
@@ -613,15 +696,25 @@ class Engine:
                 moved = align_to_reference(moved, prepared.reference, prepared.ranges)
                 moved[kept_index] = prepared.reference[kept_index]  # the user's own frames, exactly
             finished = self._finish(features, moved, foot_lock, keep_frames=kept)
-            results.append(MotionSample(s, finished.joints, codes, fit=finished.fit, lock=finished.lock,
-                                        skeleton=self.bundle.skeleton))
-        generation = Generation(text=text, frames=length, guidance=guidance, iterations=iterations, samples=results,
-                                foot_lock=foot_lock)
+            results.append(
+                MotionSample(
+                    s, finished.joints, codes, fit=finished.fit, lock=finished.lock, skeleton=self.bundle.skeleton
+                )
+            )
+        generation = Generation(
+            text=text, frames=length, guidance=guidance, iterations=iterations, samples=results, foot_lock=foot_lock
+        )
         return self._scored(generation, rank)
 
     def info(self) -> dict:
-        info = {**self.bundle.info(), "device": self.device, "loaded": self.loaded_stages, "batching": self.batching,
-                "precision": self.precision, "calibration": self.calibration.summary()}
+        info = {
+            **self.bundle.info(),
+            "device": self.device,
+            "loaded": self.loaded_stages,
+            "batching": self.batching,
+            "precision": self.precision,
+            "calibration": self.calibration.summary(),
+        }
         if self.bundle.has_stage("t2m"):
             info["generation"] = self.bundle.generation_defaults()
         if self.bundle.has_stage("m2t"):

@@ -25,8 +25,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from backend.motion.path_follow import (DEFAULT_WARP, PathWarp, WarpConfig, follow_path, ground_path,
-                                        locomotion_speed, path_length, seconds_for_path, travelled_distance)
+from backend.motion.path_follow import (
+    DEFAULT_WARP,
+    PathWarp,
+    WarpConfig,
+    follow_path,
+    ground_path,
+    locomotion_speed,
+    path_length,
+    seconds_for_path,
+    travelled_distance,
+)
 from backend.sequence import MAX_TOTAL_SECONDS, Segment, SequenceCancelled, generate_sequence
 from backend.text_checks import check_text
 
@@ -50,12 +59,24 @@ class PathResult:
     lock: dict | None
 
 
-def probe_speed(engine, prompt: str, *, seed: int = 0, seconds: float = PROBE_SECONDS,
-                guidance: float | None = None, iterations: int | None = None) -> float:
+def probe_speed(
+    engine,
+    prompt: str,
+    *,
+    seed: int = 0,
+    seconds: float = PROBE_SECONDS,
+    guidance: float | None = None,
+    iterations: int | None = None,
+) -> float:
     """The prompt's steady walking speed (m/s), measured on one generated clip of `seconds`."""
     check_text(prompt, "prompt")
-    clip = engine.generate([prompt], seconds=seconds, seed=seed, guidance=guidance, iterations=iterations,
-                           foot_lock=False)[0].samples[0].joints
+    clip = (
+        engine.generate(
+            [prompt], seconds=seconds, seed=seed, guidance=guidance, iterations=iterations, foot_lock=False
+        )[0]
+        .samples[0]
+        .joints
+    )
     try:
         return locomotion_speed(clip, engine.bundle.fps)
     except ValueError as error:
@@ -64,19 +85,24 @@ def probe_speed(engine, prompt: str, *, seed: int = 0, seconds: float = PROBE_SE
         raise
 
 
-def locomotion_seconds(engine, prompt: str, length: float, *, seed: int = 0, guidance: float | None = None,
-                       iterations: int | None = None) -> tuple[float, float]:
+def locomotion_seconds(
+    engine, prompt: str, length: float, *, seed: int = 0, guidance: float | None = None, iterations: int | None = None
+) -> tuple[float, float]:
     """(seconds of locomotion for `length` metres, the probe's speed in m/s) for the prompt.
     ValueError when the prompt does not travel (slower than MIN_SPEED) or the path would need more
     than backend.sequence's MAX_TOTAL_SECONDS."""
     speed = probe_speed(engine, prompt, seed=seed, guidance=guidance, iterations=iterations)
     if speed < MIN_SPEED:
-        raise ValueError(f"prompt: {prompt!r} travels at {speed:.2f} m/s, slower than the {MIN_SPEED} m/s a path "
-                         f"needs; ask for locomotion (walks, jogs, runs)")
+        raise ValueError(
+            f"prompt: {prompt!r} travels at {speed:.2f} m/s, slower than the {MIN_SPEED} m/s a path "
+            f"needs; ask for locomotion (walks, jogs, runs)"
+        )
     seconds = seconds_for_path(length, speed)
     if seconds > MAX_TOTAL_SECONDS:
-        raise ValueError(f"path: {length:.1f} m at {speed:.2f} m/s needs {seconds:.0f} s of motion, more than the "
-                         f"{MAX_TOTAL_SECONDS:g} s a motion may last")
+        raise ValueError(
+            f"path: {length:.1f} m at {speed:.2f} m/s needs {seconds:.0f} s of motion, more than the "
+            f"{MAX_TOTAL_SECONDS:g} s a motion may last"
+        )
     return seconds, speed
 
 
@@ -98,8 +124,9 @@ def read_path_file(text: str) -> np.ndarray:
         if width is None:
             width, first = len(fields), number
         elif len(fields) != width:
-            raise ValueError(f"line {number}: {len(fields)} numbers, but line {first} has {width}: every point is "
-                             "written alike")
+            raise ValueError(
+                f"line {number}: {len(fields)} numbers, but line {first} has {width}: every point is written alike"
+            )
         try:
             values = [float(field) for field in fields]
         except ValueError:
@@ -121,10 +148,19 @@ def _segments(prompt: str, seconds: float) -> list[Segment]:
     return [Segment(prompt, seconds / count)] * count
 
 
-def generate_path_follow(engine, prompt: str, path, *, seed: int = 0, guidance: float | None = None,
-                         iterations: int | None = None, foot_lock: bool = True, config: WarpConfig = DEFAULT_WARP,
-                         progress: Callable[[int, int], None] | None = None,
-                         cancelled: Callable[[], bool] | None = None) -> PathResult:
+def generate_path_follow(
+    engine,
+    prompt: str,
+    path,
+    *,
+    seed: int = 0,
+    guidance: float | None = None,
+    iterations: int | None = None,
+    foot_lock: bool = True,
+    config: WarpConfig = DEFAULT_WARP,
+    progress: Callable[[int, int], None] | None = None,
+    cancelled: Callable[[], bool] | None = None,
+) -> PathResult:
     """Locomotion for `prompt` along `path` ((N, 2) ground (x, z) or (N, 3) Y-up points, metres; see
     backend.motion.path_follow), starting at the path's first point facing along it.
     `progress(done, total)` after the probe and after each generated segment; `cancelled()` is asked
@@ -142,8 +178,16 @@ def generate_path_follow(engine, prompt: str, path, *, seed: int = 0, guidance: 
 
     def generate(parts: list[Segment], offset: int) -> np.ndarray:
         report = None if progress is None else (lambda done, _: progress(offset + done, total))
-        return generate_sequence(engine, parts, seed=seed, guidance=guidance, iterations=iterations,
-                                 foot_lock=False, progress=report, cancelled=cancelled).joints
+        return generate_sequence(
+            engine,
+            parts,
+            seed=seed,
+            guidance=guidance,
+            iterations=iterations,
+            foot_lock=False,
+            progress=report,
+            cancelled=cancelled,
+        ).joints
 
     source = generate(segments, 1)
     covered = travelled_distance(source, fps, config)
@@ -158,6 +202,16 @@ def generate_path_follow(engine, prompt: str, path, *, seed: int = 0, guidance: 
 
     contacts = features_from_joints(source, engine.bundle.skeleton)[:, -4:]  # as backend.sequence takes them
     followed = follow_path(source, contacts, path, fps, foot_lock=foot_lock, config=config)
-    return PathResult(joints=followed.joints, fps=fps, path_length=length, speed=speed, seconds=seconds,
-                      reached_end=followed.warp.reached_end, source=source, planted=followed.planted,
-                      warp=followed.warp, fit=followed.fit, lock=followed.lock)
+    return PathResult(
+        joints=followed.joints,
+        fps=fps,
+        path_length=length,
+        speed=speed,
+        seconds=seconds,
+        reached_end=followed.warp.reached_end,
+        source=source,
+        planted=followed.planted,
+        warp=followed.warp,
+        fit=followed.fit,
+        lock=followed.lock,
+    )

@@ -56,8 +56,10 @@ class TextConditionEncoder:
         self.text_tokens = config.text_tokens
         self.count_tokens = config.count_tokens
         if self.text_tokens > lamp.config.max_text_tokens:
-            raise ValueError(f"T2MConfig.text_tokens {self.text_tokens} exceeds the LaMP model's "
-                             f"max_text_tokens {lamp.config.max_text_tokens}")
+            raise ValueError(
+                f"T2MConfig.text_tokens {self.text_tokens} exceeds the LaMP model's "
+                f"max_text_tokens {lamp.config.max_text_tokens}"
+            )
         self._bert = None
 
     @torch.no_grad()
@@ -100,8 +102,9 @@ class TextConditionEncoder:
             self._bert = (bert.to(device).eval(), tokenizer)
         bert, tokenizer = self._bert
         device = next(bert.parameters()).device
-        batch = tokenizer(list(texts), padding=True, truncation=True, max_length=self.lamp.config.max_text_tokens,
-                          return_tensors="pt")
+        batch = tokenizer(
+            list(texts), padding=True, truncation=True, max_length=self.lamp.config.max_text_tokens, return_tensors="pt"
+        )
         text_mask = batch["attention_mask"].to(device).bool()
         hidden = bert(input_ids=batch["input_ids"].to(device), attention_mask=text_mask.long()).last_hidden_state
         return masked_mean(hidden, text_mask)[:, None]
@@ -129,7 +132,7 @@ class ConditionCache:
         found = {text: self._cache[text] for text in dict.fromkeys(texts) if text in self._cache}
         missing = [text for text in dict.fromkeys(texts) if text not in found]
         for start in range(0, len(missing), self.batch_size):
-            chunk = missing[start:start + self.batch_size]
+            chunk = missing[start : start + self.batch_size]
             prepared = prepare_condition(self.encoder(chunk).float(), self.config).cpu()
             found.update(zip(chunk, prepared))
         for text, value in found.items():
@@ -198,8 +201,13 @@ class GeneratedMotion(NamedTuple):
 
 
 # -- lengths -----------------------------------------------------------------------------------------
-def frames_from_request(seconds: float | None = None, frames: int | None = None, fps: float = 20.0,
-                        downsample: int = 4, max_frames: int = 196) -> int | None:
+def frames_from_request(
+    seconds: float | None = None,
+    frames: int | None = None,
+    fps: float = 20.0,
+    downsample: int = 4,
+    max_frames: int = 196,
+) -> int | None:
     """The clip length in frames from `seconds` (rounded to the nearest multiple of `downsample`) or
     `frames` (which must be a multiple of it); None when neither is given (the length estimator
     decides). Raises ValueError naming the field."""
@@ -232,17 +240,26 @@ def token_lengths(models: GenerationModels, texts: Sequence[str], frames: Sequen
     frames = [int(f) for f in frames]
     bad = [f for f in frames if f % downsample or not downsample <= f <= max_frames]
     if bad or len(frames) != len(texts):
-        raise ValueError(f"frames must be one per text, multiples of {downsample} in {downsample}..{max_frames}; "
-                         f"got {frames}")
+        raise ValueError(
+            f"frames must be one per text, multiples of {downsample} in {downsample}..{max_frames}; got {frames}"
+        )
     return torch.tensor(frames) // downsample
 
 
 # -- generation --------------------------------------------------------------------------------------
 @torch.no_grad()
-def generate_features(models: GenerationModels, texts: Sequence[str], frames: Sequence[int] | None = None,
-                      seeds: Sequence[int] | None = None, *, guidance: float | None = None,
-                      iterations: int | None = None, attention: str | None = None,
-                      keep: torch.Tensor | None = None, keep_codes: torch.Tensor | None = None) -> GeneratedMotion:
+def generate_features(
+    models: GenerationModels,
+    texts: Sequence[str],
+    frames: Sequence[int] | None = None,
+    seeds: Sequence[int] | None = None,
+    *,
+    guidance: float | None = None,
+    iterations: int | None = None,
+    attention: str | None = None,
+    keep: torch.Tensor | None = None,
+    keep_codes: torch.Tensor | None = None,
+) -> GeneratedMotion:
     """Captions -> normalised motion features. `frames` per sample (multiples of 4 up to max_frames);
     None asks the length estimator. `seeds` per sample (default 0, 1, ...). Defaults of guidance,
     iterations and attention come from the T2M config; the transformer decodes in `models.precision`."""
@@ -256,16 +273,29 @@ def generate_features(models: GenerationModels, texts: Sequence[str], frames: Se
     tokens = token_lengths(models, texts, frames).to(device)
     condition = models.conditions(texts, device)
     with transformer_precision(models.precision, device):
-        codes = models.t2m.generate(condition, tokens, make_generators(seeds), guidance=guidance,
-                                    iterations=iterations, attention=attention, keep=keep, keep_codes=keep_codes)
+        codes = models.t2m.generate(
+            condition,
+            tokens,
+            make_generators(seeds),
+            guidance=guidance,
+            iterations=iterations,
+            attention=attention,
+            keep=keep,
+            keep_codes=keep_codes,
+        )
     motion = models.vqvae.decode(codes.clamp(min=0), tokens)
     return GeneratedMotion(motion=motion, frames=tokens * models.downsample, codes=codes)
 
 
 @torch.no_grad()
-def inpaint_features(models: GenerationModels, texts: Sequence[str], motion: torch.Tensor,
-                     keep_frames: Sequence[Sequence[tuple[int, int]]], seeds: Sequence[int] | None = None,
-                     **options) -> GeneratedMotion:
+def inpaint_features(
+    models: GenerationModels,
+    texts: Sequence[str],
+    motion: torch.Tensor,
+    keep_frames: Sequence[Sequence[tuple[int, int]]],
+    seeds: Sequence[int] | None = None,
+    **options,
+) -> GeneratedMotion:
     """Temporal in-painting: motion (B, T, D) normalised features (T a multiple of 4, the output
     length), keep_frames per sample a list of [start, end) frame ranges whose tokens are kept from the
     motion's VQ codes; the rest is generated for the captions. Prefix given ("continue"): [(0, f)];
@@ -313,8 +343,15 @@ def decoded_contacts(features: np.ndarray, skeleton: str = "t2m") -> np.ndarray:
     return np.asarray(features)[:, feature_layout(skeleton).foot_contacts]
 
 
-def finish_motion(joints: np.ndarray, contacts: np.ndarray, *, keep_frames: np.ndarray | None = None,
-                  foot_lock: bool = True, skeleton: str = "t2m", fps: float = 20.0) -> FinishedMotion:
+def finish_motion(
+    joints: np.ndarray,
+    contacts: np.ndarray,
+    *,
+    keep_frames: np.ndarray | None = None,
+    foot_lock: bool = True,
+    skeleton: str = "t2m",
+    fps: float = 20.0,
+) -> FinishedMotion:
     """A decoded clip -> what users get: joints (T, J, 3) fitted onto the skeleton's target bone
     lengths (`fit_to_skeleton`), then with `foot_lock` its planted feet pinned (`foot_lock` on
     `planted_contacts` of `contacts`, the clip's decoded channels (T, 4) or (T-1, 4)). keep_frames
@@ -342,8 +379,12 @@ def finish_motion(joints: np.ndarray, contacts: np.ndarray, *, keep_frames: np.n
             # the skeleton's lengths, not the clip's median: kept frames (a user's) may have other bones
             lock = locking.foot_lock(joints, planted, bone_lengths=lengths, keep_frames=keep)
             joints = lock.joints
-            lock_summary = {"planted_frames": list(lock.locked_frames), "max_drift": lock.max_drift,
-                            "max_pelvis_drop": lock.max_pelvis_drop, "reverted_frames": lock.reverted_frames}
+            lock_summary = {
+                "planted_frames": list(lock.locked_frames),
+                "max_drift": lock.max_drift,
+                "max_pelvis_drop": lock.max_pelvis_drop,
+                "reverted_frames": lock.reverted_frames,
+            }
     return FinishedMotion(joints=joints.astype(np.float32), fit=fit_summary, lock=lock_summary)
 
 
@@ -354,8 +395,14 @@ class InpaintingInput(NamedTuple):
     reference: np.ndarray  # (T_in, J, 3) the input joints (for placing the output back where they were)
 
 
-def prepare_inpainting_input(joints: np.ndarray, frames: int, keep_ranges: Sequence[Sequence[int]], normalizer,
-                             skeleton: str = "t2m", downsample: int = 4) -> InpaintingInput:
+def prepare_inpainting_input(
+    joints: np.ndarray,
+    frames: int,
+    keep_ranges: Sequence[Sequence[int]],
+    normalizer,
+    skeleton: str = "t2m",
+    downsample: int = 4,
+) -> InpaintingInput:
     """Input joints (T_in, J, 3) -> the normalised feature clip of the output length `frames` with
     the kept ranges (in frames of the input, which must lie within its T_in - 1 feature frames and
     cover at least one whole token). Frames past the input are filled with its mean (zero after
@@ -376,16 +423,20 @@ def prepare_inpainting_input(joints: np.ndarray, frames: int, keep_ranges: Seque
         if not 0 <= start < end:
             raise ValueError(f"keep[{i}] must satisfy 0 <= start < end; got [{start}, {end}]")
         if end > available:
-            raise ValueError(f"keep[{i}] ends at frame {end}, past the {available} frames of the input that the "
-                             f"output of {frames} frames can keep (an input of T frames has T - 1 to keep: "
-                             f"[0, T - 1] keeps all of it)")
+            raise ValueError(
+                f"keep[{i}] ends at frame {end}, past the {available} frames of the input that the "
+                f"output of {frames} frames can keep (an input of T frames has T - 1 to keep: "
+                f"[0, T - 1] keeps all of it)"
+            )
         ranges.append((start, end))
     if not ranges:
         raise ValueError("keep must give at least one frame range")
     tokens = frames // downsample
     if not bool(inpainting_mask(ranges, tokens, downsample).any()):
-        raise ValueError(f"keep: the ranges cover no whole {downsample}-frame token; keep at least {downsample} "
-                         f"aligned frames (e.g. [0, {downsample}])")
+        raise ValueError(
+            f"keep: the ranges cover no whole {downsample}-frame token; keep at least {downsample} "
+            f"aligned frames (e.g. [0, {downsample}])"
+        )
     motion = np.zeros((frames, features.shape[1]), dtype=np.float32)
     motion[:available] = normalizer.normalize(features[:available])
     return InpaintingInput(motion=motion, ranges=ranges, reference=joints.astype(np.float32))
@@ -398,7 +449,10 @@ def align_to_reference(joints: np.ndarray, reference: np.ndarray, ranges: Sequen
     frames = sorted({t for start, end in ranges for t in range(start, min(end, len(joints), len(reference)))})
     if not frames:
         return joints
-    moved, target = joints[frames].reshape(-1, 3).astype(np.float64), reference[frames].reshape(-1, 3).astype(np.float64)
+    moved, target = (
+        joints[frames].reshape(-1, 3).astype(np.float64),
+        reference[frames].reshape(-1, 3).astype(np.float64),
+    )
     # XZ as complex numbers: the best rotation is the phase of sum(target * conj(moved)) after centring.
     source_xz, target_xz = moved[:, 0] + 1j * moved[:, 2], target[:, 0] + 1j * target[:, 2]
     source_mean, target_mean = source_xz.mean(), target_xz.mean()

@@ -51,14 +51,21 @@ def read_guidance_choice(run_dir: str | os.PathLike, weights: str | os.PathLike)
     if not isinstance(record, dict):
         raise ValueError(f"{path}: expected a JSON object")
     guidance = record.get("guidance")
-    if isinstance(guidance, bool) or not isinstance(guidance, (int, float)) or not math.isfinite(guidance) \
-            or guidance < 0:
+    if (
+        isinstance(guidance, bool)
+        or not isinstance(guidance, (int, float))
+        or not math.isfinite(guidance)
+        or guidance < 0
+    ):
         raise ValueError(f"{path}: 'guidance' must be a finite number >= 0; got {guidance!r}")
     recorded = record.get("weights_sha256")
     if not isinstance(recorded, str):
         raise ValueError(f"{path}: 'weights_sha256' (the weights the choice was measured on) is missing")
     if recorded != sha256_file(Path(weights)):
-        raise StaleGuidanceChoice(f"{path} was measured on other weights than the run's current ones: run "
-                                  f"`python -m training guidance --run {Path(run_dir)} ...` again")
-    return GuidanceChoice(guidance=float(guidance), split=str(record.get("split", "?")),
-                          criterion=str(record.get("criterion", "?")))
+        raise StaleGuidanceChoice(
+            f"{path} was measured on other weights than the run's current ones: run "
+            f"`python -m training guidance --run {Path(run_dir)} ...` again"
+        )
+    return GuidanceChoice(
+        guidance=float(guidance), split=str(record.get("split", "?")), criterion=str(record.get("criterion", "?"))
+    )

@@ -46,24 +46,36 @@ class HeldGeneration:
         if self.requested_seconds is None:
             return None
         estimate = None if self.plan is None else round(float(self.plan.estimated_seconds), 4)
-        return {"held": self.plan is not None and self.plan.held,
-                "reason": self.plan.reason if self.plan is not None else self.note,
-                "estimated_seconds": estimate, "requested_seconds": round(float(self.requested_seconds), 4),
-                "segments": self.segments}
+        return {
+            "held": self.plan is not None and self.plan.held,
+            "reason": self.plan.reason if self.plan is not None else self.note,
+            "estimated_seconds": estimate,
+            "requested_seconds": round(float(self.requested_seconds), 4),
+            "segments": self.segments,
+        }
 
 
 def _spans(text: str, frames: int, fps: float) -> list[dict]:
     return [{"text": text.strip(), "seconds": frames / fps, "start": 0, "end": frames}]
 
 
-def generate_held(engine, text: str, *, seconds: float | None = None, frames: int | None = None, seed: int = 0,
-                  guidance: float | None = None, iterations: int | None = None, samples: int = 1,
-                  rank: bool = False, foot_lock: bool = True) -> HeldGeneration:
+def generate_held(
+    engine,
+    text: str,
+    *,
+    seconds: float | None = None,
+    frames: int | None = None,
+    seed: int = 0,
+    guidance: float | None = None,
+    iterations: int | None = None,
+    samples: int = 1,
+    rank: bool = False,
+    foot_lock: bool = True,
+) -> HeldGeneration:
     """`Engine.generate([text], ...)`'s one Generation, its count held where the plan says so (see
     the module docstring). Errors as `generate` raises them (ValueError naming the field)."""
     fps = float(engine.bundle.fps)
-    common = dict(seed=seed, guidance=guidance, iterations=iterations, samples=samples, rank=rank,
-                  foot_lock=foot_lock)
+    common = dict(seed=seed, guidance=guidance, iterations=iterations, samples=samples, rank=rank, foot_lock=foot_lock)
     if seconds is None and frames is None:
         return HeldGeneration(engine.generate([text], **common)[0], None, [])
     max_frames = engine.generation_defaults()["max_frames"]
@@ -71,8 +83,13 @@ def generate_held(engine, text: str, *, seconds: float | None = None, frames: in
     estimate = engine.estimate_frames([text])  # also checks the text, naming it
     if estimate is None:
         generation = engine.generate([text], frames=requested, **common)[0]
-        return HeldGeneration(generation, None, _spans(text, requested, fps), requested / fps,
-                              note="no length estimator in the bundle: made as asked")
+        return HeldGeneration(
+            generation,
+            None,
+            _spans(text, requested, fps),
+            requested / fps,
+            note="no length estimator in the bundle: made as asked",
+        )
     plan = plan_count_hold(text, estimate[0] / fps, requested / fps, fps)
     if not plan.held:
         generation = engine.generate([text], frames=requested, **common)[0]
@@ -82,16 +99,37 @@ def generate_held(engine, text: str, *, seconds: float | None = None, frames: in
     defaults = engine.generation_defaults()
     made, spans = [], None
     for i in range(int(samples)):
-        result = generate_count_hold(engine, text, requested / fps, seed=int(seed) + i, guidance=guidance,
-                                     iterations=iterations, foot_lock=foot_lock)
-        made.append(MotionSample(int(seed) + i, result.joints, np.zeros(0, dtype=np.int64), fit=result.fit,
-                                 lock=result.lock, skeleton=engine.bundle.skeleton))
-        spans = spans or [{"text": s["text"], "seconds": float(s["seconds"]), "start": int(s["start"]),
-                           "end": int(s["end"])} for s in result.segments]
-    generation = Generation(text=text, frames=requested,
-                            guidance=defaults["guidance"] if guidance is None else float(guidance),
-                            iterations=defaults["iterations"] if iterations is None else int(iterations),
-                            samples=_matched(engine, text, made, rank), foot_lock=bool(foot_lock))
+        result = generate_count_hold(
+            engine,
+            text,
+            requested / fps,
+            seed=int(seed) + i,
+            guidance=guidance,
+            iterations=iterations,
+            foot_lock=foot_lock,
+        )
+        made.append(
+            MotionSample(
+                int(seed) + i,
+                result.joints,
+                np.zeros(0, dtype=np.int64),
+                fit=result.fit,
+                lock=result.lock,
+                skeleton=engine.bundle.skeleton,
+            )
+        )
+        spans = spans or [
+            {"text": s["text"], "seconds": float(s["seconds"]), "start": int(s["start"]), "end": int(s["end"])}
+            for s in result.segments
+        ]
+    generation = Generation(
+        text=text,
+        frames=requested,
+        guidance=defaults["guidance"] if guidance is None else float(guidance),
+        iterations=defaults["iterations"] if iterations is None else int(iterations),
+        samples=_matched(engine, text, made, rank),
+        foot_lock=bool(foot_lock),
+    )
     return HeldGeneration(generation, plan, spans, requested / fps)
 
 

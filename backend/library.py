@@ -174,7 +174,7 @@ def load_item_motion(item: Item, path: str | os.PathLike | None = None) -> np.nd
         motion = read_bvh_joints(path, item.fps)
     else:
         motion = np.load(path, allow_pickle=False)
-    return motion[item.start:item.end] if (item.start or item.end is not None) else motion
+    return motion[item.start : item.end] if (item.start or item.end is not None) else motion
 
 
 def _safe_id(text: str) -> str:
@@ -182,8 +182,9 @@ def _safe_id(text: str) -> str:
     return cleaned if cleaned[0].isalnum() else "m" + cleaned
 
 
-def bvh_items(folder: str | os.PathLike, fps: float = 20.0, max_frames: int = 196,
-              progress: Progress | None = None) -> list[Item]:
+def bvh_items(
+    folder: str | os.PathLike, fps: float = 20.0, max_frames: int = 196, progress: Progress | None = None
+) -> list[Item]:
     """Items for every BVH file under `folder` (searched recursively, in sorted order), with absolute
     sources; a take longer than `max_frames` becomes equal pieces with their frame ranges. A file no
     joint map fits is refused, naming it and the joints it lacks."""
@@ -195,8 +196,10 @@ def bvh_items(folder: str | os.PathLike, fps: float = 20.0, max_frames: int = 19
     paths = []
     for scanned, path in enumerate(folder.rglob("*"), 1):
         if scanned > MAX_SCANNED_FILES:
-            raise LibraryError(f"{folder}: holds more than {MAX_SCANNED_FILES:,} files and folders; choose the folder "
-                               "that holds the takes")
+            raise LibraryError(
+                f"{folder}: holds more than {MAX_SCANNED_FILES:,} files and folders; choose the folder "
+                "that holds the takes"
+            )
         if path.suffix.lower() == ".bvh" and path.is_file():
             paths.append(path)
     paths.sort()
@@ -224,8 +227,17 @@ def bvh_items(folder: str | os.PathLike, fps: float = 20.0, max_frames: int = 19
                 item_id, suffix = f"{base}-{suffix}", suffix + 1
             taken.add(item_id)
             seconds = f"{start / fps:.2f}-{(end - 1) / fps:.2f}s"
-            items.append(Item(id=item_id, source=str(path), frames=end - start, fps=fps,
-                              tags=[f"file:{path.relative_to(folder)}", f"time:{seconds}"], start=start, end=end))
+            items.append(
+                Item(
+                    id=item_id,
+                    source=str(path),
+                    frames=end - start,
+                    fps=fps,
+                    tags=[f"file:{path.relative_to(folder)}", f"time:{seconds}"],
+                    start=start,
+                    end=end,
+                )
+            )
     if progress is not None:
         progress(len(paths), len(paths), "reading")
     return items
@@ -259,10 +271,18 @@ def _check_source_text(item: Item, where: Path) -> None:
     source = PurePosixPath(item.source) if isinstance(item.source, str) else None
     if item.base not in BASES:
         raise LibraryError(f"{where}: item {item.id!r} has base {item.base!r}; expected one of {BASES}")
-    if source is None or not item.source or source.is_absolute() or ".." in source.parts \
-            or "\\" in item.source or ":" in item.source.split("/", 1)[0]:
-        raise LibraryError(f"{where}: item {item.id!r}: its source {item.source!r} points outside the library's "
-                           f"{'folder' if item.base == 'library' else 'root'}; sources are paths inside it")
+    if (
+        source is None
+        or not item.source
+        or source.is_absolute()
+        or ".." in source.parts
+        or "\\" in item.source
+        or ":" in item.source.split("/", 1)[0]
+    ):
+        raise LibraryError(
+            f"{where}: item {item.id!r}: its source {item.source!r} points outside the library's "
+            f"{'folder' if item.base == 'library' else 'root'}; sources are paths inside it"
+        )
 
 
 # -- embedding --------------------------------------------------------------------------------------
@@ -281,8 +301,10 @@ def pool_queries(queries: np.ndarray) -> np.ndarray:
 
 def _embed_arrays(engine, motions: Sequence[np.ndarray]) -> np.ndarray:
     """(N, D) float32 pooled embeddings of motions (joints or features), in batches."""
-    parts = [engine.embed_motion(list(motions[start:start + EMBED_BATCH]), pooled=True)
-             for start in range(0, len(motions), EMBED_BATCH)]
+    parts = [
+        engine.embed_motion(list(motions[start : start + EMBED_BATCH]), pooled=True)
+        for start in range(0, len(motions), EMBED_BATCH)
+    ]
     if not parts:
         return np.zeros((0, engine.bundle.manifest["dims"]["embedding"]), dtype=np.float32)
     return np.concatenate(parts).astype(np.float32)
@@ -296,13 +318,14 @@ def _read_motion(item: Item, locate: Callable[[Item], Path] | None) -> np.ndarra
         raise LibraryError(f"item {item.id!r}: cannot read its motion {path} ({error})") from None
 
 
-def _embed_items(engine, items: Sequence[Item], locate: Callable[[Item], Path] | None = None,
-                 progress: Progress | None = None) -> np.ndarray:
+def _embed_items(
+    engine, items: Sequence[Item], locate: Callable[[Item], Path] | None = None, progress: Progress | None = None
+) -> np.ndarray:
     """(N, D) float32 pooled embeddings of the items' motions, read a batch at a time from where
     `locate(item)` says (default: the item's own, absolute, source)."""
     parts = []
     for start in range(0, len(items), EMBED_BATCH):
-        batch = items[start:start + EMBED_BATCH]
+        batch = items[start : start + EMBED_BATCH]
         parts.append(_embed_arrays(engine, [_read_motion(item, locate) for item in batch]))
         if progress is not None:
             progress(start + len(batch), len(items), "embedding")
@@ -342,8 +365,9 @@ def _generations(path: Path) -> list[str]:
     return sorted(p.name for p in path.iterdir() if p.is_dir() and GENERATION.match(p.name))
 
 
-def _commit(path: Path, bundle_hash: str, skeleton: str, embeddings: np.ndarray, items: Sequence[Item],
-            root: dict | None) -> None:
+def _commit(
+    path: Path, bundle_hash: str, skeleton: str, embeddings: np.ndarray, items: Sequence[Item], root: dict | None
+) -> None:
     """Write a complete new generation, point manifest.json at it, then drop the older ones. Items
     must hold stored (relative) sources."""
     if embeddings.ndim != 2 or embeddings.shape[0] != len(items):
@@ -375,23 +399,36 @@ def _commit(path: Path, bundle_hash: str, skeleton: str, embeddings: np.ndarray,
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    atomic_write_json(path / MANIFEST, {
-        "format_version": FORMAT_VERSION, "bundle_hash": bundle_hash, "skeleton": skeleton,
-        "similarity": SIMILARITY, "count": len(items), "generation": name,
-        "dims": {"embedding": int(embeddings.shape[1])}, "root": root,
-    })
+    atomic_write_json(
+        path / MANIFEST,
+        {
+            "format_version": FORMAT_VERSION,
+            "bundle_hash": bundle_hash,
+            "skeleton": skeleton,
+            "similarity": SIMILARITY,
+            "count": len(items),
+            "generation": name,
+            "dims": {"embedding": int(embeddings.shape[1])},
+            "root": root,
+        },
+    )
     # Older generations and leftovers of crashed writers are no longer referenced. The previous
     # generation stays one commit longer: a reader that read the manifest just before this commit
     # is still opening it (writers hold the lock; readers do not).
     keep = {name, *existing[-1:]}
     for entry in path.iterdir():
-        if entry.name not in keep and entry.is_dir() and (GENERATION.match(entry.name) or entry.name.endswith(".partial")):
+        if (
+            entry.name not in keep
+            and entry.is_dir()
+            and (GENERATION.match(entry.name) or entry.name.endswith(".partial"))
+        ):
             shutil.rmtree(entry, ignore_errors=True)
 
 
 # -- reading ----------------------------------------------------------------------------------------
-def _read_generation(path: Path, expected_version: int | tuple[int, ...],
-                     attempts: int = 5) -> tuple[dict, np.ndarray, list[Item]]:
+def _read_generation(
+    path: Path, expected_version: int | tuple[int, ...], attempts: int = 5
+) -> tuple[dict, np.ndarray, list[Item]]:
     """(manifest, embeddings memory-mapped, items) of the generation manifest.json points at. A
     generation that vanished while it was read (writers committed meanwhile) is read again from
     the new manifest."""
@@ -437,8 +474,9 @@ def _check_manifest(manifest: dict, manifest_path: Path) -> None:
     if not isinstance(manifest["dims"].get("embedding", 0), int):
         raise LibraryError(f"{manifest_path}: dims.embedding must be an integer")
     root = manifest.get("root")
-    if root is not None and not (isinstance(root, dict) and isinstance(root.get("path"), str)
-                                 and isinstance(root.get("relative", ""), str)):
+    if root is not None and not (
+        isinstance(root, dict) and isinstance(root.get("path"), str) and isinstance(root.get("relative", ""), str)
+    ):
         raise LibraryError(f"{manifest_path}: root must be null or {{path, relative}}; got {root!r}")
 
 
@@ -447,8 +485,9 @@ def _generation_folder(path: Path, manifest: dict) -> Path:
     that leads elsewhere (../other/gen-000004, a symbolic link out of the library)."""
     name = manifest.get("generation")
     if not isinstance(name, str) or not GENERATION.match(name):
-        raise LibraryError(f"{path / MANIFEST}: generation {name!r} is not a folder of the library "
-                           "(expected gen-NNNNNN)")
+        raise LibraryError(
+            f"{path / MANIFEST}: generation {name!r} is not a folder of the library (expected gen-NNNNNN)"
+        )
     folder = path / name
     try:
         inside = folder.resolve().parent == path.resolve()
@@ -493,8 +532,10 @@ def _read_generation_once(path: Path, expected_version) -> tuple[dict, np.ndarra
     if version not in accepted:
         if version in (LEGACY_FORMAT_VERSION, ABSOLUTE_SOURCES_FORMAT_VERSION):
             what = "per-query embeddings" if version == LEGACY_FORMAT_VERSION else "sources by absolute path"
-            raise LegacyLibraryError(f"{manifest_path}: format_version {version} ({what}); open it with "
-                                     "open_library() (the service and the command line do) to upgrade it")
+            raise LegacyLibraryError(
+                f"{manifest_path}: format_version {version} ({what}); open it with "
+                "open_library() (the service and the command line do) to upgrade it"
+            )
         raise LibraryError(f"{manifest_path}: unknown format_version {version!r}")
     _check_manifest(manifest, manifest_path)
     data = _generation_folder(path, manifest)
@@ -518,10 +559,15 @@ def _read_generation_once(path: Path, expected_version) -> tuple[dict, np.ndarra
         if moved_on:
             raise _GenerationGone(message) from None
         raise LibraryError(message) from None
-    if not isinstance(embeddings, np.ndarray) or embeddings.shape[:1] != (len(items),) \
-            or len(items) != manifest.get("count"):
-        raise LibraryError(f"{data}: {getattr(embeddings, 'shape', '?')} embeddings for {len(items)} items "
-                           f"(manifest count {manifest.get('count')})")
+    if (
+        not isinstance(embeddings, np.ndarray)
+        or embeddings.shape[:1] != (len(items),)
+        or len(items) != manifest.get("count")
+    ):
+        raise LibraryError(
+            f"{data}: {getattr(embeddings, 'shape', '?')} embeddings for {len(items)} items "
+            f"(manifest count {manifest.get('count')})"
+        )
     if version == FORMAT_VERSION:
         for item in items:
             _check_source_text(item, items_file)
@@ -546,8 +592,10 @@ class Library:
         path = Path(path)
         manifest, embeddings, items = _read_generation(path, FORMAT_VERSION)
         if embeddings.ndim != 2 or embeddings.shape[1] != manifest.get("dims", {}).get("embedding"):
-            raise LibraryError(f"{path / str(manifest.get('generation'))}: embeddings {embeddings.shape}, expected "
-                               f"(N, {manifest.get('dims', {}).get('embedding')})")
+            raise LibraryError(
+                f"{path / str(manifest.get('generation'))}: embeddings {embeddings.shape}, expected "
+                f"(N, {manifest.get('dims', {}).get('embedding')})"
+            )
         return cls(path, manifest, embeddings, items)
 
     @property
@@ -582,8 +630,10 @@ class Library:
             if candidate.is_dir():
                 return candidate.resolve()
         beside = f" (nor at {record['relative']} from the library)" if record.get("relative") else ""
-        raise LibraryError(f"library {self.path.name!r}: its indexed root {record['path']} is missing{beside}; "
-                           "move the folder back, or index it again")
+        raise LibraryError(
+            f"library {self.path.name!r}: its indexed root {record['path']} is missing{beside}; "
+            "move the folder back, or index it again"
+        )
 
     def base_folder(self, item: Item) -> Path:
         return self.path.resolve() if item.base == "library" else self.root()
@@ -595,8 +645,10 @@ class Library:
         base = self.base_folder(item)
         path = (base / item.source).resolve()
         if not path.is_relative_to(base):
-            raise LibraryError(f"library {self.path.name!r}: the motion of {item.id!r} ({item.source}) resolves to "
-                               f"{path}, outside the library's {'folder' if item.base == 'library' else 'root'} {base}")
+            raise LibraryError(
+                f"library {self.path.name!r}: the motion of {item.id!r} ({item.source}) resolves to "
+                f"{path}, outside the library's {'folder' if item.base == 'library' else 'root'} {base}"
+            )
         return path
 
     def load_motion(self, item: Item) -> np.ndarray:
@@ -615,8 +667,9 @@ class Library:
         try:
             return self.embeddings @ query
         except (OSError, ValueError) as error:  # e.g. the mapped file was truncated under us
-            raise LibraryError(f"{self.path / str(self.manifest.get('generation')) / EMBEDDINGS}: cannot be read "
-                               f"({error})") from None
+            raise LibraryError(
+                f"{self.path / str(self.manifest.get('generation')) / EMBEDDINGS}: cannot be read ({error})"
+            ) from None
 
     def best(self, query: np.ndarray, k: int) -> list[Hit]:
         """The k items with the highest score for `query` (D,), best first (ties: file order)."""
@@ -631,9 +684,16 @@ class Library:
         tied = np.flatnonzero(scores == scores[rows].min())
         rows = np.union1d(rows, tied)
         rows = rows[np.lexsort((rows, -scores[rows]))][:k]
-        return [Hit(id=self.items[int(r)].id, score=float(scores[r]),
-                    caption=self.items[int(r)].captions[0] if self.items[int(r)].captions else "",
-                    captions=list(self.items[int(r)].captions), source=self.items[int(r)].source) for r in rows]
+        return [
+            Hit(
+                id=self.items[int(r)].id,
+                score=float(scores[r]),
+                caption=self.items[int(r)].captions[0] if self.items[int(r)].captions else "",
+                captions=list(self.items[int(r)].captions),
+                source=self.items[int(r)].source,
+            )
+            for r in rows
+        ]
 
     def search_text(self, engine, text: str, k: int = 5) -> list[Hit]:
         self._check_bundle(engine)
@@ -648,10 +708,17 @@ class Library:
         if engine.bundle.hash != self.bundle_hash:
             raise LibraryError(f"{self.path} was embedded with another bundle; open it with open_library() to re-embed")
 
-    def _commit(self, current: "Library", embeddings: np.ndarray, items: Sequence[Item],
-                root: dict | None = None) -> None:
-        _commit(self.path, current.bundle_hash, current.manifest["skeleton"], embeddings, items,
-                current.root_record if root is None else root)
+    def _commit(
+        self, current: "Library", embeddings: np.ndarray, items: Sequence[Item], root: dict | None = None
+    ) -> None:
+        _commit(
+            self.path,
+            current.bundle_hash,
+            current.manifest["skeleton"],
+            embeddings,
+            items,
+            current.root_record if root is None else root,
+        )
 
     # -- changing (each returns the new, committed library) -------------------------------------
     def add(self, engine, items: Sequence[Item]) -> "Library":
@@ -663,8 +730,9 @@ class Library:
             motions.append((item.id, motion, list(item.captions), list(item.tags)))
         return self.add_motions(engine, motions, fps=items[0].fps if items else None)
 
-    def add_motions(self, engine, motions: Sequence[tuple[str, np.ndarray, list[str], list[str]]],
-                    fps: float | None = None) -> "Library":
+    def add_motions(
+        self, engine, motions: Sequence[tuple[str, np.ndarray, list[str], list[str]]], fps: float | None = None
+    ) -> "Library":
         """Add (id, joints or features, captions, tags) motions that have no file of their own (e.g.
         posted by Blender): each is kept as motions/<id>.npy inside the library, for re-embedding.
 
@@ -683,8 +751,11 @@ class Library:
         for item_id, _, captions, tags in motions:  # stored texts must be writable back out as UTF-8
             for kind, texts in (("caption", captions), ("tag", tags)):
                 for text in texts:
-                    problem = (encoding_problem(text) if isinstance(text, str)
-                               else f"must be a string; got {type(text).__name__}")
+                    problem = (
+                        encoding_problem(text)
+                        if isinstance(text, str)
+                        else f"must be a string; got {type(text).__name__}"
+                    )
                     if problem is not None:
                         raise LibraryError(f"id {item_id!r}: a {kind} {problem}")
         arrays = [np.asarray(motion, dtype=np.float32) for _, motion, _, _ in motions]
@@ -692,9 +763,18 @@ class Library:
         if not fresh:
             return Library.open(self.path)
         embeddings = _embed_arrays(engine, [arrays[i] for i in fresh])  # slow: outside the lock
-        items = [Item(id=motions[i][0], source=f"{MOTIONS}/{motions[i][0]}.npy", frames=int(arrays[i].shape[0]),
-                      fps=float(fps or engine.bundle.fps), captions=list(motions[i][2]), tags=list(motions[i][3]),
-                      base="library") for i in fresh]
+        items = [
+            Item(
+                id=motions[i][0],
+                source=f"{MOTIONS}/{motions[i][0]}.npy",
+                frames=int(arrays[i].shape[0]),
+                fps=float(fps or engine.bundle.fps),
+                captions=list(motions[i][2]),
+                tags=list(motions[i][3]),
+                base="library",
+            )
+            for i in fresh
+        ]
         with _writer_lock(self.path):
             current = Library.open(self.path)  # another writer may have committed meanwhile
             current._check_bundle(engine)
@@ -705,8 +785,9 @@ class Library:
             try:
                 for item, i in zip(items, fresh):
                     written.append(atomic_save_npy(self.path / item.source, arrays[i]))
-                self._commit(current, np.concatenate([np.asarray(current.embeddings), embeddings]),
-                             current.items + items)
+                self._commit(
+                    current, np.concatenate([np.asarray(current.embeddings), embeddings]), current.items + items
+                )
             except BaseException:
                 for file in written:  # new ids only (checked above): nothing else refers to them
                     file.unlink(missing_ok=True)
@@ -737,8 +818,9 @@ class Library:
             return False
         return stored.shape == array.shape and np.array_equal(stored, array)
 
-    def add_indexed(self, engine, items: Sequence[Item], root: Path | None = None,
-                    progress: Progress | None = None) -> "Library":
+    def add_indexed(
+        self, engine, items: Sequence[Item], root: Path | None = None, progress: Progress | None = None
+    ) -> "Library":
         """Add items of indexed files (absolute sources inside the library's root, referenced in place;
         `root` becomes the root of a library that has none yet). Items of the same file and frames as
         one the library holds are skipped; an id taken by another item gets a numeric suffix."""
@@ -768,8 +850,9 @@ class Library:
             latest._check_bundle(engine)
             if latest.root_record not in (None, record) or set(latest.ids) & {i.id for i in new}:
                 raise LibraryError(f"library {self.path.name!r} changed while the folder was indexed; index it again")
-            self._commit(latest, np.concatenate([np.asarray(latest.embeddings), embeddings]), latest.items + new,
-                         root=record)
+            self._commit(
+                latest, np.concatenate([np.asarray(latest.embeddings), embeddings]), latest.items + new, root=record
+            )
         return Library.open(self.path)
 
     def remove(self, ids: Iterable[str]) -> "Library":
@@ -811,8 +894,13 @@ class Library:
         return Library.open(self.path)
 
 
-def create_library(path: str | os.PathLike, engine, items: Sequence[Item], root: str | os.PathLike | None = None,
-                   progress: Progress | None = None) -> Library:
+def create_library(
+    path: str | os.PathLike,
+    engine,
+    items: Sequence[Item],
+    root: str | os.PathLike | None = None,
+    progress: Progress | None = None,
+) -> Library:
     """A new library at `path` (refused if one is there) holding `items` (absolute sources inside
     the indexed `root`, referenced in place)."""
     path = Path(path)
@@ -824,22 +912,37 @@ def create_library(path: str | os.PathLike, engine, items: Sequence[Item], root:
         if (path / MANIFEST).exists():  # another writer created it while we embedded
             raise LibraryExistsError(refusal)
         record = None if root is None else _root_record(Path(root), path)
-        _commit(path, engine.bundle.hash, engine.bundle.skeleton, embeddings,
-                _stored_items(items, None if root is None else Path(root)), record)
+        _commit(
+            path,
+            engine.bundle.hash,
+            engine.bundle.skeleton,
+            embeddings,
+            _stored_items(items, None if root is None else Path(root)),
+            record,
+        )
     return Library.open(path)
 
 
-def _replace_library(path: Path, engine, items: Sequence[Item], root: Path, progress: Progress | None = None) -> Library:
+def _replace_library(
+    path: Path, engine, items: Sequence[Item], root: Path, progress: Progress | None = None
+) -> Library:
     """Swap an existing library's content for `items` (absolute sources inside `root`) atomically."""
     embeddings = _embed_items(engine, items, progress=progress)
     with _writer_lock(path):
-        _commit(path, engine.bundle.hash, engine.bundle.skeleton, embeddings, _stored_items(items, root),
-                _root_record(root, path))
+        _commit(
+            path,
+            engine.bundle.hash,
+            engine.bundle.skeleton,
+            embeddings,
+            _stored_items(items, root),
+            _root_record(root, path),
+        )
     return Library.open(path)
 
 
-def build_from_humanml3d(data_dir: str | os.PathLike, path: str | os.PathLike, engine,
-                         split: str | None = None, replace: bool = False) -> Library:
+def build_from_humanml3d(
+    data_dir: str | os.PathLike, path: str | os.PathLike, engine, split: str | None = None, replace: bool = False
+) -> Library:
     """Index a HumanML3D-layout folder (it becomes the library's root); `replace` swaps an existing
     library's content atomically."""
     items = humanml3d_items(data_dir, split, fps=engine.bundle.fps)
@@ -855,15 +958,16 @@ class IndexingCancelled(Exception):
     """Raised by a progress callback to stop indexing; nothing is written."""
 
 
-def caption_items(engine, items: Sequence[Item], beams: int | None = None,
-                  progress: Progress | None = None) -> list[Item]:
+def caption_items(
+    engine, items: Sequence[Item], beams: int | None = None, progress: Progress | None = None
+) -> list[Item]:
     """The items with the bundle's caption of each (read from their absolute sources), in batches;
     the items as they are when the bundle has no captioner."""
     if not engine.bundle.has_stage("m2t"):
         return list(items)
     captioned: list[Item] = []
     for start in range(0, len(items), EMBED_BATCH):
-        batch = items[start:start + EMBED_BATCH]
+        batch = items[start : start + EMBED_BATCH]
         captions = engine.caption([_read_motion(item, None) for item in batch], beams=beams)
         captioned += [replace(item, captions=[caption]) for item, caption in zip(batch, captions)]
         if progress is not None:
@@ -871,8 +975,14 @@ def caption_items(engine, items: Sequence[Item], beams: int | None = None,
     return captioned
 
 
-def index_bvh_folder(folder: str | os.PathLike, path: str | os.PathLike, engine, mode: str = "create",
-                     beams: int | None = None, progress: Progress | None = None) -> Library:
+def index_bvh_folder(
+    folder: str | os.PathLike,
+    path: str | os.PathLike,
+    engine,
+    mode: str = "create",
+    beams: int | None = None,
+    progress: Progress | None = None,
+) -> Library:
     """Index a folder of BVH files into the library at `path`: each take (or piece) captioned by
     the bundle's captioner (when it has one) and embedded by LaMP, referenced in place. `mode`:
     "create" (a new library; `folder` becomes its root), "replace" (the library's content becomes
@@ -889,14 +999,15 @@ def index_bvh_folder(folder: str | os.PathLike, path: str | os.PathLike, engine,
     if library is not None:
         library._check_bundle(engine)
         if library.root_record is not None and not folder.is_relative_to(library.root()):
-            raise LibraryError(f"{folder} is outside library {path.name!r}'s indexed root {library.root()}: a "
-                               "library indexes one folder (and what it holds); index this one into a new library")
+            raise LibraryError(
+                f"{folder} is outside library {path.name!r}'s indexed root {library.root()}: a "
+                "library indexes one folder (and what it holds); index this one into a new library"
+            )
     items = bvh_items(folder, fps=engine.bundle.fps, max_frames=engine.max_frames, progress=progress)
     if library is not None:  # what the library already holds is neither captioned nor embedded again
         root = library.root() or folder
         known = {(i.source, i.start, i.end) for i in library.items if i.base == "root"}
-        items = [i for i in items
-                 if (_relative_source(Path(i.source), root, i.id), i.start, i.end) not in known]
+        items = [i for i in items if (_relative_source(Path(i.source), root, i.id), i.start, i.end) not in known]
     captioned = caption_items(engine, items, beams=beams, progress=progress)
     if library is not None:
         return library.add_indexed(engine, captioned, root=folder, progress=progress)
@@ -905,13 +1016,20 @@ def index_bvh_folder(folder: str | os.PathLike, path: str | os.PathLike, engine,
     return create_library(path, engine, captioned, root=folder, progress=progress)
 
 
-def build_from_bvh_folder(folder: str | os.PathLike, path: str | os.PathLike, engine, replace: bool = False,
-                          beams: int | None = None, progress: Progress | None = None) -> Library:
+def build_from_bvh_folder(
+    folder: str | os.PathLike,
+    path: str | os.PathLike,
+    engine,
+    replace: bool = False,
+    beams: int | None = None,
+    progress: Progress | None = None,
+) -> Library:
     """Index a folder of BVH files into a new library (or, with `replace`, rebuild one): each take
     (or piece) captioned by the bundle's captioner (when it has one) and embedded by LaMP, so it is
     searchable by text and by example motion; the folder becomes the library's root."""
-    return index_bvh_folder(folder, path, engine, mode="replace" if replace else "create", beams=beams,
-                            progress=progress)
+    return index_bvh_folder(
+        folder, path, engine, mode="replace" if replace else "create", beams=beams, progress=progress
+    )
 
 
 def delete_library(path: str | os.PathLike) -> None:
@@ -957,21 +1075,27 @@ def upgrade_legacy_library(path: str | os.PathLike, engine) -> Library:
         items, root = _upgraded_items(path, items)
         if manifest.get("format_version") == ABSOLUTE_SOURCES_FORMAT_VERSION:
             if stored.ndim != 2:
-                raise LibraryError(f"{path / str(manifest.get('generation'))}: format 2 embeddings must be (N, D); "
-                                   f"got {stored.shape}")
+                raise LibraryError(
+                    f"{path / str(manifest.get('generation'))}: format 2 embeddings must be (N, D); got {stored.shape}"
+                )
             _commit(path, manifest["bundle_hash"], manifest["skeleton"], np.asarray(stored), items, root)
             library = Library.open(path)
             return library if library.bundle_hash == engine.bundle.hash else library.reembed(engine)
         if stored.ndim != 3:
-            raise LibraryError(f"{path / str(manifest.get('generation'))}: format 1 embeddings must be (N, Q, D); "
-                               f"got {stored.shape}")
+            raise LibraryError(
+                f"{path / str(manifest.get('generation'))}: format 1 embeddings must be (N, Q, D); got {stored.shape}"
+            )
         if manifest.get("bundle_hash") == engine.bundle.hash:
             # the pooled embedding is a function of the stored queries: exact, and needs no source
             _commit(path, engine.bundle.hash, engine.bundle.skeleton, pool_queries(stored), items, root)
             return Library.open(path)
     # made with another bundle: embed again (outside the lock, as any re-embedding)
-    legacy = Library(path, {**manifest, "bundle_hash": manifest.get("bundle_hash", ""), "root": root},
-                     np.zeros((len(items), 0), dtype=np.float32), items)
+    legacy = Library(
+        path,
+        {**manifest, "bundle_hash": manifest.get("bundle_hash", ""), "root": root},
+        np.zeros((len(items), 0), dtype=np.float32),
+        items,
+    )
     return legacy.reembed(engine)
 
 

@@ -26,17 +26,37 @@ import secrets
 import threading
 from collections import OrderedDict
 from contextlib import contextmanager
-from typing import Annotated, Any, Literal, Optional
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional
 
-from fastapi import HTTPException, Path as PathParam
+from fastapi import HTTPException
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from pydantic import BaseModel, Field, PlainValidator, StrictBool, WithJsonSchema, field_validator
 from starlette.concurrency import run_in_threadpool
 
-from backend.server import (GENERATION_RESPONSES, JOINTS_FORMATS, MAX_COORDINATE, MAX_GUIDANCE, MAX_ITERATIONS,
-                            MAX_SEED, MAX_TEXT_CHARS, TEXT_SCHEMA, GeneratedSample, _body, _check_text,
-                            _documented_body, _kind, _leaf_types, _problem, _sample_json, _bounded)
+from backend.server import (
+    GENERATION_RESPONSES,
+    JOINTS_FORMATS,
+    MAX_COORDINATE,
+    MAX_GUIDANCE,
+    MAX_ITERATIONS,
+    MAX_SEED,
+    MAX_TEXT_CHARS,
+    TEXT_SCHEMA,
+    GeneratedSample,
+    _body,
+    _bounded,
+    _check_text,
+    _documented_body,
+    _kind,
+    _leaf_types,
+    _problem,
+    _sample_json,
+)
+
+if TYPE_CHECKING:
+    import numpy as np
 
 MAX_PATH_POINTS = 4096  # Blender's Follow Path sends its curve at 5 cm spacing or coarser: 200 m and more
 # Further than any locomotion covers in the 300 s a motion may last at a walk (1.2 m/s: ~310 m) or a
@@ -69,8 +89,10 @@ def _points(value) -> "np.ndarray":
     width = len(value[0])
     for index, point in enumerate(value):
         if len(point) not in (2, 3) or len(point) != width:
-            raise ValueError(f"point {index} has {len(point)} values; every point is [x, z] or [x, y, z], as wide "
-                             f"as point 0 ({width})")
+            raise ValueError(
+                f"point {index} has {len(point)} values; every point is [x, z] or [x, y, z], as wide "
+                f"as point 0 ({width})"
+            )
     try:
         array = np.array(value, dtype=np.float64)
     except OverflowError:  # an integer past any float
@@ -83,8 +105,10 @@ def _points(value) -> "np.ndarray":
     ground_path(array)  # at least 2 distinct points (its ValueError says so)
     length = path_length(array)
     if length > MAX_PATH_METRES:
-        raise ValueError(f"the path is {length:.1f} m long; at most {MAX_PATH_METRES:g} m (and no longer than the "
-                         "prompt's locomotion covers in 300 s)")
+        raise ValueError(
+            f"the path is {length:.1f} m long; at most {MAX_PATH_METRES:g} m (and no longer than the "
+            "prompt's locomotion covers in 300 s)"
+        )
     return array
 
 
@@ -94,29 +118,50 @@ def _ground_schema() -> dict:
     return {"type": "array", "items": point, "minItems": 2, "maxItems": MAX_PATH_POINTS}
 
 
-PathPoints = Annotated[Any, PlainValidator(_points), WithJsonSchema({
-    **_ground_schema(),
-    "description": f"the path: a polyline on the ground in the joints' frame (Y up, metres), [x, z] pairs or "
-                   f"[x, y, z] points (y ignored), every point as wide as the first; 2 to {MAX_PATH_POINTS} points, "
-                   f"at least 2 distinct, at most {MAX_PATH_METRES:g} m long. The motion starts at the first point "
-                   "facing along the path"})]
+PathPoints = Annotated[
+    Any,
+    PlainValidator(_points),
+    WithJsonSchema(
+        {
+            **_ground_schema(),
+            "description": f"the path: a polyline on the ground in the joints' frame (Y up, metres), [x, z] pairs or "
+            f"[x, y, z] points (y ignored), every point as wide as the first; 2 to {MAX_PATH_POINTS} points, "
+            f"at least 2 distinct, at most {MAX_PATH_METRES:g} m long. The motion starts at the first point "
+            "facing along the path",
+        }
+    ),
+]
 
 
 class PathRequest(BaseModel):
     model_config = {"extra": "forbid"}
 
-    text: str = Field(..., description=f"the locomotion, 1 to {MAX_TEXT_CHARS} characters: \"a person walks\", "
-                                       "\"someone jogs\", \"an old man walks slowly\" (a prompt that does not "
-                                       "travel is refused)", json_schema_extra=TEXT_SCHEMA)
+    text: str = Field(
+        ...,
+        description=f'the locomotion, 1 to {MAX_TEXT_CHARS} characters: "a person walks", '
+        '"someone jogs", "an old man walks slowly" (a prompt that does not '
+        "travel is refused)",
+        json_schema_extra=TEXT_SCHEMA,
+    )
     points: PathPoints = Field(...)
     seed: _bounded(ge=0, le=MAX_SEED) = Field(0, description="the speed probe's seed; segment i uses seed + 1000 i")
-    guidance: Optional[float] = Field(None, ge=0, le=MAX_GUIDANCE, allow_inf_nan=False, strict=True,
-                                      description="eq. 4's alpha (0 = purely conditional); default from the bundle")
-    iterations: Optional[_bounded(ge=1, le=MAX_ITERATIONS)] = Field(None, description="decoding iterations; default "
-                                                                                       "from the bundle")
-    foot_lock: StrictBool = Field(True, description="pin planted feet where they landed, after the warp onto the "
-                                                    "path (on the generated motion's own contacts); fitted onto the "
-                                                    "bundle's skeleton either way")
+    guidance: Optional[float] = Field(
+        None,
+        ge=0,
+        le=MAX_GUIDANCE,
+        allow_inf_nan=False,
+        strict=True,
+        description="eq. 4's alpha (0 = purely conditional); default from the bundle",
+    )
+    iterations: Optional[_bounded(ge=1, le=MAX_ITERATIONS)] = Field(
+        None, description="decoding iterations; default from the bundle"
+    )
+    foot_lock: StrictBool = Field(
+        True,
+        description="pin planted feet where they landed, after the warp onto the "
+        "path (on the generated motion's own contacts); fitted onto the "
+        "bundle's skeleton either way",
+    )
     joints_format: Literal["list", "base64"] = Field("list", description="as for /v1/generate")
 
     @field_validator("text")
@@ -135,8 +180,11 @@ class PathResponse(BaseModel):
     joints_format: Literal["list", "base64"] = "list"
     path_length: float = Field(..., description="metres along the path")
     speed: float = Field(..., description="the prompt's steady speed on its probe clip, m/s")
-    seconds: float = Field(..., description="seconds of locomotion generated (frames / fps of them are used: "
-                                            "the motion is cut where it reaches the path's end)")
+    seconds: float = Field(
+        ...,
+        description="seconds of locomotion generated (frames / fps of them are used: "
+        "the motion is cut where it reaches the path's end)",
+    )
     reached_end: bool = Field(..., description="whether the motion covers the whole path")
     samples: list[GeneratedSample] = Field(..., description="one: the motion on the path (seed: the request's)")
 
@@ -147,17 +195,18 @@ class PathJobState(BaseModel):
     done: int = Field(..., description="steps made: the speed probe, then each segment of locomotion")
     total: int = Field(..., description="steps known so far (a motion that falls short is generated once more)")
     error: Optional[str] = None
-    result: Optional[PathResponse] = Field(None, description='with status "done": the motion, as POST /v1/path '
-                                                             'answers it')
+    result: Optional[PathResponse] = Field(
+        None, description='with status "done": the motion, as POST /v1/path answers it'
+    )
 
 
 BODY_MODELS = (PathRequest,)
 JOB_ID_PARAM = Annotated[str, PathParam(pattern=JOB_ID, description="a path job's id")]
-UNKNOWN_JOB = {404: _problem(f"no such path job (or it was dropped: the most recent {MAX_KEPT_PATH_JOBS} finished "
-                             "ones are kept)")}
+UNKNOWN_JOB = {
+    404: _problem(f"no such path job (or it was dropped: the most recent {MAX_KEPT_PATH_JOBS} finished ones are kept)")
+}
 # the first word of a follow_path / sequence error -> the request field it is about
-_ERROR_FIELDS = {"prompt": "text", "text": "text", "path": "points", "guidance": "guidance",
-                 "iterations": "iterations"}
+_ERROR_FIELDS = {"prompt": "text", "text": "text", "path": "points", "guidance": "guidance", "iterations": "iterations"}
 
 
 @contextmanager
@@ -183,9 +232,17 @@ def _made(engine, request: PathRequest, progress=None, cancelled=None):
 
     with _path_errors():
         defaults = engine.generation_defaults()
-        result = generate_path_follow(engine, request.text, request.points, seed=request.seed,
-                                      guidance=request.guidance, iterations=request.iterations,
-                                      foot_lock=request.foot_lock, progress=progress, cancelled=cancelled)
+        result = generate_path_follow(
+            engine,
+            request.text,
+            request.points,
+            seed=request.seed,
+            guidance=request.guidance,
+            iterations=request.iterations,
+            foot_lock=request.foot_lock,
+            progress=progress,
+            cancelled=cancelled,
+        )
     guidance = defaults["guidance"] if request.guidance is None else float(request.guidance)
     iterations = defaults["iterations"] if request.iterations is None else int(request.iterations)
     return result, guidance, iterations
@@ -197,11 +254,21 @@ def path_json(result, request: PathRequest, guidance: float, iterations: int) ->
 
     if request.joints_format not in JOINTS_FORMATS:
         raise ValueError(f"joints_format must be one of {JOINTS_FORMATS}; got {request.joints_format!r}")
-    head = json.dumps({"fps": result.fps, "frames": int(len(result.joints)), "text": request.text,
-                       "guidance": guidance, "iterations": iterations, "foot_lock": request.foot_lock,
-                       "joints_format": request.joints_format, "path_length": round(float(result.path_length), 6),
-                       "speed": round(float(result.speed), 6), "seconds": round(float(result.seconds), 6),
-                       "reached_end": bool(result.reached_end)})
+    head = json.dumps(
+        {
+            "fps": result.fps,
+            "frames": int(len(result.joints)),
+            "text": request.text,
+            "guidance": guidance,
+            "iterations": iterations,
+            "foot_lock": request.foot_lock,
+            "joints_format": request.joints_format,
+            "path_length": round(float(result.path_length), 6),
+            "speed": round(float(result.speed), 6),
+            "seconds": round(float(result.seconds), 6),
+            "reached_end": bool(result.reached_end),
+        }
+    )
     sample = SimpleNamespace(seed=request.seed, joints=result.joints, fit=result.fit, match=None)
     return head[:-1] + f',"samples":[{_sample_json(sample, request.joints_format)}]}}'
 
@@ -239,8 +306,9 @@ class PathJob:
             self.result = None  # nothing of a cancelled path is kept
 
     def state_json(self) -> str:
-        head = json.dumps({"id": self.id, "status": self.status, "done": self.done, "total": self.total,
-                           "error": self.error})
+        head = json.dumps(
+            {"id": self.id, "status": self.status, "done": self.done, "total": self.total, "error": self.error}
+        )
         if self.status != "done" or self.result is None:
             return head
         result, guidance, iterations = self.result
@@ -259,13 +327,16 @@ class PathJobs:
         with self._lock:
             running = [job for job in self._jobs.values() if job.status == "running"]
             if len(running) >= MAX_RUNNING_PATHS:
-                raise HTTPException(409, detail=f"path: {len(running)} paths are being followed already (at most "
-                                                f"{MAX_RUNNING_PATHS}); wait for one or cancel it "
-                                                "(DELETE /v1/path/jobs/{id})")
+                raise HTTPException(
+                    409,
+                    detail=f"path: {len(running)} paths are being followed already (at most "
+                    f"{MAX_RUNNING_PATHS}); wait for one or cancel it "
+                    "(DELETE /v1/path/jobs/{id})",
+                )
             job = PathJob(request)
             self._jobs[job.id] = job
             finished = [key for key, old in self._jobs.items() if old.status != "running"]
-            for key in finished[:max(0, len(self._jobs) - MAX_KEPT_PATH_JOBS)]:
+            for key in finished[: max(0, len(self._jobs) - MAX_KEPT_PATH_JOBS)]:
                 del self._jobs[key]
         job.thread = threading.Thread(target=job.run, args=(engine,), name=f"path-{job.id[:8]}", daemon=True)
         job.thread.start()
@@ -274,8 +345,9 @@ class PathJobs:
     def get(self, job_id: str) -> PathJob:
         job = self._jobs.get(job_id)
         if job is None:
-            raise HTTPException(404, detail=f"path: no job {job_id!r} (the most recent {MAX_KEPT_PATH_JOBS} finished "
-                                            "ones are kept)")
+            raise HTTPException(
+                404, detail=f"path: no job {job_id!r} (the most recent {MAX_KEPT_PATH_JOBS} finished ones are kept)"
+            )
         return job
 
 
@@ -294,8 +366,13 @@ def add_path_routes(app, state, guarded) -> None:
             raise HTTPException(409, detail=f"t2m: {error}") from None
         return engine
 
-    @app.post("/v1/path", response_model=PathResponse, dependencies=guarded,
-              openapi_extra=_documented_body(PathRequest), responses=GENERATION_RESPONSES)
+    @app.post(
+        "/v1/path",
+        response_model=PathResponse,
+        dependencies=guarded,
+        openapi_extra=_documented_body(PathRequest),
+        responses=GENERATION_RESPONSES,
+    )
     def follow(request: PathRequest = _body(PathRequest)):
         """Locomotion for the prompt along the path: as much as the path needs at the prompt's measured speed
         (through sequences past one clip), warped onto it (travelled distance to arc length, facing to the
@@ -304,10 +381,17 @@ def add_path_routes(app, state, guarded) -> None:
         result, guidance, iterations = _made(engine, request)
         return Response(content=path_json(result, request, guidance, iterations), media_type="application/json")
 
-    @app.post("/v1/path/jobs", status_code=202, response_model=PathJobState, dependencies=guarded,
-              openapi_extra=_documented_body(PathRequest),
-              responses={**GENERATION_RESPONSES, 409: _problem(f"no usable t2m stage, or {MAX_RUNNING_PATHS} paths "
-                                                               "are being followed already")})
+    @app.post(
+        "/v1/path/jobs",
+        status_code=202,
+        response_model=PathJobState,
+        dependencies=guarded,
+        openapi_extra=_documented_body(PathRequest),
+        responses={
+            **GENERATION_RESPONSES,
+            409: _problem(f"no usable t2m stage, or {MAX_RUNNING_PATHS} paths are being followed already"),
+        },
+    )
     async def start_path(request: PathRequest = _body(PathRequest)):
         """Follow a path in the background (the body of POST /v1/path): poll GET for its progress and, once
         done, its result; DELETE cancels it."""

@@ -25,16 +25,21 @@ _VERBS = {
     "kick": r"kick(?:s|ed|ing)?",
 }
 _NOUNS = {"jump": r"jumps?|hops?", "clap": r"claps?", "kick": r"kicks?"}
-_UNIT_WORDS = ("zero|one|two|three|four|five|six|seven|eight|nine|ten|eleven|twelve|thirteen|fourteen|fifteen|"
-               "sixteen|seventeen|eighteen|nineteen")
+_UNIT_WORDS = (
+    "zero|one|two|three|four|five|six|seven|eight|nine|ten|eleven|twelve|thirteen|fourteen|fifteen|"
+    "sixteen|seventeen|eighteen|nineteen"
+)
 _TEN_WORDS = "twenty|thirty|forty|fifty|sixty|seventy|eighty|ninety"
 _NUMBER = rf"(?:\d+|(?:{_TEN_WORDS})(?:[- ](?:{_UNIT_WORDS}))?|{_UNIT_WORDS})"
 _ADJECTIVES = "single|high|big|small|quick|little|low|front|side|long|short|powerful|strong|hard|light|loud"
 _ADVERBS = {"once": 1, "twice": 2, "thrice": 3}
 _TIMES = re.compile(rf"\b(?:(?P<adverb>once|twice|thrice)|(?P<number>{_NUMBER})\s+times?)\b", re.IGNORECASE)
 # "and" joins clauses except in "up and down", "back and forth", "over and over", "again and again"
-_CLAUSES = re.compile(r"\s*(?:[,;.]|\bthen\b|(?<!\bup )(?<!\bback )(?<!\bover )(?<!\bagain )\band\b|\bafter that\b|"
-                      r"\bafterwards\b)\s*", re.IGNORECASE)
+_CLAUSES = re.compile(
+    r"\s*(?:[,;.]|\bthen\b|(?<!\bup )(?<!\bback )(?<!\bover )(?<!\bagain )\band\b|\bafter that\b|"
+    r"\bafterwards\b)\s*",
+    re.IGNORECASE,
+)
 _SIDE = re.compile(r"\b(left|right)\b", re.IGNORECASE)
 
 

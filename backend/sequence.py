@@ -87,12 +87,18 @@ def _quintic(start: np.ndarray, velocity: np.ndarray, k: np.ndarray, span: float
     """The inertialization curve at frames k (0 .. span): `start` with slope `velocity` and no
     curvature at k = 0, zero with zero slope and curvature from k = span on."""
     t = k / span
-    return (start + velocity * k - (10 * start + 6 * velocity * span) * t ** 3
-            + (15 * start + 8 * velocity * span) * t ** 4 - (6 * start + 3 * velocity * span) * t ** 5)
+    return (
+        start
+        + velocity * k
+        - (10 * start + 6 * velocity * span) * t**3
+        + (15 * start + 8 * velocity * span) * t**4
+        - (6 * start + 3 * velocity * span) * t**5
+    )
 
 
-def blend_seam(previous: np.ndarray, overlapping: np.ndarray, parents: Sequence[int],
-               blend: int = BLEND_FRAMES) -> np.ndarray:
+def blend_seam(
+    previous: np.ndarray, overlapping: np.ndarray, parents: Sequence[int], blend: int = BLEND_FRAMES
+) -> np.ndarray:
     """The frames that follow `previous` (>= 2 frames, (T, J, 3)), made from `overlapping` (N + 2, J, 3):
     a motion whose first two frames are another version of the last two of `previous` (the
     model's reconstruction of them) and whose N frames after those go on from there.
@@ -148,10 +154,17 @@ def segment_frames(segments: Sequence[Segment], fps: float) -> list[tuple[int, i
     return list(zip(bounds[:-1], bounds[1:]))
 
 
-def generate_sequence(engine, segments: Sequence, *, seed: int = 0, guidance: float | None = None,
-                      iterations: int | None = None, foot_lock: bool = True,
-                      progress: Callable[[int, int], None] | None = None,
-                      cancelled: Callable[[], bool] | None = None) -> SequenceResult:
+def generate_sequence(
+    engine,
+    segments: Sequence,
+    *,
+    seed: int = 0,
+    guidance: float | None = None,
+    iterations: int | None = None,
+    foot_lock: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+    cancelled: Callable[[], bool] | None = None,
+) -> SequenceResult:
     """One motion for all segments (see the module docstring). `progress(done, total)` after each
     segment; `cancelled()` is asked before each and stops with SequenceCancelled."""
     from backend.generation import finish_motion
@@ -170,12 +183,19 @@ def generate_sequence(engine, segments: Sequence, *, seed: int = 0, guidance: fl
         for part, frames in enumerate(_pieces(end - start, longest, unit, overlap=1)):
             part_seed = seed + 1000 * index + part
             if motion is None:
-                generated = engine.generate([segment.text], frames=frames, seed=part_seed, guidance=guidance,
-                                            iterations=iterations, foot_lock=False)[0]
+                generated = engine.generate(
+                    [segment.text],
+                    frames=frames,
+                    seed=part_seed,
+                    guidance=guidance,
+                    iterations=iterations,
+                    foot_lock=False,
+                )[0]
                 motion = np.asarray(generated.samples[0].joints, dtype=np.float64)
                 continue
-            motion = np.concatenate([motion, _continued(engine, motion, segment.text, frames, part_seed, guidance,
-                                                        iterations)])
+            motion = np.concatenate(
+                [motion, _continued(engine, motion, segment.text, frames, part_seed, guidance, iterations)]
+            )
         motion = motion[:end]
         spans.append({"text": segment.text, "start": start, "end": end, "seconds": segment.seconds})
         if progress is not None:
@@ -191,15 +211,24 @@ def _continued(engine, motion: np.ndarray, text: str, frames: int, seed: int, gu
     the prefix, not the prefix pasted in: that would leave the gap the reconstruction misses by)."""
     from backend.generation import align_to_reference
 
-    prefix = motion[-(PREFIX_FRAMES + 1):]  # one frame more: a kept range lies within T - 1 frames
+    prefix = motion[-(PREFIX_FRAMES + 1) :]  # one frame more: a kept range lies within T - 1 frames
     keep = [(0, PREFIX_FRAMES)]
-    result = engine.inpaint(text, prefix, keep=keep, frames=PREFIX_FRAMES + frames, seed=seed, guidance=guidance,
-                            iterations=iterations, align=False, foot_lock=False)
+    result = engine.inpaint(
+        text,
+        prefix,
+        keep=keep,
+        frames=PREFIX_FRAMES + frames,
+        seed=seed,
+        guidance=guidance,
+        iterations=iterations,
+        align=False,
+        foot_lock=False,
+    )
     from backend.motion.skeleton import get_skeleton
 
     placed = align_to_reference(np.asarray(result.samples[0].joints, dtype=np.float64), prefix, keep)
     # placed[PREFIX_FRAMES - 1] and placed[PREFIX_FRAMES] are the model's versions of motion[-2] and motion[-1]
-    return blend_seam(motion, placed[PREFIX_FRAMES - 1:], get_skeleton(engine.bundle.skeleton).parents)
+    return blend_seam(motion, placed[PREFIX_FRAMES - 1 :], get_skeleton(engine.bundle.skeleton).parents)
 
 
 def read_sequence_file(text: str) -> list[Segment]:

@@ -22,15 +22,30 @@ import threading
 from collections import OrderedDict
 from typing import Annotated, Literal, Optional
 
-from fastapi import HTTPException, Path as PathParam
+from fastapi import HTTPException
+from fastapi import Path as PathParam
 from fastapi.responses import Response
 from pydantic import BaseModel, BeforeValidator, Field, StrictBool, ValidationError, field_validator
 from starlette.concurrency import run_in_threadpool
 
 from backend.sequence import MAX_SEGMENTS, MAX_TOTAL_SECONDS
-from backend.server import (GENERATION_RESPONSES, JOINTS_FORMATS, MAX_GUIDANCE, MAX_ITERATIONS, MAX_SEED,
-                            MAX_TEXT_CHARS, TEXT_SCHEMA, GeneratedSample, _body, _bounded, _check_text,
-                            _documented_body, _generation_errors, _problem, _sample_json)
+from backend.server import (
+    GENERATION_RESPONSES,
+    JOINTS_FORMATS,
+    MAX_GUIDANCE,
+    MAX_ITERATIONS,
+    MAX_SEED,
+    MAX_TEXT_CHARS,
+    TEXT_SCHEMA,
+    GeneratedSample,
+    _body,
+    _bounded,
+    _check_text,
+    _documented_body,
+    _generation_errors,
+    _problem,
+    _sample_json,
+)
 
 MIN_SEGMENT_SECONDS = 0.4  # two 4-frame tokens at 20 fps: the shortest segment backend.sequence takes
 MAX_RUNNING_SEQUENCES = 2
@@ -42,12 +57,22 @@ CANCEL_WAIT_SECONDS = 30  # a segment in flight is finished first (a forward pas
 class SequenceSegment(BaseModel):
     model_config = {"extra": "forbid"}
 
-    text: str = Field(..., description=f"the segment's prompt, 1 to {MAX_TEXT_CHARS} characters (not only spaces, no "
-                                       "control characters but tabs and line breaks)", json_schema_extra=TEXT_SCHEMA)
-    seconds: float = Field(..., ge=MIN_SEGMENT_SECONDS, le=MAX_TOTAL_SECONDS, allow_inf_nan=False, strict=True,
-                           description=f"its length, {MIN_SEGMENT_SECONDS:g} to {MAX_TOTAL_SECONDS:g} s (longer than "
-                                       "one clip's 9.8 s is fine: it is made of several); the segments' boundaries "
-                                       "fall on the frames nearest their summed seconds")
+    text: str = Field(
+        ...,
+        description=f"the segment's prompt, 1 to {MAX_TEXT_CHARS} characters (not only spaces, no "
+        "control characters but tabs and line breaks)",
+        json_schema_extra=TEXT_SCHEMA,
+    )
+    seconds: float = Field(
+        ...,
+        ge=MIN_SEGMENT_SECONDS,
+        le=MAX_TOTAL_SECONDS,
+        allow_inf_nan=False,
+        strict=True,
+        description=f"its length, {MIN_SEGMENT_SECONDS:g} to {MAX_TOTAL_SECONDS:g} s (longer than "
+        "one clip's 9.8 s is fine: it is made of several); the segments' boundaries "
+        "fall on the frames nearest their summed seconds",
+    )
 
     @field_validator("text")
     @classmethod
@@ -78,18 +103,31 @@ class SequenceRequest(BaseModel):
     model_config = {"extra": "forbid"}
 
     segments: Annotated[list[SequenceSegment], BeforeValidator(_checked_segments)] = Field(
-        ..., min_length=1, max_length=MAX_SEGMENTS,
+        ...,
+        min_length=1,
+        max_length=MAX_SEGMENTS,
         description=f"the prompts in order with their seconds: 1 to {MAX_SEGMENTS} segments, "
-                    f"{MAX_TOTAL_SECONDS:g} s in all at most")
+        f"{MAX_TOTAL_SECONDS:g} s in all at most",
+    )
     seed: _bounded(ge=0, le=MAX_SEED) = Field(0, description="segment i's clips use seeds from seed + 1000 i")
-    guidance: Optional[float] = Field(None, ge=0, le=MAX_GUIDANCE, allow_inf_nan=False, strict=True,
-                                      description="eq. 4's alpha (0 = purely conditional); default from the bundle")
-    iterations: Optional[_bounded(ge=1, le=MAX_ITERATIONS)] = Field(None, description="decoding iterations; default "
-                                                                                       "from the bundle")
-    foot_lock: StrictBool = Field(True, description="pin planted feet where they landed, once over the whole "
-                                                    "sequence (a contact may span a seam); fitted onto the bundle's "
-                                                    "skeleton either way")
-    joints_format: Literal["list", "base64"] = Field("list", description='as for /v1/generate')
+    guidance: Optional[float] = Field(
+        None,
+        ge=0,
+        le=MAX_GUIDANCE,
+        allow_inf_nan=False,
+        strict=True,
+        description="eq. 4's alpha (0 = purely conditional); default from the bundle",
+    )
+    iterations: Optional[_bounded(ge=1, le=MAX_ITERATIONS)] = Field(
+        None, description="decoding iterations; default from the bundle"
+    )
+    foot_lock: StrictBool = Field(
+        True,
+        description="pin planted feet where they landed, once over the whole "
+        "sequence (a contact may span a seam); fitted onto the bundle's "
+        "skeleton either way",
+    )
+    joints_format: Literal["list", "base64"] = Field("list", description="as for /v1/generate")
 
     @field_validator("segments")
     @classmethod
@@ -124,14 +162,18 @@ class SequenceJobState(BaseModel):
     done: int = Field(..., description="segments made")
     total: int = Field(..., description="segments asked for")
     error: Optional[str] = None
-    result: Optional[SequenceResponse] = Field(None, description='with status "done": the sequence, as POST '
-                                                                 '/v1/sequence answers it')
+    result: Optional[SequenceResponse] = Field(
+        None, description='with status "done": the sequence, as POST /v1/sequence answers it'
+    )
 
 
 BODY_MODELS = (SequenceRequest,)
 JOB_ID_PARAM = Annotated[str, PathParam(pattern=JOB_ID, description="a sequence job's id")]
-UNKNOWN_JOB = {404: _problem("no such sequence job (or it was dropped: the most recent "
-                             f"{MAX_KEPT_SEQUENCE_JOBS} finished ones are kept)")}
+UNKNOWN_JOB = {
+    404: _problem(
+        f"no such sequence job (or it was dropped: the most recent {MAX_KEPT_SEQUENCE_JOBS} finished ones are kept)"
+    )
+}
 
 
 def _made(engine, request: SequenceRequest, progress=None, cancelled=None):
@@ -141,9 +183,16 @@ def _made(engine, request: SequenceRequest, progress=None, cancelled=None):
 
     with _generation_errors("segments"):
         defaults = engine.generation_defaults()
-        result = generate_sequence(engine, [(s.text, s.seconds) for s in request.segments], seed=request.seed,
-                                   guidance=request.guidance, iterations=request.iterations,
-                                   foot_lock=request.foot_lock, progress=progress, cancelled=cancelled)
+        result = generate_sequence(
+            engine,
+            [(s.text, s.seconds) for s in request.segments],
+            seed=request.seed,
+            guidance=request.guidance,
+            iterations=request.iterations,
+            foot_lock=request.foot_lock,
+            progress=progress,
+            cancelled=cancelled,
+        )
     guidance = defaults["guidance"] if request.guidance is None else float(request.guidance)
     iterations = defaults["iterations"] if request.iterations is None else int(request.iterations)
     return result, guidance, iterations
@@ -156,10 +205,20 @@ def sequence_json(result, seed: int, guidance: float, iterations: int, foot_lock
 
     if joints_format not in JOINTS_FORMATS:
         raise ValueError(f"joints_format must be one of {JOINTS_FORMATS}; got {joints_format!r}")
-    head = json.dumps({"fps": result.fps, "frames": int(len(result.joints)), "guidance": guidance,
-                       "iterations": iterations, "foot_lock": foot_lock, "joints_format": joints_format,
-                       "segments": [{"text": s["text"], "seconds": s["seconds"], "start": int(s["start"]),
-                                     "end": int(s["end"])} for s in result.segments]})
+    head = json.dumps(
+        {
+            "fps": result.fps,
+            "frames": int(len(result.joints)),
+            "guidance": guidance,
+            "iterations": iterations,
+            "foot_lock": foot_lock,
+            "joints_format": joints_format,
+            "segments": [
+                {"text": s["text"], "seconds": s["seconds"], "start": int(s["start"]), "end": int(s["end"])}
+                for s in result.segments
+            ],
+        }
+    )
     sample = SimpleNamespace(seed=seed, joints=result.joints, fit=result.fit, match=None)
     return head[:-1] + f',"samples":[{_sample_json(sample, joints_format)}]}}'
 
@@ -196,8 +255,9 @@ class SequenceJob:
             self.result = None  # nothing of a cancelled sequence is kept
 
     def state_json(self) -> str:
-        head = json.dumps({"id": self.id, "status": self.status, "done": self.done, "total": self.total,
-                           "error": self.error})
+        head = json.dumps(
+            {"id": self.id, "status": self.status, "done": self.done, "total": self.total, "error": self.error}
+        )
         if self.status != "done" or self.result is None:
             return head
         result, guidance, iterations = self.result
@@ -218,13 +278,16 @@ class SequenceJobs:
         with self._lock:
             running = [job for job in self._jobs.values() if job.status == "running"]
             if len(running) >= MAX_RUNNING_SEQUENCES:
-                raise HTTPException(409, detail=f"sequence: {len(running)} sequences are being made already (at most "
-                                                f"{MAX_RUNNING_SEQUENCES}); wait for one or cancel it "
-                                                "(DELETE /v1/sequence/jobs/{id})")
+                raise HTTPException(
+                    409,
+                    detail=f"sequence: {len(running)} sequences are being made already (at most "
+                    f"{MAX_RUNNING_SEQUENCES}); wait for one or cancel it "
+                    "(DELETE /v1/sequence/jobs/{id})",
+                )
             job = SequenceJob(request)
             self._jobs[job.id] = job
             finished = [key for key, old in self._jobs.items() if old.status != "running"]
-            for key in finished[:max(0, len(self._jobs) - MAX_KEPT_SEQUENCE_JOBS)]:
+            for key in finished[: max(0, len(self._jobs) - MAX_KEPT_SEQUENCE_JOBS)]:
                 del self._jobs[key]
         job.thread = threading.Thread(target=job.run, args=(engine,), name=f"sequence-{job.id[:8]}", daemon=True)
         job.thread.start()
@@ -233,8 +296,10 @@ class SequenceJobs:
     def get(self, job_id: str) -> SequenceJob:
         job = self._jobs.get(job_id)
         if job is None:
-            raise HTTPException(404, detail=f"sequence: no job {job_id!r} (the most recent {MAX_KEPT_SEQUENCE_JOBS} "
-                                            "finished ones are kept)")
+            raise HTTPException(
+                404,
+                detail=f"sequence: no job {job_id!r} (the most recent {MAX_KEPT_SEQUENCE_JOBS} finished ones are kept)",
+            )
         return job
 
 
@@ -253,21 +318,35 @@ def add_sequence_routes(app, state, guarded) -> None:
             raise HTTPException(409, detail=f"t2m: {error}") from None
         return engine
 
-    @app.post("/v1/sequence", response_model=SequenceResponse, dependencies=guarded,
-              openapi_extra=_documented_body(SequenceRequest), responses=GENERATION_RESPONSES)
+    @app.post(
+        "/v1/sequence",
+        response_model=SequenceResponse,
+        dependencies=guarded,
+        openapi_extra=_documented_body(SequenceRequest),
+        responses=GENERATION_RESPONSES,
+    )
     def sequence(request: SequenceRequest = _body(SequenceRequest)):
         """One continuous motion of the segments in order: each later segment in-painted after the motion so
         far, seams blended, the skeleton fit and the foot lock once over the whole. For progress and cancel,
         POST /v1/sequence/jobs instead."""
         engine = ready()
         result, guidance, iterations = _made(engine, request)
-        return Response(content=sequence_json(result, request.seed, guidance, iterations, request.foot_lock,
-                                              request.joints_format), media_type="application/json")
+        return Response(
+            content=sequence_json(result, request.seed, guidance, iterations, request.foot_lock, request.joints_format),
+            media_type="application/json",
+        )
 
-    @app.post("/v1/sequence/jobs", status_code=202, response_model=SequenceJobState, dependencies=guarded,
-              openapi_extra=_documented_body(SequenceRequest),
-              responses={**GENERATION_RESPONSES, 409: _problem(f"no usable t2m stage, or {MAX_RUNNING_SEQUENCES} "
-                                                               "sequences are being made already")})
+    @app.post(
+        "/v1/sequence/jobs",
+        status_code=202,
+        response_model=SequenceJobState,
+        dependencies=guarded,
+        openapi_extra=_documented_body(SequenceRequest),
+        responses={
+            **GENERATION_RESPONSES,
+            409: _problem(f"no usable t2m stage, or {MAX_RUNNING_SEQUENCES} sequences are being made already"),
+        },
+    )
     async def start_sequence(request: SequenceRequest = _body(SequenceRequest)):
         """Make a sequence in the background (the body of POST /v1/sequence): poll GET for its progress
         and, once done, its result; DELETE cancels it."""
@@ -275,13 +354,13 @@ def add_sequence_routes(app, state, guarded) -> None:
         job = await run_in_threadpool(jobs.start, engine, request)
         return Response(content=job.state_json(), status_code=202, media_type="application/json")
 
-    @app.get("/v1/sequence/jobs/{job_id}", response_model=SequenceJobState, dependencies=guarded,
-             responses=UNKNOWN_JOB)
+    @app.get("/v1/sequence/jobs/{job_id}", response_model=SequenceJobState, dependencies=guarded, responses=UNKNOWN_JOB)
     def sequence_state(job_id: JOB_ID_PARAM):
         return Response(content=jobs.get(job_id).state_json(), media_type="application/json")
 
-    @app.delete("/v1/sequence/jobs/{job_id}", response_model=SequenceJobState, dependencies=guarded,
-                responses=UNKNOWN_JOB)
+    @app.delete(
+        "/v1/sequence/jobs/{job_id}", response_model=SequenceJobState, dependencies=guarded, responses=UNKNOWN_JOB
+    )
     async def cancel_sequence(job_id: JOB_ID_PARAM):
         """Cancel a sequence: it stops before its next segment (the one in flight is finished first) and
         keeps nothing; a finished job stays as it was."""

@@ -78,7 +78,6 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 import os
 import re
 import secrets
@@ -90,19 +89,33 @@ from collections import OrderedDict
 from contextlib import contextmanager
 from itertools import chain
 from pathlib import Path
-from typing import Annotated, Any, Literal, Optional, Union
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional, Union
 
-from fastapi import Depends, FastAPI, HTTPException, Path as PathParam, Request
+from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi import Path as PathParam
 from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import (BaseModel, BeforeValidator, Field, PlainValidator, StrictBool, StrictFloat, StrictInt, ValidationError,
-                      WithJsonSchema, field_validator, model_validator)
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    Field,
+    PlainValidator,
+    StrictBool,
+    StrictFloat,
+    ValidationError,
+    WithJsonSchema,
+    field_validator,
+    model_validator,
+)
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from backend.text_checks import encoding_problem, text_problem
+
+if TYPE_CHECKING:
+    import numpy as np  # imported where used: the service starts before numpy is needed
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 LOOPBACK_HOST_NAMES = ("127.0.0.1", "localhost", "[::1]")  # as a Host header writes them
@@ -158,7 +171,8 @@ def _kind(value) -> str:
     if value is None:
         return "null"
     return {str: "a string", dict: "an object", list: "a list", int: "a number", float: "a number"}.get(
-        type(value), type(value).__name__)
+        type(value), type(value).__name__
+    )
 
 
 def _leaf_types(value: list, depth: int) -> set | None:
@@ -204,8 +218,9 @@ def _clip(value, sizes: tuple, min_frames: int) -> "np.ndarray":
     import numpy as np
 
     if not isinstance(value, list):
-        raise ValueError(f"must be a list of frames of shape (T, {', '.join(str(n or 'F') for n in sizes)}); "
-                         f"got {_kind(value)}")
+        raise ValueError(
+            f"must be a list of frames of shape (T, {', '.join(str(n or 'F') for n in sizes)}); got {_kind(value)}"
+        )
     kinds = _leaf_types(value, len(sizes) + 1)
     if kinds is None or not kinds <= _NUMBERS:
         raise ValueError(_first_problem(value, sizes))
@@ -218,8 +233,11 @@ def _clip(value, sizes: tuple, min_frames: int) -> "np.ndarray":
         raise ValueError(_first_problem(value, sizes)) from None
     except OverflowError:  # an integer past any float
         raise ValueError(f"values must be within ±{MAX_COORDINATE:g}; one is far beyond") from None
-    if frames and (array.ndim != len(sizes) + 1 or array.shape[-1] == 0
-                   or any(n is not None and array.shape[i + 1] != n for i, n in enumerate(sizes))):
+    if frames and (
+        array.ndim != len(sizes) + 1
+        or array.shape[-1] == 0
+        or any(n is not None and array.shape[i + 1] != n for i, n in enumerate(sizes))
+    ):
         raise ValueError(_first_problem(value, sizes))
     if frames < min_frames:
         motion = f" ({min_frames - 1} motion frames for LaMP's encoder)" if sizes != (None,) else ""
@@ -280,24 +298,44 @@ def _one_or_many(clip: dict) -> dict:
 
 def _joints_type(min_frames: int, description: str):
     """A (T, 22, 3) joints field: validated into a float64 array, documented as nested arrays."""
-    return Annotated[Any, PlainValidator(lambda v: _clip(v, (22, 3), min_frames)),
-                     WithJsonSchema({**_joints_schema(min_frames), "description": description})]
+    return Annotated[
+        Any,
+        PlainValidator(lambda v: _clip(v, (22, 3), min_frames)),
+        WithJsonSchema({**_joints_schema(min_frames), "description": description}),
+    ]
 
 
 MotionJoints = _joints_type(
-    MIN_JOINT_FRAMES, f"global joint positions (T, 22, 3), Y-up, metres, {MIN_JOINT_FRAMES} <= T <= {MAX_FRAMES}, "
-                      f"each within ±{MAX_COORDINATE:g} m")
+    MIN_JOINT_FRAMES,
+    f"global joint positions (T, 22, 3), Y-up, metres, {MIN_JOINT_FRAMES} <= T <= {MAX_FRAMES}, "
+    f"each within ±{MAX_COORDINATE:g} m",
+)
 InpaintJoints = _joints_type(
-    MIN_JOINT_FRAMES, f"the input motion: global joint positions (T, 22, 3), {MIN_JOINT_FRAMES} <= T <= {MAX_FRAMES}")
-CaptionJoints = Annotated[Any, PlainValidator(lambda v: _clips(v, (22, 3), MIN_JOINT_FRAMES)), WithJsonSchema({
-    **_one_or_many(_joints_schema(MIN_JOINT_FRAMES)),
-    "description": f"one motion (T, 22, 3) of global joint positions (Y-up, metres, {MIN_JOINT_FRAMES} <= T <= "
-                   f"{MAX_FRAMES}) or a list of up to {MAX_CAPTION_MOTIONS}"})]
-CaptionFeatures = Annotated[Any, PlainValidator(lambda v: _clips(v, (None,), MIN_FEATURE_FRAMES)), WithJsonSchema({
-    **_one_or_many(_features_schema()),
-    "description": f"one motion (T, F) of HumanML3D features (denormalised, {MIN_FEATURE_FRAMES} <= T <= "
-                   f"{MAX_FRAMES}, F the bundle's: 263 for t2m; every frame as wide) or a list of up to "
-                   f"{MAX_CAPTION_MOTIONS}"})]
+    MIN_JOINT_FRAMES, f"the input motion: global joint positions (T, 22, 3), {MIN_JOINT_FRAMES} <= T <= {MAX_FRAMES}"
+)
+CaptionJoints = Annotated[
+    Any,
+    PlainValidator(lambda v: _clips(v, (22, 3), MIN_JOINT_FRAMES)),
+    WithJsonSchema(
+        {
+            **_one_or_many(_joints_schema(MIN_JOINT_FRAMES)),
+            "description": f"one motion (T, 22, 3) of global joint positions (Y-up, metres, {MIN_JOINT_FRAMES} <= T <= "
+            f"{MAX_FRAMES}) or a list of up to {MAX_CAPTION_MOTIONS}",
+        }
+    ),
+]
+CaptionFeatures = Annotated[
+    Any,
+    PlainValidator(lambda v: _clips(v, (None,), MIN_FEATURE_FRAMES)),
+    WithJsonSchema(
+        {
+            **_one_or_many(_features_schema()),
+            "description": f"one motion (T, F) of HumanML3D features (denormalised, {MIN_FEATURE_FRAMES} <= T <= "
+            f"{MAX_FRAMES}, F the bundle's: 263 for t2m; every frame as wide) or a list of up to "
+            f"{MAX_CAPTION_MOTIONS}",
+        }
+    ),
+]
 
 
 # -- request bodies -------------------------------------------------------------------------------
@@ -315,8 +353,10 @@ def _check_text(value: str) -> str:
 # keeps (whitespace as Python counts it, spelled out: ECMA's \s differs).
 _CONTROLS = "\\x00-\\x08\\x0b\\x0c\\x0e-\\x1f\\x7f-\\x9f"
 STORED_TEXT_PATTERN = f"^[^{_CONTROLS}]*$"
-TEXT_PATTERN = (f"^[^{_CONTROLS}]*[^\\x00-\\x20\\x7f-\\xa0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f"
-                f"\\u3000][^{_CONTROLS}]*$")
+TEXT_PATTERN = (
+    f"^[^{_CONTROLS}]*[^\\x00-\\x20\\x7f-\\xa0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f"
+    f"\\u3000][^{_CONTROLS}]*$"
+)
 TEXT_SCHEMA = {"minLength": 1, "maxLength": MAX_TEXT_CHARS, "pattern": TEXT_PATTERN}
 
 
@@ -344,12 +384,17 @@ def _text_schema(schema: dict) -> None:
 
 
 class MotionQuery(BaseModel):
-    model_config = {"extra": "forbid", "json_schema_extra": {"oneOf": [{"required": ["text"]},
-                                                                       {"required": ["joints"]}]}}
+    model_config = {
+        "extra": "forbid",
+        "json_schema_extra": {"oneOf": [{"required": ["text"]}, {"required": ["joints"]}]},
+    }
 
-    text: str = Field(None, description=f"1 to {MAX_TEXT_CHARS} characters, not only spaces, no control "
-                                         "characters but tabs and line breaks; exactly one of text and joints",
-                      json_schema_extra=_text_schema)
+    text: str = Field(
+        None,
+        description=f"1 to {MAX_TEXT_CHARS} characters, not only spaces, no control "
+        "characters but tabs and line breaks; exactly one of text and joints",
+        json_schema_extra=_text_schema,
+    )
     joints: MotionJoints = Field(None, json_schema_extra=_absent_by_default)
 
     @field_validator("text")
@@ -365,32 +410,63 @@ class MotionQuery(BaseModel):
 
 
 class GenerateRequest(BaseModel):
-    model_config = {"extra": "forbid", "json_schema_extra": {
-        "not": {"required": ["seconds", "frames"],
-                "properties": {"seconds": {"type": "number"}, "frames": {"type": "integer"}}}}}
+    model_config = {
+        "extra": "forbid",
+        "json_schema_extra": {
+            "not": {
+                "required": ["seconds", "frames"],
+                "properties": {"seconds": {"type": "number"}, "frames": {"type": "integer"}},
+            }
+        },
+    }
 
-    text: str = Field(..., description=f"the prompt, 1 to {MAX_TEXT_CHARS} characters (not only spaces, no control "
-                                       "characters but tabs and line breaks)", json_schema_extra=TEXT_SCHEMA)
-    seconds: Optional[float] = Field(None, gt=0, le=MAX_SECONDS, allow_inf_nan=False, strict=True,
-                                     description=f"length in seconds (rounded to 4 frames), at most {MAX_SECONDS:g}; "
-                                                 "at most one of seconds and frames (default: the length "
-                                                 "estimator's). /v1/generate holds a prompt's count or end when "
-                                                 "this is longer than its estimate (the answer's count_hold)")
-    frames: Optional[_bounded(ge=4, le=MAX_FRAMES, multiple_of=4)] = Field(None,
-                                  description=f"length in frames: a multiple of 4, at most {MAX_FRAMES}")
+    text: str = Field(
+        ...,
+        description=f"the prompt, 1 to {MAX_TEXT_CHARS} characters (not only spaces, no control "
+        "characters but tabs and line breaks)",
+        json_schema_extra=TEXT_SCHEMA,
+    )
+    seconds: Optional[float] = Field(
+        None,
+        gt=0,
+        le=MAX_SECONDS,
+        allow_inf_nan=False,
+        strict=True,
+        description=f"length in seconds (rounded to 4 frames), at most {MAX_SECONDS:g}; "
+        "at most one of seconds and frames (default: the length "
+        "estimator's). /v1/generate holds a prompt's count or end when "
+        "this is longer than its estimate (the answer's count_hold)",
+    )
+    frames: Optional[_bounded(ge=4, le=MAX_FRAMES, multiple_of=4)] = Field(
+        None, description=f"length in frames: a multiple of 4, at most {MAX_FRAMES}"
+    )
     seed: _bounded(ge=0, le=MAX_SEED) = Field(0, description="sample i uses seed + i")
-    guidance: Optional[float] = Field(None, ge=0, le=MAX_GUIDANCE, allow_inf_nan=False, strict=True,
-                                      description="eq. 4's alpha (0 = purely conditional); default from the bundle")
-    iterations: Optional[_bounded(ge=1, le=MAX_ITERATIONS)] = Field(None, description="decoding iterations; default from the bundle")
+    guidance: Optional[float] = Field(
+        None,
+        ge=0,
+        le=MAX_GUIDANCE,
+        allow_inf_nan=False,
+        strict=True,
+        description="eq. 4's alpha (0 = purely conditional); default from the bundle",
+    )
+    iterations: Optional[_bounded(ge=1, le=MAX_ITERATIONS)] = Field(
+        None, description="decoding iterations; default from the bundle"
+    )
     samples: _bounded(ge=1, le=MAX_SAMPLES) = Field(1, description=f"motions to generate, at most {MAX_SAMPLES}")
-    rank: StrictBool = Field(False, description="order the samples best first by LaMP's match to the text "
-                                                "(each sample's 'match' cosine)")
-    foot_lock: StrictBool = Field(True, description="pin planted feet where they landed (the generated feet slide); the "
-                                                    "motion is fitted onto the bundle's skeleton either way")
+    rank: StrictBool = Field(
+        False, description="order the samples best first by LaMP's match to the text (each sample's 'match' cosine)"
+    )
+    foot_lock: StrictBool = Field(
+        True,
+        description="pin planted feet where they landed (the generated feet slide); the "
+        "motion is fitted onto the bundle's skeleton either way",
+    )
     joints_format: Literal["list", "base64"] = Field(
-        "list", description='how the response carries each sample\'s joints: "list" = nested [T][J][3] numbers '
-                            'rounded to 0.01 mm; "base64" = base64 of little-endian float32 (T, J, 3) bytes '
-                            '(unrounded) with the sample\'s "shape"')
+        "list",
+        description='how the response carries each sample\'s joints: "list" = nested [T][J][3] numbers '
+        'rounded to 0.01 mm; "base64" = base64 of little-endian float32 (T, J, 3) bytes '
+        '(unrounded) with the sample\'s "shape"',
+    )
 
     @field_validator("text")
     @classmethod
@@ -411,18 +487,27 @@ class GenerateRequest(BaseModel):
         return self
 
 
-KEEP_RANGE = Annotated[list[_bounded()], Field(min_length=2, max_length=2, json_schema_extra={
-    "items": {"type": "integer", "minimum": 0, "maximum": MAX_FRAMES - 1}})]
+KEEP_RANGE = Annotated[
+    list[_bounded()],
+    Field(
+        min_length=2,
+        max_length=2,
+        json_schema_extra={"items": {"type": "integer", "minimum": 0, "maximum": MAX_FRAMES - 1}},
+    ),
+]
 
 
 class InpaintRequest(GenerateRequest):
     joints: InpaintJoints = Field(...)
     keep: list[KEEP_RANGE] = Field(
-        ..., min_length=1, max_length=MAX_KEEP_RANGES,
+        ...,
+        min_length=1,
+        max_length=MAX_KEEP_RANGES,
         description="frame ranges [start, end) of the input to keep, within its first T - 1 frames (T joint frames "
-                    "are T - 1 motion frames; an end of T is refused): [[0, T - 1]] continues the input, "
-                    "[[0, a], [b, T - 1]] fills in between; together they must cover at least one whole 4-frame "
-                    "token ([0, 4], [4, 8], ...)")
+        "are T - 1 motion frames; an end of T is refused): [[0, T - 1]] continues the input, "
+        "[[0, a], [b, T - 1]] fills in between; together they must cover at least one whole 4-frame "
+        "token ([0, 4], [4, 8], ...)",
+    )
     align: StrictBool = Field(True, description="place the output so that its kept frames sit on the input's")
 
     @field_validator("keep")
@@ -430,22 +515,29 @@ class InpaintRequest(GenerateRequest):
     def _keep(cls, value):
         for i, pair in enumerate(value):
             if not 0 <= pair[0] < pair[1] <= MAX_FRAMES - 1:
-                raise ValueError(f"range {i} must be [start, end] with 0 <= start < end <= {MAX_FRAMES - 1} "
-                                 f"(T - 1 for an input of T frames); got {pair}")
+                raise ValueError(
+                    f"range {i} must be [start, end] with 0 <= start < end <= {MAX_FRAMES - 1} "
+                    f"(T - 1 for an input of T frames); got {pair}"
+                )
         return value
 
 
 class CaptionRequest(BaseModel):
-    model_config = {"extra": "forbid", "json_schema_extra": {"oneOf": [{"required": ["joints"]},
-                                                                       {"required": ["features"]}]}}
+    model_config = {
+        "extra": "forbid",
+        "json_schema_extra": {"oneOf": [{"required": ["joints"]}, {"required": ["features"]}]},
+    }
 
     joints: CaptionJoints = Field(None, json_schema_extra=_absent_by_default)
     features: CaptionFeatures = Field(None, json_schema_extra=_absent_by_default)
-    beams: Optional[_bounded(ge=1, le=MAX_BEAMS)] = Field(None,
-                                 description="beam search width, 1 = greedy; default the bundle's. With beams, "
-                                             "LaMP picks among the beams and the bundle's sampled captions")
-    max_new_tokens: Optional[_bounded(ge=1, le=MAX_CAPTION_TOKENS)] = Field(None,
-                                          description="caption length limit in tokens; default the bundle's")
+    beams: Optional[_bounded(ge=1, le=MAX_BEAMS)] = Field(
+        None,
+        description="beam search width, 1 = greedy; default the bundle's. With beams, "
+        "LaMP picks among the beams and the bundle's sampled captions",
+    )
+    max_new_tokens: Optional[_bounded(ge=1, le=MAX_CAPTION_TOKENS)] = Field(
+        None, description="caption length limit in tokens; default the bundle's"
+    )
 
     @model_validator(mode="after")
     def _one_of(self):
@@ -463,16 +555,23 @@ class CaptionResponse(BaseModel):
 class GeneratedSample(BaseModel):
     seed: int
     joints: Union[list[list[list[StrictFloat]]], str] = Field(
-        ..., description='(T, 22, 3) global joint positions, Y-up, metres: nested lists, or with joints_format '
-                         '"base64" the base64 of their little-endian float32 bytes (C order)')
+        ...,
+        description="(T, 22, 3) global joint positions, Y-up, metres: nested lists, or with joints_format "
+        '"base64" the base64 of their little-endian float32 bytes (C order)',
+    )
     shape: Optional[list[int]] = Field(None, description='with joints_format "base64": [T, J, 3] of the decoded array')
-    match: Optional[float] = Field(None, description="LaMP's text-motion cosine of the sample to the prompt (pooled "
-                                                     "embeddings; every generate and inpaint sample has it): below the "
-                                                     "response's match_threshold the model may not know the motion")
+    match: Optional[float] = Field(
+        None,
+        description="LaMP's text-motion cosine of the sample to the prompt (pooled "
+        "embeddings; every generate and inpaint sample has it): below the "
+        "response's match_threshold the model may not know the motion",
+    )
     fit: Optional[dict[str, float]] = Field(
-        None, description="how far fitting onto the bundle's skeleton moved the generated frames' wrists (hand_median, "
-                          "hand_p95) and ankles and toes (foot_median, foot_p95), metres, and the fraction of limb "
-                          "frames whose wrist or ankle was out of reach (unreachable_fraction)")
+        None,
+        description="how far fitting onto the bundle's skeleton moved the generated frames' wrists (hand_median, "
+        "hand_p95) and ankles and toes (foot_median, foot_p95), metres, and the fraction of limb "
+        "frames whose wrist or ankle was out of reach (unreachable_fraction)",
+    )
 
 
 class HeldSpan(BaseModel):
@@ -483,14 +582,21 @@ class HeldSpan(BaseModel):
 
 
 class CountHold(BaseModel):
-    held: bool = Field(..., description="true: the prompt (it has a count or an end, and the length asked for is "
-                                        "longer than the length estimator's estimate for it) was made at its "
-                                        "estimate, then continued in its end state to the length asked for; false: "
-                                        "made as asked")
-    reason: str = Field(..., description="why, in words (e.g. \"count: 2.6 s as estimated, then 'a person stands "
-                                         "still'\" or 'no count or end: the prompt fills the time')")
-    estimated_seconds: Optional[float] = Field(..., description="the length estimator's length for the prompt "
-                                                                "(null: the bundle has none)")
+    held: bool = Field(
+        ...,
+        description="true: the prompt (it has a count or an end, and the length asked for is "
+        "longer than the length estimator's estimate for it) was made at its "
+        "estimate, then continued in its end state to the length asked for; false: "
+        "made as asked",
+    )
+    reason: str = Field(
+        ...,
+        description="why, in words (e.g. \"count: 2.6 s as estimated, then 'a person stands "
+        "still'\" or 'no count or end: the prompt fills the time')",
+    )
+    estimated_seconds: Optional[float] = Field(
+        ..., description="the length estimator's length for the prompt (null: the bundle has none)"
+    )
     requested_seconds: float = Field(..., description="the length asked for, in whole 4-frame tokens")
     segments: list[HeldSpan] = Field(..., description="the parts of each sample: one, or the prompt and its end state")
 
@@ -503,14 +609,20 @@ class GenerateResponse(BaseModel):
     iterations: int
     foot_lock: bool = Field(True, description="whether planted feet were locked")
     joints_format: Literal["list", "base64"] = "list"
-    match_threshold: Optional[float] = Field(..., description="the bundle's calibrated match threshold (python -m "
-                                                              "training calibrate): a sample whose match is below "
-                                                              "it shows a motion the model may not know; null when "
-                                                              "the bundle is not calibrated")
+    match_threshold: Optional[float] = Field(
+        ...,
+        description="the bundle's calibrated match threshold (python -m "
+        "training calibrate): a sample whose match is below "
+        "it shows a motion the model may not know; null when "
+        "the bundle is not calibrated",
+    )
     samples: list[GeneratedSample]
-    count_hold: Optional[CountHold] = Field(None, description="/v1/generate asked for a length: whether the prompt's "
-                                                              "count was held (null without a length, and for "
-                                                              "in-painting)")
+    count_hold: Optional[CountHold] = Field(
+        None,
+        description="/v1/generate asked for a length: whether the prompt's "
+        "count was held (null without a length, and for "
+        "in-painting)",
+    )
 
 
 class SearchRequest(MotionQuery):
@@ -533,14 +645,22 @@ class NewMotion(BaseModel):
 
     id: str = Field(..., pattern=LIBRARY_NAME)
     joints: MotionJoints = Field(...)
-    captions: list[str] = Field(default_factory=list, max_length=16,
-                                description=f"each at most {MAX_STORED_TEXT_CHARS} characters",
-                                json_schema_extra={"items": {"type": "string", "maxLength": MAX_STORED_TEXT_CHARS,
-                                                                  "pattern": STORED_TEXT_PATTERN}})
-    tags: list[str] = Field(default_factory=list, max_length=32,
-                            description=f"each at most {MAX_STORED_TEXT_CHARS} characters",
-                            json_schema_extra={"items": {"type": "string", "maxLength": MAX_STORED_TEXT_CHARS,
-                                                                  "pattern": STORED_TEXT_PATTERN}})
+    captions: list[str] = Field(
+        default_factory=list,
+        max_length=16,
+        description=f"each at most {MAX_STORED_TEXT_CHARS} characters",
+        json_schema_extra={
+            "items": {"type": "string", "maxLength": MAX_STORED_TEXT_CHARS, "pattern": STORED_TEXT_PATTERN}
+        },
+    )
+    tags: list[str] = Field(
+        default_factory=list,
+        max_length=32,
+        description=f"each at most {MAX_STORED_TEXT_CHARS} characters",
+        json_schema_extra={
+            "items": {"type": "string", "maxLength": MAX_STORED_TEXT_CHARS, "pattern": STORED_TEXT_PATTERN}
+        },
+    )
 
     @field_validator("captions", "tags")
     @classmethod
@@ -551,9 +671,13 @@ class NewMotion(BaseModel):
 class AddRequest(BaseModel):
     model_config = {"extra": "forbid"}
 
-    motions: list[NewMotion] = Field(..., min_length=1, max_length=MAX_ADDED_MOTIONS,
-                                     description="ids must differ; an id the library holds is refused (409) unless "
-                                                 "it holds exactly this motion, captions and tags (a retried add)")
+    motions: list[NewMotion] = Field(
+        ...,
+        min_length=1,
+        max_length=MAX_ADDED_MOTIONS,
+        description="ids must differ; an id the library holds is refused (409) unless "
+        "it holds exactly this motion, captions and tags (a retried add)",
+    )
 
 
 class CreateRequest(BaseModel):
@@ -565,12 +689,20 @@ class CreateRequest(BaseModel):
 class BvhFolderRequest(BaseModel):
     model_config = {"extra": "forbid"}
 
-    folder: str = Field(..., min_length=1, max_length=4096, json_schema_extra={"pattern": STORED_TEXT_PATTERN},
-                        description="absolute path of a folder of .bvh files on this machine (searched recursively): "
-                                    "it becomes the library's indexed root, or must lie inside the root of a "
-                                    "library that has one")
-    replace: StrictBool = Field(False, description="rebuild the library from this folder alone (default: add the "
-                                                   "takes it does not hold yet, creating the library if needed)")
+    folder: str = Field(
+        ...,
+        min_length=1,
+        max_length=4096,
+        json_schema_extra={"pattern": STORED_TEXT_PATTERN},
+        description="absolute path of a folder of .bvh files on this machine (searched recursively): "
+        "it becomes the library's indexed root, or must lie inside the root of a "
+        "library that has one",
+    )
+    replace: StrictBool = Field(
+        False,
+        description="rebuild the library from this folder alone (default: add the "
+        "takes it does not hold yet, creating the library if needed)",
+    )
 
     @field_validator("folder")
     @classmethod
@@ -591,12 +723,16 @@ class Hit(BaseModel):
 
 class SearchResponse(BaseModel):
     hits: list[Hit]
-    score_threshold: Optional[float] = Field(None, description="for a text query: the bundle's calibrated search "
-                                                               "score; when the best hit is below it the library "
-                                                               "holds no close match. null for a search by motion "
-                                                               "or an uncalibrated bundle")
-    close_match: Optional[bool] = Field(None, description="whether the best hit reaches score_threshold (null "
-                                                          "where there is no threshold)")
+    score_threshold: Optional[float] = Field(
+        None,
+        description="for a text query: the bundle's calibrated search "
+        "score; when the best hit is below it the library "
+        "holds no close match. null for a search by motion "
+        "or an uncalibrated bundle",
+    )
+    close_match: Optional[bool] = Field(
+        None, description="whether the best hit reaches score_threshold (null where there is no threshold)"
+    )
 
 
 class EmbedResponse(BaseModel):
@@ -616,8 +752,11 @@ class FieldProblem(BaseModel):
 
 
 class ValidationProblem(BaseModel):
-    detail: list[FieldProblem] = Field(..., description="the problems found (the first 20): at most one per field, "
-                                                        "each field's check stopping at its first bad value")
+    detail: list[FieldProblem] = Field(
+        ...,
+        description="the problems found (the first 20): at most one per field, "
+        "each field's check stopping at its first bad value",
+    )
     error: str = Field(..., description="one line: 'field: problem; ...'")
     errors: int = Field(..., description="how many problems were found")
 
@@ -634,8 +773,18 @@ class IndexJob(BaseModel):
     error: Optional[str] = None
 
 
-BODY_MODELS = (MotionQuery, GenerateRequest, InpaintRequest, CaptionRequest, SearchRequest, AddRequest,
-               CreateRequest, BvhFolderRequest, ValidationProblem, Problem)
+BODY_MODELS = (
+    MotionQuery,
+    GenerateRequest,
+    InpaintRequest,
+    CaptionRequest,
+    SearchRequest,
+    AddRequest,
+    CreateRequest,
+    BvhFolderRequest,
+    ValidationProblem,
+    Problem,
+)
 
 
 # -- the application ------------------------------------------------------------------------------
@@ -659,16 +808,31 @@ class IndexingJob:
         self.done, self.total, self.stage = done, total, stage
 
     def state(self) -> dict:
-        return IndexJob(name=self.name, folder=self.folder, status=self.status, stage=self.stage, done=self.done,
-                        total=self.total, count=self.count, added=self.added, error=self.error).model_dump()
+        return IndexJob(
+            name=self.name,
+            folder=self.folder,
+            status=self.status,
+            stage=self.stage,
+            done=self.done,
+            total=self.total,
+            count=self.count,
+            added=self.added,
+            error=self.error,
+        ).model_dump()
 
 
 class ServiceState:
     """The engine (loaded in the background), the opened libraries (the most recently used
     MAX_OPEN_LIBRARIES of them: each keeps its embeddings' file mapped) and the indexing jobs."""
 
-    def __init__(self, bundle: str | None, library_root: str | None, batching: bool = True, precision: str = "fp32",
-                 max_open_libraries: int = MAX_OPEN_LIBRARIES):
+    def __init__(
+        self,
+        bundle: str | None,
+        library_root: str | None,
+        batching: bool = True,
+        precision: str = "fp32",
+        max_open_libraries: int = MAX_OPEN_LIBRARIES,
+    ):
         self.bundle_arg = bundle
         self.batching = batching
         self.precision = precision
@@ -743,8 +907,9 @@ class ServiceState:
 
         if self.library_root is None or not self.library_root.is_dir():
             return []
-        return sorted(p.name for p in self.library_root.iterdir()
-                      if re.match(LIBRARY_NAME, p.name) and (p / MANIFEST).is_file())
+        return sorted(
+            p.name for p in self.library_root.iterdir() if re.match(LIBRARY_NAME, p.name) and (p / MANIFEST).is_file()
+        )
 
     # -- indexing folders of BVH files ----------------------------------------------------------
     def job(self, name: str) -> IndexingJob | None:
@@ -762,13 +927,15 @@ class ServiceState:
             if running is not None and running.status == "running":
                 raise HTTPException(409, detail=f"library: {name!r} is already indexing {running.folder}")
             if not Path(folder).is_dir():
-                raise RequestValidationError([{"loc": ("body", "folder"), "msg": f"{folder} is not a folder",
-                                               "type": "value_error"}])
+                raise RequestValidationError(
+                    [{"loc": ("body", "folder"), "msg": f"{folder} is not a folder", "type": "value_error"}]
+                )
             mode = "replace" if replace else ("add" if (path / MANIFEST).is_file() else "create")
             job = IndexingJob(name, folder)
             self._jobs[name] = job
-        job.thread = threading.Thread(target=self._index, args=(job, engine, path, mode), name=f"index-{name}",
-                                      daemon=True)
+        job.thread = threading.Thread(
+            target=self._index, args=(job, engine, path, mode), name=f"index-{name}", daemon=True
+        )
         job.thread.start()
         return job
 
@@ -805,9 +972,12 @@ def _without_field_name(location: str, message: str) -> str:
     field = location.rsplit(".", 1)[-1]
     for prefix in (f"{field}: ", f"{field} "):
         if message.startswith(prefix):
-            return message[len(prefix):]
-    return re.sub(rf"^{re.escape(field)}\[(\d+)\]", r"range \1", message) if field == "keep" else \
-        re.sub(rf"^{re.escape(field)}\[(\d+)\]", r"item \1", message)
+            return message[len(prefix) :]
+    return (
+        re.sub(rf"^{re.escape(field)}\[(\d+)\]", r"range \1", message)
+        if field == "keep"
+        else re.sub(rf"^{re.escape(field)}\[(\d+)\]", r"item \1", message)
+    )
 
 
 def _one_line(errors: list[dict]) -> str:
@@ -832,9 +1002,13 @@ def _bearer_token(scope) -> str | None:
 
 async def _answer(send, status: int, body: dict, headers: tuple = ()) -> None:
     data = json.dumps(body).encode()
-    await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode()),
-                            *headers]})
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode()), *headers],
+        }
+    )
     await send({"type": "http.response.body", "body": data})
 
 
@@ -943,8 +1117,11 @@ class BodyLimit:
         await self.app(scope, replay, send)
 
     async def _reject(self, send):
-        await _answer(send, 413, {"detail": f"body: larger than the limit of {self.limit // (1024 * 1024)} MB",
-                                  "error": "body: too large"})
+        await _answer(
+            send,
+            413,
+            {"detail": f"body: larger than the limit of {self.limit // (1024 * 1024)} MB", "error": "body: too large"},
+        )
 
 
 # -- reading bodies -------------------------------------------------------------------------------
@@ -961,12 +1138,14 @@ def parse_body(model: type[BaseModel], raw: bytes) -> BaseModel:
         raise _body_error(f"holds about {values:,} values; a request holds at most {MAX_BODY_VALUES:,}")
     containers = raw.count(b"[") + raw.count(b"{")
     if containers > MAX_BODY_CONTAINERS:
-        raise _body_error(f"holds about {containers:,} lists and objects; a request holds at most "
-                          f"{MAX_BODY_CONTAINERS:,}")
+        raise _body_error(
+            f"holds about {containers:,} lists and objects; a request holds at most {MAX_BODY_CONTAINERS:,}"
+        )
     strings = raw.count(b'"') // 2
     if strings > MAX_BODY_STRINGS:
-        raise _body_error(f"holds about {strings:,} strings and field names; a request holds at most "
-                          f"{MAX_BODY_STRINGS:,}")
+        raise _body_error(
+            f"holds about {strings:,} strings and field names; a request holds at most {MAX_BODY_STRINGS:,}"
+        )
     if not raw.strip():
         raise _body_error("a JSON object is required", "missing")
     try:
@@ -980,8 +1159,9 @@ def parse_body(model: type[BaseModel], raw: bytes) -> BaseModel:
     unknown: list[tuple] = []
     _unknown_fields(model, data, ("body",), unknown)
     if unknown:  # (pydantic would list each one, however many)
-        raise RequestValidationError([{"loc": loc, "msg": "Extra inputs are not permitted", "type": "extra_forbidden"}
-                                      for loc in unknown])
+        raise RequestValidationError(
+            [{"loc": loc, "msg": "Extra inputs are not permitted", "type": "extra_forbidden"} for loc in unknown]
+        )
     try:
         return model.model_validate(data)
     except ValidationError as error:
@@ -1024,8 +1204,12 @@ def _body(model: type[BaseModel]):
 
 def _documented_body(model: type[BaseModel]) -> dict:
     """`openapi_extra` of a route whose body `_body` reads: the request body the document shows."""
-    return {"requestBody": {"required": True, "content": {"application/json": {
-        "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}}}
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": f"#/components/schemas/{model.__name__}"}}},
+        }
+    }
 
 
 @contextmanager
@@ -1063,7 +1247,9 @@ def _generation_errors(field: str = "body"):
     except ValueError as error:
         message = str(error)
         named = message.split(maxsplit=1)[0].rstrip(":").split("[", 1)[0] if message else ""
-        location = named if named in ("text", "seconds", "frames", "keep", "joints", "guidance", "iterations") else field
+        location = (
+            named if named in ("text", "seconds", "frames", "keep", "joints", "guidance", "iterations") else field
+        )
         raise RequestValidationError([{"loc": ("body", location), "msg": message, "type": "value_error"}]) from None
 
 
@@ -1134,11 +1320,19 @@ def _sample_json(sample, joints_format: str) -> str:
 def _generation_response(engine, generation, joints_format: str = "list", count_hold: dict | None = None) -> Response:
     if joints_format not in JOINTS_FORMATS:
         raise ValueError(f"joints_format must be one of {JOINTS_FORMATS}; got {joints_format!r}")
-    head = json.dumps({"fps": engine.bundle.fps, "frames": generation.frames, "text": generation.text,
-                       "guidance": generation.guidance, "iterations": generation.iterations,
-                       "foot_lock": generation.foot_lock, "joints_format": joints_format,
-                       "match_threshold": engine.calibration.match_threshold,
-                       **({"count_hold": count_hold} if count_hold is not None else {})})
+    head = json.dumps(
+        {
+            "fps": engine.bundle.fps,
+            "frames": generation.frames,
+            "text": generation.text,
+            "guidance": generation.guidance,
+            "iterations": generation.iterations,
+            "foot_lock": generation.foot_lock,
+            "joints_format": joints_format,
+            "match_threshold": engine.calibration.match_threshold,
+            **({"count_hold": count_hold} if count_hold is not None else {}),
+        }
+    )
     samples = ",".join(_sample_json(s, joints_format) for s in generation.samples)
     return Response(content=head[:-1] + f',"samples":[{samples}]}}', media_type="application/json")
 
@@ -1149,9 +1343,10 @@ def _problem(description: str) -> dict:
 
 # Every operation: the token and the Host header are checked first.
 COMMON_RESPONSES = {401: _problem("missing or wrong token"), 403: _problem("the Host header is not a loopback name")}
-BODY_RESPONSES = {413: _problem("body over 32 MB"),
-                  422: {"description": "invalid request: the problems found, at most one per field",
-                        "model": ValidationProblem}}
+BODY_RESPONSES = {
+    413: _problem("body over 32 MB"),
+    422: {"description": "invalid request: the problems found, at most one per field", "model": ValidationProblem},
+}
 LOADING = {503: _problem("models loading")}
 UNKNOWN_LIBRARY = {404: _problem("unknown library")}
 UNREADABLE_LIBRARY = {409: _problem("the library cannot be read (names the file)")}
@@ -1161,17 +1356,25 @@ ITEM_ID_PARAM = Annotated[str, PathParam(pattern=LIBRARY_NAME, description="a mo
 
 
 def create_app(state: ServiceState, token: str) -> FastAPI:
-    from backend.path_service import BODY_MODELS as PATH_BODY_MODELS, add_path_routes
-    from backend.sequence_service import BODY_MODELS as SEQUENCE_BODY_MODELS, add_sequence_routes
+    from backend.path_service import BODY_MODELS as PATH_BODY_MODELS
+    from backend.path_service import add_path_routes
+    from backend.sequence_service import BODY_MODELS as SEQUENCE_BODY_MODELS
+    from backend.sequence_service import add_sequence_routes
 
     # FastAPI's schema and docs pages would answer without the token: off, and the schema is served
     # at /v1/openapi.json behind it like every other route.
-    app = FastAPI(title="LaMP backend", version="1", docs_url=None, redoc_url=None, openapi_url=None,
-                  responses=COMMON_RESPONSES,
-                  description="Local service for the LaMP Blender extension. Every endpoint needs "
-                              "`Authorization: Bearer <token>` (printed at launch) and a loopback Host. "
-                              "Invalid requests get 422, listing the problems found: at most one per "
-                              "field, whose check stops at its first bad value.")
+    app = FastAPI(
+        title="LaMP backend",
+        version="1",
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
+        responses=COMMON_RESPONSES,
+        description="Local service for the LaMP Blender extension. Every endpoint needs "
+        "`Authorization: Bearer <token>` (printed at launch) and a loopback Host. "
+        "Invalid requests get 422, listing the problems found: at most one per "
+        "field, whose check stops at its first bad value.",
+    )
     bearer = HTTPBearer(auto_error=False)
 
     async def authorised(credentials: Optional[HTTPAuthorizationCredentials] = Depends(bearer)) -> None:
@@ -1187,8 +1390,11 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
         found = error.errors()
         errors = []
         for e in found[:MAX_REPORTED_ERRORS]:
-            entry = {"loc": list(e.get("loc", ("body",))), "msg": str(e.get("msg", "")).removeprefix("Value error, "),
-                     "type": str(e.get("type", "value_error"))}
+            entry = {
+                "loc": list(e.get("loc", ("body",))),
+                "msg": str(e.get("msg", "")).removeprefix("Value error, "),
+                "type": str(e.get("type", "value_error")),
+            }
             entry["msg"] = _without_field_name(_location(entry), entry["msg"])
             errors.append(entry)
         line = _one_line(errors)
@@ -1211,11 +1417,11 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
             from fastapi.openapi.utils import get_openapi
             from pydantic.json_schema import models_json_schema
 
-            schema = get_openapi(title=app.title, version=app.version, description=app.description,
-                                 routes=app.routes)
-            _, definitions = models_json_schema([(m, "validation") for m in (*BODY_MODELS, *SEQUENCE_BODY_MODELS,
-                                                                                   *PATH_BODY_MODELS)],
-                                                ref_template="#/components/schemas/{model}")
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            _, definitions = models_json_schema(
+                [(m, "validation") for m in (*BODY_MODELS, *SEQUENCE_BODY_MODELS, *PATH_BODY_MODELS)],
+                ref_template="#/components/schemas/{model}",
+            )
             schema.setdefault("components", {}).setdefault("schemas", {}).update(definitions.get("$defs", {}))
             app.openapi_schema = schema
         return app.openapi_schema
@@ -1237,9 +1443,13 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
             body["error"] = state.error
         return body
 
-    @app.post("/v1/search", response_model=SearchResponse, dependencies=guarded,
-              openapi_extra=_documented_body(SearchRequest),
-              responses={**BODY_RESPONSES, **LOADING, **UNKNOWN_LIBRARY, **UNREADABLE_LIBRARY})
+    @app.post(
+        "/v1/search",
+        response_model=SearchResponse,
+        dependencies=guarded,
+        openapi_extra=_documented_body(SearchRequest),
+        responses={**BODY_RESPONSES, **LOADING, **UNKNOWN_LIBRARY, **UNREADABLE_LIBRARY},
+    )
     def search(request: SearchRequest = _body(SearchRequest)) -> SearchResponse:
         library = state.library(request.library)
         engine = state.ready_engine()
@@ -1251,11 +1461,19 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
         # the threshold is calibrated on text-to-motion scores; motion-to-motion ones are another scale
         threshold = engine.calibration.search_threshold if request.text is not None else None
         close = None if threshold is None else bool(hits) and hits[0].score >= threshold
-        return SearchResponse(hits=[Hit(id=h.id, score=h.score, caption=h.caption) for h in hits],
-                              score_threshold=threshold, close_match=close)
+        return SearchResponse(
+            hits=[Hit(id=h.id, score=h.score, caption=h.caption) for h in hits],
+            score_threshold=threshold,
+            close_match=close,
+        )
 
-    @app.post("/v1/embed", response_model=EmbedResponse, dependencies=guarded,
-              openapi_extra=_documented_body(MotionQuery), responses={**BODY_RESPONSES, **LOADING})
+    @app.post(
+        "/v1/embed",
+        response_model=EmbedResponse,
+        dependencies=guarded,
+        openapi_extra=_documented_body(MotionQuery),
+        responses={**BODY_RESPONSES, **LOADING},
+    )
     def embed(request: MotionQuery = _body(MotionQuery)) -> EmbedResponse:
         engine = state.ready_engine()
         if request.text is not None:
@@ -1264,8 +1482,13 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
             motion = engine.embed_motion([request.joints])[0]
         return EmbedResponse(kind="motion", embedding=motion.tolist())
 
-    @app.post("/v1/generate", response_model=GenerateResponse, dependencies=guarded,
-              openapi_extra=_documented_body(GenerateRequest), responses=GENERATION_RESPONSES)
+    @app.post(
+        "/v1/generate",
+        response_model=GenerateResponse,
+        dependencies=guarded,
+        openapi_extra=_documented_body(GenerateRequest),
+        responses=GENERATION_RESPONSES,
+    )
     def generate(request: GenerateRequest = _body(GenerateRequest)):
         """Motion from text. Asked for a length longer than the length estimator's for a prompt with a count
         or an end ("jumps twice", "sits down"), the prompt is made at its estimate and continued in its end
@@ -1274,28 +1497,55 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
 
         engine = state.ready_engine()
         with _generation_errors("seconds"):
-            held = generate_held(engine, request.text, seconds=request.seconds, frames=request.frames,
-                                 seed=request.seed, guidance=request.guidance, iterations=request.iterations,
-                                 samples=request.samples, rank=request.rank, foot_lock=request.foot_lock)
+            held = generate_held(
+                engine,
+                request.text,
+                seconds=request.seconds,
+                frames=request.frames,
+                seed=request.seed,
+                guidance=request.guidance,
+                iterations=request.iterations,
+                samples=request.samples,
+                rank=request.rank,
+                foot_lock=request.foot_lock,
+            )
         # Written directly (`joints_json`): validating and encoding up to 16 x 196 x 22 x 3 floats the
         # generic way would cost more than a small model's generation; the schema still documents it.
         return _generation_response(engine, held.generation, request.joints_format, count_hold=held.summary())
 
-    @app.post("/v1/inpaint", response_model=GenerateResponse, dependencies=guarded,
-              openapi_extra=_documented_body(InpaintRequest), responses=GENERATION_RESPONSES)
+    @app.post(
+        "/v1/inpaint",
+        response_model=GenerateResponse,
+        dependencies=guarded,
+        openapi_extra=_documented_body(InpaintRequest),
+        responses=GENERATION_RESPONSES,
+    )
     def inpaint(request: InpaintRequest = _body(InpaintRequest)):
         engine = state.ready_engine()
         with _generation_errors("keep"):
-            generation = engine.inpaint(request.text, request.joints, request.keep,
-                                        seconds=request.seconds, frames=request.frames, seed=request.seed,
-                                        guidance=request.guidance, iterations=request.iterations,
-                                        samples=request.samples, align=request.align, rank=request.rank,
-                                        foot_lock=request.foot_lock)
+            generation = engine.inpaint(
+                request.text,
+                request.joints,
+                request.keep,
+                seconds=request.seconds,
+                frames=request.frames,
+                seed=request.seed,
+                guidance=request.guidance,
+                iterations=request.iterations,
+                samples=request.samples,
+                align=request.align,
+                rank=request.rank,
+                foot_lock=request.foot_lock,
+            )
         return _generation_response(engine, generation, request.joints_format)
 
-    @app.post("/v1/caption", response_model=CaptionResponse, dependencies=guarded,
-              openapi_extra=_documented_body(CaptionRequest),
-              responses={**BODY_RESPONSES, **LOADING, 409: _problem("the bundle has no usable m2t (captioning) stage")})
+    @app.post(
+        "/v1/caption",
+        response_model=CaptionResponse,
+        dependencies=guarded,
+        openapi_extra=_documented_body(CaptionRequest),
+        responses={**BODY_RESPONSES, **LOADING, 409: _problem("the bundle has no usable m2t (captioning) stage")},
+    )
     def caption(request: CaptionRequest = _body(CaptionRequest)) -> CaptionResponse:
         """Captions of one motion or a list of them (the m2t stage: LaMP query outputs -> the LLM)."""
         engine = state.ready_engine()
@@ -1312,9 +1562,18 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
     def libraries() -> dict:
         return {"libraries": state.library_names()}
 
-    @app.post("/v1/libraries", status_code=201, dependencies=guarded, openapi_extra=_documented_body(CreateRequest),
-              responses={**BODY_RESPONSES, **LOADING, 404: _problem("the service has no --library-root"),
-                         409: _problem("the library exists")})
+    @app.post(
+        "/v1/libraries",
+        status_code=201,
+        dependencies=guarded,
+        openapi_extra=_documented_body(CreateRequest),
+        responses={
+            **BODY_RESPONSES,
+            **LOADING,
+            404: _problem("the service has no --library-root"),
+            409: _problem("the library exists"),
+        },
+    )
     def create(request: CreateRequest = _body(CreateRequest)) -> dict:
         from backend.library import LibraryError, LibraryExistsError, create_library
 
@@ -1328,8 +1587,11 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
             raise HTTPException(409, detail=f"name: library {request.name!r} cannot be made: {error}") from None
         return {"name": request.name, "count": 0}
 
-    @app.delete("/v1/libraries/{name}", dependencies=guarded,
-                responses={**UNKNOWN_LIBRARY, 409: _problem("the library is being indexed")})
+    @app.delete(
+        "/v1/libraries/{name}",
+        dependencies=guarded,
+        responses={**UNKNOWN_LIBRARY, 409: _problem("the library is being indexed")},
+    )
     def delete(name: LIBRARY_NAME_PARAM) -> dict:
         """Remove a library: its folder, with the copies of the motions added through the service;
         files it indexed in place stay where they are."""
@@ -1349,10 +1611,17 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
             state._libraries.pop(name, None)
         return {"name": name, "deleted": True}
 
-    @app.post("/v1/libraries/{name}/motions", dependencies=guarded, openapi_extra=_documented_body(AddRequest),
-              responses={**BODY_RESPONSES, **LOADING, **UNKNOWN_LIBRARY,
-                         409: _problem("an id the library holds with another motion, or a library that cannot "
-                                       "be read")})
+    @app.post(
+        "/v1/libraries/{name}/motions",
+        dependencies=guarded,
+        openapi_extra=_documented_body(AddRequest),
+        responses={
+            **BODY_RESPONSES,
+            **LOADING,
+            **UNKNOWN_LIBRARY,
+            409: _problem("an id the library holds with another motion, or a library that cannot be read"),
+        },
+    )
     def add(name: LIBRARY_NAME_PARAM, request: AddRequest = _body(AddRequest)) -> dict:
         from backend.library import LibraryError
 
@@ -1367,11 +1636,19 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
                     raise HTTPException(409, detail=f"motions: {error}") from None
         return {"name": name, "count": len(library)}
 
-    @app.get("/v1/libraries/{name}/motions/{item_id}", dependencies=guarded,
-             responses={200: {"description": "{id, frames, fps, captions, tags, joints: [T][22][3]}"},
-                        **LOADING, 404: _problem("unknown library or id"),
-                        409: _problem("the motion's file cannot be read: gone, damaged, outside the library's "
-                                      "root, or the root is missing (names it)")})
+    @app.get(
+        "/v1/libraries/{name}/motions/{item_id}",
+        dependencies=guarded,
+        responses={
+            200: {"description": "{id, frames, fps, captions, tags, joints: [T][22][3]}"},
+            **LOADING,
+            404: _problem("unknown library or id"),
+            409: _problem(
+                "the motion's file cannot be read: gone, damaged, outside the library's "
+                "root, or the root is missing (names it)"
+            ),
+        },
+    )
     def motion(name: LIBRARY_NAME_PARAM, item_id: ITEM_ID_PARAM):
         """One motion of a library as joints (features files are recovered to joints)."""
         import numpy as np
@@ -1396,14 +1673,19 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
             if not np.all(np.isfinite(joints)):
                 raise ValueError("it holds NaN or inf")
         except ValueError as error:
-            raise HTTPException(409, detail=f"library: the motion file of {item_id!r} in library {name!r} cannot be "
-                                            f"used ({error})") from None
-        head = json.dumps({"id": item.id, "frames": int(len(joints)), "fps": item.fps, "captions": item.captions,
-                           "tags": item.tags})
+            raise HTTPException(
+                409, detail=f"library: the motion file of {item_id!r} in library {name!r} cannot be used ({error})"
+            ) from None
+        head = json.dumps(
+            {"id": item.id, "frames": int(len(joints)), "fps": item.fps, "captions": item.captions, "tags": item.tags}
+        )
         return Response(content=head[:-1] + f',"joints":{joints_json(joints)}}}', media_type="application/json")
 
-    @app.delete("/v1/libraries/{name}/motions/{item_id}", dependencies=guarded,
-                responses={**LOADING, 404: _problem("unknown library or id"), **UNREADABLE_LIBRARY})
+    @app.delete(
+        "/v1/libraries/{name}/motions/{item_id}",
+        dependencies=guarded,
+        responses={**LOADING, 404: _problem("unknown library or id"), **UNREADABLE_LIBRARY},
+    )
     def remove(name: LIBRARY_NAME_PARAM, item_id: ITEM_ID_PARAM) -> dict:
         from backend.library import UnknownIdsError
 
@@ -1415,26 +1697,43 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
                 raise HTTPException(404, detail=f"id: {item_id!r} is not in library {name!r}") from None
         return {"name": name, "count": len(library)}
 
-    @app.post("/v1/libraries/{name}/bvh", status_code=202, response_model=IndexJob, dependencies=guarded,
-              openapi_extra=_documented_body(BvhFolderRequest),
-              responses={**BODY_RESPONSES, **LOADING, 404: _problem("the service has no --library-root"),
-                         409: _problem("the library is being indexed already")})
+    @app.post(
+        "/v1/libraries/{name}/bvh",
+        status_code=202,
+        response_model=IndexJob,
+        dependencies=guarded,
+        openapi_extra=_documented_body(BvhFolderRequest),
+        responses={
+            **BODY_RESPONSES,
+            **LOADING,
+            404: _problem("the service has no --library-root"),
+            409: _problem("the library is being indexed already"),
+        },
+    )
     async def index_bvh(name: LIBRARY_NAME_PARAM, request: BvhFolderRequest = _body(BvhFolderRequest)) -> dict:
         """Index a folder of BVH files into the library (made when missing) in the background: every
         take (pieces of at most 196 frames) captioned by the bundle's captioner and embedded. Poll
         GET for progress; a file of an unknown skeleton fails the job, naming it and the joints it lacks."""
         return (await run_in_threadpool(state.start_indexing, name, request.folder, request.replace)).state()
 
-    @app.get("/v1/libraries/{name}/bvh", response_model=IndexJob, dependencies=guarded,
-             responses={404: _problem("no folder was indexed into this library since the service started")})
+    @app.get(
+        "/v1/libraries/{name}/bvh",
+        response_model=IndexJob,
+        dependencies=guarded,
+        responses={404: _problem("no folder was indexed into this library since the service started")},
+    )
     async def indexing(name: LIBRARY_NAME_PARAM) -> dict:
         job = state.job(name)
         if job is None:
             raise HTTPException(404, detail=f"library: nothing was indexed into {name!r} since the service started")
         return job.state()
 
-    @app.delete("/v1/libraries/{name}/bvh", response_model=IndexJob, dependencies=guarded,
-                responses={404: _problem("no folder was indexed into this library since the service started")})
+    @app.delete(
+        "/v1/libraries/{name}/bvh",
+        response_model=IndexJob,
+        dependencies=guarded,
+        responses={404: _problem("no folder was indexed into this library since the service started")},
+    )
     async def cancel_indexing(name: LIBRARY_NAME_PARAM) -> dict:
         """Cancel the indexing in progress (it stops at its next batch; nothing of it is written)."""
         job = state.job(name)
@@ -1453,14 +1752,17 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
 def service_app(state: ServiceState, token: str):
     """The ASGI application `serve` runs: the Host checked first, then the token, then the body's
     size, then the API."""
-    return LoopbackHostOnly(TokenRequired(BodyLimit(create_app(state, token), MAX_BODY_BYTES), token, MAX_BODY_BYTES),
-                            MAX_BODY_BYTES)
+    return LoopbackHostOnly(
+        TokenRequired(BodyLimit(create_app(state, token), MAX_BODY_BYTES), token, MAX_BODY_BYTES), MAX_BODY_BYTES
+    )
 
 
 # -- running ---------------------------------------------------------------------------------------
 def bind_loopback(host: str, port: int) -> socket.socket:
     if host not in LOOPBACK_HOSTS:
-        raise HostNotAllowed(f"--host {host!r} refused: the service binds only to loopback ({', '.join(LOOPBACK_HOSTS)})")
+        raise HostNotAllowed(
+            f"--host {host!r} refused: the service binds only to loopback ({', '.join(LOOPBACK_HOSTS)})"
+        )
     family = socket.AF_INET6 if host == "::1" else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -1532,8 +1834,15 @@ def _announce_when_started(server, port: int, token: str) -> None:
         sys.stdout.flush()
 
 
-def serve(host: str = "127.0.0.1", port: int = 0, bundle: str | None = None, libraries: str | None = None,
-          batching: bool = True, parent_pid: int | None = None, precision: str = "fp32") -> int:
+def serve(
+    host: str = "127.0.0.1",
+    port: int = 0,
+    bundle: str | None = None,
+    libraries: str | None = None,
+    batching: bool = True,
+    parent_pid: int | None = None,
+    precision: str = "fp32",
+) -> int:
     """Run until SIGTERM / SIGINT, or until the launching process (or `parent_pid`) is gone."""
     import uvicorn
 
@@ -1550,13 +1859,21 @@ def serve(host: str = "127.0.0.1", port: int = 0, bundle: str | None = None, lib
     state = ServiceState(bundle, libraries, batching=batching, precision=precision)
     app = service_app(state, token)
     protocol = connections.guarded_protocol(max_connections=connections.connection_cap(limits[0]))
-    config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off", http=protocol,
-                            timeout_graceful_shutdown=SHUTDOWN_GRACE_SECONDS)
+    config = uvicorn.Config(
+        app,
+        log_level="warning",
+        access_log=False,
+        lifespan="off",
+        http=protocol,
+        timeout_graceful_shutdown=SHUTDOWN_GRACE_SECONDS,
+    )
     server = uvicorn.Server(config)
     threading.Thread(target=state.load, name="load-models", daemon=True).start()
-    threading.Thread(target=_watch_parent, args=(server, os.getppid(), parent_pid), name="watch-parent",
-                     daemon=True).start()
-    threading.Thread(target=_announce_when_started, args=(server, sock.getsockname()[1], token),
-                     name="announce", daemon=True).start()
+    threading.Thread(
+        target=_watch_parent, args=(server, os.getppid(), parent_pid), name="watch-parent", daemon=True
+    ).start()
+    threading.Thread(
+        target=_announce_when_started, args=(server, sock.getsockname()[1], token), name="announce", daemon=True
+    ).start()
     server.run(sockets=[sock])
     return 0

@@ -54,7 +54,9 @@ def bodies(size: int) -> dict[str, tuple[str, bytes, str]]:
     valid = json.dumps({"joints": [[[0.1 * j, 1.0, 0.01 * t] for j in range(22)] for t in range(196)]}).encode()
     many_keys = b"{" + b",".join(b'"k%030d":1' % i for i in range(max(1, (size - 2) // 36))) + b"}"
     count = MAX_BODY_STRINGS // 2 - 100
-    few_keys = b'{"text":"a",' + b",".join(b'"k%d":"%s"' % (i, b"x" * (size // count - 12)) for i in range(count)) + b"}"
+    few_keys = (
+        b'{"text":"a",' + b",".join(b'"k%d":"%s"' % (i, b"x" * (size // count - 12)) for i in range(count)) + b"}"
+    )
     per_value = max(5, -(-size // (MAX_BODY_VALUES - 1000)))  # bytes a value and its comma: just under the cap
     near_cap = fill(b'{"features":[[', b"0." + b"1" * (per_value - 3), b"]]}")  # and its comma
     count = MAX_BODY_STRINGS - 100
@@ -71,15 +73,24 @@ def bodies(size: int) -> dict[str, tuple[str, bytes, str]]:
         "keys": ("/v1/embed", many_keys, "an object of a million unknown fields"),
         "long_keys": ("/v1/embed", few_keys, "thousands of unknown fields of long texts"),
         "text": ("/v1/embed", b'{"text":"' + b"a" * (size - 12) + b'"}', "one long text"),
-        "padded_valid": ("/v1/embed", valid[:-1] + b" " * max(0, size - len(valid)) + b"}",
-                         "a valid motion padded with spaces (accepted)"),
+        "padded_valid": (
+            "/v1/embed",
+            valid[:-1] + b" " * max(0, size - len(valid)) + b"}",
+            "a valid motion padded with spaces (accepted)",
+        ),
     }
 
 
 def launch(checkout: Path, bundle: Path) -> tuple[subprocess.Popen, int, str]:
     env = {**os.environ, "PYTHONPATH": str(checkout), "OMP_NUM_THREADS": "1"}
-    process = subprocess.Popen([sys.executable, "-m", "backend", "serve", "--bundle", str(bundle)], cwd=checkout,
-                               env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "backend", "serve", "--bundle", str(bundle)],
+        cwd=checkout,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     ready = json.loads(process.stdout.readline())
     port, token = ready["port"], ready["token"]
     for _ in range(600):
@@ -121,8 +132,11 @@ def attack(port: int, token: str, pid: int, path: str, body: bytes, timeout: flo
 
     connection = http.client.HTTPConnection("127.0.0.1", port, timeout=timeout)
     connection.putrequest("POST", path)
-    for name, value in (("Authorization", f"Bearer {token}"), ("Content-Type", "application/json"),
-                        ("Content-Length", str(len(body)))):
+    for name, value in (
+        ("Authorization", f"Bearer {token}"),
+        ("Content-Type", "application/json"),
+        ("Content-Length", str(len(body))),
+    ):
         connection.putheader(name, value)
     connection.endheaders()
     connection.send(body)
@@ -144,8 +158,14 @@ def attack(port: int, token: str, pid: int, path: str, body: bytes, timeout: flo
         message = json.loads(answer).get("error", "")[:90]
     except ValueError:
         message = answer[:90].decode("latin-1")
-    return {"status": status, "seconds": seconds, "memory_mb": max(0, peak - before) / 1024,
-            "times_body": max(0, peak - before) * 1024 / len(body), "health_s": slowest[0], "error": message}
+    return {
+        "status": status,
+        "seconds": seconds,
+        "memory_mb": max(0, peak - before) / 1024,
+        "times_body": max(0, peak - before) * 1024 / len(body),
+        "health_s": slowest[0],
+        "error": message,
+    }
 
 
 def direct(path: str, body: bytes) -> float | None:
@@ -153,8 +173,9 @@ def direct(path: str, body: bytes) -> float | None:
         from backend import server
     except ImportError:
         return None
-    model = {"/v1/caption": server.CaptionRequest, "/v1/search": server.SearchRequest,
-             "/v1/embed": server.MotionQuery}[path]
+    model = {"/v1/caption": server.CaptionRequest, "/v1/search": server.SearchRequest, "/v1/embed": server.MotionQuery}[
+        path
+    ]
     start = time.perf_counter()
     try:
         server.parse_body(model, body)
@@ -191,23 +212,34 @@ def main() -> int:
             same_code = Path(args.checkout).resolve() == REPO  # the direct call is this checkout's code
             result.update(path=path, bytes=len(body), what=what, direct_s=direct(path, body) if same_code else None)
             result["within_bounds"] = bool(
-                isinstance(result["status"], int) and result["status"] < 500
-                and result["seconds"] < BOUNDS["seconds"] and result["times_body"] <= BOUNDS["times_body"]
-                and result["memory_mb"] <= BOUNDS["memory_mb"] and result["health_s"] <= BOUNDS["health_s"])
+                isinstance(result["status"], int)
+                and result["status"] < 500
+                and result["seconds"] < BOUNDS["seconds"]
+                and result["times_body"] <= BOUNDS["times_body"]
+                and result["memory_mb"] <= BOUNDS["memory_mb"]
+                and result["health_s"] <= BOUNDS["health_s"]
+            )
             results[name] = result
-    print(f"checkout {args.checkout}; bodies of {args.mb:g} MB; health idle at most {1000 * idle:.0f} ms; bounds: under "
-          f"{BOUNDS['seconds']:g} s, at most {BOUNDS['times_body']:g}x the body and {BOUNDS['memory_mb']:g} MB, "
-          f"health within {BOUNDS['health_s']:g} s")
-    print("| body | endpoint | status | HTTP s | direct parse s | memory MB (x body) | slowest health s | bounds | answer |")
+    print(
+        f"checkout {args.checkout}; bodies of {args.mb:g} MB; health idle at most {1000 * idle:.0f} ms; bounds: under "
+        f"{BOUNDS['seconds']:g} s, at most {BOUNDS['times_body']:g}x the body and {BOUNDS['memory_mb']:g} MB, "
+        f"health within {BOUNDS['health_s']:g} s"
+    )
+    print(
+        "| body | endpoint | status | HTTP s | direct parse s | memory MB (x body) | slowest health s | bounds | answer |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for name, r in results.items():
         direct_s = "–" if r["direct_s"] is None else f"{r['direct_s']:.3f}"
-        print(f"| {name}: {r['what']} | {r['path']} | {r['status']} | {r['seconds']:.3f} | {direct_s} "
-              f"| {r['memory_mb']:.0f} ({r['times_body']:.1f}x) | {r['health_s']:.3f} "
-              f"| {'ok' if r['within_bounds'] else 'OUT'} | {r['error'][:60]} |")
+        print(
+            f"| {name}: {r['what']} | {r['path']} | {r['status']} | {r['seconds']:.3f} | {direct_s} "
+            f"| {r['memory_mb']:.0f} ({r['times_body']:.1f}x) | {r['health_s']:.3f} "
+            f"| {'ok' if r['within_bounds'] else 'OUT'} | {r['error'][:60]} |"
+        )
     if args.json:
-        Path(args.json).write_text(json.dumps({"mb": args.mb, "checkout": args.checkout, "bounds": BOUNDS,
-                                               "bodies": results}, indent=2) + "\n")
+        Path(args.json).write_text(
+            json.dumps({"mb": args.mb, "checkout": args.checkout, "bounds": BOUNDS, "bodies": results}, indent=2) + "\n"
+        )
     return 0 if all(r["within_bounds"] for r in results.values()) else 1
 
 

@@ -18,8 +18,12 @@ import time
 
 import torch
 
-CAPTIONS = ["a person walks forward four steps and then turns around to the left", "someone jumps twice in place",
-            "the man waves his right hand and then sits down on the floor", "a person jogs in a circle clockwise"]
+CAPTIONS = [
+    "a person walks forward four steps and then turns around to the left",
+    "someone jumps twice in place",
+    "the man waves his right hand and then sits down on the floor",
+    "a person jogs in a circle clockwise",
+]
 
 
 def _median_time(fn, repeats: int) -> tuple[float, float, object]:
@@ -48,7 +52,9 @@ def _captioner(run: str | None):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", default=None, help="a trained M2T run or a bundle (default: a fresh SmolLM2 captioner)")
+    parser.add_argument(
+        "--run", default=None, help="a trained M2T run or a bundle (default: a fresh SmolLM2 captioner)"
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--beams", type=int, default=5)
     parser.add_argument("--max-new-tokens", type=int, default=32)
@@ -75,12 +81,15 @@ def main() -> None:
     def count_tokens(texts: list[str]) -> float:
         return statistics.mean(len(captioner.tokenizer(t, add_special_tokens=False)["input_ids"]) for t in texts)
 
-    print(f"captioner: {config.llm or 'packaged SmolLM2-135M-Instruct'}, {args.threads} threads, "
-          f"max {args.max_new_tokens} new tokens")
+    print(
+        f"captioner: {config.llm or 'packaged SmolLM2-135M-Instruct'}, {args.threads} threads, "
+        f"max {args.max_new_tokens} new tokens"
+    )
     rows = [("greedy, 1 motion", 1, 1, False), (f"beam {args.beams}, 1 motion", args.beams, 1, False)]
     # reranking needs the LaMP model (a trained run has it); it also reranks the config's samples
-    reranked_label = f"beam {args.beams}" + (f" + {config.rerank_samples} samples" if config.rerank_samples else "") \
-        + " + rerank"
+    reranked_label = (
+        f"beam {args.beams}" + (f" + {config.rerank_samples} samples" if config.rerank_samples else "") + " + rerank"
+    )
     if captioner.lamp is not None:
         rows.append((reranked_label, args.beams, 1, True))
     rows.append((f"greedy, batch of {args.batch}", 1, args.batch, False))
@@ -88,7 +97,8 @@ def main() -> None:
     for label, beams, batch, rerank in rows:
         wall, _, texts = _median_time(
             lambda: captioner.caption(inputs[:batch], beams=beams, max_new_tokens=args.max_new_tokens, rerank=rerank),
-            args.repeats)
+            args.repeats,
+        )
         times[label] = wall / batch
         print(f"{label:>28}: {wall / batch:.3f} s per motion ({count_tokens(texts):.1f} tokens per caption)")
     if captioner.lamp is not None:
@@ -109,8 +119,10 @@ def main() -> None:
             optimizer.step()
 
         wall, cpu, _ = _median_time(step, args.repeats)
-        print(f"training step, batch {batch}: {wall:.2f} s wall, {cpu:.2f} s CPU "
-              f"(on {args.threads} free cores about {cpu / args.threads:.2f} s)")
+        print(
+            f"training step, batch {batch}: {wall:.2f} s wall, {cpu:.2f} s CPU "
+            f"(on {args.threads} free cores about {cpu / args.threads:.2f} s)"
+        )
 
 
 if __name__ == "__main__":

@@ -64,8 +64,10 @@ def timing(engine, repeats: int, samples: int) -> None:
     }
     times = dict(zip(parts, interleaved_medians(list(parts.values()), repeats)))
     base = times["generation (text -> joints)"]
-    print(f"one {FRAMES}-frame clip, batch 1, guidance {guidance:g}, {iterations} iterations; "
-          f"median of {repeats} interleaved runs:")
+    print(
+        f"one {FRAMES}-frame clip, batch 1, guidance {guidance:g}, {iterations} iterations; "
+        f"median of {repeats} interleaved runs:"
+    )
     for name, seconds in times.items():
         print(f"  {name:32s} {seconds * 1000:9.1f} ms  ({seconds / base * 100:5.1f}% of the generation)")
     print("  * only when a sample's .features is read (ranking; Python callers), not for the service or the CLI")
@@ -73,15 +75,19 @@ def timing(engine, repeats: int, samples: int) -> None:
         texts, seeds = [PROMPT] * samples, list(range(samples))
 
         def generate_batch():
-            generated = generate_features(models, texts, [FRAMES] * samples, seeds, guidance=guidance,
-                                          iterations=iterations)
+            generated = generate_features(
+                models, texts, [FRAMES] * samples, seeds, guidance=guidance, iterations=iterations
+            )
             return to_clips(generated, engine._normalizer, engine.bundle.skeleton)
 
         clips = generate_batch()
         batch, finish = interleaved_medians(
-            [generate_batch, lambda: [finish_motion(j, decoded_contacts(f), fps=fps) for f, j in clips]], repeats)
-        print(f"{samples} samples in one pass: generation {batch * 1000:.0f} ms, finish_motion of all "
-              f"{finish * 1000:.0f} ms ({finish / batch * 100:.1f}%)")
+            [generate_batch, lambda: [finish_motion(j, decoded_contacts(f), fps=fps) for f, j in clips]], repeats
+        )
+        print(
+            f"{samples} samples in one pass: generation {batch * 1000:.0f} ms, finish_motion of all "
+            f"{finish * 1000:.0f} ms ({finish / batch * 100:.1f}%)"
+        )
 
 
 def walks(engine, count: int) -> None:
@@ -92,8 +98,14 @@ def walks(engine, count: int) -> None:
 
     guidance, iterations = engine._settings(None, None)
     fps = engine.bundle.fps
-    generated = generate_features(engine._generation_models(), [PROMPT] * count, [120] * count, list(range(count)),
-                                  guidance=guidance, iterations=iterations)
+    generated = generate_features(
+        engine._generation_models(),
+        [PROMPT] * count,
+        [120] * count,
+        list(range(count)),
+        guidance=guidance,
+        iterations=iterations,
+    )
     rows, hands, feet, finished_joints = [], [], [], None
     for features, joints in to_clips(generated, engine._normalizer, engine.bundle.skeleton):
         contacts = decoded_contacts(features)
@@ -103,25 +115,43 @@ def walks(engine, count: int) -> None:
         finished = finish_motion(joints, contacts, fps=fps)
         planted = planted_contacts(fit.joints, contacts, fps)
         mask = np.stack([planted[:, 0] > 0.5, planted[:, 2] > 0.5], axis=-1)
-        rows.append((planted_foot_sliding(joints), planted_foot_sliding(fit.joints), planted_foot_sliding(finished.joints),
-                     planted_speed(fit.joints, mask), planted_speed(finished.joints, mask), mask.mean(),
-                     finished.lock["max_drift"], finished.lock["max_pelvis_drop"], finished.lock["reverted_frames"]))
+        rows.append(
+            (
+                planted_foot_sliding(joints),
+                planted_foot_sliding(fit.joints),
+                planted_foot_sliding(finished.joints),
+                planted_speed(fit.joints, mask),
+                planted_speed(finished.joints, mask),
+                mask.mean(),
+                finished.lock["max_drift"],
+                finished.lock["max_pelvis_drop"],
+                finished.lock["reverted_frames"],
+            )
+        )
         finished_joints = finished_joints if rows[1:] else finished.joints
     # the same walk as users get it (Engine.generate decodes the same codes and finishes them so)
     same = np.abs(engine.generate(PROMPT, seconds=6.0, seed=0)[0].samples[0].joints - finished_joints)
     r = np.array(rows, dtype=np.float64)
     hands, feet = np.concatenate(hands), np.concatenate(feet)
-    print(f"\n{count} walks ('{PROMPT}', 6 s, seeds 0-{count - 1}); Engine.generate's seed 0 matches to "
-          f"{same.max():.1e} m")
-    print(f"  planted-foot sliding (median over walks): decoded {np.nanmedian(r[:, 0]):.3f}, fitted "
-          f"{np.nanmedian(r[:, 1]):.3f}, locked {np.nanmedian(r[:, 2]):.3f} m/s "
-          f"(walks: max locked {np.nanmax(r[:, 2]):.3f})")
-    print(f"  the lock's planted frames ({r[:, 5].mean() * 100:.1f}% of foot-frames): mean speed "
-          f"{np.nanmean(r[:, 3]):.3f} -> {np.nanmean(r[:, 4]):.3f} m/s; max drift {r[:, 6].max() * 100:.2f} cm; "
-          f"pelvis drop median {np.median(r[:, 7]) * 100:.1f}, max {r[:, 7].max() * 100:.1f} cm; "
-          f"reverted frames {int(r[:, 8].sum())}")
-    print(f"  the fit moved the wrists by median {np.median(hands) * 100:.2f} cm, p95 {np.percentile(hands, 95) * 100:.2f} cm; "
-          f"the ankles and toes by median {np.median(feet) * 100:.2f} cm, p95 {np.percentile(feet, 95) * 100:.2f} cm")
+    print(
+        f"\n{count} walks ('{PROMPT}', 6 s, seeds 0-{count - 1}); Engine.generate's seed 0 matches to "
+        f"{same.max():.1e} m"
+    )
+    print(
+        f"  planted-foot sliding (median over walks): decoded {np.nanmedian(r[:, 0]):.3f}, fitted "
+        f"{np.nanmedian(r[:, 1]):.3f}, locked {np.nanmedian(r[:, 2]):.3f} m/s "
+        f"(walks: max locked {np.nanmax(r[:, 2]):.3f})"
+    )
+    print(
+        f"  the lock's planted frames ({r[:, 5].mean() * 100:.1f}% of foot-frames): mean speed "
+        f"{np.nanmean(r[:, 3]):.3f} -> {np.nanmean(r[:, 4]):.3f} m/s; max drift {r[:, 6].max() * 100:.2f} cm; "
+        f"pelvis drop median {np.median(r[:, 7]) * 100:.1f}, max {r[:, 7].max() * 100:.1f} cm; "
+        f"reverted frames {int(r[:, 8].sum())}"
+    )
+    print(
+        f"  the fit moved the wrists by median {np.median(hands) * 100:.2f} cm, p95 {np.percentile(hands, 95) * 100:.2f} cm; "
+        f"the ankles and toes by median {np.median(feet) * 100:.2f} cm, p95 {np.percentile(feet, 95) * 100:.2f} cm"
+    )
 
 
 def main() -> int:

@@ -48,8 +48,14 @@ SIZES = {  # T2M widths and depths of the training presets (training/stages/t2m.
     "small": {"width": 128, "layers": 4, "heads": 4, "dropout": 0.0, "iterations": 10},
     "paper": {"width": 384, "layers": 6, "heads": 6, "dropout": 0.0, "iterations": 10},
 }
-PROMPTS = ["a person walks forward", "a man jumps up and down", "someone waves with the right hand",
-           "a woman sits down slowly", "a person runs in a circle", "a man kicks with his left leg"]
+PROMPTS = [
+    "a person walks forward",
+    "a man jumps up and down",
+    "someone waves with the right hand",
+    "a woman sits down slowly",
+    "a person runs in a circle",
+    "a man kicks with his left leg",
+]
 
 
 def launch(bundle: Path, batching: bool, threads: int, checkout: Path = REPO) -> tuple[subprocess.Popen, str, str]:
@@ -67,8 +73,9 @@ def launch(bundle: Path, batching: bool, threads: int, checkout: Path = REPO) ->
 
 def call_raw(base: str, token: str, path: str, body: dict | None = None) -> bytes:
     data = None if body is None else json.dumps(body).encode()
-    request = urllib.request.Request(base + path, data=data, headers={"Authorization": f"Bearer {token}",
-                                                                      "Content-Type": "application/json"})
+    request = urllib.request.Request(
+        base + path, data=data, headers={"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
+    )
     with urllib.request.urlopen(request, timeout=300) as response:
         return response.read()
 
@@ -89,16 +96,25 @@ def decoded(raw: bytes):
 
     answer = json.loads(raw)
     if answer["joints_format"] == "base64":
-        return np.stack([np.frombuffer(base64.b64decode(s["joints"]), dtype="<f4").reshape(s["shape"])
-                         for s in answer["samples"]])
+        return np.stack(
+            [np.frombuffer(base64.b64decode(s["joints"]), dtype="<f4").reshape(s["shape"]) for s in answer["samples"]]
+        )
     return np.asarray([s["joints"] for s in answer["samples"]], dtype=np.float32)
 
 
 def throughput(base: str, token: str, clients: int, requests: int, frames: int) -> float:
     def client(index: int) -> None:
         for i in range(requests):
-            call(base, token, "/v1/generate", {"text": PROMPTS[(index + i) % len(PROMPTS)], "seed": index * 1000 + i,
-                                               "frames": max(4, frames - 4 * ((index + i) % 4))})
+            call(
+                base,
+                token,
+                "/v1/generate",
+                {
+                    "text": PROMPTS[(index + i) % len(PROMPTS)],
+                    "seed": index * 1000 + i,
+                    "frames": max(4, frames - 4 * ((index + i) % 4)),
+                },
+            )
 
     start = time.perf_counter()
     with ThreadPoolExecutor(clients) as pool:
@@ -136,20 +152,29 @@ def main() -> int:
         body = {"text": PROMPTS[0], "frames": args.frames, "seed": 0, "samples": args.samples}
         packed = {**body, "joints_format": "base64"}
         process, base, token = launch(bundle, batching=False, threads=args.threads)
-        other = launch(bundle, batching=False, threads=args.threads, checkout=Path(args.compare)) if args.compare else None
+        other = (
+            launch(bundle, batching=False, threads=args.threads, checkout=Path(args.compare)) if args.compare else None
+        )
         try:
-            answers = {name: call_raw(base, token, "/v1/generate", b) for name, b in (("list", body), ("base64", packed))}
+            answers = {
+                name: call_raw(base, token, "/v1/generate", b) for name, b in (("list", body), ("base64", packed))
+            }
             sizes = {name: len(answer) for name, answer in answers.items()}
             # the part of the overhead that is the client's own decoding of an answer already received
-            decode_list, decode_base64 = interleaved_medians([lambda: decoded(answers["list"]),
-                                                             lambda: decoded(answers["base64"])], args.repeats)
-            rounds = [lambda: engine.generate(body["text"], frames=args.frames, seed=0, samples=args.samples)[0].joints(),
-                      lambda: generated_joints(base, token, body),
-                      lambda: generated_joints(base, token, packed)]
+            decode_list, decode_base64 = interleaved_medians(
+                [lambda: decoded(answers["list"]), lambda: decoded(answers["base64"])], args.repeats
+            )
+            rounds = [
+                lambda: engine.generate(body["text"], frames=args.frames, seed=0, samples=args.samples)[0].joints(),
+                lambda: generated_joints(base, token, body),
+                lambda: generated_joints(base, token, packed),
+            ]
             if other is not None:
                 _, other_base, other_token = other
-                rounds += [lambda: generated_joints(other_base, other_token, body),
-                           lambda: generated_joints(other_base, other_token, packed)]
+                rounds += [
+                    lambda: generated_joints(other_base, other_token, body),
+                    lambda: generated_joints(other_base, other_token, packed),
+                ]
             medians = interleaved_medians(rounds, args.repeats)
             direct, http_list, http_base64 = medians[:3]
             compared = medians[3:]
@@ -169,32 +194,48 @@ def main() -> int:
     def overhead(http: float) -> float:
         return 100 * (http - direct) / direct
 
-    figures = {"bundle": str(args.bundle or f"random {args.size}"), "frames": args.frames, "samples": args.samples,
-               "threads": args.threads, "direct_ms": 1000 * direct,
-               "http_ms": {"list": 1000 * http_list, "base64": 1000 * http_base64},
-               "overhead_pct": {"list": overhead(http_list), "base64": overhead(http_base64)},
-               "response_bytes": sizes,
-               "client_decode_ms": {"list": 1000 * decode_list, "base64": 1000 * decode_base64},
-               "clients": args.clients, "requests_per_client": args.requests,
-               "throughput_rps": {"batching_off": unbatched, "batching_on": batched}}
-    print("| bundle | frames x samples | threads | engine direct ms | HTTP list ms (overhead, bytes) "
-          "| HTTP base64 ms (overhead, bytes) | req/s batching off | req/s batching on |")
+    figures = {
+        "bundle": str(args.bundle or f"random {args.size}"),
+        "frames": args.frames,
+        "samples": args.samples,
+        "threads": args.threads,
+        "direct_ms": 1000 * direct,
+        "http_ms": {"list": 1000 * http_list, "base64": 1000 * http_base64},
+        "overhead_pct": {"list": overhead(http_list), "base64": overhead(http_base64)},
+        "response_bytes": sizes,
+        "client_decode_ms": {"list": 1000 * decode_list, "base64": 1000 * decode_base64},
+        "clients": args.clients,
+        "requests_per_client": args.requests,
+        "throughput_rps": {"batching_off": unbatched, "batching_on": batched},
+    }
+    print(
+        "| bundle | frames x samples | threads | engine direct ms | HTTP list ms (overhead, bytes) "
+        "| HTTP base64 ms (overhead, bytes) | req/s batching off | req/s batching on |"
+    )
     print("|---|---|---|---|---|---|---|---|")
-    print(f"| {figures['bundle']} | {args.frames} x {args.samples} | {args.threads} | {1000 * direct:.1f} "
-          f"| {1000 * http_list:.1f} ({overhead(http_list):+.1f}%, {sizes['list']:,}) "
-          f"| {1000 * http_base64:.1f} ({overhead(http_base64):+.1f}%, {sizes['base64']:,}) "
-          f"| {unbatched:.1f} | {batched:.1f} |")
+    print(
+        f"| {figures['bundle']} | {args.frames} x {args.samples} | {args.threads} | {1000 * direct:.1f} "
+        f"| {1000 * http_list:.1f} ({overhead(http_list):+.1f}%, {sizes['list']:,}) "
+        f"| {1000 * http_base64:.1f} ({overhead(http_base64):+.1f}%, {sizes['base64']:,}) "
+        f"| {unbatched:.1f} | {batched:.1f} |"
+    )
     if compared:
         compared_list, compared_base64 = compared
-        figures["compare"] = {"checkout": args.compare, "http_ms": {"list": 1000 * compared_list,
-                                                                    "base64": 1000 * compared_base64},
-                              "overhead_pct": {"list": overhead(compared_list), "base64": overhead(compared_base64)}}
-        print(f"| {args.compare} (same rounds) | {args.frames} x {args.samples} | {args.threads} | {1000 * direct:.1f} "
-              f"| {1000 * compared_list:.1f} ({overhead(compared_list):+.1f}%) "
-              f"| {1000 * compared_base64:.1f} ({overhead(compared_base64):+.1f}%) | – | – |")
-    print(f"of which the client's decoding of the answer (json.loads, then np.asarray or base64): list "
-          f"{1000 * decode_list:.2f} ms ({100 * decode_list / direct:.1f}% of the direct call), base64 "
-          f"{1000 * decode_base64:.2f} ms ({100 * decode_base64 / direct:.1f}%)")
+        figures["compare"] = {
+            "checkout": args.compare,
+            "http_ms": {"list": 1000 * compared_list, "base64": 1000 * compared_base64},
+            "overhead_pct": {"list": overhead(compared_list), "base64": overhead(compared_base64)},
+        }
+        print(
+            f"| {args.compare} (same rounds) | {args.frames} x {args.samples} | {args.threads} | {1000 * direct:.1f} "
+            f"| {1000 * compared_list:.1f} ({overhead(compared_list):+.1f}%) "
+            f"| {1000 * compared_base64:.1f} ({overhead(compared_base64):+.1f}%) | – | – |"
+        )
+    print(
+        f"of which the client's decoding of the answer (json.loads, then np.asarray or base64): list "
+        f"{1000 * decode_list:.2f} ms ({100 * decode_list / direct:.1f}% of the direct call), base64 "
+        f"{1000 * decode_base64:.2f} ms ({100 * decode_base64 / direct:.1f}%)"
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
     return 0

@@ -37,7 +37,7 @@ def synthetic_embeddings(count: int, dims: int, queries: int | None = None, seed
     for start in range(0, count, 10_000):
         block = rng.standard_normal((min(10_000, count - start),) + shape[1:], dtype=np.float32)
         block /= np.linalg.norm(block, axis=-1, keepdims=True)
-        out[start:start + len(block)] = block
+        out[start : start + len(block)] = block
     return out
 
 
@@ -53,8 +53,10 @@ def median_ms(function, repeats: int) -> float:
 
 def written_library(folder: Path, embeddings: np.ndarray) -> Library:
     """A library of `embeddings` on disk in the current format, opened from there."""
-    items = [Item(id=str(i), source=f"motions/{i}.npy", frames=196, fps=20.0, captions=[f"clip {i}"], base="library")
-             for i in range(len(embeddings))]  # (the motion files are never read: a search needs none)
+    items = [
+        Item(id=str(i), source=f"motions/{i}.npy", frames=196, fps=20.0, captions=[f"clip {i}"], base="library")
+        for i in range(len(embeddings))
+    ]  # (the motion files are never read: a search needs none)
     folder.mkdir(parents=True)
     library_module._commit(folder, "synthetic", "t2m", embeddings, items, None)  # the writer every update uses
     return Library.open(folder)
@@ -68,10 +70,7 @@ def max_over_queries_ms(count: int, queries: int, dims: int, text: np.ndarray, k
         scores = (flat @ text).reshape(count, queries).max(axis=1)
         return np.argpartition(-scores, k)[:k]
 
-    try:
-        return median_ms(search, repeats)
-    finally:
-        del per_query, flat
+    return median_ms(search, repeats)  # the arrays go with this frame
 
 
 def main() -> int:
@@ -81,8 +80,12 @@ def main() -> int:
     parser.add_argument("--k", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--bundle", help="a bundle whose text encoder to time as well")
-    parser.add_argument("--max-over-queries", type=int, metavar="Q",
-                        help="also time format 1's max-over-queries scan with Q queries per item")
+    parser.add_argument(
+        "--max-over-queries",
+        type=int,
+        metavar="Q",
+        help="also time format 1's max-over-queries scan with Q queries per item",
+    )
     args = parser.parse_args()
 
     encode_ms = None
@@ -112,11 +115,13 @@ def main() -> int:
             megabytes = library.embeddings.nbytes / 1e6
             row = f"| {size} | {args.dims} | {megabytes:.1f} | {search_ms:.2f} |"
             if args.max_over_queries:
-                row += f" {max_over_queries_ms(size, args.max_over_queries, args.dims, text, args.k, args.repeats):.1f} |"
+                row += (
+                    f" {max_over_queries_ms(size, args.max_over_queries, args.dims, text, args.k, args.repeats):.1f} |"
+                )
             if encode_ms is not None:
                 row += f" {encode_ms + search_ms:.1f} |"
             print(row, flush=True)
-            del library
+            library = None  # its memory map closes before the next size is written
     return 0
 
 

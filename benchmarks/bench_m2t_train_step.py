@@ -28,13 +28,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
+from timing import interleaved_medians  # noqa: E402  (benchmarks/, the script's folder)
 from torch import nn  # noqa: E402
 
 from backend.models.dropout import Dropout  # noqa: E402
 from backend.models.dropout import dropout as cheap_dropout  # noqa: E402
 from training.infra.device import autocast, uses_bf16  # noqa: E402
-
-from timing import interleaved_medians  # noqa: E402  (benchmarks/, the script's folder)
 
 CAPTIONS = [
     "a person walks forward at a slow pace, then waves with the right hand.",
@@ -75,20 +74,26 @@ def main() -> None:
     slots = lora_dropout_slots(captioner.llm)
     sequence = config.num_queries + config.motion_prefix_tokens + captioner.tokenize_targets(captions)[0].shape[1]
     width = captioner.llm.get_input_embeddings().embedding_dim
-    print(f"small preset: batch {batch}, sequence {sequence} ({config.num_queries} queries + "
-          f"{config.motion_prefix_tokens} VQ windows + caption), {len(slots)} LoRA layers; {args.threads} threads")
+    print(
+        f"small preset: batch {batch}, sequence {sequence} ({config.num_queries} queries + "
+        f"{config.motion_prefix_tokens} VQ windows + caption), {len(slots)} LoRA layers; {args.threads} threads"
+    )
 
     inputs_of_calls = [torch.randn(batch, sequence, width, requires_grad=True) for _ in slots]
 
     def dropout_pass(function):
         def run():
             sum(function(x, config.lora_dropout).sum() for x in inputs_of_calls).backward()
+
         return run
 
-    torch_s, ours_s = interleaved_medians([dropout_pass(lambda x, p: F.dropout(x, p, True)),
-                                           dropout_pass(cheap_dropout)], args.repeats)
-    print(f"LoRA dropout of one step ({len(slots)} calls, fwd + bwd): torch {torch_s * 1e3:.1f} ms, "
-          f"backend.models.dropout {ours_s * 1e3:.1f} ms, ratio {torch_s / ours_s:.2f}x")
+    torch_s, ours_s = interleaved_medians(
+        [dropout_pass(lambda x, p: F.dropout(x, p, True)), dropout_pass(cheap_dropout)], args.repeats
+    )
+    print(
+        f"LoRA dropout of one step ({len(slots)} calls, fwd + bwd): torch {torch_s * 1e3:.1f} ms, "
+        f"backend.models.dropout {ours_s * 1e3:.1f} ms, ratio {torch_s / ours_s:.2f}x"
+    )
 
     optimizer = torch.optim.AdamW([p for p in captioner.parameters() if p.requires_grad], lr=1e-4)
     device = torch.device("cpu")
@@ -103,12 +108,15 @@ def main() -> None:
                 loss, _ = captioner(inputs, captions)
             loss.backward()
             optimizer.step()
+
         return run
 
     peft_s, cheap_s = interleaved_medians([step_with(nn.Dropout), step_with(Dropout)], args.repeats)
     precision = "bf16" if uses_bf16(device, preset.train.precision) else "fp32"
-    print(f"training step ({precision}): {peft_s * 1e3:.0f} ms with torch's dropout, {cheap_s * 1e3:.0f} ms with "
-          f"backend.models.dropout, ratio {peft_s / cheap_s:.3f}x")
+    print(
+        f"training step ({precision}): {peft_s * 1e3:.0f} ms with torch's dropout, {cheap_s * 1e3:.0f} ms with "
+        f"backend.models.dropout, ratio {peft_s / cheap_s:.3f}x"
+    )
 
     def step_with_head(gathered: bool):
         run = step_with(Dropout)
@@ -116,12 +124,15 @@ def main() -> None:
         def timed():
             captioner._head_is_linear = gathered
             run()
+
         return timed
 
     sliced_s, gathered_s = interleaved_medians([step_with_head(False), step_with_head(True)], args.repeats)
     captioner._head_is_linear = True
-    print(f"training step ({precision}): {sliced_s * 1e3:.0f} ms with the logits of the last T + 1 positions, "
-          f"{gathered_s * 1e3:.0f} ms with the caption rows gathered, ratio {sliced_s / gathered_s:.3f}x")
+    print(
+        f"training step ({precision}): {sliced_s * 1e3:.0f} ms with the logits of the last T + 1 positions, "
+        f"{gathered_s * 1e3:.0f} ms with the caption rows gathered, ratio {sliced_s / gathered_s:.3f}x"
+    )
 
 
 if __name__ == "__main__":

@@ -70,10 +70,12 @@ def per_frame_pipeline(obj, joints) -> tuple[float, float]:
     pose_bones = [obj.pose.bones[name] for name in bone_map.bones]
     previous = None
     for frame in range(len(joints)):
-        _, values = rig.motion_for_rig(obj, joints[frame:frame + 1])
+        _, values = rig.motion_for_rig(obj, joints[frame : frame + 1])
         quaternions = values.quaternions[0]
         if previous is not None:  # keep each bone's quaternion in the previous frame's hemisphere
-            quaternions = np.where(np.sum(quaternions * previous, axis=-1, keepdims=True) < 0, -quaternions, quaternions)
+            quaternions = np.where(
+                np.sum(quaternions * previous, axis=-1, keepdims=True) < 0, -quaternions, quaternions
+            )
         previous = quaternions
         for joint, pose_bone in enumerate(pose_bones):
             pose_bone.rotation_quaternion = quaternions[joint]
@@ -105,8 +107,10 @@ def main() -> int:
     print(f"keys speed-up:                        {insert_keys / bulk_keys:8.0f}x")
     per_frame_s = statistics.median(t[0] for t in times["per_frame"])
     print(f"apply speed-up (retarget + keys): {insert_s / bulk_s:.0f}x (target >= 50x)")
-    print(f"frame-by-frame pipeline (retarget + keyframe_insert per frame): {per_frame_s * 1000:.1f} ms, "
-          f"{per_frame_s / bulk_s:.0f}x slower than lamp_blender's")
+    print(
+        f"frame-by-frame pipeline (retarget + keyframe_insert per frame): {per_frame_s * 1000:.1f} ms, "
+        f"{per_frame_s / bulk_s:.0f}x slower than lamp_blender's"
+    )
     return 0
 
 

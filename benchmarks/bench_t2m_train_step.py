@@ -27,12 +27,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
+from timing import interleaved_medians  # noqa: E402  (benchmarks/, the script's folder)
 
 from backend.models.dropout import dropout as cheap_dropout  # noqa: E402
 from backend.models.t2m import MaskedTokenTransformer, masked_token_loss  # noqa: E402
 from training.infra.device import autocast, uses_bf16  # noqa: E402
-
-from timing import interleaved_medians  # noqa: E402  (benchmarks/, the script's folder)
 
 FRAMES = 196
 
@@ -71,17 +70,28 @@ def main() -> None:
     encoder = FrozenMotionEncoder(load_vq_model(bundle))
     preset = PRESETS["small"]
     t2m_stage = bundle.stages["t2m"].config
-    config = replace(preset.model, **{k: t2m_stage[k] for k in ("num_codes", "max_tokens", "condition_dim",
-                                                                "num_queries") if k in t2m_stage})
+    config = replace(
+        preset.model,
+        **{k: t2m_stage[k] for k in ("num_codes", "max_tokens", "condition_dim", "num_queries") if k in t2m_stage},
+    )
     batch = preset.train.batch_size
-    print(f"small preset: batch {batch}, width {config.width}, {config.layers} layers, "
-          f"sequence {config.prefix_length} + {config.max_tokens}; {args.threads} threads")
+    print(
+        f"small preset: batch {batch}, width {config.width}, {config.layers} layers, "
+        f"sequence {config.prefix_length} + {config.max_tokens}; {args.threads} threads"
+    )
 
     shapes = dropout_shapes(config, batch)
-    torch_s, ours_s = interleaved_medians([dropout_pass(shapes, config.dropout, lambda x, p: F.dropout(x, p, True)),
-                                           dropout_pass(shapes, config.dropout, cheap_dropout)], args.repeats)
-    print(f"dropout of one step ({len(shapes)} calls, fwd + bwd): torch {torch_s * 1e3:.1f} ms, "
-          f"backend.models.dropout {ours_s * 1e3:.1f} ms, ratio {torch_s / ours_s:.2f}x")
+    torch_s, ours_s = interleaved_medians(
+        [
+            dropout_pass(shapes, config.dropout, lambda x, p: F.dropout(x, p, True)),
+            dropout_pass(shapes, config.dropout, cheap_dropout),
+        ],
+        args.repeats,
+    )
+    print(
+        f"dropout of one step ({len(shapes)} calls, fwd + bwd): torch {torch_s * 1e3:.1f} ms, "
+        f"backend.models.dropout {ours_s * 1e3:.1f} ms, ratio {torch_s / ours_s:.2f}x"
+    )
 
     torch.manual_seed(0)
     feature_dim = bundle.manifest["dims"]["features"]
@@ -90,9 +100,13 @@ def main() -> None:
     crops = {"motion": motion, "lengths": lengths, "ids": [f"clip{i}" for i in range(batch)], "offsets": [0] * batch}
     crop_codes = CropCodes(encoder)
     crop_codes(crops)
-    encode_s, cached_s = interleaved_medians([lambda: encoder(motion, lengths), lambda: crop_codes(crops)], args.repeats)
-    print(f"VQ codes of {batch} crops: encoder {encode_s * 1e3:.1f} ms, CropCodes (held) {cached_s * 1e3:.2f} ms, "
-          f"ratio {encode_s / cached_s:.0f}x")
+    encode_s, cached_s = interleaved_medians(
+        [lambda: encoder(motion, lengths), lambda: crop_codes(crops)], args.repeats
+    )
+    print(
+        f"VQ codes of {batch} crops: encoder {encode_s * 1e3:.1f} ms, CropCodes (held) {cached_s * 1e3:.2f} ms, "
+        f"ratio {encode_s / cached_s:.0f}x"
+    )
 
     model = MaskedTokenTransformer(config).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
@@ -112,9 +126,11 @@ def main() -> None:
 
     warm_s, cold_s = interleaved_medians([lambda: step(False), lambda: step(True)], args.repeats)
     precision = "bf16" if uses_bf16(device, preset.train.precision) else "fp32"
-    print(f"training step ({precision}): {warm_s * 1e3:.0f} ms with the crops held, {cold_s * 1e3:.0f} ms encoding them, "
-          f"ratio {cold_s / warm_s:.2f}x; {preset.train.total_steps} steps at the held rate: "
-          f"{preset.train.total_steps * warm_s / 60:.0f} min")
+    print(
+        f"training step ({precision}): {warm_s * 1e3:.0f} ms with the crops held, {cold_s * 1e3:.0f} ms encoding them, "
+        f"ratio {cold_s / warm_s:.2f}x; {preset.train.total_steps} steps at the held rate: "
+        f"{preset.train.total_steps * warm_s / 60:.0f} min"
+    )
 
 
 if __name__ == "__main__":

@@ -101,10 +101,14 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((name, parameters, f"{batch} x {preset.window}", samples_per_s, per_step, encode_ms, decode_ms))
 
     print()
-    print("| preset | parameters | batch x window | train samples/s | s/step | encode 196 frames (ms) | decode 49 codes (ms) |")
+    print(
+        "| preset | parameters | batch x window | train samples/s | s/step | encode 196 frames (ms) | decode 49 codes (ms) |"
+    )
     print("|---|---|---|---|---|---|---|")
     for name, parameters, shape, samples_per_s, per_step, encode_ms, decode_ms in rows:
-        print(f"| {name} | {parameters / 1e6:.2f}M | {shape} | {samples_per_s:.1f} | {per_step:.3f} | {encode_ms:.1f} | {decode_ms:.1f} |")
+        print(
+            f"| {name} | {parameters / 1e6:.2f}M | {shape} | {samples_per_s:.1f} | {per_step:.3f} | {encode_ms:.1f} | {decode_ms:.1f} |"
+        )
     return 0
 
 

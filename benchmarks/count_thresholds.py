@@ -41,12 +41,17 @@ def corpus_clips(seed: int = 0) -> list[tuple[str, dict, np.ndarray]]:
     from training.corpus.synthesis.engine import synthesize
 
     rng = np.random.default_rng(seed)
-    specs = [("jump", {"direction": d, "count": n}) for d in ("in_place", "forward") for n in (1, 2, 3, 4)
-             for _ in range(5)]
+    specs = [
+        ("jump", {"direction": d, "count": n}) for d in ("in_place", "forward") for n in (1, 2, 3, 4) for _ in range(5)
+    ]
     specs += [("clap", {"count": n}) for n in range(1, 7) for _ in range(4)]
     specs += [("kick", {"side": s, "count": n}) for s in ("left", "right") for n in (1, 2) for _ in range(5)]
-    specs += [(g, {"direction": "forward", "steps": 8, "speed": v}) for g in ("walk", "jog", "run")
-              for v in ("slow", "normal", "fast") for _ in range(2)]
+    specs += [
+        (g, {"direction": "forward", "steps": 8, "speed": v})
+        for g in ("walk", "jog", "run")
+        for v in ("slow", "normal", "fast")
+        for _ in range(2)
+    ]
     specs += [("squat", {"style": s, "count": 2}) for s in ("squat", "crouch") for _ in range(3)]
     specs += [("wave", {"side": "both", "count": 3}) for _ in range(3)]
     return [(family, params, synthesize(Sequence((Action(family, params),)), rng).joints) for family, params in specs]
@@ -62,8 +67,12 @@ def expected(family: str, params: dict) -> dict:
 
 
 def measured(joints: np.ndarray) -> dict:
-    return {"jump": c.count_jumps(joints), "clap": c.count_claps(joints), "left": c.count_kicks(joints, "left"),
-            "right": c.count_kicks(joints, "right")}
+    return {
+        "jump": c.count_jumps(joints),
+        "clap": c.count_claps(joints),
+        "left": c.count_kicks(joints, "left"),
+        "right": c.count_kicks(joints, "right"),
+    }
 
 
 def peak_features(joints: np.ndarray) -> dict[str, np.ndarray]:
@@ -97,26 +106,42 @@ def describe(name: str, clips: list[np.ndarray]) -> None:
     jumps = np.concatenate([f["jumps"] for f in features])
     claps = np.concatenate([f["claps"] for f in features])
     kicks = np.concatenate([f["kicks"] for f in features])
-    q = lambda values: " ".join(f"{v:.2f}" for v in np.percentile(values, [1, 5, 50, 95, 99])) if len(values) else "-"
+
+    def q(values):
+        return " ".join(f"{v:.2f}" for v in np.percentile(values, [1, 5, 50, 95, 99])) if len(values) else "-"
+
     print(f"{name} ({len(clips)} clips); percentiles 1/5/50/95/99")
     if len(jumps):
         fast = jumps[jumps[:, 0] >= c.DEFAULT_THRESHOLDS.jump_max_froude_speed]
-        print(f"  airborne pelvis peaks {len(jumps):5d}: speed / sqrt(g leg) {q(jumps[:, 0])}; "
-              f"of the {len(fast)} fast: rise {q(fast[:, 1]) if len(fast) else '-'}, "
-              f"feet gap {q(fast[:, 2]) if len(fast) else '-'} (legs)")
+        print(
+            f"  airborne pelvis peaks {len(jumps):5d}: speed / sqrt(g leg) {q(jumps[:, 0])}; "
+            f"of the {len(fast)} fast: rise {q(fast[:, 1]) if len(fast) else '-'}, "
+            f"feet gap {q(fast[:, 2]) if len(fast) else '-'} (legs)"
+        )
     close = claps[claps[:, 0] < 0.6] if len(claps) else claps
     if len(close):
-        print(f"  wrist minima < 0.6 sw {len(close):5d}: closest {q(close[:, 0])}; re-opening {q(close[:, 1])} "
-              f"(shoulder widths)")
+        print(
+            f"  wrist minima < 0.6 sw {len(close):5d}: closest {q(close[:, 0])}; re-opening {q(close[:, 1])} "
+            f"(shoulder widths)"
+        )
     if len(kicks):
-        print(f"  ankle peaks > {c.DEFAULT_THRESHOLDS.kick_height_legs} leg {len(kicks):5d}: height {q(kicks[:, 0])}; "
-              f"forward of the pelvis {q(kicks[:, 1])} (legs); speed {q(kicks[:, 2])}")
+        print(
+            f"  ankle peaks > {c.DEFAULT_THRESHOLDS.kick_height_legs} leg {len(kicks):5d}: height {q(kicks[:, 0])}; "
+            f"forward of the pelvis {q(kicks[:, 1])} (legs); speed {q(kicks[:, 2])}"
+        )
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--bandai", type=Path, default=Path(os.environ.get(
-        "LAMP_BANDAI_CONVERTED", ROOT.parent / "pipe" / "runs" / "pipeline-default" / "sources" / "bandai-namco")))
+    parser.add_argument(
+        "--bandai",
+        type=Path,
+        default=Path(
+            os.environ.get(
+                "LAMP_BANDAI_CONVERTED", ROOT.parent / "pipe" / "runs" / "pipeline-default" / "sources" / "bandai-namco"
+            )
+        ),
+    )
     parser.add_argument("--cmu", type=Path, default=ROOT.parent / "shared" / "data" / "cmu_kit14")
     parser.add_argument("--bundle", type=Path, default=None)
     parser.add_argument("--seeds", type=int, default=10)
@@ -138,9 +163,18 @@ def main(argv: list[str] | None = None) -> None:
     folder = args.bandai / "new_joints"
     if folder.is_dir():
         print(f"\n== real: Bandai Namco ({folder})")
-        groups = {"walks": "*_walk_*", "walk turns": "*_walk-turn-*", "walks back/sideways": "*_walk-[blr]*",
-                  "runs": "*_run_*", "dashes": "*_dash_*", "waves": "*_wave-*", "raised hands": "*_raise-up-*",
-                  "bows": "*_bow_*", "bye/guide/call/respond": "*_b[y]*", "punches, slashes": "*_[ps][ul]*"}
+        groups = {
+            "walks": "*_walk_*",
+            "walk turns": "*_walk-turn-*",
+            "walks back/sideways": "*_walk-[blr]*",
+            "runs": "*_run_*",
+            "dashes": "*_dash_*",
+            "waves": "*_wave-*",
+            "raised hands": "*_raise-up-*",
+            "bows": "*_bow_*",
+            "bye/guide/call/respond": "*_b[y]*",
+            "punches, slashes": "*_[ps][ul]*",
+        }
         for name, pattern in groups.items():
             files = sorted(folder.glob(pattern))
             if name == "bye/guide/call/respond":
@@ -148,8 +182,10 @@ def main(argv: list[str] | None = None) -> None:
             counts = [measured(np.load(f)) for f in files]
             events = {k: sum(m[k] > 0 for m in counts) for k in ("jump", "clap")}
             events["kick"] = sum(m["left"] + m["right"] > 0 for m in counts)
-            print(f"  {name:24s} {len(files):5d} clips; clips with a jump {events['jump']}, a clap {events['clap']}, "
-                  f"a kick {events['kick']}")
+            print(
+                f"  {name:24s} {len(files):5d} clips; clips with a jump {events['jump']}, a clap {events['clap']}, "
+                f"a kick {events['kick']}"
+            )
         for f in sorted(folder.glob("*kick_*")):
             m = measured(np.load(f))
             print(f"  {f.stem}: kicks left {m['left']}, right {m['right']}; jumps {m['jump']}")
@@ -174,13 +210,21 @@ def main(argv: list[str] | None = None) -> None:
 
         torch.set_num_threads(1)
         engine = Engine(args.bundle, device="cpu", batching=False)
-        prompts = ("a person jumps twice", "a person claps three times", "a person kicks once with the left leg",
-                   "a person jumps once", "a person kicks twice with the right leg", "a person claps twice")
+        prompts = (
+            "a person jumps twice",
+            "a person claps three times",
+            "a person kicks once with the left leg",
+            "a person jumps once",
+            "a person kicks twice with the right leg",
+            "a person claps twice",
+        )
         agree, generated = Counter(), []
         for prompt in prompts:
             for seconds in (None, 6.0, 9.0):
-                generated += [s.joints.astype(np.float64) for s in
-                              engine.generate([prompt], seconds=seconds, seed=0, samples=args.seeds)[0].samples]
+                generated += [
+                    s.joints.astype(np.float64)
+                    for s in engine.generate([prompt], seconds=seconds, seed=0, samples=args.seeds)[0].samples
+                ]
         for joints in generated:
             m, mine = Measurements(joints, T2M, FPS, DEFAULT_THRESHOLDS), measured(joints)
             agree["jump", mine["jump"] == _check_jump(m, parse_caption("a person jumps")[0])[1]["jumps"]] += 1

@@ -41,16 +41,23 @@ def judge(joints: np.ndarray, prompt: str, fps: float) -> dict:
     other = None
     if request.action == "kick" and request.side is not None:
         other = count_action(joints, "kick", "right" if request.side == "left" else "left", fps)
-    return {"count": counted, "other_side": other,
-            "right": bool(count_holds(joints, request.action, request.count, request.side, fps)),
-            "checker": bool(check_caption(joints, prompt, "t2m", fps).passed)}
+    return {
+        "count": counted,
+        "other_side": other,
+        "right": bool(count_holds(joints, request.action, request.count, request.side, fps)),
+        "checker": bool(check_caption(joints, prompt, "t2m", fps).passed),
+    }
 
 
 def summary(rows: list[dict]) -> dict:
     n = len(rows)
-    return {"n": n, "count_right": sum(r["right"] for r in rows), "checker": sum(r["checker"] for r in rows),
-            "both": sum(r["right"] and r["checker"] for r in rows),
-            "counts": [r["count"] if r["other_side"] is None else [r["count"], r["other_side"]] for r in rows]}
+    return {
+        "n": n,
+        "count_right": sum(r["right"] for r in rows),
+        "checker": sum(r["checker"] for r in rows),
+        "both": sum(r["right"] and r["checker"] for r in rows),
+        "counts": [r["count"] if r["other_side"] is None else [r["count"], r["other_side"]] for r in rows],
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -77,8 +84,10 @@ def main(argv: list[str] | None = None) -> dict:
     seeds = range(args.seeds)
     started = time.perf_counter()
     results = []
-    print(f"{args.seeds} seeds per row; count right = the kinematic counter, checker = the caption checkers, "
-          f"both = both agree it is right\n")
+    print(
+        f"{args.seeds} seeds per row; count right = the kinematic counter, checker = the caption checkers, "
+        f"both = both agree it is right\n"
+    )
     print(f"{'prompt':42s} {'length':>10s}  {'method':9s} {'count right':>11s} {'checker':>8s} {'both':>5s}  counts")
     for prompt in prompts:
         estimate = estimated_seconds(engine, prompt)
@@ -95,7 +104,7 @@ def main(argv: list[str] | None = None) -> dict:
                 held.append(judge(result.joints, prompt, fps))
                 exact += len(result.joints) == int(round(seconds * fps / 4)) * 4
                 if result.plan.held:
-                    tail = result.joints[result.segments[-1]["start"]:]
+                    tail = result.joints[result.segments[-1]["start"] :]
                     still += check_caption(tail, "a person stands still", "t2m", fps).passed
             with_hold = {**summary(held), "end_still": still, "requested_length": exact, "plan": result.plan.reason}
             _print(prompt, f"{seconds:g} s", "today", without)
@@ -103,8 +112,10 @@ def main(argv: list[str] | None = None) -> dict:
             entry["lengths"].append({"seconds": seconds, "without": without, "with": with_hold})
         results.append(entry)
     elapsed = time.perf_counter() - started
-    print(f"\nheld rows: plan {results[0]['lengths'][0]['with']['plan'] if lengths else '-'}; "
-          f"{elapsed:.0f} s in all on {args.threads} thread(s)")
+    print(
+        f"\nheld rows: plan {results[0]['lengths'][0]['with']['plan'] if lengths else '-'}; "
+        f"{elapsed:.0f} s in all on {args.threads} thread(s)"
+    )
     report = {"bundle": str(args.bundle), "seeds": args.seeds, "results": results, "seconds": elapsed}
     if args.json:
         from training.infra.files import atomic_write_json
@@ -118,8 +129,11 @@ def _print(prompt: str, length: str, method: str, row: dict) -> None:
     extra = ""
     if "end_still" in row:
         extra = f"  (tail still {row['end_still']}/{n}, length right {row['requested_length']}/{n})"
-    print(f"{prompt:42s} {length:>10s}  {method:9s} {row['count_right']:>5d}/{n:<5d} {row['checker']:>4d}/{n:<3d} "
-          f"{row['both']:>2d}/{n:<2d} {row['counts']}{extra}", flush=True)
+    print(
+        f"{prompt:42s} {length:>10s}  {method:9s} {row['count_right']:>5d}/{n:<5d} {row['checker']:>4d}/{n:<3d} "
+        f"{row['both']:>2d}/{n:<2d} {row['counts']}{extra}",
+        flush=True,
+    )
 
 
 if __name__ == "__main__":

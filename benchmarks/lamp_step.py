@@ -18,11 +18,10 @@ import statistics
 import time
 
 import torch
+from timing import interleaved_medians  # noqa: E402  (benchmarks/, the script's folder)
 
 from backend.models.lamp import LOSS_NAMES, LampModel
 from training.stages.lamp import resolve_preset
-
-from timing import interleaved_medians  # noqa: E402  (benchmarks/, the script's folder)
 
 CAPTIONS = [
     "a person walks forward four steps and then turns around to the left",
@@ -48,6 +47,7 @@ def step_function(model: LampModel, batch: int, code_dim: int, num_codes: int):
         optimizer.zero_grad(set_to_none=True)
         model(ids, mask, features, lengths, codes).total.backward()
         optimizer.step()
+
     return step
 
 
@@ -88,8 +88,10 @@ def main() -> None:
     own_pass.reuse_contrastive_queries = False
     steps = [step_function(model, batch, args.code_dim, args.num_codes) for model in (own_pass, reusing)]
     own_s, reuse_s = interleaved_medians(steps, args.repeats)
-    print(f"all four, side by side: text generation in its own UniLM pass {own_s:.3f} s/step, on the contrastive "
-          f"pass's queries {reuse_s:.3f} s/step, ratio {own_s / reuse_s:.3f}x")
+    print(
+        f"all four, side by side: text generation in its own UniLM pass {own_s:.3f} s/step, on the contrastive "
+        f"pass's queries {reuse_s:.3f} s/step, ratio {own_s / reuse_s:.3f}x"
+    )
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ FPS = 20.0
 def _load(folder: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     joints = np.load(folder / "new_joints" / f"{name}.npy").astype(np.float64)
     contacts = np.load(folder / "new_joint_vecs" / f"{name}.npy")[:, CONTACTS].astype(np.float64)
-    return joints, contacts[:len(joints)]
+    return joints, contacts[: len(joints)]
 
 
 def real_sets(cmu: Path, bandai: Path) -> dict[str, list[tuple[Path, str]]]:
@@ -46,14 +46,23 @@ def real_sets(cmu: Path, bandai: Path) -> dict[str, list[tuple[Path, str]]]:
         runs = [n for n in names if "_run_" in n or "_dash_" in n]
         walks = [n for n in names if "_walk" in n]
         other = [n for n in names if n not in set(runs) | set(walks)]
-        sets.update({"Bandai walks": [(bandai, n) for n in walks[::4]], "Bandai runs": [(bandai, n) for n in runs[::2]],
-                     "Bandai other": [(bandai, n) for n in other[::20]]})
+        sets.update(
+            {
+                "Bandai walks": [(bandai, n) for n in walks[::4]],
+                "Bandai runs": [(bandai, n) for n in runs[::2]],
+                "Bandai other": [(bandai, n) for n in other[::20]],
+            }
+        )
     else:
         print(f"skipped Bandai Namco: {bandai / 'new_joints'} is absent")
     if (cmu / "new_joints").is_dir():
         names = sorted(p.stem for p in (cmu / "new_joints").glob("*.npy"))
-        sets.update({"CMU walks": [(cmu, n) for n in names if n.startswith("CMU_07")],
-                     "CMU other": [(cmu, n) for n in names if not n.startswith("CMU_07")]})
+        sets.update(
+            {
+                "CMU walks": [(cmu, n) for n in names if n.startswith("CMU_07")],
+                "CMU other": [(cmu, n) for n in names if not n.startswith("CMU_07")],
+            }
+        )
     else:
         print(f"skipped CMU: {cmu / 'new_joints'} is absent")
     return sets
@@ -79,20 +88,30 @@ def _still_and_heights(joints: np.ndarray, contacts: np.ndarray):
 def _lock_row(joints: np.ndarray, contacts: np.ndarray) -> tuple:
     lock = fl.foot_lock(joints, contacts)
     drop = joints[:, 0, 1] - lock.joints[:, 0, 1]
-    return (fl.planted_mask(contacts, len(joints)).mean(), planted_foot_sliding(joints),
-            planted_foot_sliding(lock.joints), lock.max_drift, lock.max_pelvis_drop, float((drop > 0.02).mean()))
+    return (
+        fl.planted_mask(contacts, len(joints)).mean(),
+        planted_foot_sliding(joints),
+        planted_foot_sliding(lock.joints),
+        lock.max_drift,
+        lock.max_pelvis_drop,
+        float((drop > 0.02).mean()),
+    )
 
 
 def _lock_line(rows: list[tuple]) -> str:
     r = np.array(rows, dtype=np.float64)
-    return (f"planted {r[:, 0].mean():.3f} of frames | sliding {np.nanmedian(r[:, 1]):.3f} -> {np.nanmedian(r[:, 2]):.3f} m/s "
-            f"| max drift {np.nanmax(r[:, 3]) * 100:.1f} cm | pelvis drop median {np.median(r[:, 4]) * 100:.1f}, "
-            f"max {r[:, 4].max() * 100:.1f} cm, > 2 cm on {r[:, 5].mean():.3f} of frames")
+    return (
+        f"planted {r[:, 0].mean():.3f} of frames | sliding {np.nanmedian(r[:, 1]):.3f} -> {np.nanmedian(r[:, 2]):.3f} m/s "
+        f"| max drift {np.nanmax(r[:, 3]) * 100:.1f} cm | pelvis drop median {np.median(r[:, 4]) * 100:.1f}, "
+        f"max {r[:, 4].max() * 100:.1f} cm, > 2 cm on {r[:, 5].mean():.3f} of frames"
+    )
 
 
 def real(sets: dict) -> None:
-    print(f"rule: channel on, within {fl.PLANTED_HEIGHT * 100:g} cm of the local floor (+-{fl.FLOOR_WINDOW_S:g} s), "
-          f"under {fl.PLANTED_SPEED:g} m/s; ankle AND toe; at least {fl.MIN_PLANT_FRAMES} frames")
+    print(
+        f"rule: channel on, within {fl.PLANTED_HEIGHT * 100:g} cm of the local floor (+-{fl.FLOOR_WINDOW_S:g} s), "
+        f"under {fl.PLANTED_SPEED:g} m/s; ankle AND toe; at least {fl.MIN_PLANT_FRAMES} frames"
+    )
     for label, items in sets.items():
         still, local, clip, speed, down, kept, flat = [], [], [], [], [], [], []
         short = plants = 0
@@ -111,16 +130,24 @@ def real(sets: dict) -> None:
                 plants += len(lengths)
                 short += sum(n < fl.MIN_PLANT_FRAMES for n in lengths)
             for min_frames in rows:
-                rows[min_frames].append(_lock_row(joints, fl.planted_contacts(joints, contacts, FPS, min_frames=min_frames)))
+                rows[min_frames].append(
+                    _lock_row(joints, fl.planted_contacts(joints, contacts, FPS, min_frames=min_frames))
+                )
         still, local, clip, speed, down = (np.concatenate(a) for a in (still, local, clip, speed, down))
         print(f"\n== {label}: {len(items)} clips, {len(still)} frames")
-        print(f"  still joints above their local floor: p95 {np.percentile(local[still], 95) * 100:.1f}, "
-              f"p99 {np.percentile(local[still], 99) * 100:.1f} cm; above the clip's floor: "
-              f"p95 {np.percentile(clip[still], 95) * 100:.1f}, p99 {np.percentile(clip[still], 99) * 100:.1f} cm")
-        print(f"  joints on and down: horizontal speed p50 {np.percentile(speed[down], 50):.3f}, "
-              f"p90 {np.percentile(speed[down], 90):.3f}, p95 {np.percentile(speed[down], 95):.3f} m/s")
-        print(f"  the rule keeps {sum(kept) / max(sum(flat), 1):.3f} of the still flat feet; "
-              f"{short / max(plants, 1):.3f} of its plants are under {fl.MIN_PLANT_FRAMES} frames")
+        print(
+            f"  still joints above their local floor: p95 {np.percentile(local[still], 95) * 100:.1f}, "
+            f"p99 {np.percentile(local[still], 99) * 100:.1f} cm; above the clip's floor: "
+            f"p95 {np.percentile(clip[still], 95) * 100:.1f}, p99 {np.percentile(clip[still], 99) * 100:.1f} cm"
+        )
+        print(
+            f"  joints on and down: horizontal speed p50 {np.percentile(speed[down], 50):.3f}, "
+            f"p90 {np.percentile(speed[down], 90):.3f}, p95 {np.percentile(speed[down], 95):.3f} m/s"
+        )
+        print(
+            f"  the rule keeps {sum(kept) / max(sum(flat), 1):.3f} of the still flat feet; "
+            f"{short / max(plants, 1):.3f} of its plants are under {fl.MIN_PLANT_FRAMES} frames"
+        )
         for min_frames, r in rows.items():
             print(f"  locked, plants of >= {min_frames} frames: {_lock_line(r)}")
 
@@ -133,10 +160,18 @@ def generated(bundle: Path, walks: int) -> None:
     engine = Engine(bundle, device="cpu", batching=False)
     # the decoded clips, as Engine.generate(seconds=6, samples=walks) decodes them before finishing them
     guidance, iterations = engine._settings(None, None)  # the bundle's
-    raw = generate_features(engine._generation_models(), ["a person walks forward"] * walks, [120] * walks,
-                            list(range(walks)), guidance=guidance, iterations=iterations)
-    clips = [(fit_to_skeleton(j.astype(np.float64)).joints, decoded_contacts(f).astype(np.float64))
-             for f, j in to_clips(raw, engine._normalizer, engine.bundle.skeleton)]
+    raw = generate_features(
+        engine._generation_models(),
+        ["a person walks forward"] * walks,
+        [120] * walks,
+        list(range(walks)),
+        guidance=guidance,
+        iterations=iterations,
+    )
+    clips = [
+        (fit_to_skeleton(j.astype(np.float64)).joints, decoded_contacts(f).astype(np.float64))
+        for f, j in to_clips(raw, engine._normalizer, engine.bundle.skeleton)
+    ]
     print(f"\n== {walks} generated walks ({bundle}, bundle {engine.bundle.hash[:12]}), fitted, then locked on:")
     heights = np.concatenate([_still_and_heights(j, c)[1][fl.contact_rows(c, len(j)) > 0.5] for j, c in clips])
     print(f"  channel-on joints above their local floor: p95 {np.percentile(heights, 95) * 100:.1f} cm")

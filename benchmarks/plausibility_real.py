@@ -51,9 +51,7 @@ def _row(result: dict) -> str:
 
 
 def _summary_rows(summary: dict) -> str:
-    return "\n".join(
-        f"  {k:<15} {'-' if m is None else f'{_fmt(m)} +- {_fmt(h)}'}" for k, (m, h) in summary.items()
-    )
+    return "\n".join(f"  {k:<15} {'-' if m is None else f'{_fmt(m)} +- {_fmt(h)}'}" for k, (m, h) in summary.items())
 
 
 def _load(folder: Path, name: str) -> tuple[np.ndarray, np.ndarray | None]:
@@ -116,15 +114,21 @@ def bandai(folder: Path, kind: str) -> None:
     print(f"{len(names)} clips, {len(takes)} takes")
     print("summary over clips [mean, 95% half-width]:")
     print(_summary_rows(summarise(results)))
-    print(f"foot_sliding over takes: median {np.median(take_sliding):.4f}, "
-          f"p10-p90 {np.percentile(take_sliding, 10):.4f}-{np.percentile(take_sliding, 90):.4f}")
+    print(
+        f"foot_sliding over takes: median {np.median(take_sliding):.4f}, "
+        f"p10-p90 {np.percentile(take_sliding, 10):.4f}-{np.percentile(take_sliding, 90):.4f}"
+    )
     q = np.percentile(take_skating, [10, 25, 50, 75, 90])
-    print(f"foot_skating over takes: median {q[2]:.3f}, IQR {q[1]:.3f}-{q[3]:.3f}, p10-p90 {q[0]:.3f}-{q[4]:.3f}, "
-          f"range {take_skating.min():.3f}-{take_skating.max():.3f}")
+    print(
+        f"foot_skating over takes: median {q[2]:.3f}, IQR {q[1]:.3f}-{q[3]:.3f}, p10-p90 {q[0]:.3f}-{q[4]:.3f}, "
+        f"range {take_skating.min():.3f}-{take_skating.max():.3f}"
+    )
     print(f"{'style':<12} {'clips':>5} {'sliding med':>12} {'skating mean':>13} {'jitter mean':>12}")
     for style, rows in sorted(styles.items()):
-        print(f"{style:<12} {len(rows):>5} {np.median([r['foot_sliding'] for r in rows]):>12.4f} "
-              f"{np.mean([r['foot_skating'] for r in rows]):>13.3f} {np.mean([r['jitter'] for r in rows]):>12.2f}")
+        print(
+            f"{style:<12} {len(rows):>5} {np.median([r['foot_sliding'] for r in rows]):>12.4f} "
+            f"{np.mean([r['foot_skating'] for r in rows]):>13.3f} {np.mean([r['jitter'] for r in rows]):>12.2f}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -39,9 +39,13 @@ def _rotation(axis, angle: float) -> np.ndarray:
     axis = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
     x, y, z = axis
     c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c + x * x * (1 - c), x * y * (1 - c) - z * s, x * z * (1 - c) + y * s],
-                     [y * x * (1 - c) + z * s, c + y * y * (1 - c), y * z * (1 - c) - x * s],
-                     [z * x * (1 - c) - y * s, z * y * (1 - c) + x * s, c + z * z * (1 - c)]])
+    return np.array(
+        [
+            [c + x * x * (1 - c), x * y * (1 - c) - z * s, x * z * (1 - c) + y * s],
+            [y * x * (1 - c) + z * s, c + y * y * (1 - c), y * z * (1 - c) - x * s],
+            [z * x * (1 - c) - y * s, z * y * (1 - c) + x * s, c + z * z * (1 - c)],
+        ]
+    )
 
 
 def _forward_kinematics(local: np.ndarray, root: np.ndarray) -> np.ndarray:
@@ -163,7 +167,7 @@ def telling_frame(joints: np.ndarray, name: str) -> int:
     """The 0-based frame to show: mid-walk, the middle third's frame with the feet furthest apart;
     mid-wave, the middle third's frame with the right hand highest; else the middle frame."""
     third = len(joints) // 3
-    middle = joints[third:max(third + 1, 2 * third)]
+    middle = joints[third : max(third + 1, 2 * third)]
     if name == "walk":
         return third + int(np.argmax(np.linalg.norm(middle[:, J["L_Ankle"]] - middle[:, J["R_Ankle"]], axis=-1)))
     if name == "wave":
@@ -171,7 +175,9 @@ def telling_frame(joints: np.ndarray, name: str) -> int:
     return len(joints) // 2
 
 
-def render(joints: np.ndarray, name: str, out: Path, engine: str, size: tuple[int, int], frame: int | None = None) -> Path:
+def render(
+    joints: np.ndarray, name: str, out: Path, engine: str, size: tuple[int, int], frame: int | None = None
+) -> Path:
     scene = _scene(engine, size)
     obj = rig.create_smpl_armature(bpy.context)
     rig.write_action(obj, joints, name)
@@ -185,8 +191,11 @@ def render(joints: np.ndarray, name: str, out: Path, engine: str, size: tuple[in
     scene.render.filepath = str(path)
     start = time.perf_counter()
     bpy.ops.render.render(write_still=True)
-    print(f"{path}: frame {1 + frame} of {len(joints)}, {scene.render.engine}, {size[0]}x{size[1]}, "
-          f"{time.perf_counter() - start:.1f} s", flush=True)
+    print(
+        f"{path}: frame {1 + frame} of {len(joints)}, {scene.render.engine}, {size[0]}x{size[1]}, "
+        f"{time.perf_counter() - start:.1f} s",
+        flush=True,
+    )
     return path
 
 
@@ -210,4 +219,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]))
+    sys.exit(main(sys.argv[sys.argv.index("--") + 1 :] if "--" in sys.argv else sys.argv[1:]))

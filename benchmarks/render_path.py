@@ -81,11 +81,19 @@ def generate(points: np.ndarray, prompt: str, seed: int, bundle: str) -> dict:
     engine = Engine(bundle, device="cpu", batching=False)
     start = time.perf_counter()
     result = generate_path_follow(engine, prompt, points, seed=seed)
-    print(f"generated {len(result.joints)} frames ({result.seconds:.1f} s of locomotion at {result.speed:.2f} m/s "
-          f"for {result.path_length:.1f} m) in {time.perf_counter() - start:.1f} s", flush=True)
+    print(
+        f"generated {len(result.joints)} frames ({result.seconds:.1f} s of locomotion at {result.speed:.2f} m/s "
+        f"for {result.path_length:.1f} m) in {time.perf_counter() - start:.1f} s",
+        flush=True,
+    )
     engine.close()
-    return {"samples": [{"seed": seed, "joints": result.joints}], "path_length": result.path_length,
-            "speed": result.speed, "seconds": result.seconds, "reached_end": result.reached_end}
+    return {
+        "samples": [{"seed": seed, "joints": result.joints}],
+        "path_length": result.path_length,
+        "speed": result.speed,
+        "seconds": result.seconds,
+        "reached_end": result.reached_end,
+    }
 
 
 def pose_armature(joints_frame: np.ndarray, shade: float, index: int):
@@ -133,8 +141,13 @@ def main(argv: list[str] | None = None) -> int:
     points = path_motion.checked_path(path_motion.curve_world_points(bpy.context, curve), (0.0, 0.0, 0.0))
     if args.joints is not None:
         joints = np.load(args.joints)
-        answer = {"samples": [{"seed": args.seed, "joints": joints}], "path_length": 0.0, "speed": 0.0,
-                  "seconds": 0.0, "reached_end": True}
+        answer = {
+            "samples": [{"seed": args.seed, "joints": joints}],
+            "path_length": 0.0,
+            "speed": 0.0,
+            "seconds": 0.0,
+            "reached_end": True,
+        }
     else:
         answer = generate(points, args.prompt, args.seed, args.bundle)
         joints = np.asarray(answer["samples"][0]["joints"], dtype=np.float32)
@@ -155,11 +168,13 @@ def main(argv: list[str] | None = None) -> int:
     scene.render.filepath = str(args.out)
     start = time.perf_counter()
     bpy.ops.render.render(write_still=True)
-    print(f"{args.out}: {len(frames)} poses of {len(joints)} frames ({action.name!r} along {curve.name!r}), "
-          f"{scene.render.engine}, {size[0]}x{size[1]}, {time.perf_counter() - start:.1f} s",
-          flush=True)
+    print(
+        f"{args.out}: {len(frames)} poses of {len(joints)} frames ({action.name!r} along {curve.name!r}), "
+        f"{scene.render.engine}, {size[0]}x{size[1]}, {time.perf_counter() - start:.1f} s",
+        flush=True,
+    )
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]))
+    sys.exit(main(sys.argv[sys.argv.index("--") + 1 :] if "--" in sys.argv else sys.argv[1:]))

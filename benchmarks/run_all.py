@@ -66,9 +66,13 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", required=True, help="where to write the outputs")
     parser.add_argument("--bundle", default="models/default")
-    parser.add_argument("--m2t-run", default=None, help="a trained M2T run for the captioning benchmark "
-                                                        "(default: the bundle's captioner; a fresh one, an upper "
-                                                        "bound, when the bundle has none)")
+    parser.add_argument(
+        "--m2t-run",
+        default=None,
+        help="a trained M2T run for the captioning benchmark "
+        "(default: the bundle's captioner; a fresh one, an upper "
+        "bound, when the bundle has none)",
+    )
     parser.add_argument("--only", nargs="+", default=None, help="benchmarks to run (default all)")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds one benchmark may take")
     args = parser.parse_args()
@@ -81,22 +85,30 @@ def main() -> int:
     results = {}
     if args.only and Path(args.json).is_file():  # keep what the other benchmarks measured earlier, and where
         earlier = json.loads(Path(args.json).read_text())
-        results = {name: {"measured": earlier.get("measured"), "machine": earlier.get("machine"), **entry}
-                   for name, entry in earlier.get("benchmarks", {}).items() if name in chosen}
+        results = {
+            name: {"measured": earlier.get("measured"), "machine": earlier.get("machine"), **entry}
+            for name, entry in earlier.get("benchmarks", {}).items()
+            if name in chosen
+        }
     for name, command in chosen.items():
         if args.only and name not in args.only:
             continue
         start = time.monotonic()
         try:
-            done = subprocess.run([sys.executable, *command], cwd=ROOT, capture_output=True, text=True,
-                                  timeout=args.timeout)
+            done = subprocess.run(
+                [sys.executable, *command], cwd=ROOT, capture_output=True, text=True, timeout=args.timeout
+            )
         except subprocess.TimeoutExpired as expired:
             partial = expired.stdout.decode(errors="replace") if isinstance(expired.stdout, bytes) else expired.stdout
             done = subprocess.CompletedProcess(command, 124, partial or "", f"timed out after {args.timeout:g} s")
-        results[name] = {"command": " ".join(["python", *map(shown_path, command)]), "returncode": done.returncode,
-                         "measured": time.strftime("%Y-%m-%d"), "machine": machine,
-                         "seconds": round(time.monotonic() - start, 1),
-                         "output": done.stdout.strip() if done.returncode == 0 else (done.stdout + done.stderr).strip()}
+        results[name] = {
+            "command": " ".join(["python", *map(shown_path, command)]),
+            "returncode": done.returncode,
+            "measured": time.strftime("%Y-%m-%d"),
+            "machine": machine,
+            "seconds": round(time.monotonic() - start, 1),
+            "output": done.stdout.strip() if done.returncode == 0 else (done.stdout + done.stderr).strip(),
+        }
         print(f"{name}: exit {done.returncode} in {results[name]['seconds']:.0f} s", flush=True)
     atomic_write_json(args.json, {"machine": machine, "measured": time.strftime("%Y-%m-%d"), "benchmarks": results})
     ran = [result for name, result in results.items() if not args.only or name in args.only]

@@ -47,21 +47,46 @@ def outside(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     blender, xvfb = shutil.which("blender"), shutil.which("xvfb-run")
     if blender is None or xvfb is None:
-        print("error: needs Debian's blender and xvfb-run (apt-get install -y blender xvfb python3-numpy)",
-              file=sys.stderr)
+        print(
+            "error: needs Debian's blender and xvfb-run (apt-get install -y blender xvfb python3-numpy)",
+            file=sys.stderr,
+        )
         return 2
     if not (args.bundle / "manifest.json").is_file():
         print(f"error: --bundle {args.bundle}: no model bundle there (manifest.json missing)", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="lamp_shots_") as work:
-        settings = {"work": work, "prompt": args.prompt, "bundle": str(args.bundle.absolute()),
-                    "python": sys.executable, "repo": str(REPO), "libraries": str(Path(work) / "libraries")}
+        settings = {
+            "work": work,
+            "prompt": args.prompt,
+            "bundle": str(args.bundle.absolute()),
+            "python": sys.executable,
+            "repo": str(REPO),
+            "libraries": str(Path(work) / "libraries"),
+        }
         width, height = args.size.split("x")
-        command = [xvfb, "-a", "-s", f"-screen 0 {width}x{height}x24", blender, "--factory-startup",
-                   "--enable-event-simulate", "--window-geometry", "0", "0", width, height,
-                   "--python-exit-code", "1", "--python", str(Path(__file__).resolve()), "--", INSIDE_FLAG,
-                   json.dumps(settings)]
+        command = [
+            xvfb,
+            "-a",
+            "-s",
+            f"-screen 0 {width}x{height}x24",
+            blender,
+            "--factory-startup",
+            "--enable-event-simulate",
+            "--window-geometry",
+            "0",
+            "0",
+            width,
+            height,
+            "--python-exit-code",
+            "1",
+            "--python",
+            str(Path(__file__).resolve()),
+            "--",
+            INSIDE_FLAG,
+            json.dumps(settings),
+        ]
         completed = subprocess.run(command, capture_output=True, text=True, timeout=600)
         info_path = Path(work) / "shots.json"
         if completed.returncode != 0 or not info_path.is_file():
@@ -78,8 +103,10 @@ def outside(argv: list[str]) -> int:
         combined = args.out / f"panel_{version}.png"
         side_by_side([Path(work) / f"{state}.png" for state in STATES], info, combined)
         written.append(combined)
-    print(f"Blender {version}: sidebar {info['sidebar_px']} px wide at UI scale {info['ui_scale']:.3f} "
-          f"({info['sidebar_px'] / info['ui_scale']:.0f} units)")
+    print(
+        f"Blender {version}: sidebar {info['sidebar_px']} px wide at UI scale {info['ui_scale']:.3f} "
+        f"({info['sidebar_px'] / info['ui_scale']:.0f} units)"
+    )
     for path in written:
         print(path)
     return 0
@@ -94,8 +121,9 @@ def side_by_side(shots: list[Path], info: dict, out: Path) -> None:
         image = Image.open(shot).convert("RGB")
         crops.append(image.crop((image.width - info["sidebar_px"], 0, image.width, image.height)))
     gap = 12
-    sheet = Image.new("RGB", (sum(c.width for c in crops) + gap * (len(crops) - 1), max(c.height for c in crops)),
-                      (40, 40, 40))
+    sheet = Image.new(
+        "RGB", (sum(c.width for c in crops) + gap * (len(crops) - 1), max(c.height for c in crops)), (40, 40, 40)
+    )
     x = 0
     for crop in crops:
         sheet.paste(crop, (x, 0))
@@ -117,8 +145,9 @@ def inside(settings: dict) -> None:
 
     panel.LAMP_PT_edit.bl_options = set()  # open by default here: the caption is in it
     lamp_blender.register()
-    SESSION.configure(BackendConfig(python=settings["python"], bundle=settings["bundle"],
-                                    library_root=settings["libraries"]))
+    SESSION.configure(
+        BackendConfig(python=settings["python"], bundle=settings["bundle"], library_root=settings["libraries"])
+    )
     for obj in list(bpy.data.objects):
         bpy.data.objects.remove(obj)
     steps = iter(_steps(bpy, settings))
@@ -247,8 +276,12 @@ def _steps(bpy, settings):
     yield 0.5
     window, area, region = _view3d(bpy)
     system = bpy.context.preferences.system
-    info = {"version": ".".join(str(v) for v in bpy.app.version[:2]), "sidebar_px": region.width,
-            "ui_scale": system.ui_scale * getattr(system, "pixel_size", 1.0), "hits": hits}
+    info = {
+        "version": ".".join(str(v) for v in bpy.app.version[:2]),
+        "sidebar_px": region.width,
+        "ui_scale": system.ui_scale * getattr(system, "pixel_size", 1.0),
+        "hits": hits,
+    }
     (Path(settings["work"]) / "shots.json").write_text(json.dumps(info))
     print(f"shots: {info}", flush=True)
     SESSION.shutdown()

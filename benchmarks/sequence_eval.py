@@ -84,7 +84,7 @@ def seam_ratios(joints: np.ndarray, bounds: list[tuple[int, int]], blend: int) -
     inside = np.ones(len(joints), bool)
     inside[[0, -1]] = False
     for first, last in windows:
-        inside[first:last + 1] = False
+        inside[first : last + 1] = False
     width = windows[0][1] - windows[0][0] + 1 if windows else blend + 3
     out = {}
     for name, change in zip(("body", "worst_joint"), velocity_changes(joints)):
@@ -93,16 +93,21 @@ def seam_ratios(joints: np.ndarray, bounds: list[tuple[int, int]], blend: int) -
         for i, (s, (first, last)) in enumerate(zip(starts, windows)):
             (a, _), (_, b) = bounds[i], bounds[i + 1]
             reference = float(np.median(change[a:b][inside[a:b]]))
-            jumps.append(float(change[s - 1:s + 2].max()))
+            jumps.append(float(change[s - 1 : s + 2].max()))
             jump_ratios.append(jumps[-1] / reference)
-            window_ratios.append(float(change[first:last + 1].max()) / reference)
+            window_ratios.append(float(change[first : last + 1].max()) / reference)
         control = []
         for (a, b), median in zip(bounds, medians):
             for first in range(a, b - width + 1):
-                if inside[first:first + width].all():
-                    control.append(float(change[first:first + width].max()) / median)
-        out[name] = {"segment_medians": medians, "jumps": jumps, "jump_ratios": jump_ratios,
-                     "window_ratios": window_ratios, "control_window_ratios": control}
+                if inside[first : first + width].all():
+                    control.append(float(change[first : first + width].max()) / median)
+        out[name] = {
+            "segment_medians": medians,
+            "jumps": jumps,
+            "jump_ratios": jump_ratios,
+            "window_ratios": window_ratios,
+            "control_window_ratios": control,
+        }
     return out
 
 
@@ -126,8 +131,10 @@ def run(bundle: str, sequences: int, seconds: float, prompts: tuple[str, ...]) -
     fps = engine.bundle.fps
     per_segment = seconds / len(prompts)
     seeds = list(range(sequences))
-    seams = {name: {"jump_ratios": [], "window_ratios": [], "control_window_ratios": [], "segment_medians": []}
-             for name in ("body", "worst_joint")}
+    seams = {
+        name: {"jump_ratios": [], "window_ratios": [], "control_window_ratios": [], "segment_medians": []}
+        for name in ("body", "worst_joint")
+    }
     in_sequence = {p: [] for p in prompts}
     made_seconds, wall, cpu = 0.0, 0.0, 0.0
     first = None
@@ -143,12 +150,15 @@ def run(bundle: str, sequences: int, seconds: float, prompts: tuple[str, ...]) -
             for key in seams[name]:
                 seams[name][key] += ratios[name][key]
         for span in result.segments:
-            in_sequence[span["text"]].append(_checked(joints[span["start"]:span["end"]], span["text"], fps))
+            in_sequence[span["text"]].append(_checked(joints[span["start"] : span["end"]], span["text"], fps))
         if first is None:
             first = (result, order)
         worst = max(ratios["body"]["jump_ratios"])
-        print(f"sequence {seed}: {len(joints)} frames in {time.perf_counter() - started:.1f} s, worst seam "
-              f"{worst:.2f}x (body), passed {sum(in_sequence[p][-1] for p in prompts)}/{len(prompts)}", flush=True)
+        print(
+            f"sequence {seed}: {len(joints)} frames in {time.perf_counter() - started:.1f} s, worst seam "
+            f"{worst:.2f}x (body), passed {sum(in_sequence[p][-1] for p in prompts)}/{len(prompts)}",
+            flush=True,
+        )
 
     single = {p: [] for p in prompts}
     single_seconds, single_wall, single_cpu = 0.0, 0.0, 0.0
@@ -168,41 +178,75 @@ def run(bundle: str, sequences: int, seconds: float, prompts: tuple[str, ...]) -
     def within(values: list[float]) -> float:
         return float(np.mean(np.asarray(values) <= BOUND))
 
-    seam_summary = {name: {"seams": len(v["jump_ratios"]), "worst_ratio": max(v["jump_ratios"]),
-                           "median_ratio": float(np.median(v["jump_ratios"])),
-                           "fraction_within_2x": within(v["jump_ratios"]),
-                           "window": {"worst_ratio": max(v["window_ratios"]),
-                                      "median_ratio": float(np.median(v["window_ratios"])),
-                                      "fraction_within_2x": within(v["window_ratios"]),
-                                      "control_median_ratio": float(np.median(v["control_window_ratios"])),
-                                      "control_fraction_within_2x": within(v["control_window_ratios"]),
-                                      "control_windows": len(v["control_window_ratios"])},
-                           "median_inside_m_per_frame": float(np.median(v["segment_medians"]))}
-                    for name, v in seams.items()}
-    captions = {p: {"in_sequence": rate(in_sequence[p]), "single_clip": rate(single[p]),
-                    "difference_points": 100 * (rate(in_sequence[p]) - rate(single[p]))} for p in prompts}
+    seam_summary = {
+        name: {
+            "seams": len(v["jump_ratios"]),
+            "worst_ratio": max(v["jump_ratios"]),
+            "median_ratio": float(np.median(v["jump_ratios"])),
+            "fraction_within_2x": within(v["jump_ratios"]),
+            "window": {
+                "worst_ratio": max(v["window_ratios"]),
+                "median_ratio": float(np.median(v["window_ratios"])),
+                "fraction_within_2x": within(v["window_ratios"]),
+                "control_median_ratio": float(np.median(v["control_window_ratios"])),
+                "control_fraction_within_2x": within(v["control_window_ratios"]),
+                "control_windows": len(v["control_window_ratios"]),
+            },
+            "median_inside_m_per_frame": float(np.median(v["segment_medians"])),
+        }
+        for name, v in seams.items()
+    }
+    captions = {
+        p: {
+            "in_sequence": rate(in_sequence[p]),
+            "single_clip": rate(single[p]),
+            "difference_points": 100 * (rate(in_sequence[p]) - rate(single[p])),
+        }
+        for p in prompts
+    }
     all_sequence = [v for p in prompts for v in in_sequence[p]]
     all_single = [v for p in prompts for v in single[p]]
     report = {
         "what": "issue 40 item 1: sequences of prompts (benchmarks/sequence_eval.py)",
-        "bundle": str(bundle), "bundle_hash": engine.bundle.hash,
-        "machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
-                    "threads": _threads()},
-        "settings": {"sequences": sequences, "seconds": seconds, "prompts": list(prompts),
-                     "segment_seconds": per_segment, "seeds": seeds, "fps": fps, "blend_frames": BLEND_FRAMES,
-                     "guidance": "bundle default", "iterations": "bundle default", "foot_lock": True,
-                     "bound": f"seam jump <= {BOUND:g}x the median velocity change inside the segments it joins"},
+        "bundle": str(bundle),
+        "bundle_hash": engine.bundle.hash,
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+            "threads": _threads(),
+        },
+        "settings": {
+            "sequences": sequences,
+            "seconds": seconds,
+            "prompts": list(prompts),
+            "segment_seconds": per_segment,
+            "seeds": seeds,
+            "fps": fps,
+            "blend_frames": BLEND_FRAMES,
+            "guidance": "bundle default",
+            "iterations": "bundle default",
+            "foot_lock": True,
+            "bound": f"seam jump <= {BOUND:g}x the median velocity change inside the segments it joins",
+        },
         "seams": seam_summary,
-        "captions": {"per_prompt": captions, "in_sequence": rate(all_sequence), "single_clip": rate(all_single),
-                     "difference_points": 100 * (rate(all_sequence) - rate(all_single)),
-                     "segments": len(all_sequence), "single_clips": len(all_single)},
-        "speed": {"sequence_motion_seconds_per_wall_second": made_seconds / wall,
-                  "single_clip_motion_seconds_per_wall_second": single_seconds / single_wall,
-                  # the CPU time of this process (all its threads): steadier than wall time on a shared machine
-                  "sequence_motion_seconds_per_cpu_second": made_seconds / cpu,
-                  "single_clip_motion_seconds_per_cpu_second": single_seconds / single_cpu,
-                  "sequence_motion_seconds": made_seconds, "sequence_wall_seconds": wall,
-                  "sequence_cpu_seconds": cpu},
+        "captions": {
+            "per_prompt": captions,
+            "in_sequence": rate(all_sequence),
+            "single_clip": rate(all_single),
+            "difference_points": 100 * (rate(all_sequence) - rate(all_single)),
+            "segments": len(all_sequence),
+            "single_clips": len(all_single),
+        },
+        "speed": {
+            "sequence_motion_seconds_per_wall_second": made_seconds / wall,
+            "single_clip_motion_seconds_per_wall_second": single_seconds / single_wall,
+            # the CPU time of this process (all its threads): steadier than wall time on a shared machine
+            "sequence_motion_seconds_per_cpu_second": made_seconds / cpu,
+            "single_clip_motion_seconds_per_cpu_second": single_seconds / single_cpu,
+            "sequence_motion_seconds": made_seconds,
+            "sequence_wall_seconds": wall,
+            "sequence_cpu_seconds": cpu,
+        },
     }
     return report, first
 
@@ -216,9 +260,8 @@ def _threads() -> int:
 def _write_examples(first, fps: float, bvh: Path | None, preview: Path | None) -> None:
     result, order = first
     if bvh is not None:
-        from backend.motion.bvh import write_bvh
-
         from backend.files import atomic_write_text
+        from backend.motion.bvh import write_bvh
 
         # the root's position channels only (the fitted bones are rigid: exact), and the motion's numbers to
         # 0.001 (degrees, metres) instead of write_bvh's 0.000001: a third smaller, nothing a rig can show lost
@@ -247,9 +290,15 @@ def write_preview(result, fps: float, path: Path, poses: int = 4, columns: int =
         strips = []
         for index, span in enumerate(result.segments):
             start, end = span["start"], span["end"]
-            strip = render_film_strip(result.joints[start:end], [span["text"]], Path(folder) / f"{index}.png",
-                                      skeleton="t2m", fps=fps, frames=poses,
-                                      title=f"segment {index + 1}, {start / fps:.1f}-{end / fps:.1f} s of the sequence")
+            strip = render_film_strip(
+                result.joints[start:end],
+                [span["text"]],
+                Path(folder) / f"{index}.png",
+                skeleton="t2m",
+                fps=fps,
+                frames=poses,
+                title=f"segment {index + 1}, {start / fps:.1f}-{end / fps:.1f} s of the sequence",
+            )
             strips.append(Image.open(strip).convert("RGB"))
         width, height = max(s.width for s in strips), max(s.height for s in strips)
         rows = -(-len(strips) // columns)

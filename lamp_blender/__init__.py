@@ -20,8 +20,15 @@ bl_info = {
 def _classes():
     from . import backend_operators, operators, panel, path_ui, preferences, properties, sequence_ui
 
-    return (preferences.CLASSES + properties.CLASSES + operators.CLASSES + backend_operators.CLASSES + panel.CLASSES
-            + sequence_ui.CLASSES + path_ui.CLASSES)  # after panel: their sub-panels' parent
+    return (
+        preferences.CLASSES
+        + properties.CLASSES
+        + operators.CLASSES
+        + backend_operators.CLASSES
+        + panel.CLASSES
+        + sequence_ui.CLASSES
+        + path_ui.CLASSES
+    )  # after panel: their sub-panels' parent
 
 
 def register():

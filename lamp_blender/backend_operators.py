@@ -214,17 +214,29 @@ class LAMP_OT_generate(_BackendOperator, bpy.types.Operator):
             if target_name and target is None:
                 raise rig.RigError(f"the armature '{target_name}' was deleted while generating")
             hold = motions.count_hold(response)
-            recorded = {"seconds": seconds, "guidance": response.get("guidance", options["guidance"]),
-                        "iterations": response.get("iterations", options["iterations"]), "samples": samples,
-                        "foot_lock": bool(response.get("foot_lock", options["foot_lock"])),
-                        **motions.count_hold_settings(hold)}
-            armature, actions = motions.apply_samples(context, target, samples_out, prompt, recorded,
-                                                      matches=motions.sample_matches(response),
-                                                      threshold=motions.match_threshold(response))
+            recorded = {
+                "seconds": seconds,
+                "guidance": response.get("guidance", options["guidance"]),
+                "iterations": response.get("iterations", options["iterations"]),
+                "samples": samples,
+                "foot_lock": bool(response.get("foot_lock", options["foot_lock"])),
+                **motions.count_hold_settings(hold),
+            }
+            armature, actions = motions.apply_samples(
+                context,
+                target,
+                samples_out,
+                prompt,
+                recorded,
+                matches=motions.sample_matches(response),
+                threshold=motions.match_threshold(response),
+            )
             warning = motions.match_warning(actions)
             held = f"; count held ({hold['reason']})" if hold is not None and hold["held"] else ""
-            return (f"generated {len(actions)} action(s) on '{armature.name}': {motions.describe_actions(actions)} "
-                    f"(scene set to {int(skeleton_data.FPS)} fps){held}" + (f"; {warning}" if warning else ""))
+            return (
+                f"generated {len(actions)} action(s) on '{armature.name}': {motions.describe_actions(actions)} "
+                f"(scene set to {int(skeleton_data.FPS)} fps){held}" + (f"; {warning}" if warning else "")
+            )
 
         return Prepared("Generating", work, apply)
 
@@ -273,8 +285,10 @@ def _fill_hits(context, library: str, response) -> str:
     best = f": best '{hits[0].get('id')}' ({hits[0].get('caption', '')})" if hits else ""
     note = ""
     if settings.no_close_match:
-        note = (f"; no close match: the best score is below the bundle's calibrated "
-                f"{float(response.get('score_threshold') or 0.0):.2f}")
+        note = (
+            f"; no close match: the best score is below the bundle's calibrated "
+            f"{float(response.get('score_threshold') or 0.0):.2f}"
+        )
     return f"{len(hits)} motion(s) found in library '{library}'{best}{note}"
 
 
@@ -298,8 +312,11 @@ class LAMP_OT_search(_BackendOperator, bpy.types.Operator):
         if not text:
             raise ValueError("the search text is empty: describe the motion to look for")
         library, k = _library_name(settings), int(settings.k)
-        return Prepared("Searching", lambda client: client.search(library, text=text, k=k),
-                        lambda context, response: _fill_hits(context, library, response))
+        return Prepared(
+            "Searching",
+            lambda client: client.search(library, text=text, k=k),
+            lambda context, response: _fill_hits(context, library, response),
+        )
 
 
 class LAMP_OT_find_similar(_BackendOperator, bpy.types.Operator):
@@ -314,8 +331,11 @@ class LAMP_OT_find_similar(_BackendOperator, bpy.types.Operator):
         obj, action = motions.active_armature_action(context)
         joints = motions.action_joints(obj, action)
         library, k = _library_name(settings), int(settings.k)
-        return Prepared("Searching", lambda client: client.search(library, joints=joints, k=k),
-                        lambda context, response: _fill_hits(context, library, response))
+        return Prepared(
+            "Searching",
+            lambda client: client.search(library, joints=joints, k=k),
+            lambda context, response: _fill_hits(context, library, response),
+        )
 
 
 class LAMP_OT_apply_hit(_BackendOperator, bpy.types.Operator):
@@ -339,17 +359,23 @@ class LAMP_OT_apply_hit(_BackendOperator, bpy.types.Operator):
                 return client.library_motion(library, motion_id)
             except BackendError as error:
                 if error.status in (404, 405, 409):
-                    raise BackendError(f"the backend cannot send motion '{motion_id}' of library '{library}' "
-                                       f"({error})", error.status) from None
+                    raise BackendError(
+                        f"the backend cannot send motion '{motion_id}' of library '{library}' ({error})", error.status
+                    ) from None
                 raise
 
         def apply(context, response):
             joints = motions.sample_joints({"samples": [{"seed": 0, "joints": response.get("joints")}]})
             target = bpy.data.objects.get(target_name) if target_name else None
             # named as a user reads the hit (its caption); the id stays on the action as lamp_library_id
-            armature, actions = motions.apply_samples(context, target, [(None, joints[0][1])], motion_id,
-                                                      {"library": library, "library_id": motion_id, "caption": caption},
-                                                      name=caption.strip() or motion_id)
+            armature, actions = motions.apply_samples(
+                context,
+                target,
+                [(None, joints[0][1])],
+                motion_id,
+                {"library": library, "library_id": motion_id, "caption": caption},
+                name=caption.strip() or motion_id,
+            )
             return f"applied '{motion_id}' to '{armature.name}' as '{actions[0].name}' (scene set to 20 fps)"
 
         return Prepared("Fetching", work, apply)
@@ -376,10 +402,14 @@ class LAMP_OT_add_to_library(_BackendOperator, bpy.types.Operator):
             except rig.RigError:
                 skipped.append(action.name)
                 continue
-            captions = [str(action[key]) for key in ("lamp_caption", "lamp_prompt")
-                        if key in action.keys() and str(action[key]).strip()]
-            entries.append({"id": motions.library_id(action.name), "joints": joints, "captions": captions[:1],
-                            "tags": ["blender"]})
+            captions = [
+                str(action[key])
+                for key in ("lamp_caption", "lamp_prompt")
+                if key in action.keys() and str(action[key]).strip()
+            ]
+            entries.append(
+                {"id": motions.library_id(action.name), "joints": joints, "captions": captions[:1], "tags": ["blender"]}
+            )
         if not entries:
             raise rig.RigError(f"no action of this file can be read on '{obj.name}'")
         ids = [e["id"] for e in entries]
@@ -393,7 +423,9 @@ class LAMP_OT_add_to_library(_BackendOperator, bpy.types.Operator):
 
         def apply(context, response):
             note = f" (skipped {len(skipped)} that do not fit this armature)" if skipped else ""
-            return f"added {len(entries)} action(s) to library '{library}', now {response.get('count', '?')} motions{note}"
+            return (
+                f"added {len(entries)} action(s) to library '{library}', now {response.get('count', '?')} motions{note}"
+            )
 
         return Prepared("Adding to library", work, apply)
 
@@ -402,8 +434,11 @@ def _index_report(library: str, folder: str, state) -> str:
     if not isinstance(state, dict) or state.get("status") != "done":
         raise BackendError(f"indexing {folder} ended without a result ({state})")
     added, count = state.get("added", 0), state.get("count", "?")
-    return (f"indexed {added} take(s) of {folder} into library '{library}', now {count} motions"
-            if added else f"library '{library}' already holds every take of {folder} ({count} motions)")
+    return (
+        f"indexed {added} take(s) of {folder} into library '{library}', now {count} motions"
+        if added
+        else f"library '{library}' already holds every take of {folder} ({count} motions)"
+    )
 
 
 class LAMP_OT_add_bvh_folder(_BackendOperator, bpy.types.Operator):
@@ -413,8 +448,9 @@ class LAMP_OT_add_bvh_folder(_BackendOperator, bpy.types.Operator):
     bl_idname = "lamp.add_bvh_folder"
     bl_label = "Add BVH Folder to Library"
 
-    directory: bpy.props.StringProperty(name="Folder", subtype="DIR_PATH",
-                                        description="The folder of .bvh files to index")
+    directory: bpy.props.StringProperty(
+        name="Folder", subtype="DIR_PATH", description="The folder of .bvh files to index"
+    )
     filter_folder: bpy.props.BoolProperty(default=True, options={"HIDDEN"})
 
     def prepare(self, context) -> Prepared:
@@ -440,8 +476,9 @@ class LAMP_OT_add_bvh_folder(_BackendOperator, bpy.types.Operator):
 
             return client.index_bvh_folder(library, folder, progress=progress, cancelled=lambda: job.cancelled)
 
-        return Prepared("Indexing BVH folder", work, lambda context, state: _index_report(library, folder, state),
-                        with_job=True)
+        return Prepared(
+            "Indexing BVH folder", work, lambda context, state: _index_report(library, folder, state), with_job=True
+        )
 
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
@@ -463,22 +500,25 @@ class LAMP_OT_add_bvh_folder(_BackendOperator, bpy.types.Operator):
         return self._run_modal(context, prepared)
 
 
-def _inpaint_apply(obj_name: str, action_name: str, prompt: str, plan, joints, kind: str, seed: int,
-                   foot_lock: bool):
+def _inpaint_apply(obj_name: str, action_name: str, prompt: str, plan, joints, kind: str, seed: int, foot_lock: bool):
     def apply(context, response):
         (_, answer), *_ = motions.sample_joints(response)
         edited = motion_edit.splice(joints, plan, answer)
         obj = bpy.data.objects.get(obj_name)
         if obj is None:
             raise rig.RigError(f"the armature '{obj_name}' was deleted meanwhile")
-        _, actions = motions.apply_samples(context, obj, [(seed, edited)], f"{action_name} {kind}",
-                                           {"source_action": action_name, "edit": kind,
-                                            "foot_lock": bool(response.get("foot_lock", foot_lock))},
-                                           # kept without a threshold, so never warned about: the
-                                           # threshold is calibrated on whole generations, and an
-                                           # edit's match also scores the kept frames its prompt
-                                           # does not describe
-                                           matches=motions.sample_matches(response)[:1])
+        _, actions = motions.apply_samples(
+            context,
+            obj,
+            [(seed, edited)],
+            f"{action_name} {kind}",
+            {"source_action": action_name, "edit": kind, "foot_lock": bool(response.get("foot_lock", foot_lock))},
+            # kept without a threshold, so never warned about: the
+            # threshold is calibrated on whole generations, and an
+            # edit's match also scores the kept frames its prompt
+            # does not describe
+            matches=motions.sample_matches(response)[:1],
+        )
         actions[0]["lamp_prompt"] = prompt
         return f"'{actions[0].name}': {len(joints)} -> {len(edited)} frames (scene set to 20 fps)"
 
@@ -510,8 +550,11 @@ class LAMP_OT_continue_action(_BackendOperator, bpy.types.Operator):
         def work(client):
             return client.inpaint(prompt, plan.context, plan.keep, frames=plan.frames, seed=seed, **options)
 
-        return Prepared("Continuing", work, _inpaint_apply(obj.name, action.name, prompt, plan, joints, "continued", seed,
-                                                           options["foot_lock"]))
+        return Prepared(
+            "Continuing",
+            work,
+            _inpaint_apply(obj.name, action.name, prompt, plan, joints, "continued", seed, options["foot_lock"]),
+        )
 
 
 class LAMP_OT_inbetween(_BackendOperator, bpy.types.Operator):
@@ -529,16 +572,20 @@ class LAMP_OT_inbetween(_BackendOperator, bpy.types.Operator):
         joints = rig.read_joints(obj, action)  # at 20 fps: the chosen scene frames are converted to its frames
         start = int(round(action.frame_range[0]))
         per_frame = skeleton_data.FPS / rig.source_fps(action, context.scene)
-        first, last = (int(round((frame - start) * per_frame)) for frame in (settings.inbetween_first,
-                                                                             settings.inbetween_last))
+        first, last = (
+            int(round((frame - start) * per_frame)) for frame in (settings.inbetween_first, settings.inbetween_last)
+        )
         plan = motion_edit.plan_inbetween(joints, first, last)
         seed, options = int(settings.seed), _generation_options(settings)
 
         def work(client):
             return client.inpaint(prompt, plan.context, plan.keep, frames=plan.frames, seed=seed, **options)
 
-        return Prepared("In-betweening", work, _inpaint_apply(obj.name, action.name, prompt, plan, joints, "in-between",
-                                                              seed, options["foot_lock"]))
+        return Prepared(
+            "In-betweening",
+            work,
+            _inpaint_apply(obj.name, action.name, prompt, plan, joints, "in-between", seed, options["foot_lock"]),
+        )
 
 
 class LAMP_OT_cancel(bpy.types.Operator):
@@ -573,8 +620,11 @@ class LAMP_OT_backend_start(bpy.types.Operator):
     def _start_job(context) -> Job:
         process = SESSION.backend(preferences.get_preferences(context))
         # Cancel stops the starting server (on a thread: stopping waits for the process to exit)
-        job = Job(lambda job: process.start(), "Starting the backend",
-                  on_cancel=lambda: threading.Thread(target=process.stop, daemon=True).start()).start()
+        job = Job(
+            lambda job: process.start(),
+            "Starting the backend",
+            on_cancel=lambda: threading.Thread(target=process.stop, daemon=True).start(),
+        ).start()
         SESSION.job = job
         return job
 
@@ -673,7 +723,16 @@ class LAMP_OT_backend_stop(bpy.types.Operator):
 
 
 CLASSES = (
-    LAMP_OT_generate, LAMP_OT_caption, LAMP_OT_search, LAMP_OT_find_similar, LAMP_OT_apply_hit,
-    LAMP_OT_add_to_library, LAMP_OT_add_bvh_folder, LAMP_OT_continue_action, LAMP_OT_inbetween, LAMP_OT_cancel,
-    LAMP_OT_backend_start, LAMP_OT_backend_stop,
+    LAMP_OT_generate,
+    LAMP_OT_caption,
+    LAMP_OT_search,
+    LAMP_OT_find_similar,
+    LAMP_OT_apply_hit,
+    LAMP_OT_add_to_library,
+    LAMP_OT_add_bvh_folder,
+    LAMP_OT_continue_action,
+    LAMP_OT_inbetween,
+    LAMP_OT_cancel,
+    LAMP_OT_backend_start,
+    LAMP_OT_backend_stop,
 )

@@ -123,8 +123,10 @@ class BackendProcess:
             raise BackendError(f"backend Python {python} does not exist: set it in the LaMP preferences")
         checkout = Path(config.checkout).expanduser() if config.checkout else checkout_from_python(python)
         if checkout is None or not (checkout / "backend" / "__init__.py").is_file():
-            raise BackendError(f"no LaMP checkout (a folder with backend/) found for {python}: set the checkout "
-                               "folder in the LaMP preferences")
+            raise BackendError(
+                f"no LaMP checkout (a folder with backend/) found for {python}: set the checkout "
+                "folder in the LaMP preferences"
+            )
         # the server also stops when this process (Blender) exits, even behind a launcher
         argv = [str(python), "-m", "backend", "serve", "--port", str(config.port), "--parent-pid", str(os.getpid())]
         if config.bundle:
@@ -151,9 +153,19 @@ class BackendProcess:
             try:
                 # utf-8 whatever the locale: a progress bar's block character must not kill the reader
                 # threads (the pipes would fill and the server block)
-                process = subprocess.Popen(argv, cwd=checkout, env=env, stdin=subprocess.DEVNULL,
-                                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
-                                           encoding="utf-8", errors="replace", **_below_normal_priority())
+                process = subprocess.Popen(
+                    argv,
+                    cwd=checkout,
+                    env=env,
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                    bufsize=1,
+                    encoding="utf-8",
+                    errors="replace",
+                    **_below_normal_priority(),
+                )
             except OSError as error:
                 raise BackendError(f"cannot start the backend with {argv[0]}: {error}") from None
             _lower_priority(process.pid)
@@ -161,10 +173,10 @@ class BackendProcess:
             self._process_ticket = ticket
             atexit.register(self.stop)
             ready: queue.Queue = queue.Queue()
-            threading.Thread(target=self._read_stdout, args=(process, ready), daemon=True,
-                             name="lamp-backend-stdout").start()
-            threading.Thread(target=self._read_stderr, args=(process,), daemon=True,
-                             name="lamp-backend-stderr").start()
+            threading.Thread(
+                target=self._read_stdout, args=(process, ready), daemon=True, name="lamp-backend-stdout"
+            ).start()
+            threading.Thread(target=self._read_stderr, args=(process,), daemon=True, name="lamp-backend-stderr").start()
             try:
                 announced = self._wait_for_ready_line(process, ready)
                 client = BackendClient(int(announced["port"]), str(announced["token"]))
@@ -290,8 +302,10 @@ class BackendProcess:
                 if process.poll() is not None:
                     self._raise_if_stop_asked()  # it exited because stop() ended it
                     time.sleep(0.1)  # let the readers collect the last lines
-                    raise BackendError(f"the backend exited while starting (exit code {process.returncode}): "
-                                       f"{self.log_tail(1) or 'no output'}") from None
+                    raise BackendError(
+                        f"the backend exited while starting (exit code {process.returncode}): "
+                        f"{self.log_tail(1) or 'no output'}"
+                    ) from None
                 continue
             if isinstance(announced, dict) and "port" in announced and "token" in announced:
                 return announced
@@ -308,8 +322,10 @@ class BackendProcess:
             self._raise_if_stop_asked()
             if process.poll() is not None:
                 self._raise_if_stop_asked()
-                raise BackendError(f"the backend exited while loading its models (exit code {process.returncode}): "
-                                   f"{self.log_tail(1) or 'no output'}")
+                raise BackendError(
+                    f"the backend exited while loading its models (exit code {process.returncode}): "
+                    f"{self.log_tail(1) or 'no output'}"
+                )
             try:
                 health = client.health()
             except BackendUnreachable:

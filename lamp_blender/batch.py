@@ -82,62 +82,100 @@ class GeneratedMotion:
         return self.match is not None and self.match_threshold is not None and self.match < self.match_threshold
 
     def summary(self) -> dict:
-        return {"name": self.action.name, "prompt": self.prompt, "seed": self.seed, "frames": self.frames,
-                "fps": self.fps, "caption": self.caption, "match": self.match, "match_threshold": self.match_threshold,
-                "low_match": self.low_match,
-                **({"segments": self.segments} if self.segments is not None else {}),
-                **({"count_hold": self.count_hold} if self.count_hold is not None else {}),
-                **({"path": self.path} if self.path is not None else {}),
-                "files": {k: str(Path(v).absolute()) for k, v in self.files.items()}}
+        return {
+            "name": self.action.name,
+            "prompt": self.prompt,
+            "seed": self.seed,
+            "frames": self.frames,
+            "fps": self.fps,
+            "caption": self.caption,
+            "match": self.match,
+            "match_threshold": self.match_threshold,
+            "low_match": self.low_match,
+            **({"segments": self.segments} if self.segments is not None else {}),
+            **({"count_hold": self.count_hold} if self.count_hold is not None else {}),
+            **({"path": self.path} if self.path is not None else {}),
+            "files": {k: str(Path(v).absolute()) for k, v in self.files.items()},
+        }
 
 
 def _argv(argv: list[str] | None) -> list[str]:
     """Arguments after Blender's `--` (blender -b --python batch.py -- ...), else all of them."""
     if argv is not None:
         return argv
-    return sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    return sys.argv[sys.argv.index("--") + 1 :] if "--" in sys.argv else sys.argv[1:]
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="blender -b --python lamp_blender/batch.py --  (or: python -m lamp_blender.batch)",
-        description="Generate motion from text with the LaMP backend and save it as actions in a .blend file.")
+        description="Generate motion from text with the LaMP backend and save it as actions in a .blend file.",
+    )
     parser.add_argument("--prompt", action="append", default=[], help="the motion to make (may be repeated)")
     parser.add_argument("--prompts", type=Path, help="a text file with one prompt per line (# starts a comment)")
-    parser.add_argument("--sequence", type=Path,
-                        help="instead of prompts: a text file of one `seconds<TAB>prompt` a line (# starts a "
-                             "comment), made into ONE continuous action of those prompts in order (up to 64 "
-                             "segments, 300 s in all)")
-    parser.add_argument("--path", type=Path,
-                        help="with one --prompt (the locomotion: \"a person walks\"): a text file of one `x y` or "
-                             "`x y z` a line (metres, Blender's frame: Z up; # starts a comment), the polyline the "
-                             "motion follows from its first point: ONE action as long as the path needs")
-    parser.add_argument("--seconds", type=float, help=f"length of each motion, at most {MAX_SECONDS} "
-                                                      "(default: the bundle's length estimate per prompt); longer "
-                                                      "than that estimate, a count or an end in the prompt is held "
-                                                      "(made at the estimate, then its end state)")
+    parser.add_argument(
+        "--sequence",
+        type=Path,
+        help="instead of prompts: a text file of one `seconds<TAB>prompt` a line (# starts a "
+        "comment), made into ONE continuous action of those prompts in order (up to 64 "
+        "segments, 300 s in all)",
+    )
+    parser.add_argument(
+        "--path",
+        type=Path,
+        help='with one --prompt (the locomotion: "a person walks"): a text file of one `x y` or '
+        "`x y z` a line (metres, Blender's frame: Z up; # starts a comment), the polyline the "
+        "motion follows from its first point: ONE action as long as the path needs",
+    )
+    parser.add_argument(
+        "--seconds",
+        type=float,
+        help=f"length of each motion, at most {MAX_SECONDS} "
+        "(default: the bundle's length estimate per prompt); longer "
+        "than that estimate, a count or an end in the prompt is held "
+        "(made at the estimate, then its end state)",
+    )
     parser.add_argument("--samples", type=int, default=1, help=f"motions per prompt (1 to {MAX_SAMPLES}; default 1)")
-    parser.add_argument("--rank", action="store_true",
-                        help="with several samples, the one LaMP matches best to the prompt comes first (and is "
-                             "the armature's action)")
+    parser.add_argument(
+        "--rank",
+        action="store_true",
+        help="with several samples, the one LaMP matches best to the prompt comes first (and is the armature's action)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of each prompt's first sample (default 0)")
-    parser.add_argument("--no-foot-lock", action="store_true",
-                        help="leave the feet as generated (default: planted feet are pinned where they landed; the "
-                             "action's 'lamp_foot_lock' records which)")
+    parser.add_argument(
+        "--no-foot-lock",
+        action="store_true",
+        help="leave the feet as generated (default: planted feet are pinned where they landed; the "
+        "action's 'lamp_foot_lock' records which)",
+    )
     parser.add_argument("--bundle", type=Path, help="model bundle folder (default: the backend's models/default)")
     parser.add_argument("--out", type=Path, required=True, help="the .blend file to write")
-    parser.add_argument("--bvh", type=Path, help="also write BVH: a file (one action) or a folder (one file per action)")
-    parser.add_argument("--fbx", type=Path, help="also write FBX: a file (one action) or a folder (one file per action)")
-    parser.add_argument("--joints", type=Path, help="also write the generated joints as .npy (float32 (T, 22, 3), "
-                                                    "Y-up metres, before retargeting): a file (one action) or a folder")
-    parser.add_argument("--caption", action="store_true",
-                        help="ask the backend to caption each generated motion (stored as the action's 'lamp_caption'; "
-                             "none where the bundle has no captioning stage)")
-    parser.add_argument("--summary", type=Path,
-                        help="also write a JSON summary: {prompt, seed, frames, fps, caption, match, "
-                             "match_threshold, low_match, files} of the first action, the same for each under "
-                             "'actions', and 'warnings' for the actions whose LaMP match is below the bundle's "
-                             "calibrated threshold (the model may not know the motion)")
+    parser.add_argument(
+        "--bvh", type=Path, help="also write BVH: a file (one action) or a folder (one file per action)"
+    )
+    parser.add_argument(
+        "--fbx", type=Path, help="also write FBX: a file (one action) or a folder (one file per action)"
+    )
+    parser.add_argument(
+        "--joints",
+        type=Path,
+        help="also write the generated joints as .npy (float32 (T, 22, 3), "
+        "Y-up metres, before retargeting): a file (one action) or a folder",
+    )
+    parser.add_argument(
+        "--caption",
+        action="store_true",
+        help="ask the backend to caption each generated motion (stored as the action's 'lamp_caption'; "
+        "none where the bundle has no captioning stage)",
+    )
+    parser.add_argument(
+        "--summary",
+        type=Path,
+        help="also write a JSON summary: {prompt, seed, frames, fps, caption, match, "
+        "match_threshold, low_match, files} of the first action, the same for each under "
+        "'actions', and 'warnings' for the actions whose LaMP match is below the bundle's "
+        "calibrated threshold (the model may not know the motion)",
+    )
     return parser
 
 
@@ -164,12 +202,19 @@ def read_sequence(args):
     or the option that does not go with it."""
     if args.sequence is None:
         return None
-    for option, given in (("--prompt", bool(args.prompt)), ("--prompts", args.prompts is not None),
-                          ("--seconds", args.seconds is not None), ("--samples", args.samples != 1),
-                          ("--rank", args.rank), ("--caption", args.caption)):
+    for option, given in (
+        ("--prompt", bool(args.prompt)),
+        ("--prompts", args.prompts is not None),
+        ("--seconds", args.seconds is not None),
+        ("--samples", args.samples != 1),
+        ("--rank", args.rank),
+        ("--caption", args.caption),
+    ):
         if given:
-            raise UsageError(f"{option} does not go with --sequence: the file gives the prompts and their seconds, "
-                             "and a sequence is one motion (longer than a caption describes)")
+            raise UsageError(
+                f"{option} does not go with --sequence: the file gives the prompts and their seconds, "
+                "and a sequence is one motion (longer than a caption describes)"
+            )
     try:
         text = args.sequence.read_text(encoding="utf-8")
     except OSError as error:
@@ -194,19 +239,41 @@ def generate_sequence_action(bpy, process, obj, segments, args) -> GeneratedMoti
             _say(f"[sequence] {done} of {total} segment(s) made")
 
     _say(f"[sequence] generating {total} segment(s), {sum(s.seconds for s in segments):g} s")
-    answer = process.call(lambda client: client.sequence([(s.prompt, s.seconds) for s in segments], seed=args.seed,
-                                                         foot_lock=not args.no_foot_lock, progress=progress))
+    answer = process.call(
+        lambda client: client.sequence(
+            [(s.prompt, s.seconds) for s in segments],
+            seed=args.seed,
+            foot_lock=not args.no_foot_lock,
+            progress=progress,
+        )
+    )
     if answer is None:
         raise BatchError("the backend's sequence was cancelled")
-    settings = {"guidance": answer.get("guidance"), "iterations": answer.get("iterations"),
-                "foot_lock": bool(answer.get("foot_lock", not args.no_foot_lock)), "sequence_source": "file"}
+    settings = {
+        "guidance": answer.get("guidance"),
+        "iterations": answer.get("iterations"),
+        "foot_lock": bool(answer.get("foot_lock", not args.no_foot_lock)),
+        "sequence_source": "file",
+    }
     _, action = sequence_motion.apply_sequence(bpy.context, obj, answer, 1, settings, keep_scene_range=False)
     seed, joints, spans = sequence_motion.answer_motion(answer)
     _say(f"[sequence] '{action.name}': {len(joints)} frames")
-    return GeneratedMotion(action, str(action["lamp_prompt"]), seed, float(answer.get("fps") or 20.0), joints,
-                           segments=[{"prompt": span["text"], "seconds": span["seconds"],
-                                      "start_frame": 1 + int(span["start"]),
-                                      "frames": int(span["end"]) - int(span["start"])} for span in spans])
+    return GeneratedMotion(
+        action,
+        str(action["lamp_prompt"]),
+        seed,
+        float(answer.get("fps") or 20.0),
+        joints,
+        segments=[
+            {
+                "prompt": span["text"],
+                "seconds": span["seconds"],
+                "start_frame": 1 + int(span["start"]),
+                "frames": int(span["end"]) - int(span["start"]),
+            }
+            for span in spans
+        ],
+    )
 
 
 def read_path(args):
@@ -214,12 +281,19 @@ def read_path(args):
     naming the line or the option that does not go with it."""
     if args.path is None:
         return None
-    for option, given in (("--sequence", args.sequence is not None), ("--prompts", args.prompts is not None),
-                          ("--seconds", args.seconds is not None), ("--samples", args.samples != 1),
-                          ("--rank", args.rank), ("--caption", args.caption)):
+    for option, given in (
+        ("--sequence", args.sequence is not None),
+        ("--prompts", args.prompts is not None),
+        ("--seconds", args.seconds is not None),
+        ("--samples", args.samples != 1),
+        ("--rank", args.rank),
+        ("--caption", args.caption),
+    ):
         if given:
-            raise UsageError(f"{option} does not go with --path: the path's length and the prompt's speed give the "
-                             "motion's length, and a path is one motion (longer than a caption describes)")
+            raise UsageError(
+                f"{option} does not go with --path: the path's length and the prompt's speed give the "
+                "motion's length, and a path is one motion (longer than a caption describes)"
+            )
     if len(args.prompt) != 1 or not args.prompt[0].strip():
         raise UsageError('--path needs exactly one --prompt: the locomotion ("a person walks")')
     try:
@@ -251,20 +325,38 @@ def generate_path_action(bpy, process, obj, prompt: str, points, args) -> Genera
             _say(f"[path] {done} of {int(state.get('total') or 1)} step(s) made (the speed probe, then each segment)")
 
     _say(f"[path] '{prompt}' along {args.path} ({path_motion.ground_length(points):.2f} m, {len(sent)} points sent)")
-    answer = process.call(lambda client: client.follow_path(prompt, sent, seed=args.seed,
-                                                            foot_lock=not args.no_foot_lock, progress=progress))
+    answer = process.call(
+        lambda client: client.follow_path(
+            prompt, sent, seed=args.seed, foot_lock=not args.no_foot_lock, progress=progress
+        )
+    )
     if answer is None:
         raise BatchError("the backend's path was cancelled")
-    settings = {"guidance": answer.get("guidance"), "iterations": answer.get("iterations"),
-                "foot_lock": bool(answer.get("foot_lock", not args.no_foot_lock))}
+    settings = {
+        "guidance": answer.get("guidance"),
+        "iterations": answer.get("iterations"),
+        "foot_lock": bool(answer.get("foot_lock", not args.no_foot_lock)),
+    }
     action = path_motion.apply_path(bpy.context, obj, answer, prompt, str(args.path.name), settings)
     ((seed, joints),) = _module("motions").sample_joints(answer)
-    _say(f"[path] '{action.name}': {len(joints)} frames, {answer['path_length']:.2f} m at {answer['speed']:.2f} m/s"
-         + ("" if answer.get("reached_end", True) else "; the motion ends before the path does"))
-    return GeneratedMotion(action, prompt, seed, float(answer.get("fps") or 20.0), joints,
-                           path={"file": str(args.path.absolute()), "path_length": float(answer["path_length"]),
-                                 "speed": float(answer["speed"]), "seconds": float(answer["seconds"]),
-                                 "reached_end": bool(answer.get("reached_end", True))})
+    _say(
+        f"[path] '{action.name}': {len(joints)} frames, {answer['path_length']:.2f} m at {answer['speed']:.2f} m/s"
+        + ("" if answer.get("reached_end", True) else "; the motion ends before the path does")
+    )
+    return GeneratedMotion(
+        action,
+        prompt,
+        seed,
+        float(answer.get("fps") or 20.0),
+        joints,
+        path={
+            "file": str(args.path.absolute()),
+            "path_length": float(answer["path_length"]),
+            "speed": float(answer["speed"]),
+            "seconds": float(answer["seconds"]),
+            "reached_end": bool(answer.get("reached_end", True)),
+        },
+    )
 
 
 def check_arguments(args) -> None:
@@ -282,8 +374,13 @@ def check_arguments(args) -> None:
         raise UsageError(f"--summary must name a .json file; got {args.summary}")
     if args.joints is not None and not args.joints.is_dir() and args.joints.suffix not in ("", ".npy"):
         raise UsageError(f"--joints must name a .npy file or a folder; got {args.joints}")
-    for flag, path in (("--out", args.out), ("--bvh", args.bvh), ("--fbx", args.fbx), ("--joints", args.joints),
-                       ("--summary", args.summary)):
+    for flag, path in (
+        ("--out", args.out),
+        ("--bvh", args.bvh),
+        ("--fbx", args.fbx),
+        ("--joints", args.joints),
+        ("--summary", args.summary),
+    ):
         if path is not None:
             _check_creatable(flag, path, path if path.is_dir() or not path.suffix else path.parent)
 
@@ -300,9 +397,11 @@ def _check_creatable(flag: str, path: Path, folder: Path) -> None:
         raise UsageError(f"{flag} {path}: cannot write in {existing} (permission denied)")
 
 
-NUMPY_MISSING = ("numpy is missing from this Python ({python}): Debian's and Ubuntu's Blender use the system's, "
-                 "so install the package python3-numpy (sudo apt-get install python3-numpy); in a virtual "
-                 "environment: pip install numpy")
+NUMPY_MISSING = (
+    "numpy is missing from this Python ({python}): Debian's and Ubuntu's Blender use the system's, "
+    "so install the package python3-numpy (sudo apt-get install python3-numpy); in a virtual "
+    "environment: pip install numpy"
+)
 
 
 def require_numpy() -> None:
@@ -387,7 +486,11 @@ def _output_naming(temp: Path, path: Path):
             os.close(saved)
             caught.seek(0)
             text = caught.read().decode("utf-8", errors="replace")
-            for old, new in ((str(temp), str(path)), (str(temp.absolute()), str(path.absolute())), (temp.name, path.name)):
+            for old, new in (
+                (str(temp), str(path)),
+                (str(temp.absolute()), str(path.absolute())),
+                (temp.name, path.name),
+            ):
                 text = text.replace(old, new)
             for line in text.splitlines():
                 if line.strip():
@@ -428,12 +531,25 @@ def export_actions(bpy, obj, generated: list[GeneratedMotion], bvh: Path | None,
                 other.select_set(other == obj)
             bpy.context.view_layer.objects.active = obj
             if flag == "bvh":
-                _atomic_export(path, lambda p: bpy.ops.export_anim.bvh(
-                    filepath=p, frame_start=first, frame_end=last, rotate_mode="NATIVE", root_transform_only=True))
+                _atomic_export(
+                    path,
+                    lambda p: bpy.ops.export_anim.bvh(
+                        filepath=p, frame_start=first, frame_end=last, rotate_mode="NATIVE", root_transform_only=True
+                    ),
+                )
             else:
-                _atomic_export(path, lambda p: bpy.ops.export_scene.fbx(
-                    filepath=p, use_selection=True, object_types={"ARMATURE"}, add_leaf_bones=False,
-                    bake_anim=True, bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False))
+                _atomic_export(
+                    path,
+                    lambda p: bpy.ops.export_scene.fbx(
+                        filepath=p,
+                        use_selection=True,
+                        object_types={"ARMATURE"},
+                        add_leaf_bones=False,
+                        bake_anim=True,
+                        bake_anim_use_all_actions=False,
+                        bake_anim_use_nla_strips=False,
+                    ),
+                )
             motion.files[flag] = path
             _say(f"wrote {path}")
     action_compat.assign(obj, generated[0].action)
@@ -481,8 +597,12 @@ def summary(generated: list[GeneratedMotion], blend: Path) -> dict:
 
 def match_warnings(generated: list[GeneratedMotion]) -> list[str]:
     """One line per motion whose LaMP match is below the bundle's calibrated threshold."""
-    return [f"'{m.action.name}': LaMP's match {m.match:.3f} is below the bundle's calibrated {m.match_threshold:.3f}: "
-            f"{_module('motions').UNKNOWN_WARNING}" for m in generated if m.low_match]
+    return [
+        f"'{m.action.name}': LaMP's match {m.match:.3f} is below the bundle's calibrated {m.match_threshold:.3f}: "
+        f"{_module('motions').UNKNOWN_WARNING}"
+        for m in generated
+        if m.low_match
+    ]
 
 
 def write_summary(path: Path, content: dict) -> None:
@@ -509,10 +629,13 @@ def run(args) -> int:
     config = session.default_config()
     python = os.environ.get("LAMP_BACKEND_PYTHON") or config.python
     if not python:
-        raise BatchError(f"no backend interpreter: {session.PACKAGE_ROOT.parent}/.venv/bin/python is missing "
-                         "(run ./run_tests or scripts/setup_env.sh once) or set LAMP_BACKEND_PYTHON")
-    config = backend_process.BackendConfig(python=python, bundle=str(args.bundle.absolute()) if args.bundle else "",
-                                           library_root=config.library_root)
+        raise BatchError(
+            f"no backend interpreter: {session.PACKAGE_ROOT.parent}/.venv/bin/python is missing "
+            "(run ./run_tests or scripts/setup_env.sh once) or set LAMP_BACKEND_PYTHON"
+        )
+    config = backend_process.BackendConfig(
+        python=python, bundle=str(args.bundle.absolute()) if args.bundle else "", library_root=config.library_root
+    )
     process = backend_process.BackendProcess(config, restarts=0)
     _say("starting the backend")
     # the backend loads its models while Blender's side imports: both take seconds
@@ -530,22 +653,37 @@ def run(args) -> int:
         generated: list[GeneratedMotion] = []
         for number, prompt in enumerate(prompts, 1):
             _say(f"[{number}/{len(prompts)}] generating {args.samples} x '{prompt}'")
-            answer = process.call(lambda client: client.generate(
-                prompt, seconds=args.seconds, seed=args.seed, samples=args.samples, rank=args.rank,
-                foot_lock=not args.no_foot_lock))
+            answer = process.call(
+                lambda client: client.generate(
+                    prompt,
+                    seconds=args.seconds,
+                    seed=args.seed,
+                    samples=args.samples,
+                    rank=args.rank,
+                    foot_lock=not args.no_foot_lock,
+                )
+            )
             samples = motions.sample_joints(answer)
             hold = motions.count_hold(answer)
-            settings = {"seconds": args.seconds, "guidance": answer.get("guidance"),
-                        "iterations": answer.get("iterations"), "samples": args.samples,
-                        "foot_lock": bool(answer.get("foot_lock", not args.no_foot_lock)),
-                        **motions.count_hold_settings(hold)}
+            settings = {
+                "seconds": args.seconds,
+                "guidance": answer.get("guidance"),
+                "iterations": answer.get("iterations"),
+                "samples": args.samples,
+                "foot_lock": bool(answer.get("foot_lock", not args.no_foot_lock)),
+                **motions.count_hold_settings(hold),
+            }
             matches, threshold = motions.sample_matches(answer), motions.match_threshold(answer)
-            _, made = motions.apply_samples(bpy.context, obj, samples, prompt, settings, matches=matches,
-                                            threshold=threshold)
+            _, made = motions.apply_samples(
+                bpy.context, obj, samples, prompt, settings, matches=matches, threshold=threshold
+            )
             fps = float(answer.get("fps") or _module("skeleton_data").FPS)
-            generated += [GeneratedMotion(action, prompt, seed, fps, joints, match=match, match_threshold=threshold,
-                                          count_hold=hold)
-                          for action, (seed, joints), match in zip(made, samples, matches)]
+            generated += [
+                GeneratedMotion(
+                    action, prompt, seed, fps, joints, match=match, match_threshold=threshold, count_hold=hold
+                )
+                for action, (seed, joints), match in zip(made, samples, matches)
+            ]
             _say(f"[{number}/{len(prompts)}] {motions.describe_actions(made)}: {len(samples[0][1])} frames")
             if hold is not None and hold["held"]:
                 _say(f"[{number}/{len(prompts)}] count held: {hold['reason']}")
@@ -566,8 +704,10 @@ def run(args) -> int:
         rig.set_scene_rate(bpy.context.scene, generated[0].frames)
         low = match_warnings(generated)
         if low:
-            _say(f"warning: {len(low)} of {len(generated)} action(s) below the bundle's match threshold: "
-                 f"{_module('motions').UNKNOWN_WARNING} ({', '.join(repr(m.action.name) for m in generated if m.low_match)})")
+            _say(
+                f"warning: {len(low)} of {len(generated)} action(s) below the bundle's match threshold: "
+                f"{_module('motions').UNKNOWN_WARNING} ({', '.join(repr(m.action.name) for m in generated if m.low_match)})"
+            )
         save_blend(bpy, args.out)
         _say(f"wrote {args.out} ({len(generated)} action(s), scene at 20 fps) in {time.monotonic() - started:.1f} s")
         if args.summary is not None:

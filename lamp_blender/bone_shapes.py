@@ -38,8 +38,9 @@ def stick_ends(heads: np.ndarray, parents: tuple[int, ...] | list[int], joint: i
     return (direction / length * END_STICK_M)[None]
 
 
-def stick_shape(heads: np.ndarray, parents: tuple[int, ...] | list[int], joint: int,
-                rest_rotation: np.ndarray | None = None) -> tuple[np.ndarray, list[tuple[int, int]]]:
+def stick_shape(
+    heads: np.ndarray, parents: tuple[int, ...] | list[int], joint: int, rest_rotation: np.ndarray | None = None
+) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """(vertices (V, 3), edges) of `joint`'s custom shape in its bone's space: vertex 0 the head, then
     the stick ends, then the joint marker. rest_rotation: (3, 3) the bone's armature-space rest
     rotation (Bone.matrix_local's upper 3x3; default the identity)."""

@@ -76,7 +76,9 @@ def _run_tool(tool: Path, *arguments: str) -> str:
     result = subprocess.run([sys.executable, str(tool), *arguments], capture_output=True, text=True)
     output = (result.stdout + result.stderr).strip()
     if result.returncode != 0:
-        raise BuildError(f"blender_ext {arguments[0]} failed: {output.splitlines()[-1] if output else result.returncode}")
+        raise BuildError(
+            f"blender_ext {arguments[0]} failed: {output.splitlines()[-1] if output else result.returncode}"
+        )
     return output
 
 

@@ -92,7 +92,9 @@ class BackendClient:
             if isinstance(reason, ConnectionRefusedError):
                 raise BackendUnreachable(NOT_RUNNING) from None
             if isinstance(reason, (socket.timeout, TimeoutError)):
-                raise BackendError(f"the backend did not answer {path} within {timeout or self.timeout:.0f} s") from None
+                raise BackendError(
+                    f"the backend did not answer {path} within {timeout or self.timeout:.0f} s"
+                ) from None
             raise BackendUnreachable(f"cannot reach the backend ({reason}): {NOT_RUNNING}") from None
         except (ConnectionError, OSError, urllib.error.ContentTooShortError) as error:
             # http.client.RemoteDisconnected is a ConnectionResetError: the process went away mid-request
@@ -106,26 +108,62 @@ class BackendClient:
     def health(self) -> dict:
         return self.request("GET", "/health", timeout=HEALTH_TIMEOUT_S)
 
-    def generate(self, text: str, seconds: float | None = None, frames: int | None = None, seed: int = 0,
-                 guidance: float | None = None, iterations: int | None = None, samples: int = 1,
-                 rank: bool = False, foot_lock: bool = True) -> dict:
+    def generate(
+        self,
+        text: str,
+        seconds: float | None = None,
+        frames: int | None = None,
+        seed: int = 0,
+        guidance: float | None = None,
+        iterations: int | None = None,
+        samples: int = 1,
+        rank: bool = False,
+        foot_lock: bool = True,
+    ) -> dict:
         """Every sample has its "match" (LaMP's match to the text) and the answer the bundle's calibrated
         "match_threshold" (None: uncalibrated); `rank`: the samples come best first by the match.
         `foot_lock`: the backend pins planted feet (its default); False leaves them as generated."""
-        body = _without_none(text=text, seconds=seconds, frames=frames, seed=seed, guidance=guidance,
-                             iterations=iterations, samples=samples, rank=True if rank else None,
-                             foot_lock=bool(foot_lock), joints_format="base64")
+        body = _without_none(
+            text=text,
+            seconds=seconds,
+            frames=frames,
+            seed=seed,
+            guidance=guidance,
+            iterations=iterations,
+            samples=samples,
+            rank=True if rank else None,
+            foot_lock=bool(foot_lock),
+            joints_format="base64",
+        )
         return decode_generation("/generate", self.request("POST", "/generate", body))
 
-    def inpaint(self, text: str, joints, keep: list[tuple[int, int]], frames: int | None = None, seed: int = 0,
-                guidance: float | None = None, iterations: int | None = None, samples: int = 1,
-                foot_lock: bool = True) -> dict:
+    def inpaint(
+        self,
+        text: str,
+        joints,
+        keep: list[tuple[int, int]],
+        frames: int | None = None,
+        seed: int = 0,
+        guidance: float | None = None,
+        iterations: int | None = None,
+        samples: int = 1,
+        foot_lock: bool = True,
+    ) -> dict:
         """Regenerate the frames of `joints` (T, 22, 3) outside the [start, end) ranges `keep`;
         `frames` (when longer than the input) extends the motion for a continuation; `foot_lock` as in
         `generate` (the kept frames are never locked)."""
-        body = _without_none(text=text, joints=_as_list(joints), keep=[list(r) for r in keep], frames=frames,
-                             seed=seed, guidance=guidance, iterations=iterations, samples=samples,
-                             foot_lock=bool(foot_lock), joints_format="base64")
+        body = _without_none(
+            text=text,
+            joints=_as_list(joints),
+            keep=[list(r) for r in keep],
+            frames=frames,
+            seed=seed,
+            guidance=guidance,
+            iterations=iterations,
+            samples=samples,
+            foot_lock=bool(foot_lock),
+            joints_format="base64",
+        )
         return decode_generation("/inpaint", self.request("POST", "/inpaint", body))
 
     def caption(self, joints) -> dict:
@@ -160,7 +198,7 @@ class BackendClient:
         whose answer was lost is simply sent again: the backend accepts motions it holds identically."""
         answer: dict = {}
         for start in range(0, len(motions), ADD_BATCH):
-            body = {"motions": [{**m, "joints": _as_list(m["joints"])} for m in motions[start:start + ADD_BATCH]]}
+            body = {"motions": [{**m, "joints": _as_list(m["joints"])} for m in motions[start : start + ADD_BATCH]]}
             answer = self._retried("POST", f"/libraries/{library}/motions", body)
         return answer
 
@@ -179,8 +217,9 @@ class BackendClient:
     def cancel_bvh_folder(self, library: str) -> dict:
         return self.request("DELETE", f"/libraries/{library}/bvh")
 
-    def index_bvh_folder(self, library: str, folder: str, progress=None, cancelled=None, replace: bool = False,
-                         poll_s: float = POLL_S) -> dict:
+    def index_bvh_folder(
+        self, library: str, folder: str, progress=None, cancelled=None, replace: bool = False, poll_s: float = POLL_S
+    ) -> dict:
         """Index a folder of BVH files into `library` and wait for it: `progress(state)` after each
         poll; when `cancelled()` turns true the backend's indexing is cancelled (nothing is written)
         and its last state returned. BackendError with the backend's reason when it fails (a file
@@ -199,13 +238,24 @@ class BackendClient:
             raise BackendError(f"indexing {folder} failed: {state.get('error') or 'no details'}")
         return state
 
-    def start_sequence(self, segments, seed: int = 0, guidance: float | None = None, iterations: int | None = None,
-                       foot_lock: bool = True) -> dict:
+    def start_sequence(
+        self,
+        segments,
+        seed: int = 0,
+        guidance: float | None = None,
+        iterations: int | None = None,
+        foot_lock: bool = True,
+    ) -> dict:
         """Start making one motion of `segments` [(prompt, seconds), ...] in the backend: the job's state
         {id, status, done, total}."""
-        body = _without_none(segments=[{"text": str(text), "seconds": float(seconds)} for text, seconds in segments],
-                             seed=seed, guidance=guidance, iterations=iterations, foot_lock=bool(foot_lock),
-                             joints_format="base64")
+        body = _without_none(
+            segments=[{"text": str(text), "seconds": float(seconds)} for text, seconds in segments],
+            seed=seed,
+            guidance=guidance,
+            iterations=iterations,
+            foot_lock=bool(foot_lock),
+            joints_format="base64",
+        )
         return self.request("POST", "/sequence/jobs", body)
 
     def sequence_state(self, job_id: str) -> dict:
@@ -215,16 +265,24 @@ class BackendClient:
     def cancel_sequence(self, job_id: str) -> dict:
         return self.request("DELETE", f"/sequence/jobs/{job_id}")
 
-    def sequence(self, segments, seed: int = 0, guidance: float | None = None, iterations: int | None = None,
-                 foot_lock: bool = True, progress=None, cancelled=None, poll_s: float = POLL_S) -> dict | None:
+    def sequence(
+        self,
+        segments,
+        seed: int = 0,
+        guidance: float | None = None,
+        iterations: int | None = None,
+        foot_lock: bool = True,
+        progress=None,
+        cancelled=None,
+        poll_s: float = POLL_S,
+    ) -> dict | None:
         """One continuous motion of `segments` [(prompt, seconds), ...] (the backend's POST /v1/sequence
         answer, decoded as `generate`'s: {fps, frames, segments: [{text, seconds, start, end}],
         samples: [{seed, joints}]}), waited for: `progress(state)` after each poll ({done, total}
         segments); when `cancelled()` turns true the backend's job is cancelled (it keeps nothing)
         and None returned, as it is when the backend's job was cancelled otherwise. BackendError with
         the backend's reason when it fails."""
-        state = self.start_sequence(segments, seed=seed, guidance=guidance, iterations=iterations,
-                                    foot_lock=foot_lock)
+        state = self.start_sequence(segments, seed=seed, guidance=guidance, iterations=iterations, foot_lock=foot_lock)
         while state.get("status") == "running":
             if cancelled is not None and cancelled():
                 self.cancel_sequence(state["id"])
@@ -241,13 +299,26 @@ class BackendClient:
             return None
         return decode_generation("/sequence/jobs", state.get("result"))
 
-    def start_path(self, text: str, points, seed: int = 0, guidance: float | None = None,
-                   iterations: int | None = None, foot_lock: bool = True) -> dict:
+    def start_path(
+        self,
+        text: str,
+        points,
+        seed: int = 0,
+        guidance: float | None = None,
+        iterations: int | None = None,
+        foot_lock: bool = True,
+    ) -> dict:
         """Start making locomotion for `text` along `points` [(x, z) | (x, y, z), ...] (Y up, metres: the
         backend's frame) in the backend: the job's state {id, status, done, total}."""
-        body = _without_none(text=text, points=[[float(v) for v in point] for point in _as_list(points)], seed=seed,
-                             guidance=guidance, iterations=iterations, foot_lock=bool(foot_lock),
-                             joints_format="base64")
+        body = _without_none(
+            text=text,
+            points=[[float(v) for v in point] for point in _as_list(points)],
+            seed=seed,
+            guidance=guidance,
+            iterations=iterations,
+            foot_lock=bool(foot_lock),
+            joints_format="base64",
+        )
         return self.request("POST", "/path/jobs", body)
 
     def path_state(self, job_id: str) -> dict:
@@ -257,17 +328,25 @@ class BackendClient:
     def cancel_path(self, job_id: str) -> dict:
         return self.request("DELETE", f"/path/jobs/{job_id}")
 
-    def follow_path(self, text: str, points, seed: int = 0, guidance: float | None = None,
-                    iterations: int | None = None, foot_lock: bool = True, progress=None, cancelled=None,
-                    poll_s: float = POLL_S) -> dict | None:
+    def follow_path(
+        self,
+        text: str,
+        points,
+        seed: int = 0,
+        guidance: float | None = None,
+        iterations: int | None = None,
+        foot_lock: bool = True,
+        progress=None,
+        cancelled=None,
+        poll_s: float = POLL_S,
+    ) -> dict | None:
         """Locomotion for `text` along `points` (the backend's POST /v1/path answer, decoded as
         `generate`'s: {fps, frames, path_length, speed, seconds, reached_end, samples: [{seed, joints}]}),
         waited for: `progress(state)` after each poll ({done, total} steps: the speed probe, then each
         segment); when `cancelled()` turns true the backend's job is cancelled (it keeps nothing) and
         None returned, as it is when the job was cancelled otherwise. BackendError with the backend's
         reason when it fails (a prompt that does not travel, a path too long for 300 s of motion)."""
-        state = self.start_path(text, points, seed=seed, guidance=guidance, iterations=iterations,
-                                foot_lock=foot_lock)
+        state = self.start_path(text, points, seed=seed, guidance=guidance, iterations=iterations, foot_lock=foot_lock)
         while state.get("status") == "running":
             if cancelled is not None and cancelled():
                 self.cancel_path(state["id"])
@@ -323,8 +402,11 @@ def decode_joints(data: str, shape):
 
 
 def _check_base64_joints(data: str, shape) -> tuple[bytes, tuple[int, int, int]]:
-    if not (isinstance(shape, (list, tuple)) and len(shape) == 3
-            and all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in shape)):
+    if not (
+        isinstance(shape, (list, tuple))
+        and len(shape) == 3
+        and all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in shape)
+    ):
         raise ValueError(f"shape must be three positive integers [T, J, 3]; got {shape!r}")
     if shape[2] != 3:
         raise ValueError(f"joints must be 3-D points; got shape {list(shape)}")
@@ -347,8 +429,9 @@ def _joints_with_stdlib(raw: bytes, shape: tuple[int, int, int]) -> list:
     frames, joints, _ = shape
     values = struct.unpack(f"<{len(raw) // 4}f", raw)  # "<": little-endian whatever the machine is
     per_frame = joints * 3
-    return [[list(values[f * per_frame + j * 3: f * per_frame + j * 3 + 3]) for j in range(joints)]
-            for f in range(frames)]
+    return [
+        [list(values[f * per_frame + j * 3 : f * per_frame + j * 3 + 3]) for j in range(joints)] for f in range(frames)
+    ]
 
 
 def _without_none(**fields) -> dict:

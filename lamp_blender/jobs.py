@@ -29,8 +29,7 @@ class Job:
     """work(job) -> result, on a daemon thread. work may call job.set_progress and check
     job.cancelled between its steps."""
 
-    def __init__(self, work: Callable[["Job"], Any], label: str = "LaMP",
-                 on_cancel: Callable[[], None] | None = None):
+    def __init__(self, work: Callable[["Job"], Any], label: str = "LaMP", on_cancel: Callable[[], None] | None = None):
         self.label = label
         self._work = work
         self._on_cancel = on_cancel  # for work that can be cut short (a starting server), not a request

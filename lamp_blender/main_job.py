@@ -40,7 +40,7 @@ class MainJobError(Exception):
 
 
 def slug(prompt: str) -> str:
-    """"a person walks forward, then waves" -> "a_person_walks_forward_then_waves" (ASCII letters and
+    """ "a person walks forward, then waves" -> "a_person_walks_forward_then_waves" (ASCII letters and
     digits, at most MAX_SLUG_CHARS, cut at a word; "motion" when nothing is left)."""
     words = re.findall(r"[a-z0-9]+", prompt.lower())
     text = ""
@@ -54,9 +54,11 @@ def slug(prompt: str) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="./lamp", description="Text to motion: a .blend with an animated SMPL-style armature, a BVH and a "
-                                   "captioned preview, from the default model bundle.")
-    parser.add_argument("prompt", nargs="*", help=f"the motion to make (default: \"{DEFAULT_PROMPT}\")")
+        prog="./lamp",
+        description="Text to motion: a .blend with an animated SMPL-style armature, a BVH and a "
+        "captioned preview, from the default model bundle.",
+    )
+    parser.add_argument("prompt", nargs="*", help=f'the motion to make (default: "{DEFAULT_PROMPT}")')
     parser.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     parser.add_argument("--seconds", type=float, help="length in seconds (default: the bundle's estimate)")
     parser.add_argument("--bundle", type=Path, help="model bundle (default: $LAMP_BUNDLE, else models/default)")
@@ -65,25 +67,50 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def output_paths(folder: Path, name: str) -> dict[str, Path]:
-    return {kind: folder / f"{name}{suffix}" for kind, suffix in
-            (("blend", ".blend"), ("bvh", ".bvh"), ("joints", ".npy"), ("preview", ".png"), ("summary", ".json"))}
+    return {
+        kind: folder / f"{name}{suffix}"
+        for kind, suffix in (
+            ("blend", ".blend"),
+            ("bvh", ".bvh"),
+            ("joints", ".npy"),
+            ("preview", ".png"),
+            ("summary", ".json"),
+        )
+    }
 
 
 def resolve_bundle(given: Path | None) -> Path:
     bundle = given or Path(os.environ.get("LAMP_BUNDLE") or CHECKOUT / "models" / "default")
     if not (bundle / "manifest.json").is_file():
         where = "--bundle" if given else ("$LAMP_BUNDLE" if os.environ.get("LAMP_BUNDLE") else "the default bundle")
-        raise MainJobError(f"{where} {bundle}: no model bundle there (manifest.json missing); make one with "
-                           "`python -m training pipeline --data DIR --out models/default` or point LAMP_BUNDLE "
-                           "at one", code=2)
+        raise MainJobError(
+            f"{where} {bundle}: no model bundle there (manifest.json missing); make one with "
+            "`python -m training pipeline --data DIR --out models/default` or point LAMP_BUNDLE "
+            "at one",
+            code=2,
+        )
     return bundle
 
 
 def generate(prompt: str, args, bundle: Path, paths: dict[str, Path]) -> dict:
     """The batch run (blend, BVH, joints, caption, summary) -> its summary."""
-    argv = ["--prompt", prompt, "--seed", str(args.seed), "--bundle", str(bundle), "--out", str(paths["blend"]),
-            "--bvh", str(paths["bvh"]), "--joints", str(paths["joints"]), "--caption",
-            "--summary", str(paths["summary"])]
+    argv = [
+        "--prompt",
+        prompt,
+        "--seed",
+        str(args.seed),
+        "--bundle",
+        str(bundle),
+        "--out",
+        str(paths["blend"]),
+        "--bvh",
+        str(paths["bvh"]),
+        "--joints",
+        str(paths["joints"]),
+        "--caption",
+        "--summary",
+        str(paths["summary"]),
+    ]
     if args.seconds is not None:
         argv += ["--seconds", str(args.seconds)]
     code = batch.main(argv)

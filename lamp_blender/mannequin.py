@@ -56,10 +56,18 @@ def body_parts(heads: np.ndarray) -> list[Part]:
         start_radii = (start_radii[0] * s, start_radii[1] * s)
         end_radii = (end_radii[0] * s, end_radii[1] * s)
         start, end = np.asarray(start, dtype=np.float64), np.asarray(end, dtype=np.float64)
-        parts.append(Part(j[joint], start, end, start_radii, end_radii,
-                          max(start_radii) if start_cap is None else start_cap * s,
-                          max(end_radii) if end_cap is None else end_cap * s,
-                          max(1, int(round(np.linalg.norm(end - start) / (TUBE_RING_SPACING * s))))))
+        parts.append(
+            Part(
+                j[joint],
+                start,
+                end,
+                start_radii,
+                end_radii,
+                max(start_radii) if start_cap is None else start_cap * s,
+                max(end_radii) if end_cap is None else end_cap * s,
+                max(1, int(round(np.linalg.norm(end - start) / (TUBE_RING_SPACING * s)))),
+            )
+        )
 
     def along(joint, distance):
         return heads[j[joint]] + y_axes[j[joint]] * distance * s
@@ -80,20 +88,35 @@ def body_parts(heads: np.ndarray) -> list[Part]:
         add(f"{side}_Shoulder", heads[j[f"{side}_Shoulder"]], heads[j[f"{side}_Elbow"]], (0.047, 0.047), (0.04, 0.04))
         add(f"{side}_Elbow", heads[j[f"{side}_Elbow"]], heads[j[f"{side}_Wrist"]], (0.038, 0.038), (0.03, 0.03))
         # a mitten: thinner across the palm (the bone's X) than wide (its Z)
-        add(f"{side}_Wrist", heads[j[f"{side}_Wrist"]], along(f"{side}_Wrist", 0.13), (0.024, 0.038), (0.018, 0.036),
-            0.03, 0.03)
+        add(
+            f"{side}_Wrist",
+            heads[j[f"{side}_Wrist"]],
+            along(f"{side}_Wrist", 0.13),
+            (0.024, 0.038),
+            (0.018, 0.036),
+            0.03,
+            0.03,
+        )
         add(f"{side}_Hip", heads[j[f"{side}_Hip"]], heads[j[f"{side}_Knee"]], (0.08, 0.08), (0.055, 0.055))
         add(f"{side}_Knee", heads[j[f"{side}_Knee"]], heads[j[f"{side}_Ankle"]], (0.052, 0.052), (0.04, 0.04))
         # the foot from the heel to the ball (its Z is up), its axis a little below the ankle
         ankle, ball = j[f"{side}_Ankle"], j[f"{side}_Foot"]
-        add(f"{side}_Ankle", heads[ankle] - z_axes[ankle] * 0.01 * s, heads[ball], (0.042, 0.04), (0.048, 0.02),
-            0.055, 0.03)
+        add(
+            f"{side}_Ankle",
+            heads[ankle] - z_axes[ankle] * 0.01 * s,
+            heads[ball],
+            (0.042, 0.04),
+            (0.048, 0.02),
+            0.055,
+            0.03,
+        )
         add(f"{side}_Foot", heads[ball], along(f"{side}_Foot", 0.03), (0.046, 0.02), (0.04, 0.016), 0.02, 0.03)
     return parts
 
 
-def capsule(part: Part, x_axis: np.ndarray, z_axis: np.ndarray, segments: int = SEGMENTS,
-            cap_rings: int = CAP_RINGS) -> tuple[np.ndarray, list[tuple[int, ...]]]:
+def capsule(
+    part: Part, x_axis: np.ndarray, z_axis: np.ndarray, segments: int = SEGMENTS, cap_rings: int = CAP_RINGS
+) -> tuple[np.ndarray, list[tuple[int, ...]]]:
     """(vertices (V, 3), faces: quads and pole triangles wound outwards) of `part`, its sections
     spanned by the unit x_axis and z_axis (perpendicular to each other and to the part's axis)."""
     axis = part.end - part.start
@@ -119,6 +142,7 @@ def capsule(part: Part, x_axis: np.ndarray, z_axis: np.ndarray, segments: int = 
     for distance, scale, (rx, rz) in rings:
         vertices.extend(part.start + y_axis * distance + scale * (rx * around[0] + rz * around[1]))
     vertices.append(part.start + y_axis * (length + part.end_cap))
+
     # (ring i, step j) -> index; going up the rings is +Y and around is X towards Z, so (+Y) x (X->Z)
     # turns outwards: each face runs ring i -> ring i+1 at step j, then back at step j+1
     def index(ring, step):

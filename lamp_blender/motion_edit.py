@@ -34,14 +34,16 @@ def plan_continuation(joints: np.ndarray, extra_frames: int, max_frames: int = 1
     last frames that fit in `max_frames` together with the new ones are sent as context and kept."""
     joints = _checked(joints)
     if not TOKEN_FRAMES <= extra_frames <= max_frames - 2 * TOKEN_FRAMES:
-        raise ValueError(f"the continuation must be {TOKEN_FRAMES} to {max_frames - 2 * TOKEN_FRAMES} frames; "
-                         f"got {extra_frames}")
+        raise ValueError(
+            f"the continuation must be {TOKEN_FRAMES} to {max_frames - 2 * TOKEN_FRAMES} frames; got {extra_frames}"
+        )
     context_frames = min(len(joints), max_frames - extra_frames)
     if context_frames <= TOKEN_FRAMES:
         raise ValueError(f"the action is too short to continue ({len(joints)} frames; more than {TOKEN_FRAMES} needed)")
     total = (context_frames + extra_frames) // TOKEN_FRAMES * TOKEN_FRAMES
-    return InpaintPlan(joints[len(joints) - context_frames:], ((0, context_frames - 1),), total,
-                       len(joints) - context_frames)
+    return InpaintPlan(
+        joints[len(joints) - context_frames :], ((0, context_frames - 1),), total, len(joints) - context_frames
+    )
 
 
 def plan_inbetween(joints: np.ndarray, first: int, last: int, max_frames: int = 196) -> InpaintPlan:
@@ -51,9 +53,11 @@ def plan_inbetween(joints: np.ndarray, first: int, last: int, max_frames: int = 
     if count > max_frames:
         raise ValueError(f"in-between works on actions of at most {max_frames} frames; this one has {count}")
     if not TOKEN_FRAMES <= first <= last < count - 1 - TOKEN_FRAMES:
-        raise ValueError(f"the frames to regenerate must leave at least {TOKEN_FRAMES} frames on either side "
-                         f"(frames {TOKEN_FRAMES + 1} to {count - 1 - TOKEN_FRAMES} of this {count}-frame action); "
-                         f"got {first + 1} to {last + 1}")
+        raise ValueError(
+            f"the frames to regenerate must leave at least {TOKEN_FRAMES} frames on either side "
+            f"(frames {TOKEN_FRAMES + 1} to {count - 1 - TOKEN_FRAMES} of this {count}-frame action); "
+            f"got {first + 1} to {last + 1}"
+        )
     frames = (count - 1) // TOKEN_FRAMES * TOKEN_FRAMES
     return InpaintPlan(joints, ((0, first), (last + 1, min(count - 1, frames))), frames, 0)
 
@@ -66,7 +70,7 @@ def splice(joints: np.ndarray, plan: InpaintPlan, answer: np.ndarray) -> np.ndar
     edited = np.array(answer[: plan.frames], dtype=np.float64)
     for start, end in plan.keep:
         edited[start:end] = plan.context[start:end]
-    tail = plan.context[plan.frames:]  # in-between: the frames past the last whole token
+    tail = plan.context[plan.frames :]  # in-between: the frames past the last whole token
     return np.concatenate([joints[: plan.prefix], edited, tail], axis=0)
 
 

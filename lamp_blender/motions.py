@@ -18,10 +18,10 @@ MIN_FRAMES = 2
 
 
 def action_name(prompt: str, seed: int | None = None) -> str:
-    """"a person walks forward #3" (prompt cut at a word, the seed when given)."""
+    """ "a person walks forward #3" (prompt cut at a word, the seed when given)."""
     text = re.sub(r"\s+", " ", prompt).strip()
     if len(text) > MAX_NAME_CHARS:
-        head = text[:MAX_NAME_CHARS + 1]  # a space just after the limit ends a whole word
+        head = text[: MAX_NAME_CHARS + 1]  # a space just after the limit ends a whole word
         text = head.rsplit(" ", 1)[0] if " " in head.lstrip() else text[:MAX_NAME_CHARS]
     while len(text.encode("utf-8")) > MAX_NAME_BYTES:
         text = text[:-1]
@@ -108,9 +108,13 @@ def count_hold_settings(hold: dict | None) -> dict:
     if hold is None:
         return {}
     estimate = hold.get("estimated_seconds")
-    return {"count_held": bool(hold["held"]), "count_hold": str(hold["reason"]),
-            "estimated_seconds": float(estimate) if isinstance(estimate, (int, float)) and not isinstance(estimate, bool)
-            else None}
+    return {
+        "count_held": bool(hold["held"]),
+        "count_hold": str(hold["reason"]),
+        "estimated_seconds": float(estimate)
+        if isinstance(estimate, (int, float)) and not isinstance(estimate, bool)
+        else None,
+    }
 
 
 def low_match(action) -> tuple[float, float] | None:
@@ -144,9 +148,16 @@ def target_armature(context, chosen=None):
     return obj
 
 
-def apply_samples(context, obj, samples: list[tuple[int | None, np.ndarray]], prompt: str, settings: dict,
-                  matches: list[float | None] | None = None, threshold: float | None = None,
-                  name: str | None = None):
+def apply_samples(
+    context,
+    obj,
+    samples: list[tuple[int | None, np.ndarray]],
+    prompt: str,
+    settings: dict,
+    matches: list[float | None] | None = None,
+    threshold: float | None = None,
+    name: str | None = None,
+):
     """One action per (seed, joints (T, 22, 3)) sample on `obj` (None: a new SMPL-style armature),
     named from `name` (default the prompt; unique_action_name), fake user set, with the prompt, seed (unless None) and `settings` as custom
     properties, and each sample's LaMP match to the prompt (`matches`) as "lamp_match" with the
@@ -193,8 +204,10 @@ def action_joints(obj, action=None) -> np.ndarray:
     cannot read."""
     joints = rig.read_joints(obj, action, max_frames=MAX_FRAMES)
     if len(joints) < MIN_FRAMES:
-        raise rig.RigError(f"the action '{(action or action_compat.active_action(obj)).name}' has "
-                           f"{len(joints)} frame; at least {MIN_FRAMES} are needed")
+        raise rig.RigError(
+            f"the action '{(action or action_compat.active_action(obj)).name}' has "
+            f"{len(joints)} frame; at least {MIN_FRAMES} are needed"
+        )
     return joints
 
 

@@ -60,8 +60,10 @@ class LAMP_OT_create_armature(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     mannequin: bpy.props.BoolProperty(
-        name="Mannequin", default=True,
-        description="Add a low-poly body that follows the bones (vertex groups and an Armature modifier)")
+        name="Mannequin",
+        default=True,
+        description="Add a low-poly body that follows the bones (vertex groups and an Armature modifier)",
+    )
 
     @classmethod
     def poll(cls, context):
@@ -111,13 +113,16 @@ class LAMP_OT_import_joints(bpy.types.Operator):
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
         actions = [
-            rig.write_motion(obj, bone_map, motion, name, assign=False) for (bone_map, motion), name in zip(retargeted, names)
+            rig.write_motion(obj, bone_map, motion, name, assign=False)
+            for (bone_map, motion), name in zip(retargeted, names)
         ]
         for action in actions:
             action["lamp_source"] = os.path.abspath(bpy.path.abspath(self.filepath))
         action_compat.assign(obj, actions[0])
         rig.set_scene_rate(context.scene, motions.shape[1])
-        self.report({"INFO"}, f"imported {len(actions)} action(s) onto '{obj.name}': {', '.join(a.name for a in actions)}")
+        self.report(
+            {"INFO"}, f"imported {len(actions)} action(s) onto '{obj.name}': {', '.join(a.name for a in actions)}"
+        )
         return {"FINISHED"}
 
 

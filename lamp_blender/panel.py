@@ -166,8 +166,11 @@ def _draw_guidance(layout, context, settings) -> None:
         return
     column.enabled = False
     defaults = bundle_defaults(context)
-    values = (("Guidance", f"{float(defaults['guidance']):.2f}"), ("Iterations", str(int(defaults["iterations"])))
-              ) if defaults is not None else (("Guidance", "bundle's"), ("Iterations", "bundle's"))
+    values = (
+        (("Guidance", f"{float(defaults['guidance']):.2f}"), ("Iterations", str(int(defaults["iterations"]))))
+        if defaults is not None
+        else (("Guidance", "bundle's"), ("Iterations", "bundle's"))
+    )
     for name, value in values:
         row = column.box().row(align=True)
         row.label(text=name)

@@ -71,8 +71,9 @@ def read_path_text(text: str) -> np.ndarray:
         if width is None:
             width, first = len(fields), number
         elif len(fields) != width:
-            raise ValueError(f"line {number}: {len(fields)} numbers, but line {first} has {width}: every point is "
-                             "written alike")
+            raise ValueError(
+                f"line {number}: {len(fields)} numbers, but line {first} has {width}: every point is written alike"
+            )
         try:
             values = [float(field) for field in fields]
         except ValueError:
@@ -93,16 +94,22 @@ def checked_path(world_points, origin) -> np.ndarray:
     if length < 1e-6:
         raise ValueError("the path goes straight up: it has no length on the ground")
     if length > MAX_PATH_METRES:
-        raise ValueError(f"the path is {length:.1f} m long on the ground; the backend follows at most "
-                         f"{MAX_PATH_METRES:g} m (and what the prompt covers in 300 s)")
+        raise ValueError(
+            f"the path is {length:.1f} m long on the ground; the backend follows at most "
+            f"{MAX_PATH_METRES:g} m (and what the prompt covers in 300 s)"
+        )
     return backend_points(points, origin)
 
 
 # -- curves (bpy) --------------------------------------------------------------------------------
 def is_path_curve(obj) -> bool:
     """A curve object with a Bezier, NURBS or poly spline to follow."""
-    return (obj is not None and obj.type == "CURVE" and len(obj.data.splines) > 0
-            and obj.data.splines[0].type in ("BEZIER", "NURBS", "POLY"))
+    return (
+        obj is not None
+        and obj.type == "CURVE"
+        and len(obj.data.splines) > 0
+        and obj.data.splines[0].type in ("BEZIER", "NURBS", "POLY")
+    )
 
 
 def curve_world_points(context, curve_obj) -> np.ndarray:
@@ -112,8 +119,9 @@ def curve_world_points(context, curve_obj) -> np.ndarray:
     import bpy
 
     if not is_path_curve(curve_obj):
-        raise rig.RigError(f"'{getattr(curve_obj, 'name', curve_obj)}' is not a curve with a Bezier, NURBS or poly "
-                           "spline")
+        raise rig.RigError(
+            f"'{getattr(curve_obj, 'name', curve_obj)}' is not a curve with a Bezier, NURBS or poly spline"
+        )
     depsgraph = context.evaluated_depsgraph_get()
     matrix = np.array(curve_obj.evaluated_get(depsgraph).matrix_world, dtype=np.float64)
     data = curve_obj.data.copy()
@@ -152,9 +160,11 @@ def curve_world_points(context, curve_obj) -> np.ndarray:
     edges = edges.reshape(-1, 2)
     count = len(local)
     chain = np.stack([np.arange(count - 1), np.arange(1, count)], axis=-1)
-    if count < 2 or not np.array_equal(edges[:count - 1], chain):
-        raise rig.RigError(f"the curve '{curve_obj.name}' does not evaluate to a line of points (it has "
-                           f"{count} points and {len(edges)} edges)")
+    if count < 2 or not np.array_equal(edges[: count - 1], chain):
+        raise rig.RigError(
+            f"the curve '{curve_obj.name}' does not evaluate to a line of points (it has "
+            f"{count} points and {len(edges)} edges)"
+        )
     if cyclic:
         local = np.concatenate([local, local[:1]])
     world = local @ matrix[:3, :3].T + matrix[:3, 3]

@@ -26,8 +26,10 @@ PROGRESS_START, PROGRESS_WIDTH = 0.3, 0.6
 
 class LampPathSettings(bpy.types.PropertyGroup):
     prompt: bpy.props.StringProperty(
-        name="Locomotion", default="a person walks",
-        description="How the character goes along the curve: a walk, a jog, a run (it must travel)")
+        name="Locomotion",
+        default="a person walks",
+        description="How the character goes along the curve: a walk, a jog, a run (it must travel)",
+    )
 
 
 def _path_settings(context):
@@ -84,7 +86,7 @@ class LAMP_OT_follow_path(_BackendOperator, bpy.types.Operator):
     def prepare(self, context) -> Prepared:
         prompt = _path_settings(context).prompt.strip()
         if not prompt:
-            raise ValueError("the locomotion prompt is empty: say how to go along the curve (\"a person walks\")")
+            raise ValueError('the locomotion prompt is empty: say how to go along the curve ("a person walks")')
         armature, curve = path_armature(context), path_curve(context)
         if armature is None or curve is None:
             raise rig.RigError("select an armature and a Bezier or NURBS curve to follow")
@@ -99,11 +101,11 @@ class LAMP_OT_follow_path(_BackendOperator, bpy.types.Operator):
             def progress(state):
                 done, total = int(state.get("done") or 0), max(int(state.get("total") or 1), 1)
                 step = "the speed probe" if done == 0 else f"segment {min(done, total - 1)} of {total - 1}"
-                job.set_progress(PROGRESS_START + PROGRESS_WIDTH * done / total,
-                                 step if done < total else "finishing")
+                job.set_progress(PROGRESS_START + PROGRESS_WIDTH * done / total, step if done < total else "finishing")
 
-            return client.follow_path(prompt, points, seed=seed, progress=progress, cancelled=lambda: job.cancelled,
-                                      **options)
+            return client.follow_path(
+                prompt, points, seed=seed, progress=progress, cancelled=lambda: job.cancelled, **options
+            )
 
         def apply(context, response):
             if response is None:
@@ -111,14 +113,18 @@ class LAMP_OT_follow_path(_BackendOperator, bpy.types.Operator):
             target = bpy.data.objects.get(armature_name)
             if target is None:
                 raise rig.RigError(f"the armature '{armature_name}' was deleted while generating")
-            recorded = {"guidance": response.get("guidance", options["guidance"]),
-                        "iterations": response.get("iterations", options["iterations"]),
-                        "foot_lock": bool(response.get("foot_lock", options["foot_lock"]))}
+            recorded = {
+                "guidance": response.get("guidance", options["guidance"]),
+                "iterations": response.get("iterations", options["iterations"]),
+                "foot_lock": bool(response.get("foot_lock", options["foot_lock"])),
+            }
             action = path_motion.apply_path(context, target, response, prompt, curve_name, recorded)
             short = "" if action["lamp_path_reached_end"] else "; the motion ends before the curve does"
-            return (f"'{action.name}' on '{armature_name}' along '{curve_name}': {action['lamp_path_length']:.1f} m "
-                    f"at {action['lamp_path_speed']:.2f} m/s, {int(action['lamp_frames'])} frames (scene set to "
-                    f"{int(skeleton_data.FPS)} fps){short}")
+            return (
+                f"'{action.name}' on '{armature_name}' along '{curve_name}': {action['lamp_path_length']:.1f} m "
+                f"at {action['lamp_path_speed']:.2f} m/s, {int(action['lamp_frames'])} frames (scene set to "
+                f"{int(skeleton_data.FPS)} fps){short}"
+            )
 
         return Prepared("Following path", work, apply, with_job=True)
 
@@ -137,10 +143,18 @@ class LAMP_PT_path(bpy.types.Panel):
         layout.prop(_path_settings(context), "prompt", text="")
         armature, curve = path_armature(context), path_curve(context)
         # names can be long: wrapped to the sidebar, never cut
-        ui_text.label_wrapped(layout, context, f"Armature: {armature.name}" if armature is not None
-                              else "Select an armature", icon="ARMATURE_DATA" if armature is not None else "ERROR")
-        ui_text.label_wrapped(layout, context, f"Curve: {curve.name}" if curve is not None
-                              else "Select a curve", icon="CURVE_DATA" if curve is not None else "ERROR")
+        ui_text.label_wrapped(
+            layout,
+            context,
+            f"Armature: {armature.name}" if armature is not None else "Select an armature",
+            icon="ARMATURE_DATA" if armature is not None else "ERROR",
+        )
+        ui_text.label_wrapped(
+            layout,
+            context,
+            f"Curve: {curve.name}" if curve is not None else "Select a curve",
+            icon="CURVE_DATA" if curve is not None else "ERROR",
+        )
         layout.operator("lamp.follow_path", icon="CURVE_PATH")
         ui_text.label_wrapped(layout, context, "Seed, Foot Lock: above", icon="INFO")
 

@@ -33,13 +33,13 @@ class LampPreferences(bpy.types.AddonPreferences):
     checkout: bpy.props.StringProperty(
         name="Checkout",
         description="Folder of the LaMP checkout that holds the backend package (empty: found from the interpreter, "
-                    "<checkout>/.venv/bin/python)",
+        "<checkout>/.venv/bin/python)",
         subtype="DIR_PATH",
     )
     library_root: bpy.props.StringProperty(
         name="Libraries",
         description="Folder whose sub-folders are the motion libraries the backend serves "
-                    "(empty: <checkout>/libraries)",
+        "(empty: <checkout>/libraries)",
         subtype="DIR_PATH",
     )
     device: bpy.props.EnumProperty(
@@ -55,8 +55,12 @@ class LampPreferences(bpy.types.AddonPreferences):
         description="Arithmetic of text-to-motion decoding (takes effect when the backend restarts)",
         items=[
             ("fp32", "fp32", "The precision the bundle's results were measured in"),
-            ("bf16", "bf16", "bf16 matrix products: can be faster for large batches on a GPU or a CPU with AMX / "
-                             "AVX512-BF16, slower where bf16 is emulated; other samples for the same seed"),
+            (
+                "bf16",
+                "bf16",
+                "bf16 matrix products: can be faster for large batches on a GPU or a CPU with AMX / "
+                "AVX512-BF16, slower where bf16 is emulated; other samples for the same seed",
+            ),
         ],
         default="fp32",
     )

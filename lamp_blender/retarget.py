@@ -25,10 +25,10 @@ from . import skeleton_data
 from .armature_math import (
     RigRest,
     affine_inverse,
-    cross,
-    inverse_3x3,
     basis_matrices,
     continuous_hemispheres,
+    cross,
+    inverse_3x3,
     matrix_from_quaternion,
     normalize,
     pose_matrices,
@@ -186,8 +186,10 @@ def leg_length_ratio(rig: RigRest, bone_indices) -> float:
     """Target rig's rest leg length (hip-knee-ankle, both sides, world units) over the t2m skeleton's."""
     target = rest_heads_world(rig, bone_indices)
     source = skeleton_data.rest_joints()
+
     def legs(heads):
         return sum(np.linalg.norm(heads[b] - heads[a]) for a, b in LEG_BONES)
+
     return float(legs(target) / legs(source))
 
 
@@ -250,7 +252,9 @@ def retarget_to_rig(
         basis = np.broadcast_to(np.eye(4), (num_frames, 4, 4)).copy()
         if bone in joint_of_bone:
             basis[:, :3, :3] = basis_rotation[:, joint_of_bone[bone]]
-        local = rest[bone] if parent_pose is None else parent_pose @ affine_inverse(rest[rig.parents[bone]]) @ rest[bone]
+        local = (
+            rest[bone] if parent_pose is None else parent_pose @ affine_inverse(rest[rig.parents[bone]]) @ rest[bone]
+        )
         parent_pose = local @ basis
     if parent_pose is None:  # a root bone without parents: one constant chain
         chain = rest[root_bone]

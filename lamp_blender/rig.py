@@ -44,8 +44,7 @@ class RigError(ValueError):
     """A rig or action lamp_blender cannot work with (message says why)."""
 
 
-def create_smpl_armature(context, name: str = ARMATURE_NAME, offsets: np.ndarray | None = None,
-                         mannequin: bool = True):
+def create_smpl_armature(context, name: str = ARMATURE_NAME, offsets: np.ndarray | None = None, mannequin: bool = True):
     """A new SMPL-style armature object at the 3D cursor, active and selected: 22 bones named as SMPL's
     joints, each from its rest joint to its child (retarget.smpl_bone_layout: the spine chain, neck to
     head, collars to shoulders, feet to the balls, leaves on along their limb; Z axes to the front,
@@ -174,8 +173,21 @@ def _validated_joints(joints) -> np.ndarray:
 
 
 # Constraints that set a bone's rotation from elsewhere: keys on such a bone have no effect
-OVERRIDING_CONSTRAINTS = frozenset({"COPY_TRANSFORMS", "COPY_ROTATION", "CHILD_OF", "ARMATURE", "DAMPED_TRACK",
-                                    "LOCKED_TRACK", "TRACK_TO", "IK", "SPLINE_IK", "STRETCH_TO", "ACTION"})
+OVERRIDING_CONSTRAINTS = frozenset(
+    {
+        "COPY_TRANSFORMS",
+        "COPY_ROTATION",
+        "CHILD_OF",
+        "ARMATURE",
+        "DAMPED_TRACK",
+        "LOCKED_TRACK",
+        "TRACK_TO",
+        "IK",
+        "SPLINE_IK",
+        "STRETCH_TO",
+        "ACTION",
+    }
+)
 
 
 def overridden_bones(obj, bone_names) -> list[str]:
@@ -198,9 +210,11 @@ def motion_for_rig(obj, joints) -> tuple[BoneMap, retarget.RigMotion]:
     overridden = overridden_bones(obj, bone_map.bones)
     if overridden:
         shown = ", ".join(overridden[:3]) + (" ..." if len(overridden) > 3 else "")
-        raise RigError(f"constraints drive {len(overridden)} of the bones LaMP would key on '{obj.name}' ({shown}), "
-                       "so its keys would have no effect: for a generated Rigify rig use its metarig (or a copy of "
-                       "the rig without constraints), then retarget or bake onto the controls")
+        raise RigError(
+            f"constraints drive {len(overridden)} of the bones LaMP would key on '{obj.name}' ({shown}), "
+            "so its keys would have no effect: for a generated Rigify rig use its metarig (or a copy of "
+            "the rig without constraints), then retarget or bake onto the controls"
+        )
     joints = _validated_joints(joints)
     rig = motion_rest(obj)
     indices = [rig.index(name) for name in bone_map.bones]
@@ -278,7 +292,9 @@ def write_action(obj, joints, name: str, frame_start: int = 1, assign: bool = Tr
     return write_motion(obj, bone_map, motion, name, frame_start, assign)
 
 
-def write_motion(obj, bone_map: BoneMap, motion: retarget.RigMotion, name: str, frame_start: int = 1, assign: bool = True):
+def write_motion(
+    obj, bone_map: BoneMap, motion: retarget.RigMotion, name: str, frame_start: int = 1, assign: bool = True
+):
     """The action of write_action from already retargeted keyframe values."""
     action = action_compat.new_action(name, obj.name)
     frames = frame_start + np.arange(motion.quaternions.shape[0], dtype=np.float64)
@@ -361,7 +377,11 @@ def _basis_from_action(obj, action, rig: RigRest, frames: np.ndarray) -> np.ndar
 
         def channel(kind: str) -> np.ndarray:
             found = channels.get((name, kind))
-            return found if found is not None else np.tile(np.asarray(getattr(pose_bone, kind), dtype=np.float64), (num_frames, 1))
+            return (
+                found
+                if found is not None
+                else np.tile(np.asarray(getattr(pose_bone, kind), dtype=np.float64), (num_frames, 1))
+            )
 
         mode = pose_bone.rotation_mode
         if mode == "QUATERNION":
@@ -389,8 +409,9 @@ def _needs_depsgraph(obj) -> bool:
     return has_drivers or any(len(pb.constraints) for pb in obj.pose.bones)
 
 
-def read_joints(obj, action=None, use_depsgraph: bool | None = None, fps: float | None = None,
-                max_frames: int | None = None) -> np.ndarray:
+def read_joints(
+    obj, action=None, use_depsgraph: bool | None = None, fps: float | None = None, max_frames: int | None = None
+) -> np.ndarray:
     """(T, 22, 3) float64 HumanML3D joints (Y-up, world units, relative to the armature object's
     location as motion_rest says, t2m order) of `action` (default the armature's active action) on
     humanoid armature `obj`, at the motion rate (20 fps) whatever the rate `fps` it was keyed at

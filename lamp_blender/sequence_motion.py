@@ -38,8 +38,9 @@ def check_segments(segments: list[Segment], names: list[str]) -> list[Segment]:
         if not segment.prompt.strip():
             raise ValueError(f"{name}: the prompt is empty")
         if not segment.seconds >= MIN_SEGMENT_SECONDS - 1e-9:
-            raise ValueError(f"{name}: {segment.seconds:.2f} s is shorter than the {MIN_SEGMENT_SECONDS:g} s a "
-                             "segment needs")
+            raise ValueError(
+                f"{name}: {segment.seconds:.2f} s is shorter than the {MIN_SEGMENT_SECONDS:g} s a segment needs"
+            )
     total = sum(segment.seconds for segment in segments)
     if total > MAX_TOTAL_SECONDS + 1e-9:
         raise ValueError(f"the segments last {total:.1f} s: a sequence lasts at most {MAX_TOTAL_SECONDS:g} s")
@@ -69,8 +70,10 @@ def read_sequence_text(text: str) -> list[Segment]:
 
 def prompt_markers(scene) -> list:
     """The scene's timeline markers that name a prompt (not empty, not Blender's own F_12), by frame."""
-    return sorted((m for m in scene.timeline_markers if m.name.strip() and not DEFAULT_MARKER_NAME.match(m.name)),
-                  key=lambda m: m.frame)
+    return sorted(
+        (m for m in scene.timeline_markers if m.name.strip() and not DEFAULT_MARKER_NAME.match(m.name)),
+        key=lambda m: m.frame,
+    )
 
 
 def scene_fps(scene) -> float:
@@ -85,8 +88,10 @@ def marker_segments(scene) -> tuple[list[Segment], int]:
         raise ValueError("no timeline marker names a prompt")
     fps = scene_fps(scene)
     if abs(fps - skeleton_data.FPS) > 1e-6:
-        raise ValueError(f"the scene plays at {fps:g} fps: set it to {skeleton_data.FPS:g} fps (LaMP's motion rate) "
-                         "first, so that the markers keep their times and the segments start on them")
+        raise ValueError(
+            f"the scene plays at {fps:g} fps: set it to {skeleton_data.FPS:g} fps (LaMP's motion rate) "
+            "first, so that the markers keep their times and the segments start on them"
+        )
     end = scene.frame_end
     segments, names = [], []
     for marker, following in zip(markers, markers[1:] + [None]):
@@ -110,7 +115,7 @@ def list_segments(items) -> list[Segment]:
 
 
 def sequence_action_name(prompts: list[str]) -> str:
-    """"a person walks forward (+7)": the first prompt and how many follow."""
+    """ "a person walks forward (+7)": the first prompt and how many follow."""
     first = motions.action_name(prompts[0])
     return first if len(prompts) == 1 else f"{first} (+{len(prompts) - 1})"
 
@@ -125,8 +130,9 @@ def answer_motion(response: dict) -> tuple[int, np.ndarray, list[dict]]:
     ends = [0] + [int(span.get("end", -1)) for span in spans]
     starts = [int(span.get("start", -1)) for span in spans]
     if starts != ends[:-1] or ends[-1] != len(joints):
-        raise ValueError(f"the backend's segments {[(s, e) for s, e in zip(starts, ends[1:])]} do not cover its "
-                         f"{len(joints)} frames")
+        raise ValueError(
+            f"the backend's segments {[(s, e) for s, e in zip(starts, ends[1:])]} do not cover its {len(joints)} frames"
+        )
     return seed, joints, spans
 
 
@@ -148,8 +154,9 @@ def apply_sequence(context, obj, response: dict, frame_start: int, settings: dic
             rig.delete_armature(created)
         raise
     prompts = [str(span["text"]) for span in spans]
-    action = rig.write_motion(obj, bone_map, motion, sequence_action_name(prompts), frame_start=frame_start,
-                              assign=False)
+    action = rig.write_motion(
+        obj, bone_map, motion, sequence_action_name(prompts), frame_start=frame_start, assign=False
+    )
     action["lamp_prompt"] = ", then ".join(prompts)
     action["lamp_seed"] = int(seed)
     action["lamp_frames"] = int(len(joints))

@@ -25,9 +25,14 @@ PROGRESS_START, PROGRESS_WIDTH = 0.3, 0.6
 
 class LampSequenceItem(bpy.types.PropertyGroup):
     prompt: bpy.props.StringProperty(name="Prompt", description="What this segment of the motion should show")
-    seconds: bpy.props.FloatProperty(name="Seconds", description="How long this segment lasts (at least 0.4 s)",
-                                     default=3.0, min=sequence_motion.MIN_SEGMENT_SECONDS,
-                                     max=sequence_motion.MAX_TOTAL_SECONDS, soft_max=30.0)
+    seconds: bpy.props.FloatProperty(
+        name="Seconds",
+        description="How long this segment lasts (at least 0.4 s)",
+        default=3.0,
+        min=sequence_motion.MIN_SEGMENT_SECONDS,
+        max=sequence_motion.MAX_TOTAL_SECONDS,
+        soft_max=30.0,
+    )
 
 
 class LampSequenceSettings(bpy.types.PropertyGroup):
@@ -114,8 +119,10 @@ class LAMP_OT_generate_sequence(_BackendOperator, bpy.types.Operator):
         def work(client, job):
             def progress(state):
                 done, total = int(state.get("done") or 0), int(state.get("total") or len(pairs))
-                job.set_progress(PROGRESS_START + PROGRESS_WIDTH * done / max(total, 1),
-                                 f"segment {min(done + 1, total)} of {total}" if done < total else "finishing")
+                job.set_progress(
+                    PROGRESS_START + PROGRESS_WIDTH * done / max(total, 1),
+                    f"segment {min(done + 1, total)} of {total}" if done < total else "finishing",
+                )
 
             return client.sequence(pairs, seed=seed, progress=progress, cancelled=lambda: job.cancelled, **options)
 
@@ -125,15 +132,20 @@ class LAMP_OT_generate_sequence(_BackendOperator, bpy.types.Operator):
             target = bpy.data.objects.get(target_name) if target_name else None
             if target_name and target is None:
                 raise rig.RigError(f"the armature '{target_name}' was deleted while generating")
-            recorded = {"guidance": response.get("guidance", options["guidance"]),
-                        "iterations": response.get("iterations", options["iterations"]),
-                        "foot_lock": bool(response.get("foot_lock", options["foot_lock"])),
-                        "sequence_source": "markers" if from_markers else "list"}
-            armature, action = sequence_motion.apply_sequence(context, target, response, frame_start, recorded,
-                                                              keep_scene_range=from_markers)
+            recorded = {
+                "guidance": response.get("guidance", options["guidance"]),
+                "iterations": response.get("iterations", options["iterations"]),
+                "foot_lock": bool(response.get("foot_lock", options["foot_lock"])),
+                "sequence_source": "markers" if from_markers else "list",
+            }
+            armature, action = sequence_motion.apply_sequence(
+                context, target, response, frame_start, recorded, keep_scene_range=from_markers
+            )
             frames = int(action["lamp_frames"])
-            return (f"generated '{action.name}' on '{armature.name}': {len(pairs)} segment(s), {frames} frames from "
-                    f"frame {frame_start} (scene set to {int(skeleton_data.FPS)} fps)")
+            return (
+                f"generated '{action.name}' on '{armature.name}': {len(pairs)} segment(s), {frames} frames from "
+                f"frame {frame_start} (scene set to {int(skeleton_data.FPS)} fps)"
+            )
 
         return Prepared("Generating sequence", work, apply, with_job=True)
 
@@ -153,8 +165,10 @@ class LAMP_PT_sequence(bpy.types.Panel):
         markers = sequence_motion.prompt_markers(scene)
         if markers:
             box = layout.box()
-            box.label(text=f"{len(markers)} prompt marker(s), frame {markers[0].frame} to {scene.frame_end}",
-                      icon="MARKER_HLT")
+            box.label(
+                text=f"{len(markers)} prompt marker(s), frame {markers[0].frame} to {scene.frame_end}",
+                icon="MARKER_HLT",
+            )
             for marker in markers[:8]:
                 box.label(text=f"{marker.frame}: {marker.name}")
             if len(markers) > 8:
@@ -173,8 +187,15 @@ class LAMP_PT_sequence(bpy.types.Panel):
         layout.label(text="Seed, Foot Lock, Target: from Text to Motion", icon="INFO")
 
 
-CLASSES = (LampSequenceItem, LampSequenceSettings, LAMP_UL_sequence, LAMP_OT_sequence_add, LAMP_OT_sequence_remove,
-           LAMP_OT_generate_sequence, LAMP_PT_sequence)
+CLASSES = (
+    LampSequenceItem,
+    LampSequenceSettings,
+    LAMP_UL_sequence,
+    LAMP_OT_sequence_add,
+    LAMP_OT_sequence_remove,
+    LAMP_OT_generate_sequence,
+    LAMP_PT_sequence,
+)
 
 
 def register() -> None:

@@ -29,9 +29,15 @@ def config_from_preferences(preferences) -> BackendConfig:
     python = preferences.backend_python
     checkout = preferences.checkout or (str(checkout_from_python(python) or "") if python else "")
     library_root = preferences.library_root or (str(Path(checkout) / "libraries") if checkout else "")
-    return BackendConfig(python=python, bundle=preferences.bundle, library_root=library_root,
-                         checkout=checkout, port=preferences.port, device=preferences.device,
-                         precision=preferences.precision)
+    return BackendConfig(
+        python=python,
+        bundle=preferences.bundle,
+        library_root=library_root,
+        checkout=checkout,
+        port=preferences.port,
+        device=preferences.device,
+        precision=preferences.precision,
+    )
 
 
 class Session:

@@ -12,23 +12,80 @@ import numpy as np
 FPS = 20.0
 
 JOINT_NAMES: tuple[str, ...] = (
-    "Pelvis", "L_Hip", "R_Hip", "Spine1", "L_Knee", "R_Knee", "Spine2", "L_Ankle", "R_Ankle",
-    "Spine3", "L_Foot", "R_Foot", "Neck", "L_Collar", "R_Collar", "Head", "L_Shoulder",
-    "R_Shoulder", "L_Elbow", "R_Elbow", "L_Wrist", "R_Wrist",
+    "Pelvis",
+    "L_Hip",
+    "R_Hip",
+    "Spine1",
+    "L_Knee",
+    "R_Knee",
+    "Spine2",
+    "L_Ankle",
+    "R_Ankle",
+    "Spine3",
+    "L_Foot",
+    "R_Foot",
+    "Neck",
+    "L_Collar",
+    "R_Collar",
+    "Head",
+    "L_Shoulder",
+    "R_Shoulder",
+    "L_Elbow",
+    "R_Elbow",
+    "L_Wrist",
+    "R_Wrist",
 )
 
 PARENTS: tuple[int, ...] = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19)
 
 OFFSET_DIRECTIONS: tuple[tuple[float, float, float], ...] = (
-    (0, 0, 0), (1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, -1, 0), (0, 1, 0), (0, -1, 0),
-    (0, -1, 0), (0, 1, 0), (0, 0, 1), (0, 0, 1), (0, 1, 0), (1, 0, 0), (-1, 0, 0), (0, 0, 1),
-    (0, -1, 0), (0, -1, 0), (0, -1, 0), (0, -1, 0), (0, -1, 0), (0, -1, 0),
+    (0, 0, 0),
+    (1, 0, 0),
+    (-1, 0, 0),
+    (0, 1, 0),
+    (0, -1, 0),
+    (0, -1, 0),
+    (0, 1, 0),
+    (0, -1, 0),
+    (0, -1, 0),
+    (0, 1, 0),
+    (0, 0, 1),
+    (0, 0, 1),
+    (0, 1, 0),
+    (1, 0, 0),
+    (-1, 0, 0),
+    (0, 0, 1),
+    (0, -1, 0),
+    (0, -1, 0),
+    (0, -1, 0),
+    (0, -1, 0),
+    (0, -1, 0),
+    (0, -1, 0),
 )
 
 BONE_LENGTHS: tuple[float, ...] = (
-    0.0, 0.103074, 0.1098834, 0.1315682, 0.3936233, 0.3901882, 0.1431902, 0.432433,
-    0.4256434, 0.0573647, 0.1433818, 0.1494191, 0.2193601, 0.1374868, 0.1433828,
-    0.1030392, 0.131614, 0.1229844, 0.25684, 0.2630919, 0.2660117, 0.2698764,
+    0.0,
+    0.103074,
+    0.1098834,
+    0.1315682,
+    0.3936233,
+    0.3901882,
+    0.1431902,
+    0.432433,
+    0.4256434,
+    0.0573647,
+    0.1433818,
+    0.1494191,
+    0.2193601,
+    0.1374868,
+    0.1433828,
+    0.1030392,
+    0.131614,
+    0.1229844,
+    0.25684,
+    0.2630919,
+    0.2660117,
+    0.2698764,
 )
 
 NUM_JOINTS = len(JOINT_NAMES)
@@ -64,11 +121,15 @@ def rest_offsets() -> np.ndarray:
 # BONE_LENGTHS; the retargeting aims these bones at the motion's joints whatever their rest direction.
 _FOOT_SLOPE = (0.0, -0.25, 0.968246)  # unit, Y-up: forward and 14.5 degrees down
 REST_POSE_DIRECTIONS: dict[int, tuple[float, float, float]] = {
-    10: _FOOT_SLOPE, 11: _FOOT_SLOPE,  # ankle -> ball of the foot
+    10: _FOOT_SLOPE,
+    11: _FOOT_SLOPE,  # ankle -> ball of the foot
     15: (0.0, 1.0, 0.0),  # neck -> head
-    16: (1.0, 0.0, 0.0), 17: (-1.0, 0.0, 0.0),  # collars -> shoulders
-    18: (1.0, 0.0, 0.0), 19: (-1.0, 0.0, 0.0),  # upper arms
-    20: (1.0, 0.0, 0.0), 21: (-1.0, 0.0, 0.0),  # forearms
+    16: (1.0, 0.0, 0.0),
+    17: (-1.0, 0.0, 0.0),  # collars -> shoulders
+    18: (1.0, 0.0, 0.0),
+    19: (-1.0, 0.0, 0.0),  # upper arms
+    20: (1.0, 0.0, 0.0),
+    21: (-1.0, 0.0, 0.0),  # forearms
 }
 
 

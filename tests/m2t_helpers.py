@@ -24,13 +24,24 @@ def make_tiny_llm(folder: Path, hidden: int = 32, layers: int = 2, heads: int = 
     vocab = {token: index for index, token in enumerate(SPECIAL + WORDS + [".", ","])}
     backend = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
     backend.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Whitespace()])
-    tokenizer = PreTrainedTokenizerFast(tokenizer_object=backend, unk_token="<unk>", pad_token="<pad>",
-                                        bos_token="<s>", eos_token="</s>")
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=backend, unk_token="<unk>", pad_token="<pad>", bos_token="<s>", eos_token="</s>"
+    )
     tokenizer.save_pretrained(str(folder))
-    config = LlamaConfig(vocab_size=len(vocab), hidden_size=hidden, intermediate_size=hidden * 2,
-                         num_hidden_layers=layers, num_attention_heads=heads, num_key_value_heads=heads,
-                         max_position_embeddings=128, pad_token_id=0, bos_token_id=2, eos_token_id=3,
-                         tie_word_embeddings=True, initializer_range=0.2)
+    config = LlamaConfig(
+        vocab_size=len(vocab),
+        hidden_size=hidden,
+        intermediate_size=hidden * 2,
+        num_hidden_layers=layers,
+        num_attention_heads=heads,
+        num_key_value_heads=heads,
+        max_position_embeddings=128,
+        pad_token_id=0,
+        bos_token_id=2,
+        eos_token_id=3,
+        tie_word_embeddings=True,
+        initializer_range=0.2,
+    )
     torch.manual_seed(seed)
     LlamaForCausalLM(config).save_pretrained(str(folder))
     return folder

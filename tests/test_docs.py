@@ -27,8 +27,11 @@ def project_text_files(root: Path = ROOT):
     """(path, text) of every UTF-8 text file of the project (binary files and skipped folders left out)."""
     for folder, dirs, files in os.walk(root):
         top = Path(folder) == root
-        dirs[:] = sorted(d for d in dirs if d not in SKIPPED_ANYWHERE and not d.endswith(".egg-info")
-                         and not (top and d in SKIPPED_AT_TOP))
+        dirs[:] = sorted(
+            d
+            for d in dirs
+            if d not in SKIPPED_ANYWHERE and not d.endswith(".egg-info") and not (top and d in SKIPPED_AT_TOP)
+        )
         for name in sorted(files):
             path = Path(folder) / name
             if not path.is_file() or path.stat().st_size > MAX_TEXT_BYTES:
@@ -84,8 +87,11 @@ def documentation_files() -> list[Path]:
 
 
 def test_no_project_file_refers_to_the_files_outside_the_repository():
-    offenders = {str(path.relative_to(ROOT)): references_outside(text)
-                 for path, text in project_text_files() if references_outside(text)}
+    offenders = {
+        str(path.relative_to(ROOT)): references_outside(text)
+        for path, text in project_text_files()
+        if references_outside(text)
+    }
     assert offenders == {}
 
 
@@ -108,11 +114,19 @@ def test_the_checks_catch_what_they_look_for(tmp_path):
     (tmp_path / "docs").mkdir()
     (tmp_path / "docs" / "here.md").write_text("# Here\n\n## A `code` heading (two)\n", encoding="utf-8")
     page = tmp_path / "page.md"
-    page.write_text("[ok](docs/here.md) [ok](docs/here.md#a-code-heading-two) [web](https://example.org/x)\n"
-                    "[gone](docs/gone.md) [no heading](docs/here.md#elsewhere) `[in code](nowhere.md)`\n"
-                    "```\n[in a block](nowhere.md)\n```\n", encoding="utf-8")
-    assert broken_links(page) == ["docs/gone.md: no such file", "docs/here.md#elsewhere: no heading #elsewhere in here.md"]
+    page.write_text(
+        "[ok](docs/here.md) [ok](docs/here.md#a-code-heading-two) [web](https://example.org/x)\n"
+        "[gone](docs/gone.md) [no heading](docs/here.md#elsewhere) `[in code](nowhere.md)`\n"
+        "```\n[in a block](nowhere.md)\n```\n",
+        encoding="utf-8",
+    )
+    assert broken_links(page) == [
+        "docs/gone.md: no such file",
+        "docs/here.md#elsewhere: no heading #elsewhere in here.md",
+    ]
     name = "DESIGN" + ".md"
-    assert references_outside(f"see ../shared/{name} section 2\nsee docs/design.md") == [f"see ../shared/{name} section 2"]
+    assert references_outside(f"see ../shared/{name} section 2\nsee docs/design.md") == [
+        f"see ../shared/{name} section 2"
+    ]
     (tmp_path / "note.py").write_text(f"# {name}\n", encoding="utf-8")
     assert [p.name for p, text in project_text_files(tmp_path) if references_outside(text)] == ["note.py"]

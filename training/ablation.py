@@ -45,16 +45,27 @@ _CAUSAL = {"model.training_attention": "causal", "model.inference_attention": "c
 # (fp32 on a CPU), whatever the preset ships.
 PAPER_CONDITION = {"model.text_tokens": 0, "train.precision": "auto"}
 T2M_ROWS: tuple[AblationRow, ...] = (
-    AblationRow("bert", "baseline (frozen BERT, mean-pooled)",
-                {"model.condition_source": "bert", **_BIDIRECTIONAL, **PAPER_CONDITION}),
-    AblationRow("lamp_text", "LaMP text features",
-                {"model.condition_source": "lamp_text", **_BIDIRECTIONAL, **PAPER_CONDITION}),
-    AblationRow("queries", "+ query tokens",
-                {"model.condition_source": "lamp_queries", **_BIDIRECTIONAL, **PAPER_CONDITION}),
-    AblationRow("causal", "+ causal training (the paper's model)",
-                {"model.condition_source": "lamp_queries", **_CAUSAL, **PAPER_CONDITION}),
-    AblationRow("text_tokens", "+ caption token states (ours, beyond the paper)",
-                {"model.condition_source": "lamp_queries", **_CAUSAL, **PAPER_CONDITION, "model.text_tokens": 32}),
+    AblationRow(
+        "bert",
+        "baseline (frozen BERT, mean-pooled)",
+        {"model.condition_source": "bert", **_BIDIRECTIONAL, **PAPER_CONDITION},
+    ),
+    AblationRow(
+        "lamp_text", "LaMP text features", {"model.condition_source": "lamp_text", **_BIDIRECTIONAL, **PAPER_CONDITION}
+    ),
+    AblationRow(
+        "queries", "+ query tokens", {"model.condition_source": "lamp_queries", **_BIDIRECTIONAL, **PAPER_CONDITION}
+    ),
+    AblationRow(
+        "causal",
+        "+ causal training (the paper's model)",
+        {"model.condition_source": "lamp_queries", **_CAUSAL, **PAPER_CONDITION},
+    ),
+    AblationRow(
+        "text_tokens",
+        "+ caption token states (ours, beyond the paper)",
+        {"model.condition_source": "lamp_queries", **_CAUSAL, **PAPER_CONDITION, "model.text_tokens": 32},
+    ),
 )
 
 
@@ -64,13 +75,24 @@ T2M_ROWS: tuple[AblationRow, ...] = (
 _TOGETHER = {"model.matching_warmup_steps": 0}
 
 LAMP_ROWS: tuple[AblationRow, ...] = (
-    AblationRow("contrastive", "contrastive only",
-                {"model.matching_weight": 0.0, "model.text_generation_weight": 0.0,
-                 "model.motion_generation_weight": 0.0, **_TOGETHER}),
-    AblationRow("matching", "+ matching",
-                {"model.text_generation_weight": 0.0, "model.motion_generation_weight": 0.0, **_TOGETHER}),
-    AblationRow("text_generation", "+ motion-grounded text generation",
-                {"model.motion_generation_weight": 0.0, **_TOGETHER}),
+    AblationRow(
+        "contrastive",
+        "contrastive only",
+        {
+            "model.matching_weight": 0.0,
+            "model.text_generation_weight": 0.0,
+            "model.motion_generation_weight": 0.0,
+            **_TOGETHER,
+        },
+    ),
+    AblationRow(
+        "matching",
+        "+ matching",
+        {"model.text_generation_weight": 0.0, "model.motion_generation_weight": 0.0, **_TOGETHER},
+    ),
+    AblationRow(
+        "text_generation", "+ motion-grounded text generation", {"model.motion_generation_weight": 0.0, **_TOGETHER}
+    ),
     AblationRow("all", "+ text-grounded motion generation (all four, ours)", dict(_TOGETHER)),
 )
 
@@ -160,8 +182,17 @@ def _evaluate(trained, reader, request: AblationSettings, evaluator=None) -> dic
     max_frames = int(trained.config.get("max_frames", 196))
     dataset = EvalTextMotionDataset(reader, "test", seed=0, normalizer=normalizer, max_length=max_frames)
     train_set = EvalTextMotionDataset(reader, "train", seed=0, normalizer=normalizer, max_length=max_frames)
-    return dict(evaluate_t2m(trained, dataset, train_set, repeats=request.repeats, max_prompts=request.max_prompts,
-                             seed=request.seed, evaluator=evaluator).figures)
+    return dict(
+        evaluate_t2m(
+            trained,
+            dataset,
+            train_set,
+            repeats=request.repeats,
+            max_prompts=request.max_prompts,
+            seed=request.seed,
+            evaluator=evaluator,
+        ).figures
+    )
 
 
 FIGURES_FILE = "ablation_figures.json"
@@ -185,8 +216,15 @@ def _figures(run_dir: Path, basis: dict, compute: Callable[[], dict]) -> dict:
 
 
 def _settings(request: AblationSettings, **extra) -> dict:
-    return {"preset": request.preset, "repeats": request.repeats, "max_prompts": request.max_prompts,
-            "seed": request.seed, "data": str(request.data_dir), "vq": str(request.vq_dir), **extra}
+    return {
+        "preset": request.preset,
+        "repeats": request.repeats,
+        "max_prompts": request.max_prompts,
+        "seed": request.seed,
+        "data": str(request.data_dir),
+        "vq": str(request.vq_dir),
+        **extra,
+    }
 
 
 def run_t2m_ablation(request: T2MAblationRequest, progress: Callable[[str], None] | None = None) -> dict:
@@ -210,14 +248,25 @@ def run_t2m_ablation(request: T2MAblationRequest, progress: Callable[[str], None
         run_dir = Path(request.work_dir) / row.key
 
         def train(resume, max_minutes, row=row, run_dir=run_dir):
-            train_t2m(T2MRunRequest(
-                data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), lamp_dir=Path(request.lamp_dir),
-                out_dir=run_dir, preset=request.preset, seed=request.seed, device=request.device, progress=False,
-                overrides={**request.overrides, **row.overrides, "train.total_steps": request.steps},
-                resume=resume, max_minutes=max_minutes))
+            train_t2m(
+                T2MRunRequest(
+                    data_dir=Path(request.data_dir),
+                    vq_dir=Path(request.vq_dir),
+                    lamp_dir=Path(request.lamp_dir),
+                    out_dir=run_dir,
+                    preset=request.preset,
+                    seed=request.seed,
+                    device=request.device,
+                    progress=False,
+                    overrides={**request.overrides, **row.overrides, "train.total_steps": request.steps},
+                    resume=resume,
+                    max_minutes=max_minutes,
+                )
+            )
 
         if not _train(run_dir, request.steps, deadline, train, say, f"{row.key}: T2M"):
             return _unfinished(rows, row.key)
+
         def evaluate(run_dir=run_dir):
             trained = load_t2m_run(run_dir, device)
             say(f"{run_dir.name}: evaluating")
@@ -227,11 +276,24 @@ def run_t2m_ablation(request: T2MAblationRequest, progress: Callable[[str], None
             return figures
 
         figures = _figures(run_dir, {"steps": _last_step(run_dir), **_settings(request)}, evaluate)
-        rows.append({"key": row.key, "name": row.name, "overrides": row.overrides, "steps": _last_step(run_dir),
-                     "run": str(run_dir), "figures": figures})
-        say(f"{row.key}: top-3 {figures.get('generated', {}).get('top3')} FID {figures.get('generated', {}).get('fid')}")
-    return {"complete": True, "rows": rows,
-            "settings": _settings(request, steps=request.steps, lamp=str(request.lamp_dir), overrides=request.overrides)}
+        rows.append(
+            {
+                "key": row.key,
+                "name": row.name,
+                "overrides": row.overrides,
+                "steps": _last_step(run_dir),
+                "run": str(run_dir),
+                "figures": figures,
+            }
+        )
+        say(
+            f"{row.key}: top-3 {figures.get('generated', {}).get('top3')} FID {figures.get('generated', {}).get('fid')}"
+        )
+    return {
+        "complete": True,
+        "rows": rows,
+        "settings": _settings(request, steps=request.steps, lamp=str(request.lamp_dir), overrides=request.overrides),
+    }
 
 
 def run_lamp_ablation(request: LampAblationRequest, progress: Callable[[str], None] | None = None) -> dict:
@@ -254,35 +316,76 @@ def run_lamp_ablation(request: LampAblationRequest, progress: Callable[[str], No
         lamp_dir, t2m_dir = Path(request.work_dir) / row.key / "lamp", Path(request.work_dir) / row.key / "t2m"
 
         def train_the_lamp(resume, max_minutes, row=row, lamp_dir=lamp_dir):
-            train_lamp(LampRunRequest(
-                data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), out_dir=lamp_dir, preset=request.preset,
-                seed=request.seed, device=request.device, progress=False,
-                overrides={**request.lamp_overrides, **row.overrides, "train.total_steps": request.lamp_steps},
-                resume=resume, max_minutes=max_minutes))
+            train_lamp(
+                LampRunRequest(
+                    data_dir=Path(request.data_dir),
+                    vq_dir=Path(request.vq_dir),
+                    out_dir=lamp_dir,
+                    preset=request.preset,
+                    seed=request.seed,
+                    device=request.device,
+                    progress=False,
+                    overrides={**request.lamp_overrides, **row.overrides, "train.total_steps": request.lamp_steps},
+                    resume=resume,
+                    max_minutes=max_minutes,
+                )
+            )
 
         def train_the_t2m(resume, max_minutes, lamp_dir=lamp_dir, t2m_dir=t2m_dir):
-            train_t2m(T2MRunRequest(
-                data_dir=Path(request.data_dir), vq_dir=Path(request.vq_dir), lamp_dir=lamp_dir, out_dir=t2m_dir,
-                preset=request.preset, seed=request.seed, device=request.device, progress=False,
-                overrides={**PAPER_CONDITION, **request.t2m_overrides, "train.total_steps": request.t2m_steps},
-                resume=resume, max_minutes=max_minutes))
+            train_t2m(
+                T2MRunRequest(
+                    data_dir=Path(request.data_dir),
+                    vq_dir=Path(request.vq_dir),
+                    lamp_dir=lamp_dir,
+                    out_dir=t2m_dir,
+                    preset=request.preset,
+                    seed=request.seed,
+                    device=request.device,
+                    progress=False,
+                    overrides={**PAPER_CONDITION, **request.t2m_overrides, "train.total_steps": request.t2m_steps},
+                    resume=resume,
+                    max_minutes=max_minutes,
+                )
+            )
 
-        if not (_train(lamp_dir, request.lamp_steps, deadline, train_the_lamp, say, f"{row.key}: LaMP")
-                and _train(t2m_dir, request.t2m_steps, deadline, train_the_t2m, say, f"{row.key}: T2M")):
+        if not (
+            _train(lamp_dir, request.lamp_steps, deadline, train_the_lamp, say, f"{row.key}: LaMP")
+            and _train(t2m_dir, request.t2m_steps, deadline, train_the_t2m, say, f"{row.key}: T2M")
+        ):
             return _unfinished(rows, row.key)
+
         def evaluate(t2m_dir=t2m_dir):
             say(f"{t2m_dir.parent.name}: evaluating")
             return _evaluate(load_t2m_run(t2m_dir, device), reader, request, evaluator)
 
-        basis = {"steps": _last_step(t2m_dir), "lamp_steps": _last_step(lamp_dir), **_settings(request),
-                 "evaluator": str(evaluator.weights)}
+        basis = {
+            "steps": _last_step(t2m_dir),
+            "lamp_steps": _last_step(lamp_dir),
+            **_settings(request),
+            "evaluator": str(evaluator.weights),
+        }
         figures = _figures(t2m_dir, basis, evaluate)
-        rows.append({"key": row.key, "name": row.name, "overrides": row.overrides, "lamp_steps": _last_step(lamp_dir),
-                     "t2m_steps": _last_step(t2m_dir), "run": str(t2m_dir), "figures": figures})
-        say(f"{row.key}: top-1 {figures.get('generated', {}).get('top1')} FID {figures.get('generated', {}).get('fid')}")
-    return {"complete": True, "rows": rows,
-            "settings": _settings(request, lamp_steps=request.lamp_steps, t2m_steps=request.t2m_steps,
-                                  evaluator=str(request.evaluator_dir))}
+        rows.append(
+            {
+                "key": row.key,
+                "name": row.name,
+                "overrides": row.overrides,
+                "lamp_steps": _last_step(lamp_dir),
+                "t2m_steps": _last_step(t2m_dir),
+                "run": str(t2m_dir),
+                "figures": figures,
+            }
+        )
+        say(
+            f"{row.key}: top-1 {figures.get('generated', {}).get('top1')} FID {figures.get('generated', {}).get('fid')}"
+        )
+    return {
+        "complete": True,
+        "rows": rows,
+        "settings": _settings(
+            request, lamp_steps=request.lamp_steps, t2m_steps=request.t2m_steps, evaluator=str(request.evaluator_dir)
+        ),
+    }
 
 
 def _unfinished(rows: list[dict], stopped_at: str) -> dict:

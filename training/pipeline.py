@@ -50,8 +50,10 @@ class PipelineConfig:
     sources: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
-        return {k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
-                for k, v in asdict(self).items()}
+        return {
+            k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
+            for k, v in asdict(self).items()
+        }
 
 
 # Settings that change the models: a work folder made with other values is refused on --resume.
@@ -79,8 +81,19 @@ def _training_argv(stage: str, builds_on: dict[str, str]) -> Callable[[PipelineC
     def argv(config: PipelineConfig) -> list[str]:
         runs = _runs(config)
         out = runs[stage]
-        args = [stage if stage != "vq_refined" else "vq", "--data", str(config.data_dir), "--out", str(out),
-                "--preset", config.preset, "--seed", str(config.seed), "--device", config.device]
+        args = [
+            stage if stage != "vq_refined" else "vq",
+            "--data",
+            str(config.data_dir),
+            "--out",
+            str(out),
+            "--preset",
+            config.preset,
+            "--seed",
+            str(config.seed),
+            "--device",
+            config.device,
+        ]
         for flag, run in builds_on.items():
             args += [flag, str(runs[run])]
         if stage == "m2t" and config.llm:
@@ -90,6 +103,7 @@ def _training_argv(stage: str, builds_on: dict[str, str]) -> Callable[[PipelineC
         if (out / "config.json").is_file():
             args.append("--resume")  # an interrupted step continues from its last checkpoint
         return args
+
     return argv
 
 
@@ -97,8 +111,20 @@ def _eval_argv(target: str, run: str, extra: Callable[[PipelineConfig], list[str
     def argv(config: PipelineConfig) -> list[str]:
         path = _eval_json(config, target)
         path.parent.mkdir(parents=True, exist_ok=True)
-        return ["eval", target, "--run", str(_runs(config)[run]), "--data", str(config.data_dir),
-                "--device", config.device, "--json", str(path), *extra(config)]
+        return [
+            "eval",
+            target,
+            "--run",
+            str(_runs(config)[run]),
+            "--data",
+            str(config.data_dir),
+            "--device",
+            config.device,
+            "--json",
+            str(path),
+            *extra(config),
+        ]
+
     return argv
 
 
@@ -145,15 +171,21 @@ def _write_bundle(config: PipelineConfig) -> None:
     check_bundle_target(target)
     fresh = target.parent / f".{target.name}.new"
     shutil.rmtree(fresh, ignore_errors=True)
-    bundle = write_bundle(fresh, vq_run=runs["vq_refined"], lamp_run=runs["lamp"], t2m_run=runs["t2m"],
-                          m2t_run=runs["m2t"] if (runs["m2t"] / "config.json").is_file() else None)
+    bundle = write_bundle(
+        fresh,
+        vq_run=runs["vq_refined"],
+        lamp_run=runs["lamp"],
+        t2m_run=runs["t2m"],
+        m2t_run=runs["m2t"] if (runs["m2t"] / "config.json").is_file() else None,
+    )
     _store_evaluation(config, fresh)
     if target.is_dir() and any(target.iterdir()):
         try:
             current = load_bundle(target).manifest
             # the hash covers the files; the generation defaults (a guidance chosen anew) are the manifest's
-            unchanged = (current.get("bundle_hash") == bundle.manifest.get("bundle_hash")
-                         and _t2m_defaults(current) == _t2m_defaults(bundle.manifest))
+            unchanged = current.get("bundle_hash") == bundle.manifest.get("bundle_hash") and _t2m_defaults(
+                current
+            ) == _t2m_defaults(bundle.manifest)
         except ValueError:
             unchanged = False
         if unchanged:
@@ -189,8 +221,10 @@ def check_bundle_target(target: Path) -> None:
     if target.exists() and not target.is_dir():
         raise PipelineError(f"--out {target} is a file, not a folder for the bundle")
     if _holds_other_files(target):
-        raise PipelineError(f"--out {target} holds files that are not a LaMP bundle; the pipeline replaces the "
-                            "bundle folder as a whole, so choose a new or empty folder (or an existing bundle)")
+        raise PipelineError(
+            f"--out {target} holds files that are not a LaMP bundle; the pipeline replaces the "
+            "bundle folder as a whole, so choose a new or empty folder (or an existing bundle)"
+        )
 
 
 def _t2m_defaults(manifest: dict) -> dict | None:
@@ -222,8 +256,15 @@ def _store_evaluation(config: PipelineConfig, bundle_dir: Path) -> None:
 def _t2m_eval_extra(config: PipelineConfig) -> list[str]:
     # decoded as the bundle decodes: with the refined decoder; LaMP-BertScore once the captioner is trained
     runs = _runs(config)
-    extra = ["--repeats", str(config.eval_repeats), "--max-prompts", str(config.eval_prompts), "--checks",
-             "--vq", str(runs["vq_refined"])]
+    extra = [
+        "--repeats",
+        str(config.eval_repeats),
+        "--max-prompts",
+        str(config.eval_prompts),
+        "--checks",
+        "--vq",
+        str(runs["vq_refined"]),
+    ]
     if (runs["m2t"] / "model.safetensors").is_file():
         extra += ["--m2t", str(runs["m2t"])]
     return extra
@@ -233,9 +274,23 @@ def _guidance_argv(config: PipelineConfig) -> list[str]:
     runs = _runs(config)
     path = _eval_json(config, "t2m_guidance")
     path.parent.mkdir(parents=True, exist_ok=True)
-    return ["guidance", "--run", str(runs["t2m"]), "--data", str(config.data_dir), "--vq", str(runs["vq_refined"]),
-            "--repeats", str(config.eval_repeats), "--max-prompts", str(config.eval_prompts),
-            "--device", config.device, "--json", str(path)]
+    return [
+        "guidance",
+        "--run",
+        str(runs["t2m"]),
+        "--data",
+        str(config.data_dir),
+        "--vq",
+        str(runs["vq_refined"]),
+        "--repeats",
+        str(config.eval_repeats),
+        "--max-prompts",
+        str(config.eval_prompts),
+        "--device",
+        config.device,
+        "--json",
+        str(path),
+    ]
 
 
 def _calibrate_argv(config: PipelineConfig) -> list[str]:
@@ -244,8 +299,19 @@ def _calibrate_argv(config: PipelineConfig) -> list[str]:
     # backend ignores it until this step has run on the new bundle
     path = _eval_json(config, "calibration")
     path.parent.mkdir(parents=True, exist_ok=True)
-    return ["calibrate", "--bundle", str(config.bundle_dir), "--data", str(config.data_dir), "--device", config.device,
-            "--seed", str(config.seed), "--json", str(path)]
+    return [
+        "calibrate",
+        "--bundle",
+        str(config.bundle_dir),
+        "--data",
+        str(config.data_dir),
+        "--device",
+        config.device,
+        "--seed",
+        str(config.seed),
+        "--json",
+        str(path),
+    ]
 
 
 def _real_data_dir(config: PipelineConfig) -> Path | None:
@@ -264,8 +330,20 @@ def _evaluate_on_real_data(config: PipelineConfig) -> None:
     if real is None:
         return  # trained on no converted real data set: nothing held out to judge it by
     path = _eval_json(config, "real")
-    code = training_main(["eval", "real", "--bundle", str(config.bundle_dir), "--data", str(real),
-                          "--device", config.device, "--json", str(path)])
+    code = training_main(
+        [
+            "eval",
+            "real",
+            "--bundle",
+            str(config.bundle_dir),
+            "--data",
+            str(real),
+            "--device",
+            config.device,
+            "--json",
+            str(path),
+        ]
+    )
     if code != 0:
         raise PipelineError(f"step eval_real failed (exit code {code}); fix the cause and run again with --resume")
 
@@ -284,8 +362,12 @@ STEPS: tuple[Step, ...] = (
     Step("guidance_t2m", _guidance_argv, needs=("t2m", "vq_refined")),
     Step("eval_t2m", _eval_argv("t2m", "t2m", _t2m_eval_extra), needs=("t2m", "vq_refined", "m2t", "guidance_t2m")),
     Step("eval_m2t", _eval_argv("m2t", "m2t"), needs=("m2t",)),
-    Step("bundle", None, _write_bundle, needs=("vq_refined", "lamp", "t2m", "m2t", "eval_vq", "eval_retrieval",
-                                                "guidance_t2m", "eval_t2m", "eval_m2t")),
+    Step(
+        "bundle",
+        None,
+        _write_bundle,
+        needs=("vq_refined", "lamp", "t2m", "m2t", "eval_vq", "eval_retrieval", "guidance_t2m", "eval_t2m", "eval_m2t"),
+    ),
     # the bundle's warning thresholds, chosen anew for every bundle written (backend.calibration)
     Step("calibrate", _calibrate_argv, needs=("bundle",)),
     Step("eval_real", None, _evaluate_on_real_data, needs=("bundle",)),
@@ -331,16 +413,19 @@ def _load_state(config: PipelineConfig) -> dict:
     if not path.is_file():
         return {"config": config.to_dict(), "steps": {}}
     if not config.resume:
-        raise PipelineError(f"{config.work_dir} holds an earlier pipeline; pass --resume to continue it "
-                            "or choose another work folder")
+        raise PipelineError(
+            f"{config.work_dir} holds an earlier pipeline; pass --resume to continue it or choose another work folder"
+        )
     state = json.loads(path.read_text())
     for key in MODEL_SETTINGS:
         was, now = state["config"].get(key), config.to_dict().get(key)
         if key == "sources":  # records older than several sources had none
             was, now = list(was or []), list(now or [])
         if was != now:
-            raise PipelineError(f"{path}: {key} was {state['config'].get(key)!r}, now {config.to_dict().get(key)!r}; "
-                                "resume with the same settings or use another work folder")
+            raise PipelineError(
+                f"{path}: {key} was {state['config'].get(key)!r}, now {config.to_dict().get(key)!r}; "
+                "resume with the same settings or use another work folder"
+            )
     return state
 
 
@@ -359,14 +444,16 @@ def _update_state(state_path: Path, state: dict | None, change: Callable[[dict],
 
 def _record_step(state_path: Path, state: dict, name: str, record: dict) -> dict:
     """Add a finished step to the record on disk, merged with what others recorded meanwhile."""
+
     def add(current: dict) -> None:
         current["steps"][name] = record
 
     return _update_state(state_path, state, add)
 
 
-def run_pipeline(config: PipelineConfig, only: tuple[str, ...] | None = None,
-                 log: Callable[[str], None] = print) -> dict:
+def run_pipeline(
+    config: PipelineConfig, only: tuple[str, ...] | None = None, log: Callable[[str], None] = print
+) -> dict:
     """Run the steps not yet finished (all, or those in `only`); returns the state record."""
     from training.cli.main import INTERRUPTED_EXIT_CODE
     from training.cli.main import main as training_main
@@ -390,8 +477,10 @@ def run_pipeline(config: PipelineConfig, only: tuple[str, ...] | None = None,
             if code == INTERRUPTED_EXIT_CODE:  # Ctrl-C in the step: the pipeline stops as interrupted too
                 raise KeyboardInterrupt
             if code != 0:
-                raise PipelineError(f"step {step.name} failed (exit code {code}); fix the cause and run again "
-                                    "with --resume to continue from there")
+                raise PipelineError(
+                    f"step {step.name} failed (exit code {code}); fix the cause and run again "
+                    "with --resume to continue from there"
+                )
         else:
             log(f"[pipeline] {step.name}")
             step.action(config)

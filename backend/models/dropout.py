@@ -28,8 +28,14 @@ def _check_probability(p: float) -> float:
     return p
 
 
-def keep_mask(shape: torch.Size | tuple[int, ...], p: float, *, dtype: torch.dtype = torch.float32,
-              device: torch.device | str = "cpu", generator: torch.Generator | None = None) -> torch.Tensor:
+def keep_mask(
+    shape: torch.Size | tuple[int, ...],
+    p: float,
+    *,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str = "cpu",
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """A dropout mask of `shape`: 1 / (1 - p) where an element is kept (probability 1 - p), else 0."""
     p = _check_probability(p)
     dropped_lanes = round(p * (1 << _LANE_BITS))  # of the 2^16 lane values, those that drop
@@ -40,8 +46,7 @@ def keep_mask(shape: torch.Size | tuple[int, ...], p: float, *, dtype: torch.dty
         return torch.empty(shape, dtype=dtype, device=device).bernoulli_(1.0 - p, generator=generator) / (1.0 - p)
     count = math.prod(shape)
     draws = -(-count // _LANES_PER_DRAW)
-    bits = torch.randint(-(1 << 63), (1 << 63) - 1, (draws,), dtype=torch.int64, device=device,
-                         generator=generator)
+    bits = torch.randint(-(1 << 63), (1 << 63) - 1, (draws,), dtype=torch.int64, device=device, generator=generator)
     lanes = bits.view(torch.int16)[:count].view(shape)
     # the scale of the probability the lanes realise, so that the mask's mean is exactly 1
     scale = (1 << _LANE_BITS) / ((1 << _LANE_BITS) - dropped_lanes)

@@ -283,7 +283,11 @@ class Attention(nn.Module):
         return x.view(batch, length, self.heads, hidden // self.heads).transpose(1, 2)
 
     def forward(
-        self, hidden: torch.Tensor, mask: torch.Tensor, context: torch.Tensor | None = None, keep_probs: bool = False,
+        self,
+        hidden: torch.Tensor,
+        mask: torch.Tensor,
+        context: torch.Tensor | None = None,
+        keep_probs: bool = False,
         before: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, tuple[torch.Tensor, torch.Tensor]]:
         """-> (output, probabilities when kept, this call's own keys and values (B, heads, Lk, H / heads)).
@@ -527,8 +531,12 @@ class LampModel(nn.Module):
         # then tell motions apart from the first step, and training leaves the early plateau sooner.
         for layer in self.layers:
             if layer.cross_attention is not None:
-                for linear in (layer.cross_attention.query, layer.cross_attention.key,
-                               layer.cross_attention.value, layer.cross_attention.dense):
+                for linear in (
+                    layer.cross_attention.query,
+                    layer.cross_attention.key,
+                    layer.cross_attention.value,
+                    layer.cross_attention.dense,
+                ):
                     nn.init.xavier_uniform_(linear.weight)
         with torch.no_grad():
             self.query_tokens.normal_(0.0, init)
@@ -572,8 +580,7 @@ class LampModel(nn.Module):
             unused += [self.code_head]
         if not objectives & {"contrastive", "matching", "text_generation"}:
             unused += [self.motion_norm, self.motion_input, self.motion_output_norm]  # nothing cross-attends to motion
-        return [param for item in unused
-                for param in ([item] if isinstance(item, nn.Parameter) else item.parameters())]
+        return [param for item in unused for param in ([item] if isinstance(item, nn.Parameter) else item.parameters())]
 
     # -- construction ----------------------------------------------------------------------
     @classmethod
@@ -593,7 +600,9 @@ class LampModel(nn.Module):
         def copy(target: torch.Tensor, name: str) -> None:
             value = source[name]
             if value.shape != target.shape:
-                raise BertFolderError(f"BERT weight {name} has shape {tuple(value.shape)}, expected {tuple(target.shape)}")
+                raise BertFolderError(
+                    f"BERT weight {name} has shape {tuple(value.shape)}, expected {tuple(target.shape)}"
+                )
             target.copy_(value)
 
         copy(self.word_embeddings.weight, "embeddings.word_embeddings.weight")
@@ -649,7 +658,9 @@ class LampModel(nn.Module):
         device = self.query_tokens.device
         return encoded["input_ids"].to(device), encoded["attention_mask"].to(device).bool()
 
-    def _embed(self, queries: torch.Tensor | None, input_ids: torch.Tensor | None, use_dec: bool = False) -> torch.Tensor:
+    def _embed(
+        self, queries: torch.Tensor | None, input_ids: torch.Tensor | None, use_dec: bool = False
+    ) -> torch.Tensor:
         """[queries; text] -> (B, L, H) after BERT's embedding LayerNorm (queries included, as BLIP-2)."""
         parts = []
         if queries is not None:
@@ -672,7 +683,9 @@ class LampModel(nn.Module):
         LayerNorm, Linear(C -> H), fixed temporal position codes (the convolutional features carry
         no absolute time), LayerNorm."""
         if features.ndim != 3 or features.shape[2] != self.config.code_dim:
-            raise ValueError(f"motion features must be (batch, tokens, {self.config.code_dim}); got {tuple(features.shape)}")
+            raise ValueError(
+                f"motion features must be (batch, tokens, {self.config.code_dim}); got {tuple(features.shape)}"
+            )
         h = self.motion_input(self.motion_norm(features))
         h = h + sinusoidal_positions(features.shape[1], h.shape[2], device=h.device).to(h.dtype)
         return self.motion_output_norm(h)
@@ -733,7 +746,9 @@ class LampModel(nn.Module):
     # -- public encoders -------------------------------------------------------------------
     def text_features(self, input_ids: torch.Tensor, text_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Text-only pass -> (normalised (B, D) text embedding, (B, T, H) hidden states)."""
-        out = self.forward_stream(text_mask[:, None, :].expand(-1, text_mask.shape[1], -1), input_ids, with_queries=False)
+        out = self.forward_stream(
+            text_mask[:, None, :].expand(-1, text_mask.shape[1], -1), input_ids, with_queries=False
+        )
         return self._text_embedding(out.text, text_mask), out.text
 
     def _text_embedding(self, text_hidden: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
@@ -863,7 +878,7 @@ class LampModel(nn.Module):
                 parts["contrastive"] = (loss_t2m + loss_m2t) / 2
                 if cfg.pooled_contrastive_weight > 0:
                     all_pooled = pooled_motion_embedding(all_motion)
-                    pooled = all_pooled[offset: offset + batch]
+                    pooled = all_pooled[offset : offset + batch]
                     pooled_t2m = text_emb @ all_pooled.t()
                     pooled_m2t = (all_text @ pooled.t()).t()
                     parts["pooled_contrastive"] = (
@@ -888,9 +903,11 @@ class LampModel(nn.Module):
             tmask = torch.cat([text_mask, text_mask[valid_t], text_mask[neg_text[valid_m]]])
             ctx = torch.cat([context, context[neg_motion[valid_t]], context[valid_m]])
             cmask = torch.cat([motion_mask, motion_mask[neg_motion[valid_t]], motion_mask[valid_m]])
-            labels = torch.cat(
-                [torch.ones(batch), torch.zeros(int(valid_t.sum()) + int(valid_m.sum()))]
-            ).long().to(ids.device)
+            labels = (
+                torch.cat([torch.ones(batch), torch.zeros(int(valid_t.sum()) + int(valid_m.sum()))])
+                .long()
+                .to(ids.device)
+            )
             pair_out = self.forward_stream(matching_mask(tmask, q), ids, ctx, cmask)
             logits = self.matching_head(pair_out.queries.mean(dim=1))
             parts["matching"] = F.cross_entropy(logits, labels)
@@ -903,8 +920,13 @@ class LampModel(nn.Module):
         if "text_generation" in enabled:
             generation_mask = text_generation_mask(text_mask, q)
             if "contrastive" in enabled and self.reuse_contrastive_queries:
-                gen = self.forward_stream(generation_mask[:, q:], input_ids, use_dec=True, with_queries=False,
-                                          query_keys_values=out.query_keys_values)
+                gen = self.forward_stream(
+                    generation_mask[:, q:],
+                    input_ids,
+                    use_dec=True,
+                    with_queries=False,
+                    query_keys_values=out.query_keys_values,
+                )
             else:
                 gen = self.forward_stream(generation_mask, input_ids, context, motion_mask, use_dec=True)
             # position t predicts token t + 1; only the real targets go through the vocabulary
@@ -942,8 +964,9 @@ class LampModel(nn.Module):
             return enabled
         chosen = tuple(objectives)
         if not chosen or not set(chosen) <= set(enabled):
-            raise ValueError(f"objectives must be a non-empty subset of the enabled ones {list(enabled)}; "
-                             f"got {list(chosen)}")
+            raise ValueError(
+                f"objectives must be a non-empty subset of the enabled ones {list(enabled)}; got {list(chosen)}"
+            )
         return chosen
 
     def lm_logits(self, hidden: torch.Tensor) -> torch.Tensor:

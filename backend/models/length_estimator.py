@@ -68,8 +68,14 @@ class LengthEstimator(nn.Module):
         self.config = config
         h = config.hidden
         self.net = nn.Sequential(
-            nn.Linear(config.feature_dim, h), nn.LayerNorm(h), nn.GELU(), nn.Dropout(config.dropout),
-            nn.Linear(h, h // 2), nn.LayerNorm(h // 2), nn.GELU(), nn.Dropout(config.dropout),
+            nn.Linear(config.feature_dim, h),
+            nn.LayerNorm(h),
+            nn.GELU(),
+            nn.Dropout(config.dropout),
+            nn.Linear(h, h // 2),
+            nn.LayerNorm(h // 2),
+            nn.GELU(),
+            nn.Dropout(config.dropout),
             nn.Linear(h // 2, config.max_tokens + 1),
         )
 
@@ -87,8 +93,9 @@ class LengthEstimator(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         if features.ndim != 2 or features.shape[1] != self.config.feature_dim:
-            raise ValueError(f"length estimator inputs must be (batch, {self.config.feature_dim}); "
-                             f"got {tuple(features.shape)}")
+            raise ValueError(
+                f"length estimator inputs must be (batch, {self.config.feature_dim}); got {tuple(features.shape)}"
+            )
         logits = self.net(features)
         impossible = torch.arange(logits.shape[1], device=logits.device) < self.config.min_tokens
         return logits.masked_fill(impossible, float("-inf"))
@@ -98,8 +105,9 @@ class LengthEstimator(nn.Module):
         return F.cross_entropy(self(features), targets)
 
     @torch.no_grad()
-    def predict_tokens(self, features: torch.Tensor,
-                       generators: Sequence[torch.Generator] | None = None) -> torch.Tensor:
+    def predict_tokens(
+        self, features: torch.Tensor, generators: Sequence[torch.Generator] | None = None
+    ) -> torch.Tensor:
         """Token counts (B,): the expected count, rounded, or sampled from each sample's generator."""
         was_training = self.training
         self.eval()
@@ -113,4 +121,6 @@ class LengthEstimator(nn.Module):
             return expected.clamp(self.config.min_tokens, self.config.max_tokens)
         if len(generators) != probs.shape[0]:
             raise ValueError(f"need one generator per sample: {probs.shape[0]} samples, {len(generators)} generators")
-        return torch.stack([torch.multinomial(p.cpu(), 1, generator=g)[0] for p, g in zip(probs, generators)]).to(probs.device)
+        return torch.stack([torch.multinomial(p.cpu(), 1, generator=g)[0] for p, g in zip(probs, generators)]).to(
+            probs.device
+        )

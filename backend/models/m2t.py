@@ -95,8 +95,17 @@ class M2TConfig:
     max_motion_tokens: int = 49  # VQ tokens of the longest clip (max frames / the VQ's downsampling)
 
     def __post_init__(self) -> None:
-        for name in ("query_dim", "num_queries", "lora_rank", "max_caption_tokens", "beams", "max_new_tokens",
-                     "motion_dim", "max_motion_tokens", "motion_projector_layers"):
+        for name in (
+            "query_dim",
+            "num_queries",
+            "lora_rank",
+            "max_caption_tokens",
+            "beams",
+            "max_new_tokens",
+            "motion_dim",
+            "max_motion_tokens",
+            "motion_projector_layers",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"M2TConfig.{name} must be >= 1; got {getattr(self, name)}")
         if self.rerank_samples < 0:
@@ -150,11 +159,16 @@ class CaptionerInputs:
             raise ValueError(f"query outputs must be (batch, queries, width); got {tuple(self.queries.shape)}")
         if (self.tokens is None) != (self.lengths is None):
             raise ValueError("VQ tokens and their lengths come together")
-        if self.tokens is not None and (self.tokens.ndim != 3 or self.lengths.shape != (self.queries.shape[0],)
-                                        or self.tokens.shape[0] != self.queries.shape[0]):
-            raise ValueError(f"VQ tokens must be (batch, tokens, width) with one length per clip; got "
-                             f"{tuple(self.tokens.shape)} and {tuple(self.lengths.shape)} for "
-                             f"{self.queries.shape[0]} clips")
+        if self.tokens is not None and (
+            self.tokens.ndim != 3
+            or self.lengths.shape != (self.queries.shape[0],)
+            or self.tokens.shape[0] != self.queries.shape[0]
+        ):
+            raise ValueError(
+                f"VQ tokens must be (batch, tokens, width) with one length per clip; got "
+                f"{tuple(self.tokens.shape)} and {tuple(self.lengths.shape)} for "
+                f"{self.queries.shape[0]} clips"
+            )
 
     def __len__(self) -> int:
         return self.queries.shape[0]
@@ -179,8 +193,9 @@ class CaptionerInputs:
         if any(part.tokens is None for part in parts):
             return CaptionerInputs(queries)
         longest = max(part.tokens.shape[1] for part in parts)
-        tokens = torch.cat([nn.functional.pad(part.tokens, (0, 0, 0, longest - part.tokens.shape[1]))
-                            for part in parts])
+        tokens = torch.cat(
+            [nn.functional.pad(part.tokens, (0, 0, 0, longest - part.tokens.shape[1])) for part in parts]
+        )
         return CaptionerInputs(queries, tokens, torch.cat([part.lengths for part in parts]))
 
 
@@ -190,8 +205,9 @@ def as_captioner_inputs(inputs: "CaptionerInputs | torch.Tensor") -> CaptionerIn
 
 
 @torch.no_grad()
-def captioner_inputs(lamp_model, features: torch.Tensor, lengths: torch.Tensor,
-                     with_tokens: bool = True) -> CaptionerInputs:
+def captioner_inputs(
+    lamp_model, features: torch.Tensor, lengths: torch.Tensor, with_tokens: bool = True
+) -> CaptionerInputs:
     """The frozen LaMP's query outputs for frozen-VQ features (B, N, C) with `lengths` (B,) real
     tokens, and (`with_tokens`) the features themselves, zeroed past each length."""
     queries = lamp_query_outputs(lamp_model, features, lengths)
@@ -216,8 +232,12 @@ def is_trained_tensor(name: str) -> bool:
 def lora_dropout_slots(model: nn.Module) -> list[tuple[nn.ModuleDict, str]]:
     """(peft's `lora_dropout` ModuleDict, adapter name) of every LoRA layer in `model`: where each
     layer keeps the dropout applied to its input."""
-    return [(module.lora_dropout, adapter) for module in model.modules()
-            if isinstance(getattr(module, "lora_dropout", None), nn.ModuleDict) for adapter in module.lora_dropout]
+    return [
+        (module.lora_dropout, adapter)
+        for module in model.modules()
+        if isinstance(getattr(module, "lora_dropout", None), nn.ModuleDict)
+        for adapter in module.lora_dropout
+    ]
 
 
 # Config fields of HF causal LMs that change the logits after the output projection (Gemma-2's
@@ -257,12 +277,19 @@ class Captioner(nn.Module):
         embedding_width = llm.get_input_embeddings().embedding_dim
         self.projection = nn.Linear(config.query_dim, embedding_width)
         if config.reads_motion_tokens:
-            self.motion_projection = motion_projector(config.motion_dim, embedding_width,
-                                                      config.motion_projector_layers)
+            self.motion_projection = motion_projector(
+                config.motion_dim, embedding_width, config.motion_projector_layers
+            )
             # stands in for the windows past a clip's end, so that every prefix has one length
             self.motion_padding = nn.Parameter(torch.zeros(embedding_width))
-        lora = LoraConfig(r=config.lora_rank, lora_alpha=config.lora_alpha, lora_dropout=config.lora_dropout,
-                          target_modules=list(config.lora_targets), bias="none", task_type="CAUSAL_LM")
+        lora = LoraConfig(
+            r=config.lora_rank,
+            lora_alpha=config.lora_alpha,
+            lora_dropout=config.lora_dropout,
+            target_modules=list(config.lora_targets),
+            bias="none",
+            task_type="CAUSAL_LM",
+        )
         try:
             self.llm = get_peft_model(llm, lora)
         except ValueError as error:  # e.g. no module called q_proj in this architecture
@@ -296,7 +323,7 @@ class Captioner(nn.Module):
     def state_dict(self, *args, destination=None, prefix: str = "", keep_vars: bool = False):
         """Only the trained tensors (projection + LoRA): the base LLM and LaMP are referenced, not saved."""
         full = super().state_dict(*args, destination=None, prefix=prefix, keep_vars=keep_vars)
-        kept = OrderedDict((k, v) for k, v in full.items() if k[len(prefix):] in self._trained)
+        kept = OrderedDict((k, v) for k, v in full.items() if k[len(prefix) :] in self._trained)
         if destination is not None:
             destination.update(kept)
             return destination
@@ -306,14 +333,18 @@ class Captioner(nn.Module):
         expected, given = set(self._trained), set(state_dict)
         missing, unexpected = sorted(expected - given), sorted(given - expected)
         if strict and (missing or unexpected):
-            raise ValueError(f"captioner weights do not match this model: missing {missing[:3]}"
-                             f"{' ...' if len(missing) > 3 else ''}, unexpected {unexpected[:3]}"
-                             f"{' ...' if len(unexpected) > 3 else ''} (another LLM or LoRA setting?)")
+            raise ValueError(
+                f"captioner weights do not match this model: missing {missing[:3]}"
+                f"{' ...' if len(missing) > 3 else ''}, unexpected {unexpected[:3]}"
+                f"{' ...' if len(unexpected) > 3 else ''} (another LLM or LoRA setting?)"
+            )
         for name in expected & given:
             current = self.get_parameter(name)
             if tuple(state_dict[name].shape) != tuple(current.shape):
-                raise ValueError(f"captioner weight {name} has shape {tuple(state_dict[name].shape)}, "
-                                 f"this model expects {tuple(current.shape)} (another LLM?)")
+                raise ValueError(
+                    f"captioner weight {name} has shape {tuple(state_dict[name].shape)}, "
+                    f"this model expects {tuple(current.shape)} (another LLM?)"
+                )
         result = super().load_state_dict({k: state_dict[k] for k in expected & given}, strict=False, assign=assign)
         return result
 
@@ -328,8 +359,9 @@ class Captioner(nn.Module):
         inputs = as_captioner_inputs(inputs)
         queries = inputs.queries
         if queries.shape[2] != self.config.query_dim:
-            raise ValueError(f"query outputs must be (batch, queries, {self.config.query_dim}); "
-                             f"got {tuple(queries.shape)}")
+            raise ValueError(
+                f"query outputs must be (batch, queries, {self.config.query_dim}); got {tuple(queries.shape)}"
+            )
         dtype = self.projection.weight.dtype
         prefix = self.projection(queries.to(self.device, dtype))
         if not self.config.reads_motion_tokens:
@@ -341,13 +373,17 @@ class Captioner(nn.Module):
         a clip's end. Each row depends on its own clip only."""
         config = self.config
         if inputs.tokens is None:
-            raise ValueError("this captioner reads the VQ encoder's tokens as well as the query outputs: pass "
-                             "CaptionerInputs with tokens (backend.models.m2t.captioner_inputs)")
+            raise ValueError(
+                "this captioner reads the VQ encoder's tokens as well as the query outputs: pass "
+                "CaptionerInputs with tokens (backend.models.m2t.captioner_inputs)"
+            )
         tokens, lengths = inputs.tokens.to(self.device, dtype), inputs.lengths.to(self.device)
         batch, count, width = tokens.shape
         if width != config.motion_dim or count > config.max_motion_tokens or int(lengths.max()) > count:
-            raise ValueError(f"VQ tokens must be (batch, at most {config.max_motion_tokens}, {config.motion_dim}) "
-                             f"with lengths within them; got {tuple(tokens.shape)}, longest {int(lengths.max())}")
+            raise ValueError(
+                f"VQ tokens must be (batch, at most {config.max_motion_tokens}, {config.motion_dim}) "
+                f"with lengths within them; got {tuple(tokens.shape)}, longest {int(lengths.max())}"
+            )
         stride, windows = config.motion_token_stride, config.motion_prefix_tokens
         real = torch.arange(count, device=self.device)[None] < lengths[:, None]
         tokens = nn.functional.pad(tokens * real[..., None], (0, 0, 0, windows * stride - count))
@@ -363,8 +399,10 @@ class Captioner(nn.Module):
         kept) and (B, T) real-token mask; right-padded with the pad token."""
         eos, pad = self.tokenizer.eos_token_id, self.tokenizer.pad_token_id
         limit = self.config.max_caption_tokens
-        rows = [self.tokenizer(text.strip(), add_special_tokens=False)["input_ids"][: limit - 1] + [eos]
-                for text in captions]
+        rows = [
+            self.tokenizer(text.strip(), add_special_tokens=False)["input_ids"][: limit - 1] + [eos]
+            for text in captions
+        ]
         length = max(len(row) for row in rows)
         ids = torch.full((len(rows), length), pad, dtype=torch.long)
         mask = torch.zeros(len(rows), length, dtype=torch.bool)
@@ -373,13 +411,15 @@ class Captioner(nn.Module):
             mask[i, : len(row)] = True
         return ids, mask
 
-    def forward(self, inputs: CaptionerInputs | torch.Tensor,
-                captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, inputs: CaptionerInputs | torch.Tensor, captions: Sequence[str]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The training loss (through forward, so that DDP synchronises the gradients): see `loss`."""
         return self.loss(inputs, captions)
 
-    def loss(self, inputs: CaptionerInputs | torch.Tensor,
-             captions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    def loss(
+        self, inputs: CaptionerInputs | torch.Tensor, captions: Sequence[str]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean next-token cross-entropy over the caption + EOS tokens; returns (loss, token accuracy)."""
         inputs = as_captioner_inputs(inputs)
         if len(captions) != len(inputs):
@@ -409,9 +449,16 @@ class Captioner(nn.Module):
         return loss, accuracy
 
     @torch.no_grad()
-    def caption(self, inputs: CaptionerInputs | torch.Tensor | None = None, *, features: torch.Tensor | None = None,
-                lengths: torch.Tensor | None = None, beams: int | None = None,
-                max_new_tokens: int | None = None, rerank: bool | None = None) -> list[str]:
+    def caption(
+        self,
+        inputs: CaptionerInputs | torch.Tensor | None = None,
+        *,
+        features: torch.Tensor | None = None,
+        lengths: torch.Tensor | None = None,
+        beams: int | None = None,
+        max_new_tokens: int | None = None,
+        rerank: bool | None = None,
+    ) -> list[str]:
         """Captions of a batch of motions: CaptionerInputs (or LaMP query outputs (B, Q, H) for a
         captioner that reads only those), or frozen-VQ features (B, N, C) with token `lengths` (B,)
         when built with a LaMP model. beams 1 = greedy; default the config's. `rerank` (default the
@@ -426,9 +473,15 @@ class Captioner(nn.Module):
         return [options[0] for options in candidates]
 
     @torch.no_grad()
-    def caption_candidates(self, inputs: CaptionerInputs | torch.Tensor | None = None, *,
-                           features: torch.Tensor | None = None, lengths: torch.Tensor | None = None,
-                           beams: int | None = None, max_new_tokens: int | None = None) -> list[list[str]]:
+    def caption_candidates(
+        self,
+        inputs: CaptionerInputs | torch.Tensor | None = None,
+        *,
+        features: torch.Tensor | None = None,
+        lengths: torch.Tensor | None = None,
+        beams: int | None = None,
+        max_new_tokens: int | None = None,
+    ) -> list[list[str]]:
         """Every finished beam per motion, most likely first: B lists of `beams` captions (greedy: one)."""
         inputs = self._inputs(inputs, features, lengths)
         beams = self.config.beams if beams is None else int(beams)
@@ -441,18 +494,28 @@ class Captioner(nn.Module):
             prefix = self.prefix(inputs)
             attention = torch.ones(prefix.shape[:2], dtype=torch.long, device=self.device)
             out = self.llm.generate(
-                inputs_embeds=prefix, attention_mask=attention, max_new_tokens=max_new_tokens, num_beams=beams,
-                num_return_sequences=beams, do_sample=False, eos_token_id=self.tokenizer.eos_token_id,
-                pad_token_id=self.tokenizer.pad_token_id, early_stopping=True if beams > 1 else False,
+                inputs_embeds=prefix,
+                attention_mask=attention,
+                max_new_tokens=max_new_tokens,
+                num_beams=beams,
+                num_return_sequences=beams,
+                do_sample=False,
+                eos_token_id=self.tokenizer.eos_token_id,
+                pad_token_id=self.tokenizer.pad_token_id,
+                early_stopping=True if beams > 1 else False,
             )
         finally:
             self.train(was_training)
         # generate(inputs_embeds=...) returns only the new tokens, `beams` rows per motion
         texts = [" ".join(text.split()) for text in self.tokenizer.batch_decode(out, skip_special_tokens=True)]
-        return [texts[row:row + beams] for row in range(0, len(texts), beams)]
+        return [texts[row : row + beams] for row in range(0, len(texts), beams)]
 
-    def with_samples(self, inputs: CaptionerInputs | torch.Tensor, candidates: Sequence[Sequence[str]],
-                     max_new_tokens: int | None = None) -> list[list[str]]:
+    def with_samples(
+        self,
+        inputs: CaptionerInputs | torch.Tensor,
+        candidates: Sequence[Sequence[str]],
+        max_new_tokens: int | None = None,
+    ) -> list[list[str]]:
         """LaMP's candidates: each motion's `candidates` (its beams) followed by the config's
         `rerank_samples` sampled captions (none when it is 0)."""
         if not self.config.rerank_samples:
@@ -461,8 +524,15 @@ class Captioner(nn.Module):
         return [list(options) + drawn for options, drawn in zip(candidates, sampled)]
 
     @torch.no_grad()
-    def sample_captions(self, inputs: CaptionerInputs | torch.Tensor, count: int, *, temperature: float | None = None,
-                        seed: int | None = None, max_new_tokens: int | None = None) -> list[list[str]]:
+    def sample_captions(
+        self,
+        inputs: CaptionerInputs | torch.Tensor,
+        count: int,
+        *,
+        temperature: float | None = None,
+        seed: int | None = None,
+        max_new_tokens: int | None = None,
+    ) -> list[list[str]]:
         """`count` captions sampled per motion at `temperature` (default the config's): B lists.
         Sample k of each motion is drawn with the generator seeded `seed + k` (default the config's
         `sample_seed`), whatever else is in the batch."""
@@ -471,8 +541,10 @@ class Captioner(nn.Module):
         seed = self.config.sample_seed if seed is None else int(seed)
         max_new_tokens = self.config.max_new_tokens if max_new_tokens is None else int(max_new_tokens)
         if count < 1 or max_new_tokens < 1 or not temperature > 0:
-            raise ValueError(f"count and max_new_tokens must be >= 1 and temperature > 0; got {count}, "
-                             f"{max_new_tokens} and {temperature}")
+            raise ValueError(
+                f"count and max_new_tokens must be >= 1 and temperature > 0; got {count}, "
+                f"{max_new_tokens} and {temperature}"
+            )
         from transformers import LogitsProcessorList
 
         was_training = self.training
@@ -483,14 +555,19 @@ class Captioner(nn.Module):
             seeds = [seed + k for _ in range(len(inputs)) for k in range(count)]
             # greedy decoding of Gumbel-perturbed log-probabilities is sampling (GumbelMaxSampling)
             out = self.llm.generate(
-                inputs_embeds=prefix, attention_mask=attention, max_new_tokens=max_new_tokens, num_beams=1,
-                do_sample=False, logits_processor=LogitsProcessorList([GumbelMaxSampling(temperature, seeds)]),
-                eos_token_id=self.tokenizer.eos_token_id, pad_token_id=self.tokenizer.pad_token_id,
+                inputs_embeds=prefix,
+                attention_mask=attention,
+                max_new_tokens=max_new_tokens,
+                num_beams=1,
+                do_sample=False,
+                logits_processor=LogitsProcessorList([GumbelMaxSampling(temperature, seeds)]),
+                eos_token_id=self.tokenizer.eos_token_id,
+                pad_token_id=self.tokenizer.pad_token_id,
             )
         finally:
             self.train(was_training)
         texts = [" ".join(text.split()) for text in self.tokenizer.batch_decode(out, skip_special_tokens=True)]
-        return [texts[row:row + count] for row in range(0, len(texts), count)]
+        return [texts[row : row + count] for row in range(0, len(texts), count)]
 
     def _inputs(self, inputs, features, lengths) -> CaptionerInputs:
         if inputs is not None:
@@ -499,8 +576,9 @@ class Captioner(nn.Module):
             raise ValueError("caption needs CaptionerInputs (or query outputs), or features and lengths")
         if self.lamp is None:
             raise ValueError("this captioner has no LaMP model: pass CaptionerInputs")
-        return captioner_inputs(self.lamp, features.to(self.device), lengths.to(self.device),
-                                with_tokens=self.config.reads_motion_tokens)
+        return captioner_inputs(
+            self.lamp, features.to(self.device), lengths.to(self.device), with_tokens=self.config.reads_motion_tokens
+        )
 
 
 class GumbelMaxSampling:
@@ -516,8 +594,7 @@ class GumbelMaxSampling:
     def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
         if scores.shape[0] != len(self.generators):
             raise ValueError(f"{scores.shape[0]} rows of logits for {len(self.generators)} seeds")
-        uniform = torch.stack([torch.rand(scores.shape[1], generator=g, dtype=torch.float64)
-                               for g in self.generators])
+        uniform = torch.stack([torch.rand(scores.shape[1], generator=g, dtype=torch.float64) for g in self.generators])
         tiny = torch.finfo(torch.float64).tiny
         gumbel = -torch.log(-torch.log(uniform.clamp(min=tiny, max=1.0 - 1e-16)))
         # float64 on the CPU: some accelerators (MPS) have no float64, and every device then draws alike
@@ -539,14 +616,15 @@ def rerank_by_lamp(lamp, inputs: CaptionerInputs | torch.Tensor, candidates: Seq
     text = lamp.encode_text(flat).to(motion.dtype)
     chosen, row = [], 0
     for index, options in enumerate(candidates):
-        scores = max_over_queries_similarity(text[row:row + len(options)], motion[index:index + 1])[:, 0]
+        scores = max_over_queries_similarity(text[row : row + len(options)], motion[index : index + 1])[:, 0]
         chosen.append(options[int(scores.argmax())])
         row += len(options)
     return chosen
 
 
-def build_captioner(config: M2TConfig, lamp_model: nn.Module | None = None,
-                    cache_dir: str | os.PathLike | None = None) -> Captioner:
+def build_captioner(
+    config: M2TConfig, lamp_model: nn.Module | None = None, cache_dir: str | os.PathLike | None = None
+) -> Captioner:
     """A fresh captioner (random projection, zero-effect LoRA) on the LLM `config.llm`."""
     llm, tokenizer = load_llm(config.llm, cache_dir)
     for param in llm.parameters():
@@ -554,8 +632,13 @@ def build_captioner(config: M2TConfig, lamp_model: nn.Module | None = None,
     return Captioner(config, llm, tokenizer, lamp=lamp_model)
 
 
-def load_captioner(config: dict | M2TConfig, weights: str | os.PathLike, lamp_model: nn.Module | None = None,
-                   device: torch.device | str = "cpu", cache_dir: str | os.PathLike | None = None) -> Captioner:
+def load_captioner(
+    config: dict | M2TConfig,
+    weights: str | os.PathLike,
+    lamp_model: nn.Module | None = None,
+    device: torch.device | str = "cpu",
+    cache_dir: str | os.PathLike | None = None,
+) -> Captioner:
     """A trained captioner: `config` (M2TConfig or its dict), `weights` a safetensors file with the
     projection and LoRA tensors, the base LLM from `config.llm`; in eval mode on `device`."""
     from safetensors.torch import load_file
@@ -565,8 +648,10 @@ def load_captioner(config: dict | M2TConfig, weights: str | os.PathLike, lamp_mo
     if not weights.is_file():
         raise ValueError(f"captioner weights not found: {weights}")
     if lamp_model is not None and lamp_model.bert_config.hidden_size != config.query_dim:
-        raise ValueError(f"the LaMP model's query width {lamp_model.bert_config.hidden_size} differs from the "
-                         f"captioner's query_dim {config.query_dim}")
+        raise ValueError(
+            f"the LaMP model's query width {lamp_model.bert_config.hidden_size} differs from the "
+            f"captioner's query_dim {config.query_dim}"
+        )
     try:
         state = load_file(str(weights))
     except Exception as error:

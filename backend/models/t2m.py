@@ -55,7 +55,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from backend.models.dropout import Dropout, dropout as fast_dropout
+from backend.models.dropout import Dropout
+from backend.models.dropout import dropout as fast_dropout
 from backend.models.numerals import COUNT_FEATURES, count_features
 
 CONDITION_MODES = ("pooled", "queries")
@@ -100,16 +101,24 @@ class T2MConfig:
         if self.condition_mode not in CONDITION_MODES:
             raise ValueError(f"T2MConfig.condition_mode must be one of {CONDITION_MODES}; got {self.condition_mode!r}")
         if self.condition_source not in CONDITION_SOURCES:
-            raise ValueError(f"T2MConfig.condition_source must be one of {CONDITION_SOURCES}; got {self.condition_source!r}")
+            raise ValueError(
+                f"T2MConfig.condition_source must be one of {CONDITION_SOURCES}; got {self.condition_source!r}"
+            )
         if self.condition_mode == "queries" and self.condition_source != "lamp_queries":
-            raise ValueError("T2MConfig: condition_mode 'queries' needs condition_source 'lamp_queries' "
-                             f"(a {self.condition_source!r} condition is one pooled vector)")
+            raise ValueError(
+                "T2MConfig: condition_mode 'queries' needs condition_source 'lamp_queries' "
+                f"(a {self.condition_source!r} condition is one pooled vector)"
+            )
         if self.text_tokens < 0 or (self.text_tokens and self.condition_source != "lamp_queries"):
-            raise ValueError("T2MConfig.text_tokens must be >= 0, and > 0 only with condition_source "
-                             f"'lamp_queries'; got {self.text_tokens} with {self.condition_source!r}")
+            raise ValueError(
+                "T2MConfig.text_tokens must be >= 0, and > 0 only with condition_source "
+                f"'lamp_queries'; got {self.text_tokens} with {self.condition_source!r}"
+            )
         if self.count_tokens < 0 or (self.count_tokens and self.condition_dim < 1 + COUNT_FEATURES):
-            raise ValueError(f"T2MConfig.count_tokens must be >= 0 (> 0 needs condition_dim >= {1 + COUNT_FEATURES}); "
-                             f"got {self.count_tokens} with condition_dim {self.condition_dim}")
+            raise ValueError(
+                f"T2MConfig.count_tokens must be >= 0 (> 0 needs condition_dim >= {1 + COUNT_FEATURES}); "
+                f"got {self.count_tokens} with condition_dim {self.condition_dim}"
+            )
         for name in ("training_attention", "inference_attention"):
             if getattr(self, name) not in ATTENTION_MODES:
                 raise ValueError(f"T2MConfig.{name} must be one of {ATTENTION_MODES}; got {getattr(self, name)!r}")
@@ -199,8 +208,9 @@ def mask_counts(lengths: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return torch.minimum(counts.clamp(min=1), lengths)
 
 
-def choose_masked_positions(lengths: torch.Tensor, counts: torch.Tensor, num_tokens: int,
-                            generator: torch.Generator | None = None) -> torch.Tensor:
+def choose_masked_positions(
+    lengths: torch.Tensor, counts: torch.Tensor, num_tokens: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """(B, N) bool: `counts` positions per row, uniformly among its first `lengths` positions."""
     scores = torch.rand(lengths.shape[0], num_tokens, generator=generator, device=lengths.device)
     scores = scores.masked_fill(~lengths_to_mask(lengths, num_tokens), 2.0)  # padding ranks last
@@ -215,8 +225,9 @@ class Corruption(NamedTuple):
     replaced_by_random: torch.Tensor  # (B, N) bool
 
 
-def corrupt_codes(codes: torch.Tensor, lengths: torch.Tensor, config: T2MConfig,
-                  generator: torch.Generator | None = None) -> Corruption:
+def corrupt_codes(
+    codes: torch.Tensor, lengths: torch.Tensor, config: T2MConfig, generator: torch.Generator | None = None
+) -> Corruption:
     """BERT-style corruption of a cosine-scheduled random subset of the real tokens.
 
     codes (B, N) long with any value at padding (it becomes [PAD]); lengths (B,)."""
@@ -309,8 +320,13 @@ class SelfAttention(nn.Module):
         _, k, v = self._heads(x)
         return k, v
 
-    def attend_after(self, x: torch.Tensor, prefix: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor,
-                     wanted: torch.Tensor | None = None) -> torch.Tensor:
+    def attend_after(
+        self,
+        x: torch.Tensor,
+        prefix: tuple[torch.Tensor, torch.Tensor],
+        mask: torch.Tensor,
+        wanted: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """The rows x (B, N, W) attending to [cached prefix keys/values; their own], under the
         additive `mask` (B, 1, N, C + N) of `MaskedTokenTransformer.mask_after_prefix`: the rows of
         the full sequence after the prefix, in eval mode. With `wanted` (B, N) bool only those rows
@@ -332,8 +348,9 @@ class Block(nn.Module):
         self.attention = SelfAttention(config.width, config.heads, config.dropout)
         self.norm2 = nn.LayerNorm(config.width)
         hidden = config.ff_multiplier * config.width
-        self.mlp = nn.Sequential(nn.Linear(config.width, hidden), nn.GELU(), nn.Linear(hidden, config.width),
-                                 Dropout(config.dropout))
+        self.mlp = nn.Sequential(
+            nn.Linear(config.width, hidden), nn.GELU(), nn.Linear(hidden, config.width), Dropout(config.dropout)
+        )
         self.dropout = Dropout(config.dropout)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor, keep_probs: bool = False):
@@ -341,8 +358,13 @@ class Block(nn.Module):
         x = x + self.dropout(attended)
         return x + self.mlp(self.norm2(x)), probs
 
-    def forward_after(self, x: torch.Tensor, prefix: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor,
-                      wanted: torch.Tensor | None = None) -> torch.Tensor:
+    def forward_after(
+        self,
+        x: torch.Tensor,
+        prefix: tuple[torch.Tensor, torch.Tensor],
+        mask: torch.Tensor,
+        wanted: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """`forward` for the rows after a cached prefix (see `SelfAttention.attend_after`), eval
         mode; with `wanted` only those rows, (M, W), leave the block."""
         attended = self.attention.attend_after(self.norm1(x), prefix, mask, wanted)
@@ -371,7 +393,9 @@ class MaskedTokenTransformer(nn.Module):
         self.prefix_position = nn.Parameter(torch.zeros(1, config.prefix_length, w))
         if config.positions_from_end:
             self.end_position_embedding = nn.Parameter(torch.zeros(1, config.max_tokens, w))
-        self.condition_projection = nn.Sequential(nn.LayerNorm(config.condition_dim), nn.Linear(config.condition_dim, w))
+        self.condition_projection = nn.Sequential(
+            nn.LayerNorm(config.condition_dim), nn.Linear(config.condition_dim, w)
+        )
         self.null_condition = nn.Parameter(torch.zeros(1, config.prefix_length, w))
         if config.text_tokens:
             self.text_projection = nn.Sequential(nn.LayerNorm(config.condition_dim), nn.Linear(config.condition_dim, w))
@@ -408,8 +432,10 @@ class MaskedTokenTransformer(nn.Module):
     def _prefix(self, condition: torch.Tensor, drop: torch.Tensor | None) -> torch.Tensor:
         """Prepared condition (B, C, H), drop (B,) bool (True = the null condition) -> (B, C, W)."""
         if condition.ndim != 3 or condition.shape[1:] != (self.config.prefix_length, self.config.condition_dim):
-            raise ValueError(f"prepared condition must be (batch, {self.config.prefix_length}, "
-                             f"{self.config.condition_dim}); got {tuple(condition.shape)}")
+            raise ValueError(
+                f"prepared condition must be (batch, {self.config.prefix_length}, "
+                f"{self.config.condition_dim}); got {tuple(condition.shape)}"
+            )
         split = self.config.query_prefix_length
         words_end = split + self.config.text_tokens
         prefix = self.condition_projection(condition[:, :split])
@@ -417,12 +443,14 @@ class MaskedTokenTransformer(nn.Module):
             words = condition[:, split:words_end]
             # zero rows are padding (a real token state comes out of a LayerNorm, never all zeros)
             padding = (words == 0).all(dim=-1, keepdim=True)
-            words = torch.where(padding, self.text_padding.to(prefix.dtype), self.text_projection(words).to(prefix.dtype))
+            words = torch.where(
+                padding, self.text_padding.to(prefix.dtype), self.text_projection(words).to(prefix.dtype)
+            )
             prefix = torch.cat([prefix, words], dim=1)
         if self.config.count_tokens:
             rows = condition[:, words_end:]
             present = rows[..., :1] > 0.5  # column 0 flags a count; its features follow (count_rows)
-            values = self.count_projection(rows[..., 1:1 + COUNT_FEATURES].float()).to(prefix.dtype)
+            values = self.count_projection(rows[..., 1 : 1 + COUNT_FEATURES].float()).to(prefix.dtype)
             prefix = torch.cat([prefix, torch.where(present, values, self.count_padding.to(prefix.dtype))], dim=1)
         if drop is not None:
             prefix = torch.where(drop[:, None, None], self.null_condition.to(prefix.dtype), prefix)
@@ -441,9 +469,15 @@ class MaskedTokenTransformer(nn.Module):
             x = x + self.end_position_embedding[0, to_end]
         return x
 
-    def forward(self, tokens: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor,
-                drop_condition: torch.Tensor | None = None, attention: str | None = None,
-                keep_probs: bool = False) -> T2MOutput:
+    def forward(
+        self,
+        tokens: torch.Tensor,
+        lengths: torch.Tensor,
+        condition: torch.Tensor,
+        drop_condition: torch.Tensor | None = None,
+        attention: str | None = None,
+        keep_probs: bool = False,
+    ) -> T2MOutput:
         """tokens (B, N) ids (codes, [MASK]; anything at padding), lengths (B,), prepared condition
         (B, C, H), drop_condition (B,) bool -> logits (B, N, K). `attention` defaults to the
         training mode while training and the inference mode otherwise."""
@@ -462,23 +496,31 @@ class MaskedTokenTransformer(nn.Module):
         for block in self.blocks:
             x, p = block(x, mask, keep_probs)
             probs.append(p)
-        logits = self.head(self.final_norm(x[:, self.config.prefix_length:]))
+        logits = self.head(self.final_norm(x[:, self.config.prefix_length :]))
         return T2MOutput(logits, probs if keep_probs else None)
 
-    def masked_token_loss(self, codes: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor,
-                          generator: torch.Generator | None = None) -> T2MLoss:
+    def masked_token_loss(
+        self,
+        codes: torch.Tensor,
+        lengths: torch.Tensor,
+        condition: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> T2MLoss:
         """The training objective on this model (see the module-level `masked_token_loss`)."""
         return masked_token_loss(self, self.config, codes, lengths, condition, generator)
 
     # -- generation ------------------------------------------------------------------------
-    def guided(self, tokens: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor, guidance: float,
-               attention: str) -> torch.Tensor:
+    def guided(
+        self, tokens: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor, guidance: float, attention: str
+    ) -> torch.Tensor:
         """Logits under eq. 4's guidance; one batched pass of conditional and unconditional rows."""
         if guidance == 0:
             return self(tokens, lengths, condition, attention=attention).logits
         batch = tokens.shape[0]
         drop = torch.cat([torch.zeros(batch, dtype=torch.bool), torch.ones(batch, dtype=torch.bool)]).to(tokens.device)
-        logits = self(tokens.repeat(2, 1), lengths.repeat(2), condition.repeat(2, 1, 1), drop, attention=attention).logits
+        logits = self(
+            tokens.repeat(2, 1), lengths.repeat(2), condition.repeat(2, 1, 1), drop, attention=attention
+        ).logits
         return guided_logits(logits[:batch], logits[batch:], guidance)
 
     # -- the prefix, cached across the iterations of one generation ------------------------------
@@ -502,7 +544,9 @@ class MaskedTokenTransformer(nn.Module):
             x, _ = block(x, sees_itself)
         return cache
 
-    def mask_after_prefix(self, lengths: torch.Tensor, num_tokens: int, guidance: float, attention: str) -> torch.Tensor:
+    def mask_after_prefix(
+        self, lengths: torch.Tensor, num_tokens: int, guidance: float, attention: str
+    ) -> torch.Tensor:
         """The code rows' attention mask for `guided_after_prefix`, built once per generation: additive
         (0 or -inf) of shape (B or 2B, 1, N, C + N), which SDPA on the CPU takes faster than a bool one."""
         if guidance != 0:
@@ -512,9 +556,16 @@ class MaskedTokenTransformer(nn.Module):
         return torch.zeros(visible.shape, device=lengths.device).masked_fill_(~visible, float("-inf"))
 
     @torch.no_grad()
-    def guided_after_prefix(self, tokens: torch.Tensor, lengths: torch.Tensor,
-                            cache: list[tuple[torch.Tensor, torch.Tensor]], guidance: float, attention: str,
-                            wanted: torch.Tensor | None = None, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def guided_after_prefix(
+        self,
+        tokens: torch.Tensor,
+        lengths: torch.Tensor,
+        cache: list[tuple[torch.Tensor, torch.Tensor]],
+        guidance: float,
+        attention: str,
+        wanted: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """`guided` on a `prefix_cache`: logits (B, N, K) under eq. 4's guidance. With `wanted` (B, N)
         bool, only the logits of those positions, (M, K) in the order of `logits[wanted]`: the last
         block past its attention and the head run on those rows alone. `mask`: `mask_after_prefix`'s
@@ -536,10 +587,20 @@ class MaskedTokenTransformer(nn.Module):
         return guided_logits(logits[:half], logits[half:], guidance)
 
     @torch.no_grad()
-    def generate(self, condition: torch.Tensor, lengths: torch.Tensor, generators: Sequence[torch.Generator],
-                 *, guidance: float | None = None, iterations: int | None = None, temperature: float | None = None,
-                 top_k: int | None = None, attention: str | None = None, keep_codes: torch.Tensor | None = None,
-                 keep: torch.Tensor | None = None) -> torch.Tensor:
+    def generate(
+        self,
+        condition: torch.Tensor,
+        lengths: torch.Tensor,
+        generators: Sequence[torch.Generator],
+        *,
+        guidance: float | None = None,
+        iterations: int | None = None,
+        temperature: float | None = None,
+        top_k: int | None = None,
+        attention: str | None = None,
+        keep_codes: torch.Tensor | None = None,
+        keep: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Prepared conditions (B, C, H), token lengths (B,), one generator per sample -> codes
         (B, max(lengths)) long, -1 past each length.
 
@@ -582,10 +643,12 @@ class MaskedTokenTransformer(nn.Module):
         # shape, so a sample's draws do not depend on the rest of the batch). Each code has its own
         # noise, so logits that differ in the last bits (a sample alone or in a batch, in bf16)
         # still draw the same code.
-        uniform = torch.stack([
-            torch.rand((iterations, c.max_tokens, c.num_codes), generator=generator, device=generator.device)
-            for generator in generators
-        ]).to(device)[:, :, :num_tokens]  # (B, iterations, N, K)
+        uniform = torch.stack(
+            [
+                torch.rand((iterations, c.max_tokens, c.num_codes), generator=generator, device=generator.device)
+                for generator in generators
+            ]
+        ).to(device)[:, :, :num_tokens]  # (B, iterations, N, K)
         was_training = self.training
         self.eval()
         try:
@@ -594,14 +657,22 @@ class MaskedTokenTransformer(nn.Module):
             for step in range(iterations):
                 # Only the masked positions are predicted and drawn (fewer at every step); the others
                 # keep their tokens and never compete for re-masking.
-                rows = self.guided_after_prefix(tokens, lengths, cache, guidance, attention, masked, mask).float()  # (M, K)
+                rows = self.guided_after_prefix(
+                    tokens, lengths, cache, guidance, attention, masked, mask
+                ).float()  # (M, K)
                 sampled = top_k_noisy_argmax(rows / temperature, _gumbel(uniform[:, step][masked]), top_k)
                 tokens = tokens.masked_scatter(masked, sampled)
                 chosen_probability = rows.softmax(dim=-1).gather(-1, sampled[:, None])[:, 0]
-                confidence = torch.full(tokens.shape, float("inf"), device=device).masked_scatter(masked, chosen_probability)
+                confidence = torch.full(tokens.shape, float("inf"), device=device).masked_scatter(
+                    masked, chosen_probability
+                )
                 # How many stay masked after this step: the cosine schedule of the free tokens.
                 ratio = math.cos(0.5 * math.pi * (step + 1) / iterations)
-                remaining = torch.round(num_free.float() * ratio).long() if step + 1 < iterations else torch.zeros_like(num_free)
+                remaining = (
+                    torch.round(num_free.float() * ratio).long()
+                    if step + 1 < iterations
+                    else torch.zeros_like(num_free)
+                )
                 ranks = confidence.argsort(dim=1, stable=True).argsort(dim=1)
                 masked = (ranks < remaining[:, None]) & masked
                 tokens = torch.where(masked, torch.full_like(tokens, c.mask_id), tokens)
@@ -618,8 +689,8 @@ def prepare_condition(queries: torch.Tensor, config: T2MConfig) -> torch.Tensor:
     if queries.ndim != 3 or queries.shape[2] != config.condition_dim:
         raise ValueError(f"condition must be (batch, queries, {config.condition_dim}); got {tuple(queries.shape)}")
     behind = config.text_tokens + config.count_tokens
-    rows = queries[:, queries.shape[1] - behind:]
-    queries = queries[:, :queries.shape[1] - behind]
+    rows = queries[:, queries.shape[1] - behind :]
+    queries = queries[:, : queries.shape[1] - behind]
     if config.condition_mode == "pooled":
         queries = queries.mean(dim=1, keepdim=True)
     elif queries.shape[1] != config.num_queries:
@@ -634,12 +705,18 @@ def count_rows(counts: Sequence[Sequence[float]], rows: int, width: int) -> torc
     for row, values in enumerate(counts):
         for slot, value in enumerate(list(values)[:rows]):
             out[row, slot, 0] = 1.0
-            out[row, slot, 1:1 + COUNT_FEATURES] = torch.tensor(count_features(value))
+            out[row, slot, 1 : 1 + COUNT_FEATURES] = torch.tensor(count_features(value))
     return out
 
 
-def masked_token_loss(model, config: T2MConfig, codes: torch.Tensor, lengths: torch.Tensor, condition: torch.Tensor,
-                      generator: torch.Generator | None = None) -> T2MLoss:
+def masked_token_loss(
+    model,
+    config: T2MConfig,
+    codes: torch.Tensor,
+    lengths: torch.Tensor,
+    condition: torch.Tensor,
+    generator: torch.Generator | None = None,
+) -> T2MLoss:
     """Corrupt clean codes (B, N) (any value at padding), predict them under the training attention
     with 10% null conditions, cross-entropy on the masked real tokens. `model` is the transformer or
     its DDP wrapper (called through forward, so gradients synchronise); randomness from `generator`

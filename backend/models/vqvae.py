@@ -198,9 +198,7 @@ class EMACodebook(nn.Module):
     def nearest(self, latents: torch.Tensor) -> torch.Tensor:
         """(M, C) -> (M,) index of the nearest code (squared Euclidean distance)."""
         codebook = self.codebook.to(latents.dtype)
-        distances = (
-            latents.pow(2).sum(1, keepdim=True) - 2 * latents @ codebook.t() + codebook.pow(2).sum(1)[None, :]
-        )
+        distances = latents.pow(2).sum(1, keepdim=True) - 2 * latents @ codebook.t() + codebook.pow(2).sum(1)[None, :]
         return distances.argmin(dim=1)
 
     def lookup(self, indices: torch.Tensor) -> torch.Tensor:
@@ -265,9 +263,7 @@ class VQVAE(nn.Module):
     # -- helpers -----------------------------------------------------------------------------
     def _check_motion(self, motion: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         if motion.ndim != 3 or motion.shape[2] != self.config.input_dim:
-            raise ValueError(
-                f"motion must be (batch, frames, {self.config.input_dim}); got {tuple(motion.shape)}"
-            )
+            raise ValueError(f"motion must be (batch, frames, {self.config.input_dim}); got {tuple(motion.shape)}")
         if motion.shape[1] % self.config.downsample:
             raise ValueError(
                 f"frames ({motion.shape[1]}) must be a multiple of {self.config.downsample}; crop or pad the clip"
@@ -313,7 +309,9 @@ class VQVAE(nn.Module):
         token_mask = torch.arange(tokens, device=indices.device)[None, :] < lengths.to(indices.device)[:, None]
         valid = indices[token_mask]
         if valid.numel() and (valid.min() < 0 or valid.max() >= self.config.num_codes):
-            raise ValueError(f"code indices must lie in [0, {self.config.num_codes}); got {int(valid.min())}..{int(valid.max())}")
+            raise ValueError(
+                f"code indices must lie in [0, {self.config.num_codes}); got {int(valid.min())}..{int(valid.max())}"
+            )
         frame_mask = token_mask.repeat_interleave(self.config.downsample, dim=1)
         quantized = self.quantizer.lookup(indices.clamp(0, self.config.num_codes - 1)).permute(0, 2, 1)
         quantized = quantized * token_mask[:, None, :]

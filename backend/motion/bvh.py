@@ -31,7 +31,8 @@ import numpy as np
 
 from backend.files import atomic_write_text
 from backend.motion import quaternion as quat
-from backend.motion.features import validate_joints, bone_lengths as measure_bone_lengths
+from backend.motion.features import bone_lengths as measure_bone_lengths
+from backend.motion.features import validate_joints
 from backend.motion.skeleton import Skeleton, get_skeleton
 
 _PROCRUSTES_ROUNDS = 4

@@ -152,8 +152,9 @@ def parse_bvh(text: str, path: str | os.PathLike | None = None) -> tuple[list[_J
     except ValueError:
         raise BVHError("the motion section holds something that is not a number", path) from None
     if values.size < frames * width:
-        raise BVHError(f"the motion section has {values.size} values, fewer than {frames} frames x {width} "
-                       f"channels", path)
+        raise BVHError(
+            f"the motion section has {values.size} values, fewer than {frames} frames x {width} channels", path
+        )
     values = values[: frames * width].reshape(frames, width)
     if not np.isfinite(values).all():
         raise BVHError("the motion section holds values that are not finite", path)

@@ -151,8 +151,12 @@ def _min_distance(seconds: float, fps: float) -> int:
     return max(1, int(round(seconds * fps)))
 
 
-def pelvis_speed(joints: np.ndarray, fps: float, window_s: float = DEFAULT_THRESHOLDS.speed_window_s,
-                 reach_s: float = DEFAULT_THRESHOLDS.speed_reach_s) -> np.ndarray:
+def pelvis_speed(
+    joints: np.ndarray,
+    fps: float,
+    window_s: float = DEFAULT_THRESHOLDS.speed_window_s,
+    reach_s: float = DEFAULT_THRESHOLDS.speed_reach_s,
+) -> np.ndarray:
     """(T,) horizontal pelvis speed (m/s), averaged over `window_s` (a stride's sway and bob out), the
     fastest within +-reach_s of each frame (the first strides of a run from standing are slow, the
     speed they lead into is not)."""
@@ -183,8 +187,9 @@ def jump_frames(joints: np.ndarray, fps: float = 20.0, thresholds: CountThreshol
     pelvis = joints[:, PELVIS, 1] - ground
     lowest = joints[:, FOOT_JOINTS, 1].min(axis=1) - ground
     speed = pelvis_speed(joints, fps, th.speed_window_s)
-    peaks, found = find_peaks(pelvis, prominence=th.jump_prominence_legs * leg,
-                              distance=_min_distance(th.jump_min_separation_s, fps))
+    peaks, found = find_peaks(
+        pelvis, prominence=th.jump_prominence_legs * leg, distance=_min_distance(th.jump_min_separation_s, fps)
+    )
     airborne = lowest[peaks] > th.jump_lift_legs * leg
     slow = speed[peaks] < th.jump_max_froude_speed * math.sqrt(GRAVITY * leg)
     feet = [joints[:, [ankle, toe], 1].max(axis=1) for ankle, toe in ((L_ANKLE, L_TOE), (R_ANKLE, R_TOE))]
@@ -201,13 +206,18 @@ def clap_frames(joints: np.ndarray, fps: float = 20.0, thresholds: CountThreshol
     joints = _joints(joints, fps)
     th = thresholds
     distance = np.linalg.norm(joints[:, L_WRIST] - joints[:, R_WRIST], axis=-1) / shoulder_width(joints)
-    minima, _ = find_peaks(-distance, height=-th.clap_close_shoulders, prominence=th.clap_open_shoulders,
-                           distance=_min_distance(th.clap_min_separation_s, fps))
+    minima, _ = find_peaks(
+        -distance,
+        height=-th.clap_close_shoulders,
+        prominence=th.clap_open_shoulders,
+        distance=_min_distance(th.clap_min_separation_s, fps),
+    )
     return minima
 
 
-def kick_frames(joints: np.ndarray, side: str, fps: float = 20.0,
-                thresholds: CountThresholds = DEFAULT_THRESHOLDS) -> np.ndarray:
+def kick_frames(
+    joints: np.ndarray, side: str, fps: float = 20.0, thresholds: CountThresholds = DEFAULT_THRESHOLDS
+) -> np.ndarray:
     """Frames of one leg's kicks (side "left" or "right", the kicking leg): peaks of its ankle's height
     above the ground, high enough, prominent, in front of the pelvis, the body not running."""
     from scipy.signal import find_peaks
@@ -219,8 +229,12 @@ def kick_frames(joints: np.ndarray, side: str, fps: float = 20.0,
     leg = leg_length(joints)
     height = joints[:, ankle, 1] - ground_height(joints, fps, th.ground_window_s)
     forward = np.einsum("td,td->t", joints[:, ankle] - joints[:, PELVIS], hip_forward(joints))
-    peaks, _ = find_peaks(height, height=th.kick_height_legs * leg, prominence=th.kick_prominence_legs * leg,
-                          distance=_min_distance(th.kick_min_separation_s, fps))
+    peaks, _ = find_peaks(
+        height,
+        height=th.kick_height_legs * leg,
+        prominence=th.kick_prominence_legs * leg,
+        distance=_min_distance(th.kick_min_separation_s, fps),
+    )
     slow = pelvis_speed(joints, fps, th.speed_window_s)[peaks] < th.kick_max_froude_speed * math.sqrt(GRAVITY * leg)
     return peaks[(forward[peaks] >= th.kick_forward_legs * leg) & slow]
 
@@ -233,16 +247,22 @@ def count_claps(joints: np.ndarray, fps: float = 20.0, thresholds: CountThreshol
     return int(len(clap_frames(joints, fps, thresholds)))
 
 
-def count_kicks(joints: np.ndarray, side: str | None = None, fps: float = 20.0,
-                thresholds: CountThresholds = DEFAULT_THRESHOLDS) -> int:
+def count_kicks(
+    joints: np.ndarray, side: str | None = None, fps: float = 20.0, thresholds: CountThresholds = DEFAULT_THRESHOLDS
+) -> int:
     """Kicks of one leg, or of both together when side is None."""
     if side is None:
         return sum(count_kicks(joints, s, fps, thresholds) for s in SIDES)
     return int(len(kick_frames(joints, side, fps, thresholds)))
 
 
-def count_action(joints: np.ndarray, action: str, side: str | None = None, fps: float = 20.0,
-                 thresholds: CountThresholds = DEFAULT_THRESHOLDS) -> int:
+def count_action(
+    joints: np.ndarray,
+    action: str,
+    side: str | None = None,
+    fps: float = 20.0,
+    thresholds: CountThresholds = DEFAULT_THRESHOLDS,
+) -> int:
     """How often `action` ("jump", "clap", "kick") happens in the clip; `side` only for kicks
     (None: both legs)."""
     if action == "jump":
@@ -254,14 +274,19 @@ def count_action(joints: np.ndarray, action: str, side: str | None = None, fps: 
     raise ValueError(f"action must be one of {ACTIONS}, got {action!r}")
 
 
-def count_holds(joints: np.ndarray, action: str, count: int, side: str | None = None, fps: float = 20.0,
-                thresholds: CountThresholds = DEFAULT_THRESHOLDS) -> bool:
+def count_holds(
+    joints: np.ndarray,
+    action: str,
+    count: int,
+    side: str | None = None,
+    fps: float = 20.0,
+    thresholds: CountThresholds = DEFAULT_THRESHOLDS,
+) -> bool:
     """Whether the clip does `action` exactly `count` times; for a kick with a side, with that leg
     and never with the other."""
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 0:
         raise ValueError(f"count must be an integer >= 0, got {count!r}")
     if action == "kick" and side is not None:
         other = "right" if _side(side) == "left" else "left"
-        return (count_kicks(joints, side, fps, thresholds) == count
-                and count_kicks(joints, other, fps, thresholds) == 0)
+        return count_kicks(joints, side, fps, thresholds) == count and count_kicks(joints, other, fps, thresholds) == 0
     return count_action(joints, action, side, fps, thresholds) == count

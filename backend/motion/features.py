@@ -101,8 +101,13 @@ class FeatureLayout:
     def blocks(self) -> tuple[slice, ...]:
         """The blocks HumanML3D averages the std over, in order."""
         return (
-            self.root_rot_velocity, self.root_linear_velocity, self.root_height,
-            self.positions, self.rotations, self.velocities, self.foot_contacts,
+            self.root_rot_velocity,
+            self.root_linear_velocity,
+            self.root_height,
+            self.positions,
+            self.rotations,
+            self.velocities,
+            self.foot_contacts,
         )
 
 
@@ -137,9 +142,7 @@ def validate_features(features: np.ndarray, skel: Skeleton, name: str = "feature
     features = np.asarray(features)
     dim = skel.feature_dim
     if features.ndim < 2 or features.shape[-1] != dim:
-        raise ValueError(
-            f"{name} must have shape (..., T, {dim}) for skeleton {skel.name!r}, got {features.shape}"
-        )
+        raise ValueError(f"{name} must have shape (..., T, {dim}) for skeleton {skel.name!r}, got {features.shape}")
     if features.shape[-2] < 1:
         raise ValueError(f"{name} has no frames")
     if not np.issubdtype(features.dtype, np.number):
@@ -211,7 +214,9 @@ def inverse_kinematics(
 
 
 def forward_kinematics(
-    local_rotations: np.ndarray, root_positions: np.ndarray, skeleton: str | Skeleton = "t2m",
+    local_rotations: np.ndarray,
+    root_positions: np.ndarray,
+    skeleton: str | Skeleton = "t2m",
     bone_lengths: np.ndarray | None = None,
 ) -> np.ndarray:
     """(..., J, 3) joints from HumanML3D-convention local rotations (..., J, 4) and root (..., 3).

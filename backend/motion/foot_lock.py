@@ -99,12 +99,18 @@ def _drop_short_runs(mask: np.ndarray, min_frames: int) -> np.ndarray:
     out = mask.copy()
     for first, last in runs(mask):
         if last - first + 1 < min_frames:
-            out[first:last + 1] = False
+            out[first : last + 1] = False
     return out
 
 
-def joints_down(joints: np.ndarray, contacts: np.ndarray, fps: float = T2M.fps, height: float = PLANTED_HEIGHT,
-                speed: float = PLANTED_SPEED, window_s: float = FLOOR_WINDOW_S) -> np.ndarray:
+def joints_down(
+    joints: np.ndarray,
+    contacts: np.ndarray,
+    fps: float = T2M.fps,
+    height: float = PLANTED_HEIGHT,
+    speed: float = PLANTED_SPEED,
+    window_s: float = FLOOR_WINDOW_S,
+) -> np.ndarray:
     """(T, 4) bool in the channels' order (left ankle, left toe, right ankle, right toe): the joint is
     down on frame t (see `planted_contacts`)."""
     given = validate_joints(joints, T2M, min_frames=1)
@@ -129,9 +135,15 @@ def joints_down(joints: np.ndarray, contacts: np.ndarray, fps: float = T2M.fps, 
     return (rows > 0.5) & (y - floor <= height) & (horizontal < speed)
 
 
-def planted_contacts(joints: np.ndarray, contacts: np.ndarray, fps: float = T2M.fps,
-                     height: float = PLANTED_HEIGHT, speed: float = PLANTED_SPEED,
-                     window_s: float = FLOOR_WINDOW_S, min_frames: int = MIN_PLANT_FRAMES) -> np.ndarray:
+def planted_contacts(
+    joints: np.ndarray,
+    contacts: np.ndarray,
+    fps: float = T2M.fps,
+    height: float = PLANTED_HEIGHT,
+    speed: float = PLANTED_SPEED,
+    window_s: float = FLOOR_WINDOW_S,
+    min_frames: int = MIN_PLANT_FRAMES,
+) -> np.ndarray:
     """(T, 4) contacts (0 / 1, HumanML3D's channel order) for `foot_lock`: where a planted foot is.
 
     joints (T, 22, 3) as they will be locked (fitted), contacts HumanML3D's channels (T-1, 4) or (T, 4)
@@ -169,7 +181,7 @@ def planted_contacts(joints: np.ndarray, contacts: np.ndarray, fps: float = T2M.
     out = np.zeros(down.shape)
     for f in range(2):
         foot = _drop_short_runs(down[:, 2 * f] & down[:, 2 * f + 1], int(min_frames))
-        out[foot, 2 * f:2 * f + 2] = 1.0
+        out[foot, 2 * f : 2 * f + 2] = 1.0
     return out
 
 
@@ -205,7 +217,7 @@ def _foot_targets(ankle: np.ndarray, toe: np.ndarray, foot_runs: list[tuple[int,
         ankle_target[frames] += w * (anchor[0] - ankle_target[frames])
         toe_target[frames] += w * (anchor[1] - toe_target[frames])
         weight[frames] = np.maximum(weight[frames], w[:, 0])
-        anchors[first:last + 1] = anchor
+        anchors[first : last + 1] = anchor
     return ankle_target, toe_target, weight, anchors
 
 
@@ -233,8 +245,9 @@ def _ease(required: np.ndarray, radius: int) -> np.ndarray:
     return eased
 
 
-def _toe_above_floor(direction: np.ndarray, ankle_y: np.ndarray, floor_y: np.ndarray, length: float,
-                     fallback: np.ndarray) -> np.ndarray:
+def _toe_above_floor(
+    direction: np.ndarray, ankle_y: np.ndarray, floor_y: np.ndarray, length: float, fallback: np.ndarray
+) -> np.ndarray:
     """(N, 3) the toe directions, tilted up (same heading, unit length) where the toe would dip below
     floor_y; fallback (N, 3) gives the heading of a direction that points straight down."""
     lowest = np.clip((floor_y - ankle_y) / length, -1.0, 1.0)  # the least Y component allowed
@@ -245,8 +258,14 @@ def _toe_above_floor(direction: np.ndarray, ankle_y: np.ndarray, floor_y: np.nda
     return np.where(low[:, None], tilted, direction)
 
 
-def foot_lock(joints: np.ndarray, contacts: np.ndarray, bone_lengths: np.ndarray | None = None,
-              blend_frames: int = 3, max_drop: float = MAX_DROP, keep_frames: np.ndarray | None = None) -> LockResult:
+def foot_lock(
+    joints: np.ndarray,
+    contacts: np.ndarray,
+    bone_lengths: np.ndarray | None = None,
+    blend_frames: int = 3,
+    max_drop: float = MAX_DROP,
+    keep_frames: np.ndarray | None = None,
+) -> LockResult:
     """Pin planted feet of fitted joints (T, 22, 3) (see the module docstring).
 
     bone_lengths: (22,) the leg lengths the IK keeps; by default measured from the joints (the median
@@ -267,13 +286,18 @@ def foot_lock(joints: np.ndarray, contacts: np.ndarray, bone_lengths: np.ndarray
     if keep.shape != (num_frames,) or keep.dtype != bool:
         raise ValueError(f"keep_frames must be a boolean array of shape ({num_frames},), got {keep.dtype} {keep.shape}")
     planted = planted_mask(contacts, num_frames) & ~_dilate(keep, 2 * int(blend_frames))[:, None]
-    lengths = (np.median(measure_bone_lengths(given, T2M), axis=0) if bone_lengths is None
-               else np.asarray(bone_lengths, dtype=np.float64))
+    lengths = (
+        np.median(measure_bone_lengths(given, T2M), axis=0)
+        if bone_lengths is None
+        else np.asarray(bone_lengths, dtype=np.float64)
+    )
     if lengths.shape != (T2M.num_joints,) or not np.all(np.isfinite(lengths)) or np.any(lengths[1:] <= 0):
         raise ValueError(f"bone_lengths must be {T2M.num_joints} finite lengths, positive past the root")
 
-    targets = [_foot_targets(given[:, a], given[:, t], runs(planted[:, f]), int(blend_frames))
-               for f, (_, _, a, t) in enumerate(LEGS)]
+    targets = [
+        _foot_targets(given[:, a], given[:, t], runs(planted[:, f]), int(blend_frames))
+        for f, (_, _, a, t) in enumerate(LEGS)
+    ]
     required = np.zeros(num_frames)
     for (hip, knee, ankle, _), (ankle_target, _, weight, _) in zip(LEGS, targets):
         drop = _needed_drop(given[:, hip], ankle_target, lengths[knee] + lengths[ankle])
@@ -294,8 +318,13 @@ def foot_lock(joints: np.ndarray, contacts: np.ndarray, bone_lengths: np.ndarray
         # pinned ankle moves that line, and a nearly straight knee could then fall on the other side
         bend = bend_direction(given[active, hip], given[active, knee], given[active, ankle], forward[active])
         out[active, knee], out[active, ankle], _ = two_bone_ik(
-            out[active, hip], ankle_target[active], out[active, hip] + bend, lengths[knee], lengths[ankle],
-            forward[active])
+            out[active, hip],
+            ankle_target[active],
+            out[active, hip] + bend,
+            lengths[knee],
+            lengths[ankle],
+            forward[active],
+        )
         own = given[active, toe] - given[active, ankle]
         direction = unit(toe_target[active] - out[active, ankle], unit(own, forward[active]))
         direction = _toe_above_floor(direction, out[active, ankle, 1], floor[active, toe], lengths[toe], own)
@@ -312,9 +341,15 @@ def foot_lock(joints: np.ndarray, contacts: np.ndarray, bone_lengths: np.ndarray
         on = planted[:, f] & ~sunk
         if on.any():
             drift = max(drift, float(np.linalg.norm(out[on][:, [ankle, toe]] - anchors[on], axis=-1).max()))
-    return LockResult(joints=out, planted=planted, locked_frames=(int(planted[:, 0].sum()), int(planted[:, 1].sum())),
-                      max_drift=drift, pelvis_lowered_frames=int(np.sum(required > 0)),
-                      max_pelvis_drop=float(drop.max()) if num_frames else 0.0, reverted_frames=int(sunk.sum()))
+    return LockResult(
+        joints=out,
+        planted=planted,
+        locked_frames=(int(planted[:, 0].sum()), int(planted[:, 1].sum())),
+        max_drift=drift,
+        pelvis_lowered_frames=int(np.sum(required > 0)),
+        max_pelvis_drop=float(drop.max()) if num_frames else 0.0,
+        reverted_frames=int(sunk.sum()),
+    )
 
 
 def planted_speed(joints: np.ndarray, planted: np.ndarray, fps: float = T2M.fps) -> float:

@@ -42,24 +42,90 @@ def _map(name: str, groups: list[str | tuple[str, ...]]) -> JointMap:
     return JointMap(name, tuple((g,) if isinstance(g, str) else tuple(g) for g in groups))
 
 
-BANDAI_NAMCO = _map("bandai-namco", [
-    "Hips", "UpperLeg_L", "UpperLeg_R", "Spine", "LowerLeg_L", "LowerLeg_R", ("Spine", "Chest"),
-    "Foot_L", "Foot_R", "Chest", "Toes_L", "Toes_R", "Neck", "Shoulder_L", "Shoulder_R", "Head",
-    "UpperArm_L", "UpperArm_R", "LowerArm_L", "LowerArm_R", "Hand_L", "Hand_R",
-])
+BANDAI_NAMCO = _map(
+    "bandai-namco",
+    [
+        "Hips",
+        "UpperLeg_L",
+        "UpperLeg_R",
+        "Spine",
+        "LowerLeg_L",
+        "LowerLeg_R",
+        ("Spine", "Chest"),
+        "Foot_L",
+        "Foot_R",
+        "Chest",
+        "Toes_L",
+        "Toes_R",
+        "Neck",
+        "Shoulder_L",
+        "Shoulder_R",
+        "Head",
+        "UpperArm_L",
+        "UpperArm_R",
+        "LowerArm_L",
+        "LowerArm_R",
+        "Hand_L",
+        "Hand_R",
+    ],
+)
 
 # CMU's BVH conversions (cgspeed / the CMU tools): LowerBack, Spine, Spine1 up the back.
-CMU = _map("cmu", [
-    "Hips", "LeftUpLeg", "RightUpLeg", "LowerBack", "LeftLeg", "RightLeg", "Spine",
-    "LeftFoot", "RightFoot", "Spine1", "LeftToeBase", "RightToeBase", "Neck1", "LeftShoulder",
-    "RightShoulder", "Head", "LeftArm", "RightArm", "LeftForeArm", "RightForeArm", "LeftHand", "RightHand",
-])
+CMU = _map(
+    "cmu",
+    [
+        "Hips",
+        "LeftUpLeg",
+        "RightUpLeg",
+        "LowerBack",
+        "LeftLeg",
+        "RightLeg",
+        "Spine",
+        "LeftFoot",
+        "RightFoot",
+        "Spine1",
+        "LeftToeBase",
+        "RightToeBase",
+        "Neck1",
+        "LeftShoulder",
+        "RightShoulder",
+        "Head",
+        "LeftArm",
+        "RightArm",
+        "LeftForeArm",
+        "RightForeArm",
+        "LeftHand",
+        "RightHand",
+    ],
+)
 
-MIXAMO = _map("mixamo", [
-    "Hips", "LeftUpLeg", "RightUpLeg", "Spine", "LeftLeg", "RightLeg", "Spine1",
-    "LeftFoot", "RightFoot", "Spine2", "LeftToeBase", "RightToeBase", "Neck", "LeftShoulder",
-    "RightShoulder", "Head", "LeftArm", "RightArm", "LeftForeArm", "RightForeArm", "LeftHand", "RightHand",
-])
+MIXAMO = _map(
+    "mixamo",
+    [
+        "Hips",
+        "LeftUpLeg",
+        "RightUpLeg",
+        "Spine",
+        "LeftLeg",
+        "RightLeg",
+        "Spine1",
+        "LeftFoot",
+        "RightFoot",
+        "Spine2",
+        "LeftToeBase",
+        "RightToeBase",
+        "Neck",
+        "LeftShoulder",
+        "RightShoulder",
+        "Head",
+        "LeftArm",
+        "RightArm",
+        "LeftForeArm",
+        "RightForeArm",
+        "LeftHand",
+        "RightHand",
+    ],
+)
 
 # The t2m skeleton's own names, as this project's BVH writer emits them.
 T2M = _map("t2m", list(T2M_JOINTS))

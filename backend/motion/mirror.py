@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from backend.motion.features import FeatureLayout, validate_features, features_from_joints
+from backend.motion.features import FeatureLayout, features_from_joints, validate_features
 from backend.motion.skeleton import Skeleton, get_skeleton
 
 _REFLECT_X = np.array([-1.0, 1.0, 1.0])
@@ -29,7 +29,9 @@ def mirror_joints(joints: np.ndarray, skeleton: str | Skeleton = "t2m") -> np.nd
     skel = get_skeleton(skeleton)
     joints = np.asarray(joints, dtype=np.float64)
     if joints.ndim < 2 or joints.shape[-2:] != (skel.num_joints, 3):
-        raise ValueError(f"joints must have shape (..., {skel.num_joints}, 3) for skeleton {skel.name!r}, got {joints.shape}")
+        raise ValueError(
+            f"joints must have shape (..., {skel.num_joints}, 3) for skeleton {skel.name!r}, got {joints.shape}"
+        )
     return joints[..., skel.mirror_permutation(), :] * _REFLECT_X
 
 

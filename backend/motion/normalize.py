@@ -75,7 +75,9 @@ def mean_std(clips: Iterable[np.ndarray], skeleton: str | Skeleton = "t2m") -> t
     return mean, std
 
 
-def downweight_std(std: np.ndarray, skeleton: str | Skeleton = "t2m", feature_bias: float = DEFAULT_FEATURE_BIAS) -> np.ndarray:
+def downweight_std(
+    std: np.ndarray, skeleton: str | Skeleton = "t2m", feature_bias: float = DEFAULT_FEATURE_BIAS
+) -> np.ndarray:
     """(D,) std with the root dims 0:4 and the foot-contact dims divided by feature_bias."""
     skel = get_skeleton(skeleton)
     layout = FeatureLayout(skel.num_joints)
@@ -125,7 +127,10 @@ class Normalizer:
 
     @classmethod
     def from_files(
-        cls, mean_path: str | os.PathLike, std_path: str | os.PathLike, skeleton: str | Skeleton = "t2m",
+        cls,
+        mean_path: str | os.PathLike,
+        std_path: str | os.PathLike,
+        skeleton: str | Skeleton = "t2m",
         feature_bias: float = 1.0,
     ) -> "Normalizer":
         """Load Mean.npy / Std.npy; errors name the file."""
@@ -139,7 +144,9 @@ class Normalizer:
                 raise ValueError(f"{path}: not a readable .npy file ({error})") from None
             skel = get_skeleton(skeleton)
             if array.shape != (skel.feature_dim,):
-                raise ValueError(f"{path}: expected shape ({skel.feature_dim},) for skeleton {skel.name!r}, got {array.shape}")
+                raise ValueError(
+                    f"{path}: expected shape ({skel.feature_dim},) for skeleton {skel.name!r}, got {array.shape}"
+                )
             if not np.all(np.isfinite(array)):
                 raise ValueError(f"{path}: contains NaN or inf")
             arrays.append(array)

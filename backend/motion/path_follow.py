@@ -167,10 +167,10 @@ def _smooth_track(points: np.ndarray, sigma: float) -> np.ndarray:
     if sigma <= 0 or len(points) < 2:
         return points.copy()
     pad = min(len(points) - 1, int(4 * sigma) + 1)
-    before = 2 * points[0] - points[1:pad + 1][::-1]
-    after = 2 * points[-1] - points[-pad - 1:-1][::-1]
+    before = 2 * points[0] - points[1 : pad + 1][::-1]
+    after = 2 * points[-1] - points[-pad - 1 : -1][::-1]
     padded = np.concatenate([before, points, after])
-    return gaussian_filter1d(padded, sigma, axis=0, mode="nearest")[pad:pad + len(points)]
+    return gaussian_filter1d(padded, sigma, axis=0, mode="nearest")[pad : pad + len(points)]
 
 
 @dataclass(frozen=True)
@@ -192,8 +192,10 @@ def travel(joints: np.ndarray, fps: float = 20.0, config: WarpConfig = DEFAULT_W
     speed = np.linalg.norm(velocity, axis=-1)
     moving = speed > config.moving_speed
     if not moving.any():
-        raise ValueError(f"the motion does not travel: its pelvis never moves faster than {config.moving_speed} m/s "
-                         f"(a path needs locomotion)")
+        raise ValueError(
+            f"the motion does not travel: its pelvis never moves faster than {config.moving_speed} m/s "
+            f"(a path needs locomotion)"
+        )
     frames = np.arange(len(track))
     measured = np.unwrap(np.arctan2(velocity[moving, 0], velocity[moving, 1]))
     # held from the nearest moving frame (np.interp holds the ends; in between it blends two headings)
@@ -212,8 +214,9 @@ def travelled_distance(joints: np.ndarray, fps: float = 20.0, config: WarpConfig
         raise
 
 
-def locomotion_speed(joints: np.ndarray, fps: float = 20.0, skip_s: float = 1.0,
-                     config: WarpConfig = DEFAULT_WARP) -> float:
+def locomotion_speed(
+    joints: np.ndarray, fps: float = 20.0, skip_s: float = 1.0, config: WarpConfig = DEFAULT_WARP
+) -> float:
     """Steady travel speed (m/s): the distance along the smoothed track after the first `skip_s`
     seconds (a generated walk starts from standing), over the time it took."""
     joints = _joints(joints)
@@ -260,12 +263,24 @@ def warp_to_path(joints: np.ndarray, path, fps: float = 20.0, config: WarpConfig
     placed = point_at(ground, arc)[:, None] + _rotate_about_y(offsets, rotation[:, None])
     out = joints[:frames].copy()
     out[..., 0], out[..., 2] = placed[..., 0], placed[..., 1]
-    return PathWarp(joints=out, frames=frames, travelled=float(moving.distance[frames - 1]), path_length=total,
-                    reached_end=bool(len(beyond)), rotation=rotation)
+    return PathWarp(
+        joints=out,
+        frames=frames,
+        travelled=float(moving.distance[frames - 1]),
+        path_length=total,
+        reached_end=bool(len(beyond)),
+        rotation=rotation,
+    )
 
 
-def follow_path(joints: np.ndarray, contacts: np.ndarray, path, fps: float = 20.0, foot_lock: bool = True,
-                config: WarpConfig = DEFAULT_WARP) -> FollowedPath:
+def follow_path(
+    joints: np.ndarray,
+    contacts: np.ndarray,
+    path,
+    fps: float = 20.0,
+    foot_lock: bool = True,
+    config: WarpConfig = DEFAULT_WARP,
+) -> FollowedPath:
     """Warp the motion onto the path, then fit it onto the skeleton and lock its planted feet once.
 
     joints: the unwarped locomotion (T, 22, 3), fitted or not, not foot-locked (the lock belongs after
@@ -282,13 +297,17 @@ def follow_path(joints: np.ndarray, contacts: np.ndarray, path, fps: float = 20.
     warp = warp_to_path(joints, path, fps, config)
     lengths = np.asarray(T2M.bone_lengths, dtype=np.float64)
     fit = fit_to_skeleton(warp.joints, lengths)
-    planted = planted[:warp.frames]
+    planted = planted[: warp.frames]
     out, lock = fit.joints, None
     if foot_lock:
         locked = locking.foot_lock(out, planted, bone_lengths=lengths)
         out = locked.joints
-        lock = {"planted_frames": list(locked.locked_frames), "max_drift": locked.max_drift,
-                "max_pelvis_drop": locked.max_pelvis_drop, "reverted_frames": locked.reverted_frames}
+        lock = {
+            "planted_frames": list(locked.locked_frames),
+            "max_drift": locked.max_drift,
+            "max_pelvis_drop": locked.max_pelvis_drop,
+            "reverted_frames": locked.reverted_frames,
+        }
     return FollowedPath(joints=out.astype(np.float32), warp=warp, planted=planted, fit=fit.summary(), lock=lock)
 
 

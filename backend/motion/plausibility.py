@@ -207,9 +207,7 @@ def summarise(results: Iterable[dict]) -> dict:
     keys = list(KEYS) + [k for r in results for k in r if k not in KEYS]
     summary = {}
     for key in dict.fromkeys(keys):
-        values = np.array(
-            [float(r[key]) for r in results if r.get(key) is not None and math.isfinite(float(r[key]))]
-        )
+        values = np.array([float(r[key]) for r in results if r.get(key) is not None and math.isfinite(float(r[key]))])
         if len(values) == 0:
             summary[key] = [None, None]
         else:

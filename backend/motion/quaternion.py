@@ -106,9 +106,15 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     two_s = 2.0 / np.sum(q * q, axis=-1)
     m = np.stack(
         (
-            1 - two_s * (y * y + z * z), two_s * (x * y - z * w), two_s * (x * z + y * w),
-            two_s * (x * y + z * w), 1 - two_s * (x * x + z * z), two_s * (y * z - x * w),
-            two_s * (x * z - y * w), two_s * (y * z + x * w), 1 - two_s * (x * x + y * y),
+            1 - two_s * (y * y + z * z),
+            two_s * (x * y - z * w),
+            two_s * (x * z + y * w),
+            two_s * (x * y + z * w),
+            1 - two_s * (x * x + z * z),
+            two_s * (y * z - x * w),
+            two_s * (x * z - y * w),
+            two_s * (y * z + x * w),
+            1 - two_s * (x * x + y * y),
         ),
         axis=-1,
     )
@@ -129,17 +135,45 @@ def matrix_to_quaternion(m: np.ndarray) -> np.ndarray:
     q = np.empty(m.shape[:-2] + (4,))
     # w largest
     s = np.sqrt(np.maximum(1.0 + trace, _EPS)) * 2.0
-    qw = np.stack([0.25 * s, (m[..., 2, 1] - m[..., 1, 2]) / s, (m[..., 0, 2] - m[..., 2, 0]) / s,
-                   (m[..., 1, 0] - m[..., 0, 1]) / s], axis=-1)
+    qw = np.stack(
+        [
+            0.25 * s,
+            (m[..., 2, 1] - m[..., 1, 2]) / s,
+            (m[..., 0, 2] - m[..., 2, 0]) / s,
+            (m[..., 1, 0] - m[..., 0, 1]) / s,
+        ],
+        axis=-1,
+    )
     s = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, _EPS)) * 2.0
-    qx = np.stack([(m[..., 2, 1] - m[..., 1, 2]) / s, 0.25 * s, (m[..., 0, 1] + m[..., 1, 0]) / s,
-                   (m[..., 0, 2] + m[..., 2, 0]) / s], axis=-1)
+    qx = np.stack(
+        [
+            (m[..., 2, 1] - m[..., 1, 2]) / s,
+            0.25 * s,
+            (m[..., 0, 1] + m[..., 1, 0]) / s,
+            (m[..., 0, 2] + m[..., 2, 0]) / s,
+        ],
+        axis=-1,
+    )
     s = np.sqrt(np.maximum(1.0 - m00 + m11 - m22, _EPS)) * 2.0
-    qy = np.stack([(m[..., 0, 2] - m[..., 2, 0]) / s, (m[..., 0, 1] + m[..., 1, 0]) / s, 0.25 * s,
-                   (m[..., 1, 2] + m[..., 2, 1]) / s], axis=-1)
+    qy = np.stack(
+        [
+            (m[..., 0, 2] - m[..., 2, 0]) / s,
+            (m[..., 0, 1] + m[..., 1, 0]) / s,
+            0.25 * s,
+            (m[..., 1, 2] + m[..., 2, 1]) / s,
+        ],
+        axis=-1,
+    )
     s = np.sqrt(np.maximum(1.0 - m00 - m11 + m22, _EPS)) * 2.0
-    qz = np.stack([(m[..., 1, 0] - m[..., 0, 1]) / s, (m[..., 0, 2] + m[..., 2, 0]) / s,
-                   (m[..., 1, 2] + m[..., 2, 1]) / s, 0.25 * s], axis=-1)
+    qz = np.stack(
+        [
+            (m[..., 1, 0] - m[..., 0, 1]) / s,
+            (m[..., 0, 2] + m[..., 2, 0]) / s,
+            (m[..., 1, 2] + m[..., 2, 1]) / s,
+            0.25 * s,
+        ],
+        axis=-1,
+    )
     for index, cand in enumerate((qw, qx, qy, qz)):
         sel = best == index
         q[sel] = cand[sel]

@@ -43,9 +43,13 @@ class FitResult:
     foot_p95: float
 
     def summary(self) -> dict[str, float]:
-        return {"hand_median": self.hand_median, "hand_p95": self.hand_p95,
-                "foot_median": self.foot_median, "foot_p95": self.foot_p95,
-                "unreachable_fraction": float(self.unreachable.mean()) if self.unreachable.size else 0.0}
+        return {
+            "hand_median": self.hand_median,
+            "hand_p95": self.hand_p95,
+            "foot_median": self.foot_median,
+            "foot_p95": self.foot_p95,
+            "unreachable_fraction": float(self.unreachable.mean()) if self.unreachable.size else 0.0,
+        }
 
 
 def unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -77,8 +81,9 @@ def bend_direction(root: np.ndarray, middle: np.ndarray, end: np.ndarray, hint: 
     return unit(off - np.sum(off * axis, axis=-1, keepdims=True) * axis, hint)
 
 
-def two_bone_ik(root: np.ndarray, target: np.ndarray, pole: np.ndarray, upper: float, lower: float,
-                hint: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def two_bone_ik(
+    root: np.ndarray, target: np.ndarray, pole: np.ndarray, upper: float, lower: float, hint: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Analytic two-bone IK: (middle joint, end joint, reached), each over the leading dims.
 
     root, target, pole: (..., 3); upper, lower: the two bone lengths. The end lands on the target
@@ -97,8 +102,9 @@ def two_bone_ik(root: np.ndarray, target: np.ndarray, pole: np.ndarray, upper: f
     # keep the exact target when it is reachable (no round trip through normalise-and-scale)
     end = np.where(reached[..., None], target, root + axis * reach[..., None])
     # law of cosines: the angle at the root between the root-end line and the upper bone
-    cos_root = np.divide(upper**2 + reach**2 - lower**2, 2 * upper * reach,
-                         out=np.zeros_like(reach), where=reach > _TINY)
+    cos_root = np.divide(
+        upper**2 + reach**2 - lower**2, 2 * upper * reach, out=np.zeros_like(reach), where=reach > _TINY
+    )
     cos_root = np.clip(cos_root, -1.0, 1.0)
     sin_root = np.sqrt(1.0 - cos_root**2)
 
@@ -117,8 +123,9 @@ def _summary(displacement: np.ndarray, joints: tuple[int, ...]) -> tuple[float, 
     return float(np.median(values)), float(np.percentile(values, 95))
 
 
-def fit_to_skeleton(joints: np.ndarray, bone_lengths: np.ndarray | None = None,
-                    keep_frames: np.ndarray | None = None) -> FitResult:
+def fit_to_skeleton(
+    joints: np.ndarray, bone_lengths: np.ndarray | None = None, keep_frames: np.ndarray | None = None
+) -> FitResult:
     """Fit every frame of joints (T, 22, 3) onto a rigid t2m skeleton (see the module docstring).
 
     bone_lengths: (22,) the length of the bone ending at each joint (the root's is ignored); the t2m
@@ -149,8 +156,8 @@ def fit_to_skeleton(joints: np.ndarray, bone_lengths: np.ndarray | None = None,
             if parent in LIMBS and LIMBS[parent][0] == child:
                 middle, end = LIMBS[parent]
                 fitted[:, middle], fitted[:, end], reached = two_bone_ik(
-                    fitted[:, parent], given[:, end], given[:, middle], lengths[middle], lengths[end],
-                    hints[parent])
+                    fitted[:, parent], given[:, end], given[:, middle], lengths[middle], lengths[end], hints[parent]
+                )
                 unreachable[:, list(LIMBS).index(parent)] = ~reached
                 i += 2
                 continue
@@ -164,8 +171,15 @@ def fit_to_skeleton(joints: np.ndarray, bone_lengths: np.ndarray | None = None,
     displacement = np.linalg.norm(fitted - given, axis=-1)
     hand = _summary(displacement[~keep], HANDS)
     foot = _summary(displacement[~keep], FEET)
-    return FitResult(joints=fitted, displacement=displacement, unreachable=unreachable,
-                     hand_median=hand[0], hand_p95=hand[1], foot_median=foot[0], foot_p95=foot[1])
+    return FitResult(
+        joints=fitted,
+        displacement=displacement,
+        unreachable=unreachable,
+        hand_median=hand[0],
+        hand_p95=hand[1],
+        foot_median=foot[0],
+        foot_p95=foot[1],
+    )
 
 
 def bone_length_spread(joints: np.ndarray) -> np.ndarray:

@@ -14,7 +14,9 @@ from backend.motion import quaternion as quat
 from backend.motion.skeleton import Skeleton, get_skeleton
 
 
-def _smooth_signal(rng: np.random.Generator, num_frames: int, fps: float, shape: tuple[int, ...], amplitude: float) -> np.ndarray:
+def _smooth_signal(
+    rng: np.random.Generator, num_frames: int, fps: float, shape: tuple[int, ...], amplitude: float
+) -> np.ndarray:
     """(num_frames, *shape) sum of three random sinusoids of 0.1-1.5 Hz, peak about `amplitude`."""
     t = np.arange(num_frames) / fps
     signal = np.zeros((num_frames,) + shape)

@@ -38,29 +38,48 @@ def write_tiny_runs(root: Path, seed: int = 0, num_queries: int = 4) -> tuple[Pa
     rng = np.random.default_rng(seed)
     np.save(vq_run / "mean.npy", rng.normal(0, 0.1, 263).astype(np.float32))
     np.save(vq_run / "std.npy", rng.uniform(0.5, 1.5, 263).astype(np.float32))
-    (vq_run / "config.json").write_text(json.dumps({
-        "stage": "vq", "data": {"skeleton": "t2m", "feature_dim": 263, "num_joints": 22, "fps": 20.0},
-        "normalization": {"mean": "mean.npy", "std": "std.npy", "feature_bias": 5.0},
-        "model": vq.config.to_dict(),
-    }))
-    config = LampConfig(bert_path=str(bert), num_queries=num_queries, num_layers=2, code_dim=16, num_codes=32,
-                        embed_dim=16, text_pooling="mean")
+    (vq_run / "config.json").write_text(
+        json.dumps(
+            {
+                "stage": "vq",
+                "data": {"skeleton": "t2m", "feature_dim": 263, "num_joints": 22, "fps": 20.0},
+                "normalization": {"mean": "mean.npy", "std": "std.npy", "feature_bias": 5.0},
+                "model": vq.config.to_dict(),
+            }
+        )
+    )
+    config = LampConfig(
+        bert_path=str(bert),
+        num_queries=num_queries,
+        num_layers=2,
+        code_dim=16,
+        num_codes=32,
+        embed_dim=16,
+        text_pooling="mean",
+    )
     torch.manual_seed(seed)
     lamp = LampModel.from_bert(config)
     lamp_run = root / f"lamp-{seed}"
     lamp_run.mkdir()
     save_file({k: v.contiguous() for k, v in lamp.state_dict().items()}, str(lamp_run / "best.safetensors"))
-    (lamp_run / "config.json").write_text(json.dumps({
-        "stage": "lamp", "data": {"skeleton": "t2m", "feature_dim": 263},
-        "builds_on": {"vq": str(vq_run), "vq_weights_sha256": _sha256(vq_run / "model.safetensors")},
-        "normalization": {"mean": "mean.npy", "std": "std.npy", "from": "vq run"},
-        "max_frames": 196, "model": config.to_dict(),
-    }))
+    (lamp_run / "config.json").write_text(
+        json.dumps(
+            {
+                "stage": "lamp",
+                "data": {"skeleton": "t2m", "feature_dim": 263},
+                "builds_on": {"vq": str(vq_run), "vq_weights_sha256": _sha256(vq_run / "model.safetensors")},
+                "normalization": {"mean": "mean.npy", "std": "std.npy", "from": "vq run"},
+                "max_frames": 196,
+                "model": config.to_dict(),
+            }
+        )
+    )
     return vq_run, lamp_run
 
 
-def write_tiny_refined_vq_run(root: Path, vq_run: Path, name: str = "vq-refined",
-                              perturb: tuple[str, ...] = ("decoder.",)) -> Path:
+def write_tiny_refined_vq_run(
+    root: Path, vq_run: Path, name: str = "vq-refined", perturb: tuple[str, ...] = ("decoder.",)
+) -> Path:
     """A decoder-refined VQ run made by hand from `vq_run`, recorded as `python -m training vq
     --refine` records it: the tensors whose names start with `perturb` are changed (a real
     refinement changes only "decoder."; anything else makes a broken one)."""
@@ -77,13 +96,21 @@ def write_tiny_refined_vq_run(root: Path, vq_run: Path, name: str = "vq-refined"
     for file in ("mean.npy", "std.npy"):
         shutil.copyfile(vq_run / file, run / file)
     generator = torch.Generator().manual_seed(7)
-    state = {key: (value + 0.01 * torch.randn(value.shape, generator=generator)
-                   if key.startswith(perturb) and value.is_floating_point() else value.clone())
-             for key, value in source_state.items()}
+    state = {
+        key: (
+            value + 0.01 * torch.randn(value.shape, generator=generator)
+            if key.startswith(perturb) and value.is_floating_point()
+            else value.clone()
+        )
+        for key, value in source_state.items()
+    }
     save_file({k: v.contiguous() for k, v in state.items()}, str(run / "model.safetensors"))
     config = json.loads((vq_run / "config.json").read_text())
-    config["refines"] = {"run": str(vq_run.resolve()), "weights_sha256": _sha256(vq_run / "model.safetensors"),
-                         "frozen_sha256": frozen_part_sha256(source_state)}
+    config["refines"] = {
+        "run": str(vq_run.resolve()),
+        "weights_sha256": _sha256(vq_run / "model.safetensors"),
+        "frozen_sha256": frozen_part_sha256(source_state),
+    }
     (run / "config.json").write_text(json.dumps(config))
     return run
 
@@ -100,8 +127,9 @@ def make_tiny_bundle(root: Path, seed: int = 0) -> Path:
 TINY_T2M = {"width": 32, "layers": 2, "heads": 4, "dropout": 0.0, "iterations": 4}
 
 
-def write_tiny_t2m_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0,
-                       length_estimator: bool = True, sizes: dict | None = None) -> Path:
+def write_tiny_t2m_run(
+    root: Path, vq_run: Path, lamp_run: Path, seed: int = 0, length_estimator: bool = True, sizes: dict | None = None
+) -> Path:
     """A T2M run folder (as training writes it) on the given tiny VQ and LaMP runs: random
     transformer weights (TINY_T2M, or `sizes`) and, optionally, a random length estimator."""
     from backend.models.length_estimator import LengthEstimator, LengthEstimatorConfig
@@ -109,29 +137,48 @@ def write_tiny_t2m_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0,
 
     lamp_config = json.loads((Path(lamp_run) / "config.json").read_text())["model"]
     bert_config = json.loads((Path(lamp_config["bert_path"]) / "config.json").read_text())
-    config = T2MConfig(num_codes=lamp_config["num_codes"], max_tokens=49, condition_dim=bert_config["hidden_size"],
-                       num_queries=lamp_config["num_queries"], **(TINY_T2M if sizes is None else sizes))
+    config = T2MConfig(
+        num_codes=lamp_config["num_codes"],
+        max_tokens=49,
+        condition_dim=bert_config["hidden_size"],
+        num_queries=lamp_config["num_queries"],
+        **(TINY_T2M if sizes is None else sizes),
+    )
     torch.manual_seed(seed)
     model = MaskedTokenTransformer(config)
     run = Path(root) / f"t2m-{seed}"
     run.mkdir(parents=True)
     save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(run / "model.safetensors"))
     if length_estimator:
-        estimator_config = LengthEstimatorConfig(input_dim=lamp_config["embed_dim"], hidden=32, max_tokens=49,
-                                                 min_tokens=10)
+        estimator_config = LengthEstimatorConfig(
+            input_dim=lamp_config["embed_dim"], hidden=32, max_tokens=49, min_tokens=10
+        )
         estimator = LengthEstimator(estimator_config)
-        save_file({k: v.contiguous() for k, v in estimator.state_dict().items()},
-                  str(run / "length_estimator.safetensors"))
-        (run / "length_estimator.json").write_text(json.dumps({"config": estimator_config.to_dict(),
-                                                               "train_captions": 0}))
-    (run / "config.json").write_text(json.dumps({
-        "stage": "t2m", "preset": "tiny", "seed": seed,
-        "data": {"skeleton": "t2m", "feature_dim": 263, "fps": 20.0, "split": "train"},
-        "builds_on": {"vq": str(vq_run), "vq_weights_sha256": _sha256(Path(vq_run) / "model.safetensors"),
-                      "lamp": str(lamp_run), "lamp_weights": str(Path(lamp_run) / "best.safetensors"),
-                      "lamp_weights_sha256": _sha256(Path(lamp_run) / "best.safetensors")},
-        "max_frames": 196, "model": config.to_dict(),
-    }))
+        save_file(
+            {k: v.contiguous() for k, v in estimator.state_dict().items()}, str(run / "length_estimator.safetensors")
+        )
+        (run / "length_estimator.json").write_text(
+            json.dumps({"config": estimator_config.to_dict(), "train_captions": 0})
+        )
+    (run / "config.json").write_text(
+        json.dumps(
+            {
+                "stage": "t2m",
+                "preset": "tiny",
+                "seed": seed,
+                "data": {"skeleton": "t2m", "feature_dim": 263, "fps": 20.0, "split": "train"},
+                "builds_on": {
+                    "vq": str(vq_run),
+                    "vq_weights_sha256": _sha256(Path(vq_run) / "model.safetensors"),
+                    "lamp": str(lamp_run),
+                    "lamp_weights": str(Path(lamp_run) / "best.safetensors"),
+                    "lamp_weights_sha256": _sha256(Path(lamp_run) / "best.safetensors"),
+                },
+                "max_frames": 196,
+                "model": config.to_dict(),
+            }
+        )
+    )
     return run
 
 
@@ -154,11 +201,19 @@ def write_tiny_captioner_llm(folder: Path) -> Path:
     return folder
 
 
-TINY_M2T = {"lora_rank": 4, "lora_alpha": 8, "lora_dropout": 0.0, "max_caption_tokens": 12, "beams": 2,
-            "max_new_tokens": 6}
+TINY_M2T = {
+    "lora_rank": 4,
+    "lora_alpha": 8,
+    "lora_dropout": 0.0,
+    "max_caption_tokens": 12,
+    "beams": 2,
+    "max_new_tokens": 6,
+}
 
 
-def write_tiny_m2t_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0, m2t_settings: dict | None = None) -> Path:
+def write_tiny_m2t_run(
+    root: Path, vq_run: Path, lamp_run: Path, seed: int = 0, m2t_settings: dict | None = None
+) -> Path:
     """An M2T run folder (as `python -m training m2t` writes it) on the given tiny LaMP run: a tiny
     random Llama (root/tiny-llm) and a random projection + LoRA adapter (moved off LoRA's zero start).
     `m2t_settings`: more M2TConfig fields (e.g. motion_token_stride; the widths then follow the tiny VQ)."""
@@ -177,8 +232,12 @@ def write_tiny_m2t_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0, 
         vq_config = VQVAEConfig.from_dict(json.loads((Path(vq_run) / "config.json").read_text())["model"])
         settings.setdefault("motion_dim", vq_config.code_dim)
         settings.setdefault("max_motion_tokens", vq_config.tokens_for_frames(196))
-    config = M2TConfig(llm=str(llm.resolve()), query_dim=bert_config["hidden_size"],
-                       num_queries=lamp_config["num_queries"], **{**TINY_M2T, **settings})
+    config = M2TConfig(
+        llm=str(llm.resolve()),
+        query_dim=bert_config["hidden_size"],
+        num_queries=lamp_config["num_queries"],
+        **{**TINY_M2T, **settings},
+    )
     torch.manual_seed(seed)
     captioner = build_captioner(config)
     generator = torch.Generator().manual_seed(seed + 1)
@@ -190,20 +249,32 @@ def write_tiny_m2t_run(root: Path, vq_run: Path, lamp_run: Path, seed: int = 0, 
     run.mkdir(parents=True)
     save_file({k: v.contiguous() for k, v in captioner.state_dict().items()}, str(run / "model.safetensors"))
     lamp_weights = Path(lamp_run) / "best.safetensors"
-    (run / "config.json").write_text(json.dumps({
-        "stage": "m2t", "preset": "tiny", "seed": seed,
-        "data": {"skeleton": "t2m", "feature_dim": 263, "fps": 20.0, "split": "train"},
-        "builds_on": {"lamp": str(lamp_run), "lamp_weights": str(lamp_weights),
-                      "lamp_weights_sha256": _sha256(lamp_weights),
-                      "vq": str(vq_run), "vq_weights_sha256": _sha256(Path(vq_run) / "model.safetensors")},
-        "llm": {"source": str(llm.resolve()), "packaged": False, "sha256": None},
-        "max_frames": 196, "model": config.to_dict(),
-    }))
+    (run / "config.json").write_text(
+        json.dumps(
+            {
+                "stage": "m2t",
+                "preset": "tiny",
+                "seed": seed,
+                "data": {"skeleton": "t2m", "feature_dim": 263, "fps": 20.0, "split": "train"},
+                "builds_on": {
+                    "lamp": str(lamp_run),
+                    "lamp_weights": str(lamp_weights),
+                    "lamp_weights_sha256": _sha256(lamp_weights),
+                    "vq": str(vq_run),
+                    "vq_weights_sha256": _sha256(Path(vq_run) / "model.safetensors"),
+                },
+                "llm": {"source": str(llm.resolve()), "packaged": False, "sha256": None},
+                "max_frames": 196,
+                "model": config.to_dict(),
+            }
+        )
+    )
     return run
 
 
-def make_tiny_full_bundle(root: Path, seed: int = 0, t2m_sizes: dict | None = None, with_m2t: bool = False,
-                          m2t_settings: dict | None = None) -> Path:
+def make_tiny_full_bundle(
+    root: Path, seed: int = 0, t2m_sizes: dict | None = None, with_m2t: bool = False, m2t_settings: dict | None = None
+) -> Path:
     """A tiny random vq + lamp + t2m bundle (with a length estimator) under `root`, in seconds.
     `t2m_sizes` replaces TINY_T2M (e.g. the small preset's width and depth, for benchmarks). With
     `with_m2t` it also holds a captioner on a tiny random Llama (captions are random words); without,
@@ -230,6 +301,7 @@ def write_tiny_humanml3d(folder: Path, count: int = 6, seed: int = 0) -> Path:
         frames = int(rng.integers(24, 80))
         np.save(folder / "new_joint_vecs" / f"{clip_id}.npy", rng.normal(0, 1, (frames, 263)).astype(np.float32))
         (folder / "texts" / f"{clip_id}.txt").write_text(
-            f"a person walks number {i}#a/DET person/NOUN#0.0#0.0\nsomeone moves {i}#x/X#0.0#0.0\n")
+            f"a person walks number {i}#a/DET person/NOUN#0.0#0.0\nsomeone moves {i}#x/X#0.0#0.0\n"
+        )
     (folder / "test.txt").write_text("\n".join(ids[: count // 2]) + "\n")
     return folder

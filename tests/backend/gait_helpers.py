@@ -33,14 +33,23 @@ def _rot_x(angle: np.ndarray) -> np.ndarray:
     return quat.axis_angle_to_quaternion(np.stack([angle, np.zeros_like(angle), np.zeros_like(angle)], axis=-1))
 
 
-def walk(num_frames: int = 120, stride_hz: float = 0.9, hip_swing: float = 0.3, stance_knee: float = 0.1,
-         swing_knee: float = 0.9, arm_swing: float = 0.25, heading: float = 0.0) -> Walk:
+def walk(
+    num_frames: int = 120,
+    stride_hz: float = 0.9,
+    hip_swing: float = 0.3,
+    stance_knee: float = 0.1,
+    swing_knee: float = 0.9,
+    arm_swing: float = 0.25,
+    heading: float = 0.0,
+) -> Walk:
     phase = 2 * np.pi * stride_hz * np.arange(num_frames) / FPS
     hip = {"L": hip_swing * np.sin(phase), "R": -hip_swing * np.sin(phase)}
     # a leg swings forward while its hip angle grows, and its knee bends extra only then
     # (peaking early in the swing and gone by the landing, so the landing foot does not reach down)
-    progress = {"L": np.mod(phase + np.pi / 2, 2 * np.pi) / np.pi,
-                "R": np.mod(phase + 3 * np.pi / 2, 2 * np.pi) / np.pi}  # 0..1 through the swing, then 1..2
+    progress = {
+        "L": np.mod(phase + np.pi / 2, 2 * np.pi) / np.pi,
+        "R": np.mod(phase + 3 * np.pi / 2, 2 * np.pi) / np.pi,
+    }  # 0..1 through the swing, then 1..2
     swing = {s: progress[s] < 1 for s in "LR"}
     bump = {s: np.where(swing[s], np.sin(np.pi * np.minimum(progress[s], 1) ** 0.7) ** 2, 0.0) for s in "LR"}
     knee = {s: stance_knee + swing_knee * bump[s] for s in "LR"}
@@ -99,8 +108,9 @@ def stretch(joints: np.ndarray, spread: float = 0.05, seed: int = 0, smooth: boo
     if smooth:
         t = np.arange(num_frames)[:, None] / FPS
         count = T2M.num_joints
-        waves = [np.sin(2 * np.pi * rng.uniform(0.3, 2.0, count) * t + rng.uniform(0, 2 * np.pi, count))
-                 for _ in range(3)]
+        waves = [
+            np.sin(2 * np.pi * rng.uniform(0.3, 2.0, count) * t + rng.uniform(0, 2 * np.pi, count)) for _ in range(3)
+        ]
         noise = sum(waves) / np.sqrt(1.5)  # three unit sinusoids: std 1
     else:
         noise = rng.normal(size=(num_frames, T2M.num_joints))

@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from backend.bundle import (BundleError, load_bundle, load_lamp_model, load_vq_model, sha256_file,
-                            write_bundle)
+from backend.bundle import BundleError, load_bundle, load_lamp_model, load_vq_model, sha256_file, write_bundle
 from backend.engine import Engine, StageMissingError
 from tests.backend.bundle_helpers import write_tiny_runs
 
@@ -92,8 +91,9 @@ def test_engine_accepts_joints(bundle_dir):
     engine = Engine(bundle_dir)
     rng = np.random.default_rng(1)
     joints = np.cumsum(rng.normal(0, 0.01, size=(30, 22, 3)), axis=0) + np.linspace(0, 1.5, 22)[None, :, None]
-    np.testing.assert_allclose(engine.embed_motion([joints]),
-                               engine.embed_motion([features_from_joints(joints)]), atol=1e-6)
+    np.testing.assert_allclose(
+        engine.embed_motion([joints]), engine.embed_motion([features_from_joints(joints)]), atol=1e-6
+    )
     with pytest.raises(ValueError, match="joints"):
         engine.embed_motion([np.zeros((30, 21, 3))])
 
@@ -182,18 +182,30 @@ def test_writer_refuses_mismatched_runs(runs, tmp_path):
 def test_cli_bundle_and_info(runs, tmp_path):
     out = tmp_path / "cli-bundle"
     env_python = [sys.executable, "-m", "backend"]
-    made = subprocess.run(env_python + ["bundle", "--vq", str(runs[0]), "--lamp", str(runs[1]), "--out", str(out)],
-                          cwd=REPO, capture_output=True, text=True, timeout=120)
+    made = subprocess.run(
+        env_python + ["bundle", "--vq", str(runs[0]), "--lamp", str(runs[1]), "--out", str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert made.returncode == 0, made.stderr
-    info = subprocess.run(env_python + ["info", "--bundle", str(out)], cwd=REPO, capture_output=True, text=True,
-                          timeout=120)
+    info = subprocess.run(
+        env_python + ["info", "--bundle", str(out)], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
     assert info.returncode == 0, info.stderr
     assert json.loads(info.stdout)["stages"] == ["lamp", "vq"]
-    missing = subprocess.run(env_python + ["info", "--bundle", str(tmp_path / "nowhere")], cwd=REPO,
-                             capture_output=True, text=True, timeout=120)
+    missing = subprocess.run(
+        env_python + ["info", "--bundle", str(tmp_path / "nowhere")],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert missing.returncode == 2 and "bundle folder not found" in missing.stderr
-    caption = subprocess.run(env_python + ["caption", "x.npy", "--bundle", str(out)], cwd=REPO,
-                             capture_output=True, text=True, timeout=120)
+    caption = subprocess.run(
+        env_python + ["caption", "x.npy", "--bundle", str(out)], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
     assert caption.returncode == 2 and "no m2t stage" in caption.stderr
 
 
@@ -224,8 +236,10 @@ def test_t2m_stage_layout_and_round_trip(full_bundle_dir, t2m_run):
     for listed in entry["files"].values():
         assert listed["sha256"] == sha256_file(full_bundle_dir / listed["file"])
     run_config = json.loads((t2m_run / "config.json").read_text())
-    assert entry["defaults"] == {"guidance": run_config["model"]["guidance"],
-                                 "iterations": run_config["model"]["iterations"]}
+    assert entry["defaults"] == {
+        "guidance": run_config["model"]["guidance"],
+        "iterations": run_config["model"]["iterations"],
+    }
     bundle = load_bundle(full_bundle_dir)
     assert bundle.generation_defaults() == {"guidance": 4.0, "iterations": 4, "max_frames": 196}
     assert bundle.info()["missing_stages"] == ["m2t"]
@@ -237,11 +251,14 @@ def test_t2m_stage_layout_and_round_trip(full_bundle_dir, t2m_run):
         assert torch.equal(estimator.state_dict()[name], value), name
 
 
-@pytest.mark.parametrize("damage,words", [
-    (lambda b: (b / "t2m" / "length_estimator.safetensors").write_bytes(b"x"), "hash mismatch for stage 't2m'"),
-    (lambda b: (b / "t2m" / "length_estimator.json").unlink(), "length_estimator_config) missing"),
-    (lambda b: (b / "t2m" / "model.safetensors").write_bytes(b"x"), "hash mismatch for stage 't2m'"),
-])
+@pytest.mark.parametrize(
+    "damage,words",
+    [
+        (lambda b: (b / "t2m" / "length_estimator.safetensors").write_bytes(b"x"), "hash mismatch for stage 't2m'"),
+        (lambda b: (b / "t2m" / "length_estimator.json").unlink(), "length_estimator_config) missing"),
+        (lambda b: (b / "t2m" / "model.safetensors").write_bytes(b"x"), "hash mismatch for stage 't2m'"),
+    ],
+)
 def test_damaged_t2m_stage_is_named(full_bundle_dir, tmp_path, damage, words):
     """A damaged optional stage does not make the bundle unusable: it is listed as broken (with the
     reason) and only what needs it is refused, naming the file."""
@@ -253,7 +270,9 @@ def test_damaged_t2m_stage_is_named(full_bundle_dir, tmp_path, damage, words):
         load_bundle(copy)  # a bundle verified whole (the pipeline's check of its target) is refused
     bundle = load_bundle(copy, allow_broken_stages=True)
     assert "t2m" not in bundle.stages and words in bundle.broken["t2m"]
-    assert bundle.info()["broken_stages"] == {"t2m": bundle.broken["t2m"]} and "t2m" not in bundle.info()["missing_stages"]
+    assert (
+        bundle.info()["broken_stages"] == {"t2m": bundle.broken["t2m"]} and "t2m" not in bundle.info()["missing_stages"]
+    )
     engine = Engine(copy, device="cpu")  # the engine's way
     with pytest.raises(StageBrokenError, match=words.replace("(", r"\(").replace(")", r"\)")):
         engine.generate("a person walks", frames=8)
@@ -263,7 +282,9 @@ def test_damaged_t2m_stage_is_named(full_bundle_dir, tmp_path, damage, words):
 def test_t2m_writer_refuses_other_lamp_weights_and_a_t2m_run_as_m2t(runs, t2m_run, tmp_path):
     _, other_lamp = write_tiny_runs(tmp_path / "other", seed=1)
     with pytest.raises(BundleError, match="other LaMP weights"):
-        write_bundle(tmp_path / "b1", vq_run=runs[0], lamp_run=runs[1], t2m_run=_retarget(t2m_run, other_lamp, tmp_path))
+        write_bundle(
+            tmp_path / "b1", vq_run=runs[0], lamp_run=runs[1], t2m_run=_retarget(t2m_run, other_lamp, tmp_path)
+        )
     with pytest.raises(BundleError, match="stage is 't2m', expected 'm2t'"):
         write_bundle(tmp_path / "b2", vq_run=runs[0], lamp_run=runs[1], t2m_run=t2m_run, m2t_run=t2m_run)
     assert not (tmp_path / "b1").exists() and not (tmp_path / "b2").exists()
@@ -281,14 +302,48 @@ def _retarget(t2m_run: Path, lamp_run: Path, tmp_path: Path) -> Path:
 
 def test_cli_bundle_with_t2m(runs, t2m_run, tmp_path):
     out = tmp_path / "cli-full"
-    made = subprocess.run([sys.executable, "-m", "backend", "bundle", "--vq", str(runs[0]), "--lamp", str(runs[1]),
-                           "--t2m", str(t2m_run), "--out", str(out)], cwd=REPO, capture_output=True, text=True,
-                          timeout=120)
+    made = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "backend",
+            "bundle",
+            "--vq",
+            str(runs[0]),
+            "--lamp",
+            str(runs[1]),
+            "--t2m",
+            str(t2m_run),
+            "--out",
+            str(out),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert made.returncode == 0, made.stderr
     assert json.loads(made.stdout)["stages"] == ["lamp", "t2m", "vq"]
-    refused = subprocess.run([sys.executable, "-m", "backend", "bundle", "--vq", str(runs[0]), "--lamp", str(runs[1]),
-                              "--m2t", str(t2m_run), "--out", str(tmp_path / "m2t")], cwd=REPO, capture_output=True,
-                             text=True, timeout=120)
+    refused = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "backend",
+            "bundle",
+            "--vq",
+            str(runs[0]),
+            "--lamp",
+            str(runs[1]),
+            "--m2t",
+            str(t2m_run),
+            "--out",
+            str(tmp_path / "m2t"),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert refused.returncode == 2 and "stage is 't2m', expected 'm2t'" in refused.stderr
 
 

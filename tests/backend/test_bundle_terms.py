@@ -13,8 +13,9 @@ def _folders(tmp_path):
         folder.mkdir()
     (corpus / "corpus.json").write_text("{}")
     (real / "bandai_namco.json").write_text("{}")
-    (mix / "sources.json").write_text(json.dumps({"sources": [
-        {"path": str(corpus), "weight": 2.0}, {"path": str(real), "weight": 1.0}]}))
+    (mix / "sources.json").write_text(
+        json.dumps({"sources": [{"path": str(corpus), "weight": 2.0}, {"path": str(real), "weight": 1.0}]})
+    )
     return corpus, real, mix
 
 

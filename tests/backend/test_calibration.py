@@ -14,8 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.calibration import (CALIBRATION_FILE, Calibration, choose_threshold, is_low, read_calibration,
-                                 write_calibration)
+from backend.calibration import (
+    CALIBRATION_FILE,
+    Calibration,
+    choose_threshold,
+    is_low,
+    read_calibration,
+    write_calibration,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
@@ -58,8 +64,18 @@ def test_the_false_alarm_cap_pulls_the_threshold_down():
 
 def test_the_cap_holds_within_every_group_of_known_scores():
     # group 1 (say, motions generated at 4 s) sits lower: the pooled cap would let it warn 40%
-    known = [0.50, 0.52, 0.54, 0.56, 0.58, 0.60, 0.62, 0.64, 0.66, 0.68] + [0.41, 0.42, 0.43, 0.44, 0.6, 0.6,
-                                                                            0.6, 0.6, 0.6, 0.6]
+    known = [0.50, 0.52, 0.54, 0.56, 0.58, 0.60, 0.62, 0.64, 0.66, 0.68] + [
+        0.41,
+        0.42,
+        0.43,
+        0.44,
+        0.6,
+        0.6,
+        0.6,
+        0.6,
+        0.6,
+        0.6,
+    ]
     groups = [0] * 10 + [1] * 10
     unknown = [0.2, 0.3, 0.35, 0.45, 0.46]
     pooled = choose_threshold(known, unknown, max_false_alarm=0.2)
@@ -80,12 +96,15 @@ def test_ties_go_to_fewer_false_alarms_then_to_the_wider_gap():
     assert flat.threshold < 0.3 and flat.unknown_warned == flat.known_warned == 0.0
 
 
-@pytest.mark.parametrize("known, unknown, cap, words", [
-    ([], [0.1], 0.1, "known: no scores"),
-    ([0.5], [], 0.1, "unknown: no scores"),
-    ([0.5, float("nan")], [0.1], 0.1, "known: holds NaN"),
-    ([0.5], [0.1], 1.5, "max_false_alarm must be in [0, 1]"),
-])
+@pytest.mark.parametrize(
+    "known, unknown, cap, words",
+    [
+        ([], [0.1], 0.1, "known: no scores"),
+        ([0.5], [], 0.1, "unknown: no scores"),
+        ([0.5, float("nan")], [0.1], 0.1, "known: holds NaN"),
+        ([0.5], [0.1], 1.5, "max_false_alarm must be in [0, 1]"),
+    ],
+)
 def test_bad_scores_are_refused_naming_the_problem(known, unknown, cap, words):
     with pytest.raises(ValueError, match=words.replace("[", r"\[").replace("]", r"\]")):
         choose_threshold(known, unknown, cap)
@@ -106,9 +125,15 @@ def tiny_bundles(tmp_path_factory):
 
 
 def _record(bundle_hash: str, match=0.3, search=0.2) -> dict:
-    return {"bundle_hash": bundle_hash, "match": {"threshold": match, "out_of_domain": {"n": 60, "warned": 0.9},
-                                                  "in_domain": {"n": 200, "warned": 0.05}},
-            "search": {"threshold": search}}
+    return {
+        "bundle_hash": bundle_hash,
+        "match": {
+            "threshold": match,
+            "out_of_domain": {"n": 60, "warned": 0.9},
+            "in_domain": {"n": 200, "warned": 0.05},
+        },
+        "search": {"threshold": search},
+    }
 
 
 def _copy(bundle: Path, target: Path) -> Path:
@@ -136,12 +161,15 @@ def test_a_written_record_is_read_back_and_leaves_the_bundle_verifiable(tiny_bun
         write_calibration(bundle.path, {"match": {"threshold": 0.3}})
 
 
-@pytest.mark.parametrize("content, words", [
-    (lambda h: {**_record("0" * 64), "format": 1}, "calibrated on another bundle"),
-    (lambda h: "{not json", "cannot be read"),
-    (lambda h: {**_record(h), "format": 99}, "not a calibration record"),
-    (lambda h: {**_record(h, match="high"), "format": 1}, "match.threshold must be a finite number"),
-])
+@pytest.mark.parametrize(
+    "content, words",
+    [
+        (lambda h: {**_record("0" * 64), "format": 1}, "calibrated on another bundle"),
+        (lambda h: "{not json", "cannot be read"),
+        (lambda h: {**_record(h), "format": 99}, "not a calibration record"),
+        (lambda h: {**_record(h, match="high"), "format": 1}, "match.threshold must be a finite number"),
+    ],
+)
 def test_a_stale_or_damaged_record_gives_no_thresholds_and_says_why(tiny_bundles, tmp_path, content, words):
     from backend.bundle import load_bundle
 
@@ -158,8 +186,10 @@ def test_a_record_without_a_match_threshold_keeps_its_reason(tiny_bundles, tmp_p
     from backend.bundle import load_bundle
 
     bundle = load_bundle(_copy(tiny_bundles[0], tmp_path / "bundle"))
-    write_calibration(bundle.path, {"bundle_hash": bundle.hash, "match": {"threshold": None, "reason": "too few"},
-                                    "search": {"threshold": 0.4}})
+    write_calibration(
+        bundle.path,
+        {"bundle_hash": bundle.hash, "match": {"threshold": None, "reason": "too few"}, "search": {"threshold": 0.4}},
+    )
     state = read_calibration(bundle)
     assert state.match_threshold is None and state.search_threshold == 0.4 and state.reason == "match: too few"
 
@@ -183,9 +213,14 @@ def test_every_generated_and_inpainted_sample_carries_its_match(tiny_bundles):
 def _launch(bundle: Path, library_root: Path):
     from tests.backend.test_server import Client
 
-    process = subprocess.Popen([sys.executable, "-m", "backend", "serve", "--bundle", str(bundle), "--library-root",
-                                str(library_root)], cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               text=True)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "backend", "serve", "--bundle", str(bundle), "--library-root", str(library_root)],
+        cwd=REPO,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     line = process.stdout.readline()
     if not line:
         process.kill()
@@ -228,15 +263,25 @@ def test_the_service_returns_every_samples_match_and_the_threshold(calibrated):
     client, engine = calibrated["client"], calibrated["engine"]
     status, health = client.call("/v1/health")
     assert status == 200 and health["bundle"]["calibration"]["match_threshold"] == 2.0
-    status, body = client.call("/v1/generate", {"text": "a person walks", "frames": 24, "seed": 5, "samples": 2,
-                                                "iterations": 2})
+    status, body = client.call(
+        "/v1/generate", {"text": "a person walks", "frames": 24, "seed": 5, "samples": 2, "iterations": 2}
+    )
     assert status == 200, body
     assert body["match_threshold"] == 2.0
     expected = engine.generate("a person walks", frames=24, seed=5, samples=2, iterations=2)[0]
     assert [s["match"] for s in body["samples"]] == pytest.approx([s.match for s in expected.samples], abs=1e-5)
     joints = expected.samples[0].joints.tolist()
-    status, body = client.call("/v1/inpaint", {"text": "a person sits down", "joints": joints, "keep": [[0, 12]],
-                                               "frames": 32, "iterations": 2, "joints_format": "base64"})
+    status, body = client.call(
+        "/v1/inpaint",
+        {
+            "text": "a person sits down",
+            "joints": joints,
+            "keep": [[0, 12]],
+            "frames": 32,
+            "iterations": 2,
+            "joints_format": "base64",
+        },
+    )
     assert status == 200, body
     assert body["match_threshold"] == 2.0 and isinstance(body["samples"][0]["match"], float)
 
@@ -264,14 +309,27 @@ def test_the_openapi_document_describes_the_match_and_the_thresholds(calibrated)
 
 
 def _backend(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "backend", *args], cwd=REPO, env=ENV, capture_output=True,
-                          text=True, timeout=180)
+    return subprocess.run(
+        [sys.executable, "-m", "backend", *args], cwd=REPO, env=ENV, capture_output=True, text=True, timeout=180
+    )
 
 
 def test_the_command_line_prints_the_matches_and_warns_below_the_threshold(calibrated, tiny_bundles, tmp_path):
     bundle = calibrated["bundle"]
-    done = _backend("generate", "a person walks", "--frames", "24", "--samples", "2", "--iterations", "2",
-                    "--bundle", str(bundle), "--out", str(tmp_path / "w.npy"))
+    done = _backend(
+        "generate",
+        "a person walks",
+        "--frames",
+        "24",
+        "--samples",
+        "2",
+        "--iterations",
+        "2",
+        "--bundle",
+        str(bundle),
+        "--out",
+        str(tmp_path / "w.npy"),
+    )
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout)
     expected = calibrated["engine"].generate("a person walks", frames=24, samples=2, iterations=2)[0]
@@ -279,8 +337,18 @@ def test_the_command_line_prints_the_matches_and_warns_below_the_threshold(calib
     assert report["match_threshold"] == 2.0
     warnings = [line for line in done.stderr.splitlines() if line.startswith("warning: sample")]
     assert len(warnings) == 2 and all("the model may not know this motion" in line for line in warnings)
-    plain = _backend("generate", "a person walks", "--frames", "24", "--iterations", "2", "--bundle",
-                     str(tiny_bundles[0]), "--out", str(tmp_path / "p.npy"))  # uncalibrated: no warning
+    plain = _backend(
+        "generate",
+        "a person walks",
+        "--frames",
+        "24",
+        "--iterations",
+        "2",
+        "--bundle",
+        str(tiny_bundles[0]),
+        "--out",
+        str(tmp_path / "p.npy"),
+    )  # uncalibrated: no warning
     assert plain.returncode == 0 and json.loads(plain.stdout)["match_threshold"] is None
     assert "warning" not in plain.stderr
     library = str(Path(bundle).parent / "libraries" / "clips")

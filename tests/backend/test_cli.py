@@ -27,14 +27,27 @@ def bundles(tmp_path_factory):
 
 
 def _backend(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "backend", *args], cwd=REPO, env=ENV, capture_output=True, text=True,
-                          timeout=180)
+    return subprocess.run(
+        [sys.executable, "-m", "backend", *args], cwd=REPO, env=ENV, capture_output=True, text=True, timeout=180
+    )
 
 
 def test_generate_one_and_several_samples_with_bvh(bundles, tmp_path):
     full, _ = bundles
-    one = _backend("generate", "a person walks", "--seconds", "2", "--seed", "4", "--bundle", str(full),
-                   "--out", str(tmp_path / "one.npy"), "--bvh", str(tmp_path / "one.bvh"))
+    one = _backend(
+        "generate",
+        "a person walks",
+        "--seconds",
+        "2",
+        "--seed",
+        "4",
+        "--bundle",
+        str(full),
+        "--out",
+        str(tmp_path / "one.npy"),
+        "--bvh",
+        str(tmp_path / "one.bvh"),
+    )
     assert one.returncode == 0, one.stderr
     joints = np.load(tmp_path / "one.npy")
     assert joints.shape == (40, 22, 3) and joints.dtype == np.float32
@@ -42,9 +55,24 @@ def test_generate_one_and_several_samples_with_bvh(bundles, tmp_path):
     expected = Engine(full, device="cpu", batching=False).generate("a person walks", seconds=2, seed=4)[0]
     np.testing.assert_allclose(joints, expected.samples[0].joints, atol=1e-4)
 
-    several = _backend("generate", "a man jumps", "--frames", "24", "--samples", "3", "--guidance", "0",
-                       "--iterations", "2", "--bundle", str(full), "--out", str(tmp_path / "m.npy"),
-                       "--bvh", str(tmp_path / "m.bvh"))
+    several = _backend(
+        "generate",
+        "a man jumps",
+        "--frames",
+        "24",
+        "--samples",
+        "3",
+        "--guidance",
+        "0",
+        "--iterations",
+        "2",
+        "--bundle",
+        str(full),
+        "--out",
+        str(tmp_path / "m.npy"),
+        "--bvh",
+        str(tmp_path / "m.bvh"),
+    )
     assert several.returncode == 0, several.stderr
     report = json.loads(several.stdout)
     assert report["seeds"] == [0, 1, 2] and report["guidance"] == 0 and report["iterations"] == 2
@@ -52,8 +80,23 @@ def test_generate_one_and_several_samples_with_bvh(bundles, tmp_path):
     assert all((tmp_path / f"m_{i}.bvh").is_file() for i in range(3))
     assert len(report["matches"]) == 3 and report["match_threshold"] is None  # printed unranked too
 
-    ranked = _backend("generate", "a man jumps", "--frames", "24", "--samples", "3", "--guidance", "0",
-                      "--iterations", "2", "--rank", "--bundle", str(full), "--out", str(tmp_path / "r.npy"))
+    ranked = _backend(
+        "generate",
+        "a man jumps",
+        "--frames",
+        "24",
+        "--samples",
+        "3",
+        "--guidance",
+        "0",
+        "--iterations",
+        "2",
+        "--rank",
+        "--bundle",
+        str(full),
+        "--out",
+        str(tmp_path / "r.npy"),
+    )
     assert ranked.returncode == 0, ranked.stderr
     report = json.loads(ranked.stdout)
     assert sorted(report["seeds"]) == [0, 1, 2] and report["matches"] == sorted(report["matches"], reverse=True)
@@ -70,8 +113,21 @@ def test_no_foot_lock_writes_the_fitted_joints(bundles, tmp_path):
     engine = Engine(full, device="cpu", batching=False)
     for flags, foot_lock in (([], True), (["--no-foot-lock"], False)):
         out = tmp_path / f"walk_{foot_lock}.npy"
-        result = _backend("generate", "a person walks", "--frames", "40", "--seed", "3", *flags, "--bundle", str(full),
-                          "--out", str(out), "--bvh", str(out.with_suffix(".bvh")))
+        result = _backend(
+            "generate",
+            "a person walks",
+            "--frames",
+            "40",
+            "--seed",
+            "3",
+            *flags,
+            "--bundle",
+            str(full),
+            "--out",
+            str(out),
+            "--bvh",
+            str(out.with_suffix(".bvh")),
+        )
         assert result.returncode == 0, result.stderr
         assert json.loads(result.stdout)["foot_lock"] is foot_lock
         joints = np.load(out)
@@ -84,8 +140,20 @@ def test_no_foot_lock_writes_the_fitted_joints(bundles, tmp_path):
 
 def test_generate_in_bf16_is_the_engines_bf16_sample(bundles, tmp_path):
     full, _ = bundles
-    result = _backend("generate", "a man jumps", "--frames", "40", "--seed", "2", "--precision", "bf16",
-                      "--bundle", str(full), "--out", str(tmp_path / "half.npy"))
+    result = _backend(
+        "generate",
+        "a man jumps",
+        "--frames",
+        "40",
+        "--seed",
+        "2",
+        "--precision",
+        "bf16",
+        "--bundle",
+        str(full),
+        "--out",
+        str(tmp_path / "half.npy"),
+    )
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["precision"] == "bf16"
     engine = Engine(full, device="cpu", batching=False, precision="bf16")
@@ -96,14 +164,17 @@ def test_generate_in_bf16_is_the_engines_bf16_sample(bundles, tmp_path):
         Engine(full, device="cpu", precision="fp16")
 
 
-@pytest.mark.parametrize("args,words", [
-    (["--frames", "62"], "multiple of 4"),
-    (["--seconds", "12"], "seconds"),
-    (["--seconds", "1", "--frames", "20"], "not allowed with"),
-    (["--samples", "0"], "--samples"),
-    (["--frames", "many"], "invalid int"),
-    (["--precision", "fp16"], "invalid choice"),
-])
+@pytest.mark.parametrize(
+    "args,words",
+    [
+        (["--frames", "62"], "multiple of 4"),
+        (["--seconds", "12"], "seconds"),
+        (["--seconds", "1", "--frames", "20"], "not allowed with"),
+        (["--samples", "0"], "--samples"),
+        (["--frames", "many"], "invalid int"),
+        (["--precision", "fp16"], "invalid choice"),
+    ],
+)
 def test_generate_bad_arguments_exit_2(bundles, tmp_path, args, words):
     full, _ = bundles
     result = _backend("generate", "a person walks", *args, "--bundle", str(full), "--out", str(tmp_path / "x.npy"))
@@ -126,8 +197,9 @@ def test_generate_errors_name_the_problem(bundles, tmp_path):
 # -- caption -----------------------------------------------------------------------------------------
 def _walk(frames: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    return (np.cumsum(rng.normal(0, 0.01, size=(frames, 22, 3)), axis=0)
-            + np.linspace(0, 1.5, 22)[None, :, None]).astype(np.float32)
+    return (
+        np.cumsum(rng.normal(0, 0.01, size=(frames, 22, 3)), axis=0) + np.linspace(0, 1.5, 22)[None, :, None]
+    ).astype(np.float32)
 
 
 def test_caption_prints_the_engines_captions(bundles, tmp_path):
@@ -162,8 +234,17 @@ def test_caption_errors_name_the_problem(bundles, tmp_path):
 def test_bundle_command_takes_an_m2t_run(bundles, tmp_path):
     full, _ = bundles
     root = full.parent
-    result = _backend("bundle", "--vq", str(root / "vq-0"), "--lamp", str(root / "lamp-0"), "--m2t",
-                      str(root / "m2t-0"), "--out", str(tmp_path / "with-m2t"))
+    result = _backend(
+        "bundle",
+        "--vq",
+        str(root / "vq-0"),
+        "--lamp",
+        str(root / "lamp-0"),
+        "--m2t",
+        str(root / "m2t-0"),
+        "--out",
+        str(tmp_path / "with-m2t"),
+    )
     assert result.returncode == 0, result.stderr
     info = json.loads(result.stdout)
     assert info["stages"] == ["lamp", "m2t", "vq"] and info["missing_stages"] == ["t2m"]
@@ -188,8 +269,9 @@ def test_generate_refuses_an_output_it_cannot_write_before_generating(bundles, t
     full, _ = bundles
     result = _backend("generate", "a person walks", "--bundle", str(full), "--out", str(tmp_path / "nowhere" / "x.npy"))
     assert result.returncode == 2 and "does not exist" in result.stderr and "Traceback" not in result.stderr
-    result = _backend("generate", "a person walks", "--bundle", str(full), "--out", str(tmp_path / "x.npy"),
-                      "--bvh", str(tmp_path))
+    result = _backend(
+        "generate", "a person walks", "--bundle", str(full), "--out", str(tmp_path / "x.npy"), "--bvh", str(tmp_path)
+    )
     assert result.returncode == 2 and "is a folder" in result.stderr
     result = _backend("generate", "walk \udcff", "--bundle", str(full), "--out", str(tmp_path / "x.npy"))
     assert result.returncode == 2 and "surrogate" in result.stderr

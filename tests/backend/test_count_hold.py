@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import backend.count_hold as count_hold
-from backend.count_hold import (LYING, SITTING, STANDING, generate_count_hold, plan_count_hold, prompt_end)
+from backend.count_hold import LYING, SITTING, STANDING, generate_count_hold, plan_count_hold, prompt_end
 from backend.sequence import Segment, SequenceCancelled
 
 
@@ -22,27 +22,41 @@ def engine(tmp_path_factory):
     engine.close()
 
 
-@pytest.mark.parametrize("prompt, reason, end", [
-    ("a person jumps twice", "count", STANDING),
-    ("a person kicks once with the left leg", "count", STANDING),
-    ("a person waves three times", "count", STANDING),
-    ("a person jumps twice and then walks forward", "count", "a person walks forward"),
-    ("a person jumps twice, then he is walking", "count", "a person is walking"),
-    ("a person walks and then stops", "end", STANDING),
-    ("a person sits down", "single action", SITTING),
-    ("a person walks forward and sits down", "single action", SITTING),
-    ("a person sits down then stands up", "single action", STANDING),
-    ("a person lies down", "single action", LYING),
-    ("a person turns around", "single action", STANDING),
-    ("a person jumps", "single action", STANDING),
-])
+@pytest.mark.parametrize(
+    "prompt, reason, end",
+    [
+        ("a person jumps twice", "count", STANDING),
+        ("a person kicks once with the left leg", "count", STANDING),
+        ("a person waves three times", "count", STANDING),
+        ("a person jumps twice and then walks forward", "count", "a person walks forward"),
+        ("a person jumps twice, then he is walking", "count", "a person is walking"),
+        ("a person walks and then stops", "end", STANDING),
+        ("a person sits down", "single action", SITTING),
+        ("a person walks forward and sits down", "single action", SITTING),
+        ("a person sits down then stands up", "single action", STANDING),
+        ("a person lies down", "single action", LYING),
+        ("a person turns around", "single action", STANDING),
+        ("a person jumps", "single action", STANDING),
+    ],
+)
 def test_bounded_prompts_and_their_end_states(prompt, reason, end):
     assert prompt_end(prompt) == count_hold.PromptEnd(True, reason, end)
 
 
-@pytest.mark.parametrize("prompt", ["a person walks forward", "a person dances", "a person waves", "a person claps",
-                                    "someone is running", "a person jumps around", "a person jumps up and down",
-                                    "a person kicks repeatedly", "a person stands still"])
+@pytest.mark.parametrize(
+    "prompt",
+    [
+        "a person walks forward",
+        "a person dances",
+        "a person waves",
+        "a person claps",
+        "someone is running",
+        "a person jumps around",
+        "a person jumps up and down",
+        "a person kicks repeatedly",
+        "a person stands still",
+    ],
+)
 def test_continuous_prompts_fill_the_time(prompt):
     assert prompt_end(prompt) == count_hold.PromptEnd(False, "continuous", None)
 
@@ -83,7 +97,9 @@ def test_a_held_count_is_the_prompt_at_its_estimate_then_its_end_state(engine, m
     assert result.plan.held and seen == [(1, 2), (2, 2)]
     assert result.joints.shape == (120, 22, 3) and np.isfinite(result.joints).all()
     assert [(s["text"], s["start"], s["end"]) for s in result.segments] == [
-        ("a person jumps twice", 0, 40), (STANDING, 40, 120)]
+        ("a person jumps twice", 0, 40),
+        (STANDING, 40, 120),
+    ]
     assert result.fit is not None and result.lock is not None
     # the same seed makes the same motion
     again = generate_count_hold(engine, "a person jumps twice", 6.0, seed=3)

@@ -9,15 +9,28 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.motion.counting import (DEFAULT_THRESHOLDS, clap_frames, count_action, count_claps, count_holds,
-                                     count_jumps, count_kicks, jump_frames, kick_frames, leg_length)
+from backend.motion.counting import (
+    DEFAULT_THRESHOLDS,
+    clap_frames,
+    count_action,
+    count_claps,
+    count_holds,
+    count_jumps,
+    count_kicks,
+    jump_frames,
+    kick_frames,
+    leg_length,
+)
 from tests.backend.gait_helpers import stand, walk
 
 FPS = 20.0
 ROOT = Path(__file__).resolve().parents[2]
 CMU = ROOT.parent / "shared" / "data" / "cmu_kit14"
-BANDAI = Path(os.environ.get("LAMP_BANDAI_CONVERTED", ROOT.parent / "pipe" / "runs" / "pipeline-default" / "sources"
-                              / "bandai-namco"))
+BANDAI = Path(
+    os.environ.get(
+        "LAMP_BANDAI_CONVERTED", ROOT.parent / "pipe" / "runs" / "pipeline-default" / "sources" / "bandai-namco"
+    )
+)
 
 
 def bumps(frames: int, centres_s, height: float, width_s: float = 0.35) -> np.ndarray:
@@ -174,9 +187,13 @@ def test_corpus_claps_and_kicks_are_counted_exactly():
 
 def test_corpus_locomotion_squats_and_waves_count_nothing():
     for seed, (family, params) in enumerate(
-            [(gait, {"direction": "forward", "steps": 8, "speed": speed}) for gait in ("walk", "jog", "run")
-             for speed in ("slow", "normal", "fast")]
-            + [("squat", {"style": "crouch", "count": 2}), ("wave", {"side": "both", "count": 3})]):
+        [
+            (gait, {"direction": "forward", "steps": 8, "speed": speed})
+            for gait in ("walk", "jog", "run")
+            for speed in ("slow", "normal", "fast")
+        ]
+        + [("squat", {"style": "crouch", "count": 2}), ("wave", {"side": "both", "count": 3})]
+    ):
         joints = _corpus(family, params, seed)
         assert (count_jumps(joints), count_claps(joints), count_kicks(joints)) == (0, 0, 0), (family, params)
 
@@ -189,12 +206,17 @@ def test_real_cmu_walks_count_nothing():
         assert (count_jumps(joints), count_claps(joints), count_kicks(joints)) == (0, 0, 0), name
 
 
-@pytest.mark.skipif(not (BANDAI / "new_joints").is_dir(),
-                    reason="the converted Bandai Namco data is absent (set LAMP_BANDAI_CONVERTED)")
+@pytest.mark.skipif(
+    not (BANDAI / "new_joints").is_dir(), reason="the converted Bandai Namco data is absent (set LAMP_BANDAI_CONVERTED)"
+)
 def test_real_bandai_walks_and_runs_do_not_jump_or_kick_and_kicks_count_per_leg():
     folder = BANDAI / "new_joints"
-    for pattern, step in (("dataset-1_walk_*", 1), ("dataset-*_walk-turn-left_*", 10), ("dataset-*_run_*", 3),
-                          ("*dash_*", 1)):
+    for pattern, step in (
+        ("dataset-1_walk_*", 1),
+        ("dataset-*_walk-turn-left_*", 10),
+        ("dataset-*_run_*", 3),
+        ("*dash_*", 1),
+    ):
         files = sorted(folder.glob(pattern))[::step]
         assert files, pattern
         jumps = [count_jumps(np.load(f)) for f in files]

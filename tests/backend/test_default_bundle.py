@@ -48,8 +48,11 @@ def test_every_stage_config_is_one_the_code_reads_unchanged(bundle):
     for name, config_class in _config_classes().items():
         stored = dict(bundle.stages[name].config)
         config = config_class.from_dict(stored)  # unknown fields are refused
-        required = {f.name for f in dataclasses.fields(config_class)
-                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+        required = {
+            f.name
+            for f in dataclasses.fields(config_class)
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        }
         assert required <= set(stored), f"{name}: the bundle lacks {sorted(required - set(stored))}"
         assert config_class.from_dict(config.to_dict()) == config
 
@@ -62,8 +65,10 @@ def test_the_default_bundle_walks_and_jumps_when_asked_and_captions_it(bundle, t
 
     engine = Engine(bundle, device="cpu", batching=False, llm_cache_dir=tmp_path / "cache")
     try:
-        for prompt, family, words in (("a person walks forward.", "a person walks forward.", ("walk",)),
-                                      ("a person jumps twice.", "a person jumps.", ("jump", "hop"))):
+        for prompt, family, words in (
+            ("a person walks forward.", "a person walks forward.", ("walk",)),
+            ("a person jumps twice.", "a person jumps.", ("jump", "hop")),
+        ):
             samples = engine.generate([prompt], seconds=4.0, seed=0, samples=4)[0].joints()
             assert samples.shape == (4, 80, 22, 3) and np.all(np.isfinite(samples))
             passed = [check_caption(joints, family, "t2m").passed for joints in samples]

@@ -100,5 +100,5 @@ def test_t2m_attention_dropout_averages_to_the_attention_without_it(monkeypatch)
         samples = torch.stack([attention(x, mask)[0] for _ in range(4000)])
     assert not torch.allclose(samples[0], expected, atol=1e-3)  # dropout is on in training
     error = (samples.mean(0) - expected).abs()
-    standard_error = samples.std(0) / 4000 ** 0.5
+    standard_error = samples.std(0) / 4000**0.5
     assert torch.all(error < 5 * standard_error + 1e-6), (error / standard_error).max()

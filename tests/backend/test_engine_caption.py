@@ -86,15 +86,22 @@ def _patched_run(run: Path, target: Path, edit) -> Path:
 def test_writer_refuses_captioners_that_do_not_fit(root, tmp_path):
     vq_run, lamp_run = root / "vq-0", root / "lamp-0"
     run = root / "m2t-0"
-    other_lamp = _patched_run(run, tmp_path / "other-lamp",
-                              lambda c: c["builds_on"].update(lamp_weights_sha256="0" * 64))
+    other_lamp = _patched_run(
+        run, tmp_path / "other-lamp", lambda c: c["builds_on"].update(lamp_weights_sha256="0" * 64)
+    )
     unrecorded = _patched_run(run, tmp_path / "unrecorded", lambda c: c["builds_on"].pop("lamp_weights_sha256"))
     other_llm = _patched_run(run, tmp_path / "other-llm", lambda c: c["llm"].update(sha256="f" * 64))
-    missing_llm = _patched_run(run, tmp_path / "missing-llm",
-                               lambda c: c["model"].update(llm=str(tmp_path / "no-such-llm")))
+    missing_llm = _patched_run(
+        run, tmp_path / "missing-llm", lambda c: c["model"].update(llm=str(tmp_path / "no-such-llm"))
+    )
     wide = _patched_run(run, tmp_path / "wide", lambda c: c["model"].update(query_dim=64))
-    cases = [(other_lamp, "other LaMP weights"), (unrecorded, "lamp_weights_sha256 missing"),
-             (other_llm, "base LLM .* changed"), (missing_llm, "no-such-llm not found"), (wide, "query_dim 64")]
+    cases = [
+        (other_lamp, "other LaMP weights"),
+        (unrecorded, "lamp_weights_sha256 missing"),
+        (other_llm, "base LLM .* changed"),
+        (missing_llm, "no-such-llm not found"),
+        (wide, "query_dim 64"),
+    ]
     for i, (m2t_run, words) in enumerate(cases):
         with pytest.raises(BundleError, match=words):
             write_bundle(tmp_path / f"b{i}", vq_run=vq_run, lamp_run=lamp_run, m2t_run=m2t_run)
@@ -173,15 +180,19 @@ def test_lamp_is_stored_as_float16_and_embeds_within_1e3_of_float32(bundle_dir, 
     with torch.no_grad():
         tokens = encoder(motion, lengths)
         a, b = (m.encode_motion(tokens.features, tokens.lengths) for m in (reference, loaded))
-        pairs = ((a.pooled, b.pooled), (a.queries, b.queries),
-                 (reference.encode_text(texts), loaded.encode_text(texts)))
+        pairs = (
+            (a.pooled, b.pooled),
+            (a.queries, b.queries),
+            (reference.encode_text(texts), loaded.encode_text(texts)),
+        )
         cosines = [float(torch.nn.functional.cosine_similarity(x, y, dim=-1).min()) for x, y in pairs]
     assert min(cosines) > 1 - 1e-3, cosines
 
 
 def test_lamp_stays_float32_when_the_probe_fails(root, bundle_dir, tmp_path, monkeypatch):
-    import backend.bundle as bundle_module
     from safetensors.torch import load_file
+
+    import backend.bundle as bundle_module
 
     monkeypatch.setattr(bundle_module, "FP16_MAX_COSINE_LOSS", -1.0)  # no cosine can pass
     out = tmp_path / "bundle"
@@ -212,8 +223,9 @@ def test_caption_joints_and_features_alone_and_batched(engine):
 
 
 def test_captions_with_sampled_candidates_are_the_same_alone_and_batched(tmp_path):
-    sampling = Engine(make_tiny_full_bundle(tmp_path, with_m2t=True, m2t_settings={"rerank_samples": 3}),
-                      device="cpu", batching=False)
+    sampling = Engine(
+        make_tiny_full_bundle(tmp_path, with_m2t=True, m2t_settings={"rerank_samples": 3}), device="cpu", batching=False
+    )
     try:
         motions = [_joints(30, 0), _features(50, 1), _joints(12, 2)]
         batched = sampling.caption(motions, beams=2)
@@ -242,9 +254,14 @@ def test_a_captioner_reading_vq_tokens_is_bundled_and_captions_alone_as_batched(
     weightless = _patched_run(queries_only, tmp_path / "weightless", lambda c: c["model"].update(motion_token_stride=2))
     state = load_file(str(weightless / "model.safetensors"))
     save_file({k: v for k, v in state.items() if not k.startswith("motion_")}, str(weightless / "model.safetensors"))
-    for i, (m2t_run, words) in enumerate([(narrow, "reads 49 VQ tokens of width 8"), (short, "reads 48 VQ tokens"),
-                                          (queries_only, "projection and LoRA tensors only"),
-                                          (weightless, "lack a matching motion_projection")]):
+    for i, (m2t_run, words) in enumerate(
+        [
+            (narrow, "reads 49 VQ tokens of width 8"),
+            (short, "reads 48 VQ tokens"),
+            (queries_only, "projection and LoRA tensors only"),
+            (weightless, "lack a matching motion_projection"),
+        ]
+    ):
         with pytest.raises(BundleError, match=words):
             write_bundle(tmp_path / f"b-{i}", vq_run=tmp_path / "vq-0", lamp_run=tmp_path / "lamp-0", m2t_run=m2t_run)
 

@@ -31,8 +31,12 @@ def bundle_dir(tmp_path_factory, one_thread):
 
 
 def _request(client: int, i: int) -> dict:
-    return {"texts": [PROMPTS[(client + i) % 4]], "frames": 24 + 8 * ((client * 3 + i) % 5), "seed": client * 100 + i,
-            "iterations": 3}
+    return {
+        "texts": [PROMPTS[(client + i) % 4]],
+        "frames": 24 + 8 * ((client * 3 + i) % 5),
+        "seed": client * 100 + i,
+        "iterations": 3,
+    }
 
 
 def test_generate_shapes_seeds_and_defaults(bundle_dir):
@@ -52,8 +56,14 @@ def test_generate_shapes_seeds_and_defaults(bundle_dir):
     np.testing.assert_allclose(alone.joints, out[1].samples[1].joints, atol=1e-4)
     estimated = engine.generate("a person walks")[0]
     assert 40 <= estimated.frames <= 196 and estimated.frames % 4 == 0
-    for bad in (dict(samples=0), dict(guidance=-1.0), dict(iterations=0), dict(frames=30), dict(seconds=12.0),
-                dict(seconds=1.0, frames=20)):
+    for bad in (
+        dict(samples=0),
+        dict(guidance=-1.0),
+        dict(iterations=0),
+        dict(frames=30),
+        dict(seconds=12.0),
+        dict(seconds=1.0, frames=20),
+    ):
         with pytest.raises(ValueError):
             engine.generate("a person walks", **bad)
     with pytest.raises(ValueError, match="non-empty"):
@@ -120,8 +130,10 @@ def test_generated_clips_are_fitted_onto_the_skeleton_then_locked(bundle_dir):
     assert generation.foot_lock is True and unlocked.foot_lock is False
     # the decoded clips of the same seeds, finished by hand: fitted, then locked on the planted contacts
     guidance, iterations = engine._settings(None, None)
-    decoded = to_clips(engine._run_generation(["a person walks forward"] * 2, [48, 48], [2, 3], guidance, iterations),
-                       engine._normalizer)
+    decoded = to_clips(
+        engine._run_generation(["a person walks forward"] * 2, [48, 48], [2, 3], guidance, iterations),
+        engine._normalizer,
+    )
     for (features, joints), sample, plain in zip(decoded, generation.samples, unlocked.samples):
         assert _rigid(sample.joints) < 1e-3 and _rigid(plain.joints) < 1e-3  # every bone within 1 mm, every frame
         assert _rigid(joints) > 0.01  # (the decoded ones are not)
@@ -142,7 +154,9 @@ def test_the_engine_locks_planted_feet_with_the_decoded_contacts(bundle_dir, mon
     joints = stretch(slide(w.joints, w.stance, speed=0.2), spread=0.05, seed=1).astype(np.float32)
     features = np.zeros((48, 263), np.float32)
     features[:, 259:263] = np.repeat(w.stance, 2, axis=1)
-    monkeypatch.setattr("backend.generation.to_clips", lambda generated, *_: [(features, joints)] * len(generated.frames))
+    monkeypatch.setattr(
+        "backend.generation.to_clips", lambda generated, *_: [(features, joints)] * len(generated.frames)
+    )
     engine = Engine(bundle_dir, device="cpu", batching=False)
     locked = engine.generate("a person walks forward", frames=48)[0].samples[0]
     fitted = engine.generate("a person walks forward", frames=48, foot_lock=False)[0].samples[0]
@@ -169,8 +183,9 @@ def _run_clients(engine: Engine, clients: int = 8, requests: int = 10) -> dict:
         results = {}
         for i in range(requests):
             r = _request(index, i)
-            results[(index, i)] = engine.generate(r["texts"], frames=r["frames"], seed=r["seed"],
-                                                  iterations=r["iterations"])[0].samples[0]
+            results[(index, i)] = engine.generate(
+                r["texts"], frames=r["frames"], seed=r["seed"], iterations=r["iterations"]
+            )[0].samples[0]
         return results
 
     with ThreadPoolExecutor(clients) as pool:
@@ -185,8 +200,9 @@ def _single_client(engine: Engine, clients: int = 8, requests: int = 10) -> dict
     for index in range(clients):
         for i in range(requests):
             r = _request(index, i)
-            out[(index, i)] = engine.generate(r["texts"], frames=r["frames"], seed=r["seed"],
-                                              iterations=r["iterations"])[0].samples[0]
+            out[(index, i)] = engine.generate(
+                r["texts"], frames=r["frames"], seed=r["seed"], iterations=r["iterations"]
+            )[0].samples[0]
     return out
 
 
@@ -254,11 +270,13 @@ class _FakeGenerated(NamedTuple):
 
 def _fake_run(calls: list):
     """A run for GenerateBatcher that fails any pass holding the text "bad", else echoes the texts."""
+
     def run(texts, frames, seeds, guidance, iterations):
         calls.append(list(texts))
         if "bad" in texts:
             raise ValueError("text: a bad text")
         return _FakeGenerated(list(texts), list(frames), list(seeds))
+
     return run
 
 

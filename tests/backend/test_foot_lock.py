@@ -7,8 +7,18 @@ import numpy as np
 import pytest
 
 from backend.motion.features import bone_lengths
-from backend.motion.foot_lock import (LEG_JOINTS, LEGS, PLANTED_HEIGHT, PLANTED_SPEED, foot_lock, knee_bend,
-                                      planted_contacts, planted_mask, planted_speed, runs)
+from backend.motion.foot_lock import (
+    LEG_JOINTS,
+    LEGS,
+    PLANTED_HEIGHT,
+    PLANTED_SPEED,
+    foot_lock,
+    knee_bend,
+    planted_contacts,
+    planted_mask,
+    planted_speed,
+    runs,
+)
 from backend.motion.skeleton import T2M
 from backend.motion.skeleton_fit import bend_direction, fit_to_skeleton
 from backend.motion.synthetic import random_motion
@@ -42,7 +52,7 @@ def test_planted_feet_hold_and_stop_sliding(seed, heading):
     # every anchor is where its run began, and the planted ankle and toe stay on it
     for f, (ankle, toe) in enumerate(((7, 10), (8, 11))):
         for first, last in runs(w.stance[:, f]):
-            held = lock.joints[first:last + 1][:, [ankle, toe]]
+            held = lock.joints[first : last + 1][:, [ankle, toe]]
             assert np.abs(held - fitted[first, [ankle, toe]]).max() < 0.01
 
 
@@ -90,7 +100,7 @@ def test_frames_away_from_every_contact_are_untouched():
     for f, legs in enumerate(((4, 7, 10), (5, 8, 11))):
         near = np.zeros(len(fitted), bool)
         for first, last in runs(w.stance[:, f]):
-            near[max(first - blend, 0):last + blend + 1] = True
+            near[max(first - blend, 0) : last + blend + 1] = True
         still = ~near & (lock.joints[:, 0, 1] == fitted[:, 0, 1])
         assert still.sum() > 5
         assert np.array_equal(lock.joints[still][:, list(legs)], fitted[still][:, list(legs)])
@@ -117,8 +127,10 @@ def test_pelvis_goes_down_just_enough_and_carries_the_upper_body():
     assert np.allclose(joints[:, CARRIED] - lock.joints[:, CARRIED], drop[:, None, None] * [0, 1, 0], atol=1e-12)
     # just enough: at the top the leg that needs the most is straight (full reach), not bent deeper
     top = int(np.argmax(rise))
-    slack = [TARGET[k] + TARGET[a] - np.linalg.norm(lock.joints[top, a] - lock.joints[top, h])
-             for h, k, a in ((1, 4, 7), (2, 5, 8))]
+    slack = [
+        TARGET[k] + TARGET[a] - np.linalg.norm(lock.joints[top, a] - lock.joints[top, h])
+        for h, k, a in ((1, 4, 7), (2, 5, 8))
+    ]
     assert min(slack) == pytest.approx(0.0, abs=1e-9) and max(slack) < 0.01
     assert 0 < lock.max_pelvis_drop < 0.06
     # smoothly: the drop changes by under a centimetre a frame
@@ -155,7 +167,7 @@ def test_an_anchor_below_the_floor_is_lifted_onto_it():
     lock = foot_lock(joints, w.contacts)
     for f, (ankle, toe) in enumerate(((7, 10), (8, 11))):
         for first, last in runs(w.stance[:, f]):
-            assert lock.joints[first:last + 1][:, [ankle, toe], 1].min() >= -1e-9
+            assert lock.joints[first : last + 1][:, [ankle, toe], 1].min() >= -1e-9
     assert _below_floor(lock.joints, joints) < 1e-3
 
 
@@ -284,9 +296,14 @@ def test_planted_contacts_take_either_contact_layout_and_refuse_bad_arguments():
     assert np.array_equal(planted_contacts(w.joints, w.contacts), planted_contacts(w.joints, padded))
     assert planted_contacts(w.joints, w.contacts).shape == (40, 4)
     assert np.array_equal(planted_contacts(w.joints[:1], np.ones((1, 4))), np.zeros((1, 4)))  # no step: no speed
-    for kwargs, words in ((dict(fps=0), "fps"), (dict(height=-0.01), "height"), (dict(speed=float("nan")), "speed"),
-                          (dict(window_s=-1), "window_s"), (dict(min_frames=0), "min_frames"),
-                          (dict(min_frames=1.5), "min_frames")):
+    for kwargs, words in (
+        (dict(fps=0), "fps"),
+        (dict(height=-0.01), "height"),
+        (dict(speed=float("nan")), "speed"),
+        (dict(window_s=-1), "window_s"),
+        (dict(min_frames=0), "min_frames"),
+        (dict(min_frames=1.5), "min_frames"),
+    ):
         with pytest.raises(ValueError, match=words):
             planted_contacts(w.joints, w.contacts, **kwargs)
     with pytest.raises(ValueError, match="contacts"):

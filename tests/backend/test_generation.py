@@ -13,9 +13,19 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from backend.bundle import load_bundle, load_lamp_model, load_length_estimator, load_t2m_model, load_vq_model
-from backend.generation import (ConditionCache, GenerationModels, align_to_reference, decoded_contacts, features_of,
-                                finish_motion, frames_from_request, generate_features, inpaint_features,
-                                prepare_inpainting_input, to_clips)
+from backend.generation import (
+    ConditionCache,
+    GenerationModels,
+    align_to_reference,
+    decoded_contacts,
+    features_of,
+    finish_motion,
+    frames_from_request,
+    generate_features,
+    inpaint_features,
+    prepare_inpainting_input,
+    to_clips,
+)
 from backend.motion.features import bone_lengths, joints_from_features
 from backend.motion.foot_lock import foot_lock, planted_contacts, planted_speed
 from backend.motion.plausibility import planted_foot_sliding
@@ -35,21 +45,42 @@ def bundle(tmp_path_factory, one_thread):
 
 @pytest.fixture(scope="module")
 def models(bundle):
-    return GenerationModels(t2m=load_t2m_model(bundle), lamp=load_lamp_model(bundle), vqvae=load_vq_model(bundle),
-                            length_estimator=load_length_estimator(bundle))
+    return GenerationModels(
+        t2m=load_t2m_model(bundle),
+        lamp=load_lamp_model(bundle),
+        vqvae=load_vq_model(bundle),
+        length_estimator=load_length_estimator(bundle),
+    )
 
 
-@pytest.mark.parametrize("seconds,frames,expected", [(2.0, None, 40), (2.05, None, 40), (2.1, None, 44),
-                                                     (0.01, None, 4), (9.8, None, 196), (None, 64, 64),
-                                                     (None, None, None)])
+@pytest.mark.parametrize(
+    "seconds,frames,expected",
+    [
+        (2.0, None, 40),
+        (2.05, None, 40),
+        (2.1, None, 44),
+        (0.01, None, 4),
+        (9.8, None, 196),
+        (None, 64, 64),
+        (None, None, None),
+    ],
+)
 def test_frames_from_request(seconds, frames, expected):
     assert frames_from_request(seconds, frames, fps=20.0) == expected
 
 
-@pytest.mark.parametrize("seconds,frames,words", [(10.0, None, "seconds"), (-1.0, None, "positive"),
-                                                  (float("nan"), None, "positive"), (None, 62, "multiple of 4"),
-                                                  (None, 200, "multiple of 4"), (None, 0, "multiple of 4"),
-                                                  (1.0, 20, "not both")])
+@pytest.mark.parametrize(
+    "seconds,frames,words",
+    [
+        (10.0, None, "seconds"),
+        (-1.0, None, "positive"),
+        (float("nan"), None, "positive"),
+        (None, 62, "multiple of 4"),
+        (None, 200, "multiple of 4"),
+        (None, 0, "multiple of 4"),
+        (1.0, 20, "not both"),
+    ],
+)
 def test_frames_from_request_rejects(seconds, frames, words):
     with pytest.raises(ValueError, match=words):
         frames_from_request(seconds, frames, fps=20.0)
@@ -107,8 +138,16 @@ def test_inpainting_keeps_the_tokens_of_the_kept_frames(models, bundle):
     assert not torch.equal(out.codes[0, 4:], source[0, 4:])  # the rest is generated
 
 
-@pytest.mark.parametrize("keep,words", [([], "at least one"), ([(0, 80)], "past"), ([(5, 3)], "start < end"),
-                                        ([(1, 3)], "no whole"), ([(0, 1, 2)], r"\[start, end\]")])
+@pytest.mark.parametrize(
+    "keep,words",
+    [
+        ([], "at least one"),
+        ([(0, 80)], "past"),
+        ([(5, 3)], "start < end"),
+        ([(1, 3)], "no whole"),
+        ([(0, 1, 2)], r"\[start, end\]"),
+    ],
+)
 def test_inpainting_input_rejects_bad_ranges(bundle, keep, words):
     with pytest.raises(ValueError, match=words):
         prepare_inpainting_input(_walk(61), 48, keep, bundle.normalizer())
@@ -153,9 +192,9 @@ def test_text_token_condition_is_the_query_condition_then_the_caption_states_zer
     _, hidden = lamp.text_features(input_ids, text_mask)
     for row in range(2):
         count = int(text_mask[row].sum())
-        assert torch.allclose(raw[row, queries:queries + count], hidden[row, :count], atol=1e-6)
-        assert not bool(raw[row, queries + count:].any())  # past the caption: zero rows
-        assert bool(raw[row, queries:queries + count].any(dim=-1).all())
+        assert torch.allclose(raw[row, queries : queries + count], hidden[row, :count], atol=1e-6)
+        assert not bool(raw[row, queries + count :].any())  # past the caption: zero rows
+        assert bool(raw[row, queries : queries + count].any(dim=-1).all())
     with pytest.raises(ValueError, match="max_text_tokens"):
         TextConditionEncoder(lamp, replace(config, text_tokens=lamp.config.max_text_tokens + 1))
 
@@ -168,8 +207,12 @@ def test_counts_leave_the_words_and_follow_as_count_rows(models):
 
     lamp = models.lamp
     config = replace(models.t2m.config, text_tokens=4, count_tokens=2)
-    texts = ["a person claps five times.", "a person claps three times.", "a person claps several times.",
-             "someone jumps twice, then waves 3 times"]
+    texts = [
+        "a person claps five times.",
+        "a person claps three times.",
+        "a person claps several times.",
+        "someone jumps twice, then waves 3 times",
+    ]
     raw = TextConditionEncoder(lamp, config)(texts)
     words = lamp.config.num_queries + config.text_tokens
     assert raw.shape == (4, words + 2, lamp.bert_config.hidden_size)
@@ -182,11 +225,17 @@ def test_counts_leave_the_words_and_follow_as_count_rows(models):
     assert not torch.allclose(plain[0], plain[1])  # without them the counts stay in the words
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                                                  HealthCheck.too_slow])
-@given(joints=arrays(np.float64, st.tuples(st.integers(0, 12), st.sampled_from([21, 22]), st.sampled_from([2, 3])),
-                     elements=st.one_of(st.floats(-5, 5), st.sampled_from([np.nan, np.inf, 1e30]))),
-       keep_end=st.integers(1, 16))
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow]
+)
+@given(
+    joints=arrays(
+        np.float64,
+        st.tuples(st.integers(0, 12), st.sampled_from([21, 22]), st.sampled_from([2, 3])),
+        elements=st.one_of(st.floats(-5, 5), st.sampled_from([np.nan, np.inf, 1e30])),
+    ),
+    keep_end=st.integers(1, 16),
+)
 def test_joints_boundary_fails_only_with_value_errors(bundle, joints, keep_end):
     """Whatever a client sends as joints, conversion either works (finite output) or says why."""
     from backend.engine import Engine
@@ -207,8 +256,9 @@ def test_joints_boundary_fails_only_with_value_errors(bundle, joints, keep_end):
 
 
 def test_bf16_decoding_is_deterministic_per_seed_and_batch_independent(models):
-    half = GenerationModels(models.t2m, models.lamp, models.vqvae, models.length_estimator, models.conditions,
-                            precision="bf16")
+    half = GenerationModels(
+        models.t2m, models.lamp, models.vqvae, models.length_estimator, models.conditions, precision="bf16"
+    )
     texts = ["a person walks forward", "a man jumps", "someone waves"]
     batch = generate_features(half, texts, [64, 40, 48], seeds=[3, 4, 5], iterations=3)
     assert batch.motion.dtype == torch.float32 and bool((batch.codes[1, 10:] == -1).all())
@@ -222,8 +272,9 @@ def test_bf16_decoding_runs_the_transformer_in_bf16(models):
     hook = models.t2m.head.register_forward_hook(lambda module, inputs, output: seen.append(output.dtype))
     try:
         for precision in ("fp32", "bf16"):
-            chosen = GenerationModels(models.t2m, models.lamp, models.vqvae, conditions=models.conditions,
-                                      precision=precision)
+            chosen = GenerationModels(
+                models.t2m, models.lamp, models.vqvae, conditions=models.conditions, precision=precision
+            )
             out = generate_features(chosen, ["a man jumps"], [40], seeds=[4], iterations=2, guidance=2.0)
             assert out.motion.dtype == torch.float32
     finally:

@@ -38,7 +38,9 @@ def test_a_counted_prompt_asked_for_longer_than_its_estimate_is_held(engine):
     assert summary["held"] is True and summary["reason"].startswith("count: ")
     assert summary["estimated_seconds"] == pytest.approx(estimate / 20) and summary["requested_seconds"] == 9.0
     assert [(s["text"], s["start"], s["end"]) for s in summary["segments"]] == [
-        ("a person jumps twice", 0, estimate), (STANDING, estimate, 180)]
+        ("a person jumps twice", 0, estimate),
+        (STANDING, estimate, 180),
+    ]
     generation = held.generation
     assert generation.frames == 180 and len(generation.samples) == 2
     assert sorted(s.seed for s in generation.samples) == [3, 4]
@@ -55,10 +57,13 @@ def test_a_counted_prompt_asked_for_longer_than_its_estimate_is_held(engine):
     np.testing.assert_array_equal(by_seed[4].joints, alone.joints)
 
 
-@pytest.mark.parametrize("text,seconds,reason", [
-    ("a person walks", 9.0, "no count or end: the prompt fills the time"),
-    ("a person jumps twice", 6.4, "count: the request fits the estimate"),
-])
+@pytest.mark.parametrize(
+    "text,seconds,reason",
+    [
+        ("a person walks", 9.0, "no count or end: the prompt fills the time"),
+        ("a person jumps twice", 6.4, "count: the request fits the estimate"),
+    ],
+)
 def test_anything_else_is_exactly_todays_generation(engine, text, seconds, reason):
     held = generate_held(engine, text, seconds=seconds, seed=5)
     today = engine.generate([text], seconds=seconds, seed=5)[0]

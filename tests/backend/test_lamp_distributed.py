@@ -20,9 +20,17 @@ WORLD = 2
 
 
 def _setup(bert_folder: str):
-    config = LampConfig(bert_path=bert_folder, num_queries=4, code_dim=16, num_codes=32, embed_dim=16,
-                        matching_weight=0, text_generation_weight=0, motion_generation_weight=0,
-                        pooled_contrastive_weight=1.0)  # the small preset's term is global too
+    config = LampConfig(
+        bert_path=bert_folder,
+        num_queries=4,
+        code_dim=16,
+        num_codes=32,
+        embed_dim=16,
+        matching_weight=0,
+        text_generation_weight=0,
+        motion_generation_weight=0,
+        pooled_contrastive_weight=1.0,
+    )  # the small preset's term is global too
     torch.manual_seed(0)
     model = LampModel.from_bert(config).eval()  # eval: no dropout, so both runs see the same network
     torch.manual_seed(1)
@@ -92,8 +100,15 @@ def _ddp_worker(rank: int, bert_folder: str, port: int) -> None:
     torch.set_num_threads(1)
     dist.init_process_group("gloo", rank=rank, world_size=WORLD)
     try:
-        config = LampConfig(bert_path=bert_folder, num_queries=4, code_dim=16, num_codes=32, embed_dim=16,
-                            pooled_contrastive_weight=1.0, matching_warmup_steps=1)
+        config = LampConfig(
+            bert_path=bert_folder,
+            num_queries=4,
+            code_dim=16,
+            num_codes=32,
+            embed_dim=16,
+            pooled_contrastive_weight=1.0,
+            matching_warmup_steps=1,
+        )
         torch.manual_seed(0)
         model = nn.parallel.DistributedDataParallel(LampModel.from_bert(config))
         torch.manual_seed(1)
@@ -101,8 +116,14 @@ def _ddp_worker(rank: int, bert_folder: str, port: int) -> None:
         ids, text_mask = model.module.tokenize(TEXTS)
         rows = slice(rank * 2, rank * 2 + 2)
         for step in range(3):  # matching alone, then all four: DDP refuses a step that leaves parameters unused
-            out = model(ids[rows], text_mask[rows], tokens.features[rows], tokens.lengths[rows], tokens.codes[rows],
-                        objectives=config.objectives_at(step))
+            out = model(
+                ids[rows],
+                text_mask[rows],
+                tokens.features[rows],
+                tokens.lengths[rows],
+                tokens.codes[rows],
+                objectives=config.objectives_at(step),
+            )
             out.total.backward()
             if step == 0:  # the idle heads' gradient is an exact zero
                 assert not model.module.code_head[1].weight.grad.any() and not model.module.log_temperature.grad.any()

@@ -92,11 +92,20 @@ def test_text_generation_on_the_contrastive_queries_equals_the_full_unilm_pass(b
     ids, text_mask = model.tokenize(TEXTS)
     args = (ids, text_mask, motion.features, motion.lengths, motion.codes)
     reused = model(*args, objectives=("contrastive", "text_generation")).parts["text_generation"]
-    full = model.forward_stream(text_generation_mask(text_mask, Q), ids, model._motion_context(motion.features),
-                                model._check_motion_mask(motion.features, motion.lengths), use_dec=True)
+    full = model.forward_stream(
+        text_generation_mask(text_mask, Q),
+        ids,
+        model._motion_context(motion.features),
+        model._check_motion_mask(motion.features, motion.lengths),
+        use_dec=True,
+    )
     targets = ids[:, 1:].masked_fill(~text_mask[:, 1:], -100)
-    expected = F.cross_entropy(model.lm_logits(full.text[:, :-1]).flatten(0, 1), targets.flatten(), ignore_index=-100,
-                               label_smoothing=model.config.label_smoothing)
+    expected = F.cross_entropy(
+        model.lm_logits(full.text[:, :-1]).flatten(0, 1),
+        targets.flatten(),
+        ignore_index=-100,
+        label_smoothing=model.config.label_smoothing,
+    )
     assert reused.item() == pytest.approx(expected.item(), rel=1e-5)
     # the gradient reaches the queries through their reused keys and values, as through the full pass
     by_reuse = torch.autograd.grad(reused, model.query_tokens)[0]
@@ -113,7 +122,9 @@ def test_text_generation_on_the_contrastive_queries_equals_the_full_unilm_pass(b
 def test_loss_weights_and_switches(bert_folder, motion):
     ids_mask = None
     for only in ("contrastive", "matching", "text_generation", "motion_generation"):
-        weights = {f"{name}_weight": 0.0 for name in ("contrastive", "matching", "text_generation", "motion_generation")}
+        weights = {
+            f"{name}_weight": 0.0 for name in ("contrastive", "matching", "text_generation", "motion_generation")
+        }
         weights[f"{only}_weight"] = 2.0
         model = LampModel.from_bert(make_config(bert_folder, **weights)).train()
         ids_mask = ids_mask or model.tokenize(TEXTS)
@@ -124,8 +135,9 @@ def test_loss_weights_and_switches(bert_folder, motion):
         unused = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
         assert not unused, (only, unused)
     with pytest.raises(ValueError, match="enable at least one"):
-        make_config(bert_folder, contrastive_weight=0, matching_weight=0, text_generation_weight=0,
-                    motion_generation_weight=0)
+        make_config(
+            bert_folder, contrastive_weight=0, matching_weight=0, text_generation_weight=0, motion_generation_weight=0
+        )
 
 
 def test_matching_warmup_schedules_matching_alone_then_every_objective(bert_folder):
@@ -151,8 +163,15 @@ def test_a_scheduled_subset_trains_only_its_objectives(bert_folder, motion):
     assert torch.equal(alone.parts["matching"], full.parts["matching"])
     assert torch.allclose(alone.total, 3.0 * alone.parts["matching"])
     alone.total.backward()
-    heads = {"text_projection", "query_projection", "log_temperature", "lm_transform", "lm_bias",
-             "dec_embedding", "code_head"}
+    heads = {
+        "text_projection",
+        "query_projection",
+        "log_temperature",
+        "lm_transform",
+        "lm_bias",
+        "dec_embedding",
+        "code_head",
+    }
     for name, param in model.named_parameters():
         if param.requires_grad:  # the idle heads stay as they are (under DDP: a zero gradient, see its test)
             assert (param.grad is None) == (name.split(".")[0] in heads), name
@@ -167,8 +186,9 @@ def test_a_scheduled_subset_trains_only_its_objectives(bert_folder, motion):
 
 
 def test_temperature_is_exponentiated_and_contrastive_loss_matches_definition(bert_folder, motion):
-    model = LampModel.from_bert(make_config(bert_folder, matching_weight=0, text_generation_weight=0,
-                                            motion_generation_weight=0)).eval()
+    model = LampModel.from_bert(
+        make_config(bert_folder, matching_weight=0, text_generation_weight=0, motion_generation_weight=0)
+    ).eval()
     with torch.no_grad():
         model.log_temperature.fill_(math.log(0.2))
         for module in model.modules():  # a random BERT maps every input alike: spread the features
@@ -181,13 +201,17 @@ def test_temperature_is_exponentiated_and_contrastive_loss_matches_definition(be
     queries = model.encode_motion(motion.features, motion.lengths).queries
     sim = max_over_queries_similarity(text, queries)  # (texts, motions)
     target = torch.arange(len(TEXTS))
-    expected = (F.cross_entropy(sim / 0.2, target, label_smoothing=0.1)
-                + F.cross_entropy(sim.t() / 0.2, target, label_smoothing=0.1)) / 2
+    expected = (
+        F.cross_entropy(sim / 0.2, target, label_smoothing=0.1)
+        + F.cross_entropy(sim.t() / 0.2, target, label_smoothing=0.1)
+    ) / 2
     assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
     assert sim.std() > 0.02
     # The same with the un-exponentiated log (the official code's bug) would differ.
-    wrong = (F.cross_entropy(sim / math.log(0.2), target, label_smoothing=0.1)
-             + F.cross_entropy(sim.t() / math.log(0.2), target, label_smoothing=0.1)) / 2
+    wrong = (
+        F.cross_entropy(sim / math.log(0.2), target, label_smoothing=0.1)
+        + F.cross_entropy(sim.t() / math.log(0.2), target, label_smoothing=0.1)
+    ) / 2
     assert abs(loss.item() - wrong.item()) > 1e-3
 
 
@@ -207,8 +231,10 @@ def test_pooled_contrastive_term_scores_the_pooled_embedding_and_is_off_by_defau
     pooled = model.encode_motion(motion.features, motion.lengths).pooled
     sim = text @ pooled.t()
     target = torch.arange(len(TEXTS))
-    expected = (F.cross_entropy(sim / 0.2, target, label_smoothing=0.1)
-                + F.cross_entropy(sim.t() / 0.2, target, label_smoothing=0.1)) / 2
+    expected = (
+        F.cross_entropy(sim / 0.2, target, label_smoothing=0.1)
+        + F.cross_entropy(sim.t() / 0.2, target, label_smoothing=0.1)
+    ) / 2
     assert out.parts["pooled_contrastive"].item() == pytest.approx(expected.item(), rel=1e-5)
     assert out.total.item() == pytest.approx(out.parts["contrastive"].item() + 0.5 * expected.item(), rel=1e-5)
     # It differs from the max-over-queries loss, so it trains something that loss does not.
@@ -221,19 +247,24 @@ def test_pooled_contrastive_term_scores_the_pooled_embedding_and_is_off_by_defau
 
 
 def test_identical_captions_and_shared_keys_count_as_positives(bert_folder, motion):
-    model = LampModel.from_bert(make_config(bert_folder, matching_weight=0, text_generation_weight=0,
-                                            motion_generation_weight=0)).eval()
+    model = LampModel.from_bert(
+        make_config(bert_folder, matching_weight=0, text_generation_weight=0, motion_generation_weight=0)
+    ).eval()
     texts = ["a man walks forward", "a man walks forward", "kicks", "a woman sits down"]
     ids, text_mask = model.tokenize(texts)
     keys = caption_keys(ids, text_mask)
     assert keys[0] == keys[1] and len(set(keys.tolist())) == 3
     loss = model(ids, text_mask, motion.features, motion.lengths).parts["contrastive"]
-    sim = max_over_queries_similarity(model.encode_text(texts), model.encode_motion(motion.features, motion.lengths).queries)
+    sim = max_over_queries_similarity(
+        model.encode_text(texts), model.encode_motion(motion.features, motion.lengths).queries
+    )
     positives = torch.eye(4)
     positives[0, 1] = positives[1, 0] = 1
     targets = 0.9 * positives / positives.sum(1, keepdim=True) + 0.1 / 4
     logits = sim / model.temperature
-    expected = (-(targets * logits.log_softmax(1)).sum(1).mean() - (targets * logits.t().log_softmax(1)).sum(1).mean()) / 2
+    expected = (
+        -(targets * logits.log_softmax(1)).sum(1).mean() - (targets * logits.t().log_softmax(1)).sum(1).mean()
+    ) / 2
     assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
 
 
@@ -282,8 +313,9 @@ def test_matching_excludes_same_key_pairs(bert_folder, motion, monkeypatch):
 
 
 def test_motion_generation_loss_covers_only_real_tokens(bert_folder, motion):
-    model = LampModel.from_bert(make_config(bert_folder, contrastive_weight=0, matching_weight=0,
-                                            text_generation_weight=0)).eval()
+    model = LampModel.from_bert(
+        make_config(bert_folder, contrastive_weight=0, matching_weight=0, text_generation_weight=0)
+    ).eval()
     ids, text_mask = model.tokenize(TEXTS)
     loss = model(ids, text_mask, motion.features, motion.lengths, motion.codes).parts["motion_generation"]
     garbage = motion.codes.clone()
@@ -416,10 +448,15 @@ def test_query_outputs_are_what_motion_features_project_and_ignore_padding(bert_
 
 def test_dropout_is_the_berts_unless_the_config_sets_it(bert_folder, motion):
     bert, _ = load_bert(bert_folder)
-    ps = lambda model: {m.p for m in model.modules() if isinstance(m, torch.nn.Dropout)}
+
+    def ps(model):
+        return {m.p for m in model.modules() if isinstance(m, torch.nn.Dropout)}
+
     assert bert.config.hidden_dropout_prob > 0
-    assert ps(LampModel.from_bert(make_config(bert_folder))) == {bert.config.hidden_dropout_prob,
-                                                                 bert.config.attention_probs_dropout_prob}
+    assert ps(LampModel.from_bert(make_config(bert_folder))) == {
+        bert.config.hidden_dropout_prob,
+        bert.config.attention_probs_dropout_prob,
+    }
     model = LampModel.from_bert(make_config(bert_folder, dropout=0.0)).train()
     assert ps(model) == {0.0} and model.bert_config.attention_probs_dropout_prob == 0.0
     ids, text_mask = model.tokenize(TEXTS)

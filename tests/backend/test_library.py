@@ -17,8 +17,16 @@ import pytest
 import torch
 
 from backend.engine import Engine
-from backend.library import (Item, LegacyLibraryError, Library, LibraryError, build_from_humanml3d, create_library,
-                             humanml3d_items, open_library)
+from backend.library import (
+    Item,
+    LegacyLibraryError,
+    Library,
+    LibraryError,
+    build_from_humanml3d,
+    create_library,
+    humanml3d_items,
+    open_library,
+)
 from tests.backend.bundle_helpers import make_tiny_bundle, write_tiny_humanml3d
 
 REPO = Path(__file__).resolve().parents[2]
@@ -45,8 +53,10 @@ def test_build_layout(world, tmp_path):
     embeddings = np.load(data / "embeddings.npy")
     assert embeddings.shape == (8, 16) and embeddings.dtype == np.float32
     assert manifest["format_version"] == 3 and manifest["similarity"] == "pooled_cosine"
-    assert manifest["root"] == {"path": str(world[2].resolve()),
-                                "relative": os.path.relpath(world[2].resolve(), (tmp_path / "library").resolve())}
+    assert manifest["root"] == {
+        "path": str(world[2].resolve()),
+        "relative": os.path.relpath(world[2].resolve(), (tmp_path / "library").resolve()),
+    }
     np.testing.assert_allclose(np.linalg.norm(embeddings, axis=-1), 1, atol=1e-5)
     items = [json.loads(line) for line in (data / "items.jsonl").read_text().splitlines()]
     assert items[0]["id"] == "000000" and items[0]["captions"] == ["a person walks number 0", "someone moves 0"]
@@ -93,8 +103,9 @@ def test_add_and_remove(world, tmp_path):
     library = _fresh(world, tmp_path)
     source = tmp_path / "extra.npy"
     np.save(source, np.load(data / "new_joint_vecs" / "000003.npy"))
-    library = library.add(engine, [Item(id="extra", source=str(source), frames=10, fps=20.0, captions=["extra clip"],
-                                        tags=["mine"])])
+    library = library.add(
+        engine, [Item(id="extra", source=str(source), frames=10, fps=20.0, captions=["extra clip"], tags=["mine"])]
+    )
     assert len(library) == 9 and library.items[-1].tags == ["mine"]
     hits = library.search_motion(engine, np.load(source), k=2)
     assert {h.id for h in hits} == {"extra", "000003"}
@@ -173,8 +184,13 @@ def test_killed_update_leaves_the_old_library(world, tmp_path):
     ids_before = before.ids
     embeddings_before = np.array(before.embeddings)
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_WAIT_POLICY": "PASSIVE"}
-    process = subprocess.Popen([sys.executable, "-c", CRASH_SCRIPT, str(bundle), str(tmp_path / "library")],
-                               cwd=REPO, env=env, stdout=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        [sys.executable, "-c", CRASH_SCRIPT, str(bundle), str(tmp_path / "library")],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert process.stdout.readline().strip() == "writing"
         os.kill(process.pid, signal.SIGKILL)
@@ -191,8 +207,12 @@ def test_killed_update_leaves_the_old_library(world, tmp_path):
 
 def test_cli_index_and_search(world, tmp_path):
     _, bundle, data, _ = world
-    run = lambda *args: subprocess.run([sys.executable, "-m", "backend", *args], cwd=REPO, capture_output=True,
-                                       text=True, timeout=120)
+
+    def run(*args):
+        return subprocess.run(
+            [sys.executable, "-m", "backend", *args], cwd=REPO, capture_output=True, text=True, timeout=120
+        )
+
     made = run("index", str(data), "--library", str(tmp_path / "cli-lib"), "--bundle", str(bundle))
     assert made.returncode == 0, made.stderr
     assert "indexed 8 motions" in made.stdout
@@ -279,13 +299,26 @@ def _write_format_1_library(path: Path, engine, data: Path) -> list[str]:
     generation = path / "gen-000003"
     generation.mkdir(parents=True)
     np.save(generation / "embeddings.npy", queries)
-    (generation / "items.jsonl").write_text("".join(
-        json.dumps({"id": i, "source": str(s), "frames": 10, "fps": 20.0, "captions": [f"clip {i}"], "tags": []}) + "\n"
-        for i, s in zip(ids, sources)))
-    (path / "manifest.json").write_text(json.dumps({
-        "format_version": 1, "bundle_hash": engine.bundle.hash, "skeleton": "t2m", "similarity": "max_over_queries",
-        "count": len(ids), "generation": generation.name,
-        "dims": {"queries": int(queries.shape[1]), "embedding": int(queries.shape[2])}}))
+    (generation / "items.jsonl").write_text(
+        "".join(
+            json.dumps({"id": i, "source": str(s), "frames": 10, "fps": 20.0, "captions": [f"clip {i}"], "tags": []})
+            + "\n"
+            for i, s in zip(ids, sources)
+        )
+    )
+    (path / "manifest.json").write_text(
+        json.dumps(
+            {
+                "format_version": 1,
+                "bundle_hash": engine.bundle.hash,
+                "skeleton": "t2m",
+                "similarity": "max_over_queries",
+                "count": len(ids),
+                "generation": generation.name,
+                "dims": {"queries": int(queries.shape[1]), "embedding": int(queries.shape[2])},
+            }
+        )
+    )
     return ids
 
 
@@ -302,8 +335,10 @@ def test_format_1_library_is_upgraded_to_pooled_embeddings(world, tmp_path):
     fresh = _fresh(world, tmp_path, "fresh")  # embedded from scratch by the current format
     np.testing.assert_allclose(np.asarray(upgraded.embeddings), np.asarray(fresh.embeddings), atol=1e-6)
     # the format 1 generation stays for one more commit, for readers that were opening it
-    assert sorted(p.name for p in (tmp_path / "old").iterdir() if p.name.startswith("gen-")) == ["gen-000003",
-                                                                                                   "gen-000004"]
+    assert sorted(p.name for p in (tmp_path / "old").iterdir() if p.name.startswith("gen-")) == [
+        "gen-000003",
+        "gen-000004",
+    ]
     assert upgraded.manifest["generation"] == "gen-000004"
     assert Library.open(tmp_path / "old").ids == ids  # upgraded on disk, once
     hits = upgraded.search_text(engine, "a person walks", k=3)
@@ -377,7 +412,7 @@ def _write_bvh_folder(folder: Path) -> None:
 
 
 def test_a_folder_of_bvh_files_becomes_a_library(world, tmp_path):
-    from backend.library import bvh_items, build_from_bvh_folder, load_item_motion
+    from backend.library import build_from_bvh_folder, bvh_items, load_item_motion
 
     _, _, _, engine = world
     _write_bvh_folder(tmp_path / "mocap")
@@ -534,8 +569,11 @@ def test_a_retried_add_of_the_same_motions_succeeds_and_a_different_one_is_refus
     assert again.ids == ["take"] and again.manifest["generation"] == generation  # nothing written
     more = again.add_motions(engine, [("take", first, ["a take"], ["t"]), ("second", other, [], [])])
     assert more.ids == ["take", "second"]
-    for changed in ([("take", other, ["a take"], ["t"])], [("take", first, ["another"], ["t"])],
-                    [("take", first, ["a take"], [])]):
+    for changed in (
+        [("take", other, ["a take"], ["t"])],
+        [("take", first, ["another"], ["t"])],
+        [("take", first, ["a take"], [])],
+    ):
         with pytest.raises(LibraryError, match="already in the library"):
             more.add_motions(engine, changed)
 
@@ -563,8 +601,10 @@ def test_a_format_2_library_is_upgraded_to_relative_sources(world, tmp_path):
     upgraded = open_library(tmp_path / "library", engine)
     assert upgraded.manifest["format_version"] == 3 and upgraded.ids == opened.ids
     assert upgraded.root() == (root / "new_joint_vecs").resolve()
-    assert [(i.source, i.base) for i in upgraded.items[-2:]] == [("000007.npy", "root"),
-                                                                 ("motions/posted.npy", "library")]
+    assert [(i.source, i.base) for i in upgraded.items[-2:]] == [
+        ("000007.npy", "root"),
+        ("motions/posted.npy", "library"),
+    ]
     np.testing.assert_allclose(np.asarray(upgraded.embeddings), np.asarray(opened.embeddings))
 
 
@@ -598,8 +638,13 @@ def test_a_bvh_folder_is_the_root_and_adding_it_again_adds_only_new_takes(world,
     assert same.ids == library.ids and same.manifest["generation"] == library.manifest["generation"]
     write_bvh(tmp_path / "mocap" / "takes" / "new.bvh", random_motion("t2m", 40, seed=3), position_channels="root")
     stages = []
-    grown = index_bvh_folder(tmp_path / "mocap" / "takes", tmp_path / "lib", engine, mode="add",
-                             progress=lambda done, total, stage: stages.append(stage))
+    grown = index_bvh_folder(
+        tmp_path / "mocap" / "takes",
+        tmp_path / "lib",
+        engine,
+        mode="add",
+        progress=lambda done, total, stage: stages.append(stage),
+    )
     assert grown.ids == library.ids + ["new"] and grown.item("new").source == "takes/new.bvh"
     assert "reading" in stages and "embedding" in stages
     (tmp_path / "elsewhere").mkdir()
@@ -616,7 +661,7 @@ def test_a_bvh_folder_is_the_root_and_adding_it_again_adds_only_new_takes(world,
     assert Library.open(tmp_path / "lib").ids == grown.ids  # nothing of the cancelled run was written
     replaced = index_bvh_folder(tmp_path / "elsewhere", tmp_path / "lib", engine, mode="replace")
     assert replaced.ids == ["x"] and replaced.root() == (tmp_path / "elsewhere").resolve()
-    posted = create_library(tmp_path / "posted", engine, [])  # no root yet: the folder becomes it
+    create_library(tmp_path / "posted", engine, [])  # no root yet: the folder becomes it
     assert index_bvh_folder(tmp_path / "elsewhere", tmp_path / "posted", engine, mode="add").ids == ["x"]
 
 

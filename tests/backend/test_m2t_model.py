@@ -76,7 +76,7 @@ def test_loss_counts_caption_and_eos_tokens_only(llm_folder):
     queries = torch.randn(2, 4, 16, generator=torch.Generator().manual_seed(2))
     short, long = "a man kicks", "someone waves with their left hand and then bows"
     with torch.no_grad():
-        alone = [float(captioner.loss(queries[i:i + 1], [text])[0]) for i, text in enumerate((short, long))]
+        alone = [float(captioner.loss(queries[i : i + 1], [text])[0]) for i, text in enumerate((short, long))]
         batched = float(captioner.loss(queries, [short, long])[0])
     counts = [len(text.split()) + 1 for text in (short, long)]  # word-level tokenizer; + EOS
     expected = (counts[0] * alone[0] + counts[1] * alone[1]) / sum(counts)
@@ -97,7 +97,7 @@ def test_loss_is_the_cross_entropy_of_the_full_sequence_logits_on_the_caption(ll
         embeds = torch.cat([prefix, captioner.llm.get_input_embeddings()(ids)], dim=1)
         attention = torch.cat([torch.ones(2, prefix.shape[1], dtype=torch.long), mask.long()], dim=1)
         logits = captioner.llm(inputs_embeds=embeds, attention_mask=attention).logits
-    predicting = logits[:, prefix.shape[1] - 1:-1]  # position t predicts token t + 1
+    predicting = logits[:, prefix.shape[1] - 1 : -1]  # position t predicts token t + 1
     expected = torch.nn.functional.cross_entropy(predicting[mask], ids[mask])
     assert float(loss) == pytest.approx(float(expected), rel=1e-5)
     assert float(accuracy) == pytest.approx(float((predicting[mask].argmax(-1) == ids[mask]).float().mean()))
@@ -218,8 +218,9 @@ def test_caption_from_vq_features_through_a_tiny_lamp(llm_folder, tmp_path):
     lamp = LampModel.from_bert(LampConfig.from_dict(config["model"]))
     lamp.load_state_dict(load_file(str(lamp_run / "best.safetensors")))
     llm, tokenizer = load_llm(str(llm_folder))
-    captioner = Captioner(M2TConfig(llm=str(llm_folder), query_dim=32, num_queries=4, max_new_tokens=5), llm,
-                          tokenizer, lamp=lamp)
+    captioner = Captioner(
+        M2TConfig(llm=str(llm_folder), query_dim=32, num_queries=4, max_new_tokens=5), llm, tokenizer, lamp=lamp
+    )
     assert not any(p.requires_grad for p in lamp.parameters())
     features = torch.randn(2, 6, 16, generator=torch.Generator().manual_seed(5))
     lengths = torch.tensor([6, 3])
@@ -233,20 +234,28 @@ def test_caption_from_vq_features_through_a_tiny_lamp(llm_folder, tmp_path):
     # with rerank_samples, sampled captions join the beams and LaMP picks among them all
     from backend.models.m2t import rerank_by_lamp
 
-    sampling = Captioner(M2TConfig(llm=str(llm_folder), query_dim=32, num_queries=4, max_new_tokens=5,
-                                   rerank_samples=3), *load_llm(str(llm_folder)), lamp=lamp)
+    sampling = Captioner(
+        M2TConfig(llm=str(llm_folder), query_dim=32, num_queries=4, max_new_tokens=5, rerank_samples=3),
+        *load_llm(str(llm_folder)),
+        lamp=lamp,
+    )
     sampling.load_state_dict(captioner.state_dict())
-    pool = [beamed + drawn for beamed, drawn in zip(sampling.caption_candidates(queries, beams=2),
-                                                    sampling.sample_captions(queries, 3))]
+    pool = [
+        beamed + drawn
+        for beamed, drawn in zip(sampling.caption_candidates(queries, beams=2), sampling.sample_captions(queries, 3))
+    ]
     assert all(len(options) == 5 for options in pool)
     assert sampling.caption(queries, beams=2) == rerank_by_lamp(lamp, queries, pool)
     # the samples are among the candidates: stand-ins that LaMP may pick are passed on to it
     calls = []
-    sampling.sample_captions = lambda inputs, count, **kw: calls.append(count) or [["a man kicks"] * count] * len(inputs)
+    sampling.sample_captions = lambda inputs, count, **kw: (
+        calls.append(count) or [["a man kicks"] * count] * len(inputs)
+    )
     chosen = sampling.caption(queries, beams=2)
     assert calls == [3]
-    expected = rerank_by_lamp(lamp, queries, [beamed + ["a man kicks"] * 3
-                                               for beamed in sampling.caption_candidates(queries, beams=2)])
+    expected = rerank_by_lamp(
+        lamp, queries, [beamed + ["a man kicks"] * 3 for beamed in sampling.caption_candidates(queries, beams=2)]
+    )
     assert chosen == expected
     assert sampling.caption(queries, beams=1) == captioner.caption(queries, beams=1)  # greedy stays greedy
     captioner.train()
@@ -298,9 +307,18 @@ def _reading_tokens(folder, stride: int = 2, seed: int = 0, projector_layers: in
     from backend.models.m2t import M2TConfig, build_captioner
 
     torch.manual_seed(seed)
-    return build_captioner(M2TConfig(llm=str(folder), query_dim=16, num_queries=4, max_new_tokens=6,
-                                     motion_token_stride=stride, motion_dim=8, max_motion_tokens=5,
-                                     motion_projector_layers=projector_layers))
+    return build_captioner(
+        M2TConfig(
+            llm=str(folder),
+            query_dim=16,
+            num_queries=4,
+            max_new_tokens=6,
+            motion_token_stride=stride,
+            motion_dim=8,
+            max_motion_tokens=5,
+            motion_projector_layers=projector_layers,
+        )
+    )
 
 
 def _inputs(seed: int = 6):
@@ -384,7 +402,9 @@ def test_a_two_layer_motion_projector_is_nonlinear_trains_and_round_trips(llm_fo
     captioner.eval()
     weights = tmp_path / "model.safetensors"
     save_file({k: v.contiguous() for k, v in captioner.state_dict().items()}, str(weights))
-    assert load_captioner(captioner.config.to_dict(), weights).caption(inputs, beams=2) == captioner.caption(inputs, beams=2)
+    assert load_captioner(captioner.config.to_dict(), weights).caption(inputs, beams=2) == captioner.caption(
+        inputs, beams=2
+    )
     one_layer = M2TConfig.from_dict({**captioner.config.to_dict(), "motion_projector_layers": 1})
     with pytest.raises(ValueError, match="unexpected.*motion_projection"):
         load_captioner(one_layer, weights)

@@ -135,8 +135,10 @@ def test_blender_reproduces_a_finished_clip_to_a_centimetre_and_the_fit_is_what_
     fitted = fit_to_skeleton(stretched).joints  # what users get, before any foot lock
     fitted_error = _service_bvh_error(tmp_path, fitted, "fitted")
     unfitted_error = _service_bvh_error(tmp_path, stretched, "unfitted")
-    print(f"Blender import vs joints, largest error: fitted {fitted_error * 1000:.4f} mm, "
-          f"unfitted {unfitted_error * 1000:.1f} mm")
+    print(
+        f"Blender import vs joints, largest error: fitted {fitted_error * 1000:.4f} mm, "
+        f"unfitted {unfitted_error * 1000:.1f} mm"
+    )
     assert fitted_error < 0.01  # the 1 cm; in fact far below
     assert fitted_error < 1e-4
     # rigid rest offsets cannot follow stretching bones: the same options fall far short without the fit

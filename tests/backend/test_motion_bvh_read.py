@@ -1,15 +1,13 @@
 """The BVH reader: parsing, forward kinematics, units, resampling and the SMPL-order joint maps."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from backend.motion.bvh import write_bvh
 from backend.motion.bvh_read import BVHError, read_bvh, resample, smpl_joints
-from backend.motion.synthetic import random_motion
 from backend.motion.joint_maps import BANDAI_NAMCO, CMU, MIXAMO, find_joint_map
 from backend.motion.skeleton import get_skeleton
+from backend.motion.synthetic import random_motion
 
 T2M = get_skeleton("t2m")
 
@@ -104,13 +102,16 @@ def test_a_file_no_map_fits_names_what_it_lacks(tmp_path):
         smpl_joints(read_bvh(path))
 
 
-@pytest.mark.parametrize("mangle, message", [
-    (lambda s: s.replace("HIERARCHY", "HIERARCH"), "expected 'HIERARCHY'"),
-    (lambda s: s[: s.index("MOTION")], "ends early"),
-    (lambda s: s.replace("Frames: 30", "Frames: 31"), "fewer than 31 frames"),
-    (lambda s: s.replace("Zrotation", "Wrotation", 1), "unknown channel"),
-    (lambda s: s.replace("Frame Time: 0.05000000", "Frame Time: 0"), "frame time must be positive"),
-])
+@pytest.mark.parametrize(
+    "mangle, message",
+    [
+        (lambda s: s.replace("HIERARCHY", "HIERARCH"), "expected 'HIERARCHY'"),
+        (lambda s: s[: s.index("MOTION")], "ends early"),
+        (lambda s: s.replace("Frames: 30", "Frames: 31"), "fewer than 31 frames"),
+        (lambda s: s.replace("Zrotation", "Wrotation", 1), "unknown channel"),
+        (lambda s: s.replace("Frame Time: 0.05000000", "Frame Time: 0"), "frame time must be positive"),
+    ],
+)
 def test_broken_files_are_refused_with_the_reason(tmp_path, mangle, message):
     path = write_bvh(tmp_path / "clip.bvh", rigid_clip(), position_channels="root")
     path.write_text(mangle(path.read_text()))

@@ -37,7 +37,9 @@ def _cmu_names() -> list[str]:
     return [line.strip() for line in (CMU / "all.txt").read_text().splitlines() if line.strip()]
 
 
-needs_cmu = pytest.mark.skipif(not _cmu_names(), reason="../shared/data/cmu_kit14 is absent (a fresh clone has no ../shared)")
+needs_cmu = pytest.mark.skipif(
+    not _cmu_names(), reason="../shared/data/cmu_kit14 is absent (a fresh clone has no ../shared)"
+)
 
 
 @needs_cmu
@@ -71,7 +73,9 @@ def test_canonical_joints_of_real_clip_match_humanml3d_new_joints(name):
     assert np.abs(canonical[:-1] - expected).max() < 1e-3
 
 
-@pytest.mark.skipif(not (REF / "new_joint_vecs" / "012314.npy").is_file(), reason="../shared/data/humanml3d_ref is absent")
+@pytest.mark.skipif(
+    not (REF / "new_joint_vecs" / "012314.npy").is_file(), reason="../shared/data/humanml3d_ref is absent"
+)
 def test_recovery_reproduces_humanml3d_reference_clip():
     features = np.load(REF / "new_joint_vecs" / "012314.npy")
     expected = np.load(REF / "new_joints" / "012314.npy")

@@ -36,10 +36,11 @@ def test_speed_one_returns_the_features(skeleton):
 
 @pytest.mark.parametrize("speed", [0.8, 1.25])
 def test_a_retimed_clip_keeps_its_counts_and_its_path(speed):
-    for family, params, caption in (("clap", {"count": 4}, "a person claps four times."),
-                                    ("jump", {"count": 2, "direction": "forward"}, "a person jumps forward twice."),
-                                    ("walk", {"steps": 6, "direction": "forward", "speed": "slow"},
-                                     "a person walks forward six steps slowly.")):
+    for family, params, caption in (
+        ("clap", {"count": 4}, "a person claps four times."),
+        ("jump", {"count": 2, "direction": "forward"}, "a person jumps forward twice."),
+        ("walk", {"steps": 6, "direction": "forward", "speed": "slow"}, "a person walks forward six steps slowly."),
+    ):
         features = _features(family, **params)
         retimed = retime_features(features, speed)
         assert len(retimed) == retimed_length(len(features), speed)

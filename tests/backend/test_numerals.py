@@ -7,25 +7,40 @@ import pytest
 from backend.models.numerals import count_features, extract_counts, number_value
 
 
-@pytest.mark.parametrize("text,expected_text,counts", [
-    ("a person claps five times", "a person claps several times", (5,)),
-    ("A person takes 7 steps forward.", "A person takes several steps forward.", (7,)),
-    ("someone jumps twice, then claps 3 times", "someone jumps several times, then claps several times", (2, 3)),
-    ("a person waves once", "a person waves several times", (1,)),
-    ("a person bows one time", "a person bows several times", (1,)),
-    ("Thrice the person squats", "several times the person squats", (3,)),
-    ("a man turns 90 degrees and walks twenty-one steps", "a man turns several degrees and walks several steps",
-     (90, 21)),
-    ("a person walks forward thirty two steps", "a person walks forward several steps", (32,)),
-])
+@pytest.mark.parametrize(
+    "text,expected_text,counts",
+    [
+        ("a person claps five times", "a person claps several times", (5,)),
+        ("A person takes 7 steps forward.", "A person takes several steps forward.", (7,)),
+        ("someone jumps twice, then claps 3 times", "someone jumps several times, then claps several times", (2, 3)),
+        ("a person waves once", "a person waves several times", (1,)),
+        ("a person bows one time", "a person bows several times", (1,)),
+        ("Thrice the person squats", "several times the person squats", (3,)),
+        (
+            "a man turns 90 degrees and walks twenty-one steps",
+            "a man turns several degrees and walks several steps",
+            (90, 21),
+        ),
+        ("a person walks forward thirty two steps", "a person walks forward several steps", (32,)),
+    ],
+)
 def test_counts_are_taken_out_of_the_words_in_order(text, expected_text, counts):
     counted = extract_counts(text)
     assert counted.text == expected_text
     assert counted.counts == tuple(float(c) for c in counts)
 
 
-@pytest.mark.parametrize("text", ["a person hops on one leg", "someone raises one hand", "a person walks forward",
-                                  "the person is someone who stands", "a person is done", "someone bones"])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "a person hops on one leg",
+        "someone raises one hand",
+        "a person walks forward",
+        "the person is someone who stands",
+        "a person is done",
+        "someone bones",
+    ],
+)
 def test_words_that_are_not_counts_stay(text):
     assert extract_counts(text) == (text, ())
 
@@ -36,8 +51,15 @@ def test_one_is_a_count_only_as_one_time():
 
 
 def test_number_values():
-    assert [number_value(w) for w in ("7", "2.5", "seven", "Twelve", "twenty-one", "ninety nine", "forty")] == \
-        [7.0, 2.5, 7.0, 12.0, 21.0, 99.0, 40.0]
+    assert [number_value(w) for w in ("7", "2.5", "seven", "Twelve", "twenty-one", "ninety nine", "forty")] == [
+        7.0,
+        2.5,
+        7.0,
+        12.0,
+        21.0,
+        99.0,
+        40.0,
+    ]
 
 
 def test_count_features_are_increasing_and_bounded():

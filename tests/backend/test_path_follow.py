@@ -10,9 +10,20 @@ import pytest
 
 from backend.motion import foot_lock as locking
 from backend.motion.features import bone_lengths
-from backend.motion.path_follow import (facing_error, follow_path, ground_path, locomotion_speed, nearest_on_path,
-                                        path_deviation, path_length, seconds_for_path, tangent_heading, travel,
-                                        travelled_distance, warp_to_path)
+from backend.motion.path_follow import (
+    facing_error,
+    follow_path,
+    ground_path,
+    locomotion_speed,
+    nearest_on_path,
+    path_deviation,
+    path_length,
+    seconds_for_path,
+    tangent_heading,
+    travel,
+    travelled_distance,
+    warp_to_path,
+)
 from backend.motion.plausibility import planted_foot_sliding
 from backend.motion.skeleton import T2M
 from tests.backend.gait_helpers import stand, walk
@@ -62,10 +73,10 @@ def test_a_walk_follows_a_curve_and_the_lock_removes_the_sliding_the_warp_adds(s
     assert followed.warp.frames == len(joints)
     # turning a planted foot with the body slides it; the lock on the original plants takes it out again
     planted = locking.planted_contacts(straight.joints, straight.contacts, FPS)
-    unwarped = locking.foot_lock(straight.joints, planted).joints[:len(joints)]
+    unwarped = locking.foot_lock(straight.joints, planted).joints[: len(joints)]
     assert planted_foot_sliding(followed.warp.joints, FPS) > 0.02
     assert planted_foot_sliding(joints, FPS) <= 1.2 * planted_foot_sliding(unwarped, FPS) + 0.005
-    np.testing.assert_array_equal(followed.planted, planted[:len(joints)])
+    np.testing.assert_array_equal(followed.planted, planted[: len(joints)])
     # the skeleton's bones, and no joint below the floor that was not already
     lengths = bone_lengths(joints)[:, 1:]
     np.testing.assert_allclose(lengths, np.broadcast_to(np.asarray(T2M.bone_lengths)[1:], lengths.shape), atol=1e-4)

@@ -44,8 +44,9 @@ def test_a_path_is_followed_from_its_first_point_as_the_engine_follows_it(servic
     from backend.motion.path_follow import path_deviation, path_length
 
     points = s_curve()
-    status, body = service.call("/v1/path", {"text": "a person walks", "points": points, "seed": 2,
-                                             "joints_format": "base64"})
+    status, body = service.call(
+        "/v1/path", {"text": "a person walks", "points": points, "seed": 2, "joints_format": "base64"}
+    )
     assert status == 200, body
     (sample,) = body["samples"]
     joints = _joints(sample)
@@ -151,21 +152,26 @@ def test_a_failed_job_says_why(service):
 
 def test_generate_holds_a_count_asked_for_longer_than_its_estimate(service, engine):
     estimate = engine.estimate_frames(["a person jumps twice"])[0]
-    status, body = service.call("/v1/generate", {"text": "a person jumps twice", "seconds": 9.0, "seed": 1,
-                                                 "samples": 2, "joints_format": "base64"})
+    status, body = service.call(
+        "/v1/generate",
+        {"text": "a person jumps twice", "seconds": 9.0, "seed": 1, "samples": 2, "joints_format": "base64"},
+    )
     assert status == 200, body
     hold = body["count_hold"]
     assert hold["held"] is True and hold["reason"].startswith("count: ") and hold["requested_seconds"] == 9.0
     assert hold["estimated_seconds"] == pytest.approx(estimate / 20)
     assert [(s["text"], s["start"], s["end"]) for s in hold["segments"]] == [
-        ("a person jumps twice", 0, estimate), (STANDING, estimate, 180)]
+        ("a person jumps twice", 0, estimate),
+        (STANDING, estimate, 180),
+    ]
     assert body["frames"] == 180 and [s["seed"] for s in body["samples"]] == [1, 2]
     for sample in body["samples"]:
         assert _joints(sample).shape == (180, 22, 3) and isinstance(sample["match"], float)
     from backend.count_hold import generate_count_hold
 
-    np.testing.assert_allclose(_joints(body["samples"][1]),
-                               generate_count_hold(engine, "a person jumps twice", 9.0, seed=2).joints, atol=1e-6)
+    np.testing.assert_allclose(
+        _joints(body["samples"][1]), generate_count_hold(engine, "a person jumps twice", 9.0, seed=2).joints, atol=1e-6
+    )
     # a prompt without a count fills the time as before; no length: nothing to hold
     status, body = service.call("/v1/generate", {"text": "a person walks", "frames": 180})
     assert status == 200 and body["count_hold"]["held"] is False and body["frames"] == 180
@@ -180,8 +186,9 @@ def test_the_document_lists_the_path_operations_and_their_limits(service):
     for path in ("/v1/path", "/v1/path/jobs"):
         operation = document["paths"][path]["post"]
         assert {"401", "403", "409", "413", "422", "503"} <= set(operation["responses"]), (path, operation)
-        assert operation["requestBody"]["content"]["application/json"]["schema"] == \
-            {"$ref": "#/components/schemas/PathRequest"}
+        assert operation["requestBody"]["content"]["application/json"]["schema"] == {
+            "$ref": "#/components/schemas/PathRequest"
+        }
     assert {"get", "delete"} <= set(document["paths"]["/v1/path/jobs/{job_id}"])
     schemas = document["components"]["schemas"]
     points = schemas["PathRequest"]["properties"]["points"]
@@ -190,8 +197,13 @@ def test_the_document_lists_the_path_operations_and_their_limits(service):
     assert "1000 m" in points["description"] and schemas["PathRequest"]["additionalProperties"] is False
     assert {"path_length", "speed", "seconds", "reached_end"} <= set(schemas["PathResponse"]["properties"])
     assert "count_hold" in schemas["GenerateResponse"]["properties"]
-    assert set(schemas["CountHold"]["required"]) == {"held", "reason", "estimated_seconds", "requested_seconds",
-                                                     "segments"}
+    assert set(schemas["CountHold"]["required"]) == {
+        "held",
+        "reason",
+        "estimated_seconds",
+        "requested_seconds",
+        "segments",
+    }
 
 
 def test_a_bundle_without_t2m_is_409(tmp_path):

@@ -67,7 +67,7 @@ def walk(half_cycles: int = 8, frames_per_half: int = 10, swing: float = 0.3, kn
     lengths[[2, 5, 8, 11]] = lengths[[1, 4, 7, 10]]  # legs of equal length: both feet reach the floor
     body = forward_kinematics(local, np.zeros((n, 3)), bone_lengths=lengths)
     joints = np.empty_like(body)
-    anchor = None
+    anchor = previous_anchor = previous_ankle = None
     for t in range(n):
         ankle = L_ANKLE if stance_left[t] else R_ANKLE
         if anchor is None:

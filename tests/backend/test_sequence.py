@@ -5,8 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from backend.sequence import (BLEND_FRAMES, MAX_SEGMENTS, Segment, SequenceCancelled, SequenceError, blend_seam,
-                              generate_sequence, read_sequence_file, validate_segments)
+from backend.sequence import (
+    BLEND_FRAMES,
+    MAX_SEGMENTS,
+    Segment,
+    SequenceCancelled,
+    SequenceError,
+    blend_seam,
+    generate_sequence,
+    read_sequence_file,
+    validate_segments,
+)
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +55,7 @@ def test_a_seam_continues_position_and_velocity():
     # spread over the blend, never more than 3 mm per frame of velocity change
     assert abs(blended[0, 0, 0] - (previous[-1, 0, 0] + 0.05)) < 2e-4
     assert np.abs(np.diff(velocity)).max() < 0.003
-    np.testing.assert_allclose(blended[BLEND_FRAMES - 1:], overlapping[BLEND_FRAMES + 1:])  # the correction ends
+    np.testing.assert_allclose(blended[BLEND_FRAMES - 1 :], overlapping[BLEND_FRAMES + 1 :])  # the correction ends
     # with no jump where it ends: the velocity settles, its changes shrinking to nothing
     settling = np.abs(np.diff(velocity[-13:-9]))
     assert (np.diff(settling) < 0).all() and settling[-1] < 1e-4, settling
@@ -66,7 +75,7 @@ def test_a_seam_turns_the_bones_without_stretching_them():
     overlapping = other - other[0, 0] + previous[-2, 0] + 0.2
     blended = blend_seam(previous, overlapping, T2M.parents)
     np.testing.assert_allclose(bone_lengths(blended), bone_lengths(overlapping[2:]), atol=1e-9)  # rigid throughout
-    np.testing.assert_allclose(blended[BLEND_FRAMES - 1:], overlapping[BLEND_FRAMES + 1:], atol=1e-9)
+    np.testing.assert_allclose(blended[BLEND_FRAMES - 1 :], overlapping[BLEND_FRAMES + 1 :], atol=1e-9)
     # continuous: the first new frame is where previous goes on at its velocity, to within its own change of
     # velocity per frame (the bones turn on, the joints do not go straight on), though the model's pose is far
     expected = 2 * previous[-1] - previous[-2]
@@ -93,8 +102,11 @@ def test_clip_lengths_give_the_frames_asked_for_in_whole_tokens():
 
 def test_a_sequence_is_one_motion_of_the_segments_lengths(engine):
     seen = []
-    result = generate_sequence(engine, [("a person walks forward", 2.0), ("waves", 1.55), ("walks", 12.0)],
-                               progress=lambda done, total: seen.append((done, total)))
+    result = generate_sequence(
+        engine,
+        [("a person walks forward", 2.0), ("waves", 1.55), ("walks", 12.0)],
+        progress=lambda done, total: seen.append((done, total)),
+    )
     assert seen == [(1, 3), (2, 3), (3, 3)]
     # frames to the nearest of the summed seconds (0, 2, 3.55, 15.55 s), not whole tokens
     assert [(s["start"], s["end"]) for s in result.segments] == [(0, 40), (40, 71), (71, 311)]

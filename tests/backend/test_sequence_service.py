@@ -26,8 +26,14 @@ LONG = [{"text": "a person walks forward", "seconds": 4.6}] * 64  # 294.4 s: sec
 
 class Service:
     def __init__(self, bundle: Path):
-        self.process = subprocess.Popen([sys.executable, "-m", "backend", "serve", "--bundle", str(bundle)], cwd=REPO,
-                                        env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "backend", "serve", "--bundle", str(bundle)],
+            cwd=REPO,
+            env=ENV,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         line = self.process.stdout.readline()
         if not line:
             self.process.kill()
@@ -44,8 +50,9 @@ class Service:
     def call(self, path: str, body=None, method: str | None = None, token: str | None = "default"):
         token = self.token if token == "default" else token
         headers = {"Content-Type": "application/json", **({"Authorization": f"Bearer {token}"} if token else {})}
-        request = urllib.request.Request(self.base + path, data=None if body is None else json.dumps(body).encode(),
-                                         headers=headers, method=method)
+        request = urllib.request.Request(
+            self.base + path, data=None if body is None else json.dumps(body).encode(), headers=headers, method=method
+        )
         try:
             with urllib.request.urlopen(request, timeout=300) as response:
                 return response.status, json.loads(response.read())
@@ -75,8 +82,11 @@ def _joints(sample: dict) -> np.ndarray:
     return np.asarray(sample["joints"])
 
 
-SEGMENTS = [{"text": "a person walks forward", "seconds": 2.0}, {"text": "a person waves", "seconds": 1.55},
-            {"text": "a person walks in a circle", "seconds": 12.0}]
+SEGMENTS = [
+    {"text": "a person walks forward", "seconds": 2.0},
+    {"text": "a person waves", "seconds": 1.55},
+    {"text": "a person walks in a circle", "seconds": 12.0},
+]
 
 
 def test_a_sequence_is_one_motion_of_the_summed_length_as_the_engine_makes_it(service, bundle):
@@ -87,14 +97,17 @@ def test_a_sequence_is_one_motion_of_the_summed_length_as_the_engine_makes_it(se
     assert body["fps"] == 20.0 and body["frames"] == 311 and body["foot_lock"] is True  # 15.55 s at 20 fps
     assert body["guidance"] == 4.0 and body["iterations"] == 4  # the bundle's defaults, said
     assert [(s["text"], s["seconds"], s["start"], s["end"]) for s in body["segments"]] == [
-        ("a person walks forward", 2.0, 0, 40), ("a person waves", 1.55, 40, 71),
-        ("a person walks in a circle", 12.0, 71, 311)]
+        ("a person walks forward", 2.0, 0, 40),
+        ("a person waves", 1.55, 40, 71),
+        ("a person walks in a circle", 12.0, 71, 311),
+    ]
     (sample,) = body["samples"]
     joints = _joints(sample)
     assert sample["seed"] == 3 and joints.shape == (311, 22, 3) and np.isfinite(joints).all()
     assert set(sample["fit"]) == {"hand_median", "hand_p95", "foot_median", "foot_p95", "unreachable_fraction"}
-    expected = generate_sequence(Engine(bundle, device="cpu", batching=False), [(s["text"], s["seconds"])
-                                                                               for s in SEGMENTS], seed=3)
+    expected = generate_sequence(
+        Engine(bundle, device="cpu", batching=False), [(s["text"], s["seconds"]) for s in SEGMENTS], seed=3
+    )
     np.testing.assert_allclose(joints, expected.joints, atol=1e-4)
     # the list format carries the same motion, rounded to 0.01 mm
     status, listed = service.call("/v1/sequence", {"segments": SEGMENTS, "seed": 3, "foot_lock": False})
@@ -106,13 +119,22 @@ BAD = [
     ({}, "segments", "required"),
     ({"segments": []}, "segments", "at least 1"),
     ({"segments": [{"text": "a person walks", "seconds": 1.0}] * 65}, "segments", "at most 64"),
-    ({"segments": [{"text": "a person walks", "seconds": 9.8}] * 31}, "segments", "303.8 s in all; a sequence lasts "
-                                                                                  "at most 300 s"),
+    (
+        {"segments": [{"text": "a person walks", "seconds": 9.8}] * 31},
+        "segments",
+        "303.8 s in all; a sequence lasts at most 300 s",
+    ),
     ({"segments": SEGMENTS + [{"text": "  ", "seconds": 2.0}]}, "segments", "segment 3 text: must not be empty"),
-    ({"segments": [SEGMENTS[0], {"text": "waves", "seconds": 0.2}]}, "segments",
-     "segment 1 seconds: input should be greater than or equal to 0.4"),
-    ({"segments": [SEGMENTS[0], {"text": "waves", "seconds": "2"}]}, "segments", "segment 1 seconds: input should be "
-                                                                                "a valid number"),
+    (
+        {"segments": [SEGMENTS[0], {"text": "waves", "seconds": 0.2}]},
+        "segments",
+        "segment 1 seconds: input should be greater than or equal to 0.4",
+    ),
+    (
+        {"segments": [SEGMENTS[0], {"text": "waves", "seconds": "2"}]},
+        "segments",
+        "segment 1 seconds: input should be a valid number",
+    ),
     ({"segments": [{"text": "waves"}]}, "segments", "segment 0 seconds: field required"),
     ({"segments": [{"text": "x" * 301, "seconds": 2}]}, "segments", "segment 0 text: at most 300 characters"),
     ({"segments": "walk then wave"}, "segments", "valid list"),
@@ -199,8 +221,9 @@ def test_the_document_lists_the_sequence_operations_and_their_limits(service):
     for path, method in (("/v1/sequence", "post"), ("/v1/sequence/jobs", "post")):
         operation = document["paths"][path][method]
         assert {"401", "403", "409", "413", "422", "503"} <= set(operation["responses"]), (path, operation)
-        assert operation["requestBody"]["content"]["application/json"]["schema"] == \
-            {"$ref": "#/components/schemas/SequenceRequest"}
+        assert operation["requestBody"]["content"]["application/json"]["schema"] == {
+            "$ref": "#/components/schemas/SequenceRequest"
+        }
     assert {"get", "delete"} <= set(document["paths"]["/v1/sequence/jobs/{job_id}"])
     schemas = document["components"]["schemas"]
     segments = schemas["SequenceRequest"]["properties"]["segments"]

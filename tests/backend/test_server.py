@@ -26,8 +26,14 @@ ENV = {**os.environ, "PYTHONPATH": str(REPO), "OMP_WAIT_POLICY": "PASSIVE"}
 
 
 def _launch(args: list[str]) -> tuple[subprocess.Popen, dict]:
-    process = subprocess.Popen([sys.executable, "-m", "backend", "serve", *args], cwd=REPO, env=ENV,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "backend", "serve", *args],
+        cwd=REPO,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     line = process.stdout.readline()
     if not line:
         process.kill()
@@ -190,8 +196,13 @@ def _raw_call(port: int, method: str, path: str, headers: dict, body=None, chunk
     connection = http.client.HTTPConnection("127.0.0.1", port, timeout=120)
     try:
         if chunks is not None:
-            connection.request(method, path, body=iter(chunks), headers={**headers, "Transfer-Encoding": "chunked"},
-                               encode_chunked=True)
+            connection.request(
+                method,
+                path,
+                body=iter(chunks),
+                headers={**headers, "Transfer-Encoding": "chunked"},
+                encode_chunked=True,
+            )
         else:
             connection.request(method, path, body=body, headers=headers)
         response = connection.getresponse()
@@ -211,8 +222,9 @@ def test_the_token_comes_before_everything_else(service):
     assert client.call("/docs")[0] == 404 and client.call("/openapi.json")[0] == 404  # FastAPI's pages are off
     status, answer = client.call("/v1/search", raw=b"{not json", token=None)
     assert status == 401, answer
-    status, _ = _raw_call(port, "POST", "/v1/search", {"Content-Type": "application/json"},
-                          body=b" " * (32 * 1024 * 1024 + 1))
+    status, _ = _raw_call(
+        port, "POST", "/v1/search", {"Content-Type": "application/json"}, body=b" " * (32 * 1024 * 1024 + 1)
+    )
     assert status == 401
 
 
@@ -227,8 +239,10 @@ def test_a_streamed_body_over_the_limit_is_413(service):
     assert status == 200 and len(answer["hits"]) == 2, answer  # a small streamed body is read whole
 
 
-@pytest.mark.parametrize("text,words", [("walk \ud800", "surrogate"), ("walk\u0000", "control character"),
-                                        ("walk\u001b[2J", "control character")])
+@pytest.mark.parametrize(
+    "text,words",
+    [("walk \ud800", "surrogate"), ("walk\u0000", "control character"), ("walk\u001b[2J", "control character")],
+)
 def test_texts_no_encoder_can_take_are_422(service, text, words):
     client, _, _ = service
     for path, extra in (("/v1/search", {"library": "clips"}), ("/v1/embed", {})):
@@ -250,8 +264,11 @@ def test_a_body_of_many_wrong_values_gets_a_short_answer(service):
     client, _, _ = service
     joints = [[[None, True, False]] * 22] * 150  # 9,900 wrong numbers
     raw = json.dumps({"joints": joints, "library": "clips", "k": "many", "extra": 1}).encode()
-    request = urllib.request.Request(client.base + "/v1/search", data=raw, headers={
-        "Content-Type": "application/json", "Authorization": f"Bearer {client.token}"})
+    request = urllib.request.Request(
+        client.base + "/v1/search",
+        data=raw,
+        headers={"Content-Type": "application/json", "Authorization": f"Bearer {client.token}"},
+    )
     with pytest.raises(urllib.error.HTTPError) as caught:
         urllib.request.urlopen(request, timeout=60)
     text = caught.value.read()
@@ -264,9 +281,14 @@ def test_a_body_of_many_wrong_values_gets_a_short_answer(service):
     assert "joints: must be numbers; frame 0 holds null" in answer["error"] and "k:" in answer["error"], answer
 
 
-@pytest.mark.parametrize("path,body", [("/v1/search", {"text": "a", "library": "clips", "kk": 5}),
-                                       ("/v1/embed", {"text": "a", "kk": 5}),
-                                       ("/v1/search", {"text": "a", "library": "clips", "k": True})])
+@pytest.mark.parametrize(
+    "path,body",
+    [
+        ("/v1/search", {"text": "a", "library": "clips", "kk": 5}),
+        ("/v1/embed", {"text": "a", "kk": 5}),
+        ("/v1/search", {"text": "a", "library": "clips", "k": True}),
+    ],
+)
 def test_unknown_fields_and_booleans_for_numbers_are_422(service, path, body):
     client, _, _ = service
     status, answer = client.call(path, body)
@@ -288,8 +310,9 @@ def test_concurrent_clients(service):
     single = {t: client.call("/v1/search", {"text": t, "library": "clips", "k": 3}) for t in texts}
 
     def one_client(index: int) -> list:
-        return [client.call("/v1/search", {"text": texts[(index + i) % 4], "library": "clips", "k": 3})
-                for i in range(5)]
+        return [
+            client.call("/v1/search", {"text": texts[(index + i) % 4], "library": "clips", "k": 3}) for i in range(5)
+        ]
 
     with ThreadPoolExecutor(8) as pool:
         results = list(pool.map(one_client, range(8)))
@@ -299,8 +322,14 @@ def test_concurrent_clients(service):
 
 
 def test_non_loopback_host_refused():
-    result = subprocess.run([sys.executable, "-m", "backend", "serve", "--host", "0.0.0.0"], cwd=REPO, env=ENV,
-                            capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        [sys.executable, "-m", "backend", "serve", "--host", "0.0.0.0"],
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert result.returncode == 2 and "loopback" in result.stderr and result.stdout == ""
 
 
@@ -315,7 +344,11 @@ def test_sigterm_and_orphan_exit(tmp_path):
     # A service whose parent dies exits by itself: launch it from a shell that is then killed.
     launcher = subprocess.Popen(
         ["sh", "-c", f'"{sys.executable}" -m backend serve --bundle "{tmp_path}/none" & echo $!; wait'],
-        cwd=REPO, env=ENV, stdout=subprocess.PIPE, text=True)
+        cwd=REPO,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     child = int(launcher.stdout.readline())
     json.loads(launcher.stdout.readline())  # ready
     launcher.kill()
@@ -333,8 +366,11 @@ def test_sigterm_and_orphan_exit(tmp_path):
 
 
 def _delete(client: Client, path: str, token: str | None = "default"):
-    request = urllib.request.Request(client.base + path, method="DELETE",
-                                     headers={"Authorization": f"Bearer {client.token if token == 'default' else token}"})
+    request = urllib.request.Request(
+        client.base + path,
+        method="DELETE",
+        headers={"Authorization": f"Bearer {client.token if token == 'default' else token}"},
+    )
     try:
         with urllib.request.urlopen(request, timeout=60) as response:
             return response.status, json.loads(response.read())
@@ -347,9 +383,15 @@ def test_library_management(service):
     assert client.call("/v1/libraries", {"name": "posted"})[0] == 201
     assert client.call("/v1/libraries", {"name": "posted"})[0] == 409
     assert client.call("/v1/libraries", {"name": "../x"})[0] == 422
-    status, body = client.call("/v1/libraries/posted/motions", {"motions": [
-        {"id": "take1", "joints": _joints(40, seed=1), "captions": ["a posted take"], "tags": ["blender"]},
-        {"id": "take2", "joints": _joints(30, seed=2), "captions": ["another take"]}]})
+    status, body = client.call(
+        "/v1/libraries/posted/motions",
+        {
+            "motions": [
+                {"id": "take1", "joints": _joints(40, seed=1), "captions": ["a posted take"], "tags": ["blender"]},
+                {"id": "take2", "joints": _joints(30, seed=2), "captions": ["another take"]},
+            ]
+        },
+    )
     assert status == 200 and body["count"] == 2, body
     assert client.call("/v1/libraries/posted/motions", {"motions": [{"id": "take1", "joints": _joints()}]})[0] == 409
     status, body = client.call("/v1/search", {"joints": _joints(40, seed=1), "library": "posted", "k": 1})
@@ -373,18 +415,22 @@ def test_library_texts_that_could_not_be_written_back_are_422(service):
     client, _, _ = service
     assert client.call("/v1/libraries", {"name": "texts"})[0] == 201
     for field in ("captions", "tags"):
-        status, answer = client.call("/v1/libraries/texts/motions", {"motions": [
-            {"id": "bad", "joints": _joints(), field: ["fine", "walk \ud800"]}]})
+        status, answer = client.call(
+            "/v1/libraries/texts/motions",
+            {"motions": [{"id": "bad", "joints": _joints(), field: ["fine", "walk \ud800"]}]},
+        )
         assert status == 422 and f"motions.{field}:" in answer["error"] and "item 1" in answer["error"], answer
-    status, answer = client.call("/v1/libraries/texts/motions", {"motions": [
-        {"id": "blank", "joints": _joints(), "captions": [""]}]})  # what a captioner may leave: stored as is
+    status, answer = client.call(
+        "/v1/libraries/texts/motions", {"motions": [{"id": "blank", "joints": _joints(), "captions": [""]}]}
+    )  # what a captioner may leave: stored as is
     assert status == 200, answer
     joints = _joints()
     joints[0][0][0] = True
     status, answer = client.call("/v1/libraries/texts/motions", {"motions": [{"id": "b", "joints": joints}]})
     assert status == 422 and "joints" in answer["error"], answer
-    status, answer = client.call("/v1/libraries/texts/motions", {"motions": [{"id": "ok", "joints": _joints(),
-                                                                               "extra": 1}]})
+    status, answer = client.call(
+        "/v1/libraries/texts/motions", {"motions": [{"id": "ok", "joints": _joints(), "extra": 1}]}
+    )
     assert status == 422 and "extra" in answer["error"], answer
     assert [h["id"] for h in client.call("/v1/search", {"text": "a take", "library": "texts"})[1]["hits"]] == ["blank"]
 
@@ -436,8 +482,9 @@ def test_generate_happy_path_matches_the_engine(generation_service):
 
 def test_ranked_generation_returns_the_matches_best_first(generation_service):
     client, engine = generation_service
-    status, body = client.call("/v1/generate", {"text": "a person walks", "frames": 40, "seed": 5, "samples": 3,
-                                                "rank": True})
+    status, body = client.call(
+        "/v1/generate", {"text": "a person walks", "frames": 40, "seed": 5, "samples": 3, "rank": True}
+    )
     assert status == 200, body
     expected = engine.generate("a person walks", frames=40, seed=5, samples=3, rank=True)[0]
     assert [s["seed"] for s in body["samples"]] == [s.seed for s in expected.samples]
@@ -449,8 +496,14 @@ def test_ranked_generation_returns_the_matches_best_first(generation_service):
     assert all(isinstance(s["match"], float) for s in body["samples"]) and body["match_threshold"] is None
     status, body = client.call("/v1/generate", {"text": "a person walks", "rank": "maybe"})
     assert status == 422 and "rank" in body["error"]
-    for field, value in (("samples", True), ("seconds", True), ("guidance", True), ("frames", 40.5), ("frames", "40"),
-                         ("seed", False)):
+    for field, value in (
+        ("samples", True),
+        ("seconds", True),
+        ("guidance", True),
+        ("frames", 40.5),
+        ("frames", "40"),
+        ("seed", False),
+    ):
         status, body = client.call("/v1/generate", {"text": "a person walks", field: value})
         assert status == 422 and field in body["error"], (field, body)
     # an integer written 40.0 is an integer, as JSON Schema (and so the OpenAPI document) has it
@@ -478,8 +531,16 @@ def test_base64_joints_are_the_engines_float32_bytes(generation_service):
     expected = engine.generate("a person walks", frames=40, seed=3, samples=2)[0].joints()
     np.testing.assert_allclose(decoded, expected.astype(np.float32), atol=1e-6)  # unrounded
     np.testing.assert_allclose(decoded, np.asarray([s["joints"] for s in listed["samples"]]), atol=0.6e-5)
-    status, body = client.call("/v1/inpaint", {"text": "a person sits", "joints": decoded[0].tolist(),
-                                               "keep": [[0, 20]], "frames": 60, "joints_format": "base64"})
+    status, body = client.call(
+        "/v1/inpaint",
+        {
+            "text": "a person sits",
+            "joints": decoded[0].tolist(),
+            "keep": [[0, 20]],
+            "frames": 60,
+            "joints_format": "base64",
+        },
+    )
     assert status == 200, body
     inpainted = _decoded(body["samples"][0])
     assert inpainted.shape == (60, 22, 3) and body["joints_format"] == "base64" and np.isfinite(inpainted).all()
@@ -489,18 +550,26 @@ def test_inpaint_continue_and_in_between(generation_service):
     client, _ = generation_service
     status, body = client.call("/v1/generate", {"text": "a person walks", "frames": 48})
     source = body["samples"][0]["joints"]
-    status, body = client.call("/v1/inpaint", {"text": "a person sits", "joints": source, "keep": [[0, 40]],
-                                               "frames": 96, "samples": 2})
+    status, body = client.call(
+        "/v1/inpaint", {"text": "a person sits", "joints": source, "keep": [[0, 40]], "frames": 96, "samples": 2}
+    )
     assert status == 200, body
     assert body["frames"] == 96 and np.asarray([s["joints"] for s in body["samples"]]).shape == (2, 96, 22, 3)
-    status, body = client.call("/v1/inpaint", {"text": "a person turns", "joints": source,
-                                               "keep": [[0, 16], [32, 44]]})
+    status, body = client.call("/v1/inpaint", {"text": "a person turns", "joints": source, "keep": [[0, 16], [32, 44]]})
     assert status == 200 and body["frames"] == 44
     # the kept frames come back exactly as sent (float32), the lock on or off
     sent = np.asarray(source, dtype=np.float32)
     for foot_lock in (True, False):
-        status, body = client.call("/v1/inpaint", {"text": "a person turns", "joints": source, "keep": [[0, 16], [32, 44]],
-                                                   "foot_lock": foot_lock, "joints_format": "base64"})
+        status, body = client.call(
+            "/v1/inpaint",
+            {
+                "text": "a person turns",
+                "joints": source,
+                "keep": [[0, 16], [32, 44]],
+                "foot_lock": foot_lock,
+                "joints_format": "base64",
+            },
+        )
         assert status == 200 and body["foot_lock"] is foot_lock, body
         answer = _decoded(body["samples"][0])
         assert np.array_equal(answer[:16], sent[:16]) and np.array_equal(answer[32:44], sent[32:44])
@@ -513,7 +582,9 @@ def test_generated_motion_is_fitted_and_locked_unless_asked_not_to(generation_se
     client, engine = generation_service
     request = {"text": "a person walks", "frames": 40, "seed": 4, "samples": 2, "joints_format": "base64"}
     for foot_lock in (True, False, None):
-        status, body = client.call("/v1/generate", request if foot_lock is None else {**request, "foot_lock": foot_lock})
+        status, body = client.call(
+            "/v1/generate", request if foot_lock is None else {**request, "foot_lock": foot_lock}
+        )
         assert status == 200, body
         assert body["foot_lock"] is (foot_lock is not False)  # on unless asked not to
         expected = engine.generate("a person walks", frames=40, seed=4, samples=2, foot_lock=foot_lock is not False)[0]
@@ -526,9 +597,13 @@ def test_generated_motion_is_fitted_and_locked_unless_asked_not_to(generation_se
             assert sample["fit"] == pytest.approx(mine.fit, abs=1e-6)
     for value in (1, 0, "true", "false", None, [True]):  # a boolean, nothing else
         status, answer = client.call("/v1/generate", {"text": "a person walks", "foot_lock": value})
-        assert status == 422 and answer["error"].startswith("foot_lock:") and "boolean" in answer["error"], (value, answer)
-        status, answer = client.call("/v1/inpaint", {"text": "a", "joints": _joints(), "keep": [[0, 8]],
-                                                     "foot_lock": value})
+        assert status == 422 and answer["error"].startswith("foot_lock:") and "boolean" in answer["error"], (
+            value,
+            answer,
+        )
+        status, answer = client.call(
+            "/v1/inpaint", {"text": "a", "joints": _joints(), "keep": [[0, 8]], "foot_lock": value}
+        )
         assert status == 422 and answer["error"].startswith("foot_lock:"), (value, answer)
 
 
@@ -590,7 +665,9 @@ def test_generate_nan_non_json_oversize_and_token(generation_service):
     client, _ = generation_service
     joints = _joints()
     joints[3][5][1] = math.nan
-    status, answer = client.call("/v1/inpaint", raw=json.dumps({"text": "a", "joints": joints, "keep": [[0, 8]]}).encode())
+    status, answer = client.call(
+        "/v1/inpaint", raw=json.dumps({"text": "a", "joints": joints, "keep": [[0, 8]]}).encode()
+    )
     assert status == 422 and answer["error"].startswith("joints:") and "finite" in answer["error"]
     status, answer = client.call("/v1/generate", raw=json.dumps({"text": "a", "guidance": math.nan}).encode())
     assert status == 422 and answer["error"].startswith("guidance:")
@@ -625,7 +702,9 @@ def test_openapi_documents_generation(generation_service):
         return schema.get("maximum", next((s.get("maximum") for s in schema.get("anyOf", []) if "maximum" in s), None))
 
     assert (maximum("samples"), maximum("frames"), maximum("seconds")) == (16, 196, 9.8)
-    assert properties["joints_format"]["enum"] == ["list", "base64"] and properties["joints_format"]["default"] == "list"
+    assert (
+        properties["joints_format"]["enum"] == ["list", "base64"] and properties["joints_format"]["default"] == "list"
+    )
     assert "float32" in properties["joints_format"]["description"]
     inpaint = document["components"]["schemas"]["InpaintRequest"]["properties"]
     assert inpaint["joints_format"]["enum"] == ["list", "base64"]
@@ -643,8 +722,12 @@ def test_eight_concurrent_generate_clients(generation_service):
     client, _ = generation_service
 
     def body(index: int, i: int) -> dict:
-        return {"text": ["a person walks", "a man jumps", "someone waves"][(index + i) % 3],
-                "frames": 16 + 8 * ((index + i) % 4), "seed": index * 10 + i, "iterations": 2}
+        return {
+            "text": ["a person walks", "a man jumps", "someone waves"][(index + i) % 3],
+            "frames": 16 + 8 * ((index + i) % 4),
+            "seed": index * 10 + i,
+            "iterations": 2,
+        }
 
     def one_client(index: int) -> list:
         return [(body(index, i), client.call("/v1/generate", body(index, i))) for i in range(10)]
@@ -762,6 +845,12 @@ def test_parent_pid_watch(tmp_path):
     finally:
         if process.poll() is None:
             process.kill()
-    refused = subprocess.run([sys.executable, "-m", "backend", "serve", "--parent-pid", str(watched.pid)], cwd=REPO,
-                             env=ENV, capture_output=True, text=True, timeout=60)
+    refused = subprocess.run(
+        [sys.executable, "-m", "backend", "serve", "--parent-pid", str(watched.pid)],
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert refused.returncode == 2 and "no such process" in refused.stderr

@@ -41,10 +41,18 @@ ENV = {**os.environ, "PYTHONPATH": str(REPO), "OMP_WAIT_POLICY": "PASSIVE", "OMP
 EXAMPLES = int(os.environ.get("LAMP_FUZZ_EXAMPLES", "80"))  # per operation and mode; the checks add requests
 STATEFUL = {"use_after_free", "ensure_resource_availability", "object_level_authorization"}
 # operations whose validators the schema cannot fully express (see the module docstring)
-BEYOND_THE_SCHEMA = {("/v1/search", "POST"), ("/v1/embed", "POST"), ("/v1/caption", "POST"), ("/v1/inpaint", "POST"),
-                     ("/v1/libraries/{name}/motions", "POST"), ("/v1/libraries/{name}/bvh", "POST"),
-                     ("/v1/sequence", "POST"), ("/v1/sequence/jobs", "POST"), ("/v1/path", "POST"),
-                     ("/v1/path/jobs", "POST")}
+BEYOND_THE_SCHEMA = {
+    ("/v1/search", "POST"),
+    ("/v1/embed", "POST"),
+    ("/v1/caption", "POST"),
+    ("/v1/inpaint", "POST"),
+    ("/v1/libraries/{name}/motions", "POST"),
+    ("/v1/libraries/{name}/bvh", "POST"),
+    ("/v1/sequence", "POST"),
+    ("/v1/sequence/jobs", "POST"),
+    ("/v1/path", "POST"),
+    ("/v1/path/jobs", "POST"),
+}
 if os.environ.get("LAMP_FUZZ_ALL"):  # to see what the exclusion hides
     BEYOND_THE_SCHEMA = set()
 
@@ -54,9 +62,14 @@ def live(tmp_path_factory):
     root = tmp_path_factory.mktemp("fuzz")
     bundle = make_tiny_full_bundle(root, with_m2t=True)
     (root / "libraries").mkdir()
-    process = subprocess.Popen([sys.executable, "-m", "backend", "serve", "--bundle", str(bundle), "--library-root",
-                                str(root / "libraries")], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "backend", "serve", "--bundle", str(bundle), "--library-root", str(root / "libraries")],
+        cwd=REPO,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     ready = json.loads(process.stdout.readline())
     base, headers = f"http://127.0.0.1:{ready['port']}", {"Authorization": f"Bearer {ready['token']}"}
     for _ in range(600):
@@ -65,8 +78,11 @@ def live(tmp_path_factory):
             if json.loads(response.read())["status"] != "loading":
                 break
         time.sleep(0.1)
-    request = urllib.request.Request(base + "/v1/libraries", data=json.dumps({"name": "clips"}).encode(),
-                                     headers={**headers, "Content-Type": "application/json"})
+    request = urllib.request.Request(
+        base + "/v1/libraries",
+        data=json.dumps({"name": "clips"}).encode(),
+        headers={**headers, "Content-Type": "application/json"},
+    )
     urllib.request.urlopen(request, timeout=60).read()
     schema = schemathesis.openapi.from_url(base + "/v1/openapi.json", headers=headers)
     yield schema, headers
@@ -83,8 +99,9 @@ def _checks(operation: tuple[str, str]) -> list:
 def test_the_live_service_answers_2000_fuzzed_requests_without_a_server_error_or_a_schema_violation(live):
     schema, headers = live
     only = os.environ.get("LAMP_FUZZ_ONLY")
-    operations = [(path, method.upper()) for path in schema for method in schema[path]
-                  if only is None or path.startswith(only)]
+    operations = [
+        (path, method.upper()) for path in schema for method in schema[path] if only is None or path.startswith(only)
+    ]
     assert len(operations) >= (1 if only else 16), operations
     sent, failures = [0], []
 
@@ -92,8 +109,14 @@ def test_the_live_service_answers_2000_fuzzed_requests_without_a_server_error_or
         operation = schema[path][method]
         checks = _checks((path, method))
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
-            @settings(max_examples=EXAMPLES, deadline=None, database=None, suppress_health_check=list(HealthCheck),
-                      derandomize=True)
+
+            @settings(
+                max_examples=EXAMPLES,
+                deadline=None,
+                database=None,
+                suppress_health_check=list(HealthCheck),
+                derandomize=True,
+            )
             @given(case=operation.as_strategy(mode))
             def fuzz(case):
                 response = case.call(headers=headers, timeout=120)

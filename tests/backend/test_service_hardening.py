@@ -36,8 +36,9 @@ class Service:
                 resource.setrlimit(resource.RLIMIT_NOFILE, files_limit)
 
         command = launcher or [sys.executable, "-m", "backend", "serve", *args]
-        self.process = subprocess.Popen(command, cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                        text=True, preexec_fn=limit)
+        self.process = subprocess.Popen(
+            command, cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=limit
+        )
         line = self.process.stdout.readline()
         if not line:
             self.process.kill()
@@ -46,11 +47,22 @@ class Service:
         self.port, self.token = ready["port"], ready["token"]
         self.base = f"http://127.0.0.1:{self.port}"
 
-    def call(self, path: str, body=None, method: str | None = None, raw: bytes | None = None, timeout: float = 60,
-             headers: dict | None = None):
+    def call(
+        self,
+        path: str,
+        body=None,
+        method: str | None = None,
+        raw: bytes | None = None,
+        timeout: float = 60,
+        headers: dict | None = None,
+    ):
         data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
-        request = urllib.request.Request(self.base + path, data=data, method=method, headers={
-            "Content-Type": "application/json", "Authorization": f"Bearer {self.token}", **(headers or {})})
+        request = urllib.request.Request(
+            self.base + path,
+            data=data,
+            method=method,
+            headers={"Content-Type": "application/json", "Authorization": f"Bearer {self.token}", **(headers or {})},
+        )
         try:
             with urllib.request.urlopen(request, timeout=timeout) as response:
                 return response.status, json.loads(response.read())
@@ -97,7 +109,9 @@ def service(files):
 
 def _joints(frames: int = 30, seed: int = 0) -> list:
     rng = np.random.default_rng(seed)
-    return (np.cumsum(rng.normal(0, 0.01, size=(frames, 22, 3)), axis=0) + np.linspace(0, 1.5, 22)[None, :, None]).tolist()
+    return (
+        np.cumsum(rng.normal(0, 0.01, size=(frames, 22, 3)), axis=0) + np.linspace(0, 1.5, 22)[None, :, None]
+    ).tolist()
 
 
 def _slowest_health(service: Service, stop: threading.Event, out: list) -> None:
@@ -112,11 +126,14 @@ def _slowest_health(service: Service, stop: threading.Event, out: list) -> None:
 
 
 # -- item 1: one body must not stall the server -----------------------------------------------------------
-@pytest.mark.parametrize("path,body", [
-    ("/v1/caption", b'{"joints":[[[' + b",".join([b"true"] * 1_000_000) + b"]]]}"),  # the issue's body, 5 MB
-    ("/v1/caption", b'{"joints":[' + b",".join([b"[[true,1,1]]"] * 25_000) + b"]}"),  # under every count cap
-    ("/v1/search", b'{"library":"x","joints":[[' + b",".join([b"[0,0,0]"] * 1_000_000) + b"]]}"),  # 8 MB
-])
+@pytest.mark.parametrize(
+    "path,body",
+    [
+        ("/v1/caption", b'{"joints":[[[' + b",".join([b"true"] * 1_000_000) + b"]]]}"),  # the issue's body, 5 MB
+        ("/v1/caption", b'{"joints":[' + b",".join([b"[[true,1,1]]"] * 25_000) + b"]}"),  # under every count cap
+        ("/v1/search", b'{"library":"x","joints":[[' + b",".join([b"[0,0,0]"] * 1_000_000) + b"]]}"),  # 8 MB
+    ],
+)
 def test_a_large_bad_body_is_refused_at_once_and_health_keeps_answering(service, path, body):
     times, stop = [], threading.Event()
     poller = threading.Thread(target=_slowest_health, args=(service, stop, times), daemon=True)
@@ -139,8 +156,11 @@ def test_the_body_caps_refuse_a_body_before_it_is_parsed():
 
     from backend.server import MotionQuery, parse_body
 
-    for body, words in ((b"[" * 200_000, "lists and objects"), (b'{"text":"a","k":[' + b"1," * 400_000 + b"1]}", "values"),
-                        (b"{" + b",".join(b'"k%d":1' % i for i in range(6000)) + b"}", "strings")):
+    for body, words in (
+        (b"[" * 200_000, "lists and objects"),
+        (b'{"text":"a","k":[' + b"1," * 400_000 + b"1]}", "values"),
+        (b"{" + b",".join(b'"k%d":1' % i for i in range(6000)) + b"}", "strings"),
+    ):
         start = time.perf_counter()
         with pytest.raises(RequestValidationError) as caught:
             parse_body(MotionQuery, body)
@@ -226,13 +246,30 @@ def test_a_repeated_log_line_is_written_once_with_its_count():
 
     now = [0.0]
     collapser = RepeatCollapser(window=60, clock=lambda: now[0], summarise=False)
-    records = [logging.LogRecord("asyncio", logging.ERROR, __file__, 1, "socket.accept() out of system resource",
-                                 None, (OSError, OSError(24, "Too many open files"), None)) for _ in range(1000)]
+    records = [
+        logging.LogRecord(
+            "asyncio",
+            logging.ERROR,
+            __file__,
+            1,
+            "socket.accept() out of system resource",
+            None,
+            (OSError, OSError(24, "Too many open files"), None),
+        )
+        for _ in range(1000)
+    ]
     shown = [r for r in records if collapser.filter(r)]
     assert len(shown) == 1 and collapser.repeats() == 999
     now[0] = 61.0
-    later = logging.LogRecord("asyncio", logging.ERROR, __file__, 1, "socket.accept() out of system resource", None,
-                              (OSError, OSError(24, "Too many open files"), None))
+    later = logging.LogRecord(
+        "asyncio",
+        logging.ERROR,
+        __file__,
+        1,
+        "socket.accept() out of system resource",
+        None,
+        (OSError, OSError(24, "Too many open files"), None),
+    )
     assert collapser.filter(later) and "(and 999 more like it in the last 60 s" in later.getMessage()
     other = logging.LogRecord("uvicorn.error", logging.WARNING, __file__, 1, "something else", None, None)
     assert collapser.filter(other)
@@ -254,8 +291,9 @@ def test_a_repeated_log_line_is_written_once_with_its_count():
     finally:
         logger.removeHandler(handler)
         logger.removeFilter(timed)
-    assert len(lines) == 2 and lines[1] == ("socket.accept() out of system resource: repeated 499 more times in 0.3 s "
-                                            "(not shown)"), lines
+    assert len(lines) == 2 and lines[1] == (
+        "socket.accept() out of system resource: repeated 499 more times in 0.3 s (not shown)"
+    ), lines
 
 
 # -- item 3: the library cache evicts; libraries can be deleted ------------------------------------------
@@ -291,8 +329,10 @@ def test_a_damaged_library_is_409_naming_the_file(service, files, file):
     target = root / "libraries" / name / library.manifest["generation"] / file
     target.unlink()
     target.mkdir()
-    for path, body in (("/v1/search", {"text": "a person walks", "library": name}),
-                       ("/v1/libraries/" + name + "/motions", {"motions": [{"id": "x", "joints": _joints()}]})):
+    for path, body in (
+        ("/v1/search", {"text": "a person walks", "library": name}),
+        ("/v1/libraries/" + name + "/motions", {"motions": [{"id": "x", "joints": _joints()}]}),
+    ):
         status, answer = service.call(path, body)
         assert status == 409 and file in answer["detail"] and "cannot be read" in answer["detail"], answer
 
@@ -337,12 +377,18 @@ def test_the_service_exits_within_3_s_of_its_parents_death_with_a_request_in_fli
     _, _, small = files
     script = tmp_path / "slow_server.py"
     script.write_text(SLOW_SERVER)
-    launcher = subprocess.Popen(["sh", "-c", f'"{sys.executable}" "{script}" "{small}" & echo $!; wait'], cwd=REPO,
-                                env=ENV, stdout=subprocess.PIPE, text=True)
+    launcher = subprocess.Popen(
+        ["sh", "-c", f'"{sys.executable}" "{script}" "{small}" & echo $!; wait'],
+        cwd=REPO,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     child = int(launcher.stdout.readline())
     ready = json.loads(launcher.stdout.readline())
-    request = urllib.request.Request(f"http://127.0.0.1:{ready['port']}/v1/slow",
-                                     headers={"Authorization": f"Bearer {ready['token']}"})
+    request = urllib.request.Request(
+        f"http://127.0.0.1:{ready['port']}/v1/slow", headers={"Authorization": f"Bearer {ready['token']}"}
+    )
     threading.Thread(target=lambda: _ignore(lambda: urllib.request.urlopen(request, timeout=90)), daemon=True).start()
     time.sleep(1.0)  # the request is in flight
     launcher.kill()
@@ -381,7 +427,9 @@ def test_a_damaged_captioning_stage_leaves_generation_serving(files, tmp_path):
     service = Service(["--bundle", str(bundle)])
     try:
         health = service.wait_ready()  # today's main: "error", and every endpoint 503
-        assert "m2t" in health["bundle"]["broken_stages"] and "hash mismatch" in health["bundle"]["broken_stages"]["m2t"]
+        assert (
+            "m2t" in health["bundle"]["broken_stages"] and "hash mismatch" in health["bundle"]["broken_stages"]["m2t"]
+        )
         assert "m2t" not in health["bundle"]["stages"] and "captioning" not in health["bundle"]
         status, body = service.call("/v1/generate", {"text": "a person walks", "frames": 16})
         assert status == 200 and len(body["samples"]) == 1
@@ -415,16 +463,20 @@ def test_the_document_lists_401_on_every_operation_and_the_limits(service):
     keep = schemas["InpaintRequest"]["properties"]["keep"]
     assert "T - 1" in keep["description"] and "[[0, T - 1]] continues" in keep["description"]
     assert keep["items"]["items"]["maximum"] == 195
-    assert document["paths"]["/v1/caption"]["post"]["requestBody"]["content"]["application/json"]["schema"] == \
-        {"$ref": "#/components/schemas/CaptionRequest"}
+    assert document["paths"]["/v1/caption"]["post"]["requestBody"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/CaptionRequest"
+    }
 
 
-@pytest.mark.parametrize("path,body,field", [
-    ("/v1/generate", {"text": "a person walks", "rank": "yes"}, "rank"),
-    ("/v1/generate", {"text": "a person walks", "rank": 1}, "rank"),
-    ("/v1/inpaint", {"text": "a person walks", "joints": _joints(), "keep": [[0, 8]], "align": "yes"}, "align"),
-    ("/v1/inpaint", {"text": "a person walks", "joints": _joints(), "keep": [[0, 8]], "align": 0}, "align"),
-])
+@pytest.mark.parametrize(
+    "path,body,field",
+    [
+        ("/v1/generate", {"text": "a person walks", "rank": "yes"}, "rank"),
+        ("/v1/generate", {"text": "a person walks", "rank": 1}, "rank"),
+        ("/v1/inpaint", {"text": "a person walks", "joints": _joints(), "keep": [[0, 8]], "align": "yes"}, "align"),
+        ("/v1/inpaint", {"text": "a person walks", "joints": _joints(), "keep": [[0, 8]], "align": 0}, "align"),
+    ],
+)
 def test_rank_and_align_are_strict_booleans(service, path, body, field):
     status, answer = service.call(path, body)
     assert status == 422 and answer["error"].startswith(f"{field}:") and "boolean" in answer["error"], answer
@@ -434,24 +486,29 @@ def test_keep_means_what_its_description_says(service):
     """Keep ranges are [start, end) of the input's first T - 1 frames: [[0, T - 1]] continues a
     T-frame input; [[0, T]] is refused, saying so."""
     joints = _joints(30)
-    status, body = service.call("/v1/inpaint", {"text": "a person walks", "joints": joints, "keep": [[0, 29]],
-                                                "frames": 60})
+    status, body = service.call(
+        "/v1/inpaint", {"text": "a person walks", "joints": joints, "keep": [[0, 29]], "frames": 60}
+    )
     assert status == 200 and body["frames"] == 60, body
-    status, answer = service.call("/v1/inpaint", {"text": "a person walks", "joints": joints, "keep": [[0, 30]],
-                                                  "frames": 60})
+    status, answer = service.call(
+        "/v1/inpaint", {"text": "a person walks", "joints": joints, "keep": [[0, 30]], "frames": 60}
+    )
     assert status == 422 and answer["error"].startswith("keep: range 0 ends at frame 30"), answer
     status, answer = service.call("/v1/inpaint", {"text": "a", "joints": _joints(197 - 1), "keep": [[0, 196]]})
     assert status == 422 and "<= 195" in answer["error"], answer
 
 
-@pytest.mark.parametrize("path,body", [
-    ("/v1/inpaint", {"text": "a person walks", "joints": _joints(30), "keep": [[0, 30]], "frames": 60}),
-    ("/v1/inpaint", {"text": "a person walks", "joints": _joints(30), "keep": [[1, 3]]}),
-    ("/v1/inpaint", {"text": "a person walks", "joints": _joints(30), "keep": [[8, 4]]}),
-    ("/v1/generate", {"text": "\u0000"}),
-    ("/v1/search", {"library": "x", "joints": [[[0, 0, 0]] * 21] * 30}),
-    ("/v1/caption", {"features": [[0.0] * 10] * 20}),
-])
+@pytest.mark.parametrize(
+    "path,body",
+    [
+        ("/v1/inpaint", {"text": "a person walks", "joints": _joints(30), "keep": [[0, 30]], "frames": 60}),
+        ("/v1/inpaint", {"text": "a person walks", "joints": _joints(30), "keep": [[1, 3]]}),
+        ("/v1/inpaint", {"text": "a person walks", "joints": _joints(30), "keep": [[8, 4]]}),
+        ("/v1/generate", {"text": "\u0000"}),
+        ("/v1/search", {"library": "x", "joints": [[[0, 0, 0]] * 21] * 30}),
+        ("/v1/caption", {"features": [[0.0] * 10] * 20}),
+    ],
+)
 def test_no_message_repeats_its_field_name(service, path, body):
     status, answer = service.call(path, body)
     assert status == 422, answer
@@ -461,10 +518,19 @@ def test_no_message_repeats_its_field_name(service, path, body):
         assert not re.match(rf"{re.escape(name)}\b", message), answer["error"]
 
 
-@pytest.mark.parametrize("host,allowed", [("127.0.0.1", True), ("localhost:8080", True), ("[::1]:1", True),
-                                          ("LOCALHOST", True), ("evil.example", False),
-                                          ("127.0.0.1.evil.example", False), ("localhost:80x", False),
-                                          ("192.168.1.5:80", False)])
+@pytest.mark.parametrize(
+    "host,allowed",
+    [
+        ("127.0.0.1", True),
+        ("localhost:8080", True),
+        ("[::1]:1", True),
+        ("LOCALHOST", True),
+        ("evil.example", False),
+        ("127.0.0.1.evil.example", False),
+        ("localhost:80x", False),
+        ("192.168.1.5:80", False),
+    ],
+)
 def test_only_loopback_host_headers_are_served(service, host, allowed):
     import http.client
 
@@ -561,9 +627,14 @@ def test_a_bvh_folder_with_an_unknown_skeleton_fails_naming_the_file_and_its_joi
     assert "lacks L_Elbow" in state["error"] and "odd" not in service.call("/v1/libraries")[1]["libraries"]
 
 
-@pytest.mark.parametrize("body,words", [({"folder": "relative/path"}, "absolute path"),
-                                        ({"folder": "/no/such/folder"}, "not a folder"),
-                                        ({"folder": "/tmp", "replace": "yes"}, "boolean")])
+@pytest.mark.parametrize(
+    "body,words",
+    [
+        ({"folder": "relative/path"}, "absolute path"),
+        ({"folder": "/no/such/folder"}, "not a folder"),
+        ({"folder": "/tmp", "replace": "yes"}, "boolean"),
+    ],
+)
 def test_a_bad_bvh_folder_request_is_422(service, body, words):
     status, answer = service.call("/v1/libraries/x/bvh", body)
     assert status == 422 and words in answer["error"], answer

@@ -38,8 +38,9 @@ def test_learns_a_text_to_length_mapping_and_respects_the_bounds():
     sampled = estimator.predict_tokens(torch.randn(8, 6), make_generators(range(8)))
     assert bool(((sampled >= 10) & (sampled <= 49)).all())
     x = torch.randn(5, 6)
-    assert torch.equal(estimator.predict_tokens(x, make_generators([1] * 5)),
-                       estimator.predict_tokens(x, make_generators([1] * 5)))
+    assert torch.equal(
+        estimator.predict_tokens(x, make_generators([1] * 5)), estimator.predict_tokens(x, make_generators([1] * 5))
+    )
 
 
 def _embed_words(texts):
@@ -54,8 +55,9 @@ def _embed_words(texts):
 
 def test_count_inputs_are_the_replaced_caption_and_the_numbers():
     estimator = LengthEstimator(LengthEstimatorConfig(input_dim=26, hidden=16, count_slots=2))
-    five, three, none = estimator.inputs(_embed_words, ["a person claps five times", "a person claps three times",
-                                                        "a person claps"])
+    five, three, none = estimator.inputs(
+        _embed_words, ["a person claps five times", "a person claps three times", "a person claps"]
+    )
     assert five.shape == (26 + 2 * 3,) and estimator.config.feature_dim == 32
     assert torch.equal(five[:26], three[:26])  # both read "a person claps several times"
     assert torch.equal(five[:26], _embed_words(["a person claps several times"])[0])
@@ -63,8 +65,9 @@ def test_count_inputs_are_the_replaced_caption_and_the_numbers():
     assert torch.equal(five[29:], torch.zeros(3))  # one count: the second slot is absent
     assert torch.equal(none[26:], torch.zeros(6))
     plain = LengthEstimator(LengthEstimatorConfig(input_dim=26, hidden=16))
-    assert torch.equal(plain.inputs(_embed_words, ["a person claps five times"]),
-                       _embed_words(["a person claps five times"]))
+    assert torch.equal(
+        plain.inputs(_embed_words, ["a person claps five times"]), _embed_words(["a person claps five times"])
+    )
     with pytest.raises(ValueError, match=r"\(batch, 32\)"):
         estimator(torch.zeros(2, 26))
     with pytest.raises(ValueError, match="count_slots"):
@@ -74,14 +77,18 @@ def test_count_inputs_are_the_replaced_caption_and_the_numbers():
 
 def test_counts_tell_apart_captions_whose_words_are_the_same():
     torch.manual_seed(0)
-    estimator = LengthEstimator(LengthEstimatorConfig(input_dim=26, hidden=64, max_tokens=49, min_tokens=4,
-                                                      dropout=0.0, count_slots=1))
+    estimator = LengthEstimator(
+        LengthEstimatorConfig(input_dim=26, hidden=64, max_tokens=49, min_tokens=4, dropout=0.0, count_slots=1)
+    )
     words = {2: "two", 4: "four", 6: "six", 8: "eight"}
     texts = [f"a person claps {words[n]} times" for n in words] * 8
     tokens = torch.tensor([10 + 3 * n for n in words] * 8)  # one clap every three tokens
     features = estimator.inputs(_embed_words, texts)
     _fit(estimator, features, tokens, steps=300)
-    four, five, six = estimator.predict_tokens(estimator.inputs(_embed_words, [
-        "a person claps four times", "a person claps five times", "a person claps six times"])).tolist()
+    four, five, six = estimator.predict_tokens(
+        estimator.inputs(
+            _embed_words, ["a person claps four times", "a person claps five times", "a person claps six times"]
+        )
+    ).tolist()
     assert (four, six) == (22, 28)  # the inputs' words are all "claps several times": the counts tell them apart
     assert four <= five <= six  # an unseen count stays within its neighbours' lengths

@@ -8,13 +8,14 @@ import math
 import pytest
 import torch
 
+from backend.models.numerals import count_features
 from backend.models.t2m import (
     MaskedTokenTransformer,
     T2MConfig,
     attention_mask,
     choose_masked_positions,
-    count_rows,
     corrupt_codes,
+    count_rows,
     guided_logits,
     inpainting_mask,
     make_generators,
@@ -23,15 +24,23 @@ from backend.models.t2m import (
     top_k_filter,
     top_k_noisy_argmax,
 )
-from backend.models.numerals import count_features
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def tiny_config(**changes) -> T2MConfig:
-    values = dict(num_codes=16, max_tokens=12, condition_dim=8, num_queries=5, width=32, layers=2, heads=4,
-                  dropout=0.0, iterations=4, guidance=2.0)
+    values = dict(
+        num_codes=16,
+        max_tokens=12,
+        condition_dim=8,
+        num_queries=5,
+        width=32,
+        layers=2,
+        heads=4,
+        dropout=0.0,
+        iterations=4,
+        guidance=2.0,
+    )
     values.update(changes)
     return T2MConfig(**values)
 
@@ -59,7 +68,7 @@ def test_causal_attention_weights_and_padding(condition_mode):
         codes = probs[:, :, prefix:, prefix:]
         later = torch.ones(12, 12, dtype=torch.bool).triu(1)
         assert float(codes[:, :, later].abs().max()) == 0.0  # i gets nothing from j > i
-        assert float(probs[1, :, :, prefix + 7:].abs().max()) == 0.0  # padding columns get nothing
+        assert float(probs[1, :, :, prefix + 7 :].abs().max()) == 0.0  # padding columns get nothing
         assert float(probs[:, :, :prefix, prefix:].abs().max()) == 0.0  # prefix sees only the prefix
         assert float(codes[0, :, 11, :11].sum()) > 0  # earlier positions are seen
         assert torch.allclose(probs.sum(-1), torch.ones(()), atol=1e-5)
@@ -72,11 +81,12 @@ def test_bidirectional_attention_sees_later_real_tokens_but_not_padding():
     model = tiny_model()
     lengths = torch.tensor([9])
     with torch.no_grad():
-        out = model(torch.randint(0, 16, (1, 12)), lengths, condition_for(model, 1), attention="bidirectional",
-                    keep_probs=True)
+        out = model(
+            torch.randint(0, 16, (1, 12)), lengths, condition_for(model, 1), attention="bidirectional", keep_probs=True
+        )
     for probs in out.attention:
-        assert float(probs[0, :, 1, 1 + 5:1 + 9].sum()) > 0  # position 0 sees later real tokens
-        assert float(probs[0, :, :, 1 + 9:].abs().max()) == 0.0
+        assert float(probs[0, :, 1, 1 + 5 : 1 + 9].sum()) > 0  # position 0 sees later real tokens
+        assert float(probs[0, :, :, 1 + 9 :].abs().max()) == 0.0
 
 
 def test_causal_logits_do_not_depend_on_later_inputs_and_bidirectional_do():
@@ -247,7 +257,9 @@ def test_the_cached_prefix_gives_the_full_sequence_logits(attention, guidance, p
     tokens, lengths = torch.randint(0, 17, (3, 10)), torch.tensor([10, 6, 1])
     with torch.no_grad():
         full = model.guided(tokens, lengths, condition, guidance, attention)
-        cached = model.guided_after_prefix(tokens, lengths, model.prefix_cache(condition, guidance), guidance, attention)
+        cached = model.guided_after_prefix(
+            tokens, lengths, model.prefix_cache(condition, guidance), guidance, attention
+        )
     real = torch.arange(10)[None] < lengths[:, None]
     assert torch.allclose(cached[real], full[real], atol=1e-5)
     # only the wanted rows, in the order of logits[wanted], with the mask built once beforehand
@@ -255,8 +267,9 @@ def test_the_cached_prefix_gives_the_full_sequence_logits(attention, guidance, p
     wanted[0, 0] = True
     mask = model.mask_after_prefix(lengths, 10, guidance, attention)
     with torch.no_grad():
-        rows = model.guided_after_prefix(tokens, lengths, model.prefix_cache(condition, guidance), guidance, attention,
-                                         wanted, mask)
+        rows = model.guided_after_prefix(
+            tokens, lengths, model.prefix_cache(condition, guidance), guidance, attention, wanted, mask
+        )
     assert rows.shape == (int(wanted.sum()), model.config.num_codes)
     assert torch.allclose(rows, full[wanted], atol=1e-5)
 
@@ -270,8 +283,9 @@ def test_guidance_formula():
     conditional = model(tokens, lengths, cond, attention="bidirectional").logits
     unconditional = model(tokens, lengths, cond, torch.tensor([True, True]), attention="bidirectional").logits
     assert torch.allclose(model.guided(tokens, lengths, cond, 0.0, "bidirectional"), conditional)
-    assert torch.allclose(model.guided(tokens, lengths, cond, 3.0, "bidirectional"),
-                          4 * conditional - 3 * unconditional, atol=1e-5)
+    assert torch.allclose(
+        model.guided(tokens, lengths, cond, 3.0, "bidirectional"), 4 * conditional - 3 * unconditional, atol=1e-5
+    )
 
 
 def test_top_k_filter_keeps_k():
@@ -309,8 +323,10 @@ def test_generation_lengths_codes_determinism_and_batch_invariance(attention):
     again = model.generate(cond, lengths, make_generators(seeds), attention=attention)
     assert torch.equal(codes, again)
     for row in range(3):
-        alone = model.generate(cond[row:row + 1], lengths[row:row + 1], make_generators([seeds[row]]), attention=attention)
-        assert torch.equal(alone[0], codes[row, :lengths[row]])
+        alone = model.generate(
+            cond[row : row + 1], lengths[row : row + 1], make_generators([seeds[row]]), attention=attention
+        )
+        assert torch.equal(alone[0], codes[row, : lengths[row]])
     different = model.generate(cond, lengths, make_generators([1, 2, 3]), attention=attention)
     assert not torch.equal(different, codes)
 
@@ -320,11 +336,13 @@ def test_inpainting_keeps_the_given_tokens_exactly():
     cond = condition_for(model, 3)
     lengths = torch.tensor([12, 12, 10])
     given = torch.randint(0, 16, (3, 12))
-    keep = torch.stack([
-        inpainting_mask([(0, 16)], 12),  # prefix: frames 0..15 -> tokens 0..3
-        inpainting_mask([(32, 48)], 12),  # suffix
-        inpainting_mask([(0, 8), (32, 40)], 12),  # both ends given: in-between
-    ])
+    keep = torch.stack(
+        [
+            inpainting_mask([(0, 16)], 12),  # prefix: frames 0..15 -> tokens 0..3
+            inpainting_mask([(32, 48)], 12),  # suffix
+            inpainting_mask([(0, 8), (32, 40)], 12),  # both ends given: in-between
+        ]
+    )
     assert keep[0].tolist() == [True] * 4 + [False] * 8 and keep[1, 8:].all() and not keep[1, :8].any()
     codes = model.generate(cond, lengths, make_generators([0, 1, 2]), keep=keep, keep_codes=given)
     real = torch.arange(12)[None] < lengths[:, None]

@@ -167,7 +167,12 @@ def test_paper_sizes_give_the_expected_parameter_count():
     w, d, c = 512, 263, 512
     resnet = 3 * (conv_parameters(w, w, 3) + conv_parameters(w, w, 1))
     encoder = conv_parameters(d, w, 3) + 2 * (conv_parameters(w, w, 4) + resnet) + conv_parameters(w, c, 3)
-    decoder = conv_parameters(c, w, 3) + 2 * (resnet + conv_parameters(w, w, 3)) + conv_parameters(w, w, 3) + conv_parameters(w, d, 3)
+    decoder = (
+        conv_parameters(c, w, 3)
+        + 2 * (resnet + conv_parameters(w, w, 3))
+        + conv_parameters(w, w, 3)
+        + conv_parameters(w, d, 3)
+    )
     model = VQVAE(config)
     assert count_parameters(model) == encoder + decoder
     assert tuple(model.quantizer.codebook.shape) == (512, 512)

@@ -12,7 +12,12 @@ REPO = Path(__file__).resolve().parents[2]
 
 def backend_config(bundle, library_root, **overrides):
     """The configuration of a backend started from this checkout's interpreter."""
-    settings = dict(python=sys.executable, bundle=str(bundle), library_root=str(library_root),
-                    checkout=str(REPO), ready_timeout_s=120.0)
+    settings = dict(
+        python=sys.executable,
+        bundle=str(bundle),
+        library_root=str(library_root),
+        checkout=str(REPO),
+        ready_timeout_s=120.0,
+    )
     settings.update(overrides)
     return BackendConfig(**settings)

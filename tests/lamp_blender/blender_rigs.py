@@ -8,6 +8,7 @@ import numpy as np
 
 from lamp_blender import bone_maps, retarget, skeleton_data
 
+
 def _a_pose(heads: np.ndarray, degrees: float) -> np.ndarray:
     """Arms lowered by `degrees` about each shoulder (Blender Z-up heads)."""
     heads = heads.copy()

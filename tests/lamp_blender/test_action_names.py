@@ -26,8 +26,10 @@ def test_unique_names_take_the_seed_then_a_number():
         assert name == expected
         taken.add(name)
     assert motions.unique_action_name("a person walks", 4, several=True, taken=taken) == "a person walks #4"
-    assert motions.unique_action_name("a person walks", None, several=False, taken={"a person walks"}) == \
-        "a person walks (2)"
+    assert (
+        motions.unique_action_name("a person walks", None, several=False, taken={"a person walks"})
+        == "a person walks (2)"
+    )
 
 
 def _samples(count: int, frames: int = 6):
@@ -56,8 +58,14 @@ def test_generating_the_same_prompt_again_gives_new_names_without_blender_suffix
 def test_a_library_hit_is_named_from_its_caption(bpy):
     bpy.ops.lamp.create_armature()
     obj = bpy.context.active_object
-    _, actions = motions.apply_samples(bpy.context, obj, _samples(1)[:1], "000123", {"library_id": "000123"},
-                                       name="a man lifts a heavy box onto a shelf.")
+    _, actions = motions.apply_samples(
+        bpy.context,
+        obj,
+        _samples(1)[:1],
+        "000123",
+        {"library_id": "000123"},
+        name="a man lifts a heavy box onto a shelf.",
+    )
     assert actions[0].name == "a man lifts a heavy box onto a"
     assert actions[0]["lamp_library_id"] == "000123"
 
@@ -70,12 +78,15 @@ def test_sixteen_samples_are_one_short_report_line(bpy):
     bpy.ops.lamp.create_armature()
     prepared = LAMP_OT_generate.prepare(None, bpy.context)  # the operator's own request and apply step
     rng = np.random.default_rng(0)
-    samples = [{"seed": 3 + i, "joints": _samples(1, frames=8)[0][1] + rng.normal(0, 0.001, size=(8, 22, 3))}
-               for i in range(16)]
+    samples = [
+        {"seed": 3 + i, "joints": _samples(1, frames=8)[0][1] + rng.normal(0, 0.001, size=(8, 22, 3))}
+        for i in range(16)
+    ]
     message = prepared.apply(bpy.context, {"samples": samples, "guidance": 0.0, "iterations": 10, "fps": 20})
     assert "\n" not in message and len(message) < 140, message
-    assert message.startswith("generated 16 action(s) on 'LaMP_SMPL': 'a person waves #3' and 15 more "
-                              "(seeds 3 to 18)"), message
+    assert message.startswith(
+        "generated 16 action(s) on 'LaMP_SMPL': 'a person waves #3' and 15 more (seeds 3 to 18)"
+    ), message
     assert len([a for a in bpy.data.actions if a.get("lamp_prompt") == "a person waves"]) == 16
 
 

@@ -27,7 +27,10 @@ def _snapshot(bpy):
         sorted(bpy.data.armatures.keys()),
         scene.render.fps,
         scene.frame_end,
-        [o.animation_data.action.name if o.animation_data and o.animation_data.action else None for o in bpy.data.objects],
+        [
+            o.animation_data.action.name if o.animation_data and o.animation_data.action else None
+            for o in bpy.data.objects
+        ],
         {a.name: sorted(a.keys()) for a in bpy.data.actions},
     )
 
@@ -414,8 +417,9 @@ def test_add_a_bvh_folder_to_a_library_then_find_its_takes(bpy, backend_session,
     assert states[-1]["added"] == 0 and states[-1]["count"] == 2
 
 
-def test_a_bvh_of_an_unknown_skeleton_is_reported_naming_the_file_and_the_joints_it_lacks(bpy, backend_session,
-                                                                                         tmp_path):
+def test_a_bvh_of_an_unknown_skeleton_is_reported_naming_the_file_and_the_joints_it_lacks(
+    bpy, backend_session, tmp_path
+):
     folder = _bvh_folder(tmp_path / "odd")
     (folder / "take1.bvh").write_text((folder / "take1.bvh").read_text().replace("L_Elbow", "ElbowOfSorts"))
     bpy.context.scene.lamp.library = "odd_takes"
@@ -442,9 +446,12 @@ def test_cancelling_the_bvh_folder_job_cancels_the_backends_indexing(bpy, backen
     from lamp_blender.jobs import Job, JobState
 
     folder = _bvh_folder(tmp_path / "many", frames=tuple([196] * 24))
-    job = Job(lambda job: backend_session.call(
-        lambda client: client.index_bvh_folder("cancelled_takes", str(folder), cancelled=lambda: job.cancelled)),
-        "Indexing").start()
+    job = Job(
+        lambda job: backend_session.call(
+            lambda client: client.index_bvh_folder("cancelled_takes", str(folder), cancelled=lambda: job.cancelled)
+        ),
+        "Indexing",
+    ).start()
     job.cancel()
     job.wait(120)
     assert job.poll() is JobState.CANCELLED and not job.worker_alive
@@ -492,7 +499,10 @@ def test_continue_and_inbetween_send_keep_ranges_the_service_documents_and_accep
     for plan in plans:
         length = len(plan.context)
         for start, end in plan.keep:
-            assert 0 <= start < end <= length - 1 and end <= keep_schema["items"]["items"]["maximum"], (plan.keep, length)
+            assert 0 <= start < end <= length - 1 and end <= keep_schema["items"]["items"]["maximum"], (
+                plan.keep,
+                length,
+            )
         answer = backend_session.client.inpaint("a person walks", plan.context, plan.keep, frames=plan.frames)
         assert np.asarray(answer["samples"][0]["joints"]).shape == (plan.frames, 22, 3)
     with pytest.raises(Exception, match="T - 1"):  # the end the old description promised is refused, saying why

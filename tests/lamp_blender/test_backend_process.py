@@ -60,8 +60,11 @@ def test_started_backend_is_healthy_and_generates(lamp_backend):
     again = client.generate("a person walks forward", seconds=2.0, seed=3, samples=2)
     assert np.array_equal(np.asarray(again["samples"][0]["joints"]), joints)  # the same request, the same motion
     # The client asks for base64 float32; the default list format (rounded to 0.01 mm) says the same motion.
-    listed = client.request("POST", "/generate", {"text": "a person walks forward", "seconds": 2.0, "seed": 3,
-                                                  "samples": 2, "joints_format": "list"})
+    listed = client.request(
+        "POST",
+        "/generate",
+        {"text": "a person walks forward", "seconds": 2.0, "seed": 3, "samples": 2, "joints_format": "list"},
+    )
     for decoded, as_list in zip(answer["samples"], listed["samples"]):
         assert isinstance(decoded["joints"], np.ndarray) and decoded["joints"].dtype == np.float32
         assert np.allclose(decoded["joints"], np.asarray(as_list["joints"]), rtol=0, atol=5.01e-6)
@@ -82,8 +85,15 @@ def test_the_precision_preference_reaches_the_server_command():
     from lamp_blender.session import config_from_preferences
 
     repo = Path(__file__).resolve().parents[2]
-    preferences = SimpleNamespace(backend_python=sys.executable, checkout=str(repo), bundle="", library_root="",
-                                  port=0, device="auto", precision="bf16")
+    preferences = SimpleNamespace(
+        backend_python=sys.executable,
+        checkout=str(repo),
+        bundle="",
+        library_root="",
+        port=0,
+        device="auto",
+        precision="bf16",
+    )
     config = config_from_preferences(preferences)
     assert config.precision == "bf16"
     argv, _, _ = BackendProcess(config).command()
@@ -184,7 +194,8 @@ def test_backend_stops_with_its_parent(tiny_backend_files, tmp_path):
     """A Blender that dies (here: a Python process killed with SIGKILL) takes the backend with it."""
     config = backend_config(*tiny_backend_files)
     script = tmp_path / "parent.py"
-    script.write_text(textwrap.dedent(f"""
+    script.write_text(
+        textwrap.dedent(f"""
         import sys, time
         sys.path.insert(0, {config.checkout!r})
         from lamp_blender.backend_process import BackendConfig, BackendProcess
@@ -193,7 +204,8 @@ def test_backend_stops_with_its_parent(tiny_backend_files, tmp_path):
         process.start()
         print(process.pid, flush=True)
         time.sleep(600)
-    """))
+    """)
+    )
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
     try:
         backend_pid = int(parent.stdout.readline())
@@ -261,13 +273,18 @@ def test_stop_cuts_a_start_short_instead_of_waiting_for_it(tmp_path):
 def test_output_that_is_not_utf8_does_not_hang_the_start(tmp_path):
     """Undecodable bytes (a progress bar under another locale) must not kill the pipe readers: the
     start then sees the exit and its last line instead of filling the pipe and timing out."""
-    process = BackendProcess(_fake_checkout(tmp_path, """
+    process = BackendProcess(
+        _fake_checkout(
+            tmp_path,
+            """
         import sys
         for _ in range(2000):  # ~1 MB: far more than a pipe holds
             sys.stderr.buffer.write(b"loading \\xff\\xfe \\xe2\\x96\\x88" + b"." * 500 + b"\\n")
         sys.stderr.buffer.write(b"gave up\\n")
         sys.exit(3)
-    """))
+    """,
+        )
+    )
     with pytest.raises(BackendError, match="exit code 3.*gave up"):
         process.start()
 

@@ -28,10 +28,30 @@ def test_missing_folders_are_made_and_no_temporary_name_is_printed(bpy, tiny_bac
     pytest.importorskip("torch", reason="the backend needs torch")
     bundle, _ = tiny_backend_files
     out = tmp_path / "a" / "b" / "walk.blend"
-    completed = _run([sys.executable, "-m", "lamp_blender.batch", "--prompt", "a person walks", "--seconds", "1",
-                      "--samples", "16", "--bundle", str(bundle), "--out", str(out),
-                      "--bvh", str(tmp_path / "bvh" / "c" / "d") + "/", "--fbx", str(tmp_path / "fbx" / "one"),
-                      "--summary", str(tmp_path / "s" / "t" / "summary.json")], REPO)
+    completed = _run(
+        [
+            sys.executable,
+            "-m",
+            "lamp_blender.batch",
+            "--prompt",
+            "a person walks",
+            "--seconds",
+            "1",
+            "--samples",
+            "16",
+            "--bundle",
+            str(bundle),
+            "--out",
+            str(out),
+            "--bvh",
+            str(tmp_path / "bvh" / "c" / "d") + "/",
+            "--fbx",
+            str(tmp_path / "fbx" / "one"),
+            "--summary",
+            str(tmp_path / "s" / "t" / "summary.json"),
+        ],
+        REPO,
+    )
     assert completed.returncode == 0, completed.stdout[-2000:] + completed.stderr[-2000:]
     assert out.is_file() and (tmp_path / "s" / "t" / "summary.json").is_file()
     assert len(list((tmp_path / "bvh" / "c" / "d").glob("*.bvh"))) == 16
@@ -43,7 +63,7 @@ def test_missing_folders_are_made_and_no_temporary_name_is_printed(bpy, tiny_bac
     assert "BVH Exported: " + str(tmp_path / "bvh" / "c" / "d") in completed.stdout  # Blender's line, renamed
     assert f'Saved copy as "{out.name}"' in completed.stdout
     # sixteen samples: one short line for the batch, not sixteen names
-    line = next(l for l in completed.stdout.splitlines() if "more (seeds 0 to 15)" in l)
+    line = next(text for text in completed.stdout.splitlines() if "more (seeds 0 to 15)" in text)
     assert line == "lamp batch: [1/1] 'a person walks #0' and 15 more (seeds 0 to 15): 20 frames", line
 
 
@@ -51,10 +71,29 @@ def test_missing_folders_are_made_and_no_temporary_name_is_printed(bpy, tiny_bac
 def test_blender_3_4s_exporter_lines_name_the_final_files(bpy, tiny_backend_files, tmp_path):
     pytest.importorskip("torch", reason="the backend needs torch")
     bundle, _ = tiny_backend_files
-    completed = _run(["blender", "-b", "--factory-startup", "--python-exit-code", "1", "--python",
-                      str(REPO / "lamp_blender" / "batch.py"), "--", "--prompt", "a person jumps", "--seconds", "1",
-                      "--bundle", str(bundle), "--out", str(tmp_path / "x" / "jump.blend"),
-                      "--bvh", str(tmp_path / "y" / "z" / "jump.bvh")], tmp_path)
+    completed = _run(
+        [
+            "blender",
+            "-b",
+            "--factory-startup",
+            "--python-exit-code",
+            "1",
+            "--python",
+            str(REPO / "lamp_blender" / "batch.py"),
+            "--",
+            "--prompt",
+            "a person jumps",
+            "--seconds",
+            "1",
+            "--bundle",
+            str(bundle),
+            "--out",
+            str(tmp_path / "x" / "jump.blend"),
+            "--bvh",
+            str(tmp_path / "y" / "z" / "jump.bvh"),
+        ],
+        tmp_path,
+    )
     assert completed.returncode == 0, completed.stdout[-3000:] + completed.stderr[-2000:]
     assert (tmp_path / "x" / "jump.blend").is_file() and (tmp_path / "y" / "z" / "jump.bvh").is_file()
     assert not TEMPORARY.search(completed.stdout + completed.stderr), completed.stdout[-2000:]
@@ -64,12 +103,21 @@ def test_blender_3_4s_exporter_lines_name_the_final_files(bpy, tiny_backend_file
 def test_a_file_in_the_way_of_a_folder_is_a_usage_error(tmp_path):
     blocker = tmp_path / "taken"
     blocker.write_text("not a folder")
-    args = batch.build_parser().parse_args(["--prompt", "walk", "--out", str(tmp_path / "x.blend"),
-                                            "--bvh", str(blocker / "sub" / "dir")])
+    args = batch.build_parser().parse_args(
+        ["--prompt", "walk", "--out", str(tmp_path / "x.blend"), "--bvh", str(blocker / "sub" / "dir")]
+    )
     with pytest.raises(batch.UsageError, match=r"--bvh .*taken is a file, not a folder"):
         batch.check_arguments(args)
-    args = batch.build_parser().parse_args(["--prompt", "walk", "--out", str(tmp_path / "new" / "deep" / "x.blend"),
-                                            "--bvh", str(tmp_path / "a" / "b" / "c")])
+    args = batch.build_parser().parse_args(
+        [
+            "--prompt",
+            "walk",
+            "--out",
+            str(tmp_path / "new" / "deep" / "x.blend"),
+            "--bvh",
+            str(tmp_path / "a" / "b" / "c"),
+        ]
+    )
     batch.check_arguments(args)  # missing folders: fine, made when written
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]  # checking makes nothing
 
@@ -87,14 +135,17 @@ def test_a_folder_that_cannot_be_written_is_a_usage_error(tmp_path):
         locked.chmod(0o700)
 
 
-NO_NUMPY = ("import sys; sys.modules['numpy'] = None\n"  # import numpy now fails as if it were not installed
-            "from lamp_blender import batch\n"
-            "sys.exit(batch.main(sys.argv[1:]))\n")
+NO_NUMPY = (
+    "import sys; sys.modules['numpy'] = None\n"  # import numpy now fails as if it were not installed
+    "from lamp_blender import batch\n"
+    "sys.exit(batch.main(sys.argv[1:]))\n"
+)
 
 
 def test_without_numpy_the_batch_names_the_package_before_starting_anything(tmp_path):
-    completed = _run([sys.executable, "-c", NO_NUMPY, "--prompt", "a person walks", "--out", str(tmp_path / "x.blend")],
-                     REPO)
+    completed = _run(
+        [sys.executable, "-c", NO_NUMPY, "--prompt", "a person walks", "--out", str(tmp_path / "x.blend")], REPO
+    )
     assert completed.returncode == 1, completed.stdout + completed.stderr
     lines = completed.stderr.strip().splitlines()
     assert len(lines) == 1 and "python3-numpy" in lines[0] and "apt-get install python3-numpy" in lines[0], lines
@@ -104,10 +155,25 @@ def test_without_numpy_the_batch_names_the_package_before_starting_anything(tmp_
 
 @pytest.mark.skipif(shutil.which("blender") is None, reason="no blender binary (apt-get install blender python3-numpy)")
 def test_debian_blender_without_numpy_names_the_package(tmp_path):
-    completed = _run(["blender", "-b", "--factory-startup", "--python-exit-code", "1",
-                      "--python-expr", "import sys; sys.modules['numpy'] = None",
-                      "--python", str(REPO / "lamp_blender" / "batch.py"), "--", "--prompt", "a person walks",
-                      "--out", str(tmp_path / "x.blend")], tmp_path)
+    completed = _run(
+        [
+            "blender",
+            "-b",
+            "--factory-startup",
+            "--python-exit-code",
+            "1",
+            "--python-expr",
+            "import sys; sys.modules['numpy'] = None",
+            "--python",
+            str(REPO / "lamp_blender" / "batch.py"),
+            "--",
+            "--prompt",
+            "a person walks",
+            "--out",
+            str(tmp_path / "x.blend"),
+        ],
+        tmp_path,
+    )
     assert completed.returncode == 1, completed.stdout[-2000:] + completed.stderr[-2000:]
     assert "error: numpy is missing" in completed.stderr and "python3-numpy" in completed.stderr, completed.stderr
     assert not (tmp_path / "x.blend").exists()

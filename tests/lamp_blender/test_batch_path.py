@@ -18,8 +18,14 @@ ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "LAMP_BACKEND_PYTHON": sys.ex
 
 
 def _run(arguments: list[str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "lamp_blender.batch", *arguments], cwd=REPO, env=ENV,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "lamp_blender.batch", *arguments],
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_a_path_file_becomes_one_action_along_it(bpy, tiny_backend_files, tmp_path):
@@ -34,8 +40,24 @@ def test_a_path_file_becomes_one_action_along_it(bpy, tiny_backend_files, tmp_pa
     path = tmp_path / "s.txt"
     path.write_text("# x y (Z up)\n" + "\n".join(f"{x:.5f} {y:.5f}" for x, y in world) + "\n", encoding="utf-8")
     out = tmp_path / "walk.blend"
-    completed = _run(["--prompt", "a person walks", "--path", str(path), "--seed", "6", "--bundle", str(bundle),
-                      "--out", str(out), "--joints", str(tmp_path / "walk.npy"), "--summary", str(tmp_path / "w.json")])
+    completed = _run(
+        [
+            "--prompt",
+            "a person walks",
+            "--path",
+            str(path),
+            "--seed",
+            "6",
+            "--bundle",
+            str(bundle),
+            "--out",
+            str(out),
+            "--joints",
+            str(tmp_path / "walk.npy"),
+            "--summary",
+            str(tmp_path / "w.json"),
+        ]
+    )
     assert completed.returncode == 0, completed.stdout[-2000:] + completed.stderr[-2000:]
     assert "[path] 'a person walks' along " in completed.stdout and "step(s) made" in completed.stdout
     sent = path_motion.checked_path(path_motion.read_path_text(path.read_text()), (0.0, 0.0, 0.0))
@@ -69,11 +91,26 @@ def test_seconds_longer_than_the_estimate_hold_a_count(bpy, tiny_backend_files, 
     bundle, _ = tiny_backend_files
     estimate = Engine(bundle, device="cpu", batching=False).estimate_frames(["a person jumps twice"])[0]
     out = tmp_path / "jumps.blend"
-    completed = _run(["--prompt", "a person jumps twice", "--prompt", "a person walks", "--seconds", "9",
-                      "--bundle", str(bundle), "--out", str(out), "--summary", str(tmp_path / "j.json")])
+    completed = _run(
+        [
+            "--prompt",
+            "a person jumps twice",
+            "--prompt",
+            "a person walks",
+            "--seconds",
+            "9",
+            "--bundle",
+            str(bundle),
+            "--out",
+            str(out),
+            "--summary",
+            str(tmp_path / "j.json"),
+        ]
+    )
     assert completed.returncode == 0, completed.stdout[-2000:] + completed.stderr[-2000:]
-    assert f"[1/2] count held: count: {estimate / 20:g} s as estimated, then 'a person stands still'" in \
-        completed.stdout
+    assert (
+        f"[1/2] count held: count: {estimate / 20:g} s as estimated, then 'a person stands still'" in completed.stdout
+    )
     assert "[2/2] count held" not in completed.stdout
     summary = json.loads((tmp_path / "j.json").read_text())
     jumps, walks = summary["actions"]
@@ -89,13 +126,16 @@ def test_seconds_longer_than_the_estimate_hold_a_count(bpy, tiny_backend_files, 
         bpy.ops.wm.read_homefile(use_empty=True)
 
 
-@pytest.mark.parametrize("arguments,words", [
-    (["--prompt", "a person walks", "--seconds", "4"], "--seconds does not go with --path"),
-    (["--prompt", "a person walks", "--samples", "2"], "--samples does not go with --path"),
-    (["--prompt", "a person walks", "--caption"], "--caption does not go with --path"),
-    (["--prompt", "a person walks", "--prompt", "a person jogs"], "--path needs exactly one --prompt"),
-    ([], "--path needs exactly one --prompt"),
-])
+@pytest.mark.parametrize(
+    "arguments,words",
+    [
+        (["--prompt", "a person walks", "--seconds", "4"], "--seconds does not go with --path"),
+        (["--prompt", "a person walks", "--samples", "2"], "--samples does not go with --path"),
+        (["--prompt", "a person walks", "--caption"], "--caption does not go with --path"),
+        (["--prompt", "a person walks", "--prompt", "a person jogs"], "--path needs exactly one --prompt"),
+        ([], "--path needs exactly one --prompt"),
+    ],
+)
 def test_arguments_that_do_not_go_with_a_path_are_refused(bpy, tmp_path, arguments, words):
     path = tmp_path / "p.txt"
     path.write_text("0 0\n0 3\n")
@@ -104,12 +144,18 @@ def test_arguments_that_do_not_go_with_a_path_are_refused(bpy, tmp_path, argumen
     assert not (tmp_path / "x.blend").exists()
 
 
-@pytest.mark.parametrize("content,words", [("0 0\n0 0 0\n", "line 2: 3 numbers, but line 1 has 2"),
-                                           ("0 0\n", "1 point(s); a path needs at least 2"),
-                                           ("0 0\n0 1200\n", "1200.0 m long on the ground")])
+@pytest.mark.parametrize(
+    "content,words",
+    [
+        ("0 0\n0 0 0\n", "line 2: 3 numbers, but line 1 has 2"),
+        ("0 0\n", "1 point(s); a path needs at least 2"),
+        ("0 0\n0 1200\n", "1200.0 m long on the ground"),
+    ],
+)
 def test_bad_path_files_are_named(bpy, tmp_path, content, words):
     path = tmp_path / "p.txt"
     path.write_text(content)
     completed = _run(["--prompt", "a person walks", "--path", str(path), "--out", str(tmp_path / "x.blend")])
-    assert completed.returncode == 2 and f"--path {path}: " in completed.stderr and words in completed.stderr, \
+    assert completed.returncode == 2 and f"--path {path}: " in completed.stderr and words in completed.stderr, (
         completed.stderr
+    )

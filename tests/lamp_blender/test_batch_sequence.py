@@ -19,8 +19,14 @@ SHOT = "# a shot\n2\ta person walks forward\n1.55\ta person waves\n\n3.5\ta pers
 
 
 def _run(arguments: list[str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "lamp_blender.batch", *arguments], cwd=REPO, env=ENV,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "lamp_blender.batch", *arguments],
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def _bvh_frames(path: Path) -> int:
@@ -36,9 +42,24 @@ def test_a_sequence_file_becomes_one_action_with_its_segments(bpy, tiny_backend_
     shot = tmp_path / "shot.txt"
     shot.write_text(SHOT, encoding="utf-8")
     out = tmp_path / "shot.blend"
-    completed = _run(["--sequence", str(shot), "--seed", "4", "--bundle", str(bundle), "--out", str(out),
-                      "--bvh", str(tmp_path / "shot.bvh"), "--joints", str(tmp_path / "shot.npy"),
-                      "--summary", str(tmp_path / "shot.json")])
+    completed = _run(
+        [
+            "--sequence",
+            str(shot),
+            "--seed",
+            "4",
+            "--bundle",
+            str(bundle),
+            "--out",
+            str(out),
+            "--bvh",
+            str(tmp_path / "shot.bvh"),
+            "--joints",
+            str(tmp_path / "shot.npy"),
+            "--summary",
+            str(tmp_path / "shot.json"),
+        ]
+    )
     assert completed.returncode == 0, completed.stdout[-2000:] + completed.stderr[-2000:]
     assert "[sequence] generating 3 segment(s), 7.05 s" in completed.stdout
     assert "[sequence] 3 of 3 segment(s) made" in completed.stdout
@@ -59,9 +80,11 @@ def test_a_sequence_file_becomes_one_action_with_its_segments(bpy, tiny_backend_
         bpy.ops.wm.read_homefile(use_empty=True)
     assert _bvh_frames(tmp_path / "shot.bvh") == 141
     joints = np.load(tmp_path / "shot.npy")
-    expected = generate_sequence(Engine(bundle, device="cpu", batching=False),
-                                 [("a person walks forward", 2.0), ("a person waves", 1.55),
-                                  ("a person sits down", 3.5)], seed=4)
+    expected = generate_sequence(
+        Engine(bundle, device="cpu", batching=False),
+        [("a person walks forward", 2.0), ("a person waves", 1.55), ("a person sits down", 3.5)],
+        seed=4,
+    )
     np.testing.assert_allclose(joints, expected.joints, atol=1e-5)  # the backend's sequence, as it made it
     summary = json.loads((tmp_path / "shot.json").read_text())
     assert summary["frames"] == 141 and summary["seed"] == 4
@@ -69,20 +92,24 @@ def test_a_sequence_file_becomes_one_action_with_its_segments(bpy, tiny_backend_
     assert summary["segments"] == [
         {"prompt": "a person walks forward", "seconds": 2.0, "start_frame": 1, "frames": 40},
         {"prompt": "a person waves", "seconds": 1.55, "start_frame": 41, "frames": 31},
-        {"prompt": "a person sits down", "seconds": 3.5, "start_frame": 72, "frames": 70}]
+        {"prompt": "a person sits down", "seconds": 3.5, "start_frame": 72, "frames": 70},
+    ]
     assert sorted(summary["files"]) == ["blend", "bvh", "joints"]
 
 
-@pytest.mark.parametrize("extra,lines,message", [
-    (["--prompt", "a person walks"], SHOT, "--prompt does not go with --sequence"),
-    (["--seconds", "4"], SHOT, "--seconds does not go with --sequence"),
-    (["--samples", "2"], SHOT, "--samples does not go with --sequence"),
-    (["--caption"], SHOT, "--caption does not go with --sequence"),
-    ([], "2\ta person walks\n0.2\ta person waves\n", "line 2: 0.20 s is shorter than the 0.4 s"),
-    ([], "2 a person walks\n", "line 1: expected seconds, a tab and the prompt"),
-    ([], "9.8\twalks\n" * 31, "the segments last 303.8 s: a sequence lasts at most 300 s"),
-    ([], "# nothing\n", "a sequence needs at least one segment"),
-])
+@pytest.mark.parametrize(
+    "extra,lines,message",
+    [
+        (["--prompt", "a person walks"], SHOT, "--prompt does not go with --sequence"),
+        (["--seconds", "4"], SHOT, "--seconds does not go with --sequence"),
+        (["--samples", "2"], SHOT, "--samples does not go with --sequence"),
+        (["--caption"], SHOT, "--caption does not go with --sequence"),
+        ([], "2\ta person walks\n0.2\ta person waves\n", "line 2: 0.20 s is shorter than the 0.4 s"),
+        ([], "2 a person walks\n", "line 1: expected seconds, a tab and the prompt"),
+        ([], "9.8\twalks\n" * 31, "the segments last 303.8 s: a sequence lasts at most 300 s"),
+        ([], "# nothing\n", "a sequence needs at least one segment"),
+    ],
+)
 def test_what_does_not_go_with_a_sequence_exits_2_with_one_line(tmp_path, extra, lines, message):
     shot = tmp_path / "shot.txt"
     shot.write_text(lines, encoding="utf-8")
@@ -94,5 +121,6 @@ def test_what_does_not_go_with_a_sequence_exits_2_with_one_line(tmp_path, extra,
 
 def test_a_missing_sequence_file_is_named(tmp_path):
     completed = _run(["--sequence", str(tmp_path / "gone.txt"), "--out", str(tmp_path / "x.blend")])
-    assert completed.returncode == 2 and "--sequence " in completed.stderr and "gone.txt: No such file" in \
-        completed.stderr, completed.stderr
+    assert (
+        completed.returncode == 2 and "--sequence " in completed.stderr and "gone.txt: No such file" in completed.stderr
+    ), completed.stderr

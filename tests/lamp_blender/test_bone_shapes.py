@@ -52,4 +52,4 @@ def test_the_rigs_own_rest_rotations_put_the_lines_on_the_children():
         vertices, _ = stick_shape(heads, skeleton_data.PARENTS, joint, rotation)
         drawn = vertices @ rotation.T + heads[joint]  # Bone.matrix_local applied to the shape
         if children[joint]:
-            np.testing.assert_allclose(drawn[1:1 + len(children[joint])], heads[children[joint]], atol=1e-12)
+            np.testing.assert_allclose(drawn[1 : 1 + len(children[joint])], heads[children[joint]], atol=1e-12)

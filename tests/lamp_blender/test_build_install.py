@@ -78,20 +78,27 @@ def _run_blender_script(script: str, args, user_dir: Path, tmp_path: Path) -> di
     script_path = tmp_path / "script.py"
     script_path.write_text(script)
     completed = subprocess.run(
-        [sys.executable, str(script_path), *map(str, args)], capture_output=True, text=True, env=env,
-        cwd=str(tmp_path), timeout=300,
+        [sys.executable, str(script_path), *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=str(tmp_path),
+        timeout=300,
     )
     lines = [line for line in completed.stdout.splitlines() if line.startswith("RESULT ")]
     assert completed.returncode == 0 and lines, completed.stdout[-2000:] + completed.stderr[-2000:]
-    return json.loads(lines[-1][len("RESULT "):])
+    return json.loads(lines[-1][len("RESULT ") :])
 
 
 @pytest.fixture(scope="module")
 def built_zip(tmp_path_factory):
     out = tmp_path_factory.mktemp("dist")
     completed = subprocess.run(
-        [sys.executable, "-m", "lamp_blender.build", "--out", str(out)], capture_output=True, text=True,
-        cwd=str(REPO), timeout=300,
+        [sys.executable, "-m", "lamp_blender.build", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=str(REPO),
+        timeout=300,
     )
     assert completed.returncode == 0, completed.stderr
     zip_path = Path(completed.stdout.strip().splitlines()[-1])

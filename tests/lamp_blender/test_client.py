@@ -9,7 +9,6 @@ import struct
 import numpy as np
 import pytest
 from hypothesis import given, settings
-from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from lamp_blender import client
@@ -61,8 +60,7 @@ def test_special_values_survive_both_decoders(monkeypatch):
 
 
 @settings(max_examples=60, deadline=None)
-@given(hnp.arrays(np.float32, hnp.array_shapes(min_dims=2, max_dims=2, min_side=1, max_side=9)
-                  .map(lambda s: (*s, 3))))
+@given(hnp.arrays(np.float32, hnp.array_shapes(min_dims=2, max_dims=2, min_side=1, max_side=9).map(lambda s: (*s, 3))))
 def test_decoders_agree_on_any_float32_joints(joints):
     data, shape = _encode(joints)
     with_numpy = client.decode_joints(data, shape)
@@ -70,15 +68,18 @@ def test_decoders_agree_on_any_float32_joints(joints):
     assert _bits(with_numpy) == _bits(with_stdlib) == np.ascontiguousarray(joints, dtype="<f4").tobytes()
 
 
-@pytest.mark.parametrize("data, shape, message", [
-    ("AAAA", [1, 1, 3], "3 bytes of joints for shape [1, 1, 3]"),
-    ("not base64!", [1, 1, 3], "not base64"),
-    (base64.b64encode(bytes(12)).decode(), [1, 1], "three positive integers"),
-    (base64.b64encode(bytes(12)).decode(), [1, 1.0, 3], "three positive integers"),
-    (base64.b64encode(bytes(12)).decode(), [0, 1, 3], "three positive integers"),
-    (base64.b64encode(bytes(12)).decode(), None, "three positive integers"),
-    (base64.b64encode(bytes(12)).decode(), [1, 3, 1], "3-D points"),
-])
+@pytest.mark.parametrize(
+    "data, shape, message",
+    [
+        ("AAAA", [1, 1, 3], "3 bytes of joints for shape [1, 1, 3]"),
+        ("not base64!", [1, 1, 3], "not base64"),
+        (base64.b64encode(bytes(12)).decode(), [1, 1], "three positive integers"),
+        (base64.b64encode(bytes(12)).decode(), [1, 1.0, 3], "three positive integers"),
+        (base64.b64encode(bytes(12)).decode(), [0, 1, 3], "three positive integers"),
+        (base64.b64encode(bytes(12)).decode(), None, "three positive integers"),
+        (base64.b64encode(bytes(12)).decode(), [1, 3, 1], "3-D points"),
+    ],
+)
 def test_malformed_joints_raise_value_errors(data, shape, message):
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
         client.decode_joints(data, shape)
@@ -86,8 +87,12 @@ def test_malformed_joints_raise_value_errors(data, shape, message):
 
 def test_answers_are_decoded_in_place_and_bad_samples_named():
     good, shape = _encode(np.ones((4, 22, 3), dtype=np.float32))
-    answer = {"fps": 20.0, "frames": 4, "joints_format": "base64",
-              "samples": [{"seed": 7, "joints": good, "shape": shape}]}
+    answer = {
+        "fps": 20.0,
+        "frames": 4,
+        "joints_format": "base64",
+        "samples": [{"seed": 7, "joints": good, "shape": shape}],
+    }
     decoded = client.decode_generation("/generate", answer)
     assert set(decoded) == {"fps", "frames", "samples"} and set(decoded["samples"][0]) == {"seed", "joints"}
     assert np.array_equal(decoded["samples"][0]["joints"], np.ones((4, 22, 3)))
@@ -116,7 +121,11 @@ def test_generate_and_inpaint_always_say_whether_to_lock_the_feet(monkeypatch):
     backend.inpaint("a person walks", [[[0.0, 0.0, 0.0]] * 22] * 8, [(0, 4)])
     backend.inpaint("a person walks", [[[0.0, 0.0, 0.0]] * 22] * 8, [(0, 4)], foot_lock=False)
     assert [(path, body["foot_lock"]) for path, body in sent] == [
-        ("/generate", True), ("/generate", False), ("/inpaint", True), ("/inpaint", False)]
+        ("/generate", True),
+        ("/generate", False),
+        ("/inpaint", True),
+        ("/inpaint", False),
+    ]
 
 
 def test_library_adds_go_in_batches_the_backend_takes_and_a_lost_answer_is_sent_again(monkeypatch):
@@ -138,9 +147,13 @@ def test_library_adds_go_in_batches_the_backend_takes_and_a_lost_answer_is_sent_
 
 
 def test_indexing_a_bvh_folder_polls_reports_and_cancels(monkeypatch):
-    states = iter([{"status": "running", "stage": "reading", "done": 0, "total": 3},
-                   {"status": "running", "stage": "captioning", "done": 1, "total": 3},
-                   {"status": "done", "stage": "done", "done": 3, "total": 3, "count": 3, "added": 3}])
+    states = iter(
+        [
+            {"status": "running", "stage": "reading", "done": 0, "total": 3},
+            {"status": "running", "stage": "captioning", "done": 1, "total": 3},
+            {"status": "done", "stage": "done", "done": 3, "total": 3, "count": 3, "added": 3},
+        ]
+    )
     calls = []
 
     def request(self, method, path, body=None, timeout=None):

@@ -46,8 +46,9 @@ class _Probe(backend_operators._BackendOperator):
     def __init__(self, job: Job, applied: list):
         self.reports = []
         self._job, self._timer = job, "timer"
-        self._prepared = backend_operators.Prepared("Generating", lambda client: None,
-                                                    lambda context, result: applied.append(result) or "applied")
+        self._prepared = backend_operators.Prepared(
+            "Generating", lambda client: None, lambda context, result: applied.append(result) or "applied"
+        )
         SESSION.job = job
 
     def report(self, kind, message):

@@ -22,10 +22,21 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def _run_main_job(arguments: list[str], bundle: Path, out: Path, cwd: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "LAMP_BACKEND_PYTHON": sys.executable,
-           "LAMP_BUNDLE": str(bundle), "LAMP_OUT": str(out)}
-    return subprocess.run([sys.executable, "-m", "lamp_blender.main_job", *arguments], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=300)
+    env = {
+        **os.environ,
+        "OMP_WAIT_POLICY": "PASSIVE",
+        "LAMP_BACKEND_PYTHON": sys.executable,
+        "LAMP_BUNDLE": str(bundle),
+        "LAMP_OUT": str(out),
+    }
+    return subprocess.run(
+        [sys.executable, "-m", "lamp_blender.main_job", *arguments],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def _bvh_frames(path: Path) -> int:
@@ -48,8 +59,16 @@ def test_the_default_prompt_gives_an_animated_blend_a_bvh_a_preview_and_a_summar
     completed = _run_main_job([], bundle, out, cwd=tmp_path)
     assert completed.returncode == 0, completed.stdout[-3000:] + completed.stderr[-2000:]
     name = slug(DEFAULT_PROMPT)
-    files = {kind: out / f"{name}{suffix}" for kind, suffix in
-             (("blend", ".blend"), ("bvh", ".bvh"), ("joints", ".npy"), ("preview", ".png"), ("summary", ".json"))}
+    files = {
+        kind: out / f"{name}{suffix}"
+        for kind, suffix in (
+            ("blend", ".blend"),
+            ("bvh", ".bvh"),
+            ("joints", ".npy"),
+            ("preview", ".png"),
+            ("summary", ".json"),
+        )
+    }
     for path in files.values():  # every file is printed where it went
         assert path.is_file() and str(path) in completed.stdout, path
     assert f"caption: {NO_CAPTION_LINE}" in completed.stdout
@@ -60,7 +79,12 @@ def test_the_default_prompt_gives_an_animated_blend_a_bvh_a_preview_and_a_summar
     frames = len(joints)
     summary = json.loads(files["summary"].read_text())
     assert {k: summary[k] for k in ("prompt", "seed", "frames", "fps", "caption")} == {
-        "prompt": DEFAULT_PROMPT, "seed": 0, "frames": frames, "fps": 20.0, "caption": None}
+        "prompt": DEFAULT_PROMPT,
+        "seed": 0,
+        "frames": frames,
+        "fps": 20.0,
+        "caption": None,
+    }
     assert summary["files"] == {kind: str(path) for kind, path in files.items()}
     assert [a["prompt"] for a in summary["actions"]] == [DEFAULT_PROMPT]
     assert _bvh_frames(files["bvh"]) == frames
@@ -103,7 +127,13 @@ def test_a_given_prompt_and_seed_name_the_files_and_a_missing_bundle_exits_2(tin
 
 @pytest.mark.skipif(not (REPO / ".venv" / ".lamp-installed").is_file(), reason="no set-up .venv in this checkout")
 def test_the_lamp_script_reaches_the_main_job(tmp_path):
-    completed = subprocess.run([str(REPO / "lamp"), "--help"], cwd=tmp_path, capture_output=True, text=True,
-                               timeout=300, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+    completed = subprocess.run(
+        [str(REPO / "lamp"), "--help"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"},
+    )
     assert completed.returncode == 0, completed.stderr[-2000:]
     assert completed.stdout.startswith("usage: ./lamp") and "--seed" in completed.stdout

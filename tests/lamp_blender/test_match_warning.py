@@ -1,4 +1,4 @@
-""""The model may not know this motion" and "no close match" in Blender: every generated action
+""" "The model may not know this motion" and "no close match" in Blender: every generated action
 keeps LaMP's match to its prompt ("lamp_match") and the bundle's calibrated threshold it was made
 under; the panel warns below it, a text search below the search threshold says so, and the batch
 summary warns too. Against a real backend on a tiny random bundle calibrated by hand: a match
@@ -60,8 +60,14 @@ def calibrated(tiny_backend_files, tmp_path_factory):
     best = {text: library.search_text(engine, text, k=1)[0].score for text in TEXTS}
     far, close = sorted(TEXTS, key=best.get)
     assert best[close] > best[far]
-    write_calibration(bundle, {"bundle_hash": engine.bundle.hash, "match": {"threshold": 2.0},
-                               "search": {"threshold": (best[far] + best[close]) / 2}})
+    write_calibration(
+        bundle,
+        {
+            "bundle_hash": engine.bundle.hash,
+            "match": {"threshold": 2.0},
+            "search": {"threshold": (best[far] + best[close]) / 2},
+        },
+    )
     process = BackendProcess(backend_config(bundle, root / "libraries"))
     process.start()
     yield SimpleNamespace(process=process, bundle=bundle, close=close, far=far)
@@ -153,10 +159,30 @@ def test_a_text_search_without_a_close_match_says_so(bpy, session):
 def _batch(bundle: Path, tmp_path: Path, name: str) -> tuple[subprocess.CompletedProcess, dict]:
     summary = tmp_path / f"{name}.json"
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "LAMP_BACKEND_PYTHON": sys.executable}
-    completed = subprocess.run([sys.executable, "-m", "lamp_blender.batch", "--prompt", "a person walks", "--seconds",
-                                "1.6", "--samples", "2", "--bundle", str(bundle), "--out", str(tmp_path / f"{name}.blend"),
-                                "--summary", str(summary)], cwd=REPO, env=env, capture_output=True, text=True,
-                               timeout=300)
+    completed = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lamp_blender.batch",
+            "--prompt",
+            "a person walks",
+            "--seconds",
+            "1.6",
+            "--samples",
+            "2",
+            "--bundle",
+            str(bundle),
+            "--out",
+            str(tmp_path / f"{name}.blend"),
+            "--summary",
+            str(summary),
+        ],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert completed.returncode == 0, completed.stdout[-2000:] + completed.stderr[-2000:]
     return completed, json.loads(summary.read_text())
 

@@ -30,7 +30,10 @@ def _snapshot(bpy):
         sorted(bpy.data.armatures.keys()),
         scene.render.fps,
         scene.frame_end,
-        [o.animation_data.action.name if o.animation_data and o.animation_data.action else None for o in bpy.data.objects],
+        [
+            o.animation_data.action.name if o.animation_data and o.animation_data.action else None
+            for o in bpy.data.objects
+        ],
     )
 
 

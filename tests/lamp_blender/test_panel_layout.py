@@ -241,8 +241,10 @@ def test_a_running_job_and_a_crash_report_wrap_to_the_sidebar(bpy):
     from lamp_blender.session import SESSION
 
     release = threading.Event()
-    job = Job(lambda job: (job.set_progress(0.45, "captioning 120 of 240 takes of the folder"), release.wait(30)),
-              "Indexing BVH folder").start()
+    job = Job(
+        lambda job: (job.set_progress(0.45, "captioning 120 of 240 takes of the folder"), release.wait(30)),
+        "Indexing BVH folder",
+    ).start()
     SESSION.job = job
     try:
         layout = _draw(bpy, panel.LAMP_PT_main)

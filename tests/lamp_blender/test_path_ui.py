@@ -22,17 +22,30 @@ from lamp_blender import path_motion, retarget, skeleton_data
 from lamp_blender.client import BackendError
 
 RIG_SKELETON = dataclasses.replace(  # t2m with the default rig's rest fans: motion that is rigid on the rig
-    T2M, offset_directions=tuple(
+    T2M,
+    offset_directions=tuple(
         tuple(float(c) for c in (o / np.linalg.norm(o) if np.linalg.norm(o) > 0 else o))
-        for o in skeleton_data.rig_rest_offsets()))
+        for o in skeleton_data.rig_rest_offsets()
+    ),
+)
 
 
 def _snapshot(bpy):
     scene = bpy.context.scene
-    return (sorted(bpy.data.objects.keys()), sorted(bpy.data.actions.keys()), sorted(bpy.data.armatures.keys()),
-            sorted(bpy.data.curves.keys()), sorted(bpy.data.meshes.keys()), scene.render.fps, scene.frame_start,
-            scene.frame_end, [o.animation_data.action.name if o.animation_data and o.animation_data.action else None
-                              for o in bpy.data.objects])
+    return (
+        sorted(bpy.data.objects.keys()),
+        sorted(bpy.data.actions.keys()),
+        sorted(bpy.data.armatures.keys()),
+        sorted(bpy.data.curves.keys()),
+        sorted(bpy.data.meshes.keys()),
+        scene.render.fps,
+        scene.frame_start,
+        scene.frame_end,
+        [
+            o.animation_data.action.name if o.animation_data and o.animation_data.action else None
+            for o in bpy.data.objects
+        ],
+    )
 
 
 def _on_path(points: np.ndarray, frames: int, seed: int) -> np.ndarray:
@@ -52,11 +65,20 @@ class FakeClient:
     def __init__(self, on_progress=None, fail: Exception | None = None, steps: int = 3):
         self.calls, self.on_progress, self.fail, self.steps = [], on_progress, fail, steps
 
-    def follow_path(self, text, points, seed=0, guidance=None, iterations=None, foot_lock=True, progress=None,
-                    cancelled=None):
+    def follow_path(
+        self, text, points, seed=0, guidance=None, iterations=None, foot_lock=True, progress=None, cancelled=None
+    ):
         points = np.asarray(points, dtype=np.float64)
-        self.calls.append({"text": text, "points": points, "seed": seed, "guidance": guidance,
-                           "iterations": iterations, "foot_lock": foot_lock})
+        self.calls.append(
+            {
+                "text": text,
+                "points": points,
+                "seed": seed,
+                "guidance": guidance,
+                "iterations": iterations,
+                "foot_lock": foot_lock,
+            }
+        )
         for done in range(self.steps + 1):
             if progress is not None:
                 progress({"done": done, "total": self.steps})
@@ -68,9 +90,19 @@ class FakeClient:
             raise self.fail
         length = float(np.sum(np.linalg.norm(np.diff(points[:, [0, 2]], axis=0), axis=1)))
         frames = int(round(length / 1.25 * 20))
-        return {"fps": 20.0, "frames": frames, "text": text, "guidance": 4.0, "iterations": 10, "foot_lock": foot_lock,
-                "path_length": length, "speed": 1.25, "seconds": frames / 20 * 1.2, "reached_end": True,
-                "samples": [{"seed": seed, "joints": _on_path(points, frames, seed)}]}
+        return {
+            "fps": 20.0,
+            "frames": frames,
+            "text": text,
+            "guidance": 4.0,
+            "iterations": 10,
+            "foot_lock": foot_lock,
+            "path_length": length,
+            "speed": 1.25,
+            "seconds": frames / 20 * 1.2,
+            "reached_end": True,
+            "samples": [{"seed": seed, "joints": _on_path(points, frames, seed)}],
+        }
 
 
 class FakeProcess:
@@ -171,9 +203,13 @@ def test_batch_path_files_are_read_in_blenders_frame():
     points = path_motion.read_path_text("# an L\n0 0\n0, 3\n\n2 3\n")
     np.testing.assert_allclose(points, [[0, 0, 0], [0, 3, 0], [2, 3, 0]])
     assert path_motion.read_path_text("0 0 1\n0 3 1\n").shape == (2, 3)
-    for bad, words in (("0 0\n0 0 0\n", "line 2: 3 numbers, but line 1 has 2"), ("0 0\n0 y\n", "line 2: '0 y'"),
-                       ("0\n", "line 1: expected `x y` or `x y z`"), ("0 0\n", "1 point(s); a path needs at least 2"),
-                       ("0 0\ninf 0\n", "line 2: 'inf 0' holds NaN or inf")):
+    for bad, words in (
+        ("0 0\n0 0 0\n", "line 2: 3 numbers, but line 1 has 2"),
+        ("0 0\n0 y\n", "line 2: '0 y'"),
+        ("0\n", "line 1: expected `x y` or `x y z`"),
+        ("0 0\n", "1 point(s); a path needs at least 2"),
+        ("0 0\ninf 0\n", "line 2: 'inf 0' holds NaN or inf"),
+    ):
         with pytest.raises(ValueError) as raised:
             path_motion.read_path_text(bad)
         assert words in str(raised.value)
@@ -260,8 +296,11 @@ def test_progress_is_reported_per_step(bpy, fake_backend, monkeypatch):
     seen = _recorded_jobs(monkeypatch)
     _ready(bpy)
     assert bpy.ops.lamp.follow_path() == {"FINISHED"}
-    steps = [(message, fraction) for _, message, fraction in seen
-             if message.startswith(("the speed probe", "segment", "finishing"))]
+    steps = [
+        (message, fraction)
+        for _, message, fraction in seen
+        if message.startswith(("the speed probe", "segment", "finishing"))
+    ]
     assert [m for m, _ in steps] == ["the speed probe", "segment 1 of 2", "segment 2 of 2", "finishing"]
     assert [f for _, f in steps] == pytest.approx([0.3, 0.5, 0.7, 0.9])
 
@@ -285,8 +324,9 @@ def test_cancel_mid_path_leaves_nothing_changed(bpy, fake_backend, monkeypatch):
 
 
 def test_failures_are_reported_and_change_nothing(bpy, fake_backend):
-    fake_backend.client = FakeClient(fail=BackendError("following the path failed: prompt: 'a person waves' "
-                                                       "travels at 0.00 m/s"))
+    fake_backend.client = FakeClient(
+        fail=BackendError("following the path failed: prompt: 'a person waves' travels at 0.00 m/s")
+    )
     _ready(bpy)
     before = _snapshot(bpy)
     with pytest.raises(RuntimeError, match="travels at 0.00 m/s"):

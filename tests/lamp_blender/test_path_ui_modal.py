@@ -14,8 +14,10 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip("torch", reason="the backend needs torch")
-pytestmark = pytest.mark.skipif(shutil.which("blender") is None or shutil.which("xvfb-run") is None,
-                                reason="needs Debian's blender and xvfb-run (apt-get install blender xvfb)")
+pytestmark = pytest.mark.skipif(
+    shutil.which("blender") is None or shutil.which("xvfb-run") is None,
+    reason="needs Debian's blender and xvfb-run (apt-get install blender xvfb)",
+)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -139,16 +141,34 @@ def test_follow_path_runs_modal_with_progress_per_step_and_cancels(tiny_backend_
     out = tmp_path / "result.json"
     settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle), "out": str(out)}
     completed = subprocess.run(
-        ["xvfb-run", "-a", "-s", "-screen 0 1280x800x24", "blender", "--factory-startup", "--python-exit-code", "1",
-         "--python", str(script), "--", json.dumps(settings)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        [
+            "xvfb-run",
+            "-a",
+            "-s",
+            "-screen 0 1280x800x24",
+            "blender",
+            "--factory-startup",
+            "--python-exit-code",
+            "1",
+            "--python",
+            str(script),
+            "--",
+            json.dumps(settings),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert out.is_file(), completed.stdout[-3000:] + completed.stderr[-3000:]
     result = json.loads(out.read_text())
     assert "error" not in result, result["error"]
     assert result["invoke"] == ["RUNNING_MODAL"] and result["busy_after_invoke"]
     assert result["actions_after_invoke"] == 0  # nothing is written until the answer is there
     assert result["polls"] >= 1  # Blender ran its timers while the job ran
-    assert any(message in ("the speed probe",) or message.startswith("segment ") for message in result["progress"]), \
+    assert any(message in ("the speed probe",) or message.startswith("segment ") for message in result["progress"]), (
         result["progress"]
+    )
     assert result["actions"] == ["a person walks"] and result["fps"] == 20 and result["curve"] == "L path"
     assert abs(result["length"] - 7.0) < 1e-3 and result["frames"] > 20
     assert result["invoke_cancel"] == ["RUNNING_MODAL"] and result["cancel"] == ["FINISHED"]

@@ -94,7 +94,11 @@ def _own_rig(offsets=None):
 
 
 MIRROR = np.diag([-1.0, 1.0, 1.0])  # Blender's X-axis mirror
-SIDES = [(j, skeleton_data.JOINT_NAMES.index("R" + n[1:])) for j, n in enumerate(skeleton_data.JOINT_NAMES) if n.startswith("L_")]
+SIDES = [
+    (j, skeleton_data.JOINT_NAMES.index("R" + n[1:]))
+    for j, n in enumerate(skeleton_data.JOINT_NAMES)
+    if n.startswith("L_")
+]
 
 
 @pytest.mark.parametrize("offsets", [None, "schematic"])
@@ -106,7 +110,9 @@ def test_own_rig_bones_run_from_each_joint_to_its_child(offsets):
     rig, bones = _own_rig(offsets)
     heads = rt.smpl_rest_heads(offsets)
     rotations = rig.rest[:, :3, :3]
-    np.testing.assert_allclose(rotations @ np.swapaxes(rotations, -1, -2), np.broadcast_to(np.eye(3), rotations.shape), atol=1e-12)
+    np.testing.assert_allclose(
+        rotations @ np.swapaxes(rotations, -1, -2), np.broadcast_to(np.eye(3), rotations.shape), atol=1e-12
+    )
     np.testing.assert_allclose(np.linalg.det(rotations), 1.0, atol=1e-12)
     np.testing.assert_allclose(rig.rest[:, :3, 3], heads)
     targets = rt.smpl_bone_targets()

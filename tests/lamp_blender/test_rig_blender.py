@@ -46,7 +46,9 @@ def test_created_armature_is_smpl_style(bpy, rig):
     expected, _ = retarget.smpl_rig_rest()
     for joint, bone in enumerate(bones):
         parent = skeleton_data.PARENTS[joint]
-        assert (bone.parent.name if bone.parent else None) == (skeleton_data.JOINT_NAMES[parent] if parent >= 0 else None)
+        assert (bone.parent.name if bone.parent else None) == (
+            skeleton_data.JOINT_NAMES[parent] if parent >= 0 else None
+        )
         np.testing.assert_allclose(np.array(bone.matrix_local), expected.rest[joint], atol=1e-6)
     heads = np.array([b.head_local for b in bones])
     np.testing.assert_allclose(heads, retarget.smpl_rest_heads(), atol=1e-6)
@@ -74,7 +76,9 @@ def test_bones_point_along_the_limbs(bpy, rig):
             assert len(kids) == 1 or name in spine
             expected = rest_joints[skeleton_data.JOINT_NAMES.index(child)] - rest_joints[joint]
             np.testing.assert_allclose(direction, expected / np.linalg.norm(expected), atol=1e-4)
-            assert np.linalg.norm(np.array(bone.tail_local) - rest_joints[skeleton_data.JOINT_NAMES.index(child)]) < 1e-5
+            assert (
+                np.linalg.norm(np.array(bone.tail_local) - rest_joints[skeleton_data.JOINT_NAMES.index(child)]) < 1e-5
+            )
             assert obj.data.bones[child].use_connect
         else:
             parent = obj.data.bones[name].parent
@@ -114,10 +118,17 @@ def test_pose_mode_x_mirror_poses_the_other_side_as_its_mirror_image(bpy, rig):
         left, right = obj.pose.bones[name], obj.pose.bones["R" + name[1:]]
         left_direction = np.array(left.tail) - np.array(left.head)
         right_direction = np.array(right.tail) - np.array(right.head)
-        np.testing.assert_allclose(right_direction / np.linalg.norm(right_direction),
-                                   mirror * left_direction / np.linalg.norm(left_direction), atol=1e-5)
-        np.testing.assert_allclose(np.array(right.matrix)[:3, :3], np.diag(mirror) @ np.array(left.matrix)[:3, :3] @ np.diag(mirror), atol=1e-5)
-        moved = max(moved, float(np.abs(np.array(left.matrix)[:3, :3] - np.array(left.bone.matrix_local)[:3, :3]).max()))
+        np.testing.assert_allclose(
+            right_direction / np.linalg.norm(right_direction),
+            mirror * left_direction / np.linalg.norm(left_direction),
+            atol=1e-5,
+        )
+        np.testing.assert_allclose(
+            np.array(right.matrix)[:3, :3], np.diag(mirror) @ np.array(left.matrix)[:3, :3] @ np.diag(mirror), atol=1e-5
+        )
+        moved = max(
+            moved, float(np.abs(np.array(left.matrix)[:3, :3] - np.array(left.bone.matrix_local)[:3, :3]).max())
+        )
     assert moved > 0.3  # the pose was far from the rest
 
 
@@ -200,8 +211,9 @@ def test_an_action_of_the_earlier_rig_still_plays_and_reads_back_the_same(bpy, r
         np.testing.assert_allclose(_world_heads(bpy, old), retarget.z_up_from_y_up(read[frame - 1]), atol=1e-5)
     keyed_on_new = rig.create_smpl_armature(bpy.context, offsets=legacy_rest_offsets(), mannequin=False)
     rig.write_action(keyed_on_new, joints, "made now")
-    np.testing.assert_allclose(motions.action_joints(old, action),
-                               motions.action_joints(keyed_on_new, bpy.data.actions["made now"]), atol=1e-5)
+    np.testing.assert_allclose(
+        motions.action_joints(old, action), motions.action_joints(keyed_on_new, bpy.data.actions["made now"]), atol=1e-5
+    )
     assert np.abs(read - joints).max() < 1e-5
 
 
@@ -220,7 +232,9 @@ def test_a_new_armature_stands_at_the_3d_cursor_and_its_motion_plays_there(bpy, 
     rig.write_action(obj, joints, "here")
     for frame in (1, 40):
         bpy.context.scene.frame_set(frame)
-        np.testing.assert_allclose(_world_heads(bpy, obj), retarget.z_up_from_y_up(joints[frame - 1]) + cursor, atol=1e-5)
+        np.testing.assert_allclose(
+            _world_heads(bpy, obj), retarget.z_up_from_y_up(joints[frame - 1]) + cursor, atol=1e-5
+        )
     np.testing.assert_allclose(rig.read_joints(obj), joints, atol=1e-5)
     obj.location = (-4.0, 3.0, 0.0)  # moved afterwards: the action moves with it, reads the same
     bpy.context.view_layer.update()
@@ -244,17 +258,28 @@ def test_bvh_and_fbx_exports_follow_the_new_rest(bpy, rig, tmp_path):
     action = rig.write_action(obj, joints, "exported")
     rig.set_scene_rate(bpy.context.scene, len(joints))
     first, last = (int(round(f)) for f in action.frame_range)
-    bpy.ops.export_anim.bvh(filepath=str(tmp_path / "exported.bvh"), frame_start=first, frame_end=last,
-                            rotate_mode="NATIVE", root_transform_only=True)
+    bpy.ops.export_anim.bvh(
+        filepath=str(tmp_path / "exported.bvh"),
+        frame_start=first,
+        frame_end=last,
+        rotate_mode="NATIVE",
+        root_transform_only=True,
+    )
     clip = read_bvh(tmp_path / "exported.bvh", unit="m", up="z")
     assert clip.fps == pytest.approx(20.0)
     np.testing.assert_allclose(smpl_joints(clip), joints, atol=1e-4)
 
     for other in bpy.context.view_layer.objects:
         other.select_set(other == obj)
-    bpy.ops.export_scene.fbx(filepath=str(tmp_path / "exported.fbx"), use_selection=True, object_types={"ARMATURE"},
-                             add_leaf_bones=False, bake_anim=True, bake_anim_use_all_actions=False,
-                             bake_anim_use_nla_strips=False)
+    bpy.ops.export_scene.fbx(
+        filepath=str(tmp_path / "exported.fbx"),
+        use_selection=True,
+        object_types={"ARMATURE"},
+        add_leaf_bones=False,
+        bake_anim=True,
+        bake_anim_use_all_actions=False,
+        bake_anim_use_nla_strips=False,
+    )
     bpy.ops.wm.read_homefile(use_empty=True)
     rig.set_scene_rate(bpy.context.scene, len(joints))
     bpy.ops.import_scene.fbx(filepath=str(tmp_path / "exported.fbx"))
@@ -382,7 +407,7 @@ def _posed_heads_and_shape_ends(bpy, obj):
         matrix = np.array(pose_bone.matrix)
         vertices = np.array([v.co for v in pose_bone.custom_shape.data.vertices])
         count = len(stick_ends(np.zeros((22, 3)) + np.arange(22)[:, None], skeleton_data.PARENTS, joint))
-        ends.append(vertices[1:1 + count] @ matrix[:3, :3].T + matrix[:3, 3])
+        ends.append(vertices[1 : 1 + count] @ matrix[:3, :3].T + matrix[:3, 3])
         heads.append(np.array(pose_bone.head))
     return np.array(heads), ends
 

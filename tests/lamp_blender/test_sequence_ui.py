@@ -20,17 +20,29 @@ from lamp_blender import sequence_motion, skeleton_data
 from lamp_blender.client import BackendError
 
 RIG_SKELETON = dataclasses.replace(  # t2m with the default rig's rest fans: motion that is rigid on the rig
-    T2M, offset_directions=tuple(
+    T2M,
+    offset_directions=tuple(
         tuple(float(c) for c in (o / np.linalg.norm(o) if np.linalg.norm(o) > 0 else o))
-        for o in skeleton_data.rig_rest_offsets()))
+        for o in skeleton_data.rig_rest_offsets()
+    ),
+)
 
 
 def _snapshot(bpy):
     scene = bpy.context.scene
-    return (sorted(bpy.data.objects.keys()), sorted(bpy.data.actions.keys()), sorted(bpy.data.armatures.keys()),
-            scene.render.fps, scene.frame_start, scene.frame_end, [(m.name, m.frame) for m in scene.timeline_markers],
-            [o.animation_data.action.name if o.animation_data and o.animation_data.action else None
-             for o in bpy.data.objects])
+    return (
+        sorted(bpy.data.objects.keys()),
+        sorted(bpy.data.actions.keys()),
+        sorted(bpy.data.armatures.keys()),
+        scene.render.fps,
+        scene.frame_start,
+        scene.frame_end,
+        [(m.name, m.frame) for m in scene.timeline_markers],
+        [
+            o.animation_data.action.name if o.animation_data and o.animation_data.action else None
+            for o in bpy.data.objects
+        ],
+    )
 
 
 def _markers(bpy, marks, end: int, fps: int = 20):
@@ -46,10 +58,16 @@ class FakeClient:
     def __init__(self, on_progress=None, fail: Exception | None = None, answer_edit=None):
         self.calls, self.on_progress, self.fail, self.answer_edit = [], on_progress, fail, answer_edit
 
-    def sequence(self, segments, seed=0, guidance=None, iterations=None, foot_lock=True, progress=None,
-                 cancelled=None):
-        self.calls.append({"segments": list(segments), "seed": seed, "guidance": guidance,
-                           "iterations": iterations, "foot_lock": foot_lock})
+    def sequence(self, segments, seed=0, guidance=None, iterations=None, foot_lock=True, progress=None, cancelled=None):
+        self.calls.append(
+            {
+                "segments": list(segments),
+                "seed": seed,
+                "guidance": guidance,
+                "iterations": iterations,
+                "foot_lock": foot_lock,
+            }
+        )
         bounds = [0] + [int(round(t * 20)) for t in np.cumsum([s for _, s in segments])]
         for done in range(len(segments) + 1):
             if progress is not None:
@@ -63,10 +81,18 @@ class FakeClient:
             # data they hold) alive past Blender's exit, which bpy 4.2 crashes on at interpreter shutdown
             raise type(self.fail)(*self.fail.args)
         joints = random_motion(RIG_SKELETON, bounds[-1], seed=seed).astype(np.float32)
-        answer = {"fps": 20.0, "frames": bounds[-1], "guidance": 4.0, "iterations": 10, "foot_lock": foot_lock,
-                  "segments": [{"text": text, "seconds": seconds, "start": a, "end": b}
-                               for (text, seconds), a, b in zip(segments, bounds[:-1], bounds[1:])],
-                  "samples": [{"seed": seed, "joints": joints}]}
+        answer = {
+            "fps": 20.0,
+            "frames": bounds[-1],
+            "guidance": 4.0,
+            "iterations": 10,
+            "foot_lock": foot_lock,
+            "segments": [
+                {"text": text, "seconds": seconds, "start": a, "end": b}
+                for (text, seconds), a, b in zip(segments, bounds[:-1], bounds[1:])
+            ],
+            "samples": [{"seed": seed, "joints": joints}],
+        }
         return self.answer_edit(answer) if self.answer_edit else answer
 
 
@@ -93,18 +119,24 @@ def test_markers_name_the_segments_and_the_last_runs_to_the_scene_end(bpy):
     _markers(bpy, [("waves", 41), ("F_12", 12), ("a person walks forward", 1), ("sits down", 101)], end=160)
     segments, first = sequence_motion.marker_segments(bpy.context.scene)
     assert first == 1  # Blender's own F_12 is no prompt
-    assert segments == [sequence_motion.Segment("a person walks forward", 2.0), sequence_motion.Segment("waves", 3.0),
-                        sequence_motion.Segment("sits down", 3.0)]  # frames 101..160: 60 frames
+    assert segments == [
+        sequence_motion.Segment("a person walks forward", 2.0),
+        sequence_motion.Segment("waves", 3.0),
+        sequence_motion.Segment("sits down", 3.0),
+    ]  # frames 101..160: 60 frames
 
 
-@pytest.mark.parametrize("marks,end,fps,words", [
-    ([("walks", 1), ("waves", 5)], 100, 20, "marker 'walks' at frame 1: 0.20 s is shorter than the 0.4 s"),
-    ([("walks", 1), ("waves", 91)], 95, 20, "marker 'waves' at frame 91: 0.25 s is shorter"),
-    ([("walks", 1), ("waves", 1)], 100, 20, "share a frame"),
-    ([("walks", 1), ("waves", 120)], 100, 20, "marker 'waves' at frame 120 lies past the scene's end (frame 100)"),
-    ([("walks", 1)], 100, 24, "the scene plays at 24 fps: set it to 20 fps"),
-    ([("walks", 1)], 6002, 20, "the segments last 300.1 s: a sequence lasts at most 300 s"),
-])
+@pytest.mark.parametrize(
+    "marks,end,fps,words",
+    [
+        ([("walks", 1), ("waves", 5)], 100, 20, "marker 'walks' at frame 1: 0.20 s is shorter than the 0.4 s"),
+        ([("walks", 1), ("waves", 91)], 95, 20, "marker 'waves' at frame 91: 0.25 s is shorter"),
+        ([("walks", 1), ("waves", 1)], 100, 20, "share a frame"),
+        ([("walks", 1), ("waves", 120)], 100, 20, "marker 'waves' at frame 120 lies past the scene's end (frame 100)"),
+        ([("walks", 1)], 100, 24, "the scene plays at 24 fps: set it to 20 fps"),
+        ([("walks", 1)], 6002, 20, "the segments last 300.1 s: a sequence lasts at most 300 s"),
+    ],
+)
 def test_bad_markers_are_named(bpy, marks, end, fps, words):
     _markers(bpy, marks, end, fps)
     with pytest.raises(ValueError, match=words.replace("(", r"\(").replace(")", r"\)")):
@@ -115,11 +147,17 @@ def test_list_rows_and_sequence_files_are_checked_like_the_backend_checks_them(b
     from backend.sequence import read_sequence_file
 
     text = "# shot\n2.5\ta person walks forward\n\n1.55\ta person waves\n"
-    assert [(s.prompt, s.seconds) for s in sequence_motion.read_sequence_text(text)] == \
-        [(s.text, s.seconds) for s in read_sequence_file(text)]
-    for bad, words in (("2 walks", "line 1: expected seconds, a tab"), ("2\twalks\nx\twaves", "line 2: 'x' is not"),
-                       ("2\twalks\n0.1\twaves", "line 2: 0.10 s is shorter"), ("# none", "at least one segment"),
-                       ("2\twalks\n" * 65, "65 segments: a sequence has at most 64"), ("nan\twalks", "line 1: 'nan'")):
+    assert [(s.prompt, s.seconds) for s in sequence_motion.read_sequence_text(text)] == [
+        (s.text, s.seconds) for s in read_sequence_file(text)
+    ]
+    for bad, words in (
+        ("2 walks", "line 1: expected seconds, a tab"),
+        ("2\twalks\nx\twaves", "line 2: 'x' is not"),
+        ("2\twalks\n0.1\twaves", "line 2: 0.10 s is shorter"),
+        ("# none", "at least one segment"),
+        ("2\twalks\n" * 65, "65 segments: a sequence has at most 64"),
+        ("nan\twalks", "line 1: 'nan'"),
+    ):
         with pytest.raises(ValueError, match=words):
             sequence_motion.read_sequence_text(bad)
     items = [SimpleNamespace(prompt="walks", seconds=2.0), SimpleNamespace(prompt="  ", seconds=2.0)]
@@ -225,10 +263,13 @@ def test_cancel_mid_sequence_leaves_nothing_changed(bpy, fake_backend, monkeypat
     assert _snapshot(bpy) == before and SESSION.job is None
 
 
-@pytest.mark.parametrize("client,words", [
-    (FakeClient(fail=BackendError("the sequence failed: t2m: no t2m stage")), "no t2m stage"),
-    (FakeClient(answer_edit=lambda a: {**a, "segments": a["segments"][:1]}), "do not cover its 120 frames"),
-])
+@pytest.mark.parametrize(
+    "client,words",
+    [
+        (FakeClient(fail=BackendError("the sequence failed: t2m: no t2m stage")), "no t2m stage"),
+        (FakeClient(answer_edit=lambda a: {**a, "segments": a["segments"][:1]}), "do not cover its 120 frames"),
+    ],
+)
 def test_failures_are_reported_and_change_nothing(bpy, fake_backend, client, words):
     fake_backend.client = client
     _markers(bpy, [("walks", 1), ("waves", 41)], end=120)
@@ -299,8 +340,9 @@ def test_markers_end_to_end_with_the_backend(bpy, backend_session):
     obj = bpy.context.active_object
     action = obj.animation_data.action
     assert tuple(action.frame_range) == (1.0, 130.0) and list(action["lamp_segment_starts"]) == [1, 41, 72]
-    answer = backend_session.client.sequence([("a person walks forward", 2.0), ("a person waves", 1.55),
-                                              ("a person sits down", 2.95)], seed=3)
+    answer = backend_session.client.sequence(
+        [("a person walks forward", 2.0), ("a person waves", 1.55), ("a person sits down", 2.95)], seed=3
+    )
     assert [(s["start"], s["end"]) for s in answer["segments"]] == [(0, 40), (40, 71), (71, 130)]
     expected = np.asarray(answer["samples"][0]["joints"])
     back = rig.read_joints(obj, action)
@@ -328,8 +370,9 @@ def test_cancel_mid_sequence_cancels_the_backends_job(bpy, backend_session, monk
 
     monkeypatch.setattr(BackendClient, "start_sequence", start)
     monkeypatch.setattr(BackendClient, "sequence_state", state)
-    _markers(bpy, [("a person walks forward", 1)] + [(f"a person waves {i}", 1 + 92 * i) for i in range(1, 48)],
-             end=4500)  # 48 segments, 225 s: many seconds on the tiny bundle
+    _markers(
+        bpy, [("a person walks forward", 1)] + [(f"a person waves {i}", 1 + 92 * i) for i in range(1, 48)], end=4500
+    )  # 48 segments, 225 s: many seconds on the tiny bundle
     before = _snapshot(bpy)
     assert bpy.ops.lamp.generate_sequence() == {"CANCELLED"}
     assert _snapshot(bpy) == before

@@ -15,8 +15,10 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip("torch", reason="the backend needs torch")
-pytestmark = pytest.mark.skipif(shutil.which("blender") is None or shutil.which("xvfb-run") is None,
-                                reason="needs Debian's blender and xvfb-run (apt-get install blender xvfb)")
+pytestmark = pytest.mark.skipif(
+    shutil.which("blender") is None or shutil.which("xvfb-run") is None,
+    reason="needs Debian's blender and xvfb-run (apt-get install blender xvfb)",
+)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -166,9 +168,26 @@ def test_esc_cancels_the_start_and_any_generation_while_its_job_runs(tiny_backen
     out = tmp_path / "result.json"
     settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle), "out": str(out)}
     completed = subprocess.run(
-        ["xvfb-run", "-a", "-s", "-screen 0 1280x800x24", "blender", "--factory-startup", "--enable-event-simulate",
-         "--python-exit-code", "1", "--python", str(script), "--", json.dumps(settings)],
-        capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        [
+            "xvfb-run",
+            "-a",
+            "-s",
+            "-screen 0 1280x800x24",
+            "blender",
+            "--factory-startup",
+            "--enable-event-simulate",
+            "--python-exit-code",
+            "1",
+            "--python",
+            str(script),
+            "--",
+            json.dumps(settings),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert out.is_file(), completed.stdout[-3000:] + completed.stderr[-3000:]
     result = json.loads(out.read_text())
     assert "error" not in result, result["error"]

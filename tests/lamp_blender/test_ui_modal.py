@@ -14,8 +14,10 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip("torch", reason="the backend needs torch")
-pytestmark = pytest.mark.skipif(shutil.which("blender") is None or shutil.which("xvfb-run") is None,
-                                reason="needs Debian's blender and xvfb-run (apt-get install blender xvfb)")
+pytestmark = pytest.mark.skipif(
+    shutil.which("blender") is None or shutil.which("xvfb-run") is None,
+    reason="needs Debian's blender and xvfb-run (apt-get install blender xvfb)",
+)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -119,10 +121,26 @@ def test_generate_in_the_ui_polls_a_job_and_cancel_drops_it(tiny_backend_files, 
     out = tmp_path / "result.json"
     settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle), "out": str(out)}
     completed = subprocess.run(
-        ["xvfb-run", "-a", "-s", "-screen 0 1280x800x24", "blender", "--factory-startup", "--enable-event-simulate",
-         "--python-exit-code", "1",
-         "--python", str(script), "--", json.dumps(settings)],
-        capture_output=True, text=True, timeout=240, cwd=tmp_path)
+        [
+            "xvfb-run",
+            "-a",
+            "-s",
+            "-screen 0 1280x800x24",
+            "blender",
+            "--factory-startup",
+            "--enable-event-simulate",
+            "--python-exit-code",
+            "1",
+            "--python",
+            str(script),
+            "--",
+            json.dumps(settings),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=tmp_path,
+    )
     assert out.is_file(), completed.stdout[-3000:] + completed.stderr[-3000:]
     result = json.loads(out.read_text())
     assert result["invoke"] == ["RUNNING_MODAL"] and result["busy_after_invoke"]
@@ -222,12 +240,34 @@ def test_the_bvh_folder_operator_opens_a_folder_browser_and_indexes_without_bloc
     script = tmp_path / "bvh_ui.py"
     script.write_text(BVH_UI_SCRIPT)
     out = tmp_path / "result.json"
-    settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle), "out": str(out),
-                "folder": str(folder), "libraries": str(tmp_path / "libraries")}
+    settings = {
+        "repo": str(REPO),
+        "python": sys.executable,
+        "bundle": str(bundle),
+        "out": str(out),
+        "folder": str(folder),
+        "libraries": str(tmp_path / "libraries"),
+    }
     completed = subprocess.run(
-        ["xvfb-run", "-a", "-s", "-screen 0 1280x800x24", "blender", "--factory-startup", "--python-exit-code", "1",
-         "--python", str(script), "--", json.dumps(settings)],
-        capture_output=True, text=True, timeout=240, cwd=tmp_path)
+        [
+            "xvfb-run",
+            "-a",
+            "-s",
+            "-screen 0 1280x800x24",
+            "blender",
+            "--factory-startup",
+            "--python-exit-code",
+            "1",
+            "--python",
+            str(script),
+            "--",
+            json.dumps(settings),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=tmp_path,
+    )
     assert out.is_file(), completed.stdout[-3000:] + completed.stderr[-3000:]
     result = json.loads(out.read_text())
     assert "error" not in result, result.get("error")

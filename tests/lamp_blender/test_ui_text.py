@@ -65,8 +65,10 @@ def test_empty_and_multi_line_text():
 def test_the_width_comes_from_the_region_and_the_ui_scale():
     def context(width, ui_scale, pixel_size=1.0, view_scale=1.0):
         system = SimpleNamespace(ui_scale=ui_scale, pixel_size=pixel_size)
-        return SimpleNamespace(region=SimpleNamespace(width=width),
-                               preferences=SimpleNamespace(system=system, view=SimpleNamespace(ui_scale=view_scale)))
+        return SimpleNamespace(
+            region=SimpleNamespace(width=width),
+            preferences=SimpleNamespace(system=system, view=SimpleNamespace(ui_scale=view_scale)),
+        )
 
     assert ui_text.region_units(context(229, 229 / 220)) == pytest.approx(220)  # Debian's 3.4 under Xvfb
     assert ui_text.region_units(context(440, 2.0)) == pytest.approx(220)  # twice the scale: the same text
@@ -76,7 +78,8 @@ def test_the_width_comes_from_the_region_and_the_ui_scale():
     plain = ui_text.label_units(context(229, 229 / 220))
     assert plain == pytest.approx(220 - ui_text.SIDEBAR_CHROME_UNITS)
     assert ui_text.label_units(context(229, 229 / 220), icon=True, boxed=True) == pytest.approx(
-        plain - ui_text.ICON_UNITS - ui_text.BOX_UNITS)
+        plain - ui_text.ICON_UNITS - ui_text.BOX_UNITS
+    )
     wider = ui_text.label_units(context(280 * 1.5, 1.5))
     assert wider > plain
 
@@ -129,8 +132,22 @@ print("WIDTHS " + json.dumps({t: blf.dimensions(0, t)[0] for t in texts}))
 def test_the_estimate_covers_debian_blender_3_4s_font(tmp_path):
     script = tmp_path / "blf_widths.py"
     script.write_text(BLF_SCRIPT)
-    completed = subprocess.run(["blender", "-b", "--factory-startup", "--python-exit-code", "1", "--python",
-                                str(script), "--", json.dumps(SAMPLES)], capture_output=True, text=True, timeout=120)
-    line = next((l for l in completed.stdout.splitlines() if l.startswith("WIDTHS ")), None)
+    completed = subprocess.run(
+        [
+            "blender",
+            "-b",
+            "--factory-startup",
+            "--python-exit-code",
+            "1",
+            "--python",
+            str(script),
+            "--",
+            json.dumps(SAMPLES),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    line = next((text for text in completed.stdout.splitlines() if text.startswith("WIDTHS ")), None)
     assert line is not None, completed.stdout[-2000:] + completed.stderr[-2000:]
-    _check_against(json.loads(line[len("WIDTHS "):]), "3.4 (Debian)")
+    _check_against(json.loads(line[len("WIDTHS ") :]), "3.4 (Debian)")

@@ -18,16 +18,39 @@ from training.data.bandai_namco import SETS, SourceError, convert, find_takes
 from training.data.humanml3d import HumanML3DReader
 from training.data.real_captions import styles_in_caption
 
-ARCHIVE = (Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "bandai_namco"
-           / "Bandai-Namco-Research-Motiondataset.tar.xz")
+ARCHIVE = (
+    Path(__file__).resolve().parents[2]
+    / ".."
+    / "shared"
+    / "data"
+    / "bandai_namco"
+    / "Bandai-Namco-Research-Motiondataset.tar.xz"
+)
 
 # t2m joint names -> the Bandai Namco skeleton's (Spine2 has no counterpart there: renamed out of the map)
 BANDAI_NAMES = {
-    "Pelvis": "Hips", "L_Hip": "UpperLeg_L", "R_Hip": "UpperLeg_R", "Spine1": "Spine", "L_Knee": "LowerLeg_L",
-    "R_Knee": "LowerLeg_R", "Spine2": "SpineMid", "L_Ankle": "Foot_L", "R_Ankle": "Foot_R", "Spine3": "Chest",
-    "L_Foot": "Toes_L", "R_Foot": "Toes_R", "Neck": "Neck", "L_Collar": "Shoulder_L", "R_Collar": "Shoulder_R",
-    "Head": "Head", "L_Shoulder": "UpperArm_L", "R_Shoulder": "UpperArm_R", "L_Elbow": "LowerArm_L",
-    "R_Elbow": "LowerArm_R", "L_Wrist": "Hand_L", "R_Wrist": "Hand_R",
+    "Pelvis": "Hips",
+    "L_Hip": "UpperLeg_L",
+    "R_Hip": "UpperLeg_R",
+    "Spine1": "Spine",
+    "L_Knee": "LowerLeg_L",
+    "R_Knee": "LowerLeg_R",
+    "Spine2": "SpineMid",
+    "L_Ankle": "Foot_L",
+    "R_Ankle": "Foot_R",
+    "Spine3": "Chest",
+    "L_Foot": "Toes_L",
+    "R_Foot": "Toes_R",
+    "Neck": "Neck",
+    "L_Collar": "Shoulder_L",
+    "R_Collar": "Shoulder_R",
+    "Head": "Head",
+    "L_Shoulder": "UpperArm_L",
+    "R_Shoulder": "UpperArm_R",
+    "L_Elbow": "LowerArm_L",
+    "R_Elbow": "LowerArm_R",
+    "L_Wrist": "Hand_L",
+    "R_Wrist": "Hand_R",
 }
 
 TAKES = {  # file label -> the corpus action that shows it
@@ -39,8 +62,9 @@ TAKES = {  # file label -> the corpus action that shows it
 }
 
 
-def write_take(folder: Path, set_number: int, label: str, style: str, number: int, family: str, params: dict,
-               seed: int) -> Path:
+def write_take(
+    folder: Path, set_number: int, label: str, style: str, number: int, family: str, params: dict, seed: int
+) -> Path:
     motion = synthesize(Sequence((Action(family, params),)), np.random.default_rng(seed), "t2m")
     joints = resample(np.asarray(motion.joints) * 100.0, 20.0, 30.0)  # Bandai Namco: cm, 30 fps
     path = folder / f"dataset-{set_number}_{label}_{style}_{number:03d}.bvh"
@@ -132,8 +156,9 @@ def test_a_take_against_its_label_is_refused(source, tmp_path):
     bad = tmp_path / "bad"
     for name in SETS:
         (bad / "dataset" / name / "data").mkdir(parents=True)
-    write_take(bad / "dataset" / SETS[1] / "data", 2, "wave-right-hand", "normal", 1, "wave",
-               {"side": "left", "count": 3}, 5)
+    write_take(
+        bad / "dataset" / SETS[1] / "data", 2, "wave-right-hand", "normal", 1, "wave", {"side": "left", "count": 3}, 5
+    )
     with pytest.raises(SourceError, match="wave-right-hand_normal_001: labelled right hand, measured left"):
         convert(bad, tmp_path / "out", workers=1)
     assert not (tmp_path / "out").exists()

@@ -16,8 +16,14 @@ from training.eval.out_of_domain import OUT_OF_DOMAIN_PROMPTS
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
-CAPTIONS = ("a person walks forward", "a person jumps twice", "a man waves his right hand",
-            "a person kicks with the left leg", "a person sits down", "a person does something odd")
+CAPTIONS = (
+    "a person walks forward",
+    "a person jumps twice",
+    "a man waves his right hand",
+    "a person kicks with the left leg",
+    "a person sits down",
+    "a person does something odd",
+)
 READABLE = 5  # the last caption is one the checkers do not read: it is left out of the in-domain set
 
 
@@ -62,8 +68,12 @@ def test_too_few_known_motions_give_no_match_threshold_and_say_why(tiny, tmp_pat
 
     bundle = _copy(tiny[0], tmp_path / "bundle")
     copy = tmp_path / "copy.json"
-    assert _calibrate(bundle, tiny[1], "--samples", "1", "--check-samples", "0", "--lengths", "estimated",
-                      "--json", str(copy)) == 0
+    assert (
+        _calibrate(
+            bundle, tiny[1], "--samples", "1", "--check-samples", "0", "--lengths", "estimated", "--json", str(copy)
+        )
+        == 0
+    )
     record = json.loads((bundle / CALIBRATION_FILE).read_text())
     assert copy.read_bytes() == (bundle / CALIBRATION_FILE).read_bytes()  # what the pipeline copies back
     assert record["bundle_hash"] == load_bundle(bundle).hash and record["in_domain_prompts"] == READABLE
@@ -94,8 +104,9 @@ def test_the_threshold_is_the_choosers_on_the_bundles_own_matches(tiny, tmp_path
     known, unknown, groups = [], [], []
     for group, seconds in enumerate((None, 4.0)):  # the default lengths: the estimate and the panel's 4 s
         for texts, scores in ((CAPTIONS[:READABLE], known), (OUT_OF_DOMAIN_PROMPTS, unknown)):
-            scores += [s.match for g in engine.generate(list(texts), seconds=seconds, seed=3, samples=2)
-                       for s in g.samples]
+            scores += [
+                s.match for g in engine.generate(list(texts), seconds=seconds, seed=3, samples=2) for s in g.samples
+            ]
         groups += [group] * (READABLE * 2)
     expected = choose_threshold(known, unknown, 0.1, known_groups=groups)
     assert state.match_threshold == pytest.approx(expected.threshold, abs=1e-4)
@@ -112,15 +123,18 @@ def test_the_threshold_is_the_choosers_on_the_bundles_own_matches(tiny, tmp_path
     assert check["seeds"] == [1003] and check["out_of_domain"]["n"] == 60 and len(check["per_length"]) == 2
 
 
-@pytest.mark.parametrize("change, words", [
-    (lambda b, d: ["--bundle", str(d)], "not a bundle"),
-    (lambda b, d: ["--data", str(b)], "not a HumanML3D-layout data folder"),
-    (lambda b, d: ["--samples", "0"], "samples must be >= 1"),
-    (lambda b, d: ["--split", "val"], "has no val.txt"),
-    (lambda b, d: ["--max-false-alarm", "1.5"], "max_false_alarm must be in [0, 1)"),
-    (lambda b, d: ["--lengths", "4,fast"], "'fast' is neither a number of seconds nor 'estimated'"),
-    (lambda b, d: ["--lengths", "20"], "20.0 s is not in [0.2, 9.8]"),
-])
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (lambda b, d: ["--bundle", str(d)], "not a bundle"),
+        (lambda b, d: ["--data", str(b)], "not a HumanML3D-layout data folder"),
+        (lambda b, d: ["--samples", "0"], "samples must be >= 1"),
+        (lambda b, d: ["--split", "val"], "has no val.txt"),
+        (lambda b, d: ["--max-false-alarm", "1.5"], "max_false_alarm must be in [0, 1)"),
+        (lambda b, d: ["--lengths", "4,fast"], "'fast' is neither a number of seconds nor 'estimated'"),
+        (lambda b, d: ["--lengths", "20"], "20.0 s is not in [0.2, 9.8]"),
+    ],
+)
 def test_bad_arguments_exit_2_naming_the_problem(tiny, change, words, capsys):
     from training.cli.main import main
 
@@ -141,13 +155,24 @@ def test_the_report_shows_the_thresholds_and_rates_only_for_this_bundle(tiny, tm
     bundle = _copy(tiny[0], tmp_path / "bundle")
     bundle_hash = load_bundle(bundle).hash
     rates = {"out_of_domain": {"n": 60, "warned": 0.95}, "in_domain": {"n": 276, "warned": 0.033}}
-    record = {"bundle_hash": bundle_hash, "settings": {"split": "test", "samples": 2}, "in_domain_prompts": 220,
-              "match": {"threshold": 0.451, **rates, "every_in_domain": {"n": 440, "warned": 0.052},
-                        "out_of_domain_prompts": {"n": 30, "warned_every_sample": 28}},
-              "search": {"threshold": 0.438, **rates}}
+    record = {
+        "bundle_hash": bundle_hash,
+        "settings": {"split": "test", "samples": 2},
+        "in_domain_prompts": 220,
+        "match": {
+            "threshold": 0.451,
+            **rates,
+            "every_in_domain": {"n": 440, "warned": 0.052},
+            "out_of_domain_prompts": {"n": 30, "warned_every_sample": 28},
+        },
+        "search": {"threshold": 0.438, **rates},
+    }
     write_calibration(bundle, record)
     text = write_report(bundle, tmp_path / "docs").read_text()
-    assert "| generated motion to prompt | calibration, all lengths | 0.4510 | 95.0% of 60 | 3.3% of 276 | 5.2% of 440 |" in text
+    assert (
+        "| generated motion to prompt | calibration, all lengths | 0.4510 | 95.0% of 60 | 3.3% of 276 | 5.2% of 440 |"
+        in text
+    )
     assert "| library search, best hit | text queries | 0.4380 |" in text
     assert "warned on every one of their samples: 28 of 30" in text
     write_calibration(bundle, {**record, "bundle_hash": "0" * 64})  # a record of the bundle before retraining

@@ -10,10 +10,10 @@ import pytest
 
 from backend.motion.features import features_from_joints, joints_from_features
 from backend.motion.mirror import mirror_joints
+from backend.motion.skeleton import KIT, T2M
 from training.corpus.actions import Action, Sequence, sample_sequence, synthesize
 from training.corpus.captions import captions_for, mirror_caption
 from training.eval.caption_checks import body_roles, check_caption, parse_caption
-from backend.motion.skeleton import KIT, T2M
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 
@@ -24,7 +24,9 @@ def as_written(joints: np.ndarray, skeleton: str = "t2m") -> np.ndarray:
 
 
 def clip(family: str, seed: int = 0, skeleton: str = "t2m", **params) -> np.ndarray:
-    return as_written(synthesize(Sequence((Action(family, params),)), np.random.default_rng(seed), skeleton).joints, skeleton)
+    return as_written(
+        synthesize(Sequence((Action(family, params),)), np.random.default_rng(seed), skeleton).joints, skeleton
+    )
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +55,24 @@ def test_checkers_pass_every_single_action_caption_of_the_corpus(single_action_s
                     failures.append((caption, seq.key(), result.details))
     print("captions checked per family:", dict(sorted(covered.items())))
     assert not failures, failures[:5]
-    assert set(covered) == {"stand", "walk", "jog", "run", "turn", "jump", "wave", "raise_arms", "clap", "punch",
-                            "kick", "squat", "sit", "bow", "look_around", "stretch"}
+    assert set(covered) == {
+        "stand",
+        "walk",
+        "jog",
+        "run",
+        "turn",
+        "jump",
+        "wave",
+        "raise_arms",
+        "clap",
+        "punch",
+        "kick",
+        "squat",
+        "sit",
+        "bow",
+        "look_around",
+        "stretch",
+    }
     assert min(covered.values()) >= 20
 
 
@@ -150,12 +168,19 @@ def test_grammar_reads_human_paraphrases_and_declines_the_unknown():
     cases = {
         "A man hops up and down 3 times.": [("jump", dict(count=3))],
         "the person strolls forwards slowly": [("walk", dict(direction="forward"))],
-        "someone jogs around in a circle, counterclockwise": [("jog", dict(direction="circle", rotation="counterclockwise"))],
+        "someone jogs around in a circle, counterclockwise": [
+            ("jog", dict(direction="circle", rotation="counterclockwise"))
+        ],
         "a person turns to their right by ninety degrees": [("turn", dict(side="right", angle=90.0))],
         "a person waves hello using his right hand and then claps": [("wave", dict(side="right")), ("clap", {})],
         "after squatting down, the woman gets back up and kicks with her left foot": [
-            ("squat", dict(stands_up=True)), ("kick", dict(side="left"))],
-        "somebody punches twice before walking backwards": [("punch", dict(count=2)), ("walk", dict(direction="backward"))],
+            ("squat", dict(stands_up=True)),
+            ("kick", dict(side="left")),
+        ],
+        "somebody punches twice before walking backwards": [
+            ("punch", dict(count=2)),
+            ("walk", dict(direction="backward")),
+        ],
         "a figure sits on the ground then stands up": [("sit", dict(stands_up=True))],
     }
     for caption, expected in cases.items():

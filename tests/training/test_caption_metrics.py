@@ -15,14 +15,24 @@ from training.eval.caption_metrics import corpus_scores, family_side_agreement, 
 
 def test_tokenize_lowercases_and_drops_punctuation():
     # PTBTokenizer's tokens (COCO pipeline): contractions split, punctuation dropped
-    assert tokenize("A person, walks FORWARD. They're happy!") == ["a", "person", "walks", "forward", "they", "'re",
-                                                                   "happy"]
+    assert tokenize("A person, walks FORWARD. They're happy!") == [
+        "a",
+        "person",
+        "walks",
+        "forward",
+        "they",
+        "'re",
+        "happy",
+    ]
     assert tokenize("   ") == []
 
 
 def test_identical_candidates_score_one():
-    refs = [["a person walks forward slowly", "someone walks ahead"], ["the man waves with his left hand"],
-            ["a woman jumps twice in place"]]
+    refs = [
+        ["a person walks forward slowly", "someone walks ahead"],
+        ["the man waves with his left hand"],
+        ["a woman jumps twice in place"],
+    ]
     candidates = [refs[0][0], refs[1][0], refs[2][0]]
     scores = corpus_scores(candidates, refs)
     assert scores["bleu1"] == pytest.approx(1.0, abs=1e-6)
@@ -80,21 +90,30 @@ def test_bertscore_layer_is_checked(bert):
 KICK_LEFT = [{"family": "kick", "params": {"count": 1, "side": "left"}}]
 
 
-@pytest.mark.parametrize("caption, actions, expected", [
-    ("a person kicks with their left leg.", KICK_LEFT, True),
-    ("a person kicks with their right leg.", KICK_LEFT, False),
-    ("a person kicks.", KICK_LEFT, False),  # the side is required for a lateral family
-    ("a person kicks with their left leg and then waves.", KICK_LEFT, False),  # another family named
-    ("a person does something odd.", KICK_LEFT, False),  # unreadable
-    ("a person raises both arms.", [{"family": "raise_arms", "params": {"side": "both", "hold": 1.0}}], True),
-    ("the man stands still.", [{"family": "stand", "params": {"duration": 2.0}}], True),
-    ("a person glances around. after that, the person bows slightly.",
-     [{"family": "look_around", "params": {"first": "right"}}, {"family": "bow", "params": {"count": 1}}], True),
-    ("a person turns left.", [{"family": "turn", "params": {"direction": "right", "angle": 90}}], False),
-    ("a person turns.", [{"family": "turn", "params": {"direction": "right", "angle": 90}}], False),
-    ("a person turns around.", [{"family": "turn", "params": {"direction": "right", "angle": 180}}], True),
-    ("a person jumps twice and then jogs forward.",
-     [{"family": "jump", "params": {"count": 2}}, {"family": "jog", "params": {"direction": "forward"}}], True),
-])
+@pytest.mark.parametrize(
+    "caption, actions, expected",
+    [
+        ("a person kicks with their left leg.", KICK_LEFT, True),
+        ("a person kicks with their right leg.", KICK_LEFT, False),
+        ("a person kicks.", KICK_LEFT, False),  # the side is required for a lateral family
+        ("a person kicks with their left leg and then waves.", KICK_LEFT, False),  # another family named
+        ("a person does something odd.", KICK_LEFT, False),  # unreadable
+        ("a person raises both arms.", [{"family": "raise_arms", "params": {"side": "both", "hold": 1.0}}], True),
+        ("the man stands still.", [{"family": "stand", "params": {"duration": 2.0}}], True),
+        (
+            "a person glances around. after that, the person bows slightly.",
+            [{"family": "look_around", "params": {"first": "right"}}, {"family": "bow", "params": {"count": 1}}],
+            True,
+        ),
+        ("a person turns left.", [{"family": "turn", "params": {"direction": "right", "angle": 90}}], False),
+        ("a person turns.", [{"family": "turn", "params": {"direction": "right", "angle": 90}}], False),
+        ("a person turns around.", [{"family": "turn", "params": {"direction": "right", "angle": 180}}], True),
+        (
+            "a person jumps twice and then jogs forward.",
+            [{"family": "jump", "params": {"count": 2}}, {"family": "jog", "params": {"direction": "forward"}}],
+            True,
+        ),
+    ],
+)
 def test_family_side_agreement(caption, actions, expected):
     assert family_side_agreement(caption, actions) is expected

@@ -54,8 +54,25 @@ def test_the_fixture_holds_the_cases():
     captions = fixture_captions()
     assert len(captions) >= 200
     text = "\n".join(captions)
-    for piece in ("n't", "'s", "'re", "'m", "counter-clockwise", "2.5", "1,000", "(", "[", '"', "“", "...", "--",
-                  "/", "etc.", "e.g.", "U.S."):
+    for piece in (
+        "n't",
+        "'s",
+        "'re",
+        "'m",
+        "counter-clockwise",
+        "2.5",
+        "1,000",
+        "(",
+        "[",
+        '"',
+        "“",
+        "...",
+        "--",
+        "/",
+        "etc.",
+        "e.g.",
+        "U.S.",
+    ):
         assert piece in text, piece
 
 
@@ -74,8 +91,11 @@ def test_ptbtokenizer_gives_the_known_tokens():
 def test_the_copy_matches_ptbtokenizer_on_every_fixture_caption():
     captions = fixture_captions()
     ptb = ptb_tokenize(captions)
-    mismatches = [(caption, java, python_tokenize(caption)) for caption, java in zip(captions, ptb)
-                  if python_tokenize(caption) != java]
+    mismatches = [
+        (caption, java, python_tokenize(caption))
+        for caption, java in zip(captions, ptb)
+        if python_tokenize(caption) != java
+    ]
     assert not mismatches, mismatches[:5]
     assert sum(len(tokens) for tokens in ptb) > 2000  # the run gave back real token lists
 
@@ -130,15 +150,24 @@ CANDIDATES = [
     "the woman turns 90 degrees to the left, then walks forward.",
     "a man kicks with his right leg -- hard -- and stumbles.",
     "a person squats, i.e. bends the knees, 3 times",
-    "A figure waves \"hello\" with the left hand.",
+    'A figure waves "hello" with the left hand.',
 ]
 REFERENCES = [
-    ["someone walks in a counter-clockwise circle.", "a person walks around counter-clockwise.",
-     "the person is walking in a circle, counter-clockwise."],
-    ["a man waves his left hand twice.", "the man's left hand waves a few times.",
-     "a person waves with the left hand."],
-    ["someone jumps and then kicks without stopping.", "a person jumps, then kicks!",
-     "they don't stop: a jump, a kick."],
+    [
+        "someone walks in a counter-clockwise circle.",
+        "a person walks around counter-clockwise.",
+        "the person is walking in a circle, counter-clockwise.",
+    ],
+    [
+        "a man waves his left hand twice.",
+        "the man's left hand waves a few times.",
+        "a person waves with the left hand.",
+    ],
+    [
+        "someone jumps and then kicks without stopping.",
+        "a person jumps, then kicks!",
+        "they don't stop: a jump, a kick.",
+    ],
     ["a nervous person hops twice.", "someone can't stand still and hops 2 times.", "a person hops twice in place."],
     ["a woman turns left 90 degrees and walks forward.", "the woman turns to her left, then walks ahead."],
     ["a man kicks hard with his right leg and stumbles.", "a person kicks with the right foot and loses balance."],

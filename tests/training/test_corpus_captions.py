@@ -10,9 +10,19 @@ from training.corpus.captions import captions_for, mirror_caption, mirror_sequen
 from training.eval.caption_checks import Claim, parse_caption
 
 FAMILY_TO_ACTION = {
-    "stand": "idle", "turn": "turn", "jump": "jump", "wave": "wave", "raise_arms": "raise", "clap": "clap",
-    "punch": "punch", "kick": "kick", "squat": "squat", "sit": "sit", "bow": "bow",
-    "look_around": "look_around", "stretch": "stretch",
+    "stand": "idle",
+    "turn": "turn",
+    "jump": "jump",
+    "wave": "wave",
+    "raise_arms": "raise",
+    "clap": "clap",
+    "punch": "punch",
+    "kick": "kick",
+    "squat": "squat",
+    "sit": "sit",
+    "bow": "bow",
+    "look_around": "look_around",
+    "stretch": "stretch",
 }
 
 
@@ -101,7 +111,9 @@ def test_captions_are_deterministic_for_a_generator_state():
     assert a != c
 
 
-@pytest.mark.parametrize("seq", every_single_action(), ids=lambda s: f"{s.actions[0].family}-{dict(s.actions[0].params)}")
+@pytest.mark.parametrize(
+    "seq", every_single_action(), ids=lambda s: f"{s.actions[0].family}-{dict(s.actions[0].params)}"
+)
 def test_single_action_captions_state_only_what_the_params_say(seq):
     rng = np.random.default_rng(11)
     for caption in captions_for(seq, rng, count=8):
@@ -137,7 +149,8 @@ def test_captions_vary_like_annotators():
 
 def test_mirror_caption_is_an_involution_that_swaps_sides():
     assert mirror_caption("a person waves with his left hand, then turns right.") == (
-        "a person waves with his right hand, then turns left.")
+        "a person waves with his right hand, then turns left."
+    )
     assert mirror_caption("someone jogs in a counter-clockwise circle") == "someone jogs in a clockwise circle"
     assert mirror_caption("Left, RIGHT and left-handed") == "Right, LEFT and right-handed"
     assert mirror_caption("a person walks forward.") == "a person walks forward."
@@ -161,8 +174,18 @@ def test_mirrored_captions_describe_the_mirrored_parameters():
 
 def test_pos_tokens_are_lower_case_word_tag_pairs():
     tokens = pos_tokens("A person walks forward, then claps his hands 3 times.")
-    assert tokens == ["a/DET", "person/NOUN", "walk/VERB", "forward/ADV", "then/ADV", "clap/VERB",
-                      "his/PRON", "hand/NOUN", "3/NUM", "time/NOUN"]
+    assert tokens == [
+        "a/DET",
+        "person/NOUN",
+        "walk/VERB",
+        "forward/ADV",
+        "then/ADV",
+        "clap/VERB",
+        "his/PRON",
+        "hand/NOUN",
+        "3/NUM",
+        "time/NOUN",
+    ]
 
 
 def test_captions_are_true_of_the_synthesized_motion():
@@ -179,4 +202,6 @@ def test_captions_are_true_of_the_synthesized_motion():
         segments = [(a, b) for _, a, b in motion.segments]
         for caption in captions_for(seq, np.random.default_rng(i)):
             assert check_caption(motion.joints, caption, segments=segments).passed, caption
-            assert check_caption(mirror_joints(motion.joints), mirror_caption(caption), segments=segments).passed, caption
+            assert check_caption(mirror_joints(motion.joints), mirror_caption(caption), segments=segments).passed, (
+                caption
+            )

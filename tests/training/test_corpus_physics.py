@@ -8,8 +8,16 @@ import pytest
 
 from backend.motion.skeleton import get_skeleton
 from training.corpus.actions import (
-    FAMILIES, LOCOMOTION_FAMILIES, MAX_SECONDS, MIN_SECONDS, Action, Sequence, param_space, sample_action,
-    sample_sequence, synthesize,
+    FAMILIES,
+    LOCOMOTION_FAMILIES,
+    MAX_SECONDS,
+    MIN_SECONDS,
+    Action,
+    Sequence,
+    param_space,
+    sample_action,
+    sample_sequence,
+    synthesize,
 )
 from training.corpus.synthesis import sole_offsets
 
@@ -165,8 +173,9 @@ def test_key_round_trips_and_is_json():
 
 def test_a_slightly_long_sequence_is_compressed_and_a_far_too_long_one_rejected():
     sk = get_skeleton("t2m")
-    long = Sequence((Action("walk", {"direction": "forward", "steps": 12, "speed": "slow"}),
-                     Action("clap", {"count": 3})))  # about 11 s: sample_sequence never draws it
+    long = Sequence(
+        (Action("walk", {"direction": "forward", "steps": 12, "speed": "slow"}), Action("clap", {"count": 3}))
+    )  # about 11 s: sample_sequence never draws it
     m = synthesize(long, np.random.default_rng(0))
     assert m.joints.shape[0] - 1 == sk.max_frames
     soles = sole_offsets("t2m")
@@ -174,8 +183,13 @@ def test_a_slightly_long_sequence_is_compressed_and_a_far_too_long_one_rejected(
         for s, e in m.contacts[side]:
             for joint in soles[side]:
                 assert np.linalg.norm(m.joints[s:e, joint] - m.joints[s, joint], axis=-1).max() < 1e-9
-    far_too_long = Sequence((Action("walk", {"direction": "forward", "steps": 12, "speed": "slow"}),
-                             Action("sit", {"hold": 2.0}), Action("stand", {"duration": 4.0})))
+    far_too_long = Sequence(
+        (
+            Action("walk", {"direction": "forward", "steps": 12, "speed": "slow"}),
+            Action("sit", {"hold": 2.0}),
+            Action("stand", {"duration": 4.0}),
+        )
+    )
     with pytest.raises(ValueError, match="fits"):
         synthesize(far_too_long, np.random.default_rng(0))
 
@@ -190,6 +204,7 @@ def test_invalid_actions_are_rejected():
 
 
 # ---- per-family sanity: measurements that a broken generator would fail --------------------
+
 
 def _one(action: Action, seed: int = 0, skeleton: str = "t2m"):
     m = synthesize(Sequence((action,)), np.random.default_rng(seed), skeleton)
@@ -209,7 +224,9 @@ def _rising_edges(mask: np.ndarray) -> int:
 
 
 @pytest.mark.parametrize("family", LOCOMOTION_FAMILIES)
-@pytest.mark.parametrize("direction,axis,sign", [("forward", 2, 1), ("backward", 2, -1), ("left", 0, 1), ("right", 0, -1)])
+@pytest.mark.parametrize(
+    "direction,axis,sign", [("forward", 2, 1), ("backward", 2, -1), ("left", 0, 1), ("right", 0, -1)]
+)
 def test_straight_locomotion_travels_the_named_way(family, direction, axis, sign):
     for seed in range(3):
         m, j = _one(Action(family, {"direction": direction, "steps": 6, "speed": "normal"}), seed)
@@ -233,7 +250,9 @@ def test_running_has_flight_and_walking_does_not(family):
     soles = sole_offsets("t2m")
     m, j = _one(Action(family, {"direction": "forward", "steps": 8, "speed": "normal"}), 1)
     # each foot's lowest sole point (over its ankle and toe joints) above the floor
-    lowest = np.stack([np.min([j[:, k, 1] - off for k, off in soles[side].items()], 0) for side in ("left", "right")], 1)
+    lowest = np.stack(
+        [np.min([j[:, k, 1] - off for k, off in soles[side].items()], 0) for side in ("left", "right")], 1
+    )
     airborne = (lowest > 0.03).all(1)
     if family == "run":
         assert airborne.sum() >= 4
@@ -252,7 +271,9 @@ def test_circles_come_round(direction, turn_sign):
 
 
 @pytest.mark.parametrize("skeleton", ["t2m", "kit"])
-@pytest.mark.parametrize("direction,angle,expected", [("left", 90, 90), ("right", 90, -90), ("left", 180, 180), ("right", 180, -180)])
+@pytest.mark.parametrize(
+    "direction,angle,expected", [("left", 90, 90), ("right", 90, -90), ("left", 180, 180), ("right", 180, -180)]
+)
 def test_turns_end_rotated_by_the_angle(skeleton, direction, angle, expected):
     for seed in range(3):
         m, j = _one(Action("turn", {"direction": direction, "angle": angle}), seed, skeleton)
@@ -269,8 +290,12 @@ def test_walk_forward_faces_and_travels_plus_z(skeleton):
 
 
 def test_composition_turn_then_walk_goes_left():
-    sequence = Sequence((Action("turn", {"direction": "left", "angle": 90}),
-                         Action("walk", {"direction": "forward", "steps": 6, "speed": "normal"})))
+    sequence = Sequence(
+        (
+            Action("turn", {"direction": "left", "angle": 90}),
+            Action("walk", {"direction": "forward", "steps": 6, "speed": "normal"}),
+        )
+    )
     m = synthesize(sequence, np.random.default_rng(0))
     travel = m.joints[-1, 0] - m.joints[0, 0]
     assert travel[0] > 1.5 and abs(travel[2]) < 0.5  # +X is the character's left
@@ -383,7 +408,9 @@ def test_bow_flexes_the_spine(depth, minimum):
 def test_look_around_turns_the_upper_body_first_way_then_the_other(first, sign):
     m, j = _one(Action("look_around", {"first": first}), 0)
     shoulders = j[:, 17] - j[:, 16]  # left to right shoulder... right minus left
-    chest_yaw = np.degrees(np.arctan2(np.cross([0.0, 1.0, 0.0], shoulders)[:, 0], np.cross([0.0, 1.0, 0.0], shoulders)[:, 2]))
+    chest_yaw = np.degrees(
+        np.arctan2(np.cross([0.0, 1.0, 0.0], shoulders)[:, 0], np.cross([0.0, 1.0, 0.0], shoulders)[:, 2])
+    )
     first_peak = np.argmax(sign * chest_yaw)
     second_peak = np.argmax(-sign * chest_yaw)
     assert sign * chest_yaw[first_peak] > 8.0 and -sign * chest_yaw[second_peak] > 8.0

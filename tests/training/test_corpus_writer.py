@@ -23,8 +23,11 @@ def read_ids(path: Path) -> list[str]:
 
 
 def tree_digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -35,8 +38,17 @@ def corpus(tmp_path_factory) -> Path:
 
 
 def test_layout_is_complete(corpus):
-    for name in ("Mean.npy", "Std.npy", "train.txt", "val.txt", "test.txt", "all.txt", "heldout.json",
-                 "heldout.txt", "corpus.json"):
+    for name in (
+        "Mean.npy",
+        "Std.npy",
+        "train.txt",
+        "val.txt",
+        "test.txt",
+        "all.txt",
+        "heldout.json",
+        "heldout.txt",
+        "corpus.json",
+    ):
         assert (corpus / name).is_file(), name
     assert not corpus.with_name(corpus.name + ".partial").exists()
     ids = read_ids(corpus / "all.txt")
@@ -73,8 +85,20 @@ def test_texts_follow_the_humanml3d_format_and_mirror(corpus):
             assert caption and (start, end) == ("0.0", "0.0")
             for token in tokens.split(" "):
                 word, tag = token.split("/")
-                assert word == word.lower() and tag in {"DET", "PRON", "ADP", "ADV", "CCONJ", "SCONJ", "ADJ",
-                                                        "NUM", "AUX", "INTJ", "VERB", "NOUN"}, token
+                assert word == word.lower() and tag in {
+                    "DET",
+                    "PRON",
+                    "ADP",
+                    "ADV",
+                    "CCONJ",
+                    "SCONJ",
+                    "ADJ",
+                    "NUM",
+                    "AUX",
+                    "INTJ",
+                    "VERB",
+                    "NOUN",
+                }, token
         if not clip_id.startswith("M"):
             mirrored = (corpus / "texts" / f"M{clip_id}.txt").read_text().splitlines()
             assert [m.split("#")[0] for m in mirrored] == [mirror_caption(line.split("#")[0]) for line in lines]
@@ -88,14 +112,17 @@ def test_keys_record_the_generator_and_the_mirror(corpus):
         assert Sequence.from_key(mkey["actions"]) == mirror_sequence(Sequence.from_key(key["actions"]))
         assert mkey["contacts"] == {"left": key["contacts"]["right"], "right": key["contacts"]["left"]}
         assert len(key["segments"]) == len(key["actions"])
-        assert key["captions"] == [line.split("#")[0] for line in (corpus / "texts" / f"{clip_id}.txt").read_text().splitlines()]
+        assert key["captions"] == [
+            line.split("#")[0] for line in (corpus / "texts" / f"{clip_id}.txt").read_text().splitlines()
+        ]
 
 
 def test_mean_std_come_from_the_train_split(corpus):
     mean, std = np.load(corpus / "Mean.npy"), np.load(corpus / "Std.npy")
     assert mean.shape == (263,) and std.shape == (263,) and np.all(std > 0)
-    train = np.concatenate([np.load(corpus / "new_joint_vecs" / f"{i}.npy").astype(np.float64)
-                            for i in read_ids(corpus / "train.txt")])
+    train = np.concatenate(
+        [np.load(corpus / "new_joint_vecs" / f"{i}.npy").astype(np.float64) for i in read_ids(corpus / "train.txt")]
+    )
     np.testing.assert_allclose(mean, train.mean(axis=0), rtol=1e-4, atol=1e-5)
     layout = FeatureLayout(22)
     # HumanML3D's grouped std: one value per block, the mean of that block's per-dim stds
@@ -195,8 +222,19 @@ def test_preview_of_a_joints_file_writes_the_given_lines(tmp_path, capsys):
 
     preview_module.render_film_strip = spy
     try:
-        assert training_main(["preview", str(tmp_path / "generated.npy"), "--text", "prompt: a person jumps",
-                              "--text", "caption: someone jumps"]) == 0
+        assert (
+            training_main(
+                [
+                    "preview",
+                    str(tmp_path / "generated.npy"),
+                    "--text",
+                    "prompt: a person jumps",
+                    "--text",
+                    "caption: someone jumps",
+                ]
+            )
+            == 0
+        )
     finally:
         preview_module.render_film_strip = real_render
     assert (tmp_path / "generated.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

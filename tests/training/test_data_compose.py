@@ -25,16 +25,32 @@ def corpus(tmp_path_factory) -> Path:
     return out
 
 
-@pytest.mark.parametrize("first, second, connective, joined", [
-    ("a person walks forward.", "A person waves with the right hand.", ", then ",
-     "a person walks forward, then waves with the right hand."),
-    ("the man jumps twice", "someone bows", " and then ", "the man jumps twice and then bows."),
-    ("a person claps.", "the woman sits down.", ". after that, ", "a person claps. after that, the woman sits down."),
-    ("a person claps.", "they wave.", ", then ", "a person claps. after that, they wave."),
-    # no plain subject to drop: the second caption keeps its own
-    ("a person claps.", "After turning left, a man squats.", ", then ",
-     "a person claps. after that, after turning left, a man squats."),
-])
+@pytest.mark.parametrize(
+    "first, second, connective, joined",
+    [
+        (
+            "a person walks forward.",
+            "A person waves with the right hand.",
+            ", then ",
+            "a person walks forward, then waves with the right hand.",
+        ),
+        ("the man jumps twice", "someone bows", " and then ", "the man jumps twice and then bows."),
+        (
+            "a person claps.",
+            "the woman sits down.",
+            ". after that, ",
+            "a person claps. after that, the woman sits down.",
+        ),
+        ("a person claps.", "they wave.", ", then ", "a person claps. after that, they wave."),
+        # no plain subject to drop: the second caption keeps its own
+        (
+            "a person claps.",
+            "After turning left, a man squats.",
+            ", then ",
+            "a person claps. after that, after turning left, a man squats.",
+        ),
+    ],
+)
 def test_join_captions(first, second, connective, joined):
     assert join_captions(first, second, connective) == joined
 
@@ -49,8 +65,12 @@ def test_compositions_keep_the_rules_and_are_deterministic(corpus: Path):
     clips = reader.clips("train", captions=True)
     families, held_out = composition_rules(corpus)
     assert families is not None and held_out  # the corpus records both
-    pairs = {(families[c.source_id][-1], families[d.source_id][0])
-             for c in clips for d in clips if c.source_id in families and d.source_id in families}
+    pairs = {
+        (families[c.source_id][-1], families[d.source_id][0])
+        for c in clips
+        for d in clips
+        if c.source_id in families and d.source_id in families
+    }
     forbidden = held_out + [sorted(pairs)[0]]  # one pair more, so some draws must be refused
     drawn = draw_compositions(clips, 300, seed=3, max_frames=196, families=families, forbidden=forbidden)
     assert len(drawn) == 300
@@ -87,8 +107,9 @@ def test_composed_items_are_both_clips_in_turn(corpus: Path):
     reader = HumanML3DReader(corpus)
     families, held_out = composition_rules(corpus)
     plain = TextMotionDataset(reader, "train", seed=0)
-    composed = ComposedTextMotionDataset(reader, "train", compositions=16, seed=0, families=families,
-                                         forbidden=held_out)
+    composed = ComposedTextMotionDataset(
+        reader, "train", compositions=16, seed=0, families=families, forbidden=held_out
+    )
     assert len(composed) == len(plain) + 16
     # the real clips' items are unchanged
     first = composed[0]
@@ -99,11 +120,18 @@ def test_composed_items_are_both_clips_in_turn(corpus: Path):
         composition = composed.compositions[index - len(plain)]
         a, b = composition.first_frames, composition.second_frames
         assert item["length"] == a + b and int(item["mask"].sum()) == a + b
-        expected = np.concatenate([normalizer.normalize(reader.features(composition.first)[:a]),
-                                   normalizer.normalize(reader.features(composition.second)[:b])])
-        np.testing.assert_allclose(item["motion"][:a + b].numpy(), expected, rtol=0, atol=1e-6)
-        assert not item["motion"][a + b:].any()
-        assert item["text"] in {join_captions(c.text, d.text, composition.connective)
-                                for c in composition.first.captions for d in composition.second.captions}
+        expected = np.concatenate(
+            [
+                normalizer.normalize(reader.features(composition.first)[:a]),
+                normalizer.normalize(reader.features(composition.second)[:b]),
+            ]
+        )
+        np.testing.assert_allclose(item["motion"][: a + b].numpy(), expected, rtol=0, atol=1e-6)
+        assert not item["motion"][a + b :].any()
+        assert item["text"] in {
+            join_captions(c.text, d.text, composition.connective)
+            for c in composition.first.captions
+            for d in composition.second.captions
+        }
     batch = collate_text_motion([composed[i] for i in range(len(plain) - 2, len(composed))])
     assert batch["motion"].isfinite().all() and len(batch["texts"]) == 18

@@ -62,7 +62,7 @@ def find_offset(item: dict, source: np.ndarray) -> int:
     length = item["length"]
     window = item["motion"][:length].numpy()
     for offset in range(len(source) - length + 1):
-        if np.allclose(source[offset:offset + length], window, atol=1e-5):
+        if np.allclose(source[offset : offset + length], window, atol=1e-5):
             return offset
     raise AssertionError(f"item {item['id']} is not a slice of its clip")
 
@@ -75,9 +75,9 @@ def test_motion_windows(reader: HumanML3DReader, affine: Affine):
         item = dataset[index]
         assert item["motion"].shape == (64, 263) and item["motion"].dtype == torch.float32
         assert item["mask"].dtype == torch.bool and item["mask"].sum() == item["length"]
-        assert item["mask"][:item["length"]].all()
+        assert item["mask"][: item["length"]].all()
         assert item["length"] == expected_lengths[item["id"]]
-        assert (item["motion"][item["length"]:] == 0).all()
+        assert (item["motion"][item["length"] :] == 0).all()
         source = affine.normalize(reader.features(dataset.clips[index]))
         find_offset(item, source)
 
@@ -176,7 +176,10 @@ def test_eval_lengths_stay_within_momask_range(reader: HumanML3DReader, affine: 
 def test_eval_is_deterministic_for_a_seed(reader: HumanML3DReader, affine: Affine):
     def run(seed: int):
         dataset = EvalTextMotionDataset(reader, seed=seed, normalizer=affine)
-        return [(d["id"], d["source_id"], d["text"], d["length"], d["motion"]) for d in map(dataset.__getitem__, range(len(dataset)))]
+        return [
+            (d["id"], d["source_id"], d["text"], d["length"], d["motion"])
+            for d in map(dataset.__getitem__, range(len(dataset)))
+        ]
 
     first, again, other = run(7), run(7), run(8)
     assert [x[:4] for x in first] == [x[:4] for x in again]

@@ -41,8 +41,10 @@ def test_mix_joins_clips_splits_keys_licences_and_statistics(two_corpora, tmp_pa
         expected = (a / f"{split}.txt").read_text().split() + (real / f"{split}.txt").read_text().split()
         assert mix.split_ids(split) == expected
     assert (tmp_path / "mix" / "licences" / "real" / "LICENSE-real").read_text() == "terms\n"
-    assert json.loads((tmp_path / "mix" / "heldout.json").read_text())["ids"] == \
-        json.loads((a / "heldout.json").read_text())["ids"]
+    assert (
+        json.loads((tmp_path / "mix" / "heldout.json").read_text())["ids"]
+        == json.loads((a / "heldout.json").read_text())["ids"]
+    )
     assert len(list((tmp_path / "mix" / "keys").iterdir())) == sum(len(list((f / "keys").iterdir())) for f in (a, real))
     clip = mix.clips("train")[0]
     np.testing.assert_array_equal(mix.features(clip), HumanML3DReader(a).features(clip))

@@ -17,8 +17,15 @@ def timed(start: str, end: str, text: str = "a person waves") -> str:
     return f"{text}#a/DET person/NOUN wave/VERB#{start}#{end}"
 
 
-def write_folder(root: Path, clips: dict[str, tuple[int, list[str]]], splits: dict[str, list[str]],
-                 dim: int = 263, joints: int = 22, seed: int = 0, stats: bool = True) -> Path:
+def write_folder(
+    root: Path,
+    clips: dict[str, tuple[int, list[str]]],
+    splits: dict[str, list[str]],
+    dim: int = 263,
+    joints: int = 22,
+    seed: int = 0,
+    stats: bool = True,
+) -> Path:
     """A HumanML3D-layout folder: clips maps id -> (feature frames, caption lines)."""
     rng = np.random.default_rng(seed)
     for sub in ("new_joint_vecs", "new_joints", "texts"):
@@ -45,8 +52,11 @@ def folder(tmp_path: Path) -> Path:
         "000005": (199, [WHOLE, timed("0.0", "9.95")]),  # 199-frame crop kept
         "M000001": (120, [WHOLE]),
     }
-    return write_folder(tmp_path / "data", clips, {"train": list(clips), "test": ["000001", "000002"],
-                                                   "train_val": ["000005", "000001"]})
+    return write_folder(
+        tmp_path / "data",
+        clips,
+        {"train": list(clips), "test": ["000001", "000002"], "train_val": ["000005", "000001"]},
+    )
 
 
 def test_detects_skeleton_and_lists_splits(folder: Path):

@@ -40,7 +40,8 @@ def test_retimings_skip_gaits_fit_and_are_deterministic(corpus: Path):
         assert retiming.frames > retiming.clip.length / retiming.speed - 5
     # without generator keys any clip may be retimed
     assert {r.clip.source_id for r in draw_retimings(clips, 400, 0, 196, 0.25)} & {
-        c.source_id for c in clips if set(families[c.source_id]) & set(TEMPO_FAMILIES)}
+        c.source_id for c in clips if set(families[c.source_id]) & set(TEMPO_FAMILIES)
+    }
 
 
 def test_bad_settings_fail_clearly(corpus: Path):
@@ -58,8 +59,9 @@ def test_retimed_items_are_the_clip_played_at_its_speed(corpus: Path):
     reader = HumanML3DReader(corpus)
     families, held_out = composition_rules(corpus)
     plain = TextMotionDataset(reader, "train", seed=0)
-    dataset = ComposedTextMotionDataset(reader, "train", compositions=4, retimed=6, seed=0, families=families,
-                                        forbidden=held_out)
+    dataset = ComposedTextMotionDataset(
+        reader, "train", compositions=4, retimed=6, seed=0, families=families, forbidden=held_out
+    )
     assert len(dataset) == len(plain) + 4 + 6
     normalizer = reader.normalizer()
     start = len(plain) + 4

@@ -31,7 +31,11 @@ def trained_pair(seed: int = 0):
 
 def save(directory, step, model, optimizer, keep_last=2):
     return save_checkpoint(
-        directory, step, model.state_dict(), optimizer.state_dict(), {"loader": {"epoch": 1, "position": step}},
+        directory,
+        step,
+        model.state_dict(),
+        optimizer.state_dict(),
+        {"loader": {"epoch": 1, "position": step}},
         keep_last=keep_last,
     )
 

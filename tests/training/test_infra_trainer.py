@@ -23,7 +23,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 # A toy stage: its data draw from numpy's global RNG and its model uses dropout (torch's RNG), so
 # only a resume that restores every RNG and the data position is bit-exact.
-TOY_STAGE = '''
+TOY_STAGE = """
 import sys, time
 import numpy as np
 import torch
@@ -69,7 +69,7 @@ def make_trainer(out, total_steps=40, max_steps=None, max_minutes=None, step_del
 
 if __name__ == "__main__":
     make_trainer(sys.argv[1], step_delay=0.05).fit(resume=False)
-'''
+"""
 
 
 @pytest.fixture
@@ -144,8 +144,12 @@ def test_resume_falls_back_past_a_corrupt_checkpoint_and_stays_exact(toy, tmp_pa
 def test_kill_minus_9_loses_at_most_one_checkpoint_interval(toy, tmp_path):
     run = tmp_path / "killed"
     env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
-    process = subprocess.Popen([sys.executable, str(tmp_path / "toy_stage.py"), str(run)], env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    process = subprocess.Popen(
+        [sys.executable, str(tmp_path / "toy_stage.py"), str(run)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         deadline = time.monotonic() + 60
         while not (run / "checkpoints" / "step_00000010").is_dir():
@@ -196,8 +200,17 @@ def test_a_run_started_before_a_training_setting_existed_still_resumes(tmp_path)
     start_or_resume(run, old, resume=False, must_match=("train",), is_main=True)
     (run.checkpoints / "step_00000001").mkdir(parents=True)  # progress: from here on it only resumes
     (run.checkpoints / "step_00000001" / "model.safetensors").write_bytes(b"")
-    assert start_or_resume(run, {"stage": "toy", "train": train}, resume=True, must_match=("train",),
-                           is_main=True)["train"]["precision"] == "auto"
+    assert (
+        start_or_resume(run, {"stage": "toy", "train": train}, resume=True, must_match=("train",), is_main=True)[
+            "train"
+        ]["precision"]
+        == "auto"
+    )
     with pytest.raises(ValueError, match="'train' differs"):
-        start_or_resume(run, {"stage": "toy", "train": {**train, "precision": "bf16"}}, resume=True,
-                        must_match=("train",), is_main=True)
+        start_or_resume(
+            run,
+            {"stage": "toy", "train": {**train, "precision": "bf16"}},
+            resume=True,
+            must_match=("train",),
+            is_main=True,
+        )

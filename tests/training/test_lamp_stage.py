@@ -27,18 +27,46 @@ def stage(tmp_path_factory, one_thread):
     root = tmp_path_factory.mktemp("lamp_stage")
     data = root / "corpus"
     write_corpus(data, CorpusConfig(motions=24, seed=0, workers=1))
-    train_vq(VQRunRequest(data_dir=data, out_dir=root / "vq", max_steps=3, progress=False, overrides={
-        "width": 32, "code_dim": 16, "num_codes": 32, "depth": 1, "train.batch_size": 8}))
+    train_vq(
+        VQRunRequest(
+            data_dir=data,
+            out_dir=root / "vq",
+            max_steps=3,
+            progress=False,
+            overrides={"width": 32, "code_dim": 16, "num_codes": 32, "depth": 1, "train.batch_size": 8},
+        )
+    )
     bert = make_tiny_bert(root / "bert")
     overrides = {
-        "model.bert_path": str(bert), "model.num_layers": 0, "model.embed_dim": 32, "validate_every": 20,
-        "train.batch_size": 16, "train.warmup_steps": 4, "train.lr": 1e-3, "train.checkpoint_every": 20,
-        "train.log_every": 5, "model.matching_warmup_steps": 5,
+        "model.bert_path": str(bert),
+        "model.num_layers": 0,
+        "model.embed_dim": 32,
+        "validate_every": 20,
+        "train.batch_size": 16,
+        "train.warmup_steps": 4,
+        "train.lr": 1e-3,
+        "train.checkpoint_every": 20,
+        "train.log_every": 5,
+        "model.matching_warmup_steps": 5,
     }
-    result = train_lamp(LampRunRequest(data_dir=data, vq_dir=root / "vq", out_dir=root / "lamp", max_steps=STEPS,
-                                       progress=False, overrides=overrides))
-    return {"root": root, "data": data, "vq": root / "vq", "run": root / "lamp", "result": result,
-            "overrides": overrides}
+    result = train_lamp(
+        LampRunRequest(
+            data_dir=data,
+            vq_dir=root / "vq",
+            out_dir=root / "lamp",
+            max_steps=STEPS,
+            progress=False,
+            overrides=overrides,
+        )
+    )
+    return {
+        "root": root,
+        "data": data,
+        "vq": root / "vq",
+        "run": root / "lamp",
+        "result": result,
+        "overrides": overrides,
+    }
 
 
 def _train_pair_figures(model, encoder, normalizer, data):
@@ -89,16 +117,37 @@ def test_the_matching_warmup_trains_matching_alone_then_all_four(stage):
     metrics = [json.loads(line) for line in (stage["run"] / "metrics.jsonl").read_text().splitlines()]
     losses = {m["step"]: {k for k in m if k.startswith("loss_")} for m in metrics if "loss" in m}
     assert losses[5] == {"loss_matching"}  # steps 1-5: the warm-up
-    assert losses[10] == {"loss_contrastive", "loss_pooled_contrastive", "loss_matching", "loss_text_generation",
-                          "loss_motion_generation"}
+    assert losses[10] == {
+        "loss_contrastive",
+        "loss_pooled_contrastive",
+        "loss_matching",
+        "loss_text_generation",
+        "loss_motion_generation",
+    }
 
 
 def test_eval_retrieval_command_writes_the_contract_json(stage, tmp_path, capsys):
     from training.cli.main import main
 
     out = tmp_path / "retrieval.json"
-    code = main(["eval", "retrieval", "--run", str(stage["run"]), "--data", str(stage["data"]), "--json", str(out),
-                 "--repeats", "2", "--real", "none", "--device", "cpu"])
+    code = main(
+        [
+            "eval",
+            "retrieval",
+            "--run",
+            str(stage["run"]),
+            "--data",
+            str(stage["data"]),
+            "--json",
+            str(out),
+            "--repeats",
+            "2",
+            "--real",
+            "none",
+            "--device",
+            "cpu",
+        ]
+    )
     assert code == 0
     figures = json.loads(out.read_text())
     for protocol in ("full", "b32"):
@@ -126,8 +175,27 @@ def test_eval_retrieval_on_real_clips_when_present(stage, tmp_path):
     from training.cli.main import main
 
     out = tmp_path / "retrieval.json"
-    assert main(["eval", "retrieval", "--run", str(stage["run"]), "--data", str(stage["data"]), "--json", str(out),
-                 "--repeats", "1", "--real", str(real), "--device", "cpu"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "retrieval",
+                "--run",
+                str(stage["run"]),
+                "--data",
+                str(stage["data"]),
+                "--json",
+                str(out),
+                "--repeats",
+                "1",
+                "--real",
+                str(real),
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
+    )
     figures = json.loads(out.read_text())["cmu_kit14"]
     assert figures["pairs"] == 10 and figures["chance"] == pytest.approx(0.1)
     assert figures["full"]["t2m"]["R@10"] == 1.0  # 10 candidates: the pair is always within 10
@@ -136,24 +204,54 @@ def test_eval_retrieval_on_real_clips_when_present(stage, tmp_path):
 def test_resume_continues_from_the_last_checkpoint(stage):
     from training.stages.lamp import LampRunRequest, train_lamp
 
-    result = train_lamp(LampRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], out_dir=stage["run"],
-                                       max_steps=STEPS + 2, resume=True, progress=False,
-                                       overrides=stage["overrides"]))
+    result = train_lamp(
+        LampRunRequest(
+            data_dir=stage["data"],
+            vq_dir=stage["vq"],
+            out_dir=stage["run"],
+            max_steps=STEPS + 2,
+            resume=True,
+            progress=False,
+            overrides=stage["overrides"],
+        )
+    )
     assert result.step == STEPS + 2
 
 
 def test_cli_errors_are_one_line_with_exit_code_2(stage, tmp_path, capsys):
     from training.cli.main import main
 
-    code = main(["lamp", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--out", str(tmp_path / "p"),
-                 "--preset", "paper"])
+    code = main(
+        [
+            "lamp",
+            "--data",
+            str(stage["data"]),
+            "--vq",
+            str(stage["vq"]),
+            "--out",
+            str(tmp_path / "p"),
+            "--preset",
+            "paper",
+        ]
+    )
     assert code == 2 and "--bert" in capsys.readouterr().err
     code = main(["lamp", "--data", str(stage["data"]), "--vq", str(tmp_path / "missing"), "--out", str(tmp_path / "q")])
     assert code == 2 and "missing" in capsys.readouterr().err
     code = main(["lamp", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--out", str(stage["run"])])
     assert code == 2 and "--resume" in capsys.readouterr().err
-    code = main(["lamp", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--out", str(tmp_path / "r"),
-                 "--losses", "contrastive,nonsense"])
+    code = main(
+        [
+            "lamp",
+            "--data",
+            str(stage["data"]),
+            "--vq",
+            str(stage["vq"]),
+            "--out",
+            str(tmp_path / "r"),
+            "--losses",
+            "contrastive,nonsense",
+        ]
+    )
     assert code == 2 and "nonsense" in capsys.readouterr().err
 
 
@@ -163,8 +261,11 @@ def test_losses_option_switches_objectives_off():
 
     assert cli.LOSS_NAMES == LOSS_NAMES
     assert cli.losses_overrides("contrastive") == {
-        "model.matching_weight": 0.0, "model.text_generation_weight": 0.0, "model.motion_generation_weight": 0.0,
-        "model.matching_warmup_steps": 0}
+        "model.matching_weight": 0.0,
+        "model.text_generation_weight": 0.0,
+        "model.motion_generation_weight": 0.0,
+        "model.matching_warmup_steps": 0,
+    }
     assert cli.losses_overrides(",".join(LOSS_NAMES)) == {}
     assert cli.losses_overrides("contrastive,text_generation")["model.matching_warmup_steps"] == 0  # none to warm
 
@@ -198,8 +299,9 @@ def test_a_resume_validates_what_the_uninterrupted_run_did_and_the_best_record_i
     from training.stages.lamp import LampRunRequest, train_lamp
 
     run = tmp_path / "lamp"
-    request = dict(data_dir=stage["data"], vq_dir=stage["vq"], out_dir=run, progress=False,
-                   overrides=stage["overrides"])
+    request = dict(
+        data_dir=stage["data"], vq_dir=stage["vq"], out_dir=run, progress=False, overrides=stage["overrides"]
+    )
     train_lamp(LampRunRequest(max_steps=20, **request))
     lines = (run / "metrics.jsonl").read_text().splitlines()
     (run / "metrics.jsonl").write_text("".join(line + "\n" for line in lines if "val_score" not in line))

@@ -15,10 +15,16 @@ from tests.backend.bundle_helpers import write_tiny_runs
 from tests.m2t_helpers import make_tiny_llm
 
 STEPS = 30
-TINY = {"model.rerank_samples": 2,
-        "train.batch_size": 8, "train.lr": 2e-2, "train.warmup_steps": 3, "train.checkpoint_every": 10,
-        "train.log_every": 5, "model.max_new_tokens": 8,
-        "compositions": 0}  # off here: compositions have tests of their own
+TINY = {
+    "model.rerank_samples": 2,
+    "train.batch_size": 8,
+    "train.lr": 2e-2,
+    "train.warmup_steps": 3,
+    "train.checkpoint_every": 10,
+    "train.log_every": 5,
+    "model.max_new_tokens": 8,
+    "compositions": 0,
+}  # off here: compositions have tests of their own
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
@@ -35,11 +41,26 @@ def stage(tmp_path_factory, one_thread):
     for name in ("mean.npy", "std.npy"):  # a LaMP run keeps the normalisation of its VQ run
         shutil.copy(vq_run / name, lamp_run / name)
     llm = make_tiny_llm(root / "llm")
-    request = M2TRunRequest(data_dir=data, lamp_dir=lamp_run, out_dir=root / "m2t", llm=str(llm), max_steps=STEPS,
-                            progress=False, overrides=TINY)
+    request = M2TRunRequest(
+        data_dir=data,
+        lamp_dir=lamp_run,
+        out_dir=root / "m2t",
+        llm=str(llm),
+        max_steps=STEPS,
+        progress=False,
+        overrides=TINY,
+    )
     result = train_m2t(request)
-    return {"root": root, "data": data, "vq": vq_run, "lamp": lamp_run, "llm": llm, "run": root / "m2t",
-            "result": result, "request": request}
+    return {
+        "root": root,
+        "data": data,
+        "vq": vq_run,
+        "lamp": lamp_run,
+        "llm": llm,
+        "run": root / "m2t",
+        "result": result,
+        "request": request,
+    }
 
 
 def test_loss_falls_and_only_trained_tensors_are_saved(stage):
@@ -148,14 +169,52 @@ def test_the_cli_passes_the_prefix_and_schedule_options_to_the_run(stage, tmp_pa
 
     monkeypatch.setitem(m2t_stage.PRESETS, "small", m2t_stage.resolve_preset("small", TINY, str(stage["llm"])))
     out = tmp_path / "cli"
-    assert main(["m2t", "--data", str(stage["data"]), "--lamp", str(stage["lamp"]), "--out", str(out),
-                 "--motion-token-stride", "1", "--motion-projector-layers", "2", "--total-steps", "40",
-                 "--oversample-long-captions", "--max-steps", "2", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "m2t",
+                "--data",
+                str(stage["data"]),
+                "--lamp",
+                str(stage["lamp"]),
+                "--out",
+                str(out),
+                "--motion-token-stride",
+                "1",
+                "--motion-projector-layers",
+                "2",
+                "--total-steps",
+                "40",
+                "--oversample-long-captions",
+                "--max-steps",
+                "2",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     config = json.loads((out / "config.json").read_text())
     assert (config["model"]["motion_token_stride"], config["model"]["motion_projector_layers"]) == (1, 2)
     assert config["train"]["total_steps"] == 40 and config["oversample_long_captions"] is True
-    assert main(["m2t", "--data", str(stage["data"]), "--lamp", str(stage["lamp"]), "--out", str(tmp_path / "bad"),
-                 "--motion-projector-layers", "0", "--max-steps", "1", "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "m2t",
+                "--data",
+                str(stage["data"]),
+                "--lamp",
+                str(stage["lamp"]),
+                "--out",
+                str(tmp_path / "bad"),
+                "--motion-projector-layers",
+                "0",
+                "--max-steps",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
 
 
 def test_compositions_add_two_joined_captions_each_and_are_recorded(stage, tmp_path):
@@ -163,25 +222,69 @@ def test_compositions_add_two_joined_captions_each_and_are_recorded(stage, tmp_p
     from training.cli.main import main
 
     out = tmp_path / "composed"
-    request = m2t_stage.M2TRunRequest(data_dir=stage["data"], lamp_dir=stage["lamp"], out_dir=out,
-                                      llm=str(stage["llm"]), max_steps=1, progress=False,
-                                      overrides={**TINY, "compositions": 6})
+    request = m2t_stage.M2TRunRequest(
+        data_dir=stage["data"],
+        lamp_dir=stage["lamp"],
+        out_dir=out,
+        llm=str(stage["llm"]),
+        max_steps=1,
+        progress=False,
+        overrides={**TINY, "compositions": 6},
+    )
     result = m2t_stage.train_m2t(request)
     assert result.train_pairs == stage["result"].train_pairs + 6 * m2t_stage.COMPOSITION_CAPTIONS
     assert json.loads((out / "config.json").read_text())["compositions"] == 6
     # a run without them records nothing, so older runs resume
     assert "compositions" not in json.loads((stage["run"] / "config.json").read_text())
-    assert main(["m2t", "--data", str(stage["data"]), "--lamp", str(stage["lamp"]), "--out", str(tmp_path / "bad"),
-                 "--llm", str(stage["llm"]), "--compositions", "-1", "--max-steps", "1", "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "m2t",
+                "--data",
+                str(stage["data"]),
+                "--lamp",
+                str(stage["lamp"]),
+                "--out",
+                str(tmp_path / "bad"),
+                "--llm",
+                str(stage["llm"]),
+                "--compositions",
+                "-1",
+                "--max-steps",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
 
 
 def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
     from training.cli.main import main
 
     out = tmp_path / "m2t.json"
-    code = main(["eval", "m2t", "--run", str(stage["run"]), "--data", str(stage["data"]), "--json", str(out),
-                 "--beam-clips", "4", "--beams", "2", "--bert", str(stage["root"] / "bert"), "--real", "none",
-                 "--device", "cpu"])
+    code = main(
+        [
+            "eval",
+            "m2t",
+            "--run",
+            str(stage["run"]),
+            "--data",
+            str(stage["data"]),
+            "--json",
+            str(out),
+            "--beam-clips",
+            "4",
+            "--beams",
+            "2",
+            "--bert",
+            str(stage["root"] / "bert"),
+            "--real",
+            "none",
+            "--device",
+            "cpu",
+        ]
+    )
     assert code == 0
     printed = capsys.readouterr().out
     assert "| Method |" in printed and "Ground truth (leave-one-out" in printed
@@ -213,8 +316,20 @@ def test_eval_m2t_reads_a_bundle_as_well_as_a_run(stage, tmp_path, capsys):
 
     bundle = write_bundle(tmp_path / "bundle", vq_run=stage["vq"], lamp_run=stage["lamp"], m2t_run=stage["run"])
     out = tmp_path / "m2t.json"
-    common = ["--data", str(stage["data"]), "--beam-clips", "3", "--beams", "2", "--bert", str(stage["root"] / "bert"),
-              "--real", "none", "--device", "cpu"]
+    common = [
+        "--data",
+        str(stage["data"]),
+        "--beam-clips",
+        "3",
+        "--beams",
+        "2",
+        "--bert",
+        str(stage["root"] / "bert"),
+        "--real",
+        "none",
+        "--device",
+        "cpu",
+    ]
     assert main(["eval", "m2t", "--run", str(bundle.path), "--json", str(out), *common]) == 0
     figures = json.loads(out.read_text())
     assert figures["weights"] == str(bundle.stages["m2t"].weights)
@@ -255,8 +370,9 @@ def test_lamp_bertscore_of_motions_against_their_own_captions(stage):
     lamp_norm = trained.lamp.normalizer
     other = Normalizer(lamp_norm.mean + 0.5, lamp_norm.std * 2.0)
     renormalised = torch.from_numpy(other.normalize(lamp_norm.denormalize(motion.double().numpy()))).float()
-    assert torch.allclose(motion_captioner_inputs(trained, renormalised, frames, source_normalizer=other).queries, queries,
-                          atol=1e-4)
+    assert torch.allclose(
+        motion_captioner_inputs(trained, renormalised, frames, source_normalizer=other).queries, queries, atol=1e-4
+    )
     assert not torch.allclose(motion_captioner_inputs(trained, renormalised, frames).queries, queries, atol=1e-2)
     assert np.isnan(lamp_bertscore(trained, motion[:1], frames[:1], [[""]], bert).scores[0])
     with pytest.raises(ValueError, match="reference"):
@@ -300,9 +416,15 @@ def test_the_papers_prefix_of_query_outputs_alone_trains_and_captions(stage, tmp
     from training.eval.caption_metrics import embed_clips
     from training.stages.m2t import M2TRunRequest, clip_frames, load_m2t_run, train_m2t
 
-    request = M2TRunRequest(data_dir=stage["data"], lamp_dir=stage["lamp"], out_dir=tmp_path / "m2t_queries",
-                            llm=str(stage["llm"]), max_steps=4, progress=False,
-                            overrides={**TINY, "model.motion_token_stride": 0})
+    request = M2TRunRequest(
+        data_dir=stage["data"],
+        lamp_dir=stage["lamp"],
+        out_dir=tmp_path / "m2t_queries",
+        llm=str(stage["llm"]),
+        max_steps=4,
+        progress=False,
+        overrides={**TINY, "model.motion_token_stride": 0},
+    )
     assert train_m2t(request).step == 4
     saved = load_file(str(tmp_path / "m2t_queries" / "model.safetensors"))
     assert saved and all(name.startswith("projection.") or ".lora_" in name for name in saved)

@@ -16,8 +16,22 @@ from tests.m2t_helpers import make_tiny_llm
 
 # 12 motions: the corpus writer's smallest size whose test split is not empty (6 gives none)
 MOTIONS = 12
-ALL_STEPS = ("corpus", "vq", "vq_refined", "lamp", "t2m", "m2t", "eval_vq", "eval_retrieval", "guidance_t2m",
-             "eval_t2m", "eval_m2t", "bundle", "calibrate", "eval_real")
+ALL_STEPS = (
+    "corpus",
+    "vq",
+    "vq_refined",
+    "lamp",
+    "t2m",
+    "m2t",
+    "eval_vq",
+    "eval_retrieval",
+    "guidance_t2m",
+    "eval_t2m",
+    "eval_m2t",
+    "bundle",
+    "calibrate",
+    "eval_real",
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
@@ -25,8 +39,9 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 def _tiny_train(batch_size: int, steps: int):
     from training.infra import TrainConfig
 
-    return TrainConfig(batch_size=batch_size, lr=1e-3, total_steps=steps, warmup_steps=1, checkpoint_every=steps,
-                       log_every=1)
+    return TrainConfig(
+        batch_size=batch_size, lr=1e-3, total_steps=steps, warmup_steps=1, checkpoint_every=steps, log_every=1
+    )
 
 
 def _patch_tiny_presets(patch: pytest.MonkeyPatch, root: Path) -> None:
@@ -37,18 +52,48 @@ def _patch_tiny_presets(patch: pytest.MonkeyPatch, root: Path) -> None:
 
     bert = make_tiny_bert(root / "bert")
     llm = make_tiny_llm(root / "llm")
-    patch.setitem(vq.PRESETS, "small", vq.VQPreset(
-        name="small", num_codes=32, code_dim=16, width=32, depth=1, down_layers=2, window=32,
-        train=_tiny_train(8, 3), refine_steps=2))
-    patch.setitem(lamp.PRESETS, "small", lamp.LampPreset(
-        name="small", model=LampConfig(bert_path=str(bert), num_layers=2, num_queries=49, embed_dim=16,
-                                       max_text_tokens=16, text_pooling="mean"),
-        train=_tiny_train(8, 3), validate_every=3))
-    patch.setitem(t2m.PRESETS, "small", t2m.T2MPreset(
-        name="small", model=T2MConfig(width=32, layers=1, heads=4, dropout=0.0, iterations=2),
-        train=_tiny_train(8, 3), length=t2m.LengthTraining(steps=3, batch_size=8, hidden=16)))
-    patch.setitem(m2t.PRESETS, "small", m2t.M2TPreset(
-        name="small", model=M2TConfig(llm=str(llm), max_new_tokens=4, beams=2), train=_tiny_train(4, 2)))
+    patch.setitem(
+        vq.PRESETS,
+        "small",
+        vq.VQPreset(
+            name="small",
+            num_codes=32,
+            code_dim=16,
+            width=32,
+            depth=1,
+            down_layers=2,
+            window=32,
+            train=_tiny_train(8, 3),
+            refine_steps=2,
+        ),
+    )
+    patch.setitem(
+        lamp.PRESETS,
+        "small",
+        lamp.LampPreset(
+            name="small",
+            model=LampConfig(
+                bert_path=str(bert), num_layers=2, num_queries=49, embed_dim=16, max_text_tokens=16, text_pooling="mean"
+            ),
+            train=_tiny_train(8, 3),
+            validate_every=3,
+        ),
+    )
+    patch.setitem(
+        t2m.PRESETS,
+        "small",
+        t2m.T2MPreset(
+            name="small",
+            model=T2MConfig(width=32, layers=1, heads=4, dropout=0.0, iterations=2),
+            train=_tiny_train(8, 3),
+            length=t2m.LengthTraining(steps=3, batch_size=8, hidden=16),
+        ),
+    )
+    patch.setitem(
+        m2t.PRESETS,
+        "small",
+        m2t.M2TPreset(name="small", model=M2TConfig(llm=str(llm), max_new_tokens=4, beams=2), train=_tiny_train(4, 2)),
+    )
 
 
 def _m2t_bundling_refused(root: Path) -> str | None:
@@ -65,13 +110,28 @@ def _m2t_bundling_refused(root: Path) -> str | None:
 
 
 def _pipeline_argv(root: Path, *extra: str) -> list[str]:
-    return ["pipeline", "--data", str(root / "data"), "--out", str(root / "bundle"), "--work", str(root / "work"),
-            "--motions", str(MOTIONS), "--device", "cpu", *extra]
+    return [
+        "pipeline",
+        "--data",
+        str(root / "data"),
+        "--out",
+        str(root / "bundle"),
+        "--work",
+        str(root / "work"),
+        "--motions",
+        str(MOTIONS),
+        "--device",
+        "cpu",
+        *extra,
+    ]
 
 
 def _snapshot(folder: Path) -> dict[str, tuple[bytes, int]]:
-    return {str(path.relative_to(folder)): (path.read_bytes(), path.stat().st_mtime_ns)
-            for path in sorted(folder.rglob("*")) if path.is_file()}
+    return {
+        str(path.relative_to(folder)): (path.read_bytes(), path.stat().st_mtime_ns)
+        for path in sorted(folder.rglob("*"))
+        if path.is_file()
+    }
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,9 @@ from training.eval.real_motion import _rate, distinct_pair_batches, evaluate_rea
 
 def test_batches_hold_distinct_pairs_and_use_each_clip_once():
     rng = np.random.default_rng(0)
-    pairs = [("walk", s, None) for s in "abcdefgh" for _ in range(20)] + \
-            [("wave", s, side) for s in "abcdefgh" for side in ("left", "right") for _ in range(5)]
+    pairs = [("walk", s, None) for s in "abcdefgh" for _ in range(20)] + [
+        ("wave", s, side) for s in "abcdefgh" for side in ("left", "right") for _ in range(5)
+    ]
     batches = distinct_pair_batches(pairs, rng, batch=16)
     assert batches and all(len(b) == 16 and len({pairs[i] for i in b}) == 16 for b in batches)
     used = [i for b in batches for i in b]

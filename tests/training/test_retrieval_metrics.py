@@ -20,11 +20,13 @@ from training.eval.retrieval import (
 
 
 def test_first_hit_ranks_and_recall():
-    similarity = torch.tensor([
-        [0.9, 0.1, 0.0],  # own pair first: rank 1
-        [0.8, 0.5, 0.9],  # own pair (column 1) third: rank 3
-        [0.1, 0.9, 0.2],  # own pair second: rank 2
-    ])
+    similarity = torch.tensor(
+        [
+            [0.9, 0.1, 0.0],  # own pair first: rank 1
+            [0.8, 0.5, 0.9],  # own pair (column 1) third: rank 3
+            [0.1, 0.9, 0.2],  # own pair second: rank 2
+        ]
+    )
     ranks = first_hit_ranks(similarity, torch.eye(3, dtype=torch.bool))
     assert ranks.tolist() == [1, 3, 2]
     figures = recall_figures(ranks)

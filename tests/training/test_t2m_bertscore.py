@@ -17,8 +17,14 @@ from tests.m2t_helpers import make_tiny_llm
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
-TINY_M2T = {"train.batch_size": 8, "train.lr": 1e-5, "train.warmup_steps": 2, "train.checkpoint_every": 5,
-            "train.log_every": 5, "model.max_new_tokens": 6}
+TINY_M2T = {
+    "train.batch_size": 8,
+    "train.lr": 1e-5,
+    "train.warmup_steps": 2,
+    "train.checkpoint_every": 5,
+    "train.log_every": 5,
+    "model.max_new_tokens": 6,
+}
 
 
 @pytest.fixture(scope="module")
@@ -33,17 +39,46 @@ def runs(tmp_path_factory, one_thread):
     for name in ("mean.npy", "std.npy"):  # a LaMP run keeps the normalisation of its VQ run
         shutil.copy(vq_run / name, lamp_run / name)
     t2m_run = write_tiny_t2m_run(root, vq_run, lamp_run, seed=0)
-    train_m2t(M2TRunRequest(data_dir=data, lamp_dir=lamp_run, out_dir=root / "m2t", llm=str(make_tiny_llm(root / "llm")),
-                            max_steps=2, progress=False, overrides=TINY_M2T))
+    train_m2t(
+        M2TRunRequest(
+            data_dir=data,
+            lamp_dir=lamp_run,
+            out_dir=root / "m2t",
+            llm=str(make_tiny_llm(root / "llm")),
+            max_steps=2,
+            progress=False,
+            overrides=TINY_M2T,
+        )
+    )
     return {"root": root, "data": data, "t2m": t2m_run, "m2t": root / "m2t", "bert": root / "bert"}
 
 
 def _eval(runs, out, *extra):
     from training.cli.main import main
 
-    return main(["eval", "t2m", "--run", str(runs["t2m"]), "--data", str(runs["data"]), "--split", "train",
-                 "--repeats", "2", "--max-prompts", "32", "--mm-texts", "0", "--device", "cpu",
-                 "--json", str(out), *extra])
+    return main(
+        [
+            "eval",
+            "t2m",
+            "--run",
+            str(runs["t2m"]),
+            "--data",
+            str(runs["data"]),
+            "--split",
+            "train",
+            "--repeats",
+            "2",
+            "--max-prompts",
+            "32",
+            "--mm-texts",
+            "0",
+            "--device",
+            "cpu",
+            "--json",
+            str(out),
+            *extra,
+        ]
+    )
 
 
 def test_eval_t2m_reports_lamp_bertscore_only_with_a_captioner(runs, tmp_path, capsys):
@@ -95,8 +130,15 @@ def test_the_captioned_motions_are_the_generations_for_the_prompts(runs):
         calls.append((motion.clone(), frames.clone(), references))
         return Scored(len(references))
 
-    report = evaluate_t2m(trained, dataset, repeats=2, max_prompts=32, mm_texts=0, caption_scorer=recorder,
-                          caption_settings={"model": "recorder", "layer": 0})
+    report = evaluate_t2m(
+        trained,
+        dataset,
+        repeats=2,
+        max_prompts=32,
+        mm_texts=0,
+        caption_scorer=recorder,
+        caption_settings={"model": "recorder", "layer": 0},
+    )
     assert len(calls) == 2  # one batch of 32 prompts, first repeat only: generated, then real motion
     (generated, gen_frames, gen_refs), (real, real_frames, real_refs) = calls
     batch = collate_text_motion(draw(dataset, 0, 32))
@@ -112,8 +154,7 @@ def test_the_captioned_motions_are_the_generations_for_the_prompts(runs):
     assert not torch.allclose(generated[:, : real.shape[1]], real, atol=1e-2)
     # [mean, 1.96 std / sqrt(n)] over the prompts' scores
     scores = np.arange(32, dtype=float)
-    assert report.figures["generated"]["bertscore"] == pytest.approx(
-        [scores.mean(), 1.96 * scores.std() / np.sqrt(32)])
+    assert report.figures["generated"]["bertscore"] == pytest.approx([scores.mean(), 1.96 * scores.std() / np.sqrt(32)])
     assert report.figures["settings"]["bertscore"]["samples"][0]["generated"] == "caption 0"
 
 
@@ -121,9 +162,35 @@ def test_a_split_smaller_than_one_batch_is_evaluated_without_r_precision(runs, t
     out = tmp_path / "small.json"
     from training.cli.main import main
 
-    assert main(["eval", "t2m", "--run", str(runs["t2m"]), "--data", str(runs["data"]), "--repeats", "2",
-                 "--mm-texts", "2", "--mm-generations", "2", "--mm-pairs", "1", "--device", "cpu", "--json", str(out),
-                 "--m2t", str(runs["m2t"]), "--bert", str(runs["bert"])]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "t2m",
+                "--run",
+                str(runs["t2m"]),
+                "--data",
+                str(runs["data"]),
+                "--repeats",
+                "2",
+                "--mm-texts",
+                "2",
+                "--mm-generations",
+                "2",
+                "--mm-pairs",
+                "1",
+                "--device",
+                "cpu",
+                "--json",
+                str(out),
+                "--m2t",
+                str(runs["m2t"]),
+                "--bert",
+                str(runs["bert"]),
+            ]
+        )
+        == 0
+    )
     assert "need batches of 32 prompts" in capsys.readouterr().out
     figures = json.loads(out.read_text())
     prompts = figures["settings"]["prompts"]

@@ -47,7 +47,9 @@ def test_fid_of_a_set_with_itself_is_zero_and_shifts_add_their_square():
 
 def test_frechet_distance_of_one_dimensional_gaussians():
     # N(0, 1) vs N(2, 4): (0 - 2)^2 + 1 + 4 - 2 sqrt(1 * 4) = 5
-    assert frechet_distance(np.array([0.0]), np.array([[1.0]]), np.array([2.0]), np.array([[4.0]])) == pytest.approx(5.0)
+    assert frechet_distance(np.array([0.0]), np.array([[1.0]]), np.array([2.0]), np.array([[4.0]])) == pytest.approx(
+        5.0
+    )
 
 
 def test_frechet_distance_survives_singular_covariances():
@@ -133,8 +135,7 @@ def test_diversity_equals_the_reference_on_the_same_pairs():
     # drawn with an rng: the reference's draw, two independent draws without replacement
     first, second = pair_indices(500, 300, np.random.default_rng(5))
     assert len(set(first)) == len(set(second)) == 300 and not np.array_equal(first, second)
-    assert diversity(x, 300, np.random.default_rng(5)) == pytest.approx(reference_diversity(x, first, second),
-                                                                         abs=1e-6)
+    assert diversity(x, 300, np.random.default_rng(5)) == pytest.approx(reference_diversity(x, first, second), abs=1e-6)
 
 
 def test_multimodality_equals_the_reference_on_the_same_pairs():
@@ -145,7 +146,8 @@ def test_multimodality_equals_the_reference_on_the_same_pairs():
     assert multimodality(x, indices=(first, second)) == pytest.approx(expected, abs=1e-6)
     first, second = pair_indices(30, 10, np.random.default_rng(7))
     assert multimodality(x, 10, np.random.default_rng(7)) == pytest.approx(
-        reference_multimodality(x, first, second), abs=1e-6)
+        reference_multimodality(x, first, second), abs=1e-6
+    )
     per_text = multimodality_per_text(x, 10, np.random.default_rng(7))
     assert per_text.shape == (100,)
     assert per_text.mean() == pytest.approx(multimodality(x, 10, np.random.default_rng(7)))
@@ -179,9 +181,14 @@ def test_diversity_uses_the_references_pair_count_and_marks_small_sets():
 
 def _report(prompts: int, comparable: bool) -> T2MReport:
     row = {name: [0.5, 0.01] for name in ("top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality")}
-    settings = {"attention": "causal", "guidance": 4.0, "iterations": 10, "diversity_pairs": min(prompts, 100),
-                "diversity_comparable": comparable,
-                "multimodality": {"computed": "once per evaluation", "texts": 100, "generations": 30, "pairs": 10}}
+    settings = {
+        "attention": "causal",
+        "guidance": 4.0,
+        "iterations": 10,
+        "diversity_pairs": min(prompts, 100),
+        "diversity_comparable": comparable,
+        "multimodality": {"computed": "once per evaluation", "texts": 100, "generations": 30, "pairs": 10},
+    }
     return T2MReport(figures={"generated": row, "ground_truth": row, "settings": settings}, repeats=2, prompts=prompts)
 
 
@@ -234,7 +241,10 @@ def _turned(joints: np.ndarray, reference: np.ndarray) -> np.ndarray:
     angle = -np.angle(np.mean(np.exp(1j * a)))
     c, s = np.cos(angle), np.sin(angle)
     turned = relative.copy()
-    turned[..., 0], turned[..., 2] = c * relative[..., 0] + s * relative[..., 2], -s * relative[..., 0] + c * relative[..., 2]
+    turned[..., 0], turned[..., 2] = (
+        c * relative[..., 0] + s * relative[..., 2],
+        -s * relative[..., 0] + c * relative[..., 2],
+    )
     return turned
 
 
@@ -244,8 +254,7 @@ def test_the_foot_lock_effect_is_the_paired_difference_and_the_issues_criterion(
     lock = {"fid": [0.050, 0.052, 0.048], "top1": [0.60, 0.62, 0.61], "top3": [0.90, 0.91, 0.92]}
     free = {"fid": [0.049, 0.050, 0.049], "top1": [0.61, 0.61, 0.62], "top3": [0.90, 0.92, 0.91]}
     diff = np.array(lock["fid"]) - np.array(free["fid"])
-    assert paired_difference(lock["fid"], free["fid"]) == pytest.approx(
-        [diff.mean(), 1.96 * diff.std() / math.sqrt(3)])
+    assert paired_difference(lock["fid"], free["fid"]) == pytest.approx([diff.mean(), 1.96 * diff.std() / math.sqrt(3)])
     effect = foot_lock_effect(lock, free)
     assert effect["fid"] == pytest.approx(paired_difference(lock["fid"], free["fid"]))
     assert effect["fid_relative"] == pytest.approx(diff.mean() / np.mean(free["fid"]))

@@ -15,10 +15,20 @@ from tests.lamp_helpers import make_tiny_bert
 
 T2M_STEPS = 150
 TINY_T2M = {
-    "model.width": 32, "model.layers": 2, "model.heads": 4, "model.dropout": 0.0, "model.iterations": 4,
-    "train.batch_size": 16, "train.lr": 2e-3, "train.warmup_steps": 10, "train.checkpoint_every": 50,
-    "train.log_every": 10, "length.steps": 200, "length.hidden": 32,
-    "compositions": 0, "retimed": 0,  # off here: compositions and retimed copies have tests of their own
+    "model.width": 32,
+    "model.layers": 2,
+    "model.heads": 4,
+    "model.dropout": 0.0,
+    "model.iterations": 4,
+    "train.batch_size": 16,
+    "train.lr": 2e-3,
+    "train.warmup_steps": 10,
+    "train.checkpoint_every": 50,
+    "train.log_every": 10,
+    "length.steps": 200,
+    "length.hidden": 32,
+    "compositions": 0,
+    "retimed": 0,  # off here: compositions and retimed copies have tests of their own
 }
 
 
@@ -33,15 +43,53 @@ def _build(root: Path, skeleton: str, t2m_steps: int, motions: int) -> dict:
 
     data = root / "corpus"
     write_corpus(data, CorpusConfig(motions=motions, seed=0, workers=1, skeleton=skeleton))
-    train_vq(VQRunRequest(data_dir=data, out_dir=root / "vq", max_steps=20, progress=False, overrides={
-        "width": 32, "code_dim": 16, "num_codes": 32, "depth": 1, "train.batch_size": 8, "train.lr": 3e-3}))
+    train_vq(
+        VQRunRequest(
+            data_dir=data,
+            out_dir=root / "vq",
+            max_steps=20,
+            progress=False,
+            overrides={
+                "width": 32,
+                "code_dim": 16,
+                "num_codes": 32,
+                "depth": 1,
+                "train.batch_size": 8,
+                "train.lr": 3e-3,
+            },
+        )
+    )
     bert = make_tiny_bert(root / "bert")
-    train_lamp(LampRunRequest(data_dir=data, vq_dir=root / "vq", out_dir=root / "lamp", max_steps=10, progress=False,
-                              overrides={"model.bert_path": str(bert), "model.num_layers": 0, "model.embed_dim": 32,
-                                         "validate_every": 10, "train.batch_size": 16, "train.warmup_steps": 2,
-                                         "train.lr": 1e-3, "train.checkpoint_every": 10}))
-    result = train_t2m(T2MRunRequest(data_dir=data, vq_dir=root / "vq", lamp_dir=root / "lamp", out_dir=root / "t2m",
-                                     max_steps=t2m_steps, progress=False, overrides=TINY_T2M))
+    train_lamp(
+        LampRunRequest(
+            data_dir=data,
+            vq_dir=root / "vq",
+            out_dir=root / "lamp",
+            max_steps=10,
+            progress=False,
+            overrides={
+                "model.bert_path": str(bert),
+                "model.num_layers": 0,
+                "model.embed_dim": 32,
+                "validate_every": 10,
+                "train.batch_size": 16,
+                "train.warmup_steps": 2,
+                "train.lr": 1e-3,
+                "train.checkpoint_every": 10,
+            },
+        )
+    )
+    result = train_t2m(
+        T2MRunRequest(
+            data_dir=data,
+            vq_dir=root / "vq",
+            lamp_dir=root / "lamp",
+            out_dir=root / "t2m",
+            max_steps=t2m_steps,
+            progress=False,
+            overrides=TINY_T2M,
+        )
+    )
     return {"root": root, "data": data, "vq": root / "vq", "lamp": root / "lamp", "run": root / "t2m", "result": result}
 
 
@@ -122,11 +170,39 @@ def test_generation_from_the_run_and_the_length_estimator(stage):
 def test_cli_refuses_to_overwrite_and_registers_the_command(stage, capsys):
     from training.cli.main import main
 
-    code = main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
-                 "--out", str(stage["run"]), "--max-steps", "1", "--no-progress"])
+    code = main(
+        [
+            "t2m",
+            "--data",
+            str(stage["data"]),
+            "--vq",
+            str(stage["vq"]),
+            "--lamp",
+            str(stage["lamp"]),
+            "--out",
+            str(stage["run"]),
+            "--max-steps",
+            "1",
+            "--no-progress",
+        ]
+    )
     assert code == 2 and "--resume" in capsys.readouterr().err
-    code = main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["root"] / "nope"),
-                 "--out", str(stage["root"] / "other"), "--max-steps", "1", "--no-progress"])
+    code = main(
+        [
+            "t2m",
+            "--data",
+            str(stage["data"]),
+            "--vq",
+            str(stage["vq"]),
+            "--lamp",
+            str(stage["root"] / "nope"),
+            "--out",
+            str(stage["root"] / "other"),
+            "--max-steps",
+            "1",
+            "--no-progress",
+        ]
+    )
     assert code == 2
 
 
@@ -144,17 +220,46 @@ def test_eval_t2m_writes_the_design_keys_as_mean_and_interval(stage, tmp_path, c
     from training.cli.main import main
 
     out = tmp_path / "t2m.json"
-    code = main(["eval", "t2m", "--run", str(stage["run"]), "--data", str(stage["data"]), "--split", "train",
-                 "--repeats", "2", "--max-prompts", "32", "--mm-texts", "4", "--mm-generations", "3",
-                 "--mm-pairs", "2", "--json", str(out)])
+    code = main(
+        [
+            "eval",
+            "t2m",
+            "--run",
+            str(stage["run"]),
+            "--data",
+            str(stage["data"]),
+            "--split",
+            "train",
+            "--repeats",
+            "2",
+            "--max-prompts",
+            "32",
+            "--mm-texts",
+            "4",
+            "--mm-generations",
+            "3",
+            "--mm-pairs",
+            "2",
+            "--json",
+            str(out),
+        ]
+    )
     assert code == 0
     printed = capsys.readouterr().out
     assert "| Real motion |" in printed and "| LaMP-T2M (ours) |" in printed
     figures = json.loads(out.read_text())
     plausibility = {"foot_sliding", "foot_skating", "penetration_cm", "floating_cm", "jitter", "bone_cv"}
     for key in ("generated", "ground_truth"):
-        assert set(figures[key]) == {"top1", "top2", "top3", "fid", "mm_dist", "diversity", "multimodality",
-                                     *plausibility}
+        assert set(figures[key]) == {
+            "top1",
+            "top2",
+            "top3",
+            "fid",
+            "mm_dist",
+            "diversity",
+            "multimodality",
+            *plausibility,
+        }
         for name in ("top1", "top2", "top3"):
             mean, half = figures[key][name]
             assert 0.0 <= mean <= 1.0 and half >= 0.0
@@ -173,8 +278,13 @@ def test_eval_t2m_writes_the_design_keys_as_mean_and_interval(stage, tmp_path, c
     assert figures["ground_truth"]["multimodality"] is None and figures["generated"]["multimodality"][0] >= 0
     assert figures["settings"]["repeats"] == 2 and figures["settings"]["prompts"] == 32
     # MultiModality once for the evaluation, not per repeat; Diversity of 32 motions is not the reference's
-    assert figures["settings"]["multimodality"] == {"computed": "once per evaluation", "texts": 4, "generations": 3,
-                                                    "pairs": 2, "interval": "over the texts"}
+    assert figures["settings"]["multimodality"] == {
+        "computed": "once per evaluation",
+        "texts": 4,
+        "generations": 3,
+        "pairs": 2,
+        "interval": "over the texts",
+    }
     assert figures["settings"]["diversity_pairs"] == 32 and figures["settings"]["diversity_comparable"] is False
     assert "† Diversity from 32 pairs of 32 motions" in printed
 
@@ -182,8 +292,24 @@ def test_eval_t2m_writes_the_design_keys_as_mean_and_interval(stage, tmp_path, c
 def test_eval_t2m_without_the_foot_lock_and_with_and_without_it(stage, tmp_path, capsys):
     from training.cli.main import main
 
-    common = ["eval", "t2m", "--run", str(stage["run"]), "--data", str(stage["data"]), "--split", "train",
-              "--repeats", "2", "--max-prompts", "32", "--mm-texts", "0", "--real", "none"]
+    common = [
+        "eval",
+        "t2m",
+        "--run",
+        str(stage["run"]),
+        "--data",
+        str(stage["data"]),
+        "--split",
+        "train",
+        "--repeats",
+        "2",
+        "--max-prompts",
+        "32",
+        "--mm-texts",
+        "0",
+        "--real",
+        "none",
+    ]
     assert main([*common, "--no-foot-lock", "--json", str(tmp_path / "fitted.json")]) == 0
     fitted = json.loads((tmp_path / "fitted.json").read_text())
     assert fitted["settings"]["motion"]["foot_lock"] is False and "real_cmu" not in fitted
@@ -297,11 +423,17 @@ def test_resume_continues_bit_exactly(stage, tmp_path):
     from training.stages.t2m import T2MRunRequest, train_t2m
 
     def request(out, steps, resume=False):
-        return T2MRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"], out_dir=out,
-                             max_steps=steps, resume=resume, progress=False,
-                             # with dropout: its masks come from the generator the checkpoints keep
-                             overrides={**TINY_T2M, "model.dropout": 0.1, "train.checkpoint_every": 3,
-                                        "length.steps": 5})
+        return T2MRunRequest(
+            data_dir=stage["data"],
+            vq_dir=stage["vq"],
+            lamp_dir=stage["lamp"],
+            out_dir=out,
+            max_steps=steps,
+            resume=resume,
+            progress=False,
+            # with dropout: its masks come from the generator the checkpoints keep
+            overrides={**TINY_T2M, "model.dropout": 0.1, "train.checkpoint_every": 3, "length.steps": 5},
+        )
 
     train_t2m(request(tmp_path / "straight", 6))
     train_t2m(request(tmp_path / "resumed", 3))
@@ -347,9 +479,17 @@ def test_ablation_trains_each_row_once_and_reports_it(stage, tmp_path, capsys):
 
     from training.ablation import T2MAblationRequest, run_t2m_ablation
 
-    request = T2MAblationRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"],
-                                 work_dir=tmp_path / "work", steps=20, repeats=1, max_prompts=None,
-                                 rows=("bert", "causal"), overrides={**shared, "length.steps": 5})
+    request = T2MAblationRequest(
+        data_dir=stage["data"],
+        vq_dir=stage["vq"],
+        lamp_dir=stage["lamp"],
+        work_dir=tmp_path / "work",
+        steps=20,
+        repeats=1,
+        max_prompts=None,
+        rows=("bert", "causal"),
+        overrides={**shared, "length.steps": 5},
+    )
     result = run_t2m_ablation(request)
     assert [row["key"] for row in result["rows"]] == ["bert", "causal"]
     for row in result["rows"]:
@@ -366,8 +506,20 @@ def test_ablation_trains_each_row_once_and_reports_it(stage, tmp_path, capsys):
     assert again["rows"] == result["rows"]
     run_t2m_ablation(replace(request, repeats=2, rows=("bert",)))  # other evaluation settings: evaluated anew
     assert figures.stat().st_mtime_ns != before[1] and weights.stat().st_mtime_ns == before[0]
-    argv = ["ablation", "t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
-            "--work", str(tmp_path / "w2"), "--json", str(tmp_path / "a.json")]
+    argv = [
+        "ablation",
+        "t2m",
+        "--data",
+        str(stage["data"]),
+        "--vq",
+        str(stage["vq"]),
+        "--lamp",
+        str(stage["lamp"]),
+        "--work",
+        str(tmp_path / "w2"),
+        "--json",
+        str(tmp_path / "a.json"),
+    ]
     assert main(argv + ["--rows", "nope"]) == 2
     assert "unknown ablation rows" in capsys.readouterr().err
     # out of time before a row is trained: nothing trained, no table written, the same command continues
@@ -376,7 +528,9 @@ def test_ablation_trains_each_row_once_and_reports_it(stage, tmp_path, capsys):
     assert not (tmp_path / "a.json").exists() and not (tmp_path / "w2" / "bert" / "model.safetensors").exists()
 
 
-def test_the_cli_sets_the_distance_to_the_end_and_the_schedule_and_the_small_preset_uses_it(stage, tmp_path, monkeypatch):
+def test_the_cli_sets_the_distance_to_the_end_and_the_schedule_and_the_small_preset_uses_it(
+    stage, tmp_path, monkeypatch
+):
     import training.stages.t2m as t2m_stage
     from training.cli.main import main
 
@@ -385,9 +539,29 @@ def test_the_cli_sets_the_distance_to_the_end_and_the_schedule_and_the_small_pre
     assert json.loads((stage["run"] / "config.json").read_text())["model"]["positions_from_end"]
     monkeypatch.setitem(t2m_stage.PRESETS, "small", t2m_stage.resolve_preset("small", TINY_T2M))
     out = tmp_path / "cli"
-    assert main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
-                 "--out", str(out), "--positions-from-end", "off", "--total-steps", "40", "--max-steps", "1",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "t2m",
+                "--data",
+                str(stage["data"]),
+                "--vq",
+                str(stage["vq"]),
+                "--lamp",
+                str(stage["lamp"]),
+                "--out",
+                str(out),
+                "--positions-from-end",
+                "off",
+                "--total-steps",
+                "40",
+                "--max-steps",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     config = json.loads((out / "config.json").read_text())
     assert config["model"]["positions_from_end"] is False and config["train"]["total_steps"] == 40
 
@@ -399,15 +573,36 @@ def test_the_cli_gives_counts_as_values_and_the_run_generates_with_them(stage, t
 
     monkeypatch.setitem(t2m_stage.PRESETS, "small", t2m_stage.resolve_preset("small", TINY_T2M))
     out = tmp_path / "counts"
-    assert main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
-                 "--out", str(out), "--count-tokens", "2", "--max-steps", "2", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "t2m",
+                "--data",
+                str(stage["data"]),
+                "--vq",
+                str(stage["vq"]),
+                "--lamp",
+                str(stage["lamp"]),
+                "--out",
+                str(out),
+                "--count-tokens",
+                "2",
+                "--max-steps",
+                "2",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert json.loads((out / "config.json").read_text())["model"]["count_tokens"] == 2
     trained = load_t2m_run(out)
     assert trained.model.config.count_tokens == 2
     texts = ["a person claps five times", "a person claps three times"]
     conditions = trained.conditions(texts)
     assert conditions.shape[1] == trained.model.config.prefix_length
-    assert torch.equal(conditions[0, :-2], conditions[1, :-2]) and not torch.equal(conditions[0, -2:], conditions[1, -2:])
+    assert torch.equal(conditions[0, :-2], conditions[1, :-2]) and not torch.equal(
+        conditions[0, -2:], conditions[1, -2:]
+    )
     motion = generate_motion(trained, texts, frames=[48, 48], seeds=[3, 3]).motion
     assert motion.shape == (2, 48, 263) and bool(torch.isfinite(motion).all())
     assert json.loads((stage["run"] / "config.json").read_text())["model"]["count_tokens"] == 0
@@ -428,8 +623,29 @@ def test_the_cli_adds_compositions_and_retimed_copies_to_the_training_set(stage,
     monkeypatch.setattr(ComposedTextMotionDataset, "__init__", spy)
     monkeypatch.setitem(t2m_stage.PRESETS, "small", t2m_stage.resolve_preset("small", TINY_T2M))
     out = tmp_path / "cli"
-    assert main(["t2m", "--data", str(stage["data"]), "--vq", str(stage["vq"]), "--lamp", str(stage["lamp"]),
-                 "--out", str(out), "--compositions", "7", "--retimed", "5", "--max-steps", "1", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "t2m",
+                "--data",
+                str(stage["data"]),
+                "--vq",
+                str(stage["vq"]),
+                "--lamp",
+                str(stage["lamp"]),
+                "--out",
+                str(out),
+                "--compositions",
+                "7",
+                "--retimed",
+                "5",
+                "--max-steps",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     config = json.loads((out / "config.json").read_text())
     assert config["compositions"] == 7 and seen["compositions"] == 7
     assert config["retimed"] == 5 and config["max_tempo_change"] == 0.25 and seen["retimed"] == 5
@@ -441,9 +657,16 @@ def test_a_run_started_before_a_model_setting_existed_still_resumes(stage, tmp_p
     from training.stages.t2m import T2MRunRequest, train_t2m
 
     def request(steps, resume=False, **extra):
-        return T2MRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"], out_dir=tmp_path / "run",
-                             max_steps=steps, resume=resume, progress=False,
-                             overrides={**TINY_T2M, "train.checkpoint_every": 3, "length.steps": 5, **extra})
+        return T2MRunRequest(
+            data_dir=stage["data"],
+            vq_dir=stage["vq"],
+            lamp_dir=stage["lamp"],
+            out_dir=tmp_path / "run",
+            max_steps=steps,
+            resume=resume,
+            progress=False,
+            overrides={**TINY_T2M, "train.checkpoint_every": 3, "length.steps": 5, **extra},
+        )
 
     train_t2m(request(3))
     config_path = tmp_path / "run" / "config.json"
@@ -459,12 +682,30 @@ def test_lamp_ablation_trains_lamp_and_t2m_per_row_and_judges_with_one_evaluator
     from training.ablation import LampAblationRequest, run_lamp_ablation
 
     bert = stage["root"] / "bert"
-    lamp_sizes = {"model.bert_path": str(bert), "model.num_layers": 0, "model.embed_dim": 32, "validate_every": 3,
-                  "train.batch_size": 16, "train.warmup_steps": 1, "train.lr": 1e-3, "train.checkpoint_every": 3}
+    lamp_sizes = {
+        "model.bert_path": str(bert),
+        "model.num_layers": 0,
+        "model.embed_dim": 32,
+        "validate_every": 3,
+        "train.batch_size": 16,
+        "train.warmup_steps": 1,
+        "train.lr": 1e-3,
+        "train.checkpoint_every": 3,
+    }
     t2m_sizes = {**{k: v for k, v in TINY_T2M.items() if not k.startswith("length.")}, "length.steps": 5}
-    request = LampAblationRequest(data_dir=stage["data"], vq_dir=stage["vq"], evaluator_dir=stage["lamp"],
-                                  work_dir=tmp_path / "work", lamp_steps=3, t2m_steps=5, repeats=1, max_prompts=None,
-                                  rows=("contrastive", "all"), lamp_overrides=lamp_sizes, t2m_overrides=t2m_sizes)
+    request = LampAblationRequest(
+        data_dir=stage["data"],
+        vq_dir=stage["vq"],
+        evaluator_dir=stage["lamp"],
+        work_dir=tmp_path / "work",
+        lamp_steps=3,
+        t2m_steps=5,
+        repeats=1,
+        max_prompts=None,
+        rows=("contrastive", "all"),
+        lamp_overrides=lamp_sizes,
+        t2m_overrides=t2m_sizes,
+    )
     result = run_lamp_ablation(request)
     assert [row["key"] for row in result["rows"]] == ["contrastive", "all"]
     contrastive = json.loads((tmp_path / "work" / "contrastive" / "lamp" / "config.json").read_text())["model"]
@@ -485,29 +726,52 @@ def test_a_run_conditioned_on_the_caption_token_states_trains_and_generates(stag
     from training.stages.t2m import T2MRunRequest, generate_motion, load_t2m_run, train_t2m
 
     run = tmp_path / "t2m_words"
-    train_t2m(T2MRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"], out_dir=run,
-                            max_steps=30, progress=False, overrides={**TINY_T2M, "model.text_tokens": 8,
-                                                                     "length.steps": 20}))
-    losses = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()
-              if '"loss"' in line]
+    train_t2m(
+        T2MRunRequest(
+            data_dir=stage["data"],
+            vq_dir=stage["vq"],
+            lamp_dir=stage["lamp"],
+            out_dir=run,
+            max_steps=30,
+            progress=False,
+            overrides={**TINY_T2M, "model.text_tokens": 8, "length.steps": 20},
+        )
+    )
+    losses = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines() if '"loss"' in line]
     assert losses[-1] < losses[0]
     trained = load_t2m_run(run)
     assert trained.model.config.text_tokens == 8 and trained.model.config.prefix_length == 1 + 8
-    out = generate_motion(trained, ["a person walks forward, then jumps", "a man jumps, then walks forward"],
-                          frames=[48, 48], seeds=[3, 3])
+    out = generate_motion(
+        trained,
+        ["a person walks forward, then jumps", "a man jumps, then walks forward"],
+        frames=[48, 48],
+        seeds=[3, 3],
+    )
     assert out.motion.shape == (2, 48, 263) and bool(torch.isfinite(out.motion).all())
     with pytest.raises(ValueError, match="max_text_tokens"):
-        train_t2m(T2MRunRequest(data_dir=stage["data"], vq_dir=stage["vq"], lamp_dir=stage["lamp"],
-                                out_dir=tmp_path / "too_long", max_steps=1, progress=False,
-                                overrides={**TINY_T2M, "model.text_tokens": 10_000}))
+        train_t2m(
+            T2MRunRequest(
+                data_dir=stage["data"],
+                vq_dir=stage["vq"],
+                lamp_dir=stage["lamp"],
+                out_dir=tmp_path / "too_long",
+                max_steps=1,
+                progress=False,
+                overrides={**TINY_T2M, "model.text_tokens": 10_000},
+            )
+        )
 
 
 def test_guidance_within_the_best_ones_interval_ties_and_ties_go_to_the_smaller_value():
     from training.eval.guidance import pick_guidance
 
     # the small preset's T2M on val (5 repeats): a = 1 lowest, a = 0 inside its interval
-    rows = [{"guidance": 0.0, "fid": [0.0459, 0.0010]}, {"guidance": 1.0, "fid": [0.0446, 0.0023]},
-            {"guidance": 2.0, "fid": [0.0446, 0.0020]}, {"guidance": 4.0, "fid": [0.0463, 0.0029]}]
+    rows = [
+        {"guidance": 0.0, "fid": [0.0459, 0.0010]},
+        {"guidance": 1.0, "fid": [0.0446, 0.0023]},
+        {"guidance": 2.0, "fid": [0.0446, 0.0020]},
+        {"guidance": 4.0, "fid": [0.0463, 0.0029]},
+    ]
     assert pick_guidance(rows) == 0.0
     rows[0]["fid"] = [0.0470, 0.0010]  # now outside: the lowest wins, and of equal ones the smaller
     assert pick_guidance(rows) == 1.0
@@ -587,8 +851,8 @@ def test_crop_codes_encode_each_crop_once_and_give_the_encoders_codes(stage):
     items = [dataset[i] for i in range(6)]
     clip = dataset.clips[0]
     first = items[0]
-    expected = lamp.normalizer.normalize(reader.features(clip)[first["offset"]:first["offset"] + first["length"]])
-    assert torch.allclose(first["motion"][:first["length"]], torch.as_tensor(expected, dtype=torch.float32))
+    expected = lamp.normalizer.normalize(reader.features(clip)[first["offset"] : first["offset"] + first["length"]])
+    assert torch.allclose(first["motion"][: first["length"]], torch.as_tensor(expected, dtype=torch.float32))
 
     crop_codes = CropCodes(CountingEncoder())
     batch = collate_text_motion(items)
@@ -599,9 +863,12 @@ def test_crop_codes_encode_each_crop_once_and_give_the_encoders_codes(stage):
 
     # The same crops in another order and padding, plus one crop of another epoch: only that one is encoded.
     dataset.set_epoch(1)
-    moved = next(item for item in (dataset[i] for i in range(len(dataset)))
-                 if (item["id"], item["offset"], item["length"]) not in
-                 {(old["id"], old["offset"], old["length"]) for old in items})
+    moved = next(
+        item
+        for item in (dataset[i] for i in range(len(dataset)))
+        if (item["id"], item["offset"], item["length"])
+        not in {(old["id"], old["offset"], old["length"]) for old in items}
+    )
     mixed = collate_text_motion([items[4], moved, items[1]])
     codes, lengths = crop_codes(mixed)
     assert encoded == [6, 1]
@@ -628,9 +895,10 @@ def test_eval_takes_a_bundle_for_every_stage(stage, tmp_path, capsys):
     run_vq, bundle_vq = (json.loads((tmp_path / f"vq{flag}.json").read_text()) for flag in ("--run", "--bundle"))
     assert bundle_vq["mpjpe_mm"] == pytest.approx(run_vq["mpjpe_mm"], rel=1e-6)  # the VQ is stored in full
     assert main(["eval", "retrieval", "--bundle", str(bundle.path), *data]) == 0
-    t2m_args = ["--repeats", "1", "--max-prompts", "32", "--mm-texts", "4", "--mm-generations", "3",
-                "--mm-pairs", "2"]
-    assert main(["eval", "t2m", "--bundle", str(bundle.path), *data, *t2m_args, "--json", str(tmp_path / "t.json")]) == 0
+    t2m_args = ["--repeats", "1", "--max-prompts", "32", "--mm-texts", "4", "--mm-generations", "3", "--mm-pairs", "2"]
+    assert (
+        main(["eval", "t2m", "--bundle", str(bundle.path), *data, *t2m_args, "--json", str(tmp_path / "t.json")]) == 0
+    )
     figures = json.loads((tmp_path / "t.json").read_text())
     from training.infra.files import sha256_file
 

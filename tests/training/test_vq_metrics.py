@@ -46,7 +46,7 @@ def test_millimetres_follow_the_skeleton_unit(name, offset_in_unit, expected_mm)
     frames = 8
     features = np.zeros((frames, skeleton.feature_dim))
     features[:, 3] = 0.9 * skeleton.unit_scale  # root height
-    features[:, 4:4 + (skeleton.num_joints - 1) * 3] = np.tile(skeleton.rest_joints()[1:].reshape(-1), (frames, 1))
+    features[:, 4 : 4 + (skeleton.num_joints - 1) * 3] = np.tile(skeleton.rest_joints()[1:].reshape(-1), (frames, 1))
     perturbed = features.copy()
     perturbed[:, 4] += offset_in_unit  # joint 1, x, in the root frame: same distance globally
     error = per_frame_mpjpe(joints_from_features(features, skeleton), joints_from_features(perturbed, skeleton))
@@ -54,8 +54,18 @@ def test_millimetres_follow_the_skeleton_unit(name, offset_in_unit, expected_mm)
 
 
 def test_markdown_table_lists_every_figure():
-    result = VQEvaluation(mpjpe_mm=21.5, global_mpjpe_mm=80.25, recon_l1=0.1234, codebook_usage=0.75,
-                          perplexity=300.4, codes_used=384, num_codes=512, clips=10, frames=800, split="test")
+    result = VQEvaluation(
+        mpjpe_mm=21.5,
+        global_mpjpe_mm=80.25,
+        recon_l1=0.1234,
+        codebook_usage=0.75,
+        perplexity=300.4,
+        codes_used=384,
+        num_codes=512,
+        clips=10,
+        frames=800,
+        split="test",
+    )
     table = result.markdown()
     assert table.splitlines()[1] == "|---|---|"
     for text in ("21.50", "80.25", "0.1234", "75.0% (384 / 512)", "300.4", "10 / 800"):

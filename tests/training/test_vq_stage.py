@@ -24,9 +24,16 @@ from training.stages.vq import PRESETS, VQRunRequest, load_vq_run, resolve_prese
 
 REPO = Path(__file__).resolve().parents[2]
 TINY = {
-    "num_codes": 32, "code_dim": 16, "width": 32, "window": 32,
-    "train.batch_size": 4, "train.total_steps": 30, "train.warmup_steps": 3, "train.lr": 3e-3,
-    "train.checkpoint_every": 10, "train.log_every": 5,
+    "num_codes": 32,
+    "code_dim": 16,
+    "width": 32,
+    "window": 32,
+    "train.batch_size": 4,
+    "train.total_steps": 30,
+    "train.warmup_steps": 3,
+    "train.lr": 3e-3,
+    "train.checkpoint_every": 10,
+    "train.log_every": 5,
 }
 
 
@@ -56,7 +63,9 @@ def write_corpus(
         clip_id = f"{index:06d}"
         motion = features_from_joints(walking_joints(skeleton, int(rng.integers(*joint_frames)), rng), skeleton)
         np.save(root / "new_joint_vecs" / f"{clip_id}.npy", motion.astype(np.float32))
-        (root / "texts" / f"{clip_id}.txt").write_text("a person walks forward#a/DET person/NOUN walk/VERB forward/ADV#0.0#0.0\n")
+        (root / "texts" / f"{clip_id}.txt").write_text(
+            "a person walks forward#a/DET person/NOUN walk/VERB forward/ADV#0.0#0.0\n"
+        )
         ids.append(clip_id)
         features.append(motion)
     mean, std = mean_std(features, skeleton)
@@ -144,15 +153,43 @@ def test_a_run_with_only_checkpoints_names_a_weights_file(t2m_data, tmp_path):
 def test_file_system_errors_and_bad_numbers_are_one_line_exit_2(t2m_data, tmp_path, capsys):
     blocked = tmp_path / "blocked"
     blocked.write_text("a file where a folder is needed")
-    assert training_main(["vq", "--data", str(t2m_data), "--out", str(blocked / "run"), "--device", "cpu",
-                          "--no-progress", "--max-steps", "1"]) == 2
+    assert (
+        training_main(
+            [
+                "vq",
+                "--data",
+                str(t2m_data),
+                "--out",
+                str(blocked / "run"),
+                "--device",
+                "cpu",
+                "--no-progress",
+                "--max-steps",
+                "1",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     with pytest.raises(SystemExit) as stopped:
         training_main(["vq", "--data", str(t2m_data), "--out", str(tmp_path / "r"), "--max-minutes", "nan"])
     assert stopped.value.code == 2 and "positive number" in capsys.readouterr().err
-    assert training_main(["eval", "vq", "--run", str(tmp_path / "r"), "--data", str(t2m_data), "--json",
-                          str(tmp_path / "nowhere" / "vq.json")]) == 2
+    assert (
+        training_main(
+            [
+                "eval",
+                "vq",
+                "--run",
+                str(tmp_path / "r"),
+                "--data",
+                str(t2m_data),
+                "--json",
+                str(tmp_path / "nowhere" / "vq.json"),
+            ]
+        )
+        == 2
+    )
     assert "does not exist" in capsys.readouterr().err  # said before evaluating anything
 
 
@@ -162,14 +199,22 @@ def test_command_line_trains_evaluates_and_reports_errors(t2m_data, tmp_path, ca
 
     monkeypatch.setitem(stage.PRESETS, "small", resolve_preset("small", TINY))
     run = tmp_path / "run"
-    assert training_main(["vq", "--data", str(t2m_data), "--out", str(run), "--max-steps", "8", "--device", "cpu",
-                          "--no-progress"]) == 0
+    assert (
+        training_main(
+            ["vq", "--data", str(t2m_data), "--out", str(run), "--max-steps", "8", "--device", "cpu", "--no-progress"]
+        )
+        == 0
+    )
     assert training_main(["vq", "--data", str(t2m_data), "--out", str(run), "--device", "cpu", "--no-progress"]) == 2
     assert "--resume" in capsys.readouterr().err
 
     figures_path = tmp_path / "vq.json"
-    assert training_main(["eval", "vq", "--run", str(run), "--data", str(t2m_data), "--json", str(figures_path),
-                          "--device", "cpu"]) == 0
+    assert (
+        training_main(
+            ["eval", "vq", "--run", str(run), "--data", str(t2m_data), "--json", str(figures_path), "--device", "cpu"]
+        )
+        == 0
+    )
     table = capsys.readouterr().out
     assert "| MPJPE, root-aligned (mm) |" in table and "| codebook usage |" in table
     figures = json.loads(figures_path.read_text())
@@ -204,8 +249,9 @@ def test_a_tiny_run_on_a_kit_corpus_works(tmp_path):
 def test_paper_preset_builds_the_paper_sizes_and_runs_one_step(t2m_data, tmp_path):
     paper = PRESETS["paper"]
     assert (paper.num_codes, paper.code_dim, paper.width, paper.depth, paper.down_layers) == (512, 512, 512, 3, 2)
-    result = train_vq(request(t2m_data, tmp_path / "paper", preset="paper", max_steps=1,
-                              overrides={"train.batch_size": 2}))
+    result = train_vq(
+        request(t2m_data, tmp_path / "paper", preset="paper", max_steps=1, overrides={"train.batch_size": 2})
+    )
     assert result.step == 1
     trained = load_vq_run(tmp_path / "paper")
     assert tuple(trained.model.quantizer.codebook.shape) == (512, 512)
@@ -238,9 +284,21 @@ def test_torchrun_with_two_cpu_processes_runs_two_steps_and_writes_one_checkpoin
     run = tmp_path / "ddp"
     env = {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
     completed = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-         str(script), str(t2m_data), str(run)],
-        env=env, capture_output=True, text=True, timeout=240,
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            str(script),
+            str(t2m_data),
+            str(run),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
     assert completed.returncode == 0, completed.stderr[-3000:]
     assert [p.name for p in checkpoint_dirs(run / "checkpoints")] == ["step_00000002"]
@@ -258,8 +316,9 @@ def test_decoder_refinement_keeps_the_codes_and_improves_the_decoder(t2m_data, t
 
     train_vq(request(t2m_data, tmp_path / "base"))
     base = load_vq_run(tmp_path / "base")
-    refined_request = request(t2m_data, tmp_path / "refined", refine=tmp_path / "base",
-                              overrides={**TINY, "refine_steps": 40})
+    refined_request = request(
+        t2m_data, tmp_path / "refined", refine=tmp_path / "base", overrides={**TINY, "refine_steps": 40}
+    )
     train_vq(refined_request)
     refined = load_vq_run(tmp_path / "refined")
 
@@ -273,8 +332,10 @@ def test_decoder_refinement_keeps_the_codes_and_improves_the_decoder(t2m_data, t
     assert config["train"]["total_steps"] == 40
 
     # the same codes decode closer to the motion than before
-    windows = [torch.from_numpy(base.normalizer.normalize(np.load(p)[:32]).astype(np.float32))
-               for p in sorted((t2m_data / "new_joint_vecs").glob("*.npy"))]
+    windows = [
+        torch.from_numpy(base.normalizer.normalize(np.load(p)[:32]).astype(np.float32))
+        for p in sorted((t2m_data / "new_joint_vecs").glob("*.npy"))
+    ]
     motion = torch.stack(windows)
     with torch.no_grad():
         codes_before, _ = base.model.encode(motion)
@@ -285,5 +346,12 @@ def test_decoder_refinement_keeps_the_codes_and_improves_the_decoder(t2m_data, t
     assert error_after < error_before
 
     with pytest.raises(ValueError, match="differs"):  # resuming with another source is refused
-        train_vq(request(t2m_data, tmp_path / "refined", refine=tmp_path / "refined", resume=True,
-                         overrides={**TINY, "refine_steps": 40}))
+        train_vq(
+            request(
+                t2m_data,
+                tmp_path / "refined",
+                refine=tmp_path / "refined",
+                resume=True,
+                overrides={**TINY, "refine_steps": 40},
+            )
+        )

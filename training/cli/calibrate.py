@@ -17,24 +17,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     defaults = CalibrationConfig()
     parser.add_argument("--bundle", required=True, help="the bundle folder to calibrate (e.g. models/default)")
-    parser.add_argument("--data", required=True, help="the bundle's data folder (HumanML3D layout); its held-out "
-                                                      "split's prompts are the in-domain set")
+    parser.add_argument(
+        "--data",
+        required=True,
+        help="the bundle's data folder (HumanML3D layout); its held-out split's prompts are the in-domain set",
+    )
     parser.add_argument("--split", default=defaults.split, help=f"held-out split (default {defaults.split})")
-    parser.add_argument("--samples", type=int, default=defaults.samples,
-                        help=f"generations per prompt, seeds seed, seed + 1, ... (default {defaults.samples})")
+    parser.add_argument(
+        "--samples",
+        type=int,
+        default=defaults.samples,
+        help=f"generations per prompt, seeds seed, seed + 1, ... (default {defaults.samples})",
+    )
     parser.add_argument("--seed", type=int, default=defaults.seed, help=f"first seed (default {defaults.seed})")
-    parser.add_argument("--max-false-alarm", type=float, default=DEFAULT_MAX_FALSE_ALARM,
-                        help="the most in-domain motions a threshold may warn about (default "
-                             f"{DEFAULT_MAX_FALSE_ALARM:g})")
-    parser.add_argument("--max-prompts", type=int, default=None, help="at most this many in-domain prompts "
-                                                                      "(default: every one the checkers read)")
-    parser.add_argument("--check-samples", type=int, default=defaults.check_samples,
-                        help="fresh seeds per prompt the chosen threshold is checked on, 0 for none (default "
-                             f"{defaults.check_samples})")
-    parser.add_argument("--lengths", default=",".join(_length_text(x) for x in defaults.lengths),
-                        help="lengths each prompt is generated at, comma-separated seconds or 'estimated' (the "
-                             "bundle's length estimate; default " + ",".join(_length_text(x) for x in defaults.lengths)
-                             + ": the batch's default and the panel's default Seconds)")
+    parser.add_argument(
+        "--max-false-alarm",
+        type=float,
+        default=DEFAULT_MAX_FALSE_ALARM,
+        help=f"the most in-domain motions a threshold may warn about (default {DEFAULT_MAX_FALSE_ALARM:g})",
+    )
+    parser.add_argument(
+        "--max-prompts",
+        type=int,
+        default=None,
+        help="at most this many in-domain prompts (default: every one the checkers read)",
+    )
+    parser.add_argument(
+        "--check-samples",
+        type=int,
+        default=defaults.check_samples,
+        help="fresh seeds per prompt the chosen threshold is checked on, 0 for none (default "
+        f"{defaults.check_samples})",
+    )
+    parser.add_argument(
+        "--lengths",
+        default=",".join(_length_text(x) for x in defaults.lengths),
+        help="lengths each prompt is generated at, comma-separated seconds or 'estimated' (the "
+        "bundle's length estimate; default "
+        + ",".join(_length_text(x) for x in defaults.lengths)
+        + ": the batch's default and the panel's default Seconds)",
+    )
     parser.add_argument("--json", dest="json_path", default=None, help="also write the record to this JSON file")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda", "mps"), default="auto")
 
@@ -71,9 +93,15 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--data {args.data}: not a HumanML3D-layout data folder (no new_joint_vecs/)")
     if args.json_path is not None and unwritable_file_reason(args.json_path) is not None:
         raise UserError(f"--json {args.json_path}: {unwritable_file_reason(args.json_path)}")
-    config = CalibrationConfig(split=args.split, samples=args.samples, seed=args.seed,
-                               max_false_alarm=args.max_false_alarm, max_prompts=args.max_prompts,
-                               check_samples=args.check_samples, lengths=parse_lengths(args.lengths))
+    config = CalibrationConfig(
+        split=args.split,
+        samples=args.samples,
+        seed=args.seed,
+        max_false_alarm=args.max_false_alarm,
+        max_prompts=args.max_prompts,
+        check_samples=args.check_samples,
+        lengths=parse_lengths(args.lengths),
+    )
     try:
         config.validate()
         engine = Engine(args.bundle, device=args.device, batching=False)

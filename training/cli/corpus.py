@@ -9,14 +9,27 @@ from training.cli.main import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, help="corpus directory to create (written as OUT.partial, then renamed)")
     parser.add_argument(
-        "--motions", type=int, default=1000,
+        "--out", required=True, help="corpus directory to create (written as OUT.partial, then renamed)"
+    )
+    parser.add_argument(
+        "--motions",
+        type=int,
+        default=1000,
         help="number of base motions (default 1000); each also gets a mirrored copy M<id>, so the corpus holds twice as many clips",
     )
-    parser.add_argument("--seed", type=int, default=0, help="random seed; the same seed writes the same bytes (default 0)")
-    parser.add_argument("--skeleton", choices=("t2m", "kit"), default="t2m", help="t2m: 22 joints, 20 fps, 263 dims; kit: 21 joints, 12.5 fps, 251 dims")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2); the output does not depend on it")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="random seed; the same seed writes the same bytes (default 0)"
+    )
+    parser.add_argument(
+        "--skeleton",
+        choices=("t2m", "kit"),
+        default="t2m",
+        help="t2m: 22 joints, 20 fps, 263 dims; kit: 21 joints, 12.5 fps, 251 dims",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=2, help="worker processes (default 2); the output does not depend on it"
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace OUT if it already holds files")
 
 

@@ -65,25 +65,33 @@ def evaluate_vq_command(args: argparse.Namespace) -> int:
         reader = HumanML3DReader(args.data)
         trained_skeleton = trained.config["data"]["skeleton"]
         if reader.skeleton.name != trained_skeleton:
-            raise ValueError(f"{args.data} holds {reader.skeleton.name} data; the run was trained on {trained_skeleton}")
-        clips = [reader.features(clip) for clip in reader.clips(args.split, captions=False, min_frames=MIN_CLIP_FRAMES, max_frames=None)]
+            raise ValueError(
+                f"{args.data} holds {reader.skeleton.name} data; the run was trained on {trained_skeleton}"
+            )
+        clips = [
+            reader.features(clip)
+            for clip in reader.clips(args.split, captions=False, min_frames=MIN_CLIP_FRAMES, max_frames=None)
+        ]
         result = evaluate_vq(trained.model, clips, trained.normalizer, reader.skeleton, device=device, split=args.split)
     except (DataError, CheckpointError, ValueError) as error:
         raise UserError(str(error)) from None
     print(result.markdown())
-    _write_json(args.json_path, {
-        "mpjpe_mm": result.mpjpe_mm,
-        "global_mpjpe_mm": result.global_mpjpe_mm,
-        "recon_l1": result.recon_l1,
-        "codebook_usage": result.codebook_usage,
-        "perplexity": result.perplexity,
-        "codes_used": result.codes_used,
-        "num_codes": result.num_codes,
-        "clips": result.clips,
-        "frames": result.frames,
-        "split": result.split,
-        **_provenance(trained.weights),
-    })
+    _write_json(
+        args.json_path,
+        {
+            "mpjpe_mm": result.mpjpe_mm,
+            "global_mpjpe_mm": result.global_mpjpe_mm,
+            "recon_l1": result.recon_l1,
+            "codebook_usage": result.codebook_usage,
+            "perplexity": result.perplexity,
+            "codes_used": result.codes_used,
+            "num_codes": result.num_codes,
+            "clips": result.clips,
+            "frames": result.frames,
+            "split": result.split,
+            **_provenance(trained.weights),
+        },
+    )
     return 0
 
 
@@ -95,9 +103,12 @@ def _default_real_data() -> Path:
 def _add_retrieval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vq", default=None, help="VQ run to use instead of the one the LaMP run records")
     parser.add_argument("--repeats", type=int, default=20, help="draws of the test pairs for the evaluator figures")
-    parser.add_argument("--real", default=None,
-                        help="real clips in the HumanML3D layout with a test.txt (default: ../shared/data/cmu_kit14 "
-                             "when present; 'none' to skip)")
+    parser.add_argument(
+        "--real",
+        default=None,
+        help="real clips in the HumanML3D layout with a test.txt (default: ../shared/data/cmu_kit14 "
+        "when present; 'none' to skip)",
+    )
 
 
 def evaluate_retrieval_command(args: argparse.Namespace) -> int:
@@ -123,12 +134,21 @@ def evaluate_retrieval_command(args: argparse.Namespace) -> int:
         real_dir = None if args.real == "none" else Path(args.real) if args.real else _default_real_data()
         if real_dir is not None and (real_dir / "test.txt").is_file() and reader.skeleton.name == "t2m":
             real_reader = HumanML3DReader(real_dir)
-            real_dataset = EvalTextMotionDataset(real_reader, "test", seed=0, normalizer=trained.normalizer,
-                                                 max_length=max_frames)
+            real_dataset = EvalTextMotionDataset(
+                real_reader, "test", seed=0, normalizer=trained.normalizer, max_length=max_frames
+            )
         elif args.real not in (None, "none"):
             raise ValueError(f"{real_dir} has no test.txt")
-        report = evaluate_retrieval(trained.model, trained.encoder, make_dataset, args.split, device,
-                                    read_generator_keys(args.data), repeats=args.repeats, real_dataset=real_dataset)
+        report = evaluate_retrieval(
+            trained.model,
+            trained.encoder,
+            make_dataset,
+            args.split,
+            device,
+            read_generator_keys(args.data),
+            repeats=args.repeats,
+            real_dataset=real_dataset,
+        )
     except (DataError, CheckpointError, BertFolderError, ValueError) as error:
         raise UserError(str(error)) from None
     print(report.markdown())
@@ -139,40 +159,79 @@ def evaluate_retrieval_command(args: argparse.Namespace) -> int:
 def _add_t2m_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=20, help="draws of the test pairs (MoMask: 20)")
     parser.add_argument("--max-prompts", type=int, default=None, help="at most this many test prompts per repeat")
-    parser.add_argument("--attention", choices=("bidirectional", "causal"), default=None,
-                        help="attention at inference (default: the run's)")
+    parser.add_argument(
+        "--attention",
+        choices=("bidirectional", "causal"),
+        default=None,
+        help="attention at inference (default: the run's)",
+    )
     parser.add_argument("--guidance", type=float, default=None, help="eq. 4's a (default: the run's)")
     parser.add_argument("--iterations", type=int, default=None, help="generation iterations (default: the run's)")
     # MultiModality, computed once per evaluation; the defaults (None) are evaluate_t2m's, the reference's
-    parser.add_argument("--mm-texts", type=int, default=None,
-                        help="prompts for MultiModality, once per evaluation (default 100; 0: leave it out)")
-    parser.add_argument("--mm-generations", type=int, default=None,
-                        help="generations per prompt for MultiModality (default 30)")
-    parser.add_argument("--mm-pairs", type=int, default=None,
-                        help="pairs of generations per prompt for MultiModality, fewer than --mm-generations "
-                             "(default 10)")
-    parser.add_argument("--vq", default=None, metavar="RUN",
-                        help="decode with this VQ run instead of the recorded one (a decoder refinement of it)")
+    parser.add_argument(
+        "--mm-texts",
+        type=int,
+        default=None,
+        help="prompts for MultiModality, once per evaluation (default 100; 0: leave it out)",
+    )
+    parser.add_argument(
+        "--mm-generations", type=int, default=None, help="generations per prompt for MultiModality (default 30)"
+    )
+    parser.add_argument(
+        "--mm-pairs",
+        type=int,
+        default=None,
+        help="pairs of generations per prompt for MultiModality, fewer than --mm-generations (default 10)",
+    )
+    parser.add_argument(
+        "--vq",
+        default=None,
+        metavar="RUN",
+        help="decode with this VQ run instead of the recorded one (a decoder refinement of it)",
+    )
     lock = parser.add_mutually_exclusive_group()
-    lock.add_argument("--no-foot-lock", dest="foot_lock", action="store_false",
-                      help="judge the generated motion fitted onto the skeleton only, its planted feet not locked "
-                           "(users get the lock by default)")
-    lock.add_argument("--compare-foot-lock", action="store_true",
-                      help="judge the same generations both with the foot lock (generated) and without "
-                           "(generated_no_lock), with the paired differences of FID and R-Precision over the repeats")
-    parser.add_argument("--real", default=None,
-                        help="real clips in the HumanML3D layout with a test.txt whose plausibility is the real_cmu "
-                             "row (default: ../shared/data/cmu_kit14 when present and the data is t2m; 'none' to skip)")
-    parser.add_argument("--checks", action="store_true",
-                        help="also judge generations of the held-out prompts (heldout.json) with the caption checkers")
-    parser.add_argument("--checks-samples", type=int, default=4, metavar="K",
-                        help="with --checks, also judge LaMP's pick of K samples per prompt, as generation with "
-                             "rank orders them (default 4; 1: the first sample only)")
-    parser.add_argument("--m2t", default=None, metavar="RUN",
-                        help="LaMP-BertScore: caption the first repeat's generated and real motions with this M2T "
-                             "run or bundle (greedy) and BertScore them against the prompts' captions (default: off)")
-    parser.add_argument("--bert", default=None,
-                        help="with --m2t: BertScore model folder (default: the packaged all-MiniLM-L6-v2)")
+    lock.add_argument(
+        "--no-foot-lock",
+        dest="foot_lock",
+        action="store_false",
+        help="judge the generated motion fitted onto the skeleton only, its planted feet not locked "
+        "(users get the lock by default)",
+    )
+    lock.add_argument(
+        "--compare-foot-lock",
+        action="store_true",
+        help="judge the same generations both with the foot lock (generated) and without "
+        "(generated_no_lock), with the paired differences of FID and R-Precision over the repeats",
+    )
+    parser.add_argument(
+        "--real",
+        default=None,
+        help="real clips in the HumanML3D layout with a test.txt whose plausibility is the real_cmu "
+        "row (default: ../shared/data/cmu_kit14 when present and the data is t2m; 'none' to skip)",
+    )
+    parser.add_argument(
+        "--checks",
+        action="store_true",
+        help="also judge generations of the held-out prompts (heldout.json) with the caption checkers",
+    )
+    parser.add_argument(
+        "--checks-samples",
+        type=int,
+        default=4,
+        metavar="K",
+        help="with --checks, also judge LaMP's pick of K samples per prompt, as generation with "
+        "rank orders them (default 4; 1: the first sample only)",
+    )
+    parser.add_argument(
+        "--m2t",
+        default=None,
+        metavar="RUN",
+        help="LaMP-BertScore: caption the first repeat's generated and real motions with this M2T "
+        "run or bundle (greedy) and BertScore them against the prompts' captions (default: off)",
+    )
+    parser.add_argument(
+        "--bert", default=None, help="with --m2t: BertScore model folder (default: the packaged all-MiniLM-L6-v2)"
+    )
     parser.add_argument("--bert-layer", type=int, default=None, help="with --m2t: BertScore layer (default: the last)")
 
 
@@ -185,8 +244,10 @@ def _lamp_bertscorer(args: argparse.Namespace, trained, device):
     captioner = load_m2t(args.m2t, device)
     skeleton = trained.config["data"]["skeleton"]
     if captioner.config["data"]["skeleton"] != skeleton:
-        raise ValueError(f"the M2T run {args.m2t} was trained on {captioner.config['data']['skeleton']} data, "
-                         f"the T2M run on {skeleton}")
+        raise ValueError(
+            f"the M2T run {args.m2t} was trained on {captioner.config['data']['skeleton']} data, "
+            f"the T2M run on {skeleton}"
+        )
     bert = BertScorer(args.bert, args.bert_layer, device=device)
     source = trained.lamp.normalizer
 
@@ -194,11 +255,13 @@ def _lamp_bertscorer(args: argparse.Namespace, trained, device):
         return lamp_bertscore(captioner, motion, frames, references, bert, source_normalizer=source)
 
     settings = {
-        "m2t_run": str(Path(args.m2t).resolve()), "m2t_weights": str(captioner.weights),
+        "m2t_run": str(Path(args.m2t).resolve()),
+        "m2t_weights": str(captioner.weights),
         # the captioner's LaMP need not be the evaluator's; the figure is comparable across T2M runs
         # only for one captioner
         "same_lamp_as_evaluator": sha256_file(captioner.lamp.weights) == sha256_file(trained.lamp.weights),
-        "model": str(bert.model_path), "layer": bert.layer,
+        "model": str(bert.model_path),
+        "layer": bert.layer,
     }
     return score, settings
 
@@ -224,8 +287,10 @@ def _real_plausibility_clips(real: str | None, skeleton: str) -> list | None:
     if reader.skeleton.name != "t2m":
         raise ValueError(f"--real {folder} holds {reader.skeleton.name} data; real_cmu needs t2m clips")
     contacts = feature_layout("t2m").foot_contacts
-    return [(reader.joints(clip), reader.features(clip)[:, contacts])
-            for clip in reader.clips("test", captions=False, min_frames=2, max_frames=None)]
+    return [
+        (reader.joints(clip), reader.features(clip)[:, contacts])
+        for clip in reader.clips("test", captions=False, min_frames=2, max_frames=None)
+    ]
 
 
 def evaluate_t2m_command(args: argparse.Namespace) -> int:
@@ -247,22 +312,37 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
         trained = load_t2m(args.run, device, vq_dir=args.vq)
         reader = open_eval_data(args.data, args.split, trained.config["data"]["skeleton"])
         max_frames = int(trained.config.get("max_frames", 196))
-        dataset = EvalTextMotionDataset(reader, args.split, seed=0, normalizer=trained.lamp.normalizer,
-                                        max_length=max_frames)
+        dataset = EvalTextMotionDataset(
+            reader, args.split, seed=0, normalizer=trained.lamp.normalizer, max_length=max_frames
+        )
         train_set = None
         if "train" in reader.available_splits() and args.split != "train":
-            train_set = EvalTextMotionDataset(reader, "train", seed=0, normalizer=trained.lamp.normalizer,
-                                              max_length=max_frames)
+            train_set = EvalTextMotionDataset(
+                reader, "train", seed=0, normalizer=trained.lamp.normalizer, max_length=max_frames
+            )
         caption_scorer, caption_settings = _lamp_bertscorer(args, trained, device) if args.m2t else (None, None)
         real_clips = _real_plausibility_clips(args.real, reader.skeleton.name)
-        report = evaluate_t2m(trained, dataset, train_set, repeats=args.repeats, max_prompts=args.max_prompts,
-                              guidance=args.guidance, iterations=args.iterations, attention=args.attention,
-                              foot_lock=args.foot_lock, compare_foot_lock=args.compare_foot_lock,
-                              real_clips=real_clips,
-                              **{name: getattr(args, name) for name in ("mm_texts", "mm_generations", "mm_pairs")
-                                 if getattr(args, name) is not None},
-                              caption_scorer=caption_scorer, caption_settings=caption_settings,
-                              progress=lambda message: print(message, flush=True))
+        report = evaluate_t2m(
+            trained,
+            dataset,
+            train_set,
+            repeats=args.repeats,
+            max_prompts=args.max_prompts,
+            guidance=args.guidance,
+            iterations=args.iterations,
+            attention=args.attention,
+            foot_lock=args.foot_lock,
+            compare_foot_lock=args.compare_foot_lock,
+            real_clips=real_clips,
+            **{
+                name: getattr(args, name)
+                for name in ("mm_texts", "mm_generations", "mm_pairs")
+                if getattr(args, name) is not None
+            },
+            caption_scorer=caption_scorer,
+            caption_settings=caption_settings,
+            progress=lambda message: print(message, flush=True),
+        )
         if args.checks:
             from training.eval.t2m_metrics import caption_check_rates
 
@@ -271,8 +351,14 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
                 raise ValueError(f"--checks needs {heldout}")
             ids = json.loads(heldout.read_text()).get("ids", [])
             report.figures["caption_checks"] = caption_check_rates(
-                trained, reader, ids, samples=args.checks_samples, guidance=args.guidance,
-                iterations=args.iterations, attention=args.attention)
+                trained,
+                reader,
+                ids,
+                samples=args.checks_samples,
+                guidance=args.guidance,
+                iterations=args.iterations,
+                attention=args.attention,
+            )
     except (DataError, CheckpointError, BertFolderError, LLMSourceError, ValueError) as error:
         raise UserError(str(error)) from None
     print(report.markdown())
@@ -280,16 +366,22 @@ def evaluate_t2m_command(args: argparse.Namespace) -> int:
     if samples:
         print("\nLaMP-BertScore captions (generated | real motion | prompt):")
         for row in samples[:5]:
-            print(f"- {row['id']}: \"{row['generated']}\" | \"{row['ground_truth']}\" | \"{row['prompt']}\"")
+            print(f'- {row["id"]}: "{row["generated"]}" | "{row["ground_truth"]}" | "{row["prompt"]}"')
     checks = report.figures.get("caption_checks")
     if checks:
         for kind in ("single", "composition"):
             c = checks[kind]
             if c["n"]:
-                ranked = (f", LaMP's pick of {checks['samples']} {c['ranked']:.2f} (one of them passes: "
-                          f"{c['any_sample']:.2f})" if c.get("ranked") is not None else "")
-                print(f"caption checks on held-out {kind} prompts (n = {c['n']}): generated {c['generated']:.2f}"
-                      f"{ranked}, real {c['ground_truth']:.2f}")
+                ranked = (
+                    f", LaMP's pick of {checks['samples']} {c['ranked']:.2f} (one of them passes: "
+                    f"{c['any_sample']:.2f})"
+                    if c.get("ranked") is not None
+                    else ""
+                )
+                print(
+                    f"caption checks on held-out {kind} prompts (n = {c['n']}): generated {c['generated']:.2f}"
+                    f"{ranked}, real {c['ground_truth']:.2f}"
+                )
     _write_json(args.json_path, {**report.figures, **_provenance(trained.weights)})
     return 0
 
@@ -302,9 +394,12 @@ def _add_m2t_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bert", default=None, help="BertScore model folder (default: the packaged all-MiniLM-L6-v2)")
     parser.add_argument("--bert-layer", type=int, default=None, help="BertScore layer (default: the model's last)")
     parser.add_argument("--lamp", default=None, help="LaMP run to use instead of the one the M2T run records")
-    parser.add_argument("--real", default=None,
-                        help="real clips with human captions in the HumanML3D layout with a test.txt (default: "
-                             "../shared/data/cmu_kit14 when present; 'none' to skip): captions beside references")
+    parser.add_argument(
+        "--real",
+        default=None,
+        help="real clips with human captions in the HumanML3D layout with a test.txt (default: "
+        "../shared/data/cmu_kit14 when present; 'none' to skip): captions beside references",
+    )
 
 
 def _real_captions(trained, real_dir: Path, beams: int) -> list[dict]:
@@ -319,8 +414,10 @@ def _real_captions(trained, real_dir: Path, beams: int) -> list[dict]:
     inputs, _ = embed_clips(trained, reader, clips)
     greedy = trained.captioner.caption(inputs, beams=1)
     beam = trained.captioner.caption(inputs, beams=beams) if beams > 1 else greedy
-    return [{"id": clip.id, "greedy": g, "beam": b, "references": [c.text for c in clip.captions]}
-            for clip, g, b in zip(clips, greedy, beam)]
+    return [
+        {"id": clip.id, "greedy": g, "beam": b, "references": [c.text for c in clip.captions]}
+        for clip, g, b in zip(clips, greedy, beam)
+    ]
 
 
 def evaluate_m2t_command(args: argparse.Namespace) -> int:
@@ -338,9 +435,18 @@ def evaluate_m2t_command(args: argparse.Namespace) -> int:
         trained = load_m2t(args.run, device, lamp_dir=args.lamp)
         reader = open_eval_data(args.data, args.split, trained.config["data"]["skeleton"])
         bert = BertScorer(args.bert, args.bert_layer, device=device)
-        report = evaluate_m2t(trained, reader, args.split, keys=read_key_actions(args.data), beams=args.beams,
-                              beam_clips=args.beam_clips, batch_size=args.batch_size, bert=bert,
-                              max_clips=args.max_clips, progress=lambda message: print(message, flush=True))
+        report = evaluate_m2t(
+            trained,
+            reader,
+            args.split,
+            keys=read_key_actions(args.data),
+            beams=args.beams,
+            beam_clips=args.beam_clips,
+            batch_size=args.batch_size,
+            bert=bert,
+            max_clips=args.max_clips,
+            progress=lambda message: print(message, flush=True),
+        )
         real_dir = None if args.real == "none" else Path(args.real) if args.real else _default_real_data()
         real = []
         if real_dir is not None and (real_dir / "test.txt").is_file() and reader.skeleton.name == "t2m":
@@ -354,17 +460,24 @@ def evaluate_m2t_command(args: argparse.Namespace) -> int:
         if rows:
             print(f"\n{title}:")
             for row in rows:
-                print(f"- {row['id']}: greedy \"{row['greedy']}\" | beam \"{row['beam']}\" | "
-                      f"reference \"{row['references'][0]}\"")
+                print(
+                    f'- {row["id"]}: greedy "{row["greedy"]}" | beam "{row["beam"]}" | '
+                    f'reference "{row["references"][0]}"'
+                )
     headline = report.figures["beam"]
-    _write_json(args.json_path, {**headline, **report.figures, "samples": report.samples, "real": real,
-                                 **_provenance(trained.weights)})
+    _write_json(
+        args.json_path,
+        {**headline, **report.figures, "samples": report.samples, "real": real, **_provenance(trained.weights)},
+    )
     return 0
 
 
 def _add_real_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--cmu", default=None, help="the real CMU clips with human captions (default: "
-                                                    "../shared/data/cmu_kit14 when present; 'none' to skip)")
+    parser.add_argument(
+        "--cmu",
+        default=None,
+        help="the real CMU clips with human captions (default: ../shared/data/cmu_kit14 when present; 'none' to skip)",
+    )
     parser.add_argument("--repeats", type=int, default=3, help="generations of the test prompts (default 3)")
     parser.add_argument("--speed-samples", type=int, default=8, help="samples per style prompt (default 8)")
     parser.add_argument("--beams", type=int, default=None, help="caption beams (default: the bundle's)")
@@ -380,14 +493,24 @@ def evaluate_real_command(args: argparse.Namespace) -> int:
         raise UserError("eval real takes --bundle (it runs the bundle as users do)")
     data = Path(args.data)
     if not (data / "keys").is_dir() or not (data / "test.txt").is_file():
-        raise UserError(f"--data {data}: not a converted real data folder (keys/ and test.txt; "
-                        "see python -m training data bandai-namco)")
+        raise UserError(
+            f"--data {data}: not a converted real data folder (keys/ and test.txt; "
+            "see python -m training data bandai-namco)"
+        )
     cmu = None if args.cmu == "none" else Path(args.cmu) if args.cmu else _default_real_data()
     try:
         engine = Engine(args.bundle, device=args.device, batching=False)
-        report = evaluate_real(engine, data, cmu_dir=cmu, repeats=args.repeats, seed=args.seed,
-                               speed_samples=args.speed_samples, beams=args.beams, max_clips=args.max_clips,
-                               progress=lambda message: print(message, flush=True))
+        report = evaluate_real(
+            engine,
+            data,
+            cmu_dir=cmu,
+            repeats=args.repeats,
+            seed=args.seed,
+            speed_samples=args.speed_samples,
+            beams=args.beams,
+            max_clips=args.max_clips,
+            progress=lambda message: print(message, flush=True),
+        )
     except (ValueError, OSError) as error:
         raise UserError(str(error)) from None
     print(markdown(report))
@@ -398,16 +521,27 @@ def evaluate_real_command(args: argparse.Namespace) -> int:
 # target -> (help, evaluate function)
 TARGETS: dict[str, tuple[str, Callable[[argparse.Namespace], int]]] = {
     "vq": ("reconstruction of a VQ-VAE run: MPJPE, feature L1, codebook usage, perplexity", evaluate_vq_command),
-    "retrieval": ("motion-text retrieval of a LaMP run: R@1/2/3/5/10 and MedR (full set and batches of 32), "
-                  "LaMP-as-evaluator R-Precision and MM-Dist", evaluate_retrieval_command),
-    "t2m": ("text-to-motion generation of a T2M run with LaMP as evaluator (MoMask's protocol): R-Precision "
-            "top-1/2/3, FID, MM-Dist, Diversity, Multimodality, and with --m2t LaMP-BertScore", evaluate_t2m_command),
-    "m2t": ("motion captioning of an M2T run (Table 4): BLEU@1/@4, ROUGE-L, CIDEr, BertScore, and R-Precision "
-            "and MM-Dist of the captions with LaMP as evaluator; beam and greedy rows, ground truth leave-one-out",
-            evaluate_m2t_command),
-    "real": ("a bundle on held-out real motion capture (a converted Bandai Namco folder) and the real CMU clips: "
-             "generation FID and R-Precision in batches of distinct pairs, plausibility, speeds by style, "
-             "captions' content, side and style, retrieval", evaluate_real_command),
+    "retrieval": (
+        "motion-text retrieval of a LaMP run: R@1/2/3/5/10 and MedR (full set and batches of 32), "
+        "LaMP-as-evaluator R-Precision and MM-Dist",
+        evaluate_retrieval_command,
+    ),
+    "t2m": (
+        "text-to-motion generation of a T2M run with LaMP as evaluator (MoMask's protocol): R-Precision "
+        "top-1/2/3, FID, MM-Dist, Diversity, Multimodality, and with --m2t LaMP-BertScore",
+        evaluate_t2m_command,
+    ),
+    "m2t": (
+        "motion captioning of an M2T run (Table 4): BLEU@1/@4, ROUGE-L, CIDEr, BertScore, and R-Precision "
+        "and MM-Dist of the captions with LaMP as evaluator; beam and greedy rows, ground truth leave-one-out",
+        evaluate_m2t_command,
+    ),
+    "real": (
+        "a bundle on held-out real motion capture (a converted Bandai Namco folder) and the real CMU clips: "
+        "generation FID and R-Precision in batches of distinct pairs, plausibility, speeds by style, "
+        "captions' content, side and style, retrieval",
+        evaluate_real_command,
+    ),
 }
 # target -> its own arguments, beyond the common ones
 TARGET_ARGUMENTS: dict[str, Callable[[argparse.ArgumentParser], None]] = {

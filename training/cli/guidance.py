@@ -13,10 +13,14 @@ from training.cli.main import UserError
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", required=True, help="a trained T2M run directory")
     parser.add_argument("--data", required=True, help="data folder in the HumanML3D layout")
-    parser.add_argument("--split", default="val", help="split the values are measured on (default: val; never "
-                                                      "the test split the model is reported on)")
-    parser.add_argument("--values", default="0,1,2,4", help="guidance values (eq. 4's a) to compare, "
-                                                            "comma-separated (default 0,1,2,4)")
+    parser.add_argument(
+        "--split",
+        default="val",
+        help="split the values are measured on (default: val; never the test split the model is reported on)",
+    )
+    parser.add_argument(
+        "--values", default="0,1,2,4", help="guidance values (eq. 4's a) to compare, comma-separated (default 0,1,2,4)"
+    )
     parser.add_argument("--repeats", type=int, default=3, help="draws of the prompts per value (default 3)")
     parser.add_argument("--max-prompts", type=int, default=256, help="at most this many prompts per draw (default 256)")
     parser.add_argument("--vq", default=None, help="decode with this VQ run (a decoder refinement of the recorded one)")
@@ -38,15 +42,27 @@ def run(args: argparse.Namespace) -> int:
     try:
         values = parse_guidance_values(args.values)
         if args.split == "test":
-            raise ValueError("choosing the guidance on the test split would tune the model on its own report: "
-                             "use --split val")
+            raise ValueError(
+                "choosing the guidance on the test split would tune the model on its own report: use --split val"
+            )
         device = resolve_device(args.device)
         trained = load_t2m_run(args.run, device, vq_dir=args.vq)
         reader = open_eval_data(args.data, args.split, trained.config["data"]["skeleton"])
-        dataset = EvalTextMotionDataset(reader, args.split, seed=0, normalizer=trained.lamp.normalizer,
-                                        max_length=int(trained.config.get("max_frames", 196)))
-        choice = choose_guidance(trained, dataset, values, repeats=args.repeats, max_prompts=args.max_prompts,
-                                 progress=lambda message: print(message, flush=True))
+        dataset = EvalTextMotionDataset(
+            reader,
+            args.split,
+            seed=0,
+            normalizer=trained.lamp.normalizer,
+            max_length=int(trained.config.get("max_frames", 196)),
+        )
+        choice = choose_guidance(
+            trained,
+            dataset,
+            values,
+            repeats=args.repeats,
+            max_prompts=args.max_prompts,
+            progress=lambda message: print(message, flush=True),
+        )
     except (DataError, CheckpointError, ValueError) as error:
         raise UserError(str(error)) from None
     record = write_guidance_choice(args.run, trained.weights, args.split, choice)

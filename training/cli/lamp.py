@@ -17,15 +17,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     add_training_arguments(parser, PRESET_NAMES)
     parser.add_argument("--vq", required=True, help="run directory of the trained Stage 1 VQ-VAE")
-    parser.add_argument("--bert", default=None,
-                        help="local Hugging Face BERT folder (default: the preset's; small uses the packaged "
-                             "all-MiniLM-L6-v2, paper needs a BERT-base folder)")
-    parser.add_argument("--losses", default=",".join(LOSS_NAMES),
-                        help="comma-separated objectives to train, for ablations (default: all four: "
-                             + ", ".join(LOSS_NAMES) + ")")
-    parser.add_argument("--matching-warmup", type=int, default=None, metavar="STEPS",
-                        help="train the matching objective alone for the first STEPS steps, then all of them "
-                             "(default: the preset's; 0 = the paper's schedule)")
+    parser.add_argument(
+        "--bert",
+        default=None,
+        help="local Hugging Face BERT folder (default: the preset's; small uses the packaged "
+        "all-MiniLM-L6-v2, paper needs a BERT-base folder)",
+    )
+    parser.add_argument(
+        "--losses",
+        default=",".join(LOSS_NAMES),
+        help="comma-separated objectives to train, for ablations (default: all four: " + ", ".join(LOSS_NAMES) + ")",
+    )
+    parser.add_argument(
+        "--matching-warmup",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="train the matching objective alone for the first STEPS steps, then all of them "
+        "(default: the preset's; 0 = the paper's schedule)",
+    )
 
 
 def losses_overrides(text: str) -> dict[str, float]:
@@ -59,15 +69,27 @@ def run(args: argparse.Namespace) -> int:
     from training.stages.lamp import LampRunRequest, train_lamp
 
     request = LampRunRequest(
-        data_dir=Path(args.data), vq_dir=Path(args.vq), out_dir=Path(args.out), preset=args.preset,
-        resume=args.resume, max_steps=args.max_steps, max_minutes=args.max_minutes, seed=args.seed,
-        device=args.device, progress=not args.no_progress, bert_path=args.bert,
+        data_dir=Path(args.data),
+        vq_dir=Path(args.vq),
+        out_dir=Path(args.out),
+        preset=args.preset,
+        resume=args.resume,
+        max_steps=args.max_steps,
+        max_minutes=args.max_minutes,
+        seed=args.seed,
+        device=args.device,
+        progress=not args.no_progress,
+        bert_path=args.bert,
         overrides=training_overrides(args),
     )
     try:
         result = train_lamp(request)
     except (DataError, CheckpointError, BertFolderError, FileExistsError, ValueError) as error:
         raise UserError(str(error)) from None
-    best = "" if result.best is None else f"; best validation score {result.best['score']:.3f} at step {result.best['step']}"
+    best = (
+        ""
+        if result.best is None
+        else f"; best validation score {result.best['score']:.3f} at step {result.best['step']}"
+    )
     print(f"{result.stop_reason} at step {result.step} ({result.steps_per_s:.3f} steps/s){best}: {Path(args.out)}")
     return training_exit_code(result.stop_reason)

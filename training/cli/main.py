@@ -22,8 +22,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "m2t": ("training.cli.m2t", "train the LaMP-M2T captioner (LLM + LoRA) on a frozen LaMP run (stage 4)"),
     "pipeline": ("training.cli.pipeline", "corpus, the four stages, their evaluations and the bundle, resumable"),
     "ablation": ("training.cli.ablation", "the Table 6 ablation of the T2M condition on frozen VQ and LaMP runs"),
-    "calibrate": ("training.cli.calibrate", "choose a bundle's 'may not know this motion' and 'no close match' "
-                                            "thresholds on held-out data and write them into the bundle"),
+    "calibrate": (
+        "training.cli.calibrate",
+        "choose a bundle's 'may not know this motion' and 'no close match' "
+        "thresholds on held-out data and write them into the bundle",
+    ),
     "report": ("training.cli.report", "docs/results.md and plots from a pipeline bundle's evaluations"),
     "eval": ("training.cli.eval", "evaluate a trained stage: vq, ..."),
 }

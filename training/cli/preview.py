@@ -10,12 +10,20 @@ from training.cli.main import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("clip", help="DIR/ID: a HumanML3D-layout directory and a clip id, e.g. corpus/000012 or "
-                                     "corpus/M000012; or a joints file FILE.npy (T, J, 3), metres, Y up")
+    parser.add_argument(
+        "clip",
+        help="DIR/ID: a HumanML3D-layout directory and a clip id, e.g. corpus/000012 or "
+        "corpus/M000012; or a joints file FILE.npy (T, J, 3), metres, Y up",
+    )
     parser.add_argument("--out", help="PNG to write (default: DIR/previews/ID.png, or FILE.png)")
     parser.add_argument("--frames", type=int, default=8, help="poses in the strip (default 8)")
-    parser.add_argument("--text", action="append", default=None, metavar="LINE",
-                        help="a line to write under the strip (repeatable); default: the clip's captions")
+    parser.add_argument(
+        "--text",
+        action="append",
+        default=None,
+        metavar="LINE",
+        help="a line to write under the strip (repeatable); default: the clip's captions",
+    )
     parser.add_argument("--title", default=None, help="title above the strip (default: the clip id or file name)")
 
 

@@ -9,8 +9,11 @@ from training.cli.main import UserError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bundle", required=True, help="a bundle written by `python -m training pipeline`")
-    parser.add_argument("--data", default=None, help="the data folder the bundle was trained on (recorded in the "
-                                                     "report; the figures come from the bundle)")
+    parser.add_argument(
+        "--data",
+        default=None,
+        help="the data folder the bundle was trained on (recorded in the report; the figures come from the bundle)",
+    )
     parser.add_argument("--out", default="docs", help="folder for results.md and plots/ (default docs)")
 
 

@@ -14,9 +14,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from training.infra.arguments import add_training_arguments
 
     add_training_arguments(parser, PRESET_NAMES)
-    parser.add_argument("--refine", metavar="RUN", default=None,
-                        help="train only the decoder of this finished VQ run further; its encoder and codebook "
-                             "(and so every stage built on its codes) stay exactly as they are")
+    parser.add_argument(
+        "--refine",
+        metavar="RUN",
+        default=None,
+        help="train only the decoder of this finished VQ run further; its encoder and codebook "
+        "(and so every stage built on its codes) stay exactly as they are",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -25,9 +29,16 @@ def run(args: argparse.Namespace) -> int:
     from training.stages.vq import VQRunRequest, train_vq
 
     request = VQRunRequest(
-        data_dir=Path(args.data), out_dir=Path(args.out), preset=args.preset, resume=args.resume,
-        max_steps=args.max_steps, max_minutes=args.max_minutes, seed=args.seed, device=args.device,
-        progress=not args.no_progress, refine=Path(args.refine) if args.refine else None,
+        data_dir=Path(args.data),
+        out_dir=Path(args.out),
+        preset=args.preset,
+        resume=args.resume,
+        max_steps=args.max_steps,
+        max_minutes=args.max_minutes,
+        seed=args.seed,
+        device=args.device,
+        progress=not args.no_progress,
+        refine=Path(args.refine) if args.refine else None,
     )
     try:
         result = train_vq(request)

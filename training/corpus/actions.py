@@ -40,8 +40,22 @@ import numpy as np
 
 LOCOMOTION_FAMILIES = ("walk", "jog", "run")
 FAMILIES: tuple[str, ...] = (
-    "stand", "walk", "jog", "run", "turn", "jump", "wave", "raise_arms", "clap", "punch",
-    "kick", "squat", "sit", "bow", "look_around", "stretch",
+    "stand",
+    "walk",
+    "jog",
+    "run",
+    "turn",
+    "jump",
+    "wave",
+    "raise_arms",
+    "clap",
+    "punch",
+    "kick",
+    "squat",
+    "sit",
+    "bow",
+    "look_around",
+    "stretch",
 )
 
 _LOCOMOTION_PARAMS = {
@@ -324,7 +338,11 @@ def sample_sequence(
     if not pool:
         raise ValueError("no families to sample from")
     for _ in range(10000):
-        n = num_actions if num_actions is not None else int(rng.choice(3, p=np.asarray(length_probs) / sum(length_probs))) + 1
+        n = (
+            num_actions
+            if num_actions is not None
+            else int(rng.choice(3, p=np.asarray(length_probs) / sum(length_probs))) + 1
+        )
         if not 1 <= n <= 3:
             raise ValueError(f"num_actions must be 1, 2 or 3, got {n}")
         chosen: list[Action] = []

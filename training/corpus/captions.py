@@ -27,32 +27,80 @@ from training.corpus.actions import Action, Sequence
 
 # Verb lemma -> (third person singular, present participle).
 VERB_FORMS: dict[str, tuple[str, str]] = {
-    "walk": ("walks", "walking"), "stroll": ("strolls", "strolling"), "jog": ("jogs", "jogging"),
-    "run": ("runs", "running"), "sprint": ("sprints", "sprinting"), "step": ("steps", "stepping"),
-    "sidestep": ("sidesteps", "sidestepping"), "take": ("takes", "taking"), "move": ("moves", "moving"),
-    "turn": ("turns", "turning"), "rotate": ("rotates", "rotating"), "make": ("makes", "making"),
-    "jump": ("jumps", "jumping"), "hop": ("hops", "hopping"), "leap": ("leaps", "leaping"),
-    "wave": ("waves", "waving"), "raise": ("raises", "raising"), "lift": ("lifts", "lifting"),
-    "lower": ("lowers", "lowering"), "put": ("puts", "putting"), "hold": ("holds", "holding"),
-    "clap": ("claps", "clapping"), "punch": ("punches", "punching"), "throw": ("throws", "throwing"),
-    "jab": ("jabs", "jabbing"), "kick": ("kicks", "kicking"), "squat": ("squats", "squatting"),
-    "crouch": ("crouches", "crouching"), "stand": ("stands", "standing"), "get": ("gets", "getting"),
-    "sit": ("sits", "sitting"), "bow": ("bows", "bowing"), "give": ("gives", "giving"),
-    "look": ("looks", "looking"), "glance": ("glances", "glancing"), "stretch": ("stretches", "stretching"),
-    "remain": ("remains", "remaining"), "stay": ("stays", "staying"), "wait": ("waits", "waiting"),
-    "do": ("does", "doing"), "circle": ("circles", "circling"), "bend": ("bends", "bending"),
+    "walk": ("walks", "walking"),
+    "stroll": ("strolls", "strolling"),
+    "jog": ("jogs", "jogging"),
+    "run": ("runs", "running"),
+    "sprint": ("sprints", "sprinting"),
+    "step": ("steps", "stepping"),
+    "sidestep": ("sidesteps", "sidestepping"),
+    "take": ("takes", "taking"),
+    "move": ("moves", "moving"),
+    "turn": ("turns", "turning"),
+    "rotate": ("rotates", "rotating"),
+    "make": ("makes", "making"),
+    "jump": ("jumps", "jumping"),
+    "hop": ("hops", "hopping"),
+    "leap": ("leaps", "leaping"),
+    "wave": ("waves", "waving"),
+    "raise": ("raises", "raising"),
+    "lift": ("lifts", "lifting"),
+    "lower": ("lowers", "lowering"),
+    "put": ("puts", "putting"),
+    "hold": ("holds", "holding"),
+    "clap": ("claps", "clapping"),
+    "punch": ("punches", "punching"),
+    "throw": ("throws", "throwing"),
+    "jab": ("jabs", "jabbing"),
+    "kick": ("kicks", "kicking"),
+    "squat": ("squats", "squatting"),
+    "crouch": ("crouches", "crouching"),
+    "stand": ("stands", "standing"),
+    "get": ("gets", "getting"),
+    "sit": ("sits", "sitting"),
+    "bow": ("bows", "bowing"),
+    "give": ("gives", "giving"),
+    "look": ("looks", "looking"),
+    "glance": ("glances", "glancing"),
+    "stretch": ("stretches", "stretching"),
+    "remain": ("remains", "remaining"),
+    "stay": ("stays", "staying"),
+    "wait": ("waits", "waiting"),
+    "do": ("does", "doing"),
+    "circle": ("circles", "circling"),
+    "bend": ("bends", "bending"),
 }
 
 # Subjects with the possessive pronoun each takes; a neutral subject takes "his" or "their"
 # (both are common in HumanML3D) at random.
 SUBJECTS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("a person", ("his", "their")), ("someone", ("his", "their")), ("the person", ("his", "their")),
-    ("a man", ("his",)), ("the man", ("his",)), ("a woman", ("her",)), ("the woman", ("her",)),
-    ("a figure", ("his", "their")), ("somebody", ("his", "their")), ("a human", ("his", "their")),
+    ("a person", ("his", "their")),
+    ("someone", ("his", "their")),
+    ("the person", ("his", "their")),
+    ("a man", ("his",)),
+    ("the man", ("his",)),
+    ("a woman", ("her",)),
+    ("the woman", ("her",)),
+    ("a figure", ("his", "their")),
+    ("somebody", ("his", "their")),
+    ("a human", ("his", "their")),
 )
 
-NUMBER_WORDS = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine", "ten",
-                "eleven", "twelve")
+NUMBER_WORDS = (
+    "zero",
+    "one",
+    "two",
+    "three",
+    "four",
+    "five",
+    "six",
+    "seven",
+    "eight",
+    "nine",
+    "ten",
+    "eleven",
+    "twelve",
+)
 
 # A phrase template: verbs in angle brackets take the clause's verb form; {pos} is the
 # possessive pronoun; {times} a count phrase.
@@ -79,16 +127,26 @@ def _pick(options, rng: np.random.Generator):
 
 
 def _stand(p: dict, rng) -> Templates:
-    phrases = ["<stand> still", "<stand> in place", "<stand> idle", "<remain> standing still",
-               "<stay> still", "<stand> there quietly", "<wait> in place"]
+    phrases = [
+        "<stand> still",
+        "<stand> in place",
+        "<stand> idle",
+        "<remain> standing still",
+        "<stay> still",
+        "<stand> there quietly",
+        "<wait> in place",
+    ]
     if p["duration"] >= 3.0:
         phrases += ["<stand> still for a while", "<stand> in place for a few seconds"]
     return phrases
 
 
 _SPEED = {
-    "walk": {"slow": ["slowly", "at a slow pace"], "normal": ["", "at a normal pace", "steadily"],
-             "fast": ["quickly", "briskly", "fast"]},
+    "walk": {
+        "slow": ["slowly", "at a slow pace"],
+        "normal": ["", "at a normal pace", "steadily"],
+        "fast": ["quickly", "briskly", "fast"],
+    },
     "jog": {"slow": ["slowly", "at an easy pace"], "normal": [""], "fast": ["quickly", "fast"]},
     "run": {"slow": ["at a moderate pace"], "normal": [""], "fast": ["quickly", "fast", "at full speed"]},
 }
@@ -101,10 +159,18 @@ def _direction_phrases(direction: str) -> list[str]:
         "backward": ["backward", "backwards"],
         "left": ["sideways to the left", "to the left sideways", "sideways to {pos} left"],
         "right": ["sideways to the right", "to the right sideways", "sideways to {pos} right"],
-        "clockwise": ["in a clockwise circle", "in a circle clockwise", "clockwise in a full circle",
-                      "around in a clockwise circle"],
-        "counterclockwise": ["in a counter-clockwise circle", "in a circle counter-clockwise",
-                             "counter-clockwise in a full circle", "around in a counter-clockwise circle"],
+        "clockwise": [
+            "in a clockwise circle",
+            "in a circle clockwise",
+            "clockwise in a full circle",
+            "around in a clockwise circle",
+        ],
+        "counterclockwise": [
+            "in a counter-clockwise circle",
+            "in a circle counter-clockwise",
+            "counter-clockwise in a full circle",
+            "around in a counter-clockwise circle",
+        ],
     }[direction]
 
 
@@ -144,12 +210,21 @@ def _turn(p: dict, rng) -> Templates:
     side, angle = p["direction"], p["angle"]
     out = [f"<turn> {side}", f"<turn> to the {side}", f"<turn> to {{pos}} {side}"]
     if angle == 90:
-        out += [f"<turn> 90 degrees to the {side}", f"<turn> ninety degrees {side}",
-                f"<make> a quarter turn to the {side}", f"<rotate> 90 degrees to the {side}"]
+        out += [
+            f"<turn> 90 degrees to the {side}",
+            f"<turn> ninety degrees {side}",
+            f"<make> a quarter turn to the {side}",
+            f"<rotate> 90 degrees to the {side}",
+        ]
     else:
-        out += ["<turn> around", f"<turn> around to the {side}", f"<turn> 180 degrees to the {side}",
-                f"<make> a half turn to the {side}", "<turn> to face the opposite direction",
-                f"<turn> around over {{pos}} {side} shoulder"]
+        out += [
+            "<turn> around",
+            f"<turn> around to the {side}",
+            f"<turn> 180 degrees to the {side}",
+            f"<make> a half turn to the {side}",
+            "<turn> to face the opposite direction",
+            f"<turn> around over {{pos}} {side} shoulder",
+        ]
     return out
 
 
@@ -157,15 +232,26 @@ def _jump(p: dict, rng) -> Templates:
     n, direction = p["count"], p["direction"]
     t = lambda: _times(n, rng)  # noqa: E731 - a fresh count phrase per template
     if direction == "forward":
-        out = [f"<jump> forward {t()}", f"<hop> forward {t()}", f"<leap> forward {t()}",
-               f"<jump> {t()} forward", f"<jump> ahead {t()}"]
+        out = [
+            f"<jump> forward {t()}",
+            f"<hop> forward {t()}",
+            f"<leap> forward {t()}",
+            f"<jump> {t()} forward",
+            f"<jump> ahead {t()}",
+        ]
         if n > 1:
             out.append(f"<make> {_number(n, rng)} jumps forward")
         else:
             out += ["<make> a single jump forward", "<jump> forward"]
     else:
-        out = [f"<jump> in place {t()}", f"<jump> up and down {t()}", f"<hop> on the spot {t()}",
-               f"<jump> {t()}", f"<jump> {t()} in place", f"<hop> {t()} without moving"]
+        out = [
+            f"<jump> in place {t()}",
+            f"<jump> up and down {t()}",
+            f"<hop> on the spot {t()}",
+            f"<jump> {t()}",
+            f"<jump> {t()} in place",
+            f"<hop> {t()} without moving",
+        ]
         if n > 1:
             out.append(f"<make> {_number(n, rng)} jumps in place")
         else:
@@ -174,28 +260,57 @@ def _jump(p: dict, rng) -> Templates:
 
 
 def _hand(side: str, rng) -> str:
-    return _pick([f"with {{pos}} {side} hand", f"with the {side} hand", f"using the {side} arm",
-                  f"using {{pos}} {side} hand", f"with {{pos}} {side} arm"], rng)
+    return _pick(
+        [
+            f"with {{pos}} {side} hand",
+            f"with the {side} hand",
+            f"using the {side} arm",
+            f"using {{pos}} {side} hand",
+            f"with {{pos}} {side} arm",
+        ],
+        rng,
+    )
 
 
 def _wave(p: dict, rng) -> Templates:
     side = p["side"]
     if side == "both":
-        return ["<wave> with both hands", "<wave> both arms", "<wave> both hands above {pos} head",
-                "<wave> with both arms", "<wave> using both hands"]
-    return [f"<wave> {_hand(side, rng)}", f"<wave> {_hand(side, rng)}", f"<wave> {{pos}} {side} hand",
-            f"<wave> hello {_hand(side, rng)}", f"<wave> {{pos}} {side} arm"]
+        return [
+            "<wave> with both hands",
+            "<wave> both arms",
+            "<wave> both hands above {pos} head",
+            "<wave> with both arms",
+            "<wave> using both hands",
+        ]
+    return [
+        f"<wave> {_hand(side, rng)}",
+        f"<wave> {_hand(side, rng)}",
+        f"<wave> {{pos}} {side} hand",
+        f"<wave> hello {_hand(side, rng)}",
+        f"<wave> {{pos}} {side} arm",
+    ]
 
 
 def _raise(p: dict, rng) -> Templates:
     side = p["side"]
     if side == "both":
-        out = ["<raise> both arms", "<raise> both hands", "<lift> both arms up", "<raise> {pos} arms",
-               "<raise> both arms and <lower> them again", "<put> both hands up"]
+        out = [
+            "<raise> both arms",
+            "<raise> both hands",
+            "<lift> both arms up",
+            "<raise> {pos} arms",
+            "<raise> both arms and <lower> them again",
+            "<put> both hands up",
+        ]
     else:
-        out = [f"<raise> {{pos}} {side} arm", f"<raise> the {side} hand", f"<lift> {{pos}} {side} arm up",
-               f"<raise> {{pos}} {side} hand and <lower> it again", f"<lift> the {side} arm",
-               f"<raise> {{pos}} {side} arm up"]
+        out = [
+            f"<raise> {{pos}} {side} arm",
+            f"<raise> the {side} hand",
+            f"<lift> {{pos}} {side} arm up",
+            f"<raise> {{pos}} {side} hand and <lower> it again",
+            f"<lift> the {side} arm",
+            f"<raise> {{pos}} {side} arm up",
+        ]
     if p["hold"] >= 2.0:
         out.append(f"<hold> {'both arms' if side == 'both' else '{pos} ' + side + ' arm'} up for a while")
     return out
@@ -213,22 +328,32 @@ def _clap(p: dict, rng) -> Templates:
 
 def _punch(p: dict, rng) -> Templates:
     side, n = p["side"], p["count"]
-    out = [f"<punch> {_hand(side, rng)} {_times(n, rng)}", f"<punch> {_times(n, rng)} {_hand(side, rng)}",
-           f"<punch> forward {_hand(side, rng)} {_times(n, rng)}"]
+    out = [
+        f"<punch> {_hand(side, rng)} {_times(n, rng)}",
+        f"<punch> {_times(n, rng)} {_hand(side, rng)}",
+        f"<punch> forward {_hand(side, rng)} {_times(n, rng)}",
+    ]
     if n > 1:
         out += [f"<throw> {_number(n, rng)} punches {_hand(side, rng)}", f"<throw> {_number(n, rng)} {side} punches"]
     else:
-        out += [f"<throw> a punch {_hand(side, rng)}", f"<throw> a single {side} punch",
-                f"<punch> {_hand(side, rng)}"]
+        out += [f"<throw> a punch {_hand(side, rng)}", f"<throw> a single {side} punch", f"<punch> {_hand(side, rng)}"]
     return out
 
 
 def _kick(p: dict, rng) -> Templates:
     side, n = p["side"], p["count"]
-    leg = lambda: _pick([f"with {{pos}} {side} leg", f"with the {side} foot", f"using the {side} leg",  # noqa: E731
-                         f"with {{pos}} {side} foot"], rng)
-    out = [f"<kick> {leg()} {_times(n, rng)}", f"<kick> {_times(n, rng)} {leg()}",
-           f"<kick> forward {leg()} {_times(n, rng)}"]
+
+    def leg():
+        return _pick(
+            [f"with {{pos}} {side} leg", f"with the {side} foot", f"using the {side} leg", f"with {{pos}} {side} foot"],
+            rng,
+        )
+
+    out = [
+        f"<kick> {leg()} {_times(n, rng)}",
+        f"<kick> {_times(n, rng)} {leg()}",
+        f"<kick> forward {leg()} {_times(n, rng)}",
+    ]
     if n == 1:
         out += [f"<kick> {leg()}", f"<kick> {{pos}} {side} leg forward", f"<do> a single kick {leg()}"]
     else:
@@ -241,11 +366,9 @@ def _squat(p: dict, rng) -> Templates:
     verb = "<squat>" if style == "squat" else "<crouch>"
     up = _pick(["<stand> back up", "<stand> up again", "<get> back up", "<stand> up"], rng)
     if n == 1:
-        out = [f"{verb} down and {up}", f"{verb} down once and {up}", f"{verb} down and then {up}",
-               f"{verb} and {up}"]
+        out = [f"{verb} down and {up}", f"{verb} down once and {up}", f"{verb} down and then {up}", f"{verb} and {up}"]
     else:
-        out = [f"{verb} down and up {_times(n, rng)}", f"{verb} {_times(n, rng)}",
-               f"{verb} down {_times(n, rng)}"]
+        out = [f"{verb} down and up {_times(n, rng)}", f"{verb} {_times(n, rng)}", f"{verb} down {_times(n, rng)}"]
         if style == "squat":
             out.append(f"<do> {_number(n, rng)} squats")
     return out
@@ -253,8 +376,12 @@ def _squat(p: dict, rng) -> Templates:
 
 def _sit(p: dict, rng) -> Templates:
     up = lambda: _pick(["<stand> back up", "<get> up again", "<stand> up again", "<get> back up"], rng)  # noqa: E731
-    return [f"<sit> down on the floor and {up()}", f"<sit> down on the ground and then {up()}",
-            f"<sit> on the floor for a moment and {up()}", f"<sit> down on the floor and {up()}"]
+    return [
+        f"<sit> down on the floor and {up()}",
+        f"<sit> down on the ground and then {up()}",
+        f"<sit> on the floor for a moment and {up()}",
+        f"<sit> down on the floor and {up()}",
+    ]
 
 
 def _bow(p: dict, rng) -> Templates:
@@ -267,8 +394,13 @@ def _bow(p: dict, rng) -> Templates:
         else:
             out.append(f"<bow> {_pick(how, rng)} {_times(n, rng)}")
             out.append(f"<bow> {_times(n, rng)}")
-    out.append("<give> a slight bow" if depth == "slight" and n == 1 else
-               "<take> a deep bow" if n == 1 else f"<bow> {_times(n, rng)}")
+    out.append(
+        "<give> a slight bow"
+        if depth == "slight" and n == 1
+        else "<take> a deep bow"
+        if n == 1
+        else f"<bow> {_times(n, rng)}"
+    )
     if n == 1:
         out.append("<bow>")
     return out
@@ -277,20 +409,42 @@ def _bow(p: dict, rng) -> Templates:
 def _look_around(p: dict, rng) -> Templates:
     first = p["first"]
     second = "right" if first == "left" else "left"
-    return ["<look> around", f"<look> to the {first} and then to the {second}",
-            f"<look> {first} and {second}", f"<turn> {{pos}} head to the {first} and then to the {second}",
-            "<glance> around", f"<look> over to the {first} and then to the {second}"]
+    return [
+        "<look> around",
+        f"<look> to the {first} and then to the {second}",
+        f"<look> {first} and {second}",
+        f"<turn> {{pos}} head to the {first} and then to the {second}",
+        "<glance> around",
+        f"<look> over to the {first} and then to the {second}",
+    ]
 
 
 def _stretch(p: dict, rng) -> Templates:
-    return ["<stretch> {pos} arms overhead", "<stretch> both arms up above {pos} head",
-            "<stretch> upward", "<stretch> {pos} arms up over {pos} head", "<stretch>"]
+    return [
+        "<stretch> {pos} arms overhead",
+        "<stretch> both arms up above {pos} head",
+        "<stretch> upward",
+        "<stretch> {pos} arms up over {pos} head",
+        "<stretch>",
+    ]
 
 
 FAMILY_PHRASES: dict[str, Callable[[dict, np.random.Generator], Templates]] = {
-    "stand": _stand, "walk": _locomotion("walk"), "jog": _locomotion("jog"), "run": _locomotion("run"),
-    "turn": _turn, "jump": _jump, "wave": _wave, "raise_arms": _raise, "clap": _clap, "punch": _punch,
-    "kick": _kick, "squat": _squat, "sit": _sit, "bow": _bow, "look_around": _look_around,
+    "stand": _stand,
+    "walk": _locomotion("walk"),
+    "jog": _locomotion("jog"),
+    "run": _locomotion("run"),
+    "turn": _turn,
+    "jump": _jump,
+    "wave": _wave,
+    "raise_arms": _raise,
+    "clap": _clap,
+    "punch": _punch,
+    "kick": _kick,
+    "squat": _squat,
+    "sit": _sit,
+    "bow": _bow,
+    "look_around": _look_around,
     "stretch": _stretch,
 }
 
@@ -328,7 +482,9 @@ def _sentence(sequence: Sequence, rng: np.random.Generator) -> str:
     if n == 1:
         forms = [f"{subject} {finite[0]}", f"{subject} {finite[0]}", f"{subject} is {gerund[0]}"]
     elif n == 2:
-        pronoun = {"his": "he", "her": "she"}.get(pos) if subject in ("a man", "the man", "a woman", "the woman") else None
+        pronoun = (
+            {"his": "he", "her": "she"}.get(pos) if subject in ("a man", "the man", "a woman", "the woman") else None
+        )
         later = pronoun or ("the person" if subject != "the person" else "they")
         after_that = f"{subject} {finite[0]}. after that, {later} {finite[1]}" if later != "they" else None
         forms = [
@@ -373,11 +529,18 @@ def captions_for(sequence: Sequence, rng: np.random.Generator, count: int | None
 # --- mirroring -----------------------------------------------------------------------------------
 
 _MIRROR_WORDS = {
-    "left": "right", "right": "left", "leftward": "rightward", "rightward": "leftward",
-    "leftwards": "rightwards", "rightwards": "leftwards",
-    "clockwise": "counter-clockwise", "counter-clockwise": "clockwise",
+    "left": "right",
+    "right": "left",
+    "leftward": "rightward",
+    "rightward": "leftward",
+    "leftwards": "rightwards",
+    "rightwards": "leftwards",
+    "clockwise": "counter-clockwise",
+    "counter-clockwise": "clockwise",
 }
-_MIRROR_RE = re.compile(r"(?<![\w-])(counter-clockwise|clockwise|leftwards|rightwards|leftward|rightward|left|right)(?![\w])", re.IGNORECASE)
+_MIRROR_RE = re.compile(
+    r"(?<![\w-])(counter-clockwise|clockwise|leftwards|rightwards|leftward|rightward|left|right)(?![\w])", re.IGNORECASE
+)
 
 
 def mirror_caption(text: str) -> str:
@@ -422,26 +585,133 @@ def mirror_sequence(sequence: Sequence) -> Sequence:
 
 _CLOSED_CLASS: dict[str, str] = {
     **{w: "DET" for w in ("a", "an", "the", "both", "each", "every", "this", "that")},
-    **{w: "PRON" for w in ("his", "her", "their", "he", "she", "they", "it", "them", "someone", "somebody",
-                           "himself", "herself", "themselves")},
-    **{w: "ADP" for w in ("to", "with", "in", "on", "for", "of", "at", "over", "above", "from", "into",
-                          "onto", "by", "without", "through", "using")},
-    **{w: "ADV" for w in ("up", "down", "forward", "forwards", "backward", "backwards", "back", "ahead",
-                          "sideways", "slowly", "quickly", "fast", "briskly", "steadily", "again", "still",
-                          "once", "twice", "then", "first", "finally", "around", "together", "there",
-                          "quietly", "deeply", "slightly", "politely", "low", "straight", "clockwise",
-                          "counter-clockwise", "overhead", "upward", "idle", "after", "afterwards",
-                          "a little", "politely", "away", "while")},
+    **{
+        w: "PRON"
+        for w in (
+            "his",
+            "her",
+            "their",
+            "he",
+            "she",
+            "they",
+            "it",
+            "them",
+            "someone",
+            "somebody",
+            "himself",
+            "herself",
+            "themselves",
+        )
+    },
+    **{
+        w: "ADP"
+        for w in (
+            "to",
+            "with",
+            "in",
+            "on",
+            "for",
+            "of",
+            "at",
+            "over",
+            "above",
+            "from",
+            "into",
+            "onto",
+            "by",
+            "without",
+            "through",
+            "using",
+        )
+    },
+    **{
+        w: "ADV"
+        for w in (
+            "up",
+            "down",
+            "forward",
+            "forwards",
+            "backward",
+            "backwards",
+            "back",
+            "ahead",
+            "sideways",
+            "slowly",
+            "quickly",
+            "fast",
+            "briskly",
+            "steadily",
+            "again",
+            "still",
+            "once",
+            "twice",
+            "then",
+            "first",
+            "finally",
+            "around",
+            "together",
+            "there",
+            "quietly",
+            "deeply",
+            "slightly",
+            "politely",
+            "low",
+            "straight",
+            "clockwise",
+            "counter-clockwise",
+            "overhead",
+            "upward",
+            "idle",
+            "after",
+            "afterwards",
+            "a little",
+            "politely",
+            "away",
+            "while",
+        )
+    },
     **{w: "CCONJ" for w in ("and", "or", "but")},
     **{w: "SCONJ" for w in ("before",)},
-    **{w: "ADJ" for w in ("left", "right", "slow", "normal", "full", "single", "deep", "slight", "quarter",
-                          "half", "opposite", "moderate", "easy", "few", "circular")},
+    **{
+        w: "ADJ"
+        for w in (
+            "left",
+            "right",
+            "slow",
+            "normal",
+            "full",
+            "single",
+            "deep",
+            "slight",
+            "quarter",
+            "half",
+            "opposite",
+            "moderate",
+            "easy",
+            "few",
+            "circular",
+        )
+    },
     **{w: "NUM" for w in NUMBER_WORDS},
-    "is": "AUX", "hello": "INTJ",
+    "is": "AUX",
+    "hello": "INTJ",
 }
-_LEMMAS = {"is": "be", "steps": "step", "times": "time", "hands": "hand", "arms": "arm", "legs": "leg",
-           "jumps": "jump", "claps": "clap", "punches": "punch", "kicks": "kick", "squats": "squat",
-           "degrees": "degree", "seconds": "second", "feet": "foot"}
+_LEMMAS = {
+    "is": "be",
+    "steps": "step",
+    "times": "time",
+    "hands": "hand",
+    "arms": "arm",
+    "legs": "leg",
+    "jumps": "jump",
+    "claps": "clap",
+    "punches": "punch",
+    "kicks": "kick",
+    "squats": "squat",
+    "degrees": "degree",
+    "seconds": "second",
+    "feet": "foot",
+}
 # After these words a verb form is a noun: "a jump", "two steps", "a slight bow".
 _NOUN_CONTEXT = {"a", "the", "single", "slight", "deep", "quarter", "half", "right", "left", *NUMBER_WORDS}
 _VERB_LEMMAS = {form: lemma for lemma, forms in VERB_FORMS.items() for form in (lemma, *forms)}

@@ -132,9 +132,21 @@ def render_film_strip(
         ax.scatter(screen[t, :, 0], screen[t, :, 1], s=4, color="black", zorder=3)
         ax.text(centre, floor_y.min() - 0.1 * height, f"{t / fps:.1f} s", ha="center", va="bottom", fontsize=7)
     header = title or "clip"
-    fig.text(0.005, 1.0 - 0.05 / fig.get_figheight(), f"{header}  ·  {T} frames, {T / fps:.1f} s at {fps:g} fps  ·  "
-             "left limbs blue, right red", fontsize=8, va="top")
-    fig.text(0.01, top - strip_height - 0.05 / fig.get_figheight(), "\n".join(wrapped), fontsize=8, va="top", family="sans-serif")
+    fig.text(
+        0.005,
+        1.0 - 0.05 / fig.get_figheight(),
+        f"{header}  ·  {T} frames, {T / fps:.1f} s at {fps:g} fps  ·  left limbs blue, right red",
+        fontsize=8,
+        va="top",
+    )
+    fig.text(
+        0.01,
+        top - strip_height - 0.05 / fig.get_figheight(),
+        "\n".join(wrapped),
+        fontsize=8,
+        va="top",
+        family="sans-serif",
+    )
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -64,8 +64,11 @@ class HeldOutConfig:
     order_share: float = 0.10  # share of possible ordered pairs and of ordered triples held out
     # (family, parameter, value): a jump count, a clap count, and a step count of every gait.
     values: tuple[tuple[str, str, Any], ...] = (
-        ("jump", "count", 3), ("clap", "count", 5),
-        ("walk", "steps", 7), ("jog", "steps", 7), ("run", "steps", 7),
+        ("jump", "count", 3),
+        ("clap", "count", 5),
+        ("walk", "steps", 7),
+        ("jog", "steps", 7),
+        ("run", "steps", 7),
     )
 
 
@@ -123,7 +126,9 @@ def held_out_orders(seed: int, share: float) -> list[tuple[str, ...]]:
     return chosen
 
 
-def held_out_reasons(sequence: act.Sequence, orders: set[tuple[str, ...]], values: Iterable[tuple[str, str, Any]]) -> list[str]:
+def held_out_reasons(
+    sequence: act.Sequence, orders: set[tuple[str, ...]], values: Iterable[tuple[str, str, Any]]
+) -> list[str]:
     """Why a sequence is held out (empty: it is not)."""
     reasons = []
     if len(sequence.actions) > 1 and sequence.families in orders:
@@ -197,28 +202,55 @@ def make_motion(job: _Job) -> dict:
     features = features_from_joints(joints, job.skeleton).astype(np.float32)
     mirrored = mirrored_features_from_joints(joints, job.skeleton).astype(np.float32)
     key = motion.key()
-    common = {"index": job.index, "seed": job.seed, "spawn_key": [job.index], "format_version": CORPUS_FORMAT_VERSION,
-              "joint_frames": int(joints.shape[0]), "feature_frames": int(features.shape[0])}
+    common = {
+        "index": job.index,
+        "seed": job.seed,
+        "spawn_key": [job.index],
+        "format_version": CORPUS_FORMAT_VERSION,
+        "joint_frames": int(joints.shape[0]),
+        "feature_frames": int(features.shape[0]),
+    }
     records = (
-        (base_id, features, captions, {
-            **key, **common, "id": base_id, "mirrored": False, "contacts": _intervals(motion.contacts)}),
-        ("M" + base_id, mirrored, [mirror_caption(c) for c in captions], {
-            **key, **common, "id": "M" + base_id, "mirrored": True, "mirror_of": base_id,
-            "actions": mirror_sequence(sequence).key(),
-            "contacts": _intervals(_mirror_contacts(motion.contacts))}),
+        (
+            base_id,
+            features,
+            captions,
+            {**key, **common, "id": base_id, "mirrored": False, "contacts": _intervals(motion.contacts)},
+        ),
+        (
+            "M" + base_id,
+            mirrored,
+            [mirror_caption(c) for c in captions],
+            {
+                **key,
+                **common,
+                "id": "M" + base_id,
+                "mirrored": True,
+                "mirror_of": base_id,
+                "actions": mirror_sequence(sequence).key(),
+                "contacts": _intervals(_mirror_contacts(motion.contacts)),
+            },
+        ),
     )
     for clip_id, feats, texts, record in records:
         recovered = joints_from_features(feats.astype(np.float64), job.skeleton).astype(np.float32)
         # No fsync per file: everything goes into the staging folder, renamed into place at the end.
         atomic_write_bytes(out / "new_joint_vecs" / f"{clip_id}.npy", _npy_bytes(feats), fsync=False)
         atomic_write_bytes(out / "new_joints" / f"{clip_id}.npy", _npy_bytes(recovered), fsync=False)
-        atomic_write_bytes(out / "texts" / f"{clip_id}.txt", ("\n".join(text_line(t) for t in texts) + "\n").encode(), fsync=False)
+        atomic_write_bytes(
+            out / "texts" / f"{clip_id}.txt", ("\n".join(text_line(t) for t in texts) + "\n").encode(), fsync=False
+        )
         record["captions"] = texts
         atomic_write_bytes(out / "keys" / f"{clip_id}.json", _json_bytes(record), fsync=False)
     reasons = held_out_reasons(sequence, set(job.orders), job.values)
     return {
-        "index": job.index, "id": base_id, "families": list(sequence.families), "held_out": reasons,
-        "split_draw": split_draw, "feature_frames": int(features.shape[0]), "num_captions": len(captions),
+        "index": job.index,
+        "id": base_id,
+        "families": list(sequence.families),
+        "held_out": reasons,
+        "split_draw": split_draw,
+        "feature_frames": int(features.shape[0]),
+        "num_captions": len(captions),
     }
 
 
@@ -263,8 +295,10 @@ def write_corpus(out: str | os.PathLike, config: CorpusConfig, overwrite: bool =
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = _prepare_partial(out, overwrite)
     orders = held_out_orders(config.seed, config.held_out.order_share)
-    jobs = [_Job(i, config.seed, config.skeleton, str(partial), tuple(orders), tuple(config.held_out.values))
-            for i in range(config.motions)]
+    jobs = [
+        _Job(i, config.seed, config.skeleton, str(partial), tuple(orders), tuple(config.held_out.values))
+        for i in range(config.motions)
+    ]
     summaries = _run_jobs(jobs, config.workers, progress)
     summaries.sort(key=lambda s: s["index"])
 
@@ -329,7 +363,9 @@ def _run_jobs(jobs: list[_Job], workers: int, progress: bool) -> list[dict]:
     return results
 
 
-def _manifest(config: CorpusConfig, summaries: list[dict], splits: dict, held_ids: list[str], stats_from_train: bool) -> dict:
+def _manifest(
+    config: CorpusConfig, summaries: list[dict], splits: dict, held_ids: list[str], stats_from_train: bool
+) -> dict:
     skel = get_skeleton(config.skeleton)
     frames = np.array([s["feature_frames"] for s in summaries])
     family_counts: dict[str, int] = {}
@@ -356,9 +392,16 @@ def _manifest(config: CorpusConfig, summaries: list[dict], splits: dict, held_id
         "held_out_clips": len(held_ids),
         "stats_split": "train" if stats_from_train else "all",
         "captions": int(sum(2 * s["num_captions"] for s in summaries)),
-        "feature_frames": {"total": int(2 * frames.sum()), "min": int(frames.min()), "max": int(frames.max()),
-                           "mean": round(float(frames.mean()), 3)},
-        "seconds": {"min": round(float(frames.min() + 1) / skel.fps, 3), "max": round(float(frames.max() + 1) / skel.fps, 3)},
+        "feature_frames": {
+            "total": int(2 * frames.sum()),
+            "min": int(frames.min()),
+            "max": int(frames.max()),
+            "mean": round(float(frames.mean()), 3),
+        },
+        "seconds": {
+            "min": round(float(frames.min() + 1) / skel.fps, 3),
+            "max": round(float(frames.max() + 1) / skel.fps, 3),
+        },
         "actions_per_motion": length_counts,
         "family_counts": dict(sorted(family_counts.items())),
     }

@@ -99,8 +99,10 @@ def find_takes(source: str | os.PathLike) -> list[Take]:
     for name in SETS:
         data = root / "dataset" / name / "data"
         if not data.is_dir():
-            raise SourceError(f"{root}: not the Bandai Namco Research Motion Dataset (no dataset/{name}/data; "
-                              "give the folder of the authors' repository or of the extracted archive)")
+            raise SourceError(
+                f"{root}: not the Bandai Namco Research Motion Dataset (no dataset/{name}/data; "
+                "give the folder of the authors' repository or of the extracted archive)"
+            )
         for path in sorted(data.glob("*.bvh")):
             match = _NAME.match(path.stem)
             if not match:
@@ -133,9 +135,15 @@ def measure(joints: np.ndarray) -> dict:
     forward = np.cross([0.0, 1.0, 0.0], across)
     yaw = np.unwrap(np.arctan2(forward[:, 0], forward[:, 2]))
     turn = float(np.degrees(yaw[-1] - yaw[0]))  # + is a turn to the left; may pass 180
-    return {"left_wrist_rise": round(left, 3), "right_wrist_rise": round(right, 3), "side": side,
-            "forward_m": round(float(travel[2]), 3), "early_forward_m": round(float(early[2]), 3),
-            "leftward_m": round(float(travel[0]), 3), "turn_deg": round(turn, 1)}
+    return {
+        "left_wrist_rise": round(left, 3),
+        "right_wrist_rise": round(right, 3),
+        "side": side,
+        "forward_m": round(float(travel[2]), 3),
+        "early_forward_m": round(float(early[2]), 3),
+        "leftward_m": round(float(travel[0]), 3),
+        "turn_deg": round(turn, 1),
+    }
 
 
 def measured_label(take: Take, measured: dict) -> str:
@@ -191,8 +199,14 @@ def convert_take(job: tuple[Take, str, int]) -> dict:
     clip = read_bvh(take.path, unit="cm")
     raw = resample(smpl_joints(clip, BANDAI_NAMCO), clip.fps, FPS)
     seconds = (len(raw) - 1) / FPS
-    record = {"take": take.stem, "set": take.set_number, "label": take.label, "style": take.style,
-              "seconds": round(seconds, 3), "pieces": []}
+    record = {
+        "take": take.stem,
+        "set": take.set_number,
+        "label": take.label,
+        "style": take.style,
+        "seconds": round(seconds, 3),
+        "pieces": [],
+    }
     if seconds < MIN_TAKE_SECONDS:
         record["left_out"] = f"shorter than {MIN_TAKE_SECONDS:g} s"
         return record
@@ -218,8 +232,13 @@ def convert_take(job: tuple[Take, str, int]) -> dict:
         key_params = {"style": canonical_style(take.style), "label_style": take.style, "set": take.set_number}
         for clip_id, features, texts, this_side, mirrored in (
             (piece_id, process_joints(joints).features, captions, side, False),
-            ("M" + piece_id, mirrored_features_from_joints(joints), [mirror_caption(c) for c in captions],
-             mirror_side, True),
+            (
+                "M" + piece_id,
+                mirrored_features_from_joints(joints),
+                [mirror_caption(c) for c in captions],
+                mirror_side,
+                True,
+            ),
         ):
             features = features.astype(np.float32)
             recovered = joints_from_features(features.astype(np.float64)).astype(np.float32)
@@ -228,12 +247,22 @@ def convert_take(job: tuple[Take, str, int]) -> dict:
             atomic_write_bytes(out_dir / "texts" / f"{clip_id}.txt", _text_lines(texts), fsync=False)
             shown = mirror_content(label) if mirrored else label
             family = mirror_content(content) if mirrored else content
-            key = {"actions": [{"family": f"bandai:{family}",
-                                "params": {**key_params, "side": this_side, "label": shown}}],
-                   "captions": texts, "source": "bandai-namco", "take": take.stem, "mirrored": mirrored,
-                   "seconds": [round(start / FPS, 3), round((end - 1) / FPS, 3)], "held_frames": held}
-            atomic_write_bytes(out_dir / "keys" / f"{clip_id}.json",
-                               (json.dumps(key, indent=1, sort_keys=True) + "\n").encode(), fsync=False)
+            key = {
+                "actions": [
+                    {"family": f"bandai:{family}", "params": {**key_params, "side": this_side, "label": shown}}
+                ],
+                "captions": texts,
+                "source": "bandai-namco",
+                "take": take.stem,
+                "mirrored": mirrored,
+                "seconds": [round(start / FPS, 3), round((end - 1) / FPS, 3)],
+                "held_frames": held,
+            }
+            atomic_write_bytes(
+                out_dir / "keys" / f"{clip_id}.json",
+                (json.dumps(key, indent=1, sort_keys=True) + "\n").encode(),
+                fsync=False,
+            )
             record["pieces"].append(clip_id)
     return record
 
@@ -260,8 +289,14 @@ def assign_splits(takes: list[Take], seed: int) -> dict[str, str]:
     return split
 
 
-def convert(source: str | os.PathLike, out: str | os.PathLike, *, seed: int = 0, workers: int | None = None,
-            progress: bool = False) -> dict:
+def convert(
+    source: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    seed: int = 0,
+    workers: int | None = None,
+    progress: bool = False,
+) -> dict:
     """Convert the data set at `source` into `out` (written whole, atomically); returns the manifest."""
     takes = find_takes(source)
     out = Path(out)
@@ -303,12 +338,21 @@ def convert(source: str | os.PathLike, out: str | os.PathLike, *, seed: int = 0,
             licences.append(f"LICENSE-{name}")
     atomic_write_text(partial / "README.md", README_TEXT)
     manifest = {
-        "format_version": FORMAT_VERSION, "source": "Bandai Namco Research Motion Dataset", "seed": seed,
-        "licence": "CC BY-NC 4.0", "licence_files": licences, "fps": FPS,
-        "takes": len(records), "left_out": {r["take"]: r["left_out"] for r in records if r.get("left_out")},
-        "clips": {split: len(members) for split, members in ids.items()}, "held_out_pairs": [list(p) for p in HELD_OUT_PAIRS],
-        "checks": {"takes_checked": sum(1 for r in records if "measured" in r), "disagreements": 0,
-                   "relabelled": {r["take"]: r["relabelled"] for r in records if r.get("relabelled")}},
+        "format_version": FORMAT_VERSION,
+        "source": "Bandai Namco Research Motion Dataset",
+        "seed": seed,
+        "licence": "CC BY-NC 4.0",
+        "licence_files": licences,
+        "fps": FPS,
+        "takes": len(records),
+        "left_out": {r["take"]: r["left_out"] for r in records if r.get("left_out")},
+        "clips": {split: len(members) for split, members in ids.items()},
+        "held_out_pairs": [list(p) for p in HELD_OUT_PAIRS],
+        "checks": {
+            "takes_checked": sum(1 for r in records if "measured" in r),
+            "disagreements": 0,
+            "relabelled": {r["take"]: r["relabelled"] for r in records if r.get("relabelled")},
+        },
         "records": records,
     }
     atomic_write_bytes(partial / MANIFEST, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())

@@ -57,7 +57,7 @@ class Composition:
 
 
 def join_captions(first: str, second: str, connective: str) -> str:
-    """"a person walks." + "a person waves." -> "a person walks, then waves." (", then", " and
+    """ "a person walks." + "a person waves." -> "a person walks, then waves." (", then", " and
     then"), or "a person walks. after that, a person waves." (". after that, ", the subject kept).
     A second caption whose subject is not a plain one ("after turning, a man ...") is always joined
     with ". after that, "."""
@@ -82,10 +82,16 @@ def _allowed(sequence: tuple[str, ...], forbidden: set[tuple[str, ...]], max_act
     return sequence[0] not in NEVER_AT_ENDS and sequence[-1] not in NEVER_AT_ENDS
 
 
-def draw_compositions(clips: Sequence[Clip], count: int, seed: int, max_frames: int,
-                      families: dict[str, tuple[str, ...]] | None = None,
-                      forbidden: Sequence[Sequence[str]] = (), max_actions: int = 3,
-                      tries: int = 50) -> list[Composition]:
+def draw_compositions(
+    clips: Sequence[Clip],
+    count: int,
+    seed: int,
+    max_frames: int,
+    families: dict[str, tuple[str, ...]] | None = None,
+    forbidden: Sequence[Sequence[str]] = (),
+    max_actions: int = 3,
+    tries: int = 50,
+) -> list[Composition]:
     """`count` compositions of two different whole clips with captions, together at most
     `max_frames` frames; with `families` (source id -> its action families) only allowed orders
     (see the module docstring). Deterministic for `seed`."""
@@ -93,9 +99,14 @@ def draw_compositions(clips: Sequence[Clip], count: int, seed: int, max_frames: 
         raise ValueError(f"compositions must be >= 0, got {count}")
     if max_frames < 2 * UNIT_LENGTH or max_frames % UNIT_LENGTH:
         raise ValueError(f"max_frames must be a multiple of {UNIT_LENGTH} of at least {2 * UNIT_LENGTH}")
-    usable = [clip for clip in clips if clip.captions and not clip.is_subclip
-              and UNIT_LENGTH <= clip.length - clip.length % UNIT_LENGTH <= max_frames - UNIT_LENGTH
-              and (families is None or clip.source_id in families)]
+    usable = [
+        clip
+        for clip in clips
+        if clip.captions
+        and not clip.is_subclip
+        and UNIT_LENGTH <= clip.length - clip.length % UNIT_LENGTH <= max_frames - UNIT_LENGTH
+        and (families is None or clip.source_id in families)
+    ]
     if count and len(usable) < 2:
         raise ValueError("compositions need at least two whole captioned clips that fit max_frames together")
     forbidden_set = {tuple(order) for order in forbidden}
@@ -110,11 +121,19 @@ def draw_compositions(clips: Sequence[Clip], count: int, seed: int, max_frames: 
             if not len(partners):
                 continue
             j = int(partners[rng.integers(len(partners))])
-            if families is not None and not _allowed(families[usable[i].source_id] + families[usable[j].source_id],
-                                                     forbidden_set, max_actions):
+            if families is not None and not _allowed(
+                families[usable[i].source_id] + families[usable[j].source_id], forbidden_set, max_actions
+            ):
                 continue
-            out.append(Composition(usable[i], usable[j], int(frames[i]), int(frames[j]),
-                                   CONNECTIVES[int(rng.integers(len(CONNECTIVES)))]))
+            out.append(
+                Composition(
+                    usable[i],
+                    usable[j],
+                    int(frames[i]),
+                    int(frames[j]),
+                    CONNECTIVES[int(rng.integers(len(CONNECTIVES)))],
+                )
+            )
             break
         else:
             raise ValueError(f"no allowed composition found in {tries} draws: too few clips or too many rules")
@@ -123,8 +142,12 @@ def draw_compositions(clips: Sequence[Clip], count: int, seed: int, max_frames: 
 
 def composition_features(reader: HumanML3DReader, composition: Composition) -> np.ndarray:
     """The two clips' raw (unnormalised) feature frames one after the other."""
-    return np.concatenate([reader.features(composition.first)[:composition.first_frames],
-                           reader.features(composition.second)[:composition.second_frames]])
+    return np.concatenate(
+        [
+            reader.features(composition.first)[: composition.first_frames],
+            reader.features(composition.second)[: composition.second_frames],
+        ]
+    )
 
 
 def composition_captions(composition: Composition, count: int) -> list[str]:
@@ -160,9 +183,19 @@ class ComposedTextMotionDataset(TextMotionDataset):
     at most `max_tempo_change`), with a caption of the clip drawn per epoch. Crops and shortening
     apply to real clips only; a synthetic item is used whole."""
 
-    def __init__(self, reader: HumanML3DReader, split: str = "train", *, compositions: int = 0, seed: int = 0,
-                 families: dict[str, tuple[str, ...]] | None = None, forbidden: Sequence[Sequence[str]] = (),
-                 retimed: int = 0, max_tempo_change: float = 0.25, **options):
+    def __init__(
+        self,
+        reader: HumanML3DReader,
+        split: str = "train",
+        *,
+        compositions: int = 0,
+        seed: int = 0,
+        families: dict[str, tuple[str, ...]] | None = None,
+        forbidden: Sequence[Sequence[str]] = (),
+        retimed: int = 0,
+        max_tempo_change: float = 0.25,
+        **options,
+    ):
         super().__init__(reader, split, seed=seed, **options)
         self.compositions = draw_compositions(self.clips, compositions, seed, self.max_length, families, forbidden)
         self.retimings = draw_retimings(self.clips, retimed, seed, self.max_length, max_tempo_change, families)
@@ -180,10 +213,16 @@ class ComposedTextMotionDataset(TextMotionDataset):
         rng = self._rng(index)
         first = composition.first.captions[int(rng.integers(len(composition.first.captions)))]
         second = composition.second.captions[int(rng.integers(len(composition.second.captions)))]
-        item = self._padded_item(composition_features(self.reader, composition),
-                                 f"{composition.first.id}+{composition.second.id}", composition.first.source_id)
-        return {**item, "text": join_captions(first.text, second.text, composition.connective),
-                "tokens": list(first.tokens) + list(second.tokens)}
+        item = self._padded_item(
+            composition_features(self.reader, composition),
+            f"{composition.first.id}+{composition.second.id}",
+            composition.first.source_id,
+        )
+        return {
+            **item,
+            "text": join_captions(first.text, second.text, composition.connective),
+            "tokens": list(first.tokens) + list(second.tokens),
+        }
 
     def _retimed_item(self, index: int) -> dict:
         slot = index - len(self.clips) - len(self.compositions)
@@ -191,6 +230,7 @@ class ComposedTextMotionDataset(TextMotionDataset):
         if slot not in self._retimed_cache:
             self._retimed_cache[slot] = retimed_features(self.reader, retiming)
         caption = retiming.clip.captions[int(self._rng(index).integers(len(retiming.clip.captions)))]
-        item = self._padded_item(self._retimed_cache[slot], f"{retiming.clip.id}@{retiming.speed:.3f}#{slot}",
-                                 retiming.clip.source_id)
+        item = self._padded_item(
+            self._retimed_cache[slot], f"{retiming.clip.id}@{retiming.speed:.3f}#{slot}", retiming.clip.source_id
+        )
         return {**item, "text": caption.text, "tokens": list(caption.tokens)}

@@ -60,7 +60,7 @@ class _ClipDataset(Dataset):
         return np.random.default_rng([self.seed, self.epoch, index])
 
     def _motion_item(self, clip: Clip, offset: int, length: int) -> dict:
-        return self._padded_item(self.reader.features(clip)[offset:offset + length], clip.id, clip.source_id, offset)
+        return self._padded_item(self.reader.features(clip)[offset : offset + length], clip.id, clip.source_id, offset)
 
     def _padded_item(self, features: np.ndarray, item_id: str, source_id: str, offset: int = 0) -> dict:
         """Raw feature frames (L, D) -> the item: normalised, padded to `pad_to`, with its mask; `offset`
@@ -72,8 +72,14 @@ class _ClipDataset(Dataset):
         motion[:length] = torch.from_numpy(normalised)
         mask = torch.zeros(self.pad_to, dtype=torch.bool)
         mask[:length] = True
-        return {"motion": motion, "mask": mask, "length": length, "id": item_id, "source_id": source_id,
-                "offset": int(offset)}
+        return {
+            "motion": motion,
+            "mask": mask,
+            "length": length,
+            "id": item_id,
+            "source_id": source_id,
+            "offset": int(offset),
+        }
 
 
 class MotionWindowDataset(_ClipDataset):
@@ -99,7 +105,9 @@ class MotionWindowDataset(_ClipDataset):
         clips = reader.clips(split, captions=False, min_frames=min_frames, max_frames=max_frames)
         short = [clip.id for clip in clips if clip.length < UNIT_LENGTH]
         if short:
-            raise ValueError(f"clips shorter than {UNIT_LENGTH} frames cannot be used (e.g. {short[0]!r}); raise min_frames")
+            raise ValueError(
+                f"clips shorter than {UNIT_LENGTH} frames cannot be used (e.g. {short[0]!r}); raise min_frames"
+            )
         super().__init__(reader, clips, normalizer, seed, pad_to=window)
         self.window = window
 
@@ -152,7 +160,9 @@ class TextMotionDataset(_ClipDataset):
             clips = reader.clips(split, captions=True, min_frames=min_frames, max_frames=max_frames)
         short = [clip.id for clip in clips if clip.length < UNIT_LENGTH]
         if short:
-            raise ValueError(f"clips shorter than {UNIT_LENGTH} frames cannot be used (e.g. {short[0]!r}); raise min_frames")
+            raise ValueError(
+                f"clips shorter than {UNIT_LENGTH} frames cannot be used (e.g. {short[0]!r}); raise min_frames"
+            )
         super().__init__(reader, clips, normalizer, seed, pad_to=max_length)
         self.max_length = max_length
         self.shorten_probability = shorten_probability
@@ -163,7 +173,10 @@ class TextMotionDataset(_ClipDataset):
         rng = self._rng(index)
         caption = clip.captions[int(rng.integers(len(clip.captions)))]
         length = choose_length(
-            clip.length, rng, max_length=self.max_length, min_length=self.min_length,
+            clip.length,
+            rng,
+            max_length=self.max_length,
+            min_length=self.min_length,
             shorten_probability=self.shorten_probability,
         )
         offset = int(rng.integers(0, clip.length - length + 1))
@@ -196,16 +209,29 @@ class EvalTextMotionDataset(TextMotionDataset):
         clips: ClipSet | None = None,
     ):
         super().__init__(
-            reader, split, seed=seed, normalizer=normalizer, max_length=max_length,
-            shorten_probability=shorten_probability, min_frames=min_frames, max_frames=max_frames, clips=clips,
+            reader,
+            split,
+            seed=seed,
+            normalizer=normalizer,
+            max_length=max_length,
+            shorten_probability=shorten_probability,
+            min_frames=min_frames,
+            max_frames=max_frames,
+            clips=clips,
         )
         self.min_length = reader.skeleton.min_frames if min_frames is None else max(min_frames, UNIT_LENGTH)
 
     def with_seed(self, seed: int) -> "EvalTextMotionDataset":
         """The same clips (nothing re-read) with another seed: one per evaluation repeat."""
         return EvalTextMotionDataset(
-            self.reader, self.clips.split, seed=seed, normalizer=self.normalizer, max_length=self.max_length,
-            shorten_probability=self.shorten_probability, min_frames=self.min_length, clips=self.clips,
+            self.reader,
+            self.clips.split,
+            seed=seed,
+            normalizer=self.normalizer,
+            max_length=self.max_length,
+            shorten_probability=self.shorten_probability,
+            min_frames=self.min_length,
+            clips=self.clips,
         )
 
 

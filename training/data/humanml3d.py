@@ -320,7 +320,8 @@ class HumanML3DReader:
                     raise DataError(
                         f"caption time {caption.start:g}-{caption.end:g} s (frames {start}-{end} at "
                         f"{self.fps:g} fps) lies outside the clip's {frames} frames",
-                        text_path, caption.line,
+                        text_path,
+                        caption.line,
                     )
                 if end > frames:
                     end = frames
@@ -373,9 +374,11 @@ class HumanML3DReader:
         """(clip.length, D) float32 raw (unnormalised) features of a clip."""
         array = self._source_features(clip.source_id)
         if clip.end > len(array):
-            raise DataError(f"has {len(array)} frames, fewer than clip {clip.id!r} needs ({clip.end})",
-                            self.feature_path(clip.source_id))
-        return array[clip.start:clip.end]
+            raise DataError(
+                f"has {len(array)} frames, fewer than clip {clip.id!r} needs ({clip.end})",
+                self.feature_path(clip.source_id),
+            )
+        return array[clip.start : clip.end]
 
     def joints(self, clip: Clip) -> np.ndarray:
         """(clip.length, J, 3) float32 joint positions of a clip, from new_joints/."""
@@ -384,9 +387,11 @@ class HumanML3DReader:
         frames = read_npy_header(self.feature_path(clip.source_id))[0][0]
         expected = (frames, self.skeleton.num_joints, 3)
         if array.shape != expected:
-            raise DataError(f"joints have shape {array.shape}, expected {expected} (as many frames as the features)", path)
+            raise DataError(
+                f"joints have shape {array.shape}, expected {expected} (as many frames as the features)", path
+            )
         _check_finite(array, path, "joints")
-        return np.asarray(array[clip.start:clip.end], dtype=np.float32)
+        return np.asarray(array[clip.start : clip.end], dtype=np.float32)
 
     def captions(self, source_id: str) -> list[Caption]:
         """Every caption of texts/<source_id>.txt, timed or not."""
@@ -401,7 +406,8 @@ class HumanML3DReader:
                 if array.shape != (self.feature_dim,):
                     raise DataError(
                         f"{name} has shape {array.shape}, expected ({self.feature_dim},) for the "
-                        f"{self.skeleton.name} skeleton", path,
+                        f"{self.skeleton.name} skeleton",
+                        path,
                     )
                 _check_finite(array, path, name)
                 arrays.append(np.asarray(array, dtype=np.float32))

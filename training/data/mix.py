@@ -101,8 +101,10 @@ def write_mix(sources: list[Source], out: str | os.PathLike) -> dict:
         ids = _split_ids(root, "all") or sorted({i for s in ("train", "val", "test") for i in _split_ids(root, s)})
         for clip_id in ids:
             if clip_id in owner:
-                raise DataError(f"clip id {clip_id!r} is also in {owner[clip_id]}; ids must be unique across "
-                                "the merged folders", root)
+                raise DataError(
+                    f"clip id {clip_id!r} is also in {owner[clip_id]}; ids must be unique across the merged folders",
+                    root,
+                )
             owner[clip_id] = str(root)
         for sub in _CARRIED:
             folder = root / sub
@@ -131,11 +133,15 @@ def write_mix(sources: list[Source], out: str | os.PathLike) -> dict:
         for path in sorted(root.glob("LICENSE*")) + sorted(root.glob("README*")):
             licence_dir.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(path, licence_dir / path.name)
-        record["sources"].append({
-            "path": str(root), "name": source.name, "weight": source.weight,
-            "clips": {split: len(_split_ids(root, split)) for split in SPLITS},
-            "licence_files": sorted(p.name for p in licence_dir.iterdir()) if licence_dir.is_dir() else [],
-        })
+        record["sources"].append(
+            {
+                "path": str(root),
+                "name": source.name,
+                "weight": source.weight,
+                "clips": {split: len(_split_ids(root, split)) for split in SPLITS},
+                "licence_files": sorted(p.name for p in licence_dir.iterdir()) if licence_dir.is_dir() else [],
+            }
+        )
     for split, ids in splits.items():
         atomic_write_text(partial / f"{split}.txt", "".join(f"{i}\n" for i in ids))
     if heldout["ids"] or heldout["orders"]:

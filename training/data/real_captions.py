@@ -18,18 +18,18 @@ STYLE_SYNONYMS = {"tired": "exhausted", "old": "elderly", "childish": "youthful"
 # canonical style -> (subjects, manners). A subject replaces "a person"; a manner follows the verb
 # phrase. Each also carries the words that identify the style in any caption (STYLE_WORDS).
 STYLE_PHRASES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "active": (("an energetic person", "a lively person"),
-               ("energetically", "full of energy", "with lots of energy")),
-    "elderly": (("an elderly person", "an old man", "an old woman"),
-                ("slowly and stiffly like an elderly person", "like an old person")),
-    "exhausted": (("a tired person", "an exhausted person"),
-                  ("wearily, as if exhausted", "in a tired way", "as if worn out")),
-    "feminine": (("a graceful, feminine person",),
-                 ("in a feminine manner", "gracefully, in a feminine way")),
-    "masculine": (("a manly person",),
-                  ("in a masculine manner", "with broad, masculine movements")),
-    "youthful": (("a young person", "a child"),
-                 ("in a youthful, bouncy way", "like a child")),
+    "active": (("an energetic person", "a lively person"), ("energetically", "full of energy", "with lots of energy")),
+    "elderly": (
+        ("an elderly person", "an old man", "an old woman"),
+        ("slowly and stiffly like an elderly person", "like an old person"),
+    ),
+    "exhausted": (
+        ("a tired person", "an exhausted person"),
+        ("wearily, as if exhausted", "in a tired way", "as if worn out"),
+    ),
+    "feminine": (("a graceful, feminine person",), ("in a feminine manner", "gracefully, in a feminine way")),
+    "masculine": (("a manly person",), ("in a masculine manner", "with broad, masculine movements")),
+    "youthful": (("a young person", "a child"), ("in a youthful, bouncy way", "like a child")),
     "happy": (("a happy person", "a cheerful person"), ("happily", "cheerfully")),
     "sad": (("a sad person",), ("sadly", "dejectedly, looking sad")),
     "angry": (("an angry person",), ("angrily", "furiously")),
@@ -82,14 +82,26 @@ def content_phrases(content: str, side: str | None) -> list[str]:
     hand, arm = _hand(side), _hands_object(side)
     phrases = {
         "walk": ["walks forward", "walks straight ahead", "walks forward at a steady pace"],
-        "walk-turn-left": ["walks forward and turns to the left", "walks and makes a left turn",
-                           "walks forward, turning left as they go"],
-        "walk-turn-right": ["walks forward and turns to the right", "walks and makes a right turn",
-                            "walks forward, turning right as they go"],
-        "walk-left": ["walks diagonally forward to the left", "walks forward and to the left",
-                      "walks ahead, heading off to the left"],
-        "walk-right": ["walks diagonally forward to the right", "walks forward and to the right",
-                       "walks ahead, heading off to the right"],
+        "walk-turn-left": [
+            "walks forward and turns to the left",
+            "walks and makes a left turn",
+            "walks forward, turning left as they go",
+        ],
+        "walk-turn-right": [
+            "walks forward and turns to the right",
+            "walks and makes a right turn",
+            "walks forward, turning right as they go",
+        ],
+        "walk-left": [
+            "walks diagonally forward to the left",
+            "walks forward and to the left",
+            "walks ahead, heading off to the left",
+        ],
+        "walk-right": [
+            "walks diagonally forward to the right",
+            "walks forward and to the right",
+            "walks ahead, heading off to the right",
+        ],
         "walk-back": ["walks backward", "walks backwards several steps", "steps backward"],
         "run": ["runs forward", "runs straight ahead", "runs forward quickly"],
         "dash": ["sprints forward", "dashes forward at full speed", "sprints straight ahead"],
@@ -97,15 +109,24 @@ def content_phrases(content: str, side: str | None) -> list[str]:
         "raise": [f"raises {hand} up", f"lifts {arm} up high", f"puts {hand} up in the air"],
         "bow": ["bows", "bows forward", "takes a bow"],
         "bye": [f"waves goodbye with {hand}", f"says goodbye, waving {hand}", f"waves {hand} to say goodbye"],
-        "guide": [f"gestures with {hand} to show the way", f"points the way with {hand}",
-                  f"guides someone with a sweep of {hand}"],
+        "guide": [
+            f"gestures with {hand} to show the way",
+            f"points the way with {hand}",
+            f"guides someone with a sweep of {hand}",
+        ],
         "respond": [f"raises {hand} to answer", f"puts {hand} up in response", f"answers by raising {hand}"],
-        "call": ["cups both hands around the mouth and calls out", "calls out to someone with hands by the mouth",
-                 "shouts to someone, hands raised to the mouth"],
+        "call": [
+            "cups both hands around the mouth and calls out",
+            "calls out to someone with hands by the mouth",
+            "shouts to someone, hands raised to the mouth",
+        ],
         "punch": ["throws punches", "punches in front of them", "throws a few punches"],
         "kick": ["kicks", "kicks out with a leg", "throws a few kicks"],
-        "slash": ["swings a sword with both hands", "slashes with a sword held in both hands",
-                  "cuts the air with a two-handed sword"],
+        "slash": [
+            "swings a sword with both hands",
+            "slashes with a sword held in both hands",
+            "cuts the air with a two-handed sword",
+        ],
         "dance": ["dances", "dances in place", "does a dance"],
     }
     if content not in phrases:
@@ -113,8 +134,9 @@ def content_phrases(content: str, side: str | None) -> list[str]:
     return phrases[content]
 
 
-def captions_for_take(content: str, style: str, side: str | None, rng: np.random.Generator,
-                      count: int = 3) -> list[str]:
+def captions_for_take(
+    content: str, style: str, side: str | None, rng: np.random.Generator, count: int = 3
+) -> list[str]:
     """`count` captions of a take, varied in wording; each names at most one style (none for normal)."""
     style = canonical_style(style)
     verbs = list(content_phrases(content, side))

@@ -41,8 +41,14 @@ class Retiming:
     frames: int
 
 
-def draw_retimings(clips: Sequence[Clip], count: int, seed: int, max_frames: int, max_change: float,
-                   families: dict[str, tuple[str, ...]] | None = None) -> list[Retiming]:
+def draw_retimings(
+    clips: Sequence[Clip],
+    count: int,
+    seed: int,
+    max_frames: int,
+    max_change: float,
+    families: dict[str, tuple[str, ...]] | None = None,
+) -> list[Retiming]:
     """`count` copies of whole captioned clips (drawn with replacement), each at a speed drawn
     log-uniformly from [1 / (1 + max_change), 1 + max_change] and limited so that it fits
     `max_frames`; with `families` (source id -> its action families) clips with a gait are skipped.
@@ -51,9 +57,16 @@ def draw_retimings(clips: Sequence[Clip], count: int, seed: int, max_frames: int
         raise ValueError(f"retimed copies must be >= 0, got {count}")
     if not 0.0 < max_change <= 1.0 and count:
         raise ValueError(f"max_change must be in (0, 1], got {max_change}")
-    usable = [clip for clip in clips if clip.captions and not clip.is_subclip and clip.length >= 2 * UNIT_LENGTH
-              and (families is None or (clip.source_id in families
-                                        and not set(families[clip.source_id]) & set(TEMPO_FAMILIES)))]
+    usable = [
+        clip
+        for clip in clips
+        if clip.captions
+        and not clip.is_subclip
+        and clip.length >= 2 * UNIT_LENGTH
+        and (
+            families is None or (clip.source_id in families and not set(families[clip.source_id]) & set(TEMPO_FAMILIES))
+        )
+    ]
     if count and not usable:
         raise ValueError("retimed copies need whole captioned clips without a gait")
     rng = np.random.default_rng([seed, 0x7E])
@@ -72,4 +85,4 @@ def draw_retimings(clips: Sequence[Clip], count: int, seed: int, max_frames: int
 def retimed_features(reader: HumanML3DReader, retiming: Retiming) -> np.ndarray:
     """The copy's raw (unnormalised) feature frames."""
     features = retime_features(reader.features(retiming.clip), retiming.speed, reader.skeleton)
-    return features[:retiming.frames]
+    return features[: retiming.frames]

@@ -63,7 +63,8 @@ def parse_caption_line(line: str, path: str | Path, line_number: int) -> Caption
     if len(fields) != 4:
         raise DataError(
             f"expected 'caption#tokens#start#end' (4 fields separated by '#'), got {len(fields)} fields",
-            path, line_number,
+            path,
+            line_number,
         )
     text, token_field, start_field, end_field = fields
     text = text.strip()

@@ -108,16 +108,27 @@ def in_domain_prompts(reader, split: str, max_prompts: int | None = None) -> lis
     return prompts
 
 
-def generate_matches(engine, texts: list[str], samples: int, seed: int, seconds: float | None = None,
-                     judge: Callable[[str, np.ndarray], bool] | None = None) -> list[list[tuple[float, bool | None]]]:
+def generate_matches(
+    engine,
+    texts: list[str],
+    samples: int,
+    seed: int,
+    seconds: float | None = None,
+    judge: Callable[[str, np.ndarray], bool] | None = None,
+) -> list[list[tuple[float, bool | None]]]:
     """Per text, per sample (seeds seed, seed + 1, ...; `seconds` long, None: the bundle's length
     estimate): (LaMP's match, whether `judge(text, joints)` passes, or None without a judge)."""
     out = []
     for start in range(0, len(texts), GENERATE_BATCH):
-        for generation in engine.generate(texts[start:start + GENERATE_BATCH], seconds=seconds, seed=seed,
-                                          samples=samples):
-            out.append([(float(s.match), None if judge is None else bool(judge(generation.text, s.joints)))
-                        for s in generation.samples])
+        for generation in engine.generate(
+            texts[start : start + GENERATE_BATCH], seconds=seconds, seed=seed, samples=samples
+        ):
+            out.append(
+                [
+                    (float(s.match), None if judge is None else bool(judge(generation.text, s.joints)))
+                    for s in generation.samples
+                ]
+            )
     return out
 
 
@@ -143,13 +154,22 @@ class Generated:
         return np.array([m for row in self.known for m, _ in row])
 
     def rates(self, threshold: float) -> dict:
-        return {"seconds": length_label(self.seconds), **{
-            name: {"n": int(scores.size), "warned": round(_warned(scores, threshold), 6)}
-            for name, scores in (("out_of_domain", self.unknown_scores()), ("in_domain", self.passing_scores()),
-                                 ("every_in_domain", self.every_known_scores()))}}
+        return {
+            "seconds": length_label(self.seconds),
+            **{
+                name: {"n": int(scores.size), "warned": round(_warned(scores, threshold), 6)}
+                for name, scores in (
+                    ("out_of_domain", self.unknown_scores()),
+                    ("in_domain", self.passing_scores()),
+                    ("every_in_domain", self.every_known_scores()),
+                )
+            },
+        }
 
 
-def _generate_sets(engine, prompts: list[Prompt], samples: int, seed: int, lengths, passes, progress) -> list[Generated]:
+def _generate_sets(
+    engine, prompts: list[Prompt], samples: int, seed: int, lengths, passes, progress
+) -> list[Generated]:
     out = []
     for seconds in lengths:
         label = length_label(seconds)
@@ -165,8 +185,13 @@ def _summary(scores: np.ndarray) -> dict:
     if scores.size == 0:
         return {"n": 0}
     quantiles = np.quantile(scores, [0.05, 0.5, 0.95])
-    return {"n": int(scores.size), "mean": round(float(scores.mean()), 6), "p05": round(float(quantiles[0]), 6),
-            "median": round(float(quantiles[1]), 6), "p95": round(float(quantiles[2]), 6)}
+    return {
+        "n": int(scores.size),
+        "mean": round(float(scores.mean()), 6),
+        "p05": round(float(quantiles[0]), 6),
+        "median": round(float(quantiles[1]), 6),
+        "p95": round(float(quantiles[2]), 6),
+    }
 
 
 def _warned(scores: np.ndarray, threshold: float) -> float:
@@ -191,16 +216,27 @@ def _check(engine, prompts: list[Prompt], config: CalibrationConfig, threshold: 
     """The warning rates at `threshold` on fresh seeds, per length and over all."""
     seed = config.seed + CHECK_SEED_OFFSET
     sets = _generate_sets(engine, prompts, config.check_samples, seed, config.lengths, passes, progress)
-    pooled = {name: {"n": int(scores.size), "warned": round(_warned(scores, threshold), 6)}
-              for name, scores in (("out_of_domain", _pooled(sets, "unknown_scores")),
-                                   ("in_domain", _pooled(sets, "passing_scores")),
-                                   ("every_in_domain", _pooled(sets, "every_known_scores")))}
-    return {"seeds": [seed + i for i in range(config.check_samples)], **pooled,
-            "per_length": [g.rates(threshold) for g in sets]}
+    pooled = {
+        name: {"n": int(scores.size), "warned": round(_warned(scores, threshold), 6)}
+        for name, scores in (
+            ("out_of_domain", _pooled(sets, "unknown_scores")),
+            ("in_domain", _pooled(sets, "passing_scores")),
+            ("every_in_domain", _pooled(sets, "every_known_scores")),
+        )
+    }
+    return {
+        "seeds": [seed + i for i in range(config.check_samples)],
+        **pooled,
+        "per_length": [g.rates(threshold) for g in sets],
+    }
 
 
-def calibrate(engine, data_dir: str | Path, config: CalibrationConfig = CalibrationConfig(),
-              progress: Callable[[str], None] = lambda message: None) -> dict:
+def calibrate(
+    engine,
+    data_dir: str | Path,
+    config: CalibrationConfig = CalibrationConfig(),
+    progress: Callable[[str], None] = lambda message: None,
+) -> dict:
     """Generate both sets with `engine`'s bundle, choose both thresholds; the record to write
     (backend.calibration.write_calibration)."""
     from backend.motion.skeleton import get_skeleton
@@ -228,44 +264,68 @@ def calibrate(engine, data_dir: str | Path, config: CalibrationConfig = Calibrat
     groups = np.concatenate([np.full(g.passing_scores().size, i) for i, g in enumerate(sets)])
     passing_prompts = sum(any(ok for g in sets for _, ok in g.known[i]) for i in range(len(prompts)))
 
-    match: dict = {"score": "cosine of LaMP's pooled embedding of the generated motion with the prompt's",
-                   "out_of_domain_scores": _summary(unknown), "in_domain_scores": _summary(passing),
-                   "every_in_domain_scores": _summary(every_known)}
+    match: dict = {
+        "score": "cosine of LaMP's pooled embedding of the generated motion with the prompt's",
+        "out_of_domain_scores": _summary(unknown),
+        "in_domain_scores": _summary(passing),
+        "every_in_domain_scores": _summary(every_known),
+    }
     if passing.size < config.min_known:
-        match.update(threshold=None, reason=f"only {passing.size} in-domain samples passed their caption checks "
-                                            f"(of {every_known.size}); {config.min_known} are needed: the model "
-                                            "shows too little it demonstrably knows to calibrate against")
+        match.update(
+            threshold=None,
+            reason=f"only {passing.size} in-domain samples passed their caption checks "
+            f"(of {every_known.size}); {config.min_known} are needed: the model "
+            "shows too little it demonstrably knows to calibrate against",
+        )
     else:
         # the cap holds at every length: the panel's default Seconds must not warn more than the estimate
         choice = choose_threshold(passing, unknown, config.max_false_alarm, known_groups=groups)
         match.update(choice.summary())
-        match["every_in_domain"] = {"n": int(every_known.size), "warned": round(_warned(every_known, choice.threshold), 6)}
+        match["every_in_domain"] = {
+            "n": int(every_known.size),
+            "warned": round(_warned(every_known, choice.threshold), 6),
+        }
         match["per_length"] = [g.rates(choice.threshold) for g in sets]
         match["out_of_domain_prompts"] = {
             "n": len(OUT_OF_DOMAIN_PROMPTS),
-            "warned_every_sample": sum(all(m < choice.threshold for g in sets for m, _ in g.unknown[i])
-                                       for i in range(len(OUT_OF_DOMAIN_PROMPTS))),
-            "warned_first_sample": sum(row[0][0] < choice.threshold for row in sets[0].unknown)}
+            "warned_every_sample": sum(
+                all(m < choice.threshold for g in sets for m, _ in g.unknown[i])
+                for i in range(len(OUT_OF_DOMAIN_PROMPTS))
+            ),
+            "warned_first_sample": sum(row[0][0] < choice.threshold for row in sets[0].unknown),
+        }
     if match.get("threshold") is not None and config.check_samples:
         progress(f"checking the threshold on {config.check_samples} fresh seed(s) per prompt and length")
         match["check"] = _check(engine, prompts, config, match["threshold"], passes, progress)
     match["per_out_of_domain_prompt"] = [
         {"prompt": text, "matches": {length_label(g.seconds): [round(m, 6) for m, _ in g.unknown[i]] for g in sets}}
-        for i, text in enumerate(OUT_OF_DOMAIN_PROMPTS)]
+        for i, text in enumerate(OUT_OF_DOMAIN_PROMPTS)
+    ]
 
     progress(f"searching a library of the {config.split} clips with both sets of prompts")
     known_search = best_search_scores(engine, data_dir, config.split, [p.text for p in prompts])
     unknown_search = best_search_scores(engine, data_dir, config.split, list(OUT_OF_DOMAIN_PROMPTS))
     search_choice = choose_threshold(known_search, unknown_search, config.max_false_alarm)
-    search = {"score": f"best hit's cosine of the text query with a library of the {config.split} clips "
-                       f"({len(reader.split_ids(config.split))} clips)",
-              **search_choice.summary(), "out_of_domain_scores": _summary(unknown_search),
-              "in_domain_scores": _summary(known_search)}
+    search = {
+        "score": f"best hit's cosine of the text query with a library of the {config.split} clips "
+        f"({len(reader.split_ids(config.split))} clips)",
+        **search_choice.summary(),
+        "out_of_domain_scores": _summary(unknown_search),
+        "in_domain_scores": _summary(known_search),
+    }
 
-    return {"bundle_hash": engine.bundle.hash, "bundle": str(engine.bundle.path), "data": str(data_dir.resolve()),
-            "settings": asdict(config), "in_domain_prompts": len(prompts),
-            "in_domain_prompts_passing": int(passing_prompts), "match": match, "search": search,
-            "seconds": round(time.monotonic() - started, 1), "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    return {
+        "bundle_hash": engine.bundle.hash,
+        "bundle": str(engine.bundle.path),
+        "data": str(data_dir.resolve()),
+        "settings": asdict(config),
+        "in_domain_prompts": len(prompts),
+        "in_domain_prompts_passing": int(passing_prompts),
+        "match": match,
+        "search": search,
+        "seconds": round(time.monotonic() - started, 1),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
 
 
 def _rate(cell: dict) -> str:
@@ -276,33 +336,49 @@ def markdown(record: dict) -> str:
     """The record's thresholds and rates as a short markdown table: the generated samples the
     thresholds were chosen on (all lengths, then each), the fresh seeds they were checked on, and
     the search."""
-    rows = ["| score | samples | threshold | warned: out of domain | warned: in domain (checks passed) | "
-            "warned: every in-domain sample |", "|---|---|---|---|---|---|"]
+    rows = [
+        "| score | samples | threshold | warned: out of domain | warned: in domain (checks passed) | "
+        "warned: every in-domain sample |",
+        "|---|---|---|---|---|---|",
+    ]
     match = record["match"]
     if match.get("threshold") is None:
         rows.append(f"| generated motion to prompt | | none | {match.get('reason', '')} | | |")
     else:
         every = match.get("every_in_domain")
-        rows.append(f"| generated motion to prompt | calibration, all lengths | {match['threshold']:.4f} | "
-                    f"{_rate(match['out_of_domain'])} | {_rate(match['in_domain'])} | {_rate(every) if every else ''} |")
+        rows.append(
+            f"| generated motion to prompt | calibration, all lengths | {match['threshold']:.4f} | "
+            f"{_rate(match['out_of_domain'])} | {_rate(match['in_domain'])} | {_rate(every) if every else ''} |"
+        )
         for cell in match.get("per_length", []):
-            rows.append(f"| | calibration, {cell['seconds']} | | {_rate(cell['out_of_domain'])} | "
-                        f"{_rate(cell['in_domain'])} | {_rate(cell['every_in_domain'])} |")
+            rows.append(
+                f"| | calibration, {cell['seconds']} | | {_rate(cell['out_of_domain'])} | "
+                f"{_rate(cell['in_domain'])} | {_rate(cell['every_in_domain'])} |"
+            )
         check = match.get("check")
         if check:
-            rows.append(f"| | fresh seeds {check['seeds']}, all lengths | | {_rate(check['out_of_domain'])} | "
-                        f"{_rate(check['in_domain'])} | {_rate(check['every_in_domain'])} |")
+            rows.append(
+                f"| | fresh seeds {check['seeds']}, all lengths | | {_rate(check['out_of_domain'])} | "
+                f"{_rate(check['in_domain'])} | {_rate(check['every_in_domain'])} |"
+            )
             for cell in check.get("per_length", []):
-                rows.append(f"| | fresh seeds, {cell['seconds']} | | {_rate(cell['out_of_domain'])} | "
-                            f"{_rate(cell['in_domain'])} | {_rate(cell['every_in_domain'])} |")
+                rows.append(
+                    f"| | fresh seeds, {cell['seconds']} | | {_rate(cell['out_of_domain'])} | "
+                    f"{_rate(cell['in_domain'])} | {_rate(cell['every_in_domain'])} |"
+                )
     search = record["search"]
     if search.get("threshold") is None:
         rows.append(f"| library search, best hit | | none | {search.get('reason', '')} | | |")
     else:
-        rows.append(f"| library search, best hit | text queries | {search['threshold']:.4f} | "
-                    f"{_rate(search['out_of_domain'])} | {_rate(search['in_domain'])} | |")
+        rows.append(
+            f"| library search, best hit | text queries | {search['threshold']:.4f} | "
+            f"{_rate(search['out_of_domain'])} | {_rate(search['in_domain'])} | |"
+        )
     prompts = match.get("out_of_domain_prompts")
     if prompts:
-        rows += ["", f"Out-of-domain prompts warned on every one of their samples: {prompts['warned_every_sample']} "
-                     f"of {prompts['n']}."]
+        rows += [
+            "",
+            f"Out-of-domain prompts warned on every one of their samples: {prompts['warned_every_sample']} "
+            f"of {prompts['n']}.",
+        ]
     return "\n".join(rows)

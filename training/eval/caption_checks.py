@@ -188,12 +188,23 @@ def body_roles(skeleton: Skeleton) -> BodyRoles:
     spine = next(c for c in skeleton.kinematic_chains if c[0] == root and l_hip not in c and r_hip not in c)
     l_el, r_el = only_child(l_sh), only_child(r_sh)
     return BodyRoles(
-        pelvis=root, l_hip=l_hip, r_hip=r_hip, l_knee=only_child(l_hip), r_knee=only_child(r_hip),
-        l_ankle=skeleton.left_foot[0], r_ankle=skeleton.right_foot[0],
-        l_toe=skeleton.left_foot[1], r_toe=skeleton.right_foot[1],
-        l_shoulder=l_sh, r_shoulder=r_sh, l_elbow=l_el, r_elbow=r_el,
-        l_wrist=chain_end(l_el), r_wrist=chain_end(r_el),
-        neck=spine[-2], head=spine[-1],
+        pelvis=root,
+        l_hip=l_hip,
+        r_hip=r_hip,
+        l_knee=only_child(l_hip),
+        r_knee=only_child(r_hip),
+        l_ankle=skeleton.left_foot[0],
+        r_ankle=skeleton.right_foot[0],
+        l_toe=skeleton.left_foot[1],
+        r_toe=skeleton.right_foot[1],
+        l_shoulder=l_sh,
+        r_shoulder=r_sh,
+        l_elbow=l_el,
+        r_elbow=r_el,
+        l_wrist=chain_end(l_el),
+        r_wrist=chain_end(r_el),
+        neck=spine[-2],
+        head=spine[-1],
     )
 
 
@@ -228,8 +239,12 @@ class Measurements:
     @cached_property
     def leg(self) -> float:
         r = self.roles
-        return 0.5 * (self._bone(r.l_hip, r.l_knee) + self._bone(r.l_knee, r.l_ankle)
-                      + self._bone(r.r_hip, r.r_knee) + self._bone(r.r_knee, r.r_ankle))
+        return 0.5 * (
+            self._bone(r.l_hip, r.l_knee)
+            + self._bone(r.l_knee, r.l_ankle)
+            + self._bone(r.r_hip, r.r_knee)
+            + self._bone(r.r_knee, r.r_ankle)
+        )
 
     @cached_property
     def forearm(self) -> float:
@@ -445,7 +460,9 @@ class Measurements:
         lateral = np.einsum("td,td->t", rel, left)
         best = 0
         for a, b in _runs(raised):
-            best = max(best, _hysteresis_reversals(lateral[a:b], self.th.wave_amplitude_fraction_of_forearm * self.forearm))
+            best = max(
+                best, _hysteresis_reversals(lateral[a:b], self.th.wave_amplitude_fraction_of_forearm * self.forearm)
+            )
         return best
 
     @cached_property
@@ -571,8 +588,22 @@ def _hysteresis_reversals(signal: np.ndarray, amplitude: float) -> int:
 # --------------------------------------------------------------------------------------------
 
 ACTIONS = (
-    "idle", "walk", "jog", "run", "jump", "turn", "wave", "raise", "clap", "punch", "kick",
-    "squat", "sit", "bow", "look_around", "stretch",
+    "idle",
+    "walk",
+    "jog",
+    "run",
+    "jump",
+    "turn",
+    "wave",
+    "raise",
+    "clap",
+    "punch",
+    "kick",
+    "squat",
+    "sit",
+    "bow",
+    "look_around",
+    "stretch",
 )
 TRAVEL_ACTIONS = ("walk", "jog", "run")
 
@@ -595,27 +626,53 @@ class Claim:
 
 
 NUMBER_WORDS = {
-    "one": 1, "two": 2, "three": 3, "four": 4, "five": 5, "six": 6, "seven": 7, "eight": 8,
-    "nine": 9, "ten": 10, "eleven": 11, "twelve": 12, "single": 1,
+    "one": 1,
+    "two": 2,
+    "three": 3,
+    "four": 4,
+    "five": 5,
+    "six": 6,
+    "seven": 7,
+    "eight": 8,
+    "nine": 9,
+    "ten": 10,
+    "eleven": 11,
+    "twelve": 12,
+    "single": 1,
 }
 _NUM = r"(\d+|" + "|".join(NUMBER_WORDS) + r")"
 
 # Action keywords, in the order tried; each match starts a claim. "stand up" is no action of its
 # own: it completes a squat or a sit.
 _ACTION_PATTERNS: list[tuple[str, str]] = [
-    ("look_around", r"\bturn(?:s|ing|ed)? (?:his|her|their|the) head\b|\blook(?:s|ing|ed)? around\b|\bglanc(?:e|es|ing) around\b|\blook(?:s|ing)? (?:to the )?left and (?:to the )?right\b|\blook(?:s|ing)? (?:to the )?right and (?:to the )?left\b|\bscans? (?:the|his|her|their) surroundings\b"),
-    ("idle", r"\bstand(?:s|ing)? (?:completely |perfectly |very )?(?:still|idle|in place|quietly|motionless|around|there|and waits)\b|\b(?:remain(?:s|ing)?|stay(?:s|ing)?|keep(?:s|ing)?) (?:standing|still|motionless)\b|\bidl(?:e|es|ing)\b|\bdoes(?:n't| not) move\b|\bwait(?:s|ing)?\b"),
+    (
+        "look_around",
+        r"\bturn(?:s|ing|ed)? (?:his|her|their|the) head\b|\blook(?:s|ing|ed)? around\b|\bglanc(?:e|es|ing) around\b|\blook(?:s|ing)? (?:to the )?left and (?:to the )?right\b|\blook(?:s|ing)? (?:to the )?right and (?:to the )?left\b|\bscans? (?:the|his|her|their) surroundings\b",
+    ),
+    (
+        "idle",
+        r"\bstand(?:s|ing)? (?:completely |perfectly |very )?(?:still|idle|in place|quietly|motionless|around|there|and waits)\b|\b(?:remain(?:s|ing)?|stay(?:s|ing)?|keep(?:s|ing)?) (?:standing|still|motionless)\b|\bidl(?:e|es|ing)\b|\bdoes(?:n't| not) move\b|\bwait(?:s|ing)?\b",
+    ),
     ("jog", r"\bjog(?:s|ging|ged)?\b"),
     ("run", r"\b(?:run|runs|running|ran|sprint|sprints|sprinting)\b"),
-    ("walk", r"\b(?:walk|walks|walking|walked|stroll|strolls|strolling|strides?|pac(?:e|es|ing)|steps?|stepping|stepped|side-?step(?:s|ping|ped)?|back(?:s|ing)? up|moves? (?:forward|backward|backwards|sideways))\b"),
+    (
+        "walk",
+        r"\b(?:walk|walks|walking|walked|stroll|strolls|strolling|strides?|pac(?:e|es|ing)|steps?|stepping|stepped|side-?step(?:s|ping|ped)?|back(?:s|ing)? up|moves? (?:forward|backward|backwards|sideways))\b",
+    ),
     ("jump", r"\b(?:jump|jumps|jumping|jumped|hop|hops|hopping|hopped|leap|leaps|leaping|leapt)\b"),
     ("turn", r"\b(?:turn|turns|turning|turned|rotat(?:e|es|ing)|pivot(?:s|ing)?|spins?|spinning)\b"),
     ("wave", r"\b(?:wave|waves|waving|waved)\b"),
-    ("raise", r"\b(?:rais(?:e|es|ing|ed)|lift(?:s|ing|ed)?|put(?:s|ting)? (?:\w+ ){0,2}up|hold(?:s|ing)? (?:\w+ ){0,3}up|reach(?:es|ing)? up)\b"),
+    (
+        "raise",
+        r"\b(?:rais(?:e|es|ing|ed)|lift(?:s|ing|ed)?|put(?:s|ting)? (?:\w+ ){0,2}up|hold(?:s|ing)? (?:\w+ ){0,3}up|reach(?:es|ing)? up)\b",
+    ),
     ("clap", r"\bclap(?:s|ping|ped)?\b|\bapplau(?:d|ds|ding)\b"),
     ("punch", r"\b(?:punch|punches|punching|punched|jab|jabs|jabbing)\b"),
     ("kick", r"\bkick(?:s|ing|ed)?\b"),
-    ("squat", r"\b(?:squat|squats|squatting|squatted|crouch|crouches|crouching|crouched|bends? (?:his|her|their|the)? ?knees)\b"),
+    (
+        "squat",
+        r"\b(?:squat|squats|squatting|squatted|crouch|crouches|crouching|crouched|bends? (?:his|her|their|the)? ?knees)\b",
+    ),
     ("sit", r"\b(?:sit|sits|sitting|sat)\b"),
     ("bow", r"\bbow(?:s|ing|ed)?\b"),
     ("stretch", r"\bstretch(?:es|ing|ed)?\b"),
@@ -705,13 +762,19 @@ def _claim(action: str, span: str) -> Claim:
         c.count = _count(span, "jumps|jump|hops|hop|leaps|leap")
         if re.search(r"\bforwards?\b|\bahead\b", span):
             c.direction = "forward"
-        elif re.search(r"\bin place\b|\bon the spot\b|\bup and down\b|\bsame (?:place|spot)\b|\bstraight up\b|\bwithout moving\b", span):
+        elif re.search(
+            r"\bin place\b|\bon the spot\b|\bup and down\b|\bsame (?:place|spot)\b|\bstraight up\b|\bwithout moving\b",
+            span,
+        ):
             c.direction = "in_place"
     elif action == "turn":
         c.side = _side(span) if re.search(r"\b(?:left|right)\b", span) else None
         if re.search(r"\b(?:90|ninety)\b|\bquarter\b", span):
             c.angle = 90.0
-        elif re.search(r"\b180\b|\bone hundred (?:and )?eighty\b|\bhalf\b|\baround\b|\babout\b|\bu-turn\b|\bthe other way\b|\bopposite direction\b", span):
+        elif re.search(
+            r"\b180\b|\bone hundred (?:and )?eighty\b|\bhalf\b|\baround\b|\babout\b|\bu-turn\b|\bthe other way\b|\bopposite direction\b",
+            span,
+        ):
             c.angle = 180.0
         elif re.search(r"\b360\b|\bfull (?:turn|circle)\b", span):
             c.angle = 360.0
@@ -739,12 +802,12 @@ def _clause_claims(clause: str) -> list[Claim] | None:
     taken = np.zeros(len(clause) + 1, dtype=bool)
     stand_up = [m.start() for m in re.finditer(_STAND_UP, clause)]
     for m in re.finditer(_STAND_UP, clause):
-        taken[m.start():m.end()] = True
+        taken[m.start() : m.end()] = True
     for action, pattern in _ACTION_PATTERNS:
         for m in re.finditer(pattern, clause):
-            if not taken[m.start():m.end()].any():
+            if not taken[m.start() : m.end()].any():
                 hits.append((m.start(), m.end(), action))
-                taken[m.start():m.end()] = True
+                taken[m.start() : m.end()] = True
     if not hits:
         return [] if stand_up else None
     hits.sort()
@@ -752,7 +815,7 @@ def _clause_claims(clause: str) -> list[Claim] | None:
     merged: list[tuple[int, int, str]] = []
     for h in hits:
         # "jogs forward for six steps": the step noun belongs to the jog.
-        step_noun = h[2] == "walk" and re.fullmatch(r"steps?|paces?|strides?", clause[h[0]:h[1]])
+        step_noun = h[2] == "walk" and re.fullmatch(r"steps?|paces?|strides?", clause[h[0] : h[1]])
         if merged and (merged[-1][2] == h[2] or (step_noun and merged[-1][2] in TRAVEL_ACTIONS)):
             merged[-1] = (merged[-1][0], h[1], merged[-1][2])
         else:
@@ -790,7 +853,12 @@ def parse_caption(caption: str) -> list[Claim] | None:
     for part in parts:
         for piece in _SPLIT.split(part):
             # "X and Y" with an action on each side is a sequence too.
-            for sub in re.split(r"\s+and\s+(?=(?:then\s+)?(?:(?!and\b)\w+\s+){0,4}?(?:" + "|".join(p for _, p in _ACTION_PATTERNS) + "))", piece):
+            for sub in re.split(
+                r"\s+and\s+(?=(?:then\s+)?(?:(?!and\b)\w+\s+){0,4}?(?:"
+                + "|".join(p for _, p in _ACTION_PATTERNS)
+                + "))",
+                piece,
+            ):
                 if sub.strip():
                     clauses.append(sub.strip())
     # A piece with no action of its own ("..., counterclockwise") modifies the clause before it.
@@ -915,8 +983,7 @@ def _check_arm_raise(m: Measurements, c: Claim, waving: bool) -> tuple[bool, dic
     if not waving:
         # A raise is not a wave: the raised arm holds still rather than swinging.
         ok = ok and not any(waves[s] for s in _arm_sides(c.side))
-    return _verdict(ok, raised_seconds={s: round(m.raised_seconds(s), 3) for s in raised},
-                    wave_reversals=reversals)
+    return _verdict(ok, raised_seconds={s: round(m.raised_seconds(s), 3) for s in raised}, wave_reversals=reversals)
 
 
 def _check_clap(m: Measurements, c: Claim) -> tuple[bool, dict]:
@@ -961,15 +1028,16 @@ def _check_lower(m: Measurements, c: Claim, sitting: bool) -> tuple[bool, dict]:
     th = m.th
     standing = m.standing_pelvis_height
     lowest = float(m.pelvis_height.min())
-    end = float(m.pelvis_height[-min(3, m.num_frames):].mean())
+    end = float(m.pelvis_height[-min(3, m.num_frames) :].mean())
     sat = lowest < th.sit_height_fraction * standing
     squatted = lowest < (1.0 - th.squat_drop_fraction) * standing
     ok = sat if sitting else (squatted and not sat)
     if c.stands_up:
         ok = ok and end >= th.stand_up_fraction * standing
     # Each time down: the pelvis passes below the squat line after having stood (near) upright.
-    downs = _hysteresis_count(-m.pelvis_height / standing, -(1.0 - th.squat_drop_fraction),
-                              -(1.0 - 0.5 * th.squat_drop_fraction))
+    downs = _hysteresis_count(
+        -m.pelvis_height / standing, -(1.0 - th.squat_drop_fraction), -(1.0 - 0.5 * th.squat_drop_fraction)
+    )
     if c.count is not None:
         ok = ok and downs == c.count
     return _verdict(ok, standing_pelvis=standing, lowest_pelvis=lowest, end_pelvis=end, downs=downs)
@@ -1017,14 +1085,22 @@ def _check_idle(m: Measurements, c: Claim) -> tuple[bool, dict]:
 
 
 _CHECKS = {
-    "walk": _check_travel, "jog": _check_travel, "run": _check_travel,
-    "jump": _check_jump, "turn": _check_turn,
+    "walk": _check_travel,
+    "jog": _check_travel,
+    "run": _check_travel,
+    "jump": _check_jump,
+    "turn": _check_turn,
     "wave": lambda m, c: _check_arm_raise(m, c, waving=True),
     "raise": lambda m, c: _check_arm_raise(m, c, waving=False),
-    "clap": _check_clap, "punch": _check_punch, "kick": _check_kick,
+    "clap": _check_clap,
+    "punch": _check_punch,
+    "kick": _check_kick,
     "squat": lambda m, c: _check_lower(m, c, sitting=False),
     "sit": lambda m, c: _check_lower(m, c, sitting=True),
-    "bow": _check_bow, "look_around": _check_look_around, "stretch": _check_stretch, "idle": _check_idle,
+    "bow": _check_bow,
+    "look_around": _check_look_around,
+    "stretch": _check_stretch,
+    "idle": _check_idle,
 }
 
 
@@ -1038,8 +1114,13 @@ class CaptionCheck:
     details: dict = field(default_factory=dict)
 
 
-def check_claim(joints: np.ndarray, claim: Claim, skeleton: str | Skeleton = "t2m", fps: float | None = None,
-                thresholds: Thresholds = DEFAULT_THRESHOLDS) -> tuple[bool, dict]:
+def check_claim(
+    joints: np.ndarray,
+    claim: Claim,
+    skeleton: str | Skeleton = "t2m",
+    fps: float | None = None,
+    thresholds: Thresholds = DEFAULT_THRESHOLDS,
+) -> tuple[bool, dict]:
     """Measure one claim on joints (T, J, 3): (passed, measured values)."""
     skel = get_skeleton(skeleton)
     m = Measurements(joints, skel, fps or skel.fps, thresholds)
@@ -1077,8 +1158,12 @@ def check_caption(
         if len(segments) != len(claims):
             return CaptionCheck(True, False, claims, {"reason": f"{len(segments)} segments for {len(claims)} claims"})
         results = [holds(c, a, b) for c, (a, b) in zip(claims, segments)]
-        return CaptionCheck(True, all(r[0] for r in results), claims,
-                            {"segments": [list(s) for s in segments], "claims": [r[1] for r in results]})
+        return CaptionCheck(
+            True,
+            all(r[0] for r in results),
+            claims,
+            {"segments": [list(s) for s in segments], "claims": [r[1] for r in results]},
+        )
     if len(claims) == 1:
         ok, details = holds(claims[0], 0, T)
         return CaptionCheck(True, ok, claims, details)

@@ -54,8 +54,14 @@ BATCH = 32
 
 # Generator-key families that caption_checks names differently, and the key parameter holding the side.
 CLAIM_ACTION = {"raise_arms": "raise", "stand": "idle"}
-SIDE_PARAMETER = {"kick": "side", "punch": "side", "wave": "side", "raise_arms": "side", "turn": "direction",
-                  "look_around": "first"}
+SIDE_PARAMETER = {
+    "kick": "side",
+    "punch": "side",
+    "wave": "side",
+    "raise_arms": "side",
+    "turn": "direction",
+    "look_around": "first",
+}
 # Families whose captions may leave the side unsaid ("a person glances around"; "turns around" for a
 # half turn, which people rarely give a side); the others must state it.
 SIDE_OPTIONAL = {"look_around"}
@@ -73,8 +79,9 @@ def tokenize(text: str) -> list[str]:
     return python_tokenize(text)
 
 
-def corpus_scores(candidates: Sequence[str], references: Sequence[Sequence[str]],
-                  tokenizer: str | None = None) -> dict[str, float | str]:
+def corpus_scores(
+    candidates: Sequence[str], references: Sequence[Sequence[str]], tokenizer: str | None = None
+) -> dict[str, float | str]:
     """BLEU@1, BLEU@4, ROUGE-L, CIDEr-D (fractions, CIDEr on its own 0..10 scale) of candidates
     against their references, and which tokeniser split the captions (`tokenizer`: "ptb" or
     "python-ptb-compatible"; None picks, see caption_tokenizer.tokenize_captions). Items whose
@@ -102,15 +109,25 @@ def corpus_scores(candidates: Sequence[str], references: Sequence[Sequence[str]]
         bleu, _ = Bleu(4).compute_score(gts, res)
     rouge, _ = Rouge().compute_score(gts, res)
     cider, _ = Cider().compute_score(gts, res)
-    return {"bleu1": float(bleu[0]), "bleu4": float(bleu[3]), "rougeL": float(rouge), "cider": float(cider),
-            "tokenizer": used}
+    return {
+        "bleu1": float(bleu[0]),
+        "bleu4": float(bleu[3]),
+        "rougeL": float(rouge),
+        "cider": float(cider),
+        "tokenizer": used,
+    }
 
 
 class BertScorer:
     """bert-score F1 with a local model, loaded once."""
 
-    def __init__(self, model_path: str | Path | None = None, layer: int | None = None,
-                 device: str | torch.device = "cpu", batch_size: int = 64):
+    def __init__(
+        self,
+        model_path: str | Path | None = None,
+        layer: int | None = None,
+        device: str | torch.device = "cpu",
+        batch_size: int = 64,
+    ):
         import os
 
         from bert_score import BERTScorer
@@ -134,8 +151,9 @@ class BertScorer:
         hf_logging.set_verbosity_error()
         hf_logging.disable_progress_bar()
         try:
-            self._scorer = BERTScorer(model_type=str(path), num_layers=layer, batch_size=batch_size,
-                                      device=str(device), idf=False, lang=None)
+            self._scorer = BERTScorer(
+                model_type=str(path), num_layers=layer, batch_size=batch_size, device=str(device), idf=False, lang=None
+            )
         finally:
             hf_logging.set_verbosity(verbosity)
             if bars:
@@ -204,8 +222,14 @@ def family_side_agreement(caption: str, actions: Sequence[dict]) -> bool:
 
 
 # -- the evaluation --------------------------------------------------------------------------------
-def caption_row(candidates: Sequence[str], references: Sequence[Sequence[str]], text_embeddings: np.ndarray,
-                motion_embeddings: np.ndarray, bert: BertScorer, seed: int = 0) -> dict[str, float | None]:
+def caption_row(
+    candidates: Sequence[str],
+    references: Sequence[Sequence[str]],
+    text_embeddings: np.ndarray,
+    motion_embeddings: np.ndarray,
+    bert: BertScorer,
+    seed: int = 0,
+) -> dict[str, float | None]:
     """One Table 4 row: R-Precision (batches of 32 in a seeded shuffled order), MM-Dist, BertScore,
     BLEU@1/@4, ROUGE-L, CIDEr; scaled as in the table; and `tokenizer`, the captions' tokeniser."""
     from training.eval.t2m_metrics import r_precision
@@ -230,14 +254,18 @@ class M2TReport:
     samples: list[dict] = field(default_factory=list)
 
     def markdown(self) -> str:
-        head = ("| Method | R-Prec. top-1 | top-3 | MM-Dist | BertScore | BLEU@1 | BLEU@4 | ROUGE-L | CIDEr |\n"
-                "|---|---|---|---|---|---|---|---|---|")
+        head = (
+            "| Method | R-Prec. top-1 | top-3 | MM-Dist | BertScore | BLEU@1 | BLEU@4 | ROUGE-L | CIDEr |\n"
+            "|---|---|---|---|---|---|---|---|---|"
+        )
         lines = [head]
         settings = self.figures["settings"]
-        names = {"ground_truth": f"Ground truth (leave-one-out, n = {settings['ground_truth_clips']})",
-                 "beam": f"LaMP-M2T, beam {settings['beams']} (n = {settings['beam_clips']})",
-                 "beam_rerank": f"LaMP-M2T, {rerank_pool(settings)}, LaMP-reranked (n = {settings['beam_clips']})",
-                 "greedy": f"LaMP-M2T, greedy (n = {settings['clips']})"}
+        names = {
+            "ground_truth": f"Ground truth (leave-one-out, n = {settings['ground_truth_clips']})",
+            "beam": f"LaMP-M2T, beam {settings['beams']} (n = {settings['beam_clips']})",
+            "beam_rerank": f"LaMP-M2T, {rerank_pool(settings)}, LaMP-reranked (n = {settings['beam_clips']})",
+            "greedy": f"LaMP-M2T, greedy (n = {settings['clips']})",
+        }
         for key in ("ground_truth", "beam", "beam_rerank", "greedy"):
             row = self.figures.get(key)
             if row:
@@ -245,12 +273,17 @@ class M2TReport:
         checks = self.figures.get("family_side")
         if checks:
             lines.append("")
-            lines.append("Caption names the generator key's action families and sides, and no other family: "
-                         + ", ".join(f"{key} {_format(value['rate'])} ({value['passed']}/{value['n']})"
-                                     for key, value in checks.items()))
+            lines.append(
+                "Caption names the generator key's action families and sides, and no other family: "
+                + ", ".join(
+                    f"{key} {_format(value['rate'])} ({value['passed']}/{value['n']})" for key, value in checks.items()
+                )
+            )
         lines.append("")
-        lines.append(f"BertScore: raw F1 x 100 with {settings['bertscore_model']} layer {settings['bertscore_layer']} "
-                     "(no baseline rescaling; not comparable to the paper's value).")
+        lines.append(
+            f"BertScore: raw F1 x 100 with {settings['bertscore_model']} layer {settings['bertscore_layer']} "
+            "(no baseline rescaling; not comparable to the paper's value)."
+        )
         return "\n".join(lines)
 
 
@@ -271,8 +304,15 @@ def embed_clips(trained, reader, clips: Sequence, batch_size: int = 32) -> tuple
     clips' first frames (as the captioner was trained: training.stages.m2t.clip_frames)."""
     from training.stages.m2t import clip_captioner_inputs
 
-    inputs = clip_captioner_inputs(trained.lamp, reader, clips, trained.max_frames, trained.captioner.device,
-                                   with_tokens=trained.captioner.config.reads_motion_tokens, batch_size=batch_size)
+    inputs = clip_captioner_inputs(
+        trained.lamp,
+        reader,
+        clips,
+        trained.max_frames,
+        trained.captioner.device,
+        with_tokens=trained.captioner.config.reads_motion_tokens,
+        batch_size=batch_size,
+    )
     reference = next(trained.lamp.model.parameters())
     with torch.no_grad():
         pooled = trained.lamp.model.motion_embedding_of(inputs.queries.to(reference.device, reference.dtype)).pooled
@@ -281,45 +321,72 @@ def embed_clips(trained, reader, clips: Sequence, batch_size: int = 32) -> tuple
 
 @torch.no_grad()
 def embed_texts(lamp_model, texts: Sequence[str], batch_size: int = 64) -> np.ndarray:
-    return np.concatenate([lamp_model.encode_text(list(texts[i:i + batch_size])).float().cpu().numpy()
-                           for i in range(0, len(texts), batch_size)])
+    return np.concatenate(
+        [
+            lamp_model.encode_text(list(texts[i : i + batch_size])).float().cpu().numpy()
+            for i in range(0, len(texts), batch_size)
+        ]
+    )
 
 
-def generate_captions(captioner, inputs: CaptionerInputs, beams: int, batch_size: int,
-                      max_new_tokens: int | None = None,
-                      progress: Callable[[str], None] | None = None) -> list[list[str]]:
+def generate_captions(
+    captioner,
+    inputs: CaptionerInputs,
+    beams: int,
+    batch_size: int,
+    max_new_tokens: int | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> list[list[str]]:
     """Every finished beam per clip (most likely first): one list per clip."""
     out: list[list[str]] = []
     for start in range(0, len(inputs), batch_size):
-        out += captioner.caption_candidates(inputs[start:start + batch_size], beams=beams,
-                                            max_new_tokens=max_new_tokens)
+        out += captioner.caption_candidates(
+            inputs[start : start + batch_size], beams=beams, max_new_tokens=max_new_tokens
+        )
         if progress:
             progress(f"{'greedy' if beams == 1 else f'beam {beams}'}: {len(out)}/{len(inputs)} clips captioned")
     return out
 
 
-def with_samples(captioner, inputs: CaptionerInputs, candidates: Sequence[Sequence[str]], batch_size: int,
-                 progress: Callable[[str], None] | None = None) -> list[list[str]]:
+def with_samples(
+    captioner,
+    inputs: CaptionerInputs,
+    candidates: Sequence[Sequence[str]],
+    batch_size: int,
+    progress: Callable[[str], None] | None = None,
+) -> list[list[str]]:
     """Captioner.with_samples in batches: each clip's candidates and the config's sampled captions."""
     out: list[list[str]] = []
     for start in range(0, len(inputs), batch_size):
-        out += captioner.with_samples(inputs[start:start + batch_size], candidates[start:start + batch_size])
+        out += captioner.with_samples(inputs[start : start + batch_size], candidates[start : start + batch_size])
         if progress and captioner.config.rerank_samples:
             progress(f"{captioner.config.rerank_samples} samples: {len(out)}/{len(inputs)} clips captioned")
     return out
 
 
-def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[dict]] | None = None,
-                 beams: int = 5, beam_clips: int = 200, batch_size: int = 16, bert: BertScorer | None = None,
-                 max_clips: int | None = None, seed: int = 0, samples: int = 10,
-                 progress: Callable[[str], None] | None = None) -> M2TReport:
+def evaluate_m2t(
+    trained,
+    reader,
+    split: str = "test",
+    *,
+    keys: dict[str, list[dict]] | None = None,
+    beams: int = 5,
+    beam_clips: int = 200,
+    batch_size: int = 16,
+    bert: BertScorer | None = None,
+    max_clips: int | None = None,
+    seed: int = 0,
+    samples: int = 10,
+    progress: Callable[[str], None] | None = None,
+) -> M2TReport:
     """Table 4 rows for `trained` (training.stages.m2t.TrainedM2T) on `split` of `reader`; `keys`
     maps source ids to generator-key actions for the family/side check (None: no check)."""
     from backend.models.m2t import rerank_by_lamp
 
     say = progress or (lambda message: None)
-    clips = [clip for clip in reader.clips(split, captions=True)
-             if any(caption.text.strip() for caption in clip.captions)]
+    clips = [
+        clip for clip in reader.clips(split, captions=True) if any(caption.text.strip() for caption in clip.captions)
+    ]
     if max_clips is not None:
         clips = clips[:max_clips]
     if not clips:
@@ -333,9 +400,12 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
     figures: dict = {}
     greedy = [options[0] for options in generate_captions(trained.captioner, inputs, 1, batch_size, progress=say)]
     figures["greedy"] = caption_row(greedy, references, embed_texts(lamp_model, greedy), motion, bert, seed)
-    beam_rows = np.sort(np.random.default_rng(seed).permutation(len(clips))[:min(beam_clips, len(clips))])
-    beam_candidates = generate_captions(trained.captioner, inputs[beam_rows], beams, max(1, batch_size // beams) * 2,
-                                        progress=say) if beams > 1 else [[greedy[i]] for i in beam_rows]
+    beam_rows = np.sort(np.random.default_rng(seed).permutation(len(clips))[: min(beam_clips, len(clips))])
+    beam_candidates = (
+        generate_captions(trained.captioner, inputs[beam_rows], beams, max(1, batch_size // beams) * 2, progress=say)
+        if beams > 1
+        else [[greedy[i]] for i in beam_rows]
+    )
     beam = [options[0] for options in beam_candidates]
     beam_references = [references[i] for i in beam_rows]
     figures["beam"] = caption_row(beam, beam_references, embed_texts(lamp_model, beam), motion[beam_rows], bert, seed)
@@ -345,18 +415,21 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
     reranked = None
     extra = trained.captioner.config.rerank_samples  # the shipped decoding: sampled captions join the beams
     if beams > 1:
-        pool = with_samples(trained.captioner, inputs[beam_rows], beam_candidates,
-                            max(1, batch_size // max(1, extra)) * 2, progress=say)
+        pool = with_samples(
+            trained.captioner, inputs[beam_rows], beam_candidates, max(1, batch_size // max(1, extra)) * 2, progress=say
+        )
         reranked = rerank_by_lamp(lamp_model, inputs[beam_rows].to(trained.captioner.device), pool)
-        figures["beam_rerank"] = caption_row(reranked, beam_references, embed_texts(lamp_model, reranked),
-                                             motion[beam_rows], bert, seed)
+        figures["beam_rerank"] = caption_row(
+            reranked, beam_references, embed_texts(lamp_model, reranked), motion[beam_rows], bert, seed
+        )
 
     loo = [i for i, refs in enumerate(references) if sum(bool(r.strip()) for r in refs) >= 2]
     gt_candidates = [next(r for r in references[i] if r.strip()) for i in loo]
     gt_references = [[r for r in references[i] if r.strip()][1:] for i in loo]
     if loo:
-        figures["ground_truth"] = caption_row(gt_candidates, gt_references, embed_texts(lamp_model, gt_candidates),
-                                              motion[loo], bert, seed)
+        figures["ground_truth"] = caption_row(
+            gt_candidates, gt_references, embed_texts(lamp_model, gt_candidates), motion[loo], bert, seed
+        )
 
     if keys is not None:
         checks = {}
@@ -365,29 +438,50 @@ def evaluate_m2t(trained, reader, split: str = "test", *, keys: dict[str, list[d
             decodings.append(("beam_rerank", reranked, beam_rows))
         for name, texts, rows in decodings + [("ground_truth", gt_candidates, loo)]:
             # the checkers know the corpus's families only; a merged folder's real clips are judged elsewhere
-            judged = [(text, keys[clips[i].source_id]) for text, i in zip(texts, rows)
-                      if clips[i].source_id in keys and is_procedural_key(keys[clips[i].source_id])]
+            judged = [
+                (text, keys[clips[i].source_id])
+                for text, i in zip(texts, rows)
+                if clips[i].source_id in keys and is_procedural_key(keys[clips[i].source_id])
+            ]
             verdicts = [(len(actions), family_side_agreement(text, actions)) for text, actions in judged]
             checks[name] = _rate(verdicts)
             # by the number of actions in the clip: compositions are where captions go wrong
-            checks[name]["by_actions"] = {str(count): _rate([v for v in verdicts if v[0] == count])
-                                          for count in sorted({count for count, _ in verdicts})}
+            checks[name]["by_actions"] = {
+                str(count): _rate([v for v in verdicts if v[0] == count])
+                for count in sorted({count for count, _ in verdicts})
+            }
         figures["family_side"] = checks
     figures["settings"] = {
-        "split": split, "clips": len(clips), "beams": beams, "beam_clips": int(len(beam_rows)),
+        "split": split,
+        "clips": len(clips),
+        "beams": beams,
+        "beam_clips": int(len(beam_rows)),
         "rerank_samples": extra if beams > 1 else 0,
         "sample_temperature": trained.captioner.config.sample_temperature,
         "sample_seed": trained.captioner.config.sample_seed,
-        "ground_truth_clips": len(loo), "batch": BATCH, "seed": seed, "evaluator": "lamp",
-        "bertscore_model": str(bert.model_path), "bertscore_layer": bert.layer,
-        "tokenizer": _tokenizers(figures[key] for key in ("greedy", "beam", "beam_rerank", "ground_truth")
-                                 if key in figures),
+        "ground_truth_clips": len(loo),
+        "batch": BATCH,
+        "seed": seed,
+        "evaluator": "lamp",
+        "bertscore_model": str(bert.model_path),
+        "bertscore_layer": bert.layer,
+        "tokenizer": _tokenizers(
+            figures[key] for key in ("greedy", "beam", "beam_rerank", "ground_truth") if key in figures
+        ),
         "units": "BLEU, ROUGE-L, CIDEr, BertScore x 100; R-Precision fractions",
     }
     beam_of = {int(row): text for row, text in zip(beam_rows, beam)}
     reranked_of = dict(zip((int(row) for row in beam_rows), reranked or beam))
-    shown = [{"id": clips[i].id, "greedy": greedy[i], "beam": beam_of[int(i)], "beam_rerank": reranked_of[int(i)],
-              "references": references[i]} for i in beam_rows[:samples]]  # clips with every decoding
+    shown = [
+        {
+            "id": clips[i].id,
+            "greedy": greedy[i],
+            "beam": beam_of[int(i)],
+            "beam_rerank": reranked_of[int(i)],
+            "references": references[i],
+        }
+        for i in beam_rows[:samples]
+    ]  # clips with every decoding
     return M2TReport(figures=figures, samples=shown)
 
 
@@ -429,8 +523,9 @@ def _same_normalizer(a, b) -> bool:
 
 
 @torch.no_grad()
-def motion_captioner_inputs(trained, motion: torch.Tensor, frames: torch.Tensor, *, source_normalizer=None,
-                            batch_size: int = 32) -> CaptionerInputs:
+def motion_captioner_inputs(
+    trained, motion: torch.Tensor, frames: torch.Tensor, *, source_normalizer=None, batch_size: int = 32
+) -> CaptionerInputs:
     """What the captioner reads (backend.models.m2t.CaptionerInputs, on the CPU) of motions (B, T, D)
     normalised with `source_normalizer` (None: the captioner's LaMP run's) with `frames` (B,) real
     frames, each cut to its first `trained.max_frames` frames as in training.
@@ -438,8 +533,10 @@ def motion_captioner_inputs(trained, motion: torch.Tensor, frames: torch.Tensor,
     from backend.models.m2t import CaptionerInputs, captioner_inputs
 
     if motion.ndim != 3 or frames.ndim != 1 or frames.shape[0] != motion.shape[0]:
-        raise ValueError(f"motion must be (batch, frames, dims) with one length each; got {tuple(motion.shape)} "
-                         f"and {tuple(frames.shape)} lengths")
+        raise ValueError(
+            f"motion must be (batch, frames, dims) with one length each; got {tuple(motion.shape)} "
+            f"and {tuple(frames.shape)} lengths"
+        )
     own = trained.lamp.normalizer
     if source_normalizer is not None and not _same_normalizer(source_normalizer, own):
         # normalised for another LaMP run: bring the motion into the captioner's LaMP statistics
@@ -451,22 +548,32 @@ def motion_captioner_inputs(trained, motion: torch.Tensor, frames: torch.Tensor,
     for start in range(0, motion.shape[0], batch_size):
         rows = slice(start, start + batch_size)
         chunk_frames = frames[rows]
-        chunk = motion[rows, :int(chunk_frames.max())]
+        chunk = motion[rows, : int(chunk_frames.max())]
         tokens = trained.lamp.encoder(chunk.to(device), chunk_frames.to(device))
         out.append(captioner_inputs(trained.lamp.model, tokens.features, tokens.lengths, with_tokens).to("cpu"))
     return CaptionerInputs.cat(out)
 
 
-def caption_motions(trained, motion: torch.Tensor, frames: torch.Tensor, *, source_normalizer=None,
-                    batch_size: int = 32) -> list[str]:
+def caption_motions(
+    trained, motion: torch.Tensor, frames: torch.Tensor, *, source_normalizer=None, batch_size: int = 32
+) -> list[str]:
     """Greedy captions of motions (see `motion_captioner_inputs` for the arguments), batched."""
-    inputs = motion_captioner_inputs(trained, motion, frames, source_normalizer=source_normalizer,
-                                     batch_size=batch_size)
+    inputs = motion_captioner_inputs(
+        trained, motion, frames, source_normalizer=source_normalizer, batch_size=batch_size
+    )
     return [options[0] for options in generate_captions(trained.captioner, inputs, 1, batch_size)]
 
 
-def lamp_bertscore(trained, motion: torch.Tensor, frames: torch.Tensor, references: Sequence[Sequence[str]],
-                   bert: BertScorer, *, source_normalizer=None, batch_size: int = 32) -> LampBertScore:
+def lamp_bertscore(
+    trained,
+    motion: torch.Tensor,
+    frames: torch.Tensor,
+    references: Sequence[Sequence[str]],
+    bert: BertScorer,
+    *,
+    source_normalizer=None,
+    batch_size: int = 32,
+) -> LampBertScore:
     """LaMP-BertScore: greedy captions of motions (e.g. Stage 3's generations for the test prompts;
     see `caption_motions` for motion, frames and source_normalizer) BertScored against each motion's
     ground-truth captions `references`."""

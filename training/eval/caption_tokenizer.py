@@ -43,8 +43,9 @@ PTB = "ptb"
 PYTHON = "python-ptb-compatible"
 
 # pycocoevalcap.tokenizer.ptbtokenizer.PUNCTUATIONS (kept here so the copy needs no pycocoevalcap)
-PUNCTUATIONS = frozenset(["''", "'", "``", "`", "-LRB-", "-RRB-", "-LCB-", "-RCB-", ".", "?", "!", ",", ":", "-",
-                          "--", "...", ";"])
+PUNCTUATIONS = frozenset(
+    ["''", "'", "``", "`", "-LRB-", "-RRB-", "-LCB-", "-RCB-", ".", "?", "!", ",", ":", "-", "--", "...", ";"]
+)
 # Characters that CoreNLP reads as line ends (they would shift the lines of its output): spaces here.
 _LINE_BREAKS = re.compile("[\r\n\u2028\u2029\x0b\x0c\x85]")
 _ASTRAL = re.compile("[\U00010000-\U0010ffff]")
@@ -83,8 +84,10 @@ def ptb_tokenize(captions: Sequence[str]) -> list[list[str]]:
 def _words(*names: str) -> str:
     """Alternation of words, longest first (Python takes the first alternative that fits): caseless,
     but a capitalised name's first letter only matches a capital (CoreNLP's "[A]rk")."""
+
     def one(name: str) -> str:
         return f"{name[0]}(?i:{name[1:]})" if name[0].isupper() else f"(?i:{name})"
+
     return "|".join(one(name) for name in sorted(names, key=len, reverse=True))
 
 
@@ -119,44 +122,276 @@ _SWORD = "[A-Za-z\u00ad]*[A-MO-Za-mo-z]\u00ad*"
 _SREDAUX = f"[nN]{_APOSETC}[tT]"
 _NUM = r"(?:\d*(?:[.:,\u00ad\u066b\u066c]\d+)+|\d+)"
 _HYPHEN = "[-_\u058a\u2010\u2011]"
-_ACRO = (r"(?:[A-Za-z](?:\.[A-Za-z])+|(?i:canada|sino|korean|eu|japan|non)-[Uu]\.[Ss]"
-         r"|[Uu]\.[Ss]\.-(?:[Uu]\.[Kk]|[Uu]\.[Ss]\.[Ss]\.[Rr]))")
+_ACRO = (
+    r"(?:[A-Za-z](?:\.[A-Za-z])+|(?i:canada|sino|korean|eu|japan|non)-[Uu]\.[Ss]"
+    r"|[Uu]\.[Ss]\.-(?:[Uu]\.[Kk]|[Uu]\.[Ss]\.[Ss]\.[Rr]))"
+)
 _ACRO1 = r"(?:[A-Za-z](?:\.[A-Za-z])*)"  # one letter counts as an acronym before a sentence-starting word
 _SGML_NAME = r"[A-Za-z][A-Za-z0-9_:.\-]*"
-_SGML = (rf"<(?:[!?][A-Za-z\-][^>\r\n]*|{_SGML_NAME}(?:[ ]+(?:{_SGML_NAME}[ ]*=[ ]*(?:'[^'\r\n]*'|\"[^\"\r\n]*\""
-         rf"|{_SGML_NAME})|{_SGML_NAME}))*[ ]*/?|/{_SGML_NAME})[ ]*>")
+_SGML = (
+    rf"<(?:[!?][A-Za-z\-][^>\r\n]*|{_SGML_NAME}(?:[ ]+(?:{_SGML_NAME}[ ]*=[ ]*(?:'[^'\r\n]*'|\"[^\"\r\n]*\""
+    rf"|{_SGML_NAME})|{_SGML_NAME}))*[ ]*/?|/{_SGML_NAME})[ ]*>"
+)
 # Abbreviations that keep their period (as CoreNLP 3.4.1 was seen to keep them): caseless, but a
 # capitalised entry only with a capital first letter ("Ark." keeps its period, "ark." does not).
 # _ABBREV1 ones before a space and a capital or a second space are a sentence end too ("etc." ".").
 _ABBREV1 = _words(
-    "jan", "feb", "mar", "apr", "jun", "jul", "aug", "sep", "sept", "oct", "nov", "dec", "mon", "tue", "tues",
-    "wed", "thu", "thurs", "fri", "ala", "ariz", "Az", "Ark", "calif", "colo", "conn", "ct", "dak", "Del", "fla", "ga",
-    "Ill", "ind", "kan", "kans", "ky", "La", "Mass", "md", "mich", "minn", "Miss", "mo", "mont", "neb", "nev", "okla",
-    "Ore", "Pa", "penn", "tenn", "Tex", "va", "vt", "Wash", "wis", "wisc", "wyo", "inc", "co", "cos", "corp", "pty",
-    "ptys", "ptes", "pte", "ltd", "plc", "rt", "bancorp", "bhd", "assn", "univ", "intl", "sys", "tel", "est", "ext",
-    "sq", "jr", "sr", "bros", r"ed\.d", r"ph\.d", "blvd", "rd", "esq", "etc", "al", "seq", "bldg")
+    "jan",
+    "feb",
+    "mar",
+    "apr",
+    "jun",
+    "jul",
+    "aug",
+    "sep",
+    "sept",
+    "oct",
+    "nov",
+    "dec",
+    "mon",
+    "tue",
+    "tues",
+    "wed",
+    "thu",
+    "thurs",
+    "fri",
+    "ala",
+    "ariz",
+    "Az",
+    "Ark",
+    "calif",
+    "colo",
+    "conn",
+    "ct",
+    "dak",
+    "Del",
+    "fla",
+    "ga",
+    "Ill",
+    "ind",
+    "kan",
+    "kans",
+    "ky",
+    "La",
+    "Mass",
+    "md",
+    "mich",
+    "minn",
+    "Miss",
+    "mo",
+    "mont",
+    "neb",
+    "nev",
+    "okla",
+    "Ore",
+    "Pa",
+    "penn",
+    "tenn",
+    "Tex",
+    "va",
+    "vt",
+    "Wash",
+    "wis",
+    "wisc",
+    "wyo",
+    "inc",
+    "co",
+    "cos",
+    "corp",
+    "pty",
+    "ptys",
+    "ptes",
+    "pte",
+    "ltd",
+    "plc",
+    "rt",
+    "bancorp",
+    "bhd",
+    "assn",
+    "univ",
+    "intl",
+    "sys",
+    "tel",
+    "est",
+    "ext",
+    "sq",
+    "jr",
+    "sr",
+    "bros",
+    r"ed\.d",
+    r"ph\.d",
+    "blvd",
+    "rd",
+    "esq",
+    "etc",
+    "al",
+    "seq",
+    "bldg",
+)
 _ABBREV4 = _words(
-    "mr", "mrs", "ms", "Miss", "dr", "drs", "prof", "profs", "sen", "sens", "rep", "reps", "atty", "attys", "lt",
-    "col", "gen", "messrs", "gov", "govs", "adm", "rev", "maj", "sgt", "cpl", "pvt", "capt", "st", "ste", "ave",
-    "pres", "lieut", "hon", "brig", "cmdr", "comdr", "pfc", "spc", "supt", "supts", "det", "mt", "ft", "adj", "adv",
-    "asst", "assoc", "ens", "insp", "mlle", "mme", "msgr", "sfc", "vs", "alex", "wm", "jos", "cie", r"a\.k\.a",
-    "cf", "treas", "ph", "invt", "elec", "natl", "mfg", "mtg", "dept")
+    "mr",
+    "mrs",
+    "ms",
+    "Miss",
+    "dr",
+    "drs",
+    "prof",
+    "profs",
+    "sen",
+    "sens",
+    "rep",
+    "reps",
+    "atty",
+    "attys",
+    "lt",
+    "col",
+    "gen",
+    "messrs",
+    "gov",
+    "govs",
+    "adm",
+    "rev",
+    "maj",
+    "sgt",
+    "cpl",
+    "pvt",
+    "capt",
+    "st",
+    "ste",
+    "ave",
+    "pres",
+    "lieut",
+    "hon",
+    "brig",
+    "cmdr",
+    "comdr",
+    "pfc",
+    "spc",
+    "supt",
+    "supts",
+    "det",
+    "mt",
+    "ft",
+    "adj",
+    "adv",
+    "asst",
+    "assoc",
+    "ens",
+    "insp",
+    "mlle",
+    "mme",
+    "msgr",
+    "sfc",
+    "vs",
+    "alex",
+    "wm",
+    "jos",
+    "cie",
+    r"a\.k\.a",
+    "cf",
+    "treas",
+    "ph",
+    "invt",
+    "elec",
+    "natl",
+    "mfg",
+    "mtg",
+    "dept",
+)
 _ABBREV3 = _words("ca", "fig", "figs", "prop", "no", "nos", "art", "pp", "op")
 # Words that start a sentence after an acronym ("in the U.S. The ..."): capitalised
 _SENT_WORDS = _words(
-    "About", "According", "Additionally", "After", "An", "A", "As", "At", "But", "Earlier", "He", "Her", "Here",
-    "However", "If", "In", "It", "Last", "Many", "More", r"Mr\.", r"Ms\.", "Now", "Once", "One", "Other", "Our",
-    "She", "Since", "So", "Some", "Such", "That", "The", "Their", "Then", "There", "These", "They", "This", "We",
-    "When", "While", "What", "Yet", "You")
+    "About",
+    "According",
+    "Additionally",
+    "After",
+    "An",
+    "A",
+    "As",
+    "At",
+    "But",
+    "Earlier",
+    "He",
+    "Her",
+    "Here",
+    "However",
+    "If",
+    "In",
+    "It",
+    "Last",
+    "Many",
+    "More",
+    r"Mr\.",
+    r"Ms\.",
+    "Now",
+    "Once",
+    "One",
+    "Other",
+    "Our",
+    "She",
+    "Since",
+    "So",
+    "Some",
+    "Such",
+    "That",
+    "The",
+    "Their",
+    "Then",
+    "There",
+    "These",
+    "They",
+    "This",
+    "We",
+    "When",
+    "While",
+    "What",
+    "Yet",
+    "You",
+)
 _FILENAME_EXT = _words(  # "5.x" is a file name
-    "bat", "bmp", "c", "class", "cgi", "cpp", "dll", "doc", "docx", "exe", "gif", "gz", "h", "htm", "html", "jar",
-    "java", "jpeg", "jpg", "mov", "mp3", "pdf", "php", "pl", "png", "ppt", "ps", "py", "sql", "tar", "txt", "wav", "x",
-    "xml", "zip")
-_MISCSYMBOL = ("[+%&~^|\\\\\u00a6\u00a7\u00a8\u00a9\u00ac\u00ae\u00af\u00b0-\u00b3\u00b4-\u00ba\u00d7\u00f7\u0387"
-               "\u05be\u05c0\u05c3\u05c6\u05f3\u05f4\u0600-\u0603\u0606-\u060a\u060c\u0614\u061b\u061e\u066a\u066d"
-               "\u0703-\u070d\u07f6\u07f7\u07f8\u0964\u0965\u0e4f\u1fbd\u2016\u2017\u2020-\u2025\u2030-\u2038\u203b"
-               "\u203c\u2043\u203e-\u2042\u2044\u207a-\u207f\u208a-\u208e\u2100-\u214f\u2190-\u21ff\u2200-\u2bff"
-               "\u3001-\u3006\u3008-\u3020\u30fb\uff01-\uff0f\uff1a-\uff20\uff3b-\uff40\uff5b-\uff65]")
+    "bat",
+    "bmp",
+    "c",
+    "class",
+    "cgi",
+    "cpp",
+    "dll",
+    "doc",
+    "docx",
+    "exe",
+    "gif",
+    "gz",
+    "h",
+    "htm",
+    "html",
+    "jar",
+    "java",
+    "jpeg",
+    "jpg",
+    "mov",
+    "mp3",
+    "pdf",
+    "php",
+    "pl",
+    "png",
+    "ppt",
+    "ps",
+    "py",
+    "sql",
+    "tar",
+    "txt",
+    "wav",
+    "x",
+    "xml",
+    "zip",
+)
+_MISCSYMBOL = (
+    "[+%&~^|\\\\\u00a6\u00a7\u00a8\u00a9\u00ac\u00ae\u00af\u00b0-\u00b3\u00b4-\u00ba\u00d7\u00f7\u0387"
+    "\u05be\u05c0\u05c3\u05c6\u05f3\u05f4\u0600-\u0603\u0606-\u060a\u060c\u0614\u061b\u061e\u066a\u066d"
+    "\u0703-\u070d\u07f6\u07f7\u07f8\u0964\u0965\u0e4f\u1fbd\u2016\u2017\u2020-\u2025\u2030-\u2038\u203b"
+    "\u203c\u2043\u203e-\u2042\u2044\u207a-\u207f\u208a-\u208e\u2100-\u214f\u2190-\u21ff\u2200-\u2bff"
+    "\u3001-\u3006\u3008-\u3020\u30fb\uff01-\uff0f\uff1a-\uff20\uff3b-\uff40\uff5b-\uff65]"
+)
 _THING_PART = f"(?:[dDoOlL]{_APOSETC}{_ALNUM})?{_ALNUM}+"
 _THING = f"{_THING_PART}(?:{_HYPHEN}{_THING_PART})*"
 _HTHING = f"[A-Za-z0-9][A-Za-z0-9.,\u00ad]*(?:-(?:{_ACRO}\\.|[A-Za-z0-9\u00ad]+))+"
@@ -176,32 +411,74 @@ _RULES: list[tuple[str, str | tuple[str, ...], str | None, str]] = [
     ("word_redaux", _WORD, _REDAUX, "soft"),
     ("sword_sredaux", _SWORD, _SREDAUX, "soft"),
     ("word", _WORD, None, "soft"),
-    ("apoword", (f"{_APOS}[nN]{_APOS}?", f"[lLdDjJ]{_APOS}", f"(?i:dunkin|somethin|ol){_APOS}", f"{_APOS}(?i:em)",
-                 f"[A-HJ-XZn]{_APOSETC}{_LETTER}{{2}}{_LETTER}*", f"{_APOS}[2-9]0[sS]", f"{_APOS}(?i:till?)",
-                 f"{_LETTER}+[aeiouyAEIOUY]{_APOSETC}[aeiouA-Z]{_LETTER}*", f"{_APOS}(?i:cause)", "(?i:cont'd\\.?)",
-                 "(?i:'twas|nor'easter|c'mon|e'er|s'mores|ev'ry|li'l|nat'l)", f"[oO]{_APOSETC}[oO]"), None, _KEEP),
+    (
+        "apoword",
+        (
+            f"{_APOS}[nN]{_APOS}?",
+            f"[lLdDjJ]{_APOS}",
+            f"(?i:dunkin|somethin|ol){_APOS}",
+            f"{_APOS}(?i:em)",
+            f"[A-HJ-XZn]{_APOSETC}{_LETTER}{{2}}{_LETTER}*",
+            f"{_APOS}[2-9]0[sS]",
+            f"{_APOS}(?i:till?)",
+            f"{_LETTER}+[aeiouyAEIOUY]{_APOSETC}[aeiouA-Z]{_LETTER}*",
+            f"{_APOS}(?i:cause)",
+            "(?i:cont'd\\.?)",
+            "(?i:'twas|nor'easter|c'mon|e'er|s'mores|ev'ry|li'l|nat'l)",
+            f"[oO]{_APOSETC}[oO]",
+        ),
+        None,
+        _KEEP,
+    ),
     ("apoword2", f"[yY]{_APOS}", _L, _KEEP),
     ("fullurl", r"(?i:https?)://[^ \t\n\f\r\"<>|()]+[^ \t\n\f\r\"<>|.!?(){},-]", None, _KEEP),
-    ("likelyurl", tuple(site + r"(?:/[^ \t\n\f\r\"<>|()]+[^ \t\n\f\r\"<>|.!?(){},-])?" for site in (
-        r"www\.(?:[^ \t\n\f\r\"<>|.!?(){},]+\.)+[a-zA-Z]{2,4}",
-        r"(?:[^ \t\n\f\r\"`'<>|.!?(){},-_$]+\.)+(?i:com|net|org|edu)")), None, _KEEP),
-    ("email", "(?:&lt;|<)?[a-zA-Z0-9][^ \t\n\f\r\"<>|()\u00a0{}]*@(?:[^ \t\n\f\r\"<>|(){}.\u00a0]+\\.)*"
-              "[^ \t\n\f\r\"<>|(){}.\u00a0]+(?:&gt;|>)?", None, _KEEP),
-    ("twitter", (f"[@\uff20][a-zA-Z_][a-zA-Z_0-9]*", f"[#\uff03]{_LETTER}+"), None, _KEEP),
+    (
+        "likelyurl",
+        tuple(
+            site + r"(?:/[^ \t\n\f\r\"<>|()]+[^ \t\n\f\r\"<>|.!?(){},-])?"
+            for site in (
+                r"www\.(?:[^ \t\n\f\r\"<>|.!?(){},]+\.)+[a-zA-Z]{2,4}",
+                r"(?:[^ \t\n\f\r\"`'<>|.!?(){},-_$]+\.)+(?i:com|net|org|edu)",
+            )
+        ),
+        None,
+        _KEEP,
+    ),
+    (
+        "email",
+        '(?:&lt;|<)?[a-zA-Z0-9][^ \t\n\f\r"<>|()\u00a0{}]*@(?:[^ \t\n\f\r"<>|(){}.\u00a0]+\\.)*'
+        '[^ \t\n\f\r"<>|(){}.\u00a0]+(?:&gt;|>)?',
+        None,
+        _KEEP,
+    ),
+    ("twitter", ("[@\uff20][a-zA-Z_][a-zA-Z_0-9]*", f"[#\uff03]{_LETTER}+"), None, _KEEP),
     ("redaux_before", _REDAUX, "[^A-Za-z]", "quotes_right"),
     ("sredaux", _SREDAUX, None, "quotes_right"),
     ("date", r"\d{1,2}[-/]\d{1,2}[-/]\d{2,4}", None, _KEEP),
     ("number", f"[-+]?{_NUM}", None, "soft"),
-    ("subsupnum", "[\u207a\u207b\u208a\u208b]?(?:[\u2070\u00b9\u00b2\u00b3\u2074-\u2079]+|[\u2080-\u2089]+)", None,
-     _KEEP),
+    (
+        "subsupnum",
+        "[\u207a\u207b\u208a\u208b]?(?:[\u2070\u00b9\u00b2\u00b3\u2074-\u2079]+|[\u2080-\u2089]+)",
+        None,
+        _KEEP,
+    ),
     ("frac", "(?:\\d{1,4}[- \u00a0])?\\d{1,4}(?:\\\\?/|\u2044)\\d{1,4}", None, "space"),
     ("frac2", "[\u00bc\u00bd\u00be\u2153-\u215e]", None, "fraction"),
-    ("tbspec", f"(?i:-(?:rrb|lrb|rcb|lcb|rsb|lsb)-|c\\.d\\.s|pro-|anti-|s(?:&|&amp;)p-500|s(?:&|&amp;)ls"
-               f"|cap{_APOS}n|c{_APOS}est)", None, "amp"),
+    (
+        "tbspec",
+        f"(?i:-(?:rrb|lrb|rcb|lcb|rsb|lsb)-|c\\.d\\.s|pro-|anti-|s(?:&|&amp;)p-500|s(?:&|&amp;)ls"
+        f"|cap{_APOS}n|c{_APOS}est)",
+        None,
+        "amp",
+    ),
     ("thing3", r"[A-Za-z0-9]+(?:-[A-Za-z]+){0,2}(?:\\?/[A-Za-z0-9]+(?:-[A-Za-z]+){0,2}){1,2}", None, _KEEP),
     ("dolsign", r"[A-Z]*\$|#", None, _KEEP),
-    ("dolsign2", "[\u00a2\u00a3\u00a4\u00a5\u0080\u20a0\u20ac\u060b\u0e3f\u20a4\uffe0\uffe1\uffe5\uffe6]", None,
-     "currency"),
+    (
+        "dolsign2",
+        "[\u00a2\u00a3\u00a4\u00a5\u0080\u20a0\u20ac\u060b\u0e3f\u20a4\uffe0\uffe1\uffe5\uffe6]",
+        None,
+        "currency",
+    ),
     ("acronym_sentence", f"{_ACRO1}\\.", f"{_SPACE}+(?:{_SENT_WORDS}){_SPACENL}", "acronym"),
     ("abbrev3", f"(?:{_ABBREV3})\\.", f"{_SPACENL}?\\d", _KEEP),
     ("abbrev1_sentence", f"(?:{_ABBREV1})\\.", f"{_SPACENL}(?:{_SPACENL}|[A-Z]|{_SGML})", "period_too"),
@@ -213,17 +490,28 @@ _RULES: list[tuple[str, str | tuple[str, ...], str | None, str]] = [
     ("filename", f"{_ALNUM}+(?:\\.{_ALNUM}+)*\\.(?:{_FILENAME_EXT})", f"(?:{_SPACENL}|[.?!,])", _KEEP),
     ("word_period", f"{_WORD}\\.", "[,;:\u3001]", "soft"),
     # phone numbers, and so runs of numbers: "90 180 270" is one token (with no-break spaces)
-    ("phone", ("(?:\\([0-9]{2,3}\\)[ \u00a0]?|(?:\\+\\+?)?(?:[0-9]{2,4}[- \u00a0])?[0-9]{2,4}[- \u00a0])"
-               "[0-9]{3,4}[- \u00a0]?[0-9]{3,5}",
-               r"(?:(?:\+\+?)?[0-9]{2,4}\.)?[0-9]{2,4}\.[0-9]{3,4}\.[0-9]{3,5}"), None, "phone"),
-    ("dblquote_left", "\"|&quot;", "[A-Za-z0-9$]", "quotes_left"),
-    ("dblquote", "\"|&quot;", None, "quotes_right"),
+    (
+        "phone",
+        (
+            "(?:\\([0-9]{2,3}\\)[ \u00a0]?|(?:\\+\\+?)?(?:[0-9]{2,4}[- \u00a0])?[0-9]{2,4}[- \u00a0])"
+            "[0-9]{3,4}[- \u00a0]?[0-9]{3,5}",
+            r"(?:(?:\+\+?)?[0-9]{2,4}\.)?[0-9]{2,4}\.[0-9]{3,4}\.[0-9]{3,5}",
+        ),
+        None,
+        "phone",
+    ),
+    ("dblquote_left", '"|&quot;', "[A-Za-z0-9$]", "quotes_left"),
+    ("dblquote", '"|&quot;', None, "quotes_right"),
     ("duckfeet", "<<|>>", None, _KEEP),
     ("lessthan", "<|&lt;", None, "<"),
     ("greaterthan", ">|&gt;", None, ">"),
     ("smiley", "[<>]?[:;=][-o*']?[()DPdpO\\\\{@|\\[\\]]", "[^A-Za-z0-9]", "smiley"),
-    ("asian_smiley", ("[-^x=~<>']_[-^x=~<>']", r"\([-^x=~<>'][_.]?[-^x=~<>']\)", r"\([\^x=~<>']-[\^x=~<>'`]\)"),
-     None, "smiley"),
+    (
+        "asian_smiley",
+        ("[-^x=~<>']_[-^x=~<>']", r"\([-^x=~<>'][_.]?[-^x=~<>']\)", r"\([\^x=~<>']-[\^x=~<>'`]\)"),
+        None,
+        "smiley",
+    ),
     ("brace", "[{}\\[\\]()]", None, "bracket"),
     ("hyphens", "-+", None, "hyphens"),
     ("ldots", "\\.{3,5}|(?:\\.[ \u00a0]){2,4}\\.|[\u0085\u2026]", None, "..."),
@@ -242,8 +530,16 @@ _RULES: list[tuple[str, str | tuple[str, ...], str | None, str]] = [
     ("thinga", _THINGA, None, "amp"),
     ("quote_left", "'", "[A-Za-z][^ \t\n\r\u00a0]", "quotes_left"),
     ("redaux", _REDAUX, None, "quotes_right"),
-    ("quotes", (_APOS, "''", "[`\u2018\u2019\u201a\u201b\u201c\u201d\u0091\u0092\u0093\u0094\u201e\u201f\u2039\u203a"
-                "\u00ab\u00bb]{1,2}"), None, "quotes_right"),
+    (
+        "quotes",
+        (
+            _APOS,
+            "''",
+            "[`\u2018\u2019\u201a\u201b\u201c\u201d\u0091\u0092\u0093\u0094\u201e\u201f\u2039\u203a\u00ab\u00bb]{1,2}",
+        ),
+        None,
+        "quotes_right",
+    ),
     ("misc", _MISCSYMBOL, None, _KEEP),
     ("space", f"\x00|{_SPACE}+|[\u200b\u200e\u200f\ufeff]|&nbsp;|{_NL}", None, _DROP),
 ]
@@ -264,14 +560,28 @@ def _compiled() -> list[tuple[str, re.Pattern, str]]:
 _FRACTIONS = {"\u00bc": "1/4", "\u00bd": "1/2", "\u00be": "3/4", "\u2153": "1/3", "\u2154": "2/3"}
 _CURRENCY = {"\u00a2": "cents", "\u00a3": "#", "\u0080": "$", "\u00a4": "$", "\u20a0": "$", "\u20ac": "$"}
 _BRACKETS = {"(": "-LRB-", ")": "-RRB-", "{": "-LCB-", "}": "-RCB-", "[": "-LSB-", "]": "-RSB-"}
-_LEFT_QUOTES = str.maketrans({"\u0091": "`", "\u2018": "`", "\u201b": "`", "\u2039": "`", "\u0092": "'", "\u2019": "'",
-                              "\u203a": "'", "\u0093": "``", "\u201c": "``", "\u00ab": "``", "\u0094": "''",
-                              "\u201d": "''", "\u00bb": "''"})
+_LEFT_QUOTES = str.maketrans(
+    {
+        "\u0091": "`",
+        "\u2018": "`",
+        "\u201b": "`",
+        "\u2039": "`",
+        "\u0092": "'",
+        "\u2019": "'",
+        "\u203a": "'",
+        "\u0093": "``",
+        "\u201c": "``",
+        "\u00ab": "``",
+        "\u0094": "''",
+        "\u201d": "''",
+        "\u00bb": "''",
+    }
+)
 
 
 def _latex_quotes(text: str, left: bool) -> str:
     text = re.sub("&apos;|'", "`" if left else "'", text)
-    text = re.sub("\"|&quot;", "``" if left else "''", text)
+    text = re.sub('"|&quot;', "``" if left else "''", text)
     return text.translate(_LEFT_QUOTES)
 
 

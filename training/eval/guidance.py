@@ -39,8 +39,16 @@ def parse_guidance_values(text: str) -> list[float]:
     return values
 
 
-def choose_guidance(trained, dataset, values: Sequence[float], *, repeats: int = 3, max_prompts: int | None = 256,
-                    seed: int = 0, progress: Callable[[str], None] | None = None) -> dict:
+def choose_guidance(
+    trained,
+    dataset,
+    values: Sequence[float],
+    *,
+    repeats: int = 3,
+    max_prompts: int | None = 256,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
     """Measure each guidance value on `dataset` (an EvalTextMotionDataset of a split the model did
     not train on) and pick one: {guidance, criterion, rows: [{guidance, fid, top3, mm_dist}], ...}.
     Figures are [mean, 95% interval] over the repeats, as in `eval t2m`."""
@@ -49,14 +57,21 @@ def choose_guidance(trained, dataset, values: Sequence[float], *, repeats: int =
     say = progress or (lambda message: None)
     rows, prompts = [], None
     for value in values:
-        report = evaluate_t2m(trained, dataset, repeats=repeats, max_prompts=max_prompts, guidance=float(value),
-                              mm_texts=0, seed=seed)
+        report = evaluate_t2m(
+            trained, dataset, repeats=repeats, max_prompts=max_prompts, guidance=float(value), mm_texts=0, seed=seed
+        )
         generated = report.figures["generated"]
         rows.append({"guidance": float(value), **{name: generated.get(name) for name in ("fid", "top3", "mm_dist")}})
         prompts = report.prompts
         say(f"guidance {value:g}: FID {generated['fid'][0]:.4f}")
-    return {"guidance": pick_guidance(rows), "criterion": CRITERION, "rows": rows, "repeats": repeats,
-            "prompts": prompts, "seed": seed}
+    return {
+        "guidance": pick_guidance(rows),
+        "criterion": CRITERION,
+        "rows": rows,
+        "repeats": repeats,
+        "prompts": prompts,
+        "seed": seed,
+    }
 
 
 def pick_guidance(rows: Sequence[dict]) -> float:
@@ -84,12 +99,18 @@ def guidance_table(choice: dict) -> list[str]:
     def cell(figure) -> str:
         return "–" if figure is None else f"{figure[0]:.3f} ± {figure[1]:.3f}"
 
-    lines = [f"Eq. 4's a measured on {choice.get('repeats', '?')} draws of {choice.get('prompts', '?')} "
-             f"{choice.get('split', 'val')} prompts, the same prompts and seeds for every value; criterion: "
-             f"{choice.get('criterion', '?')}.", "",
-             "| guidance a | FID | top-3 | MM-Dist |", "|---|---|---|---|"]
+    lines = [
+        f"Eq. 4's a measured on {choice.get('repeats', '?')} draws of {choice.get('prompts', '?')} "
+        f"{choice.get('split', 'val')} prompts, the same prompts and seeds for every value; criterion: "
+        f"{choice.get('criterion', '?')}.",
+        "",
+        "| guidance a | FID | top-3 | MM-Dist |",
+        "|---|---|---|---|",
+    ]
     for row in choice.get("rows", []):
         mark = " (chosen)" if row.get("guidance") == choice.get("guidance") else ""
-        lines.append(f"| {row.get('guidance', '?'):g}{mark} | {cell(row.get('fid'))} | {cell(row.get('top3'))} | "
-                     f"{cell(row.get('mm_dist'))} |")
+        lines.append(
+            f"| {row.get('guidance', '?'):g}{mark} | {cell(row.get('fid'))} | {cell(row.get('top3'))} | "
+            f"{cell(row.get('mm_dist'))} |"
+        )
     return lines

@@ -31,8 +31,13 @@ import numpy as np
 
 from backend.motion.plausibility import KEYS as PLAUSIBILITY_KEYS
 from backend.motion.plausibility import plausibility, summarise
-from training.data.real_captions import (STYLE_PHRASES, canonical_style, content_of_caption, side_of_caption,
-                                         styles_in_caption)
+from training.data.real_captions import (
+    STYLE_PHRASES,
+    canonical_style,
+    content_of_caption,
+    side_of_caption,
+    styles_in_caption,
+)
 from training.eval.t2m_metrics import fid, r_precision
 
 BATCH = 32
@@ -40,9 +45,13 @@ SET2_STYLES = ("active", "elderly", "exhausted", "feminine", "masculine", "norma
 CMU_WALKS = ("CMU_07_03", "CMU_07_04", "CMU_07_05", "CMU_07_07", "CMU_07_08", "CMU_07_09", "CMU_07_11")
 # the content a caption reader may name for each label's content (a turn is still a walk, etc.)
 ACCEPTED_CONTENT = {
-    "walk-turn-left": {"walk-turn-left"}, "walk-turn-right": {"walk-turn-right"},
-    "walk-left": {"walk-left"}, "walk-right": {"walk-right"}, "walk-back": {"walk-back"},
-    "dash": {"dash", "run"}, "bye": {"bye", "wave"},
+    "walk-turn-left": {"walk-turn-left"},
+    "walk-turn-right": {"walk-turn-right"},
+    "walk-left": {"walk-left"},
+    "walk-right": {"walk-right"},
+    "walk-back": {"walk-back"},
+    "dash": {"dash", "run"},
+    "bye": {"bye", "wave"},
 }
 
 
@@ -64,7 +73,9 @@ class RealClip:
 
 def read_clips(data_dir: Path, split: str, originals_only: bool = True) -> list[RealClip]:
     """The clips of a converted real folder's split, with their labels from keys/."""
-    ids = [line.strip() for line in (data_dir / f"{split}.txt").read_text(encoding="utf-8").splitlines() if line.strip()]
+    ids = [
+        line.strip() for line in (data_dir / f"{split}.txt").read_text(encoding="utf-8").splitlines() if line.strip()
+    ]
     clips = []
     for clip_id in ids:
         key = json.loads((data_dir / "keys" / f"{clip_id}.json").read_text(encoding="utf-8"))
@@ -72,11 +83,18 @@ def read_clips(data_dir: Path, split: str, originals_only: bool = True) -> list[
             continue
         action = key["actions"][0]
         params = action["params"]
-        clips.append(RealClip(
-            id=clip_id, content=action["family"].split(":", 1)[-1], style=canonical_style(params["style"]),
-            side=params.get("side"), set_number=int(params.get("set", 0)), captions=tuple(key["captions"]),
-            features=np.load(data_dir / "new_joint_vecs" / f"{clip_id}.npy").astype(np.float64),
-            joints=np.load(data_dir / "new_joints" / f"{clip_id}.npy").astype(np.float64)))
+        clips.append(
+            RealClip(
+                id=clip_id,
+                content=action["family"].split(":", 1)[-1],
+                style=canonical_style(params["style"]),
+                side=params.get("side"),
+                set_number=int(params.get("set", 0)),
+                captions=tuple(key["captions"]),
+                features=np.load(data_dir / "new_joint_vecs" / f"{clip_id}.npy").astype(np.float64),
+                joints=np.load(data_dir / "new_joints" / f"{clip_id}.npy").astype(np.float64),
+            )
+        )
     return clips
 
 
@@ -124,7 +142,7 @@ def _generate_at_lengths(engine, texts: list[str], frames: list[int], seed: int)
         by_length.setdefault(length, []).append(i)
     for length, rows in sorted(by_length.items()):
         for start in range(0, len(rows), BATCH):
-            part = rows[start:start + BATCH]
+            part = rows[start : start + BATCH]
             generated = engine.generate([texts[i] for i in part], frames=length, seed=seed + part[0])
             for i, generation in zip(part, generated):
                 out[i] = generation.samples[0]
@@ -138,8 +156,9 @@ def generation_figures(engine, test: list[RealClip], train: list[RealClip], repe
     text_emb = engine.embed_text(texts)
     real_emb = engine.embed_motion([c.features for c in test], pooled=True)
     pairs = [c.pair for c in test]
-    per: dict[str, list[float]] = {k: [] for k in ("fid", "fid_train_subset", "top1", "top3", "real_top1", "real_top3",
-                                                  "shuffled_top3")}
+    per: dict[str, list[float]] = {
+        k: [] for k in ("fid", "fid_train_subset", "top1", "top3", "real_top1", "real_top3", "shuffled_top3")
+    }
     generated_plausibility: list[dict] = []
     for r in range(repeats):
         rng = np.random.default_rng(seed + r)
@@ -153,7 +172,9 @@ def generation_figures(engine, test: list[RealClip], train: list[RealClip], repe
         if order:
             gen = r_precision(text_emb[order], gen_emb[order])
             real = r_precision(text_emb[order], real_emb[order])
-            shifted = np.roll(text_emb[order].reshape(-1, BATCH, text_emb.shape[1]), 1, axis=1).reshape(-1, text_emb.shape[1])
+            shifted = np.roll(text_emb[order].reshape(-1, BATCH, text_emb.shape[1]), 1, axis=1).reshape(
+                -1, text_emb.shape[1]
+            )
             per["top1"].append(gen["top1"])
             per["top3"].append(gen["top3"])
             per["real_top1"].append(real["top1"])
@@ -165,8 +186,11 @@ def generation_figures(engine, test: list[RealClip], train: list[RealClip], repe
     batches = len(distinct_pair_batches(pairs, np.random.default_rng(seed)))
     return {
         **{k: _interval(v) for k, v in per.items()},
-        "n": len(test), "embedding_dim": int(text_emb.shape[1]), "repeats": repeats,
-        "r_precision_batches": batches, "r_precision_takes": batches * BATCH,
+        "n": len(test),
+        "embedding_dim": int(text_emb.shape[1]),
+        "repeats": repeats,
+        "r_precision_batches": batches,
+        "r_precision_takes": batches * BATCH,
         "plausibility": {"generated": summarise(generated_plausibility), "real": summarise(real_plausibility)},
         "prompts": "each test take's first caption, at the take's length (a multiple of 4 frames)",
     }
@@ -200,19 +224,28 @@ def style_speed_figures(engine, clips: list[RealClip], samples: int, seed: int) 
             result = engine.generate([prompts[style]], seed=seed, samples=samples)[0]
             generated[style] = float(np.mean([_speed(s.joints, fps) for s in result.samples]))
         styles = sorted(real)
-        rho = float(spearmanr([real[s] for s in styles], [generated[s] for s in styles]).statistic) \
-            if len(styles) > 2 else None
-        figures[content] = {"real_speed": real, "generated_speed": generated, "prompts": prompts, "spearman": rho,
-                            "samples_per_prompt": samples,
-                            "real_takes": {s: sum(1 for c in clips if c.set_number == 2 and c.content == content
-                                                  and c.style == s) for s in styles}}
+        rho = (
+            float(spearmanr([real[s] for s in styles], [generated[s] for s in styles]).statistic)
+            if len(styles) > 2
+            else None
+        )
+        figures[content] = {
+            "real_speed": real,
+            "generated_speed": generated,
+            "prompts": prompts,
+            "spearman": rho,
+            "samples_per_prompt": samples,
+            "real_takes": {
+                s: sum(1 for c in clips if c.set_number == 2 and c.content == content and c.style == s) for s in styles
+            },
+        }
     return figures
 
 
 def caption_figures(engine, test: list[RealClip], beams: int | None) -> dict:
     captions = []
     for start in range(0, len(test), BATCH):
-        captions += engine.caption([c.features for c in test[start:start + BATCH]], beams=beams)
+        captions += engine.caption([c.features for c in test[start : start + BATCH]], beams=beams)
     content_hits = side_hits = side_n = style_hits = style_n = 0
     confusion: dict[str, dict[str, int]] = {}
     samples = []
@@ -232,9 +265,15 @@ def caption_figures(engine, test: list[RealClip], beams: int | None) -> dict:
             confusion[clip.style][said] += 1
         if len(samples) < 24:
             samples.append({"id": clip.id, "caption": caption, "reference": clip.captions[0]})
-    return {"content": _rate(content_hits, len(test)), "side": _rate(side_hits, side_n),
-            "style_set2": _rate(style_hits, style_n), "style_chance": round(1 / len(SET2_STYLES), 4),
-            "style_confusion": confusion, "beams": beams, "samples": samples}
+    return {
+        "content": _rate(content_hits, len(test)),
+        "side": _rate(side_hits, side_n),
+        "style_set2": _rate(style_hits, style_n),
+        "style_chance": round(1 / len(SET2_STYLES), 4),
+        "style_confusion": confusion,
+        "beams": beams,
+        "samples": samples,
+    }
 
 
 def retrieval_figures(engine, test: list[RealClip], heldout_ids: set[str], seed: int) -> dict:
@@ -263,8 +302,12 @@ def retrieval_figures(engine, test: list[RealClip], heldout_ids: set[str], seed:
         members = [i] + chosen
         similarity = text_emb[i] @ motion_emb[members].T
         held_hits += int(np.argmax(similarity) == 0)
-    return {"t2m_r1": _rate(t2m, n), "m2t_r1": _rate(m2t, n), "chance": 1 / BATCH,
-            "heldout_t2m_r1": _rate(held_hits, len(held))}
+    return {
+        "t2m_r1": _rate(t2m, n),
+        "m2t_r1": _rate(m2t, n),
+        "chance": 1 / BATCH,
+        "heldout_t2m_r1": _rate(held_hits, len(held)),
+    }
 
 
 def cmu_figures(engine, cmu_dir: Path) -> dict:
@@ -282,16 +325,30 @@ def cmu_figures(engine, cmu_dir: Path) -> dict:
     return {
         "walks_above_others": bool(min(scores[walks]) > max(scores[others])) if walks and others else None,
         "walks_ranked_above_every_other": int(sum(scores[k] > max(scores[others]) for k in walks)),
-        "walks": len(walks), "others": len(others),
-        "t2m_r1_human_captions": r1, "clips": len(ids), "chance": 1 / len(ids),
-        "walk_captions": [{"id": ids[k], "caption": c, "says_walking": content_of_caption(c) == "walk"}
-                          for k, c in zip(walks, captioned)],
+        "walks": len(walks),
+        "others": len(others),
+        "t2m_r1_human_captions": r1,
+        "clips": len(ids),
+        "chance": 1 / len(ids),
+        "walk_captions": [
+            {"id": ids[k], "caption": c, "says_walking": content_of_caption(c) == "walk"}
+            for k, c in zip(walks, captioned)
+        ],
     }
 
 
-def evaluate_real(engine, data_dir: Path, *, cmu_dir: Path | None = None, repeats: int = 3, seed: int = 0,
-                  speed_samples: int = 8, beams: int | None = None, max_clips: int | None = None,
-                  progress=lambda message: None) -> dict:
+def evaluate_real(
+    engine,
+    data_dir: Path,
+    *,
+    cmu_dir: Path | None = None,
+    repeats: int = 3,
+    seed: int = 0,
+    speed_samples: int = 8,
+    beams: int | None = None,
+    max_clips: int | None = None,
+    progress=lambda message: None,
+) -> dict:
     """Every figure of the module docstring, as one JSON-ready dict."""
     test = read_clips(data_dir, "test")
     train = read_clips(data_dir, "train")
@@ -300,8 +357,13 @@ def evaluate_real(engine, data_dir: Path, *, cmu_dir: Path | None = None, repeat
         test = [test[i] for i in sorted(rng.choice(len(test), size=min(max_clips, len(test)), replace=False))]
     heldout_path = data_dir / "test_heldout.txt"
     heldout = set(heldout_path.read_text().split()) if heldout_path.is_file() else set()
-    report: dict = {"data": str(data_dir), "test_takes": len(test), "train_takes": len(train),
-                    "heldout_takes": sum(1 for c in test if c.id in heldout), "seed": seed}
+    report: dict = {
+        "data": str(data_dir),
+        "test_takes": len(test),
+        "train_takes": len(train),
+        "heldout_takes": sum(1 for c in test if c.id in heldout),
+        "seed": seed,
+    }
     progress(f"generation: {len(test)} test takes x {repeats} repeats")
     report["generation"] = generation_figures(engine, test, train, repeats, seed)
     progress("style speeds")
@@ -344,24 +406,39 @@ def markdown(report: dict) -> str:
     ]
     for who in ("generated", "real"):
         row = g["plausibility"][who]
-        lines.append(f"| {who} | " + " | ".join(
-            "n/a" if row[k][0] is None else f"{row[k][0]:.4g} ± {row[k][1]:.2g}" for k in PLAUSIBILITY_KEYS) + " |")
+        lines.append(
+            f"| {who} | "
+            + " | ".join(
+                "n/a" if row[k][0] is None else f"{row[k][0]:.4g} ± {row[k][1]:.2g}" for k in PLAUSIBILITY_KEYS
+            )
+            + " |"
+        )
     for content, s in report["style_speeds"].items():
-        lines.append(f"\n{content} speed by style (m/s), real / generated, Spearman {s['spearman']}: " + ", ".join(
-            f"{style} {s['real_speed'][style]:.2f} / {s['generated_speed'][style]:.2f}" for style in s["real_speed"]))
+        lines.append(
+            f"\n{content} speed by style (m/s), real / generated, Spearman {s['spearman']}: "
+            + ", ".join(
+                f"{style} {s['real_speed'][style]:.2f} / {s['generated_speed'][style]:.2f}" for style in s["real_speed"]
+            )
+        )
     r = report["retrieval"]
-    lines.append(f"\nRetrieval in batches of 32 distinct pairs: t2m R@1 {r['t2m_r1']['rate']} (n {r['t2m_r1']['n']}), "
-                 f"m2t R@1 {r['m2t_r1']['rate']}; held-out pairs t2m R@1 {r['heldout_t2m_r1']['rate']} "
-                 f"(n {r['heldout_t2m_r1']['n']}); chance {r['chance']:.3f}")
+    lines.append(
+        f"\nRetrieval in batches of 32 distinct pairs: t2m R@1 {r['t2m_r1']['rate']} (n {r['t2m_r1']['n']}), "
+        f"m2t R@1 {r['m2t_r1']['rate']}; held-out pairs t2m R@1 {r['heldout_t2m_r1']['rate']} "
+        f"(n {r['heldout_t2m_r1']['n']}); chance {r['chance']:.3f}"
+    )
     if "captions" in report:
         c = report["captions"]
-        lines.append(f"Captions: content {c['content']['rate']} (n {c['content']['n']}), side {c['side']['rate']} "
-                     f"(n {c['side']['n']}), one style word matching (set 2) {c['style_set2']['rate']} "
-                     f"(n {c['style_set2']['n']}, chance {c['style_chance']})")
+        lines.append(
+            f"Captions: content {c['content']['rate']} (n {c['content']['n']}), side {c['side']['rate']} "
+            f"(n {c['side']['n']}), one style word matching (set 2) {c['style_set2']['rate']} "
+            f"(n {c['style_set2']['n']}, chance {c['style_chance']})"
+        )
     if "cmu" in report:
         m = report["cmu"]
-        lines.append(f"CMU: 'a person walks forward' ranks {m['walks_ranked_above_every_other']} of {m['walks']} walks "
-                     f"above all {m['others']} other clips; t2m R@1 over the human captions {m['t2m_r1_human_captions']:.2f} "
-                     f"(chance {m['chance']:.2f}); walk captions saying walking: "
-                     f"{sum(w['says_walking'] for w in m['walk_captions'])} of {len(m['walk_captions'])}")
+        lines.append(
+            f"CMU: 'a person walks forward' ranks {m['walks_ranked_above_every_other']} of {m['walks']} walks "
+            f"above all {m['others']} other clips; t2m R@1 over the human captions {m['t2m_r1_human_captions']:.2f} "
+            f"(chance {m['chance']:.2f}); walk captions saying walking: "
+            f"{sum(w['says_walking'] for w in m['walk_captions'])} of {len(m['walk_captions'])}"
+        )
     return "\n".join(lines)

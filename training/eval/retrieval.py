@@ -75,14 +75,18 @@ class PairEmbeddings:
     def subset(self, rows: Sequence[int]) -> "PairEmbeddings":
         index = torch.as_tensor(list(rows), dtype=torch.long)
         return PairEmbeddings(
-            text=self.text[index], motion_queries=self.motion_queries[index], motion_pooled=self.motion_pooled[index],
-            ids=[self.ids[i] for i in rows], keys=None if self.keys is None else [self.keys[i] for i in rows],
+            text=self.text[index],
+            motion_queries=self.motion_queries[index],
+            motion_pooled=self.motion_pooled[index],
+            ids=[self.ids[i] for i in rows],
+            keys=None if self.keys is None else [self.keys[i] for i in rows],
         )
 
 
 @torch.no_grad()
-def embed_pairs(model, encoder, dataset, device: torch.device, batch_size: int = 64,
-                keys: dict[str, str] | None = None) -> PairEmbeddings:
+def embed_pairs(
+    model, encoder, dataset, device: torch.device, batch_size: int = 64, keys: dict[str, str] | None = None
+) -> PairEmbeddings:
     """Embed every (caption, motion) item of `dataset` (a TextMotionDataset) with LaMP."""
     from training.data import collate_text_motion
 
@@ -100,8 +104,9 @@ def embed_pairs(model, encoder, dataset, device: torch.device, batch_size: int =
         if keys is not None:
             pair_keys += [keys.get(source, source) for source in batch["source_ids"]]
     model.train(was_training)
-    return PairEmbeddings(torch.cat(texts), torch.cat(queries), torch.cat(pooled), ids,
-                          pair_keys if keys is not None else None)
+    return PairEmbeddings(
+        torch.cat(texts), torch.cat(queries), torch.cat(pooled), ids, pair_keys if keys is not None else None
+    )
 
 
 def _relevance(keys: list[str] | None, n: int, by_key: bool) -> torch.Tensor:
@@ -156,9 +161,11 @@ def embedding_spread(pairs: PairEmbeddings) -> dict[str, float]:
     1.41 for directions spread at random; near 0 when they crowd into a cone). The Euclidean
     metrics (FID, Diversity, MM-Dist) shrink with the motion side's spread even when cosine
     rankings survive, so a collapse shows here first."""
+
     def mean_pairwise(x: torch.Tensor) -> float:
         n = x.shape[0]
         return float(torch.cdist(x.float(), x.float()).sum() / max(n * (n - 1), 1))
+
     return {"motion_pooled": mean_pairwise(pairs.motion_pooled), "text": mean_pairwise(pairs.text)}
 
 
@@ -186,8 +193,14 @@ def evaluator_figures(draws: Sequence[PairEmbeddings], kind: str = "pooled", see
         spread = float(np.std(values)) * 1.96 / math.sqrt(len(values)) if len(values) > 1 else 0.0
         return [float(np.mean(values)), spread]
 
-    return {"top1": interval(top[1]), "top2": interval(top[2]), "top3": interval(top[3]),
-            "mm_dist": interval(mm_dist), "repeats": len(draws), "similarity": kind}
+    return {
+        "top1": interval(top[1]),
+        "top2": interval(top[2]),
+        "top3": interval(top[3]),
+        "mm_dist": interval(mm_dist),
+        "repeats": len(draws),
+        "similarity": kind,
+    }
 
 
 def markdown_table(title: str, figures: dict) -> str:
@@ -220,17 +233,23 @@ class RetrievalReport:
             f"shipped similarity: **{f['shipped_similarity']}**"
         )
         if "spread" in f:
-            blocks.append("Spread, mean pairwise distance of unit embeddings: pooled motion {:.3f}, text {:.3f}".format(
-                f["spread"]["motion_pooled"], f["spread"]["text"]))
+            blocks.append(
+                "Spread, mean pairwise distance of unit embeddings: pooled motion {:.3f}, text {:.3f}".format(
+                    f["spread"]["motion_pooled"], f["spread"]["text"]
+                )
+            )
         e = f["evaluator"]
         blocks.append(
             "LaMP as evaluator on ground-truth pairs ({} similarity, {} repeats): R-Precision top-1/2/3 "
             "{:.3f} / {:.3f} / {:.3f}, MM-Dist {:.3f}".format(
-                e["similarity"], e["repeats"], e["top1"][0], e["top2"][0], e["top3"][0], e["mm_dist"][0])
+                e["similarity"], e["repeats"], e["top1"][0], e["top2"][0], e["top3"][0], e["mm_dist"][0]
+            )
         )
         if "cmu_kit14" in f:
             c = f["cmu_kit14"]
-            blocks.append(markdown_table(f"Real clips: cmu_kit14 test ({c['pairs']} pairs, chance R@1 {c['chance']:.2f})", c))
+            blocks.append(
+                markdown_table(f"Real clips: cmu_kit14 test ({c['pairs']} pairs, chance R@1 {c['chance']:.2f})", c)
+            )
         return "\n\n".join(blocks)
 
 
@@ -260,10 +279,15 @@ def evaluate_retrieval(
     basis = "by_key" if keys is not None else "strict"
     max_r1 = (figures["by_key"] if keys is not None else figures)["full"]["t2m"]["R@1"]
     pooled_r1 = (pooled["by_key"] if keys is not None else pooled)["full"]["t2m"]["R@1"]
-    figures.update(max_r1=max_r1, pooled_r1=pooled_r1, shipped_basis=basis,
-                   shipped_similarity="pooled" if pooled_r1 >= max_r1 - 0.02 else "max")
-    draws = [pairs] + [embed_pairs(model, encoder, make_dataset(split, seed), device, batch_size, keys)
-                       for seed in range(1, repeats)]
+    figures.update(
+        max_r1=max_r1,
+        pooled_r1=pooled_r1,
+        shipped_basis=basis,
+        shipped_similarity="pooled" if pooled_r1 >= max_r1 - 0.02 else "max",
+    )
+    draws = [pairs] + [
+        embed_pairs(model, encoder, make_dataset(split, seed), device, batch_size, keys) for seed in range(1, repeats)
+    ]
     figures["evaluator"] = evaluator_figures(draws, figures["shipped_similarity"])
     if real_dataset is not None and len(real_dataset):
         real = embed_pairs(model, encoder, real_dataset, device, batch_size, None)

@@ -102,8 +102,9 @@ def r_precision(text: np.ndarray, motion: np.ndarray, batch: int = BATCH, top: i
     return figures
 
 
-def frechet_distance(mu1: np.ndarray, sigma1: np.ndarray, mu2: np.ndarray, sigma2: np.ndarray,
-                     eps: float = 1e-6) -> float:
+def frechet_distance(
+    mu1: np.ndarray, sigma1: np.ndarray, mu2: np.ndarray, sigma2: np.ndarray, eps: float = 1e-6
+) -> float:
     """||mu1 - mu2||^2 + tr(sigma1 + sigma2 - 2 sqrt(sigma1 sigma2))."""
     mu1, mu2 = np.atleast_1d(mu1).astype(np.float64), np.atleast_1d(mu2).astype(np.float64)
     sigma1, sigma2 = np.atleast_2d(sigma1).astype(np.float64), np.atleast_2d(sigma2).astype(np.float64)
@@ -140,8 +141,9 @@ def pair_indices(count: int, pairs: int, rng: np.random.Generator) -> tuple[np.n
 def _checked_indices(indices, count: int, what: str) -> tuple[np.ndarray, np.ndarray]:
     first, second = (np.asarray(i, dtype=np.int64).reshape(-1) for i in indices)
     if first.shape != second.shape or first.size == 0:
-        raise ValueError(f"{what} pair indices must be two equally long, non-empty arrays; "
-                         f"got {first.shape} and {second.shape}")
+        raise ValueError(
+            f"{what} pair indices must be two equally long, non-empty arrays; got {first.shape} and {second.shape}"
+        )
     if min(first.min(), second.min()) < 0 or max(first.max(), second.max()) >= count:
         raise ValueError(f"{what} pair indices must lie in [0, {count})")
     return first, second
@@ -156,8 +158,13 @@ def diversity_protocol(count: int) -> tuple[int, bool]:
     return min(pairs, count), count > pairs
 
 
-def diversity(x: np.ndarray, pairs: int | None = None, rng: np.random.Generator | None = None, *,
-              indices: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+def diversity(
+    x: np.ndarray,
+    pairs: int | None = None,
+    rng: np.random.Generator | None = None,
+    *,
+    indices: tuple[np.ndarray, np.ndarray] | None = None,
+) -> float:
     """Mean distance ||x[first[k]] - x[second[k]]|| over the pairs (MoMask's calculate_diversity).
 
     The pairs are `indices` (first, second) when given, else drawn with `rng` by `pair_indices`:
@@ -174,8 +181,13 @@ def diversity(x: np.ndarray, pairs: int | None = None, rng: np.random.Generator 
     return float(np.linalg.norm(x[first] - x[second], axis=1).mean())
 
 
-def multimodality_per_text(x: np.ndarray, pairs: int = MM_PAIRS, rng: np.random.Generator | None = None, *,
-                           indices: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+def multimodality_per_text(
+    x: np.ndarray,
+    pairs: int = MM_PAIRS,
+    rng: np.random.Generator | None = None,
+    *,
+    indices: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
     """x (texts, generations, D) -> (texts,): per text, the mean distance
     ||x[t, first[k]] - x[t, second[k]]|| over the pairs; one draw of pair indices serves every text
     (MoMask's calculate_multimodality). The pairs are `indices` when given, else `pairs` drawn with
@@ -186,8 +198,10 @@ def multimodality_per_text(x: np.ndarray, pairs: int = MM_PAIRS, rng: np.random.
     generations = x.shape[1]
     count = int(pairs) if indices is None else len(indices[0])
     if count < 1 or generations <= count:
-        raise ValueError(f"multimodality needs more generations per text than pairs (the reference asserts "
-                         f"generations > pairs); got {generations} generations and {count} pairs")
+        raise ValueError(
+            f"multimodality needs more generations per text than pairs (the reference asserts "
+            f"generations > pairs); got {generations} generations and {count} pairs"
+        )
     if indices is None:
         if rng is None:
             raise ValueError("multimodality draws its pairs with `rng`; give rng or indices")
@@ -196,8 +210,13 @@ def multimodality_per_text(x: np.ndarray, pairs: int = MM_PAIRS, rng: np.random.
     return np.linalg.norm(x[:, first] - x[:, second], axis=2).mean(axis=1)
 
 
-def multimodality(x: np.ndarray, pairs: int = MM_PAIRS, rng: np.random.Generator | None = None, *,
-                  indices: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+def multimodality(
+    x: np.ndarray,
+    pairs: int = MM_PAIRS,
+    rng: np.random.Generator | None = None,
+    *,
+    indices: tuple[np.ndarray, np.ndarray] | None = None,
+) -> float:
     """The mean over texts of `multimodality_per_text` (the reference's figure)."""
     return float(multimodality_per_text(x, pairs, rng, indices=indices).mean())
 
@@ -220,8 +239,13 @@ class T2MReport:
     def markdown(self) -> str:
         with_bertscore = BERTSCORE in self.figures["generated"]
         columns = FIGURES + ((BERTSCORE,) if with_bertscore else ())
-        header = ("| Methods | R-Precision Top-1 | Top-2 | Top-3 | FID | MM-Dist | Diversity | MModality |"
-                  + (" LaMP-BertScore |" if with_bertscore else "") + "\n" + "|---" * (len(columns) + 1) + "|")
+        header = (
+            "| Methods | R-Precision Top-1 | Top-2 | Top-3 | FID | MM-Dist | Diversity | MModality |"
+            + (" LaMP-BertScore |" if with_bertscore else "")
+            + "\n"
+            + "|---" * (len(columns) + 1)
+            + "|"
+        )
         rows = [header]
         settings = self.figures["settings"]
         comparable = settings.get("diversity_comparable", True)
@@ -235,74 +259,114 @@ class T2MReport:
                 mark = "†" if figure == "diversity" and not comparable and value is not None else ""
                 cells.append("-" if value is None else f"{value[0]:.3f}±{value[1]:.3f}{mark}")
             rows.append(f"| {name} | " + " | ".join(cells) + " |")
-        notes = [f"{self.repeats} repeats x {self.prompts} prompts (n = {self.repeats}; ± is the 95% interval), "
-                 f"evaluator: LaMP, attention {settings['attention']}, guidance {settings['guidance']}, "
-                 f"{settings['iterations']} iterations"]
+        notes = [
+            f"{self.repeats} repeats x {self.prompts} prompts (n = {self.repeats}; ± is the 95% interval), "
+            f"evaluator: LaMP, attention {settings['attention']}, guidance {settings['guidance']}, "
+            f"{settings['iterations']} iterations"
+        ]
         motion = settings.get("motion")
         if motion:
-            notes.append("generated motion judged as users get it: fitted onto the skeleton, "
-                         + ("planted feet locked" if motion.get("foot_lock") else "no foot lock (--no-foot-lock)")
-                         + ", features computed again from the final joints")
+            notes.append(
+                "generated motion judged as users get it: fitted onto the skeleton, "
+                + ("planted feet locked" if motion.get("foot_lock") else "no foot lock (--no-foot-lock)")
+                + ", features computed again from the final joints"
+            )
         if self.prompts < BATCH:
             notes.append(f"R-Precision and MM-Dist need batches of {BATCH} prompts: the split has {self.prompts}")
         if not comparable:
-            notes.append(f"† Diversity from {settings.get('diversity_pairs', '?')} pairs of {self.prompts} motions: "
-                         f"not comparable (the reference protocol needs more than {DIVERSITY_PAIRS_SMALL} motions)")
+            notes.append(
+                f"† Diversity from {settings.get('diversity_pairs', '?')} pairs of {self.prompts} motions: "
+                f"not comparable (the reference protocol needs more than {DIVERSITY_PAIRS_SMALL} motions)"
+            )
         mm = settings.get("multimodality")
         if mm:
-            notes.append(f"MModality: computed once (not per repeat), {mm['texts']} prompts x {mm['generations']} "
-                         f"generations, {mm['pairs']} pairs each; ± over the prompts")
+            notes.append(
+                f"MModality: computed once (not per repeat), {mm['texts']} prompts x {mm['generations']} "
+                f"generations, {mm['pairs']} pairs each; ± over the prompts"
+            )
         if "shuffled_prompts" in self.figures:
             s = self.figures["shuffled_prompts"]
             notes.append(f"generated motion vs shuffled prompts: top-3 {s['top3'][0]:.3f} (chance {3 / BATCH:.3f})")
         if "train_subset" in self.figures:
-            notes.append(f"FID of a same-size random train subset vs test: {self.figures['train_subset']['fid'][0]:.3f}")
+            notes.append(
+                f"FID of a same-size random train subset vs test: {self.figures['train_subset']['fid'][0]:.3f}"
+            )
         if with_bertscore:
             b = settings["bertscore"]
-            notes.append(f"LaMP-BertScore: greedy captions of repeat 1's motions (n = {b['prompts']} prompts; ± over "
-                         f"the prompts), F1 x 100 against each clip's captions, {b.get('model', '?')} layer "
-                         f"{b.get('layer', '?')}, no baseline rescaling (not comparable to the paper's value)")
+            notes.append(
+                f"LaMP-BertScore: greedy captions of repeat 1's motions (n = {b['prompts']} prompts; ± over "
+                f"the prompts), F1 x 100 against each clip's captions, {b.get('model', '?')} layer "
+                f"{b.get('layer', '?')}, no baseline rescaling (not comparable to the paper's value)"
+            )
         effect = self.figures.get("foot_lock_effect")
         if effect:
-            parts = [f"{label} {effect[name][0]:+.4f}±{effect[name][1]:.4f}" for name, label in
-                     (("fid", "FID"), ("top1", "top-1"), ("top3", "top-3")) if effect.get(name)]
+            parts = [
+                f"{label} {effect[name][0]:+.4f}±{effect[name][1]:.4f}"
+                for name, label in (("fid", "FID"), ("top1", "top-1"), ("top3", "top-3"))
+                if effect.get(name)
+            ]
             rise = f" (FID {effect['fid_relative']:+.1%})" if effect.get("fid_relative") is not None else ""
             verdict = {True: "meets", False: "FAILS", None: "one repeat, no interval: no verdict on"}[effect["passes"]]
-            notes.append(f"foot lock - no lock, paired over the repeats: {', '.join(parts)}{rise}; "
-                         f"{verdict} the criterion ({effect['criterion']})")
+            notes.append(
+                f"foot lock - no lock, paired over the repeats: {', '.join(parts)}{rise}; "
+                f"{verdict} the criterion ({effect['criterion']})"
+            )
         return "\n".join(rows) + "\n\n" + "\n".join(notes) + self._plausibility_markdown()
 
     def _plausibility_markdown(self) -> str:
         from backend.motion.plausibility import KEYS
 
-        named = [(label, key) for label, key in PLAUSIBILITY_ROWS
-                 if key in self.figures and self.figures[key].get("foot_sliding") is not None]
+        named = [
+            (label, key)
+            for label, key in PLAUSIBILITY_ROWS
+            if key in self.figures and self.figures[key].get("foot_sliding") is not None
+        ]
         if not named:
             return ""
-        lines = ["", "", "| Plausibility | " + " | ".join(PLAUSIBILITY_HEADERS[k] for k in KEYS) + " |",
-                 "|---" * (len(KEYS) + 1) + "|"]
+        lines = [
+            "",
+            "",
+            "| Plausibility | " + " | ".join(PLAUSIBILITY_HEADERS[k] for k in KEYS) + " |",
+            "|---" * (len(KEYS) + 1) + "|",
+        ]
         for label, key in named:
             row = self.figures[key]
-            lines.append(f"| {label} | " + " | ".join(
-                "-" if row.get(k) is None or row[k][0] is None else f"{row[k][0]:.4g}±{row[k][1]:.2g}" for k in KEYS)
-                         + " |")
+            lines.append(
+                f"| {label} | "
+                + " | ".join(
+                    "-" if row.get(k) is None or row[k][0] is None else f"{row[k][0]:.4g}±{row[k][1]:.2g}" for k in KEYS
+                )
+                + " |"
+            )
         settings = self.figures["settings"].get("plausibility", {})
-        lines += ["", f"plausibility of repeat 1's clips at their own lengths (n = {settings.get('clips', '?')}; "
-                      f"real CMU n = {settings.get('real_cmu', 0)}), ± over the clips"]
+        lines += [
+            "",
+            f"plausibility of repeat 1's clips at their own lengths (n = {settings.get('clips', '?')}; "
+            f"real CMU n = {settings.get('real_cmu', 0)}), ± over the clips",
+        ]
         return "\n".join(lines)
 
 
 # the rows with plausibility figures, in the order tables show them, and the columns' headers
-PLAUSIBILITY_ROWS = (("Real motion", "ground_truth"), ("Real CMU clips", "real_cmu"), ("LaMP-T2M (ours)", "generated"),
-                     ("LaMP-T2M, fitted, no foot lock", "generated_no_lock"))
-PLAUSIBILITY_HEADERS = {"foot_sliding": "foot sliding (m/s)", "foot_skating": "foot skating", "penetration_cm":
-                        "penetration (cm)", "floating_cm": "floating (cm)", "jitter": "jitter (m/s³)",
-                        "bone_cv": "bone CV"}
+PLAUSIBILITY_ROWS = (
+    ("Real motion", "ground_truth"),
+    ("Real CMU clips", "real_cmu"),
+    ("LaMP-T2M (ours)", "generated"),
+    ("LaMP-T2M, fitted, no foot lock", "generated_no_lock"),
+)
+PLAUSIBILITY_HEADERS = {
+    "foot_sliding": "foot sliding (m/s)",
+    "foot_skating": "foot skating",
+    "penetration_cm": "penetration (cm)",
+    "floating_cm": "floating (cm)",
+    "jitter": "jitter (m/s³)",
+    "bone_cv": "bone CV",
+}
 
 
 def _batches(items: list, size: int):
     for start in range(0, len(items), size):
-        yield items[start:start + size]
+        yield items[start : start + size]
 
 
 def draw(source, draw_seed: int, count: int) -> list[dict]:
@@ -333,8 +397,9 @@ class FinishedBatch(NamedTuple):
     contacts: list[np.ndarray]  # per sample (frames, 4) the foot-contact channels of the finished features
 
 
-def finish_generated(generated, normalizer, skeleton: str = "t2m", *, foot_lock: bool = True,
-                     fps: float | None = None) -> FinishedBatch:
+def finish_generated(
+    generated, normalizer, skeleton: str = "t2m", *, foot_lock: bool = True, fps: float | None = None
+) -> FinishedBatch:
     """Decoded motion -> what users get, as features the evaluator embeds: the engine's path, sample
     by sample. `generated` is a backend.generation.GeneratedMotion (normalised features (B, T, D),
     zero after each sample's `frames`); each sample is cut to its frames, un-normalised and
@@ -353,20 +418,23 @@ def finish_generated(generated, normalizer, skeleton: str = "t2m", *, foot_lock:
     motion = torch.zeros(generated.motion.shape, dtype=torch.float32)
     joints_out, contacts_out = [], []
     for row, (features, joints) in enumerate(to_clips(generated, normalizer, skel.name)):
-        finished = finish_motion(joints, decoded_contacts(features, skel.name), foot_lock=foot_lock,
-                                 skeleton=skel.name, fps=fps)
+        finished = finish_motion(
+            joints, decoded_contacts(features, skel.name), foot_lock=foot_lock, skeleton=skel.name, fps=fps
+        )
         recomputed = features_of(finished.joints, skel.name)
         if len(recomputed) != len(features):  # the bookkeeping every figure relies on
             raise AssertionError(f"finished features have {len(recomputed)} rows for {len(features)} decoded ones")
-        motion[row, :len(recomputed)] = torch.from_numpy(normalizer.normalize(recomputed).astype(np.float32))
+        motion[row, : len(recomputed)] = torch.from_numpy(normalizer.normalize(recomputed).astype(np.float32))
         joints_out.append(finished.joints)
         contacts_out.append(recomputed[:, contacts_slice].astype(np.float32))
-    return FinishedBatch(motion=motion.to(generated.motion.device), frames=generated.frames, joints=joints_out,
-                         contacts=contacts_out)
+    return FinishedBatch(
+        motion=motion.to(generated.motion.device), frames=generated.frames, joints=joints_out, contacts=contacts_out
+    )
 
 
-def recovered_clips(motion: torch.Tensor, frames: torch.Tensor, normalizer,
-                    skeleton: str = "t2m") -> list[tuple[np.ndarray, np.ndarray]]:
+def recovered_clips(
+    motion: torch.Tensor, frames: torch.Tensor, normalizer, skeleton: str = "t2m"
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per row of normalised features (B, T, D) with `frames` (B,) real: (joints (frames, J, 3) recovered
     from its features, its foot-contact channels (frames, 4)); for the plausibility of real motion
     (a data set's new_joints are recovered from its new_joint_vecs the same way)."""
@@ -389,9 +457,11 @@ def paired_difference(first: Sequence[float], second: Sequence[float]) -> list[f
 
 
 FOOT_LOCK_FID_RISE = 0.10  # the issue's criterion: with the lock FID may rise by at most 10% ...
-FOOT_LOCK_CRITERION = ("with the foot lock, FID and R-Precision top-3 are not worse beyond noise: the 95% interval of "
-                       "the paired difference (lock - no lock, over repeats) includes 0 (or lies on the better side), "
-                       f"or FID rises by at most {FOOT_LOCK_FID_RISE:.0%}")
+FOOT_LOCK_CRITERION = (
+    "with the foot lock, FID and R-Precision top-3 are not worse beyond noise: the 95% interval of "
+    "the paired difference (lock - no lock, over repeats) includes 0 (or lies on the better side), "
+    f"or FID rises by at most {FOOT_LOCK_FID_RISE:.0%}"
+)
 FOOT_LOCK_JUDGED = ("fid", "top3")  # the figures the criterion judges; top-1 is reported beside them
 
 
@@ -399,8 +469,12 @@ def foot_lock_effect(with_lock: dict[str, list[float]], without: dict[str, list[
     """The paired differences (lock - no lock) of FID, top-1 and top-3 over the same repeats (same
     prompts, same seeds), each with `<name>_not_worse`, and `passes`: whether FID and top-3 meet
     FOOT_LOCK_CRITERION (None with one repeat: no interval). `per_repeat` keeps both rows' values."""
-    effect: dict = {"difference": "with lock - without, per repeat", "criterion": FOOT_LOCK_CRITERION,
-                    "judged": list(FOOT_LOCK_JUDGED), "per_repeat": {}}
+    effect: dict = {
+        "difference": "with lock - without, per repeat",
+        "criterion": FOOT_LOCK_CRITERION,
+        "judged": list(FOOT_LOCK_JUDGED),
+        "per_repeat": {},
+    }
     verdicts = []
     for name in ("fid", "top1", "top3"):
         if not with_lock.get(name):
@@ -426,13 +500,28 @@ def foot_lock_effect(with_lock: dict[str, list[float]], without: dict[str, list[
 
 
 @torch.no_grad()
-def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max_prompts: int | None = None,
-                 guidance: float | None = None, iterations: int | None = None, attention: str | None = None,
-                 mm_texts: int = MM_TEXTS, mm_generations: int = MM_GENERATIONS, mm_pairs: int = MM_PAIRS,
-                 seed: int = 0, foot_lock: bool = True, compare_foot_lock: bool = False,
-                 real_clips: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
-                 caption_scorer: Callable | None = None, caption_settings: dict | None = None,
-                 evaluator=None, progress: Callable[[str], None] | None = None) -> T2MReport:
+def evaluate_t2m(
+    trained,
+    dataset,
+    train_dataset=None,
+    *,
+    repeats: int = 20,
+    max_prompts: int | None = None,
+    guidance: float | None = None,
+    iterations: int | None = None,
+    attention: str | None = None,
+    mm_texts: int = MM_TEXTS,
+    mm_generations: int = MM_GENERATIONS,
+    mm_pairs: int = MM_PAIRS,
+    seed: int = 0,
+    foot_lock: bool = True,
+    compare_foot_lock: bool = False,
+    real_clips: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+    caption_scorer: Callable | None = None,
+    caption_settings: dict | None = None,
+    evaluator=None,
+    progress: Callable[[str], None] | None = None,
+) -> T2MReport:
     """MoMask's protocol with `trained` (training.stages.t2m.TrainedT2M); `dataset` an
     EvalTextMotionDataset of the test split (`with_seed` gives each repeat's draw).
 
@@ -473,14 +562,18 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
         raise ValueError("compare_foot_lock judges the motion with and without the foot lock: it needs foot_lock")
     model, vqvae = trained.model, trained.vqvae
     lamp = trained.lamp if evaluator is None else evaluator
-    if evaluator is not None and not (np.array_equal(evaluator.normalizer.mean, trained.lamp.normalizer.mean)
-                                      and np.array_equal(evaluator.normalizer.std, trained.lamp.normalizer.std)):
+    if evaluator is not None and not (
+        np.array_equal(evaluator.normalizer.mean, trained.lamp.normalizer.mean)
+        and np.array_equal(evaluator.normalizer.std, trained.lamp.normalizer.std)
+    ):
         raise ValueError("the evaluator normalises motion differently from the T2M run: it must sit on the same VQ run")
     with_mm = mm_texts > 0 and mm_generations > 0
     if with_mm and not 1 <= mm_pairs < mm_generations:
-        raise ValueError(f"MultiModality draws {mm_pairs} pairs from each prompt's {mm_generations} generations "
-                         f"without replacement: it needs more generations than pairs (and at least 1 pair); "
-                         f"raise mm_generations or lower mm_pairs, or set mm_texts to 0 to leave it out")
+        raise ValueError(
+            f"MultiModality draws {mm_pairs} pairs from each prompt's {mm_generations} generations "
+            f"without replacement: it needs more generations than pairs (and at least 1 pair); "
+            f"raise mm_generations or lower mm_pairs, or set mm_texts to 0 to leave it out"
+        )
     device = next(model.parameters()).device
     downsample = vqvae.config.downsample
     say = progress or (lambda message: None)
@@ -497,16 +590,24 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
         return lamp.model.encode_text(texts).float().cpu().numpy()
 
     def decode(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> GeneratedMotion:
-        codes = model.generate(trained.conditions(texts, device), tokens.to(device), make_generators(seeds, device),
-                               guidance=guidance, iterations=iterations, attention=attention)
+        codes = model.generate(
+            trained.conditions(texts, device),
+            tokens.to(device),
+            make_generators(seeds, device),
+            guidance=guidance,
+            iterations=iterations,
+            attention=attention,
+        )
         motion = vqvae.decode(codes.clamp(min=0), tokens.to(device))
         return GeneratedMotion(motion=motion, frames=tokens.cpu() * downsample, codes=codes)
 
     def generate(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> dict[str, FinishedBatch]:
         """Each variant's finished motion of one generation per prompt (decoded once)."""
         decoded = decode(texts, tokens, seeds)
-        return {key: finish_generated(decoded, normalizer, skeleton.name, foot_lock=lock, fps=skeleton.fps)
-                for key, lock in variants}
+        return {
+            key: finish_generated(decoded, normalizer, skeleton.name, foot_lock=lock, fps=skeleton.fps)
+            for key, lock in variants
+        }
 
     def plausibility_of(clips) -> list[dict]:
         return [plausibility(joints, contacts, skeleton.fps) for joints, contacts in clips]
@@ -519,8 +620,10 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
     if with_batches:
         prompts -= prompts % BATCH
     elif prompts < 2:
-        raise ValueError(f"the evaluation split has {available} pairs; at least 2 are needed "
-                         f"(and {BATCH} for R-Precision and MM-Dist)")
+        raise ValueError(
+            f"the evaluation split has {available} pairs; at least 2 are needed "
+            f"(and {BATCH} for R-Precision and MM-Dist)"
+        )
     diversity_pairs, diversity_comparable = diversity_protocol(prompts)
     rows = [key for key, _ in variants] + ["ground_truth", "shuffled_prompts", "train_subset"]
     per_repeat: dict[str, dict[str, list[float]]] = {key: {name: [] for name in FIGURES} for key in rows}
@@ -548,7 +651,8 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
                 for key, _ in variants:
                     plausibilities[key] += plausibility_of(zip(finished[key].joints, finished[key].contacts))
                 plausibilities["ground_truth"] += plausibility_of(
-                    recovered_clips(batch["motion"], batch["lengths"], normalizer, skeleton.name))
+                    recovered_clips(batch["motion"], batch["lengths"], normalizer, skeleton.name)
+                )
             if caption_scorer is not None and r == 0:
                 motion = finished["generated"]
                 references = [references_of[clip_id] for clip_id in batch["ids"]]
@@ -557,16 +661,21 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
                 bertscores["generated"] += [float(x) for x in generated.scores]
                 bertscores["ground_truth"] += [float(x) for x in real.scores]
                 room = max(0, SAMPLES - len(caption_samples))
-                caption_samples += [{"id": clip_id, "prompt": text, "generated": g, "ground_truth": t}
-                                    for clip_id, text, g, t in zip(batch["ids"], texts, generated.captions,
-                                                                   real.captions)][:room]
+                caption_samples += [
+                    {"id": clip_id, "prompt": text, "generated": g, "ground_truth": t}
+                    for clip_id, text, g, t in zip(batch["ids"], texts, generated.captions, real.captions)
+                ][:room]
                 say(f"LaMP-BertScore: {len(bertscores['generated'])}/{prompts} prompts captioned")
         text_emb, gt = np.concatenate(text_emb_all), np.concatenate(gt_all)
         gens = {key: np.concatenate(value) for key, value in gen_all.items()}
         rng = np.random.default_rng(draw_seed)
         other = collate_text_motion(draw(dataset, draw_seed + 7919, prompts))
-        other_gt = np.concatenate([embed_motion(other["motion"][i:i + BATCH], other["lengths"][i:i + BATCH])
-                                   for i in range(0, prompts, BATCH)])
+        other_gt = np.concatenate(
+            [
+                embed_motion(other["motion"][i : i + BATCH], other["lengths"][i : i + BATCH])
+                for i in range(0, prompts, BATCH)
+            ]
+        )
         # Diversity's pairs: one draw for the generations, shared by their variants (paired), then the
         # ground truth's (the draws of an evaluation without variants, in the same order)
         generated_pairs = pair_indices(prompts, diversity_pairs, rng)
@@ -584,8 +693,12 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
                 per_repeat["shuffled_prompts"][name].append(value)
         if train_dataset is not None and len(train_dataset) >= prompts:
             train = collate_text_motion(draw(train_dataset, draw_seed, prompts))
-            train_emb = np.concatenate([embed_motion(train["motion"][i:i + BATCH], train["lengths"][i:i + BATCH])
-                                        for i in range(0, prompts, BATCH)])
+            train_emb = np.concatenate(
+                [
+                    embed_motion(train["motion"][i : i + BATCH], train["lengths"][i : i + BATCH])
+                    for i in range(0, prompts, BATCH)
+                ]
+            )
             per_repeat["train_subset"]["fid"].append(fid(train_emb, gt))
         message = []
         for key, _ in variants:
@@ -608,11 +721,12 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
                     rows_of[key].append(embed_motion(motion.motion, motion.frames))
             for key, value in rows_of.items():
                 embeddings[key].append(np.stack(value, axis=1))
-            say(f"MultiModality: {min((index + 1) * BATCH, len(chosen))}/{len(chosen)} prompts x "
-                f"{mm_generations} generations")
+            say(
+                f"MultiModality: {min((index + 1) * BATCH, len(chosen))}/{len(chosen)} prompts x "
+                f"{mm_generations} generations"
+            )
         for key, value in embeddings.items():  # the same pair draw for every variant
-            mm_per_text[key] = multimodality_per_text(np.concatenate(value), mm_pairs,
-                                                      np.random.default_rng([seed, 2]))
+            mm_per_text[key] = multimodality_per_text(np.concatenate(value), mm_pairs, np.random.default_rng([seed, 2]))
 
     figures: dict = {}
     for key, values in per_repeat.items():
@@ -636,38 +750,56 @@ def evaluate_t2m(trained, dataset, train_dataset=None, *, repeats: int = 20, max
         figures["foot_lock_effect"] = foot_lock_effect(per_repeat["generated"], per_repeat["generated_no_lock"])
     config = model.config
     figures["settings"] = {
-        "repeats": repeats, "prompts": prompts, "batch": BATCH,
+        "repeats": repeats,
+        "prompts": prompts,
+        "batch": BATCH,
         "evaluator": "lamp" if evaluator is None else str(getattr(evaluator, "weights", "lamp")),
         "guidance": config.guidance if guidance is None else guidance,
         "iterations": config.iterations if iterations is None else iterations,
         "attention": config.inference_attention if attention is None else attention,
-        "mm_texts": mm_texts, "mm_generations": mm_generations, "mm_pairs": mm_pairs,
-        "diversity_pairs": diversity_pairs, "diversity_comparable": diversity_comparable,
+        "mm_texts": mm_texts,
+        "mm_generations": mm_generations,
+        "mm_pairs": mm_pairs,
+        "diversity_pairs": diversity_pairs,
+        "diversity_comparable": diversity_comparable,
         "motion": {
             "finished": "as users get it: decoded, recovered to joints, fitted onto the skeleton"
-                        + (", planted feet locked" if foot_lock else " (no foot lock)")
-                        + ", features computed again from the final joints (backend.generation.finish_motion, "
-                          "features_of)",
-            "foot_lock": bool(foot_lock), "compare_foot_lock": bool(compare_foot_lock), "skeleton": skeleton.name,
+            + (", planted feet locked" if foot_lock else " (no foot lock)")
+            + ", features computed again from the final joints (backend.generation.finish_motion, "
+            "features_of)",
+            "foot_lock": bool(foot_lock),
+            "compare_foot_lock": bool(compare_foot_lock),
+            "skeleton": skeleton.name,
         },
     }
     if with_plausibility:
         figures["settings"]["plausibility"] = {
-            "keys": list(PLAUSIBILITY_KEYS), "repeat": 1, "clips": len(plausibilities["ground_truth"]),
+            "keys": list(PLAUSIBILITY_KEYS),
+            "repeat": 1,
+            "clips": len(plausibilities["ground_truth"]),
             "lengths": "each clip at its own length (generated: the prompt's ground-truth length)",
-            "ground_truth": "joints recovered from the test crops' features", "interval": "over the clips",
+            "ground_truth": "joints recovered from the test crops' features",
+            "interval": "over the clips",
             **({"real_cmu": len(real)} if real else {}),
         }
     if mm_per_text:
         figures["settings"]["multimodality"] = {
-            "computed": "once per evaluation", "texts": len(mm_per_text["generated"]), "generations": mm_generations,
-            "pairs": mm_pairs, "interval": "over the texts",
+            "computed": "once per evaluation",
+            "texts": len(mm_per_text["generated"]),
+            "generations": mm_generations,
+            "pairs": mm_pairs,
+            "interval": "over the texts",
         }
     if caption_scorer is not None:
         figures["settings"]["bertscore"] = {
-            **(caption_settings or {}), "repeat": 1, "prompts": len(bertscores["generated"]),
-            "scored": sum(not math.isnan(x) for x in bertscores["generated"]), "decoding": "greedy",
-            "interval": "over the prompts of one repeat", "units": "F1 x 100", "samples": caption_samples,
+            **(caption_settings or {}),
+            "repeat": 1,
+            "prompts": len(bertscores["generated"]),
+            "scored": sum(not math.isnan(x) for x in bertscores["generated"]),
+            "decoding": "greedy",
+            "interval": "over the prompts of one repeat",
+            "units": "F1 x 100",
+            "samples": caption_samples,
         }
     return T2MReport(figures=figures, repeats=repeats, prompts=prompts)
 
@@ -684,8 +816,9 @@ def lamp_match(lamp, motion: torch.Tensor, frames: torch.Tensor, texts: Sequence
 
 
 @torch.no_grad()
-def caption_check_rates(trained, reader, source_ids: Sequence[str], *, seed: int = 0, batch_size: int = 32,
-                        samples: int = 1, **options) -> dict:
+def caption_check_rates(
+    trained, reader, source_ids: Sequence[str], *, seed: int = 0, batch_size: int = 32, samples: int = 1, **options
+) -> dict:
     """Generate each listed clip's first caption at the clip's length, recover joints and judge the
     motion with the caption checkers; the same for the real clip as reference. Captions the grammar
     does not read are counted apart. Single actions and compositions (several clauses) are reported
@@ -716,22 +849,31 @@ def caption_check_rates(trained, reader, source_ids: Sequence[str], *, seed: int
     counts = {kind: {**dict.fromkeys(figures, 0), "n": 0} for kind in ("single", "composition")}
     not_applicable = 0
     for start in range(0, len(jobs), batch_size):
-        chunk = jobs[start:start + batch_size]
+        chunk = jobs[start : start + batch_size]
         texts = [text for _, text, _ in chunk] * samples  # row k * len(chunk) + i: sample k of prompt i
         frames = [length for _, _, length in chunk] * samples
         seeds = [seed + start + i + k * SAMPLE_SEED_STRIDE for k in range(samples) for i in range(len(chunk))]
         out = generate_motion(trained, texts, frames, seeds, **options)
         motion = out.motion.float().cpu().numpy()
-        match = (lamp_match(trained.lamp, out.motion, out.frames, texts).reshape(samples, len(chunk))
-                 if samples > 1 else None)
+        match = (
+            lamp_match(trained.lamp, out.motion, out.frames, texts).reshape(samples, len(chunk))
+            if samples > 1
+            else None
+        )
         for row, (clip, text, length) in enumerate(chunk):
             claims = parse_caption(text)
             if not claims:
                 not_applicable += 1
                 continue
             kind = "single" if len(claims) == 1 else "composition"
-            passed = [check_caption(joints_from_features(normalizer.denormalize(motion[k * len(chunk) + row, :length]),
-                                                         skeleton), text, skeleton).passed for k in range(samples)]
+            passed = [
+                check_caption(
+                    joints_from_features(normalizer.denormalize(motion[k * len(chunk) + row, :length]), skeleton),
+                    text,
+                    skeleton,
+                ).passed
+                for k in range(samples)
+            ]
             real = reader.joints(clip)[:length]
             counts[kind]["n"] += 1
             counts[kind]["generated"] += int(passed[0])
@@ -739,8 +881,10 @@ def caption_check_rates(trained, reader, source_ids: Sequence[str], *, seed: int
             if match is not None:
                 counts[kind]["ranked"] += int(passed[int(np.argmax(match[:, row]))])  # ties: the earlier sample
                 counts[kind]["any_sample"] += int(any(passed))
-    rates = {kind: {**{name: c[name] / c["n"] if c["n"] else None for name in figures}, "n": c["n"]}
-             for kind, c in counts.items()}
+    rates = {
+        kind: {**{name: c[name] / c["n"] if c["n"] else None for name in figures}, "n": c["n"]}
+        for kind, c in counts.items()
+    }
     rates["samples"] = samples
     rates["not_applicable"] = not_applicable
     rates["missing"] = sorted(wanted)

@@ -20,8 +20,15 @@ from __future__ import annotations
 import importlib
 
 _EXPORTS = {
-    "checkpoint": ["Checkpoint", "CheckpointError", "checkpoint_dirs", "checkpoint_path", "load_checkpoint", "load_latest_checkpoint",
-                   "save_checkpoint"],
+    "checkpoint": [
+        "Checkpoint",
+        "CheckpointError",
+        "checkpoint_dirs",
+        "checkpoint_path",
+        "load_checkpoint",
+        "load_latest_checkpoint",
+        "save_checkpoint",
+    ],
     "config": ["TrainConfig", "choose_preset"],
     "device": ["DEVICE_CHOICES", "autocast", "resolve_device"],
     "distributed": ["DistContext", "init_distributed", "shutdown_distributed", "unwrap_model", "wrap_model"],

@@ -32,4 +32,6 @@ def add_training_arguments(parser: argparse.ArgumentParser, presets: Iterable[st
     parser.add_argument("--max-minutes", type=_positive_float, default=None, help="stop after this many minutes")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
     parser.add_argument("--device", choices=DEVICE_CHOICES, default="auto", help="default: cuda, then mps, then cpu")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar (metrics still go to metrics.jsonl)")
+    parser.add_argument(
+        "--no-progress", action="store_true", help="no progress bar (metrics still go to metrics.jsonl)"
+    )

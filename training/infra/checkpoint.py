@@ -92,8 +92,8 @@ def checkpoint_dirs(directory: str | os.PathLike) -> list[Path]:
         return []
     found = []
     for entry in directory.iterdir():
-        if entry.is_dir() and entry.name.startswith(_PREFIX) and entry.name[len(_PREFIX):].isdigit():
-            found.append((int(entry.name[len(_PREFIX):]), entry))
+        if entry.is_dir() and entry.name.startswith(_PREFIX) and entry.name[len(_PREFIX) :].isdigit():
+            found.append((int(entry.name[len(_PREFIX) :]), entry))
     return [path for _, path in sorted(found)]
 
 
@@ -129,7 +129,9 @@ def save_checkpoint(
             save_file(opt_tensors, str(tmp / OPTIMIZER_FILE))
             files.append(OPTIMIZER_FILE)
             record["optimizer"] = opt_meta
-        record["files"] = {name: {"bytes": (tmp / name).stat().st_size, "sha256": _sha256(tmp / name)} for name in files}
+        record["files"] = {
+            name: {"bytes": (tmp / name).stat().st_size, "sha256": _sha256(tmp / name)} for name in files
+        }
         for name in files:
             with open(tmp / name, "rb") as handle:
                 os.fsync(handle.fileno())
@@ -157,7 +159,9 @@ def _verified_tensors(path: Path, expected: dict[str, Any] | None) -> dict[str, 
     if expected is not None:
         size = path.stat().st_size
         if size != expected["bytes"]:
-            raise CheckpointError(f"checkpoint file {path} is truncated or altered ({size} bytes, expected {expected['bytes']})")
+            raise CheckpointError(
+                f"checkpoint file {path} is truncated or altered ({size} bytes, expected {expected['bytes']})"
+            )
         if _sha256(path) != expected["sha256"]:
             raise CheckpointError(f"checkpoint file {path} is corrupt (SHA-256 does not match {STATE_FILE})")
     try:
@@ -203,7 +207,10 @@ def load_latest_checkpoint(
             errors.append(str(error))
     if candidates:
         raise CheckpointError(
-            "no readable checkpoint in " + str(directory) + ": " + "; ".join(errors)
+            "no readable checkpoint in "
+            + str(directory)
+            + ": "
+            + "; ".join(errors)
             + ". Delete the damaged step_* directories to start again from scratch."
         )
     return None, errors

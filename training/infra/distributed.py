@@ -63,7 +63,9 @@ def init_distributed(device_name: str = "auto") -> DistContext:
     if not dist.is_initialized():
         wants_cuda = device_name.startswith("cuda") or (device_name == "auto" and torch.cuda.is_available())
         dist.init_process_group(backend="nccl" if wants_cuda else "gloo")
-    return DistContext(rank=dist.get_rank(), world_size=dist.get_world_size(), local_rank=int(os.environ.get("LOCAL_RANK", "0")))
+    return DistContext(
+        rank=dist.get_rank(), world_size=dist.get_world_size(), local_rank=int(os.environ.get("LOCAL_RANK", "0"))
+    )
 
 
 def shutdown_distributed() -> None:

@@ -7,7 +7,14 @@ import os
 from pathlib import Path
 from typing import Any
 
-from backend.files import atomic_save_npy, atomic_write, atomic_write_bytes, atomic_write_json, atomic_write_text, sha256_file  # noqa: F401  (re-exported)
+from backend.files import (  # noqa: F401  (re-exported)
+    atomic_save_npy,
+    atomic_write,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    sha256_file,
+)
 
 
 def read_json(path: str | os.PathLike) -> Any:

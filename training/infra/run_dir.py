@@ -120,7 +120,9 @@ def start_or_resume(
     has_progress = run.model_path.is_file() or bool(checkpoint_dirs(run.checkpoints))
     if run.exists() and has_progress:
         if not resume:
-            raise FileExistsError(f"{run.path} already holds a run; pass --resume to continue it or choose another --out")
+            raise FileExistsError(
+                f"{run.path} already holds a run; pass --resume to continue it or choose another --out"
+            )
         from training.infra.config import TrainConfig
 
         sections = {"train": TrainConfig, **({"model": model_config} if model_config is not None else {})}

@@ -40,9 +40,7 @@ class LRSchedule:
         return floor + (self.peak_lr - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def build_adamw(
-    model: nn.Module, lr: float, weight_decay: float, betas: tuple[float, float]
-) -> torch.optim.AdamW:
+def build_adamw(model: nn.Module, lr: float, weight_decay: float, betas: tuple[float, float]) -> torch.optim.AdamW:
     """AdamW with no weight decay on biases and norm gains (tensors of one dimension)."""
     decay, no_decay = [], []
     for parameter in model.parameters():

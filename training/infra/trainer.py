@@ -210,8 +210,14 @@ class Trainer:
         model = wrap_model(self.model, self.context, self.device)
         model.train()
 
-        bar = tqdm(total=limit, initial=min(self.step, limit), disable=not (self.progress and self.context.is_main),
-                   dynamic_ncols=True, desc=f"{self.run.path.name}", file=sys.stderr)
+        bar = tqdm(
+            total=limit,
+            initial=min(self.step, limit),
+            disable=not (self.progress and self.context.is_main),
+            dynamic_ncols=True,
+            desc=f"{self.run.path.name}",
+            file=sys.stderr,
+        )
         window: dict[str, list[float]] = {}
         window_steps = 0
         window_start = time.monotonic()
@@ -249,7 +255,11 @@ class Trainer:
                 self.optimizer.step()
                 self.step += 1
 
-                values = {"loss": float(loss.detach()), "grad_norm": grad_norm, **{k: float(v) for k, v in metrics.items()}}
+                values = {
+                    "loss": float(loss.detach()),
+                    "grad_norm": grad_norm,
+                    **{k: float(v) for k, v in metrics.items()},
+                }
                 for key, value in values.items():
                     window.setdefault(key, []).append(value)
                 window_steps += 1

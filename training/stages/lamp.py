@@ -28,7 +28,6 @@ from training.eval.retrieval import embed_pairs, key_to_int, read_generator_keys
 from training.infra import (
     DistContext,
     RunDirectory,
-    start_or_resume,
     TrainConfig,
     Trainer,
     choose_preset,
@@ -37,6 +36,7 @@ from training.infra import (
     resolve_device,
     seed_everything,
     shutdown_distributed,
+    start_or_resume,
     unwrap_model,
     use_deterministic_algorithms,
 )
@@ -78,22 +78,54 @@ PRESETS: dict[str, LampPreset] = {
     # The pooled contrastive term keeps the one-vector motion embedding spread (LampConfig says why).
     "small": LampPreset(
         name="small",
-        model=LampConfig(num_layers=3, num_queries=49, embed_dim=256, max_text_tokens=32, text_pooling="mean",
-                         dropout=0.05, pooled_contrastive_weight=1.0),
+        model=LampConfig(
+            num_layers=3,
+            num_queries=49,
+            embed_dim=256,
+            max_text_tokens=32,
+            text_pooling="mean",
+            dropout=0.05,
+            pooled_contrastive_weight=1.0,
+        ),
         train=TrainConfig(
-            batch_size=32, lr=2e-4, total_steps=550, warmup_steps=50, schedule="cosine", min_lr_ratio=0.05,
-            weight_decay=0.05, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=110, log_every=10,
+            batch_size=32,
+            lr=2e-4,
+            total_steps=550,
+            warmup_steps=50,
+            schedule="cosine",
+            min_lr_ratio=0.05,
+            weight_decay=0.05,
+            betas=(0.9, 0.99),
+            grad_clip=1.0,
+            checkpoint_every=110,
+            log_every=10,
         ),
         validate_every=110,
     ),
     # The small model on a shorter schedule (the vq preset "session" says why).
     "session": LampPreset(
         name="session",
-        model=LampConfig(num_layers=3, num_queries=49, embed_dim=256, max_text_tokens=32, text_pooling="mean",
-                         dropout=0.05, pooled_contrastive_weight=1.0),
+        model=LampConfig(
+            num_layers=3,
+            num_queries=49,
+            embed_dim=256,
+            max_text_tokens=32,
+            text_pooling="mean",
+            dropout=0.05,
+            pooled_contrastive_weight=1.0,
+        ),
         train=TrainConfig(
-            batch_size=32, lr=2e-4, total_steps=250, warmup_steps=25, schedule="cosine", min_lr_ratio=0.05,
-            weight_decay=0.05, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=50, log_every=10,
+            batch_size=32,
+            lr=2e-4,
+            total_steps=250,
+            warmup_steps=25,
+            schedule="cosine",
+            min_lr_ratio=0.05,
+            weight_decay=0.05,
+            betas=(0.9, 0.99),
+            grad_clip=1.0,
+            checkpoint_every=50,
+            log_every=10,
         ),
         validate_every=50,
     ),
@@ -103,8 +135,17 @@ PRESETS: dict[str, LampPreset] = {
         name="paper",
         model=LampConfig(num_layers=0, num_queries=49, embed_dim=256, max_text_tokens=32),
         train=TrainConfig(
-            batch_size=64, lr=1e-4, total_steps=100_000, warmup_steps=2000, schedule="cosine", min_lr_ratio=0.0,
-            weight_decay=0.05, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=2000, log_every=50,
+            batch_size=64,
+            lr=1e-4,
+            total_steps=100_000,
+            warmup_steps=2000,
+            schedule="cosine",
+            min_lr_ratio=0.0,
+            weight_decay=0.05,
+            betas=(0.9, 0.99),
+            grad_clip=1.0,
+            checkpoint_every=2000,
+            log_every=50,
         ),
         validate_every=2000,
         needs_bert_path=True,
@@ -166,8 +207,9 @@ class PairCollator:
 
     def __call__(self, items: list[dict]) -> dict:
         batch = collate_text_motion(items)
-        encoded = self.tokenizer(batch["texts"], padding="longest", truncation=True,
-                                 max_length=self.max_text_tokens, return_tensors="pt")
+        encoded = self.tokenizer(
+            batch["texts"], padding="longest", truncation=True, max_length=self.max_text_tokens, return_tensors="pt"
+        )
         batch["input_ids"] = encoded["input_ids"]
         batch["text_mask"] = encoded["attention_mask"].bool()
         if self.keys is not None:
@@ -183,8 +225,15 @@ def make_step_fn(encoder: FrozenMotionEncoder):
     def step(model, batch: dict, device: torch.device, step: int):
         tokens = encoder(batch["motion"], batch["lengths"])
         objectives = unwrap_model(model).config.objectives_at(step)
-        out = model(batch["input_ids"], batch["text_mask"], tokens.features, tokens.lengths, tokens.codes,
-                    keys=batch.get("keys"), objectives=objectives)
+        out = model(
+            batch["input_ids"],
+            batch["text_mask"],
+            tokens.features,
+            tokens.lengths,
+            tokens.codes,
+            keys=batch.get("keys"),
+            objectives=objectives,
+        )
         metrics = {f"loss_{name}": value.detach() for name, value in out.parts.items()}
         metrics.update(out.metrics)
         return out.total, metrics
@@ -212,12 +261,18 @@ def _run_config(request, preset: LampPreset, reader, vq_run, vq_weights: Path, m
         "stage": STAGE,
         "preset": preset.name,
         "seed": request.seed,
-        "data": {"dir": str(Path(request.data_dir).resolve()), "skeleton": reader.skeleton.name,
-                 "feature_dim": reader.feature_dim, "split": "train"},
-        "builds_on": {"vq": str(Path(request.vq_dir).resolve()), "vq_weights": str(vq_weights),
-                      "vq_weights_sha256": sha256_file(vq_weights)},
-        "bert": {"path": str(resolve_bert_path(model_config.bert_path)),
-                 "packaged": not model_config.bert_path},
+        "data": {
+            "dir": str(Path(request.data_dir).resolve()),
+            "skeleton": reader.skeleton.name,
+            "feature_dim": reader.feature_dim,
+            "split": "train",
+        },
+        "builds_on": {
+            "vq": str(Path(request.vq_dir).resolve()),
+            "vq_weights": str(vq_weights),
+            "vq_weights_sha256": sha256_file(vq_weights),
+        },
+        "bert": {"path": str(resolve_bert_path(model_config.bert_path)), "packaged": not model_config.bert_path},
         "normalization": {"mean": MEAN_FILE, "std": STD_FILE, "from": "vq run"},
         "max_frames": preset.max_frames,
         "validate_every": preset.validate_every,
@@ -226,11 +281,16 @@ def _run_config(request, preset: LampPreset, reader, vq_run, vq_weights: Path, m
     }
 
 
-def _prepare_run(run: RunDirectory, request: LampRunRequest, config: dict, normalizer: Normalizer,
-                 context: DistContext) -> None:
+def _prepare_run(
+    run: RunDirectory, request: LampRunRequest, config: dict, normalizer: Normalizer, context: DistContext
+) -> None:
     previous = start_or_resume(
-        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "data", "model", "train", "max_frames"),
-        is_main=context.is_main, on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
+        run,
+        config,
+        resume=request.resume,
+        must_match=("stage", "preset", "seed", "data", "model", "train", "max_frames"),
+        is_main=context.is_main,
+        on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
     )
     if previous is not None and previous["builds_on"]["vq_weights_sha256"] != config["builds_on"]["vq_weights_sha256"]:
         raise ValueError(f"{run.config_path}: the VQ weights differ from those the run started with")
@@ -246,21 +306,27 @@ def train_lamp(request: LampRunRequest) -> LampTrainResult:
         vq = load_vq_run(request.vq_dir, device)
         reader = HumanML3DReader(request.data_dir, cache=True)
         if reader.skeleton.name != vq.config["data"]["skeleton"]:
-            raise ValueError(f"{request.data_dir} holds {reader.skeleton.name} data; the VQ run "
-                             f"{request.vq_dir} was trained on {vq.config['data']['skeleton']}")
+            raise ValueError(
+                f"{request.data_dir} holds {reader.skeleton.name} data; the VQ run "
+                f"{request.vq_dir} was trained on {vq.config['data']['skeleton']}"
+            )
         vq_config = vq.model.config
         model_config = replace(preset.model, code_dim=vq_config.code_dim, num_codes=vq_config.num_codes)
         max_tokens = preset.max_frames // vq_config.downsample
         if max_tokens > model_config.num_queries:
-            raise ValueError(f"crops of {preset.max_frames} frames give {max_tokens} VQ tokens but there are only "
-                             f"{model_config.num_queries} queries to predict them")
+            raise ValueError(
+                f"crops of {preset.max_frames} frames give {max_tokens} VQ tokens but there are only "
+                f"{model_config.num_queries} queries to predict them"
+            )
         keys = read_generator_keys(request.data_dir)
-        train_set = TextMotionDataset(reader, "train", seed=request.seed, normalizer=vq.normalizer,
-                                      max_length=preset.max_frames)
+        train_set = TextMotionDataset(
+            reader, "train", seed=request.seed, normalizer=vq.normalizer, max_length=preset.max_frames
+        )
         val_set = None
         if "val" in reader.available_splits():
-            val_set = EvalTextMotionDataset(reader, "val", seed=0, normalizer=vq.normalizer,
-                                            max_length=preset.max_frames)
+            val_set = EvalTextMotionDataset(
+                reader, "val", seed=0, normalizer=vq.normalizer, max_length=preset.max_frames
+            )
 
         seed_everything(request.seed + context.rank)
         model = LampModel.from_bert(model_config)
@@ -268,13 +334,20 @@ def train_lamp(request: LampRunRequest) -> LampTrainResult:
         source_state = {k: v.detach().clone() for k, v in vq.model.state_dict().items()}
         run = RunDirectory(request.out_dir)
         trainer = Trainer(
-            run=run, model=model, train=preset.train, dataset=train_set,
+            run=run,
+            model=model,
+            train=preset.train,
+            dataset=train_set,
             collate_fn=PairCollator(model.tokenizer, model_config.max_text_tokens, keys),
-            step_fn=make_step_fn(encoder), device=device, seed=request.seed, context=context,
+            step_fn=make_step_fn(encoder),
+            device=device,
+            seed=request.seed,
+            context=context,
             progress=request.progress,
         )
-        _prepare_run(run, request, _run_config(request, preset, reader, vq, vq.weights, model_config),
-                     vq.normalizer, context)
+        _prepare_run(
+            run, request, _run_config(request, preset, reader, vq, vq.weights, model_config), vq.normalizer, context
+        )
 
         best = _read_best(run) if request.resume else None
         # The shared trainer has no validation hook: train in chunks of `validate_every` steps,
@@ -312,10 +385,17 @@ def train_lamp(request: LampRunRequest) -> LampTrainResult:
         elapsed = time.monotonic() - start
         steps_per_s = (result.step - first_step) / elapsed if elapsed > 0 else 0.0
         if context.is_main:
-            print(f"lamp: {result.step - first_step} steps in {elapsed / 60:.1f} min ({steps_per_s:.3f} steps/s)",
-                  flush=True)
-        return LampTrainResult(step=result.step, stop_reason=result.stop_reason, checkpoint=result.checkpoint,
-                               best=best, steps_per_s=steps_per_s)
+            print(
+                f"lamp: {result.step - first_step} steps in {elapsed / 60:.1f} min ({steps_per_s:.3f} steps/s)",
+                flush=True,
+            )
+        return LampTrainResult(
+            step=result.step,
+            stop_reason=result.stop_reason,
+            checkpoint=result.checkpoint,
+            best=best,
+            steps_per_s=steps_per_s,
+        )
     finally:
         shutdown_distributed()
 
@@ -358,10 +438,19 @@ def _validate_and_keep_best(run, trainer, encoder, val_set, device, keys, best, 
             atomic_write_json(run.path / BEST_RECORD, record)
             best = record
         # last: a run killed before this line validates the step again when resumed
-        run.append_metrics({"step": trainer.step, "val_score": figures["score"],
-                            "val_t2m_R@1": figures["full"]["t2m"]["R@1"], "val_m2t_R@1": figures["full"]["m2t"]["R@1"]})
-        print(f"validation at step {trainer.step}: score {figures['score']:.3f} (best {best['score']:.3f} "
-              f"at step {best['step']})", flush=True)
+        run.append_metrics(
+            {
+                "step": trainer.step,
+                "val_score": figures["score"],
+                "val_t2m_R@1": figures["full"]["t2m"]["R@1"],
+                "val_m2t_R@1": figures["full"]["m2t"]["R@1"],
+            }
+        )
+        print(
+            f"validation at step {trainer.step}: score {figures['score']:.3f} (best {best['score']:.3f} "
+            f"at step {best['step']})",
+            flush=True,
+        )
     context.barrier()
     return best
 
@@ -395,8 +484,13 @@ def load_lamp_bundle(bundle_dir: str | os.PathLike, device: torch.device | str =
     bundle = load_bundle(bundle_dir)
     stage = bundle.stages["lamp"]
     encoder = FrozenMotionEncoder(load_vq_model(bundle, device)).to(device)
-    return TrainedLamp(model=load_lamp_model(bundle, device), encoder=encoder, normalizer=bundle.normalizer(),
-                       config=bundle.stage_run_config(STAGE), weights=Path(stage.weights))
+    return TrainedLamp(
+        model=load_lamp_model(bundle, device),
+        encoder=encoder,
+        normalizer=bundle.normalizer(),
+        config=bundle.stage_run_config(STAGE),
+        weights=Path(stage.weights),
+    )
 
 
 def check_vq_matches(vq, recorded_sha256: str) -> None:
@@ -404,17 +498,19 @@ def check_vq_matches(vq, recorded_sha256: str) -> None:
     encoder and codebook, so the same codes. Raises ValueError otherwise."""
     from backend.models.vqvae import stand_in_problem
 
-    problem = stand_in_problem(recorded_sha256, sha256_file(vq.weights), vq.config.get("refines"),
-                               vq.model.state_dict)
+    problem = stand_in_problem(recorded_sha256, sha256_file(vq.weights), vq.config.get("refines"), vq.model.state_dict)
     if problem == "other weights":
-        raise ValueError(f"{vq.weights} is not the VQ-VAE this run was trained with (SHA-256 differs), nor a "
-                         "decoder refinement of it")
+        raise ValueError(
+            f"{vq.weights} is not the VQ-VAE this run was trained with (SHA-256 differs), nor a "
+            "decoder refinement of it"
+        )
     if problem is not None:
         raise ValueError(f"{vq.weights}: a refinement whose encoder or codebook differs from its source")
 
 
-def load_lamp_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None,
-                  which: str = "best") -> TrainedLamp:
+def load_lamp_run(
+    run_dir: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None, which: str = "best"
+) -> TrainedLamp:
     """A LaMP run's model (best.safetensors, else model.safetensors, else the newest checkpoint) and
     the frozen encoder of the VQ run it was trained on (`vq_dir` overrides the recorded path)."""
     run = RunDirectory(run_dir)
@@ -440,7 +536,15 @@ def load_lamp_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu"
         state, weights = checkpoint.model, checkpoint.path / MODEL_FILE
     model.load_state_dict(state)
     model.to(device).eval()
-    normalizer = Normalizer.from_files(run.path / config["normalization"]["mean"],
-                                       run.path / config["normalization"]["std"], config["data"]["skeleton"])
-    return TrainedLamp(model=model, encoder=FrozenMotionEncoder(vq.model).to(device), normalizer=normalizer,
-                       config=config, weights=Path(weights))
+    normalizer = Normalizer.from_files(
+        run.path / config["normalization"]["mean"],
+        run.path / config["normalization"]["std"],
+        config["data"]["skeleton"],
+    )
+    return TrainedLamp(
+        model=model,
+        encoder=FrozenMotionEncoder(vq.model).to(device),
+        normalizer=normalizer,
+        config=config,
+        weights=Path(weights),
+    )

@@ -40,13 +40,13 @@ from training.infra import (
     RunDirectory,
     TrainConfig,
     Trainer,
-    start_or_resume,
     choose_preset,
     init_distributed,
     load_latest_checkpoint,
     resolve_device,
     seed_everything,
     shutdown_distributed,
+    start_or_resume,
     unwrap_model,
     use_deterministic_algorithms,
 )
@@ -107,11 +107,21 @@ PRESETS: dict[str, T2MPreset] = {
     # lr 2e-3 fits train better (final loss 1.54 against 1.64) but passes 60.3% / 62.1% held out.
     "small": T2MPreset(
         name="small",
-        model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32,
-                        positions_from_end=True),
+        model=T2MConfig(
+            width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32, positions_from_end=True
+        ),
         train=TrainConfig(
-            batch_size=64, lr=1e-3, total_steps=5000, warmup_steps=200, schedule="cosine", min_lr_ratio=0.05,
-            weight_decay=0.01, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=500, log_every=25,
+            batch_size=64,
+            lr=1e-3,
+            total_steps=5000,
+            warmup_steps=200,
+            schedule="cosine",
+            min_lr_ratio=0.05,
+            weight_decay=0.01,
+            betas=(0.9, 0.99),
+            grad_clip=1.0,
+            checkpoint_every=500,
+            log_every=25,
             precision="bf16",
         ),
         compositions=1600,
@@ -119,11 +129,21 @@ PRESETS: dict[str, T2MPreset] = {
     # The small model on a shorter schedule (the vq preset "session" says why).
     "session": T2MPreset(
         name="session",
-        model=T2MConfig(width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32,
-                        positions_from_end=True),
+        model=T2MConfig(
+            width=128, layers=4, heads=4, ff_multiplier=4, dropout=0.1, text_tokens=32, positions_from_end=True
+        ),
         train=TrainConfig(
-            batch_size=64, lr=1e-3, total_steps=2000, warmup_steps=100, schedule="cosine", min_lr_ratio=0.05,
-            weight_decay=0.01, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=250, log_every=25,
+            batch_size=64,
+            lr=1e-3,
+            total_steps=2000,
+            warmup_steps=100,
+            schedule="cosine",
+            min_lr_ratio=0.05,
+            weight_decay=0.01,
+            betas=(0.9, 0.99),
+            grad_clip=1.0,
+            checkpoint_every=250,
+            log_every=25,
             precision="bf16",
         ),
         length=LengthTraining(steps=1000),
@@ -134,8 +154,17 @@ PRESETS: dict[str, T2MPreset] = {
         name="paper",
         model=T2MConfig(width=384, layers=6, heads=6, ff_multiplier=4, dropout=0.1),
         train=TrainConfig(
-            batch_size=64, lr=2e-4, total_steps=150_000, warmup_steps=2000, schedule="cosine", min_lr_ratio=0.0,
-            weight_decay=1e-5, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=5000, log_every=100,
+            batch_size=64,
+            lr=2e-4,
+            total_steps=150_000,
+            warmup_steps=2000,
+            schedule="cosine",
+            min_lr_ratio=0.0,
+            weight_decay=1e-5,
+            betas=(0.9, 0.99),
+            grad_clip=1.0,
+            checkpoint_every=5000,
+            log_every=100,
         ),
     ),
 }
@@ -169,11 +198,18 @@ def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> T2MPre
     """The named preset with `overrides` (train.<key>, model.<key>, length.<key>, or a T2MPreset field)."""
     preset = choose_preset(PRESETS, name)
     overrides = dict(overrides or {})
-    parts = {prefix: {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith(prefix + ".")}
-             for prefix in ("train", "model", "length")}
+    parts = {
+        prefix: {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith(prefix + ".")}
+        for prefix in ("train", "model", "length")
+    }
     try:
-        return replace(preset, train=replace(preset.train, **parts["train"]), model=replace(preset.model, **parts["model"]),
-                       length=replace(preset.length, **parts["length"]), **overrides)
+        return replace(
+            preset,
+            train=replace(preset.train, **parts["train"]),
+            model=replace(preset.model, **parts["model"]),
+            length=replace(preset.length, **parts["length"]),
+            **overrides,
+        )
     except TypeError as error:
         raise ValueError(f"bad preset override: {error}") from None
 
@@ -217,7 +253,7 @@ class CropCodes:
         out = np.full((len(keys), num_tokens), -1, dtype=np.int64)
         for row, key in enumerate(keys):
             codes = self._codes[key]
-            out[row, :codes.shape[0]] = codes
+            out[row, : codes.shape[0]] = codes
         codes = torch.from_numpy(out)
         return codes.to(motion.device), (codes >= 0).sum(dim=1).to(motion.device)
 
@@ -239,8 +275,12 @@ def make_step_fn(encoder, conditions: ConditionCache):
 # -- the run ---------------------------------------------------------------------------------------
 def _model_config(preset: T2MPreset, lamp: TrainedLamp, skeleton: str) -> T2MConfig:
     vq_config = lamp.encoder.vqvae.config
-    changes = dict(num_codes=vq_config.num_codes, max_tokens=preset.max_frames // vq_config.downsample,
-                   condition_dim=lamp.model.bert_config.hidden_size, num_queries=lamp.model.config.num_queries)
+    changes = dict(
+        num_codes=vq_config.num_codes,
+        max_tokens=preset.max_frames // vq_config.downsample,
+        condition_dim=lamp.model.bert_config.hidden_size,
+        num_queries=lamp.model.config.num_queries,
+    )
     changes["guidance"] = GUIDANCE_BY_SKELETON.get(skeleton, preset.model.guidance)  # "model.guidance" overrides
     return replace(preset.model, **changes)
 
@@ -251,11 +291,18 @@ def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: Trained
         "stage": STAGE,
         "preset": preset.name,
         "seed": request.seed,
-        "data": {"dir": str(Path(request.data_dir).resolve()), "skeleton": reader.skeleton.name,
-                 "feature_dim": reader.feature_dim, "fps": reader.skeleton.fps, "split": "train"},
+        "data": {
+            "dir": str(Path(request.data_dir).resolve()),
+            "skeleton": reader.skeleton.name,
+            "feature_dim": reader.feature_dim,
+            "fps": reader.skeleton.fps,
+            "split": "train",
+        },
         "builds_on": {
-            "vq": str(Path(request.vq_dir).resolve()), "vq_weights_sha256": sha256_file(vq_weights) if vq_weights.is_file() else None,
-            "lamp": str(Path(request.lamp_dir).resolve()), "lamp_weights": str(lamp.weights),
+            "vq": str(Path(request.vq_dir).resolve()),
+            "vq_weights_sha256": sha256_file(vq_weights) if vq_weights.is_file() else None,
+            "lamp": str(Path(request.lamp_dir).resolve()),
+            "lamp_weights": str(lamp.weights),
             "lamp_weights_sha256": sha256_file(lamp.weights),
         },
         "max_frames": preset.max_frames,
@@ -270,12 +317,28 @@ def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: Trained
 
 def _prepare_run(run: RunDirectory, request: T2MRunRequest, config: dict, context: DistContext) -> None:
     previous = start_or_resume(
-        run, config, resume=request.resume,
-        must_match=("stage", "preset", "seed", "data", "model", "train", "max_frames", "compositions", "retimed",
-                    "max_tempo_change"),
-        is_main=context.is_main, model_config=T2MConfig,
+        run,
+        config,
+        resume=request.resume,
+        must_match=(
+            "stage",
+            "preset",
+            "seed",
+            "data",
+            "model",
+            "train",
+            "max_frames",
+            "compositions",
+            "retimed",
+            "max_tempo_change",
+        ),
+        is_main=context.is_main,
+        model_config=T2MConfig,
     )
-    if previous is not None and previous["builds_on"]["lamp_weights_sha256"] != config["builds_on"]["lamp_weights_sha256"]:
+    if (
+        previous is not None
+        and previous["builds_on"]["lamp_weights_sha256"] != config["builds_on"]["lamp_weights_sha256"]
+    ):
         raise ValueError(f"{run.config_path}: the LaMP weights differ from those the run started with")
     context.barrier()
 
@@ -289,28 +352,48 @@ def train_t2m(request: T2MRunRequest) -> T2MTrainResult:
         lamp = load_lamp_run(request.lamp_dir, device, vq_dir=str(request.vq_dir))
         reader = HumanML3DReader(request.data_dir, cache=True)
         if reader.skeleton.name != lamp.config["data"]["skeleton"]:
-            raise ValueError(f"{request.data_dir} holds {reader.skeleton.name} data; the LaMP run "
-                             f"{request.lamp_dir} was trained on {lamp.config['data']['skeleton']}")
+            raise ValueError(
+                f"{request.data_dir} holds {reader.skeleton.name} data; the LaMP run "
+                f"{request.lamp_dir} was trained on {lamp.config['data']['skeleton']}"
+            )
         for param in lamp.model.parameters():
             param.requires_grad_(False)
         model_config = _model_config(preset, lamp, reader.skeleton.name)
         if "model.guidance" in request.overrides:
             model_config = replace(model_config, guidance=float(request.overrides["model.guidance"]))
-        families, forbidden = (composition_rules(request.data_dir) if preset.compositions or preset.retimed
-                               else (None, ()))
-        train_set = ComposedTextMotionDataset(reader, "train", compositions=preset.compositions, seed=request.seed,
-                                              families=families, forbidden=forbidden, retimed=preset.retimed,
-                                              max_tempo_change=preset.max_tempo_change, normalizer=lamp.normalizer,
-                                              max_length=preset.max_frames)
+        families, forbidden = (
+            composition_rules(request.data_dir) if preset.compositions or preset.retimed else (None, ())
+        )
+        train_set = ComposedTextMotionDataset(
+            reader,
+            "train",
+            compositions=preset.compositions,
+            seed=request.seed,
+            families=families,
+            forbidden=forbidden,
+            retimed=preset.retimed,
+            max_tempo_change=preset.max_tempo_change,
+            normalizer=lamp.normalizer,
+            max_length=preset.max_frames,
+        )
         seed_everything(request.seed + context.rank)
         model = MaskedTokenTransformer(model_config)
         conditions = ConditionCache(lamp.model, model_config)
         run = RunDirectory(request.out_dir)
         _prepare_run(run, request, _run_config(request, preset, reader, lamp, model_config), context)
         trainer = Trainer(
-            run=run, model=model, train=preset.train, dataset=train_set, collate_fn=collate_text_motion,
-            step_fn=make_step_fn(lamp.encoder, conditions), device=device, seed=request.seed, context=context,
-            max_steps=request.max_steps, max_minutes=request.max_minutes, progress=request.progress,
+            run=run,
+            model=model,
+            train=preset.train,
+            dataset=train_set,
+            collate_fn=collate_text_motion,
+            step_fn=make_step_fn(lamp.encoder, conditions),
+            device=device,
+            seed=request.seed,
+            context=context,
+            max_steps=request.max_steps,
+            max_minutes=request.max_minutes,
+            progress=request.progress,
         )
         result = trainer.fit(resume=request.resume)
         record = None
@@ -318,8 +401,9 @@ def train_t2m(request: T2MRunRequest) -> T2MTrainResult:
         if context.is_main and result.stop_reason != "interrupted":
             record = train_length_estimator(run, lamp, reader, preset, request.seed)
         context.barrier()
-        return T2MTrainResult(step=result.step, stop_reason=result.stop_reason, checkpoint=result.checkpoint,
-                              length_estimator=record)
+        return T2MTrainResult(
+            step=result.step, stop_reason=result.stop_reason, checkpoint=result.checkpoint, length_estimator=record
+        )
     finally:
         shutdown_distributed()
 
@@ -340,20 +424,26 @@ def caption_lengths(reader: HumanML3DReader, split: str, max_frames: int) -> tup
 
 @torch.no_grad()
 def length_inputs(estimator: LengthEstimator, lamp, texts: list[str], batch_size: int = 128) -> torch.Tensor:
-    return torch.cat([estimator.inputs(lamp.encode_text, texts[i:i + batch_size]).cpu()
-                      for i in range(0, len(texts), batch_size)])
+    return torch.cat(
+        [estimator.inputs(lamp.encode_text, texts[i : i + batch_size]).cpu() for i in range(0, len(texts), batch_size)]
+    )
 
 
-def train_length_estimator(run: RunDirectory, lamp: TrainedLamp, reader: HumanML3DReader, preset: T2MPreset,
-                           seed: int) -> dict:
+def train_length_estimator(
+    run: RunDirectory, lamp: TrainedLamp, reader: HumanML3DReader, preset: T2MPreset, seed: int
+) -> dict:
     """Fit the token-count classifier (on the CPU: it is tiny) on the training captions' LaMP text
     embeddings (and counts); score it on the test (else val) split against predicting the training mean."""
     settings = preset.length
     texts, tokens = caption_lengths(reader, "train", preset.max_frames)
     max_tokens = preset.max_frames // lamp.encoder.downsample
-    config = LengthEstimatorConfig(input_dim=lamp.model.config.embed_dim, hidden=settings.hidden,
-                                   max_tokens=max_tokens, count_slots=settings.count_slots,
-                                   min_tokens=min(int(tokens.min()), max(1, reader.skeleton.min_frames // 4)))
+    config = LengthEstimatorConfig(
+        input_dim=lamp.model.config.embed_dim,
+        hidden=settings.hidden,
+        max_tokens=max_tokens,
+        count_slots=settings.count_slots,
+        min_tokens=min(int(tokens.min()), max(1, reader.skeleton.min_frames // 4)),
+    )
     generator = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     estimator = LengthEstimator(config)
@@ -367,17 +457,23 @@ def train_length_estimator(run: RunDirectory, lamp: TrainedLamp, reader: HumanML
         loss.backward()
         optimizer.step()
     estimator.eval()
-    record: dict[str, Any] = {"config": config.to_dict(), "train_captions": int(features.shape[0]),
-                              "final_train_loss": float(loss.detach())}
+    record: dict[str, Any] = {
+        "config": config.to_dict(),
+        "train_captions": int(features.shape[0]),
+        "final_train_loss": float(loss.detach()),
+    }
     splits = reader.available_splits()
     split = "test" if "test" in splits else "val" if "val" in splits else None
     if split is not None:
         test_texts, test_tokens = caption_lengths(reader, split, preset.max_frames)
         predicted = estimator.predict_tokens(length_inputs(estimator, lamp.model, test_texts))
         train_mean = float(tokens.float().mean())
-        record.update(split=split, test_captions=int(test_tokens.shape[0]),
-                      mae_tokens=float((predicted - test_tokens).abs().float().mean()),
-                      mean_baseline_mae_tokens=float((test_tokens.float() - train_mean).abs().mean()))
+        record.update(
+            split=split,
+            test_captions=int(test_tokens.shape[0]),
+            mae_tokens=float((predicted - test_tokens).abs().float().mean()),
+            mean_baseline_mae_tokens=float((test_tokens.float() - train_mean).abs().mean()),
+        )
     tensors = {k: v.detach().contiguous().cpu() for k, v in estimator.state_dict().items()}
     tmp = run.path / f".{LENGTH_WEIGHTS}.tmp"
     save_file(tensors, str(tmp))
@@ -405,8 +501,13 @@ class TrainedT2M:
 
     @property
     def generation_models(self) -> GenerationModels:
-        return GenerationModels(t2m=self.model, lamp=self.lamp.model, vqvae=self.vqvae,
-                                length_estimator=self.length_estimator, conditions=self.conditions)
+        return GenerationModels(
+            t2m=self.model,
+            lamp=self.lamp.model,
+            vqvae=self.vqvae,
+            length_estimator=self.length_estimator,
+            conditions=self.conditions,
+        )
 
 
 def load_t2m(path: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None) -> TrainedT2M:
@@ -433,13 +534,21 @@ def load_t2m_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = 
     defaults = bundle.generation_defaults()
     model.config = replace(model.config, guidance=float(defaults["guidance"]), iterations=int(defaults["iterations"]))
     stage = bundle.stages["t2m"]
-    return TrainedT2M(model=model, lamp=load_lamp_bundle(bundle_dir, device),
-                      length_estimator=load_length_estimator(bundle, device), config=bundle.stage_run_config(STAGE),
-                      weights=Path(stage.weights))
+    return TrainedT2M(
+        model=model,
+        lamp=load_lamp_bundle(bundle_dir, device),
+        length_estimator=load_length_estimator(bundle, device),
+        config=bundle.stage_run_config(STAGE),
+        weights=Path(stage.weights),
+    )
 
 
-def load_t2m_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", lamp_dir: str | None = None,
-                 vq_dir: str | None = None) -> TrainedT2M:
+def load_t2m_run(
+    run_dir: str | os.PathLike,
+    device: torch.device | str = "cpu",
+    lamp_dir: str | None = None,
+    vq_dir: str | None = None,
+) -> TrainedT2M:
     """A T2M run's transformer (final weights, else the newest checkpoint), its LaMP and VQ runs (as
     recorded, or overridden) and its length estimator when trained. The transformer's default
     guidance is the one chosen on a validation split when the run has a current guidance.json
@@ -485,8 +594,13 @@ def load_t2m_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu",
 
 
 @torch.no_grad()
-def generate_motion(trained: TrainedT2M, texts: Sequence[str], frames: Sequence[int] | None = None,
-                    seeds: Sequence[int] | None = None, **options) -> GeneratedMotion:
+def generate_motion(
+    trained: TrainedT2M,
+    texts: Sequence[str],
+    frames: Sequence[int] | None = None,
+    seeds: Sequence[int] | None = None,
+    **options,
+) -> GeneratedMotion:
     """Captions -> normalised motion features (`backend.generation.generate_features` on the run's
     models). `frames` per sample (multiples of 4 up to max_frames); None asks the length estimator.
     `seeds` per sample (default 0, 1, ...); options: guidance, iterations, attention, keep, keep_codes."""
@@ -494,9 +608,14 @@ def generate_motion(trained: TrainedT2M, texts: Sequence[str], frames: Sequence[
 
 
 @torch.no_grad()
-def inpaint_motion(trained: TrainedT2M, texts: Sequence[str], motion: torch.Tensor,
-                   keep_frames: Sequence[Sequence[tuple[int, int]]], seeds: Sequence[int] | None = None,
-                   **options) -> GeneratedMotion:
+def inpaint_motion(
+    trained: TrainedT2M,
+    texts: Sequence[str],
+    motion: torch.Tensor,
+    keep_frames: Sequence[Sequence[tuple[int, int]]],
+    seeds: Sequence[int] | None = None,
+    **options,
+) -> GeneratedMotion:
     """Temporal in-painting (`backend.generation.inpaint_features` on the run's models): motion
     (B, T, D) normalised features, keep_frames per sample a list of [start, end) frame ranges kept."""
     return inpaint_features(trained.generation_models, texts, motion, keep_frames, seeds, **options)

@@ -25,8 +25,14 @@ from safetensors.torch import load_file
 from torch import nn
 
 from backend.files import sha256_file
-from backend.models.vqvae import (VQVAE, VQVAEConfig, VQVAEOutput, frozen_part_sha256, masked_smooth_l1,
-                                  perplexity_from_counts)
+from backend.models.vqvae import (
+    VQVAE,
+    VQVAEConfig,
+    VQVAEOutput,
+    frozen_part_sha256,
+    masked_smooth_l1,
+    perplexity_from_counts,
+)
 from backend.motion.normalize import Normalizer
 from training.data import HumanML3DReader, MotionWindowDataset, collate_motion
 from training.infra import (
@@ -73,9 +79,15 @@ class VQPreset:
 
     def model_config(self, input_dim: int, num_joints: int) -> VQVAEConfig:
         return VQVAEConfig(
-            input_dim=input_dim, num_joints=num_joints, num_codes=self.num_codes, code_dim=self.code_dim,
-            width=self.width, depth=self.depth, down_layers=self.down_layers,
-            position_weight=self.position_weight, commit_weight=self.commit_weight,
+            input_dim=input_dim,
+            num_joints=num_joints,
+            num_codes=self.num_codes,
+            code_dim=self.code_dim,
+            width=self.width,
+            depth=self.depth,
+            down_layers=self.down_layers,
+            position_weight=self.position_weight,
+            commit_weight=self.commit_weight,
         )
 
 
@@ -86,30 +98,75 @@ PRESETS: dict[str, VQPreset] = {
     # singles, even without the codebook); 4,500 keep ~58% (10 of 12) and reconstructed
     # compositions pass the caption checks 85% of the time instead of 68%.
     "small": VQPreset(
-        name="small", num_codes=512, code_dim=64, width=128, depth=3, down_layers=2, window=64,
+        name="small",
+        num_codes=512,
+        code_dim=64,
+        width=128,
+        depth=3,
+        down_layers=2,
+        window=64,
         train=TrainConfig(
-            batch_size=64, lr=1e-3, total_steps=4500, warmup_steps=100, schedule="cosine", min_lr_ratio=0.05,
-            weight_decay=0.0, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=250, log_every=25,
+            batch_size=64,
+            lr=1e-3,
+            total_steps=4500,
+            warmup_steps=100,
+            schedule="cosine",
+            min_lr_ratio=0.05,
+            weight_decay=0.0,
+            betas=(0.9, 0.99),
+            grad_clip=1.0,
+            checkpoint_every=250,
+            log_every=25,
         ),
     ),
     # The small model on a shorter schedule: with "session" presets in every stage the whole pipeline
     # (real data converted, every evaluation) fits one working session on 2 CPU cores.
     "session": VQPreset(
-        name="session", num_codes=512, code_dim=64, width=128, depth=3, down_layers=2, window=64,
+        name="session",
+        num_codes=512,
+        code_dim=64,
+        width=128,
+        depth=3,
+        down_layers=2,
+        window=64,
         train=TrainConfig(
-            batch_size=64, lr=1e-3, total_steps=3500, warmup_steps=100, schedule="cosine", min_lr_ratio=0.05,
-            weight_decay=0.0, betas=(0.9, 0.99), grad_clip=1.0, checkpoint_every=250, log_every=25,
+            batch_size=64,
+            lr=1e-3,
+            total_steps=3500,
+            warmup_steps=100,
+            schedule="cosine",
+            min_lr_ratio=0.05,
+            weight_decay=0.0,
+            betas=(0.9, 0.99),
+            grad_clip=1.0,
+            checkpoint_every=250,
+            log_every=25,
         ),
         refine_steps=1000,
     ),
     # The paper's sizes (512 x 512 codebook, width 512, depth 3, x4) and the official code's lr,
     # batch and windows; warm-up then step decay as T2M-GPT.
     "paper": VQPreset(
-        name="paper", num_codes=512, code_dim=512, width=512, depth=3, down_layers=2, window=196,
+        name="paper",
+        num_codes=512,
+        code_dim=512,
+        width=512,
+        depth=3,
+        down_layers=2,
+        window=196,
         train=TrainConfig(
-            batch_size=256, lr=5e-4, total_steps=300_000, warmup_steps=1000, schedule="step",
-            milestones=(200_000,), gamma=0.05, weight_decay=0.0, betas=(0.9, 0.99), grad_clip=1.0,
-            checkpoint_every=5000, log_every=100,
+            batch_size=256,
+            lr=5e-4,
+            total_steps=300_000,
+            warmup_steps=1000,
+            schedule="step",
+            milestones=(200_000,),
+            gamma=0.05,
+            weight_decay=0.0,
+            betas=(0.9, 0.99),
+            grad_clip=1.0,
+            checkpoint_every=5000,
+            log_every=100,
         ),
     ),
 }
@@ -143,8 +200,9 @@ def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> VQPres
         raise ValueError(f"bad preset override: {error}") from None
 
 
-def vq_step(model: nn.Module, batch: dict, device: torch.device,
-            step: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def vq_step(
+    model: nn.Module, batch: dict, device: torch.device, step: int
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     output = model(batch["motion"], batch["mask"])
     return output.loss, {
         "recon": output.recon_loss.detach(),
@@ -178,8 +236,16 @@ class DecoderRefinement(VQVAE):
         loss = recon_loss + self.config.position_weight * position_loss
         counts = torch.bincount(indices[token_mask], minlength=self.config.num_codes).float()
         zero = torch.zeros((), device=motion.device)
-        return VQVAEOutput(reconstruction, loss, recon_loss, position_loss, zero,
-                           perplexity_from_counts(counts), indices, torch.zeros((), dtype=torch.long))
+        return VQVAEOutput(
+            reconstruction,
+            loss,
+            recon_loss,
+            position_loss,
+            zero,
+            perplexity_from_counts(counts),
+            indices,
+            torch.zeros((), dtype=torch.long),
+        )
 
 
 def _run_config(request: VQRunRequest, preset: VQPreset, reader: HumanML3DReader, model_config: VQVAEConfig) -> dict:
@@ -216,8 +282,12 @@ def _prepare_run(
 ) -> None:
     """Write the run's config and normalisation, or check them against an existing run on resume."""
     previous = start_or_resume(
-        run, config, resume=request.resume, must_match=("stage", "preset", "seed", "data", "model", "train", "window", "refines"),
-        is_main=context.is_main, on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
+        run,
+        config,
+        resume=request.resume,
+        must_match=("stage", "preset", "seed", "data", "model", "train", "window", "refines"),
+        is_main=context.is_main,
+        on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
     )
     if previous is not None and previous["data"]["skeleton"] != config["data"]["skeleton"]:
         raise ValueError(f"{run.config_path}: the run was trained on the {previous['data']['skeleton']} skeleton")
@@ -234,7 +304,11 @@ def train_vq(request: VQRunRequest) -> TrainResult:
         model_config = preset.model_config(reader.feature_dim, reader.skeleton.num_joints)
         normalizer = training_normalizer(reader)
         dataset = MotionWindowDataset(
-            reader, "train", window=preset.window, seed=request.seed, normalizer=normalizer,
+            reader,
+            "train",
+            window=preset.window,
+            seed=request.seed,
+            normalizer=normalizer,
             min_frames=MIN_CLIP_FRAMES,
         )
         seed_everything(request.seed + context.rank)
@@ -243,9 +317,18 @@ def train_vq(request: VQRunRequest) -> TrainResult:
             return _refine_decoder(request, preset, reader, context, device, run)
         model = VQVAE(model_config)
         trainer = Trainer(
-            run=run, model=model, train=preset.train, dataset=dataset, collate_fn=collate_motion, step_fn=vq_step,
-            device=device, seed=request.seed, context=context, max_steps=request.max_steps,
-            max_minutes=request.max_minutes, progress=request.progress,
+            run=run,
+            model=model,
+            train=preset.train,
+            dataset=dataset,
+            collate_fn=collate_motion,
+            step_fn=vq_step,
+            device=device,
+            seed=request.seed,
+            context=context,
+            max_steps=request.max_steps,
+            max_minutes=request.max_minutes,
+            progress=request.progress,
         )
         _prepare_run(run, request, _run_config(request, preset, reader, model_config), normalizer, context)
         return trainer.fit(resume=request.resume)
@@ -253,28 +336,55 @@ def train_vq(request: VQRunRequest) -> TrainResult:
         shutdown_distributed()
 
 
-def _refine_decoder(request: VQRunRequest, preset: VQPreset, reader: HumanML3DReader, context: DistContext,
-                    device: torch.device, run: RunDirectory) -> TrainResult:
+def _refine_decoder(
+    request: VQRunRequest,
+    preset: VQPreset,
+    reader: HumanML3DReader,
+    context: DistContext,
+    device: torch.device,
+    run: RunDirectory,
+) -> TrainResult:
     source = load_vq_run(request.refine)
     if source.config["data"]["skeleton"] != reader.skeleton.name:
-        raise ValueError(f"{request.refine} was trained on the {source.config['data']['skeleton']} skeleton, "
-                         f"{request.data_dir} holds {reader.skeleton.name} data")
+        raise ValueError(
+            f"{request.refine} was trained on the {source.config['data']['skeleton']} skeleton, "
+            f"{request.data_dir} holds {reader.skeleton.name} data"
+        )
     model_config = source.model.config
     source_state = source.model.state_dict()
     frozen_sha = frozen_part_sha256(source_state)
     dataset = MotionWindowDataset(
-        reader, "train", window=int(source.config.get("window", preset.window)), seed=request.seed,
-        normalizer=source.normalizer, min_frames=MIN_CLIP_FRAMES,
+        reader,
+        "train",
+        window=int(source.config.get("window", preset.window)),
+        seed=request.seed,
+        normalizer=source.normalizer,
+        min_frames=MIN_CLIP_FRAMES,
     )
-    preset = replace(preset, train=replace(preset.train, total_steps=preset.refine_steps,
-                                           warmup_steps=min(preset.train.warmup_steps, preset.refine_steps // 10)))
+    preset = replace(
+        preset,
+        train=replace(
+            preset.train,
+            total_steps=preset.refine_steps,
+            warmup_steps=min(preset.train.warmup_steps, preset.refine_steps // 10),
+        ),
+    )
     seed_everything(request.seed + context.rank)
     model = DecoderRefinement(model_config)
     model.load_state_dict(source_state)
     trainer = Trainer(
-        run=run, model=model, train=preset.train, dataset=dataset, collate_fn=collate_motion, step_fn=vq_step,
-        device=device, seed=request.seed, context=context, max_steps=request.max_steps,
-        max_minutes=request.max_minutes, progress=request.progress,
+        run=run,
+        model=model,
+        train=preset.train,
+        dataset=dataset,
+        collate_fn=collate_motion,
+        step_fn=vq_step,
+        device=device,
+        seed=request.seed,
+        context=context,
+        max_steps=request.max_steps,
+        max_minutes=request.max_minutes,
+        progress=request.progress,
     )
     config = _run_config(request, preset, reader, model_config)
     config["window"] = dataset.window
@@ -309,8 +419,12 @@ def load_vq_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = "
     from backend.bundle import load_bundle, load_vq_model
 
     bundle = load_bundle(bundle_dir)
-    return TrainedVQ(model=load_vq_model(bundle, device), config=bundle.stage_run_config(STAGE), normalizer=bundle.normalizer(),
-                     weights=Path(bundle.stages["vq"].weights))
+    return TrainedVQ(
+        model=load_vq_model(bundle, device),
+        config=bundle.stage_run_config(STAGE),
+        normalizer=bundle.normalizer(),
+        weights=Path(bundle.stages["vq"].weights),
+    )
 
 
 def load_vq_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedVQ:
@@ -336,6 +450,8 @@ def load_vq_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu") 
     model.load_state_dict(state)
     model.to(device).eval()
     normalizer = Normalizer.from_files(
-        run.path / config["normalization"]["mean"], run.path / config["normalization"]["std"], config["data"]["skeleton"]
+        run.path / config["normalization"]["mean"],
+        run.path / config["normalization"]["std"],
+        config["data"]["skeleton"],
     )
     return TrainedVQ(model=model, config=config, normalizer=normalizer, weights=Path(weights))

@@ -13,8 +13,18 @@ import numpy as np
 
 from backend.motion.skeleton import T2M
 from training.corpus.synthesis.kinematics import (
-    ANKLE_SOLE, FOOT_PITCH_FLAT, HIP, LEFT, NEUTRAL_DIRECTIONS, RIGHT, Pose, arm_from_angles, heading_vectors,
-    rot_x, rot_y, rot_z,
+    ANKLE_SOLE,
+    FOOT_PITCH_FLAT,
+    HIP,
+    LEFT,
+    NEUTRAL_DIRECTIONS,
+    RIGHT,
+    Pose,
+    arm_from_angles,
+    heading_vectors,
+    rot_x,
+    rot_y,
+    rot_z,
 )
 
 GRAVITY = 9.81
@@ -40,7 +50,10 @@ class Person:
 
 
 def sample_person(rng: np.random.Generator, tempo_jitter: float) -> Person:
-    u = lambda lo, hi: float(rng.uniform(lo, hi))
+
+    def u(lo, hi):
+        return float(rng.uniform(lo, hi))
+
     return Person(
         tempo=u(1.0 - tempo_jitter, 1.0 + tempo_jitter),
         stance_half_width=u(0.085, 0.12),
@@ -150,12 +163,20 @@ def neutral_arm(person: Person, n: int, side: int, extra_flexion=0.0):
     """(wrist (n, 3), pole (n, 3)) of a relaxed hanging arm (extra_flexion compensates for a
     pitched chest so that the arm keeps hanging vertically)."""
     flex = np.zeros(n) + 0.04 + extra_flexion
-    return arm_from_angles(flex, np.full(n, person.arm_abduction), np.full(n, person.elbow_rest), np.array([0.0, 0.0, 1.0]), side)
+    return arm_from_angles(
+        flex, np.full(n, person.arm_abduction), np.full(n, person.elbow_rest), np.array([0.0, 0.0, 1.0]), side
+    )
 
 
-def standing_pelvis_height(pelvis_xz: np.ndarray, yaw: np.ndarray, ankles: np.ndarray, extension: float,
-                           pitch: np.ndarray | None = None, roll: np.ndarray | None = None,
-                           per_leg: bool = False) -> np.ndarray:
+def standing_pelvis_height(
+    pelvis_xz: np.ndarray,
+    yaw: np.ndarray,
+    ankles: np.ndarray,
+    extension: float,
+    pitch: np.ndarray | None = None,
+    roll: np.ndarray | None = None,
+    per_leg: bool = False,
+) -> np.ndarray:
     """(T,) highest pelvis at which both legs reach ankles (T, 2, 3) at `extension` x their full
     length, for a pelvis at pelvis_xz (T, 3) (y ignored) with the given yaw, pitch and roll;
     with per_leg, (T, 2) the highest for each leg."""
@@ -188,10 +209,19 @@ def neutral_pose(n: int, state: State, person: Person) -> Pose:
     foot_yaw = np.broadcast_to(state.foot_yaw, (n, 2)).copy()
     knee_pole = np.stack([np.sin(foot_yaw), np.zeros_like(foot_yaw), np.cos(foot_yaw)], -1)
     return Pose(
-        pelvis=pelvis, yaw=yaw, pitch=pitch, roll=np.zeros(n),
-        spine=np.zeros((n, 3)) + np.array([0.02, 0.0, 0.0]), head=np.tile([0.0, person.head_pitch], (n, 1)),
-        shrug=np.zeros((n, 2)), wrist=wrist, elbow_pole=pole, ankle=ankles, foot_yaw=foot_yaw,
-        foot_pitch=np.full((n, 2), FOOT_PITCH_FLAT), knee_pole=knee_pole,
+        pelvis=pelvis,
+        yaw=yaw,
+        pitch=pitch,
+        roll=np.zeros(n),
+        spine=np.zeros((n, 3)) + np.array([0.02, 0.0, 0.0]),
+        head=np.tile([0.0, person.head_pitch], (n, 1)),
+        shrug=np.zeros((n, 2)),
+        wrist=wrist,
+        elbow_pole=pole,
+        ankle=ankles,
+        foot_yaw=foot_yaw,
+        foot_pitch=np.full((n, 2), FOOT_PITCH_FLAT),
+        knee_pole=knee_pole,
     )
 
 
@@ -200,11 +230,15 @@ def idle_motion(pose: Pose, person: Person, rng: np.random.Generator, fps: float
     n = pose.frames
     t = np.arange(n) / fps
     _, left = heading_vectors(pose.yaw)
-    shift = amount * rng.uniform(0.008, 0.02) * np.sin(2 * np.pi * rng.uniform(0.15, 0.3) * t + rng.uniform(0, 2 * np.pi))
+    shift = (
+        amount * rng.uniform(0.008, 0.02) * np.sin(2 * np.pi * rng.uniform(0.15, 0.3) * t + rng.uniform(0, 2 * np.pi))
+    )
     pose.pelvis += left * shift[:, None]
     pose.roll += -shift * 0.6
     pose.spine[:, 0] += amount * 0.015 * np.sin(2 * np.pi * rng.uniform(0.22, 0.32) * t + rng.uniform(0, 2 * np.pi))
-    pose.head[:, 0] += amount * rng.uniform(0.02, 0.08) * np.sin(2 * np.pi * rng.uniform(0.1, 0.2) * t + rng.uniform(0, 2 * np.pi))
+    pose.head[:, 0] += (
+        amount * rng.uniform(0.02, 0.08) * np.sin(2 * np.pi * rng.uniform(0.1, 0.2) * t + rng.uniform(0, 2 * np.pi))
+    )
     pose.head[:, 1] += amount * 0.02 * np.sin(2 * np.pi * rng.uniform(0.1, 0.25) * t + rng.uniform(0, 2 * np.pi))
 
 

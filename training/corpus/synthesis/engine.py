@@ -7,15 +7,33 @@ import numpy as np
 
 from backend.motion.skeleton import KIT, T2M, get_skeleton
 from training.corpus.actions import (
-    LOCOMOTION_FAMILIES, MAX_SECONDS, MIN_SECONDS, TEMPO_JITTER, TRANSITION_SECONDS, Sequence, SynthesizedMotion,
+    LOCOMOTION_FAMILIES,
+    MAX_SECONDS,
+    MIN_SECONDS,
+    TEMPO_JITTER,
+    TRANSITION_SECONDS,
+    Sequence,
+    SynthesizedMotion,
 )
 from training.corpus.synthesis.base import (
-    Part, State, frames_for, gaussian_smooth, sample_person, smootherstep, standing_pelvis_height, still_part,
+    Part,
+    State,
+    frames_for,
+    gaussian_smooth,
+    sample_person,
+    smootherstep,
+    standing_pelvis_height,
+    still_part,
 )
 from training.corpus.synthesis.gait import locomotion, turn
 from training.corpus.synthesis.gestures import GESTURES
 from training.corpus.synthesis.kinematics import (
-    ANKLE_SOLE, FOOT_PITCH_FLAT, LEFT, RIGHT, Pose, pose_to_joints,
+    ANKLE_SOLE,
+    FOOT_PITCH_FLAT,
+    LEFT,
+    RIGHT,
+    Pose,
+    pose_to_joints,
 )
 from training.corpus.synthesis.kit import kit_from_t2m
 from training.corpus.synthesis.whole_body import WHOLE_BODY
@@ -43,7 +61,11 @@ def sole_offsets(skeleton: str = "t2m") -> dict[str, dict[int, float]]:
     out = {}
     for side, (ankle, mid, toe) in (("left", (18, 19, 20)), ("right", (13, 14, 15))):
         a = ANKLE_SOLE * scale
-        out[side] = {ankle: a, mid: a - KIT.bone_lengths[mid] * drop, toe: a - (KIT.bone_lengths[mid] + KIT.bone_lengths[toe]) * drop}
+        out[side] = {
+            ankle: a,
+            mid: a - KIT.bone_lengths[mid] * drop,
+            toe: a - (KIT.bone_lengths[mid] + KIT.bone_lengths[toe]) * drop,
+        }
     return out
 
 
@@ -59,7 +81,7 @@ def _blend_boundary(pose: Pose, boundary: int, frames: int) -> None:
         delta = track[boundary - 1] - track[boundary]
         step = track[boundary - 1] - track[boundary - 2] if boundary >= 2 else 0.0
         delta = delta + 0.5 * step
-        track[boundary:boundary + n] += delta * fade.reshape((-1,) + (1,) * (track.ndim - 1))
+        track[boundary : boundary + n] += delta * fade.reshape((-1,) + (1,) * (track.ndim - 1))
 
 
 def _fit_pelvis_height(pose: Pose, keep: np.ndarray, planted: np.ndarray) -> None:
@@ -69,7 +91,9 @@ def _fit_pelvis_height(pose: Pose, keep: np.ndarray, planted: np.ndarray) -> Non
     planted (T, 2): which foot bears weight (planted, rolling onto its toe, heel strike)."""
     args = (pose.pelvis, pose.yaw, pose.ankle)
     angles = dict(pitch=pose.pitch, roll=pose.roll, per_leg=True)
-    soft = np.where(planted, standing_pelvis_height(*args, SOFT_REACH, **angles), standing_pelvis_height(*args, 1.0, **angles)).min(1)
+    soft = np.where(
+        planted, standing_pelvis_height(*args, SOFT_REACH, **angles), standing_pelvis_height(*args, 1.0, **angles)
+    ).min(1)
     hard = np.where(planted, standing_pelvis_height(*args, HARD_REACH, **angles), np.inf).min(1)
     y = pose.pelvis[:, 1]
     lowered = np.where(keep, y, np.minimum(y, soft))
@@ -98,9 +122,13 @@ def _resample(pose: Pose, contacts, keep, n_new: int):
     for name in Pose.fields():
         track = getattr(pose, name)
         flat = track.reshape(n, -1)
-        out[name] = np.stack([np.interp(src, np.arange(n), flat[:, i]) for i in range(flat.shape[1])], -1).reshape((n_new,) + track.shape[1:])
+        out[name] = np.stack([np.interp(src, np.arange(n), flat[:, i]) for i in range(flat.shape[1])], -1).reshape(
+            (n_new,) + track.shape[1:]
+        )
     ratio = (n_new - 1.0) / (n - 1.0)
-    new_contacts = tuple([(int(np.ceil(s * ratio)), int(np.floor((e - 1) * ratio)) + 1) for s, e in side] for side in contacts)
+    new_contacts = tuple(
+        [(int(np.ceil(s * ratio)), int(np.floor((e - 1) * ratio)) + 1) for s, e in side] for side in contacts
+    )
     new_keep = np.interp(src, np.arange(n), keep.astype(float)) > 0.5
     return Pose(**out), new_contacts, new_keep
 
@@ -165,7 +193,16 @@ def synthesize(sequence: Sequence, rng: np.random.Generator, skeleton: str = "t2
     if pose.frames > max_frames:
         # a rare slow performer: compress time a little instead of cutting the clip
         ratio = (max_frames - 1.0) / (pose.frames - 1.0)
-        grounded = np.stack([np.interp(np.linspace(0, pose.frames - 1, max_frames), np.arange(pose.frames), grounded[:, k].astype(float)) > 0.5 for k in (LEFT, RIGHT)], 1)
+        grounded = np.stack(
+            [
+                np.interp(
+                    np.linspace(0, pose.frames - 1, max_frames), np.arange(pose.frames), grounded[:, k].astype(float)
+                )
+                > 0.5
+                for k in (LEFT, RIGHT)
+            ],
+            1,
+        )
         pose, contacts, keep = _resample(pose, contacts, keep, max_frames)
         segments = [[i, int(round(s * ratio)), int(round(e * ratio))] for i, s, e in segments]
         segments[-1][2] = max_frames
@@ -181,7 +218,15 @@ def synthesize(sequence: Sequence, rng: np.random.Generator, skeleton: str = "t2
     joints, _ = pose_to_joints(pose, T2M)
     if sk.name == "kit":
         joints = kit_from_t2m(joints, pose.ankle, sole_offsets("kit")["left"][20])
-    contact_dict = {"left": [(int(s), int(e)) for s, e in contacts[LEFT]], "right": [(int(s), int(e)) for s, e in contacts[RIGHT]]}
+    contact_dict = {
+        "left": [(int(s), int(e)) for s, e in contacts[LEFT]],
+        "right": [(int(s), int(e)) for s, e in contacts[RIGHT]],
+    }
     return SynthesizedMotion(
-        joints=joints, fps=fps, contacts=contact_dict, segments=[tuple(s) for s in segments], sequence=sequence, skeleton=sk.name,
+        joints=joints,
+        fps=fps,
+        contacts=contact_dict,
+        segments=[tuple(s) for s in segments],
+        sequence=sequence,
+        skeleton=sk.name,
     )

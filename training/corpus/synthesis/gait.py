@@ -17,15 +17,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from backend.motion.skeleton import T2M
 from training.corpus.actions import STEP_PERIOD, Action
 from training.corpus.synthesis.base import (
-    Part, Person, State, frames_for, gaussian_smooth, neutral_pose, smootherstep, smoothstep,
+    Part,
+    Person,
+    State,
+    frames_for,
+    gaussian_smooth,
+    neutral_pose,
+    smootherstep,
+    smoothstep,
     standing_pelvis_height,
 )
 from training.corpus.synthesis.kinematics import (
-    ANKLE_SOLE, FOOT_PITCH_FLAT, LEFT, RIGHT, SIDE_SIGN, TOE_SOLE, arm_from_angles, heading_vectors, toe_position,
+    ANKLE_SOLE,
+    FOOT_PITCH_FLAT,
+    LEFT,
+    RIGHT,
+    SIDE_SIGN,
+    TOE_SOLE,
+    arm_from_angles,
+    heading_vectors,
+    toe_position,
 )
-from backend.motion.skeleton import T2M
 
 
 @dataclass(frozen=True)
@@ -55,12 +70,51 @@ class Gait:
 
 
 GAITS = {
-    "walk": Gait(0.62, {"slow": 0.9, "normal": 1.25, "fast": 1.5}, SwingStyle(0.075, 0.9, 0.22, 0.2, 0.12),
-                 0.022, 0.0, 0.03, 0.02, 0.55, 0.35, 0.15, 0.3, 0.2, 0.2),
-    "jog": Gait(0.42, {"slow": 1.9, "normal": 2.3, "fast": 2.7}, SwingStyle(0.13, 0.75, 0.12, 0.18, 0.08),
-                0.03, 0.035, 0.08, 0.05, 0.7, 1.35, 0.12, 0.15, 0.28, 0.08),
-    "run": Gait(0.36, {"slow": 2.7, "normal": 3.2, "fast": 3.7}, SwingStyle(0.2, 0.75, 0.08, 0.16, 0.06),
-                0.04, 0.05, 0.14, 0.08, 0.85, 1.5, 0.1, 0.1, 0.3, 0.06),
+    "walk": Gait(
+        0.62,
+        {"slow": 0.9, "normal": 1.25, "fast": 1.5},
+        SwingStyle(0.075, 0.9, 0.22, 0.2, 0.12),
+        0.022,
+        0.0,
+        0.03,
+        0.02,
+        0.55,
+        0.35,
+        0.15,
+        0.3,
+        0.2,
+        0.2,
+    ),
+    "jog": Gait(
+        0.42,
+        {"slow": 1.9, "normal": 2.3, "fast": 2.7},
+        SwingStyle(0.13, 0.75, 0.12, 0.18, 0.08),
+        0.03,
+        0.035,
+        0.08,
+        0.05,
+        0.7,
+        1.35,
+        0.12,
+        0.15,
+        0.28,
+        0.08,
+    ),
+    "run": Gait(
+        0.36,
+        {"slow": 2.7, "normal": 3.2, "fast": 3.7},
+        SwingStyle(0.2, 0.75, 0.08, 0.16, 0.06),
+        0.04,
+        0.05,
+        0.14,
+        0.08,
+        0.85,
+        1.5,
+        0.1,
+        0.1,
+        0.3,
+        0.06,
+    ),
 }
 PLACEMENT = 0.34  # share of a foot's ground contact after which the body passes over it
 TURN_STEP = SwingStyle(0.045, 0.15, 0.05, 0.15, 0.1)
@@ -121,7 +175,9 @@ def render_foot(n: int, stances: list[tuple[int, int, np.ndarray, float]], style
     return ankle, yaw, pitch, grounded
 
 
-def stances_from_landings(n: int, initial: tuple[np.ndarray, float], landings: list[tuple[int, np.ndarray, float]], swing_frames: int):
+def stances_from_landings(
+    n: int, initial: tuple[np.ndarray, float], landings: list[tuple[int, np.ndarray, float]], swing_frames: int
+):
     """Stance list for one foot: planted at `initial` until its first swing, then at each landing
     (frame, position, yaw) until the next swing (or the end)."""
     stances = []
@@ -164,7 +220,9 @@ def apply_stepping_body(pose, gait: Gait, person: Person, fps: float, moving: np
 def _standing_height(person: Person, half_width: float) -> float:
     """Pelvis height of a person standing still with the given stance half-width."""
     ankles = np.array([[[half_width, ANKLE_SOLE, 0.0], [-half_width, ANKLE_SOLE, 0.0]]])
-    return float(standing_pelvis_height(np.zeros((1, 3)) - np.array([0, 0, 0.01]), np.zeros(1), ankles, person.knee_ease)[0])
+    return float(
+        standing_pelvis_height(np.zeros((1, 3)) - np.array([0, 0, 0.01]), np.zeros(1), ankles, person.knee_ease)[0]
+    )
 
 
 def locomotion(action: Action, state: State, person: Person, fps: float, rng: np.random.Generator) -> Part:
@@ -184,7 +242,9 @@ def locomotion(action: Action, state: State, person: Person, fps: float, rng: np
         speed = min(speed, gait.sideways_step * person.step_scale / period)
         half_width = max(half_width, 0.15)
         swing = SwingStyle(swing.height * 0.6, 0.1, 0.02, 0.15, 0.1)
-    local_dir = {"forward": (0.0, 1.0), "backward": (0.0, -1.0), "left": (1.0, 0.0), "right": (-1.0, 0.0)}.get(direction, (0.0, 1.0))
+    local_dir = {"forward": (0.0, 1.0), "backward": (0.0, -1.0), "left": (1.0, 0.0), "right": (-1.0, 0.0)}.get(
+        direction, (0.0, 1.0)
+    )
 
     if direction == "left":
         first = LEFT
@@ -198,8 +258,13 @@ def locomotion(action: Action, state: State, person: Person, fps: float, rng: np
     roll_time = 2.0 * period * heel_off
     swing_time = max(2.0 * period * (1.0 - gait.duty) + roll_time, 2.0 / fps)
     stance_time = 2.0 * period * gait.duty
-    swing = SwingStyle(swing.height, swing.pivot, swing.heel, roll_time / swing_time + 0.35 * swing.pivot_fraction * (1 - roll_time / swing_time),
-                       swing.heel_fraction * (1 - roll_time / swing_time))
+    swing = SwingStyle(
+        swing.height,
+        swing.pivot,
+        swing.heel,
+        roll_time / swing_time + 0.35 * swing.pivot_fraction * (1 - roll_time / swing_time),
+        swing.heel_fraction * (1 - roll_time / swing_time),
+    )
     lead = rng.uniform(0.15, 0.3) * person.tempo
     landing_times = lead + swing_time + period * np.arange(steps)
     settle = rng.uniform(0.3, 0.45) * person.tempo
@@ -215,7 +280,9 @@ def locomotion(action: Action, state: State, person: Person, fps: float, rng: np
     fine_profile = np.minimum(smoothstep((fine - t_a) / ramp), smoothstep((t_b - fine) / ramp))
     fine_s = np.concatenate([[0.0], np.cumsum(0.5 * (fine_profile[1:] + fine_profile[:-1]) * np.diff(fine))]) * speed
     distance = fine_s[-1]
-    s_of = lambda t: np.interp(t, fine, fine_s)
+
+    def s_of(t):
+        return np.interp(t, fine, fine_s)
 
     yaw0 = state.yaw
     origin = state.centre
@@ -255,7 +322,9 @@ def locomotion(action: Action, state: State, person: Person, fps: float, rng: np
     grounded = np.ones((n, 2), dtype=bool)
     end_ankles, end_yaws = state.ankles.copy(), state.foot_yaw.copy()
     for side in (LEFT, RIGHT):
-        stances = stances_from_landings(n, (state.ankles[side], float(state.foot_yaw[side])), landings[side], swing_frames)
+        stances = stances_from_landings(
+            n, (state.ankles[side], float(state.foot_yaw[side])), landings[side], swing_frames
+        )
         ankle, yaw, pitch, grounded[:, side] = render_foot(n, stances, swing, side)
         pose.ankle[:, side], pose.foot_yaw[:, side], pose.foot_pitch[:, side] = ankle, yaw, pitch
         pose.knee_pole[:, side] = np.stack([np.sin(yaw), np.full(n, 0.15), np.cos(yaw)], -1)
@@ -320,7 +389,10 @@ def turn(action: Action, state: State, person: Person, fps: float, rng: np.rando
     first = LEFT if sign > 0 else RIGHT
     centre = state.centre
     t_a, t_b = lead, landing_times[-1]
-    heading_of = lambda t: state.yaw + sign * angle * smootherstep((t - t_a) / (t_b - t_a))
+
+    def heading_of(t):
+        return state.yaw + sign * angle * smootherstep((t - t_a) / (t_b - t_a))
+
     swing_frames = max(2, int(round(swing_time * fps)))
     landings = ([], [])
     for k, t_land in enumerate(landing_times):
@@ -329,14 +401,18 @@ def turn(action: Action, state: State, person: Person, fps: float, rng: np.rando
         _, lat = heading_vectors(np.array([heading]))
         position = centre + lat[0] * SIDE_SIGN[side] * person.stance_half_width
         position[1] = ANKLE_SOLE
-        landings[side].append((min(int(round(t_land * fps)), n - 1), position, float(heading + SIDE_SIGN[side] * person.toe_out)))
+        landings[side].append(
+            (min(int(round(t_land * fps)), n - 1), position, float(heading + SIDE_SIGN[side] * person.toe_out))
+        )
     # the last foot to move closes beside the other at the final heading
     pose = neutral_pose(n, state, person)
     contacts = ([], [])
     grounded = np.ones((n, 2), dtype=bool)
     end_ankles, end_yaws = state.ankles.copy(), state.foot_yaw.copy()
     for side in (LEFT, RIGHT):
-        stances = stances_from_landings(n, (state.ankles[side], float(state.foot_yaw[side])), landings[side], swing_frames)
+        stances = stances_from_landings(
+            n, (state.ankles[side], float(state.foot_yaw[side])), landings[side], swing_frames
+        )
         ankle, yaw, pitch, grounded[:, side] = render_foot(n, stances, TURN_STEP, side)
         pose.ankle[:, side], pose.foot_yaw[:, side], pose.foot_pitch[:, side] = ankle, yaw, pitch
         pose.knee_pole[:, side] = np.stack([np.sin(yaw), np.full(n, 0.1), np.cos(yaw)], -1)
@@ -350,7 +426,9 @@ def turn(action: Action, state: State, person: Person, fps: float, rng: np.rando
     mid = pose.ankle.mean(1)
     forward, _ = heading_vectors(heading)
     pelvis = gaussian_smooth(mid, 0.05 * fps) - 0.01 * forward
-    pelvis[:, 1] = standing_pelvis_height(pelvis, heading, pose.ankle, person.knee_ease) - 0.01 * np.sin(np.pi * np.clip((times - t_a) / (t_b - t_a), 0, 1))
+    pelvis[:, 1] = standing_pelvis_height(pelvis, heading, pose.ankle, person.knee_ease) - 0.01 * np.sin(
+        np.pi * np.clip((times - t_a) / (t_b - t_a), 0, 1)
+    )
     pose.pelvis = pelvis
     apply_stepping_body(pose, GAITS["walk"], person, fps, np.zeros(n) + 0.3)
     end = State(ankles=end_ankles, foot_yaw=end_yaws, yaw=float(state.yaw + sign * angle))

@@ -10,9 +10,22 @@ import numpy as np
 from backend.motion.skeleton import T2M
 from training.corpus.actions import Action
 from training.corpus.synthesis.base import (
-    Part, Person, State, frames_for, keyframes, smootherstep, still_part,
+    Part,
+    Person,
+    State,
+    frames_for,
+    keyframes,
+    smootherstep,
+    still_part,
 )
-from training.corpus.synthesis.kinematics import LEFT, NEUTRAL_DIRECTIONS, RIGHT, SIDE_SIGN, arm_from_angles, heading_vectors
+from training.corpus.synthesis.kinematics import (
+    LEFT,
+    NEUTRAL_DIRECTIONS,
+    RIGHT,
+    SIDE_SIGN,
+    arm_from_angles,
+    heading_vectors,
+)
 
 FORWARD = np.array([0.0, 0.0, 1.0])
 
@@ -24,7 +37,10 @@ def _sides(side: str) -> tuple[int, ...]:
 def shoulder_in_chest(side: int) -> np.ndarray:
     """(3,) shoulder joint relative to the spine3 joint, in the chest frame (no shrug)."""
     collar, shoulder = (13, 16) if side == LEFT else (14, 17)
-    return T2M.bone_lengths[collar] * NEUTRAL_DIRECTIONS[collar] + T2M.bone_lengths[shoulder] * NEUTRAL_DIRECTIONS[shoulder]
+    return (
+        T2M.bone_lengths[collar] * NEUTRAL_DIRECTIONS[collar]
+        + T2M.bone_lengths[shoulder] * NEUTRAL_DIRECTIONS[shoulder]
+    )
 
 
 def _blend_arm(pose, side, weight, wrist, pole):
@@ -48,7 +64,9 @@ def stand(action: Action, state: State, person: Person, fps: float, rng: np.rand
         w = np.clip(np.minimum(t / (0.6 * fps), (n - 1 - t) / (0.6 * fps)), 0, 1)
         w = smootherstep(w) if n > 1.5 * fps else np.zeros(n)
         for side in (LEFT, RIGHT):
-            wrist, pole = arm_from_angles(np.full(n, -0.25), np.full(n, 0.45), np.full(n, 1.6), np.array([-SIDE_SIGN[side], 0.2, 0.6]), side)
+            wrist, pole = arm_from_angles(
+                np.full(n, -0.25), np.full(n, 0.45), np.full(n, 1.6), np.array([-SIDE_SIGN[side], 0.2, 0.6]), side
+            )
             _blend_arm(pose, side, w, wrist, pole)
     return part
 
@@ -177,7 +195,9 @@ def punch(action: Action, state: State, person: Person, fps: float, rng: np.rand
     frac = (local - np.floor(local)) * period
     frac = np.where(local >= count, period, frac)
     out_t = 0.12 * person.tempo
-    ext = np.where(frac < out_t, smootherstep(frac / out_t), 1.0 - smootherstep((frac - out_t - 0.06) / (period - out_t - 0.12)))
+    ext = np.where(
+        frac < out_t, smootherstep(frac / out_t), 1.0 - smootherstep((frac - out_t - 0.06) / (period - out_t - 0.12))
+    )
     ext = np.where((t < guard_t) | (local >= count), 0.0, ext)
     height = rng.uniform(-0.05, 0.08)
     for s in (LEFT, RIGHT):
@@ -210,10 +230,12 @@ def bow(action: Action, state: State, person: Person, fps: float, rng: np.random
     local = np.clip(t / period, 0.0, count)
     frac = local - np.floor(local)
     frac = np.where(local >= count, 0.0, frac)
-    down = np.where(frac < 0.35, smootherstep(frac / 0.35), np.where(frac < 0.6, 1.0, 1.0 - smootherstep((frac - 0.6) / 0.35)))
+    down = np.where(
+        frac < 0.35, smootherstep(frac / 0.35), np.where(frac < 0.6, 1.0, 1.0 - smootherstep((frac - 0.6) / 0.35))
+    )
     down = np.where(t < 0, 0.0, down)
     spine = (rng.uniform(0.7, 0.95) if deep else rng.uniform(0.3, 0.45)) * person.amplitude
-    hips = (rng.uniform(0.35, 0.5) if deep else rng.uniform(0.1, 0.2))
+    hips = rng.uniform(0.35, 0.5) if deep else rng.uniform(0.1, 0.2)
     pose.spine[:, 0] += spine * down
     pose.pitch = pose.pitch + hips * down
     forward, _ = heading_vectors(pose.yaw)
@@ -223,7 +245,13 @@ def bow(action: Action, state: State, person: Person, fps: float, rng: np.random
     arms_along = rng.random() < 0.5
     for side in (LEFT, RIGHT):
         flex = np.full(n, 0.04) + (0.1 * chest_pitch if arms_along else 0.85 * chest_pitch)
-        wrist, pole = arm_from_angles(flex, np.full(n, person.arm_abduction * (0.5 if arms_along else 1.0)), np.full(n, person.elbow_rest), FORWARD, side)
+        wrist, pole = arm_from_angles(
+            flex,
+            np.full(n, person.arm_abduction * (0.5 if arms_along else 1.0)),
+            np.full(n, person.elbow_rest),
+            FORWARD,
+            side,
+        )
         pose.wrist[:, side], pose.elbow_pole[:, side] = wrist, pole
     return part
 
@@ -238,7 +266,14 @@ def look_around(action: Action, state: State, person: Person, fps: float, rng: n
     a = rng.uniform(0.9, 1.2) * person.amplitude
     b = rng.uniform(0.9, 1.2) * person.amplitude
     start = 0.1 * person.tempo
-    keys_t = [start * fps, (start + seg) * fps, (start + 1.5 * seg) * fps, (start + 2.5 * seg) * fps, (start + 3.0 * seg) * fps, (start + 3.9 * seg) * fps]
+    keys_t = [
+        start * fps,
+        (start + seg) * fps,
+        (start + 1.5 * seg) * fps,
+        (start + 2.5 * seg) * fps,
+        (start + 3.0 * seg) * fps,
+        (start + 3.9 * seg) * fps,
+    ]
     yaw = keyframes(n, keys_t, [0.0, sign * a, sign * a, -sign * b, -sign * b, 0.0])
     pose.head[:, 0] += 0.72 * yaw
     pose.spine[:, 2] += 0.28 * yaw
@@ -247,6 +282,12 @@ def look_around(action: Action, state: State, person: Person, fps: float, rng: n
 
 
 GESTURES = {
-    "stand": stand, "wave": wave, "raise_arms": raise_arms, "stretch": stretch, "clap": clap,
-    "punch": punch, "bow": bow, "look_around": look_around,
+    "stand": stand,
+    "wave": wave,
+    "raise_arms": raise_arms,
+    "stretch": stretch,
+    "clap": clap,
+    "punch": punch,
+    "bow": bow,
+    "look_around": look_around,
 }

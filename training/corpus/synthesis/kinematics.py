@@ -23,11 +23,17 @@ from backend.motion.skeleton import T2M
 # segment rotations place: hips below and beside the pelvis, a slightly forward spine, collars
 # up and out, shoulders lateral, head a little forward of the neck.
 _NEUTRAL = {
-    1: (0.71, -0.70, -0.04), 2: (-0.71, -0.70, -0.04),
-    3: (0.0, 0.80, 0.60), 6: (0.0, 0.99, -0.13), 9: (0.0, 0.995, 0.09),
-    12: (0.0, 0.99, -0.10), 13: (0.37, 0.92, -0.13), 14: (-0.37, 0.92, -0.13),
+    1: (0.71, -0.70, -0.04),
+    2: (-0.71, -0.70, -0.04),
+    3: (0.0, 0.80, 0.60),
+    6: (0.0, 0.99, -0.13),
+    9: (0.0, 0.995, 0.09),
+    12: (0.0, 0.99, -0.10),
+    13: (0.37, 0.92, -0.13),
+    14: (-0.37, 0.92, -0.13),
     15: (0.0, 0.97, 0.25),
-    16: (0.985, 0.05, -0.17), 17: (-0.985, 0.05, -0.17),
+    16: (0.985, 0.05, -0.17),
+    17: (-0.985, 0.05, -0.17),
 }
 NEUTRAL_DIRECTIONS = {j: np.asarray(v) / np.linalg.norm(v) for j, v in _NEUTRAL.items()}
 
@@ -106,7 +112,9 @@ def two_bone_ik(root: np.ndarray, target: np.ndarray, upper: float, lower: float
     bend = pole - np.sum(pole * axis, -1, keepdims=True) * axis
     # a pole along the limb gives no bending plane: fall back to any perpendicular
     fallback = np.cross(axis, np.array([1.0, 0.0, 0.0]))
-    fallback = np.where(np.linalg.norm(fallback, axis=-1, keepdims=True) < 1e-6, np.cross(axis, [0.0, 0.0, 1.0]), fallback)
+    fallback = np.where(
+        np.linalg.norm(fallback, axis=-1, keepdims=True) < 1e-6, np.cross(axis, [0.0, 0.0, 1.0]), fallback
+    )
     bend = np.where(np.linalg.norm(bend, axis=-1, keepdims=True) < 1e-6, fallback, bend)
     bend = _normalize(bend)
     middle = root + upper * (cos_a[:, None] * axis + sin_a[:, None] * bend)
@@ -220,7 +228,9 @@ def pose_to_joints(pose: Pose, skeleton=T2M) -> tuple[np.ndarray, np.ndarray]:
     shortfall = np.zeros((t, 2))
     for side in (LEFT, RIGHT):
         hip = joints[:, HIP[side]]
-        knee, ankle, miss = two_bone_ik(hip, pose.ankle[:, side], lengths[KNEE[side]], lengths[ANKLE[side]], pose.knee_pole[:, side])
+        knee, ankle, miss = two_bone_ik(
+            hip, pose.ankle[:, side], lengths[KNEE[side]], lengths[ANKLE[side]], pose.knee_pole[:, side]
+        )
         joints[:, KNEE[side]] = knee
         joints[:, ANKLE[side]] = ankle
         shortfall[:, side] = miss
@@ -244,7 +254,9 @@ def arm_from_angles(flexion, abduction, elbow, hint, side: int, skeleton=T2M):
     the arm's own side; elbow: elbow flexion (0 = straight); hint (T, 3) or (3,): the direction the
     forearm bends towards (e.g. forward, or up for a waving forearm). Arrays broadcast to (T,).
     """
-    flexion, abduction, elbow = np.broadcast_arrays(*(np.asarray(x, dtype=np.float64) for x in (flexion, abduction, elbow)))
+    flexion, abduction, elbow = np.broadcast_arrays(
+        *(np.asarray(x, dtype=np.float64) for x in (flexion, abduction, elbow))
+    )
     flexion, abduction, elbow = (np.atleast_1d(x) for x in (flexion, abduction, elbow))
     t = flexion.shape[0]
     down = np.array([0.0, -1.0, 0.0])

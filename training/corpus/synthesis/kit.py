@@ -18,10 +18,18 @@ from training.corpus.synthesis.kinematics import two_bone_ik
 
 # kit joint -> (kit parent, t2m segment start, t2m segment end) whose direction it takes
 _DIRECTION_FROM = {
-    1: (0, 0, 3), 2: (1, 3, 9), 3: (2, 9, 12), 4: (3, 12, 15),
-    5: (3, 12, 17), 6: (5, 17, 19), 7: (6, 19, 21),
-    8: (3, 12, 16), 9: (8, 16, 18), 10: (9, 18, 20),
-    11: (0, 0, 2), 16: (0, 0, 1),
+    1: (0, 0, 3),
+    2: (1, 3, 9),
+    3: (2, 9, 12),
+    4: (3, 12, 15),
+    5: (3, 12, 17),
+    6: (5, 17, 19),
+    7: (6, 19, 21),
+    8: (3, 12, 16),
+    9: (8, 16, 18),
+    10: (9, 18, 20),
+    11: (0, 0, 2),
+    16: (0, 0, 1),
 }
 # (kit hip, knee, ankle, mid-foot, toe) and (t2m hip, knee, ankle, toe) per side
 _LEGS = {"right": ((11, 12, 13, 14, 15), (2, 5, 8, 11)), "left": ((16, 17, 18, 19, 20), (1, 4, 7, 10))}
@@ -70,7 +78,9 @@ def kit_from_t2m(t2m: np.ndarray, ankle_targets: np.ndarray, toe_sole: float) ->
             horizontal = foot[too_low][:, [0, 2]]
             horizontal /= np.maximum(np.linalg.norm(horizontal, axis=-1, keepdims=True), 1e-9)
             vertical = np.clip(lowest[too_low], -1.0, 1.0)
-            foot[too_low] = np.stack([horizontal[:, 0] * np.sqrt(1 - vertical**2), vertical, horizontal[:, 1] * np.sqrt(1 - vertical**2)], -1)
+            foot[too_low] = np.stack(
+                [horizontal[:, 0] * np.sqrt(1 - vertical**2), vertical, horizontal[:, 1] * np.sqrt(1 - vertical**2)], -1
+            )
         kit[:, mid] = a + lengths[mid] * foot
         kit[:, toe] = kit[:, mid] + lengths[toe] * foot
     return kit

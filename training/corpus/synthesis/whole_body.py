@@ -5,16 +5,31 @@ from __future__ import annotations
 
 import numpy as np
 
+from backend.motion.skeleton import T2M
 from training.corpus.actions import Action
 from training.corpus.synthesis.base import (
-    GRAVITY, Part, Person, State, frames_for, gaussian_smooth, idle_motion, keyframes, neutral_pose, smootherstep,
+    GRAVITY,
+    Part,
+    Person,
+    State,
+    frames_for,
+    gaussian_smooth,
+    idle_motion,
+    keyframes,
+    neutral_pose,
+    smootherstep,
     standing_pelvis_height,
 )
 from training.corpus.synthesis.gestures import FORWARD
 from training.corpus.synthesis.kinematics import (
-    ANKLE_SOLE, FOOT_PITCH_FLAT, LEFT, RIGHT, TOE_SOLE, arm_from_angles, heading_vectors,
+    ANKLE_SOLE,
+    FOOT_PITCH_FLAT,
+    LEFT,
+    RIGHT,
+    TOE_SOLE,
+    arm_from_angles,
+    heading_vectors,
 )
-from backend.motion.skeleton import T2M
 
 
 def _hermite(y0: float, y1: float, v0: float, v1: float, n: int, duration: float) -> np.ndarray:
@@ -36,13 +51,21 @@ def jump(action: Action, state: State, person: Person, fps: float, rng: np.rando
     count = action["count"]
     forward_jump = action["direction"] == "forward"
     dt = 1.0 / fps
-    stand_h = standing_pelvis_height(state.centre[None] - 0.01 * heading_vectors(np.array([state.yaw]))[0], np.array([state.yaw]), state.ankles[None], person.knee_ease)[0]
-    ext_h = standing_pelvis_height(state.centre[None] - 0.01 * heading_vectors(np.array([state.yaw]))[0], np.array([state.yaw]), state.ankles[None], 0.995)[0]
+    stand_h = standing_pelvis_height(
+        state.centre[None] - 0.01 * heading_vectors(np.array([state.yaw]))[0],
+        np.array([state.yaw]),
+        state.ankles[None],
+        person.knee_ease,
+    )[0]
+    ext_h = standing_pelvis_height(
+        state.centre[None] - 0.01 * heading_vectors(np.array([state.yaw]))[0],
+        np.array([state.yaw]),
+        state.ankles[None],
+        0.995,
+    )[0]
     forward, _ = heading_vectors(np.array([state.yaw]))
     forward = forward[0]
     ys, xs, flight_mask, arm_flex = [], [], [], []
-    contacts = []  # ground phases as (start, end) frames
-    offsets = []  # horizontal displacement of the feet at each frame
     y, shift = stand_h, 0.0
 
     def ground(values, arms):
@@ -101,7 +124,6 @@ def jump(action: Action, state: State, person: Person, fps: float, rng: np.rando
     pose.pelvis = pose.pelvis + xs[:, None] * forward
     pose.pelvis[:, 1] = ys
     # feet: planted on the ground, carried by the body in the air (tucked up a little)
-    ground_shift = xs.copy()
     edges = np.flatnonzero(np.diff(flight.astype(int)) != 0) + 1
     bounds = np.concatenate([[0], edges, [n]])
     contact_list = []
@@ -112,7 +134,6 @@ def jump(action: Action, state: State, person: Person, fps: float, rng: np.rando
         base = state.ankles[side]
         for a, b in contact_list:
             pose.ankle[a:b, side] = base + xs[a] * forward
-        takeoff_rel = None
         for k0 in takeoff_frames:
             k1 = landing_frames[takeoff_frames.index(k0)]
             start_rel = pose.ankle[k0 - 1, side] - pose.pelvis[k0 - 1]
@@ -123,7 +144,9 @@ def jump(action: Action, state: State, person: Person, fps: float, rng: np.rando
             rel[:, 1] += rng.uniform(0.05, 0.12) * np.sin(np.pi * u)
             pose.ankle[span, side] = pose.pelvis[span] + rel
             pose.foot_pitch[span, side] = FOOT_PITCH_FLAT + 0.6 * np.sin(np.pi * u) ** 0.5
-            toe_y = pose.ankle[span, side, 1] - T2M.bone_lengths[10 if side == LEFT else 11] * np.sin(pose.foot_pitch[span, side])
+            toe_y = pose.ankle[span, side, 1] - T2M.bone_lengths[10 if side == LEFT else 11] * np.sin(
+                pose.foot_pitch[span, side]
+            )
             pose.ankle[span, side, 1] += np.maximum(TOE_SOLE - toe_y, 0.0)
             pose.ankle[span, side, 1] = np.maximum(pose.ankle[span, side, 1], ANKLE_SOLE)
     crouch = np.clip((stand_h - ys) / 0.25, 0.0, 1.0)
@@ -133,10 +156,16 @@ def jump(action: Action, state: State, person: Person, fps: float, rng: np.rando
     # the arms swing back in the crouch and up through the push; smoothing keeps the swing at
     # human wrist speeds
     flex = gaussian_smooth(np.asarray(arm_flex), 0.08 * fps)
-    _set_arms(pose, person, flex + 0.3 * crouch, np.full(n, person.arm_abduction + 0.1), np.full(n, person.elbow_rest + 0.2))
+    _set_arms(
+        pose, person, flex + 0.3 * crouch, np.full(n, person.arm_abduction + 0.1), np.full(n, person.elbow_rest + 0.2)
+    )
     end_ankles = state.ankles + shift * forward
     end_ankles[:, 1] = ANKLE_SOLE
-    part = Part(pose=pose, contacts=(list(contact_list), list(contact_list)), end=State(end_ankles, state.foot_yaw.copy(), state.yaw))
+    part = Part(
+        pose=pose,
+        contacts=(list(contact_list), list(contact_list)),
+        end=State(end_ankles, state.foot_yaw.copy(), state.yaw),
+    )
     part.meta["keep_height"] = flight
     return part
 
@@ -158,7 +187,11 @@ def squat(action: Action, state: State, person: Person, fps: float, rng: np.rand
     local = np.clip(t / rep, 0.0, count)
     frac = (local - np.floor(local)) * rep
     frac = np.where(local >= count, rep, frac)
-    w = np.where(frac < down, smootherstep(frac / down), np.where(frac < down + hold, 1.0, 1.0 - smootherstep((frac - down - hold) / up)))
+    w = np.where(
+        frac < down,
+        smootherstep(frac / down),
+        np.where(frac < down + hold, 1.0, 1.0 - smootherstep((frac - down - hold) / up)),
+    )
     w = np.where(t < 0, 0.0, w)
     drop = (rng.uniform(0.42, 0.5) if crouch else rng.uniform(0.32, 0.42)) * person.amplitude
     back = rng.uniform(0.04, 0.08) if crouch else rng.uniform(0.08, 0.13)
@@ -227,7 +260,7 @@ def kick(action: Action, state: State, person: Person, fps: float, rng: np.rando
     pose = neutral_pose(n, state, person)
     idle_motion(pose, person, rng, fps, 0.2)
     forward, left = heading_vectors(pose.yaw)
-    fwd0, lat0 = forward[0], left[0]
+    fwd0 = forward[0]
     home = state.ankles[side]
     height = rng.uniform(0.45, 0.8) * person.amplitude
     reach = rng.uniform(0.5, 0.65)
@@ -240,15 +273,18 @@ def kick(action: Action, state: State, person: Person, fps: float, rng: np.rando
     start_plant = 0
     for c in range(count):
         t0 = t
-        keys = [(t0, home), (t0 + chamber_t, home + fwd0 * 0.18 + np.array([0, 0.38, 0])),
-                (t0 + chamber_t + extend_t, home + fwd0 * reach + np.array([0, height, 0])),
-                (t0 + chamber_t + extend_t + retract_t, home + fwd0 * 0.15 + np.array([0, 0.35, 0])),
-                (t0 + one, home)]
+        keys = [
+            (t0, home),
+            (t0 + chamber_t, home + fwd0 * 0.18 + np.array([0, 0.38, 0])),
+            (t0 + chamber_t + extend_t, home + fwd0 * reach + np.array([0, height, 0])),
+            (t0 + chamber_t + extend_t + retract_t, home + fwd0 * 0.15 + np.array([0, 0.35, 0])),
+            (t0 + one, home),
+        ]
         for tk, vk in keys:
             times.append(tk)
             values.append(vk)
         f0, f1 = int(round(t0 * fps)), min(int(round((t0 + one) * fps)), n - 1)
-        lift[f0 + 1:f1] = True
+        lift[f0 + 1 : f1] = True
         contacts_kick.append((start_plant, f0 + 1))
         start_plant = f1
         kick_weight.append((t0, t0 + chamber_t + extend_t, t0 + one))
@@ -262,7 +298,10 @@ def kick(action: Action, state: State, person: Person, fps: float, rng: np.rando
     ext = np.zeros(n)
     tt = np.arange(n) / fps
     for t0, tpeak, t1 in kick_weight:
-        ext = np.maximum(ext, np.where(tt < tpeak, smootherstep((tt - t0) / (tpeak - t0)), 1 - smootherstep((tt - tpeak) / (t1 - tpeak))))
+        ext = np.maximum(
+            ext,
+            np.where(tt < tpeak, smootherstep((tt - t0) / (tpeak - t0)), 1 - smootherstep((tt - tpeak) / (t1 - tpeak))),
+        )
     ext = np.where(lift, ext, 0.0)
     pose.foot_pitch[:, side] = FOOT_PITCH_FLAT + 0.7 * ext
     toe_y = pose.ankle[:, side, 1] - T2M.bone_lengths[10 if side == LEFT else 11] * np.sin(pose.foot_pitch[:, side])
@@ -275,10 +314,18 @@ def kick(action: Action, state: State, person: Person, fps: float, rng: np.rando
     pose.pelvis += (rng.uniform(0.65, 0.85) * toward)[None] * on_one[:, None]
     pose.pitch = pose.pitch - 0.2 * ext
     pose.spine[:, 0] -= 0.05 * ext
-    pose.pelvis[:, 1] = standing_pelvis_height(pose.pelvis, pose.yaw, np.stack([pose.ankle[:, support]] * 2, 1), person.knee_ease, pose.pitch)
+    pose.pelvis[:, 1] = standing_pelvis_height(
+        pose.pelvis, pose.yaw, np.stack([pose.ankle[:, support]] * 2, 1), person.knee_ease, pose.pitch
+    )
     for s in (LEFT, RIGHT):
         swing = (-0.5 if s == side else 0.7) * ext
-        wrist, pole = arm_from_angles(0.04 + swing + 0.2 * on_one, person.arm_abduction + 0.35 * on_one, person.elbow_rest + 0.4 * on_one, FORWARD, s)
+        wrist, pole = arm_from_angles(
+            0.04 + swing + 0.2 * on_one,
+            person.arm_abduction + 0.35 * on_one,
+            person.elbow_rest + 0.4 * on_one,
+            FORWARD,
+            s,
+        )
         pose.wrist[:, s], pose.elbow_pole[:, s] = wrist, pole
     contacts = [None, None]
     contacts[support] = [(0, n)]
