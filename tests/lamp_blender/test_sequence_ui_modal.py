@@ -5,21 +5,14 @@ file as it was."""
 
 from __future__ import annotations
 
-import json
-import shutil
-import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-pytest.importorskip("torch", reason="the backend needs torch")
-pytestmark = pytest.mark.skipif(
-    shutil.which("blender") is None or shutil.which("xvfb-run") is None,
-    reason="needs Debian's blender and xvfb-run (apt-get install blender xvfb)",
-)
+from tests.lamp_blender.blender_ui import REPO, needs_blender_ui, run_blender_ui
 
-REPO = Path(__file__).resolve().parents[2]
+pytest.importorskip("torch", reason="the backend needs torch")
+pytestmark = needs_blender_ui
 
 SCRIPT = r"""
 import json, sys
@@ -120,32 +113,8 @@ bpy.app.timers.register(start, first_interval=1.0)
 
 def test_the_sequence_operator_runs_modal_with_progress_per_segment_and_cancels(tiny_backend_files, tmp_path):
     bundle, _ = tiny_backend_files
-    script = tmp_path / "ui.py"
-    script.write_text(SCRIPT)
-    out = tmp_path / "result.json"
-    settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle), "out": str(out)}
-    completed = subprocess.run(
-        [
-            "xvfb-run",
-            "-a",
-            "-s",
-            "-screen 0 1280x800x24",
-            "blender",
-            "--factory-startup",
-            "--python-exit-code",
-            "1",
-            "--python",
-            str(script),
-            "--",
-            json.dumps(settings),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=tmp_path,
-    )
-    assert out.is_file(), completed.stdout[-3000:] + completed.stderr[-3000:]
-    result = json.loads(out.read_text())
+    settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle)}
+    result, completed = run_blender_ui(SCRIPT, settings, tmp_path, timeout=300)
     assert "error" not in result, result["error"]
     assert result["invoke"] == ["RUNNING_MODAL"] and result["busy_after_invoke"]
     assert result["actions_after_invoke"] == 0  # nothing is written until the answer is there

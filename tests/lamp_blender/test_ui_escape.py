@@ -6,21 +6,14 @@ generation without Esc still lands (the control)."""
 
 from __future__ import annotations
 
-import json
-import shutil
-import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-pytest.importorskip("torch", reason="the backend needs torch")
-pytestmark = pytest.mark.skipif(
-    shutil.which("blender") is None or shutil.which("xvfb-run") is None,
-    reason="needs Debian's blender and xvfb-run (apt-get install blender xvfb)",
-)
+from tests.lamp_blender.blender_ui import REPO, needs_blender_ui, run_blender_ui
 
-REPO = Path(__file__).resolve().parents[2]
+pytest.importorskip("torch", reason="the backend needs torch")
+pytestmark = needs_blender_ui
 
 ESC_SCRIPT = r"""
 import json, os, signal, sys, time, traceback
@@ -163,33 +156,8 @@ bpy.app.timers.register(start, first_interval=1.0)
 
 def test_esc_cancels_the_start_and_any_generation_while_its_job_runs(tiny_backend_files, tmp_path):
     bundle, _ = tiny_backend_files
-    script = tmp_path / "esc.py"
-    script.write_text(ESC_SCRIPT)
-    out = tmp_path / "result.json"
-    settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle), "out": str(out)}
-    completed = subprocess.run(
-        [
-            "xvfb-run",
-            "-a",
-            "-s",
-            "-screen 0 1280x800x24",
-            "blender",
-            "--factory-startup",
-            "--enable-event-simulate",
-            "--python-exit-code",
-            "1",
-            "--python",
-            str(script),
-            "--",
-            json.dumps(settings),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=tmp_path,
-    )
-    assert out.is_file(), completed.stdout[-3000:] + completed.stderr[-3000:]
-    result = json.loads(out.read_text())
+    settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle)}
+    result, completed = run_blender_ui(ESC_SCRIPT, settings, tmp_path, timeout=300, simulate_events=True)
     assert "error" not in result, result["error"]
     # the start: Esc in the window it was invoked from cancels it, and no server is left running
     assert result["start_invoke"] == ["RUNNING_MODAL"] and result["start_busy_before_esc"], result

@@ -5,21 +5,14 @@ the backend frozen, so the request is surely in flight) drops the answer and cha
 
 from __future__ import annotations
 
-import json
-import shutil
-import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-pytest.importorskip("torch", reason="the backend needs torch")
-pytestmark = pytest.mark.skipif(
-    shutil.which("blender") is None or shutil.which("xvfb-run") is None,
-    reason="needs Debian's blender and xvfb-run (apt-get install blender xvfb)",
-)
+from tests.lamp_blender.blender_ui import REPO, needs_blender_ui, run_blender_ui
 
-REPO = Path(__file__).resolve().parents[2]
+pytest.importorskip("torch", reason="the backend needs torch")
+pytestmark = needs_blender_ui
 
 UI_SCRIPT = r"""
 import json, os, signal, sys
@@ -116,33 +109,8 @@ bpy.app.timers.register(show_tab, first_interval=1.0)
 
 def test_generate_in_the_ui_polls_a_job_and_cancel_drops_it(tiny_backend_files, tmp_path):
     bundle, _ = tiny_backend_files
-    script = tmp_path / "ui.py"
-    script.write_text(UI_SCRIPT)
-    out = tmp_path / "result.json"
-    settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle), "out": str(out)}
-    completed = subprocess.run(
-        [
-            "xvfb-run",
-            "-a",
-            "-s",
-            "-screen 0 1280x800x24",
-            "blender",
-            "--factory-startup",
-            "--enable-event-simulate",
-            "--python-exit-code",
-            "1",
-            "--python",
-            str(script),
-            "--",
-            json.dumps(settings),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=240,
-        cwd=tmp_path,
-    )
-    assert out.is_file(), completed.stdout[-3000:] + completed.stderr[-3000:]
-    result = json.loads(out.read_text())
+    settings = {"repo": str(REPO), "python": sys.executable, "bundle": str(bundle)}
+    result, completed = run_blender_ui(UI_SCRIPT, settings, tmp_path, timeout=240, simulate_events=True)
     assert result["invoke"] == ["RUNNING_MODAL"] and result["busy_after_invoke"]
     assert result["actions_after_invoke"] == 0  # nothing is written until the answer is there
     assert result["polls"] >= 1  # Blender ran its timers (drew the UI) while the job ran
@@ -237,39 +205,14 @@ def test_the_bvh_folder_operator_opens_a_folder_browser_and_indexes_without_bloc
     folder.mkdir()
     for index in range(3):
         write_bvh(folder / f"take{index}.bvh", random_motion("t2m", 196, seed=index), position_channels="root")
-    script = tmp_path / "bvh_ui.py"
-    script.write_text(BVH_UI_SCRIPT)
-    out = tmp_path / "result.json"
     settings = {
         "repo": str(REPO),
         "python": sys.executable,
         "bundle": str(bundle),
-        "out": str(out),
         "folder": str(folder),
         "libraries": str(tmp_path / "libraries"),
     }
-    completed = subprocess.run(
-        [
-            "xvfb-run",
-            "-a",
-            "-s",
-            "-screen 0 1280x800x24",
-            "blender",
-            "--factory-startup",
-            "--python-exit-code",
-            "1",
-            "--python",
-            str(script),
-            "--",
-            json.dumps(settings),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=240,
-        cwd=tmp_path,
-    )
-    assert out.is_file(), completed.stdout[-3000:] + completed.stderr[-3000:]
-    result = json.loads(out.read_text())
+    result, completed = run_blender_ui(BVH_UI_SCRIPT, settings, tmp_path, timeout=240)
     assert "error" not in result, result.get("error")
     assert result["invoke"] == ["RUNNING_MODAL"] and result["file_browser"], result
     assert result["execute"] == ["RUNNING_MODAL"] and result["busy_after_execute"], result  # returns at once
