@@ -3,23 +3,12 @@
 In the bpy module an operator that reports an error raises RuntimeError carrying the report; that
 is the user-facing message, so the tests check it and that nothing in the file changed."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 
-from backend.motion.skeleton import T2M
 from backend.motion.synthetic import random_motion
 from lamp_blender import skeleton_data
-
-# t2m with the default rig's rest fans (skeleton_data.rig_rest_offsets): motion rigid on the rig
-RIG_SKELETON = dataclasses.replace(
-    T2M,
-    offset_directions=tuple(
-        tuple(float(c) for c in (o / np.linalg.norm(o) if np.linalg.norm(o) > 0 else o))
-        for o in skeleton_data.rig_rest_offsets()
-    ),
-)
+from tests.lamp_blender.fake_backend import RIG_SKELETON
 
 
 def _snapshot(bpy):

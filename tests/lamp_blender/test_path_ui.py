@@ -8,7 +8,6 @@ random bundle, whose noise travels at ~2.5 m/s: enough to be warped onto a path)
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import threading
 from types import SimpleNamespace
@@ -16,18 +15,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from backend.motion.skeleton import T2M
 from backend.motion.synthetic import random_motion
-from lamp_blender import path_motion, retarget, skeleton_data
+from lamp_blender import path_motion, retarget
 from lamp_blender.client import BackendError
-
-RIG_SKELETON = dataclasses.replace(  # t2m with the default rig's rest fans: motion that is rigid on the rig
-    T2M,
-    offset_directions=tuple(
-        tuple(float(c) for c in (o / np.linalg.norm(o) if np.linalg.norm(o) > 0 else o))
-        for o in skeleton_data.rig_rest_offsets()
-    ),
-)
+from tests.lamp_blender.fake_backend import RIG_SKELETON, install_fake_backend, recorded_jobs
 
 
 def _snapshot(bpy):
@@ -105,23 +96,9 @@ class FakeClient:
         }
 
 
-class FakeProcess:
-    running = True
-
-    def __init__(self, client):
-        self.client = client
-
-    def call(self, request):
-        return request(self.client)
-
-
 @pytest.fixture
 def fake_backend(monkeypatch):
-    from lamp_blender.session import SESSION
-
-    holder = SimpleNamespace(client=FakeClient())
-    monkeypatch.setattr(SESSION, "backend", lambda preferences=None: FakeProcess(holder.client))
-    return holder
+    return install_fake_backend(monkeypatch, FakeClient())
 
 
 def s_curve(bpy, name="Path", location=(0.0, 0.0, 0.0), kind="BEZIER"):
@@ -271,19 +248,6 @@ def test_follow_path_keys_one_action_on_the_curve(bpy, fake_backend):
     assert nearest.max() < 0.05
 
 
-def _recorded_jobs(monkeypatch) -> list:
-    from lamp_blender.jobs import Job
-
-    seen, original = [], Job.set_progress
-
-    def recording(self, fraction, message):
-        original(self, fraction, message)
-        seen.append((self, message, self.progress))
-
-    monkeypatch.setattr(Job, "set_progress", recording)
-    return seen
-
-
 def _ready(bpy):
     bpy.ops.lamp.create_armature()
     armature = bpy.context.active_object
@@ -293,7 +257,7 @@ def _ready(bpy):
 
 
 def test_progress_is_reported_per_step(bpy, fake_backend, monkeypatch):
-    seen = _recorded_jobs(monkeypatch)
+    seen = recorded_jobs(monkeypatch)
     _ready(bpy)
     assert bpy.ops.lamp.follow_path() == {"FINISHED"}
     steps = [
@@ -308,7 +272,7 @@ def test_progress_is_reported_per_step(bpy, fake_backend, monkeypatch):
 def test_cancel_mid_path_leaves_nothing_changed(bpy, fake_backend, monkeypatch):
     from lamp_blender.session import SESSION
 
-    seen = _recorded_jobs(monkeypatch)
+    seen = recorded_jobs(monkeypatch)
     _ready(bpy)
     before = _snapshot(bpy)
     asked = []

@@ -7,25 +7,16 @@ every frame and custom property lands. The last ones run the real backend (tiny 
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from backend.motion.skeleton import T2M
 from backend.motion.synthetic import random_motion
-from lamp_blender import sequence_motion, skeleton_data
+from lamp_blender import sequence_motion
 from lamp_blender.client import BackendError
-
-RIG_SKELETON = dataclasses.replace(  # t2m with the default rig's rest fans: motion that is rigid on the rig
-    T2M,
-    offset_directions=tuple(
-        tuple(float(c) for c in (o / np.linalg.norm(o) if np.linalg.norm(o) > 0 else o))
-        for o in skeleton_data.rig_rest_offsets()
-    ),
-)
+from tests.lamp_blender.fake_backend import RIG_SKELETON, install_fake_backend, recorded_jobs
 
 
 def _snapshot(bpy):
@@ -96,23 +87,9 @@ class FakeClient:
         return self.answer_edit(answer) if self.answer_edit else answer
 
 
-class FakeProcess:
-    running = True
-
-    def __init__(self, client):
-        self.client = client
-
-    def call(self, request):
-        return request(self.client)
-
-
 @pytest.fixture
 def fake_backend(monkeypatch):
-    from lamp_blender.session import SESSION
-
-    holder = SimpleNamespace(client=FakeClient())
-    monkeypatch.setattr(SESSION, "backend", lambda preferences=None: FakeProcess(holder.client))
-    return holder
+    return install_fake_backend(monkeypatch, FakeClient())
 
 
 def test_markers_name_the_segments_and_the_last_runs_to_the_scene_end(bpy):
@@ -218,23 +195,8 @@ def test_the_list_makes_one_action_from_the_scene_start(bpy, fake_backend):
     assert [i.prompt for i in bpy.context.scene.lamp_sequence.items] == ["a person claps"]
 
 
-def _recorded_jobs(monkeypatch) -> list:
-    """[(job, message, fraction)] of every progress the operator's job reports (the job itself too:
-    the worker may report before SESSION.job is set)."""
-    from lamp_blender.jobs import Job
-
-    seen, original = [], Job.set_progress
-
-    def recording(self, fraction, message):
-        original(self, fraction, message)
-        seen.append((self, message, self.progress))
-
-    monkeypatch.setattr(Job, "set_progress", recording)
-    return seen
-
-
 def test_progress_is_reported_per_segment(bpy, fake_backend, monkeypatch):
-    seen = _recorded_jobs(monkeypatch)
+    seen = recorded_jobs(monkeypatch)
     _markers(bpy, [("walks", 1), ("waves", 41), ("sits", 81)], end=120)
     assert bpy.ops.lamp.generate_sequence() == {"FINISHED"}
     segments = [(message, fraction) for _, message, fraction in seen if message.startswith(("segment", "finishing"))]
@@ -246,7 +208,7 @@ def test_progress_is_reported_per_segment(bpy, fake_backend, monkeypatch):
 def test_cancel_mid_sequence_leaves_nothing_changed(bpy, fake_backend, monkeypatch):
     from lamp_blender.session import SESSION
 
-    seen = _recorded_jobs(monkeypatch)
+    seen = recorded_jobs(monkeypatch)
     bpy.ops.lamp.create_armature()
     _markers(bpy, [("walks", 1), ("waves", 41), ("sits", 81)], end=120)
     before = _snapshot(bpy)
