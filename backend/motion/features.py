@@ -201,16 +201,30 @@ def inverse_kinematics(
     root = facing_rotation(joints, skel, smooth=smooth_forward)
     # HumanML3D's IK (the version its data was made with) pins the first frame's root to identity.
     root[0] = quat.identity()
+    parents, children, inherits = _chain_links(skel)
+    # Every bone's global rotation at once; a bone's local rotation is relative to the global rotation
+    # of the bone before it in its chain, or to the root for a chain's first bone (as HumanML3D's loop,
+    # whose running product of local rotations is that global rotation).
+    bones = joints[:, children] - joints[:, parents]
+    global_rotations = quat.qbetween(np.broadcast_to(directions[children], bones.shape), bones)
+    frames = np.concatenate([root[:, None], global_rotations], axis=1)  # index 0: the root, i + 1: link i
     local = np.zeros(joints.shape[:-1] + (4,))
     local[:, 0] = root
-    for chain in skel.kinematic_chains:
-        inherited = root
-        for parent, child in zip(chain[:-1], chain[1:]):
-            bone = joints[:, child] - joints[:, parent]
-            global_rotation = quat.qbetween(np.broadcast_to(directions[child], bone.shape), bone)
-            local[:, child] = quat.qmul(quat.qinv(inherited), global_rotation)
-            inherited = quat.qmul(inherited, local[:, child])
+    local[:, children] = quat.qmul(quat.qinv(frames[:, inherits]), global_rotations)
     return local
+
+
+def _chain_links(skel: Skeleton) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(parents, children, inherits) of every bone of the kinematic chains, in chain order: `inherits[i]`
+    is 0 for a chain's first bone (its local rotation is relative to the root's) and otherwise 1 + the
+    index of the bone before it in its chain."""
+    parents, children, inherits = [], [], []
+    for chain in skel.kinematic_chains:
+        for k, (parent, child) in enumerate(zip(chain[:-1], chain[1:])):
+            inherits.append(0 if k == 0 else len(children))  # the previous link's index + 1
+            parents.append(parent)
+            children.append(child)
+    return np.array(parents), np.array(children), np.array(inherits)
 
 
 def forward_kinematics(
@@ -228,13 +242,18 @@ def forward_kinematics(
     lengths = np.asarray(skel.bone_lengths if bone_lengths is None else bone_lengths, dtype=np.float64)
     offsets = np.asarray(skel.offset_directions, dtype=np.float64) * lengths[:, None]
     local_rotations = np.asarray(local_rotations, dtype=np.float64)
+    parents, children, inherits = _chain_links(skel)
+    # the rotations accumulate along each chain; then every bone is rotated at once and placed from
+    # its parent, in chain order (a chain starts at a joint an earlier chain has placed)
+    rotations = np.empty(local_rotations.shape[:-2] + (len(children), 4))
+    for link, child in enumerate(children):
+        base = local_rotations[..., 0, :] if inherits[link] == 0 else rotations[..., inherits[link] - 1, :]
+        rotations[..., link, :] = quat.qmul(base, local_rotations[..., child, :])
+    bones = quat.qrot(rotations, offsets[children])
     joints = np.zeros(local_rotations.shape[:-1] + (3,))
     joints[..., 0, :] = root_positions
-    for chain in skel.kinematic_chains:
-        rotation = local_rotations[..., 0, :]
-        for parent, child in zip(chain[:-1], chain[1:]):
-            rotation = quat.qmul(rotation, local_rotations[..., child, :])
-            joints[..., child, :] = quat.qrot(rotation, offsets[child]) + joints[..., parent, :]
+    for link, (parent, child) in enumerate(zip(parents, children)):
+        joints[..., child, :] = bones[..., link, :] + joints[..., parent, :]
     return joints
 
 
