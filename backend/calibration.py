@@ -6,7 +6,7 @@ thresholds.
     write_calibration(bundle_dir, record) -> Path  (atomic: evaluation/calibration.json)
     is_low(score, threshold) -> bool
 
-Two scores are judged, both LaMP cosines of pooled embeddings (`backend.engine`, `backend.library`):
+Two scores are judged, both LaMP cosines of pooled embeddings (`backend.service.engine`, `backend.library`):
 
 * match: a generated motion's pooled motion embedding with its prompt's text embedding (what
   `rank` orders samples by). Below `match_threshold` the model may not know the motion.

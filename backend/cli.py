@@ -1,5 +1,6 @@
-"""The backend's command line: bundle, info, index, search, serve, generate (needs a t2m stage) and
-caption (needs an m2t stage; says so when the bundle lacks it).
+"""The backend's command line: info, index, search, serve, generate (needs a t2m stage) and
+caption (needs an m2t stage; says so when the bundle lacks it). Bundles are written from training
+runs by `python -m training bundle` (the backend reads bundles, never runs).
 
 Errors in the user's input (a missing bundle, a damaged library, bad arguments) print one line
 and exit with code 2.
@@ -14,6 +15,9 @@ from pathlib import Path
 
 from backend.text_checks import text_problem
 
+# The command that writes bundles reads training's run folders, so it lives with training.
+BUNDLE_MOVED = "`python -m backend bundle` moved to `python -m training bundle` (same arguments)"
+
 
 class UserError(Exception):
     """Printed as one line, exit code 2."""
@@ -21,21 +25,13 @@ class UserError(Exception):
 
 def _engine(bundle: str | None, precision: str = "fp32"):
     from backend.bundle import BundleError
-    from backend.engine import Engine, default_bundle_path
+    from backend.service.engine import Engine, default_bundle_path
 
     path = Path(bundle) if bundle else default_bundle_path()
     try:
         return Engine(path, precision=precision)
     except BundleError as error:
         raise UserError(f"{error}{'' if bundle else ' (pass --bundle DIR)'}") from None
-
-
-def cmd_bundle(args) -> int:
-    from backend.bundle import write_bundle
-
-    bundle = write_bundle(args.out, vq_run=args.vq, lamp_run=args.lamp, t2m_run=args.t2m, m2t_run=args.m2t)
-    print(json.dumps(bundle.info(), indent=2))
-    return 0
 
 
 def cmd_info(args) -> int:
@@ -81,7 +77,7 @@ def cmd_search(args) -> int:
 
 
 def cmd_serve(args) -> int:
-    from backend.server import HostNotAllowed, serve
+    from backend.service.process import HostNotAllowed, serve
 
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port must be 0 (any free port) to 65535; got {args.port}")
@@ -438,14 +434,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("bundle", help="write a model bundle from stage runs")
-    p.add_argument("--vq", required=True, help="Stage 1 (VQ-VAE) run directory")
-    p.add_argument("--lamp", required=True, help="Stage 2 (LaMP) run directory")
-    p.add_argument("--t2m", help="Stage 3 (text-to-motion) run directory")
-    p.add_argument("--m2t", help="Stage 4 (captioner) run directory")
-    p.add_argument("--out", required=True, help="the new bundle folder")
-    p.set_defaults(func=cmd_bundle)
-
     p = sub.add_parser("info", help="say what a bundle holds")
     p.add_argument("--bundle", help="bundle folder (default models/default)")
     p.set_defaults(func=cmd_info)
@@ -555,6 +543,10 @@ def main(argv: list[str] | None = None) -> int:
     from backend.library import LibraryError
     from backend.models.lamp import BertFolderError
 
+    argv = sys.argv[1:] if argv is None else argv
+    if next((arg for arg in argv if not arg.startswith("-")), None) == "bundle":
+        print(f"error: {BUNDLE_MOVED}", file=sys.stderr)  # before parsing: its options are not the backend's
+        return 2
     args = build_parser().parse_args(argv)
     if getattr(args, "k", 1) < 1:
         print("error: -k must be >= 1", file=sys.stderr)

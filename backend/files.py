@@ -1,4 +1,4 @@
-"""Atomic file writes and content hashes, shared by everything that writes to disk.
+"""Atomic file writes, content hashes and JSON reading, shared by everything that uses the disk.
 
 A write goes to a temporary file in the destination's folder, is flushed to disk, and is then
 renamed over the destination: a crash leaves either the old file or the new one, never half.
@@ -98,3 +98,18 @@ def sha256_file(path: str | os.PathLike) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def read_json(path: str | os.PathLike, error: type[Exception] = ValueError, require_object: bool = False) -> Any:
+    """Parse a UTF-8 JSON file. A missing or malformed file (with `require_object`, also one that
+    holds anything but a JSON object) raises `error` with a one-line message naming the file."""
+    path = Path(path)
+    try:
+        value = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise error(f"{path}: file not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as reason:
+        raise error(f"{path}: not valid JSON ({reason})") from None
+    if require_object and not isinstance(value, dict):
+        raise error(f"{path}: expected a JSON object")
+    return value

@@ -59,7 +59,7 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from backend.files import atomic_save_npy, atomic_write_json, new_directory_mode
+from backend.files import atomic_save_npy, atomic_write_json, new_directory_mode, read_json
 from backend.text_checks import encoding_problem
 
 FORMAT_VERSION = 3
@@ -455,9 +455,7 @@ def _read_manifest(path: Path) -> dict:
     if not manifest_path.is_file():
         raise LibraryError(f"{path} is not a motion library (no {MANIFEST})")
     try:
-        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise LibraryError(f"{manifest_path}: not valid JSON ({error})") from None
+        manifest = read_json(manifest_path, LibraryError)
     except (OSError, RecursionError) as error:
         raise _unreadable(manifest_path, error) from None
     if not isinstance(manifest, dict):

@@ -1,6 +1,6 @@
 """Hostile request bodies at the body limit (issue #37, item 1): how long the service takes to
 refuse (or accept) each, how much memory it takes for it, and whether /v1/health keeps answering
-meanwhile; beside the same body parsed and validated by a direct call (backend.server.parse_body).
+meanwhile; beside the same body parsed and validated by a direct call (backend.service.bodies.parse_body).
 
 For each body (`--mb` MB, default just under the 32 MB limit) a `python -m backend serve`
 subprocess on a tiny random bundle gets it over HTTP while a thread asks /v1/health every 50 ms:
@@ -46,7 +46,7 @@ def _repeat(item: bytes, count: int) -> bytes:
 
 def bodies(size: int) -> dict[str, tuple[str, bytes, str]]:
     """name -> (path, body of about `size` bytes, what it is)."""
-    from backend.server import MAX_BODY_STRINGS, MAX_BODY_VALUES
+    from backend.service.limits import MAX_BODY_STRINGS, MAX_BODY_VALUES
 
     def fill(head: bytes, item: bytes, tail: bytes) -> bytes:  # items and their commas fill `size`
         return head + _repeat(item, max(1, (size - len(head) - len(tail)) // (len(item) + 1))) + tail
@@ -170,16 +170,21 @@ def attack(port: int, token: str, pid: int, path: str, body: bytes, timeout: flo
 
 def direct(path: str, body: bytes) -> float | None:
     try:
-        from backend import server
+        from fastapi.exceptions import RequestValidationError
+
+        from backend.service import schemas
+        from backend.service.bodies import parse_body
     except ImportError:
         return None
-    model = {"/v1/caption": server.CaptionRequest, "/v1/search": server.SearchRequest, "/v1/embed": server.MotionQuery}[
-        path
-    ]
+    model = {
+        "/v1/caption": schemas.CaptionRequest,
+        "/v1/search": schemas.SearchRequest,
+        "/v1/embed": schemas.MotionQuery,
+    }[path]
     start = time.perf_counter()
     try:
-        server.parse_body(model, body)
-    except server.RequestValidationError:
+        parse_body(model, body)
+    except RequestValidationError:
         pass
     return time.perf_counter() - start
 

@@ -164,7 +164,7 @@ def main() -> int:
     args = parser.parse_args()
     import torch
 
-    from backend.engine import Engine
+    from backend.service.engine import Engine
 
     torch.set_num_threads(args.threads)
     engine = Engine(args.bundle, device="cpu", batching=False)

@@ -138,7 +138,7 @@ def main() -> int:
 
     import torch
 
-    from backend.engine import Engine
+    from backend.service.engine import Engine
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as temp:

@@ -90,7 +90,7 @@ def main() -> int:
 
     encode_ms = None
     if args.bundle:
-        from backend.engine import Engine
+        from backend.service.engine import Engine
 
         engine = Engine(args.bundle)
         engine.warm_up()

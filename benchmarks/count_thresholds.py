@@ -204,8 +204,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.bundle:
         import torch
 
-        from backend.engine import Engine
         from backend.motion.skeleton import T2M
+        from backend.service.engine import Engine
         from training.eval.caption_checks import DEFAULT_THRESHOLDS, Measurements, _check_jump, parse_caption
 
         torch.set_num_threads(1)

@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     from backend.count_hold import estimated_seconds, generate_count_hold
-    from backend.engine import Engine
+    from backend.service.engine import Engine
     from training.eval.caption_checks import check_caption
 
     torch.set_num_threads(args.threads)

@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     import torch
 
-    from backend.engine import Engine
+    from backend.service.engine import Engine
 
     torch.set_num_threads(args.threads)
     engine = Engine(args.bundle, device="cpu", batching=False)

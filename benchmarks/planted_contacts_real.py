@@ -153,9 +153,9 @@ def real(sets: dict) -> None:
 
 
 def generated(bundle: Path, walks: int) -> None:
-    from backend.engine import Engine
     from backend.generation import decoded_contacts, generate_features, to_clips
     from backend.motion.skeleton_fit import fit_to_skeleton
+    from backend.service.engine import Engine
 
     engine = Engine(bundle, device="cpu", batching=False)
     # the decoded clips, as Engine.generate(seconds=6, samples=walks) decodes them before finishing them

@@ -74,8 +74,8 @@ def generate(points: np.ndarray, prompt: str, seed: int, bundle: str) -> dict:
     """The POST /v1/path answer for these backend points, made in-process."""
     import torch
 
-    from backend.engine import Engine
     from backend.follow_path import generate_path_follow
+    from backend.service.engine import Engine
 
     torch.set_num_threads(1)
     engine = Engine(bundle, device="cpu", batching=False)

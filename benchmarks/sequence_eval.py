@@ -123,8 +123,8 @@ def _checked(joints: np.ndarray, prompt: str, fps: float) -> bool:
 
 
 def run(bundle: str, sequences: int, seconds: float, prompts: tuple[str, ...]) -> tuple[dict, object]:
-    from backend.engine import Engine
     from backend.sequence import BLEND_FRAMES, generate_sequence
+    from backend.service.engine import Engine
 
     engine = Engine(bundle, device="cpu", batching=False)
     engine.generate([prompts[0]], frames=40)  # load the models before timing

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import bpy
 
-try:  # written into the zip by `python -m lamp_blender.build`; absent in a plain checkout
+try:  # written into the zip by `python -m lamp_blender.headless.build`; absent in a plain checkout
     from . import _defaults
 except ImportError:  # pragma: no cover - depends on how the package was installed
     _defaults = None

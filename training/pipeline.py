@@ -164,7 +164,8 @@ def _make_corpus(config: PipelineConfig) -> None:
 def _write_bundle(config: PipelineConfig) -> None:
     """Write the bundle beside the target and swap it in only when the models differ, so an
     unchanged re-run leaves the committed bundle's files untouched."""
-    from backend.bundle import load_bundle, write_bundle
+    from backend.bundle import load_bundle
+    from training.bundle_writer import write_bundle
 
     runs = _runs(config)
     target = Path(config.bundle_dir)

@@ -116,7 +116,7 @@ def write_tiny_refined_vq_run(
 
 
 def make_tiny_bundle(root: Path, seed: int = 0) -> Path:
-    from backend.bundle import write_bundle
+    from training.bundle_writer import write_bundle
 
     vq_run, lamp_run = write_tiny_runs(root, seed)
     out = Path(root) / f"bundle-{seed}"
@@ -279,7 +279,7 @@ def make_tiny_full_bundle(
     `t2m_sizes` replaces TINY_T2M (e.g. the small preset's width and depth, for benchmarks). With
     `with_m2t` it also holds a captioner on a tiny random Llama (captions are random words); without,
     captioning answers "no m2t stage" (409 over HTTP). `m2t_settings`: see write_tiny_m2t_run."""
-    from backend.bundle import write_bundle
+    from training.bundle_writer import write_bundle
 
     root = Path(root)
     vq_run, lamp_run = write_tiny_runs(root, seed)

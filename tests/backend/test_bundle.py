@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from backend.bundle import BundleError, load_bundle, load_lamp_model, load_vq_model, sha256_file, write_bundle
-from backend.engine import Engine, StageMissingError
+from backend.bundle import BundleError, load_bundle, load_lamp_model, load_vq_model, sha256_file
+from backend.service.engine import Engine, StageMissingError
 from tests.backend.bundle_helpers import write_tiny_runs
+from training.bundle_writer import write_bundle
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -182,8 +183,8 @@ def test_writer_refuses_mismatched_runs(runs, tmp_path):
 def test_cli_bundle_and_info(runs, tmp_path):
     out = tmp_path / "cli-bundle"
     env_python = [sys.executable, "-m", "backend"]
-    made = subprocess.run(
-        env_python + ["bundle", "--vq", str(runs[0]), "--lamp", str(runs[1]), "--out", str(out)],
+    made = subprocess.run(  # bundles are written by training's command line, read by the backend's
+        [sys.executable, "-m", "training", "bundle", "--vq", str(runs[0]), "--lamp", str(runs[1]), "--out", str(out)],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -262,7 +263,7 @@ def test_t2m_stage_layout_and_round_trip(full_bundle_dir, t2m_run):
 def test_damaged_t2m_stage_is_named(full_bundle_dir, tmp_path, damage, words):
     """A damaged optional stage does not make the bundle unusable: it is listed as broken (with the
     reason) and only what needs it is refused, naming the file."""
-    from backend.engine import Engine, StageBrokenError
+    from backend.service.engine import Engine, StageBrokenError
 
     copy = _copy(full_bundle_dir, tmp_path)
     damage(copy)
@@ -306,7 +307,7 @@ def test_cli_bundle_with_t2m(runs, t2m_run, tmp_path):
         [
             sys.executable,
             "-m",
-            "backend",
+            "training",
             "bundle",
             "--vq",
             str(runs[0]),
@@ -328,7 +329,7 @@ def test_cli_bundle_with_t2m(runs, t2m_run, tmp_path):
         [
             sys.executable,
             "-m",
-            "backend",
+            "training",
             "bundle",
             "--vq",
             str(runs[0]),

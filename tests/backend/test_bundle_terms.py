@@ -3,8 +3,8 @@
 import json
 
 from backend.bundle import load_bundle
-from backend.bundle_terms import licence_text, terms_summary, training_data
 from tests.backend.bundle_helpers import make_tiny_bundle
+from training.bundle_terms import licence_text, terms_summary, training_data
 
 
 def _folders(tmp_path):

@@ -145,7 +145,7 @@ def _copy(bundle: Path, target: Path) -> Path:
 
 def test_a_written_record_is_read_back_and_leaves_the_bundle_verifiable(tiny_bundles, tmp_path):
     from backend.bundle import load_bundle
-    from backend.engine import Engine
+    from backend.service.engine import Engine
 
     bundle = load_bundle(_copy(tiny_bundles[0], tmp_path / "bundle"))
     missing = read_calibration(bundle)
@@ -196,7 +196,7 @@ def test_a_record_without_a_match_threshold_keeps_its_reason(tiny_bundles, tmp_p
 
 # -- every sample's match -------------------------------------------------------------------------
 def test_every_generated_and_inpainted_sample_carries_its_match(tiny_bundles):
-    from backend.engine import Engine
+    from backend.service.engine import Engine
 
     engine = Engine(tiny_bundles[0], device="cpu", batching=False)
     generation = engine.generate("a man jumps", frames=32, seed=3, samples=3, iterations=2)[0]
@@ -241,8 +241,8 @@ def calibrated(tiny_bundles, tmp_path_factory):
     """A calibrated copy of the tiny bundle, its engine, a library of the tiny clips, and a service
     on them. The search threshold lies between the best scores of two texts, so one finds a close
     match and the other does not."""
-    from backend.engine import Engine
     from backend.library import build_from_humanml3d
+    from backend.service.engine import Engine
 
     root = tmp_path_factory.mktemp("calibrated")
     bundle = _copy(tiny_bundles[0], root / "bundle")
@@ -362,7 +362,7 @@ def test_the_committed_bundle_is_calibrated_within_the_issues_rates():
     """Issue #38: the warning fires on at least 80% of the 30 out-of-domain prompts' samples and on at
     most 10% of the in-domain set; the record must be this bundle's (recalibrate after retraining)."""
     from backend.bundle import load_bundle
-    from backend.engine import default_bundle_path
+    from backend.service.engine import default_bundle_path
 
     bundle = load_bundle(default_bundle_path())
     state = read_calibration(bundle)

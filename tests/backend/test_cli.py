@@ -1,6 +1,6 @@
 """`python -m backend generate` and `caption` on a tiny random bundle: the docs/design.md shapes, BVH
-files, seeds that reproduce the engine's samples, captions that are the engine's, `bundle --m2t`,
-and one-line errors with exit code 2."""
+files, seeds that reproduce the engine's samples, captions that are the engine's, one-line errors
+with exit code 2, and `python -m training bundle --m2t` (the old `backend bundle` spelling refused)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.engine import Engine
+from backend.service.engine import Engine
 from tests.backend.bundle_helpers import make_tiny_bundle, make_tiny_full_bundle
 
 REPO = Path(__file__).resolve().parents[2]
@@ -231,24 +231,30 @@ def test_caption_errors_name_the_problem(bundles, tmp_path):
     assert result.returncode == 2 and "--beams" in result.stderr
 
 
-def test_bundle_command_takes_an_m2t_run(bundles, tmp_path):
+def test_bundle_command_takes_an_m2t_run_and_lives_with_training(bundles, tmp_path):
     full, _ = bundles
     root = full.parent
-    result = _backend(
-        "bundle",
-        "--vq",
-        str(root / "vq-0"),
-        "--lamp",
-        str(root / "lamp-0"),
-        "--m2t",
-        str(root / "m2t-0"),
-        "--out",
-        str(tmp_path / "with-m2t"),
+    arguments = ("--vq", str(root / "vq-0"), "--lamp", str(root / "lamp-0"), "--m2t", str(root / "m2t-0"))
+    result = subprocess.run(
+        [sys.executable, "-m", "training", "bundle", *arguments, "--out", str(tmp_path / "with-m2t")],
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=180,
     )
     assert result.returncode == 0, result.stderr
     info = json.loads(result.stdout)
     assert info["stages"] == ["lamp", "m2t", "vq"] and info["missing_stages"] == ["t2m"]
     assert info["llm"]["path"] == str((root / "tiny-llm").resolve())
+
+    # the old spelling names the new one in one line, and writes nothing
+    moved = _backend("bundle", *arguments, "--out", str(tmp_path / "old-spelling"))
+    assert moved.returncode == 2 and moved.stdout == ""
+    assert moved.stderr.strip().splitlines() == [
+        "error: `python -m backend bundle` moved to `python -m training bundle` (same arguments)"
+    ]
+    assert not (tmp_path / "old-spelling").exists()
 
 
 def test_serve_refuses_a_port_it_cannot_have_with_exit_2(bundles):

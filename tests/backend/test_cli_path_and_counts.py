@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from backend.count_hold import STANDING
-from backend.engine import Engine
+from backend.service.engine import Engine
 from tests.backend.bundle_helpers import make_tiny_full_bundle
 
 REPO = Path(__file__).resolve().parents[2]

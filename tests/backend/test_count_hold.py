@@ -14,7 +14,7 @@ from backend.sequence import Segment, SequenceCancelled
 
 @pytest.fixture(scope="module")
 def engine(tmp_path_factory):
-    from backend.engine import Engine
+    from backend.service.engine import Engine
     from tests.backend.bundle_helpers import make_tiny_full_bundle
 
     engine = Engine(make_tiny_full_bundle(tmp_path_factory.mktemp("hold")), device="cpu", batching=False)

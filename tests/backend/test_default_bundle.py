@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from backend.bundle import load_bundle
-from backend.engine import Engine
+from backend.service.engine import Engine
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 import torch
 
-from backend.bundle import BundleError, load_bundle, load_lamp_model, load_m2t_model, write_bundle
-from backend.engine import Engine, StageMissingError
+from backend.bundle import BundleError, load_bundle, load_lamp_model, load_m2t_model
+from backend.service.engine import Engine, StageMissingError
 from tests.backend.bundle_helpers import make_tiny_full_bundle
+from training.bundle_writer import write_bundle
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -192,9 +193,9 @@ def test_lamp_is_stored_as_float16_and_embeds_within_1e3_of_float32(bundle_dir, 
 def test_lamp_stays_float32_when_the_probe_fails(root, bundle_dir, tmp_path, monkeypatch):
     from safetensors.torch import load_file
 
-    import backend.bundle as bundle_module
+    import training.bundle_writer as writer_module
 
-    monkeypatch.setattr(bundle_module, "FP16_MAX_COSINE_LOSS", -1.0)  # no cosine can pass
+    monkeypatch.setattr(writer_module, "FP16_MAX_COSINE_LOSS", -1.0)  # no cosine can pass
     out = tmp_path / "bundle"
     write_bundle(out, vq_run=root / "vq-0", lamp_run=root / "lamp-0")
     bundle = load_bundle(out)

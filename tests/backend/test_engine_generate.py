@@ -10,13 +10,13 @@ from typing import NamedTuple
 import numpy as np
 import pytest
 
-from backend.engine import Engine, StageMissingError
 from backend.generation import features_of, to_clips
 from backend.motion.features import bone_lengths
 from backend.motion.foot_lock import foot_lock, planted_contacts
 from backend.motion.plausibility import planted_foot_sliding
 from backend.motion.skeleton import T2M
 from backend.motion.skeleton_fit import fit_to_skeleton
+from backend.service.engine import Engine, StageMissingError
 from tests.backend.bundle_helpers import make_tiny_bundle, make_tiny_full_bundle
 from tests.backend.gait_helpers import slide, stretch, walk
 
@@ -281,7 +281,7 @@ def _fake_run(calls: list):
 
 
 def test_one_bad_job_fails_alone_and_the_jobs_merged_with_it_are_answered():
-    from backend.engine import GenerateBatcher
+    from backend.service.engine import GenerateBatcher
 
     calls: list = []
     batcher = GenerateBatcher(_fake_run(calls), window_s=0.2)
@@ -297,7 +297,7 @@ def test_one_bad_job_fails_alone_and_the_jobs_merged_with_it_are_answered():
 
 
 def test_a_job_submitted_after_close_fails_at_once():
-    from backend.engine import GenerateBatcher
+    from backend.service.engine import GenerateBatcher
 
     batcher = GenerateBatcher(_fake_run([]), window_s=0.01)
     batcher.close()
@@ -307,7 +307,7 @@ def test_a_job_submitted_after_close_fails_at_once():
 
 
 def test_a_fatal_error_while_rerunning_jobs_one_by_one_still_answers_every_caller():
-    from backend.engine import GenerateBatcher
+    from backend.service.engine import GenerateBatcher
 
     def run(texts, frames, seeds, guidance, iterations):
         if len(texts) > 1:

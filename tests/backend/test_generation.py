@@ -238,7 +238,7 @@ def test_counts_leave_the_words_and_follow_as_count_rows(models):
 )
 def test_joints_boundary_fails_only_with_value_errors(bundle, joints, keep_end):
     """Whatever a client sends as joints, conversion either works (finite output) or says why."""
-    from backend.engine import Engine
+    from backend.service.engine import Engine
 
     engine = Engine(bundle, device="cpu", batching=False)
     try:

@@ -13,7 +13,7 @@ from backend.held_generation import generate_held
 
 @pytest.fixture(scope="module")
 def engine(tmp_path_factory, one_thread):
-    from backend.engine import Engine
+    from backend.service.engine import Engine
     from tests.backend.bundle_helpers import make_tiny_full_bundle
 
     engine = Engine(make_tiny_full_bundle(tmp_path_factory.mktemp("held")), device="cpu", batching=False)

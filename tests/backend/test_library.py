@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import torch
 
-from backend.engine import Engine
 from backend.library import (
     Item,
     LegacyLibraryError,
@@ -27,6 +26,7 @@ from backend.library import (
     humanml3d_items,
     open_library,
 )
+from backend.service.engine import Engine
 from tests.backend.bundle_helpers import make_tiny_bundle, write_tiny_humanml3d
 
 REPO = Path(__file__).resolve().parents[2]
@@ -162,7 +162,7 @@ def test_not_a_library(tmp_path):
 CRASH_SCRIPT = """
 import sys, time, numpy as np
 import backend.library as library_module
-from backend.engine import Engine
+from backend.service.engine import Engine
 from backend.library import Library, Item
 engine = Engine(sys.argv[1])
 library = Library.open(sys.argv[2])

@@ -135,7 +135,7 @@ def test_bad_input_is_refused_naming_the_problem(straight):
 
 # -- the generation around it -------------------------------------------------------------------------
 class WalkingEngine:
-    """Stands in for backend.engine.Engine where backend.sequence and backend.follow_path call it:
+    """Stands in for backend.service.engine.Engine where backend.sequence and backend.follow_path call it:
     every clip is the synthetic walk (the continuation placed on the motion so far by the sequence)."""
 
     def __init__(self):

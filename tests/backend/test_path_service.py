@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from backend.count_hold import STANDING
-from backend.engine import Engine
+from backend.service.engine import Engine
 from tests.backend.bundle_helpers import make_tiny_bundle, make_tiny_full_bundle
 from tests.backend.test_sequence_service import Service, _joints
 

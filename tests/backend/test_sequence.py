@@ -20,7 +20,7 @@ from backend.sequence import (
 
 @pytest.fixture(scope="module")
 def engine(tmp_path_factory):
-    from backend.engine import Engine
+    from backend.service.engine import Engine
     from tests.backend.bundle_helpers import make_tiny_full_bundle
 
     return Engine(make_tiny_full_bundle(tmp_path_factory.mktemp("seq")), device="cpu", batching=False)

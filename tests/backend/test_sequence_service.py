@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.engine import Engine
+from backend.service.engine import Engine
 from tests.backend.bundle_helpers import make_tiny_bundle, make_tiny_full_bundle
 
 REPO = Path(__file__).resolve().parents[2]

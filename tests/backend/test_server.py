@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.engine import Engine
 from backend.library import build_from_humanml3d
+from backend.service.engine import Engine
 from tests.backend.bundle_helpers import make_tiny_bundle, write_tiny_humanml3d
 
 REPO = Path(__file__).resolve().parents[2]
@@ -95,7 +95,8 @@ def test_ready_line_and_health(service):
 
 
 def test_the_service_decodes_in_the_precision_it_was_given(tmp_path):
-    from backend.server import ServiceState, serve
+    from backend.service.process import serve
+    from backend.service.state import ServiceState
 
     state = ServiceState(str(make_tiny_bundle(tmp_path)), None, precision="bf16")
     state.load()

@@ -154,7 +154,8 @@ def test_a_large_bad_body_is_refused_at_once_and_health_keeps_answering(service,
 def test_the_body_caps_refuse_a_body_before_it_is_parsed():
     from fastapi.exceptions import RequestValidationError
 
-    from backend.server import MotionQuery, parse_body
+    from backend.service.bodies import parse_body
+    from backend.service.schemas import MotionQuery
 
     for body, words in (
         (b"[" * 200_000, "lists and objects"),
@@ -242,7 +243,7 @@ def test_connections_past_the_cap_are_refused_at_once_without_using_up_files(fil
 def test_a_repeated_log_line_is_written_once_with_its_count():
     import logging
 
-    from backend.connections import RepeatCollapser
+    from backend.service.connections import RepeatCollapser
 
     now = [0.0]
     collapser = RepeatCollapser(window=60, clock=lambda: now[0], summarise=False)
@@ -320,8 +321,8 @@ def test_many_libraries_under_a_low_file_limit_all_answer(files, tmp_path):
 @pytest.mark.parametrize("file", ["embeddings.npy", "items.jsonl"])
 def test_a_damaged_library_is_409_naming_the_file(service, files, file):
     root, full, _ = files
-    from backend.engine import Engine
     from backend.library import build_from_humanml3d
+    from backend.service.engine import Engine
 
     name = f"damaged-{file.split('.')[0]}"
     data = write_tiny_humanml3d(root / f"data-{name}", count=3)
@@ -339,8 +340,8 @@ def test_a_damaged_library_is_409_naming_the_file(service, files, file):
 
 def test_a_motion_whose_source_left_the_root_is_409_and_not_served(service, files):
     root, full, _ = files
-    from backend.engine import Engine
     from backend.library import build_from_humanml3d
+    from backend.service.engine import Engine
 
     data = write_tiny_humanml3d(root / "data-linked", count=3)
     build_from_humanml3d(data, root / "libraries" / "linked", Engine(full))
@@ -359,8 +360,9 @@ def test_a_motion_whose_source_left_the_root_is_409_and_not_served(service, file
 # -- item 6: the backend does not outlive a killed parent -------------------------------------------------
 SLOW_SERVER = """
 import sys, time
-import backend.server as server
-made = server.create_app
+import backend.service.app as service_app
+from backend.service.process import serve
+made = service_app.create_app
 def with_a_slow_route(state, token):
     app = made(state, token)
     @app.get("/v1/slow")
@@ -368,8 +370,8 @@ def with_a_slow_route(state, token):
         time.sleep(60)   # a forward pass that cannot be interrupted
         return {}
     return app
-server.create_app = with_a_slow_route
-server.serve(bundle=sys.argv[1])
+service_app.create_app = with_a_slow_route
+serve(bundle=sys.argv[1])
 """
 
 
@@ -659,7 +661,7 @@ def _point_by_point(joints) -> str:
 
 
 def test_the_list_format_is_the_same_text_written_without_a_loop_over_the_numbers():
-    from backend.server import joints_json
+    from backend.service.answers import joints_json
 
     rng = np.random.default_rng(0)
     for shape in ((196, 22, 3), (1, 1, 3), (2, 22, 3), (40, 5, 3), (197, 22, 3), (1200, 22, 3)):
@@ -682,7 +684,7 @@ def test_the_list_format_is_the_same_text_written_without_a_loop_over_the_number
 
 
 def test_long_motions_are_written_without_caching_a_template_of_their_length():
-    from backend.server import _joints_template, joints_json
+    from backend.service.answers import _joints_template, joints_json
 
     _joints_template.cache_clear()
     rng = np.random.default_rng(1)

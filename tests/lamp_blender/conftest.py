@@ -25,8 +25,8 @@ def tiny_backend_files(tmp_path_factory):
     """(bundle, library root) for a real backend: a tiny random vq + lamp + t2m bundle (no m2t) and a
     library "clips" of six random feature clips."""
     pytest.importorskip("torch", reason="the backend needs torch")
-    from backend.engine import Engine
     from backend.library import build_from_humanml3d
+    from backend.service.engine import Engine
     from tests.backend.bundle_helpers import make_tiny_full_bundle, write_tiny_humanml3d
 
     root = tmp_path_factory.mktemp("lamp_backend")

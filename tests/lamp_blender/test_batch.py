@@ -1,5 +1,5 @@
-"""The headless batch script, run as users run it: `python -m lamp_blender.batch` (bpy module) and
-`blender -b --python lamp_blender/batch.py --` through Debian's real Blender binary (3.4: the legacy
+"""The headless batch script, run as users run it: `python -m lamp_blender.headless.batch` (bpy module) and
+`blender -b --python lamp_blender/headless/batch.py --` through Debian's real Blender binary (3.4: the legacy
 path, no extension system), each starting and stopping its own backend with a tiny bundle."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lamp_blender import batch
+from lamp_blender.headless import batch
 
 pytest.importorskip("torch", reason="the backend needs torch")
 
@@ -64,7 +64,7 @@ def test_batch_in_the_bpy_module_writes_blend_and_bvh(bpy, tiny_backend_files, t
         [
             sys.executable,
             "-m",
-            "lamp_blender.batch",
+            "lamp_blender.headless.batch",
             "--prompt",
             "a person walks",
             "--prompts",
@@ -139,7 +139,7 @@ def test_batch_in_the_bpy_module_writes_blend_and_bvh(bpy, tiny_backend_files, t
 
 
 def test_a_ranked_batch_makes_the_best_match_the_armatures_action(bpy, tiny_backend_files, tmp_path):
-    from backend.engine import Engine
+    from backend.service.engine import Engine
 
     bundle, _ = tiny_backend_files
     out = tmp_path / "ranked.blend"
@@ -147,7 +147,7 @@ def test_a_ranked_batch_makes_the_best_match_the_armatures_action(bpy, tiny_back
         [
             sys.executable,
             "-m",
-            "lamp_blender.batch",
+            "lamp_blender.headless.batch",
             "--prompt",
             "a person walks",
             "--seconds",
@@ -174,7 +174,7 @@ def test_a_ranked_batch_makes_the_best_match_the_armatures_action(bpy, tiny_back
 
 
 def test_no_foot_lock_keeps_the_fitted_feet_and_says_so_on_the_actions(bpy, tiny_backend_files, tmp_path):
-    from backend.engine import Engine
+    from backend.service.engine import Engine
 
     bundle, _ = tiny_backend_files
     out = tmp_path / "sliding.blend"
@@ -182,7 +182,7 @@ def test_no_foot_lock_keeps_the_fitted_feet_and_says_so_on_the_actions(bpy, tiny
         [
             sys.executable,
             "-m",
-            "lamp_blender.batch",
+            "lamp_blender.headless.batch",
             "--prompt",
             "a person walks",
             "--seconds",
@@ -226,7 +226,7 @@ def test_batch_through_the_blender_binary(bpy, tiny_backend_files, tmp_path):
             "--python-exit-code",
             "1",
             "--python",
-            str(REPO / "lamp_blender" / "batch.py"),
+            str(REPO / "lamp_blender" / "headless" / "batch.py"),
             "--",
             "--prompt",
             "a person jumps high",
@@ -286,7 +286,7 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path):
         ),
     ]
     for arguments, message in cases:
-        completed = _run([sys.executable, "-m", "lamp_blender.batch", *arguments], REPO)
+        completed = _run([sys.executable, "-m", "lamp_blender.headless.batch", *arguments], REPO)
         assert completed.returncode == 2, (arguments, completed.stderr)
         assert message in completed.stderr and len(completed.stderr.strip().splitlines()) == 1, completed.stderr
     assert list(tmp_path.iterdir()) == []
@@ -307,7 +307,7 @@ def test_a_backend_failure_exits_1_and_writes_nothing(tmp_path):
         [
             sys.executable,
             "-m",
-            "lamp_blender.batch",
+            "lamp_blender.headless.batch",
             "--prompt",
             "walk",
             "--bundle",
@@ -339,7 +339,7 @@ class _Answering:
 
 
 def _generated(bpy, count: int):
-    from lamp_blender.batch import GeneratedMotion
+    from lamp_blender.headless.batch import GeneratedMotion
 
     rng = np.random.default_rng(0)
     return [
@@ -349,7 +349,7 @@ def _generated(bpy, count: int):
 
 
 def test_captions_go_onto_the_actions_and_into_the_summary(bpy):
-    from lamp_blender.batch import caption_motions, summary
+    from lamp_blender.headless.batch import caption_motions, summary
 
     generated = _generated(bpy, 2)
     backend = _Answering({"captions": ["a person waves the right hand"]})
@@ -362,8 +362,8 @@ def test_captions_go_onto_the_actions_and_into_the_summary(bpy):
 
 
 def test_caption_failures(bpy):
-    from lamp_blender.batch import BatchError, caption_motions
     from lamp_blender.client import NO_CAPTIONING, BackendError, CaptioningUnavailable
+    from lamp_blender.headless.batch import BatchError, caption_motions
 
     generated = _generated(bpy, 2)
     unavailable = _Answering(CaptioningUnavailable(NO_CAPTIONING, 409))

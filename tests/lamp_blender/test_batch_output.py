@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from lamp_blender import batch
+from lamp_blender.headless import batch
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "LAMP_BACKEND_PYTHON": sys.executable}
@@ -32,7 +32,7 @@ def test_missing_folders_are_made_and_no_temporary_name_is_printed(bpy, tiny_bac
         [
             sys.executable,
             "-m",
-            "lamp_blender.batch",
+            "lamp_blender.headless.batch",
             "--prompt",
             "a person walks",
             "--seconds",
@@ -79,7 +79,7 @@ def test_blender_3_4s_exporter_lines_name_the_final_files(bpy, tiny_backend_file
             "--python-exit-code",
             "1",
             "--python",
-            str(REPO / "lamp_blender" / "batch.py"),
+            str(REPO / "lamp_blender" / "headless" / "batch.py"),
             "--",
             "--prompt",
             "a person jumps",
@@ -137,7 +137,7 @@ def test_a_folder_that_cannot_be_written_is_a_usage_error(tmp_path):
 
 NO_NUMPY = (
     "import sys; sys.modules['numpy'] = None\n"  # import numpy now fails as if it were not installed
-    "from lamp_blender import batch\n"
+    "from lamp_blender.headless import batch\n"
     "sys.exit(batch.main(sys.argv[1:]))\n"
 )
 
@@ -165,7 +165,7 @@ def test_debian_blender_without_numpy_names_the_package(tmp_path):
             "--python-expr",
             "import sys; sys.modules['numpy'] = None",
             "--python",
-            str(REPO / "lamp_blender" / "batch.py"),
+            str(REPO / "lamp_blender" / "headless" / "batch.py"),
             "--",
             "--prompt",
             "a person walks",

@@ -1,4 +1,4 @@
-"""`python -m lamp_blender.batch --prompt P --path FILE` (a polyline in Blender's frame, Z up) and the
+"""`python -m lamp_blender.headless.batch --prompt P --path FILE` (a polyline in Blender's frame, Z up) and the
 count hold of `--seconds`, run as users run it (bpy module), starting and stopping its own backend
 with a tiny bundle; arguments that do not go with a path refused with exit code 2."""
 
@@ -19,7 +19,7 @@ ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "LAMP_BACKEND_PYTHON": sys.ex
 
 def _run(arguments: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "lamp_blender.batch", *arguments],
+        [sys.executable, "-m", "lamp_blender.headless.batch", *arguments],
         cwd=REPO,
         env=ENV,
         capture_output=True,
@@ -30,8 +30,8 @@ def _run(arguments: list[str]) -> subprocess.CompletedProcess:
 
 def test_a_path_file_becomes_one_action_along_it(bpy, tiny_backend_files, tmp_path):
     pytest.importorskip("torch", reason="the backend needs torch")
-    from backend.engine import Engine
     from backend.follow_path import generate_path_follow
+    from backend.service.engine import Engine
     from lamp_blender import path_motion, retarget, rig
 
     bundle, _ = tiny_backend_files
@@ -86,7 +86,7 @@ def test_a_path_file_becomes_one_action_along_it(bpy, tiny_backend_files, tmp_pa
 
 def test_seconds_longer_than_the_estimate_hold_a_count(bpy, tiny_backend_files, tmp_path):
     pytest.importorskip("torch", reason="the backend needs torch")
-    from backend.engine import Engine
+    from backend.service.engine import Engine
 
     bundle, _ = tiny_backend_files
     estimate = Engine(bundle, device="cpu", batching=False).estimate_frames(["a person jumps twice"])[0]

@@ -1,4 +1,4 @@
-"""`python -m lamp_blender.batch --sequence FILE`, run as users run it (bpy module), starting and stopping
+"""`python -m lamp_blender.headless.batch --sequence FILE`, run as users run it (bpy module), starting and stopping
 its own backend with a tiny bundle: one action of the file's prompts, its files and summary, and
 arguments that do not go with a sequence refused with exit code 2."""
 
@@ -20,7 +20,7 @@ SHOT = "# a shot\n2\ta person walks forward\n1.55\ta person waves\n\n3.5\ta pers
 
 def _run(arguments: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "lamp_blender.batch", *arguments],
+        [sys.executable, "-m", "lamp_blender.headless.batch", *arguments],
         cwd=REPO,
         env=ENV,
         capture_output=True,
@@ -35,8 +35,8 @@ def _bvh_frames(path: Path) -> int:
 
 def test_a_sequence_file_becomes_one_action_with_its_segments(bpy, tiny_backend_files, tmp_path):
     pytest.importorskip("torch", reason="the backend needs torch")
-    from backend.engine import Engine
     from backend.sequence import generate_sequence
+    from backend.service.engine import Engine
 
     bundle, _ = tiny_backend_files
     shot = tmp_path / "shot.txt"

@@ -1,4 +1,4 @@
-"""The extension zip: built by `python -m lamp_blender.build`, valid for Blender's own validator,
+"""The extension zip: built by `python -m lamp_blender.headless.build`, valid for Blender's own validator,
 installable headless with package_install_files, and its operators run once installed. Blender runs in
 a subprocess whose user folders (BLENDER_USER_RESOURCES) are a temporary directory, so the user's
 real Blender configuration is never touched."""
@@ -94,7 +94,7 @@ def _run_blender_script(script: str, args, user_dir: Path, tmp_path: Path) -> di
 def built_zip(tmp_path_factory):
     out = tmp_path_factory.mktemp("dist")
     completed = subprocess.run(
-        [sys.executable, "-m", "lamp_blender.build", "--out", str(out)],
+        [sys.executable, "-m", "lamp_blender.headless.build", "--out", str(out)],
         capture_output=True,
         text=True,
         cwd=str(REPO),
@@ -112,12 +112,18 @@ def test_zip_holds_the_package_and_defaults(built_zip):
         defaults = archive.read("_defaults.py").decode()
     assert {"blender_manifest.toml", "__init__.py", "rig.py", "retarget.py", "operators.py"} <= names
     assert not any("__pycache__" in n or n.endswith(".pyc") or n.startswith("tests") for n in names)
-    assert "build.py" not in names
+    package = REPO / "lamp_blender"
+    modules = {f.relative_to(package).as_posix() for f in package.rglob("*.py") if "__pycache__" not in f.parts}
+    headless = {m for m in modules if m.startswith("headless/")}
+    assert {"headless/batch.py", "headless/main_job.py", "headless/build.py"} <= headless
+    assert modules - headless <= names  # every add-on module
+    assert not [n for n in names if n.split("/")[0] == "headless"]  # the headless tools' folder as a whole
+    assert not {"batch.py", "main_job.py", "build.py"} & names
     assert repr(str(REPO / ".venv" / "bin" / "python")) in defaults
 
 
 def test_zip_passes_blenders_validator(built_zip):
-    from lamp_blender.build import find_extension_tool
+    from lamp_blender.headless.build import find_extension_tool
 
     completed = subprocess.run(
         [sys.executable, str(find_extension_tool()), "validate", str(built_zip)], capture_output=True, text=True
@@ -126,7 +132,7 @@ def test_zip_passes_blenders_validator(built_zip):
 
 
 def test_bad_manifest_is_rejected_by_the_validator(tmp_path):
-    from lamp_blender.build import find_extension_tool
+    from lamp_blender.headless.build import find_extension_tool
 
     (tmp_path / "__init__.py").write_text("")
     manifest = (REPO / "blender_manifest.toml").read_text()

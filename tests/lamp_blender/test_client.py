@@ -15,9 +15,9 @@ from lamp_blender import client
 
 
 def _encode(joints: np.ndarray) -> tuple[str, list[int]]:
-    """What the server sends (backend.server.joints_base64 when it imports, else the same recipe)."""
+    """What the server sends (backend.service.answers.joints_base64 when it imports, else the same recipe)."""
     try:
-        from backend.server import joints_base64
+        from backend.service.answers import joints_base64
     except ImportError:  # an environment without the backend's web stack
         array = np.ascontiguousarray(joints, dtype="<f4")
         return base64.b64encode(array.tobytes()).decode("ascii"), list(array.shape)

@@ -1,4 +1,4 @@
-"""The main job (`./lamp`'s Python part, `python -m lamp_blender.main_job`) end to end with a tiny full
+"""The main job (`./lamp`'s Python part, `python -m lamp_blender.headless.main_job`) end to end with a tiny full
 bundle given as LAMP_BUNDLE: it starts a real backend, writes the .blend, BVH, joints, preview and
 summary into LAMP_OUT, and the .blend opens in bpy with the armature animated by the generated joints."""
 
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lamp_blender.main_job import DEFAULT_PROMPT, NO_CAPTION_LINE, slug
+from lamp_blender.headless.main_job import DEFAULT_PROMPT, NO_CAPTION_LINE, slug
 
 pytest.importorskip("torch", reason="the backend needs torch")
 
@@ -30,7 +30,7 @@ def _run_main_job(arguments: list[str], bundle: Path, out: Path, cwd: Path) -> s
         "LAMP_OUT": str(out),
     }
     return subprocess.run(
-        [sys.executable, "-m", "lamp_blender.main_job", *arguments],
+        [sys.executable, "-m", "lamp_blender.headless.main_job", *arguments],
         cwd=cwd,
         env=env,
         capture_output=True,

@@ -47,8 +47,8 @@ def _labels(bpy, panel_class) -> str:
 def calibrated(tiny_backend_files, tmp_path_factory):
     # (tiny_backend_files skips without torch: the tests without a backend still run under bpy 4.2)
     from backend.calibration import write_calibration
-    from backend.engine import Engine
     from backend.library import build_from_humanml3d
+    from backend.service.engine import Engine
     from lamp_blender.backend_process import BackendProcess
     from tests.backend.bundle_helpers import write_tiny_humanml3d
     from tests.lamp_blender.backend_helpers import backend_config
@@ -163,7 +163,7 @@ def _batch(bundle: Path, tmp_path: Path, name: str) -> tuple[subprocess.Complete
         [
             sys.executable,
             "-m",
-            "lamp_blender.batch",
+            "lamp_blender.headless.batch",
             "--prompt",
             "a person walks",
             "--seconds",

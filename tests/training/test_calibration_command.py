@@ -64,7 +64,7 @@ def _calibrate(bundle: Path, data: Path, *extra: str) -> int:
 def test_too_few_known_motions_give_no_match_threshold_and_say_why(tiny, tmp_path, capsys):
     from backend.bundle import load_bundle
     from backend.calibration import CALIBRATION_FILE
-    from backend.engine import Engine
+    from backend.service.engine import Engine
 
     bundle = _copy(tiny[0], tmp_path / "bundle")
     copy = tmp_path / "copy.json"
@@ -94,7 +94,7 @@ def test_the_threshold_is_the_choosers_on_the_bundles_own_matches(tiny, tmp_path
     noise, which no real check passes): what is tested is what calibrate does with their verdicts."""
     import training.eval.caption_checks as checks
     from backend.calibration import choose_threshold, read_calibration
-    from backend.engine import Engine
+    from backend.service.engine import Engine
 
     monkeypatch.setattr(checks, "check_caption", lambda joints, text, skeleton, fps: SimpleNamespace(passed=True))
     bundle = _copy(tiny[0], tmp_path / "bundle")

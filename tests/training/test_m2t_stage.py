@@ -311,7 +311,7 @@ def test_eval_m2t_writes_the_table_4_keys(stage, tmp_path, capsys):
 
 
 def test_eval_m2t_reads_a_bundle_as_well_as_a_run(stage, tmp_path, capsys):
-    from backend.bundle import write_bundle
+    from training.bundle_writer import write_bundle
     from training.cli.main import main
 
     bundle = write_bundle(tmp_path / "bundle", vq_run=stage["vq"], lamp_run=stage["lamp"], m2t_run=stage["run"])

@@ -97,9 +97,10 @@ def _patch_tiny_presets(patch: pytest.MonkeyPatch, root: Path) -> None:
 
 
 def _m2t_bundling_refused(root: Path) -> str | None:
-    """The backend's refusal to bundle a captioner, if this backend version refuses it (else None)."""
-    from backend.bundle import BundleError, write_bundle
+    """The bundle writer's refusal to bundle a captioner, if this version refuses it (else None)."""
+    from backend.bundle import BundleError
     from tests.backend.bundle_helpers import write_tiny_runs
+    from training.bundle_writer import write_bundle
 
     vq_run, lamp_run = write_tiny_runs(root)
     try:

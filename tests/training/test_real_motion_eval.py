@@ -32,7 +32,7 @@ def test_rates_carry_their_wilson_interval_and_n():
 
 @pytest.mark.slow
 def test_every_figure_on_a_tiny_bundle(tmp_path):
-    from backend.engine import Engine
+    from backend.service.engine import Engine
     from tests.backend.bundle_helpers import make_tiny_full_bundle
     from tests.training.test_bandai_namco import TAKES, write_take
     from training.data.bandai_namco import SETS, convert

@@ -783,7 +783,8 @@ def test_guidance_within_the_best_ones_interval_ties_and_ties_go_to_the_smaller_
 def test_the_guidance_chosen_on_val_becomes_the_default_of_the_run_and_its_bundle(stage, tmp_path, capsys):
     import shutil
 
-    from backend.bundle import BundleError, write_bundle
+    from backend.bundle import BundleError
+    from training.bundle_writer import write_bundle
     from training.cli.main import main
     from training.stages.t2m import generate_motion, load_t2m_run
 
@@ -885,7 +886,7 @@ def test_crop_codes_encode_each_crop_once_and_give_the_encoders_codes(stage):
 def test_eval_takes_a_bundle_for_every_stage(stage, tmp_path, capsys):
     """`eval {vq,retrieval,t2m} --bundle DIR`: the bundle's stages as users run them, without the
     runs it was written from (docs/design.md §8)."""
-    from backend.bundle import write_bundle
+    from training.bundle_writer import write_bundle
     from training.cli.main import main
 
     bundle = write_bundle(tmp_path / "bundle", vq_run=stage["vq"], lamp_run=stage["lamp"], t2m_run=stage["run"])

@@ -82,8 +82,8 @@ def parse_lengths(text: str) -> tuple[float | None, ...]:
 def run(args: argparse.Namespace) -> int:
     from backend.bundle import BundleError, is_bundle_dir
     from backend.calibration import read_calibration, write_calibration
-    from backend.engine import Engine
     from backend.files import atomic_write_text, unwritable_file_reason
+    from backend.service.engine import Engine
     from training.data import DataError
     from training.eval.calibration import CalibrationConfig, calibrate, markdown
 

@@ -486,7 +486,7 @@ def _add_real_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def evaluate_real_command(args: argparse.Namespace) -> int:
-    from backend.engine import Engine
+    from backend.service.engine import Engine
     from training.eval.real_motion import evaluate_real, markdown
 
     if args.run != getattr(args, "bundle", None):

@@ -29,10 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from backend.guidance_choice import GUIDANCE_FILE
     from training.cli.eval import open_eval_data
     from training.data import DataError, EvalTextMotionDataset
     from training.eval.guidance import choose_guidance, guidance_table, parse_guidance_values, write_guidance_choice
+    from training.guidance_choice import GUIDANCE_FILE
     from training.infra import CheckpointError, resolve_device
     from training.infra.files import atomic_write_json
     from training.stages.t2m import load_t2m_run

@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "t2m": ("training.cli.t2m", "train the LaMP-T2M masked token transformer on frozen VQ and LaMP runs (stage 3)"),
     "guidance": ("training.cli.guidance", "choose a trained T2M run's default guidance on the validation split"),
     "m2t": ("training.cli.m2t", "train the LaMP-M2T captioner (LLM + LoRA) on a frozen LaMP run (stage 4)"),
+    "bundle": ("training.cli.bundle", "write a model bundle from the stage runs (vq, lamp, optional t2m and m2t)"),
     "pipeline": ("training.cli.pipeline", "corpus, the four stages, their evaluations and the bundle, resumable"),
     "ablation": ("training.cli.ablation", "the Table 6 ablation of the T2M condition on frozen VQ and LaMP runs"),
     "calibrate": (

@@ -1,5 +1,5 @@
 """Choosing a T2M run's default classifier-free guidance on a validation split (see
-backend/guidance_choice.py for why and for the file it writes).
+training/guidance_choice.py for why and for the file it writes).
 
 Every candidate a is measured by `evaluate_t2m` on the same prompt draws with the same generation
 seeds, so the figures differ only by the guidance. The criterion is the lowest FID under the run's
@@ -18,7 +18,7 @@ import os
 from pathlib import Path
 from typing import Callable, Sequence
 
-from backend.guidance_choice import GUIDANCE_FILE
+from training.guidance_choice import GUIDANCE_FILE
 from training.infra.files import atomic_write_json, sha256_file
 
 CRITERION = "lowest FID (LaMP evaluator); the smallest a within its 95% interval"

@@ -810,7 +810,7 @@ SAMPLE_SEED_STRIDE = 100_000  # seed offset of a prompt's k-th sample in `captio
 def lamp_match(lamp, motion: torch.Tensor, frames: torch.Tensor, texts: Sequence[str]) -> np.ndarray:
     """Per row, the cosine of LaMP's pooled motion embedding of motion (B, T, D) (normalised
     features, `frames` (B,) real) to its text's: the score generation ranks samples by
-    (backend.engine, `rank`)."""
+    (backend.service.engine, `rank`)."""
     pooled = pooled_motion_embedding(lamp, motion, frames)
     return (pooled * lamp.model.encode_text(list(texts)).to(pooled.dtype)).sum(dim=-1).float().cpu().numpy()
 

@@ -50,10 +50,7 @@ class RunDirectory:
         atomic_write_json(self.config_path, config)
 
     def read_config(self) -> dict[str, Any]:
-        config = read_json(self.config_path)
-        if not isinstance(config, dict):
-            raise ValueError(f"{self.config_path}: expected a JSON object")
-        return config
+        return read_json(self.config_path, require_object=True)
 
     def append_metrics(self, record: dict[str, Any]) -> None:
         with open(self.metrics_path, "a", encoding="utf-8") as handle:

@@ -30,11 +30,11 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from backend.generation import ConditionCache, GeneratedMotion, GenerationModels, generate_features, inpaint_features
-from backend.guidance_choice import read_guidance_choice
 from backend.models.length_estimator import LengthEstimator, LengthEstimatorConfig
 from backend.models.t2m import MaskedTokenTransformer, T2MConfig, masked_token_loss
 from training.data import HumanML3DReader, collate_text_motion
 from training.data.compose import ComposedTextMotionDataset, composition_rules
+from training.guidance_choice import read_guidance_choice
 from training.infra import (
     DistContext,
     RunDirectory,
@@ -552,7 +552,7 @@ def load_t2m_run(
     """A T2M run's transformer (final weights, else the newest checkpoint), its LaMP and VQ runs (as
     recorded, or overridden) and its length estimator when trained. The transformer's default
     guidance is the one chosen on a validation split when the run has a current guidance.json
-    (backend.guidance_choice); otherwise the config's."""
+    (training.guidance_choice); otherwise the config's."""
     run = RunDirectory(run_dir)
     if not run.exists():
         raise ValueError(f"{run.path} is not a run directory (no {run.config_path.name})")

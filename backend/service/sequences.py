@@ -1,4 +1,5 @@
-"""The service's sequence endpoints (`backend.sequence` over HTTP), registered by `create_app`:
+"""The service's sequences (`backend.sequence` over HTTP): their bodies, answers and jobs; the routes
+are backend.service.routes.sequence's:
 
     POST   /v1/sequence             {segments: [{text, seconds}], seed, guidance, iterations, foot_lock,
                                      joints_format} -> the generate answer's format for the one motion,
@@ -17,35 +18,18 @@ Finished jobs are kept, the most recent MAX_KEPT_SEQUENCE_JOBS of them, for thei
 from __future__ import annotations
 
 import json
-import secrets
-import threading
-from collections import OrderedDict
 from typing import Annotated, Literal, Optional
 
-from fastapi import HTTPException
 from fastapi import Path as PathParam
-from fastapi.responses import Response
 from pydantic import BaseModel, BeforeValidator, Field, StrictBool, ValidationError, field_validator
-from starlette.concurrency import run_in_threadpool
 
 from backend.sequence import MAX_SEGMENTS, MAX_TOTAL_SECONDS
-from backend.server import (
-    GENERATION_RESPONSES,
-    JOINTS_FORMATS,
-    MAX_GUIDANCE,
-    MAX_ITERATIONS,
-    MAX_SEED,
-    MAX_TEXT_CHARS,
-    TEXT_SCHEMA,
-    GeneratedSample,
-    _body,
-    _bounded,
-    _check_text,
-    _documented_body,
-    _generation_errors,
-    _problem,
-    _sample_json,
-)
+from backend.service.answers import _sample_json
+from backend.service.errors import _generation_errors, _problem
+from backend.service.fields import TEXT_SCHEMA, _bounded, _check_text
+from backend.service.jobs import JobRegistry, ProgressJob
+from backend.service.limits import JOINTS_FORMATS, MAX_GUIDANCE, MAX_ITERATIONS, MAX_SEED, MAX_TEXT_CHARS
+from backend.service.schemas import GeneratedSample
 
 MIN_SEGMENT_SECONDS = 0.4  # two 4-frame tokens at 20 fps: the shortest segment backend.sequence takes
 MAX_RUNNING_SEQUENCES = 2
@@ -223,149 +207,44 @@ def sequence_json(result, seed: int, guidance: float, iterations: int, foot_lock
     return head[:-1] + f',"samples":[{_sample_json(sample, joints_format)}]}}'
 
 
-class SequenceJob:
-    """A sequence being made on its own thread (POST /v1/sequence/jobs)."""
+class SequenceJob(ProgressJob):
+    """A sequence being made on its own thread (POST /v1/sequence/jobs): `done` counts its segments."""
 
-    def __init__(self, request: SequenceRequest):
-        self.id = secrets.token_hex(16)
-        self.request = request
-        self.status, self.done, self.total = "running", 0, len(request.segments)
-        self.error: str | None = None
-        self.result = None  # (SequenceResult, guidance, iterations) once done
-        self.cancel = threading.Event()
-        self.thread: threading.Thread | None = None
+    def __init__(self, key: str, request: SequenceRequest):
+        super().__init__(key, total=len(request.segments))
+        self.request = request  # the result: (SequenceResult, guidance, iterations) once done
 
-    def run(self, engine) -> None:
+    def make(self, engine) -> None:
         from backend.sequence import SequenceCancelled
 
         def progress(done: int, total: int) -> None:
             self.done = done
 
-        try:
-            self.result = _made(engine, self.request, progress, self.cancel.is_set)
-            self.status = "cancelled" if self.cancel.is_set() else "done"
-        except SequenceCancelled:
-            self.status = "cancelled"
-        except HTTPException as error:
-            self.error, self.status = str(error.detail), "failed"
-        except Exception as error:  # noqa: BLE001 - reported through the job: the service stays up
-            message = error.errors()[0]["msg"] if hasattr(error, "errors") else f"{type(error).__name__}: {error}"
-            self.error, self.status = message, "failed"
-        if self.status == "cancelled":
-            self.result = None  # nothing of a cancelled sequence is kept
+        def work():
+            made = _made(engine, self.request, progress, self.cancel.is_set)
+            if self.cancel.is_set():  # finished meanwhile: nothing of a cancelled sequence is kept
+                raise SequenceCancelled()
+            return made
 
-    def state_json(self) -> str:
-        head = json.dumps(
-            {"id": self.id, "status": self.status, "done": self.done, "total": self.total, "error": self.error}
-        )
-        if self.status != "done" or self.result is None:
-            return head
+        self.run(work, cancelled=(SequenceCancelled,))
+
+    def result_json(self) -> str:
         result, guidance, iterations = self.result
         request = self.request
-        body = sequence_json(result, request.seed, guidance, iterations, request.foot_lock, request.joints_format)
-        return head[:-1] + f',"result":{body}}}'
+        return sequence_json(result, request.seed, guidance, iterations, request.foot_lock, request.joints_format)
 
 
-class SequenceJobs:
+def sequence_jobs() -> JobRegistry[SequenceJob]:
     """The service's sequence jobs: at most MAX_RUNNING_SEQUENCES running, the most recent
     MAX_KEPT_SEQUENCE_JOBS finished ones kept."""
-
-    def __init__(self):
-        self._jobs: OrderedDict[str, SequenceJob] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def start(self, engine, request: SequenceRequest) -> SequenceJob:
-        with self._lock:
-            running = [job for job in self._jobs.values() if job.status == "running"]
-            if len(running) >= MAX_RUNNING_SEQUENCES:
-                raise HTTPException(
-                    409,
-                    detail=f"sequence: {len(running)} sequences are being made already (at most "
-                    f"{MAX_RUNNING_SEQUENCES}); wait for one or cancel it "
-                    "(DELETE /v1/sequence/jobs/{id})",
-                )
-            job = SequenceJob(request)
-            self._jobs[job.id] = job
-            finished = [key for key, old in self._jobs.items() if old.status != "running"]
-            for key in finished[: max(0, len(self._jobs) - MAX_KEPT_SEQUENCE_JOBS)]:
-                del self._jobs[key]
-        job.thread = threading.Thread(target=job.run, args=(engine,), name=f"sequence-{job.id[:8]}", daemon=True)
-        job.thread.start()
-        return job
-
-    def get(self, job_id: str) -> SequenceJob:
-        job = self._jobs.get(job_id)
-        if job is None:
-            raise HTTPException(
-                404,
-                detail=f"sequence: no job {job_id!r} (the most recent {MAX_KEPT_SEQUENCE_JOBS} finished ones are kept)",
-            )
-        return job
-
-
-def add_sequence_routes(app, state, guarded) -> None:
-    """The sequence endpoints on `app` (create_app's), answered from `state`'s engine."""
-    from backend.engine import StageMissingError
-
-    jobs = SequenceJobs()
-    state.sequence_jobs = jobs  # (for tests and shutdown to see)
-
-    def ready():
-        engine = state.ready_engine()
-        try:
-            engine.generation_defaults()
-        except StageMissingError as error:
-            raise HTTPException(409, detail=f"t2m: {error}") from None
-        return engine
-
-    @app.post(
-        "/v1/sequence",
-        response_model=SequenceResponse,
-        dependencies=guarded,
-        openapi_extra=_documented_body(SequenceRequest),
-        responses=GENERATION_RESPONSES,
+    return JobRegistry(
+        unknown=lambda job_id: (
+            f"sequence: no job {job_id!r} (the most recent {MAX_KEPT_SEQUENCE_JOBS} finished ones are kept)"
+        ),
+        max_running=MAX_RUNNING_SEQUENCES,
+        busy=lambda running: (
+            f"sequence: {running} sequences are being made already (at most "
+            f"{MAX_RUNNING_SEQUENCES}); wait for one or cancel it (DELETE /v1/sequence/jobs/{{id}})"
+        ),
+        max_kept=MAX_KEPT_SEQUENCE_JOBS,
     )
-    def sequence(request: SequenceRequest = _body(SequenceRequest)):
-        """One continuous motion of the segments in order: each later segment in-painted after the motion so
-        far, seams blended, the skeleton fit and the foot lock once over the whole. For progress and cancel,
-        POST /v1/sequence/jobs instead."""
-        engine = ready()
-        result, guidance, iterations = _made(engine, request)
-        return Response(
-            content=sequence_json(result, request.seed, guidance, iterations, request.foot_lock, request.joints_format),
-            media_type="application/json",
-        )
-
-    @app.post(
-        "/v1/sequence/jobs",
-        status_code=202,
-        response_model=SequenceJobState,
-        dependencies=guarded,
-        openapi_extra=_documented_body(SequenceRequest),
-        responses={
-            **GENERATION_RESPONSES,
-            409: _problem(f"no usable t2m stage, or {MAX_RUNNING_SEQUENCES} sequences are being made already"),
-        },
-    )
-    async def start_sequence(request: SequenceRequest = _body(SequenceRequest)):
-        """Make a sequence in the background (the body of POST /v1/sequence): poll GET for its progress
-        and, once done, its result; DELETE cancels it."""
-        engine = await run_in_threadpool(ready)
-        job = await run_in_threadpool(jobs.start, engine, request)
-        return Response(content=job.state_json(), status_code=202, media_type="application/json")
-
-    @app.get("/v1/sequence/jobs/{job_id}", response_model=SequenceJobState, dependencies=guarded, responses=UNKNOWN_JOB)
-    def sequence_state(job_id: JOB_ID_PARAM):
-        return Response(content=jobs.get(job_id).state_json(), media_type="application/json")
-
-    @app.delete(
-        "/v1/sequence/jobs/{job_id}", response_model=SequenceJobState, dependencies=guarded, responses=UNKNOWN_JOB
-    )
-    async def cancel_sequence(job_id: JOB_ID_PARAM):
-        """Cancel a sequence: it stops before its next segment (the one in flight is finished first) and
-        keeps nothing; a finished job stays as it was."""
-        job = jobs.get(job_id)
-        job.cancel.set()
-        if job.thread is not None:
-            await run_in_threadpool(job.thread.join, CANCEL_WAIT_SECONDS)
-        return Response(content=job.state_json(), media_type="application/json")

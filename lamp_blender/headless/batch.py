@@ -1,11 +1,12 @@
 """Headless text to motion into a .blend (and BVH / FBX):
 
-    blender -b --python-exit-code 1 --python lamp_blender/batch.py -- --prompt "a person walks" --out walk.blend
-    python -m lamp_blender.batch --prompt "a person walks" --seconds 4 --samples 2 --out walk.blend --bvh out/
-    python -m lamp_blender.batch --prompt "a person waves" --out wave.blend --joints wave.npy --caption \
+    blender -b --python-exit-code 1 --python lamp_blender/headless/batch.py -- --prompt "a person walks" \
+        --out walk.blend
+    python -m lamp_blender.headless.batch --prompt "a person walks" --seconds 4 --samples 2 --out walk.blend --bvh out/
+    python -m lamp_blender.headless.batch --prompt "a person waves" --out wave.blend --joints wave.npy --caption \
         --summary wave.json
-    python -m lamp_blender.batch --sequence shot.txt --out shot.blend --bvh shot.bvh  # `seconds<TAB>prompt` lines
-    python -m lamp_blender.batch --prompt "a person walks" --path s.txt --out walk.blend  # `x y [z]` lines, Z up
+    python -m lamp_blender.headless.batch --sequence shot.txt --out shot.blend --bvh shot.bvh  # seconds<TAB>prompt
+    python -m lamp_blender.headless.batch --prompt "a person walks" --path s.txt --out walk.blend  # x y [z], Z up
 
 Starts its own backend (`<checkout>/.venv/bin/python -m backend serve`, or $LAMP_BACKEND_PYTHON), makes
 one SMPL-style armature and one action per prompt and sample (the first assigned, scene at 20 fps;
@@ -108,7 +109,7 @@ def _argv(argv: list[str] | None) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="blender -b --python lamp_blender/batch.py --  (or: python -m lamp_blender.batch)",
+        prog="blender -b --python lamp_blender/headless/batch.py --  (or: python -m lamp_blender.headless.batch)",
         description="Generate motion from text with the LaMP backend and save it as actions in a .blend file.",
     )
     parser.add_argument("--prompt", action="append", default=[], help="the motion to make (may be repeated)")
@@ -414,10 +415,11 @@ def require_numpy() -> None:
 
 
 def _package() -> str:
-    """The package this file belongs to; as a Blender --python script, the checkout is put on sys.path."""
+    """The add-on package, parent of this file's headless/; as a Blender --python script (no package),
+    the checkout is put on sys.path."""
     if __package__:
-        return __package__
-    checkout = Path(__file__).resolve().parents[1]
+        return __package__.rpartition(".")[0]
+    checkout = Path(__file__).resolve().parents[2]
     if str(checkout) not in sys.path:
         sys.path.insert(0, str(checkout))
     return "lamp_blender"

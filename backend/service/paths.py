@@ -1,4 +1,5 @@
-"""The service's path endpoints (`backend.follow_path` over HTTP), registered by `create_app`:
+"""The service's paths (`backend.follow_path` over HTTP): their bodies, answers and jobs; the routes
+are backend.service.routes.path's:
 
     POST   /v1/path             {text, points: [[x, z] | [x, y, z], ...], seed, guidance, iterations,
                                  foot_lock, joints_format} -> the generate answer's format for the one
@@ -22,38 +23,27 @@ beyond). Finished jobs are kept, the most recent MAX_KEPT_PATH_JOBS of them, for
 from __future__ import annotations
 
 import json
-import secrets
-import threading
-from collections import OrderedDict
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional
 
 from fastapi import HTTPException
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import Response
 from pydantic import BaseModel, Field, PlainValidator, StrictBool, WithJsonSchema, field_validator
-from starlette.concurrency import run_in_threadpool
 
-from backend.server import (
-    GENERATION_RESPONSES,
+from backend.service.answers import _sample_json
+from backend.service.errors import _problem
+from backend.service.fields import TEXT_SCHEMA, _bounded, _check_text, _kind, _leaf_types
+from backend.service.jobs import JobRegistry, ProgressJob
+from backend.service.limits import (
     JOINTS_FORMATS,
     MAX_COORDINATE,
     MAX_GUIDANCE,
     MAX_ITERATIONS,
     MAX_SEED,
     MAX_TEXT_CHARS,
-    TEXT_SCHEMA,
-    GeneratedSample,
-    _body,
-    _bounded,
-    _check_text,
-    _documented_body,
-    _kind,
-    _leaf_types,
-    _problem,
-    _sample_json,
 )
+from backend.service.schemas import GeneratedSample
 
 if TYPE_CHECKING:
     import numpy as np
@@ -213,7 +203,7 @@ _ERROR_FIELDS = {"prompt": "text", "text": "text", "path": "points", "guidance":
 def _path_errors():
     """No usable t2m stage: 409; what the models cannot make of a valid request (a prompt that does
     not travel, a path that needs more than 300 s at its speed): 422 on its field."""
-    from backend.engine import StageMissingError
+    from backend.service.engine import StageMissingError
 
     try:
         yield
@@ -273,142 +263,41 @@ def path_json(result, request: PathRequest, guidance: float, iterations: int) ->
     return head[:-1] + f',"samples":[{_sample_json(sample, request.joints_format)}]}}'
 
 
-class PathJob:
-    """A path being followed on its own thread (POST /v1/path/jobs)."""
+class PathJob(ProgressJob):
+    """A path being followed on its own thread (POST /v1/path/jobs): `done` counts its steps."""
 
-    def __init__(self, request: PathRequest):
-        self.id = secrets.token_hex(16)
-        self.request = request
-        self.status, self.done, self.total = "running", 0, 1
-        self.error: str | None = None
-        self.result = None  # (PathResult, guidance, iterations) once done
-        self.cancel = threading.Event()
-        self.thread: threading.Thread | None = None
+    def __init__(self, key: str, request: PathRequest):
+        super().__init__(key, total=1)
+        self.request = request  # the result: (PathResult, guidance, iterations) once done
 
-    def run(self, engine) -> None:
+    def make(self, engine) -> None:
         from backend.sequence import SequenceCancelled
 
         def progress(done: int, total: int) -> None:
             self.done, self.total = done, total
 
-        try:
-            self.result = _made(engine, self.request, progress, self.cancel.is_set)
-            self.status = "cancelled" if self.cancel.is_set() else "done"
-        except SequenceCancelled:
-            self.status = "cancelled"
-        except RequestValidationError as error:
-            self.error, self.status = str(error.errors()[0]["msg"]), "failed"
-        except HTTPException as error:
-            self.error, self.status = str(error.detail), "failed"
-        except Exception as error:  # noqa: BLE001 - reported through the job: the service stays up
-            self.error, self.status = f"{type(error).__name__}: {error}", "failed"
-        if self.status == "cancelled":
-            self.result = None  # nothing of a cancelled path is kept
+        def work():
+            made = _made(engine, self.request, progress, self.cancel.is_set)
+            if self.cancel.is_set():  # finished meanwhile: nothing of a cancelled path is kept
+                raise SequenceCancelled()
+            return made
 
-    def state_json(self) -> str:
-        head = json.dumps(
-            {"id": self.id, "status": self.status, "done": self.done, "total": self.total, "error": self.error}
-        )
-        if self.status != "done" or self.result is None:
-            return head
+        self.run(work, cancelled=(SequenceCancelled,))
+
+    def result_json(self) -> str:
         result, guidance, iterations = self.result
-        return head[:-1] + f',"result":{path_json(result, self.request, guidance, iterations)}}}'
+        return path_json(result, self.request, guidance, iterations)
 
 
-class PathJobs:
+def path_jobs() -> JobRegistry[PathJob]:
     """The service's path jobs: at most MAX_RUNNING_PATHS running, the most recent MAX_KEPT_PATH_JOBS
     finished ones kept."""
-
-    def __init__(self):
-        self._jobs: OrderedDict[str, PathJob] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def start(self, engine, request: PathRequest) -> PathJob:
-        with self._lock:
-            running = [job for job in self._jobs.values() if job.status == "running"]
-            if len(running) >= MAX_RUNNING_PATHS:
-                raise HTTPException(
-                    409,
-                    detail=f"path: {len(running)} paths are being followed already (at most "
-                    f"{MAX_RUNNING_PATHS}); wait for one or cancel it "
-                    "(DELETE /v1/path/jobs/{id})",
-                )
-            job = PathJob(request)
-            self._jobs[job.id] = job
-            finished = [key for key, old in self._jobs.items() if old.status != "running"]
-            for key in finished[: max(0, len(self._jobs) - MAX_KEPT_PATH_JOBS)]:
-                del self._jobs[key]
-        job.thread = threading.Thread(target=job.run, args=(engine,), name=f"path-{job.id[:8]}", daemon=True)
-        job.thread.start()
-        return job
-
-    def get(self, job_id: str) -> PathJob:
-        job = self._jobs.get(job_id)
-        if job is None:
-            raise HTTPException(
-                404, detail=f"path: no job {job_id!r} (the most recent {MAX_KEPT_PATH_JOBS} finished ones are kept)"
-            )
-        return job
-
-
-def add_path_routes(app, state, guarded) -> None:
-    """The path endpoints on `app` (create_app's), answered from `state`'s engine."""
-    from backend.engine import StageMissingError
-
-    jobs = PathJobs()
-    state.path_jobs = jobs  # (for tests to see)
-
-    def ready():
-        engine = state.ready_engine()
-        try:
-            engine.generation_defaults()
-        except StageMissingError as error:
-            raise HTTPException(409, detail=f"t2m: {error}") from None
-        return engine
-
-    @app.post(
-        "/v1/path",
-        response_model=PathResponse,
-        dependencies=guarded,
-        openapi_extra=_documented_body(PathRequest),
-        responses=GENERATION_RESPONSES,
+    return JobRegistry(
+        unknown=lambda job_id: f"path: no job {job_id!r} (the most recent {MAX_KEPT_PATH_JOBS} finished ones are kept)",
+        max_running=MAX_RUNNING_PATHS,
+        busy=lambda running: (
+            f"path: {running} paths are being followed already (at most {MAX_RUNNING_PATHS}); "
+            "wait for one or cancel it (DELETE /v1/path/jobs/{id})"
+        ),
+        max_kept=MAX_KEPT_PATH_JOBS,
     )
-    def follow(request: PathRequest = _body(PathRequest)):
-        """Locomotion for the prompt along the path: as much as the path needs at the prompt's measured speed
-        (through sequences past one clip), warped onto it (travelled distance to arc length, facing to the
-        tangent), then fitted and foot-locked once. For progress and cancel, POST /v1/path/jobs instead."""
-        engine = ready()
-        result, guidance, iterations = _made(engine, request)
-        return Response(content=path_json(result, request, guidance, iterations), media_type="application/json")
-
-    @app.post(
-        "/v1/path/jobs",
-        status_code=202,
-        response_model=PathJobState,
-        dependencies=guarded,
-        openapi_extra=_documented_body(PathRequest),
-        responses={
-            **GENERATION_RESPONSES,
-            409: _problem(f"no usable t2m stage, or {MAX_RUNNING_PATHS} paths are being followed already"),
-        },
-    )
-    async def start_path(request: PathRequest = _body(PathRequest)):
-        """Follow a path in the background (the body of POST /v1/path): poll GET for its progress and, once
-        done, its result; DELETE cancels it."""
-        engine = await run_in_threadpool(ready)
-        job = await run_in_threadpool(jobs.start, engine, request)
-        return Response(content=job.state_json(), status_code=202, media_type="application/json")
-
-    @app.get("/v1/path/jobs/{job_id}", response_model=PathJobState, dependencies=guarded, responses=UNKNOWN_JOB)
-    def path_state(job_id: JOB_ID_PARAM):
-        return Response(content=jobs.get(job_id).state_json(), media_type="application/json")
-
-    @app.delete("/v1/path/jobs/{job_id}", response_model=PathJobState, dependencies=guarded, responses=UNKNOWN_JOB)
-    async def cancel_path(job_id: JOB_ID_PARAM):
-        """Cancel a path: it stops before its next step (the one in flight is finished first) and keeps
-        nothing; a finished job stays as it was."""
-        job = jobs.get(job_id)
-        job.cancel.set()
-        if job.thread is not None:
-            await run_in_threadpool(job.thread.join, CANCEL_WAIT_SECONDS)
-        return Response(content=job.state_json(), media_type="application/json")

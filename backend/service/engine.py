@@ -303,7 +303,7 @@ class Engine:
         if not self.bundle.has_stage(name):
             raise StageMissingError(
                 f"the bundle {self.bundle.path} has no {name} stage "
-                f"(it holds: {', '.join(sorted(self.bundle.stages))}); write one with `python -m backend bundle --{name} RUN`"
+                f"(it holds: {', '.join(sorted(self.bundle.stages))}); write one with `python -m training bundle --{name} RUN`"
             )
 
     @property
@@ -735,4 +735,4 @@ def similarity(text: np.ndarray, motion_queries: np.ndarray) -> np.ndarray:
 
 def default_bundle_path() -> Path:
     """models/default/ beside the package (the repository's default bundle)."""
-    return Path(__file__).resolve().parents[1] / "models" / "default"
+    return Path(__file__).resolve().parents[2] / "models" / "default"

@@ -2,14 +2,15 @@
 joints and a preview film strip captioned by the model itself.
 
     ./lamp "a person walks forward, then waves with the right hand"
-    python -m lamp_blender.main_job [PROMPT ...] [--seed N] [--seconds S] [--bundle DIR] [--out DIR]
+    python -m lamp_blender.headless.main_job [PROMPT ...] [--seed N] [--seconds S] [--bundle DIR] [--out DIR]
 
 Writes into the output folder (--out, else $LAMP_OUT, else <checkout>/out), named by the prompt's
 slug: <slug>.blend (SMPL-style armature, its action with a fake user), <slug>.bvh, <slug>.npy (joints
 (T, 22, 3) as generated), <slug>.png (film strip with the prompt and the model's caption under it)
 and <slug>.json (the batch summary plus the preview). The bundle is --bundle, else $LAMP_BUNDLE,
-else <checkout>/models/default. The generation runs through lamp_blender.batch in this process (the
-bpy module); the preview through `python -m training preview`. Not part of the extension zip.
+else <checkout>/models/default. The generation runs through the batch (headless/batch.py) in this
+process (the bpy module); the preview through `python -m training preview`. Not part of the extension
+zip.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from . import batch
 
 DEFAULT_PROMPT = "a person walks forward, then waves with the right hand"
 NO_CAPTION_LINE = "(this bundle has no captioning stage)"
-CHECKOUT = Path(__file__).resolve().parents[1]
+CHECKOUT = Path(__file__).resolve().parents[2]
 MAX_SLUG_CHARS = 60
 PREVIEW_TIMEOUT_S = 300
 
