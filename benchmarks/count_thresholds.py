@@ -38,7 +38,7 @@ FPS = 20.0
 
 def corpus_clips(seed: int = 0) -> list[tuple[str, dict, np.ndarray]]:
     from training.corpus.actions import Action, Sequence
-    from training.corpus.synthesis.engine import synthesize
+    from training.corpus.synthesis.composer import synthesize
 
     rng = np.random.default_rng(seed)
     specs = [

@@ -161,7 +161,7 @@ def test_bad_input_is_refused_naming_the_problem():
 # -- the procedural corpus: counts known by construction ----------------------------------------------
 def _corpus(family: str, params: dict, seed: int) -> np.ndarray:
     from training.corpus.actions import Action, Sequence
-    from training.corpus.synthesis.engine import synthesize
+    from training.corpus.synthesis.composer import synthesize
 
     return synthesize(Sequence((Action(family, params),)), np.random.default_rng(seed)).joints
 

@@ -363,6 +363,6 @@ def synthesize(sequence: Sequence, rng: np.random.Generator, skeleton: str = "t2
 
     Deterministic for the generator's state. Implemented in training.corpus.synthesis.
     """
-    from training.corpus.synthesis.engine import synthesize as _synthesize
+    from training.corpus.synthesis.composer import synthesize as _synthesize
 
     return _synthesize(sequence, rng, skeleton)

@@ -9,6 +9,6 @@ engine       composing actions, blended transitions, leg-reach fitting, clip len
 kit          mapping onto KIT-ML's 21-joint skeleton
 """
 
-from training.corpus.synthesis.engine import GENERATORS, sole_offsets, synthesize
+from training.corpus.synthesis.composer import GENERATORS, sole_offsets, synthesize
 
 __all__ = ["GENERATORS", "sole_offsets", "synthesize"]
