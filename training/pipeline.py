@@ -56,6 +56,24 @@ class PipelineConfig:
         }
 
 
+# A pipeline preset names each training stage's preset. Besides the stages' own (small, session,
+# paper: the same in every stage), `mixed` spends a session's CPU where it measured to matter on real
+# and procedural data together (docs/experiments.md): the session VQ-VAE and captioner, the small
+# schedules of LaMP (whose validation was still rising at the session's 250 steps) and of T2M (5,000
+# steps at lr 1e-3 passed 69% of held-out procedural singles, 2,000 steps far fewer).
+STAGE_PRESETS: dict[str, dict[str, str]] = {
+    **{name: {stage: name for stage in ("vq", "lamp", "t2m", "m2t")} for name in ("small", "session", "paper")},
+    "mixed": {"vq": "session", "lamp": "small", "t2m": "small", "m2t": "session"},
+}
+
+
+def stage_preset(pipeline_preset: str, stage: str) -> str:
+    """The preset `stage` (vq, vq_refined, lamp, t2m, m2t) trains with under a pipeline preset."""
+    if pipeline_preset not in STAGE_PRESETS:
+        raise PipelineError(f"unknown pipeline preset {pipeline_preset!r}; choose from {', '.join(STAGE_PRESETS)}")
+    return STAGE_PRESETS[pipeline_preset]["vq" if stage == "vq_refined" else stage]
+
+
 # Settings that change the models: a work folder made with other values is refused on --resume.
 MODEL_SETTINGS = ("seed", "motions", "skeleton", "preset", "llm", "sources")
 
@@ -88,7 +106,7 @@ def _training_argv(stage: str, builds_on: dict[str, str]) -> Callable[[PipelineC
             "--out",
             str(out),
             "--preset",
-            config.preset,
+            stage_preset(config.preset, stage),
             "--seed",
             str(config.seed),
             "--device",

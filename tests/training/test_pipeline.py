@@ -321,3 +321,29 @@ def test_an_out_folder_of_other_files_is_refused_before_any_work(tmp_path, capsy
     assert "not a LaMP bundle" in capsys.readouterr().err
     assert (victim / "thesis.txt").read_text() == "years of work" and (victim / "sub" / "notes.txt").is_file()
     assert not (tmp_path / "data").exists() and not (tmp_path / "work").exists()  # refused before the corpus
+
+
+def test_a_pipeline_preset_names_each_stages_preset_and_the_cli_offers_them_all():
+    import argparse
+
+    from training.cli.pipeline import add_arguments
+    from training.pipeline import STAGE_PRESETS, STEPS, PipelineConfig, PipelineError, stage_preset
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    offered = next(action.choices for action in parser._actions if action.dest == "preset")
+    assert set(offered) == set(STAGE_PRESETS)
+    assert [stage_preset("mixed", s) for s in ("vq", "vq_refined", "lamp", "t2m", "m2t")] == [
+        "session",
+        "session",
+        "small",
+        "small",
+        "session",
+    ]
+    assert {stage_preset("paper", s) for s in ("vq", "vq_refined", "lamp", "t2m", "m2t")} == {"paper"}
+    with pytest.raises(PipelineError, match="unknown pipeline preset 'huge'"):
+        stage_preset("huge", "vq")
+    config = PipelineConfig(Path("d"), Path("b"), Path("w"), preset="mixed")
+    argv = {step.name: step.argv(config) for step in STEPS if step.name in ("vq_refined", "lamp", "t2m", "m2t")}
+    for name, expected in (("vq_refined", "session"), ("lamp", "small"), ("t2m", "small"), ("m2t", "session")):
+        assert argv[name][argv[name].index("--preset") + 1] == expected, name

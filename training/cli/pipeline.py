@@ -48,10 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skeleton", choices=("t2m", "kit"), default="t2m", help="skeleton of a generated corpus")
     parser.add_argument(
         "--preset",
-        choices=("small", "session", "paper"),
+        choices=("small", "session", "paper", "mixed"),  # training.pipeline.STAGE_PRESETS (no torch here)
         default="small",
-        help="every stage's preset (session: the small models on a shorter schedule, so the whole "
-        "pipeline fits one working session on 2 CPU cores)",
+        help="the stages' presets: small, session or paper in every stage (session: the small models "
+        "on a shorter schedule, so the whole pipeline fits one working session on 2 CPU cores), or "
+        "mixed (the default bundle's: session VQ-VAE and captioner, small LaMP and T2M)",
     )
     parser.add_argument("--llm", default=None, help="the captioner's base LLM (folder or .gguf; default SmolLM2)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda", "mps"), default="auto")
