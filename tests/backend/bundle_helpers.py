@@ -8,7 +8,6 @@ and tiny bundles made from them, for the backend tests. Random weights, tiny BER
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -16,11 +15,8 @@ import numpy as np
 import torch
 from safetensors.torch import save_file
 
+from backend.files import sha256_file
 from tests.lamp_helpers import make_tiny_bert, make_tiny_vqvae
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def write_tiny_runs(root: Path, seed: int = 0, num_queries: int = 4) -> tuple[Path, Path]:
@@ -67,7 +63,7 @@ def write_tiny_runs(root: Path, seed: int = 0, num_queries: int = 4) -> tuple[Pa
             {
                 "stage": "lamp",
                 "data": {"skeleton": "t2m", "feature_dim": 263},
-                "builds_on": {"vq": str(vq_run), "vq_weights_sha256": _sha256(vq_run / "model.safetensors")},
+                "builds_on": {"vq": str(vq_run), "vq_weights_sha256": sha256_file(vq_run / "model.safetensors")},
                 "normalization": {"mean": "mean.npy", "std": "std.npy", "from": "vq run"},
                 "max_frames": 196,
                 "model": config.to_dict(),
@@ -108,7 +104,7 @@ def write_tiny_refined_vq_run(
     config = json.loads((vq_run / "config.json").read_text())
     config["refines"] = {
         "run": str(vq_run.resolve()),
-        "weights_sha256": _sha256(vq_run / "model.safetensors"),
+        "weights_sha256": sha256_file(vq_run / "model.safetensors"),
         "frozen_sha256": frozen_part_sha256(source_state),
     }
     (run / "config.json").write_text(json.dumps(config))
@@ -169,10 +165,10 @@ def write_tiny_t2m_run(
                 "data": {"skeleton": "t2m", "feature_dim": 263, "fps": 20.0, "split": "train"},
                 "builds_on": {
                     "vq": str(vq_run),
-                    "vq_weights_sha256": _sha256(Path(vq_run) / "model.safetensors"),
+                    "vq_weights_sha256": sha256_file(Path(vq_run) / "model.safetensors"),
                     "lamp": str(lamp_run),
                     "lamp_weights": str(Path(lamp_run) / "best.safetensors"),
-                    "lamp_weights_sha256": _sha256(Path(lamp_run) / "best.safetensors"),
+                    "lamp_weights_sha256": sha256_file(Path(lamp_run) / "best.safetensors"),
                 },
                 "max_frames": 196,
                 "model": config.to_dict(),
@@ -259,9 +255,9 @@ def write_tiny_m2t_run(
                 "builds_on": {
                     "lamp": str(lamp_run),
                     "lamp_weights": str(lamp_weights),
-                    "lamp_weights_sha256": _sha256(lamp_weights),
+                    "lamp_weights_sha256": sha256_file(lamp_weights),
                     "vq": str(vq_run),
-                    "vq_weights_sha256": _sha256(Path(vq_run) / "model.safetensors"),
+                    "vq_weights_sha256": sha256_file(Path(vq_run) / "model.safetensors"),
                 },
                 "llm": {"source": str(llm.resolve()), "packaged": False, "sha256": None},
                 "max_frames": 196,

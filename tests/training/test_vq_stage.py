@@ -355,3 +355,33 @@ def test_decoder_refinement_keeps_the_codes_and_improves_the_decoder(t2m_data, t
                 overrides={**TINY, "refine_steps": 40},
             )
         )
+
+
+def test_the_foot_velocity_term_makes_the_refined_feet_step_as_the_data_does(t2m_data, tmp_path):
+    """With the term the decoded feet's world-space velocity error falls below that of the same
+    refinement without it; the weight is recorded in the run and the term logged."""
+    from training.foot_velocity import foot_velocity_loss
+
+    train_vq(request(t2m_data, tmp_path / "base"))
+    errors = {}
+    for weight in (0.0, 2.0):
+        out = tmp_path / f"refined-{weight}"
+        overrides = {**TINY, "refine_steps": 100, "refine_foot_velocity_weight": weight}
+        train_vq(request(t2m_data, out, refine=tmp_path / "base", overrides=overrides))
+        refined = load_vq_run(out)
+        config = json.loads((out / "config.json").read_text())
+        assert config["refines"].get("foot_velocity_weight") == (weight or None)
+        assert "foot_velocity" in metrics(out)[-1]
+        n = refined.normalizer
+        clips = [np.load(p)[:32] for p in sorted((t2m_data / "new_joint_vecs").glob("*.npy"))]
+        motion = torch.from_numpy(np.stack([n.normalize(c) for c in clips]).astype(np.float32))
+        with torch.no_grad():
+            codes, _ = refined.model.encode(motion)
+            decoded = refined.model.decode(codes).double().numpy()
+        errors[weight] = foot_velocity_loss(
+            torch.from_numpy(n.denormalize(decoded)),
+            torch.from_numpy(np.stack(clips)),
+            torch.ones(len(clips), 32, dtype=torch.bool),
+            get_skeleton("t2m"),
+        ).item()
+    assert errors[2.0] < 0.9 * errors[0.0], errors

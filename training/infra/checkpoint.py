@@ -9,7 +9,6 @@ deleted only after the new one exists, so the last good checkpoint always surviv
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -22,7 +21,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from training.infra.files import atomic_write_json
+from training.infra.files import atomic_write_json, sha256_file
 
 MODEL_FILE = "model.safetensors"
 OPTIMIZER_FILE = "optimizer.safetensors"
@@ -41,14 +40,6 @@ class Checkpoint:
     model: dict[str, torch.Tensor]
     optimizer: dict[str, Any] | None  # a torch optimizer state_dict, rebuilt
     state: dict[str, Any]  # the JSON state (epoch, loader position, rng, extra)
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def flatten_optimizer_state(state_dict: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -130,7 +121,7 @@ def save_checkpoint(
             files.append(OPTIMIZER_FILE)
             record["optimizer"] = opt_meta
         record["files"] = {
-            name: {"bytes": (tmp / name).stat().st_size, "sha256": _sha256(tmp / name)} for name in files
+            name: {"bytes": (tmp / name).stat().st_size, "sha256": sha256_file(tmp / name)} for name in files
         }
         for name in files:
             with open(tmp / name, "rb") as handle:
@@ -162,7 +153,7 @@ def _verified_tensors(path: Path, expected: dict[str, Any] | None) -> dict[str, 
             raise CheckpointError(
                 f"checkpoint file {path} is truncated or altered ({size} bytes, expected {expected['bytes']})"
             )
-        if _sha256(path) != expected["sha256"]:
+        if sha256_file(path) != expected["sha256"]:
             raise CheckpointError(f"checkpoint file {path} is corrupt (SHA-256 does not match {STATE_FILE})")
     try:
         return load_file(str(path))

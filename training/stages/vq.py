@@ -10,7 +10,10 @@ bundling need only the run.
 Decoder refinement (`--refine RUN`): the encoder and the codebook of a finished run stay exactly as
 they are (so every model trained on its codes, LaMP's frozen motion encoder and T2M's tokens, stays
 valid) and only the decoder trains further on the same windows. A short Stage 1 schedule followed by
-a refinement gives the later stages their codes early and the bundle a sharper decoder.
+a refinement gives the later stages their codes early and the bundle a sharper decoder. The
+refinement adds the feet's world-space velocity error (training.foot_velocity) to the feature losses
+in the small and session presets: the feature losses alone leave decoded feet gliding at several
+times the data's planted-foot speed.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from safetensors.torch import load_file
@@ -34,7 +37,9 @@ from backend.models.vqvae import (
     perplexity_from_counts,
 )
 from backend.motion.normalize import Normalizer
+from backend.motion.skeleton import Skeleton
 from training.data import HumanML3DReader, MotionWindowDataset, collate_motion
+from training.foot_velocity import foot_velocity_loss
 from training.infra import (
     DistContext,
     RunDirectory,
@@ -76,6 +81,9 @@ class VQPreset:
     position_weight: float = 0.5
     commit_weight: float = 0.02
     refine_steps: int = 1500  # decoder refinement: steps of the same schedule shape
+    # Decoder refinement only: weight of the feet's world-space velocity error in m/s
+    # (training.foot_velocity), which the feature losses leave to glide.
+    refine_foot_velocity_weight: float = 0.0
 
     def model_config(self, input_dim: int, num_joints: int) -> VQVAEConfig:
         return VQVAEConfig(
@@ -118,6 +126,11 @@ PRESETS: dict[str, VQPreset] = {
             checkpoint_every=250,
             log_every=25,
         ),
+        # Session VQ on real + procedural data, 1,000 refinement steps (docs/experiments.md): decoded
+        # planted feet of held-out real takes slid 0.109 m/s without the term, 0.047 at 0.25, 0.042
+        # at 0.5 and 0.031 at 2 (real 0.013), the root-relative error rising from 33.2 mm to 34.5,
+        # 35.5 and 38.6: 0.25 buys most of the fix for 1 mm.
+        refine_foot_velocity_weight=0.25,
     ),
     # The small model on a shorter schedule: with "session" presets in every stage the whole pipeline
     # (real data converted, every evaluation) fits one working session on 2 CPU cores.
@@ -143,6 +156,7 @@ PRESETS: dict[str, VQPreset] = {
             log_every=25,
         ),
         refine_steps=1000,
+        refine_foot_velocity_weight=0.25,  # as small's
     ),
     # The paper's sizes (512 x 512 codebook, width 512, depth 3, x4) and the official code's lr,
     # batch and windows; warm-up then step decay as T2M-GPT.
@@ -213,17 +227,35 @@ def vq_step(
     }
 
 
+class RefinementOutput(NamedTuple):
+    output: VQVAEOutput
+    foot_velocity_loss: torch.Tensor  # m/s (training.foot_velocity)
+
+
 class DecoderRefinement(VQVAE):
-    """A VQ-VAE whose encoder and codebook are fixed: only the decoder learns.
+    """A VQ-VAE whose encoder and codebook are fixed: only the decoder learns, on the feature losses
+    plus, with `foot_velocity_weight`, the feet's world-space velocity error (unnormalised through
+    `normalizer`).
 
-    Its state dict is a plain VQVAE's, so the refined run loads like any other."""
+    Its state dict is a plain VQVAE's (the normalisation buffers are not saved), so the refined run
+    loads like any other."""
 
-    def __init__(self, config: VQVAEConfig):
+    def __init__(
+        self,
+        config: VQVAEConfig,
+        normalizer: Normalizer,
+        skeleton: Skeleton,
+        foot_velocity_weight: float = 0.0,
+    ):
         super().__init__(config)
         for parameter in self.encoder.parameters():
             parameter.requires_grad_(False)
+        self.skeleton = skeleton
+        self.foot_velocity_weight = float(foot_velocity_weight)
+        self.register_buffer("feature_mean", torch.tensor(normalizer.mean, dtype=torch.float32), persistent=False)
+        self.register_buffer("feature_std", torch.tensor(normalizer.std, dtype=torch.float32), persistent=False)
 
-    def forward(self, motion: torch.Tensor, mask: torch.Tensor | None = None) -> VQVAEOutput:
+    def forward(self, motion: torch.Tensor, mask: torch.Tensor | None = None) -> RefinementOutput:
         frame_mask = self._check_motion(motion, mask)
         token_mask = self._token_mask(frame_mask)
         with torch.no_grad():
@@ -233,10 +265,16 @@ class DecoderRefinement(VQVAE):
         recon_loss = masked_smooth_l1(reconstruction, motion, frame_mask)
         pos = self.config.position_slice
         position_loss = masked_smooth_l1(reconstruction[..., pos], motion[..., pos], frame_mask)
-        loss = recon_loss + self.config.position_weight * position_loss
+        foot_loss = foot_velocity_loss(
+            reconstruction * self.feature_std + self.feature_mean,
+            motion * self.feature_std + self.feature_mean,
+            frame_mask,
+            self.skeleton,
+        )
+        loss = recon_loss + self.config.position_weight * position_loss + self.foot_velocity_weight * foot_loss
         counts = torch.bincount(indices[token_mask], minlength=self.config.num_codes).float()
         zero = torch.zeros((), device=motion.device)
-        return VQVAEOutput(
+        output = VQVAEOutput(
             reconstruction,
             loss,
             recon_loss,
@@ -246,6 +284,20 @@ class DecoderRefinement(VQVAE):
             indices,
             torch.zeros((), dtype=torch.long),
         )
+        return RefinementOutput(output, foot_loss)
+
+
+def refine_step(
+    model: nn.Module, batch: dict, device: torch.device, step: int
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    refined = model(batch["motion"], batch["mask"])
+    output = refined.output
+    return output.loss, {
+        "recon": output.recon_loss.detach(),
+        "position": output.position_loss.detach(),
+        "foot_velocity": refined.foot_velocity_loss.detach(),
+        "perplexity": output.perplexity.detach(),
+    }
 
 
 def _run_config(request: VQRunRequest, preset: VQPreset, reader: HumanML3DReader, model_config: VQVAEConfig) -> dict:
@@ -370,7 +422,9 @@ def _refine_decoder(
         ),
     )
     seed_everything(request.seed + context.rank)
-    model = DecoderRefinement(model_config)
+    model = DecoderRefinement(
+        model_config, source.normalizer, reader.skeleton, foot_velocity_weight=preset.refine_foot_velocity_weight
+    )
     model.load_state_dict(source_state)
     trainer = Trainer(
         run=run,
@@ -378,7 +432,7 @@ def _refine_decoder(
         train=preset.train,
         dataset=dataset,
         collate_fn=collate_motion,
-        step_fn=vq_step,
+        step_fn=refine_step,
         device=device,
         seed=request.seed,
         context=context,
@@ -391,6 +445,8 @@ def _refine_decoder(
     # Only hashes are matched on resume; where the source lives may change (a copied work folder).
     config["builds_on"] = {"vq": str(Path(request.refine).resolve())}
     config["refines"] = {"weights_sha256": sha256_file(source.weights), "frozen_sha256": frozen_sha}
+    if preset.refine_foot_velocity_weight:  # absent when off, as in runs made before the term existed
+        config["refines"]["foot_velocity_weight"] = preset.refine_foot_velocity_weight
     _prepare_run(run, request, config, source.normalizer, context)
     result = trainer.fit(resume=request.resume)
     if frozen_part_sha256(model.state_dict()) != frozen_sha:
