@@ -25,7 +25,8 @@ Layout (format version 1):
           packaged SmolLM2, else a path) with its SHA-256 (of the file, or of a folder's files), never
           copied. The m2t run must have been trained on this bundle's LaMP weights.
     evaluation/  (optional) the pipeline's evaluations and calibration.json, the warning thresholds
-          (backend.calibration): not covered by the bundle hash, rewritten after the models are
+          (backend.calibration): not covered by the bundle hash, rewritten whenever the bundle is
+          evaluated or calibrated again without its models changing
 
 Bundles are written from training's run folders by training/bundle_writer.py (`python -m training
 bundle`): the backend only reads bundles, never runs. Only safetensors and .npy (allow_pickle=False)
