@@ -5,7 +5,7 @@ and stored texts, strict JSON integers; each validated into its value and docume
 from __future__ import annotations
 
 from itertools import chain
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional
 
 from pydantic import BeforeValidator, Field, PlainValidator, WithJsonSchema
 
@@ -13,6 +13,8 @@ from backend.service.limits import (
     MAX_CAPTION_MOTIONS,
     MAX_COORDINATE,
     MAX_FRAMES,
+    MAX_GUIDANCE,
+    MAX_ITERATIONS,
     MAX_STORED_TEXT_CHARS,
     MAX_TEXT_CHARS,
     MIN_FEATURE_FRAMES,
@@ -238,6 +240,30 @@ def _json_integer(value):
 def _bounded(**constraints):
     """A strict JSON integer with bounds (inside the type, so that an optional one documents them)."""
     return Annotated[int, Field(strict=True, **constraints), BeforeValidator(_json_integer)]
+
+
+# The decoding options every generating request takes (/v1/generate, /v1/sequence, /v1/path).
+GuidanceOption = Annotated[
+    Optional[float],
+    Field(
+        ge=0,
+        le=MAX_GUIDANCE,
+        allow_inf_nan=False,
+        strict=True,
+        description="eq. 4's alpha (0 = purely conditional); default from the bundle",
+    ),
+]
+IterationsOption = Annotated[
+    Optional[_bounded(ge=1, le=MAX_ITERATIONS)], Field(description="decoding iterations; default from the bundle")
+]
+JointsFormatOption = Annotated[
+    Literal["list", "base64"],
+    Field(
+        description='how the response carries each sample\'s joints: "list" = nested [T][J][3] numbers '
+        'rounded to 0.01 mm; "base64" = base64 of little-endian float32 (T, J, 3) bytes '
+        '(unrounded) with the sample\'s "shape"'
+    ),
+]
 
 
 def _absent_by_default(schema: dict) -> None:

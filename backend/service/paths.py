@@ -33,13 +33,20 @@ from pydantic import BaseModel, Field, PlainValidator, StrictBool, WithJsonSchem
 
 from backend.service.answers import _sample_json
 from backend.service.errors import _problem
-from backend.service.fields import TEXT_SCHEMA, _bounded, _check_text, _kind, _leaf_types
+from backend.service.fields import (
+    TEXT_SCHEMA,
+    GuidanceOption,
+    IterationsOption,
+    JointsFormatOption,
+    _bounded,
+    _check_text,
+    _kind,
+    _leaf_types,
+)
 from backend.service.jobs import JobRegistry, ProgressJob
 from backend.service.limits import (
     JOINTS_FORMATS,
     MAX_COORDINATE,
-    MAX_GUIDANCE,
-    MAX_ITERATIONS,
     MAX_SEED,
     MAX_TEXT_CHARS,
 )
@@ -135,24 +142,15 @@ class PathRequest(BaseModel):
     )
     points: PathPoints = Field(...)
     seed: _bounded(ge=0, le=MAX_SEED) = Field(0, description="the speed probe's seed; segment i uses seed + 1000 i")
-    guidance: Optional[float] = Field(
-        None,
-        ge=0,
-        le=MAX_GUIDANCE,
-        allow_inf_nan=False,
-        strict=True,
-        description="eq. 4's alpha (0 = purely conditional); default from the bundle",
-    )
-    iterations: Optional[_bounded(ge=1, le=MAX_ITERATIONS)] = Field(
-        None, description="decoding iterations; default from the bundle"
-    )
+    guidance: GuidanceOption = None
+    iterations: IterationsOption = None
     foot_lock: StrictBool = Field(
         True,
         description="pin planted feet where they landed, after the warp onto the "
         "path (on the generated motion's own contacts); fitted onto the "
         "bundle's skeleton either way",
     )
-    joints_format: Literal["list", "base64"] = Field("list", description="as for /v1/generate")
+    joints_format: JointsFormatOption = "list"
 
     @field_validator("text")
     @classmethod

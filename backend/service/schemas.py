@@ -15,7 +15,10 @@ from backend.service.fields import (
     TEXT_SCHEMA,
     CaptionFeatures,
     CaptionJoints,
+    GuidanceOption,
     InpaintJoints,
+    IterationsOption,
+    JointsFormatOption,
     MotionJoints,
     _absent_by_default,
     _bounded,
@@ -29,8 +32,6 @@ from backend.service.limits import (
     MAX_BEAMS,
     MAX_CAPTION_TOKENS,
     MAX_FRAMES,
-    MAX_GUIDANCE,
-    MAX_ITERATIONS,
     MAX_K,
     MAX_KEEP_RANGES,
     MAX_SAMPLES,
@@ -100,17 +101,8 @@ class GenerateRequest(BaseModel):
         None, description=f"length in frames: a multiple of 4, at most {MAX_FRAMES}"
     )
     seed: _bounded(ge=0, le=MAX_SEED) = Field(0, description="sample i uses seed + i")
-    guidance: Optional[float] = Field(
-        None,
-        ge=0,
-        le=MAX_GUIDANCE,
-        allow_inf_nan=False,
-        strict=True,
-        description="eq. 4's alpha (0 = purely conditional); default from the bundle",
-    )
-    iterations: Optional[_bounded(ge=1, le=MAX_ITERATIONS)] = Field(
-        None, description="decoding iterations; default from the bundle"
-    )
+    guidance: GuidanceOption = None
+    iterations: IterationsOption = None
     samples: _bounded(ge=1, le=MAX_SAMPLES) = Field(1, description=f"motions to generate, at most {MAX_SAMPLES}")
     rank: StrictBool = Field(
         False, description="order the samples best first by LaMP's match to the text (each sample's 'match' cosine)"
@@ -120,12 +112,7 @@ class GenerateRequest(BaseModel):
         description="pin planted feet where they landed (the generated feet slide); the "
         "motion is fitted onto the bundle's skeleton either way",
     )
-    joints_format: Literal["list", "base64"] = Field(
-        "list",
-        description='how the response carries each sample\'s joints: "list" = nested [T][J][3] numbers '
-        'rounded to 0.01 mm; "base64" = base64 of little-endian float32 (T, J, 3) bytes '
-        '(unrounded) with the sample\'s "shape"',
-    )
+    joints_format: JointsFormatOption = "list"
 
     @field_validator("text")
     @classmethod

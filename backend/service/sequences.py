@@ -26,9 +26,16 @@ from pydantic import BaseModel, BeforeValidator, Field, StrictBool, ValidationEr
 from backend.sequence import MAX_SEGMENTS, MAX_TOTAL_SECONDS
 from backend.service.answers import _sample_json
 from backend.service.errors import _generation_errors, _problem
-from backend.service.fields import TEXT_SCHEMA, _bounded, _check_text
+from backend.service.fields import (
+    TEXT_SCHEMA,
+    GuidanceOption,
+    IterationsOption,
+    JointsFormatOption,
+    _bounded,
+    _check_text,
+)
 from backend.service.jobs import JobRegistry, ProgressJob
-from backend.service.limits import JOINTS_FORMATS, MAX_GUIDANCE, MAX_ITERATIONS, MAX_SEED, MAX_TEXT_CHARS
+from backend.service.limits import JOINTS_FORMATS, MAX_SEED, MAX_TEXT_CHARS
 from backend.service.schemas import GeneratedSample
 
 MIN_SEGMENT_SECONDS = 0.4  # two 4-frame tokens at 20 fps: the shortest segment backend.sequence takes
@@ -94,24 +101,15 @@ class SequenceRequest(BaseModel):
         f"{MAX_TOTAL_SECONDS:g} s in all at most",
     )
     seed: _bounded(ge=0, le=MAX_SEED) = Field(0, description="segment i's clips use seeds from seed + 1000 i")
-    guidance: Optional[float] = Field(
-        None,
-        ge=0,
-        le=MAX_GUIDANCE,
-        allow_inf_nan=False,
-        strict=True,
-        description="eq. 4's alpha (0 = purely conditional); default from the bundle",
-    )
-    iterations: Optional[_bounded(ge=1, le=MAX_ITERATIONS)] = Field(
-        None, description="decoding iterations; default from the bundle"
-    )
+    guidance: GuidanceOption = None
+    iterations: IterationsOption = None
     foot_lock: StrictBool = Field(
         True,
         description="pin planted feet where they landed, once over the whole "
         "sequence (a contact may span a seam); fitted onto the bundle's "
         "skeleton either way",
     )
-    joints_format: Literal["list", "base64"] = Field("list", description="as for /v1/generate")
+    joints_format: JointsFormatOption = "list"
 
     @field_validator("segments")
     @classmethod
