@@ -17,8 +17,8 @@ from typing import Any, Callable
 
 import bpy
 
-from . import motion_edit, motions, preferences, rig, skeleton_data
-from .client import BackendError
+from . import limits, motion_edit, motions, preferences, rig, skeleton_data
+from .client import ADD_BATCH, BackendError
 from .jobs import Job, JobState
 from .session import SESSION
 
@@ -29,12 +29,14 @@ POLL_SECONDS = 0.1
 class Prepared:
     """A checked request: `work(client)` runs on the worker thread (`work(client, job)` with
     `with_job`, for work that reports its progress and checks `job.cancelled`), `apply(context,
-    result)` on the main thread and returns the report line."""
+    result)` on the main thread and returns the report line. `asked`: the values the request carries
+    that the backend bounds, checked against the limits the running backend serves before it is sent."""
 
     label: str
     work: Callable[..., Any]
     apply: Callable[[Any, Any], str]
     with_job: bool = False
+    asked: tuple[limits.Asked, ...] = ()
 
 
 class _BackendOperator:
@@ -68,6 +70,9 @@ class _BackendOperator:
             job.set_progress(0.1, "waiting for the backend" if process.running else "starting the backend")
 
             def request(client):
+                # the backend's limits are known once it runs: a stricter one than the panel's bounds
+                # is reported naming the value instead of answered by a 422
+                limits.check_served(process.served_limits, prepared.asked)
                 job.set_progress(0.3, "waiting for the answer")
                 return prepared.work(client, job) if prepared.with_job else prepared.work(client)
 
@@ -199,7 +204,7 @@ class LAMP_OT_generate(_BackendOperator, bpy.types.Operator):
         if not prompt:
             raise ValueError("the prompt is empty: describe the motion first")
         obj = motions.target_armature(context, settings.target)
-        seconds = round(min(float(settings.seconds), motions.MAX_FRAMES / skeleton_data.FPS), 2)
+        seconds = round(min(float(settings.seconds), limits.MAX_SECONDS), 2)
         seed, samples = int(settings.seed), int(settings.samples)
         rank = samples > 1 and bool(settings.rank_samples)
         options = _generation_options(settings)
@@ -238,7 +243,8 @@ class LAMP_OT_generate(_BackendOperator, bpy.types.Operator):
                 f"(scene set to {int(skeleton_data.FPS)} fps){held}" + (f"; {warning}" if warning else "")
             )
 
-        return Prepared("Generating", work, apply)
+        asked = limits.generate_asked(prompt, seconds, samples, options)
+        return Prepared("Generating", work, apply, asked=tuple(asked))
 
 
 class LAMP_OT_caption(_BackendOperator, bpy.types.Operator):
@@ -266,7 +272,7 @@ class LAMP_OT_caption(_BackendOperator, bpy.types.Operator):
             target["lamp_caption"] = captions[0]
             return f"'{action_name}': {captions[0]}"
 
-        return Prepared("Captioning", work, apply)
+        return Prepared("Captioning", work, apply, asked=tuple(limits.motion_asked(len(joints))))
 
 
 def _fill_hits(context, library: str, response) -> str:
@@ -316,6 +322,7 @@ class LAMP_OT_search(_BackendOperator, bpy.types.Operator):
             "Searching",
             lambda client: client.search(library, text=text, k=k),
             lambda context, response: _fill_hits(context, library, response),
+            asked=tuple(limits.search_asked(k, text=text)),
         )
 
 
@@ -335,6 +342,7 @@ class LAMP_OT_find_similar(_BackendOperator, bpy.types.Operator):
             "Searching",
             lambda client: client.search(library, joints=joints, k=k),
             lambda context, response: _fill_hits(context, library, response),
+            asked=tuple(limits.search_asked(k, frames=len(joints))),
         )
 
 
@@ -427,7 +435,12 @@ class LAMP_OT_add_to_library(_BackendOperator, bpy.types.Operator):
                 f"added {len(entries)} action(s) to library '{library}', now {response.get('count', '?')} motions{note}"
             )
 
-        return Prepared("Adding to library", work, apply)
+        asked = limits.library_asked(
+            [len(e["joints"]) for e in entries],
+            [c for e in entries for c in e["captions"]],
+            min(len(entries), ADD_BATCH),
+        )
+        return Prepared("Adding to library", work, apply, asked=tuple(asked))
 
 
 def _index_report(library: str, folder: str, state) -> str:
@@ -554,6 +567,7 @@ class LAMP_OT_continue_action(_BackendOperator, bpy.types.Operator):
             "Continuing",
             work,
             _inpaint_apply(obj.name, action.name, prompt, plan, joints, "continued", seed, options["foot_lock"]),
+            asked=tuple(limits.inpaint_asked(prompt, len(plan.context), plan.frames, options)),
         )
 
 
@@ -585,6 +599,7 @@ class LAMP_OT_inbetween(_BackendOperator, bpy.types.Operator):
             "In-betweening",
             work,
             _inpaint_apply(obj.name, action.name, prompt, plan, joints, "in-between", seed, options["foot_lock"]),
+            asked=tuple(limits.inpaint_asked(prompt, len(plan.context), plan.frames, options)),
         )
 
 

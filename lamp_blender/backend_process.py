@@ -85,6 +85,9 @@ class BackendProcess:
         self._starting: subprocess.Popen | None = None
         self.last_report = ""  # a line for the UI about the last crash or restart
         self.bundle_info: dict = {}  # /v1/health's "bundle" (its generation defaults, ...) once loaded
+        # /v1/health's "limits" once loaded (lamp_blender.limits.check_served); None from a backend older
+        # than them, or before the models are loaded
+        self.served_limits: dict | None = None
 
     # -- state ----------------------------------------------------------------------------------
     @property
@@ -332,8 +335,9 @@ class BackendProcess:
                 health = {"status": "loading"}
             status = health.get("status")
             if status == "ready":
-                bundle = health.get("bundle")
+                bundle, served = health.get("bundle"), health.get("limits")
                 self.bundle_info = bundle if isinstance(bundle, dict) else {}
+                self.served_limits = served if isinstance(served, dict) else None
                 return
             if status != "loading":
                 raise BackendError(f"the backend could not load its models: {health.get('error', status)}")

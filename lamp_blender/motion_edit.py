@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TOKEN_FRAMES = 4
+from .limits import MAX_FRAMES, TOKEN_FRAMES
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,7 @@ class InpaintPlan:
     prefix: int
 
 
-def plan_continuation(joints: np.ndarray, extra_frames: int, max_frames: int = 196) -> InpaintPlan:
+def plan_continuation(joints: np.ndarray, extra_frames: int, max_frames: int = MAX_FRAMES) -> InpaintPlan:
     """Continue (T, 22, 3) `joints` by about `extra_frames` (the total is cut to whole tokens): the
     last frames that fit in `max_frames` together with the new ones are sent as context and kept."""
     joints = _checked(joints)
@@ -46,7 +46,7 @@ def plan_continuation(joints: np.ndarray, extra_frames: int, max_frames: int = 1
     )
 
 
-def plan_inbetween(joints: np.ndarray, first: int, last: int, max_frames: int = 196) -> InpaintPlan:
+def plan_inbetween(joints: np.ndarray, first: int, last: int, max_frames: int = MAX_FRAMES) -> InpaintPlan:
     """Regenerate frames first..last (inclusive, 0-based) of (T, 22, 3) `joints`, keeping the rest."""
     joints = _checked(joints)
     count = len(joints)

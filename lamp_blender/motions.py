@@ -8,12 +8,11 @@ import re
 
 import numpy as np
 
-from . import action_compat, rig, skeleton_data
+from . import action_compat, limits, rig, skeleton_data
 
 UNKNOWN_WARNING = "the model may not know this motion"  # as backend.calibration words it
 MAX_NAME_CHARS = 32  # short enough to read in the sidebar's action menu
 MAX_NAME_BYTES = 40  # Blender names hold 63 bytes: room for " #12345 (99)"
-MAX_FRAMES = 196  # what the backend accepts: 9.8 s at 20 fps
 MIN_FRAMES = 2
 
 
@@ -202,7 +201,7 @@ def action_joints(obj, action=None) -> np.ndarray:
     """(T, 22, 3) joints of `action` (default the active one) on `obj` at 20 fps, its first 196
     frames (the most the backend takes; the rest is not even read); RigError for rigs or actions it
     cannot read."""
-    joints = rig.read_joints(obj, action, max_frames=MAX_FRAMES)
+    joints = rig.read_joints(obj, action, max_frames=limits.MAX_FRAMES)
     if len(joints) < MIN_FRAMES:
         raise rig.RigError(
             f"the action '{(action or action_compat.active_action(obj)).name}' has "

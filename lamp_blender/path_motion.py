@@ -17,11 +17,11 @@ from __future__ import annotations
 import numpy as np
 
 from . import action_compat, motions, retarget, rig, skeleton_data
+from .limits import MAX_PATH_METRES
+from .limits import MAX_PATH_POINTS as MAX_POINTS
 
-MAX_POINTS = 4096  # what the backend's /v1/path takes
 SPACING_M = 0.05  # between resampled points: far finer than the warp's 0.3 m tangent window
 MIN_RESOLUTION = 32  # evaluated points per spline segment, at least
-MAX_PATH_METRES = 1000.0  # what the backend's /v1/path takes (its real limit: 300 s of the prompt's motion)
 
 
 def resample(points, spacing: float = SPACING_M, max_points: int = MAX_POINTS) -> np.ndarray:
@@ -48,6 +48,12 @@ def ground_length(points) -> float:
     """Metres along the path on the ground (Blender's XY plane: the backend ignores the height)."""
     points = np.asarray(points, dtype=np.float64)
     return float(np.sum(np.linalg.norm(np.diff(points[:, :2], axis=0), axis=1)))
+
+
+def backend_ground_length(points) -> float:
+    """Metres along points in the backend's frame on its ground (x and z: Y is up), as /v1/path measures."""
+    points = np.asarray(points, dtype=np.float64)
+    return float(np.sum(np.linalg.norm(np.diff(points[:, [0, 2]], axis=0), axis=1)))
 
 
 def backend_points(world_points, origin) -> np.ndarray:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from . import path_motion, rig, skeleton_data, ui_text
+from . import limits, path_motion, rig, skeleton_data, ui_text
 from .backend_operators import Prepared, _BackendOperator, _generation_options, _settings
 from .client import BackendError
 
@@ -126,7 +126,8 @@ class LAMP_OT_follow_path(_BackendOperator, bpy.types.Operator):
                 f"{int(skeleton_data.FPS)} fps){short}"
             )
 
-        return Prepared("Following path", work, apply, with_job=True)
+        asked = limits.path_asked(prompt, len(points), path_motion.backend_ground_length(points), options)
+        return Prepared("Following path", work, apply, with_job=True, asked=tuple(asked))
 
 
 class LAMP_PT_path(bpy.types.Panel):

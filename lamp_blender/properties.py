@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import motions, skeleton_data
+from . import limits
 
 
 def _is_armature(self, obj) -> bool:
@@ -22,10 +22,11 @@ class LampSettings(bpy.types.PropertyGroup):
     prompt: bpy.props.StringProperty(name="Prompt", description="What the motion should show, in plain words")
     seconds: bpy.props.FloatProperty(
         name="Seconds",
-        description="Length of the motion in seconds (at most 9.8 s: 196 frames at 20 fps)",
+        description=f"Length of the motion in seconds (at most {limits.MAX_SECONDS:g} s: {limits.MAX_FRAMES} frames "
+        f"at {limits.FPS:g} fps)",
         default=4.0,
-        min=0.4,
-        max=motions.MAX_FRAMES / skeleton_data.FPS,
+        min=limits.MIN_SECONDS,
+        max=limits.MAX_SECONDS,
     )
     seed: bpy.props.IntProperty(
         name="Seed", description="Random seed of the first sample (the next ones use seed + 1, ...)", default=0, min=0
@@ -40,13 +41,21 @@ class LampSettings(bpy.types.PropertyGroup):
         description="Classifier-free guidance (0: purely conditional; higher follows the prompt more closely)",
         default=4.0,
         min=0.0,
-        soft_max=10.0,
+        soft_max=limits.SOFT_MAX_GUIDANCE,
     )
     iterations: bpy.props.IntProperty(
-        name="Iterations", description="Decoding iterations of the masked transformer", default=10, min=1, max=100
+        name="Iterations",
+        description="Decoding iterations of the masked transformer",
+        default=10,
+        min=1,
+        max=limits.MAX_ITERATIONS,
     )
     samples: bpy.props.IntProperty(
-        name="Samples", description="How many motions to make (one action each)", default=1, min=1, max=16
+        name="Samples",
+        description="How many motions to make (one action each)",
+        default=1,
+        min=1,
+        max=limits.MAX_SAMPLES,
     )
     rank_samples: bpy.props.BoolProperty(
         name="Best Match First",
@@ -70,9 +79,9 @@ class LampSettings(bpy.types.PropertyGroup):
         name="Add seconds",
         description="How much motion to add at the end of the active action",
         default=2.0,
-        min=0.2,
-        max=9.4,
-    )  # with 8 frames of context, the 196 the model takes
+        min=limits.MIN_CONTINUE_SECONDS,
+        max=limits.MAX_CONTINUE_SECONDS,
+    )
     inbetween_first: bpy.props.IntProperty(
         name="From frame", description="First frame of the action to regenerate", default=20, min=1
     )
@@ -86,7 +95,7 @@ class LampSettings(bpy.types.PropertyGroup):
         default="default",
     )
     k: bpy.props.IntProperty(
-        name="Results", description="How many motions a search returns", default=10, min=1, max=100
+        name="Results", description="How many motions a search returns", default=10, min=1, max=limits.MAX_K
     )
     hits: bpy.props.CollectionProperty(type=LampSearchHit)
     hit_index: bpy.props.IntProperty(default=0)

@@ -13,10 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import action_compat, motions, rig, skeleton_data
+from .limits import MAX_SEGMENTS, MAX_TOTAL_SECONDS, MIN_SEGMENT_SECONDS
 
-MAX_SEGMENTS = 64
-MAX_TOTAL_SECONDS = 300.0
-MIN_SEGMENT_SECONDS = 0.4  # two 4-frame tokens at 20 fps
 # Blender names the markers it adds itself F_01, F_24, ...: those are no prompts
 DEFAULT_MARKER_NAME = re.compile(r"^F_\d+$")
 

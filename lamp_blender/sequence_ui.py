@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import motions, rig, sequence_motion, skeleton_data
+from . import limits, motions, rig, sequence_motion, skeleton_data
 from .backend_operators import Prepared, _BackendOperator, _generation_options, _settings
 from .client import BackendError
 
@@ -29,9 +29,9 @@ class LampSequenceItem(bpy.types.PropertyGroup):
         name="Seconds",
         description="How long this segment lasts (at least 0.4 s)",
         default=3.0,
-        min=sequence_motion.MIN_SEGMENT_SECONDS,
-        max=sequence_motion.MAX_TOTAL_SECONDS,
-        soft_max=30.0,
+        min=limits.MIN_SEGMENT_SECONDS,
+        max=limits.MAX_TOTAL_SECONDS,
+        soft_max=limits.SOFT_MAX_SEGMENT_SECONDS,
     )
 
 
@@ -62,8 +62,8 @@ class LAMP_OT_sequence_add(bpy.types.Operator):
 
     def execute(self, context):
         sequence = _sequence(context)
-        if len(sequence.items) >= sequence_motion.MAX_SEGMENTS:
-            self.report({"ERROR"}, f"a sequence has at most {sequence_motion.MAX_SEGMENTS} segments")
+        if len(sequence.items) >= limits.MAX_SEGMENTS:
+            self.report({"ERROR"}, f"a sequence has at most {limits.MAX_SEGMENTS} segments")
             return {"CANCELLED"}
         item = sequence.items.add()
         item.prompt = _settings(context).prompt.strip()
@@ -147,7 +147,8 @@ class LAMP_OT_generate_sequence(_BackendOperator, bpy.types.Operator):
                 f"frame {frame_start} (scene set to {int(skeleton_data.FPS)} fps)"
             )
 
-        return Prepared("Generating sequence", work, apply, with_job=True)
+        asked = limits.sequence_asked(pairs, options)
+        return Prepared("Generating sequence", work, apply, with_job=True, asked=tuple(asked))
 
 
 class LAMP_PT_sequence(bpy.types.Panel):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-FPS = 20.0
+from .limits import FPS as FPS  # the motion's rate is one of the add-on's limits (lamp_blender/limits.py)
 
 JOINT_NAMES: tuple[str, ...] = (
     "Pelvis",

@@ -44,9 +44,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-MAX_SECONDS = 9.8
-MAX_SAMPLES = 16
-
 
 class BatchError(Exception):
     """A failure reported as one line (exit code 1)."""
@@ -108,6 +105,7 @@ def _argv(argv: list[str] | None) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    limits = _module("limits")
     parser = argparse.ArgumentParser(
         prog="blender -b --python lamp_blender/headless/batch.py --  (or: python -m lamp_blender.headless.batch)",
         description="Generate motion from text with the LaMP backend and save it as actions in a .blend file.",
@@ -118,8 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--sequence",
         type=Path,
         help="instead of prompts: a text file of one `seconds<TAB>prompt` a line (# starts a "
-        "comment), made into ONE continuous action of those prompts in order (up to 64 "
-        "segments, 300 s in all)",
+        f"comment), made into ONE continuous action of those prompts in order (up to {limits.MAX_SEGMENTS} "
+        f"segments, {limits.MAX_TOTAL_SECONDS:g} s in all)",
     )
     parser.add_argument(
         "--path",
@@ -131,12 +129,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--seconds",
         type=float,
-        help=f"length of each motion, at most {MAX_SECONDS} "
+        help=f"length of each motion, at most {limits.MAX_SECONDS:g} "
         "(default: the bundle's length estimate per prompt); longer "
         "than that estimate, a count or an end in the prompt is held "
         "(made at the estimate, then its end state)",
     )
-    parser.add_argument("--samples", type=int, default=1, help=f"motions per prompt (1 to {MAX_SAMPLES}; default 1)")
+    parser.add_argument(
+        "--samples", type=int, default=1, help=f"motions per prompt (1 to {limits.MAX_SAMPLES}; default 1)"
+    )
     parser.add_argument(
         "--rank",
         action="store_true",
@@ -240,9 +240,11 @@ def generate_sequence_action(bpy, process, obj, segments, args) -> GeneratedMoti
             _say(f"[sequence] {done} of {total} segment(s) made")
 
     _say(f"[sequence] generating {total} segment(s), {sum(s.seconds for s in segments):g} s")
+    pairs, limits = [(s.prompt, s.seconds) for s in segments], _module("limits")
+    limits.check_served(process.served_limits, limits.sequence_asked(pairs, {}))
     answer = process.call(
         lambda client: client.sequence(
-            [(s.prompt, s.seconds) for s in segments],
+            pairs,
             seed=args.seed,
             foot_lock=not args.no_foot_lock,
             progress=progress,
@@ -326,6 +328,10 @@ def generate_path_action(bpy, process, obj, prompt: str, points, args) -> Genera
             _say(f"[path] {done} of {int(state.get('total') or 1)} step(s) made (the speed probe, then each segment)")
 
     _say(f"[path] '{prompt}' along {args.path} ({path_motion.ground_length(points):.2f} m, {len(sent)} points sent)")
+    limits = _module("limits")
+    limits.check_served(
+        process.served_limits, limits.path_asked(prompt, len(sent), path_motion.backend_ground_length(sent), {})
+    )
     answer = process.call(
         lambda client: client.follow_path(
             prompt, sent, seed=args.seed, foot_lock=not args.no_foot_lock, progress=progress
@@ -361,10 +367,13 @@ def generate_path_action(bpy, process, obj, prompt: str, points, args) -> Genera
 
 
 def check_arguments(args) -> None:
-    if args.seconds is not None and not 0 < args.seconds <= MAX_SECONDS:
-        raise UsageError(f"--seconds must be in (0, {MAX_SECONDS}]; got {args.seconds:g}")
-    if not 1 <= args.samples <= MAX_SAMPLES:
-        raise UsageError(f"--samples must be 1 to {MAX_SAMPLES}; got {args.samples}")
+    """UsageError for arguments outside the add-on's limits (lamp_blender/limits.py, the panel's too)
+    or files that cannot be written."""
+    limits = _module("limits")
+    if args.seconds is not None and not 0 < args.seconds <= limits.MAX_SECONDS:
+        raise UsageError(f"--seconds must be in (0, {limits.MAX_SECONDS:g}]; got {args.seconds:g}")
+    if not 1 <= args.samples <= limits.MAX_SAMPLES:
+        raise UsageError(f"--samples must be 1 to {limits.MAX_SAMPLES}; got {args.samples}")
     if args.seed < 0:
         raise UsageError(f"--seed must be >= 0; got {args.seed}")
     if args.out.suffix.lower() != ".blend":
@@ -650,6 +659,9 @@ def run(args) -> int:
         if start.wait() is not jobs.JobState.DONE:
             raise BatchError(str(start.error))
         _say(f"backend ready in {time.monotonic() - started:.1f} s (pid {process.pid})")
+        limits = _module("limits")
+        for prompt in prompts:  # all of them before anything is made
+            limits.check_served(process.served_limits, limits.generate_asked(prompt, args.seconds, args.samples, {}))
         bpy.ops.wm.read_homefile(use_empty=True)
         obj = rig.create_smpl_armature(bpy.context)
         generated: list[GeneratedMotion] = []

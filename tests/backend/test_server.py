@@ -94,6 +94,36 @@ def test_ready_line_and_health(service):
     assert body["bundle"]["precision"] == "fp32"
 
 
+def test_health_serves_the_request_limits_from_where_they_are_defined(service):
+    from backend import sequence
+    from backend.service import limits, paths, sequences
+    from backend.service.routes.health import served_limits
+
+    client, _, _ = service
+    _, body = client.call("/v1/health")
+    served = body["limits"]
+    assert served == served_limits()
+    assert (served["max_text_chars"], served["max_frames"], served["max_seconds"]) == (300, 196, 9.8)
+    assert (served["max_samples"], served["max_iterations"], served["max_guidance"], served["max_k"]) == (
+        16,
+        100,
+        50,
+        100,
+    )
+    assert (served["max_caption_motions"], served["max_beams"], served["max_caption_tokens"]) == (16, 8, 64)
+    assert (served["max_added_motions"], served["max_stored_text_chars"]) == (16, 1000)
+    assert (served["max_segments"], served["min_segment_seconds"], served["max_sequence_seconds"]) == (64, 0.4, 300)
+    assert (served["max_path_points"], served["max_path_metres"]) == (4096, 1000)
+    # each read from the module that enforces it, not a copy
+    assert served["max_samples"] == limits.MAX_SAMPLES and served["max_seed"] == limits.MAX_SEED
+    assert (
+        served["max_segments"] == sequence.MAX_SEGMENTS and served["max_sequence_seconds"] == sequence.MAX_TOTAL_SECONDS
+    )
+    assert served["min_segment_seconds"] == sequences.MIN_SEGMENT_SECONDS
+    assert served["max_path_points"] == paths.MAX_PATH_POINTS and served["max_path_metres"] == paths.MAX_PATH_METRES
+    assert all(name.startswith(("max_", "min_")) and isinstance(v, (int, float)) for name, v in served.items())
+
+
 def test_the_service_decodes_in_the_precision_it_was_given(tmp_path):
     from backend.service.process import serve
     from backend.service.state import ServiceState

@@ -22,24 +22,25 @@ RIG_SKELETON = dataclasses.replace(  # t2m with the default rig's rest fans: mot
 
 
 class FakeProcess:
-    """A running backend process whose calls go straight to `client`."""
+    """A running backend process whose calls go straight to `client`; `served_limits` as a backend's
+    /v1/health serves them (None: a backend older than them, nothing checked)."""
 
     running = True
 
-    def __init__(self, client):
-        self.client = client
+    def __init__(self, client, served_limits: dict | None = None):
+        self.client, self.served_limits = client, served_limits
 
     def call(self, request):
         return request(self.client)
 
 
-def install_fake_backend(monkeypatch, client) -> SimpleNamespace:
-    """The session's backend answers through `client`; replace `.client` of the returned holder to
-    answer otherwise within a test."""
+def install_fake_backend(monkeypatch, client, served_limits: dict | None = None) -> SimpleNamespace:
+    """The session's backend answers through `client` and serves `served_limits`; replace `.client` or
+    `.served_limits` of the returned holder to answer otherwise within a test."""
     from lamp_blender.session import SESSION
 
-    holder = SimpleNamespace(client=client)
-    monkeypatch.setattr(SESSION, "backend", lambda preferences=None: FakeProcess(holder.client))
+    holder = SimpleNamespace(client=client, served_limits=served_limits)
+    monkeypatch.setattr(SESSION, "backend", lambda preferences=None: FakeProcess(holder.client, holder.served_limits))
     return holder
 
 
