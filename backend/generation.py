@@ -9,6 +9,7 @@
     frames_from_request(seconds, frames, fps, downsample, max_frames) -> int | None
     prepare_inpainting_input(joints, frames, keep_ranges, normalizer, skeleton, downsample) -> InpaintingInput
     align_to_reference(joints, reference, frames) -> joints moved onto the reference
+    MotionSample, Generation: the finished samples of one text, as the engine returns them
 
 What users get (the engine, so the service, the CLI, Blender and the batch) is `finish_motion` of
 each decoded clip: fitted onto the skeleton's bone lengths (`backend.motion.skeleton_fit`: the
@@ -30,6 +31,7 @@ import contextlib
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import NamedTuple, Sequence
 
 import numpy as np
@@ -464,3 +466,38 @@ def align_to_reference(joints: np.ndarray, reference: np.ndarray, ranges: Sequen
     out[..., 0], out[..., 2] = placed_xz.real, placed_xz.imag
     out[..., 1] = joints[..., 1] + (target[:, 1].mean() - moved[:, 1].mean())
     return out.astype(joints.dtype)
+
+
+# -- what the engine returns -------------------------------------------------------------------
+@dataclass(frozen=True)
+class MotionSample:
+    seed: int
+    joints: np.ndarray  # (T, J, 3) float32 global positions, Y-up, metres (fitted, feet locked unless off)
+    codes: np.ndarray  # (T / 4,) int64 the VQ code tokens it was decoded from
+    match: float | None = None  # LaMP's pooled text-motion cosine to the prompt (the engine always sets it)
+    fit: dict | None = None  # how far the skeleton fit moved hands and feet (FitResult.summary(), metres)
+    lock: dict | None = None  # the foot lock's summary (finish_motion); None when the lock was off
+    skeleton: str = "t2m"
+
+    @cached_property
+    def features(self) -> np.ndarray:
+        """(T, F) float32 HumanML3D features (denormalised) of `joints`, computed on first use (ranking
+        embeds them; the service and the CLI never read them). Not the decoded features: those
+        describe the joints before the fit and the lock."""
+        return features_of(self.joints, self.skeleton).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class Generation:
+    """The samples of one text."""
+
+    text: str
+    frames: int
+    guidance: float
+    iterations: int
+    samples: list[MotionSample]
+    foot_lock: bool = True  # whether planted feet were locked
+
+    def joints(self) -> np.ndarray:
+        """(M, T, J, 3) float32."""
+        return np.stack([s.joints for s in self.samples])

@@ -2,7 +2,7 @@
 (and through the service the Blender panel and the batch) make of a prompt and a length.
 
     held = generate_held(engine, "a person jumps twice", seconds=6.0, seed=0, samples=2)
-    held.generation      # backend.service.engine.Generation: 2 samples of 120 frames, each with its match
+    held.generation      # backend.generation.Generation: 2 samples of 120 frames, each with its match
     held.plan            # backend.count_hold.HoldPlan (None when no length was asked for)
     held.summary()       # {"held", "reason", "estimated_seconds", "requested_seconds", "segments"}
 
@@ -26,8 +26,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from backend.count_hold import HoldPlan, generate_count_hold, plan_count_hold
-from backend.generation import frames_from_request
-from backend.service.engine import Generation, MotionSample
+from backend.generation import Generation, MotionSample, frames_from_request
 
 TOKEN_FRAMES = 4  # generated lengths are whole 4-frame tokens
 

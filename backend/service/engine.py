@@ -43,7 +43,6 @@ import queue
 import threading
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
-from functools import cached_property
 from pathlib import Path
 from typing import Sequence
 
@@ -58,6 +57,7 @@ from backend.bundle import (
     load_t2m_model,
     load_vq_model,
 )
+from backend.generation import Generation, MotionSample
 from backend.motion.features import features_from_joints
 from backend.text_checks import check_text
 
@@ -86,42 +86,6 @@ def pick_device(requested: str = "auto") -> str:
     if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
         return "mps"
     return "cpu"
-
-
-@dataclass(frozen=True)
-class MotionSample:
-    seed: int
-    joints: np.ndarray  # (T, J, 3) float32 global positions, Y-up, metres (fitted, feet locked unless off)
-    codes: np.ndarray  # (T / 4,) int64 the VQ code tokens it was decoded from
-    match: float | None = None  # LaMP's pooled text-motion cosine to the prompt (the engine always sets it)
-    fit: dict | None = None  # how far the skeleton fit moved hands and feet (FitResult.summary(), metres)
-    lock: dict | None = None  # the foot lock's summary (finish_motion); None when the lock was off
-    skeleton: str = "t2m"
-
-    @cached_property
-    def features(self) -> np.ndarray:
-        """(T, F) float32 HumanML3D features (denormalised) of `joints`, computed on first use (ranking
-        embeds them; the service and the CLI never read them). Not the decoded features: those
-        describe the joints before the fit and the lock."""
-        from backend.generation import features_of
-
-        return features_of(self.joints, self.skeleton).astype(np.float32)
-
-
-@dataclass(frozen=True)
-class Generation:
-    """The samples of one text."""
-
-    text: str
-    frames: int
-    guidance: float
-    iterations: int
-    samples: list[MotionSample]
-    foot_lock: bool = True  # whether planted feet were locked
-
-    def joints(self) -> np.ndarray:
-        """(M, T, J, 3) float32."""
-        return np.stack([s.joints for s in self.samples])
 
 
 @dataclass
