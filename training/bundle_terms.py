@@ -87,7 +87,9 @@ def terms_summary(data: list[dict]) -> str:
 
 
 def licence_text(data: list[dict], bert: str, llm: str | None) -> str:
-    lines = ["LaMP for Blender model bundle: terms", "", terms_summary(data).capitalize() + ".", "", "Training data:"]
+    summary = terms_summary(data)
+    # str.capitalize would lower-case the data sets' names as well
+    lines = ["LaMP for Blender model bundle: terms", "", summary[:1].upper() + summary[1:] + ".", "", "Training data:"]
     for item in data:
         weight = f" (sampling weight {item['weight']:g})" if "weight" in item else ""
         lines.append(f"- {item['name']}{weight}: {item['terms']}.")

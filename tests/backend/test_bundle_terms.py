@@ -34,6 +34,8 @@ def test_real_non_commercial_data_makes_the_bundle_non_commercial(tmp_path):
     assert "non-commercial use only (CC BY-NC 4.0, with attribution)" in summary
     text = licence_text(data, "all-MiniLM-L6-v2, Apache-2.0", "SmolLM2-135M-Instruct, Apache-2.0")
     assert "arXiv 2306.08861" in text and "sampling weight 2" in text and "SmolLM2" in text
+    # the summary line opens the licence with the data sets' names as they are written
+    assert text.splitlines()[2] == f"T{summary[1:]}." and "Bandai Namco Research Motion Dataset" in text.splitlines()[2]
 
 
 def test_a_written_bundle_carries_its_licence_and_says_its_terms(tmp_path):
