@@ -44,16 +44,16 @@ def resample(points, spacing: float = SPACING_M, max_points: int = MAX_POINTS) -
     return np.stack([np.interp(at, arc, points[:, axis]) for axis in range(3)], axis=-1)
 
 
-def ground_length(points) -> float:
-    """Metres along the path on the ground (Blender's XY plane: the backend ignores the height)."""
+def ground_length(points, ground_axes: tuple[int, int] = (0, 1)) -> float:
+    """Metres along the path on the ground: Blender's XY plane by default (the backend ignores the
+    height); `ground_axes=(0, 2)` for points in the backend's Y-up frame, as /v1/path measures."""
     points = np.asarray(points, dtype=np.float64)
-    return float(np.sum(np.linalg.norm(np.diff(points[:, :2], axis=0), axis=1)))
+    return float(np.sum(np.linalg.norm(np.diff(points[:, list(ground_axes)], axis=0), axis=1)))
 
 
 def backend_ground_length(points) -> float:
-    """Metres along points in the backend's frame on its ground (x and z: Y is up), as /v1/path measures."""
-    points = np.asarray(points, dtype=np.float64)
-    return float(np.sum(np.linalg.norm(np.diff(points[:, [0, 2]], axis=0), axis=1)))
+    """Metres along points in the backend's frame (Y up) on its ground."""
+    return ground_length(points, ground_axes=(0, 2))
 
 
 def backend_points(world_points, origin) -> np.ndarray:
