@@ -24,6 +24,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "all-MiniLM-L6-v2, paper needs a BERT-base folder)",
     )
     parser.add_argument(
+        "--init-from",
+        default=None,
+        metavar="BUNDLE",
+        help="start from this bundle's LaMP instead of the BERT's weights (same shape and BERT): "
+        "continued pretraining on new data, e.g. real motion added to the corpus the bundle learned",
+    )
+    parser.add_argument(
         "--losses",
         default=",".join(LOSS_NAMES),
         help="comma-separated objectives to train, for ablations (default: all four: " + ", ".join(LOSS_NAMES) + ")",
@@ -81,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         bert_path=args.bert,
         overrides=training_overrides(args),
+        init_from=None if args.init_from is None else Path(args.init_from),
     )
     try:
         result = train_lamp(request)

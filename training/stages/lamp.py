@@ -167,6 +167,7 @@ class LampRunRequest:
     progress: bool = True
     bert_path: str | None = None  # None: the preset's (small: the packaged MiniLM)
     overrides: dict[str, Any] = field(default_factory=dict)  # preset fields: "validate_every", "train.x", "model.x"
+    init_from: Path | None = None  # a bundle whose LaMP the run starts from instead of BERT's weights
 
 
 @dataclass
@@ -256,7 +257,55 @@ def validate(model: LampModel, encoder, dataset, device, keys) -> dict:
     return figures
 
 
-def _run_config(request, preset: LampPreset, reader, vq_run, vq_weights: Path, model_config: LampConfig) -> dict:
+# The fields that fix a LaMP's parameter shapes: a warm start needs them equal, the rest (losses,
+# dropout, temperature) may differ between the bundle's run and this one.
+ARCHITECTURE_FIELDS = (
+    "num_layers",
+    "num_queries",
+    "embed_dim",
+    "code_dim",
+    "num_codes",
+    "max_text_tokens",
+    "cross_attention_every",
+)
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    bundle: Path
+    weights_sha256: str
+    state: dict
+
+
+def warm_start(bundle_dir: Path, model_config: LampConfig) -> WarmStart:
+    """The LaMP weights of a bundle, for a run that starts from them (continued pretraining on new
+    data: the bundle's text side keeps what its data taught it, e.g. counts, while the motion side
+    learns the new VQ-VAE's features). Refuses a LaMP of another shape or BERT."""
+    from backend.bundle import BundleError, bert_path_for, load_bundle, load_lamp_model
+
+    try:
+        bundle = load_bundle(bundle_dir)
+        stage = bundle.stages.get("lamp")
+        if stage is None:
+            raise ValueError(f"--init-from {bundle_dir}: the bundle has no LaMP stage")
+        differing = [
+            f"{name} {stage.config.get(name)} (here {getattr(model_config, name)})"
+            for name in ARCHITECTURE_FIELDS
+            if stage.config.get(name) != getattr(model_config, name)
+        ]
+        if differing:
+            raise ValueError(f"--init-from {bundle_dir}: its LaMP has another shape: " + ", ".join(differing))
+        if resolve_bert_path(model_config.bert_path) != resolve_bert_path(bert_path_for(bundle)):
+            raise ValueError(f"--init-from {bundle_dir}: its LaMP starts from another BERT than this run's")
+        model = load_lamp_model(bundle)
+    except BundleError as error:
+        raise ValueError(f"--init-from {bundle_dir}: {error}") from None
+    return WarmStart(Path(bundle_dir).resolve(), stage.sha256, model.state_dict())
+
+
+def _run_config(
+    request, preset: LampPreset, reader, vq_run, vq_weights: Path, model_config: LampConfig, start: WarmStart | None
+) -> dict:
     return {
         "stage": STAGE,
         "preset": preset.name,
@@ -278,6 +327,7 @@ def _run_config(request, preset: LampPreset, reader, vq_run, vq_weights: Path, m
         "validate_every": preset.validate_every,
         "model": model_config.to_dict(),
         "train": preset.train.to_dict(),
+        **({} if start is None else {"init_from": {"bundle": str(start.bundle), "lamp_sha256": start.weights_sha256}}),
     }
 
 
@@ -288,7 +338,7 @@ def _prepare_run(
         run,
         config,
         resume=request.resume,
-        must_match=("stage", "preset", "seed", "data", "model", "train", "max_frames"),
+        must_match=("stage", "preset", "seed", "data", "model", "train", "max_frames", "init_from"),
         is_main=context.is_main,
         on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
     )
@@ -330,6 +380,9 @@ def train_lamp(request: LampRunRequest) -> LampTrainResult:
 
         seed_everything(request.seed + context.rank)
         model = LampModel.from_bert(model_config)
+        start = None if request.init_from is None else warm_start(Path(request.init_from), model_config)
+        if start is not None:
+            model.load_state_dict(start.state)  # a resumed run then loads its checkpoint over it
         encoder = FrozenMotionEncoder(vq.model).to(device)
         source_state = {k: v.detach().clone() for k, v in vq.model.state_dict().items()}
         run = RunDirectory(request.out_dir)
@@ -346,7 +399,7 @@ def train_lamp(request: LampRunRequest) -> LampTrainResult:
             progress=request.progress,
         )
         _prepare_run(
-            run, request, _run_config(request, preset, reader, vq, vq.weights, model_config), vq.normalizer, context
+            run, request, _run_config(request, preset, reader, vq, vq.weights, model_config, start), vq.normalizer, context
         )
 
         best = _read_best(run) if request.resume else None
