@@ -318,3 +318,52 @@ def test_a_resume_validates_what_the_uninterrupted_run_did_and_the_best_record_i
     train_lamp(LampRunRequest(**{**request, "out_dir": early}, max_steps=60, resume=True, max_minutes=1e-4))
     metrics = [json.loads(line) for line in (early / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in metrics if "val_score" in m] == [20, 40]  # stopped off the schedule: no validation
+
+
+def test_a_warm_start_continues_from_the_trained_lamp_and_is_recorded(stage, tmp_path):
+    from training.stages.lamp import LampRunRequest, load_lamp_run, train_lamp
+
+    def five_steps(out, init_from, overrides):
+        request = LampRunRequest(
+            data_dir=stage["data"],
+            vq_dir=stage["vq"],
+            out_dir=out,
+            max_steps=5,
+            progress=False,
+            overrides=overrides,
+            init_from=init_from,
+        )
+        train_lamp(request)
+        return load_lamp_run(out, which="last")
+
+    gentle = {**stage["overrides"], "train.lr": 1e-7}  # the steps barely move it: what it starts from shows
+    warm, scratch = five_steps(tmp_path / "warm", stage["run"], gentle), five_steps(tmp_path / "scratch", None, gentle)
+    source = load_lamp_run(stage["run"])
+    warm_figures, _ = _train_pair_figures(warm.model, warm.encoder, warm.normalizer, stage["data"])
+    scratch_figures, _ = _train_pair_figures(scratch.model, scratch.encoder, scratch.normalizer, stage["data"])
+    source_figures, _ = _train_pair_figures(source.model, source.encoder, source.normalizer, stage["data"])
+    for direction in ("t2m", "m2t"):
+        r1 = {name: f["full"][direction]["R@1"] for name, f in (("warm", warm_figures), ("scratch", scratch_figures))}
+        assert r1["warm"] > r1["scratch"] + 0.1, (direction, r1, source_figures["full"])
+        assert r1["warm"] >= source_figures["full"][direction]["R@1"] - 0.15, (direction, r1, source_figures)
+    recorded = json.loads((tmp_path / "warm" / "config.json").read_text())["init_from"]
+    assert Path(recorded["path"]) == stage["run"].resolve() and len(recorded["weights_sha256"]) == 64
+    assert "init_from" not in json.loads((tmp_path / "scratch" / "config.json").read_text())
+
+    with pytest.raises(ValueError, match="'init_from' differs"):  # resuming without the warm start
+        train_lamp(
+            LampRunRequest(
+                stage["data"],
+                stage["vq"],
+                tmp_path / "warm",
+                max_steps=6,
+                resume=True,
+                progress=False,
+                overrides=gentle,
+            )
+        )
+    wider = {**gentle, "model.embed_dim": 48}
+    with pytest.raises(ValueError, match="another shape: embed_dim 32 \\(this run: 48\\)"):
+        five_steps(tmp_path / "wider", stage["run"], wider)
+    with pytest.raises(ValueError, match="--init-from .*not a run directory"):
+        five_steps(tmp_path / "nowhere", tmp_path / "no-such-run", gentle)

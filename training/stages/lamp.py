@@ -26,6 +26,7 @@ from backend.motion.normalize import Normalizer
 from training.data import EvalTextMotionDataset, HumanML3DReader, TextMotionDataset, collate_text_motion
 from training.eval.retrieval import embed_pairs, key_to_int, read_generator_keys, retrieval_figures
 from training.infra import (
+    CheckpointError,
     DistContext,
     RunDirectory,
     TrainConfig,
@@ -167,7 +168,7 @@ class LampRunRequest:
     progress: bool = True
     bert_path: str | None = None  # None: the preset's (small: the packaged MiniLM)
     overrides: dict[str, Any] = field(default_factory=dict)  # preset fields: "validate_every", "train.x", "model.x"
-    init_from: Path | None = None  # a bundle whose LaMP the run starts from instead of BERT's weights
+    init_from: Path | None = None  # a bundle or LaMP run whose weights this run starts from (warm_start)
 
 
 @dataclass
@@ -272,35 +273,32 @@ ARCHITECTURE_FIELDS = (
 
 @dataclass(frozen=True)
 class WarmStart:
-    bundle: Path
+    source: Path
     weights_sha256: str
     state: dict
 
 
-def warm_start(bundle_dir: Path, model_config: LampConfig) -> WarmStart:
-    """The LaMP weights of a bundle, for a run that starts from them (continued pretraining on new
-    data: the bundle's text side keeps what its data taught it, e.g. counts, while the motion side
-    learns the new VQ-VAE's features). Refuses a LaMP of another shape or BERT."""
-    from backend.bundle import BundleError, bert_path_for, load_bundle, load_lamp_model
+def warm_start(source: Path, model_config: LampConfig) -> WarmStart:
+    """The weights of a trained LaMP (a bundle's, or a LaMP run's best) for a run that starts from
+    them: continued pretraining on new data, where the text side keeps what the first data taught it
+    (counts, say) while the motion side learns the new VQ-VAE's features. Refuses a LaMP of another
+    shape or BERT."""
+    from backend.bundle import BundleError
 
     try:
-        bundle = load_bundle(bundle_dir)
-        stage = bundle.stages.get("lamp")
-        if stage is None:
-            raise ValueError(f"--init-from {bundle_dir}: the bundle has no LaMP stage")
-        differing = [
-            f"{name} {stage.config.get(name)} (here {getattr(model_config, name)})"
-            for name in ARCHITECTURE_FIELDS
-            if stage.config.get(name) != getattr(model_config, name)
-        ]
-        if differing:
-            raise ValueError(f"--init-from {bundle_dir}: its LaMP has another shape: " + ", ".join(differing))
-        if resolve_bert_path(model_config.bert_path) != resolve_bert_path(bert_path_for(bundle)):
-            raise ValueError(f"--init-from {bundle_dir}: its LaMP starts from another BERT than this run's")
-        model = load_lamp_model(bundle)
-    except BundleError as error:
-        raise ValueError(f"--init-from {bundle_dir}: {error}") from None
-    return WarmStart(Path(bundle_dir).resolve(), stage.sha256, model.state_dict())
+        trained = load_lamp(source)
+    except (BundleError, CheckpointError, OSError, ValueError) as error:
+        raise ValueError(f"--init-from {source}: {error}") from None
+    differing = [
+        f"{name} {getattr(trained.model.config, name)} (this run: {getattr(model_config, name)})"
+        for name in ARCHITECTURE_FIELDS
+        if getattr(trained.model.config, name) != getattr(model_config, name)
+    ]
+    if differing:
+        raise ValueError(f"--init-from {source}: its LaMP has another shape: " + ", ".join(differing))
+    if resolve_bert_path(trained.model.config.bert_path) != resolve_bert_path(model_config.bert_path):
+        raise ValueError(f"--init-from {source}: its LaMP starts from another BERT than this run's")
+    return WarmStart(Path(source).resolve(), sha256_file(trained.weights), trained.model.state_dict())
 
 
 def _run_config(
@@ -327,7 +325,7 @@ def _run_config(
         "validate_every": preset.validate_every,
         "model": model_config.to_dict(),
         "train": preset.train.to_dict(),
-        **({} if start is None else {"init_from": {"bundle": str(start.bundle), "lamp_sha256": start.weights_sha256}}),
+        **({} if start is None else {"init_from": {"path": str(start.source), "weights_sha256": start.weights_sha256}}),
     }
 
 
@@ -399,7 +397,11 @@ def train_lamp(request: LampRunRequest) -> LampTrainResult:
             progress=request.progress,
         )
         _prepare_run(
-            run, request, _run_config(request, preset, reader, vq, vq.weights, model_config, start), vq.normalizer, context
+            run,
+            request,
+            _run_config(request, preset, reader, vq, vq.weights, model_config, start),
+            vq.normalizer,
+            context,
         )
 
         best = _read_best(run) if request.resume else None
