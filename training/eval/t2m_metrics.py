@@ -551,8 +551,7 @@ def evaluate_t2m(
     generated `mm_generations` times; `mm_pairs` pairs of generations per prompt (`multimodality`);
     the figure's interval is over the prompts. `mm_texts=0` (or `mm_generations=0`) leaves it out;
     otherwise mm_generations > mm_pairs >= 1 is required (ValueError before anything is generated)."""
-    from backend.generation import GeneratedMotion
-    from backend.models.t2m import make_generators
+    from backend.generation import GeneratedMotion, generate_features
     from backend.motion.plausibility import KEYS as PLAUSIBILITY_KEYS
     from backend.motion.plausibility import plausibility, summarise
     from backend.motion.skeleton import get_skeleton
@@ -574,7 +573,6 @@ def evaluate_t2m(
             f"without replacement: it needs more generations than pairs (and at least 1 pair); "
             f"raise mm_generations or lower mm_pairs, or set mm_texts to 0 to leave it out"
         )
-    device = next(model.parameters()).device
     downsample = vqvae.config.downsample
     say = progress or (lambda message: None)
     skeleton = get_skeleton((getattr(trained, "config", None) or {}).get("data", {}).get("skeleton", "t2m"))
@@ -589,17 +587,15 @@ def evaluate_t2m(
     def embed_text(texts: list[str]) -> np.ndarray:
         return lamp.model.encode_text(texts).float().cpu().numpy()
 
+    generation_models = trained.generation_models  # a property
+
     def decode(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> GeneratedMotion:
-        codes = model.generate(
-            trained.conditions(texts, device),
-            tokens.to(device),
-            make_generators(seeds, device),
-            guidance=guidance,
-            iterations=iterations,
-            attention=attention,
+        """The path users' generations take (backend.generation), so the figures are of their samples."""
+        frames = (tokens.cpu() * downsample).tolist()
+        decoded = generate_features(
+            generation_models, texts, frames, seeds, guidance=guidance, iterations=iterations, attention=attention
         )
-        motion = vqvae.decode(codes.clamp(min=0), tokens.to(device))
-        return GeneratedMotion(motion=motion, frames=tokens.cpu() * downsample, codes=codes)
+        return decoded._replace(frames=decoded.frames.cpu())
 
     def generate(texts: list[str], tokens: torch.Tensor, seeds: list[int]) -> dict[str, FinishedBatch]:
         """Each variant's finished motion of one generation per prompt (decoded once)."""
