@@ -2,7 +2,7 @@
 
     files        atomic_write_bytes/text/json, read_json
     run_dir      RunDirectory: config.json, metrics.jsonl, checkpoints/, model.safetensors
-    config       TrainConfig (optimiser + loop settings of a preset), choose_preset
+    config       TrainConfig (optimiser + loop settings of a preset), choose_preset, override_preset
     seeding      seed_everything, use_deterministic_algorithms, capture/restore_rng_state
     schedule     LRSchedule (linear warm-up, then cosine / step decay / constant), build_adamw
     checkpoint   save/load checkpoints (safetensors + JSON, atomic, verified), CheckpointError
@@ -29,7 +29,7 @@ _EXPORTS = {
         "load_latest_checkpoint",
         "save_checkpoint",
     ],
-    "config": ["TrainConfig", "choose_preset"],
+    "config": ["TrainConfig", "choose_preset", "override_preset"],
     "device": ["DEVICE_CHOICES", "autocast", "resolve_device"],
     "distributed": ["DistContext", "init_distributed", "shutdown_distributed", "unwrap_model", "wrap_model"],
     "files": ["atomic_write_bytes", "atomic_write_json", "atomic_write_text", "read_json"],

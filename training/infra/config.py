@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Mapping, TypeVar
 
 from training.infra.schedule import LRSchedule
@@ -57,3 +57,21 @@ def choose_preset(presets: Mapping[str, P], name: str) -> P:
         return presets[name]
     except KeyError:
         raise ValueError(f"unknown preset {name!r}: choose one of {', '.join(presets)}") from None
+
+
+def override_preset(preset: P, overrides: Mapping[str, Any] | None, sections: tuple[str, ...] = ("train",)) -> P:
+    """`preset` with `overrides` applied: `<section>.<key>` replaces a field of that section's dataclass
+    (train.lr, model.width, ...), any other key a field of the preset itself. An unknown field or a
+    bad value raises ValueError."""
+    overrides = dict(overrides or {})
+    changes = {
+        section: {key.split(".", 1)[1]: overrides.pop(key) for key in list(overrides) if key.startswith(section + ".")}
+        for section in sections
+    }
+    try:
+        for section, fields in changes.items():
+            if fields:
+                preset = replace(preset, **{section: replace(getattr(preset, section), **fields)})
+        return replace(preset, **overrides) if overrides else preset
+    except TypeError as error:
+        raise ValueError(f"bad preset override: {error}") from None

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from backend.models.lamp import FrozenMotionEncoder, LampConfig, LampModel, resolve_bert_path
 from backend.motion.normalize import Normalizer
@@ -33,21 +33,29 @@ from training.infra import (
     Trainer,
     choose_preset,
     init_distributed,
-    load_latest_checkpoint,
+    override_preset,
     resolve_device,
     seed_everything,
     shutdown_distributed,
-    start_or_resume,
     unwrap_model,
     use_deterministic_algorithms,
 )
-from training.infra.checkpoint import MODEL_FILE
 from training.infra.files import atomic_write_json, sha256_file
+from training.stages.common import (
+    MEAN_FILE,
+    STD_FILE,
+    check_same_weights,
+    check_skeleton,
+    current_step,
+    is_bundle,
+    open_run,
+    prepare_run,
+    run_normalizer,
+    trained_state,
+)
 from training.stages.vq import load_vq_run
 
 STAGE = "lamp"
-MEAN_FILE = "mean.npy"
-STD_FILE = "std.npy"
 BEST_WEIGHTS = "best.safetensors"
 BEST_RECORD = "best.json"
 BEST_METADATA_KEY = "lamp_best"  # best.safetensors' metadata: the record of its step and validation
@@ -184,19 +192,14 @@ def resolve_preset(name: str, overrides: dict[str, Any] | None = None, bert_path
     """The named preset with `overrides` (keys of LampPreset, train.<key>, model.<key>) and the BERT."""
     preset = choose_preset(PRESETS, name)
     overrides = dict(overrides or {})
-    train = {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith("train.")}
-    model = {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith("model.")}
     if bert_path:
-        model["bert_path"] = str(Path(bert_path).resolve())
-    elif preset.needs_bert_path and not model.get("bert_path"):
+        overrides["model.bert_path"] = str(Path(bert_path).resolve())
+    elif preset.needs_bert_path and not overrides.get("model.bert_path"):
         raise ValueError(
             f"preset {name!r} needs a BERT-base folder, which is not packaged: pass --bert PATH "
             "(a local Hugging Face folder with config.json, model.safetensors and the tokenizer)"
         )
-    try:
-        return replace(preset, train=replace(preset.train, **train), model=replace(preset.model, **model), **overrides)
-    except TypeError as error:
-        raise ValueError(f"bad preset override: {error}") from None
+    return override_preset(preset, overrides, sections=("train", "model"))
 
 
 class PairCollator:
@@ -332,17 +335,15 @@ def _run_config(
 def _prepare_run(
     run: RunDirectory, request: LampRunRequest, config: dict, normalizer: Normalizer, context: DistContext
 ) -> None:
-    previous = start_or_resume(
+    prepare_run(
         run,
         config,
         resume=request.resume,
+        context=context,
         must_match=("stage", "preset", "seed", "data", "model", "train", "max_frames", "init_from"),
-        is_main=context.is_main,
-        on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
+        normalizer=normalizer,
+        check=lambda previous: check_same_weights(run, previous, config, "vq_weights_sha256", "VQ"),
     )
-    if previous is not None and previous["builds_on"]["vq_weights_sha256"] != config["builds_on"]["vq_weights_sha256"]:
-        raise ValueError(f"{run.config_path}: the VQ weights differ from those the run started with")
-    context.barrier()
 
 
 def train_lamp(request: LampRunRequest) -> LampTrainResult:
@@ -353,11 +354,7 @@ def train_lamp(request: LampRunRequest) -> LampTrainResult:
         preset = resolve_preset(request.preset, request.overrides, request.bert_path)
         vq = load_vq_run(request.vq_dir, device)
         reader = HumanML3DReader(request.data_dir, cache=True)
-        if reader.skeleton.name != vq.config["data"]["skeleton"]:
-            raise ValueError(
-                f"{request.data_dir} holds {reader.skeleton.name} data; the VQ run "
-                f"{request.vq_dir} was trained on {vq.config['data']['skeleton']}"
-            )
+        check_skeleton(request.data_dir, reader.skeleton.name, "VQ", request.vq_dir, vq.config)
         vq_config = vq.model.config
         model_config = replace(preset.model, code_dim=vq_config.code_dim, num_codes=vq_config.num_codes)
         max_tokens = preset.max_frames // vq_config.downsample
@@ -411,7 +408,7 @@ def train_lamp(request: LampRunRequest) -> LampTrainResult:
         deadline = None if request.max_minutes is None else start + 60 * request.max_minutes
         user_limit = min(request.max_steps or preset.train.total_steps, preset.train.total_steps)
         resume = request.resume
-        step = first_step = _current_step(run) if resume else 0
+        step = first_step = current_step(run) if resume else 0
 
         def due(at: int) -> bool:  # the validation schedule; an early stop (time, Ctrl-C) is not on it
             return at > 0 and (at % preset.validate_every == 0 or at >= user_limit)
@@ -453,11 +450,6 @@ def train_lamp(request: LampRunRequest) -> LampTrainResult:
         )
     finally:
         shutdown_distributed()
-
-
-def _current_step(run: RunDirectory) -> int:
-    checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
-    return 0 if checkpoint is None else checkpoint.step
 
 
 def _validated_steps(run: RunDirectory) -> set[int]:
@@ -522,11 +514,7 @@ class TrainedLamp:
 
 def load_lamp(path: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None) -> TrainedLamp:
     """A LaMP run (`load_lamp_run`, optionally on another VQ run) or a bundle (`load_lamp_bundle`)."""
-    from backend.bundle import is_bundle_dir
-
-    if is_bundle_dir(path):
-        if vq_dir:
-            raise ValueError("--vq applies to a LaMP run; a bundle encodes with its own VQ")
+    if is_bundle(path, run_only=vq_dir, refusal="--vq applies to a LaMP run; a bundle encodes with its own VQ"):
         return load_lamp_bundle(path, device)
     return load_lamp_run(path, device, vq_dir=vq_dir)
 
@@ -568,38 +556,18 @@ def load_lamp_run(
 ) -> TrainedLamp:
     """A LaMP run's model (best.safetensors, else model.safetensors, else the newest checkpoint) and
     the frozen encoder of the VQ run it was trained on (`vq_dir` overrides the recorded path)."""
-    run = RunDirectory(run_dir)
-    if not run.exists():
-        raise ValueError(f"{run.path} is not a run directory (no {run.config_path.name})")
-    config = run.read_config()
-    if config.get("stage") != STAGE:
-        raise ValueError(f"{run.config_path}: stage is {config.get('stage')!r}, expected {STAGE!r}")
+    run, config = open_run(run_dir, STAGE)
     vq = load_vq_run(vq_dir or config["builds_on"]["vq"], device)
     check_vq_matches(vq, config["builds_on"]["vq_weights_sha256"])
     model = LampModel.from_bert(LampConfig.from_dict(config["model"]))
     candidates = ([run.path / BEST_WEIGHTS] if which == "best" else []) + [run.model_path]
-    weights = next((path for path in candidates if path.is_file()), None)
-    if weights is not None:
-        try:
-            state = load_file(str(weights))
-        except Exception as error:
-            raise ValueError(f"{weights} cannot be read as safetensors: {error}") from None
-    else:
-        checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
-        if checkpoint is None:
-            raise ValueError(f"{run.path} has no weights ({BEST_WEIGHTS}, {run.model_path.name}) nor a checkpoint")
-        state, weights = checkpoint.model, checkpoint.path / MODEL_FILE
+    state, weights = trained_state(run, candidates, missing=f"no weights ({BEST_WEIGHTS}, {run.model_path.name})")
     model.load_state_dict(state)
     model.to(device).eval()
-    normalizer = Normalizer.from_files(
-        run.path / config["normalization"]["mean"],
-        run.path / config["normalization"]["std"],
-        config["data"]["skeleton"],
-    )
     return TrainedLamp(
         model=model,
         encoder=FrozenMotionEncoder(vq.model).to(device),
-        normalizer=normalizer,
+        normalizer=run_normalizer(run, config),
         config=config,
         weights=Path(weights),
     )

@@ -48,15 +48,23 @@ from training.infra import (
     Trainer,
     choose_preset,
     init_distributed,
-    load_latest_checkpoint,
+    override_preset,
     resolve_device,
     seed_everything,
     shutdown_distributed,
-    start_or_resume,
     use_deterministic_algorithms,
 )
 from training.infra.checkpoint import MODEL_FILE
 from training.infra.files import sha256_file
+from training.stages.common import (
+    check_same_weights,
+    check_skeleton,
+    current_step,
+    is_bundle,
+    newest_checkpoint,
+    open_run,
+    prepare_run,
+)
 from training.stages.lamp import TrainedLamp, load_lamp_bundle, load_lamp_run
 
 STAGE = "m2t"
@@ -195,19 +203,14 @@ def resolve_preset(name: str, overrides: dict[str, Any] | None = None, llm: str 
     """The named preset with `overrides` (train.<key>, model.<key>, or an M2TPreset field) and the LLM."""
     preset = choose_preset(PRESETS, name)
     overrides = dict(overrides or {})
-    train = {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith("train.")}
-    model = {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith("model.")}
     if llm:
-        model["llm"] = str(Path(llm).expanduser().resolve())
-    elif preset.needs_llm_path and not model.get("llm"):
+        overrides["model.llm"] = str(Path(llm).expanduser().resolve())
+    elif preset.needs_llm_path and not overrides.get("model.llm"):
         raise ValueError(
             f"preset {name!r} needs the paper's OPT-2.7b, which is not packaged: pass --llm PATH "
             "(a local Hugging Face folder of facebook/opt-2.7b, or a .gguf file)"
         )
-    try:
-        return replace(preset, train=replace(preset.train, **train), model=replace(preset.model, **model), **overrides)
-    except TypeError as error:
-        raise ValueError(f"bad preset override: {error}") from None
+    return override_preset(preset, overrides, sections=("train", "model"))
 
 
 # -- the cache of frozen query outputs -------------------------------------------------------------
@@ -328,10 +331,16 @@ def _run_config(request: M2TRunRequest, preset: M2TPreset, reader, lamp: Trained
 
 
 def _prepare_run(run: RunDirectory, request: M2TRunRequest, config: dict, context: DistContext) -> None:
-    previous = start_or_resume(
+    def same_builds_on(previous: dict) -> None:
+        check_same_weights(run, previous, config, "lamp_weights_sha256", "LaMP")
+        if previous.get("llm", {}).get("sha256") != config["llm"].get("sha256"):
+            raise ValueError(f"{run.config_path}: the LLM file differs from the one the run started with")
+
+    prepare_run(
         run,
         config,
         resume=request.resume,
+        context=context,
         must_match=(
             "stage",
             "preset",
@@ -343,15 +352,9 @@ def _prepare_run(run: RunDirectory, request: M2TRunRequest, config: dict, contex
             "oversample_long_captions",
             "compositions",
         ),
-        is_main=context.is_main,
         model_config=M2TConfig,
+        check=same_builds_on,
     )
-    if previous is not None:
-        if previous["builds_on"]["lamp_weights_sha256"] != config["builds_on"]["lamp_weights_sha256"]:
-            raise ValueError(f"{run.config_path}: the LaMP weights differ from those the run started with")
-        if previous.get("llm", {}).get("sha256") != config["llm"].get("sha256"):
-            raise ValueError(f"{run.config_path}: the LLM file differs from the one the run started with")
-    context.barrier()
 
 
 def train_m2t(request: M2TRunRequest) -> M2TTrainResult:
@@ -364,11 +367,7 @@ def train_m2t(request: M2TRunRequest) -> M2TTrainResult:
         preset = resolve_preset(request.preset, request.overrides, request.llm)
         lamp = load_lamp_run(request.lamp_dir, device, vq_dir=str(request.vq_dir) if request.vq_dir else None)
         reader = HumanML3DReader(request.data_dir, cache=True)
-        if reader.skeleton.name != lamp.config["data"]["skeleton"]:
-            raise ValueError(
-                f"{request.data_dir} holds {reader.skeleton.name} data; the LaMP run "
-                f"{request.lamp_dir} was trained on {lamp.config['data']['skeleton']}"
-            )
+        check_skeleton(request.data_dir, reader.skeleton.name, "LaMP", request.lamp_dir, lamp.config)
         model_config = replace(
             preset.model, query_dim=lamp.model.bert_config.hidden_size, num_queries=lamp.model.config.num_queries
         )
@@ -420,7 +419,7 @@ def train_m2t(request: M2TRunRequest) -> M2TTrainResult:
             max_minutes=request.max_minutes,
             progress=request.progress,
         )
-        first_step = _current_step(run) if request.resume else 0
+        first_step = current_step(run) if request.resume else 0
         start = time.monotonic()
         result = trainer.fit(resume=request.resume)
         elapsed = time.monotonic() - start
@@ -439,11 +438,6 @@ def train_m2t(request: M2TRunRequest) -> M2TTrainResult:
         )
     finally:
         shutdown_distributed()
-
-
-def _current_step(run: RunDirectory) -> int:
-    checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
-    return 0 if checkpoint is None else checkpoint.step
 
 
 # -- loading a trained run -------------------------------------------------------------------------
@@ -477,11 +471,7 @@ def load_m2t_bundle(
 
 def load_m2t(path: str | os.PathLike, device: torch.device | str = "cpu", lamp_dir: str | None = None) -> TrainedM2T:
     """An M2T run (`load_m2t_run`, optionally on another LaMP run) or a bundle (`load_m2t_bundle`)."""
-    from backend.bundle import is_bundle_dir
-
-    if is_bundle_dir(path):
-        if lamp_dir:
-            raise ValueError("--lamp applies to an M2T run; a bundle captions on its own LaMP")
+    if is_bundle(path, run_only=lamp_dir, refusal="--lamp applies to an M2T run; a bundle captions on its own LaMP"):
         return load_m2t_bundle(path, device)
     return load_m2t_run(path, device, lamp_dir=lamp_dir)
 
@@ -495,12 +485,7 @@ def load_m2t_run(
 ) -> TrainedM2T:
     """An M2T run's captioner (model.safetensors, else the newest checkpoint) on its LaMP run (as
     recorded, or `lamp_dir`), whose weights must be the ones it was trained on."""
-    run = RunDirectory(run_dir)
-    if not run.exists():
-        raise ValueError(f"{run.path} is not a run directory (no {run.config_path.name})")
-    config = run.read_config()
-    if config.get("stage") != STAGE:
-        raise ValueError(f"{run.config_path}: stage is {config.get('stage')!r}, expected {STAGE!r}")
+    run, config = open_run(run_dir, STAGE)
     builds_on = config["builds_on"]
     lamp = load_lamp_run(lamp_dir or builds_on["lamp"], device, vq_dir=vq_dir or builds_on.get("vq"))
     if sha256_file(lamp.weights) != builds_on["lamp_weights_sha256"]:
@@ -509,9 +494,7 @@ def load_m2t_run(
         weights = run.model_path
         captioner = load_captioner(config["model"], weights, lamp.model, device, cache_dir)
     else:
-        checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
-        if checkpoint is None:
-            raise ValueError(f"{run.path} has neither {run.model_path.name} nor a checkpoint")
+        checkpoint = newest_checkpoint(run)
         captioner = build_captioner(M2TConfig.from_dict(config["model"]), lamp.model, cache_dir)
         captioner.load_state_dict(checkpoint.model)
         captioner.to(device).eval()

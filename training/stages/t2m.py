@@ -42,16 +42,15 @@ from training.infra import (
     Trainer,
     choose_preset,
     init_distributed,
-    load_latest_checkpoint,
+    override_preset,
     resolve_device,
     seed_everything,
     shutdown_distributed,
-    start_or_resume,
     unwrap_model,
     use_deterministic_algorithms,
 )
-from training.infra.checkpoint import MODEL_FILE
 from training.infra.files import atomic_write_json, sha256_file
+from training.stages.common import check_same_weights, check_skeleton, is_bundle, open_run, prepare_run, trained_state
 from training.stages.lamp import TrainedLamp, load_lamp_run
 
 STAGE = "t2m"
@@ -196,22 +195,7 @@ class T2MTrainResult:
 
 def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> T2MPreset:
     """The named preset with `overrides` (train.<key>, model.<key>, length.<key>, or a T2MPreset field)."""
-    preset = choose_preset(PRESETS, name)
-    overrides = dict(overrides or {})
-    parts = {
-        prefix: {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith(prefix + ".")}
-        for prefix in ("train", "model", "length")
-    }
-    try:
-        return replace(
-            preset,
-            train=replace(preset.train, **parts["train"]),
-            model=replace(preset.model, **parts["model"]),
-            length=replace(preset.length, **parts["length"]),
-            **overrides,
-        )
-    except TypeError as error:
-        raise ValueError(f"bad preset override: {error}") from None
+    return override_preset(choose_preset(PRESETS, name), overrides, sections=("train", "model", "length"))
 
 
 # -- the frozen condition -------------------------------------------------------------------------
@@ -316,10 +300,11 @@ def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: Trained
 
 
 def _prepare_run(run: RunDirectory, request: T2MRunRequest, config: dict, context: DistContext) -> None:
-    previous = start_or_resume(
+    prepare_run(
         run,
         config,
         resume=request.resume,
+        context=context,
         must_match=(
             "stage",
             "preset",
@@ -332,15 +317,9 @@ def _prepare_run(run: RunDirectory, request: T2MRunRequest, config: dict, contex
             "retimed",
             "max_tempo_change",
         ),
-        is_main=context.is_main,
         model_config=T2MConfig,
+        check=lambda previous: check_same_weights(run, previous, config, "lamp_weights_sha256", "LaMP"),
     )
-    if (
-        previous is not None
-        and previous["builds_on"]["lamp_weights_sha256"] != config["builds_on"]["lamp_weights_sha256"]
-    ):
-        raise ValueError(f"{run.config_path}: the LaMP weights differ from those the run started with")
-    context.barrier()
 
 
 def train_t2m(request: T2MRunRequest) -> T2MTrainResult:
@@ -351,11 +330,7 @@ def train_t2m(request: T2MRunRequest) -> T2MTrainResult:
         preset = resolve_preset(request.preset, request.overrides)
         lamp = load_lamp_run(request.lamp_dir, device, vq_dir=str(request.vq_dir))
         reader = HumanML3DReader(request.data_dir, cache=True)
-        if reader.skeleton.name != lamp.config["data"]["skeleton"]:
-            raise ValueError(
-                f"{request.data_dir} holds {reader.skeleton.name} data; the LaMP run "
-                f"{request.lamp_dir} was trained on {lamp.config['data']['skeleton']}"
-            )
+        check_skeleton(request.data_dir, reader.skeleton.name, "LaMP", request.lamp_dir, lamp.config)
         for param in lamp.model.parameters():
             param.requires_grad_(False)
         model_config = _model_config(preset, lamp, reader.skeleton.name)
@@ -512,11 +487,7 @@ class TrainedT2M:
 
 def load_t2m(path: str | os.PathLike, device: torch.device | str = "cpu", vq_dir: str | None = None) -> TrainedT2M:
     """A T2M run (`load_t2m_run`, optionally decoding with another VQ run) or a bundle (`load_t2m_bundle`)."""
-    from backend.bundle import is_bundle_dir
-
-    if is_bundle_dir(path):
-        if vq_dir:
-            raise ValueError("--vq applies to a T2M run; a bundle decodes with its own VQ")
+    if is_bundle(path, run_only=vq_dir, refusal="--vq applies to a T2M run; a bundle decodes with its own VQ"):
         return load_t2m_bundle(path, device)
     return load_t2m_run(path, device, vq_dir=vq_dir)
 
@@ -553,28 +524,13 @@ def load_t2m_run(
     recorded, or overridden) and its length estimator when trained. The transformer's default
     guidance is the one chosen on a validation split when the run has a current guidance.json
     (training.guidance_choice); otherwise the config's."""
-    run = RunDirectory(run_dir)
-    if not run.exists():
-        raise ValueError(f"{run.path} is not a run directory (no {run.config_path.name})")
-    config = run.read_config()
-    if config.get("stage") != STAGE:
-        raise ValueError(f"{run.config_path}: stage is {config.get('stage')!r}, expected {STAGE!r}")
+    run, config = open_run(run_dir, STAGE)
     builds_on = config["builds_on"]
     lamp = load_lamp_run(lamp_dir or builds_on["lamp"], device, vq_dir=vq_dir or builds_on["vq"])
     if sha256_file(lamp.weights) != builds_on["lamp_weights_sha256"]:
         raise ValueError(f"{lamp.weights} is not the LaMP model this T2M run was trained with (SHA-256 differs)")
     model = MaskedTokenTransformer(T2MConfig.from_dict(config["model"]))
-    if run.model_path.is_file():
-        try:
-            state = load_file(str(run.model_path))
-        except Exception as error:
-            raise ValueError(f"{run.model_path} cannot be read as safetensors: {error}") from None
-        weights = run.model_path
-    else:
-        checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
-        if checkpoint is None:
-            raise ValueError(f"{run.path} has neither {run.model_path.name} nor a checkpoint")
-        state, weights = checkpoint.model, checkpoint.path / MODEL_FILE
+    state, weights = trained_state(run)
     model.load_state_dict(state)
     model.to(device).eval()
     try:

@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
-from safetensors.torch import load_file
 from torch import nn
 
 from backend.files import sha256_file
@@ -48,18 +47,15 @@ from training.infra import (
     TrainResult,
     choose_preset,
     init_distributed,
-    load_latest_checkpoint,
+    override_preset,
     resolve_device,
     seed_everything,
     shutdown_distributed,
-    start_or_resume,
     use_deterministic_algorithms,
 )
-from training.infra.checkpoint import MODEL_FILE
+from training.stages.common import MEAN_FILE, STD_FILE, is_bundle, open_run, prepare_run, run_normalizer, trained_state
 
 STAGE = "vq"
-MEAN_FILE = "mean.npy"
-STD_FILE = "std.npy"
 FEATURE_BIAS = 5.0
 # The VQ-VAE learns from every clip of at least 4 tokens, not only those the text stages keep
 # (t2m: >= 40 frames): a short clip is a whole window of its own, padded.
@@ -203,15 +199,7 @@ class VQRunRequest:
 
 def resolve_preset(name: str, overrides: dict[str, Any] | None = None) -> VQPreset:
     """The named preset with `overrides` applied (keys of VQPreset, or train.<key> for TrainConfig)."""
-    preset = choose_preset(PRESETS, name)
-    overrides = dict(overrides or {})
-    train_changes = {k.split(".", 1)[1]: overrides.pop(k) for k in list(overrides) if k.startswith("train.")}
-    try:
-        if train_changes:
-            preset = replace(preset, train=replace(preset.train, **train_changes))
-        return replace(preset, **overrides) if overrides else preset
-    except TypeError as error:
-        raise ValueError(f"bad preset override: {error}") from None
+    return override_preset(choose_preset(PRESETS, name), overrides)
 
 
 def vq_step(
@@ -333,17 +321,20 @@ def _prepare_run(
     run: RunDirectory, request: VQRunRequest, config: dict, normalizer: Normalizer, context: DistContext
 ) -> None:
     """Write the run's config and normalisation, or check them against an existing run on resume."""
-    previous = start_or_resume(
+
+    def same_skeleton(previous: dict) -> None:
+        if previous["data"]["skeleton"] != config["data"]["skeleton"]:
+            raise ValueError(f"{run.config_path}: the run was trained on the {previous['data']['skeleton']} skeleton")
+
+    prepare_run(
         run,
         config,
         resume=request.resume,
+        context=context,
         must_match=("stage", "preset", "seed", "data", "model", "train", "window", "refines"),
-        is_main=context.is_main,
-        on_create=lambda r: normalizer.save(r.path, MEAN_FILE, STD_FILE),
+        normalizer=normalizer,
+        check=same_skeleton,
     )
-    if previous is not None and previous["data"]["skeleton"] != config["data"]["skeleton"]:
-        raise ValueError(f"{run.config_path}: the run was trained on the {previous['data']['skeleton']} skeleton")
-    context.barrier()
 
 
 def train_vq(request: VQRunRequest) -> TrainResult:
@@ -465,9 +456,7 @@ class TrainedVQ:
 
 def load_vq(path: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedVQ:
     """A VQ run (`load_vq_run`) or a bundle's VQ stage (`load_vq_bundle`)."""
-    from backend.bundle import is_bundle_dir
-
-    return load_vq_bundle(path, device) if is_bundle_dir(path) else load_vq_run(path, device)
+    return load_vq_bundle(path, device) if is_bundle(path) else load_vq_run(path, device)
 
 
 def load_vq_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedVQ:
@@ -485,29 +474,9 @@ def load_vq_bundle(bundle_dir: str | os.PathLike, device: torch.device | str = "
 
 def load_vq_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu") -> TrainedVQ:
     """The model of a VQ run (final weights, else the newest readable checkpoint), in eval mode."""
-    run = RunDirectory(run_dir)
-    if not run.exists():
-        raise ValueError(f"{run.path} is not a run directory (no {run.config_path.name})")
-    config = run.read_config()
-    if config.get("stage") != STAGE:
-        raise ValueError(f"{run.config_path}: stage is {config.get('stage')!r}, expected {STAGE!r}")
+    run, config = open_run(run_dir, STAGE)
     model = VQVAE(VQVAEConfig.from_dict(config["model"]))
-    if run.model_path.is_file():
-        try:
-            state = load_file(str(run.model_path))
-        except Exception as error:  # safetensors raises several types for damaged files
-            raise ValueError(f"{run.model_path} cannot be read as safetensors: {error}") from None
-        weights = run.model_path
-    else:
-        checkpoint, _ = load_latest_checkpoint(run.checkpoints, with_optimizer=False)
-        if checkpoint is None:
-            raise ValueError(f"{run.path} has neither {run.model_path.name} nor a checkpoint")
-        state, weights = checkpoint.model, checkpoint.path / MODEL_FILE
+    state, weights = trained_state(run)
     model.load_state_dict(state)
     model.to(device).eval()
-    normalizer = Normalizer.from_files(
-        run.path / config["normalization"]["mean"],
-        run.path / config["normalization"]["std"],
-        config["data"]["skeleton"],
-    )
-    return TrainedVQ(model=model, config=config, normalizer=normalizer, weights=Path(weights))
+    return TrainedVQ(model=model, config=config, normalizer=run_normalizer(run, config), weights=Path(weights))
