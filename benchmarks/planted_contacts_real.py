@@ -187,6 +187,8 @@ def generated(bundle: Path, walks: int) -> None:
         f"ankle AND toe down, speed {fl.PLANTED_SPEED:g} (the rule)": lambda j, c: fl.planted_contacts(j, c, FPS),
         "the rule at 0.2 m/s": lambda j, c: fl.planted_contacts(j, c, FPS, speed=0.2),
         "the rule at 0.4 m/s": lambda j, c: fl.planted_contacts(j, c, FPS, speed=0.4),
+        "the rule at 0.5 m/s": lambda j, c: fl.planted_contacts(j, c, FPS, speed=0.5),
+        "the rule at 0.6 m/s": lambda j, c: fl.planted_contacts(j, c, FPS, speed=0.6),
         "the rule at 3 cm": lambda j, c: fl.planted_contacts(j, c, FPS, height=0.03),
     }
     for label, make in variants.items():
