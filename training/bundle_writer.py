@@ -452,6 +452,8 @@ def write_bundle(
             referenced=referenced,
             max_frames=lamp_max_frames,
             **lamp_storage,
+            # a LaMP continued from another's weights says whose (`lamp --init-from`)
+            **({"init_from": lamp_config["init_from"]} if lamp_config.get("init_from") else {}),
         )
         if t2m is not None:
             add_stage(

@@ -48,6 +48,9 @@ class PipelineConfig:
     # Several data folders, each "DIR" or "DIR:WEIGHT": converted where they are a published real
     # data set (Bandai Namco), generated where empty (the corpus), then merged into data_dir.
     sources: tuple[str, ...] = ()
+    # A bundle or LaMP run whose LaMP the lamp step starts from (`lamp --init-from`): real data added
+    # to what a procedural bundle learned keeps that bundle's text side (its counts, say).
+    lamp_init: str | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -75,7 +78,7 @@ def stage_preset(pipeline_preset: str, stage: str) -> str:
 
 
 # Settings that change the models: a work folder made with other values is refused on --resume.
-MODEL_SETTINGS = ("seed", "motions", "skeleton", "preset", "llm", "sources")
+MODEL_SETTINGS = ("seed", "motions", "skeleton", "preset", "llm", "sources", "lamp_init")
 
 
 @dataclass(frozen=True)
@@ -116,6 +119,8 @@ def _training_argv(stage: str, builds_on: dict[str, str]) -> Callable[[PipelineC
             args += [flag, str(runs[run])]
         if stage == "m2t" and config.llm:
             args += ["--llm", config.llm]
+        if stage == "lamp" and config.lamp_init:
+            args += ["--init-from", config.lamp_init]
         if not config.progress:
             args.append("--no-progress")
         if (out / "config.json").is_file():

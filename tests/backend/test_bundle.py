@@ -171,6 +171,17 @@ def test_missing_bert_folder(runs, tmp_path):
         load_lamp_model(bundle)
 
 
+def test_a_warm_started_lamp_says_whose_weights_it_continued(runs, bundle_dir, tmp_path):
+    lamp_run = tmp_path / "lamp"
+    shutil.copytree(runs[1], lamp_run)
+    config = json.loads((lamp_run / "config.json").read_text())
+    config["init_from"] = {"path": "/models/procedural", "weights_sha256": "ab" * 32}
+    (lamp_run / "config.json").write_text(json.dumps(config))
+    bundle = write_bundle(tmp_path / "bundle", vq_run=runs[0], lamp_run=lamp_run)
+    assert bundle.stages["lamp"].extra["init_from"] == config["init_from"]
+    assert "init_from" not in load_bundle(bundle_dir).stages["lamp"].extra
+
+
 def test_writer_refuses_mismatched_runs(runs, tmp_path):
     other_vq, _ = write_tiny_runs(tmp_path / "other", seed=1)
     with pytest.raises(BundleError, match="other VQ weights"):

@@ -347,3 +347,14 @@ def test_a_pipeline_preset_names_each_stages_preset_and_the_cli_offers_them_all(
     argv = {step.name: step.argv(config) for step in STEPS if step.name in ("vq_refined", "lamp", "t2m", "m2t")}
     for name, expected in (("vq_refined", "session"), ("lamp", "small"), ("t2m", "small"), ("m2t", "session")):
         assert argv[name][argv[name].index("--preset") + 1] == expected, name
+    assert all("--init-from" not in args for args in argv.values())
+
+
+def test_lamp_init_reaches_the_lamp_step_only_and_is_a_model_setting(tmp_path):
+    from training.pipeline import MODEL_SETTINGS, STEPS, PipelineConfig
+
+    config = PipelineConfig(Path("d"), Path("b"), Path("w"), preset="mixed", lamp_init="/models/procedural")
+    argv = {step.name: step.argv(config) for step in STEPS if step.argv is not None}
+    assert argv["lamp"][argv["lamp"].index("--init-from") + 1] == "/models/procedural"
+    assert [name for name, args in argv.items() if "--init-from" in args] == ["lamp"]
+    assert "lamp_init" in MODEL_SETTINGS and config.to_dict()["lamp_init"] == "/models/procedural"

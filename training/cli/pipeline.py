@@ -54,6 +54,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "on a shorter schedule, so the whole pipeline fits one working session on 2 CPU cores), or "
         "mixed (the default bundle's: session VQ-VAE and captioner, small LaMP and T2M)",
     )
+    parser.add_argument(
+        "--lamp-init",
+        default=None,
+        metavar="BUNDLE",
+        help="start the LaMP stage from this bundle's (or LaMP run's) LaMP, e.g. a procedural bundle's when "
+        "real data joins its corpus (`lamp --init-from`)",
+    )
     parser.add_argument("--llm", default=None, help="the captioner's base LLM (folder or .gguf; default SmolLM2)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda", "mps"), default="auto")
     parser.add_argument("--progress", action="store_true", help="progress bars in the stage trainers")
@@ -92,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
         preset=args.preset,
         device=args.device,
         llm=args.llm,
+        lamp_init=None if args.lamp_init is None else str(Path(args.lamp_init).resolve()),
         progress=args.progress,
     )
     try:
