@@ -1,5 +1,7 @@
 """`python -m backend ...`: see backend/cli/main.py."""
 
+from __future__ import annotations
+
 import os
 
 # Idle OpenMP threads spin by default and slow everything else on a busy machine; set before torch.

@@ -41,12 +41,22 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from backend.files import read_json, sha256_file
 from backend.motion.normalize import Normalizer
 from backend.motion.skeleton import get_skeleton
+
+if TYPE_CHECKING:
+    import torch
+
+    from backend.models.lamp import LampModel
+    from backend.models.length_estimator import LengthEstimator
+    from backend.models.m2t import Captioner
+    from backend.models.t2m import MaskedTokenTransformer
+    from backend.models.vqvae import VQVAE
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -70,7 +80,7 @@ def is_bundle_dir(path: str | os.PathLike) -> bool:
     return (Path(path) / MANIFEST).is_file()
 
 
-def tensor_sha256(tensor) -> str:
+def tensor_sha256(tensor: torch.Tensor) -> str:
     """Hash of a tensor's float32 values (shape included), independent of device and layout."""
     array = tensor.detach().to("cpu").float().contiguous().numpy()
     digest = hashlib.sha256(repr(array.shape).encode())
@@ -299,7 +309,7 @@ def _verified_file(file: Path, sha256: str | None, missing: str, mismatch: str) 
     return file
 
 
-def _verified_stage(path: Path, name: str, entry) -> Stage:
+def _verified_stage(path: Path, name: str, entry: Any) -> Stage:
     """One stage's entry, its files present and their hashes right; BundleError otherwise."""
     if not isinstance(entry, dict):
         raise BundleError(f"{path / MANIFEST}: stages.{name} must be an object")
@@ -383,7 +393,7 @@ def bert_path_for(bundle: Bundle) -> str:
     return str(bert)
 
 
-def load_vq_model(bundle: Bundle, device="cpu"):
+def load_vq_model(bundle: Bundle, device: torch.device | str = "cpu") -> VQVAE:
     from backend.models.vqvae import VQVAE, VQVAEConfig
 
     stage = bundle.stages["vq"]
@@ -395,7 +405,7 @@ def load_vq_model(bundle: Bundle, device="cpu"):
     return model.to(device).eval()
 
 
-def load_lamp_model(bundle: Bundle, device="cpu"):
+def load_lamp_model(bundle: Bundle, device: torch.device | str = "cpu") -> LampModel:
     from backend.models.lamp import LampConfig, LampModel
 
     stage = bundle.stages["lamp"]
@@ -414,7 +424,7 @@ def load_lamp_model(bundle: Bundle, device="cpu"):
     return model.to(device).eval()
 
 
-def load_t2m_model(bundle: Bundle, device="cpu"):
+def load_t2m_model(bundle: Bundle, device: torch.device | str = "cpu") -> MaskedTokenTransformer:
     from backend.models.t2m import MaskedTokenTransformer, T2MConfig
 
     stage = bundle.stages["t2m"]
@@ -429,7 +439,7 @@ def load_t2m_model(bundle: Bundle, device="cpu"):
     return model.to(device).eval()
 
 
-def load_length_estimator(bundle: Bundle, device="cpu"):
+def load_length_estimator(bundle: Bundle, device: torch.device | str = "cpu") -> LengthEstimator | None:
     """The t2m stage's length estimator, or None when the run trained none."""
     from backend.models.length_estimator import LengthEstimator, LengthEstimatorConfig
 
@@ -502,7 +512,12 @@ def llm_source_for(bundle: Bundle) -> str:
     return str(path)
 
 
-def load_m2t_model(bundle: Bundle, lamp_model=None, device="cpu", cache_dir: str | os.PathLike | None = None):
+def load_m2t_model(
+    bundle: Bundle,
+    lamp_model: LampModel | None = None,
+    device: torch.device | str = "cpu",
+    cache_dir: str | os.PathLike | None = None,
+) -> Captioner:
     """The m2t stage's Captioner on the bundle's base LLM (checked), in eval mode; with `lamp_model`
     (the bundle's LaMP) it captions VQ features directly."""
     from backend.models.llm import LLMSourceError

@@ -31,11 +31,14 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
 from backend.files import atomic_write_json
+
+if TYPE_CHECKING:
+    from backend.bundle import Bundle
 
 CALIBRATION_FILE = Path("evaluation") / "calibration.json"
 CALIBRATION_FORMAT = 1
@@ -148,7 +151,7 @@ class Calibration:
         return out
 
 
-def _threshold(section, where: str) -> float | None:
+def _threshold(section: Any, where: str) -> float | None:
     if section is None:
         return None
     if not isinstance(section, dict):
@@ -161,13 +164,13 @@ def _threshold(section, where: str) -> float | None:
     return float(value)
 
 
-def _rates(section) -> dict | None:
+def _rates(section: Any) -> dict | None:
     if not isinstance(section, dict):
         return None
     return {key: section[key] for key in ("out_of_domain", "in_domain") if key in section}
 
 
-def read_calibration(bundle) -> Calibration:
+def read_calibration(bundle: Bundle) -> Calibration:
     """The thresholds of `bundle` (a backend.bundle.Bundle) from evaluation/calibration.json. A
     missing file, a damaged one or one calibrated on another bundle gives no thresholds and the
     reason: the bundle still serves, it only cannot warn."""

@@ -25,12 +25,16 @@ import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from backend.prompt_counts import has_count, split_clauses
 from backend.sequence import MAX_TOTAL_SECONDS, Segment, generate_sequence
 from backend.text_checks import check_text
+
+if TYPE_CHECKING:
+    from backend.service.engine import Engine
 
 STANDING = "a person stands still"
 SITTING = "a person sits still"
@@ -209,7 +213,7 @@ def plan_count_hold(
     )
 
 
-def estimated_seconds(engine, prompt: str) -> float:
+def estimated_seconds(engine: Engine, prompt: str) -> float:
     """The length estimator's most probable length for the prompt, in seconds (what `generate`
     makes when given no length). ValueError when the bundle has no length estimator: there is no
     estimate to hold a count at."""
@@ -221,7 +225,7 @@ def estimated_seconds(engine, prompt: str) -> float:
 
 
 def generate_count_hold(
-    engine,
+    engine: Engine,
     prompt: str,
     seconds: float,
     *,

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,6 +39,11 @@ from backend.motion.path_follow import (
 )
 from backend.sequence import MAX_TOTAL_SECONDS, Segment, SequenceCancelled, generate_sequence
 from backend.text_checks import check_text
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from backend.service.engine import Engine
 
 PROBE_SECONDS = 6.0  # long enough for three strides past the start-up second
 PIECE_SECONDS = 9.0  # the motion is asked for in segments of at most this (progress per segment)
@@ -60,7 +66,7 @@ class PathResult:
 
 
 def probe_speed(
-    engine,
+    engine: Engine,
     prompt: str,
     *,
     seed: int = 0,
@@ -86,7 +92,13 @@ def probe_speed(
 
 
 def locomotion_seconds(
-    engine, prompt: str, length: float, *, seed: int = 0, guidance: float | None = None, iterations: int | None = None
+    engine: Engine,
+    prompt: str,
+    length: float,
+    *,
+    seed: int = 0,
+    guidance: float | None = None,
+    iterations: int | None = None,
 ) -> tuple[float, float]:
     """(seconds of locomotion for `length` metres, the probe's speed in m/s) for the prompt.
     ValueError when the prompt does not travel (slower than MIN_SPEED) or the path would need more
@@ -149,9 +161,9 @@ def _segments(prompt: str, seconds: float) -> list[Segment]:
 
 
 def generate_path_follow(
-    engine,
+    engine: Engine,
     prompt: str,
-    path,
+    path: ArrayLike,
     *,
     seed: int = 0,
     guidance: float | None = None,

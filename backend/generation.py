@@ -32,7 +32,7 @@ import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import NamedTuple, Sequence
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -41,6 +41,11 @@ from backend.models.lamp import masked_mean
 from backend.models.numerals import extract_counts
 from backend.models.t2m import count_rows, inpainting_mask, make_generators, prepare_condition
 from backend.motion.features import feature_layout, features_from_joints, joints_from_features
+
+if TYPE_CHECKING:
+    from backend.models.lamp import LampModel
+    from backend.models.t2m import T2MConfig
+    from backend.motion.normalize import Normalizer
 
 
 class TextConditionEncoder:
@@ -52,7 +57,7 @@ class TextConditionEncoder:
     the captions' counts are taken out of the words first (backend.models.numerals) and follow as
     `count_rows`."""
 
-    def __init__(self, lamp, config):
+    def __init__(self, lamp: LampModel, config: T2MConfig):
         self.lamp = lamp
         self.source = config.condition_source
         self.text_tokens = config.text_tokens
@@ -118,7 +123,7 @@ class ConditionCache:
     changes). `max_entries` bounds the cache (least recently used first out) for a long-running
     service; None: unbounded."""
 
-    def __init__(self, lamp, config, batch_size: int = 64, max_entries: int | None = None):
+    def __init__(self, lamp: LampModel, config: T2MConfig, batch_size: int = 64, max_entries: int | None = None):
         self.lamp = lamp
         self.config = config
         self.encoder = TextConditionEncoder(lamp, config)
@@ -312,7 +317,9 @@ def inpaint_features(
     return generate_features(models, texts, [frames] * batch, seeds, keep=keep, keep_codes=codes, **options)
 
 
-def to_clips(generated: GeneratedMotion, normalizer, skeleton: str = "t2m") -> list[tuple[np.ndarray, np.ndarray]]:
+def to_clips(
+    generated: GeneratedMotion, normalizer: Normalizer, skeleton: str = "t2m"
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per sample (features (T, F), joints (T, J, 3)), both float32: each cut to its length,
     denormalised, and recovered to global joint positions (Y-up, root starting at the origin)."""
     motion = generated.motion.float().cpu().numpy()
@@ -401,7 +408,7 @@ def prepare_inpainting_input(
     joints: np.ndarray,
     frames: int,
     keep_ranges: Sequence[Sequence[int]],
-    normalizer,
+    normalizer: Normalizer,
     skeleton: str = "t2m",
     downsample: int = 4,
 ) -> InpaintingInput:

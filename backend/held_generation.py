@@ -22,11 +22,15 @@ the first 196 frames as everywhere), and `rank` orders them best first by it.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from backend.count_hold import HoldPlan, generate_count_hold, plan_count_hold
 from backend.generation import Generation, MotionSample, frames_from_request
+
+if TYPE_CHECKING:
+    from backend.service.engine import Engine
 
 TOKEN_FRAMES = 4  # generated lengths are whole 4-frame tokens
 
@@ -59,7 +63,7 @@ def _spans(text: str, frames: int, fps: float) -> list[dict]:
 
 
 def generate_held(
-    engine,
+    engine: Engine,
     text: str,
     *,
     seconds: float | None = None,
@@ -132,7 +136,7 @@ def generate_held(
     return HeldGeneration(generation, plan, spans, requested / fps)
 
 
-def _matched(engine, text: str, samples: list[MotionSample], rank: bool) -> list[MotionSample]:
+def _matched(engine: Engine, text: str, samples: list[MotionSample], rank: bool) -> list[MotionSample]:
     """Each sample with LaMP's match to `text` (the cosine of the pooled embeddings, as `generate`
     scores its own), best first with `rank` (ties keep seed order)."""
     prompt = engine.embed_text([text])[0]

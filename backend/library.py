@@ -55,12 +55,15 @@ import tempfile
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path, PurePosixPath
-from typing import Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Sequence
 
 import numpy as np
 
 from backend.files import atomic_save_npy, atomic_write_json, new_directory_mode, read_json
 from backend.text_checks import encoding_problem
+
+if TYPE_CHECKING:
+    from backend.service.engine import Engine
 
 FORMAT_VERSION = 3
 LEGACY_FORMAT_VERSION = 1  # (N, Q, D) per-query embeddings, max-over-queries search
@@ -299,7 +302,7 @@ def pool_queries(queries: np.ndarray) -> np.ndarray:
     return (mean / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
-def _embed_arrays(engine, motions: Sequence[np.ndarray]) -> np.ndarray:
+def _embed_arrays(engine: Engine, motions: Sequence[np.ndarray]) -> np.ndarray:
     """(N, D) float32 pooled embeddings of motions (joints or features), in batches."""
     parts = [
         engine.embed_motion(list(motions[start : start + EMBED_BATCH]), pooled=True)
@@ -319,7 +322,10 @@ def _read_motion(item: Item, locate: Callable[[Item], Path] | None) -> np.ndarra
 
 
 def _embed_items(
-    engine, items: Sequence[Item], locate: Callable[[Item], Path] | None = None, progress: Progress | None = None
+    engine: Engine,
+    items: Sequence[Item],
+    locate: Callable[[Item], Path] | None = None,
+    progress: Progress | None = None,
 ) -> np.ndarray:
     """(N, D) float32 pooled embeddings of the items' motions, read a batch at a time from where
     `locate(item)` says (default: the item's own, absolute, source)."""
@@ -522,7 +528,7 @@ def _read_items(file: Path) -> list[Item]:
     return items
 
 
-def _read_generation_once(path: Path, expected_version) -> tuple[dict, np.ndarray, list[Item]]:
+def _read_generation_once(path: Path, expected_version: int | tuple[int, ...]) -> tuple[dict, np.ndarray, list[Item]]:
     manifest_path = path / MANIFEST
     manifest = _read_manifest(path)
     version = manifest.get("format_version")
@@ -693,16 +699,16 @@ class Library:
             for r in rows
         ]
 
-    def search_text(self, engine, text: str, k: int = 5) -> list[Hit]:
+    def search_text(self, engine: Engine, text: str, k: int = 5) -> list[Hit]:
         self._check_bundle(engine)
         return self.best(engine.embed_text([text])[0], k)
 
-    def search_motion(self, engine, motion: np.ndarray, k: int = 5) -> list[Hit]:
+    def search_motion(self, engine: Engine, motion: np.ndarray, k: int = 5) -> list[Hit]:
         """Joints (T, J, 3) or features (T, F) -> the k most similar items."""
         self._check_bundle(engine)
         return self.best(engine.embed_motion([motion], pooled=True)[0], k)
 
-    def _check_bundle(self, engine) -> None:
+    def _check_bundle(self, engine: Engine) -> None:
         if engine.bundle.hash != self.bundle_hash:
             raise LibraryError(f"{self.path} was embedded with another bundle; open it with open_library() to re-embed")
 
@@ -719,7 +725,7 @@ class Library:
         )
 
     # -- changing (each returns the new, committed library) -------------------------------------
-    def add(self, engine, items: Sequence[Item]) -> "Library":
+    def add(self, engine: Engine, items: Sequence[Item]) -> "Library":
         """Add items whose motions are files anywhere (absolute sources): each is copied into the
         library (motions/<id>.npy, the item's frames only), as the motions added through the service are."""
         motions = []
@@ -729,7 +735,7 @@ class Library:
         return self.add_motions(engine, motions, fps=items[0].fps if items else None)
 
     def add_motions(
-        self, engine, motions: Sequence[tuple[str, np.ndarray, list[str], list[str]]], fps: float | None = None
+        self, engine: Engine, motions: Sequence[tuple[str, np.ndarray, list[str], list[str]]], fps: float | None = None
     ) -> "Library":
         """Add (id, joints or features, captions, tags) motions that have no file of their own (e.g.
         posted by Blender): each is kept as motions/<id>.npy inside the library, for re-embedding.
@@ -792,7 +798,12 @@ class Library:
                 raise
         return Library.open(self.path)
 
-    def _new_motions(self, current: "Library", motions, arrays) -> list[int]:
+    def _new_motions(
+        self,
+        current: "Library",
+        motions: Sequence[tuple[str, np.ndarray, list[str], list[str]]],
+        arrays: Sequence[np.ndarray],
+    ) -> list[int]:
         """Indices of the motions to add; LibraryError for an id the library holds with anything else
         than exactly this motion, captions and tags."""
         held = {item.id: item for item in current.items}
@@ -807,7 +818,7 @@ class Library:
             raise LibraryError(f"ids already in the library: {sorted(clash)[:5]}")
         return fresh
 
-    def _holds(self, item: Item, array: np.ndarray, captions, tags) -> bool:
+    def _holds(self, item: Item, array: np.ndarray, captions: Sequence[str], tags: Sequence[str]) -> bool:
         if item.base != "library" or list(item.captions) != list(captions) or list(item.tags) != list(tags):
             return False
         try:
@@ -817,7 +828,7 @@ class Library:
         return stored.shape == array.shape and np.array_equal(stored, array)
 
     def add_indexed(
-        self, engine, items: Sequence[Item], root: Path | None = None, progress: Progress | None = None
+        self, engine: Engine, items: Sequence[Item], root: Path | None = None, progress: Progress | None = None
     ) -> "Library":
         """Add items of indexed files (absolute sources inside the library's root, referenced in place;
         `root` becomes the root of a library that has none yet). Items of the same file and frames as
@@ -871,7 +882,7 @@ class Library:
                         pass
         return Library.open(self.path)
 
-    def reembed(self, engine) -> "Library":
+    def reembed(self, engine: Engine) -> "Library":
         """Embed every item again with `engine`'s bundle (its sources must still exist)."""
         missing = []
         for item in self.items:
@@ -894,7 +905,7 @@ class Library:
 
 def create_library(
     path: str | os.PathLike,
-    engine,
+    engine: Engine,
     items: Sequence[Item],
     root: str | os.PathLike | None = None,
     progress: Progress | None = None,
@@ -922,7 +933,7 @@ def create_library(
 
 
 def _replace_library(
-    path: Path, engine, items: Sequence[Item], root: Path, progress: Progress | None = None
+    path: Path, engine: Engine, items: Sequence[Item], root: Path, progress: Progress | None = None
 ) -> Library:
     """Swap an existing library's content for `items` (absolute sources inside `root`) atomically."""
     embeddings = _embed_items(engine, items, progress=progress)
@@ -939,7 +950,11 @@ def _replace_library(
 
 
 def build_from_humanml3d(
-    data_dir: str | os.PathLike, path: str | os.PathLike, engine, split: str | None = None, replace: bool = False
+    data_dir: str | os.PathLike,
+    path: str | os.PathLike,
+    engine: Engine,
+    split: str | None = None,
+    replace: bool = False,
 ) -> Library:
     """Index a HumanML3D-layout folder (it becomes the library's root); `replace` swaps an existing
     library's content atomically."""
@@ -957,7 +972,7 @@ class IndexingCancelled(Exception):
 
 
 def caption_items(
-    engine, items: Sequence[Item], beams: int | None = None, progress: Progress | None = None
+    engine: Engine, items: Sequence[Item], beams: int | None = None, progress: Progress | None = None
 ) -> list[Item]:
     """The items with the bundle's caption of each (read from their absolute sources), in batches;
     the items as they are when the bundle has no captioner."""
@@ -976,7 +991,7 @@ def caption_items(
 def index_bvh_folder(
     folder: str | os.PathLike,
     path: str | os.PathLike,
-    engine,
+    engine: Engine,
     mode: str = "create",
     beams: int | None = None,
     progress: Progress | None = None,
@@ -1017,7 +1032,7 @@ def index_bvh_folder(
 def build_from_bvh_folder(
     folder: str | os.PathLike,
     path: str | os.PathLike,
-    engine,
+    engine: Engine,
     replace: bool = False,
     beams: int | None = None,
     progress: Progress | None = None,
@@ -1060,7 +1075,7 @@ def _upgraded_items(path: Path, items: Sequence[Item]) -> tuple[list[Item], dict
     return upgraded, (None if root is None else _root_record(root, path))
 
 
-def upgrade_legacy_library(path: str | os.PathLike, engine) -> Library:
+def upgrade_legacy_library(path: str | os.PathLike, engine: Engine) -> Library:
     """Rewrite a format 1 library (per-query embeddings) or a format 2 one (absolute sources) as the
     current format, for `engine`."""
     path = Path(path)
@@ -1097,7 +1112,7 @@ def upgrade_legacy_library(path: str | os.PathLike, engine) -> Library:
     return legacy.reembed(engine)
 
 
-def open_library(path: str | os.PathLike, engine) -> Library:
+def open_library(path: str | os.PathLike, engine: Engine) -> Library:
     """Open a library for `engine`'s bundle: a library of an older format is upgraded, and one made
     with another bundle is re-embedded first."""
     try:

@@ -24,8 +24,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from backend.service.engine import Engine
 
 MAX_SEGMENTS = 64
 MAX_TOTAL_SECONDS = 300.0
@@ -155,7 +159,7 @@ def segment_frames(segments: Sequence[Segment], fps: float) -> list[tuple[int, i
 
 
 def generate_sequence(
-    engine,
+    engine: Engine,
     segments: Sequence,
     *,
     seed: int = 0,
@@ -205,7 +209,15 @@ def generate_sequence(
     return SequenceResult(joints=finished.joints, fps=fps, segments=spans, fit=finished.fit, lock=finished.lock)
 
 
-def _continued(engine, motion: np.ndarray, text: str, frames: int, seed: int, guidance, iterations) -> np.ndarray:
+def _continued(
+    engine: Engine,
+    motion: np.ndarray,
+    text: str,
+    frames: int,
+    seed: int,
+    guidance: float | None,
+    iterations: int | None,
+) -> np.ndarray:
     """`frames` - 1 new frames for `text` after `motion`: in-painted with its last PREFIX_FRAMES
     kept, placed on them, joined by `blend_seam` on the model's own frames (its reconstruction of
     the prefix, not the prefix pasted in: that would leave the gap the reconstruction misses by)."""

@@ -15,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--beams", type=int, help="beam search width, 1 = greedy (default: the bundle's)")
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     """Prints one caption per motion in FILE, one per line."""
     from backend.bundle import BundleError
 

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from backend.cli.main import UserError
 
+if TYPE_CHECKING:
+    from backend.service.engine import Engine
 
-def open_engine(bundle: str | None, precision: str = "fp32"):
+
+def open_engine(bundle: str | None, precision: str = "fp32") -> Engine:
     from backend.bundle import BundleError
     from backend.service.engine import Engine, default_bundle_path
 

@@ -7,11 +7,15 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Sequence
 
 from backend.cli import generate_path, generate_sequence
 from backend.cli.common import add_precision, checked_outputs, open_engine
 from backend.cli.main import UserError
 from backend.text_checks import text_problem
+
+if TYPE_CHECKING:
+    from backend.generation import MotionSample
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -60,7 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_precision(parser)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     """Joints float32 (T, J, 3) for one sample, (M, T, J, 3) for several; optional BVH (one file, or
     FILE_<i>.bvh per sample)."""
     import numpy as np
@@ -136,7 +140,7 @@ def run(args) -> int:
     return 0
 
 
-def warn_low_matches(samples, threshold: float | None) -> None:
+def warn_low_matches(samples: Sequence[MotionSample], threshold: float | None) -> None:
     """One line on stderr per sample whose LaMP match is below the bundle's calibrated threshold."""
     from backend.calibration import UNKNOWN_WARNING, is_low
 

@@ -5,13 +5,17 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from backend.cli.common import checked_outputs, open_engine
 from backend.cli.main import UserError
 from backend.text_checks import text_problem
 
+if TYPE_CHECKING:
+    import argparse
 
-def run(args) -> int:
+
+def run(args: argparse.Namespace) -> int:
     """TEXT --path FILE: locomotion for TEXT along the file's polyline (`backend.follow_path`; one
     `x z` or `x y z` a line, metres, Y up), written as a single sample is: joints float32 (T, J, 3)
     and optional BVH; progress per step on stderr."""

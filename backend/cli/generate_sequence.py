@@ -5,12 +5,16 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from backend.cli.common import checked_outputs, open_engine
 from backend.cli.main import UserError
 
+if TYPE_CHECKING:
+    import argparse
 
-def run(args) -> int:
+
+def run(args: argparse.Namespace) -> int:
     """--sequence FILE: one continuous motion of the file's segments (`backend.sequence`), written as
     a single sample is: joints float32 (T, J, 3) and optional BVH; progress per segment on stderr."""
     from backend.files import atomic_save_npy

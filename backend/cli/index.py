@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bundle")
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from backend.library import LibraryError, build_from_bvh_folder, build_from_humanml3d
 
     engine = open_engine(args.bundle)

@@ -12,6 +12,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bundle", help="bundle folder (default models/default)")
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     print(json.dumps(open_engine(args.bundle).info(), indent=2))
     return 0

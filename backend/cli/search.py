@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bundle")
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from backend.library import open_library
 
     if args.k < 1:

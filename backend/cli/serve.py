@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from backend.service.process import HostNotAllowed, serve
 
     if not 0 <= args.port <= 65535:

@@ -42,12 +42,15 @@ import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
+
+if TYPE_CHECKING:
+    from transformers import BertConfig, BertModel, PreTrainedTokenizerBase
 
 LOSS_NAMES = ("contrastive", "matching", "text_generation", "motion_generation")
 
@@ -161,7 +164,7 @@ def resolve_bert_path(bert_path: str | os.PathLike | None) -> Path:
     return Path(bert_path) if bert_path else default_bert_path()
 
 
-def load_bert(bert_path: str | os.PathLike | None):
+def load_bert(bert_path: str | os.PathLike | None) -> tuple[BertModel, PreTrainedTokenizerBase]:
     """(BertModel, tokenizer) from a local folder, never from the network.
 
     Raises BertFolderError naming the folder when it is missing, incomplete or not a BERT."""
@@ -331,7 +334,7 @@ class FeedForward(nn.Module):
 class QFormerLayer(nn.Module):
     """Shared self-attention; for the query positions an optional cross-attention and their own FFN."""
 
-    def __init__(self, bert_config, has_cross_attention: bool):
+    def __init__(self, bert_config: BertConfig, has_cross_attention: bool):
         super().__init__()
         h, eps = bert_config.hidden_size, bert_config.layer_norm_eps
         heads, drop = bert_config.num_attention_heads, bert_config.hidden_dropout_prob
@@ -408,14 +411,14 @@ class _GatherWithGrad(torch.autograd.Function):
     the local slice, so that each rank's embeddings receive the gradient of every rank's loss."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+    def forward(ctx: torch.autograd.function.FunctionCtx, x: torch.Tensor) -> torch.Tensor:
         parts = [torch.empty_like(x) for _ in range(dist.get_world_size())]
         dist.all_gather(parts, x.contiguous())
         ctx.rows = (dist.get_rank() * x.shape[0], x.shape[0])
         return torch.cat(parts, dim=0)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+    def backward(ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor) -> torch.Tensor:
         grad = grad.contiguous()
         dist.all_reduce(grad)
         start, count = ctx.rows
@@ -478,7 +481,7 @@ def sample_hard_negatives(
 class LampModel(nn.Module):
     """The Q-Former with its four objectives. Build with `LampModel.from_bert(config)`."""
 
-    def __init__(self, config: LampConfig, bert_config, tokenizer):
+    def __init__(self, config: LampConfig, bert_config: BertConfig, tokenizer: PreTrainedTokenizerBase):
         super().__init__()
         if config.dropout is not None:
             bert_config = copy.deepcopy(bert_config)
@@ -544,7 +547,7 @@ class LampModel(nn.Module):
         self._set_trainable()
 
     @staticmethod
-    def num_layers_used(config: LampConfig, bert_config) -> int:
+    def num_layers_used(config: LampConfig, bert_config: BertConfig) -> int:
         available = bert_config.num_hidden_layers
         if config.num_layers > available:
             raise ValueError(f"LampConfig.num_layers={config.num_layers} but the BERT has only {available} layers")
@@ -593,7 +596,7 @@ class LampModel(nn.Module):
         return model
 
     @torch.no_grad()
-    def load_bert_weights(self, bert) -> None:
+    def load_bert_weights(self, bert: BertModel) -> None:
         """Copy a transformers BertModel's weights into our layers (queries' FFNs get copies too)."""
         source = bert.state_dict()
 
@@ -807,7 +810,7 @@ class LampModel(nn.Module):
         _, text_hidden = self.text_features(input_ids, text_mask)
         return self._motion_generation_queries(text_hidden, text_mask).queries, text_hidden, text_mask
 
-    def _motion_generation_queries(self, text_hidden: torch.Tensor, text_mask: torch.Tensor, keep_probs=False):
+    def _motion_generation_queries(self, text_hidden: torch.Tensor, text_mask: torch.Tensor, keep_probs: bool = False):
         mask = motion_generation_mask(text_hidden.shape[0], self.config.num_queries, text_hidden.device)
         return self.forward_stream(mask, context=text_hidden, context_mask=text_mask, keep_probs=keep_probs)
 

@@ -48,7 +48,7 @@ import os
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import torch
 from torch import nn
@@ -56,6 +56,13 @@ from torch import nn
 from backend.models.dropout import Dropout
 from backend.models.lamp import max_over_queries_similarity
 from backend.models.llm import load_llm
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+    from torch.nn.modules.module import _IncompatibleKeys
+    from transformers import PreTrainedTokenizerBase
+
+    from backend.models.lamp import LampModel
 
 
 @dataclass(frozen=True)
@@ -173,7 +180,7 @@ class CaptionerInputs:
     def __len__(self) -> int:
         return self.queries.shape[0]
 
-    def __getitem__(self, rows) -> "CaptionerInputs":
+    def __getitem__(self, rows: slice | torch.Tensor | ArrayLike) -> "CaptionerInputs":
         if not isinstance(rows, slice):
             rows = torch.as_tensor(rows)
             rows = rows.nonzero().reshape(-1) if rows.dtype == torch.bool else rows.long().reshape(-1)
@@ -206,7 +213,7 @@ def as_captioner_inputs(inputs: "CaptionerInputs | torch.Tensor") -> CaptionerIn
 
 @torch.no_grad()
 def captioner_inputs(
-    lamp_model, features: torch.Tensor, lengths: torch.Tensor, with_tokens: bool = True
+    lamp_model: LampModel, features: torch.Tensor, lengths: torch.Tensor, with_tokens: bool = True
 ) -> CaptionerInputs:
     """The frozen LaMP's query outputs for frozen-VQ features (B, N, C) with `lengths` (B,) real
     tokens, and (`with_tokens`) the features themselves, zeroed past each length."""
@@ -218,7 +225,7 @@ def captioner_inputs(
 
 
 @torch.no_grad()
-def lamp_query_outputs(lamp_model, features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+def lamp_query_outputs(lamp_model: LampModel, features: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
     """`LampModel.query_outputs` of the frozen LaMP (no gradients): the query tokens' final hidden
     states (B, Q, H) for frozen-VQ features (B, N, C) with `lengths` (B,) real tokens."""
     return lamp_model.query_outputs(features, lengths)
@@ -268,7 +275,9 @@ class Captioner(nn.Module):
     """Projection + LoRA-adapted causal LM. Build with `Captioner(config, llm, tokenizer)` from a
     loaded LLM (see `build_captioner`); `lamp` (optional, frozen) lets `caption` take VQ features."""
 
-    def __init__(self, config: M2TConfig, llm: nn.Module, tokenizer, lamp: nn.Module | None = None):
+    def __init__(
+        self, config: M2TConfig, llm: nn.Module, tokenizer: PreTrainedTokenizerBase, lamp: nn.Module | None = None
+    ):
         super().__init__()
         from peft import LoraConfig, get_peft_model
 
@@ -320,7 +329,9 @@ class Captioner(nn.Module):
             self.lamp.eval()  # frozen: no dropout there, ever
         return self
 
-    def state_dict(self, *args, destination=None, prefix: str = "", keep_vars: bool = False):
+    def state_dict(
+        self, *args, destination: dict[str, Any] | None = None, prefix: str = "", keep_vars: bool = False
+    ) -> dict[str, Any]:
         """Only the trained tensors (projection + LoRA): the base LLM and LaMP are referenced, not saved."""
         full = super().state_dict(*args, destination=None, prefix=prefix, keep_vars=keep_vars)
         kept = OrderedDict((k, v) for k, v in full.items() if k[len(prefix) :] in self._trained)
@@ -329,7 +340,9 @@ class Captioner(nn.Module):
             return destination
         return kept
 
-    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+    def load_state_dict(
+        self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False
+    ) -> _IncompatibleKeys:
         expected, given = set(self._trained), set(state_dict)
         missing, unexpected = sorted(expected - given), sorted(given - expected)
         if strict and (missing or unexpected):
@@ -569,7 +582,12 @@ class Captioner(nn.Module):
         texts = [" ".join(text.split()) for text in self.tokenizer.batch_decode(out, skip_special_tokens=True)]
         return [texts[row : row + count] for row in range(0, len(texts), count)]
 
-    def _inputs(self, inputs, features, lengths) -> CaptionerInputs:
+    def _inputs(
+        self,
+        inputs: CaptionerInputs | torch.Tensor | None,
+        features: torch.Tensor | None,
+        lengths: torch.Tensor | None,
+    ) -> CaptionerInputs:
         if inputs is not None:
             return as_captioner_inputs(inputs)
         if features is None or lengths is None:
@@ -603,7 +621,9 @@ class GumbelMaxSampling:
 
 
 @torch.no_grad()
-def rerank_by_lamp(lamp, inputs: CaptionerInputs | torch.Tensor, candidates: Sequence[Sequence[str]]) -> list[str]:
+def rerank_by_lamp(
+    lamp: LampModel, inputs: CaptionerInputs | torch.Tensor, candidates: Sequence[Sequence[str]]
+) -> list[str]:
     """Per motion, the candidate caption whose LaMP text embedding is most similar to the motion's
     (max over its query embeddings, LaMP's retrieval score); ties keep the earlier (likelier) one.
     inputs: CaptionerInputs or query outputs (B, Q, H); candidates B lists of captions."""

@@ -301,7 +301,9 @@ class SelfAttention(nn.Module):
         batch, _, length, _ = y.shape
         return self.out(y.transpose(1, 2).reshape(batch, length, -1))
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor, keep_probs: bool = False):
+    def forward(
+        self, x: torch.Tensor, mask: torch.Tensor, keep_probs: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         q, k, v = self._heads(x)
         dropout = self.dropout if self.training else 0.0
         # The explicit path also in training with dropout: there SDPA takes its math path on the CPU
@@ -353,7 +355,9 @@ class Block(nn.Module):
         )
         self.dropout = Dropout(config.dropout)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor, keep_probs: bool = False):
+    def forward(
+        self, x: torch.Tensor, mask: torch.Tensor, keep_probs: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         attended, probs = self.attention(self.norm1(x), mask, keep_probs)
         x = x + self.dropout(attended)
         return x + self.mlp(self.norm2(x)), probs
@@ -710,7 +714,7 @@ def count_rows(counts: Sequence[Sequence[float]], rows: int, width: int) -> torc
 
 
 def masked_token_loss(
-    model,
+    model: MaskedTokenTransformer | nn.parallel.DistributedDataParallel,
     config: T2MConfig,
     codes: torch.Tensor,
     lengths: torch.Tensor,

@@ -22,12 +22,15 @@ from __future__ import annotations
 import hashlib
 import math
 from dataclasses import asdict, dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
 
 
 @dataclass(frozen=True)
@@ -368,7 +371,9 @@ def frozen_part_sha256(state: dict[str, torch.Tensor]) -> str:
     return digest.hexdigest()
 
 
-def stand_in_problem(recorded_sha256: str, weights_sha256: str, refines: dict | None, load_state) -> str | None:
+def stand_in_problem(
+    recorded_sha256: str, weights_sha256: str, refines: dict | None, load_state: Callable[[], dict[str, torch.Tensor]]
+) -> str | None:
     """Why a VQ run (its weights' SHA-256, its config's `refines` record, `load_state()` giving its
     state dict) cannot stand in for the VQ weights `recorded_sha256` a later stage was trained on:
     "other weights", "no frozen hash" or "frozen part differs"; None when it can (the very weights,

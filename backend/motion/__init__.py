@@ -1,6 +1,8 @@
 """Motion math (numpy): skeletons, HumanML3D features both ways, rotations, mirroring,
 normalisation, BVH writing."""
 
+from __future__ import annotations
+
 from backend.motion.bvh import write_bvh
 from backend.motion.features import (
     FeatureLayout,

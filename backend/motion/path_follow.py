@@ -34,10 +34,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from backend.motion.skeleton import T2M
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 PELVIS = 0
 
@@ -76,7 +80,7 @@ class FollowedPath:
 
 
 # -- paths ---------------------------------------------------------------------------------------------
-def ground_path(points) -> np.ndarray:
+def ground_path(points: ArrayLike) -> np.ndarray:
     """(N, 2) float64 (x, z) of a path given as (N, 2) ground points or (N, 3) Y-up points, with
     repeated consecutive points dropped. ValueError for fewer than 2 distinct points, non-finite
     values or another shape."""
@@ -99,12 +103,12 @@ def _arc(ground: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ground, axis=0), axis=-1))])
 
 
-def path_length(points) -> float:
+def path_length(points: ArrayLike) -> float:
     """Metres along the path."""
     return float(_arc(ground_path(points))[-1])
 
 
-def point_at(points, arc: np.ndarray) -> np.ndarray:
+def point_at(points: ArrayLike, arc: np.ndarray) -> np.ndarray:
     """(..., 2) the path's ground points at arc lengths `arc` (clamped to the path)."""
     ground = ground_path(points)
     lengths = _arc(ground)
@@ -112,7 +116,7 @@ def point_at(points, arc: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(arc, lengths, ground[:, 0]), np.interp(arc, lengths, ground[:, 1])], axis=-1)
 
 
-def tangent_heading(points, arc: np.ndarray, corner_m: float = DEFAULT_WARP.corner_m) -> np.ndarray:
+def tangent_heading(points: ArrayLike, arc: np.ndarray, corner_m: float = DEFAULT_WARP.corner_m) -> np.ndarray:
     """(...) yaw (radians; +Z is 0, toward +X positive, as HumanML3D's facing) of the path's direction
     at arc lengths `arc`: from the point `corner_m` before to the one after (clamped to the ends)."""
     ground = ground_path(points)
@@ -125,7 +129,7 @@ def tangent_heading(points, arc: np.ndarray, corner_m: float = DEFAULT_WARP.corn
     return np.arctan2(direction[..., 0], direction[..., 1])
 
 
-def nearest_on_path(points, xz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def nearest_on_path(points: ArrayLike, xz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For ground points xz (M, 2): (distance to the path (M,), arc length of the nearest path point (M,))."""
     ground = ground_path(points)
     lengths = _arc(ground)
@@ -245,7 +249,7 @@ def _rotate_about_y(xz: np.ndarray, angle: np.ndarray) -> np.ndarray:
     return np.stack([x * cos + z * sin, -x * sin + z * cos], axis=-1)
 
 
-def warp_to_path(joints: np.ndarray, path, fps: float = 20.0, config: WarpConfig = DEFAULT_WARP) -> PathWarp:
+def warp_to_path(joints: np.ndarray, path: ArrayLike, fps: float = 20.0, config: WarpConfig = DEFAULT_WARP) -> PathWarp:
     """The motion put onto the path (see the module docstring): frames up to where its travelled
     distance reaches the path's end (all of them when it falls short: `reached_end` False)."""
     joints = _joints(joints)
@@ -276,7 +280,7 @@ def warp_to_path(joints: np.ndarray, path, fps: float = 20.0, config: WarpConfig
 def follow_path(
     joints: np.ndarray,
     contacts: np.ndarray,
-    path,
+    path: ArrayLike,
     fps: float = 20.0,
     foot_lock: bool = True,
     config: WarpConfig = DEFAULT_WARP,
@@ -312,14 +316,14 @@ def follow_path(
 
 
 # -- measures ------------------------------------------------------------------------------------------------
-def path_deviation(joints: np.ndarray, path) -> float:
+def path_deviation(joints: np.ndarray, path: ArrayLike) -> float:
     """RMS ground distance (m) of the pelvis to the path over the frames."""
     joints = _joints(joints, min_frames=1)
     distance, _ = nearest_on_path(path, joints[:, PELVIS][:, [0, 2]])
     return float(np.sqrt(np.mean(distance**2)))
 
 
-def facing_error(joints: np.ndarray, path, corner_m: float = DEFAULT_WARP.corner_m) -> float:
+def facing_error(joints: np.ndarray, path: ArrayLike, corner_m: float = DEFAULT_WARP.corner_m) -> float:
     """Mean absolute angle (degrees) between the hips' facing (HumanML3D's: +Y x the right-to-left hip
     line) and the path's tangent at the pelvis's nearest path point."""
     from backend.motion.skeleton_fit import body_forward

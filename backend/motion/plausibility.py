@@ -74,7 +74,7 @@ def planted_speeds(joints: np.ndarray, fps: float = 20.0) -> dict[int, np.ndarra
     return result
 
 
-def planted_foot_sliding(joints: np.ndarray, fps: float = 20.0, per_joint: bool = False):
+def planted_foot_sliding(joints: np.ndarray, fps: float = 20.0, per_joint: bool = False) -> float | dict[int, float]:
     """Median horizontal speed (m/s) of the ankles and toes (joints 7, 8, 10, 11) while planted.
 
     Planted frame pairs are those of `planted_speeds`: the joint within 2.5 cm of its own lowest

@@ -7,10 +7,19 @@ from __future__ import annotations
 
 import functools
 import json
+from typing import TYPE_CHECKING
 
 from fastapi.responses import Response
 
 from backend.service.limits import JOINT_DECIMALS, JOINTS_FORMATS, MAX_FRAMES
+
+if TYPE_CHECKING:
+    from types import SimpleNamespace
+
+    from numpy.typing import ArrayLike
+
+    from backend.generation import Generation, MotionSample
+    from backend.service.engine import Engine
 
 
 @functools.lru_cache(maxsize=64)
@@ -21,7 +30,7 @@ def _joints_template(frames: int, joints: int) -> str:
     return "[" + ",".join([frame] * frames) + "]"
 
 
-def joints_json(joints) -> str:
+def joints_json(joints: ArrayLike) -> str:
     """(T, J, 3) joints -> the JSON text of [T][J][3] numbers in metres, rounded to 0.01 mm.
 
     Written as integers in units of 1e-5 with an exponent ("-123e-5", valid JSON numbers), all of
@@ -40,7 +49,7 @@ def joints_json(joints) -> str:
     return "[" + ",".join(frame % tuple(row) for row in units.reshape(frames, -1).tolist()) + "]"
 
 
-def joints_base64(joints) -> tuple[str, list[int]]:
+def joints_base64(joints: ArrayLike) -> tuple[str, list[int]]:
     """(T, J, 3) joints -> (base64 of their little-endian float32 bytes in C order, [T, J, 3])."""
     import base64
 
@@ -50,7 +59,7 @@ def joints_base64(joints) -> tuple[str, list[int]]:
     return base64.b64encode(array.tobytes()).decode("ascii"), list(array.shape)
 
 
-def _sample_json(sample, joints_format: str) -> str:
+def _sample_json(sample: MotionSample | SimpleNamespace, joints_format: str) -> str:
     extra = "" if sample.match is None else f',"match":{float(sample.match):.6f}'
     if sample.fit is not None:
         extra += ',"fit":' + json.dumps({k: round(float(v), 6) for k, v in sample.fit.items()})
@@ -60,7 +69,9 @@ def _sample_json(sample, joints_format: str) -> str:
     return f'{{"seed":{int(sample.seed)},"joints":{joints_json(sample.joints)}{extra}}}'
 
 
-def _generation_response(engine, generation, joints_format: str = "list", count_hold: dict | None = None) -> Response:
+def _generation_response(
+    engine: Engine, generation: Generation, joints_format: str = "list", count_hold: dict | None = None
+) -> Response:
     if joints_format not in JOINTS_FORMATS:
         raise ValueError(f"joints_format must be one of {JOINTS_FORMATS}; got {joints_format!r}")
     head = json.dumps(

@@ -99,7 +99,7 @@ def create_app(state: ServiceState, token: str) -> FastAPI:
     return app
 
 
-def service_app(state: ServiceState, token: str):
+def service_app(state: ServiceState, token: str) -> LoopbackHostOnly:
     """The ASGI application `serve` runs: the Host checked first, then the token, then the body's
     size, then the API."""
     return LoopbackHostOnly(

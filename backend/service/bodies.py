@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+from typing import Any
 
 from fastapi import Depends, Request
 from fastapi.exceptions import RequestValidationError
@@ -90,7 +91,7 @@ def parse_body(model: type[BaseModel], raw: bytes) -> BaseModel:
         raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in error.errors()]) from None
 
 
-def _unknown_fields(model: type[BaseModel], data, loc: tuple, found: list) -> None:
+def _unknown_fields(model: type[BaseModel], data: Any, loc: tuple, found: list) -> None:
     """The fields of `data` (and of the objects nested in it that are models) that `model` does not
     have, by set arithmetic on the keys: the count is exact, the locations listed are the first 20."""
     import typing

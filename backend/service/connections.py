@@ -17,6 +17,13 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import asyncio
+    from collections.abc import Callable, Iterable
+
+    from uvicorn.protocols.http.h11_impl import H11Protocol
 
 HEADER_TIMEOUT_S = 5.0
 MAX_CONNECTIONS = 1000
@@ -66,7 +73,9 @@ class RepeatCollapser(logging.Filter):
 
     SUMMARY = "lamp_repeat_summary"  # the attribute that marks a summary record (never dropped)
 
-    def __init__(self, window: float = REPEAT_WINDOW_S, clock=time.monotonic, summarise: bool = True):
+    def __init__(
+        self, window: float = REPEAT_WINDOW_S, clock: Callable[[], float] = time.monotonic, summarise: bool = True
+    ):
         super().__init__()
         self.window, self.clock, self.summarise = window, clock, summarise
         self._seen: dict[tuple, list] = {}  # key -> [window start, repeats dropped in it]
@@ -124,7 +133,9 @@ class RepeatCollapser(logging.Filter):
 COLLAPSER = RepeatCollapser()
 
 
-def collapse_repeated_log_lines(loggers=("", "asyncio", "uvicorn", "uvicorn.error")) -> RepeatCollapser:
+def collapse_repeated_log_lines(
+    loggers: Iterable[str] = ("", "asyncio", "uvicorn", "uvicorn.error"),
+) -> RepeatCollapser:
     """Install the collapser on the loggers the service writes through (a filter on a logger sees the
     records logged on it, so each one gets it) and on the last-resort handler."""
     for name in loggers:
@@ -136,14 +147,16 @@ def collapse_repeated_log_lines(loggers=("", "asyncio", "uvicorn", "uvicorn.erro
     return COLLAPSER
 
 
-def guarded_protocol(max_connections: int = MAX_CONNECTIONS, header_timeout: float = HEADER_TIMEOUT_S):
+def guarded_protocol(
+    max_connections: int = MAX_CONNECTIONS, header_timeout: float = HEADER_TIMEOUT_S
+) -> type[H11Protocol]:
     """uvicorn's h11 protocol with the header timeout and the connection cap."""
     from uvicorn.protocols.http.h11_impl import H11Protocol
 
     class GuardedH11Protocol(H11Protocol):
         refused = 0  # connections answered "busy" (for tests)
 
-        def connection_made(self, transport) -> None:
+        def connection_made(self, transport: asyncio.Transport) -> None:
             self._header_timer = None
             self._waiting_since_cycle = None
             self._refused = len(self.server_state.connections) >= max_connections
@@ -186,7 +199,7 @@ def guarded_protocol(max_connections: int = MAX_CONNECTIONS, header_timeout: flo
             if not self.transport.is_closing():
                 self._arm_header_timer()  # the next request's head must come in time too
 
-        def connection_lost(self, exc) -> None:
+        def connection_lost(self, exc: Exception | None) -> None:
             if self._refused:
                 return
             self._cancel_header_timer()

@@ -44,7 +44,7 @@ import threading
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -60,6 +60,11 @@ from backend.bundle import (
 from backend.generation import Generation, MotionSample
 from backend.motion.features import features_from_joints
 from backend.text_checks import check_text
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from backend.generation import GeneratedMotion
 
 CONDITION_CACHE_ENTRIES = 1024  # prepared text conditions kept (they are small: C x H floats)
 MAX_BATCH_SAMPLES = 64  # samples merged into one forward pass at most
@@ -104,7 +109,12 @@ class GenerateBatcher:
     """Merges generate jobs that arrive within `window_s` of the first and share guidance and
     iterations into one forward pass (at most `max_samples` samples); each sample keeps its seed."""
 
-    def __init__(self, run, window_s: float = 0.005, max_samples: int = MAX_BATCH_SAMPLES):
+    def __init__(
+        self,
+        run: Callable[[list[str], list[int], list[int], float, int], GeneratedMotion],
+        window_s: float = 0.005,
+        max_samples: int = MAX_BATCH_SAMPLES,
+    ):
         self._run = run  # run(texts, frames, seeds, guidance, iterations) -> GeneratedMotion
         self.window_s, self.max_samples = window_s, max_samples
         self._queue: queue.Queue[_Job | None] = queue.Queue()
@@ -115,7 +125,9 @@ class GenerateBatcher:
         self._thread.start()
         self.batches = 0  # forward passes run (for tests and benchmarks)
 
-    def submit(self, texts, frames, seeds, guidance, iterations) -> Future:
+    def submit(
+        self, texts: Sequence[str], frames: Sequence[int], seeds: Sequence[int], guidance: float, iterations: int
+    ) -> Future:
         job = _Job(list(texts), list(frames), list(seeds), guidance, iterations, Future())
         with self._closing:
             if self._closed:  # the loop is gone or going: nobody would ever answer
@@ -362,7 +374,7 @@ class Engine:
             return motion
         raise ValueError(f"motion must be joints (T, {joints}, 3) or features (T, {dims}); got {motion.shape}")
 
-    def _motion_batch(self, motions, max_frames: int):
+    def _motion_batch(self, motions: Sequence[np.ndarray] | np.ndarray, max_frames: int):
         """Joints or features per clip -> (B, T, F) normalised float32 features (zero-padded) and
         (B,) frame lengths, each clip cut to its first `max_frames` frames."""
         if isinstance(motions, np.ndarray) and motions.ndim in (2, 3) and motions.dtype != object:
@@ -450,7 +462,7 @@ class Engine:
         with self._lock:
             return [int(n) for n in (token_lengths(models, texts, None) * models.downsample).tolist()]
 
-    def _settings(self, guidance, iterations) -> tuple[float, int]:
+    def _settings(self, guidance: float | None, iterations: int | None) -> tuple[float, int]:
         import math
 
         defaults = self.generation_defaults()
@@ -463,7 +475,7 @@ class Engine:
         return guidance, iterations
 
     @staticmethod
-    def _check_texts(texts) -> list[str]:
+    def _check_texts(texts: str | Sequence[str]) -> list[str]:
         if isinstance(texts, str):
             texts = [texts]
         texts = list(texts)
@@ -473,14 +485,24 @@ class Engine:
             check_text(text, "text" if len(texts) == 1 else f"text {i}")
         return texts
 
-    def _run_generation(self, texts, frames, seeds, guidance, iterations, **options):
+    def _run_generation(
+        self,
+        texts: Sequence[str],
+        frames: Sequence[int],
+        seeds: Sequence[int],
+        guidance: float,
+        iterations: int,
+        **options,
+    ):
         from backend.generation import generate_features
 
         models = self._generation_models()
         with self._lock:
             return generate_features(models, texts, frames, seeds, guidance=guidance, iterations=iterations, **options)
 
-    def _submit(self, texts, frames, seeds, guidance, iterations):
+    def _submit(
+        self, texts: Sequence[str], frames: Sequence[int], seeds: Sequence[int], guidance: float, iterations: int
+    ):
         """Generated motion of these samples, through the batching queue when it is on."""
         with self._lock:
             if self.batching and self._batcher is None:
@@ -490,7 +512,7 @@ class Engine:
             return self._run_generation(texts, frames, seeds, guidance, iterations)
         return batcher.submit(texts, frames, seeds, guidance, iterations).result()
 
-    def _finish(self, features: np.ndarray, joints: np.ndarray, foot_lock: bool, keep_frames=None):
+    def _finish(self, features: np.ndarray, joints: np.ndarray, foot_lock: bool, keep_frames: np.ndarray | None = None):
         """A decoded clip -> what users get (`backend.generation.finish_motion`)."""
         from backend.generation import decoded_contacts, finish_motion
 
@@ -686,7 +708,7 @@ class Engine:
         return info
 
 
-def _code_rows(generated) -> list[np.ndarray]:
+def _code_rows(generated: GeneratedMotion) -> list[np.ndarray]:
     codes = generated.codes.cpu().numpy()
     return [row[row >= 0].astype(np.int64) for row in codes]
 

@@ -34,7 +34,7 @@ if TYPE_CHECKING:
 _NUMBERS = frozenset((float, int))
 
 
-def _kind(value) -> str:
+def _kind(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if value is None:
@@ -82,7 +82,7 @@ def _first_problem(frames: list, sizes: tuple) -> str:
     return "must have shape (T, 22, 3)" if joints else "must have shape (T, F)"
 
 
-def _clip(value, sizes: tuple, min_frames: int) -> "np.ndarray":
+def _clip(value: Any, sizes: tuple, min_frames: int) -> "np.ndarray":
     """One motion: lists (T, *sizes) of numbers -> a float64 array, checked (see above)."""
     import numpy as np
 
@@ -121,7 +121,7 @@ def _clip(value, sizes: tuple, min_frames: int) -> "np.ndarray":
     return array
 
 
-def _depth(value) -> int:
+def _depth(value: Any) -> int:
     """How deep the first number sits (or the first empty list ends): a clip of joints is 3."""
     depth, first = 0, value
     while isinstance(first, list) and first:
@@ -129,7 +129,7 @@ def _depth(value) -> int:
     return depth
 
 
-def _clips(value, sizes: tuple, min_frames: int) -> list:
+def _clips(value: Any, sizes: tuple, min_frames: int) -> list:
     """One motion or a list of up to 16 -> a list of float64 arrays (told apart by their depth)."""
     clip_depth = len(sizes) + 1
     if not isinstance(value, list):
@@ -229,7 +229,7 @@ TEXT_PATTERN = (
 TEXT_SCHEMA = {"minLength": 1, "maxLength": MAX_TEXT_CHARS, "pattern": TEXT_PATTERN}
 
 
-def _json_integer(value):
+def _json_integer(value: Any):
     """JSON Schema's integers include 94.0 (a number whose fraction is zero): taken as 94. A boolean
     or a string stays what it is, for the strict check to refuse."""
     if isinstance(value, float) and value.is_integer() and abs(value) < 2**63:

@@ -6,8 +6,12 @@ from __future__ import annotations
 
 import json
 import secrets
+from typing import TYPE_CHECKING
 
 from backend.service.limits import LOOPBACK_HOST_NAMES
+
+if TYPE_CHECKING:
+    from starlette.types import ASGIApp, Receive, Scope, Send
 
 UNAUTHORISED = "authorization: missing or wrong bearer token"
 
@@ -17,7 +21,7 @@ def token_matches(given: str, token: str) -> bool:
     return secrets.compare_digest(given.encode("utf-8", "surrogatepass"), token.encode())
 
 
-def _bearer_token(scope) -> str | None:
+def _bearer_token(scope: Scope) -> str | None:
     for name, value in scope.get("headers") or []:
         if name == b"authorization":
             scheme, _, credentials = value.decode("latin-1").partition(" ")
@@ -25,7 +29,7 @@ def _bearer_token(scope) -> str | None:
     return None
 
 
-async def _answer(send, status: int, body: dict, headers: tuple = ()) -> None:
+async def _answer(send: Send, status: int, body: dict, headers: tuple = ()) -> None:
     data = json.dumps(body).encode()
     await send(
         {
@@ -56,10 +60,10 @@ class LoopbackHostOnly:
     """ASGI middleware, outermost: 403 for a request whose Host header is not a loopback name or
     address (a page served from a rebound domain name sends that name)."""
 
-    def __init__(self, app, drain_limit: int):
+    def __init__(self, app: ASGIApp, drain_limit: int):
         self.app, self.drain_limit = app, drain_limit
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         hosts = [value for name, value in scope.get("headers") or [] if name == b"host"]
@@ -74,10 +78,10 @@ class TokenRequired:
     """ASGI middleware: a request without the launch token is answered 401 before its body is read
     or parsed, so neither a 413 nor a 422 tells an unauthorised caller anything."""
 
-    def __init__(self, app, token: str, drain_limit: int):
+    def __init__(self, app: ASGIApp, token: str, drain_limit: int):
         self.app, self.token, self.drain_limit = app, token, drain_limit
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         given = _bearer_token(scope)
@@ -87,7 +91,7 @@ class TokenRequired:
         await _answer(send, 401, {"detail": UNAUTHORISED, "error": UNAUTHORISED}, ((b"www-authenticate", b"Bearer"),))
 
 
-async def _drain(receive, limit: int | None = None) -> None:
+async def _drain(receive: Receive, limit: int | None = None) -> None:
     """Read the rest of the body (at most `limit` bytes): a client that is still sending would
     otherwise see a broken pipe instead of the answer."""
     received = 0
@@ -102,10 +106,10 @@ class BodyLimit:
     """ASGI middleware: 413 for bodies over the limit, by Content-Length or, for a streamed body,
     once more than the limit has arrived (the body is read here first, then handed on whole)."""
 
-    def __init__(self, app, limit: int):
+    def __init__(self, app: ASGIApp, limit: int):
         self.app, self.limit = app, limit
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         headers = dict(scope.get("headers") or [])
@@ -141,7 +145,7 @@ class BodyLimit:
 
         await self.app(scope, replay, send)
 
-    async def _reject(self, send):
+    async def _reject(self, send: Send):
         await _answer(
             send,
             413,

@@ -5,9 +5,16 @@ interleaves them with the requests it answers meanwhile); a cancelled one writes
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from backend.service.jobs import BackgroundJob, JobRegistry
 from backend.service.schemas import IndexJob
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from backend.library import Library
+    from backend.service.engine import Engine
 
 
 class IndexingJob(BackgroundJob):
@@ -31,7 +38,7 @@ class IndexingJob(BackgroundJob):
             raise IndexingCancelled()
         self.done, self.total, self.stage = done, total, stage
 
-    def index(self, engine, path: Path, opened) -> None:
+    def index(self, engine: Engine, path: Path, opened: Callable[[], Library]) -> None:
         """Index the folder into the library at `path`; `opened()` is the library as it stands (for
         the count an add adds)."""
         from backend.library import IndexingCancelled, LibraryError, index_bvh_folder

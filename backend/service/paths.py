@@ -53,7 +53,12 @@ from backend.service.limits import (
 from backend.service.schemas import GeneratedSample
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     import numpy as np
+
+    from backend.follow_path import PathResult
+    from backend.service.engine import Engine
 
 MAX_PATH_POINTS = 4096  # Blender's Follow Path sends its curve at 5 cm spacing or coarser: 200 m and more
 # Further than any locomotion covers in the 300 s a motion may last at a walk (1.2 m/s: ~310 m) or a
@@ -65,7 +70,7 @@ JOB_ID = r"^[0-9a-f]{32}$"
 CANCEL_WAIT_SECONDS = 30  # the segment in flight is finished first (a forward pass cannot be interrupted)
 
 
-def _points(value) -> "np.ndarray":
+def _points(value: Any) -> "np.ndarray":
     """[[x, z] | [x, y, z], ...] -> (N, 2 or 3) float64, checked (the first bad point named)."""
     import numpy as np
 
@@ -154,7 +159,7 @@ class PathRequest(BaseModel):
 
     @field_validator("text")
     @classmethod
-    def _text(cls, value):
+    def _text(cls, value: str):
         return _check_text(value)
 
 
@@ -214,7 +219,12 @@ def _path_errors():
         raise RequestValidationError([{"loc": ("body", field), "msg": message, "type": "value_error"}]) from None
 
 
-def _made(engine, request: PathRequest, progress=None, cancelled=None):
+def _made(
+    engine: Engine,
+    request: PathRequest,
+    progress: Callable[[int, int], None] | None = None,
+    cancelled: Callable[[], bool] | None = None,
+):
     """(PathResult, guidance, iterations)."""
     from backend.follow_path import generate_path_follow
 
@@ -236,7 +246,7 @@ def _made(engine, request: PathRequest, progress=None, cancelled=None):
     return result, guidance, iterations
 
 
-def path_json(result, request: PathRequest, guidance: float, iterations: int) -> str:
+def path_json(result: PathResult, request: PathRequest, guidance: float, iterations: int) -> str:
     """The answer's JSON text, written directly as /v1/generate's is."""
     from types import SimpleNamespace
 
@@ -268,7 +278,7 @@ class PathJob(ProgressJob):
         super().__init__(key, total=1)
         self.request = request  # the result: (PathResult, guidance, iterations) once done
 
-    def make(self, engine) -> None:
+    def make(self, engine: Engine) -> None:
         from backend.sequence import SequenceCancelled
 
         def progress(done: int, total: int) -> None:

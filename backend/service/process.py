@@ -12,6 +12,7 @@ import socket
 import sys
 import threading
 import time
+from typing import TYPE_CHECKING
 
 from backend.service.limits import (
     LOOPBACK_HOSTS,
@@ -19,6 +20,9 @@ from backend.service.limits import (
     PARENT_POLL_SECONDS,
     SHUTDOWN_GRACE_SECONDS,
 )
+
+if TYPE_CHECKING:
+    import uvicorn
 
 
 class HostNotAllowed(ValueError):
@@ -81,7 +85,9 @@ def _exit_soon(seconds: float, code: int = 0) -> None:
     threading.Thread(target=leave, name="exit-deadline", daemon=True).start()
 
 
-def _watch_parent(server, parent: int, watched: int | None = None, grace: float = PARENT_EXIT_GRACE_SECONDS) -> None:
+def _watch_parent(
+    server: uvicorn.Server, parent: int, watched: int | None = None, grace: float = PARENT_EXIT_GRACE_SECONDS
+) -> None:
     """Stop the server when the process that launched us is gone (we were re-parented), or when the
     `watched` process (--parent-pid, e.g. Blender behind a launcher) has exited: a graceful stop if
     it is quick, and the process ends `grace` seconds later in any case."""
@@ -93,7 +99,7 @@ def _watch_parent(server, parent: int, watched: int | None = None, grace: float 
         time.sleep(PARENT_POLL_SECONDS)
 
 
-def _announce_when_started(server, port: int, token: str) -> None:
+def _announce_when_started(server: uvicorn.Server, port: int, token: str) -> None:
     while not server.started and not server.should_exit:
         time.sleep(0.02)
     if server.started:

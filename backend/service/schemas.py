@@ -59,7 +59,7 @@ class MotionQuery(BaseModel):
 
     @field_validator("text")
     @classmethod
-    def _text(cls, value):
+    def _text(cls, value: str):
         return _check_text(value)
 
     @model_validator(mode="after")
@@ -116,12 +116,12 @@ class GenerateRequest(BaseModel):
 
     @field_validator("text")
     @classmethod
-    def _text(cls, value):
+    def _text(cls, value: str):
         return _check_text(value)
 
     @field_validator("frames")
     @classmethod
-    def _frames(cls, value):
+    def _frames(cls, value: int | None):
         if value is not None and value % 4:
             raise ValueError(f"must be a multiple of 4; got {value}")
         return value
@@ -158,7 +158,7 @@ class InpaintRequest(GenerateRequest):
 
     @field_validator("keep")
     @classmethod
-    def _keep(cls, value):
+    def _keep(cls, value: list[list[int]]):
         for i, pair in enumerate(value):
             if not 0 <= pair[0] < pair[1] <= MAX_FRAMES - 1:
                 raise ValueError(
@@ -300,7 +300,7 @@ class NewMotion(BaseModel):
 
     @field_validator("captions", "tags")
     @classmethod
-    def _texts(cls, values):
+    def _texts(cls, values: list[str]):
         return _check_texts(values)
 
 
@@ -342,7 +342,7 @@ class BvhFolderRequest(BaseModel):
 
     @field_validator("folder")
     @classmethod
-    def _folder(cls, value):
+    def _folder(cls, value: str):
         problem = encoding_problem(value)
         if problem is not None:
             raise ValueError(problem)

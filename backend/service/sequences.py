@@ -18,7 +18,7 @@ Finished jobs are kept, the most recent MAX_KEPT_SEQUENCE_JOBS of them, for thei
 from __future__ import annotations
 
 import json
-from typing import Annotated, Literal, Optional
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional
 
 from fastapi import Path as PathParam
 from pydantic import BaseModel, BeforeValidator, Field, StrictBool, ValidationError, field_validator
@@ -37,6 +37,12 @@ from backend.service.fields import (
 from backend.service.jobs import JobRegistry, ProgressJob
 from backend.service.limits import JOINTS_FORMATS, MAX_SEED, MAX_TEXT_CHARS
 from backend.service.schemas import GeneratedSample
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from backend.sequence import SequenceResult
+    from backend.service.engine import Engine
 
 MIN_SEGMENT_SECONDS = 0.4  # two 4-frame tokens at 20 fps: the shortest segment backend.sequence takes
 MAX_RUNNING_SEQUENCES = 2
@@ -67,11 +73,11 @@ class SequenceSegment(BaseModel):
 
     @field_validator("text")
     @classmethod
-    def _text(cls, value):
+    def _text(cls, value: str):
         return _check_text(value)
 
 
-def _checked_segments(value):
+def _checked_segments(value: Any):
     """Each segment validated in turn, the first bad one named by its index (a field's check stops
     at its first bad value, as everywhere in this service); the count checked first."""
     if not isinstance(value, list):
@@ -113,7 +119,7 @@ class SequenceRequest(BaseModel):
 
     @field_validator("segments")
     @classmethod
-    def _total(cls, value):
+    def _total(cls, value: list[SequenceSegment]):
         total = sum(segment.seconds for segment in value)
         if total > MAX_TOTAL_SECONDS:
             raise ValueError(f"{total:g} s in all; a sequence lasts at most {MAX_TOTAL_SECONDS:g} s")
@@ -158,7 +164,12 @@ UNKNOWN_JOB = {
 }
 
 
-def _made(engine, request: SequenceRequest, progress=None, cancelled=None):
+def _made(
+    engine: Engine,
+    request: SequenceRequest,
+    progress: Callable[[int, int], None] | None = None,
+    cancelled: Callable[[], bool] | None = None,
+):
     """(SequenceResult, guidance, iterations); 409 without a usable t2m stage, 422 for what the
     models cannot make."""
     from backend.sequence import generate_sequence
@@ -180,7 +191,9 @@ def _made(engine, request: SequenceRequest, progress=None, cancelled=None):
     return result, guidance, iterations
 
 
-def sequence_json(result, seed: int, guidance: float, iterations: int, foot_lock: bool, joints_format: str) -> str:
+def sequence_json(
+    result: SequenceResult, seed: int, guidance: float, iterations: int, foot_lock: bool, joints_format: str
+) -> str:
     """The answer's JSON text: the generate answer's head and one sample (written directly, as
     /v1/generate's: thousands of frames the generic way would cost more than making them)."""
     from types import SimpleNamespace
@@ -212,7 +225,7 @@ class SequenceJob(ProgressJob):
         super().__init__(key, total=len(request.segments))
         self.request = request  # the result: (SequenceResult, guidance, iterations) once done
 
-    def make(self, engine) -> None:
+    def make(self, engine: Engine) -> None:
         from backend.sequence import SequenceCancelled
 
         def progress(done: int, total: int) -> None:

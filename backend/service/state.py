@@ -7,12 +7,17 @@ import re
 import threading
 from collections import OrderedDict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fastapi import HTTPException
 from fastapi.exceptions import RequestValidationError
 
 from backend.service.indexing import IndexingJob, indexing_jobs
 from backend.service.limits import LIBRARY_NAME, MAX_OPEN_LIBRARIES
+
+if TYPE_CHECKING:
+    from backend.library import Library
+    from backend.service.engine import Engine
 
 
 class ServiceState:
@@ -49,12 +54,12 @@ class ServiceState:
         except Exception as error:  # reported through /v1/health; the service stays up to say so
             self.status, self.error = "error", f"{type(error).__name__}: {error}"
 
-    def ready_engine(self):
+    def ready_engine(self) -> Engine:
         if self.engine is None:
             raise HTTPException(503, detail=f"the models are {self.status}" + (f": {self.error}" if self.error else ""))
         return self.engine
 
-    def ready_t2m_engine(self):
+    def ready_t2m_engine(self) -> Engine:
         """The engine, when its bundle has a usable t2m stage (409 otherwise): checked before a
         sequence or a path starts, not when its first segment is made."""
         from backend.service.engine import StageMissingError
@@ -73,7 +78,7 @@ class ServiceState:
             raise HTTPException(404, detail=f"library: no library named {name!r}")
         return self.library_root / name
 
-    def library(self, name: str):
+    def library(self, name: str) -> Library:
         from backend.library import MANIFEST, LibraryError, open_library
 
         engine = self.ready_engine()

@@ -26,6 +26,7 @@ from backend.service.paths import (
 )
 
 if TYPE_CHECKING:
+    from backend.service.engine import Engine
     from backend.service.state import ServiceState
 
 
@@ -34,7 +35,7 @@ def add_routes(app: FastAPI, state: ServiceState, guarded: list) -> None:
     jobs = path_jobs()
     state.path_jobs = jobs  # (for tests to see)
 
-    def start(engine, request: PathRequest) -> PathJob:
+    def start(engine: Engine, request: PathRequest) -> PathJob:
         return jobs.start(
             lambda key: PathJob(key, request), lambda job: job.make(engine), lambda key: f"path-{key[:8]}"
         )

@@ -26,6 +26,7 @@ from backend.service.sequences import (
 )
 
 if TYPE_CHECKING:
+    from backend.service.engine import Engine
     from backend.service.state import ServiceState
 
 
@@ -34,7 +35,7 @@ def add_routes(app: FastAPI, state: ServiceState, guarded: list) -> None:
     jobs = sequence_jobs()
     state.sequence_jobs = jobs  # (for tests and shutdown to see)
 
-    def start(engine, request: SequenceRequest) -> SequenceJob:
+    def start(engine: Engine, request: SequenceRequest) -> SequenceJob:
         return jobs.start(
             lambda key: SequenceJob(key, request), lambda job: job.make(engine), lambda key: f"sequence-{key[:8]}"
         )
