@@ -12,6 +12,39 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 
+# The start every UI script shares: the settings that run_blender_ui passes, the add-on registered and its
+# backend configured, `result` (what the script reports), `finish()` (write it, stop the backend, quit)
+# and `guarded` (a timer that raises ends Blender with the error instead of leaving it running).
+UI_PREAMBLE = r"""
+import json, os, signal, sys, time, traceback
+import bpy
+settings = json.loads(sys.argv[sys.argv.index("--") + 1])
+sys.path.insert(0, settings["repo"])
+import lamp_blender
+from lamp_blender.backend_process import BackendConfig
+from lamp_blender.session import SESSION
+lamp_blender.register()
+SESSION.configure(BackendConfig(python=settings["python"], bundle=settings["bundle"], checkout=settings["repo"],
+                                library_root=settings.get("libraries", "")))
+result = {}
+
+def finish():
+    with open(settings["out"], "w") as stream:
+        json.dump(result, stream)
+    SESSION.shutdown()
+    bpy.ops.wm.quit_blender()
+
+def guarded(function):
+    def call(*args):
+        try:
+            return function(*args)
+        except Exception:
+            result["error"] = traceback.format_exc()
+            finish()
+            return None
+    return call
+"""
+
 needs_blender_ui = pytest.mark.skipif(
     shutil.which("blender") is None or shutil.which("xvfb-run") is None,
     reason="needs Debian's blender and xvfb-run (apt-get install blender xvfb)",

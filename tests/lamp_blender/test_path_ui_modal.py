@@ -9,44 +9,20 @@ import sys
 
 import pytest
 
-from tests.lamp_blender.blender_ui import REPO, needs_blender_ui, run_blender_ui
+from tests.lamp_blender.blender_ui import REPO, UI_PREAMBLE, needs_blender_ui, run_blender_ui
 
 pytest.importorskip("torch", reason="the backend needs torch")
 pytestmark = needs_blender_ui
 
-SCRIPT = r"""
-import json, sys
-import bpy
-settings = json.loads(sys.argv[sys.argv.index("--") + 1])
-sys.path.insert(0, settings["repo"])
-import lamp_blender
-from lamp_blender.backend_process import BackendConfig
-from lamp_blender.session import SESSION
-lamp_blender.register()
-SESSION.configure(BackendConfig(python=settings["python"], bundle=settings["bundle"], checkout=settings["repo"]))
-result = {"polls": 0, "progress": [], "polls_cancel": 0}
-
-def guarded(function):  # a timer that fails ends Blender with the error, instead of leaving it running
-    def call(*args):
-        try:
-            return function(*args)
-        except Exception:
-            import traceback
-            result["error"] = traceback.format_exc()
-            finish()
-            return None
-    return call
+SCRIPT = (
+    UI_PREAMBLE
+    + r"""
+result.update({"polls": 0, "progress": [], "polls_cancel": 0})
 
 def override():
     window = bpy.context.window_manager.windows[0]
     area = next(a for a in window.screen.areas if a.type == "VIEW_3D")
     return dict(window=window, area=area, region=next(r for r in area.regions if r.type == "WINDOW"))
-
-def finish():
-    with open(settings["out"], "w") as stream:
-        json.dump(result, stream)
-    SESSION.shutdown()
-    bpy.ops.wm.quit_blender()
 
 def poly_curve(name, points):
     data = bpy.data.curves.new(name, "CURVE")
@@ -125,6 +101,7 @@ def wait_cancelled():
 
 bpy.app.timers.register(start, first_interval=1.0)
 """
+)
 
 
 def test_follow_path_runs_modal_with_progress_per_step_and_cancels(tiny_backend_files, tmp_path):

@@ -10,39 +10,15 @@ import sys
 
 import pytest
 
-from tests.lamp_blender.blender_ui import REPO, needs_blender_ui, run_blender_ui
+from tests.lamp_blender.blender_ui import REPO, UI_PREAMBLE, needs_blender_ui, run_blender_ui
 
 pytest.importorskip("torch", reason="the backend needs torch")
 pytestmark = needs_blender_ui
 
-ESC_SCRIPT = r"""
-import json, os, signal, sys, time, traceback
-import bpy
-settings = json.loads(sys.argv[sys.argv.index("--") + 1])
-sys.path.insert(0, settings["repo"])
-import lamp_blender
-from lamp_blender.backend_process import BackendConfig
+ESC_SCRIPT = (
+    UI_PREAMBLE
+    + r"""
 from lamp_blender.jobs import JobState
-from lamp_blender.session import SESSION
-lamp_blender.register()
-SESSION.configure(BackendConfig(python=settings["python"], bundle=settings["bundle"], checkout=settings["repo"]))
-result = {}
-
-def finish():
-    with open(settings["out"], "w") as stream:
-        json.dump(result, stream)
-    SESSION.shutdown()
-    bpy.ops.wm.quit_blender()
-
-def guarded(function):
-    def call(*args):
-        try:
-            return function(*args)
-        except Exception:
-            result["error"] = traceback.format_exc()
-            finish()
-            return None
-    return call
 
 def view3d():
     window = bpy.context.window_manager.windows[0]
@@ -152,6 +128,7 @@ def control():
 
 bpy.app.timers.register(start, first_interval=1.0)
 """
+)
 
 
 def test_esc_cancels_the_start_and_any_generation_while_its_job_runs(tiny_backend_files, tmp_path):

@@ -9,22 +9,15 @@ import sys
 
 import pytest
 
-from tests.lamp_blender.blender_ui import REPO, needs_blender_ui, run_blender_ui
+from tests.lamp_blender.blender_ui import REPO, UI_PREAMBLE, needs_blender_ui, run_blender_ui
 
 pytest.importorskip("torch", reason="the backend needs torch")
 pytestmark = needs_blender_ui
 
-UI_SCRIPT = r"""
-import json, os, signal, sys
-import bpy
-settings = json.loads(sys.argv[sys.argv.index("--") + 1])
-sys.path.insert(0, settings["repo"])
-import lamp_blender
-from lamp_blender.backend_process import BackendConfig
-from lamp_blender.session import SESSION
-lamp_blender.register()
-SESSION.configure(BackendConfig(python=settings["python"], bundle=settings["bundle"], checkout=settings["repo"]))
-result = {"polls": 0, "polls_cancel": 0, "drawn_busy": 0, "drawn": 0}
+UI_SCRIPT = (
+    UI_PREAMBLE
+    + r"""
+result.update({"polls": 0, "polls_cancel": 0, "drawn_busy": 0, "drawn": 0})
 from lamp_blender import panel
 draw_status = panel._draw_status
 
@@ -41,12 +34,6 @@ def override():
     area = next(a for a in window.screen.areas if a.type == "VIEW_3D")
     area.spaces.active.show_region_ui = True
     return dict(window=window, area=area, region=next(r for r in area.regions if r.type == "WINDOW"))
-
-def finish():
-    with open(settings["out"], "w") as stream:
-        json.dump(result, stream)
-    SESSION.shutdown()
-    bpy.ops.wm.quit_blender()
 
 def show_tab():
     # Blender 3.4 cannot pick a sidebar tab from Python: Ctrl+Wheel over the tab strip, as a user
@@ -105,6 +92,7 @@ def wait_cancelled():
 
 bpy.app.timers.register(show_tab, first_interval=1.0)
 """
+)
 
 
 def test_generate_in_the_ui_polls_a_job_and_cancel_drops_it(tiny_backend_files, tmp_path):
@@ -122,40 +110,15 @@ def test_generate_in_the_ui_polls_a_job_and_cancel_drops_it(tiny_backend_files, 
     assert "Traceback" not in completed.stderr and "Traceback" not in completed.stdout, completed.stderr[-3000:]
 
 
-BVH_UI_SCRIPT = r"""
-import json, sys
-import bpy
-settings = json.loads(sys.argv[sys.argv.index("--") + 1])
-sys.path.insert(0, settings["repo"])
-import lamp_blender
-from lamp_blender.backend_process import BackendConfig
-from lamp_blender.session import SESSION
-lamp_blender.register()
-SESSION.configure(BackendConfig(python=settings["python"], bundle=settings["bundle"], checkout=settings["repo"],
-                                library_root=settings["libraries"]))
-result = {"polls": 0, "progress": []}
-
-def guarded(function):  # a timer that fails ends Blender with the error, instead of leaving it running
-    def call(*args):
-        try:
-            return function(*args)
-        except Exception as error:
-            import traceback
-            result["error"] = traceback.format_exc()
-            finish()
-            return None
-    return call
+BVH_UI_SCRIPT = (
+    UI_PREAMBLE
+    + r"""
+result.update({"polls": 0, "progress": []})
 
 def override():
     window = bpy.context.window_manager.windows[0]
     area = next(a for a in window.screen.areas if a.type == "VIEW_3D")
     return dict(window=window, area=area, region=next(r for r in area.regions if r.type == "WINDOW"))
-
-def finish():
-    with open(settings["out"], "w") as stream:
-        json.dump(result, stream)
-    SESSION.shutdown()
-    bpy.ops.wm.quit_blender()
 
 @guarded
 def start():
@@ -194,6 +157,7 @@ def wait():
 
 bpy.app.timers.register(start, first_interval=1.0)
 """
+)
 
 
 def test_the_bvh_folder_operator_opens_a_folder_browser_and_indexes_without_blocking(tiny_backend_files, tmp_path):
