@@ -38,13 +38,31 @@ PRETRAINED = {
 }
 
 
+# A merged folder carries each source's licence files (licences/<name>/): they still say which
+# data set a source was when its folder is gone or was recorded relative to another directory.
+KNOWN_LICENCE_FILES = {"LICENSE-Bandai-Namco-Research-Motiondataset-": BANDAI_NAMCO}
+
+
+def _described_source(merged: Path, source: dict) -> list[dict]:
+    parts = _describe(Path(source["path"]))
+    if parts[0]["non_commercial"] is not None:
+        return parts
+    carried = [*(source.get("licence_files") or [])]
+    folder = merged / "licences" / str(source.get("name", ""))
+    if folder.is_dir():
+        carried += [p.name for p in folder.iterdir()]
+    for prefix, known in KNOWN_LICENCE_FILES.items():
+        if any(name.startswith(prefix) for name in carried):
+            return [dict(known)]
+    return parts
+
+
 def _describe(folder: Path) -> list[dict]:
     if (folder / "sources.json").is_file():
         record = json.loads((folder / "sources.json").read_text(encoding="utf-8"))
         found: list[dict] = []
         for source in record.get("sources", []):
-            parts = _describe(Path(source["path"]))
-            for part in parts:
+            for part in _described_source(folder, source):
                 part = {**part, "weight": source.get("weight", 1.0)}
                 if part not in found:
                     found.append(part)
@@ -64,12 +82,16 @@ def _describe(folder: Path) -> list[dict]:
 
 
 def training_data(data_dirs: list[str | Path]) -> list[dict]:
-    """The data sets behind the given data folders, each once: name, terms, non_commercial, attribution."""
+    """The data sets behind the given data folders, each once: name, terms, non_commercial, attribution,
+    and the sampling weight ("weight"; "weights" when the stages' folders weighted it differently)."""
     found: list[dict] = []
     for folder in data_dirs:
         for part in _describe(Path(folder)):
-            if all(part["name"] != f["name"] for f in found):
+            same = next((f for f in found if f["name"] == part["name"]), None)
+            if same is None:
                 found.append(part)
+            elif "weight" in part and part["weight"] not in same.get("weights", [same.get("weight")]):
+                same["weights"] = [*same.get("weights", [same["weight"]]), part["weight"]]
     return found
 
 
@@ -91,7 +113,10 @@ def licence_text(data: list[dict], bert: str, llm: str | None) -> str:
     # str.capitalize would lower-case the data sets' names as well
     lines = ["LaMP for Blender model bundle: terms", "", summary[:1].upper() + summary[1:] + ".", "", "Training data:"]
     for item in data:
-        weight = f" (sampling weight {item['weight']:g})" if "weight" in item else ""
+        if "weights" in item:
+            weight = f" (sampling weights {' and '.join(f'{w:g}' for w in item['weights'])}, by stage)"
+        else:
+            weight = f" (sampling weight {item['weight']:g})" if "weight" in item else ""
         lines.append(f"- {item['name']}{weight}: {item['terms']}.")
         if item.get("attribution"):
             lines.append(f"  Attribution: {item['attribution']}")

@@ -43,3 +43,27 @@ def test_a_written_bundle_carries_its_licence_and_says_its_terms(tmp_path):
     assert (bundle.path / "LICENSE").read_text().startswith("LaMP for Blender model bundle: terms")
     # the tiny runs' data folder is neither the corpus nor a known real set: said so, never assumed free
     assert bundle.info()["terms"].endswith("terms unknown, see each data set's licence")
+
+
+def test_a_source_recorded_where_it_no_longer_resolves_is_known_by_its_carried_licence(tmp_path):
+    corpus, _, _ = _folders(tmp_path)
+    mix = tmp_path / "old-mix"
+    (mix / "licences" / "bandai-namco").mkdir(parents=True)
+    (mix / "licences" / "bandai-namco" / "LICENSE-Bandai-Namco-Research-Motiondataset-2").write_text("CC BY-NC 4.0")
+    sources = [{"path": str(corpus), "weight": 2.0}, {"path": "runs/elsewhere/bandai-namco", "name": "bandai-namco"}]
+    (mix / "sources.json").write_text(json.dumps({"sources": sources}))
+    data = training_data([mix])
+    assert [d["name"] for d in data] == ["LaMP for Blender's procedural corpus", "Bandai Namco Research Motion Dataset"]
+    assert terms_summary(data).endswith("non-commercial use only (CC BY-NC 4.0, with attribution)")
+    (mix / "licences" / "bandai-namco" / "LICENSE-Bandai-Namco-Research-Motiondataset-2").unlink()
+    assert "terms unknown" in terms_summary(training_data([mix]))  # nothing says what it was: never assumed
+
+
+def test_stages_that_weighted_a_source_differently_are_all_said(tmp_path):
+    corpus, real, mix = _folders(tmp_path)
+    other = tmp_path / "mix4"
+    other.mkdir()
+    (other / "sources.json").write_text(json.dumps({"sources": [{"path": str(corpus), "weight": 4.0}]}))
+    data = training_data([other, mix])
+    assert data[0]["weights"] == [4.0, 2.0] and "weights" not in data[1]
+    assert "procedural corpus (sampling weights 4 and 2, by stage)" in licence_text(data, "MiniLM", None)

@@ -135,7 +135,7 @@ def write_mix(sources: list[Source], out: str | os.PathLike) -> dict:
             shutil.copyfile(path, licence_dir / path.name)
         record["sources"].append(
             {
-                "path": str(root),
+                "path": str(root.resolve()),  # the record is read from anywhere (bundle terms)
                 "name": source.name,
                 "weight": source.weight,
                 "clips": {split: len(_split_ids(root, split)) for split in SPLITS},
