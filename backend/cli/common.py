@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING
 from backend.cli.main import UserError
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from backend.service.engine import Engine
 
 
@@ -52,3 +54,33 @@ def checked_outputs(args: argparse.Namespace) -> Path:
         if target is not None:
             check_writable(option, target)
     return out
+
+
+def write_one_motion(args: argparse.Namespace, out: Path, joints: np.ndarray, engine: Engine) -> list[str]:
+    """One motion's joints (T, J, 3) to --out and, when asked, --bvh; returns the files written."""
+    from backend.files import atomic_save_npy
+    from backend.motion.bvh import write_bvh
+
+    atomic_save_npy(out, joints)
+    written = [str(out)]
+    if args.bvh:
+        write_bvh(Path(args.bvh), joints, skeleton=engine.bundle.skeleton, fps=engine.bundle.fps)
+        written.append(str(args.bvh))
+    return written
+
+
+def one_motion_summary(
+    args: argparse.Namespace, written: list[str], joints: np.ndarray, engine: Engine, defaults: dict
+) -> dict:
+    """The JSON line's fields that every one-motion command (a sequence, a path) prints."""
+    return {
+        "files": written,
+        "shape": list(joints.shape),
+        "frames": int(len(joints)),
+        "fps": engine.bundle.fps,
+        "seeds": [args.seed],
+        "guidance": defaults["guidance"] if args.guidance is None else args.guidance,
+        "iterations": defaults["iterations"] if args.iterations is None else args.iterations,
+        "foot_lock": not args.no_foot_lock,
+        "precision": engine.precision,
+    }

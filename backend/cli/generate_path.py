@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from backend.cli.common import checked_outputs, open_engine
+from backend.cli.common import checked_outputs, one_motion_summary, open_engine, write_one_motion
 from backend.cli.main import UserError
 from backend.text_checks import text_problem
 
@@ -19,7 +19,6 @@ def run(args: argparse.Namespace) -> int:
     """TEXT --path FILE: locomotion for TEXT along the file's polyline (`backend.follow_path`; one
     `x z` or `x y z` a line, metres, Y up), written as a single sample is: joints float32 (T, J, 3)
     and optional BVH; progress per step on stderr."""
-    from backend.files import atomic_save_npy
     from backend.follow_path import generate_path_follow, read_path_file
 
     if args.text is None:
@@ -69,35 +68,17 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--path {path}: {error}") from None
     finally:
         engine.close()
-    atomic_save_npy(out, result.joints)
-    written = [str(out)]
-    if args.bvh:
-        from backend.motion.bvh import write_bvh
-
-        write_bvh(Path(args.bvh), result.joints, skeleton=engine.bundle.skeleton, fps=engine.bundle.fps)
-        written.append(str(args.bvh))
+    written = write_one_motion(args, out, result.joints, engine)
     if not result.reached_end:
         print(
             f"warning: the motion ends {result.path_length - result.warp.travelled:.2f} m before the path does",
             file=sys.stderr,
         )
-    print(
-        json.dumps(
-            {
-                "files": written,
-                "shape": list(result.joints.shape),
-                "frames": int(len(result.joints)),
-                "fps": engine.bundle.fps,
-                "seeds": [args.seed],
-                "path_length": round(result.path_length, 4),
-                "speed": round(result.speed, 4),
-                "seconds": round(result.seconds, 4),
-                "reached_end": bool(result.reached_end),
-                "guidance": defaults["guidance"] if args.guidance is None else args.guidance,
-                "iterations": defaults["iterations"] if args.iterations is None else args.iterations,
-                "foot_lock": not args.no_foot_lock,
-                "precision": engine.precision,
-            }
-        )
-    )
+    fields = {
+        "path_length": round(result.path_length, 4),
+        "speed": round(result.speed, 4),
+        "seconds": round(result.seconds, 4),
+        "reached_end": bool(result.reached_end),
+    }
+    print(json.dumps({**one_motion_summary(args, written, result.joints, engine, defaults), **fields}))
     return 0

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from backend.cli.common import checked_outputs, open_engine
+from backend.cli.common import checked_outputs, one_motion_summary, open_engine, write_one_motion
 from backend.cli.main import UserError
 
 if TYPE_CHECKING:
@@ -17,7 +17,6 @@ if TYPE_CHECKING:
 def run(args: argparse.Namespace) -> int:
     """--sequence FILE: one continuous motion of the file's segments (`backend.sequence`), written as
     a single sample is: joints float32 (T, J, 3) and optional BVH; progress per segment on stderr."""
-    from backend.files import atomic_save_npy
     from backend.sequence import SequenceError, generate_sequence, read_sequence_file
 
     if args.sequence is None:
@@ -64,27 +63,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--sequence {path}: {error}") from None
     finally:
         engine.close()
-    atomic_save_npy(out, result.joints)
-    written = [str(out)]
-    if args.bvh:
-        from backend.motion.bvh import write_bvh
-
-        write_bvh(Path(args.bvh), result.joints, skeleton=engine.bundle.skeleton, fps=engine.bundle.fps)
-        written.append(str(args.bvh))
-    print(
-        json.dumps(
-            {
-                "files": written,
-                "shape": list(result.joints.shape),
-                "frames": int(len(result.joints)),
-                "fps": engine.bundle.fps,
-                "seeds": [args.seed],
-                "segments": [{k: s[k] for k in ("text", "seconds", "start", "end")} for s in result.segments],
-                "guidance": defaults["guidance"] if args.guidance is None else args.guidance,
-                "iterations": defaults["iterations"] if args.iterations is None else args.iterations,
-                "foot_lock": not args.no_foot_lock,
-                "precision": engine.precision,
-            }
-        )
-    )
+    written = write_one_motion(args, out, result.joints, engine)
+    segments = [{k: s[k] for k in ("text", "seconds", "start", "end")} for s in result.segments]
+    print(json.dumps({**one_motion_summary(args, written, result.joints, engine, defaults), "segments": segments}))
     return 0
