@@ -912,3 +912,58 @@ def test_eval_takes_a_bundle_for_every_stage(stage, tmp_path, capsys):
     assert "not a bundle" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["eval", "vq", "--bundle", str(bundle.path), "--run", str(stage["vq"]), *data])  # one or the other
+
+
+def test_a_warm_start_continues_from_the_trained_transformer_and_is_recorded(stage, tmp_path):
+    from training.data import HumanML3DReader
+    from training.stages.t2m import T2MRunRequest, load_t2m_run, train_t2m
+
+    def three_steps(out, init_from, overrides, resume=False):
+        request = T2MRunRequest(
+            data_dir=stage["data"],
+            vq_dir=stage["vq"],
+            lamp_dir=stage["lamp"],
+            out_dir=out,
+            max_steps=3,
+            resume=resume,
+            progress=False,
+            overrides=overrides,
+            init_from=init_from,
+        )
+        train_t2m(request)
+        return load_t2m_run(out)
+
+    gentle = {**TINY_T2M, "train.lr": 1e-7, "length.steps": 5}  # the steps barely move it: what it starts from shows
+    reader = HumanML3DReader(stage["data"])
+    warm = three_steps(tmp_path / "warm", stage["run"], gentle)
+    scratch = three_steps(tmp_path / "scratch", None, gentle)
+    source_accuracy, _ = _masked_accuracy(load_t2m_run(stage["run"]), reader, "test")
+    warm_accuracy, _ = _masked_accuracy(warm, reader, "test")
+    scratch_accuracy, _ = _masked_accuracy(scratch, reader, "test")
+    assert warm_accuracy > scratch_accuracy + 0.05, (warm_accuracy, scratch_accuracy)
+    assert abs(warm_accuracy - source_accuracy) < 0.02, (warm_accuracy, source_accuracy)
+    recorded = json.loads((tmp_path / "warm" / "config.json").read_text())["init_from"]
+    assert Path(recorded["path"]) == stage["run"].resolve() and len(recorded["weights_sha256"]) == 64
+    assert "init_from" not in json.loads((tmp_path / "scratch" / "config.json").read_text())
+
+    with pytest.raises(ValueError, match="'init_from' differs"):  # resuming without the warm start
+        three_steps(tmp_path / "warm", None, gentle, resume=True)
+    with pytest.raises(ValueError, match="another shape: width 32 \\(this run: 48\\)"):
+        three_steps(tmp_path / "wider", stage["run"], {**gentle, "model.width": 48})
+    with pytest.raises(ValueError, match="--init-from .*not a run directory"):
+        three_steps(tmp_path / "nowhere", tmp_path / "no-such-run", gentle)
+
+
+def test_a_warm_start_needs_the_same_codes_not_the_same_decoder(stage):
+    import copy
+
+    from training.stages.t2m import _same_codes
+    from training.stages.vq import load_vq_run
+
+    vqvae = load_vq_run(stage["vq"]).model
+    refined, recoded = copy.deepcopy(vqvae), copy.deepcopy(vqvae)
+    with torch.no_grad():
+        next(refined.decoder.parameters()).add_(0.1)
+        recoded.quantizer.codebook.add_(0.1)
+    assert _same_codes(refined, vqvae)
+    assert not _same_codes(recoded, vqvae)

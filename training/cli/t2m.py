@@ -18,6 +18,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vq", required=True, help="run directory of the trained Stage 1 VQ-VAE")
     parser.add_argument("--lamp", required=True, help="run directory of the trained Stage 2 LaMP model")
     parser.add_argument(
+        "--init-from",
+        default=None,
+        metavar="BUNDLE",
+        help="start from this bundle's (or T2M run's) transformer instead of random weights: same "
+        "shape, and a VQ-VAE with the same encoder and codebook (a refined decoder may differ)",
+    )
+    parser.add_argument(
         "--condition",
         choices=("pooled", "queries"),
         default=None,
@@ -103,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         progress=not args.no_progress,
         overrides=overrides,
+        init_from=None if args.init_from is None else Path(args.init_from),
     )
     try:
         result = train_t2m(request)

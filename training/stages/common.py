@@ -7,11 +7,13 @@ trained run (or a bundle) again.
     open_run(run_dir, stage) -> (RunDirectory, config)
     trained_state(run) -> (state dict, weights path)   final weights, else the newest checkpoint
     run_normalizer(run, config), current_step(run)
+    WarmStart   the trained weights a run starts from (`lamp|t2m --init-from`)
 """
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -25,6 +27,19 @@ from training.infra.checkpoint import MODEL_FILE, Checkpoint
 # A stage that owns its normalisation (vq, and lamp after it) writes it next to config.json.
 MEAN_FILE = "mean.npy"
 STD_FILE = "std.npy"
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """A trained model's weights that a new run starts from, and where they came from (recorded in
+    the run's config.json as `init_from`, so a resume from other weights is refused)."""
+
+    source: Path
+    weights_sha256: str
+    state: dict
+
+    def record(self) -> dict:
+        return {"path": str(self.source), "weights_sha256": self.weights_sha256}
 
 
 # -- starting or resuming a run --------------------------------------------------------------------

@@ -44,6 +44,7 @@ from training.infra.files import atomic_write_json, sha256_file
 from training.stages.common import (
     MEAN_FILE,
     STD_FILE,
+    WarmStart,
     check_same_weights,
     check_skeleton,
     current_step,
@@ -274,13 +275,6 @@ ARCHITECTURE_FIELDS = (
 )
 
 
-@dataclass(frozen=True)
-class WarmStart:
-    source: Path
-    weights_sha256: str
-    state: dict
-
-
 def warm_start(source: Path, model_config: LampConfig) -> WarmStart:
     """The weights of a trained LaMP (a bundle's, or a LaMP run's best) for a run that starts from
     them: continued pretraining on new data, where the text side keeps what the first data taught it
@@ -328,7 +322,7 @@ def _run_config(
         "validate_every": preset.validate_every,
         "model": model_config.to_dict(),
         "train": preset.train.to_dict(),
-        **({} if start is None else {"init_from": {"path": str(start.source), "weights_sha256": start.weights_sha256}}),
+        **({} if start is None else {"init_from": start.record()}),
     }
 
 

@@ -36,6 +36,7 @@ from training.data import HumanML3DReader, collate_text_motion
 from training.data.compose import ComposedTextMotionDataset, composition_rules
 from training.guidance_choice import read_guidance_choice
 from training.infra import (
+    CheckpointError,
     DistContext,
     RunDirectory,
     TrainConfig,
@@ -50,7 +51,15 @@ from training.infra import (
     use_deterministic_algorithms,
 )
 from training.infra.files import atomic_write_json, sha256_file
-from training.stages.common import check_same_weights, check_skeleton, is_bundle, open_run, prepare_run, trained_state
+from training.stages.common import (
+    WarmStart,
+    check_same_weights,
+    check_skeleton,
+    is_bundle,
+    open_run,
+    prepare_run,
+    trained_state,
+)
 from training.stages.lamp import TrainedLamp, load_lamp_run
 
 STAGE = "t2m"
@@ -183,6 +192,7 @@ class T2MRunRequest:
     device: str = "auto"
     progress: bool = True
     overrides: dict[str, Any] = field(default_factory=dict)  # "train.x", "model.x", "length.x", "max_frames"
+    init_from: Path | None = None  # a bundle or T2M run whose transformer this run starts from (warm_start)
 
 
 @dataclass
@@ -269,7 +279,72 @@ def _model_config(preset: T2MPreset, lamp: TrainedLamp, skeleton: str) -> T2MCon
     return replace(preset.model, **changes)
 
 
-def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: TrainedLamp, model_config: T2MConfig) -> dict:
+# The fields that fix a transformer's parameter shapes and what its inputs mean: a warm start needs
+# them equal; dropout, masking and the sampling settings may differ.
+ARCHITECTURE_FIELDS = (
+    "num_codes",
+    "max_tokens",
+    "condition_dim",
+    "num_queries",
+    "condition_mode",
+    "condition_source",
+    "text_tokens",
+    "count_tokens",
+    "positions_from_end",
+    "width",
+    "layers",
+    "heads",
+    "ff_multiplier",
+)
+
+
+def _same_codes(trained_vqvae: torch.nn.Module, vqvae: torch.nn.Module) -> bool:
+    """Whether two VQ-VAEs turn motion into the same codes: equal encoders and codebooks (a refined
+    decoder may differ)."""
+    mine, theirs = vqvae.state_dict(), trained_vqvae.state_dict()
+    names = [name for name in mine if name.startswith(("encoder.", "quantizer."))]
+    return all(
+        name in theirs
+        and theirs[name].shape == mine[name].shape
+        and torch.equal(theirs[name].float(), mine[name].float())
+        for name in names
+    )
+
+
+def warm_start(source: Path, model_config: T2MConfig, vqvae: torch.nn.Module) -> WarmStart:
+    """The transformer of a trained T2M (a bundle's, or a T2M run's) for a run that starts from it:
+    new data (real motion, say) added to what a procedural bundle's T2M learned, so that what the
+    first data taught (the prompts users rely on, counts) is a starting point rather than relearned.
+    Refuses a transformer of another shape, or one that predicts another VQ-VAE's codes."""
+    from backend.bundle import BundleError
+
+    try:
+        trained = load_t2m(source)
+    except (BundleError, CheckpointError, OSError, ValueError, KeyError) as error:
+        raise ValueError(f"--init-from {source}: {error}") from None
+    differing = [
+        f"{name} {getattr(trained.model.config, name)} (this run: {getattr(model_config, name)})"
+        for name in ARCHITECTURE_FIELDS
+        if getattr(trained.model.config, name) != getattr(model_config, name)
+    ]
+    if differing:
+        raise ValueError(f"--init-from {source}: its T2M has another shape: " + ", ".join(differing))
+    if not _same_codes(trained.vqvae, vqvae):
+        raise ValueError(
+            f"--init-from {source}: its T2M predicts another VQ-VAE's codes (the encoders or codebooks "
+            "differ from this run's VQ-VAE)"
+        )
+    return WarmStart(Path(source).resolve(), sha256_file(trained.weights), trained.model.state_dict())
+
+
+def _run_config(
+    request: T2MRunRequest,
+    preset: T2MPreset,
+    reader,
+    lamp: TrainedLamp,
+    model_config: T2MConfig,
+    start: WarmStart | None = None,
+) -> dict:
     vq_weights = Path(lamp.config["builds_on"]["vq_weights"])
     return {
         "stage": STAGE,
@@ -296,6 +371,7 @@ def _run_config(request: T2MRunRequest, preset: T2MPreset, reader, lamp: Trained
         # recorded only when on, so runs from before the option resume unchanged
         **({"compositions": preset.compositions} if preset.compositions else {}),
         **({"retimed": preset.retimed, "max_tempo_change": preset.max_tempo_change} if preset.retimed else {}),
+        **({} if start is None else {"init_from": start.record()}),
     }
 
 
@@ -316,6 +392,7 @@ def _prepare_run(run: RunDirectory, request: T2MRunRequest, config: dict, contex
             "compositions",
             "retimed",
             "max_tempo_change",
+            "init_from",
         ),
         model_config=T2MConfig,
         check=lambda previous: check_same_weights(run, previous, config, "lamp_weights_sha256", "LaMP"),
@@ -353,9 +430,13 @@ def train_t2m(request: T2MRunRequest) -> T2MTrainResult:
         )
         seed_everything(request.seed + context.rank)
         model = MaskedTokenTransformer(model_config)
+        start = None
+        if request.init_from is not None:
+            start = warm_start(Path(request.init_from), model_config, lamp.encoder.vqvae)
+            model.load_state_dict(start.state)  # a resumed run then loads its checkpoint over it
         conditions = ConditionCache(lamp.model, model_config)
         run = RunDirectory(request.out_dir)
-        _prepare_run(run, request, _run_config(request, preset, reader, lamp, model_config), context)
+        _prepare_run(run, request, _run_config(request, preset, reader, lamp, model_config, start), context)
         trainer = Trainer(
             run=run,
             model=model,
