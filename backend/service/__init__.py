@@ -41,7 +41,7 @@ between; the kept frames come back exactly as sent. Every motion is fitted onto 
 (rigid bones; each sample's "fit" says how far that moved its hands and feet, metres) and its planted
 feet are locked unless "foot_lock": false.
 With "joints_format": "list" (the default) joints are nested lists rounded to 0.01 mm (written as
-e.g. -123e-5); with "base64" each sample's joints are the base64 of its little-endian float32
+e.g. -0.01234); with "base64" each sample's joints are the base64 of its little-endian float32
 (T, J, 3) bytes, unrounded, with "shape": [T, J, 3] beside them: about a third of the bytes and no
 number parsing on the client.
 

@@ -1,17 +1,16 @@
-"""The JSON of the motions the service answers with, written directly (joints as nested lists by one
-printf of a cached template, or base64 float32): validating and encoding thousands of floats the
+"""The JSON of the motions the service answers with, written directly (joints as nested lists written
+by orjson from the array, or base64 float32): validating and encoding thousands of floats the
 generic way would cost more than a small model's generation.
 """
 
 from __future__ import annotations
 
-import functools
 import json
 from typing import TYPE_CHECKING
 
 from fastapi.responses import Response
 
-from backend.service.limits import JOINT_DECIMALS, JOINTS_FORMATS, MAX_FRAMES
+from backend.service.limits import JOINT_DECIMALS, JOINTS_FORMATS
 
 if TYPE_CHECKING:
     from types import SimpleNamespace
@@ -22,31 +21,20 @@ if TYPE_CHECKING:
     from backend.service.engine import Engine
 
 
-@functools.lru_cache(maxsize=64)
-def _joints_template(frames: int, joints: int) -> str:
-    """The printf template of the JSON text of (frames, joints, 3) numbers in units of 1e-5 m."""
-    point = f"[%de-{JOINT_DECIMALS},%de-{JOINT_DECIMALS},%de-{JOINT_DECIMALS}]"
-    frame = "[" + ",".join([point] * joints) + "]"
-    return "[" + ",".join([frame] * frames) + "]"
-
-
 def joints_json(joints: ArrayLike) -> str:
     """(T, J, 3) joints -> the JSON text of [T][J][3] numbers in metres, rounded to 0.01 mm.
 
-    Written as integers in units of 1e-5 with an exponent ("-123e-5", valid JSON numbers), all of
-    them by one printf-style format of a cached template: no Python loop over the numbers (float
-    repr, or formatting point by point, would cost more than the rest of the HTTP exchange)."""
+    orjson writes the array's numbers in C, each in its shortest decimal form ("-0.01234"): no Python
+    loop over the numbers, and a form the client's json.loads reads about 1.5x faster than integers
+    with an exponent ("-1234e-5"), which is most of what the list format costs over base64."""
     import numpy as np
+    import orjson
 
-    units = np.round(np.asarray(joints, dtype=np.float64) * 10**JOINT_DECIMALS).astype(np.int64)
-    units = units.reshape(len(units), -1, 3)
-    frames, count = units.shape[0], units.shape[1]
-    if frames <= MAX_FRAMES:
-        return _joints_template(frames, count) % tuple(units.ravel().tolist())
-    # Sequences and paths run to thousands of frames: a cached template of that size would be
-    # megabytes per length, so long motions are written a frame at a time from the one-frame template.
-    frame = _joints_template(1, count)[1:-1]
-    return "[" + ",".join(frame % tuple(row) for row in units.reshape(frames, -1).tolist()) + "]"
+    array = np.round(np.asarray(joints, dtype=np.float64), JOINT_DECIMALS)
+    array = np.ascontiguousarray(array.reshape(len(array), -1, 3))
+    if not np.isfinite(array).all():
+        raise ValueError("joints hold non-finite numbers, which JSON cannot carry")
+    return orjson.dumps(array, option=orjson.OPT_SERIALIZE_NUMPY).decode("ascii")
 
 
 def joints_base64(joints: ArrayLike) -> tuple[str, list[int]]:

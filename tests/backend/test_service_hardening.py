@@ -652,43 +652,19 @@ def test_indexing_a_bvh_folder_can_be_cancelled_and_writes_nothing(service, file
     assert service.call("/v1/libraries/nothing/bvh")[0] == 404
 
 
-# -- item 9: the list format without a Python loop over the numbers --------------------------------------------
-def _point_by_point(joints) -> str:
-    """The list format as it was written before: a Python format per point."""
-    units = np.round(np.asarray(joints, dtype=np.float64) * 1e5).astype(np.int64)
-    per_point = "[%de-5,%de-5,%de-5]"
-    return "[" + ",".join("[" + ",".join(per_point % tuple(p) for p in frame) + "]" for frame in units.tolist()) + "]"
-
-
-def test_the_list_format_is_the_same_text_written_without_a_loop_over_the_numbers():
+# -- item 9: the list format, written in C from the array ----------------------------------------------------
+def test_the_list_format_carries_every_number_rounded_to_a_hundredth_of_a_millimetre():
     from backend.service.answers import joints_json
 
     rng = np.random.default_rng(0)
-    for shape in ((196, 22, 3), (1, 1, 3), (2, 22, 3), (40, 5, 3), (197, 22, 3), (1200, 22, 3)):
+    for shape in ((196, 22, 3), (1, 1, 3), (2, 22, 3), (40, 5, 3), (197, 22, 3), (6000, 22, 3)):
         joints = (rng.normal(scale=2.0, size=shape)).astype(np.float32)
-        joints.flat[0] = 0.0
-        assert joints_json(joints) == _point_by_point(joints)
-        np.testing.assert_allclose(json.loads(joints_json(joints)), joints, atol=5e-6)
-    clip = rng.normal(size=(196, 22, 3)).astype(np.float32)
-
-    def best(function, repeats=40):
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            function(clip)
-            times.append(time.perf_counter() - start)
-        return min(times)
-
-    joints_json(clip)
-    assert best(_point_by_point) > 1.4 * best(joints_json)  # about 2x here (bench_http measures the whole exchange)
-
-
-def test_long_motions_are_written_without_caching_a_template_of_their_length():
-    from backend.service.answers import _joints_template, joints_json
-
-    _joints_template.cache_clear()
-    rng = np.random.default_rng(1)
-    for frames in (1200, 1201, 6000):  # sequences and paths: each length would cache megabytes
-        joints = rng.normal(size=(frames, 22, 3)).astype(np.float32)
-        assert joints_json(joints) == _point_by_point(joints)
-    assert _joints_template.cache_info().currsize == 1  # the one-frame template only
+        joints.flat[0], joints.flat[-1] = 0.0, -1e-7  # a zero, and a number that rounds to (minus) zero
+        parsed = np.array(json.loads(joints_json(joints)), dtype=np.float64)
+        assert parsed.shape == shape
+        assert np.array_equal(parsed, np.round(joints.astype(np.float64), 5))
+    assert joints_json(np.full((1, 1, 3), 0.01234, dtype=np.float32)) == "[[[0.01234,0.01234,0.01234]]]"
+    broken = np.zeros((3, 22, 3), dtype=np.float32)
+    broken[1, 4, 2] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        joints_json(broken)
