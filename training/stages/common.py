@@ -42,6 +42,18 @@ class WarmStart:
         return {"path": str(self.source), "weights_sha256": self.weights_sha256}
 
 
+def check_same_shape(source: Path, model: str, trained_config: object, config: object, fields: Sequence[str]) -> None:
+    """Refuse a warm start whose trained `model` (LaMP, T2M) differs from this run's in `fields`,
+    naming each field with both values."""
+    differing = [
+        f"{name} {getattr(trained_config, name)} (this run: {getattr(config, name)})"
+        for name in fields
+        if getattr(trained_config, name) != getattr(config, name)
+    ]
+    if differing:
+        raise ValueError(f"--init-from {source}: its {model} has another shape: " + ", ".join(differing))
+
+
 # -- starting or resuming a run --------------------------------------------------------------------
 def prepare_run(
     run: RunDirectory,

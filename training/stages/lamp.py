@@ -45,6 +45,7 @@ from training.stages.common import (
     MEAN_FILE,
     STD_FILE,
     WarmStart,
+    check_same_shape,
     check_same_weights,
     check_skeleton,
     current_step,
@@ -286,13 +287,7 @@ def warm_start(source: Path, model_config: LampConfig) -> WarmStart:
         trained = load_lamp(source)
     except (BundleError, CheckpointError, OSError, ValueError) as error:
         raise ValueError(f"--init-from {source}: {error}") from None
-    differing = [
-        f"{name} {getattr(trained.model.config, name)} (this run: {getattr(model_config, name)})"
-        for name in ARCHITECTURE_FIELDS
-        if getattr(trained.model.config, name) != getattr(model_config, name)
-    ]
-    if differing:
-        raise ValueError(f"--init-from {source}: its LaMP has another shape: " + ", ".join(differing))
+    check_same_shape(source, "LaMP", trained.model.config, model_config, ARCHITECTURE_FIELDS)
     if resolve_bert_path(trained.model.config.bert_path) != resolve_bert_path(model_config.bert_path):
         raise ValueError(f"--init-from {source}: its LaMP starts from another BERT than this run's")
     return WarmStart(Path(source).resolve(), sha256_file(trained.weights), trained.model.state_dict())

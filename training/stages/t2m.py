@@ -53,6 +53,7 @@ from training.infra import (
 from training.infra.files import atomic_write_json, sha256_file
 from training.stages.common import (
     WarmStart,
+    check_same_shape,
     check_same_weights,
     check_skeleton,
     is_bundle,
@@ -322,13 +323,7 @@ def warm_start(source: Path, model_config: T2MConfig, vqvae: torch.nn.Module) ->
         trained = load_t2m(source)
     except (BundleError, CheckpointError, OSError, ValueError, KeyError) as error:
         raise ValueError(f"--init-from {source}: {error}") from None
-    differing = [
-        f"{name} {getattr(trained.model.config, name)} (this run: {getattr(model_config, name)})"
-        for name in ARCHITECTURE_FIELDS
-        if getattr(trained.model.config, name) != getattr(model_config, name)
-    ]
-    if differing:
-        raise ValueError(f"--init-from {source}: its T2M has another shape: " + ", ".join(differing))
+    check_same_shape(source, "T2M", trained.model.config, model_config, ARCHITECTURE_FIELDS)
     if not _same_codes(trained.vqvae, vqvae):
         raise ValueError(
             f"--init-from {source}: its T2M predicts another VQ-VAE's codes (the encoders or codebooks "
